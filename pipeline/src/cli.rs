@@ -1,0 +1,330 @@
+//! The command line: `run`, `status`, `dag`, `query`, `clean`, plus `kinds` and `schema`.
+//! Stdout carries data (tables, JSON, DOT); logs and progress go to stderr. Exit code 2 on
+//! any error.
+
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+
+use crate::error::{Error, Result};
+use crate::executor::{Engine, RunOptions, State};
+use crate::plan::{plan, Plan, Wire};
+use crate::progress::{init_logging, Progress};
+use crate::query;
+use crate::recipe::Recipe;
+use crate::stage::Registry;
+use crate::store::Store;
+
+#[derive(Parser)]
+#[command(name = "ott3r", bin_name = "ott3r", version, about = "OTT3R: dense 3D supervision from unposed images, as a resumable Parquet DAG")]
+struct Cli {
+    /// Only warnings and errors on stderr.
+    #[arg(short, long, global = true)]
+    quiet: bool,
+    /// More logging (-v debug, -vv trace).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
+    /// No progress bars.
+    #[arg(long, global = true)]
+    no_progress: bool,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Args)]
+struct RecipeArgs {
+    /// The recipe file.
+    recipe: PathBuf,
+    /// Override a param: `stage.param=value` (YAML value), or `workdir=...` / `seed=...`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run the recipe: every stage that is not fresh, in dependency order.
+    Run {
+        #[command(flatten)]
+        r: RecipeArgs,
+        /// Run only this stage (repeatable); its inputs must be committed.
+        #[arg(long, value_name = "STAGE")]
+        only: Vec<String>,
+        /// Run this stage and everything downstream of it (repeatable).
+        #[arg(long, value_name = "STAGE")]
+        from: Vec<String>,
+        /// Recompute the selected stages even when fresh.
+        #[arg(long)]
+        force: bool,
+        /// Only parts with index mod n = i (e.g. `--shard 3/16`); the stage is committed by a
+        /// later unsharded run once every part exists.
+        #[arg(long, value_name = "I/N", value_parser = parse_shard)]
+        shard: Option<(usize, usize)>,
+        /// Print what would run and why; change nothing.
+        #[arg(long)]
+        dry_run: bool,
+        /// Check the content hash of every committed file (slower: reads everything).
+        #[arg(long)]
+        verify: bool,
+        /// Print the run report as JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Per stage: fresh, stale (and why), partial (k of n parts), missing or pending.
+    Status {
+        #[command(flatten)]
+        r: RecipeArgs,
+        /// Check the content hash of every committed file.
+        #[arg(long)]
+        verify: bool,
+        /// JSON on stdout instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The stage graph as a text tree, or graphviz with `--dot`.
+    Dag {
+        #[command(flatten)]
+        r: RecipeArgs,
+        #[arg(long)]
+        dot: bool,
+    },
+    /// SQL over committed datasets: tables `<stage>` and `"<stage>.<output>"`.
+    Query {
+        #[command(flatten)]
+        r: RecipeArgs,
+        /// The SQL statement.
+        sql: String,
+        #[arg(long, value_enum, default_value = "table")]
+        format: query::Format,
+        /// Write the result to this Parquet file instead of printing it.
+        #[arg(long, value_name = "FILE")]
+        out: Option<PathBuf>,
+    },
+    /// Delete stage folders no longer in the recipe, or the named stages' folders.
+    Clean {
+        #[command(flatten)]
+        r: RecipeArgs,
+        /// Delete this stage's outputs (repeatable).
+        #[arg(long, value_name = "STAGE")]
+        stage: Vec<String>,
+        /// Say what would be deleted.
+        #[arg(long)]
+        dry_run: bool,
+    },
+    /// The registered stage kinds.
+    Kinds,
+    /// Print the recipe JSON Schema (the content of `schemas/recipe.schema.json`).
+    Schema,
+}
+
+fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
+    let (i, n) = s.split_once('/').ok_or_else(|| format!("`{s}`: expected i/n, e.g. 0/4"))?;
+    let i: usize = i.trim().parse().map_err(|_| format!("`{s}`: `{i}` is not a number"))?;
+    let n: usize = n.trim().parse().map_err(|_| format!("`{s}`: `{n}` is not a number"))?;
+    if n == 0 || i >= n {
+        return Err(format!("`{s}`: need 0 <= i < n"));
+    }
+    Ok((i, n))
+}
+
+fn load<'r>(r: &RecipeArgs, registry: &'r Registry) -> Result<Plan<'r>> {
+    let recipe = Recipe::load(&r.recipe, &r.set)?;
+    plan(recipe, registry)
+}
+
+/// Entry point of the binary. Returns exit code 2 on any error.
+pub fn main(registry: Registry) -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let code = if e.use_stderr() { 2 } else { 0 };
+            let _ = e.print();
+            return ExitCode::from(code);
+        }
+    };
+    init_logging(cli.quiet, cli.verbose);
+    let progress = Progress::new(!cli.no_progress && !cli.quiet);
+    match dispatch(cli.cmd, &registry, progress) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn dispatch(cmd: Cmd, registry: &Registry, progress: Progress) -> Result<()> {
+    match cmd {
+        Cmd::Run { r, only, from, force, shard, dry_run, verify, json } => {
+            let plan = load(&r, registry)?;
+            let engine = Engine::new(&plan, progress)?;
+            let report = engine.run(&RunOptions { only, from, force, shard, dry_run, verify })?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report).expect("report serializes"));
+            }
+            Ok(())
+        }
+        Cmd::Status { r, verify, json } => {
+            let plan = load(&r, registry)?;
+            let engine = Engine::new(&plan, progress)?;
+            let st = engine.status(verify)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&st).expect("status serializes"));
+                return Ok(());
+            }
+            let w = st.iter().map(|s| s.stage.len()).max().unwrap_or(5).max(5);
+            let wk = st.iter().map(|s| s.kind.len()).max().unwrap_or(4).max(4);
+            println!("{:w$}  {:wk$}  {:8}  detail", "stage", "kind", "state");
+            for s in &st {
+                let mut detail = s.state.detail();
+                if s.state == State::Fresh {
+                    let rows: Vec<String> = s.rows.iter().map(|(o, n)| format!("{o}: {n} rows")).collect();
+                    detail = format!("{} parts; {}", s.parts, rows.join(", "));
+                }
+                println!("{:w$}  {:wk$}  {:8}  {detail}", s.stage, s.kind, s.state.label());
+            }
+            Ok(())
+        }
+        Cmd::Dag { r, dot } => {
+            let plan = load(&r, registry)?;
+            print!("{}", if dot { dag_dot(&plan) } else { dag_text(&plan) });
+            Ok(())
+        }
+        Cmd::Query { r, sql, format, out } => {
+            let plan = load(&r, registry)?;
+            let store = Store::open(&plan.recipe.workdir)?;
+            let mut df = query::run_sql(&plan, &store, &sql)?;
+            match out {
+                Some(p) => {
+                    query::write_parquet(&mut df, &p)?;
+                    tracing::info!("wrote {} rows to `{}`", df.height(), p.display());
+                }
+                None => {
+                    // Tables print whole up to 100 rows; use csv/json or --out for more.
+                    std::env::set_var("POLARS_FMT_MAX_ROWS", "100");
+                    std::env::set_var("POLARS_FMT_MAX_COLS", "50");
+                    std::env::set_var("POLARS_FMT_STR_LEN", "80");
+                    query::print(&mut df, format)?;
+                }
+            }
+            Ok(())
+        }
+        Cmd::Clean { r, stage, dry_run } => {
+            let plan = load(&r, registry)?;
+            clean(&plan, &stage, dry_run)
+        }
+        Cmd::Kinds => {
+            for k in registry.kinds() {
+                println!("{} (version {})\n  {}", k.kind(), k.version(), k.doc());
+                for s in k.inputs() {
+                    let req = if s.required { "required" } else { "optional" };
+                    println!("  input `{}` ({req}): {}", s.name, s.doc);
+                }
+            }
+            Ok(())
+        }
+        Cmd::Schema => {
+            print!("{}", crate::schema::recipe_schema_text(registry));
+            Ok(())
+        }
+    }
+}
+
+fn clean(plan: &Plan, stages: &[String], dry_run: bool) -> Result<()> {
+    let store = Store::open(&plan.recipe.workdir)?;
+    let _lock = if dry_run { None } else { Some(crate::lock::Lock::acquire(&store, None)?) };
+    let known: BTreeSet<&str> = plan.stages.iter().map(|s| s.name.as_str()).collect();
+    let targets: Vec<String> = if stages.is_empty() {
+        store
+            .list_children("")?
+            .into_iter()
+            .filter(|n| !n.starts_with('_') && !known.contains(n.as_str()))
+            .collect()
+    } else {
+        for s in stages {
+            if !known.contains(s.as_str()) {
+                return Err(Error::Usage(format!("unknown stage `{s}` (stages: {})", known.iter().map(|k| format!("`{k}`")).collect::<Vec<_>>().join(", "))));
+            }
+        }
+        stages.to_vec()
+    };
+    if targets.is_empty() {
+        eprintln!("nothing to clean");
+    }
+    for t in targets {
+        if dry_run {
+            eprintln!("would remove `{}`", store.display(&t));
+        } else {
+            let n = store.delete_prefix(&t)?;
+            eprintln!("removed `{}` ({n} files)", store.display(&t));
+        }
+    }
+    Ok(())
+}
+
+/// Stages from their roots down; a stage with several parents is shown once, then referred to.
+pub fn dag_text(plan: &Plan) -> String {
+    let mut out = format!("{} ({} stages, workdir {})\n", plan.recipe.name, plan.stages.len(), plan.recipe.workdir);
+    let children = |n: &str| -> Vec<&str> {
+        plan.stages.iter().filter(|s| s.upstream().contains(n)).map(|s| s.name.as_str()).collect()
+    };
+    let label = |n: &str| -> String {
+        let st = plan.get(n).expect("stage");
+        let ins: Vec<String> = st.inputs.iter().map(|(slot, w)| format!("{slot} <- {}", w.describe())).collect();
+        if ins.is_empty() {
+            format!("{n} [{}]", st.kind.kind())
+        } else {
+            format!("{n} [{}] ({})", st.kind.kind(), ins.join(", "))
+        }
+    };
+    fn walk(
+        n: &str,
+        prefix: &str,
+        last: bool,
+        root: bool,
+        seen: &mut BTreeSet<String>,
+        out: &mut String,
+        children: &dyn Fn(&str) -> Vec<String>,
+        label: &dyn Fn(&str) -> String,
+    ) {
+        let branch = if root { "" } else if last { "└── " } else { "├── " };
+        if !seen.insert(n.to_string()) {
+            out.push_str(&format!("{prefix}{branch}{n} (shown above)\n"));
+            return;
+        }
+        out.push_str(&format!("{prefix}{branch}{}\n", label(n)));
+        let kids = children(n);
+        let next = if root { String::new() } else { format!("{prefix}{}", if last { "    " } else { "│   " }) };
+        for (i, k) in kids.iter().enumerate() {
+            walk(k, &next, i + 1 == kids.len(), false, seen, out, children, label);
+        }
+    }
+    let owned_children = |n: &str| children(n).into_iter().map(str::to_string).collect::<Vec<_>>();
+    let mut seen = BTreeSet::new();
+    for st in &plan.stages {
+        if st.upstream().is_empty() {
+            walk(&st.name, "", true, true, &mut seen, &mut out, &owned_children, &label);
+        }
+    }
+    out
+}
+
+pub fn dag_dot(plan: &Plan) -> String {
+    let mut s = format!("digraph \"{}\" {{\n  rankdir=LR;\n  node [shape=box];\n", plan.recipe.name);
+    for st in &plan.stages {
+        s.push_str(&format!("  \"{}\" [label=\"{}\\n[{}]\"];\n", st.name, st.name, st.kind.kind()));
+        for (slot, w) in &st.inputs {
+            match w {
+                Wire::Stage { stage, output } => {
+                    s.push_str(&format!("  \"{stage}\" -> \"{}\" [label=\"{output} -> {slot}\"];\n", st.name))
+                }
+                Wire::Path { written, .. } => {
+                    s.push_str(&format!("  \"{written}\" [shape=note];\n  \"{written}\" -> \"{}\" [label=\"{slot}\"];\n", st.name))
+                }
+            }
+        }
+    }
+    s.push_str("}\n");
+    s
+}

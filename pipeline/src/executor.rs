@@ -1,0 +1,640 @@
+//! The executor: decides which stages are fresh, runs the rest part by part, commits.
+//!
+//! Protocol for one stage (see `dataset` for the layout):
+//! 1. fingerprint = hash(kind, VERSION, resolved params, input stage fingerprints, external
+//!    file contents, seed when used, extras). A commit with this fingerprint whose files
+//!    still match (size and store version tag from one listing; content hash when a tag
+//!    differs, or always with `--verify`) is fresh and skipped.
+//! 2. Otherwise the old commit is removed first (a half-redone stage never looks committed),
+//!    the stage plans its parts, and each part without a matching record is computed,
+//!    written under its final name by an atomic put, then its record is put.
+//! 3. When every part has a record (an unsharded run), `finish` runs, leftovers of older runs
+//!    are deleted and `_stage.json` is put: the commit.
+//! Killing the process at any instant loses at most the part in flight.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::time::Instant;
+
+use bytes::Bytes;
+use indexmap::IndexMap;
+use serde::Serialize;
+use serde_json::Value;
+
+use crate::dataset::{
+    commit_key, content_hash, encode_parquet, fetch_verified, part_key, read_commit, read_record, record_key,
+    Dataset, FileRecord, OutputRecord, PartRecord, StageCommit, META_FINGERPRINT, META_PART, META_STAGE,
+};
+use crate::error::{Error, Result};
+use crate::fingerprint::{hash_bytes, hash_path, Components, InputComponent};
+use crate::lock::{now_unix, Lock};
+use crate::plan::{Plan, PlannedStage, Wire};
+use crate::progress::Progress;
+use crate::stage::{Input, StageContext};
+use crate::store::{ObjectInfo, Store};
+
+/// Which stages a run considers, and how.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Run only these stages (their inputs must be committed).
+    pub only: Vec<String>,
+    /// Run these stages and everything downstream.
+    pub from: Vec<String>,
+    /// Recompute the selected stages even when fresh.
+    pub force: bool,
+    /// Only parts with index % n == i; never commits.
+    pub shard: Option<(usize, usize)>,
+    /// Say what would run and why; change nothing.
+    pub dry_run: bool,
+    /// Check the content hash of every committed file instead of trusting size + tag.
+    pub verify: bool,
+}
+
+/// The state of one stage relative to the recipe.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "state", rename_all = "snake_case")]
+pub enum State {
+    Fresh,
+    Stale { reasons: Vec<String> },
+    Partial { done: usize, of: usize },
+    Missing,
+    /// An upstream stage is not fresh; this one is decided after it runs.
+    Pending { upstream: String },
+}
+
+impl State {
+    pub fn label(&self) -> &'static str {
+        match self {
+            State::Fresh => "fresh",
+            State::Stale { .. } => "stale",
+            State::Partial { .. } => "partial",
+            State::Missing => "missing",
+            State::Pending { .. } => "pending",
+        }
+    }
+    pub fn detail(&self) -> String {
+        match self {
+            State::Fresh => String::new(),
+            State::Stale { reasons } => reasons.join("; "),
+            State::Partial { done, of } => format!("{done} of {of} parts committed"),
+            State::Missing => "never run".into(),
+            State::Pending { upstream } => format!("upstream `{upstream}` is not fresh"),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StageStatus {
+    pub stage: String,
+    pub kind: String,
+    #[serde(flatten)]
+    pub state: State,
+    /// Rows per output of the commit, when one exists.
+    pub rows: BTreeMap<String, u64>,
+    pub parts: usize,
+    /// Content hash per output of the commit (equal hashes = identical datasets).
+    pub content: BTreeMap<String, String>,
+    pub fingerprint: Option<String>,
+}
+
+/// What happened to one stage in a run.
+#[derive(Debug, Clone, Serialize)]
+#[serde(tag = "action", rename_all = "snake_case")]
+pub enum Action {
+    /// Ran (or would run, in a dry run) because of `reason`.
+    Ran { reason: String, parts_run: usize, parts: usize, seconds: f64 },
+    Fresh,
+    /// Not selected by `--only` / `--from`.
+    NotSelected,
+    /// Sharded run: this shard's parts are done; the commit waits for an unsharded run.
+    ShardDone { parts_run: usize, committed: usize, parts: usize },
+    /// Could not run: an input is not committed.
+    Waiting { on: String },
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StageReport {
+    pub stage: String,
+    #[serde(flatten)]
+    pub action: Action,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RunReport {
+    pub dry_run: bool,
+    pub stages: Vec<StageReport>,
+    pub seconds: f64,
+}
+
+impl RunReport {
+    pub fn ran(&self) -> Vec<&str> {
+        self.stages
+            .iter()
+            .filter(|s| matches!(s.action, Action::Ran { .. } | Action::ShardDone { .. }))
+            .map(|s| s.stage.as_str())
+            .collect()
+    }
+}
+
+pub struct Engine<'p, 'r> {
+    pub plan: &'p Plan<'r>,
+    pub store: Store,
+    pub progress: Progress,
+    /// File hashes computed in this process (paths hashed once per invocation).
+    file_hashes: std::sync::Mutex<HashMap<std::path::PathBuf, String>>,
+}
+
+/// Result of checking a commit's files against one listing of the stage folder.
+fn integrity(store: &Store, commit: &StageCommit, verify: bool) -> Result<Vec<String>> {
+    let listed: HashMap<String, ObjectInfo> =
+        store.list(&commit.stage)?.into_iter().map(|o| (o.key.clone(), o)).collect();
+    let mut problems = Vec::new();
+    for f in commit.all_files() {
+        match listed.get(&f.key) {
+            None => problems.push(format!("`{}` is missing", f.key)),
+            Some(o) if o.size != f.bytes => {
+                problems.push(format!("`{}` is {} bytes, committed {} (truncated or replaced)", f.key, o.size, f.bytes))
+            }
+            Some(o) => {
+                let tag_changed = o.e_tag.is_some() && f.e_tag.is_some() && o.e_tag != f.e_tag;
+                if verify || tag_changed {
+                    if let Err(e) = fetch_verified(store, f) {
+                        let _ = e;
+                        problems.push(format!("`{}`: content hash mismatch (corrupted or modified)", f.key));
+                    }
+                }
+            }
+        }
+    }
+    Ok(problems)
+}
+
+/// True when the record's files are all present and unchanged (per `listed`).
+fn part_intact(store: &Store, rec: &PartRecord, listed: &HashMap<String, ObjectInfo>, verify: bool) -> bool {
+    rec.outputs.values().chain(rec.artifacts.iter()).all(|f| match listed.get(&f.key) {
+        None => false,
+        Some(o) if o.size != f.bytes => false,
+        Some(o) => {
+            let tag_changed = o.e_tag.is_some() && f.e_tag.is_some() && o.e_tag != f.e_tag;
+            if verify || tag_changed {
+                fetch_verified(store, f).is_ok()
+            } else {
+                true
+            }
+        }
+    })
+}
+
+impl<'p, 'r> Engine<'p, 'r> {
+    pub fn new(plan: &'p Plan<'r>, progress: Progress) -> Result<Engine<'p, 'r>> {
+        let store = Store::open(&plan.recipe.workdir)?;
+        Ok(Engine { plan, store, progress, file_hashes: Default::default() })
+    }
+
+    fn hash_file(&self, p: &std::path::Path) -> std::io::Result<String> {
+        if let Some(h) = self.file_hashes.lock().expect("hash cache").get(p) {
+            return Ok(h.clone());
+        }
+        let h = hash_path(p)?;
+        self.file_hashes.lock().expect("hash cache").insert(p.to_path_buf(), h.clone());
+        Ok(h)
+    }
+
+    /// Fingerprint components of `st` given the commits of its upstream stages.
+    fn components(&self, st: &PlannedStage, commits: &HashMap<String, StageCommit>) -> Result<Components> {
+        let mut inputs = BTreeMap::new();
+        for (slot, wire) in &st.inputs {
+            let content = match wire {
+                Wire::Stage { stage, output } => {
+                    let c = commits.get(stage).ok_or_else(|| {
+                        Error::stage(&st.name, format!("input `{slot}`: stage `{stage}` is not committed"))
+                    })?;
+                    if !c.outputs.contains_key(output) {
+                        return Err(Error::stage(&st.name, format!("input `{slot}`: commit of `{stage}` has no output `{output}`")));
+                    }
+                    // The upstream fingerprint, not its content hash: Parquet footers carry
+                    // the fingerprint, so content changes whenever the fingerprint does.
+                    c.fingerprint.clone()
+                }
+                Wire::Path { written, resolved } => self.hash_file(resolved).map_err(|e| {
+                    Error::stage(&st.name, format!("input `{slot}`: cannot read `{written}`: {e}"))
+                })?,
+            };
+            inputs.insert(slot.clone(), InputComponent { from: wire.describe(), content });
+        }
+        let mut files = BTreeMap::new();
+        for f in st.stage.external_files() {
+            let resolved = if std::path::Path::new(&f.path).is_absolute() {
+                std::path::PathBuf::from(&f.path)
+            } else {
+                self.plan.recipe.dir.join(&f.path)
+            };
+            if f.optional && !resolved.is_file() {
+                continue;
+            }
+            let content = self.hash_file(&resolved).map_err(|e| {
+                Error::stage(&st.name, format!("file `{}`: cannot read it: {e}", f.path))
+            })?;
+            files.insert(f.label.clone(), InputComponent { from: f.path.clone(), content });
+        }
+        Ok(Components {
+            kind: st.kind.kind().to_string(),
+            version: st.kind.version(),
+            params: st.params.clone(),
+            inputs,
+            files,
+            seed: if st.kind.uses_seed() { self.plan.recipe.seed } else { None },
+            extra: st.stage.extra_fingerprint(),
+        })
+    }
+
+    /// State of `st` given the fresh commits of the stages before it.
+    fn state_of(
+        &self,
+        st: &PlannedStage,
+        fresh: &HashMap<String, StageCommit>,
+        verify: bool,
+    ) -> Result<(State, Option<StageCommit>, Option<Components>)> {
+        let commit = read_commit(&self.store, &st.name)?;
+        if let Some(up) = st.upstream().into_iter().find(|u| !fresh.contains_key(u)) {
+            return Ok((State::Pending { upstream: up }, commit, None));
+        }
+        let comps = self.components(st, fresh)?;
+        let fp = comps.fingerprint();
+        if let Some(c) = &commit {
+            if c.fingerprint == fp {
+                let problems = integrity(&self.store, c, verify)?;
+                if problems.is_empty() {
+                    return Ok((State::Fresh, commit, Some(comps)));
+                }
+                return Ok((State::Stale { reasons: problems }, commit, Some(comps)));
+            }
+            let mut reasons = comps.diff(&c.components);
+            if reasons.is_empty() {
+                reasons.push("fingerprint changed".into());
+            }
+            return Ok((State::Stale { reasons }, commit, Some(comps)));
+        }
+        // No commit: count parts already recorded under this fingerprint.
+        let mut done = 0;
+        let mut of = 0;
+        for o in self.store.list(&format!("{}/_parts", st.name))? {
+            let Some(idx) = o.key.rsplit('/').next().and_then(|f| f.strip_prefix("part-")).and_then(|f| f.strip_suffix(".json")).and_then(|n| n.parse::<usize>().ok()) else { continue };
+            if let Some(r) = read_record(&self.store, &st.name, idx)? {
+                if r.fingerprint == fp {
+                    done += 1;
+                    of = r.n_parts;
+                }
+            }
+        }
+        if done > 0 {
+            return Ok((State::Partial { done, of }, None, Some(comps)));
+        }
+        Ok((State::Missing, None, Some(comps)))
+    }
+
+    /// Every stage's state, in topological order.
+    pub fn status(&self, verify: bool) -> Result<Vec<StageStatus>> {
+        let mut fresh: HashMap<String, StageCommit> = HashMap::new();
+        let mut out = Vec::new();
+        for st in &self.plan.stages {
+            let (state, commit, comps) = self.state_of(st, &fresh, verify)?;
+            let rows = commit
+                .as_ref()
+                .map(|c| c.outputs.iter().map(|(k, v)| (k.clone(), v.rows)).collect())
+                .unwrap_or_default();
+            let parts = commit.as_ref().map(|c| c.n_parts).unwrap_or(0);
+            let content = commit
+                .as_ref()
+                .map(|c| c.outputs.iter().map(|(k, v)| (k.clone(), v.content.clone())).collect())
+                .unwrap_or_default();
+            if state == State::Fresh {
+                fresh.insert(st.name.clone(), commit.clone().expect("fresh has a commit"));
+            }
+            out.push(StageStatus {
+                stage: st.name.clone(),
+                kind: st.kind.kind().to_string(),
+                state,
+                rows,
+                parts,
+                content,
+                fingerprint: comps.map(|c| c.fingerprint()),
+            });
+        }
+        Ok(out)
+    }
+
+    fn selection(&self, opts: &RunOptions) -> Result<BTreeSet<String>> {
+        for n in opts.only.iter().chain(opts.from.iter()) {
+            if self.plan.get(n).is_none() {
+                let known: Vec<_> = self.plan.stages.iter().map(|s| format!("`{}`", s.name)).collect();
+                return Err(Error::Usage(format!("unknown stage `{n}` (stages: {})", known.join(", "))));
+            }
+        }
+        let all: BTreeSet<String> = self.plan.stages.iter().map(|s| s.name.clone()).collect();
+        if opts.only.is_empty() && opts.from.is_empty() {
+            return Ok(all);
+        }
+        let mut sel: BTreeSet<String> = opts.only.iter().cloned().collect();
+        let from: BTreeSet<String> = opts.from.iter().cloned().collect();
+        if !from.is_empty() {
+            sel.extend(self.plan.downstream_of(&from));
+        }
+        Ok(sel)
+    }
+
+    /// Runs the recipe.
+    pub fn run(&self, opts: &RunOptions) -> Result<RunReport> {
+        let t0 = Instant::now();
+        if let Some((i, n)) = opts.shard {
+            if n == 0 || i >= n {
+                return Err(Error::Usage(format!("--shard {i}/{n}: expected i/n with 0 <= i < n")));
+            }
+        }
+        let selected = self.selection(opts)?;
+        let _lock = if opts.dry_run { None } else { Some(Lock::acquire(&self.store, opts.shard)?) };
+        // Commits downstream stages may read: fresh ones, and for unselected stages whatever
+        // is committed (a stale unselected input is used as it is, with a warning).
+        let mut usable: HashMap<String, StageCommit> = HashMap::new();
+        // Stages that (would) produce new output in this run.
+        let mut changed: BTreeSet<String> = BTreeSet::new();
+        let mut reports = Vec::new();
+        for st in &self.plan.stages {
+            let name = st.name.clone();
+            let report = |action| StageReport { stage: name.clone(), action };
+            if let Some(up) = st.upstream().into_iter().find(|u| !usable.contains_key(u) && !(opts.dry_run && changed.contains(u))) {
+                if selected.contains(&st.name) || opts.dry_run {
+                    tracing::warn!("stage `{}`: waiting for `{up}`, which is not committed", st.name);
+                }
+                reports.push(report(Action::Waiting { on: up }));
+                continue;
+            }
+            if opts.dry_run {
+                if let Some(up) = st.upstream().into_iter().find(|u| changed.contains(u)) {
+                    if selected.contains(&st.name) {
+                        let reason = format!("upstream `{up}` reruns first");
+                        eprintln!("would run `{}`: {reason}", st.name);
+                        changed.insert(st.name.clone());
+                        reports.push(report(Action::Ran { reason, parts_run: 0, parts: 0, seconds: 0.0 }));
+                    } else {
+                        reports.push(report(Action::NotSelected));
+                    }
+                    continue;
+                }
+            }
+            let (state, commit, comps) = self.state_of(st, &usable, opts.verify)?;
+            if !selected.contains(&st.name) {
+                match commit {
+                    Some(c) => {
+                        if state != State::Fresh {
+                            tracing::warn!(
+                                "stage `{}` is {} ({}) but not selected: downstream stages read its committed output",
+                                st.name,
+                                state.label(),
+                                state.detail()
+                            );
+                        }
+                        usable.insert(st.name.clone(), c);
+                    }
+                    None => {}
+                }
+                reports.push(report(Action::NotSelected));
+                continue;
+            }
+            if state == State::Fresh && !opts.force {
+                tracing::info!("`{}`: fresh", st.name);
+                usable.insert(st.name.clone(), commit.expect("fresh has a commit"));
+                reports.push(report(Action::Fresh));
+                continue;
+            }
+            let reason = if opts.force && state == State::Fresh { "forced".to_string() } else { format!("{}: {}", state.label(), state.detail()) };
+            let comps = comps.expect("non-pending stage has components");
+            if opts.dry_run {
+                eprintln!("would run `{}`: {reason}", st.name);
+                changed.insert(st.name.clone());
+                reports.push(report(Action::Ran { reason, parts_run: 0, parts: 0, seconds: 0.0 }));
+                continue;
+            }
+            tracing::info!("`{}`: running ({reason})", st.name);
+            match self.execute(st, comps, commit.is_some(), &usable, opts)? {
+                Executed::Committed(c, parts_run, secs) => {
+                    let parts = c.n_parts;
+                    tracing::info!(
+                        "`{}`: ran {parts_run} of {parts} parts in {secs:.2} s{}",
+                        st.name,
+                        if secs > 0.0 && parts_run > 0 { format!(" ({:.2} parts/s)", parts_run as f64 / secs) } else { String::new() }
+                    );
+                    usable.insert(st.name.clone(), c);
+                    changed.insert(st.name.clone());
+                    reports.push(report(Action::Ran { reason, parts_run, parts, seconds: secs }));
+                }
+                Executed::ShardDone { parts_run, committed, parts } => {
+                    tracing::info!(
+                        "`{}`: shard done: ran {parts_run} parts; {committed} of {parts} parts committed; an unsharded run commits the stage",
+                        st.name
+                    );
+                    reports.push(report(Action::ShardDone { parts_run, committed, parts }));
+                }
+            }
+        }
+        let report = RunReport { dry_run: opts.dry_run, stages: reports, seconds: t0.elapsed().as_secs_f64() };
+        let ran = report.ran().len();
+        let fresh = report.stages.iter().filter(|s| matches!(s.action, Action::Fresh)).count();
+        if opts.dry_run {
+            if ran == 0 {
+                eprintln!("nothing would run: all selected stages are fresh");
+            }
+        } else if ran == 0 {
+            tracing::info!("nothing to do: {fresh} stages fresh ({:.3} s)", report.seconds);
+        } else {
+            tracing::info!("done: {ran} stages ran, {fresh} fresh ({:.2} s)", report.seconds);
+        }
+        Ok(report)
+    }
+
+    fn execute(
+        &self,
+        st: &PlannedStage,
+        comps: Components,
+        had_commit: bool,
+        usable: &HashMap<String, StageCommit>,
+        opts: &RunOptions,
+    ) -> Result<Executed> {
+        let t0 = Instant::now();
+        let started = now_unix();
+        let fp = comps.fingerprint();
+        let name = st.name.as_str();
+        if had_commit {
+            // Invalidate first: from here on the stage is being redone.
+            self.store.delete(&commit_key(name))?;
+        }
+        let mut inputs = IndexMap::new();
+        for (slot, wire) in &st.inputs {
+            let input = match wire {
+                Wire::Stage { stage, output } => {
+                    let c = &usable[stage];
+                    Input::Dataset(Dataset::new(&self.store, stage, output, c.outputs[output].clone()))
+                }
+                Wire::Path { resolved, .. } => Input::Path(resolved.clone()),
+            };
+            inputs.insert(slot.clone(), input);
+        }
+        let ctx = StageContext {
+            stage: name,
+            recipe_dir: &self.plan.recipe.dir,
+            seed: self.plan.recipe.seed,
+            fingerprint: &fp,
+            store: &self.store,
+            inputs: &inputs,
+            progress: &self.progress,
+        };
+        let n_parts = guard(name, None, || st.stage.plan(&ctx))?;
+        let listed: HashMap<String, ObjectInfo> =
+            self.store.list(name)?.into_iter().map(|o| (o.key.clone(), o)).collect();
+        let mut records: Vec<Option<PartRecord>> = Vec::with_capacity(n_parts);
+        for i in 0..n_parts {
+            let rec = if opts.force {
+                None
+            } else {
+                read_record(&self.store, name, i)?
+                    .filter(|r| r.fingerprint == fp && r.n_parts == n_parts && r.part == i)
+                    .filter(|r| part_intact(&self.store, r, &listed, opts.verify))
+            };
+            records.push(rec);
+        }
+        let todo: Vec<usize> = (0..n_parts)
+            .filter(|i| records[*i].is_none())
+            .filter(|i| opts.shard.map(|(s, n)| i % n == s).unwrap_or(true))
+            .collect();
+        let bar = self.progress.bar(&format!("{name} "), todo.len() as u64, "parts");
+        let declared: Vec<String> = st.outputs.iter().map(|o| o.name.clone()).collect();
+        for &i in &todo {
+            let tp = Instant::now();
+            let out = guard(name, Some(i), || st.stage.run_part(&ctx, i, n_parts))?;
+            for k in out.tables.keys() {
+                if !declared.contains(k) {
+                    return Err(Error::stage(name, format!("part {i}: produced undeclared output `{k}`")));
+                }
+            }
+            let mut outputs = BTreeMap::new();
+            for o in &declared {
+                let t = out.tables.get(o).ok_or_else(|| {
+                    Error::stage(name, format!("part {i}: output `{o}` missing from the part's result"))
+                })?;
+                let bytes = encode_parquet(
+                    t,
+                    &[(META_FINGERPRINT, fp.clone()), (META_STAGE, name.to_string()), (META_PART, i.to_string())],
+                )?;
+                let key = part_key(name, o, i);
+                let blake3 = hash_bytes(&bytes);
+                let len = bytes.len() as u64;
+                let e_tag = self.store.put(&key, bytes)?;
+                outputs.insert(o.clone(), FileRecord { key, rows: t.num_rows() as u64, bytes: len, blake3, e_tag });
+            }
+            let mut artifacts = Vec::new();
+            for (rel, bytes) in out.artifacts {
+                artifacts.push(self.put_artifact(name, &rel, bytes)?);
+            }
+            let rec = PartRecord {
+                fingerprint: fp.clone(),
+                part: i,
+                n_parts,
+                outputs,
+                artifacts,
+                summary: out.summary,
+                seconds: tp.elapsed().as_secs_f64(),
+            };
+            self.store.put(&record_key(name, i), Bytes::from(serde_json::to_vec_pretty(&rec).expect("record serializes")))?;
+            records[i] = Some(rec);
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        let committed = records.iter().filter(|r| r.is_some()).count();
+        if opts.shard.is_some() {
+            return Ok(Executed::ShardDone { parts_run: todo.len(), committed, parts: n_parts });
+        }
+        let records: Vec<PartRecord> = records.into_iter().map(|r| r.expect("unsharded run fills every part")).collect();
+        let summaries: Vec<Value> = records.iter().map(|r| r.summary.clone()).collect();
+        let (finish_artifacts, summary) = guard(name, None, || st.stage.finish(&ctx, &summaries))?;
+        let mut artifacts: Vec<FileRecord> = records.iter().flat_map(|r| r.artifacts.iter().cloned()).collect();
+        for (rel, bytes) in finish_artifacts {
+            artifacts.push(self.put_artifact(name, &rel, bytes)?);
+        }
+        let mut outputs = IndexMap::new();
+        for o in &declared {
+            let parts: Vec<FileRecord> = records.iter().map(|r| r.outputs[o].clone()).collect();
+            let rows = parts.iter().map(|p| p.rows).sum();
+            outputs.insert(o.clone(), OutputRecord { rows, content: content_hash(&parts), parts });
+        }
+        let commit = StageCommit {
+            ott3r_version: env!("CARGO_PKG_VERSION").to_string(),
+            stage: name.to_string(),
+            kind: st.kind.kind().to_string(),
+            fingerprint: fp,
+            components: comps,
+            n_parts,
+            outputs,
+            artifacts,
+            summary,
+            started_unix: started,
+            seconds: t0.elapsed().as_secs_f64(),
+            parts_run: todo.len(),
+        };
+        self.remove_leftovers(&commit)?;
+        self.store.put(&commit_key(name), Bytes::from(serde_json::to_vec_pretty(&commit).expect("commit serializes")))?;
+        let secs = t0.elapsed().as_secs_f64();
+        Ok(Executed::Committed(commit, todo.len(), secs))
+    }
+
+    fn put_artifact(&self, stage: &str, rel: &str, bytes: Bytes) -> Result<FileRecord> {
+        let rel = rel.trim_start_matches('/');
+        if rel.starts_with('_') || rel.split('/').any(|s| s == ".." || s.is_empty()) {
+            return Err(Error::stage(stage, format!("artifact name `{rel}` is not allowed (no `_` prefix, `..` or empty segments)")));
+        }
+        let key = format!("{stage}/{rel}");
+        let blake3 = hash_bytes(&bytes);
+        let len = bytes.len() as u64;
+        let e_tag = self.store.put(&key, bytes)?;
+        Ok(FileRecord { key, rows: 0, bytes: len, blake3, e_tag })
+    }
+
+    /// Deletes files of older runs that the new commit does not list (parts beyond the new
+    /// part count, outputs that no longer exist). `_work/` is the stage's own scratch space.
+    fn remove_leftovers(&self, c: &StageCommit) -> Result<()> {
+        let keep: BTreeSet<&str> = c.all_files().map(|f| f.key.as_str()).collect();
+        let records: BTreeSet<String> = (0..c.n_parts).map(|i| record_key(&c.stage, i)).collect();
+        let work = format!("{}/_work/", c.stage);
+        for o in self.store.list(&c.stage)? {
+            if keep.contains(o.key.as_str()) || records.contains(&o.key) || o.key.starts_with(&work) {
+                continue;
+            }
+            if o.key == commit_key(&c.stage) {
+                continue;
+            }
+            tracing::debug!("removing leftover `{}`", o.key);
+            self.store.delete(&o.key)?;
+        }
+        Ok(())
+    }
+}
+
+enum Executed {
+    Committed(StageCommit, usize, f64),
+    ShardDone { parts_run: usize, committed: usize, parts: usize },
+}
+
+/// Runs stage code, turning errors and panics into an error naming the stage and part.
+fn guard<T>(stage: &str, part: Option<usize>, f: impl FnOnce() -> Result<T, crate::stage::StageError>) -> Result<T> {
+    let where_ = part.map(|p| format!("part {p}: ")).unwrap_or_default();
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+        Ok(Ok(v)) => Ok(v),
+        Ok(Err(e)) => Err(Error::stage(stage, format!("{where_}{e}"))),
+        Err(p) => {
+            let msg = p
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "unknown panic".into());
+            Err(Error::stage(stage, format!("{where_}panicked: {msg} (this is a bug in the stage)")))
+        }
+    }
+}

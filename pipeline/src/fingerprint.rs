@@ -1,0 +1,256 @@
+//! Fingerprints: a stable hash of everything that decides a stage's output, plus the record
+//! of its parts so `status` can say *why* a stage is stale (cargo's fingerprint idea).
+//!
+//! fingerprint = blake3(canonical JSON of the components). Canonical JSON sorts object keys
+//! and uses serde_json's shortest round-trip float formatting. Never mtimes, never the git
+//! revision, never absolute paths: moving a checkout does not rerun anything.
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use std::collections::BTreeMap;
+
+/// What a consuming stage records of one input.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct InputComponent {
+    /// `stage.output`, or the path as written in the recipe.
+    pub from: String,
+    /// The upstream stage's fingerprint, or the content hash of the file / folder.
+    pub content: String,
+}
+
+/// Everything a stage's output depends on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Components {
+    pub kind: String,
+    pub version: u32,
+    /// Resolved params: the typed params serialized back, so defaults are explicit.
+    pub params: Value,
+    pub inputs: BTreeMap<String, InputComponent>,
+    /// External files the params name (weights, CSVs, scripts): label -> content.
+    pub files: BTreeMap<String, InputComponent>,
+    /// The recipe seed, only for kinds that use randomness.
+    pub seed: Option<u64>,
+    /// Kind-specific extras (e.g. values of environment variables a `command` names).
+    pub extra: Value,
+}
+
+impl Components {
+    pub fn fingerprint(&self) -> String {
+        // `from` fields are for messages: the same content under a new name is the same input.
+        let inputs: BTreeMap<_, _> = self.inputs.iter().map(|(k, v)| (k.clone(), v.content.clone())).collect();
+        let files: BTreeMap<_, _> = self.files.iter().map(|(k, v)| (k.clone(), v.content.clone())).collect();
+        let v = serde_json::json!({
+            "kind": self.kind, "version": self.version, "params": self.params,
+            "inputs": inputs, "files": files, "seed": self.seed, "extra": self.extra,
+        });
+        hash_str(&canonical_json(&v))
+    }
+
+    /// Why `self` (now) differs from `old` (committed), one reason per changed component.
+    pub fn diff(&self, old: &Components) -> Vec<String> {
+        let mut r = Vec::new();
+        if self.kind != old.kind {
+            r.push(format!("kind `{}` -> `{}`", old.kind, self.kind));
+        }
+        if self.version != old.version {
+            r.push(format!("version {} -> {}", old.version, self.version));
+        }
+        let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
+        flatten("", &old.params, &mut a);
+        flatten("", &self.params, &mut b);
+        for (k, v) in &b {
+            match a.get(k) {
+                None => r.push(format!("param `{k}` added ({})", short(v))),
+                Some(o) if o != v => r.push(format!("param `{k}` changed {} -> {}", short(o), short(v))),
+                _ => {}
+            }
+        }
+        for (k, o) in &a {
+            if !b.contains_key(k) {
+                r.push(format!("param `{k}` removed (was {})", short(o)));
+            }
+        }
+        diff_inputs("input", &old.inputs, &self.inputs, &mut r);
+        diff_inputs("file", &old.files, &self.files, &mut r);
+        if self.seed != old.seed {
+            r.push(format!("seed {} -> {}", opt(old.seed), opt(self.seed)));
+        }
+        if self.extra != old.extra {
+            let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
+            flatten("", &old.extra, &mut a);
+            flatten("", &self.extra, &mut b);
+            let keys: std::collections::BTreeSet<_> = a.keys().chain(b.keys()).cloned().collect();
+            for k in keys {
+                if a.get(&k) != b.get(&k) {
+                    r.push(format!("`{k}` changed"));
+                }
+            }
+        }
+        r
+    }
+}
+
+fn opt(s: Option<u64>) -> String {
+    s.map(|v| v.to_string()).unwrap_or_else(|| "none".into())
+}
+
+fn diff_inputs(
+    what: &str,
+    old: &BTreeMap<String, InputComponent>,
+    new: &BTreeMap<String, InputComponent>,
+    r: &mut Vec<String>,
+) {
+    for (k, v) in new {
+        match old.get(k) {
+            None => r.push(format!("{what} `{k}` added")),
+            Some(o) if o.from != v.from && o.content != v.content => {
+                r.push(format!("{what} `{k}` now reads `{}` (was `{}`)", v.from, o.from))
+            }
+            Some(o) if o.content != v.content => r.push(format!("{what} `{k}` changed")),
+            _ => {}
+        }
+    }
+    for k in old.keys() {
+        if !new.contains_key(k) {
+            r.push(format!("{what} `{k}` removed"));
+        }
+    }
+}
+
+fn short(v: &Value) -> String {
+    let s = v.to_string();
+    if s.chars().count() > 40 {
+        format!("{}...", s.chars().take(37).collect::<String>())
+    } else {
+        s
+    }
+}
+
+fn flatten(prefix: &str, v: &Value, out: &mut BTreeMap<String, Value>) {
+    match v {
+        Value::Object(m) if !m.is_empty() => {
+            for (k, v) in m {
+                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                flatten(&key, v, out);
+            }
+        }
+        _ => {
+            out.insert(prefix.to_string(), v.clone());
+        }
+    }
+}
+
+/// JSON with object keys sorted at every level, no whitespace.
+pub fn canonical_json(v: &Value) -> String {
+    fn sort(v: &Value) -> Value {
+        match v {
+            Value::Object(m) => {
+                let sorted: BTreeMap<&String, Value> = m.iter().map(|(k, v)| (k, sort(v))).collect();
+                let mut out = serde_json::Map::new();
+                for (k, v) in sorted {
+                    out.insert(k.clone(), v);
+                }
+                Value::Object(out)
+            }
+            Value::Array(a) => Value::Array(a.iter().map(sort).collect()),
+            other => other.clone(),
+        }
+    }
+    serde_json::to_string(&sort(v)).expect("JSON values always serialize")
+}
+
+pub fn hash_bytes(b: &[u8]) -> String {
+    blake3::hash(b).to_hex().to_string()
+}
+
+pub fn hash_str(s: &str) -> String {
+    hash_bytes(s.as_bytes())
+}
+
+/// Content hash of a local file, or of a folder (relative names and contents, sorted).
+pub fn hash_path(p: &std::path::Path) -> std::io::Result<String> {
+    let meta = std::fs::metadata(p)?;
+    if meta.is_file() {
+        let mut h = blake3::Hasher::new();
+        h.update_reader(std::fs::File::open(p)?)?;
+        return Ok(h.finalize().to_hex().to_string());
+    }
+    let mut files = Vec::new();
+    fn walk(root: &std::path::Path, d: &std::path::Path, out: &mut Vec<std::path::PathBuf>) -> std::io::Result<()> {
+        for e in std::fs::read_dir(d)? {
+            let e = e?;
+            let path = e.path();
+            if e.file_type()?.is_dir() {
+                walk(root, &path, out)?;
+            } else {
+                out.push(path.strip_prefix(root).unwrap_or(&path).to_path_buf());
+            }
+        }
+        Ok(())
+    }
+    walk(p, p, &mut files)?;
+    files.sort();
+    let mut h = blake3::Hasher::new();
+    for f in files {
+        h.update(f.to_string_lossy().as_bytes());
+        h.update(&[0]);
+        h.update(hash_path(&p.join(&f))?.as_bytes());
+    }
+    Ok(h.finalize().to_hex().to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn comps(params: Value) -> Components {
+        Components {
+            kind: "k".into(),
+            version: 2,
+            params,
+            inputs: BTreeMap::from([("samples".into(), InputComponent { from: "s".into(), content: "aa".into() })]),
+            files: BTreeMap::new(),
+            seed: None,
+            extra: Value::Null,
+        }
+    }
+
+    #[test]
+    fn canonical_json_ignores_key_order() {
+        let a = json!({"b": 1, "a": {"y": [1, 2], "x": 0.1}});
+        let b: Value = serde_json::from_str(r#"{"a": {"x": 0.1, "y": [1, 2]}, "b": 1}"#).unwrap();
+        assert_eq!(canonical_json(&a), canonical_json(&b));
+        assert_eq!(canonical_json(&a), r#"{"a":{"x":0.1,"y":[1,2]},"b":1}"#);
+    }
+
+    #[test]
+    fn fingerprint_changes_with_each_component_and_diff_names_it() {
+        let a = comps(json!({"conf_threshold": 0.1, "nested": {"k": 1}}));
+        let mut b = a.clone();
+        assert_eq!(a.fingerprint(), b.fingerprint());
+        b.params = json!({"conf_threshold": 0.2, "nested": {"k": 1}});
+        assert_ne!(a.fingerprint(), b.fingerprint());
+        assert_eq!(b.diff(&a), vec!["param `conf_threshold` changed 0.1 -> 0.2".to_string()]);
+        let mut c = a.clone();
+        c.version = 3;
+        c.inputs.get_mut("samples").unwrap().content = "bb".into();
+        assert_eq!(c.diff(&a), vec!["version 2 -> 3".to_string(), "input `samples` changed".to_string()]);
+        // Renaming where an input comes from without changing its content is not a change.
+        let mut d = a.clone();
+        d.inputs.get_mut("samples").unwrap().from = "other".into();
+        assert_eq!(d.fingerprint(), a.fingerprint());
+    }
+
+    #[test]
+    fn folder_hash_covers_names_and_contents() {
+        let d = tempfile::tempdir().unwrap();
+        std::fs::write(d.path().join("a.txt"), "1").unwrap();
+        let h1 = hash_path(d.path()).unwrap();
+        std::fs::write(d.path().join("a.txt"), "2").unwrap();
+        let h2 = hash_path(d.path()).unwrap();
+        std::fs::rename(d.path().join("a.txt"), d.path().join("b.txt")).unwrap();
+        let h3 = hash_path(d.path()).unwrap();
+        assert!(h1 != h2 && h2 != h3 && h1 != h3);
+    }
+}

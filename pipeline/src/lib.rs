@@ -1,0 +1,33 @@
+//! The ott3r engine: YAML recipes executed as a resumable, fingerprinted DAG whose edges are
+//! Parquet datasets on an object store. It knows nothing about 3D; the stages do.
+//!
+//! - [`recipe`]: the YAML file, parsed with positions for messages.
+//! - [`plan`]: a recipe checked against the [`stage::Registry`] and ordered.
+//! - [`stage`]: the stage contract ([`stage::TypedStage`]) and the registry.
+//! - [`fingerprint`]: what makes a stage stale, and why.
+//! - [`dataset`]: Parquet parts, part records and `_stage.json` commits.
+//! - [`store`]: object_store access (local folders, `file://`, `s3://`).
+//! - [`executor`]: run / resume / shard / status.
+//! - [`query`]: polars SQL over committed datasets.
+//! - [`command`]: the built-in `command` kind.
+//! - [`cli`]: the `ott3r` command line.
+
+pub mod cli;
+pub mod command;
+pub mod dataset;
+pub mod error;
+pub mod executor;
+pub mod fingerprint;
+pub mod lock;
+pub mod plan;
+pub mod progress;
+pub mod query;
+pub mod recipe;
+pub mod schema;
+pub mod stage;
+pub mod store;
+
+pub use arrow;
+pub use error::{Error, Result};
+pub use stage::{Registry, TypedStage};
+pub mod testkit;

@@ -1,0 +1,124 @@
+//! `ott3r query`: SQL (polars) over committed stage datasets.
+//!
+//! Every committed output is a table named `<stage>.<output>` and the default output also
+//! `<stage>`; in SQL, quote names with a dot: `SELECT * FROM "teacher.views"`. Local workdirs
+//! are scanned lazily (only the columns and row groups a query needs are read); other stores
+//! are fetched part by part, each checked against its content hash first.
+
+use std::io::Write;
+
+use polars::prelude::*;
+use polars::sql::SQLContext;
+
+use crate::dataset::{read_commit, Dataset};
+use crate::error::{Error, Result};
+use crate::plan::Plan;
+use crate::store::Store;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Format {
+    Table,
+    Csv,
+    Json,
+}
+
+fn qerr(e: impl std::fmt::Display) -> Error {
+    Error::Query(e.to_string())
+}
+
+fn lazy_frame(ds: &Dataset) -> Result<LazyFrame> {
+    if ds.num_parts() == 0 {
+        return Ok(DataFrame::empty().lazy());
+    }
+    let args = ScanArgsParquet::default();
+    if let Some(files) = ds.local_files() {
+        for (f, rec) in files.iter().zip(&ds.record.parts) {
+            let len = std::fs::metadata(f).map(|m| m.len()).map_err(|e| {
+                Error::Corrupt(format!("`{}`: {e}; rerun stage `{}`", f.display(), ds.stage))
+            })?;
+            if len != rec.bytes {
+                return Err(Error::Corrupt(format!(
+                    "`{}` is {len} bytes, its commit says {} (truncated or replaced); rerun stage `{}`",
+                    f.display(),
+                    rec.bytes,
+                    ds.stage
+                )));
+            }
+        }
+        let paths: Vec<PlRefPath> = files
+            .iter()
+            .map(|f| PlRefPath::try_from_path(f))
+            .collect::<PolarsResult<_>>()
+            .map_err(qerr)?;
+        return LazyFrame::scan_parquet_files(paths.into_iter().collect(), args).map_err(qerr);
+    }
+    // polars takes owned buffers; its buffer type is not re-exported, so let inference name it.
+    let bufs = ds.part_bytes()?.into_iter().map(|b| b.to_vec().into()).collect();
+    LazyFrame::scan_parquet_sources(ScanSources::Buffers(bufs), args).map_err(qerr)
+}
+
+/// Names of the tables a query may use: `(table name, stage, output)`.
+pub fn tables(plan: &Plan, store: &Store) -> Result<Vec<(String, Dataset)>> {
+    let mut out = Vec::new();
+    for st in &plan.stages {
+        let Some(c) = read_commit(store, &st.name)? else { continue };
+        let default = c.default_output().map(str::to_string);
+        for (o, rec) in &c.outputs {
+            let ds = Dataset::new(store, &st.name, o, rec.clone());
+            if default.as_deref() == Some(o.as_str()) {
+                out.push((st.name.clone(), ds.clone()));
+            }
+            out.push((format!("{}.{o}", st.name), ds));
+        }
+    }
+    Ok(out)
+}
+
+/// Runs `sql` and returns the result.
+pub fn run_sql(plan: &Plan, store: &Store, sql: &str) -> Result<DataFrame> {
+    let mut ctx = SQLContext::new();
+    let available = tables(plan, store)?;
+    let lower = sql.to_lowercase();
+    for (name, ds) in &available {
+        // Only tables the query mentions are opened.
+        if lower.contains(&name.to_lowercase()) {
+            ctx.register(name, lazy_frame(ds)?);
+        }
+    }
+    let lf = ctx.execute(sql).map_err(|e| {
+        let names: Vec<_> = available.iter().map(|(n, _)| format!("`{n}`")).collect();
+        let committed: Vec<_> = plan.stages.iter().map(|s| s.name.as_str()).collect();
+        let _ = committed;
+        Error::Query(format!(
+            "{e}\ntables: {} (only committed stages have tables; quote names with a dot: \"stage.output\")",
+            if names.is_empty() { "none".to_string() } else { names.join(", ") }
+        ))
+    })?;
+    lf.collect().map_err(|e| Error::Query(format!("{e}")))
+}
+
+/// Writes `df` to stdout in `format`.
+pub fn print(df: &mut DataFrame, format: Format) -> Result<()> {
+    let stdout = std::io::stdout();
+    let mut out = stdout.lock();
+    match format {
+        Format::Table => {
+            writeln!(out, "{df}").map_err(|e| Error::Io(e.to_string()))?;
+        }
+        Format::Csv => {
+            CsvWriter::new(&mut out).include_header(true).finish(df).map_err(qerr)?;
+        }
+        Format::Json => {
+            JsonWriter::new(&mut out).with_json_format(JsonFormat::Json).finish(df).map_err(qerr)?;
+            writeln!(out).map_err(|e| Error::Io(e.to_string()))?;
+        }
+    }
+    Ok(())
+}
+
+/// Writes `df` as a Parquet file.
+pub fn write_parquet(df: &mut DataFrame, path: &std::path::Path) -> Result<()> {
+    let f = std::fs::File::create(path).map_err(|e| Error::Io(format!("cannot create `{}`: {e}", path.display())))?;
+    ParquetWriter::new(f).finish(df).map_err(qerr)?;
+    Ok(())
+}

@@ -1,0 +1,284 @@
+//! The stage contract and the registry of stage kinds.
+//!
+//! A *kind* (e.g. `command`, `teacher`) is registered once; a recipe instantiates it as named
+//! stages with typed params. Implement [`TypedStage`] and register it with
+//! [`Registry::register`]:
+//!
+//! - `KIND` is the name recipes use; bump `VERSION` whenever the output's meaning changes
+//!   (it is part of the fingerprint, so committed outputs go stale).
+//! - `Params` is deserialized with `deny_unknown_fields`; every default is documented on the
+//!   field (the docs become the recipe JSON schema). The params are serialized back into the
+//!   fingerprint, so defaults are recorded explicitly.
+//! - [`Stage::plan`] returns the number of parts from the inputs alone (every shard of a
+//!   sharded run must get the same answer), then [`Stage::run_part`] is called for each part
+//!   not yet committed, in any order, possibly in different processes and machines. A part
+//!   must depend only on the inputs, params, seed and its index: that is what makes resume
+//!   and sharding give byte-identical datasets.
+//! - Errors travel as [`StageError`]; the part in flight is discarded and nothing committed
+//!   is touched. Dropping a stage mid-part (kill) is always safe: the engine writes each part
+//!   under its final name only when complete, then its record.
+
+use std::collections::BTreeMap;
+use std::marker::PhantomData;
+use std::path::{Path, PathBuf};
+
+use indexmap::IndexMap;
+use indicatif::ProgressBar;
+use schemars::{JsonSchema, Schema, SchemaGenerator};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+use serde_json::Value;
+
+use crate::dataset::{Dataset, Table};
+use crate::error::Error;
+use crate::progress::Progress;
+use crate::store::Store;
+
+/// A named input of a kind.
+#[derive(Debug, Clone, Copy)]
+pub struct InputSlot {
+    pub name: &'static str,
+    pub required: bool,
+    /// What the slot accepts and means (shown by `ott3r kinds` and in the schema).
+    pub doc: &'static str,
+}
+
+/// A named output dataset of a stage.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct OutputDecl {
+    pub name: String,
+    pub doc: String,
+}
+
+impl OutputDecl {
+    pub fn new(name: &str, doc: &str) -> OutputDecl {
+        OutputDecl { name: name.into(), doc: doc.into() }
+    }
+}
+
+/// A file the params name (weights, a CSV, a script) whose content is fingerprinted.
+#[derive(Debug, Clone)]
+pub struct ExternalFile {
+    /// The param it came from, e.g. `weights`.
+    pub label: String,
+    /// As written (relative paths resolve against the recipe's folder).
+    pub path: String,
+    /// Fingerprinted only if it exists (for paths guessed from argv); a missing required
+    /// file is an error.
+    pub optional: bool,
+}
+
+/// What a stage's failure says. The engine prefixes the stage (and part) name.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct StageError(pub String);
+
+impl StageError {
+    pub fn new(msg: impl std::fmt::Display) -> Self {
+        StageError(msg.to_string())
+    }
+}
+
+impl From<Error> for StageError {
+    fn from(e: Error) -> Self {
+        StageError(e.to_string())
+    }
+}
+
+pub type StageResult<T> = std::result::Result<T, StageError>;
+
+/// A param problem found by the kind; the engine adds the recipe position of `param`.
+#[derive(Debug, Clone)]
+pub struct ParamError {
+    /// Path of the offending param (`["optimizer", "lr"]`); empty when it is the whole map.
+    pub path: Vec<String>,
+    pub msg: String,
+}
+
+/// An input as a stage sees it.
+#[derive(Debug, Clone)]
+pub enum Input {
+    Dataset(Dataset),
+    /// An external file or folder (absolute path).
+    Path(PathBuf),
+}
+
+/// Everything a stage may use while planning, running and finishing.
+pub struct StageContext<'a> {
+    /// The stage's name in the recipe.
+    pub stage: &'a str,
+    pub recipe_dir: &'a Path,
+    pub seed: Option<u64>,
+    pub fingerprint: &'a str,
+    pub store: &'a Store,
+    pub inputs: &'a IndexMap<String, Input>,
+    pub progress: &'a Progress,
+}
+
+impl StageContext<'_> {
+    /// The dataset wired to `slot`.
+    pub fn dataset(&self, slot: &str) -> StageResult<&Dataset> {
+        match self.inputs.get(slot) {
+            Some(Input::Dataset(d)) => Ok(d),
+            Some(Input::Path(p)) => Err(StageError::new(format!(
+                "input `{slot}` must be a stage's dataset, not the path `{}`",
+                p.display()
+            ))),
+            None => Err(StageError::new(format!("input `{slot}` is not connected"))),
+        }
+    }
+    /// The local path wired to `slot`.
+    pub fn path(&self, slot: &str) -> StageResult<&Path> {
+        match self.inputs.get(slot) {
+            Some(Input::Path(p)) => Ok(p),
+            Some(Input::Dataset(d)) => Err(StageError::new(format!(
+                "input `{slot}` must be a path, not the dataset `{}`",
+                d.name()
+            ))),
+            None => Err(StageError::new(format!("input `{slot}` is not connected"))),
+        }
+    }
+    /// Resolves a path written in a param against the recipe's folder.
+    pub fn resolve(&self, p: &str) -> PathBuf {
+        let p = Path::new(p);
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            self.recipe_dir.join(p)
+        }
+    }
+    /// A bar for a stage's own long loop (hidden with `--no-progress` or `-q`).
+    pub fn bar(&self, len: u64, unit: &str) -> ProgressBar {
+        self.progress.bar(&format!("{} ", self.stage), len, unit)
+    }
+}
+
+/// What one part produced.
+#[derive(Debug, Default)]
+pub struct PartOutput {
+    /// Output name -> rows. Every declared output must be present (possibly empty).
+    pub tables: IndexMap<String, Table>,
+    /// Artifacts: name relative to the stage folder -> bytes.
+    pub artifacts: Vec<(String, bytes::Bytes)>,
+    /// Small per-part facts (counts of skipped items ...), kept in the part record and
+    /// handed to [`Stage::finish`].
+    pub summary: Value,
+}
+
+/// A configured stage: a kind with validated params.
+pub trait Stage: Send + Sync {
+    /// Output datasets; the first is the default one (`inputs: {x: stage}`).
+    fn outputs(&self) -> Vec<OutputDecl>;
+    /// Files named by params whose content decides the output.
+    fn external_files(&self) -> Vec<ExternalFile> {
+        Vec::new()
+    }
+    /// Extra fingerprint material not in params (e.g. environment variable values).
+    fn extra_fingerprint(&self) -> Value {
+        Value::Null
+    }
+    /// Number of parts; must depend only on the inputs and params.
+    fn plan(&self, ctx: &StageContext) -> StageResult<usize>;
+    /// Computes part `part` of `n_parts`.
+    fn run_part(&self, ctx: &StageContext, part: usize, n_parts: usize) -> StageResult<PartOutput>;
+    /// After every part is committed: artifacts and a summary for `_stage.json`. `parts`
+    /// holds each part's summary in order.
+    fn finish(&self, _ctx: &StageContext, _parts: &[Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
+        Ok((Vec::new(), Value::Null))
+    }
+}
+
+/// A stage kind as the registry holds it (object-safe).
+pub trait StageKind: Send + Sync {
+    fn kind(&self) -> &'static str;
+    fn version(&self) -> u32;
+    fn doc(&self) -> &'static str;
+    fn inputs(&self) -> &'static [InputSlot];
+    fn uses_seed(&self) -> bool;
+    fn params_schema(&self, generator: &mut SchemaGenerator) -> Schema;
+    /// Validates params; returns the stage and the resolved params (defaults filled in).
+    fn configure(&self, params: Value) -> std::result::Result<(Box<dyn Stage>, Value), ParamError>;
+}
+
+/// The typed way to write a kind.
+pub trait TypedStage: Stage + Sized + 'static {
+    const KIND: &'static str;
+    const VERSION: u32;
+    /// One paragraph: what the stage does.
+    const DOC: &'static str;
+    const INPUTS: &'static [InputSlot];
+    /// Whether the recipe seed is part of the fingerprint (kinds that draw random numbers).
+    const USES_SEED: bool = false;
+    type Params: DeserializeOwned + Serialize + JsonSchema;
+    /// Semantic checks beyond types (ranges, combinations).
+    fn new(params: Self::Params) -> std::result::Result<Self, ParamError>;
+}
+
+struct Typed<S>(PhantomData<fn() -> S>);
+
+impl<S: TypedStage> StageKind for Typed<S> {
+    fn kind(&self) -> &'static str {
+        S::KIND
+    }
+    fn version(&self) -> u32 {
+        S::VERSION
+    }
+    fn doc(&self) -> &'static str {
+        S::DOC
+    }
+    fn inputs(&self) -> &'static [InputSlot] {
+        S::INPUTS
+    }
+    fn uses_seed(&self) -> bool {
+        S::USES_SEED
+    }
+    fn params_schema(&self, generator: &mut SchemaGenerator) -> Schema {
+        generator.subschema_for::<S::Params>()
+    }
+    fn configure(&self, params: Value) -> std::result::Result<(Box<dyn Stage>, Value), ParamError> {
+        let typed: S::Params = serde_path_to_error::deserialize(params).map_err(|e| {
+            let path = e
+                .path()
+                .iter()
+                .filter_map(|seg| match seg {
+                    serde_path_to_error::Segment::Map { key } => Some(key.clone()),
+                    serde_path_to_error::Segment::Seq { index } => Some(index.to_string()),
+                    _ => None,
+                })
+                .collect();
+            ParamError { path, msg: e.into_inner().to_string() }
+        })?;
+        let resolved = serde_json::to_value(&typed)
+            .map_err(|e| ParamError { path: vec![], msg: format!("params do not serialize: {e}") })?;
+        Ok((Box::new(S::new(typed)?), resolved))
+    }
+}
+
+/// Every kind a binary knows, by name.
+#[derive(Default)]
+pub struct Registry {
+    kinds: BTreeMap<&'static str, Box<dyn StageKind>>,
+}
+
+impl Registry {
+    /// A registry with the engine's built-in kinds (`command`).
+    pub fn with_builtins() -> Registry {
+        let mut r = Registry::default();
+        r.register::<crate::command::CommandStage>();
+        r
+    }
+    pub fn register<S: TypedStage>(&mut self) -> &mut Self {
+        let prev = self.kinds.insert(S::KIND, Box::new(Typed::<S>(PhantomData)));
+        assert!(prev.is_none(), "stage kind `{}` registered twice", S::KIND);
+        self
+    }
+    pub fn get(&self, kind: &str) -> Option<&dyn StageKind> {
+        self.kinds.get(kind).map(|b| b.as_ref())
+    }
+    pub fn kinds(&self) -> impl Iterator<Item = &dyn StageKind> {
+        self.kinds.values().map(|b| b.as_ref())
+    }
+    pub fn names(&self) -> Vec<&'static str> {
+        self.kinds.keys().copied().collect()
+    }
+}

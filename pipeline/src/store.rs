@@ -1,0 +1,282 @@
+//! The dataset store: every read and write of a workdir goes through `object_store`, so a
+//! workdir may be a local folder, `file:///...` or `s3://bucket/prefix` alike.
+//!
+//! The engine is synchronous (stages are CPU/GPU bound and run one part at a time); this
+//! wrapper owns a small tokio runtime and blocks on it. Never call it from inside an async
+//! context.
+
+use std::path::{Path as FsPath, PathBuf};
+use std::sync::{Arc, OnceLock};
+
+use bytes::Bytes;
+use futures::TryStreamExt;
+use object_store::path::Path as ObjPath;
+use object_store::{ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload};
+
+use crate::error::{Error, Result};
+
+/// Size and version tag of one stored object, as a listing reports it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ObjectInfo {
+    /// Key relative to the workdir root, `/`-separated.
+    pub key: String,
+    pub size: u64,
+    /// ETag (S3: MD5 of the body; local: inode-mtime-size). Used only to notice that an
+    /// object changed since it was committed, never as a content hash.
+    pub e_tag: Option<String>,
+}
+
+fn runtime() -> &'static tokio::runtime::Runtime {
+    static RT: OnceLock<tokio::runtime::Runtime> = OnceLock::new();
+    RT.get_or_init(|| {
+        tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .expect("failed to start the tokio runtime for object_store")
+    })
+}
+
+/// A workdir opened on an object store.
+#[derive(Clone)]
+pub struct Store {
+    inner: Arc<dyn ObjectStore>,
+    root: ObjPath,
+    url: String,
+    local_root: Option<PathBuf>,
+}
+
+impl std::fmt::Debug for Store {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Store").field("url", &self.url).finish()
+    }
+}
+
+impl Store {
+    /// Opens `workdir`: an absolute local path, a `file://` URL or an object-store URL
+    /// (`s3://bucket/prefix`; credentials and endpoint from the usual `AWS_*` variables,
+    /// e.g. `AWS_ENDPOINT=http://127.0.0.1:9000 AWS_ALLOW_HTTP=true` for a local server).
+    /// A local workdir is created if missing.
+    pub fn open(workdir: &str) -> Result<Store> {
+        if let Some(rest) = workdir.strip_prefix("file://") {
+            return Self::open_local(FsPath::new(rest));
+        }
+        if workdir.contains("://") {
+            let url = url::Url::parse(workdir)
+                .map_err(|e| Error::Store(format!("workdir `{workdir}` is not a valid URL: {e}")))?;
+            let (inner, root): (Arc<dyn ObjectStore>, ObjPath) = match url.scheme() {
+                "s3" | "s3a" => {
+                    let bucket = url.host_str().unwrap_or_default();
+                    let s3 = object_store::aws::AmazonS3Builder::from_env()
+                        .with_bucket_name(bucket)
+                        .build()
+                        .map_err(|e| Error::Store(format!("workdir `{workdir}`: {e}")))?;
+                    (Arc::new(s3), ObjPath::from(url.path().trim_matches('/')))
+                }
+                other => {
+                    let (s, p) = object_store::parse_url(&url).map_err(|e| {
+                        Error::Store(format!("workdir `{workdir}`: unsupported scheme `{other}`: {e}"))
+                    })?;
+                    (Arc::from(s), p)
+                }
+            };
+            return Ok(Store { inner, root, url: workdir.trim_end_matches('/').to_string(), local_root: None });
+        }
+        Self::open_local(FsPath::new(workdir))
+    }
+
+    fn open_local(dir: &FsPath) -> Result<Store> {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| Error::Store(format!("cannot create workdir `{}`: {e}", dir.display())))?;
+        let abs = std::fs::canonicalize(dir)
+            .map_err(|e| Error::Store(format!("workdir `{}`: {e}", dir.display())))?;
+        let fs = object_store::local::LocalFileSystem::new_with_prefix(&abs)
+            .map_err(|e| Error::Store(format!("workdir `{}`: {e}", abs.display())))?
+            .with_automatic_cleanup(true);
+        Ok(Store {
+            inner: Arc::new(fs),
+            root: ObjPath::default(),
+            url: abs.display().to_string(),
+            local_root: Some(abs),
+        })
+    }
+
+    /// The workdir as the user should read it (absolute path or URL).
+    pub fn url(&self) -> &str {
+        &self.url
+    }
+
+    /// The local folder behind this store, when it is a local filesystem.
+    pub fn local_root(&self) -> Option<&FsPath> {
+        self.local_root.as_deref()
+    }
+
+    /// Where `key` is on the local filesystem, when the store is local.
+    pub fn local_path(&self, key: &str) -> Option<PathBuf> {
+        self.local_root.as_ref().map(|r| r.join(key))
+    }
+
+    /// Human-readable location of a key (for messages).
+    pub fn display(&self, key: &str) -> String {
+        format!("{}/{}", self.url, key)
+    }
+
+    fn path(&self, key: &str) -> ObjPath {
+        let mut p = self.root.clone();
+        for part in key.split('/').filter(|s| !s.is_empty()) {
+            p = p.clone().join(part);
+        }
+        p
+    }
+
+    fn rel(&self, p: &ObjPath) -> String {
+        let full = p.as_ref();
+        let root = self.root.as_ref();
+        if root.is_empty() {
+            full.to_string()
+        } else {
+            full.strip_prefix(root).unwrap_or(full).trim_start_matches('/').to_string()
+        }
+    }
+
+    fn err(&self, key: &str, what: &str, e: object_store::Error) -> Error {
+        Error::Store(format!("{what} `{}`: {e}", self.display(key)))
+    }
+
+    /// Reads a whole object; `None` when it does not exist.
+    pub fn get(&self, key: &str) -> Result<Option<Bytes>> {
+        let path = self.path(key);
+        let res = runtime().block_on(async {
+            match self.inner.get(&path).await {
+                Ok(r) => r.bytes().await.map(Some),
+                Err(object_store::Error::NotFound { .. }) => Ok(None),
+                Err(e) => Err(e),
+            }
+        });
+        res.map_err(|e| self.err(key, "cannot read", e))
+    }
+
+    /// Writes a whole object atomically (readers see the old or the new object, never a
+    /// partial one) and returns its ETag.
+    pub fn put(&self, key: &str, data: Bytes) -> Result<Option<String>> {
+        let path = self.path(key);
+        runtime()
+            .block_on(self.inner.put(&path, PutPayload::from_bytes(data)))
+            .map(|r| r.e_tag)
+            .map_err(|e| self.err(key, "cannot write", e))
+    }
+
+    /// Writes an object only if none exists; `Ok(false)` when one already exists.
+    pub fn put_if_absent(&self, key: &str, data: Bytes) -> Result<bool> {
+        let path = self.path(key);
+        let opts = PutOptions { mode: PutMode::Create, ..Default::default() };
+        match runtime().block_on(self.inner.put_opts(&path, PutPayload::from_bytes(data.clone()), opts)) {
+            Ok(_) => Ok(true),
+            Err(object_store::Error::AlreadyExists { .. }) | Err(object_store::Error::Precondition { .. }) => {
+                Ok(false)
+            }
+            Err(object_store::Error::NotImplemented { .. }) | Err(object_store::Error::NotSupported { .. }) => {
+                // Stores without conditional puts: check-then-write. Racy, so say so once.
+                tracing::warn!("store `{}` has no conditional put; the workdir lock is best-effort", self.url);
+                if self.head(key)?.is_some() {
+                    return Ok(false);
+                }
+                self.put(key, data)?;
+                Ok(true)
+            }
+            Err(e) => Err(self.err(key, "cannot create", e)),
+        }
+    }
+
+    /// Size and ETag of one object, `None` when absent.
+    pub fn head(&self, key: &str) -> Result<Option<ObjectInfo>> {
+        let path = self.path(key);
+        match runtime().block_on(self.inner.head(&path)) {
+            Ok(m) => Ok(Some(ObjectInfo { key: key.to_string(), size: m.size, e_tag: m.e_tag })),
+            Err(object_store::Error::NotFound { .. }) => Ok(None),
+            Err(e) => Err(self.err(key, "cannot stat", e)),
+        }
+    }
+
+    /// Deletes one object; deleting a missing object is not an error.
+    pub fn delete(&self, key: &str) -> Result<()> {
+        let path = self.path(key);
+        match runtime().block_on(self.inner.delete(&path)) {
+            Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+            Err(e) => Err(self.err(key, "cannot delete", e)),
+        }
+    }
+
+    /// Every object under `prefix` (recursively), sorted by key.
+    pub fn list(&self, prefix: &str) -> Result<Vec<ObjectInfo>> {
+        let path = self.path(prefix);
+        let p = if prefix.is_empty() { None } else { Some(&path) };
+        let metas: Vec<object_store::ObjectMeta> = runtime()
+            .block_on(self.inner.list(p).try_collect())
+            .map_err(|e| self.err(prefix, "cannot list", e))?;
+        let mut out: Vec<ObjectInfo> = metas
+            .into_iter()
+            .map(|m| ObjectInfo { key: self.rel(&m.location), size: m.size, e_tag: m.e_tag })
+            .collect();
+        out.sort_by(|a, b| a.key.cmp(&b.key));
+        Ok(out)
+    }
+
+    /// The first-level names under `prefix` (folders and objects).
+    pub fn list_children(&self, prefix: &str) -> Result<Vec<String>> {
+        let path = self.path(prefix);
+        let p = if prefix.is_empty() { None } else { Some(&path) };
+        let res = runtime()
+            .block_on(self.inner.list_with_delimiter(p))
+            .map_err(|e| self.err(prefix, "cannot list", e))?;
+        let mut names: Vec<String> = res
+            .common_prefixes
+            .iter()
+            .chain(res.objects.iter().map(|o| &o.location))
+            .filter_map(|p| p.filename().map(str::to_string))
+            .collect();
+        names.sort();
+        names.dedup();
+        Ok(names)
+    }
+
+    /// Deletes everything under `prefix`; returns how many objects went.
+    pub fn delete_prefix(&self, prefix: &str) -> Result<usize> {
+        let objs = self.list(prefix)?;
+        for o in &objs {
+            self.delete(&o.key)?;
+        }
+        if let Some(local) = self.local_path(prefix) {
+            // object_store leaves empty folders behind on a local filesystem.
+            let _ = std::fs::remove_dir_all(local);
+        }
+        Ok(objs.len())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn local_roundtrip_list_and_conditional_put() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = Store::open(dir.path().to_str().unwrap()).unwrap();
+        assert_eq!(s.get("a/b.txt").unwrap(), None);
+        let tag = s.put("a/b.txt", Bytes::from_static(b"hello")).unwrap();
+        assert_eq!(s.get("a/b.txt").unwrap().unwrap().as_ref(), b"hello");
+        let listed = s.list("a").unwrap();
+        assert_eq!(listed.len(), 1);
+        assert_eq!(listed[0].key, "a/b.txt");
+        assert_eq!(listed[0].size, 5);
+        // The tag a put returns is the tag a later listing shows, so "changed since commit"
+        // can be decided from one listing.
+        assert_eq!(listed[0].e_tag, tag);
+        assert!(s.put_if_absent("lock", Bytes::from_static(b"1")).unwrap());
+        assert!(!s.put_if_absent("lock", Bytes::from_static(b"2")).unwrap());
+        assert_eq!(s.get("lock").unwrap().unwrap().as_ref(), b"1");
+        assert_eq!(s.list_children("").unwrap(), vec!["a".to_string(), "lock".to_string()]);
+        assert_eq!(s.delete_prefix("a").unwrap(), 1);
+        assert!(s.list("a").unwrap().is_empty());
+    }
+}

@@ -1,0 +1,163 @@
+//! Small deterministic stage kinds for the engine's own tests and benchmarks. They are not
+//! registered in the `ott3r` binary (see [`registry`]).
+
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt64Array};
+use arrow::datatypes::{DataType, Field, Schema};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+
+use crate::dataset::Table;
+use crate::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Registry, Stage, StageContext, StageError, StageResult, TypedStage};
+
+/// The builtins plus `seq` and `sum`.
+pub fn registry() -> Registry {
+    let mut r = Registry::with_builtins();
+    r.register::<Seq>().register::<Sum>();
+    r
+}
+
+fn zero() -> f64 {
+    0.0
+}
+
+/// Params of `seq`.
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SeqParams {
+    /// Number of parts.
+    pub parts: usize,
+    /// Rows in each part.
+    pub rows_per_part: usize,
+    /// Added to every value. Default 0.
+    #[serde(default = "zero")]
+    pub offset: f64,
+    /// Milliseconds to sleep per part (to test kills). Does not change the output. Default 0.
+    #[serde(default)]
+    pub sleep_ms: u64,
+}
+
+/// `seq`: `parts x rows_per_part` rows `(part, row, value, label)`; value depends on the seed.
+pub struct Seq(SeqParams);
+
+impl TypedStage for Seq {
+    const KIND: &'static str = "seq";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Deterministic rows for engine tests.";
+    const INPUTS: &'static [InputSlot] = &[];
+    const USES_SEED: bool = true;
+    type Params = SeqParams;
+    fn new(p: SeqParams) -> Result<Self, ParamError> {
+        if p.parts == 0 {
+            return Err(ParamError { path: vec!["parts".into()], msg: "must be at least 1".into() });
+        }
+        Ok(Seq(p))
+    }
+}
+
+pub fn seq_schema() -> Arc<Schema> {
+    Arc::new(Schema::new(vec![
+        Field::new("part", DataType::UInt64, false),
+        Field::new("row", DataType::UInt64, false),
+        Field::new("value", DataType::Float64, false),
+        Field::new("label", DataType::Utf8, false),
+    ]))
+}
+
+impl Stage for Seq {
+    fn outputs(&self) -> Vec<OutputDecl> {
+        vec![OutputDecl::new("rows", "the generated rows")]
+    }
+    fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
+        Ok(self.0.parts)
+    }
+    fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
+        if self.0.sleep_ms > 0 {
+            std::thread::sleep(std::time::Duration::from_millis(self.0.sleep_ms));
+        }
+        let n = self.0.rows_per_part;
+        let seed = ctx.seed.unwrap_or(0);
+        let rows: Vec<u64> = (0..n as u64).collect();
+        let values: Vec<f64> = rows
+            .iter()
+            .map(|r| ((seed * 31 + part as u64 * 1_000_003 + r) % 997) as f64 * 0.5 + self.0.offset)
+            .collect();
+        let labels: Vec<String> = rows.iter().map(|r| format!("p{part}-r{r}")).collect();
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(UInt64Array::from(vec![part as u64; n])),
+            Arc::new(UInt64Array::from(rows)),
+            Arc::new(Float64Array::from(values)),
+            Arc::new(StringArray::from(labels)),
+        ];
+        let b = RecordBatch::try_new(seq_schema(), cols).map_err(|e| StageError::new(e.to_string()))?;
+        let mut out = PartOutput::default();
+        out.tables.insert("rows".into(), Table::from_batch(b));
+        out.summary = json!({"rows": n});
+        Ok(out)
+    }
+    fn finish(&self, _ctx: &StageContext, parts: &[Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
+        let total: u64 = parts.iter().filter_map(|p| p["rows"].as_u64()).sum();
+        Ok((vec![("report.txt".into(), bytes::Bytes::from(format!("{total} rows\n")))], json!({"rows": total})))
+    }
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+/// Params of `sum`.
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SumParams {
+    /// Multiplies each sum. Default 1.
+    #[serde(default = "one")]
+    pub scale: f64,
+}
+
+/// `sum`: one row per input part: the sum of column `value`, times `scale`.
+pub struct Sum(SumParams);
+
+impl TypedStage for Sum {
+    const KIND: &'static str = "sum";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Sums `value` per input part, for engine tests.";
+    const INPUTS: &'static [InputSlot] = &[InputSlot { name: "rows", required: true, doc: "a dataset with a Float64 `value` column" }];
+    type Params = SumParams;
+    fn new(p: SumParams) -> Result<Self, ParamError> {
+        Ok(Sum(p))
+    }
+}
+
+impl Stage for Sum {
+    fn outputs(&self) -> Vec<OutputDecl> {
+        vec![OutputDecl::new("sums", "one row per input part")]
+    }
+    fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
+        Ok(ctx.dataset("rows")?.num_parts())
+    }
+    fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
+        let t = ctx.dataset("rows")?.read_part(part)?;
+        let mut s = 0.0;
+        for b in &t.batches {
+            let col = b
+                .column_by_name("value")
+                .and_then(|c| c.as_any().downcast_ref::<Float64Array>())
+                .ok_or_else(|| StageError::new("input `rows` has no Float64 column `value`"))?;
+            s += col.values().iter().sum::<f64>();
+        }
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("part", DataType::UInt64, false),
+            Field::new("sum", DataType::Float64, false),
+        ]));
+        let b = RecordBatch::try_new(
+            schema,
+            vec![Arc::new(UInt64Array::from(vec![part as u64])), Arc::new(Float64Array::from(vec![s * self.0.scale]))],
+        )
+        .map_err(|e| StageError::new(e.to_string()))?;
+        let mut out = PartOutput::default();
+        out.tables.insert("sums".into(), Table::from_batch(b));
+        Ok(out)
+    }
+}

@@ -1,0 +1,199 @@
+//! The executor in-process, with the deterministic `seq` / `sum` test kinds.
+
+use std::path::Path;
+
+use pipeline::dataset::{read_commit, StageCommit};
+use pipeline::executor::{Action, Engine, RunOptions, RunReport, State, StageStatus};
+use pipeline::plan::plan;
+use pipeline::progress::Progress;
+use pipeline::recipe::Recipe;
+use pipeline::store::Store;
+use pipeline::testkit;
+
+const RECIPE: &str = "name: t
+workdir: work
+seed: 5
+stages:
+  gen:
+    kind: seq
+    with: {parts: 6, rows_per_part: 50, offset: 0.0}
+  total:
+    kind: sum
+    inputs: {rows: gen}
+    with: {scale: 1.0}
+";
+
+fn write_recipe(dir: &Path, text: &str) -> std::path::PathBuf {
+    let p = dir.join("r.yaml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn run(path: &Path, sets: &[&str], opts: RunOptions) -> RunReport {
+    let reg = testkit::registry();
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    let plan = plan(Recipe::load(path, &sets).unwrap(), &reg).unwrap();
+    Engine::new(&plan, Progress::hidden()).unwrap().run(&opts).unwrap()
+}
+
+fn status(path: &Path, sets: &[&str]) -> Vec<StageStatus> {
+    let reg = testkit::registry();
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    let plan = plan(Recipe::load(path, &sets).unwrap(), &reg).unwrap();
+    Engine::new(&plan, Progress::hidden()).unwrap().status(false).unwrap()
+}
+
+fn commit(dir: &Path, stage: &str) -> StageCommit {
+    let s = Store::open(dir.join("work").to_str().unwrap()).unwrap();
+    read_commit(&s, stage).unwrap().unwrap()
+}
+
+fn parts_run(r: &RunReport, stage: &str) -> Option<usize> {
+    r.stages.iter().find(|s| s.stage == stage).and_then(|s| match s.action {
+        Action::Ran { parts_run, .. } => Some(parts_run),
+        _ => None,
+    })
+}
+
+#[test]
+fn second_run_does_nothing_and_param_change_reruns_downstream_only() {
+    let d = tempfile::tempdir().unwrap();
+    let r = write_recipe(d.path(), RECIPE);
+    let first = run(&r, &[], RunOptions::default());
+    assert_eq!(first.ran(), vec!["gen", "total"]);
+    assert_eq!(parts_run(&first, "gen"), Some(6));
+    let c = commit(d.path(), "gen");
+    assert_eq!(c.outputs["rows"].rows, 300);
+    assert_eq!(c.summary["rows"], 300);
+    assert!(c.artifacts.iter().any(|a| a.key == "gen/report.txt"));
+
+    let again = run(&r, &[], RunOptions::default());
+    assert!(again.ran().is_empty(), "{:?}", again.ran());
+
+    // A param of the downstream stage: only it reruns.
+    let st = status(&r, &["total.scale=2"]);
+    assert_eq!(st[0].state, State::Fresh);
+    assert_eq!(st[1].state, State::Stale { reasons: vec!["param `scale` changed 1.0 -> 2.0".into()] });
+    let rerun = run(&r, &["total.scale=2"], RunOptions::default());
+    assert_eq!(rerun.ran(), vec!["total"]);
+
+    // A param of the upstream stage: both rerun; downstream says why.
+    let st = status(&r, &["total.scale=2", "gen.offset=1.5"]);
+    assert_eq!(st[0].state, State::Stale { reasons: vec!["param `offset` changed 0.0 -> 1.5".into()] });
+    assert_eq!(st[1].state, State::Pending { upstream: "gen".into() });
+    let rerun = run(&r, &["total.scale=2", "gen.offset=1.5"], RunOptions::default());
+    assert_eq!(rerun.ran(), vec!["gen", "total"]);
+    let st = status(&r, &["total.scale=2"]);
+    assert_eq!(st[0].state, State::Stale { reasons: vec!["param `offset` changed 1.5 -> 0.0".into()] });
+}
+
+#[test]
+fn an_upstream_fingerprint_change_reruns_downstream() {
+    let d = tempfile::tempdir().unwrap();
+    let r = write_recipe(d.path(), RECIPE);
+    run(&r, &[], RunOptions::default());
+    // sleep_ms does not change the rows, but downstream keys on the upstream fingerprint
+    // (which every Parquet footer carries), so both rerun.
+    let rerun = run(&r, &["gen.sleep_ms=1"], RunOptions::default());
+    assert_eq!(rerun.ran(), vec!["gen", "total"]);
+    let st = status(&r, &["gen.sleep_ms=1"]);
+    assert_eq!(st[1].state, State::Fresh);
+    let st = status(&r, &[]);
+    assert_eq!(st[0].state, State::Stale { reasons: vec!["param `sleep_ms` changed 1 -> 0".into()] });
+}
+
+#[test]
+fn seed_is_part_of_the_fingerprint_of_kinds_that_use_it() {
+    let d = tempfile::tempdir().unwrap();
+    let r = write_recipe(d.path(), RECIPE);
+    run(&r, &[], RunOptions::default());
+    let st = status(&r, &["seed=6"]);
+    assert_eq!(st[0].state, State::Stale { reasons: vec!["seed 5 -> 6".into()] });
+}
+
+#[test]
+fn flipped_byte_in_a_committed_part_is_caught_and_only_that_part_redone() {
+    let d = tempfile::tempdir().unwrap();
+    let r = write_recipe(d.path(), RECIPE);
+    run(&r, &[], RunOptions::default());
+    let before = commit(d.path(), "gen");
+    let f = d.path().join("work/gen/rows/part-00003.parquet");
+    let mut bytes = std::fs::read(&f).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x40;
+    std::fs::write(&f, &bytes).unwrap();
+    let st = status(&r, &[]);
+    match &st[0].state {
+        State::Stale { reasons } => assert!(reasons[0].contains("part-00003.parquet") && reasons[0].contains("hash"), "{reasons:?}"),
+        s => panic!("expected stale, got {s:?}"),
+    }
+    let rerun = run(&r, &[], RunOptions::default());
+    assert_eq!(parts_run(&rerun, "gen"), Some(1));
+    // The redone part is byte-identical, so downstream stays fresh.
+    assert!(matches!(rerun.stages[1].action, Action::Fresh));
+    let after = commit(d.path(), "gen");
+    assert_eq!(before.outputs["rows"].content, after.outputs["rows"].content);
+}
+
+#[test]
+fn shards_then_an_unsharded_commit_equal_a_plain_run() {
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    let ra = write_recipe(a.path(), RECIPE);
+    let rb = write_recipe(b.path(), RECIPE);
+    run(&ra, &[], RunOptions::default());
+    let s0 = run(&rb, &[], RunOptions { only: vec!["gen".into()], shard: Some((0, 3)), ..Default::default() });
+    assert!(matches!(s0.stages[0].action, Action::ShardDone { parts_run: 2, committed: 2, parts: 6 }), "{:?}", s0.stages[0].action);
+    assert!(matches!(status(&rb, &[])[0].state, State::Partial { done: 2, of: 6 }));
+    run(&rb, &[], RunOptions { only: vec!["gen".into()], shard: Some((1, 3)), ..Default::default() });
+    run(&rb, &[], RunOptions { only: vec!["gen".into()], shard: Some((2, 3)), ..Default::default() });
+    let fin = run(&rb, &[], RunOptions::default());
+    assert_eq!(parts_run(&fin, "gen"), Some(0), "the commit run computes nothing");
+    assert_eq!(parts_run(&fin, "total"), Some(6));
+    for stage in ["gen", "total"] {
+        let (ca, cb) = (commit(a.path(), stage), commit(b.path(), stage));
+        assert_eq!(ca.fingerprint, cb.fingerprint);
+        for (o, rec) in &ca.outputs {
+            let hashes_a: Vec<_> = rec.parts.iter().map(|p| &p.blake3).collect();
+            let hashes_b: Vec<_> = cb.outputs[o].parts.iter().map(|p| &p.blake3).collect();
+            assert_eq!(hashes_a, hashes_b, "{stage}.{o}");
+        }
+    }
+}
+
+#[test]
+fn only_requires_committed_inputs_and_from_selects_downstream() {
+    let d = tempfile::tempdir().unwrap();
+    let r = write_recipe(d.path(), RECIPE);
+    let rep = run(&r, &[], RunOptions { only: vec!["total".into()], ..Default::default() });
+    assert!(rep.ran().is_empty());
+    assert!(matches!(rep.stages[1].action, Action::Waiting { .. }));
+    let rep = run(&r, &[], RunOptions { from: vec!["gen".into()], ..Default::default() });
+    assert_eq!(rep.ran(), vec!["gen", "total"]);
+    let rep = run(&r, &[], RunOptions { only: vec!["total".into()], force: true, ..Default::default() });
+    assert_eq!(rep.ran(), vec!["total"]);
+}
+
+#[test]
+fn fewer_parts_after_a_change_removes_the_leftovers() {
+    let d = tempfile::tempdir().unwrap();
+    let r = write_recipe(d.path(), RECIPE);
+    run(&r, &[], RunOptions::default());
+    run(&r, &["gen.parts=2"], RunOptions::default());
+    let mut files: Vec<String> = std::fs::read_dir(d.path().join("work/gen/rows"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    files.sort();
+    assert_eq!(files, vec!["part-00000.parquet", "part-00001.parquet"]);
+    assert_eq!(commit(d.path(), "total").outputs["sums"].rows, 2);
+}
+
+#[test]
+fn dry_run_changes_nothing() {
+    let d = tempfile::tempdir().unwrap();
+    let r = write_recipe(d.path(), RECIPE);
+    let rep = run(&r, &[], RunOptions { dry_run: true, ..Default::default() });
+    assert_eq!(rep.ran(), vec!["gen", "total"]);
+    assert!(!d.path().join("work/gen").exists());
+}

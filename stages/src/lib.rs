@@ -1,0 +1,15 @@
+//! OTT3R's stages: everything 3D lives here (synthetic data, ingest, sampling, the teacher,
+//! filtering, the training cache, the student, evaluation, export). The engine in `pipeline`
+//! knows none of it.
+
+use pipeline::Registry;
+
+/// Every stage kind the `ott3r` binary knows.
+pub fn registry() -> Registry {
+    Registry::with_builtins()
+}
+
+/// The command line with [`registry`]; exit code 2 on error.
+pub fn main() -> std::process::ExitCode {
+    pipeline::cli::main(registry())
+}

@@ -1,0 +1,110 @@
+//! Helpers for driving the CLI.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub fn bin() -> &'static str {
+    env!("CARGO_BIN_EXE_ott3r-e2e")
+}
+
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+/// Runs `ott3r ARGS` in `dir` without progress bars.
+pub fn ott3r(dir: &Path, args: &[&str]) -> Output {
+    ott3r_env(dir, args, &[])
+}
+
+pub fn ott3r_env(dir: &Path, args: &[&str], env: &[(&str, &str)]) -> Output {
+    let mut c = Command::new(bin());
+    c.current_dir(dir).arg("--no-progress").args(args).env_remove("RUST_LOG");
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    c.output().expect("the ott3r binary runs")
+}
+
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Asserts success and returns stdout.
+pub fn ok(o: Output) -> String {
+    assert!(o.status.success(), "ott3r failed ({:?})\nstdout:\n{}\nstderr:\n{}", o.status, stdout(&o), stderr(&o));
+    stdout(&o)
+}
+
+/// Stage names that ran, from `run --json`.
+pub fn ran(report_json: &str) -> Vec<String> {
+    let v: serde_json::Value = serde_json::from_str(report_json).expect("run --json prints JSON");
+    v["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|s| s["action"] == "ran" || s["action"] == "shard_done")
+        .map(|s| s["stage"].as_str().unwrap().to_string())
+        .collect()
+}
+
+pub fn parts_run(report_json: &str, stage: &str) -> Option<u64> {
+    let v: serde_json::Value = serde_json::from_str(report_json).unwrap();
+    v["stages"].as_array().unwrap().iter().find(|s| s["stage"] == stage).and_then(|s| s["parts_run"].as_u64())
+}
+
+/// A recipe of command stages: `frames` (CSV, one part per scene) -> `strided` (awk over
+/// the CSV view of `frames`) -> `listing` (a folder output).
+pub const CHAIN: &str = r#"name: chain
+workdir: work
+seed: 3
+stages:
+  frames:
+    kind: command
+    with:
+      output: csv
+      parts: 4
+      argv: [sh, -c, "awk -v s={part} 'BEGIN{print \"image,scene,frame\"; for(i=0;i<30;i++) printf \"scene%d/%04d.png,scene%d,%d\\n\", s, i, s, i}' > {output}"]
+  strided:
+    kind: command
+    inputs: {frames: frames}
+    with:
+      output: csv
+      argv: [sh, -c, "awk -F, -v k=10 'NR==1{print $0; next} $3 % k == 0' {input.frames:csv} > {output}"]
+  listing:
+    kind: command
+    inputs: {picked: strided}
+    with:
+      output: dir
+      argv: [sh, -c, "cp {input.picked:csv} {output}/picked.csv && echo done > {output}/note.txt"]
+"#;
+
+/// Writes `text` as `r.yaml` in a fresh temp dir.
+pub fn recipe_dir(text: &str) -> (tempfile::TempDir, PathBuf) {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("r.yaml");
+    std::fs::write(&p, text).unwrap();
+    (d, p)
+}
+
+/// Every file under `dir` (relative path -> bytes), for byte-identity checks.
+pub fn tree(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    fn walk(root: &Path, d: &Path, out: &mut std::collections::BTreeMap<String, Vec<u8>>) {
+        for e in std::fs::read_dir(d).unwrap() {
+            let e = e.unwrap();
+            let p = e.path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                out.insert(p.strip_prefix(root).unwrap().display().to_string(), std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    let mut out = Default::default();
+    walk(dir, dir, &mut out);
+    out
+}
