@@ -30,7 +30,8 @@ fn lazy_frame(ds: &Dataset) -> Result<LazyFrame> {
     if ds.num_parts() == 0 {
         return Ok(DataFrame::empty().lazy());
     }
-    let args = ScanArgsParquet::default();
+    // Part paths are not hive partitions (and polars cannot partition in-memory buffers).
+    let args = ScanArgsParquet { hive_options: HiveOptions::new_disabled(), ..Default::default() };
     if let Some(files) = ds.local_files() {
         for (f, rec) in files.iter().zip(&ds.record.parts) {
             let len = std::fs::metadata(f).map(|m| m.len()).map_err(|e| {

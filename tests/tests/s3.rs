@@ -128,7 +128,7 @@ fn s3_workdir_run_kill_resume_equals_uninterrupted() {
 
     std::fs::write(&log, "").unwrap();
     let rep = ok(ott3r_env(d.path(), &["run", "r.yaml", "--json"], &env));
-    assert_eq!(parts_run(&rep, "slow"), Some(10 - done));
+    assert_eq!(parts_run(&rep, "slow"), Some(10 - done as u64));
     let resumed_parts = std::fs::read_to_string(&log).unwrap().lines().count();
     assert_eq!(resumed_parts, 10 - done);
     let again = ok(ott3r_env(d.path(), &["run", "r.yaml", "--json"], &env));
