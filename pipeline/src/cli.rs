@@ -180,7 +180,8 @@ fn dispatch(cmd: Cmd, registry: &Registry, progress: Progress) -> Result<()> {
                 let mut detail = s.state.detail();
                 if s.state == State::Fresh {
                     let rows: Vec<String> = s.rows.iter().map(|(o, n)| format!("{o}: {n} rows")).collect();
-                    detail = format!("{} parts; {}", s.parts, rows.join(", "));
+                    let plural = if s.parts == 1 { "" } else { "s" };
+                    detail = format!("{} part{plural}; {}", s.parts, rows.join(", "));
                 }
                 println!("{:w$}  {:wk$}  {:8}  {detail}", s.stage, s.kind, s.state.label());
             }

@@ -333,11 +333,26 @@ fn resolve_workdir(w: &str, dir: &Path) -> String {
         return w.to_string();
     }
     let p = Path::new(w);
-    if p.is_absolute() {
-        w.to_string()
-    } else {
-        dir.join(p).display().to_string()
+    let joined = if p.is_absolute() { p.to_path_buf() } else { dir.join(p) };
+    lexical_clean(&joined).display().to_string()
+}
+
+/// `a/b/../c/./d` -> `a/c/d`, without touching the filesystem (the folder may not exist yet).
+fn lexical_clean(p: &Path) -> PathBuf {
+    use std::path::Component;
+    let mut out = PathBuf::new();
+    for c in p.components() {
+        match c {
+            Component::CurDir => {}
+            Component::ParentDir => {
+                if !out.pop() {
+                    out.push("..");
+                }
+            }
+            other => out.push(other.as_os_str()),
+        }
     }
+    out
 }
 
 /// `stage`, `stage.output` (when `stage` is in the recipe) or a path (anything with `/`, or

@@ -7,25 +7,9 @@ use common::*;
 
 use std::collections::BTreeSet;
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-pub const SLOW: &str = r#"name: slow
-workdir: work
-stages:
-  slow:
-    kind: command
-    with:
-      output: csv
-      parts: 12
-      argv: [sh, -c, "echo {part} >> \"$OTT3R_TEST_LOG\"; sleep 0.3; printf 'part,sq\n{part},%d\n' $(({part}*{part})) > {output}"]
-  after:
-    kind: command
-    inputs: {s: slow}
-    with:
-      output: csv
-      argv: [sh, -c, "cp {input.s:csv} {output}"]
-"#;
 
 fn records(work: &Path) -> BTreeSet<usize> {
     let dir = work.join("slow/_parts");
@@ -47,17 +31,10 @@ fn datasets(work: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
 
 #[test]
 fn killed_run_resumes_redoing_only_the_part_in_flight() {
-    let (d, _) = recipe_dir(SLOW);
+    let (d, _) = recipe_dir(&slow_recipe("work", 12));
     let log = d.path().join("log.txt");
     let work = d.path().join("work");
-    let mut child = Command::new(bin())
-        .current_dir(d.path())
-        .args(["--no-progress", "-q", "run", "r.yaml"])
-        .env("OTT3R_TEST_LOG", &log)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn(d.path(), &["run", "r.yaml"], &[("OTT3R_TEST_LOG", log.to_str().unwrap())]);
     let t = Instant::now();
     while records(&work).len() < 5 {
         assert!(t.elapsed() < Duration::from_secs(60), "run made no progress");
@@ -91,7 +68,7 @@ fn killed_run_resumes_redoing_only_the_part_in_flight() {
     let twice: Vec<_> = first_run.iter().filter(|p| second_run.contains(p)).collect();
     assert!(twice.len() <= 1, "parts done twice: {twice:?}");
 
-    let (u, _) = recipe_dir(SLOW);
+    let (u, _) = recipe_dir(&slow_recipe("work", 12));
     let o = Command::new(bin())
         .current_dir(u.path())
         .args(["--no-progress", "-q", "run", "r.yaml"])
@@ -108,16 +85,9 @@ fn killed_run_resumes_redoing_only_the_part_in_flight() {
 
 #[test]
 fn a_second_concurrent_run_refuses() {
-    let (d, _) = recipe_dir(SLOW);
+    let (d, _) = recipe_dir(&slow_recipe("work", 12));
     let log = d.path().join("log.txt");
-    let mut child = Command::new(bin())
-        .current_dir(d.path())
-        .args(["--no-progress", "-q", "run", "r.yaml"])
-        .env("OTT3R_TEST_LOG", &log)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn(d.path(), &["run", "r.yaml"], &[("OTT3R_TEST_LOG", log.to_str().unwrap())]);
     let t = Instant::now();
     while !d.path().join("work/_locks/run").exists() {
         assert!(t.elapsed() < Duration::from_secs(30));
@@ -135,19 +105,14 @@ fn a_second_concurrent_run_refuses() {
 
 #[test]
 fn sharded_processes_then_commit_equal_a_plain_run() {
-    let (d, _) = recipe_dir(SLOW);
+    let (d, _) = recipe_dir(&slow_recipe("work", 12));
     let log = d.path().join("log.txt");
     let env = [("OTT3R_TEST_LOG", log.to_str().unwrap())];
     // Three shard processes side by side on one workdir.
     let kids: Vec<_> = (0..3)
         .map(|i| {
-            Command::new(bin())
-                .current_dir(d.path())
-                .args(["--no-progress", "-q", "run", "r.yaml", "--only", "slow", "--shard", &format!("{i}/3")])
-                .env("OTT3R_TEST_LOG", &log)
-                .stdout(Stdio::null())
-                .spawn()
-                .unwrap()
+            let shard = format!("{i}/3");
+            spawn(d.path(), &["run", "r.yaml", "--only", "slow", "--shard", &shard], &env)
         })
         .collect();
     for mut k in kids {
@@ -162,7 +127,7 @@ fn sharded_processes_then_commit_equal_a_plain_run() {
     ran.sort();
     assert_eq!(ran, (0..12).collect::<Vec<_>>(), "each part ran exactly once");
 
-    let (u, _) = recipe_dir(SLOW);
+    let (u, _) = recipe_dir(&slow_recipe("work", 12));
     ok(ott3r_env(u.path(), &["run", "r.yaml"], &[("OTT3R_TEST_LOG", u.path().join("l").to_str().unwrap())]));
     assert!(datasets(&d.path().join("work")) == datasets(&u.path().join("work")));
 }

@@ -71,22 +71,6 @@ fn s3_env(port: u16) -> Vec<(String, String)> {
     ]
 }
 
-const S3_SLOW: &str = r#"name: slow
-workdir: s3://ott3r/runs/a
-stages:
-  slow:
-    kind: command
-    with:
-      output: csv
-      parts: 10
-      argv: [sh, -c, "echo {part} >> \"$OTT3R_TEST_LOG\"; sleep 0.3; printf 'part,sq\n{part},%d\n' $(({part}*{part})) > {output}"]
-  after:
-    kind: command
-    inputs: {s: slow}
-    with:
-      output: csv
-      argv: [sh, -c, "cp {input.s:csv} {output}"]
-"#;
 
 fn status_json(dir: &std::path::Path, env: &[(&str, &str)], sets: &[&str]) -> serde_json::Value {
     let mut args = vec!["status", "r.yaml", "--json"];
@@ -100,18 +84,13 @@ fn status_json(dir: &std::path::Path, env: &[(&str, &str)], sets: &[&str]) -> se
 fn s3_workdir_run_kill_resume_equals_uninterrupted() {
     let Some(moto) = start_moto() else { return };
     create_bucket(moto.port, "ott3r");
-    let (d, _) = recipe_dir(S3_SLOW);
+    let (d, _) = recipe_dir(&slow_recipe("s3://ott3r/runs/a", 10));
     let log = d.path().join("log.txt");
     let owned = s3_env(moto.port);
     let mut env: Vec<(&str, &str)> = owned.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
     env.push(("OTT3R_TEST_LOG", log.to_str().unwrap()));
 
-    let mut cmd = Command::new(bin());
-    cmd.current_dir(d.path()).args(["--no-progress", "-q", "run", "r.yaml"]).stdout(Stdio::null()).stderr(Stdio::null());
-    for (k, v) in &env {
-        cmd.env(k, v);
-    }
-    let mut child = cmd.spawn().unwrap();
+    let mut child = spawn(d.path(), &["run", "r.yaml"], &env);
     let t = Instant::now();
     loop {
         let st = status_json(d.path(), &env, &[]);

@@ -83,6 +83,43 @@ stages:
       argv: [sh, -c, "cp {input.picked:csv} {output}/picked.csv && echo done > {output}/note.txt"]
 "#;
 
+/// A slow many-part stage (each part logs its index to `$OTT3R_TEST_LOG`, sleeps 0.3 s and
+/// writes one row) and a stage reading it: the subject of the kill / resume tests.
+pub fn slow_recipe(workdir: &str, parts: usize) -> String {
+    format!(
+        r#"name: slow
+workdir: {workdir}
+stages:
+  slow:
+    kind: command
+    with:
+      output: csv
+      parts: {parts}
+      argv: [sh, -c, "echo {{part}} >> \"$OTT3R_TEST_LOG\"; sleep 0.3; printf 'part,sq\n{{part}},%d\n' $(({{part}}*{{part}})) > {{output}}"]
+  after:
+    kind: command
+    inputs: {{s: slow}}
+    with:
+      output: csv
+      argv: [sh, -c, "cp {{input.s:csv}} {{output}}"]
+"#
+    )
+}
+
+/// Starts `ott3r ARGS` in `dir` in the background (quiet, no output captured).
+pub fn spawn(dir: &Path, args: &[&str], env: &[(&str, &str)]) -> std::process::Child {
+    let mut c = Command::new(bin());
+    c.current_dir(dir)
+        .args(["--no-progress", "-q"])
+        .args(args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null());
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    c.spawn().expect("the ott3r binary starts")
+}
+
 /// Writes `text` as `r.yaml` in a fresh temp dir.
 pub fn recipe_dir(text: &str) -> (tempfile::TempDir, PathBuf) {
     let d = tempfile::tempdir().unwrap();
