@@ -2,6 +2,10 @@
 //! filtering, the training cache, the student, evaluation, export). The engine in `pipeline`
 //! knows none of it.
 
+pub mod rng;
+pub mod sampling;
+pub mod synthetic;
+
 use pipeline::Registry;
 
 /// Every stage kind the `ott3r` binary knows.

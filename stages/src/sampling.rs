@@ -1,0 +1,1 @@
+//! View sampling rules (placeholder; being written).

@@ -1,0 +1,1 @@
+//! Ray-cast renderer (placeholder; being written).

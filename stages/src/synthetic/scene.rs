@@ -1,0 +1,1 @@
+//! Procedural scenes (placeholder; being written).
