@@ -1,37 +1,41 @@
-# The demo: runs on a fresh machine, on the CPU, with no download, in seconds.
+# The demo: runs on a fresh machine, on the CPU, with no download.
 #   cargo run --release -- run recipes/demo.yaml
-# Until the OTT3R data stages land it is built from the engine's `command` kind, which puts
-# any program into the DAG: here three awk scripts from data/demo/.
+# Today it covers the data stages (synthetic scenes -> manifest -> distilled manifest ->
+# multi-view samples); the teacher, filter, cache, training, evaluation and export stages
+# join it as they land.
 name: demo
 # Relative to this file: the datasets land in work/demo/ at the repository root.
 workdir: ../work/demo
-# Passed to stages that draw random numbers ({seed} below); part of their fingerprint.
+# Every random choice (scene layout, camera paths, sample jitter) derives from this seed.
 seed: 7
 stages:
-  # A manifest-like table: 6 scenes x 40 frames, one part per scene (a killed run resumes
-  # per scene). `output: csv` turns the program's CSV into the Parquet dataset `frames.out`.
-  frames:
-    kind: command
+  # Procedural rooms (walk-throughs) and object orbits with exact depth, poses, intrinsics.
+  synthetic:
+    kind: synthetic
     with:
-      output: csv
-      parts: 6
-      argv: [sh, -c, "awk -v s={part} -v seed={seed} -f ../data/demo/frames.awk > {output}"]
-      # The script's content is part of the fingerprint: edit it and `frames` reruns.
-      files: [../data/demo/frames.awk]
-  # Every 5th sharp frame. `{input.frames:csv}` hands the upstream dataset over as one CSV.
-  strided:
-    kind: command
-    inputs: {frames: frames}
+      scenes: 4          # one part each: a killed run resumes per scene
+      frames: 48
+      width: 224
+      height: 168
+      kinds: [room, object]
+      test_scenes: 1     # the last scene is the test split
+  # The manifest table; here straight from synthetic's rows (a user's CSV works the same:
+  # `inputs: {manifest: ./my_images.csv}`, or a folder of CSVs).
+  ingest:
+    kind: ingest
+    inputs: {manifest: synthetic.frames}
+  # Dataset distillation: scenes longer than 32 frames keep every ceil(T/32)-th frame.
+  distill:
+    kind: distill
+    inputs: {manifest: ingest}
     with:
-      output: csv
-      argv: [sh, -c, "awk -F, -f ../data/demo/stride.awk {input.frames:csv} > {output}"]
-      files: [../data/demo/stride.awk]
-  # A folder output: its files become artifacts (work/demo/report/files/report.md) and the
-  # dataset `report.out` lists them.
-  report:
-    kind: command
-    inputs: {picked: strided}
+      max_frames: 32
+  # 8-view samples, half temporal (small baseline), half strided (wide baseline).
+  sample:
+    kind: sample
+    inputs: {manifest: distill}
     with:
-      output: dir
-      argv: [sh, -c, "awk -F, -f ../data/demo/report.awk {input.picked:csv} > {output}/report.md"]
-      files: [../data/demo/report.awk]
+      views: 8
+      strategy: mixed
+      hard_ratio: 0.5
+      max_samples: 4

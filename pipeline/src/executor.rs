@@ -5,9 +5,10 @@
 //!    file contents, seed when used, extras). A commit with this fingerprint whose files
 //!    still match (size and store version tag from one listing; content hash when a tag
 //!    differs, or always with `--verify`) is fresh and skipped.
-//! 2. Otherwise the old commit is removed first (a half-redone stage never looks committed),
-//!    the stage plans its parts, and each part without a matching record is computed,
-//!    written under its final name by an atomic put, then its record is put.
+//! 2. Otherwise the stage plans its parts, and each part without a matching record is
+//!    computed, written under its final name by an atomic put, then its record is put. The
+//!    old commit is removed just before the first new part is written (a half-redone stage
+//!    never looks committed, and a stage that fails before writing keeps its old commit).
 //! 3. When every part has a record (an unsharded run), `finish` runs, leftovers of older runs
 //!    are deleted and `_stage.json` is put: the commit.
 //! Killing the process at any instant loses at most the part in flight.
@@ -463,10 +464,10 @@ impl<'p, 'r> Engine<'p, 'r> {
         let started = now_unix();
         let fp = comps.fingerprint();
         let name = st.name.as_str();
-        if had_commit {
-            // Invalidate first: from here on the stage is being redone.
-            self.store.delete(&commit_key(name))?;
-        }
+        // The old commit stays valid until the first new part overwrites its files: a stage
+        // that fails in `plan` or in its first part (a bad manifest row, say) loses nothing
+        // that was committed.
+        let mut old_commit_live = had_commit;
         let mut inputs = IndexMap::new();
         for (slot, wire) in &st.inputs {
             let input = match wire {
@@ -510,6 +511,10 @@ impl<'p, 'r> Engine<'p, 'r> {
         for &i in &todo {
             let tp = Instant::now();
             let out = guard(name, Some(i), || st.stage.run_part(&ctx, i, n_parts))?;
+            if old_commit_live {
+                self.store.delete(&commit_key(name))?;
+                old_commit_live = false;
+            }
             for k in out.tables.keys() {
                 if !declared.contains(k) {
                     return Err(Error::stage(name, format!("part {i}: produced undeclared output `{k}`")));
@@ -551,6 +556,10 @@ impl<'p, 'r> Engine<'p, 'r> {
         let committed = records.iter().filter(|r| r.is_some()).count();
         if opts.shard.is_some() {
             return Ok(Executed::ShardDone { parts_run: todo.len(), committed, parts: n_parts });
+        }
+        if old_commit_live {
+            // Every part was already recorded (e.g. a repaired commit): replace it below.
+            self.store.delete(&commit_key(name))?;
         }
         let records: Vec<PartRecord> = records.into_iter().map(|r| r.expect("unsharded run fills every part")).collect();
         let summaries: Vec<Value> = records.iter().map(|r| r.summary.clone()).collect();

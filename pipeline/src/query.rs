@@ -10,7 +10,7 @@ use std::io::Write;
 use polars::prelude::*;
 use polars::sql::SQLContext;
 
-use crate::dataset::{read_commit, Dataset};
+use crate::dataset::{encode_parquet, read_commit, Dataset, Table};
 use crate::error::{Error, Result};
 use crate::plan::Plan;
 use crate::store::Store;
@@ -122,4 +122,67 @@ pub fn write_parquet(df: &mut DataFrame, path: &std::path::Path) -> Result<()> {
     let f = std::fs::File::create(path).map_err(|e| Error::Io(format!("cannot create `{}`: {e}", path.display())))?;
     ParquetWriter::new(f).finish(df).map_err(qerr)?;
     Ok(())
+}
+
+/// Keeps the rows of `table` for which the SQL `predicate` holds (polars SQL, e.g.
+/// `dataset = 'arkit' AND split = 'train'`). Rows where it is NULL are dropped. Stages use this
+/// for their `where:` params, so a subset is selected without rewriting upstream data.
+pub fn filter_where(table: &Table, predicate: &str) -> Result<Table> {
+    use arrow::array::BooleanArray;
+    let n = table.num_rows();
+    if n == 0 {
+        return Ok(table.clone());
+    }
+    // Hand the rows to polars through an in-memory Parquet file; only the mask comes back.
+    let bytes = encode_parquet(&Table::new(table.schema.clone(), table.batches.clone()), &[])?;
+    let df = ParquetReader::new(std::io::Cursor::new(bytes.to_vec())).finish().map_err(qerr)?;
+    let mut ctx = SQLContext::new();
+    ctx.register("t", df.lazy());
+    let mask_df = ctx
+        .execute(&format!("SELECT ({predicate}) AS __keep FROM t"))
+        .and_then(|lf| lf.collect())
+        .map_err(|e| Error::Query(format!("`where: {predicate}`: {e}")))?;
+    let col = mask_df.column("__keep").map_err(qerr)?;
+    let mask = col.bool().map_err(|_| {
+        Error::Query(format!("`where: {predicate}` is not a true/false condition (it gives {})", col.dtype()))
+    })?;
+    let keep: BooleanArray = (0..mask.len()).map(|i| Some(mask.get(i).unwrap_or(false))).collect();
+    if keep.len() != n {
+        return Err(Error::Query(format!("`where: {predicate}` gave {} values for {n} rows", keep.len())));
+    }
+    let all = table.concat()?;
+    let out = arrow::compute::filter_record_batch(&all, &keep).map_err(qerr)?;
+    Ok(Table::new(table.schema.clone(), vec![out]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::array::{Int64Array, RecordBatch, StringArray};
+    use arrow::datatypes::{DataType, Field, Schema};
+    use std::sync::Arc;
+
+    #[test]
+    fn where_keeps_matching_rows_and_names_bad_predicates() {
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("dataset", DataType::Utf8, false),
+            Field::new("n", DataType::Int64, true),
+        ]));
+        let b = RecordBatch::try_new(
+            schema.clone(),
+            vec![
+                Arc::new(StringArray::from(vec!["a", "b", "a", "c"])),
+                Arc::new(Int64Array::from(vec![Some(1), Some(2), None, Some(4)])),
+            ],
+        )
+        .unwrap();
+        let t = Table::from_batch(b);
+        let out = filter_where(&t, "dataset = 'a' OR n > 3").unwrap().concat().unwrap();
+        let names = out.column(0).as_any().downcast_ref::<StringArray>().unwrap();
+        assert_eq!(names.iter().flatten().collect::<Vec<_>>(), vec!["a", "a", "c"]);
+        let e = filter_where(&t, "n + 1").unwrap_err().to_string();
+        assert!(e.contains("is not a true/false condition"), "{e}");
+        let e = filter_where(&t, "nosuch = 1").unwrap_err().to_string();
+        assert!(e.contains("`where: nosuch = 1`"), "{e}");
+    }
 }

@@ -2,7 +2,12 @@
 //! filtering, the training cache, the student, evaluation, export). The engine in `pipeline`
 //! knows none of it.
 
+pub mod distill;
+pub mod imageio;
+pub mod ingest;
+pub mod manifest;
 pub mod rng;
+pub mod sample;
 pub mod sampling;
 pub mod synthetic;
 
@@ -10,7 +15,11 @@ use pipeline::Registry;
 
 /// Every stage kind the `ott3r` binary knows.
 pub fn registry() -> Registry {
-    Registry::with_builtins()
+    let mut r = Registry::with_builtins();
+    r.register::<ingest::Ingest>()
+        .register::<distill::Distill>()
+        .register::<sample::Sample>();
+    r
 }
 
 /// The command line with [`registry`]; exit code 2 on error.

@@ -1,0 +1,460 @@
+//! The `ingest` stage: manifest CSVs (or a stage's manifest-shaped dataset) -> the manifest
+//! table. Every row is checked; bad rows are reported with their CSV line.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, RecordBatch, StringArray, UInt64Array};
+use arrow::datatypes::{DataType, Field, Schema};
+use pipeline::dataset::Table;
+use pipeline::stage::{
+    ExternalFile, Input, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
+    TypedStage,
+};
+use rayon::prelude::*;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use crate::manifest::{self, Intrinsics, ManifestRow, PoseC2W};
+
+/// What to do with a bad row.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum OnError {
+    /// The stage fails and names the bad rows (nothing is committed; an earlier commit stays).
+    #[default]
+    Fail,
+    /// Bad rows go to the `rejected` output with the reason; the rest is ingested.
+    Skip,
+}
+
+fn default_split() -> String {
+    "train".into()
+}
+fn yes() -> bool {
+    true
+}
+
+/// Params of `ingest`.
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct IngestParams {
+    /// `fail` (default) or `skip` bad rows into `rejected`.
+    #[serde(default)]
+    pub on_error: OnError,
+    /// Check that each image exists and read its size from the file header (no decode).
+    /// With `false`, the CSV must give `width` and `height` and no file is opened. Default true.
+    #[serde(default = "yes")]
+    pub check_files: bool,
+    /// Dataset name for CSVs without a `dataset` column. Default: the column is required.
+    #[serde(default)]
+    pub dataset: Option<String>,
+    /// Split for CSVs without a `split` column. Default `train`.
+    #[serde(default = "default_split")]
+    pub split: String,
+    /// More CSV files, ingested after the `manifest` input (relative to the recipe). Default none.
+    #[serde(default)]
+    pub also: Vec<String>,
+    /// SQL predicate (polars) on the manifest columns keeping a subset, e.g.
+    /// `dataset = 'scannet' AND split = 'train'`. Default: keep all.
+    #[serde(default, rename = "where")]
+    pub where_: Option<String>,
+}
+
+pub struct Ingest {
+    p: IngestParams,
+}
+
+impl TypedStage for Ingest {
+    const KIND: &'static str = "ingest";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Reads manifest CSVs (image path, scene, dataset; optional split, frame, width, height, fx, fy, cx, cy or K, depth, pose) into the manifest table, checking every row.";
+    const INPUTS: &'static [InputSlot] = &[InputSlot {
+        name: "manifest",
+        required: true,
+        doc: "a manifest CSV, a folder of them, or a stage's dataset with the same columns",
+    }];
+    type Params = IngestParams;
+    fn new(p: IngestParams) -> Result<Self, ParamError> {
+        Ok(Ingest { p })
+    }
+}
+
+/// One bad row.
+#[derive(Debug, Clone)]
+pub struct Rejected {
+    pub source: String,
+    pub line: u64,
+    pub image: String,
+    pub reason: String,
+}
+
+/// A raw row: column name -> text, plus where it came from and how to resolve its paths.
+struct RawRow {
+    source: String,
+    line: u64,
+    base: Option<PathBuf>,
+    fields: HashMap<String, String>,
+}
+
+const KNOWN: &[&str] = &[
+    "image", "scene", "dataset", "split", "frame", "width", "height", "fx", "fy", "cx", "cy", "k", "depth", "pose",
+];
+
+/// Column aliases users write -> our names.
+fn canonical(col: &str) -> String {
+    let c = col.trim().to_ascii_lowercase();
+    match c.as_str() {
+        "image_path" | "path" | "file" | "img" => "image".into(),
+        "scene_id" | "sequence" | "seq" => "scene".into(),
+        "dataset_name" => "dataset".into(),
+        "frame_id" | "frame_index" | "index" => "frame".into(),
+        "w" => "width".into(),
+        "h" => "height".into(),
+        "depth_path" => "depth".into(),
+        "pose_c2w" | "cam2world" => "pose".into(),
+        _ => c,
+    }
+}
+
+fn read_csv(path: &Path, display: &str, rows: &mut Vec<RawRow>, unknown: &mut Vec<String>) -> StageResult<()> {
+    let mut rdr = csv::ReaderBuilder::new()
+        .flexible(true)
+        .trim(csv::Trim::All)
+        .from_path(path)
+        .map_err(|e| StageError::new(format!("cannot read `{display}`: {e}")))?;
+    let headers: Vec<String> = rdr
+        .headers()
+        .map_err(|e| StageError::new(format!("`{display}`: cannot read the header line: {e}")))?
+        .iter()
+        .map(canonical)
+        .collect();
+    if !headers.iter().any(|h| h == "image") {
+        return Err(StageError::new(format!("`{display}`: no `image` column (header: {})", headers.join(","))));
+    }
+    for h in &headers {
+        if !KNOWN.contains(&h.as_str()) && !unknown.contains(h) {
+            unknown.push(h.clone());
+        }
+    }
+    let base = path.parent().map(Path::to_path_buf);
+    for rec in rdr.records() {
+        let rec = match rec {
+            Ok(r) => r,
+            Err(e) => {
+                let line = e.position().map(|p| p.line()).unwrap_or(0);
+                return Err(StageError::new(format!("{display}:{line}: malformed CSV: {e}")));
+            }
+        };
+        let line = rec.position().map(|p| p.line()).unwrap_or(0);
+        if rec.iter().all(|f| f.is_empty()) {
+            continue;
+        }
+        let mut fields = HashMap::new();
+        for (h, v) in headers.iter().zip(rec.iter()) {
+            fields.insert(h.clone(), v.to_string());
+        }
+        if rec.len() != headers.len() {
+            fields.insert("__arity".into(), format!("{} fields, the header has {}", rec.len(), headers.len()));
+        }
+        rows.push(RawRow { source: display.to_string(), line, base: base.clone(), fields });
+    }
+    Ok(())
+}
+
+fn dataset_rows(t: &Table, name: &str, rows: &mut Vec<RawRow>) -> StageResult<()> {
+    // A manifest-shaped dataset (e.g. `synthetic.frames`): same columns as the CSV.
+    let all = t.concat()?;
+    let cols: Vec<(String, ArrayRef)> = all
+        .schema()
+        .fields()
+        .iter()
+        .zip(all.columns())
+        .map(|(f, c)| (canonical(f.name()), c.clone()))
+        .collect();
+    let mut texts: Vec<(String, Vec<Option<String>>)> = Vec::new();
+    for (n, c) in &cols {
+        if !KNOWN.contains(&n.as_str()) {
+            continue;
+        }
+        let opts = arrow::util::display::FormatOptions::default();
+        let f = arrow::util::display::ArrayFormatter::try_new(c.as_ref(), &opts)
+            .map_err(|e| StageError::new(format!("dataset `{name}`: column `{n}`: {e}")))?;
+        let v = (0..all.num_rows())
+            .map(|i| if c.is_null(i) { None } else { Some(f.value(i).to_string()) })
+            .collect();
+        texts.push((n.clone(), v));
+    }
+    for i in 0..all.num_rows() {
+        let mut fields = HashMap::new();
+        for (n, v) in &texts {
+            if let Some(s) = &v[i] {
+                // Lists print as `[a, b, ...]`; the CSV form is space-separated numbers.
+                let s = s.trim_start_matches('[').trim_end_matches(']').replace(',', " ");
+                fields.insert(n.clone(), s);
+            }
+        }
+        rows.push(RawRow { source: name.to_string(), line: i as u64 + 1, base: None, fields });
+    }
+    Ok(())
+}
+
+fn numbers(s: &str, col: &str) -> Result<Vec<f64>, String> {
+    s.split(|c: char| c.is_whitespace() || c == ';' || c == ',')
+        .filter(|t| !t.is_empty())
+        .map(|t| t.parse::<f64>().map_err(|_| format!("column `{col}`: `{t}` is not a number")))
+        .collect()
+}
+
+fn resolve(p: &str, base: &Option<PathBuf>) -> String {
+    if p.contains("://") || Path::new(p).is_absolute() {
+        return p.to_string();
+    }
+    match base {
+        Some(b) => b.join(p.trim_start_matches("./")).display().to_string(),
+        None => p.to_string(),
+    }
+}
+
+impl Ingest {
+    /// Parses and checks one row (without touching files).
+    fn parse_row(&self, r: &RawRow) -> Result<ManifestRow, String> {
+        if let Some(a) = r.fields.get("__arity") {
+            return Err(format!("wrong number of fields ({a})"));
+        }
+        let get = |k: &str| r.fields.get(k).map(|s| s.trim()).filter(|s| !s.is_empty());
+        let image = get("image").ok_or("empty `image`")?;
+        let scene = get("scene").ok_or("empty `scene`")?;
+        let dataset = match (get("dataset"), &self.p.dataset) {
+            (Some(d), _) => d.to_string(),
+            (None, Some(d)) => d.clone(),
+            (None, None) => return Err("empty `dataset` (add the column or set the `dataset` param)".into()),
+        };
+        let split = get("split").map(str::to_string).unwrap_or_else(|| self.p.split.clone());
+        let int = |k: &str| -> Result<Option<u32>, String> {
+            get(k).map(|s| s.parse::<u32>().map_err(|_| format!("column `{k}`: `{s}` is not a non-negative integer"))).transpose()
+        };
+        let frame = int("frame")?;
+        let (width, height) = (int("width")?, int("height")?);
+        let one = |k: &str| -> Result<Option<f64>, String> {
+            get(k).map(|s| s.parse::<f64>().map_err(|_| format!("column `{k}`: `{s}` is not a number"))).transpose()
+        };
+        let mut intrinsics = match (one("fx")?, one("fy")?, one("cx")?, one("cy")?) {
+            (Some(fx), Some(fy), Some(cx), Some(cy)) => Some(Intrinsics { fx, fy, cx, cy }),
+            (None, None, None, None) => None,
+            _ => return Err("intrinsics need all of `fx`, `fy`, `cx`, `cy`".into()),
+        };
+        if let Some(k) = get("k") {
+            let v = numbers(k, "K")?;
+            if v.len() != 9 {
+                return Err(format!("column `K`: expected 9 numbers (3x3 row-major), got {}", v.len()));
+            }
+            intrinsics = Some(Intrinsics { fx: v[0], fy: v[4], cx: v[2], cy: v[5] });
+        }
+        if let Some(k) = &intrinsics {
+            if !(k.fx > 0.0 && k.fy > 0.0 && k.cx.is_finite() && k.cy.is_finite()) {
+                return Err("intrinsics: `fx` and `fy` must be positive and `cx`, `cy` finite".into());
+            }
+        }
+        let pose = match get("pose") {
+            None => None,
+            Some(s) => {
+                let v = numbers(s, "pose")?;
+                if v.iter().any(|x| !x.is_finite()) {
+                    return Err("column `pose`: not finite".into());
+                }
+                let mut p: PoseC2W = [0.0; 12];
+                match v.len() {
+                    12 | 16 => p.copy_from_slice(&v[..12]),
+                    n => return Err(format!("column `pose`: expected 12 (3x4) or 16 (4x4) numbers, got {n}")),
+                }
+                Some(p)
+            }
+        };
+        Ok(ManifestRow {
+            image: resolve(image, &r.base),
+            scene: scene.to_string(),
+            dataset,
+            split,
+            frame: frame.unwrap_or(u32::MAX), // filled from row order below
+            width: width.unwrap_or(0),
+            height: height.unwrap_or(0),
+            intrinsics,
+            depth: get("depth").map(|d| resolve(d, &r.base)),
+            pose,
+            stride: 1,
+            source: r.source.clone(),
+            line: r.line,
+        })
+    }
+
+    /// Reads the header of every image that needs it, in parallel.
+    fn check_files(&self, rows: &mut [ManifestRow]) -> Vec<Option<String>> {
+        rows.par_iter_mut()
+            .map(|r| {
+                if !self.p.check_files {
+                    if r.width == 0 || r.height == 0 {
+                        return Some("`width` and `height` are required when `check_files: false`".into());
+                    }
+                    return None;
+                }
+                match crate::imageio::image_size(&r.image) {
+                    Ok((w, h)) => {
+                        if (r.width != 0 && r.width != w) || (r.height != 0 && r.height != h) {
+                            return Some(format!(
+                                "the CSV says {}x{} but `{}` is {w}x{h}",
+                                r.width, r.height, r.image
+                            ));
+                        }
+                        r.width = w;
+                        r.height = h;
+                        None
+                    }
+                    Err(e) => Some(e),
+                }
+            })
+            .collect()
+    }
+}
+
+fn rejected_table(rej: &[Rejected]) -> StageResult<Table> {
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("source", DataType::Utf8, false),
+        Field::new("line", DataType::UInt64, false),
+        Field::new("image", DataType::Utf8, false),
+        Field::new("reason", DataType::Utf8, false),
+    ]));
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(rej.iter().map(|r| r.source.as_str()))),
+        Arc::new(UInt64Array::from_iter_values(rej.iter().map(|r| r.line))),
+        Arc::new(StringArray::from_iter_values(rej.iter().map(|r| r.image.as_str()))),
+        Arc::new(StringArray::from_iter_values(rej.iter().map(|r| r.reason.as_str()))),
+    ];
+    Ok(Table::from_batch(RecordBatch::try_new(schema, cols).map_err(|e| StageError::new(e.to_string()))?))
+}
+
+fn csvs_in(dir: &Path) -> StageResult<Vec<PathBuf>> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| StageError::new(format!("cannot list `{}`: {e}", dir.display())))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().and_then(|x| x.to_str()).map(|x| x.eq_ignore_ascii_case("csv")).unwrap_or(false))
+        .collect();
+    v.sort();
+    if v.is_empty() {
+        return Err(StageError::new(format!("`{}` holds no .csv file", dir.display())));
+    }
+    Ok(v)
+}
+
+impl Stage for Ingest {
+    fn outputs(&self) -> Vec<OutputDecl> {
+        vec![
+            OutputDecl::new("manifest", "one row per image (schemas/manifest.md)"),
+            OutputDecl::new("rejected", "bad rows with their source, line and reason (empty with on_error: fail)"),
+        ]
+    }
+    fn external_files(&self) -> Vec<ExternalFile> {
+        self.p.also.iter().map(|p| ExternalFile { label: p.clone(), path: p.clone(), optional: false }).collect()
+    }
+    fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
+        Ok(1)
+    }
+    fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
+        let mut raw = Vec::new();
+        let mut unknown = Vec::new();
+        match ctx.inputs.get("manifest") {
+            Some(Input::Path(p)) if p.is_dir() => {
+                for f in csvs_in(p)? {
+                    read_csv(&f, &f.display().to_string(), &mut raw, &mut unknown)?;
+                }
+            }
+            Some(Input::Path(p)) => read_csv(p, &p.display().to_string(), &mut raw, &mut unknown)?,
+            Some(Input::Dataset(d)) => dataset_rows(&d.read_all()?, &d.name(), &mut raw)?,
+            None => return Err(StageError::new("input `manifest` is not connected")),
+        }
+        for a in &self.p.also {
+            let p = ctx.resolve(a);
+            read_csv(&p, a, &mut raw, &mut unknown)?;
+        }
+        if !unknown.is_empty() {
+            tracing::warn!("ingest `{}`: ignoring unknown columns {}", ctx.stage, unknown.iter().map(|c| format!("`{c}`")).collect::<Vec<_>>().join(", "));
+        }
+        let bar = ctx.bar(raw.len() as u64, "rows");
+        let mut rejected: Vec<Rejected> = Vec::new();
+        let mut rows: Vec<ManifestRow> = Vec::with_capacity(raw.len());
+        let mut seen: HashMap<String, (String, u64)> = HashMap::with_capacity(raw.len());
+        for r in &raw {
+            match self.parse_row(r) {
+                Ok(m) => {
+                    if let Some((src, line)) = seen.get(&m.image) {
+                        let at = if *src == m.source { format!("line {line}") } else { format!("{src}:{line}") };
+                        rejected.push(Rejected {
+                            source: m.source.clone(),
+                            line: m.line,
+                            image: m.image.clone(),
+                            reason: format!("duplicate image `{}` (already at {at})", m.image),
+                        });
+                    } else {
+                        seen.insert(m.image.clone(), (m.source.clone(), m.line));
+                        rows.push(m);
+                    }
+                }
+                Err(reason) => rejected.push(Rejected {
+                    source: r.source.clone(),
+                    line: r.line,
+                    image: r.fields.get("image").cloned().unwrap_or_default(),
+                    reason,
+                }),
+            }
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        let file_errors = self.check_files(&mut rows);
+        let mut kept = Vec::with_capacity(rows.len());
+        for (r, e) in rows.into_iter().zip(file_errors) {
+            match e {
+                None => kept.push(r),
+                Some(reason) => rejected.push(Rejected { source: r.source.clone(), line: r.line, image: r.image.clone(), reason }),
+            }
+        }
+        rejected.sort_by(|a, b| (&a.source, a.line).cmp(&(&b.source, b.line)));
+        if !rejected.is_empty() && self.p.on_error == OnError::Fail {
+            let mut msg = format!("{} bad rows (set `on_error: skip` to ingest the rest):", rejected.len());
+            for r in rejected.iter().take(20) {
+                msg.push_str(&format!("\n  {}:{}: {}", r.source, r.line, r.reason));
+            }
+            if rejected.len() > 20 {
+                msg.push_str(&format!("\n  ... and {} more", rejected.len() - 20));
+            }
+            return Err(StageError::new(msg));
+        }
+        // Frames without a `frame` column take their order of appearance in the scene.
+        let mut next: HashMap<(String, String), u32> = HashMap::new();
+        for r in kept.iter_mut() {
+            let n = next.entry((r.dataset.clone(), r.scene.clone())).or_insert(0);
+            if r.frame == u32::MAX {
+                r.frame = *n;
+            }
+            *n = (*n).max(r.frame.saturating_add(1));
+        }
+        kept.sort_by(|a, b| (&a.dataset, &a.scene, a.frame, &a.source, a.line).cmp(&(&b.dataset, &b.scene, b.frame, &b.source, b.line)));
+        let mut table = manifest::to_table(&kept)?;
+        let before = kept.len();
+        if let Some(w) = &self.p.where_ {
+            table = pipeline::query::filter_where(&table, w)?;
+        }
+        let mut out = PartOutput::default();
+        out.summary = json!({
+            "rows": table.num_rows(), "rejected": rejected.len(),
+            "filtered_out": before - table.num_rows(), "unknown_columns": unknown,
+        });
+        out.tables.insert("manifest".into(), table);
+        out.tables.insert("rejected".into(), rejected_table(&rejected)?);
+        Ok(out)
+    }
+    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
+        Ok((Vec::new(), parts.first().cloned().unwrap_or_default()))
+    }
+}

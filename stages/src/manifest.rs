@@ -1,0 +1,234 @@
+//! The manifest table: one row per image. Written by `ingest` (and `distill`), read by
+//! `sample` and the teacher. Columns and meanings: `schemas/manifest.md`.
+
+use std::sync::Arc;
+
+use arrow::array::{
+    Array, ArrayRef, FixedSizeListArray, FixedSizeListBuilder, Float64Array, Float64Builder, RecordBatch,
+    StringArray, UInt32Array, UInt64Array,
+};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use pipeline::dataset::Table;
+use pipeline::stage::{StageError, StageResult};
+
+/// Camera-to-world pose as the 3x4 matrix `[R | t]`, row-major, OpenCV camera axes (x right,
+/// y down, z forward): `world = R * camera + t`. Metres when the source is metric.
+pub type PoseC2W = [f64; 12];
+
+/// Pinhole intrinsics in pixels: `u = fx * x / z + cx`, `v = fy * y / z + cy`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Intrinsics {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ManifestRow {
+    /// Absolute local path or URL of the image.
+    pub image: String,
+    pub scene: String,
+    pub dataset: String,
+    pub split: String,
+    /// Position of the frame in its scene (sorting key; gaps allowed).
+    pub frame: u32,
+    pub width: u32,
+    pub height: u32,
+    pub intrinsics: Option<Intrinsics>,
+    /// Metric depth map (`.npy` float32 H x W, or 16-bit PNG in millimetres).
+    pub depth: Option<String>,
+    pub pose: Option<PoseC2W>,
+    /// Frames of the original scene per kept frame (1 unless `distill` thinned the scene).
+    pub stride: u32,
+    /// The CSV (or dataset) the row came from, and its line (1-based, header = line 1).
+    pub source: String,
+    pub line: u64,
+}
+
+pub fn schema() -> SchemaRef {
+    let pose = DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float64, false)), 12);
+    Arc::new(Schema::new(vec![
+        Field::new("image", DataType::Utf8, false),
+        Field::new("scene", DataType::Utf8, false),
+        Field::new("dataset", DataType::Utf8, false),
+        Field::new("split", DataType::Utf8, false),
+        Field::new("frame", DataType::UInt32, false),
+        Field::new("width", DataType::UInt32, false),
+        Field::new("height", DataType::UInt32, false),
+        Field::new("fx", DataType::Float64, true),
+        Field::new("fy", DataType::Float64, true),
+        Field::new("cx", DataType::Float64, true),
+        Field::new("cy", DataType::Float64, true),
+        Field::new("depth", DataType::Utf8, true),
+        Field::new("pose", pose, true),
+        Field::new("stride", DataType::UInt32, false),
+        Field::new("source", DataType::Utf8, false),
+        Field::new("line", DataType::UInt64, false),
+    ]))
+}
+
+fn err(e: impl std::fmt::Display) -> StageError {
+    StageError::new(format!("manifest table: {e}"))
+}
+
+/// Rows -> one Arrow table with [`schema`].
+pub fn to_table(rows: &[ManifestRow]) -> StageResult<Table> {
+    let s = |f: &dyn Fn(&ManifestRow) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(rows.iter().map(f))) };
+    let u32c = |f: &dyn Fn(&ManifestRow) -> u32| -> ArrayRef { Arc::new(UInt32Array::from_iter_values(rows.iter().map(f))) };
+    let k = |f: &dyn Fn(&Intrinsics) -> f64| -> ArrayRef {
+        Arc::new(Float64Array::from_iter(rows.iter().map(|r| r.intrinsics.as_ref().map(f))))
+    };
+    let mut pose = FixedSizeListBuilder::new(Float64Builder::new(), 12)
+        .with_field(Arc::new(Field::new("item", DataType::Float64, false)));
+    for r in rows {
+        match &r.pose {
+            Some(p) => {
+                pose.values().append_slice(p);
+                pose.append(true);
+            }
+            None => {
+                pose.values().append_slice(&[0.0; 12]);
+                pose.append(false);
+            }
+        }
+    }
+    let cols: Vec<ArrayRef> = vec![
+        s(&|r| &r.image),
+        s(&|r| &r.scene),
+        s(&|r| &r.dataset),
+        s(&|r| &r.split),
+        u32c(&|r| r.frame),
+        u32c(&|r| r.width),
+        u32c(&|r| r.height),
+        k(&|i| i.fx),
+        k(&|i| i.fy),
+        k(&|i| i.cx),
+        k(&|i| i.cy),
+        Arc::new(StringArray::from_iter(rows.iter().map(|r| r.depth.as_deref()))),
+        Arc::new(pose.finish()),
+        u32c(&|r| r.stride),
+        s(&|r| &r.source),
+        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.line))),
+    ];
+    let b = RecordBatch::try_new(schema(), cols).map_err(err)?;
+    Ok(Table::from_batch(b))
+}
+
+fn col<'a, T: 'static>(b: &'a RecordBatch, name: &str) -> StageResult<&'a T> {
+    b.column_by_name(name)
+        .and_then(|c| c.as_any().downcast_ref::<T>())
+        .ok_or_else(|| err(format!("column `{name}` is missing or has the wrong type")))
+}
+
+/// Arrow table with [`schema`] -> rows.
+pub fn from_table(t: &Table) -> StageResult<Vec<ManifestRow>> {
+    let mut out = Vec::with_capacity(t.num_rows());
+    for b in &t.batches {
+        let image = col::<StringArray>(b, "image")?;
+        let scene = col::<StringArray>(b, "scene")?;
+        let dataset = col::<StringArray>(b, "dataset")?;
+        let split = col::<StringArray>(b, "split")?;
+        let frame = col::<UInt32Array>(b, "frame")?;
+        let width = col::<UInt32Array>(b, "width")?;
+        let height = col::<UInt32Array>(b, "height")?;
+        let (fx, fy, cx, cy) = (
+            col::<Float64Array>(b, "fx")?,
+            col::<Float64Array>(b, "fy")?,
+            col::<Float64Array>(b, "cx")?,
+            col::<Float64Array>(b, "cy")?,
+        );
+        let depth = col::<StringArray>(b, "depth")?;
+        let pose = col::<FixedSizeListArray>(b, "pose")?;
+        let pose_vals = pose
+            .values()
+            .as_any()
+            .downcast_ref::<Float64Array>()
+            .ok_or_else(|| err("column `pose` must hold Float64 values"))?;
+        let stride = col::<UInt32Array>(b, "stride")?;
+        let source = col::<StringArray>(b, "source")?;
+        let line = col::<UInt64Array>(b, "line")?;
+        for i in 0..b.num_rows() {
+            let intrinsics = if fx.is_valid(i) && fy.is_valid(i) && cx.is_valid(i) && cy.is_valid(i) {
+                Some(Intrinsics { fx: fx.value(i), fy: fy.value(i), cx: cx.value(i), cy: cy.value(i) })
+            } else {
+                None
+            };
+            let pose = if pose.is_valid(i) {
+                let mut p = [0.0; 12];
+                p.copy_from_slice(&pose_vals.values()[i * 12..i * 12 + 12]);
+                Some(p)
+            } else {
+                None
+            };
+            out.push(ManifestRow {
+                image: image.value(i).to_string(),
+                scene: scene.value(i).to_string(),
+                dataset: dataset.value(i).to_string(),
+                split: split.value(i).to_string(),
+                frame: frame.value(i),
+                width: width.value(i),
+                height: height.value(i),
+                intrinsics,
+                depth: depth.is_valid(i).then(|| depth.value(i).to_string()),
+                pose,
+                stride: stride.value(i),
+                source: source.value(i).to_string(),
+                line: line.value(i),
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// Rows grouped by (dataset, scene), each group ordered by frame; groups in sorted order.
+pub fn scenes(rows: &[ManifestRow]) -> Vec<Vec<&ManifestRow>> {
+    let mut idx: Vec<usize> = (0..rows.len()).collect();
+    idx.sort_by(|&a, &b| {
+        let (x, y) = (&rows[a], &rows[b]);
+        (&x.dataset, &x.scene, x.frame, x.line).cmp(&(&y.dataset, &y.scene, y.frame, y.line))
+    });
+    let mut out: Vec<Vec<&ManifestRow>> = Vec::new();
+    for i in idx {
+        let r = &rows[i];
+        match out.last_mut() {
+            Some(g) if g[0].dataset == r.dataset && g[0].scene == r.scene => g.push(r),
+            _ => out.push(vec![r]),
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub fn row(scene: &str, frame: u32) -> ManifestRow {
+        ManifestRow {
+            image: format!("/data/{scene}/{frame:04}.png"),
+            scene: scene.into(),
+            dataset: "d".into(),
+            split: "train".into(),
+            frame,
+            width: 64,
+            height: 48,
+            intrinsics: (frame % 2 == 0).then_some(Intrinsics { fx: 50.0, fy: 51.0, cx: 31.5, cy: 23.5 }),
+            depth: None,
+            pose: (frame % 3 == 0).then_some([1.0, 0.0, 0.0, 0.5, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 2.0]),
+            stride: 1,
+            source: "m.csv".into(),
+            line: frame as u64 + 2,
+        }
+    }
+
+    #[test]
+    fn table_roundtrip_keeps_every_field() {
+        let rows: Vec<_> = (0..7).map(|i| row(if i < 4 { "b" } else { "a" }, i)).collect();
+        let back = from_table(&to_table(&rows).unwrap()).unwrap();
+        assert_eq!(back, rows);
+        let groups = scenes(&back);
+        assert_eq!(groups.len(), 2);
+        assert_eq!(groups[0][0].scene, "a");
+        assert_eq!(groups[1].iter().map(|r| r.frame).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
+    }
+}

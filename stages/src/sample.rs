@@ -1,0 +1,229 @@
+//! The `sample` stage: groups of N views per sample from each scene, by the reference's
+//! temporal / strided / mixed rules (`crate::sampling`). Each sample's randomness comes from
+//! (recipe seed, dataset/scene, sample index) only, so results do not depend on order,
+//! filtering of other scenes, or sharding.
+
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, ListBuilder, RecordBatch, StringArray, StringBuilder, UInt32Array, UInt32Builder, UInt64Array};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use pipeline::dataset::Table;
+use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use crate::manifest;
+use crate::rng::{derive_seed, Rng};
+use crate::sampling::{self, Strategy};
+
+/// Which rule picks the views.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// N consecutive frames (small baseline).
+    Temporal,
+    /// Jittered linspace over the whole scene (wide baseline; what pose learning needs).
+    Strided,
+    /// Sample i is strided when floor((i+1) r) > floor(i r), temporal otherwise.
+    #[default]
+    Mixed,
+}
+
+/// Scenes with fewer frames than `views`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum ShortScenes {
+    /// Leave them out; their count is in the stage summary (`skipped_short_scenes`).
+    #[default]
+    Skip,
+    /// One sample with all of the scene's frames (fewer than `views`).
+    Fewer,
+}
+
+fn d_views() -> usize {
+    20
+}
+fn d_ratio() -> f64 {
+    0.5
+}
+fn d_jitter() -> f64 {
+    0.35
+}
+fn d_retry() -> f64 {
+    0.40
+}
+fn d_max() -> usize {
+    10
+}
+
+/// Params of `sample`.
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SampleParams {
+    /// Views per sample (N). Default 20 (the reference).
+    #[serde(default = "d_views")]
+    pub views: usize,
+    /// `temporal`, `strided` or `mixed`. Default `mixed`.
+    #[serde(default)]
+    pub strategy: Mode,
+    /// Share of strided samples for `mixed` (hard ratio r, 0..1). Default 0.5.
+    #[serde(default = "d_ratio")]
+    pub hard_ratio: f64,
+    /// Strided jitter as a fraction of the bin width (T-1)/(N-1). Default 0.35.
+    #[serde(default = "d_jitter")]
+    pub jitter: f64,
+    /// Jitter of the redraws when indices collide. Default 0.40 (the reference).
+    #[serde(default = "d_retry")]
+    pub retry_jitter: f64,
+    /// Samples per scene: min(max_samples, floor(T / N)). Default 10.
+    #[serde(default = "d_max")]
+    pub max_samples: usize,
+    /// Scenes shorter than `views`: `skip` (default) or `fewer`.
+    #[serde(default)]
+    pub short_scenes: ShortScenes,
+    /// SQL predicate (polars) on the manifest selecting the frames to sample from. Default: all.
+    #[serde(default, rename = "where")]
+    pub where_: Option<String>,
+}
+
+pub struct Sample {
+    p: SampleParams,
+}
+
+impl TypedStage for Sample {
+    const KIND: &'static str = "sample";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Groups of N views per sample from each scene: temporal, strided (jittered linspace) or mixed (Bresenham interleaving at hard ratio r).";
+    const INPUTS: &'static [InputSlot] = &[InputSlot { name: "manifest", required: true, doc: "a manifest table (`ingest` or `distill`)" }];
+    const USES_SEED: bool = true;
+    type Params = SampleParams;
+    fn new(p: SampleParams) -> Result<Self, ParamError> {
+        let bad = |k: &str, m: &str| Err(ParamError { path: vec![k.into()], msg: m.into() });
+        if p.views == 0 {
+            return bad("views", "must be at least 1");
+        }
+        if !(0.0..=1.0).contains(&p.hard_ratio) {
+            return bad("hard_ratio", "must be in [0, 1]");
+        }
+        if !(0.0..=0.5).contains(&p.jitter) || !(0.0..=0.5).contains(&p.retry_jitter) {
+            return bad("jitter", "jitter and retry_jitter must be in [0, 0.5] (a fraction of the bin width)");
+        }
+        Ok(Sample { p })
+    }
+}
+
+pub fn samples_schema() -> SchemaRef {
+    let list = |t: DataType| DataType::List(Arc::new(Field::new("item", t, true)));
+    Arc::new(Schema::new(vec![
+        Field::new("sample_id", DataType::Utf8, false),
+        Field::new("dataset", DataType::Utf8, false),
+        Field::new("scene", DataType::Utf8, false),
+        Field::new("split", DataType::Utf8, false),
+        Field::new("sample_index", DataType::UInt32, false),
+        Field::new("strategy", DataType::Utf8, false),
+        Field::new("seed", DataType::UInt64, false),
+        Field::new("views", DataType::UInt32, false),
+        Field::new("positions", list(DataType::UInt32), false),
+        Field::new("frames", list(DataType::UInt32), false),
+        Field::new("images", list(DataType::Utf8), false),
+    ]))
+}
+
+impl Stage for Sample {
+    fn outputs(&self) -> Vec<OutputDecl> {
+        vec![OutputDecl::new("samples", "one row per sample (schemas/samples.md)")]
+    }
+    fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
+        Ok(1)
+    }
+    fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
+        let mut table = ctx.dataset("manifest")?.read_all()?;
+        if let Some(w) = &self.p.where_ {
+            table = pipeline::query::filter_where(&table, w)?;
+        }
+        let rows = manifest::from_table(&table)?;
+        let ratio = match self.p.strategy {
+            Mode::Temporal => 0.0,
+            Mode::Strided => 1.0,
+            Mode::Mixed => self.p.hard_ratio,
+        };
+        let seed = ctx.seed.unwrap_or(0);
+        let n = self.p.views;
+        let (mut ids, mut ds, mut sc, mut sp, mut idx, mut strat, mut seeds, mut views) =
+            (vec![], vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+        let mut positions = ListBuilder::new(UInt32Builder::new());
+        let mut frames = ListBuilder::new(UInt32Builder::new());
+        let mut images = ListBuilder::new(StringBuilder::new());
+        let (mut skipped, mut scenes, mut strided) = (0usize, 0usize, 0usize);
+        for scene in manifest::scenes(&rows) {
+            scenes += 1;
+            let t = scene.len();
+            let count = if t < n {
+                match self.p.short_scenes {
+                    ShortScenes::Skip => {
+                        skipped += 1;
+                        0
+                    }
+                    ShortScenes::Fewer => 1,
+                }
+            } else {
+                sampling::samples_per_scene(t, n, self.p.max_samples)
+            };
+            let key = format!("{}/{}", scene[0].dataset, scene[0].scene);
+            for i in 0..count {
+                let s = derive_seed(seed, &key, i as u64);
+                let mut rng = Rng::new(s);
+                let spec = sampling::sample(t, n, i, ratio, self.p.jitter, self.p.retry_jitter, &mut rng);
+                if spec.strategy == Strategy::Strided {
+                    strided += 1;
+                }
+                ids.push(format!("{key}/{i:04}"));
+                ds.push(scene[0].dataset.clone());
+                sc.push(scene[0].scene.clone());
+                sp.push(scene[0].split.clone());
+                idx.push(i as u32);
+                strat.push(spec.strategy.as_str());
+                seeds.push(s);
+                views.push(spec.frames.len() as u32);
+                for &f in &spec.frames {
+                    positions.values().append_value(f as u32);
+                    frames.values().append_value(scene[f].frame);
+                    images.values().append_value(&scene[f].image);
+                }
+                positions.append(true);
+                frames.append(true);
+                images.append(true);
+            }
+        }
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from(ids)),
+            Arc::new(StringArray::from(ds)),
+            Arc::new(StringArray::from(sc)),
+            Arc::new(StringArray::from(sp)),
+            Arc::new(UInt32Array::from(idx)),
+            Arc::new(StringArray::from(strat)),
+            Arc::new(UInt64Array::from(seeds)),
+            Arc::new(UInt32Array::from(views)),
+            Arc::new(positions.finish()),
+            Arc::new(frames.finish()),
+            Arc::new(images.finish()),
+        ];
+        let schema = samples_schema();
+        // The list builders name their item field `item` and make it nullable, like the schema.
+        let b = RecordBatch::try_new(schema, cols).map_err(|e| StageError::new(e.to_string()))?;
+        let mut out = PartOutput::default();
+        out.summary = json!({
+            "samples": b.num_rows(), "strided": strided, "temporal": b.num_rows() - strided,
+            "scenes": scenes, "skipped_short_scenes": skipped,
+        });
+        if skipped > 0 {
+            tracing::info!("sample `{}`: skipped {skipped} scenes shorter than {n} frames (short_scenes: skip)", ctx.stage);
+        }
+        out.tables.insert("samples".into(), Table::from_batch(b));
+        Ok(out)
+    }
+    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
+        Ok((Vec::new(), parts.first().cloned().unwrap_or_default()))
+    }
+}

@@ -1,0 +1,125 @@
+//! End-to-end: ingest (with every kind of bad row), distill and sample through the CLI.
+
+mod common;
+use common::*;
+
+use std::path::Path;
+
+/// The first bytes of a PNG of `w` x `h`: enough for a header reader (the CRC is not checked).
+fn png_header(w: u32, h: u32) -> Vec<u8> {
+    let mut v = b"\x89PNG\r\n\x1a\n\x00\x00\x00\x0dIHDR".to_vec();
+    v.extend_from_slice(&w.to_be_bytes());
+    v.extend_from_slice(&h.to_be_bytes());
+    v.extend_from_slice(&[8, 2, 0, 0, 0, 0, 0, 0, 0]);
+    v
+}
+
+fn ingest_recipe(extra: &str) -> String {
+    format!(
+        "name: ing\nworkdir: work\nseed: 1\nstages:\n  ingest:\n    kind: ingest\n    inputs: {{manifest: ./m.csv}}\n    with: {{{extra}}}\n  samples:\n    kind: sample\n    inputs: {{manifest: ingest}}\n    with: {{views: 3, max_samples: 2}}\n"
+    )
+}
+
+fn write_images(dir: &Path, names: &[&str]) {
+    for n in names {
+        let p = dir.join(n);
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::write(p, png_header(64, 48)).unwrap();
+    }
+}
+
+const BAD_CSV: &str = "image,scene,dataset\n\
+imgs/a.png,s1,d\n\
+imgs/missing.png,s1,d\n\
+imgs/notimage.png,s1,d\n\
+imgs/a.png,s1,d\n\
+imgs/b.png,,d\n\
+imgs/c.png,s2,d,extra\n\
+imgs/c.png,s2,d\n";
+
+#[test]
+fn ingest_names_every_bad_row_with_its_line_and_skip_lists_them() {
+    let (d, _) = recipe_dir(&ingest_recipe(""));
+    write_images(d.path(), &["imgs/a.png", "imgs/b.png", "imgs/c.png"]);
+    std::fs::write(d.path().join("imgs/notimage.png"), "this is not an image").unwrap();
+    std::fs::write(d.path().join("m.csv"), BAD_CSV).unwrap();
+    let o = ott3r(d.path(), &["run", "r.yaml"]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o).replace(&format!("{}/", d.path().display()), "");
+    assert!(err.contains("stage `ingest`: part 0: 5 bad rows (set `on_error: skip` to ingest the rest):"), "{err}");
+    for want in [
+        "m.csv:3: image `imgs/missing.png` does not exist",
+        "m.csv:4: `imgs/notimage.png` is not a readable image",
+        "m.csv:5: duplicate image `imgs/a.png` (already at line 2)",
+        "m.csv:6: empty `scene`",
+        "m.csv:7: wrong number of fields (4 fields, the header has 3)",
+    ] {
+        assert!(err.contains(want), "missing `{want}` in:\n{err}");
+    }
+    let out = ok(ott3r(d.path(), &["run", "r.yaml", "--set", "ingest.on_error=skip"]));
+    let _ = out;
+    let q = ok(ott3r(
+        d.path(),
+        &["query", "r.yaml", "--set", "ingest.on_error=skip", "SELECT line, reason FROM \"ingest.rejected\" ORDER BY line", "--format", "csv"],
+    ));
+    let lines: Vec<&str> = q.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(lines, vec!["3", "4", "5", "6", "7"], "{q}");
+    let q = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT scene, frame, width, height FROM ingest ORDER BY scene, frame", "--format", "csv"]));
+    assert_eq!(q, "scene,frame,width,height\ns1,0,64,48\ns2,0,64,48\n");
+}
+
+#[test]
+fn a_failed_reingest_keeps_the_committed_manifest() {
+    let (d, _) = recipe_dir(&ingest_recipe(""));
+    write_images(d.path(), &["imgs/a.png", "imgs/b.png", "imgs/c.png"]);
+    std::fs::write(d.path().join("m.csv"), "image,scene,dataset\nimgs/a.png,s1,d\nimgs/b.png,s1,d\nimgs/c.png,s1,d\n").unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    std::fs::write(
+        d.path().join("m.csv"),
+        "image,scene,dataset\nimgs/a.png,s1,d\nimgs/b.png,s1,d\nimgs/c.png,s1,d\nimgs/gone.png,s1,d\n",
+    )
+    .unwrap();
+    let o = ott3r(d.path(), &["run", "r.yaml"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("m.csv:5: image"), "{}", stderr(&o));
+    let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
+    assert!(st.contains("input `manifest` changed"), "{st}");
+    let q = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT count(*) AS n FROM ingest", "--format", "csv"]));
+    assert_eq!(q, "n\n3\n", "the committed manifest is still there");
+}
+
+#[test]
+fn samples_do_not_depend_on_which_other_scenes_are_selected() {
+    // 3 scenes of 30, 12 and 2 frames; sizes from columns, no image files.
+    let mut csv = String::from("image,scene,dataset,width,height\n");
+    for (s, t) in [("long", 30), ("mid", 12), ("tiny", 2)] {
+        for f in 0..t {
+            csv.push_str(&format!("{s}/{f:04}.png,{s},d,64,48\n"));
+        }
+    }
+    let (d, r) = recipe_dir(&ingest_recipe("check_files: false"));
+    std::fs::write(d.path().join("m.csv"), &csv).unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    let q = |extra: &[&str]| {
+        let mut a = vec!["query", "r.yaml"];
+        a.extend_from_slice(extra);
+        a.extend(["SELECT sample_id, strategy, positions FROM samples WHERE scene = 'mid' ORDER BY sample_id", "--format", "json"]);
+        ok(ott3r(d.path(), &a))
+    };
+    let all = q(&[]);
+    let st: serde_json::Value = serde_json::from_str(&ok(ott3r(d.path(), &["status", "r.yaml", "--json"]))).unwrap();
+    assert_eq!(st[1]["rows"]["samples"], 4, "long: min(2, 10) + mid: min(2, 4); tiny skipped");
+    let summary = std::fs::read_to_string(d.path().join("work/samples/_stage.json")).unwrap();
+    let summary: serde_json::Value = serde_json::from_str(&summary).unwrap();
+    assert_eq!(summary["summary"]["skipped_short_scenes"], 1);
+    assert_eq!(summary["summary"]["strided"], 2, "mixed r = 0.5: samples 1 of each scene are strided");
+    std::fs::write(&r, ingest_recipe("check_files: false").replace("{views: 3, max_samples: 2}", "{views: 3, max_samples: 2, where: \"scene = 'mid'\"}")).unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    assert_eq!(q(&[]), all, "the same samples for `mid` with other scenes filtered out");
+    let v: serde_json::Value = serde_json::from_str(&all).unwrap();
+    assert_eq!(v[0]["strategy"], "temporal");
+    assert_eq!(v[1]["strategy"], "strided");
+    let pos: Vec<u64> = v[0]["positions"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap()).collect();
+    assert_eq!(pos.len(), 3);
+    assert!(pos[1] == pos[0] + 1 && pos[2] == pos[1] + 1, "temporal views are consecutive: {pos:?}");
+}
