@@ -123,3 +123,51 @@ fn samples_do_not_depend_on_which_other_scenes_are_selected() {
     assert_eq!(pos.len(), 3);
     assert!(pos[1] == pos[0] + 1 && pos[2] == pos[1] + 1, "temporal views are consecutive: {pos:?}");
 }
+
+/// The demo recipe's data stages at a small size (debug builds render slowly).
+#[test]
+fn demo_recipe_synthetic_to_samples() {
+    let d = tempfile::tempdir().unwrap();
+    let work = d.path().join("work");
+    let wd = format!("workdir={}", work.display());
+    let demo = repo_root().join("recipes/demo.yaml");
+    let demo = demo.to_str().unwrap();
+    let small = ["--set", &wd, "--set", "synthetic.frames=16", "--set", "synthetic.width=64", "--set", "synthetic.height=48"];
+    let mut args = vec!["run", demo, "--json"];
+    args.extend_from_slice(&small);
+    let rep = ok(ott3r(d.path(), &args));
+    assert_eq!(ran(&rep), vec!["synthetic", "ingest", "distill", "sample"]);
+    assert_eq!(parts_run(&rep, "synthetic"), Some(4));
+    let again = ok(ott3r(d.path(), &args));
+    assert!(ran(&again).is_empty(), "second run does nothing");
+
+    let q = |sql: &str| {
+        let mut a = vec!["query", demo, sql, "--format", "csv"];
+        a.extend_from_slice(&small);
+        ok(ott3r(d.path(), &a))
+    };
+    assert_eq!(
+        q("SELECT scene, split, count(*) AS n, min(width) AS w, min(height) AS h FROM ingest GROUP BY scene, split ORDER BY scene"),
+        "scene,split,n,w,h\nobject001,train,16,64,48\nobject003,test,16,64,48\nroom000,train,16,64,48\nroom002,train,16,64,48\n"
+    );
+    // 16 frames, views 8, max_samples 4: floor(16/8) = 2 samples per scene, alternating.
+    assert_eq!(q("SELECT strategy, count(*) AS n FROM samples GROUP BY strategy ORDER BY strategy"), "strategy,n\nstrided,4\ntemporal,4\n");
+    // Every image and depth file the manifest names exists and has the right size.
+    let paths = q("SELECT image, depth FROM ingest");
+    for line in paths.lines().skip(1) {
+        let (img, depth) = line.split_once(',').unwrap();
+        let png = std::fs::read(img).unwrap();
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+        let npy = std::fs::read(depth).unwrap();
+        assert_eq!(&npy[..6], b"\x93NUMPY");
+        assert_eq!(npy.len(), 128 + 64 * 48 * 4, "128-byte npy header + float32 H x W");
+    }
+    // The per-scene CSVs synthetic writes ingest like any user's CSVs.
+    let (d2, _) = recipe_dir(&format!(
+        "name: csvs\nworkdir: work\nstages:\n  ingest:\n    kind: ingest\n    inputs: {{manifest: {}}}\n",
+        work.join("synthetic/manifests").display()
+    ));
+    ok(ott3r(d2.path(), &["run", "r.yaml"]));
+    let n = ok(ott3r(d2.path(), &["query", "r.yaml", "SELECT count(*) AS n, count(pose) AS posed FROM ingest", "--format", "csv"]));
+    assert_eq!(n, "n,posed\n64,64\n");
+}
