@@ -16,7 +16,8 @@ use pipeline::Registry;
 /// Every stage kind the `ott3r` binary knows.
 pub fn registry() -> Registry {
     let mut r = Registry::with_builtins();
-    r.register::<ingest::Ingest>()
+    r.register::<synthetic::Synthetic>()
+        .register::<ingest::Ingest>()
         .register::<distill::Distill>()
         .register::<sample::Sample>();
     r

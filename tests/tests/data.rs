@@ -151,7 +151,7 @@ fn demo_recipe_synthetic_to_samples() {
         "scene,split,n,w,h\nobject001,train,16,64,48\nobject003,test,16,64,48\nroom000,train,16,64,48\nroom002,train,16,64,48\n"
     );
     // 16 frames, views 8, max_samples 4: floor(16/8) = 2 samples per scene, alternating.
-    assert_eq!(q("SELECT strategy, count(*) AS n FROM samples GROUP BY strategy ORDER BY strategy"), "strategy,n\nstrided,4\ntemporal,4\n");
+    assert_eq!(q("SELECT strategy, count(*) AS n FROM sample GROUP BY strategy ORDER BY strategy"), "strategy,n\nstrided,4\ntemporal,4\n");
     // Every image and depth file the manifest names exists and has the right size.
     let paths = q("SELECT image, depth FROM ingest");
     for line in paths.lines().skip(1) {

@@ -9,6 +9,5 @@
 
 pub mod render;
 pub mod scene;
-// `stage` joins once the renderer lands:
-// mod stage;
-// pub use stage::{npy_f32, Synthetic, SyntheticParams};
+mod stage;
+pub use stage::{npy_f32, Synthetic, SyntheticParams};
