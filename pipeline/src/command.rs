@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, RecordBatch, StringArray, UInt64Array};
+use arrow::array::{Array, ArrayRef, RecordBatch, StringArray, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use bytes::Bytes;
 use schemars::JsonSchema;
@@ -321,9 +321,31 @@ fn write_csv(t: &Table, path: &Path) -> StageResult<()> {
     let f = std::fs::File::create(path).map_err(|e| StageError::new(format!("cannot create `{}`: {e}", path.display())))?;
     let mut w = arrow::csv::WriterBuilder::new().with_header(true).build(f);
     for b in &t.batches {
-        w.write(b).map_err(|e| StageError::new(format!("cannot write `{}`: {e}", path.display())))?;
+        let b = flatten_nested(b).map_err(|e| StageError::new(format!("cannot write `{}`: {e}", path.display())))?;
+        w.write(&b).map_err(|e| StageError::new(format!("cannot write `{}`: {e}", path.display())))?;
     }
     Ok(())
+}
+
+/// CSV has no lists or structs: such columns are written as their display text
+/// (`[1, 2, 3]`), which scripts can still split.
+fn flatten_nested(b: &RecordBatch) -> Result<RecordBatch, arrow::error::ArrowError> {
+    use arrow::datatypes::DataType as T;
+    let mut fields = Vec::new();
+    let mut cols: Vec<ArrayRef> = Vec::new();
+    for (f, c) in b.schema().fields().iter().zip(b.columns()) {
+        if matches!(f.data_type(), T::List(_) | T::LargeList(_) | T::FixedSizeList(..) | T::Struct(_) | T::Map(..)) {
+            let opts = arrow::util::display::FormatOptions::default();
+            let fmt = arrow::util::display::ArrayFormatter::try_new(c.as_ref(), &opts)?;
+            let s: StringArray = (0..c.len()).map(|i| (!c.is_null(i)).then(|| fmt.value(i).to_string())).collect();
+            fields.push(Field::new(f.name(), DataType::Utf8, true));
+            cols.push(Arc::new(s));
+        } else {
+            fields.push(f.as_ref().clone());
+            cols.push(c.clone());
+        }
+    }
+    RecordBatch::try_new(Arc::new(Schema::new(fields)), cols)
 }
 
 fn read_csv(path: &Path) -> StageResult<Table> {

@@ -171,3 +171,21 @@ fn demo_recipe_synthetic_to_samples() {
     let n = ok(ott3r(d2.path(), &["query", "r.yaml", "SELECT count(*) AS n, count(pose) AS posed FROM ingest", "--format", "csv"]));
     assert_eq!(n, "n,posed\n64,64\n");
 }
+
+#[test]
+fn a_command_stage_reads_samples_as_csv_with_lists_as_text() {
+    let mut csv = String::from("image,scene,dataset,width,height\n");
+    for f in 0..9 {
+        csv.push_str(&format!("s/{f}.png,s,d,64,48\n"));
+    }
+    let recipe = ingest_recipe("check_files: false")
+        + "  count:\n    kind: command\n    inputs: {s: samples}\n    with:\n      output: csv\n      argv: [sh, -c, \"cut -d, -f1 {input.s:csv} > {output}\"]\n  lists:\n    kind: command\n    inputs: {s: samples}\n    with:\n      output: csv\n      argv: [sh, -c, \"cp {input.s:csv} {output}\"]\n";
+    let (d, _) = recipe_dir(&recipe);
+    std::fs::write(d.path().join("m.csv"), &csv).unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    let q = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT sample_id FROM count ORDER BY sample_id", "--format", "csv"]));
+    assert_eq!(q, "sample_id\nd/s/0000\nd/s/0001\n");
+    let q = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT positions FROM lists WHERE strategy = 'temporal'", "--format", "csv"]));
+    let cell = q.lines().nth(1).unwrap().trim_matches('"').to_string();
+    assert!(cell.starts_with('[') && cell.split(',').count() == 3, "{q}");
+}
