@@ -33,7 +33,8 @@ impl Frame {
     }
 }
 
-/// Rays starting this close to a surface (in units of camera depth) do not hit it.
+/// Hits nearer than this ray parameter (camera depth, metres) are ignored, so a ray never
+/// hits the surface it starts on.
 const EPS: f64 = 1e-6;
 
 /// A primitive specialised to one camera centre: everything that depends only on the ray
@@ -235,7 +236,7 @@ fn normal_at(shape: &Shape, p: &Point3<f64>) -> Vector3<f64> {
             let (s, c) = yaw.sin_cos();
             let d = p - center;
             let l = [c * d.x - s * d.z, d.y, s * d.x + c * d.z];
-            // The face is the axis where the point is relatively closest to the boundary.
+            // `p` lies on the face whose slab boundary it is closest to.
             let (mut axis, mut best) = (0, f64::INFINITY);
             for i in 0..3 {
                 let gap = (half[i] - l[i].abs()).abs();
