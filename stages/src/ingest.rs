@@ -91,12 +91,23 @@ pub struct Rejected {
     pub reason: String,
 }
 
-/// A raw row: column name -> text, plus where it came from and how to resolve its paths.
+/// A raw row: its fields in the order of `columns` (shared by all rows of one file), plus
+/// where it came from and how to resolve its paths.
 struct RawRow {
-    source: String,
+    source: Arc<str>,
     line: u64,
-    base: Option<PathBuf>,
-    fields: HashMap<String, String>,
+    base: Option<Arc<Path>>,
+    columns: Arc<[String]>,
+    fields: Vec<String>,
+    /// Set when the row has another number of fields than the header.
+    arity: Option<String>,
+}
+
+impl RawRow {
+    fn get(&self, col: &str) -> Option<&str> {
+        let i = self.columns.iter().position(|c| c == col)?;
+        self.fields.get(i).map(|s| s.trim()).filter(|s| !s.is_empty())
+    }
 }
 
 const KNOWN: &[&str] = &[
@@ -139,7 +150,9 @@ fn read_csv(path: &Path, display: &str, rows: &mut Vec<RawRow>, unknown: &mut Ve
             unknown.push(h.clone());
         }
     }
-    let base = path.parent().map(Path::to_path_buf);
+    let base: Option<Arc<Path>> = path.parent().map(Arc::from);
+    let columns: Arc<[String]> = headers.clone().into();
+    let source: Arc<str> = display.into();
     for rec in rdr.records() {
         let rec = match rec {
             Ok(r) => r,
@@ -152,14 +165,16 @@ fn read_csv(path: &Path, display: &str, rows: &mut Vec<RawRow>, unknown: &mut Ve
         if rec.iter().all(|f| f.is_empty()) {
             continue;
         }
-        let mut fields = HashMap::new();
-        for (h, v) in headers.iter().zip(rec.iter()) {
-            fields.insert(h.clone(), v.to_string());
-        }
-        if rec.len() != headers.len() {
-            fields.insert("__arity".into(), format!("{} fields, the header has {}", rec.len(), headers.len()));
-        }
-        rows.push(RawRow { source: display.to_string(), line, base: base.clone(), fields });
+        let arity = (rec.len() != headers.len())
+            .then(|| format!("{} fields, the header has {}", rec.len(), headers.len()));
+        rows.push(RawRow {
+            source: source.clone(),
+            line,
+            base: base.clone(),
+            columns: columns.clone(),
+            fields: rec.iter().map(str::to_string).collect(),
+            arity,
+        });
     }
     Ok(())
 }
@@ -187,16 +202,15 @@ fn dataset_rows(t: &Table, name: &str, rows: &mut Vec<RawRow>) -> StageResult<()
             .collect();
         texts.push((n.clone(), v));
     }
+    let columns: Arc<[String]> = texts.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>().into();
+    let source: Arc<str> = name.into();
     for i in 0..all.num_rows() {
-        let mut fields = HashMap::new();
-        for (n, v) in &texts {
-            if let Some(s) = &v[i] {
-                // Lists print as `[a, b, ...]`; the CSV form is space-separated numbers.
-                let s = s.trim_start_matches('[').trim_end_matches(']').replace(',', " ");
-                fields.insert(n.clone(), s);
-            }
-        }
-        rows.push(RawRow { source: name.to_string(), line: i as u64 + 1, base: None, fields });
+        // Lists print as `[a, b, ...]`; the CSV form is space-separated numbers.
+        let fields = texts
+            .iter()
+            .map(|(_, v)| v[i].as_deref().map(|s| s.trim_start_matches('[').trim_end_matches(']').replace(',', " ")).unwrap_or_default())
+            .collect();
+        rows.push(RawRow { source: source.clone(), line: i as u64 + 1, base: None, columns: columns.clone(), fields, arity: None });
     }
     Ok(())
 }
@@ -208,7 +222,7 @@ fn numbers(s: &str, col: &str) -> Result<Vec<f64>, String> {
         .collect()
 }
 
-fn resolve(p: &str, base: &Option<PathBuf>) -> String {
+fn resolve(p: &str, base: &Option<Arc<Path>>) -> String {
     if p.contains("://") || Path::new(p).is_absolute() {
         return p.to_string();
     }
@@ -221,10 +235,10 @@ fn resolve(p: &str, base: &Option<PathBuf>) -> String {
 impl Ingest {
     /// Parses and checks one row (without touching files).
     fn parse_row(&self, r: &RawRow) -> Result<ManifestRow, String> {
-        if let Some(a) = r.fields.get("__arity") {
+        if let Some(a) = &r.arity {
             return Err(format!("wrong number of fields ({a})"));
         }
-        let get = |k: &str| r.fields.get(k).map(|s| s.trim()).filter(|s| !s.is_empty());
+        let get = |k: &str| r.get(k);
         let image = get("image").ok_or("empty `image`")?;
         let scene = get("scene").ok_or("empty `scene`")?;
         let dataset = match (get("dataset"), &self.p.dataset) {
@@ -285,7 +299,7 @@ impl Ingest {
             depth: get("depth").map(|d| resolve(d, &r.base)),
             pose,
             stride: 1,
-            source: r.source.clone(),
+            source: r.source.to_string(),
             line: r.line,
         })
     }
@@ -402,9 +416,9 @@ impl Stage for Ingest {
                     }
                 }
                 Err(reason) => rejected.push(Rejected {
-                    source: r.source.clone(),
+                    source: r.source.to_string(),
                     line: r.line,
-                    image: r.fields.get("image").cloned().unwrap_or_default(),
+                    image: r.get("image").unwrap_or_default().to_string(),
                     reason,
                 }),
             }
@@ -431,15 +445,21 @@ impl Stage for Ingest {
             return Err(StageError::new(msg));
         }
         // Frames without a `frame` column take their order of appearance in the scene.
-        let mut next: HashMap<(String, String), u32> = HashMap::new();
-        for r in kept.iter_mut() {
-            let n = next.entry((r.dataset.clone(), r.scene.clone())).or_insert(0);
-            if r.frame == u32::MAX {
-                r.frame = *n;
-            }
-            *n = (*n).max(r.frame.saturating_add(1));
+        let mut next: HashMap<(&str, &str), u32> = HashMap::new();
+        let mut frames = Vec::with_capacity(kept.len());
+        for r in kept.iter() {
+            let n = next.entry((r.dataset.as_str(), r.scene.as_str())).or_insert(0);
+            let f = if r.frame == u32::MAX { *n } else { r.frame };
+            *n = (*n).max(f.saturating_add(1));
+            frames.push(f);
         }
-        kept.sort_by(|a, b| (&a.dataset, &a.scene, a.frame, &a.source, a.line).cmp(&(&b.dataset, &b.scene, b.frame, &b.source, b.line)));
+        drop(next);
+        for (r, f) in kept.iter_mut().zip(frames) {
+            r.frame = f;
+        }
+        // Rows arrive grouped by scene in most CSVs: a stable sort on (dataset, scene, frame)
+        // is then nearly linear; source order breaks the remaining ties.
+        kept.sort_by(|a, b| (&a.dataset, &a.scene, a.frame).cmp(&(&b.dataset, &b.scene, b.frame)));
         let mut table = manifest::to_table(&kept)?;
         let before = kept.len();
         if let Some(w) = &self.p.where_ {
