@@ -447,7 +447,9 @@ impl<'p, 'r> Engine<'p, 'r> {
         } else if ran == 0 {
             tracing::info!("nothing to do: {fresh} stages fresh ({:.3} s)", report.seconds);
         } else {
-            tracing::info!("done: {ran} stages ran, {fresh} fresh ({:.2} s)", report.seconds);
+            let sharded = report.stages.iter().filter(|s| matches!(s.action, Action::ShardDone { .. })).count();
+            let note = if sharded > 0 { format!(" ({sharded} sharded: not committed yet)") } else { String::new() };
+            tracing::info!("done: {ran} stages ran{note}, {fresh} fresh ({:.2} s)", report.seconds);
         }
         Ok(report)
     }
