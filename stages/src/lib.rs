@@ -6,6 +6,7 @@ pub mod distill;
 pub mod imageio;
 pub mod ingest;
 pub mod manifest;
+pub mod metrics;
 pub mod rng;
 pub mod sample;
 pub mod sampling;

@@ -1,0 +1,1 @@
+//! Evaluation metrics (pi3 protocol), golden-tested (being written).
