@@ -3,15 +3,31 @@
 //! - [`mod@umeyama`]: Sim3 / rigid alignment of corresponding points.
 //! - [`relpose`]: relative-pose errors and RRA / RTA / AUC from world-to-camera extrinsics.
 //! - [`depth`]: monocular depth metrics with median or IRLS scale alignment.
+//! - [`kdtree`]: an exact 3-D k-d tree (nearest and k-nearest neighbours).
+//! - [`mod@icp`]: point-to-point ICP with open3d `registration_icp` semantics.
+//! - [`normals`]: 30-NN PCA normals as open3d `estimate_normals`.
+//! - [`recon`]: accuracy / completion / normal consistency and the whole
+//!   Umeyama -> ICP -> normals -> metrics chain.
 //! - [`safetensors`]: a small reader for the golden files.
 
 pub mod depth;
+pub mod icp;
+pub mod kdtree;
+pub mod normals;
+pub mod recon;
 pub mod relpose;
 pub mod safetensors;
 pub mod umeyama;
 
 pub use depth::{
     depth_metrics, frame_depth_metrics, DepthMetrics, DepthOptions, FrameDepthMetrics, ScaleAlign,
+};
+pub use icp::{icp, IcpCriteria, IcpResult};
+pub use kdtree::KdTree;
+pub use normals::{estimate_normals, DEFAULT_NORMAL_KNN};
+pub use recon::{
+    nearest_neighbours, recon_after_alignment, recon_metrics, reconstruction_metrics, ReconChain,
+    ReconMetrics,
 };
 pub use relpose::{relpose_metrics, PairError, RelPoseMetrics};
 pub use umeyama::{umeyama, Sim3};
