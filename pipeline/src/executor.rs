@@ -158,8 +158,7 @@ fn integrity(store: &Store, commit: &StageCommit, verify: bool) -> Result<Vec<St
             Some(o) => {
                 let tag_changed = o.e_tag.is_some() && f.e_tag.is_some() && o.e_tag != f.e_tag;
                 if verify || tag_changed {
-                    if let Err(e) = fetch_verified(store, f) {
-                        let _ = e;
+                    if fetch_verified(store, f).is_err() {
                         problems.push(format!("`{}`: content hash mismatch (corrupted or modified)", f.key));
                     }
                 }

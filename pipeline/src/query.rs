@@ -88,8 +88,6 @@ pub fn run_sql(plan: &Plan, store: &Store, sql: &str) -> Result<DataFrame> {
     }
     let lf = ctx.execute(sql).map_err(|e| {
         let names: Vec<_> = available.iter().map(|(n, _)| format!("`{n}`")).collect();
-        let committed: Vec<_> = plan.stages.iter().map(|s| s.name.as_str()).collect();
-        let _ = committed;
         Error::Query(format!(
             "{e}\ntables: {} (only committed stages have tables; quote names with a dot: \"stage.output\")",
             if names.is_empty() { "none".to_string() } else { names.join(", ") }

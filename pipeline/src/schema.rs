@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 
-use schemars::{json_schema, JsonSchema, Schema};
+use schemars::{JsonSchema, Schema};
 use serde_json::{json, Value};
 
 use crate::stage::Registry;
@@ -95,7 +95,6 @@ pub fn recipe_schema(registry: &Registry) -> Value {
         all_defs.entry(k).or_insert(v);
     }
     obj.insert("title".into(), json!("ott3r recipe"));
-    let _ = json_schema!({});
     root
 }
 

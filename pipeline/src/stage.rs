@@ -182,9 +182,16 @@ pub trait Stage: Send + Sync {
     /// Computes part `part` of `n_parts`.
     fn run_part(&self, ctx: &StageContext, part: usize, n_parts: usize) -> StageResult<PartOutput>;
     /// After every part is committed: artifacts and a summary for `_stage.json`. `parts`
-    /// holds each part's summary in order.
-    fn finish(&self, _ctx: &StageContext, _parts: &[Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
-        Ok((Vec::new(), Value::Null))
+    /// holds each part's summary in order. By default the summary is the one part's summary
+    /// for a single-part stage, the list of non-null part summaries otherwise.
+    fn finish(&self, _ctx: &StageContext, parts: &[Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
+        let non_null: Vec<Value> = parts.iter().filter(|v| !v.is_null()).cloned().collect();
+        let summary = match (parts.len(), non_null.len()) {
+            (_, 0) => Value::Null,
+            (1, _) => non_null[0].clone(),
+            _ => Value::Array(non_null),
+        };
+        Ok((Vec::new(), summary))
     }
 }
 

@@ -63,11 +63,7 @@ impl Stage for Distill {
         Ok(1)
     }
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
-        let mut table = ctx.dataset("manifest")?.read_all()?;
-        if let Some(w) = &self.p.where_ {
-            table = pipeline::query::filter_where(&table, w)?;
-        }
-        let rows = manifest::from_table(&table)?;
+        let rows = manifest::read_input(ctx, "manifest", self.p.where_.as_deref())?;
         let mut kept = Vec::new();
         let (mut scenes, mut thinned) = (0usize, 0usize);
         for scene in manifest::scenes(&rows) {
@@ -86,9 +82,6 @@ impl Stage for Distill {
         out.summary = json!({"scenes": scenes, "scenes_thinned": thinned, "rows_in": rows.len(), "rows_out": kept.len()});
         out.tables.insert("manifest".into(), manifest::to_table(&kept)?);
         Ok(out)
-    }
-    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
-        Ok((Vec::new(), parts.first().cloned().unwrap_or_default()))
     }
 }
 

@@ -474,7 +474,4 @@ impl Stage for Ingest {
         out.tables.insert("rejected".into(), rejected_table(&rejected)?);
         Ok(out)
     }
-    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
-        Ok((Vec::new(), parts.first().cloned().unwrap_or_default()))
-    }
 }

@@ -9,7 +9,7 @@ use arrow::array::{
 };
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
-use pipeline::stage::{StageError, StageResult};
+use pipeline::stage::{StageContext, StageError, StageResult};
 
 /// Camera-to-world pose as the 3x4 matrix `[R | t]`, row-major, OpenCV camera axes (x right,
 /// y down, z forward): `world = R * camera + t`. Metres when the source is metric.
@@ -179,6 +179,15 @@ pub fn from_table(t: &Table) -> StageResult<Vec<ManifestRow>> {
         }
     }
     Ok(out)
+}
+
+/// The manifest wired to `slot`, narrowed by an optional `where:` SQL predicate.
+pub fn read_input(ctx: &StageContext, slot: &str, where_: Option<&str>) -> StageResult<Vec<ManifestRow>> {
+    let mut table = ctx.dataset(slot)?.read_all()?;
+    if let Some(w) = where_ {
+        table = pipeline::query::filter_where(&table, w)?;
+    }
+    from_table(&table)
 }
 
 /// Rows grouped by (dataset, scene), each group ordered by frame; groups in sorted order.

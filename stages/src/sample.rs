@@ -138,11 +138,7 @@ impl Stage for Sample {
         Ok(1)
     }
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
-        let mut table = ctx.dataset("manifest")?.read_all()?;
-        if let Some(w) = &self.p.where_ {
-            table = pipeline::query::filter_where(&table, w)?;
-        }
-        let rows = manifest::from_table(&table)?;
+        let rows = manifest::read_input(ctx, "manifest", self.p.where_.as_deref())?;
         let ratio = match self.p.strategy {
             Mode::Temporal => 0.0,
             Mode::Strided => 1.0,
@@ -222,8 +218,5 @@ impl Stage for Sample {
         }
         out.tables.insert("samples".into(), Table::from_batch(b));
         Ok(out)
-    }
-    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
-        Ok((Vec::new(), parts.first().cloned().unwrap_or_default()))
     }
 }

@@ -56,8 +56,7 @@ fn ingest_names_every_bad_row_with_its_line_and_skip_lists_them() {
     ] {
         assert!(err.contains(want), "missing `{want}` in:\n{err}");
     }
-    let out = ok(ott3r(d.path(), &["run", "r.yaml", "--set", "ingest.on_error=skip"]));
-    let _ = out;
+    ok(ott3r(d.path(), &["run", "r.yaml", "--set", "ingest.on_error=skip"]));
     let q = ok(ott3r(
         d.path(),
         &["query", "r.yaml", "--set", "ingest.on_error=skip", "SELECT line, reason FROM \"ingest.rejected\" ORDER BY line", "--format", "csv"],
