@@ -2,15 +2,21 @@
 //! filtering, the training cache, the student, evaluation, export). The engine in `pipeline`
 //! knows none of it.
 
+pub mod cache;
+pub mod columns;
+pub mod depthio;
 pub mod distill;
 pub mod imageio;
 pub mod ingest;
 pub mod manifest;
 pub mod metrics;
+pub mod preprocess;
 pub mod rng;
 pub mod sample;
 pub mod sampling;
 pub mod synthetic;
+pub mod teacher;
+pub mod views;
 
 use pipeline::Registry;
 
@@ -20,7 +26,8 @@ pub fn registry() -> Registry {
     r.register::<synthetic::Synthetic>()
         .register::<ingest::Ingest>()
         .register::<distill::Distill>()
-        .register::<sample::Sample>();
+        .register::<sample::Sample>()
+        .register::<teacher::Teacher>();
     r
 }
 

@@ -1,0 +1,198 @@
+//! The `teacher` stage: dense per-view supervision for every sample of `sample`.
+//!
+//! Models:
+//! - `ground_truth`: local points from the manifest's metric depth and intrinsics, poses from
+//!   its camera-to-world column, confidence 1 where depth is valid. The demo's teacher, and
+//!   the upper bound in evaluation (synthetic scenes, real datasets with sensor depth).
+//!
+//! Output `views` (schema in `schemas/teacher.md`), `samples_per_part` samples per part, so a
+//! killed run redoes at most one part and `--shard i/n` spreads the work over machines.
+
+use std::collections::HashMap;
+use std::sync::{Arc, OnceLock};
+
+use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use rayon::prelude::*;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use crate::depthio::read_depth;
+use crate::manifest::{self, ManifestRow};
+use crate::sample::{read_samples, SampleRow};
+use crate::views::{self, TeacherView};
+
+/// Confidence logit written where the ground truth has depth (sigmoid = 1 in f32) and where it
+/// has none (sigmoid ~ 1e-13). Finite, so every consumer can rely on finite teacher output.
+pub const GT_LOGIT_VALID: f32 = 30.0;
+pub const GT_LOGIT_INVALID: f32 = -30.0;
+
+/// Which model produces the labels.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Model {
+    /// Metric depth + intrinsics + pose from the manifest (needs the `manifest` input).
+    #[default]
+    GroundTruth,
+}
+
+impl Model {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Model::GroundTruth => "ground_truth",
+        }
+    }
+}
+
+fn d_spp() -> usize {
+    8
+}
+
+/// Params of `teacher`.
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TeacherParams {
+    /// The model: `ground_truth`. Default `ground_truth`.
+    #[serde(default)]
+    pub model: Model,
+    /// Samples per part (the unit of resume and sharding). Default 8.
+    #[serde(default = "d_spp")]
+    pub samples_per_part: usize,
+}
+
+pub struct Teacher {
+    p: TeacherParams,
+    /// The manifest by image path, read once per process (parts share it).
+    by_image: OnceLock<Arc<HashMap<String, ManifestRow>>>,
+}
+
+impl TypedStage for Teacher {
+    const KIND: &'static str = "teacher";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Dense labels per view of every sample: local points, confidence logits and camera-to-world poses (model `ground_truth` from the manifest's depth, intrinsics and poses).";
+    const INPUTS: &'static [InputSlot] = &[
+        InputSlot { name: "samples", required: true, doc: "the samples table (`sample`)" },
+        InputSlot { name: "manifest", required: false, doc: "the manifest the samples came from (required by `ground_truth`)" },
+    ];
+    type Params = TeacherParams;
+    fn new(p: TeacherParams) -> Result<Self, ParamError> {
+        if p.samples_per_part == 0 {
+            return Err(ParamError { path: vec!["samples_per_part".into()], msg: "must be at least 1".into() });
+        }
+        Ok(Teacher { p, by_image: OnceLock::new() })
+    }
+}
+
+impl Teacher {
+    fn manifest(&self, ctx: &StageContext) -> StageResult<Arc<HashMap<String, ManifestRow>>> {
+        if let Some(m) = self.by_image.get() {
+            return Ok(m.clone());
+        }
+        if !ctx.inputs.contains_key("manifest") {
+            return Err(StageError::new("model `ground_truth` needs the `manifest` input (depth, intrinsics and poses)"));
+        }
+        let rows = manifest::read_input(ctx, "manifest", None)?;
+        let map: HashMap<String, ManifestRow> = rows.into_iter().map(|r| (r.image.clone(), r)).collect();
+        Ok(self.by_image.get_or_init(|| Arc::new(map)).clone())
+    }
+}
+
+impl Stage for Teacher {
+    fn outputs(&self) -> Vec<OutputDecl> {
+        vec![OutputDecl::new("views", "one row per (sample, view): local points, confidence logits, pose (schemas/teacher.md)")]
+    }
+    fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
+        let n = ctx.dataset("samples")?.num_rows() as usize;
+        Ok(n.div_ceil(self.p.samples_per_part).max(1))
+    }
+    fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
+        let all = read_samples(ctx.dataset("samples")?)?;
+        let lo = (part * self.p.samples_per_part).min(all.len());
+        let hi = (lo + self.p.samples_per_part).min(all.len());
+        let chunk = &all[lo..hi];
+        let by_image = match self.p.model {
+            Model::GroundTruth => self.manifest(ctx)?,
+        };
+        let bar = ctx.bar(chunk.iter().map(|s| s.images.len() as u64).sum(), "views");
+        let per_sample: Vec<Vec<TeacherView>> = chunk
+            .par_iter()
+            .map(|s| {
+                let v = ground_truth_sample(s, &by_image);
+                bar.inc(s.images.len() as u64);
+                v
+            })
+            .collect::<Result<_, String>>()
+            .map_err(StageError::new)?;
+        bar.finish_and_clear();
+        let views: Vec<TeacherView> = per_sample.into_iter().flatten().collect();
+        let mut out = PartOutput::default();
+        out.summary = json!({"samples": chunk.len(), "views": views.len()});
+        out.tables.insert("views".into(), views::to_table(&views)?);
+        Ok(out)
+    }
+    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
+        let sum = |k: &str| parts.iter().map(|p| p[k].as_u64().unwrap_or(0)).sum::<u64>();
+        Ok((Vec::new(), json!({"model": self.p.model.as_str(), "samples": sum("samples"), "views": sum("views")})))
+    }
+}
+
+/// Ground-truth labels of one sample; every view must have depth, intrinsics and a pose, and
+/// all views one size (a model sees one resolution per sample).
+pub fn ground_truth_sample(s: &SampleRow, by_image: &HashMap<String, ManifestRow>) -> Result<Vec<TeacherView>, String> {
+    let mut out: Vec<TeacherView> = Vec::with_capacity(s.images.len());
+    for (k, img) in s.images.iter().enumerate() {
+        let at = || format!("sample `{}` view {k} (`{img}`)", s.sample_id);
+        let row = by_image.get(img).ok_or_else(|| format!("{}: the image is not in the manifest input", at()))?;
+        let k_ = row.intrinsics.ok_or_else(|| format!("{}: the manifest row has no intrinsics (fx, fy, cx, cy)", at()))?;
+        let pose = row.pose.ok_or_else(|| format!("{}: the manifest row has no pose", at()))?;
+        let dpath = row.depth.as_deref().ok_or_else(|| format!("{}: the manifest row has no depth map", at()))?;
+        let d = read_depth(dpath).map_err(|e| format!("{}: {e}", at()))?;
+        if (d.width, d.height) != (row.width, row.height) {
+            return Err(format!(
+                "{}: depth map is {}x{} but the image is {}x{} (depth must be registered to the image)",
+                at(), d.width, d.height, row.width, row.height
+            ));
+        }
+        if let Some(first) = out.first() {
+            if (first.width, first.height) != (d.width, d.height) {
+                return Err(format!("{}: views of one sample must share a size ({}x{} vs {}x{})", at(), d.width, d.height, first.width, first.height));
+            }
+        }
+        let (w, h) = (d.width as usize, d.height as usize);
+        let mut pts = Vec::with_capacity(w * h);
+        let mut conf = Vec::with_capacity(w * h);
+        for v in 0..h {
+            let ry = (v as f64 - k_.cy) / k_.fy;
+            for u in 0..w {
+                let z = d.metres[v * w + u];
+                if z > 0.0 {
+                    let rx = (u as f64 - k_.cx) / k_.fx;
+                    pts.push([(rx * z as f64) as f32, (ry * z as f64) as f32, z]);
+                    conf.push(GT_LOGIT_VALID);
+                } else {
+                    pts.push([0.0; 3]);
+                    conf.push(GT_LOGIT_INVALID);
+                }
+            }
+        }
+        out.push(TeacherView {
+            sample_id: s.sample_id.clone(),
+            view: k as u32,
+            dataset: s.dataset.clone(),
+            scene: s.scene.clone(),
+            split: s.split.clone(),
+            strategy: s.strategy.clone(),
+            image: img.clone(),
+            frame: s.frames.get(k).copied().unwrap_or(row.frame),
+            width: d.width,
+            height: d.height,
+            image_width: row.width,
+            image_height: row.height,
+            local_points: pts,
+            conf,
+            pose,
+            model: Model::GroundTruth.as_str().into(),
+        });
+    }
+    Ok(out)
+}
