@@ -1,8 +1,8 @@
 # The demo: runs on a fresh machine, on the CPU, with no download.
 #   cargo run --release -- run recipes/demo.yaml
 # Today it covers the data stages (synthetic scenes -> manifest -> distilled manifest ->
-# multi-view samples); the teacher, filter, cache, training, evaluation and export stages
-# join it as they land.
+# multi-view samples), the ground-truth teacher, the pixel filter and the training cache;
+# training, evaluation and export join it as they land.
 name: demo
 # Relative to this file: the datasets land in work/demo/ at the repository root.
 workdir: ../work/demo
@@ -39,3 +39,25 @@ stages:
       strategy: mixed
       hard_ratio: 0.5
       max_samples: 4
+  # Dense labels per view. `ground_truth` reads the synthetic depth, intrinsics and poses
+  # (confidence 1 where depth is valid); with pi3 weights, `model: pi3` is the real teacher.
+  teacher:
+    kind: teacher
+    inputs: {samples: sample, manifest: distill}
+    with:
+      model: ground_truth
+      samples_per_part: 4   # the unit of resume and of `--shard i/n`
+  # Which pixels to train on: sigmoid(conf) > 0.1 and not a depth edge (3x3, rtol 0.03).
+  # Changing a threshold reruns this stage and the cache, never the teacher.
+  filter:
+    kind: filter
+    inputs: {teacher: teacher}
+    with:
+      conf_threshold: 0.1
+      edge: depth
+      rtol: 0.03
+  # The training cache: `ott3r query recipes/demo.yaml "SELECT scene, count(*),
+  # avg(valid_fraction) FROM cache GROUP BY scene"`.
+  cache:
+    kind: quantize
+    inputs: {teacher: teacher, filter: filter}

@@ -43,14 +43,17 @@ pub struct Table {
     pub schema: SchemaRef,
     pub batches: Vec<RecordBatch>,
     pub props: Option<WriterProperties>,
+    /// One Parquet row group per batch (readers can then fetch one batch, e.g. one sample of
+    /// the training cache, without decoding the others).
+    pub row_group_per_batch: bool,
 }
 
 impl Table {
     pub fn new(schema: SchemaRef, batches: Vec<RecordBatch>) -> Table {
-        Table { schema, batches, props: None }
+        Table { schema, batches, props: None, row_group_per_batch: false }
     }
     pub fn from_batch(b: RecordBatch) -> Table {
-        Table { schema: b.schema(), batches: vec![b], props: None }
+        Table { schema: b.schema(), batches: vec![b], props: None, row_group_per_batch: false }
     }
     pub fn num_rows(&self) -> usize {
         self.batches.iter().map(|b| b.num_rows()).sum()
@@ -80,6 +83,9 @@ pub fn encode_parquet(table: &Table, meta: &[(&str, String)]) -> Result<Bytes> {
         .map_err(|e| Error::Io(format!("cannot start Parquet writer: {e}")))?;
     for b in &table.batches {
         w.write(b).map_err(|e| Error::Io(format!("cannot write Parquet rows: {e}")))?;
+        if table.row_group_per_batch {
+            w.flush().map_err(|e| Error::Io(format!("cannot write Parquet row group: {e}")))?;
+        }
     }
     w.close().map_err(|e| Error::Io(format!("cannot finish Parquet file: {e}")))?;
     Ok(Bytes::from(buf))

@@ -6,6 +6,8 @@ pub mod cache;
 pub mod columns;
 pub mod depthio;
 pub mod distill;
+pub mod filter;
+pub mod geometry;
 pub mod imageio;
 pub mod ingest;
 pub mod manifest;
@@ -27,7 +29,9 @@ pub fn registry() -> Registry {
         .register::<ingest::Ingest>()
         .register::<distill::Distill>()
         .register::<sample::Sample>()
-        .register::<teacher::Teacher>();
+        .register::<teacher::Teacher>()
+        .register::<filter::Filter>()
+        .register::<cache::Quantize>();
     r
 }
 

@@ -124,6 +124,7 @@ fn samples_do_not_depend_on_which_other_scenes_are_selected() {
 }
 
 /// The demo recipe's data stages at a small size (debug builds render slowly).
+/// The cache stages are checked in `cache.rs`.
 #[test]
 fn demo_recipe_synthetic_to_samples() {
     let d = tempfile::tempdir().unwrap();
@@ -135,7 +136,7 @@ fn demo_recipe_synthetic_to_samples() {
     let mut args = vec!["run", demo, "--json"];
     args.extend_from_slice(&small);
     let rep = ok(ott3r(d.path(), &args));
-    assert_eq!(ran(&rep), vec!["synthetic", "ingest", "distill", "sample"]);
+    assert_eq!(ran(&rep), vec!["synthetic", "ingest", "distill", "sample", "teacher", "filter", "cache"]);
     assert_eq!(parts_run(&rep, "synthetic"), Some(4));
     let again = ok(ott3r(d.path(), &args));
     assert!(ran(&again).is_empty(), "second run does nothing");

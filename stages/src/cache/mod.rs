@@ -2,3 +2,9 @@
 //! evaluation use. Format: `schemas/cache.md`.
 
 pub mod codec;
+pub mod reader;
+pub mod stage;
+pub mod table;
+
+pub use reader::{CacheReader, CachedSample, CachedView};
+pub use stage::Quantize;

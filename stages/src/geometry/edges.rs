@@ -185,7 +185,11 @@ fn dot3(a: [f32; 3], b: [f32; 3]) -> f32 {
 #[inline]
 fn normalize_eps(v: [f32; 3]) -> [f32; 3] {
     let n = dot3(v, v).sqrt() + NORMAL_EPS;
-    [nan_to_num(v[0] / n), nan_to_num(v[1] / n), nan_to_num(v[2] / n)]
+    [
+        nan_to_num(v[0] / n),
+        nan_to_num(v[1] / n),
+        nan_to_num(v[2] / n),
+    ]
 }
 
 #[inline]
@@ -217,7 +221,11 @@ pub fn points_to_normals(
         check_len("points_to_normals mask", m.len(), h, w);
     }
     let valid: Vec<bool> = match mask {
-        Some(m) => points.iter().zip(m).map(|(p, &ok)| ok && finite3(p)).collect(),
+        Some(m) => points
+            .iter()
+            .zip(m)
+            .map(|(p, &ok)| ok && finite3(p))
+            .collect(),
         None => points.iter().map(finite3).collect(),
     };
     let mut normals = vec![[0.0f32; 3]; h * w];
@@ -288,7 +296,11 @@ pub fn normal_edge(
     }
     let unit: Vec<[f32; 3]> = normals.iter().map(|&n| normalize_eps(n)).collect();
     let valid: Vec<bool> = match mask {
-        Some(m) => normals.iter().zip(m).map(|(n, &ok)| ok && finite3(n)).collect(),
+        Some(m) => normals
+            .iter()
+            .zip(m)
+            .map(|(n, &ok)| ok && finite3(n))
+            .collect(),
         None => normals.iter().map(finite3).collect(),
     };
     let rad = k / 2;
@@ -505,7 +517,10 @@ mod tests {
                 got.extend(depth_edge(&depth[r], h, w, atol, rtol, k, m));
             }
             assert_bools_eq(&got, &want, &out);
-            assert!(want.iter().any(|&b| b) && want.iter().any(|&b| !b), "{out}: trivial");
+            assert!(
+                want.iter().any(|&b| b) && want.iter().any(|&b| !b),
+                "{out}: trivial"
+            );
         }
     }
 
@@ -527,7 +542,11 @@ mod tests {
                 normals.extend(n.iter().flat_map(|p| p.map(f64::from)));
                 nmask.extend(nm);
             }
-            assert_bools_eq(&nmask, &bools(&st, &format!("output.normal_mask_{suffix}")), suffix);
+            assert_bools_eq(
+                &nmask,
+                &bools(&st, &format!("output.normal_mask_{suffix}")),
+                suffix,
+            );
             let want = f64s(&st, &format!("output.normals_{suffix}"));
             let d = max_abs_diff(&normals, &want, suffix);
             println!("points_to_normals {suffix}: max abs diff {d:e}");
@@ -556,7 +575,10 @@ mod tests {
                 got.extend(normal_edge(&normals[r], h, w, tol, k, m));
             }
             assert_bools_eq(&got, &want, &out);
-            assert!(want.iter().any(|&b| b) && want.iter().any(|&b| !b), "{out}: trivial");
+            assert!(
+                want.iter().any(|&b| b) && want.iter().any(|&b| !b),
+                "{out}: trivial"
+            );
         }
     }
 
@@ -598,12 +620,21 @@ mod tests {
         let mut got = Vec::with_capacity(want.len());
         for view in 0..b * v {
             let r = view * h * w..(view + 1) * h * w;
-            got.extend(point_filter_mask(&points[r.clone()], &conf[r], h, w, DEFAULT_CONF_THRESHOLD));
+            got.extend(point_filter_mask(
+                &points[r.clone()],
+                &conf[r],
+                h,
+                w,
+                DEFAULT_CONF_THRESHOLD,
+            ));
         }
         assert_bools_eq(&got, &want, "example_mask");
         // The same through the general entry point.
         let r = 0..h * w;
-        let rule = EdgeRule::DepthNormal { rtol: 0.03, normal_tol_deg: 5.0 };
+        let rule = EdgeRule::DepthNormal {
+            rtol: 0.03,
+            normal_tol_deg: 5.0,
+        };
         let g = valid_mask(&points[r.clone()], &conf[r.clone()], h, w, 0.1, rule, 3);
         assert_bools_eq(&g, &want[r], "valid_mask DepthNormal");
     }
@@ -637,7 +668,10 @@ mod tests {
         let (n, nm) = points_to_normals(&pts, h, w, None);
         assert!(nm.iter().all(|&b| b));
         for p in &n {
-            assert!((p[0].abs() + p[1].abs()) < 1e-6 && (p[2] + 1.0).abs() < 1e-6, "{p:?}");
+            assert!(
+                (p[0].abs() + p[1].abs()) < 1e-6 && (p[2] + 1.0).abs() < 1e-6,
+                "{p:?}"
+            );
         }
         assert!(normal_edge(&n, h, w, 5.0, 3, Some(&nm)).iter().all(|&b| !b));
         let both = depth_normal_edge(&pts, None, h, w, 0.03, 5.0, 3, None);
@@ -647,7 +681,9 @@ mod tests {
     #[test]
     fn step_depth_has_edges_exactly_at_the_step() {
         let (h, w) = (6, 10);
-        let d: Vec<f32> = (0..h * w).map(|i| if i % w < 5 { 1.0 } else { 2.0 }).collect();
+        let d: Vec<f32> = (0..h * w)
+            .map(|i| if i % w < 5 { 1.0 } else { 2.0 })
+            .collect();
         let e = depth_edge(&d, h, w, None, Some(0.03), 3, None);
         for (i, &b) in e.iter().enumerate() {
             assert_eq!(b, matches!(i % w, 4 | 5), "pixel {i}");
@@ -667,14 +703,18 @@ mod tests {
         let mut m = vec![true; h * w];
         m[12] = false;
         // diff over the valid neighbours is 0, so r = 0 / 0 = NaN -> 0 ...
-        assert!(depth_edge(&d, h, w, None, Some(0.03), 3, Some(&m)).iter().all(|&b| !b));
+        assert!(depth_edge(&d, h, w, None, Some(0.03), 3, Some(&m))
+            .iter()
+            .all(|&b| !b));
         // ... but with a spread among the neighbours, r = diff / 0 = +inf: an edge though masked.
         d[6] = 1.5;
         let e = depth_edge(&d, h, w, None, Some(0.03), 3, Some(&m));
         assert!(e[12]);
         // A window without any valid pixel gives diff = -inf: never an edge.
         let none = vec![false; h * w];
-        assert!(depth_edge(&d, h, w, Some(0.0), Some(0.0), 3, Some(&none)).iter().all(|&b| !b));
+        assert!(depth_edge(&d, h, w, Some(0.0), Some(0.0), 3, Some(&none))
+            .iter()
+            .all(|&b| !b));
         // NaN in an unmasked window poisons diff, as torch's pooling does: no edge there.
         let mut dn = vec![1.0f32; h * w];
         dn[0] = f32::NAN;
