@@ -19,7 +19,7 @@ use crate::store::Store;
 
 #[derive(Parser)]
 #[command(name = "ott3r", bin_name = "ott3r", version, about = "OTT3R: dense 3D supervision from unposed images, as a resumable Parquet DAG")]
-struct Cli {
+struct Cli<E: Subcommand> {
     /// Only warnings and errors on stderr.
     #[arg(short, long, global = true)]
     quiet: bool,
@@ -30,20 +30,22 @@ struct Cli {
     #[arg(long, global = true)]
     no_progress: bool,
     #[command(subcommand)]
-    cmd: Cmd,
+    cmd: Cmd<E>,
 }
 
-#[derive(Args)]
-struct RecipeArgs {
+/// A recipe and its overrides, for commands that read one (also for the binary's own
+/// subcommands, see [`main_with`]).
+#[derive(Args, Debug, Clone)]
+pub struct RecipeArgs {
     /// The recipe file.
-    recipe: PathBuf,
+    pub recipe: PathBuf,
     /// Override a param: `stage.param=value` (YAML value), or `workdir=...` / `seed=...`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
-    set: Vec<String>,
+    pub set: Vec<String>,
 }
 
 #[derive(Subcommand)]
-enum Cmd {
+enum Cmd<E: Subcommand> {
     /// Run the recipe: every stage that is not fresh, in dependency order.
     Run {
         #[command(flatten)]
@@ -116,7 +118,14 @@ enum Cmd {
     Kinds,
     /// Print the recipe JSON Schema (the content of `schemas/recipe.schema.json`).
     Schema,
+    /// The binary's own commands.
+    #[command(flatten)]
+    Ext(E),
 }
+
+/// No extra commands.
+#[derive(Subcommand, Debug, Clone)]
+pub enum NoExtra {}
 
 fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
     let (i, n) = s.split_once('/').ok_or_else(|| format!("`{s}`: expected i/n, e.g. 0/4"))?;
@@ -128,14 +137,20 @@ fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
     Ok((i, n))
 }
 
-fn load<'r>(r: &RecipeArgs, registry: &'r Registry) -> Result<Plan<'r>> {
+/// Loads and validates the recipe `r` names against `registry`.
+pub fn load<'r>(r: &RecipeArgs, registry: &'r Registry) -> Result<Plan<'r>> {
     let recipe = Recipe::load(&r.recipe, &r.set)?;
     plan(recipe, registry)
 }
 
 /// Entry point of the binary. Returns exit code 2 on any error.
 pub fn main(registry: Registry) -> ExitCode {
-    let cli = match Cli::try_parse() {
+    main_with::<NoExtra>(registry, |e, _, _| match e {})
+}
+
+/// Entry point with the binary's own subcommands `E` (e.g. `cache export`), run by `ext`.
+pub fn main_with<E: Subcommand>(registry: Registry, ext: impl FnOnce(E, &Registry, Progress) -> Result<()>) -> ExitCode {
+    let cli = match Cli::<E>::try_parse() {
         Ok(c) => c,
         Err(e) => {
             let code = if e.use_stderr() { 2 } else { 0 };
@@ -145,7 +160,11 @@ pub fn main(registry: Registry) -> ExitCode {
     };
     init_logging(cli.quiet, cli.verbose);
     let progress = Progress::new(!cli.no_progress && !cli.quiet);
-    match dispatch(cli.cmd, &registry, progress) {
+    let res = match cli.cmd {
+        Cmd::Ext(e) => ext(e, &registry, progress),
+        cmd => dispatch(cmd, &registry, progress),
+    };
+    match res {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");
@@ -154,7 +173,7 @@ pub fn main(registry: Registry) -> ExitCode {
     }
 }
 
-fn dispatch(cmd: Cmd, registry: &Registry, progress: Progress) -> Result<()> {
+fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress) -> Result<()> {
     match cmd {
         Cmd::Run { r, only, from, force, shard, dry_run, verify, json } => {
             let plan = load(&r, registry)?;
@@ -229,6 +248,7 @@ fn dispatch(cmd: Cmd, registry: &Registry, progress: Progress) -> Result<()> {
             print!("{}", crate::schema::recipe_schema_text(registry));
             Ok(())
         }
+        Cmd::Ext(_) => unreachable!("extension commands are dispatched by main_with"),
     }
 }
 

@@ -54,3 +54,35 @@ pub fn image_size(path: &str) -> Result<(u32, u32), String> {
         Err(e) => Err(format!("`{path}` is not a readable image ({e})")),
     }
 }
+
+/// An 8-bit RGB image, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rgb8 {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<u8>,
+}
+
+/// Decodes a PNG image (grey, grey+alpha, RGB or RGBA, 8 or 16 bit) to 8-bit RGB.
+pub fn decode_rgb(path: &str) -> Result<Rgb8, String> {
+    let bytes = read_bytes(path)?;
+    if !bytes.starts_with(b"\x89PNG") {
+        return Err(format!("`{path}`: only PNG images can be decoded in this build (convert JPEGs to PNG)"));
+    }
+    let mut dec = png::Decoder::new(std::io::Cursor::new(&bytes[..]));
+    dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
+    let mut r = dec.read_info().map_err(|e| format!("`{path}` is not a readable PNG ({e})"))?;
+    let mut buf = vec![0u8; r.output_buffer_size().ok_or_else(|| format!("`{path}`: image too large"))?];
+    let info = r.next_frame(&mut buf).map_err(|e| format!("`{path}`: corrupt PNG data ({e})"))?;
+    let (w, h) = (info.width, info.height);
+    let px = (w * h) as usize;
+    let ch = info.color_type.samples();
+    let data = match ch {
+        1 => buf[..px].iter().flat_map(|&g| [g, g, g]).collect(),
+        2 => buf[..2 * px].chunks_exact(2).flat_map(|c| [c[0], c[0], c[0]]).collect(),
+        3 => buf[..3 * px].to_vec(),
+        4 => buf[..4 * px].chunks_exact(4).flat_map(|c| [c[0], c[1], c[2]]).collect(),
+        n => return Err(format!("`{path}`: {n} channels are not supported")),
+    };
+    Ok(Rgb8 { width: w, height: h, data })
+}

@@ -3,6 +3,7 @@
 //! knows none of it.
 
 pub mod cache;
+pub mod cli;
 pub mod columns;
 pub mod depthio;
 pub mod distill;
@@ -12,6 +13,8 @@ pub mod imageio;
 pub mod ingest;
 pub mod manifest;
 pub mod metrics;
+pub mod npz;
+pub mod ply;
 pub mod preprocess;
 pub mod rng;
 pub mod sample;
@@ -37,5 +40,5 @@ pub fn registry() -> Registry {
 
 /// The command line with [`registry`]; exit code 2 on error.
 pub fn main() -> std::process::ExitCode {
-    pipeline::cli::main(registry())
+    pipeline::cli::main_with::<cli::Extra>(registry(), cli::dispatch)
 }

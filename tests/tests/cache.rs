@@ -94,6 +94,29 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
     assert!(test.iter().all(|s| s.starts_with("synthetic/object003/")), "{test:?}");
     assert!(cache.select("nosuch > 1").unwrap_err().contains("nosuch"));
 
+    // `cache export`: NumPy and PLY views of one sample.
+    let id = cache.sample_ids().next().unwrap().to_string();
+    let sample = cache.read_sample(&id).unwrap();
+    let valid: usize = sample.views.iter().map(|v| v.maps.mask.iter().filter(|&&m| m).count()).sum();
+    let npz = d.path().join("s.npz");
+    run(&["cache", "export", demo, &id, "--out", npz.to_str().unwrap()]);
+    let arrays = ott3r_stages::npz::read_npz(&std::fs::read(&npz).unwrap()).unwrap();
+    let names: Vec<&str> = arrays.iter().map(|a| a.name.as_str()).collect();
+    assert_eq!(names, ["local_points", "conf", "mask", "camera_poses", "intrinsics"]);
+    assert_eq!(arrays[0].shape, vec![4, 48, 64, 3]);
+    assert_eq!(arrays[2].data.iter().filter(|&&b| b == 1).count(), valid);
+    let pose0: Vec<f64> = arrays[3].data.chunks_exact(8).take(12).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
+    assert_eq!(pose0, sample.views[0].meta.pose.to_vec());
+    let ply = d.path().join("s.ply");
+    run(&["cache", "export", demo, &id, "--out", ply.to_str().unwrap()]);
+    let (header, n, _) = ott3r_stages::ply::read_ply_header(&std::fs::read(&ply).unwrap()).unwrap();
+    assert_eq!(n, valid, "one vertex per valid pixel");
+    assert!(header.iter().any(|l| l == "property uchar red"), "colours from the synthetic PNGs: {header:?}");
+    let a = args(&["cache", "export", demo, "no/such/0000", "--out", "x.npz"]);
+    let o = ott3r(d.path(), &a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("has no sample `no/such/0000`"), "{}", stderr(&o));
+
     // A stricter filter reruns filter and cache, not the teacher.
     let rep = run(&["run", demo, "--json", "--set", "filter.conf_threshold=0.5", "--set", "filter.edge=depth_normal"]);
     assert_eq!(ran(&rep), vec!["filter", "cache"]);

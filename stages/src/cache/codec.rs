@@ -9,6 +9,8 @@
 //!   the residual from a least-squares pinhole fit (zero for an exact pinhole camera);
 //! - confidence: `Q = round(sigmoid(logit) * 511)` on every pixel.
 //!
+//! The ray stream interleaves x and y per pixel.
+//!
 //! Each map is predicted from its already-coded neighbours (planar `left + up - upleft` for
 //! depth and rays, where only valid neighbours count; LOCO-I's median edge detector for the
 //! confidence), the residuals are zigzag-mapped to bytes (255 escapes to a 4-byte value), and
@@ -93,6 +95,7 @@ pub enum CodecError {
     Corrupt { stream: &'static str, why: String },
 }
 
+#[cfg(test)]
 fn sigmoid(x: f32) -> f64 {
     1.0 / (1.0 + (-(x as f64)).exp())
 }
@@ -225,32 +228,38 @@ fn unzstd(b: &[u8], cap: usize, stream: &'static str) -> Result<Vec<u8>, CodecEr
     zstd::bulk::decompress(b, cap).map_err(|e| CodecError::Corrupt { stream, why: e.to_string() })
 }
 
-/// Codes `vals` on the kept pixels with predictor `p`.
-fn code_map(vals: &[i32], mask: &[bool], w: usize, p: Predictor, out: &mut ResidualWriter) {
-    let mut last = 0i32;
-    for i in 0..vals.len() {
-        if mask[i] {
-            let pred = predict(vals, mask, w, i, last, p);
-            out.push(vals[i] as i64 - pred as i64);
-            last = vals[i];
-        }
-    }
+/// Per-map coding state: the quantized values so far and the last kept value (the
+/// prediction when a pixel has no kept neighbour).
+struct MapState {
+    vals: Vec<i32>,
+    last: i32,
 }
 
-fn decode_map(vals: &mut [i32], mask: &[bool], w: usize, p: Predictor, r: &mut ResidualReader) -> Result<(), CodecError> {
-    let mut last = 0i32;
-    for i in 0..vals.len() {
-        if mask[i] {
-            let pred = predict(vals, mask, w, i, last, p);
-            let v = pred as i64 + r.next()?;
-            vals[i] = i32::try_from(v).map_err(|_| CodecError::Corrupt { stream: r.stream, why: "value out of range".into() })?;
-            last = vals[i];
-        }
+impl MapState {
+    fn new(n: usize) -> Self {
+        MapState { vals: vec![0; n], last: 0 }
     }
-    Ok(())
+    #[inline]
+    fn code(&mut self, i: usize, q: i32, mask: &[bool], w: usize, p: Predictor, out: &mut ResidualWriter) {
+        let pred = predict(&self.vals, mask, w, i, self.last, p);
+        out.push(q as i64 - pred as i64);
+        self.vals[i] = q;
+        self.last = q;
+    }
+    #[inline]
+    fn decode(&mut self, i: usize, mask: &[bool], w: usize, p: Predictor, r: &mut ResidualReader) -> Result<i32, CodecError> {
+        let pred = predict(&self.vals, mask, w, i, self.last, p);
+        let v = i32::try_from(pred as i64 + r.next()?).map_err(|_| CodecError::Corrupt { stream: r.stream, why: "value out of range".into() })?;
+        self.vals[i] = v;
+        self.last = v;
+        Ok(v)
+    }
 }
 
 /// Encodes one view with zstd level `level` (3 is a good trade-off; see the cache bench).
+///
+/// One row-major pass quantizes and codes every map: a prediction only looks at the left,
+/// upper and upper-left pixels, which are already coded.
 pub fn encode(m: &ViewMaps, level: i32) -> Result<EncodedView, CodecError> {
     let (w, h) = (m.width, m.height);
     let n = w * h;
@@ -277,8 +286,8 @@ pub fn encode(m: &ViewMaps, level: i32) -> Result<EncodedView, CodecError> {
         if !(p.iter().all(|v| v.is_finite()) && p[2] > 0.0) {
             return Err(CodecError::BadPoint { row: i / w, col: i % w, point: *p });
         }
-        let z = p[2] as f64;
-        let (rx, ry) = (p[0] as f64 / z, p[1] as f64 / z);
+        let inv_z = 1.0 / p[2] as f64;
+        let (rx, ry) = (p[0] as f64 * inv_z, p[1] as f64 * inv_z);
         fx.add((i % w) as f64, rx);
         fy.add((i / w) as f64, ry);
         ray_max = ray_max.max(rx.abs()).max(ry.abs());
@@ -287,31 +296,25 @@ pub fn encode(m: &ViewMaps, level: i32) -> Result<EncodedView, CodecError> {
     let (ay, by) = fy.solve();
     let q_z = 2.0 * (DEPTH_BUDGET / ray_max).ln_1p();
     let q_r = RAY_STEP;
+    let (inv_qz, inv_qr) = (1.0 / q_z, 1.0 / q_r);
 
-    let mut lz = vec![0i32; n];
-    let mut rxq = vec![0i32; n];
-    let mut ryq = vec![0i32; n];
-    let mut cq = vec![0i32; n];
-    let keep_all = vec![true; n];
+    let valid = m.mask.iter().filter(|&&b| b).count();
+    let (mut dw, mut rw, mut cw) = (ResidualWriter::with_capacity(valid), ResidualWriter::with_capacity(2 * valid), ResidualWriter::with_capacity(n));
+    let (mut lz, mut rxq, mut ryq, mut cq) = (MapState::new(n), MapState::new(n), MapState::new(n), MapState::new(n));
     for i in 0..n {
-        cq[i] = (sigmoid(m.conf_logits[i]) * CONF_LEVELS).round() as i32;
+        // f32 is plenty: its error (1e-7) is far below the 1/1022 quantization step.
+        let c = (CONF_LEVELS as f32 / (1.0 + (-m.conf_logits[i]).exp())).round() as i32;
+        cq.code(i, c, FullMask::get(), w, Predictor::Med, &mut cw);
         if m.mask[i] {
             let p = m.local_points[i];
             let z = p[2] as f64;
-            lz[i] = (z.ln() / q_z).round() as i32;
+            let inv_z = 1.0 / z;
             let (u, v) = ((i % w) as f64, (i / w) as f64);
-            rxq[i] = ((p[0] as f64 / z - (ax * u + bx)) / q_r).round() as i32;
-            ryq[i] = ((p[1] as f64 / z - (ay * v + by)) / q_r).round() as i32;
+            lz.code(i, (z.ln() * inv_qz).round() as i32, m.mask, w, Predictor::Planar, &mut dw);
+            rxq.code(i, ((p[0] as f64 * inv_z - (ax * u + bx)) * inv_qr).round() as i32, m.mask, w, Predictor::Planar, &mut rw);
+            ryq.code(i, ((p[1] as f64 * inv_z - (ay * v + by)) * inv_qr).round() as i32, m.mask, w, Predictor::Planar, &mut rw);
         }
     }
-    let valid = m.mask.iter().filter(|&&b| b).count();
-    let mut dw = ResidualWriter::with_capacity(valid);
-    code_map(&lz, m.mask, w, Predictor::Planar, &mut dw);
-    let mut rw = ResidualWriter::with_capacity(2 * valid);
-    code_map(&rxq, m.mask, w, Predictor::Planar, &mut rw);
-    code_map(&ryq, m.mask, w, Predictor::Planar, &mut rw);
-    let mut cw = ResidualWriter::with_capacity(n);
-    code_map(&cq, &keep_all, w, Predictor::Med, &mut cw);
     let mask = zstd::bulk::compress(&pack_bits(m.mask), level).expect("zstd compression of an in-memory buffer");
     Ok(EncodedView {
         width: w as u32,
@@ -326,10 +329,24 @@ pub fn encode(m: &ViewMaps, level: i32) -> Result<EncodedView, CodecError> {
     })
 }
 
+/// An all-true mask as long as any view (the confidence map codes every pixel).
+struct FullMask;
+
+impl FullMask {
+    fn get() -> &'static [bool] {
+        static ALL: std::sync::OnceLock<Vec<bool>> = std::sync::OnceLock::new();
+        // 4096 x 4096 views at most share it; `predict` only reads indices below i.
+        ALL.get_or_init(|| vec![true; 1 << 24])
+    }
+}
+
 /// Decodes one view (the inverse of [`encode`] within the bounds in the module docs).
 pub fn decode(e: &EncodedView) -> Result<DecodedView, CodecError> {
     let (w, h) = (e.width as usize, e.height as usize);
     let n = w * h;
+    if n > FullMask::get().len() {
+        return Err(CodecError::Corrupt { stream: "size", why: format!("{w}x{h} is larger than 4096 x 4096") });
+    }
     if !(e.depth_step > 0.0 && e.depth_step.is_finite() && e.ray_step > 0.0 && e.ray_step.is_finite()) {
         return Err(CodecError::Corrupt { stream: "steps", why: format!("depth_step {} ray_step {}", e.depth_step, e.ray_step) });
     }
@@ -337,34 +354,27 @@ pub fn decode(e: &EncodedView) -> Result<DecodedView, CodecError> {
     let mask = unpack_bits(&bits, n).ok_or(CodecError::Corrupt { stream: "mask", why: format!("{} bytes for {n} pixels", bits.len()) })?;
     let valid = mask.iter().filter(|&&b| b).count();
     // Worst case per value: 1 byte + 8 escape bytes.
-    let raw = unzstd(&e.depth, 9 * valid, "depth")?;
-    let mut r = ResidualReader::new(&raw, valid, "depth")?;
-    let mut lz = vec![0i32; n];
-    decode_map(&mut lz, &mask, w, Predictor::Planar, &mut r)?;
-    // x and y share one writer: their main bytes and escapes come in coding order.
-    let raw = unzstd(&e.rays, 18 * valid, "rays")?;
-    let mut rr = ResidualReader::new(&raw, 2 * valid, "rays")?;
-    let mut rxq = vec![0i32; n];
-    let mut ryq = vec![0i32; n];
-    decode_map(&mut rxq, &mask, w, Predictor::Planar, &mut rr)?;
-    decode_map(&mut ryq, &mask, w, Predictor::Planar, &mut rr)?;
-    let raw = unzstd(&e.conf, 9 * n, "conf")?;
-    let mut cr = ResidualReader::new(&raw, n, "conf")?;
-    let mut cq = vec![0i32; n];
-    decode_map(&mut cq, &vec![true; n], w, Predictor::Med, &mut cr)?;
-
+    let (draw, rraw, craw) = (unzstd(&e.depth, 9 * valid, "depth")?, unzstd(&e.rays, 18 * valid, "rays")?, unzstd(&e.conf, 9 * n, "conf")?);
+    let (mut dr, mut rr, mut cr) =
+        (ResidualReader::new(&draw, valid, "depth")?, ResidualReader::new(&rraw, 2 * valid, "rays")?, ResidualReader::new(&craw, n, "conf")?);
+    let (mut lz, mut rxq, mut ryq, mut cq) = (MapState::new(n), MapState::new(n), MapState::new(n), MapState::new(n));
     let [ax, bx, ay, by] = e.ray_model;
     let mut pts = vec![[0.0f32; 3]; n];
+    let mut conf = vec![0.0f32; n];
+    let inv_levels = 1.0 / CONF_LEVELS;
     for i in 0..n {
+        conf[i] = (cq.decode(i, FullMask::get(), w, Predictor::Med, &mut cr)? as f64 * inv_levels) as f32;
         if mask[i] {
+            let l = lz.decode(i, &mask, w, Predictor::Planar, &mut dr)?;
+            let qx = rxq.decode(i, &mask, w, Predictor::Planar, &mut rr)?;
+            let qy = ryq.decode(i, &mask, w, Predictor::Planar, &mut rr)?;
             let (u, v) = ((i % w) as f64, (i / w) as f64);
-            let z = (lz[i] as f64 * e.depth_step).exp();
-            let rx = ax * u + bx + rxq[i] as f64 * e.ray_step;
-            let ry = ay * v + by + ryq[i] as f64 * e.ray_step;
+            let z = (l as f64 * e.depth_step).exp();
+            let rx = ax * u + bx + qx as f64 * e.ray_step;
+            let ry = ay * v + by + qy as f64 * e.ray_step;
             pts[i] = [(rx * z) as f32, (ry * z) as f32, z as f32];
         }
     }
-    let conf = cq.iter().map(|&q| (q as f64 / CONF_LEVELS) as f32).collect();
     Ok(DecodedView { width: w, height: h, local_points: pts, conf, mask })
 }
 

@@ -2,6 +2,7 @@
 //! evaluation use. Format: `schemas/cache.md`.
 
 pub mod codec;
+pub mod export;
 pub mod reader;
 pub mod stage;
 pub mod table;

@@ -303,19 +303,26 @@ pub fn normal_edge(
             .collect(),
         None => normals.iter().map(finite3).collect(),
     };
+    // Replication padding is a clamp of the neighbour index into the image; tabulated once so
+    // the inner loop only gathers. Padded index j maps to image index clamp(j - k/2).
     let rad = k / 2;
+    let clamp_table = |n: usize| -> Vec<usize> {
+        (0..n + 2 * rad)
+            .map(|j| j.saturating_sub(rad).min(n - 1))
+            .collect()
+    };
+    let rows = clamp_table(h);
+    let cols = clamp_table(w);
     let mut angle = vec![0.0f32; h * w];
     for r in 0..h {
         for c in 0..w {
             let np = unit[r * w + c];
             // An invalid neighbour contributes angle 0, i.e. a dot product of 1.
             let mut min_dot = 1.0f32;
-            for dr in 0..k {
-                // Replication padding is a clamp of the neighbour index into the image.
-                let rr = (r + dr).saturating_sub(rad).min(h - 1);
-                for dc in 0..k {
-                    let cc = (c + dc).saturating_sub(rad).min(w - 1);
-                    let q = rr * w + cc;
+            for &rr in &rows[r..r + k] {
+                let base = rr * w;
+                for &cc in &cols[c..c + k] {
+                    let q = base + cc;
                     if valid[q] {
                         min_dot = min_dot.min(dot3(np, unit[q]));
                     }

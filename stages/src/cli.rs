@@ -1,0 +1,81 @@
+//! The `ott3r` binary's own subcommands, beside the engine's (`run`, `status`, `query` ...).
+
+use std::path::PathBuf;
+
+use clap::{Subcommand, ValueEnum};
+use pipeline::cli::RecipeArgs;
+use pipeline::error::{Error, Result};
+use pipeline::progress::Progress;
+use pipeline::stage::Registry;
+use pipeline::store::Store;
+
+use crate::cache::{export, CacheReader};
+
+#[derive(Subcommand, Debug)]
+pub enum Extra {
+    /// Inspect a training cache (a `quantize` stage's output).
+    #[command(subcommand)]
+    Cache(CacheCmd),
+}
+
+#[derive(Subcommand, Debug)]
+pub enum CacheCmd {
+    /// Decode one sample and write it as `.npz` (NumPy: local points, confidence, mask,
+    /// poses, intrinsics) or `.ply` (world-frame point cloud with colour and confidence).
+    Export {
+        #[command(flatten)]
+        r: RecipeArgs,
+        /// The sample id (`dataset/scene/NNNN`; see `ott3r query R "SELECT DISTINCT sample_id FROM cache"`).
+        sample: String,
+        /// The cache stage in the recipe.
+        #[arg(long, default_value = "cache")]
+        stage: String,
+        /// Output format (default: from the file extension of --out).
+        #[arg(long, value_enum)]
+        format: Option<ExportFormat>,
+        /// Output file.
+        #[arg(long, short)]
+        out: PathBuf,
+    },
+}
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ExportFormat {
+    Npz,
+    Ply,
+}
+
+pub fn dispatch(e: Extra, registry: &Registry, _progress: Progress) -> Result<()> {
+    match e {
+        Extra::Cache(CacheCmd::Export { r, sample, stage, format, out }) => {
+            let plan = pipeline::cli::load(&r, registry)?;
+            if !plan.recipe.stages.contains_key(&stage) {
+                return Err(Error::Usage(format!("recipe `{}` has no stage `{stage}` (use --stage)", r.recipe.display())));
+            }
+            let format = match format {
+                Some(f) => f,
+                None => match out.extension().and_then(|e| e.to_str()) {
+                    Some("npz") => ExportFormat::Npz,
+                    Some("ply") => ExportFormat::Ply,
+                    _ => return Err(Error::Usage(format!("`{}`: say --format npz or ply", out.display()))),
+                },
+            };
+            let store = Store::open(&plan.recipe.workdir)?;
+            let reader = CacheReader::open(&store, &stage).map_err(Error::Usage)?;
+            let s = reader.read_sample(&sample).map_err(Error::Usage)?;
+            let bytes = match format {
+                ExportFormat::Npz => export::sample_npz(&s).map_err(Error::Usage)?,
+                ExportFormat::Ply => {
+                    let (b, why) = export::sample_ply(&s).map_err(Error::Usage)?;
+                    if let Some(w) = why {
+                        tracing::warn!("no colours: {w}");
+                    }
+                    b
+                }
+            };
+            std::fs::write(&out, &bytes).map_err(|e| Error::Io(format!("cannot write `{}`: {e}", out.display())))?;
+            tracing::info!("wrote sample `{sample}` ({} views) to `{}` ({} bytes)", s.views.len(), out.display(), bytes.len());
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,67 @@
+//! Binary little-endian PLY point clouds (what MeshLab, CloudCompare, Open3D and
+//! Gaussian-splatting tools read): `x y z` float, optional `red green blue` uchar, then any
+//! number of float scalar properties (e.g. `confidence`).
+
+/// Writes vertices with optional colours and per-vertex float scalars.
+pub fn write_ply(points: &[[f32; 3]], colors: Option<&[[u8; 3]]>, scalars: &[(&str, &[f32])]) -> Result<Vec<u8>, String> {
+    let n = points.len();
+    if colors.is_some_and(|c| c.len() != n) {
+        return Err(format!("{} colours for {n} points", colors.map_or(0, |c| c.len())));
+    }
+    if let Some((name, v)) = scalars.iter().find(|(_, v)| v.len() != n) {
+        return Err(format!("scalar `{name}` has {} values for {n} points", v.len()));
+    }
+    let mut header = format!("ply\nformat binary_little_endian 1.0\ncomment written by ott3r {}\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\n", env!("CARGO_PKG_VERSION"));
+    if colors.is_some() {
+        header.push_str("property uchar red\nproperty uchar green\nproperty uchar blue\n");
+    }
+    for (name, _) in scalars {
+        header.push_str(&format!("property float {name}\n"));
+    }
+    header.push_str("end_header\n");
+    let stride = 12 + if colors.is_some() { 3 } else { 0 } + 4 * scalars.len();
+    let mut out = Vec::with_capacity(header.len() + n * stride);
+    out.extend_from_slice(header.as_bytes());
+    for i in 0..n {
+        for c in points[i] {
+            out.extend_from_slice(&c.to_le_bytes());
+        }
+        if let Some(c) = colors {
+            out.extend_from_slice(&c[i]);
+        }
+        for (_, v) in scalars {
+            out.extend_from_slice(&v[i].to_le_bytes());
+        }
+    }
+    Ok(out)
+}
+
+/// Header lines and the vertex count of a PLY file (for tests and tools).
+pub fn read_ply_header(b: &[u8]) -> Result<(Vec<String>, usize, usize), String> {
+    let end = b.windows(11).position(|w| w == b"end_header\n").ok_or("no end_header")? + 11;
+    let text = std::str::from_utf8(&b[..end]).map_err(|_| "header is not text")?;
+    let lines: Vec<String> = text.lines().map(str::to_string).collect();
+    let n = lines
+        .iter()
+        .find_map(|l| l.strip_prefix("element vertex "))
+        .and_then(|s| s.trim().parse().ok())
+        .ok_or("no vertex count")?;
+    Ok((lines, n, end))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ply_header_and_body_sizes() {
+        let p = [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]];
+        let b = write_ply(&p, Some(&[[255, 0, 0], [0, 255, 0]]), &[("confidence", &[0.5, 1.0])]).unwrap();
+        let (lines, n, off) = read_ply_header(&b).unwrap();
+        assert_eq!(n, 2);
+        assert!(lines.contains(&"property uchar red".to_string()) && lines.contains(&"property float confidence".to_string()));
+        assert_eq!(b.len() - off, 2 * (12 + 3 + 4));
+        assert_eq!(f32::from_le_bytes(b[off + 19 + 4..off + 19 + 8].try_into().unwrap()), 5.0);
+        assert!(write_ply(&p, None, &[("c", &[1.0])]).unwrap_err().contains("`c` has 1 values"));
+    }
+}
