@@ -16,6 +16,37 @@ pub enum Extra {
     /// Inspect a training cache (a `quantize` stage's output).
     #[command(subcommand)]
     Cache(CacheCmd),
+    /// Run a network outside a recipe.
+    #[command(subcommand)]
+    Model(ModelCmd),
+}
+
+#[derive(Subcommand, Debug)]
+pub enum ModelCmd {
+    /// One forward pass on a tensor file: reads tensor `imgs` [B, N, 3, H, W] in [0, 1] from
+    /// --input, writes every output (`local_points`, `conf` logits, `camera_poses`
+    /// camera-to-world, `points`) and the `debug.*` intermediates to --output (safetensors).
+    Forward {
+        /// The architecture.
+        #[arg(long, value_enum, default_value = "pi3")]
+        arch: Arch,
+        /// Model config JSON (`{"patch_size", "encoder": {...}, "decoder": {...},
+        /// "head_decoders": {...}}`; missing fields take the released pi3's values).
+        #[arg(long)]
+        config: PathBuf,
+        /// Weights (safetensors, the reference's key names; f32, f16 or bf16).
+        #[arg(long)]
+        weights: PathBuf,
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+    },
+}
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Arch {
+    Pi3,
 }
 
 #[derive(Subcommand, Debug)]
@@ -47,6 +78,12 @@ pub enum ExportFormat {
 
 pub fn dispatch(e: Extra, registry: &Registry, _progress: Progress) -> Result<()> {
     match e {
+        Extra::Model(ModelCmd::Forward { arch: Arch::Pi3, config, weights, input, output }) => {
+            let t = std::time::Instant::now();
+            ott3r_nn::forward_file(&config, &weights, &input, &output).map_err(|e| Error::Usage(e.to_string()))?;
+            tracing::info!("wrote `{}` in {:.2} s", output.display(), t.elapsed().as_secs_f64());
+            Ok(())
+        }
         Extra::Cache(CacheCmd::Export { r, sample, stage, format, out }) => {
             let plan = pipeline::cli::load(&r, registry)?;
             if !plan.recipe.stages.contains_key(&stage) {

@@ -63,11 +63,14 @@ pub struct Rgb8 {
     pub data: Vec<u8>,
 }
 
-/// Decodes a PNG image (grey, grey+alpha, RGB or RGBA, 8 or 16 bit) to 8-bit RGB.
+/// Decodes a PNG (grey, grey+alpha, RGB or RGBA, 8 or 16 bit) or JPEG image to 8-bit RGB.
 pub fn decode_rgb(path: &str) -> Result<Rgb8, String> {
     let bytes = read_bytes(path)?;
+    if bytes.starts_with(b"\xFF\xD8") {
+        return decode_jpeg(&bytes).map_err(|e| format!("`{path}` is not a readable JPEG ({e})"));
+    }
     if !bytes.starts_with(b"\x89PNG") {
-        return Err(format!("`{path}`: only PNG images can be decoded in this build (convert JPEGs to PNG)"));
+        return Err(format!("`{path}` is neither a PNG nor a JPEG image"));
     }
     let mut dec = png::Decoder::new(std::io::Cursor::new(&bytes[..]));
     dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
@@ -76,8 +79,7 @@ pub fn decode_rgb(path: &str) -> Result<Rgb8, String> {
     let info = r.next_frame(&mut buf).map_err(|e| format!("`{path}`: corrupt PNG data ({e})"))?;
     let (w, h) = (info.width, info.height);
     let px = (w * h) as usize;
-    let ch = info.color_type.samples();
-    let data = match ch {
+    let data = match info.color_type.samples() {
         1 => buf[..px].iter().flat_map(|&g| [g, g, g]).collect(),
         2 => buf[..2 * px].chunks_exact(2).flat_map(|c| [c[0], c[0], c[0]]).collect(),
         3 => buf[..3 * px].to_vec(),
@@ -85,4 +87,50 @@ pub fn decode_rgb(path: &str) -> Result<Rgb8, String> {
         n => return Err(format!("`{path}`: {n} channels are not supported")),
     };
     Ok(Rgb8 { width: w, height: h, data })
+}
+
+fn decode_jpeg(bytes: &[u8]) -> Result<Rgb8, String> {
+    let mut d = zune_jpeg::JpegDecoder::new(std::io::Cursor::new(bytes));
+    let data = d.decode().map_err(|e| e.to_string())?;
+    let info = d.info().ok_or("no image header")?;
+    let (w, h) = (info.width as u32, info.height as u32);
+    let px = (w * h) as usize;
+    let data = match data.len() / px.max(1) {
+        3 => data,
+        1 => data.iter().flat_map(|&g| [g, g, g]).collect(),
+        4 => data.chunks_exact(4).flat_map(|c| [c[0], c[1], c[2]]).collect(),
+        _ => return Err(format!("{} bytes for {w}x{h} pixels", data.len())),
+    };
+    Ok(Rgb8 { width: w, height: h, data })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fixture(name: &str) -> String {
+        format!("{}/../data/fixtures/{name}", env!("CARGO_MANIFEST_DIR"))
+    }
+
+    #[test]
+    fn jpeg_and_png_decode_to_rgb() {
+        // data/fixtures/gradient.jpg: (8x, 10y, 128) over 32 x 24, quality 95 (Pillow decodes
+        // pixel (0, 0) as (0, 2, 125) and (31, 23) as (247, 228, 133)).
+        let j = decode_rgb(&fixture("gradient.jpg")).unwrap();
+        assert_eq!((j.width, j.height, j.data.len()), (32, 24, 32 * 24 * 3));
+        let at = |x: usize, y: usize| &j.data[3 * (y * 32 + x)..3 * (y * 32 + x) + 3];
+        for (got, want) in [(at(0, 0), [0u8, 2, 125]), (at(31, 23), [247, 228, 133])] {
+            assert!(got.iter().zip(want).all(|(&a, b)| (a as i32 - b as i32).abs() <= 3), "{got:?} vs {want:?}");
+        }
+        let g = decode_rgb(&fixture("gray.jpg")).unwrap();
+        assert_eq!(g.data.len(), 32 * 24 * 3);
+        assert!(g.data.chunks_exact(3).all(|c| c[0] == c[1] && c[1] == c[2]));
+        let dir = tempfile::tempdir().unwrap();
+        let bad = dir.path().join("bad.jpg");
+        std::fs::write(&bad, b"\xFF\xD8\xFF\xE0 truncated").unwrap();
+        let e = decode_rgb(bad.to_str().unwrap()).unwrap_err();
+        assert!(e.contains("bad.jpg") && e.contains("not a readable JPEG"), "{e}");
+        std::fs::write(&bad, b"GIF89a").unwrap();
+        assert!(decode_rgb(bad.to_str().unwrap()).unwrap_err().contains("neither a PNG nor a JPEG"));
+    }
 }

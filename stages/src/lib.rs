@@ -21,6 +21,7 @@ pub mod sample;
 pub mod sampling;
 pub mod synthetic;
 pub mod teacher;
+pub mod teacher_pi3;
 pub mod views;
 
 use pipeline::Registry;

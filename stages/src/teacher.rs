@@ -1,6 +1,8 @@
 //! The `teacher` stage: dense per-view supervision for every sample of `sample`.
 //!
 //! Models:
+//! - `pi3`: the pi3 network (`ott3r-nn`, burn) on the sample's images, with the user's
+//!   released weights (`weights:`), at pi3's pixel budget or a fixed `resolution`.
 //! - `ground_truth`: local points from the manifest's metric depth and intrinsics, poses from
 //!   its camera-to-world column, confidence 1 where depth is valid. The demo's teacher, and
 //!   the upper bound in evaluation (synthetic scenes, real datasets with sensor depth).
@@ -11,7 +13,7 @@
 use std::collections::HashMap;
 use std::sync::{Arc, OnceLock};
 
-use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use pipeline::stage::{ExternalFile, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
 use rayon::prelude::*;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -34,12 +36,15 @@ pub enum Model {
     /// Metric depth + intrinsics + pose from the manifest (needs the `manifest` input).
     #[default]
     GroundTruth,
+    /// The pi3 network with the weights named by `weights`.
+    Pi3,
 }
 
 impl Model {
     pub fn as_str(self) -> &'static str {
         match self {
             Model::GroundTruth => "ground_truth",
+            Model::Pi3 => "pi3",
         }
     }
 }
@@ -58,10 +63,45 @@ pub struct TeacherParams {
     /// Samples per part (the unit of resume and sharding). Default 8.
     #[serde(default = "d_spp")]
     pub samples_per_part: usize,
+    /// pi3: the model's `model.safetensors` (f32, f16 or bf16; the reference's key names).
+    /// Required for `pi3`; its content is part of the fingerprint. Relative to the recipe.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights: Option<String>,
+    /// pi3: a model config JSON (fields as in `tests/golden/pi3_tiny/config.json`; missing
+    /// fields take the released values). Default: the released pi3.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub config: Option<String>,
+    /// pi3: `budget` (pi3's 255,000-pixel rule, size from the first view), `budget:N`, or a
+    /// fixed `WxH` in multiples of 14 (the OTT3R pipeline uses `518x224`). Default `budget`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub resolution: Option<String>,
+    /// pi3: samples per forward pass. Default 1.
+    #[serde(default = "d_batch")]
+    pub batch_size: usize,
+    /// pi3: `cpu` (burn's `flex` backend). GPU backends are cargo features (`wgpu`) not in
+    /// this build. Default `cpu`.
+    #[serde(default = "d_device")]
+    pub device: String,
+    /// pi3: `f32` (CPU inference stays f32: bf16 is slower than f32 on CPUs). Default `f32`.
+    #[serde(default = "d_precision")]
+    pub precision: String,
+}
+
+fn d_batch() -> usize {
+    1
+}
+fn d_device() -> String {
+    "cpu".into()
+}
+fn d_precision() -> String {
+    "f32".into()
 }
 
 pub struct Teacher {
     p: TeacherParams,
+    resolution: crate::preprocess::Resolution,
+    /// The loaded network (pi3), once per process.
+    pi3: OnceLock<Result<Arc<ott3r_nn::Pi3>, String>>,
     /// The manifest by image path, read once per process (parts share it).
     by_image: OnceLock<Arc<HashMap<String, ManifestRow>>>,
 }
@@ -69,21 +109,64 @@ pub struct Teacher {
 impl TypedStage for Teacher {
     const KIND: &'static str = "teacher";
     const VERSION: u32 = 1;
-    const DOC: &'static str = "Dense labels per view of every sample: local points, confidence logits and camera-to-world poses (model `ground_truth` from the manifest's depth, intrinsics and poses).";
+    const DOC: &'static str = "Dense labels per view of every sample: local points, confidence logits and camera-to-world poses, from pi3 (`model: pi3`, the user's weights) or from the manifest's depth, intrinsics and poses (`model: ground_truth`).";
     const INPUTS: &'static [InputSlot] = &[
         InputSlot { name: "samples", required: true, doc: "the samples table (`sample`)" },
         InputSlot { name: "manifest", required: false, doc: "the manifest the samples came from (required by `ground_truth`)" },
     ];
     type Params = TeacherParams;
     fn new(p: TeacherParams) -> Result<Self, ParamError> {
+        let bad = |k: &str, m: String| Err(ParamError { path: vec![k.into()], msg: m });
         if p.samples_per_part == 0 {
-            return Err(ParamError { path: vec!["samples_per_part".into()], msg: "must be at least 1".into() });
+            return bad("samples_per_part", "must be at least 1".into());
         }
-        Ok(Teacher { p, by_image: OnceLock::new() })
+        if p.batch_size == 0 {
+            return bad("batch_size", "must be at least 1".into());
+        }
+        let resolution = match &p.resolution {
+            Some(r) => match crate::teacher_pi3::parse_resolution(r) {
+                Ok(r) => r,
+                Err(e) => return bad("resolution", e),
+            },
+            None => crate::preprocess::Resolution::Budget { pixels: crate::preprocess::PI3_PIXEL_BUDGET },
+        };
+        match p.model {
+            Model::Pi3 => {
+                if p.weights.is_none() {
+                    return bad("weights", "model `pi3` needs `weights:` (the released model.safetensors; nothing is downloaded)".into());
+                }
+                if p.device != "cpu" {
+                    return bad("device", format!("`{}` is not available in this build: only `cpu` (build with a GPU feature for others)", p.device));
+                }
+                if p.precision != "f32" {
+                    return bad("precision", format!("`{}`: the CPU backend runs `f32` only", p.precision));
+                }
+            }
+            Model::GroundTruth => {
+                for (k, set) in [("weights", p.weights.is_some()), ("config", p.config.is_some()), ("resolution", p.resolution.is_some())] {
+                    if set {
+                        return bad(k, "applies to `model: pi3` only (ground truth keeps the depth maps' resolution)".into());
+                    }
+                }
+            }
+        }
+        Ok(Teacher { p, resolution, pi3: OnceLock::new(), by_image: OnceLock::new() })
     }
 }
 
 impl Teacher {
+    fn network(&self, ctx: &StageContext) -> StageResult<Arc<ott3r_nn::Pi3>> {
+        let r = self.pi3.get_or_init(|| {
+            let weights = ctx.resolve(self.p.weights.as_deref().unwrap_or_default());
+            let config = self.p.config.as_deref().map(|c| ctx.resolve(c));
+            let t = std::time::Instant::now();
+            let m = crate::teacher_pi3::load(config.as_deref(), &weights).map(Arc::new)?;
+            tracing::info!("teacher `{}`: loaded pi3 ({} parameters) from `{}` in {:.1} s", ctx.stage, m.config.param_count(), weights.display(), t.elapsed().as_secs_f64());
+            Ok(m)
+        });
+        r.clone().map_err(StageError::new)
+    }
+
     fn manifest(&self, ctx: &StageContext) -> StageResult<Arc<HashMap<String, ManifestRow>>> {
         if let Some(m) = self.by_image.get() {
             return Ok(m.clone());
@@ -101,6 +184,10 @@ impl Stage for Teacher {
     fn outputs(&self) -> Vec<OutputDecl> {
         vec![OutputDecl::new("views", "one row per (sample, view): local points, confidence logits, pose (schemas/teacher.md)")]
     }
+    fn external_files(&self) -> Vec<ExternalFile> {
+        let f = |label: &str, p: &Option<String>| p.as_ref().map(|p| ExternalFile { label: label.into(), path: p.clone(), optional: false });
+        f("weights", &self.p.weights).into_iter().chain(f("config", &self.p.config)).collect()
+    }
     fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
         let n = ctx.dataset("samples")?.num_rows() as usize;
         Ok(n.div_ceil(self.p.samples_per_part).max(1))
@@ -110,10 +197,17 @@ impl Stage for Teacher {
         let lo = (part * self.p.samples_per_part).min(all.len());
         let hi = (lo + self.p.samples_per_part).min(all.len());
         let chunk = &all[lo..hi];
-        let by_image = match self.p.model {
-            Model::GroundTruth => self.manifest(ctx)?,
-        };
         let bar = ctx.bar(chunk.iter().map(|s| s.images.len() as u64).sum(), "views");
+        if self.p.model == Model::Pi3 {
+            let net = self.network(ctx)?;
+            let views = crate::teacher_pi3::run(&net, chunk, &self.resolution, self.p.batch_size, &|n| bar.inc(n)).map_err(StageError::new)?;
+            bar.finish_and_clear();
+            let mut out = PartOutput::default();
+            out.summary = json!({"samples": chunk.len(), "views": views.len()});
+            out.tables.insert("views".into(), views::to_table(&views)?);
+            return Ok(out);
+        }
+        let by_image = self.manifest(ctx)?;
         let per_sample: Vec<Vec<TeacherView>> = chunk
             .par_iter()
             .map(|s| {

@@ -1,0 +1,504 @@
+//! Hyperparameters of Pi3 and of its building blocks.
+//!
+//! The JSON layout follows the golden `config.json` blocks (`tiny` and
+//! `full_size_released_checkpoint`), so either block deserializes directly. Every field, at any
+//! depth, is optional and defaults to the released Pi3 checkpoint's value: deserializing merges
+//! the given JSON over the serialized [`Pi3Config::pi3`] (role-specific defaults, e.g. qk-norm on
+//! in the decoder only, cannot be expressed with per-field `serde(default)`). Unknown fields (the
+//! golden file's descriptive strings) are ignored.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+/// Error building a [`Pi3Config`].
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {source}")]
+    Io {
+        path: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("invalid config {path}: {reason}")]
+    Invalid {
+        path: std::path::PathBuf,
+        reason: String,
+    },
+}
+
+/// A pre-norm transformer block stack: `x += ls1 ⊙ Attn(LN1(x)); x += ls2 ⊙ MLP(LN2(x))`.
+///
+/// Shared by the ViT encoder, the frame/global decoder and the head decoders; they differ only in
+/// these flags. Attention uses `num_heads × head_dim` inner channels (`qkv`: C → 3·H·d,
+/// `proj`: H·d → C), the MLP is `fc1` C → hidden, exact GELU, `fc2` hidden → C.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BlockStackConfig {
+    pub embed_dim: usize,
+    pub depth: usize,
+    pub num_heads: usize,
+    /// Per-head width; `None` means `embed_dim / num_heads`.
+    #[serde(default)]
+    pub head_dim: Option<usize>,
+    pub mlp_ratio: f64,
+    /// MLP hidden width; `None` means `round(embed_dim · mlp_ratio)`.
+    #[serde(default)]
+    pub mlp_hidden_dim: Option<usize>,
+    pub qkv_bias: bool,
+    pub proj_bias: bool,
+    pub ffn_bias: bool,
+    /// Per-head LayerNorm over head_dim on q and k (weights shared across heads).
+    pub qk_norm: bool,
+    pub qk_norm_eps: f64,
+    /// Per-channel LayerScale γ after attention and MLP.
+    pub layer_scale: bool,
+    /// Initial γ value for freshly initialised (untrained) modules.
+    pub layer_scale_init: f64,
+    /// Epsilon of the pre-norm LayerNorms.
+    pub norm_eps: f64,
+}
+
+impl BlockStackConfig {
+    /// Per-head width.
+    pub fn head_dim(&self) -> usize {
+        self.head_dim.unwrap_or(self.embed_dim / self.num_heads)
+    }
+    /// Attention inner width `num_heads · head_dim`.
+    pub fn inner_dim(&self) -> usize {
+        self.num_heads * self.head_dim()
+    }
+    /// MLP hidden width.
+    pub fn mlp_hidden_dim(&self) -> usize {
+        self.mlp_hidden_dim
+            .unwrap_or((self.embed_dim as f64 * self.mlp_ratio).round() as usize)
+    }
+
+    /// The same config with `head_dim` and `mlp_hidden_dim` made explicit.
+    pub fn resolved(&self) -> Self {
+        Self {
+            head_dim: Some(self.head_dim()),
+            mlp_hidden_dim: Some(self.mlp_hidden_dim()),
+            ..self.clone()
+        }
+    }
+
+    /// Parameters of one block.
+    pub fn block_params(&self) -> usize {
+        let c = self.embed_dim;
+        let i = self.inner_dim();
+        let h = self.mlp_hidden_dim();
+        let b = |on: bool, n: usize| if on { n } else { 0 };
+        let norms = 2 * 2 * c;
+        let attn = c * 3 * i + b(self.qkv_bias, 3 * i) + i * c + b(self.proj_bias, c);
+        let qk = b(self.qk_norm, 2 * 2 * self.head_dim());
+        let ls = b(self.layer_scale, 2 * c);
+        let mlp = c * h + b(self.ffn_bias, h) + h * c + b(self.ffn_bias, c);
+        norms + attn + qk + ls + mlp
+    }
+
+    fn validate(&self, what: &str) -> Result<(), String> {
+        if self.num_heads == 0 || self.embed_dim == 0 {
+            return Err(format!("{what}: embed_dim and num_heads must be > 0"));
+        }
+        if self.head_dim.is_none() && self.embed_dim % self.num_heads != 0 {
+            return Err(format!(
+                "{what}: embed_dim {} not divisible by num_heads {}",
+                self.embed_dim, self.num_heads
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// DINOv2 ViT encoder with cls and register tokens.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EncoderConfig {
+    #[serde(flatten)]
+    pub blocks: BlockStackConfig,
+    /// Stored position-embedding grid (rows, cols) = construction image size / patch.
+    pub pos_embed_grid: [usize; 2],
+    pub num_register_tokens: usize,
+}
+
+impl Default for EncoderConfig {
+    fn default() -> Self {
+        Self {
+            blocks: BlockStackConfig {
+                embed_dim: 1024,
+                depth: 24,
+                num_heads: 16,
+                head_dim: None,
+                mlp_ratio: 4.0,
+                mlp_hidden_dim: None,
+                qkv_bias: true,
+                proj_bias: true,
+                ffn_bias: true,
+                qk_norm: false,
+                qk_norm_eps: 1e-5,
+                layer_scale: true,
+                layer_scale_init: 1.0,
+                norm_eps: 1e-6,
+            },
+            pos_embed_grid: [37, 37],
+            num_register_tokens: 4,
+        }
+    }
+}
+
+/// Alternating frame/global decoder (block i even: frame attention, odd: global attention).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DecoderConfig {
+    #[serde(flatten)]
+    pub blocks: BlockStackConfig,
+    /// Learned register tokens prepended to every view.
+    pub num_register_tokens: usize,
+}
+
+impl Default for DecoderConfig {
+    fn default() -> Self {
+        Self {
+            blocks: BlockStackConfig {
+                embed_dim: 1024,
+                depth: 36,
+                num_heads: 16,
+                head_dim: None,
+                mlp_ratio: 4.0,
+                mlp_hidden_dim: None,
+                qkv_bias: true,
+                proj_bias: true,
+                ffn_bias: true,
+                qk_norm: true,
+                qk_norm_eps: 1e-5,
+                layer_scale: true,
+                layer_scale_init: 0.01,
+                norm_eps: 1e-6,
+            },
+            num_register_tokens: 5,
+        }
+    }
+}
+
+/// 2D rotary position embedding.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RopeConfig {
+    /// Frequency base (`rope100` → 100).
+    pub base_freq: f64,
+}
+
+impl Default for RopeConfig {
+    fn default() -> Self {
+        Self { base_freq: 100.0 }
+    }
+}
+
+/// The three head decoders (point, conf, camera): `projects` Linear(in_dim → embed_dim),
+/// frame-attention blocks with RoPE, then `linear_out`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HeadDecoderConfig {
+    #[serde(flatten)]
+    pub blocks: BlockStackConfig,
+    /// Input width = 2 × decoder width (last two decoder blocks concatenated).
+    pub in_dim: usize,
+    pub point_conf_out_dim: usize,
+    pub camera_out_dim: usize,
+}
+
+impl Default for HeadDecoderConfig {
+    fn default() -> Self {
+        Self {
+            blocks: BlockStackConfig {
+                embed_dim: 1024,
+                depth: 5,
+                num_heads: 16,
+                head_dim: None,
+                mlp_ratio: 4.0,
+                mlp_hidden_dim: None,
+                qkv_bias: true,
+                proj_bias: true,
+                ffn_bias: true,
+                qk_norm: false,
+                qk_norm_eps: 1e-5,
+                layer_scale: false,
+                layer_scale_init: 1.0,
+                norm_eps: 1e-6,
+            },
+            in_dim: 2048,
+            point_conf_out_dim: 1024,
+            camera_out_dim: 512,
+        }
+    }
+}
+
+/// Camera head: residual MLP blocks, mean pool, 2-layer MLP, `fc_t` (3) and `fc_rot` (9).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraHeadConfig {
+    /// Width; must equal `head_decoders.camera_out_dim`.
+    pub dim: usize,
+    pub res_blocks: usize,
+}
+
+impl Default for CameraHeadConfig {
+    fn default() -> Self {
+        Self {
+            dim: 512,
+            res_blocks: 2,
+        }
+    }
+}
+
+/// ImageNet normalisation applied inside `forward`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ImageNormalization {
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+}
+
+impl Default for ImageNormalization {
+    fn default() -> Self {
+        Self {
+            mean: [0.485, 0.456, 0.406],
+            std: [0.229, 0.224, 0.225],
+        }
+    }
+}
+
+/// Every hyperparameter of Pi3. `Default` = [`Pi3Config::pi3`] = the released checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "serde_json::Value")]
+pub struct Pi3Config {
+    pub patch_size: usize,
+    pub encoder: EncoderConfig,
+    pub decoder: DecoderConfig,
+    pub rope: RopeConfig,
+    pub head_decoders: HeadDecoderConfig,
+    pub camera_head: CameraHeadConfig,
+    pub image_normalization: ImageNormalization,
+}
+
+impl Default for Pi3Config {
+    fn default() -> Self {
+        Self {
+            patch_size: 14,
+            encoder: EncoderConfig::default(),
+            decoder: DecoderConfig::default(),
+            rope: RopeConfig::default(),
+            head_decoders: HeadDecoderConfig::default(),
+            camera_head: CameraHeadConfig::default(),
+            image_normalization: ImageNormalization::default(),
+        }
+    }
+}
+
+impl Pi3Config {
+    /// The released Pi3 model (ViT-L encoder, 36-block decoder, 958,696,732 parameters).
+    pub fn pi3() -> Self {
+        Self::default()
+    }
+
+    /// Parse a JSON config (all fields optional) and validate it.
+    pub fn from_json_str(s: &str) -> Result<Self, String> {
+        serde_json::from_str(s).map_err(|e| e.to_string())
+    }
+
+    /// Read a config file. It may be a plain `Pi3Config` JSON, or a golden `config.json`, in
+    /// which case its `tiny` block is used (see [`Pi3Config::from_golden_config`]).
+    pub fn from_file(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
+        let path = path.as_ref();
+        let v = read_json(path)?;
+        let v = v.get("tiny").cloned().unwrap_or(v);
+        serde_json::from_value(v).map_err(|e| invalid(path, e.to_string()))
+    }
+
+    /// The `tiny` block of a golden `config.json` (e.g. `tests/golden/pi3_tiny/config.json`).
+    pub fn from_golden_config(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
+        let path = path.as_ref();
+        let tiny = read_json(path)?
+            .get("tiny")
+            .cloned()
+            .ok_or_else(|| invalid(path, "no `tiny` block".into()))?;
+        serde_json::from_value(tiny).map_err(|e| invalid(path, e.to_string()))
+    }
+
+    /// The same config with every derived size (head_dim, mlp_hidden_dim) explicit, so two
+    /// configs describing the same architecture compare equal.
+    pub fn resolved(&self) -> Self {
+        let mut c = self.clone();
+        c.encoder.blocks = c.encoder.blocks.resolved();
+        c.decoder.blocks = c.decoder.blocks.resolved();
+        c.head_decoders.blocks = c.head_decoders.blocks.resolved();
+        c
+    }
+
+    /// Check the cross-module constraints of the architecture.
+    pub fn validate(&self) -> Result<(), String> {
+        self.encoder.blocks.validate("encoder")?;
+        self.decoder.blocks.validate("decoder")?;
+        self.head_decoders.blocks.validate("head_decoders")?;
+        if self.decoder.blocks.depth < 2 {
+            return Err(format!(
+                "decoder depth {} < 2: the output concatenates the last two blocks",
+                self.decoder.blocks.depth
+            ));
+        }
+        let (e, d) = (self.encoder.blocks.embed_dim, self.decoder.blocks.embed_dim);
+        if e != d {
+            return Err(format!(
+                "decoder embed_dim {d} must equal encoder embed_dim {e} (no projection between them)"
+            ));
+        }
+        if self.head_decoders.in_dim != 2 * d {
+            return Err(format!(
+                "head_decoders.in_dim {} must be 2 × decoder embed_dim = {}",
+                self.head_decoders.in_dim,
+                2 * d
+            ));
+        }
+        if self.camera_head.dim != self.head_decoders.camera_out_dim {
+            return Err(format!(
+                "camera_head.dim {} must equal head_decoders.camera_out_dim {}",
+                self.camera_head.dim, self.head_decoders.camera_out_dim
+            ));
+        }
+        for (what, hd) in [
+            ("decoder", self.decoder.blocks.head_dim()),
+            ("head_decoders", self.head_decoders.blocks.head_dim()),
+        ] {
+            if hd % 4 != 0 {
+                return Err(format!(
+                    "{what}: head_dim {hd} must be a multiple of 4 for 2D RoPE"
+                ));
+            }
+        }
+        if self.patch_size == 0 {
+            return Err("patch_size must be > 0".into());
+        }
+        Ok(())
+    }
+
+    /// Output features of the point head's per-token projection: 3·p².
+    pub fn point_head_out(&self) -> usize {
+        3 * self.patch_size * self.patch_size
+    }
+    /// Output features of the confidence head's per-token projection: p².
+    pub fn conf_head_out(&self) -> usize {
+        self.patch_size * self.patch_size
+    }
+
+    /// Trainable parameter count, computed from the hyperparameters only (buffers excluded).
+    pub fn param_count(&self) -> usize {
+        let p = self.patch_size;
+        let enc = &self.encoder;
+        let c = enc.blocks.embed_dim;
+        let grid = enc.pos_embed_grid[0] * enc.pos_embed_grid[1];
+        let encoder = c // cls
+            + (1 + grid) * c // pos_embed
+            + enc.num_register_tokens * c
+            + 3 * p * p * c + c // patch embed conv
+            + enc.blocks.depth * enc.blocks.block_params()
+            + 2 * c; // final norm
+        let dec = &self.decoder;
+        let decoder = dec.num_register_tokens * dec.blocks.embed_dim
+            + dec.blocks.depth * dec.blocks.block_params();
+        let hd = &self.head_decoders;
+        let hc = hd.blocks.embed_dim;
+        let head_dec = |out: usize| {
+            hd.in_dim * hc + hc + hd.blocks.depth * hd.blocks.block_params() + hc * out + out
+        };
+        let lin = |i: usize, o: usize| i * o + o;
+        let point_head = lin(hd.point_conf_out_dim, self.point_head_out());
+        let conf_head = lin(hd.point_conf_out_dim, self.conf_head_out());
+        let cd = self.camera_head.dim;
+        let camera_head = self.camera_head.res_blocks * 3 * lin(cd, cd)
+            + 2 * lin(cd, cd)
+            + lin(cd, 3)
+            + lin(cd, 9);
+        encoder
+            + decoder
+            + 2 * head_dec(hd.point_conf_out_dim)
+            + head_dec(hd.camera_out_dim)
+            + point_head
+            + conf_head
+            + camera_head
+    }
+}
+
+fn invalid(path: &Path, reason: String) -> ConfigError {
+    ConfigError::Invalid {
+        path: path.to_path_buf(),
+        reason,
+    }
+}
+
+fn read_json(path: &Path) -> Result<serde_json::Value, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|e| invalid(path, e.to_string()))
+}
+
+/// Recursively overwrite `base` with the keys of `over` that `base` knows; `base`'s objects are
+/// merged key by key, everything else (numbers, arrays, null) is replaced.
+fn merge_known(base: &mut serde_json::Value, over: &serde_json::Value) {
+    if let (Some(b), Some(o)) = (base.as_object_mut(), over.as_object()) {
+        for (k, v) in o {
+            if let Some(slot) = b.get_mut(k) {
+                if slot.is_object() {
+                    merge_known(slot, v);
+                } else {
+                    *slot = v.clone();
+                }
+            }
+        }
+    }
+}
+
+impl TryFrom<serde_json::Value> for Pi3Config {
+    type Error = String;
+
+    /// Merge the given JSON over the released defaults, then validate.
+    fn try_from(v: serde_json::Value) -> Result<Self, String> {
+        if !v.is_object() {
+            return Err("Pi3 config must be a JSON object".into());
+        }
+        let mut base = serde_json::to_value(Pi3Config::pi3()).expect("serialize defaults");
+        merge_known(&mut base, &v);
+        // Widths that must agree follow the ones given, so a short config (`encoder.embed_dim`
+        // only, say) stays consistent: decoder width = encoder width, head-decoder input =
+        // 2 x decoder width (last two blocks concatenated), camera head = camera output width.
+        let given = |path: &[&str]| path.iter().try_fold(&v, |x, k| x.get(*k)).is_some();
+        let get = |b: &serde_json::Value, path: &[&str]| path.iter().try_fold(b, |x, k| x.get(*k)).cloned();
+        if !given(&["decoder", "embed_dim"]) {
+            if let Some(c) = get(&base, &["encoder", "embed_dim"]) {
+                base["decoder"]["embed_dim"] = c;
+            }
+        }
+        if !given(&["head_decoders", "in_dim"]) {
+            if let Some(c) = get(&base, &["decoder", "embed_dim"]).and_then(|c| c.as_u64()) {
+                base["head_decoders"]["in_dim"] = (2 * c).into();
+            }
+        }
+        if !given(&["camera_head", "dim"]) {
+            if let Some(c) = get(&base, &["head_decoders", "camera_out_dim"]) {
+                base["camera_head"]["dim"] = c;
+            }
+        }
+        let sec = |k: &str| base.get(k).cloned().unwrap_or_default();
+        let e = |k: &str, err: serde_json::Error| format!("{k}: {err}");
+        let c = Pi3Config {
+            patch_size: serde_json::from_value(sec("patch_size"))
+                .map_err(|x| e("patch_size", x))?,
+            encoder: serde_json::from_value(sec("encoder")).map_err(|x| e("encoder", x))?,
+            decoder: serde_json::from_value(sec("decoder")).map_err(|x| e("decoder", x))?,
+            rope: serde_json::from_value(sec("rope")).map_err(|x| e("rope", x))?,
+            head_decoders: serde_json::from_value(sec("head_decoders"))
+                .map_err(|x| e("head_decoders", x))?,
+            camera_head: serde_json::from_value(sec("camera_head"))
+                .map_err(|x| e("camera_head", x))?,
+            image_normalization: serde_json::from_value(sec("image_normalization"))
+                .map_err(|x| e("image_normalization", x))?,
+        };
+        c.validate()?;
+        Ok(c)
+    }
+}
