@@ -295,6 +295,77 @@ impl Pi3Config {
         Self::default()
     }
 
+    /// OTT3R's 102M student (`ott3r_base`): DINOv2/DUNE ViT-S/14 encoder (384-d, 12 layers,
+    /// 6 heads, 4 registers), `encoder_proj` 384 -> 512, 12 alternating RoPE blocks (512-d,
+    /// 8 heads, qk-norm, LayerScale 0.01, 5 registers), concat of the last two blocks (1024-d),
+    /// point and confidence head decoders of 4 blocks at 512-d (output 512 per token before the
+    /// pixel shuffle), camera head decoder of 4 blocks to 384-d and pi3's camera head at 384.
+    pub fn ott3r_base() -> Self {
+        Self::student(384, 12, 6, 512, 12, 8, 512, 4, 8, 512, 384)
+    }
+
+    /// The half-size ablation (`ott3r_small`, about 54M): the same ViT-S encoder, a 384-d
+    /// decoder of 8 blocks (6 heads; no projection) and 384-d head decoders of 3 blocks. The
+    /// paper gives only the size; these widths are our choice to reach it.
+    pub fn ott3r_small() -> Self {
+        Self::student(384, 12, 6, 384, 8, 6, 384, 3, 6, 384, 384)
+    }
+
+    /// A student that trains in minutes on 2 CPU cores (demo and tests): 96-d encoder of
+    /// 4 layers, `encoder_proj` 96 -> 128, 128-d decoder of 4 blocks, 64-d head decoders of
+    /// 2 blocks.
+    pub fn student_tiny() -> Self {
+        let mut c = Self::student(96, 4, 3, 128, 4, 4, 64, 2, 2, 64, 64);
+        c.encoder.pos_embed_grid = [16, 16];
+        c
+    }
+
+    /// The named presets: `pi3`, `ott3r_base`, `ott3r_small`, `tiny`.
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "pi3" => Some(Self::pi3()),
+            "ott3r_base" => Some(Self::ott3r_base()),
+            "ott3r_small" => Some(Self::ott3r_small()),
+            "tiny" => Some(Self::student_tiny()),
+            _ => None,
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn student(
+        enc_dim: usize,
+        enc_depth: usize,
+        enc_heads: usize,
+        dec_dim: usize,
+        dec_depth: usize,
+        dec_heads: usize,
+        head_dim_: usize,
+        head_depth: usize,
+        head_heads: usize,
+        point_conf_out: usize,
+        camera_out: usize,
+    ) -> Self {
+        let mut c = Self::pi3();
+        c.encoder.blocks.embed_dim = enc_dim;
+        c.encoder.blocks.depth = enc_depth;
+        c.encoder.blocks.num_heads = enc_heads;
+        // DINOv2 at 518 px: a 37 x 37 grid, resized to the input like pi3's.
+        c.encoder.pos_embed_grid = [37, 37];
+        c.encoder.num_register_tokens = 4;
+        c.decoder.blocks.embed_dim = dec_dim;
+        c.decoder.blocks.depth = dec_depth;
+        c.decoder.blocks.num_heads = dec_heads;
+        c.decoder.num_register_tokens = 5;
+        c.head_decoders.blocks.embed_dim = head_dim_;
+        c.head_decoders.blocks.depth = head_depth;
+        c.head_decoders.blocks.num_heads = head_heads;
+        c.head_decoders.in_dim = 2 * dec_dim;
+        c.head_decoders.point_conf_out_dim = point_conf_out;
+        c.head_decoders.camera_out_dim = camera_out;
+        c.camera_head.dim = camera_out;
+        c
+    }
+
     /// Parse a JSON config (all fields optional) and validate it.
     pub fn from_json_str(s: &str) -> Result<Self, String> {
         serde_json::from_str(s).map_err(|e| e.to_string())
@@ -412,7 +483,10 @@ impl Pi3Config {
             + 2 * lin(cd, cd)
             + lin(cd, 3)
             + lin(cd, 9);
+        let (ce, cdec) = (c, dec.blocks.embed_dim);
+        let proj = if ce != cdec { lin(ce, cdec) } else { 0 };
         encoder
+            + proj
             + decoder
             + 2 * head_dec(hd.point_conf_out_dim)
             + head_dec(hd.camera_out_dim)

@@ -28,6 +28,7 @@ impl Pi3Config {
         let embed = 2.0 * nv * patches * (3 * p * p) as f64 * enc.embed_dim as f64;
         let encoder = blocks(enc, nv, t_enc, 1.0) * enc.depth as f64;
         let dec = &self.decoder.blocks;
+        let proj = if enc.embed_dim != dec.embed_dim { 2.0 * nv * patches * (enc.embed_dim * dec.embed_dim) as f64 } else { 0.0 };
         let t_dec = self.decoder.num_register_tokens as f64 + patches;
         // Even blocks attend within a view, odd blocks across all views.
         let frame = dec.depth.div_ceil(2) as f64;
@@ -44,7 +45,7 @@ impl Pi3Config {
         let pixel_heads = 2.0 * nv * patches * hd.point_conf_out_dim as f64 * (3.0 * pp + pp);
         let d = self.camera_head.dim as f64;
         let camera = 2.0 * nv * patches * d * d * 3.0 * self.camera_head.res_blocks as f64 + 2.0 * nv * (2.0 * d * d + 12.0 * d);
-        embed + encoder + decoder + heads_dec + pixel_heads + camera
+        embed + encoder + proj + decoder + heads_dec + pixel_heads + camera
     }
 }
 

@@ -11,8 +11,10 @@ use crate::encoder::VitEncoder;
 use crate::heads::{CameraHead, PixelShuffleHead};
 use crate::probe::Probe;
 use crate::rope::{grid_positions, RopeTables};
-use crate::rotation::nearest_rotation;
+use crate::rotation::nearest_rotation_tensor;
+use crate::layers::linear;
 use crate::weights::ParamBuilder;
+use burn::nn::Linear;
 
 /// Outputs of [`Pi3::forward`].
 #[derive(Debug, Clone)]
@@ -32,6 +34,9 @@ pub struct Pi3Output {
 #[derive(Module, Debug)]
 pub struct Pi3 {
     pub encoder: VitEncoder,
+    /// `encoder_proj` Linear(encoder width -> decoder width), only when they differ (the
+    /// students; pi3's widths are equal).
+    pub encoder_proj: Option<Linear>,
     pub decoder: AlternatingDecoder,
     pub point_decoder: HeadDecoder,
     pub conf_decoder: HeadDecoder,
@@ -59,6 +64,8 @@ impl Pi3 {
         let image_std = b.buffer("image_std", &[1, 3, 1, 1], &norm.std.map(f64::from));
         Self {
             encoder: VitEncoder::new(b, "encoder", &c.encoder, p),
+            encoder_proj: (c.encoder.blocks.embed_dim != c.decoder.blocks.embed_dim)
+                .then(|| linear(b, "encoder_proj", c.encoder.blocks.embed_dim, c.decoder.blocks.embed_dim, true)),
             decoder: AlternatingDecoder::new(b, &c.decoder),
             point_decoder: HeadDecoder::new(
                 b,
@@ -138,6 +145,10 @@ impl Pi3 {
 
         // 1. Encoder.
         let enc = self.encoder.forward(x, probe).patch_tokens;
+        let enc = match &self.encoder_proj {
+            Some(proj) => proj.forward(enc),
+            None => enc,
+        };
 
         // 2. Decoder with RoPE positions (registers at (0, 0), patch (r, c) at (r+1, c+1)).
         let r = self.config.decoder.num_register_tokens;
@@ -192,16 +203,8 @@ impl Pi3 {
         probe.put("debug.camera_mlp_out", &cam.mlp_out);
         probe.put("debug.camera_t_raw", &cam.t);
         probe.put("debug.camera_rot_raw", &cam.rot);
-        let rot_raw: Vec<f64> = cam
-            .rot
-            .to_data()
-            .try_to_vec_as::<f64>()
-            .expect("rotation values");
-        let rots: Vec<f64> = rot_raw
-            .chunks_exact(9)
-            .flat_map(|m| nearest_rotation(m.try_into().unwrap()))
-            .collect();
-        let rot = Tensor::<3>::from_data(TensorData::new(rots, [bn, 3, 3]), (&device, dtype));
+        // Host SVD for the values, tensor expression for the gradient (rotation.rs).
+        let rot = nearest_rotation_tensor(cam.rot.clone());
         let trans = cam.t.reshape([bn, 3, 1]);
         let bottom = Tensor::<3>::from_data(
             TensorData::new(vec![0.0f64, 0.0, 0.0, 1.0], [1, 1, 4]),

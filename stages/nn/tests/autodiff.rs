@@ -71,13 +71,16 @@ fn gradients_reach_the_parameters() {
             "camera_head.fc_t.weight",
             model.camera_head.fc_t.weight.val().grad(&grads),
         ),
+        // The rotation's SVD runs on the host; its derivative is added back as a tensor
+        // expression (rotation.rs), so the rotation head learns too.
+        (
+            "camera_head.fc_rot.weight",
+            model.camera_head.fc_rot.weight.val().grad(&grads),
+        ),
     ];
     for (name, g) in checks {
         let n = norm(g);
         println!("{name}: sum|grad| = {n:e}");
         assert!(n > 0.0 && n.is_finite(), "{name} has no gradient");
     }
-    // Known gap: the rotation is orthogonalised on the host, so fc_rot gets no gradient.
-    let rot = norm(model.camera_head.fc_rot.weight.val().grad(&grads));
-    println!("camera_head.fc_rot.weight: sum|grad| = {rot:e} (host SVD: no gradient expected)");
 }
