@@ -61,3 +61,12 @@ stages:
   cache:
     kind: quantize
     inputs: {teacher: teacher, filter: filter}
+  # The paper's metrics on the test scene: here the predictions are the ground-truth
+  # teacher's cache, so this is the upper bound (quantization error only); a trained
+  # student's cache goes through the same stage.
+  eval:
+    kind: eval
+    inputs: {predictions: cache, ground_truth: distill}
+    with:
+      split: test
+      icp_threshold: 0.1

@@ -7,6 +7,7 @@ pub mod cli;
 pub mod columns;
 pub mod depthio;
 pub mod distill;
+pub mod eval;
 pub mod filter;
 pub mod geometry;
 pub mod imageio;
@@ -35,7 +36,8 @@ pub fn registry() -> Registry {
         .register::<sample::Sample>()
         .register::<teacher::Teacher>()
         .register::<filter::Filter>()
-        .register::<cache::Quantize>();
+        .register::<cache::Quantize>()
+        .register::<eval::Eval>();
     r
 }
 

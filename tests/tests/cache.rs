@@ -117,7 +117,14 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("has no sample `no/such/0000`"), "{}", stderr(&o));
 
+    // `eval` of the ground-truth cache against the ground truth: the upper bound, off only by
+    // the cache's quantization (< 5e-4 relative). Normal consistency is the loosest: at 64x48
+    // a sample has ~540 points, and 30-NN PCA normals of neighbourhoods that straddle two
+    // surfaces flip under tiny perturbations (0.95-0.99997 seen here).
+    let q = run(&["query", demo, "SELECT count(*) AS n, max(abs_rel_median) < 0.001 AS depth_ok, min(delta1_median) AS d1, min(rra5) AS rra5, min(rta5) AS rta5, max(acc) < 0.01 AS acc_ok, max(comp) < 0.01 AS comp_ok, min(nc) > 0.9 AS nc_ok FROM eval", "--format", "csv"]);
+    assert_eq!(q, "n,depth_ok,d1,rra5,rta5,acc_ok,comp_ok,nc_ok\n4,true,1.0,100.0,100.0,true,true,true\n", "{q}");
+
     // A stricter filter reruns filter and cache, not the teacher.
     let rep = run(&["run", demo, "--json", "--set", "filter.conf_threshold=0.5", "--set", "filter.edge=depth_normal"]);
-    assert_eq!(ran(&rep), vec!["filter", "cache"]);
+    assert_eq!(ran(&rep), vec!["filter", "cache", "eval"]);
 }

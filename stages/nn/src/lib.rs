@@ -16,6 +16,7 @@ pub mod flops;
 pub mod heads;
 pub mod host;
 pub mod layers;
+pub mod loss;
 pub mod model;
 pub mod pos_embed;
 pub mod probe;

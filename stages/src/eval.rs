@@ -1,0 +1,238 @@
+//! The `eval` stage: the paper's metrics for a set of predictions (a training cache written by
+//! `quantize` from any teacher or model) against ground truth from a manifest (depth, poses,
+//! intrinsics): per sample, monocular depth (AbsRel, delta < 1.25 after median and after IRLS
+//! scale), relative pose over all view pairs (RRA / RTA at 5, 15, 30 degrees, AUC@30, medians)
+//! and multi-view reconstruction (Umeyama Sim3 on valid correspondences, point-to-point ICP,
+//! accuracy / completion / normal consistency). Output `samples`: one row per sample
+//! (`schemas/eval.md`); the stage summary holds the means.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array};
+use arrow::datatypes::{DataType, Field, Schema};
+use nalgebra::Matrix4;
+use pipeline::dataset::Table;
+use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use rayon::prelude::*;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use crate::cache::{CacheReader, CachedSample};
+use crate::depthio::read_depth;
+use crate::manifest::{self, ManifestRow, PoseC2W};
+use crate::metrics::{frame_depth_metrics, reconstruction_metrics, relpose_metrics, DepthOptions, ScaleAlign};
+
+fn d_split() -> Option<String> {
+    Some("test".into())
+}
+fn d_icp() -> f64 {
+    0.1
+}
+fn d_max_points() -> usize {
+    20_000
+}
+
+/// Params of `eval`.
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct EvalParams {
+    /// Evaluate the samples of this split (`null` = all). Default `test`.
+    #[serde(default = "d_split")]
+    pub split: Option<String>,
+    /// ICP correspondence threshold in the ground truth's unit (0.1 m; 100 for DTU's mm).
+    #[serde(default = "d_icp")]
+    pub icp_threshold: f64,
+    /// Reconstruction uses at most this many correspondences per sample (every k-th valid
+    /// pixel, deterministic), since ICP and normals cost O(n log n). Default 20000.
+    #[serde(default = "d_max_points")]
+    pub max_points: usize,
+}
+
+pub struct Eval {
+    p: EvalParams,
+}
+
+impl TypedStage for Eval {
+    const KIND: &'static str = "eval";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Depth (AbsRel, delta<1.25; median and IRLS scale), relative pose (RRA/RTA/AUC) and reconstruction (Sim3 + ICP, accuracy / completion / normal consistency) of cached predictions against the manifest's ground truth, per sample.";
+    const INPUTS: &'static [InputSlot] = &[
+        InputSlot { name: "predictions", required: true, doc: "a training cache (`quantize`) of the model to evaluate" },
+        InputSlot { name: "ground_truth", required: true, doc: "a manifest with depth, poses and intrinsics" },
+    ];
+    type Params = EvalParams;
+    fn new(p: EvalParams) -> Result<Self, ParamError> {
+        if !(p.icp_threshold > 0.0) {
+            return Err(ParamError { path: vec!["icp_threshold".into()], msg: "must be positive".into() });
+        }
+        if p.max_points < 10 {
+            return Err(ParamError { path: vec!["max_points".into()], msg: "must be at least 10".into() });
+        }
+        Ok(Eval { p })
+    }
+}
+
+/// Metrics of one sample.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SampleEval {
+    pub sample_id: String,
+    pub dataset: String,
+    pub scene: String,
+    pub views: u32,
+    pub abs_rel_median: f64,
+    pub delta1_median: f64,
+    pub abs_rel_irls: f64,
+    pub delta1_irls: f64,
+    pub rra: [f64; 3],
+    pub rta: [f64; 3],
+    pub auc30: f64,
+    pub rot_err_median: f64,
+    pub trans_err_median: f64,
+    pub acc: f64,
+    pub comp: f64,
+    pub nc: f64,
+    pub points: u32,
+}
+
+fn m4(p: &PoseC2W) -> Matrix4<f64> {
+    Matrix4::new(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11], 0.0, 0.0, 0.0, 1.0)
+}
+
+fn apply(p: &PoseC2W, x: [f64; 3]) -> [f64; 3] {
+    [
+        p[0] * x[0] + p[1] * x[1] + p[2] * x[2] + p[3],
+        p[4] * x[0] + p[5] * x[1] + p[6] * x[2] + p[7],
+        p[8] * x[0] + p[9] * x[1] + p[10] * x[2] + p[11],
+    ]
+}
+
+/// Evaluates one cached sample against the manifest rows of its images.
+pub fn eval_sample(s: &CachedSample, by_image: &HashMap<String, ManifestRow>, icp_threshold: f64, max_points: usize) -> Result<SampleEval, String> {
+    let first = s.views.first().ok_or_else(|| format!("sample `{}` has no views", s.sample_id))?;
+    let mut out = SampleEval { sample_id: s.sample_id.clone(), dataset: first.meta.dataset.clone(), scene: first.meta.scene.clone(), views: s.views.len() as u32, ..Default::default() };
+    let (mut pred_w2c, mut gt_w2c) = (Vec::new(), Vec::new());
+    let (mut pred_pts, mut gt_pts, mut valid) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut d_med, mut d_irls, mut d_px) = ([0.0f64; 2], [0.0f64; 2], 0.0f64);
+    for v in &s.views {
+        let at = format!("sample `{}` view {} (`{}`)", s.sample_id, v.meta.view, v.meta.image);
+        let row = by_image.get(&v.meta.image).ok_or_else(|| format!("{at}: not in the ground-truth manifest"))?;
+        let k = row.intrinsics.ok_or_else(|| format!("{at}: ground truth has no intrinsics"))?;
+        let gpose = row.pose.ok_or_else(|| format!("{at}: ground truth has no pose"))?;
+        let d = read_depth(row.depth.as_deref().ok_or_else(|| format!("{at}: ground truth has no depth"))?).map_err(|e| format!("{at}: {e}"))?;
+        let (w, h) = (v.maps.width, v.maps.height);
+        if (d.width as usize, d.height as usize) != (w, h) {
+            return Err(format!("{at}: ground-truth depth is {}x{}, predictions {w}x{h} (evaluate at the ground truth's resolution)", d.width, d.height));
+        }
+        pred_w2c.push(m4(&v.meta.pose).try_inverse().ok_or_else(|| format!("{at}: singular predicted pose"))?);
+        gt_w2c.push(m4(&gpose).try_inverse().ok_or_else(|| format!("{at}: singular ground-truth pose"))?);
+        let mut pz = vec![0.0f64; w * h];
+        let mut gz = vec![0.0f64; w * h];
+        for i in 0..w * h {
+            let z = d.metres[i] as f64;
+            let ok = v.maps.mask[i] && z > 0.0;
+            if ok {
+                pz[i] = v.maps.local_points[i][2] as f64;
+                gz[i] = z;
+            }
+            let q = v.maps.local_points[i];
+            pred_pts.push(apply(&v.meta.pose, [q[0] as f64, q[1] as f64, q[2] as f64]));
+            let (u, r) = ((i % w) as f64, (i / w) as f64);
+            gt_pts.push(apply(&gpose, [(u - k.cx) / k.fx * z, (r - k.cy) / k.fy * z, z]));
+            valid.push(ok);
+        }
+        for (align, acc) in [(ScaleAlign::Median, &mut d_med), (ScaleAlign::Irls, &mut d_irls)] {
+            let f = frame_depth_metrics(&pz, &gz, &DepthOptions { align, max_depth: None, post_clip_max: None }).map_err(|e| format!("{at}: {e}"))?;
+            acc[0] += f.abs_rel * f.valid_pixels as f64;
+            acc[1] += f.delta[1] * f.valid_pixels as f64; // delta[1]: ratio < 1.25
+            if align == ScaleAlign::Median {
+                d_px += f.valid_pixels as f64;
+            }
+        }
+    }
+    (out.abs_rel_median, out.delta1_median) = (d_med[0] / d_px, d_med[1] / d_px);
+    (out.abs_rel_irls, out.delta1_irls) = (d_irls[0] / d_px, d_irls[1] / d_px);
+    let rp = relpose_metrics(&[pred_w2c], &[gt_w2c]).map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
+    (out.rra, out.rta, out.auc30) = (rp.rra, rp.rta, rp.auc[2]);
+    (out.rot_err_median, out.trans_err_median) = (rp.median_rot_err_deg, rp.median_trans_err_deg);
+    // Thin the correspondences to at most `max_points`, every k-th valid pixel.
+    let n_valid = valid.iter().filter(|&&b| b).count();
+    let stride = n_valid.div_ceil(max_points).max(1);
+    let mut seen = 0usize;
+    for v in valid.iter_mut() {
+        if *v {
+            *v = seen % stride == 0;
+            seen += 1;
+        }
+    }
+    out.points = valid.iter().filter(|&&b| b).count() as u32;
+    let r = reconstruction_metrics(&pred_pts, &gt_pts, &valid, icp_threshold).map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
+    (out.acc, out.comp, out.nc) = (r.metrics.acc, r.metrics.comp, r.metrics.nc);
+    Ok(out)
+}
+
+fn to_table(rows: &[SampleEval]) -> StageResult<Table> {
+    let f = |n: &str| Field::new(n, DataType::Float64, false);
+    let mut fields = vec![Field::new("sample_id", DataType::Utf8, false), Field::new("dataset", DataType::Utf8, false), Field::new("scene", DataType::Utf8, false), Field::new("views", DataType::UInt32, false)];
+    let names = ["abs_rel_median", "delta1_median", "abs_rel_irls", "delta1_irls", "rra5", "rra15", "rra30", "rta5", "rta15", "rta30", "auc30", "rot_err_median_deg", "trans_err_median_deg", "acc", "comp", "nc"];
+    fields.extend(names.iter().map(|n| f(n)));
+    fields.push(Field::new("points", DataType::UInt32, false));
+    let vals = |r: &SampleEval| -> [f64; 16] {
+        [r.abs_rel_median, r.delta1_median, r.abs_rel_irls, r.delta1_irls, r.rra[0], r.rra[1], r.rra[2], r.rta[0], r.rta[1], r.rta[2], r.auc30, r.rot_err_median, r.trans_err_median, r.acc, r.comp, r.nc]
+    };
+    let mut cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| &r.sample_id))),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| &r.dataset))),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| &r.scene))),
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.views))),
+    ];
+    for j in 0..names.len() {
+        cols.push(Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| vals(r)[j]))));
+    }
+    cols.push(Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.points))));
+    let b = RecordBatch::try_new(Arc::new(Schema::new(fields)), cols).map_err(|e| StageError::new(format!("eval table: {e}")))?;
+    Ok(Table::from_batch(b))
+}
+
+impl Stage for Eval {
+    fn outputs(&self) -> Vec<OutputDecl> {
+        vec![OutputDecl::new("samples", "one row per evaluated sample: depth, relative-pose and reconstruction metrics (schemas/eval.md)")]
+    }
+    fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
+        Ok(1)
+    }
+    fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
+        let cache = CacheReader::from_dataset(ctx.dataset("predictions")?).map_err(StageError::new)?;
+        let ids: Vec<String> = match &self.p.split {
+            Some(s) => cache.select(&format!("split = '{}'", s.replace('\'', "''"))).map_err(StageError::new)?,
+            None => cache.sample_ids().map(str::to_string).collect(),
+        };
+        let rows = manifest::read_input(ctx, "ground_truth", None)?;
+        let by_image: HashMap<String, ManifestRow> = rows.into_iter().map(|r| (r.image.clone(), r)).collect();
+        let bar = ctx.bar(ids.len() as u64, "samples");
+        let evals: Vec<SampleEval> = ids
+            .par_iter()
+            .map(|id| {
+                let s = cache.read_sample(id)?;
+                let e = eval_sample(&s, &by_image, self.p.icp_threshold, self.p.max_points);
+                bar.inc(1);
+                e
+            })
+            .collect::<Result<_, String>>()
+            .map_err(StageError::new)?;
+        bar.finish_and_clear();
+        let n = evals.len().max(1) as f64;
+        let mean = |f: &dyn Fn(&SampleEval) -> f64| evals.iter().map(f).sum::<f64>() / n;
+        let mut out = PartOutput::default();
+        out.summary = json!({
+            "samples": evals.len(),
+            "abs_rel_median": mean(&|e| e.abs_rel_median), "delta1_median": mean(&|e| e.delta1_median),
+            "abs_rel_irls": mean(&|e| e.abs_rel_irls), "delta1_irls": mean(&|e| e.delta1_irls),
+            "rra30": mean(&|e| e.rra[2]), "rta30": mean(&|e| e.rta[2]), "auc30": mean(&|e| e.auc30),
+            "acc": mean(&|e| e.acc), "comp": mean(&|e| e.comp), "nc": mean(&|e| e.nc),
+        });
+        out.tables.insert("samples".into(), to_table(&evals)?);
+        Ok(out)
+    }
+}
