@@ -70,3 +70,19 @@ stages:
     with:
       split: test
       icp_threshold: 0.1
+  # The tiny student distilled from the cache on the CPU: AdamW, warmup + cosine, clipping;
+  # checkpoints every 25 steps (a killed run resumes there); `ott3r query recipes/demo.yaml
+  # "SELECT step, total, val_total FROM train"` shows the curve.
+  train:
+    kind: train
+    inputs: {cache: cache}
+    with:
+      model: tiny
+      steps: 100
+      warmup_steps: 10
+      lr: 0.001
+      min_lr: 0.0001
+      views: 4
+      checkpoint_every: 25
+      val_every: 25
+      val_samples: 2

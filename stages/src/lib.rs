@@ -23,6 +23,7 @@ pub mod sampling;
 pub mod synthetic;
 pub mod teacher;
 pub mod teacher_pi3;
+pub mod train;
 pub mod views;
 
 use pipeline::Registry;
@@ -37,7 +38,8 @@ pub fn registry() -> Registry {
         .register::<teacher::Teacher>()
         .register::<filter::Filter>()
         .register::<cache::Quantize>()
-        .register::<eval::Eval>();
+        .register::<eval::Eval>()
+        .register::<train::Train>();
     r
 }
 

@@ -13,7 +13,7 @@ use pipeline::dataset::{read_commit, Dataset};
 use pipeline::store::Store;
 
 fn small(work: &std::path::Path) -> Vec<String> {
-    ["synthetic.frames=16", "synthetic.width=64", "synthetic.height=48", "sample.views=4"]
+    ["synthetic.frames=16", "synthetic.width=70", "synthetic.height=42", "sample.views=4", "train.steps=2", "train.warmup_steps=1", "train.views=3"]
         .iter()
         .map(|s| s.to_string())
         .chain([format!("workdir={}", work.display())])
@@ -103,7 +103,7 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
     let arrays = ott3r_stages::npz::read_npz(&std::fs::read(&npz).unwrap()).unwrap();
     let names: Vec<&str> = arrays.iter().map(|a| a.name.as_str()).collect();
     assert_eq!(names, ["local_points", "conf", "mask", "camera_poses", "intrinsics"]);
-    assert_eq!(arrays[0].shape, vec![4, 48, 64, 3]);
+    assert_eq!(arrays[0].shape, vec![4, 42, 70, 3]);
     assert_eq!(arrays[2].data.iter().filter(|&&b| b == 1).count(), valid);
     let pose0: Vec<f64> = arrays[3].data.chunks_exact(8).take(12).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
     assert_eq!(pose0, sample.views[0].meta.pose.to_vec());
@@ -118,7 +118,7 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
     assert!(stderr(&o).contains("has no sample `no/such/0000`"), "{}", stderr(&o));
 
     // `eval` of the ground-truth cache against the ground truth: the upper bound, off only by
-    // the cache's quantization (< 5e-4 relative). Normal consistency is the loosest: at 64x48
+    // the cache's quantization (< 5e-4 relative). Normal consistency is the loosest: at 70x42
     // a sample has ~540 points, and 30-NN PCA normals of neighbourhoods that straddle two
     // surfaces flip under tiny perturbations (0.95-0.99997 seen here).
     let q = run(&["query", demo, "SELECT count(*) AS n, max(abs_rel_median) < 0.001 AS depth_ok, min(delta1_median) AS d1, min(rra5) AS rra5, min(rta5) AS rta5, max(acc) < 0.01 AS acc_ok, max(comp) < 0.01 AS comp_ok, min(nc) > 0.9 AS nc_ok FROM eval", "--format", "csv"]);
@@ -126,5 +126,5 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
 
     // A stricter filter reruns filter and cache, not the teacher.
     let rep = run(&["run", demo, "--json", "--set", "filter.conf_threshold=0.5", "--set", "filter.edge=depth_normal"]);
-    assert_eq!(ran(&rep), vec!["filter", "cache", "eval"]);
+    assert_eq!(ran(&rep), vec!["filter", "cache", "eval", "train"]);
 }

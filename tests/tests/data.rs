@@ -132,11 +132,11 @@ fn demo_recipe_synthetic_to_samples() {
     let wd = format!("workdir={}", work.display());
     let demo = repo_root().join("recipes/demo.yaml");
     let demo = demo.to_str().unwrap();
-    let small = ["--set", &wd, "--set", "synthetic.frames=16", "--set", "synthetic.width=64", "--set", "synthetic.height=48"];
+    let small = ["--set", &wd, "--set", "synthetic.frames=16", "--set", "synthetic.width=70", "--set", "synthetic.height=42", "--set", "train.steps=2", "--set", "train.warmup_steps=1"];
     let mut args = vec!["run", demo, "--json"];
     args.extend_from_slice(&small);
     let rep = ok(ott3r(d.path(), &args));
-    assert_eq!(ran(&rep), vec!["synthetic", "ingest", "distill", "sample", "teacher", "filter", "cache", "eval"]);
+    assert_eq!(ran(&rep), vec!["synthetic", "ingest", "distill", "sample", "teacher", "filter", "cache", "eval", "train"]);
     assert_eq!(parts_run(&rep, "synthetic"), Some(4));
     let again = ok(ott3r(d.path(), &args));
     assert!(ran(&again).is_empty(), "second run does nothing");
@@ -148,7 +148,7 @@ fn demo_recipe_synthetic_to_samples() {
     };
     assert_eq!(
         q("SELECT scene, split, count(*) AS n, min(width) AS w, min(height) AS h FROM ingest GROUP BY scene, split ORDER BY scene"),
-        "scene,split,n,w,h\nobject001,train,16,64,48\nobject003,test,16,64,48\nroom000,train,16,64,48\nroom002,train,16,64,48\n"
+        "scene,split,n,w,h\nobject001,train,16,70,42\nobject003,test,16,70,42\nroom000,train,16,70,42\nroom002,train,16,70,42\n"
     );
     // 16 frames, views 8, max_samples 4: floor(16/8) = 2 samples per scene, alternating.
     assert_eq!(q("SELECT strategy, count(*) AS n FROM sample GROUP BY strategy ORDER BY strategy"), "strategy,n\nstrided,4\ntemporal,4\n");
@@ -160,7 +160,7 @@ fn demo_recipe_synthetic_to_samples() {
         assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
         let npy = std::fs::read(depth).unwrap();
         assert_eq!(&npy[..6], b"\x93NUMPY");
-        assert_eq!(npy.len(), 128 + 64 * 48 * 4, "128-byte npy header + float32 H x W");
+        assert_eq!(npy.len(), 128 + 70 * 42 * 4, "128-byte npy header + float32 H x W");
     }
     // The per-scene CSVs synthetic writes ingest like any user's CSVs.
     let (d2, _) = recipe_dir(&format!(

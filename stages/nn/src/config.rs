@@ -411,12 +411,8 @@ impl Pi3Config {
                 self.decoder.blocks.depth
             ));
         }
-        let (e, d) = (self.encoder.blocks.embed_dim, self.decoder.blocks.embed_dim);
-        if e != d {
-            return Err(format!(
-                "decoder embed_dim {d} must equal encoder embed_dim {e} (no projection between them)"
-            ));
-        }
+        // Unequal encoder and decoder widths get an `encoder_proj` Linear (the students).
+        let d = self.decoder.blocks.embed_dim;
         if self.head_decoders.in_dim != 2 * d {
             return Err(format!(
                 "head_decoders.in_dim {} must be 2 × decoder embed_dim = {}",

@@ -108,8 +108,11 @@ fn partial_json_defaults_to_released_values() {
     expected.decoder.blocks.depth = 4;
     assert_eq!(c, expected);
     assert_eq!(Pi3Config::from_json_str("{}").unwrap(), Pi3Config::pi3());
-    let err = Pi3Config::from_json_str(r#"{"decoder": {"embed_dim": 512}}"#).unwrap_err();
-    assert!(err.contains("must equal encoder embed_dim"), "{err}");
+    // A narrower decoder gets an encoder projection and a matching head-decoder input.
+    let c = Pi3Config::from_json_str(r#"{"decoder": {"embed_dim": 512}}"#).unwrap();
+    assert_eq!(c.head_decoders.in_dim, 1024);
+    let err = Pi3Config::from_json_str(r#"{"head_decoders": {"in_dim": 7}}"#).unwrap_err();
+    assert!(err.contains("in_dim 7 must be 2"), "{err}");
 }
 
 /// The released model asks for exactly the state-dict entries of full_checkpoint_keys.txt

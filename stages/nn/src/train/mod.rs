@@ -1,0 +1,357 @@
+//! Training loop for the OTT3R students: forward, [`ott3r_loss`], backward per micro-batch,
+//! gradient averaging, global-norm clipping, AdamW, a warmup + cosine schedule, and
+//! checkpoints that resume bit-exactly.
+//!
+//! The model lives on the autodiff CPU device (`Device::flex().autodiff()`); the optimizer
+//! works on host `f32` copies of the parameters (see [`optimizer`]), which are written back
+//! into the model after each update. Parameters are addressed in burn's module-visit order and
+//! named with the reference's state-dict keys (see [`params`]), so weights and optimizer state
+//! are saved as safetensors under those names and `load_pi3` reads the weights back.
+//!
+//! One optimizer step over micro-batches `x_1 … x_K` (each a mean loss over its own batch):
+//!
+//! ```text
+//! g      = (1/K) Σ_k ∇ L(x_k)                      (gradient accumulation, averaged)
+//! ‖g‖    = √(Σ g²)  over all parameters            (reported as StepStats::grad_norm)
+//! g      ← g · min(1, clip / (‖g‖ + 1e-6))
+//! θ      ← AdamW(θ, g, lr_at(step))
+//! ```
+//!
+//! A batch with a non-finite value, a non-finite loss or a non-finite gradient is an error
+//! naming the step; the trainer is then unchanged (the update is the last thing a step does).
+
+mod batch;
+pub mod checkpoint;
+pub mod optimizer;
+pub mod params;
+mod schedule;
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use burn::module::Module;
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+pub use batch::Batch;
+pub use schedule::lr_at;
+
+use crate::config::Pi3Config;
+use crate::host::{HostError, HostOutput};
+use crate::loss::{ott3r_loss, LossWeights, StudentPrediction};
+use crate::model::Pi3;
+use crate::safetensors::SafetensorsError;
+use crate::weights::{LoadError, ParamBuilder};
+use optimizer::{AdamW, AdamWStep};
+use params::{HostParams, ParamLayout};
+
+/// Optimisation hyperparameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Peak learning rate (end of warmup), e.g. 1e-4.
+    pub lr: f64,
+    /// Floor of the cosine decay, e.g. 1e-5.
+    pub min_lr: f64,
+    /// Optimizer steps of linear warmup (see [`lr_at`]).
+    pub warmup_steps: usize,
+    /// Step at which the cosine reaches `min_lr`.
+    pub total_steps: usize,
+    /// AdamW decoupled weight decay, e.g. 0.01.
+    pub weight_decay: f64,
+    /// Adam (β1, β2), e.g. (0.9, 0.95).
+    pub betas: (f64, f64),
+    /// Adam ε, e.g. 1e-8.
+    pub eps: f64,
+    /// Maximum global L2 norm of the (accumulated) gradient, e.g. 1.0.
+    pub grad_clip: f64,
+    /// Micro-batches per optimizer step (documentation for callers: [`Trainer::step`] averages
+    /// over however many micro-batches it is given).
+    pub accumulation: usize,
+    /// Loss term weights.
+    pub loss: LossWeights,
+}
+
+impl Default for TrainConfig {
+    /// lr 1e-4 → 1e-5, 1000 warmup of 100 000 steps, AdamW (0.9, 0.95), wd 0.01, ε 1e-8,
+    /// clip 1.0, no accumulation, OTT3R base loss weights.
+    fn default() -> Self {
+        Self {
+            lr: 1e-4,
+            min_lr: 1e-5,
+            warmup_steps: 1000,
+            total_steps: 100_000,
+            weight_decay: 0.01,
+            betas: (0.9, 0.95),
+            eps: 1e-8,
+            grad_clip: 1.0,
+            accumulation: 1,
+            loss: LossWeights::ott3r_base(),
+        }
+    }
+}
+
+/// What one optimizer step did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepStats {
+    /// Index of this step (0-based: the number of steps done before it).
+    pub step: usize,
+    /// Learning rate used, [`lr_at`]`(cfg, step)`.
+    pub lr: f64,
+    /// Global L2 norm of the averaged gradient, before clipping.
+    pub grad_norm: f64,
+    /// [`crate::loss::LossTerms::scalars`], averaged over the micro-batches.
+    pub terms: Vec<(&'static str, f64)>,
+}
+
+impl StepStats {
+    /// The averaged total loss.
+    pub fn total(&self) -> f64 {
+        self.terms.iter().find(|(n, _)| *n == "total").map_or(f64::NAN, |t| t.1)
+    }
+}
+
+/// Why training could not proceed.
+#[derive(Debug, Error)]
+pub enum TrainError {
+    #[error("step {step}: no micro-batches given")]
+    NoMicroBatches { step: usize },
+    #[error("step {step}, micro-batch {micro}: invalid batch: {reason}")]
+    Batch { step: usize, micro: usize, reason: String },
+    #[error("step {step}, micro-batch {micro}: loss term `{term}` is {value}; no update was made")]
+    NonFiniteLoss { step: usize, micro: usize, term: &'static str, value: f64 },
+    #[error("step {step}: the gradient of `{param}` is not finite (global norm {norm}); no update was made")]
+    NonFiniteGradient { step: usize, param: String, norm: f64 },
+    #[error("invalid Pi3 configuration: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Load(#[from] LoadError),
+    #[error(transparent)]
+    Safetensors(#[from] SafetensorsError),
+    #[error("{}: {source}", .path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("checkpoint {}: {reason}", .path.display())]
+    Checkpoint { path: PathBuf, reason: String },
+}
+
+impl From<HostError> for TrainError {
+    fn from(e: HostError) -> Self {
+        TrainError::Batch { step: 0, micro: 0, reason: e.to_string() }
+    }
+}
+
+/// Serialises seeding the CPU backend's (process-global) RNG with drawing the initial weights,
+/// so that two trainers created concurrently in this process still get seed-determined weights.
+static INIT_LOCK: Mutex<()> = Mutex::new(());
+
+/// A student model under training with its optimizer state.
+pub struct Trainer {
+    model_config: Pi3Config,
+    cfg: TrainConfig,
+    device: Device,
+    model: Pi3,
+    layout: ParamLayout,
+    /// Host copy of the parameters (visit order, model layout), always equal to the model's.
+    params: Vec<Vec<f32>>,
+    opt: AdamW,
+}
+
+impl Trainer {
+    /// Fresh weights (the modules' initialisers), determined by `seed`.
+    ///
+    /// The CPU backend's RNG is process-global: the weights depend only on `seed` as long as no
+    /// other code in the process draws random tensors on it concurrently (trainers themselves are
+    /// serialised).
+    ///
+    /// # Panics
+    /// If `model` is inconsistent (the module constructors panic naming the mismatch).
+    /// [`Pi3Config::validate`] is not called: it currently rejects the students' `encoder_proj`
+    /// (encoder width ≠ decoder width), which the model supports.
+    pub fn new(model: &Pi3Config, cfg: TrainConfig, seed: u64) -> Self {
+        let device = Device::flex().autodiff();
+        let (net, params) = {
+            let _guard = INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+            device.seed(seed);
+            let net = Pi3::new(model, &device);
+            // Initialise every lazy parameter now, in visit order, while the seed holds.
+            let params = HostParams::read(&net).values;
+            (net, params)
+        };
+        Self::assemble(model, cfg, device, net, params, None)
+    }
+
+    /// Start from the weights of a safetensors state dict (reference names; every tensor of the
+    /// model must be present, see [`crate::load_pi3`]), with fresh optimizer state.
+    pub fn from_weights(model: &Pi3Config, weights: &Path, cfg: TrainConfig) -> Result<Self, TrainError> {
+        let device = Device::flex().autodiff();
+        let file = crate::safetensors::SafeTensors::read(weights)?;
+        let mut b = ParamBuilder::from_safetensors(&file, &device);
+        let net = Pi3::build(model, &mut b);
+        b.finish()?;
+        let params = HostParams::read(&net).values;
+        Ok(Self::assemble(model, cfg, device, net, params, None))
+    }
+
+    fn assemble(
+        model_config: &Pi3Config,
+        cfg: TrainConfig,
+        device: Device,
+        model: Pi3,
+        params: Vec<Vec<f32>>,
+        opt: Option<AdamW>,
+    ) -> Self {
+        let layout = ParamLayout::discover(model_config);
+        assert_eq!(layout.slots.len(), params.len(), "parameter layout and model disagree");
+        let opt = opt.unwrap_or_else(|| AdamW::new(params.iter().map(Vec::len)));
+        Self { model_config: model_config.clone(), cfg, device, model, layout, params, opt }
+    }
+
+    /// Optimizer steps done so far.
+    pub fn steps_done(&self) -> usize {
+        self.opt.steps
+    }
+
+    /// The training configuration.
+    pub fn config(&self) -> &TrainConfig {
+        &self.cfg
+    }
+
+    /// The model (on the autodiff device).
+    pub fn model(&self) -> &Pi3 {
+        &self.model
+    }
+
+    /// `(state-dict name, values in the state-dict layout)` of every trainable parameter.
+    pub fn named_params(&self) -> Vec<(String, Vec<f32>)> {
+        self.layout
+            .slots
+            .iter()
+            .zip(&self.params)
+            .map(|(s, v)| (s.name.clone(), s.to_file(v)))
+            .collect()
+    }
+
+    fn check(&self, micro: &[Batch]) -> Result<(), TrainError> {
+        let step = self.steps_done();
+        for (k, b) in micro.iter().enumerate() {
+            if let Some(reason) = b.problem(self.model_config.patch_size) {
+                return Err(TrainError::Batch { step, micro: k, reason });
+            }
+        }
+        Ok(())
+    }
+
+    /// One optimizer step over `micro` (see the module docs); `step` counts up by one.
+    pub fn step(&mut self, micro: &[Batch]) -> Result<StepStats, TrainError> {
+        let step = self.steps_done();
+        if micro.is_empty() {
+            return Err(TrainError::NoMicroBatches { step });
+        }
+        self.check(micro)?;
+        let k = micro.len();
+        let mut grads: Vec<Vec<f32>> = Vec::new();
+        let mut sums: Vec<(&'static str, f64)> = Vec::new();
+        for (i, b) in micro.iter().enumerate() {
+            let out = self.model.forward(b.imgs_tensor(&self.device));
+            let pred = StudentPrediction {
+                local_points: out.local_points,
+                conf: out.conf,
+                camera_poses: out.camera_poses,
+            };
+            let terms = ott3r_loss(&pred, &b.target(&self.device), &self.cfg.loss);
+            let scalars = terms.scalars();
+            if let Some(&(term, value)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
+                return Err(TrainError::NonFiniteLoss { step, micro: i, term, value });
+            }
+            let g = HostParams::grads(&self.model, &terms.total.backward());
+            if i == 0 {
+                grads = g;
+                sums = scalars;
+            } else {
+                for (a, g) in grads.iter_mut().zip(&g) {
+                    a.iter_mut().zip(g).for_each(|(a, g)| *a += *g);
+                }
+                sums.iter_mut().zip(&scalars).for_each(|(a, s)| a.1 += s.1);
+            }
+        }
+        if k > 1 {
+            let kf = k as f64;
+            grads
+                .iter_mut()
+                .flat_map(|g| g.iter_mut())
+                .for_each(|g| *g = (f64::from(*g) / kf) as f32);
+            sums.iter_mut().for_each(|s| s.1 /= kf);
+        }
+        let grad_norm = optimizer::global_norm(&grads);
+        if !grad_norm.is_finite() {
+            let bad = grads.iter().position(|g| g.iter().any(|x| !x.is_finite()));
+            let param = bad.map_or_else(|| "<sum of squares overflowed>".to_string(), |i| {
+                self.layout.slots[i].name.clone()
+            });
+            return Err(TrainError::NonFiniteGradient { step, param, norm: grad_norm });
+        }
+        optimizer::clip(&mut grads, grad_norm, self.cfg.grad_clip);
+        let lr = lr_at(&self.cfg, step);
+        let hyper = AdamWStep {
+            lr,
+            beta1: self.cfg.betas.0,
+            beta2: self.cfg.betas.1,
+            eps: self.cfg.eps,
+            weight_decay: self.cfg.weight_decay,
+        };
+        self.opt.update(&mut self.params, &grads, hyper);
+        let model = self.model.clone();
+        self.model = params::write_params(model, &self.params);
+        Ok(StepStats { step, lr, grad_norm, terms: sums })
+    }
+
+    /// The loss terms of the current model on `batch`, without gradients or an update.
+    pub fn eval_loss(&self, batch: &Batch) -> Result<Vec<(&'static str, f64)>, TrainError> {
+        self.check(std::slice::from_ref(batch))?;
+        let device = Device::flex();
+        let out = self.model.valid().forward(batch.imgs_tensor(&device));
+        let pred = StudentPrediction {
+            local_points: out.local_points,
+            conf: out.conf,
+            camera_poses: out.camera_poses,
+        };
+        let scalars = ott3r_loss(&pred, &batch.target(&device), &self.cfg.loss).scalars();
+        if let Some(&(term, value)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
+            return Err(TrainError::NonFiniteLoss { step: self.steps_done(), micro: 0, term, value });
+        }
+        Ok(scalars)
+    }
+
+    /// The current model's outputs on `batch.imgs` (teacher fields unused but checked).
+    pub fn predict(&self, batch: &Batch) -> Result<HostOutput, TrainError> {
+        self.check(std::slice::from_ref(batch))?;
+        Ok(self
+            .model
+            .valid()
+            .forward_host(batch.imgs.clone(), batch.b, batch.n, batch.h, batch.w)?)
+    }
+
+    /// Write the student's weights as F32 safetensors with the reference's names (parameters and
+    /// the `image_mean` / `image_std` buffers), loadable by [`crate::load_pi3`]. Written to a
+    /// temporary name and renamed, so `path` is either the old or the new file.
+    pub fn save_weights(&self, path: &Path) -> Result<(), TrainError> {
+        checkpoint::write_atomic(path, &checkpoint::weights_bytes(self)?)
+    }
+
+    /// Save weights, optimizer state and step into the directory `dir`; see [`checkpoint`] for
+    /// the layout and the crash safety.
+    pub fn save_checkpoint(&self, dir: &Path) -> Result<(), TrainError> {
+        checkpoint::save(self, dir)
+    }
+
+    /// Resume from [`Trainer::save_checkpoint`]'s directory. `model` must be the configuration
+    /// the checkpoint was written with; `cfg` is used as given (pass the saved one for an exact
+    /// resume; it is recorded in the checkpoint's `state.json`).
+    pub fn load_checkpoint(model: &Pi3Config, cfg: TrainConfig, dir: &Path) -> Result<Self, TrainError> {
+        checkpoint::load(model, cfg, dir)
+    }
+}

@@ -1,0 +1,346 @@
+//! The training loop: schedule, loss decrease, clipping, accumulation, exact resume, weight
+//! round trip, and refusal of non-finite batches. A very small student (2 views at 28 x 42
+//! pixels) and a fabricated teacher: a tilted plane seen by two cameras with known poses.
+#![cfg(feature = "autodiff")]
+
+use std::path::PathBuf;
+
+use burn::tensor::Device;
+use ott3r_nn::loss::LossWeights;
+use ott3r_nn::train::{lr_at, Batch, TrainConfig, TrainError, Trainer};
+use ott3r_nn::{load_pi3, Pi3Config};
+
+const H: usize = 28;
+const W: usize = 42;
+const N: usize = 2;
+
+/// `student_tiny` with shallower stacks and the decoder at the encoder's width (96, so no
+/// `encoder_proj`: `Pi3Config::validate`, which `load_pi3` calls, rejects differing widths),
+/// so a step takes milliseconds.
+fn model() -> Pi3Config {
+    let mut c = Pi3Config::student_tiny();
+    c.encoder.blocks.depth = 2;
+    c.decoder.blocks.depth = 2;
+    c.decoder.blocks.embed_dim = 96;
+    c.head_decoders.in_dim = 192;
+    c.head_decoders.blocks.depth = 1;
+    c
+}
+
+/// `student_tiny` itself (with `encoder_proj`), shallower.
+fn model_with_proj() -> Pi3Config {
+    let mut c = Pi3Config::student_tiny();
+    c.encoder.blocks.depth = 2;
+    c.decoder.blocks.depth = 2;
+    c.head_decoders.blocks.depth = 1;
+    c
+}
+
+fn cfg() -> TrainConfig {
+    TrainConfig {
+        lr: 1e-3,
+        min_lr: 1e-4,
+        warmup_steps: 2,
+        total_steps: 30,
+        weight_decay: 0.01,
+        betas: (0.9, 0.95),
+        eps: 1e-8,
+        grad_clip: 1.0,
+        accumulation: 1,
+        loss: LossWeights::ott3r_base(),
+    }
+}
+
+/// One sample: two views of the plane `z = d + tilt · x` (camera 0 frame), camera 1 shifted by
+/// `baseline` along x and yawed slightly; images are a smooth function of depth and pixel.
+/// A few pixels are invalid (NaN points there, as the teacher cache stores them).
+fn sample(d: f32, tilt: f32, baseline: f32) -> Batch {
+    let f = 30.0f32;
+    let (cx, cy) = (W as f32 / 2.0, H as f32 / 2.0);
+    let mut imgs = vec![0.0; N * 3 * H * W];
+    let mut pts = vec![0.0; N * H * W * 3];
+    let mut conf = vec![0.0; N * H * W];
+    let mut mask = vec![true; N * H * W];
+    let mut poses = vec![0.0; N * 16];
+    for v in 0..N {
+        let yaw = 0.05 * v as f32;
+        let (s, c) = yaw.sin_cos();
+        let t = [baseline * v as f32, 0.0, 0.0];
+        let r = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]];
+        for i in 0..3 {
+            for j in 0..3 {
+                poses[v * 16 + i * 4 + j] = r[i][j];
+            }
+            poses[v * 16 + i * 4 + 3] = t[i];
+        }
+        poses[v * 16 + 15] = 1.0;
+        for y in 0..H {
+            for x in 0..W {
+                let p = (v * H + y) * W + x;
+                let (rx, ry) = ((x as f32 - cx) / f, (y as f32 - cy) / f);
+                // Depth along the ray where it meets the plane (approximately, per view).
+                let z = d / (1.0 - tilt * rx) + 0.1 * v as f32;
+                pts[3 * p..3 * p + 3].copy_from_slice(&[rx * z, ry * z, z]);
+                conf[p] = 0.5 + 0.4 * ((x + y) % 5) as f32 / 5.0;
+                for ch in 0..3 {
+                    let val = 0.5 + 0.4 * ((z * (ch + 1) as f32).sin() * (rx * 3.0 + ch as f32).cos());
+                    imgs[((v * 3 + ch) * H + y) * W + x] = val;
+                }
+                if (x * 7 + y * 3 + v) % 37 == 0 {
+                    mask[p] = false;
+                    pts[3 * p..3 * p + 3].copy_from_slice(&[f32::NAN; 3]);
+                }
+            }
+        }
+    }
+    Batch { b: 1, n: N, h: H, w: W, imgs, local_points: pts, conf, mask, poses }
+}
+
+/// Samples stacked along B.
+fn stack(parts: &[Batch]) -> Batch {
+    let mut out = parts[0].clone();
+    out.b = parts.len();
+    for p in &parts[1..] {
+        out.imgs.extend_from_slice(&p.imgs);
+        out.local_points.extend_from_slice(&p.local_points);
+        out.conf.extend_from_slice(&p.conf);
+        out.mask.extend_from_slice(&p.mask);
+        out.poses.extend_from_slice(&p.poses);
+    }
+    out
+}
+
+fn total(terms: &[(&'static str, f64)]) -> f64 {
+    terms.iter().find(|t| t.0 == "total").unwrap().1
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("ott3r-train-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn flat(t: &Trainer) -> Vec<f32> {
+    t.named_params().into_iter().flat_map(|(_, v)| v).collect()
+}
+
+#[test]
+fn lr_schedule() {
+    let c = TrainConfig { lr: 1e-3, min_lr: 1e-5, warmup_steps: 4, total_steps: 14, ..cfg() };
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-15 * b.abs().max(1e-300);
+    // Warmup: lr · (s + 1) / W.
+    assert!(close(lr_at(&c, 0), 0.25e-3));
+    assert!(close(lr_at(&c, 1), 0.5e-3));
+    assert!(close(lr_at(&c, 3), 1e-3));
+    // Cosine: peak at W, half-way at (W + T) / 2, floor at T and after.
+    assert!(close(lr_at(&c, 4), 1e-3));
+    assert!(close(lr_at(&c, 9), 1e-5 + (1e-3 - 1e-5) * 0.5));
+    assert!(close(lr_at(&c, 14), 1e-5));
+    assert!(close(lr_at(&c, 100), 1e-5));
+    // Monotone decay after warmup.
+    for s in 4..14 {
+        assert!(lr_at(&c, s + 1) < lr_at(&c, s));
+    }
+    // No warmup: the first step already uses the peak.
+    let c0 = TrainConfig { warmup_steps: 0, ..c };
+    assert!(close(lr_at(&c0, 0), 1e-3));
+}
+
+#[test]
+fn fresh_weights_follow_the_seed() {
+    let a = flat(&Trainer::new(&model(), cfg(), 7));
+    let b = flat(&Trainer::new(&model(), cfg(), 7));
+    let c = flat(&Trainer::new(&model(), cfg(), 8));
+    assert_eq!(a, b);
+    assert_ne!(a, c);
+}
+
+#[test]
+fn loss_decreases_on_a_fixed_batch() {
+    let batch = sample(2.0, 0.3, 0.2);
+    let c = TrainConfig { warmup_steps: 3, total_steps: 30, min_lr: 1e-3, ..cfg() };
+    let mut t = Trainer::new(&model(), c, 1);
+    let first = t.step(std::slice::from_ref(&batch)).unwrap();
+    for _ in 1..30 {
+        let s = t.step(std::slice::from_ref(&batch)).unwrap();
+        assert!(s.total().is_finite() && s.grad_norm.is_finite());
+    }
+    assert_eq!(t.steps_done(), 30);
+    let last = total(&t.eval_loss(&batch).unwrap());
+    println!("total loss: step 0 {} -> after 30 steps {last}", first.total());
+    assert!(last < 0.7 * first.total(), "{} -> {last}", first.total());
+}
+
+/// With ε ≫ |g| the first AdamW update is `u = −lr · g / (|g| + ε)` (wd 0), so
+/// `‖u‖ ≤ lr · ‖g_clipped‖ / ε ≤ lr · clip / ε`.
+#[test]
+fn gradient_clipping_bounds_the_update() {
+    let batch = sample(2.0, 0.3, 0.2);
+    let base = TrainConfig { warmup_steps: 0, weight_decay: 0.0, eps: 1.0, ..cfg() };
+    let run = |clip: f64| {
+        let mut t = Trainer::new(&model(), TrainConfig { grad_clip: clip, ..base.clone() }, 3);
+        let before = flat(&t);
+        let s = t.step(std::slice::from_ref(&batch)).unwrap();
+        let du = flat(&t)
+            .iter()
+            .zip(&before)
+            .map(|(a, b)| f64::from(a - b).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        (s.grad_norm, du)
+    };
+    let clip = 1e-4;
+    let (norm, du) = run(clip);
+    let (norm_free, du_free) = run(1e9);
+    println!("grad norm {norm}, clipped update {du}, unclipped update {du_free}");
+    assert_eq!(norm, norm_free, "grad_norm is reported before clipping");
+    assert!(norm > 100.0 * clip);
+    let bound = base.lr * clip / base.eps;
+    // f32 rounding of the parameters (|p| ≤ a few) adds at most ~1e-7 per changed entry.
+    assert!(du <= bound * 1.05, "update {du} exceeds lr·clip/eps = {bound}");
+    assert!(du >= 0.5 * bound, "update {du} far below the bound {bound}: clipping too strong?");
+    assert!(du_free > 10.0 * du);
+}
+
+/// Two micro-batches of B = 1 against one batch of B = 2 of the same samples. Every loss term
+/// is a per-sample quantity averaged over the batch *when the samples have the same number of
+/// valid pixels* (as here), except the confidence loss's BCE weight, a batch statistic; so the
+/// averaged gradients agree up to float rounding with confidence weight 0. The update is
+/// compared in the near-linear AdamW regime (ε ≫ |g|, wd 0) so it is proportional to g.
+#[test]
+fn accumulation_matches_the_big_batch() {
+    let a = sample(2.0, 0.3, 0.2);
+    let b = sample(3.0, -0.2, 0.3);
+    assert_eq!(a.mask.iter().filter(|m| **m).count(), b.mask.iter().filter(|m| **m).count());
+    let loss = LossWeights { confidence: 0.0, ..LossWeights::ott3r_base() };
+    let c = TrainConfig { warmup_steps: 0, weight_decay: 0.0, eps: 1.0, grad_clip: 1e9, loss, ..cfg() };
+    let mut t1 = Trainer::new(&model(), c.clone(), 5);
+    let mut t2 = Trainer::new(&model(), TrainConfig { accumulation: 2, ..c }, 5);
+    let p0 = flat(&t1);
+    let s1 = t1.step(&[stack(&[a.clone(), b.clone()])]).unwrap();
+    let s2 = t2.step(&[a, b]).unwrap();
+    let (u1, u2): (Vec<f64>, Vec<f64>) = flat(&t1)
+        .iter()
+        .zip(flat(&t2))
+        .zip(&p0)
+        .map(|((x, y), p)| (f64::from(x - p), f64::from(y - p)))
+        .unzip();
+    let max_u = u1.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    let max_d = u1.iter().zip(&u2).fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+    let rel_norm = (s1.grad_norm - s2.grad_norm).abs() / s1.grad_norm;
+    println!(
+        "total {} vs {}, grad norm {} vs {} (rel {rel_norm:e}), max |Δupdate| {max_d:e} of max |update| {max_u:e}",
+        s1.total(), s2.total(), s1.grad_norm, s2.grad_norm
+    );
+    assert!((s1.total() - s2.total()).abs() <= 1e-5 * s1.total());
+    assert!(rel_norm <= 1e-4);
+    assert!(max_d <= 1e-3 * max_u);
+}
+
+#[test]
+fn resume_is_exact() {
+    let batches = [sample(2.0, 0.3, 0.2), sample(3.0, -0.2, 0.3), sample(2.5, 0.1, 0.25)];
+    let c = TrainConfig { warmup_steps: 2, total_steps: 6, ..cfg() };
+    let mb = |i: usize| std::slice::from_ref(&batches[i % 3]).to_vec();
+
+    let mut straight = Trainer::new(&model(), c.clone(), 11);
+    let s_all: Vec<_> = (0..6).map(|i| straight.step(&mb(i)).unwrap()).collect();
+
+    let dir = tmp("resume").join("ckpt");
+    let mut first = Trainer::new(&model(), c.clone(), 11);
+    for i in 0..3 {
+        first.step(&mb(i)).unwrap();
+    }
+    first.save_checkpoint(&dir).unwrap();
+    // Saving twice replaces the checkpoint in place.
+    first.save_checkpoint(&dir).unwrap();
+    drop(first);
+    let mut resumed = Trainer::load_checkpoint(&model(), c, &dir).unwrap();
+    assert_eq!(resumed.steps_done(), 3);
+    let s_res: Vec<_> = (3..6).map(|i| resumed.step(&mb(i)).unwrap()).collect();
+
+    for (a, b) in s_all[3..].iter().zip(&s_res) {
+        println!("step {}: total {} vs {}", a.step, a.total(), b.total());
+        assert_eq!(a, b, "step {} differs after resume", a.step);
+    }
+    let (pa, pb) = (flat(&straight), flat(&resumed));
+    let max = pa.iter().zip(&pb).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+    println!("max |Δweight| after 6 steps: {max:e}");
+    assert!(pa.iter().zip(&pb).all(|(x, y)| x.to_bits() == y.to_bits()), "weights differ, max {max:e}");
+    let _ = std::fs::remove_dir_all(dir.parent().unwrap());
+}
+
+#[test]
+fn interrupted_save_falls_back_to_the_previous_checkpoint() {
+    let root = tmp("fallback");
+    let dir = root.join("ckpt");
+    let mut t = Trainer::new(&model(), cfg(), 2);
+    t.step(&[sample(2.0, 0.3, 0.2)]).unwrap();
+    t.save_checkpoint(&dir).unwrap();
+    // A crash between the two renames of the next save: only `ckpt.old` is complete.
+    std::fs::rename(&dir, root.join("ckpt.old")).unwrap();
+    let r = Trainer::load_checkpoint(&model(), cfg(), &dir).unwrap();
+    assert_eq!(r.steps_done(), 1);
+    assert_eq!(flat(&r), flat(&t));
+    let err = Trainer::load_checkpoint(&model(), cfg(), &root.join("nothing")).err().unwrap();
+    assert!(err.to_string().contains("state.json"), "{err}");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn saved_weights_load_with_load_pi3() {
+    let batch = sample(2.0, 0.3, 0.2);
+    let mut t = Trainer::new(&model(), cfg(), 4);
+    t.step(std::slice::from_ref(&batch)).unwrap();
+    let root = tmp("weights");
+    let path = root.join("student.safetensors");
+    t.save_weights(&path).unwrap();
+    let loaded = load_pi3(&model(), &path, &Device::flex()).unwrap();
+    let a = loaded.forward_host(batch.imgs.clone(), 1, N, H, W).unwrap();
+    let b = t.predict(&batch).unwrap();
+    assert_eq!(a, b);
+    // The trainer resumes from the same file as well.
+    let t2 = Trainer::from_weights(&model(), &path, cfg()).unwrap();
+    assert_eq!(flat(&t2), flat(&t));
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn non_finite_input_is_a_named_error() {
+    let mut t = Trainer::new(&model(), cfg(), 6);
+    let good = sample(2.0, 0.3, 0.2);
+    t.step(std::slice::from_ref(&good)).unwrap();
+    let before = flat(&t);
+    let mut bad = good.clone();
+    bad.imgs[17] = f32::NAN;
+    let err = t.step(&[good.clone(), bad]).unwrap_err();
+    println!("{err}");
+    assert!(matches!(err, TrainError::Batch { step: 1, micro: 1, .. }), "{err:?}");
+    let msg = err.to_string();
+    assert!(msg.contains("step 1") && msg.contains("imgs") && msg.contains("NaN"), "{msg}");
+    // A valid pixel with a non-finite teacher point is refused too.
+    let mut bad = good.clone();
+    let p = bad.mask.iter().position(|m| *m).unwrap();
+    bad.local_points[3 * p + 2] = f32::INFINITY;
+    let err = t.step(&[bad]).unwrap_err();
+    assert!(err.to_string().contains("local_points"), "{err}");
+    // Nothing was updated.
+    assert_eq!(t.steps_done(), 1);
+    assert_eq!(flat(&t), before);
+}
+
+#[test]
+fn student_with_encoder_proj_trains_and_resumes() {
+    let m = model_with_proj();
+    let batch = sample(2.0, 0.3, 0.2);
+    let mut t = Trainer::new(&m, cfg(), 9);
+    assert!(t.named_params().iter().any(|(n, _)| n == "encoder_proj.weight"));
+    t.step(std::slice::from_ref(&batch)).unwrap();
+    let root = tmp("proj");
+    t.save_checkpoint(&root.join("c")).unwrap();
+    let mut r = Trainer::load_checkpoint(&m, cfg(), &root.join("c")).unwrap();
+    assert_eq!(t.step(std::slice::from_ref(&batch)).unwrap(), r.step(std::slice::from_ref(&batch)).unwrap());
+    assert_eq!(flat(&t), flat(&r));
+    let _ = std::fs::remove_dir_all(&root);
+}
