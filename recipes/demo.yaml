@@ -86,3 +86,34 @@ stages:
       checkpoint_every: 25
       val_every: 25
       val_samples: 2
+  # The trained student and an untrained one (same preset and init seed) run as teachers on
+  # every sample, then cache and eval: the held-out comparison. Their filters keep every
+  # pixel (threshold 0, no edge test), so eval scores the raw predictions.
+  student:
+    kind: teacher
+    inputs: {samples: sample, student: train}
+    with: {model: student, resolution: 224x168, batch_size: 2}
+  student_filter:
+    kind: filter
+    inputs: {teacher: student}
+    with: {conf_threshold: 0.0, edge: none}
+  student_cache:
+    kind: quantize
+    inputs: {teacher: student, filter: student_filter}
+  student_eval:
+    kind: eval
+    inputs: {predictions: student_cache, ground_truth: distill}
+  untrained:
+    kind: teacher
+    inputs: {samples: sample}
+    with: {model: student, preset: tiny, resolution: 224x168, batch_size: 2}
+  untrained_filter:
+    kind: filter
+    inputs: {teacher: untrained}
+    with: {conf_threshold: 0.0, edge: none}
+  untrained_cache:
+    kind: quantize
+    inputs: {teacher: untrained, filter: untrained_filter}
+  untrained_eval:
+    kind: eval
+    inputs: {predictions: untrained_cache, ground_truth: distill}

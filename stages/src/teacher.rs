@@ -38,6 +38,9 @@ pub enum Model {
     GroundTruth,
     /// The pi3 network with the weights named by `weights`.
     Pi3,
+    /// A student: the one a `train` stage wrote (input `student`), or, without that input,
+    /// an untrained `preset` (the baseline a trained student must beat).
+    Student,
 }
 
 impl Model {
@@ -45,6 +48,7 @@ impl Model {
         match self {
             Model::GroundTruth => "ground_truth",
             Model::Pi3 => "pi3",
+            Model::Student => "student",
         }
     }
 }
@@ -85,6 +89,10 @@ pub struct TeacherParams {
     /// pi3: `f32` (CPU inference stays f32: bf16 is slower than f32 on CPUs). Default `f32`.
     #[serde(default = "d_precision")]
     pub precision: String,
+    /// student without a `student` input: the untrained preset (`tiny`, `ott3r_small`,
+    /// `ott3r_base`), initialised from the recipe seed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub preset: Option<String>,
 }
 
 fn d_batch() -> usize {
@@ -113,7 +121,9 @@ impl TypedStage for Teacher {
     const INPUTS: &'static [InputSlot] = &[
         InputSlot { name: "samples", required: true, doc: "the samples table (`sample`)" },
         InputSlot { name: "manifest", required: false, doc: "the manifest the samples came from (required by `ground_truth`)" },
+        InputSlot { name: "student", required: false, doc: "a `train` stage (model `student`): its `student.safetensors` and `student.json`" },
     ];
+    const USES_SEED: bool = true;
     type Params = TeacherParams;
     fn new(p: TeacherParams) -> Result<Self, ParamError> {
         let bad = |k: &str, m: String| Err(ParamError { path: vec![k.into()], msg: m });
@@ -142,6 +152,16 @@ impl TypedStage for Teacher {
                     return bad("precision", format!("`{}`: the CPU backend runs `f32` only", p.precision));
                 }
             }
+            Model::Student => {
+                if p.weights.is_some() || p.config.is_some() {
+                    return bad("weights", "model `student` takes its weights from the `student` input (a `train` stage)".into());
+                }
+                if let Some(pr) = &p.preset {
+                    if ott3r_nn::Pi3Config::preset(pr).is_none() || pr == "pi3" {
+                        return bad("preset", format!("`{pr}`: expected `tiny`, `ott3r_small` or `ott3r_base`"));
+                    }
+                }
+            }
             Model::GroundTruth => {
                 for (k, set) in [("weights", p.weights.is_some()), ("config", p.config.is_some()), ("resolution", p.resolution.is_some())] {
                     if set {
@@ -156,6 +176,9 @@ impl TypedStage for Teacher {
 
 impl Teacher {
     fn network(&self, ctx: &StageContext) -> StageResult<Arc<ott3r_nn::Pi3>> {
+        if self.p.model == Model::Student {
+            return self.pi3.get_or_init(|| self.load_student(ctx).map(Arc::new)).clone().map_err(StageError::new);
+        }
         let r = self.pi3.get_or_init(|| {
             let weights = ctx.resolve(self.p.weights.as_deref().unwrap_or_default());
             let config = self.p.config.as_deref().map(|c| ctx.resolve(c));
@@ -165,6 +188,30 @@ impl Teacher {
             Ok(m)
         });
         r.clone().map_err(StageError::new)
+    }
+
+    /// The trained student of the `student` input, or an untrained preset.
+    fn load_student(&self, ctx: &StageContext) -> Result<ott3r_nn::Pi3, String> {
+        let tmp = std::env::temp_dir().join(format!("ott3r-student-{}-{}.safetensors", std::process::id(), ctx.stage));
+        let cfg = if ctx.inputs.contains_key("student") {
+            let ds = ctx.dataset("student").map_err(|e| e.to_string())?;
+            let get = |name: &str| -> Result<bytes::Bytes, String> {
+                let key = format!("{}/{name}", ds.stage);
+                ds.store().get(&key).map_err(|e| e.to_string())?.ok_or_else(|| format!("`{}` is missing: is `{}` a `train` stage?", ds.store().display(&key), ds.stage))
+            };
+            let cfg = ott3r_nn::Pi3Config::from_json_str(std::str::from_utf8(&get("student.json")?).map_err(|e| e.to_string())?)?;
+            std::fs::write(&tmp, get("student.safetensors")?).map_err(|e| e.to_string())?;
+            cfg
+        } else {
+            let name = self.p.preset.as_deref().ok_or("model `student` needs the `student` input (a `train` stage) or an untrained `preset`")?;
+            let cfg = ott3r_nn::Pi3Config::preset(name).ok_or_else(|| format!("unknown preset `{name}`"))?;
+            let seed = crate::rng::derive_seed(ctx.seed.unwrap_or(0), "train-init", 0);
+            ott3r_nn::train::Trainer::new(&cfg, ott3r_nn::train::TrainConfig::default(), seed).save_weights(&tmp).map_err(|e| e.to_string())?;
+            cfg
+        };
+        let m = ott3r_nn::load_pi3_cpu(&cfg, &tmp).map_err(|e| e.to_string());
+        let _ = std::fs::remove_file(&tmp);
+        m
     }
 
     fn manifest(&self, ctx: &StageContext) -> StageResult<Arc<HashMap<String, ManifestRow>>> {
@@ -198,9 +245,9 @@ impl Stage for Teacher {
         let hi = (lo + self.p.samples_per_part).min(all.len());
         let chunk = &all[lo..hi];
         let bar = ctx.bar(chunk.iter().map(|s| s.images.len() as u64).sum(), "views");
-        if self.p.model == Model::Pi3 {
+        if matches!(self.p.model, Model::Pi3 | Model::Student) {
             let net = self.network(ctx)?;
-            let views = crate::teacher_pi3::run(&net, chunk, &self.resolution, self.p.batch_size, &|n| bar.inc(n)).map_err(StageError::new)?;
+            let views = crate::teacher_pi3::run(&net, self.p.model.as_str(), chunk, &self.resolution, self.p.batch_size, &|n| bar.inc(n)).map_err(StageError::new)?;
             bar.finish_and_clear();
             let mut out = PartOutput::default();
             out.summary = json!({"samples": chunk.len(), "views": views.len()});

@@ -63,7 +63,7 @@ fn prepare(s: &SampleRow, res: &Resolution) -> Result<Prepared, String> {
 
 /// Runs pi3 over `samples`, `batch` samples per forward pass (samples of one batch must share
 /// view count and size; a batch is split where they do not). `done(views)` reports progress.
-pub fn run(model: &Pi3, samples: &[SampleRow], res: &Resolution, batch: usize, done: &(dyn Fn(u64) + Sync)) -> Result<Vec<TeacherView>, String> {
+pub fn run(model: &Pi3, model_name: &str, samples: &[SampleRow], res: &Resolution, batch: usize, done: &(dyn Fn(u64) + Sync)) -> Result<Vec<TeacherView>, String> {
     let mut out = Vec::new();
     let mut i = 0;
     while i < samples.len() {
@@ -105,7 +105,7 @@ pub fn run(model: &Pi3, samples: &[SampleRow], res: &Resolution, batch: usize, d
                     local_points: lp.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
                     conf: o.conf[v * px..(v + 1) * px].to_vec(),
                     pose: std::array::from_fn(|j| pose[j] as f64),
-                    model: "pi3".into(),
+                    model: model_name.into(),
                 };
                 view.check_finite()?;
                 out.push(view);
