@@ -41,7 +41,7 @@ pub fn sample_npz(s: &CachedSample) -> Result<Vec<u8>, String> {
 }
 
 /// The valid pixels of every view in the world frame, coloured from the source images when
-/// they are readable PNGs (sampled at the map's resolution), with `confidence` and `view`.
+/// they are readable PNG or JPEG files (sampled at the map's resolution), with `confidence` and `view`.
 /// Returns the file and, when colours were skipped, why.
 pub fn sample_ply(s: &CachedSample) -> Result<(Vec<u8>, Option<String>), String> {
     let mut pts = Vec::new();
