@@ -2,6 +2,7 @@
 //! filtering, the training cache, the student, evaluation, export). The engine in `pipeline`
 //! knows none of it.
 
+pub mod adapters;
 pub mod cache;
 pub mod cli;
 pub mod columns;
@@ -39,7 +40,8 @@ pub fn registry() -> Registry {
         .register::<filter::Filter>()
         .register::<cache::Quantize>()
         .register::<eval::Eval>()
-        .register::<train::Train>();
+        .register::<train::Train>()
+        .register::<adapters::stage::DatasetAdapter>();
     r
 }
 
