@@ -179,7 +179,7 @@ impl Stage for CommandStage {
         v
     }
 
-    fn extra_fingerprint(&self) -> Value {
+    fn extra_fingerprint(&self, _recipe_dir: &std::path::Path) -> Value {
         let env: serde_json::Map<String, Value> = self
             .p
             .env

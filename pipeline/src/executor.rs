@@ -243,7 +243,7 @@ impl<'p, 'r> Engine<'p, 'r> {
             inputs,
             files,
             seed: if st.kind.uses_seed() { self.plan.recipe.seed } else { None },
-            extra: st.stage.extra_fingerprint(),
+            extra: st.stage.extra_fingerprint(&self.plan.recipe.dir),
         })
     }
 

@@ -173,8 +173,9 @@ pub trait Stage: Send + Sync {
     fn external_files(&self) -> Vec<ExternalFile> {
         Vec::new()
     }
-    /// Extra fingerprint material not in params (e.g. environment variable values).
-    fn extra_fingerprint(&self) -> Value {
+    /// Extra fingerprint material not in params (e.g. environment variable values, a folder
+    /// listing). `recipe_dir` resolves relative paths the params name.
+    fn extra_fingerprint(&self, _recipe_dir: &Path) -> Value {
         Value::Null
     }
     /// Number of parts; must depend only on the inputs and params.

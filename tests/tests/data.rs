@@ -189,3 +189,33 @@ fn a_command_stage_reads_samples_as_csv_with_lists_as_text() {
     let cell = q.lines().nth(1).unwrap().trim_matches('"').to_string();
     assert!(cell.starts_with('[') && cell.split(',').count() == 3, "{q}");
 }
+
+/// The `dataset` stage on a fabricated 7-Scenes tree under a relative `root`: adding a frame
+/// changes the fingerprint (the folder listing is part of it) and the rerun picks it up.
+#[test]
+fn dataset_stage_reruns_when_a_frame_is_added_under_a_relative_root() {
+    let d = tempfile::tempdir().unwrap();
+    let seq = d.path().join("7s/chess/seq-01");
+    std::fs::create_dir_all(&seq).unwrap();
+    let frame = |i: u32| {
+        for ext in ["color.png", "depth.png"] {
+            std::fs::write(seq.join(format!("frame-{i:06}.{ext}")), b"").unwrap();
+        }
+        std::fs::write(seq.join(format!("frame-{i:06}.pose.txt")), "1 0 0 0.5\n0 1 0 0\n0 0 1 0\n0 0 0 1\n").unwrap();
+    };
+    frame(0);
+    frame(1);
+    std::fs::write(
+        d.path().join("r.yaml"),
+        "name: ds\nworkdir: work\nstages:\n  scenes:\n    kind: dataset\n    with: {format: 7scenes, root: ./7s, check_files: false}\n",
+    )
+    .unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    let q = |sql: &str| ok(ott3r(d.path(), &["query", "r.yaml", sql, "--format", "csv"]));
+    assert_eq!(q("SELECT count(*) AS n, min(scene) AS s, min(fx) AS fx FROM scenes"), "n,s,fx\n2,chess/seq-01,585.0\n");
+    frame(2);
+    let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
+    assert!(st.contains("stale"), "{st}");
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    assert_eq!(q("SELECT count(*) AS n FROM scenes"), "n\n3\n");
+}

@@ -115,9 +115,10 @@ impl DatasetAdapter {
         }
     }
 
-    /// The fingerprint material of the root's listing. `recipe_dir` resolves a relative
-    /// `root`; without it (the engine's `extra_fingerprint` has no context) a relative root
-    /// is not listed, which the value says and `run_part` warns about.
+    /// The fingerprint material of the root's listing (relative paths and sizes), so adding
+    /// or removing a frame reruns the stage. `recipe_dir` resolves a relative `root` (the
+    /// engine passes the recipe's folder); without it a relative root is not listed, which
+    /// the value says.
     pub fn root_listing(&self, recipe_dir: Option<&Path>) -> serde_json::Value {
         let root = Path::new(&self.p.root);
         match (root.is_absolute(), recipe_dir) {
@@ -189,8 +190,8 @@ impl Stage for DatasetAdapter {
     /// The root's listing (names and sizes), so that adding or removing a frame reruns the
     /// stage. The engine gives this hook no recipe folder, so only an absolute `root` can be
     /// listed here (see [`DatasetAdapter::root_listing`]).
-    fn extra_fingerprint(&self) -> serde_json::Value {
-        self.root_listing(None)
+    fn extra_fingerprint(&self, recipe_dir: &Path) -> serde_json::Value {
+        self.root_listing(Some(recipe_dir))
     }
 
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
@@ -202,19 +203,14 @@ impl Stage for DatasetAdapter {
         if !root.is_dir() {
             return Err(StageError::new(format!("`root`: `{}` is not a folder", root.display())));
         }
-        if !Path::new(&self.p.root).is_absolute() {
-            tracing::warn!(
-                "dataset `{}`: `root` is relative, so its listing is not in the fingerprint: new or removed files will not rerun the stage (write it absolute)",
-                ctx.stage
-            );
-        }
         let mut a = self.adapt(&root);
         if self.p.check_files {
             common::check_files(&mut a.rows, &mut a.problems);
             a.problems.sort();
         }
         if !a.problems.is_empty() {
-            let mut msg = format!("{} problems in `{}`:", a.problems.len(), root.display());
+            let n = a.problems.len();
+            let mut msg = format!("{n} problem{} in `{}`:", if n == 1 { "" } else { "s" }, root.display());
             for p in a.problems.iter().take(MAX_SHOWN) {
                 msg.push_str(&format!("\n  {p}"));
             }
