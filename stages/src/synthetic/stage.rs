@@ -89,19 +89,7 @@ impl TypedStage for Synthetic {
 
 /// A float32 array as a NumPy `.npy` (v1.0, little-endian, C order).
 pub fn npy_f32(shape: (usize, usize), data: &[f32]) -> Vec<u8> {
-    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({}, {}), }}", shape.0, shape.1);
-    // magic(6) + version(2) + len(2) + header + '\n' must be a multiple of 64.
-    let unpadded = 10 + header.len() + 1;
-    header.push_str(&" ".repeat((64 - unpadded % 64) % 64));
-    header.push('\n');
-    let mut out = Vec::with_capacity(10 + header.len() + data.len() * 4);
-    out.extend_from_slice(b"\x93NUMPY\x01\x00");
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(header.as_bytes());
-    for v in data {
-        out.extend_from_slice(&v.to_le_bytes());
-    }
-    out
+    crate::npz::NpyArray::f32("depth", &[shape.0, shape.1], data).to_npy()
 }
 
 impl Synthetic {
