@@ -1,0 +1,4 @@
+//! The engine's integration tests, one test binary (fewer links of polars and arrow).
+
+mod engine;
+mod recipe_errors;

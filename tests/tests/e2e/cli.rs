@@ -1,0 +1,184 @@
+//! End-to-end: the `ott3r` CLI on recipes of `command` stages.
+
+use crate::common;
+use common::*;
+
+#[test]
+fn first_run_runs_everything_second_run_nothing() {
+    let (d, _) = recipe_dir(CHAIN);
+    let first = ok(ott3r(d.path(), &["run", "r.yaml", "--json"]));
+    assert_eq!(ran(&first), vec!["frames", "strided", "listing"]);
+    assert_eq!(parts_run(&first, "frames"), Some(4));
+    let t = std::time::Instant::now();
+    let second = ott3r(d.path(), &["run", "r.yaml", "--json"]);
+    let secs = t.elapsed().as_secs_f64();
+    assert!(stderr(&second).contains("nothing to do: 3 stages fresh"), "{}", stderr(&second));
+    assert!(ran(&ok(second)).is_empty());
+    eprintln!("no-op run took {secs:.3} s");
+    // The folder output's files are artifacts, listed in the dataset.
+    let picked = std::fs::read_to_string(d.path().join("work/listing/files/picked.csv")).unwrap();
+    assert_eq!(picked.lines().count(), 1 + 4 * 3, "{picked}");
+}
+
+#[test]
+fn set_reruns_the_stage_and_downstream_only_and_status_says_why() {
+    let (d, _) = recipe_dir(CHAIN);
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    let out = ok(ott3r(d.path(), &["status", "r.yaml", "--set", "strided.parts=2"]));
+    assert!(out.contains("stale") && out.contains("param `parts` changed 1 -> 2"), "{out}");
+    let lines: Vec<&str> = out.lines().collect();
+    assert!(lines[1].starts_with("frames") && lines[1].contains("fresh"), "{out}");
+    assert!(lines[3].starts_with("listing") && lines[3].contains("pending"), "{out}");
+    let rep = ok(ott3r(d.path(), &["run", "r.yaml", "--set", "strided.parts=2", "--json"]));
+    // strided now produces its rows twice, so listing changes too; frames is untouched.
+    assert_eq!(ran(&rep), vec!["strided", "listing"]);
+}
+
+#[test]
+fn query_returns_the_rows() {
+    let (d, _) = recipe_dir(CHAIN);
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    let out = ok(ott3r(
+        d.path(),
+        &["query", "r.yaml", "SELECT scene, count(*) AS n, max(frame) AS last FROM frames GROUP BY scene ORDER BY scene", "--format", "csv"],
+    ));
+    assert_eq!(out, "scene,n,last\nscene0,30,29\nscene1,30,29\nscene2,30,29\nscene3,30,29\n");
+    let out = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT frame FROM \"strided.out\" WHERE scene = 'scene2' ORDER BY frame", "--format", "json"]));
+    assert_eq!(out.trim(), r#"[{"frame":0},{"frame":10},{"frame":20}]"#);
+    let pq = d.path().join("q.parquet");
+    ok(ott3r(d.path(), &["query", "r.yaml", "SELECT * FROM frames", "--out", pq.to_str().unwrap()]));
+    assert!(std::fs::metadata(&pq).unwrap().len() > 100);
+    let bad = ott3r(d.path(), &["query", "r.yaml", "SELECT * FROM nosuch"]);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(stderr(&bad).contains("tables: `frames`, `frames.out`"), "{}", stderr(&bad));
+}
+
+#[test]
+fn flipped_byte_is_caught_and_redone() {
+    let (d, _) = recipe_dir(CHAIN);
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    let f = d.path().join("work/frames/out/part-00002.parquet");
+    let good = std::fs::read(&f).unwrap();
+    let mut bad = good.clone();
+    bad[good.len() / 3] ^= 0x10;
+    std::fs::write(&f, &bad).unwrap();
+    let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
+    assert!(st.contains("frames/out/part-00002.parquet`: content hash mismatch"), "{st}");
+    let rep = ok(ott3r(d.path(), &["run", "r.yaml", "--json"]));
+    assert_eq!(parts_run(&rep, "frames"), Some(1));
+    assert_eq!(ran(&rep), vec!["frames"], "redone part is identical: downstream stays fresh");
+    assert_eq!(std::fs::read(&f).unwrap(), good);
+}
+
+#[test]
+fn truncated_part_is_caught_by_a_reading_stage() {
+    let (d, _) = recipe_dir(CHAIN);
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    let f = d.path().join("work/frames/out/part-00001.parquet");
+    let good = std::fs::read(&f).unwrap();
+    std::fs::write(&f, &good[..good.len() - 7]).unwrap();
+    let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
+    assert!(st.contains("truncated or replaced"), "{st}");
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    assert_eq!(std::fs::read(&f).unwrap(), good);
+}
+
+#[test]
+fn dag_text_and_dot() {
+    let (d, _) = recipe_dir(CHAIN);
+    let text = ok(ott3r(d.path(), &["dag", "r.yaml"]));
+    let body: Vec<&str> = text.lines().skip(1).collect();
+    assert_eq!(
+        body,
+        vec![
+            "frames [command]",
+            "└── strided [command] (frames <- frames.out)",
+            "    └── listing [command] (picked <- strided.out)",
+        ]
+    );
+    let dot = ok(ott3r(d.path(), &["dag", "r.yaml", "--dot"]));
+    assert!(dot.starts_with("digraph \"chain\" {"));
+    assert!(dot.contains("\"frames\" -> \"strided\" [label=\"out -> frames\"];"), "{dot}");
+}
+
+#[test]
+fn dry_run_says_what_and_why_and_writes_nothing() {
+    let (d, _) = recipe_dir(CHAIN);
+    let o = ott3r(d.path(), &["run", "r.yaml", "--dry-run"]);
+    let err = stderr(&o);
+    ok(o);
+    assert!(err.contains("would run `frames`: missing: never run"), "{err}");
+    assert!(err.contains("would run `strided`: upstream `frames` reruns first"), "{err}");
+    assert!(!d.path().join("work/frames").exists());
+}
+
+#[test]
+fn clean_removes_stages_no_longer_in_the_recipe() {
+    let (d, r) = recipe_dir(CHAIN);
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    // Drop `listing` from the recipe.
+    let cut = CHAIN.split("  listing:").next().unwrap();
+    std::fs::write(&r, cut).unwrap();
+    let o = ott3r(d.path(), &["clean", "r.yaml", "--dry-run"]);
+    assert!(stderr(&o).contains("would remove"), "{}", stderr(&o));
+    assert!(d.path().join("work/listing").exists());
+    ok(ott3r(d.path(), &["clean", "r.yaml"]));
+    assert!(!d.path().join("work/listing").exists());
+    assert!(d.path().join("work/strided/_stage.json").exists());
+    ok(ott3r(d.path(), &["clean", "r.yaml", "--stage", "strided"]));
+    assert!(!d.path().join("work/strided").exists());
+    let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
+    assert!(st.lines().nth(2).unwrap().contains("missing"), "{st}");
+}
+
+#[test]
+fn committed_recipe_schema_is_current() {
+    let committed = std::fs::read_to_string(repo_root().join("schemas/recipe.schema.json"))
+        .expect("schemas/recipe.schema.json exists");
+    let generated = ok(ott3r(&repo_root(), &["schema"]));
+    assert!(
+        committed == generated,
+        "schemas/recipe.schema.json is out of date: run `cargo run -- schema > schemas/recipe.schema.json`"
+    );
+    let v: serde_json::Value = serde_json::from_str(&generated).unwrap();
+    assert_eq!(v["$defs"]["StageDoc"]["properties"]["kind"]["enum"][0], "command");
+}
+
+#[test]
+fn every_shipped_recipe_validates() {
+    let mut n = 0;
+    for e in std::fs::read_dir(repo_root().join("recipes")).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().and_then(|x| x.to_str()) == Some("yaml") {
+            let o = ott3r(&repo_root(), &["dag", p.to_str().unwrap()]);
+            assert!(o.status.success(), "{}: {}", p.display(), stderr(&o));
+            n += 1;
+        }
+    }
+    assert!(n >= 1);
+}
+
+#[test]
+fn bad_recipes_exit_2_with_file_line_column_and_key() {
+    let (d, _) = recipe_dir("name: t\nworkdir: w\nstages:\n  a:\n    kind: command\n    with:\n      argv: [\"true\"]\n      wieghts: 1\n");
+    let o = ott3r(d.path(), &["run", "r.yaml"]);
+    assert_eq!(o.status.code(), Some(2));
+    insta::assert_snapshot!("cli_unknown_param", stderr(&o));
+    let o = ott3r(d.path(), &["status", "nosuch.yaml"]);
+    assert_eq!(o.status.code(), Some(2));
+    insta::assert_snapshot!("cli_missing_recipe", stderr(&o).replace(d.path().to_str().unwrap(), "<dir>"));
+    let o = ott3r(d.path(), &["run", "r.yaml", "--shard", "3/2"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("need 0 <= i < n"), "{}", stderr(&o));
+}
+
+#[test]
+fn a_failing_command_names_stage_and_part_and_keeps_committed_parts() {
+    let text = "name: t\nworkdir: w\nstages:\n  a:\n    kind: command\n    with:\n      output: csv\n      parts: 3\n      argv: [sh, -c, \"test {part} -ne 2 || exit 7; printf 'x\\n{part}\\n' > {output}\"]\n";
+    let (d, _) = recipe_dir(text);
+    let o = ott3r(d.path(), &["run", "r.yaml"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("error: stage `a`: part 2: `sh` failed (exit status: 7)"), "{}", stderr(&o));
+    let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
+    assert!(st.contains("2 of 3 parts committed"), "{st}");
+}

@@ -1,0 +1,221 @@
+//! End-to-end: ingest (with every kind of bad row), distill and sample through the CLI.
+
+use crate::common;
+use common::*;
+
+use std::path::Path;
+
+/// The first bytes of a PNG of `w` x `h`: enough for a header reader (the CRC is not checked).
+fn png_header(w: u32, h: u32) -> Vec<u8> {
+    let mut v = b"\x89PNG\r\n\x1a\n\x00\x00\x00\x0dIHDR".to_vec();
+    v.extend_from_slice(&w.to_be_bytes());
+    v.extend_from_slice(&h.to_be_bytes());
+    v.extend_from_slice(&[8, 2, 0, 0, 0, 0, 0, 0, 0]);
+    v
+}
+
+fn ingest_recipe(extra: &str) -> String {
+    format!(
+        "name: ing\nworkdir: work\nseed: 1\nstages:\n  ingest:\n    kind: ingest\n    inputs: {{manifest: ./m.csv}}\n    with: {{{extra}}}\n  samples:\n    kind: sample\n    inputs: {{manifest: ingest}}\n    with: {{views: 3, max_samples: 2}}\n"
+    )
+}
+
+fn write_images(dir: &Path, names: &[&str]) {
+    for n in names {
+        let p = dir.join(n);
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::write(p, png_header(64, 48)).unwrap();
+    }
+}
+
+const BAD_CSV: &str = "image,scene,dataset\n\
+imgs/a.png,s1,d\n\
+imgs/missing.png,s1,d\n\
+imgs/notimage.png,s1,d\n\
+imgs/a.png,s1,d\n\
+imgs/b.png,,d\n\
+imgs/c.png,s2,d,extra\n\
+imgs/c.png,s2,d\n";
+
+#[test]
+fn ingest_names_every_bad_row_with_its_line_and_skip_lists_them() {
+    let (d, _) = recipe_dir(&ingest_recipe(""));
+    write_images(d.path(), &["imgs/a.png", "imgs/b.png", "imgs/c.png"]);
+    std::fs::write(d.path().join("imgs/notimage.png"), "this is not an image").unwrap();
+    std::fs::write(d.path().join("m.csv"), BAD_CSV).unwrap();
+    let o = ott3r(d.path(), &["run", "r.yaml"]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o).replace(&format!("{}/", d.path().display()), "");
+    assert!(err.contains("stage `ingest`: part 0: 5 bad rows (set `on_error: skip` to ingest the rest):"), "{err}");
+    for want in [
+        "m.csv:3: image `imgs/missing.png` does not exist",
+        "m.csv:4: `imgs/notimage.png` is not a readable image",
+        "m.csv:5: duplicate image `imgs/a.png` (already at line 2)",
+        "m.csv:6: empty `scene`",
+        "m.csv:7: wrong number of fields (4 fields, the header has 3)",
+    ] {
+        assert!(err.contains(want), "missing `{want}` in:\n{err}");
+    }
+    ok(ott3r(d.path(), &["run", "r.yaml", "--set", "ingest.on_error=skip"]));
+    let q = ok(ott3r(
+        d.path(),
+        &["query", "r.yaml", "--set", "ingest.on_error=skip", "SELECT line, reason FROM \"ingest.rejected\" ORDER BY line", "--format", "csv"],
+    ));
+    let lines: Vec<&str> = q.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(lines, vec!["3", "4", "5", "6", "7"], "{q}");
+    let q = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT scene, frame, width, height FROM ingest ORDER BY scene, frame", "--format", "csv"]));
+    assert_eq!(q, "scene,frame,width,height\ns1,0,64,48\ns2,0,64,48\n");
+}
+
+#[test]
+fn a_failed_reingest_keeps_the_committed_manifest() {
+    let (d, _) = recipe_dir(&ingest_recipe(""));
+    write_images(d.path(), &["imgs/a.png", "imgs/b.png", "imgs/c.png"]);
+    std::fs::write(d.path().join("m.csv"), "image,scene,dataset\nimgs/a.png,s1,d\nimgs/b.png,s1,d\nimgs/c.png,s1,d\n").unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    std::fs::write(
+        d.path().join("m.csv"),
+        "image,scene,dataset\nimgs/a.png,s1,d\nimgs/b.png,s1,d\nimgs/c.png,s1,d\nimgs/gone.png,s1,d\n",
+    )
+    .unwrap();
+    let o = ott3r(d.path(), &["run", "r.yaml"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("m.csv:5: image"), "{}", stderr(&o));
+    let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
+    assert!(st.contains("input `manifest` changed"), "{st}");
+    let q = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT count(*) AS n FROM ingest", "--format", "csv"]));
+    assert_eq!(q, "n\n3\n", "the committed manifest is still there");
+}
+
+#[test]
+fn samples_do_not_depend_on_which_other_scenes_are_selected() {
+    // 3 scenes of 30, 12 and 2 frames; sizes from columns, no image files.
+    let mut csv = String::from("image,scene,dataset,width,height\n");
+    for (s, t) in [("long", 30), ("mid", 12), ("tiny", 2)] {
+        for f in 0..t {
+            csv.push_str(&format!("{s}/{f:04}.png,{s},d,64,48\n"));
+        }
+    }
+    let (d, r) = recipe_dir(&ingest_recipe("check_files: false"));
+    std::fs::write(d.path().join("m.csv"), &csv).unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    let q = |extra: &[&str]| {
+        let mut a = vec!["query", "r.yaml"];
+        a.extend_from_slice(extra);
+        a.extend(["SELECT sample_id, strategy, positions FROM samples WHERE scene = 'mid' ORDER BY sample_id", "--format", "json"]);
+        ok(ott3r(d.path(), &a))
+    };
+    let all = q(&[]);
+    let st: serde_json::Value = serde_json::from_str(&ok(ott3r(d.path(), &["status", "r.yaml", "--json"]))).unwrap();
+    assert_eq!(st[1]["rows"]["samples"], 4, "long: min(2, 10) + mid: min(2, 4); tiny skipped");
+    let summary = std::fs::read_to_string(d.path().join("work/samples/_stage.json")).unwrap();
+    let summary: serde_json::Value = serde_json::from_str(&summary).unwrap();
+    assert_eq!(summary["summary"]["skipped_short_scenes"], 1);
+    assert_eq!(summary["summary"]["strided"], 2, "mixed r = 0.5: samples 1 of each scene are strided");
+    std::fs::write(&r, ingest_recipe("check_files: false").replace("{views: 3, max_samples: 2}", "{views: 3, max_samples: 2, where: \"scene = 'mid'\"}")).unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    assert_eq!(q(&[]), all, "the same samples for `mid` with other scenes filtered out");
+    let v: serde_json::Value = serde_json::from_str(&all).unwrap();
+    assert_eq!(v[0]["strategy"], "temporal");
+    assert_eq!(v[1]["strategy"], "strided");
+    let pos: Vec<u64> = v[0]["positions"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap()).collect();
+    assert_eq!(pos.len(), 3);
+    assert!(pos[1] == pos[0] + 1 && pos[2] == pos[1] + 1, "temporal views are consecutive: {pos:?}");
+}
+
+/// The demo recipe's data stages at a small size (debug builds render slowly).
+/// The cache stages are checked in `cache.rs`.
+#[test]
+fn demo_recipe_synthetic_to_samples() {
+    let d = tempfile::tempdir().unwrap();
+    let work = d.path().join("work");
+    let wd = format!("workdir={}", work.display());
+    let demo = repo_root().join("recipes/demo.yaml");
+    let demo = demo.to_str().unwrap();
+    let small = ["--set", &wd, "--set", "synthetic.frames=16", "--set", "synthetic.width=70", "--set", "synthetic.height=42", "--set", "train.steps=2", "--set", "train.warmup_steps=1", "--set", "student.resolution=70x42", "--set", "untrained.resolution=70x42"];
+    let mut args = vec!["run", demo, "--json"];
+    args.extend_from_slice(&small);
+    let rep = ok(ott3r(d.path(), &args));
+    assert_eq!(ran(&rep), vec!["synthetic", "ingest", "distill", "sample", "teacher", "filter", "cache", "eval", "train", "student", "student_filter", "student_cache", "student_eval", "untrained", "untrained_filter", "untrained_cache", "untrained_eval"]);
+    assert_eq!(parts_run(&rep, "synthetic"), Some(4));
+    let again = ok(ott3r(d.path(), &args));
+    assert!(ran(&again).is_empty(), "second run does nothing");
+
+    let q = |sql: &str| {
+        let mut a = vec!["query", demo, sql, "--format", "csv"];
+        a.extend_from_slice(&small);
+        ok(ott3r(d.path(), &a))
+    };
+    assert_eq!(
+        q("SELECT scene, split, count(*) AS n, min(width) AS w, min(height) AS h FROM ingest GROUP BY scene, split ORDER BY scene"),
+        "scene,split,n,w,h\nobject001,train,16,70,42\nobject003,test,16,70,42\nroom000,train,16,70,42\nroom002,train,16,70,42\n"
+    );
+    // 16 frames, views 8, max_samples 4: floor(16/8) = 2 samples per scene, alternating.
+    assert_eq!(q("SELECT strategy, count(*) AS n FROM sample GROUP BY strategy ORDER BY strategy"), "strategy,n\nstrided,4\ntemporal,4\n");
+    // Every image and depth file the manifest names exists and has the right size.
+    let paths = q("SELECT image, depth FROM ingest");
+    for line in paths.lines().skip(1) {
+        let (img, depth) = line.split_once(',').unwrap();
+        let png = std::fs::read(img).unwrap();
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+        let npy = std::fs::read(depth).unwrap();
+        assert_eq!(&npy[..6], b"\x93NUMPY");
+        assert_eq!(npy.len(), 128 + 70 * 42 * 4, "128-byte npy header + float32 H x W");
+    }
+    // The per-scene CSVs synthetic writes ingest like any user's CSVs.
+    let (d2, _) = recipe_dir(&format!(
+        "name: csvs\nworkdir: work\nstages:\n  ingest:\n    kind: ingest\n    inputs: {{manifest: {}}}\n",
+        work.join("synthetic/manifests").display()
+    ));
+    ok(ott3r(d2.path(), &["run", "r.yaml"]));
+    let n = ok(ott3r(d2.path(), &["query", "r.yaml", "SELECT count(*) AS n, count(pose) AS posed FROM ingest", "--format", "csv"]));
+    assert_eq!(n, "n,posed\n64,64\n");
+}
+
+#[test]
+fn a_command_stage_reads_samples_as_csv_with_lists_as_text() {
+    let mut csv = String::from("image,scene,dataset,width,height\n");
+    for f in 0..9 {
+        csv.push_str(&format!("s/{f}.png,s,d,64,48\n"));
+    }
+    let recipe = ingest_recipe("check_files: false")
+        + "  count:\n    kind: command\n    inputs: {s: samples}\n    with:\n      output: csv\n      argv: [sh, -c, \"cut -d, -f1 {input.s:csv} > {output}\"]\n  lists:\n    kind: command\n    inputs: {s: samples}\n    with:\n      output: csv\n      argv: [sh, -c, \"cp {input.s:csv} {output}\"]\n";
+    let (d, _) = recipe_dir(&recipe);
+    std::fs::write(d.path().join("m.csv"), &csv).unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    let q = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT sample_id FROM count ORDER BY sample_id", "--format", "csv"]));
+    assert_eq!(q, "sample_id\nd/s/0000\nd/s/0001\n");
+    let q = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT positions FROM lists WHERE strategy = 'temporal'", "--format", "csv"]));
+    let cell = q.lines().nth(1).unwrap().trim_matches('"').to_string();
+    assert!(cell.starts_with('[') && cell.split(',').count() == 3, "{q}");
+}
+
+/// The `dataset` stage on a fabricated 7-Scenes tree under a relative `root`: adding a frame
+/// changes the fingerprint (the folder listing is part of it) and the rerun picks it up.
+#[test]
+fn dataset_stage_reruns_when_a_frame_is_added_under_a_relative_root() {
+    let d = tempfile::tempdir().unwrap();
+    let seq = d.path().join("7s/chess/seq-01");
+    std::fs::create_dir_all(&seq).unwrap();
+    let frame = |i: u32| {
+        for ext in ["color.png", "depth.png"] {
+            std::fs::write(seq.join(format!("frame-{i:06}.{ext}")), b"").unwrap();
+        }
+        std::fs::write(seq.join(format!("frame-{i:06}.pose.txt")), "1 0 0 0.5\n0 1 0 0\n0 0 1 0\n0 0 0 1\n").unwrap();
+    };
+    frame(0);
+    frame(1);
+    std::fs::write(
+        d.path().join("r.yaml"),
+        "name: ds\nworkdir: work\nstages:\n  scenes:\n    kind: dataset\n    with: {format: 7scenes, root: ./7s, check_files: false}\n",
+    )
+    .unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    let q = |sql: &str| ok(ott3r(d.path(), &["query", "r.yaml", sql, "--format", "csv"]));
+    assert_eq!(q("SELECT count(*) AS n, min(scene) AS s, min(fx) AS fx FROM scenes"), "n,s,fx\n2,chess/seq-01,585.0\n");
+    frame(2);
+    let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
+    assert!(st.contains("stale"), "{st}");
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    assert_eq!(q("SELECT count(*) AS n FROM scenes"), "n\n3\n");
+}

@@ -1,0 +1,60 @@
+//! The `train` stage on the demo's data at a small size: the log, the student artifacts, and a
+//! resume from a checkpoint that continues the interrupted loss curve exactly.
+
+use crate::common;
+
+use common::*;
+
+fn args(work: &std::path::Path, extra: &[&str]) -> Vec<String> {
+    let demo = repo_root().join("recipes/demo.yaml");
+    let mut a: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
+    a.insert(1, demo.to_str().unwrap().to_string());
+    for s in [
+        "synthetic.frames=16", "synthetic.width=70", "synthetic.height=42", "sample.views=4",
+        "train.steps=6", "train.warmup_steps=2", "train.checkpoint_every=3", "train.val_every=3", "train.views=3",
+        "student.resolution=70x42", "untrained.resolution=70x42",
+    ] {
+        a.extend(["--set".to_string(), s.to_string()]);
+    }
+    a.extend(["--set".to_string(), format!("workdir={}", work.display())]);
+    a
+}
+
+fn run(dir: &std::path::Path, a: &[String]) -> std::process::Output {
+    ott3r(dir, &a.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+#[test]
+fn train_logs_every_step_writes_the_student_and_resumes_exactly() {
+    let d = tempfile::tempdir().unwrap();
+    let work = d.path().join("work");
+    ok(run(d.path(), &args(&work, &["run", "--only", "synthetic"])));
+    ok(run(d.path(), &args(&work, &["run"])));
+    let log_sql = "SELECT step, lr, total, grad_norm, val_total FROM train ORDER BY step";
+    let first = ok(run(d.path(), &args(&work, &["query", log_sql, "--format", "csv"])));
+    let lines: Vec<&str> = first.lines().collect();
+    assert_eq!(lines.len(), 7, "header + 6 steps:\n{first}");
+    // Validation at steps 3 and 6 only.
+    assert_eq!(lines.iter().skip(1).filter(|l| !l.ends_with(',')).count(), 2, "{first}");
+    for f in ["student.safetensors", "student.json"] {
+        assert!(work.join("train").join(f).is_file(), "{f}");
+    }
+    // The student loads back as a pi3-architecture model with its config.
+    let cfg = ott3r_nn::Pi3Config::from_file(work.join("train/student.json")).unwrap();
+    assert_eq!(cfg, ott3r_nn::Pi3Config::student_tiny());
+    ott3r_nn::load_pi3_cpu(&cfg, work.join("train/student.safetensors")).unwrap();
+
+    // Simulate a crash after the step-3 checkpoint: drop the commit and the outputs, keep the
+    // checkpoints. The rerun resumes at step 3 and reproduces steps 4-6 exactly.
+    let t = work.join("train");
+    std::fs::remove_file(t.join("_stage.json")).unwrap();
+    std::fs::remove_dir_all(t.join("_parts")).unwrap();
+    std::fs::remove_dir_all(t.join("log")).unwrap();
+    let ckpts = std::fs::read_dir(t.join("_work/checkpoints")).unwrap().count();
+    assert_eq!(ckpts, 1, "one fingerprint folder");
+    let o = run(d.path(), &args(&work, &["run"]));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("resuming at step 3"), "{}", stderr(&o));
+    let second = ok(run(d.path(), &args(&work, &["query", log_sql, "--format", "csv"])));
+    assert_eq!(second, first, "the resumed run gives the same log");
+}
