@@ -1,8 +1,10 @@
 # The demo: runs on a fresh machine, on the CPU, with no download.
 #   cargo run --release -- run recipes/demo.yaml
-# Today it covers the data stages (synthetic scenes -> manifest -> distilled manifest ->
-# multi-view samples), the ground-truth teacher, the pixel filter and the training cache;
-# training, evaluation and export join it as they land.
+# Synthetic scenes -> manifest -> distilled manifest -> multi-view samples -> ground-truth
+# teacher -> pixel filter -> training cache -> tiny student training -> evaluation (trained
+# student vs untrained vs the ground-truth upper bound) -> export of the trained student's
+# reconstruction of the test scene (PLY, COLMAP model, depth maps, preview). The run ends by
+# printing where the exported files are.
 name: demo
 # Relative to this file: the datasets land in work/demo/ at the repository root.
 workdir: ../work/demo
@@ -117,3 +119,35 @@ stages:
   untrained_eval:
     kind: eval
     inputs: {predictions: untrained_cache, ground_truth: distill}
+  # What a user takes away: the trained student on every frame of the test scene, in
+  # 8-frame chunks sharing 2 frames, chained into one world by Sim3 on the shared frames and
+  # exported (what `ott3r infer` does on a folder of images): points.ply, sparse/0 (COLMAP
+  # text model), depth/ and confidence/ maps, cameras.json, preview.png under work/demo/export/.
+  export_sample:
+    kind: sample
+    inputs: {manifest: distill}
+    with: {strategy: chunks, views: 8, overlap: 2, where: "split = 'test'"}
+  export_student:
+    kind: teacher
+    inputs: {samples: export_sample, student: train}
+    with: {model: student, resolution: 224x168, batch_size: 2}
+  export_filter:
+    kind: filter
+    inputs: {teacher: export_student}
+    with: {conf_threshold: 0.1, edge: depth}
+  export:
+    kind: export
+    inputs: {teacher: export_student, masks: export_filter}
+    with: {align: chunks, gauge: first_camera}
+  # The comparison: report.md with the summary and per-scene tables, PNG figures (metric bars,
+  # error histograms, accuracy vs completion) and the export's preview, in work/demo/report/.
+  # Each input's name is its label in the report.
+  report:
+    kind: report
+    inputs:
+      ground_truth: eval        # the upper bound: the ground-truth teacher through the cache
+      trained: student_eval     # the tiny student after `train`
+      untrained: untrained_eval # the same preset and init seed, untrained
+      reconstruction: export    # its preview.png
+    with:
+      title: "ott3r demo: tiny student vs untrained vs ground truth (synthetic test scene)"

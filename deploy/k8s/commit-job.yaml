@@ -1,4 +1,7 @@
-# The unsharded run after the Indexed Job: commits the sharded stage and runs the rest.
+# The unsharded run after the Indexed Job: finds every part recorded, computes only what a
+# failed index left undone, commits the sharded stage, and runs the rest of the recipe.
+# Same image, recipe, workdir, Secret and volumes as deploy/k8s/shard-indexed-job.yaml (the
+# fingerprint reads the same manifest and weights, so the shards' parts are reused).
 apiVersion: batch/v1
 kind: Job
 metadata:
@@ -25,8 +28,21 @@ spec:
               nvidia.com/gpu: 1
           volumeMounts:
             - name: recipe
-              mountPath: /recipe
+              mountPath: /recipe/recipe.yaml
+              subPath: recipe.yaml
+            - name: inputs
+              mountPath: /data
+              subPath: data
+              readOnly: true
+            - name: inputs
+              mountPath: /weights
+              subPath: weights
+              readOnly: true
       volumes:
         - name: recipe
           configMap:
             name: ott3r-recipe
+        - name: inputs
+          persistentVolumeClaim:
+            claimName: ott3r-inputs
+            readOnly: true

@@ -1,25 +1,44 @@
 #!/usr/bin/env bash
 # One stage of a recipe spread over a SLURM job array, against one object-store workdir.
 #
-#   sbatch --array=0-15 deploy/slurm/shard-array.sbatch recipes/pi3-labels.yaml teacher
-#   sbatch --dependency=afterok:<array job id> deploy/slurm/commit.sbatch recipes/pi3-labels.yaml
+#   ott3r run recipes/pi3-labels.yaml --only ingest --only distill --only sample   # upstream, once
+#   jid=$(sbatch --parsable --array=0-15 deploy/slurm/shard-array.sbatch recipes/pi3-labels.yaml teacher)
+#   sbatch --dependency=afterany:$jid deploy/slurm/commit.sbatch recipes/pi3-labels.yaml
 #
-# Every task computes the parts with index mod N = i (N = the array size) and records them;
-# none commits. The commit job then finds every part recorded, computes nothing more, and
-# writes the stage's commit (and runs whatever is downstream). A task that dies is simply
-# resubmitted: committed parts are skipped, the part in flight is redone.
+# Array task k computes the parts with index mod N = k and records them; none commits. N is
+# the number of tasks in the array and k the task's position in it (0-based), so
+# `--array=0-15`, `--array=1-16` and `--array=0-15%4` (at most 4 at once) all mean 16 shards.
+# The commit job then finds every part recorded, computes only what a failed task left
+# undone, writes the stage's commit, and runs whatever is downstream. A task that dies can
+# simply be resubmitted: committed parts are skipped, the part in flight is redone.
 #
-# The workdir must be shared by all tasks: `workdir: s3://bucket/prefix` in the recipe (or
-# `--set workdir=...`), with AWS_* credentials in the environment (AWS_ENDPOINT for a
-# non-AWS S3). Run the stages upstream of STAGE once, unsharded, before the array.
+# The workdir must be shared by all tasks: `workdir: s3://bucket/prefix` in the recipe, or
+# WORKDIR=s3://bucket/prefix in the environment (sbatch passes it on), with AWS_ACCESS_KEY_ID,
+# AWS_SECRET_ACCESS_KEY, AWS_REGION (and AWS_ENDPOINT, AWS_ALLOW_HTTP=true for a non-AWS
+# S3). The recipe's relative paths (manifest CSV, weights) resolve against the recipe's
+# folder on the node, so it must be on a shared filesystem. Arguments after STAGE go to
+# `ott3r run` unchanged (e.g. `--set teacher.batch_size=4`); give the commit job the same.
 #SBATCH --job-name=ott3r-shard
 #SBATCH --gres=gpu:1
 #SBATCH --cpus-per-task=8
 #SBATCH --output=ott3r-shard-%A_%a.log
 set -euo pipefail
-RECIPE=${1:?usage: shard-array.sbatch RECIPE STAGE}
-STAGE=${2:?usage: shard-array.sbatch RECIPE STAGE}
-: "${SLURM_ARRAY_TASK_ID:?run this with sbatch --array=0-(N-1)}"
-N=${SLURM_ARRAY_TASK_COUNT:-$(( SLURM_ARRAY_TASK_MAX + 1 ))}
+RECIPE=${1:?usage: shard-array.sbatch RECIPE STAGE [ott3r run args...]}
+STAGE=${2:?usage: shard-array.sbatch RECIPE STAGE [ott3r run args...]}
+shift 2
+: "${SLURM_ARRAY_TASK_ID:?run this with sbatch --array=A-B}"
+: "${SLURM_ARRAY_TASK_MIN:?run this with sbatch --array=A-B}"
+: "${SLURM_ARRAY_TASK_MAX:?run this with sbatch --array=A-B}"
+STEP=${SLURM_ARRAY_TASK_STEP:-1}
+# Shard index and count from the array's range (A-B or A-B:STEP), whatever its first index.
+I=$(( (SLURM_ARRAY_TASK_ID - SLURM_ARRAY_TASK_MIN) / STEP ))
+N=$(( (SLURM_ARRAY_TASK_MAX - SLURM_ARRAY_TASK_MIN) / STEP + 1 ))
+if [ -n "${SLURM_ARRAY_TASK_COUNT:-}" ] && [ "$SLURM_ARRAY_TASK_COUNT" -ne "$N" ]; then
+  echo "shard-array.sbatch: the array is not a plain range A-B[:STEP] ($SLURM_ARRAY_TASK_COUNT tasks, range says $N)" >&2
+  exit 2
+fi
+SET_WORKDIR=()
+if [ -n "${WORKDIR:-}" ]; then SET_WORKDIR=(--set "workdir=$WORKDIR"); fi
 OTT3R=${OTT3R:-ott3r}
-exec "$OTT3R" --no-progress run "$RECIPE" --only "$STAGE" --shard "${SLURM_ARRAY_TASK_ID}/${N}"
+echo "ott3r shard $I/$N of stage $STAGE (array task $SLURM_ARRAY_TASK_ID)" >&2
+exec "$OTT3R" --no-progress run "$RECIPE" --only "$STAGE" --shard "$I/$N" ${SET_WORKDIR[@]+"${SET_WORKDIR[@]}"} "$@"

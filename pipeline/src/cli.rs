@@ -137,6 +137,20 @@ fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
     Ok((i, n))
 }
 
+/// After a run: the files committed stages point the user to (their summary's `see` list,
+/// names relative to the stage folder), one per line on stdout.
+fn print_see(plan: &Plan) -> Result<()> {
+    let store = Store::open(&plan.recipe.workdir)?;
+    for st in &plan.stages {
+        let Some(c) = crate::dataset::read_commit(&store, &st.name)? else { continue };
+        let Some(see) = c.summary.get("see").and_then(|v| v.as_array()) else { continue };
+        for rel in see.iter().filter_map(|v| v.as_str()) {
+            println!("{}: {}", st.name, store.display(&format!("{}/{rel}", st.name)));
+        }
+    }
+    Ok(())
+}
+
 /// Loads and validates the recipe `r` names against `registry`.
 pub fn load<'r>(r: &RecipeArgs, registry: &'r Registry) -> Result<Plan<'r>> {
     let recipe = Recipe::load(&r.recipe, &r.set)?;
@@ -181,6 +195,8 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
             let report = engine.run(&RunOptions { only, from, force, shard, dry_run, verify })?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report).expect("report serializes"));
+            } else if !dry_run && shard.is_none() {
+                print_see(&plan)?;
             }
             Ok(())
         }

@@ -19,6 +19,9 @@ pub enum Extra {
     /// Run a network outside a recipe.
     #[command(subcommand)]
     Model(ModelCmd),
+    /// Run pi3 or a student on images: points.ply, a COLMAP text model (sparse/0), depth and
+    /// confidence maps, cameras.json and preview.png in --out.
+    Infer(crate::infer::InferArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -76,8 +79,19 @@ pub enum ExportFormat {
     Ply,
 }
 
-pub fn dispatch(e: Extra, registry: &Registry, _progress: Progress) -> Result<()> {
+pub fn dispatch(e: Extra, registry: &Registry, progress: Progress) -> Result<()> {
     match e {
+        Extra::Infer(a) => {
+            let files = crate::infer::run(&a, registry, progress)?;
+            let main = ["points.ply", "sparse/0", "cameras.json", "preview.png"];
+            println!("wrote {} files to {}", files.len(), a.out.display());
+            for m in main {
+                if files.iter().any(|f| f.starts_with(m)) {
+                    println!("  {}", a.out.join(m).display());
+                }
+            }
+            Ok(())
+        }
         Extra::Model(ModelCmd::Forward { arch: Arch::Pi3, config, weights, input, output }) => {
             let t = std::time::Instant::now();
             ott3r_nn::forward_file(&config, &weights, &input, &output).map_err(|e| Error::Usage(e.to_string()))?;

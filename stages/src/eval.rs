@@ -122,15 +122,25 @@ pub fn eval_sample(s: &CachedSample, by_image: &HashMap<String, ManifestRow>, ic
         let gpose = row.pose.ok_or_else(|| format!("{at}: ground truth has no pose"))?;
         let d = read_depth(row.depth.as_deref().ok_or_else(|| format!("{at}: ground truth has no depth"))?).map_err(|e| format!("{at}: {e}"))?;
         let (w, h) = (v.maps.width, v.maps.height);
-        if (d.width as usize, d.height as usize) != (w, h) {
-            return Err(format!("{at}: ground-truth depth is {}x{}, predictions {w}x{h} (evaluate at the ground truth's resolution)", d.width, d.height));
+        let (w0, h0) = (d.width as usize, d.height as usize);
+        if w0 == 0 || h0 == 0 {
+            return Err(format!("{at}: ground-truth depth is empty"));
         }
+        // Maps at another resolution (e.g. 518x224 against 7-Scenes' 640x480; the model's resize
+        // stretches, no crop): each map pixel takes the ground-truth pixel under its centre
+        // (nearest neighbour, as the reference resizes depth), unprojected at that pixel.
+        let src = |u: usize, r: usize| -> (usize, usize) {
+            let su = ((u as f64 + 0.5) * w0 as f64 / w as f64) as usize;
+            let sr = ((r as f64 + 0.5) * h0 as f64 / h as f64) as usize;
+            (su.min(w0 - 1), sr.min(h0 - 1))
+        };
         pred_w2c.push(m4(&v.meta.pose).try_inverse().ok_or_else(|| format!("{at}: singular predicted pose"))?);
         gt_w2c.push(m4(&gpose).try_inverse().ok_or_else(|| format!("{at}: singular ground-truth pose"))?);
         let mut pz = vec![0.0f64; w * h];
         let mut gz = vec![0.0f64; w * h];
         for i in 0..w * h {
-            let z = d.metres[i] as f64;
+            let (su, sr) = src(i % w, i / w);
+            let z = d.metres[sr * w0 + su] as f64;
             let ok = v.maps.mask[i] && z > 0.0;
             if ok {
                 pz[i] = v.maps.local_points[i][2] as f64;
@@ -138,7 +148,7 @@ pub fn eval_sample(s: &CachedSample, by_image: &HashMap<String, ManifestRow>, ic
             }
             let q = v.maps.local_points[i];
             pred_pts.push(apply(&v.meta.pose, [q[0] as f64, q[1] as f64, q[2] as f64]));
-            let (u, r) = ((i % w) as f64, (i / w) as f64);
+            let (u, r) = (su as f64, sr as f64);
             gt_pts.push(apply(&gpose, [(u - k.cx) / k.fx * z, (r - k.cy) / k.fy * z, z]));
             valid.push(ok);
         }

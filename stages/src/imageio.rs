@@ -63,6 +63,45 @@ pub struct Rgb8 {
     pub data: Vec<u8>,
 }
 
+impl Rgb8 {
+    /// The colour for pixel (u, r) of a `w` x `h` map computed from this image: the nearest
+    /// source pixel (the maps may be at another resolution; the resize stretches, no crop).
+    pub fn nearest(&self, u: usize, r: usize, w: usize, h: usize) -> [u8; 3] {
+        let su = (u * self.width as usize / w.max(1)).min(self.width as usize - 1);
+        let sr = (r * self.height as usize / h.max(1)).min(self.height as usize - 1);
+        let o = 3 * (sr * self.width as usize + su);
+        [self.data[o], self.data[o + 1], self.data[o + 2]]
+    }
+}
+
+/// Pixels for [`encode_png`], row-major.
+pub enum PngPixels<'a> {
+    Gray8(&'a [u8]),
+    /// 16-bit grey (e.g. depth in millimetres); written big-endian, as PNG stores samples.
+    Gray16(&'a [u16]),
+    Rgb8(&'a [u8]),
+}
+
+/// A PNG file of `w` x `h` pixels.
+pub fn encode_png(w: u32, h: u32, px: PngPixels<'_>) -> Result<Vec<u8>, String> {
+    let n = w as usize * h as usize;
+    let (color, depth, bytes): (png::ColorType, png::BitDepth, std::borrow::Cow<[u8]>) = match px {
+        PngPixels::Gray8(v) if v.len() == n => (png::ColorType::Grayscale, png::BitDepth::Eight, v.into()),
+        PngPixels::Gray16(v) if v.len() == n => (png::ColorType::Grayscale, png::BitDepth::Sixteen, v.iter().flat_map(|x| x.to_be_bytes()).collect::<Vec<u8>>().into()),
+        PngPixels::Rgb8(v) if v.len() == 3 * n => (png::ColorType::Rgb, png::BitDepth::Eight, v.into()),
+        _ => return Err(format!("encode_png: pixel buffer does not match {w}x{h}")),
+    };
+    let mut out = Vec::new();
+    {
+        let mut e = png::Encoder::new(&mut out, w, h);
+        e.set_color(color);
+        e.set_depth(depth);
+        let mut wr = e.write_header().map_err(|e| e.to_string())?;
+        wr.write_image_data(&bytes).map_err(|e| e.to_string())?;
+    }
+    Ok(out)
+}
+
 /// Decodes a PNG (grey, grey+alpha, RGB or RGBA, 8 or 16 bit) or JPEG image to 8-bit RGB.
 pub fn decode_rgb(path: &str) -> Result<Rgb8, String> {
     let bytes = read_bytes(path)?;

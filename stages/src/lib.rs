@@ -9,15 +9,19 @@ pub mod columns;
 pub mod depthio;
 pub mod distill;
 pub mod eval;
+pub mod export;
 pub mod filter;
 pub mod geometry;
 pub mod imageio;
+pub mod infer;
 pub mod ingest;
 pub mod manifest;
 pub mod metrics;
 pub mod npz;
+pub mod plot;
 pub mod ply;
 pub mod preprocess;
+pub mod report;
 pub mod rng;
 pub mod sample;
 pub mod sampling;
@@ -40,6 +44,8 @@ pub fn registry() -> Registry {
         .register::<filter::Filter>()
         .register::<cache::Quantize>()
         .register::<eval::Eval>()
+        .register::<export::Export>()
+        .register::<report::Report>()
         .register::<train::Train>()
         .register::<adapters::stage::DatasetAdapter>();
     r

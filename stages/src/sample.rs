@@ -28,6 +28,11 @@ pub enum Mode {
     /// Sample i is strided when floor((i+1) r) > floor(i r), temporal otherwise.
     #[default]
     Mixed,
+    /// Every frame of the scene, in order, in windows of N frames where each window shares
+    /// `overlap` frames with the one before (the last window ends at the last frame). For
+    /// inference on long sequences: each window fits in memory, and the shared frames let
+    /// `export` chain the windows into one world frame by Sim3. `max_samples` does not apply.
+    Chunks,
 }
 
 /// Scenes with fewer frames than `views`.
@@ -56,6 +61,9 @@ fn d_retry() -> f64 {
 fn d_max() -> usize {
     10
 }
+fn d_overlap() -> usize {
+    4
+}
 
 /// Params of `sample`.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
@@ -82,6 +90,10 @@ pub struct SampleParams {
     /// Scenes shorter than `views`: `skip` (default) or `fewer`.
     #[serde(default)]
     pub short_scenes: ShortScenes,
+    /// `chunks`: frames each window shares with the previous one (at least 1, below `views`).
+    /// Default 4.
+    #[serde(default = "d_overlap")]
+    pub overlap: usize,
     /// SQL predicate (polars) on the manifest selecting the frames to sample from. Default: all.
     #[serde(default, rename = "where")]
     pub where_: Option<String>,
@@ -105,6 +117,9 @@ impl TypedStage for Sample {
         }
         if !(0.0..=1.0).contains(&p.hard_ratio) {
             return bad("hard_ratio", "must be in [0, 1]");
+        }
+        if p.strategy == Mode::Chunks && (p.overlap == 0 || p.overlap >= p.views) {
+            return bad("overlap", "with `strategy: chunks`, overlap must be at least 1 and below `views` (windows are chained by their shared frames)");
         }
         if !(0.0..=0.5).contains(&p.jitter) || !(0.0..=0.5).contains(&p.retry_jitter) {
             return bad("jitter", "jitter and retry_jitter must be in [0, 0.5] (a fraction of the bin width)");
@@ -143,6 +158,7 @@ impl Stage for Sample {
             Mode::Temporal => 0.0,
             Mode::Strided => 1.0,
             Mode::Mixed => self.p.hard_ratio,
+            Mode::Chunks => 0.0,
         };
         let seed = ctx.seed.unwrap_or(0);
         let n = self.p.views;
@@ -155,7 +171,10 @@ impl Stage for Sample {
         for scene in manifest::scenes(&rows) {
             scenes += 1;
             let t = scene.len();
-            let count = if t < n {
+            let windows = (self.p.strategy == Mode::Chunks).then(|| sampling::chunks(t, n, self.p.overlap));
+            let count = if let Some(w) = &windows {
+                w.len()
+            } else if t < n {
                 match self.p.short_scenes {
                     ShortScenes::Skip => {
                         skipped += 1;
@@ -170,8 +189,14 @@ impl Stage for Sample {
             for i in 0..count {
                 let s = derive_seed(seed, &key, i as u64);
                 let mut rng = Rng::new(s);
-                let spec = sampling::sample(t, n, i, ratio, self.p.jitter, self.p.retry_jitter, &mut rng);
-                if spec.strategy == Strategy::Strided {
+                let (strategy, picked) = match &windows {
+                    Some(w) => ("chunk", w[i].clone()),
+                    None => {
+                        let spec = sampling::sample(t, n, i, ratio, self.p.jitter, self.p.retry_jitter, &mut rng);
+                        (spec.strategy.as_str(), spec.frames)
+                    }
+                };
+                if strategy == Strategy::Strided.as_str() {
                     strided += 1;
                 }
                 ids.push(format!("{key}/{i:04}"));
@@ -179,10 +204,10 @@ impl Stage for Sample {
                 sc.push(scene[0].scene.clone());
                 sp.push(scene[0].split.clone());
                 idx.push(i as u32);
-                strat.push(spec.strategy.as_str());
+                strat.push(strategy);
                 seeds.push(s);
-                views.push(spec.frames.len() as u32);
-                for &f in &spec.frames {
+                views.push(picked.len() as u32);
+                for &f in &picked {
                     positions.values().append_value(f as u32);
                     frames.values().append_value(scene[f].frame);
                     images.values().append_value(&scene[f].image);
@@ -210,7 +235,7 @@ impl Stage for Sample {
         let b = RecordBatch::try_new(schema, cols).map_err(|e| StageError::new(e.to_string()))?;
         let mut out = PartOutput::default();
         out.summary = json!({
-            "samples": b.num_rows(), "strided": strided, "temporal": b.num_rows() - strided,
+            "samples": b.num_rows(), "strided": strided, "temporal": if self.p.strategy == Mode::Chunks { 0 } else { b.num_rows() - strided },
             "scenes": scenes, "skipped_short_scenes": skipped,
         });
         if skipped > 0 {

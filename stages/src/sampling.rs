@@ -161,6 +161,28 @@ pub fn samples_per_scene(t: usize, n: usize, max_samples: usize) -> usize {
         .map_or(0, |windows| windows.min(max_samples))
 }
 
+/// Windows of `n` consecutive frames covering all `t` frames in order, each sharing `overlap`
+/// frames with the one before: starts 0, n - overlap, 2 (n - overlap), ..., and a last window
+/// moved back to end at frame t - 1 (so it may share more than `overlap`). One window of all
+/// frames when t <= n. Needs `overlap < n` (a step of at least one frame).
+pub fn chunks(t: usize, n: usize, overlap: usize) -> Vec<Vec<usize>> {
+    assert!(overlap < n, "chunks: overlap {overlap} must be below the window size {n}");
+    if t <= n {
+        return if t == 0 { Vec::new() } else { vec![(0..t).collect()] };
+    }
+    let step = n - overlap;
+    let mut out = Vec::new();
+    let mut start = 0;
+    loop {
+        let s = start.min(t - n);
+        out.push((s..s + n).collect());
+        if s + n >= t {
+            return out;
+        }
+        start += step;
+    }
+}
+
 /// One sample: which strategy chose it and its frame indices (sorted, distinct, in `[0, T)`).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 pub struct SampleSpec {
@@ -195,6 +217,30 @@ pub fn sample(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn chunks_cover_every_frame_in_order_with_the_overlap() {
+        assert_eq!(chunks(0, 4, 1), Vec::<Vec<usize>>::new());
+        assert_eq!(chunks(3, 4, 1), vec![vec![0, 1, 2]]);
+        assert_eq!(chunks(4, 4, 1), vec![vec![0, 1, 2, 3]]);
+        assert_eq!(chunks(7, 4, 1), vec![vec![0, 1, 2, 3], vec![3, 4, 5, 6]]);
+        // The last window moves back to end at the last frame: it shares 3 frames, not 1.
+        assert_eq!(chunks(6, 4, 1), vec![vec![0, 1, 2, 3], vec![2, 3, 4, 5]]);
+        for (t, n, o) in [(100, 8, 2), (37, 5, 4), (9, 8, 7), (1000, 20, 4)] {
+            let w = chunks(t, n, o);
+            let mut seen = vec![false; t];
+            for (i, win) in w.iter().enumerate() {
+                assert_eq!(win.len(), n);
+                assert!(win.windows(2).all(|p| p[1] == p[0] + 1));
+                if i > 0 {
+                    let shared = win.iter().filter(|f| w[i - 1].contains(f)).count();
+                    assert!(shared >= o, "window {i} of ({t},{n},{o}) shares {shared}");
+                }
+                win.iter().for_each(|&f| seen[f] = true);
+            }
+            assert!(seen.iter().all(|&s| s), "({t},{n},{o}) misses a frame");
+        }
+    }
     // Not the prelude glob: it exports proptest's own `Rng` and `Strategy` traits.
     use proptest::prelude::{any, prop_assert, prop_assert_eq, proptest, TestCaseError};
 

@@ -89,7 +89,12 @@ pub struct TeacherParams {
     /// pi3: `f32` (CPU inference stays f32: bf16 is slower than f32 on CPUs). Default `f32`.
     #[serde(default = "d_precision")]
     pub precision: String,
-    /// student without a `student` input: the untrained preset (`tiny`, `ott3r_small`,
+    /// student without a `student` input: a `student.safetensors` file a `train` stage wrote
+    /// (copied anywhere), with its `student.json` beside it or named by `config`. Relative to
+    /// the recipe; its content is part of the fingerprint.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checkpoint: Option<String>,
+    /// student without a `student` input or `checkpoint`: the untrained preset (`tiny`, `ott3r_small`,
     /// `ott3r_base`), initialised from the recipe seed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub preset: Option<String>,
@@ -142,6 +147,9 @@ impl TypedStage for Teacher {
         };
         match p.model {
             Model::Pi3 => {
+                if p.checkpoint.is_some() {
+                    return bad("checkpoint", "applies to `model: student`; pi3 takes `weights`".into());
+                }
                 if p.weights.is_none() {
                     return bad("weights", "model `pi3` needs `weights:` (the released model.safetensors; nothing is downloaded)".into());
                 }
@@ -153,8 +161,11 @@ impl TypedStage for Teacher {
                 }
             }
             Model::Student => {
-                if p.weights.is_some() || p.config.is_some() {
-                    return bad("weights", "model `student` takes its weights from the `student` input (a `train` stage)".into());
+                if p.weights.is_some() {
+                    return bad("weights", "model `student` takes its weights from the `student` input (a `train` stage) or `checkpoint`".into());
+                }
+                if p.config.is_some() && p.checkpoint.is_none() {
+                    return bad("config", "model `student`: `config` names the JSON of a `checkpoint`".into());
                 }
                 if let Some(pr) = &p.preset {
                     if ott3r_nn::Pi3Config::preset(pr).is_none() || pr == "pi3" {
@@ -163,7 +174,7 @@ impl TypedStage for Teacher {
                 }
             }
             Model::GroundTruth => {
-                for (k, set) in [("weights", p.weights.is_some()), ("config", p.config.is_some()), ("resolution", p.resolution.is_some())] {
+                for (k, set) in [("weights", p.weights.is_some()), ("config", p.config.is_some()), ("resolution", p.resolution.is_some()), ("checkpoint", p.checkpoint.is_some())] {
                     if set {
                         return bad(k, "applies to `model: pi3` only (ground truth keeps the depth maps' resolution)".into());
                     }
@@ -193,7 +204,17 @@ impl Teacher {
     /// The trained student of the `student` input, or an untrained preset.
     fn load_student(&self, ctx: &StageContext) -> Result<ott3r_nn::Pi3, String> {
         let tmp = std::env::temp_dir().join(format!("ott3r-student-{}-{}.safetensors", std::process::id(), ctx.stage));
-        let cfg = if ctx.inputs.contains_key("student") {
+        if self.p.checkpoint.is_some() && ctx.inputs.contains_key("student") {
+            return Err("model `student`: give the `student` input or `checkpoint`, not both".into());
+        }
+        let cfg = if let Some(ck) = &self.p.checkpoint {
+            let weights = ctx.resolve(ck);
+            let json = ctx.resolve(self.p.config.clone().unwrap_or_else(|| checkpoint_json(ck)).as_str());
+            let text = std::fs::read_to_string(&json).map_err(|e| format!("student config `{}`: {e}", json.display()))?;
+            let cfg = ott3r_nn::Pi3Config::from_json_str(&text).map_err(|e| format!("student config `{}`: {e}", json.display()))?;
+            let m = ott3r_nn::load_pi3_cpu(&cfg, &weights).map_err(|e| format!("student checkpoint `{}`: {e}", weights.display()));
+            return m;
+        } else if ctx.inputs.contains_key("student") {
             let ds = ctx.dataset("student").map_err(|e| e.to_string())?;
             let get = |name: &str| -> Result<bytes::Bytes, String> {
                 let key = format!("{}/{name}", ds.stage);
@@ -233,7 +254,17 @@ impl Stage for Teacher {
     }
     fn external_files(&self) -> Vec<ExternalFile> {
         let f = |label: &str, p: &Option<String>| p.as_ref().map(|p| ExternalFile { label: label.into(), path: p.clone(), optional: false });
-        f("weights", &self.p.weights).into_iter().chain(f("config", &self.p.config)).collect()
+        // A checkpoint without `config` reads the `student.json` beside it: fingerprint that too.
+        let sibling = match (&self.p.checkpoint, &self.p.config) {
+            (Some(c), None) => Some(checkpoint_json(c)),
+            _ => None,
+        };
+        f("weights", &self.p.weights)
+            .into_iter()
+            .chain(f("config", &self.p.config))
+            .chain(f("checkpoint", &self.p.checkpoint))
+            .chain(f("checkpoint config", &sibling))
+            .collect()
     }
     fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
         let n = ctx.dataset("samples")?.num_rows() as usize;
@@ -274,6 +305,15 @@ impl Stage for Teacher {
     fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
         let sum = |k: &str| parts.iter().map(|p| p[k].as_u64().unwrap_or(0)).sum::<u64>();
         Ok((Vec::new(), json!({"model": self.p.model.as_str(), "samples": sum("samples"), "views": sum("views")})))
+    }
+}
+
+/// The config JSON a `train` stage writes beside its weights: `student.safetensors` ->
+/// `student.json` (any `X.safetensors` -> `X.json`).
+pub fn checkpoint_json(checkpoint: &str) -> String {
+    match checkpoint.strip_suffix(".safetensors") {
+        Some(stem) => format!("{stem}.json"),
+        None => format!("{checkpoint}.json"),
     }
 }
 

@@ -148,6 +148,15 @@ pub struct TrainParams {
     pub conf_weight: f64,
     #[serde(default)]
     pub conf_mode: ConfMode,
+    /// Encoder initialisation: a DINOv2-layout safetensors file (`dinov2_vits14` or `_reg`,
+    /// for the ViT-S/14 students) whose tensors become the encoder's; decoder and heads start
+    /// fresh. Relative to the recipe; its content is fingerprinted. Default: from scratch.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub encoder_init: Option<String>,
+    /// Key prefix of the encoder tensors in `encoder_init` (DINOv2's hub files: none; a
+    /// checkpoint that nests the ViT, such as DUNE's, e.g. `encoder.` or `module.backbone.`).
+    #[serde(default)]
+    pub encoder_prefix: String,
 }
 
 /// The confidence loss.
@@ -280,6 +289,9 @@ fn pick_views(rng: &mut Rng, total: usize, views: usize) -> Vec<usize> {
 }
 
 impl Stage for Train {
+    fn external_files(&self) -> Vec<pipeline::stage::ExternalFile> {
+        self.p.encoder_init.iter().map(|p| pipeline::stage::ExternalFile { label: "encoder_init".into(), path: p.clone(), optional: false }).collect()
+    }
     fn outputs(&self) -> Vec<OutputDecl> {
         vec![OutputDecl::new("log", "one row per optimizer step: lr, loss terms, gradient norm, samples/s, validation terms")]
     }
@@ -317,7 +329,16 @@ impl Stage for Train {
                 tracing::info!("train `{}`: resuming at step {} from `{}`", ctx.stage, t.steps_done(), local_root.join(name).display());
                 t
             }
-            None => Trainer::new(&self.model, cfg.clone(), derive_seed(seed, "train-init", 0)),
+            None => match &self.p.encoder_init {
+                None => Trainer::new(&self.model, cfg.clone(), derive_seed(seed, "train-init", 0)),
+                Some(f) => {
+                    let path = ctx.resolve(f);
+                    let (t, init) = Trainer::with_encoder_init(&self.model, cfg.clone(), derive_seed(seed, "train-init", 0), &path, &self.p.encoder_prefix)
+                        .map_err(|e| err(format!("encoder_init `{}`: {e}", path.display())))?;
+                    tracing::info!("train `{}`: encoder initialised from `{}` ({} tensors; unused: {:?})", ctx.stage, path.display(), init.loaded, init.ignored);
+                    t
+                }
+            },
         };
         let mut log: Vec<LogRow> = match &latest {
             Some(name) => serde_json::from_slice(&std::fs::read(local_root.join(name).join("log.json")).map_err(|e| err(format!("checkpoint `{name}` has no log: {e}")))?).map_err(|e| err(e.to_string()))?,

@@ -65,14 +65,7 @@ pub fn sample_ply(s: &CachedSample) -> Result<(Vec<u8>, Option<String>), String>
         // Colours follow the same pixel order as `world_points` (valid pixels, row-major).
         for (idx, _) in v.maps.mask.iter().enumerate().filter(|(_, &m)| m) {
             let rgb = match &img {
-                Some(im) => {
-                    let (u, r) = (idx % w, idx / w);
-                    // Nearest source pixel when the maps were computed at another resolution.
-                    let su = (u * im.width as usize / w).min(im.width as usize - 1);
-                    let sr = (r * im.height as usize / h).min(im.height as usize - 1);
-                    let o = 3 * (sr * im.width as usize + su);
-                    [im.data[o], im.data[o + 1], im.data[o + 2]]
-                }
+                Some(im) => im.nearest(idx % w, idx / w, w, h),
                 None => [200, 200, 200],
             };
             colors.push(rgb);

@@ -13,7 +13,7 @@ use pipeline::dataset::{read_commit, Dataset};
 use pipeline::store::Store;
 
 fn small(work: &std::path::Path) -> Vec<String> {
-    ["synthetic.frames=16", "synthetic.width=70", "synthetic.height=42", "sample.views=4", "train.steps=2", "train.warmup_steps=1", "train.views=3", "student.resolution=70x42", "untrained.resolution=70x42"]
+    ["synthetic.frames=16", "synthetic.width=70", "synthetic.height=42", "sample.views=4", "train.steps=2", "train.warmup_steps=1", "train.views=3", "student.resolution=70x42", "untrained.resolution=70x42", "export_student.resolution=70x42"]
         .iter()
         .map(|s| s.to_string())
         .chain([format!("workdir={}", work.display())])
@@ -124,9 +124,26 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
     let q = run(&["query", demo, "SELECT count(*) AS n, max(abs_rel_median) < 0.001 AS depth_ok, min(delta1_median) AS d1, min(rra5) AS rra5, min(rta5) AS rta5, max(acc) < 0.01 AS acc_ok, max(comp) < 0.01 AS comp_ok, min(nc) > 0.9 AS nc_ok FROM eval", "--format", "csv"]);
     assert_eq!(q, "n,depth_ok,d1,rra5,rta5,acc_ok,comp_ok,nc_ok\n4,true,1.0,100.0,100.0,true,true,true\n", "{q}");
 
+    // The demo ends with the export of the trained student's test scene and the report.
+    let report = std::fs::read_to_string(work.join("report/report.md")).unwrap();
+    for want in ["| ground_truth | 4 |", "| trained | 4 |", "| untrained | 4 |", "figures/metrics.png", "figures/abs_rel.png", "../export/synthetic/object003/preview.png"] {
+        assert!(report.contains(want), "report.md lacks `{want}`:\n{report}");
+    }
+    for f in ["metrics.png", "abs_rel.png", "rotation_error.png", "acc_comp.png"] {
+        let png = ott3r_stages::imageio::decode_rgb(work.join("report/figures").join(f).to_str().unwrap()).unwrap();
+        assert_eq!((png.width, png.height), (900, 480), "{f}");
+        // Drawn on: not a blank canvas.
+        assert!(png.data.iter().filter(|&&b| b < 200).count() > 5_000, "{f} looks empty");
+    }
+    let q = run(&["query", demo, "SELECT model, samples, delta1_median FROM report ORDER BY model", "--format", "csv"]);
+    assert!(q.starts_with("model,samples,delta1_median\nground_truth,4,1.0\ntrained,4,"), "{q}");
+    let exported = run(&["query", demo, "SELECT count(*) AS frames, count(DISTINCT frame) AS distinct_frames, min(chain_scale) > 0 AS scaled FROM export", "--format", "csv"]);
+    assert_eq!(exported, "frames,distinct_frames,scaled\n16,16,true\n", "every test frame once");
+    assert!(work.join("export/synthetic/object003/points.ply").exists());
+
     // A stricter filter reruns filter and cache, not the teacher.
     let rep = run(&["run", demo, "--json", "--set", "filter.conf_threshold=0.5", "--set", "filter.edge=depth_normal"]);
-    // ... and the student trained on the cache, with its evaluation (the untrained baseline
-    // does not read the cache).
-    assert_eq!(ran(&rep), vec!["filter", "cache", "eval", "train", "student", "student_filter", "student_cache", "student_eval"]);
+    // ... and the student trained on the cache, with its evaluation, its export and the report
+    // (the untrained baseline does not read the cache).
+    assert_eq!(ran(&rep), vec!["filter", "cache", "eval", "train", "student", "student_filter", "student_cache", "student_eval", "export_student", "export_filter", "export", "report"]);
 }

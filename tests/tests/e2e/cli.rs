@@ -144,18 +144,15 @@ fn committed_recipe_schema_is_current() {
     assert_eq!(v["$defs"]["StageDoc"]["properties"]["kind"]["enum"][0], "command");
 }
 
+/// The recipes that need no files of the user's: `ott3r dag` (the CLI's own validation)
+/// accepts them. Every recipe, domain ones included, is validated in-process by `recipes.rs`.
 #[test]
-fn every_shipped_recipe_validates() {
-    let mut n = 0;
-    for e in std::fs::read_dir(repo_root().join("recipes")).unwrap() {
-        let p = e.unwrap().path();
-        if p.extension().and_then(|x| x.to_str()) == Some("yaml") {
-            let o = ott3r(&repo_root(), &["dag", p.to_str().unwrap()]);
-            assert!(o.status.success(), "{}: {}", p.display(), stderr(&o));
-            n += 1;
-        }
+fn self_contained_recipes_pass_ott3r_dag() {
+    for name in ["demo.yaml", "command-example.yaml"] {
+        let p = repo_root().join("recipes").join(name);
+        let o = ott3r(&repo_root(), &["dag", p.to_str().unwrap()]);
+        assert!(o.status.success(), "{}: {}", p.display(), stderr(&o));
     }
-    assert!(n >= 1);
 }
 
 #[test]

@@ -131,3 +131,171 @@ fn s3_workdir_run_kill_resume_equals_uninterrupted() {
     let q = ok(ott3r_env(d.path(), &["query", "r.yaml", "SELECT sum(sq) AS s FROM after", "--format", "csv"], &env));
     assert_eq!(q, "s\n285\n");
 }
+
+/// The stages the demo's `teacher` reads from, directly or not, in execution order.
+fn upstream_of(recipe: &std::path::Path, stage: &str, sets: &[String]) -> Vec<String> {
+    let r = pipeline::recipe::Recipe::load(recipe, sets).unwrap();
+    let registry = ott3r_stages::registry();
+    let plan = pipeline::plan::plan(r, &registry).unwrap();
+    let mut need: std::collections::BTreeSet<String> = plan.get(stage).expect("stage in the recipe").upstream();
+    // Stages come in topological order: walking backwards closes the set over inputs.
+    for st in plan.stages.iter().rev() {
+        if need.contains(&st.name) {
+            need.extend(st.upstream());
+        }
+    }
+    plan.stages.iter().filter(|s| need.contains(&s.name)).map(|s| s.name.clone()).collect()
+}
+
+/// `views` rows from a `query --out` Parquet file (polars' column types) as the teacher's own
+/// table types, decoded by the stage's reader.
+fn views_from_query(file: &std::path::Path, like: &pipeline::dataset::Table) -> Vec<ott3r_stages::views::TeacherView> {
+    use pipeline::arrow::array::RecordBatch;
+    use pipeline::arrow::compute::cast;
+    let t = pipeline::dataset::decode_parquet(std::fs::read(file).unwrap().into(), "query output").unwrap();
+    let b = t.concat().unwrap();
+    let cols = like
+        .schema
+        .fields()
+        .iter()
+        .map(|f| {
+            let c = b.column_by_name(f.name()).unwrap_or_else(|| panic!("query output lacks `{}`", f.name()));
+            cast(c, f.data_type()).unwrap_or_else(|e| panic!("column `{}`: {e}", f.name()))
+        })
+        .collect();
+    let b = RecordBatch::try_new(like.schema.clone(), cols).unwrap();
+    ott3r_stages::views::from_table(&pipeline::dataset::Table::from_batch(b)).unwrap()
+}
+
+fn teacher_status(dir: &std::path::Path, recipe: &str, env: &[(&str, &str)], sets: &[String]) -> serde_json::Value {
+    let mut args = vec!["status", recipe, "--json"];
+    args.extend(sets.iter().map(String::as_str));
+    let st: serde_json::Value = serde_json::from_str(&ok(ott3r_env(dir, &args, env))).unwrap();
+    st.as_array().unwrap().iter().find(|s| s["stage"] == "teacher").expect("a teacher stage").clone()
+}
+
+/// The demo's teacher spread over three `--shard i/3` processes at once against one S3
+/// workdir, then committed by an unsharded run, equals an unsharded run on local disk: same
+/// rows, bit-identical points, confidences and poses. The shards compute disjoint parts and
+/// commit nothing; the commit run computes nothing more.
+#[test]
+fn s3_sharded_teacher_then_commit_equals_a_local_unsharded_run() {
+    let Some(moto) = start_moto() else { return };
+    create_bucket(moto.port, "ott3r-shards");
+    let owned = s3_env(moto.port);
+    let env: Vec<(&str, &str)> = owned.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
+    let d = tempfile::tempdir().unwrap();
+    let demo_path = repo_root().join("recipes/demo.yaml");
+    let demo = demo_path.to_str().unwrap();
+    let s3_work = "s3://ott3r-shards/demo";
+    let local_work = d.path().join("local");
+    // Small frames and one sample per teacher part, so there are many parts to share out.
+    let sets = |workdir: &str| -> Vec<String> {
+        ["synthetic.frames=16", "synthetic.width=70", "synthetic.height=42", "sample.views=4", "teacher.samples_per_part=1"]
+            .iter()
+            .map(|s| s.to_string())
+            .chain([format!("workdir={workdir}")])
+            .flat_map(|s| ["--set".to_string(), s])
+            .collect()
+    };
+    let (s3_sets, local_sets) = (sets(s3_work), sets(local_work.to_str().unwrap()));
+    let raw_sets: Vec<String> = s3_sets.iter().filter(|s| *s != "--set").cloned().collect();
+    let up = upstream_of(&demo_path, "teacher", &raw_sets);
+    assert!(up.contains(&"sample".to_string()), "teacher reads `sample`: {up:?}");
+    let only = |stages: &[String]| -> Vec<String> { stages.iter().flat_map(|s| ["--only".to_string(), s.clone()]).collect() };
+    let run = |extra: Vec<String>, sets: &[String]| -> String {
+        let mut a: Vec<String> = vec!["run".into(), demo.into(), "--json".into()];
+        a.extend(extra);
+        a.extend(sets.iter().cloned());
+        ok(ott3r_env(d.path(), &a.iter().map(String::as_str).collect::<Vec<_>>(), &env))
+    };
+
+    // Upstream of the teacher, unsharded, on S3.
+    let rep = run(only(&up), &s3_sets);
+    assert_eq!(ran(&rep), up, "{rep}");
+
+    // Three shard processes side by side.
+    let kids: Vec<_> = (0..3)
+        .map(|i| {
+            let mut c = std::process::Command::new(bin());
+            c.current_dir(d.path())
+                .args(["--no-progress", "-q", "run", demo, "--only", "teacher", "--shard", &format!("{i}/3"), "--json"])
+                .args(&s3_sets)
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::piped());
+            for (k, v) in &env {
+                c.env(k, v);
+            }
+            c.spawn().expect("the ott3r binary starts")
+        })
+        .collect();
+    let reports: Vec<serde_json::Value> = kids
+        .into_iter()
+        .map(|k| {
+            let o = k.wait_with_output().unwrap();
+            let rep = ok(o);
+            let v: serde_json::Value = serde_json::from_str(&rep).unwrap();
+            v["stages"].as_array().unwrap().iter().find(|s| s["stage"] == "teacher").unwrap().clone()
+        })
+        .collect();
+    let parts = reports[0]["parts"].as_u64().unwrap() as usize;
+    assert!(parts >= 6, "several parts per shard: {parts}");
+    for (i, r) in reports.iter().enumerate() {
+        assert_eq!(r["action"], "shard_done", "shard {i}: {r}");
+        let mine = (0..parts).filter(|p| p % 3 == i).count() as u64;
+        assert_eq!(r["parts_run"].as_u64(), Some(mine), "shard {i} ran exactly its parts: {r}");
+    }
+    // No shard committed: every part is recorded, the stage is not.
+    let st = teacher_status(d.path(), demo, &env, &s3_sets);
+    assert_eq!(st["state"], "partial", "{st}");
+    assert_eq!((st["done"].as_u64(), st["of"].as_u64()), (Some(parts as u64), Some(parts as u64)), "{st}");
+    assert!(st["content"].as_object().map_or(true, |c| c.is_empty()), "no commit yet: {st}");
+
+    // The unsharded run commits without computing anything.
+    let rep = run(only(&["teacher".to_string()]), &s3_sets);
+    assert_eq!(parts_run(&rep, "teacher"), Some(0), "{rep}");
+    let st = teacher_status(d.path(), demo, &env, &s3_sets);
+    assert_eq!(st["state"], "fresh", "{st}");
+    assert_eq!(st["parts"].as_u64(), Some(parts as u64));
+
+    // The same stages unsharded on local disk.
+    let mut local_stages = up.clone();
+    local_stages.push("teacher".into());
+    run(only(&local_stages), &local_sets);
+    let local_st = teacher_status(d.path(), demo, &env, &local_sets);
+    assert_eq!(local_st["state"], "fresh");
+    assert_eq!(local_st["fingerprint"], st["fingerprint"], "the same stage with the same inputs");
+    assert_eq!(local_st["rows"], st["rows"]);
+
+    let store = pipeline::store::Store::open(local_work.to_str().unwrap()).unwrap();
+    let c = pipeline::dataset::read_commit(&store, "teacher").unwrap().expect("committed");
+    let table = pipeline::dataset::Dataset::new(&store, "teacher", "views", c.outputs["views"].clone()).read_all().unwrap();
+    let mut local = ott3r_stages::views::from_table(&table).unwrap();
+    let out = d.path().join("s3-teacher.parquet");
+    let mut q: Vec<String> = ["query", demo, "SELECT * FROM teacher ORDER BY sample_id, \"view\"", "--out", out.to_str().unwrap()].iter().map(|s| s.to_string()).collect();
+    q.extend(s3_sets.iter().cloned());
+    ok(ott3r_env(d.path(), &q.iter().map(String::as_str).collect::<Vec<_>>(), &env));
+    let mut sharded = views_from_query(&out, &table);
+    for v in [&mut local, &mut sharded] {
+        v.sort_by(|a, b| (&a.sample_id, a.view).cmp(&(&b.sample_id, b.view)));
+    }
+    assert_eq!(sharded.len(), local.len());
+    assert_eq!(local.len() as u64, local_st["rows"]["views"].as_u64().unwrap());
+    assert!(local.iter().any(|v| v.local_points.iter().any(|p| p[2] > 0.0)), "real depth in the labels");
+    eprintln!("teacher: {parts} parts over 3 shards on S3; {} views compared with the local run", local.len());
+    let bits32 = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let local_root = store.url().to_string();
+    for (s, l) in sharded.iter().zip(&local) {
+        let at = format!("sample `{}` view {}", l.sample_id, l.view);
+        assert_eq!((&s.sample_id, s.view, s.frame, &s.scene, &s.split, &s.strategy, &s.model), (&l.sample_id, l.view, l.frame, &l.scene, &l.split, &l.strategy, &l.model), "{at}");
+        assert_eq!((s.width, s.height, s.image_width, s.image_height), (l.width, l.height, l.image_width, l.image_height), "{at}");
+        // The images live under each workdir: the same file relative to it.
+        let rel_s = s.image.strip_prefix(s3_work).unwrap_or_else(|| panic!("{at}: `{}` is not on S3", s.image));
+        let rel_l = l.image.strip_prefix(&local_root).unwrap_or_else(|| panic!("{at}: `{}` is not under `{local_root}`", l.image));
+        assert_eq!(rel_s, rel_l, "{at}");
+        let flat = |v: &ott3r_stages::views::TeacherView| v.local_points.iter().flatten().copied().collect::<Vec<f32>>();
+        assert!(bits32(&flat(s)) == bits32(&flat(l)), "{at}: local points differ");
+        assert!(bits32(&s.conf) == bits32(&l.conf), "{at}: confidences differ");
+        assert_eq!(s.pose.map(f64::to_bits), l.pose.map(f64::to_bits), "{at}: poses differ");
+    }
+}

@@ -22,6 +22,7 @@
 
 mod batch;
 pub mod checkpoint;
+mod encoder_init;
 pub mod optimizer;
 pub mod params;
 mod schedule;
@@ -35,6 +36,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 pub use batch::Batch;
+pub use encoder_init::EncoderInit;
 pub use schedule::lr_at;
 
 use crate::config::Pi3Config;
@@ -148,6 +150,14 @@ impl From<HostError> for TrainError {
 /// so that two trainers created concurrently in this process still get seed-determined weights.
 static INIT_LOCK: Mutex<()> = Mutex::new(());
 
+/// Holds the lock [`Trainer::new`] takes around its seeded initialisation. burn's CPU RNG is
+/// process-global, so code that draws random tensors (`Tensor::random`, `Pi3::new`'s
+/// initialisers) while a trainer initialises changes that trainer's weights; hold this guard
+/// around such draws when seeded weights must be reproducible in the same process (tests).
+pub fn cpu_rng_lock() -> std::sync::MutexGuard<'static, ()> {
+    INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// A student model under training with its optimizer state.
 pub struct Trainer {
     model_config: Pi3Config,
@@ -187,9 +197,14 @@ impl Trainer {
     /// Start from the weights of a safetensors state dict (reference names; every tensor of the
     /// model must be present, see [`crate::load_pi3`]), with fresh optimizer state.
     pub fn from_weights(model: &Pi3Config, weights: &Path, cfg: TrainConfig) -> Result<Self, TrainError> {
-        let device = Device::flex().autodiff();
         let file = crate::safetensors::SafeTensors::read(weights)?;
-        let mut b = ParamBuilder::from_safetensors(&file, &device);
+        Self::from_state_dict(model, &file, cfg)
+    }
+
+    /// [`Trainer::from_weights`] on tensors already read.
+    pub fn from_state_dict(model: &Pi3Config, file: &crate::safetensors::SafeTensors, cfg: TrainConfig) -> Result<Self, TrainError> {
+        let device = Device::flex().autodiff();
+        let mut b = ParamBuilder::from_safetensors(file, &device);
         let net = Pi3::build(model, &mut b);
         b.finish()?;
         let params = HostParams::read(&net).values;

@@ -28,6 +28,8 @@ fn full_checkpoint_totals() -> (usize, usize) {
 
 #[test]
 fn pi3_preset_param_count() {
+    // Draws on the process-global CPU RNG: not while a seeded trainer initialises.
+    let _rng = ott3r_nn::train::cpu_rng_lock();
     let (total, sum) = full_checkpoint_totals();
     assert_eq!(total, 958_696_732);
     assert_eq!(sum, total);
@@ -40,6 +42,8 @@ fn pi3_preset_param_count() {
 
 #[test]
 fn tiny_param_count() {
+    // Draws on the process-global CPU RNG: not while a seeded trainer initialises.
+    let _rng = ott3r_nn::train::cpu_rng_lock();
     let cfg = tiny_config();
     let golden: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(tiny_dir().join("config.json")).unwrap())
@@ -161,6 +165,8 @@ fn pi3_preset_state_dict_layout() {
 /// equals the instantiated module's, and the exact numbers are printed.
 #[test]
 fn student_preset_param_counts() {
+    // Draws on the process-global CPU RNG: not while a seeded trainer initialises.
+    let _rng = ott3r_nn::train::cpu_rng_lock();
     let dev = Device::flex();
     for (name, lo, hi) in [("ott3r_base", 100e6, 104e6), ("ott3r_small", 50e6, 58e6), ("tiny", 0.3e6, 3e6)] {
         let c = Pi3Config::preset(name).unwrap();
@@ -176,6 +182,8 @@ fn student_preset_param_counts() {
 /// The tiny student runs end to end (encoder_proj included) with finite outputs of pi3's shapes.
 #[test]
 fn tiny_student_forward_shapes() {
+    // Draws on the process-global CPU RNG: not while a seeded trainer initialises.
+    let _rng = ott3r_nn::train::cpu_rng_lock();
     use burn::tensor::{Distribution, Tensor};
     let dev = Device::flex();
     let c = Pi3Config::student_tiny();

@@ -215,8 +215,12 @@ fn accumulation_matches_the_big_batch() {
     assert_eq!(a.mask.iter().filter(|m| **m).count(), b.mask.iter().filter(|m| **m).count());
     let loss = LossWeights { confidence: 0.0, ..LossWeights::ott3r_base() };
     let c = TrainConfig { warmup_steps: 0, weight_decay: 0.0, eps: 1.0, grad_clip: 1e9, loss, ..cfg() };
+    // The same start for both, from a file: not from the seed, which other tests in this
+    // process could disturb (burn's CPU RNG is process-global).
     let mut t1 = Trainer::new(&model(), c.clone(), 5);
-    let mut t2 = Trainer::new(&model(), TrainConfig { accumulation: 2, ..c }, 5);
+    let dir = tempfile::tempdir().unwrap();
+    t1.save_weights(&dir.path().join("w.safetensors")).unwrap();
+    let mut t2 = Trainer::from_weights(&model(), &dir.path().join("w.safetensors"), TrainConfig { accumulation: 2, ..c }).unwrap();
     let p0 = flat(&t1);
     let s1 = t1.step(&[stack(&[a.clone(), b.clone()])]).unwrap();
     let s2 = t2.step(&[a, b]).unwrap();
@@ -343,4 +347,60 @@ fn student_with_encoder_proj_trains_and_resumes() {
     assert_eq!(t.step(std::slice::from_ref(&batch)).unwrap(), r.step(std::slice::from_ref(&batch)).unwrap());
     assert_eq!(flat(&t), flat(&r));
     let _ = std::fs::remove_dir_all(&root);
+}
+
+/// A DINOv2-layout file (keys without `encoder.`, plus DINOv2's unused `mask_token`) made from
+/// another seed's encoder: the encoder comes from the file, the rest from the trainer's seed.
+#[test]
+fn encoder_init_takes_every_encoder_tensor_from_a_dinov2_layout_file() {
+    use ott3r_nn::safetensors::{write_safetensors, WriteData};
+    let dir = tempfile::tempdir().unwrap();
+    let m = model_with_proj();
+    let donor = Trainer::new(&m, cfg(), 11).named_params();
+    let shapes: std::collections::HashMap<String, Vec<usize>> = ott3r_nn::train::params::ParamLayout::discover(&m).slots.iter().map(|s| (s.name.clone(), s.file_shape.clone())).collect();
+    let write = |path: &std::path::Path, prefix: &str, skip: Option<&str>, bad: Option<&str>| {
+        let mut t: Vec<(String, Vec<usize>, WriteData)> = donor
+            .iter()
+            .filter_map(|(n, v)| n.strip_prefix("encoder.").map(|rest| (rest.to_string(), n, v)))
+            .filter(|(rest, _, _)| Some(rest.as_str()) != skip)
+            .map(|(rest, n, v)| {
+                if Some(rest.as_str()) == bad {
+                    (format!("{prefix}{rest}"), vec![v.len() + 1], WriteData::F32(vec![0.0; v.len() + 1]))
+                } else {
+                    (format!("{prefix}{rest}"), shapes[n].clone(), WriteData::F32(v.clone()))
+                }
+            })
+            .collect();
+        t.push((format!("{prefix}mask_token"), vec![1, 96], WriteData::F32(vec![0.5; 96])));
+        write_safetensors(path, &t).unwrap();
+    };
+    let file = dir.path().join("dinov2_vits14_reg.safetensors");
+    write(&file, "", None, None);
+    let (t, init) = Trainer::with_encoder_init(&m, cfg(), 22, &file, "").unwrap();
+    assert_eq!(init.ignored, vec!["mask_token".to_string()]);
+    let fresh = Trainer::new(&m, cfg(), 22).named_params();
+    let got = t.named_params();
+    let n_enc = donor.iter().filter(|(n, _)| n.starts_with("encoder.")).count();
+    assert_eq!(init.loaded, n_enc);
+    for ((name, v), ((_, d), (_, f))) in got.iter().zip(donor.iter().zip(&fresh)) {
+        if name.starts_with("encoder.") {
+            assert_eq!(v, d, "{name} comes from the file");
+        } else {
+            assert_eq!(v, f, "{name} keeps the seed's initialisation");
+        }
+    }
+    // A nested checkpoint: the same tensors under a prefix.
+    let nested = dir.path().join("dune.safetensors");
+    write(&nested, "module.backbone.", None, None);
+    let (t2, _) = Trainer::with_encoder_init(&m, cfg(), 22, &nested, "module.backbone.").unwrap();
+    assert_eq!(t2.named_params(), got);
+    // Every problem at once, by name and shape.
+    let broken = dir.path().join("broken.safetensors");
+    write(&broken, "", Some("blocks.0.attn.qkv.weight"), Some("norm.weight"));
+    let e = Trainer::with_encoder_init(&m, cfg(), 22, &broken, "").err().expect("must fail").to_string();
+    assert!(e.contains("blocks.0.attn.qkv.weight") && e.contains("missing"), "{e}");
+    assert!(e.contains("norm.weight") && e.contains("[97]"), "{e}");
+    // The wrong prefix finds nothing.
+    let e = Trainer::with_encoder_init(&m, cfg(), 22, &nested, "").err().expect("must fail").to_string();
+    assert!(e.contains("cls_token"), "{e}");
 }

@@ -1,0 +1,303 @@
+//! `ott3r infer`: run the teacher (pi3) or a student on a folder of images and write the
+//! exports into one output folder. It is a recipe in disguise: infer writes
+//! `OUT/.ott3r/manifest.csv` and `OUT/.ott3r/infer.yaml` (ingest -> sample `chunks` -> teacher
+//! -> filter -> export) and runs it with the engine, so a second call with the same images and
+//! settings does nothing, a changed threshold reruns only filter and export, and a killed run
+//! resumes. The export of the one scene is then copied to OUT.
+
+use std::path::{Path, PathBuf};
+
+use clap::{Args, ValueEnum};
+use pipeline::error::{Error, Result};
+use pipeline::executor::{Engine, RunOptions};
+use pipeline::progress::Progress;
+use pipeline::stage::Registry;
+
+/// Image file extensions infer picks up from folders.
+const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg"];
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum InferModel {
+    Pi3,
+    Student,
+}
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum InferEdge {
+    Depth,
+    DepthNormal,
+    None,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct InferArgs {
+    /// Images, or folders of images (`.png`, `.jpg`, `.jpeg`; e.g. a video's extracted frames),
+    /// taken as one sequence in natural sort order (`frame2` before `frame10`).
+    #[arg(required = true)]
+    pub inputs: Vec<PathBuf>,
+    /// Output folder (created; its `.ott3r/` keeps the run's state for reruns).
+    #[arg(long, short)]
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value = "pi3")]
+    pub model: InferModel,
+    /// pi3: the released `model.safetensors` (f32, f16 or bf16).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// pi3: model config JSON; student: the checkpoint's JSON (default: beside the checkpoint).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// student: a `student.safetensors` a `train` stage wrote, or the folder holding it.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// student without --checkpoint: an untrained preset (`tiny`, `ott3r_small`, `ott3r_base`),
+    /// for baselines and smoke tests.
+    #[arg(long)]
+    pub preset: Option<String>,
+    /// Keep every k-th image (after sorting).
+    #[arg(long, default_value_t = 1)]
+    pub every: usize,
+    /// `budget` (pi3's 255,000-pixel rule), `budget:N`, or `WxH` in multiples of 14.
+    #[arg(long, default_value = "budget")]
+    pub resolution: String,
+    /// Frames per forward pass; longer sequences run in overlapping chunks chained by Sim3.
+    #[arg(long, default_value_t = 16)]
+    pub chunk: usize,
+    /// Frames shared by consecutive chunks (used to align them).
+    #[arg(long, default_value_t = 4)]
+    pub overlap: usize,
+    /// Keep pixels with sigmoid(confidence) above this.
+    #[arg(long, default_value_t = 0.1)]
+    pub conf: f64,
+    /// Drop depth edges: `depth` (rtol 0.03), `depth-normal`, or `none`.
+    #[arg(long, value_enum, default_value = "depth")]
+    pub edge: InferEdge,
+    /// Keep the model's world frame instead of putting the first camera at the origin.
+    #[arg(long)]
+    pub no_gauge_fix: bool,
+    /// Points in COLMAP's points3D.txt.
+    #[arg(long, default_value_t = 100_000)]
+    pub max_points3d: usize,
+    /// Chunks per forward pass.
+    #[arg(long, default_value_t = 1)]
+    pub batch_size: usize,
+}
+
+/// Images of `inputs` in order: files as given, folders' images in natural order.
+pub fn collect_images(inputs: &[PathBuf], every: usize) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in inputs {
+        let meta = std::fs::metadata(p).map_err(|e| Error::Usage(format!("`{}`: {e}", p.display())))?;
+        if meta.is_dir() {
+            let mut files: Vec<PathBuf> = std::fs::read_dir(p)
+                .map_err(|e| Error::Usage(format!("`{}`: {e}", p.display())))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| f.is_file() && f.extension().and_then(|x| x.to_str()).is_some_and(|x| IMAGE_EXTENSIONS.contains(&x.to_ascii_lowercase().as_str())))
+                .collect();
+            files.sort_by(|a, b| natural_cmp(&a.to_string_lossy(), &b.to_string_lossy()));
+            if files.is_empty() {
+                return Err(Error::Usage(format!("`{}` holds no .png / .jpg / .jpeg images", p.display())));
+            }
+            out.extend(files);
+        } else {
+            out.push(p.clone());
+        }
+    }
+    let every = every.max(1);
+    let out: Vec<PathBuf> = out.into_iter().step_by(every).collect();
+    out.iter().map(|p| std::path::absolute(p).map_err(|e| Error::Usage(format!("`{}`: {e}", p.display())))).collect()
+}
+
+/// Natural order: runs of digits compare by value (`img2` < `img10`), the rest bytewise.
+pub fn natural_cmp(a: &str, b: &str) -> std::cmp::Ordering {
+    let (mut a, mut b) = (a.as_bytes(), b.as_bytes());
+    loop {
+        match (a.first(), b.first()) {
+            (None, None) => return std::cmp::Ordering::Equal,
+            (None, _) => return std::cmp::Ordering::Less,
+            (_, None) => return std::cmp::Ordering::Greater,
+            (Some(x), Some(y)) if x.is_ascii_digit() && y.is_ascii_digit() => {
+                let na = a.iter().take_while(|c| c.is_ascii_digit()).count();
+                let nb = b.iter().take_while(|c| c.is_ascii_digit()).count();
+                let (da, db) = (trim_zeros(&a[..na]), trim_zeros(&b[..nb]));
+                let o = da.len().cmp(&db.len()).then_with(|| da.cmp(db)).then_with(|| na.cmp(&nb));
+                if o.is_ne() {
+                    return o;
+                }
+                a = &a[na..];
+                b = &b[nb..];
+            }
+            (Some(x), Some(y)) => {
+                if x != y {
+                    return x.cmp(y);
+                }
+                a = &a[1..];
+                b = &b[1..];
+            }
+        }
+    }
+}
+
+fn trim_zeros(d: &[u8]) -> &[u8] {
+    let k = d.iter().take_while(|&&c| c == b'0').count();
+    &d[k.min(d.len().saturating_sub(1))..]
+}
+
+/// A YAML scalar for any string (JSON strings are YAML).
+fn q(s: &str) -> String {
+    serde_json::to_string(s).expect("a string serializes")
+}
+
+fn abs(p: &Path) -> Result<String> {
+    let a = std::fs::canonicalize(p).map_err(|e| Error::Usage(format!("`{}`: {e}", p.display())))?;
+    Ok(a.to_string_lossy().into_owned())
+}
+
+/// The recipe infer runs (`OUT/.ott3r/infer.yaml`).
+pub fn recipe_text(a: &InferArgs) -> Result<String> {
+    if a.chunk < 2 {
+        return Err(Error::Usage("--chunk must be at least 2".into()));
+    }
+    if a.overlap == 0 || a.overlap >= a.chunk {
+        return Err(Error::Usage(format!("--overlap must be at least 1 and below --chunk ({})", a.chunk)));
+    }
+    let teacher = match a.model {
+        InferModel::Pi3 => {
+            let w = a.weights.as_deref().ok_or_else(|| Error::Usage("--model pi3 needs --weights model.safetensors (the released checkpoint; nothing is downloaded)".into()))?;
+            let mut s = format!("model: pi3, weights: {}", q(&abs(w)?));
+            if let Some(c) = &a.config {
+                s += &format!(", config: {}", q(&abs(c)?));
+            }
+            if a.checkpoint.is_some() || a.preset.is_some() {
+                return Err(Error::Usage("--checkpoint and --preset are for --model student".into()));
+            }
+            s
+        }
+        InferModel::Student => {
+            if a.weights.is_some() {
+                return Err(Error::Usage("--model student takes --checkpoint (a train stage's student.safetensors), not --weights".into()));
+            }
+            match (&a.checkpoint, &a.preset) {
+                (Some(c), None) => {
+                    let c = if c.is_dir() { c.join("student.safetensors") } else { c.clone() };
+                    let mut s = format!("model: student, checkpoint: {}", q(&abs(&c)?));
+                    if let Some(j) = &a.config {
+                        s += &format!(", config: {}", q(&abs(j)?));
+                    }
+                    s
+                }
+                (None, Some(p)) => format!("model: student, preset: {}", q(p)),
+                _ => return Err(Error::Usage("--model student needs --checkpoint (or --preset for an untrained baseline), not both".into())),
+            }
+        }
+    };
+    let edge = match a.edge {
+        InferEdge::Depth => "depth",
+        InferEdge::DepthNormal => "depth_normal",
+        InferEdge::None => "none",
+    };
+    let gauge = if a.no_gauge_fix { "none" } else { "first_camera" };
+    Ok(format!(
+        "# Written by `ott3r infer`; rerun infer (or `ott3r run` on this file) to update.
+name: infer
+workdir: ./work
+stages:
+  ingest:
+    kind: ingest
+    inputs: {{manifest: ./manifest.csv}}
+  sample:
+    kind: sample
+    inputs: {{manifest: ingest}}
+    with: {{strategy: chunks, views: {chunk}, overlap: {overlap}}}
+  teacher:
+    kind: teacher
+    inputs: {{samples: sample}}
+    with: {{{teacher}, resolution: {res}, batch_size: {batch}, samples_per_part: 1}}
+  filter:
+    kind: filter
+    inputs: {{teacher: teacher}}
+    with: {{conf_threshold: {conf}, edge: {edge}}}
+  export:
+    kind: export
+    inputs: {{teacher: teacher, masks: filter}}
+    with: {{align: chunks, gauge: {gauge}, max_points3d: {pts}}}
+",
+        chunk = a.chunk,
+        overlap = a.overlap,
+        res = q(&a.resolution),
+        batch = a.batch_size,
+        conf = a.conf,
+        pts = a.max_points3d,
+    ))
+}
+
+/// Runs infer; returns the files written into `OUT` (relative names).
+pub fn run(a: &InferArgs, registry: &Registry, progress: Progress) -> Result<Vec<String>> {
+    let images = collect_images(&a.inputs, a.every)?;
+    let recipe = recipe_text(a)?;
+    let state = a.out.join(".ott3r");
+    std::fs::create_dir_all(&state).map_err(|e| Error::Io(format!("cannot create `{}`: {e}", state.display())))?;
+    let mut csv = csv::Writer::from_writer(Vec::new());
+    let io = |e: csv::Error| Error::Io(e.to_string());
+    csv.write_record(["image", "scene", "dataset", "frame"]).map_err(io)?;
+    for (i, p) in images.iter().enumerate() {
+        csv.write_record([p.to_string_lossy().as_ref(), "sequence", "infer", &i.to_string()]).map_err(io)?;
+    }
+    let csv = csv.into_inner().map_err(|e| Error::Io(e.to_string()))?;
+    write_if_changed(&state.join("manifest.csv"), &csv)?;
+    let recipe_path = state.join("infer.yaml");
+    write_if_changed(&recipe_path, recipe.as_bytes())?;
+    tracing::info!("infer: {} images, recipe `{}`", images.len(), recipe_path.display());
+
+    let plan = pipeline::cli::load(&pipeline::cli::RecipeArgs { recipe: recipe_path, set: Vec::new() }, registry)?;
+    let engine = Engine::new(&plan, progress)?;
+    engine.run(&RunOptions::default())?;
+
+    // Copy the one scene's export folder to OUT.
+    let folder = state.join("work/export").join(crate::export::scene_folder("infer", "sequence"));
+    let mut written = Vec::new();
+    copy_tree(&folder, &a.out, &folder, &mut written)?;
+    written.sort();
+    Ok(written)
+}
+
+fn write_if_changed(p: &Path, bytes: &[u8]) -> Result<()> {
+    if std::fs::read(p).ok().as_deref() == Some(bytes) {
+        return Ok(());
+    }
+    std::fs::write(p, bytes).map_err(|e| Error::Io(format!("cannot write `{}`: {e}", p.display())))
+}
+
+fn copy_tree(dir: &Path, out: &Path, root: &Path, written: &mut Vec<String>) -> Result<()> {
+    let io = |p: &Path, e: std::io::Error| Error::Io(format!("`{}`: {e}", p.display()));
+    for e in std::fs::read_dir(dir).map_err(|e| io(dir, e))? {
+        let p = e.map_err(|e| io(dir, e))?.path();
+        let rel = p.strip_prefix(root).expect("below the root");
+        let dst = out.join(rel);
+        if p.is_dir() {
+            std::fs::create_dir_all(&dst).map_err(|e| io(&dst, e))?;
+            copy_tree(&p, out, root, written)?;
+        } else {
+            std::fs::copy(&p, &dst).map_err(|e| io(&dst, e))?;
+            written.push(rel.to_string_lossy().into_owned());
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::cmp::Ordering::*;
+
+    #[test]
+    fn natural_order_compares_digit_runs_by_value() {
+        assert_eq!(natural_cmp("img2.png", "img10.png"), Less);
+        assert_eq!(natural_cmp("img10.png", "img2.png"), Greater);
+        assert_eq!(natural_cmp("a/frame_0009.jpg", "a/frame_0010.jpg"), Less);
+        assert_eq!(natural_cmp("x1", "x01"), Less); // equal value: fewer digits first
+        assert_eq!(natural_cmp("b", "a9"), Greater);
+        let mut v = vec!["f10", "f9", "f100", "f1"];
+        v.sort_by(|a, b| natural_cmp(a, b));
+        assert_eq!(v, ["f1", "f9", "f10", "f100"]);
+    }
+}

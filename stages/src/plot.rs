@@ -1,0 +1,203 @@
+//! PNG figures for reports, drawn with plotters into an RGB buffer and encoded with our PNG
+//! writer. Text uses DejaVu Sans, compiled into the binary (`stages/assets/`, its licence
+//! beside it), so figures look the same on every machine and need no system fonts.
+
+use plotters::prelude::*;
+use plotters::style::{register_font, FontStyle};
+
+use crate::imageio::{encode_png, PngPixels};
+use crate::report::ModelRows;
+
+static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+const PALETTE: [RGBColor; 6] = [RGBColor(31, 119, 180), RGBColor(255, 127, 14), RGBColor(44, 160, 44), RGBColor(214, 39, 40), RGBColor(148, 103, 189), RGBColor(140, 86, 75)];
+const W: u32 = 900;
+const H: u32 = 480;
+
+fn font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        // The bytes are a valid TTF compiled in; failure here is a build defect.
+        register_font("sans-serif", FontStyle::Normal, FONT).unwrap_or_else(|_| panic!("the bundled DejaVu Sans does not load"));
+    });
+}
+
+fn color(i: usize) -> RGBColor {
+    PALETTE[i % PALETTE.len()]
+}
+
+type DrawResult = Result<(), String>;
+
+/// Draws into a fresh W x H white canvas and encodes it.
+fn canvas(draw: impl FnOnce(&DrawingArea<BitMapBackend, plotters::coord::Shift>) -> DrawResult) -> Result<Vec<u8>, String> {
+    font();
+    let mut buf = vec![255u8; (W * H * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (W, H)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        draw(&root)?;
+        root.present().map_err(|e| e.to_string())?;
+    }
+    encode_png(W, H, PngPixels::Rgb8(&buf))
+}
+
+fn finite(v: &[f64]) -> Vec<f64> {
+    v.iter().copied().filter(|x| x.is_finite()).collect()
+}
+
+fn mean(v: &[f64]) -> f64 {
+    let f = finite(v);
+    if f.is_empty() {
+        0.0
+    } else {
+        f.iter().sum::<f64>() / f.len() as f64
+    }
+}
+
+/// Grouped bars: for each metric (already in %), one bar per model.
+pub fn grouped_bars(title: &str, metrics: &[(&str, Vec<f64>)], models: &[&str]) -> Result<Vec<u8>, String> {
+    canvas(|root| {
+        let n = models.len().max(1) as f64;
+        let mut chart = ChartBuilder::on(root)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(52)
+            .build_cartesian_2d(0f64..metrics.len() as f64, 0f64..105f64)
+            .map_err(|e| e.to_string())?;
+        let names: Vec<String> = metrics.iter().map(|(m, _)| m.to_string()).collect();
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(metrics.len() * 2 + 1)
+            .x_label_formatter(&|x| {
+                let i = x.floor() as usize;
+                if (x - i as f64 - 0.5).abs() < 0.26 && i < names.len() {
+                    names[i].clone()
+                } else {
+                    String::new()
+                }
+            })
+            .y_desc("%")
+            .label_style(("sans-serif", 14))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        for (k, label) in models.iter().enumerate() {
+            let bars: Vec<Rectangle<(f64, f64)>> = metrics
+                .iter()
+                .enumerate()
+                .map(|(i, (_, v))| {
+                    let x0 = i as f64 + 0.1 + 0.8 * k as f64 / n;
+                    Rectangle::new([(x0, 0.0), (x0 + 0.8 / n * 0.92, v[k].clamp(0.0, 105.0))], color(k).filled())
+                })
+                .collect();
+            chart
+                .draw_series(bars)
+                .map_err(|e| e.to_string())?
+                .label(*label)
+                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], color(k).filled()));
+        }
+        chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).background_style(WHITE.mix(0.85)).border_style(BLACK).label_font(("sans-serif", 14)).draw().map_err(|e| e.to_string())?;
+        Ok(())
+    })
+}
+
+/// Overlaid histograms (outlined bars) of one value per sample, per model.
+pub fn histograms(title: &str, x_desc: &str, series: &[(&str, Vec<f64>)], bins: usize) -> Result<Vec<u8>, String> {
+    let all: Vec<f64> = series.iter().flat_map(|(_, v)| finite(v)).collect();
+    let (lo, hi) = if all.is_empty() { (0.0, 1.0) } else { (all.iter().cloned().fold(f64::INFINITY, f64::min).min(0.0), all.iter().cloned().fold(f64::NEG_INFINITY, f64::max)) };
+    let hi = if hi > lo { hi * 1.02 } else { lo + 1.0 };
+    let bw = (hi - lo) / bins as f64;
+    let counts: Vec<Vec<usize>> = series
+        .iter()
+        .map(|(_, v)| {
+            let mut c = vec![0usize; bins];
+            for x in finite(v) {
+                c[(((x - lo) / bw) as usize).min(bins - 1)] += 1;
+            }
+            c
+        })
+        .collect();
+    let ymax = counts.iter().flatten().copied().max().unwrap_or(1).max(1) as f64 * 1.1;
+    canvas(|root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(44)
+            .y_label_area_size(52)
+            .build_cartesian_2d(lo..hi, 0f64..ymax)
+            .map_err(|e| e.to_string())?;
+        chart.configure_mesh().x_desc(x_desc).y_desc("samples").label_style(("sans-serif", 14)).draw().map_err(|e| e.to_string())?;
+        for (k, (label, _)) in series.iter().enumerate() {
+            let c = color(k);
+            let bars: Vec<Rectangle<(f64, f64)>> = counts[k]
+                .iter()
+                .enumerate()
+                .filter(|(_, &n)| n > 0)
+                .map(|(i, &n)| Rectangle::new([(lo + i as f64 * bw, 0.0), (lo + (i + 1) as f64 * bw, n as f64)], c.mix(0.35).filled()))
+                .collect();
+            chart
+                .draw_series(bars)
+                .map_err(|e| e.to_string())?
+                .label(*label)
+                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], c.mix(0.6).filled()));
+            let outline: Vec<Rectangle<(f64, f64)>> = counts[k]
+                .iter()
+                .enumerate()
+                .filter(|(_, &n)| n > 0)
+                .map(|(i, &n)| Rectangle::new([(lo + i as f64 * bw, 0.0), (lo + (i + 1) as f64 * bw, n as f64)], c.stroke_width(2)))
+                .collect();
+            chart.draw_series(outline).map_err(|e| e.to_string())?;
+        }
+        chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).background_style(WHITE.mix(0.85)).border_style(BLACK).label_font(("sans-serif", 14)).draw().map_err(|e| e.to_string())?;
+        Ok(())
+    })
+}
+
+/// One point per sample per model.
+pub fn scatter(title: &str, x_desc: &str, y_desc: &str, series: &[(&str, Vec<(f64, f64)>)]) -> Result<Vec<u8>, String> {
+    let pts: Vec<(f64, f64)> = series.iter().flat_map(|(_, v)| v.iter().copied()).filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
+    let xmax = pts.iter().map(|p| p.0).fold(0.0f64, f64::max).max(1e-6) * 1.1;
+    let ymax = pts.iter().map(|p| p.1).fold(0.0f64, f64::max).max(1e-6) * 1.1;
+    canvas(|root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(44)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0f64..xmax, 0f64..ymax)
+            .map_err(|e| e.to_string())?;
+        chart.configure_mesh().x_desc(x_desc).y_desc(y_desc).label_style(("sans-serif", 14)).draw().map_err(|e| e.to_string())?;
+        for (k, (label, v)) in series.iter().enumerate() {
+            let c = color(k);
+            chart
+                .draw_series(v.iter().filter(|(x, y)| x.is_finite() && y.is_finite()).map(|&(x, y)| Circle::new((x, y), 5, c.filled())))
+                .map_err(|e| e.to_string())?
+                .label(*label)
+                .legend(move |(x, y)| Circle::new((x + 6, y), 5, c.filled()));
+        }
+        chart.configure_series_labels().position(SeriesLabelPosition::UpperLeft).background_style(WHITE.mix(0.85)).border_style(BLACK).label_font(("sans-serif", 14)).draw().map_err(|e| e.to_string())?;
+        Ok(())
+    })
+}
+
+/// The report's figures: (file name, caption, PNG).
+pub fn report_figures(models: &[ModelRows]) -> Result<Vec<(String, String, Vec<u8>)>, String> {
+    let labels: Vec<&str> = models.iter().map(|m| m.label.as_str()).collect();
+    let pct = |name: &str, scale: f64| -> Vec<f64> { models.iter().map(|m| mean(m.metric(name)) * scale).collect() };
+    let bars = vec![
+        ("δ<1.25 (median)", pct("delta1_median", 100.0)),
+        ("δ<1.25 (IRLS)", pct("delta1_irls", 100.0)),
+        ("RRA@30", pct("rra30", 1.0)),
+        ("RTA@30", pct("rta30", 1.0)),
+        ("AUC@30", pct("auc30", 1.0)),
+        ("NC", pct("nc", 100.0)),
+    ];
+    let per = |name: &str| -> Vec<(&str, Vec<f64>)> { models.iter().map(|m| (m.label.as_str(), m.metric(name).to_vec())).collect() };
+    let acc_comp: Vec<(&str, Vec<(f64, f64)>)> = models.iter().map(|m| (m.label.as_str(), m.metric("acc").iter().copied().zip(m.metric("comp").iter().copied()).collect())).collect();
+    Ok(vec![
+        ("metrics.png".into(), "Mean metrics per model (higher is better)".into(), grouped_bars("Mean metrics per model (higher is better)", &bars, &labels)?),
+        ("abs_rel.png".into(), "Depth AbsRel per sample (median scaling; lower is better)".into(), histograms("Depth AbsRel per sample (median scaling)", "AbsRel", &per("abs_rel_median"), 24)?),
+        ("rotation_error.png".into(), "Median relative-rotation error per sample (degrees; lower is better)".into(), histograms("Median relative-rotation error per sample", "degrees", &per("rot_err_median_deg"), 24)?),
+        ("acc_comp.png".into(), "Reconstruction accuracy vs completion per sample (lower is better)".into(), scatter("Accuracy vs completion per sample", "accuracy (mean NN distance)", "completion (mean NN distance)", &acc_comp)?),
+    ])
+}

@@ -1,0 +1,236 @@
+//! The `report` stage: the evaluations of several models side by side, as `report.md` with
+//! Markdown tables and PNG figures (plotters), plus a `summary` table (one row per model).
+//!
+//! Inputs are named by the user: every slot is a label (`trained: student_eval`), in the
+//! recipe's order. A slot wired to an `eval` stage is a model; one wired to an `export` stage
+//! adds its `preview.png` renders to the report.
+
+use std::sync::Arc;
+
+use arrow::array::{Array, ArrayRef, Float64Array, RecordBatch, StringArray, UInt64Array};
+use arrow::datatypes::{DataType, Field, Schema};
+use pipeline::dataset::Table;
+use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use crate::plot;
+
+/// Params of `report`.
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReportParams {
+    /// The report's title. Default `Evaluation`.
+    #[serde(default = "d_title")]
+    pub title: String,
+}
+
+fn d_title() -> String {
+    "Evaluation".into()
+}
+
+pub struct Report {
+    p: ReportParams,
+}
+
+impl TypedStage for Report {
+    const KIND: &'static str = "report";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Several `eval` stages side by side: report.md with summary and per-scene tables and PNG figures (metric bars, error histograms, accuracy vs completion), export previews, and a `summary` table.";
+    const INPUTS: &'static [InputSlot] = &[InputSlot { name: "*", required: false, doc: "label: an `eval` stage (a model) or an `export` stage (its previews)" }];
+    type Params = ReportParams;
+    fn new(p: ReportParams) -> Result<Self, ParamError> {
+        Ok(Report { p })
+    }
+}
+
+/// The metrics the report shows, as `eval.samples` names them, with a heading.
+pub const METRICS: &[(&str, &str)] = &[
+    ("abs_rel_median", "AbsRel (median)"),
+    ("delta1_median", "δ<1.25 (median)"),
+    ("abs_rel_irls", "AbsRel (IRLS)"),
+    ("delta1_irls", "δ<1.25 (IRLS)"),
+    ("rra5", "RRA@5"),
+    ("rra15", "RRA@15"),
+    ("rra30", "RRA@30"),
+    ("rta5", "RTA@5"),
+    ("rta15", "RTA@15"),
+    ("rta30", "RTA@30"),
+    ("auc30", "AUC@30"),
+    ("rot_err_median_deg", "rot. err. (°)"),
+    ("trans_err_median_deg", "transl. err. (°)"),
+    ("acc", "Acc"),
+    ("comp", "Comp"),
+    ("nc", "NC"),
+];
+
+/// One model's per-sample rows.
+pub struct ModelRows {
+    pub label: String,
+    pub stage: String,
+    pub scenes: Vec<String>,
+    /// metric name -> values, one per sample, in `METRICS` order.
+    pub values: Vec<Vec<f64>>,
+}
+
+impl ModelRows {
+    pub fn metric(&self, name: &str) -> &[f64] {
+        let i = METRICS.iter().position(|(m, _)| *m == name).expect("a known metric");
+        &self.values[i]
+    }
+    fn mean(&self, i: usize, rows: &[usize]) -> f64 {
+        let v: Vec<f64> = rows.iter().map(|&r| self.values[i][r]).filter(|x| x.is_finite()).collect();
+        if v.is_empty() {
+            f64::NAN
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    }
+}
+
+fn read_model(label: &str, ds: &pipeline::dataset::Dataset) -> StageResult<ModelRows> {
+    let t = ds.read_all()?;
+    let what = format!("input `{label}` (`{}`)", ds.name());
+    let mut scenes = Vec::new();
+    let mut values = vec![Vec::new(); METRICS.len()];
+    for b in &t.batches {
+        let sc = crate::columns::col::<StringArray>(b, "scene", &what)?;
+        scenes.extend((0..b.num_rows()).map(|i| sc.value(i).to_string()));
+        for (k, (m, _)) in METRICS.iter().enumerate() {
+            let c = crate::columns::col::<Float64Array>(b, m, &what)?;
+            values[k].extend((0..b.num_rows()).map(|i| if c.is_null(i) { f64::NAN } else { c.value(i) }));
+        }
+    }
+    Ok(ModelRows { label: label.into(), stage: ds.name(), scenes, values })
+}
+
+fn fmt(v: f64) -> String {
+    if !v.is_finite() {
+        "–".into()
+    } else if v.abs() >= 100.0 {
+        format!("{v:.1}")
+    } else if v.abs() >= 1.0 {
+        format!("{v:.2}")
+    } else {
+        format!("{v:.3}")
+    }
+}
+
+/// The Markdown tables: means over all samples, then per scene.
+pub fn tables_md(models: &[ModelRows]) -> String {
+    let mut s = String::from("## Summary (means over samples)\n\n| model | samples |");
+    for (_, h) in METRICS {
+        s += &format!(" {h} |");
+    }
+    s += "\n|---|---:|";
+    s += &"---:|".repeat(METRICS.len());
+    s += "\n";
+    for m in models {
+        let all: Vec<usize> = (0..m.scenes.len()).collect();
+        s += &format!("| {} | {} |", m.label, all.len());
+        for k in 0..METRICS.len() {
+            s += &format!(" {} |", fmt(m.mean(k, &all)));
+        }
+        s += "\n";
+    }
+    let short = ["abs_rel_median", "delta1_median", "rra30", "rta30", "auc30", "acc", "comp", "nc"];
+    s += "\n## Per scene\n\n| model | scene | samples |";
+    for m in short {
+        s += &format!(" {} |", METRICS.iter().find(|(n, _)| *n == m).unwrap().1);
+    }
+    s += "\n|---|---|---:|";
+    s += &"---:|".repeat(short.len());
+    s += "\n";
+    for m in models {
+        let mut scenes: Vec<&String> = m.scenes.iter().collect();
+        scenes.sort();
+        scenes.dedup();
+        for sc in scenes {
+            let rows: Vec<usize> = (0..m.scenes.len()).filter(|&i| &m.scenes[i] == sc).collect();
+            s += &format!("| {} | {sc} | {} |", m.label, rows.len());
+            for name in short {
+                let k = METRICS.iter().position(|(n, _)| *n == name).unwrap();
+                s += &format!(" {} |", fmt(m.mean(k, &rows)));
+            }
+            s += "\n";
+        }
+    }
+    s
+}
+
+impl Stage for Report {
+    fn outputs(&self) -> Vec<OutputDecl> {
+        vec![OutputDecl::new("summary", "one row per model: label, eval stage, samples, mean of every metric")]
+    }
+    fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
+        Ok(1)
+    }
+    fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
+        let mut models = Vec::new();
+        let mut previews: Vec<(String, String)> = Vec::new();
+        for label in ctx.inputs.keys() {
+            let ds = ctx.dataset(label)?;
+            if ds.name().ends_with(".frames") {
+                // An export: link its scenes' previews (paths relative to this stage's folder).
+                let t = ds.read_all()?;
+                let mut folders: Vec<String> = Vec::new();
+                for b in &t.batches {
+                    let f = crate::columns::col::<StringArray>(b, "folder", &ds.name())?;
+                    folders.extend((0..b.num_rows()).map(|i| f.value(i).to_string()));
+                }
+                folders.sort();
+                folders.dedup();
+                let stage = ds.name().trim_end_matches(".frames").to_string();
+                previews.extend(folders.into_iter().map(|f| (format!("{label}: {f}"), format!("../{stage}/{f}/preview.png"))));
+                continue;
+            }
+            models.push(read_model(label, &ds)?);
+        }
+        if models.is_empty() {
+            return Err(StageError::new("`report` needs at least one input wired to an `eval` stage (`inputs: {trained: student_eval, ...}`)"));
+        }
+        let mut md = format!("# {}\n\n", self.p.title);
+        md += "Models (inputs of this stage, each an `eval` stage over the same split):\n\n";
+        for m in &models {
+            md += &format!("- **{}**: `{}`, {} samples\n", m.label, m.stage, m.scenes.len());
+        }
+        md += "\nDepth: AbsRel and δ<1.25 after per-view median scaling, and after pi3's IRLS scale fit. Pose: RRA / RTA (% of view pairs under the threshold, degrees), AUC@30 (%). Reconstruction: Sim3 + ICP, then accuracy / completion (mean nearest-neighbour distance, ground-truth units) and normal consistency. Definitions: `schemas/eval.md`.\n\n";
+        md += &tables_md(&models);
+        let figures = plot::report_figures(&models).map_err(|e| StageError::new(format!("figures: {e}")))?;
+        md += "\n## Figures\n\n";
+        let mut out = PartOutput::default();
+        for (name, caption, png) in figures {
+            md += &format!("**{caption}**\n\n![{caption}](figures/{name})\n\n");
+            out.artifacts.push((format!("figures/{name}"), png.into()));
+        }
+        if !previews.is_empty() {
+            md += "## Reconstructions\n\nThe exported point clouds, rendered from a few of their cameras (pulled back).\n\n";
+            for (caption, path) in &previews {
+                md += &format!("**{caption}**\n\n![{caption}]({path})\n\n");
+            }
+        }
+        out.artifacts.push(("report.md".into(), md.into_bytes().into()));
+        out.tables.insert("summary".into(), summary_table(&models)?);
+        out.summary = json!({"models": models.iter().map(|m| &m.label).collect::<Vec<_>>(), "see": ["report.md"]});
+        Ok(out)
+    }
+}
+
+fn summary_table(models: &[ModelRows]) -> StageResult<Table> {
+    let mut fields = vec![Field::new("model", DataType::Utf8, false), Field::new("eval", DataType::Utf8, false), Field::new("samples", DataType::UInt64, false)];
+    let mut cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(models.iter().map(|m| m.label.as_str()))),
+        Arc::new(StringArray::from_iter_values(models.iter().map(|m| m.stage.as_str()))),
+        Arc::new(UInt64Array::from_iter_values(models.iter().map(|m| m.scenes.len() as u64))),
+    ];
+    for (k, (name, _)) in METRICS.iter().enumerate() {
+        fields.push(Field::new(*name, DataType::Float64, true));
+        cols.push(Arc::new(Float64Array::from_iter(models.iter().map(|m| {
+            let v = m.mean(k, &(0..m.scenes.len()).collect::<Vec<_>>());
+            v.is_finite().then_some(v)
+        }))));
+    }
+    let b = RecordBatch::try_new(Arc::new(Schema::new(fields)), cols).map_err(|e| StageError::new(format!("report summary table: {e}")))?;
+    Ok(Table::from_batch(b))
+}
