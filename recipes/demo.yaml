@@ -131,16 +131,27 @@ stages:
     kind: teacher
     inputs: {samples: export_sample, student: train}
     with: {model: student, resolution: 224x168, batch_size: 2}
+  # After 100 demo steps the student is far from converged: its confidences are below 0.1
+  # nearly everywhere and its depth varies by more than 3% inside every 3x3 window (all pixels
+  # count as edges), so the demo keeps every pixel. With pi3 or a trained student use
+  # `conf_threshold: 0.1, edge: depth` (the `filter` defaults).
   export_filter:
     kind: filter
     inputs: {teacher: export_student}
-    with: {conf_threshold: 0.1, edge: depth}
+    with: {conf_threshold: 0.0, edge: none}
   export:
     kind: export
     inputs: {teacher: export_student, masks: export_filter}
     with: {align: chunks, gauge: first_camera}
+  # Latency and peak memory of the trained student against the number of views (one warm-up
+  # pass, then the median of 3), the paper's efficiency table; rerun with --force to re-measure.
+  bench:
+    kind: bench
+    inputs: {student: train}
+    with: {views: [2, 8, 32], resolution: 224x168, repeats: 3}
   # The comparison: report.md with the summary and per-scene tables, PNG figures (metric bars,
-  # error histograms, accuracy vs completion) and the export's preview, in work/demo/report/.
+  # error histograms, accuracy vs completion, latency and memory) and the export's preview, in
+  # work/demo/report/.
   # Each input's name is its label in the report.
   report:
     kind: report
@@ -149,5 +160,6 @@ stages:
       trained: student_eval     # the tiny student after `train`
       untrained: untrained_eval # the same preset and init seed, untrained
       reconstruction: export    # its preview.png
+      efficiency: bench         # latency and memory against views
     with:
       title: "ott3r demo: tiny student vs untrained vs ground truth (synthetic test scene)"

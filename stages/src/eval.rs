@@ -246,3 +246,63 @@ impl Stage for Eval {
         Ok(out)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cache::table::ViewMeta;
+    use crate::cache::codec::DecodedView;
+    use crate::cache::CachedView;
+    use crate::manifest::Intrinsics;
+
+    /// Predictions at half the ground truth's resolution, made exactly from the ground-truth
+    /// pixels under their centres: every metric must be perfect (the resampling is the
+    /// documented nearest-neighbour rule, not an approximation the metrics would hide).
+    #[test]
+    fn predictions_at_another_resolution_meet_the_ground_truth_under_their_pixel_centres() {
+        let dir = tempfile::tempdir().unwrap();
+        let (w0, h0, w, h) = (80usize, 60usize, 40usize, 30usize);
+        let k = Intrinsics { fx: 70.0, fy: 70.0, cx: 39.5, cy: 29.5 };
+        let depth = |u: usize, r: usize, view: usize| 2.0 + 0.02 * u as f64 + 0.03 * r as f64 + 0.1 * view as f64 + 0.3 * ((u as f64) * 0.3).sin();
+        let mut by_image = HashMap::new();
+        let mut views = Vec::new();
+        for view in 0..3usize {
+            let gt: Vec<f32> = (0..w0 * h0).map(|i| depth(i % w0, i / w0, view) as f32).collect();
+            let path = dir.path().join(format!("d{view}.npy"));
+            std::fs::write(&path, crate::npz::NpyArray::f32("d", &[h0, w0], &gt).to_npy()).unwrap();
+            let a = 0.2 * view as f64;
+            let pose: PoseC2W = [a.cos(), 0.0, a.sin(), 0.5 * view as f64, 0.0, 1.0, 0.0, 0.1, -a.sin(), 0.0, a.cos(), 0.0];
+            let image = format!("img{view}.png");
+            by_image.insert(
+                image.clone(),
+                ManifestRow {
+                    image: image.clone(), scene: "s".into(), dataset: "d".into(), split: "test".into(), frame: view as u32,
+                    width: w0 as u32, height: h0 as u32, intrinsics: Some(k), depth: Some(path.to_string_lossy().into()), pose: Some(pose),
+                    stride: 1, source: "t".into(), line: 0,
+                },
+            );
+            let mut pts = Vec::new();
+            for r in 0..h {
+                for u in 0..w {
+                    let (su, sr) = (2 * u + 1, 2 * r + 1); // floor((u + 0.5) * 2)
+                    let z = gt[sr * w0 + su] as f64;
+                    pts.push([((su as f64 - k.cx) / k.fx * z) as f32, ((sr as f64 - k.cy) / k.fy * z) as f32, z as f32]);
+                }
+            }
+            views.push(CachedView {
+                meta: ViewMeta {
+                    sample_id: "d/s/0000".into(), view: view as u32, dataset: "d".into(), scene: "s".into(), split: "test".into(), strategy: "temporal".into(),
+                    image, frame: view as u32, width: w as u32, height: h as u32, image_width: w0 as u32, image_height: h0 as u32, pose,
+                    valid_fraction: 1.0, mean_conf: 1.0, depth_min: None, depth_median: None, depth_max: None, intrinsics: None, model: "test".into(),
+                },
+                maps: DecodedView { width: w, height: h, local_points: pts, conf: vec![1.0; w * h], mask: vec![true; w * h] },
+            });
+        }
+        let s = CachedSample { sample_id: "d/s/0000".into(), views };
+        let e = eval_sample(&s, &by_image, 0.1, 20_000).unwrap();
+        assert!(e.abs_rel_median < 1e-6 && e.delta1_median == 1.0, "{e:?}");
+        assert_eq!(e.rra, [100.0; 3]);
+        assert!(e.acc < 1e-5 && e.comp < 1e-5, "{e:?}");
+        assert_eq!(e.points as usize, 3 * w * h);
+    }
+}

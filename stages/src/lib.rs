@@ -3,6 +3,7 @@
 //! knows none of it.
 
 pub mod adapters;
+pub mod bench;
 pub mod cache;
 pub mod cli;
 pub mod columns;
@@ -46,6 +47,7 @@ pub fn registry() -> Registry {
         .register::<eval::Eval>()
         .register::<export::Export>()
         .register::<report::Report>()
+        .register::<bench::Bench>()
         .register::<train::Train>()
         .register::<adapters::stage::DatasetAdapter>();
     r

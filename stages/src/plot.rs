@@ -175,7 +175,7 @@ pub fn scatter(title: &str, x_desc: &str, y_desc: &str, series: &[(&str, Vec<(f6
                 .label(*label)
                 .legend(move |(x, y)| Circle::new((x + 6, y), 5, c.filled()));
         }
-        chart.configure_series_labels().position(SeriesLabelPosition::UpperLeft).background_style(WHITE.mix(0.85)).border_style(BLACK).label_font(("sans-serif", 14)).draw().map_err(|e| e.to_string())?;
+        chart.configure_series_labels().position(SeriesLabelPosition::LowerRight).background_style(WHITE.mix(0.85)).border_style(BLACK).label_font(("sans-serif", 14)).draw().map_err(|e| e.to_string())?;
         Ok(())
     })
 }
@@ -200,4 +200,53 @@ pub fn report_figures(models: &[ModelRows]) -> Result<Vec<(String, String, Vec<u
         ("rotation_error.png".into(), "Median relative-rotation error per sample (degrees; lower is better)".into(), histograms("Median relative-rotation error per sample", "degrees", &per("rot_err_median_deg"), 24)?),
         ("acc_comp.png".into(), "Reconstruction accuracy vs completion per sample (lower is better)".into(), scatter("Accuracy vs completion per sample", "accuracy (mean NN distance)", "completion (mean NN distance)", &acc_comp)?),
     ])
+}
+
+/// Latency and peak memory against the view count, one line per benchmarked model: two
+/// panels side by side, N on a log2 axis.
+pub fn latency_memory(series: &[(String, Vec<(usize, f64, f64)>)]) -> Result<Vec<u8>, String> {
+    let all: Vec<&(usize, f64, f64)> = series.iter().flat_map(|(_, v)| v.iter()).collect();
+    let nmax = all.iter().map(|r| r.0).max().unwrap_or(2).max(2) as f64;
+    let nmin = all.iter().map(|r| r.0).min().unwrap_or(1).max(1) as f64;
+    let (x0, x1) = (nmin.log2() - 0.3, nmax.log2() + 0.3);
+    let tmax = all.iter().map(|r| r.1).fold(0.0f64, f64::max).max(1e-6) * 1.15;
+    let mmax = all.iter().map(|r| r.2).fold(0.0f64, f64::max).max(1.0) * 1.15;
+    canvas(|root| {
+        let panels = root.split_evenly((1, 2));
+        for (p, (title, y_desc, ymax, pick)) in panels.iter().zip([
+            ("Latency per forward pass", "seconds", tmax, 1usize),
+            ("Peak resident memory", "MiB", mmax, 2usize),
+        ]) {
+            let mut chart = ChartBuilder::on(p)
+                .caption(title, ("sans-serif", 20))
+                .margin(12)
+                .x_label_area_size(40)
+                .y_label_area_size(58)
+                .build_cartesian_2d(x0..x1, 0f64..ymax)
+                .map_err(|e| e.to_string())?;
+            chart
+                .configure_mesh()
+                .x_desc("views N")
+                .y_desc(y_desc)
+                .x_label_formatter(&|x| {
+                    let n = 2f64.powf(*x);
+                    if (n - n.round()).abs() < 1e-6 && n >= 1.0 { format!("{}", n.round()) } else { String::new() }
+                })
+                .label_style(("sans-serif", 14))
+                .draw()
+                .map_err(|e| e.to_string())?;
+            for (k, (label, rows)) in series.iter().enumerate() {
+                let c = color(k);
+                let pts: Vec<(f64, f64)> = rows.iter().map(|r| ((r.0 as f64).log2(), if pick == 1 { r.1 } else { r.2 })).collect();
+                chart
+                    .draw_series(std::iter::once(PathElement::new(pts.clone(), c.stroke_width(2))))
+                    .map_err(|e| e.to_string())?
+                    .label(label.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 14, y)], c.stroke_width(2)));
+                chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled()))).map_err(|e| e.to_string())?;
+            }
+            chart.configure_series_labels().position(SeriesLabelPosition::UpperLeft).background_style(WHITE.mix(0.85)).border_style(BLACK).label_font(("sans-serif", 13)).draw().map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    })
 }

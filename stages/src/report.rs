@@ -3,11 +3,12 @@
 //!
 //! Inputs are named by the user: every slot is a label (`trained: student_eval`), in the
 //! recipe's order. A slot wired to an `eval` stage is a model; one wired to an `export` stage
-//! adds its `preview.png` renders to the report.
+//! adds its `preview.png` renders; one wired to a `bench` stage adds its latency and memory
+//! against the view count (a table and a figure).
 
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, Float64Array, RecordBatch, StringArray, UInt64Array};
+use arrow::array::{Array, ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use pipeline::dataset::Table;
 use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
@@ -38,7 +39,7 @@ impl TypedStage for Report {
     const KIND: &'static str = "report";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Several `eval` stages side by side: report.md with summary and per-scene tables and PNG figures (metric bars, error histograms, accuracy vs completion), export previews, and a `summary` table.";
-    const INPUTS: &'static [InputSlot] = &[InputSlot { name: "*", required: false, doc: "label: an `eval` stage (a model) or an `export` stage (its previews)" }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot { name: "*", required: false, doc: "label: an `eval` stage (a model), an `export` stage (its previews) or a `bench` stage (latency and memory)" }];
     type Params = ReportParams;
     fn new(p: ReportParams) -> Result<Self, ParamError> {
         Ok(Report { p })
@@ -169,6 +170,7 @@ impl Stage for Report {
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
         let mut models = Vec::new();
         let mut previews: Vec<(String, String)> = Vec::new();
+        let mut benches: Vec<(String, Vec<BenchRow>)> = Vec::new();
         for label in ctx.inputs.keys() {
             let ds = ctx.dataset(label)?;
             if ds.name().ends_with(".frames") {
@@ -183,6 +185,10 @@ impl Stage for Report {
                 folders.dedup();
                 let stage = ds.name().trim_end_matches(".frames").to_string();
                 previews.extend(folders.into_iter().map(|f| (format!("{label}: {f}"), format!("../{stage}/{f}/preview.png"))));
+                continue;
+            }
+            if ds.name().ends_with(".latency") {
+                benches.push(read_bench(label, &ds)?);
                 continue;
             }
             models.push(read_model(label, &ds)?);
@@ -204,6 +210,18 @@ impl Stage for Report {
             md += &format!("**{caption}**\n\n![{caption}](figures/{name})\n\n");
             out.artifacts.push((format!("figures/{name}"), png.into()));
         }
+        if !benches.is_empty() {
+            md += "## Efficiency\n\nLatency of one forward pass (median of the timed passes, one warm-up pass excluded) and the process's peak resident memory, against the number of views (`bench` stages; CPU).\n\n| benchmark | model | parameters | resolution | N | seconds / pass | ms / view | peak MiB |\n|---|---|---:|---|---:|---:|---:|---:|\n";
+            for (label, rows) in &benches {
+                for r in rows {
+                    md += &format!("| {label} | {} | {} | {}x{} | {} | {:.3} | {:.1} | {:.0} |\n", r.model, r.params, r.width, r.height, r.views, r.seconds, r.ms_per_view, r.peak_mib);
+                }
+            }
+            let series: Vec<(String, Vec<(usize, f64, f64)>)> = benches.iter().map(|(l, rows)| (l.clone(), rows.iter().map(|r| (r.views as usize, r.seconds, r.peak_mib)).collect())).collect();
+            let png = plot::latency_memory(&series).map_err(|e| StageError::new(format!("figures: {e}")))?;
+            md += "\n![Latency and memory against views](figures/latency_memory.png)\n\n";
+            out.artifacts.push(("figures/latency_memory.png".into(), png.into()));
+        }
         if !previews.is_empty() {
             md += "## Reconstructions\n\nThe exported point clouds, rendered from a few of their cameras (pulled back).\n\n";
             for (caption, path) in &previews {
@@ -215,6 +233,34 @@ impl Stage for Report {
         out.summary = json!({"models": models.iter().map(|m| &m.label).collect::<Vec<_>>(), "see": ["report.md"]});
         Ok(out)
     }
+}
+
+/// One row of a `bench` stage's `latency` table.
+struct BenchRow {
+    model: String,
+    params: u64,
+    views: u32,
+    width: u32,
+    height: u32,
+    seconds: f64,
+    ms_per_view: f64,
+    peak_mib: f64,
+}
+
+fn read_bench(label: &str, ds: &pipeline::dataset::Dataset) -> StageResult<(String, Vec<BenchRow>)> {
+    use crate::columns::col;
+    let t = ds.read_all()?;
+    let what = format!("input `{label}` (`{}`)", ds.name());
+    let mut rows = Vec::new();
+    for b in &t.batches {
+        let (m, p) = (col::<StringArray>(b, "model", &what)?, col::<UInt64Array>(b, "params", &what)?);
+        let (v, w, h) = (col::<UInt32Array>(b, "views", &what)?, col::<UInt32Array>(b, "width", &what)?, col::<UInt32Array>(b, "height", &what)?);
+        let (s, ms, mib) = (col::<Float64Array>(b, "seconds", &what)?, col::<Float64Array>(b, "ms_per_view", &what)?, col::<Float64Array>(b, "peak_rss_mib", &what)?);
+        for i in 0..b.num_rows() {
+            rows.push(BenchRow { model: m.value(i).into(), params: p.value(i), views: v.value(i), width: w.value(i), height: h.value(i), seconds: s.value(i), ms_per_view: ms.value(i), peak_mib: mib.value(i) });
+        }
+    }
+    Ok((label.to_string(), rows))
 }
 
 fn summary_table(models: &[ModelRows]) -> StageResult<Table> {

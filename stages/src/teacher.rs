@@ -201,38 +201,9 @@ impl Teacher {
         r.clone().map_err(StageError::new)
     }
 
-    /// The trained student of the `student` input, or an untrained preset.
+    /// The trained student of the `student` input or `checkpoint`, or an untrained preset.
     fn load_student(&self, ctx: &StageContext) -> Result<ott3r_nn::Pi3, String> {
-        let tmp = std::env::temp_dir().join(format!("ott3r-student-{}-{}.safetensors", std::process::id(), ctx.stage));
-        if self.p.checkpoint.is_some() && ctx.inputs.contains_key("student") {
-            return Err("model `student`: give the `student` input or `checkpoint`, not both".into());
-        }
-        let cfg = if let Some(ck) = &self.p.checkpoint {
-            let weights = ctx.resolve(ck);
-            let json = ctx.resolve(self.p.config.clone().unwrap_or_else(|| checkpoint_json(ck)).as_str());
-            let text = std::fs::read_to_string(&json).map_err(|e| format!("student config `{}`: {e}", json.display()))?;
-            let cfg = ott3r_nn::Pi3Config::from_json_str(&text).map_err(|e| format!("student config `{}`: {e}", json.display()))?;
-            let m = ott3r_nn::load_pi3_cpu(&cfg, &weights).map_err(|e| format!("student checkpoint `{}`: {e}", weights.display()));
-            return m;
-        } else if ctx.inputs.contains_key("student") {
-            let ds = ctx.dataset("student").map_err(|e| e.to_string())?;
-            let get = |name: &str| -> Result<bytes::Bytes, String> {
-                let key = format!("{}/{name}", ds.stage);
-                ds.store().get(&key).map_err(|e| e.to_string())?.ok_or_else(|| format!("`{}` is missing: is `{}` a `train` stage?", ds.store().display(&key), ds.stage))
-            };
-            let cfg = ott3r_nn::Pi3Config::from_json_str(std::str::from_utf8(&get("student.json")?).map_err(|e| e.to_string())?)?;
-            std::fs::write(&tmp, get("student.safetensors")?).map_err(|e| e.to_string())?;
-            cfg
-        } else {
-            let name = self.p.preset.as_deref().ok_or("model `student` needs the `student` input (a `train` stage) or an untrained `preset`")?;
-            let cfg = ott3r_nn::Pi3Config::preset(name).ok_or_else(|| format!("unknown preset `{name}`"))?;
-            let seed = crate::rng::derive_seed(ctx.seed.unwrap_or(0), "train-init", 0);
-            ott3r_nn::train::Trainer::new(&cfg, ott3r_nn::train::TrainConfig::default(), seed).save_weights(&tmp).map_err(|e| e.to_string())?;
-            cfg
-        };
-        let m = ott3r_nn::load_pi3_cpu(&cfg, &tmp).map_err(|e| e.to_string());
-        let _ = std::fs::remove_file(&tmp);
-        m
+        load_student_network(ctx, self.p.checkpoint.as_deref(), self.p.config.as_deref(), self.p.preset.as_deref())
     }
 
     fn manifest(&self, ctx: &StageContext) -> StageResult<Arc<HashMap<String, ManifestRow>>> {
@@ -306,6 +277,42 @@ impl Stage for Teacher {
         let sum = |k: &str| parts.iter().map(|p| p[k].as_u64().unwrap_or(0)).sum::<u64>();
         Ok((Vec::new(), json!({"model": self.p.model.as_str(), "samples": sum("samples"), "views": sum("views")})))
     }
+}
+
+/// A student network for a stage: from `checkpoint` (a `student.safetensors` with its JSON
+/// beside it or at `config`), else from the stage's `student` input (a `train` stage), else an
+/// untrained `preset` initialised from the recipe seed exactly as `train` initialises it.
+pub fn load_student_network(ctx: &StageContext, checkpoint: Option<&str>, config: Option<&str>, preset: Option<&str>) -> Result<ott3r_nn::Pi3, String> {
+    if checkpoint.is_some() && ctx.inputs.contains_key("student") {
+        return Err("model `student`: give the `student` input or `checkpoint`, not both".into());
+    }
+    if let Some(ck) = checkpoint {
+        let weights = ctx.resolve(ck);
+        let json = ctx.resolve(config.map(str::to_string).unwrap_or_else(|| checkpoint_json(ck)).as_str());
+        let text = std::fs::read_to_string(&json).map_err(|e| format!("student config `{}`: {e}", json.display()))?;
+        let cfg = ott3r_nn::Pi3Config::from_json_str(&text).map_err(|e| format!("student config `{}`: {e}", json.display()))?;
+        return ott3r_nn::load_pi3_cpu(&cfg, &weights).map_err(|e| format!("student checkpoint `{}`: {e}", weights.display()));
+    }
+    let tmp = std::env::temp_dir().join(format!("ott3r-student-{}-{}.safetensors", std::process::id(), ctx.stage));
+    let cfg = if ctx.inputs.contains_key("student") {
+        let ds = ctx.dataset("student").map_err(|e| e.to_string())?;
+        let get = |name: &str| -> Result<bytes::Bytes, String> {
+            let key = format!("{}/{name}", ds.stage);
+            ds.store().get(&key).map_err(|e| e.to_string())?.ok_or_else(|| format!("`{}` is missing: is `{}` a `train` stage?", ds.store().display(&key), ds.stage))
+        };
+        let cfg = ott3r_nn::Pi3Config::from_json_str(std::str::from_utf8(&get("student.json")?).map_err(|e| e.to_string())?)?;
+        std::fs::write(&tmp, get("student.safetensors")?).map_err(|e| e.to_string())?;
+        cfg
+    } else {
+        let name = preset.ok_or("model `student` needs the `student` input (a `train` stage), `checkpoint`, or an untrained `preset`")?;
+        let cfg = ott3r_nn::Pi3Config::preset(name).ok_or_else(|| format!("unknown preset `{name}`"))?;
+        let seed = crate::rng::derive_seed(ctx.seed.unwrap_or(0), "train-init", 0);
+        ott3r_nn::train::Trainer::new(&cfg, ott3r_nn::train::TrainConfig::default(), seed).save_weights(&tmp).map_err(|e| e.to_string())?;
+        cfg
+    };
+    let m = ott3r_nn::load_pi3_cpu(&cfg, &tmp).map_err(|e| e.to_string());
+    let _ = std::fs::remove_file(&tmp);
+    m
 }
 
 /// The config JSON a `train` stage writes beside its weights: `student.safetensors` ->

@@ -383,6 +383,13 @@ impl Export {
         }
 
         let points = xyz.len() as u64;
+        let note = match note {
+            None if points == 0 => Some(format!("`{dataset}/{scene}`: no pixel is kept (the filter or `conf_threshold` dropped all): the cloud and points3D.txt are empty")),
+            n => n,
+        };
+        if let Some(n) = &note {
+            tracing::warn!("export: {n}");
+        }
         let rows = frames
             .into_iter()
             .zip(intr)

@@ -13,7 +13,7 @@ use pipeline::dataset::{read_commit, Dataset};
 use pipeline::store::Store;
 
 fn small(work: &std::path::Path) -> Vec<String> {
-    ["synthetic.frames=16", "synthetic.width=70", "synthetic.height=42", "sample.views=4", "train.steps=2", "train.warmup_steps=1", "train.views=3", "student.resolution=70x42", "untrained.resolution=70x42", "export_student.resolution=70x42"]
+    ["synthetic.frames=16", "synthetic.width=70", "synthetic.height=42", "sample.views=4", "train.steps=2", "train.warmup_steps=1", "train.views=3", "student.resolution=70x42", "untrained.resolution=70x42", "export_student.resolution=70x42", "bench.resolution=70x42", "bench.views=[2, 4]", "bench.repeats=1"]
         .iter()
         .map(|s| s.to_string())
         .chain([format!("workdir={}", work.display())])
@@ -145,5 +145,5 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
     let rep = run(&["run", demo, "--json", "--set", "filter.conf_threshold=0.5", "--set", "filter.edge=depth_normal"]);
     // ... and the student trained on the cache, with its evaluation, its export and the report
     // (the untrained baseline does not read the cache).
-    assert_eq!(ran(&rep), vec!["filter", "cache", "eval", "train", "student", "student_filter", "student_cache", "student_eval", "export_student", "export_filter", "export", "report"]);
+    assert_eq!(ran(&rep), vec!["filter", "cache", "eval", "train", "student", "student_filter", "student_cache", "student_eval", "export_student", "export_filter", "export", "bench", "report"]);
 }

@@ -141,7 +141,8 @@ fn committed_recipe_schema_is_current() {
         "schemas/recipe.schema.json is out of date: run `cargo run -- schema > schemas/recipe.schema.json`"
     );
     let v: serde_json::Value = serde_json::from_str(&generated).unwrap();
-    assert_eq!(v["$defs"]["StageDoc"]["properties"]["kind"]["enum"][0], "command");
+    let kinds = v["$defs"]["StageDoc"]["properties"]["kind"]["enum"].as_array().unwrap();
+    assert!(kinds.iter().any(|k| k == "command") && kinds.iter().any(|k| k == "export"), "{kinds:?}");
 }
 
 /// The recipes that need no files of the user's: `ott3r dag` (the CLI's own validation)

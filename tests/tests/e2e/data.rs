@@ -132,11 +132,11 @@ fn demo_recipe_synthetic_to_samples() {
     let wd = format!("workdir={}", work.display());
     let demo = repo_root().join("recipes/demo.yaml");
     let demo = demo.to_str().unwrap();
-    let small = ["--set", &wd, "--set", "synthetic.frames=16", "--set", "synthetic.width=70", "--set", "synthetic.height=42", "--set", "train.steps=2", "--set", "train.warmup_steps=1", "--set", "student.resolution=70x42", "--set", "untrained.resolution=70x42", "--set", "export_student.resolution=70x42"];
+    let small = ["--set", &wd, "--set", "synthetic.frames=16", "--set", "synthetic.width=70", "--set", "synthetic.height=42", "--set", "train.steps=2", "--set", "train.warmup_steps=1", "--set", "student.resolution=70x42", "--set", "untrained.resolution=70x42", "--set", "export_student.resolution=70x42", "--set", "bench.resolution=70x42", "--set", "bench.views=[2, 4]", "--set", "bench.repeats=1"];
     let mut args = vec!["run", demo, "--json"];
     args.extend_from_slice(&small);
     let rep = ok(ott3r(d.path(), &args));
-    assert_eq!(ran(&rep), vec!["synthetic", "ingest", "distill", "sample", "teacher", "filter", "cache", "eval", "train", "student", "student_filter", "student_cache", "student_eval", "untrained", "untrained_filter", "untrained_cache", "untrained_eval", "export_sample", "export_student", "export_filter", "export", "report"]);
+    assert_eq!(ran(&rep), vec!["synthetic", "ingest", "distill", "sample", "teacher", "filter", "cache", "eval", "train", "student", "student_filter", "student_cache", "student_eval", "untrained", "untrained_filter", "untrained_cache", "untrained_eval", "export_sample", "export_student", "export_filter", "export", "bench", "report"]);
     assert_eq!(parts_run(&rep, "synthetic"), Some(4));
     let again = ok(ott3r(d.path(), &args));
     assert!(ran(&again).is_empty(), "second run does nothing");

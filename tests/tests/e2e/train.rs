@@ -12,7 +12,7 @@ fn args(work: &std::path::Path, extra: &[&str]) -> Vec<String> {
     for s in [
         "synthetic.frames=16", "synthetic.width=70", "synthetic.height=42", "sample.views=4",
         "train.steps=6", "train.warmup_steps=2", "train.checkpoint_every=3", "train.val_every=3", "train.views=3",
-        "student.resolution=70x42", "untrained.resolution=70x42", "export_student.resolution=70x42",
+        "student.resolution=70x42", "untrained.resolution=70x42", "export_student.resolution=70x42", "bench.resolution=70x42", "bench.views=[2, 4]", "bench.repeats=1",
     ] {
         a.extend(["--set".to_string(), s.to_string()]);
     }
