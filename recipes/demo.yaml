@@ -143,6 +143,13 @@ stages:
     kind: export
     inputs: {teacher: export_student, masks: export_filter}
     with: {align: chunks, gauge: first_camera}
+  # The classical baseline: COLMAP's sparse SfM on the same test samples, poses scored like
+  # `eval` (unregistered views count as failures), wall time per sample. Skipped with a warning
+  # where COLMAP is not installed (Debian: `apt install colmap`); installing it reruns this.
+  colmap:
+    kind: colmap
+    inputs: {samples: sample, ground_truth: distill}
+    with: {split: test, missing: skip}
   # Latency and peak memory of the trained student against the number of views (one warm-up
   # pass, then the median of 3), the paper's efficiency table; rerun with --force to re-measure.
   bench:
@@ -159,6 +166,7 @@ stages:
       ground_truth: eval        # the upper bound: the ground-truth teacher through the cache
       trained: student_eval     # the tiny student after `train`
       untrained: untrained_eval # the same preset and init seed, untrained
+      colmap: colmap            # the classical baseline (absent where COLMAP is not installed)
       reconstruction: export    # its preview.png
       efficiency: bench         # latency and memory against views
     with:

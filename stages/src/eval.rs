@@ -182,7 +182,9 @@ pub fn eval_sample(s: &CachedSample, by_image: &HashMap<String, ManifestRow>, ic
     Ok(out)
 }
 
-fn to_table(rows: &[SampleEval]) -> StageResult<Table> {
+/// The `eval.samples` table (schemas/eval.md); other stages that score poses (the COLMAP
+/// baseline) write the same columns, NaN where they have no value.
+pub fn samples_table(rows: &[SampleEval]) -> StageResult<Table> {
     let f = |n: &str| Field::new(n, DataType::Float64, false);
     let mut fields = vec![Field::new("sample_id", DataType::Utf8, false), Field::new("dataset", DataType::Utf8, false), Field::new("scene", DataType::Utf8, false), Field::new("views", DataType::UInt32, false)];
     let names = ["abs_rel_median", "delta1_median", "abs_rel_irls", "delta1_irls", "rra5", "rra15", "rra30", "rta5", "rta15", "rta30", "auc30", "rot_err_median_deg", "trans_err_median_deg", "acc", "comp", "nc"];
@@ -242,7 +244,7 @@ impl Stage for Eval {
             "rra30": mean(&|e| e.rra[2]), "rta30": mean(&|e| e.rta[2]), "auc30": mean(&|e| e.auc30),
             "acc": mean(&|e| e.acc), "comp": mean(&|e| e.comp), "nc": mean(&|e| e.nc),
         });
-        out.tables.insert("samples".into(), to_table(&evals)?);
+        out.tables.insert("samples".into(), samples_table(&evals)?);
         Ok(out)
     }
 }

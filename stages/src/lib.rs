@@ -6,6 +6,7 @@ pub mod adapters;
 pub mod bench;
 pub mod cache;
 pub mod cli;
+pub mod colmap_baseline;
 pub mod columns;
 pub mod depthio;
 pub mod distill;
@@ -48,6 +49,7 @@ pub fn registry() -> Registry {
         .register::<export::Export>()
         .register::<report::Report>()
         .register::<bench::Bench>()
+        .register::<colmap_baseline::ColmapBaseline>()
         .register::<train::Train>()
         .register::<adapters::stage::DatasetAdapter>();
     r

@@ -171,6 +171,7 @@ impl Stage for Report {
         let mut models = Vec::new();
         let mut previews: Vec<(String, String)> = Vec::new();
         let mut benches: Vec<(String, Vec<BenchRow>)> = Vec::new();
+        let mut empty: Vec<String> = Vec::new();
         for label in ctx.inputs.keys() {
             let ds = ctx.dataset(label)?;
             if ds.name().ends_with(".frames") {
@@ -191,7 +192,13 @@ impl Stage for Report {
                 benches.push(read_bench(label, &ds)?);
                 continue;
             }
-            models.push(read_model(label, &ds)?);
+            let m = read_model(label, &ds)?;
+            if m.scenes.is_empty() {
+                // e.g. the COLMAP baseline where COLMAP is not installed.
+                empty.push(format!("{label} (`{}`)", ds.name()));
+                continue;
+            }
+            models.push(m);
         }
         if models.is_empty() {
             return Err(StageError::new("`report` needs at least one input wired to an `eval` stage (`inputs: {trained: student_eval, ...}`)"));
@@ -200,6 +207,9 @@ impl Stage for Report {
         md += "Models (inputs of this stage, each an `eval` stage over the same split):\n\n";
         for m in &models {
             md += &format!("- **{}**: `{}`, {} samples\n", m.label, m.stage, m.scenes.len());
+        }
+        for e in &empty {
+            md += &format!("- {e}: no samples (not run here; e.g. COLMAP not installed)\n");
         }
         md += "\nDepth: AbsRel and δ<1.25 after per-view median scaling, and after pi3's IRLS scale fit. Pose: RRA / RTA (% of view pairs under the threshold, degrees), AUC@30 (%). Reconstruction: Sim3 + ICP, then accuracy / completion (mean nearest-neighbour distance, ground-truth units) and normal consistency. Definitions: `schemas/eval.md`.\n\n";
         md += &tables_md(&models);

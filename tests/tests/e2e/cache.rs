@@ -135,7 +135,8 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
         // Drawn on: not a blank canvas.
         assert!(png.data.iter().filter(|&&b| b < 200).count() > 5_000, "{f} looks empty");
     }
-    let q = run(&["query", demo, "SELECT model, samples, delta1_median FROM report ORDER BY model", "--format", "csv"]);
+    // (COLMAP's row exists only where it is installed: left out here.)
+    let q = run(&["query", demo, "SELECT model, samples, delta1_median FROM report WHERE model <> 'colmap' ORDER BY model", "--format", "csv"]);
     assert!(q.starts_with("model,samples,delta1_median\nground_truth,4,1.0\ntrained,4,"), "{q}");
     let exported = run(&["query", demo, "SELECT count(*) AS frames, count(DISTINCT frame) AS distinct_frames, min(chain_scale) > 0 AS scaled FROM export", "--format", "csv"]);
     assert_eq!(exported, "frames,distinct_frames,scaled\n16,16,true\n", "every test frame once");

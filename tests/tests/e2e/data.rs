@@ -136,7 +136,7 @@ fn demo_recipe_synthetic_to_samples() {
     let mut args = vec!["run", demo, "--json"];
     args.extend_from_slice(&small);
     let rep = ok(ott3r(d.path(), &args));
-    assert_eq!(ran(&rep), vec!["synthetic", "ingest", "distill", "sample", "teacher", "filter", "cache", "eval", "train", "student", "student_filter", "student_cache", "student_eval", "untrained", "untrained_filter", "untrained_cache", "untrained_eval", "export_sample", "export_student", "export_filter", "export", "bench", "report"]);
+    assert_eq!(ran(&rep), vec!["synthetic", "ingest", "distill", "sample", "teacher", "filter", "cache", "eval", "train", "student", "student_filter", "student_cache", "student_eval", "untrained", "untrained_filter", "untrained_cache", "untrained_eval", "export_sample", "export_student", "export_filter", "export", "colmap", "bench", "report"]);
     assert_eq!(parts_run(&rep, "synthetic"), Some(4));
     let again = ok(ott3r(d.path(), &args));
     assert!(ran(&again).is_empty(), "second run does nothing");

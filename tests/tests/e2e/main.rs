@@ -6,6 +6,7 @@ mod common;
 
 mod cache;
 mod cli;
+mod colmap;
 mod data;
 mod infer;
 mod model;
