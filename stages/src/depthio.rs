@@ -16,6 +16,11 @@ pub struct DepthMap {
 /// Reads the depth map at `path` (local or object-store URL).
 pub fn read_depth(path: &str) -> Result<DepthMap, String> {
     let bytes = read_bytes(path).map_err(|e| e.replace("image `", "depth map `"))?;
+    depth_from_bytes(&bytes, path)
+}
+
+/// [`read_depth`] on a file's bytes (e.g. from an object store); `path` names it in errors.
+pub fn depth_from_bytes(bytes: &[u8], path: &str) -> Result<DepthMap, String> {
     if bytes.starts_with(b"\x93NUMPY") {
         parse_npy(&bytes).map_err(|e| format!("depth map `{path}`: {e}"))
     } else if bytes.starts_with(b"\x89PNG") {

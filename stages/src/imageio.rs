@@ -105,6 +105,12 @@ pub fn encode_png(w: u32, h: u32, px: PngPixels<'_>) -> Result<Vec<u8>, String> 
 /// Decodes a PNG (grey, grey+alpha, RGB or RGBA, 8 or 16 bit) or JPEG image to 8-bit RGB.
 pub fn decode_rgb(path: &str) -> Result<Rgb8, String> {
     let bytes = read_bytes(path)?;
+    decode_rgb_bytes(&bytes, path)
+}
+
+/// [`decode_rgb`] on a file's bytes; `path` names it in errors.
+pub fn decode_rgb_bytes(bytes: &[u8], path: &str) -> Result<Rgb8, String> {
+    let bytes = bytes.to_vec();
     if bytes.starts_with(b"\xFF\xD8") {
         return decode_jpeg(&bytes).map_err(|e| format!("`{path}` is not a readable JPEG ({e})"));
     }

@@ -250,3 +250,59 @@ pub fn latency_memory(series: &[(String, Vec<(usize, f64, f64)>)]) -> Result<Vec
         Ok(())
     })
 }
+
+/// Seven control points of a perceptually ordered rainbow (dark blue -> cyan -> green ->
+/// yellow -> red), interpolated linearly: near depth blue, far depth red.
+const DEPTH_RAMP: [[f32; 3]; 7] = [[48.0, 18.0, 59.0], [70.0, 134.0, 251.0], [27.0, 229.0, 181.0], [164.0, 252.0, 60.0], [251.0, 185.0, 56.0], [222.0, 61.0, 9.0], [122.0, 4.0, 3.0]];
+
+fn ramp(t: f32) -> [u8; 3] {
+    let x = t.clamp(0.0, 1.0) * (DEPTH_RAMP.len() - 1) as f32;
+    let i = (x.floor() as usize).min(DEPTH_RAMP.len() - 2);
+    let f = x - i as f32;
+    std::array::from_fn(|c| (DEPTH_RAMP[i][c] * (1.0 - f) + DEPTH_RAMP[i + 1][c] * f).round() as u8)
+}
+
+/// One frame for [`views_grid`]: the source image at the maps' size, depth (0 = none) and
+/// confidence in [0, 1].
+pub struct ViewTiles {
+    pub width: usize,
+    pub height: usize,
+    pub rgb: Vec<u8>,
+    pub depth: Vec<f32>,
+    pub conf: Vec<f32>,
+}
+
+/// Rows of `[image | depth | confidence]`: depth coloured between its 2nd and 98th
+/// percentile per frame (black where there is none), confidence in grey.
+pub fn views_grid(frames: &[ViewTiles]) -> Result<Vec<u8>, String> {
+    let Some(f0) = frames.first() else { return Err("no frames".into()) };
+    let (w, h) = (f0.width, f0.height);
+    let gap = 4usize;
+    let (cw, ch) = (3 * w + 2 * gap, frames.len() * h + (frames.len() - 1) * gap);
+    let mut img = vec![255u8; cw * ch * 3];
+    for (k, f) in frames.iter().enumerate() {
+        if (f.width, f.height) != (w, h) || f.rgb.len() != 3 * w * h || f.depth.len() != w * h || f.conf.len() != w * h {
+            return Err(format!("frame {k}: maps are not {w}x{h}"));
+        }
+        let mut z: Vec<f32> = f.depth.iter().copied().filter(|&d| d > 0.0 && d.is_finite()).collect();
+        z.sort_by(f32::total_cmp);
+        let (lo, hi) = if z.is_empty() { (0.0, 1.0) } else { (z[z.len() * 2 / 100], z[(z.len() * 98 / 100).min(z.len() - 1)]) };
+        let span = (hi - lo).max(1e-6);
+        for r in 0..h {
+            for u in 0..w {
+                let i = r * w + u;
+                let y = k * (h + gap) + r;
+                let put = |img: &mut Vec<u8>, col: usize, px: [u8; 3]| {
+                    let o = 3 * (y * cw + col * (w + gap) + u);
+                    img[o..o + 3].copy_from_slice(&px);
+                };
+                put(&mut img, 0, [f.rgb[3 * i], f.rgb[3 * i + 1], f.rgb[3 * i + 2]]);
+                let d = f.depth[i];
+                put(&mut img, 1, if d > 0.0 && d.is_finite() { ramp((d - lo) / span) } else { [0, 0, 0] });
+                let g = (f.conf[i].clamp(0.0, 1.0) * 255.0).round() as u8;
+                put(&mut img, 2, [g, g, g]);
+            }
+        }
+    }
+    encode_png(cw as u32, ch as u32, PngPixels::Rgb8(&img))
+}

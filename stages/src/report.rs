@@ -37,7 +37,8 @@ pub struct Report {
 
 impl TypedStage for Report {
     const KIND: &'static str = "report";
-    const VERSION: u32 = 1;
+    // 2: depth / confidence grids of export inputs.
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Several `eval` stages side by side: report.md with summary and per-scene tables and PNG figures (metric bars, error histograms, accuracy vs completion), export previews, and a `summary` table.";
     const INPUTS: &'static [InputSlot] = &[InputSlot { name: "*", required: false, doc: "label: an `eval` stage (a model), an `export` stage (its previews) or a `bench` stage (latency and memory)" }];
     type Params = ReportParams;
@@ -172,6 +173,7 @@ impl Stage for Report {
         let mut previews: Vec<(String, String)> = Vec::new();
         let mut benches: Vec<(String, Vec<BenchRow>)> = Vec::new();
         let mut empty: Vec<String> = Vec::new();
+        let mut view_grids: Vec<(String, Vec<u8>)> = Vec::new();
         for label in ctx.inputs.keys() {
             let ds = ctx.dataset(label)?;
             if ds.name().ends_with(".frames") {
@@ -185,7 +187,8 @@ impl Stage for Report {
                 folders.sort();
                 folders.dedup();
                 let stage = ds.name().trim_end_matches(".frames").to_string();
-                previews.extend(folders.into_iter().map(|f| (format!("{label}: {f}"), format!("../{stage}/{f}/preview.png"))));
+                previews.extend(folders.iter().map(|f| (format!("{label}: {f}"), format!("../{stage}/{f}/preview.png"))));
+                view_grids.push((label.clone(), export_views(ctx, &stage, &t)?));
                 continue;
             }
             if ds.name().ends_with(".latency") {
@@ -238,11 +241,52 @@ impl Stage for Report {
                 md += &format!("**{caption}**\n\n![{caption}]({path})\n\n");
             }
         }
+        if !view_grids.is_empty() {
+            md += "## Depth and confidence\n\nFour frames of each export: the image, the predicted depth (per frame, blue near to red far between its 2nd and 98th percentile; black where the filter dropped the pixel) and the confidence (white = 1).\n\n";
+            for (label, png) in view_grids {
+                let name = format!("figures/{}_views.png", crate::export::scene_folder("", &label));
+                md += &format!("**{label}**\n\n![{label}: image, depth, confidence]({name})\n\n");
+                out.artifacts.push((name, png.into()));
+            }
+        }
         out.artifacts.push(("report.md".into(), md.into_bytes().into()));
         out.tables.insert("summary".into(), summary_table(&models)?);
         out.summary = json!({"models": models.iter().map(|m| &m.label).collect::<Vec<_>>(), "see": ["report.md"]});
         Ok(out)
     }
+}
+
+/// Up to four frames (evenly spread) of an export's first scene as `[image | depth |
+/// confidence]` rows, from the files the export wrote.
+fn export_views(ctx: &StageContext, stage: &str, t: &Table) -> StageResult<Vec<u8>> {
+    use crate::columns::col;
+    let what = format!("`{stage}.frames`");
+    let mut rows: Vec<(String, String, String)> = Vec::new();
+    for b in &t.batches {
+        let (f, n, im) = (col::<StringArray>(b, "folder", &what)?, col::<StringArray>(b, "name", &what)?, col::<StringArray>(b, "image", &what)?);
+        rows.extend((0..b.num_rows()).map(|i| (f.value(i).to_string(), n.value(i).to_string(), im.value(i).to_string())));
+    }
+    let Some(first) = rows.first().map(|r| r.0.clone()) else { return Err(StageError::new(format!("{what} has no frames"))) };
+    let rows: Vec<&(String, String, String)> = rows.iter().filter(|r| r.0 == first).collect();
+    let k = rows.len().min(4);
+    let mut tiles = Vec::new();
+    for j in 0..k {
+        let (folder, name, image) = rows[if k == 1 { 0 } else { j * (rows.len() - 1) / (k - 1) }];
+        let get = |rel: String| -> StageResult<bytes::Bytes> {
+            let key = format!("{stage}/{folder}/{rel}");
+            ctx.store.get(&key)?.ok_or_else(|| StageError::new(format!("`{}` is missing", ctx.store.display(&key))))
+        };
+        let d = crate::depthio::depth_from_bytes(&get(format!("depth/{name}.npy"))?, &format!("{folder}/depth/{name}.npy")).map_err(StageError::new)?;
+        let c = crate::imageio::decode_rgb_bytes(&get(format!("confidence/{name}.png"))?, &format!("{folder}/confidence/{name}.png")).map_err(StageError::new)?;
+        let (w, h) = (d.width as usize, d.height as usize);
+        let rgb: Vec<u8> = match crate::imageio::decode_rgb(image) {
+            Ok(im) => (0..w * h).flat_map(|i| im.nearest(i % w, i / w, w, h)).collect(),
+            Err(_) => vec![128; 3 * w * h],
+        };
+        let conf: Vec<f32> = c.data.chunks_exact(3).map(|p| p[0] as f32 / 255.0).collect();
+        tiles.push(plot::ViewTiles { width: w, height: h, rgb, depth: d.metres, conf });
+    }
+    plot::views_grid(&tiles).map_err(|e| StageError::new(format!("{what}: {e}")))
 }
 
 /// One row of a `bench` stage's `latency` table.

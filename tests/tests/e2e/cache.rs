@@ -126,9 +126,11 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
 
     // The demo ends with the export of the trained student's test scene and the report.
     let report = std::fs::read_to_string(work.join("report/report.md")).unwrap();
-    for want in ["| ground_truth | 4 |", "| trained | 4 |", "| untrained | 4 |", "figures/metrics.png", "figures/abs_rel.png", "../export/synthetic/object003/preview.png"] {
+    for want in ["| ground_truth | 4 |", "| trained | 4 |", "| untrained | 4 |", "figures/metrics.png", "figures/abs_rel.png", "../export/synthetic/object003/preview.png", "figures/reconstruction_views.png"] {
         assert!(report.contains(want), "report.md lacks `{want}`:\n{report}");
     }
+    let grid = ott3r_stages::imageio::decode_rgb(work.join("report/figures/reconstruction_views.png").to_str().unwrap()).unwrap();
+    assert_eq!((grid.width, grid.height), (3 * 70 + 8, 4 * 42 + 12), "4 frames x [image | depth | confidence]");
     for f in ["metrics.png", "abs_rel.png", "rotation_error.png", "acc_comp.png"] {
         let png = ott3r_stages::imageio::decode_rgb(work.join("report/figures").join(f).to_str().unwrap()).unwrap();
         assert_eq!((png.width, png.height), (900, 480), "{f}");
