@@ -169,5 +169,6 @@ stages:
       colmap: colmap            # the classical baseline (absent where COLMAP is not installed)
       reconstruction: export    # its preview.png
       efficiency: bench         # latency and memory against views
+      truth: distill            # ground-truth depth for the export's error maps
     with:
       title: "ott3r demo: tiny student vs untrained vs ground truth (synthetic test scene)"

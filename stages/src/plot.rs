@@ -270,15 +270,23 @@ pub struct ViewTiles {
     pub rgb: Vec<u8>,
     pub depth: Vec<f32>,
     pub conf: Vec<f32>,
+    /// Relative depth error |s d - g| / g after per-frame median scaling, where there is ground
+    /// truth (NaN elsewhere); None without ground truth.
+    pub error: Option<Vec<f32>>,
 }
 
-/// Rows of `[image | depth | confidence]`: depth coloured between its 2nd and 98th
-/// percentile per frame (black where there is none), confidence in grey.
+/// Relative error shown at full red in the error column.
+pub const ERROR_FULL_SCALE: f32 = 0.5;
+
+/// Rows of `[image | depth | confidence (| error)]`: depth coloured between its 2nd and 98th
+/// percentile per frame (black where there is none), confidence in grey, and, where given, the
+/// relative depth error from 0 (blue) to [`ERROR_FULL_SCALE`] and above (red).
 pub fn views_grid(frames: &[ViewTiles]) -> Result<Vec<u8>, String> {
     let Some(f0) = frames.first() else { return Err("no frames".into()) };
     let (w, h) = (f0.width, f0.height);
     let gap = 4usize;
-    let (cw, ch) = (3 * w + 2 * gap, frames.len() * h + (frames.len() - 1) * gap);
+    let cols = if frames.iter().any(|f| f.error.is_some()) { 4 } else { 3 };
+    let (cw, ch) = (cols * w + (cols - 1) * gap, frames.len() * h + (frames.len() - 1) * gap);
     let mut img = vec![255u8; cw * ch * 3];
     for (k, f) in frames.iter().enumerate() {
         if (f.width, f.height) != (w, h) || f.rgb.len() != 3 * w * h || f.depth.len() != w * h || f.conf.len() != w * h {
@@ -301,6 +309,10 @@ pub fn views_grid(frames: &[ViewTiles]) -> Result<Vec<u8>, String> {
                 put(&mut img, 1, if d > 0.0 && d.is_finite() { ramp((d - lo) / span) } else { [0, 0, 0] });
                 let g = (f.conf[i].clamp(0.0, 1.0) * 255.0).round() as u8;
                 put(&mut img, 2, [g, g, g]);
+                if let Some(e) = &f.error {
+                    let v = e.get(i).copied().unwrap_or(f32::NAN);
+                    put(&mut img, 3, if v.is_finite() { ramp(v / ERROR_FULL_SCALE) } else { [0, 0, 0] });
+                }
             }
         }
     }

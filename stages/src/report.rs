@@ -37,10 +37,10 @@ pub struct Report {
 
 impl TypedStage for Report {
     const KIND: &'static str = "report";
-    // 2: depth / confidence grids of export inputs.
+    // 2: depth / confidence / error grids of export inputs.
     const VERSION: u32 = 2;
     const DOC: &'static str = "Several `eval` stages side by side: report.md with summary and per-scene tables and PNG figures (metric bars, error histograms, accuracy vs completion), export previews, and a `summary` table.";
-    const INPUTS: &'static [InputSlot] = &[InputSlot { name: "*", required: false, doc: "label: an `eval` stage (a model), an `export` stage (its previews) or a `bench` stage (latency and memory)" }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot { name: "*", required: false, doc: "label: an `eval` stage (a model), an `export` stage (its previews and depth / confidence grids), a `bench` stage (latency and memory), or a manifest with depth (error maps for the exports)" }];
     type Params = ReportParams;
     fn new(p: ReportParams) -> Result<Self, ParamError> {
         Ok(Report { p })
@@ -174,9 +174,16 @@ impl Stage for Report {
         let mut benches: Vec<(String, Vec<BenchRow>)> = Vec::new();
         let mut empty: Vec<String> = Vec::new();
         let mut view_grids: Vec<(String, Vec<u8>)> = Vec::new();
+        let mut exports: Vec<(String, String, Table)> = Vec::new();
+        let mut truth: std::collections::HashMap<String, crate::manifest::ManifestRow> = std::collections::HashMap::new();
+        // What an input is, by its columns (stage names are the user's, output names may repeat).
+        let has = |ds: &pipeline::dataset::Dataset, cols: &[&str]| -> StageResult<bool> {
+            let t = ds.read_part(0).or_else(|_| ds.read_all())?;
+            Ok(cols.iter().all(|c| t.schema.column_with_name(c).is_some()))
+        };
         for label in ctx.inputs.keys() {
             let ds = ctx.dataset(label)?;
-            if ds.name().ends_with(".frames") {
+            if ds.num_parts() > 0 && has(&ds, &["folder", "chain_scale", "name"])? {
                 // An export: link its scenes' previews (paths relative to this stage's folder).
                 let t = ds.read_all()?;
                 let mut folders: Vec<String> = Vec::new();
@@ -186,12 +193,18 @@ impl Stage for Report {
                 }
                 folders.sort();
                 folders.dedup();
-                let stage = ds.name().trim_end_matches(".frames").to_string();
+                let stage = ds.stage.clone();
                 previews.extend(folders.iter().map(|f| (format!("{label}: {f}"), format!("../{stage}/{f}/preview.png"))));
-                view_grids.push((label.clone(), export_views(ctx, &stage, &t)?));
+                exports.push((label.clone(), stage, t));
                 continue;
             }
-            if ds.name().ends_with(".latency") {
+            if ds.num_parts() > 0 && has(&ds, &["image", "depth", "pose", "fx"])? {
+                // Ground truth for the depth error maps of export inputs.
+                let rows = crate::manifest::from_table(&ds.read_all()?)?;
+                truth.extend(rows.into_iter().map(|r| (r.image.clone(), r)));
+                continue;
+            }
+            if ds.num_parts() > 0 && has(&ds, &["views", "ms_per_view", "peak_rss_mib"])? {
                 benches.push(read_bench(label, &ds)?);
                 continue;
             }
@@ -202,6 +215,9 @@ impl Stage for Report {
                 continue;
             }
             models.push(m);
+        }
+        for (label, stage, t) in &exports {
+            view_grids.push((label.clone(), export_views(ctx, stage, t, &truth)?));
         }
         if models.is_empty() {
             return Err(StageError::new("`report` needs at least one input wired to an `eval` stage (`inputs: {trained: student_eval, ...}`)"));
@@ -242,7 +258,7 @@ impl Stage for Report {
             }
         }
         if !view_grids.is_empty() {
-            md += "## Depth and confidence\n\nFour frames of each export: the image, the predicted depth (per frame, blue near to red far between its 2nd and 98th percentile; black where the filter dropped the pixel) and the confidence (white = 1).\n\n";
+            md += "## Depth and confidence\n\nFour frames of each export: the image, the predicted depth (per frame, blue near to red far between its 2nd and 98th percentile; black where the filter dropped the pixel), the confidence (white = 1) and, with a ground-truth manifest input, the relative depth error after per-frame median scaling (blue 0 to red 0.5 and above; black without ground truth).\n\n";
             for (label, png) in view_grids {
                 let name = format!("figures/{}_views.png", crate::export::scene_folder("", &label));
                 md += &format!("**{label}**\n\n![{label}: image, depth, confidence]({name})\n\n");
@@ -258,7 +274,7 @@ impl Stage for Report {
 
 /// Up to four frames (evenly spread) of an export's first scene as `[image | depth |
 /// confidence]` rows, from the files the export wrote.
-fn export_views(ctx: &StageContext, stage: &str, t: &Table) -> StageResult<Vec<u8>> {
+fn export_views(ctx: &StageContext, stage: &str, t: &Table, truth: &std::collections::HashMap<String, crate::manifest::ManifestRow>) -> StageResult<Vec<u8>> {
     use crate::columns::col;
     let what = format!("`{stage}.frames`");
     let mut rows: Vec<(String, String, String)> = Vec::new();
@@ -284,9 +300,37 @@ fn export_views(ctx: &StageContext, stage: &str, t: &Table) -> StageResult<Vec<u
             Err(_) => vec![128; 3 * w * h],
         };
         let conf: Vec<f32> = c.data.chunks_exact(3).map(|p| p[0] as f32 / 255.0).collect();
-        tiles.push(plot::ViewTiles { width: w, height: h, rgb, depth: d.metres, conf });
+        let error = match truth.get(image).and_then(|r| r.depth.clone()) {
+            Some(p) => Some(depth_error(&d.metres, w, h, &crate::depthio::read_depth(&p).map_err(StageError::new)?)),
+            None => None,
+        };
+        tiles.push(plot::ViewTiles { width: w, height: h, rgb, depth: d.metres, conf, error });
     }
     plot::views_grid(&tiles).map_err(|e| StageError::new(format!("{what}: {e}")))
+}
+
+/// |s d - g| / g per map pixel, with g the ground-truth pixel under the map pixel's centre (as
+/// `eval` samples it) and s = median(g) / median(d) over pixels with both (eval's median
+/// scaling); NaN where either is missing.
+fn depth_error(pred: &[f32], w: usize, h: usize, gt: &crate::depthio::DepthMap) -> Vec<f32> {
+    let (w0, h0) = (gt.width as usize, gt.height as usize);
+    let g: Vec<f32> = (0..w * h)
+        .map(|i| {
+            let su = (((i % w) as f64 + 0.5) * w0 as f64 / w as f64) as usize;
+            let sr = (((i / w) as f64 + 0.5) * h0 as f64 / h as f64) as usize;
+            gt.metres[sr.min(h0 - 1) * w0 + su.min(w0 - 1)]
+        })
+        .collect();
+    let both: Vec<usize> = (0..w * h).filter(|&i| pred[i] > 0.0 && g[i] > 0.0).collect();
+    if both.is_empty() {
+        return vec![f32::NAN; w * h];
+    }
+    let median = |mut v: Vec<f32>| {
+        let m = v.len() / 2;
+        *v.select_nth_unstable_by(m, f32::total_cmp).1
+    };
+    let s = median(both.iter().map(|&i| g[i]).collect()) / median(both.iter().map(|&i| pred[i]).collect());
+    (0..w * h).map(|i| if pred[i] > 0.0 && g[i] > 0.0 { (s * pred[i] - g[i]).abs() / g[i] } else { f32::NAN }).collect()
 }
 
 /// One row of a `bench` stage's `latency` table.

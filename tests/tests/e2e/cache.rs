@@ -130,7 +130,7 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
         assert!(report.contains(want), "report.md lacks `{want}`:\n{report}");
     }
     let grid = ott3r_stages::imageio::decode_rgb(work.join("report/figures/reconstruction_views.png").to_str().unwrap()).unwrap();
-    assert_eq!((grid.width, grid.height), (3 * 70 + 8, 4 * 42 + 12), "4 frames x [image | depth | confidence]");
+    assert_eq!((grid.width, grid.height), (4 * 70 + 12, 4 * 42 + 12), "4 frames x [image | depth | confidence | error]");
     for f in ["metrics.png", "abs_rel.png", "rotation_error.png", "acc_comp.png"] {
         let png = ott3r_stages::imageio::decode_rgb(work.join("report/figures").join(f).to_str().unwrap()).unwrap();
         assert_eq!((png.width, png.height), (900, 480), "{f}");
