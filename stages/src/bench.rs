@@ -4,7 +4,9 @@
 //! seed: the work does not depend on the pixels); latency is the median pass. Peak memory is
 //! the process's peak resident set during those passes (Linux `VmHWM`, reset before each N by
 //! writing 5 to `/proc/self/clear_refs`), so it includes the weights and the runtime, as a user
-//! running the model sees it. CPU only in this build.
+//! running the model sees it; `base_rss_mib` is the resident set just before the passes (in a
+//! recipe run the process may still hold memory of earlier stages: the model's own share is
+//! peak - base). CPU only in this build.
 //!
 //! Figures land in a table (`latency`) that `report` turns into a table and a figure. They
 //! are measurements of the machine the stage ran on: rerun it (`--force`) to re-measure.
@@ -75,7 +77,8 @@ pub struct Bench {
 
 impl TypedStage for Bench {
     const KIND: &'static str = "bench";
-    const VERSION: u32 = 1;
+    // 2: base_rss_mib.
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Latency and peak memory of a model (a student or pi3) against the number of views, warm-up excluded: the paper's efficiency table, as a `latency` table for `report`.";
     const INPUTS: &'static [InputSlot] = &[InputSlot { name: "student", required: false, doc: "a `train` stage (model `student`)" }];
     const USES_SEED: bool = true;
@@ -106,6 +109,14 @@ fn peak_rss_mib() -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     s.lines()
         .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+fn rss_mib() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    s.lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
         .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
@@ -149,13 +160,14 @@ impl Stage for Bench {
                 Ok(t.elapsed().as_secs_f64())
             };
             reset_peak();
+            let base = rss_mib();
             pass()?; // warm-up: allocator and thread pool settle; not timed
             let mut times: Vec<f64> = (0..self.p.repeats).map(|_| pass()).collect::<StageResult<_>>()?;
             times.sort_by(f64::total_cmp);
             let median = times[times.len() / 2];
             let peak = peak_rss_mib();
             tracing::info!("bench `{}`: N = {n}: {median:.3} s per pass ({:.1} ms per view), peak {peak:.0} MiB", ctx.stage, 1e3 * median / n as f64);
-            rows.push((n, median, peak));
+            rows.push((n, median, peak, base));
             bar.inc(1);
         }
         bar.finish_and_clear();
@@ -168,6 +180,7 @@ impl Stage for Bench {
             Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.1))),
             Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| 1e3 * r.1 / r.0 as f64))),
             Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.2))),
+            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.3))),
         ];
         let schema = Arc::new(Schema::new(vec![
             Field::new("model", DataType::Utf8, false),
@@ -178,6 +191,7 @@ impl Stage for Bench {
             Field::new("seconds", DataType::Float64, false),
             Field::new("ms_per_view", DataType::Float64, false),
             Field::new("peak_rss_mib", DataType::Float64, false),
+            Field::new("base_rss_mib", DataType::Float64, false),
         ]));
         let b = RecordBatch::try_new(schema, cols).map_err(|e| StageError::new(format!("bench table: {e}")))?;
         let mut out = PartOutput::default();

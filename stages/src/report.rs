@@ -37,8 +37,8 @@ pub struct Report {
 
 impl TypedStage for Report {
     const KIND: &'static str = "report";
-    // 2: depth / confidence / error grids of export inputs.
-    const VERSION: u32 = 2;
+    // 2: depth / confidence / error grids of export inputs; 3: bench base memory column.
+    const VERSION: u32 = 3;
     const DOC: &'static str = "Several `eval` stages side by side: report.md with summary and per-scene tables and PNG figures (metric bars, error histograms, accuracy vs completion), export previews, and a `summary` table.";
     const INPUTS: &'static [InputSlot] = &[InputSlot { name: "*", required: false, doc: "label: an `eval` stage (a model), an `export` stage (its previews and depth / confidence grids), a `bench` stage (latency and memory), or a manifest with depth (error maps for the exports)" }];
     type Params = ReportParams;
@@ -240,10 +240,10 @@ impl Stage for Report {
             out.artifacts.push((format!("figures/{name}"), png.into()));
         }
         if !benches.is_empty() {
-            md += "## Efficiency\n\nLatency of one forward pass (median of the timed passes, one warm-up pass excluded) and the process's peak resident memory, against the number of views (`bench` stages; CPU).\n\n| benchmark | model | parameters | resolution | N | seconds / pass | ms / view | peak MiB |\n|---|---|---:|---|---:|---:|---:|---:|\n";
+            md += "## Efficiency\n\nLatency of one forward pass (median of the timed passes, one warm-up pass excluded) and the process's peak resident memory, against the number of views (`bench` stages; CPU).\n\n| benchmark | model | parameters | resolution | N | seconds / pass | ms / view | peak MiB | of which before the passes |\n|---|---|---:|---|---:|---:|---:|---:|---:|\n";
             for (label, rows) in &benches {
                 for r in rows {
-                    md += &format!("| {label} | {} | {} | {}x{} | {} | {:.3} | {:.1} | {:.0} |\n", r.model, r.params, r.width, r.height, r.views, r.seconds, r.ms_per_view, r.peak_mib);
+                    md += &format!("| {label} | {} | {} | {}x{} | {} | {:.3} | {:.1} | {:.0} | {:.0} |\n", r.model, r.params, r.width, r.height, r.views, r.seconds, r.ms_per_view, r.peak_mib, r.base_mib);
                 }
             }
             let series: Vec<(String, Vec<(usize, f64, f64)>)> = benches.iter().map(|(l, rows)| (l.clone(), rows.iter().map(|r| (r.views as usize, r.seconds, r.peak_mib)).collect())).collect();
@@ -343,6 +343,7 @@ struct BenchRow {
     seconds: f64,
     ms_per_view: f64,
     peak_mib: f64,
+    base_mib: f64,
 }
 
 fn read_bench(label: &str, ds: &pipeline::dataset::Dataset) -> StageResult<(String, Vec<BenchRow>)> {
@@ -354,8 +355,9 @@ fn read_bench(label: &str, ds: &pipeline::dataset::Dataset) -> StageResult<(Stri
         let (m, p) = (col::<StringArray>(b, "model", &what)?, col::<UInt64Array>(b, "params", &what)?);
         let (v, w, h) = (col::<UInt32Array>(b, "views", &what)?, col::<UInt32Array>(b, "width", &what)?, col::<UInt32Array>(b, "height", &what)?);
         let (s, ms, mib) = (col::<Float64Array>(b, "seconds", &what)?, col::<Float64Array>(b, "ms_per_view", &what)?, col::<Float64Array>(b, "peak_rss_mib", &what)?);
+        let base = col::<Float64Array>(b, "base_rss_mib", &what)?;
         for i in 0..b.num_rows() {
-            rows.push(BenchRow { model: m.value(i).into(), params: p.value(i), views: v.value(i), width: w.value(i), height: h.value(i), seconds: s.value(i), ms_per_view: ms.value(i), peak_mib: mib.value(i) });
+            rows.push(BenchRow { model: m.value(i).into(), params: p.value(i), views: v.value(i), width: w.value(i), height: h.value(i), seconds: s.value(i), ms_per_view: ms.value(i), peak_mib: mib.value(i), base_mib: base.value(i) });
         }
     }
     Ok((label.to_string(), rows))
