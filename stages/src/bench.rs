@@ -105,18 +105,11 @@ impl TypedStage for Bench {
     }
 }
 
-fn peak_rss_mib() -> f64 {
+/// A `/proc/self/status` memory line (`VmHWM`: peak resident set, `VmRSS`: current) in MiB.
+fn status_mib(key: &str) -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     s.lines()
-        .find_map(|l| l.strip_prefix("VmHWM:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        .map_or(f64::NAN, |kb| kb / 1024.0)
-}
-
-fn rss_mib() -> f64 {
-    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    s.lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .find_map(|l| l.strip_prefix(key).and_then(|r| r.strip_prefix(':')))
         .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
@@ -160,12 +153,12 @@ impl Stage for Bench {
                 Ok(t.elapsed().as_secs_f64())
             };
             reset_peak();
-            let base = rss_mib();
+            let base = status_mib("VmRSS");
             pass()?; // warm-up: allocator and thread pool settle; not timed
             let mut times: Vec<f64> = (0..self.p.repeats).map(|_| pass()).collect::<StageResult<_>>()?;
             times.sort_by(f64::total_cmp);
             let median = times[times.len() / 2];
-            let peak = peak_rss_mib();
+            let peak = status_mib("VmHWM");
             tracing::info!("bench `{}`: N = {n}: {median:.3} s per pass ({:.1} ms per view), peak {peak:.0} MiB", ctx.stage, 1e3 * median / n as f64);
             rows.push((n, median, peak, base));
             bar.inc(1);
