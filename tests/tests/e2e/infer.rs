@@ -124,6 +124,15 @@ fn infer_writes_ply_colmap_depth_and_poses_that_agree() {
         assert_eq!(points2d[im - 1][k].2, id, "track and observation agree: {l}");
     }
 
+    // Where COLMAP is installed (CI installs it), COLMAP itself must load the model.
+    if std::process::Command::new("colmap").arg("help").output().is_ok_and(|o| o.status.success()) {
+        let o = std::process::Command::new("colmap").args(["model_analyzer", "--path"]).arg(out.join("sparse/0")).output().unwrap();
+        let text = String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success() && text.contains("Registered images: 10") && text.contains(&format!("Points: {}", pts3d.len())), "colmap model_analyzer:\n{text}");
+    } else {
+        eprintln!("colmap is not installed: COLMAP's own reading of the model is not checked here");
+    }
+
     // Depth: the PNG (mm) within 1 mm of the .npy, and the .npy = the prediction x chain scale.
     let work = out.join(".ott3r/work");
     let store = Store::open(work.to_str().unwrap()).unwrap();
