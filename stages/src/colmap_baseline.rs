@@ -233,8 +233,7 @@ impl ColmapBaseline {
             let Some(r) = by_name.get(name.as_str()) else { continue };
             let row = gt.get(&s.images[k]).ok_or_else(|| format!("sample `{}` view {k}: `{}` is not in the ground-truth manifest", s.sample_id, s.images[k]))?;
             let g = row.pose.ok_or_else(|| format!("sample `{}` view {k}: the ground truth has no pose", s.sample_id))?;
-            let c2w = Matrix4::new(g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9], g[10], g[11], 0.0, 0.0, 0.0, 1.0);
-            truth.push(c2w.try_inverse().ok_or_else(|| format!("sample `{}` view {k}: singular ground-truth pose", s.sample_id))?);
+            truth.push(manifest::pose_matrix(&g).try_inverse().ok_or_else(|| format!("sample `{}` view {k}: singular ground-truth pose", s.sample_id))?);
             pred.push(r.world_to_cam);
         }
         let registered = pred.len();

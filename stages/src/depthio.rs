@@ -19,6 +19,15 @@ pub fn read_depth(path: &str) -> Result<DepthMap, String> {
     depth_from_bytes(&bytes, path)
 }
 
+/// The pixel of a `from.0` x `from.1` map under the centre of pixel (u, r) of a `to.0` x `to.1`
+/// map over the same image (a stretch, no crop): how `eval` and `report` meet ground truth at
+/// another resolution (nearest neighbour).
+pub fn pixel_under_centre(u: usize, r: usize, to: (usize, usize), from: (usize, usize)) -> (usize, usize) {
+    let su = ((u as f64 + 0.5) * from.0 as f64 / to.0 as f64) as usize;
+    let sr = ((r as f64 + 0.5) * from.1 as f64 / to.1 as f64) as usize;
+    (su.min(from.0 - 1), sr.min(from.1 - 1))
+}
+
 /// [`read_depth`] on a file's bytes (e.g. from an object store); `path` names it in errors.
 pub fn depth_from_bytes(bytes: &[u8], path: &str) -> Result<DepthMap, String> {
     if bytes.starts_with(b"\x93NUMPY") {

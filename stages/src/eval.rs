@@ -11,7 +11,6 @@ use std::sync::Arc;
 
 use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema};
-use nalgebra::Matrix4;
 use pipeline::dataset::Table;
 use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
 use rayon::prelude::*;
@@ -96,9 +95,6 @@ pub struct SampleEval {
     pub points: u32,
 }
 
-fn m4(p: &PoseC2W) -> Matrix4<f64> {
-    Matrix4::new(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11], 0.0, 0.0, 0.0, 1.0)
-}
 
 fn apply(p: &PoseC2W, x: [f64; 3]) -> [f64; 3] {
     [
@@ -129,13 +125,9 @@ pub fn eval_sample(s: &CachedSample, by_image: &HashMap<String, ManifestRow>, ic
         // Maps at another resolution (e.g. 518x224 against 7-Scenes' 640x480; the model's resize
         // stretches, no crop): each map pixel takes the ground-truth pixel under its centre
         // (nearest neighbour, as the reference resizes depth), unprojected at that pixel.
-        let src = |u: usize, r: usize| -> (usize, usize) {
-            let su = ((u as f64 + 0.5) * w0 as f64 / w as f64) as usize;
-            let sr = ((r as f64 + 0.5) * h0 as f64 / h as f64) as usize;
-            (su.min(w0 - 1), sr.min(h0 - 1))
-        };
-        pred_w2c.push(m4(&v.meta.pose).try_inverse().ok_or_else(|| format!("{at}: singular predicted pose"))?);
-        gt_w2c.push(m4(&gpose).try_inverse().ok_or_else(|| format!("{at}: singular ground-truth pose"))?);
+        let src = |u: usize, r: usize| crate::depthio::pixel_under_centre(u, r, (w, h), (w0, h0));
+        pred_w2c.push(manifest::pose_matrix(&v.meta.pose).try_inverse().ok_or_else(|| format!("{at}: singular predicted pose"))?);
+        gt_w2c.push(manifest::pose_matrix(&gpose).try_inverse().ok_or_else(|| format!("{at}: singular ground-truth pose"))?);
         let mut pz = vec![0.0f64; w * h];
         let mut gz = vec![0.0f64; w * h];
         for i in 0..w * h {

@@ -110,7 +110,6 @@ pub fn decode_rgb(path: &str) -> Result<Rgb8, String> {
 
 /// [`decode_rgb`] on a file's bytes; `path` names it in errors.
 pub fn decode_rgb_bytes(bytes: &[u8], path: &str) -> Result<Rgb8, String> {
-    let bytes = bytes.to_vec();
     if bytes.starts_with(b"\xFF\xD8") {
         return decode_jpeg(&bytes).map_err(|e| format!("`{path}` is not a readable JPEG ({e})"));
     }

@@ -15,6 +15,11 @@ use pipeline::stage::{StageContext, StageError, StageResult};
 /// y down, z forward): `world = R * camera + t`. Metres when the source is metric.
 pub type PoseC2W = [f64; 12];
 
+/// A [`PoseC2W`] as the homogeneous 4x4 camera-to-world matrix.
+pub fn pose_matrix(p: &PoseC2W) -> nalgebra::Matrix4<f64> {
+    nalgebra::Matrix4::new(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11], 0.0, 0.0, 0.0, 1.0)
+}
+
 /// Pinhole intrinsics in pixels: `u = fx * x / z + cx`, `v = fy * y / z + cy`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Intrinsics {

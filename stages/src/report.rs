@@ -91,9 +91,8 @@ impl ModelRows {
     }
 }
 
-fn read_model(label: &str, ds: &pipeline::dataset::Dataset) -> StageResult<ModelRows> {
-    let t = ds.read_all()?;
-    let what = format!("input `{label}` (`{}`)", ds.name());
+fn read_model(label: &str, name: &str, t: &Table) -> StageResult<ModelRows> {
+    let what = format!("input `{label}` (`{name}`)");
     let mut scenes = Vec::new();
     let mut values = vec![Vec::new(); METRICS.len()];
     for b in &t.batches {
@@ -104,7 +103,7 @@ fn read_model(label: &str, ds: &pipeline::dataset::Dataset) -> StageResult<Model
             values[k].extend((0..b.num_rows()).map(|i| if c.is_null(i) { f64::NAN } else { c.value(i) }));
         }
     }
-    Ok(ModelRows { label: label.into(), stage: ds.name(), scenes, values })
+    Ok(ModelRows { label: label.into(), stage: name.to_string(), scenes, values })
 }
 
 fn fmt(v: f64) -> String {
@@ -176,16 +175,13 @@ impl Stage for Report {
         let mut view_grids: Vec<(String, Vec<u8>)> = Vec::new();
         let mut exports: Vec<(String, String, Table)> = Vec::new();
         let mut truth: std::collections::HashMap<String, crate::manifest::ManifestRow> = std::collections::HashMap::new();
-        // What an input is, by its columns (stage names are the user's, output names may repeat).
-        let has = |ds: &pipeline::dataset::Dataset, cols: &[&str]| -> StageResult<bool> {
-            let t = ds.read_part(0).or_else(|_| ds.read_all())?;
-            Ok(cols.iter().all(|c| t.schema.column_with_name(c).is_some()))
-        };
         for label in ctx.inputs.keys() {
             let ds = ctx.dataset(label)?;
-            if ds.num_parts() > 0 && has(&ds, &["folder", "chain_scale", "name"])? {
+            // Read once; what the input is follows from its columns (stage names are the user's).
+            let t = ds.read_all()?;
+            let has = |cols: &[&str]| ds.num_parts() > 0 && cols.iter().all(|c| t.schema.column_with_name(c).is_some());
+            if has(&["folder", "chain_scale", "name"]) {
                 // An export: link its scenes' previews (paths relative to this stage's folder).
-                let t = ds.read_all()?;
                 let mut folders: Vec<String> = Vec::new();
                 for b in &t.batches {
                     let f = crate::columns::col::<StringArray>(b, "folder", &ds.name())?;
@@ -198,17 +194,17 @@ impl Stage for Report {
                 exports.push((label.clone(), stage, t));
                 continue;
             }
-            if ds.num_parts() > 0 && has(&ds, &["image", "depth", "pose", "fx"])? {
+            if has(&["image", "depth", "pose", "fx"]) {
                 // Ground truth for the depth error maps of export inputs.
-                let rows = crate::manifest::from_table(&ds.read_all()?)?;
+                let rows = crate::manifest::from_table(&t)?;
                 truth.extend(rows.into_iter().map(|r| (r.image.clone(), r)));
                 continue;
             }
-            if ds.num_parts() > 0 && has(&ds, &["views", "ms_per_view", "peak_rss_mib"])? {
-                benches.push(read_bench(label, &ds)?);
+            if has(&["views", "ms_per_view", "peak_rss_mib"]) {
+                benches.push(read_bench(label, &ds.name(), &t)?);
                 continue;
             }
-            let m = read_model(label, &ds)?;
+            let m = read_model(label, &ds.name(), &t)?;
             if m.scenes.is_empty() {
                 // e.g. the COLMAP baseline where COLMAP is not installed.
                 empty.push(format!("{label} (`{}`)", ds.name()));
@@ -316,9 +312,8 @@ fn depth_error(pred: &[f32], w: usize, h: usize, gt: &crate::depthio::DepthMap) 
     let (w0, h0) = (gt.width as usize, gt.height as usize);
     let g: Vec<f32> = (0..w * h)
         .map(|i| {
-            let su = (((i % w) as f64 + 0.5) * w0 as f64 / w as f64) as usize;
-            let sr = (((i / w) as f64 + 0.5) * h0 as f64 / h as f64) as usize;
-            gt.metres[sr.min(h0 - 1) * w0 + su.min(w0 - 1)]
+            let (su, sr) = crate::depthio::pixel_under_centre(i % w, i / w, (w, h), (w0, h0));
+            gt.metres[sr * w0 + su]
         })
         .collect();
     let both: Vec<usize> = (0..w * h).filter(|&i| pred[i] > 0.0 && g[i] > 0.0).collect();
@@ -346,10 +341,9 @@ struct BenchRow {
     base_mib: f64,
 }
 
-fn read_bench(label: &str, ds: &pipeline::dataset::Dataset) -> StageResult<(String, Vec<BenchRow>)> {
+fn read_bench(label: &str, name: &str, t: &Table) -> StageResult<(String, Vec<BenchRow>)> {
     use crate::columns::col;
-    let t = ds.read_all()?;
-    let what = format!("input `{label}` (`{}`)", ds.name());
+    let what = format!("input `{label}` (`{name}`)");
     let mut rows = Vec::new();
     for b in &t.batches {
         let (m, p) = (col::<StringArray>(b, "model", &what)?, col::<UInt64Array>(b, "params", &what)?);

@@ -224,7 +224,8 @@ impl Stage for Export {
             for v in vs {
                 if pending.last().is_some_and(|p| (&p.dataset, &p.scene) != (&v.dataset, &v.scene)) {
                     flush(&mut pending, &masks, &mut out, &mut rows)?;
-                    masks.retain(|(id, _), _| id.starts_with(&format!("{}/{}/", v.dataset, v.scene)));
+                    let prefix = format!("{}/{}/", v.dataset, v.scene);
+                    masks.retain(|(id, _), _| id.starts_with(&prefix));
                 }
                 pending.push(v);
             }
