@@ -57,4 +57,30 @@ fn train_logs_every_step_writes_the_student_and_resumes_exactly() {
     assert!(stderr(&o).contains("resuming at step 3"), "{}", stderr(&o));
     let second = ok(run(d.path(), &args(&work, &["query", log_sql, "--format", "csv"])));
     assert_eq!(second, first, "the resumed run gives the same log");
+
+    // A filtered subset of the cache, without rewriting it: `where:` narrows the training
+    // samples to one scene; the cache stage is not rerun.
+    let q = ok(run(d.path(), &args(&work, &["query", "SELECT scene, count(DISTINCT sample_id) AS n FROM cache WHERE split = 'train' GROUP BY scene ORDER BY scene", "--format", "csv"])));
+    let rows: Vec<(String, usize)> = q.lines().skip(1).map(|l| { let (s, n) = l.split_once(',').unwrap(); (s.to_string(), n.parse().unwrap()) }).collect();
+    assert!(rows.len() >= 2, "several training scenes: {q}");
+    let summary = |work: &std::path::Path| -> serde_json::Value {
+        let j: serde_json::Value = serde_json::from_slice(&std::fs::read(work.join("train/_stage.json")).unwrap()).unwrap();
+        j["summary"].clone()
+    };
+    let all: usize = rows.iter().map(|r| r.1).sum();
+    assert_eq!(summary(&work)["train_samples"], all, "unfiltered: every training sample");
+    let (scene, n) = &rows[0];
+    let mut a = args(&work, &["run", "--json"]);
+    a.extend(["--set".to_string(), format!("train.where=scene = '{scene}'")]);
+    let o = run(d.path(), &a);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rep = stdout(&o);
+    assert!(ran(&rep).contains(&"train".to_string()) && !ran(&rep).contains(&"cache".to_string()), "{rep}");
+    assert_eq!(summary(&work)["train_samples"], *n, "only scene `{scene}`");
+    // A predicate nothing matches is an error naming it.
+    let mut a = args(&work, &["run"]);
+    a.extend(["--set".to_string(), "train.where=valid_fraction > 2".to_string()]);
+    let o = run(d.path(), &a);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("no training samples in the cache match") && stderr(&o).contains("valid_fraction > 2"), "{}", stderr(&o));
 }
