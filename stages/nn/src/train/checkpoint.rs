@@ -76,8 +76,8 @@ pub(super) fn weights_bytes(t: &Trainer) -> Result<Vec<u8>, TrainError> {
         .collect();
     for (name, shape) in &t.layout.buffers {
         let v = match name.as_str() {
-            "image_mean" => t.model.image_mean,
-            "image_std" => t.model.image_std,
+            "image_mean" => t.model().image_mean,
+            "image_std" => t.model().image_std,
             other => {
                 return Err(TrainError::Config(format!(
                     "the model has a state-dict buffer `{other}` the trainer does not know how to save"

@@ -38,6 +38,8 @@ use thiserror::Error;
 pub use batch::Batch;
 pub use encoder_init::EncoderInit;
 pub use schedule::lr_at;
+/// burn's dtype, for [`Placement::dtype`] (callers need not depend on burn).
+pub use burn::tensor::DType;
 
 use crate::config::Pi3Config;
 use crate::host::{HostError, HostOutput};
@@ -162,8 +164,11 @@ pub fn cpu_rng_lock() -> std::sync::MutexGuard<'static, ()> {
 pub struct Trainer {
     model_config: Pi3Config,
     cfg: TrainConfig,
-    device: Device,
-    model: Pi3,
+    /// One model per device (data parallel); replica 0 serves evaluation and the buffers.
+    /// Every replica holds the host parameters, rounded to `dtype`.
+    replicas: Vec<Replica>,
+    /// Float dtype of the replicas' parameters and activations (the loss is computed in f32).
+    dtype: DType,
     layout: ParamLayout,
     /// Host copy of the parameters (visit order, model layout), always equal to the model's.
     params: Vec<Vec<f32>>,
@@ -222,7 +227,47 @@ impl Trainer {
         let layout = ParamLayout::discover(model_config);
         assert_eq!(layout.slots.len(), params.len(), "parameter layout and model disagree");
         let opt = opt.unwrap_or_else(|| AdamW::new(params.iter().map(Vec::len)));
-        Self { model_config: model_config.clone(), cfg, device, model, layout, params, opt }
+        let replicas = vec![Replica { device, model }];
+        Self { model_config: model_config.clone(), cfg, replicas, dtype: DType::F32, layout, params, opt }
+    }
+
+    /// Move training onto `placement`: one replica per device, parameters and activations in
+    /// its dtype. The host keeps the f32 master weights and the optimizer state, so a
+    /// placement changes where and in which precision gradients are computed, not what is
+    /// optimised; checkpoints and weights files stay f32 and do not record the placement.
+    ///
+    /// Errors when the list is empty, the dtype is not a float type, or a device cannot
+    /// compute in it (burn's `supports_dtype`: bf16 on many Vulkan drivers is storage only).
+    pub fn place(mut self, placement: &Placement) -> Result<Self, TrainError> {
+        let dtype = placement.dtype;
+        if placement.devices.is_empty() {
+            return Err(TrainError::Config("no training device given".into()));
+        }
+        if !matches!(dtype, DType::F32 | DType::BF16 | DType::F16 | DType::F64) {
+            return Err(TrainError::Config(format!("training precision {dtype:?} is not a float type")));
+        }
+        for d in &placement.devices {
+            if !d.supports_dtype(dtype) {
+                return Err(TrainError::Config(format!("device {d:?} cannot compute in {dtype:?}; train in f32 there")));
+            }
+        }
+        let file = crate::safetensors::SafeTensors::parse(checkpoint::weights_bytes(&self)?, "<trainer weights>".into())?;
+        let mut replicas = Vec::with_capacity(placement.devices.len());
+        for d in &placement.devices {
+            let device = d.clone().inner().autodiff();
+            let mut b = ParamBuilder::from_safetensors(&file, &device).with_dtype(dtype);
+            let model = Pi3::build(&self.model_config, &mut b);
+            b.finish()?;
+            replicas.push(Replica { device, model });
+        }
+        self.replicas = replicas;
+        self.dtype = dtype;
+        Ok(self)
+    }
+
+    /// The devices (autodiff) and dtype training runs on.
+    pub fn placement(&self) -> Placement {
+        Placement { devices: self.replicas.iter().map(|r| r.device.clone()).collect(), dtype: self.dtype }
     }
 
     /// Optimizer steps done so far.
@@ -235,9 +280,9 @@ impl Trainer {
         &self.cfg
     }
 
-    /// The model (on the autodiff device).
+    /// The model (replica 0, on its autodiff device).
     pub fn model(&self) -> &Pi3 {
-        &self.model
+        &self.replicas[0].model
     }
 
     /// `(state-dict name, values in the state-dict layout)` of every trainable parameter.
@@ -268,31 +313,34 @@ impl Trainer {
         }
         self.check(micro)?;
         let k = micro.len();
-        let mut grads: Vec<Vec<f32>> = Vec::new();
-        let mut sums: Vec<(&'static str, f64)> = Vec::new();
-        for (i, b) in micro.iter().enumerate() {
-            let out = self.model.forward(b.imgs_tensor(&self.device));
-            let pred = StudentPrediction {
-                local_points: out.local_points,
-                conf: out.conf,
-                camera_poses: out.camera_poses,
-            };
-            let terms = ott3r_loss(&pred, &b.target(&self.device), &self.cfg.loss);
-            let scalars = terms.scalars();
-            if let Some(&(term, value)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
-                return Err(TrainError::NonFiniteLoss { step, micro: i, term, value });
+        // Micro-batch i runs on replica i mod R; each replica sums its own gradients in order,
+        // then the host adds the replicas' sums in replica order. With one replica this is the
+        // plain in-order accumulation.
+        let r = self.replicas.len();
+        let (cfg, dtype) = (&self.cfg, self.dtype);
+        let run = |j: usize, rep: &Replica| -> Result<Option<(Vec<Vec<f32>>, Vec<(&'static str, f64)>)>, TrainError> {
+            let mut acc: Option<(Vec<Vec<f32>>, Vec<(&'static str, f64)>)> = None;
+            for (i, b) in micro.iter().enumerate().skip(j).step_by(r) {
+                let (g, scalars) = rep.grads(b, cfg, dtype, step, i)?;
+                add_into(&mut acc, g, scalars);
             }
-            let g = HostParams::grads(&self.model, &terms.total.backward());
-            if i == 0 {
-                grads = g;
-                sums = scalars;
-            } else {
-                for (a, g) in grads.iter_mut().zip(&g) {
-                    a.iter_mut().zip(g).for_each(|(a, g)| *a += *g);
-                }
-                sums.iter_mut().zip(&scalars).for_each(|(a, s)| a.1 += s.1);
+            Ok(acc)
+        };
+        let per_replica: Vec<_> = if r == 1 {
+            vec![run(0, &self.replicas[0])]
+        } else {
+            std::thread::scope(|s| {
+                let handles: Vec<_> = self.replicas.iter().enumerate().map(|(j, rep)| s.spawn(move || run(j, rep))).collect();
+                handles.into_iter().map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))).collect()
+            })
+        };
+        let mut total = None;
+        for res in per_replica {
+            if let Some((g, sc)) = res? {
+                add_into(&mut total, g, sc);
             }
         }
+        let (mut grads, mut sums) = total.expect("at least one micro-batch");
         if k > 1 {
             let kf = k as f64;
             grads
@@ -319,21 +367,19 @@ impl Trainer {
             weight_decay: self.cfg.weight_decay,
         };
         self.opt.update(&mut self.params, &grads, hyper);
-        let model = self.model.clone();
-        self.model = params::write_params(model, &self.params);
+        for rep in &mut self.replicas {
+            rep.model = params::write_params(rep.model.clone(), &self.params);
+        }
         Ok(StepStats { step, lr, grad_norm, terms: sums })
     }
 
     /// The loss terms of the current model on `batch`, without gradients or an update.
     pub fn eval_loss(&self, batch: &Batch) -> Result<Vec<(&'static str, f64)>, TrainError> {
         self.check(std::slice::from_ref(batch))?;
-        let device = Device::flex();
-        let out = self.model.valid().forward(batch.imgs_tensor(&device));
-        let pred = StudentPrediction {
-            local_points: out.local_points,
-            conf: out.conf,
-            camera_poses: out.camera_poses,
-        };
+        let rep = &self.replicas[0];
+        let device = rep.device.clone().inner();
+        let out = rep.model.valid().forward(to_dtype(batch.imgs_tensor(&device), self.dtype));
+        let pred = prediction_f32(out);
         let scalars = ott3r_loss(&pred, &batch.target(&device), &self.cfg.loss).scalars();
         if let Some(&(term, value)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
             return Err(TrainError::NonFiniteLoss { step: self.steps_done(), micro: 0, term, value });
@@ -344,7 +390,7 @@ impl Trainer {
     /// The current model's outputs on `batch.imgs` (teacher fields unused but checked).
     pub fn predict(&self, batch: &Batch) -> Result<HostOutput, TrainError> {
         self.check(std::slice::from_ref(batch))?;
-        Ok(self
+        Ok(self.replicas[0]
             .model
             .valid()
             .forward_host(batch.imgs.clone(), batch.b, batch.n, batch.h, batch.w)?)
@@ -369,4 +415,68 @@ impl Trainer {
     pub fn load_checkpoint(model: &Pi3Config, cfg: TrainConfig, dir: &Path) -> Result<Self, TrainError> {
         checkpoint::load(model, cfg, dir)
     }
+}
+
+/// Devices and precision for [`Trainer::place`].
+#[derive(Debug, Clone)]
+pub struct Placement {
+    /// One model replica per device; micro-batches are spread over them round-robin.
+    pub devices: Vec<Device>,
+    /// Float dtype of parameters and activations on the devices (F32, BF16, F16).
+    pub dtype: DType,
+}
+
+impl Placement {
+    /// One CPU device (`flex`), f32: what a new trainer uses.
+    pub fn cpu() -> Self {
+        Self { devices: vec![Device::flex()], dtype: DType::F32 }
+    }
+}
+
+/// One model copy on one device.
+struct Replica {
+    /// The autodiff device.
+    device: Device,
+    model: Pi3,
+}
+
+impl Replica {
+    /// Loss terms and host gradients of one micro-batch (`step`, `micro` name errors).
+    fn grads(&self, b: &Batch, cfg: &TrainConfig, dtype: DType, step: usize, micro: usize) -> Result<(Vec<Vec<f32>>, Vec<(&'static str, f64)>), TrainError> {
+        let out = self.model.forward(to_dtype(b.imgs_tensor(&self.device), dtype));
+        let terms = ott3r_loss(&prediction_f32(out), &b.target(&self.device), &cfg.loss);
+        let scalars = terms.scalars();
+        if let Some(&(term, value)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
+            return Err(TrainError::NonFiniteLoss { step, micro, term, value });
+        }
+        Ok((HostParams::grads(&self.model, &terms.total.backward()), scalars))
+    }
+}
+
+/// `acc += (g, scalars)`, or `acc = (g, scalars)` when empty.
+fn add_into(acc: &mut Option<(Vec<Vec<f32>>, Vec<(&'static str, f64)>)>, g: Vec<Vec<f32>>, scalars: Vec<(&'static str, f64)>) {
+    match acc {
+        None => *acc = Some((g, scalars)),
+        Some((a, s)) => {
+            for (a, g) in a.iter_mut().zip(&g) {
+                a.iter_mut().zip(g).for_each(|(a, g)| *a += *g);
+            }
+            s.iter_mut().zip(&scalars).for_each(|(a, s)| a.1 += s.1);
+        }
+    }
+}
+
+/// The batch's f32 images in the replicas' dtype.
+fn to_dtype(x: burn::tensor::Tensor<5>, dtype: DType) -> burn::tensor::Tensor<5> {
+    if dtype == DType::F32 {
+        x
+    } else {
+        x.cast(dtype)
+    }
+}
+
+/// The outputs the losses read, in f32 (reductions over a view in bf16 lose too much).
+fn prediction_f32(out: crate::model::Pi3Output) -> StudentPrediction {
+    let f = DType::F32;
+    StudentPrediction { local_points: out.local_points.cast(f), conf: out.conf.cast(f), camera_poses: out.camera_poses.cast(f) }
 }

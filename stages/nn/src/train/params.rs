@@ -11,7 +11,7 @@
 //! programming error and panics with the names involved.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::config::Pi3Config;
 use crate::model::Pi3;
@@ -199,7 +199,8 @@ pub fn write_params(model: Pi3, values: &[Vec<f32>]) -> Pi3 {
             self.1 += 1;
             param.map(|t| {
                 let (shape, device) = (t.dims(), t.device());
-                let new = Tensor::<D>::from_data(TensorData::new(v, shape), (&device, DType::F32));
+                // The parameter keeps its dtype (bf16 replicas round the f32 master values).
+                let new = Tensor::<D>::from_data(TensorData::new(v, shape), (&device, t.dtype()));
                 if device.is_autodiff() {
                     new.set_require_grad(true)
                 } else {

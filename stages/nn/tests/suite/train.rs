@@ -7,7 +7,8 @@ use std::path::PathBuf;
 
 use burn::tensor::Device;
 use ott3r_nn::loss::LossWeights;
-use ott3r_nn::train::{lr_at, Batch, TrainConfig, TrainError, Trainer};
+use burn::tensor::DType;
+use ott3r_nn::train::{lr_at, Batch, Placement, TrainConfig, TrainError, Trainer};
 use ott3r_nn::{load_pi3, Pi3Config};
 
 const H: usize = 28;
@@ -403,4 +404,77 @@ fn encoder_init_takes_every_encoder_tensor_from_a_dinov2_layout_file() {
     // The wrong prefix finds nothing.
     let e = Trainer::with_encoder_init(&m, cfg(), 22, &nested, "").err().expect("must fail").to_string();
     assert!(e.contains("cls_token"), "{e}");
+}
+
+/// Two trainers from the same weights file.
+fn twins(c: TrainConfig, seed: u64) -> (Trainer, Trainer, tempfile::TempDir) {
+    let t1 = Trainer::new(&model(), c.clone(), seed);
+    let dir = tempfile::tempdir().unwrap();
+    t1.save_weights(&dir.path().join("w.safetensors")).unwrap();
+    let t2 = Trainer::from_weights(&model(), &dir.path().join("w.safetensors"), c).unwrap();
+    (t1, t2, dir)
+}
+
+#[test]
+fn data_parallel_replicas_match_one_device() {
+    // Micro-batch i on replica i mod 2, each in its own thread: the same step, bit for bit,
+    // as accumulating both micro-batches on one device (two replicas sum one micro-batch
+    // each, then the host adds them in order, exactly as one device does).
+    let (a, b) = (sample(2.0, 0.3, 0.2), sample(3.0, -0.2, 0.3));
+    let c = TrainConfig { accumulation: 2, ..cfg() };
+    let (mut one, two, _dir) = twins(c, 8);
+    let cpu = Device::flex();
+    let mut two = two.place(&Placement { devices: vec![cpu.clone(), cpu], dtype: DType::F32 }).unwrap();
+    assert_eq!(two.placement().devices.len(), 2);
+    for _ in 0..2 {
+        let s1 = one.step(&[a.clone(), b.clone()]).unwrap();
+        let s2 = two.step(&[a.clone(), b.clone()]).unwrap();
+        assert_eq!(s1, s2, "step statistics");
+        assert_eq!(flat(&one), flat(&two), "parameters after step {}", s1.step);
+    }
+    // Three micro-batches over two replicas: replica 0 takes two of them.
+    let s1 = one.step(&[a.clone(), b.clone(), a.clone()]).unwrap();
+    let s2 = two.step(&[a.clone(), b.clone(), a]).unwrap();
+    assert!((s1.total() - s2.total()).abs() <= 1e-6 * s1.total(), "{} vs {}", s1.total(), s2.total());
+    assert!((s1.grad_norm - s2.grad_norm).abs() <= 1e-5 * s1.grad_norm);
+    // Every replica holds the updated parameters: evaluation (replica 0) agrees.
+    let (e1, e2) = (one.eval_loss(&b).unwrap(), two.eval_loss(&b).unwrap());
+    assert!((total(&e1) - total(&e2)).abs() <= 1e-4 * total(&e1), "{e1:?} vs {e2:?}");
+}
+
+#[test]
+fn bf16_steps_follow_f32_and_keep_f32_master_weights() {
+    let cpu = Device::flex();
+    assert!(cpu.supports_dtype(DType::BF16), "burn flex computes in bf16");
+    let batch = sample(2.0, 0.3, 0.2);
+    let (mut f32t, bf, _dir) = twins(cfg(), 9);
+    let mut bf = bf.place(&Placement { devices: vec![cpu], dtype: DType::BF16 }).unwrap();
+    let (mut l32, mut l16) = (Vec::new(), Vec::new());
+    for _ in 0..8 {
+        let (s1, s2) = (f32t.step(&[batch.clone()]).unwrap(), bf.step(&[batch.clone()]).unwrap());
+        l32.push(s1.total());
+        l16.push(s2.total());
+    }
+    println!("f32 losses {l32:?}\nbf16 losses {l16:?}");
+    // bf16 has 8 mantissa bits (relative step 2^-8 = 0.4%). From the same weights the first
+    // loss agrees to about 1%; afterwards the two trajectories drift apart (measured: 9% at
+    // step 8), so only their means are compared, and the bf16 loss must fall.
+    assert!((l32[0] - l16[0]).abs() <= 0.02 * l32[0], "first step: bf16 {} vs f32 {}", l16[0], l32[0]);
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    assert!((mean(&l32) - mean(&l16)).abs() <= 0.05 * mean(&l32), "mean loss: bf16 {} vs f32 {}", mean(&l16), mean(&l32));
+    assert!(l16[7] < 0.9 * l16[0], "bf16 training lowers the loss: {l16:?}");
+    // The master weights stay f32: not all of them are representable in bf16.
+    let p = flat(&bf);
+    let off_grid = p.iter().filter(|x| f32::from_bits(x.to_bits() & 0xffff_0000) != **x).count();
+    assert!(off_grid > p.len() / 2, "{off_grid} of {} parameters carry more than bf16 precision", p.len());
+    // Integer dtypes are refused by name.
+    let t = Trainer::new(&model(), cfg(), 1);
+    match t.place(&Placement { devices: vec![Device::flex()], dtype: DType::I32 }) {
+        Err(e) => assert!(e.to_string().contains("not a float type"), "{e}"),
+        Ok(_) => panic!("an integer precision was accepted"),
+    }
+    match Trainer::new(&model(), cfg(), 1).place(&Placement { devices: vec![], dtype: DType::F32 }) {
+        Err(e) => assert!(e.to_string().contains("no training device"), "{e}"),
+        Ok(_) => panic!("an empty device list was accepted"),
+    }
 }
