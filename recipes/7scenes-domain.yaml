@@ -69,8 +69,9 @@ stages:
       warmup_steps: 300                # the reference's linear warmup for this run
       weight_decay: 0.01               # AdamW, betas 0.9 / 0.95 (paper)
       grad_clip: 1.0                   # global norm clip (paper)
-      # Paper: batch 2 per GPU x 4 accumulation x 2 GPUs = 16. Data-parallel multi-GPU training
-      # is not expressible here (one process); 2 x 8 accumulation gives the same effective 16.
+      # Paper: batch 2 per GPU x 4 accumulation x 2 GPUs = 16. On the CPU 2 x 8 accumulation
+      # gives the same effective 16; on two GPUs (a `--features wgpu` build) write
+      # `devices: [wgpu:0, wgpu:1]`, `accumulation: 4`, `precision: bf16`.
       batch_size: 2                    # samples per micro-batch
       accumulation: 8                  # micro-batches per optimizer step: 16 samples per step
       views: 20                        # all 20 views, randomly permuted (pose cannot be read from the order)

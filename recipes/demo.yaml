@@ -17,8 +17,8 @@ stages:
     with:
       scenes: 4          # one part each: a killed run resumes per scene
       frames: 48
-      width: 224
-      height: 168
+      width: 112       # small, so the tiny student trains 600 steps in about two CPU minutes
+      height: 84
       kinds: [room, object]
       test_scenes: 1     # the last scene is the test split
   # The manifest table; here straight from synthetic's rows (a user's CSV works the same:
@@ -73,20 +73,21 @@ stages:
       split: test
       icp_threshold: 0.1
   # The tiny student distilled from the cache on the CPU: AdamW, warmup + cosine, clipping;
-  # checkpoints every 25 steps (a killed run resumes there); `ott3r query recipes/demo.yaml
-  # "SELECT step, total, val_total FROM train"` shows the curve.
+  # checkpoints every 100 steps (a killed run resumes there); `ott3r query recipes/demo.yaml
+  # "SELECT step, total, val_total FROM train"` shows the curve. The stage's summary compares
+  # the mean loss of the last 100 steps with that of the first 100 (`last_to_first`).
   train:
     kind: train
     inputs: {cache: cache}
     with:
       model: tiny
-      steps: 100
+      steps: 600
       warmup_steps: 10
       lr: 0.001
       min_lr: 0.0001
       views: 4
-      checkpoint_every: 25
-      val_every: 25
+      checkpoint_every: 100
+      val_every: 100
       val_samples: 2
   # The trained student and an untrained one (same preset and init seed) run as teachers on
   # every sample, then cache and eval: the held-out comparison. Their filters keep every
@@ -94,7 +95,7 @@ stages:
   student:
     kind: teacher
     inputs: {samples: sample, student: train}
-    with: {model: student, resolution: 224x168, batch_size: 2}
+    with: {model: student, resolution: 112x84, batch_size: 2}
   student_filter:
     kind: filter
     inputs: {teacher: student}
@@ -108,7 +109,7 @@ stages:
   untrained:
     kind: teacher
     inputs: {samples: sample}
-    with: {model: student, preset: tiny, resolution: 224x168, batch_size: 2}
+    with: {model: student, preset: tiny, resolution: 112x84, batch_size: 2}
   untrained_filter:
     kind: filter
     inputs: {teacher: untrained}
@@ -130,10 +131,10 @@ stages:
   export_student:
     kind: teacher
     inputs: {samples: export_sample, student: train}
-    with: {model: student, resolution: 224x168, batch_size: 2}
-  # After 100 demo steps the student is far from converged: its confidences are below 0.1
-  # nearly everywhere and its depth varies by more than 3% inside every 3x3 window (all pixels
-  # count as edges), so the demo keeps every pixel. With pi3 or a trained student use
+    with: {model: student, resolution: 112x84, batch_size: 2}
+  # After 600 CPU steps the student's confidences average about 0.11, at the default
+  # threshold, and its depth is not smooth enough for the 3% edge test, so the demo keeps
+  # every pixel. With pi3 or a trained student use
   # `conf_threshold: 0.1, edge: depth` (the `filter` defaults).
   export_filter:
     kind: filter

@@ -76,8 +76,9 @@ stages:
       warmup_steps: 1000               # linear warmup over 1000 steps (paper)
       weight_decay: 0.01               # AdamW, betas 0.9 / 0.95 (paper)
       grad_clip: 1.0                   # global norm clip 1.0
-      # Paper: 2 per GPU x 4 accumulation x 2 GPUs = 16, bf16. Multi-GPU data parallelism and
-      # bf16 are not expressible here (one process, f32); 2 x 8 keeps the effective batch of 16.
+      # Paper: 2 per GPU x 4 accumulation x 2 GPUs = 16, bf16. On the CPU 2 x 8 keeps the
+      # effective 16; on two GPUs (a `--features wgpu` build) write `devices: [wgpu:0, wgpu:1]`,
+      # `accumulation: 4` and `precision: bf16` (16 again: 2 x 4 per device x 2 devices).
       batch_size: 2                    # samples per micro-batch
       accumulation: 8                  # 16 samples per optimizer step
       views: 20                        # all 20 views per sample, randomly permuted

@@ -153,8 +153,9 @@ impl TypedStage for Teacher {
                 if p.weights.is_none() {
                     return bad("weights", "model `pi3` needs `weights:` (the released model.safetensors; nothing is downloaded)".into());
                 }
-                if p.device != "cpu" {
-                    return bad("device", format!("`{}` is not available in this build: only `cpu` (build with a GPU feature for others)", p.device));
+                // Names only here; the adapter is opened when the model loads.
+                if let Err(e) = ott3r_nn::device::parse_device_name(&p.device) {
+                    return bad("device", e);
                 }
                 if p.precision != "f32" {
                     return bad("precision", format!("`{}`: the CPU backend runs `f32` only", p.precision));
@@ -194,8 +195,15 @@ impl Teacher {
             let weights = ctx.resolve(self.p.weights.as_deref().unwrap_or_default());
             let config = self.p.config.as_deref().map(|c| ctx.resolve(c));
             let t = std::time::Instant::now();
-            let m = crate::teacher_pi3::load(config.as_deref(), &weights).map(Arc::new)?;
-            tracing::info!("teacher `{}`: loaded pi3 ({} parameters) from `{}` in {:.1} s", ctx.stage, m.config.param_count(), weights.display(), t.elapsed().as_secs_f64());
+            // `device`: the model loads there and runs there (`forward_host` follows the
+            // parameters' device); outputs come back to host memory.
+            let device = ott3r_nn::device::device_from_name(&self.p.device).map_err(|e| format!("teacher `{}`: {e}", ctx.stage))?;
+            let cfg = match config.as_deref() {
+                Some(p) => ott3r_nn::Pi3Config::from_file(p).map_err(|e| e.to_string())?,
+                None => ott3r_nn::Pi3Config::pi3(),
+            };
+            let m = ott3r_nn::load_pi3(&cfg, &weights, &device).map_err(|e| e.to_string()).map(Arc::new)?;
+            tracing::info!("teacher `{}`: loaded pi3 ({} parameters) from `{}` on `{}` in {:.1} s", ctx.stage, m.config.param_count(), weights.display(), self.p.device, t.elapsed().as_secs_f64());
             Ok(m)
         });
         r.clone().map_err(StageError::new)
@@ -383,4 +391,30 @@ pub fn ground_truth_sample(s: &SampleRow, by_image: &HashMap<String, ManifestRow
         });
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod device_param_tests {
+    use super::*;
+
+    fn pi3_on(device: &str) -> Result<Teacher, ParamError> {
+        let p: TeacherParams = serde_json::from_value(json!({"model": "pi3", "weights": "model.safetensors", "device": device})).unwrap();
+        <Teacher as TypedStage>::new(p)
+    }
+
+    #[test]
+    fn device_names_are_checked_when_the_recipe_is_read() {
+        assert!(pi3_on("cpu").is_ok());
+        let e = pi3_on("gpu").err().expect("unknown device");
+        assert_eq!(e.path, vec!["device".to_string()]);
+        assert!(e.msg.contains("unknown device `gpu`") && e.msg.contains("`cpu`"), "{}", e.msg);
+        // `wgpu` is accepted exactly when the binary carries the feature.
+        match pi3_on("wgpu") {
+            Ok(_) => assert!(cfg!(feature = "wgpu")),
+            Err(e) => {
+                assert!(!cfg!(feature = "wgpu"));
+                assert!(e.msg.contains("--features wgpu"), "{}", e.msg);
+            }
+        }
+    }
 }

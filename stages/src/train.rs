@@ -21,7 +21,7 @@ use std::sync::{Arc, Mutex};
 use arrow::array::{ArrayRef, Float64Array, RecordBatch, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use ott3r_nn::loss::{ConfidenceMode, LossWeights};
-use ott3r_nn::train::{lr_at, Batch, TrainConfig, Trainer};
+use ott3r_nn::train::{lr_at, Batch, Placement, TrainConfig, Trainer};
 use ott3r_nn::Pi3Config;
 use pipeline::dataset::Table;
 use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
@@ -157,6 +157,48 @@ pub struct TrainParams {
     /// checkpoint that nests the ViT, such as DUNE's, e.g. `encoder.` or `module.backbone.`).
     #[serde(default)]
     pub encoder_prefix: String,
+    /// Devices, one model replica each: data parallel, `accumulation` micro-batches per device
+    /// and step (micro-batch i on device i mod D), gradients averaged on the host. `cpu`, or in
+    /// a `--features wgpu` build `wgpu`, `wgpu:0`, `wgpu:1`, ... (see `ott3r_nn::device`).
+    /// Default `[cpu]`.
+    #[serde(default = "d_devices", skip_serializing_if = "is_cpu_only")]
+    pub devices: Vec<String>,
+    /// Precision of forward and backward passes: `f32`, `bf16` or `f16`. Master weights,
+    /// optimizer state, checkpoints and the student file stay f32; the loss is computed in
+    /// f32. A device that cannot compute in it is an error. Default `f32` (bf16 on a CPU works
+    /// but is slower than f32).
+    #[serde(default, skip_serializing_if = "Precision::is_f32")]
+    pub precision: Precision,
+}
+
+fn d_devices() -> Vec<String> {
+    vec!["cpu".into()]
+}
+fn is_cpu_only(d: &Vec<String>) -> bool {
+    d.len() == 1 && d[0] == "cpu"
+}
+
+/// Training precision.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    #[default]
+    F32,
+    Bf16,
+    F16,
+}
+
+impl Precision {
+    fn is_f32(&self) -> bool {
+        *self == Precision::F32
+    }
+    fn dtype(self) -> ott3r_nn::train::DType {
+        match self {
+            Precision::F32 => ott3r_nn::train::DType::F32,
+            Precision::Bf16 => ott3r_nn::train::DType::BF16,
+            Precision::F16 => ott3r_nn::train::DType::F16,
+        }
+    }
 }
 
 /// The confidence loss.
@@ -207,6 +249,14 @@ impl TypedStage for Train {
         }
         if p.warmup_steps > p.steps {
             return bad("warmup_steps", format!("{} is more than `steps` ({})", p.warmup_steps, p.steps));
+        }
+        if p.devices.is_empty() {
+            return bad("devices", "needs at least one device (e.g. `[cpu]`)".into());
+        }
+        for (i, d) in p.devices.iter().enumerate() {
+            if let Err(m) = ott3r_nn::device::parse_device_name(d) {
+                return Err(ParamError { path: vec!["devices".into(), i.to_string()], msg: m });
+            }
         }
         Ok(Train { p, model, images: Mutex::new(HashMap::new()) })
     }
@@ -340,6 +390,12 @@ impl Stage for Train {
                 }
             },
         };
+        // Placement: not part of a checkpoint, so a run may resume on other devices.
+        if !is_cpu_only(&self.p.devices) || !self.p.precision.is_f32() {
+            let devices = self.p.devices.iter().map(|d| ott3r_nn::device::device_from_name(d).map_err(|e| err(format!("devices: {e}")))).collect::<Result<Vec<_>, _>>()?;
+            trainer = trainer.place(&Placement { devices, dtype: self.p.precision.dtype() }).map_err(|e| err(e.to_string()))?;
+            tracing::info!("train `{}`: {} replica(s) on {:?}, {:?}", ctx.stage, self.p.devices.len(), self.p.devices, self.p.precision);
+        }
         let mut log: Vec<LogRow> = match &latest {
             Some(name) => serde_json::from_slice(&std::fs::read(local_root.join(name).join("log.json")).map_err(|e| err(format!("checkpoint `{name}` has no log: {e}")))?).map_err(|e| err(e.to_string()))?,
             None => Vec::new(),
@@ -352,7 +408,7 @@ impl Stage for Train {
             .map_err(err)?;
         let bar = ctx.bar(self.p.steps as u64, "steps");
         bar.set_position(trainer.steps_done() as u64);
-        let per_step = self.p.batch_size * self.p.accumulation;
+        let per_step = self.p.batch_size * self.p.accumulation * self.p.devices.len();
         while trainer.steps_done() < self.p.steps {
             let step = trainer.steps_done();
             let t0 = std::time::Instant::now();
@@ -406,12 +462,17 @@ impl Stage for Train {
         trainer.save_weights(&weights).map_err(|e| err(e.to_string()))?;
         let bytes = std::fs::read(&weights).map_err(|e| err(e.to_string()))?;
         let _ = std::fs::remove_file(&weights);
-        let first = log.iter().take(100.min(log.len())).filter_map(|r| r.total()).sum::<f64>() / 100.min(log.len()).max(1) as f64;
+        // The issue's convergence check: the mean loss of the last 100 steps against that of
+        // the first 100 (single steps are noisy: the camera term jumps with the sampled views).
+        let window = 100.min(log.len()).max(1);
+        let mean_total = |rows: &[LogRow]| rows.iter().filter_map(|r| r.total()).sum::<f64>() / rows.len().max(1) as f64;
+        let first = mean_total(&log[..window.min(log.len())]);
+        let last_mean = mean_total(&log[log.len().saturating_sub(window)..]);
         let last = log.last().and_then(|r| r.total()).unwrap_or(f64::NAN);
         let mut out = PartOutput::default();
         out.summary = json!({
             "model": self.p.model, "steps": self.p.steps, "train_samples": train_ids.len(), "val_samples": val.len(),
-            "first_mean_loss": first, "last_loss": last, "lr_end": lr_at(&cfg, self.p.steps.saturating_sub(1)),
+            "first_mean_loss": first, "last_mean_loss": last_mean, "last_to_first": last_mean / first, "last_loss": last, "lr_end": lr_at(&cfg, self.p.steps.saturating_sub(1)),
         });
         out.artifacts.push(("student.safetensors".into(), bytes::Bytes::from(bytes)));
         out.artifacts.push(("student.json".into(), bytes::Bytes::from(serde_json::to_vec_pretty(&self.model).map_err(|e| err(e.to_string()))?)));
@@ -493,4 +554,57 @@ fn log_table(rows: &[LogRow]) -> StageResult<Table> {
     }
     let b = RecordBatch::try_new(Arc::new(Schema::new(fields)), cols).map_err(|e| StageError::new(format!("train log: {e}")))?;
     Ok(Table::from_batch(b))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params(yaml: &str) -> TrainParams {
+        serde_json::from_value(serde_json::Value::Object(
+            yaml.split(';').filter(|kv| !kv.trim().is_empty()).map(|kv| {
+                let (k, v) = kv.split_once('=').unwrap();
+                (k.trim().to_string(), serde_json::from_str(v.trim()).unwrap())
+            }).collect(),
+        ))
+        .unwrap()
+    }
+
+    fn rejects(p: &str, path: &[&str], msg: &str) {
+        match Train::new(params(p)) {
+            Ok(_) => panic!("`{p}` was accepted"),
+            Err(e) => {
+                assert_eq!(e.path, path.iter().map(|s| s.to_string()).collect::<Vec<_>>(), "{p}: {}", e.msg);
+                assert!(e.msg.contains(msg), "{p}: {}", e.msg);
+            }
+        }
+    }
+
+    #[test]
+    fn params_are_checked_up_front() {
+        assert!(Train::new(params("")).is_ok());
+        rejects(r#"model="pi3""#, &["model"], "expected `tiny`");
+        rejects("batch_size=0", &["batch_size"], "at least 1");
+        rejects("views=1", &["views"], "at least 2");
+        rejects("lr=0", &["lr"], "positive");
+        rejects("lr=1e-3; min_lr=1e-2", &["min_lr"], "[0, lr]");
+        rejects("steps=10; warmup_steps=20", &["warmup_steps"], "more than `steps`");
+        rejects("devices=[]", &["devices"], "at least one device");
+        rejects(r#"devices=["cpu", "tpu"]"#, &["devices", "1"], "unknown device `tpu`");
+        // Precision is a closed set (serde rejects the rest when the recipe is read).
+        assert!(serde_json::from_value::<TrainParams>(serde_json::json!({"precision": "fp8"})).is_err());
+        let p = params(r#"devices=["cpu", "cpu"]; precision="bf16""#);
+        assert_eq!(p.precision.dtype(), ott3r_nn::train::DType::BF16);
+        assert!(Train::new(p).is_ok());
+    }
+
+    #[test]
+    fn default_placement_keeps_the_recorded_params() {
+        // Recipes written before `devices` / `precision` existed keep their fingerprints: the
+        // defaults are not serialised.
+        let v = serde_json::to_value(params("")).unwrap();
+        assert!(v.get("devices").is_none() && v.get("precision").is_none(), "{v}");
+        let v = serde_json::to_value(params(r#"precision="bf16""#)).unwrap();
+        assert_eq!(v["precision"], "bf16");
+    }
 }

@@ -37,16 +37,27 @@ fn to_write(name: &str, data: &TensorData) -> (String, Vec<usize>, WriteData) {
 /// Run one forward pass: config JSON (plain or golden `config.json`, see
 /// [`Pi3Config::from_file`]), weights safetensors, input safetensors with tensor `imgs`
 /// `[B, N, 3, H, W]`; writes `points`, `local_points`, `conf`, `camera_poses` and every
-/// `debug.*` intermediate by name to `output`.
+/// `debug.*` intermediate by name to `output`. Runs on the CPU backend (`flex`).
 pub fn forward_file(
     config_json: impl AsRef<Path>,
     weights: impl AsRef<Path>,
     input: impl AsRef<Path>,
     output: impl AsRef<Path>,
 ) -> Result<(), ForwardFileError> {
+    forward_file_on(config_json, weights, input, output, &Device::flex())
+}
+
+/// [`forward_file`] on `device` (e.g. from [`device_from_name`](crate::device::device_from_name)):
+/// the model is loaded and run there, the outputs are written from host memory.
+pub fn forward_file_on(
+    config_json: impl AsRef<Path>,
+    weights: impl AsRef<Path>,
+    input: impl AsRef<Path>,
+    output: impl AsRef<Path>,
+    device: &Device,
+) -> Result<(), ForwardFileError> {
     let config = Pi3Config::from_file(config_json)?;
-    let device = Device::flex();
-    let model = crate::load_pi3(&config, weights, &device)?;
+    let model = crate::load_pi3(&config, weights, device)?;
     let inp = SafeTensors::read(input.as_ref())?;
     let imgs = inp.get("imgs")?;
     let shape: [usize; 5] = imgs
@@ -62,7 +73,7 @@ pub fn forward_file(
             path: input.as_ref().display().to_string(),
             shape: imgs.shape.clone(),
         })?;
-    let x = Tensor::<5>::from_data(TensorData::new(imgs.to_f32(), shape), &device);
+    let x = Tensor::<5>::from_data(TensorData::new(imgs.to_f32(), shape), device);
     let (out, debug) = model.forward_debug(x);
     let mut entries = vec![
         to_write("points", &out.points.to_data()),

@@ -30,8 +30,23 @@ pub enum HostError {
 }
 
 impl Pi3 {
-    /// Runs the model on `imgs` `[B, N, 3, H, W]` in [0, 1] on the CPU backend.
+    /// The device the model's parameters live on (where [`load_pi3`](crate::load_pi3) or
+    /// [`Pi3::new`] put them).
+    pub fn device(&self) -> Device {
+        self.encoder.cls_token.val().device()
+    }
+
+    /// Runs the model on `imgs` `[B, N, 3, H, W]` in [0, 1] on the device its parameters live
+    /// on ([`Pi3::device`]: `flex` for a model loaded with [`load_pi3_cpu`](crate::load_pi3_cpu),
+    /// a wgpu adapter for one loaded on [`device_from_name`](crate::device::device_from_name)`("wgpu")`);
+    /// the outputs come back to host memory.
     pub fn forward_host(&self, imgs: Vec<f32>, b: usize, n: usize, h: usize, w: usize) -> Result<HostOutput, HostError> {
+        self.forward_host_on(imgs, b, n, h, w, &self.device())
+    }
+
+    /// [`Pi3::forward_host`] with the input put on `device`, which must be the model's device
+    /// (or its autodiff wrapper): burn does not move tensors between backends on its own.
+    pub fn forward_host_on(&self, imgs: Vec<f32>, b: usize, n: usize, h: usize, w: usize, device: &Device) -> Result<HostOutput, HostError> {
         let need = b * n * 3 * h * w;
         if imgs.len() != need || need == 0 {
             return Err(HostError::Shape { got: imgs.len(), need, b, n, h, w });
@@ -40,8 +55,7 @@ impl Pi3 {
         if h % p != 0 || w % p != 0 {
             return Err(HostError::NotPatchMultiple { h, w, patch: p });
         }
-        let device = Device::flex();
-        let x = Tensor::<5>::from_data(TensorData::new(imgs, [b, n, 3, h, w]), &device);
+        let x = Tensor::<5>::from_data(TensorData::new(imgs, [b, n, 3, h, w]), device);
         let out = self.forward(x);
         let v = |t: TensorData| t.try_to_vec_as::<f32>().expect("float outputs");
         Ok(HostOutput {

@@ -11,6 +11,7 @@
 pub mod block;
 pub mod config;
 pub mod decoder;
+pub mod device;
 pub mod encoder;
 pub mod flops;
 pub mod heads;

@@ -83,4 +83,19 @@ fn train_logs_every_step_writes_the_student_and_resumes_exactly() {
     let o = run(d.path(), &a);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("no training samples in the cache match") && stderr(&o).contains("valid_fraction > 2"), "{}", stderr(&o));
+
+    // Data parallel over two CPU replicas in bf16: a real run of the stage on that placement.
+    let mut a = args(&work, &["run", "--only", "train"]);
+    a.extend(["--set", "train.devices=[cpu, cpu]", "--set", "train.precision=bf16"].map(String::from));
+    let o = run(d.path(), &a);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("2 replica(s)") && stderr(&o).contains("Bf16"), "{}", stderr(&o));
+    let log = ok(run(d.path(), &args(&work, &["query", "SELECT count(*) AS n, min(total) > 0 AS pos, max(total) < 100 AS finite FROM train", "--format", "csv"])));
+    assert_eq!(log.lines().nth(1), Some("6,true,true"), "{log}");
+    // A device this build cannot open is named before anything runs.
+    let mut a = args(&work, &["run", "--only", "train"]);
+    a.extend(["--set", "train.devices=[cpu, tpu]"].map(String::from));
+    let o = run(d.path(), &a);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("unknown device `tpu`"), "{}", stderr(&o));
 }

@@ -6,12 +6,26 @@ use burn::tensor::{DType, Device, TensorData};
 use common::*;
 use ott3r_nn::load_pi3;
 
-/// Compare every tensor of `outputs.safetensors` with the port; tolerance `rel · max|golden|`.
+/// Compare every tensor of `outputs.safetensors` with the port; tolerance `rel(name) · max|golden|`.
 fn check_all(
     ours: &std::collections::BTreeMap<String, TensorData>,
     golden: &ott3r_nn::safetensors::SafeTensors,
     rel: f64,
 ) {
+    let failures = compare(ours, golden, |_| rel);
+    assert!(
+        failures.is_empty(),
+        "parity failures:\n{}",
+        failures.join("\n")
+    );
+}
+
+/// Print max|diff|, max|golden| and their ratio for every golden tensor; the failures, by name.
+fn compare(
+    ours: &std::collections::BTreeMap<String, TensorData>,
+    golden: &ott3r_nn::safetensors::SafeTensors,
+    rel: impl Fn(&str) -> f64,
+) -> Vec<String> {
     let mut failures = Vec::new();
     println!(
         "{:<32} {:>12} {:>12} {:>12}",
@@ -30,18 +44,21 @@ fn check_all(
             ));
             continue;
         }
-        let (d, m) = diff(&data_f64(o), &g.to_f64());
+        let (ov, gv) = (data_f64(o), g.to_f64());
+        // `diff` folds with f64::max, which skips NaN: count non-finite values on their own.
+        let bad = ov.iter().zip(&gv).filter(|(o, g)| !o.is_finite() && g.is_finite()).count();
+        if bad > 0 {
+            failures.push(format!("{name}: {bad} non-finite values where the golden is finite"));
+        }
+        let (d, m) = diff(&ov, &gv);
         let ratio = d / m.max(f64::MIN_POSITIVE);
         println!("{name:<32} {d:>12.3e} {m:>12.3e} {ratio:>12.3e}");
-        if d > rel * m {
+        let rel = rel(name);
+        if !(d <= rel * m) {
             failures.push(format!("{name}: max|diff| {d:.3e} > {rel:e} × {m:.3e}"));
         }
     }
-    assert!(
-        failures.is_empty(),
-        "parity failures:\n{}",
-        failures.join("\n")
-    );
+    failures
 }
 
 fn outputs_map(
@@ -56,16 +73,72 @@ fn outputs_map(
     all
 }
 
+/// f32 tolerance, relative to max|golden| of each tensor, the same on every backend. Measured
+/// worst ratios on the 2-core dev machine: cpu 7.8e-7 (`debug.conf_decoder_out`); wgpu on
+/// lavapipe 6.3e-7 (`debug.point_decoder_out`) over every tensor its read-back gets right, so
+/// wgpu needs no looser tolerance (see README "GPU backend" for the 7 it reads back wrong).
+const F32_REL: f64 = 1e-5;
+
+/// f32 parity on every backend this build carries (`cpu` always, `wgpu` with the `wgpu`
+/// feature). A built backend whose device cannot be opened fails the test: building the
+/// feature is the request to test it.
 #[test]
 fn f32_parity_with_reference() {
-    let device = Device::flex();
     let cfg = tiny_config();
-    let model = load_pi3(&cfg, tiny_dir().join("weights.safetensors"), &device).expect("load");
-    let (out, debug) = model.forward_debug(golden_imgs(&device));
     let golden = read("outputs.safetensors");
-    check_all(&outputs_map(&out, debug), &golden, 1e-5);
+    let mut failures = Vec::new();
+    for backend in ott3r_nn::device::built_backends() {
+        let device = match ott3r_nn::device::device_from_name(backend) {
+            Ok(d) => d,
+            Err(e) => {
+                let hint = match e.contains("mesa-vulkan-drivers") {
+                    true => "",
+                    false => "\n(for `wgpu` on a machine without a GPU: `apt-get install mesa-vulkan-drivers libvulkan1`)",
+                };
+                panic!("backend `{backend}` is built but its device does not open: {e}{hint}")
+            }
+        };
+        println!("backend `{backend}` ({}):", ott3r_nn::device::describe(&device));
+        let model = load_pi3(&cfg, tiny_dir().join("weights.safetensors"), &device).expect("load");
+        assert_eq!(model.device(), device, "{backend}: parameters not on the device");
+        let (out, debug) = model.forward_debug(golden_imgs(&device));
+        failures.extend(
+            compare(&outputs_map(&out, debug), &golden, |_| F32_REL)
+                .into_iter()
+                .map(|f| format!("[{backend}] {f}")),
+        );
+        // The teacher's path: host images in, host vectors out, on the model's device.
+        let inputs = read("inputs.safetensors");
+        let imgs = inputs.get("imgs").unwrap();
+        let [b, n, _, h, w]: [usize; 5] = imgs.shape.clone().try_into().unwrap();
+        let host = model.forward_host(imgs.to_f32(), b, n, h, w).expect("forward_host");
+        let shape = |k: &str| golden.get(k).unwrap().shape.clone();
+        let as_data = |v: Vec<f32>, k: &str| TensorData::new(v, shape(k));
+        let host_map: std::collections::BTreeMap<String, TensorData> = [
+            ("local_points", as_data(host.local_points, "local_points")),
+            ("conf", as_data(host.conf, "conf")),
+            ("camera_poses", as_data(host.camera_poses, "camera_poses")),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        let mut host_golden = golden.clone();
+        host_golden.tensors.retain(|k, _| host_map.contains_key(k));
+        println!("backend `{backend}`, forward_host:");
+        failures.extend(
+            compare(&host_map, &host_golden, |_| F32_REL)
+                .into_iter()
+                .map(|f| format!("[{backend} forward_host] {f}")),
+        );
+    }
+    assert!(
+        failures.is_empty(),
+        "parity failures:\n{}",
+        failures.join("\n")
+    );
 }
 
+/// f64 on the CPU only: wgpu's shader languages have no portable f64.
 #[test]
 fn f64_parity_with_reference() {
     let device = Device::flex();

@@ -1,0 +1,94 @@
+//! Training-step time on the CPU: `cargo bench -p ott3r-nn --bench train_step`.
+//!
+//! One optimizer step = forward + OTT3R loss + backward + host gradient read-back + clip +
+//! AdamW + parameter write-back ([`Trainer::step`]), on one sample of 4 views at 518x224
+//! (W x H, the OTT3R training resolution) with a fabricated teacher (a tilted plane seen by
+//! four cameras). Presets: `tiny` and `ott3r_base` by default; `OTT3R_BENCH_PRESETS=tiny,
+//! ott3r_small,ott3r_base` picks others, `OTT3R_BENCH_STEPS` the timed steps (default 3, after
+//! one untimed warm-up step), `OTT3R_BENCH_BF16=1` adds a bf16 row per preset.
+//!
+//! Reports seconds per step (median), samples/s, the forward + loss share (timed separately
+//! on the same batch) and the process's peak resident memory (VmHWM, reset per preset).
+
+mod memory;
+
+use std::time::Instant;
+
+use burn::tensor::{DType, Device};
+use ott3r_nn::train::{Batch, Placement, TrainConfig, Trainer};
+use ott3r_nn::Pi3Config;
+
+const W: usize = 518;
+const H: usize = 224;
+const N: usize = 4;
+
+use memory::{peak_rss_gib, reset_peak};
+
+/// Four views of the plane z = 2 + 0.3 x (camera 0 frame), cameras shifted along x.
+fn batch() -> Batch {
+    let f = 400.0f32;
+    let (cx, cy) = (W as f32 / 2.0, H as f32 / 2.0);
+    let px = N * H * W;
+    let (mut imgs, mut pts, mut poses) = (vec![0.0; 3 * px], vec![0.0; 3 * px], Vec::new());
+    for v in 0..N {
+        let tx = 0.1 * v as f32;
+        for y in 0..H {
+            for x in 0..W {
+                let (rx, ry) = ((x as f32 - cx) / f, (y as f32 - cy) / f);
+                // Ray through the pixel meets z = 2 + 0.3 (X + tx) with X = rx z.
+                let z = (2.0 + 0.3 * tx) / (1.0 - 0.3 * rx);
+                let i = (v * H + y) * W + x;
+                pts[3 * i..3 * i + 3].copy_from_slice(&[rx * z, ry * z, z]);
+                for c in 0..3 {
+                    imgs[((v * 3 + c) * H + y) * W + x] = (0.5 + 0.4 * ((x as f32 + 40.0 * v as f32) * 0.05 + c as f32).sin() * (z * 3.0).cos()).clamp(0.0, 1.0);
+                }
+            }
+        }
+        poses.extend_from_slice(&[1.0, 0.0, 0.0, tx, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+    }
+    Batch { b: 1, n: N, h: H, w: W, imgs, local_points: pts, conf: vec![0.9; px], mask: vec![true; px], poses }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn main() {
+    let presets: Vec<String> = std::env::var("OTT3R_BENCH_PRESETS")
+        .map(|s| s.split(',').map(|x| x.trim().to_string()).collect())
+        .unwrap_or_else(|_| vec!["tiny".into(), "ott3r_base".into()]);
+    let steps: usize = std::env::var("OTT3R_BENCH_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(3);
+    let bf16 = std::env::var("OTT3R_BENCH_BF16").is_ok_and(|v| v == "1");
+    let b = batch();
+    println!("training step, 1 sample x {N} views at {W}x{H}, CPU (burn flex), {} threads", std::thread::available_parallelism().map_or(1, |n| n.get()));
+    println!("{:<12} {:>5} {:>12} {:>10} {:>9} {:>10} {:>10}", "preset", "dtype", "params", "s/step", "sample/s", "fwd+loss s", "peak GiB");
+    for name in &presets {
+        let cfg = Pi3Config::preset(name).unwrap_or_else(|| panic!("unknown preset `{name}`"));
+        let mut dtypes = vec![DType::F32];
+        if bf16 {
+            dtypes.push(DType::BF16);
+        }
+        for dtype in dtypes {
+            reset_peak();
+            let mut t = Trainer::new(&cfg, TrainConfig { warmup_steps: 0, total_steps: 1000, ..TrainConfig::default() }, 1);
+            if dtype != DType::F32 {
+                t = t.place(&Placement { devices: vec![Device::flex()], dtype }).expect("placement");
+            }
+            t.step(std::slice::from_ref(&b)).expect("warm-up step");
+            let times: Vec<f64> = (0..steps)
+                .map(|_| {
+                    let s = Instant::now();
+                    t.step(std::slice::from_ref(&b)).expect("step");
+                    s.elapsed().as_secs_f64()
+                })
+                .collect();
+            let s = Instant::now();
+            t.eval_loss(&b).expect("forward");
+            let fwd = s.elapsed().as_secs_f64();
+            let per = median(times);
+            println!("{name:<12} {:>5} {:>12} {per:>10.3} {:>9.2} {fwd:>10.3} {:>10.2}", format!("{dtype:?}").to_lowercase(), cfg.param_count(), 1.0 / per, peak_rss_gib());
+        }
+    }
+    println!("s/step: median of {steps} steps after one warm-up; fwd+loss: one no-grad forward and loss on the same batch.");
+}
