@@ -39,7 +39,7 @@ stages:
       weights: ../weights/pi3/model.safetensors   # placeholder: your copy of pi3's model.safetensors
       resolution: 518x224              # the pipeline's W x H (paper: everything at 518x224)
       samples_per_part: 8              # unit of resume and of `--shard i/n`
-      device: cpu                      # the only backend in this build; the reference ran bf16 on 2 GPUs
+      device: cpu                      # `wgpu` (or `wgpu:N`) in a `--features wgpu` build; the reference ran on GPUs
   # The paper's quality filter.
   filter:
     kind: filter                       # validity masks

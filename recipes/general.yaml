@@ -50,7 +50,7 @@ stages:
       resolution: 518x224              # the pipeline's W x H (paper 4.1)
       batch_size: 1                    # samples (of 20 views) per forward pass
       samples_per_part: 8              # 33K samples -> ~4,200 parts to spread with `--shard i/n`
-      device: cpu                      # only backend in this build (the reference: bf16 on GPUs)
+      device: cpu                      # `wgpu` (or `wgpu:N`) in a `--features wgpu` build; the reference ran on GPUs
   # Quality filtering (paper 4.1: tau = 0.1, 3% depth edges).
   filter:
     kind: filter                       # validity masks; retuning reruns only filter + cache

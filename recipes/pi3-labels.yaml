@@ -50,8 +50,8 @@ stages:
       resolution: 518x224              # W x H (multiples of 14) of the OTT3R pipeline; images are resized to it
       batch_size: 1                    # samples per forward pass (20 views each)
       samples_per_part: 8              # the unit of resume and of `--shard i/n` (8 x 20 = 160 images)
-      device: cpu                      # only backend in this build (the reference runs on GPUs)
-      precision: f32                   # the reference's bf16 autocast is not available on the CPU backend
+      device: cpu                      # `wgpu` (or `wgpu:N`) in a `--features wgpu` build; the reference ran on GPUs
+      precision: f32                   # `bf16` on a GPU that computes in it (the reference's autocast); f32 on CPUs
   # Quality filtering (paper 3.2): which pixels the student trains on.
   filter:
     kind: filter                       # bit-packed validity masks; a new threshold reruns only filter + cache

@@ -82,11 +82,13 @@ pub struct TeacherParams {
     /// pi3: samples per forward pass. Default 1.
     #[serde(default = "d_batch")]
     pub batch_size: usize,
-    /// pi3: `cpu` (burn's `flex` backend). GPU backends are cargo features (`wgpu`) not in
-    /// this build. Default `cpu`.
+    /// pi3: `cpu` (burn's `flex` backend), or in a `--features wgpu` build `wgpu`, `wgpu:N`,
+    /// `wgpu:integrated:N`, `wgpu:cpu` (see `ott3r_nn::device`). Default `cpu`.
     #[serde(default = "d_device")]
     pub device: String,
-    /// pi3: `f32` (CPU inference stays f32: bf16 is slower than f32 on CPUs). Default `f32`.
+    /// pi3: `f32`, `bf16` or `f16`: the dtype of the weights and activations on the device
+    /// (outputs come back as f32). A device without arithmetic in that dtype is an error when
+    /// the model loads. Default `f32` (on CPUs bf16 is slower than f32).
     #[serde(default = "d_precision")]
     pub precision: String,
     /// student without a `student` input: a `student.safetensors` file a `train` stage wrote
@@ -108,6 +110,17 @@ fn d_device() -> String {
 }
 fn d_precision() -> String {
     "f32".into()
+}
+
+/// The burn dtype of a `precision` name.
+fn precision_dtype(name: &str) -> Option<ott3r_nn::train::DType> {
+    use ott3r_nn::train::DType;
+    match name {
+        "f32" => Some(DType::F32),
+        "bf16" => Some(DType::BF16),
+        "f16" => Some(DType::F16),
+        _ => None,
+    }
 }
 
 pub struct Teacher {
@@ -157,8 +170,8 @@ impl TypedStage for Teacher {
                 if let Err(e) = ott3r_nn::device::parse_device_name(&p.device) {
                     return bad("device", e);
                 }
-                if p.precision != "f32" {
-                    return bad("precision", format!("`{}`: the CPU backend runs `f32` only", p.precision));
+                if precision_dtype(&p.precision).is_none() {
+                    return bad("precision", format!("`{}`: expected `f32`, `bf16` or `f16`", p.precision));
                 }
             }
             Model::Student => {
@@ -202,8 +215,12 @@ impl Teacher {
                 Some(p) => ott3r_nn::Pi3Config::from_file(p).map_err(|e| e.to_string())?,
                 None => ott3r_nn::Pi3Config::pi3(),
             };
-            let m = ott3r_nn::load_pi3(&cfg, &weights, &device).map_err(|e| e.to_string()).map(Arc::new)?;
-            tracing::info!("teacher `{}`: loaded pi3 ({} parameters) from `{}` on `{}` in {:.1} s", ctx.stage, m.config.param_count(), weights.display(), self.p.device, t.elapsed().as_secs_f64());
+            let dtype = precision_dtype(&self.p.precision).expect("checked when the recipe was read");
+            if !device.supports_dtype(dtype) {
+                return Err(format!("teacher `{}`: device `{}` cannot compute in `{}`; use `precision: f32` there", ctx.stage, self.p.device, self.p.precision));
+            }
+            let m = ott3r_nn::load_pi3_with_dtype(&cfg, &weights, &device, dtype).map_err(|e| e.to_string()).map(Arc::new)?;
+            tracing::info!("teacher `{}`: loaded pi3 ({} parameters) from `{}` on `{}` in {}, {:.1} s", ctx.stage, m.config.param_count(), weights.display(), self.p.device, self.p.precision, t.elapsed().as_secs_f64());
             Ok(m)
         });
         r.clone().map_err(StageError::new)
@@ -408,6 +425,12 @@ mod device_param_tests {
         let e = pi3_on("gpu").err().expect("unknown device");
         assert_eq!(e.path, vec!["device".to_string()]);
         assert!(e.msg.contains("unknown device `gpu`") && e.msg.contains("`cpu`"), "{}", e.msg);
+        let p: TeacherParams = serde_json::from_value(json!({"model": "pi3", "weights": "w", "precision": "fp8"})).unwrap();
+        let e = <Teacher as TypedStage>::new(p).err().expect("unknown precision");
+        assert_eq!(e.path, vec!["precision".to_string()]);
+        assert!(e.msg.contains("`f32`, `bf16` or `f16`"), "{}", e.msg);
+        let p: TeacherParams = serde_json::from_value(json!({"model": "pi3", "weights": "w", "precision": "bf16"})).unwrap();
+        assert!(<Teacher as TypedStage>::new(p).is_ok());
         // `wgpu` is accepted exactly when the binary carries the feature.
         match pi3_on("wgpu") {
             Ok(_) => assert!(cfg!(feature = "wgpu")),

@@ -55,7 +55,7 @@ impl Pi3 {
         if h % p != 0 || w % p != 0 {
             return Err(HostError::NotPatchMultiple { h, w, patch: p });
         }
-        let x = Tensor::<5>::from_data(TensorData::new(imgs, [b, n, 3, h, w]), device);
+        let x = Tensor::<5>::from_data(TensorData::new(imgs, [b, n, 3, h, w]), (device, self.dtype()));
         let out = self.forward(x);
         let v = |t: TensorData| t.try_to_vec_as::<f32>().expect("float outputs");
         Ok(HostOutput {

@@ -29,10 +29,17 @@ impl Probe {
         self.enabled
     }
 
-    /// Store `t` under `name` (copied to the host).
+    /// Store `t` under `name`, copied to host memory now.
+    ///
+    /// The copy is forced here: on GPU backends burn 0.22 may hand back data whose bytes are
+    /// read from the device buffer only when first touched, and by then a later in-place
+    /// operation can have overwritten that buffer (seen on wgpu: wrong encoder and decoder
+    /// intermediates, right final outputs).
     pub fn put<const D: usize>(&mut self, name: &str, t: &Tensor<D>) {
         if self.enabled {
-            self.tensors.insert(name.to_string(), t.to_data());
+            let d = t.to_data();
+            let owned = TensorData::from_bytes_vec(d.as_bytes().to_vec(), d.shape().clone(), d.dtype());
+            self.tensors.insert(name.to_string(), owned);
         }
     }
 

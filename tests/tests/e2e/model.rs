@@ -124,6 +124,22 @@ stages:
     // Rerun: nothing to do; the weights are fingerprinted by content.
     let o = ott3r(d.path(), &["run", "r.yaml"]);
     assert!(stderr(&o).contains("nothing to do"), "{}", stderr(&o));
+    // `precision: bf16`: the teacher reruns in bf16 and its depths stay within bf16's
+    // precision of the f32 run's (per view, the cache's median depth).
+    let depths = |extra: &[&str]| -> Vec<f64> {
+        let mut a = vec!["query", "r.yaml", "SELECT depth_median FROM cache ORDER BY sample_id, \"view\"", "--format", "csv"];
+        a.extend_from_slice(extra);
+        ok(ott3r(d.path(), &a)).lines().skip(1).map(|l| l.parse().unwrap()).collect()
+    };
+    let f32_depths = depths(&[]);
+    let o = ott3r(d.path(), &["run", "r.yaml", "--set", "teacher.precision=bf16"]);
+    assert!(o.status.success() && stderr(&o).contains("in bf16"), "{}", stderr(&o));
+    let bf16_depths = depths(&["--set", "teacher.precision=bf16"]);
+    assert_eq!(bf16_depths.len(), 6);
+    for (a, b) in f32_depths.iter().zip(&bf16_depths) {
+        assert!((a - b).abs() <= 0.03 * a.abs(), "median depth f32 {a} vs bf16 {b}");
+    }
+    assert_ne!(f32_depths, bf16_depths, "bf16 really ran");
     // Missing weights: a clear error at validation time.
     let bad = std::fs::read_to_string(d.path().join("r.yaml")).unwrap().replace("weights.safetensors", "nope.safetensors");
     std::fs::write(d.path().join("bad.yaml"), bad).unwrap();

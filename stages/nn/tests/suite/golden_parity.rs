@@ -75,8 +75,8 @@ fn outputs_map(
 
 /// f32 tolerance, relative to max|golden| of each tensor, the same on every backend. Measured
 /// worst ratios on the 2-core dev machine: cpu 7.8e-7 (`debug.conf_decoder_out`); wgpu on
-/// lavapipe 6.3e-7 (`debug.point_decoder_out`) over every tensor its read-back gets right, so
-/// wgpu needs no looser tolerance (see README "GPU backend" for the 7 it reads back wrong).
+/// lavapipe 6.7e-7 (`debug.camera_decoder_out`) over all 29 tensors, so wgpu needs no looser
+/// tolerance.
 const F32_REL: f64 = 1e-5;
 
 /// f32 parity on every backend this build carries (`cpu` always, `wgpu` with the `wgpu`
@@ -136,6 +136,47 @@ fn f32_parity_with_reference() {
         "parity failures:\n{}",
         failures.join("\n")
     );
+}
+
+/// The released model in bf16 (the teacher's `precision: bf16`) through the teacher's path,
+/// host f32 images in and host f32 vectors out, on every built backend that computes in bf16.
+/// bf16 keeps 8 mantissa bits, so the bound is loose: 3% of max|golden| per output (measured
+/// on the CPU: 1.0-1.4%, see the printed table).
+#[test]
+fn bf16_forward_host_tracks_the_reference() {
+    let cfg = tiny_config();
+    let golden = read("outputs.safetensors");
+    let inputs = read("inputs.safetensors");
+    let imgs = inputs.get("imgs").unwrap();
+    let [b, n, _, h, w]: [usize; 5] = imgs.shape.clone().try_into().unwrap();
+    let mut failures = Vec::new();
+    let mut ran = 0;
+    for backend in ott3r_nn::device::built_backends() {
+        let device = ott3r_nn::device::device_from_name(backend).expect("device");
+        if !device.supports_dtype(DType::BF16) {
+            println!("backend `{backend}`: no bf16 arithmetic, skipped");
+            continue;
+        }
+        ran += 1;
+        let model = ott3r_nn::load_pi3_with_dtype(&cfg, tiny_dir().join("weights.safetensors"), &device, DType::BF16).expect("load");
+        assert_eq!(model.dtype(), DType::BF16);
+        let host = model.forward_host(imgs.to_f32(), b, n, h, w).expect("forward_host");
+        let shape = |k: &str| golden.get(k).unwrap().shape.clone();
+        let host_map: std::collections::BTreeMap<String, TensorData> = [
+            ("local_points", host.local_points),
+            ("conf", host.conf),
+            ("camera_poses", host.camera_poses),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), TensorData::new(v, shape(k))))
+        .collect();
+        let mut host_golden = golden.clone();
+        host_golden.tensors.retain(|k, _| host_map.contains_key(k));
+        println!("backend `{backend}`, bf16 forward_host:");
+        failures.extend(compare(&host_map, &host_golden, |_| 0.03).into_iter().map(|f| format!("[{backend} bf16] {f}")));
+    }
+    assert!(ran >= 1, "the CPU backend computes in bf16");
+    assert!(failures.is_empty(), "bf16 failures:\n{}", failures.join("\n"));
 }
 
 /// f64 on the CPU only: wgpu's shader languages have no portable f64.
