@@ -131,7 +131,7 @@ impl Stage for Bench {
     }
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
         let net = match self.p.model {
-            Model::Pi3 => crate::teacher_pi3::load(self.p.config.as_deref().map(|c| ctx.resolve(c)).as_deref(), &ctx.resolve(self.p.weights.as_deref().unwrap_or_default())),
+            Model::Pi3 => crate::teacher_pi3::load(self.p.config.as_deref().map(|c| ctx.resolve(c)).as_deref(), &ctx.resolve(self.p.weights.as_deref().unwrap_or_default()), &ott3r_nn::device::Device::flex(), ott3r_nn::train::DType::F32),
             _ => crate::teacher::load_student_network(ctx, self.p.checkpoint.as_deref(), self.p.config.as_deref(), self.p.preset.as_deref()),
         }
         .map_err(StageError::new)?;

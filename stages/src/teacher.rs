@@ -19,6 +19,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
+use crate::teacher_pi3::precision_dtype;
 use crate::depthio::read_depth;
 use crate::manifest::{self, ManifestRow};
 use crate::sample::{read_samples, SampleRow};
@@ -112,16 +113,6 @@ fn d_precision() -> String {
     "f32".into()
 }
 
-/// The burn dtype of a `precision` name.
-fn precision_dtype(name: &str) -> Option<ott3r_nn::train::DType> {
-    use ott3r_nn::train::DType;
-    match name {
-        "f32" => Some(DType::F32),
-        "bf16" => Some(DType::BF16),
-        "f16" => Some(DType::F16),
-        _ => None,
-    }
-}
 
 pub struct Teacher {
     p: TeacherParams,
@@ -211,15 +202,11 @@ impl Teacher {
             // `device`: the model loads there and runs there (`forward_host` follows the
             // parameters' device); outputs come back to host memory.
             let device = ott3r_nn::device::device_from_name(&self.p.device).map_err(|e| format!("teacher `{}`: {e}", ctx.stage))?;
-            let cfg = match config.as_deref() {
-                Some(p) => ott3r_nn::Pi3Config::from_file(p).map_err(|e| e.to_string())?,
-                None => ott3r_nn::Pi3Config::pi3(),
-            };
             let dtype = precision_dtype(&self.p.precision).expect("checked when the recipe was read");
             if !device.supports_dtype(dtype) {
                 return Err(format!("teacher `{}`: device `{}` cannot compute in `{}`; use `precision: f32` there", ctx.stage, self.p.device, self.p.precision));
             }
-            let m = ott3r_nn::load_pi3_with_dtype(&cfg, &weights, &device, dtype).map_err(|e| e.to_string()).map(Arc::new)?;
+            let m = crate::teacher_pi3::load(config.as_deref(), &weights, &device, dtype).map(Arc::new)?;
             tracing::info!("teacher `{}`: loaded pi3 ({} parameters) from `{}` on `{}` in {}, {:.1} s", ctx.stage, m.config.param_count(), weights.display(), self.p.device, self.p.precision, t.elapsed().as_secs_f64());
             Ok(m)
         });

@@ -7,7 +7,9 @@
 
 use std::path::Path;
 
-use ott3r_nn::{load_pi3_cpu, Pi3, Pi3Config};
+use ott3r_nn::train::DType;
+use ott3r_nn::{load_pi3_with_dtype, Pi3, Pi3Config};
+use ott3r_nn::device::Device;
 use rayon::prelude::*;
 
 use crate::imageio::decode_rgb;
@@ -33,12 +35,22 @@ pub fn parse_resolution(s: &str) -> Result<Resolution, String> {
 }
 
 /// Loads pi3 with `config` (JSON; None = the released model) and `weights`.
-pub fn load(config: Option<&Path>, weights: &Path) -> Result<Pi3, String> {
+pub fn load(config: Option<&Path>, weights: &Path, device: &Device, dtype: DType) -> Result<Pi3, String> {
     let cfg = match config {
         Some(p) => Pi3Config::from_file(p).map_err(|e| e.to_string())?,
         None => Pi3Config::pi3(),
     };
-    load_pi3_cpu(&cfg, weights).map_err(|e| e.to_string())
+    load_pi3_with_dtype(&cfg, weights, device, dtype).map_err(|e| e.to_string())
+}
+
+/// The dtype of a `precision` name (`f32`, `bf16`, `f16`), shared by `teacher` and `train`.
+pub fn precision_dtype(name: &str) -> Option<DType> {
+    match name {
+        "f32" => Some(DType::F32),
+        "bf16" => Some(DType::BF16),
+        "f16" => Some(DType::F16),
+        _ => None,
+    }
 }
 
 /// One sample's views decoded and resized: `[N, 3, H, W]` plus (W, H) and source sizes.

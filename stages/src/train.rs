@@ -193,11 +193,12 @@ impl Precision {
         *self == Precision::F32
     }
     fn dtype(self) -> ott3r_nn::train::DType {
-        match self {
-            Precision::F32 => ott3r_nn::train::DType::F32,
-            Precision::Bf16 => ott3r_nn::train::DType::BF16,
-            Precision::F16 => ott3r_nn::train::DType::F16,
-        }
+        let name = match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+            Precision::F16 => "f16",
+        };
+        crate::teacher_pi3::precision_dtype(name).expect("every precision has a dtype")
     }
 }
 

@@ -15,7 +15,8 @@
 //! first of Vulkan, DX12, OpenGL with an adapter, a hardware one preferred): with no Vulkan
 //! driver but Mesa's EGL installed, `wgpu` comes up on OpenGL (llvmpipe).
 
-use burn::tensor::Device;
+/// burn's device, so callers need not depend on burn.
+pub use burn::tensor::Device;
 
 /// The file-to-file forward pass on a chosen device (`lib.rs` re-exports only the CPU
 /// [`forward_file`](crate::forward_file)).
