@@ -6,7 +6,9 @@
 //! writing 5 to `/proc/self/clear_refs`), so it includes the weights and the runtime, as a user
 //! running the model sees it; `base_rss_mib` is the resident set just before the passes (in a
 //! recipe run the process may still hold memory of earlier stages: the model's own share is
-//! peak - base). CPU only in this build.
+//! peak - base). On a GPU (`device: wgpu...`, `--features wgpu` builds) `device_peak_mib` is
+//! the peak the device's allocator reserved over the warm-up pass and the timed passes (cached
+//! pages released before each N; see `ott3r_nn::device::PeakReserved`); it is null on the CPU.
 //!
 //! Figures land in a table (`latency`) that `report` turns into a table and a figure. They
 //! are measurements of the machine the stage ran on: rerun it (`--force`) to re-measure.
@@ -22,6 +24,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
+use crate::placement::Precision;
 use crate::teacher::Model;
 
 fn d_views() -> Vec<usize> {
@@ -64,6 +67,13 @@ pub struct BenchParams {
     /// Timed passes per N (after one warm-up pass). Default 3.
     #[serde(default = "d_repeats")]
     pub repeats: usize,
+    /// The device the model runs on (`cpu`, or `wgpu`, `wgpu:N`, ... in `--features wgpu`
+    /// builds). Default `cpu`.
+    #[serde(default = "crate::placement::cpu", skip_serializing_if = "crate::placement::is_cpu")]
+    pub device: String,
+    /// `f32`, `bf16` or `f16` weights and activations. Default `f32`.
+    #[serde(default, skip_serializing_if = "Precision::is_f32")]
+    pub precision: Precision,
 }
 
 fn d_model() -> Model {
@@ -77,8 +87,8 @@ pub struct Bench {
 
 impl TypedStage for Bench {
     const KIND: &'static str = "bench";
-    // 2: base_rss_mib.
-    const VERSION: u32 = 2;
+    // 2: base_rss_mib. 3: device, precision, device_peak_mib.
+    const VERSION: u32 = 3;
     const DOC: &'static str = "Latency and peak memory of a model (a student or pi3) against the number of views, warm-up excluded: the paper's efficiency table, as a `latency` table for `report`.";
     const INPUTS: &'static [InputSlot] = &[InputSlot { name: "student", required: false, doc: "a `train` stage (model `student`)" }];
     const USES_SEED: bool = true;
@@ -96,6 +106,9 @@ impl TypedStage for Bench {
             Ok(_) => return bad("resolution", "a fixed `WxH` (the pixel budget depends on images, which a benchmark does not have)".into()),
             Err(e) => return bad("resolution", e),
         };
+        if let Err(e) = crate::placement::check_device_name(&p.device) {
+            return bad("device", e);
+        }
         match p.model {
             Model::Pi3 if p.weights.is_none() => return bad("weights", "model `pi3` needs `weights:` (nothing is downloaded)".into()),
             Model::GroundTruth => return bad("model", "`ground_truth` is not a network: `student` or `pi3`".into()),
@@ -130,9 +143,10 @@ impl Stage for Bench {
         Ok(1)
     }
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
+        let device = crate::placement::open(&self.p.device, self.p.precision).map_err(StageError::new)?;
         let net = match self.p.model {
-            Model::Pi3 => crate::teacher_pi3::load(self.p.config.as_deref().map(|c| ctx.resolve(c)).as_deref(), &ctx.resolve(self.p.weights.as_deref().unwrap_or_default()), &ott3r_nn::device::Device::flex(), ott3r_nn::train::DType::F32),
-            _ => crate::teacher::load_student_network(ctx, self.p.checkpoint.as_deref(), self.p.config.as_deref(), self.p.preset.as_deref()),
+            Model::Pi3 => crate::teacher_pi3::load(self.p.config.as_deref().map(|c| ctx.resolve(c)).as_deref(), &ctx.resolve(self.p.weights.as_deref().unwrap_or_default()), &device, self.p.precision.dtype()),
+            _ => crate::teacher::load_student_network(ctx, self.p.checkpoint.as_deref(), self.p.config.as_deref(), self.p.preset.as_deref(), &device, self.p.precision),
         }
         .map_err(StageError::new)?;
         let (w, h) = self.size;
@@ -154,13 +168,23 @@ impl Stage for Bench {
             };
             reset_peak();
             let base = status_mib("VmRSS");
-            pass()?; // warm-up: allocator and thread pool settle; not timed
-            let mut times: Vec<f64> = (0..self.p.repeats).map(|_| pass()).collect::<StageResult<_>>()?;
+            device.memory_cleanup();
+            // Sampled over the untimed warm-up only (sampling goes through the device's
+            // stream); each timed pass adds one reading at its end.
+            let sampler = ott3r_nn::device::PeakReserved::start(&device, std::time::Duration::from_millis(5));
+            pass()?; // warm-up: allocator, thread pool and shader cache settle; not timed
+            let mut device_peak = sampler.map(|s| s.finish());
+            let mut times = Vec::with_capacity(self.p.repeats);
+            for _ in 0..self.p.repeats {
+                times.push(pass()?);
+                device_peak = device_peak.max(ott3r_nn::device::reserved_bytes(&device));
+            }
             times.sort_by(f64::total_cmp);
             let median = times[times.len() / 2];
             let peak = status_mib("VmHWM");
-            tracing::info!("bench `{}`: N = {n}: {median:.3} s per pass ({:.1} ms per view), peak {peak:.0} MiB", ctx.stage, 1e3 * median / n as f64);
-            rows.push((n, median, peak, base));
+            let device_mib = device_peak.map(|b| b as f64 / (1024.0 * 1024.0));
+            tracing::info!("bench `{}`: N = {n}: {median:.3} s per pass ({:.1} ms per view), peak RSS {peak:.0} MiB, device {}", ctx.stage, 1e3 * median / n as f64, device_mib.map_or("-".into(), |m| format!("{m:.0} MiB")));
+            rows.push((n, median, peak, base, device_mib));
             bar.inc(1);
         }
         bar.finish_and_clear();
@@ -174,6 +198,9 @@ impl Stage for Bench {
             Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| 1e3 * r.1 / r.0 as f64))),
             Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.2))),
             Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.3))),
+            Arc::new(StringArray::from_iter_values(rows.iter().map(|_| self.p.device.as_str()))),
+            Arc::new(StringArray::from_iter_values(rows.iter().map(|_| self.p.precision.as_str()))),
+            Arc::new(Float64Array::from_iter(rows.iter().map(|r| r.4))),
         ];
         let schema = Arc::new(Schema::new(vec![
             Field::new("model", DataType::Utf8, false),
@@ -185,10 +212,13 @@ impl Stage for Bench {
             Field::new("ms_per_view", DataType::Float64, false),
             Field::new("peak_rss_mib", DataType::Float64, false),
             Field::new("base_rss_mib", DataType::Float64, false),
+            Field::new("device", DataType::Utf8, false),
+            Field::new("precision", DataType::Utf8, false),
+            Field::new("device_peak_mib", DataType::Float64, true),
         ]));
         let b = RecordBatch::try_new(schema, cols).map_err(|e| StageError::new(format!("bench table: {e}")))?;
         let mut out = PartOutput::default();
-        out.summary = json!({"model": name, "params": params, "rows": rows.iter().map(|r| json!({"views": r.0, "seconds": r.1, "peak_rss_mib": r.2})).collect::<Vec<_>>()});
+        out.summary = json!({"model": name, "params": params, "device": self.p.device, "precision": self.p.precision.as_str(), "rows": rows.iter().map(|r| json!({"views": r.0, "seconds": r.1, "peak_rss_mib": r.2, "device_peak_mib": r.4})).collect::<Vec<_>>()});
         out.tables.insert("latency".into(), Table::from_batch(b));
         Ok(out)
     }

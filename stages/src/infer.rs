@@ -80,6 +80,13 @@ pub struct InferArgs {
     /// Chunks per forward pass.
     #[arg(long, default_value_t = 1)]
     pub batch_size: usize,
+    /// Where the network runs: `cpu`, or in a `--features wgpu` build `wgpu`, `wgpu:N` (N-th
+    /// discrete GPU), `wgpu:integrated:N`, `wgpu:cpu`.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Weights and activations in `f32`, `bf16` or `f16` (outputs are f32 either way).
+    #[arg(long, value_enum, default_value = "f32")]
+    pub precision: crate::placement::Precision,
 }
 
 /// Images of `inputs` in order: files as given, folders' images in natural order.
@@ -190,6 +197,9 @@ pub fn recipe_text(a: &InferArgs) -> Result<String> {
             }
         }
     };
+    // Checked here too, so a typo fails before any image is read.
+    crate::placement::check_device_name(&a.device).map_err(|e| Error::Usage(format!("--device: {e}")))?;
+    let teacher = format!("{teacher}, device: {}, precision: {}", q(&a.device), a.precision.as_str());
     let edge = match a.edge {
         InferEdge::Depth => "depth",
         InferEdge::DepthNormal => "depth_normal",

@@ -20,6 +20,7 @@ pub mod ingest;
 pub mod manifest;
 pub mod metrics;
 pub mod npz;
+pub mod placement;
 pub mod plot;
 pub mod ply;
 pub mod preprocess;

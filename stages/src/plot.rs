@@ -215,7 +215,7 @@ pub fn latency_memory(series: &[(String, Vec<(usize, f64, f64)>)]) -> Result<Vec
         let panels = root.split_evenly((1, 2));
         for (p, (title, y_desc, ymax, pick)) in panels.iter().zip([
             ("Latency per forward pass", "seconds", tmax, 1usize),
-            ("Peak resident memory", "MiB", mmax, 2usize),
+            ("Peak memory (GPU: device pool; CPU: resident set)", "MiB", mmax, 2usize),
         ]) {
             let mut chart = ChartBuilder::on(p)
                 .caption(title, ("sans-serif", 20))

@@ -236,13 +236,14 @@ impl Stage for Report {
             out.artifacts.push((format!("figures/{name}"), png.into()));
         }
         if !benches.is_empty() {
-            md += "## Efficiency\n\nLatency of one forward pass (median of the timed passes, one warm-up pass excluded) and the process's peak resident memory, against the number of views (`bench` stages; CPU).\n\n| benchmark | model | parameters | resolution | N | seconds / pass | ms / view | peak MiB | of which before the passes |\n|---|---|---:|---|---:|---:|---:|---:|---:|\n";
+            md += "## Efficiency\n\nLatency of one forward pass (median of the timed passes, one warm-up pass excluded), the process's peak resident memory and, on a GPU, the peak of the device's memory pool, against the number of views (`bench` stages). The figure plots the device pool on GPUs and the resident set on the CPU.\n\n| benchmark | model | parameters | device | precision | resolution | N | seconds / pass | ms / view | peak RSS MiB | of which before the passes | device peak MiB |\n|---|---|---:|---|---|---|---:|---:|---:|---:|---:|---:|\n";
             for (label, rows) in &benches {
                 for r in rows {
-                    md += &format!("| {label} | {} | {} | {}x{} | {} | {:.3} | {:.1} | {:.0} | {:.0} |\n", r.model, r.params, r.width, r.height, r.views, r.seconds, r.ms_per_view, r.peak_mib, r.base_mib);
+                    let dev = r.device_peak_mib.map_or("-".to_string(), |m| format!("{m:.0}"));
+                    md += &format!("| {label} | {} | {} | {} | {} | {}x{} | {} | {:.3} | {:.1} | {:.0} | {:.0} | {dev} |\n", r.model, r.params, r.device, r.precision, r.width, r.height, r.views, r.seconds, r.ms_per_view, r.peak_mib, r.base_mib);
                 }
             }
-            let series: Vec<(String, Vec<(usize, f64, f64)>)> = benches.iter().map(|(l, rows)| (l.clone(), rows.iter().map(|r| (r.views as usize, r.seconds, r.peak_mib)).collect())).collect();
+            let series: Vec<(String, Vec<(usize, f64, f64)>)> = benches.iter().map(|(l, rows)| (l.clone(), rows.iter().map(|r| (r.views as usize, r.seconds, r.memory_mib())).collect())).collect();
             let png = plot::latency_memory(&series).map_err(|e| StageError::new(format!("figures: {e}")))?;
             md += "\n![Latency and memory against views](figures/latency_memory.png)\n\n";
             out.artifacts.push(("figures/latency_memory.png".into(), png.into()));
@@ -339,6 +340,17 @@ struct BenchRow {
     ms_per_view: f64,
     peak_mib: f64,
     base_mib: f64,
+    device: String,
+    precision: String,
+    /// The device pool's peak (GPU); None on the CPU.
+    device_peak_mib: Option<f64>,
+}
+
+impl BenchRow {
+    /// The memory the figure plots: the device pool's peak on a GPU, the resident set on the CPU.
+    fn memory_mib(&self) -> f64 {
+        self.device_peak_mib.unwrap_or(self.peak_mib)
+    }
 }
 
 fn read_bench(label: &str, name: &str, t: &Table) -> StageResult<(String, Vec<BenchRow>)> {
@@ -350,8 +362,22 @@ fn read_bench(label: &str, name: &str, t: &Table) -> StageResult<(String, Vec<Be
         let (v, w, h) = (col::<UInt32Array>(b, "views", &what)?, col::<UInt32Array>(b, "width", &what)?, col::<UInt32Array>(b, "height", &what)?);
         let (s, ms, mib) = (col::<Float64Array>(b, "seconds", &what)?, col::<Float64Array>(b, "ms_per_view", &what)?, col::<Float64Array>(b, "peak_rss_mib", &what)?);
         let base = col::<Float64Array>(b, "base_rss_mib", &what)?;
+        let (dev, prec, dpeak) = (col::<StringArray>(b, "device", &what)?, col::<StringArray>(b, "precision", &what)?, col::<Float64Array>(b, "device_peak_mib", &what)?);
         for i in 0..b.num_rows() {
-            rows.push(BenchRow { model: m.value(i).into(), params: p.value(i), views: v.value(i), width: w.value(i), height: h.value(i), seconds: s.value(i), ms_per_view: ms.value(i), peak_mib: mib.value(i), base_mib: base.value(i) });
+            rows.push(BenchRow {
+                model: m.value(i).into(),
+                params: p.value(i),
+                views: v.value(i),
+                width: w.value(i),
+                height: h.value(i),
+                seconds: s.value(i),
+                ms_per_view: ms.value(i),
+                peak_mib: mib.value(i),
+                base_mib: base.value(i),
+                device: dev.value(i).into(),
+                precision: prec.value(i).into(),
+                device_peak_mib: dpeak.is_valid(i).then(|| dpeak.value(i)),
+            });
         }
     }
     Ok((label.to_string(), rows))

@@ -19,7 +19,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use crate::teacher_pi3::precision_dtype;
+use crate::placement::Precision;
 use crate::depthio::read_depth;
 use crate::manifest::{self, ManifestRow};
 use crate::sample::{read_samples, SampleRow};
@@ -83,15 +83,16 @@ pub struct TeacherParams {
     /// pi3: samples per forward pass. Default 1.
     #[serde(default = "d_batch")]
     pub batch_size: usize,
-    /// pi3: `cpu` (burn's `flex` backend), or in a `--features wgpu` build `wgpu`, `wgpu:N`,
-    /// `wgpu:integrated:N`, `wgpu:cpu` (see `ott3r_nn::device`). Default `cpu`.
-    #[serde(default = "d_device")]
+    /// pi3 and student: the device the network runs on: `cpu` (burn's `flex` backend), or in
+    /// a `--features wgpu` build `wgpu`, `wgpu:N`, `wgpu:integrated:N`, `wgpu:cpu` (see
+    /// `ott3r_nn::device`). Default `cpu`.
+    #[serde(default = "crate::placement::cpu")]
     pub device: String,
-    /// pi3: `f32`, `bf16` or `f16`: the dtype of the weights and activations on the device
-    /// (outputs come back as f32). A device without arithmetic in that dtype is an error when
-    /// the model loads. Default `f32` (on CPUs bf16 is slower than f32).
-    #[serde(default = "d_precision")]
-    pub precision: String,
+    /// pi3 and student: `f32`, `bf16` or `f16`, the dtype of the weights and activations on
+    /// the device (outputs come back as f32). A device without arithmetic in that dtype is an
+    /// error when the model loads. Default `f32` (on CPUs bf16 is slower than f32).
+    #[serde(default)]
+    pub precision: Precision,
     /// student without a `student` input: a `student.safetensors` file a `train` stage wrote
     /// (copied anywhere), with its `student.json` beside it or named by `config`. Relative to
     /// the recipe; its content is part of the fingerprint.
@@ -105,12 +106,6 @@ pub struct TeacherParams {
 
 fn d_batch() -> usize {
     1
-}
-fn d_device() -> String {
-    "cpu".into()
-}
-fn d_precision() -> String {
-    "f32".into()
 }
 
 
@@ -149,6 +144,10 @@ impl TypedStage for Teacher {
             },
             None => crate::preprocess::Resolution::Budget { pixels: crate::preprocess::PI3_PIXEL_BUDGET },
         };
+        // Names only here; the adapter is opened when the model loads.
+        if let Err(e) = crate::placement::check_device_name(&p.device) {
+            return bad("device", e);
+        }
         match p.model {
             Model::Pi3 => {
                 if p.checkpoint.is_some() {
@@ -156,13 +155,6 @@ impl TypedStage for Teacher {
                 }
                 if p.weights.is_none() {
                     return bad("weights", "model `pi3` needs `weights:` (the released model.safetensors; nothing is downloaded)".into());
-                }
-                // Names only here; the adapter is opened when the model loads.
-                if let Err(e) = ott3r_nn::device::parse_device_name(&p.device) {
-                    return bad("device", e);
-                }
-                if precision_dtype(&p.precision).is_none() {
-                    return bad("precision", format!("`{}`: expected `f32`, `bf16` or `f16`", p.precision));
                 }
             }
             Model::Student => {
@@ -184,6 +176,11 @@ impl TypedStage for Teacher {
                         return bad(k, "applies to `model: pi3` only (ground truth keeps the depth maps' resolution)".into());
                     }
                 }
+                for (k, set) in [("device", !crate::placement::is_cpu(&p.device)), ("precision", !p.precision.is_f32())] {
+                    if set {
+                        return bad(k, "applies to the networks (`model: pi3` or `student`); ground truth runs no model".into());
+                    }
+                }
             }
         }
         Ok(Teacher { p, resolution, pi3: OnceLock::new(), by_image: OnceLock::new() })
@@ -201,13 +198,9 @@ impl Teacher {
             let t = std::time::Instant::now();
             // `device`: the model loads there and runs there (`forward_host` follows the
             // parameters' device); outputs come back to host memory.
-            let device = ott3r_nn::device::device_from_name(&self.p.device).map_err(|e| format!("teacher `{}`: {e}", ctx.stage))?;
-            let dtype = precision_dtype(&self.p.precision).expect("checked when the recipe was read");
-            if !device.supports_dtype(dtype) {
-                return Err(format!("teacher `{}`: device `{}` cannot compute in `{}`; use `precision: f32` there", ctx.stage, self.p.device, self.p.precision));
-            }
-            let m = crate::teacher_pi3::load(config.as_deref(), &weights, &device, dtype).map(Arc::new)?;
-            tracing::info!("teacher `{}`: loaded pi3 ({} parameters) from `{}` on `{}` in {}, {:.1} s", ctx.stage, m.config.param_count(), weights.display(), self.p.device, self.p.precision, t.elapsed().as_secs_f64());
+            let device = crate::placement::open(&self.p.device, self.p.precision).map_err(|e| format!("teacher `{}`: {e}", ctx.stage))?;
+            let m = crate::teacher_pi3::load(config.as_deref(), &weights, &device, self.p.precision.dtype()).map(Arc::new)?;
+            tracing::info!("teacher `{}`: loaded pi3 ({} parameters) from `{}` on `{}` in {}, {:.1} s", ctx.stage, m.config.param_count(), weights.display(), self.p.device, self.p.precision.as_str(), t.elapsed().as_secs_f64());
             Ok(m)
         });
         r.clone().map_err(StageError::new)
@@ -215,7 +208,8 @@ impl Teacher {
 
     /// The trained student of the `student` input or `checkpoint`, or an untrained preset.
     fn load_student(&self, ctx: &StageContext) -> Result<ott3r_nn::Pi3, String> {
-        load_student_network(ctx, self.p.checkpoint.as_deref(), self.p.config.as_deref(), self.p.preset.as_deref())
+        let device = crate::placement::open(&self.p.device, self.p.precision).map_err(|e| format!("teacher `{}`: {e}", ctx.stage))?;
+        load_student_network(ctx, self.p.checkpoint.as_deref(), self.p.config.as_deref(), self.p.preset.as_deref(), &device, self.p.precision)
     }
 
     fn manifest(&self, ctx: &StageContext) -> StageResult<Arc<HashMap<String, ManifestRow>>> {
@@ -293,8 +287,17 @@ impl Stage for Teacher {
 
 /// A student network for a stage: from `checkpoint` (a `student.safetensors` with its JSON
 /// beside it or at `config`), else from the stage's `student` input (a `train` stage), else an
-/// untrained `preset` initialised from the recipe seed exactly as `train` initialises it.
-pub fn load_student_network(ctx: &StageContext, checkpoint: Option<&str>, config: Option<&str>, preset: Option<&str>) -> Result<ott3r_nn::Pi3, String> {
+/// untrained `preset` initialised from the recipe seed exactly as `train` initialises it. The
+/// weights load onto `device` in `precision` (see [`crate::placement::open`]).
+pub fn load_student_network(
+    ctx: &StageContext,
+    checkpoint: Option<&str>,
+    config: Option<&str>,
+    preset: Option<&str>,
+    device: &ott3r_nn::device::Device,
+    precision: Precision,
+) -> Result<ott3r_nn::Pi3, String> {
+    let load = |cfg: &ott3r_nn::Pi3Config, weights: &std::path::Path| ott3r_nn::load_pi3_with_dtype(cfg, weights, device, precision.dtype());
     if checkpoint.is_some() && ctx.inputs.contains_key("student") {
         return Err("model `student`: give the `student` input or `checkpoint`, not both".into());
     }
@@ -303,7 +306,7 @@ pub fn load_student_network(ctx: &StageContext, checkpoint: Option<&str>, config
         let json = ctx.resolve(config.map(str::to_string).unwrap_or_else(|| checkpoint_json(ck)).as_str());
         let text = std::fs::read_to_string(&json).map_err(|e| format!("student config `{}`: {e}", json.display()))?;
         let cfg = ott3r_nn::Pi3Config::from_json_str(&text).map_err(|e| format!("student config `{}`: {e}", json.display()))?;
-        return ott3r_nn::load_pi3_cpu(&cfg, &weights).map_err(|e| format!("student checkpoint `{}`: {e}", weights.display()));
+        return load(&cfg, &weights).map_err(|e| format!("student checkpoint `{}`: {e}", weights.display()));
     }
     let tmp = std::env::temp_dir().join(format!("ott3r-student-{}-{}.safetensors", std::process::id(), ctx.stage));
     let cfg = if ctx.inputs.contains_key("student") {
@@ -322,7 +325,7 @@ pub fn load_student_network(ctx: &StageContext, checkpoint: Option<&str>, config
         ott3r_nn::train::Trainer::new(&cfg, ott3r_nn::train::TrainConfig::default(), seed).save_weights(&tmp).map_err(|e| e.to_string())?;
         cfg
     };
-    let m = ott3r_nn::load_pi3_cpu(&cfg, &tmp).map_err(|e| e.to_string());
+    let m = load(&cfg, &tmp).map_err(|e| e.to_string());
     let _ = std::fs::remove_file(&tmp);
     m
 }
@@ -412,12 +415,21 @@ mod device_param_tests {
         let e = pi3_on("gpu").err().expect("unknown device");
         assert_eq!(e.path, vec!["device".to_string()]);
         assert!(e.msg.contains("unknown device `gpu`") && e.msg.contains("`cpu`"), "{}", e.msg);
-        let p: TeacherParams = serde_json::from_value(json!({"model": "pi3", "weights": "w", "precision": "fp8"})).unwrap();
-        let e = <Teacher as TypedStage>::new(p).err().expect("unknown precision");
-        assert_eq!(e.path, vec!["precision".to_string()]);
-        assert!(e.msg.contains("`f32`, `bf16` or `f16`"), "{}", e.msg);
+        // Precision is a closed set: serde rejects the rest when the recipe is read.
+        let e = serde_json::from_value::<TeacherParams>(json!({"model": "pi3", "weights": "w", "precision": "fp8"})).unwrap_err();
+        assert!(e.to_string().contains("fp8") && e.to_string().contains("bf16"), "{e}");
         let p: TeacherParams = serde_json::from_value(json!({"model": "pi3", "weights": "w", "precision": "bf16"})).unwrap();
         assert!(<Teacher as TypedStage>::new(p).is_ok());
+        // A student runs where it is told too; ground truth runs no network.
+        let p: TeacherParams = serde_json::from_value(json!({"model": "student", "preset": "tiny", "device": "tpu"})).unwrap();
+        assert_eq!(<Teacher as TypedStage>::new(p).err().expect("unknown device").path, vec!["device".to_string()]);
+        let p: TeacherParams = serde_json::from_value(json!({"model": "student", "preset": "tiny", "precision": "bf16"})).unwrap();
+        assert!(<Teacher as TypedStage>::new(p).is_ok());
+        for (k, v) in [("device", "wgpu"), ("precision", "bf16")] {
+            let p: TeacherParams = serde_json::from_value(json!({"model": "ground_truth", k: v})).unwrap();
+            let e = <Teacher as TypedStage>::new(p).err().expect("ground truth has no device");
+            assert_eq!(e.path, vec![k.to_string()]);
+        }
         // `wgpu` is accepted exactly when the binary carries the feature.
         match pi3_on("wgpu") {
             Ok(_) => assert!(cfg!(feature = "wgpu")),

@@ -43,16 +43,6 @@ pub fn load(config: Option<&Path>, weights: &Path, device: &Device, dtype: DType
     load_pi3_with_dtype(&cfg, weights, device, dtype).map_err(|e| e.to_string())
 }
 
-/// The dtype of a `precision` name (`f32`, `bf16`, `f16`), shared by `teacher` and `train`.
-pub fn precision_dtype(name: &str) -> Option<DType> {
-    match name {
-        "f32" => Some(DType::F32),
-        "bf16" => Some(DType::BF16),
-        "f16" => Some(DType::F16),
-        _ => None,
-    }
-}
-
 /// One sample's views decoded and resized: `[N, 3, H, W]` plus (W, H) and source sizes.
 struct Prepared {
     imgs: Vec<f32>,

@@ -23,6 +23,7 @@ use arrow::datatypes::{DataType, Field, Schema};
 use ott3r_nn::loss::{ConfidenceMode, LossWeights};
 use ott3r_nn::train::{lr_at, Batch, Placement, TrainConfig, Trainer};
 use ott3r_nn::Pi3Config;
+use crate::placement::Precision;
 use pipeline::dataset::Table;
 use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
 use rayon::prelude::*;
@@ -161,7 +162,7 @@ pub struct TrainParams {
     /// and step (micro-batch i on device i mod D), gradients averaged on the host. `cpu`, or in
     /// a `--features wgpu` build `wgpu`, `wgpu:0`, `wgpu:1`, ... (see `ott3r_nn::device`).
     /// Default `[cpu]`.
-    #[serde(default = "d_devices", skip_serializing_if = "is_cpu_only")]
+    #[serde(default = "crate::placement::cpu_list", skip_serializing_if = "is_cpu_only")]
     pub devices: Vec<String>,
     /// Precision of forward and backward passes: `f32`, `bf16` or `f16`. Master weights,
     /// optimizer state, checkpoints and the student file stay f32; the loss is computed in
@@ -171,35 +172,8 @@ pub struct TrainParams {
     pub precision: Precision,
 }
 
-fn d_devices() -> Vec<String> {
-    vec!["cpu".into()]
-}
 fn is_cpu_only(d: &Vec<String>) -> bool {
     d.len() == 1 && d[0] == "cpu"
-}
-
-/// Training precision.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum Precision {
-    #[default]
-    F32,
-    Bf16,
-    F16,
-}
-
-impl Precision {
-    fn is_f32(&self) -> bool {
-        *self == Precision::F32
-    }
-    fn dtype(self) -> ott3r_nn::train::DType {
-        let name = match self {
-            Precision::F32 => "f32",
-            Precision::Bf16 => "bf16",
-            Precision::F16 => "f16",
-        };
-        crate::teacher_pi3::precision_dtype(name).expect("every precision has a dtype")
-    }
 }
 
 /// The confidence loss.
@@ -255,7 +229,7 @@ impl TypedStage for Train {
             return bad("devices", "needs at least one device (e.g. `[cpu]`)".into());
         }
         for (i, d) in p.devices.iter().enumerate() {
-            if let Err(m) = ott3r_nn::device::parse_device_name(d) {
+            if let Err(m) = crate::placement::check_device_name(d) {
                 return Err(ParamError { path: vec!["devices".into(), i.to_string()], msg: m });
             }
         }
@@ -393,7 +367,7 @@ impl Stage for Train {
         };
         // Placement: not part of a checkpoint, so a run may resume on other devices.
         if !is_cpu_only(&self.p.devices) || !self.p.precision.is_f32() {
-            let devices = self.p.devices.iter().map(|d| ott3r_nn::device::device_from_name(d).map_err(|e| err(format!("devices: {e}")))).collect::<Result<Vec<_>, _>>()?;
+            let devices = self.p.devices.iter().map(|d| crate::placement::open(d, self.p.precision).map_err(|e| err(format!("devices: {e}")))).collect::<Result<Vec<_>, _>>()?;
             trainer = trainer.place(&Placement { devices, dtype: self.p.precision.dtype() }).map_err(|e| err(e.to_string()))?;
             tracing::info!("train `{}`: {} replica(s) on {:?}, {:?}", ctx.stage, self.p.devices.len(), self.p.devices, self.p.precision);
         }

@@ -1,26 +1,32 @@
 //! pi3 teacher throughput (CPU by default; `--device`): `cargo bench -p ott3r-nn --bench pi3`.
 //!
-//! The released configuration with random weights (lazily initialised; the weights' values
+//! The released configuration (or `--preset NAME`, a student) with random weights (lazily initialised; the weights' values
 //! do not change the work), input 518x224 (W x H), N views per sample. Reports seconds per
-//! image, the process's peak resident memory during the pass (VmHWM, reset before each run),
-//! and achieved GFLOP/s from `Pi3Config::forward_flops`. Anchor on the 2-core dev machine:
-//! the reference PyTorch model (torch 2.5, fp32, random weights) takes 20.0 s per image at
-//! N = 2, 518x224.
+//! pass and per image, images/s, the process's peak resident memory during the passes (VmHWM,
+//! reset before each N), on a GPU the peak of the device's memory pool (burn's
+//! `bytes_reserved`, comparable with PyTorch's `max_memory_reserved`; cached pages released
+//! before each N), and achieved GFLOP/s from `Pi3Config::forward_flops`. Anchor on the 2-core
+//! dev machine: the reference PyTorch model (torch 2.5, fp32, random weights) takes 20.0 s per
+//! image at N = 2, 518x224. Each N also prints one `RESULT {json}` line for scripts
+//! (`tools/device-check/`), with the same fields as `tools/torch_pi3/bench.py`.
 //!
-//! `OTT3R_BENCH_VIEWS=2,8` picks the view counts (default 2,8).
+//! `OTT3R_BENCH_VIEWS=2,8` (or `--views 2,8`) picks the view counts (default 2,8).
 //!
 //! Flags (after `--`): `--device NAME` runs on another backend (`cpu` default; `wgpu` in builds
-//! with `--features wgpu`, see `ott3r_nn::device`); `--tiny` times the golden pi3_tiny model
-//! on its golden input instead (`golden_root()/pi3_tiny`: one untimed warm-up pass, which on
-//! wgpu includes compiling the shaders, then the median of `--repeats N` passes, default 5).
-//! E.g. `cargo bench -p ott3r-nn --features wgpu --bench pi3 -- --tiny --device wgpu`.
+//! with `--features wgpu`, see `ott3r_nn::device`); `--precision f32|bf16|f16` (weights and
+//! activations; refused where the device cannot compute in it); `--repeats K` timed passes per
+//! N (median; default 1, 5 with `--tiny`); `--warmup K` untimed passes per N before them
+//! (default 0 on `cpu`, where one 1-view pass at start warms the thread pool, and 1 elsewhere:
+//! a GPU compiles and autotunes its kernels for each new shape). `--tiny` times the golden
+//! pi3_tiny model on its golden input instead (`golden_root()/pi3_tiny`).
+//! E.g. `cargo bench -p ott3r-nn --features wgpu --bench pi3 -- --device wgpu --precision bf16 --views 20,32,64,128 --repeats 3`.
 
 mod memory;
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
-use burn::tensor::{Distribution, Tensor, TensorData};
-use ott3r_nn::{Pi3, Pi3Config};
+use burn::tensor::{DType, Tensor, TensorData};
+use ott3r_nn::{ParamBuilder, Pi3, Pi3Config};
 
 const W: usize = 518;
 const H: usize = 224;
@@ -30,21 +36,43 @@ use memory::{peak_rss_gib, reset_peak};
 
 struct Args {
     device: String,
+    precision: (&'static str, DType),
     tiny: bool,
-    repeats: usize,
+    preset: String,
+    repeats: Option<usize>,
+    warmup: Option<usize>,
+    views: Vec<usize>,
+}
+
+fn views_list(s: &str) -> Option<Vec<usize>> {
+    let v: Vec<usize> = s.split(',').map(|x| x.trim().parse().ok().filter(|&n| n > 0)).collect::<Option<_>>()?;
+    (!v.is_empty()).then_some(v)
 }
 
 fn args() -> Args {
-    let mut a = Args { device: "cpu".into(), tiny: false, repeats: 5 };
+    let usage = "usage: pi3 [--device NAME] [--precision f32|bf16|f16] [--views 2,8] [--repeats K] [--warmup K] [--preset pi3|ott3r_base|ott3r_small|tiny] [--tiny]";
+    let env_views = std::env::var("OTT3R_BENCH_VIEWS").ok().map(|s| views_list(&s).unwrap_or_else(|| fail(&format!("OTT3R_BENCH_VIEWS=`{s}`: expected e.g. 2,8"))));
+    let mut a = Args { device: "cpu".into(), precision: ("f32", DType::F32), tiny: false, preset: "pi3".into(), repeats: None, warmup: None, views: env_views.unwrap_or_else(|| vec![2, 8]) };
     let mut it = std::env::args().skip(1);
-    let usage = "usage: pi3 [--device NAME] [--tiny] [--repeats N]";
+    let count = |v: Option<String>, min: usize| v.and_then(|v| v.parse().ok()).filter(|&n| n >= min).unwrap_or_else(|| fail(usage));
     while let Some(arg) = it.next() {
         match arg.as_str() {
             // cargo bench passes `--bench` to harness-less benches.
             "--bench" => {}
             "--tiny" => a.tiny = true,
             "--device" => a.device = it.next().unwrap_or_else(|| fail(usage)),
-            "--repeats" => a.repeats = it.next().and_then(|v| v.parse().ok()).filter(|&n| n > 0).unwrap_or_else(|| fail(usage)),
+            "--precision" => {
+                a.precision = match it.next().as_deref() {
+                    Some("f32") => ("f32", DType::F32),
+                    Some("bf16") => ("bf16", DType::BF16),
+                    Some("f16") => ("f16", DType::F16),
+                    _ => fail(usage),
+                }
+            }
+            "--preset" => a.preset = it.next().unwrap_or_else(|| fail(usage)),
+            "--views" => a.views = it.next().as_deref().and_then(views_list).unwrap_or_else(|| fail(usage)),
+            "--repeats" => a.repeats = Some(count(it.next(), 1)),
+            "--warmup" => a.warmup = Some(count(it.next(), 0)),
             other => fail(&format!("unknown argument `{other}`; {usage}")),
         }
     }
@@ -84,35 +112,102 @@ fn tiny(device: &burn::tensor::Device, name: &str, repeats: usize) {
     println!("median of {repeats} passes: {:.4} s (min {:.4}, max {:.4})", s[s.len() / 2], s[0], s[s.len() - 1]);
 }
 
+fn gib(bytes: u64) -> f64 {
+    bytes as f64 / (1024.0 * 1024.0 * 1024.0)
+}
+
+/// Uniform noise in [0, 1) (a fixed LCG: the work does not depend on the pixels).
+fn noise(len: usize) -> Vec<f32> {
+    let mut s = 0x9E37_79B9_7F4A_7C15u64;
+    (0..len)
+        .map(|_| {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 40) as f32 / (1u64 << 24) as f32
+        })
+        .collect()
+}
+
 fn main() {
     let a = args();
     let device = ott3r_nn::device::device_from_name(&a.device).unwrap_or_else(|e| fail(&e));
-    if a.tiny {
-        return tiny(&device, &a.device, a.repeats);
+    let (precision, dtype) = a.precision;
+    if !device.supports_dtype(dtype) {
+        fail(&format!("device `{}` cannot compute in {precision}", a.device));
     }
-    let views: Vec<usize> = std::env::var("OTT3R_BENCH_VIEWS")
-        .ok()
-        .map(|s| s.split(',').filter_map(|x| x.trim().parse().ok()).collect())
-        .unwrap_or_else(|| vec![2, 8]);
-    let cfg = Pi3Config::pi3();
-    let model = Pi3::new(&cfg, &device);
-    println!("pi3 (released config, {} parameters, random weights), {W}x{H}, f32, device `{}` ({})", cfg.param_count(), a.device, ott3r_nn::device::describe(&device));
-    // Warm-up: materialises the parameters and the thread pool; not timed.
+    if a.tiny {
+        if dtype != DType::F32 {
+            fail("--tiny times the golden f32 model; leave out --precision");
+        }
+        return tiny(&device, &a.device, a.repeats.unwrap_or(5));
+    }
+    let on_cpu = ott3r_nn::device::reserved_bytes(&device).is_none();
+    let (repeats, warmup) = (a.repeats.unwrap_or(1), a.warmup.unwrap_or(if on_cpu { 0 } else { 1 }));
+    let cfg = Pi3Config::preset(&a.preset).unwrap_or_else(|| fail(&format!("unknown preset `{}`: pi3, ott3r_base, ott3r_small or tiny", a.preset)));
+    let model = Pi3::build(&cfg, &mut ParamBuilder::fresh(&device).with_dtype(dtype));
+    let adapter = ott3r_nn::device::describe(&device);
+    println!("{} ({} parameters, random weights), {W}x{H}, {precision}, device `{}` ({adapter})", a.preset, cfg.param_count(), a.device);
+    println!("per N: {warmup} untimed warm-up pass(es), then the median of {repeats} timed pass(es)");
+    let input = |n: usize| Tensor::<5>::from_data(TensorData::new(noise(n * 3 * H * W), [1, n, 3, H, W]), (&device, dtype));
+    // Materialises the parameters (and, on the CPU, the thread pool); not timed.
     let t = Instant::now();
-    let _ = model.forward(Tensor::<5>::random([1, 1, 3, H, W], Distribution::Uniform(0.0, 1.0), &device)).camera_poses.to_data();
+    let _ = model.forward(input(1)).camera_poses.to_data();
     println!("warm-up (parameter init + 1 view): {:.1} s, peak RSS {:.2} GiB", t.elapsed().as_secs_f64(), peak_rss_gib());
-    println!("{:>3} {:>10} {:>10} {:>12} {:>10} {:>14}", "N", "s/pass", "s/image", "peak GiB", "GFLOP/s", "vs torch N=2");
-    for n in views {
-        let x = Tensor::<5>::random([1, n, 3, H, W], Distribution::Uniform(0.0, 1.0), &device);
+    println!("{:>4} {:>10} {:>10} {:>9} {:>10} {:>12} {:>10} {:>14}", "N", "s/pass", "s/image", "images/s", "peak RSS", "device GiB", "GFLOP/s", "vs torch N=2");
+    for n in a.views.iter().copied() {
+        let x = input(n);
+        let pass = || {
+            let t = Instant::now();
+            let out = model.forward(x.clone());
+            // Reading the outputs back waits for the device.
+            let _ = out.camera_poses.to_data();
+            let _ = out.local_points.to_data();
+            let _ = out.conf.to_data();
+            t.elapsed().as_secs_f64()
+        };
         reset_peak();
-        let t = Instant::now();
-        let out = model.forward(x);
-        let _ = out.camera_poses.to_data();
-        let _ = out.local_points.to_data();
-        let s = t.elapsed().as_secs_f64();
+        device.memory_cleanup();
+        // The pool is sampled over the untimed passes (sampling goes through the device's
+        // stream); every timed pass adds one reading at its end.
+        let sampler = ott3r_nn::device::PeakReserved::start(&device, Duration::from_millis(5));
+        let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            for _ in 0..warmup {
+                pass();
+            }
+            let mut peak = sampler.map(|s| s.finish());
+            let mut times: Vec<f64> = (0..repeats)
+                .map(|_| {
+                    let s = pass();
+                    peak = peak.max(ott3r_nn::device::reserved_bytes(&device));
+                    s
+                })
+                .collect();
+            times.sort_by(f64::total_cmp);
+            (times[times.len() / 2], peak)
+        }));
+        let (s, device_peak) = match run {
+            Ok(r) => r,
+            Err(e) => {
+                let msg = e.downcast_ref::<String>().cloned().or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default();
+                println!("{n:>4} failed: {msg}");
+                println!("RESULT {}", serde_json::json!({"impl": "ott3r-burn", "model": a.preset, "device": a.device, "adapter": adapter, "dtype": precision, "views": n, "height": H, "width": W, "error": msg}));
+                break;
+            }
+        };
         let per = s / n as f64;
         let gflops = cfg.forward_flops(n, H, W) / s / 1e9;
-        println!("{n:>3} {s:>10.1} {per:>10.2} {:>12.2} {gflops:>10.1} {:>13.2}x", peak_rss_gib(), per / TORCH_S_PER_IMAGE_N2);
+        let rss = peak_rss_gib();
+        let dev = device_peak.map(gib);
+        println!(
+            "{n:>4} {s:>10.3} {per:>10.3} {:>9.2} {rss:>10.2} {:>12} {gflops:>10.1} {:>13.2}x",
+            1.0 / per,
+            dev.map_or("-".into(), |g| format!("{g:.2}")),
+            per / TORCH_S_PER_IMAGE_N2
+        );
+        println!(
+            "RESULT {}",
+            serde_json::json!({"impl": "ott3r-burn", "model": a.preset, "device": a.device, "adapter": adapter, "dtype": precision, "views": n, "height": H, "width": W,
+                "s_per_pass": s, "images_per_s": 1.0 / per, "peak_rss_gib": rss, "peak_reserved_gib": dev, "tflops": gflops / 1e3, "repeats": repeats, "warmup": warmup})
+        );
     }
-    println!("'vs torch' = our s/image over torch's 20.0 s/image at N=2 (lower is better).");
+    println!("'vs torch' = our s/image over torch's 20.0 s/image at N=2 on the 2-core CPU (lower is better; meaningful for pi3 on `cpu` only).");
 }

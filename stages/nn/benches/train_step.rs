@@ -1,11 +1,14 @@
-//! Training-step time on the CPU: `cargo bench -p ott3r-nn --bench train_step`.
+//! Training-step time: `cargo bench -p ott3r-nn --bench train_step` (CPU by default).
 //!
 //! One optimizer step = forward + OTT3R loss + backward + host gradient read-back + clip +
 //! AdamW + parameter write-back ([`Trainer::step`]), on one sample of 4 views at 518x224
 //! (W x H, the OTT3R training resolution) with a fabricated teacher (a tilted plane seen by
 //! four cameras). Presets: `tiny` and `ott3r_base` by default; `OTT3R_BENCH_PRESETS=tiny,
 //! ott3r_small,ott3r_base` picks others, `OTT3R_BENCH_STEPS` the timed steps (default 3, after
-//! one untimed warm-up step), `OTT3R_BENCH_BF16=1` adds a bf16 row per preset.
+//! one untimed warm-up step), `OTT3R_BENCH_BF16=1` adds a bf16 row per preset, and
+//! `OTT3R_BENCH_DEVICES=wgpu` (a `--features wgpu` build; a comma list such as `wgpu:0,wgpu:1`
+//! trains data parallel, one sample per device and step) picks the devices (default `cpu`).
+//! Each row also prints a `RESULT {json}` line for scripts.
 //!
 //! Reports seconds per step (median), samples/s, the forward + loss share (timed separately
 //! on the same batch) and the process's peak resident memory (VmHWM, reset per preset).
@@ -60,8 +63,17 @@ fn main() {
         .unwrap_or_else(|_| vec!["tiny".into(), "ott3r_base".into()]);
     let steps: usize = std::env::var("OTT3R_BENCH_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(3);
     let bf16 = std::env::var("OTT3R_BENCH_BF16").is_ok_and(|v| v == "1");
-    let b = batch();
-    println!("training step, 1 sample x {N} views at {W}x{H}, CPU (burn flex), {} threads", std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let names: Vec<String> = std::env::var("OTT3R_BENCH_DEVICES").map(|s| s.split(',').map(|x| x.trim().to_string()).collect()).unwrap_or_else(|_| vec!["cpu".into()]);
+    let devices: Vec<Device> = names.iter().map(|n| ott3r_nn::device::device_from_name(n).unwrap_or_else(|e| panic!("{e}"))).collect();
+    // One sample per device and step (micro-batch i runs on replica i).
+    let micro: Vec<Batch> = vec![batch(); devices.len()];
+    let b = &micro[0];
+    println!(
+        "training step, {} sample(s) x {N} views at {W}x{H} per step, devices {names:?} ({}), {} CPU threads",
+        micro.len(),
+        devices.iter().map(ott3r_nn::device::describe).collect::<Vec<_>>().join("; "),
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    );
     println!("{:<12} {:>5} {:>12} {:>10} {:>9} {:>10} {:>10}", "preset", "dtype", "params", "s/step", "sample/s", "fwd+loss s", "peak GiB");
     for name in &presets {
         let cfg = Pi3Config::preset(name).unwrap_or_else(|| panic!("unknown preset `{name}`"));
@@ -72,22 +84,29 @@ fn main() {
         for dtype in dtypes {
             reset_peak();
             let mut t = Trainer::new(&cfg, TrainConfig { warmup_steps: 0, total_steps: 1000, ..TrainConfig::default() }, 1);
-            if dtype != DType::F32 {
-                t = t.place(&Placement { devices: vec![Device::flex()], dtype }).expect("placement");
+            if dtype != DType::F32 || names != ["cpu"] {
+                t = t.place(&Placement { devices: devices.clone(), dtype }).expect("placement");
             }
-            t.step(std::slice::from_ref(&b)).expect("warm-up step");
+            t.step(&micro).expect("warm-up step");
             let times: Vec<f64> = (0..steps)
                 .map(|_| {
                     let s = Instant::now();
-                    t.step(std::slice::from_ref(&b)).expect("step");
+                    t.step(&micro).expect("step");
                     s.elapsed().as_secs_f64()
                 })
                 .collect();
             let s = Instant::now();
-            t.eval_loss(&b).expect("forward");
+            t.eval_loss(b).expect("forward");
             let fwd = s.elapsed().as_secs_f64();
             let per = median(times);
-            println!("{name:<12} {:>5} {:>12} {per:>10.3} {:>9.2} {fwd:>10.3} {:>10.2}", format!("{dtype:?}").to_lowercase(), cfg.param_count(), 1.0 / per, peak_rss_gib());
+            let dt = format!("{dtype:?}").to_lowercase();
+            let device_gib = ott3r_nn::device::reserved_bytes(&devices[0]).map(|b| b as f64 / (1u64 << 30) as f64);
+            println!("{name:<12} {dt:>5} {:>12} {per:>10.3} {:>9.2} {fwd:>10.3} {:>10.2}", cfg.param_count(), micro.len() as f64 / per, peak_rss_gib());
+            println!(
+                "RESULT {}",
+                serde_json::json!({"bench": "train_step", "preset": name, "dtype": dt, "devices": names, "params": cfg.param_count(), "views": N, "height": H, "width": W,
+                    "s_per_step": per, "samples_per_s": micro.len() as f64 / per, "fwd_loss_s": fwd, "peak_rss_gib": peak_rss_gib(), "device0_reserved_gib": device_gib})
+            );
         }
     }
     println!("s/step: median of {steps} steps after one warm-up; fwd+loss: one no-grad forward and loss on the same batch.");

@@ -76,7 +76,7 @@ impl Attention {
         }
         let out = match scope {
             AttnScope::Frame => {
-                attention(q, k, v, None, None, AttentionModuleOptions::default()).swap_dims(1, 2)
+                bounded_attention(q, k, v).swap_dims(1, 2)
             }
             AttnScope::Global { views } => {
                 let bsz = bn / views;
@@ -86,14 +86,7 @@ impl Attention {
                         .swap_dims(1, 2)
                         .reshape([bsz, h, views * t, d])
                 };
-                attention(
-                    joint(q),
-                    joint(k),
-                    joint(v),
-                    None,
-                    None,
-                    AttentionModuleOptions::default(),
-                )
+                bounded_attention(joint(q), joint(k), joint(v))
                 .reshape([bsz, h, views, t, d])
                 .permute([0, 2, 3, 1, 4]) // [B, N, T, H, d]
                 .reshape([bn, t, h, d])
@@ -101,6 +94,58 @@ impl Attention {
         };
         self.proj.forward(out.reshape([bn, t, h * d]))
     }
+}
+
+/// The largest score matrix one attention call may imply, in bytes (f32 scores).
+///
+/// Backends with a fused attention kernel (burn `flex` on the CPU; cubecl's flash kernels on
+/// GPUs with cooperative-matrix support) never form the scores, but cubecl falls back to a
+/// kernel that materialises `[B, H, Lq, Lk]` where it has no flash kernel (e.g. Vulkan without
+/// cooperative matrices, lavapipe): pi3's global attention at N = 128 views would need 370 GB
+/// there, and one buffer over the device's limit (lavapipe: about 256 MB) fails at N = 8. So
+/// calls are split, first over the batch, then over query rows, into pieces whose scores fit
+/// this budget. Softmax is per query row, so the pieces give the same rows as one call.
+pub const ATTENTION_SCORE_BUDGET: usize = 128 << 20;
+
+/// `softmax(q·kᵀ/√d)·v` for `q [B, H, Lq, d]`, `k, v [B, H, Lk, d]`, in pieces of at most
+/// [`ATTENTION_SCORE_BUDGET`] bytes of scores (see there).
+pub fn bounded_attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
+    attention_within(q, k, v, ATTENTION_SCORE_BUDGET)
+}
+
+fn attention_within(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, budget: usize) -> Tensor<4> {
+    let [b, h, lq, _] = q.dims();
+    let lk = k.dims()[2];
+    let row_bytes = h * lk * 4;
+    let rows = (budget / row_bytes.max(1)).max(1);
+    let call = |q, k, v| attention(q, k, v, None, None, AttentionModuleOptions::default());
+    if b * lq <= rows {
+        return call(q, k, v);
+    }
+    let pieces: Vec<Tensor<4>> = if lq <= rows {
+        // Whole sequences, `rows / lq` batch items at a time.
+        let step = rows / lq;
+        (0..b)
+            .step_by(step)
+            .map(|i| {
+                let n = step.min(b - i);
+                call(q.clone().narrow(0, i, n), k.clone().narrow(0, i, n), v.clone().narrow(0, i, n))
+            })
+            .collect()
+    } else {
+        // One batch item at a time, `rows` query rows at a time, against all its keys.
+        (0..b)
+            .map(|i| {
+                let (qi, ki, vi) = (q.clone().narrow(0, i, 1), k.clone().narrow(0, i, 1), v.clone().narrow(0, i, 1));
+                let rows_out: Vec<Tensor<4>> = (0..lq)
+                    .step_by(rows)
+                    .map(|j| call(qi.clone().narrow(2, j, rows.min(lq - j)), ki.clone(), vi.clone()))
+                    .collect();
+                Tensor::cat(rows_out, 2)
+            })
+            .collect()
+    };
+    Tensor::cat(pieces, 0)
 }
 
 /// Pre-norm block: `x += ls1 ⊙ Attn(LN1(x))`, then `x += ls2 ⊙ MLP(LN2(x))`
@@ -151,5 +196,28 @@ impl Block {
         let x = x + scale(&self.ls1, a);
         let m = self.mlp.forward(self.norm2.forward(x.clone()));
         x + scale(&self.ls2, m)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::{Device, Distribution, Tensor};
+
+    use super::*;
+
+    /// Pieces over the batch and over query rows give what one call gives.
+    #[test]
+    fn split_attention_matches_one_call() {
+        let dev = Device::flex();
+        let r = |s: [usize; 4]| Tensor::<4>::random(s, Distribution::Normal(0.0, 1.0), &dev);
+        let (q, k, v) = (r([5, 2, 37, 8]), r([5, 2, 41, 8]), r([5, 2, 41, 8]));
+        let whole = attention_within(q.clone(), k.clone(), v.clone(), usize::MAX).into_data().to_vec::<f32>().unwrap();
+        let row = 2 * 41 * 4;
+        // 37 rows of 5 items: 2 items a piece (batch split), then 10 rows a piece (row split).
+        for budget in [2 * 37 * row, 10 * row, row] {
+            let split = attention_within(q.clone(), k.clone(), v.clone(), budget).into_data().to_vec::<f32>().unwrap();
+            let worst = whole.iter().zip(&split).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            assert!(worst <= 1e-6, "budget {budget}: max difference {worst}");
+        }
     }
 }

@@ -112,6 +112,50 @@ pub fn describe(device: &Device) -> String {
     format!("{device:?}")
 }
 
+/// Bytes the device's allocator holds now: live tensors plus the pages it keeps for reuse
+/// (burn's `bytes_reserved`, the figure comparable with PyTorch's `max_memory_reserved`). The
+/// runtime's own context (driver, shader caches) is not in it. `None` on the CPU backend,
+/// whose tensors live in the process heap: measure the resident set there.
+pub fn reserved_bytes(device: &Device) -> Option<u64> {
+    device.memory_pool_usage().map(|u| u.bytes_reserved)
+}
+
+/// The peak of [`reserved_bytes`] over a span of work, sampled on a thread every `period`
+/// and once more at [`PeakReserved::finish`]. Sampling goes through the device's stream, so a
+/// sample lands between operations; pools only grow inside a pass, so a pass's peak is caught
+/// at its end at the latest. Start it after `device.memory_cleanup()` to measure the span's own
+/// memory rather than what earlier work left cached.
+pub struct PeakReserved {
+    device: Device,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    sampler: std::thread::JoinHandle<u64>,
+}
+
+impl PeakReserved {
+    /// `None` where the device reports no allocator state (the CPU backend).
+    pub fn start(device: &Device, period: std::time::Duration) -> Option<Self> {
+        let first = reserved_bytes(device)?;
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (d, s) = (device.clone(), stop.clone());
+        let sampler = std::thread::spawn(move || {
+            let mut peak = first;
+            while !s.load(std::sync::atomic::Ordering::Relaxed) {
+                std::thread::sleep(period);
+                peak = peak.max(reserved_bytes(&d).unwrap_or(0));
+            }
+            peak
+        });
+        Some(Self { device: device.clone(), stop, sampler })
+    }
+
+    /// Stops sampling; the peak in bytes.
+    pub fn finish(self) -> u64 {
+        let last = reserved_bytes(&self.device).unwrap_or(0);
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.sampler.join().unwrap_or(0).max(last)
+    }
+}
+
 #[cfg(not(feature = "wgpu"))]
 fn open_wgpu(name: &str, _adapter: WgpuAdapter) -> Result<Device, String> {
     // parse_device_name refuses wgpu names in this build.
@@ -205,6 +249,30 @@ mod tests {
         assert_eq!(built_backends(), vec!["cpu"]);
         let e = device_from_name("wgpu").unwrap_err();
         assert!(e.contains("`wgpu` cargo feature") && e.contains("this build accepts `cpu`"), "{e}");
+    }
+
+    #[test]
+    fn the_cpu_backend_reports_no_device_pool() {
+        // Its tensors are process heap: benchmarks read the resident set there instead.
+        assert_eq!(reserved_bytes(&Device::flex()), None);
+        assert!(PeakReserved::start(&Device::flex(), std::time::Duration::from_millis(1)).is_none());
+    }
+
+    /// A GPU pool reports what a pass allocates (on lavapipe without a GPU; fails, rather than
+    /// skips, where no wgpu adapter opens, like the golden parity test).
+    #[cfg(feature = "wgpu")]
+    #[test]
+    fn a_wgpu_pool_reports_its_peak() {
+        use burn::tensor::{Tensor, TensorData};
+        let device = device_from_name("wgpu").expect("a wgpu adapter (lavapipe: apt-get install mesa-vulkan-drivers libvulkan1)");
+        device.memory_cleanup();
+        let peak = PeakReserved::start(&device, std::time::Duration::from_millis(1)).expect("wgpu reports its pool");
+        let n = 4 << 20; // 16 MiB of f32
+        let x = Tensor::<1>::from_data(TensorData::new(vec![1.0f32; n], [n]), &device);
+        let y = (x.clone() * 2.0 + x).sum();
+        assert_eq!(y.into_data().to_vec::<f32>().unwrap()[0], 3.0 * n as f32);
+        let bytes = peak.finish();
+        assert!(bytes >= 16 << 20, "peak reserved {bytes} B for a 16 MiB tensor");
     }
 
     #[cfg(feature = "wgpu")]

@@ -164,6 +164,22 @@ fn infer_writes_ply_colmap_depth_and_poses_that_agree() {
     let again = ott3r(d.path(), &args);
     assert!(again.status.success());
     assert!(stderr(&again).contains("nothing to do"), "{}", stderr(&again));
+
+    // The same student in bf16 (weights and activations; f32 outputs): the teacher reruns and
+    // its depths follow the f32 run's closely without being the same numbers.
+    let bf16: Vec<&str> = args.iter().copied().chain(["--precision", "bf16"]).collect();
+    ok(ott3r(d.path(), &bf16));
+    let store = Store::open(work.to_str().unwrap()).unwrap();
+    let low = views::from_table(&dataset(&store, "teacher", "views").read_all().unwrap()).unwrap();
+    assert_eq!(low.len(), teacher.len());
+    let mut rel: Vec<f64> = Vec::new();
+    for (a, b) in teacher.iter().zip(&low) {
+        assert_eq!((a.sample_id.as_str(), a.view), (b.sample_id.as_str(), b.view));
+        rel.extend(a.local_points.iter().zip(&b.local_points).map(|(p, q)| ((p[2] - q[2]) / p[2]).abs() as f64));
+    }
+    rel.sort_by(f64::total_cmp);
+    let median = rel[rel.len() / 2];
+    assert!(median > 0.0 && median < 0.02, "bf16 vs f32 depth, median relative difference {median}");
 }
 
 #[test]
@@ -177,6 +193,8 @@ fn infer_rejects_bad_arguments_by_name() {
     assert!(!o.status.success() && stderr(&o).contains("missing-dir"), "{}", stderr(&o));
     let o = ott3r(d.path(), &["infer", imgs.to_str().unwrap(), "-o", "out", "--model", "student", "--preset", "tiny", "--chunk", "4", "--overlap", "4"]);
     assert!(!o.status.success() && stderr(&o).contains("--overlap"), "{}", stderr(&o));
+    let o = ott3r(d.path(), &["infer", imgs.to_str().unwrap(), "-o", "out", "--model", "student", "--preset", "tiny", "--device", "tpu"]);
+    assert!(!o.status.success() && stderr(&o).contains("--device") && stderr(&o).contains("`tpu`"), "{}", stderr(&o));
 }
 
 /// Ground truth in chunks, chained by Sim3: the chain must find the identity, so every

@@ -1,0 +1,60 @@
+#!/usr/bin/env bash
+# Run ON THE GPU MACHINE (device tool), from the repository root, after prepare.sh here:
+#   run(command="bash tools/device-check/run.sh", carry=[".devkit"], timeout_s=560)
+# Every step has its own time cap, so the script ends inside the call's limit and always leaves
+# what it measured in $OUT: log.txt (everything), results.jsonl (the RESULT lines of both
+# implementations) and smi.csv (nvidia-smi's memory.used every 100 ms, both implementations).
+# Total caps: about 9 minutes (STEP_SCALE=0.5 halves them for a hurried rerun).
+set -uo pipefail
+cd "$(dirname "$0")/../.."
+OUT=${OUT:-/tmp/device-check-out}
+mkdir -p "$OUT"
+log=$OUT/log.txt
+exec > >(tee -a "$log") 2>&1
+scale=${STEP_SCALE:-1}
+cap() { python3 -c "print(int($1 * $scale))"; }
+step() { # step NAME SECONDS CMD...: run CMD under a time cap, keep its RESULT lines
+  local name=$1 secs; secs=$(cap "$2"); shift 2
+  echo "=== $name (cap ${secs}s) $(date +%T)"
+  local t0=$SECONDS
+  timeout -k 5 "$secs" "$@" 2>&1 | tee "$OUT/step.txt"
+  local rc=${PIPESTATUS[0]}
+  grep '^RESULT ' "$OUT/step.txt" | sed "s/^RESULT //" >>"$OUT/results.jsonl"
+  echo "=== $name: rc $rc, $((SECONDS - t0)) s"
+}
+
+# Binaries (built on the dev machine by prepare.sh) and the Vulkan loader.
+kit=.devkit
+[ -d $kit/bin ] || { echo "no $kit/bin: run tools/device-check/prepare.sh here and carry .devkit"; exit 2; }
+mkdir -p /tmp/kit && for f in $kit/bin/*.xz; do python3 -c "import lzma,sys; open(sys.argv[2],'wb').write(lzma.open(sys.argv[1]).read())" "$f" "/tmp/kit/$(basename "$f" .xz)"; done
+chmod +x /tmp/kit/*
+if ! ldconfig -p | grep -q libvulkan.so.1; then for f in $kit/gl/*.deb; do dpkg -x "$f" /; done; ldconfig; fi
+if [ -z "${VK_DRIVER_FILES:-}" ] && [ -f /usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json ]; then
+  export VK_DRIVER_FILES=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
+fi
+export OTT3R_GOLDEN=$PWD/tests/golden
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
+python3 -c "import torch; print('torch', torch.__version__, torch.cuda.get_device_name(0))"
+nvidia-smi --query-gpu=timestamp,memory.used --format=csv,noheader,nounits -lms 100 >"$OUT/smi.csv" &
+smi=$!
+
+# 1. Correctness on the real GPU: golden parity (f32, every output and intermediate within
+#    1e-5 x max|ref|) on every built backend (cpu and wgpu), the device-pool test, bf16.
+step parity 75 /tmp/kit/nn_suite golden_parity --nocapture
+step device_pool 15 /tmp/kit/nn_unit device::tests --nocapture
+
+# 2. Throughput at N = 20 (images/s) and memory at N = 32/64/128, ours (burn wgpu) then
+#    PyTorch (tools/torch_pi3, same network, SDPA kernels), f32 and bf16, 518x224, random weights.
+for dt in f32 bf16; do
+  step "ours $dt N=20" 55 /tmp/kit/pi3 --device wgpu --precision $dt --views 20 --repeats 3
+  step "torch $dt N=20" 35 python3 tools/torch_pi3/bench.py --device cuda --dtype $dt --views 20 --repeats 3
+  step "ours $dt N=32,64,128" 70 /tmp/kit/pi3 --device wgpu --precision $dt --views 32,64,128 --repeats 1
+  step "torch $dt N=32,64,128" 35 python3 tools/torch_pi3/bench.py --device cuda --dtype $dt --views 32,64,128 --repeats 1
+done
+
+# 3. One training step of the 102M student on the GPU (f32 and bf16), 4 views 518x224.
+OTT3R_BENCH_DEVICES=wgpu OTT3R_BENCH_PRESETS=ott3r_base OTT3R_BENCH_BF16=1 step "train step" 40 /tmp/kit/train_step
+
+kill $smi 2>/dev/null
+rm -f "$OUT/step.txt"
+echo "=== done $(date +%T); results: $OUT/results.jsonl"
