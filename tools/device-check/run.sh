@@ -40,15 +40,23 @@ smi=$!
 
 # 1. Correctness on the real GPU: golden parity (f32, every output and intermediate within
 #    1e-5 x max|ref|) on every built backend (cpu and wgpu), the device-pool test, bf16.
-step parity 75 /tmp/kit/nn_suite golden_parity --nocapture
+step parity 60 /tmp/kit/nn_suite golden_parity --nocapture
 step device_pool 15 /tmp/kit/nn_unit device::tests --nocapture
 
 # 2. Throughput at N = 20 (images/s) and memory at N = 32/64/128, ours (burn wgpu) then
 #    PyTorch (tools/torch_pi3, same network, SDPA kernels), f32 and bf16, 518x224, random weights.
+# Vulkan drivers may store bf16 without computing in it (burn then refuses it): ours falls
+# back to f16, the other half-precision type, and says so in the log.
+ours_half=bf16
+if ! timeout 30 /tmp/kit/pi3 --device wgpu --precision bf16 --preset tiny --views 1 --repeats 1 --warmup 0 >/dev/null 2>&1; then
+  ours_half=f16
+  echo "=== wgpu refuses bf16 here: ours runs f16 where torch runs bf16"
+fi
 for dt in f32 bf16; do
-  step "ours $dt N=20" 55 /tmp/kit/pi3 --device wgpu --precision $dt --views 20 --repeats 3
+  odt=$dt; [ $dt = bf16 ] && odt=$ours_half
+  step "ours $odt N=20" 55 /tmp/kit/pi3 --device wgpu --precision $odt --views 20 --repeats 3
   step "torch $dt N=20" 35 python3 tools/torch_pi3/bench.py --device cuda --dtype $dt --views 20 --repeats 3
-  step "ours $dt N=32,64,128" 70 /tmp/kit/pi3 --device wgpu --precision $dt --views 32,64,128 --repeats 1
+  step "ours $odt N=32,64,128" 70 /tmp/kit/pi3 --device wgpu --precision $odt --views 32,64,128 --repeats 1
   step "torch $dt N=32,64,128" 35 python3 tools/torch_pi3/bench.py --device cuda --dtype $dt --views 32,64,128 --repeats 1
 done
 
