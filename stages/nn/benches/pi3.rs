@@ -23,6 +23,11 @@
 
 mod memory;
 
+// The allocator `ott3r` runs with (large tensor buffers reused, not mapped afresh per op);
+// `--alloc system` measures without it.
+#[global_allocator]
+static ALLOC: ott3r_nn::alloc::ReuseLarge = ott3r_nn::alloc::ReuseLarge;
+
 use std::time::{Duration, Instant};
 
 use burn::tensor::{DType, Tensor, TensorData};
@@ -42,6 +47,7 @@ struct Args {
     repeats: Option<usize>,
     warmup: Option<usize>,
     views: Vec<usize>,
+    alloc: &'static str,
 }
 
 fn views_list(s: &str) -> Option<Vec<usize>> {
@@ -50,9 +56,9 @@ fn views_list(s: &str) -> Option<Vec<usize>> {
 }
 
 fn args() -> Args {
-    let usage = "usage: pi3 [--device NAME] [--precision f32|bf16|f16] [--views 2,8] [--repeats K] [--warmup K] [--preset pi3|ott3r_base|ott3r_small|tiny] [--tiny]";
+    let usage = "usage: pi3 [--device NAME] [--precision f32|bf16|f16] [--views 2,8] [--repeats K] [--warmup K] [--preset pi3|ott3r_base|ott3r_small|tiny] [--alloc reuse|system] [--tiny]";
     let env_views = std::env::var("OTT3R_BENCH_VIEWS").ok().map(|s| views_list(&s).unwrap_or_else(|| fail(&format!("OTT3R_BENCH_VIEWS=`{s}`: expected e.g. 2,8"))));
-    let mut a = Args { device: "cpu".into(), precision: ("f32", DType::F32), tiny: false, preset: "pi3".into(), repeats: None, warmup: None, views: env_views.unwrap_or_else(|| vec![2, 8]) };
+    let mut a = Args { device: "cpu".into(), precision: ("f32", DType::F32), tiny: false, preset: "pi3".into(), repeats: None, warmup: None, views: env_views.unwrap_or_else(|| vec![2, 8]), alloc: "reuse" };
     let mut it = std::env::args().skip(1);
     let count = |v: Option<String>, min: usize| v.and_then(|v| v.parse().ok()).filter(|&n| n >= min).unwrap_or_else(|| fail(usage));
     while let Some(arg) = it.next() {
@@ -73,6 +79,13 @@ fn args() -> Args {
             "--views" => a.views = it.next().as_deref().and_then(views_list).unwrap_or_else(|| fail(usage)),
             "--repeats" => a.repeats = Some(count(it.next(), 1)),
             "--warmup" => a.warmup = Some(count(it.next(), 0)),
+            "--alloc" => {
+                a.alloc = match it.next().as_deref() {
+                    Some("reuse") => "reuse",
+                    Some("system") => "system",
+                    _ => fail(usage),
+                }
+            }
             other => fail(&format!("unknown argument `{other}`; {usage}")),
         }
     }
@@ -129,6 +142,9 @@ fn noise(len: usize) -> Vec<f32> {
 
 fn main() {
     let a = args();
+    if a.alloc == "system" && !ott3r_nn::alloc::disable() {
+        fail("--alloc system: a large block was already allocated");
+    }
     let device = ott3r_nn::device::device_from_name(&a.device).unwrap_or_else(|e| fail(&e));
     let (precision, dtype) = a.precision;
     if !device.supports_dtype(dtype) {
@@ -146,6 +162,7 @@ fn main() {
     let model = Pi3::build(&cfg, &mut ParamBuilder::fresh(&device).with_dtype(dtype));
     let adapter = ott3r_nn::device::describe(&device);
     println!("{} ({} parameters, random weights), {W}x{H}, {precision}, device `{}` ({adapter})", a.preset, cfg.param_count(), a.device);
+    println!("allocator: {}", if a.alloc == "system" { "system (glibc malloc)" } else { "ott3r_nn::alloc::ReuseLarge" });
     println!("per N: {warmup} untimed warm-up pass(es), then the median of {repeats} timed pass(es)");
     let input = |n: usize| Tensor::<5>::from_data(TensorData::new(noise(n * 3 * H * W), [1, n, 3, H, W]), (&device, dtype));
     // Materialises the parameters (and, on the CPU, the thread pool); not timed.
@@ -206,7 +223,7 @@ fn main() {
         println!(
             "RESULT {}",
             serde_json::json!({"impl": "ott3r-burn", "model": a.preset, "device": a.device, "adapter": adapter, "dtype": precision, "views": n, "height": H, "width": W,
-                "s_per_pass": s, "images_per_s": 1.0 / per, "peak_rss_gib": rss, "peak_reserved_gib": dev, "tflops": gflops / 1e3, "repeats": repeats, "warmup": warmup})
+                "alloc": a.alloc, "s_per_pass": s, "images_per_s": 1.0 / per, "peak_rss_gib": rss, "peak_reserved_gib": dev, "tflops": gflops / 1e3, "repeats": repeats, "warmup": warmup})
         );
     }
     println!("'vs torch' = our s/image over torch's 20.0 s/image at N=2 on the 2-core CPU (lower is better; meaningful for pi3 on `cpu` only).");

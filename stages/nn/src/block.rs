@@ -109,7 +109,12 @@ pub const ATTENTION_SCORE_BUDGET: usize = 128 << 20;
 
 /// `softmax(q·kᵀ/√d)·v` for `q [B, H, Lq, d]`, `k, v [B, H, Lk, d]`, in pieces of at most
 /// [`ATTENTION_SCORE_BUDGET`] bytes of scores (see there).
+///
+/// CPU f32 inference takes [`crate::cpu::attention`], whose memory is bounded by construction.
 pub fn bounded_attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
+    if crate::cpu::applies(&q) {
+        return crate::cpu::attention::attention(q, k, v);
+    }
     attention_within(q, k, v, ATTENTION_SCORE_BUDGET)
 }
 
@@ -211,11 +216,11 @@ mod tests {
         let dev = Device::flex();
         let r = |s: [usize; 4]| Tensor::<4>::random(s, Distribution::Normal(0.0, 1.0), &dev);
         let (q, k, v) = (r([5, 2, 37, 8]), r([5, 2, 41, 8]), r([5, 2, 41, 8]));
-        let whole = attention_within(q.clone(), k.clone(), v.clone(), usize::MAX).into_data().to_vec::<f32>().unwrap();
+        let whole = attention_within(q.clone(), k.clone(), v.clone(), usize::MAX).into_data().try_to_vec::<f32>().unwrap();
         let row = 2 * 41 * 4;
         // 37 rows of 5 items: 2 items a piece (batch split), then 10 rows a piece (row split).
         for budget in [2 * 37 * row, 10 * row, row] {
-            let split = attention_within(q.clone(), k.clone(), v.clone(), budget).into_data().to_vec::<f32>().unwrap();
+            let split = attention_within(q.clone(), k.clone(), v.clone(), budget).into_data().try_to_vec::<f32>().unwrap();
             let worst = whole.iter().zip(&split).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
             assert!(worst <= 1e-6, "budget {budget}: max difference {worst}");
         }

@@ -62,6 +62,9 @@ impl Mlp {
     }
 
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        self.fc2.forward(gelu(self.fc1.forward(x)))
+        let h = self.fc1.forward(x);
+        // burn flex's GELU is scalar and single-threaded (crate::cpu::gelu).
+        let h = if crate::cpu::applies(&h) { crate::cpu::gelu::gelu(h) } else { gelu(h) };
+        self.fc2.forward(h)
     }
 }

@@ -8,8 +8,10 @@
 //! type parameter), so every module here works on any enabled backend, including autodiff
 //! (`device.autodiff()`), without generics. The crate enables only the `flex` CPU backend.
 
+pub mod alloc;
 pub mod block;
 pub mod config;
+pub mod cpu;
 pub mod decoder;
 pub mod device;
 pub mod encoder;

@@ -1,0 +1,93 @@
+//! CPU kernels for inference in f32, where burn flex's generic ones leave most of the time on
+//! the table (measured: `cargo bench -p ott3r-nn --bench kernels`): attention
+//! ([`attention::attention`]) and GELU ([`gelu::gelu`]).
+//!
+//! They work on the tensors' host data and return new tensors, so they have no backward pass:
+//! [`applies`] keeps them to the flex device without autodiff (training keeps burn's ops) and
+//! to f32 (other precisions keep burn's). Loops are written in eight independent lanes and
+//! compiled a second time for AVX2 + FMA, taken where the CPU has them.
+
+pub mod attention;
+pub mod gelu;
+
+use burn::tensor::{DType, Device, Tensor, TensorData};
+
+/// Lanes of the vectorised loops (eight f32 in an AVX2 register).
+pub(crate) const LANES: usize = 8;
+
+/// Whether the kernels here serve a tensor: on burn flex, without autodiff, in f32.
+pub fn applies<const D: usize>(x: &Tensor<D>) -> bool {
+    let dev = x.device();
+    dev == Device::flex() && !dev.is_autodiff() && x.dtype() == DType::F32
+}
+
+/// Whether this CPU runs the AVX2 + FMA versions.
+pub(crate) fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+pub(crate) fn f32s(d: &TensorData) -> &[f32] {
+    d.as_slice::<f32>().expect("CPU kernel inputs are f32 (checked by `applies`)")
+}
+
+/// `e^x` for `x` in [−87, 88] within about 2 ulp; 0 below −87, where `e^x` < 2e-38 (f32's
+/// subnormals are not worth their cost here).
+///
+/// `e^x = 2^n · e^r` with `n = round(x / ln 2)`, `r = x − n·ln 2 ∈ [−ln2/2, ln2/2]` (ln 2
+/// split in two parts so `r` is exact in f32), and `e^r` from its Taylor series to r⁷ (the
+/// next term is below 5e-9 of the result). Branch-free, so loops over it vectorise.
+#[inline(always)]
+pub(crate) fn exp_f32(x: f32) -> f32 {
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let below = x < -87.0;
+    let x = if below { -87.0 } else { x };
+    let n = (x * LOG2_E + 0.5).floor();
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let mut p = 1.0 / 5040.0;
+    for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        p = p * r + c;
+    }
+    // 2^n for n in [−126, 127]: the exponent field alone.
+    let two_n = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    if below { 0.0 } else { p * two_n }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_exponential_is_within_two_ulp() {
+        let mut worst = 0f64;
+        let mut x = -87.0f32;
+        while x <= 88.0 {
+            let (ours, exact) = (exp_f32(x) as f64, (x as f64).exp());
+            worst = worst.max(((ours - exact) / exact).abs());
+            x += 1e-3;
+        }
+        assert!(worst < 2.5e-7, "worst relative error {worst:e}");
+        assert_eq!(exp_f32(0.0), 1.0);
+        assert_eq!(exp_f32(-87.5), 0.0);
+        assert_eq!(exp_f32(-1e4), 0.0);
+        assert!(exp_f32(f32::NAN).is_nan(), "NaN stays NaN");
+    }
+
+    #[test]
+    fn serves_only_cpu_f32_inference() {
+        let dev = Device::flex();
+        let q = Tensor::<4>::zeros([1, 1, 2, 2], &dev);
+        assert!(applies(&q));
+        assert!(!applies(&q.clone().cast(DType::F16)));
+        #[cfg(feature = "autodiff")]
+        assert!(!applies(&Tensor::<4>::zeros([1, 1, 2, 2], &dev.clone().autodiff())));
+    }
+}
