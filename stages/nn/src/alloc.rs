@@ -32,26 +32,20 @@ const PAGE: usize = 4096;
 pub struct ReuseLarge;
 
 static ENABLED: AtomicBool = AtomicBool::new(true);
-/// Set once the first block is mapped: from then on, turning reuse off would send mapped
-/// blocks to the system allocator's `free`.
-static MAPPED_ANY: AtomicBool = AtomicBool::new(false);
 static REUSED: AtomicUsize = AtomicUsize::new(0);
+/// Fresh mappings so far; once it is not 0, turning reuse off would send mapped blocks to the
+/// system allocator's `free`.
 static MAPPED: AtomicUsize = AtomicUsize::new(0);
 
 /// Send every request to the system allocator from now on (baselines). Refused (returns
 /// false) once a large block has been mapped, whose `free` would then go to the wrong
 /// allocator; there is no way back, since the system's large blocks must not come here.
 pub fn disable() -> bool {
-    if MAPPED_ANY.load(Ordering::SeqCst) {
+    if MAPPED.load(Ordering::SeqCst) > 0 {
         return false;
     }
     ENABLED.store(false, Ordering::SeqCst);
     true
-}
-
-/// Whether large blocks are served by [`ReuseLarge`] (true unless [`disable`]d).
-pub fn enabled() -> bool {
-    ENABLED.load(Ordering::Relaxed)
 }
 
 /// How many large requests were served from kept blocks and how many needed a fresh mapping.
@@ -92,35 +86,23 @@ impl Kept {
         Some(ptr as *mut u8)
     }
 
-    /// Keep a block, unmapping the oldest ones while the kept bytes or slots would overflow.
-    /// Returns blocks to unmap (at most one per call beyond the first: the caller unmaps them
-    /// outside the lock).
-    fn keep(&mut self, class: usize, ptr: *mut u8, evicted: &mut [(usize, usize); 4]) -> usize {
+    /// Keep a block, unmapping the oldest ones while the kept bytes or slots would overflow
+    /// (rare: only when more than 2 GiB or 256 blocks are free at once). A block larger than
+    /// the whole bound is unmapped at once.
+    fn keep(&mut self, class: usize, ptr: *mut u8) {
         if class > CACHE_BYTES {
-            evicted[0] = (class, ptr as usize);
-            return 1;
+            return unsafe { unmap(ptr, class) };
         }
-        let mut n = 0;
-        while (self.len == SLOTS || self.bytes + class > CACHE_BYTES) && n < evicted.len() {
-            evicted[n] = self.blocks[0];
-            self.bytes -= self.blocks[0].0;
+        while self.len == SLOTS || self.bytes + class > CACHE_BYTES {
+            let (oldest, p) = self.blocks[0];
+            unsafe { unmap(p as *mut u8, oldest) };
+            self.bytes -= oldest;
             self.blocks.copy_within(1..self.len, 0);
             self.len -= 1;
-            n += 1;
-        }
-        if self.len == SLOTS || self.bytes + class > CACHE_BYTES {
-            // Still full after four evictions: unmap this one instead.
-            if n < evicted.len() {
-                evicted[n] = (class, ptr as usize);
-                return n + 1;
-            }
-            unsafe { unmap(ptr, class) };
-            return n;
         }
         self.blocks[self.len] = (class, ptr as usize);
         self.len += 1;
         self.bytes += class;
-        n
     }
 }
 
@@ -131,8 +113,7 @@ unsafe fn map(bytes: usize) -> *mut u8 {
     if p == libc::MAP_FAILED {
         return std::ptr::null_mut();
     }
-    MAPPED_ANY.store(true, Ordering::SeqCst);
-    MAPPED.fetch_add(1, Ordering::Relaxed);
+    MAPPED.fetch_add(1, Ordering::SeqCst);
     p as *mut u8
 }
 
@@ -179,12 +160,7 @@ unsafe impl GlobalAlloc for ReuseLarge {
         if !is_large(&layout) {
             return unsafe { System.dealloc(ptr, layout) };
         }
-        let class = size_class(layout.size());
-        let mut evicted = [(0, 0); 4];
-        let n = kept().keep(class, ptr, &mut evicted);
-        for &(bytes, p) in &evicted[..n] {
-            unsafe { unmap(p as *mut u8, bytes) };
-        }
+        kept().keep(size_class(layout.size()), ptr);
     }
 
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
@@ -264,16 +240,12 @@ mod tests {
     #[test]
     fn the_kept_bytes_stay_bounded() {
         let mut k = Kept { blocks: [(0, 0); SLOTS], len: 0, bytes: 0 };
-        let mut ev = [(0, 0); 4];
         let class = 1 << 30;
         unsafe {
             for _ in 0..3 {
                 let p = map(class);
                 assert!(!p.is_null());
-                let n = k.keep(class, p, &mut ev);
-                for &(b, q) in &ev[..n] {
-                    unmap(q as *mut u8, b);
-                }
+                k.keep(class, p);
                 assert!(k.bytes <= CACHE_BYTES);
             }
             assert_eq!(k.len, 2, "two 1 GiB blocks fit the 2 GiB bound, the oldest went");

@@ -112,28 +112,30 @@ unsafe fn softmax_numerators_avx2(row: &mut [f32]) -> f32 {
 #[inline(always)]
 fn softmax_numerators_body(row: &mut [f32]) -> f32 {
     let mut lane_max = [f32::NEG_INFINITY; LANES];
-    let (chunks, tail) = row.split_at_mut(row.len() / LANES * LANES);
-    for c in chunks.chunks_exact(LANES) {
+    for c in row.chunks_exact(LANES) {
         for (m, &x) in lane_max.iter_mut().zip(c) {
             // NaN scores are kept by the exponential below, not by the max.
             *m = if x > *m { x } else { *m };
         }
     }
     let mut max = lane_max.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    for &x in tail.iter() {
+    for &x in &row[row.len() / LANES * LANES..] {
         max = max.max(x);
     }
+    // A plain loop for the exponentials: the loop vectoriser handles it reliably, where
+    // exponentials spread over the eight lane accumulators below were left scalar.
+    for x in row.iter_mut() {
+        *x = exp_f32(*x - max);
+    }
     let mut lane_sum = [0f32; LANES];
-    for c in chunks.chunks_exact_mut(LANES) {
-        for (s, x) in lane_sum.iter_mut().zip(c) {
-            *x = exp_f32(*x - max);
-            *s += *x;
+    for c in row.chunks_exact(LANES) {
+        for (s, &x) in lane_sum.iter_mut().zip(c) {
+            *s += x;
         }
     }
     let mut sum: f32 = lane_sum.iter().sum();
-    for x in tail.iter_mut() {
-        *x = exp_f32(*x - max);
-        sum += *x;
+    for &x in &row[row.len() / LANES * LANES..] {
+        sum += x;
     }
     sum.recip()
 }
