@@ -18,6 +18,7 @@ use std::time::Instant;
 
 use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema};
+use ott3r_nn::memory::{self, Resident};
 use pipeline::dataset::Table;
 use pipeline::stage::{ExternalFile, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
 use schemars::JsonSchema;
@@ -118,19 +119,6 @@ impl TypedStage for Bench {
     }
 }
 
-/// A `/proc/self/status` memory line (`VmHWM`: peak resident set, `VmRSS`: current) in MiB.
-fn status_mib(key: &str) -> f64 {
-    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    s.lines()
-        .find_map(|l| l.strip_prefix(key).and_then(|r| r.strip_prefix(':')))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        .map_or(f64::NAN, |kb| kb / 1024.0)
-}
-
-fn reset_peak() {
-    let _ = std::fs::write("/proc/self/clear_refs", "5");
-}
-
 impl Stage for Bench {
     fn outputs(&self) -> Vec<OutputDecl> {
         vec![OutputDecl::new("latency", "one row per view count: median seconds per pass, per view, peak resident memory")]
@@ -166,22 +154,11 @@ impl Stage for Bench {
                 std::hint::black_box(&out);
                 Ok(t.elapsed().as_secs_f64())
             };
-            reset_peak();
-            let base = status_mib("VmRSS");
-            device.memory_cleanup();
-            // Sampled over the untimed warm-up only (sampling goes through the device's
-            // stream); each timed pass adds one reading at its end.
-            let sampler = ott3r_nn::device::PeakReserved::start(&device, std::time::Duration::from_millis(5));
-            pass()?; // warm-up: allocator, thread pool and shader cache settle; not timed
-            let mut device_peak = sampler.map(|s| s.finish());
-            let mut times = Vec::with_capacity(self.p.repeats);
-            for _ in 0..self.p.repeats {
-                times.push(pass()?);
-                device_peak = device_peak.max(ott3r_nn::device::reserved_bytes(&device));
-            }
-            times.sort_by(f64::total_cmp);
-            let median = times[times.len() / 2];
-            let peak = status_mib("VmHWM");
+            memory::reset_peak();
+            let base = memory::resident_mib(Resident::Now);
+            // One untimed warm-up pass: allocator, thread pool and shader cache settle.
+            let (median, device_peak) = ott3r_nn::device::time_passes(&device, 1, self.p.repeats, pass)?;
+            let peak = memory::resident_mib(Resident::Peak);
             let device_mib = device_peak.map(|b| b as f64 / (1024.0 * 1024.0));
             tracing::info!("bench `{}`: N = {n}: {median:.3} s per pass ({:.1} ms per view), peak RSS {peak:.0} MiB, device {}", ctx.stage, 1e3 * median / n as f64, device_mib.map_or("-".into(), |m| format!("{m:.0} MiB")));
             rows.push((n, median, peak, base, device_mib));

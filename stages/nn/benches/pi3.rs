@@ -21,14 +21,12 @@
 //! pi3_tiny model on its golden input instead (`golden_root()/pi3_tiny`).
 //! E.g. `cargo bench -p ott3r-nn --features wgpu --bench pi3 -- --device wgpu --precision bf16 --views 20,32,64,128 --repeats 3`.
 
-mod memory;
-
 // The allocator `ott3r` runs with (large tensor buffers reused, not mapped afresh per op);
 // `--alloc system` measures without it.
 #[global_allocator]
 static ALLOC: ott3r_nn::alloc::ReuseLarge = ott3r_nn::alloc::ReuseLarge;
 
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use burn::tensor::{DType, Tensor, TensorData};
 use ott3r_nn::{ParamBuilder, Pi3, Pi3Config};
@@ -37,7 +35,11 @@ const W: usize = 518;
 const H: usize = 224;
 const TORCH_S_PER_IMAGE_N2: f64 = 20.0;
 
-use memory::{peak_rss_gib, reset_peak};
+use ott3r_nn::memory::{reset_peak, resident_gib, Resident};
+
+fn peak_rss_gib() -> f64 {
+    resident_gib(Resident::Peak)
+}
 
 struct Args {
     device: String,
@@ -182,27 +184,12 @@ fn main() {
             t.elapsed().as_secs_f64()
         };
         reset_peak();
-        device.memory_cleanup();
-        // The pool is sampled over the untimed passes (sampling goes through the device's
-        // stream); every timed pass adds one reading at its end.
-        let sampler = ott3r_nn::device::PeakReserved::start(&device, Duration::from_millis(5));
         let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            for _ in 0..warmup {
-                pass();
-            }
-            let mut peak = sampler.map(|s| s.finish());
-            let mut times: Vec<f64> = (0..repeats)
-                .map(|_| {
-                    let s = pass();
-                    peak = peak.max(ott3r_nn::device::reserved_bytes(&device));
-                    s
-                })
-                .collect();
-            times.sort_by(f64::total_cmp);
-            (times[times.len() / 2], peak)
+            ott3r_nn::device::time_passes(&device, warmup, repeats, || Ok::<_, std::convert::Infallible>(pass()))
         }));
         let (s, device_peak) = match run {
-            Ok(r) => r,
+            Ok(Ok(r)) => r,
+            Ok(Err(never)) => match never {},
             Err(e) => {
                 let msg = e.downcast_ref::<String>().cloned().or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default();
                 println!("{n:>4} failed: {msg}");

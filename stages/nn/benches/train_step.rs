@@ -13,8 +13,6 @@
 //! Reports seconds per step (median), samples/s, the forward + loss share (timed separately
 //! on the same batch) and the process's peak resident memory (VmHWM, reset per preset).
 
-mod memory;
-
 use std::time::Instant;
 
 use burn::tensor::{DType, Device};
@@ -25,7 +23,11 @@ const W: usize = 518;
 const H: usize = 224;
 const N: usize = 4;
 
-use memory::{peak_rss_gib, reset_peak};
+use ott3r_nn::memory::{reset_peak, resident_gib, Resident};
+
+fn peak_rss_gib() -> f64 {
+    resident_gib(Resident::Peak)
+}
 
 /// Four views of the plane z = 2 + 0.3 x (camera 0 frame), cameras shifted along x.
 fn batch() -> Batch {

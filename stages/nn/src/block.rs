@@ -111,19 +111,49 @@ pub const ATTENTION_SCORE_BUDGET: usize = 128 << 20;
 /// [`ATTENTION_SCORE_BUDGET`] bytes of scores (see there).
 ///
 /// CPU f32 inference takes [`crate::cpu::attention`], whose memory is bounded by construction.
+/// f32 on a GPU takes [`exact_attention`]: cubecl's flash kernels run their tile matmuls on
+/// f16 fragments whatever the tensors' dtype (burn-cubecl 0.22.1, `attention/tune.rs`), so an
+/// f32 model would get f16-rounded attention (about 1e-3 relative) wherever the autotuner
+/// picks them, i.e. on every GPU with f16 cooperative matrices. bf16 / f16 keep burn's fused op,
+/// whose fragments are no coarser than the data.
 pub fn bounded_attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
     if crate::cpu::applies(&q) {
         return crate::cpu::attention::attention(q, k, v);
     }
-    attention_within(q, k, v, ATTENTION_SCORE_BUDGET)
+    if needs_exact_attention(&q) {
+        return attention_within(q, k, v, ATTENTION_SCORE_BUDGET, exact_attention);
+    }
+    let fused = |q, k, v| attention(q, k, v, None, None, AttentionModuleOptions::default());
+    attention_within(q, k, v, ATTENTION_SCORE_BUDGET, fused)
 }
 
-fn attention_within(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, budget: usize) -> Tensor<4> {
+/// Whether burn's fused attention could round this f32 tensor's attention to f16: an f32
+/// tensor off the CPU, outside autodiff (burn's autodiff already composes attention from
+/// matmul and softmax: `burn-autodiff` 0.22.1 `attention` calls `attention_fallback`).
+fn needs_exact_attention(q: &Tensor<4>) -> bool {
+    let dev = q.device();
+    q.dtype() == burn::tensor::DType::F32 && dev != burn::tensor::Device::flex() && !dev.is_autodiff()
+}
+
+/// `softmax(q·kᵀ/√d)·v` from matmul and softmax in the tensors' own dtype; the scores are
+/// formed in full, so callers bound them ([`attention_within`]).
+pub fn exact_attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
+    let scale = (q.dims()[3] as f64).sqrt().recip();
+    let scores = q.matmul(k.swap_dims(2, 3)) * scale;
+    burn::tensor::activation::softmax(scores, 3).matmul(v)
+}
+
+fn attention_within(
+    q: Tensor<4>,
+    k: Tensor<4>,
+    v: Tensor<4>,
+    budget: usize,
+    call: impl Fn(Tensor<4>, Tensor<4>, Tensor<4>) -> Tensor<4>,
+) -> Tensor<4> {
     let [b, h, lq, _] = q.dims();
     let lk = k.dims()[2];
     let row_bytes = h * lk * 4;
     let rows = (budget / row_bytes.max(1)).max(1);
-    let call = |q, k, v| attention(q, k, v, None, None, AttentionModuleOptions::default());
     if b * lq <= rows {
         return call(q, k, v);
     }
@@ -206,7 +236,7 @@ impl Block {
 
 #[cfg(test)]
 mod tests {
-    use burn::tensor::{Device, Distribution, Tensor};
+    use burn::tensor::{DType, Device, Distribution, Tensor};
 
     use super::*;
 
@@ -216,13 +246,48 @@ mod tests {
         let dev = Device::flex();
         let r = |s: [usize; 4]| Tensor::<4>::random(s, Distribution::Normal(0.0, 1.0), &dev);
         let (q, k, v) = (r([5, 2, 37, 8]), r([5, 2, 41, 8]), r([5, 2, 41, 8]));
-        let whole = attention_within(q.clone(), k.clone(), v.clone(), usize::MAX).into_data().try_to_vec::<f32>().unwrap();
+        let fused = |q, k, v| attention(q, k, v, None, None, AttentionModuleOptions::default());
+        let whole = attention_within(q.clone(), k.clone(), v.clone(), usize::MAX, fused).into_data().try_to_vec::<f32>().unwrap();
         let row = 2 * 41 * 4;
         // 37 rows of 5 items: 2 items a piece (batch split), then 10 rows a piece (row split).
         for budget in [2 * 37 * row, 10 * row, row] {
-            let split = attention_within(q.clone(), k.clone(), v.clone(), budget).into_data().try_to_vec::<f32>().unwrap();
+            let split = attention_within(q.clone(), k.clone(), v.clone(), budget, fused).into_data().try_to_vec::<f32>().unwrap();
             let worst = whole.iter().zip(&split).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
             assert!(worst <= 1e-6, "budget {budget}: max difference {worst}");
+            let exact = attention_within(q.clone(), k.clone(), v.clone(), budget, exact_attention).into_data().try_to_vec::<f32>().unwrap();
+            let worst = whole.iter().zip(&exact).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            assert!(worst <= 1e-5, "budget {budget}: composed attention differs by {worst}");
         }
+    }
+
+    /// The composed attention is what the GPU's f32 path runs: large scores (softmax must
+    /// subtract the row max) and f64 against an f64 reference written out in loops.
+    #[test]
+    fn exact_attention_matches_the_definition() {
+        let dev = Device::flex();
+        let (lq, lk, d) = (5, 7, 4);
+        let r = |s: [usize; 4], sd| Tensor::<4>::random(s, Distribution::Normal(0.0, sd), (&dev, DType::F64));
+        let (q, k, v) = (r([1, 1, lq, d], 6.0), r([1, 1, lk, d], 6.0), r([1, 1, lk, d], 1.0));
+        let got = exact_attention(q.clone(), k.clone(), v.clone()).into_data().try_to_vec::<f64>().unwrap();
+        let [q, k, v] = [q, k, v].map(|t| t.into_data().try_to_vec::<f64>().unwrap());
+        for i in 0..lq {
+            let s: Vec<f64> = (0..lk).map(|j| (0..d).map(|c| q[i * d + c] * k[j * d + c]).sum::<f64>() / (d as f64).sqrt()).collect();
+            let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
+            let z: f64 = e.iter().sum();
+            for c in 0..d {
+                let want = (0..lk).map(|j| e[j] / z * v[j * d + c]).sum::<f64>();
+                assert!((got[i * d + c] - want).abs() < 1e-12, "row {i} col {c}: {} vs {want}", got[i * d + c]);
+            }
+        }
+    }
+
+    /// Which attention a tensor gets: the flex CPU never takes the composed path (it has
+    /// [`crate::cpu::attention`] for f32 inference and burn's exact kernel otherwise).
+    #[test]
+    fn only_f32_off_the_cpu_needs_the_composed_attention() {
+        let q = Tensor::<4>::zeros([1, 1, 2, 4], &Device::flex());
+        assert!(!needs_exact_attention(&q));
+        assert!(!needs_exact_attention(&q.clone().cast(DType::BF16)));
     }
 }

@@ -156,6 +156,28 @@ impl PeakReserved {
     }
 }
 
+/// Runs `warmup` untimed passes, then `repeats` timed ones, and returns the median of the
+/// timed seconds (each pass reports its own) with the device pool's peak over all of them
+/// (`None` on the CPU backend). Cached pool pages are released first, so the peak is the
+/// passes' own; the pool is sampled every 5 ms over the untimed passes and read after each
+/// timed one, so that sampling, which goes through the device's stream, stays out of the
+/// timings. The first error of a pass ends the run.
+pub fn time_passes<E>(device: &Device, warmup: usize, repeats: usize, mut pass: impl FnMut() -> Result<f64, E>) -> Result<(f64, Option<u64>), E> {
+    assert!(repeats > 0, "at least one timed pass");
+    device.memory_cleanup();
+    let sampler = PeakReserved::start(device, std::time::Duration::from_millis(5));
+    let untimed = (0..warmup).try_for_each(|_| pass().map(drop));
+    let mut peak = sampler.map(PeakReserved::finish);
+    untimed?;
+    let mut times = Vec::with_capacity(repeats);
+    for _ in 0..repeats {
+        times.push(pass()?);
+        peak = peak.max(reserved_bytes(device));
+    }
+    times.sort_by(f64::total_cmp);
+    Ok((times[times.len() / 2], peak))
+}
+
 #[cfg(not(feature = "wgpu"))]
 fn open_wgpu(name: &str, _adapter: WgpuAdapter) -> Result<Device, String> {
     // parse_device_name refuses wgpu names in this build.

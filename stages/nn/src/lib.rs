@@ -20,6 +20,7 @@ pub mod heads;
 pub mod host;
 pub mod layers;
 pub mod loss;
+pub mod memory;
 pub mod model;
 pub mod pos_embed;
 pub mod probe;

@@ -4,8 +4,8 @@
 //! tile and runs its online softmax one score at a time with the C library's scalar `expf`:
 //! on pi3 at 518x224 it took about a quarter of a pass for a tenth of the FLOPs. Here each
 //! task takes one head and a block of query rows, forms that block's scores against all keys
-//! (one gemm call, at most [`SCORE_BLOCK`] floats, so they stay in L2), exponentiates them
-//! with a polynomial the compiler vectorises (AVX2 + FMA where the CPU has them), and
+//! (one gemm call, at most [`SCORE_BLOCK`] floats, so they stay in cache), exponentiates them
+//! with a polynomial on eight lanes (AVX2 + FMA where the CPU has them), and
 //! multiplies by v (one more gemm call). Blocks of all heads run in parallel on rayon.
 //!
 //! Used by [`crate::block::bounded_attention`] where [`super::applies`].
@@ -13,9 +13,12 @@
 use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 
-use super::{exp_f32, LANES};
+use super::exp_f32;
 
-/// Most scores one block forms (1 MiB of f32).
+/// Most scores one block forms (1 MiB of f32). Every block packs all of its head's keys
+/// again for gemm, so small blocks cost more than they gain from cache: on the 2-core dev
+/// machine (512 KiB L2 per core) 2^16 scores per block were 1.0-1.4x slower than 2^18 at pi3's
+/// shapes, and 2^19 no faster (kernels bench).
 pub const SCORE_BLOCK: usize = 1 << 18;
 
 /// `softmax(q·kᵀ/√d)·v` for `q [B, H, Lq, d]`, `k [B, H, Lk, d]`, `v [B, H, Lk, dv]`.
@@ -97,45 +100,19 @@ fn softmax_numerators(row: &mut [f32]) -> f32 {
     #[cfg(target_arch = "x86_64")]
     if super::has_avx2_fma() {
         // SAFETY: the CPU has the features the function is compiled for.
-        return unsafe { softmax_numerators_avx2(row) };
+        return unsafe { super::avx2::softmax_numerators(row) };
     }
-    softmax_numerators_body(row)
+    softmax_numerators_portable(row)
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn softmax_numerators_avx2(row: &mut [f32]) -> f32 {
-    softmax_numerators_body(row)
-}
-
-/// Written in eight independent lanes so that the loops vectorise without reassociation.
-#[inline(always)]
-fn softmax_numerators_body(row: &mut [f32]) -> f32 {
-    let mut lane_max = [f32::NEG_INFINITY; LANES];
-    for c in row.chunks_exact(LANES) {
-        for (m, &x) in lane_max.iter_mut().zip(c) {
-            // NaN scores are kept by the exponential below, not by the max.
-            *m = if x > *m { x } else { *m };
-        }
-    }
-    let mut max = lane_max.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    for &x in &row[row.len() / LANES * LANES..] {
-        max = max.max(x);
-    }
-    // A plain loop for the exponentials: the loop vectoriser handles it reliably, where
-    // exponentials spread over the eight lane accumulators below were left scalar.
+/// The form for CPUs without AVX2 + FMA (and the reference for the tests).
+fn softmax_numerators_portable(row: &mut [f32]) -> f32 {
+    // NaN scores are skipped by the max (`>` is false) and kept by the exponential.
+    let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| if x > m { x } else { m });
+    let mut sum = 0f32;
     for x in row.iter_mut() {
         *x = exp_f32(*x - max);
-    }
-    let mut lane_sum = [0f32; LANES];
-    for c in row.chunks_exact(LANES) {
-        for (s, &x) in lane_sum.iter_mut().zip(c) {
-            *s += x;
-        }
-    }
-    let mut sum: f32 = lane_sum.iter().sum();
-    for &x in &row[row.len() / LANES * LANES..] {
-        sum += x;
+        sum += *x;
     }
     sum.recip()
 }
@@ -148,6 +125,32 @@ mod tests {
 
     use super::super::applies;
     use super::*;
+
+    /// The AVX2 form against the portable one, on rows whose lengths are not multiples of
+    /// the lanes, with NaN skipped by the max and kept by its own exponential.
+    #[test]
+    fn both_softmax_forms_agree() {
+        let mut seed = 7u64;
+        let mut next = || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 60.0
+        };
+        for len in [1, 7, 8, 15, 16, 17, 33, 1000] {
+            let row: Vec<f32> = (0..len).map(|_| next()).collect();
+            let (mut a, mut b) = (row.clone(), row.clone());
+            let (sa, sb) = (softmax_numerators(&mut a), softmax_numerators_portable(&mut b));
+            assert!((sa - sb).abs() <= 1e-6 * sb.abs(), "len {len}: 1/sum {sa} vs {sb}");
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() <= 4e-7 * y.abs().max(f32::MIN_POSITIVE), "len {len}: {x} vs {y}");
+            }
+        }
+        let mut r = vec![1.0f32; 19];
+        r[3] = f32::NAN;
+        r[17] = f32::NAN;
+        let inv = softmax_numerators(&mut r);
+        assert!(inv.is_nan() && r[3].is_nan() && r[17].is_nan());
+        assert_eq!(r[0], 1.0, "the max skips NaN: the other scores are exp(0)");
+    }
 
     /// Against burn's op, on shapes whose rows and keys are not multiples of the blocks or
     /// lanes, with large scores (softmax must subtract the row max) and blocks split over

@@ -27,19 +27,8 @@ fn gelu_slice(c: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if super::has_avx2_fma() {
         // SAFETY: the CPU has the features the function is compiled for.
-        return unsafe { gelu_slice_avx2(c) };
+        return unsafe { super::avx2::gelu(c) };
     }
-    gelu_body(c)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn gelu_slice_avx2(c: &mut [f32]) {
-    gelu_body(c)
-}
-
-#[inline(always)]
-fn gelu_body(c: &mut [f32]) {
     for x in c {
         *x = gelu_one(*x);
     }
@@ -74,21 +63,30 @@ mod tests {
     #[test]
     fn gelu_is_accurate_relative_to_each_value() {
         let exact = |x: f64| 0.5 * x * erfc_f64(-x / std::f64::consts::SQRT_2);
-        let mut worst = 0f64;
-        let mut x = -12.0f32;
-        while x < 12.0 {
-            let e = exact(x as f64);
-            if e != 0.0 {
-                let z2 = (x as f64).powi(2) / 2.0;
-                worst = worst.max(((gelu_one(x) as f64 - e) / e).abs() / (1.0 + z2));
+        let xs: Vec<f32> = (0..).map(|i| -12.0 + i as f32 * 1.3e-3).take_while(|&x| x < 12.0).collect();
+        // The portable form and the one this CPU runs (the AVX2 form where it has it).
+        let mut sliced = xs.clone();
+        gelu_slice(&mut sliced);
+        for (form, got) in [("portable", xs.iter().map(|&x| gelu_one(x)).collect::<Vec<_>>()), ("gelu_slice", sliced)] {
+            let mut worst = 0f64;
+            for (&x, &g) in xs.iter().zip(&got) {
+                let e = exact(x as f64);
+                if e != 0.0 {
+                    let z2 = (x as f64).powi(2) / 2.0;
+                    worst = worst.max(((g as f64 - e) / e).abs() / (1.0 + z2));
+                }
             }
-            x += 1.3e-3;
+            assert!(worst < 5e-7, "{form}: worst relative error over (1 + z²): {worst:e}");
         }
-        assert!(worst < 5e-7, "worst relative error over (1 + z²): {worst:e}");
-        assert_eq!(gelu_one(0.0), 0.0);
-        assert!(gelu_one(f32::NAN).is_nan());
-        assert_eq!(gelu_one(100.0), 100.0);
-        assert_eq!(gelu_one(-100.0), -0.0);
+        let mut special = [0.0, f32::NAN, 100.0, -100.0, 0.0, 0.0, 0.0, 0.0, f32::NAN];
+        gelu_slice(&mut special);
+        for got in [[gelu_one(0.0), gelu_one(f32::NAN), gelu_one(100.0), gelu_one(-100.0)], [special[0], special[1], special[2], special[3]]] {
+            assert_eq!(got[0], 0.0);
+            assert!(got[1].is_nan());
+            assert_eq!(got[2], 100.0);
+            assert_eq!(got[3], -0.0);
+        }
+        assert!(special[8].is_nan(), "the scalar tail keeps NaN too");
     }
 
     /// erfc in f64 by its continued fraction (x > 2) or series (below): a reference with

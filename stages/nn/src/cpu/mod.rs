@@ -4,16 +4,15 @@
 //!
 //! They work on the tensors' host data and return new tensors, so they have no backward pass:
 //! [`applies`] keeps them to the flex device without autodiff (training keeps burn's ops) and
-//! to f32 (other precisions keep burn's). Loops are written in eight independent lanes and
-//! compiled a second time for AVX2 + FMA, taken where the CPU has them.
+//! to f32 (other precisions keep burn's). The inner loops have a portable form and an AVX2 +
+//! FMA form in intrinsics ([`avx2`]), taken where the CPU has them.
 
 pub mod attention;
+#[cfg(target_arch = "x86_64")]
+mod avx2;
 pub mod gelu;
 
 use burn::tensor::{DType, Device, Tensor, TensorData};
-
-/// Lanes of the vectorised loops (eight f32 in an AVX2 register).
-pub(crate) const LANES: usize = 8;
 
 /// Whether the kernels here serve a tensor: on burn flex, without autodiff, in f32.
 pub fn applies<const D: usize>(x: &Tensor<D>) -> bool {
