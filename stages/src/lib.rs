@@ -58,5 +58,10 @@ pub fn registry() -> Registry {
 
 /// The command line with [`registry`]; exit code 2 on error.
 pub fn main() -> std::process::ExitCode {
+    // First: `system` must be applied before anything large is allocated.
+    if let Err(e) = ott3r_nn::alloc::configure_from_env() {
+        eprintln!("error: {e}");
+        return std::process::ExitCode::from(2);
+    }
     pipeline::cli::main_with::<cli::Extra>(registry(), cli::dispatch)
 }

@@ -8,12 +8,17 @@
 //! one untimed warm-up step), `OTT3R_BENCH_BF16=1` adds a bf16 row per preset, and
 //! `OTT3R_BENCH_DEVICES=wgpu` (a `--features wgpu` build; a comma list such as `wgpu:0,wgpu:1`
 //! trains data parallel, one sample per device and step) picks the devices (default `cpu`).
-//! Each row also prints a `RESULT {json}` line for scripts.
+//! Each row also prints a `RESULT {json}` line for scripts. `OTT3R_ALLOC=system` runs on the
+//! system allocator instead of `ott3r`'s ([`ott3r_nn::alloc::ReuseLarge`]).
 //!
 //! Reports seconds per step (median), samples/s, the forward + loss share (timed separately
 //! on the same batch) and the process's peak resident memory (VmHWM, reset per preset).
 
 use std::time::Instant;
+
+// The allocator `ott3r` trains with; `OTT3R_ALLOC=system` measures without it.
+#[global_allocator]
+static ALLOC: ott3r_nn::alloc::ReuseLarge = ott3r_nn::alloc::ReuseLarge;
 
 use burn::tensor::{DType, Device};
 use ott3r_nn::train::{Batch, Placement, TrainConfig, Trainer};
@@ -60,6 +65,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() {
+    let alloc = ott3r_nn::alloc::configure_from_env().unwrap_or_else(|e| panic!("{e}"));
     let presets: Vec<String> = std::env::var("OTT3R_BENCH_PRESETS")
         .map(|s| s.split(',').map(|x| x.trim().to_string()).collect())
         .unwrap_or_else(|_| vec!["tiny".into(), "ott3r_base".into()]);
@@ -71,7 +77,7 @@ fn main() {
     let micro: Vec<Batch> = vec![batch(); devices.len()];
     let b = &micro[0];
     println!(
-        "training step, {} sample(s) x {N} views at {W}x{H} per step, devices {names:?} ({}), {} CPU threads",
+        "training step, {} sample(s) x {N} views at {W}x{H} per step, devices {names:?} ({}), {} CPU threads, allocator {alloc}",
         micro.len(),
         devices.iter().map(ott3r_nn::device::describe).collect::<Vec<_>>().join("; "),
         std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -107,7 +113,7 @@ fn main() {
             println!(
                 "RESULT {}",
                 serde_json::json!({"bench": "train_step", "preset": name, "dtype": dt, "devices": names, "params": cfg.param_count(), "views": N, "height": H, "width": W,
-                    "s_per_step": per, "samples_per_s": micro.len() as f64 / per, "fwd_loss_s": fwd, "peak_rss_gib": peak_rss_gib(), "device0_reserved_gib": device_gib})
+                    "alloc": alloc, "s_per_step": per, "samples_per_s": micro.len() as f64 / per, "fwd_loss_s": fwd, "peak_rss_gib": peak_rss_gib(), "device0_reserved_gib": device_gib})
             );
         }
     }

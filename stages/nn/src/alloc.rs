@@ -12,8 +12,11 @@
 //! Blocks of at least [`LARGE`] bytes are mapped with `mmap` in size classes eight to an
 //! octave (at most 12.5% rounding), kept on free at most [`CACHE_BYTES`] in all (the oldest
 //! unmapped first) and handed out again to any request of the same class. Everything smaller
-//! goes to the system allocator untouched. [`disable`] before the first large allocation sends
-//! every request to the system allocator, for baselines.
+//! goes to the system allocator, whose own thresholds are fixed when the first block is mapped
+//! (see `settle_system_heap`: left to adapt, glibc kept giving its heap back and faulting it in
+//! again, since it no longer sees large blocks freed). [`disable`] before the first large
+//! allocation sends every request to the system allocator, for baselines (`OTT3R_ALLOC=system`,
+//! [`configure_from_env`]).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -46,6 +49,26 @@ pub fn disable() -> bool {
     }
     ENABLED.store(false, Ordering::SeqCst);
     true
+}
+
+/// Applies `OTT3R_ALLOC` (`reuse`, the default, or `system`: every request to the system
+/// allocator) and returns the choice's name; call it first thing in `main`, before anything
+/// large is allocated. An unknown value is an error naming it.
+pub fn configure_from_env() -> Result<&'static str, String> {
+    match choice(std::env::var("OTT3R_ALLOC"))? {
+        "system" if !disable() => Err("OTT3R_ALLOC=system: large blocks were already allocated; set it before the program starts".into()),
+        name => Ok(name),
+    }
+}
+
+/// `reuse` or `system` from the variable's value.
+fn choice(var: Result<String, std::env::VarError>) -> Result<&'static str, String> {
+    match var.as_deref() {
+        Err(std::env::VarError::NotPresent) | Ok("" | "reuse") => Ok("reuse"),
+        Ok("system") => Ok("system"),
+        Ok(other) => Err(format!("OTT3R_ALLOC=`{other}`: expected `system` or `reuse`")),
+        Err(e) => Err(format!("OTT3R_ALLOC: {e}")),
+    }
 }
 
 /// How many large requests were served from kept blocks and how many needed a fresh mapping.
@@ -113,8 +136,34 @@ unsafe fn map(bytes: usize) -> *mut u8 {
     if p == libc::MAP_FAILED {
         return std::ptr::null_mut();
     }
-    MAPPED.fetch_add(1, Ordering::SeqCst);
+    if MAPPED.fetch_add(1, Ordering::SeqCst) == 0 {
+        settle_system_heap();
+    }
     p as *mut u8
+}
+
+/// Free heap glibc keeps at the top of an arena before it gives pages back (`M_TRIM_THRESHOLD`).
+pub const SYSTEM_TRIM: usize = 16 << 20;
+
+/// Fixes glibc's thresholds for the requests it still serves (those below [`LARGE`]), once,
+/// when the first large block is mapped.
+///
+/// glibc adapts its thresholds to what it sees freed: freeing a chunk it had mapped raises
+/// its mmap threshold to that chunk's size and its trim threshold to twice that. Here it never
+/// sees a large block, so both stay near their 128 KiB defaults, and glibc gave the top of its
+/// heaps back to the kernel and took it again, faulting the pages in afresh, all through
+/// training: the demo's tiny student (100 steps at 112x84) made 2809 `brk` calls and 245,000
+/// page faults, against 838 and 90,000 with glibc alone. So: everything below [`LARGE`] from
+/// the heaps (no mapping per request), and up to [`SYSTEM_TRIM`] of free heap kept; then the
+/// same run made 413 `brk` calls and 40,000 page faults (64 MiB kept: no fewer).
+fn settle_system_heap() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    unsafe {
+        // SAFETY: mallopt only sets glibc's parameters (under its own lock); it allocates
+        // nothing, so it cannot re-enter this allocator.
+        libc::mallopt(libc::M_MMAP_THRESHOLD, LARGE as libc::c_int);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, SYSTEM_TRIM as libc::c_int);
+    }
 }
 
 unsafe fn unmap(ptr: *mut u8, bytes: usize) {
@@ -186,6 +235,17 @@ unsafe impl GlobalAlloc for ReuseLarge {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_choice_is_reuse_by_default_and_unknown_values_are_named() {
+        use std::env::VarError;
+        assert_eq!(choice(Err(VarError::NotPresent)), Ok("reuse"));
+        assert_eq!(choice(Ok(String::new())), Ok("reuse"));
+        assert_eq!(choice(Ok("reuse".into())), Ok("reuse"));
+        assert_eq!(choice(Ok("system".into())), Ok("system"));
+        let e = choice(Ok("jemalloc".into())).unwrap_err();
+        assert!(e.contains("`jemalloc`") && e.contains("system"), "{e}");
+    }
 
     #[test]
     fn size_classes_round_up_by_at_most_an_eighth() {

@@ -180,3 +180,15 @@ fn a_failing_command_names_stage_and_part_and_keeps_committed_parts() {
     let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
     assert!(st.contains("2 of 3 parts committed"), "{st}");
 }
+
+/// `OTT3R_ALLOC` picks the allocator: `system` runs, an unknown value is refused by name with
+/// exit status 2 before anything runs.
+#[test]
+fn the_allocator_variable_is_checked() {
+    let (d, _) = recipe_dir(CHAIN);
+    let bad = ott3r_env(d.path(), &["run", "r.yaml"], &[("OTT3R_ALLOC", "jemalloc")]);
+    assert_eq!(bad.status.code(), Some(2), "{}", stderr(&bad));
+    assert!(stderr(&bad).contains("OTT3R_ALLOC=`jemalloc`"), "{}", stderr(&bad));
+    assert!(!d.path().join("work").exists(), "nothing ran");
+    ok(ott3r_env(d.path(), &["run", "r.yaml"], &[("OTT3R_ALLOC", "system")]));
+}
