@@ -488,6 +488,7 @@ impl<'p, 'r> Engine<'p, 'r> {
             store: &self.store,
             inputs: &inputs,
             progress: &self.progress,
+            force: opts.force,
         };
         let n_parts = guard(name, None, || st.stage.plan(&ctx))?;
         let listed: HashMap<String, ObjectInfo> =

@@ -113,6 +113,9 @@ pub struct StageContext<'a> {
     pub store: &'a Store,
     pub inputs: &'a IndexMap<String, Input>,
     pub progress: &'a Progress,
+    /// `run --force`: the user asked for a recomputation, so a stage that resumes from state
+    /// of its own (the `train` stage's checkpoints) must start afresh.
+    pub force: bool,
 }
 
 impl StageContext<'_> {

@@ -10,7 +10,7 @@
 //! Checkpoints (weights, optimizer state, step) go to `<stage>/_work/checkpoints/<fingerprint>/`
 //! every `checkpoint_every` steps; a killed run resumes from the newest one of the same
 //! fingerprint, and because the data order depends only on (seed, step) the resumed loss
-//! curve continues the interrupted one. Outputs: `log` (one row per step: lr, every loss
+//! curve continues the interrupted one. `run --force` removes them and starts from step 0. Outputs: `log` (one row per step: lr, every loss
 //! term, gradient norm, samples/s, and validation terms every `val_every` steps) and the
 //! artifacts `student.safetensors` + `student.json` (the model config).
 
@@ -346,6 +346,12 @@ impl Stage for Train {
             .store
             .local_path(&ckpt_root)
             .unwrap_or_else(|| std::env::temp_dir().join("ott3r-checkpoints").join(&ckpt_root));
+        // `--force` means recompute: the checkpoints of this configuration may come from an
+        // older binary (the fingerprint covers the recipe and inputs, not the code).
+        if ctx.force && local_root.exists() {
+            std::fs::remove_dir_all(&local_root).map_err(|e| err(format!("--force: removing the checkpoints `{}`: {e}", local_root.display())))?;
+            tracing::info!("train `{}`: forced, starting from step 0 (checkpoints removed)", ctx.stage);
+        }
         // Resume from the newest checkpoint of this exact configuration.
         let latest = std::fs::read_to_string(local_root.join("LATEST")).ok().map(|s| s.trim().to_string());
         let mut trainer = match &latest {

@@ -58,6 +58,13 @@ fn train_logs_every_step_writes_the_student_and_resumes_exactly() {
     let second = ok(run(d.path(), &args(&work, &["query", log_sql, "--format", "csv"])));
     assert_eq!(second, first, "the resumed run gives the same log");
 
+    // `--force` recomputes: it does not resume from the checkpoints (they could come from an
+    // older binary), and it trains the same 6 steps to the same log.
+    let o = run(d.path(), &args(&work, &["run", "--only", "train", "--force"]));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("forced, starting from step 0") && !stderr(&o).contains("resuming"), "{}", stderr(&o));
+    assert_eq!(ok(run(d.path(), &args(&work, &["query", log_sql, "--format", "csv"]))), first, "the forced run gives the same log");
+
     // A filtered subset of the cache, without rewriting it: `where:` narrows the training
     // samples to one scene; the cache stage is not rerun.
     let q = ok(run(d.path(), &args(&work, &["query", "SELECT scene, count(DISTINCT sample_id) AS n FROM cache WHERE split = 'train' GROUP BY scene ORDER BY scene", "--format", "csv"])));
