@@ -40,7 +40,7 @@ smi=$!
 
 # 1. Correctness on the real GPU: golden parity (f32, every output and intermediate within
 #    1e-5 x max|ref|) on every built backend (cpu and wgpu), the device-pool test, bf16.
-step parity 60 /tmp/kit/nn_suite golden_parity --nocapture
+step parity 45 /tmp/kit/nn_suite golden_parity --nocapture
 step device_pool 15 /tmp/kit/nn_unit device::tests --nocapture
 
 # 2. Throughput at N = 20 (images/s) and memory at N = 32/64/128, ours (burn wgpu) then
@@ -52,11 +52,14 @@ if ! timeout 30 /tmp/kit/pi3 --device wgpu --precision bf16 --preset tiny --view
   ours_half=f16
   echo "=== wgpu refuses bf16 here: ours runs f16 where torch runs bf16"
 fi
+# f32 attention is composed from matmul + softmax on GPUs (cubecl's flash kernels would round it
+# to f16), so ours in f32 at N = 128 does 18 global layers of ~2,900 score pieces: a longer cap.
 for dt in f32 bf16; do
   odt=$dt; [ $dt = bf16 ] && odt=$ours_half
+  big=70; [ $dt = f32 ] && big=100
   step "ours $odt N=20" 55 /tmp/kit/pi3 --device wgpu --precision $odt --views 20 --repeats 3
   step "torch $dt N=20" 35 python3 tools/torch_pi3/bench.py --device cuda --dtype $dt --views 20 --repeats 3
-  step "ours $odt N=32,64,128" 70 /tmp/kit/pi3 --device wgpu --precision $odt --views 32,64,128 --repeats 1
+  step "ours $odt N=32,64,128" $big /tmp/kit/pi3 --device wgpu --precision $odt --views 32,64,128 --repeats 1
   step "torch $dt N=32,64,128" 35 python3 tools/torch_pi3/bench.py --device cuda --dtype $dt --views 32,64,128 --repeats 1
 done
 
