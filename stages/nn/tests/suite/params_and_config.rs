@@ -197,6 +197,6 @@ fn tiny_student_forward_shapes() {
     assert_eq!(out.local_points.dims(), [1, 2, 42, 98, 3]);
     assert_eq!(out.conf.dims(), [1, 2, 42, 98, 1]);
     assert_eq!(out.camera_poses.dims(), [1, 2, 4, 4]);
-    let v: Vec<f32> = out.local_points.to_data().to_vec().unwrap();
+    let v: Vec<f32> = out.local_points.to_data().try_to_vec().unwrap();
     assert!(v.iter().all(|x| x.is_finite()));
 }
