@@ -44,6 +44,9 @@ pub enum Dtype {
     F64,
     I64,
     I32,
+    /// One byte per element, non-zero = true.
+    Bool,
+    U8,
 }
 
 impl Dtype {
@@ -55,6 +58,8 @@ impl Dtype {
             "F64" => Self::F64,
             "I64" => Self::I64,
             "I32" => Self::I32,
+            "BOOL" => Self::Bool,
+            "U8" => Self::U8,
             _ => return None,
         })
     }
@@ -62,6 +67,7 @@ impl Dtype {
     /// Bytes per element.
     pub fn size(self) -> usize {
         match self {
+            Self::Bool | Self::U8 => 1,
             Self::F16 | Self::BF16 => 2,
             Self::F32 | Self::I32 => 4,
             Self::F64 | Self::I64 => 8,
@@ -76,6 +82,8 @@ impl Dtype {
             Self::F64 => "F64",
             Self::I64 => "I64",
             Self::I32 => "I32",
+            Self::Bool => "BOOL",
+            Self::U8 => "U8",
         }
     }
 }
@@ -133,6 +141,7 @@ impl RawTensor {
                 .chunks_exact(4)
                 .map(|c| i32::from_le_bytes(c.try_into().unwrap()) as f64)
                 .collect(),
+            Dtype::Bool | Dtype::U8 => b.iter().map(|&x| f64::from(x)).collect(),
             _ => self.to_f32().into_iter().map(f64::from).collect(),
         }
     }
@@ -148,6 +157,8 @@ impl RawTensor {
 pub struct SafeTensors {
     pub path: PathBuf,
     pub tensors: BTreeMap<String, RawTensor>,
+    /// The `__metadata__` map (values that are not strings kept as JSON text).
+    pub metadata: BTreeMap<String, String>,
 }
 
 impl SafeTensors {
@@ -192,8 +203,12 @@ impl SafeTensors {
             .ok_or_else(|| corrupt("header is not a JSON object".into()))?;
         let body_len = data.len() - body_start;
         let mut tensors = BTreeMap::new();
+        let mut metadata = BTreeMap::new();
         for (name, info) in obj {
             if name == "__metadata__" {
+                for (k, v) in info.as_object().into_iter().flatten() {
+                    metadata.insert(k.clone(), v.as_str().map_or_else(|| v.to_string(), str::to_owned));
+                }
                 continue;
             }
             let bad = |what: &str| corrupt(format!("tensor `{name}`: {what}"));
@@ -227,14 +242,17 @@ impl SafeTensors {
                     "data_offsets [{b}, {e}] exceed the data section ({body_len} bytes): file truncated?"
                 )));
             }
-            let numel: usize = shape.iter().product();
-            if e - b != numel * dtype.size() {
+            // Checked: a crafted shape must not wrap around to the stored byte count.
+            let need = shape
+                .iter()
+                .try_fold(dtype.size(), |a, &d| a.checked_mul(d))
+                .ok_or_else(|| bad(&format!("shape {shape:?} of {} overflows", dtype.name())))?;
+            if e - b != need {
                 return Err(bad(&format!(
-                    "{} bytes stored but shape {:?} of {} needs {}",
+                    "{} bytes stored but shape {:?} of {} needs {need}",
                     e - b,
                     shape,
                     dtype.name(),
-                    numel * dtype.size()
                 )));
             }
             tensors.insert(
@@ -247,7 +265,7 @@ impl SafeTensors {
                 },
             );
         }
-        Ok(Self { path, tensors })
+        Ok(Self { path, tensors, metadata })
     }
 
     /// Look up one tensor by name.
