@@ -35,11 +35,7 @@ const W: usize = 518;
 const H: usize = 224;
 const TORCH_S_PER_IMAGE_N2: f64 = 20.0;
 
-use ott3r_nn::memory::{reset_peak, resident_gib, Resident};
-
-fn peak_rss_gib() -> f64 {
-    resident_gib(Resident::Peak)
-}
+use ott3r_nn::memory::{reset_peak, resident_gib, Resident::Peak};
 
 struct Args {
     device: String,
@@ -170,7 +166,7 @@ fn main() {
     // Materialises the parameters (and, on the CPU, the thread pool); not timed.
     let t = Instant::now();
     let _ = model.forward(input(1)).camera_poses.to_data();
-    println!("warm-up (parameter init + 1 view): {:.1} s, peak RSS {:.2} GiB", t.elapsed().as_secs_f64(), peak_rss_gib());
+    println!("warm-up (parameter init + 1 view): {:.1} s, peak RSS {:.2} GiB", t.elapsed().as_secs_f64(), resident_gib(Peak));
     println!("{:>4} {:>10} {:>10} {:>9} {:>10} {:>12} {:>10} {:>14}", "N", "s/pass", "s/image", "images/s", "peak RSS", "device GiB", "GFLOP/s", "vs torch N=2");
     for n in a.views.iter().copied() {
         let x = input(n);
@@ -199,7 +195,7 @@ fn main() {
         };
         let per = s / n as f64;
         let gflops = cfg.forward_flops(n, H, W) / s / 1e9;
-        let rss = peak_rss_gib();
+        let rss = resident_gib(Peak);
         let dev = device_peak.map(gib);
         println!(
             "{n:>4} {s:>10.3} {per:>10.3} {:>9.2} {rss:>10.2} {:>12} {gflops:>10.1} {:>13.2}x",

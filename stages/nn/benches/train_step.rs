@@ -28,11 +28,7 @@ const W: usize = 518;
 const H: usize = 224;
 const N: usize = 4;
 
-use ott3r_nn::memory::{reset_peak, resident_gib, Resident};
-
-fn peak_rss_gib() -> f64 {
-    resident_gib(Resident::Peak)
-}
+use ott3r_nn::memory::{reset_peak, resident_gib, Resident::Peak};
 
 /// Four views of the plane z = 2 + 0.3 x (camera 0 frame), cameras shifted along x.
 fn batch() -> Batch {
@@ -109,11 +105,11 @@ fn main() {
             let per = median(times);
             let dt = format!("{dtype:?}").to_lowercase();
             let device_gib = ott3r_nn::device::reserved_bytes(&devices[0]).map(|b| b as f64 / (1u64 << 30) as f64);
-            println!("{name:<12} {dt:>5} {:>12} {per:>10.3} {:>9.2} {fwd:>10.3} {:>10.2}", cfg.param_count(), micro.len() as f64 / per, peak_rss_gib());
+            println!("{name:<12} {dt:>5} {:>12} {per:>10.3} {:>9.2} {fwd:>10.3} {:>10.2}", cfg.param_count(), micro.len() as f64 / per, resident_gib(Peak));
             println!(
                 "RESULT {}",
                 serde_json::json!({"bench": "train_step", "preset": name, "dtype": dt, "devices": names, "params": cfg.param_count(), "views": N, "height": H, "width": W,
-                    "alloc": alloc, "s_per_step": per, "samples_per_s": micro.len() as f64 / per, "fwd_loss_s": fwd, "peak_rss_gib": peak_rss_gib(), "device0_reserved_gib": device_gib})
+                    "alloc": alloc, "s_per_step": per, "samples_per_s": micro.len() as f64 / per, "fwd_loss_s": fwd, "peak_rss_gib": resident_gib(Peak), "device0_reserved_gib": device_gib})
             );
         }
     }

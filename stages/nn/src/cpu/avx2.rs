@@ -9,23 +9,22 @@
 
 use std::arch::x86_64::*;
 
-use super::exp_f32;
+use super::gelu::ERFC_CHEBYSHEV;
+use super::{exp_f32, EXP_LN2_HI, EXP_LN2_LO, EXP_TAYLOR};
 
 /// `e^x` on eight lanes, the algorithm of [`exp_f32`]: 0 below −87, NaN kept; for
 /// `x ≤ 88` (softmax and GELU only pass arguments ≤ 1.3).
 #[inline]
 #[target_feature(enable = "avx2,fma")]
 pub(crate) fn exp8(x: __m256) -> __m256 {
-    const LN2_HI: f32 = 0.693_145_75;
-    const LN2_LO: f32 = 1.428_606_8e-6;
     let below = _mm256_cmp_ps::<_CMP_LT_OQ>(x, _mm256_set1_ps(-87.0));
     // `max` returns its second operand when either is NaN: a NaN argument stays NaN.
     let x = _mm256_max_ps(_mm256_set1_ps(-87.0), x);
     let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E)));
-    let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_HI), x);
-    let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_LO), r);
-    let mut p = _mm256_set1_ps(1.0 / 5040.0);
-    for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+    let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(EXP_LN2_HI), x);
+    let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(EXP_LN2_LO), r);
+    let mut p = _mm256_set1_ps(EXP_TAYLOR[0]);
+    for &c in &EXP_TAYLOR[1..] {
         p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
     }
     // 2^n from the exponent field; n ∈ [−126, 127] (a NaN's lanes give 1.0 here, and p is NaN).
@@ -89,7 +88,6 @@ pub(crate) fn softmax_numerators(row: &mut [f32]) -> f32 {
 /// GELU `½·x·erfc(−x/√2)` in place, the algorithm of [`super::gelu::gelu_one`].
 #[target_feature(enable = "avx2,fma")]
 pub(crate) fn gelu(c: &mut [f32]) {
-    const P: [f32; 10] = [0.170_872_77, -0.822_152_23, 1.488_515_87, -1.135_203_98, 0.278_868_07, -0.186_288_06, 0.096_784_18, 0.374_091_96, 1.000_023_68, -1.265_512_23];
     let (body, tail) = c.split_at_mut(c.len() / 8 * 8);
     let sign = _mm256_set1_ps(-0.0);
     let one = _mm256_set1_ps(1.0);
@@ -101,8 +99,8 @@ pub(crate) fn gelu(c: &mut [f32]) {
         let a = _mm256_andnot_ps(sign, z);
         // A true division: a reciprocal estimate would cost the fit its 1.2e-7.
         let t = _mm256_div_ps(one, _mm256_fmadd_ps(half, a, one));
-        let mut p = _mm256_set1_ps(P[0]);
-        for &k in &P[1..] {
+        let mut p = _mm256_set1_ps(ERFC_CHEBYSHEV[0]);
+        for &k in &ERFC_CHEBYSHEV[1..] {
             p = _mm256_fmadd_ps(p, t, _mm256_set1_ps(k));
         }
         let tail_v = _mm256_mul_ps(t, exp8(_mm256_fnmadd_ps(a, a, p)));

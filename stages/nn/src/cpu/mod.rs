@@ -36,6 +36,12 @@ pub(crate) fn f32s(d: &TensorData) -> &[f32] {
     d.as_slice::<f32>().expect("CPU kernel inputs are f32 (checked by `applies`)")
 }
 
+/// ln 2 in two parts (the high part has trailing zero bits, so `n · EXP_LN2_HI` is exact).
+pub(crate) const EXP_LN2_HI: f32 = 0.693_145_75;
+pub(crate) const EXP_LN2_LO: f32 = 1.428_606_8e-6;
+/// Taylor coefficients of `e^r` from r⁷ down to r⁰, for Horner's rule.
+pub(crate) const EXP_TAYLOR: [f32; 8] = [1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0];
+
 /// `e^x` for `x` in [−87, 88] within about 2 ulp; 0 below −87, where `e^x` < 2e-38 (f32's
 /// subnormals are not worth their cost here).
 ///
@@ -44,15 +50,12 @@ pub(crate) fn f32s(d: &TensorData) -> &[f32] {
 /// next term is below 5e-9 of the result). Branch-free, so loops over it vectorise.
 #[inline(always)]
 pub(crate) fn exp_f32(x: f32) -> f32 {
-    const LOG2_E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_145_75;
-    const LN2_LO: f32 = 1.428_606_8e-6;
     let below = x < -87.0;
     let x = if below { -87.0 } else { x };
-    let n = (x * LOG2_E + 0.5).floor();
-    let r = (x - n * LN2_HI) - n * LN2_LO;
-    let mut p = 1.0 / 5040.0;
-    for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    let r = (x - n * EXP_LN2_HI) - n * EXP_LN2_LO;
+    let mut p = EXP_TAYLOR[0];
+    for &c in &EXP_TAYLOR[1..] {
         p = p * r + c;
     }
     // 2^n for n in [−126, 127]: the exponent field alone.
