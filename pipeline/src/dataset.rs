@@ -103,6 +103,28 @@ pub fn decode_parquet(bytes: Bytes, what: &str) -> Result<Table> {
     Ok(Table::new(schema, batches))
 }
 
+/// Decodes only the named top-level columns of a Parquet file (in the file's order); a name
+/// the file lacks is an error naming it. `what` names the file in errors.
+pub fn decode_parquet_columns(bytes: Bytes, what: &str, columns: &[&str]) -> Result<Table> {
+    let b = ParquetRecordBatchReaderBuilder::try_new(bytes)
+        .map_err(|e| Error::Corrupt(format!("`{what}` is not a readable Parquet file: {e}")))?;
+    let fields = b.schema().fields();
+    let mut roots = Vec::new();
+    for c in columns {
+        match fields.iter().position(|f| f.name() == c) {
+            Some(i) => roots.push(i),
+            None => return Err(Error::Corrupt(format!("`{what}` has no column `{c}`"))),
+        }
+    }
+    let mask = parquet::arrow::ProjectionMask::roots(b.parquet_schema(), roots);
+    let reader = b.with_projection(mask).build().map_err(|e| Error::Corrupt(format!("`{what}`: {e}")))?;
+    let schema = arrow::record_batch::RecordBatchReader::schema(&reader);
+    let batches = reader
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|e| Error::Corrupt(format!("`{what}`: {e}")))?;
+    Ok(Table::new(schema, batches))
+}
+
 /// The footer key-value metadata of a Parquet file.
 pub fn parquet_metadata(bytes: Bytes) -> Result<BTreeMap<String, String>> {
     let b = ParquetRecordBatchReaderBuilder::try_new(bytes)
@@ -275,6 +297,15 @@ impl Dataset {
         })?;
         let b = fetch_verified(&self.store, f)?;
         decode_parquet(b, &self.store.display(&f.key))
+    }
+    /// Decodes only `columns` of part `i` (after checking its content hash): a cheap look at
+    /// the small columns of a table whose other columns are large.
+    pub fn read_part_columns(&self, i: usize, columns: &[&str]) -> Result<Table> {
+        let f = self.record.parts.get(i).ok_or_else(|| {
+            Error::Usage(format!("dataset `{}` has {} parts, no part {i}", self.name(), self.num_parts()))
+        })?;
+        let b = fetch_verified(&self.store, f)?;
+        decode_parquet_columns(b, &self.store.display(&f.key), columns)
     }
     /// Decodes every part, in order, as one table.
     pub fn read_all(&self) -> Result<Table> {

@@ -537,7 +537,7 @@ impl<'p, 'r> Engine<'p, 'r> {
                 let e_tag = self.store.put(&key, bytes)?;
                 outputs.insert(o.clone(), FileRecord { key, rows: t.num_rows() as u64, bytes: len, blake3, e_tag });
             }
-            let mut artifacts = Vec::new();
+            let mut artifacts = out.stored;
             for (rel, bytes) in out.artifacts {
                 artifacts.push(self.put_artifact(name, &rel, bytes)?);
             }
@@ -597,11 +597,7 @@ impl<'p, 'r> Engine<'p, 'r> {
     }
 
     fn put_artifact(&self, stage: &str, rel: &str, bytes: Bytes) -> Result<FileRecord> {
-        let rel = rel.trim_start_matches('/');
-        if rel.starts_with('_') || rel.split('/').any(|s| s == ".." || s.is_empty()) {
-            return Err(Error::stage(stage, format!("artifact name `{rel}` is not allowed (no `_` prefix, `..` or empty segments)")));
-        }
-        let key = format!("{stage}/{rel}");
+        let key = crate::stage::artifact_key(stage, rel).map_err(|e| Error::stage(stage, e.0))?;
         let blake3 = hash_bytes(&bytes);
         let len = bytes.len() as u64;
         let e_tag = self.store.put(&key, bytes)?;

@@ -29,7 +29,7 @@ use serde::de::DeserializeOwned;
 use serde::Serialize;
 use serde_json::Value;
 
-use crate::dataset::{Dataset, Table};
+use crate::dataset::{Dataset, FileRecord, Table};
 use crate::error::Error;
 use crate::progress::Progress;
 use crate::store::Store;
@@ -154,6 +154,35 @@ impl StageContext<'_> {
     pub fn bar(&self, len: u64, unit: &str) -> ProgressBar {
         self.progress.bar(&format!("{} ", self.stage), len, unit)
     }
+    /// Writes an artifact now rather than when the part returns, so a stage need not hold
+    /// all of a part's files in memory; the part lists the returned record in
+    /// [`PartOutput::stored`]. Until the part's record is written the file is uncommitted: a
+    /// killed run recomputes the part and overwrites it, and a commit whose files changed is
+    /// not trusted (its ETags no longer match).
+    pub fn put_artifact(&self, rel: &str, bytes: bytes::Bytes) -> StageResult<FileRecord> {
+        let key = artifact_key(self.stage, rel)?;
+        let blake3 = crate::fingerprint::hash_bytes(&bytes);
+        let len = bytes.len() as u64;
+        let e_tag = self.store.put(&key, bytes).map_err(|e| StageError::new(e.to_string()))?;
+        Ok(FileRecord { key, rows: 0, bytes: len, blake3, e_tag })
+    }
+    /// [`StageContext::put_artifact`] from a reader, streamed in pieces (files larger than
+    /// memory).
+    pub fn put_artifact_reader(&self, rel: &str, reader: &mut dyn std::io::Read) -> StageResult<FileRecord> {
+        let key = artifact_key(self.stage, rel)?;
+        let (e_tag, blake3, len) = self.store.put_reader(&key, reader).map_err(|e| StageError::new(e.to_string()))?;
+        Ok(FileRecord { key, rows: 0, bytes: len, blake3, e_tag })
+    }
+}
+
+/// The store key of artifact `rel` of `stage`; names that could escape the stage folder or
+/// collide with the engine's own files (`_` prefix) are refused.
+pub fn artifact_key(stage: &str, rel: &str) -> StageResult<String> {
+    let rel = rel.trim_start_matches('/');
+    if rel.starts_with('_') || rel.split('/').any(|s| s == ".." || s.is_empty()) {
+        return Err(StageError::new(format!("artifact name `{rel}` is not allowed (no `_` prefix, `..` or empty segments)")));
+    }
+    Ok(format!("{stage}/{rel}"))
 }
 
 /// What one part produced.
@@ -163,6 +192,8 @@ pub struct PartOutput {
     pub tables: IndexMap<String, Table>,
     /// Artifacts: name relative to the stage folder -> bytes.
     pub artifacts: Vec<(String, bytes::Bytes)>,
+    /// Artifacts the part already wrote with [`StageContext::put_artifact`].
+    pub stored: Vec<FileRecord>,
     /// Small per-part facts (counts of skipped items ...), kept in the part record and
     /// handed to [`Stage::finish`].
     pub summary: Value,

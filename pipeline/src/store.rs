@@ -166,6 +166,42 @@ impl Store {
             .map_err(|e| self.err(key, "cannot write", e))
     }
 
+    /// Writes an object from a reader, in multipart pieces of 8 MiB, so an object larger than
+    /// memory can be written; atomic like [`Store::put`] (local: a staging file renamed at the
+    /// end; S3: a multipart upload completed at the end, aborted on error). Returns the ETag,
+    /// the blake3 hash of the bytes and their count.
+    pub fn put_reader(&self, key: &str, reader: &mut dyn std::io::Read) -> Result<(Option<String>, String, u64)> {
+        const PIECE: usize = 8 << 20;
+        let path = self.path(key);
+        let io_err = |e: std::io::Error| Error::Io(format!("writing `{}`: {e}", self.display(key)));
+        runtime().block_on(async {
+            let upload = self.inner.put_multipart(&path).await.map_err(|e| self.err(key, "cannot write", e))?;
+            let mut w = object_store::WriteMultipart::new_with_chunk_size(upload, PIECE);
+            let mut hasher = blake3::Hasher::new();
+            let mut buf = vec![0u8; 1 << 20];
+            let mut len = 0u64;
+            loop {
+                let n = match reader.read(&mut buf) {
+                    Ok(0) => break,
+                    Ok(n) => n,
+                    Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                    Err(e) => {
+                        let _ = w.abort().await;
+                        return Err(io_err(e));
+                    }
+                };
+                hasher.update(&buf[..n]);
+                len += n as u64;
+                if let Err(e) = w.wait_for_capacity(2).await {
+                    return Err(self.err(key, "cannot write", e));
+                }
+                w.write(&buf[..n]);
+            }
+            let r = w.finish().await.map_err(|e| self.err(key, "cannot write", e))?;
+            Ok((r.e_tag, hasher.finalize().to_hex().to_string(), len))
+        })
+    }
+
     /// Writes an object only if none exists; `Ok(false)` when one already exists.
     pub fn put_if_absent(&self, key: &str, data: Bytes) -> Result<bool> {
         let path = self.path(key);

@@ -11,29 +11,46 @@ pub fn write_ply(points: &[[f32; 3]], colors: Option<&[[u8; 3]]>, scalars: &[(&s
     if let Some((name, v)) = scalars.iter().find(|(_, v)| v.len() != n) {
         return Err(format!("scalar `{name}` has {} values for {n} points", v.len()));
     }
-    let mut header = format!("ply\nformat binary_little_endian 1.0\ncomment written by ott3r {}\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\n", env!("CARGO_PKG_VERSION"));
-    if colors.is_some() {
-        header.push_str("property uchar red\nproperty uchar green\nproperty uchar blue\n");
-    }
-    for (name, _) in scalars {
-        header.push_str(&format!("property float {name}\n"));
-    }
-    header.push_str("end_header\n");
+    let names: Vec<&str> = scalars.iter().map(|(n, _)| *n).collect();
+    let header = ply_header(n, colors.is_some(), &names);
     let stride = 12 + if colors.is_some() { 3 } else { 0 } + 4 * scalars.len();
     let mut out = Vec::with_capacity(header.len() + n * stride);
     out.extend_from_slice(header.as_bytes());
+    let mut vals = Vec::with_capacity(scalars.len());
     for i in 0..n {
-        for c in points[i] {
-            out.extend_from_slice(&c.to_le_bytes());
-        }
-        if let Some(c) = colors {
-            out.extend_from_slice(&c[i]);
-        }
-        for (_, v) in scalars {
-            out.extend_from_slice(&v[i].to_le_bytes());
-        }
+        vals.clear();
+        vals.extend(scalars.iter().map(|(_, v)| v[i]));
+        push_vertex(&mut out, points[i], colors.map(|c| c[i]), &vals);
     }
     Ok(out)
+}
+
+/// The header of a binary little-endian PLY of `n` vertices: `x y z` float, `red green blue`
+/// uchar when `colors`, then one float property per name. Written apart from the vertices so
+/// a cloud can be streamed whose size is known only at the end.
+pub fn ply_header(n: usize, colors: bool, scalars: &[&str]) -> String {
+    let mut header = format!("ply\nformat binary_little_endian 1.0\ncomment written by ott3r {}\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\n", env!("CARGO_PKG_VERSION"));
+    if colors {
+        header.push_str("property uchar red\nproperty uchar green\nproperty uchar blue\n");
+    }
+    for name in scalars {
+        header.push_str(&format!("property float {name}\n"));
+    }
+    header.push_str("end_header\n");
+    header
+}
+
+/// One vertex in the layout [`ply_header`] declares.
+pub fn push_vertex(out: &mut Vec<u8>, p: [f32; 3], color: Option<[u8; 3]>, scalars: &[f32]) {
+    for c in p {
+        out.extend_from_slice(&c.to_le_bytes());
+    }
+    if let Some(c) = color {
+        out.extend_from_slice(&c);
+    }
+    for v in scalars {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
 }
 
 /// Header lines and the vertex count of a PLY file (for tests and tools).

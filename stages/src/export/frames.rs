@@ -1,16 +1,22 @@
 //! The frames of one scene as `export` writes them: every distinct image once, in one world
 //! frame. Samples that share frames (the `chunks` sampling strategy) are chained into the first
-//! sample's world by a Sim3 fitted on the shared frames' points; otherwise (`align: none`) every
-//! sample is taken to be in one world already (ground truth, or a teacher that saw the whole
-//! scene at once) and a frame seen twice keeps its first sample's prediction.
+//! sample's world by a robust Sim3 fitted on the shared frames' points (`chain.rs`); otherwise
+//! (`align: none`) every sample is taken to be in one world already (ground truth, or a teacher
+//! that saw the whole scene at once) and a frame seen twice keeps its first sample's prediction.
+//!
+//! [`Chainer`] places samples one at a time, in order of their first frame, and keeps only the
+//! frames a later sample can still share, so a scene of any length streams through in the
+//! memory of a few samples.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 
 use nalgebra::{Matrix3, Vector3};
 
 use crate::filter::ViewMask;
 use crate::manifest::PoseC2W;
-use crate::metrics::umeyama::{umeyama, Sim3};
+use crate::metrics::umeyama::Sim3;
+
+use super::chain::{robust_sim3, ChainFit, OverlapPair};
 use crate::views::TeacherView;
 
 /// Camera-to-world rigid transform in f64: `x_world = rotation * x_cam + translation`
@@ -63,9 +69,10 @@ fn nearest_rotation(m: &Matrix3<f64>) -> Matrix3<f64> {
     r
 }
 
-/// One exported frame.
+/// What is known of an exported frame besides its maps: enough for the camera files, the
+/// frames table and the preview once the maps are written and dropped.
 #[derive(Debug, Clone)]
-pub struct Frame {
+pub struct FrameInfo {
     pub image: String,
     pub frame: u32,
     /// The sample and view its maps come from.
@@ -75,24 +82,40 @@ pub struct Frame {
     pub height: u32,
     pub image_width: u32,
     pub image_height: u32,
+    pub pose: CamToWorld,
+    /// The product of the Sim3 scales applied to this frame's sample when chaining (1 for the
+    /// first sample).
+    pub chain_scale: f64,
+    /// Median relative residual of the Sim3 that chained this frame's sample onto the frames
+    /// before it (`chain.rs`); None for the first sample and without `align: chunks`.
+    pub chain_residual: Option<f64>,
+}
+
+impl FrameInfo {
+    pub fn pixels(&self) -> usize {
+        self.width as usize * self.height as usize
+    }
+}
+
+/// One exported frame with its maps.
+#[derive(Debug, Clone)]
+pub struct Frame {
+    pub info: FrameInfo,
     /// Camera-frame points, in the scene's (first sample's) units once chained.
     pub local_points: Vec<[f32; 3]>,
     /// sigmoid(confidence logit).
     pub conf: Vec<f32>,
     /// Pixels to export (the `filter` mask, or the confidence threshold).
     pub mask: Vec<bool>,
-    pub pose: CamToWorld,
-    /// The Sim3 scale applied to this frame's sample when chaining (1 for the first sample).
-    pub chain_scale: f64,
 }
 
 impl Frame {
     pub fn pixels(&self) -> usize {
-        self.width as usize * self.height as usize
+        self.info.pixels()
     }
     /// World points of the kept pixels, with their pixel indices.
     pub fn world_points(&self) -> impl Iterator<Item = (usize, [f64; 3])> + '_ {
-        self.mask.iter().enumerate().filter(|(_, &m)| m).map(|(i, _)| (i, self.pose.apply(self.local_points[i])))
+        self.mask.iter().enumerate().filter(|(_, &m)| m).map(|(i, _)| (i, self.info.pose.apply(self.local_points[i])))
     }
 }
 
@@ -110,54 +133,97 @@ pub enum Align {
 /// At most this many point pairs go into one Sim3 fit (a regular subsample of the overlap).
 const MAX_FIT_PAIRS: usize = 60_000;
 
-/// The frames of one scene, chained per `align`, ordered by frame index. `views` are all of
-/// the scene's teacher views; `masks` maps (sample_id, view) to its `filter` mask, and views
-/// without one keep the pixels with sigmoid(conf) > `conf_threshold`.
+/// Places the samples of one scene one at a time (module doc).
+pub struct Chainer {
+    align: Align,
+    conf_threshold: f32,
+    /// Frames a later sample may still share (`align: chunks`), by image, as first placed.
+    shareable: HashMap<String, Frame>,
+    /// Every image placed so far.
+    placed: HashSet<String>,
+    /// (first frame, sample id) of the last sample placed: samples must come in this order.
+    last: Option<(u32, String)>,
+}
+
+impl Chainer {
+    pub fn new(align: Align, conf_threshold: f32) -> Self {
+        Chainer { align, conf_threshold, shareable: HashMap::new(), placed: HashSet::new(), last: None }
+    }
+
+    /// Places one sample's views (any order; `masks` maps (sample_id, view) to its `filter`
+    /// mask, views without one keep the pixels with sigmoid(conf) > the threshold) and returns
+    /// its frames not placed before, in the chain's world, in view order. Samples must come
+    /// in order of (first frame, sample id).
+    pub fn place(&mut self, views: Vec<TeacherView>, masks: &HashMap<(String, u32), ViewMask>) -> Result<Vec<Frame>, String> {
+        let Some(first) = views.iter().map(|v| v.frame).min() else { return Ok(Vec::new()) };
+        let sample_id = views[0].sample_id.clone();
+        let key = (first, sample_id.clone());
+        if self.last.as_ref().is_some_and(|l| key < *l) {
+            return Err(format!("sample `{sample_id}` (first frame {first}) comes after a sample that starts later: samples must be placed in order of their first frame"));
+        }
+        let mut views = views;
+        views.sort_by_key(|v| v.view);
+        let mut frames: Vec<Frame> = views.into_iter().map(|v| to_frame(v, masks, self.conf_threshold)).collect::<Result<_, _>>()?;
+        if self.align == Align::Chunks && self.last.is_some() {
+            let shared: Vec<(&Frame, &Frame)> = frames.iter().filter_map(|f| self.shareable.get(&f.info.image).map(|o| (f, o))).collect();
+            if shared.is_empty() {
+                return Err(format!(
+                    "sample `{sample_id}` shares no frame with the samples before it in its scene: `align: chunks` needs samples from `strategy: chunks` (windows with `overlap`)"
+                ));
+            }
+            let fit = fit_overlap(&shared).map_err(|e| format!("sample `{sample_id}`: chaining onto the frames before it: {e}"))?;
+            for f in &mut frames {
+                apply_sim3(f, &fit.sim);
+                f.info.chain_residual = Some(fit.median_residual);
+            }
+        }
+        self.last = Some(key);
+        let mut new = Vec::new();
+        for f in frames {
+            if self.placed.insert(f.info.image.clone()) {
+                if self.align == Align::Chunks {
+                    self.shareable.insert(f.info.image.clone(), f.clone());
+                }
+                new.push(f);
+            }
+        }
+        // Later samples start at `first` or after, so they cannot contain an earlier frame.
+        self.shareable.retain(|_, f| f.info.frame >= first);
+        Ok(new)
+    }
+}
+
+/// Samples of one scene in the order [`Chainer`] takes them: by (first frame, sample id).
+pub fn sample_order<'a>(samples: impl Iterator<Item = (&'a str, u32)>) -> Vec<String> {
+    let mut first: HashMap<&str, u32> = HashMap::new();
+    for (id, frame) in samples {
+        let e = first.entry(id).or_insert(frame);
+        *e = (*e).min(frame);
+    }
+    let mut order: Vec<(u32, &str)> = first.into_iter().map(|(id, f)| (f, id)).collect();
+    order.sort();
+    order.into_iter().map(|(_, id)| id.to_string()).collect()
+}
+
+/// The frames of one scene, chained per `align`, ordered by frame index: [`Chainer`] over all
+/// of a scene's views at once (the export streams; this is for callers that hold a scene).
 pub fn scene_frames(
     views: Vec<TeacherView>,
     masks: &HashMap<(String, u32), ViewMask>,
     conf_threshold: f32,
     align: Align,
 ) -> Result<Vec<Frame>, String> {
-    // Samples in order of their first frame: a chain grows forward in time.
-    let mut by_sample: Vec<(String, Vec<TeacherView>)> = Vec::new();
-    let mut at: HashMap<String, usize> = HashMap::new();
+    let order = sample_order(views.iter().map(|v| (v.sample_id.as_str(), v.frame)));
+    let mut by_sample: HashMap<String, Vec<TeacherView>> = HashMap::new();
     for v in views {
-        let k = *at.entry(v.sample_id.clone()).or_insert_with(|| {
-            by_sample.push((v.sample_id.clone(), Vec::new()));
-            by_sample.len() - 1
-        });
-        by_sample[k].1.push(v);
+        by_sample.entry(v.sample_id.clone()).or_default().push(v);
     }
-    for (_, vs) in &mut by_sample {
-        vs.sort_by_key(|v| v.view);
+    let mut chain = Chainer::new(align, conf_threshold);
+    let mut placed = Vec::new();
+    for id in order {
+        placed.extend(chain.place(by_sample.remove(&id).unwrap_or_default(), masks)?);
     }
-    by_sample.sort_by(|a, b| (a.1.iter().map(|v| v.frame).min(), &a.0).cmp(&(b.1.iter().map(|v| v.frame).min(), &b.0)));
-
-    let mut placed: Vec<Frame> = Vec::new();
-    let mut index: HashMap<String, usize> = HashMap::new();
-    for (k, (sample_id, vs)) in by_sample.into_iter().enumerate() {
-        let mut frames: Vec<Frame> = vs.into_iter().map(|v| to_frame(v, masks, conf_threshold)).collect::<Result<_, _>>()?;
-        if align == Align::Chunks && k > 0 {
-            let shared: Vec<(&Frame, &Frame)> = frames.iter().filter_map(|f| index.get(&f.image).map(|&i| (f, &placed[i]))).collect();
-            if shared.is_empty() {
-                return Err(format!(
-                    "sample `{sample_id}` shares no frame with the samples before it in its scene: `align: chunks` needs samples from `strategy: chunks` (windows with `overlap`)"
-                ));
-            }
-            let sim = fit_overlap(&shared).map_err(|e| format!("sample `{sample_id}`: chaining onto the frames before it: {e}"))?;
-            for f in &mut frames {
-                apply_sim3(f, &sim);
-            }
-        }
-        for f in frames {
-            if !index.contains_key(&f.image) {
-                index.insert(f.image.clone(), placed.len());
-                placed.push(f);
-            }
-        }
-    }
-    placed.sort_by(|a, b| (a.frame, &a.image).cmp(&(b.frame, &b.image)));
+    placed.sort_by(|a, b| (a.info.frame, &a.info.image).cmp(&(b.info.frame, &b.info.image)));
     Ok(placed)
 }
 
@@ -174,29 +240,36 @@ fn to_frame(v: TeacherView, masks: &HashMap<(String, u32), ViewMask>, conf_thres
         None => conf.iter().zip(&v.local_points).map(|(&c, p)| c > conf_threshold && p[2] > 0.0).collect(),
     };
     Ok(Frame {
-        pose: CamToWorld::from_pose(&v.pose),
-        image: v.image,
-        frame: v.frame,
-        sample_id: v.sample_id,
-        view: v.view,
-        width: v.width,
-        height: v.height,
-        image_width: v.image_width,
-        image_height: v.image_height,
+        info: FrameInfo {
+            pose: CamToWorld::from_pose(&v.pose),
+            image: v.image,
+            frame: v.frame,
+            sample_id: v.sample_id,
+            view: v.view,
+            width: v.width,
+            height: v.height,
+            image_width: v.image_width,
+            image_height: v.image_height,
+            chain_scale: 1.0,
+            chain_residual: None,
+        },
         local_points: v.local_points,
         conf,
         mask,
-        chain_scale: 1.0,
     })
 }
 
-/// The Sim3 taking the new sample's world onto the placed frames' world, from the pixels kept
-/// in both predictions of each shared frame (or, when the masks leave fewer than 3 such
-/// pixels, every pixel with positive depth in both: a weak chunk still gets chained).
-fn fit_overlap(shared: &[(&Frame, &Frame)]) -> Result<Sim3, String> {
+/// The Sim3 taking the new sample's world onto the placed frames' world (`chain.rs`), from the
+/// pixels kept in both predictions of each shared frame (or, when the masks leave fewer than 3
+/// such pixels, every pixel with positive depth in both: a weak chunk still gets chained),
+/// weighted by the product of their confidences.
+fn fit_overlap(shared: &[(&Frame, &Frame)]) -> Result<ChainFit, String> {
     for (new, old) in shared {
         if new.pixels() != old.pixels() {
-            return Err(format!("frame `{}` has {}x{} maps in one sample and {}x{} in another", new.image, new.width, new.height, old.width, old.height));
+            return Err(format!(
+                "frame `{}` has {}x{} maps in one sample and {}x{} in another",
+                new.info.image, new.info.width, new.info.height, old.info.width, old.info.height
+            ));
         }
     }
     let masked = |f: &Frame, i: usize| f.mask[i];
@@ -206,26 +279,29 @@ fn fit_overlap(shared: &[(&Frame, &Frame)]) -> Result<Sim3, String> {
         let both = |a: &Frame, b: &Frame, i: usize| keep(a, i) && keep(b, i);
         let total: usize = shared.iter().map(|(a, b)| (0..a.pixels()).filter(|&i| both(a, b, i)).count()).sum();
         let step = total.div_ceil(MAX_FIT_PAIRS).max(1);
-        let (mut src, mut dst) = (Vec::new(), Vec::new());
+        let mut pairs = Vec::new();
         let mut seen = 0usize;
         for (new, old) in shared {
             for i in (0..new.pixels()).filter(|&i| both(new, old, i)) {
                 if seen % step == 0 {
-                    src.push(new.pose.apply(new.local_points[i]));
-                    dst.push(old.pose.apply(old.local_points[i]));
+                    let q = old.local_points[i];
+                    let range = (f64::from(q[0]).powi(2) + f64::from(q[1]).powi(2) + f64::from(q[2]).powi(2)).sqrt();
+                    pairs.push(OverlapPair {
+                        src: new.info.pose.apply(new.local_points[i]),
+                        dst: old.info.pose.apply(q),
+                        range,
+                        weight: f64::from(new.conf[i]) * f64::from(old.conf[i]),
+                    });
                 }
                 seen += 1;
             }
         }
-        last = src.len();
-        if src.len() < 3 {
+        last = pairs.len();
+        // Pairs the teacher gave no confidence at all carry no weight: need 3 that count.
+        if pairs.iter().filter(|p| p.weight > 0.0).count() < 3 {
             continue;
         }
-        let s = umeyama(&src, &dst, true)?;
-        if !(s.scale.is_finite() && s.scale > 0.0) {
-            return Err(format!("the fitted scale is {}", s.scale));
-        }
-        return Ok(s);
+        return robust_sim3(&pairs);
     }
     Err(format!("only {last} pixels have depth in both predictions of the {} shared frames (at least 3 needed)", shared.len()))
 }
@@ -233,24 +309,43 @@ fn fit_overlap(shared: &[(&Frame, &Frame)]) -> Result<Sim3, String> {
 /// `x -> s R x + t` applied to a frame: its pose becomes `(R R_c, s R t_c + t)` and its local
 /// points scale by `s`, so the camera stays rigid and the world points move exactly by the Sim3.
 fn apply_sim3(f: &mut Frame, s: &Sim3) {
-    f.pose = CamToWorld {
-        rotation: s.rotation * f.pose.rotation,
-        translation: s.rotation * f.pose.translation * s.scale + s.translation,
+    let pose = &mut f.info.pose;
+    *pose = CamToWorld {
+        rotation: s.rotation * pose.rotation,
+        translation: s.rotation * pose.translation * s.scale + s.translation,
     };
     let k = s.scale as f32;
     for p in &mut f.local_points {
         *p = [p[0] * k, p[1] * k, p[2] * k];
     }
-    f.chain_scale *= s.scale;
+    f.info.chain_scale *= s.scale;
 }
 
-/// Moves the world so the first frame's camera is the origin (identity pose): the gauge most
-/// tools assume when poses come without a reference frame. Rigid: no scale change.
+/// The rigid transform that moves the world so `first` is the origin with identity rotation
+/// (`gauge: first_camera`, the gauge most tools assume when poses come without a reference
+/// frame). No scale change.
+#[derive(Debug, Clone, Copy)]
+pub struct FirstCameraGauge {
+    rotation: Matrix3<f64>,
+    translation: Vector3<f64>,
+}
+
+impl FirstCameraGauge {
+    pub fn new(first: &CamToWorld) -> Self {
+        let (rotation, translation) = first.inverse();
+        FirstCameraGauge { rotation, translation }
+    }
+    pub fn apply(&self, pose: &CamToWorld) -> CamToWorld {
+        CamToWorld { rotation: self.rotation * pose.rotation, translation: self.rotation * pose.translation + self.translation }
+    }
+}
+
+/// [`FirstCameraGauge`] of the first of `frames`, applied to all of them.
 pub fn gauge_first_camera(frames: &mut [Frame]) {
     let Some(first) = frames.first() else { return };
-    let (ri, ti) = first.pose.inverse();
+    let g = FirstCameraGauge::new(&first.info.pose);
     for f in frames.iter_mut() {
-        f.pose = CamToWorld { rotation: ri * f.pose.rotation, translation: ri * f.pose.translation + ti };
+        f.info.pose = g.apply(&f.info.pose);
     }
 }
 
@@ -311,19 +406,84 @@ mod tests {
             views.push(view("s/0001", k as u32, f, &moved, g.scale));
         }
         let frames = scene_frames(views, &HashMap::new(), 0.1, Align::Chunks).unwrap();
-        assert_eq!(frames.iter().map(|f| f.frame).collect::<Vec<_>>(), (0..8).collect::<Vec<_>>());
+        assert_eq!(frames.iter().map(|f| f.info.frame).collect::<Vec<_>>(), (0..8).collect::<Vec<_>>());
         for f in &frames {
-            let t = truth(f.frame);
-            let dr = (f.pose.rotation - t.rotation).abs().max();
-            let dt = (f.pose.translation - t.translation).abs().max();
-            assert!(dr < 1e-5 && dt < 1e-5, "frame {}: rotation off {dr}, translation off {dt}", f.frame);
-            let expect = view("x", 0, f.frame, &t, 1.0).local_points;
+            let t = truth(f.info.frame);
+            let dr = (f.info.pose.rotation - t.rotation).abs().max();
+            let dt = (f.info.pose.translation - t.translation).abs().max();
+            assert!(dr < 1e-5 && dt < 1e-5, "frame {}: rotation off {dr}, translation off {dt}", f.info.frame);
+            let expect = view("x", 0, f.info.frame, &t, 1.0).local_points;
             let dp = f.local_points.iter().zip(&expect).map(|(a, b)| (0..3).map(|i| (a[i] - b[i]).abs()).fold(0.0f32, f32::max)).fold(0.0, f32::max);
-            assert!(dp < 1e-4, "frame {}: local points off {dp}", f.frame);
+            assert!(dp < 1e-4, "frame {}: local points off {dp}", f.info.frame);
         }
         // Frames 3 and 4 come from the first chunk; 5.. were chained at 1 / 2.5.
-        assert_eq!(frames[4].sample_id, "s/0000");
-        assert!((frames[7].chain_scale - 1.0 / 2.5).abs() < 1e-6, "{}", frames[7].chain_scale);
+        assert_eq!(frames[4].info.sample_id, "s/0000");
+        assert!((frames[7].info.chain_scale - 1.0 / 2.5).abs() < 1e-6, "{}", frames[7].info.chain_scale);
+    }
+
+    /// Chunks of `len` frames sharing `overlap`, each in its own Sim3 gauge, as a teacher run on
+    /// each window alone gives them.
+    fn chunked(len: u32, overlap: u32, chunks: u32) -> Vec<TeacherView> {
+        let mut views = Vec::new();
+        for c in 0..chunks {
+            let a = c as f64;
+            let g = Sim3 { scale: 1.0 + 0.3 * a, rotation: *Rotation3::from_euler_angles(0.2 * a, -0.1 * a, 0.3 * a).matrix(), translation: Vector3::new(a, -0.5 * a, 0.2 * a) };
+            for (k, f) in (c * (len - overlap)..c * (len - overlap) + len).enumerate() {
+                let t = truth(f);
+                let moved = CamToWorld { rotation: g.rotation * t.rotation, translation: g.rotation * t.translation * g.scale + g.translation };
+                views.push(view(&format!("s/{c:04}"), k as u32, f, &moved, g.scale));
+            }
+        }
+        views
+    }
+
+    #[test]
+    fn the_chainer_keeps_only_the_frames_a_later_sample_can_share() {
+        let views = chunked(5, 2, 4);
+        let mut by: Vec<Vec<TeacherView>> = vec![Vec::new(); 4];
+        for v in views {
+            let c: usize = v.sample_id[2..].parse().unwrap();
+            by[c].push(v);
+        }
+        let mut chain = Chainer::new(Align::Chunks, 0.1);
+        let mut total = 0;
+        for (c, vs) in by.clone().into_iter().enumerate() {
+            let new = chain.place(vs, &HashMap::new()).unwrap();
+            // The first chunk brings 5 frames, the others 3 each; the chain keeps the chunk's
+            // frames from its first frame on (the next chunk starts inside it).
+            assert_eq!(new.len(), if c == 0 { 5 } else { 3 });
+            total += new.len();
+            assert!(chain.shareable.len() <= 5, "{} frames held after chunk {c}", chain.shareable.len());
+            for f in &new {
+                let t = truth(f.info.frame);
+                assert!((f.info.pose.translation - t.translation).abs().max() < 1e-5, "frame {}", f.info.frame);
+                assert_eq!(f.info.chain_residual.is_some(), c > 0);
+            }
+        }
+        assert_eq!(total, 14);
+        // Out of order is an error naming the sample.
+        let e = chain.place(by[1].clone(), &HashMap::new()).unwrap_err();
+        assert!(e.contains("`s/0001`") && e.contains("order"), "{e}");
+    }
+
+    #[test]
+    fn flying_pixels_in_the_overlap_do_not_bend_the_chain() {
+        // Chunk 1's copy of the shared frames has a block of pixels 2x too deep (a depth edge
+        // it got wrong) with full confidence: a fifth of the overlap.
+        let mut views = chunked(6, 3, 2);
+        for v in views.iter_mut().filter(|v| v.sample_id == "s/0001" && v.frame < 6) {
+            for p in v.local_points.iter_mut().take(48) {
+                *p = [p[0] * 2.0, p[1] * 2.0, p[2] * 2.0];
+            }
+        }
+        let frames = scene_frames(views, &HashMap::new(), 0.1, Align::Chunks).unwrap();
+        for f in frames.iter().filter(|f| f.info.frame >= 6) {
+            let t = truth(f.info.frame);
+            let dt = (f.info.pose.translation - t.translation).abs().max();
+            let dr = (f.info.pose.rotation - t.rotation).abs().max();
+            assert!(dt < 1e-3 && dr < 1e-3, "frame {}: translation off {dt}, rotation off {dr}", f.info.frame);
+            assert!(f.info.chain_residual.unwrap() < 1e-3, "{:?}", f.info.chain_residual);
+        }
     }
 
     #[test]
@@ -340,11 +500,11 @@ mod tests {
         let views: Vec<_> = (0..3).map(|f| view("s/0000", f, f, &truth(f + 4), 1.0)).collect();
         let mut frames = scene_frames(views, &HashMap::new(), 0.1, Align::None).unwrap();
         let rel = |a: &CamToWorld, b: &CamToWorld| a.rotation.transpose() * b.rotation;
-        let before = rel(&frames[1].pose, &frames[2].pose);
+        let before = rel(&frames[1].info.pose, &frames[2].info.pose);
         gauge_first_camera(&mut frames);
-        assert!((frames[0].pose.rotation - Matrix3::identity()).abs().max() < 1e-12);
-        assert!(frames[0].pose.translation.norm() < 1e-12);
-        assert!((rel(&frames[1].pose, &frames[2].pose) - before).abs().max() < 1e-12);
+        assert!((frames[0].info.pose.rotation - Matrix3::identity()).abs().max() < 1e-12);
+        assert!(frames[0].info.pose.translation.norm() < 1e-12);
+        assert!((rel(&frames[1].info.pose, &frames[2].info.pose) - before).abs().max() < 1e-12);
     }
 
     #[test]

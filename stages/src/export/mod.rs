@@ -16,9 +16,11 @@
 //! into one world by a Sim3 on their shared frames (`frames.rs`). `gauge: first_camera` puts the
 //! first camera at the origin. Output table `frames`: one row per exported frame.
 
+pub mod chain;
 pub mod colmap;
 pub mod frames;
 pub mod preview;
+pub mod scene;
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -28,18 +30,17 @@ use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
 use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
-use rayon::prelude::*;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use crate::columns::pose_column;
 use crate::filter::{self, ViewMask};
-use crate::imageio::{decode_rgb, encode_png, PngPixels};
+use crate::imageio::{encode_png, PngPixels};
 use crate::manifest::Intrinsics;
 use crate::npz::NpyArray;
 use crate::views::{self, TeacherView};
-pub use frames::{Align, CamToWorld, Frame};
+pub use frames::{Align, CamToWorld, Frame, FrameInfo};
 
 /// Where the world frame's origin goes.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
@@ -113,7 +114,7 @@ pub struct Export {
 
 impl TypedStage for Export {
     const KIND: &'static str = "export";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Predictions as files the field reads, per scene: points.ply, a COLMAP text model (sparse/0), depth PNG/.npy and confidence PNG per view, cameras.json (camera-to-world, OpenCV) and preview.png; chains `chunks` samples by Sim3.";
     const INPUTS: &'static [InputSlot] = &[
         InputSlot { name: "teacher", required: true, doc: "a `teacher` stage's views (any model)" },
@@ -158,6 +159,7 @@ pub fn frames_schema() -> SchemaRef {
         f("points", DataType::UInt64),
         f("valid_fraction", DataType::Float64),
         f("chain_scale", DataType::Float64),
+        Field::new("chain_residual", DataType::Float64, true),
     ]))
 }
 
@@ -166,10 +168,7 @@ struct FrameRow {
     dataset: String,
     scene: String,
     folder: String,
-    name: String,
-    frame: Frame,
-    k: Intrinsics,
-    points: u64,
+    frame: scene::Placed,
 }
 
 impl Stage for Export {
@@ -177,7 +176,7 @@ impl Stage for Export {
         vec![OutputDecl::new("frames", "one row per exported frame: image, fitted intrinsics, camera-to-world pose, output folder")]
     }
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
-        // One part: scenes stream through in the teacher's order, one scene in memory at a time.
+        // One part: scenes stream through one sample at a time (`scene.rs`).
         Ok(1)
     }
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
@@ -189,53 +188,36 @@ impl Stage for Export {
             Some(m) if m.num_parts() != teacher.num_parts() => Some(index_masks(filter::from_table(&m.read_all()?)?)),
             _ => None,
         };
+        let scenes = SceneIndex::read(teacher)?;
+        let mut parts = PartCache { teacher, masks: if masks_whole.is_none() { masks_ds } else { None }, at: None };
         let mut out = PartOutput::default();
         let mut rows: Vec<FrameRow> = Vec::new();
-        let mut pending: Vec<TeacherView> = Vec::new();
-        let mut masks: HashMap<(String, u32), ViewMask> = HashMap::new();
         let mut folders: Vec<serde_json::Value> = Vec::new();
         let mut notes: Vec<String> = Vec::new();
         let bar = ctx.bar(teacher.num_rows(), "views");
-        let mut flush = |pending: &mut Vec<TeacherView>, masks: &HashMap<(String, u32), ViewMask>, out: &mut PartOutput, rows: &mut Vec<FrameRow>| -> StageResult<()> {
-            if pending.is_empty() {
-                return Ok(());
+        for sc in scenes.0 {
+            let label = format!("{}/{}", sc.dataset, sc.scene);
+            let in_scene = |e: String| StageError::new(format!("scene `{label}`: {e}"));
+            let folder = scene_folder(&sc.dataset, &sc.scene);
+            let mut writer = scene::SceneWriter::new(ctx, &self.p, label.clone(), folder.clone(), file_names(&sc.images)).map_err(in_scene)?;
+            let mut chain = frames::Chainer::new(self.p.align, self.p.conf_threshold);
+            for (sample_id, in_parts) in &sc.samples {
+                let (views, masks) = parts.take(sample_id, in_parts, masks_whole.as_ref())?;
+                let n = views.len() as u64;
+                let placed = chain.place(views, &masks).map_err(in_scene)?;
+                writer.add(placed).map_err(in_scene)?;
+                bar.inc(n);
             }
-            let vs = std::mem::take(pending);
-            let (dataset, scene) = (vs[0].dataset.clone(), vs[0].scene.clone());
-            let n = vs.len() as u64;
-            let m = masks_whole.as_ref().unwrap_or(masks);
-            let scene_out = self.export_scene(vs, m).map_err(|e| StageError::new(format!("scene `{dataset}/{scene}`: {e}")))?;
-            bar.inc(n);
-            folders.push(json!({"dataset": dataset, "scene": scene, "folder": scene_out.folder, "frames": scene_out.rows.len(), "points": scene_out.points}));
-            if let Some(note) = scene_out.note {
-                notes.push(note);
+            let done = writer.finish().map_err(in_scene)?;
+            folders.push(json!({"dataset": sc.dataset, "scene": sc.scene, "folder": folder, "frames": done.frames.len(), "points": done.points}));
+            if let Some(n) = done.note {
+                tracing::warn!("export: {n}");
+                notes.push(n);
             }
-            out.artifacts.extend(scene_out.files);
-            rows.extend(scene_out.rows);
-            Ok(())
-        };
-        for i in 0..teacher.num_parts() {
-            let vs = views::from_table(&teacher.read_part(i)?)?;
-            if masks_whole.is_none() {
-                if let Some(m) = &masks_ds {
-                    masks.extend(index_masks(filter::from_table(&m.read_part(i)?)?));
-                }
-            }
-            for v in vs {
-                if pending.last().is_some_and(|p| (&p.dataset, &p.scene) != (&v.dataset, &v.scene)) {
-                    flush(&mut pending, &masks, &mut out, &mut rows)?;
-                    let prefix = format!("{}/{}/", v.dataset, v.scene);
-                    masks.retain(|(id, _), _| id.starts_with(&prefix));
-                }
-                pending.push(v);
-            }
+            out.stored.extend(done.stored);
+            rows.extend(done.frames.into_iter().map(|frame| FrameRow { dataset: sc.dataset.clone(), scene: sc.scene.clone(), folder: folder.clone(), frame }));
         }
-        flush(&mut pending, &masks, &mut out, &mut rows)?;
         bar.finish_and_clear();
-        let seen: std::collections::HashSet<(&str, &str)> = rows.iter().map(|r| (r.dataset.as_str(), r.scene.as_str())).collect();
-        if seen.len() != folders.len() {
-            return Err(StageError::new("the teacher's views of one scene are not contiguous (they must come in scene order, as `sample` writes them)"));
-        }
         out.tables.insert("frames".into(), frames_table(&rows)?);
         out.summary = json!({"scenes": folders, "frames": rows.len(), "notes": notes});
         Ok(out)
@@ -264,154 +246,121 @@ fn index_masks(m: Vec<ViewMask>) -> HashMap<(String, u32), ViewMask> {
     m.into_iter().map(|m| ((m.sample_id.clone(), m.view), m)).collect()
 }
 
-struct SceneOut {
-    folder: String,
-    files: Vec<(String, bytes::Bytes)>,
-    rows: Vec<FrameRow>,
-    points: u64,
-    note: Option<String>,
+/// The scenes of a teacher table, read from its small columns only: per scene (in order of
+/// first appearance) its samples in the order the chain places them, with the parts that hold
+/// each, and its distinct images with their frame index.
+struct SceneIndex(Vec<IndexedScene>);
+
+struct IndexedScene {
+    dataset: String,
+    scene: String,
+    samples: Vec<(String, Vec<usize>)>,
+    images: Vec<(String, u32)>,
 }
 
-impl Export {
-    fn export_scene(&self, views: Vec<TeacherView>, masks: &HashMap<(String, u32), ViewMask>) -> Result<SceneOut, String> {
-        let (dataset, scene) = (views[0].dataset.clone(), views[0].scene.clone());
-        let folder = scene_folder(&dataset, &scene);
-        let mut frames = frames::scene_frames(views, masks, self.p.conf_threshold, self.p.align)?;
-        if self.p.gauge == Gauge::FirstCamera {
-            frames::gauge_first_camera(&mut frames);
+impl SceneIndex {
+    fn read(teacher: &pipeline::dataset::Dataset) -> StageResult<SceneIndex> {
+        use crate::columns::col;
+        use arrow::array::{StringArray, UInt32Array};
+        struct Acc {
+            dataset: String,
+            scene: String,
+            frames: Vec<(String, u32)>,
+            parts: HashMap<String, Vec<usize>>,
+            images: HashMap<String, u32>,
         }
-        let names = file_names(&frames);
-        let images: Vec<Result<crate::imageio::Rgb8, String>> = frames.par_iter().map(|f| decode_rgb(&f.image)).collect();
-        let note = images.iter().find_map(|r| r.as_ref().err()).map(|e| format!("`{dataset}/{scene}`: colours are grey where images do not decode ({e})"));
-        let color = |k: usize, i: usize| -> [u8; 3] {
-            let f = &frames[k];
-            match &images[k] {
-                Ok(im) => im.nearest(i % f.width as usize, i / f.width as usize, f.width as usize, f.height as usize),
-                Err(_) => [160, 160, 160],
-            }
-        };
-        let intr: Vec<Intrinsics> = frames
-            .iter()
-            .map(|f| fit_pinhole(f, true).or_else(|| fit_pinhole(f, false)).ok_or_else(|| format!("frame `{}`: too few pixels with positive depth to fit intrinsics on", f.image)))
-            .collect::<Result<_, _>>()?;
-
-        // The fused cloud.
-        let (mut xyz, mut rgb, mut conf) = (Vec::new(), Vec::new(), Vec::new());
-        let mut per_frame = vec![0u64; frames.len()];
-        for (k, f) in frames.iter().enumerate() {
-            for (j, (i, p)) in f.world_points().enumerate() {
-                per_frame[k] += 1;
-                if j % self.p.ply_stride == 0 {
-                    xyz.push(p);
-                    rgb.push(color(k, i));
-                    conf.push(f.conf[i]);
-                }
-            }
-        }
-        let mut files: Vec<(String, bytes::Bytes)> = Vec::new();
-        let pts32: Vec<[f32; 3]> = xyz.iter().map(|p| p.map(|v| v as f32)).collect();
-        files.push((format!("{folder}/points.ply"), crate::ply::write_ply(&pts32, Some(&rgb), &[("confidence", &conf)])?.into()));
-
-        // COLMAP text model at the source images' resolution.
-        let common = common_parent(frames.iter().map(|f| f.image.as_str()));
-        let mut cams = Vec::new();
-        let mut ims = Vec::new();
-        for (f, k) in frames.iter().zip(&intr) {
-            let (sx, sy) = (f.image_width as f64 / f.width as f64, f.image_height as f64 / f.height as f64);
-            cams.push(colmap::ColmapCamera { width: f.image_width, height: f.image_height, fx: k.fx * sx, fy: k.fy * sy, cx: (k.cx + 0.5) * sx, cy: (k.cy + 0.5) * sy });
-            let (r, t) = f.pose.inverse();
-            ims.push(colmap::ColmapImage { name: relative_name(&f.image, &common), world_to_cam_rotation: r, world_to_cam_translation: t, points2d: Vec::new() });
-        }
-        let kept: u64 = per_frame.iter().sum();
-        let mut pts3d = Vec::new();
-        if self.p.max_points3d > 0 && kept > 0 {
-            let step = (kept as usize).div_ceil(self.p.max_points3d).max(1);
-            let mut j = 0usize;
-            for (k, f) in frames.iter().enumerate() {
-                let (sx, sy) = (f.image_width as f64 / f.width as f64, f.image_height as f64 / f.height as f64);
-                for (i, p) in f.world_points() {
-                    if j % step == 0 {
-                        let (u, r) = ((i % f.width as usize) as f64, (i / f.width as usize) as f64);
-                        let id = pts3d.len() as u64 + 1;
-                        ims[k].points2d.push(((u + 0.5) * sx, (r + 0.5) * sy, id));
-                        pts3d.push(colmap::ColmapPoint { xyz: p, rgb: color(k, i), track: vec![(k, ims[k].points2d.len() - 1)] });
+        let mut scenes: Vec<Acc> = Vec::new();
+        let mut at: HashMap<(String, String), usize> = HashMap::new();
+        for part in 0..teacher.num_parts() {
+            let t = teacher.read_part_columns(part, &["sample_id", "dataset", "scene", "image", "frame"])?;
+            for b in &t.batches {
+                let what = teacher.name();
+                let s = |n: &str| col::<StringArray>(b, n, &what);
+                let (ids, ds, sc, im) = (s("sample_id")?, s("dataset")?, s("scene")?, s("image")?);
+                let fr = col::<UInt32Array>(b, "frame", &what)?;
+                for r in 0..b.num_rows() {
+                    let key = (ds.value(r).to_string(), sc.value(r).to_string());
+                    let k = *at.entry(key.clone()).or_insert_with(|| {
+                        scenes.push(Acc { dataset: key.0, scene: key.1, frames: Vec::new(), parts: HashMap::new(), images: HashMap::new() });
+                        scenes.len() - 1
+                    });
+                    let a = &mut scenes[k];
+                    let id = ids.value(r);
+                    a.frames.push((id.to_string(), fr.value(r)));
+                    let ps = a.parts.entry(id.to_string()).or_default();
+                    if ps.last() != Some(&part) {
+                        ps.push(part);
                     }
-                    j += 1;
+                    a.images.entry(im.value(r).to_string()).or_insert(fr.value(r));
                 }
             }
         }
-        files.push((format!("{folder}/sparse/0/cameras.txt"), colmap::cameras_txt(&cams).into_bytes().into()));
-        files.push((format!("{folder}/sparse/0/images.txt"), colmap::images_txt(&ims).into_bytes().into()));
-        files.push((format!("{folder}/sparse/0/points3D.txt"), colmap::points3d_txt(&pts3d).into_bytes().into()));
-
-        // Per-view maps.
-        if self.p.depth_maps {
-            let maps: Vec<Vec<(String, bytes::Bytes)>> = frames
-                .par_iter()
-                .zip(&names)
-                .map(|(f, name)| depth_files(f, &format!("{folder}/depth/{name}"), &format!("{folder}/confidence/{name}.png")))
-                .collect::<Result<_, _>>()?;
-            files.extend(maps.into_iter().flatten());
-        }
-
-        // cameras.json
-        let cam_json: Vec<serde_json::Value> = frames
-            .iter()
-            .zip(&intr)
-            .zip(&names)
-            .map(|((f, k), name)| {
-                json!({
-                    "image": f.image, "name": name, "frame": f.frame, "sample_id": f.sample_id, "view": f.view,
-                    "width": f.width, "height": f.height, "image_width": f.image_width, "image_height": f.image_height,
-                    "intrinsics": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
-                    "camera_to_world": f.pose.matrix(),
-                    "chain_scale": f.chain_scale,
+        Ok(SceneIndex(
+            scenes
+                .into_iter()
+                .map(|mut a| {
+                    let order = frames::sample_order(a.frames.iter().map(|(id, f)| (id.as_str(), *f)));
+                    let samples = order.into_iter().map(|id| { let p = a.parts.remove(&id).unwrap_or_default(); (id, p) }).collect();
+                    let mut images: Vec<(String, u32)> = a.images.into_iter().collect();
+                    images.sort_by(|x, y| (x.1, &x.0).cmp(&(y.1, &y.0)));
+                    IndexedScene { dataset: a.dataset, scene: a.scene, samples, images }
                 })
-            })
-            .collect();
-        let doc = json!({
-            "convention": "camera_to_world maps OpenCV camera coordinates (x right, y down, z forward) to the world: x_world = R x_cam + t. intrinsics are at the maps' width x height with pixel centres at integer coordinates (u = fx x / z + cx); COLMAP's sparse/0 uses the images' resolution and centres at +0.5.",
-            "frames": cam_json,
-        });
-        files.push((format!("{folder}/cameras.json"), serde_json::to_vec_pretty(&doc).map_err(|e| e.to_string())?.into()));
+                .collect(),
+        ))
+    }
+}
 
-        if self.p.preview_tiles > 0 {
-            // At most ~2M points: enough for a 320-pixel tile, and quick.
-            let step = xyz.len().div_ceil(2_000_000).max(1);
-            let (px, pc): (Vec<[f64; 3]>, Vec<[u8; 3]>) = xyz.iter().zip(&rgb).step_by(step).map(|(p, c)| (*p, *c)).unzip();
-            let spec = preview::PreviewSpec { tiles: self.p.preview_tiles, tile_width: self.p.preview_width };
-            files.push((format!("{folder}/preview.png"), preview::render(&px, &pc, &frames, &intr, &spec)?.into()));
-        }
+/// The teacher part (and its masks) that the samples being placed come from: parts are read
+/// once each when the samples come in the teacher's order, as `sample` writes them.
+struct PartCache<'a> {
+    teacher: &'a pipeline::dataset::Dataset,
+    /// The `filter` stage's masks when they come part by part beside the views.
+    masks: Option<&'a pipeline::dataset::Dataset>,
+    at: Option<(usize, HashMap<String, Vec<TeacherView>>, HashMap<(String, u32), ViewMask>)>,
+}
 
-        let points = xyz.len() as u64;
-        let note = match note {
-            None if points == 0 => Some(format!("`{dataset}/{scene}`: no pixel is kept (the filter or `conf_threshold` dropped all): the cloud and points3D.txt are empty")),
-            n => n,
-        };
-        if let Some(n) = &note {
-            tracing::warn!("export: {n}");
+impl PartCache<'_> {
+    /// The views of `sample_id` (held in `parts`) and their masks.
+    fn take(&mut self, sample_id: &str, parts: &[usize], whole: Option<&HashMap<(String, u32), ViewMask>>) -> StageResult<(Vec<TeacherView>, HashMap<(String, u32), ViewMask>)> {
+        let mut views = Vec::new();
+        let mut masks = HashMap::new();
+        for &p in parts {
+            if self.at.as_ref().map(|a| a.0) != Some(p) {
+                let mut by: HashMap<String, Vec<TeacherView>> = HashMap::new();
+                for v in views::from_table(&self.teacher.read_part(p)?)? {
+                    by.entry(v.sample_id.clone()).or_default().push(v);
+                }
+                let m = match self.masks {
+                    Some(d) => index_masks(filter::from_table(&d.read_part(p)?)?),
+                    None => HashMap::new(),
+                };
+                self.at = Some((p, by, m));
+            }
+            let (_, by, m) = self.at.as_mut().expect("just loaded");
+            let vs = by.remove(sample_id).unwrap_or_default();
+            for v in &vs {
+                let key = (v.sample_id.clone(), v.view);
+                if let Some(mask) = whole.map_or_else(|| m.remove(&key), |w| w.get(&key).cloned()) {
+                    masks.insert(key, mask);
+                }
+            }
+            views.extend(vs);
         }
-        let rows = frames
-            .into_iter()
-            .zip(intr)
-            .zip(names)
-            .zip(per_frame)
-            .map(|(((frame, k), name), n)| FrameRow { dataset: dataset.clone(), scene: scene.clone(), folder: folder.clone(), name, frame, k, points: n })
-            .collect();
-        Ok(SceneOut { folder, files, rows, points, note })
+        Ok((views, masks))
     }
 }
 
 /// Depth (PNG mm + `.npy`) and confidence PNG of one frame, at the maps' resolution.
 fn depth_files(f: &Frame, depth_stem: &str, conf_path: &str) -> Result<Vec<(String, bytes::Bytes)>, String> {
+    let (w, h) = (f.info.width, f.info.height);
     let z: Vec<f32> = f.local_points.iter().zip(&f.mask).map(|(p, &m)| if m { p[2] } else { 0.0 }).collect();
     let mm: Vec<u16> = z.iter().map(|&d| depth_to_mm(d)).collect();
     let conf: Vec<u8> = f.conf.iter().map(|&c| (c.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
-    let npy = NpyArray::f32("depth", &[f.height as usize, f.width as usize], &z).to_npy();
+    let npy = NpyArray::f32("depth", &[h as usize, w as usize], &z).to_npy();
     Ok(vec![
-        (format!("{depth_stem}.png"), encode_png(f.width, f.height, PngPixels::Gray16(&mm))?.into()),
+        (format!("{depth_stem}.png"), encode_png(w, h, PngPixels::Gray16(&mm))?.into()),
         (format!("{depth_stem}.npy"), npy.into()),
-        (conf_path.to_string(), encode_png(f.width, f.height, PngPixels::Gray8(&conf))?.into()),
+        (conf_path.to_string(), encode_png(w, h, PngPixels::Gray8(&conf))?.into()),
     ])
 }
 
@@ -431,7 +380,7 @@ pub fn depth_to_mm(d: f32) -> u16 {
 /// `fx = cov(x/z, u) / var(x/z)`, `cx = mean u - fx mean(x/z)`. None with too few pixels.
 /// `masked: false` fits every pixel with positive depth (for views the filter emptied).
 pub fn fit_pinhole(f: &Frame, masked: bool) -> Option<Intrinsics> {
-    let w = f.width as usize;
+    let w = f.info.width as usize;
     let (mut n, mut sx, mut su, mut sxx, mut sxu) = (0.0f64, 0.0, 0.0, 0.0, 0.0);
     let (mut sy, mut sv, mut syy, mut syv) = (0.0f64, 0.0, 0.0, 0.0);
     for (i, p) in f.local_points.iter().enumerate() {
@@ -474,19 +423,20 @@ pub fn scene_folder(dataset: &str, scene: &str) -> String {
     parts.join("/")
 }
 
-/// Per-frame file names: the image's file stem, or `<frame>_<stem>` for all when stems repeat.
-fn file_names(frames: &[Frame]) -> Vec<String> {
-    let stem = |f: &Frame| -> String {
-        let s = Path::new(&f.image).file_stem().and_then(|s| s.to_str()).unwrap_or("frame");
+/// Per-image file names: the image's file stem, or `<frame>_<stem>` for all when stems repeat
+/// within the scene. `images` are the scene's distinct images with their frame index.
+fn file_names(images: &[(String, u32)]) -> HashMap<String, String> {
+    let stem = |image: &str| -> String {
+        let s = Path::new(image).file_stem().and_then(|s| s.to_str()).unwrap_or("frame");
         scene_folder("", s)
     };
-    let stems: Vec<String> = frames.iter().map(stem).collect();
+    let stems: Vec<String> = images.iter().map(|(im, _)| stem(im)).collect();
     let unique = stems.iter().collect::<std::collections::HashSet<_>>().len() == stems.len();
-    if unique {
-        stems
-    } else {
-        frames.iter().zip(stems).map(|(f, s)| format!("{:06}_{s}", f.frame)).collect()
-    }
+    images
+        .iter()
+        .zip(stems)
+        .map(|((im, frame), s)| (im.clone(), if unique { s } else { format!("{frame:06}_{s}") }))
+        .collect()
 }
 
 /// The deepest folder holding every image (`/` separated; empty when none is shared).
@@ -514,27 +464,31 @@ fn frames_table(rows: &[FrameRow]) -> StageResult<Table> {
     let s = |f: &dyn Fn(&FrameRow) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(rows.iter().map(f))) };
     let u = |f: &dyn Fn(&FrameRow) -> u32| -> ArrayRef { Arc::new(UInt32Array::from_iter_values(rows.iter().map(f))) };
     let d = |f: &dyn Fn(&FrameRow) -> f64| -> ArrayRef { Arc::new(Float64Array::from_iter_values(rows.iter().map(f))) };
+    fn i(r: &FrameRow) -> &FrameInfo {
+        &r.frame.info
+    }
     let cols: Vec<ArrayRef> = vec![
         s(&|r| &r.dataset),
         s(&|r| &r.scene),
         s(&|r| &r.folder),
-        s(&|r| &r.frame.image),
-        s(&|r| &r.name),
-        u(&|r| r.frame.frame),
-        s(&|r| &r.frame.sample_id),
-        u(&|r| r.frame.view),
-        u(&|r| r.frame.width),
-        u(&|r| r.frame.height),
-        u(&|r| r.frame.image_width),
-        u(&|r| r.frame.image_height),
-        d(&|r| r.k.fx),
-        d(&|r| r.k.fy),
-        d(&|r| r.k.cx),
-        d(&|r| r.k.cy),
-        pose_column(rows.iter().map(|r| r.frame.pose.to_pose())),
-        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.points))),
-        d(&|r| r.points as f64 / r.frame.pixels().max(1) as f64),
-        d(&|r| r.frame.chain_scale),
+        s(&|r| &i(r).image),
+        s(&|r| &r.frame.name),
+        u(&|r| i(r).frame),
+        s(&|r| &i(r).sample_id),
+        u(&|r| i(r).view),
+        u(&|r| i(r).width),
+        u(&|r| i(r).height),
+        u(&|r| i(r).image_width),
+        u(&|r| i(r).image_height),
+        d(&|r| r.frame.k.fx),
+        d(&|r| r.frame.k.fy),
+        d(&|r| r.frame.k.cx),
+        d(&|r| r.frame.k.cy),
+        pose_column(rows.iter().map(|r| i(r).pose.to_pose())),
+        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.frame.points))),
+        d(&|r| r.frame.points as f64 / i(r).pixels().max(1) as f64),
+        d(&|r| i(r).chain_scale),
+        Arc::new(Float64Array::from(rows.iter().map(|r| i(r).chain_residual).collect::<Vec<_>>())),
     ];
     let b = RecordBatch::try_new(frames_schema(), cols).map_err(|e| StageError::new(format!("export frames table: {e}")))?;
     Ok(Table::from_batch(b))
@@ -575,9 +529,11 @@ mod tests {
             }
         }
         let f = Frame {
-            image: "a.png".into(), frame: 0, sample_id: "s".into(), view: 0, width: w, height: h, image_width: w, image_height: h,
+            info: FrameInfo {
+                image: "a.png".into(), frame: 0, sample_id: "s".into(), view: 0, width: w, height: h, image_width: w, image_height: h,
+                pose: CamToWorld { rotation: nalgebra::Matrix3::identity(), translation: nalgebra::Vector3::zeros() }, chain_scale: 1.0, chain_residual: None,
+            },
             local_points: pts, conf: vec![1.0; (w * h) as usize], mask: vec![true; (w * h) as usize],
-            pose: CamToWorld { rotation: nalgebra::Matrix3::identity(), translation: nalgebra::Vector3::zeros() }, chain_scale: 1.0,
         };
         let k = fit_pinhole(&f, true).unwrap();
         for (a, b) in [(k.fx, fx), (k.fy, fy), (k.cx, cx), (k.cy, cy)] {

@@ -3,9 +3,8 @@
 //! the input image again. A z-buffered 2x2-pixel point splat: enough to judge at a glance
 //! whether poses and depth agree (doubled walls, scattered floaters show at once).
 
-use super::frames::Frame;
+use super::scene::Placed;
 use crate::imageio::{encode_png, PngPixels};
-use crate::manifest::Intrinsics;
 
 const BACKGROUND: [u8; 3] = [28, 28, 32];
 const GAP: u32 = 4;
@@ -18,14 +17,14 @@ pub struct PreviewSpec {
     pub tile_width: u32,
 }
 
-/// Renders `points` (world frame, with colours) from up to `spec.tiles` of `frames`, whose
-/// fitted intrinsics are `intr` (map resolution). The tiles sit side by side.
-pub fn render(points: &[[f64; 3]], colors: &[[u8; 3]], frames: &[Frame], intr: &[Intrinsics], spec: &PreviewSpec) -> Result<Vec<u8>, String> {
+/// Renders `points` (world frame, with colours) from up to `spec.tiles` of `frames` (their
+/// fitted intrinsics, at the maps' resolution). The tiles sit side by side.
+pub fn render(points: &[[f64; 3]], colors: &[[u8; 3]], frames: &[Placed], spec: &PreviewSpec) -> Result<Vec<u8>, String> {
     if frames.is_empty() {
         return Err("no frames to render".into());
     }
     let tiles = spec.tiles.clamp(1, frames.len());
-    let f0 = &frames[0];
+    let f0 = &frames[0].info;
     let tw = spec.tile_width.max(16);
     let th = ((tw as f64) * f0.height as f64 / f0.width as f64).round().max(8.0) as u32;
     let width = tiles as u32 * tw + (tiles as u32 - 1) * GAP;
@@ -35,7 +34,7 @@ pub fn render(points: &[[f64; 3]], colors: &[[u8; 3]], frames: &[Frame], intr: &
     }
     for t in 0..tiles {
         let k = if tiles == 1 { 0 } else { t * (frames.len() - 1) / (tiles - 1) };
-        let tile = render_tile(points, colors, &frames[k], &intr[k], tw, th);
+        let tile = render_tile(points, colors, &frames[k], tw, th);
         let x0 = t as u32 * (tw + GAP);
         for r in 0..th {
             let src = &tile[(r * tw * 3) as usize..((r + 1) * tw * 3) as usize];
@@ -46,16 +45,10 @@ pub fn render(points: &[[f64; 3]], colors: &[[u8; 3]], frames: &[Frame], intr: &
     encode_png(width, th, PngPixels::Rgb8(&img))
 }
 
-fn render_tile(points: &[[f64; 3]], colors: &[[u8; 3]], f: &Frame, k: &Intrinsics, tw: u32, th: u32) -> Vec<u8> {
+fn render_tile(points: &[[f64; 3]], colors: &[[u8; 3]], placed: &Placed, tw: u32, th: u32) -> Vec<u8> {
+    let (f, k) = (&placed.info, &placed.k);
     // Pull back by half the frame's median depth and zoom out a little.
-    let mut z: Vec<f32> = f.local_points.iter().zip(&f.mask).filter(|(_, &m)| m).map(|(p, _)| p[2]).collect();
-    let back = if z.is_empty() {
-        1.0
-    } else {
-        let mid = z.len() / 2;
-        z.select_nth_unstable_by(mid, f32::total_cmp);
-        0.5 * z[mid] as f64
-    };
+    let back = placed.median_depth.map_or(1.0, |z| 0.5 * z);
     let (sx, sy) = (tw as f64 / f.width as f64, th as f64 / f.height as f64);
     let (fx, fy) = (0.8 * k.fx * sx, 0.8 * k.fy * sy);
     let (cx, cy) = ((k.cx + 0.5) * sx - 0.5, (k.cy + 0.5) * sy - 0.5);

@@ -42,6 +42,27 @@ impl Sim3 {
 /// Errors: fewer than 3 points, different lengths, non-finite coordinates, a zero-variance
 /// source (all points equal), or an SVD that does not converge.
 pub fn umeyama(src: &[[f64; 3]], dst: &[[f64; 3]], with_scale: bool) -> Result<Sim3, String> {
+    umeyama_weighted(src, dst, None, with_scale)
+}
+
+/// [`umeyama`] with a non-negative weight per pair: the means, `var_x` and `C` become weighted
+/// averages (divided by the sum of weights instead of n). With `None` every weight is 1 and the
+/// arithmetic is exactly [`umeyama`]'s. Errors also when the weights are not finite and
+/// non-negative, or fewer than 3 are positive.
+pub fn umeyama_weighted(src: &[[f64; 3]], dst: &[[f64; 3]], weights: Option<&[f64]>, with_scale: bool) -> Result<Sim3, String> {
+    if let Some(w) = weights {
+        if w.len() != src.len() {
+            return Err(format!("umeyama: {} points but {} weights", src.len(), w.len()));
+        }
+        if w.iter().any(|x| !(x.is_finite() && *x >= 0.0)) {
+            return Err("umeyama: a weight is negative or not finite".into());
+        }
+        let positive = w.iter().filter(|x| **x > 0.0).count();
+        if positive < 3 {
+            return Err(format!("umeyama: need at least 3 pairs of positive weight, got {positive}"));
+        }
+    }
+    let weight = |i: usize| weights.map_or(1.0, |w| w[i]);
     if src.len() != dst.len() {
         return Err(format!(
             "umeyama: {} source points but {} targets",
@@ -62,11 +83,11 @@ pub fn umeyama(src: &[[f64; 3]], dst: &[[f64; 3]], with_scale: bool) -> Result<S
     {
         return Err("umeyama: non-finite coordinate".into());
     }
-    let n = src.len() as f64;
+    let n: f64 = (0..src.len()).map(weight).sum();
     let mean = |pts: &[[f64; 3]]| {
         let mut m = Vector3::zeros();
-        for p in pts {
-            m += Vector3::new(p[0], p[1], p[2]);
+        for (i, p) in pts.iter().enumerate() {
+            m += Vector3::new(p[0], p[1], p[2]) * weight(i);
         }
         m / n
     };
@@ -74,11 +95,12 @@ pub fn umeyama(src: &[[f64; 3]], dst: &[[f64; 3]], with_scale: bool) -> Result<S
     let mu_y = mean(dst);
     let mut var_x = 0.0;
     let mut c = Matrix3::<f64>::zeros();
-    for (x, y) in src.iter().zip(dst) {
+    for (i, (x, y)) in src.iter().zip(dst).enumerate() {
+        let w = weight(i);
         let dx = Vector3::new(x[0], x[1], x[2]) - mu_x;
         let dy = Vector3::new(y[0], y[1], y[2]) - mu_y;
-        var_x += dx.norm_squared();
-        c += dy * dx.transpose();
+        var_x += w * dx.norm_squared();
+        c += dy * dx.transpose() * w;
     }
     var_x /= n;
     c /= n;
