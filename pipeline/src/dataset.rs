@@ -349,6 +349,18 @@ mod tests {
     }
 
     #[test]
+    fn a_projection_decodes_only_the_named_columns() {
+        let bytes = encode_parquet(&table(10), &[]).unwrap();
+        let t = decode_parquet_columns(bytes.clone(), "x.parquet", &["name"]).unwrap();
+        let b = t.concat().unwrap();
+        assert_eq!(b.num_columns(), 1);
+        assert_eq!(b.schema().field(0).name(), "name");
+        assert_eq!(b.column(0).as_any().downcast_ref::<StringArray>().unwrap().value(9), "row9");
+        let e = decode_parquet_columns(bytes, "x.parquet", &["id", "nope"]).unwrap_err().to_string();
+        assert!(e.contains("x.parquet") && e.contains("`nope`"), "{e}");
+    }
+
+    #[test]
     fn parquet_roundtrip_is_deterministic_and_carries_the_fingerprint() {
         let t = table(100);
         let a = encode_parquet(&t, &[(META_FINGERPRINT, "abc".into())]).unwrap();

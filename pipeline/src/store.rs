@@ -295,6 +295,35 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_streamed_put_writes_the_bytes_and_hashes_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = Store::open(dir.path().to_str().unwrap()).unwrap();
+        // Several 8 MiB pieces and a partial last one.
+        let data: Vec<u8> = (0..(8usize << 20) * 2 + 12345).map(|i| (i * 31 % 251) as u8).collect();
+        let (tag, hash, len) = s.put_reader("big/cloud.bin", &mut std::io::Cursor::new(&data)).unwrap();
+        assert_eq!(len, data.len() as u64);
+        assert_eq!(hash, crate::fingerprint::hash_bytes(&data));
+        assert_eq!(s.get("big/cloud.bin").unwrap().unwrap().as_ref(), &data[..]);
+        assert_eq!(s.head("big/cloud.bin").unwrap().unwrap().e_tag, tag);
+        // A reader that fails leaves no object (nor a half-written one).
+        struct Failing(usize);
+        impl std::io::Read for Failing {
+            fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+                if self.0 == 0 {
+                    return Err(std::io::Error::other("disk gone"));
+                }
+                self.0 -= 1;
+                buf.fill(7);
+                Ok(buf.len())
+            }
+        }
+        let e = s.put_reader("big/broken.bin", &mut Failing(12)).unwrap_err().to_string();
+        assert!(e.contains("big/broken.bin") && e.contains("disk gone"), "{e}");
+        assert_eq!(s.get("big/broken.bin").unwrap(), None);
+        assert_eq!(s.list("big").unwrap().len(), 1, "{:?}", s.list("big").unwrap());
+    }
+
+    #[test]
     fn local_roundtrip_list_and_conditional_put() {
         let dir = tempfile::tempdir().unwrap();
         let s = Store::open(dir.path().to_str().unwrap()).unwrap();

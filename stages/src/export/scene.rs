@@ -19,8 +19,13 @@ use super::{common_parent, depth_files, fit_pinhole, relative_name, ExportParams
 use crate::imageio::decode_rgb;
 use crate::manifest::Intrinsics;
 
-/// The preview renders at most about this many points (enough for a 320-pixel tile).
+/// The preview renders at most about this many points (enough for a 320-pixel tile), from a
+/// subsample that holds at most twice as many (about 100 MB) however long the scene.
 const PREVIEW_POINTS: usize = 2_000_000;
+const PREVIEW_SLACK: usize = 2;
+/// `points3D.txt`'s subsample holds at most 8 x `max_points3d` observations (50 MB at the
+/// default 100,000) and keeps at least 4/5 of `max_points3d`.
+const POINTS3D_SLACK: usize = 8;
 
 /// An exported frame once its maps are written.
 #[derive(Debug, Clone)]
@@ -38,27 +43,27 @@ pub struct Placed {
 
 /// Every `s`-th item of a stream whose length is known only at its end, with at most `cap`
 /// items: it holds the items at multiples of a power-of-two step, doubling the step whenever
-/// more than `SLACK x cap` are held, and at the end keeps the multiples of the smallest
-/// multiple `s` of that step with `ceil(seen / s) <= cap`. Because the step doubles only when
-/// it was below a quarter of `seen / cap`, `s` is within 1.25x of `ceil(seen / cap)`: at
-/// least 4/5 of `cap` items come out of a stream longer than `cap`.
+/// more than `slack x cap` are held, and at the end keeps the multiples of the smallest
+/// multiple `s` of that step with `ceil(seen / s) <= cap`. The step doubles only when it was
+/// below `seen / (slack cap)`, so it stays below `2 / slack` of `ceil(seen / cap)` and `s` is
+/// within `1 + 2 / slack` of it: with slack 8, at least 4/5 of `cap` items come out of a
+/// stream longer than `cap`, with slack 2 at least half. Memory: `slack x cap` items.
 pub struct Thinning<T> {
     cap: usize,
+    slack: usize,
     step: u64,
     seen: u64,
     held: Vec<(u64, T)>,
 }
 
-const SLACK: usize = 8;
-
 impl<T> Thinning<T> {
-    pub fn new(cap: usize) -> Self {
-        Thinning { cap, step: 1, seen: 0, held: Vec::new() }
+    pub fn new(cap: usize, slack: usize) -> Self {
+        Thinning { cap, slack: slack.max(1), step: 1, seen: 0, held: Vec::new() }
     }
     pub fn offer(&mut self, x: T) {
         if self.cap > 0 && self.seen % self.step == 0 {
             self.held.push((self.seen, x));
-            if self.held.len() > SLACK * self.cap {
+            if self.held.len() > self.slack * self.cap {
                 self.step *= 2;
                 let s = self.step;
                 self.held.retain(|(j, _)| j % s == 0);
@@ -111,7 +116,7 @@ pub struct SceneWriter<'a> {
     ply: BufWriter<std::fs::File>,
     ply_points: u64,
     points3d: Thinning<Observation>,
-    preview: Thinning<([f64; 3], [u8; 3])>,
+    preview: Thinning<([f32; 3], [u8; 3])>,
     placed: Vec<Placed>,
     stored: Vec<FileRecord>,
     image_error: Option<String>,
@@ -136,8 +141,8 @@ impl<'a> SceneWriter<'a> {
             gauge: None,
             ply: BufWriter::with_capacity(1 << 20, spool),
             ply_points: 0,
-            points3d: Thinning::new(p.max_points3d),
-            preview: Thinning::new(if p.preview_tiles > 0 { PREVIEW_POINTS } else { 0 }),
+            points3d: Thinning::new(p.max_points3d, POINTS3D_SLACK),
+            preview: Thinning::new(if p.preview_tiles > 0 { PREVIEW_POINTS } else { 0 }, PREVIEW_SLACK),
             placed: Vec::new(),
             stored: Vec::new(),
             image_error: None,
@@ -204,9 +209,10 @@ impl<'a> SceneWriter<'a> {
                 let c = color(i);
                 self.points3d.offer(Observation { frame: at, u: ((i % w) as f64 + 0.5) * sx, v: ((i / w) as f64 + 0.5) * sy, xyz: p, rgb: c });
                 if j % self.p.ply_stride == 0 {
-                    crate::ply::push_vertex(&mut buf, p.map(|v| v as f32), Some(c), &[f.conf[i]]);
+                    let p32 = p.map(|v| v as f32);
+                    crate::ply::push_vertex(&mut buf, p32, Some(c), &[f.conf[i]]);
                     self.ply_points += 1;
-                    self.preview.offer((p, c));
+                    self.preview.offer((p32, c));
                 }
             }
             self.ply.write_all(&buf).map_err(|e| format!("writing the spool of `{}/points.ply`: {e}", self.folder))?;
@@ -284,7 +290,7 @@ impl<'a> SceneWriter<'a> {
         files.push((format!("{folder}/cameras.json"), serde_json::to_vec_pretty(&doc).map_err(|e| e.to_string())?.into()));
 
         if self.p.preview_tiles > 0 {
-            let (px, pc): (Vec<[f64; 3]>, Vec<[u8; 3]>) = self.preview.finish().into_iter().unzip();
+            let (px, pc): (Vec<[f64; 3]>, Vec<[u8; 3]>) = self.preview.finish().into_iter().map(|(p, c)| (p.map(f64::from), c)).unzip();
             let spec = preview::PreviewSpec { tiles: self.p.preview_tiles, tile_width: self.p.preview_width };
             files.push((format!("{folder}/preview.png"), preview::render(&px, &pc, &placed, &spec)?.into()));
         }
@@ -308,8 +314,8 @@ mod tests {
 
     #[test]
     fn thinning_keeps_a_regular_subsample_of_at_most_cap() {
-        for (n, cap) in [(0u64, 10usize), (7, 10), (10, 10), (11, 10), (1000, 10), (12345, 100), (99_999, 1000), (5, 0)] {
-            let mut t = Thinning::new(cap);
+        for (n, cap, slack) in [(0u64, 10usize, 8usize), (7, 10, 8), (10, 10, 8), (11, 10, 8), (1000, 10, 8), (12345, 100, 8), (99_999, 1000, 8), (5, 0, 8), (99_999, 1000, 2), (12345, 77, 2)] {
+            let mut t = Thinning::new(cap, slack);
             for j in 0..n {
                 t.offer(j);
             }
@@ -320,9 +326,9 @@ mod tests {
                 let s = if kept.len() > 1 { kept[1] - kept[0] } else { n.max(1) };
                 assert_eq!(kept[0], 0);
                 assert!(kept.windows(2).all(|w| w[1] - w[0] == s), "n {n} cap {cap}: not regular");
-                // At least 4/5 of what the ideal step ceil(n / cap) gives.
+                // At least 1 / (1 + 2 / slack) of what the ideal step ceil(n / cap) gives.
                 let ideal = n.div_ceil(n.div_ceil(cap as u64)) as usize;
-                assert!(kept.len() * 5 >= ideal * 4, "n {n} cap {cap}: {} kept, ideal {ideal}", kept.len());
+                assert!(kept.len() * (slack + 2) >= ideal * slack, "n {n} cap {cap} slack {slack}: {} kept, ideal {ideal}", kept.len());
             }
         }
     }

@@ -299,3 +299,77 @@ fn s3_sharded_teacher_then_commit_equals_a_local_unsharded_run() {
         assert_eq!(s.pose.map(f64::to_bits), l.pose.map(f64::to_bits), "{at}: poses differ");
     }
 }
+
+/// Reads one object with a plain HTTP request: moto wants an `Authorization` header on a
+/// private object but does not check its signature.
+fn get_object(port: u16, path: &str) -> Vec<u8> {
+    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+    let auth = "AWS4-HMAC-SHA256 Credential=test/20261217/us-east-1/s3/aws4_request, SignedHeaders=host, Signature=00";
+    write!(s, "GET /{path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nAuthorization: {auth}\r\nConnection: close\r\n\r\n").unwrap();
+    let mut resp = Vec::new();
+    s.read_to_end(&mut resp).unwrap();
+    let head_end = resp.windows(4).position(|w| w == b"\r\n\r\n").expect("an HTTP response") + 4;
+    let head = String::from_utf8_lossy(&resp[..head_end]).to_string();
+    assert!(head.starts_with("HTTP/1.1 200"), "GET /{path}: {head}");
+    assert!(!head.to_ascii_lowercase().contains("transfer-encoding: chunked"), "expected a sized body: {head}");
+    resp[head_end..].to_vec()
+}
+
+/// `export` on an S3 workdir writes its maps as frames are placed and streams the cloud in
+/// multipart pieces (here 2: the cloud is about 11 MB, the pieces 8 MiB); every file it
+/// records is byte-identical to the same export on a local workdir, and what S3 holds
+/// matches the recorded hashes.
+#[test]
+fn s3_export_streams_its_files_and_equals_a_local_export() {
+    let Some(moto) = start_moto() else { return };
+    create_bucket(moto.port, "ott3r-export");
+    let owned = s3_env(moto.port);
+    let env: Vec<(&str, &str)> = owned.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
+    let recipe = r#"
+name: s3-export
+workdir: ./local
+seed: 5
+stages:
+  synthetic:
+    kind: synthetic
+    with: {scenes: 1, frames: 30, width: 160, height: 120, kinds: [room], test_scenes: 1}
+  ingest: {kind: ingest, inputs: {manifest: synthetic.frames}}
+  sample: {kind: sample, inputs: {manifest: ingest}, with: {strategy: chunks, views: 8, overlap: 2}}
+  teacher: {kind: teacher, inputs: {samples: sample, manifest: ingest}, with: {model: ground_truth, samples_per_part: 2}}
+  export: {kind: export, inputs: {teacher: teacher}, with: {align: chunks, gauge: first_camera, conf_threshold: 0.0}}
+"#;
+    let (d, _) = recipe_dir(recipe);
+    ok(ott3r_env(d.path(), &["run", "r.yaml", "-q"], &env));
+    ok(ott3r_env(d.path(), &["run", "r.yaml", "-q", "--set", "workdir=s3://ott3r-export/e"], &env));
+    let v = ok(ott3r_env(d.path(), &["status", "r.yaml", "--verify", "--set", "workdir=s3://ott3r-export/e"], &env));
+    assert!(v.lines().skip(1).all(|l| l.contains("fresh")), "{v}");
+
+    let local: serde_json::Value = serde_json::from_slice(&std::fs::read(d.path().join("local/export/_stage.json")).unwrap()).unwrap();
+    let remote: serde_json::Value = serde_json::from_slice(&get_object(moto.port, "ott3r-export/e/export/_stage.json")).unwrap();
+    let files = |c: &serde_json::Value| -> std::collections::BTreeMap<String, (String, u64)> {
+        c["artifacts"].as_array().unwrap().iter().map(|f| (f["key"].as_str().unwrap().to_string(), (f["blake3"].as_str().unwrap().to_string(), f["bytes"].as_u64().unwrap()))).collect()
+    };
+    let (lf, rf) = (files(&local), files(&remote));
+    assert_eq!(lf.keys().collect::<Vec<_>>(), rf.keys().collect::<Vec<_>>(), "the S3 export records the same files as the local one");
+    // cameras.json names each frame's image, which `synthetic` wrote into each workdir: it
+    // differs in those lines only.
+    let fetch = |k: &str| get_object(moto.port, &format!("ott3r-export/e/{k}"));
+    for k in lf.keys().filter(|k| lf[*k] != rf[*k]) {
+        assert!(k.ends_with("cameras.json"), "`{k}` differs between the local and the S3 export");
+        let without_images = |t: String| -> Vec<String> { t.lines().filter(|l| !l.contains("\"image\":")).map(str::to_string).collect() };
+        let here = without_images(std::fs::read_to_string(d.path().join("local").join(k)).unwrap());
+        let there = without_images(String::from_utf8(fetch(k)).unwrap());
+        assert_eq!(here, there, "`{k}` differs beyond the image paths");
+    }
+    let ply_key = lf.keys().find(|k| k.ends_with("points.ply")).expect("a cloud").clone();
+    assert!(lf[&ply_key].1 > 8 << 20, "the cloud spans several 8 MiB pieces: {} bytes", lf[&ply_key].1);
+    // The cloud in S3 is the local file, byte for byte, and its vertex count is the frames'.
+    let body = fetch(&ply_key);
+    assert_eq!(body, std::fs::read(d.path().join("local").join(&ply_key)).unwrap());
+    let (_, n, off) = ott3r_stages::ply::read_ply_header(&body).unwrap();
+    assert_eq!(body.len() - off, n * 19);
+    let q = ok(ott3r_env(d.path(), &["query", "r.yaml", "SELECT sum(points) AS n FROM export", "--format", "csv"], &env));
+    assert_eq!(q.trim(), format!("n\n{n}"));
+    // 30 frames in chunks of 8 sharing 2: every frame once.
+    assert_eq!(remote["summary"]["frames"].as_u64(), Some(30), "{}", remote["summary"]);
+}
