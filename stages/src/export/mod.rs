@@ -14,7 +14,9 @@
 //!
 //! Long sequences: `sample` with `strategy: chunks` and `align: chunks` here chain the windows
 //! into one world by a Sim3 on their shared frames (`frames.rs`). `gauge: first_camera` puts the
-//! first camera at the origin. Output table `frames`: one row per exported frame.
+//! first camera at the origin. Output table `frames`: one row per exported frame. One part per
+//! scene; within a scene, samples stream through one at a time (`scene.rs`), so memory does
+//! not grow with the scene's length.
 
 pub mod chain;
 pub mod colmap;
@@ -110,6 +112,12 @@ fn d_align() -> Align {
 
 pub struct Export {
     p: ExportParams,
+    /// The scene index of the teacher table last planned on, by its content hash: `plan`
+    /// reads it and every part uses it, so it is read once per run.
+    index: std::sync::Mutex<Option<(String, Arc<SceneIndex>)>>,
+    /// The `filter` masks when they do not come part by part beside the views (read whole,
+    /// once per run), by content hash.
+    masks_whole: std::sync::Mutex<Option<(String, Arc<HashMap<(String, u32), ViewMask>>)>>,
 }
 
 impl TypedStage for Export {
@@ -132,7 +140,7 @@ impl TypedStage for Export {
         if p.preview_tiles > 16 {
             return bad("preview_tiles", "at most 16");
         }
-        Ok(Export { p })
+        Ok(Export { p, index: Default::default(), masks_whole: Default::default() })
     }
 }
 
@@ -175,55 +183,64 @@ impl Stage for Export {
     fn outputs(&self) -> Vec<OutputDecl> {
         vec![OutputDecl::new("frames", "one row per exported frame: image, fitted intrinsics, camera-to-world pose, output folder")]
     }
-    fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
-        // One part: scenes stream through one sample at a time (`scene.rs`).
-        Ok(1)
+    fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
+        // One part per scene: a killed export resumes at the scene it was on, and `--shard`
+        // shares scenes out. Within a scene, samples stream through one at a time (`scene.rs`).
+        Ok(self.scene_index(ctx)?.0.len().max(1))
     }
-    fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
+    fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         let teacher = ctx.dataset("teacher")?;
         let masks_ds = if ctx.inputs.contains_key("masks") { Some(ctx.dataset("masks")?) } else { None };
         // Masks come part by part beside the views (filter writes part i from teacher part i);
         // any other layout is read whole.
-        let masks_whole: Option<HashMap<(String, u32), ViewMask>> = match &masks_ds {
-            Some(m) if m.num_parts() != teacher.num_parts() => Some(index_masks(filter::from_table(&m.read_all()?)?)),
+        let masks_whole = match masks_ds {
+            Some(m) if m.num_parts() != teacher.num_parts() => Some(self.whole_masks(m)?),
             _ => None,
         };
-        let scenes = SceneIndex::read(teacher)?;
-        let mut parts = PartCache { teacher, masks: if masks_whole.is_none() { masks_ds } else { None }, at: None };
+        let index = self.scene_index(ctx)?;
         let mut out = PartOutput::default();
-        let mut rows: Vec<FrameRow> = Vec::new();
-        let mut folders: Vec<serde_json::Value> = Vec::new();
-        let mut notes: Vec<String> = Vec::new();
-        let bar = ctx.bar(teacher.num_rows(), "views");
-        for sc in scenes.0 {
-            let label = format!("{}/{}", sc.dataset, sc.scene);
-            let in_scene = |e: String| StageError::new(format!("scene `{label}`: {e}"));
-            let folder = scene_folder(&sc.dataset, &sc.scene);
-            let mut writer = scene::SceneWriter::new(ctx, &self.p, label.clone(), folder.clone(), file_names(&sc.images)).map_err(in_scene)?;
-            let mut chain = frames::Chainer::new(self.p.align, self.p.conf_threshold);
-            for (sample_id, in_parts) in &sc.samples {
-                let (views, masks) = parts.take(sample_id, in_parts, masks_whole.as_ref())?;
-                let n = views.len() as u64;
-                let placed = chain.place(views, &masks).map_err(in_scene)?;
-                writer.add(placed).map_err(in_scene)?;
-                bar.inc(n);
-            }
-            let done = writer.finish().map_err(in_scene)?;
-            folders.push(json!({"dataset": sc.dataset, "scene": sc.scene, "folder": folder, "frames": done.frames.len(), "points": done.points}));
-            if let Some(n) = done.note {
-                tracing::warn!("export: {n}");
-                notes.push(n);
-            }
-            out.stored.extend(done.stored);
-            rows.extend(done.frames.into_iter().map(|frame| FrameRow { dataset: sc.dataset.clone(), scene: sc.scene.clone(), folder: folder.clone(), frame }));
+        let Some(sc) = index.0.get(part) else {
+            // A teacher table with no views: one empty part.
+            out.tables.insert("frames".into(), frames_table(&[])?);
+            out.summary = json!({"scenes": [], "frames": 0, "notes": []});
+            return Ok(out);
+        };
+        let mut parts = PartCache { teacher, masks: if masks_whole.is_none() { masks_ds } else { None }, at: None };
+        let label = format!("{}/{}", sc.dataset, sc.scene);
+        let in_scene = |e: String| StageError::new(format!("scene `{label}`: {e}"));
+        let folder = scene_folder(&sc.dataset, &sc.scene);
+        let bar = ctx.bar(sc.views, "views");
+        let mut writer = scene::SceneWriter::new(ctx, &self.p, label.clone(), folder.clone(), file_names(&sc.images)).map_err(in_scene)?;
+        let mut chain = frames::Chainer::new(self.p.align, self.p.conf_threshold);
+        for (sample_id, in_parts) in &sc.samples {
+            let (views, masks) = parts.take(sample_id, in_parts, masks_whole.as_deref())?;
+            let n = views.len() as u64;
+            let placed = chain.place(views, &masks).map_err(in_scene)?;
+            writer.add(placed).map_err(in_scene)?;
+            bar.inc(n);
         }
+        let done = writer.finish().map_err(in_scene)?;
         bar.finish_and_clear();
+        let mut notes = Vec::new();
+        if let Some(n) = done.note {
+            tracing::warn!("export: {n}");
+            notes.push(n);
+        }
+        out.stored = done.stored;
+        let rows: Vec<FrameRow> = done.frames.into_iter().map(|frame| FrameRow { dataset: sc.dataset.clone(), scene: sc.scene.clone(), folder: folder.clone(), frame }).collect();
         out.tables.insert("frames".into(), frames_table(&rows)?);
-        out.summary = json!({"scenes": folders, "frames": rows.len(), "notes": notes});
+        out.summary = json!({
+            "scenes": [{"dataset": sc.dataset, "scene": sc.scene, "folder": folder, "frames": rows.len(), "points": done.points}],
+            "frames": rows.len(),
+            "notes": notes,
+        });
         Ok(out)
     }
     fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
-        let mut p = parts.first().cloned().unwrap_or_default();
+        // The parts' scenes, frame counts and notes, in scene order.
+        let list = |k: &str| -> Vec<serde_json::Value> { parts.iter().flat_map(|p| p[k].as_array().cloned().unwrap_or_default()).collect() };
+        let frames: u64 = parts.iter().filter_map(|p| p["frames"].as_u64()).sum();
+        let mut p = json!({"scenes": list("scenes"), "frames": frames, "notes": list("notes")});
         // What `ott3r run` prints at the end (the first scenes' main files).
         let see: Vec<String> = p["scenes"]
             .as_array()
@@ -242,6 +259,33 @@ impl Stage for Export {
     }
 }
 
+impl Export {
+    fn scene_index(&self, ctx: &StageContext) -> StageResult<Arc<SceneIndex>> {
+        let teacher = ctx.dataset("teacher")?;
+        let mut cached = self.index.lock().expect("index lock");
+        if let Some((content, index)) = cached.as_ref() {
+            if *content == teacher.record.content {
+                return Ok(index.clone());
+            }
+        }
+        let index = Arc::new(SceneIndex::read(teacher)?);
+        *cached = Some((teacher.record.content.clone(), index.clone()));
+        Ok(index)
+    }
+
+    fn whole_masks(&self, masks: &pipeline::dataset::Dataset) -> StageResult<Arc<HashMap<(String, u32), ViewMask>>> {
+        let mut cached = self.masks_whole.lock().expect("masks lock");
+        if let Some((content, m)) = cached.as_ref() {
+            if *content == masks.record.content {
+                return Ok(m.clone());
+            }
+        }
+        let m = Arc::new(index_masks(filter::from_table(&masks.read_all()?)?));
+        *cached = Some((masks.record.content.clone(), m.clone()));
+        Ok(m)
+    }
+}
+
 fn index_masks(m: Vec<ViewMask>) -> HashMap<(String, u32), ViewMask> {
     m.into_iter().map(|m| ((m.sample_id.clone(), m.view), m)).collect()
 }
@@ -256,6 +300,8 @@ struct IndexedScene {
     scene: String,
     samples: Vec<(String, Vec<usize>)>,
     images: Vec<(String, u32)>,
+    /// Teacher rows (views) of the scene.
+    views: u64,
 }
 
 impl SceneIndex {
@@ -303,7 +349,7 @@ impl SceneIndex {
                     let samples = order.into_iter().map(|id| { let p = a.parts.remove(&id).unwrap_or_default(); (id, p) }).collect();
                     let mut images: Vec<(String, u32)> = a.images.into_iter().collect();
                     images.sort_by(|x, y| (x.1, &x.0).cmp(&(y.1, &y.0)));
-                    IndexedScene { dataset: a.dataset, scene: a.scene, samples, images }
+                    IndexedScene { dataset: a.dataset, scene: a.scene, samples, images, views: a.frames.len() as u64 }
                 })
                 .collect(),
         ))

@@ -257,3 +257,55 @@ stages:
         assert!(folder.join(f).exists(), "{f}");
     }
 }
+
+/// `export` has one part per scene: scenes shard across processes (and a killed export
+/// resumes at its scene), and the stage commits from the parts alone.
+#[test]
+fn export_has_a_part_per_scene_that_shards_and_commits() {
+    let (d, _) = recipe_dir(
+        r#"name: scenes-export
+workdir: work
+seed: 9
+stages:
+  synthetic:
+    kind: synthetic
+    with: {scenes: 3, frames: 10, width: 64, height: 48, kinds: [room, object], test_scenes: 0}
+  ingest: {kind: ingest, inputs: {manifest: synthetic.frames}}
+  sample: {kind: sample, inputs: {manifest: ingest}, with: {strategy: chunks, views: 6, overlap: 2}}
+  teacher: {kind: teacher, inputs: {samples: sample, manifest: ingest}, with: {samples_per_part: 2}}
+  filter: {kind: filter, inputs: {teacher: teacher}, with: {conf_threshold: 0.1, edge: depth}}
+  export: {kind: export, inputs: {teacher: teacher, masks: filter}, with: {align: chunks, preview_tiles: 1}}
+"#,
+    );
+    let rep = ok(ott3r(d.path(), &["run", "r.yaml", "--json"]));
+    assert_eq!(parts_run(&rep, "export"), Some(3), "{rep}");
+    let q = |sql: &str| ok(ott3r(d.path(), &["query", "r.yaml", sql, "--format", "csv"]));
+    assert_eq!(q("SELECT count(DISTINCT scene) AS scenes, count(*) AS frames FROM export"), "scenes,frames\n3,30\n");
+    let ply_vertices = |scene: &str| -> usize {
+        let b = std::fs::read(d.path().join(format!("work/export/synthetic/{scene}/points.ply"))).unwrap();
+        ott3r_stages::ply::read_ply_header(&b).unwrap().1
+    };
+    let scenes = ["room000", "object001", "room002"];
+    let before: Vec<usize> = scenes.iter().map(|s| ply_vertices(s)).collect();
+
+    // A new param: two shard processes take the scenes (0 and 2, then 1), and the unsharded
+    // run commits without exporting anything again.
+    let set = ["--set", "export.ply_stride=2"];
+    for (shard, parts) in [("0/2", 2), ("1/2", 1)] {
+        let rep = ok(ott3r(d.path(), &[&["run", "r.yaml", "--only", "export", "--shard", shard, "--json"][..], &set[..]].concat()));
+        let v: serde_json::Value = serde_json::from_str(&rep).unwrap();
+        let st = v["stages"].as_array().unwrap().iter().find(|s| s["stage"] == "export").unwrap().clone();
+        assert_eq!((st["action"].as_str(), st["parts_run"].as_u64()), (Some("shard_done"), Some(parts)), "{st}");
+    }
+    let rep = ok(ott3r(d.path(), &[&["run", "r.yaml", "--json"][..], &set[..]].concat()));
+    assert_eq!(parts_run(&rep, "export"), Some(0), "{rep}");
+    let after: Vec<usize> = scenes.iter().map(|s| ply_vertices(s)).collect();
+    for (b, a) in before.iter().zip(&after) {
+        // ceil(kept / 2) per frame, 10 frames a scene.
+        assert!(*a * 2 >= *b && *a * 2 <= *b + 10, "every second kept pixel per frame: {before:?} -> {after:?}");
+    }
+    let scenes_json: serde_json::Value = serde_json::from_slice(&std::fs::read(d.path().join("work/export/scenes.json")).unwrap()).unwrap();
+    assert_eq!(scenes_json.as_array().unwrap().len(), 3, "{scenes_json}");
+    let v = ok(ott3r(d.path(), &[&["status", "r.yaml", "--verify"][..], &set[..]].concat()));
+    assert!(v.lines().skip(1).all(|l| l.contains("fresh")), "{v}");
+}
