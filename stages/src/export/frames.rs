@@ -487,6 +487,25 @@ mod tests {
     }
 
     #[test]
+    fn a_chunk_that_disagrees_with_the_one_before_has_a_large_residual() {
+        // Chunk 1 got the shared frames' depth wrong everywhere, by 0.5-2x at random.
+        let mut views = chunked(6, 3, 2);
+        let mut rng = crate::rng::Rng::new(1);
+        for v in views.iter_mut().filter(|v| v.sample_id == "s/0001" && v.frame < 6) {
+            for p in v.local_points.iter_mut() {
+                let k = rng.uniform(0.5, 2.0) as f32;
+                *p = [p[0] * k, p[1] * k, p[2] * k];
+            }
+        }
+        let frames = scene_frames(views, &HashMap::new(), 0.1, Align::Chunks).unwrap();
+        let r = frames.iter().find_map(|f| f.info.chain_residual).unwrap();
+        assert!(r > super::super::DISAGREEING_LINK, "residual {r}");
+        // The consistent chunks of the other tests stay far below it.
+        let frames = scene_frames(chunked(6, 3, 2), &HashMap::new(), 0.1, Align::Chunks).unwrap();
+        assert!(frames.iter().filter_map(|f| f.info.chain_residual).all(|r| r < 1e-6));
+    }
+
+    #[test]
     fn chunks_without_shared_frames_are_an_error_naming_the_sample() {
         let views = vec![view("s/0000", 0, 0, &truth(0), 1.0), view("s/0001", 0, 5, &truth(5), 1.0)];
         let e = scene_frames(views.clone(), &HashMap::new(), 0.1, Align::Chunks).unwrap_err();

@@ -110,6 +110,10 @@ fn d_align() -> Align {
     Align::None
 }
 
+/// A chain link whose median relative residual is above this (5% of depth) is reported: the
+/// two chunks' predictions of their shared frames disagree more than a teacher's depth error.
+pub const DISAGREEING_LINK: f64 = 0.05;
+
 pub struct Export {
     p: ExportParams,
     /// The scene index of the teacher table last planned on, by its content hash: `plan`
@@ -212,19 +216,25 @@ impl Stage for Export {
         let bar = ctx.bar(sc.views, "views");
         let mut writer = scene::SceneWriter::new(ctx, &self.p, label.clone(), folder.clone(), file_names(&sc.images)).map_err(in_scene)?;
         let mut chain = frames::Chainer::new(self.p.align, self.p.conf_threshold);
+        let mut notes = Vec::new();
         for (sample_id, in_parts) in &sc.samples {
             let (views, masks) = parts.take(sample_id, in_parts, masks_whole.as_deref())?;
             let n = views.len() as u64;
             let placed = chain.place(views, &masks).map_err(in_scene)?;
+            if let Some(r) = placed.first().and_then(|f| f.info.chain_residual).filter(|r| *r > DISAGREEING_LINK) {
+                notes.push(format!(
+                    "`{label}`: sample `{sample_id}` chains onto the frames before it with a median residual of {:.1}% of depth: the two predictions of the shared frames disagree (a failed chunk, or too little overlap), so the cameras after it may be off",
+                    100.0 * r
+                ));
+            }
             writer.add(placed).map_err(in_scene)?;
             bar.inc(n);
         }
         let done = writer.finish().map_err(in_scene)?;
         bar.finish_and_clear();
-        let mut notes = Vec::new();
-        if let Some(n) = done.note {
+        notes.extend(done.note);
+        for n in &notes {
             tracing::warn!("export: {n}");
-            notes.push(n);
         }
         out.stored = done.stored;
         let rows: Vec<FrameRow> = done.frames.into_iter().map(|frame| FrameRow { dataset: sc.dataset.clone(), scene: sc.scene.clone(), folder: folder.clone(), frame }).collect();
