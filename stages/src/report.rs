@@ -38,7 +38,7 @@ pub struct Report {
 impl TypedStage for Report {
     const KIND: &'static str = "report";
     // 2: depth / confidence / error grids of export inputs; 3: bench base memory column.
-    const VERSION: u32 = 3;
+    const VERSION: u32 = 4;
     const DOC: &'static str = "Several `eval` stages side by side: report.md with summary and per-scene tables and PNG figures (metric bars, error histograms, accuracy vs completion), export previews, and a `summary` table.";
     const INPUTS: &'static [InputSlot] = &[InputSlot { name: "*", required: false, doc: "label: an `eval` stage (a model), an `export` stage (its previews and depth / confidence grids), a `bench` stage (latency and memory), or a manifest with depth (error maps for the exports)" }];
     type Params = ReportParams;
@@ -249,7 +249,8 @@ impl Stage for Report {
             out.artifacts.push(("figures/latency_memory.png".into(), png.into()));
         }
         if !previews.is_empty() {
-            md += "## Reconstructions\n\nThe exported point clouds, rendered from a few of their cameras (pulled back).\n\n";
+            md += "## Reconstructions\n\nThe exported point clouds, rendered from a few of their cameras (pulled back). Per scene: its frames, the kept points (the cloud at `ply_stride: 1`), the chunks chained onto the ones before them (`align: chunks`), the worst link's median residual (distance between the two chunks' points of their shared frames, relative to depth; above 5% the chunks disagree) and the range of the chained scales.\n\n";
+            md += &export_chain_table(&exports)?;
             for (caption, path) in &previews {
                 md += &format!("**{caption}**\n\n![{caption}]({path})\n\n");
             }
@@ -399,4 +400,48 @@ fn summary_table(models: &[ModelRows]) -> StageResult<Table> {
     }
     let b = RecordBatch::try_new(Arc::new(Schema::new(fields)), cols).map_err(|e| StageError::new(format!("report summary table: {e}")))?;
     Ok(Table::from_batch(b))
+}
+
+/// One row per exported scene: frames, points, chain links and their worst residual.
+fn export_chain_table(exports: &[(String, String, Table)]) -> StageResult<String> {
+    use std::collections::{BTreeMap, BTreeSet};
+    #[derive(Default)]
+    struct Scene {
+        frames: u64,
+        points: u64,
+        links: BTreeSet<String>,
+        worst: Option<f64>,
+        scales: Option<(f64, f64)>,
+    }
+    let mut md = String::from("| export | scene | frames | points | chained chunks | worst link residual | chain scale |\n|---|---|---:|---:|---:|---:|---|\n");
+    for (label, _, t) in exports {
+        let mut scenes: BTreeMap<String, Scene> = BTreeMap::new();
+        for b in &t.batches {
+            let what = format!("export input `{label}`");
+            let folder = crate::columns::col::<StringArray>(b, "folder", &what)?;
+            let sample = crate::columns::col::<StringArray>(b, "sample_id", &what)?;
+            let points = crate::columns::col::<UInt64Array>(b, "points", &what)?;
+            let scale = crate::columns::col::<Float64Array>(b, "chain_scale", &what)?;
+            // Exports written before the robust chain have no residual column.
+            let residual = b.column_by_name("chain_residual").and_then(|c| c.as_any().downcast_ref::<Float64Array>());
+            for i in 0..b.num_rows() {
+                let e = scenes.entry(folder.value(i).to_string()).or_default();
+                e.frames += 1;
+                e.points += points.value(i);
+                let k = scale.value(i);
+                e.scales = Some(e.scales.map_or((k, k), |(lo, hi)| (lo.min(k), hi.max(k))));
+                if let Some(r) = residual.filter(|r| r.is_valid(i)).map(|r| r.value(i)) {
+                    e.links.insert(sample.value(i).to_string());
+                    e.worst = Some(e.worst.map_or(r, |w: f64| w.max(r)));
+                }
+            }
+        }
+        for (folder, e) in scenes {
+            let worst = e.worst.map_or("–".to_string(), |w| format!("{:.2}%", 100.0 * w));
+            let scales = e.scales.map_or("–".to_string(), |(lo, hi)| format!("{lo:.3} – {hi:.3}"));
+            md += &format!("| {label} | {folder} | {} | {} | {} | {worst} | {scales} |\n", e.frames, e.points, e.links.len());
+        }
+    }
+    md.push('\n');
+    Ok(md)
 }

@@ -126,7 +126,7 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
 
     // The demo ends with the export of the trained student's test scene and the report.
     let report = std::fs::read_to_string(work.join("report/report.md")).unwrap();
-    for want in ["| ground_truth | 4 |", "| trained | 4 |", "| untrained | 4 |", "figures/metrics.png", "figures/abs_rel.png", "../export/synthetic/object003/preview.png", "figures/reconstruction_views.png"] {
+    for want in ["| ground_truth | 4 |", "| trained | 4 |", "| untrained | 4 |", "figures/metrics.png", "figures/abs_rel.png", "../export/synthetic/object003/preview.png", "figures/reconstruction_views.png", "| export | scene | frames | points | chained chunks | worst link residual |", "| reconstruction | synthetic/object003 | 16 |"] {
         assert!(report.contains(want), "report.md lacks `{want}`:\n{report}");
     }
     let grid = ott3r_stages::imageio::decode_rgb(work.join("report/figures/reconstruction_views.png").to_str().unwrap()).unwrap();
