@@ -10,6 +10,7 @@
 //!   `depth/<name>.npy` (float32 H x W, 0 = no depth), `confidence/<name>.png` (8-bit,
 //!   255 x sigmoid(logit)), at the maps' resolution;
 //! - `cameras.json`: per frame the image, intrinsics and camera-to-world pose (OpenCV axes);
+//! - `transforms.json`: the same cameras in nerfstudio's format (OpenGL axes, `nerfstudio.rs`);
 //! - `preview.png`: the cloud rendered from a few cameras.
 //!
 //! Long sequences: `sample` with `strategy: chunks` and `align: chunks` here chain the windows
@@ -21,6 +22,7 @@
 pub mod chain;
 pub mod colmap;
 pub mod frames;
+pub mod nerfstudio;
 pub mod preview;
 pub mod scene;
 
@@ -127,7 +129,7 @@ pub struct Export {
 impl TypedStage for Export {
     const KIND: &'static str = "export";
     const VERSION: u32 = 2;
-    const DOC: &'static str = "Predictions as files the field reads, per scene: points.ply, a COLMAP text model (sparse/0), depth PNG/.npy and confidence PNG per view, cameras.json (camera-to-world, OpenCV) and preview.png; chains `chunks` samples by Sim3.";
+    const DOC: &'static str = "Predictions as files the field reads, per scene: points.ply, a COLMAP text model (sparse/0), nerfstudio's transforms.json, depth PNG/.npy and confidence PNG per view, cameras.json (camera-to-world, OpenCV) and preview.png; chains `chunks` samples by a robust Sim3.";
     const INPUTS: &'static [InputSlot] = &[
         InputSlot { name: "teacher", required: true, doc: "a `teacher` stage's views (any model)" },
         InputSlot { name: "masks", required: false, doc: "its `filter` stage: the pixels to keep (else `conf_threshold`)" },

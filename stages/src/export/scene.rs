@@ -288,6 +288,8 @@ impl<'a> SceneWriter<'a> {
             "frames": cam_json,
         });
         files.push((format!("{folder}/cameras.json"), serde_json::to_vec_pretty(&doc).map_err(|e| e.to_string())?.into()));
+        let ns = super::nerfstudio::transforms_json(&placed, self.p.depth_maps);
+        files.push((format!("{folder}/transforms.json"), serde_json::to_vec_pretty(&ns).map_err(|e| e.to_string())?.into()));
 
         if self.p.preview_tiles > 0 {
             let (px, pc): (Vec<[f64; 3]>, Vec<[u8; 3]>) = self.preview.finish().into_iter().map(|(p, c)| (p.map(f64::from), c)).unzip();

@@ -256,6 +256,25 @@ stages:
     for f in ["points.ply", "sparse/0/cameras.txt", "sparse/0/images.txt", "sparse/0/points3D.txt", "preview.png"] {
         assert!(folder.join(f).exists(), "{f}");
     }
+    // nerfstudio's transforms.json: the same cameras in OpenGL axes at the images' resolution.
+    let ns: serde_json::Value = serde_json::from_slice(&std::fs::read(folder.join("transforms.json")).unwrap()).unwrap();
+    let nf = ns["frames"].as_array().unwrap();
+    assert_eq!(nf.len(), 14);
+    assert_eq!(ns["ply_file_path"], "points.ply");
+    for (n, c) in nf.iter().zip(cams) {
+        assert_eq!(n["file_path"], c["image"]);
+        let row = truth[c["image"].as_str().unwrap()];
+        let (gl, cv): ([[f64; 4]; 4], [[f64; 4]; 4]) = (serde_json::from_value(n["transform_matrix"].clone()).unwrap(), serde_json::from_value(c["camera_to_world"].clone()).unwrap());
+        for i in 0..3 {
+            assert_eq!([gl[i][0], -gl[i][1], -gl[i][2], gl[i][3]], cv[i], "{}: row {i}", row.image);
+        }
+        let k = row.intrinsics.unwrap();
+        // At the images' resolution (here the maps'), pixel centres at +0.5.
+        assert_eq!((n["w"].as_u64(), n["h"].as_u64()), (Some(70), Some(42)));
+        assert!((n["fl_x"].as_f64().unwrap() - k.fx).abs() < 1e-2 && (n["cx"].as_f64().unwrap() - (k.cx + 0.5)).abs() < 1e-2, "{n}");
+        let depth = n["depth_file_path"].as_str().unwrap();
+        assert!(folder.join(depth).exists(), "{depth}");
+    }
 }
 
 /// `export` has one part per scene: scenes shard across processes (and a killed export

@@ -351,12 +351,12 @@ stages:
     };
     let (lf, rf) = (files(&local), files(&remote));
     assert_eq!(lf.keys().collect::<Vec<_>>(), rf.keys().collect::<Vec<_>>(), "the S3 export records the same files as the local one");
-    // cameras.json names each frame's image, which `synthetic` wrote into each workdir: it
-    // differs in those lines only.
+    // cameras.json and transforms.json name each frame's image, which `synthetic` wrote into
+    // each workdir: they differ in those lines only.
     let fetch = |k: &str| get_object(moto.port, &format!("ott3r-export/e/{k}"));
     for k in lf.keys().filter(|k| lf[*k] != rf[*k]) {
-        assert!(k.ends_with("cameras.json"), "`{k}` differs between the local and the S3 export");
-        let without_images = |t: String| -> Vec<String> { t.lines().filter(|l| !l.contains("\"image\":")).map(str::to_string).collect() };
+        assert!(k.ends_with("cameras.json") || k.ends_with("transforms.json"), "`{k}` differs between the local and the S3 export");
+        let without_images = |t: String| -> Vec<String> { t.lines().filter(|l| !l.contains("\"image\":") && !l.contains("\"file_path\":")).map(str::to_string).collect() };
         let here = without_images(std::fs::read_to_string(d.path().join("local").join(k)).unwrap());
         let there = without_images(String::from_utf8(fetch(k)).unwrap());
         assert_eq!(here, there, "`{k}` differs beyond the image paths");
