@@ -11,7 +11,8 @@
 //!   255 x sigmoid(logit)), at the maps' resolution;
 //! - `cameras.json`: per frame the image, intrinsics and camera-to-world pose (OpenCV axes);
 //! - `transforms.json`: the same cameras in nerfstudio's format (OpenGL axes, `nerfstudio.rs`);
-//! - `preview.png`: the cloud rendered from a few cameras.
+//! - `preview.png`: the cloud rendered from a few cameras;
+//! - `fused.ply` (with `fuse_voxel`): the cloud merged on a voxel grid (`fuse.rs`).
 //!
 //! Long sequences: `sample` with `strategy: chunks` and `align: chunks` here chain the windows
 //! into one world by a Sim3 on their shared frames (`frames.rs`). `gauge: first_camera` puts the
@@ -22,6 +23,7 @@
 pub mod chain;
 pub mod colmap;
 pub mod frames;
+pub mod fuse;
 pub mod nerfstudio;
 pub mod preview;
 pub mod scene;
@@ -106,6 +108,11 @@ pub struct ExportParams {
     /// Width of one preview tile in pixels. Default 320.
     #[serde(default = "d_tile_w")]
     pub preview_width: u32,
+    /// Also write `fused.ply`: the cloud merged on a voxel grid (one point per occupied voxel:
+    /// mean position and colour, highest confidence), the voxel edge being this fraction of
+    /// the scene's first frame's median depth (e.g. 0.005). Default 0: no fused cloud.
+    #[serde(default)]
+    pub fuse_voxel: f64,
 }
 
 fn d_align() -> Align {
@@ -145,6 +152,9 @@ impl TypedStage for Export {
         }
         if p.preview_tiles > 16 {
             return bad("preview_tiles", "at most 16");
+        }
+        if !(p.fuse_voxel.is_finite() && (0.0..=1.0).contains(&p.fuse_voxel)) {
+            return bad("fuse_voxel", "must be in [0, 1] (a fraction of the first frame's median depth; 0: no fused cloud)");
         }
         Ok(Export { p, index: Default::default(), masks_whole: Default::default() })
     }
@@ -242,7 +252,7 @@ impl Stage for Export {
         let rows: Vec<FrameRow> = done.frames.into_iter().map(|frame| FrameRow { dataset: sc.dataset.clone(), scene: sc.scene.clone(), folder: folder.clone(), frame }).collect();
         out.tables.insert("frames".into(), frames_table(&rows)?);
         out.summary = json!({
-            "scenes": [{"dataset": sc.dataset, "scene": sc.scene, "folder": folder, "frames": rows.len(), "points": done.points}],
+            "scenes": [{"dataset": sc.dataset, "scene": sc.scene, "folder": folder, "frames": rows.len(), "points": done.points, "fused_points": done.fused_points}],
             "frames": rows.len(),
             "notes": notes,
         });

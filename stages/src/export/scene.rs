@@ -103,6 +103,8 @@ pub struct SceneFiles {
     pub frames: Vec<Placed>,
     /// Points in `points.ply`.
     pub points: u64,
+    /// Points in `fused.ply` (None without `fuse_voxel`).
+    pub fused_points: Option<u64>,
     pub note: Option<String>,
 }
 
@@ -120,6 +122,9 @@ pub struct SceneWriter<'a> {
     placed: Vec<Placed>,
     stored: Vec<FileRecord>,
     image_error: Option<String>,
+    /// The voxel grid of `fused.ply`, made when the first frames arrive (its edge follows the
+    /// first frame's depth).
+    fuser: Option<super::fuse::Fuser>,
 }
 
 impl<'a> SceneWriter<'a> {
@@ -146,6 +151,7 @@ impl<'a> SceneWriter<'a> {
             placed: Vec::new(),
             stored: Vec::new(),
             image_error: None,
+            fuser: None,
         })
     }
 
@@ -187,6 +193,13 @@ impl<'a> SceneWriter<'a> {
                 Ok((name, k, files, decode_rgb(&f.info.image), median_depth))
             })
             .collect::<Result<_, _>>()?;
+        if self.p.fuse_voxel > 0.0 && self.fuser.is_none() {
+            // The first frame with a kept pixel sets the scale (samples come by first frame).
+            let first = frames.iter().zip(&work).filter_map(|(f, w)| w.4.map(|z| (f, z))).min_by(|a, b| (a.0.info.frame, &a.0.info.image).cmp(&(b.0.info.frame, &b.0.info.image)));
+            if let Some((f, z)) = first {
+                self.fuser = Some(super::fuse::Fuser::new(self.p.fuse_voxel * z).map_err(|e| format!("frame `{}`: {e}", f.info.image))?);
+            }
+        }
         let mut buf = Vec::new();
         for (f, (name, k, files, image, median_depth)) in frames.into_iter().zip(work) {
             for (rel, b) in files {
@@ -207,6 +220,9 @@ impl<'a> SceneWriter<'a> {
             for (j, (i, p)) in f.world_points().enumerate() {
                 n += 1;
                 let c = color(i);
+                if let Some(fu) = &mut self.fuser {
+                    fu.add(p, c, f.conf[i]);
+                }
                 self.points3d.offer(Observation { frame: at, u: ((i % w) as f64 + 0.5) * sx, v: ((i / w) as f64 + 0.5) * sy, xyz: p, rgb: c });
                 if j % self.p.ply_stride == 0 {
                     let p32 = p.map(|v| v as f32);
@@ -296,6 +312,17 @@ impl<'a> SceneWriter<'a> {
             let spec = preview::PreviewSpec { tiles: self.p.preview_tiles, tile_width: self.p.preview_width };
             files.push((format!("{folder}/preview.png"), preview::render(&px, &pc, &placed, &spec)?.into()));
         }
+        // Without a kept pixel in any frame there is no grid and no `fused.ply` (the note on the
+        // empty cloud below says why).
+        let fused_points = match self.fuser.take() {
+            Some(fu) => {
+                let fused = fu.finish();
+                let ply = crate::ply::write_ply(&fused.points, Some(&fused.colors), &[("confidence", &fused.conf)])?;
+                files.push((format!("{folder}/fused.ply"), ply.into()));
+                Some(fused.points.len() as u64)
+            }
+            None => None,
+        };
         for (rel, b) in files {
             self.stored.push(self.ctx.put_artifact(&rel, b).map_err(|e| e.0)?);
         }
@@ -306,7 +333,7 @@ impl<'a> SceneWriter<'a> {
             None if self.ply_points == 0 => Some(format!("`{label}`: no pixel is kept (the filter or `conf_threshold` dropped all): the cloud and points3D.txt are empty")),
             None => None,
         };
-        Ok(SceneFiles { stored: self.stored, frames: placed, points: self.ply_points, note })
+        Ok(SceneFiles { stored: self.stored, frames: placed, points: self.ply_points, fused_points, note })
     }
 }
 

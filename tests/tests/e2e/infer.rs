@@ -224,7 +224,7 @@ stages:
   export:
     kind: export
     inputs: {teacher: teacher}
-    with: {align: chunks, gauge: none, preview_tiles: 2}
+    with: {align: chunks, gauge: none, preview_tiles: 2, fuse_voxel: 0.02}
 "#,
     )
     .unwrap();
@@ -275,6 +275,24 @@ stages:
         let depth = n["depth_file_path"].as_str().unwrap();
         assert!(folder.join(depth).exists(), "{depth}");
     }
+    // The fused cloud: chunks share frames and neighbouring frames see the same walls, so it
+    // has far fewer points than the full one, each the mean of points in one voxel.
+    let read_ply = |name: &str| -> Vec<[f32; 3]> {
+        let b = std::fs::read(folder.join(name)).unwrap();
+        let (_, n, off) = ott3r_stages::ply::read_ply_header(&b).unwrap();
+        (0..n).map(|i| { let r = &b[off + 19 * i..]; std::array::from_fn(|a| f32::from_le_bytes(r[4 * a..4 * a + 4].try_into().unwrap())) }).collect()
+    };
+    let (full, fused) = (read_ply("points.ply"), read_ply("fused.ply"));
+    assert!(fused.len() * 3 < full.len() && !fused.is_empty(), "{} fused of {} points", fused.len(), full.len());
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(d.path().join("work/export/scenes.json")).unwrap()).unwrap();
+    assert_eq!(summary[0]["fused_points"].as_u64(), Some(fused.len() as u64));
+    // Every fused point lies within a voxel's diagonal of a point of the full cloud.
+    let grid = |p: &[f32; 3]| p.map(|v| (v / 0.05).floor() as i64);
+    let mut near: std::collections::HashSet<[i64; 3]> = std::collections::HashSet::new();
+    for p in &full {
+        near.insert(grid(p));
+    }
+    assert!(fused.iter().all(|p| near.contains(&grid(p)) || (0..27).any(|k| { let g = grid(p); near.contains(&[g[0] + k % 3 - 1, g[1] + k / 3 % 3 - 1, g[2] + k / 9 - 1]) })));
 }
 
 /// `export` has one part per scene: scenes shard across processes (and a killed export
