@@ -201,6 +201,7 @@ impl<'a> SceneWriter<'a> {
             }
         }
         let mut buf = Vec::new();
+        let mut fuse = Vec::new();
         for (f, (name, k, files, image, median_depth)) in frames.into_iter().zip(work) {
             for (rel, b) in files {
                 self.store(&rel, b)?;
@@ -220,8 +221,8 @@ impl<'a> SceneWriter<'a> {
             for (j, (i, p)) in f.world_points().enumerate() {
                 n += 1;
                 let c = color(i);
-                if let Some(fu) = &mut self.fuser {
-                    fu.add(p, c, f.conf[i]);
+                if self.fuser.is_some() {
+                    fuse.push((p, c, f.conf[i]));
                 }
                 self.points3d.offer(Observation { frame: at, u: ((i % w) as f64 + 0.5) * sx, v: ((i / w) as f64 + 0.5) * sy, xyz: p, rgb: c });
                 if j % self.p.ply_stride == 0 {
@@ -233,6 +234,11 @@ impl<'a> SceneWriter<'a> {
             }
             self.ply.write_all(&buf).map_err(|e| format!("writing the spool of `{}/points.ply`: {e}", self.folder))?;
             self.placed.push(Placed { info: f.info, k, name, points: n, median_depth });
+        }
+        // A sample's frames overlap: merged together, they probe the grid once per voxel the
+        // sample touches (at most the sample's kept pixels are held, 40 bytes each).
+        if let Some(fu) = &mut self.fuser {
+            fu.add_frame(&fuse);
         }
         Ok(())
     }
