@@ -77,6 +77,10 @@ pub struct InferArgs {
     /// Points in COLMAP's points3D.txt.
     #[arg(long, default_value_t = 100_000)]
     pub max_points3d: usize,
+    /// Also write `fused.ply`: the cloud merged on a voxel grid whose edge is this fraction of
+    /// the first frame's median depth (e.g. 0.005); 0 (default): no fused cloud.
+    #[arg(long, default_value_t = 0.0)]
+    pub fuse_voxel: f64,
     /// Chunks per forward pass.
     #[arg(long, default_value_t = 1)]
     pub batch_size: usize,
@@ -167,6 +171,9 @@ pub fn recipe_text(a: &InferArgs) -> Result<String> {
     if a.overlap == 0 || a.overlap >= a.chunk {
         return Err(Error::Usage(format!("--overlap must be at least 1 and below --chunk ({})", a.chunk)));
     }
+    if !(a.fuse_voxel.is_finite() && (0.0..=1.0).contains(&a.fuse_voxel)) {
+        return Err(Error::Usage(format!("--fuse-voxel must be in [0, 1] (a fraction of the first frame's median depth), not {}", a.fuse_voxel)));
+    }
     let teacher = match a.model {
         InferModel::Pi3 => {
             let w = a.weights.as_deref().ok_or_else(|| Error::Usage("--model pi3 needs --weights model.safetensors (the released checkpoint; nothing is downloaded)".into()))?;
@@ -229,7 +236,7 @@ stages:
   export:
     kind: export
     inputs: {{teacher: teacher, masks: filter}}
-    with: {{align: chunks, gauge: {gauge}, max_points3d: {pts}}}
+    with: {{align: chunks, gauge: {gauge}, max_points3d: {pts}, fuse_voxel: {fuse}}}
 ",
         chunk = a.chunk,
         overlap = a.overlap,
@@ -237,6 +244,7 @@ stages:
         batch = a.batch_size,
         conf = a.conf,
         pts = a.max_points3d,
+        fuse = a.fuse_voxel,
     ))
 }
 

@@ -52,9 +52,10 @@ fn infer_writes_ply_colmap_depth_and_poses_that_agree() {
     let imgs = d.path().join("frames");
     frames(&imgs, 10);
     let out = d.path().join("out");
-    let args = ["infer", imgs.to_str().unwrap(), "-o", out.to_str().unwrap(), "--model", "student", "--preset", "tiny", "--resolution", "70x42", "--chunk", "4", "--overlap", "2", "--conf", "0", "--edge", "none"];
+    let args = ["infer", imgs.to_str().unwrap(), "-o", out.to_str().unwrap(), "--model", "student", "--preset", "tiny", "--resolution", "70x42", "--chunk", "4", "--overlap", "2", "--conf", "0", "--edge", "none", "--fuse-voxel", "0.01"];
     let printed = ok(ott3r(d.path(), &args));
     assert!(printed.contains("points.ply") && printed.contains("sparse/0"), "{printed}");
+    assert!(out.join("fused.ply").exists() && out.join("transforms.json").exists());
 
     // cameras.json: 10 frames in natural order, the first camera at the origin.
     let cams: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("cameras.json")).unwrap()).unwrap();
@@ -193,6 +194,8 @@ fn infer_rejects_bad_arguments_by_name() {
     assert!(!o.status.success() && stderr(&o).contains("missing-dir"), "{}", stderr(&o));
     let o = ott3r(d.path(), &["infer", imgs.to_str().unwrap(), "-o", "out", "--model", "student", "--preset", "tiny", "--chunk", "4", "--overlap", "4"]);
     assert!(!o.status.success() && stderr(&o).contains("--overlap"), "{}", stderr(&o));
+    let o = ott3r(d.path(), &["infer", imgs.to_str().unwrap(), "-o", "out", "--model", "student", "--preset", "tiny", "--fuse-voxel", "2"]);
+    assert!(!o.status.success() && stderr(&o).contains("--fuse-voxel"), "{}", stderr(&o));
     let o = ott3r(d.path(), &["infer", imgs.to_str().unwrap(), "-o", "out", "--model", "student", "--preset", "tiny", "--device", "tpu"]);
     assert!(!o.status.success() && stderr(&o).contains("--device") && stderr(&o).contains("`tpu`"), "{}", stderr(&o));
 }
