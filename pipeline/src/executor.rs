@@ -620,6 +620,11 @@ impl<'p, 'r> Engine<'p, 'r> {
             tracing::debug!("removing leftover `{}`", o.key);
             self.store.delete(&o.key)?;
         }
+        // Half-written files of a killed run (a local store's staging files; listings skip them).
+        let staged = self.store.remove_staging_leftovers(&c.stage)?;
+        if staged > 0 {
+            tracing::debug!("removed {staged} staging file(s) of an interrupted write under `{}`", c.stage);
+        }
         Ok(())
     }
 }

@@ -276,6 +276,33 @@ impl Store {
         Ok(names)
     }
 
+    /// Removes the staging files that object_store's local writes leave behind when the process
+    /// is killed mid-write (`name#<digits>` beside the object). Its listings skip them, so
+    /// nothing else would ever delete them. Only for a local workdir, and only while the caller
+    /// holds the workdir lock (no write of ours is in flight). Returns how many went.
+    pub fn remove_staging_leftovers(&self, prefix: &str) -> Result<usize> {
+        fn walk(dir: &FsPath, n: &mut usize) -> std::io::Result<()> {
+            for e in std::fs::read_dir(dir)? {
+                let e = e?;
+                let p = e.path();
+                if e.file_type()?.is_dir() {
+                    walk(&p, n)?;
+                } else if p.file_name().and_then(|f| f.to_str()).and_then(|f| f.rsplit_once('#')).is_some_and(|(_, d)| !d.is_empty() && d.bytes().all(|b| b.is_ascii_digit())) {
+                    std::fs::remove_file(&p)?;
+                    *n += 1;
+                }
+            }
+            Ok(())
+        }
+        let Some(dir) = self.local_path(prefix) else { return Ok(0) };
+        if !dir.is_dir() {
+            return Ok(0);
+        }
+        let mut n = 0;
+        walk(&dir, &mut n).map_err(|e| Error::Store(format!("removing staging leftovers under `{}`: {e}", dir.display())))?;
+        Ok(n)
+    }
+
     /// Deletes everything under `prefix`; returns how many objects went.
     pub fn delete_prefix(&self, prefix: &str) -> Result<usize> {
         let objs = self.list(prefix)?;
@@ -293,6 +320,22 @@ impl Store {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn staging_leftovers_of_a_killed_write_are_removed_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = Store::open(dir.path().to_str().unwrap()).unwrap();
+        s.put("st/a/points.ply", Bytes::from_static(b"ok")).unwrap();
+        s.put("st/notes#draft", Bytes::from_static(b"kept: not digits")).unwrap();
+        std::fs::write(dir.path().join("st/a/points.ply#3"), b"half").unwrap();
+        std::fs::write(dir.path().join("other#1"), b"outside the prefix").unwrap();
+        assert_eq!(s.list("st").unwrap().len(), 2, "listings skip the staging file");
+        assert_eq!(s.remove_staging_leftovers("st").unwrap(), 1);
+        assert!(!dir.path().join("st/a/points.ply#3").exists());
+        assert!(dir.path().join("other#1").exists());
+        assert_eq!(s.get("st/a/points.ply").unwrap().unwrap().as_ref(), b"ok");
+        assert_eq!(s.remove_staging_leftovers("missing").unwrap(), 0);
+    }
 
     #[test]
     fn a_streamed_put_writes_the_bytes_and_hashes_them() {
