@@ -597,11 +597,7 @@ impl<'p, 'r> Engine<'p, 'r> {
     }
 
     fn put_artifact(&self, stage: &str, rel: &str, bytes: Bytes) -> Result<FileRecord> {
-        let key = crate::stage::artifact_key(stage, rel).map_err(|e| Error::stage(stage, e.0))?;
-        let blake3 = hash_bytes(&bytes);
-        let len = bytes.len() as u64;
-        let e_tag = self.store.put(&key, bytes)?;
-        Ok(FileRecord { key, rows: 0, bytes: len, blake3, e_tag })
+        crate::stage::store_artifact(&self.store, stage, rel, bytes)
     }
 
     /// Deletes files of older runs that the new commit does not list (parts beyond the new

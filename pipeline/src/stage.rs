@@ -160,11 +160,9 @@ impl StageContext<'_> {
     /// killed run recomputes the part and overwrites it, and a commit whose files changed is
     /// not trusted (its ETags no longer match).
     pub fn put_artifact(&self, rel: &str, bytes: bytes::Bytes) -> StageResult<FileRecord> {
-        let key = artifact_key(self.stage, rel)?;
-        let blake3 = crate::fingerprint::hash_bytes(&bytes);
-        let len = bytes.len() as u64;
-        let e_tag = self.store.put(&key, bytes).map_err(|e| StageError::new(e.to_string()))?;
-        Ok(FileRecord { key, rows: 0, bytes: len, blake3, e_tag })
+        // A bad name is the stage's own error; after the check, only the store can fail.
+        artifact_key(self.stage, rel)?;
+        store_artifact(self.store, self.stage, rel, bytes).map_err(|e| StageError::new(e.to_string()))
     }
     /// [`StageContext::put_artifact`] from a reader, streamed in pieces (files larger than
     /// memory).
@@ -173,6 +171,16 @@ impl StageContext<'_> {
         let (e_tag, blake3, len) = self.store.put_reader(&key, reader).map_err(|e| StageError::new(e.to_string()))?;
         Ok(FileRecord { key, rows: 0, bytes: len, blake3, e_tag })
     }
+}
+
+/// Writes artifact `rel` of `stage` and returns its record (what the engine does with a part's
+/// [`PartOutput::artifacts`] when the part returns, and [`StageContext::put_artifact`] at once).
+pub fn store_artifact(store: &Store, stage: &str, rel: &str, bytes: bytes::Bytes) -> crate::error::Result<FileRecord> {
+    let key = artifact_key(stage, rel).map_err(|e| Error::stage(stage, e.0))?;
+    let blake3 = crate::fingerprint::hash_bytes(&bytes);
+    let len = bytes.len() as u64;
+    let e_tag = store.put(&key, bytes)?;
+    Ok(FileRecord { key, rows: 0, bytes: len, blake3, e_tag })
 }
 
 /// The store key of artifact `rel` of `stage`; names that could escape the stage folder or

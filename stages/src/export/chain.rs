@@ -53,7 +53,6 @@ pub struct OverlapPair {
 #[derive(Debug, Clone, Copy)]
 pub struct ChainFit {
     pub sim: Sim3,
-    pub pairs: usize,
     /// Median relative residual `|s R x + t - y| / |y - c|` under the final transform.
     pub median_residual: f64,
     pub rounds: usize,
@@ -87,7 +86,7 @@ pub fn robust_sim3(pairs: &[OverlapPair]) -> Result<ChainFit, String> {
     if !(sim.scale.is_finite() && sim.scale > 0.0) {
         return Err(format!("the fitted scale is {}", sim.scale));
     }
-    Ok(ChainFit { sim, pairs: pairs.len(), median_residual: weighted_median(&residuals(&sim), &prior), rounds })
+    Ok(ChainFit { sim, median_residual: weighted_median(&residuals(&sim), &prior), rounds })
 }
 
 /// The least-median guess (module doc).

@@ -95,6 +95,10 @@ impl FrameInfo {
     pub fn pixels(&self) -> usize {
         self.width as usize * self.height as usize
     }
+    /// The export's frame order: by frame index, then image.
+    pub fn order(&self) -> (u32, &str) {
+        (self.frame, &self.image)
+    }
 }
 
 /// One exported frame with its maps.
@@ -203,28 +207,6 @@ pub fn sample_order<'a>(samples: impl Iterator<Item = (&'a str, u32)>) -> Vec<St
     let mut order: Vec<(u32, &str)> = first.into_iter().map(|(id, f)| (f, id)).collect();
     order.sort();
     order.into_iter().map(|(_, id)| id.to_string()).collect()
-}
-
-/// The frames of one scene, chained per `align`, ordered by frame index: [`Chainer`] over all
-/// of a scene's views at once (the export streams; this is for callers that hold a scene).
-pub fn scene_frames(
-    views: Vec<TeacherView>,
-    masks: &HashMap<(String, u32), ViewMask>,
-    conf_threshold: f32,
-    align: Align,
-) -> Result<Vec<Frame>, String> {
-    let order = sample_order(views.iter().map(|v| (v.sample_id.as_str(), v.frame)));
-    let mut by_sample: HashMap<String, Vec<TeacherView>> = HashMap::new();
-    for v in views {
-        by_sample.entry(v.sample_id.clone()).or_default().push(v);
-    }
-    let mut chain = Chainer::new(align, conf_threshold);
-    let mut placed = Vec::new();
-    for id in order {
-        placed.extend(chain.place(by_sample.remove(&id).unwrap_or_default(), masks)?);
-    }
-    placed.sort_by(|a, b| (a.info.frame, &a.info.image).cmp(&(b.info.frame, &b.info.image)));
-    Ok(placed)
 }
 
 fn to_frame(v: TeacherView, masks: &HashMap<(String, u32), ViewMask>, conf_threshold: f32) -> Result<Frame, String> {
@@ -340,19 +322,33 @@ impl FirstCameraGauge {
     }
 }
 
-/// [`FirstCameraGauge`] of the first of `frames`, applied to all of them.
-pub fn gauge_first_camera(frames: &mut [Frame]) {
-    let Some(first) = frames.first() else { return };
-    let g = FirstCameraGauge::new(&first.info.pose);
-    for f in frames.iter_mut() {
-        f.info.pose = g.apply(&f.info.pose);
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use nalgebra::Rotation3;
+
+    /// The frames of one scene, chained per `align`, ordered by frame index: [`Chainer`] over all
+    /// of a scene's views at once, as the tests hold them.
+    fn scene_frames(
+        views: Vec<TeacherView>,
+        masks: &HashMap<(String, u32), ViewMask>,
+        conf_threshold: f32,
+        align: Align,
+    ) -> Result<Vec<Frame>, String> {
+        let order = sample_order(views.iter().map(|v| (v.sample_id.as_str(), v.frame)));
+        let mut by_sample: HashMap<String, Vec<TeacherView>> = HashMap::new();
+        for v in views {
+            by_sample.entry(v.sample_id.clone()).or_default().push(v);
+        }
+        let mut chain = Chainer::new(align, conf_threshold);
+        let mut placed = Vec::new();
+        for id in order {
+            placed.extend(chain.place(by_sample.remove(&id).unwrap_or_default(), masks)?);
+        }
+        placed.sort_by(|a, b| a.info.order().cmp(&b.info.order()));
+        Ok(placed)
+    }
+
 
 
     /// A camera looking at a bumpy wall; `world` gives its truth.
@@ -520,7 +516,10 @@ mod tests {
         let mut frames = scene_frames(views, &HashMap::new(), 0.1, Align::None).unwrap();
         let rel = |a: &CamToWorld, b: &CamToWorld| a.rotation.transpose() * b.rotation;
         let before = rel(&frames[1].info.pose, &frames[2].info.pose);
-        gauge_first_camera(&mut frames);
+        let g = FirstCameraGauge::new(&frames[0].info.pose);
+        for f in &mut frames {
+            f.info.pose = g.apply(&f.info.pose);
+        }
         assert!((frames[0].info.pose.rotation - Matrix3::identity()).abs().max() < 1e-12);
         assert!(frames[0].info.pose.translation.norm() < 1e-12);
         assert!((rel(&frames[1].info.pose, &frames[2].info.pose) - before).abs().max() < 1e-12);

@@ -96,14 +96,6 @@ impl Fuser {
         }
         Ok(Fuser { edge, cells: HashMap::default() })
     }
-    pub fn edge(&self) -> f64 {
-        self.edge
-    }
-    pub fn add(&mut self, p: [f64; 3], color: [u8; 3], conf: f32) {
-        let mut one = Voxel::default();
-        one.take(p, color, conf);
-        self.merge(pack(p, self.edge), &one);
-    }
 
     /// A batch of points (a sample's frames) at once: they are merged by voxel within the batch
     /// first (a sort of its keys), so the grid, larger than the caches, is probed once per
@@ -133,9 +125,6 @@ impl Fuser {
         v.conf = v.conf.max(acc.conf);
         v.n += acc.n;
     }
-    pub fn len(&self) -> usize {
-        self.cells.len()
-    }
     pub fn finish(self) -> Fused {
         let mut cells: Vec<(u64, Voxel)> = self.cells.into_iter().collect();
         // By (x, y, z) voxel index: the packed key orders the same way.
@@ -155,6 +144,15 @@ impl Fuser {
 mod tests {
     use super::*;
 
+    impl Fuser {
+        /// One point at a time: the reference the batched path must match.
+        fn add(&mut self, p: [f64; 3], color: [u8; 3], conf: f32) {
+            let mut one = Voxel::default();
+            one.take(p, color, conf);
+            self.merge(pack(p, self.edge), &one);
+        }
+    }
+
     #[test]
     fn a_surface_seen_twice_fuses_to_one_point_per_voxel() {
         let mut f = Fuser::new(0.1).unwrap();
@@ -167,9 +165,8 @@ mod tests {
                 }
             }
         }
-        assert_eq!(f.len(), 100, "10 x 10 voxels of the plane");
         let out = f.finish();
-        assert_eq!(out.points.len(), 100);
+        assert_eq!(out.points.len(), 100, "10 x 10 voxels of the plane");
         for ((p, c), conf) in out.points.iter().zip(&out.colors).zip(&out.conf) {
             // The mean of 100 points per frame at the voxel's centre, both frames averaged.
             let (u, v) = ((p[0] / 0.1).fract(), (p[1] / 0.1).fract());

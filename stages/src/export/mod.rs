@@ -127,10 +127,10 @@ pub struct Export {
     p: ExportParams,
     /// The scene index of the teacher table last planned on, by its content hash: `plan`
     /// reads it and every part uses it, so it is read once per run.
-    index: std::sync::Mutex<Option<(String, Arc<SceneIndex>)>>,
+    index: Cached<SceneIndex>,
     /// The `filter` masks when they do not come part by part beside the views (read whole,
     /// once per run), by content hash.
-    masks_whole: std::sync::Mutex<Option<(String, Arc<HashMap<(String, u32), ViewMask>>)>>,
+    masks_whole: Cached<HashMap<(String, u32), ViewMask>>,
 }
 
 impl TypedStage for Export {
@@ -281,30 +281,28 @@ impl Stage for Export {
     }
 }
 
+/// A value derived from one input dataset, kept for the run by the dataset's content hash.
+type Cached<T> = std::sync::Mutex<Option<(String, Arc<T>)>>;
+
+/// The cached value when `content` matches, else `load`'s, cached.
+fn cached<T>(slot: &Cached<T>, content: &str, load: impl FnOnce() -> StageResult<T>) -> StageResult<Arc<T>> {
+    let mut slot = slot.lock().expect("export cache lock");
+    if let Some((_, v)) = slot.as_ref().filter(|(c, _)| c == content) {
+        return Ok(v.clone());
+    }
+    let v = Arc::new(load()?);
+    *slot = Some((content.to_string(), v.clone()));
+    Ok(v)
+}
+
 impl Export {
     fn scene_index(&self, ctx: &StageContext) -> StageResult<Arc<SceneIndex>> {
         let teacher = ctx.dataset("teacher")?;
-        let mut cached = self.index.lock().expect("index lock");
-        if let Some((content, index)) = cached.as_ref() {
-            if *content == teacher.record.content {
-                return Ok(index.clone());
-            }
-        }
-        let index = Arc::new(SceneIndex::read(teacher)?);
-        *cached = Some((teacher.record.content.clone(), index.clone()));
-        Ok(index)
+        cached(&self.index, &teacher.record.content, || SceneIndex::read(teacher))
     }
 
     fn whole_masks(&self, masks: &pipeline::dataset::Dataset) -> StageResult<Arc<HashMap<(String, u32), ViewMask>>> {
-        let mut cached = self.masks_whole.lock().expect("masks lock");
-        if let Some((content, m)) = cached.as_ref() {
-            if *content == masks.record.content {
-                return Ok(m.clone());
-            }
-        }
-        let m = Arc::new(index_masks(filter::from_table(&masks.read_all()?)?));
-        *cached = Some((masks.record.content.clone(), m.clone()));
-        Ok(m)
+        cached(&self.masks_whole, &masks.record.content, || Ok(index_masks(filter::from_table(&masks.read_all()?)?)))
     }
 }
 

@@ -164,7 +164,7 @@ impl<'a> SceneWriter<'a> {
     pub fn add(&mut self, mut frames: Vec<Frame>) -> Result<(), String> {
         if self.p.gauge == Gauge::FirstCamera && self.gauge.is_none() {
             // The first sample holds the scene's first frame (samples come by first frame).
-            if let Some(first) = frames.iter().min_by(|a, b| (a.info.frame, &a.info.image).cmp(&(b.info.frame, &b.info.image))) {
+            if let Some(first) = frames.iter().min_by(|a, b| a.info.order().cmp(&b.info.order())) {
                 self.gauge = Some(FirstCameraGauge::new(&first.info.pose));
             }
         }
@@ -195,7 +195,7 @@ impl<'a> SceneWriter<'a> {
             .collect::<Result<_, _>>()?;
         if self.p.fuse_voxel > 0.0 && self.fuser.is_none() {
             // The first frame with a kept pixel sets the scale (samples come by first frame).
-            let first = frames.iter().zip(&work).filter_map(|(f, w)| w.4.map(|z| (f, z))).min_by(|a, b| (a.0.info.frame, &a.0.info.image).cmp(&(b.0.info.frame, &b.0.info.image)));
+            let first = frames.iter().zip(&work).filter_map(|(f, w)| w.4.map(|z| (f, z))).min_by(|a, b| a.0.info.order().cmp(&b.0.info.order()));
             if let Some((f, z)) = first {
                 self.fuser = Some(super::fuse::Fuser::new(self.p.fuse_voxel * z).map_err(|e| format!("frame `{}`: {e}", f.info.image))?);
             }
@@ -247,7 +247,7 @@ impl<'a> SceneWriter<'a> {
     pub fn finish(mut self) -> Result<SceneFiles, String> {
         let folder = self.folder.clone();
         let mut order: Vec<usize> = (0..self.placed.len()).collect();
-        order.sort_by(|&a, &b| (self.placed[a].info.frame, &self.placed[a].info.image).cmp(&(self.placed[b].info.frame, &self.placed[b].info.image)));
+        order.sort_by(|&a, &b| self.placed[a].info.order().cmp(&self.placed[b].info.order()));
         let mut rank = vec![0usize; order.len()];
         for (r, &k) in order.iter().enumerate() {
             rank[k] = r;

@@ -61,6 +61,19 @@ fn create_bucket(port: u16, bucket: &str) {
     assert!(resp.starts_with("HTTP/1.1 200"), "bucket creation failed: {resp}");
 }
 
+/// A moto server with `bucket` created, and the environment that points ott3r at it; None
+/// when `OTT3R_SKIP_S3` is set.
+fn moto_with_bucket(bucket: &str) -> Option<(Moto, Vec<(String, String)>)> {
+    let moto = start_moto()?;
+    create_bucket(moto.port, bucket);
+    let env = s3_env(moto.port);
+    Some((moto, env))
+}
+
+fn borrowed(env: &[(String, String)]) -> Vec<(&str, &str)> {
+    env.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect()
+}
+
 fn s3_env(port: u16) -> Vec<(String, String)> {
     vec![
         ("AWS_ENDPOINT".into(), format!("http://127.0.0.1:{port}")),
@@ -82,12 +95,10 @@ fn status_json(dir: &std::path::Path, env: &[(&str, &str)], sets: &[&str]) -> se
 
 #[test]
 fn s3_workdir_run_kill_resume_equals_uninterrupted() {
-    let Some(moto) = start_moto() else { return };
-    create_bucket(moto.port, "ott3r");
+    let Some((_moto, owned)) = moto_with_bucket("ott3r") else { return };
     let (d, _) = recipe_dir(&slow_recipe("s3://ott3r/runs/a", 10));
     let log = d.path().join("log.txt");
-    let owned = s3_env(moto.port);
-    let mut env: Vec<(&str, &str)> = owned.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
+    let mut env = borrowed(&owned);
     env.push(("OTT3R_TEST_LOG", log.to_str().unwrap()));
 
     let mut child = spawn(d.path(), &["run", "r.yaml"], &env);
@@ -180,10 +191,8 @@ fn teacher_status(dir: &std::path::Path, recipe: &str, env: &[(&str, &str)], set
 /// commit nothing; the commit run computes nothing more.
 #[test]
 fn s3_sharded_teacher_then_commit_equals_a_local_unsharded_run() {
-    let Some(moto) = start_moto() else { return };
-    create_bucket(moto.port, "ott3r-shards");
-    let owned = s3_env(moto.port);
-    let env: Vec<(&str, &str)> = owned.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
+    let Some((_moto, owned)) = moto_with_bucket("ott3r-shards") else { return };
+    let env = borrowed(&owned);
     let d = tempfile::tempdir().unwrap();
     let demo_path = repo_root().join("recipes/demo.yaml");
     let demo = demo_path.to_str().unwrap();
@@ -321,10 +330,8 @@ fn get_object(port: u16, path: &str) -> Vec<u8> {
 /// matches the recorded hashes.
 #[test]
 fn s3_export_streams_its_files_and_equals_a_local_export() {
-    let Some(moto) = start_moto() else { return };
-    create_bucket(moto.port, "ott3r-export");
-    let owned = s3_env(moto.port);
-    let env: Vec<(&str, &str)> = owned.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
+    let Some((moto, owned)) = moto_with_bucket("ott3r-export") else { return };
+    let env = borrowed(&owned);
     let recipe = r#"
 name: s3-export
 workdir: ./local
