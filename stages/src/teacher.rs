@@ -76,8 +76,12 @@ pub struct TeacherParams {
     /// fields take the released values). Default: the released pi3.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub config: Option<String>,
-    /// pi3: `budget` (pi3's 255,000-pixel rule, size from the first view), `budget:N`, or a
-    /// fixed `WxH` in multiples of 14 (the OTT3R pipeline uses `518x224`). Default `budget`.
+    /// pi3 and student: `budget` (pi3's 255,000-pixel rule, size from the first view),
+    /// `budget:N`, or a fixed `WxH` in multiples of 14 (the OTT3R pipeline uses `518x224`).
+    /// Default `budget`. ground_truth: the same choices; the depth maps and intrinsics are
+    /// resampled onto the stretched image's pixels (edge-aware, `geometry::resample`), so a
+    /// ground-truth cache lines up with a pi3 cache of the same samples. Default for
+    /// ground_truth: the depth maps' own size (not trainable unless it is a multiple of 14).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub resolution: Option<String>,
     /// pi3: samples per forward pass. Default 1.
@@ -171,9 +175,9 @@ impl TypedStage for Teacher {
                 }
             }
             Model::GroundTruth => {
-                for (k, set) in [("weights", p.weights.is_some()), ("config", p.config.is_some()), ("resolution", p.resolution.is_some()), ("checkpoint", p.checkpoint.is_some())] {
+                for (k, set) in [("weights", p.weights.is_some()), ("config", p.config.is_some()), ("checkpoint", p.checkpoint.is_some())] {
                     if set {
-                        return bad(k, "applies to `model: pi3` only (ground truth keeps the depth maps' resolution)".into());
+                        return bad(k, "applies to `model: pi3` or `student` only".into());
                     }
                 }
                 for (k, set) in [("device", !crate::placement::is_cpu(&p.device)), ("precision", !p.precision.is_f32())] {
@@ -263,10 +267,11 @@ impl Stage for Teacher {
             return Ok(out);
         }
         let by_image = self.manifest(ctx)?;
+        let gt_size = self.p.resolution.is_some().then_some(&self.resolution);
         let per_sample: Vec<Vec<TeacherView>> = chunk
             .par_iter()
             .map(|s| {
-                let v = ground_truth_sample(s, &by_image);
+                let v = ground_truth_sample(s, &by_image, gt_size);
                 bar.inc(s.images.len() as u64);
                 v
             })
@@ -340,9 +345,16 @@ pub fn checkpoint_json(checkpoint: &str) -> String {
 }
 
 /// Ground-truth labels of one sample; every view must have depth, intrinsics and a pose, and
-/// all views one size (a model sees one resolution per sample).
-pub fn ground_truth_sample(s: &SampleRow, by_image: &HashMap<String, ManifestRow>) -> Result<Vec<TeacherView>, String> {
+/// all views one size (a model sees one resolution per sample). With `resolution`, the maps
+/// are resampled to the size it gives for the first view's image
+/// ([`crate::geometry::resample::resample_depth`]); without it they keep the depth maps' size.
+pub fn ground_truth_sample(
+    s: &SampleRow,
+    by_image: &HashMap<String, ManifestRow>,
+    resolution: Option<&crate::preprocess::Resolution>,
+) -> Result<Vec<TeacherView>, String> {
     let mut out: Vec<TeacherView> = Vec::with_capacity(s.images.len());
+    let mut target: Option<(u32, u32)> = None;
     for (k, img) in s.images.iter().enumerate() {
         let at = || format!("sample `{}` view {k} (`{img}`)", s.sample_id);
         let row = by_image.get(img).ok_or_else(|| format!("{}: the image is not in the manifest input", at()))?;
@@ -356,11 +368,29 @@ pub fn ground_truth_sample(s: &SampleRow, by_image: &HashMap<String, ManifestRow
                 at(), d.width, d.height, row.width, row.height
             ));
         }
-        if let Some(first) = out.first() {
-            if (first.width, first.height) != (d.width, d.height) {
-                return Err(format!("{}: views of one sample must share a size ({}x{} vs {}x{})", at(), d.width, d.height, first.width, first.height));
+        let (d, k_) = match resolution {
+            None => {
+                if let Some(first) = out.first() {
+                    if (first.width, first.height) != (d.width, d.height) {
+                        return Err(format!("{}: views of one sample must share a size ({}x{} vs {}x{})", at(), d.width, d.height, first.width, first.height));
+                    }
+                }
+                (d, k_)
             }
-        }
+            Some(r) => {
+                // pi3's rule: one size from the first view, every view stretched to it.
+                let to = match target {
+                    Some(t) => t,
+                    None => *target.insert(r.target_size(row.width, row.height).map_err(|e| format!("{}: {e}", at()))?),
+                };
+                if (d.width, d.height) == to {
+                    (d, k_)
+                } else {
+                    let r = crate::geometry::resample::resample_depth(&d.metres, (d.width, d.height), &k_, to);
+                    (crate::depthio::DepthMap { width: r.width, height: r.height, metres: r.metres }, r.intrinsics)
+                }
+            }
+        };
         let (w, h) = (d.width as usize, d.height as usize);
         let mut pts = Vec::with_capacity(w * h);
         let mut conf = Vec::with_capacity(w * h);
@@ -438,5 +468,85 @@ mod device_param_tests {
                 assert!(e.msg.contains("--features wgpu"), "{}", e.msg);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod ground_truth_resolution_tests {
+    use super::*;
+    use crate::manifest::Intrinsics;
+
+    /// A sample of two views whose depth maps (56x42, 16-bit mm) hold a fronto-parallel plane
+    /// at 1.234 m with a hole and a 2.5 m block.
+    fn fixture(dir: &std::path::Path) -> (SampleRow, HashMap<String, ManifestRow>) {
+        let (w, h) = (56u32, 42u32);
+        let k = Intrinsics { fx: 50.0, fy: 52.0, cx: 27.5, cy: 20.5 };
+        let mut by_image = HashMap::new();
+        let mut images = Vec::new();
+        for v in 0..2u32 {
+            let depth = dir.join(format!("{v}.depth.png"));
+            let mm: Vec<u16> = (0..h).flat_map(|y| (0..w).map(move |x| if (10..16).contains(&x) && (10..16).contains(&y) { 0 } else if x >= 40 { 2500 } else { 1234 })).collect();
+            let mut bytes = Vec::new();
+            {
+                let mut e = png::Encoder::new(&mut bytes, w, h);
+                e.set_color(png::ColorType::Grayscale);
+                e.set_depth(png::BitDepth::Sixteen);
+                let mut wr = e.write_header().unwrap();
+                wr.write_image_data(&mm.iter().flat_map(|m| m.to_be_bytes()).collect::<Vec<u8>>()).unwrap();
+            }
+            std::fs::write(&depth, bytes).unwrap();
+            let image = dir.join(format!("{v}.png")).display().to_string();
+            images.push(image.clone());
+            by_image.insert(image.clone(), ManifestRow {
+                image, scene: "s".into(), dataset: "d".into(), split: "train".into(), frame: v, width: w, height: h,
+                intrinsics: Some(k), depth: Some(depth.display().to_string()), pose: Some([1.0, 0.0, 0.0, v as f64, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]),
+                stride: 1, source: "m.csv".into(), line: 2 + v as u64,
+            });
+        }
+        let s = SampleRow { sample_id: "d/s/0000".into(), dataset: "d".into(), scene: "s".into(), split: "train".into(), strategy: "temporal".into(), seed: 0, frames: vec![0, 1], images };
+        (s, by_image)
+    }
+
+    #[test]
+    fn ground_truth_at_a_resolution_has_scaled_rays_and_unblended_depth() {
+        let dir = tempfile::tempdir().unwrap();
+        let (s, by_image) = fixture(dir.path());
+        let native = ground_truth_sample(&s, &by_image, None).unwrap();
+        assert_eq!((native[0].width, native[0].height), (56, 42));
+        let r = crate::preprocess::Resolution::Fixed { width: 28, height: 14 };
+        let views = ground_truth_sample(&s, &by_image, Some(&r)).unwrap();
+        assert_eq!(views.len(), 2);
+        let k = crate::geometry::resample::scale_intrinsics(&Intrinsics { fx: 50.0, fy: 52.0, cx: 27.5, cy: 20.5 }, (56, 42), (28, 14));
+        for v in &views {
+            assert_eq!((v.width, v.height, v.image_width, v.image_height), (28, 14, 56, 42));
+            assert_eq!(v.local_points.len(), 28 * 14);
+            let mut depths = std::collections::BTreeSet::new();
+            for (i, p) in v.local_points.iter().enumerate() {
+                let (u, r) = ((i % 28) as f64, (i / 28) as f64);
+                if v.conf[i] == GT_LOGIT_INVALID {
+                    continue;
+                }
+                depths.insert((p[2] * 1000.0).round() as i64);
+                // Every point lies on its pixel's ray under the scaled intrinsics.
+                assert!((f64::from(p[0]) / f64::from(p[2]) - (u - k.cx) / k.fx).abs() < 1e-6, "pixel {i}: {p:?}");
+                assert!((f64::from(p[1]) / f64::from(p[2]) - (r - k.cy) / k.fy).abs() < 1e-6, "pixel {i}: {p:?}");
+            }
+            // The plane and the block, nothing between them; the hole stays a hole.
+            assert_eq!(depths.into_iter().collect::<Vec<_>>(), vec![1234, 2500]);
+            assert!(v.conf.contains(&GT_LOGIT_INVALID));
+        }
+        // The budget rule sizes from the first view: 56x42 upscaled to pi3's 255,000 pixels.
+        let b = crate::preprocess::Resolution::Budget { pixels: crate::preprocess::PI3_PIXEL_BUDGET };
+        let views = ground_truth_sample(&s, &by_image, Some(&b)).unwrap();
+        assert_eq!((views[0].width, views[0].height), crate::preprocess::budget_target_size(56, 42, crate::preprocess::PI3_PIXEL_BUDGET, 14));
+    }
+
+    #[test]
+    fn ground_truth_takes_a_resolution_param() {
+        let p: TeacherParams = serde_json::from_value(json!({"model": "ground_truth", "resolution": "224x168"})).unwrap();
+        assert!(<Teacher as TypedStage>::new(p).is_ok());
+        let p: TeacherParams = serde_json::from_value(json!({"model": "ground_truth", "resolution": "225x168"})).unwrap();
+        let e = <Teacher as TypedStage>::new(p).err().expect("not a multiple of 14");
+        assert_eq!(e.path, vec!["resolution".to_string()]);
     }
 }

@@ -3,7 +3,7 @@
 //! Layout (the raw release, each `seq-XX.zip` unzipped in place):
 //!
 //! ```text
-//! root/<scene>/seq-XX/frame-NNNNNN.color.png   8-bit RGB, 640x480
+//! root/<scene>/seq-XX/frame-NNNNNN.color.png   8-bit RGB, 640x480 (or `.color.jpg`)
 //! root/<scene>/seq-XX/frame-NNNNNN.depth.png   16-bit millimetres, 65535 = no depth
 //! root/<scene>/seq-XX/frame-NNNNNN.pose.txt    4x4 camera-to-world, row-major, metres
 //! root/<scene>/TrainSplit.txt, TestSplit.txt   optional; lines `sequence1`, `sequence2`, ...
@@ -25,7 +25,8 @@
 //! - Split: the `split` param when set (every row); else `TrainSplit.txt`/`TestSplit.txt`
 //!   of the scene (`sequenceN` names `seq-0N`); a sequence in neither, or a scene without
 //!   split files, is `test` (this adapter exists for evaluation).
-//! - Scene = `<scene>/seq-XX`, frame = NNNNNN, dataset `7scenes`; source = the pose file.
+//! - Scene = `<scene>/seq-XX`, frame = NNNNNN (any start, gaps allowed: the number is the
+//!   frame's position), dataset `7scenes`; source = the pose file.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -86,7 +87,8 @@ fn frame_file(name: &str) -> Option<(&str, Kind)> {
         return None;
     }
     let kind = match kind {
-        "color.png" => Kind::Color,
+        // The raw release ships PNG; common redistributions re-encode to JPEG.
+        "color.png" | "color.jpg" | "color.jpeg" => Kind::Color,
         "depth.png" => Kind::Depth,
         "pose.txt" => Kind::Pose,
         _ => return None,
@@ -226,17 +228,22 @@ fn adapt_sequence(scene: &str, dir: &Path, split: &str, k: &Intrinsics, out: &mu
             Kind::Depth => &mut s.depth,
             Kind::Pose => &mut s.pose,
         };
+        if let Some(prev) = slot.as_ref() {
+            // `frame-000012.color.png` beside `frame-000012.color.jpg`: which is the frame?
+            out.problems.push(Problem::file(&f.path, format!("frame {n} also has `{}`: keep one of the two", prev.file_name().map(|x| x.to_string_lossy().into_owned()).unwrap_or_default())));
+            continue;
+        }
         *slot = Some(f.path.clone());
     }
     if frames.is_empty() {
-        out.problems.push(Problem::file(dir, "holds no frame-NNNNNN.color.png / .depth.png / .pose.txt files"));
+        out.problems.push(Problem::file(dir, "holds no frame-NNNNNN.color.png (or .color.jpg) / .depth.png / .pose.txt files"));
         return;
     }
     for (n, s) in frames {
         let missing = |what: &str, ext: &str| Problem::file(&dir.join(format!("{}.{ext}", s.stem)), format!("missing {what}"));
         let mut ok = true;
         if s.color.is_none() {
-            out.problems.push(missing("image", "color.png"));
+            out.problems.push(missing("image (.color.png or .color.jpg)", "color.png"));
             ok = false;
         }
         if s.depth.is_none() {
@@ -445,6 +452,31 @@ mod tests {
         assert!(e[1].to_string().contains("p.txt:5: more than 4 rows"));
         let ok = parse_pose_text(p, &pose_text(30.0, -1.5)).unwrap();
         assert_eq!(ok[3], -1.5);
+    }
+
+    /// The redistribution's layout (`../shared/data/7scenes/redkitchen`): JPEG colour, a test
+    /// sequence numbered from 500, and here a gap.
+    #[test]
+    fn jpeg_frames_numbered_from_any_start_with_gaps() {
+        let dir = tempfile::tempdir().unwrap();
+        let seq = dir.path().join("redkitchen/seq-02");
+        for n in [500u32, 501, 503] {
+            frame(&seq, n, n as f64);
+            let png = seq.join(format!("frame-{n:06}.color.png"));
+            std::fs::rename(&png, seq.join(format!("frame-{n:06}.color.jpg"))).unwrap();
+        }
+        write(&dir.path().join("redkitchen/TestSplit.txt"), b"sequence2\n");
+        let a = adapt(dir.path(), &Options::default());
+        assert!(a.problems.is_empty(), "{:?}", a.problems);
+        let got: Vec<(u32, &str)> = a.rows.iter().map(|r| (r.frame, r.split.as_str())).collect();
+        assert_eq!(got, vec![(500, "test"), (501, "test"), (503, "test")]);
+        assert!(a.rows[2].image.ends_with("redkitchen/seq-02/frame-000503.color.jpg"), "{}", a.rows[2].image);
+        // Both encodings of one frame: which is it? Named, not guessed.
+        rgb_png(&seq.join("frame-000501.color.png"), 8, 6);
+        let a = adapt(dir.path(), &Options::default());
+        assert_eq!(a.problems.len(), 1, "{:?}", a.problems);
+        let m = a.problems[0].to_string();
+        assert!(m.contains("frame 501 also has `frame-000501.color.jpg`") || m.contains("frame 501 also has `frame-000501.color.png`"), "{m}");
     }
 
     #[test]

@@ -10,9 +10,12 @@
 //! - [`camera`]: [`se3_inverse`], the camera head's 9-D rotation to pose ([`pose_from_9d`]),
 //!   intrinsics from ray directions ([`recover_intrinsic_from_rays`]) and the masked Sim(3)
 //!   Umeyama alignment of chunks ([`sim3_umeyama_masked`]).
+//! - [`resample`]: ground-truth depth and intrinsics at another resolution
+//!   ([`resample::resample_depth`]).
 
 pub mod camera;
 pub mod edges;
+pub mod resample;
 
 #[cfg(test)]
 mod test_support;

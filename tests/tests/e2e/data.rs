@@ -219,3 +219,75 @@ fn dataset_stage_reruns_when_a_frame_is_added_under_a_relative_root() {
     ok(ott3r(d.path(), &["run", "r.yaml"]));
     assert_eq!(q("SELECT count(*) AS n FROM scenes"), "n\n3\n");
 }
+
+/// A 16-bit millimetre depth PNG.
+fn depth_png_mm(path: &Path, w: u32, h: u32, mm: impl Fn(u32, u32) -> u16) {
+    let mut bytes = Vec::new();
+    {
+        let mut e = png::Encoder::new(&mut bytes, w, h);
+        e.set_color(png::ColorType::Grayscale);
+        e.set_depth(png::BitDepth::Sixteen);
+        let mut wr = e.write_header().unwrap();
+        let data: Vec<u8> = (0..h).flat_map(|y| (0..w).map(move |x| (x, y))).flat_map(|(x, y)| mm(x, y).to_be_bytes()).collect();
+        wr.write_image_data(&data).unwrap();
+    }
+    std::fs::write(path, bytes).unwrap();
+}
+
+/// A 7-Scenes tree as the JPEG redistribution ships it (`.color.jpg`, the test sequence
+/// numbered from 500), at 32x24 with intrinsics to match: dataset -> sample -> ground truth at
+/// a training resolution (`28x14`, not the depth maps' size) -> filter -> cache -> train runs
+/// end to end, and the cache holds the resized maps. Then the bad inputs the issue names: a
+/// missing root, a frame with a pose but no depth and a non-rigid pose are errors naming the
+/// file (and line), and the committed manifest survives each.
+#[test]
+fn seven_scenes_jpeg_layout_trains_at_a_resolution_and_bad_frames_are_named() {
+    let d = tempfile::tempdir().unwrap();
+    let jpg = std::fs::read(repo_root().join("data/fixtures/gradient.jpg")).unwrap();
+    let root = d.path().join("7s/kitchen");
+    for (seq, frames) in [("seq-01", 0..8u32), ("seq-02", 500..508u32)] {
+        let dir = root.join(seq);
+        std::fs::create_dir_all(&dir).unwrap();
+        for i in frames {
+            std::fs::write(dir.join(format!("frame-{i:06}.color.jpg")), &jpg).unwrap();
+            depth_png_mm(&dir.join(format!("frame-{i:06}.depth.png")), 32, 24, |x, _| if x < 20 { 1500 } else { 2500 });
+            let (s, c) = (0.02 * i as f64).sin_cos();
+            std::fs::write(dir.join(format!("frame-{i:06}.pose.txt")), format!("{c} 0 {s} {}\n0 1 0 0\n{} 0 {c} 0\n0 0 0 1\n", 0.01 * i as f64, -s)).unwrap();
+        }
+    }
+    std::fs::write(root.join("TrainSplit.txt"), "sequence1\n").unwrap();
+    std::fs::write(root.join("TestSplit.txt"), "sequence2\n").unwrap();
+    let recipe = "name: s7\nworkdir: work\nseed: 3\nstages:\n  dataset:\n    kind: dataset\n    with: {format: 7scenes, root: ./7s, intrinsics: [29.25, 29.25, 16.0, 12.0]}\n  sample:\n    kind: sample\n    inputs: {manifest: dataset.manifest}\n    with: {views: 4, strategy: mixed, max_samples: 100}\n  teacher:\n    kind: teacher\n    inputs: {samples: sample, manifest: dataset.manifest}\n    with: {model: ground_truth, resolution: 28x14}\n  filter:\n    kind: filter\n    inputs: {teacher: teacher}\n  cache:\n    kind: quantize\n    inputs: {teacher: teacher, filter: filter}\n  train:\n    kind: train\n    inputs: {cache: cache}\n    with: {model: tiny, steps: 2, warmup_steps: 1, views: 2, val_samples: 1, val_views: 4, val_every: 1, checkpoint_every: 1}\n";
+    std::fs::write(d.path().join("r.yaml"), recipe).unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml", "--no-progress"]));
+    let q = |sql: &str| ok(ott3r(d.path(), &["query", "r.yaml", sql, "--format", "csv"]));
+    assert_eq!(q("SELECT split, min(frame) AS f0, count(*) AS n FROM \"dataset.manifest\" GROUP BY split ORDER BY split"), "split,f0,n\ntest,500,8\ntrain,0,8\n");
+    assert!(q("SELECT min(image) AS i FROM \"dataset.manifest\"").contains("frame-000000.color.jpg"));
+    assert_eq!(q("SELECT DISTINCT width, height, image_width, image_height FROM cache"), "width,height,image_width,image_height\n28,14,32,24\n");
+    // The held-out scores are logged beside the validation loss (the test sequence).
+    let log = q("SELECT step, val_rra15, val_abs_rel, val_rot_err_median_identity FROM train ORDER BY step");
+    assert_eq!(log.lines().count(), 3, "{log}");
+    assert!(!log.lines().nth(1).unwrap().contains(",,"), "{log}");
+
+    // Bad inputs: each named, and the committed manifest survives.
+    let manifest = || tree(&d.path().join("work/dataset"));
+    let before = manifest();
+    let fail = |args: &[&str]| {
+        let o = ott3r(d.path(), args);
+        assert!(!o.status.success(), "expected a failure: {}", stderr(&o));
+        stderr(&o)
+    };
+    let e = fail(&["run", "r.yaml", "--only", "dataset", "--set", "dataset.root=./nowhere"]);
+    assert!(e.contains("`root`") && e.contains("nowhere") && e.contains("is not a folder"), "{e}");
+    assert_eq!(manifest(), before);
+    let seq = root.join("seq-01");
+    std::fs::remove_file(seq.join("frame-000003.depth.png")).unwrap();
+    let e = fail(&["run", "r.yaml", "--only", "dataset"]);
+    assert!(e.contains("7s/kitchen/seq-01/frame-000003.depth.png: missing depth map"), "{e}");
+    assert_eq!(manifest(), before);
+    depth_png_mm(&seq.join("frame-000003.depth.png"), 32, 24, |_, _| 1500);
+    std::fs::write(seq.join("frame-000004.pose.txt"), "2 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n").unwrap();
+    let e = fail(&["run", "r.yaml", "--only", "dataset"]);
+    assert!(e.contains("7s/kitchen/seq-01/frame-000004.pose.txt:1: the rotation is not orthonormal"), "{e}");
+    assert_eq!(manifest(), before);
+}
