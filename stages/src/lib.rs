@@ -14,6 +14,7 @@ pub mod eval;
 pub mod export;
 pub mod filter;
 pub mod geometry;
+pub mod heldout;
 pub mod imageio;
 pub mod infer;
 pub mod ingest;

@@ -29,15 +29,19 @@ type DrawResult = Result<(), String>;
 
 /// Draws into a fresh W x H white canvas and encodes it.
 fn canvas(draw: impl FnOnce(&DrawingArea<BitMapBackend, plotters::coord::Shift>) -> DrawResult) -> Result<Vec<u8>, String> {
+    canvas_sized((W, H), draw)
+}
+
+fn canvas_sized((w, h): (u32, u32), draw: impl FnOnce(&DrawingArea<BitMapBackend, plotters::coord::Shift>) -> DrawResult) -> Result<Vec<u8>, String> {
     font();
-    let mut buf = vec![255u8; (W * H * 3) as usize];
+    let mut buf = vec![255u8; (w * h * 3) as usize];
     {
-        let root = BitMapBackend::with_buffer(&mut buf, (W, H)).into_drawing_area();
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| e.to_string())?;
         draw(&root)?;
         root.present().map_err(|e| e.to_string())?;
     }
-    encode_png(W, H, PngPixels::Rgb8(&buf))
+    encode_png(w, h, PngPixels::Rgb8(&buf))
 }
 
 fn finite(v: &[f64]) -> Vec<f64> {
@@ -246,6 +250,56 @@ pub fn latency_memory(series: &[(String, Vec<(usize, f64, f64)>)]) -> Result<Vec
                 chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled()))).map_err(|e| e.to_string())?;
             }
             chart.configure_series_labels().position(SeriesLabelPosition::UpperLeft).background_style(WHITE.mix(0.85)).border_style(BLACK).label_font(("sans-serif", 13)).draw().map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    })
+}
+
+/// One panel of [`learning_curves`]: a title, a y description, and named lines of
+/// `(step, value)` points (NaN values are skipped); a line whose name ends in `(baseline)` is
+/// drawn thin.
+pub struct CurvePanel {
+    pub title: String,
+    pub y_desc: String,
+    pub lines: Vec<(String, Vec<(f64, f64)>)>,
+}
+
+/// Panels side by side (up to four per row) of values against the training step.
+pub fn learning_curves(panels: &[CurvePanel]) -> Result<Vec<u8>, String> {
+    if panels.is_empty() {
+        return Err("no learning-curve panel".into());
+    }
+    let cols = panels.len().min(4);
+    let rows = panels.len().div_ceil(cols);
+    canvas_sized((400 * cols as u32, 340 * rows as u32), |root| {
+        let areas = root.split_evenly((rows, cols));
+        for (area, panel) in areas.iter().zip(panels) {
+            let pts: Vec<(f64, f64)> = panel.lines.iter().flat_map(|(_, v)| v.iter().copied()).filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
+            let xmax = pts.iter().map(|p| p.0).fold(1.0f64, f64::max);
+            let ymax = pts.iter().map(|p| p.1).fold(0.0f64, f64::max);
+            let ymax = if ymax > 0.0 { ymax * 1.1 } else { 1.0 };
+            let mut chart = ChartBuilder::on(area)
+                .caption(&panel.title, ("sans-serif", 17))
+                .margin(10)
+                .x_label_area_size(36)
+                .y_label_area_size(52)
+                .build_cartesian_2d(0f64..xmax, 0f64..ymax)
+                .map_err(|e| e.to_string())?;
+            chart.configure_mesh().x_desc("step").y_desc(panel.y_desc.as_str()).label_style(("sans-serif", 12)).draw().map_err(|e| e.to_string())?;
+            for (k, (name, line)) in panel.lines.iter().enumerate() {
+                let c = color(k);
+                let width = if name.ends_with("(baseline)") { 1 } else { 2 };
+                let v: Vec<(f64, f64)> = line.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
+                chart
+                    .draw_series(std::iter::once(PathElement::new(v.clone(), c.stroke_width(width))))
+                    .map_err(|e| e.to_string())?
+                    .label(name.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 14, y)], c.stroke_width(2)));
+                if v.len() <= 40 {
+                    chart.draw_series(v.iter().map(|&p| Circle::new(p, 3, c.filled()))).map_err(|e| e.to_string())?;
+                }
+            }
+            chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).background_style(WHITE.mix(0.85)).border_style(BLACK).label_font(("sans-serif", 12)).draw().map_err(|e| e.to_string())?;
         }
         Ok(())
     })

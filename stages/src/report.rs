@@ -4,7 +4,8 @@
 //! Inputs are named by the user: every slot is a label (`trained: student_eval`), in the
 //! recipe's order. A slot wired to an `eval` stage is a model; one wired to an `export` stage
 //! adds its `preview.png` renders; one wired to a `bench` stage adds its latency and memory
-//! against the view count (a table and a figure).
+//! against the view count (a table and a figure); one wired to a `train` stage adds its
+//! learning curves (training terms, held-out depth and rotation scores against the step).
 
 use std::sync::Arc;
 
@@ -37,8 +38,8 @@ pub struct Report {
 
 impl TypedStage for Report {
     const KIND: &'static str = "report";
-    // 2: depth / confidence / error grids of export inputs; 3: bench base memory column.
-    const VERSION: u32 = 4;
+    // 2: depth / confidence / error grids of export inputs; 3: bench base memory column; 5: learning curves of train inputs.
+    const VERSION: u32 = 5;
     const DOC: &'static str = "Several `eval` stages side by side: report.md with summary and per-scene tables and PNG figures (metric bars, error histograms, accuracy vs completion), export previews, and a `summary` table.";
     const INPUTS: &'static [InputSlot] = &[InputSlot { name: "*", required: false, doc: "label: an `eval` stage (a model), an `export` stage (its previews and depth / confidence grids), a `bench` stage (latency and memory), or a manifest with depth (error maps for the exports)" }];
     type Params = ReportParams;
@@ -174,6 +175,7 @@ impl Stage for Report {
         let mut empty: Vec<String> = Vec::new();
         let mut view_grids: Vec<(String, Vec<u8>)> = Vec::new();
         let mut exports: Vec<(String, String, Table)> = Vec::new();
+        let mut curves: Vec<(String, String, Table)> = Vec::new();
         let mut truth: std::collections::HashMap<String, crate::manifest::ManifestRow> = std::collections::HashMap::new();
         for label in ctx.inputs.keys() {
             let ds = ctx.dataset(label)?;
@@ -198,6 +200,11 @@ impl Stage for Report {
                 // Ground truth for the depth error maps of export inputs.
                 let rows = crate::manifest::from_table(&t)?;
                 truth.extend(rows.into_iter().map(|r| (r.image.clone(), r)));
+                continue;
+            }
+            if has(&["step", "lr", "grad_norm", "samples_per_s"]) {
+                // A `train` stage's log: learning curves.
+                curves.push((label.clone(), ds.name(), t));
                 continue;
             }
             if has(&["views", "ms_per_view", "peak_rss_mib"]) {
@@ -235,6 +242,13 @@ impl Stage for Report {
             md += &format!("**{caption}**\n\n![{caption}](figures/{name})\n\n");
             out.artifacts.push((format!("figures/{name}"), png.into()));
         }
+        for (label, name, t) in &curves {
+            let (panels, text) = learning_panels(t).map_err(|e| StageError::new(format!("learning curves of `{name}`: {e}")))?;
+            let png = plot::learning_curves(&panels).map_err(|e| StageError::new(format!("figures: {e}")))?;
+            let file = format!("figures/learning_curves_{}.png", crate::export::scene_folder("", label));
+            md += &format!("## Learning curves: {label} (`{name}`)\n\n{text}\n\n![Learning curves of {label}]({file})\n\n");
+            out.artifacts.push((file, png.into()));
+        }
         if !benches.is_empty() {
             md += "## Efficiency\n\nLatency of one forward pass (median of the timed passes, one warm-up pass excluded), the process's peak resident memory and, on a GPU, the peak of the device's memory pool, against the number of views (`bench` stages). The figure plots the device pool on GPUs and the resident set on the CPU.\n\n| benchmark | model | parameters | device | precision | resolution | N | seconds / pass | ms / view | peak RSS MiB | of which before the passes | device peak MiB |\n|---|---|---:|---|---|---|---:|---:|---:|---:|---:|---:|\n";
             for (label, rows) in &benches {
@@ -268,6 +282,65 @@ impl Stage for Report {
         out.summary = json!({"models": models.iter().map(|m| &m.label).collect::<Vec<_>>(), "see": ["report.md"]});
         Ok(out)
     }
+}
+
+/// A training log's columns as `(step, value)` points (nulls skipped).
+fn log_series(t: &Table, col: &str) -> StageResult<Vec<(f64, f64)>> {
+    let mut out = Vec::new();
+    for b in &t.batches {
+        let Some(c) = b.column_by_name(col) else { return Ok(Vec::new()) };
+        let v = c.as_any().downcast_ref::<Float64Array>().ok_or_else(|| StageError::new(format!("column `{col}` is not Float64")))?;
+        let s = crate::columns::col::<UInt64Array>(b, "step", "train log")?;
+        for i in 0..b.num_rows() {
+            if v.is_valid(i) {
+                out.push((s.value(i) as f64 + 1.0, v.value(i)));
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Mean over consecutive windows of `k` points (training terms are noisy step to step).
+fn windowed(v: &[(f64, f64)], k: usize) -> Vec<(f64, f64)> {
+    v.chunks(k.max(1)).map(|c| (c[c.len() - 1].0, c.iter().map(|p| p.1).sum::<f64>() / c.len() as f64)).collect()
+}
+
+/// The panels of a training log's learning-curve figure and a paragraph naming what they show:
+/// training point / camera terms (windowed means), held-out depth AbsRel, held-out RRA@15 and
+/// median rotation error beside the trivial baseline (every view at one pose). Steps count
+/// updates done (the validation after update k is drawn at k).
+fn learning_panels(t: &Table) -> StageResult<(Vec<plot::CurvePanel>, String)> {
+    let rows = t.num_rows();
+    let k = (rows / 60).max(1);
+    let train = |c: &str| log_series(t, c).map(|v| windowed(&v, k));
+    let mut panels = vec![plot::CurvePanel {
+        title: format!("Training terms (means of {k} steps)"),
+        y_desc: "loss".into(),
+        lines: vec![("point".into(), train("local_pts_loss")?), ("camera".into(), train("camera_loss")?), ("rotation (rad)".into(), train("rot_loss")?)],
+    }];
+    let val = |c: &str| log_series(t, c);
+    let mut text = format!("{rows} optimizer steps. Left: the training loss terms");
+    if !val("val_abs_rel")?.is_empty() {
+        panels.push(plot::CurvePanel { title: "Held-out depth AbsRel".into(), y_desc: "AbsRel".into(), lines: vec![("student".into(), val("val_abs_rel")?)] });
+        panels.push(plot::CurvePanel {
+            title: "Held-out median rotation error".into(),
+            y_desc: "degrees".into(),
+            lines: vec![("student".into(), val("val_rot_err_median")?), ("one pose (baseline)".into(), val("val_rot_err_median_identity")?)],
+        });
+        panels.push(plot::CurvePanel {
+            title: "Held-out pose accuracy".into(),
+            y_desc: "% of view pairs".into(),
+            lines: vec![
+                ("RRA@5".into(), val("val_rra5")?),
+                ("RRA@15".into(), val("val_rra15")?),
+                ("RTA@15".into(), val("val_rta15")?),
+                ("RRA@5, one pose (baseline)".into(), val("val_rra5_identity")?),
+            ],
+        });
+        text += "; then the validation samples (`val_split`) scored every `val_every` steps: depth AbsRel after per-view median scaling, the median relative-rotation error, and RRA@5 / RRA@15 / RTA@15 over all view pairs, beside the trivial baseline that puts every view at one pose (thin lines)";
+    }
+    text += ".";
+    Ok((panels, text))
 }
 
 /// Up to four frames (evenly spread) of an export's first scene as `[image | depth |

@@ -129,6 +129,10 @@ pub struct TrainParams {
     /// Validation samples (first ones of `val_split`, fixed views). Default 4.
     #[serde(default = "d_val_samples")]
     pub val_samples: usize,
+    /// Views of each validation sample: its first `val_views` (at most its own count), so
+    /// held-out scores can use whole 8-view samples while training sees fewer. Default: `views`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_views: Option<usize>,
     /// Training samples: this split. Default `train`.
     #[serde(default = "d_split")]
     pub split: String,
@@ -195,7 +199,8 @@ pub struct Train {
 
 impl TypedStage for Train {
     const KIND: &'static str = "train";
-    const VERSION: u32 = 1;
+    // 2: per-group gradient norms, per-term gradient probes and held-out scores in the log.
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Distils a student (tiny / ott3r_small / ott3r_base) from a training cache with the OTT3R losses: AdamW, warmup + cosine, clipping, accumulation, resumable checkpoints, a per-step log and held-out validation.";
     const INPUTS: &'static [InputSlot] = &[InputSlot { name: "cache", required: true, doc: "a training cache (`quantize`)" }];
     const USES_SEED: bool = true;
@@ -209,6 +214,9 @@ impl TypedStage for Train {
             if v == 0 {
                 return bad(k, "must be at least 1".into());
             }
+        }
+        if p.val_views.is_some_and(|v| v < 2) {
+            return bad("val_views", "must be at least 2 (the camera loss compares view pairs)".into());
         }
         if p.views < 2 {
             return bad("views", "must be at least 2 (the camera loss compares view pairs)".into());
@@ -384,7 +392,7 @@ impl Stage for Train {
         // Validation samples: fixed views 0..views.
         let val: Vec<(CachedSample, Vec<usize>)> = val_ids
             .iter()
-            .map(|id| cache.read_sample(id).map(|s| { let k = self.p.views.min(s.views.len()); (s, (0..k).collect()) }))
+            .map(|id| cache.read_sample(id).map(|s| { let k = self.p.val_views.unwrap_or(self.p.views).min(s.views.len()); (s, (0..k).collect()) }))
             .collect::<Result<_, _>>()
             .map_err(err)?;
         let bar = ctx.bar(self.p.steps as u64, "steps");
@@ -409,10 +417,25 @@ impl Stage for Train {
             let micro: Vec<Batch> = samples.chunks(self.p.batch_size).map(|c| self.batch(c)).collect::<Result<_, _>>().map_err(err)?;
             let stats = trainer.step(&micro).map_err(|e| err(format!("step {step}: {e}")))?;
             let secs = t0.elapsed().as_secs_f64();
-            let mut row = LogRow { step: stats.step as u64, lr: stats.lr, grad_norm: stats.grad_norm, samples_per_s: per_step as f64 / secs, terms: stats.terms.iter().map(|(k, v)| (k.to_string(), *v)).collect(), val: None };
+            let mut row = LogRow {
+                step: stats.step as u64,
+                lr: stats.lr,
+                grad_norm: stats.grad_norm,
+                samples_per_s: per_step as f64 / secs,
+                terms: stats.terms.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+                val: None,
+                groups: stats.group_norms.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+                probe: None,
+            };
             let done = trainer.steps_done();
+            if done % self.p.val_every == 0 || done == self.p.steps {
+                // Which term drives which part of the network, measured after this update.
+                let probe = trainer.term_gradient_norms(&micro[0]).map_err(|e| err(format!("gradient probe at step {done}: {e}")))?;
+                row.probe = Some(probe.into_iter().map(|(t, g, n)| (format!("{t}_{g}"), n)).collect());
+            }
             if !val.is_empty() && (done % self.p.val_every == 0 || done == self.p.steps) {
                 let mut acc: Vec<(String, f64)> = Vec::new();
+                let (mut outs, mut batches) = (Vec::new(), Vec::new());
                 for s in &val {
                     let b = self.batch(std::slice::from_ref(s)).map_err(err)?;
                     let terms = trainer.eval_loss(&b).map_err(|e| err(format!("validation at step {done}: {e}")))?;
@@ -422,7 +445,10 @@ impl Stage for Train {
                             None => acc.push((k.to_string(), v / val.len() as f64)),
                         }
                     }
+                    outs.push(trainer.predict(&b).map_err(|e| err(format!("validation at step {done}: {e}")))?);
+                    batches.push(b);
                 }
+                acc.extend(crate::heldout::heldout_scores(&outs, &batches).map_err(|e| err(format!("validation at step {done}: {e}")))?);
                 row.val = Some(acc);
             }
             bar.set_message(format!("loss {:.4}", row.terms.iter().find(|(k, _)| k == "total").map_or(f64::NAN, |t| t.1)));
@@ -478,6 +504,13 @@ struct LogRow {
     terms: Vec<(String, f64)>,
     #[serde(with = "opt_terms_bits")]
     val: Option<Vec<(String, f64)>>,
+    /// Gradient norm per parameter group (`grad_norm_<group>` columns).
+    #[serde(default, with = "terms_bits")]
+    groups: Vec<(String, f64)>,
+    /// At validation steps: each loss term's own gradient norm per group, on this step's
+    /// first micro-batch (`gterm_<term>_<group>` columns).
+    #[serde(default, with = "opt_terms_bits")]
+    probe: Option<Vec<(String, f64)>>,
 }
 
 mod f64_bits {
@@ -529,9 +562,33 @@ fn log_table(rows: &[LogRow]) -> StageResult<Table> {
         fields.push(Field::new(n, DataType::Float64, true));
         cols.push(Arc::new(Float64Array::from_iter(rows.iter().map(|r| r.terms.get(j).map(|t| t.1)))));
     }
-    for n in &names {
+    // Validation: the loss terms, then the held-out scores (`heldout`), in first-seen order.
+    let mut val_names = names.clone();
+    let mut probe_names: Vec<String> = Vec::new();
+    for r in rows {
+        for (k, _) in r.val.iter().flatten() {
+            if !val_names.contains(k) {
+                val_names.push(k.clone());
+            }
+        }
+        for (k, _) in r.probe.iter().flatten() {
+            if !probe_names.contains(k) {
+                probe_names.push(k.clone());
+            }
+        }
+    }
+    let find = |v: &Option<Vec<(String, f64)>>, n: &str| v.as_ref().and_then(|v| v.iter().find(|(k, _)| k == n).map(|t| t.1));
+    for n in &val_names {
         fields.push(Field::new(format!("val_{n}"), DataType::Float64, true));
-        cols.push(Arc::new(Float64Array::from_iter(rows.iter().map(|r| r.val.as_ref().and_then(|v| v.iter().find(|(k, _)| k == n).map(|t| t.1))))));
+        cols.push(Arc::new(Float64Array::from_iter(rows.iter().map(|r| find(&r.val, n)))));
+    }
+    for g in ott3r_nn::train::PARAM_GROUPS {
+        fields.push(Field::new(format!("grad_norm_{g}"), DataType::Float64, true));
+        cols.push(Arc::new(Float64Array::from_iter(rows.iter().map(|r| r.groups.iter().find(|(k, _)| k == g).map(|t| t.1)))));
+    }
+    for n in &probe_names {
+        fields.push(Field::new(format!("gterm_{n}"), DataType::Float64, true));
+        cols.push(Arc::new(Float64Array::from_iter(rows.iter().map(|r| find(&r.probe, n)))));
     }
     let b = RecordBatch::try_new(Arc::new(Schema::new(fields)), cols).map_err(|e| StageError::new(format!("train log: {e}")))?;
     Ok(Table::from_batch(b))

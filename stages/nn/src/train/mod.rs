@@ -106,7 +106,33 @@ pub struct StepStats {
     pub grad_norm: f64,
     /// [`crate::loss::LossTerms::scalars`], averaged over the micro-batches.
     pub terms: Vec<(&'static str, f64)>,
+    /// L2 norm of the averaged gradient (before clipping) per parameter group
+    /// ([`PARAM_GROUPS`]), in that order.
+    pub group_norms: Vec<(&'static str, f64)>,
 }
+
+/// Parameter groups for gradient diagnostics: the encoder (with its projection), the shared
+/// frame/global decoder, and each head's decoder and output layer.
+pub const PARAM_GROUPS: [&str; 5] = ["encoder", "decoder", "point", "conf", "camera"];
+
+/// The [`PARAM_GROUPS`] entry of a state-dict name.
+pub fn param_group(name: &str) -> &'static str {
+    if name.starts_with("encoder") {
+        "encoder"
+    } else if name.starts_with("point_") {
+        "point"
+    } else if name.starts_with("conf_") {
+        "conf"
+    } else if name.starts_with("camera_") {
+        "camera"
+    } else {
+        "decoder"
+    }
+}
+
+/// The loss terms whose separate gradients [`Trainer::term_gradient_norms`] measures, each
+/// with its weight in the total.
+pub const PROBED_TERMS: [&str; 4] = ["point", "normal", "camera", "conf"];
 
 impl StepStats {
     /// The averaged total loss.
@@ -357,6 +383,7 @@ impl Trainer {
             });
             return Err(TrainError::NonFiniteGradient { step, param, norm: grad_norm });
         }
+        let group_norms = self.group_norms(&grads);
         optimizer::clip(&mut grads, grad_norm, self.cfg.grad_clip);
         let lr = lr_at(&self.cfg, step);
         let hyper = AdamWStep {
@@ -370,7 +397,42 @@ impl Trainer {
         for rep in &mut self.replicas {
             rep.model = params::write_params(rep.model.clone(), &self.params);
         }
-        Ok(StepStats { step, lr, grad_norm, terms: sums })
+        Ok(StepStats { step, lr, grad_norm, terms: sums, group_norms })
+    }
+
+    /// L2 norm of `grads` (visit order) per [`PARAM_GROUPS`] entry.
+    pub fn group_norms(&self, grads: &[Vec<f32>]) -> Vec<(&'static str, f64)> {
+        let mut sq = [0.0f64; PARAM_GROUPS.len()];
+        for (slot, g) in self.layout.slots.iter().zip(grads) {
+            let k = PARAM_GROUPS.iter().position(|&x| x == param_group(&slot.name)).expect("a group");
+            sq[k] += g.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>();
+        }
+        PARAM_GROUPS.iter().zip(sq).map(|(&n, s)| (n, s.sqrt())).collect()
+    }
+
+    /// The gradient of each weighted loss term on its own ([`PROBED_TERMS`]: the point loss,
+    /// `w.normal · normal`, `w.camera · camera`, `w.confidence · conf`), as its L2 norm per
+    /// parameter group: `(term, group, norm)`. Answers "which term drives the shared trunk":
+    /// e.g. the camera term's norm on `decoder` against the point term's. One forward and
+    /// backward pass per term on replica 0; no update, nothing changes.
+    pub fn term_gradient_norms(&self, batch: &Batch) -> Result<Vec<(&'static str, &'static str, f64)>, TrainError> {
+        self.check(std::slice::from_ref(batch))?;
+        let rep = &self.replicas[0];
+        let w = &self.cfg.loss;
+        let mut out = Vec::new();
+        for term in PROBED_TERMS {
+            let o = rep.model.forward(to_dtype(batch.imgs_tensor(&rep.device), self.dtype));
+            let t = ott3r_loss(&prediction_f32(o), &batch.target(&rep.device), w);
+            let loss = match term {
+                "point" => t.local_pts_loss,
+                "normal" => t.normal_loss.mul_scalar(w.normal),
+                "camera" => t.camera_loss.mul_scalar(w.camera),
+                _ => t.conf_loss.mul_scalar(w.confidence),
+            };
+            let g = HostParams::grads(&rep.model, &loss.backward());
+            out.extend(self.group_norms(&g).into_iter().map(|(grp, n)| (term, grp, n)));
+        }
+        Ok(out)
     }
 
     /// The loss terms of the current model on `batch`, without gradients or an update.

@@ -478,3 +478,36 @@ fn bf16_steps_follow_f32_and_keep_f32_master_weights() {
         Ok(_) => panic!("an empty device list was accepted"),
     }
 }
+
+/// The gradient probe behind the training log's `gterm_*` and `grad_norm_*` columns: each
+/// weighted term's gradient per parameter group is linear in its weight (the camera term's at
+/// lambda_cam = 1 is ten times that at 0.1, the point term's unchanged), the camera term
+/// reaches no confidence-head parameter, and the step's group norms make up its
+/// global norm.
+#[test]
+fn term_gradient_probe_measures_each_term_per_group() {
+    use ott3r_nn::train::{PARAM_GROUPS, PROBED_TERMS};
+    let batch = sample(2.0, 0.3, 0.2);
+    let at = |camera: f64| {
+        let c = TrainConfig { loss: LossWeights { camera, ..LossWeights::default() }, ..cfg() };
+        Trainer::new(&model(), c, 5).term_gradient_norms(&batch).unwrap()
+    };
+    let (low, high) = (at(0.1), at(1.0));
+    assert_eq!(low.len(), PROBED_TERMS.len() * PARAM_GROUPS.len());
+    let get = |v: &[(&str, &str, f64)], t: &str, g: &str| v.iter().find(|x| x.0 == t && x.1 == g).unwrap().2;
+    for g in PARAM_GROUPS {
+        let (l, h) = (get(&low, "camera", g), get(&high, "camera", g));
+        assert!((h - 10.0 * l).abs() <= 1e-4 * h.max(1e-12), "camera on {g}: {l} -> {h}");
+        assert_eq!(get(&low, "point", g), get(&high, "point", g), "point on {g}");
+    }
+    // The confidence head is not in the camera loss (the point head is: the predicted
+    // translations are normalised by the predicted points' mean norm).
+    assert_eq!(get(&high, "camera", "conf"), 0.0, "the camera term reached the confidence head");
+    for g in ["encoder", "decoder", "camera"] {
+        assert!(get(&high, "camera", g) > 0.0, "the camera term does not reach {g}");
+    }
+    let mut t = Trainer::new(&model(), cfg(), 5);
+    let s = t.step(std::slice::from_ref(&batch)).unwrap();
+    let sq: f64 = s.group_norms.iter().map(|(_, n)| n * n).sum();
+    assert!((sq.sqrt() - s.grad_norm).abs() <= 1e-6 * s.grad_norm, "{:?} vs {}", s.group_norms, s.grad_norm);
+}

@@ -1,0 +1,75 @@
+//! Held-out scores of a student during training: what `train` logs beside the validation loss
+//! (`val_abs_rel`, `val_rra15`, ...), so a learning curve says whether depth and pose
+//! generalise, not only whether the loss falls.
+//!
+//! The reference is the validation samples' cache at the training resolution (the teacher's
+//! labels; for a ground-truth cache, the sensor's depth and poses). Depth: per view, the
+//! predicted camera-frame z against the cache's valid z after a median scale fit (pi3's
+//! `invariant: scale`), pooled over views weighted by valid pixels (`metrics::depth`).
+//! Pose: every pair of views of each sample, the relative rotation error and the angle
+//! between relative translation directions (`metrics::relpose`, CO3D's protocol), pooled over
+//! samples.
+
+use nalgebra::Matrix4;
+use ott3r_nn::train::Batch;
+use ott3r_nn::HostOutput;
+
+use crate::metrics::depth::{depth_metrics, DepthOptions, ScaleAlign};
+use crate::metrics::relpose::{relpose_metrics, rigid, se3_inverse};
+
+/// Row-major 4x4 poses `[N, 4, 4]` as world-to-camera matrices (they are stored camera-to-world).
+fn w2c(poses_c2w: &[f32], n: usize) -> Vec<Matrix4<f64>> {
+    // Rigid first (`relpose::rigid`): cached ground-truth poses may be slightly scaled rotations.
+    (0..n).map(|k| se3_inverse(&rigid(&Matrix4::from_row_slice(&poses_c2w[16 * k..16 * k + 16].iter().map(|&x| f64::from(x)).collect::<Vec<_>>())))).collect()
+}
+
+/// `(name, value)` of the held-out scores of `pred` (one entry per sample) against the
+/// batches they were predicted from (`b = 1` each): `abs_rel`, `delta1` (share, 0-1),
+/// `rra5`, `rra15`, `rta15`, `auc30` (percent), `rot_err_median`, `trans_err_median` (degrees),
+/// and the trivial baseline's `rra5_identity`, `rra15_identity`, `rot_err_median_identity` (all views at one pose).
+/// A sample without a valid pixel in some view leaves that view out of the depth scores.
+pub fn heldout_scores(pred: &[HostOutput], batches: &[Batch]) -> Result<Vec<(String, f64)>, String> {
+    let (mut p_all, mut g_all) = (Vec::new(), Vec::new());
+    let (mut pp, mut gp) = (Vec::new(), Vec::new());
+    let mut px = 0;
+    for (o, b) in pred.iter().zip(batches) {
+        if (o.batch, o.views, o.height, o.width) != (b.b, b.n, b.h, b.w) || b.b != 1 {
+            return Err(format!("held-out scores: prediction [{}, {}, {}, {}] for a batch [{}, {}, {}, {}]", o.batch, o.views, o.height, o.width, b.b, b.n, b.h, b.w));
+        }
+        px = b.h * b.w;
+        for v in 0..b.n {
+            let range = v * px..(v + 1) * px;
+            if !b.mask[range.clone()].iter().any(|&m| m) {
+                continue;
+            }
+            for i in range {
+                let g = if b.mask[i] { f64::from(b.local_points[3 * i + 2]) } else { 0.0 };
+                p_all.push(f64::from(o.local_points[3 * i + 2]));
+                g_all.push(if g > 0.0 && g.is_finite() { g } else { 0.0 });
+            }
+        }
+        pp.push(w2c(&o.camera_poses, b.n));
+        gp.push(w2c(&b.poses, b.n));
+    }
+    let opts = DepthOptions { align: ScaleAlign::Median, max_depth: None, post_clip_max: None };
+    let d = depth_metrics(&p_all, &g_all, px.max(1), &opts)?;
+    let r = relpose_metrics(&pp, &gp)?;
+    // The trivial baseline: every view at one pose (relative rotation identity, which is what
+    // a camera head that has collapsed predicts). Its translation directions are undefined, so
+    // only the rotation scores are given.
+    let still: Vec<Vec<Matrix4<f64>>> = gp.iter().map(|g| vec![Matrix4::identity(); g.len()]).collect();
+    let r0 = relpose_metrics(&still, &gp)?;
+    Ok(vec![
+        ("abs_rel".into(), d.mean_abs_rel),
+        ("delta1".into(), d.mean_delta[1]), // [0] is the share under 1 (exact), [1] under 1.25
+        ("rra5".into(), r.rra[0]),
+        ("rra15".into(), r.rra[1]),
+        ("rta15".into(), r.rta[1]),
+        ("auc30".into(), r.auc[2]),
+        ("rot_err_median".into(), r.median_rot_err_deg),
+        ("trans_err_median".into(), r.median_trans_err_deg),
+        ("rra5_identity".into(), r0.rra[0]),
+        ("rra15_identity".into(), r0.rra[1]),
+        ("rot_err_median_identity".into(), r0.median_rot_err_deg),
+    ])
+}
