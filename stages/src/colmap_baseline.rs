@@ -93,7 +93,8 @@ pub struct ColmapBaseline {
 
 impl TypedStage for ColmapBaseline {
     const KIND: &'static str = "colmap";
-    const VERSION: u32 = 1;
+    // 2: rotation errors from normalised quaternions (as `eval`).
+    const VERSION: u32 = 2;
     const DOC: &'static str = "The COLMAP baseline: sparse SfM (features, exhaustive matching, mapper) per sample, poses scored like `eval` (unregistered views count as failures), wall time per sample; `samples` has eval's columns.";
     const INPUTS: &'static [InputSlot] = &[
         InputSlot { name: "samples", required: true, doc: "the samples table (`sample`)" },
@@ -244,7 +245,8 @@ impl ColmapBaseline {
             rot_err_median: nan, trans_err_median: nan, ..Default::default()
         };
         if registered >= 2 {
-            let rp = relpose_metrics(&[pred], &[truth]).map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
+            let rigid = |v: Vec<Matrix4<f64>>| v.iter().map(crate::metrics::relpose::rigid).collect::<Vec<_>>();
+            let rp = relpose_metrics(&[rigid(pred)], &[rigid(truth)]).map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
             // Pairs with an unregistered view are wrong at every threshold.
             let share = (registered * (registered - 1)) as f64 / (n * (n - 1)).max(1) as f64;
             e.rra = rp.rra.map(|v| v * share);

@@ -55,7 +55,8 @@ pub struct Eval {
 
 impl TypedStage for Eval {
     const KIND: &'static str = "eval";
-    const VERSION: u32 = 1;
+    // 2: rotation errors from normalised quaternions (errors under 2 degrees read 0 on scaled rotations).
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Depth (AbsRel, delta<1.25; median and IRLS scale), relative pose (RRA/RTA/AUC) and reconstruction (Sim3 + ICP, accuracy / completion / normal consistency) of cached predictions against the manifest's ground truth, per sample.";
     const INPUTS: &'static [InputSlot] = &[
         InputSlot { name: "predictions", required: true, doc: "a training cache (`quantize`) of the model to evaluate" },
@@ -155,7 +156,9 @@ pub fn eval_sample(s: &CachedSample, by_image: &HashMap<String, ManifestRow>, ic
     }
     (out.abs_rel_median, out.delta1_median) = (d_med[0] / d_px, d_med[1] / d_px);
     (out.abs_rel_irls, out.delta1_irls) = (d_irls[0] / d_px, d_irls[1] / d_px);
-    let rp = relpose_metrics(&[pred_w2c], &[gt_w2c]).map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
+    // Poses from files may be slightly scaled rotations (7-Scenes): see `relpose::rigid`.
+    let rigid = |v: Vec<nalgebra::Matrix4<f64>>| v.iter().map(crate::metrics::relpose::rigid).collect::<Vec<_>>();
+    let rp = relpose_metrics(&[rigid(pred_w2c)], &[rigid(gt_w2c)]).map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
     (out.rra, out.rta, out.auc30) = (rp.rra, rp.rta, rp.auc[2]);
     (out.rot_err_median, out.trans_err_median) = (rp.median_rot_err_deg, rp.median_trans_err_deg);
     // Thin the correspondences to at most `max_points`, every k-th valid pixel.

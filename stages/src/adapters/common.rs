@@ -234,6 +234,7 @@ fn join(v: &[f64]) -> String {
 
 /// `[R | t]` as the manifest's row-major 3x4.
 pub fn pose(r: &Mat3, t: &[f64; 3]) -> PoseC2W {
+    let r = nearest_rotation(r);
     let mut p = [0.0; 12];
     for i in 0..3 {
         p[4 * i..4 * i + 3].copy_from_slice(&r[i]);
@@ -242,10 +243,28 @@ pub fn pose(r: &Mat3, t: &[f64; 3]) -> PoseC2W {
     p
 }
 
+/// The rotation nearest to `r` (the polar factor `U Vᵀ` of its SVD). Pose files that pass
+/// [`rotation_problem`] may still be off by up to its tolerance: 7-Scenes' KinectFusion
+/// rotations are scaled by about 0.9999, which would enter every relative pose and world point
+/// (and hid rotation errors below 2 degrees in the metrics); the rigid pose the file means is
+/// the nearest rotation.
+pub fn nearest_rotation(r: &Mat3) -> Mat3 {
+    // A rotation to rounding stays bit for bit what the file said.
+    if orthonormal_error(r) <= 1e-12 {
+        return *r;
+    }
+    let m = nalgebra::Matrix3::from_fn(|i, j| r[i][j]);
+    let svd = m.svd(true, true);
+    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else { return *r };
+    let q = u * vt;
+    std::array::from_fn(|i| std::array::from_fn(|j| q[(i, j)]))
+}
+
 /// The inverse of the rigid transform `x' = R x + t`: `x = Rᵀ x' - Rᵀ t`. Used to turn
 /// world-to-camera into camera-to-world; exact for a rotation, no general 4x4 inverse
 /// needed (and none of its conditioning problems).
 pub fn invert_rigid(r: &Mat3, t: &[f64; 3]) -> PoseC2W {
+    let r = &nearest_rotation(r);
     let mut rt = [[0.0; 3]; 3];
     for i in 0..3 {
         for j in 0..3 {

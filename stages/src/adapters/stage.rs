@@ -64,7 +64,8 @@ pub struct DatasetAdapter {
 
 impl TypedStage for DatasetAdapter {
     const KIND: &'static str = "dataset";
-    const VERSION: u32 = 1;
+    // 2: poses are taken to the nearest rotation (7-Scenes' rotations are scaled by ~0.9999).
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Reads an evaluation dataset's folder (7-Scenes or DTU) into the manifest with intrinsics, poses and depth, plus its ground-truth clouds and masks; every malformed or missing file is reported as path:LINE.";
     const INPUTS: &'static [InputSlot] = &[];
     type Params = DatasetParams;
@@ -221,7 +222,7 @@ impl Stage for DatasetAdapter {
         }
         if a.rows.is_empty() {
             let want = match self.p.format {
-                Format::SevenScenes => "<scene>/seq-XX/frame-NNNNNN.color.png",
+                Format::SevenScenes => "<scene>/seq-XX/frame-NNNNNN.color.png (or .color.jpg)",
                 Format::Dtu => "scanNN/images/NNNNNNNN.png",
             };
             return Err(StageError::new(format!("`{}` holds no frame (expected {want})", root.display())));

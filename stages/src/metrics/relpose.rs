@@ -60,6 +60,25 @@ pub struct RelPoseMetrics {
     pub median_trans_err_deg: f64,
 }
 
+/// `e` with its 3x3 block replaced by the nearest rotation (the polar factor of its SVD) and
+/// the bottom row `0 0 0 1`: what [`relpose_metrics`]' callers apply to poses read from files
+/// (a no-op, to rounding, on rotations).
+pub fn rigid(e: &Matrix4<f64>) -> Matrix4<f64> {
+    let r = e.fixed_view::<3, 3>(0, 0).into_owned();
+    let bottom = nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0);
+    // A rotation to rounding is kept bit for bit (the reference's values on rigid poses).
+    if (r.transpose() * r - Matrix3::identity()).amax() <= 1e-12 && e.fixed_view::<1, 4>(3, 0) == bottom {
+        return *e;
+    }
+    let svd = r.svd(true, true);
+    let mut out = *e;
+    if let (Some(u), Some(vt)) = (svd.u, svd.v_t) {
+        out.fixed_view_mut::<3, 3>(0, 0).copy_from(&(u * vt));
+    }
+    out.fixed_view_mut::<1, 4>(3, 0).copy_from(&nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0));
+    out
+}
+
 /// Rigid inverse of a world-to-camera (or any SE(3)) matrix: [R^T, -R^T t; 0, 1].
 /// Transposing rather than inverting keeps the reference's arithmetic for near-orthonormal
 /// float32 inputs.
@@ -122,6 +141,11 @@ pub fn mat_to_quat(m: &Matrix3<f64>) -> [f64; 4] {
 /// the geodesic angle of R_pred R_gt^T. Non-finite inputs give NaN (the reference has no guard
 /// here), which fails every threshold. The quaternion form (not the trace formula) is used
 /// because it is what the reference evaluates; they differ slightly for non-orthonormal inputs.
+///
+/// The formula assumes rotations: a slightly scaled one (7-Scenes' KinectFusion poses have
+/// singular values of 0.9999) gives `|q| != 1`, and every error below about 2 degrees comes
+/// out as 0 (`1 - dot^2` at its floor). Callers with poses from files pass them through
+/// [`rigid`] first.
 pub fn rotation_error_deg(r_pred: &Matrix3<f64>, r_gt: &Matrix3<f64>) -> f64 {
     let (a, b) = (mat_to_quat(r_pred), mat_to_quat(r_gt));
     let dot: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
@@ -430,4 +454,28 @@ mod tests {
         let bad = Vector3::new(f64::NAN, 0.0, 1.0);
         assert_eq!(translation_error_deg(&bad, &Vector3::z()), DEFAULT_ERR_DEG);
     }
+
+    /// A ground-truth rotation scaled by 0.9999 (as 7-Scenes' pose files are) against the
+    /// same rotation turned by 1 degree: the raw formula is off (1.41 degrees here; on
+    /// 7-Scenes' files errors read 0), through [`rigid`] it is 1 degree.
+    #[test]
+    fn slightly_scaled_rotations_keep_small_errors_through_rigid() {
+        let r = |deg: f64| nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), deg.to_radians()).to_homogeneous();
+        let scaled = |deg: f64| {
+            let mut m = r(deg);
+            m.fixed_view_mut::<3, 3>(0, 0).scale_mut(0.9999);
+            m
+        };
+        let block = |m: &Matrix4<f64>| m.fixed_view::<3, 3>(0, 0).into_owned();
+        for base in [0.0, 10.0, 40.0] {
+            if base == 0.0 {
+                let raw = rotation_error_deg(&block(&r(base + 1.0)), &block(&scaled(base)));
+                assert!((raw - 1.0).abs() > 0.1, "the raw formula on a scaled rotation gives {raw}");
+            }
+            let e = rotation_error_deg(&block(&rigid(&r(base + 1.0))), &block(&rigid(&scaled(base))));
+            assert!((e - 1.0).abs() < 1e-6, "{base}: {e}");
+            assert!((rigid(&r(base)) - r(base)).norm() < 1e-14);
+        }
+    }
+
 }
