@@ -15,6 +15,9 @@
 //! (float16 local points with NaN where invalid, float16 confidence, float32 4x4 poses,
 //! run-length mask, deflate `.npz` per sample), and encode / decode images per second on one
 //! core (best of 3 passes).
+//!
+//! `OTT3R_BENCH_CACHE=WORKDIR[:STAGE]` measures a committed cache on real data instead (see
+//! [`real_cache`]): `OTT3R_BENCH_CACHE=work/7scenes-gt cargo bench -p ott3r --bench cache`.
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -133,9 +136,13 @@ fn rle(mask: &[bool]) -> Vec<u32> {
 
 /// The reference's per-sample `.npz`.
 fn reference_npz(views: &[View]) -> Vec<u8> {
+    reference_npz_sized(views, W, H)
+}
+
+fn reference_npz_sized(views: &[View], w: usize, h: usize) -> Vec<u8> {
     let n = views.len();
-    let mut pts = Vec::with_capacity(n * W * H * 3);
-    let mut conf = Vec::with_capacity(n * W * H);
+    let mut pts = Vec::with_capacity(n * w * h * 3);
+    let mut conf = Vec::with_capacity(n * w * h);
     let mut poses = Vec::with_capacity(n * 16);
     let mut runs = Vec::new();
     let mut offsets = vec![0u32];
@@ -150,8 +157,8 @@ fn reference_npz(views: &[View]) -> Vec<u8> {
         offsets.push(runs.len() as u32);
     }
     let arrays = [
-        NpyArray::f16("local_points", &[n, H, W, 3], &pts),
-        NpyArray::f16("conf", &[n, H, W], &conf),
+        NpyArray::f16("local_points", &[n, h, w, 3], &pts),
+        NpyArray::f16("conf", &[n, h, w], &conf),
         NpyArray::f32("camera_poses", &[n, 4, 4], &poses),
         NpyArray::u32("mask_runs", &[runs.len()], &runs),
         NpyArray::u32("mask_offsets", &[offsets.len()], &offsets),
@@ -212,9 +219,53 @@ fn parquet_bytes(views: &[View], codes: &[ott3r_stages::cache::codec::EncodedVie
     encode_parquet(&t, &[]).expect("parquet").len()
 }
 
+/// `OTT3R_BENCH_CACHE=WORKDIR[:STAGE]`: a committed cache (default stage `cache`) against the
+/// reference format on the same views: the bytes of its `views` Parquet files per view, and the
+/// reference `.npz` (float16 points with NaN where invalid, float16 confidence, float32 poses,
+/// run-length mask, deflate) per sample of the decoded views. The decoded points carry the
+/// cache's quantisation (at most 5e-4 of depth, below float16's 4.9e-4 relative half-step
+/// plus rounding), so the reference sees no more detail than the original labels had.
+fn real_cache(spec: &str) {
+    use ott3r_stages::cache::reader::CacheReader;
+    let (workdir, stage) = spec.split_once(':').unwrap_or((spec, "cache"));
+    let store = pipeline::store::Store::open(workdir).unwrap_or_else(|e| panic!("`{workdir}`: {e}"));
+    let reader = CacheReader::open(&store, stage).unwrap_or_else(|e| panic!("{e}"));
+    let (mut views_n, mut reference, mut valid, mut px) = (0usize, 0usize, 0usize, 0usize);
+    let mut size = (0, 0);
+    let ids: Vec<String> = reader.sample_ids().map(str::to_string).collect();
+    for id in &ids {
+        let s = reader.read_sample(id).unwrap_or_else(|e| panic!("{e}"));
+        let (w, h) = (s.views[0].maps.width, s.views[0].maps.height);
+        size = (w, h);
+        let views: Vec<View> = s
+            .views
+            .iter()
+            .map(|v| View { pts: v.maps.local_points.clone(), conf: v.maps.conf.clone(), mask: v.maps.mask.clone(), pose: v.meta.pose })
+            .collect();
+        valid += views.iter().map(|v| v.mask.iter().filter(|&&b| b).count()).sum::<usize>();
+        px += views.len() * w * h;
+        views_n += views.len();
+        reference += reference_npz_sized(&views, w, h).len();
+    }
+    let dir = store.local_path(&format!("{stage}/views")).expect("a local workdir");
+    let parquet: u64 = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("`{}`: {e}", dir.display()))
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".parquet"))
+        .map(|e| e.metadata().map(|m| m.len()).unwrap_or(0))
+        .sum();
+    let n = views_n as f64;
+    println!("cache `{stage}` in `{workdir}`: {} samples, {views_n} views at {}x{}, {:.1}% valid", ids.len(), size.0, size.1, 100.0 * valid as f64 / px.max(1) as f64);
+    println!("parquet B/img {:.0}   reference .npz B/img {:.0}   ref/ours {:.2}x", parquet as f64 / n, reference as f64 / n, reference as f64 / parquet as f64);
+}
+
 fn main() {
     // One core: the figures are per core.
     rayon::ThreadPoolBuilder::new().num_threads(1).build_global().ok();
+    if let Ok(spec) = std::env::var("OTT3R_BENCH_CACHE") {
+        real_cache(&spec);
+        return;
+    }
     // `OTT3R_BENCH_LEVEL=n` tries another zstd level (the stage's `level` param; default 3).
     let level: i32 = std::env::var("OTT3R_BENCH_LEVEL").ok().and_then(|s| s.parse().ok()).unwrap_or(3);
     let gt = ground_truth();
