@@ -347,6 +347,18 @@ impl Stage for Train {
         if self.p.views > min_views {
             return Err(StageError::new(format!("`views: {}` but the smallest training sample has {min_views} views", self.p.views)));
         }
+        // A cache at a size the student cannot tile (a ground-truth teacher at the depth maps'
+        // own 640x480) fails here with the way out, not at the first step.
+        if let Some(first) = train_ids.first() {
+            let s = cache.read_sample(first).map_err(err)?;
+            let (w, h) = (s.views[0].maps.width, s.views[0].maps.height);
+            let p = self.model.patch_size;
+            if w % p != 0 || h % p != 0 {
+                return Err(err(format!(
+                    "the cache's maps are {w}x{h} (sample `{first}`), not a multiple of the student's {p}-pixel patch: give the teacher a `resolution` (e.g. `resolution: 224x168`; `ground_truth` resamples its depth to it)"
+                )));
+            }
+        }
         let cfg = self.config();
         let seed = ctx.seed.unwrap_or(0);
         let ckpt_root = format!("{}/_work/checkpoints/{}", ctx.stage, &ctx.fingerprint[..16.min(ctx.fingerprint.len())]);

@@ -290,4 +290,10 @@ fn seven_scenes_jpeg_layout_trains_at_a_resolution_and_bad_frames_are_named() {
     let e = fail(&["run", "r.yaml", "--only", "dataset"]);
     assert!(e.contains("7s/kitchen/seq-01/frame-000004.pose.txt:1: the rotation is not orthonormal"), "{e}");
     assert_eq!(manifest(), before);
+    // Ground truth at the depth maps' own 32x24 cannot be trained on: `train` says why and
+    // what to set, before its first step.
+    let (s, c) = (0.08f64).sin_cos();
+    std::fs::write(seq.join("frame-000004.pose.txt"), format!("{c} 0 {s} 0.04\n0 1 0 0\n{} 0 {c} 0\n0 0 0 1\n", -s)).unwrap();
+    let e = fail(&["run", "r.yaml", "--set", "teacher.resolution=null"]);
+    assert!(e.contains("32x24") && e.contains("not a multiple of the student's 14-pixel patch") && e.contains("give the teacher a `resolution`"), "{e}");
 }
