@@ -20,7 +20,16 @@ use crate::metrics::relpose::{relpose_metrics, rigid, se3_inverse};
 /// Row-major 4x4 poses `[N, 4, 4]` as world-to-camera matrices (they are stored camera-to-world).
 fn w2c(poses_c2w: &[f32], n: usize) -> Vec<Matrix4<f64>> {
     // Rigid first (`relpose::rigid`): cached ground-truth poses may be slightly scaled rotations.
-    (0..n).map(|k| se3_inverse(&rigid(&Matrix4::from_row_slice(&poses_c2w[16 * k..16 * k + 16].iter().map(|&x| f64::from(x)).collect::<Vec<_>>())))).collect()
+    (0..n)
+        .map(|k| {
+            se3_inverse(&rigid(&Matrix4::from_row_slice(
+                &poses_c2w[16 * k..16 * k + 16]
+                    .iter()
+                    .map(|&x| f64::from(x))
+                    .collect::<Vec<_>>(),
+            )))
+        })
+        .collect()
 }
 
 /// `(name, value)` of the held-out scores of `pred` (one entry per sample) against the
@@ -28,13 +37,19 @@ fn w2c(poses_c2w: &[f32], n: usize) -> Vec<Matrix4<f64>> {
 /// `rra5`, `rra15`, `rta15`, `auc30` (percent), `rot_err_median`, `trans_err_median` (degrees),
 /// and the trivial baseline's `rra5_identity`, `rra15_identity`, `rot_err_median_identity` (all views at one pose).
 /// A sample without a valid pixel in some view leaves that view out of the depth scores.
-pub fn heldout_scores(pred: &[HostOutput], batches: &[Batch]) -> Result<Vec<(String, f64)>, String> {
+pub fn heldout_scores(
+    pred: &[HostOutput],
+    batches: &[Batch],
+) -> Result<Vec<(String, f64)>, String> {
     let (mut p_all, mut g_all) = (Vec::new(), Vec::new());
     let (mut pp, mut gp) = (Vec::new(), Vec::new());
     let mut px = 0;
     for (o, b) in pred.iter().zip(batches) {
         if (o.batch, o.views, o.height, o.width) != (b.b, b.n, b.h, b.w) || b.b != 1 {
-            return Err(format!("held-out scores: prediction [{}, {}, {}, {}] for a batch [{}, {}, {}, {}]", o.batch, o.views, o.height, o.width, b.b, b.n, b.h, b.w));
+            return Err(format!(
+                "held-out scores: prediction [{}, {}, {}, {}] for a batch [{}, {}, {}, {}]",
+                o.batch, o.views, o.height, o.width, b.b, b.n, b.h, b.w
+            ));
         }
         px = b.h * b.w;
         for v in 0..b.n {
@@ -43,7 +58,11 @@ pub fn heldout_scores(pred: &[HostOutput], batches: &[Batch]) -> Result<Vec<(Str
                 continue;
             }
             for i in range {
-                let g = if b.mask[i] { f64::from(b.local_points[3 * i + 2]) } else { 0.0 };
+                let g = if b.mask[i] {
+                    f64::from(b.local_points[3 * i + 2])
+                } else {
+                    0.0
+                };
                 p_all.push(f64::from(o.local_points[3 * i + 2]));
                 g_all.push(if g > 0.0 && g.is_finite() { g } else { 0.0 });
             }
@@ -51,13 +70,20 @@ pub fn heldout_scores(pred: &[HostOutput], batches: &[Batch]) -> Result<Vec<(Str
         pp.push(w2c(&o.camera_poses, b.n));
         gp.push(w2c(&b.poses, b.n));
     }
-    let opts = DepthOptions { align: ScaleAlign::Median, max_depth: None, post_clip_max: None };
+    let opts = DepthOptions {
+        align: ScaleAlign::Median,
+        max_depth: None,
+        post_clip_max: None,
+    };
     let d = depth_metrics(&p_all, &g_all, px.max(1), &opts)?;
     let r = relpose_metrics(&pp, &gp)?;
     // The trivial baseline: every view at one pose (relative rotation identity, which is what
     // a camera head that has collapsed predicts). Its translation directions are undefined, so
     // only the rotation scores are given.
-    let still: Vec<Vec<Matrix4<f64>>> = gp.iter().map(|g| vec![Matrix4::identity(); g.len()]).collect();
+    let still: Vec<Vec<Matrix4<f64>>> = gp
+        .iter()
+        .map(|g| vec![Matrix4::identity(); g.len()])
+        .collect();
     let r0 = relpose_metrics(&still, &gp)?;
     Ok(vec![
         ("abs_rel".into(), d.mean_abs_rel),

@@ -37,7 +37,12 @@ pub struct ResampledDepth {
 pub fn scale_intrinsics(k: &Intrinsics, from: (u32, u32), to: (u32, u32)) -> Intrinsics {
     let sx = f64::from(to.0) / f64::from(from.0);
     let sy = f64::from(to.1) / f64::from(from.1);
-    Intrinsics { fx: k.fx * sx, fy: k.fy * sy, cx: (k.cx + 0.5) * sx - 0.5, cy: (k.cy + 0.5) * sy - 0.5 }
+    Intrinsics {
+        fx: k.fx * sx,
+        fy: k.fy * sy,
+        cx: (k.cx + 0.5) * sx - 0.5,
+        cy: (k.cy + 0.5) * sy - 0.5,
+    }
 }
 
 fn valid(z: f32) -> bool {
@@ -48,14 +53,29 @@ fn valid(z: f32) -> bool {
 ///
 /// # Panics
 /// If `metres` does not hold `from.0 * from.1` values or a size is zero.
-pub fn resample_depth(metres: &[f32], from: (u32, u32), k: &Intrinsics, to: (u32, u32)) -> ResampledDepth {
+pub fn resample_depth(
+    metres: &[f32],
+    from: (u32, u32),
+    k: &Intrinsics,
+    to: (u32, u32),
+) -> ResampledDepth {
     let (w0, h0) = (from.0 as usize, from.1 as usize);
     let (w, h) = (to.0 as usize, to.1 as usize);
-    assert!(w0 > 0 && h0 > 0 && w > 0 && h > 0, "resample_depth: empty size {from:?} -> {to:?}");
-    assert_eq!(metres.len(), w0 * h0, "resample_depth: {} values for {w0}x{h0}", metres.len());
+    assert!(
+        w0 > 0 && h0 > 0 && w > 0 && h > 0,
+        "resample_depth: empty size {from:?} -> {to:?}"
+    );
+    assert_eq!(
+        metres.len(),
+        w0 * h0,
+        "resample_depth: {} values for {w0}x{h0}",
+        metres.len()
+    );
     let src = |x: usize, y: usize| metres[y * w0 + x];
     // Source coordinate of a target pixel centre, clamped to the source's pixel centres.
-    let coord = |t: usize, n_to: usize, n_from: usize| ((t as f64 + 0.5) * n_from as f64 / n_to as f64 - 0.5).clamp(0.0, (n_from - 1) as f64);
+    let coord = |t: usize, n_to: usize, n_from: usize| {
+        ((t as f64 + 0.5) * n_from as f64 / n_to as f64 - 0.5).clamp(0.0, (n_from - 1) as f64)
+    };
     let mut out = Vec::with_capacity(w * h);
     for v in 0..h {
         let ys = coord(v, h, h0);
@@ -89,7 +109,12 @@ pub fn resample_depth(metres: &[f32], from: (u32, u32), k: &Intrinsics, to: (u32
             out.push(z);
         }
     }
-    ResampledDepth { width: to.0, height: to.1, intrinsics: scale_intrinsics(k, from, to), metres: out }
+    ResampledDepth {
+        width: to.0,
+        height: to.1,
+        intrinsics: scale_intrinsics(k, from, to),
+        metres: out,
+    }
 }
 
 #[cfg(test)]
@@ -103,23 +128,54 @@ mod tests {
     }
 
     fn plane_map(k: &Intrinsics, n: [f64; 3], d: f64, w: u32, h: u32) -> Vec<f32> {
-        (0..h).flat_map(|v| (0..w).map(move |u| plane_depth(k, n, d, u as f64, v as f64) as f32)).collect()
+        (0..h)
+            .flat_map(|v| (0..w).map(move |u| plane_depth(k, n, d, u as f64, v as f64) as f32))
+            .collect()
     }
 
     #[test]
     fn intrinsics_follow_the_stretch_of_pixel_centres() {
-        let k = Intrinsics { fx: 585.0, fy: 585.0, cx: 320.0, cy: 240.0 };
+        let k = Intrinsics {
+            fx: 585.0,
+            fy: 585.0,
+            cx: 320.0,
+            cy: 240.0,
+        };
         let s = scale_intrinsics(&k, (640, 480), (224, 168));
-        assert!((s.fx - 204.75).abs() < 1e-12 && (s.fy - 204.75).abs() < 1e-12, "{s:?}");
+        assert!(
+            (s.fx - 204.75).abs() < 1e-12 && (s.fy - 204.75).abs() < 1e-12,
+            "{s:?}"
+        );
         // The image centre (319.5, 239.5) stays the centre (111.5, 83.5).
-        assert!((s.cx - (320.5 * 0.35 - 0.5)).abs() < 1e-12 && (s.cy - (240.5 * 0.35 - 0.5)).abs() < 1e-12, "{s:?}");
-        let c = scale_intrinsics(&Intrinsics { fx: 1.0, fy: 1.0, cx: 319.5, cy: 239.5 }, (640, 480), (224, 168));
-        assert!((c.cx - 111.5).abs() < 1e-12 && (c.cy - 83.5).abs() < 1e-12, "{c:?}");
+        assert!(
+            (s.cx - (320.5 * 0.35 - 0.5)).abs() < 1e-12
+                && (s.cy - (240.5 * 0.35 - 0.5)).abs() < 1e-12,
+            "{s:?}"
+        );
+        let c = scale_intrinsics(
+            &Intrinsics {
+                fx: 1.0,
+                fy: 1.0,
+                cx: 319.5,
+                cy: 239.5,
+            },
+            (640, 480),
+            (224, 168),
+        );
+        assert!(
+            (c.cx - 111.5).abs() < 1e-12 && (c.cy - 83.5).abs() < 1e-12,
+            "{c:?}"
+        );
     }
 
     #[test]
     fn a_slanted_plane_survives_the_resize_exactly() {
-        let k = Intrinsics { fx: 58.5, fy: 60.0, cx: 32.0, cy: 24.0 };
+        let k = Intrinsics {
+            fx: 58.5,
+            fy: 60.0,
+            cx: 32.0,
+            cy: 24.0,
+        };
         let n = [0.3, -0.5, 1.0];
         let (d, from) = (2.0, (64u32, 48u32));
         let map = plane_map(&k, n, d, from.0, from.1);
@@ -133,12 +189,16 @@ mod tests {
                     // onto the border: only the interior is an exact statement.
                     let xs = (u as f64 + 0.5) * from.0 as f64 / to.0 as f64 - 0.5;
                     let ys = (v as f64 + 0.5) * from.1 as f64 / to.1 as f64 - 0.5;
-                    if xs < 0.0 || ys < 0.0 || xs > (from.0 - 1) as f64 || ys > (from.1 - 1) as f64 {
+                    if xs < 0.0 || ys < 0.0 || xs > (from.0 - 1) as f64 || ys > (from.1 - 1) as f64
+                    {
                         continue;
                     }
                     let want = plane_depth(&r.intrinsics, n, d, u as f64, v as f64);
                     let got = f64::from(r.metres[v * to.0 as usize + u]);
-                    assert!((got - want).abs() <= 2e-6 * want, "{to:?} ({u}, {v}): {got} vs {want}");
+                    assert!(
+                        (got - want).abs() <= 2e-6 * want,
+                        "{to:?} ({u}, {v}): {got} vs {want}"
+                    );
                 }
             }
         }
@@ -146,10 +206,17 @@ mod tests {
 
     #[test]
     fn depth_edges_and_holes_are_never_blended() {
-        let k = Intrinsics { fx: 50.0, fy: 50.0, cx: 20.0, cy: 15.0 };
+        let k = Intrinsics {
+            fx: 50.0,
+            fy: 50.0,
+            cx: 20.0,
+            cy: 15.0,
+        };
         let (w, h) = (40u32, 30u32);
         // Foreground 1 m left of a slanted boundary, background 3 m right, a hole in the middle.
-        let mut map: Vec<f32> = (0..h).flat_map(|v| (0..w).map(move |u| if u * 3 < 40 + v { 1.0 } else { 3.0 })).collect();
+        let mut map: Vec<f32> = (0..h)
+            .flat_map(|v| (0..w).map(move |u| if u * 3 < 40 + v { 1.0 } else { 3.0 }))
+            .collect();
         for v in 12..18 {
             for u in 5..11 {
                 map[(v * w + u) as usize] = 0.0;
@@ -157,12 +224,25 @@ mod tests {
         }
         for to in [(14u32, 14u32), (28, 28), (56, 42)] {
             let r = resample_depth(&map, (w, h), &k, to);
-            assert!(r.metres.iter().all(|&z| z == 0.0 || z == 1.0 || z == 3.0), "{to:?}: a blended value");
-            assert!(r.metres.contains(&0.0) && r.metres.contains(&1.0) && r.metres.contains(&3.0), "{to:?}");
+            assert!(
+                r.metres.iter().all(|&z| z == 0.0 || z == 1.0 || z == 3.0),
+                "{to:?}: a blended value"
+            );
+            assert!(
+                r.metres.contains(&0.0) && r.metres.contains(&1.0) && r.metres.contains(&3.0),
+                "{to:?}"
+            );
         }
         // Bilinear depth would have made values between 1 and 3 along the edge: the rule did not.
         let blended: Vec<f32> = {
-            let r = resample_depth(&map.iter().map(|&z| if z == 0.0 { 1.0 } else { z }).collect::<Vec<_>>(), (w, h), &k, (28, 28));
+            let r = resample_depth(
+                &map.iter()
+                    .map(|&z| if z == 0.0 { 1.0 } else { z })
+                    .collect::<Vec<_>>(),
+                (w, h),
+                &k,
+                (28, 28),
+            );
             r.metres
         };
         assert!(blended.iter().all(|&z| z == 1.0 || z == 3.0));
