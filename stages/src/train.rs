@@ -450,14 +450,14 @@ impl Stage for Train {
                 let (mut outs, mut batches) = (Vec::new(), Vec::new());
                 for s in &val {
                     let b = self.batch(std::slice::from_ref(s)).map_err(err)?;
-                    let terms = trainer.eval_loss(&b).map_err(|e| err(format!("validation at step {done}: {e}")))?;
+                    let (terms, out) = trainer.evaluate(&b).map_err(|e| err(format!("validation at step {done}: {e}")))?;
                     for (k, v) in terms {
                         match acc.iter_mut().find(|(n, _)| n == k) {
                             Some(slot) => slot.1 += v / val.len() as f64,
                             None => acc.push((k.to_string(), v / val.len() as f64)),
                         }
                     }
-                    outs.push(trainer.predict(&b).map_err(|e| err(format!("validation at step {done}: {e}")))?);
+                    outs.push(out);
                     batches.push(b);
                 }
                 acc.extend(crate::heldout::heldout_scores(&outs, &batches).map_err(|e| err(format!("validation at step {done}: {e}")))?);

@@ -243,7 +243,7 @@ pub fn pose(r: &Mat3, t: &[f64; 3]) -> PoseC2W {
     p
 }
 
-/// The rotation nearest to `r` (the polar factor `U Vᵀ` of its SVD). Pose files that pass
+/// The rotation nearest to `r` ([`crate::metrics::relpose::nearest_rotation`]). Pose files that pass
 /// [`rotation_problem`] may still be off by up to its tolerance: 7-Scenes' KinectFusion
 /// rotations are scaled by about 0.9999, which would enter every relative pose and world point
 /// (and hid rotation errors below 2 degrees in the metrics); the rigid pose the file means is
@@ -253,10 +253,7 @@ pub fn nearest_rotation(r: &Mat3) -> Mat3 {
     if orthonormal_error(r) <= 1e-12 {
         return *r;
     }
-    let m = nalgebra::Matrix3::from_fn(|i, j| r[i][j]);
-    let svd = m.svd(true, true);
-    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else { return *r };
-    let q = u * vt;
+    let q = crate::metrics::relpose::nearest_rotation(&nalgebra::Matrix3::from_fn(|i, j| r[i][j]));
     std::array::from_fn(|i| std::array::from_fn(|j| q[(i, j)]))
 }
 

@@ -10,6 +10,7 @@
 
 use std::collections::{HashMap, HashSet};
 
+use crate::metrics::relpose::nearest_rotation;
 use nalgebra::{Matrix3, Vector3};
 
 use crate::filter::ViewMask;
@@ -53,20 +54,6 @@ impl CamToWorld {
         let rt = self.rotation.transpose();
         (rt, -(rt * self.translation))
     }
-}
-
-/// `U V^T` of the SVD `m = U S V^T`, with the sign of the last singular direction flipped when
-/// that would be a reflection (det -1).
-fn nearest_rotation(m: &Matrix3<f64>) -> Matrix3<f64> {
-    let svd = m.svd(true, true);
-    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else { return *m };
-    let mut r = u * vt;
-    if r.determinant() < 0.0 {
-        let mut u2 = u;
-        u2.column_mut(2).neg_mut();
-        r = u2 * vt;
-    }
-    r
 }
 
 /// What is known of an exported frame besides its maps: enough for the camera files, the

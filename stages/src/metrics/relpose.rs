@@ -60,6 +60,20 @@ pub struct RelPoseMetrics {
     pub median_trans_err_deg: f64,
 }
 
+/// `U V^T` of the SVD `m = U S V^T`, with the sign of the last singular direction flipped when
+/// that would be a reflection (det -1): the rotation nearest to `m`.
+pub fn nearest_rotation(m: &Matrix3<f64>) -> Matrix3<f64> {
+    let svd = m.svd(true, true);
+    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else { return *m };
+    let mut r = u * vt;
+    if r.determinant() < 0.0 {
+        let mut u2 = u;
+        u2.column_mut(2).neg_mut();
+        r = u2 * vt;
+    }
+    r
+}
+
 /// `e` with its 3x3 block replaced by the nearest rotation (the polar factor of its SVD) and
 /// the bottom row `0 0 0 1`: what [`relpose_metrics`]' callers apply to poses read from files
 /// (a no-op, to rounding, on rotations).
@@ -70,11 +84,8 @@ pub fn rigid(e: &Matrix4<f64>) -> Matrix4<f64> {
     if (r.transpose() * r - Matrix3::identity()).amax() <= 1e-12 && e.fixed_view::<1, 4>(3, 0) == bottom {
         return *e;
     }
-    let svd = r.svd(true, true);
     let mut out = *e;
-    if let (Some(u), Some(vt)) = (svd.u, svd.v_t) {
-        out.fixed_view_mut::<3, 3>(0, 0).copy_from(&(u * vt));
-    }
+    out.fixed_view_mut::<3, 3>(0, 0).copy_from(&nearest_rotation(&r));
     out.fixed_view_mut::<1, 4>(3, 0).copy_from(&nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0));
     out
 }

@@ -437,6 +437,12 @@ impl Trainer {
 
     /// The loss terms of the current model on `batch`, without gradients or an update.
     pub fn eval_loss(&self, batch: &Batch) -> Result<Vec<(&'static str, f64)>, TrainError> {
+        self.evaluate(batch).map(|(scalars, _)| scalars)
+    }
+
+    /// [`Trainer::eval_loss`] and the outputs it scored (f32, host memory), from one forward
+    /// pass: what validation needs for both the loss and the held-out metrics.
+    pub fn evaluate(&self, batch: &Batch) -> Result<(LossScalars, HostOutput), TrainError> {
         self.check(std::slice::from_ref(batch))?;
         let rep = &self.replicas[0];
         let device = rep.device.clone().inner();
@@ -446,7 +452,17 @@ impl Trainer {
         if let Some(&(term, value)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
             return Err(TrainError::NonFiniteLoss { step: self.steps_done(), micro: 0, term, value });
         }
-        Ok(scalars)
+        let v = |t: burn::tensor::Tensor<5>| t.into_data().try_to_vec_as::<f32>().expect("float outputs");
+        let host = HostOutput {
+            batch: batch.b,
+            views: batch.n,
+            height: batch.h,
+            width: batch.w,
+            local_points: v(pred.local_points),
+            conf: v(pred.conf),
+            camera_poses: pred.camera_poses.into_data().try_to_vec_as::<f32>().expect("float outputs"),
+        };
+        Ok((scalars, host))
     }
 
     /// The current model's outputs on `batch.imgs` (teacher fields unused but checked).
@@ -478,6 +494,9 @@ impl Trainer {
         checkpoint::load(model, cfg, dir)
     }
 }
+
+/// `(name, value)` of every loss term ([`crate::loss::LossTerms::scalars`]).
+pub type LossScalars = Vec<(&'static str, f64)>;
 
 /// Devices and precision for [`Trainer::place`].
 #[derive(Debug, Clone)]
