@@ -26,7 +26,9 @@ stages:
       views: 8                          # N = 8 (the reference uses 20; 8 fits the CPU)
       strategy: mixed                   # strided and temporal samples interleaved
       hard_ratio: 0.5                   # r = 0.5: half strided (the paper: without them pose is not learned)
-      max_samples: 1000                 # no cap: floor(T / 8) samples per sequence
+      max_samples: 1000                 # no cap: passes x floor(T / 8) samples per sequence
+      passes: 8                         # 8 draws per training frame budget: 496 training samples from 500 frames (1 pass: 62; held-out rotation 3.7 deg, worse than one pose for all, 2.6)
+      passes_split: train               # the test sequence keeps one pass: 12 held-out samples, each frame once
   # Sensor depth and poses as labels at the training resolution (depth resampled edge-aware,
   # intrinsics scaled, the image stretched as pi3's preprocessing does).
   teacher:

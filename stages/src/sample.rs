@@ -61,6 +61,9 @@ fn d_retry() -> f64 {
 fn d_max() -> usize {
     10
 }
+fn d_passes() -> usize {
+    1
+}
 fn d_overlap() -> usize {
     4
 }
@@ -84,9 +87,20 @@ pub struct SampleParams {
     /// Jitter of the redraws when indices collide. Default 0.40 (the reference).
     #[serde(default = "d_retry")]
     pub retry_jitter: f64,
-    /// Samples per scene: min(max_samples, floor(T / N)). Default 10.
+    /// Samples per scene: min(max_samples, passes · floor(T / N)). Default 10.
     #[serde(default = "d_max")]
     pub max_samples: usize,
+    /// How many times a scene's frames are sampled: `passes · floor(T / N)` samples before the
+    /// `max_samples` cap, each a fresh draw of its own seed (so the first floor(T / N) are the
+    /// same with any `passes`). Above 1, frames appear in several samples: more distinct view
+    /// sets (and view pairs for the camera loss) from the same frames. Default 1 (the
+    /// reference: a scene is not sampled more densely than its frames support).
+    #[serde(default = "d_passes")]
+    pub passes: usize,
+    /// Apply `passes` to the scenes of this split only (e.g. `train`: more training samples,
+    /// the held-out samples as they are); the others get one pass. Default: every split.
+    #[serde(default)]
+    pub passes_split: Option<String>,
     /// Scenes shorter than `views`: `skip` (default) or `fewer`.
     #[serde(default)]
     pub short_scenes: ShortScenes,
@@ -114,6 +128,12 @@ impl TypedStage for Sample {
         let bad = |k: &str, m: &str| Err(ParamError { path: vec![k.into()], msg: m.into() });
         if p.views == 0 {
             return bad("views", "must be at least 1");
+        }
+        if p.passes == 0 {
+            return bad("passes", "must be at least 1");
+        }
+        if p.passes > 1 && p.strategy == Mode::Chunks {
+            return bad("passes", "does not apply to `strategy: chunks` (its windows cover the frames once, in order)");
         }
         if !(0.0..=1.0).contains(&p.hard_ratio) {
             return bad("hard_ratio", "must be in [0, 1]");
@@ -183,7 +203,11 @@ impl Stage for Sample {
                     ShortScenes::Fewer => 1,
                 }
             } else {
-                sampling::samples_per_scene(t, n, self.p.max_samples)
+                let passes = match &self.p.passes_split {
+                    Some(split) if *split != scene[0].split => 1,
+                    _ => self.p.passes,
+                };
+                sampling::samples_per_scene(t, n, passes, self.p.max_samples)
             };
             let key = format!("{}/{}", scene[0].dataset, scene[0].scene);
             for i in 0..count {

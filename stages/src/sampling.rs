@@ -151,14 +151,15 @@ pub fn is_strided(i: usize, hard_ratio: f64) -> bool {
     ((i + 1) as f64 * hard_ratio).floor() > (i as f64 * hard_ratio).floor()
 }
 
-/// Samples to draw from a scene of `T` frames: `min(max_samples, floor(T / N))`; 0 when
-/// `N == 0`.
+/// Samples to draw from a scene of `T` frames: `min(max_samples, passes · floor(T / N))`; 0
+/// when `N == 0`.
 ///
-/// `floor(T / N)` is the number of disjoint N-frame windows, so a scene is not sampled more
-/// densely than its frames can support.
-pub fn samples_per_scene(t: usize, n: usize, max_samples: usize) -> usize {
+/// `floor(T / N)` is the number of disjoint N-frame windows, so with one pass (the reference)
+/// a scene is not sampled more densely than its frames can support; each further pass draws
+/// as many again.
+pub fn samples_per_scene(t: usize, n: usize, passes: usize, max_samples: usize) -> usize {
     t.checked_div(n)
-        .map_or(0, |windows| windows.min(max_samples))
+        .map_or(0, |windows| windows.saturating_mul(passes).min(max_samples))
 }
 
 /// Windows of `n` consecutive frames covering all `t` frames in order, each sharing `overlap`
@@ -423,14 +424,18 @@ mod tests {
 
     #[test]
     fn samples_per_scene_cases() {
-        assert_eq!(samples_per_scene(20, 20, 5), 1);
-        assert_eq!(samples_per_scene(10, 20, 5), 0);
-        assert_eq!(samples_per_scene(1000, 20, 3), 3);
-        assert_eq!(samples_per_scene(1000, 20, 100), 50);
-        assert_eq!(samples_per_scene(1019, 20, 100), 50);
-        assert_eq!(samples_per_scene(1000, 0, 100), 0);
-        assert_eq!(samples_per_scene(0, 4, 100), 0);
-        assert_eq!(samples_per_scene(1000, 20, 0), 0);
+        assert_eq!(samples_per_scene(20, 20, 1, 5), 1);
+        assert_eq!(samples_per_scene(10, 20, 1, 5), 0);
+        assert_eq!(samples_per_scene(1000, 20, 1, 3), 3);
+        assert_eq!(samples_per_scene(1000, 20, 1, 100), 50);
+        assert_eq!(samples_per_scene(1019, 20, 1, 100), 50);
+        assert_eq!(samples_per_scene(1000, 0, 1, 100), 0);
+        assert_eq!(samples_per_scene(0, 4, 1, 100), 0);
+        assert_eq!(samples_per_scene(1000, 20, 1, 0), 0);
+        // Further passes draw floor(T / N) more each, still under the cap.
+        assert_eq!(samples_per_scene(1000, 20, 3, 1000), 150);
+        assert_eq!(samples_per_scene(1000, 20, 3, 120), 120);
+        assert_eq!(samples_per_scene(19, 20, 8, 1000), 0);
     }
 
     #[test]
