@@ -20,7 +20,7 @@ stages:
       width: 112       # small, so the tiny student trains 600 steps in about two CPU minutes
       height: 84
       kinds: [room, object]
-      test_scenes: 1     # the last scene is the test split
+      test_every: 4      # scenes 3, 7, ... are the test split: adding scenes keeps it (and every existing scene's part)
   # The manifest table; here straight from synthetic's rows (a user's CSV works the same:
   # `inputs: {manifest: ./my_images.csv}`, or a folder of CSVs).
   ingest:

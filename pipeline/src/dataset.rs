@@ -2,12 +2,15 @@
 //!
 //! Layout under the workdir (see `schemas/stage-commit.md`):
 //! ```text
-//! <stage>/<output>/part-00000.parquet   one file per part and output
+//! <stage>/<output>/part-00000.parquet   one file per part and output (by index)
+//! <stage>/<output>/part-<key>.parquet   the same, for stages that declare part inputs (by key)
 //! <stage>/_parts/part-00000.json        part record: written after the part's files
 //! <stage>/_stage.json                   the commit: written last
 //! <stage>/<artifact>                    models, reports, PLY ... (listed in records)
 //! ```
-//! Every Parquet footer carries the producing stage's fingerprint (`ott3r.fingerprint`).
+//! Every Parquet footer names the producing stage (`ott3r.stage`) and nothing run-specific:
+//! the same rows give the same bytes whatever fingerprint produced them, so a stage that
+//! reruns with identical output leaves its consumers fresh (early cutoff).
 //! Readers verify the blake3 of every part they fetch against the commit: a corrupted or
 //! truncated part is an error, never data.
 
@@ -169,6 +172,13 @@ pub struct PartRecord {
     #[serde(default)]
     pub summary: Value,
     pub seconds: f64,
+    /// The part's key, for stages that declare part inputs (`None` in older records and for
+    /// other stages): a later plan's part with this key reuses this record's files.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub key: Option<String>,
+    /// True when this run took the part from an earlier record with the same key.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub reused: bool,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -198,13 +208,29 @@ pub struct StageCommit {
     /// Unix time (s) at which this commit's run started and how long it took.
     pub started_unix: f64,
     pub seconds: f64,
-    /// Parts this run computed (the rest were committed by earlier or sharded runs).
+    /// Parts this run computed (the rest were committed by earlier or sharded runs, or reused).
     pub parts_run: usize,
+    /// Parts this run took unchanged from earlier parts with the same key.
+    #[serde(default)]
+    pub parts_reused: usize,
+    /// Each part's key, in order, for stages that declare part inputs.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub part_keys: Vec<String>,
 }
 
 impl StageCommit {
     pub fn default_output(&self) -> Option<&str> {
         self.outputs.keys().next().map(String::as_str)
+    }
+    /// What a consuming stage records of output `output`: its content hash with the hashes
+    /// of the stage's artifacts (models and files other stages read by name), so equal bytes
+    /// make an equal input whatever fingerprint produced them.
+    pub fn output_content(&self, output: &str) -> String {
+        let mut s = format!("{}\n", self.outputs.get(output).map(|o| o.content.as_str()).unwrap_or(""));
+        for a in &self.artifacts {
+            s.push_str(&format!("{} {}\n", a.key, a.blake3));
+        }
+        hash_str(&s)
     }
     pub fn all_files(&self) -> impl Iterator<Item = &FileRecord> {
         self.outputs.values().flat_map(|o| o.parts.iter()).chain(self.artifacts.iter())
@@ -219,6 +245,11 @@ pub fn record_key(stage: &str, part: usize) -> String {
 }
 pub fn part_key(stage: &str, output: &str, part: usize) -> String {
     format!("{stage}/{output}/part-{part:05}.parquet")
+}
+/// The file of a keyed part (a stage that declares part inputs): named by its key, not its
+/// index, so a part that moves to another index when rows are added is the same file.
+pub fn keyed_part_key(stage: &str, output: &str, key: &str) -> String {
+    format!("{stage}/{output}/part-{}.parquet", &key[..key.len().min(24)])
 }
 
 pub fn content_hash(parts: &[FileRecord]) -> String {

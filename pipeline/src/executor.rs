@@ -1,14 +1,20 @@
 //! The executor: decides which stages are fresh, runs the rest part by part, commits.
 //!
 //! Protocol for one stage (see `dataset` for the layout):
-//! 1. fingerprint = hash(kind, VERSION, resolved params, input stage fingerprints, external
-//!    file contents, seed when used, extras). A commit with this fingerprint whose files
-//!    still match (size and store version tag from one listing; content hash when a tag
-//!    differs, or always with `--verify`) is fresh and skipped.
-//! 2. Otherwise the stage plans its parts, and each part without a matching record is
-//!    computed, written under its final name by an atomic put, then its record is put. The
-//!    old commit is removed just before the first new part is written (a half-redone stage
-//!    never looks committed, and a stage that fails before writing keeps its old commit).
+//! 1. fingerprint = hash(kind, VERSION, resolved params, the *content* of each input (an
+//!    upstream output's content hash with its stage's artifacts, or a file's content), external
+//!    file contents, seed when used, extras, and, for stages that declare part inputs, the
+//!    hash of all part keys). A commit with this fingerprint whose files still match (size
+//!    and store version tag from one listing; content hash when a tag differs, or always with
+//!    `--verify`) is fresh and skipped. Because inputs count by content, a stage that reruns
+//!    and writes the same bytes leaves its consumers fresh (early cutoff).
+//! 2. Otherwise the stage plans its parts. A part with a record under this fingerprint is
+//!    done (resume); for stages that declare part inputs, a part whose key matches an earlier
+//!    record's key (from the previous commit or any earlier run) takes that record's files
+//!    without running (reuse); every other part is computed, written under its final name by
+//!    an atomic put, then its record is put. The old commit is removed just before the first
+//!    new record is written (a half-redone stage never looks committed, and a stage that fails
+//!    before writing keeps its old commit).
 //! 3. When every part has a record (an unsharded run), `finish` runs, leftovers of older runs
 //!    are deleted and `_stage.json` is put: the commit.
 //! Killing the process at any instant loses at most the part in flight.
@@ -22,11 +28,11 @@ use serde::Serialize;
 use serde_json::Value;
 
 use crate::dataset::{
-    commit_key, content_hash, encode_parquet, fetch_verified, part_key, read_commit, read_record, record_key,
-    Dataset, FileRecord, OutputRecord, PartRecord, StageCommit, META_FINGERPRINT, META_PART, META_STAGE,
+    commit_key, content_hash, encode_parquet, fetch_verified, keyed_part_key, part_key, read_commit, record_key,
+    Dataset, FileRecord, OutputRecord, PartRecord, StageCommit, META_STAGE,
 };
 use crate::error::{Error, Result};
-use crate::fingerprint::{hash_bytes, hash_path, Components, InputComponent};
+use crate::fingerprint::{hash_bytes, hash_str, Components, InputComponent};
 use crate::lock::{now_unix, Lock};
 use crate::plan::{Plan, PlannedStage, Wire};
 use crate::progress::Progress;
@@ -101,8 +107,9 @@ pub struct StageStatus {
 #[derive(Debug, Clone, Serialize)]
 #[serde(tag = "action", rename_all = "snake_case")]
 pub enum Action {
-    /// Ran (or would run, in a dry run) because of `reason`.
-    Ran { reason: String, parts_run: usize, parts: usize, seconds: f64 },
+    /// Ran (or would run, in a dry run) because of `reason`: `parts_run` computed,
+    /// `parts_reused` taken from earlier parts with the same key.
+    Ran { reason: String, parts_run: usize, #[serde(default)] parts_reused: usize, parts: usize, seconds: f64 },
     Fresh,
     /// Not selected by `--only` / `--from`.
     NotSelected,
@@ -140,8 +147,42 @@ pub struct Engine<'p, 'r> {
     pub plan: &'p Plan<'r>,
     pub store: Store,
     pub progress: Progress,
-    /// File hashes computed in this process (paths hashed once per invocation).
-    file_hashes: std::sync::Mutex<HashMap<std::path::PathBuf, String>>,
+}
+
+/// The key plan of a stage that declares part inputs.
+#[derive(Debug, Clone)]
+struct KeyedParts {
+    keys: Vec<String>,
+    labels: Vec<String>,
+}
+
+/// How far a keyed stage's new plan matches what its commit holds: (parts reused, labels of
+/// the new ones).
+fn reuse_summary(planned: &KeyedParts, committed: &[String]) -> (usize, Vec<String>) {
+    let old: BTreeSet<&str> = committed.iter().map(String::as_str).collect();
+    let mut reused = 0;
+    let mut new = Vec::new();
+    for (k, l) in planned.keys.iter().zip(&planned.labels) {
+        if old.contains(k.as_str()) {
+            reused += 1;
+        } else {
+            new.push(l.clone());
+        }
+    }
+    (reused, new)
+}
+
+/// `3 parts reused, 1 new: scene room004` (at most three labels named).
+fn reuse_reason(reused: usize, new: &[String]) -> String {
+    let mut s = format!("{reused} part{} reused, {} new", if reused == 1 { "" } else { "s" }, new.len());
+    if !new.is_empty() {
+        let shown: Vec<&str> = new.iter().take(3).map(String::as_str).collect();
+        s.push_str(&format!(": {}", shown.join(", ")));
+        if new.len() > 3 {
+            s.push_str(&format!(" and {} more", new.len() - 3));
+        }
+    }
+    s
 }
 
 /// Result of checking a commit's files against one listing of the stage folder.
@@ -168,6 +209,19 @@ fn integrity(store: &Store, commit: &StageCommit, verify: bool) -> Result<Vec<St
     Ok(problems)
 }
 
+/// Every readable part record of `stage`, by index (an unreadable record counts as absent:
+/// its part is redone).
+fn all_records(store: &Store, stage: &str) -> Result<BTreeMap<usize, PartRecord>> {
+    let mut out = BTreeMap::new();
+    for o in store.list(&format!("{stage}/_parts"))? {
+        let Some(idx) = o.key.rsplit('/').next().and_then(|f| f.strip_prefix("part-")).and_then(|f| f.strip_suffix(".json")).and_then(|n| n.parse::<usize>().ok()) else { continue };
+        if let Some(r) = crate::dataset::read_record(store, stage, idx)? {
+            out.insert(idx, r);
+        }
+    }
+    Ok(out)
+}
+
 /// True when the record's files are all present and unchanged (per `listed`).
 fn part_intact(store: &Store, rec: &PartRecord, listed: &HashMap<String, ObjectInfo>, verify: bool) -> bool {
     rec.outputs.values().chain(rec.artifacts.iter()).all(|f| match listed.get(&f.key) {
@@ -187,16 +241,59 @@ fn part_intact(store: &Store, rec: &PartRecord, listed: &HashMap<String, ObjectI
 impl<'p, 'r> Engine<'p, 'r> {
     pub fn new(plan: &'p Plan<'r>, progress: Progress) -> Result<Engine<'p, 'r>> {
         let store = Store::open(&plan.recipe.workdir)?;
-        Ok(Engine { plan, store, progress, file_hashes: Default::default() })
+        // Relative paths in tables resolve against this workdir; its stat cache is read.
+        crate::filehash::set_workdir(&store);
+        Ok(Engine { plan, store, progress })
     }
 
     fn hash_file(&self, p: &std::path::Path) -> std::io::Result<String> {
-        if let Some(h) = self.file_hashes.lock().expect("hash cache").get(p) {
-            return Ok(h.clone());
+        crate::filehash::hash_path(p)
+    }
+
+    /// What stage code sees while planning and running.
+    fn context<'a>(&'a self, stage: &'a str, fingerprint: &'a str, inputs: &'a IndexMap<String, Input>, force: bool) -> StageContext<'a> {
+        StageContext {
+            stage,
+            recipe_dir: &self.plan.recipe.dir,
+            seed: self.plan.recipe.seed,
+            fingerprint,
+            store: &self.store,
+            inputs,
+            progress: &self.progress,
+            force,
         }
-        let h = hash_path(p)?;
-        self.file_hashes.lock().expect("hash cache").insert(p.to_path_buf(), h.clone());
-        Ok(h)
+    }
+
+    /// The inputs of `st` as its code sees them, from the given commits.
+    fn stage_inputs(&self, st: &PlannedStage, commits: &HashMap<String, StageCommit>) -> IndexMap<String, Input> {
+        let mut inputs = IndexMap::new();
+        for (slot, wire) in &st.inputs {
+            let input = match wire {
+                Wire::Stage { stage, output } => {
+                    let c = &commits[stage];
+                    Input::Dataset(Dataset::new(&self.store, stage, output, c.outputs[output].clone()))
+                }
+                Wire::Path { resolved, .. } => Input::Path(resolved.clone()),
+            };
+            inputs.insert(slot.clone(), input);
+        }
+        inputs
+    }
+
+    /// Plans a stage that declares part inputs and returns its part keys; `None` for other
+    /// stages. Planning errors are the stage's own (the part loop reports them again).
+    fn keyed_parts(&self, st: &PlannedStage, ctx: &StageContext, comps: &Components) -> Result<Option<KeyedParts>> {
+        let n = guard(&st.name, None, || st.stage.plan(ctx))?;
+        let Some(inputs) = guard(&st.name, None, || st.stage.part_inputs(ctx, n))? else { return Ok(None) };
+        if inputs.len() != n {
+            return Err(Error::stage(&st.name, format!("declared inputs for {} parts but planned {n} (this is a bug in the stage)", inputs.len())));
+        }
+        let plan_only = st.stage.plan_only_params();
+        let keys = inputs.iter().map(|p| comps.part_key(plan_only, &p.digest)).collect();
+        let labels = inputs.into_iter().map(|p| p.label).collect();
+        // Flush hashes of files the stage named while declaring its inputs.
+        crate::filehash::save(&self.store);
+        Ok(Some(KeyedParts { keys, labels }))
     }
 
     /// Fingerprint components of `st` given the commits of its upstream stages.
@@ -211,9 +308,9 @@ impl<'p, 'r> Engine<'p, 'r> {
                     if !c.outputs.contains_key(output) {
                         return Err(Error::stage(&st.name, format!("input `{slot}`: commit of `{stage}` has no output `{output}`")));
                     }
-                    // The upstream fingerprint, not its content hash: Parquet footers carry
-                    // the fingerprint, so content changes whenever the fingerprint does.
-                    c.fingerprint.clone()
+                    // The upstream content, not its fingerprint: a stage that reran with the
+                    // same output leaves this one fresh.
+                    c.output_content(output)
                 }
                 Wire::Path { written, resolved } => self.hash_file(resolved).map_err(|e| {
                     Error::stage(&st.name, format!("input `{slot}`: cannot read `{written}`: {e}"))
@@ -244,7 +341,29 @@ impl<'p, 'r> Engine<'p, 'r> {
             files,
             seed: if st.kind.uses_seed() { self.plan.recipe.seed } else { None },
             extra: st.stage.extra_fingerprint(&self.plan.recipe.dir),
+            parts: None,
         })
+    }
+
+    /// The components of `st` with, for stages that declare part inputs, their part keys
+    /// folded in. A stage that cannot plan (a bad input) gets `Err` as its key plan; it is
+    /// then stale and the run reports the error from the stage itself.
+    fn planned_components(
+        &self,
+        st: &PlannedStage,
+        commits: &HashMap<String, StageCommit>,
+    ) -> Result<(Components, std::result::Result<Option<KeyedParts>, String>)> {
+        let mut comps = self.components(st, commits)?;
+        let inputs = self.stage_inputs(st, commits);
+        let fp = comps.fingerprint();
+        let ctx = self.context(&st.name, &fp, &inputs, false);
+        let keyed = self.keyed_parts(st, &ctx, &comps).map_err(|e| e.to_string());
+        match &keyed {
+            Ok(Some(k)) => comps.parts = Some(hash_str(&k.keys.join("\n"))),
+            Ok(None) => {}
+            Err(e) => comps.parts = Some(hash_str(&format!("unplannable: {e}"))),
+        }
+        Ok((comps, keyed))
     }
 
     /// State of `st` given the fresh commits of the stages before it.
@@ -258,7 +377,7 @@ impl<'p, 'r> Engine<'p, 'r> {
         if let Some(up) = st.upstream().into_iter().find(|u| !fresh.contains_key(u)) {
             return Ok((State::Pending { upstream: up }, commit, None));
         }
-        let comps = self.components(st, fresh)?;
+        let (comps, keyed) = self.planned_components(st, fresh)?;
         let fp = comps.fingerprint();
         if let Some(c) = &commit {
             if c.fingerprint == fp {
@@ -269,25 +388,27 @@ impl<'p, 'r> Engine<'p, 'r> {
                 return Ok((State::Stale { reasons: problems }, commit, Some(comps)));
             }
             let mut reasons = comps.diff(&c.components);
+            match &keyed {
+                Ok(Some(k)) => {
+                    let (reused, new) = reuse_summary(k, &c.part_keys);
+                    if reasons.is_empty() && !new.is_empty() {
+                        reasons.push("the content of files its parts read changed".into());
+                    }
+                    reasons.push(reuse_reason(reused, &new));
+                }
+                Ok(None) => {}
+                Err(e) => reasons.push(format!("cannot plan its parts: {e}")),
+            }
             if reasons.is_empty() {
                 reasons.push("fingerprint changed".into());
             }
             return Ok((State::Stale { reasons }, commit, Some(comps)));
         }
         // No commit: count parts already recorded under this fingerprint.
-        let mut done = 0;
-        let mut of = 0;
-        for o in self.store.list(&format!("{}/_parts", st.name))? {
-            let Some(idx) = o.key.rsplit('/').next().and_then(|f| f.strip_prefix("part-")).and_then(|f| f.strip_suffix(".json")).and_then(|n| n.parse::<usize>().ok()) else { continue };
-            if let Some(r) = read_record(&self.store, &st.name, idx)? {
-                if r.fingerprint == fp {
-                    done += 1;
-                    of = r.n_parts;
-                }
-            }
-        }
-        if done > 0 {
-            return Ok((State::Partial { done, of }, None, Some(comps)));
+        let records = all_records(&self.store, &st.name)?;
+        let done: Vec<&PartRecord> = records.values().filter(|r| r.fingerprint == fp).collect();
+        if let Some(r) = done.first() {
+            return Ok((State::Partial { done: done.len(), of: r.n_parts }, None, Some(comps)));
         }
         Ok((State::Missing, None, Some(comps)))
     }
@@ -374,7 +495,7 @@ impl<'p, 'r> Engine<'p, 'r> {
                         let reason = format!("upstream `{up}` reruns first");
                         eprintln!("would run `{}`: {reason}", st.name);
                         changed.insert(st.name.clone());
-                        reports.push(report(Action::Ran { reason, parts_run: 0, parts: 0, seconds: 0.0 }));
+                        reports.push(report(Action::Ran { reason, parts_run: 0, parts_reused: 0, parts: 0, seconds: 0.0 }));
                     } else {
                         reports.push(report(Action::NotSelected));
                     }
@@ -411,21 +532,22 @@ impl<'p, 'r> Engine<'p, 'r> {
             if opts.dry_run {
                 eprintln!("would run `{}`: {reason}", st.name);
                 changed.insert(st.name.clone());
-                reports.push(report(Action::Ran { reason, parts_run: 0, parts: 0, seconds: 0.0 }));
+                reports.push(report(Action::Ran { reason, parts_run: 0, parts_reused: 0, parts: 0, seconds: 0.0 }));
                 continue;
             }
             tracing::info!("`{}`: running ({reason})", st.name);
             match self.execute(st, comps, commit.is_some(), &usable, opts)? {
-                Executed::Committed(c, parts_run, secs) => {
+                Executed::Committed(c, parts_run, parts_reused, secs) => {
                     let parts = c.n_parts;
                     tracing::info!(
-                        "`{}`: ran {parts_run} of {parts} parts in {secs:.2} s{}",
+                        "`{}`: ran {parts_run} of {parts} parts in {secs:.2} s{}{}",
                         st.name,
+                        if parts_reused > 0 { format!(", reused {parts_reused}") } else { String::new() },
                         if secs > 0.0 && parts_run > 0 { format!(" ({:.2} parts/s)", parts_run as f64 / secs) } else { String::new() }
                     );
                     usable.insert(st.name.clone(), c);
                     changed.insert(st.name.clone());
-                    reports.push(report(Action::Ran { reason, parts_run, parts, seconds: secs }));
+                    reports.push(report(Action::Ran { reason, parts_run, parts_reused, parts, seconds: secs }));
                 }
                 Executed::ShardDone { parts_run, committed, parts } => {
                     tracing::info!(
@@ -465,49 +587,64 @@ impl<'p, 'r> Engine<'p, 'r> {
         let started = now_unix();
         let fp = comps.fingerprint();
         let name = st.name.as_str();
-        // The old commit stays valid until the first new part overwrites its files: a stage
+        // The old commit stays valid until the first new record overwrites its files: a stage
         // that fails in `plan` or in its first part (a bad manifest row, say) loses nothing
         // that was committed.
         let mut old_commit_live = had_commit;
-        let mut inputs = IndexMap::new();
-        for (slot, wire) in &st.inputs {
-            let input = match wire {
-                Wire::Stage { stage, output } => {
-                    let c = &usable[stage];
-                    Input::Dataset(Dataset::new(&self.store, stage, output, c.outputs[output].clone()))
-                }
-                Wire::Path { resolved, .. } => Input::Path(resolved.clone()),
-            };
-            inputs.insert(slot.clone(), input);
-        }
-        let ctx = StageContext {
-            stage: name,
-            recipe_dir: &self.plan.recipe.dir,
-            seed: self.plan.recipe.seed,
-            fingerprint: &fp,
-            store: &self.store,
-            inputs: &inputs,
-            progress: &self.progress,
-            force: opts.force,
-        };
+        let inputs = self.stage_inputs(st, usable);
+        let ctx = self.context(name, &fp, &inputs, opts.force);
         let n_parts = guard(name, None, || st.stage.plan(&ctx))?;
+        let keyed = self.keyed_parts(st, &ctx, &comps)?;
         let listed: HashMap<String, ObjectInfo> =
             self.store.list(name)?.into_iter().map(|o| (o.key.clone(), o)).collect();
-        let mut records: Vec<Option<PartRecord>> = Vec::with_capacity(n_parts);
-        for i in 0..n_parts {
-            let rec = if opts.force {
-                None
-            } else {
-                read_record(&self.store, name, i)?
-                    .filter(|r| r.fingerprint == fp && r.n_parts == n_parts && r.part == i)
-                    .filter(|r| part_intact(&self.store, r, &listed, opts.verify))
-            };
-            records.push(rec);
+        let earlier = if opts.force { BTreeMap::new() } else { all_records(&self.store, name)? };
+        // Parts of any earlier record (the previous commit, a partial run under another
+        // fingerprint) by key, when their files are intact: these need not run again.
+        let mut by_key: HashMap<&str, &PartRecord> = HashMap::new();
+        if keyed.is_some() {
+            for r in earlier.values() {
+                if let Some(k) = &r.key {
+                    if !by_key.contains_key(k.as_str()) && part_intact(&self.store, r, &listed, opts.verify) {
+                        by_key.insert(k.as_str(), r);
+                    }
+                }
+            }
         }
+        let key_of = |i: usize| keyed.as_ref().map(|k| k.keys[i].clone());
+        let mine = |i: usize| opts.shard.map(|(s, n)| i % n == s).unwrap_or(true);
+        let mut records: Vec<Option<PartRecord>> = Vec::with_capacity(n_parts);
+        let mut reuse: Vec<(usize, PartRecord)> = Vec::new();
+        for i in 0..n_parts {
+            let done = earlier
+                .get(&i)
+                .filter(|r| r.fingerprint == fp && r.n_parts == n_parts && r.part == i && r.key == key_of(i))
+                .filter(|r| part_intact(&self.store, r, &listed, opts.verify))
+                .cloned();
+            if done.is_none() && mine(i) {
+                if let Some(r) = key_of(i).and_then(|k| by_key.get(k.as_str()).copied()) {
+                    reuse.push((i, PartRecord { fingerprint: fp.clone(), part: i, n_parts, reused: true, ..r.clone() }));
+                }
+            }
+            records.push(done);
+        }
+        let reused_now: BTreeSet<usize> = reuse.iter().map(|(i, _)| *i).collect();
         let todo: Vec<usize> = (0..n_parts)
-            .filter(|i| records[*i].is_none())
-            .filter(|i| opts.shard.map(|(s, n)| i % n == s).unwrap_or(true))
+            .filter(|i| records[*i].is_none() && !reused_now.contains(i))
+            .filter(|i| mine(*i))
             .collect();
+        drop(by_key);
+        let parts_reused = reuse.len();
+        if parts_reused > 0 {
+            tracing::info!("`{name}`: reusing {parts_reused} of {n_parts} parts (same inputs as earlier parts)");
+        }
+        for (i, rec) in reuse {
+            if old_commit_live {
+                self.store.delete(&commit_key(name))?;
+                old_commit_live = false;
+            }
+            self.store.put(&record_key(name, i), Bytes::from(serde_json::to_vec_pretty(&rec).expect("record serializes")))?;
+            records[i] = Some(rec);
+        }
         let bar = self.progress.bar(&format!("{name} "), todo.len() as u64, "parts");
         let declared: Vec<String> = st.outputs.iter().map(|o| o.name.clone()).collect();
         for &i in &todo {
@@ -522,20 +659,22 @@ impl<'p, 'r> Engine<'p, 'r> {
                     return Err(Error::stage(name, format!("part {i}: produced undeclared output `{k}`")));
                 }
             }
+            let key = key_of(i);
             let mut outputs = BTreeMap::new();
             for o in &declared {
                 let t = out.tables.get(o).ok_or_else(|| {
                     Error::stage(name, format!("part {i}: output `{o}` missing from the part's result"))
                 })?;
-                let bytes = encode_parquet(
-                    t,
-                    &[(META_FINGERPRINT, fp.clone()), (META_STAGE, name.to_string()), (META_PART, i.to_string())],
-                )?;
-                let key = part_key(name, o, i);
+                // Nothing run-specific in the footer: equal rows, equal bytes (early cutoff).
+                let bytes = encode_parquet(t, &[(META_STAGE, name.to_string())])?;
+                let file = match &key {
+                    Some(k) => keyed_part_key(name, o, k),
+                    None => part_key(name, o, i),
+                };
                 let blake3 = hash_bytes(&bytes);
                 let len = bytes.len() as u64;
-                let e_tag = self.store.put(&key, bytes)?;
-                outputs.insert(o.clone(), FileRecord { key, rows: t.num_rows() as u64, bytes: len, blake3, e_tag });
+                let e_tag = self.store.put(&file, bytes)?;
+                outputs.insert(o.clone(), FileRecord { key: file, rows: t.num_rows() as u64, bytes: len, blake3, e_tag });
             }
             let mut artifacts = out.stored;
             for (rel, bytes) in out.artifacts {
@@ -549,12 +688,15 @@ impl<'p, 'r> Engine<'p, 'r> {
                 artifacts,
                 summary: out.summary,
                 seconds: tp.elapsed().as_secs_f64(),
+                key,
+                reused: false,
             };
             self.store.put(&record_key(name, i), Bytes::from(serde_json::to_vec_pretty(&rec).expect("record serializes")))?;
             records[i] = Some(rec);
             bar.inc(1);
         }
         bar.finish_and_clear();
+        crate::filehash::save(&self.store);
         let committed = records.iter().filter(|r| r.is_some()).count();
         if opts.shard.is_some() {
             return Ok(Executed::ShardDone { parts_run: todo.len(), committed, parts: n_parts });
@@ -589,11 +731,13 @@ impl<'p, 'r> Engine<'p, 'r> {
             started_unix: started,
             seconds: t0.elapsed().as_secs_f64(),
             parts_run: todo.len(),
+            parts_reused,
+            part_keys: keyed.map(|k| k.keys).unwrap_or_default(),
         };
         self.remove_leftovers(&commit)?;
         self.store.put(&commit_key(name), Bytes::from(serde_json::to_vec_pretty(&commit).expect("commit serializes")))?;
         let secs = t0.elapsed().as_secs_f64();
-        Ok(Executed::Committed(commit, todo.len(), secs))
+        Ok(Executed::Committed(commit, todo.len(), parts_reused, secs))
     }
 
     fn put_artifact(&self, stage: &str, rel: &str, bytes: Bytes) -> Result<FileRecord> {
@@ -626,7 +770,8 @@ impl<'p, 'r> Engine<'p, 'r> {
 }
 
 enum Executed {
-    Committed(StageCommit, usize, f64),
+    /// The commit, parts computed, parts reused, seconds.
+    Committed(StageCommit, usize, usize, f64),
     ShardDone { parts_run: usize, committed: usize, parts: usize },
 }
 

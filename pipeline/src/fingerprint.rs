@@ -32,6 +32,10 @@ pub struct Components {
     pub seed: Option<u64>,
     /// Kind-specific extras (e.g. values of environment variables a `command` names).
     pub extra: Value,
+    /// For stages that declare part inputs: the hash of all part keys in order, so a changed
+    /// file that one part reads makes the stage stale (older commits have none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parts: Option<String>,
 }
 
 impl Components {
@@ -39,9 +43,31 @@ impl Components {
         // `from` fields are for messages: the same content under a new name is the same input.
         let inputs: BTreeMap<_, _> = self.inputs.iter().map(|(k, v)| (k.clone(), v.content.clone())).collect();
         let files: BTreeMap<_, _> = self.files.iter().map(|(k, v)| (k.clone(), v.content.clone())).collect();
-        let v = serde_json::json!({
+        let mut v = serde_json::json!({
             "kind": self.kind, "version": self.version, "params": self.params,
             "inputs": inputs, "files": files, "seed": self.seed, "extra": self.extra,
+        });
+        if let Some(p) = &self.parts {
+            v["parts"] = Value::String(p.clone());
+        }
+        hash_str(&canonical_json(&v))
+    }
+
+    /// The key of one part of a stage that declares part inputs: kind, VERSION, params (less
+    /// `plan_only`), external files, seed, extras and the part's own input digest. The stage's
+    /// whole inputs are left out: that is what lets a part be reused when other parts' inputs
+    /// change.
+    pub fn part_key(&self, plan_only: &[&str], digest: &str) -> String {
+        let mut params = self.params.clone();
+        if let Value::Object(m) = &mut params {
+            for k in plan_only {
+                m.remove(*k);
+            }
+        }
+        let files: BTreeMap<_, _> = self.files.iter().map(|(k, v)| (k.clone(), v.content.clone())).collect();
+        let v = serde_json::json!({
+            "kind": self.kind, "version": self.version, "params": params, "files": files,
+            "seed": self.seed, "extra": self.extra, "part": digest,
         });
         hash_str(&canonical_json(&v))
     }
@@ -61,7 +87,7 @@ impl Components {
         for (k, v) in &b {
             match a.get(k) {
                 None => r.push(format!("param `{k}` added ({})", short(v))),
-                Some(o) if o != v => r.push(format!("param `{k}` changed {} -> {}", short(o), short(v))),
+                Some(o) if !same_value(o, v) => r.push(format!("param `{k}` changed {} -> {}", short(o), short(v))),
                 _ => {}
             }
         }
@@ -87,6 +113,47 @@ impl Components {
             }
         }
         r
+    }
+}
+
+/// Equal values, where two floats count as equal within 4 units in the last place: a commit's
+/// params are read back with serde_json's fast float parser, which can land one ulp off the
+/// value that was written (`0.029999999329447746` read as `...743`). Only the explanation uses
+/// this; freshness compares fingerprints computed from the typed params, which are exact.
+fn same_value(a: &Value, b: &Value) -> bool {
+    match (a.as_f64(), b.as_f64()) {
+        (Some(x), Some(y)) if a.is_f64() || b.is_f64() => {
+            x == y || (x.is_finite() && y.is_finite() && x.signum() == y.signum() && x.to_bits().abs_diff(y.to_bits()) <= 4)
+        }
+        _ => a == b,
+    }
+}
+
+/// An incremental hash of what one part reads (rows as canonical text, file content hashes),
+/// for [`crate::stage::Stage::part_inputs`].
+pub struct Digest(blake3::Hasher);
+
+impl Default for Digest {
+    fn default() -> Self {
+        Digest::new()
+    }
+}
+
+impl Digest {
+    pub fn new() -> Digest {
+        Digest(blake3::Hasher::new())
+    }
+    /// Adds one labelled field; labels and values are length-prefixed, so no two sequences of
+    /// fields hash alike.
+    pub fn field(&mut self, label: &str, value: &str) -> &mut Self {
+        for s in [label, value] {
+            self.0.update(&(s.len() as u64).to_le_bytes());
+            self.0.update(s.as_bytes());
+        }
+        self
+    }
+    pub fn finish(&self) -> String {
+        self.0.finalize().to_hex().to_string()
     }
 }
 
@@ -167,36 +234,9 @@ pub fn hash_str(s: &str) -> String {
     hash_bytes(s.as_bytes())
 }
 
-/// Content hash of a local file, or of a folder (relative names and contents, sorted).
+/// Content hash of a local file, or of a folder (through the stat cache: [`crate::filehash`]).
 pub fn hash_path(p: &std::path::Path) -> std::io::Result<String> {
-    let meta = std::fs::metadata(p)?;
-    if meta.is_file() {
-        let mut h = blake3::Hasher::new();
-        h.update_reader(std::fs::File::open(p)?)?;
-        return Ok(h.finalize().to_hex().to_string());
-    }
-    let mut files = Vec::new();
-    fn walk(root: &std::path::Path, d: &std::path::Path, out: &mut Vec<std::path::PathBuf>) -> std::io::Result<()> {
-        for e in std::fs::read_dir(d)? {
-            let e = e?;
-            let path = e.path();
-            if e.file_type()?.is_dir() {
-                walk(root, &path, out)?;
-            } else {
-                out.push(path.strip_prefix(root).unwrap_or(&path).to_path_buf());
-            }
-        }
-        Ok(())
-    }
-    walk(p, p, &mut files)?;
-    files.sort();
-    let mut h = blake3::Hasher::new();
-    for f in files {
-        h.update(f.to_string_lossy().as_bytes());
-        h.update(&[0]);
-        h.update(hash_path(&p.join(&f))?.as_bytes());
-    }
-    Ok(h.finalize().to_hex().to_string())
+    crate::filehash::hash_path(p)
 }
 
 #[cfg(test)]
@@ -213,6 +253,7 @@ mod tests {
             files: BTreeMap::new(),
             seed: None,
             extra: Value::Null,
+            parts: None,
         }
     }
 

@@ -5,6 +5,7 @@
 //! - [`plan`]: a recipe checked against the [`stage::Registry`] and ordered.
 //! - [`stage`]: the stage contract ([`stage::TypedStage`]) and the registry.
 //! - [`fingerprint`]: what makes a stage stale, and why.
+//! - [`filehash`]: content hashes of named files (stat cache); workdir-relative paths.
 //! - [`dataset`]: Parquet parts, part records and `_stage.json` commits.
 //! - [`store`]: object_store access (local folders, `file://`, `s3://`).
 //! - [`executor`]: run / resume / shard / status.
@@ -17,6 +18,7 @@ pub mod command;
 pub mod dataset;
 pub mod error;
 pub mod executor;
+pub mod filehash;
 pub mod fingerprint;
 pub mod lock;
 pub mod plan;

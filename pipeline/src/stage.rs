@@ -141,6 +141,14 @@ impl StageContext<'_> {
             None => Err(StageError::new(format!("input `{slot}` is not connected"))),
         }
     }
+    /// The content of the dataset wired to `slot` as part keys should see it: its rows and
+    /// its stage's artifacts (a `train` input's weights), as the engine fingerprints inputs.
+    pub fn input_content(&self, slot: &str) -> StageResult<String> {
+        let d = self.dataset(slot)?;
+        let c = crate::dataset::read_commit(self.store, &d.stage)?
+            .ok_or_else(|| StageError::new(format!("input `{slot}`: stage `{}` is not committed", d.stage)))?;
+        Ok(c.output_content(&d.output))
+    }
     /// Resolves a path written in a param against the recipe's folder.
     pub fn resolve(&self, p: &str) -> PathBuf {
         let p = Path::new(p);
@@ -207,6 +215,17 @@ pub struct PartOutput {
     pub summary: Value,
 }
 
+/// What one planned part reads, as its stage declares it (see [`Stage::part_inputs`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PartInput {
+    /// Hash of exactly the input rows and file contents the part reads (a
+    /// [`crate::fingerprint::Digest`]); with the stage's kind, VERSION, params, seed and external
+    /// files it makes the part's key.
+    pub digest: String,
+    /// What the part covers, for messages (`scene room004`, `samples 16..32 of scene s0007`).
+    pub label: String,
+}
+
 /// A configured stage: a kind with validated params.
 pub trait Stage: Send + Sync {
     /// Output datasets; the first is the default one (`inputs: {x: stage}`).
@@ -222,6 +241,22 @@ pub trait Stage: Send + Sync {
     }
     /// Number of parts; must depend only on the inputs and params.
     fn plan(&self, ctx: &StageContext) -> StageResult<usize>;
+    /// Per-part inputs, one per part of [`Stage::plan`] in order, for stages whose parts each
+    /// read a known subset of the inputs (a scene's samples, the teacher part a filter part
+    /// masks). A part whose key (these inputs plus the stage's kind, VERSION, params, seed and
+    /// external files) equals that of a committed part is reused without running, wherever
+    /// that part sat before; so a part's output must depend on nothing but its key, not on
+    /// its index or on rows it does not declare. `None` (the default): every part is keyed by
+    /// the stage fingerprint and its index, and any input change reruns all of them.
+    fn part_inputs(&self, _ctx: &StageContext, _n_parts: usize) -> StageResult<Option<Vec<PartInput>>> {
+        Ok(None)
+    }
+    /// Params that decide only how many parts there are or how the work is split, never what
+    /// a part with given inputs produces (`synthetic.scenes`): left out of part keys, so
+    /// changing them reuses the parts that stay.
+    fn plan_only_params(&self) -> &'static [&'static str] {
+        &[]
+    }
     /// Computes part `part` of `n_parts`.
     fn run_part(&self, ctx: &StageContext, part: usize, n_parts: usize) -> StageResult<PartOutput>;
     /// After every part is committed: artifacts and a summary for `_stage.json`. `parts`

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 use crate::dataset::Table;
-use crate::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Registry, Stage, StageContext, StageError, StageResult, TypedStage};
+use crate::stage::{InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Registry, Stage, StageContext, StageError, StageResult, TypedStage};
 
 /// The builtins plus `seq` and `sum`.
 pub fn registry() -> Registry {
@@ -37,6 +37,10 @@ pub struct SeqParams {
     /// Milliseconds to sleep per part (to test kills). Does not change the output. Default 0.
     #[serde(default)]
     pub sleep_ms: u64,
+    /// Declare part inputs (part i's key is its index), so added parts reuse the others.
+    /// Default false.
+    #[serde(default)]
+    pub keyed: bool,
 }
 
 /// `seq`: `parts x rows_per_part` rows `(part, row, value, label)`; value depends on the seed.
@@ -72,6 +76,12 @@ impl Stage for Seq {
     }
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(self.0.parts)
+    }
+    fn part_inputs(&self, _ctx: &StageContext, n: usize) -> StageResult<Option<Vec<PartInput>>> {
+        Ok(self.0.keyed.then(|| (0..n).map(|i| PartInput { digest: i.to_string(), label: format!("part {i}") }).collect()))
+    }
+    fn plan_only_params(&self) -> &'static [&'static str] {
+        &["parts"]
     }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         if self.0.sleep_ms > 0 {
@@ -114,6 +124,10 @@ pub struct SumParams {
     /// Multiplies each sum. Default 1.
     #[serde(default = "one")]
     pub scale: f64,
+    /// Declare part inputs (input part i and the index), so unchanged input parts are reused.
+    /// Default false.
+    #[serde(default)]
+    pub keyed: bool,
 }
 
 /// `sum`: one row per input part: the sum of column `value`, times `scale`.
@@ -136,6 +150,14 @@ impl Stage for Sum {
     }
     fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
         Ok(ctx.dataset("rows")?.num_parts())
+    }
+    fn part_inputs(&self, ctx: &StageContext, n: usize) -> StageResult<Option<Vec<PartInput>>> {
+        if !self.0.keyed {
+            return Ok(None);
+        }
+        let d = ctx.dataset("rows")?;
+        // The output names its part index, so the index is an input too.
+        Ok(Some((0..n).map(|i| PartInput { digest: format!("{i}:{}", d.record.parts[i].blake3), label: format!("part {i}") }).collect()))
     }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         let t = ctx.dataset("rows")?.read_part(part)?;

@@ -180,7 +180,7 @@ impl ColmapBaseline {
         for (k, img) in s.images.iter().enumerate() {
             let base = Path::new(img).file_name().and_then(|n| n.to_str()).unwrap_or("image");
             let name = format!("{k:03}_{base}");
-            let src = std::fs::canonicalize(img).map_err(|e| format!("sample `{}` view {k}: `{img}`: {e}", s.sample_id))?;
+            let src = std::fs::canonicalize(pipeline::filehash::resolve(img)).map_err(|e| format!("sample `{}` view {k}: `{img}`: {e}", s.sample_id))?;
             std::os::unix::fs::symlink(&src, images.join(&name)).map_err(|e| format!("`{}`: {e}", images.join(&name).display()))?;
             names.push(name);
         }
@@ -274,6 +274,11 @@ impl Stage for ColmapBaseline {
     }
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(1)
+    }
+    /// The images COLMAP reconstructs from are named by the samples.
+    fn part_inputs(&self, ctx: &StageContext, _n: usize) -> StageResult<Option<Vec<pipeline::stage::PartInput>>> {
+        let samples = crate::sample::read_samples(ctx.dataset("samples")?)?;
+        crate::filedeps::one_part(ctx, &["samples", "ground_truth"], "image", samples.iter().flat_map(|s| s.images.iter().map(String::as_str)))
     }
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
         if self.p.missing == Missing::Skip && find_binary(&self.p.binary, ctx.recipe_dir).is_none() {

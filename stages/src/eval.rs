@@ -209,6 +209,11 @@ impl Stage for Eval {
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(1)
     }
+    /// The full-resolution depth maps it scores against are named by the manifest.
+    fn part_inputs(&self, ctx: &StageContext, _n: usize) -> StageResult<Option<Vec<pipeline::stage::PartInput>>> {
+        let depth = crate::filedeps::image_column(ctx, "ground_truth", "depth")?;
+        crate::filedeps::one_part(ctx, &["predictions", "ground_truth"], "depth", depth.iter().map(String::as_str))
+    }
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
         let cache = CacheReader::from_dataset(ctx.dataset("predictions")?).map_err(StageError::new)?;
         let ids: Vec<String> = match &self.p.split {

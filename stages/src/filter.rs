@@ -12,7 +12,7 @@ use std::sync::Arc;
 use arrow::array::{ArrayRef, BinaryArray, Float64Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
-use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
 use rayon::prelude::*;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -244,6 +244,11 @@ impl Stage for Filter {
     }
     fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
         Ok(ctx.dataset("teacher")?.num_parts().max(1))
+    }
+    /// Part i masks the views of teacher part i and nothing else.
+    fn part_inputs(&self, ctx: &StageContext, n: usize) -> StageResult<Option<Vec<PartInput>>> {
+        let ds = ctx.dataset("teacher")?;
+        Ok(Some((0..n).map(|i| PartInput { digest: ds.record.parts.get(i).map_or_else(String::new, |f| f.blake3.clone()), label: format!("teacher part {i}") }).collect()))
     }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         let ds = ctx.dataset("teacher")?;

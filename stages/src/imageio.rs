@@ -19,8 +19,10 @@ fn store_for(url: &str) -> Result<(Store, String), String> {
     Ok((map[&base].clone(), key.to_string()))
 }
 
-/// The whole file.
+/// The whole file. `path` as a table names it: relative paths are files of the workdir
+/// (`pipeline::filehash::resolve`).
 pub fn read_bytes(path: &str) -> Result<Vec<u8>, String> {
+    let path = &pipeline::filehash::resolve(path);
     if path.contains("://") {
         let (store, key) = store_for(path)?;
         return match store.get(&key).map_err(|e| e.to_string())? {
@@ -39,6 +41,7 @@ pub fn read_bytes(path: &str) -> Result<Vec<u8>, String> {
 
 /// Width and height from the image header (PNG, JPEG, WebP, ... ; no decode).
 pub fn image_size(path: &str) -> Result<(u32, u32), String> {
+    let path = &pipeline::filehash::resolve(path);
     let size = if path.contains("://") {
         let b = read_bytes(path)?;
         imagesize::blob_size(&b)

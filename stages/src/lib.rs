@@ -12,6 +12,7 @@ pub mod depthio;
 pub mod distill;
 pub mod eval;
 pub mod export;
+pub mod filedeps;
 pub mod filter;
 pub mod geometry;
 pub mod heldout;

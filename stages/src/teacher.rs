@@ -7,13 +7,15 @@
 //!   its camera-to-world column, confidence 1 where depth is valid. The demo's teacher, and
 //!   the upper bound in evaluation (synthetic scenes, real datasets with sensor depth).
 //!
-//! Output `views` (schema in `schemas/teacher.md`), `samples_per_part` samples per part, so a
-//! killed run redoes at most one part and `--shard i/n` spreads the work over machines.
+//! Output `views` (schema in `schemas/teacher.md`): parts of at most `samples_per_part`
+//! samples of one scene each, so a killed run redoes at most one part, `--shard i/n` spreads
+//! the work over machines, and a part whose samples, manifest rows and files are unchanged is
+//! reused when scenes or datasets are added (each part declares what it reads).
 
 use std::collections::HashMap;
 use std::sync::{Arc, OnceLock};
 
-use pipeline::stage::{ExternalFile, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use pipeline::stage::{ExternalFile, InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
 use rayon::prelude::*;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -120,6 +122,8 @@ pub struct Teacher {
     pi3: OnceLock<Result<Arc<ott3r_nn::Pi3>, String>>,
     /// The manifest by image path, read once per process (parts share it).
     by_image: OnceLock<Arc<HashMap<String, ManifestRow>>>,
+    /// The samples table, read once per process.
+    samples: OnceLock<Arc<Vec<SampleRow>>>,
 }
 
 impl TypedStage for Teacher {
@@ -187,7 +191,7 @@ impl TypedStage for Teacher {
                 }
             }
         }
-        Ok(Teacher { p, resolution, pi3: OnceLock::new(), by_image: OnceLock::new() })
+        Ok(Teacher { p, resolution, pi3: OnceLock::new(), by_image: OnceLock::new(), samples: OnceLock::new() })
     }
 }
 
@@ -214,6 +218,78 @@ impl Teacher {
     fn load_student(&self, ctx: &StageContext) -> Result<ott3r_nn::Pi3, String> {
         let device = crate::placement::open(&self.p.device, self.p.precision).map_err(|e| format!("teacher `{}`: {e}", ctx.stage))?;
         load_student_network(ctx, self.p.checkpoint.as_deref(), self.p.config.as_deref(), self.p.preset.as_deref(), &device, self.p.precision)
+    }
+
+    fn samples(&self, ctx: &StageContext) -> StageResult<Arc<Vec<SampleRow>>> {
+        if let Some(s) = self.samples.get() {
+            return Ok(s.clone());
+        }
+        let all = read_samples(ctx.dataset("samples")?)?;
+        Ok(self.samples.get_or_init(|| Arc::new(all)).clone())
+    }
+
+    /// What one part's output depends on besides the params: its samples' rows, the manifest
+    /// rows of their views (ground truth: depth path, pose, intrinsics) with the content of
+    /// the depth maps, or (networks) the content of the images and of the student's weights.
+    fn part_digest(&self, ctx: &StageContext, samples: &[SampleRow], group: &[usize], by_image: Option<&HashMap<String, ManifestRow>>, student: Option<&str>) -> StageResult<String> {
+        let mut d = pipeline::fingerprint::Digest::new();
+        if let Some(w) = student {
+            d.field("student", w);
+        }
+        for &i in group {
+            let s = &samples[i];
+            d.field("sample", &format!("{s:?}"));
+            for img in &s.images {
+                match by_image {
+                    Some(m) => match m.get(img) {
+                        // Everything but where the row was read from (`source`, `line`).
+                        Some(r) => {
+                            d.field("row", &format!("{}|{}|{}|{}|{}|{}x{}|{:?}|{:?}|{:?}|{}", r.image, r.scene, r.dataset, r.split, r.frame, r.width, r.height, r.intrinsics, r.depth, r.pose, r.stride));
+                            if let Some(dp) = &r.depth {
+                                d.field("depth", &pipeline::filehash::hash_named(dp).unwrap_or_else(|e| format!("unreadable: {e}")));
+                            }
+                        }
+                        None => {
+                            d.field("row", "missing");
+                        }
+                    },
+                    None => {
+                        d.field("image", &pipeline::filehash::hash_named(img).unwrap_or_else(|e| format!("unreadable: {e}")));
+                    }
+                }
+            }
+        }
+        let _ = ctx;
+        Ok(d.finish())
+    }
+
+    /// Parts: each scene's samples in table order, in chunks of `samples_per_part`, scenes in
+    /// the order they first appear. Grouping by scene rather than by position keeps the parts of
+    /// existing scenes (and so their keys) unchanged when a scene or a dataset is added.
+    fn groups(&self, samples: &[SampleRow]) -> Vec<(String, Vec<usize>)> {
+        let mut order: Vec<(String, Vec<usize>)> = Vec::new();
+        let mut at: HashMap<(String, String), usize> = HashMap::new();
+        for (i, s) in samples.iter().enumerate() {
+            let k = (s.dataset.clone(), s.scene.clone());
+            let g = *at.entry(k).or_insert_with(|| {
+                order.push((format!("{}/{}", s.dataset, s.scene), Vec::new()));
+                order.len() - 1
+            });
+            order[g].1.push(i);
+        }
+        let spp = self.p.samples_per_part;
+        let mut out = Vec::new();
+        for (scene, idx) in order {
+            let chunks = idx.len().div_ceil(spp);
+            for (c, chunk) in idx.chunks(spp).enumerate() {
+                let label = if chunks == 1 { format!("samples of {scene}") } else { format!("samples {}..{} of {scene}", c * spp, c * spp + chunk.len()) };
+                out.push((label, chunk.to_vec()));
+            }
+        }
+        if out.is_empty() {
+            out.push(("no samples".into(), Vec::new()));
+        }
+        out
     }
 
     fn manifest(&self, ctx: &StageContext) -> StageResult<Arc<HashMap<String, ManifestRow>>> {
@@ -248,14 +324,31 @@ impl Stage for Teacher {
             .collect()
     }
     fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
-        let n = ctx.dataset("samples")?.num_rows() as usize;
-        Ok(n.div_ceil(self.p.samples_per_part).max(1))
+        Ok(self.groups(&self.samples(ctx)?).len())
+    }
+    fn part_inputs(&self, ctx: &StageContext, _n: usize) -> StageResult<Option<Vec<PartInput>>> {
+        let all = self.samples(ctx)?;
+        let by_image = match self.p.model {
+            Model::GroundTruth if ctx.inputs.contains_key("manifest") => Some(self.manifest(ctx)?),
+            _ => None,
+        };
+        let student = if ctx.inputs.contains_key("student") { Some(ctx.input_content("student")?) } else { None };
+        let groups = self.groups(&all);
+        let digests: Vec<String> = groups
+            .par_iter()
+            .map(|(_, g)| self.part_digest(ctx, &all, g, by_image.as_deref(), student.as_deref()))
+            .collect::<StageResult<_>>()?;
+        Ok(Some(groups.into_iter().zip(digests).map(|((label, _), digest)| PartInput { digest, label }).collect()))
+    }
+    fn plan_only_params(&self) -> &'static [&'static str] {
+        // Which samples form a part is in each part's digest; how many go to a part is not.
+        &["samples_per_part"]
     }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
-        let all = read_samples(ctx.dataset("samples")?)?;
-        let lo = (part * self.p.samples_per_part).min(all.len());
-        let hi = (lo + self.p.samples_per_part).min(all.len());
-        let chunk = &all[lo..hi];
+        let all = self.samples(ctx)?;
+        let groups = self.groups(&all);
+        let picked: Vec<SampleRow> = groups.get(part).map(|(_, g)| g.iter().map(|&i| all[i].clone()).collect()).unwrap_or_default();
+        let chunk = &picked[..];
         let bar = ctx.bar(chunk.iter().map(|s| s.images.len() as u64).sum(), "views");
         if matches!(self.p.model, Model::Pi3 | Model::Student) {
             let net = self.network(ctx)?;

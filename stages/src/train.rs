@@ -331,6 +331,11 @@ impl Stage for Train {
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(1)
     }
+    /// The images it decodes are named by the cache: their content is an input too.
+    fn part_inputs(&self, ctx: &StageContext, _n: usize) -> StageResult<Option<Vec<pipeline::stage::PartInput>>> {
+        let images = crate::filedeps::image_column(ctx, "cache", "image")?;
+        crate::filedeps::one_part(ctx, &["cache"], "image", images.iter().map(String::as_str))
+    }
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
         let err = StageError::new;
         let cache = CacheReader::from_dataset(ctx.dataset("cache")?).map_err(err)?;

@@ -88,18 +88,119 @@ fn second_run_does_nothing_and_param_change_reruns_downstream_only() {
 }
 
 #[test]
-fn an_upstream_fingerprint_change_reruns_downstream() {
+fn an_upstream_rerun_with_identical_output_leaves_downstream_fresh() {
     let d = tempfile::tempdir().unwrap();
     let r = write_recipe(d.path(), RECIPE);
     run(&r, &[], RunOptions::default());
-    // sleep_ms does not change the rows, but downstream keys on the upstream fingerprint
-    // (which every Parquet footer carries), so both rerun.
+    // sleep_ms does not change the rows: `gen` reruns, writes the same bytes (footers carry
+    // nothing run-specific), and `total`, which keys on its input's content, is fresh.
     let rerun = run(&r, &["gen.sleep_ms=1"], RunOptions::default());
-    assert_eq!(rerun.ran(), vec!["gen", "total"]);
+    assert_eq!(rerun.ran(), vec!["gen"]);
     let st = status(&r, &["gen.sleep_ms=1"]);
-    assert_eq!(st[1].state, State::Fresh);
+    assert_eq!((st[0].state.clone(), st[1].state.clone()), (State::Fresh, State::Fresh));
     let st = status(&r, &[]);
     assert_eq!(st[0].state, State::Stale { reasons: vec!["param `sleep_ms` changed 1 -> 0".into()] });
+    // A real change upstream still reruns downstream.
+    let rerun = run(&r, &["gen.offset=2"], RunOptions::default());
+    assert_eq!(rerun.ran(), vec!["gen", "total"]);
+}
+
+const KEYED: &str = "name: t
+workdir: work
+seed: 5
+stages:
+  gen:
+    kind: seq
+    with: {parts: 4, rows_per_part: 50, keyed: true}
+  total:
+    kind: sum
+    inputs: {rows: gen}
+    with: {keyed: true}
+";
+
+fn parts_reused(r: &RunReport, stage: &str) -> Option<usize> {
+    r.stages.iter().find(|s| s.stage == stage).and_then(|s| match s.action {
+        Action::Ran { parts_reused, .. } => Some(parts_reused),
+        _ => None,
+    })
+}
+
+fn part_hashes(dir: &Path, stage: &str) -> Vec<String> {
+    commit(dir, stage).outputs.values().flat_map(|o| o.parts.iter().map(|p| p.blake3.clone())).collect()
+}
+
+#[test]
+fn added_parts_of_a_keyed_stage_run_alone_and_equal_a_fresh_run() {
+    let d = tempfile::tempdir().unwrap();
+    let r = write_recipe(d.path(), KEYED);
+    run(&r, &[], RunOptions::default());
+    // `parts` is plan-only: parts 0..4 keep their keys, so only parts 4 and 5 run, in both
+    // stages; status says so before the run.
+    let st = status(&r, &["gen.parts=6"]);
+    match &st[0].state {
+        State::Stale { reasons } => assert_eq!(reasons.last().unwrap(), "4 parts reused, 2 new: part 4, part 5", "{reasons:?}"),
+        other => panic!("{other:?}"),
+    }
+    let grown = run(&r, &["gen.parts=6"], RunOptions::default());
+    assert_eq!((parts_run(&grown, "gen"), parts_reused(&grown, "gen")), (Some(2), Some(4)));
+    assert_eq!((parts_run(&grown, "total"), parts_reused(&grown, "total")), (Some(2), Some(4)));
+    let c = commit(d.path(), "gen");
+    assert_eq!((c.parts_run, c.parts_reused, c.part_keys.len()), (2, 4, 6));
+    // The same datasets, file for file, as a run that had 6 parts from the start.
+    let fresh = tempfile::tempdir().unwrap();
+    let rf = write_recipe(fresh.path(), KEYED);
+    run(&rf, &["gen.parts=6"], RunOptions::default());
+    for stage in ["gen", "total"] {
+        assert_eq!(part_hashes(d.path(), stage), part_hashes(fresh.path(), stage), "{stage}");
+        assert_eq!(commit(d.path(), stage).fingerprint, commit(fresh.path(), stage).fingerprint, "{stage}");
+    }
+    assert!(run(&r, &["gen.parts=6"], RunOptions::default()).ran().is_empty());
+    // Back to 4: every part is an earlier one (nothing computed), the extra files removed.
+    let shrunk = run(&r, &[], RunOptions::default());
+    assert_eq!((parts_run(&shrunk, "gen"), parts_reused(&shrunk, "gen")), (Some(0), Some(4)));
+    assert_eq!(std::fs::read_dir(d.path().join("work/gen/rows")).unwrap().count(), 4);
+    // A param that is in the key recomputes every part; --force too.
+    let changed = run(&r, &["gen.offset=1"], RunOptions::default());
+    assert_eq!((parts_run(&changed, "gen"), parts_reused(&changed, "gen")), (Some(4), Some(0)));
+    let forced = run(&r, &["gen.offset=1"], RunOptions { force: true, ..Default::default() });
+    assert_eq!((parts_run(&forced, "gen"), parts_reused(&forced, "gen")), (Some(4), Some(0)));
+}
+
+#[test]
+fn a_reused_part_is_verified_like_a_committed_one() {
+    let d = tempfile::tempdir().unwrap();
+    let r = write_recipe(d.path(), KEYED);
+    run(&r, &[], RunOptions::default());
+    // Corrupt the file of part 1, then grow: part 1 cannot be reused and is recomputed.
+    let c = commit(d.path(), "gen");
+    let f = d.path().join("work").join(&c.outputs["rows"].parts[1].key);
+    let mut b = std::fs::read(&f).unwrap();
+    let n = b.len();
+    b[n / 2] ^= 0xff;
+    std::fs::write(&f, &b).unwrap();
+    let grown = run(&r, &["gen.parts=5"], RunOptions { verify: true, ..Default::default() });
+    assert_eq!((parts_run(&grown, "gen"), parts_reused(&grown, "gen")), (Some(2), Some(3)));
+    let fresh = tempfile::tempdir().unwrap();
+    let rf = write_recipe(fresh.path(), KEYED);
+    run(&rf, &["gen.parts=5"], RunOptions::default());
+    assert_eq!(part_hashes(d.path(), "gen"), part_hashes(fresh.path(), "gen"));
+}
+
+#[test]
+fn sharded_runs_of_a_grown_keyed_stage_compute_only_the_new_parts() {
+    let d = tempfile::tempdir().unwrap();
+    let r = write_recipe(d.path(), KEYED);
+    run(&r, &[], RunOptions::default());
+    let mut ran = 0;
+    for s in 0..2 {
+        let rep = run(&r, &["gen.parts=7"], RunOptions { only: vec!["gen".into()], shard: Some((s, 2)), ..Default::default() });
+        if let Action::ShardDone { parts_run, .. } = rep.stages[0].action {
+            ran += parts_run;
+        }
+    }
+    assert_eq!(ran, 3, "parts 4, 5, 6 only");
+    let fin = run(&r, &["gen.parts=7"], RunOptions::default());
+    assert_eq!(parts_run(&fin, "gen"), Some(0), "the commit run computes nothing");
 }
 
 #[test]

@@ -72,10 +72,15 @@ impl CacheReader {
         let get = |o: &str| commit.outputs.get(o).cloned().ok_or_else(|| format!("stage `{stage}` has no `{o}` output"));
         let (views, index_rec) = (get("views")?, get("index")?);
         let index_ds = Dataset::new(store, stage, "index", index_rec);
-        let t = index_ds.read_all().map_err(|e| e.to_string())?;
+        if index_ds.num_parts() != views.parts.len() {
+            return Err(format!("cache `{stage}`: `index` has {} parts but `views` {}", index_ds.num_parts(), views.parts.len()));
+        }
         let mut index = Vec::new();
-        for b in &t.batches {
-            index.extend(table::index_from_batch(b, &index_ds.name()).map_err(|e| e.to_string())?);
+        for p in 0..index_ds.num_parts() {
+            let t = index_ds.read_part(p).map_err(|e| e.to_string())?;
+            for b in &t.batches {
+                index.extend(table::index_from_batch(b, &index_ds.name(), p as u32).map_err(|e| e.to_string())?);
+            }
         }
         let mut by_id = HashMap::with_capacity(index.len());
         for (i, e) in index.iter().enumerate() {

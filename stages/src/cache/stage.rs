@@ -6,7 +6,7 @@
 //! and view named; nothing is stored silently.
 
 use pipeline::dataset::Table;
-use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
 use rayon::prelude::*;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -37,7 +37,9 @@ pub struct Quantize {
 
 impl TypedStage for Quantize {
     const KIND: &'static str = "quantize";
-    const VERSION: u32 = 1;
+    // 2: `index` no longer stores `part` (its own part is the part of `views`), so a part
+    // reused at another position is still right.
+    const VERSION: u32 = 2;
     const DOC: &'static str = "The training cache: per view, log-depth, pinhole-residual rays and confidence coded within 5e-4 x depth and 1/1022, the mask, the exact pose and queryable metadata; one row group per sample plus an index for random access.";
     const INPUTS: &'static [InputSlot] = &[
         InputSlot { name: "teacher", required: true, doc: "the teacher's views (`teacher`)" },
@@ -134,6 +136,12 @@ impl Stage for Quantize {
             )));
         }
         Ok(t.num_parts().max(1))
+    }
+    /// Part i codes teacher part i with filter part i, and nothing in it names its position.
+    fn part_inputs(&self, ctx: &StageContext, n: usize) -> StageResult<Option<Vec<PartInput>>> {
+        let (t, f) = (ctx.dataset("teacher")?, ctx.dataset("filter")?);
+        let h = |d: &pipeline::dataset::Dataset, i: usize| d.record.parts.get(i).map_or_else(String::new, |f| f.blake3.clone());
+        Ok(Some((0..n).map(|i| PartInput { digest: format!("{}:{}", h(t, i), h(f, i)), label: format!("teacher part {i}") }).collect()))
     }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         let (t, f) = (ctx.dataset("teacher")?, ctx.dataset("filter")?);

@@ -236,7 +236,6 @@ pub fn from_batch(b: &RecordBatch, what: &str) -> StageResult<Vec<CacheRow>> {
 pub fn index_schema() -> SchemaRef {
     Arc::new(Schema::new(vec![
         Field::new("sample_id", DataType::Utf8, false),
-        Field::new("part", DataType::UInt32, false),
         Field::new("row_group", DataType::UInt32, false),
         Field::new("views", DataType::UInt32, false),
         Field::new("bytes", DataType::UInt64, false),
@@ -247,6 +246,8 @@ pub fn index_schema() -> SchemaRef {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct IndexEntry {
     pub sample_id: String,
+    /// The part of `views` holding it: the part of `index` the entry sits in (not stored, so
+    /// a part reused at another position needs no rewrite).
     pub part: u32,
     pub row_group: u32,
     pub views: u32,
@@ -257,7 +258,6 @@ pub struct IndexEntry {
 pub fn index_batch(e: &[IndexEntry]) -> StageResult<RecordBatch> {
     let cols: Vec<ArrayRef> = vec![
         Arc::new(StringArray::from_iter_values(e.iter().map(|x| &x.sample_id))),
-        Arc::new(UInt32Array::from_iter_values(e.iter().map(|x| x.part))),
         Arc::new(UInt32Array::from_iter_values(e.iter().map(|x| x.row_group))),
         Arc::new(UInt32Array::from_iter_values(e.iter().map(|x| x.views))),
         Arc::new(UInt64Array::from_iter_values(e.iter().map(|x| x.bytes))),
@@ -265,12 +265,13 @@ pub fn index_batch(e: &[IndexEntry]) -> StageResult<RecordBatch> {
     RecordBatch::try_new(index_schema(), cols).map_err(err)
 }
 
-pub fn index_from_batch(b: &RecordBatch, what: &str) -> StageResult<Vec<IndexEntry>> {
+/// The entries of one batch of `index` part `part`.
+pub fn index_from_batch(b: &RecordBatch, what: &str, part: u32) -> StageResult<Vec<IndexEntry>> {
     let sid = col::<StringArray>(b, "sample_id", what)?;
     let u = |n: &str| col::<UInt32Array>(b, n, what);
-    let (part, rg, views) = (u("part")?, u("row_group")?, u("views")?);
+    let (rg, views) = (u("row_group")?, u("views")?);
     let bytes = col::<UInt64Array>(b, "bytes", what)?;
     Ok((0..b.num_rows())
-        .map(|i| IndexEntry { sample_id: sid.value(i).into(), part: part.value(i), row_group: rg.value(i), views: views.value(i), bytes: bytes.value(i) })
+        .map(|i| IndexEntry { sample_id: sid.value(i).into(), part, row_group: rg.value(i), views: views.value(i), bytes: bytes.value(i) })
         .collect())
 }

@@ -1,7 +1,7 @@
 //! The `synthetic` stage itself (params, parts, artifacts).
 
 use bytes::Bytes;
-use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -53,9 +53,14 @@ pub struct SyntheticParams {
     /// wide baselines). Default `[room, object]`.
     #[serde(default = "d_kinds")]
     pub kinds: Vec<SceneKind>,
-    /// The last this-many scenes get split `test`, the others `train`. Default 1.
+    /// The last this-many scenes get split `test`, the others `train`. Default 1. Adding
+    /// scenes moves the test split; a growing corpus wants `test_every`.
     #[serde(default = "d_test")]
     pub test_scenes: usize,
+    /// Instead of `test_scenes`: every k-th scene (indices k-1, 2k-1, ...) is `test`, so
+    /// adding scenes never changes an existing scene's split (nor its part). Default: unset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub test_every: Option<usize>,
     /// Dataset name in the manifest. Default `synthetic`.
     #[serde(default = "d_dataset")]
     pub dataset: String,
@@ -83,6 +88,9 @@ impl TypedStage for Synthetic {
         if p.kinds.is_empty() {
             return bad("kinds", "name at least one scene kind");
         }
+        if p.test_every == Some(0) {
+            return bad("test_every", "must be at least 1");
+        }
         Ok(Synthetic { p })
     }
 }
@@ -93,6 +101,13 @@ pub fn npy_f32(shape: (usize, usize), data: &[f32]) -> Vec<u8> {
 }
 
 impl Synthetic {
+    fn split(&self, i: usize) -> &'static str {
+        let test = match self.p.test_every {
+            Some(k) => (i + 1) % k == 0,
+            None => i + self.p.test_scenes >= self.p.scenes,
+        };
+        if test { "test" } else { "train" }
+    }
     fn scene_name(&self, i: usize) -> String {
         let kind = self.p.kinds[i % self.p.kinds.len()];
         format!("{}{i:03}", match kind { SceneKind::Room => "room", SceneKind::Object => "object" })
@@ -106,12 +121,20 @@ impl Stage for Synthetic {
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(self.p.scenes)
     }
+    /// Scene i depends on its index (name, kind, seed) and its split only; the scene count
+    /// decides which parts exist (and, with `test_scenes`, the splits, which are in the key).
+    fn part_inputs(&self, _ctx: &StageContext, n: usize) -> StageResult<Option<Vec<PartInput>>> {
+        Ok(Some((0..n).map(|i| PartInput { digest: format!("{i}:{}:{}", self.scene_name(i), self.split(i)), label: format!("scene {}", self.scene_name(i)) }).collect()))
+    }
+    fn plan_only_params(&self) -> &'static [&'static str] {
+        &["scenes", "test_scenes", "test_every"]
+    }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         let kind = self.p.kinds[part % self.p.kinds.len()];
         let name = self.scene_name(part);
         let seed = derive_seed(ctx.seed.unwrap_or(0), "synthetic", part as u64);
         let sc = scene::generate(kind, seed, self.p.frames, self.p.width, self.p.height);
-        let split = if part + self.p.test_scenes >= self.p.scenes { "test" } else { "train" };
+        let split = self.split(part);
         let mut out = PartOutput::default();
         let mut rows = Vec::with_capacity(sc.cameras.len());
         let mut csv = String::from("image,scene,dataset,split,frame,width,height,fx,fy,cx,cy,depth,pose\n");
@@ -125,13 +148,8 @@ impl Stage for Synthetic {
                 depth_key.clone(),
                 Bytes::from(npy_f32((frame.height as usize, frame.width as usize), &frame.depth)),
             ));
-            let full = |k: &str| -> String {
-                let key = format!("{}/{k}", ctx.stage);
-                match ctx.store.local_path(&key) {
-                    Some(p) => p.display().to_string(),
-                    None => ctx.store.display(&key),
-                }
-            };
+            // Relative to the workdir, so a copied or moved workdir reads its own files.
+            let full = |k: &str| pipeline::filehash::table_path(&format!("{}/{k}", ctx.stage));
             let k = &cam.intrinsics;
             let r = cam.cam_to_world.rotation.to_rotation_matrix();
             let t = cam.cam_to_world.translation.vector;

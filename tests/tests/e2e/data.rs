@@ -121,6 +121,25 @@ fn samples_do_not_depend_on_which_other_scenes_are_selected() {
     let pos: Vec<u64> = v[0]["positions"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap()).collect();
     assert_eq!(pos.len(), 3);
     assert!(pos[1] == pos[0] + 1 && pos[2] == pos[1] + 1, "temporal views are consecutive: {pos:?}");
+
+    // Three passes over `mid` (12 frames, N = 3): 3 x 4 samples, the first 4 as with one pass.
+    let with = |w: &str| ingest_recipe("check_files: false").replace("{views: 3, max_samples: 2}", w);
+    std::fs::write(&r, with("{views: 3, max_samples: 100, where: \"scene = 'mid'\"}")).unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    let one: serde_json::Value = serde_json::from_str(&q(&[])).unwrap();
+    assert_eq!(one.as_array().unwrap().len(), 4, "floor(12 / 3) with one pass");
+    std::fs::write(&r, with("{views: 3, max_samples: 100, passes: 3, where: \"scene = 'mid'\"}")).unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    let three: serde_json::Value = serde_json::from_str(&q(&[])).unwrap();
+    let three = three.as_array().unwrap();
+    assert_eq!(three.len(), 12, "3 passes of floor(12 / 3)");
+    assert_eq!(&three[..4], one.as_array().unwrap().as_slice(), "further passes append, the first samples unchanged");
+    let distinct: std::collections::BTreeSet<String> = three.iter().map(|v| v["positions"].to_string()).collect();
+    assert!(distinct.len() >= 8, "the extra passes are new draws, not copies: {distinct:?}");
+    // `passes_split` names another split (the CSV's rows are `train`): one pass.
+    std::fs::write(&r, with("{views: 3, max_samples: 100, passes: 3, passes_split: test, where: \"scene = 'mid'\"}")).unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    assert_eq!(serde_json::from_str::<serde_json::Value>(&q(&[])).unwrap(), one);
 }
 
 /// The demo recipe's data stages at a small size (debug builds render slowly).
@@ -156,6 +175,9 @@ fn demo_recipe_synthetic_to_samples() {
     let paths = q("SELECT image, depth FROM ingest");
     for line in paths.lines().skip(1) {
         let (img, depth) = line.split_once(',').unwrap();
+        // Files of the workdir are named relative to it.
+        assert!(!img.starts_with('/') && !depth.starts_with('/'), "{line}");
+        let (img, depth) = (work.join(img), work.join(depth));
         let png = std::fs::read(img).unwrap();
         assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
         let npy = std::fs::read(depth).unwrap();

@@ -8,6 +8,7 @@ mod cache;
 mod cli;
 mod colmap;
 mod data;
+mod incremental;
 mod infer;
 mod model;
 mod recipes;

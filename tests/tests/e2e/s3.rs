@@ -293,15 +293,13 @@ fn s3_sharded_teacher_then_commit_equals_a_local_unsharded_run() {
     assert!(local.iter().any(|v| v.local_points.iter().any(|p| p[2] > 0.0)), "real depth in the labels");
     eprintln!("teacher: {parts} parts over 3 shards on S3; {} views compared with the local run", local.len());
     let bits32 = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-    let local_root = store.url().to_string();
     for (s, l) in sharded.iter().zip(&local) {
         let at = format!("sample `{}` view {}", l.sample_id, l.view);
         assert_eq!((&s.sample_id, s.view, s.frame, &s.scene, &s.split, &s.strategy, &s.model), (&l.sample_id, l.view, l.frame, &l.scene, &l.split, &l.strategy, &l.model), "{at}");
         assert_eq!((s.width, s.height, s.image_width, s.image_height), (l.width, l.height, l.image_width, l.image_height), "{at}");
-        // The images live under each workdir: the same file relative to it.
-        let rel_s = s.image.strip_prefix(s3_work).unwrap_or_else(|| panic!("{at}: `{}` is not on S3", s.image));
-        let rel_l = l.image.strip_prefix(&local_root).unwrap_or_else(|| panic!("{at}: `{}` is not under `{local_root}`", l.image));
-        assert_eq!(rel_s, rel_l, "{at}");
+        // The images live under each workdir, named relative to it: the same name in both.
+        assert!(!s.image.contains("://") && !s.image.starts_with('/'), "{at}: `{}` is workdir-relative", s.image);
+        assert_eq!(s.image, l.image, "{at}");
         let flat = |v: &ott3r_stages::views::TeacherView| v.local_points.iter().flatten().copied().collect::<Vec<f32>>();
         assert!(bits32(&flat(s)) == bits32(&flat(l)), "{at}: local points differ");
         assert!(bits32(&s.conf) == bits32(&l.conf), "{at}: confidences differ");
