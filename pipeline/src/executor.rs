@@ -63,6 +63,8 @@ pub enum State {
     Fresh,
     Stale { reasons: Vec<String> },
     Partial { done: usize, of: usize },
+    /// Not committed, but the stage holds resumable state of its own (`train` checkpoints).
+    Resumes { note: String },
     Missing,
     /// An upstream stage is not fresh; this one is decided after it runs.
     Pending { upstream: String },
@@ -73,7 +75,7 @@ impl State {
         match self {
             State::Fresh => "fresh",
             State::Stale { .. } => "stale",
-            State::Partial { .. } => "partial",
+            State::Partial { .. } | State::Resumes { .. } => "partial",
             State::Missing => "missing",
             State::Pending { .. } => "pending",
         }
@@ -83,6 +85,7 @@ impl State {
             State::Fresh => String::new(),
             State::Stale { reasons } => reasons.join("; "),
             State::Partial { done, of } => format!("{done} of {of} parts committed"),
+            State::Resumes { note } => note.clone(),
             State::Missing => "never run".into(),
             State::Pending { upstream } => format!("upstream `{upstream}` is not fresh"),
         }
@@ -147,6 +150,9 @@ pub struct Engine<'p, 'r> {
     pub plan: &'p Plan<'r>,
     pub store: Store,
     pub progress: Progress,
+    /// Part keys planned while deciding a stage's state, by stage and fingerprint: the run
+    /// that follows uses them instead of hashing every named file a second time.
+    planned: std::sync::Mutex<HashMap<String, (String, KeyedParts)>>,
 }
 
 /// The key plan of a stage that declares part inputs.
@@ -243,7 +249,7 @@ impl<'p, 'r> Engine<'p, 'r> {
         let store = Store::open(&plan.recipe.workdir)?;
         // Relative paths in tables resolve against this workdir; its stat cache is read.
         crate::filehash::set_workdir(&store);
-        Ok(Engine { plan, store, progress })
+        Ok(Engine { plan, store, progress, planned: Default::default() })
     }
 
     fn hash_file(&self, p: &std::path::Path) -> std::io::Result<String> {
@@ -359,7 +365,10 @@ impl<'p, 'r> Engine<'p, 'r> {
         let ctx = self.context(&st.name, &fp, &inputs, false);
         let keyed = self.keyed_parts(st, &ctx, &comps).map_err(|e| e.to_string());
         match &keyed {
-            Ok(Some(k)) => comps.parts = Some(hash_str(&k.keys.join("\n"))),
+            Ok(Some(k)) => {
+                comps.parts = Some(hash_str(&k.keys.join("\n")));
+                self.planned.lock().expect("planned keys").insert(st.name.clone(), (comps.fingerprint(), k.clone()));
+            }
             Ok(None) => {}
             Err(e) => comps.parts = Some(hash_str(&format!("unplannable: {e}"))),
         }
@@ -402,6 +411,9 @@ impl<'p, 'r> Engine<'p, 'r> {
             if reasons.is_empty() {
                 reasons.push("fingerprint changed".into());
             }
+            if let Some(note) = st.stage.resume_note(&self.store, &st.name, &fp) {
+                reasons.push(note);
+            }
             return Ok((State::Stale { reasons }, commit, Some(comps)));
         }
         // No commit: count parts already recorded under this fingerprint.
@@ -409,6 +421,9 @@ impl<'p, 'r> Engine<'p, 'r> {
         let done: Vec<&PartRecord> = records.values().filter(|r| r.fingerprint == fp).collect();
         if let Some(r) = done.first() {
             return Ok((State::Partial { done: done.len(), of: r.n_parts }, None, Some(comps)));
+        }
+        if let Some(note) = st.stage.resume_note(&self.store, &st.name, &fp) {
+            return Ok((State::Resumes { note }, None, Some(comps)));
         }
         Ok((State::Missing, None, Some(comps)))
     }
@@ -594,7 +609,11 @@ impl<'p, 'r> Engine<'p, 'r> {
         let inputs = self.stage_inputs(st, usable);
         let ctx = self.context(name, &fp, &inputs, opts.force);
         let n_parts = guard(name, None, || st.stage.plan(&ctx))?;
-        let keyed = self.keyed_parts(st, &ctx, &comps)?;
+        let known = self.planned.lock().expect("planned keys").remove(name).filter(|(f, k)| *f == fp && k.keys.len() == n_parts);
+        let keyed = match known {
+            Some((_, k)) => Some(k),
+            None => self.keyed_parts(st, &ctx, &comps)?,
+        };
         let listed: HashMap<String, ObjectInfo> =
             self.store.list(name)?.into_iter().map(|o| (o.key.clone(), o)).collect();
         let earlier = if opts.force { BTreeMap::new() } else { all_records(&self.store, name)? };

@@ -74,7 +74,22 @@ impl Lock {
                     }
                 }
             }
-            let Some(other) = read_lock(store, &key)? else { continue };
+            let other = match store.get(&key)? {
+                None => continue, // released between our attempt and this read
+                Some(b) => match serde_json::from_slice::<LockInfo>(&b) {
+                    Ok(o) => o,
+                    // Nobody can tell whether the writer of an unreadable lock is alive:
+                    // say what is wrong and how to clear it, never remove it silently.
+                    Err(e) => {
+                        let what = if b.iter().all(|c| c.is_ascii_whitespace()) { "empty".to_string() } else { format!("not a lock record ({} bytes: {e})", b.len()) };
+                        let path = store.local_path(&key).map(|p| p.display().to_string()).unwrap_or_else(|| store.display(&key));
+                        return Err(Error::Locked(format!(
+                            "the lock file `{path}` is {what}, so whether a run holds it is unknown; if no ott3r run uses workdir `{}`, delete it (`rm {path}`) and rerun",
+                            store.url()
+                        )));
+                    }
+                },
+            };
             if other.host == me.host && !pid_alive(other.pid) {
                 tracing::warn!("removing stale lock `{}` left by pid {} (no longer running)", store.display(&key), other.pid);
                 store.delete(&key)?;

@@ -251,6 +251,11 @@ pub trait Stage: Send + Sync {
     fn part_inputs(&self, _ctx: &StageContext, _n_parts: usize) -> StageResult<Option<Vec<PartInput>>> {
         Ok(None)
     }
+    /// Resumable state the stage keeps of its own for the run with `fingerprint` (the `train`
+    /// stage's checkpoints), for `status`: `Some("resumes at step 300")`.
+    fn resume_note(&self, _store: &Store, _stage: &str, _fingerprint: &str) -> Option<String> {
+        None
+    }
     /// Params that decide only how many parts there are or how the work is split, never what
     /// a part with given inputs produces (`synthetic.scenes`): left out of part keys, so
     /// changing them reuses the parts that stay.

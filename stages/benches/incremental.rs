@@ -4,8 +4,8 @@
 //! folder, then a rerun with nothing changed. Reports each run's time and the teacher parts
 //! computed and reused against the first run (the baseline, in the same process).
 //!
-//! Every row names its own depth file (hard links to one 8x6 `.npy`, so the disk holds one
-//! copy but every path is a separate `stat` and a separate stat-cache entry).
+//! Every row names its own depth file (hard links to one 8x6 `.npy` per scene, so the disk
+//! holds one copy per scene but every path is a separate `stat` and stat-cache entry).
 //!
 //!     cargo bench -p ott3r --bench incremental
 
@@ -29,9 +29,12 @@ fn write_csv(path: &Path, depth_dir: &Path, master: &Path, dataset: &str, rows: 
         let len = LENGTHS[scene % LENGTHS.len()].min(rows - n);
         let dir = depth_dir.join(format!("{dataset}-s{scene:05}"));
         std::fs::create_dir_all(&dir).unwrap();
+        // One copy per scene (a file takes at most 65,000 links on ext4).
+        let scene_master = dir.join("master.npy");
+        std::fs::copy(master, &scene_master).unwrap();
         for fr in 0..len {
             let d = dir.join(format!("{fr:05}.npy"));
-            std::fs::hard_link(master, &d).unwrap();
+            std::fs::hard_link(&scene_master, &d).unwrap();
             writeln!(
                 f,
                 "/data/{dataset}/s{scene:05}/{fr:05}.jpg,s{scene:05},{dataset},train,{fr},8,6,6.0,6.0,3.5,2.5,{},1 0 0 0 0 1 0 0 0 0 1 {}",

@@ -17,7 +17,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use crate::manifest::{self, Intrinsics, ManifestRow, PoseC2W};
+use crate::manifest::{self, Intrinsics, ManifestRow};
 
 /// What to do with a bad row.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
@@ -130,7 +130,8 @@ fn canonical(col: &str) -> String {
     }
 }
 
-fn read_csv(path: &Path, display: &str, rows: &mut Vec<RawRow>, unknown: &mut Vec<String>) -> StageResult<()> {
+/// `need_dataset`: the file must have a `dataset` column (no `dataset` param to fill it).
+fn read_csv(path: &Path, display: &str, need_dataset: bool, rows: &mut Vec<RawRow>, unknown: &mut Vec<String>) -> StageResult<()> {
     let mut rdr = csv::ReaderBuilder::new()
         .flexible(true)
         .trim(csv::Trim::All)
@@ -142,8 +143,13 @@ fn read_csv(path: &Path, display: &str, rows: &mut Vec<RawRow>, unknown: &mut Ve
         .iter()
         .map(canonical)
         .collect();
-    if !headers.iter().any(|h| h == "image") {
-        return Err(StageError::new(format!("`{display}`: no `image` column (header: {})", headers.join(","))));
+    // A missing required column is the file's problem, said once (not once per row), in
+    // either `on_error` mode.
+    for (col, required) in [("image", true), ("scene", true), ("dataset", need_dataset)] {
+        if required && !headers.iter().any(|h| h == col) {
+            let hint = if col == "dataset" { " (add the column or set the `dataset` param)" } else { "" };
+            return Err(StageError::new(format!("`{display}`: no `{col}` column{hint} (header: {})", headers.join(","))));
+        }
     }
     for h in &headers {
         if !KNOWN.contains(&h.as_str()) && !unknown.contains(h) {
@@ -268,8 +274,9 @@ impl Ingest {
             intrinsics = Some(Intrinsics { fx: v[0], fy: v[4], cx: v[2], cy: v[5] });
         }
         if let Some(k) = &intrinsics {
-            if !(k.fx > 0.0 && k.fy > 0.0 && k.cx.is_finite() && k.cy.is_finite()) {
-                return Err("intrinsics: `fx` and `fy` must be positive and `cx`, `cy` finite".into());
+            // `inf > 0` holds: finiteness first.
+            if !(k.fx.is_finite() && k.fy.is_finite() && k.fx > 0.0 && k.fy > 0.0 && k.cx.is_finite() && k.cy.is_finite()) {
+                return Err(format!("intrinsics: `fx` and `fy` must be finite and positive and `cx`, `cy` finite (fx {}, fy {}, cx {}, cy {})", k.fx, k.fy, k.cx, k.cy));
             }
         }
         let pose = match get("pose") {
@@ -279,12 +286,22 @@ impl Ingest {
                 if v.iter().any(|x| !x.is_finite()) {
                     return Err("column `pose`: not finite".into());
                 }
-                let mut p: PoseC2W = [0.0; 12];
                 match v.len() {
-                    12 | 16 => p.copy_from_slice(&v[..12]),
+                    12 => {}
+                    16 => {
+                        if let Some(m) = crate::adapters::common::bottom_row_problem(&v[12..16]) {
+                            return Err(format!("column `pose`: {m}"));
+                        }
+                    }
                     n => return Err(format!("column `pose`: expected 12 (3x4) or 16 (4x4) numbers, got {n}")),
                 }
-                Some(p)
+                // A camera-to-world pose is rigid: a rotation within the dataset adapters'
+                // tolerance, taken to the nearest rotation as they do.
+                let r: crate::adapters::common::Mat3 = std::array::from_fn(|i| std::array::from_fn(|j| v[4 * i + j]));
+                if let Some(m) = crate::adapters::common::rotation_problem(&r, crate::adapters::common::ROTATION_TOLERANCE) {
+                    return Err(format!("column `pose`: {m}"));
+                }
+                Some(crate::adapters::common::pose(&r, &[v[3], v[7], v[11]]))
             }
         };
         Ok(ManifestRow {
@@ -378,19 +395,20 @@ impl Stage for Ingest {
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
         let mut raw = Vec::new();
         let mut unknown = Vec::new();
+        let need_dataset = self.p.dataset.is_none();
         match ctx.inputs.get("manifest") {
             Some(Input::Path(p)) if p.is_dir() => {
                 for f in csvs_in(p)? {
-                    read_csv(&f, &f.display().to_string(), &mut raw, &mut unknown)?;
+                    read_csv(&f, &f.display().to_string(), need_dataset, &mut raw, &mut unknown)?;
                 }
             }
-            Some(Input::Path(p)) => read_csv(p, &p.display().to_string(), &mut raw, &mut unknown)?,
+            Some(Input::Path(p)) => read_csv(p, &p.display().to_string(), need_dataset, &mut raw, &mut unknown)?,
             Some(Input::Dataset(d)) => dataset_rows(&d.read_all()?, &d.name(), &mut raw)?,
             None => return Err(StageError::new("input `manifest` is not connected")),
         }
         for a in &self.p.also {
             let p = ctx.resolve(a);
-            read_csv(&p, a, &mut raw, &mut unknown)?;
+            read_csv(&p, a, need_dataset, &mut raw, &mut unknown)?;
         }
         if !unknown.is_empty() {
             tracing::warn!("ingest `{}`: ignoring unknown columns {}", ctx.stage, unknown.iter().map(|c| format!("`{c}`")).collect::<Vec<_>>().join(", "));
@@ -443,6 +461,17 @@ impl Stage for Ingest {
                 msg.push_str(&format!("\n  ... and {} more", rejected.len() - 20));
             }
             return Err(StageError::new(msg));
+        }
+        if !rejected.is_empty() {
+            let first: Vec<String> = rejected.iter().take(3).map(|r| format!("{}:{}: {}", r.source, r.line, r.reason)).collect();
+            tracing::warn!(
+                "ingest `{}`: rejected {} of {} rows (`on_error: skip`; all in `{}.rejected`), e.g. {}",
+                ctx.stage,
+                rejected.len(),
+                raw.len(),
+                ctx.stage,
+                first.join("; ")
+            );
         }
         // Frames without a `frame` column take their order of appearance in the scene.
         let mut next: HashMap<(&str, &str), u32> = HashMap::new();

@@ -331,6 +331,12 @@ impl Stage for Train {
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(1)
     }
+    fn resume_note(&self, store: &pipeline::store::Store, stage: &str, fingerprint: &str) -> Option<String> {
+        let root = store.local_path(&format!("{stage}/_work/checkpoints/{}", &fingerprint[..16.min(fingerprint.len())]))?;
+        let latest = std::fs::read_to_string(root.join("LATEST")).ok()?;
+        let step: u64 = latest.trim().strip_prefix("step-")?.parse().ok()?;
+        Some(format!("resumes at step {step} of {} (checkpoint `{}`)", self.p.steps, root.join(latest.trim()).display()))
+    }
     /// The images it decodes are named by the cache: their content is an input too.
     fn part_inputs(&self, ctx: &StageContext, _n: usize) -> StageResult<Option<Vec<pipeline::stage::PartInput>>> {
         let images = crate::filedeps::image_column(ctx, "cache", "image")?;

@@ -186,6 +186,10 @@ pub fn last_line(text: &str) -> u64 {
 
 pub type Mat3 = [[f64; 3]; 3];
 
+/// Orthonormality tolerance of poses in a manifest CSV (printed by whatever wrote it, often to
+/// 6-8 digits): it catches a wrong column (scaled, transposed, garbled), not the tracking.
+pub const ROTATION_TOLERANCE: f64 = 1e-3;
+
 /// Largest entry of |R Rᵀ - I|.
 pub fn orthonormal_error(r: &Mat3) -> f64 {
     let mut worst: f64 = 0.0;

@@ -319,3 +319,42 @@ fn seven_scenes_jpeg_layout_trains_at_a_resolution_and_bad_frames_are_named() {
     let e = fail(&["run", "r.yaml", "--set", "teacher.resolution=null"]);
     assert!(e.contains("32x24") && e.contains("not a multiple of the student's 14-pixel patch") && e.contains("give the teacher a `resolution`"), "{e}");
 }
+
+#[test]
+fn ingest_rejects_non_finite_and_non_rigid_rows_and_names_a_missing_column_once() {
+    let (d, r) = recipe_dir(&ingest_recipe(""));
+    write_images(d.path(), &["imgs/a.png", "imgs/b.png", "imgs/c.png", "imgs/e.png"]);
+    let id = "1 0 0 0 0 1 0 0 0 0 1 0";
+    let csv = format!(
+        "image,scene,dataset,fx,fy,cx,cy,pose\nimgs/a.png,s1,d,inf,30,32,24,{id}\nimgs/b.png,s1,d,30,30,32,24,2 0 0 0 0 2 0 0 0 0 2 0\nimgs/c.png,s1,d,30,30,32,24,{id}\nimgs/e.png,s1,d,30,30,32,24,1 0 0 0 0 1 0 0 0 0 1 0 0 0 1 1\n"
+    );
+    std::fs::write(d.path().join("m.csv"), &csv).unwrap();
+    let o = ott3r(d.path(), &["run", "r.yaml"]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o).replace(&format!("{}/", d.path().display()), "");
+    for want in [
+        "m.csv:2: intrinsics: `fx` and `fy` must be finite and positive",
+        "m.csv:3: column `pose`: the rotation is not orthonormal",
+        "m.csv:5: column `pose`: the last row must be `0 0 0 1`",
+    ] {
+        assert!(err.contains(want), "missing `{want}` in:\n{err}");
+    }
+    // Under `skip` the rest goes in, with a warning that says how many rows were rejected.
+    let o = ott3r(d.path(), &["run", "r.yaml", "--set", "ingest.on_error=skip"]);
+    let err = stderr(&o).replace(&format!("{}/", d.path().display()), "");
+    assert!(o.status.success() && err.contains("rejected 3 of 4 rows") && err.contains("m.csv:2: intrinsics"), "{err}");
+    let q = ok(ott3r(d.path(), &["query", "r.yaml", "--set", "ingest.on_error=skip", "SELECT image, fx FROM ingest", "--format", "csv"]));
+    assert_eq!(q.lines().count(), 2, "only c.png: {q}");
+    // A missing required column is one error for the file, in both modes, and nothing
+    // committed is lost.
+    std::fs::write(d.path().join("m.csv"), "image,dataset\nimgs/a.png,d\nimgs/b.png,d\n").unwrap();
+    for mode in ["fail", "skip"] {
+        let o = ott3r(d.path(), &["run", "r.yaml", "--set", &format!("ingest.on_error={mode}")]);
+        assert_eq!(o.status.code(), Some(2), "{mode}");
+        let err = stderr(&o);
+        assert!(err.contains("m.csv`: no `scene` column (header: image,dataset)") && err.matches("scene").count() == 1, "{mode}: {err}");
+    }
+    let q = ok(ott3r(d.path(), &["query", "r.yaml", "--set", "ingest.on_error=skip", "SELECT count(*) AS n FROM ingest", "--format", "csv"]));
+    assert_eq!(q, "n\n1\n", "the committed manifest is still there");
+    drop(r);
+}

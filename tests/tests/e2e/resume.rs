@@ -84,6 +84,23 @@ fn killed_run_resumes_redoing_only_the_part_in_flight() {
 }
 
 #[test]
+fn an_unreadable_lock_file_is_named_with_how_to_clear_it() {
+    let (d, _) = recipe_dir(&slow_recipe("work", 1));
+    let lock = d.path().join("work/_locks/run");
+    std::fs::create_dir_all(lock.parent().unwrap()).unwrap();
+    for (body, what) in [(&b""[..], "is empty"), (&b"\x00garbage{"[..], "is not a lock record")] {
+        std::fs::write(&lock, body).unwrap();
+        let o = ott3r_env(d.path(), &["run", "r.yaml"], &[("OTT3R_TEST_LOG", "/dev/null")]);
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(&format!("the lock file `{}` {what}", lock.display())) && err.contains(&format!("delete it (`rm {}`)", lock.display())), "{err}");
+        assert!(lock.exists(), "never removed silently");
+    }
+    std::fs::remove_file(&lock).unwrap();
+    ok(ott3r_env(d.path(), &["run", "r.yaml"], &[("OTT3R_TEST_LOG", "/dev/null")]));
+}
+
+#[test]
 fn a_second_concurrent_run_refuses() {
     let (d, _) = recipe_dir(&slow_recipe("work", 12));
     let log = d.path().join("log.txt");

@@ -52,6 +52,9 @@ fn train_logs_every_step_writes_the_student_and_resumes_exactly() {
     std::fs::remove_dir_all(t.join("log")).unwrap();
     let ckpts = std::fs::read_dir(t.join("_work/checkpoints")).unwrap().count();
     assert_eq!(ckpts, 1, "one fingerprint folder");
+    let st = ok(run(d.path(), &args(&work, &["status"])));
+    let line = st.lines().find(|l| l.starts_with("train ")).unwrap();
+    assert!(line.contains("partial") && line.contains("resumes at step 3 of 6"), "status names the checkpoint, not `never run`: {line}");
     let o = run(d.path(), &args(&work, &["run"]));
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("resuming at step 3"), "{}", stderr(&o));
