@@ -310,6 +310,34 @@ impl Train {
     }
 }
 
+/// Checkpoint folders of one configuration to try, newest first: the one `LATEST` names, then
+/// every `step-N` by step. Folders of interrupted writes (`step-N.tmp`) are removed; a
+/// `step-N.old` is left for the checkpoint loader (the only copy between its two renames).
+fn checkpoint_candidates(root: &std::path::Path, stage: &str) -> Vec<String> {
+    let mut steps: Vec<(u64, String)> = Vec::new();
+    for e in std::fs::read_dir(root).into_iter().flatten().flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name.ends_with(".tmp") && e.path().is_dir() {
+            match std::fs::remove_dir_all(e.path()) {
+                Ok(()) => tracing::info!("train `{stage}`: removed `{}`, left by an interrupted checkpoint write", e.path().display()),
+                Err(err) => tracing::warn!("train `{stage}`: cannot remove `{}`: {err}", e.path().display()),
+            }
+            continue;
+        }
+        if let Some(n) = name.strip_prefix("step-").and_then(|n| n.parse::<u64>().ok()) {
+            steps.push((n, name));
+        }
+    }
+    steps.sort();
+    let mut out: Vec<String> = std::fs::read_to_string(root.join("LATEST")).ok().map(|s| s.trim().to_string()).into_iter().collect();
+    for (_, name) in steps.into_iter().rev() {
+        if !out.contains(&name) {
+            out.push(name);
+        }
+    }
+    out
+}
+
 /// `views` distinct view indices of a sample with `total` views, in random order.
 fn pick_views(rng: &mut Rng, total: usize, views: usize) -> Vec<usize> {
     let mut idx: Vec<usize> = (0..total).collect();
@@ -383,14 +411,28 @@ impl Stage for Train {
             std::fs::remove_dir_all(&local_root).map_err(|e| err(format!("--force: removing the checkpoints `{}`: {e}", local_root.display())))?;
             tracing::info!("train `{}`: forced, starting from step 0 (checkpoints removed)", ctx.stage);
         }
-        // Resume from the newest checkpoint of this exact configuration.
-        let latest = std::fs::read_to_string(local_root.join("LATEST")).ok().map(|s| s.trim().to_string());
-        let mut trainer = match &latest {
-            Some(name) => {
-                let t = Trainer::load_checkpoint(&self.model, cfg.clone(), &local_root.join(name)).map_err(|e| err(format!("checkpoint `{name}`: {e}")))?;
-                tracing::info!("train `{}`: resuming at step {} from `{}`", ctx.stage, t.steps_done(), local_root.join(name).display());
-                t
+        // Resume from the newest checkpoint of this exact configuration that loads: a
+        // truncated or corrupt one (a full disk, a bad sector) is skipped with a warning, and
+        // leftovers of failed writes are removed.
+        let mut latest: Option<String> = None;
+        let mut resumed: Option<Trainer> = None;
+        for name in checkpoint_candidates(&local_root, ctx.stage) {
+            let dir = local_root.join(&name);
+            let loaded = Trainer::load_checkpoint(&self.model, cfg.clone(), &dir).map_err(|e| e.to_string()).and_then(|t| {
+                std::fs::read(dir.join("log.json")).map_err(|e| format!("no log: {e}")).map(|_| t)
+            });
+            match loaded {
+                Ok(t) => {
+                    tracing::info!("train `{}`: resuming at step {} from `{}`", ctx.stage, t.steps_done(), dir.display());
+                    latest = Some(name);
+                    resumed = Some(t);
+                    break;
+                }
+                Err(e) => tracing::warn!("train `{}`: checkpoint `{}` is unusable ({e}); trying the one before it", ctx.stage, dir.display()),
             }
+        }
+        let mut trainer = match resumed {
+            Some(t) => t,
             None => match &self.p.encoder_init {
                 None => Trainer::new(&self.model, cfg.clone(), derive_seed(seed, "train-init", 0)),
                 Some(f) => {

@@ -109,3 +109,35 @@ fn train_logs_every_step_writes_the_student_and_resumes_exactly() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("unknown device `tpu`"), "{}", stderr(&o));
 }
+
+#[test]
+fn a_corrupt_latest_checkpoint_falls_back_to_the_one_before_it() {
+    let d = tempfile::tempdir().unwrap();
+    let work = d.path().join("work");
+    let with = |extra: &[&str]| {
+        let mut a = args(&work, extra);
+        a.extend(["--set".to_string(), "train.checkpoint_every=2".to_string()]);
+        a
+    };
+    ok(run(d.path(), &with(&["run"])));
+    let log_sql = "SELECT step, lr, total, grad_norm, val_total FROM train ORDER BY step";
+    let first = ok(run(d.path(), &with(&["query", log_sql, "--format", "csv"])));
+    // A crash after the step-4 checkpoint, whose weights file was then truncated, and a
+    // leftover of a failed write.
+    let t = work.join("train");
+    std::fs::remove_file(t.join("_stage.json")).unwrap();
+    std::fs::remove_dir_all(t.join("_parts")).unwrap();
+    std::fs::remove_dir_all(t.join("log")).unwrap();
+    let root = std::fs::read_dir(t.join("_work/checkpoints")).unwrap().next().unwrap().unwrap().path();
+    assert_eq!(std::fs::read_to_string(root.join("LATEST")).unwrap().trim(), "step-00000004");
+    let w = root.join("step-00000004/weights.safetensors");
+    let len = std::fs::metadata(&w).unwrap().len();
+    std::fs::OpenOptions::new().write(true).open(&w).unwrap().set_len(len / 2).unwrap();
+    std::fs::create_dir_all(root.join("step-00000006.tmp")).unwrap();
+    let o = run(d.path(), &with(&["run"]));
+    let err = stderr(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("step-00000004` is unusable") && err.contains("resuming at step 2"), "{err}");
+    assert!(!root.join("step-00000006.tmp").exists(), "the failed write's folder is removed");
+    assert_eq!(ok(run(d.path(), &with(&["query", log_sql, "--format", "csv"]))), first, "resumed from step 2, the same log");
+}
