@@ -248,11 +248,65 @@ stages:
     ))
 }
 
+/// The smallest image side infer accepts: below it there is not one 14-pixel patch's worth of
+/// detail per side after any resize worth the name.
+pub const MIN_SIDE: u32 = 32;
+
+/// Refuses images too small to mean anything (by name), and warns once, naming them, about
+/// images whose aspect ratio differs from the first's: every view is stretched to one model
+/// resolution, so those come out distorted.
+pub fn check_sizes(images: &[PathBuf]) -> Result<()> {
+    let mut sizes = Vec::with_capacity(images.len());
+    let mut small = Vec::new();
+    for p in images {
+        let (w, h) = crate::imageio::image_size(&p.to_string_lossy()).map_err(Error::Usage)?;
+        if w.min(h) < MIN_SIDE {
+            small.push(format!("`{}` ({w}x{h})", p.display()));
+        }
+        sizes.push((w, h));
+    }
+    if !small.is_empty() {
+        return Err(Error::Usage(format!("{} image(s) below {MIN_SIDE} pixels on a side: {}", small.len(), small.join(", "))));
+    }
+    let Some(&(w0, h0)) = sizes.first() else { return Ok(()) };
+    let ratio = |w: u32, h: u32| w as f64 / h as f64;
+    let odd: Vec<String> = images
+        .iter()
+        .zip(&sizes)
+        .filter(|(_, &(w, h))| (ratio(w, h) / ratio(w0, h0) - 1.0).abs() > 0.01)
+        .map(|(p, &(w, h))| format!("`{}` ({w}x{h})", p.display()))
+        .collect();
+    if !odd.is_empty() {
+        let shown: Vec<&str> = odd.iter().take(5).map(String::as_str).collect();
+        tracing::warn!(
+            "infer: {} of {} images have another aspect ratio than the first (`{}`, {w0}x{h0}) and are stretched to the model's resolution: {}{}",
+            odd.len(),
+            images.len(),
+            images[0].display(),
+            shown.join(", "),
+            if odd.len() > 5 { format!(" and {} more", odd.len() - 5) } else { String::new() }
+        );
+    }
+    Ok(())
+}
+
 /// Runs infer; returns the files written into `OUT` (relative names).
 pub fn run(a: &InferArgs, registry: &Registry, progress: Progress) -> Result<Vec<String>> {
     let images = collect_images(&a.inputs, a.every)?;
+    check_sizes(&images)?;
     let recipe = recipe_text(a)?;
     let state = a.out.join(".ott3r");
+    // OUT is infer's: refuse a folder that holds files an earlier infer did not write.
+    if a.out.is_dir() && !state.is_dir() {
+        let foreign: Vec<String> = std::fs::read_dir(&a.out).map_err(|e| Error::Io(format!("`{}`: {e}", a.out.display())))?.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+        if !foreign.is_empty() {
+            return Err(Error::Usage(format!(
+                "`{}` is not empty and holds no earlier infer results ({}): infer replaces what it wrote there, so give it an empty or new folder",
+                a.out.display(),
+                foreign.iter().take(5).map(|f| format!("`{f}`")).collect::<Vec<_>>().join(", ")
+            )));
+        }
+    }
     std::fs::create_dir_all(&state).map_err(|e| Error::Io(format!("cannot create `{}`: {e}", state.display())))?;
     let mut csv = csv::Writer::from_writer(Vec::new());
     let io = |e: csv::Error| Error::Io(e.to_string());
@@ -275,7 +329,51 @@ pub fn run(a: &InferArgs, registry: &Registry, progress: Progress) -> Result<Vec
     let mut written = Vec::new();
     copy_tree(&folder, &a.out, &folder, &mut written)?;
     written.sort();
+    remove_stale(&a.out, &state, &written)?;
     Ok(written)
+}
+
+/// Removes what an earlier infer wrote into `out` that this one did not (the depth maps of
+/// frames that are gone): the files listed in `.ott3r/written.txt`, and, for results of
+/// versions that kept no list, any file under the folders this run wrote into. Then records
+/// this run's list.
+fn remove_stale(out: &Path, state: &Path, written: &[String]) -> Result<()> {
+    let list = state.join("written.txt");
+    let now: std::collections::BTreeSet<&str> = written.iter().map(String::as_str).collect();
+    let mut before: Vec<String> = std::fs::read_to_string(&list).map(|t| t.lines().map(str::to_string).collect()).unwrap_or_default();
+    let dirs: std::collections::BTreeSet<&str> = written.iter().filter_map(|w| w.split_once('/').map(|(d, _)| d)).collect();
+    for d in dirs {
+        let mut found = Vec::new();
+        let sub = out.join(d);
+        if sub.is_dir() {
+            copy_listing(&sub, out, &mut found);
+        }
+        before.extend(found);
+    }
+    let mut removed = 0;
+    for f in before.iter().filter(|f| !now.contains(f.as_str())) {
+        let p = out.join(f);
+        if p.is_file() {
+            std::fs::remove_file(&p).map_err(|e| Error::Io(format!("cannot remove the stale `{}`: {e}", p.display())))?;
+            removed += 1;
+        }
+    }
+    if removed > 0 {
+        tracing::info!("infer: removed {removed} file(s) of an earlier infer that this one did not write");
+    }
+    write_if_changed(&list, (written.join("\n") + "\n").as_bytes())
+}
+
+/// Every file under `dir`, named relative to `root`.
+fn copy_listing(dir: &Path, root: &Path, out: &mut Vec<String>) {
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            copy_listing(&p, root, out);
+        } else if let Ok(rel) = p.strip_prefix(root) {
+            out.push(rel.to_string_lossy().into_owned());
+        }
+    }
 }
 
 fn write_if_changed(p: &Path, bytes: &[u8]) -> Result<()> {

@@ -349,3 +349,47 @@ stages:
     let v = ok(ott3r(d.path(), &[&["status", "r.yaml", "--verify"][..], &set[..]].concat()));
     assert!(v.lines().skip(1).all(|l| l.contains("fresh")), "{v}");
 }
+
+#[test]
+fn infer_replaces_its_own_results_names_stretched_images_and_refuses_tiny_ones() {
+    let d = tempfile::tempdir().unwrap();
+    let imgs = d.path().join("frames");
+    frames(&imgs, 6);
+    let out = d.path().join("out");
+    let infer = |extra: &[&str]| {
+        let mut a = vec!["infer", imgs.to_str().unwrap(), "-o", out.to_str().unwrap(), "--model", "student", "--preset", "tiny", "--resolution", "70x42", "--chunk", "4", "--overlap", "2", "--conf", "0", "--edge", "none"];
+        a.extend_from_slice(extra);
+        ott3r(d.path(), &a)
+    };
+    let files = |dir: &Path| -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        v.sort();
+        v
+    };
+    ok(infer(&[]));
+    let six = files(&out.join("depth"));
+    // The same folder again with every second frame: no depth map of the old frames stays.
+    ok(infer(&["--every", "2"]));
+    let three = files(&out.join("depth"));
+    assert!(three.len() * 2 == six.len() && three.iter().all(|f| six.contains(f)), "{six:?} -> {three:?}");
+    for sub in ["confidence"] {
+        assert_eq!(files(&out.join(sub)).len(), 3, "{sub}: {:?}", files(&out.join(sub)));
+    }
+    // A folder infer did not write is refused, and left alone.
+    let other = d.path().join("mine");
+    std::fs::create_dir_all(&other).unwrap();
+    std::fs::write(other.join("notes.txt"), "keep").unwrap();
+    let o = ott3r(d.path(), &["infer", imgs.to_str().unwrap(), "-o", other.to_str().unwrap(), "--model", "student", "--preset", "tiny", "--resolution", "70x42"]);
+    assert!(!o.status.success() && stderr(&o).contains("is not empty and holds no earlier infer results (`notes.txt`)"), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(other.join("notes.txt")).unwrap(), "keep");
+    // A portrait frame among landscape ones: one warning naming it.
+    let px = vec![128u8; 42 * 70 * 3];
+    std::fs::write(imgs.join("f7.png"), encode_png(42, 70, PngPixels::Rgb8(&px)).unwrap()).unwrap();
+    let o = infer(&[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("1 of 7 images have another aspect ratio") && stderr(&o).contains("f7.png` (42x70)"), "{}", stderr(&o));
+    // A 1x1 image is refused by name.
+    std::fs::write(imgs.join("f8.png"), encode_png(1, 1, PngPixels::Rgb8(&[0, 0, 0])).unwrap()).unwrap();
+    let o = infer(&[]);
+    assert!(!o.status.success() && stderr(&o).contains("below 32 pixels on a side") && stderr(&o).contains("f8.png` (1x1)"), "{}", stderr(&o));
+}
