@@ -30,11 +30,30 @@ pub enum OnError {
     Skip,
 }
 
+/// How far `ingest` checks the files rows name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(untagged)]
+pub enum CheckFiles {
+    /// `true`: each image exists and its size is read from the header (no decode); `false`:
+    /// no file is opened (the CSV gives `width` and `height`).
+    Header(bool),
+    /// `decode`: each image is decoded once, so a truncated file with a valid header is a
+    /// rejected row here rather than a failure of the stage that decodes it.
+    Mode(CheckMode),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum CheckMode {
+    Decode,
+}
+
+fn checks() -> CheckFiles {
+    CheckFiles::Header(true)
+}
+
 fn default_split() -> String {
     "train".into()
-}
-fn yes() -> bool {
-    true
 }
 
 /// Params of `ingest`.
@@ -44,10 +63,12 @@ pub struct IngestParams {
     /// `fail` (default) or `skip` bad rows into `rejected`.
     #[serde(default)]
     pub on_error: OnError,
-    /// Check that each image exists and read its size from the file header (no decode).
-    /// With `false`, the CSV must give `width` and `height` and no file is opened. Default true.
-    #[serde(default = "yes")]
-    pub check_files: bool,
+    /// `true`: check that each image exists and read its size from the file header (no
+    /// decode). `decode`: decode every image once (catches truncated files with a valid
+    /// header). `false`: the CSV must give `width` and `height` and no file is opened. Default
+    /// true.
+    #[serde(default = "checks")]
+    pub check_files: CheckFiles,
     /// Dataset name for CSVs without a `dataset` column. Default: the column is required.
     #[serde(default)]
     pub dataset: Option<String>,
@@ -325,13 +346,18 @@ impl Ingest {
     fn check_files(&self, rows: &mut [ManifestRow]) -> Vec<Option<String>> {
         rows.par_iter_mut()
             .map(|r| {
-                if !self.p.check_files {
+                if self.p.check_files == CheckFiles::Header(false) {
                     if r.width == 0 || r.height == 0 {
                         return Some("`width` and `height` are required when `check_files: false`".into());
                     }
                     return None;
                 }
-                match crate::imageio::image_size(&r.image) {
+                let size = if self.p.check_files == CheckFiles::Mode(CheckMode::Decode) {
+                    crate::imageio::decode_rgb(&r.image).map(|i| (i.width, i.height))
+                } else {
+                    crate::imageio::image_size(&r.image)
+                };
+                match size {
                     Ok((w, h)) => {
                         if (r.width != 0 && r.width != w) || (r.height != 0 && r.height != h) {
                             return Some(format!(

@@ -67,6 +67,11 @@ pub struct TeacherParams {
     /// The model: `ground_truth`. Default `ground_truth`.
     #[serde(default)]
     pub model: Model,
+    /// `fail` (default): a view whose image or depth map cannot be read fails the stage,
+    /// naming the file. `skip`: its sample is left out and listed in the `rejected` output
+    /// with the reason; the other samples are labelled.
+    #[serde(default)]
+    pub on_error: crate::ingest::OnError,
     /// Samples per part (the unit of resume and sharding). Default 8.
     #[serde(default = "d_spp")]
     pub samples_per_part: usize,
@@ -307,7 +312,10 @@ impl Teacher {
 
 impl Stage for Teacher {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new("views", "one row per (sample, view): local points, confidence logits, pose (schemas/teacher.md)")]
+        vec![
+            OutputDecl::new("views", "one row per (sample, view): local points, confidence logits, pose (schemas/teacher.md)"),
+            OutputDecl::new("rejected", "samples left out under `on_error: skip`: `sample_id`, `reason` (the file and what is wrong with it)"),
+        ]
     }
     fn external_files(&self) -> Vec<ExternalFile> {
         let f = |label: &str, p: &Option<String>| p.as_ref().map(|p| ExternalFile { label: label.into(), path: p.clone(), optional: false });
@@ -350,37 +358,60 @@ impl Stage for Teacher {
         let picked: Vec<SampleRow> = groups.get(part).map(|(_, g)| g.iter().map(|&i| all[i].clone()).collect()).unwrap_or_default();
         let chunk = &picked[..];
         let bar = ctx.bar(chunk.iter().map(|s| s.images.len() as u64).sum(), "views");
+        let skip = self.p.on_error == crate::ingest::OnError::Skip;
         if matches!(self.p.model, Model::Pi3 | Model::Student) {
             let net = self.network(ctx)?;
-            let views = crate::teacher_pi3::run(&net, self.p.model.as_str(), chunk, &self.resolution, self.p.batch_size, &|n| bar.inc(n)).map_err(StageError::new)?;
+            let (views, rejected) = crate::teacher_pi3::run(&net, self.p.model.as_str(), chunk, &self.resolution, self.p.batch_size, skip, &|n| bar.inc(n)).map_err(StageError::new)?;
             bar.finish_and_clear();
-            let mut out = PartOutput::default();
-            out.summary = json!({"samples": chunk.len(), "views": views.len()});
-            out.tables.insert("views".into(), views::to_table(&views)?);
-            return Ok(out);
+            return output(ctx, chunk.len(), views, rejected);
         }
         let by_image = self.manifest(ctx)?;
         let gt_size = self.p.resolution.is_some().then_some(&self.resolution);
-        let per_sample: Vec<Vec<TeacherView>> = chunk
+        let per_sample: Vec<Result<Vec<TeacherView>, String>> = chunk
             .par_iter()
             .map(|s| {
                 let v = ground_truth_sample(s, &by_image, gt_size);
                 bar.inc(s.images.len() as u64);
                 v
             })
-            .collect::<Result<_, String>>()
-            .map_err(StageError::new)?;
+            .collect();
         bar.finish_and_clear();
-        let views: Vec<TeacherView> = per_sample.into_iter().flatten().collect();
-        let mut out = PartOutput::default();
-        out.summary = json!({"samples": chunk.len(), "views": views.len()});
-        out.tables.insert("views".into(), views::to_table(&views)?);
-        Ok(out)
+        let mut views: Vec<TeacherView> = Vec::new();
+        let mut rejected = Vec::new();
+        for (s, r) in chunk.iter().zip(per_sample) {
+            match r {
+                Ok(v) => views.extend(v),
+                Err(e) if skip => rejected.push((s.sample_id.clone(), e)),
+                Err(e) => return Err(StageError::new(e)),
+            }
+        }
+        output(ctx, chunk.len(), views, rejected)
     }
     fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
         let sum = |k: &str| parts.iter().map(|p| p[k].as_u64().unwrap_or(0)).sum::<u64>();
-        Ok((Vec::new(), json!({"model": self.p.model.as_str(), "samples": sum("samples"), "views": sum("views")})))
+        Ok((Vec::new(), json!({"model": self.p.model.as_str(), "samples": sum("samples"), "views": sum("views"), "rejected": sum("rejected")})))
     }
+}
+
+/// A part's tables: the views, and the samples left out under `on_error: skip` (said once per
+/// part in the log, with the first reason).
+fn output(ctx: &StageContext, samples: usize, views: Vec<TeacherView>, rejected: Vec<(String, String)>) -> StageResult<PartOutput> {
+    use arrow::array::{RecordBatch, StringArray};
+    use arrow::datatypes::{DataType, Field, Schema};
+    if let Some((id, why)) = rejected.first() {
+        tracing::warn!("teacher `{}`: left out {} of {samples} samples (`on_error: skip`; all in `{}.rejected`), e.g. `{id}`: {why}", ctx.stage, rejected.len(), ctx.stage);
+    }
+    let schema = Arc::new(Schema::new(vec![Field::new("sample_id", DataType::Utf8, false), Field::new("reason", DataType::Utf8, false)]));
+    let b = RecordBatch::try_new(
+        schema,
+        vec![Arc::new(StringArray::from_iter_values(rejected.iter().map(|r| r.0.as_str()))), Arc::new(StringArray::from_iter_values(rejected.iter().map(|r| r.1.as_str())))],
+    )
+    .map_err(|e| StageError::new(e.to_string()))?;
+    let mut out = PartOutput::default();
+    out.summary = json!({"samples": samples, "views": views.len(), "rejected": rejected.len()});
+    out.tables.insert("views".into(), views::to_table(&views)?);
+    out.tables.insert("rejected".into(), pipeline::dataset::Table::from_batch(b));
+    Ok(out)
 }
 
 /// A student network for a stage: from `checkpoint` (a `student.safetensors` with its JSON

@@ -65,21 +65,43 @@ fn prepare(s: &SampleRow, res: &Resolution) -> Result<Prepared, String> {
 
 /// Runs pi3 over `samples`, `batch` samples per forward pass (samples of one batch must share
 /// view count and size; a batch is split where they do not). `done(views)` reports progress.
-pub fn run(model: &Pi3, model_name: &str, samples: &[SampleRow], res: &Resolution, batch: usize, done: &(dyn Fn(u64) + Sync)) -> Result<Vec<TeacherView>, String> {
+/// A sample whose images cannot be read fails the run, or with `skip` is left out and
+/// returned with the reason as `(sample_id, reason)`.
+pub fn run(model: &Pi3, model_name: &str, samples: &[SampleRow], res: &Resolution, batch: usize, skip: bool, done: &(dyn Fn(u64) + Sync)) -> Result<(Vec<TeacherView>, Vec<(String, String)>), String> {
     let mut out = Vec::new();
+    let mut rejected = Vec::new();
     let mut i = 0;
     while i < samples.len() {
-        let first = prepare(&samples[i], res)?;
+        let first = match prepare(&samples[i], res) {
+            Ok(p) => p,
+            Err(e) if skip => {
+                done(samples[i].images.len() as u64);
+                rejected.push((samples[i].sample_id.clone(), e));
+                i += 1;
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
         let mut group = vec![(i, first)];
-        while group.len() < batch && i + group.len() < samples.len() {
-            let j = i + group.len();
-            let p = prepare(&samples[j], res)?;
+        let mut j = i + 1;
+        while group.len() < batch && j < samples.len() {
+            let p = match prepare(&samples[j], res) {
+                Ok(p) => p,
+                Err(e) if skip => {
+                    done(samples[j].images.len() as u64);
+                    rejected.push((samples[j].sample_id.clone(), e));
+                    j += 1;
+                    continue;
+                }
+                Err(e) => return Err(e),
+            };
             let g0 = &group[0].1;
             if (p.width, p.height, p.sources.len()) != (g0.width, g0.height, g0.sources.len()) {
                 // A different shape starts the next batch.
                 break;
             }
             group.push((j, p));
+            j += 1;
         }
         let (n, w, h) = (group[0].1.sources.len(), group[0].1.width as usize, group[0].1.height as usize);
         let imgs: Vec<f32> = group.iter().flat_map(|(_, p)| p.imgs.iter().copied()).collect();
@@ -114,7 +136,7 @@ pub fn run(model: &Pi3, model_name: &str, samples: &[SampleRow], res: &Resolutio
             }
             done(n as u64);
         }
-        i += group.len();
+        i = j;
     }
-    Ok(out)
+    Ok((out, rejected))
 }

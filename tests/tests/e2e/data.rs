@@ -358,3 +358,41 @@ fn ingest_rejects_non_finite_and_non_rigid_rows_and_names_a_missing_column_once(
     assert_eq!(q, "n\n1\n", "the committed manifest is still there");
     drop(r);
 }
+
+#[test]
+fn a_truncated_image_is_rejected_by_the_teacher_under_skip_and_by_a_decoding_ingest() {
+    use ott3r_stages::imageio::{encode_png, PngPixels};
+    let d = tempfile::tempdir().unwrap();
+    std::fs::create_dir_all(d.path().join("imgs")).unwrap();
+    for k in 0..6u8 {
+        let px: Vec<u8> = (0..56 * 42 * 3).map(|i| (i as u8).wrapping_mul(k + 1)).collect();
+        std::fs::write(d.path().join(format!("imgs/{k}.png")), encode_png(56, 42, PngPixels::Rgb8(&px)).unwrap()).unwrap();
+    }
+    // A valid header, then nothing: ingest's header check passes it.
+    let cut = std::fs::read(d.path().join("imgs/4.png")).unwrap();
+    std::fs::write(d.path().join("imgs/4.png"), &cut[..cut.len() / 3]).unwrap();
+    let csv: String = std::iter::once("image,scene,dataset\n".to_string()).chain((0..6).map(|k| format!("imgs/{k}.png,s,d\n"))).collect();
+    std::fs::write(d.path().join("m.csv"), csv).unwrap();
+    let recipe = |ingest: &str, teacher: &str| {
+        format!("name: t\nworkdir: work\nseed: 1\nstages:\n  ingest:\n    kind: ingest\n    inputs: {{manifest: ./m.csv}}\n    with: {{{ingest}}}\n  sample:\n    kind: sample\n    inputs: {{manifest: ingest}}\n    with: {{views: 2, strategy: temporal, max_samples: 3}}\n  teacher:\n    kind: teacher\n    inputs: {{samples: sample}}\n    with: {{model: student, preset: tiny, resolution: 56x42, {teacher}}}\n")
+    };
+    let r = d.path().join("r.yaml");
+    std::fs::write(&r, recipe("", "on_error: fail")).unwrap();
+    let o = ott3r(d.path(), &["run", "r.yaml"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("stage `teacher`") && stderr(&o).contains("imgs/4.png"), "the teacher fails naming the file: {}", stderr(&o));
+    std::fs::write(&r, recipe("", "on_error: skip")).unwrap();
+    let o = ott3r(d.path(), &["run", "r.yaml"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("left out 1 of"), "{}", stderr(&o));
+    let q = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT sample_id, reason FROM \"teacher.rejected\"", "--format", "csv"]));
+    assert!(q.lines().count() == 2 && q.contains("imgs/4.png"), "one sample left out, the file named: {q}");
+    let views = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT count(*) AS n FROM teacher", "--format", "csv"]));
+    assert_eq!(views, "n\n4\n", "the other two samples are labelled");
+    // `check_files: decode`: ingest itself names the row.
+    std::fs::write(&r, recipe("check_files: decode", "on_error: fail")).unwrap();
+    let o = ott3r(d.path(), &["run", "r.yaml"]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o).replace(&format!("{}/", d.path().display()), "");
+    assert!(err.contains("stage `ingest`") && err.contains("m.csv:6:") && err.contains("imgs/4.png"), "{err}");
+}
