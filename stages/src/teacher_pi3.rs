@@ -70,30 +70,30 @@ fn prepare(s: &SampleRow, res: &Resolution) -> Result<Prepared, String> {
 pub fn run(model: &Pi3, model_name: &str, samples: &[SampleRow], res: &Resolution, batch: usize, skip: bool, done: &(dyn Fn(u64) + Sync)) -> Result<(Vec<TeacherView>, Vec<(String, String)>), String> {
     let mut out = Vec::new();
     let mut rejected = Vec::new();
+    // Sample k prepared, or (with `skip`) recorded as left out.
+    let attempt = |k: usize, rejected: &mut Vec<(String, String)>| -> Result<Option<Prepared>, String> {
+        match prepare(&samples[k], res) {
+            Ok(p) => Ok(Some(p)),
+            Err(e) if skip => {
+                done(samples[k].images.len() as u64);
+                rejected.push((samples[k].sample_id.clone(), e));
+                Ok(None)
+            }
+            Err(e) => Err(e),
+        }
+    };
     let mut i = 0;
     while i < samples.len() {
-        let first = match prepare(&samples[i], res) {
-            Ok(p) => p,
-            Err(e) if skip => {
-                done(samples[i].images.len() as u64);
-                rejected.push((samples[i].sample_id.clone(), e));
-                i += 1;
-                continue;
-            }
-            Err(e) => return Err(e),
+        let Some(first) = attempt(i, &mut rejected)? else {
+            i += 1;
+            continue;
         };
         let mut group = vec![(i, first)];
         let mut j = i + 1;
         while group.len() < batch && j < samples.len() {
-            let p = match prepare(&samples[j], res) {
-                Ok(p) => p,
-                Err(e) if skip => {
-                    done(samples[j].images.len() as u64);
-                    rejected.push((samples[j].sample_id.clone(), e));
-                    j += 1;
-                    continue;
-                }
-                Err(e) => return Err(e),
+            let Some(p) = attempt(j, &mut rejected)? else {
+                j += 1;
+                continue;
             };
             let g0 = &group[0].1;
             if (p.width, p.height, p.sources.len()) != (g0.width, g0.height, g0.sources.len()) {
