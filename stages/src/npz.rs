@@ -95,14 +95,27 @@ pub fn write_npz(arrays: &[NpyArray], compress: bool) -> Result<Vec<u8>, String>
         central.extend_from_slice(&offset.to_le_bytes());
         central.extend_from_slice(name.as_bytes());
     }
-    let cd_offset = out.len() as u32;
+    let end = end_of_central_directory(arrays.len(), central.len(), out.len())?;
     out.extend_from_slice(&central);
+    out.extend_from_slice(&end);
+    Ok(out)
+}
+
+/// The end-of-central-directory record for `n` members whose directory of `cd_len` bytes
+/// starts at `cd_offset`. Plain zip holds 32-bit offsets and 16-bit counts: past those the
+/// archive needs zip64, which this writer does not do, so it says so instead of writing a
+/// truncated offset (an archive no reader can open).
+fn end_of_central_directory(n: usize, cd_len: usize, cd_offset: usize) -> Result<Vec<u8>, String> {
+    let (Ok(n16), Ok(len32), Ok(off32)) = (u16::try_from(n), u32::try_from(cd_len), u32::try_from(cd_offset)) else {
+        return Err(format!("the archive is over 4 GiB or 65,535 arrays ({n} arrays, central directory at byte {cd_offset}): zip64 is not supported"));
+    };
+    let mut out = Vec::with_capacity(22);
     out.extend_from_slice(&0x06054b50u32.to_le_bytes());
     out.extend_from_slice(&[0u8; 4]);
-    out.extend_from_slice(&(arrays.len() as u16).to_le_bytes());
-    out.extend_from_slice(&(arrays.len() as u16).to_le_bytes());
-    out.extend_from_slice(&(central.len() as u32).to_le_bytes());
-    out.extend_from_slice(&cd_offset.to_le_bytes());
+    out.extend_from_slice(&n16.to_le_bytes());
+    out.extend_from_slice(&n16.to_le_bytes());
+    out.extend_from_slice(&len32.to_le_bytes());
+    out.extend_from_slice(&off32.to_le_bytes());
     out.extend_from_slice(&0u16.to_le_bytes());
     Ok(out)
 }
@@ -179,5 +192,19 @@ mod tests {
         let mut z = write_npz(&a, true).unwrap();
         z[30 + "points.npy".len() + 5] ^= 0xff;
         assert!(read_npz(&z).is_err());
+    }
+}
+
+#[cfg(test)]
+mod zip_limits {
+    use super::*;
+
+    #[test]
+    fn an_archive_past_4_gib_is_refused_not_truncated() {
+        assert_eq!(end_of_central_directory(3, 150, 1000).unwrap().len(), 22);
+        let five_gib = 5usize << 30;
+        let e = end_of_central_directory(3, 150, five_gib).unwrap_err();
+        assert!(e.contains("over 4 GiB") && e.contains("zip64"), "{e}");
+        assert!(end_of_central_directory(70_000, 150, 1000).is_err());
     }
 }

@@ -474,15 +474,17 @@ mod tests {
             load("input.image0_uint8_HWC"),
             load("input.image1_uint8_HWC"),
         ];
-        let res = Resolution::Budget { pixels: 12_000 };
+        // The budget is the golden set's (`preprocess_resize_pixel_limit` in its manifest), the
+        // expected size the shape of its output.
+        let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(crate::metrics::golden_file("metrics/manifest.json")).unwrap()).unwrap();
+        let pixels = manifest["preprocess_resize_pixel_limit"].as_u64().expect("metrics/manifest.json: preprocess_resize_pixel_limit");
+        let res = Resolution::Budget { pixels };
         let (tw, th) = res.target_size(images[0].1, images[0].2).unwrap();
-        assert_eq!((tw, th), (126, 84), "target from the first image");
-
         let out_shape = st.shape("output.imgs").unwrap();
         assert_eq!(
             out_shape,
             vec![images.len(), 3, th as usize, tw as usize],
-            "output.imgs shape"
+            "target from the first image under the budget: output.imgs shape"
         );
         let want = st.f64s("output.imgs").unwrap();
         let plane = 3 * tw as usize * th as usize;

@@ -204,6 +204,44 @@ impl Stage for Export {
         // shares scenes out. Within a scene, samples stream through one at a time (`scene.rs`).
         Ok(self.scene_index(ctx)?.0.len().max(1))
     }
+    /// A scene's part reads the teacher parts holding its samples (teacher parts never span
+    /// scenes, so that is the scene's views), the matching mask parts, and its images (colours).
+    fn part_inputs(&self, ctx: &StageContext, _n: usize) -> StageResult<Option<Vec<pipeline::stage::PartInput>>> {
+        let index = self.scene_index(ctx)?;
+        let teacher = ctx.dataset("teacher")?;
+        let masks = if ctx.inputs.contains_key("masks") { Some(ctx.dataset("masks")?) } else { None };
+        let by_part = masks.filter(|m| m.num_parts() == teacher.num_parts());
+        let whole = match (masks, by_part) {
+            (Some(_), None) => Some(ctx.input_content("masks")?),
+            _ => None,
+        };
+        if index.0.is_empty() {
+            return Ok(Some(vec![pipeline::stage::PartInput { digest: "no views".into(), label: "no views".into() }]));
+        }
+        Ok(Some(
+            index
+                .0
+                .iter()
+                .map(|sc| {
+                    let label = format!("scene {}/{}", sc.dataset, sc.scene);
+                    let mut d = pipeline::fingerprint::Digest::new();
+                    d.field("scene", &label);
+                    let parts: std::collections::BTreeSet<usize> = sc.samples.iter().flat_map(|(_, p)| p.iter().copied()).collect();
+                    for p in parts {
+                        d.field("teacher", teacher.record.parts.get(p).map_or("", |f| f.blake3.as_str()));
+                        if let Some(m) = by_part {
+                            d.field("masks", m.record.parts.get(p).map_or("", |f| f.blake3.as_str()));
+                        }
+                    }
+                    if let Some(w) = &whole {
+                        d.field("masks", w);
+                    }
+                    crate::filedeps::digest(&mut d, "image", sc.images.iter().map(|(p, _)| p.as_str()));
+                    pipeline::stage::PartInput { digest: d.finish(), label }
+                })
+                .collect(),
+        ))
+    }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         let teacher = ctx.dataset("teacher")?;
         let masks_ds = if ctx.inputs.contains_key("masks") { Some(ctx.dataset("masks")?) } else { None };

@@ -483,12 +483,8 @@ mod tests {
             // f32 reference: its own f32-vs-f64 gap bounds how far it can be from us, with
             // margin for one extra rounding (f ~ 29, c ~ 15 in index units).
             assert!(d32 <= ref_gap + 1e-6, "{name}: vs f32 {d32:e}");
-            // Sanity of the synthetic camera (f = 28.8, centre (W-1)/2, (H-1)/2).
-            if !ndc {
-                assert!(
-                    (got[0] - 28.8).abs() < 0.5 && (got[2] - (w as f64 - 1.0) / 2.0).abs() < 0.5
-                );
-            }
+            // Whatever camera the golden set holds: a real one (positive, finite focal).
+            assert!(got.chunks_exact(9).all(|k| k[0].is_finite() && k[0] > 0.0 && k[4].is_finite() && k[4] > 0.0), "{name}: {got:?}");
         }
     }
 

@@ -355,11 +355,14 @@ mod tests {
         let pred = points(&um.f64s("input.pred_pts").unwrap());
         let gt = points(&um.f64s("input.gt_pts").unwrap());
         let valid = um.bools("input.valid_mask").unwrap();
-        let chain = reconstruction_metrics(&pred, &gt, &valid, 0.1).unwrap();
+        // The chain's ICP step is the one `eval/icp` records: its threshold and iteration count.
+        let icp = SafeTensors::open(golden_file("eval/icp.safetensors")).unwrap();
+        let threshold = icp.scalar("input.threshold").unwrap();
+        let chain = reconstruction_metrics(&pred, &gt, &valid, threshold).unwrap();
         let rel = worst_rel(&rm, "output.", &chain.metrics);
         eprintln!("chain from point maps (float64): largest relative metric difference {rel:e}");
         assert!(rel <= 1e-5, "{rel:e}");
-        assert_eq!(chain.icp.num_iterations, 3);
+        assert_eq!(chain.icp.num_iterations as i64, icp.i64s("output.num_iterations").unwrap()[0]);
     }
 
     #[test]
