@@ -172,3 +172,19 @@ fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
         }
     }
 }
+
+#[test]
+fn export_writes_only_an_added_scene() {
+    let recipe = |scenes: usize| {
+        format!("name: grow-export\nworkdir: work\nseed: 9\nstages:\n  synthetic:\n    kind: synthetic\n    with: {{scenes: {scenes}, frames: 10, width: 42, height: 28, test_every: 3}}\n  ingest: {{kind: ingest, inputs: {{manifest: synthetic.frames}}}}\n  sample: {{kind: sample, inputs: {{manifest: ingest}}, with: {{strategy: chunks, views: 6, overlap: 2}}}}\n  teacher: {{kind: teacher, inputs: {{samples: sample, manifest: ingest}}, with: {{samples_per_part: 2}}}}\n  filter: {{kind: filter, inputs: {{teacher: teacher}}}}\n  export: {{kind: export, inputs: {{teacher: teacher, masks: filter}}, with: {{align: chunks, preview_tiles: 1}}}}\n")
+    };
+    let (d, r) = recipe_dir(&recipe(2));
+    report(d.path(), &[]);
+    let ply = d.path().join("work/export/synthetic/room000/points.ply");
+    let before = std::fs::read(&ply).unwrap();
+    std::fs::write(&r, recipe(3)).unwrap();
+    let rep = report(d.path(), &[]);
+    assert_eq!(counts(&rep, "export"), Some((1, 2)), "only room002 is exported: {rep}");
+    assert_eq!(std::fs::read(&ply).unwrap(), before, "the reused scene's files are as they were");
+    assert!(d.path().join("work/export/synthetic/room002/points.ply").is_file());
+}
