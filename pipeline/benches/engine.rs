@@ -16,7 +16,9 @@ use pipeline::testkit;
 fn main() {
     let arg = std::env::args().skip(1).find(|a| !a.starts_with('-'));
     let tmp = tempfile::tempdir().unwrap();
-    let dir = arg.map(std::path::PathBuf::from).unwrap_or_else(|| tmp.path().to_path_buf());
+    let dir = arg
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| tmp.path().to_path_buf());
     std::fs::create_dir_all(&dir).unwrap();
     let recipe = dir.join("bench.yaml");
     std::fs::write(
@@ -29,7 +31,10 @@ fn main() {
 
     let p = load();
     let t = Instant::now();
-    let rep = Engine::new(&p, Progress::hidden()).unwrap().run(&RunOptions::default()).unwrap();
+    let rep = Engine::new(&p, Progress::hidden())
+        .unwrap()
+        .run(&RunOptions::default())
+        .unwrap();
     let first = t.elapsed().as_secs_f64();
     assert_eq!(rep.ran().len(), 2);
 
@@ -44,17 +49,26 @@ fn main() {
     };
     let noop = time(&|| {
         let p = load();
-        let r = Engine::new(&p, Progress::hidden()).unwrap().run(&RunOptions::default()).unwrap();
+        let r = Engine::new(&p, Progress::hidden())
+            .unwrap()
+            .run(&RunOptions::default())
+            .unwrap();
         assert!(r.ran().is_empty());
     });
     let status = time(&|| {
         let p = load();
-        let s = Engine::new(&p, Progress::hidden()).unwrap().status(false).unwrap();
+        let s = Engine::new(&p, Progress::hidden())
+            .unwrap()
+            .status(false)
+            .unwrap();
         assert_eq!(s.len(), 2);
     });
     let t = Instant::now();
     let p = load();
-    Engine::new(&p, Progress::hidden()).unwrap().status(true).unwrap();
+    Engine::new(&p, Progress::hidden())
+        .unwrap()
+        .status(true)
+        .unwrap();
     let verify = t.elapsed().as_secs_f64();
 
     let med = |mut v: Vec<f64>| {
@@ -63,11 +77,17 @@ fn main() {
     };
     let (noop, status) = (med(noop), med(status));
     let bytes: u64 = walk_size(&dir.join("work"));
-    println!("engine overhead, 2 stages, 1000 + 1000 parts, 667,000 rows, {:.1} MB on disk", bytes as f64 / 1e6);
+    println!(
+        "engine overhead, 2 stages, 1000 + 1000 parts, 667,000 rows, {:.1} MB on disk",
+        bytes as f64 / 1e6
+    );
     println!("  first run (does the work)      {first:8.3} s");
     println!("  no-op run (median of 7)        {noop:8.3} s");
     println!("  status (median of 7)           {status:8.3} s");
-    println!("  status --verify (re-hash all)  {verify:8.3} s   = {:.1}x the no-op run", verify / noop);
+    println!(
+        "  status --verify (re-hash all)  {verify:8.3} s   = {:.1}x the no-op run",
+        verify / noop
+    );
     println!("  no-op run / first run          {:8.4}", noop / first);
 }
 

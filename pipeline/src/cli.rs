@@ -18,7 +18,12 @@ use crate::stage::Registry;
 use crate::store::Store;
 
 #[derive(Parser)]
-#[command(name = "ott3r", bin_name = "ott3r", version, about = "OTT3R: dense 3D supervision from unposed images, as a resumable Parquet DAG")]
+#[command(
+    name = "ott3r",
+    bin_name = "ott3r",
+    version,
+    about = "OTT3R: dense 3D supervision from unposed images, as a resumable Parquet DAG"
+)]
 struct Cli<E: Subcommand> {
     /// Only warnings and errors on stderr.
     #[arg(short, long, global = true)]
@@ -128,9 +133,17 @@ enum Cmd<E: Subcommand> {
 pub enum NoExtra {}
 
 fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
-    let (i, n) = s.split_once('/').ok_or_else(|| format!("`{s}`: expected i/n, e.g. 0/4"))?;
-    let i: usize = i.trim().parse().map_err(|_| format!("`{s}`: `{i}` is not a number"))?;
-    let n: usize = n.trim().parse().map_err(|_| format!("`{s}`: `{n}` is not a number"))?;
+    let (i, n) = s
+        .split_once('/')
+        .ok_or_else(|| format!("`{s}`: expected i/n, e.g. 0/4"))?;
+    let i: usize = i
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}`: `{i}` is not a number"))?;
+    let n: usize = n
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}`: `{n}` is not a number"))?;
     if n == 0 || i >= n {
         return Err(format!("`{s}`: need 0 <= i < n"));
     }
@@ -142,10 +155,18 @@ fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
 fn print_see(plan: &Plan) -> Result<()> {
     let store = Store::open(&plan.recipe.workdir)?;
     for st in &plan.stages {
-        let Some(c) = crate::dataset::read_commit(&store, &st.name)? else { continue };
-        let Some(see) = c.summary.get("see").and_then(|v| v.as_array()) else { continue };
+        let Some(c) = crate::dataset::read_commit(&store, &st.name)? else {
+            continue;
+        };
+        let Some(see) = c.summary.get("see").and_then(|v| v.as_array()) else {
+            continue;
+        };
         for rel in see.iter().filter_map(|v| v.as_str()) {
-            println!("{}: {}", st.name, store.display(&format!("{}/{rel}", st.name)));
+            println!(
+                "{}: {}",
+                st.name,
+                store.display(&format!("{}/{rel}", st.name))
+            );
         }
     }
     Ok(())
@@ -163,7 +184,10 @@ pub fn main(registry: Registry) -> ExitCode {
 }
 
 /// Entry point with the binary's own subcommands `E` (e.g. `cache export`), run by `ext`.
-pub fn main_with<E: Subcommand>(registry: Registry, ext: impl FnOnce(E, &Registry, Progress) -> Result<()>) -> ExitCode {
+pub fn main_with<E: Subcommand>(
+    registry: Registry,
+    ext: impl FnOnce(E, &Registry, Progress) -> Result<()>,
+) -> ExitCode {
     let cli = match Cli::<E>::try_parse() {
         Ok(c) => c,
         Err(e) => {
@@ -189,12 +213,31 @@ pub fn main_with<E: Subcommand>(registry: Registry, ext: impl FnOnce(E, &Registr
 
 fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress) -> Result<()> {
     match cmd {
-        Cmd::Run { r, only, from, force, shard, dry_run, verify, json } => {
+        Cmd::Run {
+            r,
+            only,
+            from,
+            force,
+            shard,
+            dry_run,
+            verify,
+            json,
+        } => {
             let plan = load(&r, registry)?;
             let engine = Engine::new(&plan, progress)?;
-            let report = engine.run(&RunOptions { only, from, force, shard, dry_run, verify })?;
+            let report = engine.run(&RunOptions {
+                only,
+                from,
+                force,
+                shard,
+                dry_run,
+                verify,
+            })?;
             if json {
-                println!("{}", serde_json::to_string_pretty(&report).expect("report serializes"));
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&report).expect("report serializes")
+                );
             } else if !dry_run && shard.is_none() {
                 print_see(&plan)?;
             }
@@ -205,7 +248,10 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
             let engine = Engine::new(&plan, progress)?;
             let st = engine.status(verify)?;
             if json {
-                println!("{}", serde_json::to_string_pretty(&st).expect("status serializes"));
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&st).expect("status serializes")
+                );
                 return Ok(());
             }
             let w = st.iter().map(|s| s.stage.len()).max().unwrap_or(5).max(5);
@@ -214,11 +260,20 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
             for s in &st {
                 let mut detail = s.state.detail();
                 if s.state == State::Fresh {
-                    let rows: Vec<String> = s.rows.iter().map(|(o, n)| format!("{o}: {n} rows")).collect();
+                    let rows: Vec<String> = s
+                        .rows
+                        .iter()
+                        .map(|(o, n)| format!("{o}: {n} rows"))
+                        .collect();
                     let plural = if s.parts == 1 { "" } else { "s" };
                     detail = format!("{} part{plural}; {}", s.parts, rows.join(", "));
                 }
-                println!("{:w$}  {:wk$}  {:8}  {detail}", s.stage, s.kind, s.state.label());
+                println!(
+                    "{:w$}  {:wk$}  {:8}  {detail}",
+                    s.stage,
+                    s.kind,
+                    s.state.label()
+                );
             }
             Ok(())
         }
@@ -227,7 +282,12 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
             print!("{}", if dot { dag_dot(&plan) } else { dag_text(&plan) });
             Ok(())
         }
-        Cmd::Query { r, sql, format, out } => {
+        Cmd::Query {
+            r,
+            sql,
+            format,
+            out,
+        } => {
             let plan = load(&r, registry)?;
             let store = Store::open(&plan.recipe.workdir)?;
             let mut df = query::run_sql(&plan, &store, &sql)?;
@@ -270,7 +330,11 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
 
 fn clean(plan: &Plan, stages: &[String], dry_run: bool) -> Result<()> {
     let store = Store::open(&plan.recipe.workdir)?;
-    let _lock = if dry_run { None } else { Some(crate::lock::Lock::acquire(&store, None)?) };
+    let _lock = if dry_run {
+        None
+    } else {
+        Some(crate::lock::Lock::acquire(&store, None)?)
+    };
     let known: BTreeSet<&str> = plan.stages.iter().map(|s| s.name.as_str()).collect();
     let targets: Vec<String> = if stages.is_empty() {
         store
@@ -281,7 +345,14 @@ fn clean(plan: &Plan, stages: &[String], dry_run: bool) -> Result<()> {
     } else {
         for s in stages {
             if !known.contains(s.as_str()) {
-                return Err(Error::Usage(format!("unknown stage `{s}` (stages: {})", known.iter().map(|k| format!("`{k}`")).collect::<Vec<_>>().join(", "))));
+                return Err(Error::Usage(format!(
+                    "unknown stage `{s}` (stages: {})",
+                    known
+                        .iter()
+                        .map(|k| format!("`{k}`"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )));
             }
         }
         stages.to_vec()
@@ -302,13 +373,26 @@ fn clean(plan: &Plan, stages: &[String], dry_run: bool) -> Result<()> {
 
 /// Stages from their roots down; a stage with several parents is shown once, then referred to.
 pub fn dag_text(plan: &Plan) -> String {
-    let mut out = format!("{} ({} stages, workdir {})\n", plan.recipe.name, plan.stages.len(), plan.recipe.workdir);
+    let mut out = format!(
+        "{} ({} stages, workdir {})\n",
+        plan.recipe.name,
+        plan.stages.len(),
+        plan.recipe.workdir
+    );
     let children = |n: &str| -> Vec<&str> {
-        plan.stages.iter().filter(|s| s.upstream().contains(n)).map(|s| s.name.as_str()).collect()
+        plan.stages
+            .iter()
+            .filter(|s| s.upstream().contains(n))
+            .map(|s| s.name.as_str())
+            .collect()
     };
     let label = |n: &str| -> String {
         let st = plan.get(n).expect("stage");
-        let ins: Vec<String> = st.inputs.iter().map(|(slot, w)| format!("{slot} <- {}", w.describe())).collect();
+        let ins: Vec<String> = st
+            .inputs
+            .iter()
+            .map(|(slot, w)| format!("{slot} <- {}", w.describe()))
+            .collect();
         if ins.is_empty() {
             format!("{n} [{}]", st.kind.kind())
         } else {
@@ -325,32 +409,73 @@ pub fn dag_text(plan: &Plan) -> String {
         children: &dyn Fn(&str) -> Vec<String>,
         label: &dyn Fn(&str) -> String,
     ) {
-        let branch = if root { "" } else if last { "└── " } else { "├── " };
+        let branch = if root {
+            ""
+        } else if last {
+            "└── "
+        } else {
+            "├── "
+        };
         if !seen.insert(n.to_string()) {
             out.push_str(&format!("{prefix}{branch}{n} (shown above)\n"));
             return;
         }
         out.push_str(&format!("{prefix}{branch}{}\n", label(n)));
         let kids = children(n);
-        let next = if root { String::new() } else { format!("{prefix}{}", if last { "    " } else { "│   " }) };
+        let next = if root {
+            String::new()
+        } else {
+            format!("{prefix}{}", if last { "    " } else { "│   " })
+        };
         for (i, k) in kids.iter().enumerate() {
-            walk(k, &next, i + 1 == kids.len(), false, seen, out, children, label);
+            walk(
+                k,
+                &next,
+                i + 1 == kids.len(),
+                false,
+                seen,
+                out,
+                children,
+                label,
+            );
         }
     }
-    let owned_children = |n: &str| children(n).into_iter().map(str::to_string).collect::<Vec<_>>();
+    let owned_children = |n: &str| {
+        children(n)
+            .into_iter()
+            .map(str::to_string)
+            .collect::<Vec<_>>()
+    };
     let mut seen = BTreeSet::new();
     for st in &plan.stages {
         if st.upstream().is_empty() {
-            walk(&st.name, "", true, true, &mut seen, &mut out, &owned_children, &label);
+            walk(
+                &st.name,
+                "",
+                true,
+                true,
+                &mut seen,
+                &mut out,
+                &owned_children,
+                &label,
+            );
         }
     }
     out
 }
 
 pub fn dag_dot(plan: &Plan) -> String {
-    let mut s = format!("digraph \"{}\" {{\n  rankdir=LR;\n  node [shape=box];\n", plan.recipe.name);
+    let mut s = format!(
+        "digraph \"{}\" {{\n  rankdir=LR;\n  node [shape=box];\n",
+        plan.recipe.name
+    );
     for st in &plan.stages {
-        s.push_str(&format!("  \"{}\" [label=\"{}\\n[{}]\"];\n", st.name, st.name, st.kind.kind()));
+        s.push_str(&format!(
+            "  \"{}\" [label=\"{}\\n[{}]\"];\n",
+            st.name,
+            st.name,
+            st.kind.kind()
+        ));
         for (slot, w) in &st.inputs {
             match w {
                 Wire::Stage { stage, output } => {

@@ -29,8 +29,8 @@ use serde_json::Value;
 use crate::dataset::{decode_parquet, Table};
 use crate::fingerprint::hash_bytes;
 use crate::stage::{
-    ExternalFile, Input, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
-    TypedStage,
+    ExternalFile, Input, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext,
+    StageError, StageResult, TypedStage,
 };
 
 /// What the program leaves at `{output}`.
@@ -86,17 +86,26 @@ impl TypedStage for CommandStage {
     const KIND: &'static str = "command";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Runs an external program once per part; its Parquet, CSV or folder output becomes the stage's `out` dataset.";
-    const INPUTS: &'static [InputSlot] =
-        &[InputSlot { name: "*", required: false, doc: "any slot name; `{input.<slot>}` in argv is its local path" }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot {
+        name: "*",
+        required: false,
+        doc: "any slot name; `{input.<slot>}` in argv is its local path",
+    }];
     const USES_SEED: bool = true;
     type Params = CommandParams;
 
     fn new(p: CommandParams) -> Result<Self, ParamError> {
         if p.argv.is_empty() {
-            return Err(ParamError { path: vec!["argv".into()], msg: "must name a program".into() });
+            return Err(ParamError {
+                path: vec!["argv".into()],
+                msg: "must name a program".into(),
+            });
         }
         if p.parts == 0 {
-            return Err(ParamError { path: vec!["parts".into()], msg: "must be at least 1".into() });
+            return Err(ParamError {
+                path: vec!["parts".into()],
+                msg: "must be at least 1".into(),
+            });
         }
         Ok(CommandStage { p })
     }
@@ -105,7 +114,8 @@ impl TypedStage for CommandStage {
 fn temp_dir(stage: &str, part: usize) -> StageResult<PathBuf> {
     let d = std::env::temp_dir().join(format!("ott3r-{}-{stage}-{part}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).map_err(|e| StageError::new(format!("cannot create `{}`: {e}", d.display())))?;
+    std::fs::create_dir_all(&d)
+        .map_err(|e| StageError::new(format!("cannot create `{}`: {e}", d.display())))?;
     Ok(d)
 }
 
@@ -115,7 +125,12 @@ fn walk(root: &Path, d: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> {
         if e.file_type()?.is_dir() {
             walk(root, &e.path(), out)?;
         } else {
-            out.push(e.path().strip_prefix(root).unwrap_or(&e.path()).to_path_buf());
+            out.push(
+                e.path()
+                    .strip_prefix(root)
+                    .unwrap_or(&e.path())
+                    .to_path_buf(),
+            );
         }
     }
     Ok(())
@@ -138,8 +153,9 @@ impl CommandStage {
                                 let name = f.file_name().map(PathBuf::from).unwrap_or_default();
                                 // Symlinks keep big inputs where they are; the folder holds
                                 // only this dataset's committed parts.
-                                std::os::unix::fs::symlink(&f, dir.join(name))
-                                    .map_err(|e| StageError::new(format!("cannot link `{}`: {e}", f.display())))?;
+                                std::os::unix::fs::symlink(&f, dir.join(name)).map_err(|e| {
+                                    StageError::new(format!("cannot link `{}`: {e}", f.display()))
+                                })?;
                             }
                         }
                         None => {
@@ -160,7 +176,10 @@ impl CommandStage {
 
 impl Stage for CommandStage {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new("out", "what the program wrote (for `dir`: one row per file)")]
+        vec![OutputDecl::new(
+            "out",
+            "what the program wrote (for `dir`: one row per file)",
+        )]
     }
 
     fn external_files(&self) -> Vec<ExternalFile> {
@@ -168,12 +187,21 @@ impl Stage for CommandStage {
             .p
             .files
             .iter()
-            .map(|f| ExternalFile { label: f.clone(), path: f.clone(), optional: false })
+            .map(|f| ExternalFile {
+                label: f.clone(),
+                path: f.clone(),
+                optional: false,
+            })
             .collect();
         for a in self.p.argv.iter() {
-            let looks_like_path = (a.contains('/') || a.contains('.')) && !a.contains('{') && !a.starts_with('-');
+            let looks_like_path =
+                (a.contains('/') || a.contains('.')) && !a.contains('{') && !a.starts_with('-');
             if looks_like_path && !self.p.files.contains(a) {
-                v.push(ExternalFile { label: a.clone(), path: a.clone(), optional: true });
+                v.push(ExternalFile {
+                    label: a.clone(),
+                    path: a.clone(),
+                    optional: true,
+                });
             }
         }
         v
@@ -184,7 +212,12 @@ impl Stage for CommandStage {
             .p
             .env
             .iter()
-            .map(|k| (format!("env {k}"), std::env::var(k).map(Value::String).unwrap_or(Value::Null)))
+            .map(|k| {
+                (
+                    format!("env {k}"),
+                    std::env::var(k).map(Value::String).unwrap_or(Value::Null),
+                )
+            })
             .collect();
         Value::Object(env)
     }
@@ -202,7 +235,13 @@ impl Stage for CommandStage {
 }
 
 impl CommandStage {
-    fn run_in(&self, ctx: &StageContext, part: usize, n_parts: usize, tmp: &Path) -> StageResult<PartOutput> {
+    fn run_in(
+        &self,
+        ctx: &StageContext,
+        part: usize,
+        n_parts: usize,
+        tmp: &Path,
+    ) -> StageResult<PartOutput> {
         let inputs = self.input_paths(ctx, tmp)?;
         let output = match self.p.output {
             CommandOutput::Parquet => tmp.join("out.parquet"),
@@ -218,13 +257,18 @@ impl CommandStage {
             s = s.replace("{part}", &part.to_string());
             s = s.replace("{n_parts}", &n_parts.to_string());
             s = s.replace("{stage}", ctx.stage);
-            s = s.replace("{seed}", &ctx.seed.map(|v| v.to_string()).unwrap_or_default());
+            s = s.replace(
+                "{seed}",
+                &ctx.seed.map(|v| v.to_string()).unwrap_or_default(),
+            );
             for (slot, p) in &inputs {
                 if s.contains(&format!("{{input.{slot}:csv}}")) {
                     let csv = tmp.join(format!("input-{slot}.csv"));
                     if !csv.exists() {
                         let Some(Input::Dataset(d)) = ctx.inputs.get(slot) else {
-                            return Err(StageError::new(format!("argv `{a}`: `:csv` needs a stage's dataset in `{slot}`")));
+                            return Err(StageError::new(format!(
+                                "argv `{a}`: `:csv` needs a stage's dataset in `{slot}`"
+                            )));
                         };
                         write_csv(&d.read_all()?, &csv)?;
                     }
@@ -234,11 +278,18 @@ impl CommandStage {
             }
             if let Some(i) = s.find("{input.") {
                 let slot: String = s[i + 7..].chars().take_while(|c| *c != '}').collect();
-                return Err(StageError::new(format!("argv `{a}`: `{{input.{slot}}}` names no connected input")));
+                return Err(StageError::new(format!(
+                    "argv `{a}`: `{{input.{slot}}}` names no connected input"
+                )));
             }
             Ok(s)
         };
-        let argv: Vec<String> = self.p.argv.iter().map(|a| subst(a)).collect::<StageResult<_>>()?;
+        let argv: Vec<String> = self
+            .p
+            .argv
+            .iter()
+            .map(|a| subst(a))
+            .collect::<StageResult<_>>()?;
         // The child's stdout joins our stderr: our stdout carries data only.
         let stdout: Stdio = std::io::stderr()
             .as_fd_owned()
@@ -259,7 +310,10 @@ impl CommandStage {
             )));
         }
         if !output.exists() {
-            return Err(StageError::new(format!("`{}` exited 0 but wrote nothing at `{{output}}`", argv[0])));
+            return Err(StageError::new(format!(
+                "`{}` exited 0 but wrote nothing at `{{output}}`",
+                argv[0]
+            )));
         }
         let mut out = PartOutput::default();
         let table = match self.p.output {
@@ -274,7 +328,8 @@ impl CommandStage {
                 files.sort();
                 let (mut paths, mut sizes, mut hashes) = (Vec::new(), Vec::new(), Vec::new());
                 for f in files {
-                    let b = std::fs::read(output.join(&f)).map_err(|e| StageError::new(e.to_string()))?;
+                    let b = std::fs::read(output.join(&f))
+                        .map_err(|e| StageError::new(e.to_string()))?;
                     let rel = if n_parts == 1 {
                         format!("files/{}", f.display())
                     } else {
@@ -298,7 +353,10 @@ impl CommandStage {
                     Arc::new(UInt64Array::from(sizes)),
                     Arc::new(StringArray::from(hashes)),
                 ];
-                Table::from_batch(RecordBatch::try_new(schema, cols).map_err(|e| StageError::new(e.to_string()))?)
+                Table::from_batch(
+                    RecordBatch::try_new(schema, cols)
+                        .map_err(|e| StageError::new(e.to_string()))?,
+                )
             }
         };
         out.tables.insert("out".into(), table);
@@ -318,11 +376,14 @@ impl AsFdOwned for std::io::Stderr {
 }
 
 fn write_csv(t: &Table, path: &Path) -> StageResult<()> {
-    let f = std::fs::File::create(path).map_err(|e| StageError::new(format!("cannot create `{}`: {e}", path.display())))?;
+    let f = std::fs::File::create(path)
+        .map_err(|e| StageError::new(format!("cannot create `{}`: {e}", path.display())))?;
     let mut w = arrow::csv::WriterBuilder::new().with_header(true).build(f);
     for b in &t.batches {
-        let b = flatten_nested(b).map_err(|e| StageError::new(format!("cannot write `{}`: {e}", path.display())))?;
-        w.write(&b).map_err(|e| StageError::new(format!("cannot write `{}`: {e}", path.display())))?;
+        let b = flatten_nested(b)
+            .map_err(|e| StageError::new(format!("cannot write `{}`: {e}", path.display())))?;
+        w.write(&b)
+            .map_err(|e| StageError::new(format!("cannot write `{}`: {e}", path.display())))?;
     }
     Ok(())
 }
@@ -334,10 +395,15 @@ fn flatten_nested(b: &RecordBatch) -> Result<RecordBatch, arrow::error::ArrowErr
     let mut fields = Vec::new();
     let mut cols: Vec<ArrayRef> = Vec::new();
     for (f, c) in b.schema().fields().iter().zip(b.columns()) {
-        if matches!(f.data_type(), T::List(_) | T::LargeList(_) | T::FixedSizeList(..) | T::Struct(_) | T::Map(..)) {
+        if matches!(
+            f.data_type(),
+            T::List(_) | T::LargeList(_) | T::FixedSizeList(..) | T::Struct(_) | T::Map(..)
+        ) {
             let opts = arrow::util::display::FormatOptions::default();
             let fmt = arrow::util::display::ArrayFormatter::try_new(c.as_ref(), &opts)?;
-            let s: StringArray = (0..c.len()).map(|i| (!c.is_null(i)).then(|| fmt.value(i).to_string())).collect();
+            let s: StringArray = (0..c.len())
+                .map(|i| (!c.is_null(i)).then(|| fmt.value(i).to_string()))
+                .collect();
             fields.push(Field::new(f.name(), DataType::Utf8, true));
             cols.push(Arc::new(s));
         } else {
@@ -353,7 +419,9 @@ fn read_csv(path: &Path) -> StageResult<Table> {
     let what = || format!("the program's CSV output `{}`", path.display());
     let fmt = Format::default().with_header(true);
     let f = std::fs::File::open(path).map_err(|e| StageError::new(format!("{}: {e}", what())))?;
-    let (schema, _) = fmt.infer_schema(f, None).map_err(|e| StageError::new(format!("{}: {e}", what())))?;
+    let (schema, _) = fmt
+        .infer_schema(f, None)
+        .map_err(|e| StageError::new(format!("{}: {e}", what())))?;
     let schema = Arc::new(schema);
     let f = std::fs::File::open(path).map_err(|e| StageError::new(format!("{}: {e}", what())))?;
     let reader = arrow::csv::ReaderBuilder::new(schema.clone())

@@ -53,10 +53,20 @@ pub struct Table {
 
 impl Table {
     pub fn new(schema: SchemaRef, batches: Vec<RecordBatch>) -> Table {
-        Table { schema, batches, props: None, row_group_per_batch: false }
+        Table {
+            schema,
+            batches,
+            props: None,
+            row_group_per_batch: false,
+        }
     }
     pub fn from_batch(b: RecordBatch) -> Table {
-        Table { schema: b.schema(), batches: vec![b], props: None, row_group_per_batch: false }
+        Table {
+            schema: b.schema(),
+            batches: vec![b],
+            props: None,
+            row_group_per_batch: false,
+        }
     }
     pub fn num_rows(&self) -> usize {
         self.batches.iter().map(|b| b.num_rows()).sum()
@@ -73,10 +83,14 @@ impl Table {
 pub fn encode_parquet(table: &Table, meta: &[(&str, String)]) -> Result<Bytes> {
     let builder = match &table.props {
         Some(p) => p.clone().into_builder(),
-        None => WriterProperties::builder()
-            .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid zstd level"))),
+        None => WriterProperties::builder().set_compression(Compression::ZSTD(
+            ZstdLevel::try_new(3).expect("valid zstd level"),
+        )),
     };
-    let kv = meta.iter().map(|(k, v)| KeyValue::new(k.to_string(), v.clone())).collect();
+    let kv = meta
+        .iter()
+        .map(|(k, v)| KeyValue::new(k.to_string(), v.clone()))
+        .collect();
     let props = builder
         .set_created_by(format!("ott3r {}", env!("CARGO_PKG_VERSION")))
         .set_key_value_metadata(Some(kv))
@@ -85,12 +99,15 @@ pub fn encode_parquet(table: &Table, meta: &[(&str, String)]) -> Result<Bytes> {
     let mut w = ArrowWriter::try_new(&mut buf, table.schema.clone(), Some(props))
         .map_err(|e| Error::Io(format!("cannot start Parquet writer: {e}")))?;
     for b in &table.batches {
-        w.write(b).map_err(|e| Error::Io(format!("cannot write Parquet rows: {e}")))?;
+        w.write(b)
+            .map_err(|e| Error::Io(format!("cannot write Parquet rows: {e}")))?;
         if table.row_group_per_batch {
-            w.flush().map_err(|e| Error::Io(format!("cannot write Parquet row group: {e}")))?;
+            w.flush()
+                .map_err(|e| Error::Io(format!("cannot write Parquet row group: {e}")))?;
         }
     }
-    w.close().map_err(|e| Error::Io(format!("cannot finish Parquet file: {e}")))?;
+    w.close()
+        .map_err(|e| Error::Io(format!("cannot finish Parquet file: {e}")))?;
     Ok(Bytes::from(buf))
 }
 
@@ -99,7 +116,9 @@ pub fn decode_parquet(bytes: Bytes, what: &str) -> Result<Table> {
     let b = ParquetRecordBatchReaderBuilder::try_new(bytes)
         .map_err(|e| Error::Corrupt(format!("`{what}` is not a readable Parquet file: {e}")))?;
     let schema = b.schema().clone();
-    let reader = b.build().map_err(|e| Error::Corrupt(format!("`{what}`: {e}")))?;
+    let reader = b
+        .build()
+        .map_err(|e| Error::Corrupt(format!("`{what}`: {e}")))?;
     let batches = reader
         .collect::<std::result::Result<Vec<_>, _>>()
         .map_err(|e| Error::Corrupt(format!("`{what}`: {e}")))?;
@@ -120,7 +139,10 @@ pub fn decode_parquet_columns(bytes: Bytes, what: &str, columns: &[&str]) -> Res
         }
     }
     let mask = parquet::arrow::ProjectionMask::roots(b.parquet_schema(), roots);
-    let reader = b.with_projection(mask).build().map_err(|e| Error::Corrupt(format!("`{what}`: {e}")))?;
+    let reader = b
+        .with_projection(mask)
+        .build()
+        .map_err(|e| Error::Corrupt(format!("`{what}`: {e}")))?;
     let schema = arrow::record_batch::RecordBatchReader::schema(&reader);
     let batches = reader
         .collect::<std::result::Result<Vec<_>, _>>()
@@ -226,14 +248,23 @@ impl StageCommit {
     /// of the stage's artifacts (models and files other stages read by name), so equal bytes
     /// make an equal input whatever fingerprint produced them.
     pub fn output_content(&self, output: &str) -> String {
-        let mut s = format!("{}\n", self.outputs.get(output).map(|o| o.content.as_str()).unwrap_or(""));
+        let mut s = format!(
+            "{}\n",
+            self.outputs
+                .get(output)
+                .map(|o| o.content.as_str())
+                .unwrap_or("")
+        );
         for a in &self.artifacts {
             s.push_str(&format!("{} {}\n", a.key, a.blake3));
         }
         hash_str(&s)
     }
     pub fn all_files(&self) -> impl Iterator<Item = &FileRecord> {
-        self.outputs.values().flat_map(|o| o.parts.iter()).chain(self.artifacts.iter())
+        self.outputs
+            .values()
+            .flat_map(|o| o.parts.iter())
+            .chain(self.artifacts.iter())
     }
 }
 
@@ -249,7 +280,10 @@ pub fn part_key(stage: &str, output: &str, part: usize) -> String {
 /// The file of a keyed part (a stage that declares part inputs): named by its key, not its
 /// index, so a part that moves to another index when rows are added is the same file.
 pub fn keyed_part_key(stage: &str, output: &str, key: &str) -> String {
-    format!("{stage}/{output}/part-{}.parquet", &key[..key.len().min(24)])
+    format!(
+        "{stage}/{output}/part-{}.parquet",
+        &key[..key.len().min(24)]
+    )
 }
 
 pub fn content_hash(parts: &[FileRecord]) -> String {
@@ -264,16 +298,21 @@ pub fn read_commit(store: &Store, stage: &str) -> Result<Option<StageCommit>> {
     let key = commit_key(stage);
     match store.get(&key)? {
         None => Ok(None),
-        Some(b) => serde_json::from_slice(&b)
-            .map(Some)
-            .map_err(|e| Error::Corrupt(format!("`{}` is not a valid stage commit: {e}", store.display(&key)))),
+        Some(b) => serde_json::from_slice(&b).map(Some).map_err(|e| {
+            Error::Corrupt(format!(
+                "`{}` is not a valid stage commit: {e}",
+                store.display(&key)
+            ))
+        }),
     }
 }
 
 /// Reads a part record; an unreadable record counts as absent (the part is redone).
 pub fn read_record(store: &Store, stage: &str, part: usize) -> Result<Option<PartRecord>> {
     let key = record_key(stage, part);
-    Ok(store.get(&key)?.and_then(|b| serde_json::from_slice(&b).ok()))
+    Ok(store
+        .get(&key)?
+        .and_then(|b| serde_json::from_slice(&b).ok()))
 }
 
 /// Fetches a stored file and checks it against its record.
@@ -310,7 +349,12 @@ pub struct Dataset {
 
 impl Dataset {
     pub fn new(store: &Store, stage: &str, output: &str, record: OutputRecord) -> Dataset {
-        Dataset { stage: stage.into(), output: output.into(), record, store: store.clone() }
+        Dataset {
+            stage: stage.into(),
+            output: output.into(),
+            record,
+            store: store.clone(),
+        }
     }
     pub fn name(&self) -> String {
         format!("{}.{}", self.stage, self.output)
@@ -324,7 +368,11 @@ impl Dataset {
     /// Decodes part `i` after checking its content hash.
     pub fn read_part(&self, i: usize) -> Result<Table> {
         let f = self.record.parts.get(i).ok_or_else(|| {
-            Error::Usage(format!("dataset `{}` has {} parts, no part {i}", self.name(), self.num_parts()))
+            Error::Usage(format!(
+                "dataset `{}` has {} parts, no part {i}",
+                self.name(),
+                self.num_parts()
+            ))
         })?;
         let b = fetch_verified(&self.store, f)?;
         decode_parquet(b, &self.store.display(&f.key))
@@ -333,7 +381,11 @@ impl Dataset {
     /// the small columns of a table whose other columns are large.
     pub fn read_part_columns(&self, i: usize, columns: &[&str]) -> Result<Table> {
         let f = self.record.parts.get(i).ok_or_else(|| {
-            Error::Usage(format!("dataset `{}` has {} parts, no part {i}", self.name(), self.num_parts()))
+            Error::Usage(format!(
+                "dataset `{}` has {} parts, no part {i}",
+                self.name(),
+                self.num_parts()
+            ))
         })?;
         let b = fetch_verified(&self.store, f)?;
         decode_parquet_columns(b, &self.store.display(&f.key), columns)
@@ -352,11 +404,19 @@ impl Dataset {
     }
     /// Local files of the parts, when the workdir is local.
     pub fn local_files(&self) -> Option<Vec<std::path::PathBuf>> {
-        self.record.parts.iter().map(|p| self.store.local_path(&p.key)).collect()
+        self.record
+            .parts
+            .iter()
+            .map(|p| self.store.local_path(&p.key))
+            .collect()
     }
     /// The raw bytes of every part, verified.
     pub fn part_bytes(&self) -> Result<Vec<Bytes>> {
-        self.record.parts.iter().map(|f| fetch_verified(&self.store, f)).collect()
+        self.record
+            .parts
+            .iter()
+            .map(|f| fetch_verified(&self.store, f))
+            .collect()
     }
     pub fn store(&self) -> &Store {
         &self.store
@@ -376,7 +436,9 @@ mod tests {
         ]));
         let ids = Int64Array::from_iter_values(0..n);
         let names = StringArray::from_iter_values((0..n).map(|i| format!("row{i}")));
-        Table::from_batch(RecordBatch::try_new(schema, vec![Arc::new(ids), Arc::new(names)]).unwrap())
+        Table::from_batch(
+            RecordBatch::try_new(schema, vec![Arc::new(ids), Arc::new(names)]).unwrap(),
+        )
     }
 
     #[test]
@@ -386,8 +448,17 @@ mod tests {
         let b = t.concat().unwrap();
         assert_eq!(b.num_columns(), 1);
         assert_eq!(b.schema().field(0).name(), "name");
-        assert_eq!(b.column(0).as_any().downcast_ref::<StringArray>().unwrap().value(9), "row9");
-        let e = decode_parquet_columns(bytes, "x.parquet", &["id", "nope"]).unwrap_err().to_string();
+        assert_eq!(
+            b.column(0)
+                .as_any()
+                .downcast_ref::<StringArray>()
+                .unwrap()
+                .value(9),
+            "row9"
+        );
+        let e = decode_parquet_columns(bytes, "x.parquet", &["id", "nope"])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("x.parquet") && e.contains("`nope`"), "{e}");
     }
 
@@ -424,7 +495,8 @@ mod tests {
         s.put("x/part.parquet", Bytes::from(bad)).unwrap();
         let e = fetch_verified(&s, &rec).unwrap_err().to_string();
         assert!(e.contains("content hash mismatch"), "{e}");
-        s.put("x/part.parquet", data.slice(0..data.len() - 3)).unwrap();
+        s.put("x/part.parquet", data.slice(0..data.len() - 3))
+            .unwrap();
         let e = fetch_verified(&s, &rec).unwrap_err().to_string();
         assert!(e.contains("truncated"), "{e}");
     }

@@ -67,10 +67,17 @@ pub enum Error {
 
 impl Error {
     pub fn recipe(file: &str, pos: Option<Pos>, msg: impl Into<String>) -> Error {
-        Error::Recipe(RecipeErrors(vec![RecipeError { file: file.to_string(), pos, msg: msg.into() }]))
+        Error::Recipe(RecipeErrors(vec![RecipeError {
+            file: file.to_string(),
+            pos,
+            msg: msg.into(),
+        }]))
     }
     pub fn stage(stage: &str, msg: impl fmt::Display) -> Error {
-        Error::Stage { stage: stage.to_string(), msg: msg.to_string() }
+        Error::Stage {
+            stage: stage.to_string(),
+            msg: msg.to_string(),
+        }
     }
 }
 

@@ -17,6 +17,7 @@
 //!    before writing keeps its old commit).
 //! 3. When every part has a record (an unsharded run), `finish` runs, leftovers of older runs
 //!    are deleted and `_stage.json` is put: the commit.
+//!
 //! Killing the process at any instant loses at most the part in flight.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -28,8 +29,9 @@ use serde::Serialize;
 use serde_json::Value;
 
 use crate::dataset::{
-    commit_key, content_hash, encode_parquet, fetch_verified, keyed_part_key, part_key, read_commit, record_key,
-    Dataset, FileRecord, OutputRecord, PartRecord, StageCommit, META_STAGE,
+    commit_key, content_hash, encode_parquet, fetch_verified, keyed_part_key, part_key,
+    read_commit, record_key, Dataset, FileRecord, OutputRecord, PartRecord, StageCommit,
+    META_STAGE,
 };
 use crate::error::{Error, Result};
 use crate::fingerprint::{hash_bytes, hash_str, Components, InputComponent};
@@ -61,13 +63,22 @@ pub struct RunOptions {
 #[serde(tag = "state", rename_all = "snake_case")]
 pub enum State {
     Fresh,
-    Stale { reasons: Vec<String> },
-    Partial { done: usize, of: usize },
+    Stale {
+        reasons: Vec<String>,
+    },
+    Partial {
+        done: usize,
+        of: usize,
+    },
     /// Not committed, but the stage holds resumable state of its own (`train` checkpoints).
-    Resumes { note: String },
+    Resumes {
+        note: String,
+    },
     Missing,
     /// An upstream stage is not fresh; this one is decided after it runs.
-    Pending { upstream: String },
+    Pending {
+        upstream: String,
+    },
 }
 
 impl State {
@@ -112,14 +123,27 @@ pub struct StageStatus {
 pub enum Action {
     /// Ran (or would run, in a dry run) because of `reason`: `parts_run` computed,
     /// `parts_reused` taken from earlier parts with the same key.
-    Ran { reason: String, parts_run: usize, #[serde(default)] parts_reused: usize, parts: usize, seconds: f64 },
+    Ran {
+        reason: String,
+        parts_run: usize,
+        #[serde(default)]
+        parts_reused: usize,
+        parts: usize,
+        seconds: f64,
+    },
     Fresh,
     /// Not selected by `--only` / `--from`.
     NotSelected,
     /// Sharded run: this shard's parts are done; the commit waits for an unsharded run.
-    ShardDone { parts_run: usize, committed: usize, parts: usize },
+    ShardDone {
+        parts_run: usize,
+        committed: usize,
+        parts: usize,
+    },
     /// Could not run: an input is not committed.
-    Waiting { on: String },
+    Waiting {
+        on: String,
+    },
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -180,7 +204,11 @@ fn reuse_summary(planned: &KeyedParts, committed: &[String]) -> (usize, Vec<Stri
 
 /// `3 parts reused, 1 new: scene room004` (at most three labels named).
 fn reuse_reason(reused: usize, new: &[String]) -> String {
-    let mut s = format!("{reused} part{} reused, {} new", if reused == 1 { "" } else { "s" }, new.len());
+    let mut s = format!(
+        "{reused} part{} reused, {} new",
+        if reused == 1 { "" } else { "s" },
+        new.len()
+    );
     if !new.is_empty() {
         let shown: Vec<&str> = new.iter().take(3).map(String::as_str).collect();
         s.push_str(&format!(": {}", shown.join(", ")));
@@ -193,21 +221,26 @@ fn reuse_reason(reused: usize, new: &[String]) -> String {
 
 /// Result of checking a commit's files against one listing of the stage folder.
 fn integrity(store: &Store, commit: &StageCommit, verify: bool) -> Result<Vec<String>> {
-    let listed: HashMap<String, ObjectInfo> =
-        store.list(&commit.stage)?.into_iter().map(|o| (o.key.clone(), o)).collect();
+    let listed: HashMap<String, ObjectInfo> = store
+        .list(&commit.stage)?
+        .into_iter()
+        .map(|o| (o.key.clone(), o))
+        .collect();
     let mut problems = Vec::new();
     for f in commit.all_files() {
         match listed.get(&f.key) {
             None => problems.push(format!("`{}` is missing", f.key)),
-            Some(o) if o.size != f.bytes => {
-                problems.push(format!("`{}` is {} bytes, committed {} (truncated or replaced)", f.key, o.size, f.bytes))
-            }
+            Some(o) if o.size != f.bytes => problems.push(format!(
+                "`{}` is {} bytes, committed {} (truncated or replaced)",
+                f.key, o.size, f.bytes
+            )),
             Some(o) => {
                 let tag_changed = o.e_tag.is_some() && f.e_tag.is_some() && o.e_tag != f.e_tag;
-                if verify || tag_changed {
-                    if fetch_verified(store, f).is_err() {
-                        problems.push(format!("`{}`: content hash mismatch (corrupted or modified)", f.key));
-                    }
+                if (verify || tag_changed) && fetch_verified(store, f).is_err() {
+                    problems.push(format!(
+                        "`{}`: content hash mismatch (corrupted or modified)",
+                        f.key
+                    ));
                 }
             }
         }
@@ -220,7 +253,16 @@ fn integrity(store: &Store, commit: &StageCommit, verify: bool) -> Result<Vec<St
 fn all_records(store: &Store, stage: &str) -> Result<BTreeMap<usize, PartRecord>> {
     let mut out = BTreeMap::new();
     for o in store.list(&format!("{stage}/_parts"))? {
-        let Some(idx) = o.key.rsplit('/').next().and_then(|f| f.strip_prefix("part-")).and_then(|f| f.strip_suffix(".json")).and_then(|n| n.parse::<usize>().ok()) else { continue };
+        let Some(idx) = o
+            .key
+            .rsplit('/')
+            .next()
+            .and_then(|f| f.strip_prefix("part-"))
+            .and_then(|f| f.strip_suffix(".json"))
+            .and_then(|n| n.parse::<usize>().ok())
+        else {
+            continue;
+        };
         if let Some(r) = crate::dataset::read_record(store, stage, idx)? {
             out.insert(idx, r);
         }
@@ -229,19 +271,27 @@ fn all_records(store: &Store, stage: &str) -> Result<BTreeMap<usize, PartRecord>
 }
 
 /// True when the record's files are all present and unchanged (per `listed`).
-fn part_intact(store: &Store, rec: &PartRecord, listed: &HashMap<String, ObjectInfo>, verify: bool) -> bool {
-    rec.outputs.values().chain(rec.artifacts.iter()).all(|f| match listed.get(&f.key) {
-        None => false,
-        Some(o) if o.size != f.bytes => false,
-        Some(o) => {
-            let tag_changed = o.e_tag.is_some() && f.e_tag.is_some() && o.e_tag != f.e_tag;
-            if verify || tag_changed {
-                fetch_verified(store, f).is_ok()
-            } else {
-                true
+fn part_intact(
+    store: &Store,
+    rec: &PartRecord,
+    listed: &HashMap<String, ObjectInfo>,
+    verify: bool,
+) -> bool {
+    rec.outputs
+        .values()
+        .chain(rec.artifacts.iter())
+        .all(|f| match listed.get(&f.key) {
+            None => false,
+            Some(o) if o.size != f.bytes => false,
+            Some(o) => {
+                let tag_changed = o.e_tag.is_some() && f.e_tag.is_some() && o.e_tag != f.e_tag;
+                if verify || tag_changed {
+                    fetch_verified(store, f).is_ok()
+                } else {
+                    true
+                }
             }
-        }
-    })
+        })
 }
 
 impl<'p, 'r> Engine<'p, 'r> {
@@ -249,7 +299,12 @@ impl<'p, 'r> Engine<'p, 'r> {
         let store = Store::open(&plan.recipe.workdir)?;
         // Relative paths in tables resolve against this workdir; its stat cache is read.
         crate::filehash::set_workdir(&store);
-        Ok(Engine { plan, store, progress, planned: Default::default() })
+        Ok(Engine {
+            plan,
+            store,
+            progress,
+            planned: Default::default(),
+        })
     }
 
     fn hash_file(&self, p: &std::path::Path) -> std::io::Result<String> {
@@ -257,7 +312,13 @@ impl<'p, 'r> Engine<'p, 'r> {
     }
 
     /// What stage code sees while planning and running.
-    fn context<'a>(&'a self, stage: &'a str, fingerprint: &'a str, inputs: &'a IndexMap<String, Input>, force: bool) -> StageContext<'a> {
+    fn context<'a>(
+        &'a self,
+        stage: &'a str,
+        fingerprint: &'a str,
+        inputs: &'a IndexMap<String, Input>,
+        force: bool,
+    ) -> StageContext<'a> {
         StageContext {
             stage,
             recipe_dir: &self.plan.recipe.dir,
@@ -271,13 +332,22 @@ impl<'p, 'r> Engine<'p, 'r> {
     }
 
     /// The inputs of `st` as its code sees them, from the given commits.
-    fn stage_inputs(&self, st: &PlannedStage, commits: &HashMap<String, StageCommit>) -> IndexMap<String, Input> {
+    fn stage_inputs(
+        &self,
+        st: &PlannedStage,
+        commits: &HashMap<String, StageCommit>,
+    ) -> IndexMap<String, Input> {
         let mut inputs = IndexMap::new();
         for (slot, wire) in &st.inputs {
             let input = match wire {
                 Wire::Stage { stage, output } => {
                     let c = &commits[stage];
-                    Input::Dataset(Dataset::new(&self.store, stage, output, c.outputs[output].clone()))
+                    Input::Dataset(Dataset::new(
+                        &self.store,
+                        stage,
+                        output,
+                        c.outputs[output].clone(),
+                    ))
                 }
                 Wire::Path { resolved, .. } => Input::Path(resolved.clone()),
             };
@@ -288,14 +358,30 @@ impl<'p, 'r> Engine<'p, 'r> {
 
     /// Plans a stage that declares part inputs and returns its part keys; `None` for other
     /// stages. Planning errors are the stage's own (the part loop reports them again).
-    fn keyed_parts(&self, st: &PlannedStage, ctx: &StageContext, comps: &Components) -> Result<Option<KeyedParts>> {
+    fn keyed_parts(
+        &self,
+        st: &PlannedStage,
+        ctx: &StageContext,
+        comps: &Components,
+    ) -> Result<Option<KeyedParts>> {
         let n = guard(&st.name, None, || st.stage.plan(ctx))?;
-        let Some(inputs) = guard(&st.name, None, || st.stage.part_inputs(ctx, n))? else { return Ok(None) };
+        let Some(inputs) = guard(&st.name, None, || st.stage.part_inputs(ctx, n))? else {
+            return Ok(None);
+        };
         if inputs.len() != n {
-            return Err(Error::stage(&st.name, format!("declared inputs for {} parts but planned {n} (this is a bug in the stage)", inputs.len())));
+            return Err(Error::stage(
+                &st.name,
+                format!(
+                    "declared inputs for {} parts but planned {n} (this is a bug in the stage)",
+                    inputs.len()
+                ),
+            ));
         }
         let plan_only = st.stage.plan_only_params();
-        let keys = inputs.iter().map(|p| comps.part_key(plan_only, &p.digest)).collect();
+        let keys = inputs
+            .iter()
+            .map(|p| comps.part_key(plan_only, &p.digest))
+            .collect();
         let labels = inputs.into_iter().map(|p| p.label).collect();
         // Flush hashes of files the stage named while declaring its inputs.
         crate::filehash::save(&self.store);
@@ -303,26 +389,45 @@ impl<'p, 'r> Engine<'p, 'r> {
     }
 
     /// Fingerprint components of `st` given the commits of its upstream stages.
-    fn components(&self, st: &PlannedStage, commits: &HashMap<String, StageCommit>) -> Result<Components> {
+    fn components(
+        &self,
+        st: &PlannedStage,
+        commits: &HashMap<String, StageCommit>,
+    ) -> Result<Components> {
         let mut inputs = BTreeMap::new();
         for (slot, wire) in &st.inputs {
             let content = match wire {
                 Wire::Stage { stage, output } => {
                     let c = commits.get(stage).ok_or_else(|| {
-                        Error::stage(&st.name, format!("input `{slot}`: stage `{stage}` is not committed"))
+                        Error::stage(
+                            &st.name,
+                            format!("input `{slot}`: stage `{stage}` is not committed"),
+                        )
                     })?;
                     if !c.outputs.contains_key(output) {
-                        return Err(Error::stage(&st.name, format!("input `{slot}`: commit of `{stage}` has no output `{output}`")));
+                        return Err(Error::stage(
+                            &st.name,
+                            format!("input `{slot}`: commit of `{stage}` has no output `{output}`"),
+                        ));
                     }
                     // The upstream content, not its fingerprint: a stage that reran with the
                     // same output leaves this one fresh.
                     c.output_content(output)
                 }
                 Wire::Path { written, resolved } => self.hash_file(resolved).map_err(|e| {
-                    Error::stage(&st.name, format!("input `{slot}`: cannot read `{written}`: {e}"))
+                    Error::stage(
+                        &st.name,
+                        format!("input `{slot}`: cannot read `{written}`: {e}"),
+                    )
                 })?,
             };
-            inputs.insert(slot.clone(), InputComponent { from: wire.describe(), content });
+            inputs.insert(
+                slot.clone(),
+                InputComponent {
+                    from: wire.describe(),
+                    content,
+                },
+            );
         }
         let mut files = BTreeMap::new();
         for f in st.stage.external_files() {
@@ -337,7 +442,13 @@ impl<'p, 'r> Engine<'p, 'r> {
             let content = self.hash_file(&resolved).map_err(|e| {
                 Error::stage(&st.name, format!("file `{}`: cannot read it: {e}", f.path))
             })?;
-            files.insert(f.label.clone(), InputComponent { from: f.path.clone(), content });
+            files.insert(
+                f.label.clone(),
+                InputComponent {
+                    from: f.path.clone(),
+                    content,
+                },
+            );
         }
         Ok(Components {
             kind: st.kind.kind().to_string(),
@@ -345,7 +456,11 @@ impl<'p, 'r> Engine<'p, 'r> {
             params: st.params.clone(),
             inputs,
             files,
-            seed: if st.kind.uses_seed() { self.plan.recipe.seed } else { None },
+            seed: if st.kind.uses_seed() {
+                self.plan.recipe.seed
+            } else {
+                None
+            },
             extra: st.stage.extra_fingerprint(&self.plan.recipe.dir),
             parts: None,
         })
@@ -363,11 +478,16 @@ impl<'p, 'r> Engine<'p, 'r> {
         let inputs = self.stage_inputs(st, commits);
         let fp = comps.fingerprint();
         let ctx = self.context(&st.name, &fp, &inputs, false);
-        let keyed = self.keyed_parts(st, &ctx, &comps).map_err(|e| e.to_string());
+        let keyed = self
+            .keyed_parts(st, &ctx, &comps)
+            .map_err(|e| e.to_string());
         match &keyed {
             Ok(Some(k)) => {
                 comps.parts = Some(hash_str(&k.keys.join("\n")));
-                self.planned.lock().expect("planned keys").insert(st.name.clone(), (comps.fingerprint(), k.clone()));
+                self.planned
+                    .lock()
+                    .expect("planned keys")
+                    .insert(st.name.clone(), (comps.fingerprint(), k.clone()));
             }
             Ok(None) => {}
             Err(e) => comps.parts = Some(hash_str(&format!("unplannable: {e}"))),
@@ -420,7 +540,14 @@ impl<'p, 'r> Engine<'p, 'r> {
         let records = all_records(&self.store, &st.name)?;
         let done: Vec<&PartRecord> = records.values().filter(|r| r.fingerprint == fp).collect();
         if let Some(r) = done.first() {
-            return Ok((State::Partial { done: done.len(), of: r.n_parts }, None, Some(comps)));
+            return Ok((
+                State::Partial {
+                    done: done.len(),
+                    of: r.n_parts,
+                },
+                None,
+                Some(comps),
+            ));
         }
         if let Some(note) = st.stage.resume_note(&self.store, &st.name, &fp) {
             return Ok((State::Resumes { note }, None, Some(comps)));
@@ -441,7 +568,12 @@ impl<'p, 'r> Engine<'p, 'r> {
             let parts = commit.as_ref().map(|c| c.n_parts).unwrap_or(0);
             let content = commit
                 .as_ref()
-                .map(|c| c.outputs.iter().map(|(k, v)| (k.clone(), v.content.clone())).collect())
+                .map(|c| {
+                    c.outputs
+                        .iter()
+                        .map(|(k, v)| (k.clone(), v.content.clone()))
+                        .collect()
+                })
                 .unwrap_or_default();
             if state == State::Fresh {
                 fresh.insert(st.name.clone(), commit.clone().expect("fresh has a commit"));
@@ -462,8 +594,16 @@ impl<'p, 'r> Engine<'p, 'r> {
     fn selection(&self, opts: &RunOptions) -> Result<BTreeSet<String>> {
         for n in opts.only.iter().chain(opts.from.iter()) {
             if self.plan.get(n).is_none() {
-                let known: Vec<_> = self.plan.stages.iter().map(|s| format!("`{}`", s.name)).collect();
-                return Err(Error::Usage(format!("unknown stage `{n}` (stages: {})", known.join(", "))));
+                let known: Vec<_> = self
+                    .plan
+                    .stages
+                    .iter()
+                    .map(|s| format!("`{}`", s.name))
+                    .collect();
+                return Err(Error::Usage(format!(
+                    "unknown stage `{n}` (stages: {})",
+                    known.join(", ")
+                )));
             }
         }
         let all: BTreeSet<String> = self.plan.stages.iter().map(|s| s.name.clone()).collect();
@@ -483,11 +623,17 @@ impl<'p, 'r> Engine<'p, 'r> {
         let t0 = Instant::now();
         if let Some((i, n)) = opts.shard {
             if n == 0 || i >= n {
-                return Err(Error::Usage(format!("--shard {i}/{n}: expected i/n with 0 <= i < n")));
+                return Err(Error::Usage(format!(
+                    "--shard {i}/{n}: expected i/n with 0 <= i < n"
+                )));
             }
         }
         let selected = self.selection(opts)?;
-        let _lock = if opts.dry_run { None } else { Some(Lock::acquire(&self.store, opts.shard)?) };
+        let _lock = if opts.dry_run {
+            None
+        } else {
+            Some(Lock::acquire(&self.store, opts.shard)?)
+        };
         // Commits downstream stages may read: fresh ones, and for unselected stages whatever
         // is committed (a stale unselected input is used as it is, with a warning).
         let mut usable: HashMap<String, StageCommit> = HashMap::new();
@@ -496,10 +642,20 @@ impl<'p, 'r> Engine<'p, 'r> {
         let mut reports = Vec::new();
         for st in &self.plan.stages {
             let name = st.name.clone();
-            let report = |action| StageReport { stage: name.clone(), action };
-            if let Some(up) = st.upstream().into_iter().find(|u| !usable.contains_key(u) && !(opts.dry_run && changed.contains(u))) {
+            let report = |action| StageReport {
+                stage: name.clone(),
+                action,
+            };
+            if let Some(up) = st
+                .upstream()
+                .into_iter()
+                .find(|u| !(usable.contains_key(u) || (opts.dry_run && changed.contains(u))))
+            {
                 if selected.contains(&st.name) || opts.dry_run {
-                    tracing::warn!("stage `{}`: waiting for `{up}`, which is not committed", st.name);
+                    tracing::warn!(
+                        "stage `{}`: waiting for `{up}`, which is not committed",
+                        st.name
+                    );
                 }
                 reports.push(report(Action::Waiting { on: up }));
                 continue;
@@ -510,7 +666,13 @@ impl<'p, 'r> Engine<'p, 'r> {
                         let reason = format!("upstream `{up}` reruns first");
                         eprintln!("would run `{}`: {reason}", st.name);
                         changed.insert(st.name.clone());
-                        reports.push(report(Action::Ran { reason, parts_run: 0, parts_reused: 0, parts: 0, seconds: 0.0 }));
+                        reports.push(report(Action::Ran {
+                            reason,
+                            parts_run: 0,
+                            parts_reused: 0,
+                            parts: 0,
+                            seconds: 0.0,
+                        }));
                     } else {
                         reports.push(report(Action::NotSelected));
                     }
@@ -519,19 +681,16 @@ impl<'p, 'r> Engine<'p, 'r> {
             }
             let (state, commit, comps) = self.state_of(st, &usable, opts.verify)?;
             if !selected.contains(&st.name) {
-                match commit {
-                    Some(c) => {
-                        if state != State::Fresh {
-                            tracing::warn!(
-                                "stage `{}` is {} ({}) but not selected: downstream stages read its committed output",
-                                st.name,
-                                state.label(),
-                                state.detail()
-                            );
-                        }
-                        usable.insert(st.name.clone(), c);
+                if let Some(c) = commit {
+                    if state != State::Fresh {
+                        tracing::warn!(
+                            "stage `{}` is {} ({}) but not selected: downstream stages read its committed output",
+                            st.name,
+                            state.label(),
+                            state.detail()
+                        );
                     }
-                    None => {}
+                    usable.insert(st.name.clone(), c);
                 }
                 reports.push(report(Action::NotSelected));
                 continue;
@@ -542,50 +701,105 @@ impl<'p, 'r> Engine<'p, 'r> {
                 reports.push(report(Action::Fresh));
                 continue;
             }
-            let reason = if opts.force && state == State::Fresh { "forced".to_string() } else { format!("{}: {}", state.label(), state.detail()) };
+            let reason = if opts.force && state == State::Fresh {
+                "forced".to_string()
+            } else {
+                format!("{}: {}", state.label(), state.detail())
+            };
             let comps = comps.expect("non-pending stage has components");
             if opts.dry_run {
                 eprintln!("would run `{}`: {reason}", st.name);
                 changed.insert(st.name.clone());
-                reports.push(report(Action::Ran { reason, parts_run: 0, parts_reused: 0, parts: 0, seconds: 0.0 }));
+                reports.push(report(Action::Ran {
+                    reason,
+                    parts_run: 0,
+                    parts_reused: 0,
+                    parts: 0,
+                    seconds: 0.0,
+                }));
                 continue;
             }
             tracing::info!("`{}`: running ({reason})", st.name);
             match self.execute(st, comps, commit.is_some(), &usable, opts)? {
                 Executed::Committed(c, parts_run, parts_reused, secs) => {
+                    let c = *c;
                     let parts = c.n_parts;
                     tracing::info!(
                         "`{}`: ran {parts_run} of {parts} parts in {secs:.2} s{}{}",
                         st.name,
-                        if parts_reused > 0 { format!(", reused {parts_reused}") } else { String::new() },
-                        if secs > 0.0 && parts_run > 0 { format!(" ({:.2} parts/s)", parts_run as f64 / secs) } else { String::new() }
+                        if parts_reused > 0 {
+                            format!(", reused {parts_reused}")
+                        } else {
+                            String::new()
+                        },
+                        if secs > 0.0 && parts_run > 0 {
+                            format!(" ({:.2} parts/s)", parts_run as f64 / secs)
+                        } else {
+                            String::new()
+                        }
                     );
                     usable.insert(st.name.clone(), c);
                     changed.insert(st.name.clone());
-                    reports.push(report(Action::Ran { reason, parts_run, parts_reused, parts, seconds: secs }));
+                    reports.push(report(Action::Ran {
+                        reason,
+                        parts_run,
+                        parts_reused,
+                        parts,
+                        seconds: secs,
+                    }));
                 }
-                Executed::ShardDone { parts_run, committed, parts } => {
+                Executed::ShardDone {
+                    parts_run,
+                    committed,
+                    parts,
+                } => {
                     tracing::info!(
                         "`{}`: shard done: ran {parts_run} parts; {committed} of {parts} parts committed; an unsharded run commits the stage",
                         st.name
                     );
-                    reports.push(report(Action::ShardDone { parts_run, committed, parts }));
+                    reports.push(report(Action::ShardDone {
+                        parts_run,
+                        committed,
+                        parts,
+                    }));
                 }
             }
         }
-        let report = RunReport { dry_run: opts.dry_run, stages: reports, seconds: t0.elapsed().as_secs_f64() };
+        let report = RunReport {
+            dry_run: opts.dry_run,
+            stages: reports,
+            seconds: t0.elapsed().as_secs_f64(),
+        };
         let ran = report.ran().len();
-        let fresh = report.stages.iter().filter(|s| matches!(s.action, Action::Fresh)).count();
+        let fresh = report
+            .stages
+            .iter()
+            .filter(|s| matches!(s.action, Action::Fresh))
+            .count();
         if opts.dry_run {
             if ran == 0 {
                 eprintln!("nothing would run: all selected stages are fresh");
             }
         } else if ran == 0 {
-            tracing::info!("nothing to do: {fresh} stages fresh ({:.3} s)", report.seconds);
+            tracing::info!(
+                "nothing to do: {fresh} stages fresh ({:.3} s)",
+                report.seconds
+            );
         } else {
-            let sharded = report.stages.iter().filter(|s| matches!(s.action, Action::ShardDone { .. })).count();
-            let note = if sharded > 0 { format!(" ({sharded} sharded: not committed yet)") } else { String::new() };
-            tracing::info!("done: {ran} stages ran{note}, {fresh} fresh ({:.2} s)", report.seconds);
+            let sharded = report
+                .stages
+                .iter()
+                .filter(|s| matches!(s.action, Action::ShardDone { .. }))
+                .count();
+            let note = if sharded > 0 {
+                format!(" ({sharded} sharded: not committed yet)")
+            } else {
+                String::new()
+            };
+            tracing::info!(
+                "done: {ran} stages ran{note}, {fresh} fresh ({:.2} s)",
+                report.seconds
+            );
         }
         Ok(report)
     }
@@ -609,21 +823,36 @@ impl<'p, 'r> Engine<'p, 'r> {
         let inputs = self.stage_inputs(st, usable);
         let ctx = self.context(name, &fp, &inputs, opts.force);
         let n_parts = guard(name, None, || st.stage.plan(&ctx))?;
-        let known = self.planned.lock().expect("planned keys").remove(name).filter(|(f, k)| *f == fp && k.keys.len() == n_parts);
+        let known = self
+            .planned
+            .lock()
+            .expect("planned keys")
+            .remove(name)
+            .filter(|(f, k)| *f == fp && k.keys.len() == n_parts);
         let keyed = match known {
             Some((_, k)) => Some(k),
             None => self.keyed_parts(st, &ctx, &comps)?,
         };
-        let listed: HashMap<String, ObjectInfo> =
-            self.store.list(name)?.into_iter().map(|o| (o.key.clone(), o)).collect();
-        let earlier = if opts.force { BTreeMap::new() } else { all_records(&self.store, name)? };
+        let listed: HashMap<String, ObjectInfo> = self
+            .store
+            .list(name)?
+            .into_iter()
+            .map(|o| (o.key.clone(), o))
+            .collect();
+        let earlier = if opts.force {
+            BTreeMap::new()
+        } else {
+            all_records(&self.store, name)?
+        };
         // Parts of any earlier record (the previous commit, a partial run under another
         // fingerprint) by key, when their files are intact: these need not run again.
         let mut by_key: HashMap<&str, &PartRecord> = HashMap::new();
         if keyed.is_some() {
             for r in earlier.values() {
                 if let Some(k) = &r.key {
-                    if !by_key.contains_key(k.as_str()) && part_intact(&self.store, r, &listed, opts.verify) {
+                    if !by_key.contains_key(k.as_str())
+                        && part_intact(&self.store, r, &listed, opts.verify)
+                    {
                         by_key.insert(k.as_str(), r);
                     }
                 }
@@ -636,12 +865,23 @@ impl<'p, 'r> Engine<'p, 'r> {
         for i in 0..n_parts {
             let done = earlier
                 .get(&i)
-                .filter(|r| r.fingerprint == fp && r.n_parts == n_parts && r.part == i && r.key == key_of(i))
+                .filter(|r| {
+                    r.fingerprint == fp && r.n_parts == n_parts && r.part == i && r.key == key_of(i)
+                })
                 .filter(|r| part_intact(&self.store, r, &listed, opts.verify))
                 .cloned();
             if done.is_none() && mine(i) {
                 if let Some(r) = key_of(i).and_then(|k| by_key.get(k.as_str()).copied()) {
-                    reuse.push((i, PartRecord { fingerprint: fp.clone(), part: i, n_parts, reused: true, ..r.clone() }));
+                    reuse.push((
+                        i,
+                        PartRecord {
+                            fingerprint: fp.clone(),
+                            part: i,
+                            n_parts,
+                            reused: true,
+                            ..r.clone()
+                        },
+                    ));
                 }
             }
             records.push(done);
@@ -661,10 +901,15 @@ impl<'p, 'r> Engine<'p, 'r> {
                 self.store.delete(&commit_key(name))?;
                 old_commit_live = false;
             }
-            self.store.put(&record_key(name, i), Bytes::from(serde_json::to_vec_pretty(&rec).expect("record serializes")))?;
+            self.store.put(
+                &record_key(name, i),
+                Bytes::from(serde_json::to_vec_pretty(&rec).expect("record serializes")),
+            )?;
             records[i] = Some(rec);
         }
-        let bar = self.progress.bar(&format!("{name} "), todo.len() as u64, "parts");
+        let bar = self
+            .progress
+            .bar(&format!("{name} "), todo.len() as u64, "parts");
         let declared: Vec<String> = st.outputs.iter().map(|o| o.name.clone()).collect();
         for &i in &todo {
             let tp = Instant::now();
@@ -675,14 +920,20 @@ impl<'p, 'r> Engine<'p, 'r> {
             }
             for k in out.tables.keys() {
                 if !declared.contains(k) {
-                    return Err(Error::stage(name, format!("part {i}: produced undeclared output `{k}`")));
+                    return Err(Error::stage(
+                        name,
+                        format!("part {i}: produced undeclared output `{k}`"),
+                    ));
                 }
             }
             let key = key_of(i);
             let mut outputs = BTreeMap::new();
             for o in &declared {
                 let t = out.tables.get(o).ok_or_else(|| {
-                    Error::stage(name, format!("part {i}: output `{o}` missing from the part's result"))
+                    Error::stage(
+                        name,
+                        format!("part {i}: output `{o}` missing from the part's result"),
+                    )
                 })?;
                 // Nothing run-specific in the footer: equal rows, equal bytes (early cutoff).
                 let bytes = encode_parquet(t, &[(META_STAGE, name.to_string())])?;
@@ -693,7 +944,16 @@ impl<'p, 'r> Engine<'p, 'r> {
                 let blake3 = hash_bytes(&bytes);
                 let len = bytes.len() as u64;
                 let e_tag = self.store.put(&file, bytes)?;
-                outputs.insert(o.clone(), FileRecord { key: file, rows: t.num_rows() as u64, bytes: len, blake3, e_tag });
+                outputs.insert(
+                    o.clone(),
+                    FileRecord {
+                        key: file,
+                        rows: t.num_rows() as u64,
+                        bytes: len,
+                        blake3,
+                        e_tag,
+                    },
+                );
             }
             let mut artifacts = out.stored;
             for (rel, bytes) in out.artifacts {
@@ -710,7 +970,10 @@ impl<'p, 'r> Engine<'p, 'r> {
                 key,
                 reused: false,
             };
-            self.store.put(&record_key(name, i), Bytes::from(serde_json::to_vec_pretty(&rec).expect("record serializes")))?;
+            self.store.put(
+                &record_key(name, i),
+                Bytes::from(serde_json::to_vec_pretty(&rec).expect("record serializes")),
+            )?;
             records[i] = Some(rec);
             bar.inc(1);
         }
@@ -718,16 +981,26 @@ impl<'p, 'r> Engine<'p, 'r> {
         crate::filehash::save(&self.store);
         let committed = records.iter().filter(|r| r.is_some()).count();
         if opts.shard.is_some() {
-            return Ok(Executed::ShardDone { parts_run: todo.len(), committed, parts: n_parts });
+            return Ok(Executed::ShardDone {
+                parts_run: todo.len(),
+                committed,
+                parts: n_parts,
+            });
         }
         if old_commit_live {
             // Every part was already recorded (e.g. a repaired commit): replace it below.
             self.store.delete(&commit_key(name))?;
         }
-        let records: Vec<PartRecord> = records.into_iter().map(|r| r.expect("unsharded run fills every part")).collect();
+        let records: Vec<PartRecord> = records
+            .into_iter()
+            .map(|r| r.expect("unsharded run fills every part"))
+            .collect();
         let summaries: Vec<Value> = records.iter().map(|r| r.summary.clone()).collect();
         let (finish_artifacts, summary) = guard(name, None, || st.stage.finish(&ctx, &summaries))?;
-        let mut artifacts: Vec<FileRecord> = records.iter().flat_map(|r| r.artifacts.iter().cloned()).collect();
+        let mut artifacts: Vec<FileRecord> = records
+            .iter()
+            .flat_map(|r| r.artifacts.iter().cloned())
+            .collect();
         for (rel, bytes) in finish_artifacts {
             artifacts.push(self.put_artifact(name, &rel, bytes)?);
         }
@@ -735,7 +1008,14 @@ impl<'p, 'r> Engine<'p, 'r> {
         for o in &declared {
             let parts: Vec<FileRecord> = records.iter().map(|r| r.outputs[o].clone()).collect();
             let rows = parts.iter().map(|p| p.rows).sum();
-            outputs.insert(o.clone(), OutputRecord { rows, content: content_hash(&parts), parts });
+            outputs.insert(
+                o.clone(),
+                OutputRecord {
+                    rows,
+                    content: content_hash(&parts),
+                    parts,
+                },
+            );
         }
         let commit = StageCommit {
             ott3r_version: env!("CARGO_PKG_VERSION").to_string(),
@@ -754,9 +1034,17 @@ impl<'p, 'r> Engine<'p, 'r> {
             part_keys: keyed.map(|k| k.keys).unwrap_or_default(),
         };
         self.remove_leftovers(&commit)?;
-        self.store.put(&commit_key(name), Bytes::from(serde_json::to_vec_pretty(&commit).expect("commit serializes")))?;
+        self.store.put(
+            &commit_key(name),
+            Bytes::from(serde_json::to_vec_pretty(&commit).expect("commit serializes")),
+        )?;
         let secs = t0.elapsed().as_secs_f64();
-        Ok(Executed::Committed(commit, todo.len(), parts_reused, secs))
+        Ok(Executed::Committed(
+            Box::new(commit),
+            todo.len(),
+            parts_reused,
+            secs,
+        ))
     }
 
     fn put_artifact(&self, stage: &str, rel: &str, bytes: Bytes) -> Result<FileRecord> {
@@ -770,7 +1058,8 @@ impl<'p, 'r> Engine<'p, 'r> {
         let records: BTreeSet<String> = (0..c.n_parts).map(|i| record_key(&c.stage, i)).collect();
         let work = format!("{}/_work/", c.stage);
         for o in self.store.list(&c.stage)? {
-            if keep.contains(o.key.as_str()) || records.contains(&o.key) || o.key.starts_with(&work) {
+            if keep.contains(o.key.as_str()) || records.contains(&o.key) || o.key.starts_with(&work)
+            {
                 continue;
             }
             if o.key == commit_key(&c.stage) {
@@ -782,7 +1071,10 @@ impl<'p, 'r> Engine<'p, 'r> {
         // Half-written files of a killed run (a local store's staging files; listings skip them).
         let staged = self.store.remove_staging_leftovers(&c.stage)?;
         if staged > 0 {
-            tracing::debug!("removed {staged} staging file(s) of an interrupted write under `{}`", c.stage);
+            tracing::debug!(
+                "removed {staged} staging file(s) of an interrupted write under `{}`",
+                c.stage
+            );
         }
         Ok(())
     }
@@ -790,12 +1082,20 @@ impl<'p, 'r> Engine<'p, 'r> {
 
 enum Executed {
     /// The commit, parts computed, parts reused, seconds.
-    Committed(StageCommit, usize, usize, f64),
-    ShardDone { parts_run: usize, committed: usize, parts: usize },
+    Committed(Box<StageCommit>, usize, usize, f64),
+    ShardDone {
+        parts_run: usize,
+        committed: usize,
+        parts: usize,
+    },
 }
 
 /// Runs stage code, turning errors and panics into an error naming the stage and part.
-fn guard<T>(stage: &str, part: Option<usize>, f: impl FnOnce() -> Result<T, crate::stage::StageError>) -> Result<T> {
+fn guard<T>(
+    stage: &str,
+    part: Option<usize>,
+    f: impl FnOnce() -> Result<T, crate::stage::StageError>,
+) -> Result<T> {
     let where_ = part.map(|p| format!("part {p}: ")).unwrap_or_default();
     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
         Ok(Ok(v)) => Ok(v),
@@ -806,7 +1106,10 @@ fn guard<T>(stage: &str, part: Option<usize>, f: impl FnOnce() -> Result<T, crat
                 .cloned()
                 .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
                 .unwrap_or_else(|| "unknown panic".into());
-            Err(Error::stage(stage, format!("{where_}panicked: {msg} (this is a bug in the stage)")))
+            Err(Error::stage(
+                stage,
+                format!("{where_}panicked: {msg} (this is a bug in the stage)"),
+            ))
         }
     }
 }

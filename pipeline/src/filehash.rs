@@ -60,7 +60,11 @@ pub fn set_workdir(store: &Store) {
         _ => HashMap::new(),
     };
     with(|s| {
-        *s = State { workdir: Some(store.clone()), entries, ..State::default() };
+        *s = State {
+            workdir: Some(store.clone()),
+            entries,
+            ..State::default()
+        };
     });
 }
 
@@ -77,7 +81,13 @@ pub fn save(store: &Store) {
         let mut out = String::with_capacity(rows.len() * 120);
         out.push_str("path\tsize\tmtime_ns\tino\tblake3\n");
         for (p, (st, h)) in rows {
-            out.push_str(&format!("{}\t{}\t{}\t{}\t{h}\n", escape(p), st.size, st.mtime_ns, st.ino));
+            out.push_str(&format!(
+                "{}\t{}\t{}\t{}\t{h}\n",
+                escape(p),
+                st.size,
+                st.mtime_ns,
+                st.ino
+            ));
         }
         Some(out)
     });
@@ -94,7 +104,9 @@ pub fn counters() -> (u64, u64) {
 }
 
 fn escape(p: &str) -> String {
-    p.replace('\\', "\\\\").replace('\t', "\\t").replace('\n', "\\n")
+    p.replace('\\', "\\\\")
+        .replace('\t', "\\t")
+        .replace('\n', "\\n")
 }
 
 fn unescape(p: &str) -> String {
@@ -123,8 +135,20 @@ fn parse_cache(b: &[u8]) -> HashMap<String, (Stat, String)> {
         if f.len() != 5 {
             continue;
         }
-        let (Ok(size), Ok(mtime_ns), Ok(ino)) = (f[1].parse(), f[2].parse(), f[3].parse()) else { continue };
-        out.insert(unescape(f[0]), (Stat { size, mtime_ns, ino }, f[4].to_string()));
+        let (Ok(size), Ok(mtime_ns), Ok(ino)) = (f[1].parse(), f[2].parse(), f[3].parse()) else {
+            continue;
+        };
+        out.insert(
+            unescape(f[0]),
+            (
+                Stat {
+                    size,
+                    mtime_ns,
+                    ino,
+                },
+                f[4].to_string(),
+            ),
+        );
     }
     out
 }
@@ -162,7 +186,11 @@ fn stat(p: &Path) -> std::io::Result<Stat> {
     let ino = std::os::unix::fs::MetadataExt::ino(&m);
     #[cfg(not(unix))]
     let ino = 0;
-    Ok(Stat { size: m.len(), mtime_ns, ino })
+    Ok(Stat {
+        size: m.len(),
+        mtime_ns,
+        ino,
+    })
 }
 
 /// Content hash (blake3 hex) of one local file, through the stat cache.
@@ -229,12 +257,21 @@ pub fn hash_named(path: &str) -> Result<String, String> {
     let full = resolve(path);
     if let Some((scheme, rest)) = full.split_once("://") {
         if scheme != "file" {
-            let (bucket, key) = rest.split_once('/').ok_or_else(|| format!("`{full}` names no object"))?;
+            let (bucket, key) = rest
+                .split_once('/')
+                .ok_or_else(|| format!("`{full}` names no object"))?;
             let store = Store::open(&format!("{scheme}://{bucket}")).map_err(|e| e.to_string())?;
-            let info = store.head(key).map_err(|e| e.to_string())?.ok_or_else(|| format!("`{full}` does not exist"))?;
+            let info = store
+                .head(key)
+                .map_err(|e| e.to_string())?
+                .ok_or_else(|| format!("`{full}` does not exist"))?;
             let st = info.e_tag.as_ref().map(|tag| {
                 let t = blake3::hash(tag.as_bytes());
-                Stat { size: info.size, mtime_ns: 0, ino: u64::from_le_bytes(t.as_bytes()[..8].try_into().expect("8 bytes")) }
+                Stat {
+                    size: info.size,
+                    mtime_ns: 0,
+                    ino: u64::from_le_bytes(t.as_bytes()[..8].try_into().expect("8 bytes")),
+                }
             });
             if let Some(st) = &st {
                 let hit = with(|s| match s.entries.get(&full) {
@@ -248,7 +285,10 @@ pub fn hash_named(path: &str) -> Result<String, String> {
                     return Ok(h);
                 }
             }
-            let b = store.get(key).map_err(|e| e.to_string())?.ok_or_else(|| format!("`{full}` does not exist"))?;
+            let b = store
+                .get(key)
+                .map_err(|e| e.to_string())?
+                .ok_or_else(|| format!("`{full}` does not exist"))?;
             let h = crate::fingerprint::hash_bytes(&b);
             if let Some(st) = st {
                 with(|s| {
@@ -277,10 +317,26 @@ mod tests {
     #[test]
     fn cache_round_trips_odd_paths() {
         let mut m = HashMap::new();
-        m.insert("/a\tb\\c\nd.png".to_string(), (Stat { size: 3, mtime_ns: -5, ino: 9 }, "ff".to_string()));
+        m.insert(
+            "/a\tb\\c\nd.png".to_string(),
+            (
+                Stat {
+                    size: 3,
+                    mtime_ns: -5,
+                    ino: 9,
+                },
+                "ff".to_string(),
+            ),
+        );
         let mut text = String::from("path\tsize\tmtime_ns\tino\tblake3\n");
         for (p, (st, h)) in &m {
-            text.push_str(&format!("{}\t{}\t{}\t{}\t{h}\n", escape(p), st.size, st.mtime_ns, st.ino));
+            text.push_str(&format!(
+                "{}\t{}\t{}\t{}\t{h}\n",
+                escape(p),
+                st.size,
+                st.mtime_ns,
+                st.ino
+            ));
         }
         assert_eq!(parse_cache(text.as_bytes()), m);
     }

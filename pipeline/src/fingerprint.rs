@@ -41,8 +41,16 @@ pub struct Components {
 impl Components {
     pub fn fingerprint(&self) -> String {
         // `from` fields are for messages: the same content under a new name is the same input.
-        let inputs: BTreeMap<_, _> = self.inputs.iter().map(|(k, v)| (k.clone(), v.content.clone())).collect();
-        let files: BTreeMap<_, _> = self.files.iter().map(|(k, v)| (k.clone(), v.content.clone())).collect();
+        let inputs: BTreeMap<_, _> = self
+            .inputs
+            .iter()
+            .map(|(k, v)| (k.clone(), v.content.clone()))
+            .collect();
+        let files: BTreeMap<_, _> = self
+            .files
+            .iter()
+            .map(|(k, v)| (k.clone(), v.content.clone()))
+            .collect();
         let mut v = serde_json::json!({
             "kind": self.kind, "version": self.version, "params": self.params,
             "inputs": inputs, "files": files, "seed": self.seed, "extra": self.extra,
@@ -64,7 +72,11 @@ impl Components {
                 m.remove(*k);
             }
         }
-        let files: BTreeMap<_, _> = self.files.iter().map(|(k, v)| (k.clone(), v.content.clone())).collect();
+        let files: BTreeMap<_, _> = self
+            .files
+            .iter()
+            .map(|(k, v)| (k.clone(), v.content.clone()))
+            .collect();
         let v = serde_json::json!({
             "kind": self.kind, "version": self.version, "params": params, "files": files,
             "seed": self.seed, "extra": self.extra, "part": digest,
@@ -87,7 +99,9 @@ impl Components {
         for (k, v) in &b {
             match a.get(k) {
                 None => r.push(format!("param `{k}` added ({})", short(v))),
-                Some(o) if !same_value(o, v) => r.push(format!("param `{k}` changed {} -> {}", short(o), short(v))),
+                Some(o) if !same_value(o, v) => {
+                    r.push(format!("param `{k}` changed {} -> {}", short(o), short(v)))
+                }
                 _ => {}
             }
         }
@@ -123,7 +137,11 @@ impl Components {
 fn same_value(a: &Value, b: &Value) -> bool {
     match (a.as_f64(), b.as_f64()) {
         (Some(x), Some(y)) if a.is_f64() || b.is_f64() => {
-            x == y || (x.is_finite() && y.is_finite() && x.signum() == y.signum() && x.to_bits().abs_diff(y.to_bits()) <= 4)
+            x == y
+                || (x.is_finite()
+                    && y.is_finite()
+                    && x.signum() == y.signum()
+                    && x.to_bits().abs_diff(y.to_bits()) <= 4)
         }
         _ => a == b,
     }
@@ -170,9 +188,10 @@ fn diff_inputs(
     for (k, v) in new {
         match old.get(k) {
             None => r.push(format!("{what} `{k}` added")),
-            Some(o) if o.from != v.from && o.content != v.content => {
-                r.push(format!("{what} `{k}` now reads `{}` (was `{}`)", v.from, o.from))
-            }
+            Some(o) if o.from != v.from && o.content != v.content => r.push(format!(
+                "{what} `{k}` now reads `{}` (was `{}`)",
+                v.from, o.from
+            )),
             Some(o) if o.content != v.content => r.push(format!("{what} `{k}` changed")),
             _ => {}
         }
@@ -197,7 +216,11 @@ fn flatten(prefix: &str, v: &Value, out: &mut BTreeMap<String, Value>) {
     match v {
         Value::Object(m) if !m.is_empty() => {
             for (k, v) in m {
-                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                let key = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
                 flatten(&key, v, out);
             }
         }
@@ -212,7 +235,8 @@ pub fn canonical_json(v: &Value) -> String {
     fn sort(v: &Value) -> Value {
         match v {
             Value::Object(m) => {
-                let sorted: BTreeMap<&String, Value> = m.iter().map(|(k, v)| (k, sort(v))).collect();
+                let sorted: BTreeMap<&String, Value> =
+                    m.iter().map(|(k, v)| (k, sort(v))).collect();
                 let mut out = serde_json::Map::new();
                 for (k, v) in sorted {
                     out.insert(k.clone(), v);
@@ -249,7 +273,13 @@ mod tests {
             kind: "k".into(),
             version: 2,
             params,
-            inputs: BTreeMap::from([("samples".into(), InputComponent { from: "s".into(), content: "aa".into() })]),
+            inputs: BTreeMap::from([(
+                "samples".into(),
+                InputComponent {
+                    from: "s".into(),
+                    content: "aa".into(),
+                },
+            )]),
             files: BTreeMap::new(),
             seed: None,
             extra: Value::Null,
@@ -272,11 +302,20 @@ mod tests {
         assert_eq!(a.fingerprint(), b.fingerprint());
         b.params = json!({"conf_threshold": 0.2, "nested": {"k": 1}});
         assert_ne!(a.fingerprint(), b.fingerprint());
-        assert_eq!(b.diff(&a), vec!["param `conf_threshold` changed 0.1 -> 0.2".to_string()]);
+        assert_eq!(
+            b.diff(&a),
+            vec!["param `conf_threshold` changed 0.1 -> 0.2".to_string()]
+        );
         let mut c = a.clone();
         c.version = 3;
         c.inputs.get_mut("samples").unwrap().content = "bb".into();
-        assert_eq!(c.diff(&a), vec!["version 2 -> 3".to_string(), "input `samples` changed".to_string()]);
+        assert_eq!(
+            c.diff(&a),
+            vec![
+                "version 2 -> 3".to_string(),
+                "input `samples` changed".to_string()
+            ]
+        );
         // Renaming where an input comes from without changing its content is not a change.
         let mut d = a.clone();
         d.inputs.get_mut("samples").unwrap().from = "other".into();

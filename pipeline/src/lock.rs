@@ -39,7 +39,10 @@ fn pid_alive(pid: u32) -> bool {
 }
 
 pub fn now_unix() -> f64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs_f64())
+        .unwrap_or(0.0)
 }
 
 /// A held lock; released when dropped.
@@ -63,7 +66,10 @@ impl Lock {
         let body = Bytes::from(serde_json::to_vec_pretty(&me).expect("lock info serializes"));
         for _attempt in 0..3 {
             if store.put_if_absent(&key, body.clone())? {
-                let lock = Lock { store: store.clone(), key: key.clone() };
+                let lock = Lock {
+                    store: store.clone(),
+                    key: key.clone(),
+                };
                 // Conflicts between the run lock and shard locks are checked after creating
                 // ours, so two racing runs cannot both miss each other.
                 match first_live_conflict(store, &key)? {
@@ -81,8 +87,15 @@ impl Lock {
                     // Nobody can tell whether the writer of an unreadable lock is alive:
                     // say what is wrong and how to clear it, never remove it silently.
                     Err(e) => {
-                        let what = if b.iter().all(|c| c.is_ascii_whitespace()) { "empty".to_string() } else { format!("not a lock record ({} bytes: {e})", b.len()) };
-                        let path = store.local_path(&key).map(|p| p.display().to_string()).unwrap_or_else(|| store.display(&key));
+                        let what = if b.iter().all(|c| c.is_ascii_whitespace()) {
+                            "empty".to_string()
+                        } else {
+                            format!("not a lock record ({} bytes: {e})", b.len())
+                        };
+                        let path = store
+                            .local_path(&key)
+                            .map(|p| p.display().to_string())
+                            .unwrap_or_else(|| store.display(&key));
                         return Err(Error::Locked(format!(
                             "the lock file `{path}` is {what}, so whether a run holds it is unknown; if no ott3r run uses workdir `{}`, delete it (`rm {path}`) and rerun",
                             store.url()
@@ -91,13 +104,20 @@ impl Lock {
                 },
             };
             if other.host == me.host && !pid_alive(other.pid) {
-                tracing::warn!("removing stale lock `{}` left by pid {} (no longer running)", store.display(&key), other.pid);
+                tracing::warn!(
+                    "removing stale lock `{}` left by pid {} (no longer running)",
+                    store.display(&key),
+                    other.pid
+                );
                 store.delete(&key)?;
                 continue;
             }
             return Err(Error::Locked(describe(store, &key, &other)));
         }
-        Err(Error::Locked(format!("could not take the lock `{}`", store.display(&key))))
+        Err(Error::Locked(format!(
+            "could not take the lock `{}`",
+            store.display(&key)
+        )))
     }
 }
 
@@ -108,7 +128,9 @@ impl Drop for Lock {
 }
 
 fn read_lock(store: &Store, key: &str) -> Result<Option<LockInfo>> {
-    Ok(store.get(key)?.and_then(|b| serde_json::from_slice(&b).ok()))
+    Ok(store
+        .get(key)?
+        .and_then(|b| serde_json::from_slice(&b).ok()))
 }
 
 fn describe(store: &Store, key: &str, o: &LockInfo) -> String {
@@ -133,9 +155,15 @@ fn first_live_conflict(store: &Store, mine: &str) -> Result<Option<String>> {
         if !conflicts {
             continue;
         }
-        let Some(info) = read_lock(store, &o.key)? else { continue };
+        let Some(info) = read_lock(store, &o.key)? else {
+            continue;
+        };
         if info.host == host && !pid_alive(info.pid) {
-            tracing::warn!("removing stale lock `{}` left by pid {}", store.display(&o.key), info.pid);
+            tracing::warn!(
+                "removing stale lock `{}` left by pid {}",
+                store.display(&o.key),
+                info.pid
+            );
             store.delete(&o.key)?;
             continue;
         }
@@ -154,7 +182,10 @@ mod tests {
         let s = Store::open(d.path().to_str().unwrap()).unwrap();
         let a = Lock::acquire(&s, None).unwrap();
         let e = Lock::acquire(&s, None).err().unwrap().to_string();
-        assert!(e.contains("is in use") && e.contains(&format!("pid {}", std::process::id())), "{e}");
+        assert!(
+            e.contains("is in use") && e.contains(&format!("pid {}", std::process::id())),
+            "{e}"
+        );
         // Shards exclude the unsharded run but not each other.
         drop(a);
         let s0 = Lock::acquire(&s, Some((0, 2))).unwrap();
@@ -162,8 +193,17 @@ mod tests {
         assert!(Lock::acquire(&s, None).is_err());
         drop((s0, s1));
         // A lock whose process is gone is taken over.
-        let dead = LockInfo { host: hostname(), pid: 999_999_999, started_unix: 0.0, command: "x".into() };
-        s.put("_locks/run", Bytes::from(serde_json::to_vec(&dead).unwrap())).unwrap();
+        let dead = LockInfo {
+            host: hostname(),
+            pid: 999_999_999,
+            started_unix: 0.0,
+            command: "x".into(),
+        };
+        s.put(
+            "_locks/run",
+            Bytes::from(serde_json::to_vec(&dead).unwrap()),
+        )
+        .unwrap();
         let _c = Lock::acquire(&s, None).unwrap();
     }
 }

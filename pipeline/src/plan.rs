@@ -13,8 +13,14 @@ use crate::stage::{OutputDecl, ParamError, Registry, Stage, StageKind};
 /// Where a configured stage's input comes from, with the output name resolved.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Wire {
-    Stage { stage: String, output: String },
-    Path { written: String, resolved: std::path::PathBuf },
+    Stage {
+        stage: String,
+        output: String,
+    },
+    Path {
+        written: String,
+        resolved: std::path::PathBuf,
+    },
 }
 
 impl Wire {
@@ -80,13 +86,21 @@ fn param_error(decl: &StageDecl, kind: &dyn StageKind, file: &str, e: ParamError
         let mut r = param_error_in_file(decl, kind, file, e.clone());
         r.file = "--set".into();
         r.pos = None;
-        r.msg = format!("{} (`{}.{top}` was set on the command line)", r.msg, decl.name);
+        r.msg = format!(
+            "{} (`{}.{top}` was set on the command line)",
+            r.msg, decl.name
+        );
         return r;
     }
     param_error_in_file(decl, kind, file, e)
 }
 
-fn param_error_in_file(decl: &StageDecl, kind: &dyn StageKind, file: &str, e: ParamError) -> RecipeError {
+fn param_error_in_file(
+    decl: &StageDecl,
+    kind: &dyn StageKind,
+    file: &str,
+    e: ParamError,
+) -> RecipeError {
     let stage = &decl.name;
     let top_pos = |k: &str| decl.param_pos.get(k).copied();
     let fallback = decl.with_pos.or(decl.pos);
@@ -109,18 +123,33 @@ fn param_error_in_file(decl: &StageDecl, kind: &dyn StageKind, file: &str, e: Pa
         if path.last() != Some(&field) {
             path.push(field.clone());
         }
-        let pos = if path.len() == 1 { top_pos(&field) } else { top_pos(&path[0]) };
+        let pos = if path.len() == 1 {
+            top_pos(&field)
+        } else {
+            top_pos(&path[0])
+        };
         return RecipeError {
             file: file.into(),
             pos: pos.or(fallback),
-            msg: format!("stage `{stage}`: unknown param `{}`{expected}", path.join(".")),
+            msg: format!(
+                "stage `{stage}`: unknown param `{}`{expected}",
+                path.join(".")
+            ),
         };
     }
     if let Some(rest) = msg.strip_prefix("missing field `") {
         let field = rest.split('`').next().unwrap_or_default();
-        let full = if dotted.is_empty() { field.to_string() } else { format!("{dotted}.{field}") };
+        let full = if dotted.is_empty() {
+            field.to_string()
+        } else {
+            format!("{dotted}.{field}")
+        };
         let pos = e.path.first().and_then(|k| top_pos(k)).or(fallback);
-        return RecipeError { file: file.into(), pos, msg: format!("stage `{stage}`: missing param `{full}`") };
+        return RecipeError {
+            file: file.into(),
+            pos,
+            msg: format!("stage `{stage}`: missing param `{full}`"),
+        };
     }
     let pos = e.path.first().and_then(|k| top_pos(k)).or(fallback);
     let msg = if dotted.is_empty() {
@@ -128,14 +157,22 @@ fn param_error_in_file(decl: &StageDecl, kind: &dyn StageKind, file: &str, e: Pa
     } else {
         format!("stage `{stage}`: param `{dotted}`: {msg}")
     };
-    RecipeError { file: file.into(), pos, msg }
+    RecipeError {
+        file: file.into(),
+        pos,
+        msg,
+    }
 }
 
 /// Validates `recipe` against `registry`.
 pub fn plan<'r>(recipe: Recipe, registry: &'r Registry) -> Result<Plan<'r>> {
     let file = recipe.file.clone();
     let mut errors: Vec<RecipeError> = Vec::new();
-    let err = |pos: Option<Pos>, msg: String| RecipeError { file: file.clone(), pos, msg };
+    let err = |pos: Option<Pos>, msg: String| RecipeError {
+        file: file.clone(),
+        pos,
+        msg,
+    };
     let mut configured: IndexMap<String, PlannedStage<'r>> = IndexMap::new();
 
     for (name, decl) in &recipe.stages {
@@ -143,18 +180,37 @@ pub fn plan<'r>(recipe: Recipe, registry: &'r Registry) -> Result<Plan<'r>> {
             let known: Vec<_> = registry.names().iter().map(|k| format!("`{k}`")).collect();
             errors.push(err(
                 decl.kind_pos.or(decl.pos),
-                format!("stage `{name}`: unknown kind `{}` (known kinds: {})", decl.kind, known.join(", ")),
+                format!(
+                    "stage `{name}`: unknown kind `{}` (known kinds: {})",
+                    decl.kind,
+                    known.join(", ")
+                ),
             ));
             continue;
         };
         let mut ok = true;
         for (slot, input) in &decl.inputs {
-            if !kind.inputs().iter().any(|s| s.name == slot || s.name == "*") {
-                let takes: Vec<_> = kind.inputs().iter().map(|s| format!("`{}`", s.name)).collect();
-                let takes = if takes.is_empty() { "no inputs".to_string() } else { takes.join(", ") };
+            if !kind
+                .inputs()
+                .iter()
+                .any(|s| s.name == slot || s.name == "*")
+            {
+                let takes: Vec<_> = kind
+                    .inputs()
+                    .iter()
+                    .map(|s| format!("`{}`", s.name))
+                    .collect();
+                let takes = if takes.is_empty() {
+                    "no inputs".to_string()
+                } else {
+                    takes.join(", ")
+                };
                 errors.push(err(
                     input.pos,
-                    format!("stage `{name}`: unknown input `{slot}` (kind `{}` takes {takes})", kind.kind()),
+                    format!(
+                        "stage `{name}`: unknown input `{slot}` (kind `{}` takes {takes})",
+                        kind.kind()
+                    ),
                 ));
                 ok = false;
             }
@@ -163,7 +219,10 @@ pub fn plan<'r>(recipe: Recipe, registry: &'r Registry) -> Result<Plan<'r>> {
             if !decl.inputs.contains_key(slot.name) {
                 errors.push(err(
                     decl.pos,
-                    format!("stage `{name}`: missing input `{}` ({})", slot.name, slot.doc),
+                    format!(
+                        "stage `{name}`: missing input `{}` ({})",
+                        slot.name, slot.doc
+                    ),
                 ));
                 ok = false;
             }
@@ -192,7 +251,12 @@ pub fn plan<'r>(recipe: Recipe, registry: &'r Registry) -> Result<Plan<'r>> {
     // Wire inputs now that every stage's outputs are known.
     let outputs_of: HashMap<String, Vec<String>> = configured
         .iter()
-        .map(|(n, s)| (n.clone(), s.outputs.iter().map(|o| o.name.clone()).collect()))
+        .map(|(n, s)| {
+            (
+                n.clone(),
+                s.outputs.iter().map(|o| o.name.clone()).collect(),
+            )
+        })
         .collect();
     for (name, st) in configured.iter_mut() {
         for (slot, InputDecl { source, pos, .. }) in &st.decl.inputs {
@@ -205,7 +269,10 @@ pub fn plan<'r>(recipe: Recipe, registry: &'r Registry) -> Result<Plan<'r>> {
                         ));
                         continue;
                     }
-                    Wire::Path { written: written.clone(), resolved: resolved.clone() }
+                    Wire::Path {
+                        written: written.clone(),
+                        resolved: resolved.clone(),
+                    }
                 }
                 InputSource::Stage { stage, output } => {
                     let Some(outs) = outputs_of.get(stage) else {
@@ -229,7 +296,10 @@ pub fn plan<'r>(recipe: Recipe, registry: &'r Registry) -> Result<Plan<'r>> {
                             continue;
                         }
                     };
-                    Wire::Stage { stage: stage.clone(), output: out }
+                    Wire::Stage {
+                        stage: stage.clone(),
+                        output: out,
+                    }
                 }
             };
             st.inputs.insert(slot.clone(), wire);
@@ -238,7 +308,17 @@ pub fn plan<'r>(recipe: Recipe, registry: &'r Registry) -> Result<Plan<'r>> {
 
     if let Some(cycle) = find_cycle(&recipe) {
         let first = recipe.stages.get(&cycle[0]).and_then(|d| d.pos);
-        errors.push(err(first, format!("the stages form a cycle: {}", cycle.iter().map(|s| format!("`{s}`")).collect::<Vec<_>>().join(" -> "))));
+        errors.push(err(
+            first,
+            format!(
+                "the stages form a cycle: {}",
+                cycle
+                    .iter()
+                    .map(|s| format!("`{s}`"))
+                    .collect::<Vec<_>>()
+                    .join(" -> ")
+            ),
+        ));
     }
     if !errors.is_empty() {
         errors.sort_by_key(|e| e.pos.map(|p| (p.line, p.col)).unwrap_or((u64::MAX, 0)));
@@ -252,7 +332,9 @@ pub fn plan<'r>(recipe: Recipe, registry: &'r Registry) -> Result<Plan<'r>> {
     while order.len() < names.len() {
         let next = names
             .iter()
-            .find(|n| !done.contains(*n) && configured[*n].upstream().iter().all(|u| done.contains(u)))
+            .find(|n| {
+                !done.contains(*n) && configured[*n].upstream().iter().all(|u| done.contains(u))
+            })
             .expect("acyclic graph always has a ready stage")
             .clone();
         done.insert(next.clone());
@@ -272,7 +354,9 @@ fn find_cycle(recipe: &Recipe) -> Option<Vec<String>> {
             .inputs
             .values()
             .filter_map(|i| match &i.source {
-                InputSource::Stage { stage, .. } if recipe.stages.contains_key(stage) => Some(stage.clone()),
+                InputSource::Stage { stage, .. } if recipe.stages.contains_key(stage) => {
+                    Some(stage.clone())
+                }
                 _ => None,
             })
             .collect()

@@ -17,8 +17,11 @@ pub struct Progress {
 impl Progress {
     pub fn new(enabled: bool) -> Progress {
         if enabled && std::io::stderr().is_terminal() {
-            let mp = BARS.get_or_init(|| MultiProgress::with_draw_target(ProgressDrawTarget::stderr()));
-            Progress { mp: Some(mp.clone()) }
+            let mp =
+                BARS.get_or_init(|| MultiProgress::with_draw_target(ProgressDrawTarget::stderr()));
+            Progress {
+                mp: Some(mp.clone()),
+            }
         } else {
             Progress { mp: None }
         }
@@ -36,7 +39,11 @@ impl Progress {
         ))
         .unwrap_or_else(|_| ProgressStyle::default_bar())
         .progress_chars("=> ");
-        let pb = mp.add(ProgressBar::new(len).with_style(style).with_prefix(prefix.to_string()));
+        let pb = mp.add(
+            ProgressBar::new(len)
+                .with_style(style)
+                .with_prefix(prefix.to_string()),
+        );
         pb.enable_steady_tick(std::time::Duration::from_millis(200));
         pb
     }

@@ -31,11 +31,18 @@ fn lazy_frame(ds: &Dataset) -> Result<LazyFrame> {
         return Ok(DataFrame::empty().lazy());
     }
     // Part paths are not hive partitions (and polars cannot partition in-memory buffers).
-    let args = ScanArgsParquet { hive_options: HiveOptions::new_disabled(), ..Default::default() };
+    let args = ScanArgsParquet {
+        hive_options: HiveOptions::new_disabled(),
+        ..Default::default()
+    };
     if let Some(files) = ds.local_files() {
         for (f, rec) in files.iter().zip(&ds.record.parts) {
             let len = std::fs::metadata(f).map(|m| m.len()).map_err(|e| {
-                Error::Corrupt(format!("`{}`: {e}; rerun stage `{}`", f.display(), ds.stage))
+                Error::Corrupt(format!(
+                    "`{}`: {e}; rerun stage `{}`",
+                    f.display(),
+                    ds.stage
+                ))
             })?;
             if len != rec.bytes {
                 return Err(Error::Corrupt(format!(
@@ -54,7 +61,11 @@ fn lazy_frame(ds: &Dataset) -> Result<LazyFrame> {
         return LazyFrame::scan_parquet_files(paths.into_iter().collect(), args).map_err(qerr);
     }
     // polars takes owned buffers; its buffer type is not re-exported, so let inference name it.
-    let bufs = ds.part_bytes()?.into_iter().map(|b| b.to_vec().into()).collect();
+    let bufs = ds
+        .part_bytes()?
+        .into_iter()
+        .map(|b| b.to_vec().into())
+        .collect();
     LazyFrame::scan_parquet_sources(ScanSources::Buffers(bufs), args).map_err(qerr)
 }
 
@@ -62,7 +73,9 @@ fn lazy_frame(ds: &Dataset) -> Result<LazyFrame> {
 pub fn tables(plan: &Plan, store: &Store) -> Result<Vec<(String, Dataset)>> {
     let mut out = Vec::new();
     for st in &plan.stages {
-        let Some(c) = read_commit(store, &st.name)? else { continue };
+        let Some(c) = read_commit(store, &st.name)? else {
+            continue;
+        };
         let default = c.default_output().map(str::to_string);
         for (o, rec) in &c.outputs {
             let ds = Dataset::new(store, &st.name, o, rec.clone());
@@ -105,10 +118,16 @@ pub fn print(df: &mut DataFrame, format: Format) -> Result<()> {
             writeln!(out, "{df}").map_err(|e| Error::Io(e.to_string()))?;
         }
         Format::Csv => {
-            CsvWriter::new(&mut out).include_header(true).finish(df).map_err(qerr)?;
+            CsvWriter::new(&mut out)
+                .include_header(true)
+                .finish(df)
+                .map_err(qerr)?;
         }
         Format::Json => {
-            JsonWriter::new(&mut out).with_json_format(JsonFormat::Json).finish(df).map_err(qerr)?;
+            JsonWriter::new(&mut out)
+                .with_json_format(JsonFormat::Json)
+                .finish(df)
+                .map_err(qerr)?;
             writeln!(out).map_err(|e| Error::Io(e.to_string()))?;
         }
     }
@@ -117,7 +136,8 @@ pub fn print(df: &mut DataFrame, format: Format) -> Result<()> {
 
 /// Writes `df` as a Parquet file.
 pub fn write_parquet(df: &mut DataFrame, path: &std::path::Path) -> Result<()> {
-    let f = std::fs::File::create(path).map_err(|e| Error::Io(format!("cannot create `{}`: {e}", path.display())))?;
+    let f = std::fs::File::create(path)
+        .map_err(|e| Error::Io(format!("cannot create `{}`: {e}", path.display())))?;
     ParquetWriter::new(f).finish(df).map_err(qerr)?;
     Ok(())
 }
@@ -132,8 +152,13 @@ pub fn filter_where(table: &Table, predicate: &str) -> Result<Table> {
         return Ok(table.clone());
     }
     // Hand the rows to polars through an in-memory Parquet file; only the mask comes back.
-    let bytes = encode_parquet(&Table::new(table.schema.clone(), table.batches.clone()), &[])?;
-    let df = ParquetReader::new(std::io::Cursor::new(bytes.to_vec())).finish().map_err(qerr)?;
+    let bytes = encode_parquet(
+        &Table::new(table.schema.clone(), table.batches.clone()),
+        &[],
+    )?;
+    let df = ParquetReader::new(std::io::Cursor::new(bytes.to_vec()))
+        .finish()
+        .map_err(qerr)?;
     let mut ctx = SQLContext::new();
     ctx.register("t", df.lazy());
     let mask_df = ctx
@@ -142,11 +167,19 @@ pub fn filter_where(table: &Table, predicate: &str) -> Result<Table> {
         .map_err(|e| Error::Query(format!("`where: {predicate}`: {e}")))?;
     let col = mask_df.column("__keep").map_err(qerr)?;
     let mask = col.bool().map_err(|_| {
-        Error::Query(format!("`where: {predicate}` is not a true/false condition (it gives {})", col.dtype()))
+        Error::Query(format!(
+            "`where: {predicate}` is not a true/false condition (it gives {})",
+            col.dtype()
+        ))
     })?;
-    let keep: BooleanArray = (0..mask.len()).map(|i| Some(mask.get(i).unwrap_or(false))).collect();
+    let keep: BooleanArray = (0..mask.len())
+        .map(|i| Some(mask.get(i).unwrap_or(false)))
+        .collect();
     if keep.len() != n {
-        return Err(Error::Query(format!("`where: {predicate}` gave {} values for {n} rows", keep.len())));
+        return Err(Error::Query(format!(
+            "`where: {predicate}` gave {} values for {n} rows",
+            keep.len()
+        )));
     }
     let all = table.concat()?;
     let out = arrow::compute::filter_record_batch(&all, &keep).map_err(qerr)?;
@@ -175,9 +208,19 @@ mod tests {
         )
         .unwrap();
         let t = Table::from_batch(b);
-        let out = filter_where(&t, "dataset = 'a' OR n > 3").unwrap().concat().unwrap();
-        let names = out.column(0).as_any().downcast_ref::<StringArray>().unwrap();
-        assert_eq!(names.iter().flatten().collect::<Vec<_>>(), vec!["a", "a", "c"]);
+        let out = filter_where(&t, "dataset = 'a' OR n > 3")
+            .unwrap()
+            .concat()
+            .unwrap();
+        let names = out
+            .column(0)
+            .as_any()
+            .downcast_ref::<StringArray>()
+            .unwrap();
+        assert_eq!(
+            names.iter().flatten().collect::<Vec<_>>(),
+            vec!["a", "a", "c"]
+        );
         let e = filter_where(&t, "n + 1").unwrap_err().to_string();
         assert!(e.contains("is not a true/false condition"), "{e}");
         let e = filter_where(&t, "nosuch = 1").unwrap_err().to_string();

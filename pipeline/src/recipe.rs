@@ -29,7 +29,10 @@ use crate::error::{Error, Pos, RecipeError, RecipeErrors, Result};
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum InputSource {
     /// Another stage's dataset; `output: None` means its default (first) output.
-    Stage { stage: String, output: Option<String> },
+    Stage {
+        stage: String,
+        output: Option<String>,
+    },
     /// An external file or folder, resolved against the recipe's folder. Its content is
     /// part of the consuming stage's fingerprint.
     Path { written: String, resolved: PathBuf },
@@ -107,14 +110,20 @@ fn pos_of<T>(s: &Spanned<T>) -> Option<Pos> {
     if l.line() == 0 {
         None
     } else {
-        Some(Pos { line: l.line(), col: l.column() })
+        Some(Pos {
+            line: l.line(),
+            col: l.column(),
+        })
     }
 }
 
 /// Turns a serde-saphyr error into ours: same position, message without its own location
 /// suffix, and with serde's "field" said as the recipe's vocabulary.
 fn yaml_error(file: &str, e: &serde_saphyr::Error) -> RecipeError {
-    let pos = e.location().filter(|l| l.line() > 0).map(|l| Pos { line: l.line(), col: l.column() });
+    let pos = e.location().filter(|l| l.line() > 0).map(|l| Pos {
+        line: l.line(),
+        col: l.column(),
+    });
     let full = e.to_string();
     let mut msg = full.lines().next().unwrap_or("").trim().to_string();
     // serde-saphyr says "error: line L column C: ..."; we print the position first instead.
@@ -131,7 +140,10 @@ fn yaml_error(file: &str, e: &serde_saphyr::Error) -> RecipeError {
     }
     // The recipe's vocabulary: keys, not serde's fields.
     if let Some(rest) = msg.strip_prefix("duplicate mapping key: ") {
-        let key = rest.split(", set DuplicateKeyPolicy").next().unwrap_or(rest);
+        let key = rest
+            .split(", set DuplicateKeyPolicy")
+            .next()
+            .unwrap_or(rest);
         msg = format!("duplicate key `{key}` (each stage, input and param may appear once)");
     } else if let Some(rest) = msg.strip_prefix("unknown field ") {
         msg = match rest.split_once(", expected ") {
@@ -141,11 +153,17 @@ fn yaml_error(file: &str, e: &serde_saphyr::Error) -> RecipeError {
     } else if let Some(rest) = msg.strip_prefix("missing field ") {
         msg = format!("missing key {rest}");
     }
-    RecipeError { file: file.to_string(), pos, msg }
+    RecipeError {
+        file: file.to_string(),
+        pos,
+        msg,
+    }
 }
 
 fn valid_name(s: &str) -> bool {
-    !s.is_empty() && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+    !s.is_empty()
+        && s.chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
 }
 
 impl Recipe {
@@ -168,13 +186,20 @@ impl Recipe {
         let raw: RawRecipe = serde_saphyr::from_str(text)
             .map_err(|e| Error::Recipe(RecipeErrors(vec![yaml_error(file, &e)])))?;
         let mut errors = Vec::new();
-        let err = |pos: Option<Pos>, msg: String| RecipeError { file: file.to_string(), pos, msg };
+        let err = |pos: Option<Pos>, msg: String| RecipeError {
+            file: file.to_string(),
+            pos,
+            msg,
+        };
 
         let workdir = resolve_workdir(&raw.workdir.value, dir);
         let stages_pos = pos_of(&raw.stages);
         let raw_stages = raw.stages.value.unwrap_or_default();
         if raw_stages.is_empty() {
-            errors.push(err(stages_pos, "`stages` is empty: a recipe needs at least one stage".into()));
+            errors.push(err(
+                stages_pos,
+                "`stages` is empty: a recipe needs at least one stage".into(),
+            ));
         }
         let names: Vec<String> = raw_stages.keys().map(|k| k.value.clone()).collect();
         let mut stages: IndexMap<String, StageDecl> = IndexMap::new();
@@ -200,15 +225,29 @@ impl Recipe {
                     Ok(source) => {
                         if let InputSource::Stage { stage, .. } = &source {
                             if *stage == name {
-                                errors.push(err(ipos, format!("stage `{name}`: input `{}` reads the stage itself", slot.value)));
+                                errors.push(err(
+                                    ipos,
+                                    format!(
+                                        "stage `{name}`: input `{}` reads the stage itself",
+                                        slot.value
+                                    ),
+                                ));
                             }
                         }
                         inputs.insert(
                             slot.value.clone(),
-                            InputDecl { slot: slot.value.clone(), raw: v.value.clone(), source, pos: ipos },
+                            InputDecl {
+                                slot: slot.value.clone(),
+                                raw: v.value.clone(),
+                                source,
+                                pos: ipos,
+                            },
                         );
                     }
-                    Err(m) => errors.push(err(ipos, format!("stage `{name}`: input `{}`: {m}", slot.value))),
+                    Err(m) => errors.push(err(
+                        ipos,
+                        format!("stage `{name}`: input `{}`: {m}", slot.value),
+                    )),
                 }
             }
             let (with_pos, with_map) = match st.with {
@@ -239,7 +278,13 @@ impl Recipe {
             );
         }
         if !valid_name(&raw.name.value) {
-            errors.push(err(pos_of(&raw.name), format!("recipe name `{}`: use letters, digits, `_` and `-` only", raw.name.value)));
+            errors.push(err(
+                pos_of(&raw.name),
+                format!(
+                    "recipe name `{}`: use letters, digits, `_` and `-` only",
+                    raw.name.value
+                ),
+            ));
         }
         if !errors.is_empty() {
             return Err(Error::Recipe(RecipeErrors(errors)));
@@ -260,7 +305,11 @@ impl Recipe {
     pub fn apply_overrides(&mut self, overrides: &[String]) -> Result<()> {
         let mut errors = Vec::new();
         for o in overrides {
-            let err = |msg: String| RecipeError { file: "--set".into(), pos: None, msg: format!("`{o}`: {msg}") };
+            let err = |msg: String| RecipeError {
+                file: "--set".into(),
+                pos: None,
+                msg: format!("`{o}`: {msg}"),
+            };
             let Some((key, value)) = o.split_once('=') else {
                 errors.push(err("expected `stage.param=value`".into()));
                 continue;
@@ -272,7 +321,10 @@ impl Recipe {
                 match serde_saphyr::from_str::<Value>(value) {
                     Ok(v) => v,
                     Err(e) => {
-                        errors.push(err(format!("value is not YAML: {}", yaml_error("--set", &e).msg)));
+                        errors.push(err(format!(
+                            "value is not YAML: {}",
+                            yaml_error("--set", &e).msg
+                        )));
                         continue;
                     }
                 }
@@ -280,7 +332,10 @@ impl Recipe {
             match key {
                 "workdir" => {
                     match value.as_str() {
-                        Some(s) => self.workdir = resolve_workdir(s, &std::env::current_dir().unwrap_or_default()),
+                        Some(s) => {
+                            self.workdir =
+                                resolve_workdir(s, &std::env::current_dir().unwrap_or_default())
+                        }
                         None => errors.push(err("workdir must be a string".into())),
                     }
                     continue;
@@ -299,7 +354,10 @@ impl Recipe {
             let rest: Vec<&str> = path.collect();
             let Some(decl) = self.stages.get_mut(stage) else {
                 let known: Vec<_> = self.stages.keys().map(|k| format!("`{k}`")).collect();
-                errors.push(err(format!("unknown stage `{stage}` (stages: {})", known.join(", "))));
+                errors.push(err(format!(
+                    "unknown stage `{stage}` (stages: {})",
+                    known.join(", ")
+                )));
                 continue;
             };
             if rest.is_empty() || rest.iter().any(|s| s.is_empty()) {
@@ -312,7 +370,9 @@ impl Recipe {
                 if i + 1 == rest.len() {
                     map.insert(seg.to_string(), value.clone());
                 } else {
-                    let entry = map.entry(seg.to_string()).or_insert_with(|| Value::Object(Default::default()));
+                    let entry = map
+                        .entry(seg.to_string())
+                        .or_insert_with(|| Value::Object(Default::default()));
                     if !entry.is_object() {
                         *entry = Value::Object(Default::default());
                     }
@@ -333,7 +393,11 @@ fn resolve_workdir(w: &str, dir: &Path) -> String {
         return w.to_string();
     }
     let p = Path::new(w);
-    let joined = if p.is_absolute() { p.to_path_buf() } else { dir.join(p) };
+    let joined = if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        dir.join(p)
+    };
     lexical_clean(&joined).display().to_string()
 }
 
@@ -357,23 +421,39 @@ fn lexical_clean(p: &Path) -> PathBuf {
 
 /// `stage`, `stage.output` (when `stage` is in the recipe) or a path (anything with `/`, or
 /// a file that exists next to the recipe). `./name` forces a path.
-fn classify_input(v: &str, stages: &[String], dir: &Path) -> std::result::Result<InputSource, String> {
+fn classify_input(
+    v: &str,
+    stages: &[String],
+    dir: &Path,
+) -> std::result::Result<InputSource, String> {
     if v.is_empty() {
         return Err("empty input".into());
     }
     if v.contains("://") {
-        return Err(format!("`{v}`: URL inputs are not supported; copy the file next to the recipe or into a stage"));
+        return Err(format!(
+            "`{v}`: URL inputs are not supported; copy the file next to the recipe or into a stage"
+        ));
     }
     let (head, rest) = match v.split_once('.') {
         Some((h, r)) => (h, Some(r)),
         None => (v, None),
     };
     if !v.contains('/') && stages.iter().any(|s| s == head) {
-        return Ok(InputSource::Stage { stage: head.to_string(), output: rest.map(str::to_string) });
+        return Ok(InputSource::Stage {
+            stage: head.to_string(),
+            output: rest.map(str::to_string),
+        });
     }
-    let resolved = if Path::new(v).is_absolute() { PathBuf::from(v) } else { dir.join(v.trim_start_matches("./")) };
+    let resolved = if Path::new(v).is_absolute() {
+        PathBuf::from(v)
+    } else {
+        dir.join(v.trim_start_matches("./"))
+    };
     if v.contains('/') || resolved.exists() {
-        return Ok(InputSource::Path { written: v.to_string(), resolved });
+        return Ok(InputSource::Path {
+            written: v.to_string(),
+            resolved,
+        });
     }
     let known: Vec<_> = stages.iter().map(|k| format!("`{k}`")).collect();
     Err(format!(
@@ -404,25 +484,42 @@ mod tests {
         assert_eq!(a.params["argv"], serde_json::json!(["echo"]));
         assert_eq!(a.param_pos["argv"], Pos { line: 8, col: 7 });
         let b = &r.stages["b"];
-        assert_eq!(b.inputs["x"].source, InputSource::Stage { stage: "a".into(), output: Some("out".into()) });
+        assert_eq!(
+            b.inputs["x"].source,
+            InputSource::Stage {
+                stage: "a".into(),
+                output: Some("out".into())
+            }
+        );
         assert!(matches!(b.inputs["y"].source, InputSource::Path { .. }));
         assert_eq!(b.inputs["x"].pos, Some(Pos { line: 12, col: 10 }));
     }
 
     #[test]
     fn overrides_set_nested_params_and_report_unknown_stages() {
-        let mut r = parse("name: d\nworkdir: w\nstages:\n  a:\n    kind: command\n    with: {n: 1}\n").unwrap();
-        r.apply_overrides(&["a.n=0.2".into(), "a.deep.x=abc".into(), "seed=9".into()]).unwrap();
+        let mut r =
+            parse("name: d\nworkdir: w\nstages:\n  a:\n    kind: command\n    with: {n: 1}\n")
+                .unwrap();
+        r.apply_overrides(&["a.n=0.2".into(), "a.deep.x=abc".into(), "seed=9".into()])
+            .unwrap();
         assert_eq!(r.stages["a"].params["n"], serde_json::json!(0.2));
-        assert_eq!(r.stages["a"].params["deep"], serde_json::json!({"x": "abc"}));
+        assert_eq!(
+            r.stages["a"].params["deep"],
+            serde_json::json!({"x": "abc"})
+        );
         assert_eq!(r.seed, Some(9));
-        let e = r.apply_overrides(&["zz.n=1".into()]).unwrap_err().to_string();
+        let e = r
+            .apply_overrides(&["zz.n=1".into()])
+            .unwrap_err()
+            .to_string();
         assert_eq!(e, "--set: `zz.n=1`: unknown stage `zz` (stages: `a`)");
     }
 
     #[test]
     fn unknown_input_reference_is_named() {
-        let e = parse("name: d\nworkdir: w\nstages:\n  a:\n    kind: command\n    inputs: {x: nope}\n").unwrap_err();
+        let e =
+            parse("name: d\nworkdir: w\nstages:\n  a:\n    kind: command\n    inputs: {x: nope}\n")
+                .unwrap_err();
         assert_eq!(
             e.to_string(),
             "r.yaml:6:17: stage `a`: input `x`: `nope` is neither a stage of this recipe (`a`) nor an existing path (write `./nope` for a file)"

@@ -56,9 +56,17 @@ pub fn recipe_schema(registry: &Registry) -> Value {
                 any_slot = true;
                 continue;
             }
-            input_props.insert(s.name.to_string(), json!({"type": "string", "description": s.doc}));
+            input_props.insert(
+                s.name.to_string(),
+                json!({"type": "string", "description": s.doc}),
+            );
         }
-        let required: Vec<&str> = k.inputs().iter().filter(|s| s.required).map(|s| s.name).collect();
+        let required: Vec<&str> = k
+            .inputs()
+            .iter()
+            .filter(|s| s.required)
+            .map(|s| s.name)
+            .collect();
         let mut inputs = json!({"type": "object", "properties": input_props});
         if !any_slot {
             inputs["additionalProperties"] = json!(false);
@@ -78,10 +86,8 @@ pub fn recipe_schema(registry: &Registry) -> Value {
         }));
     }
     let kinds: Vec<&str> = registry.names();
-    let defs: serde_json::Map<String, Value> = generator
-        .take_definitions(true)
-        .into_iter()
-        .collect();
+    let defs: serde_json::Map<String, Value> =
+        generator.take_definitions(true).into_iter().collect();
     let obj = root.as_object_mut().expect("root schema is an object");
     let stage_def = obj
         .get_mut("$defs")
@@ -90,7 +96,10 @@ pub fn recipe_schema(registry: &Registry) -> Value {
     stage_def["properties"]["kind"]["enum"] = json!(kinds);
     stage_def["allOf"] = Value::Array(variants);
     // `with` is described by the kind's params schema; the generic map stays as a fallback.
-    let all_defs = obj.get_mut("$defs").and_then(Value::as_object_mut).expect("$defs");
+    let all_defs = obj
+        .get_mut("$defs")
+        .and_then(Value::as_object_mut)
+        .expect("$defs");
     for (k, v) in defs {
         all_defs.entry(k).or_insert(v);
     }

@@ -52,7 +52,10 @@ pub struct OutputDecl {
 
 impl OutputDecl {
     pub fn new(name: &str, doc: &str) -> OutputDecl {
-        OutputDecl { name: name.into(), doc: doc.into() }
+        OutputDecl {
+            name: name.into(),
+            doc: doc.into(),
+        }
     }
 }
 
@@ -145,8 +148,12 @@ impl StageContext<'_> {
     /// its stage's artifacts (a `train` input's weights), as the engine fingerprints inputs.
     pub fn input_content(&self, slot: &str) -> StageResult<String> {
         let d = self.dataset(slot)?;
-        let c = crate::dataset::read_commit(self.store, &d.stage)?
-            .ok_or_else(|| StageError::new(format!("input `{slot}`: stage `{}` is not committed", d.stage)))?;
+        let c = crate::dataset::read_commit(self.store, &d.stage)?.ok_or_else(|| {
+            StageError::new(format!(
+                "input `{slot}`: stage `{}` is not committed",
+                d.stage
+            ))
+        })?;
         Ok(c.output_content(&d.output))
     }
     /// Resolves a path written in a param against the recipe's folder.
@@ -170,25 +177,50 @@ impl StageContext<'_> {
     pub fn put_artifact(&self, rel: &str, bytes: bytes::Bytes) -> StageResult<FileRecord> {
         // A bad name is the stage's own error; after the check, only the store can fail.
         artifact_key(self.stage, rel)?;
-        store_artifact(self.store, self.stage, rel, bytes).map_err(|e| StageError::new(e.to_string()))
+        store_artifact(self.store, self.stage, rel, bytes)
+            .map_err(|e| StageError::new(e.to_string()))
     }
     /// [`StageContext::put_artifact`] from a reader, streamed in pieces (files larger than
     /// memory).
-    pub fn put_artifact_reader(&self, rel: &str, reader: &mut dyn std::io::Read) -> StageResult<FileRecord> {
+    pub fn put_artifact_reader(
+        &self,
+        rel: &str,
+        reader: &mut dyn std::io::Read,
+    ) -> StageResult<FileRecord> {
         let key = artifact_key(self.stage, rel)?;
-        let (e_tag, blake3, len) = self.store.put_reader(&key, reader).map_err(|e| StageError::new(e.to_string()))?;
-        Ok(FileRecord { key, rows: 0, bytes: len, blake3, e_tag })
+        let (e_tag, blake3, len) = self
+            .store
+            .put_reader(&key, reader)
+            .map_err(|e| StageError::new(e.to_string()))?;
+        Ok(FileRecord {
+            key,
+            rows: 0,
+            bytes: len,
+            blake3,
+            e_tag,
+        })
     }
 }
 
 /// Writes artifact `rel` of `stage` and returns its record (what the engine does with a part's
 /// [`PartOutput::artifacts`] when the part returns, and [`StageContext::put_artifact`] at once).
-pub fn store_artifact(store: &Store, stage: &str, rel: &str, bytes: bytes::Bytes) -> crate::error::Result<FileRecord> {
+pub fn store_artifact(
+    store: &Store,
+    stage: &str,
+    rel: &str,
+    bytes: bytes::Bytes,
+) -> crate::error::Result<FileRecord> {
     let key = artifact_key(stage, rel).map_err(|e| Error::stage(stage, e.0))?;
     let blake3 = crate::fingerprint::hash_bytes(&bytes);
     let len = bytes.len() as u64;
     let e_tag = store.put(&key, bytes)?;
-    Ok(FileRecord { key, rows: 0, bytes: len, blake3, e_tag })
+    Ok(FileRecord {
+        key,
+        rows: 0,
+        bytes: len,
+        blake3,
+        e_tag,
+    })
 }
 
 /// The store key of artifact `rel` of `stage`; names that could escape the stage folder or
@@ -196,7 +228,9 @@ pub fn store_artifact(store: &Store, stage: &str, rel: &str, bytes: bytes::Bytes
 pub fn artifact_key(stage: &str, rel: &str) -> StageResult<String> {
     let rel = rel.trim_start_matches('/');
     if rel.starts_with('_') || rel.split('/').any(|s| s == ".." || s.is_empty()) {
-        return Err(StageError::new(format!("artifact name `{rel}` is not allowed (no `_` prefix, `..` or empty segments)")));
+        return Err(StageError::new(format!(
+            "artifact name `{rel}` is not allowed (no `_` prefix, `..` or empty segments)"
+        )));
     }
     Ok(format!("{stage}/{rel}"))
 }
@@ -248,7 +282,11 @@ pub trait Stage: Send + Sync {
     /// that part sat before; so a part's output must depend on nothing but its key, not on
     /// its index or on rows it does not declare. `None` (the default): every part is keyed by
     /// the stage fingerprint and its index, and any input change reruns all of them.
-    fn part_inputs(&self, _ctx: &StageContext, _n_parts: usize) -> StageResult<Option<Vec<PartInput>>> {
+    fn part_inputs(
+        &self,
+        _ctx: &StageContext,
+        _n_parts: usize,
+    ) -> StageResult<Option<Vec<PartInput>>> {
         Ok(None)
     }
     /// Resumable state the stage keeps of its own for the run with `fingerprint` (the `train`
@@ -267,7 +305,11 @@ pub trait Stage: Send + Sync {
     /// After every part is committed: artifacts and a summary for `_stage.json`. `parts`
     /// holds each part's summary in order. By default the summary is the one part's summary
     /// for a single-part stage, the list of non-null part summaries otherwise.
-    fn finish(&self, _ctx: &StageContext, parts: &[Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
+    fn finish(
+        &self,
+        _ctx: &StageContext,
+        parts: &[Value],
+    ) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
         let non_null: Vec<Value> = parts.iter().filter(|v| !v.is_null()).cloned().collect();
         let summary = match (parts.len(), non_null.len()) {
             (_, 0) => Value::Null,
@@ -336,10 +378,15 @@ impl<S: TypedStage> StageKind for Typed<S> {
                     _ => None,
                 })
                 .collect();
-            ParamError { path, msg: e.into_inner().to_string() }
+            ParamError {
+                path,
+                msg: e.into_inner().to_string(),
+            }
         })?;
-        let resolved = serde_json::to_value(&typed)
-            .map_err(|e| ParamError { path: vec![], msg: format!("params do not serialize: {e}") })?;
+        let resolved = serde_json::to_value(&typed).map_err(|e| ParamError {
+            path: vec![],
+            msg: format!("params do not serialize: {e}"),
+        })?;
         Ok((Box::new(S::new(typed)?), resolved))
     }
 }
@@ -358,7 +405,9 @@ impl Registry {
         r
     }
     pub fn register<S: TypedStage>(&mut self) -> &mut Self {
-        let prev = self.kinds.insert(S::KIND, Box::new(Typed::<S>(PhantomData)));
+        let prev = self
+            .kinds
+            .insert(S::KIND, Box::new(Typed::<S>(PhantomData)));
         assert!(prev.is_none(), "stage kind `{}` registered twice", S::KIND);
         self
     }

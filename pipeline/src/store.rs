@@ -62,8 +62,9 @@ impl Store {
             return Self::open_local(FsPath::new(rest));
         }
         if workdir.contains("://") {
-            let url = url::Url::parse(workdir)
-                .map_err(|e| Error::Store(format!("workdir `{workdir}` is not a valid URL: {e}")))?;
+            let url = url::Url::parse(workdir).map_err(|e| {
+                Error::Store(format!("workdir `{workdir}` is not a valid URL: {e}"))
+            })?;
             let (inner, root): (Arc<dyn ObjectStore>, ObjPath) = match url.scheme() {
                 "s3" | "s3a" => {
                     let bucket = url.host_str().unwrap_or_default();
@@ -75,12 +76,19 @@ impl Store {
                 }
                 other => {
                     let (s, p) = object_store::parse_url(&url).map_err(|e| {
-                        Error::Store(format!("workdir `{workdir}`: unsupported scheme `{other}`: {e}"))
+                        Error::Store(format!(
+                            "workdir `{workdir}`: unsupported scheme `{other}`: {e}"
+                        ))
                     })?;
                     (Arc::from(s), p)
                 }
             };
-            return Ok(Store { inner, root, url: workdir.trim_end_matches('/').to_string(), local_root: None });
+            return Ok(Store {
+                inner,
+                root,
+                url: workdir.trim_end_matches('/').to_string(),
+                local_root: None,
+            });
         }
         Self::open_local(FsPath::new(workdir))
     }
@@ -135,7 +143,10 @@ impl Store {
         if root.is_empty() {
             full.to_string()
         } else {
-            full.strip_prefix(root).unwrap_or(full).trim_start_matches('/').to_string()
+            full.strip_prefix(root)
+                .unwrap_or(full)
+                .trim_start_matches('/')
+                .to_string()
         }
     }
 
@@ -170,12 +181,20 @@ impl Store {
     /// memory can be written; atomic like [`Store::put`] (local: a staging file renamed at the
     /// end; S3: a multipart upload completed at the end, aborted on error). Returns the ETag,
     /// the blake3 hash of the bytes and their count.
-    pub fn put_reader(&self, key: &str, reader: &mut dyn std::io::Read) -> Result<(Option<String>, String, u64)> {
+    pub fn put_reader(
+        &self,
+        key: &str,
+        reader: &mut dyn std::io::Read,
+    ) -> Result<(Option<String>, String, u64)> {
         const PIECE: usize = 8 << 20;
         let path = self.path(key);
         let io_err = |e: std::io::Error| Error::Io(format!("writing `{}`: {e}", self.display(key)));
         runtime().block_on(async {
-            let upload = self.inner.put_multipart(&path).await.map_err(|e| self.err(key, "cannot write", e))?;
+            let upload = self
+                .inner
+                .put_multipart(&path)
+                .await
+                .map_err(|e| self.err(key, "cannot write", e))?;
             let mut w = object_store::WriteMultipart::new_with_chunk_size(upload, PIECE);
             let mut hasher = blake3::Hasher::new();
             let mut buf = vec![0u8; 1 << 20];
@@ -197,7 +216,10 @@ impl Store {
                 }
                 w.write(&buf[..n]);
             }
-            let r = w.finish().await.map_err(|e| self.err(key, "cannot write", e))?;
+            let r = w
+                .finish()
+                .await
+                .map_err(|e| self.err(key, "cannot write", e))?;
             Ok((r.e_tag, hasher.finalize().to_hex().to_string(), len))
         })
     }
@@ -205,15 +227,25 @@ impl Store {
     /// Writes an object only if none exists; `Ok(false)` when one already exists.
     pub fn put_if_absent(&self, key: &str, data: Bytes) -> Result<bool> {
         let path = self.path(key);
-        let opts = PutOptions { mode: PutMode::Create, ..Default::default() };
-        match runtime().block_on(self.inner.put_opts(&path, PutPayload::from_bytes(data.clone()), opts)) {
+        let opts = PutOptions {
+            mode: PutMode::Create,
+            ..Default::default()
+        };
+        match runtime().block_on(self.inner.put_opts(
+            &path,
+            PutPayload::from_bytes(data.clone()),
+            opts,
+        )) {
             Ok(_) => Ok(true),
-            Err(object_store::Error::AlreadyExists { .. }) | Err(object_store::Error::Precondition { .. }) => {
-                Ok(false)
-            }
-            Err(object_store::Error::NotImplemented { .. }) | Err(object_store::Error::NotSupported { .. }) => {
+            Err(object_store::Error::AlreadyExists { .. })
+            | Err(object_store::Error::Precondition { .. }) => Ok(false),
+            Err(object_store::Error::NotImplemented { .. })
+            | Err(object_store::Error::NotSupported { .. }) => {
                 // Stores without conditional puts: check-then-write. Racy, so say so once.
-                tracing::warn!("store `{}` has no conditional put; the workdir lock is best-effort", self.url);
+                tracing::warn!(
+                    "store `{}` has no conditional put; the workdir lock is best-effort",
+                    self.url
+                );
                 if self.head(key)?.is_some() {
                     return Ok(false);
                 }
@@ -228,7 +260,11 @@ impl Store {
     pub fn head(&self, key: &str) -> Result<Option<ObjectInfo>> {
         let path = self.path(key);
         match runtime().block_on(self.inner.head(&path)) {
-            Ok(m) => Ok(Some(ObjectInfo { key: key.to_string(), size: m.size, e_tag: m.e_tag })),
+            Ok(m) => Ok(Some(ObjectInfo {
+                key: key.to_string(),
+                size: m.size,
+                e_tag: m.e_tag,
+            })),
             Err(object_store::Error::NotFound { .. }) => Ok(None),
             Err(e) => Err(self.err(key, "cannot stat", e)),
         }
@@ -252,7 +288,11 @@ impl Store {
             .map_err(|e| self.err(prefix, "cannot list", e))?;
         let mut out: Vec<ObjectInfo> = metas
             .into_iter()
-            .map(|m| ObjectInfo { key: self.rel(&m.location), size: m.size, e_tag: m.e_tag })
+            .map(|m| ObjectInfo {
+                key: self.rel(&m.location),
+                size: m.size,
+                e_tag: m.e_tag,
+            })
             .collect();
         out.sort_by(|a, b| a.key.cmp(&b.key));
         Ok(out)
@@ -287,19 +327,31 @@ impl Store {
                 let p = e.path();
                 if e.file_type()?.is_dir() {
                     walk(&p, n)?;
-                } else if p.file_name().and_then(|f| f.to_str()).and_then(|f| f.rsplit_once('#')).is_some_and(|(_, d)| !d.is_empty() && d.bytes().all(|b| b.is_ascii_digit())) {
+                } else if p
+                    .file_name()
+                    .and_then(|f| f.to_str())
+                    .and_then(|f| f.rsplit_once('#'))
+                    .is_some_and(|(_, d)| !d.is_empty() && d.bytes().all(|b| b.is_ascii_digit()))
+                {
                     std::fs::remove_file(&p)?;
                     *n += 1;
                 }
             }
             Ok(())
         }
-        let Some(dir) = self.local_path(prefix) else { return Ok(0) };
+        let Some(dir) = self.local_path(prefix) else {
+            return Ok(0);
+        };
         if !dir.is_dir() {
             return Ok(0);
         }
         let mut n = 0;
-        walk(&dir, &mut n).map_err(|e| Error::Store(format!("removing staging leftovers under `{}`: {e}", dir.display())))?;
+        walk(&dir, &mut n).map_err(|e| {
+            Error::Store(format!(
+                "removing staging leftovers under `{}`: {e}",
+                dir.display()
+            ))
+        })?;
         Ok(n)
     }
 
@@ -326,10 +378,15 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let s = Store::open(dir.path().to_str().unwrap()).unwrap();
         s.put("st/a/points.ply", Bytes::from_static(b"ok")).unwrap();
-        s.put("st/notes#draft", Bytes::from_static(b"kept: not digits")).unwrap();
+        s.put("st/notes#draft", Bytes::from_static(b"kept: not digits"))
+            .unwrap();
         std::fs::write(dir.path().join("st/a/points.ply#3"), b"half").unwrap();
         std::fs::write(dir.path().join("other#1"), b"outside the prefix").unwrap();
-        assert_eq!(s.list("st").unwrap().len(), 2, "listings skip the staging file");
+        assert_eq!(
+            s.list("st").unwrap().len(),
+            2,
+            "listings skip the staging file"
+        );
         assert_eq!(s.remove_staging_leftovers("st").unwrap(), 1);
         assert!(!dir.path().join("st/a/points.ply#3").exists());
         assert!(dir.path().join("other#1").exists());
@@ -342,8 +399,12 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let s = Store::open(dir.path().to_str().unwrap()).unwrap();
         // Several 8 MiB pieces and a partial last one.
-        let data: Vec<u8> = (0..(8usize << 20) * 2 + 12345).map(|i| (i * 31 % 251) as u8).collect();
-        let (tag, hash, len) = s.put_reader("big/cloud.bin", &mut std::io::Cursor::new(&data)).unwrap();
+        let data: Vec<u8> = (0..(8usize << 20) * 2 + 12345)
+            .map(|i| (i * 31 % 251) as u8)
+            .collect();
+        let (tag, hash, len) = s
+            .put_reader("big/cloud.bin", &mut std::io::Cursor::new(&data))
+            .unwrap();
         assert_eq!(len, data.len() as u64);
         assert_eq!(hash, crate::fingerprint::hash_bytes(&data));
         assert_eq!(s.get("big/cloud.bin").unwrap().unwrap().as_ref(), &data[..]);
@@ -360,10 +421,21 @@ mod tests {
                 Ok(buf.len())
             }
         }
-        let e = s.put_reader("big/broken.bin", &mut Failing(12)).unwrap_err().to_string();
-        assert!(e.contains("big/broken.bin") && e.contains("disk gone"), "{e}");
+        let e = s
+            .put_reader("big/broken.bin", &mut Failing(12))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("big/broken.bin") && e.contains("disk gone"),
+            "{e}"
+        );
         assert_eq!(s.get("big/broken.bin").unwrap(), None);
-        assert_eq!(s.list("big").unwrap().len(), 1, "{:?}", s.list("big").unwrap());
+        assert_eq!(
+            s.list("big").unwrap().len(),
+            1,
+            "{:?}",
+            s.list("big").unwrap()
+        );
     }
 
     #[test]
@@ -383,7 +455,10 @@ mod tests {
         assert!(s.put_if_absent("lock", Bytes::from_static(b"1")).unwrap());
         assert!(!s.put_if_absent("lock", Bytes::from_static(b"2")).unwrap());
         assert_eq!(s.get("lock").unwrap().unwrap().as_ref(), b"1");
-        assert_eq!(s.list_children("").unwrap(), vec!["a".to_string(), "lock".to_string()]);
+        assert_eq!(
+            s.list_children("").unwrap(),
+            vec!["a".to_string(), "lock".to_string()]
+        );
         assert_eq!(s.delete_prefix("a").unwrap(), 1);
         assert!(s.list("a").unwrap().is_empty());
     }

@@ -10,7 +10,10 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 use crate::dataset::Table;
-use crate::stage::{InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Registry, Stage, StageContext, StageError, StageResult, TypedStage};
+use crate::stage::{
+    InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Registry, Stage, StageContext,
+    StageError, StageResult, TypedStage,
+};
 
 /// The builtins plus `seq` and `sum`.
 pub fn registry() -> Registry {
@@ -55,7 +58,10 @@ impl TypedStage for Seq {
     type Params = SeqParams;
     fn new(p: SeqParams) -> Result<Self, ParamError> {
         if p.parts == 0 {
-            return Err(ParamError { path: vec!["parts".into()], msg: "must be at least 1".into() });
+            return Err(ParamError {
+                path: vec!["parts".into()],
+                msg: "must be at least 1".into(),
+            });
         }
         Ok(Seq(p))
     }
@@ -78,7 +84,14 @@ impl Stage for Seq {
         Ok(self.0.parts)
     }
     fn part_inputs(&self, _ctx: &StageContext, n: usize) -> StageResult<Option<Vec<PartInput>>> {
-        Ok(self.0.keyed.then(|| (0..n).map(|i| PartInput { digest: i.to_string(), label: format!("part {i}") }).collect()))
+        Ok(self.0.keyed.then(|| {
+            (0..n)
+                .map(|i| PartInput {
+                    digest: i.to_string(),
+                    label: format!("part {i}"),
+                })
+                .collect()
+        }))
     }
     fn plan_only_params(&self) -> &'static [&'static str] {
         &["parts"]
@@ -101,15 +114,26 @@ impl Stage for Seq {
             Arc::new(Float64Array::from(values)),
             Arc::new(StringArray::from(labels)),
         ];
-        let b = RecordBatch::try_new(seq_schema(), cols).map_err(|e| StageError::new(e.to_string()))?;
+        let b =
+            RecordBatch::try_new(seq_schema(), cols).map_err(|e| StageError::new(e.to_string()))?;
         let mut out = PartOutput::default();
         out.tables.insert("rows".into(), Table::from_batch(b));
         out.summary = json!({"rows": n});
         Ok(out)
     }
-    fn finish(&self, _ctx: &StageContext, parts: &[Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
+    fn finish(
+        &self,
+        _ctx: &StageContext,
+        parts: &[Value],
+    ) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
         let total: u64 = parts.iter().filter_map(|p| p["rows"].as_u64()).sum();
-        Ok((vec![("report.txt".into(), bytes::Bytes::from(format!("{total} rows\n")))], json!({"rows": total})))
+        Ok((
+            vec![(
+                "report.txt".into(),
+                bytes::Bytes::from(format!("{total} rows\n")),
+            )],
+            json!({"rows": total}),
+        ))
     }
 }
 
@@ -137,7 +161,11 @@ impl TypedStage for Sum {
     const KIND: &'static str = "sum";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Sums `value` per input part, for engine tests.";
-    const INPUTS: &'static [InputSlot] = &[InputSlot { name: "rows", required: true, doc: "a dataset with a Float64 `value` column" }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot {
+        name: "rows",
+        required: true,
+        doc: "a dataset with a Float64 `value` column",
+    }];
     type Params = SumParams;
     fn new(p: SumParams) -> Result<Self, ParamError> {
         Ok(Sum(p))
@@ -157,7 +185,14 @@ impl Stage for Sum {
         }
         let d = ctx.dataset("rows")?;
         // The output names its part index, so the index is an input too.
-        Ok(Some((0..n).map(|i| PartInput { digest: format!("{i}:{}", d.record.parts[i].blake3), label: format!("part {i}") }).collect()))
+        Ok(Some(
+            (0..n)
+                .map(|i| PartInput {
+                    digest: format!("{i}:{}", d.record.parts[i].blake3),
+                    label: format!("part {i}"),
+                })
+                .collect(),
+        ))
     }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         let t = ctx.dataset("rows")?.read_part(part)?;
@@ -175,7 +210,10 @@ impl Stage for Sum {
         ]));
         let b = RecordBatch::try_new(
             schema,
-            vec![Arc::new(UInt64Array::from(vec![part as u64])), Arc::new(Float64Array::from(vec![s * self.0.scale]))],
+            vec![
+                Arc::new(UInt64Array::from(vec![part as u64])),
+                Arc::new(Float64Array::from(vec![s * self.0.scale])),
+            ],
         )
         .map_err(|e| StageError::new(e.to_string()))?;
         let mut out = PartOutput::default();

@@ -76,9 +76,27 @@ fn ground_truth() -> Vec<View> {
                 }
             }
             let m = cam.cam_to_world.to_homogeneous();
-            let pose = [m[(0, 0)], m[(0, 1)], m[(0, 2)], m[(0, 3)], m[(1, 0)], m[(1, 1)], m[(1, 2)], m[(1, 3)], m[(2, 0)], m[(2, 1)], m[(2, 2)], m[(2, 3)]];
+            let pose = [
+                m[(0, 0)],
+                m[(0, 1)],
+                m[(0, 2)],
+                m[(0, 3)],
+                m[(1, 0)],
+                m[(1, 1)],
+                m[(1, 2)],
+                m[(1, 3)],
+                m[(2, 0)],
+                m[(2, 1)],
+                m[(2, 2)],
+                m[(2, 3)],
+            ];
             let mask = mask_of(&pts, &conf);
-            out.push(View { pts, conf, mask, pose });
+            out.push(View {
+                pts,
+                conf,
+                mask,
+                pose,
+            });
         }
     }
     out
@@ -100,7 +118,11 @@ fn teacher_noise(gt: &[View], pixel: bool) -> Vec<View> {
                 let valid = p[2] > 0.0;
                 if valid {
                     let s = scale[patch];
-                    let (mut rx, mut ry, mut z) = (p[0] as f64 / p[2] as f64, p[1] as f64 / p[2] as f64, p[2] as f64 * s);
+                    let (mut rx, mut ry, mut z) = (
+                        p[0] as f64 / p[2] as f64,
+                        p[1] as f64 / p[2] as f64,
+                        p[2] as f64 * s,
+                    );
                     if pixel {
                         z *= 1.0 + 0.001 * gauss(&mut r);
                         rx += 0.001 * gauss(&mut r);
@@ -108,11 +130,20 @@ fn teacher_noise(gt: &[View], pixel: bool) -> Vec<View> {
                     }
                     *p = [(rx * z) as f32, (ry * z) as f32, z as f32];
                 }
-                let base = if valid { 2.0 + (u as f64 / 40.0).sin() * (vv as f64 / 30.0).cos() } else { -4.0 };
+                let base = if valid {
+                    2.0 + (u as f64 / 40.0).sin() * (vv as f64 / 30.0).cos()
+                } else {
+                    -4.0
+                };
                 conf[i] = (base + cnoise[patch]) as f32;
             }
             let mask = mask_of(&pts, &conf);
-            View { pts, conf, mask, pose: v.pose }
+            View {
+                pts,
+                conf,
+                mask,
+                pose: v.pose,
+            }
         })
         .collect()
 }
@@ -228,7 +259,8 @@ fn parquet_bytes(views: &[View], codes: &[ott3r_stages::cache::codec::EncodedVie
 fn real_cache(spec: &str) {
     use ott3r_stages::cache::reader::CacheReader;
     let (workdir, stage) = spec.split_once(':').unwrap_or((spec, "cache"));
-    let store = pipeline::store::Store::open(workdir).unwrap_or_else(|e| panic!("`{workdir}`: {e}"));
+    let store =
+        pipeline::store::Store::open(workdir).unwrap_or_else(|e| panic!("`{workdir}`: {e}"));
     let reader = CacheReader::open(&store, stage).unwrap_or_else(|e| panic!("{e}"));
     let (mut views_n, mut reference, mut valid, mut px) = (0usize, 0usize, 0usize, 0usize);
     let mut size = (0, 0);
@@ -240,14 +272,24 @@ fn real_cache(spec: &str) {
         let views: Vec<View> = s
             .views
             .iter()
-            .map(|v| View { pts: v.maps.local_points.clone(), conf: v.maps.conf.clone(), mask: v.maps.mask.clone(), pose: v.meta.pose })
+            .map(|v| View {
+                pts: v.maps.local_points.clone(),
+                conf: v.maps.conf.clone(),
+                mask: v.maps.mask.clone(),
+                pose: v.meta.pose,
+            })
             .collect();
-        valid += views.iter().map(|v| v.mask.iter().filter(|&&b| b).count()).sum::<usize>();
+        valid += views
+            .iter()
+            .map(|v| v.mask.iter().filter(|&&b| b).count())
+            .sum::<usize>();
         px += views.len() * w * h;
         views_n += views.len();
         reference += reference_npz_sized(&views, w, h).len();
     }
-    let dir = store.local_path(&format!("{stage}/views")).expect("a local workdir");
+    let dir = store
+        .local_path(&format!("{stage}/views"))
+        .expect("a local workdir");
     let parquet: u64 = std::fs::read_dir(&dir)
         .unwrap_or_else(|e| panic!("`{}`: {e}", dir.display()))
         .filter_map(|e| e.ok())
@@ -255,35 +297,86 @@ fn real_cache(spec: &str) {
         .map(|e| e.metadata().map(|m| m.len()).unwrap_or(0))
         .sum();
     let n = views_n as f64;
-    println!("cache `{stage}` in `{workdir}`: {} samples, {views_n} views at {}x{}, {:.1}% valid", ids.len(), size.0, size.1, 100.0 * valid as f64 / px.max(1) as f64);
-    println!("parquet B/img {:.0}   reference .npz B/img {:.0}   ref/ours {:.2}x", parquet as f64 / n, reference as f64 / n, reference as f64 / parquet as f64);
+    println!(
+        "cache `{stage}` in `{workdir}`: {} samples, {views_n} views at {}x{}, {:.1}% valid",
+        ids.len(),
+        size.0,
+        size.1,
+        100.0 * valid as f64 / px.max(1) as f64
+    );
+    println!(
+        "parquet B/img {:.0}   reference .npz B/img {:.0}   ref/ours {:.2}x",
+        parquet as f64 / n,
+        reference as f64 / n,
+        reference as f64 / parquet as f64
+    );
 }
 
 fn main() {
     // One core: the figures are per core.
-    rayon::ThreadPoolBuilder::new().num_threads(1).build_global().ok();
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build_global()
+        .ok();
     if let Ok(spec) = std::env::var("OTT3R_BENCH_CACHE") {
         real_cache(&spec);
         return;
     }
     // `OTT3R_BENCH_LEVEL=n` tries another zstd level (the stage's `level` param; default 3).
-    let level: i32 = std::env::var("OTT3R_BENCH_LEVEL").ok().and_then(|s| s.parse().ok()).unwrap_or(3);
+    let level: i32 = std::env::var("OTT3R_BENCH_LEVEL")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(3);
     let gt = ground_truth();
-    let sets = [("ground_truth", gt.iter().map(|v| View { pts: v.pts.clone(), conf: v.conf.clone(), mask: v.mask.clone(), pose: v.pose }).collect::<Vec<_>>()),
+    let sets = [
+        (
+            "ground_truth",
+            gt.iter()
+                .map(|v| View {
+                    pts: v.pts.clone(),
+                    conf: v.conf.clone(),
+                    mask: v.mask.clone(),
+                    pose: v.pose,
+                })
+                .collect::<Vec<_>>(),
+        ),
         ("teacher_noise", teacher_noise(&gt, false)),
-        ("pixel_noise", teacher_noise(&gt, true))];
-    println!("{W}x{H}, {} views per set, one core, zstd level {level}; B/img = bytes per image", gt.len());
+        ("pixel_noise", teacher_noise(&gt, true)),
+    ];
+    println!(
+        "{W}x{H}, {} views per set, one core, zstd level {level}; B/img = bytes per image",
+        gt.len()
+    );
     println!(
         "{:<14} {:>6} {:>10} {:>12} {:>12} {:>8} {:>10} {:>10} {:>12}",
-        "set", "valid", "ours B/img", "parquet B/img", "ref B/img", "ref/ours", "enc img/s", "dec img/s", "ref enc img/s"
+        "set",
+        "valid",
+        "ours B/img",
+        "parquet B/img",
+        "ref B/img",
+        "ref/ours",
+        "enc img/s",
+        "dec img/s",
+        "ref enc img/s"
     );
     for (name, views) in &sets {
         let maps: Vec<ViewMaps> = views
             .iter()
-            .map(|v| ViewMaps { width: W, height: H, local_points: &v.pts, conf_logits: &v.conf, mask: &v.mask })
+            .map(|v| ViewMaps {
+                width: W,
+                height: H,
+                local_points: &v.pts,
+                conf_logits: &v.conf,
+                mask: &v.mask,
+            })
             .collect();
         let mut codes = Vec::new();
-        let t_enc = best(|| codes = maps.iter().map(|m| encode(m, level).expect("encode")).collect());
+        let t_enc = best(|| {
+            codes = maps
+                .iter()
+                .map(|m| encode(m, level).expect("encode"))
+                .collect()
+        });
         let t_dec = best(|| {
             for c in &codes {
                 black_box(decode(c).expect("decode"));
@@ -295,7 +388,8 @@ fn main() {
             for i in 0..W * H {
                 if m.mask[i] {
                     for k in 0..3 {
-                        let e = (m.local_points[i][k] - d.local_points[i][k]).abs() as f64 / m.local_points[i][2] as f64;
+                        let e = (m.local_points[i][k] - d.local_points[i][k]).abs() as f64
+                            / m.local_points[i][2] as f64;
                         assert!(e <= 5e-4, "{name}: error {e}");
                     }
                 }
@@ -304,9 +398,19 @@ fn main() {
         let ours: usize = codes.iter().map(|c| c.bytes()).sum();
         let pq = parquet_bytes(views, &codes);
         let mut reference = 0usize;
-        let t_ref = best(|| reference = views.chunks(VIEWS).map(reference_npz).map(|b| b.len()).sum());
+        let t_ref = best(|| {
+            reference = views
+                .chunks(VIEWS)
+                .map(reference_npz)
+                .map(|b| b.len())
+                .sum()
+        });
         let n = views.len() as f64;
-        let valid = views.iter().map(|v| v.mask.iter().filter(|&&b| b).count()).sum::<usize>() as f64 / (n * (W * H) as f64);
+        let valid = views
+            .iter()
+            .map(|v| v.mask.iter().filter(|&&b| b).count())
+            .sum::<usize>() as f64
+            / (n * (W * H) as f64);
         println!(
             "{name:<14} {:>5.1}% {:>10.0} {:>12.0} {:>12.0} {:>7.1}x {:>10.0} {:>10.0} {:>12.1}",
             100.0 * valid,
@@ -319,5 +423,7 @@ fn main() {
             n / t_ref
         );
     }
-    println!("ref/ours compares the whole Parquet file (metadata included) with the reference .npz.");
+    println!(
+        "ref/ours compares the whole Parquet file (metadata included) with the reference .npz."
+    );
 }

@@ -24,9 +24,20 @@ fn main() {
     let (mut rows, mut scene) = (0usize, 0usize);
     while rows < target {
         let len = lengths[scene % lengths.len()].min(target - rows);
-        let ds = ["co3d", "arkitscenes", "megadepth", "scannetpp", "habitat", "blendedmvs"][scene % 6];
+        let ds = [
+            "co3d",
+            "arkitscenes",
+            "megadepth",
+            "scannetpp",
+            "habitat",
+            "blendedmvs",
+        ][scene % 6];
         for fr in 0..len {
-            writeln!(f, "/data/{ds}/s{scene:05}/{fr:05}.jpg,s{scene:05},{ds},train,518,224").unwrap();
+            writeln!(
+                f,
+                "/data/{ds}/s{scene:05}/{fr:05}.jpg,s{scene:05},{ds},train,518,224"
+            )
+            .unwrap();
         }
         rows += len;
         scene += 1;
@@ -48,7 +59,10 @@ fn main() {
     let reg = ott3r_stages::registry();
     let p = plan(Recipe::load(&dir.join("r.yaml"), &[]).unwrap(), &reg).unwrap();
     let t = Instant::now();
-    let rep = Engine::new(&p, Progress::hidden()).unwrap().run(&RunOptions::default()).unwrap();
+    let rep = Engine::new(&p, Progress::hidden())
+        .unwrap()
+        .run(&RunOptions::default())
+        .unwrap();
     let total = t.elapsed().as_secs_f64();
     println!("data stages on a {target}-row manifest ({scene} scenes of 20..1000 frames), 2-core machine");
     println!("  writing the CSV (test helper)   {write_s:7.2} s");
@@ -58,10 +72,18 @@ fn main() {
             println!("  {:<31} {seconds:7.2} s", s.stage);
         }
     }
-    println!("  ingest + distill + sample       {total:7.2} s   ({:.1}x the bare CSV parse)", total / csv_s);
+    println!(
+        "  ingest + distill + sample       {total:7.2} s   ({:.1}x the bare CSV parse)",
+        total / csv_s
+    );
     let c: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(dir.join("work/sample/_stage.json")).unwrap()).unwrap();
+        serde_json::from_slice(&std::fs::read(dir.join("work/sample/_stage.json")).unwrap())
+            .unwrap();
     let d: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(dir.join("work/distill/_stage.json")).unwrap()).unwrap();
-    println!("  distill kept {} of {} rows; sample wrote {} samples", d["summary"]["rows_out"], d["summary"]["rows_in"], c["summary"]["samples"]);
+        serde_json::from_slice(&std::fs::read(dir.join("work/distill/_stage.json")).unwrap())
+            .unwrap();
+    println!(
+        "  distill kept {} of {} rows; sample wrote {} samples",
+        d["summary"]["rows_out"], d["summary"]["rows_in"], c["summary"]["samples"]
+    );
 }

@@ -23,7 +23,11 @@ const LENGTHS: [usize; 7] = [20, 45, 90, 150, 300, 600, 1000];
 /// Writes `rows` manifest rows in scenes of cycling lengths, each row with its own depth path.
 fn write_csv(path: &Path, depth_dir: &Path, master: &Path, dataset: &str, rows: usize) -> usize {
     let mut f = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
-    writeln!(f, "image,scene,dataset,split,frame,width,height,fx,fy,cx,cy,depth,pose").unwrap();
+    writeln!(
+        f,
+        "image,scene,dataset,split,frame,width,height,fx,fy,cx,cy,depth,pose"
+    )
+    .unwrap();
     let (mut n, mut scene) = (0usize, 0usize);
     while n < rows {
         let len = LENGTHS[scene % LENGTHS.len()].min(rows - n);
@@ -53,13 +57,27 @@ fn run(recipe: &Path) -> (RunReport, f64) {
     let reg = ott3r_stages::registry();
     let p = plan(Recipe::load(recipe, &[]).unwrap(), &reg).unwrap();
     let t = Instant::now();
-    let rep = Engine::new(&p, Progress::hidden()).unwrap().run(&RunOptions::default()).unwrap();
+    let rep = Engine::new(&p, Progress::hidden())
+        .unwrap()
+        .run(&RunOptions::default())
+        .unwrap();
     (rep, t.elapsed().as_secs_f64())
 }
 
 fn stage_line(rep: &RunReport, stage: &str) -> String {
-    match rep.stages.iter().find(|s| s.stage == stage).map(|s| &s.action) {
-        Some(Action::Ran { parts_run, parts_reused, parts, seconds, .. }) => {
+    match rep
+        .stages
+        .iter()
+        .find(|s| s.stage == stage)
+        .map(|s| &s.action)
+    {
+        Some(Action::Ran {
+            parts_run,
+            parts_reused,
+            parts,
+            seconds,
+            ..
+        }) => {
             format!("{stage}: {parts_run} computed, {parts_reused} reused of {parts} parts, {seconds:.2} s")
         }
         Some(Action::Fresh) => format!("{stage}: fresh"),
@@ -71,11 +89,21 @@ fn main() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
     let master = dir.join("depth.npy");
-    std::fs::write(&master, ott3r_stages::synthetic::npy_f32((6, 8), &[2.0f32; 48])).unwrap();
+    std::fs::write(
+        &master,
+        ott3r_stages::synthetic::npy_f32((6, 8), &[2.0f32; 48]),
+    )
+    .unwrap();
     let manifests = dir.join("manifests");
     std::fs::create_dir_all(&manifests).unwrap();
     let t = Instant::now();
-    let scenes = write_csv(&manifests.join("corpus.csv"), &dir.join("depth"), &master, "corpus", 667_000);
+    let scenes = write_csv(
+        &manifests.join("corpus.csv"),
+        &dir.join("depth"),
+        &master,
+        "corpus",
+        667_000,
+    );
     let write_s = t.elapsed().as_secs_f64();
     std::fs::write(
         dir.join("r.yaml"),
@@ -87,10 +115,19 @@ fn main() {
 
     let (first, t1) = run(&recipe);
     let (hashed, _) = pipeline::filehash::counters();
-    println!("  first run (baseline)          {t1:7.2} s   {}; {hashed} files hashed", stage_line(&first, "teacher"));
+    println!(
+        "  first run (baseline)          {t1:7.2} s   {}; {hashed} files hashed",
+        stage_line(&first, "teacher")
+    );
 
     let t = Instant::now();
-    let added = write_csv(&manifests.join("added.csv"), &dir.join("depth"), &master, "added", 6_670);
+    let added = write_csv(
+        &manifests.join("added.csv"),
+        &dir.join("depth"),
+        &master,
+        "added",
+        6_670,
+    );
     let add_s = t.elapsed().as_secs_f64();
     let (second, t2) = run(&recipe);
     let (hashed, hits) = pipeline::filehash::counters();
@@ -105,6 +142,10 @@ fn main() {
 
     let (third, t3) = run(&recipe);
     let (hashed, hits) = pipeline::filehash::counters();
-    let fresh = third.stages.iter().filter(|s| matches!(s.action, Action::Fresh)).count();
+    let fresh = third
+        .stages
+        .iter()
+        .filter(|s| matches!(s.action, Action::Fresh))
+        .count();
     println!("  no-op rerun                   {t3:7.2} s   {fresh} of {} stages fresh; {hashed} files hashed, {hits} stat hits", third.stages.len());
 }

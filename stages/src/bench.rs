@@ -20,7 +20,10 @@ use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array
 use arrow::datatypes::{DataType, Field, Schema};
 use ott3r_nn::memory::{self, Resident};
 use pipeline::dataset::Table;
-use pipeline::stage::{ExternalFile, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use pipeline::stage::{
+    ExternalFile, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError,
+    StageResult, TypedStage,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -70,7 +73,10 @@ pub struct BenchParams {
     pub repeats: usize,
     /// The device the model runs on (`cpu`, or `wgpu`, `wgpu:N`, ... in `--features wgpu`
     /// builds). Default `cpu`.
-    #[serde(default = "crate::placement::cpu", skip_serializing_if = "crate::placement::is_cpu")]
+    #[serde(
+        default = "crate::placement::cpu",
+        skip_serializing_if = "crate::placement::is_cpu"
+    )]
     pub device: String,
     /// `f32`, `bf16` or `f16` weights and activations. Default `f32`.
     #[serde(default, skip_serializing_if = "Precision::is_f32")]
@@ -91,13 +97,25 @@ impl TypedStage for Bench {
     // 2: base_rss_mib. 3: device, precision, device_peak_mib.
     const VERSION: u32 = 3;
     const DOC: &'static str = "Latency and peak memory of a model (a student or pi3) against the number of views, warm-up excluded: the paper's efficiency table, as a `latency` table for `report`.";
-    const INPUTS: &'static [InputSlot] = &[InputSlot { name: "student", required: false, doc: "a `train` stage (model `student`)" }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot {
+        name: "student",
+        required: false,
+        doc: "a `train` stage (model `student`)",
+    }];
     const USES_SEED: bool = true;
     type Params = BenchParams;
     fn new(p: BenchParams) -> Result<Self, ParamError> {
-        let bad = |k: &str, m: String| Err(ParamError { path: vec![k.into()], msg: m });
+        let bad = |k: &str, m: String| {
+            Err(ParamError {
+                path: vec![k.into()],
+                msg: m,
+            })
+        };
         if p.views.is_empty() || p.views.contains(&0) {
-            return bad("views", "give at least one view count, each at least 1".into());
+            return bad(
+                "views",
+                "give at least one view count, each at least 1".into(),
+            );
         }
         if p.repeats == 0 {
             return bad("repeats", "must be at least 1".into());
@@ -111,8 +129,18 @@ impl TypedStage for Bench {
             return bad("device", e);
         }
         match p.model {
-            Model::Pi3 if p.weights.is_none() => return bad("weights", "model `pi3` needs `weights:` (nothing is downloaded)".into()),
-            Model::GroundTruth => return bad("model", "`ground_truth` is not a network: `student` or `pi3`".into()),
+            Model::Pi3 if p.weights.is_none() => {
+                return bad(
+                    "weights",
+                    "model `pi3` needs `weights:` (nothing is downloaded)".into(),
+                )
+            }
+            Model::GroundTruth => {
+                return bad(
+                    "model",
+                    "`ground_truth` is not a network: `student` or `pi3`".into(),
+                )
+            }
             _ => {}
         }
         Ok(Bench { p, size })
@@ -121,43 +149,78 @@ impl TypedStage for Bench {
 
 impl Stage for Bench {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new("latency", "one row per view count: median seconds per pass, per view, peak resident memory")]
+        vec![OutputDecl::new(
+            "latency",
+            "one row per view count: median seconds per pass, per view, peak resident memory",
+        )]
     }
     fn external_files(&self) -> Vec<ExternalFile> {
-        let f = |label: &str, p: &Option<String>| p.as_ref().map(|p| ExternalFile { label: label.into(), path: p.clone(), optional: false });
-        f("weights", &self.p.weights).into_iter().chain(f("config", &self.p.config)).chain(f("checkpoint", &self.p.checkpoint)).collect()
+        let f = |label: &str, p: &Option<String>| {
+            p.as_ref().map(|p| ExternalFile {
+                label: label.into(),
+                path: p.clone(),
+                optional: false,
+            })
+        };
+        f("weights", &self.p.weights)
+            .into_iter()
+            .chain(f("config", &self.p.config))
+            .chain(f("checkpoint", &self.p.checkpoint))
+            .collect()
     }
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(1)
     }
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
-        let device = crate::placement::open(&self.p.device, self.p.precision).map_err(StageError::new)?;
+        let device =
+            crate::placement::open(&self.p.device, self.p.precision).map_err(StageError::new)?;
         let net = match self.p.model {
-            Model::Pi3 => crate::teacher_pi3::load(self.p.config.as_deref().map(|c| ctx.resolve(c)).as_deref(), &ctx.resolve(self.p.weights.as_deref().unwrap_or_default()), &device, self.p.precision.dtype()),
-            _ => crate::teacher::load_student_network(ctx, self.p.checkpoint.as_deref(), self.p.config.as_deref(), self.p.preset.as_deref(), &device, self.p.precision),
+            Model::Pi3 => crate::teacher_pi3::load(
+                self.p.config.as_deref().map(|c| ctx.resolve(c)).as_deref(),
+                &ctx.resolve(self.p.weights.as_deref().unwrap_or_default()),
+                &device,
+                self.p.precision.dtype(),
+            ),
+            _ => crate::teacher::load_student_network(
+                ctx,
+                self.p.checkpoint.as_deref(),
+                self.p.config.as_deref(),
+                self.p.preset.as_deref(),
+                &device,
+                self.p.precision,
+            ),
         }
         .map_err(StageError::new)?;
         let (w, h) = self.size;
         let params = net.config.param_count() as u64;
         let name = match self.p.model {
             Model::Pi3 => "pi3".to_string(),
-            _ => self.p.preset.clone().filter(|_| !ctx.inputs.contains_key("student") && self.p.checkpoint.is_none()).map_or("student".into(), |p| format!("{p} (untrained)")),
+            _ => self
+                .p
+                .preset
+                .clone()
+                .filter(|_| !ctx.inputs.contains_key("student") && self.p.checkpoint.is_none())
+                .map_or("student".into(), |p| format!("{p} (untrained)")),
         };
-        let mut rng = crate::rng::Rng::new(crate::rng::derive_seed(ctx.seed.unwrap_or(0), "bench", 0));
+        let mut rng =
+            crate::rng::Rng::new(crate::rng::derive_seed(ctx.seed.unwrap_or(0), "bench", 0));
         let mut rows = Vec::new();
         let bar = ctx.bar(self.p.views.len() as u64, "view counts");
         for &n in &self.p.views {
             let input: Vec<f32> = (0..n * 3 * h * w).map(|_| rng.f64() as f32).collect();
             let pass = || -> StageResult<f64> {
                 let t = Instant::now();
-                let out = net.forward_host(input.clone(), 1, n, h, w).map_err(|e| StageError::new(format!("N = {n}: {e}")))?;
+                let out = net
+                    .forward_host(input.clone(), 1, n, h, w)
+                    .map_err(|e| StageError::new(format!("N = {n}: {e}")))?;
                 std::hint::black_box(&out);
                 Ok(t.elapsed().as_secs_f64())
             };
             memory::reset_peak();
             let base = memory::resident_mib(Resident::Now);
             // One untimed warm-up pass: allocator, thread pool and shader cache settle.
-            let (median, device_peak) = ott3r_nn::device::time_passes(&device, 1, self.p.repeats, pass)?;
+            let (median, device_peak) =
+                ott3r_nn::device::time_passes(&device, 1, self.p.repeats, pass)?;
             let peak = memory::resident_mib(Resident::Peak);
             let device_mib = device_peak.map(|b| b as f64 / (1024.0 * 1024.0));
             tracing::info!("bench `{}`: N = {n}: {median:.3} s per pass ({:.1} ms per view), peak RSS {peak:.0} MiB, device {}", ctx.stage, 1e3 * median / n as f64, device_mib.map_or("-".into(), |m| format!("{m:.0} MiB")));
@@ -166,17 +229,27 @@ impl Stage for Bench {
         }
         bar.finish_and_clear();
         let cols: Vec<ArrayRef> = vec![
-            Arc::new(StringArray::from_iter_values(rows.iter().map(|_| name.as_str()))),
+            Arc::new(StringArray::from_iter_values(
+                rows.iter().map(|_| name.as_str()),
+            )),
             Arc::new(UInt64Array::from_iter_values(rows.iter().map(|_| params))),
-            Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.0 as u32))),
+            Arc::new(UInt32Array::from_iter_values(
+                rows.iter().map(|r| r.0 as u32),
+            )),
             Arc::new(UInt32Array::from_iter_values(rows.iter().map(|_| w as u32))),
             Arc::new(UInt32Array::from_iter_values(rows.iter().map(|_| h as u32))),
             Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.1))),
-            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| 1e3 * r.1 / r.0 as f64))),
+            Arc::new(Float64Array::from_iter_values(
+                rows.iter().map(|r| 1e3 * r.1 / r.0 as f64),
+            )),
             Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.2))),
             Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.3))),
-            Arc::new(StringArray::from_iter_values(rows.iter().map(|_| self.p.device.as_str()))),
-            Arc::new(StringArray::from_iter_values(rows.iter().map(|_| self.p.precision.as_str()))),
+            Arc::new(StringArray::from_iter_values(
+                rows.iter().map(|_| self.p.device.as_str()),
+            )),
+            Arc::new(StringArray::from_iter_values(
+                rows.iter().map(|_| self.p.precision.as_str()),
+            )),
             Arc::new(Float64Array::from_iter(rows.iter().map(|r| r.4))),
         ];
         let schema = Arc::new(Schema::new(vec![
@@ -193,7 +266,8 @@ impl Stage for Bench {
             Field::new("precision", DataType::Utf8, false),
             Field::new("device_peak_mib", DataType::Float64, true),
         ]));
-        let b = RecordBatch::try_new(schema, cols).map_err(|e| StageError::new(format!("bench table: {e}")))?;
+        let b = RecordBatch::try_new(schema, cols)
+            .map_err(|e| StageError::new(format!("bench table: {e}")))?;
         let mut out = PartOutput::default();
         out.summary = json!({"model": name, "params": params, "device": self.p.device, "precision": self.p.precision.as_str(), "rows": rows.iter().map(|r| json!({"views": r.0, "seconds": r.1, "peak_rss_mib": r.2, "device_peak_mib": r.4})).collect::<Vec<_>>()});
         out.tables.insert("latency".into(), Table::from_batch(b));

@@ -92,23 +92,48 @@ pub fn dispatch(e: Extra, registry: &Registry, progress: Progress) -> Result<()>
             }
             Ok(())
         }
-        Extra::Model(ModelCmd::Forward { arch: Arch::Pi3, config, weights, input, output }) => {
+        Extra::Model(ModelCmd::Forward {
+            arch: Arch::Pi3,
+            config,
+            weights,
+            input,
+            output,
+        }) => {
             let t = std::time::Instant::now();
-            ott3r_nn::forward_file(&config, &weights, &input, &output).map_err(|e| Error::Usage(e.to_string()))?;
-            tracing::info!("wrote `{}` in {:.2} s", output.display(), t.elapsed().as_secs_f64());
+            ott3r_nn::forward_file(&config, &weights, &input, &output)
+                .map_err(|e| Error::Usage(e.to_string()))?;
+            tracing::info!(
+                "wrote `{}` in {:.2} s",
+                output.display(),
+                t.elapsed().as_secs_f64()
+            );
             Ok(())
         }
-        Extra::Cache(CacheCmd::Export { r, sample, stage, format, out }) => {
+        Extra::Cache(CacheCmd::Export {
+            r,
+            sample,
+            stage,
+            format,
+            out,
+        }) => {
             let plan = pipeline::cli::load(&r, registry)?;
             if !plan.recipe.stages.contains_key(&stage) {
-                return Err(Error::Usage(format!("recipe `{}` has no stage `{stage}` (use --stage)", r.recipe.display())));
+                return Err(Error::Usage(format!(
+                    "recipe `{}` has no stage `{stage}` (use --stage)",
+                    r.recipe.display()
+                )));
             }
             let format = match format {
                 Some(f) => f,
                 None => match out.extension().and_then(|e| e.to_str()) {
                     Some("npz") => ExportFormat::Npz,
                     Some("ply") => ExportFormat::Ply,
-                    _ => return Err(Error::Usage(format!("`{}`: say --format npz or ply", out.display()))),
+                    _ => {
+                        return Err(Error::Usage(format!(
+                            "`{}`: say --format npz or ply",
+                            out.display()
+                        )))
+                    }
                 },
             };
             let store = Store::open(&plan.recipe.workdir)?;
@@ -126,8 +151,14 @@ pub fn dispatch(e: Extra, registry: &Registry, progress: Progress) -> Result<()>
                     b
                 }
             };
-            std::fs::write(&out, &bytes).map_err(|e| Error::Io(format!("cannot write `{}`: {e}", out.display())))?;
-            tracing::info!("wrote sample `{sample}` ({} views) to `{}` ({} bytes)", s.views.len(), out.display(), bytes.len());
+            std::fs::write(&out, &bytes)
+                .map_err(|e| Error::Io(format!("cannot write `{}`: {e}", out.display())))?;
+            tracing::info!(
+                "wrote sample `{sample}` ({} views) to `{}` ({} bytes)",
+                s.views.len(),
+                out.display(),
+                bytes.len()
+            );
             Ok(())
         }
     }

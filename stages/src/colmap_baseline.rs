@@ -21,7 +21,10 @@ use arrow::array::{ArrayRef, Float64Array, StringArray, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use nalgebra::Matrix4;
 use pipeline::dataset::Table;
-use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use pipeline::stage::{
+    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
+    TypedStage,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -79,12 +82,18 @@ pub enum Missing {
 /// executable of that name on PATH. None when there is none.
 pub fn find_binary(binary: &str, recipe_dir: &Path) -> Option<PathBuf> {
     use std::os::unix::fs::PermissionsExt;
-    let ok = |p: &Path| std::fs::metadata(p).is_ok_and(|m| m.is_file() && m.permissions().mode() & 0o111 != 0);
+    let ok = |p: &Path| {
+        std::fs::metadata(p).is_ok_and(|m| m.is_file() && m.permissions().mode() & 0o111 != 0)
+    };
     if binary.contains('/') {
         let p = recipe_dir.join(binary);
         return ok(&p).then_some(p);
     }
-    std::env::var_os("PATH").and_then(|path| std::env::split_paths(&path).map(|d| d.join(binary)).find(|p| ok(p)))
+    std::env::var_os("PATH").and_then(|path| {
+        std::env::split_paths(&path)
+            .map(|d| d.join(binary))
+            .find(|p| ok(p))
+    })
 }
 
 pub struct ColmapBaseline {
@@ -97,13 +106,24 @@ impl TypedStage for ColmapBaseline {
     const VERSION: u32 = 2;
     const DOC: &'static str = "The COLMAP baseline: sparse SfM (features, exhaustive matching, mapper) per sample, poses scored like `eval` (unregistered views count as failures), wall time per sample; `samples` has eval's columns.";
     const INPUTS: &'static [InputSlot] = &[
-        InputSlot { name: "samples", required: true, doc: "the samples table (`sample`)" },
-        InputSlot { name: "ground_truth", required: true, doc: "a manifest with camera-to-world poses" },
+        InputSlot {
+            name: "samples",
+            required: true,
+            doc: "the samples table (`sample`)",
+        },
+        InputSlot {
+            name: "ground_truth",
+            required: true,
+            doc: "a manifest with camera-to-world poses",
+        },
     ];
     type Params = ColmapParams;
     fn new(p: ColmapParams) -> Result<Self, ParamError> {
         if p.binary.trim().is_empty() {
-            return Err(ParamError { path: vec!["binary".into()], msg: "must name the COLMAP executable".into() });
+            return Err(ParamError {
+                path: vec!["binary".into()],
+                msg: "must name the COLMAP executable".into(),
+            });
         }
         Ok(ColmapBaseline { p })
     }
@@ -129,14 +149,39 @@ pub fn read_images_txt(text: &str) -> Result<Vec<RegisteredImage>, String> {
         }
         let f: Vec<&str> = l.split_whitespace().collect();
         if f.len() < 10 {
-            return Err(format!("images.txt: `{l}`: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME"));
+            return Err(format!(
+                "images.txt: `{l}`: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME"
+            ));
         }
-        let num = |k: usize| f[k].parse::<f64>().map_err(|_| format!("images.txt: `{}` is not a number in `{l}`", f[k]));
+        let num = |k: usize| {
+            f[k].parse::<f64>()
+                .map_err(|_| format!("images.txt: `{}` is not a number in `{l}`", f[k]))
+        };
         let q = [num(1)?, num(2)?, num(3)?, num(4)?];
         let t = [num(5)?, num(6)?, num(7)?];
         let r = quaternion_to_rotation(q);
-        let m = Matrix4::new(r[(0, 0)], r[(0, 1)], r[(0, 2)], t[0], r[(1, 0)], r[(1, 1)], r[(1, 2)], t[1], r[(2, 0)], r[(2, 1)], r[(2, 2)], t[2], 0.0, 0.0, 0.0, 1.0);
-        out.push(RegisteredImage { name: f[9..].join(" "), world_to_cam: m });
+        let m = Matrix4::new(
+            r[(0, 0)],
+            r[(0, 1)],
+            r[(0, 2)],
+            t[0],
+            r[(1, 0)],
+            r[(1, 1)],
+            r[(1, 2)],
+            t[1],
+            r[(2, 0)],
+            r[(2, 1)],
+            r[(2, 2)],
+            t[2],
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        );
+        out.push(RegisteredImage {
+            name: f[9..].join(" "),
+            world_to_cam: m,
+        });
         i += 2; // the POINTS2D line (possibly empty) follows
     }
     Ok(out)
@@ -153,12 +198,29 @@ fn colmap(binary: &str, args: &[String], log: &Path) -> Result<(), String> {
     })?;
     let mut text = String::from_utf8_lossy(&out.stdout).into_owned();
     text += &String::from_utf8_lossy(&out.stderr);
-    let _ = std::fs::OpenOptions::new().create(true).append(true).open(log).and_then(|mut f| std::io::Write::write_all(&mut f, text.as_bytes()));
+    let _ = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .and_then(|mut f| std::io::Write::write_all(&mut f, text.as_bytes()));
     if out.status.success() {
         Ok(())
     } else {
-        let tail: String = text.lines().rev().take(3).collect::<Vec<_>>().into_iter().rev().collect::<Vec<_>>().join(" | ");
-        Err(format!("`{} {}` failed ({}): {tail}", binary, args.first().map_or("", String::as_str), out.status))
+        let tail: String = text
+            .lines()
+            .rev()
+            .take(3)
+            .collect::<Vec<_>>()
+            .into_iter()
+            .rev()
+            .collect::<Vec<_>>()
+            .join(" | ");
+        Err(format!(
+            "`{} {}` failed ({}): {tail}",
+            binary,
+            args.first().map_or("", String::as_str),
+            out.status
+        ))
     }
 }
 
@@ -171,28 +233,68 @@ struct Outcome {
 }
 
 impl ColmapBaseline {
-    fn run_sample(&self, binary: &str, s: &SampleRow, gt: &HashMap<String, ManifestRow>, dir: &Path) -> Result<Outcome, String> {
+    fn run_sample(
+        &self,
+        binary: &str,
+        s: &SampleRow,
+        gt: &HashMap<String, ManifestRow>,
+        dir: &Path,
+    ) -> Result<Outcome, String> {
         let _ = std::fs::remove_dir_all(dir);
         let images = dir.join("images");
         std::fs::create_dir_all(&images).map_err(|e| format!("`{}`: {e}", images.display()))?;
         // Unique names in view order; COLMAP reads the folder.
         let mut names = Vec::new();
         for (k, img) in s.images.iter().enumerate() {
-            let base = Path::new(img).file_name().and_then(|n| n.to_str()).unwrap_or("image");
+            let base = Path::new(img)
+                .file_name()
+                .and_then(|n| n.to_str())
+                .unwrap_or("image");
             let name = format!("{k:03}_{base}");
-            let src = std::fs::canonicalize(pipeline::filehash::resolve(img)).map_err(|e| format!("sample `{}` view {k}: `{img}`: {e}", s.sample_id))?;
-            std::os::unix::fs::symlink(&src, images.join(&name)).map_err(|e| format!("`{}`: {e}", images.join(&name).display()))?;
+            let src = std::fs::canonicalize(pipeline::filehash::resolve(img))
+                .map_err(|e| format!("sample `{}` view {k}: `{img}`: {e}", s.sample_id))?;
+            std::os::unix::fs::symlink(&src, images.join(&name))
+                .map_err(|e| format!("`{}`: {e}", images.join(&name).display()))?;
             names.push(name);
         }
         let p = |x: &Path| x.to_string_lossy().into_owned();
-        let (db, sparse, txt, log) = (dir.join("database.db"), dir.join("sparse"), dir.join("txt"), dir.join("colmap.log"));
+        let (db, sparse, txt, log) = (
+            dir.join("database.db"),
+            dir.join("sparse"),
+            dir.join("txt"),
+            dir.join("colmap.log"),
+        );
         std::fs::create_dir_all(&sparse).map_err(|e| e.to_string())?;
         let gpu = if self.p.use_gpu { "1" } else { "0" };
         let t = Instant::now();
         let steps: Vec<Vec<String>> = vec![
-            vec!["feature_extractor".into(), "--database_path".into(), p(&db), "--image_path".into(), p(&images), "--ImageReader.single_camera".into(), (self.p.single_camera as u8).to_string(), "--SiftExtraction.use_gpu".into(), gpu.into()],
-            vec!["exhaustive_matcher".into(), "--database_path".into(), p(&db), "--SiftMatching.use_gpu".into(), gpu.into()],
-            vec!["mapper".into(), "--database_path".into(), p(&db), "--image_path".into(), p(&images), "--output_path".into(), p(&sparse)],
+            vec![
+                "feature_extractor".into(),
+                "--database_path".into(),
+                p(&db),
+                "--image_path".into(),
+                p(&images),
+                "--ImageReader.single_camera".into(),
+                (self.p.single_camera as u8).to_string(),
+                "--SiftExtraction.use_gpu".into(),
+                gpu.into(),
+            ],
+            vec![
+                "exhaustive_matcher".into(),
+                "--database_path".into(),
+                p(&db),
+                "--SiftMatching.use_gpu".into(),
+                gpu.into(),
+            ],
+            vec![
+                "mapper".into(),
+                "--database_path".into(),
+                p(&db),
+                "--image_path".into(),
+                p(&images),
+                "--output_path".into(),
+                p(&sparse),
+            ],
         ];
         let mut status = "ok".to_string();
         for step in &steps {
@@ -207,16 +309,35 @@ impl ColmapBaseline {
         // The mapper may write several models (0, 1, ...): keep the one registering most views.
         let mut best: Vec<RegisteredImage> = Vec::new();
         if status == "ok" {
-            let mut models: Vec<PathBuf> = std::fs::read_dir(&sparse).map(|d| d.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect()).unwrap_or_default();
+            let mut models: Vec<PathBuf> = std::fs::read_dir(&sparse)
+                .map(|d| {
+                    d.filter_map(|e| e.ok().map(|e| e.path()))
+                        .filter(|p| p.is_dir())
+                        .collect()
+                })
+                .unwrap_or_default();
             models.sort();
             for (i, m) in models.iter().enumerate() {
                 let out = txt.join(i.to_string());
                 std::fs::create_dir_all(&out).map_err(|e| e.to_string())?;
-                if let Err(e) = colmap(binary, &["model_converter".into(), "--input_path".into(), p(m), "--output_path".into(), p(&out), "--output_type".into(), "TXT".into()], &log) {
+                if let Err(e) = colmap(
+                    binary,
+                    &[
+                        "model_converter".into(),
+                        "--input_path".into(),
+                        p(m),
+                        "--output_path".into(),
+                        p(&out),
+                        "--output_type".into(),
+                        "TXT".into(),
+                    ],
+                    &log,
+                ) {
                     status = e;
                     continue;
                 }
-                let text = std::fs::read_to_string(out.join("images.txt")).map_err(|e| format!("`{}`: {e}", out.join("images.txt").display()))?;
+                let text = std::fs::read_to_string(out.join("images.txt"))
+                    .map_err(|e| format!("`{}`: {e}", out.join("images.txt").display()))?;
                 let imgs = read_images_txt(&text)?;
                 if imgs.len() > best.len() {
                     best = imgs;
@@ -228,35 +349,75 @@ impl ColmapBaseline {
         }
         let seconds = t.elapsed().as_secs_f64();
         let n = s.images.len();
-        let by_name: HashMap<&str, &RegisteredImage> = best.iter().map(|r| (r.name.as_str(), r)).collect();
+        let by_name: HashMap<&str, &RegisteredImage> =
+            best.iter().map(|r| (r.name.as_str(), r)).collect();
         let (mut pred, mut truth) = (Vec::new(), Vec::new());
         for (k, name) in names.iter().enumerate() {
-            let Some(r) = by_name.get(name.as_str()) else { continue };
-            let row = gt.get(&s.images[k]).ok_or_else(|| format!("sample `{}` view {k}: `{}` is not in the ground-truth manifest", s.sample_id, s.images[k]))?;
-            let g = row.pose.ok_or_else(|| format!("sample `{}` view {k}: the ground truth has no pose", s.sample_id))?;
-            truth.push(manifest::pose_matrix(&g).try_inverse().ok_or_else(|| format!("sample `{}` view {k}: singular ground-truth pose", s.sample_id))?);
+            let Some(r) = by_name.get(name.as_str()) else {
+                continue;
+            };
+            let row = gt.get(&s.images[k]).ok_or_else(|| {
+                format!(
+                    "sample `{}` view {k}: `{}` is not in the ground-truth manifest",
+                    s.sample_id, s.images[k]
+                )
+            })?;
+            let g = row.pose.ok_or_else(|| {
+                format!(
+                    "sample `{}` view {k}: the ground truth has no pose",
+                    s.sample_id
+                )
+            })?;
+            truth.push(manifest::pose_matrix(&g).try_inverse().ok_or_else(|| {
+                format!(
+                    "sample `{}` view {k}: singular ground-truth pose",
+                    s.sample_id
+                )
+            })?);
             pred.push(r.world_to_cam);
         }
         let registered = pred.len();
         let nan = f64::NAN;
         let mut e = SampleEval {
-            sample_id: s.sample_id.clone(), dataset: s.dataset.clone(), scene: s.scene.clone(), views: n as u32,
-            abs_rel_median: nan, delta1_median: nan, abs_rel_irls: nan, delta1_irls: nan, acc: nan, comp: nan, nc: nan,
-            rot_err_median: nan, trans_err_median: nan, ..Default::default()
+            sample_id: s.sample_id.clone(),
+            dataset: s.dataset.clone(),
+            scene: s.scene.clone(),
+            views: n as u32,
+            abs_rel_median: nan,
+            delta1_median: nan,
+            abs_rel_irls: nan,
+            delta1_irls: nan,
+            acc: nan,
+            comp: nan,
+            nc: nan,
+            rot_err_median: nan,
+            trans_err_median: nan,
+            ..Default::default()
         };
         if registered >= 2 {
-            let rigid = |v: Vec<Matrix4<f64>>| v.iter().map(crate::metrics::relpose::rigid).collect::<Vec<_>>();
-            let rp = relpose_metrics(&[rigid(pred)], &[rigid(truth)]).map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
+            let rigid = |v: Vec<Matrix4<f64>>| {
+                v.iter()
+                    .map(crate::metrics::relpose::rigid)
+                    .collect::<Vec<_>>()
+            };
+            let rp = relpose_metrics(&[rigid(pred)], &[rigid(truth)])
+                .map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
             // Pairs with an unregistered view are wrong at every threshold.
             let share = (registered * (registered - 1)) as f64 / (n * (n - 1)).max(1) as f64;
             e.rra = rp.rra.map(|v| v * share);
             e.rta = rp.rta.map(|v| v * share);
             e.auc30 = rp.auc[2] * share;
-            (e.rot_err_median, e.trans_err_median) = (rp.median_rot_err_deg, rp.median_trans_err_deg);
+            (e.rot_err_median, e.trans_err_median) =
+                (rp.median_rot_err_deg, rp.median_trans_err_deg);
         } else if status == "ok" {
             status = format!("{registered} of {n} views registered");
         }
-        Ok(Outcome { eval: e, registered: registered as u32, seconds, status })
+        Ok(Outcome {
+            eval: e,
+            registered: registered as u32,
+            seconds,
+            status,
+        })
     }
 }
 
@@ -268,7 +429,9 @@ impl Stage for ColmapBaseline {
     /// the stage.
     fn extra_fingerprint(&self, recipe_dir: &Path) -> serde_json::Value {
         match find_binary(&self.p.binary, recipe_dir) {
-            Some(p) => json!({"binary": p.to_string_lossy(), "bytes": std::fs::metadata(&p).map(|m| m.len()).unwrap_or(0)}),
+            Some(p) => {
+                json!({"binary": p.to_string_lossy(), "bytes": std::fs::metadata(&p).map(|m| m.len()).unwrap_or(0)})
+            }
             None => json!({"binary": null}),
         }
     }
@@ -276,29 +439,63 @@ impl Stage for ColmapBaseline {
         Ok(1)
     }
     /// The images COLMAP reconstructs from are named by the samples.
-    fn part_inputs(&self, ctx: &StageContext, _n: usize) -> StageResult<Option<Vec<pipeline::stage::PartInput>>> {
+    fn part_inputs(
+        &self,
+        ctx: &StageContext,
+        _n: usize,
+    ) -> StageResult<Option<Vec<pipeline::stage::PartInput>>> {
         let samples = crate::sample::read_samples(ctx.dataset("samples")?)?;
-        crate::filedeps::one_part(ctx, &["samples", "ground_truth"], "image", samples.iter().flat_map(|s| s.images.iter().map(String::as_str)))
+        crate::filedeps::one_part(
+            ctx,
+            &["samples", "ground_truth"],
+            "image",
+            samples
+                .iter()
+                .flat_map(|s| s.images.iter().map(String::as_str)),
+        )
     }
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
-        if self.p.missing == Missing::Skip && find_binary(&self.p.binary, ctx.recipe_dir).is_none() {
+        if self.p.missing == Missing::Skip && find_binary(&self.p.binary, ctx.recipe_dir).is_none()
+        {
             tracing::warn!("colmap `{}`: `{}` is not installed: skipped (`missing: skip`); install COLMAP (Debian: `apt install colmap`) and rerun", ctx.stage, self.p.binary);
             let mut out = PartOutput::default();
             out.summary = json!({"samples": 0, "skipped": "COLMAP is not installed"});
             out.tables.insert("samples".into(), table(&[])?);
             return Ok(out);
         }
-        let samples: Vec<SampleRow> = read_samples(ctx.dataset("samples")?)?.into_iter().filter(|s| self.p.split.as_ref().is_none_or(|sp| &s.split == sp)).collect();
-        let gt: HashMap<String, ManifestRow> = manifest::read_input(ctx, "ground_truth", None)?.into_iter().map(|r| (r.image.clone(), r)).collect();
+        let samples: Vec<SampleRow> = read_samples(ctx.dataset("samples")?)?
+            .into_iter()
+            .filter(|s| self.p.split.as_ref().is_none_or(|sp| &s.split == sp))
+            .collect();
+        let gt: HashMap<String, ManifestRow> = manifest::read_input(ctx, "ground_truth", None)?
+            .into_iter()
+            .map(|r| (r.image.clone(), r))
+            .collect();
         // A path (with a `/`) is relative to the recipe; a bare name is looked up on PATH.
-        let binary = if self.p.binary.contains('/') { ctx.resolve(&self.p.binary).to_string_lossy().into_owned() } else { self.p.binary.clone() };
-        let work = ctx.store.local_path(&format!("{}/_work", ctx.stage)).unwrap_or_else(|| std::env::temp_dir().join(format!("ott3r-colmap-{}", std::process::id())));
+        let binary = if self.p.binary.contains('/') {
+            ctx.resolve(&self.p.binary).to_string_lossy().into_owned()
+        } else {
+            self.p.binary.clone()
+        };
+        let work = ctx
+            .store
+            .local_path(&format!("{}/_work", ctx.stage))
+            .unwrap_or_else(|| {
+                std::env::temp_dir().join(format!("ott3r-colmap-{}", std::process::id()))
+            });
         let bar = ctx.bar(samples.len() as u64, "samples");
         let mut rows = Vec::new();
         for (i, s) in samples.iter().enumerate() {
-            let o = self.run_sample(&binary, s, &gt, &work.join(format!("{i:05}"))).map_err(StageError::new)?;
+            let o = self
+                .run_sample(&binary, s, &gt, &work.join(format!("{i:05}")))
+                .map_err(StageError::new)?;
             if o.status != "ok" {
-                tracing::warn!("colmap `{}`: sample `{}`: {}", ctx.stage, s.sample_id, o.status);
+                tracing::warn!(
+                    "colmap `{}`: sample `{}`: {}",
+                    ctx.stage,
+                    s.sample_id,
+                    o.status
+                );
             }
             rows.push(o);
             bar.inc(1);
@@ -320,13 +517,29 @@ impl Stage for ColmapBaseline {
 fn table(rows: &[Outcome]) -> StageResult<Table> {
     let evals: Vec<SampleEval> = rows.iter().map(|o| o.eval.clone()).collect();
     let base = crate::eval::samples_table(&evals)?.concat()?;
-    let mut fields: Vec<Field> = base.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
+    let mut fields: Vec<Field> = base
+        .schema()
+        .fields()
+        .iter()
+        .map(|f| f.as_ref().clone())
+        .collect();
     let mut cols: Vec<ArrayRef> = base.columns().to_vec();
-    fields.extend([Field::new("registered", DataType::UInt32, false), Field::new("seconds", DataType::Float64, false), Field::new("status", DataType::Utf8, false)]);
-    cols.push(Arc::new(UInt32Array::from_iter_values(rows.iter().map(|o| o.registered))));
-    cols.push(Arc::new(Float64Array::from_iter_values(rows.iter().map(|o| o.seconds))));
-    cols.push(Arc::new(StringArray::from_iter_values(rows.iter().map(|o| o.status.as_str()))));
-    let b = arrow::array::RecordBatch::try_new(Arc::new(Schema::new(fields)), cols).map_err(|e| StageError::new(format!("colmap table: {e}")))?;
+    fields.extend([
+        Field::new("registered", DataType::UInt32, false),
+        Field::new("seconds", DataType::Float64, false),
+        Field::new("status", DataType::Utf8, false),
+    ]);
+    cols.push(Arc::new(UInt32Array::from_iter_values(
+        rows.iter().map(|o| o.registered),
+    )));
+    cols.push(Arc::new(Float64Array::from_iter_values(
+        rows.iter().map(|o| o.seconds),
+    )));
+    cols.push(Arc::new(StringArray::from_iter_values(
+        rows.iter().map(|o| o.status.as_str()),
+    )));
+    let b = arrow::array::RecordBatch::try_new(Arc::new(Schema::new(fields)), cols)
+        .map_err(|e| StageError::new(format!("colmap table: {e}")))?;
     Ok(Table::from_batch(b))
 }
 
@@ -341,11 +554,24 @@ mod tests {
         let r = *Rotation3::from_euler_angles(0.3, -1.1, 2.0).matrix();
         let t = Vector3::new(1.0, -2.0, 0.25);
         let text = images_txt(&[
-            ColmapImage { name: "000_a b.png".into(), world_to_cam_rotation: r, world_to_cam_translation: t, points2d: vec![(1.0, 2.0, 1)] },
-            ColmapImage { name: "001_c.png".into(), world_to_cam_rotation: Matrix3::identity(), world_to_cam_translation: Vector3::zeros(), points2d: vec![] },
+            ColmapImage {
+                name: "000_a b.png".into(),
+                world_to_cam_rotation: r,
+                world_to_cam_translation: t,
+                points2d: vec![(1.0, 2.0, 1)],
+            },
+            ColmapImage {
+                name: "001_c.png".into(),
+                world_to_cam_rotation: Matrix3::identity(),
+                world_to_cam_translation: Vector3::zeros(),
+                points2d: vec![],
+            },
         ]);
         let got = read_images_txt(&text).unwrap();
-        assert_eq!(got.iter().map(|g| g.name.as_str()).collect::<Vec<_>>(), ["000_a b.png", "001_c.png"]);
+        assert_eq!(
+            got.iter().map(|g| g.name.as_str()).collect::<Vec<_>>(),
+            ["000_a b.png", "001_c.png"]
+        );
         let m = got[0].world_to_cam;
         for i in 0..3 {
             for j in 0..3 {
@@ -353,7 +579,9 @@ mod tests {
             }
             assert!((m[(i, 3)] - t[i]).abs() < 1e-12);
         }
-        assert!(read_images_txt("1 x 0 0 0 0 0 0 1 a.png\n\n").unwrap_err().contains("`x` is not a number"));
+        assert!(read_images_txt("1 x 0 0 0 0 0 0 1 a.png\n\n")
+            .unwrap_err()
+            .contains("`x` is not a number"));
     }
 
     use nalgebra::Matrix3;

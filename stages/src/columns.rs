@@ -3,7 +3,10 @@
 
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, FixedSizeListArray, FixedSizeListBuilder, Float64Array, Float64Builder, RecordBatch};
+use arrow::array::{
+    Array, ArrayRef, FixedSizeListArray, FixedSizeListBuilder, Float64Array, Float64Builder,
+    RecordBatch,
+};
 use arrow::datatypes::{DataType, Field};
 use pipeline::stage::{StageError, StageResult};
 
@@ -13,7 +16,11 @@ use crate::manifest::PoseC2W;
 pub fn col<'a, T: 'static>(b: &'a RecordBatch, name: &str, what: &str) -> StageResult<&'a T> {
     b.column_by_name(name)
         .and_then(|c| c.as_any().downcast_ref::<T>())
-        .ok_or_else(|| StageError::new(format!("{what}: column `{name}` is missing or has the wrong type")))
+        .ok_or_else(|| {
+            StageError::new(format!(
+                "{what}: column `{name}` is missing or has the wrong type"
+            ))
+        })
 }
 
 /// The Arrow type of a pose column: 12 Float64, `[R | t]` row-major, camera-to-world.
@@ -59,10 +66,14 @@ pub fn f32_bytes(v: &[f32]) -> Vec<u8> {
 
 /// Little-endian bytes back to f32 values; `None` when the length is not a multiple of 4.
 pub fn bytes_f32(b: &[u8]) -> Option<Vec<f32>> {
-    if b.len() % 4 != 0 {
+    if !b.len().is_multiple_of(4) {
         return None;
     }
-    Some(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+    Some(
+        b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+    )
 }
 
 /// Bit-packs a mask: pixel i is bit `i % 8` (LSB first) of byte `i / 8`.

@@ -1,7 +1,9 @@
 //! The `distill` stage (dataset distillation): thins long sequences with a stride that grows
 //! with scene length, keeps short scenes whole.
 
-use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageResult, TypedStage};
+use pipeline::stage::{
+    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageResult, TypedStage,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -42,14 +44,24 @@ impl TypedStage for Distill {
     const KIND: &'static str = "distill";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Thins long scenes with a stride that grows with scene length (ceil(T / max_frames)); short scenes stay whole.";
-    const INPUTS: &'static [InputSlot] = &[InputSlot { name: "manifest", required: true, doc: "a manifest table (`ingest`)" }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot {
+        name: "manifest",
+        required: true,
+        doc: "a manifest table (`ingest`)",
+    }];
     type Params = DistillParams;
     fn new(p: DistillParams) -> Result<Self, ParamError> {
         if p.max_frames == 0 {
-            return Err(ParamError { path: vec!["max_frames".into()], msg: "must be at least 1".into() });
+            return Err(ParamError {
+                path: vec!["max_frames".into()],
+                msg: "must be at least 1".into(),
+            });
         }
         if p.stride == Some(0) {
-            return Err(ParamError { path: vec!["stride".into()], msg: "must be at least 1".into() });
+            return Err(ParamError {
+                path: vec!["stride".into()],
+                msg: "must be at least 1".into(),
+            });
         }
         Ok(Distill { p })
     }
@@ -57,7 +69,10 @@ impl TypedStage for Distill {
 
 impl Stage for Distill {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new("manifest", "the kept rows; `stride` says how many source frames each stands for")]
+        vec![OutputDecl::new(
+            "manifest",
+            "the kept rows; `stride` says how many source frames each stands for",
+        )]
     }
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(1)
@@ -68,7 +83,10 @@ impl Stage for Distill {
         let (mut scenes, mut thinned) = (0usize, 0usize);
         for scene in manifest::scenes(&rows) {
             scenes += 1;
-            let s = self.p.stride.unwrap_or_else(|| stride_for(scene.len(), self.p.max_frames));
+            let s = self
+                .p
+                .stride
+                .unwrap_or_else(|| stride_for(scene.len(), self.p.max_frames));
             if s > 1 {
                 thinned += 1;
             }
@@ -80,7 +98,8 @@ impl Stage for Distill {
         }
         let mut out = PartOutput::default();
         out.summary = json!({"scenes": scenes, "scenes_thinned": thinned, "rows_in": rows.len(), "rows_out": kept.len()});
-        out.tables.insert("manifest".into(), manifest::to_table(&kept)?);
+        out.tables
+            .insert("manifest".into(), manifest::to_table(&kept)?);
         Ok(out)
     }
 }

@@ -19,7 +19,12 @@ pub fn digest<'a>(d: &mut Digest, label: &str, paths: impl IntoIterator<Item = &
 
 /// The single part of a one-part stage, keyed by the content of its table inputs `slots` and
 /// of the files in `paths`.
-pub fn one_part<'a>(ctx: &StageContext, slots: &[&str], label: &str, paths: impl IntoIterator<Item = &'a str>) -> StageResult<Option<Vec<PartInput>>> {
+pub fn one_part<'a>(
+    ctx: &StageContext,
+    slots: &[&str],
+    label: &str,
+    paths: impl IntoIterator<Item = &'a str>,
+) -> StageResult<Option<Vec<PartInput>>> {
     let mut d = Digest::new();
     for s in slots {
         if ctx.inputs.contains_key(*s) {
@@ -27,7 +32,10 @@ pub fn one_part<'a>(ctx: &StageContext, slots: &[&str], label: &str, paths: impl
         }
     }
     digest(&mut d, label, paths);
-    Ok(Some(vec![PartInput { digest: d.finish(), label: "the whole stage".into() }]))
+    Ok(Some(vec![PartInput {
+        digest: d.finish(),
+        label: "the whole stage".into(),
+    }]))
 }
 
 /// The `image` column of every part of the dataset at `slot` (read alone, no blobs).
@@ -41,7 +49,12 @@ pub fn image_column(ctx: &StageContext, slot: &str, column: &str) -> StageResult
             let s = col
                 .as_any()
                 .downcast_ref::<arrow::array::StringArray>()
-                .ok_or_else(|| pipeline::stage::StageError::new(format!("`{}`: column `{column}` is not text", ds.name())))?;
+                .ok_or_else(|| {
+                    pipeline::stage::StageError::new(format!(
+                        "`{}`: column `{column}` is not text",
+                        ds.name()
+                    ))
+                })?;
             out.extend(s.iter().flatten().map(str::to_string));
         }
     }

@@ -9,10 +9,15 @@
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, BinaryArray, Float64Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
+use arrow::array::{
+    ArrayRef, BinaryArray, Float64Array, RecordBatch, StringArray, UInt32Array, UInt64Array,
+};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
-use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use pipeline::stage::{
+    InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageError,
+    StageResult, TypedStage,
+};
 use rayon::prelude::*;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -77,10 +82,19 @@ impl TypedStage for Filter {
     const KIND: &'static str = "filter";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Per-pixel validity of the teacher's labels (confidence threshold and depth / depth-normal edges) as bit-packed masks with per-view statistics.";
-    const INPUTS: &'static [InputSlot] = &[InputSlot { name: "teacher", required: true, doc: "the teacher's views (`teacher`)" }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot {
+        name: "teacher",
+        required: true,
+        doc: "the teacher's views (`teacher`)",
+    }];
     type Params = FilterParams;
     fn new(p: FilterParams) -> Result<Self, ParamError> {
-        let bad = |k: &str, m: &str| Err(ParamError { path: vec![k.into()], msg: m.into() });
+        let bad = |k: &str, m: &str| {
+            Err(ParamError {
+                path: vec![k.into()],
+                msg: m.into(),
+            })
+        };
         if !(0.0..1.0).contains(&p.conf_threshold) {
             return bad("conf_threshold", "must be in [0, 1)");
         }
@@ -90,7 +104,7 @@ impl TypedStage for Filter {
         if !(p.normal_tol_deg > 0.0 && p.normal_tol_deg < 180.0) {
             return bad("normal_tol_deg", "must be in (0, 180) degrees");
         }
-        if p.kernel % 2 == 0 || p.kernel > 15 {
+        if p.kernel.is_multiple_of(2) || p.kernel > 15 {
             return bad("kernel", "must be odd and at most 15");
         }
         Ok(Filter { p })
@@ -101,7 +115,10 @@ impl Filter {
     fn rule(&self) -> EdgeRule {
         match self.p.edge {
             Edge::Depth => EdgeRule::Depth { rtol: self.p.rtol },
-            Edge::DepthNormal => EdgeRule::DepthNormal { rtol: self.p.rtol, normal_tol_deg: self.p.normal_tol_deg },
+            Edge::DepthNormal => EdgeRule::DepthNormal {
+                rtol: self.p.rtol,
+                normal_tol_deg: self.p.normal_tol_deg,
+            },
             Edge::None => EdgeRule::None,
         }
     }
@@ -110,7 +127,15 @@ impl Filter {
     pub fn view_mask(&self, v: &TeacherView) -> Result<ViewMask, String> {
         v.check_finite()?;
         let (w, h) = (v.width as usize, v.height as usize);
-        let keep = valid_mask(&v.local_points, &v.conf, h, w, self.p.conf_threshold, self.rule(), self.p.kernel);
+        let keep = valid_mask(
+            &v.local_points,
+            &v.conf,
+            h,
+            w,
+            self.p.conf_threshold,
+            self.rule(),
+            self.p.kernel,
+        );
         let mut stats = MaskStats::default();
         let mut mask = keep;
         let mut conf_sum = 0.0f64;
@@ -137,7 +162,11 @@ impl Filter {
             width: v.width,
             height: v.height,
             valid_fraction: stats.valid as f64 / n,
-            mean_conf: if stats.valid > 0 { conf_sum / stats.valid as f64 } else { 0.0 },
+            mean_conf: if stats.valid > 0 {
+                conf_sum / stats.valid as f64
+            } else {
+                0.0
+            },
             mask,
             stats,
         })
@@ -186,23 +215,34 @@ pub fn schema() -> SchemaRef {
 }
 
 pub fn to_table(m: &[ViewMask]) -> StageResult<Table> {
-    let u = |f: &dyn Fn(&ViewMask) -> u32| -> ArrayRef { Arc::new(UInt32Array::from_iter_values(m.iter().map(f))) };
-    let c = |f: &dyn Fn(&MaskStats) -> u64| -> ArrayRef { Arc::new(UInt64Array::from_iter_values(m.iter().map(|v| f(&v.stats)))) };
+    let u = |f: &dyn Fn(&ViewMask) -> u32| -> ArrayRef {
+        Arc::new(UInt32Array::from_iter_values(m.iter().map(f)))
+    };
+    let c = |f: &dyn Fn(&MaskStats) -> u64| -> ArrayRef {
+        Arc::new(UInt64Array::from_iter_values(m.iter().map(|v| f(&v.stats))))
+    };
     let bits: Vec<Vec<u8>> = m.iter().map(|v| pack_bits(&v.mask)).collect();
     let cols: Vec<ArrayRef> = vec![
-        Arc::new(StringArray::from_iter_values(m.iter().map(|v| &v.sample_id))),
+        Arc::new(StringArray::from_iter_values(
+            m.iter().map(|v| &v.sample_id),
+        )),
         u(&|v| v.view),
         u(&|v| v.width),
         u(&|v| v.height),
         Arc::new(BinaryArray::from_iter_values(bits.iter())),
         c(&|s| s.valid),
-        Arc::new(Float64Array::from_iter_values(m.iter().map(|v| v.valid_fraction))),
-        Arc::new(Float64Array::from_iter_values(m.iter().map(|v| v.mean_conf))),
+        Arc::new(Float64Array::from_iter_values(
+            m.iter().map(|v| v.valid_fraction),
+        )),
+        Arc::new(Float64Array::from_iter_values(
+            m.iter().map(|v| v.mean_conf),
+        )),
         c(&|s| s.conf_dropped),
         c(&|s| s.edge_dropped),
         c(&|s| s.depth_dropped),
     ];
-    let b = RecordBatch::try_new(schema(), cols).map_err(|e| StageError::new(format!("filter masks table: {e}")))?;
+    let b = RecordBatch::try_new(schema(), cols)
+        .map_err(|e| StageError::new(format!("filter masks table: {e}")))?;
     Ok(Table::from_batch(b))
 }
 
@@ -216,12 +256,21 @@ pub fn from_table(t: &Table) -> StageResult<Vec<ViewMask>> {
         let sid = col::<StringArray>(b, "sample_id", W)?;
         let (view, w, h) = (u("view")?, u("width")?, u("height")?);
         let bits = col::<BinaryArray>(b, "mask", W)?;
-        let (valid, cd, ed, dd) = (c("valid")?, c("conf_dropped")?, c("edge_dropped")?, c("depth_dropped")?);
+        let (valid, cd, ed, dd) = (
+            c("valid")?,
+            c("conf_dropped")?,
+            c("edge_dropped")?,
+            c("depth_dropped")?,
+        );
         let (vf, mc) = (f("valid_fraction")?, f("mean_conf")?);
         for i in 0..b.num_rows() {
             let n = w.value(i) as usize * h.value(i) as usize;
             let mask = unpack_bits(bits.value(i), n).ok_or_else(|| {
-                StageError::new(format!("{W}: sample `{}` view {}: mask is shorter than {n} pixels", sid.value(i), view.value(i)))
+                StageError::new(format!(
+                    "{W}: sample `{}` view {}: mask is shorter than {n} pixels",
+                    sid.value(i),
+                    view.value(i)
+                ))
             })?;
             out.push(ViewMask {
                 sample_id: sid.value(i).into(),
@@ -231,7 +280,12 @@ pub fn from_table(t: &Table) -> StageResult<Vec<ViewMask>> {
                 mask,
                 valid_fraction: vf.value(i),
                 mean_conf: mc.value(i),
-                stats: MaskStats { valid: valid.value(i), conf_dropped: cd.value(i), edge_dropped: ed.value(i), depth_dropped: dd.value(i) },
+                stats: MaskStats {
+                    valid: valid.value(i),
+                    conf_dropped: cd.value(i),
+                    edge_dropped: ed.value(i),
+                    depth_dropped: dd.value(i),
+                },
             });
         }
     }
@@ -240,7 +294,10 @@ pub fn from_table(t: &Table) -> StageResult<Vec<ViewMask>> {
 
 impl Stage for Filter {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new("masks", "one row per (sample, view): bit-packed validity mask and counts (schemas/filter.md)")]
+        vec![OutputDecl::new(
+            "masks",
+            "one row per (sample, view): bit-packed validity mask and counts (schemas/filter.md)",
+        )]
     }
     fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
         Ok(ctx.dataset("teacher")?.num_parts().max(1))
@@ -248,12 +305,31 @@ impl Stage for Filter {
     /// Part i masks the views of teacher part i and nothing else.
     fn part_inputs(&self, ctx: &StageContext, n: usize) -> StageResult<Option<Vec<PartInput>>> {
         let ds = ctx.dataset("teacher")?;
-        Ok(Some((0..n).map(|i| PartInput { digest: ds.record.parts.get(i).map_or_else(String::new, |f| f.blake3.clone()), label: format!("teacher part {i}") }).collect()))
+        Ok(Some(
+            (0..n)
+                .map(|i| PartInput {
+                    digest: ds
+                        .record
+                        .parts
+                        .get(i)
+                        .map_or_else(String::new, |f| f.blake3.clone()),
+                    label: format!("teacher part {i}"),
+                })
+                .collect(),
+        ))
     }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         let ds = ctx.dataset("teacher")?;
-        let views = if part < ds.num_parts() { views::from_table(&ds.read_part(part)?)? } else { Vec::new() };
-        let masks: Vec<ViewMask> = views.par_iter().map(|v| self.view_mask(v)).collect::<Result<_, String>>().map_err(StageError::new)?;
+        let views = if part < ds.num_parts() {
+            views::from_table(&ds.read_part(part)?)?
+        } else {
+            Vec::new()
+        };
+        let masks: Vec<ViewMask> = views
+            .par_iter()
+            .map(|v| self.view_mask(v))
+            .collect::<Result<_, String>>()
+            .map_err(StageError::new)?;
         let total = |f: &dyn Fn(&MaskStats) -> u64| masks.iter().map(|m| f(&m.stats)).sum::<u64>();
         let mut out = PartOutput::default();
         out.summary = json!({
@@ -267,14 +343,34 @@ impl Stage for Filter {
         out.tables.insert("masks".into(), to_table(&masks)?);
         Ok(out)
     }
-    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
-        let keys = ["views", "pixels", "valid", "conf_dropped", "edge_dropped", "depth_dropped"];
+    fn finish(
+        &self,
+        _ctx: &StageContext,
+        parts: &[serde_json::Value],
+    ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
+        let keys = [
+            "views",
+            "pixels",
+            "valid",
+            "conf_dropped",
+            "edge_dropped",
+            "depth_dropped",
+        ];
         let mut s = serde_json::Map::new();
         for k in keys {
-            s.insert(k.into(), json!(parts.iter().map(|p| p[k].as_u64().unwrap_or(0)).sum::<u64>()));
+            s.insert(
+                k.into(),
+                json!(parts
+                    .iter()
+                    .map(|p| p[k].as_u64().unwrap_or(0))
+                    .sum::<u64>()),
+            );
         }
         let px = s["pixels"].as_u64().unwrap_or(0).max(1) as f64;
-        s.insert("valid_fraction".into(), json!(s["valid"].as_u64().unwrap_or(0) as f64 / px));
+        s.insert(
+            "valid_fraction".into(),
+            json!(s["valid"].as_u64().unwrap_or(0) as f64 / px),
+        );
         Ok((Vec::new(), serde_json::Value::Object(s)))
     }
 }
@@ -285,7 +381,14 @@ mod tests {
     use crate::views::test_view;
 
     fn filter(edge: Edge) -> Filter {
-        Filter::new(FilterParams { conf_threshold: 0.1, edge, rtol: 0.03, normal_tol_deg: 5.0, kernel: 3 }).unwrap()
+        Filter::new(FilterParams {
+            conf_threshold: 0.1,
+            edge,
+            rtol: 0.03,
+            normal_tol_deg: 5.0,
+            kernel: 3,
+        })
+        .unwrap()
     }
 
     #[test]
@@ -328,12 +431,23 @@ mod tests {
         let mut v = test_view("d/s/0003", 2, 4, 4);
         v.conf[6] = f32::NAN;
         let e = filter(Edge::Depth).view_mask(&v).unwrap_err();
-        assert!(e.contains("sample `d/s/0003` view 2: conf[1, 2] is NaN"), "{e}");
+        assert!(
+            e.contains("sample `d/s/0003` view 2: conf[1, 2] is NaN"),
+            "{e}"
+        );
     }
 
     #[test]
     fn params_are_checked() {
-        let p = |k: usize, thr: f32| Filter::new(FilterParams { conf_threshold: thr, edge: Edge::Depth, rtol: 0.03, normal_tol_deg: 5.0, kernel: k });
+        let p = |k: usize, thr: f32| {
+            Filter::new(FilterParams {
+                conf_threshold: thr,
+                edge: Edge::Depth,
+                rtol: 0.03,
+                normal_tol_deg: 5.0,
+                kernel: k,
+            })
+        };
         assert_eq!(p(4, 0.1).err().unwrap().path, vec!["kernel"]);
         assert_eq!(p(3, 1.5).err().unwrap().path, vec!["conf_threshold"]);
         assert!(p(5, 0.0).is_ok());

@@ -8,10 +8,16 @@ use pipeline::store::Store;
 /// Opens a store per URL base (`s3://bucket`) once per process.
 fn store_for(url: &str) -> Result<(Store, String), String> {
     static STORES: Mutex<Option<HashMap<String, Store>>> = Mutex::new(None);
-    let (scheme, rest) = url.split_once("://").ok_or_else(|| format!("`{url}` is not a URL"))?;
-    let (bucket, key) = rest.split_once('/').ok_or_else(|| format!("`{url}` names no object"))?;
+    let (scheme, rest) = url
+        .split_once("://")
+        .ok_or_else(|| format!("`{url}` is not a URL"))?;
+    let (bucket, key) = rest
+        .split_once('/')
+        .ok_or_else(|| format!("`{url}` names no object"))?;
     let base = format!("{scheme}://{bucket}");
-    let mut g = STORES.lock().map_err(|_| "store cache poisoned".to_string())?;
+    let mut g = STORES
+        .lock()
+        .map_err(|_| "store cache poisoned".to_string())?;
     let map = g.get_or_insert_with(HashMap::new);
     if !map.contains_key(&base) {
         map.insert(base.clone(), Store::open(&base).map_err(|e| e.to_string())?);
@@ -89,9 +95,20 @@ pub enum PngPixels<'a> {
 pub fn encode_png(w: u32, h: u32, px: PngPixels<'_>) -> Result<Vec<u8>, String> {
     let n = w as usize * h as usize;
     let (color, depth, bytes): (png::ColorType, png::BitDepth, std::borrow::Cow<[u8]>) = match px {
-        PngPixels::Gray8(v) if v.len() == n => (png::ColorType::Grayscale, png::BitDepth::Eight, v.into()),
-        PngPixels::Gray16(v) if v.len() == n => (png::ColorType::Grayscale, png::BitDepth::Sixteen, v.iter().flat_map(|x| x.to_be_bytes()).collect::<Vec<u8>>().into()),
-        PngPixels::Rgb8(v) if v.len() == 3 * n => (png::ColorType::Rgb, png::BitDepth::Eight, v.into()),
+        PngPixels::Gray8(v) if v.len() == n => {
+            (png::ColorType::Grayscale, png::BitDepth::Eight, v.into())
+        }
+        PngPixels::Gray16(v) if v.len() == n => (
+            png::ColorType::Grayscale,
+            png::BitDepth::Sixteen,
+            v.iter()
+                .flat_map(|x| x.to_be_bytes())
+                .collect::<Vec<u8>>()
+                .into(),
+        ),
+        PngPixels::Rgb8(v) if v.len() == 3 * n => {
+            (png::ColorType::Rgb, png::BitDepth::Eight, v.into())
+        }
         _ => return Err(format!("encode_png: pixel buffer does not match {w}x{h}")),
     };
     let mut out = Vec::new();
@@ -114,26 +131,44 @@ pub fn decode_rgb(path: &str) -> Result<Rgb8, String> {
 /// [`decode_rgb`] on a file's bytes; `path` names it in errors.
 pub fn decode_rgb_bytes(bytes: &[u8], path: &str) -> Result<Rgb8, String> {
     if bytes.starts_with(b"\xFF\xD8") {
-        return decode_jpeg(&bytes).map_err(|e| format!("`{path}` is not a readable JPEG ({e})"));
+        return decode_jpeg(bytes).map_err(|e| format!("`{path}` is not a readable JPEG ({e})"));
     }
     if !bytes.starts_with(b"\x89PNG") {
         return Err(format!("`{path}` is neither a PNG nor a JPEG image"));
     }
-    let mut dec = png::Decoder::new(std::io::Cursor::new(&bytes[..]));
+    let mut dec = png::Decoder::new(std::io::Cursor::new(bytes));
     dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
-    let mut r = dec.read_info().map_err(|e| format!("`{path}` is not a readable PNG ({e})"))?;
-    let mut buf = vec![0u8; r.output_buffer_size().ok_or_else(|| format!("`{path}`: image too large"))?];
-    let info = r.next_frame(&mut buf).map_err(|e| format!("`{path}`: corrupt PNG data ({e})"))?;
+    let mut r = dec
+        .read_info()
+        .map_err(|e| format!("`{path}` is not a readable PNG ({e})"))?;
+    let mut buf = vec![
+        0u8;
+        r.output_buffer_size()
+            .ok_or_else(|| format!("`{path}`: image too large"))?
+    ];
+    let info = r
+        .next_frame(&mut buf)
+        .map_err(|e| format!("`{path}`: corrupt PNG data ({e})"))?;
     let (w, h) = (info.width, info.height);
     let px = (w * h) as usize;
     let data = match info.color_type.samples() {
         1 => buf[..px].iter().flat_map(|&g| [g, g, g]).collect(),
-        2 => buf[..2 * px].chunks_exact(2).flat_map(|c| [c[0], c[0], c[0]]).collect(),
+        2 => buf[..2 * px]
+            .chunks_exact(2)
+            .flat_map(|c| [c[0], c[0], c[0]])
+            .collect(),
         3 => buf[..3 * px].to_vec(),
-        4 => buf[..4 * px].chunks_exact(4).flat_map(|c| [c[0], c[1], c[2]]).collect(),
+        4 => buf[..4 * px]
+            .chunks_exact(4)
+            .flat_map(|c| [c[0], c[1], c[2]])
+            .collect(),
         n => return Err(format!("`{path}`: {n} channels are not supported")),
     };
-    Ok(Rgb8 { width: w, height: h, data })
+    Ok(Rgb8 {
+        width: w,
+        height: h,
+        data,
+    })
 }
 
 fn decode_jpeg(bytes: &[u8]) -> Result<Rgb8, String> {
@@ -145,10 +180,17 @@ fn decode_jpeg(bytes: &[u8]) -> Result<Rgb8, String> {
     let data = match data.len() / px.max(1) {
         3 => data,
         1 => data.iter().flat_map(|&g| [g, g, g]).collect(),
-        4 => data.chunks_exact(4).flat_map(|c| [c[0], c[1], c[2]]).collect(),
+        4 => data
+            .chunks_exact(4)
+            .flat_map(|c| [c[0], c[1], c[2]])
+            .collect(),
         _ => return Err(format!("{} bytes for {w}x{h} pixels", data.len())),
     };
-    Ok(Rgb8 { width: w, height: h, data })
+    Ok(Rgb8 {
+        width: w,
+        height: h,
+        data,
+    })
 }
 
 #[cfg(test)]
@@ -167,7 +209,12 @@ mod tests {
         assert_eq!((j.width, j.height, j.data.len()), (32, 24, 32 * 24 * 3));
         let at = |x: usize, y: usize| &j.data[3 * (y * 32 + x)..3 * (y * 32 + x) + 3];
         for (got, want) in [(at(0, 0), [0u8, 2, 125]), (at(31, 23), [247, 228, 133])] {
-            assert!(got.iter().zip(want).all(|(&a, b)| (a as i32 - b as i32).abs() <= 3), "{got:?} vs {want:?}");
+            assert!(
+                got.iter()
+                    .zip(want)
+                    .all(|(&a, b)| (a as i32 - b as i32).abs() <= 3),
+                "{got:?} vs {want:?}"
+            );
         }
         let g = decode_rgb(&fixture("gray.jpg")).unwrap();
         assert_eq!(g.data.len(), 32 * 24 * 3);
@@ -176,8 +223,13 @@ mod tests {
         let bad = dir.path().join("bad.jpg");
         std::fs::write(&bad, b"\xFF\xD8\xFF\xE0 truncated").unwrap();
         let e = decode_rgb(bad.to_str().unwrap()).unwrap_err();
-        assert!(e.contains("bad.jpg") && e.contains("not a readable JPEG"), "{e}");
+        assert!(
+            e.contains("bad.jpg") && e.contains("not a readable JPEG"),
+            "{e}"
+        );
         std::fs::write(&bad, b"GIF89a").unwrap();
-        assert!(decode_rgb(bad.to_str().unwrap()).unwrap_err().contains("neither a PNG nor a JPEG"));
+        assert!(decode_rgb(bad.to_str().unwrap())
+            .unwrap_err()
+            .contains("neither a PNG nor a JPEG"));
     }
 }

@@ -97,16 +97,25 @@ pub struct InferArgs {
 pub fn collect_images(inputs: &[PathBuf], every: usize) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     for p in inputs {
-        let meta = std::fs::metadata(p).map_err(|e| Error::Usage(format!("`{}`: {e}", p.display())))?;
+        let meta =
+            std::fs::metadata(p).map_err(|e| Error::Usage(format!("`{}`: {e}", p.display())))?;
         if meta.is_dir() {
             let mut files: Vec<PathBuf> = std::fs::read_dir(p)
                 .map_err(|e| Error::Usage(format!("`{}`: {e}", p.display())))?
                 .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|f| f.is_file() && f.extension().and_then(|x| x.to_str()).is_some_and(|x| IMAGE_EXTENSIONS.contains(&x.to_ascii_lowercase().as_str())))
+                .filter(|f| {
+                    f.is_file()
+                        && f.extension().and_then(|x| x.to_str()).is_some_and(|x| {
+                            IMAGE_EXTENSIONS.contains(&x.to_ascii_lowercase().as_str())
+                        })
+                })
                 .collect();
             files.sort_by(|a, b| natural_cmp(&a.to_string_lossy(), &b.to_string_lossy()));
             if files.is_empty() {
-                return Err(Error::Usage(format!("`{}` holds no .png / .jpg / .jpeg images", p.display())));
+                return Err(Error::Usage(format!(
+                    "`{}` holds no .png / .jpg / .jpeg images",
+                    p.display()
+                )));
             }
             out.extend(files);
         } else {
@@ -115,7 +124,11 @@ pub fn collect_images(inputs: &[PathBuf], every: usize) -> Result<Vec<PathBuf>> 
     }
     let every = every.max(1);
     let out: Vec<PathBuf> = out.into_iter().step_by(every).collect();
-    out.iter().map(|p| std::path::absolute(p).map_err(|e| Error::Usage(format!("`{}`: {e}", p.display())))).collect()
+    out.iter()
+        .map(|p| {
+            std::path::absolute(p).map_err(|e| Error::Usage(format!("`{}`: {e}", p.display())))
+        })
+        .collect()
 }
 
 /// Natural order: runs of digits compare by value (`img2` < `img10`), the rest bytewise.
@@ -130,7 +143,11 @@ pub fn natural_cmp(a: &str, b: &str) -> std::cmp::Ordering {
                 let na = a.iter().take_while(|c| c.is_ascii_digit()).count();
                 let nb = b.iter().take_while(|c| c.is_ascii_digit()).count();
                 let (da, db) = (trim_zeros(&a[..na]), trim_zeros(&b[..nb]));
-                let o = da.len().cmp(&db.len()).then_with(|| da.cmp(db)).then_with(|| na.cmp(&nb));
+                let o = da
+                    .len()
+                    .cmp(&db.len())
+                    .then_with(|| da.cmp(db))
+                    .then_with(|| na.cmp(&nb));
                 if o.is_ne() {
                     return o;
                 }
@@ -159,7 +176,8 @@ fn q(s: &str) -> String {
 }
 
 fn abs(p: &Path) -> Result<String> {
-    let a = std::fs::canonicalize(p).map_err(|e| Error::Usage(format!("`{}`: {e}", p.display())))?;
+    let a =
+        std::fs::canonicalize(p).map_err(|e| Error::Usage(format!("`{}`: {e}", p.display())))?;
     Ok(a.to_string_lossy().into_owned())
 }
 
@@ -169,10 +187,16 @@ pub fn recipe_text(a: &InferArgs) -> Result<String> {
         return Err(Error::Usage("--chunk must be at least 2".into()));
     }
     if a.overlap == 0 || a.overlap >= a.chunk {
-        return Err(Error::Usage(format!("--overlap must be at least 1 and below --chunk ({})", a.chunk)));
+        return Err(Error::Usage(format!(
+            "--overlap must be at least 1 and below --chunk ({})",
+            a.chunk
+        )));
     }
     if !(a.fuse_voxel.is_finite() && (0.0..=1.0).contains(&a.fuse_voxel)) {
-        return Err(Error::Usage(format!("--fuse-voxel must be in [0, 1] (a fraction of the first frame's median depth), not {}", a.fuse_voxel)));
+        return Err(Error::Usage(format!(
+            "--fuse-voxel must be in [0, 1] (a fraction of the first frame's median depth), not {}",
+            a.fuse_voxel
+        )));
     }
     let teacher = match a.model {
         InferModel::Pi3 => {
@@ -182,7 +206,9 @@ pub fn recipe_text(a: &InferArgs) -> Result<String> {
                 s += &format!(", config: {}", q(&abs(c)?));
             }
             if a.checkpoint.is_some() || a.preset.is_some() {
-                return Err(Error::Usage("--checkpoint and --preset are for --model student".into()));
+                return Err(Error::Usage(
+                    "--checkpoint and --preset are for --model student".into(),
+                ));
             }
             s
         }
@@ -205,14 +231,23 @@ pub fn recipe_text(a: &InferArgs) -> Result<String> {
         }
     };
     // Checked here too, so a typo fails before any image is read.
-    crate::placement::check_device_name(&a.device).map_err(|e| Error::Usage(format!("--device: {e}")))?;
-    let teacher = format!("{teacher}, device: {}, precision: {}", q(&a.device), a.precision.as_str());
+    crate::placement::check_device_name(&a.device)
+        .map_err(|e| Error::Usage(format!("--device: {e}")))?;
+    let teacher = format!(
+        "{teacher}, device: {}, precision: {}",
+        q(&a.device),
+        a.precision.as_str()
+    );
     let edge = match a.edge {
         InferEdge::Depth => "depth",
         InferEdge::DepthNormal => "depth_normal",
         InferEdge::None => "none",
     };
-    let gauge = if a.no_gauge_fix { "none" } else { "first_camera" };
+    let gauge = if a.no_gauge_fix {
+        "none"
+    } else {
+        "first_camera"
+    };
     Ok(format!(
         "# Written by `ott3r infer`; rerun infer (or `ott3r run` on this file) to update.
 name: infer
@@ -266,9 +301,15 @@ pub fn check_sizes(images: &[PathBuf]) -> Result<()> {
         sizes.push((w, h));
     }
     if !small.is_empty() {
-        return Err(Error::Usage(format!("{} image(s) below {MIN_SIDE} pixels on a side: {}", small.len(), small.join(", "))));
+        return Err(Error::Usage(format!(
+            "{} image(s) below {MIN_SIDE} pixels on a side: {}",
+            small.len(),
+            small.join(", ")
+        )));
     }
-    let Some(&(w0, h0)) = sizes.first() else { return Ok(()) };
+    let Some(&(w0, h0)) = sizes.first() else {
+        return Ok(());
+    };
     let ratio = |w: u32, h: u32| w as f64 / h as f64;
     let odd: Vec<String> = images
         .iter()
@@ -298,7 +339,11 @@ pub fn run(a: &InferArgs, registry: &Registry, progress: Progress) -> Result<Vec
     let state = a.out.join(".ott3r");
     // OUT is infer's: refuse a folder that holds files an earlier infer did not write.
     if a.out.is_dir() && !state.is_dir() {
-        let foreign: Vec<String> = std::fs::read_dir(&a.out).map_err(|e| Error::Io(format!("`{}`: {e}", a.out.display())))?.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+        let foreign: Vec<String> = std::fs::read_dir(&a.out)
+            .map_err(|e| Error::Io(format!("`{}`: {e}", a.out.display())))?
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
         if !foreign.is_empty() {
             return Err(Error::Usage(format!(
                 "`{}` is not empty and holds no earlier infer results ({}): infer replaces what it wrote there, so give it an empty or new folder",
@@ -307,25 +352,45 @@ pub fn run(a: &InferArgs, registry: &Registry, progress: Progress) -> Result<Vec
             )));
         }
     }
-    std::fs::create_dir_all(&state).map_err(|e| Error::Io(format!("cannot create `{}`: {e}", state.display())))?;
+    std::fs::create_dir_all(&state)
+        .map_err(|e| Error::Io(format!("cannot create `{}`: {e}", state.display())))?;
     let mut csv = csv::Writer::from_writer(Vec::new());
     let io = |e: csv::Error| Error::Io(e.to_string());
-    csv.write_record(["image", "scene", "dataset", "frame"]).map_err(io)?;
+    csv.write_record(["image", "scene", "dataset", "frame"])
+        .map_err(io)?;
     for (i, p) in images.iter().enumerate() {
-        csv.write_record([p.to_string_lossy().as_ref(), "sequence", "infer", &i.to_string()]).map_err(io)?;
+        csv.write_record([
+            p.to_string_lossy().as_ref(),
+            "sequence",
+            "infer",
+            &i.to_string(),
+        ])
+        .map_err(io)?;
     }
     let csv = csv.into_inner().map_err(|e| Error::Io(e.to_string()))?;
     write_if_changed(&state.join("manifest.csv"), &csv)?;
     let recipe_path = state.join("infer.yaml");
     write_if_changed(&recipe_path, recipe.as_bytes())?;
-    tracing::info!("infer: {} images, recipe `{}`", images.len(), recipe_path.display());
+    tracing::info!(
+        "infer: {} images, recipe `{}`",
+        images.len(),
+        recipe_path.display()
+    );
 
-    let plan = pipeline::cli::load(&pipeline::cli::RecipeArgs { recipe: recipe_path, set: Vec::new() }, registry)?;
+    let plan = pipeline::cli::load(
+        &pipeline::cli::RecipeArgs {
+            recipe: recipe_path,
+            set: Vec::new(),
+        },
+        registry,
+    )?;
     let engine = Engine::new(&plan, progress)?;
     engine.run(&RunOptions::default())?;
 
     // Copy the one scene's export folder to OUT.
-    let folder = state.join("work/export").join(crate::export::scene_folder("infer", "sequence"));
+    let folder = state
+        .join("work/export")
+        .join(crate::export::scene_folder("infer", "sequence"));
     let mut written = Vec::new();
     copy_tree(&folder, &a.out, &folder, &mut written)?;
     written.sort();
@@ -340,8 +405,13 @@ pub fn run(a: &InferArgs, registry: &Registry, progress: Progress) -> Result<Vec
 fn remove_stale(out: &Path, state: &Path, written: &[String]) -> Result<()> {
     let list = state.join("written.txt");
     let now: std::collections::BTreeSet<&str> = written.iter().map(String::as_str).collect();
-    let mut before: Vec<String> = std::fs::read_to_string(&list).map(|t| t.lines().map(str::to_string).collect()).unwrap_or_default();
-    let dirs: std::collections::BTreeSet<&str> = written.iter().filter_map(|w| w.split_once('/').map(|(d, _)| d)).collect();
+    let mut before: Vec<String> = std::fs::read_to_string(&list)
+        .map(|t| t.lines().map(str::to_string).collect())
+        .unwrap_or_default();
+    let dirs: std::collections::BTreeSet<&str> = written
+        .iter()
+        .filter_map(|w| w.split_once('/').map(|(d, _)| d))
+        .collect();
     for d in dirs {
         let mut found = Vec::new();
         let sub = out.join(d);
@@ -354,12 +424,16 @@ fn remove_stale(out: &Path, state: &Path, written: &[String]) -> Result<()> {
     for f in before.iter().filter(|f| !now.contains(f.as_str())) {
         let p = out.join(f);
         if p.is_file() {
-            std::fs::remove_file(&p).map_err(|e| Error::Io(format!("cannot remove the stale `{}`: {e}", p.display())))?;
+            std::fs::remove_file(&p).map_err(|e| {
+                Error::Io(format!("cannot remove the stale `{}`: {e}", p.display()))
+            })?;
             removed += 1;
         }
     }
     if removed > 0 {
-        tracing::info!("infer: removed {removed} file(s) of an earlier infer that this one did not write");
+        tracing::info!(
+            "infer: removed {removed} file(s) of an earlier infer that this one did not write"
+        );
     }
     write_if_changed(&list, (written.join("\n") + "\n").as_bytes())
 }

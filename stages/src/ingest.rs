@@ -9,8 +9,8 @@ use arrow::array::{ArrayRef, RecordBatch, StringArray, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use pipeline::dataset::Table;
 use pipeline::stage::{
-    ExternalFile, Input, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
-    TypedStage,
+    ExternalFile, Input, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext,
+    StageError, StageResult, TypedStage,
 };
 use rayon::prelude::*;
 use schemars::JsonSchema;
@@ -127,12 +127,16 @@ struct RawRow {
 impl RawRow {
     fn get(&self, col: &str) -> Option<&str> {
         let i = self.columns.iter().position(|c| c == col)?;
-        self.fields.get(i).map(|s| s.trim()).filter(|s| !s.is_empty())
+        self.fields
+            .get(i)
+            .map(|s| s.trim())
+            .filter(|s| !s.is_empty())
     }
 }
 
 const KNOWN: &[&str] = &[
-    "image", "scene", "dataset", "split", "frame", "width", "height", "fx", "fy", "cx", "cy", "k", "depth", "pose",
+    "image", "scene", "dataset", "split", "frame", "width", "height", "fx", "fy", "cx", "cy", "k",
+    "depth", "pose",
 ];
 
 /// Column aliases users write -> our names.
@@ -152,7 +156,13 @@ fn canonical(col: &str) -> String {
 }
 
 /// `need_dataset`: the file must have a `dataset` column (no `dataset` param to fill it).
-fn read_csv(path: &Path, display: &str, need_dataset: bool, rows: &mut Vec<RawRow>, unknown: &mut Vec<String>) -> StageResult<()> {
+fn read_csv(
+    path: &Path,
+    display: &str,
+    need_dataset: bool,
+    rows: &mut Vec<RawRow>,
+    unknown: &mut Vec<String>,
+) -> StageResult<()> {
     let mut rdr = csv::ReaderBuilder::new()
         .flexible(true)
         .trim(csv::Trim::All)
@@ -168,8 +178,15 @@ fn read_csv(path: &Path, display: &str, need_dataset: bool, rows: &mut Vec<RawRo
     // either `on_error` mode.
     for (col, required) in [("image", true), ("scene", true), ("dataset", need_dataset)] {
         if required && !headers.iter().any(|h| h == col) {
-            let hint = if col == "dataset" { " (add the column or set the `dataset` param)" } else { "" };
-            return Err(StageError::new(format!("`{display}`: no `{col}` column{hint} (header: {})", headers.join(","))));
+            let hint = if col == "dataset" {
+                " (add the column or set the `dataset` param)"
+            } else {
+                ""
+            };
+            return Err(StageError::new(format!(
+                "`{display}`: no `{col}` column{hint} (header: {})",
+                headers.join(",")
+            )));
         }
     }
     for h in &headers {
@@ -185,7 +202,9 @@ fn read_csv(path: &Path, display: &str, need_dataset: bool, rows: &mut Vec<RawRo
             Ok(r) => r,
             Err(e) => {
                 let line = e.position().map(|p| p.line()).unwrap_or(0);
-                return Err(StageError::new(format!("{display}:{line}: malformed CSV: {e}")));
+                return Err(StageError::new(format!(
+                    "{display}:{line}: malformed CSV: {e}"
+                )));
             }
         };
         let line = rec.position().map(|p| p.line()).unwrap_or(0);
@@ -225,19 +244,44 @@ fn dataset_rows(t: &Table, name: &str, rows: &mut Vec<RawRow>) -> StageResult<()
         let f = arrow::util::display::ArrayFormatter::try_new(c.as_ref(), &opts)
             .map_err(|e| StageError::new(format!("dataset `{name}`: column `{n}`: {e}")))?;
         let v = (0..all.num_rows())
-            .map(|i| if c.is_null(i) { None } else { Some(f.value(i).to_string()) })
+            .map(|i| {
+                if c.is_null(i) {
+                    None
+                } else {
+                    Some(f.value(i).to_string())
+                }
+            })
             .collect();
         texts.push((n.clone(), v));
     }
-    let columns: Arc<[String]> = texts.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>().into();
+    let columns: Arc<[String]> = texts
+        .iter()
+        .map(|(n, _)| n.clone())
+        .collect::<Vec<_>>()
+        .into();
     let source: Arc<str> = name.into();
     for i in 0..all.num_rows() {
         // Lists print as `[a, b, ...]`; the CSV form is space-separated numbers.
         let fields = texts
             .iter()
-            .map(|(_, v)| v[i].as_deref().map(|s| s.trim_start_matches('[').trim_end_matches(']').replace(',', " ")).unwrap_or_default())
+            .map(|(_, v)| {
+                v[i].as_deref()
+                    .map(|s| {
+                        s.trim_start_matches('[')
+                            .trim_end_matches(']')
+                            .replace(',', " ")
+                    })
+                    .unwrap_or_default()
+            })
             .collect();
-        rows.push(RawRow { source: source.clone(), line: i as u64 + 1, base: None, columns: columns.clone(), fields, arity: None });
+        rows.push(RawRow {
+            source: source.clone(),
+            line: i as u64 + 1,
+            base: None,
+            columns: columns.clone(),
+            fields,
+            arity: None,
+        });
     }
     Ok(())
 }
@@ -245,7 +289,10 @@ fn dataset_rows(t: &Table, name: &str, rows: &mut Vec<RawRow>) -> StageResult<()
 fn numbers(s: &str, col: &str) -> Result<Vec<f64>, String> {
     s.split(|c: char| c.is_whitespace() || c == ';' || c == ',')
         .filter(|t| !t.is_empty())
-        .map(|t| t.parse::<f64>().map_err(|_| format!("column `{col}`: `{t}` is not a number")))
+        .map(|t| {
+            t.parse::<f64>()
+                .map_err(|_| format!("column `{col}`: `{t}` is not a number"))
+        })
         .collect()
 }
 
@@ -271,16 +318,30 @@ impl Ingest {
         let dataset = match (get("dataset"), &self.p.dataset) {
             (Some(d), _) => d.to_string(),
             (None, Some(d)) => d.clone(),
-            (None, None) => return Err("empty `dataset` (add the column or set the `dataset` param)".into()),
+            (None, None) => {
+                return Err("empty `dataset` (add the column or set the `dataset` param)".into())
+            }
         };
-        let split = get("split").map(str::to_string).unwrap_or_else(|| self.p.split.clone());
+        let split = get("split")
+            .map(str::to_string)
+            .unwrap_or_else(|| self.p.split.clone());
         let int = |k: &str| -> Result<Option<u32>, String> {
-            get(k).map(|s| s.parse::<u32>().map_err(|_| format!("column `{k}`: `{s}` is not a non-negative integer"))).transpose()
+            get(k)
+                .map(|s| {
+                    s.parse::<u32>()
+                        .map_err(|_| format!("column `{k}`: `{s}` is not a non-negative integer"))
+                })
+                .transpose()
         };
         let frame = int("frame")?;
         let (width, height) = (int("width")?, int("height")?);
         let one = |k: &str| -> Result<Option<f64>, String> {
-            get(k).map(|s| s.parse::<f64>().map_err(|_| format!("column `{k}`: `{s}` is not a number"))).transpose()
+            get(k)
+                .map(|s| {
+                    s.parse::<f64>()
+                        .map_err(|_| format!("column `{k}`: `{s}` is not a number"))
+                })
+                .transpose()
         };
         let mut intrinsics = match (one("fx")?, one("fy")?, one("cx")?, one("cy")?) {
             (Some(fx), Some(fy), Some(cx), Some(cy)) => Some(Intrinsics { fx, fy, cx, cy }),
@@ -290,13 +351,27 @@ impl Ingest {
         if let Some(k) = get("k") {
             let v = numbers(k, "K")?;
             if v.len() != 9 {
-                return Err(format!("column `K`: expected 9 numbers (3x3 row-major), got {}", v.len()));
+                return Err(format!(
+                    "column `K`: expected 9 numbers (3x3 row-major), got {}",
+                    v.len()
+                ));
             }
-            intrinsics = Some(Intrinsics { fx: v[0], fy: v[4], cx: v[2], cy: v[5] });
+            intrinsics = Some(Intrinsics {
+                fx: v[0],
+                fy: v[4],
+                cx: v[2],
+                cy: v[5],
+            });
         }
         if let Some(k) = &intrinsics {
             // `inf > 0` holds: finiteness first.
-            if !(k.fx.is_finite() && k.fy.is_finite() && k.fx > 0.0 && k.fy > 0.0 && k.cx.is_finite() && k.cy.is_finite()) {
+            if !(k.fx.is_finite()
+                && k.fy.is_finite()
+                && k.fx > 0.0
+                && k.fy > 0.0
+                && k.cx.is_finite()
+                && k.cy.is_finite())
+            {
                 return Err(format!("intrinsics: `fx` and `fy` must be finite and positive and `cx`, `cy` finite (fx {}, fy {}, cx {}, cy {})", k.fx, k.fy, k.cx, k.cy));
             }
         }
@@ -314,12 +389,20 @@ impl Ingest {
                             return Err(format!("column `pose`: {m}"));
                         }
                     }
-                    n => return Err(format!("column `pose`: expected 12 (3x4) or 16 (4x4) numbers, got {n}")),
+                    n => {
+                        return Err(format!(
+                            "column `pose`: expected 12 (3x4) or 16 (4x4) numbers, got {n}"
+                        ))
+                    }
                 }
                 // A camera-to-world pose is rigid: a rotation within the dataset adapters'
                 // tolerance, taken to the nearest rotation as they do.
-                let r: crate::adapters::common::Mat3 = std::array::from_fn(|i| std::array::from_fn(|j| v[4 * i + j]));
-                if let Some(m) = crate::adapters::common::rotation_problem(&r, crate::adapters::common::ROTATION_TOLERANCE) {
+                let r: crate::adapters::common::Mat3 =
+                    std::array::from_fn(|i| std::array::from_fn(|j| v[4 * i + j]));
+                if let Some(m) = crate::adapters::common::rotation_problem(
+                    &r,
+                    crate::adapters::common::ROTATION_TOLERANCE,
+                ) {
                     return Err(format!("column `pose`: {m}"));
                 }
                 Some(crate::adapters::common::pose(&r, &[v[3], v[7], v[11]]))
@@ -348,7 +431,9 @@ impl Ingest {
             .map(|r| {
                 if self.p.check_files == CheckFiles::Header(false) {
                     if r.width == 0 || r.height == 0 {
-                        return Some("`width` and `height` are required when `check_files: false`".into());
+                        return Some(
+                            "`width` and `height` are required when `check_files: false`".into(),
+                        );
                     }
                     return None;
                 }
@@ -384,23 +469,39 @@ fn rejected_table(rej: &[Rejected]) -> StageResult<Table> {
         Field::new("reason", DataType::Utf8, false),
     ]));
     let cols: Vec<ArrayRef> = vec![
-        Arc::new(StringArray::from_iter_values(rej.iter().map(|r| r.source.as_str()))),
+        Arc::new(StringArray::from_iter_values(
+            rej.iter().map(|r| r.source.as_str()),
+        )),
         Arc::new(UInt64Array::from_iter_values(rej.iter().map(|r| r.line))),
-        Arc::new(StringArray::from_iter_values(rej.iter().map(|r| r.image.as_str()))),
-        Arc::new(StringArray::from_iter_values(rej.iter().map(|r| r.reason.as_str()))),
+        Arc::new(StringArray::from_iter_values(
+            rej.iter().map(|r| r.image.as_str()),
+        )),
+        Arc::new(StringArray::from_iter_values(
+            rej.iter().map(|r| r.reason.as_str()),
+        )),
     ];
-    Ok(Table::from_batch(RecordBatch::try_new(schema, cols).map_err(|e| StageError::new(e.to_string()))?))
+    Ok(Table::from_batch(
+        RecordBatch::try_new(schema, cols).map_err(|e| StageError::new(e.to_string()))?,
+    ))
 }
 
 fn csvs_in(dir: &Path) -> StageResult<Vec<PathBuf>> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| StageError::new(format!("cannot list `{}`: {e}", dir.display())))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().and_then(|x| x.to_str()).map(|x| x.eq_ignore_ascii_case("csv")).unwrap_or(false))
+        .filter(|p| {
+            p.extension()
+                .and_then(|x| x.to_str())
+                .map(|x| x.eq_ignore_ascii_case("csv"))
+                .unwrap_or(false)
+        })
         .collect();
     v.sort();
     if v.is_empty() {
-        return Err(StageError::new(format!("`{}` holds no .csv file", dir.display())));
+        return Err(StageError::new(format!(
+            "`{}` holds no .csv file",
+            dir.display()
+        )));
     }
     Ok(v)
 }
@@ -409,11 +510,22 @@ impl Stage for Ingest {
     fn outputs(&self) -> Vec<OutputDecl> {
         vec![
             OutputDecl::new("manifest", "one row per image (schemas/manifest.md)"),
-            OutputDecl::new("rejected", "bad rows with their source, line and reason (empty with on_error: fail)"),
+            OutputDecl::new(
+                "rejected",
+                "bad rows with their source, line and reason (empty with on_error: fail)",
+            ),
         ]
     }
     fn external_files(&self) -> Vec<ExternalFile> {
-        self.p.also.iter().map(|p| ExternalFile { label: p.clone(), path: p.clone(), optional: false }).collect()
+        self.p
+            .also
+            .iter()
+            .map(|p| ExternalFile {
+                label: p.clone(),
+                path: p.clone(),
+                optional: false,
+            })
+            .collect()
     }
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(1)
@@ -425,10 +537,22 @@ impl Stage for Ingest {
         match ctx.inputs.get("manifest") {
             Some(Input::Path(p)) if p.is_dir() => {
                 for f in csvs_in(p)? {
-                    read_csv(&f, &f.display().to_string(), need_dataset, &mut raw, &mut unknown)?;
+                    read_csv(
+                        &f,
+                        &f.display().to_string(),
+                        need_dataset,
+                        &mut raw,
+                        &mut unknown,
+                    )?;
                 }
             }
-            Some(Input::Path(p)) => read_csv(p, &p.display().to_string(), need_dataset, &mut raw, &mut unknown)?,
+            Some(Input::Path(p)) => read_csv(
+                p,
+                &p.display().to_string(),
+                need_dataset,
+                &mut raw,
+                &mut unknown,
+            )?,
             Some(Input::Dataset(d)) => dataset_rows(&d.read_all()?, &d.name(), &mut raw)?,
             None => return Err(StageError::new("input `manifest` is not connected")),
         }
@@ -437,7 +561,15 @@ impl Stage for Ingest {
             read_csv(&p, a, need_dataset, &mut raw, &mut unknown)?;
         }
         if !unknown.is_empty() {
-            tracing::warn!("ingest `{}`: ignoring unknown columns {}", ctx.stage, unknown.iter().map(|c| format!("`{c}`")).collect::<Vec<_>>().join(", "));
+            tracing::warn!(
+                "ingest `{}`: ignoring unknown columns {}",
+                ctx.stage,
+                unknown
+                    .iter()
+                    .map(|c| format!("`{c}`"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
         }
         let bar = ctx.bar(raw.len() as u64, "rows");
         let mut rejected: Vec<Rejected> = Vec::new();
@@ -447,7 +579,11 @@ impl Stage for Ingest {
             match self.parse_row(r) {
                 Ok(m) => {
                     if let Some((src, line)) = seen.get(&m.image) {
-                        let at = if *src == m.source { format!("line {line}") } else { format!("{src}:{line}") };
+                        let at = if *src == m.source {
+                            format!("line {line}")
+                        } else {
+                            format!("{src}:{line}")
+                        };
                         rejected.push(Rejected {
                             source: m.source.clone(),
                             line: m.line,
@@ -474,12 +610,20 @@ impl Stage for Ingest {
         for (r, e) in rows.into_iter().zip(file_errors) {
             match e {
                 None => kept.push(r),
-                Some(reason) => rejected.push(Rejected { source: r.source.clone(), line: r.line, image: r.image.clone(), reason }),
+                Some(reason) => rejected.push(Rejected {
+                    source: r.source.clone(),
+                    line: r.line,
+                    image: r.image.clone(),
+                    reason,
+                }),
             }
         }
         rejected.sort_by(|a, b| (&a.source, a.line).cmp(&(&b.source, b.line)));
         if !rejected.is_empty() && self.p.on_error == OnError::Fail {
-            let mut msg = format!("{} bad rows (set `on_error: skip` to ingest the rest):", rejected.len());
+            let mut msg = format!(
+                "{} bad rows (set `on_error: skip` to ingest the rest):",
+                rejected.len()
+            );
             for r in rejected.iter().take(20) {
                 msg.push_str(&format!("\n  {}:{}: {}", r.source, r.line, r.reason));
             }
@@ -489,7 +633,11 @@ impl Stage for Ingest {
             return Err(StageError::new(msg));
         }
         if !rejected.is_empty() {
-            let first: Vec<String> = rejected.iter().take(3).map(|r| format!("{}:{}: {}", r.source, r.line, r.reason)).collect();
+            let first: Vec<String> = rejected
+                .iter()
+                .take(3)
+                .map(|r| format!("{}:{}: {}", r.source, r.line, r.reason))
+                .collect();
             tracing::warn!(
                 "ingest `{}`: rejected {} of {} rows (`on_error: skip`; all in `{}.rejected`), e.g. {}",
                 ctx.stage,
@@ -503,7 +651,9 @@ impl Stage for Ingest {
         let mut next: HashMap<(&str, &str), u32> = HashMap::new();
         let mut frames = Vec::with_capacity(kept.len());
         for r in kept.iter() {
-            let n = next.entry((r.dataset.as_str(), r.scene.as_str())).or_insert(0);
+            let n = next
+                .entry((r.dataset.as_str(), r.scene.as_str()))
+                .or_insert(0);
             let f = if r.frame == u32::MAX { *n } else { r.frame };
             *n = (*n).max(f.saturating_add(1));
             frames.push(f);
@@ -526,7 +676,8 @@ impl Stage for Ingest {
             "filtered_out": before - table.num_rows(), "unknown_columns": unknown,
         });
         out.tables.insert("manifest".into(), table);
-        out.tables.insert("rejected".into(), rejected_table(&rejected)?);
+        out.tables
+            .insert("rejected".into(), rejected_table(&rejected)?);
         Ok(out)
     }
 }

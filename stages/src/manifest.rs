@@ -4,8 +4,8 @@
 use std::sync::Arc;
 
 use arrow::array::{
-    Array, ArrayRef, FixedSizeListArray, FixedSizeListBuilder, Float64Array, Float64Builder, RecordBatch,
-    StringArray, UInt32Array, UInt64Array,
+    Array, ArrayRef, FixedSizeListArray, FixedSizeListBuilder, Float64Array, Float64Builder,
+    RecordBatch, StringArray, UInt32Array, UInt64Array,
 };
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
@@ -17,7 +17,10 @@ pub type PoseC2W = [f64; 12];
 
 /// A [`PoseC2W`] as the homogeneous 4x4 camera-to-world matrix.
 pub fn pose_matrix(p: &PoseC2W) -> nalgebra::Matrix4<f64> {
-    nalgebra::Matrix4::new(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11], 0.0, 0.0, 0.0, 1.0)
+    nalgebra::Matrix4::new(
+        p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11], 0.0, 0.0, 0.0,
+        1.0,
+    )
 }
 
 /// Pinhole intrinsics in pixels: `u = fx * x / z + cx`, `v = fy * y / z + cy`.
@@ -79,10 +82,16 @@ fn err(e: impl std::fmt::Display) -> StageError {
 
 /// Rows -> one Arrow table with [`schema`].
 pub fn to_table(rows: &[ManifestRow]) -> StageResult<Table> {
-    let s = |f: &dyn Fn(&ManifestRow) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(rows.iter().map(f))) };
-    let u32c = |f: &dyn Fn(&ManifestRow) -> u32| -> ArrayRef { Arc::new(UInt32Array::from_iter_values(rows.iter().map(f))) };
+    let s = |f: &dyn Fn(&ManifestRow) -> &str| -> ArrayRef {
+        Arc::new(StringArray::from_iter_values(rows.iter().map(f)))
+    };
+    let u32c = |f: &dyn Fn(&ManifestRow) -> u32| -> ArrayRef {
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(f)))
+    };
     let k = |f: &dyn Fn(&Intrinsics) -> f64| -> ArrayRef {
-        Arc::new(Float64Array::from_iter(rows.iter().map(|r| r.intrinsics.as_ref().map(f))))
+        Arc::new(Float64Array::from_iter(
+            rows.iter().map(|r| r.intrinsics.as_ref().map(f)),
+        ))
     };
     let mut pose = FixedSizeListBuilder::new(Float64Builder::new(), 12)
         .with_field(Arc::new(Field::new("item", DataType::Float64, false)));
@@ -110,7 +119,9 @@ pub fn to_table(rows: &[ManifestRow]) -> StageResult<Table> {
         k(&|i| i.fy),
         k(&|i| i.cx),
         k(&|i| i.cy),
-        Arc::new(StringArray::from_iter(rows.iter().map(|r| r.depth.as_deref()))),
+        Arc::new(StringArray::from_iter(
+            rows.iter().map(|r| r.depth.as_deref()),
+        )),
         Arc::new(pose.finish()),
         u32c(&|r| r.stride),
         s(&|r| &r.source),
@@ -154,8 +165,14 @@ pub fn from_table(t: &Table) -> StageResult<Vec<ManifestRow>> {
         let source = col::<StringArray>(b, "source")?;
         let line = col::<UInt64Array>(b, "line")?;
         for i in 0..b.num_rows() {
-            let intrinsics = if fx.is_valid(i) && fy.is_valid(i) && cx.is_valid(i) && cy.is_valid(i) {
-                Some(Intrinsics { fx: fx.value(i), fy: fy.value(i), cx: cx.value(i), cy: cy.value(i) })
+            let intrinsics = if fx.is_valid(i) && fy.is_valid(i) && cx.is_valid(i) && cy.is_valid(i)
+            {
+                Some(Intrinsics {
+                    fx: fx.value(i),
+                    fy: fy.value(i),
+                    cx: cx.value(i),
+                    cy: cy.value(i),
+                })
             } else {
                 None
             };
@@ -187,7 +204,11 @@ pub fn from_table(t: &Table) -> StageResult<Vec<ManifestRow>> {
 }
 
 /// The manifest wired to `slot`, narrowed by an optional `where:` SQL predicate.
-pub fn read_input(ctx: &StageContext, slot: &str, where_: Option<&str>) -> StageResult<Vec<ManifestRow>> {
+pub fn read_input(
+    ctx: &StageContext,
+    slot: &str,
+    where_: Option<&str>,
+) -> StageResult<Vec<ManifestRow>> {
     let mut table = ctx.dataset(slot)?.read_all()?;
     if let Some(w) = where_ {
         table = pipeline::query::filter_where(&table, w)?;
@@ -226,9 +247,16 @@ mod tests {
             frame,
             width: 64,
             height: 48,
-            intrinsics: (frame % 2 == 0).then_some(Intrinsics { fx: 50.0, fy: 51.0, cx: 31.5, cy: 23.5 }),
+            intrinsics: frame.is_multiple_of(2).then_some(Intrinsics {
+                fx: 50.0,
+                fy: 51.0,
+                cx: 31.5,
+                cy: 23.5,
+            }),
             depth: None,
-            pose: (frame % 3 == 0).then_some([1.0, 0.0, 0.0, 0.5, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 2.0]),
+            pose: frame
+                .is_multiple_of(3)
+                .then_some([1.0, 0.0, 0.0, 0.5, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 2.0]),
             stride: 1,
             source: "m.csv".into(),
             line: frame as u64 + 2,
@@ -237,12 +265,17 @@ mod tests {
 
     #[test]
     fn table_roundtrip_keeps_every_field() {
-        let rows: Vec<_> = (0..7).map(|i| row(if i < 4 { "b" } else { "a" }, i)).collect();
+        let rows: Vec<_> = (0..7)
+            .map(|i| row(if i < 4 { "b" } else { "a" }, i))
+            .collect();
         let back = from_table(&to_table(&rows).unwrap()).unwrap();
         assert_eq!(back, rows);
         let groups = scenes(&back);
         assert_eq!(groups.len(), 2);
         assert_eq!(groups[0][0].scene, "a");
-        assert_eq!(groups[1].iter().map(|r| r.frame).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
+        assert_eq!(
+            groups[1].iter().map(|r| r.frame).collect::<Vec<_>>(),
+            vec![0, 1, 2, 3]
+        );
     }
 }

@@ -16,29 +16,67 @@ pub struct NpyArray {
 
 impl NpyArray {
     pub fn f32(name: &str, shape: &[usize], v: &[f32]) -> NpyArray {
-        NpyArray { name: name.into(), descr: "<f4", shape: shape.to_vec(), data: v.iter().flat_map(|x| x.to_le_bytes()).collect() }
+        NpyArray {
+            name: name.into(),
+            descr: "<f4",
+            shape: shape.to_vec(),
+            data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        }
     }
     pub fn f64(name: &str, shape: &[usize], v: &[f64]) -> NpyArray {
-        NpyArray { name: name.into(), descr: "<f8", shape: shape.to_vec(), data: v.iter().flat_map(|x| x.to_le_bytes()).collect() }
+        NpyArray {
+            name: name.into(),
+            descr: "<f8",
+            shape: shape.to_vec(),
+            data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        }
     }
     pub fn f16(name: &str, shape: &[usize], v: &[f32]) -> NpyArray {
-        let data = v.iter().flat_map(|&x| half::f16::from_f32(x).to_le_bytes()).collect();
-        NpyArray { name: name.into(), descr: "<f2", shape: shape.to_vec(), data }
+        let data = v
+            .iter()
+            .flat_map(|&x| half::f16::from_f32(x).to_le_bytes())
+            .collect();
+        NpyArray {
+            name: name.into(),
+            descr: "<f2",
+            shape: shape.to_vec(),
+            data,
+        }
     }
     pub fn bool(name: &str, shape: &[usize], v: &[bool]) -> NpyArray {
-        NpyArray { name: name.into(), descr: "|b1", shape: shape.to_vec(), data: v.iter().map(|&b| b as u8).collect() }
+        NpyArray {
+            name: name.into(),
+            descr: "|b1",
+            shape: shape.to_vec(),
+            data: v.iter().map(|&b| b as u8).collect(),
+        }
     }
     pub fn u32(name: &str, shape: &[usize], v: &[u32]) -> NpyArray {
-        NpyArray { name: name.into(), descr: "<u4", shape: shape.to_vec(), data: v.iter().flat_map(|x| x.to_le_bytes()).collect() }
+        NpyArray {
+            name: name.into(),
+            descr: "<u4",
+            shape: shape.to_vec(),
+            data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        }
     }
 
     /// The `.npy` file (format 1.0, header padded to 64 bytes).
     pub fn to_npy(&self) -> Vec<u8> {
         let shape = match self.shape.len() {
             1 => format!("({},)", self.shape[0]),
-            _ => format!("({})", self.shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")),
+            _ => format!(
+                "({})",
+                self.shape
+                    .iter()
+                    .map(|d| d.to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
         };
-        let mut header = format!("{{'descr': '{}', 'fortran_order': False, 'shape': {shape}, }}", self.descr);
+        let mut header = format!(
+            "{{'descr': '{}', 'fortran_order': False, 'shape': {shape}, }}",
+            self.descr
+        );
         let unpadded = 10 + header.len() + 1;
         header.push_str(&" ".repeat((64 - unpadded % 64) % 64));
         header.push('\n');
@@ -59,14 +97,21 @@ pub fn write_npz(arrays: &[NpyArray], compress: bool) -> Result<Vec<u8>, String>
         let raw = a.to_npy();
         let crc = crc32fast::hash(&raw);
         let body = if compress {
-            let mut e = flate2::write::DeflateEncoder::new(Vec::new(), flate2::Compression::default());
+            let mut e =
+                flate2::write::DeflateEncoder::new(Vec::new(), flate2::Compression::default());
             e.write_all(&raw).map_err(|e| e.to_string())?;
             e.finish().map_err(|e| e.to_string())?
         } else {
             raw.clone()
         };
-        if body.len() > u32::MAX as usize || raw.len() > u32::MAX as usize || out.len() > u32::MAX as usize {
-            return Err(format!("array `{}` is over 4 GiB (zip64 is not supported)", a.name));
+        if body.len() > u32::MAX as usize
+            || raw.len() > u32::MAX as usize
+            || out.len() > u32::MAX as usize
+        {
+            return Err(format!(
+                "array `{}` is over 4 GiB (zip64 is not supported)",
+                a.name
+            ));
         }
         let name = format!("{}.npy", a.name);
         let method: u16 = if compress { 8 } else { 0 };
@@ -106,7 +151,11 @@ pub fn write_npz(arrays: &[NpyArray], compress: bool) -> Result<Vec<u8>, String>
 /// archive needs zip64, which this writer does not do, so it says so instead of writing a
 /// truncated offset (an archive no reader can open).
 fn end_of_central_directory(n: usize, cd_len: usize, cd_offset: usize) -> Result<Vec<u8>, String> {
-    let (Ok(n16), Ok(len32), Ok(off32)) = (u16::try_from(n), u32::try_from(cd_len), u32::try_from(cd_offset)) else {
+    let (Ok(n16), Ok(len32), Ok(off32)) = (
+        u16::try_from(n),
+        u32::try_from(cd_len),
+        u32::try_from(cd_offset),
+    ) else {
         return Err(format!("the archive is over 4 GiB or 65,535 arrays ({n} arrays, central directory at byte {cd_offset}): zip64 is not supported"));
     };
     let mut out = Vec::with_capacity(22);
@@ -124,20 +173,31 @@ fn end_of_central_directory(n: usize, cd_len: usize, cd_offset: usize) -> Result
 pub fn read_npz(b: &[u8]) -> Result<Vec<NpyArray>, String> {
     let mut out = Vec::new();
     let mut i = 0usize;
-    let u16at = |i: usize| -> Result<u16, String> { b.get(i..i + 2).map(|s| u16::from_le_bytes([s[0], s[1]])).ok_or_else(|| "truncated zip".to_string()) };
-    let u32at = |i: usize| -> Result<u32, String> { b.get(i..i + 4).map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]])).ok_or_else(|| "truncated zip".to_string()) };
+    let u16at = |i: usize| -> Result<u16, String> {
+        b.get(i..i + 2)
+            .map(|s| u16::from_le_bytes([s[0], s[1]]))
+            .ok_or_else(|| "truncated zip".to_string())
+    };
+    let u32at = |i: usize| -> Result<u32, String> {
+        b.get(i..i + 4)
+            .map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]))
+            .ok_or_else(|| "truncated zip".to_string())
+    };
     while u32at(i)? == 0x04034b50 {
         let method = u16at(i + 8)?;
         let (crc, csize) = (u32at(i + 14)?, u32at(i + 18)? as usize);
         let (nlen, xlen) = (u16at(i + 26)? as usize, u16at(i + 28)? as usize);
-        let name = std::str::from_utf8(b.get(i + 30..i + 30 + nlen).ok_or("truncated zip")?).map_err(|_| "bad member name")?;
+        let name = std::str::from_utf8(b.get(i + 30..i + 30 + nlen).ok_or("truncated zip")?)
+            .map_err(|_| "bad member name")?;
         let start = i + 30 + nlen + xlen;
         let body = b.get(start..start + csize).ok_or("truncated zip member")?;
         let raw = match method {
             0 => body.to_vec(),
             8 => {
                 let mut v = Vec::new();
-                flate2::read::DeflateDecoder::new(body).read_to_end(&mut v).map_err(|e| format!("`{name}`: {e}"))?;
+                flate2::read::DeflateDecoder::new(body)
+                    .read_to_end(&mut v)
+                    .map_err(|e| format!("`{name}`: {e}"))?;
                 v
             }
             m => return Err(format!("`{name}`: zip method {m} is not supported")),
@@ -156,14 +216,34 @@ fn parse_npy(name: &str, raw: &[u8]) -> Result<NpyArray, String> {
         return Err(format!("`{name}` is not a .npy"));
     }
     let hlen = u16::from_le_bytes([raw[8], raw[9]]) as usize;
-    let header = std::str::from_utf8(raw.get(10..10 + hlen).ok_or("truncated header")?).map_err(|_| "bad header")?;
+    let header = std::str::from_utf8(raw.get(10..10 + hlen).ok_or("truncated header")?)
+        .map_err(|_| "bad header")?;
     let descr_at = header.find("'descr': '").ok_or("no descr")? + 10;
-    let descr_s = &header[descr_at..header[descr_at..].find('\'').map(|j| descr_at + j).ok_or("bad descr")?];
-    let descr = ["<f2", "<f4", "<f8", "|b1", "<u4", "|u1", "<i4", "<i8", "<u2"].into_iter().find(|d| *d == descr_s).ok_or_else(|| format!("dtype {descr_s}"))?;
+    let descr_s = &header[descr_at
+        ..header[descr_at..]
+            .find('\'')
+            .map(|j| descr_at + j)
+            .ok_or("bad descr")?];
+    let descr = [
+        "<f2", "<f4", "<f8", "|b1", "<u4", "|u1", "<i4", "<i8", "<u2",
+    ]
+    .into_iter()
+    .find(|d| *d == descr_s)
+    .ok_or_else(|| format!("dtype {descr_s}"))?;
     let sh_at = header.find("'shape': (").ok_or("no shape")? + 10;
     let sh = &header[sh_at..sh_at + header[sh_at..].find(')').ok_or("bad shape")?];
-    let shape = sh.split(',').map(str::trim).filter(|s| !s.is_empty()).map(|s| s.parse().map_err(|_| format!("shape {sh}"))).collect::<Result<_, String>>()?;
-    Ok(NpyArray { name: name.into(), descr, shape, data: raw[10 + hlen..].to_vec() })
+    let shape = sh
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| s.parse().map_err(|_| format!("shape {sh}")))
+        .collect::<Result<_, String>>()?;
+    Ok(NpyArray {
+        name: name.into(),
+        descr,
+        shape,
+        data: raw[10 + hlen..].to_vec(),
+    })
 }
 
 #[cfg(test)]
@@ -187,7 +267,11 @@ mod tests {
             assert_eq!(back[2].descr, "<f2");
         }
         let npy = a[1].to_npy();
-        assert_eq!((npy.len() - 6) % 64, 0, "header padded to a multiple of 64 bytes, then the data");
+        assert_eq!(
+            (npy.len() - 6) % 64,
+            0,
+            "header padded to a multiple of 64 bytes, then the data"
+        );
         // A flipped byte inside the first member's data: CRC (or inflate) catches it.
         let mut z = write_npz(&a, true).unwrap();
         z[30 + "points.npy".len() + 5] ^= 0xff;

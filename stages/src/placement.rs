@@ -10,7 +10,9 @@ use serde::{Deserialize, Serialize};
 
 /// The float dtype a network computes in on its device. Outputs handed to the rest of the
 /// pipeline are always f32; training keeps f32 master weights whatever this is.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema, clap::ValueEnum)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema, clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
     #[default]
@@ -64,7 +66,10 @@ pub fn check_device_name(name: &str) -> Result<(), String> {
 pub fn open(name: &str, precision: Precision) -> Result<Device, String> {
     let device = ott3r_nn::device::device_from_name(name)?;
     if !device.supports_dtype(precision.dtype()) {
-        return Err(format!("device `{name}` cannot compute in `{}`; use `precision: f32` there", precision.as_str()));
+        return Err(format!(
+            "device `{name}` cannot compute in `{}`; use `precision: f32` there",
+            precision.as_str()
+        ));
     }
     Ok(device)
 }

@@ -3,13 +3,23 @@
 //! number of float scalar properties (e.g. `confidence`).
 
 /// Writes vertices with optional colours and per-vertex float scalars.
-pub fn write_ply(points: &[[f32; 3]], colors: Option<&[[u8; 3]]>, scalars: &[(&str, &[f32])]) -> Result<Vec<u8>, String> {
+pub fn write_ply(
+    points: &[[f32; 3]],
+    colors: Option<&[[u8; 3]]>,
+    scalars: &[(&str, &[f32])],
+) -> Result<Vec<u8>, String> {
     let n = points.len();
     if colors.is_some_and(|c| c.len() != n) {
-        return Err(format!("{} colours for {n} points", colors.map_or(0, |c| c.len())));
+        return Err(format!(
+            "{} colours for {n} points",
+            colors.map_or(0, |c| c.len())
+        ));
     }
     if let Some((name, v)) = scalars.iter().find(|(_, v)| v.len() != n) {
-        return Err(format!("scalar `{name}` has {} values for {n} points", v.len()));
+        return Err(format!(
+            "scalar `{name}` has {} values for {n} points",
+            v.len()
+        ));
     }
     let names: Vec<&str> = scalars.iter().map(|(n, _)| *n).collect();
     let header = ply_header(n, colors.is_some(), &names);
@@ -55,7 +65,11 @@ pub fn push_vertex(out: &mut Vec<u8>, p: [f32; 3], color: Option<[u8; 3]>, scala
 
 /// Header lines and the vertex count of a PLY file (for tests and tools).
 pub fn read_ply_header(b: &[u8]) -> Result<(Vec<String>, usize, usize), String> {
-    let end = b.windows(11).position(|w| w == b"end_header\n").ok_or("no end_header")? + 11;
+    let end = b
+        .windows(11)
+        .position(|w| w == b"end_header\n")
+        .ok_or("no end_header")?
+        + 11;
     let text = std::str::from_utf8(&b[..end]).map_err(|_| "header is not text")?;
     let lines: Vec<String> = text.lines().map(str::to_string).collect();
     let n = lines
@@ -73,12 +87,25 @@ mod tests {
     #[test]
     fn ply_header_and_body_sizes() {
         let p = [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]];
-        let b = write_ply(&p, Some(&[[255, 0, 0], [0, 255, 0]]), &[("confidence", &[0.5, 1.0])]).unwrap();
+        let b = write_ply(
+            &p,
+            Some(&[[255, 0, 0], [0, 255, 0]]),
+            &[("confidence", &[0.5, 1.0])],
+        )
+        .unwrap();
         let (lines, n, off) = read_ply_header(&b).unwrap();
         assert_eq!(n, 2);
-        assert!(lines.contains(&"property uchar red".to_string()) && lines.contains(&"property float confidence".to_string()));
+        assert!(
+            lines.contains(&"property uchar red".to_string())
+                && lines.contains(&"property float confidence".to_string())
+        );
         assert_eq!(b.len() - off, 2 * (12 + 3 + 4));
-        assert_eq!(f32::from_le_bytes(b[off + 19 + 4..off + 19 + 8].try_into().unwrap()), 5.0);
-        assert!(write_ply(&p, None, &[("c", &[1.0])]).unwrap_err().contains("`c` has 1 values"));
+        assert_eq!(
+            f32::from_le_bytes(b[off + 19 + 4..off + 19 + 8].try_into().unwrap()),
+            5.0
+        );
+        assert!(write_ply(&p, None, &[("c", &[1.0])])
+            .unwrap_err()
+            .contains("`c` has 1 values"));
     }
 }

@@ -476,8 +476,13 @@ mod tests {
         ];
         // The budget is the golden set's (`preprocess_resize_pixel_limit` in its manifest), the
         // expected size the shape of its output.
-        let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(crate::metrics::golden_file("metrics/manifest.json")).unwrap()).unwrap();
-        let pixels = manifest["preprocess_resize_pixel_limit"].as_u64().expect("metrics/manifest.json: preprocess_resize_pixel_limit");
+        let manifest: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(crate::metrics::golden_file("metrics/manifest.json")).unwrap(),
+        )
+        .unwrap();
+        let pixels = manifest["preprocess_resize_pixel_limit"]
+            .as_u64()
+            .expect("metrics/manifest.json: preprocess_resize_pixel_limit");
         let res = Resolution::Budget { pixels };
         let (tw, th) = res.target_size(images[0].1, images[0].2).unwrap();
         let out_shape = st.shape("output.imgs").unwrap();

@@ -5,10 +5,16 @@
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, ListBuilder, RecordBatch, StringArray, StringBuilder, UInt32Array, UInt32Builder, UInt64Array};
+use arrow::array::{
+    ArrayRef, ListBuilder, RecordBatch, StringArray, StringBuilder, UInt32Array, UInt32Builder,
+    UInt64Array,
+};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
-use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use pipeline::stage::{
+    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
+    TypedStage,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -121,11 +127,20 @@ impl TypedStage for Sample {
     const KIND: &'static str = "sample";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Groups of N views per sample from each scene: temporal, strided (jittered linspace) or mixed (Bresenham interleaving at hard ratio r).";
-    const INPUTS: &'static [InputSlot] = &[InputSlot { name: "manifest", required: true, doc: "a manifest table (`ingest` or `distill`)" }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot {
+        name: "manifest",
+        required: true,
+        doc: "a manifest table (`ingest` or `distill`)",
+    }];
     const USES_SEED: bool = true;
     type Params = SampleParams;
     fn new(p: SampleParams) -> Result<Self, ParamError> {
-        let bad = |k: &str, m: &str| Err(ParamError { path: vec![k.into()], msg: m.into() });
+        let bad = |k: &str, m: &str| {
+            Err(ParamError {
+                path: vec![k.into()],
+                msg: m.into(),
+            })
+        };
         if p.views == 0 {
             return bad("views", "must be at least 1");
         }
@@ -142,7 +157,10 @@ impl TypedStage for Sample {
             return bad("overlap", "with `strategy: chunks`, overlap must be at least 1 and below `views` (windows are chained by their shared frames)");
         }
         if !(0.0..=0.5).contains(&p.jitter) || !(0.0..=0.5).contains(&p.retry_jitter) {
-            return bad("jitter", "jitter and retry_jitter must be in [0, 0.5] (a fraction of the bin width)");
+            return bad(
+                "jitter",
+                "jitter and retry_jitter must be in [0, 0.5] (a fraction of the bin width)",
+            );
         }
         Ok(Sample { p })
     }
@@ -167,7 +185,10 @@ pub fn samples_schema() -> SchemaRef {
 
 impl Stage for Sample {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new("samples", "one row per sample (schemas/samples.md)")]
+        vec![OutputDecl::new(
+            "samples",
+            "one row per sample (schemas/samples.md)",
+        )]
     }
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(1)
@@ -182,8 +203,16 @@ impl Stage for Sample {
         };
         let seed = ctx.seed.unwrap_or(0);
         let n = self.p.views;
-        let (mut ids, mut ds, mut sc, mut sp, mut idx, mut strat, mut seeds, mut views) =
-            (vec![], vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+        let (mut ids, mut ds, mut sc, mut sp, mut idx, mut strat, mut seeds, mut views) = (
+            vec![],
+            vec![],
+            vec![],
+            vec![],
+            vec![],
+            vec![],
+            vec![],
+            vec![],
+        );
         let mut positions = ListBuilder::new(UInt32Builder::new());
         let mut frames = ListBuilder::new(UInt32Builder::new());
         let mut images = ListBuilder::new(StringBuilder::new());
@@ -191,7 +220,8 @@ impl Stage for Sample {
         for scene in manifest::scenes(&rows) {
             scenes += 1;
             let t = scene.len();
-            let windows = (self.p.strategy == Mode::Chunks).then(|| sampling::chunks(t, n, self.p.overlap));
+            let windows =
+                (self.p.strategy == Mode::Chunks).then(|| sampling::chunks(t, n, self.p.overlap));
             let count = if let Some(w) = &windows {
                 w.len()
             } else if t < n {
@@ -216,7 +246,15 @@ impl Stage for Sample {
                 let (strategy, picked) = match &windows {
                     Some(w) => ("chunk", w[i].clone()),
                     None => {
-                        let spec = sampling::sample(t, n, i, ratio, self.p.jitter, self.p.retry_jitter, &mut rng);
+                        let spec = sampling::sample(
+                            t,
+                            n,
+                            i,
+                            ratio,
+                            self.p.jitter,
+                            self.p.retry_jitter,
+                            &mut rng,
+                        );
                         (spec.strategy.as_str(), spec.frames)
                     }
                 };
@@ -292,15 +330,27 @@ pub fn read_samples(ds: &pipeline::dataset::Dataset) -> StageResult<Vec<SampleRo
     let mut out = Vec::with_capacity(t.num_rows());
     for b in &t.batches {
         let s = |n: &str| col::<StringArray>(b, n, &w);
-        let (id, d, sc, sp, st) = (s("sample_id")?, s("dataset")?, s("scene")?, s("split")?, s("strategy")?);
+        let (id, d, sc, sp, st) = (
+            s("sample_id")?,
+            s("dataset")?,
+            s("scene")?,
+            s("split")?,
+            s("strategy")?,
+        );
         let seed = col::<UInt64Array>(b, "seed", &w)?;
         let frames = col::<ListArray>(b, "frames", &w)?;
         let images = col::<ListArray>(b, "images", &w)?;
         for i in 0..b.num_rows() {
             let f = frames.value(i);
-            let f = f.as_any().downcast_ref::<UInt32Array>().ok_or_else(|| StageError::new(format!("{w}: `frames` must be List<UInt32>")))?;
+            let f = f
+                .as_any()
+                .downcast_ref::<UInt32Array>()
+                .ok_or_else(|| StageError::new(format!("{w}: `frames` must be List<UInt32>")))?;
             let im = images.value(i);
-            let im = im.as_any().downcast_ref::<StringArray>().ok_or_else(|| StageError::new(format!("{w}: `images` must be List<Utf8>")))?;
+            let im = im
+                .as_any()
+                .downcast_ref::<StringArray>()
+                .ok_or_else(|| StageError::new(format!("{w}: `images` must be List<Utf8>")))?;
             out.push(SampleRow {
                 sample_id: id.value(i).into(),
                 dataset: d.value(i).into(),

@@ -167,9 +167,16 @@ pub fn samples_per_scene(t: usize, n: usize, passes: usize, max_samples: usize) 
 /// moved back to end at frame t - 1 (so it may share more than `overlap`). One window of all
 /// frames when t <= n. Needs `overlap < n` (a step of at least one frame).
 pub fn chunks(t: usize, n: usize, overlap: usize) -> Vec<Vec<usize>> {
-    assert!(overlap < n, "chunks: overlap {overlap} must be below the window size {n}");
+    assert!(
+        overlap < n,
+        "chunks: overlap {overlap} must be below the window size {n}"
+    );
     if t <= n {
-        return if t == 0 { Vec::new() } else { vec![(0..t).collect()] };
+        return if t == 0 {
+            Vec::new()
+        } else {
+            vec![(0..t).collect()]
+        };
     }
     let step = n - overlap;
     let mut out = Vec::new();

@@ -15,15 +15,18 @@
 use std::collections::HashMap;
 use std::sync::{Arc, OnceLock};
 
-use pipeline::stage::{ExternalFile, InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use pipeline::stage::{
+    ExternalFile, InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext,
+    StageError, StageResult, TypedStage,
+};
 use rayon::prelude::*;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use crate::placement::Precision;
 use crate::depthio::read_depth;
 use crate::manifest::{self, ManifestRow};
+use crate::placement::Precision;
 use crate::sample::{read_samples, SampleRow};
 use crate::views::{self, TeacherView};
 
@@ -119,7 +122,6 @@ fn d_batch() -> usize {
     1
 }
 
-
 pub struct Teacher {
     p: TeacherParams,
     resolution: crate::preprocess::Resolution,
@@ -136,14 +138,31 @@ impl TypedStage for Teacher {
     const VERSION: u32 = 1;
     const DOC: &'static str = "Dense labels per view of every sample: local points, confidence logits and camera-to-world poses, from pi3 (`model: pi3`, the user's weights) or from the manifest's depth, intrinsics and poses (`model: ground_truth`).";
     const INPUTS: &'static [InputSlot] = &[
-        InputSlot { name: "samples", required: true, doc: "the samples table (`sample`)" },
-        InputSlot { name: "manifest", required: false, doc: "the manifest the samples came from (required by `ground_truth`)" },
-        InputSlot { name: "student", required: false, doc: "a `train` stage (model `student`): its `student.safetensors` and `student.json`" },
+        InputSlot {
+            name: "samples",
+            required: true,
+            doc: "the samples table (`sample`)",
+        },
+        InputSlot {
+            name: "manifest",
+            required: false,
+            doc: "the manifest the samples came from (required by `ground_truth`)",
+        },
+        InputSlot {
+            name: "student",
+            required: false,
+            doc: "a `train` stage (model `student`): its `student.safetensors` and `student.json`",
+        },
     ];
     const USES_SEED: bool = true;
     type Params = TeacherParams;
     fn new(p: TeacherParams) -> Result<Self, ParamError> {
-        let bad = |k: &str, m: String| Err(ParamError { path: vec![k.into()], msg: m });
+        let bad = |k: &str, m: String| {
+            Err(ParamError {
+                path: vec![k.into()],
+                msg: m,
+            })
+        };
         if p.samples_per_part == 0 {
             return bad("samples_per_part", "must be at least 1".into());
         }
@@ -155,7 +174,9 @@ impl TypedStage for Teacher {
                 Ok(r) => r,
                 Err(e) => return bad("resolution", e),
             },
-            None => crate::preprocess::Resolution::Budget { pixels: crate::preprocess::PI3_PIXEL_BUDGET },
+            None => crate::preprocess::Resolution::Budget {
+                pixels: crate::preprocess::PI3_PIXEL_BUDGET,
+            },
         };
         // Names only here; the adapter is opened when the model loads.
         if let Err(e) = crate::placement::check_device_name(&p.device) {
@@ -164,7 +185,10 @@ impl TypedStage for Teacher {
         match p.model {
             Model::Pi3 => {
                 if p.checkpoint.is_some() {
-                    return bad("checkpoint", "applies to `model: student`; pi3 takes `weights`".into());
+                    return bad(
+                        "checkpoint",
+                        "applies to `model: student`; pi3 takes `weights`".into(),
+                    );
                 }
                 if p.weights.is_none() {
                     return bad("weights", "model `pi3` needs `weights:` (the released model.safetensors; nothing is downloaded)".into());
@@ -175,35 +199,58 @@ impl TypedStage for Teacher {
                     return bad("weights", "model `student` takes its weights from the `student` input (a `train` stage) or `checkpoint`".into());
                 }
                 if p.config.is_some() && p.checkpoint.is_none() {
-                    return bad("config", "model `student`: `config` names the JSON of a `checkpoint`".into());
+                    return bad(
+                        "config",
+                        "model `student`: `config` names the JSON of a `checkpoint`".into(),
+                    );
                 }
                 if let Some(pr) = &p.preset {
                     if ott3r_nn::Pi3Config::preset(pr).is_none() || pr == "pi3" {
-                        return bad("preset", format!("`{pr}`: expected `tiny`, `ott3r_small` or `ott3r_base`"));
+                        return bad(
+                            "preset",
+                            format!("`{pr}`: expected `tiny`, `ott3r_small` or `ott3r_base`"),
+                        );
                     }
                 }
             }
             Model::GroundTruth => {
-                for (k, set) in [("weights", p.weights.is_some()), ("config", p.config.is_some()), ("checkpoint", p.checkpoint.is_some())] {
+                for (k, set) in [
+                    ("weights", p.weights.is_some()),
+                    ("config", p.config.is_some()),
+                    ("checkpoint", p.checkpoint.is_some()),
+                ] {
                     if set {
                         return bad(k, "applies to `model: pi3` or `student` only".into());
                     }
                 }
-                for (k, set) in [("device", !crate::placement::is_cpu(&p.device)), ("precision", !p.precision.is_f32())] {
+                for (k, set) in [
+                    ("device", !crate::placement::is_cpu(&p.device)),
+                    ("precision", !p.precision.is_f32()),
+                ] {
                     if set {
                         return bad(k, "applies to the networks (`model: pi3` or `student`); ground truth runs no model".into());
                     }
                 }
             }
         }
-        Ok(Teacher { p, resolution, pi3: OnceLock::new(), by_image: OnceLock::new(), samples: OnceLock::new() })
+        Ok(Teacher {
+            p,
+            resolution,
+            pi3: OnceLock::new(),
+            by_image: OnceLock::new(),
+            samples: OnceLock::new(),
+        })
     }
 }
 
 impl Teacher {
     fn network(&self, ctx: &StageContext) -> StageResult<Arc<ott3r_nn::Pi3>> {
         if self.p.model == Model::Student {
-            return self.pi3.get_or_init(|| self.load_student(ctx).map(Arc::new)).clone().map_err(StageError::new);
+            return self
+                .pi3
+                .get_or_init(|| self.load_student(ctx).map(Arc::new))
+                .clone()
+                .map_err(StageError::new);
         }
         let r = self.pi3.get_or_init(|| {
             let weights = ctx.resolve(self.p.weights.as_deref().unwrap_or_default());
@@ -211,9 +258,24 @@ impl Teacher {
             let t = std::time::Instant::now();
             // `device`: the model loads there and runs there (`forward_host` follows the
             // parameters' device); outputs come back to host memory.
-            let device = crate::placement::open(&self.p.device, self.p.precision).map_err(|e| format!("teacher `{}`: {e}", ctx.stage))?;
-            let m = crate::teacher_pi3::load(config.as_deref(), &weights, &device, self.p.precision.dtype()).map(Arc::new)?;
-            tracing::info!("teacher `{}`: loaded pi3 ({} parameters) from `{}` on `{}` in {}, {:.1} s", ctx.stage, m.config.param_count(), weights.display(), self.p.device, self.p.precision.as_str(), t.elapsed().as_secs_f64());
+            let device = crate::placement::open(&self.p.device, self.p.precision)
+                .map_err(|e| format!("teacher `{}`: {e}", ctx.stage))?;
+            let m = crate::teacher_pi3::load(
+                config.as_deref(),
+                &weights,
+                &device,
+                self.p.precision.dtype(),
+            )
+            .map(Arc::new)?;
+            tracing::info!(
+                "teacher `{}`: loaded pi3 ({} parameters) from `{}` on `{}` in {}, {:.1} s",
+                ctx.stage,
+                m.config.param_count(),
+                weights.display(),
+                self.p.device,
+                self.p.precision.as_str(),
+                t.elapsed().as_secs_f64()
+            );
             Ok(m)
         });
         r.clone().map_err(StageError::new)
@@ -221,8 +283,16 @@ impl Teacher {
 
     /// The trained student of the `student` input or `checkpoint`, or an untrained preset.
     fn load_student(&self, ctx: &StageContext) -> Result<ott3r_nn::Pi3, String> {
-        let device = crate::placement::open(&self.p.device, self.p.precision).map_err(|e| format!("teacher `{}`: {e}", ctx.stage))?;
-        load_student_network(ctx, self.p.checkpoint.as_deref(), self.p.config.as_deref(), self.p.preset.as_deref(), &device, self.p.precision)
+        let device = crate::placement::open(&self.p.device, self.p.precision)
+            .map_err(|e| format!("teacher `{}`: {e}", ctx.stage))?;
+        load_student_network(
+            ctx,
+            self.p.checkpoint.as_deref(),
+            self.p.config.as_deref(),
+            self.p.preset.as_deref(),
+            &device,
+            self.p.precision,
+        )
     }
 
     fn samples(&self, ctx: &StageContext) -> StageResult<Arc<Vec<SampleRow>>> {
@@ -236,7 +306,14 @@ impl Teacher {
     /// What one part's output depends on besides the params: its samples' rows, the manifest
     /// rows of their views (ground truth: depth path, pose, intrinsics) with the content of
     /// the depth maps, or (networks) the content of the images and of the student's weights.
-    fn part_digest(&self, ctx: &StageContext, samples: &[SampleRow], group: &[usize], by_image: Option<&HashMap<String, ManifestRow>>, student: Option<&str>) -> StageResult<String> {
+    fn part_digest(
+        &self,
+        ctx: &StageContext,
+        samples: &[SampleRow],
+        group: &[usize],
+        by_image: Option<&HashMap<String, ManifestRow>>,
+        student: Option<&str>,
+    ) -> StageResult<String> {
         let mut d = pipeline::fingerprint::Digest::new();
         if let Some(w) = student {
             d.field("student", w);
@@ -249,9 +326,29 @@ impl Teacher {
                     Some(m) => match m.get(img) {
                         // Everything but where the row was read from (`source`, `line`).
                         Some(r) => {
-                            d.field("row", &format!("{}|{}|{}|{}|{}|{}x{}|{:?}|{:?}|{:?}|{}", r.image, r.scene, r.dataset, r.split, r.frame, r.width, r.height, r.intrinsics, r.depth, r.pose, r.stride));
+                            d.field(
+                                "row",
+                                &format!(
+                                    "{}|{}|{}|{}|{}|{}x{}|{:?}|{:?}|{:?}|{}",
+                                    r.image,
+                                    r.scene,
+                                    r.dataset,
+                                    r.split,
+                                    r.frame,
+                                    r.width,
+                                    r.height,
+                                    r.intrinsics,
+                                    r.depth,
+                                    r.pose,
+                                    r.stride
+                                ),
+                            );
                             if let Some(dp) = &r.depth {
-                                d.field("depth", &pipeline::filehash::hash_named(dp).unwrap_or_else(|e| format!("unreadable: {e}")));
+                                d.field(
+                                    "depth",
+                                    &pipeline::filehash::hash_named(dp)
+                                        .unwrap_or_else(|e| format!("unreadable: {e}")),
+                                );
                             }
                         }
                         None => {
@@ -259,7 +356,11 @@ impl Teacher {
                         }
                     },
                     None => {
-                        d.field("image", &pipeline::filehash::hash_named(img).unwrap_or_else(|e| format!("unreadable: {e}")));
+                        d.field(
+                            "image",
+                            &pipeline::filehash::hash_named(img)
+                                .unwrap_or_else(|e| format!("unreadable: {e}")),
+                        );
                     }
                 }
             }
@@ -287,7 +388,11 @@ impl Teacher {
         for (scene, idx) in order {
             let chunks = idx.len().div_ceil(spp);
             for (c, chunk) in idx.chunks(spp).enumerate() {
-                let label = if chunks == 1 { format!("samples of {scene}") } else { format!("samples {}..{} of {scene}", c * spp, c * spp + chunk.len()) };
+                let label = if chunks == 1 {
+                    format!("samples of {scene}")
+                } else {
+                    format!("samples {}..{} of {scene}", c * spp, c * spp + chunk.len())
+                };
                 out.push((label, chunk.to_vec()));
             }
         }
@@ -302,10 +407,13 @@ impl Teacher {
             return Ok(m.clone());
         }
         if !ctx.inputs.contains_key("manifest") {
-            return Err(StageError::new("model `ground_truth` needs the `manifest` input (depth, intrinsics and poses)"));
+            return Err(StageError::new(
+                "model `ground_truth` needs the `manifest` input (depth, intrinsics and poses)",
+            ));
         }
         let rows = manifest::read_input(ctx, "manifest", None)?;
-        let map: HashMap<String, ManifestRow> = rows.into_iter().map(|r| (r.image.clone(), r)).collect();
+        let map: HashMap<String, ManifestRow> =
+            rows.into_iter().map(|r| (r.image.clone(), r)).collect();
         Ok(self.by_image.get_or_init(|| Arc::new(map)).clone())
     }
 }
@@ -318,7 +426,13 @@ impl Stage for Teacher {
         ]
     }
     fn external_files(&self) -> Vec<ExternalFile> {
-        let f = |label: &str, p: &Option<String>| p.as_ref().map(|p| ExternalFile { label: label.into(), path: p.clone(), optional: false });
+        let f = |label: &str, p: &Option<String>| {
+            p.as_ref().map(|p| ExternalFile {
+                label: label.into(),
+                path: p.clone(),
+                optional: false,
+            })
+        };
         // A checkpoint without `config` reads the `student.json` beside it: fingerprint that too.
         let sibling = match (&self.p.checkpoint, &self.p.config) {
             (Some(c), None) => Some(checkpoint_json(c)),
@@ -340,13 +454,23 @@ impl Stage for Teacher {
             Model::GroundTruth if ctx.inputs.contains_key("manifest") => Some(self.manifest(ctx)?),
             _ => None,
         };
-        let student = if ctx.inputs.contains_key("student") { Some(ctx.input_content("student")?) } else { None };
+        let student = if ctx.inputs.contains_key("student") {
+            Some(ctx.input_content("student")?)
+        } else {
+            None
+        };
         let groups = self.groups(&all);
         let digests: Vec<String> = groups
             .par_iter()
             .map(|(_, g)| self.part_digest(ctx, &all, g, by_image.as_deref(), student.as_deref()))
             .collect::<StageResult<_>>()?;
-        Ok(Some(groups.into_iter().zip(digests).map(|((label, _), digest)| PartInput { digest, label }).collect()))
+        Ok(Some(
+            groups
+                .into_iter()
+                .zip(digests)
+                .map(|((label, _), digest)| PartInput { digest, label })
+                .collect(),
+        ))
     }
     fn plan_only_params(&self) -> &'static [&'static str] {
         // Which samples form a part is in each part's digest; how many go to a part is not.
@@ -355,13 +479,25 @@ impl Stage for Teacher {
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         let all = self.samples(ctx)?;
         let groups = self.groups(&all);
-        let picked: Vec<SampleRow> = groups.get(part).map(|(_, g)| g.iter().map(|&i| all[i].clone()).collect()).unwrap_or_default();
+        let picked: Vec<SampleRow> = groups
+            .get(part)
+            .map(|(_, g)| g.iter().map(|&i| all[i].clone()).collect())
+            .unwrap_or_default();
         let chunk = &picked[..];
         let bar = ctx.bar(chunk.iter().map(|s| s.images.len() as u64).sum(), "views");
         let skip = self.p.on_error == crate::ingest::OnError::Skip;
         if matches!(self.p.model, Model::Pi3 | Model::Student) {
             let net = self.network(ctx)?;
-            let (views, rejected) = crate::teacher_pi3::run(&net, self.p.model.as_str(), chunk, &self.resolution, self.p.batch_size, skip, &|n| bar.inc(n)).map_err(StageError::new)?;
+            let (views, rejected) = crate::teacher_pi3::run(
+                &net,
+                self.p.model.as_str(),
+                chunk,
+                &self.resolution,
+                self.p.batch_size,
+                skip,
+                &|n| bar.inc(n),
+            )
+            .map_err(StageError::new)?;
             bar.finish_and_clear();
             return output(ctx, chunk.len(), views, rejected);
         }
@@ -387,30 +523,58 @@ impl Stage for Teacher {
         }
         output(ctx, chunk.len(), views, rejected)
     }
-    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
-        let sum = |k: &str| parts.iter().map(|p| p[k].as_u64().unwrap_or(0)).sum::<u64>();
-        Ok((Vec::new(), json!({"model": self.p.model.as_str(), "samples": sum("samples"), "views": sum("views"), "rejected": sum("rejected")})))
+    fn finish(
+        &self,
+        _ctx: &StageContext,
+        parts: &[serde_json::Value],
+    ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
+        let sum = |k: &str| {
+            parts
+                .iter()
+                .map(|p| p[k].as_u64().unwrap_or(0))
+                .sum::<u64>()
+        };
+        Ok((
+            Vec::new(),
+            json!({"model": self.p.model.as_str(), "samples": sum("samples"), "views": sum("views"), "rejected": sum("rejected")}),
+        ))
     }
 }
 
 /// A part's tables: the views, and the samples left out under `on_error: skip` (said once per
 /// part in the log, with the first reason).
-fn output(ctx: &StageContext, samples: usize, views: Vec<TeacherView>, rejected: Vec<(String, String)>) -> StageResult<PartOutput> {
+fn output(
+    ctx: &StageContext,
+    samples: usize,
+    views: Vec<TeacherView>,
+    rejected: Vec<(String, String)>,
+) -> StageResult<PartOutput> {
     use arrow::array::{RecordBatch, StringArray};
     use arrow::datatypes::{DataType, Field, Schema};
     if let Some((id, why)) = rejected.first() {
         tracing::warn!("teacher `{}`: left out {} of {samples} samples (`on_error: skip`; all in `{}.rejected`), e.g. `{id}`: {why}", ctx.stage, rejected.len(), ctx.stage);
     }
-    let schema = Arc::new(Schema::new(vec![Field::new("sample_id", DataType::Utf8, false), Field::new("reason", DataType::Utf8, false)]));
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("sample_id", DataType::Utf8, false),
+        Field::new("reason", DataType::Utf8, false),
+    ]));
     let b = RecordBatch::try_new(
         schema,
-        vec![Arc::new(StringArray::from_iter_values(rejected.iter().map(|r| r.0.as_str()))), Arc::new(StringArray::from_iter_values(rejected.iter().map(|r| r.1.as_str())))],
+        vec![
+            Arc::new(StringArray::from_iter_values(
+                rejected.iter().map(|r| r.0.as_str()),
+            )),
+            Arc::new(StringArray::from_iter_values(
+                rejected.iter().map(|r| r.1.as_str()),
+            )),
+        ],
     )
     .map_err(|e| StageError::new(e.to_string()))?;
     let mut out = PartOutput::default();
     out.summary = json!({"samples": samples, "views": views.len(), "rejected": rejected.len()});
     out.tables.insert("views".into(), views::to_table(&views)?);
-    out.tables.insert("rejected".into(), pipeline::dataset::Table::from_batch(b));
+    out.tables
+        .insert("rejected".into(), pipeline::dataset::Table::from_batch(b));
     Ok(out)
 }
 
@@ -426,32 +590,60 @@ pub fn load_student_network(
     device: &ott3r_nn::device::Device,
     precision: Precision,
 ) -> Result<ott3r_nn::Pi3, String> {
-    let load = |cfg: &ott3r_nn::Pi3Config, weights: &std::path::Path| ott3r_nn::load_pi3_with_dtype(cfg, weights, device, precision.dtype());
+    let load = |cfg: &ott3r_nn::Pi3Config, weights: &std::path::Path| {
+        ott3r_nn::load_pi3_with_dtype(cfg, weights, device, precision.dtype())
+    };
     if checkpoint.is_some() && ctx.inputs.contains_key("student") {
         return Err("model `student`: give the `student` input or `checkpoint`, not both".into());
     }
     if let Some(ck) = checkpoint {
         let weights = ctx.resolve(ck);
-        let json = ctx.resolve(config.map(str::to_string).unwrap_or_else(|| checkpoint_json(ck)).as_str());
-        let text = std::fs::read_to_string(&json).map_err(|e| format!("student config `{}`: {e}", json.display()))?;
-        let cfg = ott3r_nn::Pi3Config::from_json_str(&text).map_err(|e| format!("student config `{}`: {e}", json.display()))?;
-        return load(&cfg, &weights).map_err(|e| format!("student checkpoint `{}`: {e}", weights.display()));
+        let json = ctx.resolve(
+            config
+                .map(str::to_string)
+                .unwrap_or_else(|| checkpoint_json(ck))
+                .as_str(),
+        );
+        let text = std::fs::read_to_string(&json)
+            .map_err(|e| format!("student config `{}`: {e}", json.display()))?;
+        let cfg = ott3r_nn::Pi3Config::from_json_str(&text)
+            .map_err(|e| format!("student config `{}`: {e}", json.display()))?;
+        return load(&cfg, &weights)
+            .map_err(|e| format!("student checkpoint `{}`: {e}", weights.display()));
     }
-    let tmp = std::env::temp_dir().join(format!("ott3r-student-{}-{}.safetensors", std::process::id(), ctx.stage));
+    let tmp = std::env::temp_dir().join(format!(
+        "ott3r-student-{}-{}.safetensors",
+        std::process::id(),
+        ctx.stage
+    ));
     let cfg = if ctx.inputs.contains_key("student") {
         let ds = ctx.dataset("student").map_err(|e| e.to_string())?;
         let get = |name: &str| -> Result<bytes::Bytes, String> {
             let key = format!("{}/{name}", ds.stage);
-            ds.store().get(&key).map_err(|e| e.to_string())?.ok_or_else(|| format!("`{}` is missing: is `{}` a `train` stage?", ds.store().display(&key), ds.stage))
+            ds.store()
+                .get(&key)
+                .map_err(|e| e.to_string())?
+                .ok_or_else(|| {
+                    format!(
+                        "`{}` is missing: is `{}` a `train` stage?",
+                        ds.store().display(&key),
+                        ds.stage
+                    )
+                })
         };
-        let cfg = ott3r_nn::Pi3Config::from_json_str(std::str::from_utf8(&get("student.json")?).map_err(|e| e.to_string())?)?;
+        let cfg = ott3r_nn::Pi3Config::from_json_str(
+            std::str::from_utf8(&get("student.json")?).map_err(|e| e.to_string())?,
+        )?;
         std::fs::write(&tmp, get("student.safetensors")?).map_err(|e| e.to_string())?;
         cfg
     } else {
         let name = preset.ok_or("model `student` needs the `student` input (a `train` stage), `checkpoint`, or an untrained `preset`")?;
-        let cfg = ott3r_nn::Pi3Config::preset(name).ok_or_else(|| format!("unknown preset `{name}`"))?;
+        let cfg =
+            ott3r_nn::Pi3Config::preset(name).ok_or_else(|| format!("unknown preset `{name}`"))?;
         let seed = crate::rng::derive_seed(ctx.seed.unwrap_or(0), "train-init", 0);
-        ott3r_nn::train::Trainer::new(&cfg, ott3r_nn::train::TrainConfig::default(), seed).save_weights(&tmp).map_err(|e| e.to_string())?;
+        ott3r_nn::train::Trainer::new(&cfg, ott3r_nn::train::TrainConfig::default(), seed)
+            .save_weights(&tmp)
+            .map_err(|e| e.to_string())?;
         cfg
     };
     let m = load(&cfg, &tmp).map_err(|e| e.to_string());
@@ -481,10 +673,22 @@ pub fn ground_truth_sample(
     let mut target: Option<(u32, u32)> = None;
     for (k, img) in s.images.iter().enumerate() {
         let at = || format!("sample `{}` view {k} (`{img}`)", s.sample_id);
-        let row = by_image.get(img).ok_or_else(|| format!("{}: the image is not in the manifest input", at()))?;
-        let k_ = row.intrinsics.ok_or_else(|| format!("{}: the manifest row has no intrinsics (fx, fy, cx, cy)", at()))?;
-        let pose = row.pose.ok_or_else(|| format!("{}: the manifest row has no pose", at()))?;
-        let dpath = row.depth.as_deref().ok_or_else(|| format!("{}: the manifest row has no depth map", at()))?;
+        let row = by_image
+            .get(img)
+            .ok_or_else(|| format!("{}: the image is not in the manifest input", at()))?;
+        let k_ = row.intrinsics.ok_or_else(|| {
+            format!(
+                "{}: the manifest row has no intrinsics (fx, fy, cx, cy)",
+                at()
+            )
+        })?;
+        let pose = row
+            .pose
+            .ok_or_else(|| format!("{}: the manifest row has no pose", at()))?;
+        let dpath = row
+            .depth
+            .as_deref()
+            .ok_or_else(|| format!("{}: the manifest row has no depth map", at()))?;
         let d = read_depth(dpath).map_err(|e| format!("{}: {e}", at()))?;
         if (d.width, d.height) != (row.width, row.height) {
             return Err(format!(
@@ -496,7 +700,14 @@ pub fn ground_truth_sample(
             None => {
                 if let Some(first) = out.first() {
                     if (first.width, first.height) != (d.width, d.height) {
-                        return Err(format!("{}: views of one sample must share a size ({}x{} vs {}x{})", at(), d.width, d.height, first.width, first.height));
+                        return Err(format!(
+                            "{}: views of one sample must share a size ({}x{} vs {}x{})",
+                            at(),
+                            d.width,
+                            d.height,
+                            first.width,
+                            first.height
+                        ));
                     }
                 }
                 (d, k_)
@@ -505,13 +716,28 @@ pub fn ground_truth_sample(
                 // pi3's rule: one size from the first view, every view stretched to it.
                 let to = match target {
                     Some(t) => t,
-                    None => *target.insert(r.target_size(row.width, row.height).map_err(|e| format!("{}: {e}", at()))?),
+                    None => *target.insert(
+                        r.target_size(row.width, row.height)
+                            .map_err(|e| format!("{}: {e}", at()))?,
+                    ),
                 };
                 if (d.width, d.height) == to {
                     (d, k_)
                 } else {
-                    let r = crate::geometry::resample::resample_depth(&d.metres, (d.width, d.height), &k_, to);
-                    (crate::depthio::DepthMap { width: r.width, height: r.height, metres: r.metres }, r.intrinsics)
+                    let r = crate::geometry::resample::resample_depth(
+                        &d.metres,
+                        (d.width, d.height),
+                        &k_,
+                        to,
+                    );
+                    (
+                        crate::depthio::DepthMap {
+                            width: r.width,
+                            height: r.height,
+                            metres: r.metres,
+                        },
+                        r.intrinsics,
+                    )
                 }
             }
         };
@@ -559,29 +785,60 @@ mod device_param_tests {
     use super::*;
 
     fn pi3_on(device: &str) -> Result<Teacher, ParamError> {
-        let p: TeacherParams = serde_json::from_value(json!({"model": "pi3", "weights": "model.safetensors", "device": device})).unwrap();
+        let p: TeacherParams = serde_json::from_value(
+            json!({"model": "pi3", "weights": "model.safetensors", "device": device}),
+        )
+        .unwrap();
         <Teacher as TypedStage>::new(p)
     }
 
     #[test]
+    // `cfg!` asserts: what the build accepts depends on its features.
+    #[allow(clippy::assertions_on_constants)]
     fn device_names_are_checked_when_the_recipe_is_read() {
         assert!(pi3_on("cpu").is_ok());
         let e = pi3_on("gpu").err().expect("unknown device");
         assert_eq!(e.path, vec!["device".to_string()]);
-        assert!(e.msg.contains("unknown device `gpu`") && e.msg.contains("`cpu`"), "{}", e.msg);
+        assert!(
+            e.msg.contains("unknown device `gpu`") && e.msg.contains("`cpu`"),
+            "{}",
+            e.msg
+        );
         // Precision is a closed set: serde rejects the rest when the recipe is read.
-        let e = serde_json::from_value::<TeacherParams>(json!({"model": "pi3", "weights": "w", "precision": "fp8"})).unwrap_err();
-        assert!(e.to_string().contains("fp8") && e.to_string().contains("bf16"), "{e}");
-        let p: TeacherParams = serde_json::from_value(json!({"model": "pi3", "weights": "w", "precision": "bf16"})).unwrap();
+        let e = serde_json::from_value::<TeacherParams>(
+            json!({"model": "pi3", "weights": "w", "precision": "fp8"}),
+        )
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("fp8") && e.to_string().contains("bf16"),
+            "{e}"
+        );
+        let p: TeacherParams =
+            serde_json::from_value(json!({"model": "pi3", "weights": "w", "precision": "bf16"}))
+                .unwrap();
         assert!(<Teacher as TypedStage>::new(p).is_ok());
         // A student runs where it is told too; ground truth runs no network.
-        let p: TeacherParams = serde_json::from_value(json!({"model": "student", "preset": "tiny", "device": "tpu"})).unwrap();
-        assert_eq!(<Teacher as TypedStage>::new(p).err().expect("unknown device").path, vec!["device".to_string()]);
-        let p: TeacherParams = serde_json::from_value(json!({"model": "student", "preset": "tiny", "precision": "bf16"})).unwrap();
+        let p: TeacherParams =
+            serde_json::from_value(json!({"model": "student", "preset": "tiny", "device": "tpu"}))
+                .unwrap();
+        assert_eq!(
+            <Teacher as TypedStage>::new(p)
+                .err()
+                .expect("unknown device")
+                .path,
+            vec!["device".to_string()]
+        );
+        let p: TeacherParams = serde_json::from_value(
+            json!({"model": "student", "preset": "tiny", "precision": "bf16"}),
+        )
+        .unwrap();
         assert!(<Teacher as TypedStage>::new(p).is_ok());
         for (k, v) in [("device", "wgpu"), ("precision", "bf16")] {
-            let p: TeacherParams = serde_json::from_value(json!({"model": "ground_truth", k: v})).unwrap();
-            let e = <Teacher as TypedStage>::new(p).err().expect("ground truth has no device");
+            let p: TeacherParams =
+                serde_json::from_value(json!({"model": "ground_truth", k: v})).unwrap();
+            let e = <Teacher as TypedStage>::new(p)
+                .err()
+                .expect("ground truth has no device");
             assert_eq!(e.path, vec![k.to_string()]);
         }
         // `wgpu` is accepted exactly when the binary carries the feature.
@@ -604,30 +861,72 @@ mod ground_truth_resolution_tests {
     /// at 1.234 m with a hole and a 2.5 m block.
     fn fixture(dir: &std::path::Path) -> (SampleRow, HashMap<String, ManifestRow>) {
         let (w, h) = (56u32, 42u32);
-        let k = Intrinsics { fx: 50.0, fy: 52.0, cx: 27.5, cy: 20.5 };
+        let k = Intrinsics {
+            fx: 50.0,
+            fy: 52.0,
+            cx: 27.5,
+            cy: 20.5,
+        };
         let mut by_image = HashMap::new();
         let mut images = Vec::new();
         for v in 0..2u32 {
             let depth = dir.join(format!("{v}.depth.png"));
-            let mm: Vec<u16> = (0..h).flat_map(|y| (0..w).map(move |x| if (10..16).contains(&x) && (10..16).contains(&y) { 0 } else if x >= 40 { 2500 } else { 1234 })).collect();
+            let mm: Vec<u16> = (0..h)
+                .flat_map(|y| {
+                    (0..w).map(move |x| {
+                        if (10..16).contains(&x) && (10..16).contains(&y) {
+                            0
+                        } else if x >= 40 {
+                            2500
+                        } else {
+                            1234
+                        }
+                    })
+                })
+                .collect();
             let mut bytes = Vec::new();
             {
                 let mut e = png::Encoder::new(&mut bytes, w, h);
                 e.set_color(png::ColorType::Grayscale);
                 e.set_depth(png::BitDepth::Sixteen);
                 let mut wr = e.write_header().unwrap();
-                wr.write_image_data(&mm.iter().flat_map(|m| m.to_be_bytes()).collect::<Vec<u8>>()).unwrap();
+                wr.write_image_data(&mm.iter().flat_map(|m| m.to_be_bytes()).collect::<Vec<u8>>())
+                    .unwrap();
             }
             std::fs::write(&depth, bytes).unwrap();
             let image = dir.join(format!("{v}.png")).display().to_string();
             images.push(image.clone());
-            by_image.insert(image.clone(), ManifestRow {
-                image, scene: "s".into(), dataset: "d".into(), split: "train".into(), frame: v, width: w, height: h,
-                intrinsics: Some(k), depth: Some(depth.display().to_string()), pose: Some([1.0, 0.0, 0.0, v as f64, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]),
-                stride: 1, source: "m.csv".into(), line: 2 + v as u64,
-            });
+            by_image.insert(
+                image.clone(),
+                ManifestRow {
+                    image,
+                    scene: "s".into(),
+                    dataset: "d".into(),
+                    split: "train".into(),
+                    frame: v,
+                    width: w,
+                    height: h,
+                    intrinsics: Some(k),
+                    depth: Some(depth.display().to_string()),
+                    pose: Some([
+                        1.0, 0.0, 0.0, v as f64, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+                    ]),
+                    stride: 1,
+                    source: "m.csv".into(),
+                    line: 2 + v as u64,
+                },
+            );
         }
-        let s = SampleRow { sample_id: "d/s/0000".into(), dataset: "d".into(), scene: "s".into(), split: "train".into(), strategy: "temporal".into(), seed: 0, frames: vec![0, 1], images };
+        let s = SampleRow {
+            sample_id: "d/s/0000".into(),
+            dataset: "d".into(),
+            scene: "s".into(),
+            split: "train".into(),
+            strategy: "temporal".into(),
+            seed: 0,
+            frames: vec![0, 1],
+            images,
+        };
         (s, by_image)
     }
 
@@ -637,12 +936,27 @@ mod ground_truth_resolution_tests {
         let (s, by_image) = fixture(dir.path());
         let native = ground_truth_sample(&s, &by_image, None).unwrap();
         assert_eq!((native[0].width, native[0].height), (56, 42));
-        let r = crate::preprocess::Resolution::Fixed { width: 28, height: 14 };
+        let r = crate::preprocess::Resolution::Fixed {
+            width: 28,
+            height: 14,
+        };
         let views = ground_truth_sample(&s, &by_image, Some(&r)).unwrap();
         assert_eq!(views.len(), 2);
-        let k = crate::geometry::resample::scale_intrinsics(&Intrinsics { fx: 50.0, fy: 52.0, cx: 27.5, cy: 20.5 }, (56, 42), (28, 14));
+        let k = crate::geometry::resample::scale_intrinsics(
+            &Intrinsics {
+                fx: 50.0,
+                fy: 52.0,
+                cx: 27.5,
+                cy: 20.5,
+            },
+            (56, 42),
+            (28, 14),
+        );
         for v in &views {
-            assert_eq!((v.width, v.height, v.image_width, v.image_height), (28, 14, 56, 42));
+            assert_eq!(
+                (v.width, v.height, v.image_width, v.image_height),
+                (28, 14, 56, 42)
+            );
             assert_eq!(v.local_points.len(), 28 * 14);
             let mut depths = std::collections::BTreeSet::new();
             for (i, p) in v.local_points.iter().enumerate() {
@@ -652,25 +966,42 @@ mod ground_truth_resolution_tests {
                 }
                 depths.insert((p[2] * 1000.0).round() as i64);
                 // Every point lies on its pixel's ray under the scaled intrinsics.
-                assert!((f64::from(p[0]) / f64::from(p[2]) - (u - k.cx) / k.fx).abs() < 1e-6, "pixel {i}: {p:?}");
-                assert!((f64::from(p[1]) / f64::from(p[2]) - (r - k.cy) / k.fy).abs() < 1e-6, "pixel {i}: {p:?}");
+                assert!(
+                    (f64::from(p[0]) / f64::from(p[2]) - (u - k.cx) / k.fx).abs() < 1e-6,
+                    "pixel {i}: {p:?}"
+                );
+                assert!(
+                    (f64::from(p[1]) / f64::from(p[2]) - (r - k.cy) / k.fy).abs() < 1e-6,
+                    "pixel {i}: {p:?}"
+                );
             }
             // The plane and the block, nothing between them; the hole stays a hole.
             assert_eq!(depths.into_iter().collect::<Vec<_>>(), vec![1234, 2500]);
             assert!(v.conf.contains(&GT_LOGIT_INVALID));
         }
         // The budget rule sizes from the first view: 56x42 upscaled to pi3's 255,000 pixels.
-        let b = crate::preprocess::Resolution::Budget { pixels: crate::preprocess::PI3_PIXEL_BUDGET };
+        let b = crate::preprocess::Resolution::Budget {
+            pixels: crate::preprocess::PI3_PIXEL_BUDGET,
+        };
         let views = ground_truth_sample(&s, &by_image, Some(&b)).unwrap();
-        assert_eq!((views[0].width, views[0].height), crate::preprocess::budget_target_size(56, 42, crate::preprocess::PI3_PIXEL_BUDGET, 14));
+        assert_eq!(
+            (views[0].width, views[0].height),
+            crate::preprocess::budget_target_size(56, 42, crate::preprocess::PI3_PIXEL_BUDGET, 14)
+        );
     }
 
     #[test]
     fn ground_truth_takes_a_resolution_param() {
-        let p: TeacherParams = serde_json::from_value(json!({"model": "ground_truth", "resolution": "224x168"})).unwrap();
+        let p: TeacherParams =
+            serde_json::from_value(json!({"model": "ground_truth", "resolution": "224x168"}))
+                .unwrap();
         assert!(<Teacher as TypedStage>::new(p).is_ok());
-        let p: TeacherParams = serde_json::from_value(json!({"model": "ground_truth", "resolution": "225x168"})).unwrap();
-        let e = <Teacher as TypedStage>::new(p).err().expect("not a multiple of 14");
+        let p: TeacherParams =
+            serde_json::from_value(json!({"model": "ground_truth", "resolution": "225x168"}))
+                .unwrap();
+        let e = <Teacher as TypedStage>::new(p)
+            .err()
+            .expect("not a multiple of 14");
         assert_eq!(e.path, vec!["resolution".to_string()]);
     }
 }

@@ -7,9 +7,9 @@
 
 use std::path::Path;
 
+use ott3r_nn::device::Device;
 use ott3r_nn::train::DType;
 use ott3r_nn::{load_pi3_with_dtype, Pi3, Pi3Config};
-use ott3r_nn::device::Device;
 use rayon::prelude::*;
 
 use crate::imageio::decode_rgb;
@@ -21,21 +21,42 @@ use crate::views::TeacherView;
 pub fn parse_resolution(s: &str) -> Result<Resolution, String> {
     let s = s.trim();
     let r = if s == "budget" {
-        Resolution::Budget { pixels: crate::preprocess::PI3_PIXEL_BUDGET }
+        Resolution::Budget {
+            pixels: crate::preprocess::PI3_PIXEL_BUDGET,
+        }
     } else if let Some(n) = s.strip_prefix("budget:") {
-        Resolution::Budget { pixels: n.trim().parse().map_err(|_| format!("`{s}`: `{n}` is not a pixel count"))? }
+        Resolution::Budget {
+            pixels: n
+                .trim()
+                .parse()
+                .map_err(|_| format!("`{s}`: `{n}` is not a pixel count"))?,
+        }
     } else if let Some((w, h)) = s.split_once(['x', 'X']) {
-        let p = |v: &str| v.trim().parse::<u32>().map_err(|_| format!("`{s}`: `{v}` is not a number"));
-        Resolution::Fixed { width: p(w)?, height: p(h)? }
+        let p = |v: &str| {
+            v.trim()
+                .parse::<u32>()
+                .map_err(|_| format!("`{s}`: `{v}` is not a number"))
+        };
+        Resolution::Fixed {
+            width: p(w)?,
+            height: p(h)?,
+        }
     } else {
-        return Err(format!("`{s}`: expected `budget`, `budget:N` or `WxH` (e.g. `518x224`)"));
+        return Err(format!(
+            "`{s}`: expected `budget`, `budget:N` or `WxH` (e.g. `518x224`)"
+        ));
     };
     r.validate()?;
     Ok(r)
 }
 
 /// Loads pi3 with `config` (JSON; None = the released model) and `weights`.
-pub fn load(config: Option<&Path>, weights: &Path, device: &Device, dtype: DType) -> Result<Pi3, String> {
+pub fn load(
+    config: Option<&Path>,
+    weights: &Path,
+    device: &Device,
+    dtype: DType,
+) -> Result<Pi3, String> {
     let cfg = match config {
         Some(p) => Pi3Config::from_file(p).map_err(|e| e.to_string())?,
         None => Pi3Config::pi3(),
@@ -56,32 +77,51 @@ fn prepare(s: &SampleRow, res: &Resolution) -> Result<Prepared, String> {
         .images
         .par_iter()
         .enumerate()
-        .map(|(k, p)| decode_rgb(p).map(|i| (i.data, i.width, i.height)).map_err(|e| format!("sample `{}` view {k}: {e}", s.sample_id)))
+        .map(|(k, p)| {
+            decode_rgb(p)
+                .map(|i| (i.data, i.width, i.height))
+                .map_err(|e| format!("sample `{}` view {k}: {e}", s.sample_id))
+        })
         .collect::<Result<_, _>>()?;
     let sources = decoded.iter().map(|(_, w, h)| (*w, *h)).collect();
-    let (imgs, width, height) = preprocess_views(&decoded, res).map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
-    Ok(Prepared { imgs, width, height, sources })
+    let (imgs, width, height) =
+        preprocess_views(&decoded, res).map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
+    Ok(Prepared {
+        imgs,
+        width,
+        height,
+        sources,
+    })
 }
 
 /// Runs pi3 over `samples`, `batch` samples per forward pass (samples of one batch must share
 /// view count and size; a batch is split where they do not). `done(views)` reports progress.
 /// A sample whose images cannot be read fails the run, or with `skip` is left out and
 /// returned with the reason as `(sample_id, reason)`.
-pub fn run(model: &Pi3, model_name: &str, samples: &[SampleRow], res: &Resolution, batch: usize, skip: bool, done: &(dyn Fn(u64) + Sync)) -> Result<(Vec<TeacherView>, Vec<(String, String)>), String> {
+pub fn run(
+    model: &Pi3,
+    model_name: &str,
+    samples: &[SampleRow],
+    res: &Resolution,
+    batch: usize,
+    skip: bool,
+    done: &(dyn Fn(u64) + Sync),
+) -> Result<(Vec<TeacherView>, Vec<(String, String)>), String> {
     let mut out = Vec::new();
     let mut rejected = Vec::new();
     // Sample k prepared, or (with `skip`) recorded as left out.
-    let attempt = |k: usize, rejected: &mut Vec<(String, String)>| -> Result<Option<Prepared>, String> {
-        match prepare(&samples[k], res) {
-            Ok(p) => Ok(Some(p)),
-            Err(e) if skip => {
-                done(samples[k].images.len() as u64);
-                rejected.push((samples[k].sample_id.clone(), e));
-                Ok(None)
+    let attempt =
+        |k: usize, rejected: &mut Vec<(String, String)>| -> Result<Option<Prepared>, String> {
+            match prepare(&samples[k], res) {
+                Ok(p) => Ok(Some(p)),
+                Err(e) if skip => {
+                    done(samples[k].images.len() as u64);
+                    rejected.push((samples[k].sample_id.clone(), e));
+                    Ok(None)
+                }
+                Err(e) => Err(e),
             }
-            Err(e) => Err(e),
-        }
-    };
+        };
     let mut i = 0;
     while i < samples.len() {
         let Some(first) = attempt(i, &mut rejected)? else {
@@ -103,9 +143,18 @@ pub fn run(model: &Pi3, model_name: &str, samples: &[SampleRow], res: &Resolutio
             group.push((j, p));
             j += 1;
         }
-        let (n, w, h) = (group[0].1.sources.len(), group[0].1.width as usize, group[0].1.height as usize);
-        let imgs: Vec<f32> = group.iter().flat_map(|(_, p)| p.imgs.iter().copied()).collect();
-        let o = model.forward_host(imgs, group.len(), n, h, w).map_err(|e| format!("sample `{}`: {e}", samples[i].sample_id))?;
+        let (n, w, h) = (
+            group[0].1.sources.len(),
+            group[0].1.width as usize,
+            group[0].1.height as usize,
+        );
+        let imgs: Vec<f32> = group
+            .iter()
+            .flat_map(|(_, p)| p.imgs.iter().copied())
+            .collect();
+        let o = model
+            .forward_host(imgs, group.len(), n, h, w)
+            .map_err(|e| format!("sample `{}`: {e}", samples[i].sample_id))?;
         let px = w * h;
         for (b, (si, p)) in group.iter().enumerate() {
             let s = &samples[*si];

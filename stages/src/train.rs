@@ -18,14 +18,17 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
+use crate::placement::Precision;
 use arrow::array::{ArrayRef, Float64Array, RecordBatch, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use ott3r_nn::loss::{ConfidenceMode, LossWeights};
 use ott3r_nn::train::{lr_at, Batch, Placement, TrainConfig, Trainer};
 use ott3r_nn::Pi3Config;
-use crate::placement::Precision;
 use pipeline::dataset::Table;
-use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use pipeline::stage::{
+    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
+    TypedStage,
+};
 use rayon::prelude::*;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -166,7 +169,10 @@ pub struct TrainParams {
     /// and step (micro-batch i on device i mod D), gradients averaged on the host. `cpu`, or in
     /// a `--features wgpu` build `wgpu`, `wgpu:0`, `wgpu:1`, ... (see `ott3r_nn::device`).
     /// Default `[cpu]`.
-    #[serde(default = "crate::placement::cpu_list", skip_serializing_if = "is_cpu_only")]
+    #[serde(
+        default = "crate::placement::cpu_list",
+        skip_serializing_if = "is_cpu_only"
+    )]
     pub devices: Vec<String>,
     /// Precision of forward and backward passes: `f32`, `bf16` or `f16`. Master weights,
     /// optimizer state, checkpoints and the student file stay f32; the loss is computed in
@@ -176,7 +182,7 @@ pub struct TrainParams {
     pub precision: Precision,
 }
 
-fn is_cpu_only(d: &Vec<String>) -> bool {
+fn is_cpu_only(d: &[String]) -> bool {
     d.len() == 1 && d[0] == "cpu"
 }
 
@@ -202,24 +208,52 @@ impl TypedStage for Train {
     // 2: per-group gradient norms, per-term gradient probes and held-out scores in the log.
     const VERSION: u32 = 2;
     const DOC: &'static str = "Distils a student (tiny / ott3r_small / ott3r_base) from a training cache with the OTT3R losses: AdamW, warmup + cosine, clipping, accumulation, resumable checkpoints, a per-step log and held-out validation.";
-    const INPUTS: &'static [InputSlot] = &[InputSlot { name: "cache", required: true, doc: "a training cache (`quantize`)" }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot {
+        name: "cache",
+        required: true,
+        doc: "a training cache (`quantize`)",
+    }];
     const USES_SEED: bool = true;
     type Params = TrainParams;
     fn new(p: TrainParams) -> Result<Self, ParamError> {
-        let bad = |k: &str, m: String| Err(ParamError { path: vec![k.into()], msg: m });
-        let Some(model) = Pi3Config::preset(&p.model).filter(|_| p.model != "pi3") else {
-            return bad("model", format!("`{}`: expected `tiny`, `ott3r_small` or `ott3r_base`", p.model));
+        let bad = |k: &str, m: String| {
+            Err(ParamError {
+                path: vec![k.into()],
+                msg: m,
+            })
         };
-        for (k, v) in [("steps", p.steps), ("batch_size", p.batch_size), ("accumulation", p.accumulation), ("views", p.views), ("checkpoint_every", p.checkpoint_every), ("val_every", p.val_every)] {
+        let Some(model) = Pi3Config::preset(&p.model).filter(|_| p.model != "pi3") else {
+            return bad(
+                "model",
+                format!(
+                    "`{}`: expected `tiny`, `ott3r_small` or `ott3r_base`",
+                    p.model
+                ),
+            );
+        };
+        for (k, v) in [
+            ("steps", p.steps),
+            ("batch_size", p.batch_size),
+            ("accumulation", p.accumulation),
+            ("views", p.views),
+            ("checkpoint_every", p.checkpoint_every),
+            ("val_every", p.val_every),
+        ] {
             if v == 0 {
                 return bad(k, "must be at least 1".into());
             }
         }
         if p.val_views.is_some_and(|v| v < 2) {
-            return bad("val_views", "must be at least 2 (the camera loss compares view pairs)".into());
+            return bad(
+                "val_views",
+                "must be at least 2 (the camera loss compares view pairs)".into(),
+            );
         }
         if p.views < 2 {
-            return bad("views", "must be at least 2 (the camera loss compares view pairs)".into());
+            return bad(
+                "views",
+                "must be at least 2 (the camera loss compares view pairs)".into(),
+            );
         }
         if !(p.lr > 0.0 && p.lr.is_finite()) {
             return bad("lr", "must be a positive number".into());
@@ -231,17 +265,27 @@ impl TypedStage for Train {
             return bad("grad_clip", "must be positive".into());
         }
         if p.warmup_steps > p.steps {
-            return bad("warmup_steps", format!("{} is more than `steps` ({})", p.warmup_steps, p.steps));
+            return bad(
+                "warmup_steps",
+                format!("{} is more than `steps` ({})", p.warmup_steps, p.steps),
+            );
         }
         if p.devices.is_empty() {
             return bad("devices", "needs at least one device (e.g. `[cpu]`)".into());
         }
         for (i, d) in p.devices.iter().enumerate() {
             if let Err(m) = crate::placement::check_device_name(d) {
-                return Err(ParamError { path: vec!["devices".into(), i.to_string()], msg: m });
+                return Err(ParamError {
+                    path: vec!["devices".into(), i.to_string()],
+                    msg: m,
+                });
             }
         }
-        Ok(Train { p, model, images: Mutex::new(HashMap::new()) })
+        Ok(Train {
+            p,
+            model,
+            images: Mutex::new(HashMap::new()),
+        })
     }
 }
 
@@ -273,7 +317,12 @@ impl Train {
     /// The image at the cache's map size, [3, H, W] in [0, 1].
     fn image(&self, path: &str, w: usize, h: usize) -> Result<Arc<Vec<f32>>, String> {
         let key = format!("{path}@{w}x{h}");
-        if let Some(v) = self.images.lock().map_err(|_| "image cache poisoned")?.get(&key) {
+        if let Some(v) = self
+            .images
+            .lock()
+            .map_err(|_| "image cache poisoned")?
+            .get(&key)
+        {
             return Ok(v.clone());
         }
         let img = decode_rgb(path)?;
@@ -283,15 +332,31 @@ impl Train {
             resize_lanczos_u8(&img.data, img.width, img.height, 3, w as u32, h as u32)
         };
         let v = Arc::new(to_chw_f32(&px, w as u32, h as u32));
-        self.images.lock().map_err(|_| "image cache poisoned")?.insert(key, v.clone());
+        self.images
+            .lock()
+            .map_err(|_| "image cache poisoned")?
+            .insert(key, v.clone());
         Ok(v)
     }
 
     /// A micro-batch from samples with the given view choices.
     fn batch(&self, samples: &[(CachedSample, Vec<usize>)]) -> Result<Batch, String> {
-        let (w, h) = (samples[0].0.views[0].maps.width, samples[0].0.views[0].maps.height);
+        let (w, h) = (
+            samples[0].0.views[0].maps.width,
+            samples[0].0.views[0].maps.height,
+        );
         let n = samples[0].1.len();
-        let mut b = Batch { b: samples.len(), n, h, w, imgs: Vec::new(), local_points: Vec::new(), conf: Vec::new(), mask: Vec::new(), poses: Vec::new() };
+        let mut b = Batch {
+            b: samples.len(),
+            n,
+            h,
+            w,
+            imgs: Vec::new(),
+            local_points: Vec::new(),
+            conf: Vec::new(),
+            mask: Vec::new(),
+            poses: Vec::new(),
+        };
         for (s, views) in samples {
             for &k in views {
                 let v = &s.views[k];
@@ -319,17 +384,30 @@ fn checkpoint_candidates(root: &std::path::Path, stage: &str) -> Vec<String> {
         let name = e.file_name().to_string_lossy().into_owned();
         if name.ends_with(".tmp") && e.path().is_dir() {
             match std::fs::remove_dir_all(e.path()) {
-                Ok(()) => tracing::info!("train `{stage}`: removed `{}`, left by an interrupted checkpoint write", e.path().display()),
-                Err(err) => tracing::warn!("train `{stage}`: cannot remove `{}`: {err}", e.path().display()),
+                Ok(()) => tracing::info!(
+                    "train `{stage}`: removed `{}`, left by an interrupted checkpoint write",
+                    e.path().display()
+                ),
+                Err(err) => tracing::warn!(
+                    "train `{stage}`: cannot remove `{}`: {err}",
+                    e.path().display()
+                ),
             }
             continue;
         }
-        if let Some(n) = name.strip_prefix("step-").and_then(|n| n.parse::<u64>().ok()) {
+        if let Some(n) = name
+            .strip_prefix("step-")
+            .and_then(|n| n.parse::<u64>().ok())
+        {
             steps.push((n, name));
         }
     }
     steps.sort();
-    let mut out: Vec<String> = std::fs::read_to_string(root.join("LATEST")).ok().map(|s| s.trim().to_string()).into_iter().collect();
+    let mut out: Vec<String> = std::fs::read_to_string(root.join("LATEST"))
+        .ok()
+        .map(|s| s.trim().to_string())
+        .into_iter()
+        .collect();
     for (_, name) in steps.into_iter().rev() {
         if !out.contains(&name) {
             out.push(name);
@@ -351,7 +429,15 @@ fn pick_views(rng: &mut Rng, total: usize, views: usize) -> Vec<usize> {
 
 impl Stage for Train {
     fn external_files(&self) -> Vec<pipeline::stage::ExternalFile> {
-        self.p.encoder_init.iter().map(|p| pipeline::stage::ExternalFile { label: "encoder_init".into(), path: p.clone(), optional: false }).collect()
+        self.p
+            .encoder_init
+            .iter()
+            .map(|p| pipeline::stage::ExternalFile {
+                label: "encoder_init".into(),
+                path: p.clone(),
+                optional: false,
+            })
+            .collect()
     }
     fn outputs(&self) -> Vec<OutputDecl> {
         vec![OutputDecl::new("log", "one row per optimizer step: lr, loss terms, gradient norm, samples/s, validation terms")]
@@ -359,14 +445,30 @@ impl Stage for Train {
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(1)
     }
-    fn resume_note(&self, store: &pipeline::store::Store, stage: &str, fingerprint: &str) -> Option<String> {
-        let root = store.local_path(&format!("{stage}/_work/checkpoints/{}", &fingerprint[..16.min(fingerprint.len())]))?;
+    fn resume_note(
+        &self,
+        store: &pipeline::store::Store,
+        stage: &str,
+        fingerprint: &str,
+    ) -> Option<String> {
+        let root = store.local_path(&format!(
+            "{stage}/_work/checkpoints/{}",
+            &fingerprint[..16.min(fingerprint.len())]
+        ))?;
         let latest = std::fs::read_to_string(root.join("LATEST")).ok()?;
         let step: u64 = latest.trim().strip_prefix("step-")?.parse().ok()?;
-        Some(format!("resumes at step {step} of {} (checkpoint `{}`)", self.p.steps, root.join(latest.trim()).display()))
+        Some(format!(
+            "resumes at step {step} of {} (checkpoint `{}`)",
+            self.p.steps,
+            root.join(latest.trim()).display()
+        ))
     }
     /// The images it decodes are named by the cache: their content is an input too.
-    fn part_inputs(&self, ctx: &StageContext, _n: usize) -> StageResult<Option<Vec<pipeline::stage::PartInput>>> {
+    fn part_inputs(
+        &self,
+        ctx: &StageContext,
+        _n: usize,
+    ) -> StageResult<Option<Vec<pipeline::stage::PartInput>>> {
         let images = crate::filedeps::image_column(ctx, "cache", "image")?;
         crate::filedeps::one_part(ctx, &["cache"], "image", images.iter().map(String::as_str))
     }
@@ -379,12 +481,30 @@ impl Stage for Train {
         }
         let train_ids = cache.select(&pred).map_err(err)?;
         if train_ids.is_empty() {
-            return Err(err(format!("no training samples in the cache match `{pred}`")));
+            return Err(err(format!(
+                "no training samples in the cache match `{pred}`"
+            )));
         }
-        let val_ids: Vec<String> = cache.select(&format!("split = '{}'", self.p.val_split.replace('\'', "''"))).map_err(err)?.into_iter().take(self.p.val_samples).collect();
-        let min_views = train_ids.iter().filter_map(|id| cache.entry(id)).map(|e| e.views as usize).min().unwrap_or(0);
+        let val_ids: Vec<String> = cache
+            .select(&format!(
+                "split = '{}'",
+                self.p.val_split.replace('\'', "''")
+            ))
+            .map_err(err)?
+            .into_iter()
+            .take(self.p.val_samples)
+            .collect();
+        let min_views = train_ids
+            .iter()
+            .filter_map(|id| cache.entry(id))
+            .map(|e| e.views as usize)
+            .min()
+            .unwrap_or(0);
         if self.p.views > min_views {
-            return Err(StageError::new(format!("`views: {}` but the smallest training sample has {min_views} views", self.p.views)));
+            return Err(StageError::new(format!(
+                "`views: {}` but the smallest training sample has {min_views} views",
+                self.p.views
+            )));
         }
         // A cache at a size the student cannot tile (a ground-truth teacher at the depth maps'
         // own 640x480) fails here with the way out, not at the first step.
@@ -400,16 +520,29 @@ impl Stage for Train {
         }
         let cfg = self.config();
         let seed = ctx.seed.unwrap_or(0);
-        let ckpt_root = format!("{}/_work/checkpoints/{}", ctx.stage, &ctx.fingerprint[..16.min(ctx.fingerprint.len())]);
-        let local_root: PathBuf = ctx
-            .store
-            .local_path(&ckpt_root)
-            .unwrap_or_else(|| std::env::temp_dir().join("ott3r-checkpoints").join(&ckpt_root));
+        let ckpt_root = format!(
+            "{}/_work/checkpoints/{}",
+            ctx.stage,
+            &ctx.fingerprint[..16.min(ctx.fingerprint.len())]
+        );
+        let local_root: PathBuf = ctx.store.local_path(&ckpt_root).unwrap_or_else(|| {
+            std::env::temp_dir()
+                .join("ott3r-checkpoints")
+                .join(&ckpt_root)
+        });
         // `--force` means recompute: the checkpoints of this configuration may come from an
         // older binary (the fingerprint covers the recipe and inputs, not the code).
         if ctx.force && local_root.exists() {
-            std::fs::remove_dir_all(&local_root).map_err(|e| err(format!("--force: removing the checkpoints `{}`: {e}", local_root.display())))?;
-            tracing::info!("train `{}`: forced, starting from step 0 (checkpoints removed)", ctx.stage);
+            std::fs::remove_dir_all(&local_root).map_err(|e| {
+                err(format!(
+                    "--force: removing the checkpoints `{}`: {e}",
+                    local_root.display()
+                ))
+            })?;
+            tracing::info!(
+                "train `{}`: forced, starting from step 0 (checkpoints removed)",
+                ctx.stage
+            );
         }
         // Resume from the newest checkpoint of this exact configuration that loads: a
         // truncated or corrupt one (a full disk, a bad sector) is skipped with a warning, and
@@ -418,17 +551,30 @@ impl Stage for Train {
         let mut resumed: Option<Trainer> = None;
         for name in checkpoint_candidates(&local_root, ctx.stage) {
             let dir = local_root.join(&name);
-            let loaded = Trainer::load_checkpoint(&self.model, cfg.clone(), &dir).map_err(|e| e.to_string()).and_then(|t| {
-                std::fs::read(dir.join("log.json")).map_err(|e| format!("no log: {e}")).map(|_| t)
-            });
+            let loaded = Trainer::load_checkpoint(&self.model, cfg.clone(), &dir)
+                .map_err(|e| e.to_string())
+                .and_then(|t| {
+                    std::fs::read(dir.join("log.json"))
+                        .map_err(|e| format!("no log: {e}"))
+                        .map(|_| t)
+                });
             match loaded {
                 Ok(t) => {
-                    tracing::info!("train `{}`: resuming at step {} from `{}`", ctx.stage, t.steps_done(), dir.display());
+                    tracing::info!(
+                        "train `{}`: resuming at step {} from `{}`",
+                        ctx.stage,
+                        t.steps_done(),
+                        dir.display()
+                    );
                     latest = Some(name);
                     resumed = Some(t);
                     break;
                 }
-                Err(e) => tracing::warn!("train `{}`: checkpoint `{}` is unusable ({e}); trying the one before it", ctx.stage, dir.display()),
+                Err(e) => tracing::warn!(
+                    "train `{}`: checkpoint `{}` is unusable ({e}); trying the one before it",
+                    ctx.stage,
+                    dir.display()
+                ),
             }
         }
         let mut trainer = match resumed {
@@ -437,27 +583,67 @@ impl Stage for Train {
                 None => Trainer::new(&self.model, cfg.clone(), derive_seed(seed, "train-init", 0)),
                 Some(f) => {
                     let path = ctx.resolve(f);
-                    let (t, init) = Trainer::with_encoder_init(&self.model, cfg.clone(), derive_seed(seed, "train-init", 0), &path, &self.p.encoder_prefix)
-                        .map_err(|e| err(format!("encoder_init `{}`: {e}", path.display())))?;
-                    tracing::info!("train `{}`: encoder initialised from `{}` ({} tensors; unused: {:?})", ctx.stage, path.display(), init.loaded, init.ignored);
+                    let (t, init) = Trainer::with_encoder_init(
+                        &self.model,
+                        cfg.clone(),
+                        derive_seed(seed, "train-init", 0),
+                        &path,
+                        &self.p.encoder_prefix,
+                    )
+                    .map_err(|e| err(format!("encoder_init `{}`: {e}", path.display())))?;
+                    tracing::info!(
+                        "train `{}`: encoder initialised from `{}` ({} tensors; unused: {:?})",
+                        ctx.stage,
+                        path.display(),
+                        init.loaded,
+                        init.ignored
+                    );
                     t
                 }
             },
         };
         // Placement: not part of a checkpoint, so a run may resume on other devices.
         if !is_cpu_only(&self.p.devices) || !self.p.precision.is_f32() {
-            let devices = self.p.devices.iter().map(|d| crate::placement::open(d, self.p.precision).map_err(|e| err(format!("devices: {e}")))).collect::<Result<Vec<_>, _>>()?;
-            trainer = trainer.place(&Placement { devices, dtype: self.p.precision.dtype() }).map_err(|e| err(e.to_string()))?;
-            tracing::info!("train `{}`: {} replica(s) on {:?}, {:?}", ctx.stage, self.p.devices.len(), self.p.devices, self.p.precision);
+            let devices = self
+                .p
+                .devices
+                .iter()
+                .map(|d| {
+                    crate::placement::open(d, self.p.precision)
+                        .map_err(|e| err(format!("devices: {e}")))
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            trainer = trainer
+                .place(&Placement {
+                    devices,
+                    dtype: self.p.precision.dtype(),
+                })
+                .map_err(|e| err(e.to_string()))?;
+            tracing::info!(
+                "train `{}`: {} replica(s) on {:?}, {:?}",
+                ctx.stage,
+                self.p.devices.len(),
+                self.p.devices,
+                self.p.precision
+            );
         }
         let mut log: Vec<LogRow> = match &latest {
-            Some(name) => serde_json::from_slice(&std::fs::read(local_root.join(name).join("log.json")).map_err(|e| err(format!("checkpoint `{name}` has no log: {e}")))?).map_err(|e| err(e.to_string()))?,
+            Some(name) => serde_json::from_slice(
+                &std::fs::read(local_root.join(name).join("log.json"))
+                    .map_err(|e| err(format!("checkpoint `{name}` has no log: {e}")))?,
+            )
+            .map_err(|e| err(e.to_string()))?,
             None => Vec::new(),
         };
         // Validation samples: fixed views 0..views.
         let val: Vec<(CachedSample, Vec<usize>)> = val_ids
             .iter()
-            .map(|id| cache.read_sample(id).map(|s| { let k = self.p.val_views.unwrap_or(self.p.views).min(s.views.len()); (s, (0..k).collect()) }))
+            .map(|id| {
+                cache.read_sample(id).map(|s| {
+                    let k = self.p.val_views.unwrap_or(self.p.views).min(s.views.len());
+                    (s, (0..k).collect())
+                })
+            })
             .collect::<Result<_, _>>()
             .map_err(err)?;
         let bar = ctx.bar(self.p.steps as u64, "steps");
@@ -479,31 +665,54 @@ impl Stage for Train {
                 .map(|(id, v)| cache.read_sample(id).map(|s| (s, v.clone())))
                 .collect::<Result<_, _>>()
                 .map_err(err)?;
-            let micro: Vec<Batch> = samples.chunks(self.p.batch_size).map(|c| self.batch(c)).collect::<Result<_, _>>().map_err(err)?;
-            let stats = trainer.step(&micro).map_err(|e| err(format!("step {step}: {e}")))?;
+            let micro: Vec<Batch> = samples
+                .chunks(self.p.batch_size)
+                .map(|c| self.batch(c))
+                .collect::<Result<_, _>>()
+                .map_err(err)?;
+            let stats = trainer
+                .step(&micro)
+                .map_err(|e| err(format!("step {step}: {e}")))?;
             let secs = t0.elapsed().as_secs_f64();
             let mut row = LogRow {
                 step: stats.step as u64,
                 lr: stats.lr,
                 grad_norm: stats.grad_norm,
                 samples_per_s: per_step as f64 / secs,
-                terms: stats.terms.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+                terms: stats
+                    .terms
+                    .iter()
+                    .map(|(k, v)| (k.to_string(), *v))
+                    .collect(),
                 val: None,
-                groups: stats.group_norms.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+                groups: stats
+                    .group_norms
+                    .iter()
+                    .map(|(k, v)| (k.to_string(), *v))
+                    .collect(),
                 probe: None,
             };
             let done = trainer.steps_done();
             if done % self.p.val_every == 0 || done == self.p.steps {
                 // Which term drives which part of the network, measured after this update.
-                let probe = trainer.term_gradient_norms(&micro[0]).map_err(|e| err(format!("gradient probe at step {done}: {e}")))?;
-                row.probe = Some(probe.into_iter().map(|(t, g, n)| (format!("{t}_{g}"), n)).collect());
+                let probe = trainer
+                    .term_gradient_norms(&micro[0])
+                    .map_err(|e| err(format!("gradient probe at step {done}: {e}")))?;
+                row.probe = Some(
+                    probe
+                        .into_iter()
+                        .map(|(t, g, n)| (format!("{t}_{g}"), n))
+                        .collect(),
+                );
             }
             if !val.is_empty() && (done % self.p.val_every == 0 || done == self.p.steps) {
                 let mut acc: Vec<(String, f64)> = Vec::new();
                 let (mut outs, mut batches) = (Vec::new(), Vec::new());
                 for s in &val {
                     let b = self.batch(std::slice::from_ref(s)).map_err(err)?;
-                    let (terms, out) = trainer.evaluate(&b).map_err(|e| err(format!("validation at step {done}: {e}")))?;
+                    let (terms, out) = trainer
+                        .evaluate(&b)
+                        .map_err(|e| err(format!("validation at step {done}: {e}")))?;
                     for (k, v) in terms {
                         match acc.iter_mut().find(|(n, _)| n == k) {
                             Some(slot) => slot.1 += v / val.len() as f64,
@@ -513,31 +722,53 @@ impl Stage for Train {
                     outs.push(out);
                     batches.push(b);
                 }
-                acc.extend(crate::heldout::heldout_scores(&outs, &batches).map_err(|e| err(format!("validation at step {done}: {e}")))?);
+                acc.extend(
+                    crate::heldout::heldout_scores(&outs, &batches)
+                        .map_err(|e| err(format!("validation at step {done}: {e}")))?,
+                );
                 row.val = Some(acc);
             }
-            bar.set_message(format!("loss {:.4}", row.terms.iter().find(|(k, _)| k == "total").map_or(f64::NAN, |t| t.1)));
+            bar.set_message(format!(
+                "loss {:.4}",
+                row.terms
+                    .iter()
+                    .find(|(k, _)| k == "total")
+                    .map_or(f64::NAN, |t| t.1)
+            ));
             bar.inc(1);
             log.push(row);
             if done % self.p.checkpoint_every == 0 && done < self.p.steps {
                 let name = format!("step-{done:08}");
                 let dir = local_root.join(&name);
-                trainer.save_checkpoint(&dir).map_err(|e| err(format!("checkpoint at step {done}: {e}")))?;
-                std::fs::write(dir.join("log.json"), serde_json::to_vec(&log).map_err(|e| err(e.to_string()))?).map_err(|e| err(e.to_string()))?;
+                trainer
+                    .save_checkpoint(&dir)
+                    .map_err(|e| err(format!("checkpoint at step {done}: {e}")))?;
+                std::fs::write(
+                    dir.join("log.json"),
+                    serde_json::to_vec(&log).map_err(|e| err(e.to_string()))?,
+                )
+                .map_err(|e| err(e.to_string()))?;
                 // LATEST is replaced atomically, after the checkpoint is complete.
                 let tmp = local_root.join("LATEST.tmp");
-                std::fs::write(&tmp, &name).and_then(|_| std::fs::rename(&tmp, local_root.join("LATEST"))).map_err(|e| err(e.to_string()))?;
+                std::fs::write(&tmp, &name)
+                    .and_then(|_| std::fs::rename(&tmp, local_root.join("LATEST")))
+                    .map_err(|e| err(e.to_string()))?;
             }
         }
         bar.finish_and_clear();
-        let weights = std::env::temp_dir().join(format!("ott3r-student-{}.safetensors", std::process::id()));
-        trainer.save_weights(&weights).map_err(|e| err(e.to_string()))?;
+        let weights =
+            std::env::temp_dir().join(format!("ott3r-student-{}.safetensors", std::process::id()));
+        trainer
+            .save_weights(&weights)
+            .map_err(|e| err(e.to_string()))?;
         let bytes = std::fs::read(&weights).map_err(|e| err(e.to_string()))?;
         let _ = std::fs::remove_file(&weights);
         // The issue's convergence check: the mean loss of the last 100 steps against that of
         // the first 100 (single steps are noisy: the camera term jumps with the sampled views).
         let window = 100.min(log.len()).max(1);
-        let mean_total = |rows: &[LogRow]| rows.iter().filter_map(|r| r.total()).sum::<f64>() / rows.len().max(1) as f64;
+        let mean_total = |rows: &[LogRow]| {
+            rows.iter().filter_map(|r| r.total()).sum::<f64>() / rows.len().max(1) as f64
+        };
         let first = mean_total(&log[..window.min(log.len())]);
         let last_mean = mean_total(&log[log.len().saturating_sub(window)..]);
         let last = log.last().and_then(|r| r.total()).unwrap_or(f64::NAN);
@@ -546,8 +777,14 @@ impl Stage for Train {
             "model": self.p.model, "steps": self.p.steps, "train_samples": train_ids.len(), "val_samples": val.len(),
             "first_mean_loss": first, "last_mean_loss": last_mean, "last_to_first": last_mean / first, "last_loss": last, "lr_end": lr_at(&cfg, self.p.steps.saturating_sub(1)),
         });
-        out.artifacts.push(("student.safetensors".into(), bytes::Bytes::from(bytes)));
-        out.artifacts.push(("student.json".into(), bytes::Bytes::from(serde_json::to_vec_pretty(&self.model).map_err(|e| err(e.to_string()))?)));
+        out.artifacts
+            .push(("student.safetensors".into(), bytes::Bytes::from(bytes)));
+        out.artifacts.push((
+            "student.json".into(),
+            bytes::Bytes::from(
+                serde_json::to_vec_pretty(&self.model).map_err(|e| err(e.to_string()))?,
+            ),
+        ));
         out.tables.insert("log".into(), log_table(&log)?);
         Ok(out)
     }
@@ -591,20 +828,38 @@ mod f64_bits {
 mod terms_bits {
     use serde::{Deserialize, Deserializer, Serialize, Serializer};
     pub fn serialize<S: Serializer>(v: &[(String, f64)], s: S) -> Result<S::Ok, S::Error> {
-        v.iter().map(|(k, x)| (k.clone(), x.to_bits())).collect::<Vec<_>>().serialize(s)
+        v.iter()
+            .map(|(k, x)| (k.clone(), x.to_bits()))
+            .collect::<Vec<_>>()
+            .serialize(s)
     }
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<(String, f64)>, D::Error> {
-        Ok(Vec::<(String, u64)>::deserialize(d)?.into_iter().map(|(k, b)| (k, f64::from_bits(b))).collect())
+        Ok(Vec::<(String, u64)>::deserialize(d)?
+            .into_iter()
+            .map(|(k, b)| (k, f64::from_bits(b)))
+            .collect())
     }
 }
 
 mod opt_terms_bits {
     use serde::{Deserialize, Deserializer, Serialize, Serializer};
-    pub fn serialize<S: Serializer>(v: &Option<Vec<(String, f64)>>, s: S) -> Result<S::Ok, S::Error> {
-        v.as_ref().map(|v| v.iter().map(|(k, x)| (k.clone(), x.to_bits())).collect::<Vec<_>>()).serialize(s)
+    pub fn serialize<S: Serializer>(
+        v: &Option<Vec<(String, f64)>>,
+        s: S,
+    ) -> Result<S::Ok, S::Error> {
+        v.as_ref()
+            .map(|v| {
+                v.iter()
+                    .map(|(k, x)| (k.clone(), x.to_bits()))
+                    .collect::<Vec<_>>()
+            })
+            .serialize(s)
     }
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Vec<(String, f64)>>, D::Error> {
-        Ok(Option::<Vec<(String, u64)>>::deserialize(d)?.map(|v| v.into_iter().map(|(k, b)| (k, f64::from_bits(b))).collect()))
+    pub fn deserialize<'de, D: Deserializer<'de>>(
+        d: D,
+    ) -> Result<Option<Vec<(String, f64)>>, D::Error> {
+        Ok(Option::<Vec<(String, u64)>>::deserialize(d)?
+            .map(|v| v.into_iter().map(|(k, b)| (k, f64::from_bits(b))).collect()))
     }
 }
 
@@ -615,17 +870,31 @@ impl LogRow {
 }
 
 fn log_table(rows: &[LogRow]) -> StageResult<Table> {
-    let names: Vec<String> = rows.first().map(|r| r.terms.iter().map(|(k, _)| k.clone()).collect()).unwrap_or_default();
-    let mut fields = vec![Field::new("step", DataType::UInt64, false), Field::new("lr", DataType::Float64, false), Field::new("grad_norm", DataType::Float64, false), Field::new("samples_per_s", DataType::Float64, false)];
+    let names: Vec<String> = rows
+        .first()
+        .map(|r| r.terms.iter().map(|(k, _)| k.clone()).collect())
+        .unwrap_or_default();
+    let mut fields = vec![
+        Field::new("step", DataType::UInt64, false),
+        Field::new("lr", DataType::Float64, false),
+        Field::new("grad_norm", DataType::Float64, false),
+        Field::new("samples_per_s", DataType::Float64, false),
+    ];
     let mut cols: Vec<ArrayRef> = vec![
         Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.step))),
         Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.lr))),
-        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.grad_norm))),
-        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.samples_per_s))),
+        Arc::new(Float64Array::from_iter_values(
+            rows.iter().map(|r| r.grad_norm),
+        )),
+        Arc::new(Float64Array::from_iter_values(
+            rows.iter().map(|r| r.samples_per_s),
+        )),
     ];
     for (j, n) in names.iter().enumerate() {
         fields.push(Field::new(n, DataType::Float64, true));
-        cols.push(Arc::new(Float64Array::from_iter(rows.iter().map(|r| r.terms.get(j).map(|t| t.1)))));
+        cols.push(Arc::new(Float64Array::from_iter(
+            rows.iter().map(|r| r.terms.get(j).map(|t| t.1)),
+        )));
     }
     // Validation: the loss terms, then the held-out scores (`heldout`), in first-seen order.
     let mut val_names = names.clone();
@@ -642,20 +911,35 @@ fn log_table(rows: &[LogRow]) -> StageResult<Table> {
             }
         }
     }
-    let find = |v: &Option<Vec<(String, f64)>>, n: &str| v.as_ref().and_then(|v| v.iter().find(|(k, _)| k == n).map(|t| t.1));
+    let find = |v: &Option<Vec<(String, f64)>>, n: &str| {
+        v.as_ref()
+            .and_then(|v| v.iter().find(|(k, _)| k == n).map(|t| t.1))
+    };
     for n in &val_names {
         fields.push(Field::new(format!("val_{n}"), DataType::Float64, true));
-        cols.push(Arc::new(Float64Array::from_iter(rows.iter().map(|r| find(&r.val, n)))));
+        cols.push(Arc::new(Float64Array::from_iter(
+            rows.iter().map(|r| find(&r.val, n)),
+        )));
     }
     for g in ott3r_nn::train::PARAM_GROUPS {
-        fields.push(Field::new(format!("grad_norm_{g}"), DataType::Float64, true));
-        cols.push(Arc::new(Float64Array::from_iter(rows.iter().map(|r| r.groups.iter().find(|(k, _)| k == g).map(|t| t.1)))));
+        fields.push(Field::new(
+            format!("grad_norm_{g}"),
+            DataType::Float64,
+            true,
+        ));
+        cols.push(Arc::new(Float64Array::from_iter(
+            rows.iter()
+                .map(|r| r.groups.iter().find(|(k, _)| k == g).map(|t| t.1)),
+        )));
     }
     for n in &probe_names {
         fields.push(Field::new(format!("gterm_{n}"), DataType::Float64, true));
-        cols.push(Arc::new(Float64Array::from_iter(rows.iter().map(|r| find(&r.probe, n)))));
+        cols.push(Arc::new(Float64Array::from_iter(
+            rows.iter().map(|r| find(&r.probe, n)),
+        )));
     }
-    let b = RecordBatch::try_new(Arc::new(Schema::new(fields)), cols).map_err(|e| StageError::new(format!("train log: {e}")))?;
+    let b = RecordBatch::try_new(Arc::new(Schema::new(fields)), cols)
+        .map_err(|e| StageError::new(format!("train log: {e}")))?;
     Ok(Table::from_batch(b))
 }
 
@@ -665,10 +949,16 @@ mod tests {
 
     fn params(yaml: &str) -> TrainParams {
         serde_json::from_value(serde_json::Value::Object(
-            yaml.split(';').filter(|kv| !kv.trim().is_empty()).map(|kv| {
-                let (k, v) = kv.split_once('=').unwrap();
-                (k.trim().to_string(), serde_json::from_str(v.trim()).unwrap())
-            }).collect(),
+            yaml.split(';')
+                .filter(|kv| !kv.trim().is_empty())
+                .map(|kv| {
+                    let (k, v) = kv.split_once('=').unwrap();
+                    (
+                        k.trim().to_string(),
+                        serde_json::from_str(v.trim()).unwrap(),
+                    )
+                })
+                .collect(),
         ))
         .unwrap()
     }
@@ -677,7 +967,12 @@ mod tests {
         match Train::new(params(p)) {
             Ok(_) => panic!("`{p}` was accepted"),
             Err(e) => {
-                assert_eq!(e.path, path.iter().map(|s| s.to_string()).collect::<Vec<_>>(), "{p}: {}", e.msg);
+                assert_eq!(
+                    e.path,
+                    path.iter().map(|s| s.to_string()).collect::<Vec<_>>(),
+                    "{p}: {}",
+                    e.msg
+                );
                 assert!(e.msg.contains(msg), "{p}: {}", e.msg);
             }
         }
@@ -691,11 +986,21 @@ mod tests {
         rejects("views=1", &["views"], "at least 2");
         rejects("lr=0", &["lr"], "positive");
         rejects("lr=1e-3; min_lr=1e-2", &["min_lr"], "[0, lr]");
-        rejects("steps=10; warmup_steps=20", &["warmup_steps"], "more than `steps`");
+        rejects(
+            "steps=10; warmup_steps=20",
+            &["warmup_steps"],
+            "more than `steps`",
+        );
         rejects("devices=[]", &["devices"], "at least one device");
-        rejects(r#"devices=["cpu", "tpu"]"#, &["devices", "1"], "unknown device `tpu`");
+        rejects(
+            r#"devices=["cpu", "tpu"]"#,
+            &["devices", "1"],
+            "unknown device `tpu`",
+        );
         // Precision is a closed set (serde rejects the rest when the recipe is read).
-        assert!(serde_json::from_value::<TrainParams>(serde_json::json!({"precision": "fp8"})).is_err());
+        assert!(
+            serde_json::from_value::<TrainParams>(serde_json::json!({"precision": "fp8"})).is_err()
+        );
         let p = params(r#"devices=["cpu", "cpu"]; precision="bf16""#);
         assert_eq!(p.precision.dtype(), ott3r_nn::train::DType::BF16);
         assert!(Train::new(p).is_ok());
@@ -706,7 +1011,10 @@ mod tests {
         // Recipes written before `devices` / `precision` existed keep their fingerprints: the
         // defaults are not serialised.
         let v = serde_json::to_value(params("")).unwrap();
-        assert!(v.get("devices").is_none() && v.get("precision").is_none(), "{v}");
+        assert!(
+            v.get("devices").is_none() && v.get("precision").is_none(),
+            "{v}"
+        );
         let v = serde_json::to_value(params(r#"precision="bf16""#)).unwrap();
         assert_eq!(v["precision"], "bf16");
     }

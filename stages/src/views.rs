@@ -4,7 +4,9 @@
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, BinaryArray, FixedSizeListArray, RecordBatch, StringArray, UInt32Array};
+use arrow::array::{
+    ArrayRef, BinaryArray, FixedSizeListArray, RecordBatch, StringArray, UInt32Array,
+};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
 use pipeline::stage::{StageError, StageResult};
@@ -62,7 +64,12 @@ impl TeacherView {
             }
         }
         if let Some(i) = self.conf.iter().position(|v| v.is_nan()) {
-            return Err(format!("{}: conf[{}, {}] is NaN (the teacher produced a non-finite value)", self.label(), i / w, i % w));
+            return Err(format!(
+                "{}: conf[{}, {}] is NaN (the teacher produced a non-finite value)",
+                self.label(),
+                i / w,
+                i % w
+            ));
         }
         if self.pose.iter().any(|v| !v.is_finite()) {
             return Err(format!("{}: the pose has a non-finite value", self.label()));
@@ -96,9 +103,16 @@ pub fn schema() -> SchemaRef {
 
 /// Views -> one table.
 pub fn to_table(views: &[TeacherView]) -> StageResult<Table> {
-    let s = |f: &dyn Fn(&TeacherView) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(views.iter().map(f))) };
-    let u = |f: &dyn Fn(&TeacherView) -> u32| -> ArrayRef { Arc::new(UInt32Array::from_iter_values(views.iter().map(f))) };
-    let pts: Vec<Vec<u8>> = views.iter().map(|v| f32_bytes(v.local_points.as_flattened())).collect();
+    let s = |f: &dyn Fn(&TeacherView) -> &str| -> ArrayRef {
+        Arc::new(StringArray::from_iter_values(views.iter().map(f)))
+    };
+    let u = |f: &dyn Fn(&TeacherView) -> u32| -> ArrayRef {
+        Arc::new(UInt32Array::from_iter_values(views.iter().map(f)))
+    };
+    let pts: Vec<Vec<u8>> = views
+        .iter()
+        .map(|v| f32_bytes(v.local_points.as_flattened()))
+        .collect();
     let conf: Vec<Vec<u8>> = views.iter().map(|v| f32_bytes(&v.conf)).collect();
     let cols: Vec<ArrayRef> = vec![
         s(&|v| &v.sample_id),
@@ -118,7 +132,8 @@ pub fn to_table(views: &[TeacherView]) -> StageResult<Table> {
         pose_column(views.iter().map(|v| v.pose)),
         s(&|v| &v.model),
     ];
-    let b = RecordBatch::try_new(schema(), cols).map_err(|e| StageError::new(format!("teacher views table: {e}")))?;
+    let b = RecordBatch::try_new(schema(), cols)
+        .map_err(|e| StageError::new(format!("teacher views table: {e}")))?;
     Ok(Table::from_batch(b))
 }
 
@@ -129,10 +144,23 @@ pub fn from_table(t: &Table) -> StageResult<Vec<TeacherView>> {
     for b in &t.batches {
         let s = |n: &str| col::<StringArray>(b, n, W);
         let u = |n: &str| col::<UInt32Array>(b, n, W);
-        let (sid, ds, sc, sp, st, im, model) =
-            (s("sample_id")?, s("dataset")?, s("scene")?, s("split")?, s("strategy")?, s("image")?, s("model")?);
-        let (view, frame, w, h, iw, ih) =
-            (u("view")?, u("frame")?, u("width")?, u("height")?, u("image_width")?, u("image_height")?);
+        let (sid, ds, sc, sp, st, im, model) = (
+            s("sample_id")?,
+            s("dataset")?,
+            s("scene")?,
+            s("split")?,
+            s("strategy")?,
+            s("image")?,
+            s("model")?,
+        );
+        let (view, frame, w, h, iw, ih) = (
+            u("view")?,
+            u("frame")?,
+            u("width")?,
+            u("height")?,
+            u("image_width")?,
+            u("image_height")?,
+        );
         let pts = col::<BinaryArray>(b, "local_points", W)?;
         let conf = col::<BinaryArray>(b, "conf", W)?;
         let pose = col::<FixedSizeListArray>(b, "pose", W)?;
@@ -141,11 +169,18 @@ pub fn from_table(t: &Table) -> StageResult<Vec<TeacherView>> {
             let bad = |what: &str| {
                 StageError::new(format!(
                     "{W}: sample `{}` view {}: `{what}` does not hold {n} values for {}x{}",
-                    sid.value(i), view.value(i), w.value(i), h.value(i)
+                    sid.value(i),
+                    view.value(i),
+                    w.value(i),
+                    h.value(i)
                 ))
             };
-            let p = bytes_f32(pts.value(i)).filter(|p| p.len() == 3 * n).ok_or_else(|| bad("local_points"))?;
-            let c = bytes_f32(conf.value(i)).filter(|c| c.len() == n).ok_or_else(|| bad("conf"))?;
+            let p = bytes_f32(pts.value(i))
+                .filter(|p| p.len() == 3 * n)
+                .ok_or_else(|| bad("local_points"))?;
+            let c = bytes_f32(conf.value(i))
+                .filter(|c| c.len() == n)
+                .ok_or_else(|| bad("conf"))?;
             out.push(TeacherView {
                 sample_id: sid.value(i).into(),
                 view: view.value(i),
@@ -185,7 +220,9 @@ pub(crate) fn test_view(sample: &str, view: u32, w: u32, h: u32) -> TeacherView 
         height: h,
         image_width: w,
         image_height: h,
-        local_points: (0..n).map(|i| [i as f32 * 0.01, -0.5, 1.0 + i as f32 * 0.001]).collect(),
+        local_points: (0..n)
+            .map(|i| [i as f32 * 0.01, -0.5, 1.0 + i as f32 * 0.001])
+            .collect(),
         conf: (0..n).map(|i| (i % 7) as f32 - 3.0).collect(),
         pose: [1.0, 0.0, 0.0, 0.5, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, -2.0],
         model: "ground_truth".into(),
@@ -198,13 +235,19 @@ mod tests {
 
     #[test]
     fn table_round_trip_and_finite_check() {
-        let v = vec![test_view("a/s/0000", 0, 4, 3), test_view("a/s/0000", 1, 4, 3)];
+        let v = vec![
+            test_view("a/s/0000", 0, 4, 3),
+            test_view("a/s/0000", 1, 4, 3),
+        ];
         let t = to_table(&v).unwrap();
         assert_eq!(from_table(&t).unwrap(), v);
         let mut bad = v[1].clone();
         bad.local_points[5][2] = f32::NAN;
         let e = bad.check_finite().unwrap_err();
-        assert!(e.contains("sample `a/s/0000` view 1: local_points[1, 1] coordinate 2 is NaN"), "{e}");
+        assert!(
+            e.contains("sample `a/s/0000` view 1: local_points[1, 1] coordinate 2 is NaN"),
+            "{e}"
+        );
         let mut bad = v[0].clone();
         bad.local_points[0][0] = f32::INFINITY;
         assert!(bad.check_finite().unwrap_err().contains("is inf"));

@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use pipeline::dataset::{read_commit, StageCommit};
-use pipeline::executor::{Action, Engine, RunOptions, RunReport, State, StageStatus};
+use pipeline::executor::{Action, Engine, RunOptions, RunReport, StageStatus, State};
 use pipeline::plan::plan;
 use pipeline::progress::Progress;
 use pipeline::recipe::Recipe;
@@ -33,14 +33,20 @@ fn run(path: &Path, sets: &[&str], opts: RunOptions) -> RunReport {
     let reg = testkit::registry();
     let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
     let plan = plan(Recipe::load(path, &sets).unwrap(), &reg).unwrap();
-    Engine::new(&plan, Progress::hidden()).unwrap().run(&opts).unwrap()
+    Engine::new(&plan, Progress::hidden())
+        .unwrap()
+        .run(&opts)
+        .unwrap()
 }
 
 fn status(path: &Path, sets: &[&str]) -> Vec<StageStatus> {
     let reg = testkit::registry();
     let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
     let plan = plan(Recipe::load(path, &sets).unwrap(), &reg).unwrap();
-    Engine::new(&plan, Progress::hidden()).unwrap().status(false).unwrap()
+    Engine::new(&plan, Progress::hidden())
+        .unwrap()
+        .status(false)
+        .unwrap()
 }
 
 fn commit(dir: &Path, stage: &str) -> StageCommit {
@@ -49,10 +55,13 @@ fn commit(dir: &Path, stage: &str) -> StageCommit {
 }
 
 fn parts_run(r: &RunReport, stage: &str) -> Option<usize> {
-    r.stages.iter().find(|s| s.stage == stage).and_then(|s| match s.action {
-        Action::Ran { parts_run, .. } => Some(parts_run),
-        _ => None,
-    })
+    r.stages
+        .iter()
+        .find(|s| s.stage == stage)
+        .and_then(|s| match s.action {
+            Action::Ran { parts_run, .. } => Some(parts_run),
+            _ => None,
+        })
 }
 
 #[test]
@@ -73,18 +82,42 @@ fn second_run_does_nothing_and_param_change_reruns_downstream_only() {
     // A param of the downstream stage: only it reruns.
     let st = status(&r, &["total.scale=2"]);
     assert_eq!(st[0].state, State::Fresh);
-    assert_eq!(st[1].state, State::Stale { reasons: vec!["param `scale` changed 1.0 -> 2.0".into()] });
+    assert_eq!(
+        st[1].state,
+        State::Stale {
+            reasons: vec!["param `scale` changed 1.0 -> 2.0".into()]
+        }
+    );
     let rerun = run(&r, &["total.scale=2"], RunOptions::default());
     assert_eq!(rerun.ran(), vec!["total"]);
 
     // A param of the upstream stage: both rerun; downstream says why.
     let st = status(&r, &["total.scale=2", "gen.offset=1.5"]);
-    assert_eq!(st[0].state, State::Stale { reasons: vec!["param `offset` changed 0.0 -> 1.5".into()] });
-    assert_eq!(st[1].state, State::Pending { upstream: "gen".into() });
-    let rerun = run(&r, &["total.scale=2", "gen.offset=1.5"], RunOptions::default());
+    assert_eq!(
+        st[0].state,
+        State::Stale {
+            reasons: vec!["param `offset` changed 0.0 -> 1.5".into()]
+        }
+    );
+    assert_eq!(
+        st[1].state,
+        State::Pending {
+            upstream: "gen".into()
+        }
+    );
+    let rerun = run(
+        &r,
+        &["total.scale=2", "gen.offset=1.5"],
+        RunOptions::default(),
+    );
     assert_eq!(rerun.ran(), vec!["gen", "total"]);
     let st = status(&r, &["total.scale=2"]);
-    assert_eq!(st[0].state, State::Stale { reasons: vec!["param `offset` changed 1.5 -> 0.0".into()] });
+    assert_eq!(
+        st[0].state,
+        State::Stale {
+            reasons: vec!["param `offset` changed 1.5 -> 0.0".into()]
+        }
+    );
 }
 
 #[test]
@@ -97,9 +130,17 @@ fn an_upstream_rerun_with_identical_output_leaves_downstream_fresh() {
     let rerun = run(&r, &["gen.sleep_ms=1"], RunOptions::default());
     assert_eq!(rerun.ran(), vec!["gen"]);
     let st = status(&r, &["gen.sleep_ms=1"]);
-    assert_eq!((st[0].state.clone(), st[1].state.clone()), (State::Fresh, State::Fresh));
+    assert_eq!(
+        (st[0].state.clone(), st[1].state.clone()),
+        (State::Fresh, State::Fresh)
+    );
     let st = status(&r, &[]);
-    assert_eq!(st[0].state, State::Stale { reasons: vec!["param `sleep_ms` changed 1 -> 0".into()] });
+    assert_eq!(
+        st[0].state,
+        State::Stale {
+            reasons: vec!["param `sleep_ms` changed 1 -> 0".into()]
+        }
+    );
     // A real change upstream still reruns downstream.
     let rerun = run(&r, &["gen.offset=2"], RunOptions::default());
     assert_eq!(rerun.ran(), vec!["gen", "total"]);
@@ -119,14 +160,21 @@ stages:
 ";
 
 fn parts_reused(r: &RunReport, stage: &str) -> Option<usize> {
-    r.stages.iter().find(|s| s.stage == stage).and_then(|s| match s.action {
-        Action::Ran { parts_reused, .. } => Some(parts_reused),
-        _ => None,
-    })
+    r.stages
+        .iter()
+        .find(|s| s.stage == stage)
+        .and_then(|s| match s.action {
+            Action::Ran { parts_reused, .. } => Some(parts_reused),
+            _ => None,
+        })
 }
 
 fn part_hashes(dir: &Path, stage: &str) -> Vec<String> {
-    commit(dir, stage).outputs.values().flat_map(|o| o.parts.iter().map(|p| p.blake3.clone())).collect()
+    commit(dir, stage)
+        .outputs
+        .values()
+        .flat_map(|o| o.parts.iter().map(|p| p.blake3.clone()))
+        .collect()
 }
 
 #[test]
@@ -138,12 +186,22 @@ fn added_parts_of_a_keyed_stage_run_alone_and_equal_a_fresh_run() {
     // stages; status says so before the run.
     let st = status(&r, &["gen.parts=6"]);
     match &st[0].state {
-        State::Stale { reasons } => assert_eq!(reasons.last().unwrap(), "4 parts reused, 2 new: part 4, part 5", "{reasons:?}"),
+        State::Stale { reasons } => assert_eq!(
+            reasons.last().unwrap(),
+            "4 parts reused, 2 new: part 4, part 5",
+            "{reasons:?}"
+        ),
         other => panic!("{other:?}"),
     }
     let grown = run(&r, &["gen.parts=6"], RunOptions::default());
-    assert_eq!((parts_run(&grown, "gen"), parts_reused(&grown, "gen")), (Some(2), Some(4)));
-    assert_eq!((parts_run(&grown, "total"), parts_reused(&grown, "total")), (Some(2), Some(4)));
+    assert_eq!(
+        (parts_run(&grown, "gen"), parts_reused(&grown, "gen")),
+        (Some(2), Some(4))
+    );
+    assert_eq!(
+        (parts_run(&grown, "total"), parts_reused(&grown, "total")),
+        (Some(2), Some(4))
+    );
     let c = commit(d.path(), "gen");
     assert_eq!((c.parts_run, c.parts_reused, c.part_keys.len()), (2, 4, 6));
     // The same datasets, file for file, as a run that had 6 parts from the start.
@@ -151,19 +209,50 @@ fn added_parts_of_a_keyed_stage_run_alone_and_equal_a_fresh_run() {
     let rf = write_recipe(fresh.path(), KEYED);
     run(&rf, &["gen.parts=6"], RunOptions::default());
     for stage in ["gen", "total"] {
-        assert_eq!(part_hashes(d.path(), stage), part_hashes(fresh.path(), stage), "{stage}");
-        assert_eq!(commit(d.path(), stage).fingerprint, commit(fresh.path(), stage).fingerprint, "{stage}");
+        assert_eq!(
+            part_hashes(d.path(), stage),
+            part_hashes(fresh.path(), stage),
+            "{stage}"
+        );
+        assert_eq!(
+            commit(d.path(), stage).fingerprint,
+            commit(fresh.path(), stage).fingerprint,
+            "{stage}"
+        );
     }
-    assert!(run(&r, &["gen.parts=6"], RunOptions::default()).ran().is_empty());
+    assert!(run(&r, &["gen.parts=6"], RunOptions::default())
+        .ran()
+        .is_empty());
     // Back to 4: every part is an earlier one (nothing computed), the extra files removed.
     let shrunk = run(&r, &[], RunOptions::default());
-    assert_eq!((parts_run(&shrunk, "gen"), parts_reused(&shrunk, "gen")), (Some(0), Some(4)));
-    assert_eq!(std::fs::read_dir(d.path().join("work/gen/rows")).unwrap().count(), 4);
+    assert_eq!(
+        (parts_run(&shrunk, "gen"), parts_reused(&shrunk, "gen")),
+        (Some(0), Some(4))
+    );
+    assert_eq!(
+        std::fs::read_dir(d.path().join("work/gen/rows"))
+            .unwrap()
+            .count(),
+        4
+    );
     // A param that is in the key recomputes every part; --force too.
     let changed = run(&r, &["gen.offset=1"], RunOptions::default());
-    assert_eq!((parts_run(&changed, "gen"), parts_reused(&changed, "gen")), (Some(4), Some(0)));
-    let forced = run(&r, &["gen.offset=1"], RunOptions { force: true, ..Default::default() });
-    assert_eq!((parts_run(&forced, "gen"), parts_reused(&forced, "gen")), (Some(4), Some(0)));
+    assert_eq!(
+        (parts_run(&changed, "gen"), parts_reused(&changed, "gen")),
+        (Some(4), Some(0))
+    );
+    let forced = run(
+        &r,
+        &["gen.offset=1"],
+        RunOptions {
+            force: true,
+            ..Default::default()
+        },
+    );
+    assert_eq!(
+        (parts_run(&forced, "gen"), parts_reused(&forced, "gen")),
+        (Some(4), Some(0))
+    );
 }
 
 #[test]
@@ -178,12 +267,25 @@ fn a_reused_part_is_verified_like_a_committed_one() {
     let n = b.len();
     b[n / 2] ^= 0xff;
     std::fs::write(&f, &b).unwrap();
-    let grown = run(&r, &["gen.parts=5"], RunOptions { verify: true, ..Default::default() });
-    assert_eq!((parts_run(&grown, "gen"), parts_reused(&grown, "gen")), (Some(2), Some(3)));
+    let grown = run(
+        &r,
+        &["gen.parts=5"],
+        RunOptions {
+            verify: true,
+            ..Default::default()
+        },
+    );
+    assert_eq!(
+        (parts_run(&grown, "gen"), parts_reused(&grown, "gen")),
+        (Some(2), Some(3))
+    );
     let fresh = tempfile::tempdir().unwrap();
     let rf = write_recipe(fresh.path(), KEYED);
     run(&rf, &["gen.parts=5"], RunOptions::default());
-    assert_eq!(part_hashes(d.path(), "gen"), part_hashes(fresh.path(), "gen"));
+    assert_eq!(
+        part_hashes(d.path(), "gen"),
+        part_hashes(fresh.path(), "gen")
+    );
 }
 
 #[test]
@@ -193,14 +295,26 @@ fn sharded_runs_of_a_grown_keyed_stage_compute_only_the_new_parts() {
     run(&r, &[], RunOptions::default());
     let mut ran = 0;
     for s in 0..2 {
-        let rep = run(&r, &["gen.parts=7"], RunOptions { only: vec!["gen".into()], shard: Some((s, 2)), ..Default::default() });
+        let rep = run(
+            &r,
+            &["gen.parts=7"],
+            RunOptions {
+                only: vec!["gen".into()],
+                shard: Some((s, 2)),
+                ..Default::default()
+            },
+        );
         if let Action::ShardDone { parts_run, .. } = rep.stages[0].action {
             ran += parts_run;
         }
     }
     assert_eq!(ran, 3, "parts 4, 5, 6 only");
     let fin = run(&r, &["gen.parts=7"], RunOptions::default());
-    assert_eq!(parts_run(&fin, "gen"), Some(0), "the commit run computes nothing");
+    assert_eq!(
+        parts_run(&fin, "gen"),
+        Some(0),
+        "the commit run computes nothing"
+    );
 }
 
 #[test]
@@ -209,7 +323,12 @@ fn seed_is_part_of_the_fingerprint_of_kinds_that_use_it() {
     let r = write_recipe(d.path(), RECIPE);
     run(&r, &[], RunOptions::default());
     let st = status(&r, &["seed=6"]);
-    assert_eq!(st[0].state, State::Stale { reasons: vec!["seed 5 -> 6".into()] });
+    assert_eq!(
+        st[0].state,
+        State::Stale {
+            reasons: vec!["seed 5 -> 6".into()]
+        }
+    );
 }
 
 #[test]
@@ -225,7 +344,10 @@ fn flipped_byte_in_a_committed_part_is_caught_and_only_that_part_redone() {
     std::fs::write(&f, &bytes).unwrap();
     let st = status(&r, &[]);
     match &st[0].state {
-        State::Stale { reasons } => assert!(reasons[0].contains("part-00003.parquet") && reasons[0].contains("hash"), "{reasons:?}"),
+        State::Stale { reasons } => assert!(
+            reasons[0].contains("part-00003.parquet") && reasons[0].contains("hash"),
+            "{reasons:?}"
+        ),
         s => panic!("expected stale, got {s:?}"),
     }
     let rerun = run(&r, &[], RunOptions::default());
@@ -233,7 +355,10 @@ fn flipped_byte_in_a_committed_part_is_caught_and_only_that_part_redone() {
     // The redone part is byte-identical, so downstream stays fresh.
     assert!(matches!(rerun.stages[1].action, Action::Fresh));
     let after = commit(d.path(), "gen");
-    assert_eq!(before.outputs["rows"].content, after.outputs["rows"].content);
+    assert_eq!(
+        before.outputs["rows"].content,
+        after.outputs["rows"].content
+    );
 }
 
 #[test]
@@ -243,13 +368,55 @@ fn shards_then_an_unsharded_commit_equal_a_plain_run() {
     let ra = write_recipe(a.path(), RECIPE);
     let rb = write_recipe(b.path(), RECIPE);
     run(&ra, &[], RunOptions::default());
-    let s0 = run(&rb, &[], RunOptions { only: vec!["gen".into()], shard: Some((0, 3)), ..Default::default() });
-    assert!(matches!(s0.stages[0].action, Action::ShardDone { parts_run: 2, committed: 2, parts: 6 }), "{:?}", s0.stages[0].action);
-    assert!(matches!(status(&rb, &[])[0].state, State::Partial { done: 2, of: 6 }));
-    run(&rb, &[], RunOptions { only: vec!["gen".into()], shard: Some((1, 3)), ..Default::default() });
-    run(&rb, &[], RunOptions { only: vec!["gen".into()], shard: Some((2, 3)), ..Default::default() });
+    let s0 = run(
+        &rb,
+        &[],
+        RunOptions {
+            only: vec!["gen".into()],
+            shard: Some((0, 3)),
+            ..Default::default()
+        },
+    );
+    assert!(
+        matches!(
+            s0.stages[0].action,
+            Action::ShardDone {
+                parts_run: 2,
+                committed: 2,
+                parts: 6
+            }
+        ),
+        "{:?}",
+        s0.stages[0].action
+    );
+    assert!(matches!(
+        status(&rb, &[])[0].state,
+        State::Partial { done: 2, of: 6 }
+    ));
+    run(
+        &rb,
+        &[],
+        RunOptions {
+            only: vec!["gen".into()],
+            shard: Some((1, 3)),
+            ..Default::default()
+        },
+    );
+    run(
+        &rb,
+        &[],
+        RunOptions {
+            only: vec!["gen".into()],
+            shard: Some((2, 3)),
+            ..Default::default()
+        },
+    );
     let fin = run(&rb, &[], RunOptions::default());
-    assert_eq!(parts_run(&fin, "gen"), Some(0), "the commit run computes nothing");
+    assert_eq!(
+        parts_run(&fin, "gen"),
+        Some(0),
+        "the commit run computes nothing"
+    );
     assert_eq!(parts_run(&fin, "total"), Some(6));
     for stage in ["gen", "total"] {
         let (ca, cb) = (commit(a.path(), stage), commit(b.path(), stage));
@@ -266,12 +433,34 @@ fn shards_then_an_unsharded_commit_equal_a_plain_run() {
 fn only_requires_committed_inputs_and_from_selects_downstream() {
     let d = tempfile::tempdir().unwrap();
     let r = write_recipe(d.path(), RECIPE);
-    let rep = run(&r, &[], RunOptions { only: vec!["total".into()], ..Default::default() });
+    let rep = run(
+        &r,
+        &[],
+        RunOptions {
+            only: vec!["total".into()],
+            ..Default::default()
+        },
+    );
     assert!(rep.ran().is_empty());
     assert!(matches!(rep.stages[1].action, Action::Waiting { .. }));
-    let rep = run(&r, &[], RunOptions { from: vec!["gen".into()], ..Default::default() });
+    let rep = run(
+        &r,
+        &[],
+        RunOptions {
+            from: vec!["gen".into()],
+            ..Default::default()
+        },
+    );
     assert_eq!(rep.ran(), vec!["gen", "total"]);
-    let rep = run(&r, &[], RunOptions { only: vec!["total".into()], force: true, ..Default::default() });
+    let rep = run(
+        &r,
+        &[],
+        RunOptions {
+            only: vec!["total".into()],
+            force: true,
+            ..Default::default()
+        },
+    );
     assert_eq!(rep.ran(), vec!["total"]);
 }
 
@@ -294,7 +483,14 @@ fn fewer_parts_after_a_change_removes_the_leftovers() {
 fn dry_run_changes_nothing() {
     let d = tempfile::tempdir().unwrap();
     let r = write_recipe(d.path(), RECIPE);
-    let rep = run(&r, &[], RunOptions { dry_run: true, ..Default::default() });
+    let rep = run(
+        &r,
+        &[],
+        RunOptions {
+            dry_run: true,
+            ..Default::default()
+        },
+    );
     assert_eq!(rep.ran(), vec!["gen", "total"]);
     assert!(!d.path().join("work/gen").exists());
 }

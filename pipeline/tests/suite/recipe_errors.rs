@@ -18,7 +18,9 @@ fn error_of(text: &str, sets: &[&str]) -> String {
     });
     match r.and_then(|r| plan(r, &reg).map(|_| ())) {
         Ok(()) => panic!("recipe was accepted:\n{text}"),
-        Err(e) => e.to_string().replace(&dir.path().display().to_string(), "<dir>"),
+        Err(e) => e
+            .to_string()
+            .replace(&dir.path().display().to_string(), "<dir>"),
     }
 }
 
@@ -36,7 +38,10 @@ fn unknown_top_level_key() {
 
 #[test]
 fn missing_workdir() {
-    insta::assert_snapshot!(error_of("name: t\nstages:\n  a: {kind: seq, with: {parts: 1, rows_per_part: 1}}\n", &[]));
+    insta::assert_snapshot!(error_of(
+        "name: t\nstages:\n  a: {kind: seq, with: {parts: 1, rows_per_part: 1}}\n",
+        &[]
+    ));
 }
 
 #[test]
@@ -54,17 +59,28 @@ fn unknown_param() {
 
 #[test]
 fn missing_param() {
-    insta::assert_snapshot!(error_of(&format!("{HEAD}  a:\n    kind: seq\n    with:\n      parts: 2\n"), &[]));
+    insta::assert_snapshot!(error_of(
+        &format!("{HEAD}  a:\n    kind: seq\n    with:\n      parts: 2\n"),
+        &[]
+    ));
 }
 
 #[test]
 fn wrong_type() {
-    insta::assert_snapshot!(error_of(&format!("{HEAD}  a:\n    kind: seq\n    with:\n      parts: many\n      rows_per_part: 3\n"), &[]));
+    insta::assert_snapshot!(error_of(
+        &format!(
+            "{HEAD}  a:\n    kind: seq\n    with:\n      parts: many\n      rows_per_part: 3\n"
+        ),
+        &[]
+    ));
 }
 
 #[test]
 fn invalid_value() {
-    insta::assert_snapshot!(error_of(&format!("{HEAD}  a:\n    kind: seq\n    with:\n      parts: 0\n      rows_per_part: 3\n"), &[]));
+    insta::assert_snapshot!(error_of(
+        &format!("{HEAD}  a:\n    kind: seq\n    with:\n      parts: 0\n      rows_per_part: 3\n"),
+        &[]
+    ));
 }
 
 #[test]
@@ -82,7 +98,10 @@ fn missing_input() {
 
 #[test]
 fn unknown_input_reference() {
-    insta::assert_snapshot!(error_of(&format!("{HEAD}  b:\n    kind: sum\n    inputs: {{rows: gen}}\n"), &[]));
+    insta::assert_snapshot!(error_of(
+        &format!("{HEAD}  b:\n    kind: sum\n    inputs: {{rows: gen}}\n"),
+        &[]
+    ));
 }
 
 #[test]
@@ -95,7 +114,10 @@ fn unknown_output() {
 
 #[test]
 fn missing_input_file() {
-    insta::assert_snapshot!(error_of(&format!("{HEAD}  b:\n    kind: sum\n    inputs: {{rows: ./missing.csv}}\n"), &[]));
+    insta::assert_snapshot!(error_of(
+        &format!("{HEAD}  b:\n    kind: sum\n    inputs: {{rows: ./missing.csv}}\n"),
+        &[]
+    ));
 }
 
 #[test]

@@ -55,27 +55,70 @@ fn child(repeats: usize) {
         ("block frame N=8", 8, AttnScope::Frame),
         ("block global N=8", 8, AttnScope::Global { views: 8 }),
     ] {
-        let x = Tensor::<3>::random([views, TOKENS, cfg.embed_dim], Distribution::Normal(0.0, 1.0), &dev);
-        println!("ROW {name}\t{}", time(repeats, || block.forward(x.clone(), None, scope)));
+        let x = Tensor::<3>::random(
+            [views, TOKENS, cfg.embed_dim],
+            Distribution::Normal(0.0, 1.0),
+            &dev,
+        );
+        println!(
+            "ROW {name}\t{}",
+            time(repeats, || block.forward(x.clone(), None, scope))
+        );
     }
-    for (name, b, l) in [("frame N=2", 2, TOKENS), ("frame N=8", 8, TOKENS), ("global N=2", 1, 2 * TOKENS), ("global N=8", 1, 8 * TOKENS)] {
-        let r = || Tensor::<4>::random([b, cfg.num_heads, l, cfg.head_dim()], Distribution::Normal(0.0, 1.0), &dev);
+    for (name, b, l) in [
+        ("frame N=2", 2, TOKENS),
+        ("frame N=8", 8, TOKENS),
+        ("global N=2", 1, 2 * TOKENS),
+        ("global N=8", 1, 8 * TOKENS),
+    ] {
+        let r = || {
+            Tensor::<4>::random(
+                [b, cfg.num_heads, l, cfg.head_dim()],
+                Distribution::Normal(0.0, 1.0),
+                &dev,
+            )
+        };
         let (q, k, v) = (r(), r(), r());
-        let burn = time(repeats, || attention(q.clone(), k.clone(), v.clone(), None, None, AttentionModuleOptions::default()));
-        let ours = time(repeats, || ott3r_nn::cpu::attention::attention(q.clone(), k.clone(), v.clone()));
-        let diff = (attention(q.clone(), k.clone(), v.clone(), None, None, AttentionModuleOptions::default()) - ott3r_nn::cpu::attention::attention(q.clone(), k.clone(), v.clone()))
-            .abs()
-            .max()
-            .into_scalar::<f32>();
+        let burn = time(repeats, || {
+            attention(
+                q.clone(),
+                k.clone(),
+                v.clone(),
+                None,
+                None,
+                AttentionModuleOptions::default(),
+            )
+        });
+        let ours = time(repeats, || {
+            ott3r_nn::cpu::attention::attention(q.clone(), k.clone(), v.clone())
+        });
+        let diff = (attention(
+            q.clone(),
+            k.clone(),
+            v.clone(),
+            None,
+            None,
+            AttentionModuleOptions::default(),
+        ) - ott3r_nn::cpu::attention::attention(q.clone(), k.clone(), v.clone()))
+        .abs()
+        .max()
+        .into_scalar::<f32>();
         assert!(diff < 1e-5, "attention {name}: max difference {diff}");
         println!("ROW attention burn {name}\t{burn}");
         println!("ROW attention ours {name}\t{ours}");
     }
     for views in [2, 8] {
-        let x = Tensor::<3>::random([views, TOKENS, cfg.mlp_hidden_dim()], Distribution::Normal(0.0, 1.0), &dev);
+        let x = Tensor::<3>::random(
+            [views, TOKENS, cfg.mlp_hidden_dim()],
+            Distribution::Normal(0.0, 1.0),
+            &dev,
+        );
         let serial = time(repeats, || gelu(x.clone()));
         let split = time(repeats, || ott3r_nn::cpu::gelu::gelu(x.clone()));
-        let diff = (gelu(x.clone()) - ott3r_nn::cpu::gelu::gelu(x.clone())).abs().max().into_scalar::<f32>();
+        let diff = (gelu(x.clone()) - ott3r_nn::cpu::gelu::gelu(x.clone()))
+            .abs()
+            .max()
+            .into_scalar::<f32>();
         assert!(diff < 1e-5, "gelu: max difference {diff}");
         println!("ROW gelu burn N={views}\t{serial}");
         println!("ROW gelu ours N={views}\t{split}");
@@ -83,8 +126,15 @@ fn child(repeats: usize) {
 }
 
 fn rows(exe: &std::path::Path, alloc: &str, repeats: usize) -> Vec<(String, f64)> {
-    let out = Command::new(exe).args(["--alloc", alloc, "--repeats", &repeats.to_string()]).output().expect("run the bench's own binary");
-    assert!(out.status.success(), "--alloc {alloc} failed: {}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(exe)
+        .args(["--alloc", alloc, "--repeats", &repeats.to_string()])
+        .output()
+        .expect("run the bench's own binary");
+    assert!(
+        out.status.success(),
+        "--alloc {alloc} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     String::from_utf8_lossy(&out.stdout)
         .lines()
         .filter_map(|l| l.strip_prefix("ROW "))
@@ -101,14 +151,23 @@ fn main() {
     while let Some(a) = it.next() {
         match a.as_str() {
             "--bench" => {}
-            "--repeats" => repeats = it.next().and_then(|v| v.parse().ok()).filter(|&n| n > 0).expect("--repeats K"),
+            "--repeats" => {
+                repeats = it
+                    .next()
+                    .and_then(|v| v.parse().ok())
+                    .filter(|&n| n > 0)
+                    .expect("--repeats K")
+            }
             "--alloc" => alloc = it.next(),
             other => panic!("unknown argument `{other}` (usage: kernels [--repeats K])"),
         }
     }
     match alloc.as_deref() {
         Some("system") => {
-            assert!(ott3r_nn::alloc::disable(), "nothing large was allocated yet");
+            assert!(
+                ott3r_nn::alloc::disable(),
+                "nothing large was allocated yet"
+            );
             return child(repeats);
         }
         Some("reuse") => {
@@ -122,24 +181,40 @@ fn main() {
     let exe = std::env::current_exe().expect("own path");
     let system = rows(&exe, "system", repeats);
     let reuse = rows(&exe, "reuse", repeats);
-    let find = |r: &[(String, f64)], k: &str| r.iter().find(|(n, _)| n == k).map(|x| x.1).expect("row");
+    let find =
+        |r: &[(String, f64)], k: &str| r.iter().find(|(n, _)| n == k).map(|x| x.1).expect("row");
     println!("median of {repeats} calls, seconds (2 = baseline / ours)");
-    println!("{:<22} {:>14} {:>14} {:>8}", "allocator", "system", "ReuseLarge", "ratio");
+    println!(
+        "{:<22} {:>14} {:>14} {:>8}",
+        "allocator", "system", "ReuseLarge", "ratio"
+    );
     for name in ["block frame N=2", "block frame N=8", "block global N=8"] {
         let (a, b) = (find(&system, name), find(&reuse, name));
         println!("{name:<22} {a:>14.4} {b:>14.4} {:>7.2}x", a / b);
     }
-    println!("{:<22} {:>14} {:>14} {:>8}", "gelu (allocator)", "burn (1 core)", "cpu::gelu", "ratio");
+    println!(
+        "{:<22} {:>14} {:>14} {:>8}",
+        "gelu (allocator)", "burn (1 core)", "cpu::gelu", "ratio"
+    );
     for (alloc, r) in [("system", &system), ("reuse", &reuse)] {
         for v in [2, 8] {
-            let (a, b) = (find(r, &format!("gelu burn N={v}")), find(r, &format!("gelu ours N={v}")));
+            let (a, b) = (
+                find(r, &format!("gelu burn N={v}")),
+                find(r, &format!("gelu ours N={v}")),
+            );
             let name = format!("N={v} ({alloc})");
             println!("{name:<22} {a:>14.4} {b:>14.4} {:>7.2}x", a / b);
         }
     }
-    println!("{:<22} {:>14} {:>14} {:>8}", "attention (reuse)", "burn flex", "cpu::attention", "ratio");
+    println!(
+        "{:<22} {:>14} {:>14} {:>8}",
+        "attention (reuse)", "burn flex", "cpu::attention", "ratio"
+    );
     for name in ["frame N=2", "frame N=8", "global N=2", "global N=8"] {
-        let (a, b) = (find(&reuse, &format!("attention burn {name}")), find(&reuse, &format!("attention ours {name}")));
+        let (a, b) = (
+            find(&reuse, &format!("attention burn {name}")),
+            find(&reuse, &format!("attention ours {name}")),
+        );
         println!("{name:<22} {a:>14.4} {b:>14.4} {:>7.2}x", a / b);
     }
 }

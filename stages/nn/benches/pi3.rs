@@ -49,16 +49,35 @@ struct Args {
 }
 
 fn views_list(s: &str) -> Option<Vec<usize>> {
-    let v: Vec<usize> = s.split(',').map(|x| x.trim().parse().ok().filter(|&n| n > 0)).collect::<Option<_>>()?;
+    let v: Vec<usize> = s
+        .split(',')
+        .map(|x| x.trim().parse().ok().filter(|&n| n > 0))
+        .collect::<Option<_>>()?;
     (!v.is_empty()).then_some(v)
 }
 
 fn args() -> Args {
     let usage = "usage: pi3 [--device NAME] [--precision f32|bf16|f16] [--views 2,8] [--repeats K] [--warmup K] [--preset pi3|ott3r_base|ott3r_small|tiny] [--alloc reuse|system] [--tiny]";
-    let env_views = std::env::var("OTT3R_BENCH_VIEWS").ok().map(|s| views_list(&s).unwrap_or_else(|| fail(&format!("OTT3R_BENCH_VIEWS=`{s}`: expected e.g. 2,8"))));
-    let mut a = Args { device: "cpu".into(), precision: ("f32", DType::F32), tiny: false, preset: "pi3".into(), repeats: None, warmup: None, views: env_views.unwrap_or_else(|| vec![2, 8]), alloc: "reuse" };
+    let env_views = std::env::var("OTT3R_BENCH_VIEWS").ok().map(|s| {
+        views_list(&s)
+            .unwrap_or_else(|| fail(&format!("OTT3R_BENCH_VIEWS=`{s}`: expected e.g. 2,8")))
+    });
+    let mut a = Args {
+        device: "cpu".into(),
+        precision: ("f32", DType::F32),
+        tiny: false,
+        preset: "pi3".into(),
+        repeats: None,
+        warmup: None,
+        views: env_views.unwrap_or_else(|| vec![2, 8]),
+        alloc: "reuse",
+    };
     let mut it = std::env::args().skip(1);
-    let count = |v: Option<String>, min: usize| v.and_then(|v| v.parse().ok()).filter(|&n| n >= min).unwrap_or_else(|| fail(usage));
+    let count = |v: Option<String>, min: usize| {
+        v.and_then(|v| v.parse().ok())
+            .filter(|&n| n >= min)
+            .unwrap_or_else(|| fail(usage))
+    };
     while let Some(arg) = it.next() {
         match arg.as_str() {
             // cargo bench passes `--bench` to harness-less benches.
@@ -74,7 +93,13 @@ fn args() -> Args {
                 }
             }
             "--preset" => a.preset = it.next().unwrap_or_else(|| fail(usage)),
-            "--views" => a.views = it.next().as_deref().and_then(views_list).unwrap_or_else(|| fail(usage)),
+            "--views" => {
+                a.views = it
+                    .next()
+                    .as_deref()
+                    .and_then(views_list)
+                    .unwrap_or_else(|| fail(usage))
+            }
             "--repeats" => a.repeats = Some(count(it.next(), 1)),
             "--warmup" => a.warmup = Some(count(it.next(), 0)),
             "--alloc" => {
@@ -98,13 +123,20 @@ fn fail(msg: &str) -> ! {
 /// The golden pi3_tiny forward on `device`: warm-up, then the median of `repeats` passes.
 fn tiny(device: &burn::tensor::Device, name: &str, repeats: usize) {
     let dir = ott3r_nn::golden_root().join("pi3_tiny");
-    let cfg = Pi3Config::from_golden_config(dir.join("config.json")).unwrap_or_else(|e| fail(&format!("{}: {e}", dir.display())));
+    let cfg = Pi3Config::from_golden_config(dir.join("config.json"))
+        .unwrap_or_else(|e| fail(&format!("{}: {e}", dir.display())));
     let t = Instant::now();
-    let model = ott3r_nn::load_pi3(&cfg, dir.join("weights.safetensors"), device).unwrap_or_else(|e| fail(&e.to_string()));
+    let model = ott3r_nn::load_pi3(&cfg, dir.join("weights.safetensors"), device)
+        .unwrap_or_else(|e| fail(&e.to_string()));
     let load_s = t.elapsed().as_secs_f64();
-    let inputs = ott3r_nn::safetensors::SafeTensors::read(dir.join("inputs.safetensors")).unwrap_or_else(|e| fail(&e.to_string()));
+    let inputs = ott3r_nn::safetensors::SafeTensors::read(dir.join("inputs.safetensors"))
+        .unwrap_or_else(|e| fail(&e.to_string()));
     let imgs = inputs.get("imgs").unwrap_or_else(|e| fail(&e.to_string()));
-    let shape: [usize; 5] = imgs.shape.clone().try_into().unwrap_or_else(|_| fail("imgs must be rank 5"));
+    let shape: [usize; 5] = imgs
+        .shape
+        .clone()
+        .try_into()
+        .unwrap_or_else(|_| fail("imgs must be rank 5"));
     let data = imgs.to_f32();
     let pass = || {
         let t = Instant::now();
@@ -116,11 +148,20 @@ fn tiny(device: &burn::tensor::Device, name: &str, repeats: usize) {
         let _ = out.camera_poses.to_data();
         t.elapsed().as_secs_f64()
     };
-    println!("pi3_tiny (golden, {} parameters), imgs {shape:?}, f32, device `{name}` ({})", cfg.param_count(), ott3r_nn::device::describe(device));
+    println!(
+        "pi3_tiny (golden, {} parameters), imgs {shape:?}, f32, device `{name}` ({})",
+        cfg.param_count(),
+        ott3r_nn::device::describe(device)
+    );
     println!("load {load_s:.3} s; warm-up pass {:.3} s", pass());
     let mut s: Vec<f64> = (0..repeats).map(|_| pass()).collect();
     s.sort_by(f64::total_cmp);
-    println!("median of {repeats} passes: {:.4} s (min {:.4}, max {:.4})", s[s.len() / 2], s[0], s[s.len() - 1]);
+    println!(
+        "median of {repeats} passes: {:.4} s (min {:.4}, max {:.4})",
+        s[s.len() / 2],
+        s[0],
+        s[s.len() - 1]
+    );
 }
 
 fn gib(bytes: u64) -> f64 {
@@ -132,7 +173,9 @@ fn noise(len: usize) -> Vec<f32> {
     let mut s = 0x9E37_79B9_7F4A_7C15u64;
     (0..len)
         .map(|_| {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             (s >> 40) as f32 / (1u64 << 24) as f32
         })
         .collect()
@@ -146,7 +189,10 @@ fn main() {
     let device = ott3r_nn::device::device_from_name(&a.device).unwrap_or_else(|e| fail(&e));
     let (precision, dtype) = a.precision;
     if !device.supports_dtype(dtype) {
-        fail(&format!("device `{}` cannot compute in {precision}", a.device));
+        fail(&format!(
+            "device `{}` cannot compute in {precision}",
+            a.device
+        ));
     }
     if a.tiny {
         if dtype != DType::F32 {
@@ -155,19 +201,53 @@ fn main() {
         return tiny(&device, &a.device, a.repeats.unwrap_or(5));
     }
     let on_cpu = ott3r_nn::device::reserved_bytes(&device).is_none();
-    let (repeats, warmup) = (a.repeats.unwrap_or(1), a.warmup.unwrap_or(if on_cpu { 0 } else { 1 }));
-    let cfg = Pi3Config::preset(&a.preset).unwrap_or_else(|| fail(&format!("unknown preset `{}`: pi3, ott3r_base, ott3r_small or tiny", a.preset)));
+    let (repeats, warmup) = (
+        a.repeats.unwrap_or(1),
+        a.warmup.unwrap_or(if on_cpu { 0 } else { 1 }),
+    );
+    let cfg = Pi3Config::preset(&a.preset).unwrap_or_else(|| {
+        fail(&format!(
+            "unknown preset `{}`: pi3, ott3r_base, ott3r_small or tiny",
+            a.preset
+        ))
+    });
     let model = Pi3::build(&cfg, &mut ParamBuilder::fresh(&device).with_dtype(dtype));
     let adapter = ott3r_nn::device::describe(&device);
-    println!("{} ({} parameters, random weights), {W}x{H}, {precision}, device `{}` ({adapter})", a.preset, cfg.param_count(), a.device);
-    println!("allocator: {}", if a.alloc == "system" { "system (glibc malloc)" } else { "ott3r_nn::alloc::ReuseLarge" });
-    println!("per N: {warmup} untimed warm-up pass(es), then the median of {repeats} timed pass(es)");
-    let input = |n: usize| Tensor::<5>::from_data(TensorData::new(noise(n * 3 * H * W), [1, n, 3, H, W]), (&device, dtype));
+    println!(
+        "{} ({} parameters, random weights), {W}x{H}, {precision}, device `{}` ({adapter})",
+        a.preset,
+        cfg.param_count(),
+        a.device
+    );
+    println!(
+        "allocator: {}",
+        if a.alloc == "system" {
+            "system (glibc malloc)"
+        } else {
+            "ott3r_nn::alloc::ReuseLarge"
+        }
+    );
+    println!(
+        "per N: {warmup} untimed warm-up pass(es), then the median of {repeats} timed pass(es)"
+    );
+    let input = |n: usize| {
+        Tensor::<5>::from_data(
+            TensorData::new(noise(n * 3 * H * W), [1, n, 3, H, W]),
+            (&device, dtype),
+        )
+    };
     // Materialises the parameters (and, on the CPU, the thread pool); not timed.
     let t = Instant::now();
     let _ = model.forward(input(1)).camera_poses.to_data();
-    println!("warm-up (parameter init + 1 view): {:.1} s, peak RSS {:.2} GiB", t.elapsed().as_secs_f64(), resident_gib(Peak));
-    println!("{:>4} {:>10} {:>10} {:>9} {:>10} {:>12} {:>10} {:>14}", "N", "s/pass", "s/image", "images/s", "peak RSS", "device GiB", "GFLOP/s", "vs torch N=2");
+    println!(
+        "warm-up (parameter init + 1 view): {:.1} s, peak RSS {:.2} GiB",
+        t.elapsed().as_secs_f64(),
+        resident_gib(Peak)
+    );
+    println!(
+        "{:>4} {:>10} {:>10} {:>9} {:>10} {:>12} {:>10} {:>14}",
+        "N", "s/pass", "s/image", "images/s", "peak RSS", "device GiB", "GFLOP/s", "vs torch N=2"
+    );
     for n in a.views.iter().copied() {
         let x = input(n);
         let pass = || {
@@ -181,15 +261,24 @@ fn main() {
         };
         reset_peak();
         let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            ott3r_nn::device::time_passes(&device, warmup, repeats, || Ok::<_, std::convert::Infallible>(pass()))
+            ott3r_nn::device::time_passes(&device, warmup, repeats, || {
+                Ok::<_, std::convert::Infallible>(pass())
+            })
         }));
         let (s, device_peak) = match run {
             Ok(Ok(r)) => r,
             Ok(Err(never)) => match never {},
             Err(e) => {
-                let msg = e.downcast_ref::<String>().cloned().or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default();
+                let msg = e
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string()))
+                    .unwrap_or_default();
                 println!("{n:>4} failed: {msg}");
-                println!("RESULT {}", serde_json::json!({"impl": "ott3r-burn", "model": a.preset, "device": a.device, "adapter": adapter, "dtype": precision, "views": n, "height": H, "width": W, "error": msg}));
+                println!(
+                    "RESULT {}",
+                    serde_json::json!({"impl": "ott3r-burn", "model": a.preset, "device": a.device, "adapter": adapter, "dtype": precision, "views": n, "height": H, "width": W, "error": msg})
+                );
                 break;
             }
         };

@@ -46,13 +46,29 @@ fn batch() -> Batch {
                 let i = (v * H + y) * W + x;
                 pts[3 * i..3 * i + 3].copy_from_slice(&[rx * z, ry * z, z]);
                 for c in 0..3 {
-                    imgs[((v * 3 + c) * H + y) * W + x] = (0.5 + 0.4 * ((x as f32 + 40.0 * v as f32) * 0.05 + c as f32).sin() * (z * 3.0).cos()).clamp(0.0, 1.0);
+                    imgs[((v * 3 + c) * H + y) * W + x] = (0.5
+                        + 0.4
+                            * ((x as f32 + 40.0 * v as f32) * 0.05 + c as f32).sin()
+                            * (z * 3.0).cos())
+                    .clamp(0.0, 1.0);
                 }
             }
         }
-        poses.extend_from_slice(&[1.0, 0.0, 0.0, tx, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        poses.extend_from_slice(&[
+            1.0, 0.0, 0.0, tx, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        ]);
     }
-    Batch { b: 1, n: N, h: H, w: W, imgs, local_points: pts, conf: vec![0.9; px], mask: vec![true; px], poses }
+    Batch {
+        b: 1,
+        n: N,
+        h: H,
+        w: W,
+        imgs,
+        local_points: pts,
+        conf: vec![0.9; px],
+        mask: vec![true; px],
+        poses,
+    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -65,10 +81,18 @@ fn main() {
     let presets: Vec<String> = std::env::var("OTT3R_BENCH_PRESETS")
         .map(|s| s.split(',').map(|x| x.trim().to_string()).collect())
         .unwrap_or_else(|_| vec!["tiny".into(), "ott3r_base".into()]);
-    let steps: usize = std::env::var("OTT3R_BENCH_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(3);
+    let steps: usize = std::env::var("OTT3R_BENCH_STEPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(3);
     let bf16 = std::env::var("OTT3R_BENCH_BF16").is_ok_and(|v| v == "1");
-    let names: Vec<String> = std::env::var("OTT3R_BENCH_DEVICES").map(|s| s.split(',').map(|x| x.trim().to_string()).collect()).unwrap_or_else(|_| vec!["cpu".into()]);
-    let devices: Vec<Device> = names.iter().map(|n| ott3r_nn::device::device_from_name(n).unwrap_or_else(|e| panic!("{e}"))).collect();
+    let names: Vec<String> = std::env::var("OTT3R_BENCH_DEVICES")
+        .map(|s| s.split(',').map(|x| x.trim().to_string()).collect())
+        .unwrap_or_else(|_| vec!["cpu".into()]);
+    let devices: Vec<Device> = names
+        .iter()
+        .map(|n| ott3r_nn::device::device_from_name(n).unwrap_or_else(|e| panic!("{e}")))
+        .collect();
     // One sample per device and step (micro-batch i runs on replica i).
     let micro: Vec<Batch> = vec![batch(); devices.len()];
     let b = &micro[0];
@@ -78,7 +102,10 @@ fn main() {
         devices.iter().map(ott3r_nn::device::describe).collect::<Vec<_>>().join("; "),
         std::thread::available_parallelism().map_or(1, |n| n.get())
     );
-    println!("{:<12} {:>5} {:>12} {:>10} {:>9} {:>10} {:>10}", "preset", "dtype", "params", "s/step", "sample/s", "fwd+loss s", "peak GiB");
+    println!(
+        "{:<12} {:>5} {:>12} {:>10} {:>9} {:>10} {:>10}",
+        "preset", "dtype", "params", "s/step", "sample/s", "fwd+loss s", "peak GiB"
+    );
     for name in &presets {
         let cfg = Pi3Config::preset(name).unwrap_or_else(|| panic!("unknown preset `{name}`"));
         let mut dtypes = vec![DType::F32];
@@ -87,9 +114,22 @@ fn main() {
         }
         for dtype in dtypes {
             reset_peak();
-            let mut t = Trainer::new(&cfg, TrainConfig { warmup_steps: 0, total_steps: 1000, ..TrainConfig::default() }, 1);
+            let mut t = Trainer::new(
+                &cfg,
+                TrainConfig {
+                    warmup_steps: 0,
+                    total_steps: 1000,
+                    ..TrainConfig::default()
+                },
+                1,
+            );
             if dtype != DType::F32 || names != ["cpu"] {
-                t = t.place(&Placement { devices: devices.clone(), dtype }).expect("placement");
+                t = t
+                    .place(&Placement {
+                        devices: devices.clone(),
+                        dtype,
+                    })
+                    .expect("placement");
             }
             t.step(&micro).expect("warm-up step");
             let times: Vec<f64> = (0..steps)
@@ -104,8 +144,14 @@ fn main() {
             let fwd = s.elapsed().as_secs_f64();
             let per = median(times);
             let dt = format!("{dtype:?}").to_lowercase();
-            let device_gib = ott3r_nn::device::reserved_bytes(&devices[0]).map(|b| b as f64 / (1u64 << 30) as f64);
-            println!("{name:<12} {dt:>5} {:>12} {per:>10.3} {:>9.2} {fwd:>10.3} {:>10.2}", cfg.param_count(), micro.len() as f64 / per, resident_gib(Peak));
+            let device_gib = ott3r_nn::device::reserved_bytes(&devices[0])
+                .map(|b| b as f64 / (1u64 << 30) as f64);
+            println!(
+                "{name:<12} {dt:>5} {:>12} {per:>10.3} {:>9.2} {fwd:>10.3} {:>10.2}",
+                cfg.param_count(),
+                micro.len() as f64 / per,
+                resident_gib(Peak)
+            );
             println!(
                 "RESULT {}",
                 serde_json::json!({"bench": "train_step", "preset": name, "dtype": dt, "devices": names, "params": cfg.param_count(), "views": N, "height": H, "width": W,

@@ -66,14 +66,19 @@ fn choice(var: Result<String, std::env::VarError>) -> Result<&'static str, Strin
     match var.as_deref() {
         Err(std::env::VarError::NotPresent) | Ok("" | "reuse") => Ok("reuse"),
         Ok("system") => Ok("system"),
-        Ok(other) => Err(format!("OTT3R_ALLOC=`{other}`: expected `system` or `reuse`")),
+        Ok(other) => Err(format!(
+            "OTT3R_ALLOC=`{other}`: expected `system` or `reuse`"
+        )),
         Err(e) => Err(format!("OTT3R_ALLOC: {e}")),
     }
 }
 
 /// How many large requests were served from kept blocks and how many needed a fresh mapping.
 pub fn counts() -> (usize, usize) {
-    (REUSED.load(Ordering::Relaxed), MAPPED.load(Ordering::Relaxed))
+    (
+        REUSED.load(Ordering::Relaxed),
+        MAPPED.load(Ordering::Relaxed),
+    )
 }
 
 /// The bytes a request of `size >= LARGE` bytes is given: eight classes per power of two.
@@ -90,7 +95,11 @@ struct Kept {
     bytes: usize,
 }
 
-static KEPT: Mutex<Kept> = Mutex::new(Kept { blocks: [(0, 0); SLOTS], len: 0, bytes: 0 });
+static KEPT: Mutex<Kept> = Mutex::new(Kept {
+    blocks: [(0, 0); SLOTS],
+    len: 0,
+    bytes: 0,
+});
 
 fn kept() -> std::sync::MutexGuard<'static, Kept> {
     // A panic while the lock is held cannot leave the array inconsistent (no code in it
@@ -131,7 +140,14 @@ impl Kept {
 
 unsafe fn map(bytes: usize) -> *mut u8 {
     let p = unsafe {
-        libc::mmap(std::ptr::null_mut(), bytes, libc::PROT_READ | libc::PROT_WRITE, libc::MAP_PRIVATE | libc::MAP_ANONYMOUS, -1, 0)
+        libc::mmap(
+            std::ptr::null_mut(),
+            bytes,
+            libc::PROT_READ | libc::PROT_WRITE,
+            libc::MAP_PRIVATE | libc::MAP_ANONYMOUS,
+            -1,
+            0,
+        )
     };
     if p == libc::MAP_FAILED {
         return std::ptr::null_mut();
@@ -276,12 +292,16 @@ mod tests {
             let q = a.alloc_zeroed(same_class);
             assert!(!q.is_null());
             assert!(counts().0 > reused0, "a block of the same class was kept");
-            assert!(std::slice::from_raw_parts(q, same_class.size()).iter().all(|&b| b == 0));
+            assert!(std::slice::from_raw_parts(q, same_class.size())
+                .iter()
+                .all(|&b| b == 0));
             q.write_bytes(9, same_class.size());
             // Growing keeps the contents.
             let r = a.realloc(q, same_class, 9 << 20);
             let grown = Layout::from_size_align(9 << 20, 64).unwrap();
-            assert!(std::slice::from_raw_parts(r, same_class.size()).iter().all(|&b| b == 9));
+            assert!(std::slice::from_raw_parts(r, same_class.size())
+                .iter()
+                .all(|&b| b == 9));
             // Shrinking below LARGE moves it to the system allocator, contents kept.
             let s = a.realloc(r, grown, 1000);
             assert!(std::slice::from_raw_parts(s, 1000).iter().all(|&b| b == 9));
@@ -299,7 +319,11 @@ mod tests {
 
     #[test]
     fn the_kept_bytes_stay_bounded() {
-        let mut k = Kept { blocks: [(0, 0); SLOTS], len: 0, bytes: 0 };
+        let mut k = Kept {
+            blocks: [(0, 0); SLOTS],
+            len: 0,
+            bytes: 0,
+        };
         let class = 1 << 30;
         unsafe {
             for _ in 0..3 {
@@ -308,7 +332,10 @@ mod tests {
                 k.keep(class, p);
                 assert!(k.bytes <= CACHE_BYTES);
             }
-            assert_eq!(k.len, 2, "two 1 GiB blocks fit the 2 GiB bound, the oldest went");
+            assert_eq!(
+                k.len, 2,
+                "two 1 GiB blocks fit the 2 GiB bound, the oldest went"
+            );
             while let Some(p) = k.take(class) {
                 unmap(p, class);
             }

@@ -75,9 +75,7 @@ impl Attention {
             k = r.apply(k);
         }
         let out = match scope {
-            AttnScope::Frame => {
-                bounded_attention(q, k, v).swap_dims(1, 2)
-            }
+            AttnScope::Frame => bounded_attention(q, k, v).swap_dims(1, 2),
             AttnScope::Global { views } => {
                 let bsz = bn / views;
                 // [B·N, H, T, d] → [B, H, N·T, d], view-major within the joint sequence.
@@ -87,9 +85,9 @@ impl Attention {
                         .reshape([bsz, h, views * t, d])
                 };
                 bounded_attention(joint(q), joint(k), joint(v))
-                .reshape([bsz, h, views, t, d])
-                .permute([0, 2, 3, 1, 4]) // [B, N, T, H, d]
-                .reshape([bn, t, h, d])
+                    .reshape([bsz, h, views, t, d])
+                    .permute([0, 2, 3, 1, 4]) // [B, N, T, H, d]
+                    .reshape([bn, t, h, d])
             }
         };
         self.proj.forward(out.reshape([bn, t, h * d]))
@@ -132,7 +130,9 @@ pub fn bounded_attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> 
 /// matmul and softmax: `burn-autodiff` 0.22.1 `attention` calls `attention_fallback`).
 fn needs_exact_attention(q: &Tensor<4>) -> bool {
     let dev = q.device();
-    q.dtype() == burn::tensor::DType::F32 && dev != burn::tensor::Device::flex() && !dev.is_autodiff()
+    q.dtype() == burn::tensor::DType::F32
+        && dev != burn::tensor::Device::flex()
+        && !dev.is_autodiff()
 }
 
 /// `softmax(q·kᵀ/√d)·v` from matmul and softmax in the tensors' own dtype; the scores are
@@ -164,17 +164,31 @@ fn attention_within(
             .step_by(step)
             .map(|i| {
                 let n = step.min(b - i);
-                call(q.clone().narrow(0, i, n), k.clone().narrow(0, i, n), v.clone().narrow(0, i, n))
+                call(
+                    q.clone().narrow(0, i, n),
+                    k.clone().narrow(0, i, n),
+                    v.clone().narrow(0, i, n),
+                )
             })
             .collect()
     } else {
         // One batch item at a time, `rows` query rows at a time, against all its keys.
         (0..b)
             .map(|i| {
-                let (qi, ki, vi) = (q.clone().narrow(0, i, 1), k.clone().narrow(0, i, 1), v.clone().narrow(0, i, 1));
+                let (qi, ki, vi) = (
+                    q.clone().narrow(0, i, 1),
+                    k.clone().narrow(0, i, 1),
+                    v.clone().narrow(0, i, 1),
+                );
                 let rows_out: Vec<Tensor<4>> = (0..lq)
                     .step_by(rows)
-                    .map(|j| call(qi.clone().narrow(2, j, rows.min(lq - j)), ki.clone(), vi.clone()))
+                    .map(|j| {
+                        call(
+                            qi.clone().narrow(2, j, rows.min(lq - j)),
+                            ki.clone(),
+                            vi.clone(),
+                        )
+                    })
                     .collect();
                 Tensor::cat(rows_out, 2)
             })
@@ -247,16 +261,36 @@ mod tests {
         let r = |s: [usize; 4]| Tensor::<4>::random(s, Distribution::Normal(0.0, 1.0), &dev);
         let (q, k, v) = (r([5, 2, 37, 8]), r([5, 2, 41, 8]), r([5, 2, 41, 8]));
         let fused = |q, k, v| attention(q, k, v, None, None, AttentionModuleOptions::default());
-        let whole = attention_within(q.clone(), k.clone(), v.clone(), usize::MAX, fused).into_data().try_to_vec::<f32>().unwrap();
+        let whole = attention_within(q.clone(), k.clone(), v.clone(), usize::MAX, fused)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
         let row = 2 * 41 * 4;
         // 37 rows of 5 items: 2 items a piece (batch split), then 10 rows a piece (row split).
         for budget in [2 * 37 * row, 10 * row, row] {
-            let split = attention_within(q.clone(), k.clone(), v.clone(), budget, fused).into_data().try_to_vec::<f32>().unwrap();
-            let worst = whole.iter().zip(&split).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            let split = attention_within(q.clone(), k.clone(), v.clone(), budget, fused)
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
+            let worst = whole
+                .iter()
+                .zip(&split)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
             assert!(worst <= 1e-6, "budget {budget}: max difference {worst}");
-            let exact = attention_within(q.clone(), k.clone(), v.clone(), budget, exact_attention).into_data().try_to_vec::<f32>().unwrap();
-            let worst = whole.iter().zip(&exact).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-            assert!(worst <= 1e-5, "budget {budget}: composed attention differs by {worst}");
+            let exact = attention_within(q.clone(), k.clone(), v.clone(), budget, exact_attention)
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
+            let worst = whole
+                .iter()
+                .zip(&exact)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(
+                worst <= 1e-5,
+                "budget {budget}: composed attention differs by {worst}"
+            );
         }
     }
 
@@ -266,18 +300,35 @@ mod tests {
     fn exact_attention_matches_the_definition() {
         let dev = Device::flex();
         let (lq, lk, d) = (5, 7, 4);
-        let r = |s: [usize; 4], sd| Tensor::<4>::random(s, Distribution::Normal(0.0, sd), (&dev, DType::F64));
-        let (q, k, v) = (r([1, 1, lq, d], 6.0), r([1, 1, lk, d], 6.0), r([1, 1, lk, d], 1.0));
-        let got = exact_attention(q.clone(), k.clone(), v.clone()).into_data().try_to_vec::<f64>().unwrap();
+        let r = |s: [usize; 4], sd| {
+            Tensor::<4>::random(s, Distribution::Normal(0.0, sd), (&dev, DType::F64))
+        };
+        let (q, k, v) = (
+            r([1, 1, lq, d], 6.0),
+            r([1, 1, lk, d], 6.0),
+            r([1, 1, lk, d], 1.0),
+        );
+        let got = exact_attention(q.clone(), k.clone(), v.clone())
+            .into_data()
+            .try_to_vec::<f64>()
+            .unwrap();
         let [q, k, v] = [q, k, v].map(|t| t.into_data().try_to_vec::<f64>().unwrap());
         for i in 0..lq {
-            let s: Vec<f64> = (0..lk).map(|j| (0..d).map(|c| q[i * d + c] * k[j * d + c]).sum::<f64>() / (d as f64).sqrt()).collect();
+            let s: Vec<f64> = (0..lk)
+                .map(|j| {
+                    (0..d).map(|c| q[i * d + c] * k[j * d + c]).sum::<f64>() / (d as f64).sqrt()
+                })
+                .collect();
             let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
             let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
             let z: f64 = e.iter().sum();
             for c in 0..d {
                 let want = (0..lk).map(|j| e[j] / z * v[j * d + c]).sum::<f64>();
-                assert!((got[i * d + c] - want).abs() < 1e-12, "row {i} col {c}: {} vs {want}", got[i * d + c]);
+                assert!(
+                    (got[i * d + c] - want).abs() < 1e-12,
+                    "row {i} col {c}: {} vs {want}",
+                    got[i * d + c]
+                );
             }
         }
     }

@@ -100,7 +100,7 @@ impl BlockStackConfig {
         if self.num_heads == 0 || self.embed_dim == 0 {
             return Err(format!("{what}: embed_dim and num_heads must be > 0"));
         }
-        if self.head_dim.is_none() && self.embed_dim % self.num_heads != 0 {
+        if self.head_dim.is_none() && !self.embed_dim.is_multiple_of(self.num_heads) {
             return Err(format!(
                 "{what}: embed_dim {} not divisible by num_heads {}",
                 self.embed_dim, self.num_heads
@@ -537,7 +537,9 @@ impl TryFrom<serde_json::Value> for Pi3Config {
         // only, say) stays consistent: decoder width = encoder width, head-decoder input =
         // 2 x decoder width (last two blocks concatenated), camera head = camera output width.
         let given = |path: &[&str]| path.iter().try_fold(&v, |x, k| x.get(*k)).is_some();
-        let get = |b: &serde_json::Value, path: &[&str]| path.iter().try_fold(b, |x, k| x.get(*k)).cloned();
+        let get = |b: &serde_json::Value, path: &[&str]| {
+            path.iter().try_fold(b, |x, k| x.get(*k)).cloned()
+        };
         if !given(&["decoder", "embed_dim"]) {
             if let Some(c) = get(&base, &["encoder", "embed_dim"]) {
                 base["decoder"]["embed_dim"] = c;

@@ -66,7 +66,12 @@ pub fn accepted_names() -> &'static str {
 /// Parse a device name without opening anything. Names of backends this build lacks are
 /// errors that list what it accepts.
 pub fn parse_device_name(name: &str) -> Result<DeviceName, String> {
-    let parsed = parse_any(name.trim()).ok_or_else(|| format!("unknown device `{name}`: this build accepts {}", accepted_names()))?;
+    let parsed = parse_any(name.trim()).ok_or_else(|| {
+        format!(
+            "unknown device `{name}`: this build accepts {}",
+            accepted_names()
+        )
+    })?;
     if matches!(parsed, DeviceName::Wgpu(_)) && !cfg!(feature = "wgpu") {
         return Err(format!(
             "device `{name}` needs the `wgpu` cargo feature, which this build lacks (rebuild with `--features wgpu`); this build accepts {}",
@@ -145,7 +150,11 @@ impl PeakReserved {
             }
             peak
         });
-        Some(Self { device: device.clone(), stop, sampler })
+        Some(Self {
+            device: device.clone(),
+            stop,
+            sampler,
+        })
     }
 
     /// Stops sampling; the peak in bytes.
@@ -162,7 +171,12 @@ impl PeakReserved {
 /// passes' own; the pool is sampled every 5 ms over the untimed passes and read after each
 /// timed one, so that sampling, which goes through the device's stream, stays out of the
 /// timings. The first error of a pass ends the run.
-pub fn time_passes<E>(device: &Device, warmup: usize, repeats: usize, mut pass: impl FnMut() -> Result<f64, E>) -> Result<(f64, Option<u64>), E> {
+pub fn time_passes<E>(
+    device: &Device,
+    warmup: usize,
+    repeats: usize,
+    mut pass: impl FnMut() -> Result<f64, E>,
+) -> Result<(f64, Option<u64>), E> {
     assert!(repeats > 0, "at least one timed pass");
     device.memory_cleanup();
     let sampler = PeakReserved::start(device, std::time::Duration::from_millis(5));
@@ -233,7 +247,16 @@ mod tests {
 
     #[test]
     fn unknown_names_list_what_this_build_accepts() {
-        for bad in ["gpu", "cuda", "CPU", "wgpu:", "wgpu:x", "wgpu:-1", "wgpu:integrated:", "flex"] {
+        for bad in [
+            "gpu",
+            "cuda",
+            "CPU",
+            "wgpu:",
+            "wgpu:x",
+            "wgpu:-1",
+            "wgpu:integrated:",
+            "flex",
+        ] {
             let e = parse_device_name(bad).unwrap_err();
             assert!(e.contains(&format!("`{bad}`")), "{bad}: {e}");
             assert!(e.contains("`cpu`"), "{bad}: {e}");
@@ -243,6 +266,8 @@ mod tests {
     }
 
     #[test]
+    // `cfg!` asserts: what the build accepts depends on its features.
+    #[allow(clippy::assertions_on_constants)]
     fn wgpu_names_parse() {
         for (name, adapter) in [
             ("wgpu", WgpuAdapter::Default),
@@ -254,12 +279,19 @@ mod tests {
             assert_eq!(parse_any(name), Some(DeviceName::Wgpu(adapter)), "{name}");
             match parse_device_name(name) {
                 Ok(d) => {
-                    assert!(cfg!(feature = "wgpu"), "{name} accepted without the feature");
+                    assert!(
+                        cfg!(feature = "wgpu"),
+                        "{name} accepted without the feature"
+                    );
                     assert_eq!(d, DeviceName::Wgpu(adapter));
                 }
                 Err(e) => {
                     assert!(!cfg!(feature = "wgpu"), "{name}: {e}");
-                    assert!(e.contains("needs the `wgpu` cargo feature") && e.contains("--features wgpu"), "{e}");
+                    assert!(
+                        e.contains("needs the `wgpu` cargo feature")
+                            && e.contains("--features wgpu"),
+                        "{e}"
+                    );
                 }
             }
         }
@@ -270,14 +302,19 @@ mod tests {
     fn without_the_feature_only_cpu_is_built() {
         assert_eq!(built_backends(), vec!["cpu"]);
         let e = device_from_name("wgpu").unwrap_err();
-        assert!(e.contains("`wgpu` cargo feature") && e.contains("this build accepts `cpu`"), "{e}");
+        assert!(
+            e.contains("`wgpu` cargo feature") && e.contains("this build accepts `cpu`"),
+            "{e}"
+        );
     }
 
     #[test]
     fn the_cpu_backend_reports_no_device_pool() {
         // Its tensors are process heap: benchmarks read the resident set there instead.
         assert_eq!(reserved_bytes(&Device::flex()), None);
-        assert!(PeakReserved::start(&Device::flex(), std::time::Duration::from_millis(1)).is_none());
+        assert!(
+            PeakReserved::start(&Device::flex(), std::time::Duration::from_millis(1)).is_none()
+        );
     }
 
     /// A GPU pool reports what a pass allocates (on lavapipe without a GPU; fails, rather than
@@ -286,15 +323,20 @@ mod tests {
     #[test]
     fn a_wgpu_pool_reports_its_peak() {
         use burn::tensor::{Tensor, TensorData};
-        let device = device_from_name("wgpu").expect("a wgpu adapter (lavapipe: apt-get install mesa-vulkan-drivers libvulkan1)");
+        let device = device_from_name("wgpu")
+            .expect("a wgpu adapter (lavapipe: apt-get install mesa-vulkan-drivers libvulkan1)");
         device.memory_cleanup();
-        let peak = PeakReserved::start(&device, std::time::Duration::from_millis(1)).expect("wgpu reports its pool");
+        let peak = PeakReserved::start(&device, std::time::Duration::from_millis(1))
+            .expect("wgpu reports its pool");
         let n = 4 << 20; // 16 MiB of f32
         let x = Tensor::<1>::from_data(TensorData::new(vec![1.0f32; n], [n]), &device);
         let y = (x.clone() * 2.0 + x).sum();
         assert_eq!(y.into_data().to_vec::<f32>().unwrap()[0], 3.0 * n as f32);
         let bytes = peak.finish();
-        assert!(bytes >= 16 << 20, "peak reserved {bytes} B for a 16 MiB tensor");
+        assert!(
+            bytes >= 16 << 20,
+            "peak reserved {bytes} B for a 16 MiB tensor"
+        );
     }
 
     #[cfg(feature = "wgpu")]

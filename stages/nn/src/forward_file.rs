@@ -67,7 +67,10 @@ pub fn forward_file_on(
         .ok()
         .filter(|s: &[usize; 5]| {
             let p = config.patch_size;
-            s[2] == 3 && s.iter().all(|&d| d > 0) && s[3] % p == 0 && s[4] % p == 0
+            s[2] == 3
+                && s.iter().all(|&d| d > 0)
+                && s[3].is_multiple_of(p)
+                && s[4].is_multiple_of(p)
         })
         .ok_or_else(|| ForwardFileError::BadInput {
             path: input.as_ref().display().to_string(),

@@ -24,7 +24,14 @@ pub struct HostOutput {
 #[derive(Debug, thiserror::Error)]
 pub enum HostError {
     #[error("images hold {got} values, [B={b}, N={n}, 3, H={h}, W={w}] needs {need}")]
-    Shape { got: usize, need: usize, b: usize, n: usize, h: usize, w: usize },
+    Shape {
+        got: usize,
+        need: usize,
+        b: usize,
+        n: usize,
+        h: usize,
+        w: usize,
+    },
     #[error("image size {h}x{w} is not a positive multiple of the patch size {patch}")]
     NotPatchMultiple { h: usize, w: usize, patch: usize },
 }
@@ -40,22 +47,47 @@ impl Pi3 {
     /// on ([`Pi3::device`]: `flex` for a model loaded with [`load_pi3_cpu`](crate::load_pi3_cpu),
     /// a wgpu adapter for one loaded on [`device_from_name`](crate::device::device_from_name)`("wgpu")`);
     /// the outputs come back to host memory.
-    pub fn forward_host(&self, imgs: Vec<f32>, b: usize, n: usize, h: usize, w: usize) -> Result<HostOutput, HostError> {
+    pub fn forward_host(
+        &self,
+        imgs: Vec<f32>,
+        b: usize,
+        n: usize,
+        h: usize,
+        w: usize,
+    ) -> Result<HostOutput, HostError> {
         self.forward_host_on(imgs, b, n, h, w, &self.device())
     }
 
     /// [`Pi3::forward_host`] with the input put on `device`, which must be the model's device
     /// (or its autodiff wrapper): burn does not move tensors between backends on its own.
-    pub fn forward_host_on(&self, imgs: Vec<f32>, b: usize, n: usize, h: usize, w: usize, device: &Device) -> Result<HostOutput, HostError> {
+    pub fn forward_host_on(
+        &self,
+        imgs: Vec<f32>,
+        b: usize,
+        n: usize,
+        h: usize,
+        w: usize,
+        device: &Device,
+    ) -> Result<HostOutput, HostError> {
         let need = b * n * 3 * h * w;
         if imgs.len() != need || need == 0 {
-            return Err(HostError::Shape { got: imgs.len(), need, b, n, h, w });
+            return Err(HostError::Shape {
+                got: imgs.len(),
+                need,
+                b,
+                n,
+                h,
+                w,
+            });
         }
         let p = self.config.patch_size;
-        if h % p != 0 || w % p != 0 {
+        if !h.is_multiple_of(p) || !w.is_multiple_of(p) {
             return Err(HostError::NotPatchMultiple { h, w, patch: p });
         }
-        let x = Tensor::<5>::from_data(TensorData::new(imgs, [b, n, 3, h, w]), (device, self.dtype()));
+        let x = Tensor::<5>::from_data(
+            TensorData::new(imgs, [b, n, 3, h, w]),
+            (device, self.dtype()),
+        );
         let out = self.forward(x);
         let v = |t: TensorData| t.try_to_vec_as::<f32>().expect("float outputs");
         Ok(HostOutput {

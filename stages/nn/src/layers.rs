@@ -64,7 +64,11 @@ impl Mlp {
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
         let h = self.fc1.forward(x);
         // burn flex's GELU is scalar and single-threaded (crate::cpu::gelu).
-        let h = if crate::cpu::applies(&h) { crate::cpu::gelu::gelu(h) } else { gelu(h) };
+        let h = if crate::cpu::applies(&h) {
+            crate::cpu::gelu::gelu(h)
+        } else {
+            gelu(h)
+        };
         self.fc2.forward(h)
     }
 }

@@ -27,7 +27,8 @@ pub mod probe;
 pub mod rope;
 pub mod rotation;
 pub mod safetensors;
-#[cfg(feature = "autodiff")] pub mod train;
+#[cfg(feature = "autodiff")]
+pub mod train;
 pub mod weights;
 
 mod forward_file;

@@ -52,7 +52,10 @@ mod tests {
         }
         std::hint::black_box(&v);
         let during = resident_mib(Resident::Peak);
-        assert!(during >= before + 60.0, "peak {during} MiB after touching 64 MiB (from {before})");
+        assert!(
+            during >= before + 60.0,
+            "peak {during} MiB after touching 64 MiB (from {before})"
+        );
         assert!(resident_mib(Resident::Now) <= during + 1.0);
         drop(v);
         reset_peak();

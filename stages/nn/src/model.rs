@@ -9,10 +9,10 @@ use crate::config::Pi3Config;
 use crate::decoder::{AlternatingDecoder, HeadDecoder};
 use crate::encoder::VitEncoder;
 use crate::heads::{CameraHead, PixelShuffleHead};
+use crate::layers::linear;
 use crate::probe::Probe;
 use crate::rope::{grid_positions, RopeTables};
 use crate::rotation::nearest_rotation_tensor;
-use crate::layers::linear;
 use crate::weights::ParamBuilder;
 use burn::nn::Linear;
 
@@ -64,8 +64,15 @@ impl Pi3 {
         let image_std = b.buffer("image_std", &[1, 3, 1, 1], &norm.std.map(f64::from));
         Self {
             encoder: VitEncoder::new(b, "encoder", &c.encoder, p),
-            encoder_proj: (c.encoder.blocks.embed_dim != c.decoder.blocks.embed_dim)
-                .then(|| linear(b, "encoder_proj", c.encoder.blocks.embed_dim, c.decoder.blocks.embed_dim, true)),
+            encoder_proj: (c.encoder.blocks.embed_dim != c.decoder.blocks.embed_dim).then(|| {
+                linear(
+                    b,
+                    "encoder_proj",
+                    c.encoder.blocks.embed_dim,
+                    c.decoder.blocks.embed_dim,
+                    true,
+                )
+            }),
             decoder: AlternatingDecoder::new(b, &c.decoder),
             point_decoder: HeadDecoder::new(
                 b,

@@ -38,7 +38,8 @@ impl Probe {
     pub fn put<const D: usize>(&mut self, name: &str, t: &Tensor<D>) {
         if self.enabled {
             let d = t.to_data();
-            let owned = TensorData::from_bytes_vec(d.as_bytes().to_vec(), d.shape().clone(), d.dtype());
+            let owned =
+                TensorData::from_bytes_vec(d.as_bytes().to_vec(), d.shape().clone(), d.dtype());
             self.tensors.insert(name.to_string(), owned);
         }
     }

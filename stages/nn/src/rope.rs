@@ -45,7 +45,7 @@ impl RopeTables {
         dtype: DType,
     ) -> Self {
         assert!(
-            head_dim % 4 == 0,
+            head_dim.is_multiple_of(4),
             "RoPE2D needs head_dim divisible by 4, got {head_dim}"
         );
         let d_half = head_dim / 2;

@@ -39,7 +39,11 @@ pub fn nearest_rotation(m: [f64; 9]) -> [f64; 9] {
 fn signed_svd(m: &Matrix3<f64>) -> (Matrix3<f64>, [f64; 3], Matrix3<f64>) {
     let svd = m.svd(true, true);
     let (mut u, vt) = (svd.u.expect("U"), svd.v_t.expect("Vt"));
-    let mut s = [svd.singular_values[0], svd.singular_values[1], svd.singular_values[2]];
+    let mut s = [
+        svd.singular_values[0],
+        svd.singular_values[1],
+        svd.singular_values[2],
+    ];
     if (u * vt).determinant() < 0.0 {
         let k = svd.singular_values.imin();
         u.column_mut(k).neg_mut();
@@ -63,8 +67,16 @@ pub fn nearest_rotation_tensor(rot9: Tensor<2>) -> Tensor<3> {
     let m = rot9.reshape([b, 3, 3]);
     let norms = (m.clone() * m.clone()).sum_dim(2).sqrt().clamp_min(1e-12);
     let mn = m / norms;
-    let host: Vec<f64> = mn.to_data().try_to_vec_as::<f64>().expect("rotation values");
-    let (mut uu, mut vv, mut rr, mut inv) = (Vec::with_capacity(9 * b), Vec::with_capacity(9 * b), Vec::with_capacity(9 * b), Vec::with_capacity(9 * b));
+    let host: Vec<f64> = mn
+        .to_data()
+        .try_to_vec_as::<f64>()
+        .expect("rotation values");
+    let (mut uu, mut vv, mut rr, mut inv) = (
+        Vec::with_capacity(9 * b),
+        Vec::with_capacity(9 * b),
+        Vec::with_capacity(9 * b),
+        Vec::with_capacity(9 * b),
+    );
     for c in host.chunks_exact(9) {
         let (u, s, v) = signed_svd(&Matrix3::from_row_slice(c));
         let r = u * v.transpose();
@@ -76,7 +88,15 @@ pub fn nearest_rotation_tensor(rot9: Tensor<2>) -> Tensor<3> {
                 // s'_i + s'_j > 0 except for degenerate inputs; clamp so a near-singular raw
                 // matrix gives a large but finite gradient.
                 let d = s[i] + s[j];
-                inv.push(if i == j { 0.0 } else { 1.0 / if d.abs() < 1e-6 { 1e-6f64.copysign(d) } else { d } });
+                inv.push(if i == j {
+                    0.0
+                } else {
+                    1.0 / if d.abs() < 1e-6 {
+                        1e-6f64.copysign(d)
+                    } else {
+                        d
+                    }
+                });
             }
         }
     }
@@ -84,7 +104,9 @@ pub fn nearest_rotation_tensor(rot9: Tensor<2>) -> Tensor<3> {
     let (u, v, r, inv) = (t(uu), t(vv), t(rr), t(inv));
     let f = u.clone().swap_dims(1, 2).matmul(mn).matmul(v.clone());
     let omega = (f.clone() - f.swap_dims(1, 2)) * inv;
-    let d = u.matmul(omega.clone() - omega.detach()).matmul(v.swap_dims(1, 2));
+    let d = u
+        .matmul(omega.clone() - omega.detach())
+        .matmul(v.swap_dims(1, 2));
     r + d
 }
 
@@ -125,7 +147,10 @@ mod tests {
                     u * v.transpose()
                 };
                 let numeric = (rot(p) - rot(q)) / (2.0 * h);
-                assert!((analytic - numeric).norm() < 1e-6, "entry {k}: {analytic} vs {numeric}");
+                assert!(
+                    (analytic - numeric).norm() < 1e-6,
+                    "entry {k}: {analytic} vs {numeric}"
+                );
             }
         }
     }
@@ -146,9 +171,18 @@ mod tests {
     #[test]
     fn tensor_rotation_equals_host_rotation() {
         let dev = burn::tensor::Device::flex();
-        let m = [1.0, 0.2, 0.0, -0.3, 1.0, 0.1, 0.0, 0.4, -1.0, 0.9, -0.1, 0.3, 0.2, 1.1, -0.2, 0.1, 0.3, 0.8];
-        let t = Tensor::<2>::from_data(TensorData::new(m.to_vec(), [2, 9]), (&dev, burn::tensor::DType::F64));
-        let r: Vec<f64> = nearest_rotation_tensor(t).to_data().try_to_vec_as::<f64>().unwrap();
+        let m = [
+            1.0, 0.2, 0.0, -0.3, 1.0, 0.1, 0.0, 0.4, -1.0, 0.9, -0.1, 0.3, 0.2, 1.1, -0.2, 0.1,
+            0.3, 0.8,
+        ];
+        let t = Tensor::<2>::from_data(
+            TensorData::new(m.to_vec(), [2, 9]),
+            (&dev, burn::tensor::DType::F64),
+        );
+        let r: Vec<f64> = nearest_rotation_tensor(t)
+            .to_data()
+            .try_to_vec_as::<f64>()
+            .unwrap();
         for b in 0..2 {
             let h = nearest_rotation(m[9 * b..9 * b + 9].try_into().unwrap());
             for i in 0..9 {

@@ -207,7 +207,10 @@ impl SafeTensors {
         for (name, info) in obj {
             if name == "__metadata__" {
                 for (k, v) in info.as_object().into_iter().flatten() {
-                    metadata.insert(k.clone(), v.as_str().map_or_else(|| v.to_string(), str::to_owned));
+                    metadata.insert(
+                        k.clone(),
+                        v.as_str().map_or_else(|| v.to_string(), str::to_owned),
+                    );
                 }
                 continue;
             }
@@ -265,7 +268,11 @@ impl SafeTensors {
                 },
             );
         }
-        Ok(Self { path, tensors, metadata })
+        Ok(Self {
+            path,
+            tensors,
+            metadata,
+        })
     }
 
     /// Look up one tensor by name.
@@ -321,7 +328,7 @@ pub fn write_safetensors(
     }
     let mut head = serde_json::to_vec(&serde_json::Value::Object(header)).expect("json");
     // Pad the header with spaces so the data section is 8-byte aligned (as the reference writer does).
-    while (8 + head.len()) % 8 != 0 {
+    while !(8 + head.len()).is_multiple_of(8) {
         head.push(b' ');
     }
     let mut out = Vec::with_capacity(8 + head.len() + body.len());

@@ -23,10 +23,18 @@ pub struct Problem {
 
 impl Problem {
     pub fn at(path: &Path, line: u64, reason: impl Into<String>) -> Problem {
-        Problem { path: path.display().to_string(), line: Some(line), reason: reason.into() }
+        Problem {
+            path: path.display().to_string(),
+            line: Some(line),
+            reason: reason.into(),
+        }
     }
     pub fn file(path: &Path, reason: impl Into<String>) -> Problem {
-        Problem { path: path.display().to_string(), line: None, reason: reason.into() }
+        Problem {
+            path: path.display().to_string(),
+            line: None,
+            reason: reason.into(),
+        }
     }
 }
 
@@ -90,9 +98,12 @@ impl Adapted {
     /// string order, as `manifest::scenes` and `ingest` sort) so output does not depend on
     /// the file system's listing order.
     pub fn sort(&mut self) {
-        self.rows.sort_by(|a, b| (&a.dataset, &a.scene, a.frame).cmp(&(&b.dataset, &b.scene, b.frame)));
-        self.clouds.sort_by(|a, b| (&a.dataset, &a.scene).cmp(&(&b.dataset, &b.scene)));
-        self.masks.sort_by(|a, b| (&a.dataset, &a.scene, a.frame).cmp(&(&b.dataset, &b.scene, b.frame)));
+        self.rows
+            .sort_by(|a, b| (&a.dataset, &a.scene, a.frame).cmp(&(&b.dataset, &b.scene, b.frame)));
+        self.clouds
+            .sort_by(|a, b| (&a.dataset, &a.scene).cmp(&(&b.dataset, &b.scene)));
+        self.masks
+            .sort_by(|a, b| (&a.dataset, &a.scene, a.frame).cmp(&(&b.dataset, &b.scene, b.frame)));
         self.problems.sort();
         self.problems.dedup();
     }
@@ -123,7 +134,10 @@ pub fn entries(dir: &Path, problems: &mut Vec<Problem>) -> Vec<Entry> {
         let e = match e {
             Ok(e) => e,
             Err(err) => {
-                problems.push(Problem::file(dir, format!("cannot list the folder ({err})")));
+                problems.push(Problem::file(
+                    dir,
+                    format!("cannot list the folder ({err})"),
+                ));
                 continue;
             }
         };
@@ -135,7 +149,9 @@ pub fn entries(dir: &Path, problems: &mut Vec<Problem>) -> Vec<Entry> {
         if name.starts_with('.') {
             continue;
         }
-        let is_dir = std::fs::metadata(&path).map(|m| m.is_dir()).unwrap_or(false);
+        let is_dir = std::fs::metadata(&path)
+            .map(|m| m.is_dir())
+            .unwrap_or(false);
         out.push(Entry { name, path, is_dir });
     }
     out.sort_by(|a, b| a.name.cmp(&b.name));
@@ -153,7 +169,11 @@ pub fn read_text(path: &Path) -> Result<String, Problem> {
     })?;
     String::from_utf8(bytes).map_err(|e| {
         // Report the line of the first bad byte, like every other problem inside a file.
-        let line = e.as_bytes()[..e.utf8_error().valid_up_to()].iter().filter(|&&b| b == b'\n').count() as u64 + 1;
+        let line = e.as_bytes()[..e.utf8_error().valid_up_to()]
+            .iter()
+            .filter(|&&b| b == b'\n')
+            .count() as u64
+            + 1;
         Problem::at(path, line, "not UTF-8 text")
     })
 }
@@ -208,7 +228,8 @@ pub fn orthonormal_error(r: &Mat3) -> f64 {
 }
 
 pub fn det3(r: &Mat3) -> f64 {
-    r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1]) - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+    r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+        - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
         + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0])
 }
 
@@ -217,23 +238,36 @@ pub fn det3(r: &Mat3) -> f64 {
 pub fn rotation_problem(r: &Mat3, tol: f64) -> Option<String> {
     let e = orthonormal_error(r);
     if e.is_nan() || e > tol {
-        return Some(format!("the rotation is not orthonormal (max |R Rᵀ - I| = {e:.2e}, tolerance {tol:.0e})"));
+        return Some(format!(
+            "the rotation is not orthonormal (max |R Rᵀ - I| = {e:.2e}, tolerance {tol:.0e})"
+        ));
     }
     let d = det3(r);
     if d < 0.0 {
-        return Some(format!("the rotation has determinant {d:.4} (a reflection, not a rotation)"));
+        return Some(format!(
+            "the rotation has determinant {d:.4} (a reflection, not a rotation)"
+        ));
     }
     None
 }
 
 /// Why the bottom row of a 4x4 rigid transform is not `0 0 0 1`, if it is not.
 pub fn bottom_row_problem(row: &[f64]) -> Option<String> {
-    let ok = row.len() == 4 && row[..3].iter().all(|v| v.abs() <= 1e-6) && (row[3] - 1.0).abs() <= 1e-6;
-    (!ok).then(|| format!("the last row must be `0 0 0 1` for a rigid transform, found `{}`", join(row)))
+    let ok =
+        row.len() == 4 && row[..3].iter().all(|v| v.abs() <= 1e-6) && (row[3] - 1.0).abs() <= 1e-6;
+    (!ok).then(|| {
+        format!(
+            "the last row must be `0 0 0 1` for a rigid transform, found `{}`",
+            join(row)
+        )
+    })
 }
 
 fn join(v: &[f64]) -> String {
-    v.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(" ")
+    v.iter()
+        .map(|x| x.to_string())
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 /// `[R | t]` as the manifest's row-major 3x4.
@@ -292,7 +326,11 @@ pub fn principal_point_problem(k: &Intrinsics, w: u32, h: u32) -> Option<String>
         return None;
     }
     let hint = if k.cx > 0.0 && k.cy > 0.0 {
-        format!("; they look like intrinsics for a {:.0}x{:.0} image", 2.0 * k.cx, 2.0 * k.cy)
+        format!(
+            "; they look like intrinsics for a {:.0}x{:.0} image",
+            2.0 * k.cx,
+            2.0 * k.cy
+        )
     } else {
         String::new()
     };
@@ -321,11 +359,18 @@ pub fn check_files(rows: &mut [ManifestRow], problems: &mut Vec<Problem>) {
                     return out;
                 }
             }
-            if let Some(d) = r.depth.as_deref().filter(|d| d.to_ascii_lowercase().ends_with(".png")) {
+            if let Some(d) = r
+                .depth
+                .as_deref()
+                .filter(|d| d.to_ascii_lowercase().ends_with(".png"))
+            {
                 match crate::imageio::image_size(d) {
                     Ok((w, h)) if (w, h) != (r.width, r.height) => out.push(Problem::file(
                         Path::new(d),
-                        format!("depth map is {w}x{h} but its image is {}x{}", r.width, r.height),
+                        format!(
+                            "depth map is {w}x{h} but its image is {}x{}",
+                            r.width, r.height
+                        ),
                     )),
                     Ok(_) => {}
                     Err(e) => out.push(Problem::file(Path::new(d), e)),
@@ -351,9 +396,17 @@ pub fn check_files(rows: &mut [ManifestRow], problems: &mut Vec<Problem>) {
 pub fn listing_fingerprint(base: &Path, under: &[String]) -> serde_json::Value {
     let mut files: BTreeMap<String, u64> = BTreeMap::new();
     let mut errors: Vec<String> = Vec::new();
-    fn walk(dir: &Path, rel: &str, depth: usize, files: &mut BTreeMap<String, u64>, errors: &mut Vec<String>) {
+    fn walk(
+        dir: &Path,
+        rel: &str,
+        depth: usize,
+        files: &mut BTreeMap<String, u64>,
+        errors: &mut Vec<String>,
+    ) {
         if depth > 16 {
-            errors.push(format!("`{rel}`: folders nested deeper than 16 (a symlink cycle?)"));
+            errors.push(format!(
+                "`{rel}`: folders nested deeper than 16 (a symlink cycle?)"
+            ));
             return;
         }
         let rd = match std::fs::read_dir(dir) {
@@ -368,7 +421,11 @@ pub fn listing_fingerprint(base: &Path, under: &[String]) -> serde_json::Value {
             if name.starts_with('.') {
                 continue;
             }
-            let r = if rel.is_empty() { name } else { format!("{rel}/{name}") };
+            let r = if rel.is_empty() {
+                name
+            } else {
+                format!("{rel}/{name}")
+            };
             match std::fs::metadata(e.path()) {
                 Ok(m) if m.is_dir() => walk(&e.path(), &r, depth + 1, files, errors),
                 Ok(m) => {
@@ -435,7 +492,8 @@ pub mod testutil {
             e.set_color(png::ColorType::Rgb);
             e.set_depth(png::BitDepth::Eight);
             let mut wr = e.write_header().unwrap();
-            wr.write_image_data(&vec![128u8; (w * h * 3) as usize]).unwrap();
+            wr.write_image_data(&vec![128u8; (w * h * 3) as usize])
+                .unwrap();
         }
         write(path, &out);
     }
@@ -470,15 +528,23 @@ mod tests {
         let r = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]];
         let t = [1.0, 2.0, 3.0];
         let inv = invert_rigid(&r, &t);
-        let ri = [[inv[0], inv[1], inv[2]], [inv[4], inv[5], inv[6]], [inv[8], inv[9], inv[10]]];
+        let ri = [
+            [inv[0], inv[1], inv[2]],
+            [inv[4], inv[5], inv[6]],
+            [inv[8], inv[9], inv[10]],
+        ];
         let ti = [inv[3], inv[7], inv[11]];
         let back = invert_rigid(&ri, &ti);
         assert_eq!(back, pose(&r, &t));
         assert_eq!(rotation_problem(&r, 1e-12), None);
         let mirror = [[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-        assert!(rotation_problem(&mirror, 1e-4).unwrap().contains("reflection"));
+        assert!(rotation_problem(&mirror, 1e-4)
+            .unwrap()
+            .contains("reflection"));
         let scaled = [[1.001, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-        assert!(rotation_problem(&scaled, 1e-4).unwrap().contains("not orthonormal"));
+        assert!(rotation_problem(&scaled, 1e-4)
+            .unwrap()
+            .contains("not orthonormal"));
         assert!(rotation_problem(&[[f64::NAN; 3]; 3], 1e-4).is_some());
     }
 
@@ -488,15 +554,31 @@ mod tests {
         assert!(numbers("1 x").unwrap_err().contains("`x` is not a number"));
         assert!(numbers("inf").unwrap_err().contains("not finite"));
         assert_eq!(content_lines("a\r\n\n b \n"), vec![(1, "a"), (3, "b")]);
-        assert_eq!(format!("{}", Problem::at(Path::new("/x/p.txt"), 3, "bad")), "/x/p.txt:3: bad");
-        assert_eq!(format!("{}", Problem::file(Path::new("/x/p.png"), "missing")), "/x/p.png: missing");
+        assert_eq!(
+            format!("{}", Problem::at(Path::new("/x/p.txt"), 3, "bad")),
+            "/x/p.txt:3: bad"
+        );
+        assert_eq!(
+            format!("{}", Problem::file(Path::new("/x/p.png"), "missing")),
+            "/x/p.png: missing"
+        );
     }
 
     #[test]
     fn principal_point_check() {
-        let k = Intrinsics { fx: 2892.0, fy: 2883.0, cx: 823.2, cy: 619.1 };
+        let k = Intrinsics {
+            fx: 2892.0,
+            fy: 2883.0,
+            cx: 823.2,
+            cy: 619.1,
+        };
         assert_eq!(principal_point_problem(&k, 1600, 1200), None);
-        let small = Intrinsics { fx: 361.5, fy: 360.4, cx: 82.9, cy: 66.0 };
+        let small = Intrinsics {
+            fx: 361.5,
+            fy: 360.4,
+            cx: 82.9,
+            cy: 66.0,
+        };
         let m = principal_point_problem(&small, 640, 512).unwrap();
         assert!(m.contains("166x132"), "{m}");
     }
@@ -511,13 +593,25 @@ mod tests {
         testutil::write(&base.join("a/x.txt"), b"34");
         assert_eq!(listing_fingerprint(base, &[]), f0, "same names and sizes");
         testutil::write(&base.join("a/.DS_Store"), b"junk");
-        assert_eq!(listing_fingerprint(base, &[]), f0, "hidden files do not count");
+        assert_eq!(
+            listing_fingerprint(base, &[]),
+            f0,
+            "hidden files do not count"
+        );
         let only_a = listing_fingerprint(base, &["a".into()]);
         testutil::write(&base.join("b/z.txt"), b"1");
         assert_ne!(listing_fingerprint(base, &[]), f0, "a new file");
-        assert_eq!(listing_fingerprint(base, &["a".into()]), only_a, "outside the scenes asked for");
+        assert_eq!(
+            listing_fingerprint(base, &["a".into()]),
+            only_a,
+            "outside the scenes asked for"
+        );
         testutil::write(&base.join("a/x.txt"), b"345");
-        assert_ne!(listing_fingerprint(base, &["a".into()]), only_a, "another size");
+        assert_ne!(
+            listing_fingerprint(base, &["a".into()]),
+            only_a,
+            "another size"
+        );
         assert_eq!(listing_fingerprint(base, &[])["files"], 3);
     }
 }

@@ -31,13 +31,20 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use super::common::{self, content_lines, entries, last_line, numbers, read_text, Adapted, Entry, Mat3, Problem};
+use super::common::{
+    self, content_lines, entries, last_line, numbers, read_text, Adapted, Entry, Mat3, Problem,
+};
 use crate::manifest::{Intrinsics, ManifestRow, PoseC2W};
 
 pub const DATASET: &str = "7scenes";
 
 /// The published 7-Scenes intrinsics (pixels, 640x480).
-pub const INTRINSICS: Intrinsics = Intrinsics { fx: 585.0, fy: 585.0, cx: 320.0, cy: 240.0 };
+pub const INTRINSICS: Intrinsics = Intrinsics {
+    fx: 585.0,
+    fy: 585.0,
+    cx: 320.0,
+    cy: 240.0,
+};
 
 /// Every 7-Scenes image is 640x480; used as the size when files are not checked.
 pub const SIZE: (u32, u32) = (640, 480);
@@ -62,14 +69,20 @@ pub struct Options {
 
 impl Default for Options {
     fn default() -> Self {
-        Options { scenes: Vec::new(), split: None, intrinsics: INTRINSICS }
+        Options {
+            scenes: Vec::new(),
+            split: None,
+            intrinsics: INTRINSICS,
+        }
     }
 }
 
 /// `seq-01` -> 1.
 fn seq_number(name: &str) -> Option<u32> {
     let d = name.strip_prefix("seq-")?;
-    (!d.is_empty() && d.bytes().all(|b| b.is_ascii_digit())).then(|| d.parse().ok()).flatten()
+    (!d.is_empty() && d.bytes().all(|b| b.is_ascii_digit()))
+        .then(|| d.parse().ok())
+        .flatten()
 }
 
 #[derive(Clone, Copy, PartialEq, Eq)]
@@ -109,14 +122,22 @@ pub fn adapt(root: &Path, opts: &Options) -> Adapted {
             continue;
         }
         let inner = entries(&scene.path, &mut out.problems);
-        let seqs: Vec<&Entry> = inner.iter().filter(|e| e.is_dir && seq_number(&e.name).is_some()).collect();
+        let seqs: Vec<&Entry> = inner
+            .iter()
+            .filter(|e| e.is_dir && seq_number(&e.name).is_some())
+            .collect();
         if seqs.is_empty() {
             // The raw download ships every sequence as `seq-XX.zip` next to the split files.
-            let zips = inner.iter().filter(|e| !e.is_dir && e.name.starts_with("seq-") && e.name.ends_with(".zip")).count();
+            let zips = inner
+                .iter()
+                .filter(|e| !e.is_dir && e.name.starts_with("seq-") && e.name.ends_with(".zip"))
+                .count();
             if zips > 0 {
                 out.problems.push(Problem::file(
                     &scene.path,
-                    format!("holds {zips} seq-XX.zip files but no seq-XX folder: unzip them in place"),
+                    format!(
+                        "holds {zips} seq-XX.zip files but no seq-XX folder: unzip them in place"
+                    ),
                 ));
             }
             // Other folders without sequences are not scenes (unless asked for: reported below).
@@ -128,7 +149,9 @@ pub fn adapt(root: &Path, opts: &Options) -> Adapted {
         };
         for seq in seqs {
             let full = format!("{}/{}", scene.name, seq.name);
-            let hit: Vec<usize> = (0..opts.scenes.len()).filter(|&i| opts.scenes[i] == scene.name || opts.scenes[i] == full).collect();
+            let hit: Vec<usize> = (0..opts.scenes.len())
+                .filter(|&i| opts.scenes[i] == scene.name || opts.scenes[i] == full)
+                .collect();
             if !opts.scenes.is_empty() && hit.is_empty() {
                 continue;
             }
@@ -153,7 +176,10 @@ pub fn adapt(root: &Path, opts: &Options) -> Adapted {
     }
     for (s, hit) in opts.scenes.iter().zip(asked) {
         if !hit {
-            out.problems.push(Problem::file(root, format!("scene `{s}` (param `scenes`) is not there, or holds no seq-XX folder")));
+            out.problems.push(Problem::file(
+                root,
+                format!("scene `{s}` (param `scenes`) is not there, or holds no seq-XX folder"),
+            ));
         }
     }
     out.sort();
@@ -165,7 +191,12 @@ pub fn adapt(root: &Path, opts: &Options) -> Adapted {
 fn read_splits(inner: &[Entry], problems: &mut Vec<Problem>) -> BTreeMap<u32, &'static str> {
     let mut map: BTreeMap<u32, (&'static str, PathBuf, u64)> = BTreeMap::new();
     for (file, split) in [("trainsplit.txt", "train"), ("testsplit.txt", "test")] {
-        let Some(e) = inner.iter().find(|e| !e.is_dir && e.name.to_ascii_lowercase() == file) else { continue };
+        let Some(e) = inner
+            .iter()
+            .find(|e| !e.is_dir && e.name.to_ascii_lowercase() == file)
+        else {
+            continue;
+        };
         let text = match read_text(&e.path) {
             Ok(t) => t,
             Err(p) => {
@@ -180,14 +211,21 @@ fn read_splits(inner: &[Entry], problems: &mut Vec<Problem>) -> BTreeMap<u32, &'
                 .filter(|d| !d.is_empty() && d.bytes().all(|b| b.is_ascii_digit()))
                 .and_then(|d| d.parse::<u32>().ok());
             let Some(n) = n else {
-                problems.push(Problem::at(&e.path, line, format!("expected `sequenceN` (N = the seq-XX number), found `{l}`")));
+                problems.push(Problem::at(
+                    &e.path,
+                    line,
+                    format!("expected `sequenceN` (N = the seq-XX number), found `{l}`"),
+                ));
                 continue;
             };
             match map.get(&n) {
                 Some((other, p, l0)) if *other != split => problems.push(Problem::at(
                     &e.path,
                     line,
-                    format!("sequence {n} is also listed as `{other}` at {}:{l0}", p.display()),
+                    format!(
+                        "sequence {n} is also listed as `{other}` at {}:{l0}",
+                        p.display()
+                    ),
                 )),
                 Some(_) => {} // listed twice in one file: harmless
                 None => {
@@ -211,16 +249,25 @@ fn adapt_sequence(scene: &str, dir: &Path, split: &str, k: &Intrinsics, out: &mu
     let files = entries(dir, &mut out.problems);
     let mut frames: BTreeMap<u32, Slots> = BTreeMap::new();
     for f in files.iter().filter(|e| !e.is_dir) {
-        let Some((digits, kind)) = frame_file(&f.name) else { continue };
+        let Some((digits, kind)) = frame_file(&f.name) else {
+            continue;
+        };
         let Ok(n) = digits.parse::<u32>() else {
-            out.problems.push(Problem::file(&f.path, "frame number does not fit 32 bits"));
+            out.problems
+                .push(Problem::file(&f.path, "frame number does not fit 32 bits"));
             continue;
         };
         let stem = format!("frame-{digits}");
-        let s = frames.entry(n).or_insert_with(|| Slots { stem: stem.clone(), ..Default::default() });
+        let s = frames.entry(n).or_insert_with(|| Slots {
+            stem: stem.clone(),
+            ..Default::default()
+        });
         if s.stem != stem {
             // `frame-12` next to `frame-000012`: two files would claim one frame.
-            out.problems.push(Problem::file(&f.path, format!("frame {n} is also named `{}`", s.stem)));
+            out.problems.push(Problem::file(
+                &f.path,
+                format!("frame {n} is also named `{}`", s.stem),
+            ));
             continue;
         }
         let slot = match kind {
@@ -230,20 +277,37 @@ fn adapt_sequence(scene: &str, dir: &Path, split: &str, k: &Intrinsics, out: &mu
         };
         if let Some(prev) = slot.as_ref() {
             // `frame-000012.color.png` beside `frame-000012.color.jpg`: which is the frame?
-            out.problems.push(Problem::file(&f.path, format!("frame {n} also has `{}`: keep one of the two", prev.file_name().map(|x| x.to_string_lossy().into_owned()).unwrap_or_default())));
+            out.problems.push(Problem::file(
+                &f.path,
+                format!(
+                    "frame {n} also has `{}`: keep one of the two",
+                    prev.file_name()
+                        .map(|x| x.to_string_lossy().into_owned())
+                        .unwrap_or_default()
+                ),
+            ));
             continue;
         }
         *slot = Some(f.path.clone());
     }
     if frames.is_empty() {
-        out.problems.push(Problem::file(dir, "holds no frame-NNNNNN.color.png (or .color.jpg) / .depth.png / .pose.txt files"));
+        out.problems.push(Problem::file(
+            dir,
+            "holds no frame-NNNNNN.color.png (or .color.jpg) / .depth.png / .pose.txt files",
+        ));
         return;
     }
     for (n, s) in frames {
-        let missing = |what: &str, ext: &str| Problem::file(&dir.join(format!("{}.{ext}", s.stem)), format!("missing {what}"));
+        let missing = |what: &str, ext: &str| {
+            Problem::file(
+                &dir.join(format!("{}.{ext}", s.stem)),
+                format!("missing {what}"),
+            )
+        };
         let mut ok = true;
         if s.color.is_none() {
-            out.problems.push(missing("image (.color.png or .color.jpg)", "color.png"));
+            out.problems
+                .push(missing("image (.color.png or .color.jpg)", "color.png"));
             ok = false;
         }
         if s.depth.is_none() {
@@ -263,7 +327,9 @@ fn adapt_sequence(scene: &str, dir: &Path, split: &str, k: &Intrinsics, out: &mu
                 }
             },
         };
-        let (Some(color), Some(depth), Some(pose), true) = (s.color, s.depth, pose, ok) else { continue };
+        let (Some(color), Some(depth), Some(pose), true) = (s.color, s.depth, pose, ok) else {
+            continue;
+        };
         out.rows.push(ManifestRow {
             image: color.display().to_string(),
             scene: scene.to_string(),
@@ -276,7 +342,11 @@ fn adapt_sequence(scene: &str, dir: &Path, split: &str, k: &Intrinsics, out: &mu
             depth: Some(depth.display().to_string()),
             pose: Some(pose),
             stride: 1,
-            source: s.pose.as_ref().map(|p| p.display().to_string()).unwrap_or_default(),
+            source: s
+                .pose
+                .as_ref()
+                .map(|p| p.display().to_string())
+                .unwrap_or_default(),
             line: 1,
         });
     }
@@ -295,12 +365,20 @@ pub fn parse_pose_text(path: &Path, text: &str) -> Result<PoseC2W, Vec<Problem>>
     let mut m: Vec<Vec<f64>> = Vec::with_capacity(4);
     for (i, &(line, l)) in lines.iter().enumerate() {
         if i == 4 {
-            problems.push(Problem::at(path, line, "more than 4 rows (a 4x4 camera-to-world matrix is expected)"));
+            problems.push(Problem::at(
+                path,
+                line,
+                "more than 4 rows (a 4x4 camera-to-world matrix is expected)",
+            ));
             break;
         }
         match numbers(l) {
             Ok(v) if v.len() == 4 => m.push(v),
-            Ok(v) => problems.push(Problem::at(path, line, format!("expected 4 numbers in row {}, found {}", i + 1, v.len()))),
+            Ok(v) => problems.push(Problem::at(
+                path,
+                line,
+                format!("expected 4 numbers in row {}, found {}", i + 1, v.len()),
+            )),
             Err(e) => problems.push(Problem::at(path, line, e)),
         }
     }
@@ -308,7 +386,10 @@ pub fn parse_pose_text(path: &Path, text: &str) -> Result<PoseC2W, Vec<Problem>>
         problems.push(Problem::at(
             path,
             last_line(text),
-            format!("expected 4 rows of 4 numbers (a 4x4 camera-to-world matrix), found {} rows", lines.len()),
+            format!(
+                "expected 4 rows of 4 numbers (a 4x4 camera-to-world matrix), found {} rows",
+                lines.len()
+            ),
         ));
     }
     if !problems.is_empty() {
@@ -317,7 +398,11 @@ pub fn parse_pose_text(path: &Path, text: &str) -> Result<PoseC2W, Vec<Problem>>
     if let Some(e) = common::bottom_row_problem(&m[3]) {
         problems.push(Problem::at(path, lines[3].0, e));
     }
-    let r: Mat3 = [[m[0][0], m[0][1], m[0][2]], [m[1][0], m[1][1], m[1][2]], [m[2][0], m[2][1], m[2][2]]];
+    let r: Mat3 = [
+        [m[0][0], m[0][1], m[0][2]],
+        [m[1][0], m[1][1], m[1][2]],
+        [m[2][0], m[2][1], m[2][2]],
+    ];
     if let Some(e) = common::rotation_problem(&r, ROTATION_TOLERANCE) {
         problems.push(Problem::at(path, lines[0].0, e));
     }
@@ -335,13 +420,19 @@ mod tests {
     /// A pose: rotation of `deg` degrees about y, translation (x, 0, 1).
     fn pose_text(deg: f64, x: f64) -> String {
         let (s, c) = deg.to_radians().sin_cos();
-        format!("{c:.9e}\t0\t{s:.9e}\t{x}\n0\t1\t0\t0\n{:.9e}\t0\t{c:.9e}\t1\n0\t0\t0\t1\n", -s)
+        format!(
+            "{c:.9e}\t0\t{s:.9e}\t{x}\n0\t1\t0\t0\n{:.9e}\t0\t{c:.9e}\t1\n0\t0\t0\t1\n",
+            -s
+        )
     }
 
     fn frame(dir: &Path, n: u32, x: f64) {
         rgb_png(&dir.join(format!("frame-{n:06}.color.png")), 8, 6);
         depth_png(&dir.join(format!("frame-{n:06}.depth.png")), 8, 6, 1234);
-        write(&dir.join(format!("frame-{n:06}.pose.txt")), pose_text(10.0 * n as f64, x).as_bytes());
+        write(
+            &dir.join(format!("frame-{n:06}.pose.txt")),
+            pose_text(10.0 * n as f64, x).as_bytes(),
+        );
     }
 
     /// chess (seq-01 train, seq-02 test), fire (no split files), a non-scene folder.
@@ -366,7 +457,11 @@ mod tests {
         let mut a = adapt(dir.path(), &Options::default());
         assert!(a.problems.is_empty(), "{:?}", a.problems);
         assert!(a.warnings.is_empty(), "{:?}", a.warnings);
-        let got: Vec<(&str, &str, u32)> = a.rows.iter().map(|r| (r.scene.as_str(), r.split.as_str(), r.frame)).collect();
+        let got: Vec<(&str, &str, u32)> = a
+            .rows
+            .iter()
+            .map(|r| (r.scene.as_str(), r.split.as_str(), r.frame))
+            .collect();
         assert_eq!(
             got,
             vec![
@@ -381,34 +476,72 @@ mod tests {
         assert_eq!(r.dataset, "7scenes");
         assert_eq!(r.intrinsics, Some(INTRINSICS));
         assert_eq!((r.width, r.height), (640, 480));
-        assert!(r.image.ends_with("chess/seq-01/frame-000002.color.png"), "{}", r.image);
-        assert!(r.depth.as_deref().unwrap().ends_with("chess/seq-01/frame-000002.depth.png"));
+        assert!(
+            r.image.ends_with("chess/seq-01/frame-000002.color.png"),
+            "{}",
+            r.image
+        );
+        assert!(r
+            .depth
+            .as_deref()
+            .unwrap()
+            .ends_with("chess/seq-01/frame-000002.depth.png"));
         assert!(r.source.ends_with("frame-000002.pose.txt"));
         // Camera-to-world taken over as written: 20 degrees about y, t = (2, 0, 1).
         let p = r.pose.unwrap();
         let (s, c) = 20f64.to_radians().sin_cos();
         let want = [c, 0.0, s, 2.0, 0.0, 1.0, 0.0, 0.0, -s, 0.0, c, 1.0];
-        assert!(p.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-9), "{p:?}");
+        assert!(
+            p.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-9),
+            "{p:?}"
+        );
         // Header check fills the real size and checks the depth map's size.
         common::check_files(&mut a.rows, &mut a.problems);
         assert_eq!((a.rows[0].width, a.rows[0].height), (8, 6));
         // ... and 585/320/240 do not fit an 8x6 image: that is reported, per image.
         assert_eq!(a.problems.len(), 5);
-        assert!(a.problems[0].reason.contains("principal point (320, 240)"), "{}", a.problems[0]);
+        assert!(
+            a.problems[0].reason.contains("principal point (320, 240)"),
+            "{}",
+            a.problems[0]
+        );
     }
 
     #[test]
     fn options_restrict_override_and_report_unknown_scenes() {
         let dir = tree();
-        let k = Intrinsics { fx: 5.0, fy: 5.0, cx: 4.0, cy: 3.0 };
-        let opts = Options { scenes: vec!["chess/seq-02".into(), "fire".into(), "office".into()], split: Some("val".into()), intrinsics: k };
+        let k = Intrinsics {
+            fx: 5.0,
+            fy: 5.0,
+            cx: 4.0,
+            cy: 3.0,
+        };
+        let opts = Options {
+            scenes: vec!["chess/seq-02".into(), "fire".into(), "office".into()],
+            split: Some("val".into()),
+            intrinsics: k,
+        };
         let mut a = adapt(dir.path(), &opts);
-        let got: Vec<(&str, &str)> = a.rows.iter().map(|r| (r.scene.as_str(), r.split.as_str())).collect();
+        let got: Vec<(&str, &str)> = a
+            .rows
+            .iter()
+            .map(|r| (r.scene.as_str(), r.split.as_str()))
+            .collect();
         assert_eq!(got, vec![("chess/seq-02", "val"), ("fire/seq-03", "val")]);
         assert_eq!(a.problems.len(), 1);
-        assert!(a.problems[0].to_string().contains("scene `office` (param `scenes`) is not there"), "{}", a.problems[0]);
+        assert!(
+            a.problems[0]
+                .to_string()
+                .contains("scene `office` (param `scenes`) is not there"),
+            "{}",
+            a.problems[0]
+        );
         common::check_files(&mut a.rows, &mut a.problems);
-        assert_eq!(a.problems.len(), 1, "overridden intrinsics fit the 8x6 images");
+        assert_eq!(
+            a.problems.len(),
+            1,
+            "overridden intrinsics fit the 8x6 images"
+        );
         assert_eq!(a.rows[0].intrinsics, Some(k));
     }
 
@@ -417,25 +550,64 @@ mod tests {
         let dir = tree();
         let r = dir.path();
         let seq = r.join("chess/seq-01");
-        write(&seq.join("frame-000001.pose.txt"), b"1 0 0 0\n0 1 zero 0\n\n0 0 1 0\n0 0 0 1\n");
+        write(
+            &seq.join("frame-000001.pose.txt"),
+            b"1 0 0 0\n0 1 zero 0\n\n0 0 1 0\n0 0 0 1\n",
+        );
         std::fs::remove_file(seq.join("frame-000002.depth.png")).unwrap();
-        write(&seq.join("frame-000000.pose.txt"), b"1 0 0 0\n0 1 0 0\n0 0 1 0\n");
-        write(&r.join("chess/TestSplit.txt"), b"sequence2\nseq3\nsequence1\n");
+        write(
+            &seq.join("frame-000000.pose.txt"),
+            b"1 0 0 0\n0 1 0 0\n0 0 1 0\n",
+        );
+        write(
+            &r.join("chess/TestSplit.txt"),
+            b"sequence2\nseq3\nsequence1\n",
+        );
         write(&r.join("fire/seq-03/frame-000008.color.png"), b"");
         let a = adapt(r, &Options::default());
         let msgs: Vec<String> = a.problems.iter().map(|p| p.to_string()).collect();
         let has = |s: &str| msgs.iter().any(|m| m.contains(s));
         let p = |f: &str| seq.join(f).display().to_string();
-        assert!(has(&format!("{}:2: `zero` is not a number", p("frame-000001.pose.txt"))), "{msgs:#?}");
-        assert!(has(&format!("{}:3: expected 4 rows of 4 numbers", p("frame-000000.pose.txt"))), "{msgs:#?}");
-        assert!(has(&format!("{}: missing depth map", p("frame-000002.depth.png"))), "{msgs:#?}");
+        assert!(
+            has(&format!(
+                "{}:2: `zero` is not a number",
+                p("frame-000001.pose.txt")
+            )),
+            "{msgs:#?}"
+        );
+        assert!(
+            has(&format!(
+                "{}:3: expected 4 rows of 4 numbers",
+                p("frame-000000.pose.txt")
+            )),
+            "{msgs:#?}"
+        );
+        assert!(
+            has(&format!(
+                "{}: missing depth map",
+                p("frame-000002.depth.png")
+            )),
+            "{msgs:#?}"
+        );
         assert!(has("TestSplit.txt:2: expected `sequenceN`"), "{msgs:#?}");
-        assert!(has("TestSplit.txt:3: sequence 1 is also listed as `train`"), "{msgs:#?}");
-        assert!(has("fire/seq-03/frame-000008.depth.png: missing depth map"), "{msgs:#?}");
-        assert!(has("fire/seq-03/frame-000008.pose.txt: missing pose"), "{msgs:#?}");
+        assert!(
+            has("TestSplit.txt:3: sequence 1 is also listed as `train`"),
+            "{msgs:#?}"
+        );
+        assert!(
+            has("fire/seq-03/frame-000008.depth.png: missing depth map"),
+            "{msgs:#?}"
+        );
+        assert!(
+            has("fire/seq-03/frame-000008.pose.txt: missing pose"),
+            "{msgs:#?}"
+        );
         assert_eq!(msgs.len(), 7, "{msgs:#?}");
         // Only frames without a problem become rows (the stage fails on any problem anyway).
-        assert_eq!(a.rows.iter().filter(|r| r.scene == "chess/seq-01").count(), 0);
+        assert_eq!(
+            a.rows.iter().filter(|r| r.scene == "chess/seq-01").count(),
+            0
+        );
         assert_eq!(a.rows.len(), 2);
     }
 
@@ -443,12 +615,24 @@ mod tests {
     fn pose_checks() {
         let p = Path::new("p.txt");
         let e = parse_pose_text(p, "1 0 0 0\n0 1 0 0\n0 0 2 0\n0 0 0 1\n").unwrap_err();
-        assert!(e[0].to_string().starts_with("p.txt:1: the rotation is not orthonormal"), "{}", e[0]);
+        assert!(
+            e[0].to_string()
+                .starts_with("p.txt:1: the rotation is not orthonormal"),
+            "{}",
+            e[0]
+        );
         let e = parse_pose_text(p, "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 1 1\n").unwrap_err();
-        assert!(e[0].to_string().starts_with("p.txt:4: the last row must be `0 0 0 1`"), "{}", e[0]);
+        assert!(
+            e[0].to_string()
+                .starts_with("p.txt:4: the last row must be `0 0 0 1`"),
+            "{}",
+            e[0]
+        );
         let e = parse_pose_text(p, "1 0 0 0\n0 1 0\n0 0 1 0\n0 0 0 1\n0 0 0 1\n").unwrap_err();
         assert_eq!(e.len(), 2);
-        assert!(e[0].to_string().contains("p.txt:2: expected 4 numbers in row 2, found 3"));
+        assert!(e[0]
+            .to_string()
+            .contains("p.txt:2: expected 4 numbers in row 2, found 3"));
         assert!(e[1].to_string().contains("p.txt:5: more than 4 rows"));
         let ok = parse_pose_text(p, &pose_text(30.0, -1.5)).unwrap();
         assert_eq!(ok[3], -1.5);
@@ -470,13 +654,23 @@ mod tests {
         assert!(a.problems.is_empty(), "{:?}", a.problems);
         let got: Vec<(u32, &str)> = a.rows.iter().map(|r| (r.frame, r.split.as_str())).collect();
         assert_eq!(got, vec![(500, "test"), (501, "test"), (503, "test")]);
-        assert!(a.rows[2].image.ends_with("redkitchen/seq-02/frame-000503.color.jpg"), "{}", a.rows[2].image);
+        assert!(
+            a.rows[2]
+                .image
+                .ends_with("redkitchen/seq-02/frame-000503.color.jpg"),
+            "{}",
+            a.rows[2].image
+        );
         // Both encodings of one frame: which is it? Named, not guessed.
         rgb_png(&seq.join("frame-000501.color.png"), 8, 6);
         let a = adapt(dir.path(), &Options::default());
         assert_eq!(a.problems.len(), 1, "{:?}", a.problems);
         let m = a.problems[0].to_string();
-        assert!(m.contains("frame 501 also has `frame-000501.color.jpg`") || m.contains("frame 501 also has `frame-000501.color.png`"), "{m}");
+        assert!(
+            m.contains("frame 501 also has `frame-000501.color.jpg`")
+                || m.contains("frame 501 also has `frame-000501.color.png`"),
+            "{m}"
+        );
     }
 
     #[test]
@@ -485,6 +679,10 @@ mod tests {
         write(&dir.path().join("heads/seq-01.zip"), b"PK");
         let a = adapt(dir.path(), &Options::default());
         assert_eq!(a.problems.len(), 1);
-        assert!(a.problems[0].reason.contains("unzip them"), "{}", a.problems[0]);
+        assert!(
+            a.problems[0].reason.contains("unzip them"),
+            "{}",
+            a.problems[0]
+        );
     }
 }

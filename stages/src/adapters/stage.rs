@@ -8,7 +8,10 @@ use std::sync::Arc;
 use arrow::array::{ArrayRef, RecordBatch, StringArray, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use pipeline::dataset::Table;
-use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use pipeline::stage::{
+    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
+    TypedStage,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -70,12 +73,20 @@ impl TypedStage for DatasetAdapter {
     const INPUTS: &'static [InputSlot] = &[];
     type Params = DatasetParams;
     fn new(p: DatasetParams) -> Result<Self, ParamError> {
-        let bad = |k: &str, m: String| Err(ParamError { path: vec![k.into()], msg: m });
+        let bad = |k: &str, m: String| {
+            Err(ParamError {
+                path: vec![k.into()],
+                msg: m,
+            })
+        };
         if p.root.trim().is_empty() {
             return bad("root", "`root` must name the dataset's folder".into());
         }
         if p.root.contains("://") {
-            return bad("root", "`root` must be a local folder (its listing is read)".into());
+            return bad(
+                "root",
+                "`root` must be a local folder (its listing is read)".into(),
+            );
         }
         if let Some(s) = p.scenes.iter().find(|s| s.trim().is_empty()) {
             return bad("scenes", format!("empty scene name `{s}`"));
@@ -85,10 +96,16 @@ impl TypedStage for DatasetAdapter {
         }
         if let Some(k) = p.intrinsics {
             if p.format == Format::Dtu {
-                return bad("intrinsics", "DTU's intrinsics come from its cam files; `intrinsics` is for 7scenes".into());
+                return bad(
+                    "intrinsics",
+                    "DTU's intrinsics come from its cam files; `intrinsics` is for 7scenes".into(),
+                );
             }
             if !(k[0] > 0.0 && k[1] > 0.0 && k.iter().all(|v| v.is_finite())) {
-                return bad("intrinsics", format!("`[fx, fy, cx, cy]` must be finite with fx, fy > 0, got {k:?}"));
+                return bad(
+                    "intrinsics",
+                    format!("`[fx, fy, cx, cy]` must be finite with fx, fy > 0, got {k:?}"),
+                );
             }
         }
         Ok(DatasetAdapter { p })
@@ -101,18 +118,38 @@ const MAX_SHOWN: usize = 50;
 impl DatasetAdapter {
     fn adapt(&self, root: &Path) -> Adapted {
         // `scan24/` and `chess/seq-01/` (tab completion) name the same folders.
-        let scenes: Vec<String> = self.p.scenes.iter().map(|s| s.trim().trim_matches('/').to_string()).collect();
+        let scenes: Vec<String> = self
+            .p
+            .scenes
+            .iter()
+            .map(|s| s.trim().trim_matches('/').to_string())
+            .collect();
         match self.p.format {
             Format::SevenScenes => {
                 let intrinsics = self
                     .p
                     .intrinsics
-                    .map(|k| Intrinsics { fx: k[0], fy: k[1], cx: k[2], cy: k[3] })
+                    .map(|k| Intrinsics {
+                        fx: k[0],
+                        fy: k[1],
+                        cx: k[2],
+                        cy: k[3],
+                    })
                     .unwrap_or(sevenscenes::INTRINSICS);
-                let opts = sevenscenes::Options { scenes, split: self.p.split.clone(), intrinsics };
+                let opts = sevenscenes::Options {
+                    scenes,
+                    split: self.p.split.clone(),
+                    intrinsics,
+                };
                 sevenscenes::adapt(root, &opts)
             }
-            Format::Dtu => dtu::adapt(root, &dtu::Options { scenes, split: self.p.split.clone() }),
+            Format::Dtu => dtu::adapt(
+                root,
+                &dtu::Options {
+                    scenes,
+                    split: self.p.split.clone(),
+                },
+            ),
         }
     }
 
@@ -123,8 +160,12 @@ impl DatasetAdapter {
     pub fn root_listing(&self, recipe_dir: Option<&Path>) -> serde_json::Value {
         let root = Path::new(&self.p.root);
         match (root.is_absolute(), recipe_dir) {
-            (true, _) => json!({ "root listing": common::listing_fingerprint(root, &self.listed()) }),
-            (false, Some(d)) => json!({ "root listing": common::listing_fingerprint(&d.join(root), &self.listed()) }),
+            (true, _) => {
+                json!({ "root listing": common::listing_fingerprint(root, &self.listed()) })
+            }
+            (false, Some(d)) => {
+                json!({ "root listing": common::listing_fingerprint(&d.join(root), &self.listed()) })
+            }
             (false, None) => {
                 json!({ "root listing": "not taken: relative root (write an absolute `root` to rerun when files change)" })
             }
@@ -137,8 +178,19 @@ impl DatasetAdapter {
         if self.p.scenes.is_empty() {
             return Vec::new();
         }
-        let mut v: Vec<String> =
-            self.p.scenes.iter().map(|s| s.trim().trim_matches('/').split('/').next().unwrap_or_default().to_string()).collect();
+        let mut v: Vec<String> = self
+            .p
+            .scenes
+            .iter()
+            .map(|s| {
+                s.trim()
+                    .trim_matches('/')
+                    .split('/')
+                    .next()
+                    .unwrap_or_default()
+                    .to_string()
+            })
+            .collect();
         if self.p.format == Format::Dtu {
             v.push("Points".into());
         }
@@ -149,12 +201,15 @@ impl DatasetAdapter {
 }
 
 fn table(schema: Schema, cols: Vec<ArrayRef>) -> StageResult<Table> {
-    let b = RecordBatch::try_new(Arc::new(schema), cols).map_err(|e| StageError::new(format!("dataset table: {e}")))?;
+    let b = RecordBatch::try_new(Arc::new(schema), cols)
+        .map_err(|e| StageError::new(format!("dataset table: {e}")))?;
     Ok(Table::from_batch(b))
 }
 
 fn clouds_table(c: &[GtCloud]) -> StageResult<Table> {
-    let s = |f: fn(&GtCloud) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(c.iter().map(f))) };
+    let s = |f: fn(&GtCloud) -> &str| -> ArrayRef {
+        Arc::new(StringArray::from_iter_values(c.iter().map(f)))
+    };
     table(
         Schema::new(vec![
             Field::new("dataset", DataType::Utf8, false),
@@ -162,12 +217,19 @@ fn clouds_table(c: &[GtCloud]) -> StageResult<Table> {
             Field::new("cloud", DataType::Utf8, false),
             Field::new("units", DataType::Utf8, false),
         ]),
-        vec![s(|x| &x.dataset), s(|x| &x.scene), s(|x| &x.cloud), s(|x| x.units.as_str())],
+        vec![
+            s(|x| &x.dataset),
+            s(|x| &x.scene),
+            s(|x| &x.cloud),
+            s(|x| x.units.as_str()),
+        ],
     )
 }
 
 fn masks_table(m: &[Mask]) -> StageResult<Table> {
-    let s = |f: fn(&Mask) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(m.iter().map(f))) };
+    let s = |f: fn(&Mask) -> &str| -> ArrayRef {
+        Arc::new(StringArray::from_iter_values(m.iter().map(f)))
+    };
     table(
         Schema::new(vec![
             Field::new("dataset", DataType::Utf8, false),
@@ -175,7 +237,12 @@ fn masks_table(m: &[Mask]) -> StageResult<Table> {
             Field::new("frame", DataType::UInt32, false),
             Field::new("mask", DataType::Utf8, false),
         ]),
-        vec![s(|x| &x.dataset), s(|x| &x.scene), Arc::new(UInt32Array::from_iter_values(m.iter().map(|x| x.frame))), s(|x| &x.mask)],
+        vec![
+            s(|x| &x.dataset),
+            s(|x| &x.scene),
+            Arc::new(UInt32Array::from_iter_values(m.iter().map(|x| x.frame))),
+            s(|x| &x.mask),
+        ],
     )
 }
 
@@ -202,7 +269,10 @@ impl Stage for DatasetAdapter {
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
         let root = ctx.resolve(&self.p.root);
         if !root.is_dir() {
-            return Err(StageError::new(format!("`root`: `{}` is not a folder", root.display())));
+            return Err(StageError::new(format!(
+                "`root`: `{}` is not a folder",
+                root.display()
+            )));
         }
         let mut a = self.adapt(&root);
         if self.p.check_files {
@@ -211,12 +281,19 @@ impl Stage for DatasetAdapter {
         }
         if !a.problems.is_empty() {
             let n = a.problems.len();
-            let mut msg = format!("{n} problem{} in `{}`:", if n == 1 { "" } else { "s" }, root.display());
+            let mut msg = format!(
+                "{n} problem{} in `{}`:",
+                if n == 1 { "" } else { "s" },
+                root.display()
+            );
             for p in a.problems.iter().take(MAX_SHOWN) {
                 msg.push_str(&format!("\n  {p}"));
             }
             if a.problems.len() > MAX_SHOWN {
-                msg.push_str(&format!("\n  ... and {} more", a.problems.len() - MAX_SHOWN));
+                msg.push_str(&format!(
+                    "\n  ... and {} more",
+                    a.problems.len() - MAX_SHOWN
+                ));
             }
             return Err(StageError::new(msg));
         }
@@ -225,7 +302,10 @@ impl Stage for DatasetAdapter {
                 Format::SevenScenes => "<scene>/seq-XX/frame-NNNNNN.color.png (or .color.jpg)",
                 Format::Dtu => "scanNN/images/NNNNNNNN.png",
             };
-            return Err(StageError::new(format!("`{}` holds no frame (expected {want})", root.display())));
+            return Err(StageError::new(format!(
+                "`{}` holds no frame (expected {want})",
+                root.display()
+            )));
         }
         for w in &a.warnings {
             tracing::warn!("dataset `{}`: {w}", ctx.stage);
@@ -239,9 +319,14 @@ impl Stage for DatasetAdapter {
             "rows": a.rows.len(), "scenes": scenes, "gt_clouds": a.clouds.len(), "masks": a.masks.len(),
             "warnings": a.warnings,
         });
-        let mut out = PartOutput { summary, ..Default::default() };
-        out.tables.insert("manifest".into(), manifest::to_table(&a.rows)?);
-        out.tables.insert("gt_clouds".into(), clouds_table(&a.clouds)?);
+        let mut out = PartOutput {
+            summary,
+            ..Default::default()
+        };
+        out.tables
+            .insert("manifest".into(), manifest::to_table(&a.rows)?);
+        out.tables
+            .insert("gt_clouds".into(), clouds_table(&a.clouds)?);
         out.tables.insert("masks".into(), masks_table(&a.masks)?);
         Ok(out)
     }
@@ -259,13 +344,25 @@ mod tests {
     fn params_are_checked() {
         let p = params(json!({"format": "7scenes", "root": "/data/7scenes"})).unwrap();
         assert!(p.check_files && p.scenes.is_empty() && p.split.is_none());
-        assert!(params(json!({"format": "7scenes", "root": "x", "bogus": 1})).unwrap_err().contains("bogus"));
+        assert!(
+            params(json!({"format": "7scenes", "root": "x", "bogus": 1}))
+                .unwrap_err()
+                .contains("bogus")
+        );
         assert!(params(json!({"format": "eth3d", "root": "x"})).is_err());
         let p = params(json!({"format": "dtu", "root": "x", "intrinsics": [1, 1, 0, 0]})).unwrap();
-        assert_eq!(DatasetAdapter::new(p).err().unwrap().path, vec!["intrinsics".to_string()]);
-        let p = params(json!({"format": "7scenes", "root": "x", "intrinsics": [0, 1, 0, 0]})).unwrap();
+        assert_eq!(
+            DatasetAdapter::new(p).err().unwrap().path,
+            vec!["intrinsics".to_string()]
+        );
+        let p =
+            params(json!({"format": "7scenes", "root": "x", "intrinsics": [0, 1, 0, 0]})).unwrap();
         assert!(DatasetAdapter::new(p).is_err());
-        let p = params(json!({"format": "dtu", "root": "/d", "scenes": ["scan1/", "scan2"]})).unwrap();
-        assert_eq!(DatasetAdapter::new(p).ok().unwrap().listed(), vec!["Points", "scan1", "scan2"]);
+        let p =
+            params(json!({"format": "dtu", "root": "/d", "scenes": ["scan1/", "scan2"]})).unwrap();
+        assert_eq!(
+            DatasetAdapter::new(p).ok().unwrap().listed(),
+            vec!["Points", "scan1", "scan2"]
+        );
     }
 }

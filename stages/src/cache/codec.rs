@@ -86,9 +86,17 @@ pub struct DecodedView {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum CodecError {
     #[error("maps do not match {width}x{height}: {what}")]
-    Shape { width: usize, height: usize, what: String },
+    Shape {
+        width: usize,
+        height: usize,
+        what: String,
+    },
     #[error("pixel ({row}, {col}) is kept but its point {point:?} is not finite with z > 0")]
-    BadPoint { row: usize, col: usize, point: [f32; 3] },
+    BadPoint {
+        row: usize,
+        col: usize,
+        point: [f32; 3],
+    },
     #[error("confidence logit at ({row}, {col}) is NaN")]
     BadConf { row: usize, col: usize },
     #[error("corrupt `{stream}` stream: {why}")]
@@ -175,7 +183,10 @@ struct ResidualWriter {
 
 impl ResidualWriter {
     fn with_capacity(n: usize) -> Self {
-        ResidualWriter { main: Vec::with_capacity(n), esc: Vec::new() }
+        ResidualWriter {
+            main: Vec::with_capacity(n),
+            esc: Vec::new(),
+        }
     }
     #[inline]
     fn push(&mut self, r: i64) {
@@ -205,9 +216,18 @@ struct ResidualReader<'a> {
 impl<'a> ResidualReader<'a> {
     fn new(raw: &'a [u8], n: usize, stream: &'static str) -> Result<Self, CodecError> {
         if raw.len() < n {
-            return Err(CodecError::Corrupt { stream, why: format!("{} bytes for {n} values", raw.len()) });
+            return Err(CodecError::Corrupt {
+                stream,
+                why: format!("{} bytes for {n} values", raw.len()),
+            });
         }
-        Ok(ResidualReader { main: &raw[..n], esc: &raw[n..], i: 0, e: 0, stream })
+        Ok(ResidualReader {
+            main: &raw[..n],
+            esc: &raw[n..],
+            i: 0,
+            e: 0,
+            stream,
+        })
     }
     #[inline]
     fn next(&mut self) -> Result<i64, CodecError> {
@@ -216,7 +236,13 @@ impl<'a> ResidualReader<'a> {
         let z = if b < 255 {
             b as u64
         } else {
-            let s = self.esc.get(self.e..self.e + 8).ok_or(CodecError::Corrupt { stream: self.stream, why: "escape values run out".into() })?;
+            let s = self
+                .esc
+                .get(self.e..self.e + 8)
+                .ok_or(CodecError::Corrupt {
+                    stream: self.stream,
+                    why: "escape values run out".into(),
+                })?;
             self.e += 8;
             u64::from_le_bytes(s.try_into().expect("8 bytes"))
         };
@@ -225,7 +251,10 @@ impl<'a> ResidualReader<'a> {
 }
 
 fn unzstd(b: &[u8], cap: usize, stream: &'static str) -> Result<Vec<u8>, CodecError> {
-    zstd::bulk::decompress(b, cap).map_err(|e| CodecError::Corrupt { stream, why: e.to_string() })
+    zstd::bulk::decompress(b, cap).map_err(|e| CodecError::Corrupt {
+        stream,
+        why: e.to_string(),
+    })
 }
 
 /// Per-map coding state: the quantized values so far and the last kept value (the
@@ -237,19 +266,40 @@ struct MapState {
 
 impl MapState {
     fn new(n: usize) -> Self {
-        MapState { vals: vec![0; n], last: 0 }
+        MapState {
+            vals: vec![0; n],
+            last: 0,
+        }
     }
     #[inline]
-    fn code(&mut self, i: usize, q: i32, mask: &[bool], w: usize, p: Predictor, out: &mut ResidualWriter) {
+    fn code(
+        &mut self,
+        i: usize,
+        q: i32,
+        mask: &[bool],
+        w: usize,
+        p: Predictor,
+        out: &mut ResidualWriter,
+    ) {
         let pred = predict(&self.vals, mask, w, i, self.last, p);
         out.push(q as i64 - pred as i64);
         self.vals[i] = q;
         self.last = q;
     }
     #[inline]
-    fn decode(&mut self, i: usize, mask: &[bool], w: usize, p: Predictor, r: &mut ResidualReader) -> Result<i32, CodecError> {
+    fn decode(
+        &mut self,
+        i: usize,
+        mask: &[bool],
+        w: usize,
+        p: Predictor,
+        r: &mut ResidualReader,
+    ) -> Result<i32, CodecError> {
         let pred = predict(&self.vals, mask, w, i, self.last, p);
-        let v = i32::try_from(pred as i64 + r.next()?).map_err(|_| CodecError::Corrupt { stream: r.stream, why: "value out of range".into() })?;
+        let v = i32::try_from(pred as i64 + r.next()?).map_err(|_| CodecError::Corrupt {
+            stream: r.stream,
+            why: "value out of range".into(),
+        })?;
         self.vals[i] = v;
         self.last = v;
         Ok(v)
@@ -263,7 +313,11 @@ impl MapState {
 pub fn encode(m: &ViewMaps, level: i32) -> Result<EncodedView, CodecError> {
     let (w, h) = (m.width, m.height);
     let n = w * h;
-    let shape = |what: String| CodecError::Shape { width: w, height: h, what };
+    let shape = |what: String| CodecError::Shape {
+        width: w,
+        height: h,
+        what,
+    };
     if m.local_points.len() != n {
         return Err(shape(format!("{} points", m.local_points.len())));
     }
@@ -278,13 +332,20 @@ pub fn encode(m: &ViewMaps, level: i32) -> Result<EncodedView, CodecError> {
     let mut ray_max = 1.0f64;
     for (i, p) in m.local_points.iter().enumerate() {
         if m.conf_logits[i].is_nan() {
-            return Err(CodecError::BadConf { row: i / w, col: i % w });
+            return Err(CodecError::BadConf {
+                row: i / w,
+                col: i % w,
+            });
         }
         if !m.mask[i] {
             continue;
         }
         if !(p.iter().all(|v| v.is_finite()) && p[2] > 0.0) {
-            return Err(CodecError::BadPoint { row: i / w, col: i % w, point: *p });
+            return Err(CodecError::BadPoint {
+                row: i / w,
+                col: i % w,
+                point: *p,
+            });
         }
         let inv_z = 1.0 / p[2] as f64;
         let (rx, ry) = (p[0] as f64 * inv_z, p[1] as f64 * inv_z);
@@ -299,8 +360,17 @@ pub fn encode(m: &ViewMaps, level: i32) -> Result<EncodedView, CodecError> {
     let (inv_qz, inv_qr) = (1.0 / q_z, 1.0 / q_r);
 
     let valid = m.mask.iter().filter(|&&b| b).count();
-    let (mut dw, mut rw, mut cw) = (ResidualWriter::with_capacity(valid), ResidualWriter::with_capacity(2 * valid), ResidualWriter::with_capacity(n));
-    let (mut lz, mut rxq, mut ryq, mut cq) = (MapState::new(n), MapState::new(n), MapState::new(n), MapState::new(n));
+    let (mut dw, mut rw, mut cw) = (
+        ResidualWriter::with_capacity(valid),
+        ResidualWriter::with_capacity(2 * valid),
+        ResidualWriter::with_capacity(n),
+    );
+    let (mut lz, mut rxq, mut ryq, mut cq) = (
+        MapState::new(n),
+        MapState::new(n),
+        MapState::new(n),
+        MapState::new(n),
+    );
     for i in 0..n {
         // f32 is plenty: its error (1e-7) is far below the 1/1022 quantization step.
         let c = (CONF_LEVELS as f32 / (1.0 + (-m.conf_logits[i]).exp())).round() as i32;
@@ -310,12 +380,34 @@ pub fn encode(m: &ViewMaps, level: i32) -> Result<EncodedView, CodecError> {
             let z = p[2] as f64;
             let inv_z = 1.0 / z;
             let (u, v) = ((i % w) as f64, (i / w) as f64);
-            lz.code(i, (z.ln() * inv_qz).round() as i32, m.mask, w, Predictor::Planar, &mut dw);
-            rxq.code(i, ((p[0] as f64 * inv_z - (ax * u + bx)) * inv_qr).round() as i32, m.mask, w, Predictor::Planar, &mut rw);
-            ryq.code(i, ((p[1] as f64 * inv_z - (ay * v + by)) * inv_qr).round() as i32, m.mask, w, Predictor::Planar, &mut rw);
+            lz.code(
+                i,
+                (z.ln() * inv_qz).round() as i32,
+                m.mask,
+                w,
+                Predictor::Planar,
+                &mut dw,
+            );
+            rxq.code(
+                i,
+                ((p[0] as f64 * inv_z - (ax * u + bx)) * inv_qr).round() as i32,
+                m.mask,
+                w,
+                Predictor::Planar,
+                &mut rw,
+            );
+            ryq.code(
+                i,
+                ((p[1] as f64 * inv_z - (ay * v + by)) * inv_qr).round() as i32,
+                m.mask,
+                w,
+                Predictor::Planar,
+                &mut rw,
+            );
         }
     }
-    let mask = zstd::bulk::compress(&pack_bits(m.mask), level).expect("zstd compression of an in-memory buffer");
+    let mask = zstd::bulk::compress(&pack_bits(m.mask), level)
+        .expect("zstd compression of an in-memory buffer");
     Ok(EncodedView {
         width: w as u32,
         height: h as u32,
@@ -345,25 +437,51 @@ pub fn decode(e: &EncodedView) -> Result<DecodedView, CodecError> {
     let (w, h) = (e.width as usize, e.height as usize);
     let n = w * h;
     if n > FullMask::get().len() {
-        return Err(CodecError::Corrupt { stream: "size", why: format!("{w}x{h} is larger than 4096 x 4096") });
+        return Err(CodecError::Corrupt {
+            stream: "size",
+            why: format!("{w}x{h} is larger than 4096 x 4096"),
+        });
     }
-    if !(e.depth_step > 0.0 && e.depth_step.is_finite() && e.ray_step > 0.0 && e.ray_step.is_finite()) {
-        return Err(CodecError::Corrupt { stream: "steps", why: format!("depth_step {} ray_step {}", e.depth_step, e.ray_step) });
+    if !(e.depth_step > 0.0
+        && e.depth_step.is_finite()
+        && e.ray_step > 0.0
+        && e.ray_step.is_finite())
+    {
+        return Err(CodecError::Corrupt {
+            stream: "steps",
+            why: format!("depth_step {} ray_step {}", e.depth_step, e.ray_step),
+        });
     }
     let bits = unzstd(&e.mask, n.div_ceil(8), "mask")?;
-    let mask = unpack_bits(&bits, n).ok_or(CodecError::Corrupt { stream: "mask", why: format!("{} bytes for {n} pixels", bits.len()) })?;
+    let mask = unpack_bits(&bits, n).ok_or(CodecError::Corrupt {
+        stream: "mask",
+        why: format!("{} bytes for {n} pixels", bits.len()),
+    })?;
     let valid = mask.iter().filter(|&&b| b).count();
     // Worst case per value: 1 byte + 8 escape bytes.
-    let (draw, rraw, craw) = (unzstd(&e.depth, 9 * valid, "depth")?, unzstd(&e.rays, 18 * valid, "rays")?, unzstd(&e.conf, 9 * n, "conf")?);
-    let (mut dr, mut rr, mut cr) =
-        (ResidualReader::new(&draw, valid, "depth")?, ResidualReader::new(&rraw, 2 * valid, "rays")?, ResidualReader::new(&craw, n, "conf")?);
-    let (mut lz, mut rxq, mut ryq, mut cq) = (MapState::new(n), MapState::new(n), MapState::new(n), MapState::new(n));
+    let (draw, rraw, craw) = (
+        unzstd(&e.depth, 9 * valid, "depth")?,
+        unzstd(&e.rays, 18 * valid, "rays")?,
+        unzstd(&e.conf, 9 * n, "conf")?,
+    );
+    let (mut dr, mut rr, mut cr) = (
+        ResidualReader::new(&draw, valid, "depth")?,
+        ResidualReader::new(&rraw, 2 * valid, "rays")?,
+        ResidualReader::new(&craw, n, "conf")?,
+    );
+    let (mut lz, mut rxq, mut ryq, mut cq) = (
+        MapState::new(n),
+        MapState::new(n),
+        MapState::new(n),
+        MapState::new(n),
+    );
     let [ax, bx, ay, by] = e.ray_model;
     let mut pts = vec![[0.0f32; 3]; n];
     let mut conf = vec![0.0f32; n];
     let inv_levels = 1.0 / CONF_LEVELS;
     for i in 0..n {
-        conf[i] = (cq.decode(i, FullMask::get(), w, Predictor::Med, &mut cr)? as f64 * inv_levels) as f32;
+        conf[i] =
+            (cq.decode(i, FullMask::get(), w, Predictor::Med, &mut cr)? as f64 * inv_levels) as f32;
         if mask[i] {
             let l = lz.decode(i, &mask, w, Predictor::Planar, &mut dr)?;
             let qx = rxq.decode(i, &mask, w, Predictor::Planar, &mut rr)?;
@@ -375,7 +493,13 @@ pub fn decode(e: &EncodedView) -> Result<DecodedView, CodecError> {
             pts[i] = [(rx * z) as f32, (ry * z) as f32, z as f32];
         }
     }
-    Ok(DecodedView { width: w, height: h, local_points: pts, conf, mask })
+    Ok(DecodedView {
+        width: w,
+        height: h,
+        local_points: pts,
+        conf,
+        mask,
+    })
 }
 
 #[cfg(test)]
@@ -396,12 +520,26 @@ mod tests {
                 }
             }
         }
-        let ce = (0..m.mask.len()).map(|i| (sigmoid(m.conf_logits[i]) - d.conf[i] as f64).abs()).fold(0.0, f64::max);
+        let ce = (0..m.mask.len())
+            .map(|i| (sigmoid(m.conf_logits[i]) - d.conf[i] as f64).abs())
+            .fold(0.0, f64::max);
         (pe, ce)
     }
 
-    fn round_trip(w: usize, h: usize, pts: &[[f32; 3]], conf: &[f32], mask: &[bool]) -> (EncodedView, f64, f64) {
-        let m = ViewMaps { width: w, height: h, local_points: pts, conf_logits: conf, mask };
+    fn round_trip(
+        w: usize,
+        h: usize,
+        pts: &[[f32; 3]],
+        conf: &[f32],
+        mask: &[bool],
+    ) -> (EncodedView, f64, f64) {
+        let m = ViewMaps {
+            width: w,
+            height: h,
+            local_points: pts,
+            conf_logits: conf,
+            mask,
+        };
         let e = encode(&m, 3).unwrap();
         let d = decode(&e).unwrap();
         let (pe, ce) = errors(&m, &d);
@@ -417,7 +555,8 @@ mod tests {
         let mut conf = Vec::new();
         for v in 0..h {
             for u in 0..w {
-                let z = scale * (1.0 + 0.3 * (u as f32 / w as f32) + 0.05 * ((v as f32) * 0.2).sin());
+                let z =
+                    scale * (1.0 + 0.3 * (u as f32 / w as f32) + 0.05 * ((v as f32) * 0.2).sin());
                 pts.push([(u as f32 - cx) / f * z, (v as f32 - cy) / f * z, z]);
                 conf.push(3.0 - 6.0 * (u as f32 / w as f32));
             }
@@ -441,7 +580,10 @@ mod tests {
     fn random_views_round_trip_within_bounds() {
         let mut rng = Rng::new(7);
         for trial in 0..20 {
-            let (w, h) = (1 + (rng.next_u64() % 40) as usize, 1 + (rng.next_u64() % 30) as usize);
+            let (w, h) = (
+                1 + (rng.next_u64() % 40) as usize,
+                1 + (rng.next_u64() % 30) as usize,
+            );
             let n = w * h;
             let mut pts = Vec::with_capacity(n);
             let mut conf = Vec::with_capacity(n);
@@ -487,26 +629,71 @@ mod tests {
         let (mut pts, mut conf) = pinhole(w, h, 1.0);
         let mask = vec![true; w * h];
         pts[9][1] = f32::NAN;
-        let m = ViewMaps { width: w, height: h, local_points: &pts, conf_logits: &conf, mask: &mask };
-        assert!(matches!(encode(&m, 3), Err(CodecError::BadPoint { row: 1, col: 1, .. })));
+        let m = ViewMaps {
+            width: w,
+            height: h,
+            local_points: &pts,
+            conf_logits: &conf,
+            mask: &mask,
+        };
+        assert!(matches!(
+            encode(&m, 3),
+            Err(CodecError::BadPoint { row: 1, col: 1, .. })
+        ));
         pts[9] = [0.0, 0.0, -1.0];
-        let m = ViewMaps { width: w, height: h, local_points: &pts, conf_logits: &conf, mask: &mask };
-        assert!(matches!(encode(&m, 3), Err(CodecError::BadPoint { row: 1, col: 1, .. })));
+        let m = ViewMaps {
+            width: w,
+            height: h,
+            local_points: &pts,
+            conf_logits: &conf,
+            mask: &mask,
+        };
+        assert!(matches!(
+            encode(&m, 3),
+            Err(CodecError::BadPoint { row: 1, col: 1, .. })
+        ));
         // Not kept: a bad point there is fine.
         let mut mask2 = mask.clone();
         mask2[9] = false;
-        let m = ViewMaps { width: w, height: h, local_points: &pts, conf_logits: &conf, mask: &mask2 };
+        let m = ViewMaps {
+            width: w,
+            height: h,
+            local_points: &pts,
+            conf_logits: &conf,
+            mask: &mask2,
+        };
         let e = encode(&m, 3).unwrap();
         conf[3] = f32::NAN;
-        let m = ViewMaps { width: w, height: h, local_points: &pts, conf_logits: &conf, mask: &mask2 };
+        let m = ViewMaps {
+            width: w,
+            height: h,
+            local_points: &pts,
+            conf_logits: &conf,
+            mask: &mask2,
+        };
         assert_eq!(encode(&m, 3), Err(CodecError::BadConf { row: 0, col: 3 }));
-        let m = ViewMaps { width: w + 1, height: h, local_points: &pts, conf_logits: &conf, mask: &mask2 };
+        let m = ViewMaps {
+            width: w + 1,
+            height: h,
+            local_points: &pts,
+            conf_logits: &conf,
+            mask: &mask2,
+        };
         assert!(matches!(encode(&m, 3), Err(CodecError::Shape { .. })));
         let mut broken = e.clone();
         broken.depth.truncate(broken.depth.len() / 2);
-        assert!(matches!(decode(&broken), Err(CodecError::Corrupt { stream: "depth", .. })));
+        assert!(matches!(
+            decode(&broken),
+            Err(CodecError::Corrupt {
+                stream: "depth",
+                ..
+            })
+        ));
         let mut broken = e;
         broken.mask = vec![1, 2, 3];
-        assert!(matches!(decode(&broken), Err(CodecError::Corrupt { stream: "mask", .. })));
+        assert!(matches!(
+            decode(&broken),
+            Err(CodecError::Corrupt { stream: "mask", .. })
+        ));
     }
 }

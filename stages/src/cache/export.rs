@@ -11,9 +11,20 @@ use crate::ply::write_ply;
 /// sample share one size.
 pub fn sample_npz(s: &CachedSample) -> Result<Vec<u8>, String> {
     let n = s.views.len();
-    let (w, h) = s.views.first().map(|v| (v.maps.width, v.maps.height)).unwrap_or((0, 0));
-    if let Some(v) = s.views.iter().find(|v| (v.maps.width, v.maps.height) != (w, h)) {
-        return Err(format!("sample `{}`: view {} is {}x{}, view 0 is {w}x{h}", s.sample_id, v.meta.view, v.maps.width, v.maps.height));
+    let (w, h) = s
+        .views
+        .first()
+        .map(|v| (v.maps.width, v.maps.height))
+        .unwrap_or((0, 0));
+    if let Some(v) = s
+        .views
+        .iter()
+        .find(|v| (v.maps.width, v.maps.height) != (w, h))
+    {
+        return Err(format!(
+            "sample `{}`: view {} is {}x{}, view 0 is {w}x{h}",
+            s.sample_id, v.meta.view, v.maps.width, v.maps.height
+        ));
     }
     let mut pts = Vec::with_capacity(n * w * h * 3);
     let (mut conf, mut mask, mut poses, mut ks) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
@@ -71,7 +82,11 @@ pub fn sample_ply(s: &CachedSample) -> Result<(Vec<u8>, Option<String>), String>
             colors.push(rgb);
         }
     }
-    let colors_opt = if no_color.is_some() { None } else { Some(&colors[..]) };
+    let colors_opt = if no_color.is_some() {
+        None
+    } else {
+        Some(&colors[..])
+    };
     let b = write_ply(&pts, colors_opt, &[("confidence", &conf), ("view", &view)])?;
     Ok((b, no_color))
 }

@@ -8,7 +8,9 @@ use std::sync::Mutex;
 use bytes::Bytes;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ProjectionMask;
-use pipeline::dataset::{decode_parquet, fetch_verified, read_commit, Dataset, OutputRecord, Table};
+use pipeline::dataset::{
+    decode_parquet, fetch_verified, read_commit, Dataset, OutputRecord, Table,
+};
 use pipeline::store::Store;
 use rayon::prelude::*;
 
@@ -43,7 +45,14 @@ impl CachedSample {
             .filter(|((_, &m), _)| m)
             .map(|((q, _), &c)| {
                 let (x, y, z) = (q[0] as f64, q[1] as f64, q[2] as f64);
-                ([p[0] * x + p[1] * y + p[2] * z + p[3], p[4] * x + p[5] * y + p[6] * z + p[7], p[8] * x + p[9] * y + p[10] * z + p[11]], c)
+                (
+                    [
+                        p[0] * x + p[1] * y + p[2] * z + p[3],
+                        p[4] * x + p[5] * y + p[6] * z + p[7],
+                        p[8] * x + p[9] * y + p[10] * z + p[11],
+                    ],
+                    c,
+                )
             })
             .collect()
     }
@@ -65,30 +74,61 @@ impl CacheReader {
     pub fn open(store: &Store, stage: &str) -> Result<CacheReader, String> {
         let commit = read_commit(store, stage)
             .map_err(|e| e.to_string())?
-            .ok_or_else(|| format!("stage `{stage}` has no commit in `{}`: run it first", store.url()))?;
+            .ok_or_else(|| {
+                format!(
+                    "stage `{stage}` has no commit in `{}`: run it first",
+                    store.url()
+                )
+            })?;
         if commit.kind != "quantize" {
-            return Err(format!("stage `{stage}` is a `{}` stage, not a cache (`quantize`)", commit.kind));
+            return Err(format!(
+                "stage `{stage}` is a `{}` stage, not a cache (`quantize`)",
+                commit.kind
+            ));
         }
-        let get = |o: &str| commit.outputs.get(o).cloned().ok_or_else(|| format!("stage `{stage}` has no `{o}` output"));
+        let get = |o: &str| {
+            commit
+                .outputs
+                .get(o)
+                .cloned()
+                .ok_or_else(|| format!("stage `{stage}` has no `{o}` output"))
+        };
         let (views, index_rec) = (get("views")?, get("index")?);
         let index_ds = Dataset::new(store, stage, "index", index_rec);
         if index_ds.num_parts() != views.parts.len() {
-            return Err(format!("cache `{stage}`: `index` has {} parts but `views` {}", index_ds.num_parts(), views.parts.len()));
+            return Err(format!(
+                "cache `{stage}`: `index` has {} parts but `views` {}",
+                index_ds.num_parts(),
+                views.parts.len()
+            ));
         }
         let mut index = Vec::new();
         for p in 0..index_ds.num_parts() {
             let t = index_ds.read_part(p).map_err(|e| e.to_string())?;
             for b in &t.batches {
-                index.extend(table::index_from_batch(b, &index_ds.name(), p as u32).map_err(|e| e.to_string())?);
+                index.extend(
+                    table::index_from_batch(b, &index_ds.name(), p as u32)
+                        .map_err(|e| e.to_string())?,
+                );
             }
         }
         let mut by_id = HashMap::with_capacity(index.len());
         for (i, e) in index.iter().enumerate() {
             if by_id.insert(e.sample_id.clone(), i).is_some() {
-                return Err(format!("cache `{stage}`: sample `{}` appears twice in the index", e.sample_id));
+                return Err(format!(
+                    "cache `{stage}`: sample `{}` appears twice in the index",
+                    e.sample_id
+                ));
             }
         }
-        Ok(CacheReader { store: store.clone(), stage: stage.into(), views, index, by_id, last: Mutex::new(None) })
+        Ok(CacheReader {
+            store: store.clone(),
+            stage: stage.into(),
+            views,
+            index,
+            by_id,
+            last: Mutex::new(None),
+        })
     }
 
     /// The cache a stage input is wired to (`inputs: {cache: <quantize stage>}`).
@@ -111,13 +151,21 @@ impl CacheReader {
     }
 
     fn part_bytes(&self, part: u32) -> Result<Bytes, String> {
-        let mut last = self.last.lock().map_err(|_| "cache reader lock poisoned".to_string())?;
+        let mut last = self
+            .last
+            .lock()
+            .map_err(|_| "cache reader lock poisoned".to_string())?;
         if let Some((p, b)) = last.as_ref() {
             if *p == part {
                 return Ok(b.clone());
             }
         }
-        let rec = self.views.parts.get(part as usize).ok_or_else(|| format!("cache `{}`: the index names part {part}, which does not exist", self.stage))?;
+        let rec = self.views.parts.get(part as usize).ok_or_else(|| {
+            format!(
+                "cache `{}`: the index names part {part}, which does not exist",
+                self.stage
+            )
+        })?;
         let b = fetch_verified(&self.store, rec).map_err(|e| e.to_string())?;
         *last = Some((part, b.clone()));
         Ok(b)
@@ -125,7 +173,9 @@ impl CacheReader {
 
     /// Decodes every view of `sample_id`.
     pub fn read_sample(&self, sample_id: &str) -> Result<CachedSample, String> {
-        let e = self.entry(sample_id).ok_or_else(|| format!("cache `{}` has no sample `{sample_id}`", self.stage))?;
+        let e = self
+            .entry(sample_id)
+            .ok_or_else(|| format!("cache `{}` has no sample `{sample_id}`", self.stage))?;
         let bytes = self.part_bytes(e.part)?;
         let what = format!("cache `{}` part {}", self.stage, e.part);
         let reader = ParquetRecordBatchReaderBuilder::try_new(bytes)
@@ -137,16 +187,24 @@ impl CacheReader {
             rows.extend(table::from_batch(&b, &what).map_err(|e| e.to_string())?);
         }
         if rows.len() != e.views as usize || rows.iter().any(|r| r.meta.sample_id != sample_id) {
-            return Err(format!("{what}: row group {} does not hold the {} views of `{sample_id}`", e.row_group, e.views));
+            return Err(format!(
+                "{what}: row group {} does not hold the {} views of `{sample_id}`",
+                e.row_group, e.views
+            ));
         }
         let views = rows
             .into_par_iter()
             .map(|r| {
-                let maps = codec::decode(&r.code).map_err(|err| format!("{what}: sample `{sample_id}` view {}: {err}", r.meta.view))?;
+                let maps = codec::decode(&r.code).map_err(|err| {
+                    format!("{what}: sample `{sample_id}` view {}: {err}", r.meta.view)
+                })?;
                 Ok(CachedView { meta: r.meta, maps })
             })
             .collect::<Result<Vec<_>, String>>()?;
-        Ok(CachedSample { sample_id: sample_id.into(), views })
+        Ok(CachedSample {
+            sample_id: sample_id.into(),
+            views,
+        })
     }
 
     /// The metadata columns of every view (no blobs are decoded).
@@ -156,7 +214,8 @@ impl CacheReader {
         for part in 0..self.views.parts.len() {
             let bytes = self.part_bytes(part as u32)?;
             let what = format!("cache `{}` part {part}", self.stage);
-            let b = ParquetRecordBatchReaderBuilder::try_new(bytes).map_err(|e| format!("{what}: {e}"))?;
+            let b = ParquetRecordBatchReaderBuilder::try_new(bytes)
+                .map_err(|e| format!("{what}: {e}"))?;
             let keep: Vec<usize> = b
                 .parquet_schema()
                 .columns()
@@ -166,7 +225,10 @@ impl CacheReader {
                 .map(|(i, _)| i)
                 .collect();
             let mask = ProjectionMask::leaves(b.parquet_schema(), keep);
-            let r = b.with_projection(mask).build().map_err(|e| format!("{what}: {e}"))?;
+            let r = b
+                .with_projection(mask)
+                .build()
+                .map_err(|e| format!("{what}: {e}"))?;
             for batch in r {
                 let batch = batch.map_err(|e| format!("{what}: {e}"))?;
                 schema.get_or_insert(batch.schema());
@@ -175,7 +237,12 @@ impl CacheReader {
         }
         let schema = schema.unwrap_or_else(|| {
             let s = table::schema();
-            let f: Vec<_> = s.fields().iter().filter(|f| !BLOB_COLUMNS.contains(&f.name().as_str())).cloned().collect();
+            let f: Vec<_> = s
+                .fields()
+                .iter()
+                .filter(|f| !BLOB_COLUMNS.contains(&f.name().as_str()))
+                .cloned()
+                .collect();
             std::sync::Arc::new(arrow::datatypes::Schema::new(f))
         });
         Ok(Table::new(schema, batches))
@@ -188,10 +255,16 @@ impl CacheReader {
         let kept = pipeline::query::filter_where(&meta, predicate).map_err(|e| e.to_string())?;
         let mut ids = std::collections::HashSet::new();
         for b in &kept.batches {
-            let s = crate::columns::col::<arrow::array::StringArray>(b, "sample_id", "cache metadata").map_err(|e| e.to_string())?;
+            let s =
+                crate::columns::col::<arrow::array::StringArray>(b, "sample_id", "cache metadata")
+                    .map_err(|e| e.to_string())?;
             ids.extend(s.iter().flatten().map(str::to_string));
         }
-        Ok(self.sample_ids().filter(|s| ids.contains(*s)).map(str::to_string).collect())
+        Ok(self
+            .sample_ids()
+            .filter(|s| ids.contains(*s))
+            .map(str::to_string)
+            .collect())
     }
 }
 

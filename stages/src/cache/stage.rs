@@ -6,7 +6,10 @@
 //! and view named; nothing is stored silently.
 
 use pipeline::dataset::Table;
-use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use pipeline::stage::{
+    InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageError,
+    StageResult, TypedStage,
+};
 use rayon::prelude::*;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -42,13 +45,24 @@ impl TypedStage for Quantize {
     const VERSION: u32 = 2;
     const DOC: &'static str = "The training cache: per view, log-depth, pinhole-residual rays and confidence coded within 5e-4 x depth and 1/1022, the mask, the exact pose and queryable metadata; one row group per sample plus an index for random access.";
     const INPUTS: &'static [InputSlot] = &[
-        InputSlot { name: "teacher", required: true, doc: "the teacher's views (`teacher`)" },
-        InputSlot { name: "filter", required: true, doc: "the masks of those views (`filter`)" },
+        InputSlot {
+            name: "teacher",
+            required: true,
+            doc: "the teacher's views (`teacher`)",
+        },
+        InputSlot {
+            name: "filter",
+            required: true,
+            doc: "the masks of those views (`filter`)",
+        },
     ];
     type Params = QuantizeParams;
     fn new(p: QuantizeParams) -> Result<Self, ParamError> {
         if !(1..=19).contains(&p.level) {
-            return Err(ParamError { path: vec!["level".into()], msg: "must be in 1..=19".into() });
+            return Err(ParamError {
+                path: vec!["level".into()],
+                msg: "must be in 1..=19".into(),
+            });
         }
         Ok(Quantize { p })
     }
@@ -56,12 +70,22 @@ impl TypedStage for Quantize {
 
 /// Statistics of a view's valid depths: (min, median, max).
 fn depth_stats(v: &TeacherView, mask: &[bool]) -> (Option<f64>, Option<f64>, Option<f64>) {
-    let mut z: Vec<f32> = v.local_points.iter().zip(mask).filter(|(_, &m)| m).map(|(p, _)| p[2]).collect();
+    let mut z: Vec<f32> = v
+        .local_points
+        .iter()
+        .zip(mask)
+        .filter(|(_, &m)| m)
+        .map(|(p, _)| p[2])
+        .collect();
     if z.is_empty() {
         return (None, None, None);
     }
     let n = z.len();
-    let (lo, hi) = z.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
+    let (lo, hi) = z
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &x| {
+            (a.min(x), b.max(x))
+        });
     // Lower median for even counts: a value that exists in the map.
     let (_, med, _) = z.select_nth_unstable_by((n - 1) / 2, |a, b| a.total_cmp(b));
     (Some(lo as f64), Some(*med as f64), Some(hi as f64))
@@ -70,13 +94,21 @@ fn depth_stats(v: &TeacherView, mask: &[bool]) -> (Option<f64>, Option<f64>, Opt
 /// Codes one view (`level` = zstd level).
 pub fn encode_view(v: &TeacherView, m: &ViewMask, level: i32) -> Result<CacheRow, String> {
     v.check_finite()?;
-    if (m.sample_id.as_str(), m.view, m.width, m.height) != (v.sample_id.as_str(), v.view, v.width, v.height) {
+    if (m.sample_id.as_str(), m.view, m.width, m.height)
+        != (v.sample_id.as_str(), v.view, v.width, v.height)
+    {
         return Err(format!(
             "{}: the filter's mask is for sample `{}` view {} ({}x{}), not this {}x{} view; rerun `filter`",
             v.label(), m.sample_id, m.view, m.width, m.height, v.width, v.height
         ));
     }
-    let maps = ViewMaps { width: v.width as usize, height: v.height as usize, local_points: &v.local_points, conf_logits: &v.conf, mask: &m.mask };
+    let maps = ViewMaps {
+        width: v.width as usize,
+        height: v.height as usize,
+        local_points: &v.local_points,
+        conf_logits: &v.conf,
+        mask: &m.mask,
+    };
     let code = codec::encode(&maps, level).map_err(|e| format!("{}: {e}", v.label()))?;
     let (depth_min, depth_median, depth_max) = depth_stats(v, &m.mask);
     let [ax, bx, ay, by] = code.ray_model;
@@ -132,7 +164,10 @@ impl Stage for Quantize {
         if t.num_parts() != f.num_parts() {
             return Err(StageError::new(format!(
                 "`{}` has {} parts but `{}` has {}: the filter must run on this teacher output",
-                t.name(), t.num_parts(), f.name(), f.num_parts()
+                t.name(),
+                t.num_parts(),
+                f.name(),
+                f.num_parts()
             )));
         }
         Ok(t.num_parts().max(1))
@@ -140,19 +175,36 @@ impl Stage for Quantize {
     /// Part i codes teacher part i with filter part i, and nothing in it names its position.
     fn part_inputs(&self, ctx: &StageContext, n: usize) -> StageResult<Option<Vec<PartInput>>> {
         let (t, f) = (ctx.dataset("teacher")?, ctx.dataset("filter")?);
-        let h = |d: &pipeline::dataset::Dataset, i: usize| d.record.parts.get(i).map_or_else(String::new, |f| f.blake3.clone());
-        Ok(Some((0..n).map(|i| PartInput { digest: format!("{}:{}", h(t, i), h(f, i)), label: format!("teacher part {i}") }).collect()))
+        let h = |d: &pipeline::dataset::Dataset, i: usize| {
+            d.record
+                .parts
+                .get(i)
+                .map_or_else(String::new, |f| f.blake3.clone())
+        };
+        Ok(Some(
+            (0..n)
+                .map(|i| PartInput {
+                    digest: format!("{}:{}", h(t, i), h(f, i)),
+                    label: format!("teacher part {i}"),
+                })
+                .collect(),
+        ))
     }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         let (t, f) = (ctx.dataset("teacher")?, ctx.dataset("filter")?);
         let (views, masks) = if part < t.num_parts() {
-            (views::from_table(&t.read_part(part)?)?, filter::from_table(&f.read_part(part)?)?)
+            (
+                views::from_table(&t.read_part(part)?)?,
+                filter::from_table(&f.read_part(part)?)?,
+            )
         } else {
             (Vec::new(), Vec::new())
         };
         if views.len() != masks.len() {
             return Err(StageError::new(format!(
-                "part {part}: {} teacher views but {} masks; rerun `filter`", views.len(), masks.len()
+                "part {part}: {} teacher views but {} masks; rerun `filter`",
+                views.len(),
+                masks.len()
             )));
         }
         let bar = ctx.bar(views.len() as u64, "views");
@@ -174,7 +226,13 @@ impl Stage for Quantize {
         for (rg, g) in groups.iter().enumerate() {
             let bytes: u64 = g.iter().map(|r| r.code.bytes() as u64).sum();
             coded += bytes;
-            index.push(IndexEntry { sample_id: g[0].meta.sample_id.clone(), part: part as u32, row_group: rg as u32, views: g.len() as u32, bytes });
+            index.push(IndexEntry {
+                sample_id: g[0].meta.sample_id.clone(),
+                part: part as u32,
+                row_group: rg as u32,
+                views: g.len() as u32,
+                bytes,
+            });
             batches.push(table::to_batch(g)?);
         }
         let mut cache = Table::new(table::schema(), batches);
@@ -184,16 +242,31 @@ impl Stage for Quantize {
         out.summary = json!({"samples": groups.len(), "views": views.len(), "coded_bytes": coded,
             "pixels": views.iter().map(|v| v.pixels() as u64).sum::<u64>()});
         out.tables.insert("views".into(), cache);
-        out.tables.insert("index".into(), Table::from_batch(table::index_batch(&index)?));
+        out.tables.insert(
+            "index".into(),
+            Table::from_batch(table::index_batch(&index)?),
+        );
         Ok(out)
     }
-    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
-        let sum = |k: &str| parts.iter().map(|p| p[k].as_u64().unwrap_or(0)).sum::<u64>();
+    fn finish(
+        &self,
+        _ctx: &StageContext,
+        parts: &[serde_json::Value],
+    ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
+        let sum = |k: &str| {
+            parts
+                .iter()
+                .map(|p| p[k].as_u64().unwrap_or(0))
+                .sum::<u64>()
+        };
         let (views, bytes, px) = (sum("views"), sum("coded_bytes"), sum("pixels"));
-        Ok((Vec::new(), json!({
-            "samples": sum("samples"), "views": views, "coded_bytes": bytes,
-            "bytes_per_view": if views > 0 { bytes as f64 / views as f64 } else { 0.0 },
-            "bits_per_pixel": if px > 0 { 8.0 * bytes as f64 / px as f64 } else { 0.0 },
-        })))
+        Ok((
+            Vec::new(),
+            json!({
+                "samples": sum("samples"), "views": views, "coded_bytes": bytes,
+                "bytes_per_view": if views > 0 { bytes as f64 / views as f64 } else { 0.0 },
+                "bits_per_pixel": if px > 0 { 8.0 * bytes as f64 / px as f64 } else { 0.0 },
+            }),
+        ))
     }
 }

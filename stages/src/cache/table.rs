@@ -3,8 +3,8 @@
 use std::sync::Arc;
 
 use arrow::array::{
-    Array, ArrayRef, BinaryArray, FixedSizeListArray, FixedSizeListBuilder, Float64Array, Float64Builder, RecordBatch,
-    StringArray, UInt32Array, UInt64Array,
+    Array, ArrayRef, BinaryArray, FixedSizeListArray, FixedSizeListBuilder, Float64Array,
+    Float64Builder, RecordBatch, StringArray, UInt32Array, UInt64Array,
 };
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use parquet::basic::{Compression, ZstdLevel};
@@ -100,7 +100,9 @@ pub fn schema() -> SchemaRef {
 /// Writer settings: zstd for the metadata columns; the coded blobs are stored as they are,
 /// without dictionaries or statistics (min/max of a blob is meaningless and large).
 pub fn writer_props() -> WriterProperties {
-    let mut b = WriterProperties::builder().set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid zstd level")));
+    let mut b = WriterProperties::builder().set_compression(Compression::ZSTD(
+        ZstdLevel::try_new(3).expect("valid zstd level"),
+    ));
     for c in BLOB_COLUMNS {
         let p = ColumnPath::from(c);
         b = b
@@ -117,13 +119,36 @@ fn err(e: impl std::fmt::Display) -> StageError {
 
 /// Rows (one sample's views, normally) -> one batch.
 pub fn to_batch(rows: &[CacheRow]) -> StageResult<RecordBatch> {
-    let m = |f: &dyn Fn(&ViewMeta) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(rows.iter().map(|r| f(&r.meta)))) };
-    let u = |f: &dyn Fn(&ViewMeta) -> u32| -> ArrayRef { Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| f(&r.meta)))) };
-    let fv = |f: &dyn Fn(&ViewMeta) -> f64| -> ArrayRef { Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| f(&r.meta)))) };
-    let fo = |f: &dyn Fn(&ViewMeta) -> Option<f64>| -> ArrayRef { Arc::new(Float64Array::from_iter(rows.iter().map(|r| f(&r.meta)))) };
-    let k = |j: usize| -> ArrayRef { Arc::new(Float64Array::from_iter(rows.iter().map(|r| r.meta.intrinsics.map(|k| k[j])))) };
-    let blob = |f: &dyn Fn(&EncodedView) -> &[u8]| -> ArrayRef { Arc::new(BinaryArray::from_iter_values(rows.iter().map(|r| f(&r.code)))) };
-    let mut ray = FixedSizeListBuilder::new(Float64Builder::new(), 4).with_field(Arc::new(Field::new("item", DataType::Float64, false)));
+    let m = |f: &dyn Fn(&ViewMeta) -> &str| -> ArrayRef {
+        Arc::new(StringArray::from_iter_values(
+            rows.iter().map(|r| f(&r.meta)),
+        ))
+    };
+    let u = |f: &dyn Fn(&ViewMeta) -> u32| -> ArrayRef {
+        Arc::new(UInt32Array::from_iter_values(
+            rows.iter().map(|r| f(&r.meta)),
+        ))
+    };
+    let fv = |f: &dyn Fn(&ViewMeta) -> f64| -> ArrayRef {
+        Arc::new(Float64Array::from_iter_values(
+            rows.iter().map(|r| f(&r.meta)),
+        ))
+    };
+    let fo = |f: &dyn Fn(&ViewMeta) -> Option<f64>| -> ArrayRef {
+        Arc::new(Float64Array::from_iter(rows.iter().map(|r| f(&r.meta))))
+    };
+    let k = |j: usize| -> ArrayRef {
+        Arc::new(Float64Array::from_iter(
+            rows.iter().map(|r| r.meta.intrinsics.map(|k| k[j])),
+        ))
+    };
+    let blob = |f: &dyn Fn(&EncodedView) -> &[u8]| -> ArrayRef {
+        Arc::new(BinaryArray::from_iter_values(
+            rows.iter().map(|r| f(&r.code)),
+        ))
+    };
+    let mut ray = FixedSizeListBuilder::new(Float64Builder::new(), 4)
+        .with_field(Arc::new(Field::new("item", DataType::Float64, false)));
     for r in rows {
         ray.values().append_slice(&r.code.ray_model);
         ray.append(true);
@@ -152,10 +177,16 @@ pub fn to_batch(rows: &[CacheRow]) -> StageResult<RecordBatch> {
         k(2),
         k(3),
         m(&|v| &v.model),
-        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|_| CODEC_VERSION))),
+        Arc::new(UInt32Array::from_iter_values(
+            rows.iter().map(|_| CODEC_VERSION),
+        )),
         Arc::new(ray.finish()),
-        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.code.depth_step))),
-        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.code.ray_step))),
+        Arc::new(Float64Array::from_iter_values(
+            rows.iter().map(|r| r.code.depth_step),
+        )),
+        Arc::new(Float64Array::from_iter_values(
+            rows.iter().map(|r| r.code.ray_step),
+        )),
         blob(&|c| &c.mask),
         blob(&|c| &c.depth),
         blob(&|c| &c.rays),
@@ -170,13 +201,46 @@ pub fn from_batch(b: &RecordBatch, what: &str) -> StageResult<Vec<CacheRow>> {
     let u = |n: &str| col::<UInt32Array>(b, n, what);
     let f = |n: &str| col::<Float64Array>(b, n, what);
     let bl = |n: &str| col::<BinaryArray>(b, n, what);
-    let (sid, ds, sc, sp, st, im, model) = (s("sample_id")?, s("dataset")?, s("scene")?, s("split")?, s("strategy")?, s("image")?, s("model")?);
-    let (view, frame, w, h, iw, ih, codec) = (u("view")?, u("frame")?, u("width")?, u("height")?, u("image_width")?, u("image_height")?, u("codec")?);
-    let (vf, mc, dmin, dmed, dmax) = (f("valid_fraction")?, f("mean_conf")?, f("depth_min")?, f("depth_median")?, f("depth_max")?);
-    let (fx, fy, cx, cy, dstep, rstep) = (f("fx")?, f("fy")?, f("cx")?, f("cy")?, f("depth_step")?, f("ray_step")?);
+    let (sid, ds, sc, sp, st, im, model) = (
+        s("sample_id")?,
+        s("dataset")?,
+        s("scene")?,
+        s("split")?,
+        s("strategy")?,
+        s("image")?,
+        s("model")?,
+    );
+    let (view, frame, w, h, iw, ih, codec) = (
+        u("view")?,
+        u("frame")?,
+        u("width")?,
+        u("height")?,
+        u("image_width")?,
+        u("image_height")?,
+        u("codec")?,
+    );
+    let (vf, mc, dmin, dmed, dmax) = (
+        f("valid_fraction")?,
+        f("mean_conf")?,
+        f("depth_min")?,
+        f("depth_median")?,
+        f("depth_max")?,
+    );
+    let (fx, fy, cx, cy, dstep, rstep) = (
+        f("fx")?,
+        f("fy")?,
+        f("cx")?,
+        f("cy")?,
+        f("depth_step")?,
+        f("ray_step")?,
+    );
     let pose = col::<FixedSizeListArray>(b, "pose", what)?;
     let ray = col::<FixedSizeListArray>(b, "ray_model", what)?;
-    let ray_vals = ray.values().as_any().downcast_ref::<Float64Array>().ok_or_else(|| err("`ray_model` must hold Float64"))?;
+    let ray_vals = ray
+        .values()
+        .as_any()
+        .downcast_ref::<Float64Array>()
+        .ok_or_else(|| err("`ray_model` must hold Float64"))?;
     let (mask, depth, rays, conf) = (bl("mask")?, bl("depth")?, bl("rays")?, bl("conf")?);
     let opt = |a: &Float64Array, i: usize| a.is_valid(i).then(|| a.value(i));
     let mut out = Vec::with_capacity(b.num_rows());
@@ -184,7 +248,9 @@ pub fn from_batch(b: &RecordBatch, what: &str) -> StageResult<Vec<CacheRow>> {
         if codec.value(i) != CODEC_VERSION {
             return Err(StageError::new(format!(
                 "{what}: sample `{}` view {} uses cache codec {}, this build reads {CODEC_VERSION}",
-                sid.value(i), view.value(i), codec.value(i)
+                sid.value(i),
+                view.value(i),
+                codec.value(i)
             )));
         }
         let o = ray.value_offset_at(i);
@@ -257,7 +323,9 @@ pub struct IndexEntry {
 
 pub fn index_batch(e: &[IndexEntry]) -> StageResult<RecordBatch> {
     let cols: Vec<ArrayRef> = vec![
-        Arc::new(StringArray::from_iter_values(e.iter().map(|x| &x.sample_id))),
+        Arc::new(StringArray::from_iter_values(
+            e.iter().map(|x| &x.sample_id),
+        )),
         Arc::new(UInt32Array::from_iter_values(e.iter().map(|x| x.row_group))),
         Arc::new(UInt32Array::from_iter_values(e.iter().map(|x| x.views))),
         Arc::new(UInt64Array::from_iter_values(e.iter().map(|x| x.bytes))),
@@ -272,6 +340,12 @@ pub fn index_from_batch(b: &RecordBatch, what: &str, part: u32) -> StageResult<V
     let (rg, views) = (u("row_group")?, u("views")?);
     let bytes = col::<UInt64Array>(b, "bytes", what)?;
     Ok((0..b.num_rows())
-        .map(|i| IndexEntry { sample_id: sid.value(i).into(), part, row_group: rg.value(i), views: views.value(i), bytes: bytes.value(i) })
+        .map(|i| IndexEntry {
+            sample_id: sid.value(i).into(),
+            part,
+            row_group: rg.value(i),
+            views: views.value(i),
+            bytes: bytes.value(i),
+        })
         .collect())
 }

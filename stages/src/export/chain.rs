@@ -60,24 +60,43 @@ pub struct ChainFit {
 
 /// The robust Sim3 from `pairs[i].src` onto `pairs[i].dst` (module doc).
 pub fn robust_sim3(pairs: &[OverlapPair]) -> Result<ChainFit, String> {
-    if let Some((i, p)) = pairs.iter().enumerate().find(|(_, p)| !(p.range.is_finite() && p.range > 0.0)) {
-        return Err(format!("overlap pair {i} has range {} (its placed point sits on the camera centre)", p.range));
+    if let Some((i, p)) = pairs
+        .iter()
+        .enumerate()
+        .find(|(_, p)| !(p.range.is_finite() && p.range > 0.0))
+    {
+        return Err(format!(
+            "overlap pair {i} has range {} (its placed point sits on the camera centre)",
+            p.range
+        ));
     }
     let src: Vec<[f64; 3]> = pairs.iter().map(|p| p.src).collect();
     let dst: Vec<[f64; 3]> = pairs.iter().map(|p| p.dst).collect();
     let prior: Vec<f64> = pairs.iter().map(|p| p.weight).collect();
     let extent = bounding_extent(&src).max(f64::MIN_POSITIVE);
-    let residuals = |s: &Sim3| -> Vec<f64> { pairs.iter().map(|p| dist(s.apply(p.src), p.dst) / p.range).collect() };
+    let residuals = |s: &Sim3| -> Vec<f64> {
+        pairs
+            .iter()
+            .map(|p| dist(s.apply(p.src), p.dst) / p.range)
+            .collect()
+    };
 
     let mut sim = starting_guess(pairs, &src, &dst, &prior)?;
     let mut rounds = 1;
     while rounds < MAX_ROUNDS {
         let r = residuals(&sim);
         let sigma = (MAD_TO_SIGMA * weighted_median(&r, &prior)).max(SIGMA_FLOOR);
-        let w: Vec<f64> = r.iter().zip(&prior).map(|(&r, &w0)| w0 / (1.0 + (r / (CAUCHY_C * sigma)).powi(2))).collect();
+        let w: Vec<f64> = r
+            .iter()
+            .zip(&prior)
+            .map(|(&r, &w0)| w0 / (1.0 + (r / (CAUCHY_C * sigma)).powi(2)))
+            .collect();
         let next = umeyama_weighted(&src, &dst, Some(&w), true)?;
         rounds += 1;
-        let moved = corners(&src).iter().map(|&c| dist(next.apply(c), sim.apply(c))).fold(0.0, f64::max);
+        let moved = corners(&src)
+            .iter()
+            .map(|&c| dist(next.apply(c), sim.apply(c)))
+            .fold(0.0, f64::max);
         sim = next;
         if moved <= CONVERGED * extent * sim.scale {
             break;
@@ -86,16 +105,28 @@ pub fn robust_sim3(pairs: &[OverlapPair]) -> Result<ChainFit, String> {
     if !(sim.scale.is_finite() && sim.scale > 0.0) {
         return Err(format!("the fitted scale is {}", sim.scale));
     }
-    Ok(ChainFit { sim, median_residual: weighted_median(&residuals(&sim), &prior), rounds })
+    Ok(ChainFit {
+        sim,
+        median_residual: weighted_median(&residuals(&sim), &prior),
+        rounds,
+    })
 }
 
 /// The least-median guess (module doc).
-fn starting_guess(pairs: &[OverlapPair], src: &[[f64; 3]], dst: &[[f64; 3]], prior: &[f64]) -> Result<Sim3, String> {
+fn starting_guess(
+    pairs: &[OverlapPair],
+    src: &[[f64; 3]],
+    dst: &[[f64; 3]],
+    prior: &[f64],
+) -> Result<Sim3, String> {
     let all = umeyama_weighted(src, dst, Some(prior), true)?;
     let step = pairs.len().div_ceil(SCORE_PAIRS).max(1);
     let scored: Vec<&OverlapPair> = pairs.iter().step_by(step).collect();
     let score = |s: &Sim3| -> f64 {
-        let r: Vec<f64> = scored.iter().map(|p| dist(s.apply(p.src), p.dst) / p.range).collect();
+        let r: Vec<f64> = scored
+            .iter()
+            .map(|p| dist(s.apply(p.src), p.dst) / p.range)
+            .collect();
         let w: Vec<f64> = scored.iter().map(|p| p.weight).collect();
         weighted_median(&r, &w)
     };
@@ -106,10 +137,15 @@ fn starting_guess(pairs: &[OverlapPair], src: &[[f64; 3]], dst: &[[f64; 3]], pri
     }
     let mut rng = crate::rng::Rng::new(SEED);
     for _ in 0..DRAWS {
-        let pick: Vec<usize> = (0..DRAW_PAIRS).map(|_| usable[rng.below(usable.len() as u64) as usize]).collect();
-        let (s4, d4): (Vec<[f64; 3]>, Vec<[f64; 3]>) = pick.iter().map(|&i| (src[i], dst[i])).unzip();
+        let pick: Vec<usize> = (0..DRAW_PAIRS)
+            .map(|_| usable[rng.below(usable.len() as u64) as usize])
+            .collect();
+        let (s4, d4): (Vec<[f64; 3]>, Vec<[f64; 3]>) =
+            pick.iter().map(|&i| (src[i], dst[i])).unzip();
         // Degenerate draws (repeated or collinear pairs) simply do not compete.
-        let Ok(cand) = umeyama_weighted(&s4, &d4, None, true) else { continue };
+        let Ok(cand) = umeyama_weighted(&s4, &d4, None, true) else {
+            continue;
+        };
         if !(cand.scale.is_finite() && cand.scale > 0.0) {
             continue;
         }
@@ -128,7 +164,9 @@ fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
 /// The 8 corners of the points' axis-aligned bounding box.
 fn corners(pts: &[[f64; 3]]) -> Vec<[f64; 3]> {
     let (lo, hi) = bounds(pts);
-    (0..8).map(|k| std::array::from_fn(|a| if k >> a & 1 == 0 { lo[a] } else { hi[a] })).collect()
+    (0..8)
+        .map(|k| std::array::from_fn(|a| if k >> a & 1 == 0 { lo[a] } else { hi[a] }))
+        .collect()
 }
 
 fn bounds(pts: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
@@ -151,7 +189,12 @@ fn bounding_extent(pts: &[[f64; 3]]) -> f64 {
 /// The smallest value whose cumulative weight (values ascending) reaches half the total; 0 when
 /// no value has positive weight.
 fn weighted_median(v: &[f64], w: &[f64]) -> f64 {
-    let mut s: Vec<(f64, f64)> = v.iter().zip(w).filter(|(x, w)| x.is_finite() && **w > 0.0).map(|(&x, &w)| (x, w)).collect();
+    let mut s: Vec<(f64, f64)> = v
+        .iter()
+        .zip(w)
+        .filter(|(x, w)| x.is_finite() && **w > 0.0)
+        .map(|(&x, &w)| (x, w))
+        .collect();
     s.sort_by(|a, b| a.0.total_cmp(&b.0));
     let half = s.iter().map(|p| p.1).sum::<f64>() / 2.0;
     let mut acc = 0.0;
@@ -174,23 +217,38 @@ mod tests {
     fn pairs(g: &Sim3, n: usize) -> Vec<OverlapPair> {
         (0..n)
             .map(|i| {
-                let (u, v) = ((i % 50) as f64 / 50.0 - 0.5, (i / 50) as f64 / (n / 50) as f64 - 0.5);
+                let (u, v) = (
+                    (i % 50) as f64 / 50.0 - 0.5,
+                    (i / 50) as f64 / (n / 50) as f64 - 0.5,
+                );
                 let z = 3.0 + 0.5 * (7.0 * u).sin() * (5.0 * v).cos();
                 let dst = [u * z, v * z, z];
                 // src = g^-1(dst)
                 let d = Vector3::from(dst) - g.translation;
                 let s = g.rotation.transpose() * d / g.scale;
-                OverlapPair { src: [s.x, s.y, s.z], dst, range: Vector3::from(dst).norm(), weight: 1.0 }
+                OverlapPair {
+                    src: [s.x, s.y, s.z],
+                    dst,
+                    range: Vector3::from(dst).norm(),
+                    weight: 1.0,
+                }
             })
             .collect()
     }
 
     fn truth() -> Sim3 {
-        Sim3 { scale: 0.4, rotation: *Rotation3::from_euler_angles(0.3, -0.5, 1.1).matrix(), translation: Vector3::new(0.7, -1.2, 2.0) }
+        Sim3 {
+            scale: 0.4,
+            rotation: *Rotation3::from_euler_angles(0.3, -0.5, 1.1).matrix(),
+            translation: Vector3::new(0.7, -1.2, 2.0),
+        }
     }
 
     fn error(a: &Sim3, b: &Sim3) -> f64 {
-        ((a.scale - b.scale) / b.scale).abs().max((a.rotation - b.rotation).abs().max()).max((a.translation - b.translation).abs().max())
+        ((a.scale - b.scale) / b.scale)
+            .abs()
+            .max((a.rotation - b.rotation).abs().max())
+            .max((a.translation - b.translation).abs().max())
     }
 
     #[test]
@@ -209,20 +267,25 @@ mod tests {
         for (k, q) in p.iter_mut().enumerate().filter(|(k, _)| k % 5 == 0) {
             let f = 1.5 + (k % 7) as f64 / 4.0;
             let g = truth();
-            let moved = (g.rotation.transpose() * (Vector3::from(q.dst) * f - g.translation)) / g.scale;
+            let moved =
+                (g.rotation.transpose() * (Vector3::from(q.dst) * f - g.translation)) / g.scale;
             q.src = [moved.x, moved.y, moved.z];
         }
         // Small noise on every pair (0.2% of depth).
         for (k, q) in p.iter_mut().enumerate() {
             let e = 0.002 * q.range * ((k as f64 * 12.9898).sin() * 43758.5453).fract();
-            q.dst[(k % 3) as usize] += e;
+            q.dst[k % 3] += e;
         }
         let (src, dst): (Vec<_>, Vec<_>) = p.iter().map(|q| (q.src, q.dst)).unzip();
         let ls = umeyama(&src, &dst, true).unwrap();
         let fit = robust_sim3(&p).unwrap();
         let (e_ls, e_rob) = (error(&ls, &truth()), error(&fit.sim, &truth()));
         assert!(e_ls > 0.05, "least squares should be pulled off: {e_ls}");
-        assert!(e_rob < 2e-3, "robust fit off by {e_rob} (least squares {e_ls}), {} rounds", fit.rounds);
+        assert!(
+            e_rob < 2e-3,
+            "robust fit off by {e_rob} (least squares {e_ls}), {} rounds",
+            fit.rounds
+        );
         assert!(fit.median_residual < 0.003, "{}", fit.median_residual);
     }
 

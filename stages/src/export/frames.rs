@@ -34,20 +34,29 @@ impl CamToWorld {
     /// is orthonormal only to ~1e-7, and exports (quaternions, inverses) need an exact one.
     pub fn from_pose(p: &PoseC2W) -> Self {
         let m = Matrix3::from_fn(|i, j| p[4 * i + j]);
-        CamToWorld { rotation: nearest_rotation(&m), translation: Vector3::new(p[3], p[7], p[11]) }
+        CamToWorld {
+            rotation: nearest_rotation(&m),
+            translation: Vector3::new(p[3], p[7], p[11]),
+        }
     }
     pub fn to_pose(&self) -> PoseC2W {
         let m = self.matrix();
         std::array::from_fn(|k| m[k / 4][k % 4])
     }
     pub fn apply(&self, p: [f32; 3]) -> [f64; 3] {
-        let q = self.rotation * Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])) + self.translation;
+        let q = self.rotation * Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))
+            + self.translation;
         [q.x, q.y, q.z]
     }
     /// `[R | t]` as a 4x4 row-major matrix.
     pub fn matrix(&self) -> [[f64; 4]; 4] {
         let (r, t) = (&self.rotation, &self.translation);
-        [[r[(0, 0)], r[(0, 1)], r[(0, 2)], t.x], [r[(1, 0)], r[(1, 1)], r[(1, 2)], t.y], [r[(2, 0)], r[(2, 1)], r[(2, 2)], t.z], [0.0, 0.0, 0.0, 1.0]]
+        [
+            [r[(0, 0)], r[(0, 1)], r[(0, 2)], t.x],
+            [r[(1, 0)], r[(1, 1)], r[(1, 2)], t.y],
+            [r[(2, 0)], r[(2, 1)], r[(2, 2)], t.z],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
     }
     /// The world-to-camera transform (COLMAP's `images.txt` stores this one).
     pub fn inverse(&self) -> (Matrix3<f64>, Vector3<f64>) {
@@ -106,12 +115,18 @@ impl Frame {
     }
     /// World points of the kept pixels, with their pixel indices.
     pub fn world_points(&self) -> impl Iterator<Item = (usize, [f64; 3])> + '_ {
-        self.mask.iter().enumerate().filter(|(_, &m)| m).map(|(i, _)| (i, self.info.pose.apply(self.local_points[i])))
+        self.mask
+            .iter()
+            .enumerate()
+            .filter(|(_, &m)| m)
+            .map(|(i, _)| (i, self.info.pose.apply(self.local_points[i])))
     }
 }
 
 /// How samples of a scene relate.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum Align {
     /// All samples are in one world already; a frame seen twice keeps its first prediction.
@@ -138,15 +153,27 @@ pub struct Chainer {
 
 impl Chainer {
     pub fn new(align: Align, conf_threshold: f32) -> Self {
-        Chainer { align, conf_threshold, shareable: HashMap::new(), placed: HashSet::new(), last: None }
+        Chainer {
+            align,
+            conf_threshold,
+            shareable: HashMap::new(),
+            placed: HashSet::new(),
+            last: None,
+        }
     }
 
     /// Places one sample's views (any order; `masks` maps (sample_id, view) to its `filter`
     /// mask, views without one keep the pixels with sigmoid(conf) > the threshold) and returns
     /// its frames not placed before, in the chain's world, in view order. Samples must come
     /// in order of (first frame, sample id).
-    pub fn place(&mut self, views: Vec<TeacherView>, masks: &HashMap<(String, u32), ViewMask>) -> Result<Vec<Frame>, String> {
-        let Some(first) = views.iter().map(|v| v.frame).min() else { return Ok(Vec::new()) };
+    pub fn place(
+        &mut self,
+        views: Vec<TeacherView>,
+        masks: &HashMap<(String, u32), ViewMask>,
+    ) -> Result<Vec<Frame>, String> {
+        let Some(first) = views.iter().map(|v| v.frame).min() else {
+            return Ok(Vec::new());
+        };
         let sample_id = views[0].sample_id.clone();
         let key = (first, sample_id.clone());
         if self.last.as_ref().is_some_and(|l| key < *l) {
@@ -154,15 +181,23 @@ impl Chainer {
         }
         let mut views = views;
         views.sort_by_key(|v| v.view);
-        let mut frames: Vec<Frame> = views.into_iter().map(|v| to_frame(v, masks, self.conf_threshold)).collect::<Result<_, _>>()?;
+        let mut frames: Vec<Frame> = views
+            .into_iter()
+            .map(|v| to_frame(v, masks, self.conf_threshold))
+            .collect::<Result<_, _>>()?;
         if self.align == Align::Chunks && self.last.is_some() {
-            let shared: Vec<(&Frame, &Frame)> = frames.iter().filter_map(|f| self.shareable.get(&f.info.image).map(|o| (f, o))).collect();
+            let shared: Vec<(&Frame, &Frame)> = frames
+                .iter()
+                .filter_map(|f| self.shareable.get(&f.info.image).map(|o| (f, o)))
+                .collect();
             if shared.is_empty() {
                 return Err(format!(
                     "sample `{sample_id}` shares no frame with the samples before it in its scene: `align: chunks` needs samples from `strategy: chunks` (windows with `overlap`)"
                 ));
             }
-            let fit = fit_overlap(&shared).map_err(|e| format!("sample `{sample_id}`: chaining onto the frames before it: {e}"))?;
+            let fit = fit_overlap(&shared).map_err(|e| {
+                format!("sample `{sample_id}`: chaining onto the frames before it: {e}")
+            })?;
             for f in &mut frames {
                 apply_sim3(f, &fit.sim);
                 f.info.chain_residual = Some(fit.median_residual);
@@ -196,17 +231,32 @@ pub fn sample_order<'a>(samples: impl Iterator<Item = (&'a str, u32)>) -> Vec<St
     order.into_iter().map(|(_, id)| id.to_string()).collect()
 }
 
-fn to_frame(v: TeacherView, masks: &HashMap<(String, u32), ViewMask>, conf_threshold: f32) -> Result<Frame, String> {
+fn to_frame(
+    v: TeacherView,
+    masks: &HashMap<(String, u32), ViewMask>,
+    conf_threshold: f32,
+) -> Result<Frame, String> {
     v.check_finite()?;
     let conf: Vec<f32> = v.conf.iter().map(|&c| 1.0 / (1.0 + (-c).exp())).collect();
     let mask = match masks.get(&(v.sample_id.clone(), v.view)) {
         Some(m) => {
             if m.mask.len() != v.pixels() {
-                return Err(format!("{}: its filter mask is {}x{}, the view {}x{}", v.label(), m.width, m.height, v.width, v.height));
+                return Err(format!(
+                    "{}: its filter mask is {}x{}, the view {}x{}",
+                    v.label(),
+                    m.width,
+                    m.height,
+                    v.width,
+                    v.height
+                ));
             }
             m.mask.clone()
         }
-        None => conf.iter().zip(&v.local_points).map(|(&c, p)| c > conf_threshold && p[2] > 0.0).collect(),
+        None => conf
+            .iter()
+            .zip(&v.local_points)
+            .map(|(&c, p)| c > conf_threshold && p[2] > 0.0)
+            .collect(),
     };
     Ok(Frame {
         info: FrameInfo {
@@ -246,15 +296,21 @@ fn fit_overlap(shared: &[(&Frame, &Frame)]) -> Result<ChainFit, String> {
     let mut last = 0;
     for keep in [&masked as &dyn Fn(&Frame, usize) -> bool, &positive] {
         let both = |a: &Frame, b: &Frame, i: usize| keep(a, i) && keep(b, i);
-        let total: usize = shared.iter().map(|(a, b)| (0..a.pixels()).filter(|&i| both(a, b, i)).count()).sum();
+        let total: usize = shared
+            .iter()
+            .map(|(a, b)| (0..a.pixels()).filter(|&i| both(a, b, i)).count())
+            .sum();
         let step = total.div_ceil(MAX_FIT_PAIRS).max(1);
         let mut pairs = Vec::new();
         let mut seen = 0usize;
         for (new, old) in shared {
             for i in (0..new.pixels()).filter(|&i| both(new, old, i)) {
-                if seen % step == 0 {
+                if seen.is_multiple_of(step) {
                     let q = old.local_points[i];
-                    let range = (f64::from(q[0]).powi(2) + f64::from(q[1]).powi(2) + f64::from(q[2]).powi(2)).sqrt();
+                    let range = (f64::from(q[0]).powi(2)
+                        + f64::from(q[1]).powi(2)
+                        + f64::from(q[2]).powi(2))
+                    .sqrt();
                     pairs.push(OverlapPair {
                         src: new.info.pose.apply(new.local_points[i]),
                         dst: old.info.pose.apply(q),
@@ -302,10 +358,16 @@ pub struct FirstCameraGauge {
 impl FirstCameraGauge {
     pub fn new(first: &CamToWorld) -> Self {
         let (rotation, translation) = first.inverse();
-        FirstCameraGauge { rotation, translation }
+        FirstCameraGauge {
+            rotation,
+            translation,
+        }
     }
     pub fn apply(&self, pose: &CamToWorld) -> CamToWorld {
-        CamToWorld { rotation: self.rotation * pose.rotation, translation: self.rotation * pose.translation + self.translation }
+        CamToWorld {
+            rotation: self.rotation * pose.rotation,
+            translation: self.rotation * pose.translation + self.translation,
+        }
     }
 }
 
@@ -336,15 +398,16 @@ mod tests {
         Ok(placed)
     }
 
-
-
     /// A camera looking at a bumpy wall; `world` gives its truth.
     fn view(sample: &str, k: u32, frame: u32, pose: &CamToWorld, scale: f64) -> TeacherView {
         let (w, h) = (20u32, 12u32);
         let mut pts = Vec::new();
         for r in 0..h {
             for u in 0..w {
-                let z = 2.0 + 0.3 * ((u as f64) * 0.7).sin() + 0.1 * r as f64 / h as f64 + 0.05 * frame as f64;
+                let z = 2.0
+                    + 0.3 * ((u as f64) * 0.7).sin()
+                    + 0.1 * r as f64 / h as f64
+                    + 0.05 * frame as f64;
                 let (x, y) = ((u as f64 - 10.0) / 15.0 * z, (r as f64 - 6.0) / 15.0 * z);
                 pts.push([(x * scale) as f32, (y * scale) as f32, (z * scale) as f32]);
             }
@@ -371,37 +434,63 @@ mod tests {
 
     fn truth(frame: u32) -> CamToWorld {
         let a = frame as f64 * 0.05;
-        CamToWorld { rotation: *Rotation3::from_euler_angles(0.1 * a, a, -0.2 * a).matrix(), translation: Vector3::new(0.3 * a, -0.1 * a, 0.05 * a) }
+        CamToWorld {
+            rotation: *Rotation3::from_euler_angles(0.1 * a, a, -0.2 * a).matrix(),
+            translation: Vector3::new(0.3 * a, -0.1 * a, 0.05 * a),
+        }
     }
 
     #[test]
     fn chunks_in_their_own_gauge_and_scale_chain_back_to_the_truth() {
         // Chunk 0: frames 0..5 in the true world. Chunk 1: frames 3..8 in a world moved by a
         // Sim3 (scale 2.5), as a teacher run on that chunk alone would see it.
-        let g = Sim3 { scale: 2.5, rotation: *Rotation3::from_euler_angles(0.4, -0.3, 0.9).matrix(), translation: Vector3::new(1.0, -2.0, 0.5) };
+        let g = Sim3 {
+            scale: 2.5,
+            rotation: *Rotation3::from_euler_angles(0.4, -0.3, 0.9).matrix(),
+            translation: Vector3::new(1.0, -2.0, 0.5),
+        };
         let mut views = Vec::new();
         for (k, f) in (0..5).enumerate() {
             views.push(view("s/0000", k as u32, f, &truth(f), 1.0));
         }
         for (k, f) in (3..8).enumerate() {
             let t = truth(f);
-            let moved = CamToWorld { rotation: g.rotation * t.rotation, translation: g.rotation * t.translation * g.scale + g.translation };
+            let moved = CamToWorld {
+                rotation: g.rotation * t.rotation,
+                translation: g.rotation * t.translation * g.scale + g.translation,
+            };
             views.push(view("s/0001", k as u32, f, &moved, g.scale));
         }
         let frames = scene_frames(views, &HashMap::new(), 0.1, Align::Chunks).unwrap();
-        assert_eq!(frames.iter().map(|f| f.info.frame).collect::<Vec<_>>(), (0..8).collect::<Vec<_>>());
+        assert_eq!(
+            frames.iter().map(|f| f.info.frame).collect::<Vec<_>>(),
+            (0..8).collect::<Vec<_>>()
+        );
         for f in &frames {
             let t = truth(f.info.frame);
             let dr = (f.info.pose.rotation - t.rotation).abs().max();
             let dt = (f.info.pose.translation - t.translation).abs().max();
-            assert!(dr < 1e-5 && dt < 1e-5, "frame {}: rotation off {dr}, translation off {dt}", f.info.frame);
+            assert!(
+                dr < 1e-5 && dt < 1e-5,
+                "frame {}: rotation off {dr}, translation off {dt}",
+                f.info.frame
+            );
             let expect = view("x", 0, f.info.frame, &t, 1.0).local_points;
-            let dp = f.local_points.iter().zip(&expect).map(|(a, b)| (0..3).map(|i| (a[i] - b[i]).abs()).fold(0.0f32, f32::max)).fold(0.0, f32::max);
+            let dp = f
+                .local_points
+                .iter()
+                .zip(&expect)
+                .map(|(a, b)| (0..3).map(|i| (a[i] - b[i]).abs()).fold(0.0f32, f32::max))
+                .fold(0.0, f32::max);
             assert!(dp < 1e-4, "frame {}: local points off {dp}", f.info.frame);
         }
         // Frames 3 and 4 come from the first chunk; 5.. were chained at 1 / 2.5.
         assert_eq!(frames[4].info.sample_id, "s/0000");
-        assert!((frames[7].info.chain_scale - 1.0 / 2.5).abs() < 1e-6, "{}", frames[7].info.chain_scale);
+        assert!(
+            (frames[7].info.chain_scale - 1.0 / 2.5).abs() < 1e-6,
+            "{}",
+            frames[7].info.chain_scale
+        );
     }
 
     /// Chunks of `len` frames sharing `overlap`, each in its own Sim3 gauge, as a teacher run on
@@ -410,10 +499,17 @@ mod tests {
         let mut views = Vec::new();
         for c in 0..chunks {
             let a = c as f64;
-            let g = Sim3 { scale: 1.0 + 0.3 * a, rotation: *Rotation3::from_euler_angles(0.2 * a, -0.1 * a, 0.3 * a).matrix(), translation: Vector3::new(a, -0.5 * a, 0.2 * a) };
+            let g = Sim3 {
+                scale: 1.0 + 0.3 * a,
+                rotation: *Rotation3::from_euler_angles(0.2 * a, -0.1 * a, 0.3 * a).matrix(),
+                translation: Vector3::new(a, -0.5 * a, 0.2 * a),
+            };
             for (k, f) in (c * (len - overlap)..c * (len - overlap) + len).enumerate() {
                 let t = truth(f);
-                let moved = CamToWorld { rotation: g.rotation * t.rotation, translation: g.rotation * t.translation * g.scale + g.translation };
+                let moved = CamToWorld {
+                    rotation: g.rotation * t.rotation,
+                    translation: g.rotation * t.translation * g.scale + g.translation,
+                };
                 views.push(view(&format!("s/{c:04}"), k as u32, f, &moved, g.scale));
             }
         }
@@ -436,10 +532,18 @@ mod tests {
             // frames from its first frame on (the next chunk starts inside it).
             assert_eq!(new.len(), if c == 0 { 5 } else { 3 });
             total += new.len();
-            assert!(chain.shareable.len() <= 5, "{} frames held after chunk {c}", chain.shareable.len());
+            assert!(
+                chain.shareable.len() <= 5,
+                "{} frames held after chunk {c}",
+                chain.shareable.len()
+            );
             for f in &new {
                 let t = truth(f.info.frame);
-                assert!((f.info.pose.translation - t.translation).abs().max() < 1e-5, "frame {}", f.info.frame);
+                assert!(
+                    (f.info.pose.translation - t.translation).abs().max() < 1e-5,
+                    "frame {}",
+                    f.info.frame
+                );
                 assert_eq!(f.info.chain_residual.is_some(), c > 0);
             }
         }
@@ -454,7 +558,10 @@ mod tests {
         // Chunk 1's copy of the shared frames has a block of pixels 2x too deep (a depth edge
         // it got wrong) with full confidence: a fifth of the overlap.
         let mut views = chunked(6, 3, 2);
-        for v in views.iter_mut().filter(|v| v.sample_id == "s/0001" && v.frame < 6) {
+        for v in views
+            .iter_mut()
+            .filter(|v| v.sample_id == "s/0001" && v.frame < 6)
+        {
             for p in v.local_points.iter_mut().take(48) {
                 *p = [p[0] * 2.0, p[1] * 2.0, p[2] * 2.0];
             }
@@ -464,8 +571,16 @@ mod tests {
             let t = truth(f.info.frame);
             let dt = (f.info.pose.translation - t.translation).abs().max();
             let dr = (f.info.pose.rotation - t.rotation).abs().max();
-            assert!(dt < 1e-3 && dr < 1e-3, "frame {}: translation off {dt}, rotation off {dr}", f.info.frame);
-            assert!(f.info.chain_residual.unwrap() < 1e-3, "{:?}", f.info.chain_residual);
+            assert!(
+                dt < 1e-3 && dr < 1e-3,
+                "frame {}: translation off {dt}, rotation off {dr}",
+                f.info.frame
+            );
+            assert!(
+                f.info.chain_residual.unwrap() < 1e-3,
+                "{:?}",
+                f.info.chain_residual
+            );
         }
     }
 
@@ -474,7 +589,10 @@ mod tests {
         // Chunk 1 got the shared frames' depth wrong everywhere, by 0.5-2x at random.
         let mut views = chunked(6, 3, 2);
         let mut rng = crate::rng::Rng::new(1);
-        for v in views.iter_mut().filter(|v| v.sample_id == "s/0001" && v.frame < 6) {
+        for v in views
+            .iter_mut()
+            .filter(|v| v.sample_id == "s/0001" && v.frame < 6)
+        {
             for p in v.local_points.iter_mut() {
                 let k = rng.uniform(0.5, 2.0) as f32;
                 *p = [p[0] * k, p[1] * k, p[2] * k];
@@ -485,21 +603,37 @@ mod tests {
         assert!(r > super::super::DISAGREEING_LINK, "residual {r}");
         // The consistent chunks of the other tests stay far below it.
         let frames = scene_frames(chunked(6, 3, 2), &HashMap::new(), 0.1, Align::Chunks).unwrap();
-        assert!(frames.iter().filter_map(|f| f.info.chain_residual).all(|r| r < 1e-6));
+        assert!(frames
+            .iter()
+            .filter_map(|f| f.info.chain_residual)
+            .all(|r| r < 1e-6));
     }
 
     #[test]
     fn chunks_without_shared_frames_are_an_error_naming_the_sample() {
-        let views = vec![view("s/0000", 0, 0, &truth(0), 1.0), view("s/0001", 0, 5, &truth(5), 1.0)];
+        let views = vec![
+            view("s/0000", 0, 0, &truth(0), 1.0),
+            view("s/0001", 0, 5, &truth(5), 1.0),
+        ];
         let e = scene_frames(views.clone(), &HashMap::new(), 0.1, Align::Chunks).unwrap_err();
-        assert!(e.contains("`s/0001`") && e.contains("strategy: chunks"), "{e}");
+        assert!(
+            e.contains("`s/0001`") && e.contains("strategy: chunks"),
+            "{e}"
+        );
         // Without alignment they are simply two frames.
-        assert_eq!(scene_frames(views, &HashMap::new(), 0.1, Align::None).unwrap().len(), 2);
+        assert_eq!(
+            scene_frames(views, &HashMap::new(), 0.1, Align::None)
+                .unwrap()
+                .len(),
+            2
+        );
     }
 
     #[test]
     fn first_camera_gauge_is_the_identity_and_keeps_relative_poses() {
-        let views: Vec<_> = (0..3).map(|f| view("s/0000", f, f, &truth(f + 4), 1.0)).collect();
+        let views: Vec<_> = (0..3)
+            .map(|f| view("s/0000", f, f, &truth(f + 4), 1.0))
+            .collect();
         let mut frames = scene_frames(views, &HashMap::new(), 0.1, Align::None).unwrap();
         let rel = |a: &CamToWorld, b: &CamToWorld| a.rotation.transpose() * b.rotation;
         let before = rel(&frames[1].info.pose, &frames[2].info.pose);
@@ -507,9 +641,19 @@ mod tests {
         for f in &mut frames {
             f.info.pose = g.apply(&f.info.pose);
         }
-        assert!((frames[0].info.pose.rotation - Matrix3::identity()).abs().max() < 1e-12);
+        assert!(
+            (frames[0].info.pose.rotation - Matrix3::identity())
+                .abs()
+                .max()
+                < 1e-12
+        );
         assert!(frames[0].info.pose.translation.norm() < 1e-12);
-        assert!((rel(&frames[1].info.pose, &frames[2].info.pose) - before).abs().max() < 1e-12);
+        assert!(
+            (rel(&frames[1].info.pose, &frames[2].info.pose) - before)
+                .abs()
+                .max()
+                < 1e-12
+        );
     }
 
     #[test]

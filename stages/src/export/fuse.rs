@@ -28,7 +28,11 @@ fn pack(p: [f64; 3], edge: f64) -> u64 {
 fn unpack(key: u64) -> [i64; 3] {
     const HALF: i64 = 1 << 20;
     let m = (1u64 << 21) - 1;
-    [((key >> 42) & m) as i64 - HALF, ((key >> 21) & m) as i64 - HALF, (key & m) as i64 - HALF]
+    [
+        ((key >> 42) & m) as i64 - HALF,
+        ((key >> 21) & m) as i64 - HALF,
+        (key & m) as i64 - HALF,
+    ]
 }
 
 /// splitmix64's finaliser over the packed index: one lookup per kept pixel, where the default
@@ -94,14 +98,21 @@ impl Fuser {
         if !(edge.is_finite() && edge > 0.0) {
             return Err(format!("the fusion voxel is {edge} units (the first frame has no kept pixel with positive depth?)"));
         }
-        Ok(Fuser { edge, cells: HashMap::default() })
+        Ok(Fuser {
+            edge,
+            cells: HashMap::default(),
+        })
     }
 
     /// A batch of points (a sample's frames) at once: they are merged by voxel within the batch
     /// first (a sort of its keys), so the grid, larger than the caches, is probed once per
     /// voxel the batch touches rather than once per pixel.
     pub fn add_frame(&mut self, points: &[([f64; 3], [u8; 3], f32)]) {
-        let mut keyed: Vec<(u64, u32)> = points.iter().enumerate().map(|(i, (p, _, _))| (pack(*p, self.edge), i as u32)).collect();
+        let mut keyed: Vec<(u64, u32)> = points
+            .iter()
+            .enumerate()
+            .map(|(i, (p, _, _))| (pack(*p, self.edge), i as u32))
+            .collect();
         keyed.sort_unstable();
         let mut k = 0;
         while k < keyed.len() {
@@ -129,11 +140,16 @@ impl Fuser {
         let mut cells: Vec<(u64, Voxel)> = self.cells.into_iter().collect();
         // By (x, y, z) voxel index: the packed key orders the same way.
         cells.sort_unstable_by_key(|c| c.0);
-        let mut out = Fused { points: Vec::with_capacity(cells.len()), colors: Vec::with_capacity(cells.len()), conf: Vec::with_capacity(cells.len()) };
+        let mut out = Fused {
+            points: Vec::with_capacity(cells.len()),
+            colors: Vec::with_capacity(cells.len()),
+            conf: Vec::with_capacity(cells.len()),
+        };
         for (_, v) in cells {
             let n = f64::from(v.n);
             out.points.push(v.sum.map(|s| (s / n) as f32));
-            out.colors.push(v.rgb.map(|s| ((s as f64 / n).round()) as u8));
+            out.colors
+                .push(v.rgb.map(|s| ((s as f64 / n).round()) as u8));
             out.conf.push(v.conf);
         }
         out
@@ -160,7 +176,11 @@ mod tests {
         for k in 0..2 {
             for i in 0..100 {
                 for j in 0..100 {
-                    let p = [i as f64 * 0.01 + 0.005, j as f64 * 0.01 + 0.005, 2.05 + 1e-4 * k as f64];
+                    let p = [
+                        i as f64 * 0.01 + 0.005,
+                        j as f64 * 0.01 + 0.005,
+                        2.05 + 1e-4 * k as f64,
+                    ];
                     f.add(p, [100 + 50 * k as u8, 0, 0], 0.2 + 0.5 * k as f32);
                 }
             }
@@ -179,8 +199,22 @@ mod tests {
 
     #[test]
     fn packed_indices_round_trip_and_order_like_the_indices() {
-        let pts = [[0.0, 0.0, 0.0], [-0.05, 3.2, 7.9], [1e3, -1e3, 0.01], [-2.0, -2.0, -2.0], [1e12, -1e12, 0.0]];
-        let mut keys: Vec<(u64, [i64; 3])> = pts.iter().map(|&p| (pack(p, 0.1), p.map(|v| ((v / 0.1).floor() as i64).clamp(-(1 << 20), (1 << 20) - 1)))).collect();
+        let pts = [
+            [0.0, 0.0, 0.0],
+            [-0.05, 3.2, 7.9],
+            [1e3, -1e3, 0.01],
+            [-2.0, -2.0, -2.0],
+            [1e12, -1e12, 0.0],
+        ];
+        let mut keys: Vec<(u64, [i64; 3])> = pts
+            .iter()
+            .map(|&p| {
+                (
+                    pack(p, 0.1),
+                    p.map(|v| ((v / 0.1).floor() as i64).clamp(-(1 << 20), (1 << 20) - 1)),
+                )
+            })
+            .collect();
         for (k, idx) in &keys {
             assert_eq!(unpack(*k), *idx);
         }
@@ -190,10 +224,16 @@ mod tests {
 
     #[test]
     fn a_frame_at_once_fuses_like_its_points_one_by_one() {
-        let pts: Vec<([f64; 3], [u8; 3], f32)> = (0..5000).map(|i| {
-            let t = i as f64 * 0.37;
-            ([t.sin() * 2.0, t.cos() * 1.5, 3.0 + (0.1 * t).sin()], [(i % 256) as u8, 7, (i % 13) as u8], (i % 10) as f32 / 10.0)
-        }).collect();
+        let pts: Vec<([f64; 3], [u8; 3], f32)> = (0..5000)
+            .map(|i| {
+                let t = i as f64 * 0.37;
+                (
+                    [t.sin() * 2.0, t.cos() * 1.5, 3.0 + (0.1 * t).sin()],
+                    [(i % 256) as u8, 7, (i % 13) as u8],
+                    (i % 10) as f32 / 10.0,
+                )
+            })
+            .collect();
         let (mut a, mut b) = (Fuser::new(0.05).unwrap(), Fuser::new(0.05).unwrap());
         for (p, c, w) in &pts {
             a.add(*p, *c, *w);

@@ -35,7 +35,10 @@ use std::sync::Arc;
 use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
-use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use pipeline::stage::{
+    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
+    TypedStage,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -138,12 +141,25 @@ impl TypedStage for Export {
     const VERSION: u32 = 2;
     const DOC: &'static str = "Predictions as files the field reads, per scene: points.ply, a COLMAP text model (sparse/0), nerfstudio's transforms.json, depth PNG/.npy and confidence PNG per view, cameras.json (camera-to-world, OpenCV) and preview.png; chains `chunks` samples by a robust Sim3.";
     const INPUTS: &'static [InputSlot] = &[
-        InputSlot { name: "teacher", required: true, doc: "a `teacher` stage's views (any model)" },
-        InputSlot { name: "masks", required: false, doc: "its `filter` stage: the pixels to keep (else `conf_threshold`)" },
+        InputSlot {
+            name: "teacher",
+            required: true,
+            doc: "a `teacher` stage's views (any model)",
+        },
+        InputSlot {
+            name: "masks",
+            required: false,
+            doc: "its `filter` stage: the pixels to keep (else `conf_threshold`)",
+        },
     ];
     type Params = ExportParams;
     fn new(p: ExportParams) -> Result<Self, ParamError> {
-        let bad = |k: &str, m: &str| Err(ParamError { path: vec![k.into()], msg: m.into() });
+        let bad = |k: &str, m: &str| {
+            Err(ParamError {
+                path: vec![k.into()],
+                msg: m.into(),
+            })
+        };
         if p.ply_stride == 0 {
             return bad("ply_stride", "must be at least 1");
         }
@@ -156,7 +172,11 @@ impl TypedStage for Export {
         if !(p.fuse_voxel.is_finite() && (0.0..=1.0).contains(&p.fuse_voxel)) {
             return bad("fuse_voxel", "must be in [0, 1] (a fraction of the first frame's median depth; 0: no fused cloud)");
         }
-        Ok(Export { p, index: Default::default(), masks_whole: Default::default() })
+        Ok(Export {
+            p,
+            index: Default::default(),
+            masks_whole: Default::default(),
+        })
     }
 }
 
@@ -206,17 +226,28 @@ impl Stage for Export {
     }
     /// A scene's part reads the teacher parts holding its samples (teacher parts never span
     /// scenes, so that is the scene's views), the matching mask parts, and its images (colours).
-    fn part_inputs(&self, ctx: &StageContext, _n: usize) -> StageResult<Option<Vec<pipeline::stage::PartInput>>> {
+    fn part_inputs(
+        &self,
+        ctx: &StageContext,
+        _n: usize,
+    ) -> StageResult<Option<Vec<pipeline::stage::PartInput>>> {
         let index = self.scene_index(ctx)?;
         let teacher = ctx.dataset("teacher")?;
-        let masks = if ctx.inputs.contains_key("masks") { Some(ctx.dataset("masks")?) } else { None };
+        let masks = if ctx.inputs.contains_key("masks") {
+            Some(ctx.dataset("masks")?)
+        } else {
+            None
+        };
         let by_part = masks.filter(|m| m.num_parts() == teacher.num_parts());
         let whole = match (masks, by_part) {
             (Some(_), None) => Some(ctx.input_content("masks")?),
             _ => None,
         };
         if index.0.is_empty() {
-            return Ok(Some(vec![pipeline::stage::PartInput { digest: "no views".into(), label: "no views".into() }]));
+            return Ok(Some(vec![pipeline::stage::PartInput {
+                digest: "no views".into(),
+                label: "no views".into(),
+            }]));
         }
         Ok(Some(
             index
@@ -226,25 +257,50 @@ impl Stage for Export {
                     let label = format!("scene {}/{}", sc.dataset, sc.scene);
                     let mut d = pipeline::fingerprint::Digest::new();
                     d.field("scene", &label);
-                    let parts: std::collections::BTreeSet<usize> = sc.samples.iter().flat_map(|(_, p)| p.iter().copied()).collect();
+                    let parts: std::collections::BTreeSet<usize> = sc
+                        .samples
+                        .iter()
+                        .flat_map(|(_, p)| p.iter().copied())
+                        .collect();
                     for p in parts {
-                        d.field("teacher", teacher.record.parts.get(p).map_or("", |f| f.blake3.as_str()));
+                        d.field(
+                            "teacher",
+                            teacher
+                                .record
+                                .parts
+                                .get(p)
+                                .map_or("", |f| f.blake3.as_str()),
+                        );
                         if let Some(m) = by_part {
-                            d.field("masks", m.record.parts.get(p).map_or("", |f| f.blake3.as_str()));
+                            d.field(
+                                "masks",
+                                m.record.parts.get(p).map_or("", |f| f.blake3.as_str()),
+                            );
                         }
                     }
                     if let Some(w) = &whole {
                         d.field("masks", w);
                     }
-                    crate::filedeps::digest(&mut d, "image", sc.images.iter().map(|(p, _)| p.as_str()));
-                    pipeline::stage::PartInput { digest: d.finish(), label }
+                    crate::filedeps::digest(
+                        &mut d,
+                        "image",
+                        sc.images.iter().map(|(p, _)| p.as_str()),
+                    );
+                    pipeline::stage::PartInput {
+                        digest: d.finish(),
+                        label,
+                    }
                 })
                 .collect(),
         ))
     }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         let teacher = ctx.dataset("teacher")?;
-        let masks_ds = if ctx.inputs.contains_key("masks") { Some(ctx.dataset("masks")?) } else { None };
+        let masks_ds = if ctx.inputs.contains_key("masks") {
+            Some(ctx.dataset("masks")?)
+        } else {
+            None
+        };
         // Masks come part by part beside the views (filter writes part i from teacher part i);
         // any other layout is read whole.
         let masks_whole = match masks_ds {
@@ -259,19 +315,38 @@ impl Stage for Export {
             out.summary = json!({"scenes": [], "frames": 0, "notes": []});
             return Ok(out);
         };
-        let mut parts = PartCache { teacher, masks: if masks_whole.is_none() { masks_ds } else { None }, at: None };
+        let mut parts = PartCache {
+            teacher,
+            masks: if masks_whole.is_none() {
+                masks_ds
+            } else {
+                None
+            },
+            at: None,
+        };
         let label = format!("{}/{}", sc.dataset, sc.scene);
         let in_scene = |e: String| StageError::new(format!("scene `{label}`: {e}"));
         let folder = scene_folder(&sc.dataset, &sc.scene);
         let bar = ctx.bar(sc.views, "views");
-        let mut writer = scene::SceneWriter::new(ctx, &self.p, label.clone(), folder.clone(), file_names(&sc.images)).map_err(in_scene)?;
+        let mut writer = scene::SceneWriter::new(
+            ctx,
+            &self.p,
+            label.clone(),
+            folder.clone(),
+            file_names(&sc.images),
+        )
+        .map_err(in_scene)?;
         let mut chain = frames::Chainer::new(self.p.align, self.p.conf_threshold);
         let mut notes = Vec::new();
         for (sample_id, in_parts) in &sc.samples {
             let (views, masks) = parts.take(sample_id, in_parts, masks_whole.as_deref())?;
             let n = views.len() as u64;
             let placed = chain.place(views, &masks).map_err(in_scene)?;
-            if let Some(r) = placed.first().and_then(|f| f.info.chain_residual).filter(|r| *r > DISAGREEING_LINK) {
+            if let Some(r) = placed
+                .first()
+                .and_then(|f| f.info.chain_residual)
+                .filter(|r| *r > DISAGREEING_LINK)
+            {
                 notes.push(format!(
                     "`{label}`: sample `{sample_id}` chains onto the frames before it with a median residual of {:.1}% of depth: the two predictions of the shared frames disagree (a failed chunk, or too little overlap), so the cameras after it may be off",
                     100.0 * r
@@ -287,7 +362,16 @@ impl Stage for Export {
             tracing::warn!("export: {n}");
         }
         out.stored = done.stored;
-        let rows: Vec<FrameRow> = done.frames.into_iter().map(|frame| FrameRow { dataset: sc.dataset.clone(), scene: sc.scene.clone(), folder: folder.clone(), frame }).collect();
+        let rows: Vec<FrameRow> = done
+            .frames
+            .into_iter()
+            .map(|frame| FrameRow {
+                dataset: sc.dataset.clone(),
+                scene: sc.scene.clone(),
+                folder: folder.clone(),
+                frame,
+            })
+            .collect();
         out.tables.insert("frames".into(), frames_table(&rows)?);
         out.summary = json!({
             "scenes": [{"dataset": sc.dataset, "scene": sc.scene, "folder": folder, "frames": rows.len(), "points": done.points, "fused_points": done.fused_points}],
@@ -296,25 +380,40 @@ impl Stage for Export {
         });
         Ok(out)
     }
-    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
+    fn finish(
+        &self,
+        _ctx: &StageContext,
+        parts: &[serde_json::Value],
+    ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
         // The parts' scenes, frame counts and notes, in scene order.
-        let list = |k: &str| -> Vec<serde_json::Value> { parts.iter().flat_map(|p| p[k].as_array().cloned().unwrap_or_default()).collect() };
+        let list = |k: &str| -> Vec<serde_json::Value> {
+            parts
+                .iter()
+                .flat_map(|p| p[k].as_array().cloned().unwrap_or_default())
+                .collect()
+        };
         let frames: u64 = parts.iter().filter_map(|p| p["frames"].as_u64()).sum();
         let mut p = json!({"scenes": list("scenes"), "frames": frames, "notes": list("notes")});
         // What `ott3r run` prints at the end (the first scenes' main files).
         let see: Vec<String> = p["scenes"]
             .as_array()
-            .map(|v| v.iter().take(3).filter_map(|s| s["folder"].as_str()).flat_map(|f| {
+            .map(|v| {
+                v.iter()
+                    .take(3)
+                    .filter_map(|s| s["folder"].as_str())
+                    .flat_map(|f| {
                         let mut v = vec![format!("{f}/points.ply"), format!("{f}/sparse/0")];
                         if self.p.preview_tiles > 0 {
                             v.push(format!("{f}/preview.png"));
                         }
                         v
                     })
-                    .collect())
+                    .collect()
+            })
             .unwrap_or_default();
         p["see"] = json!(see);
-        let index = serde_json::to_vec_pretty(&p["scenes"]).map_err(|e| StageError::new(e.to_string()))?;
+        let index =
+            serde_json::to_vec_pretty(&p["scenes"]).map_err(|e| StageError::new(e.to_string()))?;
         Ok((vec![("scenes.json".into(), index.into())], p))
     }
 }
@@ -323,7 +422,11 @@ impl Stage for Export {
 type Cached<T> = std::sync::Mutex<Option<(String, Arc<T>)>>;
 
 /// The cached value when `content` matches, else `load`'s, cached.
-fn cached<T>(slot: &Cached<T>, content: &str, load: impl FnOnce() -> StageResult<T>) -> StageResult<Arc<T>> {
+fn cached<T>(
+    slot: &Cached<T>,
+    content: &str,
+    load: impl FnOnce() -> StageResult<T>,
+) -> StageResult<Arc<T>> {
     let mut slot = slot.lock().expect("export cache lock");
     if let Some((_, v)) = slot.as_ref().filter(|(c, _)| c == content) {
         return Ok(v.clone());
@@ -336,16 +439,25 @@ fn cached<T>(slot: &Cached<T>, content: &str, load: impl FnOnce() -> StageResult
 impl Export {
     fn scene_index(&self, ctx: &StageContext) -> StageResult<Arc<SceneIndex>> {
         let teacher = ctx.dataset("teacher")?;
-        cached(&self.index, &teacher.record.content, || SceneIndex::read(teacher))
+        cached(&self.index, &teacher.record.content, || {
+            SceneIndex::read(teacher)
+        })
     }
 
-    fn whole_masks(&self, masks: &pipeline::dataset::Dataset) -> StageResult<Arc<HashMap<(String, u32), ViewMask>>> {
-        cached(&self.masks_whole, &masks.record.content, || Ok(index_masks(filter::from_table(&masks.read_all()?)?)))
+    fn whole_masks(
+        &self,
+        masks: &pipeline::dataset::Dataset,
+    ) -> StageResult<Arc<HashMap<(String, u32), ViewMask>>> {
+        cached(&self.masks_whole, &masks.record.content, || {
+            Ok(index_masks(filter::from_table(&masks.read_all()?)?))
+        })
     }
 }
 
 fn index_masks(m: Vec<ViewMask>) -> HashMap<(String, u32), ViewMask> {
-    m.into_iter().map(|m| ((m.sample_id.clone(), m.view), m)).collect()
+    m.into_iter()
+        .map(|m| ((m.sample_id.clone(), m.view), m))
+        .collect()
 }
 
 /// The scenes of a teacher table, read from its small columns only: per scene (in order of
@@ -376,7 +488,8 @@ impl SceneIndex {
         let mut scenes: Vec<Acc> = Vec::new();
         let mut at: HashMap<(String, String), usize> = HashMap::new();
         for part in 0..teacher.num_parts() {
-            let t = teacher.read_part_columns(part, &["sample_id", "dataset", "scene", "image", "frame"])?;
+            let t = teacher
+                .read_part_columns(part, &["sample_id", "dataset", "scene", "image", "frame"])?;
             for b in &t.batches {
                 let what = teacher.name();
                 let s = |n: &str| col::<StringArray>(b, n, &what);
@@ -385,7 +498,13 @@ impl SceneIndex {
                 for r in 0..b.num_rows() {
                     let key = (ds.value(r).to_string(), sc.value(r).to_string());
                     let k = *at.entry(key.clone()).or_insert_with(|| {
-                        scenes.push(Acc { dataset: key.0, scene: key.1, frames: Vec::new(), parts: HashMap::new(), images: HashMap::new() });
+                        scenes.push(Acc {
+                            dataset: key.0,
+                            scene: key.1,
+                            frames: Vec::new(),
+                            parts: HashMap::new(),
+                            images: HashMap::new(),
+                        });
                         scenes.len() - 1
                     });
                     let a = &mut scenes[k];
@@ -395,7 +514,9 @@ impl SceneIndex {
                     if ps.last() != Some(&part) {
                         ps.push(part);
                     }
-                    a.images.entry(im.value(r).to_string()).or_insert(fr.value(r));
+                    a.images
+                        .entry(im.value(r).to_string())
+                        .or_insert(fr.value(r));
                 }
             }
         }
@@ -403,11 +524,24 @@ impl SceneIndex {
             scenes
                 .into_iter()
                 .map(|mut a| {
-                    let order = frames::sample_order(a.frames.iter().map(|(id, f)| (id.as_str(), *f)));
-                    let samples = order.into_iter().map(|id| { let p = a.parts.remove(&id).unwrap_or_default(); (id, p) }).collect();
+                    let order =
+                        frames::sample_order(a.frames.iter().map(|(id, f)| (id.as_str(), *f)));
+                    let samples = order
+                        .into_iter()
+                        .map(|id| {
+                            let p = a.parts.remove(&id).unwrap_or_default();
+                            (id, p)
+                        })
+                        .collect();
                     let mut images: Vec<(String, u32)> = a.images.into_iter().collect();
                     images.sort_by(|x, y| (x.1, &x.0).cmp(&(y.1, &y.0)));
-                    IndexedScene { dataset: a.dataset, scene: a.scene, samples, images, views: a.frames.len() as u64 }
+                    IndexedScene {
+                        dataset: a.dataset,
+                        scene: a.scene,
+                        samples,
+                        images,
+                        views: a.frames.len() as u64,
+                    }
                 })
                 .collect(),
         ))
@@ -420,12 +554,21 @@ struct PartCache<'a> {
     teacher: &'a pipeline::dataset::Dataset,
     /// The `filter` stage's masks when they come part by part beside the views.
     masks: Option<&'a pipeline::dataset::Dataset>,
-    at: Option<(usize, HashMap<String, Vec<TeacherView>>, HashMap<(String, u32), ViewMask>)>,
+    at: Option<(
+        usize,
+        HashMap<String, Vec<TeacherView>>,
+        HashMap<(String, u32), ViewMask>,
+    )>,
 }
 
 impl PartCache<'_> {
     /// The views of `sample_id` (held in `parts`) and their masks.
-    fn take(&mut self, sample_id: &str, parts: &[usize], whole: Option<&HashMap<(String, u32), ViewMask>>) -> StageResult<(Vec<TeacherView>, HashMap<(String, u32), ViewMask>)> {
+    fn take(
+        &mut self,
+        sample_id: &str,
+        parts: &[usize],
+        whole: Option<&HashMap<(String, u32), ViewMask>>,
+    ) -> StageResult<(Vec<TeacherView>, HashMap<(String, u32), ViewMask>)> {
         let mut views = Vec::new();
         let mut masks = HashMap::new();
         for &p in parts {
@@ -455,16 +598,35 @@ impl PartCache<'_> {
 }
 
 /// Depth (PNG mm + `.npy`) and confidence PNG of one frame, at the maps' resolution.
-fn depth_files(f: &Frame, depth_stem: &str, conf_path: &str) -> Result<Vec<(String, bytes::Bytes)>, String> {
+fn depth_files(
+    f: &Frame,
+    depth_stem: &str,
+    conf_path: &str,
+) -> Result<Vec<(String, bytes::Bytes)>, String> {
     let (w, h) = (f.info.width, f.info.height);
-    let z: Vec<f32> = f.local_points.iter().zip(&f.mask).map(|(p, &m)| if m { p[2] } else { 0.0 }).collect();
+    let z: Vec<f32> = f
+        .local_points
+        .iter()
+        .zip(&f.mask)
+        .map(|(p, &m)| if m { p[2] } else { 0.0 })
+        .collect();
     let mm: Vec<u16> = z.iter().map(|&d| depth_to_mm(d)).collect();
-    let conf: Vec<u8> = f.conf.iter().map(|&c| (c.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+    let conf: Vec<u8> = f
+        .conf
+        .iter()
+        .map(|&c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
+        .collect();
     let npy = NpyArray::f32("depth", &[h as usize, w as usize], &z).to_npy();
     Ok(vec![
-        (format!("{depth_stem}.png"), encode_png(w, h, PngPixels::Gray16(&mm))?.into()),
+        (
+            format!("{depth_stem}.png"),
+            encode_png(w, h, PngPixels::Gray16(&mm))?.into(),
+        ),
         (format!("{depth_stem}.npy"), npy.into()),
-        (conf_path.to_string(), encode_png(w, h, PngPixels::Gray8(&conf))?.into()),
+        (
+            conf_path.to_string(),
+            encode_png(w, h, PngPixels::Gray8(&conf))?.into(),
+        ),
     ])
 }
 
@@ -472,7 +634,7 @@ fn depth_files(f: &Frame, depth_stem: &str, conf_path: &str) -> Result<Vec<(Stri
 /// depth or it does not fit (beyond 65.535 units), as TUM, ScanNet and most tools read it.
 pub fn depth_to_mm(d: f32) -> u16 {
     let mm = (f64::from(d) * 1000.0).round();
-    if d > 0.0 && mm >= 1.0 && mm <= 65535.0 {
+    if d > 0.0 && (1.0..=65535.0).contains(&mm) {
         mm as u16
     } else {
         0
@@ -491,7 +653,10 @@ pub fn fit_pinhole(f: &Frame, masked: bool) -> Option<Intrinsics> {
         if (masked && !f.mask[i]) || p[2] <= 0.0 {
             continue;
         }
-        let (x, y) = (f64::from(p[0]) / f64::from(p[2]), f64::from(p[1]) / f64::from(p[2]));
+        let (x, y) = (
+            f64::from(p[0]) / f64::from(p[2]),
+            f64::from(p[1]) / f64::from(p[2]),
+        );
         let (u, v) = ((i % w) as f64, (i / w) as f64);
         n += 1.0;
         sx += x;
@@ -509,21 +674,40 @@ pub fn fit_pinhole(f: &Frame, masked: bool) -> Option<Intrinsics> {
     }
     let fx = (sxu - sx * su / n) / vx;
     let fy = (syv - sy * sv / n) / vy;
-    Some(Intrinsics { fx, fy, cx: (su - fx * sx) / n, cy: (sv - fy * sy) / n })
+    Some(Intrinsics {
+        fx,
+        fy,
+        cx: (su - fx * sx) / n,
+        cy: (sv - fy * sy) / n,
+    })
 }
 
 /// `<dataset>/<scene>` as a folder name: characters other than letters, digits, `.`, `-`, `_`
 /// become `_`, and no segment starts with `_` or `.` (reserved by the engine, hidden on Unix).
 pub fn scene_folder(dataset: &str, scene: &str) -> String {
     let seg = |s: &str| -> String {
-        let t: String = s.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect();
+        let t: String = s
+            .chars()
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || "-_.".contains(c) {
+                    c
+                } else {
+                    '_'
+                }
+            })
+            .collect();
         match t.chars().next() {
             None => "unnamed".into(),
             Some('_') | Some('.') => format!("s{t}"),
             _ => t,
         }
     };
-    let parts: Vec<String> = dataset.split('/').chain(scene.split('/')).filter(|s| !s.is_empty()).map(seg).collect();
+    let parts: Vec<String> = dataset
+        .split('/')
+        .chain(scene.split('/'))
+        .filter(|s| !s.is_empty())
+        .map(seg)
+        .collect();
     parts.join("/")
 }
 
@@ -531,7 +715,10 @@ pub fn scene_folder(dataset: &str, scene: &str) -> String {
 /// within the scene. `images` are the scene's distinct images with their frame index.
 fn file_names(images: &[(String, u32)]) -> HashMap<String, String> {
     let stem = |image: &str| -> String {
-        let s = Path::new(image).file_stem().and_then(|s| s.to_str()).unwrap_or("frame");
+        let s = Path::new(image)
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or("frame");
         scene_folder("", s)
     };
     let stems: Vec<String> = images.iter().map(|(im, _)| stem(im)).collect();
@@ -539,7 +726,12 @@ fn file_names(images: &[(String, u32)]) -> HashMap<String, String> {
     images
         .iter()
         .zip(stems)
-        .map(|((im, frame), s)| (im.clone(), if unique { s } else { format!("{frame:06}_{s}") }))
+        .map(|((im, frame), s)| {
+            (
+                im.clone(),
+                if unique { s } else { format!("{frame:06}_{s}") },
+            )
+        })
         .collect()
 }
 
@@ -547,10 +739,18 @@ fn file_names(images: &[(String, u32)]) -> HashMap<String, String> {
 fn common_parent<'a>(paths: impl Iterator<Item = &'a str>) -> String {
     let mut common: Option<Vec<&str>> = None;
     for p in paths {
-        let dir: Vec<&str> = p.rsplit_once('/').map(|(d, _)| d.split('/').collect()).unwrap_or_default();
+        let dir: Vec<&str> = p
+            .rsplit_once('/')
+            .map(|(d, _)| d.split('/').collect())
+            .unwrap_or_default();
         common = Some(match common {
             None => dir,
-            Some(c) => c.iter().zip(&dir).take_while(|(a, b)| a == b).map(|(a, _)| *a).collect(),
+            Some(c) => c
+                .iter()
+                .zip(&dir)
+                .take_while(|(a, b)| a == b)
+                .map(|(a, _)| *a)
+                .collect(),
         });
     }
     common.unwrap_or_default().join("/")
@@ -561,13 +761,22 @@ fn relative_name(image: &str, parent: &str) -> String {
     if parent.is_empty() {
         return image.trim_start_matches('/').to_string();
     }
-    image.strip_prefix(parent).map(|s| s.trim_start_matches('/').to_string()).unwrap_or_else(|| image.to_string())
+    image
+        .strip_prefix(parent)
+        .map(|s| s.trim_start_matches('/').to_string())
+        .unwrap_or_else(|| image.to_string())
 }
 
 fn frames_table(rows: &[FrameRow]) -> StageResult<Table> {
-    let s = |f: &dyn Fn(&FrameRow) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(rows.iter().map(f))) };
-    let u = |f: &dyn Fn(&FrameRow) -> u32| -> ArrayRef { Arc::new(UInt32Array::from_iter_values(rows.iter().map(f))) };
-    let d = |f: &dyn Fn(&FrameRow) -> f64| -> ArrayRef { Arc::new(Float64Array::from_iter_values(rows.iter().map(f))) };
+    let s = |f: &dyn Fn(&FrameRow) -> &str| -> ArrayRef {
+        Arc::new(StringArray::from_iter_values(rows.iter().map(f)))
+    };
+    let u = |f: &dyn Fn(&FrameRow) -> u32| -> ArrayRef {
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(f)))
+    };
+    let d = |f: &dyn Fn(&FrameRow) -> f64| -> ArrayRef {
+        Arc::new(Float64Array::from_iter_values(rows.iter().map(f)))
+    };
     fn i(r: &FrameRow) -> &FrameInfo {
         &r.frame.info
     }
@@ -589,12 +798,17 @@ fn frames_table(rows: &[FrameRow]) -> StageResult<Table> {
         d(&|r| r.frame.k.cx),
         d(&|r| r.frame.k.cy),
         pose_column(rows.iter().map(|r| i(r).pose.to_pose())),
-        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.frame.points))),
+        Arc::new(UInt64Array::from_iter_values(
+            rows.iter().map(|r| r.frame.points),
+        )),
         d(&|r| r.frame.points as f64 / i(r).pixels().max(1) as f64),
         d(&|r| i(r).chain_scale),
-        Arc::new(Float64Array::from(rows.iter().map(|r| i(r).chain_residual).collect::<Vec<_>>())),
+        Arc::new(Float64Array::from(
+            rows.iter().map(|r| i(r).chain_residual).collect::<Vec<_>>(),
+        )),
     ];
-    let b = RecordBatch::try_new(frames_schema(), cols).map_err(|e| StageError::new(format!("export frames table: {e}")))?;
+    let b = RecordBatch::try_new(frames_schema(), cols)
+        .map_err(|e| StageError::new(format!("export frames table: {e}")))?;
     Ok(Table::from_batch(b))
 }
 
@@ -614,9 +828,15 @@ mod tests {
 
     #[test]
     fn folders_and_names_are_safe_and_unique() {
-        assert_eq!(scene_folder("7scenes", "chess/seq-01"), "7scenes/chess/seq-01");
+        assert_eq!(
+            scene_folder("7scenes", "chess/seq-01"),
+            "7scenes/chess/seq-01"
+        );
         assert_eq!(scene_folder("my data", "_x"), "my_data/s_x");
-        assert_eq!(common_parent(["/a/b/c/1.png", "/a/b/d/2.png"].into_iter()), "/a/b");
+        assert_eq!(
+            common_parent(["/a/b/c/1.png", "/a/b/d/2.png"].into_iter()),
+            "/a/b"
+        );
         assert_eq!(relative_name("/a/b/c/1.png", "/a/b"), "c/1.png");
         assert_eq!(relative_name("1.png", ""), "1.png");
     }
@@ -629,15 +849,33 @@ mod tests {
         for r in 0..h {
             for u in 0..w {
                 let z = 1.0 + 0.01 * (u + r) as f64;
-                pts.push([((u as f64 - cx) / fx * z) as f32, ((r as f64 - cy) / fy * z) as f32, z as f32]);
+                pts.push([
+                    ((u as f64 - cx) / fx * z) as f32,
+                    ((r as f64 - cy) / fy * z) as f32,
+                    z as f32,
+                ]);
             }
         }
         let f = Frame {
             info: FrameInfo {
-                image: "a.png".into(), frame: 0, sample_id: "s".into(), view: 0, width: w, height: h, image_width: w, image_height: h,
-                pose: CamToWorld { rotation: nalgebra::Matrix3::identity(), translation: nalgebra::Vector3::zeros() }, chain_scale: 1.0, chain_residual: None,
+                image: "a.png".into(),
+                frame: 0,
+                sample_id: "s".into(),
+                view: 0,
+                width: w,
+                height: h,
+                image_width: w,
+                image_height: h,
+                pose: CamToWorld {
+                    rotation: nalgebra::Matrix3::identity(),
+                    translation: nalgebra::Vector3::zeros(),
+                },
+                chain_scale: 1.0,
+                chain_residual: None,
             },
-            local_points: pts, conf: vec![1.0; (w * h) as usize], mask: vec![true; (w * h) as usize],
+            local_points: pts,
+            conf: vec![1.0; (w * h) as usize],
+            mask: vec![true; (w * h) as usize],
         };
         let k = fit_pinhole(&f, true).unwrap();
         for (a, b) in [(k.fx, fx), (k.fy, fy), (k.cx, cx), (k.cy, cy)] {

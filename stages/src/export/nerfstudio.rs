@@ -32,7 +32,10 @@ pub fn transforms_json(frames: &[Placed], depth_maps: bool) -> Value {
         .iter()
         .map(|f| {
             let (i, k) = (&f.info, &f.k);
-            let (sx, sy) = (i.image_width as f64 / i.width as f64, i.image_height as f64 / i.height as f64);
+            let (sx, sy) = (
+                i.image_width as f64 / i.width as f64,
+                i.image_height as f64 / i.height as f64,
+            );
             let mut v = json!({
                 "file_path": i.image,
                 "transform_matrix": opengl_camera_to_world(&i.pose),
@@ -62,7 +65,10 @@ mod tests {
 
     #[test]
     fn opengl_axes_keep_the_centre_and_look_down_minus_z() {
-        let pose = CamToWorld { rotation: *Rotation3::from_euler_angles(0.3, -0.7, 1.2).matrix(), translation: Vector3::new(1.0, 2.0, -3.0) };
+        let pose = CamToWorld {
+            rotation: *Rotation3::from_euler_angles(0.3, -0.7, 1.2).matrix(),
+            translation: Vector3::new(1.0, 2.0, -3.0),
+        };
         let gl = opengl_camera_to_world(&pose);
         let cv = pose.matrix();
         // Same centre; OpenCV's viewing direction (+z) is OpenGL's -z; OpenCV's down (+y) is

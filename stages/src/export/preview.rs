@@ -19,21 +19,32 @@ pub struct PreviewSpec {
 
 /// Renders `points` (world frame, with colours) from up to `spec.tiles` of `frames` (their
 /// fitted intrinsics, at the maps' resolution). The tiles sit side by side.
-pub fn render(points: &[[f64; 3]], colors: &[[u8; 3]], frames: &[Placed], spec: &PreviewSpec) -> Result<Vec<u8>, String> {
+pub fn render(
+    points: &[[f64; 3]],
+    colors: &[[u8; 3]],
+    frames: &[Placed],
+    spec: &PreviewSpec,
+) -> Result<Vec<u8>, String> {
     if frames.is_empty() {
         return Err("no frames to render".into());
     }
     let tiles = spec.tiles.clamp(1, frames.len());
     let f0 = &frames[0].info;
     let tw = spec.tile_width.max(16);
-    let th = ((tw as f64) * f0.height as f64 / f0.width as f64).round().max(8.0) as u32;
+    let th = ((tw as f64) * f0.height as f64 / f0.width as f64)
+        .round()
+        .max(8.0) as u32;
     let width = tiles as u32 * tw + (tiles as u32 - 1) * GAP;
     let mut img = vec![0u8; (width * th * 3) as usize];
     for px in img.chunks_exact_mut(3) {
         px.copy_from_slice(&[12, 12, 14]);
     }
     for t in 0..tiles {
-        let k = if tiles == 1 { 0 } else { t * (frames.len() - 1) / (tiles - 1) };
+        let k = if tiles == 1 {
+            0
+        } else {
+            t * (frames.len() - 1) / (tiles - 1)
+        };
         let tile = render_tile(points, colors, &frames[k], tw, th);
         let x0 = t as u32 * (tw + GAP);
         for r in 0..th {
@@ -45,7 +56,13 @@ pub fn render(points: &[[f64; 3]], colors: &[[u8; 3]], frames: &[Placed], spec: 
     encode_png(width, th, PngPixels::Rgb8(&img))
 }
 
-fn render_tile(points: &[[f64; 3]], colors: &[[u8; 3]], placed: &Placed, tw: u32, th: u32) -> Vec<u8> {
+fn render_tile(
+    points: &[[f64; 3]],
+    colors: &[[u8; 3]],
+    placed: &Placed,
+    tw: u32,
+    th: u32,
+) -> Vec<u8> {
     let (f, k) = (&placed.info, &placed.k);
     // Pull back by half the frame's median depth and zoom out a little.
     let back = placed.median_depth.map_or(1.0, |z| 0.5 * z);

@@ -484,7 +484,11 @@ mod tests {
             // margin for one extra rounding (f ~ 29, c ~ 15 in index units).
             assert!(d32 <= ref_gap + 1e-6, "{name}: vs f32 {d32:e}");
             // Whatever camera the golden set holds: a real one (positive, finite focal).
-            assert!(got.chunks_exact(9).all(|k| k[0].is_finite() && k[0] > 0.0 && k[4].is_finite() && k[4] > 0.0), "{name}: {got:?}");
+            assert!(
+                got.chunks_exact(9)
+                    .all(|k| k[0].is_finite() && k[0] > 0.0 && k[4].is_finite() && k[4] > 0.0),
+                "{name}: {got:?}"
+            );
         }
     }
 

@@ -230,7 +230,10 @@ pub fn depth_metrics(
     pixels_per_frame: usize,
     opts: &DepthOptions,
 ) -> Result<DepthMetrics, String> {
-    if pixels_per_frame == 0 || pred.len() != gt.len() || pred.len() % pixels_per_frame != 0 {
+    if pixels_per_frame == 0
+        || pred.len() != gt.len()
+        || !pred.len().is_multiple_of(pixels_per_frame)
+    {
         return Err(format!(
             "depth: {} predicted and {} GT values do not form frames of {pixels_per_frame}",
             pred.len(),

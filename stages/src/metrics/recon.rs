@@ -362,7 +362,10 @@ mod tests {
         let rel = worst_rel(&rm, "output.", &chain.metrics);
         eprintln!("chain from point maps (float64): largest relative metric difference {rel:e}");
         assert!(rel <= 1e-5, "{rel:e}");
-        assert_eq!(chain.icp.num_iterations as i64, icp.i64s("output.num_iterations").unwrap()[0]);
+        assert_eq!(
+            chain.icp.num_iterations as i64,
+            icp.i64s("output.num_iterations").unwrap()[0]
+        );
     }
 
     #[test]

@@ -64,7 +64,9 @@ pub struct RelPoseMetrics {
 /// that would be a reflection (det -1): the rotation nearest to `m`.
 pub fn nearest_rotation(m: &Matrix3<f64>) -> Matrix3<f64> {
     let svd = m.svd(true, true);
-    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else { return *m };
+    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else {
+        return *m;
+    };
     let mut r = u * vt;
     if r.determinant() < 0.0 {
         let mut u2 = u;
@@ -81,12 +83,16 @@ pub fn rigid(e: &Matrix4<f64>) -> Matrix4<f64> {
     let r = e.fixed_view::<3, 3>(0, 0).into_owned();
     let bottom = nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0);
     // A rotation to rounding is kept bit for bit (the reference's values on rigid poses).
-    if (r.transpose() * r - Matrix3::identity()).amax() <= 1e-12 && e.fixed_view::<1, 4>(3, 0) == bottom {
+    if (r.transpose() * r - Matrix3::identity()).amax() <= 1e-12
+        && e.fixed_view::<1, 4>(3, 0) == bottom
+    {
         return *e;
     }
     let mut out = *e;
-    out.fixed_view_mut::<3, 3>(0, 0).copy_from(&nearest_rotation(&r));
-    out.fixed_view_mut::<1, 4>(3, 0).copy_from(&nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0));
+    out.fixed_view_mut::<3, 3>(0, 0)
+        .copy_from(&nearest_rotation(&r));
+    out.fixed_view_mut::<1, 4>(3, 0)
+        .copy_from(&nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0));
     out
 }
 
@@ -471,7 +477,10 @@ mod tests {
     /// 7-Scenes' files errors read 0), through [`rigid`] it is 1 degree.
     #[test]
     fn slightly_scaled_rotations_keep_small_errors_through_rigid() {
-        let r = |deg: f64| nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), deg.to_radians()).to_homogeneous();
+        let r = |deg: f64| {
+            nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), deg.to_radians())
+                .to_homogeneous()
+        };
         let scaled = |deg: f64| {
             let mut m = r(deg);
             m.fixed_view_mut::<3, 3>(0, 0).scale_mut(0.9999);
@@ -481,12 +490,17 @@ mod tests {
         for base in [0.0, 10.0, 40.0] {
             if base == 0.0 {
                 let raw = rotation_error_deg(&block(&r(base + 1.0)), &block(&scaled(base)));
-                assert!((raw - 1.0).abs() > 0.1, "the raw formula on a scaled rotation gives {raw}");
+                assert!(
+                    (raw - 1.0).abs() > 0.1,
+                    "the raw formula on a scaled rotation gives {raw}"
+                );
             }
-            let e = rotation_error_deg(&block(&rigid(&r(base + 1.0))), &block(&rigid(&scaled(base))));
+            let e = rotation_error_deg(
+                &block(&rigid(&r(base + 1.0))),
+                &block(&rigid(&scaled(base))),
+            );
             assert!((e - 1.0).abs() < 1e-6, "{base}: {e}");
             assert!((rigid(&r(base)) - r(base)).norm() < 1e-14);
         }
     }
-
 }

@@ -17,12 +17,16 @@ impl SafeTensors {
     /// Reads and validates the file: every tensor's byte range lies inside the data block and
     /// matches `product(shape) * dtype size`, so the accessors cannot read out of bounds.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, String> {
-        ott3r_nn::safetensors::SafeTensors::read(path).map(Self).map_err(|e| e.to_string())
+        ott3r_nn::safetensors::SafeTensors::read(path)
+            .map(Self)
+            .map_err(|e| e.to_string())
     }
 
     /// Parses an in-memory file; `path` is only used in error messages.
     pub fn from_bytes(path: PathBuf, bytes: Vec<u8>) -> Result<Self, String> {
-        ott3r_nn::safetensors::SafeTensors::parse(bytes, path).map(Self).map_err(|e| e.to_string())
+        ott3r_nn::safetensors::SafeTensors::parse(bytes, path)
+            .map(Self)
+            .map_err(|e| e.to_string())
     }
 
     /// Tensor names, sorted.
@@ -36,7 +40,10 @@ impl SafeTensors {
     }
 
     fn entry(&self, name: &str) -> Result<&RawTensor, String> {
-        self.0.tensors.get(name).ok_or_else(|| format!("{}: no tensor '{name}'", self.0.path.display()))
+        self.0
+            .tensors
+            .get(name)
+            .ok_or_else(|| format!("{}: no tensor '{name}'", self.0.path.display()))
     }
 
     /// Shape of a tensor (empty for a 0-d scalar).
@@ -55,7 +62,11 @@ impl SafeTensors {
         if want.contains(&t.dtype) {
             Ok(t)
         } else {
-            Err(format!("{}: tensor '{name}' is {:?}, expected one of {want:?}", self.0.path.display(), t.dtype))
+            Err(format!(
+                "{}: tensor '{name}' is {:?}, expected one of {want:?}",
+                self.0.path.display(),
+                t.dtype
+            ))
         }
     }
 
@@ -69,14 +80,20 @@ impl SafeTensors {
         let v = self.f64s(name)?;
         match v.as_slice() {
             [x] => Ok(*x),
-            _ => Err(format!("{}: tensor '{name}' has {} elements, expected a scalar", self.0.path.display(), v.len())),
+            _ => Err(format!(
+                "{}: tensor '{name}' has {} elements, expected a scalar",
+                self.0.path.display(),
+                v.len()
+            )),
         }
     }
 
     /// I64 tensor, row-major.
     pub fn i64s(&self, name: &str) -> Result<Vec<i64>, String> {
         let b = self.typed(name, &[Dtype::I64])?.bytes();
-        Ok(b.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes"))).collect())
+        Ok(b.chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes")))
+            .collect())
     }
 
     /// BOOL (or U8) tensor, row-major; any non-zero byte is true.
@@ -86,7 +103,10 @@ impl SafeTensors {
 
     /// U8 (or BOOL) tensor, row-major.
     pub fn u8s(&self, name: &str) -> Result<Vec<u8>, String> {
-        Ok(self.typed(name, &[Dtype::Bool, Dtype::U8])?.bytes().to_vec())
+        Ok(self
+            .typed(name, &[Dtype::Bool, Dtype::U8])?
+            .bytes()
+            .to_vec())
     }
 }
 
@@ -159,7 +179,8 @@ mod tests {
         assert!(e.contains("y.st"), "{e}");
         assert!(SafeTensors::from_bytes("z.st".into(), vec![1, 2]).is_err());
         // A shape whose byte count overflows must not wrap around to the stored bytes.
-        let header = r#"{"a":{"dtype":"F64","shape":[4611686018427387904,4],"data_offsets":[0,0]}}"#;
+        let header =
+            r#"{"a":{"dtype":"F64","shape":[4611686018427387904,4],"data_offsets":[0,0]}}"#;
         let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
         bytes.extend_from_slice(header.as_bytes());
         let e = SafeTensors::from_bytes("w.st".into(), bytes).unwrap_err();

@@ -49,17 +49,28 @@ pub fn umeyama(src: &[[f64; 3]], dst: &[[f64; 3]], with_scale: bool) -> Result<S
 /// averages (divided by the sum of weights instead of n). With `None` every weight is 1 and the
 /// arithmetic is exactly [`umeyama`]'s. Errors also when the weights are not finite and
 /// non-negative, or fewer than 3 are positive.
-pub fn umeyama_weighted(src: &[[f64; 3]], dst: &[[f64; 3]], weights: Option<&[f64]>, with_scale: bool) -> Result<Sim3, String> {
+pub fn umeyama_weighted(
+    src: &[[f64; 3]],
+    dst: &[[f64; 3]],
+    weights: Option<&[f64]>,
+    with_scale: bool,
+) -> Result<Sim3, String> {
     if let Some(w) = weights {
         if w.len() != src.len() {
-            return Err(format!("umeyama: {} points but {} weights", src.len(), w.len()));
+            return Err(format!(
+                "umeyama: {} points but {} weights",
+                src.len(),
+                w.len()
+            ));
         }
         if w.iter().any(|x| !(x.is_finite() && *x >= 0.0)) {
             return Err("umeyama: a weight is negative or not finite".into());
         }
         let positive = w.iter().filter(|x| **x > 0.0).count();
         if positive < 3 {
-            return Err(format!("umeyama: need at least 3 pairs of positive weight, got {positive}"));
+            return Err(format!(
+                "umeyama: need at least 3 pairs of positive weight, got {positive}"
+            ));
         }
     }
     let weight = |i: usize| weights.map_or(1.0, |w| w[i]);

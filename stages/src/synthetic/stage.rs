@@ -1,15 +1,18 @@
 //! The `synthetic` stage itself (params, parts, artifacts).
 
 use bytes::Bytes;
-use pipeline::stage::{InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage};
+use pipeline::stage::{
+    InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageError,
+    StageResult, TypedStage,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use crate::manifest::{self, Intrinsics, ManifestRow};
-use crate::rng::derive_seed;
 use super::render;
 use super::scene::{self, SceneKind};
+use crate::manifest::{self, Intrinsics, ManifestRow};
+use crate::rng::derive_seed;
 
 fn d_scenes() -> usize {
     4
@@ -78,7 +81,12 @@ impl TypedStage for Synthetic {
     const USES_SEED: bool = true;
     type Params = SyntheticParams;
     fn new(p: SyntheticParams) -> Result<Self, ParamError> {
-        let bad = |k: &str, m: &str| Err(ParamError { path: vec![k.into()], msg: m.into() });
+        let bad = |k: &str, m: &str| {
+            Err(ParamError {
+                path: vec![k.into()],
+                msg: m.into(),
+            })
+        };
         if p.scenes == 0 || p.frames == 0 {
             return bad("scenes", "`scenes` and `frames` must be at least 1");
         }
@@ -103,20 +111,33 @@ pub fn npy_f32(shape: (usize, usize), data: &[f32]) -> Vec<u8> {
 impl Synthetic {
     fn split(&self, i: usize) -> &'static str {
         let test = match self.p.test_every {
-            Some(k) => (i + 1) % k == 0,
+            Some(k) => (i + 1).is_multiple_of(k),
             None => i + self.p.test_scenes >= self.p.scenes,
         };
-        if test { "test" } else { "train" }
+        if test {
+            "test"
+        } else {
+            "train"
+        }
     }
     fn scene_name(&self, i: usize) -> String {
         let kind = self.p.kinds[i % self.p.kinds.len()];
-        format!("{}{i:03}", match kind { SceneKind::Room => "room", SceneKind::Object => "object" })
+        format!(
+            "{}{i:03}",
+            match kind {
+                SceneKind::Room => "room",
+                SceneKind::Object => "object",
+            }
+        )
     }
 }
 
 impl Stage for Synthetic {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new("frames", "one row per rendered frame, with the manifest columns (schemas/manifest.md)")]
+        vec![OutputDecl::new(
+            "frames",
+            "one row per rendered frame, with the manifest columns (schemas/manifest.md)",
+        )]
     }
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(self.p.scenes)
@@ -124,7 +145,14 @@ impl Stage for Synthetic {
     /// Scene i depends on its index (name, kind, seed) and its split only; the scene count
     /// decides which parts exist (and, with `test_scenes`, the splits, which are in the key).
     fn part_inputs(&self, _ctx: &StageContext, n: usize) -> StageResult<Option<Vec<PartInput>>> {
-        Ok(Some((0..n).map(|i| PartInput { digest: format!("{i}:{}:{}", self.scene_name(i), self.split(i)), label: format!("scene {}", self.scene_name(i)) }).collect()))
+        Ok(Some(
+            (0..n)
+                .map(|i| PartInput {
+                    digest: format!("{i}:{}:{}", self.scene_name(i), self.split(i)),
+                    label: format!("scene {}", self.scene_name(i)),
+                })
+                .collect(),
+        ))
     }
     fn plan_only_params(&self) -> &'static [&'static str] {
         &["scenes", "test_scenes", "test_every"]
@@ -137,16 +165,21 @@ impl Stage for Synthetic {
         let split = self.split(part);
         let mut out = PartOutput::default();
         let mut rows = Vec::with_capacity(sc.cameras.len());
-        let mut csv = String::from("image,scene,dataset,split,frame,width,height,fx,fy,cx,cy,depth,pose\n");
+        let mut csv =
+            String::from("image,scene,dataset,split,frame,width,height,fx,fy,cx,cy,depth,pose\n");
         let bar = ctx.bar(sc.cameras.len() as u64, "frames");
         for (f, cam) in sc.cameras.iter().enumerate() {
             let frame = render::render(&sc, cam);
             let rgb_key = format!("scenes/{name}/rgb/{f:04}.png");
             let depth_key = format!("scenes/{name}/depth/{f:04}.npy");
-            out.artifacts.push((rgb_key.clone(), Bytes::from(render::encode_png_rgb(&frame))));
+            out.artifacts
+                .push((rgb_key.clone(), Bytes::from(render::encode_png_rgb(&frame))));
             out.artifacts.push((
                 depth_key.clone(),
-                Bytes::from(npy_f32((frame.height as usize, frame.width as usize), &frame.depth)),
+                Bytes::from(npy_f32(
+                    (frame.height as usize, frame.width as usize),
+                    &frame.depth,
+                )),
             ));
             // Relative to the workdir, so a copied or moved workdir reads its own files.
             let full = |k: &str| pipeline::filehash::table_path(&format!("{}/{k}", ctx.stage));
@@ -154,14 +187,36 @@ impl Stage for Synthetic {
             let r = cam.cam_to_world.rotation.to_rotation_matrix();
             let t = cam.cam_to_world.translation.vector;
             let m = r.matrix();
-            let pose = [m[(0, 0)], m[(0, 1)], m[(0, 2)], t[0], m[(1, 0)], m[(1, 1)], m[(1, 2)], t[1], m[(2, 0)], m[(2, 1)], m[(2, 2)], t[2]];
+            let pose = [
+                m[(0, 0)],
+                m[(0, 1)],
+                m[(0, 2)],
+                t[0],
+                m[(1, 0)],
+                m[(1, 1)],
+                m[(1, 2)],
+                t[1],
+                m[(2, 0)],
+                m[(2, 1)],
+                m[(2, 2)],
+                t[2],
+            ];
             if pose.iter().any(|v| !v.is_finite()) {
-                return Err(StageError::new(format!("scene `{name}` frame {f}: non-finite pose")));
+                return Err(StageError::new(format!(
+                    "scene `{name}` frame {f}: non-finite pose"
+                )));
             }
             let pose_txt: Vec<String> = pose.iter().map(|v| format!("{v:.17}")).collect();
             csv.push_str(&format!(
                 "../{rgb_key},{name},{},{split},{f},{},{},{},{},{},{},../{depth_key},{}\n",
-                self.p.dataset, k.width, k.height, k.fx, k.fy, k.cx, k.cy, pose_txt.join(" ")
+                self.p.dataset,
+                k.width,
+                k.height,
+                k.fx,
+                k.fy,
+                k.cx,
+                k.cy,
+                pose_txt.join(" ")
             ));
             rows.push(ManifestRow {
                 image: full(&rgb_key),
@@ -171,7 +226,12 @@ impl Stage for Synthetic {
                 frame: f as u32,
                 width: k.width,
                 height: k.height,
-                intrinsics: Some(Intrinsics { fx: k.fx, fy: k.fy, cx: k.cx, cy: k.cy }),
+                intrinsics: Some(Intrinsics {
+                    fx: k.fx,
+                    fy: k.fy,
+                    cx: k.cx,
+                    cy: k.cy,
+                }),
                 depth: Some(full(&depth_key)),
                 pose: Some(pose),
                 stride: 1,
@@ -181,12 +241,18 @@ impl Stage for Synthetic {
             bar.inc(1);
         }
         bar.finish_and_clear();
-        out.artifacts.push((format!("manifests/{name}.csv"), Bytes::from(csv)));
+        out.artifacts
+            .push((format!("manifests/{name}.csv"), Bytes::from(csv)));
         out.summary = json!({"scene": name, "kind": kind, "frames": rows.len()});
-        out.tables.insert("frames".into(), manifest::to_table(&rows)?);
+        out.tables
+            .insert("frames".into(), manifest::to_table(&rows)?);
         Ok(out)
     }
-    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<(Vec<(String, Bytes)>, serde_json::Value)> {
+    fn finish(
+        &self,
+        _ctx: &StageContext,
+        parts: &[serde_json::Value],
+    ) -> StageResult<(Vec<(String, Bytes)>, serde_json::Value)> {
         let frames: u64 = parts.iter().filter_map(|p| p["frames"].as_u64()).sum();
         Ok((Vec::new(), json!({"scenes": parts.len(), "frames": frames})))
     }
@@ -203,7 +269,10 @@ mod tests {
         let hl = u16::from_le_bytes([b[8], b[9]]) as usize;
         assert_eq!((10 + hl) % 64, 0);
         let h = std::str::from_utf8(&b[10..10 + hl]).unwrap();
-        assert!(h.starts_with("{'descr': '<f4', 'fortran_order': False, 'shape': (2, 3), }") && h.ends_with('\n'));
+        assert!(
+            h.starts_with("{'descr': '<f4', 'fortran_order': False, 'shape': (2, 3), }")
+                && h.ends_with('\n')
+        );
         assert_eq!(&b[10 + hl..10 + hl + 4], &1.0f32.to_le_bytes());
         assert_eq!(b.len(), 10 + hl + 24);
     }

@@ -12,7 +12,11 @@ fn first_run_runs_everything_second_run_nothing() {
     let t = std::time::Instant::now();
     let second = ott3r(d.path(), &["run", "r.yaml", "--json"]);
     let secs = t.elapsed().as_secs_f64();
-    assert!(stderr(&second).contains("nothing to do: 3 stages fresh"), "{}", stderr(&second));
+    assert!(
+        stderr(&second).contains("nothing to do: 3 stages fresh"),
+        "{}",
+        stderr(&second)
+    );
     assert!(ran(&ok(second)).is_empty());
     eprintln!("no-op run took {secs:.3} s");
     // The folder output's files are artifacts, listed in the dataset.
@@ -24,12 +28,27 @@ fn first_run_runs_everything_second_run_nothing() {
 fn set_reruns_the_stage_and_downstream_only_and_status_says_why() {
     let (d, _) = recipe_dir(CHAIN);
     ok(ott3r(d.path(), &["run", "r.yaml"]));
-    let out = ok(ott3r(d.path(), &["status", "r.yaml", "--set", "strided.parts=2"]));
-    assert!(out.contains("stale") && out.contains("param `parts` changed 1 -> 2"), "{out}");
+    let out = ok(ott3r(
+        d.path(),
+        &["status", "r.yaml", "--set", "strided.parts=2"],
+    ));
+    assert!(
+        out.contains("stale") && out.contains("param `parts` changed 1 -> 2"),
+        "{out}"
+    );
     let lines: Vec<&str> = out.lines().collect();
-    assert!(lines[1].starts_with("frames") && lines[1].contains("fresh"), "{out}");
-    assert!(lines[3].starts_with("listing") && lines[3].contains("pending"), "{out}");
-    let rep = ok(ott3r(d.path(), &["run", "r.yaml", "--set", "strided.parts=2", "--json"]));
+    assert!(
+        lines[1].starts_with("frames") && lines[1].contains("fresh"),
+        "{out}"
+    );
+    assert!(
+        lines[3].starts_with("listing") && lines[3].contains("pending"),
+        "{out}"
+    );
+    let rep = ok(ott3r(
+        d.path(),
+        &["run", "r.yaml", "--set", "strided.parts=2", "--json"],
+    ));
     // strided now produces its rows twice, so listing changes too; frames is untouched.
     assert_eq!(ran(&rep), vec!["strided", "listing"]);
 }
@@ -42,15 +61,40 @@ fn query_returns_the_rows() {
         d.path(),
         &["query", "r.yaml", "SELECT scene, count(*) AS n, max(frame) AS last FROM frames GROUP BY scene ORDER BY scene", "--format", "csv"],
     ));
-    assert_eq!(out, "scene,n,last\nscene0,30,29\nscene1,30,29\nscene2,30,29\nscene3,30,29\n");
-    let out = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT frame FROM \"strided.out\" WHERE scene = 'scene2' ORDER BY frame", "--format", "json"]));
+    assert_eq!(
+        out,
+        "scene,n,last\nscene0,30,29\nscene1,30,29\nscene2,30,29\nscene3,30,29\n"
+    );
+    let out = ok(ott3r(
+        d.path(),
+        &[
+            "query",
+            "r.yaml",
+            "SELECT frame FROM \"strided.out\" WHERE scene = 'scene2' ORDER BY frame",
+            "--format",
+            "json",
+        ],
+    ));
     assert_eq!(out.trim(), r#"[{"frame":0},{"frame":10},{"frame":20}]"#);
     let pq = d.path().join("q.parquet");
-    ok(ott3r(d.path(), &["query", "r.yaml", "SELECT * FROM frames", "--out", pq.to_str().unwrap()]));
+    ok(ott3r(
+        d.path(),
+        &[
+            "query",
+            "r.yaml",
+            "SELECT * FROM frames",
+            "--out",
+            pq.to_str().unwrap(),
+        ],
+    ));
     assert!(std::fs::metadata(&pq).unwrap().len() > 100);
     let bad = ott3r(d.path(), &["query", "r.yaml", "SELECT * FROM nosuch"]);
     assert_eq!(bad.status.code(), Some(2));
-    assert!(stderr(&bad).contains("tables: `frames`, `frames.out`"), "{}", stderr(&bad));
+    assert!(
+        stderr(&bad).contains("tables: `frames`, `frames.out`"),
+        "{}",
+        stderr(&bad)
+    );
 }
 
 #[test]
@@ -63,10 +107,17 @@ fn flipped_byte_is_caught_and_redone() {
     bad[good.len() / 3] ^= 0x10;
     std::fs::write(&f, &bad).unwrap();
     let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
-    assert!(st.contains("frames/out/part-00002.parquet`: content hash mismatch"), "{st}");
+    assert!(
+        st.contains("frames/out/part-00002.parquet`: content hash mismatch"),
+        "{st}"
+    );
     let rep = ok(ott3r(d.path(), &["run", "r.yaml", "--json"]));
     assert_eq!(parts_run(&rep, "frames"), Some(1));
-    assert_eq!(ran(&rep), vec!["frames"], "redone part is identical: downstream stays fresh");
+    assert_eq!(
+        ran(&rep),
+        vec!["frames"],
+        "redone part is identical: downstream stays fresh"
+    );
     assert_eq!(std::fs::read(&f).unwrap(), good);
 }
 
@@ -98,7 +149,10 @@ fn dag_text_and_dot() {
     );
     let dot = ok(ott3r(d.path(), &["dag", "r.yaml", "--dot"]));
     assert!(dot.starts_with("digraph \"chain\" {"));
-    assert!(dot.contains("\"frames\" -> \"strided\" [label=\"out -> frames\"];"), "{dot}");
+    assert!(
+        dot.contains("\"frames\" -> \"strided\" [label=\"out -> frames\"];"),
+        "{dot}"
+    );
 }
 
 #[test]
@@ -107,8 +161,14 @@ fn dry_run_says_what_and_why_and_writes_nothing() {
     let o = ott3r(d.path(), &["run", "r.yaml", "--dry-run"]);
     let err = stderr(&o);
     ok(o);
-    assert!(err.contains("would run `frames`: missing: never run"), "{err}");
-    assert!(err.contains("would run `strided`: upstream `frames` reruns first"), "{err}");
+    assert!(
+        err.contains("would run `frames`: missing: never run"),
+        "{err}"
+    );
+    assert!(
+        err.contains("would run `strided`: upstream `frames` reruns first"),
+        "{err}"
+    );
     assert!(!d.path().join("work/frames").exists());
 }
 
@@ -141,8 +201,13 @@ fn committed_recipe_schema_is_current() {
         "schemas/recipe.schema.json is out of date: run `cargo run -- schema > schemas/recipe.schema.json`"
     );
     let v: serde_json::Value = serde_json::from_str(&generated).unwrap();
-    let kinds = v["$defs"]["StageDoc"]["properties"]["kind"]["enum"].as_array().unwrap();
-    assert!(kinds.iter().any(|k| k == "command") && kinds.iter().any(|k| k == "export"), "{kinds:?}");
+    let kinds = v["$defs"]["StageDoc"]["properties"]["kind"]["enum"]
+        .as_array()
+        .unwrap();
+    assert!(
+        kinds.iter().any(|k| k == "command") && kinds.iter().any(|k| k == "export"),
+        "{kinds:?}"
+    );
 }
 
 /// The recipes that need no files of the user's: `ott3r dag` (the CLI's own validation)
@@ -164,7 +229,10 @@ fn bad_recipes_exit_2_with_file_line_column_and_key() {
     insta::assert_snapshot!("cli_unknown_param", stderr(&o));
     let o = ott3r(d.path(), &["status", "nosuch.yaml"]);
     assert_eq!(o.status.code(), Some(2));
-    insta::assert_snapshot!("cli_missing_recipe", stderr(&o).replace(d.path().to_str().unwrap(), "<dir>"));
+    insta::assert_snapshot!(
+        "cli_missing_recipe",
+        stderr(&o).replace(d.path().to_str().unwrap(), "<dir>")
+    );
     let o = ott3r(d.path(), &["run", "r.yaml", "--shard", "3/2"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("need 0 <= i < n"), "{}", stderr(&o));
@@ -176,7 +244,11 @@ fn a_failing_command_names_stage_and_part_and_keeps_committed_parts() {
     let (d, _) = recipe_dir(text);
     let o = ott3r(d.path(), &["run", "r.yaml"]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("error: stage `a`: part 2: `sh` failed (exit status: 7)"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("error: stage `a`: part 2: `sh` failed (exit status: 7)"),
+        "{}",
+        stderr(&o)
+    );
     let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
     assert!(st.contains("2 of 3 parts committed"), "{st}");
 }
@@ -188,7 +260,15 @@ fn the_allocator_variable_is_checked() {
     let (d, _) = recipe_dir(CHAIN);
     let bad = ott3r_env(d.path(), &["run", "r.yaml"], &[("OTT3R_ALLOC", "jemalloc")]);
     assert_eq!(bad.status.code(), Some(2), "{}", stderr(&bad));
-    assert!(stderr(&bad).contains("OTT3R_ALLOC=`jemalloc`"), "{}", stderr(&bad));
+    assert!(
+        stderr(&bad).contains("OTT3R_ALLOC=`jemalloc`"),
+        "{}",
+        stderr(&bad)
+    );
     assert!(!d.path().join("work").exists(), "nothing ran");
-    ok(ott3r_env(d.path(), &["run", "r.yaml"], &[("OTT3R_ALLOC", "system")]));
+    ok(ott3r_env(
+        d.path(),
+        &["run", "r.yaml"],
+        &[("OTT3R_ALLOC", "system")],
+    ));
 }

@@ -31,7 +31,11 @@ fn setup(dir: &std::path::Path, binary: &str) {
     let mut csv = String::from("image,scene,dataset,split,frame,pose\n");
     for k in 0..4 {
         let px: Vec<u8> = (0..28 * 28 * 3).map(|i| (i * 7 + k * 31) as u8).collect();
-        std::fs::write(dir.join(format!("f{k}.png")), encode_png(28, 28, PngPixels::Rgb8(&px)).unwrap()).unwrap();
+        std::fs::write(
+            dir.join(format!("f{k}.png")),
+            encode_png(28, 28, PngPixels::Rgb8(&px)).unwrap(),
+        )
+        .unwrap();
         csv += &format!("f{k}.png,s,d,test,{k},1 0 0 {k} 0 1 0 0 0 0 1 0\n");
     }
     std::fs::write(dir.join("m.csv"), csv).unwrap();
@@ -57,10 +61,17 @@ fn colmap_baseline_scores_registered_views_and_counts_the_rest_as_failures() {
     let q = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT views, registered, rra30, rta30, rot_err_median_deg < 0.0001 AS exact, status, seconds >= 0 AS timed FROM colmap", "--format", "csv"]));
     // 3 of 4 views registered exactly: the 3 of 6 pairs among them are right (errors at the
     // acos rounding floor, ~1e-6 degrees), the 3 with the unregistered view wrong.
-    assert_eq!(q, "views,registered,rra30,rta30,exact,status,timed\n4,3,50.0,50.0,true,ok,true\n", "{q}");
+    assert_eq!(
+        q, "views,registered,rra30,rta30,exact,status,timed\n4,3,50.0,50.0,true,ok,true\n",
+        "{q}"
+    );
 
     // A failed mapper is a failed reconstruction, not a failed stage.
-    let o = ott3r_env(d.path(), &["run", "r.yaml", "--force"], &[("FAKE_COLMAP_FAIL", "1")]);
+    let o = ott3r_env(
+        d.path(),
+        &["run", "r.yaml", "--force"],
+        &[("FAKE_COLMAP_FAIL", "1")],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let q = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT registered, rra30, status LIKE '%mapper%failed%no good initial image pair%' AS why FROM colmap", "--format", "csv"]));
     assert_eq!(q, "registered,rra30,why\n0,0.0,true\n", "{q}");
@@ -72,7 +83,11 @@ fn a_missing_colmap_binary_is_a_clear_error() {
     setup(d.path(), "/nonexistent/colmap");
     let o = ott3r(d.path(), &["run", "r.yaml"]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("is not installed") && stderr(&o).contains("apt install colmap"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("is not installed") && stderr(&o).contains("apt install colmap"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
@@ -81,7 +96,20 @@ fn missing_skip_runs_without_colmap_and_says_so() {
     setup(d.path(), "no-such-colmap-on-path, missing: skip");
     let o = ott3r(d.path(), &["run", "r.yaml"]);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(stderr(&o).contains("is not installed: skipped"), "{}", stderr(&o));
-    let q = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT count(*) AS n FROM colmap", "--format", "csv"]));
+    assert!(
+        stderr(&o).contains("is not installed: skipped"),
+        "{}",
+        stderr(&o)
+    );
+    let q = ok(ott3r(
+        d.path(),
+        &[
+            "query",
+            "r.yaml",
+            "SELECT count(*) AS n FROM colmap",
+            "--format",
+            "csv",
+        ],
+    ));
     assert_eq!(q, "n\n0\n");
 }

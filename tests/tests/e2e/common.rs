@@ -9,7 +9,10 @@ pub fn bin() -> &'static str {
 }
 
 pub fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
 }
 
 /// Runs `ott3r ARGS` in `dir` without progress bars.
@@ -19,7 +22,10 @@ pub fn ott3r(dir: &Path, args: &[&str]) -> Output {
 
 pub fn ott3r_env(dir: &Path, args: &[&str], env: &[(&str, &str)]) -> Output {
     let mut c = Command::new(bin());
-    c.current_dir(dir).arg("--no-progress").args(args).env_remove("RUST_LOG");
+    c.current_dir(dir)
+        .arg("--no-progress")
+        .args(args)
+        .env_remove("RUST_LOG");
     for (k, v) in env {
         c.env(k, v);
     }
@@ -36,7 +42,13 @@ pub fn stderr(o: &Output) -> String {
 
 /// Asserts success and returns stdout.
 pub fn ok(o: Output) -> String {
-    assert!(o.status.success(), "ott3r failed ({:?})\nstdout:\n{}\nstderr:\n{}", o.status, stdout(&o), stderr(&o));
+    assert!(
+        o.status.success(),
+        "ott3r failed ({:?})\nstdout:\n{}\nstderr:\n{}",
+        o.status,
+        stdout(&o),
+        stderr(&o)
+    );
     stdout(&o)
 }
 
@@ -54,7 +66,12 @@ pub fn ran(report_json: &str) -> Vec<String> {
 
 pub fn parts_run(report_json: &str, stage: &str) -> Option<u64> {
     let v: serde_json::Value = serde_json::from_str(report_json).unwrap();
-    v["stages"].as_array().unwrap().iter().find(|s| s["stage"] == stage).and_then(|s| s["parts_run"].as_u64())
+    v["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["stage"] == stage)
+        .and_then(|s| s["parts_run"].as_u64())
 }
 
 /// A recipe of command stages: `frames` (CSV, one part per scene) -> `strided` (awk over
@@ -137,7 +154,10 @@ pub fn tree(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
             if p.is_dir() {
                 walk(root, &p, out);
             } else {
-                out.insert(p.strip_prefix(root).unwrap().display().to_string(), std::fs::read(&p).unwrap());
+                out.insert(
+                    p.strip_prefix(root).unwrap().display().to_string(),
+                    std::fs::read(&p).unwrap(),
+                );
             }
         }
     }

@@ -11,6 +11,7 @@
 //!   the test points each missing one at a stand-in file before planning (and lists it);
 //! - files named by params (`weights`, `root`) are read only when fingerprinting or running,
 //!   so the test plans and stops there: it never opens a store, fingerprints or runs.
+//!
 //! That is why the test calls the library (`Recipe::parse` + `plan`) instead of
 //! `ott3r run R --dry-run` / `ott3r dag R`: the CLI would stop at the missing CSV (and a dry
 //! run fingerprints, which reads the weights).
@@ -38,7 +39,9 @@ fn recipe_files() -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
         .unwrap_or_else(|e| panic!("`{}`: {e}", dir.display()))
         .map(|e| e.unwrap().path())
-        .filter(|p| p.is_file() && matches!(p.extension().and_then(|e| e.to_str()), Some("yaml" | "yml")))
+        .filter(|p| {
+            p.is_file() && matches!(p.extension().and_then(|e| e.to_str()), Some("yaml" | "yml"))
+        })
         .collect();
     v.sort();
     v
@@ -84,13 +87,28 @@ fn check(mut r: Recipe) -> Result<Checked, String> {
     let (name, workdir) = (r.name.clone(), r.workdir.clone());
     let registry = ott3r_stages::registry();
     let p = plan(r, &registry).map_err(|e| e.to_string())?;
-    let stages = p.stages.iter().map(|s| (s.name.clone(), s.kind.kind().to_string())).collect();
+    let stages = p
+        .stages
+        .iter()
+        .map(|s| (s.name.clone(), s.kind.kind().to_string()))
+        .collect();
     let external = p
         .stages
         .iter()
-        .flat_map(|s| s.stage.external_files().into_iter().map(move |f| format!("{}.{}: {}", s.name, f.label, f.path)))
+        .flat_map(|s| {
+            s.stage
+                .external_files()
+                .into_iter()
+                .map(move |f| format!("{}.{}: {}", s.name, f.label, f.path))
+        })
         .collect();
-    Ok(Checked { name, workdir, stages, stand_ins, external })
+    Ok(Checked {
+        name,
+        workdir,
+        stages,
+        stand_ins,
+        external,
+    })
 }
 
 fn validate(path: &Path) -> Result<Checked, String> {
@@ -124,9 +142,15 @@ fn comment_coverage(text: &str) -> (usize, usize) {
 #[test]
 fn every_recipe_plans_against_the_registry() {
     let files = recipe_files();
-    let names: Vec<String> = files.iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
+    let names: Vec<String> = files
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
     for want in DOMAIN_RECIPES {
-        assert!(names.iter().any(|n| n == want), "recipes/{want} is missing (found {names:?})");
+        assert!(
+            names.iter().any(|n| n == want),
+            "recipes/{want} is missing (found {names:?})"
+        );
     }
     let mut failures = Vec::new();
     let mut workdirs: BTreeMap<String, String> = BTreeMap::new();
@@ -137,7 +161,11 @@ fn every_recipe_plans_against_the_registry() {
                     "{file}: `{}`, {} stages ({}); stand-ins for {:?}; user files {:?}",
                     c.name,
                     c.stages.len(),
-                    c.stages.iter().map(|(s, k)| format!("{s}:{k}")).collect::<Vec<_>>().join(" "),
+                    c.stages
+                        .iter()
+                        .map(|(s, k)| format!("{s}:{k}"))
+                        .collect::<Vec<_>>()
+                        .join(" "),
                     c.stand_ins,
                     c.external
                 );
@@ -145,33 +173,66 @@ fn every_recipe_plans_against_the_registry() {
                 // Two recipes on one workdir would share locks, and `ott3r clean` of one would
                 // delete the other's stages.
                 if let Some(other) = workdirs.insert(c.workdir.clone(), file.clone()) {
-                    failures.push(format!("{file} and {other} share the workdir `{}`", c.workdir));
+                    failures.push(format!(
+                        "{file} and {other} share the workdir `{}`",
+                        c.workdir
+                    ));
                 }
             }
             Err(e) => failures.push(format!("{file}:\n{e}")),
         }
     }
-    assert!(failures.is_empty(), "invalid recipes:\n{}", failures.join("\n\n"));
+    assert!(
+        failures.is_empty(),
+        "invalid recipes:\n{}",
+        failures.join("\n\n")
+    );
 }
 
 #[test]
 fn the_domain_recipes_plan_the_stages_the_issue_names() {
     let kinds = |f: &str| -> Vec<String> {
-        validate(&repo_root().join("recipes").join(f)).unwrap_or_else(|e| panic!("{f}: {e}")).stages.into_iter().map(|(_, k)| k).collect()
+        validate(&repo_root().join("recipes").join(f))
+            .unwrap_or_else(|e| panic!("{f}: {e}"))
+            .stages
+            .into_iter()
+            .map(|(_, k)| k)
+            .collect()
     };
     let has_chain = |f: &str, chain: &[&str]| {
         let k = kinds(f);
         // The kinds appear in this order (execution order respects the data flow).
         let mut it = k.iter();
         for want in chain {
-            assert!(it.any(|x| x == want), "{f}: no `{want}` stage after the previous ones of {chain:?} (kinds: {k:?})");
+            assert!(
+                it.any(|x| x == want),
+                "{f}: no `{want}` stage after the previous ones of {chain:?} (kinds: {k:?})"
+            );
         }
     };
-    has_chain("pi3-labels.yaml", &["ingest", "distill", "sample", "teacher", "filter", "quantize"]);
-    has_chain("7scenes-domain.yaml", &["dataset", "sample", "teacher", "filter", "quantize", "train", "teacher", "filter", "quantize", "eval"]);
-    has_chain("general.yaml", &["ingest", "sample", "teacher", "filter", "quantize", "train"]);
+    has_chain(
+        "pi3-labels.yaml",
+        &[
+            "ingest", "distill", "sample", "teacher", "filter", "quantize",
+        ],
+    );
+    has_chain(
+        "7scenes-domain.yaml",
+        &[
+            "dataset", "sample", "teacher", "filter", "quantize", "train", "teacher", "filter",
+            "quantize", "eval",
+        ],
+    );
+    has_chain(
+        "general.yaml",
+        &["ingest", "sample", "teacher", "filter", "quantize", "train"],
+    );
     let seven = validate(&repo_root().join("recipes/7scenes-domain.yaml")).unwrap();
-    assert_eq!(seven.stages.iter().filter(|(_, k)| k == "eval").count(), 2, "the student and the pi3 reference are both evaluated");
+    assert_eq!(
+        seven.stages.iter().filter(|(_, k)| k == "eval").count(),
+        2,
+        "the student and the pi3 reference are both evaluated"
+    );
 }
 
 #[test]
@@ -185,7 +246,10 @@ fn the_same_validation_rejects_broken_recipes() {
     validate(&p).unwrap_or_else(|e| panic!("the well-formed twin must pass: {e}"));
     std::fs::write(&p, good.replace("hard_ratio", "hard_ration")).unwrap();
     let e = validate(&p).expect_err("an unknown param must be rejected");
-    assert!(e.contains("r.yaml:12:7: stage `sample`: unknown param `hard_ration`"), "{e}");
+    assert!(
+        e.contains("r.yaml:12:7: stage `sample`: unknown param `hard_ration`"),
+        "{e}"
+    );
 
     // Every stage of every recipe: an extra param is rejected by its kind.
     for path in recipe_files() {
@@ -193,26 +257,42 @@ fn the_same_validation_rejects_broken_recipes() {
         let r = parse(&path).unwrap_or_else(|e| panic!("{e}"));
         for name in r.stages.keys() {
             let mut bad = r.clone();
-            bad.stages[name].params.insert("no_such_param".into(), serde_json::json!(1));
-            let e = check(bad).err().unwrap_or_else(|| panic!("{file}: stage `{name}` accepted an unknown param"));
-            assert!(e.contains(&format!("stage `{name}`: unknown param `no_such_param`")), "{file}: {e}");
+            bad.stages[name]
+                .params
+                .insert("no_such_param".into(), serde_json::json!(1));
+            let e = check(bad)
+                .err()
+                .unwrap_or_else(|| panic!("{file}: stage `{name}` accepted an unknown param"));
+            assert!(
+                e.contains(&format!("stage `{name}`: unknown param `no_such_param`")),
+                "{file}: {e}"
+            );
         }
         // A wire to an output that does not exist, and a wire to a stage that does not.
         if let Some((name, slot)) = r.stages.iter().find_map(|(n, s)| {
-            s.inputs.iter().find(|(_, i)| matches!(i.source, InputSource::Stage { .. })).map(|(slot, _)| (n.clone(), slot.clone()))
+            s.inputs
+                .iter()
+                .find(|(_, i)| matches!(i.source, InputSource::Stage { .. }))
+                .map(|(slot, _)| (n.clone(), slot.clone()))
         }) {
             let mut bad = r.clone();
             let src = &mut bad.stages[&name].inputs[&slot].source;
-            let InputSource::Stage { output, .. } = src else { unreachable!() };
+            let InputSource::Stage { output, .. } = src else {
+                unreachable!()
+            };
             *output = Some("no_such_output".into());
-            let e = check(bad).err().unwrap_or_else(|| panic!("{file}: a wire to a missing output was accepted"));
+            let e = check(bad)
+                .err()
+                .unwrap_or_else(|| panic!("{file}: a wire to a missing output was accepted"));
             assert!(e.contains("has no output `no_such_output`"), "{file}: {e}");
         }
         // An unknown kind.
         let mut bad = r.clone();
         let first = bad.stages.keys().next().unwrap().clone();
         bad.stages[&first].kind = "no_such_kind".into();
-        let e = check(bad).err().unwrap_or_else(|| panic!("{file}: an unknown kind was accepted"));
+        let e = check(bad)
+            .err()
+            .unwrap_or_else(|| panic!("{file}: an unknown kind was accepted"));
         assert!(e.contains("unknown kind `no_such_kind`"), "{file}: {e}");
     }
 }
@@ -228,9 +308,15 @@ fn domain_recipes_are_commented_line_by_line() {
         let text = std::fs::read_to_string(&path).unwrap();
         let (commented, total) = comment_coverage(&text);
         let share = commented as f64 / total.max(1) as f64;
-        eprintln!("{file}: {commented} of {total} lines of `stages:` commented ({:.0}%)", share * 100.0);
+        eprintln!(
+            "{file}: {commented} of {total} lines of `stages:` commented ({:.0}%)",
+            share * 100.0
+        );
         if total == 0 || share < MIN_COMMENTED {
-            failures.push(format!("{file}: {commented} of {total} lines commented, need {:.0}%", MIN_COMMENTED * 100.0));
+            failures.push(format!(
+                "{file}: {commented} of {total} lines commented, need {:.0}%",
+                MIN_COMMENTED * 100.0
+            ));
         }
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));

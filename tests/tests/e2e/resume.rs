@@ -10,10 +10,11 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-
 fn records(work: &Path) -> BTreeSet<usize> {
     let dir = work.join("slow/_parts");
-    let Ok(rd) = std::fs::read_dir(&dir) else { return BTreeSet::new() };
+    let Ok(rd) = std::fs::read_dir(&dir) else {
+        return BTreeSet::new();
+    };
     rd.filter_map(|e| {
         let n = e.ok()?.file_name().to_string_lossy().into_owned();
         n.strip_prefix("part-")?.strip_suffix(".json")?.parse().ok()
@@ -22,11 +23,18 @@ fn records(work: &Path) -> BTreeSet<usize> {
 }
 
 fn log_parts(log: &Path) -> Vec<usize> {
-    std::fs::read_to_string(log).unwrap_or_default().lines().filter_map(|l| l.trim().parse().ok()).collect()
+    std::fs::read_to_string(log)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| l.trim().parse().ok())
+        .collect()
 }
 
 fn datasets(work: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
-    tree(work).into_iter().filter(|(k, _)| k.ends_with(".parquet")).collect()
+    tree(work)
+        .into_iter()
+        .filter(|(k, _)| k.ends_with(".parquet"))
+        .collect()
 }
 
 #[test]
@@ -34,10 +42,17 @@ fn killed_run_resumes_redoing_only_the_part_in_flight() {
     let (d, _) = recipe_dir(&slow_recipe("work", 12));
     let log = d.path().join("log.txt");
     let work = d.path().join("work");
-    let mut child = spawn(d.path(), &["run", "r.yaml"], &[("OTT3R_TEST_LOG", log.to_str().unwrap())]);
+    let mut child = spawn(
+        d.path(),
+        &["run", "r.yaml"],
+        &[("OTT3R_TEST_LOG", log.to_str().unwrap())],
+    );
     let t = Instant::now();
     while records(&work).len() < 5 {
-        assert!(t.elapsed() < Duration::from_secs(60), "run made no progress");
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "run made no progress"
+        );
         std::thread::sleep(Duration::from_millis(10));
     }
     child.kill().unwrap(); // SIGKILL
@@ -63,9 +78,15 @@ fn killed_run_resumes_redoing_only_the_part_in_flight() {
     assert!(err.contains("removing stale lock"), "{err}");
     let second_run: BTreeSet<usize> = log_parts(&log).into_iter().collect();
     let expected: BTreeSet<usize> = (0..12).filter(|i| !committed.contains(i)).collect();
-    assert_eq!(second_run, expected, "the resumed run computes exactly the parts without a record");
+    assert_eq!(
+        second_run, expected,
+        "the resumed run computes exactly the parts without a record"
+    );
     // At most the one part that was in flight ran twice.
-    let twice: Vec<_> = first_run.iter().filter(|p| second_run.contains(p)).collect();
+    let twice: Vec<_> = first_run
+        .iter()
+        .filter(|p| second_run.contains(p))
+        .collect();
     assert!(twice.len() <= 1, "parts done twice: {twice:?}");
 
     let (u, _) = recipe_dir(&slow_recipe("work", 12));
@@ -80,7 +101,10 @@ fn killed_run_resumes_redoing_only_the_part_in_flight() {
     let b = datasets(&u.path().join("work"));
     assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
     assert_eq!(a.len(), 13);
-    assert!(a == b, "resumed datasets are byte-identical to an uninterrupted run");
+    assert!(
+        a == b,
+        "resumed datasets are byte-identical to an uninterrupted run"
+    );
 }
 
 #[test]
@@ -88,32 +112,58 @@ fn an_unreadable_lock_file_is_named_with_how_to_clear_it() {
     let (d, _) = recipe_dir(&slow_recipe("work", 1));
     let lock = d.path().join("work/_locks/run");
     std::fs::create_dir_all(lock.parent().unwrap()).unwrap();
-    for (body, what) in [(&b""[..], "is empty"), (&b"\x00garbage{"[..], "is not a lock record")] {
+    for (body, what) in [
+        (&b""[..], "is empty"),
+        (&b"\x00garbage{"[..], "is not a lock record"),
+    ] {
         std::fs::write(&lock, body).unwrap();
-        let o = ott3r_env(d.path(), &["run", "r.yaml"], &[("OTT3R_TEST_LOG", "/dev/null")]);
+        let o = ott3r_env(
+            d.path(),
+            &["run", "r.yaml"],
+            &[("OTT3R_TEST_LOG", "/dev/null")],
+        );
         let err = stderr(&o);
         assert_eq!(o.status.code(), Some(2), "{err}");
-        assert!(err.contains(&format!("the lock file `{}` {what}", lock.display())) && err.contains(&format!("delete it (`rm {}`)", lock.display())), "{err}");
+        assert!(
+            err.contains(&format!("the lock file `{}` {what}", lock.display()))
+                && err.contains(&format!("delete it (`rm {}`)", lock.display())),
+            "{err}"
+        );
         assert!(lock.exists(), "never removed silently");
     }
     std::fs::remove_file(&lock).unwrap();
-    ok(ott3r_env(d.path(), &["run", "r.yaml"], &[("OTT3R_TEST_LOG", "/dev/null")]));
+    ok(ott3r_env(
+        d.path(),
+        &["run", "r.yaml"],
+        &[("OTT3R_TEST_LOG", "/dev/null")],
+    ));
 }
 
 #[test]
 fn a_second_concurrent_run_refuses() {
     let (d, _) = recipe_dir(&slow_recipe("work", 12));
     let log = d.path().join("log.txt");
-    let mut child = spawn(d.path(), &["run", "r.yaml"], &[("OTT3R_TEST_LOG", log.to_str().unwrap())]);
+    let mut child = spawn(
+        d.path(),
+        &["run", "r.yaml"],
+        &[("OTT3R_TEST_LOG", log.to_str().unwrap())],
+    );
     let t = Instant::now();
     while !d.path().join("work/_locks/run").exists() {
         assert!(t.elapsed() < Duration::from_secs(30));
         std::thread::sleep(Duration::from_millis(5));
     }
-    let o = ott3r_env(d.path(), &["run", "r.yaml"], &[("OTT3R_TEST_LOG", log.to_str().unwrap())]);
+    let o = ott3r_env(
+        d.path(),
+        &["run", "r.yaml"],
+        &[("OTT3R_TEST_LOG", log.to_str().unwrap())],
+    );
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("is in use") && err.contains(&format!("pid {}", child.id())), "{err}");
+    assert!(
+        err.contains("is in use") && err.contains(&format!("pid {}", child.id())),
+        "{err}"
+    );
     // Reading is allowed while a run writes.
     assert!(ott3r(d.path(), &["status", "r.yaml"]).status.success());
     child.kill().unwrap();
@@ -129,22 +179,37 @@ fn sharded_processes_then_commit_equal_a_plain_run() {
     let kids: Vec<_> = (0..3)
         .map(|i| {
             let shard = format!("{i}/3");
-            spawn(d.path(), &["run", "r.yaml", "--only", "slow", "--shard", &shard], &env)
+            spawn(
+                d.path(),
+                &["run", "r.yaml", "--only", "slow", "--shard", &shard],
+                &env,
+            )
         })
         .collect();
     for mut k in kids {
         assert!(k.wait().unwrap().success());
     }
-    assert!(!d.path().join("work/slow/_stage.json").exists(), "shards never commit");
+    assert!(
+        !d.path().join("work/slow/_stage.json").exists(),
+        "shards never commit"
+    );
     let st = ok(ott3r_env(d.path(), &["status", "r.yaml"], &env));
     assert!(st.contains("12 of 12 parts committed"), "{st}");
     let rep = ok(ott3r_env(d.path(), &["run", "r.yaml", "--json"], &env));
     assert_eq!(parts_run(&rep, "slow"), Some(0));
     let mut ran: Vec<usize> = log_parts(&log);
     ran.sort();
-    assert_eq!(ran, (0..12).collect::<Vec<_>>(), "each part ran exactly once");
+    assert_eq!(
+        ran,
+        (0..12).collect::<Vec<_>>(),
+        "each part ran exactly once"
+    );
 
     let (u, _) = recipe_dir(&slow_recipe("work", 12));
-    ok(ott3r_env(u.path(), &["run", "r.yaml"], &[("OTT3R_TEST_LOG", u.path().join("l").to_str().unwrap())]));
+    ok(ott3r_env(
+        u.path(),
+        &["run", "r.yaml"],
+        &[("OTT3R_TEST_LOG", u.path().join("l").to_str().unwrap())],
+    ));
     assert!(datasets(&d.path().join("work")) == datasets(&u.path().join("work")));
 }

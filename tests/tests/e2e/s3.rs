@@ -27,9 +27,20 @@ fn start_moto() -> Option<Moto> {
         eprintln!("OTT3R_SKIP_S3 is set: skipping the S3 test");
         return None;
     }
-    let port = TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
     let child = Command::new("python3")
-        .args(["-m", "moto.server", "-H", "127.0.0.1", "-p", &port.to_string()])
+        .args([
+            "-m",
+            "moto.server",
+            "-H",
+            "127.0.0.1",
+            "-p",
+            &port.to_string(),
+        ])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -42,7 +53,11 @@ fn start_moto() -> Option<Moto> {
         }
         let mut c = Command::new("python3");
         if t.elapsed() > Duration::from_secs(40) {
-            let has = c.args(["-c", "import moto.server"]).status().map(|s| s.success()).unwrap_or(false);
+            let has = c
+                .args(["-c", "import moto.server"])
+                .status()
+                .map(|s| s.success())
+                .unwrap_or(false);
             panic!(
                 "the moto S3 server did not start on port {port} (moto installed: {has}); run `pip install \"moto[server]\"` or set OTT3R_SKIP_S3=1"
             );
@@ -58,7 +73,10 @@ fn create_bucket(port: u16, bucket: &str) {
     write!(s, "PUT /{bucket} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n").unwrap();
     let mut resp = String::new();
     s.read_to_string(&mut resp).unwrap();
-    assert!(resp.starts_with("HTTP/1.1 200"), "bucket creation failed: {resp}");
+    assert!(
+        resp.starts_with("HTTP/1.1 200"),
+        "bucket creation failed: {resp}"
+    );
 }
 
 /// A moto server with `bucket` created, and the environment that points ott3r at it; None
@@ -84,7 +102,6 @@ fn s3_env(port: u16) -> Vec<(String, String)> {
     ]
 }
 
-
 fn status_json(dir: &std::path::Path, env: &[(&str, &str)], sets: &[&str]) -> serde_json::Value {
     let mut args = vec!["status", "r.yaml", "--json"];
     for s in sets {
@@ -95,7 +112,9 @@ fn status_json(dir: &std::path::Path, env: &[(&str, &str)], sets: &[&str]) -> se
 
 #[test]
 fn s3_workdir_run_kill_resume_equals_uninterrupted() {
-    let Some((_moto, owned)) = moto_with_bucket("ott3r") else { return };
+    let Some((_moto, owned)) = moto_with_bucket("ott3r") else {
+        return;
+    };
     let (d, _) = recipe_dir(&slow_recipe("s3://ott3r/runs/a", 10));
     let log = d.path().join("log.txt");
     let mut env = borrowed(&owned);
@@ -108,12 +127,17 @@ fn s3_workdir_run_kill_resume_equals_uninterrupted() {
         if st[0]["state"] == "partial" && st[0]["done"].as_u64().unwrap() >= 3 {
             break;
         }
-        assert!(t.elapsed() < Duration::from_secs(60), "no progress on S3: {st}");
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "no progress on S3: {st}"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     child.kill().unwrap();
     child.wait().unwrap();
-    let done = status_json(d.path(), &env, &[])[0]["done"].as_u64().unwrap() as usize;
+    let done = status_json(d.path(), &env, &[])[0]["done"]
+        .as_u64()
+        .unwrap() as usize;
     assert!(done < 10);
 
     std::fs::write(&log, "").unwrap();
@@ -133,13 +157,26 @@ fn s3_workdir_run_kill_resume_equals_uninterrupted() {
     let b = status_json(d.path(), &env, &other);
     for i in 0..2 {
         assert_eq!(a[i]["state"], "fresh");
-        assert_eq!(a[i]["content"], b[i]["content"], "stage {i}: content hashes equal");
+        assert_eq!(
+            a[i]["content"], b[i]["content"],
+            "stage {i}: content hashes equal"
+        );
     }
     // Every stored byte matches its commit.
     let v = ok(ott3r_env(d.path(), &["status", "r.yaml", "--verify"], &env));
     assert!(v.lines().skip(1).all(|l| l.contains("fresh")), "{v}");
     // Query reads from S3.
-    let q = ok(ott3r_env(d.path(), &["query", "r.yaml", "SELECT sum(sq) AS s FROM after", "--format", "csv"], &env));
+    let q = ok(ott3r_env(
+        d.path(),
+        &[
+            "query",
+            "r.yaml",
+            "SELECT sum(sq) AS s FROM after",
+            "--format",
+            "csv",
+        ],
+        &env,
+    ));
     assert_eq!(q, "s\n285\n");
 }
 
@@ -148,29 +185,40 @@ fn upstream_of(recipe: &std::path::Path, stage: &str, sets: &[String]) -> Vec<St
     let r = pipeline::recipe::Recipe::load(recipe, sets).unwrap();
     let registry = ott3r_stages::registry();
     let plan = pipeline::plan::plan(r, &registry).unwrap();
-    let mut need: std::collections::BTreeSet<String> = plan.get(stage).expect("stage in the recipe").upstream();
+    let mut need: std::collections::BTreeSet<String> =
+        plan.get(stage).expect("stage in the recipe").upstream();
     // Stages come in topological order: walking backwards closes the set over inputs.
     for st in plan.stages.iter().rev() {
         if need.contains(&st.name) {
             need.extend(st.upstream());
         }
     }
-    plan.stages.iter().filter(|s| need.contains(&s.name)).map(|s| s.name.clone()).collect()
+    plan.stages
+        .iter()
+        .filter(|s| need.contains(&s.name))
+        .map(|s| s.name.clone())
+        .collect()
 }
 
 /// `views` rows from a `query --out` Parquet file (polars' column types) as the teacher's own
 /// table types, decoded by the stage's reader.
-fn views_from_query(file: &std::path::Path, like: &pipeline::dataset::Table) -> Vec<ott3r_stages::views::TeacherView> {
+fn views_from_query(
+    file: &std::path::Path,
+    like: &pipeline::dataset::Table,
+) -> Vec<ott3r_stages::views::TeacherView> {
     use pipeline::arrow::array::RecordBatch;
     use pipeline::arrow::compute::cast;
-    let t = pipeline::dataset::decode_parquet(std::fs::read(file).unwrap().into(), "query output").unwrap();
+    let t = pipeline::dataset::decode_parquet(std::fs::read(file).unwrap().into(), "query output")
+        .unwrap();
     let b = t.concat().unwrap();
     let cols = like
         .schema
         .fields()
         .iter()
         .map(|f| {
-            let c = b.column_by_name(f.name()).unwrap_or_else(|| panic!("query output lacks `{}`", f.name()));
+            let c = b
+                .column_by_name(f.name())
+                .unwrap_or_else(|| panic!("query output lacks `{}`", f.name()));
             cast(c, f.data_type()).unwrap_or_else(|e| panic!("column `{}`: {e}", f.name()))
         })
         .collect();
@@ -178,11 +226,21 @@ fn views_from_query(file: &std::path::Path, like: &pipeline::dataset::Table) -> 
     ott3r_stages::views::from_table(&pipeline::dataset::Table::from_batch(b)).unwrap()
 }
 
-fn teacher_status(dir: &std::path::Path, recipe: &str, env: &[(&str, &str)], sets: &[String]) -> serde_json::Value {
+fn teacher_status(
+    dir: &std::path::Path,
+    recipe: &str,
+    env: &[(&str, &str)],
+    sets: &[String],
+) -> serde_json::Value {
     let mut args = vec!["status", recipe, "--json"];
     args.extend(sets.iter().map(String::as_str));
     let st: serde_json::Value = serde_json::from_str(&ok(ott3r_env(dir, &args, env))).unwrap();
-    st.as_array().unwrap().iter().find(|s| s["stage"] == "teacher").expect("a teacher stage").clone()
+    st.as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["stage"] == "teacher")
+        .expect("a teacher stage")
+        .clone()
 }
 
 /// The demo's teacher spread over three `--shard i/3` processes at once against one S3
@@ -191,7 +249,9 @@ fn teacher_status(dir: &std::path::Path, recipe: &str, env: &[(&str, &str)], set
 /// commit nothing; the commit run computes nothing more.
 #[test]
 fn s3_sharded_teacher_then_commit_equals_a_local_unsharded_run() {
-    let Some((_moto, owned)) = moto_with_bucket("ott3r-shards") else { return };
+    let Some((_moto, owned)) = moto_with_bucket("ott3r-shards") else {
+        return;
+    };
     let env = borrowed(&owned);
     let d = tempfile::tempdir().unwrap();
     let demo_path = repo_root().join("recipes/demo.yaml");
@@ -200,23 +260,41 @@ fn s3_sharded_teacher_then_commit_equals_a_local_unsharded_run() {
     let local_work = d.path().join("local");
     // Small frames and one sample per teacher part, so there are many parts to share out.
     let sets = |workdir: &str| -> Vec<String> {
-        ["synthetic.frames=16", "synthetic.width=70", "synthetic.height=42", "sample.views=4", "teacher.samples_per_part=1"]
-            .iter()
-            .map(|s| s.to_string())
-            .chain([format!("workdir={workdir}")])
-            .flat_map(|s| ["--set".to_string(), s])
-            .collect()
+        [
+            "synthetic.frames=16",
+            "synthetic.width=70",
+            "synthetic.height=42",
+            "sample.views=4",
+            "teacher.samples_per_part=1",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .chain([format!("workdir={workdir}")])
+        .flat_map(|s| ["--set".to_string(), s])
+        .collect()
     };
     let (s3_sets, local_sets) = (sets(s3_work), sets(local_work.to_str().unwrap()));
     let raw_sets: Vec<String> = s3_sets.iter().filter(|s| *s != "--set").cloned().collect();
     let up = upstream_of(&demo_path, "teacher", &raw_sets);
-    assert!(up.contains(&"sample".to_string()), "teacher reads `sample`: {up:?}");
-    let only = |stages: &[String]| -> Vec<String> { stages.iter().flat_map(|s| ["--only".to_string(), s.clone()]).collect() };
+    assert!(
+        up.contains(&"sample".to_string()),
+        "teacher reads `sample`: {up:?}"
+    );
+    let only = |stages: &[String]| -> Vec<String> {
+        stages
+            .iter()
+            .flat_map(|s| ["--only".to_string(), s.clone()])
+            .collect()
+    };
     let run = |extra: Vec<String>, sets: &[String]| -> String {
         let mut a: Vec<String> = vec!["run".into(), demo.into(), "--json".into()];
         a.extend(extra);
         a.extend(sets.iter().cloned());
-        ok(ott3r_env(d.path(), &a.iter().map(String::as_str).collect::<Vec<_>>(), &env))
+        ok(ott3r_env(
+            d.path(),
+            &a.iter().map(String::as_str).collect::<Vec<_>>(),
+            &env,
+        ))
     };
 
     // Upstream of the teacher, unsharded, on S3.
@@ -228,7 +306,17 @@ fn s3_sharded_teacher_then_commit_equals_a_local_unsharded_run() {
         .map(|i| {
             let mut c = std::process::Command::new(bin());
             c.current_dir(d.path())
-                .args(["--no-progress", "-q", "run", demo, "--only", "teacher", "--shard", &format!("{i}/3"), "--json"])
+                .args([
+                    "--no-progress",
+                    "-q",
+                    "run",
+                    demo,
+                    "--only",
+                    "teacher",
+                    "--shard",
+                    &format!("{i}/3"),
+                    "--json",
+                ])
                 .args(&s3_sets)
                 .stdout(std::process::Stdio::piped())
                 .stderr(std::process::Stdio::piped());
@@ -244,7 +332,13 @@ fn s3_sharded_teacher_then_commit_equals_a_local_unsharded_run() {
             let o = k.wait_with_output().unwrap();
             let rep = ok(o);
             let v: serde_json::Value = serde_json::from_str(&rep).unwrap();
-            v["stages"].as_array().unwrap().iter().find(|s| s["stage"] == "teacher").unwrap().clone()
+            v["stages"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|s| s["stage"] == "teacher")
+                .unwrap()
+                .clone()
         })
         .collect();
     let parts = reports[0]["parts"].as_u64().unwrap() as usize;
@@ -252,13 +346,24 @@ fn s3_sharded_teacher_then_commit_equals_a_local_unsharded_run() {
     for (i, r) in reports.iter().enumerate() {
         assert_eq!(r["action"], "shard_done", "shard {i}: {r}");
         let mine = (0..parts).filter(|p| p % 3 == i).count() as u64;
-        assert_eq!(r["parts_run"].as_u64(), Some(mine), "shard {i} ran exactly its parts: {r}");
+        assert_eq!(
+            r["parts_run"].as_u64(),
+            Some(mine),
+            "shard {i} ran exactly its parts: {r}"
+        );
     }
     // No shard committed: every part is recorded, the stage is not.
     let st = teacher_status(d.path(), demo, &env, &s3_sets);
     assert_eq!(st["state"], "partial", "{st}");
-    assert_eq!((st["done"].as_u64(), st["of"].as_u64()), (Some(parts as u64), Some(parts as u64)), "{st}");
-    assert!(st["content"].as_object().map_or(true, |c| c.is_empty()), "no commit yet: {st}");
+    assert_eq!(
+        (st["done"].as_u64(), st["of"].as_u64()),
+        (Some(parts as u64), Some(parts as u64)),
+        "{st}"
+    );
+    assert!(
+        st["content"].as_object().is_none_or(|c| c.is_empty()),
+        "no commit yet: {st}"
+    );
 
     // The unsharded run commits without computing anything.
     let rep = run(only(&["teacher".to_string()]), &s3_sets);
@@ -273,37 +378,113 @@ fn s3_sharded_teacher_then_commit_equals_a_local_unsharded_run() {
     run(only(&local_stages), &local_sets);
     let local_st = teacher_status(d.path(), demo, &env, &local_sets);
     assert_eq!(local_st["state"], "fresh");
-    assert_eq!(local_st["fingerprint"], st["fingerprint"], "the same stage with the same inputs");
+    assert_eq!(
+        local_st["fingerprint"], st["fingerprint"],
+        "the same stage with the same inputs"
+    );
     assert_eq!(local_st["rows"], st["rows"]);
 
     let store = pipeline::store::Store::open(local_work.to_str().unwrap()).unwrap();
-    let c = pipeline::dataset::read_commit(&store, "teacher").unwrap().expect("committed");
-    let table = pipeline::dataset::Dataset::new(&store, "teacher", "views", c.outputs["views"].clone()).read_all().unwrap();
+    let c = pipeline::dataset::read_commit(&store, "teacher")
+        .unwrap()
+        .expect("committed");
+    let table =
+        pipeline::dataset::Dataset::new(&store, "teacher", "views", c.outputs["views"].clone())
+            .read_all()
+            .unwrap();
     let mut local = ott3r_stages::views::from_table(&table).unwrap();
     let out = d.path().join("s3-teacher.parquet");
-    let mut q: Vec<String> = ["query", demo, "SELECT * FROM teacher ORDER BY sample_id, \"view\"", "--out", out.to_str().unwrap()].iter().map(|s| s.to_string()).collect();
+    let mut q: Vec<String> = [
+        "query",
+        demo,
+        "SELECT * FROM teacher ORDER BY sample_id, \"view\"",
+        "--out",
+        out.to_str().unwrap(),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
     q.extend(s3_sets.iter().cloned());
-    ok(ott3r_env(d.path(), &q.iter().map(String::as_str).collect::<Vec<_>>(), &env));
+    ok(ott3r_env(
+        d.path(),
+        &q.iter().map(String::as_str).collect::<Vec<_>>(),
+        &env,
+    ));
     let mut sharded = views_from_query(&out, &table);
     for v in [&mut local, &mut sharded] {
         v.sort_by(|a, b| (&a.sample_id, a.view).cmp(&(&b.sample_id, b.view)));
     }
     assert_eq!(sharded.len(), local.len());
-    assert_eq!(local.len() as u64, local_st["rows"]["views"].as_u64().unwrap());
-    assert!(local.iter().any(|v| v.local_points.iter().any(|p| p[2] > 0.0)), "real depth in the labels");
-    eprintln!("teacher: {parts} parts over 3 shards on S3; {} views compared with the local run", local.len());
+    assert_eq!(
+        local.len() as u64,
+        local_st["rows"]["views"].as_u64().unwrap()
+    );
+    assert!(
+        local
+            .iter()
+            .any(|v| v.local_points.iter().any(|p| p[2] > 0.0)),
+        "real depth in the labels"
+    );
+    eprintln!(
+        "teacher: {parts} parts over 3 shards on S3; {} views compared with the local run",
+        local.len()
+    );
     let bits32 = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     for (s, l) in sharded.iter().zip(&local) {
         let at = format!("sample `{}` view {}", l.sample_id, l.view);
-        assert_eq!((&s.sample_id, s.view, s.frame, &s.scene, &s.split, &s.strategy, &s.model), (&l.sample_id, l.view, l.frame, &l.scene, &l.split, &l.strategy, &l.model), "{at}");
-        assert_eq!((s.width, s.height, s.image_width, s.image_height), (l.width, l.height, l.image_width, l.image_height), "{at}");
+        assert_eq!(
+            (
+                &s.sample_id,
+                s.view,
+                s.frame,
+                &s.scene,
+                &s.split,
+                &s.strategy,
+                &s.model
+            ),
+            (
+                &l.sample_id,
+                l.view,
+                l.frame,
+                &l.scene,
+                &l.split,
+                &l.strategy,
+                &l.model
+            ),
+            "{at}"
+        );
+        assert_eq!(
+            (s.width, s.height, s.image_width, s.image_height),
+            (l.width, l.height, l.image_width, l.image_height),
+            "{at}"
+        );
         // The images live under each workdir, named relative to it: the same name in both.
-        assert!(!s.image.contains("://") && !s.image.starts_with('/'), "{at}: `{}` is workdir-relative", s.image);
+        assert!(
+            !s.image.contains("://") && !s.image.starts_with('/'),
+            "{at}: `{}` is workdir-relative",
+            s.image
+        );
         assert_eq!(s.image, l.image, "{at}");
-        let flat = |v: &ott3r_stages::views::TeacherView| v.local_points.iter().flatten().copied().collect::<Vec<f32>>();
-        assert!(bits32(&flat(s)) == bits32(&flat(l)), "{at}: local points differ");
-        assert!(bits32(&s.conf) == bits32(&l.conf), "{at}: confidences differ");
-        assert_eq!(s.pose.map(f64::to_bits), l.pose.map(f64::to_bits), "{at}: poses differ");
+        let flat = |v: &ott3r_stages::views::TeacherView| {
+            v.local_points
+                .iter()
+                .flatten()
+                .copied()
+                .collect::<Vec<f32>>()
+        };
+        assert!(
+            bits32(&flat(s)) == bits32(&flat(l)),
+            "{at}: local points differ"
+        );
+        assert!(
+            bits32(&s.conf) == bits32(&l.conf),
+            "{at}: confidences differ"
+        );
+        assert_eq!(
+            s.pose.map(f64::to_bits),
+            l.pose.map(f64::to_bits),
+            "{at}: poses differ"
+        );
     }
 }
 
@@ -315,10 +496,19 @@ fn get_object(port: u16, path: &str) -> Vec<u8> {
     write!(s, "GET /{path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nAuthorization: {auth}\r\nConnection: close\r\n\r\n").unwrap();
     let mut resp = Vec::new();
     s.read_to_end(&mut resp).unwrap();
-    let head_end = resp.windows(4).position(|w| w == b"\r\n\r\n").expect("an HTTP response") + 4;
+    let head_end = resp
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .expect("an HTTP response")
+        + 4;
     let head = String::from_utf8_lossy(&resp[..head_end]).to_string();
     assert!(head.starts_with("HTTP/1.1 200"), "GET /{path}: {head}");
-    assert!(!head.to_ascii_lowercase().contains("transfer-encoding: chunked"), "expected a sized body: {head}");
+    assert!(
+        !head
+            .to_ascii_lowercase()
+            .contains("transfer-encoding: chunked"),
+        "expected a sized body: {head}"
+    );
     resp[head_end..].to_vec()
 }
 
@@ -328,7 +518,9 @@ fn get_object(port: u16, path: &str) -> Vec<u8> {
 /// matches the recorded hashes.
 #[test]
 fn s3_export_streams_its_files_and_equals_a_local_export() {
-    let Some((moto, owned)) = moto_with_bucket("ott3r-export") else { return };
+    let Some((moto, owned)) = moto_with_bucket("ott3r-export") else {
+        return;
+    };
     let env = borrowed(&owned);
     let recipe = r#"
 name: s3-export
@@ -345,36 +537,111 @@ stages:
 "#;
     let (d, _) = recipe_dir(recipe);
     ok(ott3r_env(d.path(), &["run", "r.yaml", "-q"], &env));
-    ok(ott3r_env(d.path(), &["run", "r.yaml", "-q", "--set", "workdir=s3://ott3r-export/e"], &env));
-    let v = ok(ott3r_env(d.path(), &["status", "r.yaml", "--verify", "--set", "workdir=s3://ott3r-export/e"], &env));
+    ok(ott3r_env(
+        d.path(),
+        &[
+            "run",
+            "r.yaml",
+            "-q",
+            "--set",
+            "workdir=s3://ott3r-export/e",
+        ],
+        &env,
+    ));
+    let v = ok(ott3r_env(
+        d.path(),
+        &[
+            "status",
+            "r.yaml",
+            "--verify",
+            "--set",
+            "workdir=s3://ott3r-export/e",
+        ],
+        &env,
+    ));
     assert!(v.lines().skip(1).all(|l| l.contains("fresh")), "{v}");
 
-    let local: serde_json::Value = serde_json::from_slice(&std::fs::read(d.path().join("local/export/_stage.json")).unwrap()).unwrap();
-    let remote: serde_json::Value = serde_json::from_slice(&get_object(moto.port, "ott3r-export/e/export/_stage.json")).unwrap();
+    let local: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.path().join("local/export/_stage.json")).unwrap())
+            .unwrap();
+    let remote: serde_json::Value =
+        serde_json::from_slice(&get_object(moto.port, "ott3r-export/e/export/_stage.json"))
+            .unwrap();
     let files = |c: &serde_json::Value| -> std::collections::BTreeMap<String, (String, u64)> {
-        c["artifacts"].as_array().unwrap().iter().map(|f| (f["key"].as_str().unwrap().to_string(), (f["blake3"].as_str().unwrap().to_string(), f["bytes"].as_u64().unwrap()))).collect()
+        c["artifacts"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|f| {
+                (
+                    f["key"].as_str().unwrap().to_string(),
+                    (
+                        f["blake3"].as_str().unwrap().to_string(),
+                        f["bytes"].as_u64().unwrap(),
+                    ),
+                )
+            })
+            .collect()
     };
     let (lf, rf) = (files(&local), files(&remote));
-    assert_eq!(lf.keys().collect::<Vec<_>>(), rf.keys().collect::<Vec<_>>(), "the S3 export records the same files as the local one");
+    assert_eq!(
+        lf.keys().collect::<Vec<_>>(),
+        rf.keys().collect::<Vec<_>>(),
+        "the S3 export records the same files as the local one"
+    );
     // cameras.json and transforms.json name each frame's image, which `synthetic` wrote into
     // each workdir: they differ in those lines only.
     let fetch = |k: &str| get_object(moto.port, &format!("ott3r-export/e/{k}"));
     for k in lf.keys().filter(|k| lf[*k] != rf[*k]) {
-        assert!(k.ends_with("cameras.json") || k.ends_with("transforms.json"), "`{k}` differs between the local and the S3 export");
-        let without_images = |t: String| -> Vec<String> { t.lines().filter(|l| !l.contains("\"image\":") && !l.contains("\"file_path\":")).map(str::to_string).collect() };
+        assert!(
+            k.ends_with("cameras.json") || k.ends_with("transforms.json"),
+            "`{k}` differs between the local and the S3 export"
+        );
+        let without_images = |t: String| -> Vec<String> {
+            t.lines()
+                .filter(|l| !l.contains("\"image\":") && !l.contains("\"file_path\":"))
+                .map(str::to_string)
+                .collect()
+        };
         let here = without_images(std::fs::read_to_string(d.path().join("local").join(k)).unwrap());
         let there = without_images(String::from_utf8(fetch(k)).unwrap());
         assert_eq!(here, there, "`{k}` differs beyond the image paths");
     }
-    let ply_key = lf.keys().find(|k| k.ends_with("points.ply")).expect("a cloud").clone();
-    assert!(lf[&ply_key].1 > 8 << 20, "the cloud spans several 8 MiB pieces: {} bytes", lf[&ply_key].1);
+    let ply_key = lf
+        .keys()
+        .find(|k| k.ends_with("points.ply"))
+        .expect("a cloud")
+        .clone();
+    assert!(
+        lf[&ply_key].1 > 8 << 20,
+        "the cloud spans several 8 MiB pieces: {} bytes",
+        lf[&ply_key].1
+    );
     // The cloud in S3 is the local file, byte for byte, and its vertex count is the frames'.
     let body = fetch(&ply_key);
-    assert_eq!(body, std::fs::read(d.path().join("local").join(&ply_key)).unwrap());
+    assert_eq!(
+        body,
+        std::fs::read(d.path().join("local").join(&ply_key)).unwrap()
+    );
     let (_, n, off) = ott3r_stages::ply::read_ply_header(&body).unwrap();
     assert_eq!(body.len() - off, n * 19);
-    let q = ok(ott3r_env(d.path(), &["query", "r.yaml", "SELECT sum(points) AS n FROM export", "--format", "csv"], &env));
+    let q = ok(ott3r_env(
+        d.path(),
+        &[
+            "query",
+            "r.yaml",
+            "SELECT sum(points) AS n FROM export",
+            "--format",
+            "csv",
+        ],
+        &env,
+    ));
     assert_eq!(q.trim(), format!("n\n{n}"));
     // 30 frames in chunks of 8 sharing 2: every frame once.
-    assert_eq!(remote["summary"]["frames"].as_u64(), Some(30), "{}", remote["summary"]);
+    assert_eq!(
+        remote["summary"]["frames"].as_u64(),
+        Some(30),
+        "{}",
+        remote["summary"]
+    );
 }

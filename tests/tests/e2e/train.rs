@@ -10,9 +10,21 @@ fn args(work: &std::path::Path, extra: &[&str]) -> Vec<String> {
     let mut a: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
     a.insert(1, demo.to_str().unwrap().to_string());
     for s in [
-        "synthetic.frames=16", "synthetic.width=70", "synthetic.height=42", "sample.views=4",
-        "train.steps=6", "train.warmup_steps=2", "train.checkpoint_every=3", "train.val_every=3", "train.views=3",
-        "student.resolution=70x42", "untrained.resolution=70x42", "export_student.resolution=70x42", "bench.resolution=70x42", "bench.views=[2, 4]", "bench.repeats=1",
+        "synthetic.frames=16",
+        "synthetic.width=70",
+        "synthetic.height=42",
+        "sample.views=4",
+        "train.steps=6",
+        "train.warmup_steps=2",
+        "train.checkpoint_every=3",
+        "train.val_every=3",
+        "train.views=3",
+        "student.resolution=70x42",
+        "untrained.resolution=70x42",
+        "export_student.resolution=70x42",
+        "bench.resolution=70x42",
+        "bench.views=[2, 4]",
+        "bench.repeats=1",
     ] {
         a.extend(["--set".to_string(), s.to_string()]);
     }
@@ -31,11 +43,18 @@ fn train_logs_every_step_writes_the_student_and_resumes_exactly() {
     ok(run(d.path(), &args(&work, &["run", "--only", "synthetic"])));
     ok(run(d.path(), &args(&work, &["run"])));
     let log_sql = "SELECT step, lr, total, grad_norm, val_total FROM train ORDER BY step";
-    let first = ok(run(d.path(), &args(&work, &["query", log_sql, "--format", "csv"])));
+    let first = ok(run(
+        d.path(),
+        &args(&work, &["query", log_sql, "--format", "csv"]),
+    ));
     let lines: Vec<&str> = first.lines().collect();
     assert_eq!(lines.len(), 7, "header + 6 steps:\n{first}");
     // Validation at steps 3 and 6 only.
-    assert_eq!(lines.iter().skip(1).filter(|l| !l.ends_with(',')).count(), 2, "{first}");
+    assert_eq!(
+        lines.iter().skip(1).filter(|l| !l.ends_with(',')).count(),
+        2,
+        "{first}"
+    );
     for f in ["student.safetensors", "student.json"] {
         assert!(work.join("train").join(f).is_file(), "{f}");
     }
@@ -50,56 +69,117 @@ fn train_logs_every_step_writes_the_student_and_resumes_exactly() {
     std::fs::remove_file(t.join("_stage.json")).unwrap();
     std::fs::remove_dir_all(t.join("_parts")).unwrap();
     std::fs::remove_dir_all(t.join("log")).unwrap();
-    let ckpts = std::fs::read_dir(t.join("_work/checkpoints")).unwrap().count();
+    let ckpts = std::fs::read_dir(t.join("_work/checkpoints"))
+        .unwrap()
+        .count();
     assert_eq!(ckpts, 1, "one fingerprint folder");
     let st = ok(run(d.path(), &args(&work, &["status"])));
     let line = st.lines().find(|l| l.starts_with("train ")).unwrap();
-    assert!(line.contains("partial") && line.contains("resumes at step 3 of 6"), "status names the checkpoint, not `never run`: {line}");
+    assert!(
+        line.contains("partial") && line.contains("resumes at step 3 of 6"),
+        "status names the checkpoint, not `never run`: {line}"
+    );
     let o = run(d.path(), &args(&work, &["run"]));
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("resuming at step 3"), "{}", stderr(&o));
-    let second = ok(run(d.path(), &args(&work, &["query", log_sql, "--format", "csv"])));
+    let second = ok(run(
+        d.path(),
+        &args(&work, &["query", log_sql, "--format", "csv"]),
+    ));
     assert_eq!(second, first, "the resumed run gives the same log");
 
     // `--force` recomputes: it does not resume from the checkpoints (they could come from an
     // older binary), and it trains the same 6 steps to the same log.
-    let o = run(d.path(), &args(&work, &["run", "--only", "train", "--force"]));
+    let o = run(
+        d.path(),
+        &args(&work, &["run", "--only", "train", "--force"]),
+    );
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(stderr(&o).contains("forced, starting from step 0") && !stderr(&o).contains("resuming"), "{}", stderr(&o));
-    assert_eq!(ok(run(d.path(), &args(&work, &["query", log_sql, "--format", "csv"]))), first, "the forced run gives the same log");
+    assert!(
+        stderr(&o).contains("forced, starting from step 0") && !stderr(&o).contains("resuming"),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(
+        ok(run(
+            d.path(),
+            &args(&work, &["query", log_sql, "--format", "csv"])
+        )),
+        first,
+        "the forced run gives the same log"
+    );
 
     // A filtered subset of the cache, without rewriting it: `where:` narrows the training
     // samples to one scene; the cache stage is not rerun.
     let q = ok(run(d.path(), &args(&work, &["query", "SELECT scene, count(DISTINCT sample_id) AS n FROM cache WHERE split = 'train' GROUP BY scene ORDER BY scene", "--format", "csv"])));
-    let rows: Vec<(String, usize)> = q.lines().skip(1).map(|l| { let (s, n) = l.split_once(',').unwrap(); (s.to_string(), n.parse().unwrap()) }).collect();
+    let rows: Vec<(String, usize)> = q
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let (s, n) = l.split_once(',').unwrap();
+            (s.to_string(), n.parse().unwrap())
+        })
+        .collect();
     assert!(rows.len() >= 2, "several training scenes: {q}");
     let summary = |work: &std::path::Path| -> serde_json::Value {
-        let j: serde_json::Value = serde_json::from_slice(&std::fs::read(work.join("train/_stage.json")).unwrap()).unwrap();
+        let j: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(work.join("train/_stage.json")).unwrap())
+                .unwrap();
         j["summary"].clone()
     };
     let all: usize = rows.iter().map(|r| r.1).sum();
-    assert_eq!(summary(&work)["train_samples"], all, "unfiltered: every training sample");
+    assert_eq!(
+        summary(&work)["train_samples"],
+        all,
+        "unfiltered: every training sample"
+    );
     let (scene, n) = &rows[0];
     let mut a = args(&work, &["run", "--json"]);
-    a.extend(["--set".to_string(), format!("train.where=scene = '{scene}'")]);
+    a.extend([
+        "--set".to_string(),
+        format!("train.where=scene = '{scene}'"),
+    ]);
     let o = run(d.path(), &a);
     assert!(o.status.success(), "{}", stderr(&o));
     let rep = stdout(&o);
-    assert!(ran(&rep).contains(&"train".to_string()) && !ran(&rep).contains(&"cache".to_string()), "{rep}");
+    assert!(
+        ran(&rep).contains(&"train".to_string()) && !ran(&rep).contains(&"cache".to_string()),
+        "{rep}"
+    );
     assert_eq!(summary(&work)["train_samples"], *n, "only scene `{scene}`");
     // A predicate nothing matches is an error naming it.
     let mut a = args(&work, &["run"]);
-    a.extend(["--set".to_string(), "train.where=valid_fraction > 2".to_string()]);
+    a.extend([
+        "--set".to_string(),
+        "train.where=valid_fraction > 2".to_string(),
+    ]);
     let o = run(d.path(), &a);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("no training samples in the cache match") && stderr(&o).contains("valid_fraction > 2"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("no training samples in the cache match")
+            && stderr(&o).contains("valid_fraction > 2"),
+        "{}",
+        stderr(&o)
+    );
 
     // Data parallel over two CPU replicas in bf16: a real run of the stage on that placement.
     let mut a = args(&work, &["run", "--only", "train"]);
-    a.extend(["--set", "train.devices=[cpu, cpu]", "--set", "train.precision=bf16"].map(String::from));
+    a.extend(
+        [
+            "--set",
+            "train.devices=[cpu, cpu]",
+            "--set",
+            "train.precision=bf16",
+        ]
+        .map(String::from),
+    );
     let o = run(d.path(), &a);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(stderr(&o).contains("2 replica(s)") && stderr(&o).contains("Bf16"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("2 replica(s)") && stderr(&o).contains("Bf16"),
+        "{}",
+        stderr(&o)
+    );
     let log = ok(run(d.path(), &args(&work, &["query", "SELECT count(*) AS n, min(total) > 0 AS pos, max(total) < 100 AS finite FROM train", "--format", "csv"])));
     assert_eq!(log.lines().nth(1), Some("6,true,true"), "{log}");
     // A device this build cannot open is named before anything runs.
@@ -107,7 +187,11 @@ fn train_logs_every_step_writes_the_student_and_resumes_exactly() {
     a.extend(["--set", "train.devices=[cpu, tpu]"].map(String::from));
     let o = run(d.path(), &a);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("unknown device `tpu`"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("unknown device `tpu`"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
@@ -128,16 +212,39 @@ fn a_corrupt_latest_checkpoint_falls_back_to_the_one_before_it() {
     std::fs::remove_file(t.join("_stage.json")).unwrap();
     std::fs::remove_dir_all(t.join("_parts")).unwrap();
     std::fs::remove_dir_all(t.join("log")).unwrap();
-    let root = std::fs::read_dir(t.join("_work/checkpoints")).unwrap().next().unwrap().unwrap().path();
-    assert_eq!(std::fs::read_to_string(root.join("LATEST")).unwrap().trim(), "step-00000004");
+    let root = std::fs::read_dir(t.join("_work/checkpoints"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    assert_eq!(
+        std::fs::read_to_string(root.join("LATEST")).unwrap().trim(),
+        "step-00000004"
+    );
     let w = root.join("step-00000004/weights.safetensors");
     let len = std::fs::metadata(&w).unwrap().len();
-    std::fs::OpenOptions::new().write(true).open(&w).unwrap().set_len(len / 2).unwrap();
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&w)
+        .unwrap()
+        .set_len(len / 2)
+        .unwrap();
     std::fs::create_dir_all(root.join("step-00000006.tmp")).unwrap();
     let o = run(d.path(), &with(&["run"]));
     let err = stderr(&o);
     assert!(o.status.success(), "{err}");
-    assert!(err.contains("step-00000004` is unusable") && err.contains("resuming at step 2"), "{err}");
-    assert!(!root.join("step-00000006.tmp").exists(), "the failed write's folder is removed");
-    assert_eq!(ok(run(d.path(), &with(&["query", log_sql, "--format", "csv"]))), first, "resumed from step 2, the same log");
+    assert!(
+        err.contains("step-00000004` is unusable") && err.contains("resuming at step 2"),
+        "{err}"
+    );
+    assert!(
+        !root.join("step-00000006.tmp").exists(),
+        "the failed write's folder is removed"
+    );
+    assert_eq!(
+        ok(run(d.path(), &with(&["query", log_sql, "--format", "csv"]))),
+        first,
+        "resumed from step 2, the same log"
+    );
 }

@@ -41,13 +41,30 @@ pub fn attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
     let scale = (d as f32).sqrt().recip();
     if lk > 0 && lq > 0 {
         out.par_chunks_mut(lq * dv).enumerate().for_each(|(i, o)| {
-            let (q, k, v) = (&qs[i * lq * d..][..lq * d], &ks[i * lk * d..][..lk * d], &vs[i * lk * dv..][..lk * dv]);
+            let (q, k, v) = (
+                &qs[i * lq * d..][..lq * d],
+                &ks[i * lk * d..][..lk * d],
+                &vs[i * lk * dv..][..lk * dv],
+            );
             o.par_chunks_mut(rows * dv).enumerate().for_each_init(
                 || vec![0f32; rows * lk],
                 |scores, (j, o)| {
                     let r0 = j * rows;
                     let n = o.len() / dv;
-                    block(&q[r0 * d..(r0 + n) * d], k, v, o, scores, Dims { rows: n, lk, d, dv, scale });
+                    block(
+                        &q[r0 * d..(r0 + n) * d],
+                        k,
+                        v,
+                        o,
+                        scores,
+                        Dims {
+                            rows: n,
+                            lk,
+                            d,
+                            dv,
+                            scale,
+                        },
+                    );
                 },
             );
         });
@@ -70,22 +87,50 @@ fn block(q: &[f32], k: &[f32], v: &[f32], o: &mut [f32], scores: &mut [f32], m: 
     // gemm computes dst = alpha·dst + beta·(lhs·rhs); strides are (column, row).
     unsafe {
         gemm::gemm(
-            m.rows, m.lk, m.d,
-            s.as_mut_ptr(), 1, m.lk as isize, false,
-            q.as_ptr(), 1, m.d as isize,
+            m.rows,
+            m.lk,
+            m.d,
+            s.as_mut_ptr(),
+            1,
+            m.lk as isize,
+            false,
+            q.as_ptr(),
+            1,
+            m.d as isize,
             // kᵀ: element (i, j) of the [d, Lk] matrix is k[j·d + i].
-            k.as_ptr(), m.d as isize, 1,
-            0.0, m.scale, false, false, false, gemm::Parallelism::None,
+            k.as_ptr(),
+            m.d as isize,
+            1,
+            0.0,
+            m.scale,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
         );
     }
     let inv_sums: Vec<f32> = s.chunks_exact_mut(m.lk).map(softmax_numerators).collect();
     unsafe {
         gemm::gemm(
-            m.rows, m.dv, m.lk,
-            o.as_mut_ptr(), 1, m.dv as isize, false,
-            s.as_ptr(), 1, m.lk as isize,
-            v.as_ptr(), 1, m.dv as isize,
-            0.0, 1.0, false, false, false, gemm::Parallelism::None,
+            m.rows,
+            m.dv,
+            m.lk,
+            o.as_mut_ptr(),
+            1,
+            m.dv as isize,
+            false,
+            s.as_ptr(),
+            1,
+            m.lk as isize,
+            v.as_ptr(),
+            1,
+            m.dv as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
         );
     }
     for (row, inv) in o.chunks_exact_mut(m.dv).zip(inv_sums) {
@@ -108,7 +153,9 @@ fn softmax_numerators(row: &mut [f32]) -> f32 {
 /// The form for CPUs without AVX2 + FMA (and the reference for the tests).
 fn softmax_numerators_portable(row: &mut [f32]) -> f32 {
     // NaN scores are skipped by the max (`>` is false) and kept by the exponential.
-    let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| if x > m { x } else { m });
+    let max = row
+        .iter()
+        .fold(f32::NEG_INFINITY, |m, &x| if x > m { x } else { m });
     let mut sum = 0f32;
     for x in row.iter_mut() {
         *x = exp_f32(*x - max);
@@ -132,16 +179,27 @@ mod tests {
     fn both_softmax_forms_agree() {
         let mut seed = 7u64;
         let mut next = || {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 60.0
         };
         for len in [1, 7, 8, 15, 16, 17, 33, 1000] {
             let row: Vec<f32> = (0..len).map(|_| next()).collect();
             let (mut a, mut b) = (row.clone(), row.clone());
-            let (sa, sb) = (softmax_numerators(&mut a), softmax_numerators_portable(&mut b));
-            assert!((sa - sb).abs() <= 1e-6 * sb.abs(), "len {len}: 1/sum {sa} vs {sb}");
+            let (sa, sb) = (
+                softmax_numerators(&mut a),
+                softmax_numerators_portable(&mut b),
+            );
+            assert!(
+                (sa - sb).abs() <= 1e-6 * sb.abs(),
+                "len {len}: 1/sum {sa} vs {sb}"
+            );
             for (x, y) in a.iter().zip(&b) {
-                assert!((x - y).abs() <= 4e-7 * y.abs().max(f32::MIN_POSITIVE), "len {len}: {x} vs {y}");
+                assert!(
+                    (x - y).abs() <= 4e-7 * y.abs().max(f32::MIN_POSITIVE),
+                    "len {len}: {x} vs {y}"
+                );
             }
         }
         let mut r = vec![1.0f32; 19];
@@ -158,9 +216,19 @@ mod tests {
     #[test]
     fn matches_burns_attention() {
         let dev = Device::flex();
-        for (b, h, lq, lk, d, dv, sd) in [(2, 3, 37, 41, 8, 8, 1.0), (1, 2, 30, 9000, 16, 12, 4.0), (1, 1, 1, 1, 4, 4, 1.0)] {
-            let r = |s: [usize; 4], sd: f64| Tensor::<4>::random(s, Distribution::Normal(0.0, sd), &dev);
-            let (q, k, v) = (r([b, h, lq, d], sd), r([b, h, lk, d], sd), r([b, h, lk, dv], 1.0));
+        for (b, h, lq, lk, d, dv, sd) in [
+            (2, 3, 37, 41, 8, 8, 1.0),
+            (1, 2, 30, 9000, 16, 12, 4.0),
+            (1, 1, 1, 1, 4, 4, 1.0),
+        ] {
+            let r = |s: [usize; 4], sd: f64| {
+                Tensor::<4>::random(s, Distribution::Normal(0.0, sd), &dev)
+            };
+            let (q, k, v) = (
+                r([b, h, lq, d], sd),
+                r([b, h, lk, d], sd),
+                r([b, h, lk, dv], 1.0),
+            );
             assert!(applies(&q));
             let ours = attention(q.clone(), k.clone(), v.clone());
             let theirs = burn_attention(q, k, v, None, None, AttentionModuleOptions::default());
@@ -169,7 +237,10 @@ mod tests {
             let worst = (ours - theirs).abs().max().into_scalar::<f32>() / scale;
             // The golden parity bound is 1e-5 of the largest value; two f32 softmaxes over
             // 9000 keys with large scores agree to about 1.5e-6.
-            assert!(worst < 5e-6, "[{b},{h},{lq},{lk},{d}]: max difference {worst} of the largest value");
+            assert!(
+                worst < 5e-6,
+                "[{b},{h},{lq},{lk},{d}]: max difference {worst} of the largest value"
+            );
         }
     }
 }

@@ -20,7 +20,10 @@ pub(crate) fn exp8(x: __m256) -> __m256 {
     let below = _mm256_cmp_ps::<_CMP_LT_OQ>(x, _mm256_set1_ps(-87.0));
     // `max` returns its second operand when either is NaN: a NaN argument stays NaN.
     let x = _mm256_max_ps(_mm256_set1_ps(-87.0), x);
-    let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E)));
+    let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm256_mul_ps(
+        x,
+        _mm256_set1_ps(std::f32::consts::LOG2_E),
+    ));
     let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(EXP_LN2_HI), x);
     let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(EXP_LN2_LO), r);
     let mut p = _mm256_set1_ps(EXP_TAYLOR[0]);
@@ -144,11 +147,23 @@ mod tests {
             x += 1e-3;
         }
         assert!(worst < 2.5e-7, "worst relative error {worst:e}");
-        let got = exp_lanes(&[0.0, -87.5, -1e4, f32::NAN, f32::NEG_INFINITY, 1.0, -1.0, 88.0]);
+        let got = exp_lanes(&[
+            0.0,
+            -87.5,
+            -1e4,
+            f32::NAN,
+            f32::NEG_INFINITY,
+            1.0,
+            -1.0,
+            88.0,
+        ]);
         assert_eq!(got[..3], [1.0, 0.0, 0.0]);
         assert!(got[3].is_nan(), "NaN stays NaN");
         assert_eq!(got[4], 0.0);
-        assert!((got[5] - std::f32::consts::E).abs() < 1e-6 && (got[6] - 1.0 / std::f32::consts::E).abs() < 1e-7);
+        assert!(
+            (got[5] - std::f32::consts::E).abs() < 1e-6
+                && (got[6] - 1.0 / std::f32::consts::E).abs() < 1e-7
+        );
         assert!(got[7].is_finite());
     }
 }

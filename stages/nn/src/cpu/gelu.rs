@@ -18,8 +18,11 @@ const BLOCK: usize = 1 << 16;
 /// GELU of every element (callers check [`super::applies`]).
 pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     let (dev, shape) = (x.device(), x.shape());
-    let mut v: Vec<f32> = x.into_data().try_into_vec::<f32>().expect("GELU input is f32 (checked by `applies`)");
-    v.par_chunks_mut(BLOCK).for_each(|c| gelu_slice(c));
+    let mut v: Vec<f32> = x
+        .into_data()
+        .try_into_vec::<f32>()
+        .expect("GELU input is f32 (checked by `applies`)");
+    v.par_chunks_mut(BLOCK).for_each(gelu_slice);
     Tensor::from_data(TensorData::new(v, shape), &dev)
 }
 
@@ -35,7 +38,18 @@ fn gelu_slice(c: &mut [f32]) {
 }
 
 /// The polynomial `P(t)` of the erfc fit (Numerical Recipes `erfcc`), highest power first.
-pub(crate) const ERFC_CHEBYSHEV: [f32; 10] = [0.170_872_77, -0.822_152_23, 1.488_515_87, -1.135_203_98, 0.278_868_07, -0.186_288_06, 0.096_784_18, 0.374_091_96, 1.000_023_68, -1.265_512_23];
+pub(crate) const ERFC_CHEBYSHEV: [f32; 10] = [
+    0.170_872_77,
+    -0.822_152_23,
+    1.488_515_9,
+    -1.135_204,
+    0.278_868_07,
+    -0.186_288_06,
+    0.096_784_18,
+    0.374_091_96,
+    1.000_023_7,
+    -1.265_512_2,
+];
 
 /// `½·x·erfc(−x/√2)`.
 #[inline(always)]
@@ -66,11 +80,20 @@ mod tests {
     #[test]
     fn gelu_is_accurate_relative_to_each_value() {
         let exact = |x: f64| 0.5 * x * erfc_f64(-x / std::f64::consts::SQRT_2);
-        let xs: Vec<f32> = (0..).map(|i| -12.0 + i as f32 * 1.3e-3).take_while(|&x| x < 12.0).collect();
+        let xs: Vec<f32> = (0..)
+            .map(|i| -12.0 + i as f32 * 1.3e-3)
+            .take_while(|&x| x < 12.0)
+            .collect();
         // The portable form and the one this CPU runs (the AVX2 form where it has it).
         let mut sliced = xs.clone();
         gelu_slice(&mut sliced);
-        for (form, got) in [("portable", xs.iter().map(|&x| gelu_one(x)).collect::<Vec<_>>()), ("gelu_slice", sliced)] {
+        for (form, got) in [
+            (
+                "portable",
+                xs.iter().map(|&x| gelu_one(x)).collect::<Vec<_>>(),
+            ),
+            ("gelu_slice", sliced),
+        ] {
             let mut worst = 0f64;
             for (&x, &g) in xs.iter().zip(&got) {
                 let e = exact(x as f64);
@@ -79,11 +102,22 @@ mod tests {
                     worst = worst.max(((g as f64 - e) / e).abs() / (1.0 + z2));
                 }
             }
-            assert!(worst < 5e-7, "{form}: worst relative error over (1 + z²): {worst:e}");
+            assert!(
+                worst < 5e-7,
+                "{form}: worst relative error over (1 + z²): {worst:e}"
+            );
         }
         let mut special = [0.0, f32::NAN, 100.0, -100.0, 0.0, 0.0, 0.0, 0.0, f32::NAN];
         gelu_slice(&mut special);
-        for got in [[gelu_one(0.0), gelu_one(f32::NAN), gelu_one(100.0), gelu_one(-100.0)], [special[0], special[1], special[2], special[3]]] {
+        for got in [
+            [
+                gelu_one(0.0),
+                gelu_one(f32::NAN),
+                gelu_one(100.0),
+                gelu_one(-100.0),
+            ],
+            [special[0], special[1], special[2], special[3]],
+        ] {
             assert_eq!(got[0], 0.0);
             assert!(got[1].is_nan());
             assert_eq!(got[2], 100.0);

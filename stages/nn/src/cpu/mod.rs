@@ -33,14 +33,24 @@ pub(crate) fn has_avx2_fma() -> bool {
 }
 
 pub(crate) fn f32s(d: &TensorData) -> &[f32] {
-    d.as_slice::<f32>().expect("CPU kernel inputs are f32 (checked by `applies`)")
+    d.as_slice::<f32>()
+        .expect("CPU kernel inputs are f32 (checked by `applies`)")
 }
 
 /// ln 2 in two parts (the high part has trailing zero bits, so `n · EXP_LN2_HI` is exact).
 pub(crate) const EXP_LN2_HI: f32 = 0.693_145_75;
 pub(crate) const EXP_LN2_LO: f32 = 1.428_606_8e-6;
 /// Taylor coefficients of `e^r` from r⁷ down to r⁰, for Horner's rule.
-pub(crate) const EXP_TAYLOR: [f32; 8] = [1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0];
+pub(crate) const EXP_TAYLOR: [f32; 8] = [
+    1.0 / 5040.0,
+    1.0 / 720.0,
+    1.0 / 120.0,
+    1.0 / 24.0,
+    1.0 / 6.0,
+    0.5,
+    1.0,
+    1.0,
+];
 
 /// `e^x` for `x` in [−87, 88] within about 2 ulp; 0 below −87, where `e^x` < 2e-38 (f32's
 /// subnormals are not worth their cost here).
@@ -60,7 +70,11 @@ pub(crate) fn exp_f32(x: f32) -> f32 {
     }
     // 2^n for n in [−126, 127]: the exponent field alone.
     let two_n = f32::from_bits(((n as i32 + 127) as u32) << 23);
-    if below { 0.0 } else { p * two_n }
+    if below {
+        0.0
+    } else {
+        p * two_n
+    }
 }
 
 #[cfg(test)]
@@ -90,6 +104,9 @@ mod tests {
         assert!(applies(&q));
         assert!(!applies(&q.clone().cast(DType::F16)));
         #[cfg(feature = "autodiff")]
-        assert!(!applies(&Tensor::<4>::zeros([1, 1, 2, 2], &dev.clone().autodiff())));
+        assert!(!applies(&Tensor::<4>::zeros(
+            [1, 1, 2, 2],
+            &dev.clone().autodiff()
+        )));
     }
 }

@@ -34,7 +34,9 @@ impl Batch {
             return Some(format!("empty batch [B={b}, N={n}, H={h}, W={w}]"));
         }
         if h % patch != 0 || w % patch != 0 {
-            return Some(format!("image size {h}x{w} is not a multiple of the patch size {patch}"));
+            return Some(format!(
+                "image size {h}x{w} is not a multiple of the patch size {patch}"
+            ));
         }
         let lens = [
             ("imgs", self.imgs.len(), 3 * px),
@@ -51,9 +53,16 @@ impl Batch {
             }
         }
         let first_bad = |v: &[f32]| v.iter().position(|x| !x.is_finite());
-        for (name, v) in [("imgs", &self.imgs), ("conf", &self.conf), ("poses", &self.poses)] {
+        for (name, v) in [
+            ("imgs", &self.imgs),
+            ("conf", &self.conf),
+            ("poses", &self.poses),
+        ] {
             if let Some(i) = first_bad(v) {
-                return Some(format!("`{name}` has a non-finite value ({}) at index {i}", v[i]));
+                return Some(format!(
+                    "`{name}` has a non-finite value ({}) at index {i}",
+                    v[i]
+                ));
             }
         }
         for (p, &valid) in self.mask.iter().enumerate() {
@@ -82,8 +91,14 @@ impl Batch {
                 device,
             ),
             conf: Tensor::from_data(TensorData::new(self.conf.clone(), [b, n, h, w, 1]), device),
-            camera_poses: Tensor::from_data(TensorData::new(self.poses.clone(), [b, n, 4, 4]), device),
-            mask: Tensor::<4, Bool>::from_data(TensorData::new(self.mask.clone(), [b, n, h, w]), device),
+            camera_poses: Tensor::from_data(
+                TensorData::new(self.poses.clone(), [b, n, 4, 4]),
+                device,
+            ),
+            mask: Tensor::<4, Bool>::from_data(
+                TensorData::new(self.mask.clone(), [b, n, h, w]),
+                device,
+            ),
         }
     }
 }

@@ -40,7 +40,10 @@ struct State {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
-    move |source| TrainError::Io { path: path.to_path_buf(), source }
+    move |source| TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 /// Write `bytes` to `path` and flush them to disk.
@@ -59,7 +62,10 @@ pub(super) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> 
 
 /// `<path>.<suffix>` next to `path`.
 fn sibling(path: &Path, suffix: &str) -> PathBuf {
-    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    let mut name = path
+        .file_name()
+        .map(|n| n.to_os_string())
+        .unwrap_or_default();
     name.push(".");
     name.push(suffix);
     path.with_file_name(name)
@@ -80,11 +86,15 @@ pub(super) fn weights_bytes(t: &Trainer) -> Result<Vec<u8>, TrainError> {
             "image_std" => t.model().image_std,
             other => {
                 return Err(TrainError::Config(format!(
-                    "the model has a state-dict buffer `{other}` the trainer does not know how to save"
-                )))
+                "the model has a state-dict buffer `{other}` the trainer does not know how to save"
+            )))
             }
         };
-        tensors.push((name.clone(), shape.clone(), v.iter().map(|&x| x as f32).collect()));
+        tensors.push((
+            name.clone(),
+            shape.clone(),
+            v.iter().map(|&x| x as f32).collect(),
+        ));
     }
     Ok(safetensors_bytes(&tensors))
 }
@@ -92,8 +102,16 @@ pub(super) fn weights_bytes(t: &Trainer) -> Result<Vec<u8>, TrainError> {
 fn optimizer_bytes(t: &Trainer) -> Vec<u8> {
     let mut tensors = Vec::with_capacity(2 * t.layout.slots.len());
     for (i, s) in t.layout.slots.iter().enumerate() {
-        tensors.push((format!("exp_avg.{}", s.name), s.file_shape.clone(), s.to_file(&t.opt.m[i])));
-        tensors.push((format!("exp_avg_sq.{}", s.name), s.file_shape.clone(), s.to_file(&t.opt.v[i])));
+        tensors.push((
+            format!("exp_avg.{}", s.name),
+            s.file_shape.clone(),
+            s.to_file(&t.opt.m[i]),
+        ));
+        tensors.push((
+            format!("exp_avg_sq.{}", s.name),
+            s.file_shape.clone(),
+            s.to_file(&t.opt.v[i]),
+        ));
     }
     safetensors_bytes(&tensors)
 }
@@ -141,15 +159,23 @@ pub(super) fn load(model: &Pi3Config, cfg: TrainConfig, dir: &Path) -> Result<Tr
             reason: format!("no {STATE} (not a checkpoint directory)"),
         });
     };
-    let bad = |reason: String| TrainError::Checkpoint { path: dir.clone(), reason };
+    let bad = |reason: String| TrainError::Checkpoint {
+        path: dir.clone(),
+        reason,
+    };
     let state_path = dir.join(STATE);
     let state: State = serde_json::from_slice(&fs::read(&state_path).map_err(io(&state_path))?)
         .map_err(|e| bad(format!("{STATE} is invalid: {e}")))?;
     if state.format != FORMAT {
-        return Err(bad(format!("format `{}`, expected `{FORMAT}`", state.format)));
+        return Err(bad(format!(
+            "format `{}`, expected `{FORMAT}`",
+            state.format
+        )));
     }
     if state.model_config != serde_json::to_value(model).expect("config serialises") {
-        return Err(bad("it was written for a different model configuration".into()));
+        return Err(bad(
+            "it was written for a different model configuration".into()
+        ));
     }
 
     let device = burn::tensor::Device::flex().autodiff();
@@ -161,7 +187,11 @@ pub(super) fn load(model: &Pi3Config, cfg: TrainConfig, dir: &Path) -> Result<Tr
     let mut t = Trainer::assemble(model, cfg, device, net, params, None);
 
     let file = SafeTensors::read(dir.join(OPTIMIZER))?;
-    let mut opt = AdamW { m: Vec::new(), v: Vec::new(), steps: state.step };
+    let mut opt = AdamW {
+        m: Vec::new(),
+        v: Vec::new(),
+        steps: state.step,
+    };
     for s in &t.layout.slots {
         for (prefix, out) in [("exp_avg", &mut opt.m), ("exp_avg_sq", &mut opt.v)] {
             let key = format!("{prefix}.{}", s.name);

@@ -28,17 +28,32 @@ pub struct EncoderInit {
 impl Trainer {
     /// Fresh weights from `seed` ([`Trainer::new`]), then every `encoder.*` parameter from
     /// `file`'s tensor `<prefix><name without encoder.>`.
-    pub fn with_encoder_init(model: &Pi3Config, cfg: TrainConfig, seed: u64, file: &Path, prefix: &str) -> Result<(Self, EncoderInit), TrainError> {
+    pub fn with_encoder_init(
+        model: &Pi3Config,
+        cfg: TrainConfig,
+        seed: u64,
+        file: &Path,
+        prefix: &str,
+    ) -> Result<(Self, EncoderInit), TrainError> {
         let mut t = Trainer::new(model, cfg.clone(), seed);
         let src = SafeTensors::read(file).map_err(LoadError::from)?;
         let mut problems = Vec::new();
         let mut used = BTreeSet::new();
         for (slot, values) in t.layout.slots.iter().zip(t.params.iter_mut()) {
-            let Some(rest) = slot.name.strip_prefix("encoder.") else { continue };
+            let Some(rest) = slot.name.strip_prefix("encoder.") else {
+                continue;
+            };
             let key = format!("{prefix}{rest}");
             match src.tensors.get(&key) {
-                None => problems.push(WeightProblem::Missing { name: key, expected: slot.file_shape.clone() }),
-                Some(r) if r.shape != slot.file_shape => problems.push(WeightProblem::WrongShape { name: key, expected: slot.file_shape.clone(), actual: r.shape.clone() }),
+                None => problems.push(WeightProblem::Missing {
+                    name: key,
+                    expected: slot.file_shape.clone(),
+                }),
+                Some(r) if r.shape != slot.file_shape => problems.push(WeightProblem::WrongShape {
+                    name: key,
+                    expected: slot.file_shape.clone(),
+                    actual: r.shape.clone(),
+                }),
                 Some(r) => {
                     *values = slot.from_file(&r.to_f32());
                     used.insert(key);
@@ -46,15 +61,34 @@ impl Trainer {
             }
         }
         if !problems.is_empty() {
-            return Err(LoadError::Mismatch { path: file.to_path_buf(), problems }.into());
+            return Err(LoadError::Mismatch {
+                path: file.to_path_buf(),
+                problems,
+            }
+            .into());
         }
         if used.is_empty() {
-            return Err(TrainError::Config(format!("`{}`: the model has no encoder parameters to initialise", file.display())));
+            return Err(TrainError::Config(format!(
+                "`{}`: the model has no encoder parameters to initialise",
+                file.display()
+            )));
         }
-        let ignored: Vec<String> = src.tensors.keys().filter(|k| k.starts_with(prefix) && !used.contains(*k)).cloned().collect();
+        let ignored: Vec<String> = src
+            .tensors
+            .keys()
+            .filter(|k| k.starts_with(prefix) && !used.contains(*k))
+            .cloned()
+            .collect();
         // The burn module still holds the fresh values: rebuild it from the merged state dict.
-        let merged = SafeTensors::parse(checkpoint::weights_bytes(&t)?, file.to_path_buf()).map_err(LoadError::from)?;
+        let merged = SafeTensors::parse(checkpoint::weights_bytes(&t)?, file.to_path_buf())
+            .map_err(LoadError::from)?;
         let t = Trainer::from_state_dict(model, &merged, cfg)?;
-        Ok((t, EncoderInit { loaded: used.len(), ignored }))
+        Ok((
+            t,
+            EncoderInit {
+                loaded: used.len(),
+                ignored,
+            },
+        ))
     }
 }

@@ -36,10 +36,10 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 pub use batch::Batch;
-pub use encoder_init::EncoderInit;
-pub use schedule::lr_at;
 /// burn's dtype, for [`Placement::dtype`] (callers need not depend on burn).
 pub use burn::tensor::DType;
+pub use encoder_init::EncoderInit;
+pub use schedule::lr_at;
 
 use crate::config::Pi3Config;
 use crate::host::{HostError, HostOutput};
@@ -137,7 +137,10 @@ pub const PROBED_TERMS: [&str; 4] = ["point", "normal", "camera", "conf"];
 impl StepStats {
     /// The averaged total loss.
     pub fn total(&self) -> f64 {
-        self.terms.iter().find(|(n, _)| *n == "total").map_or(f64::NAN, |t| t.1)
+        self.terms
+            .iter()
+            .find(|(n, _)| *n == "total")
+            .map_or(f64::NAN, |t| t.1)
     }
 }
 
@@ -147,11 +150,24 @@ pub enum TrainError {
     #[error("step {step}: no micro-batches given")]
     NoMicroBatches { step: usize },
     #[error("step {step}, micro-batch {micro}: invalid batch: {reason}")]
-    Batch { step: usize, micro: usize, reason: String },
+    Batch {
+        step: usize,
+        micro: usize,
+        reason: String,
+    },
     #[error("step {step}, micro-batch {micro}: loss term `{term}` is {value}; no update was made")]
-    NonFiniteLoss { step: usize, micro: usize, term: &'static str, value: f64 },
+    NonFiniteLoss {
+        step: usize,
+        micro: usize,
+        term: &'static str,
+        value: f64,
+    },
     #[error("step {step}: the gradient of `{param}` is not finite (global norm {norm}); no update was made")]
-    NonFiniteGradient { step: usize, param: String, norm: f64 },
+    NonFiniteGradient {
+        step: usize,
+        param: String,
+        norm: f64,
+    },
     #[error("invalid Pi3 configuration: {0}")]
     Config(String),
     #[error(transparent)]
@@ -170,7 +186,11 @@ pub enum TrainError {
 
 impl From<HostError> for TrainError {
     fn from(e: HostError) -> Self {
-        TrainError::Batch { step: 0, micro: 0, reason: e.to_string() }
+        TrainError::Batch {
+            step: 0,
+            micro: 0,
+            reason: e.to_string(),
+        }
     }
 }
 
@@ -227,13 +247,21 @@ impl Trainer {
 
     /// Start from the weights of a safetensors state dict (reference names; every tensor of the
     /// model must be present, see [`crate::load_pi3`]), with fresh optimizer state.
-    pub fn from_weights(model: &Pi3Config, weights: &Path, cfg: TrainConfig) -> Result<Self, TrainError> {
+    pub fn from_weights(
+        model: &Pi3Config,
+        weights: &Path,
+        cfg: TrainConfig,
+    ) -> Result<Self, TrainError> {
         let file = crate::safetensors::SafeTensors::read(weights)?;
         Self::from_state_dict(model, &file, cfg)
     }
 
     /// [`Trainer::from_weights`] on tensors already read.
-    pub fn from_state_dict(model: &Pi3Config, file: &crate::safetensors::SafeTensors, cfg: TrainConfig) -> Result<Self, TrainError> {
+    pub fn from_state_dict(
+        model: &Pi3Config,
+        file: &crate::safetensors::SafeTensors,
+        cfg: TrainConfig,
+    ) -> Result<Self, TrainError> {
         let device = Device::flex().autodiff();
         let mut b = ParamBuilder::from_safetensors(file, &device);
         let net = Pi3::build(model, &mut b);
@@ -251,10 +279,22 @@ impl Trainer {
         opt: Option<AdamW>,
     ) -> Self {
         let layout = ParamLayout::discover(model_config);
-        assert_eq!(layout.slots.len(), params.len(), "parameter layout and model disagree");
+        assert_eq!(
+            layout.slots.len(),
+            params.len(),
+            "parameter layout and model disagree"
+        );
         let opt = opt.unwrap_or_else(|| AdamW::new(params.iter().map(Vec::len)));
         let replicas = vec![Replica { device, model }];
-        Self { model_config: model_config.clone(), cfg, replicas, dtype: DType::F32, layout, params, opt }
+        Self {
+            model_config: model_config.clone(),
+            cfg,
+            replicas,
+            dtype: DType::F32,
+            layout,
+            params,
+            opt,
+        }
     }
 
     /// Move training onto `placement`: one replica per device, parameters and activations in
@@ -270,14 +310,21 @@ impl Trainer {
             return Err(TrainError::Config("no training device given".into()));
         }
         if !matches!(dtype, DType::F32 | DType::BF16 | DType::F16 | DType::F64) {
-            return Err(TrainError::Config(format!("training precision {dtype:?} is not a float type")));
+            return Err(TrainError::Config(format!(
+                "training precision {dtype:?} is not a float type"
+            )));
         }
         for d in &placement.devices {
             if !d.supports_dtype(dtype) {
-                return Err(TrainError::Config(format!("device {d:?} cannot compute in {dtype:?}; train in f32 there")));
+                return Err(TrainError::Config(format!(
+                    "device {d:?} cannot compute in {dtype:?}; train in f32 there"
+                )));
             }
         }
-        let file = crate::safetensors::SafeTensors::parse(checkpoint::weights_bytes(&self)?, "<trainer weights>".into())?;
+        let file = crate::safetensors::SafeTensors::parse(
+            checkpoint::weights_bytes(&self)?,
+            "<trainer weights>".into(),
+        )?;
         let mut replicas = Vec::with_capacity(placement.devices.len());
         for d in &placement.devices {
             let device = d.clone().inner().autodiff();
@@ -293,7 +340,10 @@ impl Trainer {
 
     /// The devices (autodiff) and dtype training runs on.
     pub fn placement(&self) -> Placement {
-        Placement { devices: self.replicas.iter().map(|r| r.device.clone()).collect(), dtype: self.dtype }
+        Placement {
+            devices: self.replicas.iter().map(|r| r.device.clone()).collect(),
+            dtype: self.dtype,
+        }
     }
 
     /// Optimizer steps done so far.
@@ -325,7 +375,11 @@ impl Trainer {
         let step = self.steps_done();
         for (k, b) in micro.iter().enumerate() {
             if let Some(reason) = b.problem(self.model_config.patch_size) {
-                return Err(TrainError::Batch { step, micro: k, reason });
+                return Err(TrainError::Batch {
+                    step,
+                    micro: k,
+                    reason,
+                });
             }
         }
         Ok(())
@@ -344,20 +398,31 @@ impl Trainer {
         // plain in-order accumulation.
         let r = self.replicas.len();
         let (cfg, dtype) = (&self.cfg, self.dtype);
-        let run = |j: usize, rep: &Replica| -> Result<Option<(Vec<Vec<f32>>, Vec<(&'static str, f64)>)>, TrainError> {
-            let mut acc: Option<(Vec<Vec<f32>>, Vec<(&'static str, f64)>)> = None;
-            for (i, b) in micro.iter().enumerate().skip(j).step_by(r) {
-                let (g, scalars) = rep.grads(b, cfg, dtype, step, i)?;
-                add_into(&mut acc, g, scalars);
-            }
-            Ok(acc)
-        };
+        let run =
+            |j: usize,
+             rep: &Replica|
+             -> Result<Option<(Vec<Vec<f32>>, Vec<(&'static str, f64)>)>, TrainError> {
+                let mut acc: Option<(Vec<Vec<f32>>, Vec<(&'static str, f64)>)> = None;
+                for (i, b) in micro.iter().enumerate().skip(j).step_by(r) {
+                    let (g, scalars) = rep.grads(b, cfg, dtype, step, i)?;
+                    add_into(&mut acc, g, scalars);
+                }
+                Ok(acc)
+            };
         let per_replica: Vec<_> = if r == 1 {
             vec![run(0, &self.replicas[0])]
         } else {
             std::thread::scope(|s| {
-                let handles: Vec<_> = self.replicas.iter().enumerate().map(|(j, rep)| s.spawn(move || run(j, rep))).collect();
-                handles.into_iter().map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))).collect()
+                let handles: Vec<_> = self
+                    .replicas
+                    .iter()
+                    .enumerate()
+                    .map(|(j, rep)| s.spawn(move || run(j, rep)))
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+                    .collect()
             })
         };
         let mut total = None;
@@ -378,10 +443,15 @@ impl Trainer {
         let grad_norm = optimizer::global_norm(&grads);
         if !grad_norm.is_finite() {
             let bad = grads.iter().position(|g| g.iter().any(|x| !x.is_finite()));
-            let param = bad.map_or_else(|| "<sum of squares overflowed>".to_string(), |i| {
-                self.layout.slots[i].name.clone()
+            let param = bad.map_or_else(
+                || "<sum of squares overflowed>".to_string(),
+                |i| self.layout.slots[i].name.clone(),
+            );
+            return Err(TrainError::NonFiniteGradient {
+                step,
+                param,
+                norm: grad_norm,
             });
-            return Err(TrainError::NonFiniteGradient { step, param, norm: grad_norm });
         }
         let group_norms = self.group_norms(&grads);
         optimizer::clip(&mut grads, grad_norm, self.cfg.grad_clip);
@@ -397,17 +467,30 @@ impl Trainer {
         for rep in &mut self.replicas {
             rep.model = params::write_params(rep.model.clone(), &self.params);
         }
-        Ok(StepStats { step, lr, grad_norm, terms: sums, group_norms })
+        Ok(StepStats {
+            step,
+            lr,
+            grad_norm,
+            terms: sums,
+            group_norms,
+        })
     }
 
     /// L2 norm of `grads` (visit order) per [`PARAM_GROUPS`] entry.
     pub fn group_norms(&self, grads: &[Vec<f32>]) -> Vec<(&'static str, f64)> {
         let mut sq = [0.0f64; PARAM_GROUPS.len()];
         for (slot, g) in self.layout.slots.iter().zip(grads) {
-            let k = PARAM_GROUPS.iter().position(|&x| x == param_group(&slot.name)).expect("a group");
+            let k = PARAM_GROUPS
+                .iter()
+                .position(|&x| x == param_group(&slot.name))
+                .expect("a group");
             sq[k] += g.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>();
         }
-        PARAM_GROUPS.iter().zip(sq).map(|(&n, s)| (n, s.sqrt())).collect()
+        PARAM_GROUPS
+            .iter()
+            .zip(sq)
+            .map(|(&n, s)| (n, s.sqrt()))
+            .collect()
     }
 
     /// The gradient of each weighted loss term on its own ([`PROBED_TERMS`]: the point loss,
@@ -415,13 +498,18 @@ impl Trainer {
     /// parameter group: `(term, group, norm)`. Answers "which term drives the shared trunk":
     /// e.g. the camera term's norm on `decoder` against the point term's. One forward and
     /// backward pass per term on replica 0; no update, nothing changes.
-    pub fn term_gradient_norms(&self, batch: &Batch) -> Result<Vec<(&'static str, &'static str, f64)>, TrainError> {
+    pub fn term_gradient_norms(
+        &self,
+        batch: &Batch,
+    ) -> Result<Vec<(&'static str, &'static str, f64)>, TrainError> {
         self.check(std::slice::from_ref(batch))?;
         let rep = &self.replicas[0];
         let w = &self.cfg.loss;
         let mut out = Vec::new();
         for term in PROBED_TERMS {
-            let o = rep.model.forward(to_dtype(batch.imgs_tensor(&rep.device), self.dtype));
+            let o = rep
+                .model
+                .forward(to_dtype(batch.imgs_tensor(&rep.device), self.dtype));
             let t = ott3r_loss(&prediction_f32(o), &batch.target(&rep.device), w);
             let loss = match term {
                 "point" => t.local_pts_loss,
@@ -430,7 +518,11 @@ impl Trainer {
                 _ => t.conf_loss.mul_scalar(w.confidence),
             };
             let g = HostParams::grads(&rep.model, &loss.backward());
-            out.extend(self.group_norms(&g).into_iter().map(|(grp, n)| (term, grp, n)));
+            out.extend(
+                self.group_norms(&g)
+                    .into_iter()
+                    .map(|(grp, n)| (term, grp, n)),
+            );
         }
         Ok(out)
     }
@@ -446,13 +538,23 @@ impl Trainer {
         self.check(std::slice::from_ref(batch))?;
         let rep = &self.replicas[0];
         let device = rep.device.clone().inner();
-        let out = rep.model.valid().forward(to_dtype(batch.imgs_tensor(&device), self.dtype));
+        let out = rep
+            .model
+            .valid()
+            .forward(to_dtype(batch.imgs_tensor(&device), self.dtype));
         let pred = prediction_f32(out);
         let scalars = ott3r_loss(&pred, &batch.target(&device), &self.cfg.loss).scalars();
         if let Some(&(term, value)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
-            return Err(TrainError::NonFiniteLoss { step: self.steps_done(), micro: 0, term, value });
+            return Err(TrainError::NonFiniteLoss {
+                step: self.steps_done(),
+                micro: 0,
+                term,
+                value,
+            });
         }
-        let v = |t: burn::tensor::Tensor<5>| t.into_data().try_to_vec_as::<f32>().expect("float outputs");
+        let v = |t: burn::tensor::Tensor<5>| {
+            t.into_data().try_to_vec_as::<f32>().expect("float outputs")
+        };
         let host = HostOutput {
             batch: batch.b,
             views: batch.n,
@@ -460,7 +562,11 @@ impl Trainer {
             width: batch.w,
             local_points: v(pred.local_points),
             conf: v(pred.conf),
-            camera_poses: pred.camera_poses.into_data().try_to_vec_as::<f32>().expect("float outputs"),
+            camera_poses: pred
+                .camera_poses
+                .into_data()
+                .try_to_vec_as::<f32>()
+                .expect("float outputs"),
         };
         Ok((scalars, host))
     }
@@ -468,10 +574,13 @@ impl Trainer {
     /// The current model's outputs on `batch.imgs` (teacher fields unused but checked).
     pub fn predict(&self, batch: &Batch) -> Result<HostOutput, TrainError> {
         self.check(std::slice::from_ref(batch))?;
-        Ok(self.replicas[0]
-            .model
-            .valid()
-            .forward_host(batch.imgs.clone(), batch.b, batch.n, batch.h, batch.w)?)
+        Ok(self.replicas[0].model.valid().forward_host(
+            batch.imgs.clone(),
+            batch.b,
+            batch.n,
+            batch.h,
+            batch.w,
+        )?)
     }
 
     /// Write the student's weights as F32 safetensors with the reference's names (parameters and
@@ -490,7 +599,11 @@ impl Trainer {
     /// Resume from [`Trainer::save_checkpoint`]'s directory. `model` must be the configuration
     /// the checkpoint was written with; `cfg` is used as given (pass the saved one for an exact
     /// resume; it is recorded in the checkpoint's `state.json`).
-    pub fn load_checkpoint(model: &Pi3Config, cfg: TrainConfig, dir: &Path) -> Result<Self, TrainError> {
+    pub fn load_checkpoint(
+        model: &Pi3Config,
+        cfg: TrainConfig,
+        dir: &Path,
+    ) -> Result<Self, TrainError> {
         checkpoint::load(model, cfg, dir)
     }
 }
@@ -510,7 +623,10 @@ pub struct Placement {
 impl Placement {
     /// One CPU device (`flex`), f32: what a new trainer uses.
     pub fn cpu() -> Self {
-        Self { devices: vec![Device::flex()], dtype: DType::F32 }
+        Self {
+            devices: vec![Device::flex()],
+            dtype: DType::F32,
+        }
     }
 }
 
@@ -523,19 +639,40 @@ struct Replica {
 
 impl Replica {
     /// Loss terms and host gradients of one micro-batch (`step`, `micro` name errors).
-    fn grads(&self, b: &Batch, cfg: &TrainConfig, dtype: DType, step: usize, micro: usize) -> Result<(Vec<Vec<f32>>, Vec<(&'static str, f64)>), TrainError> {
-        let out = self.model.forward(to_dtype(b.imgs_tensor(&self.device), dtype));
+    fn grads(
+        &self,
+        b: &Batch,
+        cfg: &TrainConfig,
+        dtype: DType,
+        step: usize,
+        micro: usize,
+    ) -> Result<(Vec<Vec<f32>>, Vec<(&'static str, f64)>), TrainError> {
+        let out = self
+            .model
+            .forward(to_dtype(b.imgs_tensor(&self.device), dtype));
         let terms = ott3r_loss(&prediction_f32(out), &b.target(&self.device), &cfg.loss);
         let scalars = terms.scalars();
         if let Some(&(term, value)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
-            return Err(TrainError::NonFiniteLoss { step, micro, term, value });
+            return Err(TrainError::NonFiniteLoss {
+                step,
+                micro,
+                term,
+                value,
+            });
         }
-        Ok((HostParams::grads(&self.model, &terms.total.backward()), scalars))
+        Ok((
+            HostParams::grads(&self.model, &terms.total.backward()),
+            scalars,
+        ))
     }
 }
 
 /// `acc += (g, scalars)`, or `acc = (g, scalars)` when empty.
-fn add_into(acc: &mut Option<(Vec<Vec<f32>>, Vec<(&'static str, f64)>)>, g: Vec<Vec<f32>>, scalars: Vec<(&'static str, f64)>) {
+fn add_into(
+    acc: &mut Option<(Vec<Vec<f32>>, Vec<(&'static str, f64)>)>,
+    g: Vec<Vec<f32>>,
+    scalars: Vec<(&'static str, f64)>,
+) {
     match acc {
         None => *acc = Some((g, scalars)),
         Some((a, s)) => {
@@ -559,5 +696,9 @@ fn to_dtype(x: burn::tensor::Tensor<5>, dtype: DType) -> burn::tensor::Tensor<5>
 /// The outputs the losses read, in f32 (reductions over a view in bf16 lose too much).
 fn prediction_f32(out: crate::model::Pi3Output) -> StudentPrediction {
     let f = DType::F32;
-    StudentPrediction { local_points: out.local_points.cast(f), conf: out.conf.cast(f), camera_poses: out.camera_poses.cast(f) }
+    StudentPrediction {
+        local_points: out.local_points.cast(f),
+        conf: out.conf.cast(f),
+        camera_poses: out.camera_poses.cast(f),
+    }
 }

@@ -118,7 +118,11 @@ impl ParamLayout {
             taken[idx - 1] = true;
             let (name, file_shape) = &requested[idx - 1];
             let n: usize = shape.iter().product();
-            assert_eq!(n, file_shape.iter().product::<usize>(), "`{name}`: element count");
+            assert_eq!(
+                n,
+                file_shape.iter().product::<usize>(),
+                "`{name}`: element count"
+            );
             let transposed = if n < 2 || v[1] == -1.0 {
                 false
             } else {
@@ -165,7 +169,10 @@ impl HostParams {
                 self.0.values.push(to_host(t));
             }
         }
-        let mut r = Reader(HostParams { values: Vec::new(), shapes: Vec::new() });
+        let mut r = Reader(HostParams {
+            values: Vec::new(),
+            shapes: Vec::new(),
+        });
         model.visit(&mut r);
         r.0
     }
@@ -230,14 +237,15 @@ pub fn safetensors_bytes(tensors: &[(String, Vec<usize>, Vec<f32>)]) -> Vec<u8> 
     let mut body: Vec<u8> = Vec::new();
     for (name, shape, v) in tensors {
         let begin = body.len();
-        v.iter().for_each(|x| body.extend_from_slice(&x.to_le_bytes()));
+        v.iter()
+            .for_each(|x| body.extend_from_slice(&x.to_le_bytes()));
         header.insert(
             name.clone(),
             serde_json::json!({"dtype": "F32", "shape": shape, "data_offsets": [begin, body.len()]}),
         );
     }
     let mut head = serde_json::to_vec(&serde_json::Value::Object(header)).expect("json");
-    while (8 + head.len()) % 8 != 0 {
+    while !(8 + head.len()).is_multiple_of(8) {
         head.push(b' ');
     }
     let mut out = Vec::with_capacity(8 + head.len() + body.len());

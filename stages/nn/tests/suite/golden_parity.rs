@@ -46,9 +46,15 @@ fn compare(
         }
         let (ov, gv) = (data_f64(o), g.to_f64());
         // `diff` folds with f64::max, which skips NaN: count non-finite values on their own.
-        let bad = ov.iter().zip(&gv).filter(|(o, g)| !o.is_finite() && g.is_finite()).count();
+        let bad = ov
+            .iter()
+            .zip(&gv)
+            .filter(|(o, g)| !o.is_finite() && g.is_finite())
+            .count();
         if bad > 0 {
-            failures.push(format!("{name}: {bad} non-finite values where the golden is finite"));
+            failures.push(format!(
+                "{name}: {bad} non-finite values where the golden is finite"
+            ));
         }
         let (d, m) = diff(&ov, &gv);
         let ratio = d / m.max(f64::MIN_POSITIVE);
@@ -98,9 +104,16 @@ fn f32_parity_with_reference() {
                 panic!("backend `{backend}` is built but its device does not open: {e}{hint}")
             }
         };
-        println!("backend `{backend}` ({}):", ott3r_nn::device::describe(&device));
+        println!(
+            "backend `{backend}` ({}):",
+            ott3r_nn::device::describe(&device)
+        );
         let model = load_pi3(&cfg, tiny_dir().join("weights.safetensors"), &device).expect("load");
-        assert_eq!(model.device(), device, "{backend}: parameters not on the device");
+        assert_eq!(
+            model.device(),
+            device,
+            "{backend}: parameters not on the device"
+        );
         let (out, debug) = model.forward_debug(golden_imgs(&device));
         failures.extend(
             compare(&outputs_map(&out, debug), &golden, |_| F32_REL)
@@ -111,7 +124,9 @@ fn f32_parity_with_reference() {
         let inputs = read("inputs.safetensors");
         let imgs = inputs.get("imgs").unwrap();
         let [b, n, _, h, w]: [usize; 5] = imgs.shape.clone().try_into().unwrap();
-        let host = model.forward_host(imgs.to_f32(), b, n, h, w).expect("forward_host");
+        let host = model
+            .forward_host(imgs.to_f32(), b, n, h, w)
+            .expect("forward_host");
         let shape = |k: &str| golden.get(k).unwrap().shape.clone();
         let as_data = |v: Vec<f32>, k: &str| TensorData::new(v, shape(k));
         let host_map: std::collections::BTreeMap<String, TensorData> = [
@@ -158,9 +173,17 @@ fn bf16_forward_host_tracks_the_reference() {
             continue;
         }
         ran += 1;
-        let model = ott3r_nn::load_pi3_with_dtype(&cfg, tiny_dir().join("weights.safetensors"), &device, DType::BF16).expect("load");
+        let model = ott3r_nn::load_pi3_with_dtype(
+            &cfg,
+            tiny_dir().join("weights.safetensors"),
+            &device,
+            DType::BF16,
+        )
+        .expect("load");
         assert_eq!(model.dtype(), DType::BF16);
-        let host = model.forward_host(imgs.to_f32(), b, n, h, w).expect("forward_host");
+        let host = model
+            .forward_host(imgs.to_f32(), b, n, h, w)
+            .expect("forward_host");
         let shape = |k: &str| golden.get(k).unwrap().shape.clone();
         let host_map: std::collections::BTreeMap<String, TensorData> = [
             ("local_points", host.local_points),
@@ -173,10 +196,18 @@ fn bf16_forward_host_tracks_the_reference() {
         let mut host_golden = golden.clone();
         host_golden.tensors.retain(|k, _| host_map.contains_key(k));
         println!("backend `{backend}`, bf16 forward_host:");
-        failures.extend(compare(&host_map, &host_golden, |_| 0.03).into_iter().map(|f| format!("[{backend} bf16] {f}")));
+        failures.extend(
+            compare(&host_map, &host_golden, |_| 0.03)
+                .into_iter()
+                .map(|f| format!("[{backend} bf16] {f}")),
+        );
     }
     assert!(ran >= 1, "the CPU backend computes in bf16");
-    assert!(failures.is_empty(), "bf16 failures:\n{}", failures.join("\n"));
+    assert!(
+        failures.is_empty(),
+        "bf16 failures:\n{}",
+        failures.join("\n")
+    );
 }
 
 /// f64 on the CPU only: wgpu's shader languages have no portable f64.

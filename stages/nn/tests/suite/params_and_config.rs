@@ -168,13 +168,20 @@ fn student_preset_param_counts() {
     // Draws on the process-global CPU RNG: not while a seeded trainer initialises.
     let _rng = ott3r_nn::train::cpu_rng_lock();
     let dev = Device::flex();
-    for (name, lo, hi) in [("ott3r_base", 100e6, 104e6), ("ott3r_small", 50e6, 58e6), ("tiny", 0.3e6, 3e6)] {
+    for (name, lo, hi) in [
+        ("ott3r_base", 100e6, 104e6),
+        ("ott3r_small", 50e6, 58e6),
+        ("tiny", 0.3e6, 3e6),
+    ] {
         let c = Pi3Config::preset(name).unwrap();
         let analytic = c.param_count();
         let built = Pi3::new(&c, &dev).num_params();
         println!("{name}: {analytic} parameters");
         assert_eq!(analytic, built, "{name}");
-        assert!((lo..hi).contains(&(analytic as f64)), "{name}: {analytic} outside [{lo}, {hi})");
+        assert!(
+            (lo..hi).contains(&(analytic as f64)),
+            "{name}: {analytic} outside [{lo}, {hi})"
+        );
     }
     assert!(Pi3Config::preset("nope").is_none());
 }
@@ -189,9 +196,15 @@ fn tiny_student_forward_shapes() {
     let c = Pi3Config::student_tiny();
     let m = Pi3::new(&c, &dev);
     assert!(m.encoder_proj.is_some(), "tiny projects 96 -> 128");
-    assert!(Pi3::new(&Pi3Config::pi3(), &dev).encoder_proj.is_none(), "pi3's widths are equal");
+    assert!(
+        Pi3::new(&Pi3Config::pi3(), &dev).encoder_proj.is_none(),
+        "pi3's widths are equal"
+    );
     let base = Pi3::new(&Pi3Config::ott3r_base(), &dev);
-    assert!(base.encoder_proj.is_some(), "ott3r_base projects 384 -> 512");
+    assert!(
+        base.encoder_proj.is_some(),
+        "ott3r_base projects 384 -> 512"
+    );
     let x = Tensor::<5>::random([1, 2, 3, 42, 98], Distribution::Uniform(0.0, 1.0), &dev);
     let out = m.forward(x);
     assert_eq!(out.local_points.dims(), [1, 2, 42, 98, 3]);

@@ -5,9 +5,9 @@
 
 use std::path::PathBuf;
 
+use burn::tensor::DType;
 use burn::tensor::Device;
 use ott3r_nn::loss::LossWeights;
-use burn::tensor::DType;
 use ott3r_nn::train::{lr_at, Batch, Placement, TrainConfig, TrainError, Trainer};
 use ott3r_nn::{load_pi3, Pi3Config};
 
@@ -84,7 +84,8 @@ fn sample(d: f32, tilt: f32, baseline: f32) -> Batch {
                 pts[3 * p..3 * p + 3].copy_from_slice(&[rx * z, ry * z, z]);
                 conf[p] = 0.5 + 0.4 * ((x + y) % 5) as f32 / 5.0;
                 for ch in 0..3 {
-                    let val = 0.5 + 0.4 * ((z * (ch + 1) as f32).sin() * (rx * 3.0 + ch as f32).cos());
+                    let val =
+                        0.5 + 0.4 * ((z * (ch + 1) as f32).sin() * (rx * 3.0 + ch as f32).cos());
                     imgs[((v * 3 + ch) * H + y) * W + x] = val;
                 }
                 if (x * 7 + y * 3 + v) % 37 == 0 {
@@ -94,7 +95,17 @@ fn sample(d: f32, tilt: f32, baseline: f32) -> Batch {
             }
         }
     }
-    Batch { b: 1, n: N, h: H, w: W, imgs, local_points: pts, conf, mask, poses }
+    Batch {
+        b: 1,
+        n: N,
+        h: H,
+        w: W,
+        imgs,
+        local_points: pts,
+        conf,
+        mask,
+        poses,
+    }
 }
 
 /// Samples stacked along B.
@@ -128,7 +139,13 @@ fn flat(t: &Trainer) -> Vec<f32> {
 
 #[test]
 fn lr_schedule() {
-    let c = TrainConfig { lr: 1e-3, min_lr: 1e-5, warmup_steps: 4, total_steps: 14, ..cfg() };
+    let c = TrainConfig {
+        lr: 1e-3,
+        min_lr: 1e-5,
+        warmup_steps: 4,
+        total_steps: 14,
+        ..cfg()
+    };
     let close = |a: f64, b: f64| (a - b).abs() <= 1e-15 * b.abs().max(1e-300);
     // Warmup: lr · (s + 1) / W.
     assert!(close(lr_at(&c, 0), 0.25e-3));
@@ -144,7 +161,10 @@ fn lr_schedule() {
         assert!(lr_at(&c, s + 1) < lr_at(&c, s));
     }
     // No warmup: the first step already uses the peak.
-    let c0 = TrainConfig { warmup_steps: 0, ..c };
+    let c0 = TrainConfig {
+        warmup_steps: 0,
+        ..c
+    };
     assert!(close(lr_at(&c0, 0), 1e-3));
 }
 
@@ -160,7 +180,12 @@ fn fresh_weights_follow_the_seed() {
 #[test]
 fn loss_decreases_on_a_fixed_batch() {
     let batch = sample(2.0, 0.3, 0.2);
-    let c = TrainConfig { warmup_steps: 3, total_steps: 30, min_lr: 1e-3, ..cfg() };
+    let c = TrainConfig {
+        warmup_steps: 3,
+        total_steps: 30,
+        min_lr: 1e-3,
+        ..cfg()
+    };
     let mut t = Trainer::new(&model(), c, 1);
     let first = t.step(std::slice::from_ref(&batch)).unwrap();
     for _ in 1..30 {
@@ -169,7 +194,10 @@ fn loss_decreases_on_a_fixed_batch() {
     }
     assert_eq!(t.steps_done(), 30);
     let last = total(&t.eval_loss(&batch).unwrap());
-    println!("total loss: step 0 {} -> after 30 steps {last}", first.total());
+    println!(
+        "total loss: step 0 {} -> after 30 steps {last}",
+        first.total()
+    );
     assert!(last < 0.7 * first.total(), "{} -> {last}", first.total());
 }
 
@@ -178,9 +206,21 @@ fn loss_decreases_on_a_fixed_batch() {
 #[test]
 fn gradient_clipping_bounds_the_update() {
     let batch = sample(2.0, 0.3, 0.2);
-    let base = TrainConfig { warmup_steps: 0, weight_decay: 0.0, eps: 1.0, ..cfg() };
+    let base = TrainConfig {
+        warmup_steps: 0,
+        weight_decay: 0.0,
+        eps: 1.0,
+        ..cfg()
+    };
     let run = |clip: f64| {
-        let mut t = Trainer::new(&model(), TrainConfig { grad_clip: clip, ..base.clone() }, 3);
+        let mut t = Trainer::new(
+            &model(),
+            TrainConfig {
+                grad_clip: clip,
+                ..base.clone()
+            },
+            3,
+        );
         let before = flat(&t);
         let s = t.step(std::slice::from_ref(&batch)).unwrap();
         let du = flat(&t)
@@ -199,8 +239,14 @@ fn gradient_clipping_bounds_the_update() {
     assert!(norm > 100.0 * clip);
     let bound = base.lr * clip / base.eps;
     // f32 rounding of the parameters (|p| ≤ a few) adds at most ~1e-7 per changed entry.
-    assert!(du <= bound * 1.05, "update {du} exceeds lr·clip/eps = {bound}");
-    assert!(du >= 0.5 * bound, "update {du} far below the bound {bound}: clipping too strong?");
+    assert!(
+        du <= bound * 1.05,
+        "update {du} exceeds lr·clip/eps = {bound}"
+    );
+    assert!(
+        du >= 0.5 * bound,
+        "update {du} far below the bound {bound}: clipping too strong?"
+    );
     assert!(du_free > 10.0 * du);
 }
 
@@ -213,15 +259,36 @@ fn gradient_clipping_bounds_the_update() {
 fn accumulation_matches_the_big_batch() {
     let a = sample(2.0, 0.3, 0.2);
     let b = sample(3.0, -0.2, 0.3);
-    assert_eq!(a.mask.iter().filter(|m| **m).count(), b.mask.iter().filter(|m| **m).count());
-    let loss = LossWeights { confidence: 0.0, ..LossWeights::ott3r_base() };
-    let c = TrainConfig { warmup_steps: 0, weight_decay: 0.0, eps: 1.0, grad_clip: 1e9, loss, ..cfg() };
+    assert_eq!(
+        a.mask.iter().filter(|m| **m).count(),
+        b.mask.iter().filter(|m| **m).count()
+    );
+    let loss = LossWeights {
+        confidence: 0.0,
+        ..LossWeights::ott3r_base()
+    };
+    let c = TrainConfig {
+        warmup_steps: 0,
+        weight_decay: 0.0,
+        eps: 1.0,
+        grad_clip: 1e9,
+        loss,
+        ..cfg()
+    };
     // The same start for both, from a file: not from the seed, which other tests in this
     // process could disturb (burn's CPU RNG is process-global).
     let mut t1 = Trainer::new(&model(), c.clone(), 5);
     let dir = tempfile::tempdir().unwrap();
     t1.save_weights(&dir.path().join("w.safetensors")).unwrap();
-    let mut t2 = Trainer::from_weights(&model(), &dir.path().join("w.safetensors"), TrainConfig { accumulation: 2, ..c }).unwrap();
+    let mut t2 = Trainer::from_weights(
+        &model(),
+        &dir.path().join("w.safetensors"),
+        TrainConfig {
+            accumulation: 2,
+            ..c
+        },
+    )
+    .unwrap();
     let p0 = flat(&t1);
     let s1 = t1.step(&[stack(&[a.clone(), b.clone()])]).unwrap();
     let s2 = t2.step(&[a, b]).unwrap();
@@ -232,7 +299,10 @@ fn accumulation_matches_the_big_batch() {
         .map(|((x, y), p)| (f64::from(x - p), f64::from(y - p)))
         .unzip();
     let max_u = u1.iter().fold(0.0f64, |m, x| m.max(x.abs()));
-    let max_d = u1.iter().zip(&u2).fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+    let max_d = u1
+        .iter()
+        .zip(&u2)
+        .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
     let rel_norm = (s1.grad_norm - s2.grad_norm).abs() / s1.grad_norm;
     println!(
         "total {} vs {}, grad norm {} vs {} (rel {rel_norm:e}), max |Δupdate| {max_d:e} of max |update| {max_u:e}",
@@ -245,8 +315,16 @@ fn accumulation_matches_the_big_batch() {
 
 #[test]
 fn resume_is_exact() {
-    let batches = [sample(2.0, 0.3, 0.2), sample(3.0, -0.2, 0.3), sample(2.5, 0.1, 0.25)];
-    let c = TrainConfig { warmup_steps: 2, total_steps: 6, ..cfg() };
+    let batches = [
+        sample(2.0, 0.3, 0.2),
+        sample(3.0, -0.2, 0.3),
+        sample(2.5, 0.1, 0.25),
+    ];
+    let c = TrainConfig {
+        warmup_steps: 2,
+        total_steps: 6,
+        ..cfg()
+    };
     let mb = |i: usize| std::slice::from_ref(&batches[i % 3]).to_vec();
 
     let mut straight = Trainer::new(&model(), c.clone(), 11);
@@ -270,9 +348,15 @@ fn resume_is_exact() {
         assert_eq!(a, b, "step {} differs after resume", a.step);
     }
     let (pa, pb) = (flat(&straight), flat(&resumed));
-    let max = pa.iter().zip(&pb).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+    let max = pa
+        .iter()
+        .zip(&pb)
+        .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
     println!("max |Δweight| after 6 steps: {max:e}");
-    assert!(pa.iter().zip(&pb).all(|(x, y)| x.to_bits() == y.to_bits()), "weights differ, max {max:e}");
+    assert!(
+        pa.iter().zip(&pb).all(|(x, y)| x.to_bits() == y.to_bits()),
+        "weights differ, max {max:e}"
+    );
     let _ = std::fs::remove_dir_all(dir.parent().unwrap());
 }
 
@@ -288,7 +372,9 @@ fn interrupted_save_falls_back_to_the_previous_checkpoint() {
     let r = Trainer::load_checkpoint(&model(), cfg(), &dir).unwrap();
     assert_eq!(r.steps_done(), 1);
     assert_eq!(flat(&r), flat(&t));
-    let err = Trainer::load_checkpoint(&model(), cfg(), &root.join("nothing")).err().unwrap();
+    let err = Trainer::load_checkpoint(&model(), cfg(), &root.join("nothing"))
+        .err()
+        .unwrap();
     assert!(err.to_string().contains("state.json"), "{err}");
     let _ = std::fs::remove_dir_all(&root);
 }
@@ -321,9 +407,22 @@ fn non_finite_input_is_a_named_error() {
     bad.imgs[17] = f32::NAN;
     let err = t.step(&[good.clone(), bad]).unwrap_err();
     println!("{err}");
-    assert!(matches!(err, TrainError::Batch { step: 1, micro: 1, .. }), "{err:?}");
+    assert!(
+        matches!(
+            err,
+            TrainError::Batch {
+                step: 1,
+                micro: 1,
+                ..
+            }
+        ),
+        "{err:?}"
+    );
     let msg = err.to_string();
-    assert!(msg.contains("step 1") && msg.contains("imgs") && msg.contains("NaN"), "{msg}");
+    assert!(
+        msg.contains("step 1") && msg.contains("imgs") && msg.contains("NaN"),
+        "{msg}"
+    );
     // A valid pixel with a non-finite teacher point is refused too.
     let mut bad = good.clone();
     let p = bad.mask.iter().position(|m| *m).unwrap();
@@ -340,12 +439,18 @@ fn student_with_encoder_proj_trains_and_resumes() {
     let m = model_with_proj();
     let batch = sample(2.0, 0.3, 0.2);
     let mut t = Trainer::new(&m, cfg(), 9);
-    assert!(t.named_params().iter().any(|(n, _)| n == "encoder_proj.weight"));
+    assert!(t
+        .named_params()
+        .iter()
+        .any(|(n, _)| n == "encoder_proj.weight"));
     t.step(std::slice::from_ref(&batch)).unwrap();
     let root = tmp("proj");
     t.save_checkpoint(&root.join("c")).unwrap();
     let mut r = Trainer::load_checkpoint(&m, cfg(), &root.join("c")).unwrap();
-    assert_eq!(t.step(std::slice::from_ref(&batch)).unwrap(), r.step(std::slice::from_ref(&batch)).unwrap());
+    assert_eq!(
+        t.step(std::slice::from_ref(&batch)).unwrap(),
+        r.step(std::slice::from_ref(&batch)).unwrap()
+    );
     assert_eq!(flat(&t), flat(&r));
     let _ = std::fs::remove_dir_all(&root);
 }
@@ -358,21 +463,41 @@ fn encoder_init_takes_every_encoder_tensor_from_a_dinov2_layout_file() {
     let dir = tempfile::tempdir().unwrap();
     let m = model_with_proj();
     let donor = Trainer::new(&m, cfg(), 11).named_params();
-    let shapes: std::collections::HashMap<String, Vec<usize>> = ott3r_nn::train::params::ParamLayout::discover(&m).slots.iter().map(|s| (s.name.clone(), s.file_shape.clone())).collect();
+    let shapes: std::collections::HashMap<String, Vec<usize>> =
+        ott3r_nn::train::params::ParamLayout::discover(&m)
+            .slots
+            .iter()
+            .map(|s| (s.name.clone(), s.file_shape.clone()))
+            .collect();
     let write = |path: &std::path::Path, prefix: &str, skip: Option<&str>, bad: Option<&str>| {
         let mut t: Vec<(String, Vec<usize>, WriteData)> = donor
             .iter()
-            .filter_map(|(n, v)| n.strip_prefix("encoder.").map(|rest| (rest.to_string(), n, v)))
+            .filter_map(|(n, v)| {
+                n.strip_prefix("encoder.")
+                    .map(|rest| (rest.to_string(), n, v))
+            })
             .filter(|(rest, _, _)| Some(rest.as_str()) != skip)
             .map(|(rest, n, v)| {
                 if Some(rest.as_str()) == bad {
-                    (format!("{prefix}{rest}"), vec![v.len() + 1], WriteData::F32(vec![0.0; v.len() + 1]))
+                    (
+                        format!("{prefix}{rest}"),
+                        vec![v.len() + 1],
+                        WriteData::F32(vec![0.0; v.len() + 1]),
+                    )
                 } else {
-                    (format!("{prefix}{rest}"), shapes[n].clone(), WriteData::F32(v.clone()))
+                    (
+                        format!("{prefix}{rest}"),
+                        shapes[n].clone(),
+                        WriteData::F32(v.clone()),
+                    )
                 }
             })
             .collect();
-        t.push((format!("{prefix}mask_token"), vec![1, 96], WriteData::F32(vec![0.5; 96])));
+        t.push((
+            format!("{prefix}mask_token"),
+            vec![1, 96],
+            WriteData::F32(vec![0.5; 96]),
+        ));
         write_safetensors(path, &t).unwrap();
     };
     let file = dir.path().join("dinov2_vits14_reg.safetensors");
@@ -381,7 +506,10 @@ fn encoder_init_takes_every_encoder_tensor_from_a_dinov2_layout_file() {
     assert_eq!(init.ignored, vec!["mask_token".to_string()]);
     let fresh = Trainer::new(&m, cfg(), 22).named_params();
     let got = t.named_params();
-    let n_enc = donor.iter().filter(|(n, _)| n.starts_with("encoder.")).count();
+    let n_enc = donor
+        .iter()
+        .filter(|(n, _)| n.starts_with("encoder."))
+        .count();
     assert_eq!(init.loaded, n_enc);
     for ((name, v), ((_, d), (_, f))) in got.iter().zip(donor.iter().zip(&fresh)) {
         if name.starts_with("encoder.") {
@@ -397,12 +525,26 @@ fn encoder_init_takes_every_encoder_tensor_from_a_dinov2_layout_file() {
     assert_eq!(t2.named_params(), got);
     // Every problem at once, by name and shape.
     let broken = dir.path().join("broken.safetensors");
-    write(&broken, "", Some("blocks.0.attn.qkv.weight"), Some("norm.weight"));
-    let e = Trainer::with_encoder_init(&m, cfg(), 22, &broken, "").err().expect("must fail").to_string();
-    assert!(e.contains("blocks.0.attn.qkv.weight") && e.contains("missing"), "{e}");
+    write(
+        &broken,
+        "",
+        Some("blocks.0.attn.qkv.weight"),
+        Some("norm.weight"),
+    );
+    let e = Trainer::with_encoder_init(&m, cfg(), 22, &broken, "")
+        .err()
+        .expect("must fail")
+        .to_string();
+    assert!(
+        e.contains("blocks.0.attn.qkv.weight") && e.contains("missing"),
+        "{e}"
+    );
     assert!(e.contains("norm.weight") && e.contains("[97]"), "{e}");
     // The wrong prefix finds nothing.
-    let e = Trainer::with_encoder_init(&m, cfg(), 22, &nested, "").err().expect("must fail").to_string();
+    let e = Trainer::with_encoder_init(&m, cfg(), 22, &nested, "")
+        .err()
+        .expect("must fail")
+        .to_string();
     assert!(e.contains("cls_token"), "{e}");
 }
 
@@ -421,10 +563,18 @@ fn data_parallel_replicas_match_one_device() {
     // as accumulating both micro-batches on one device (two replicas sum one micro-batch
     // each, then the host adds them in order, exactly as one device does).
     let (a, b) = (sample(2.0, 0.3, 0.2), sample(3.0, -0.2, 0.3));
-    let c = TrainConfig { accumulation: 2, ..cfg() };
+    let c = TrainConfig {
+        accumulation: 2,
+        ..cfg()
+    };
     let (mut one, two, _dir) = twins(c, 8);
     let cpu = Device::flex();
-    let mut two = two.place(&Placement { devices: vec![cpu.clone(), cpu], dtype: DType::F32 }).unwrap();
+    let mut two = two
+        .place(&Placement {
+            devices: vec![cpu.clone(), cpu],
+            dtype: DType::F32,
+        })
+        .unwrap();
     assert_eq!(two.placement().devices.len(), 2);
     for _ in 0..2 {
         let s1 = one.step(&[a.clone(), b.clone()]).unwrap();
@@ -435,23 +585,42 @@ fn data_parallel_replicas_match_one_device() {
     // Three micro-batches over two replicas: replica 0 takes two of them.
     let s1 = one.step(&[a.clone(), b.clone(), a.clone()]).unwrap();
     let s2 = two.step(&[a.clone(), b.clone(), a]).unwrap();
-    assert!((s1.total() - s2.total()).abs() <= 1e-6 * s1.total(), "{} vs {}", s1.total(), s2.total());
+    assert!(
+        (s1.total() - s2.total()).abs() <= 1e-6 * s1.total(),
+        "{} vs {}",
+        s1.total(),
+        s2.total()
+    );
     assert!((s1.grad_norm - s2.grad_norm).abs() <= 1e-5 * s1.grad_norm);
     // Every replica holds the updated parameters: evaluation (replica 0) agrees.
     let (e1, e2) = (one.eval_loss(&b).unwrap(), two.eval_loss(&b).unwrap());
-    assert!((total(&e1) - total(&e2)).abs() <= 1e-4 * total(&e1), "{e1:?} vs {e2:?}");
+    assert!(
+        (total(&e1) - total(&e2)).abs() <= 1e-4 * total(&e1),
+        "{e1:?} vs {e2:?}"
+    );
 }
 
 #[test]
 fn bf16_steps_follow_f32_and_keep_f32_master_weights() {
     let cpu = Device::flex();
-    assert!(cpu.supports_dtype(DType::BF16), "burn flex computes in bf16");
+    assert!(
+        cpu.supports_dtype(DType::BF16),
+        "burn flex computes in bf16"
+    );
     let batch = sample(2.0, 0.3, 0.2);
     let (mut f32t, bf, _dir) = twins(cfg(), 9);
-    let mut bf = bf.place(&Placement { devices: vec![cpu], dtype: DType::BF16 }).unwrap();
+    let mut bf = bf
+        .place(&Placement {
+            devices: vec![cpu],
+            dtype: DType::BF16,
+        })
+        .unwrap();
     let (mut l32, mut l16) = (Vec::new(), Vec::new());
     for _ in 0..8 {
-        let (s1, s2) = (f32t.step(&[batch.clone()]).unwrap(), bf.step(&[batch.clone()]).unwrap());
+        let (s1, s2) = (
+            f32t.step(std::slice::from_ref(&batch)).unwrap(),
+            bf.step(std::slice::from_ref(&batch)).unwrap(),
+        );
         l32.push(s1.total());
         l16.push(s2.total());
     }
@@ -459,21 +628,47 @@ fn bf16_steps_follow_f32_and_keep_f32_master_weights() {
     // bf16 has 8 mantissa bits (relative step 2^-8 = 0.4%). From the same weights the first
     // loss agrees to about 1%; afterwards the two trajectories drift apart (measured: 9% at
     // step 8), so only their means are compared, and the bf16 loss must fall.
-    assert!((l32[0] - l16[0]).abs() <= 0.02 * l32[0], "first step: bf16 {} vs f32 {}", l16[0], l32[0]);
+    assert!(
+        (l32[0] - l16[0]).abs() <= 0.02 * l32[0],
+        "first step: bf16 {} vs f32 {}",
+        l16[0],
+        l32[0]
+    );
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    assert!((mean(&l32) - mean(&l16)).abs() <= 0.05 * mean(&l32), "mean loss: bf16 {} vs f32 {}", mean(&l16), mean(&l32));
-    assert!(l16[7] < 0.9 * l16[0], "bf16 training lowers the loss: {l16:?}");
+    assert!(
+        (mean(&l32) - mean(&l16)).abs() <= 0.05 * mean(&l32),
+        "mean loss: bf16 {} vs f32 {}",
+        mean(&l16),
+        mean(&l32)
+    );
+    assert!(
+        l16[7] < 0.9 * l16[0],
+        "bf16 training lowers the loss: {l16:?}"
+    );
     // The master weights stay f32: not all of them are representable in bf16.
     let p = flat(&bf);
-    let off_grid = p.iter().filter(|x| f32::from_bits(x.to_bits() & 0xffff_0000) != **x).count();
-    assert!(off_grid > p.len() / 2, "{off_grid} of {} parameters carry more than bf16 precision", p.len());
+    let off_grid = p
+        .iter()
+        .filter(|x| f32::from_bits(x.to_bits() & 0xffff_0000) != **x)
+        .count();
+    assert!(
+        off_grid > p.len() / 2,
+        "{off_grid} of {} parameters carry more than bf16 precision",
+        p.len()
+    );
     // Integer dtypes are refused by name.
     let t = Trainer::new(&model(), cfg(), 1);
-    match t.place(&Placement { devices: vec![Device::flex()], dtype: DType::I32 }) {
+    match t.place(&Placement {
+        devices: vec![Device::flex()],
+        dtype: DType::I32,
+    }) {
         Err(e) => assert!(e.to_string().contains("not a float type"), "{e}"),
         Ok(_) => panic!("an integer precision was accepted"),
     }
-    match Trainer::new(&model(), cfg(), 1).place(&Placement { devices: vec![], dtype: DType::F32 }) {
+    match Trainer::new(&model(), cfg(), 1).place(&Placement {
+        devices: vec![],
+        dtype: DType::F32,
+    }) {
         Err(e) => assert!(e.to_string().contains("no training device"), "{e}"),
         Ok(_) => panic!("an empty device list was accepted"),
     }
@@ -489,25 +684,54 @@ fn term_gradient_probe_measures_each_term_per_group() {
     use ott3r_nn::train::{PARAM_GROUPS, PROBED_TERMS};
     let batch = sample(2.0, 0.3, 0.2);
     let at = |camera: f64| {
-        let c = TrainConfig { loss: LossWeights { camera, ..LossWeights::default() }, ..cfg() };
-        Trainer::new(&model(), c, 5).term_gradient_norms(&batch).unwrap()
+        let c = TrainConfig {
+            loss: LossWeights {
+                camera,
+                ..LossWeights::default()
+            },
+            ..cfg()
+        };
+        Trainer::new(&model(), c, 5)
+            .term_gradient_norms(&batch)
+            .unwrap()
     };
     let (low, high) = (at(0.1), at(1.0));
     assert_eq!(low.len(), PROBED_TERMS.len() * PARAM_GROUPS.len());
-    let get = |v: &[(&str, &str, f64)], t: &str, g: &str| v.iter().find(|x| x.0 == t && x.1 == g).unwrap().2;
+    let get = |v: &[(&str, &str, f64)], t: &str, g: &str| {
+        v.iter().find(|x| x.0 == t && x.1 == g).unwrap().2
+    };
     for g in PARAM_GROUPS {
         let (l, h) = (get(&low, "camera", g), get(&high, "camera", g));
-        assert!((h - 10.0 * l).abs() <= 1e-4 * h.max(1e-12), "camera on {g}: {l} -> {h}");
-        assert_eq!(get(&low, "point", g), get(&high, "point", g), "point on {g}");
+        assert!(
+            (h - 10.0 * l).abs() <= 1e-4 * h.max(1e-12),
+            "camera on {g}: {l} -> {h}"
+        );
+        assert_eq!(
+            get(&low, "point", g),
+            get(&high, "point", g),
+            "point on {g}"
+        );
     }
     // The confidence head is not in the camera loss (the point head is: the predicted
     // translations are normalised by the predicted points' mean norm).
-    assert_eq!(get(&high, "camera", "conf"), 0.0, "the camera term reached the confidence head");
+    assert_eq!(
+        get(&high, "camera", "conf"),
+        0.0,
+        "the camera term reached the confidence head"
+    );
     for g in ["encoder", "decoder", "camera"] {
-        assert!(get(&high, "camera", g) > 0.0, "the camera term does not reach {g}");
+        assert!(
+            get(&high, "camera", g) > 0.0,
+            "the camera term does not reach {g}"
+        );
     }
     let mut t = Trainer::new(&model(), cfg(), 5);
     let s = t.step(std::slice::from_ref(&batch)).unwrap();
     let sq: f64 = s.group_norms.iter().map(|(_, n)| n * n).sum();
-    assert!((sq.sqrt() - s.grad_norm).abs() <= 1e-6 * s.grad_norm, "{:?} vs {}", s.group_norms, s.grad_norm);
+    assert!(
+        (sq.sqrt() - s.grad_norm).abs() <= 1e-6 * s.grad_norm,
+        "{:?} vs {}",
+        s.group_norms,
+        s.grad_norm
+    );
 }
