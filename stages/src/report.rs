@@ -159,18 +159,13 @@ pub fn tables_md(models: &[ModelRows]) -> String {
         }
         s += "\n";
     }
-    let short = [
-        "abs_rel_median",
-        "delta1_median",
-        "rra30",
-        "rta30",
-        "auc30",
-        "acc",
-        "comp",
-        "nc",
-    ];
+    let short: Vec<&str> = crate::eval::SUMMARY
+        .iter()
+        .copied()
+        .filter(|k| !k.ends_with("_irls"))
+        .collect();
     s += "\n## Per scene\n\n| model | scene | samples |";
-    for m in short {
+    for &m in &short {
         s += &format!(" {} |", METRICS.iter().find(|(n, _)| *n == m).unwrap().1);
     }
     s += "\n|---|---|---:|";
@@ -185,7 +180,7 @@ pub fn tables_md(models: &[ModelRows]) -> String {
                 .filter(|&i| &m.scenes[i] == sc)
                 .collect();
             s += &format!("| {} | {sc} | {} |", m.label, rows.len());
-            for name in short {
+            for &name in &short {
                 let k = METRICS.iter().position(|(n, _)| *n == name).unwrap();
                 s += &format!(" {} |", fmt(m.mean(k, &rows)));
             }

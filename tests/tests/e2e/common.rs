@@ -165,3 +165,14 @@ pub fn tree(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
     walk(dir, dir, &mut out);
     out
 }
+
+/// The entry of `stage` in a `run --json` report.
+pub fn stage_report(report: &serde_json::Value, stage: &str) -> serde_json::Value {
+    report["stages"]
+        .as_array()
+        .expect("run --json has `stages`")
+        .iter()
+        .find(|s| s["stage"] == stage)
+        .unwrap_or_else(|| panic!("no stage `{stage}` in the report"))
+        .clone()
+}

@@ -11,7 +11,7 @@ use common::*;
 /// corpus keeps its test scenes).
 fn corpus(workdir: &str, scenes: usize) -> String {
     format!(
-        "name: grow\nworkdir: {workdir}\nseed: 7\nstages:\n  synthetic:\n    kind: synthetic\n    with: {{scenes: {scenes}, frames: 8, width: 42, height: 28, test_every: 3}}\n  ingest:\n    kind: ingest\n    inputs: {{manifest: synthetic.frames}}\n  sample:\n    kind: sample\n    inputs: {{manifest: ingest}}\n    with: {{views: 4, max_samples: 2}}\n  teacher:\n    kind: teacher\n    inputs: {{samples: sample, manifest: ingest}}\n    with: {{model: ground_truth, samples_per_part: 1}}\n  filter:\n    kind: filter\n    inputs: {{teacher: teacher}}\n  cache:\n    kind: quantize\n    inputs: {{teacher: teacher, filter: filter}}\n"
+        "name: grow\nworkdir: {workdir}\nseed: 7\nstages:\n  synthetic:\n    kind: synthetic\n    with: {{scenes: {scenes}, frames: 8, width: 42, height: 28, test_every: 3}}\n  ingest:\n    kind: ingest\n    inputs: {{manifest: synthetic.frames}}\n  sample:\n    kind: sample\n    inputs: {{manifest: ingest}}\n    with: {{views: 4, max_samples: 2}}\n  teacher:\n    kind: teacher\n    inputs: {{samples: sample, manifest: ingest}}\n    with: {{model: ground_truth, samples_per_part: 1}}\n  filter:\n    kind: filter\n    inputs: {{teacher: teacher}}\n  cache:\n    kind: quantize\n    inputs: {{teacher: teacher, filter: filter}}\n  eval:\n    kind: eval\n    inputs: {{predictions: cache, ground_truth: ingest}}\n    with: {{split: test}}\n"
     )
 }
 
@@ -23,16 +23,31 @@ fn report(dir: &std::path::Path, args: &[&str]) -> serde_json::Value {
 
 /// (parts computed, parts reused) of `stage` in a `run --json` report; None if it did not run.
 fn counts(rep: &serde_json::Value, stage: &str) -> Option<(u64, u64)> {
-    let s = rep["stages"].as_array().unwrap().iter().find(|s| s["stage"] == stage)?;
+    let s = rep["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["stage"] == stage)?;
     if s["action"] != "ran" {
         return None;
     }
-    Some((s["parts_run"].as_u64().unwrap(), s["parts_reused"].as_u64().unwrap()))
+    Some((
+        s["parts_run"].as_u64().unwrap(),
+        s["parts_reused"].as_u64().unwrap(),
+    ))
 }
 
 fn content(dir: &std::path::Path, stage: &str) -> Vec<String> {
-    let c: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("work").join(stage).join("_stage.json")).unwrap()).unwrap();
-    c["outputs"].as_object().unwrap().values().map(|o| o["content"].as_str().unwrap().to_string()).collect()
+    let c: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dir.join("work").join(stage).join("_stage.json")).unwrap(),
+    )
+    .unwrap();
+    c["outputs"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|o| o["content"].as_str().unwrap().to_string())
+        .collect()
 }
 
 #[test]
@@ -41,7 +56,10 @@ fn an_added_scene_computes_only_its_parts_and_equals_a_fresh_run() {
     report(d.path(), &[]);
     std::fs::write(&r, corpus("work", 4)).unwrap();
     let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
-    assert!(st.contains("3 parts reused, 1 new: scene object003"), "{st}");
+    assert!(
+        st.contains("3 parts reused, 1 new: scene object003"),
+        "{st}"
+    );
     let rep = report(d.path(), &[]);
     assert_eq!(counts(&rep, "synthetic"), Some((1, 3)), "{rep}");
     // 2 samples per scene, one per part: the new scene's two parts, downstream alike.
@@ -50,10 +68,24 @@ fn an_added_scene_computes_only_its_parts_and_equals_a_fresh_run() {
     }
     // The new scene sorts between the others: parts moved, and were reused where they landed.
     assert_eq!(counts(&rep, "cache"), Some((2, 6)), "{rep}");
+    // eval scores per cache part: the new scene's parts (training samples, none to score).
+    assert_eq!(counts(&rep, "eval"), Some((2, 6)), "{rep}");
     let (f, _) = recipe_dir(&corpus("work", 4));
     report(f.path(), &[]);
-    for stage in ["synthetic", "ingest", "sample", "teacher", "filter", "cache"] {
-        assert_eq!(content(d.path(), stage), content(f.path(), stage), "{stage} equals a from-scratch run");
+    for stage in [
+        "synthetic",
+        "ingest",
+        "sample",
+        "teacher",
+        "eval",
+        "filter",
+        "cache",
+    ] {
+        assert_eq!(
+            content(d.path(), stage),
+            content(f.path(), stage),
+            "{stage} equals a from-scratch run"
+        );
     }
     // A threshold change: the teacher is untouched, the filter reruns every part.
     let rep = report(d.path(), &["--set", "filter.conf_threshold=0.2"]);
@@ -68,7 +100,10 @@ fn a_rerun_with_identical_output_reruns_nothing_downstream() {
     let rep = report(d.path(), &["--only", "synthetic", "--force"]);
     assert_eq!(counts(&rep, "synthetic"), Some((2, 0)));
     let rep = report(d.path(), &[]);
-    assert!(ran(&rep.to_string()).is_empty(), "re-rendered scenes are byte-identical: {rep}");
+    assert!(
+        ran(&rep.to_string()).is_empty(),
+        "re-rendered scenes are byte-identical: {rep}"
+    );
 }
 
 #[test]
@@ -76,16 +111,30 @@ fn a_sharded_teacher_over_an_appended_corpus_computes_only_the_new_parts() {
     let (d, r) = recipe_dir(&corpus("work", 3));
     report(d.path(), &[]);
     std::fs::write(&r, corpus("work", 4)).unwrap();
-    report(d.path(), &["--only", "synthetic", "--only", "ingest", "--only", "sample"]);
+    report(
+        d.path(),
+        &[
+            "--only",
+            "synthetic",
+            "--only",
+            "ingest",
+            "--only",
+            "sample",
+        ],
+    );
     let mut computed = 0;
     for s in ["0/2", "1/2"] {
         let rep = report(d.path(), &["--only", "teacher", "--shard", s]);
-        let t = rep["stages"].as_array().unwrap().iter().find(|x| x["stage"] == "teacher").unwrap().clone();
+        let t = stage_report(&rep, "teacher");
         computed += t["parts_run"].as_u64().unwrap();
     }
     assert_eq!(computed, 2, "the new scene's two samples only");
     let rep = report(d.path(), &[]);
-    assert_eq!(counts(&rep, "teacher"), Some((0, 0)), "every part was recorded by the shards: {rep}");
+    assert_eq!(
+        counts(&rep, "teacher"),
+        Some((0, 0)),
+        "every part was recorded by the shards: {rep}"
+    );
 }
 
 #[test]
@@ -95,25 +144,65 @@ fn an_overwritten_depth_map_reruns_the_parts_that_read_it() {
     // An external corpus: the rendered files copied out of the workdir, named by a CSV.
     let ext = d.path().join("ext");
     copy_dir(&d.path().join("work/synthetic/scenes"), &ext);
-    let mut csv = String::from("image,scene,dataset,split,frame,width,height,fx,fy,cx,cy,depth,pose\n");
+    let mut csv =
+        String::from("image,scene,dataset,split,frame,width,height,fx,fy,cx,cy,depth,pose\n");
     let q = ok(ott3r(d.path(), &["query", "r.yaml", "SELECT image, scene, frame, width, height, fx, fy, cx, cy, depth, pose FROM ingest ORDER BY scene, frame", "--format", "json"]));
-    for row in serde_json::from_str::<serde_json::Value>(&q).unwrap().as_array().unwrap() {
-        let rel = |k: &str| row[k].as_str().unwrap().trim_start_matches("synthetic/scenes/").to_string();
-        let pose: Vec<String> = row["pose"].as_array().unwrap().iter().map(|v| v.to_string()).collect();
+    for row in serde_json::from_str::<serde_json::Value>(&q)
+        .unwrap()
+        .as_array()
+        .unwrap()
+    {
+        let rel = |k: &str| {
+            row[k]
+                .as_str()
+                .unwrap()
+                .trim_start_matches("synthetic/scenes/")
+                .to_string()
+        };
+        let pose: Vec<String> = row["pose"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.to_string())
+            .collect();
         csv.push_str(&format!(
             "ext/{},{},syn,train,{},{},{},{},{},{},{},ext/{},{}\n",
-            rel("image"), row["scene"].as_str().unwrap(), row["frame"], row["width"], row["height"], row["fx"], row["fy"], row["cx"], row["cy"], rel("depth"), pose.join(" ")
+            rel("image"),
+            row["scene"].as_str().unwrap(),
+            row["frame"],
+            row["width"],
+            row["height"],
+            row["fx"],
+            row["fy"],
+            row["cx"],
+            row["cy"],
+            rel("depth"),
+            pose.join(" ")
         ));
     }
     std::fs::write(d.path().join("m.csv"), csv).unwrap();
-    std::fs::write(&r, corpus("work", 2).replace("inputs: {manifest: synthetic.frames}", "inputs: {manifest: ./m.csv}")).unwrap();
+    std::fs::write(
+        &r,
+        corpus("work", 2).replace(
+            "inputs: {manifest: synthetic.frames}",
+            "inputs: {manifest: ./m.csv}",
+        ),
+    )
+    .unwrap();
     report(d.path(), &[]);
     assert!(ran(&report(d.path(), &[]).to_string()).is_empty());
     // Same name, other content (the depth of another frame of the same size).
-    let scene = std::fs::read_dir(&ext).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).min().unwrap();
+    let scene = std::fs::read_dir(&ext)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .min()
+        .unwrap();
     let depth = ext.join(&scene).join("depth");
     let frames: Vec<_> = {
-        let mut v: Vec<_> = std::fs::read_dir(&depth).unwrap().map(|e| e.unwrap().path()).collect();
+        let mut v: Vec<_> = std::fs::read_dir(&depth)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
         v.sort();
         v
     };
@@ -124,10 +213,17 @@ fn an_overwritten_depth_map_reruns_the_parts_that_read_it() {
     }
     std::fs::write(frames.last().unwrap(), first).unwrap();
     let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
-    assert!(st.contains("the content of files its parts read changed"), "{st}");
+    assert!(
+        st.contains("the content of files its parts read changed"),
+        "{st}"
+    );
     let rep = report(d.path(), &[]);
     assert_eq!(counts(&rep, "ingest"), None, "the CSV did not change");
-    assert_eq!(counts(&rep, "teacher"), Some((2, 2)), "the changed scene's two parts only: {rep}");
+    assert_eq!(
+        counts(&rep, "teacher"),
+        Some((2, 2)),
+        "the changed scene's two parts only: {rep}"
+    );
 }
 
 #[test]
@@ -138,26 +234,59 @@ fn a_copied_workdir_is_fresh_and_reads_its_own_files() {
     copy_dir(&d.path().join("work"), &moved);
     std::fs::remove_dir_all(d.path().join("work")).unwrap();
     let set = format!("workdir={}", moved.display());
-    let st = ok(ott3r(d.path(), &["status", "r.yaml", "--set", &set, "--json"]));
+    let st = ok(ott3r(
+        d.path(),
+        &["status", "r.yaml", "--set", &set, "--json"],
+    ));
     let st: serde_json::Value = serde_json::from_str(&st).unwrap();
     for s in st.as_array().unwrap() {
         assert_eq!(s["state"], "fresh", "{s}");
     }
     let rep = report(d.path(), &["--set", &set, "--only", "teacher", "--force"]);
     assert_eq!(counts(&rep, "teacher"), Some((4, 0)));
-    let q = ok(ott3r(d.path(), &["query", "r.yaml", "--set", &set, "SELECT image FROM ingest LIMIT 1", "--format", "csv"]));
-    assert!(q.contains("synthetic/scenes/") && !q.contains(&d.path().display().to_string()), "workdir-relative: {q}");
+    let q = ok(ott3r(
+        d.path(),
+        &[
+            "query",
+            "r.yaml",
+            "--set",
+            &set,
+            "SELECT image FROM ingest LIMIT 1",
+            "--format",
+            "csv",
+        ],
+    ));
+    assert!(
+        q.contains("synthetic/scenes/") && !q.contains(&d.path().display().to_string()),
+        "workdir-relative: {q}"
+    );
 }
 
 #[test]
 fn a_param_set_to_its_recipe_value_leaves_the_stage_fresh() {
     let (d, _r) = recipe_dir(&corpus("work", 2));
     report(d.path(), &[]);
-    let st = ok(ott3r(d.path(), &["status", "r.yaml", "--set", "filter.rtol=0.03", "--set", "filter.conf_threshold=0.1"]));
+    let st = ok(ott3r(
+        d.path(),
+        &[
+            "status",
+            "r.yaml",
+            "--set",
+            "filter.rtol=0.03",
+            "--set",
+            "filter.conf_threshold=0.1",
+        ],
+    ));
     assert!(!st.contains("stale"), "{st}");
-    let st = ok(ott3r(d.path(), &["status", "r.yaml", "--set", "filter.conf_threshold=0.2"]));
+    let st = ok(ott3r(
+        d.path(),
+        &["status", "r.yaml", "--set", "filter.conf_threshold=0.2"],
+    ));
     let line = st.lines().find(|l| l.starts_with("filter")).unwrap();
-    assert!(line.contains("param `conf_threshold` changed") && !line.contains("rtol"), "{line}");
+    assert!(
+        line.contains("param `conf_threshold` changed") && !line.contains("rtol"),
+        "{line}"
+    );
 }
 
 fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
@@ -184,7 +313,18 @@ fn export_writes_only_an_added_scene() {
     let before = std::fs::read(&ply).unwrap();
     std::fs::write(&r, recipe(3)).unwrap();
     let rep = report(d.path(), &[]);
-    assert_eq!(counts(&rep, "export"), Some((1, 2)), "only room002 is exported: {rep}");
-    assert_eq!(std::fs::read(&ply).unwrap(), before, "the reused scene's files are as they were");
-    assert!(d.path().join("work/export/synthetic/room002/points.ply").is_file());
+    assert_eq!(
+        counts(&rep, "export"),
+        Some((1, 2)),
+        "only room002 is exported: {rep}"
+    );
+    assert_eq!(
+        std::fs::read(&ply).unwrap(),
+        before,
+        "the reused scene's files are as they were"
+    );
+    assert!(d
+        .path()
+        .join("work/export/synthetic/room002/points.ply")
+        .is_file());
 }

@@ -641,13 +641,7 @@ stages:
             .concat(),
         ));
         let v: serde_json::Value = serde_json::from_str(&rep).unwrap();
-        let st = v["stages"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|s| s["stage"] == "export")
-            .unwrap()
-            .clone();
+        let st = stage_report(&v, "export");
         assert_eq!(
             (st["action"].as_str(), st["parts_run"].as_u64()),
             (Some("shard_done"), Some(parts)),
