@@ -260,6 +260,12 @@ pub struct PartInput {
     pub label: String,
 }
 
+/// The sum of the integer `key` over part summaries (absent or non-integer counts as 0): how
+/// `finish` totals per-part counts.
+pub fn sum_parts(parts: &[Value], key: &str) -> u64 {
+    parts.iter().map(|p| p[key].as_u64().unwrap_or(0)).sum()
+}
+
 /// A configured stage: a kind with validated params.
 pub trait Stage: Send + Sync {
     /// Output datasets; the first is the default one (`inputs: {x: stage}`).

@@ -98,6 +98,32 @@ pub fn find_binary(binary: &str, recipe_dir: &Path) -> Option<PathBuf> {
 
 pub struct ColmapBaseline {
     p: ColmapParams,
+    /// The split's samples and the ground truth by image, read once per process.
+    samples: std::sync::OnceLock<Arc<Vec<SampleRow>>>,
+    by_image: std::sync::OnceLock<Arc<HashMap<String, ManifestRow>>>,
+}
+
+impl ColmapBaseline {
+    fn split_samples(&self, ctx: &StageContext) -> StageResult<Arc<Vec<SampleRow>>> {
+        if let Some(s) = self.samples.get() {
+            return Ok(s.clone());
+        }
+        let v: Vec<SampleRow> = read_samples(ctx.dataset("samples")?)?
+            .into_iter()
+            .filter(|s| self.p.split.as_ref().is_none_or(|sp| &s.split == sp))
+            .collect();
+        Ok(self.samples.get_or_init(|| Arc::new(v)).clone())
+    }
+    fn ground_truth(&self, ctx: &StageContext) -> StageResult<Arc<HashMap<String, ManifestRow>>> {
+        if let Some(m) = self.by_image.get() {
+            return Ok(m.clone());
+        }
+        let m: HashMap<String, ManifestRow> = manifest::read_input(ctx, "ground_truth", None)?
+            .into_iter()
+            .map(|r| (r.image.clone(), r))
+            .collect();
+        Ok(self.by_image.get_or_init(|| Arc::new(m)).clone())
+    }
 }
 
 impl TypedStage for ColmapBaseline {
@@ -125,7 +151,11 @@ impl TypedStage for ColmapBaseline {
                 msg: "must name the COLMAP executable".into(),
             });
         }
-        Ok(ColmapBaseline { p })
+        Ok(ColmapBaseline {
+            p,
+            samples: Default::default(),
+            by_image: Default::default(),
+        })
     }
 }
 
@@ -435,42 +465,90 @@ impl Stage for ColmapBaseline {
             None => json!({"binary": null}),
         }
     }
-    fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
-        Ok(1)
+    /// One part per sample of the split: COLMAP runs sample by sample anyway, so a killed run
+    /// resumes at the sample it was on and a grown corpus reconstructs only its new samples.
+    fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
+        Ok(self.split_samples(ctx)?.len().max(1))
     }
-    /// The images COLMAP reconstructs from are named by the samples.
+    /// A sample's part reads its row, its images (by content) and their ground-truth rows.
     fn part_inputs(
         &self,
         ctx: &StageContext,
-        _n: usize,
+        n: usize,
     ) -> StageResult<Option<Vec<pipeline::stage::PartInput>>> {
-        let samples = crate::sample::read_samples(ctx.dataset("samples")?)?;
-        crate::filedeps::one_part(
-            ctx,
-            &["samples", "ground_truth"],
-            "image",
+        let samples = self.split_samples(ctx)?;
+        if samples.is_empty() {
+            return Ok(Some(vec![
+                pipeline::stage::PartInput {
+                    digest: "no samples".into(),
+                    label: "no samples".into()
+                };
+                n
+            ]));
+        }
+        let gt = self.ground_truth(ctx)?;
+        Ok(Some(
             samples
                 .iter()
-                .flat_map(|s| s.images.iter().map(String::as_str)),
-        )
+                .map(|s| {
+                    let mut d = pipeline::fingerprint::Digest::new();
+                    d.field("sample", &format!("{s:?}"));
+                    for img in &s.images {
+                        match gt.get(img) {
+                            Some(r) => d.field(
+                                "row",
+                                &format!(
+                                    "{:?}|{:?}|{}x{}",
+                                    r.intrinsics, r.pose, r.width, r.height
+                                ),
+                            ),
+                            None => d.field("row", "missing"),
+                        };
+                    }
+                    crate::filedeps::digest(&mut d, "image", s.images.iter().map(String::as_str));
+                    pipeline::stage::PartInput {
+                        digest: d.finish(),
+                        label: format!("sample {}", s.sample_id),
+                    }
+                })
+                .collect(),
+        ))
     }
-    fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
+    fn finish(
+        &self,
+        _ctx: &StageContext,
+        parts: &[serde_json::Value],
+    ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
+        let sum_u = |k: &str| pipeline::stage::sum_parts(parts, k);
+        let mut s = json!({
+            "samples": sum_u("samples"), "failed": sum_u("failed"),
+            "seconds": parts.iter().map(|p| p["seconds"].as_f64().unwrap_or(0.0)).sum::<f64>(),
+            "registered_views": sum_u("registered_views"),
+        });
+        if let Some(why) = parts.iter().find_map(|p| p["skipped"].as_str()) {
+            s["skipped"] = json!(why);
+        }
+        Ok((Vec::new(), s))
+    }
+    fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         if self.p.missing == Missing::Skip && find_binary(&self.p.binary, ctx.recipe_dir).is_none()
         {
-            tracing::warn!("colmap `{}`: `{}` is not installed: skipped (`missing: skip`); install COLMAP (Debian: `apt install colmap`) and rerun", ctx.stage, self.p.binary);
+            // Said once, by the first part.
+            if part == 0 {
+                tracing::warn!("colmap `{}`: `{}` is not installed: skipped (`missing: skip`); install COLMAP (Debian: `apt install colmap`) and rerun", ctx.stage, self.p.binary);
+            }
             let mut out = PartOutput::default();
             out.summary = json!({"samples": 0, "skipped": "COLMAP is not installed"});
             out.tables.insert("samples".into(), table(&[])?);
             return Ok(out);
         }
-        let samples: Vec<SampleRow> = read_samples(ctx.dataset("samples")?)?
+        let samples: Vec<SampleRow> = self
+            .split_samples(ctx)?
+            .get(part)
+            .cloned()
             .into_iter()
-            .filter(|s| self.p.split.as_ref().is_none_or(|sp| &s.split == sp))
             .collect();
-        let gt: HashMap<String, ManifestRow> = manifest::read_input(ctx, "ground_truth", None)?
-            .into_iter()
-            .map(|r| (r.image.clone(), r))
-            .collect();
+        let gt = self.ground_truth(ctx)?;
         // A path (with a `/`) is relative to the recipe; a bare name is looked up on PATH.
         let binary = if self.p.binary.contains('/') {
             ctx.resolve(&self.p.binary).to_string_lossy().into_owned()
@@ -485,9 +563,9 @@ impl Stage for ColmapBaseline {
             });
         let bar = ctx.bar(samples.len() as u64, "samples");
         let mut rows = Vec::new();
-        for (i, s) in samples.iter().enumerate() {
+        for s in &samples {
             let o = self
-                .run_sample(&binary, s, &gt, &work.join(format!("{i:05}")))
+                .run_sample(&binary, s, &gt, &work.join(format!("{part:05}")))
                 .map_err(StageError::new)?;
             if o.status != "ok" {
                 tracing::warn!(

@@ -358,13 +358,7 @@ impl Stage for Filter {
         ];
         let mut s = serde_json::Map::new();
         for k in keys {
-            s.insert(
-                k.into(),
-                json!(parts
-                    .iter()
-                    .map(|p| p[k].as_u64().unwrap_or(0))
-                    .sum::<u64>()),
-            );
+            s.insert(k.into(), json!(pipeline::stage::sum_parts(parts, k)));
         }
         let px = s["pixels"].as_u64().unwrap_or(0).max(1) as f64;
         s.insert(

@@ -528,12 +528,7 @@ impl Stage for Teacher {
         _ctx: &StageContext,
         parts: &[serde_json::Value],
     ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
-        let sum = |k: &str| {
-            parts
-                .iter()
-                .map(|p| p[k].as_u64().unwrap_or(0))
-                .sum::<u64>()
-        };
+        let sum = |k: &str| pipeline::stage::sum_parts(parts, k);
         Ok((
             Vec::new(),
             json!({"model": self.p.model.as_str(), "samples": sum("samples"), "views": sum("views"), "rejected": sum("rejected")}),

@@ -253,12 +253,7 @@ impl Stage for Quantize {
         _ctx: &StageContext,
         parts: &[serde_json::Value],
     ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
-        let sum = |k: &str| {
-            parts
-                .iter()
-                .map(|p| p[k].as_u64().unwrap_or(0))
-                .sum::<u64>()
-        };
+        let sum = |k: &str| pipeline::stage::sum_parts(parts, k);
         let (views, bytes, px) = (sum("views"), sum("coded_bytes"), sum("pixels"));
         Ok((
             Vec::new(),
