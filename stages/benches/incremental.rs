@@ -8,6 +8,7 @@
 //! holds one copy per scene but every path is a separate `stat` and stat-cache entry).
 //!
 //!     cargo bench -p ott3r --bench incremental
+//!     OTT3R_BENCH_DIR=/tmp/grow cargo bench -p ott3r --bench incremental   # keep the folder
 
 use std::io::Write;
 use std::path::Path;
@@ -86,8 +87,12 @@ fn stage_line(rep: &RunReport, stage: &str) -> String {
 }
 
 fn main() {
+    // `OTT3R_BENCH_DIR=/some/empty/dir` keeps the corpus and workdir there (to profile
+    // `ott3r status` on it afterwards); by default a temporary folder.
     let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path();
+    let kept = std::env::var_os("OTT3R_BENCH_DIR").map(std::path::PathBuf::from);
+    let dir = kept.as_deref().unwrap_or(tmp.path());
+    std::fs::create_dir_all(dir).unwrap();
     let master = dir.join("depth.npy");
     std::fs::write(
         &master,
