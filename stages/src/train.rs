@@ -146,14 +146,18 @@ pub struct TrainParams {
     /// kept when one of its views matches), e.g. `valid_fraction > 0.5`.
     #[serde(default, rename = "where", skip_serializing_if = "Option::is_none")]
     pub where_: Option<String>,
-    /// Loss weights (paper: normal 1.0, camera 0.1, confidence 0.05) and confidence mode
-    /// (`hybrid`, `l1`, `bce`).
+    /// Weight of the normal loss (the point loss has weight 1). Default 1.0 (the paper).
     #[serde(default = "d_normal")]
     pub normal_weight: f64,
+    /// Weight of the camera loss, lambda_cam. Default 0.1 (the paper; the reference's base
+    /// config uses 0.2, `recipes/7scenes-gt.yaml` 1.0: README, "Pose").
     #[serde(default = "d_camera")]
     pub camera_weight: f64,
+    /// Weight of the confidence loss. Default 0.05 (the paper).
     #[serde(default = "d_conf")]
     pub conf_weight: f64,
+    /// Which confidence loss enters the total: `hybrid` (the paper's), `l1` or `bce`. Default
+    /// `hybrid`.
     #[serde(default)]
     pub conf_mode: ConfMode,
     /// Encoder initialisation: a DINOv2-layout safetensors file (`dinov2_vits14` or `_reg`,

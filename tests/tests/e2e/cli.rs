@@ -272,3 +272,80 @@ fn the_allocator_variable_is_checked() {
         &[("OTT3R_ALLOC", "system")],
     ));
 }
+
+/// Every param of every kind is documented, and where its text says `Default X` (a number,
+/// `true` / `false` or a backticked value), X is the default the schema carries.
+#[test]
+fn every_param_is_documented_with_the_default_it_has() {
+    let text = std::fs::read_to_string(repo_root().join("schemas/recipe.schema.json")).unwrap();
+    let schema: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let (mut undocumented, mut wrong, mut checked) = (Vec::new(), Vec::new(), 0);
+    for (name, def) in schema["$defs"].as_object().unwrap() {
+        let Some(props) = def["properties"]
+            .as_object()
+            .filter(|_| name.ends_with("Params"))
+        else {
+            continue;
+        };
+        for (param, p) in props {
+            let desc = p["description"].as_str().unwrap_or("");
+            if desc.trim().is_empty() {
+                undocumented.push(format!("{name}.{param}"));
+                continue;
+            }
+            let (Some(at), Some(default)) = (desc.find("Default "), p.get("default")) else {
+                continue;
+            };
+            let rest = &desc[at + "Default ".len()..];
+            let token = if let Some(r) = rest.strip_prefix('`') {
+                r.split('`').next().unwrap_or("").to_string()
+            } else {
+                rest.split(|c: char| c.is_whitespace() || c == ',' || c == ';' || c == '(')
+                    .next()
+                    .unwrap_or("")
+                    .trim_end_matches('.')
+                    .to_string()
+            };
+            let documented_as = match default {
+                // f32 params come back as the nearest f64 (0.1 -> 0.10000000149011612).
+                serde_json::Value::Number(n) => token.parse::<f64>().ok().map(|t| {
+                    let d = n.as_f64().unwrap();
+                    (t - d).abs() <= 1e-6 * d.abs().max(1.0)
+                }),
+                serde_json::Value::Bool(b) => token.parse::<bool>().ok().map(|t| t == *b),
+                serde_json::Value::String(s) => rest.starts_with('`').then(|| token == *s),
+                serde_json::Value::Array(a) => rest.starts_with('`').then(|| {
+                    let items: Vec<String> = a
+                        .iter()
+                        .map(|v| {
+                            v.as_str()
+                                .map(str::to_string)
+                                .unwrap_or_else(|| v.to_string())
+                        })
+                        .collect();
+                    token == format!("[{}]", items.join(", "))
+                }),
+                _ => None,
+            };
+            match documented_as {
+                Some(true) => checked += 1,
+                Some(false) => wrong.push(format!(
+                    "{name}.{param}: the text says `{token}`, the schema {default}"
+                )),
+                None => {} // prose ("Default: all"), not a value
+            }
+        }
+    }
+    assert!(
+        undocumented.is_empty(),
+        "params without a description: {undocumented:?}"
+    );
+    assert!(
+        wrong.is_empty(),
+        "documented defaults that are not the defaults: {wrong:#?}"
+    );
+    assert!(
+        checked >= 50,
+        "only {checked} documented defaults checked: is the schema's layout what this test reads?"
+    );
+}
