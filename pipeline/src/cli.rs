@@ -188,6 +188,14 @@ pub fn main_with<E: Subcommand>(
     registry: Registry,
     ext: impl FnOnce(E, &Registry, Progress) -> Result<()>,
 ) -> ExitCode {
+    // A closed pipe (`ott3r query ... | head`) ends the process quietly, as it ends `cat`,
+    // instead of a panic in `println!`. Rust ignores SIGPIPE by default; this restores the
+    // default action before anything is printed.
+    #[cfg(unix)]
+    // SAFETY: setting a signal disposition to the default before any other thread exists.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = match Cli::<E>::try_parse() {
         Ok(c) => c,
         Err(e) => {

@@ -349,3 +349,29 @@ fn every_param_is_documented_with_the_default_it_has() {
         "only {checked} documented defaults checked: is the schema's layout what this test reads?"
     );
 }
+
+/// Output into a pipe that closes early (`| head`) ends quietly, with no panic.
+#[test]
+fn a_closed_pipe_ends_the_command_quietly() {
+    let (d, _) = recipe_dir("name: p\nworkdir: work\nstages:\n  ingest:\n    kind: ingest\n    inputs: {manifest: ./m.csv}\n    with: {check_files: false}\n");
+    let mut csv = String::from("image,scene,dataset,width,height\n");
+    for i in 0..3000 {
+        csv.push_str(&format!(
+            "/data/a/long/path/to/the/images/of/this/scene/frame-{i:06}.png,s,d,64,48\n"
+        ));
+    }
+    std::fs::write(d.path().join("m.csv"), csv).unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    // About 400 KB of CSV, far more than a pipe holds: the writes meet the closed pipe.
+    let o = std::process::Command::new("sh")
+        .current_dir(d.path())
+        .arg("-c")
+        .arg(format!("'{}' query r.yaml 'SELECT image, scene FROM ingest' --format csv | head -c 10 >/dev/null", bin()))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.success() && err.trim().is_empty(),
+        "nothing on stderr: {err}"
+    );
+}
