@@ -521,7 +521,9 @@ impl<'p, 'r> Engine<'p, 'r> {
                 Ok(Some(k)) => {
                     let (reused, new) = reuse_summary(k, &c.part_keys);
                     if reasons.is_empty() && !new.is_empty() {
-                        reasons.push("the content of files its parts read changed".into());
+                        reasons.push(
+                            "what its parts read changed (input rows or file contents)".into(),
+                        );
                     }
                     reasons.push(reuse_reason(reused, &new));
                 }

@@ -115,14 +115,7 @@ impl ColmapBaseline {
         Ok(self.samples.get_or_init(|| Arc::new(v)).clone())
     }
     fn ground_truth(&self, ctx: &StageContext) -> StageResult<Arc<HashMap<String, ManifestRow>>> {
-        if let Some(m) = self.by_image.get() {
-            return Ok(m.clone());
-        }
-        let m: HashMap<String, ManifestRow> = manifest::read_input(ctx, "ground_truth", None)?
-            .into_iter()
-            .map(|r| (r.image.clone(), r))
-            .collect();
-        Ok(self.by_image.get_or_init(|| Arc::new(m)).clone())
+        manifest::by_image(ctx, "ground_truth", &self.by_image)
     }
 }
 
@@ -495,13 +488,7 @@ impl Stage for ColmapBaseline {
                     d.field("sample", &format!("{s:?}"));
                     for img in &s.images {
                         match gt.get(img) {
-                            Some(r) => d.field(
-                                "row",
-                                &format!(
-                                    "{:?}|{:?}|{}x{}",
-                                    r.intrinsics, r.pose, r.width, r.height
-                                ),
-                            ),
+                            Some(r) => d.field("row", &r.content_text()),
                             None => d.field("row", "missing"),
                         };
                     }

@@ -347,13 +347,7 @@ pub const SUMMARY: [&str; 10] = [
 impl Eval {
     /// The ground truth by image path, read once per process (parts share it).
     fn ground_truth(&self, ctx: &StageContext) -> StageResult<Arc<HashMap<String, ManifestRow>>> {
-        if let Some(m) = self.by_image.get() {
-            return Ok(m.clone());
-        }
-        let rows = manifest::read_input(ctx, "ground_truth", None)?;
-        let map: HashMap<String, ManifestRow> =
-            rows.into_iter().map(|r| (r.image.clone(), r)).collect();
-        Ok(self.by_image.get_or_init(|| Arc::new(map)).clone())
+        manifest::by_image(ctx, "ground_truth", &self.by_image)
     }
 }
 
@@ -399,28 +393,13 @@ impl Stage for Eval {
             );
             let mut depth = Vec::new();
             if i < views.num_parts() {
-                let t = views.read_part_columns(i, &["image"])?;
-                let mut images: Vec<String> = Vec::new();
-                for b in &t.batches {
-                    let c = crate::columns::col::<arrow::array::StringArray>(
-                        b,
-                        "image",
-                        &views.name(),
-                    )?;
-                    images.extend(c.iter().flatten().map(str::to_string));
-                }
+                let mut images = crate::filedeps::text_column(views, i, "image")?;
                 images.sort();
                 images.dedup();
                 for img in &images {
                     match gt.get(img) {
                         Some(r) => {
-                            d.field(
-                                "row",
-                                &format!(
-                                    "{}|{:?}|{:?}|{:?}|{}x{}",
-                                    r.image, r.intrinsics, r.depth, r.pose, r.width, r.height
-                                ),
-                            );
+                            d.field("row", &r.content_text());
                             depth.extend(r.depth.clone());
                         }
                         None => {

@@ -43,20 +43,22 @@ pub fn image_column(ctx: &StageContext, slot: &str, column: &str) -> StageResult
     let ds = ctx.dataset(slot)?;
     let mut out = Vec::new();
     for i in 0..ds.num_parts() {
-        let t = ds.read_part_columns(i, &[column])?;
-        for b in &t.batches {
-            let col = b.column(0);
-            let s = col
-                .as_any()
-                .downcast_ref::<arrow::array::StringArray>()
-                .ok_or_else(|| {
-                    pipeline::stage::StageError::new(format!(
-                        "`{}`: column `{column}` is not text",
-                        ds.name()
-                    ))
-                })?;
-            out.extend(s.iter().flatten().map(str::to_string));
-        }
+        out.extend(text_column(ds, i, column)?);
+    }
+    Ok(out)
+}
+
+/// The non-null values of text column `column` of part `part` of `ds` (read alone).
+pub fn text_column(
+    ds: &pipeline::dataset::Dataset,
+    part: usize,
+    column: &str,
+) -> StageResult<Vec<String>> {
+    let t = ds.read_part_columns(part, &[column])?;
+    let mut out = Vec::new();
+    for b in &t.batches {
+        let c = crate::columns::col::<arrow::array::StringArray>(b, column, &ds.name())?;
+        out.extend(c.iter().flatten().map(str::to_string));
     }
     Ok(out)
 }

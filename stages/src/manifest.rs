@@ -204,6 +204,44 @@ pub fn from_table(t: &Table) -> StageResult<Vec<ManifestRow>> {
 }
 
 /// The manifest wired to `slot`, narrowed by an optional `where:` SQL predicate.
+/// The manifest at `slot` by image path, read once per stage instance (kept in `cell`): the
+/// ground truth `teacher`, `eval` and `colmap` look their views up in.
+pub fn by_image(
+    ctx: &StageContext,
+    slot: &str,
+    cell: &std::sync::OnceLock<Arc<std::collections::HashMap<String, ManifestRow>>>,
+) -> StageResult<Arc<std::collections::HashMap<String, ManifestRow>>> {
+    if let Some(m) = cell.get() {
+        return Ok(m.clone());
+    }
+    let map = read_input(ctx, slot, None)?
+        .into_iter()
+        .map(|r| (r.image.clone(), r))
+        .collect();
+    Ok(cell.get_or_init(|| Arc::new(map)).clone())
+}
+
+impl ManifestRow {
+    /// Everything a consumer reads of the row, as text for part keys: every field but where
+    /// it was read from (`source`, `line`), which only names it in messages.
+    pub fn content_text(&self) -> String {
+        format!(
+            "{}|{}|{}|{}|{}|{}x{}|{:?}|{:?}|{:?}|{}",
+            self.image,
+            self.scene,
+            self.dataset,
+            self.split,
+            self.frame,
+            self.width,
+            self.height,
+            self.intrinsics,
+            self.depth,
+            self.pose,
+            self.stride
+        )
+    }
+}
+
 pub fn read_input(
     ctx: &StageContext,
     slot: &str,

@@ -326,23 +326,7 @@ impl Teacher {
                     Some(m) => match m.get(img) {
                         // Everything but where the row was read from (`source`, `line`).
                         Some(r) => {
-                            d.field(
-                                "row",
-                                &format!(
-                                    "{}|{}|{}|{}|{}|{}x{}|{:?}|{:?}|{:?}|{}",
-                                    r.image,
-                                    r.scene,
-                                    r.dataset,
-                                    r.split,
-                                    r.frame,
-                                    r.width,
-                                    r.height,
-                                    r.intrinsics,
-                                    r.depth,
-                                    r.pose,
-                                    r.stride
-                                ),
-                            );
+                            d.field("row", &r.content_text());
                             if let Some(dp) = &r.depth {
                                 d.field(
                                     "depth",
@@ -403,18 +387,12 @@ impl Teacher {
     }
 
     fn manifest(&self, ctx: &StageContext) -> StageResult<Arc<HashMap<String, ManifestRow>>> {
-        if let Some(m) = self.by_image.get() {
-            return Ok(m.clone());
-        }
         if !ctx.inputs.contains_key("manifest") {
             return Err(StageError::new(
                 "model `ground_truth` needs the `manifest` input (depth, intrinsics and poses)",
             ));
         }
-        let rows = manifest::read_input(ctx, "manifest", None)?;
-        let map: HashMap<String, ManifestRow> =
-            rows.into_iter().map(|r| (r.image.clone(), r)).collect();
-        Ok(self.by_image.get_or_init(|| Arc::new(map)).clone())
+        manifest::by_image(ctx, "manifest", &self.by_image)
     }
 }
 

@@ -214,7 +214,7 @@ fn an_overwritten_depth_map_reruns_the_parts_that_read_it() {
     std::fs::write(frames.last().unwrap(), first).unwrap();
     let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
     assert!(
-        st.contains("the content of files its parts read changed"),
+        st.contains("what its parts read changed (input rows or file contents)"),
         "{st}"
     );
     let rep = report(d.path(), &[]);
