@@ -36,7 +36,7 @@ stages:
     inputs: {samples: sample, manifest: dataset.manifest} # ground truth reads depth and poses from the manifest
     with:
       model: ground_truth               # or `model: pi3` with `weights: .../model.safetensors`
-      resolution: 168x126               # 640x480 / 3.81: the 4:3 frame in 12 x 9 patches (224x168 doubles the step time)
+      resolution: 112x84                # 640x480 / 5.7: the 4:3 frame in 8 x 6 patches (168x126: 2.3x the step time, no better held-out depth per CPU minute)
       samples_per_part: 16              # unit of resume and of `--shard i/n`
   filter:
     kind: filter                        # which pixels to train on
@@ -52,7 +52,7 @@ stages:
     inputs: {cache: cache}              # train and test samples; `split` picks the training ones
     with:
       model: tiny                       # 1.8M parameters: the size 30 CPU minutes can train
-      steps: 600                        # about 26 minutes on 2 cores (2.6 s per 8-view step)
+      steps: 1500                       # about 15 minutes on 2 cores (0.6 s per 8-view step at 112x84)
       lr: 0.001                         # peak learning rate (small model, short schedule)
       min_lr: 0.0001                    # cosine floor
       warmup_steps: 30                  # linear warmup
@@ -69,7 +69,7 @@ stages:
   student:
     kind: teacher                       # the trained student's predictions
     inputs: {samples: sample, student: train} # its weights from `train`
-    with: {model: student, resolution: 168x126, batch_size: 2} # the training resolution
+    with: {model: student, resolution: 112x84, batch_size: 2} # the training resolution
   student_filter:
     kind: filter                        # keep every pixel: eval scores the raw predictions
     inputs: {teacher: student}          # the predictions
@@ -84,7 +84,7 @@ stages:
   untrained:
     kind: teacher                       # the same preset and init seed, untrained
     inputs: {samples: sample}           # images only
-    with: {model: student, preset: tiny, resolution: 168x126, batch_size: 2} # as the trained one
+    with: {model: student, preset: tiny, resolution: 112x84, batch_size: 2} # as the trained one
   untrained_filter:
     kind: filter                        # keep every pixel
     inputs: {teacher: untrained}        # the untrained predictions
@@ -106,7 +106,7 @@ stages:
   bench:
     kind: bench                         # student latency and memory (images/s against COLMAP's)
     inputs: {student: train}            # the trained student
-    with: {views: [8], resolution: 168x126, repeats: 3} # one 8-view sample, median of 3 passes
+    with: {views: [8], resolution: 112x84, repeats: 3} # one 8-view sample, median of 3 passes
   report:
     kind: report                        # report.md: held-out table, figures, learning curves
     inputs:

@@ -21,7 +21,7 @@ use std::sync::{Arc, Mutex};
 use crate::placement::Precision;
 use arrow::array::{ArrayRef, Float64Array, RecordBatch, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema};
-use ott3r_nn::loss::{ConfidenceMode, LossWeights};
+use ott3r_nn::loss::{ConfidenceMode, LossWeights, TranslationNorm};
 use ott3r_nn::train::{lr_at, Batch, Placement, TrainConfig, Trainer};
 use ott3r_nn::Pi3Config;
 use pipeline::dataset::Table;
@@ -86,6 +86,9 @@ fn d_camera() -> f64 {
 }
 fn d_conf() -> f64 {
     0.05
+}
+fn d_translation() -> f64 {
+    ott3r_nn::loss::TRANSLATION_WEIGHT
 }
 
 /// Params of `train`.
@@ -160,6 +163,17 @@ pub struct TrainParams {
     /// `hybrid`.
     #[serde(default)]
     pub conf_mode: ConfMode,
+    /// Weight alpha of the translation term inside the camera loss
+    /// (`alpha · translation + rotation`). Default 100 (the reference).
+    #[serde(default = "d_translation")]
+    pub translation_weight: f64,
+    /// Unit of the translation term: `points` (the reference: the sample's normalised point
+    /// units, where a 30 Hz video's baselines are a few hundredths and their directions cost
+    /// almost nothing) or `baseline` (each sample's translation differences divided by its mean
+    /// teacher baseline, so a direction costs the same on short and wide baselines; README,
+    /// "Pose"). Default `points`.
+    #[serde(default)]
+    pub translation_norm: TransNorm,
     /// Encoder initialisation: a DINOv2-layout safetensors file (`dinov2_vits14` or `_reg`,
     /// for the ViT-S/14 students) whose tensors become the encoder's; decoder and heads start
     /// fresh. Relative to the recipe; its content is fingerprinted. Default: from scratch.
@@ -198,6 +212,15 @@ pub enum ConfMode {
     Hybrid,
     L1,
     Bce,
+}
+
+/// The translation term's unit (`ott3r_nn::loss::TranslationNorm`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum TransNorm {
+    #[default]
+    Points,
+    Baseline,
 }
 
 pub struct Train {
@@ -268,6 +291,16 @@ impl TypedStage for Train {
         if !(p.grad_clip > 0.0) {
             return bad("grad_clip", "must be positive".into());
         }
+        for (k, w) in [
+            ("normal_weight", p.normal_weight),
+            ("camera_weight", p.camera_weight),
+            ("conf_weight", p.conf_weight),
+            ("translation_weight", p.translation_weight),
+        ] {
+            if !(w >= 0.0 && w.is_finite()) {
+                return bad(k, format!("must be a finite number >= 0, got {w}"));
+            }
+        }
         if p.warmup_steps > p.steps {
             return bad(
                 "warmup_steps",
@@ -313,6 +346,11 @@ impl Train {
                     ConfMode::Hybrid => ConfidenceMode::Hybrid,
                     ConfMode::L1 => ConfidenceMode::L1,
                     ConfMode::Bce => ConfidenceMode::Bce,
+                },
+                translation: self.p.translation_weight,
+                translation_norm: match self.p.translation_norm {
+                    TransNorm::Points => TranslationNorm::Points,
+                    TransNorm::Baseline => TranslationNorm::Baseline,
                 },
             },
         }

@@ -31,6 +31,43 @@ pub struct CameraLoss {
     pub rot_err: Tensor<2>,
 }
 
+/// The unit of the translation term's differences.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TranslationNorm {
+    /// The reference's: translations in the sample's normalised point units (mean point
+    /// distance 1). A 30 Hz video's baselines are then 0.004-0.04, deep in the Huber's
+    /// quadratic zone, and a reversed direction costs almost nothing.
+    #[default]
+    Points,
+    /// Each sample's differences divided by its mean teacher baseline (mean `|t|` over the
+    /// pairs, a constant): a translation's direction costs the same on a short baseline as
+    /// on a wide one, its length stays supervised (departs from the paper; README, "Pose").
+    Baseline,
+}
+
+/// How the camera loss weighs and scales its translation term.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraLossOptions {
+    /// `alpha` in `alpha · trans_loss + rot_loss` (the reference: [`TRANSLATION_WEIGHT`]).
+    pub translation_weight: f64,
+    pub translation_norm: TranslationNorm,
+}
+
+impl Default for CameraLossOptions {
+    /// The reference's: alpha 100, point units.
+    fn default() -> Self {
+        Self {
+            translation_weight: TRANSLATION_WEIGHT,
+            translation_norm: TranslationNorm::Points,
+        }
+    }
+}
+
+/// Smallest mean baseline [`TranslationNorm::Baseline`] divides by, in normalised point units
+/// (a sample of one repeated frame would otherwise divide by zero).
+pub const MIN_BASELINE: f64 = 1e-4;
+
 /// The ordered pairs `(i, j)`, `i ≠ j`, in row-major order: `N(N−1)` of them.
 pub fn camera_pairs(n: usize) -> Vec<(usize, usize)> {
     (0..n)
@@ -56,6 +93,17 @@ pub fn camera_pairs(n: usize) -> Vec<(usize, usize)> {
 /// # Panics
 /// If `pred`, `target` are not both `[B, N, 4, 4]` or `scale` is not `[B]`.
 pub fn camera_loss(pred: Tensor<4>, target: Tensor<4>, scale: &Tensor<1>) -> CameraLoss {
+    camera_loss_with(pred, target, scale, &CameraLossOptions::default())
+}
+
+/// [`camera_loss`] with its translation weight and unit chosen ([`CameraLossOptions`]); the
+/// defaults give the reference's loss bit for bit.
+pub fn camera_loss_with(
+    pred: Tensor<4>,
+    target: Tensor<4>,
+    scale: &Tensor<1>,
+    opts: &CameraLossOptions,
+) -> CameraLoss {
     let [b, n, r, c] = pred.dims();
     assert!(
         r == 4 && c == 4,
@@ -95,7 +143,19 @@ pub fn camera_loss(pred: Tensor<4>, target: Tensor<4>, scale: &Tensor<1>) -> Cam
         .clone()
         .slice([0..b, 0..p, 0..3, 3..4])
         .reshape([b, p, 3]);
-    let d = t_pred.clone() - t_target.clone();
+    let mut d = t_pred.clone() - t_target.clone();
+    if opts.translation_norm == TranslationNorm::Baseline {
+        // Mean teacher baseline per sample, [B, 1, 1]; the teacher is a constant.
+        let baseline = t_target
+            .clone()
+            .detach()
+            .square()
+            .sum_dim(2)
+            .sqrt()
+            .mean_dim(1)
+            .clamp_min(MIN_BASELINE);
+        d = d / baseline;
+    }
     let ad = d.clone().abs();
     let quadratic = d.square().mul_scalar(0.5);
     let linear = ad
@@ -116,7 +176,7 @@ pub fn camera_loss(pred: Tensor<4>, target: Tensor<4>, scale: &Tensor<1>) -> Cam
     let rot_err = rot_cos.clone().acos();
     let rot_loss = tree_mean(rot_err.clone());
 
-    let loss = trans_loss.clone().mul_scalar(TRANSLATION_WEIGHT) + rot_loss.clone();
+    let loss = trans_loss.clone().mul_scalar(opts.translation_weight) + rot_loss.clone();
     CameraLoss {
         loss,
         trans_loss,

@@ -31,7 +31,10 @@ mod point;
 mod scale;
 mod total;
 
-pub use camera::{camera_loss, camera_pairs, CameraLoss, HUBER_DELTA, TRANSLATION_WEIGHT};
+pub use camera::{
+    camera_loss, camera_loss_with, camera_pairs, CameraLoss, CameraLossOptions, TranslationNorm,
+    HUBER_DELTA, MIN_BASELINE, TRANSLATION_WEIGHT,
+};
 pub use confidence::{
     confidence_labels, confidence_loss, ConfidenceLabels, ConfidenceLoss, ConfidenceMode,
     LABEL_THRESHOLD,

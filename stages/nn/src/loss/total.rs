@@ -3,8 +3,9 @@
 use burn::tensor::{Bool, Tensor};
 
 use super::{
-    camera_loss, confidence_loss, depth_weights, expect_dims, normal_loss, normalize_prediction,
-    normalize_target, point_dims, point_loss, roe_scale, ConfidenceMode,
+    camera_loss_with, confidence_loss, depth_weights, expect_dims, normal_loss,
+    normalize_prediction, normalize_target, point_dims, point_loss, roe_scale, CameraLossOptions,
+    ConfidenceMode, TranslationNorm, TRANSLATION_WEIGHT,
 };
 
 /// Weights of the terms of the total (the point loss has weight 1).
@@ -16,16 +17,22 @@ pub struct LossWeights {
     pub confidence: f64,
     /// Which confidence loss enters the total.
     pub confidence_mode: ConfidenceMode,
+    /// Weight and unit of the translation term inside the camera loss.
+    pub translation: f64,
+    pub translation_norm: TranslationNorm,
 }
 
 impl Default for LossWeights {
-    /// The paper's weights: normal 1.0, camera 0.1, confidence 0.05 (hybrid).
+    /// The paper's weights: normal 1.0, camera 0.1, confidence 0.05 (hybrid), translation 100
+    /// in point units.
     fn default() -> Self {
         Self {
             normal: 1.0,
             camera: 0.1,
             confidence: 0.05,
             confidence_mode: ConfidenceMode::Hybrid,
+            translation: TRANSLATION_WEIGHT,
+            translation_norm: TranslationNorm::Points,
         }
     }
 }
@@ -170,7 +177,15 @@ pub fn ott3r_loss(
 
     let point = point_loss(pred.points, &target.points, &dw.weights, &scale, mask);
     let normal = normal_loss(point.aligned.clone(), &target.points, mask);
-    let camera = camera_loss(pred.poses, target.poses, &scale);
+    let camera = camera_loss_with(
+        pred.poses,
+        target.poses,
+        &scale,
+        &CameraLossOptions {
+            translation_weight: weights.translation,
+            translation_norm: weights.translation_norm,
+        },
+    );
     let conf = confidence_loss(
         student.conf.clone(),
         &teacher.conf,

@@ -12,3 +12,4 @@ mod golden_parity;
 mod losses;
 mod params_and_config;
 mod train;
+mod translation_norm;
