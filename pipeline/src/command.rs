@@ -29,8 +29,8 @@ use serde_json::Value;
 use crate::dataset::{decode_parquet, Table};
 use crate::fingerprint::hash_bytes;
 use crate::stage::{
-    ExternalFile, Input, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext,
-    StageError, StageResult, TypedStage,
+    ExternalFile, Input, InputSlot, OutputDecl, ParamError, PartOutput, Registry, Stage,
+    StageContext, StageError, StageResult, TypedStage,
 };
 
 /// What the program leaves at `{output}`.
@@ -432,4 +432,15 @@ fn read_csv(path: &Path) -> StageResult<Table> {
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| StageError::new(format!("{}: {e}", what())))?;
     Ok(Table::new(schema, batches))
+}
+
+/// The engine's built-in kinds live here rather than in `stage.rs`, so that `stage` (the
+/// trait and the registry) does not import this kind, which imports `stage`.
+impl Registry {
+    /// A registry with the engine's built-in kinds (`command`).
+    pub fn with_builtins() -> Registry {
+        let mut r = Registry::default();
+        r.register::<CommandStage>();
+        r
+    }
 }

@@ -340,4 +340,16 @@ mod tests {
         }
         assert_eq!(parse_cache(text.as_bytes()), m);
     }
+
+    #[test]
+    fn folder_hash_covers_names_and_contents() {
+        let d = tempfile::tempdir().unwrap();
+        std::fs::write(d.path().join("a.txt"), "1").unwrap();
+        let h1 = hash_path(d.path()).unwrap();
+        std::fs::write(d.path().join("a.txt"), "2").unwrap();
+        let h2 = hash_path(d.path()).unwrap();
+        std::fs::rename(d.path().join("a.txt"), d.path().join("b.txt")).unwrap();
+        let h3 = hash_path(d.path()).unwrap();
+        assert!(h1 != h2 && h2 != h3 && h1 != h3);
+    }
 }

@@ -258,11 +258,6 @@ pub fn hash_str(s: &str) -> String {
     hash_bytes(s.as_bytes())
 }
 
-/// Content hash of a local file, or of a folder (through the stat cache: [`crate::filehash`]).
-pub fn hash_path(p: &std::path::Path) -> std::io::Result<String> {
-    crate::filehash::hash_path(p)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -320,17 +315,5 @@ mod tests {
         let mut d = a.clone();
         d.inputs.get_mut("samples").unwrap().from = "other".into();
         assert_eq!(d.fingerprint(), a.fingerprint());
-    }
-
-    #[test]
-    fn folder_hash_covers_names_and_contents() {
-        let d = tempfile::tempdir().unwrap();
-        std::fs::write(d.path().join("a.txt"), "1").unwrap();
-        let h1 = hash_path(d.path()).unwrap();
-        std::fs::write(d.path().join("a.txt"), "2").unwrap();
-        let h2 = hash_path(d.path()).unwrap();
-        std::fs::rename(d.path().join("a.txt"), d.path().join("b.txt")).unwrap();
-        let h3 = hash_path(d.path()).unwrap();
-        assert!(h1 != h2 && h2 != h3 && h1 != h3);
     }
 }

@@ -404,12 +404,6 @@ pub struct Registry {
 }
 
 impl Registry {
-    /// A registry with the engine's built-in kinds (`command`).
-    pub fn with_builtins() -> Registry {
-        let mut r = Registry::default();
-        r.register::<crate::command::CommandStage>();
-        r
-    }
     pub fn register<S: TypedStage>(&mut self) -> &mut Self {
         let prev = self
             .kinds

@@ -21,6 +21,7 @@ pub mod infer;
 pub mod ingest;
 pub mod manifest;
 pub mod metrics;
+pub mod model_rows;
 pub mod npz;
 pub mod placement;
 pub mod plot;

@@ -6,7 +6,7 @@ use plotters::prelude::*;
 use plotters::style::{register_font, FontStyle};
 
 use crate::imageio::{encode_png, PngPixels};
-use crate::report::ModelRows;
+use crate::model_rows::ModelRows;
 
 static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 const PALETTE: [RGBColor; 6] = [

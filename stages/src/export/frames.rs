@@ -14,7 +14,7 @@ use crate::metrics::relpose::nearest_rotation;
 use nalgebra::{Matrix3, Vector3};
 
 use crate::filter::ViewMask;
-use crate::manifest::PoseC2W;
+use crate::manifest::{Intrinsics, PoseC2W};
 use crate::metrics::umeyama::Sim3;
 
 use super::chain::{robust_sim3, ChainFit, OverlapPair};
@@ -663,4 +663,19 @@ mod tests {
         let frames = scene_frames(vec![v], &HashMap::new(), 0.1, Align::None).unwrap();
         assert!(!frames[0].mask[0] && frames[0].mask[1]);
     }
+}
+
+/// An exported frame once its maps are written (what `scene` hands to `preview` and
+/// `nerfstudio`; here so that they do not import `scene`).
+#[derive(Debug, Clone)]
+pub struct Placed {
+    pub info: FrameInfo,
+    /// Pinhole fitted to its kept pixels, at the maps' resolution.
+    pub k: Intrinsics,
+    /// File stem of its per-frame files.
+    pub name: String,
+    /// Kept pixels.
+    pub points: u64,
+    /// Median depth of the kept pixels (the preview pulls its camera back by half of it).
+    pub median_depth: Option<f64>,
 }

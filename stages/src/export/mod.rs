@@ -212,7 +212,7 @@ struct FrameRow {
     dataset: String,
     scene: String,
     folder: String,
-    frame: scene::Placed,
+    frame: frames::Placed,
 }
 
 impl Stage for Export {

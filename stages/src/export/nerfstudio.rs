@@ -12,7 +12,7 @@
 use serde_json::{json, Value};
 
 use super::frames::CamToWorld;
-use super::scene::Placed;
+use super::frames::Placed;
 
 /// The camera-to-world pose in OpenGL camera axes, 4x4 row-major: `R diag(1, -1, -1)`, same
 /// centre.

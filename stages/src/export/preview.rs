@@ -3,7 +3,7 @@
 //! the input image again. A z-buffered 2x2-pixel point splat: enough to judge at a glance
 //! whether poses and depth agree (doubled walls, scattered floaters show at once).
 
-use super::scene::Placed;
+use super::frames::Placed;
 use crate::imageio::{encode_png, PngPixels};
 
 const BACKGROUND: [u8; 3] = [28, 28, 32];

@@ -13,11 +13,10 @@ use rayon::prelude::*;
 use serde_json::json;
 
 use super::colmap;
-use super::frames::{FirstCameraGauge, Frame, FrameInfo};
+use super::frames::{FirstCameraGauge, Frame, Placed};
 use super::preview;
 use super::{common_parent, depth_files, fit_pinhole, relative_name, ExportParams, Gauge};
 use crate::imageio::decode_rgb;
-use crate::manifest::Intrinsics;
 
 /// The preview renders at most about this many points (enough for a 320-pixel tile), from a
 /// subsample that holds at most twice as many (about 100 MB) however long the scene.
@@ -26,20 +25,6 @@ const PREVIEW_SLACK: usize = 2;
 /// `points3D.txt`'s subsample holds at most 8 x `max_points3d` observations (50 MB at the
 /// default 100,000) and keeps at least 4/5 of `max_points3d`.
 const POINTS3D_SLACK: usize = 8;
-
-/// An exported frame once its maps are written.
-#[derive(Debug, Clone)]
-pub struct Placed {
-    pub info: FrameInfo,
-    /// Pinhole fitted to its kept pixels, at the maps' resolution.
-    pub k: Intrinsics,
-    /// File stem of its per-frame files.
-    pub name: String,
-    /// Kept pixels.
-    pub points: u64,
-    /// Median depth of the kept pixels (the preview pulls its camera back by half of it).
-    pub median_depth: Option<f64>,
-}
 
 /// Every `s`-th item of a stream whose length is known only at its end, with at most `cap`
 /// items: it holds the items at multiples of a power-of-two step, doubling the step whenever

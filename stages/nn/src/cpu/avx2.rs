@@ -9,8 +9,7 @@
 
 use std::arch::x86_64::*;
 
-use super::gelu::ERFC_CHEBYSHEV;
-use super::{exp_f32, EXP_LN2_HI, EXP_LN2_LO, EXP_TAYLOR};
+use super::{exp_f32, ERFC_CHEBYSHEV, EXP_LN2_HI, EXP_LN2_LO, EXP_TAYLOR};
 
 /// `e^x` on eight lanes, the algorithm of [`exp_f32`]: 0 below −87, NaN kept; for
 /// `x ≤ 88` (softmax and GELU only pass arguments ≤ 1.3).
@@ -88,7 +87,7 @@ pub(crate) fn softmax_numerators(row: &mut [f32]) -> f32 {
     sum.recip()
 }
 
-/// GELU `½·x·erfc(−x/√2)` in place, the algorithm of [`super::gelu::gelu_one`].
+/// GELU `½·x·erfc(−x/√2)` in place, the algorithm of [`super::gelu_one`].
 #[target_feature(enable = "avx2,fma")]
 pub(crate) fn gelu(c: &mut [f32]) {
     let (body, tail) = c.split_at_mut(c.len() / 8 * 8);
@@ -115,7 +114,7 @@ pub(crate) fn gelu(c: &mut [f32]) {
         unsafe { _mm256_storeu_ps(ch.as_mut_ptr(), y) };
     }
     for x in tail {
-        *x = super::gelu::gelu_one(*x);
+        *x = super::gelu_one(*x);
     }
 }
 

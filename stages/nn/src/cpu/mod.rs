@@ -77,6 +77,38 @@ pub(crate) fn exp_f32(x: f32) -> f32 {
     }
 }
 
+/// The scalar GELU kernel, shared by [`gelu`]'s portable loop and [`avx2`]'s tail (kept here
+/// so neither module imports the other).
+///
+/// The polynomial `P(t)` of the erfc fit (Numerical Recipes `erfcc`), highest power first.
+pub(crate) const ERFC_CHEBYSHEV: [f32; 10] = [
+    0.170_872_77,
+    -0.822_152_23,
+    1.488_515_9,
+    -1.135_204,
+    0.278_868_07,
+    -0.186_288_06,
+    0.096_784_18,
+    0.374_091_96,
+    1.000_023_7,
+    -1.265_512_2,
+];
+
+/// `½·x·erfc(−x/√2)`.
+#[inline(always)]
+pub(crate) fn gelu_one(x: f32) -> f32 {
+    let z = -x * std::f32::consts::FRAC_1_SQRT_2;
+    let a = z.abs();
+    let t = 1.0 / (1.0 + 0.5 * a);
+    let mut p = ERFC_CHEBYSHEV[0];
+    for &c in &ERFC_CHEBYSHEV[1..] {
+        p = p * t + c;
+    }
+    let tail = t * exp_f32(-a * a + p);
+    let erfc = if z >= 0.0 { tail } else { 2.0 - tail };
+    0.5 * x * erfc
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
