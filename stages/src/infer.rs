@@ -12,6 +12,7 @@ use pipeline::error::{Error, Result};
 use pipeline::executor::{Engine, RunOptions};
 use pipeline::progress::Progress;
 use pipeline::stage::Registry;
+use serde_json::json;
 
 /// Image file extensions infer picks up from folders.
 const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg"];
@@ -170,11 +171,6 @@ fn trim_zeros(d: &[u8]) -> &[u8] {
     &d[k.min(d.len().saturating_sub(1))..]
 }
 
-/// A YAML scalar for any string (JSON strings are YAML).
-fn q(s: &str) -> String {
-    serde_json::to_string(s).expect("a string serializes")
-}
-
 fn abs(p: &Path) -> Result<String> {
     let a =
         std::fs::canonicalize(p).map_err(|e| Error::Usage(format!("`{}`: {e}", p.display())))?;
@@ -198,46 +194,52 @@ pub fn recipe_text(a: &InferArgs) -> Result<String> {
             a.fuse_voxel
         )));
     }
-    let teacher = match a.model {
+    // Every value goes into a typed recipe and through the YAML serialiser: a path with `'`,
+    // `:`, `#` or spaces is quoted by the serialiser, not by hand.
+    let mut teacher = serde_json::Map::new();
+    let mut put = |k: &str, v: serde_json::Value| {
+        teacher.insert(k.to_string(), v);
+    };
+    match a.model {
         InferModel::Pi3 => {
             let w = a.weights.as_deref().ok_or_else(|| Error::Usage("--model pi3 needs --weights model.safetensors (the released checkpoint; nothing is downloaded)".into()))?;
-            let mut s = format!("model: pi3, weights: {}", q(&abs(w)?));
-            if let Some(c) = &a.config {
-                s += &format!(", config: {}", q(&abs(c)?));
-            }
             if a.checkpoint.is_some() || a.preset.is_some() {
                 return Err(Error::Usage(
                     "--checkpoint and --preset are for --model student".into(),
                 ));
             }
-            s
+            put("model", json!("pi3"));
+            put("weights", json!(abs(w)?));
+            if let Some(c) = &a.config {
+                put("config", json!(abs(c)?));
+            }
         }
         InferModel::Student => {
             if a.weights.is_some() {
                 return Err(Error::Usage("--model student takes --checkpoint (a train stage's student.safetensors), not --weights".into()));
             }
+            put("model", json!("student"));
             match (&a.checkpoint, &a.preset) {
                 (Some(c), None) => {
                     let c = if c.is_dir() { c.join("student.safetensors") } else { c.clone() };
-                    let mut s = format!("model: student, checkpoint: {}", q(&abs(&c)?));
+                    put("checkpoint", json!(abs(&c)?));
                     if let Some(j) = &a.config {
-                        s += &format!(", config: {}", q(&abs(j)?));
+                        put("config", json!(abs(j)?));
                     }
-                    s
                 }
-                (None, Some(p)) => format!("model: student, preset: {}", q(p)),
+                (None, Some(p)) => put("preset", json!(p)),
                 _ => return Err(Error::Usage("--model student needs --checkpoint (or --preset for an untrained baseline), not both".into())),
             }
         }
-    };
+    }
     // Checked here too, so a typo fails before any image is read.
     crate::placement::check_device_name(&a.device)
         .map_err(|e| Error::Usage(format!("--device: {e}")))?;
-    let teacher = format!(
-        "{teacher}, device: {}, precision: {}",
-        q(&a.device),
-        a.precision.as_str()
-    );
+    put("device", json!(a.device));
+    put("precision", json!(a.precision.as_str()));
+    put("resolution", json!(a.resolution));
+    put("batch_size", json!(a.batch_size));
+    put("samples_per_part", json!(1));
     let edge = match a.edge {
         InferEdge::Depth => "depth",
         InferEdge::DepthNormal => "depth_normal",
@@ -248,39 +250,73 @@ pub fn recipe_text(a: &InferArgs) -> Result<String> {
     } else {
         "first_camera"
     };
+    let stage = |kind: &str, inputs: serde_json::Value, with: serde_json::Value| InferStage {
+        kind: kind.to_string(),
+        inputs,
+        with,
+    };
+    let recipe = InferRecipe {
+        name: "infer",
+        workdir: "./work",
+        stages: InferStages {
+            ingest: stage("ingest", json!({"manifest": "./manifest.csv"}), json!({})),
+            sample: stage(
+                "sample",
+                json!({"manifest": "ingest"}),
+                json!({"strategy": "chunks", "views": a.chunk, "overlap": a.overlap}),
+            ),
+            teacher: stage(
+                "teacher",
+                json!({"samples": "sample"}),
+                serde_json::Value::Object(teacher),
+            ),
+            filter: stage(
+                "filter",
+                json!({"teacher": "teacher"}),
+                json!({"conf_threshold": a.conf, "edge": edge}),
+            ),
+            export: stage(
+                "export",
+                json!({"teacher": "teacher", "masks": "filter"}),
+                json!({"align": "chunks", "gauge": gauge, "max_points3d": a.max_points3d, "fuse_voxel": a.fuse_voxel}),
+            ),
+        },
+    };
+    let yaml = serde_saphyr::to_string(&recipe)
+        .map_err(|e| Error::Io(format!("cannot write the infer recipe: {e}")))?;
     Ok(format!(
-        "# Written by `ott3r infer`; rerun infer (or `ott3r run` on this file) to update.
-name: infer
-workdir: ./work
-stages:
-  ingest:
-    kind: ingest
-    inputs: {{manifest: ./manifest.csv}}
-  sample:
-    kind: sample
-    inputs: {{manifest: ingest}}
-    with: {{strategy: chunks, views: {chunk}, overlap: {overlap}}}
-  teacher:
-    kind: teacher
-    inputs: {{samples: sample}}
-    with: {{{teacher}, resolution: {res}, batch_size: {batch}, samples_per_part: 1}}
-  filter:
-    kind: filter
-    inputs: {{teacher: teacher}}
-    with: {{conf_threshold: {conf}, edge: {edge}}}
-  export:
-    kind: export
-    inputs: {{teacher: teacher, masks: filter}}
-    with: {{align: chunks, gauge: {gauge}, max_points3d: {pts}, fuse_voxel: {fuse}}}
-",
-        chunk = a.chunk,
-        overlap = a.overlap,
-        res = q(&a.resolution),
-        batch = a.batch_size,
-        conf = a.conf,
-        pts = a.max_points3d,
-        fuse = a.fuse_voxel,
+        "# Written by `ott3r infer`; rerun infer (or `ott3r run` on this file) to update.\n{yaml}"
     ))
+}
+
+/// The recipe `infer` writes, in the order a reader expects (serde keeps field order).
+#[derive(serde::Serialize)]
+struct InferRecipe {
+    name: &'static str,
+    workdir: &'static str,
+    stages: InferStages,
+}
+
+#[derive(serde::Serialize)]
+struct InferStages {
+    ingest: InferStage,
+    sample: InferStage,
+    teacher: InferStage,
+    filter: InferStage,
+    export: InferStage,
+}
+
+#[derive(serde::Serialize)]
+struct InferStage {
+    kind: String,
+    inputs: serde_json::Value,
+    /// Params; an empty map is left out.
+    #[serde(skip_serializing_if = "is_empty_object")]
+    with: serde_json::Value,
+}
+
+fn is_empty_object(v: &serde_json::Value) -> bool {
+    v.as_object().is_some_and(|m| m.is_empty())
 }
 
 /// The smallest image side infer accepts: below it there is not one 14-pixel patch's worth of
@@ -489,5 +525,38 @@ mod tests {
         let mut v = vec!["f10", "f9", "f100", "f1"];
         v.sort_by(|a, b| natural_cmp(a, b));
         assert_eq!(v, ["f1", "f9", "f10", "f100"]);
+    }
+
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        a: InferArgs,
+    }
+
+    #[test]
+    fn the_recipe_keeps_paths_with_quotes_colons_and_hashes_as_they_are() {
+        use clap::Parser;
+        let d = tempfile::tempdir().unwrap();
+        let odd = d.path().join("it's: #1 \"w\" .safetensors");
+        std::fs::write(&odd, b"x").unwrap();
+        let cli = Cli::parse_from([
+            "infer".as_ref(),
+            d.path().as_os_str(),
+            "--out".as_ref(),
+            d.path().join("out").as_os_str(),
+            "--weights".as_ref(),
+            odd.as_os_str(),
+        ]);
+        let text = recipe_text(&cli.a).unwrap();
+        let r = pipeline::recipe::Recipe::parse(&text, "infer.yaml", d.path()).unwrap();
+        let teacher = &r.stages["teacher"].params;
+        let want = std::fs::canonicalize(&odd).unwrap();
+        assert_eq!(teacher["weights"], want.to_string_lossy().as_ref());
+        assert_eq!(teacher["model"], "pi3");
+        assert_eq!(
+            r.stages.keys().collect::<Vec<_>>(),
+            ["ingest", "sample", "teacher", "filter", "export"]
+        );
+        assert_eq!(r.stages["filter"].params["edge"], "depth");
     }
 }
