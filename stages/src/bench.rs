@@ -6,9 +6,10 @@
 //! writing 5 to `/proc/self/clear_refs`), so it includes the weights and the runtime, as a user
 //! running the model sees it; `base_rss_mib` is the resident set just before the passes (in a
 //! recipe run the process may still hold memory of earlier stages: the model's own share is
-//! peak - base). On a GPU (`device: wgpu...`, `--features wgpu` builds) `device_peak_mib` is
-//! the peak the device's allocator reserved over the warm-up pass and the timed passes (cached
-//! pages released before each N; see `ott3r_nn::device::PeakReserved`); it is null on the CPU.
+//! peak - base). On a GPU (`device: wgpu...` or `cuda...`, builds with that feature)
+//! `device_peak_mib` is the peak the device's allocator reserved over the warm-up pass and the
+//! timed passes (cached pages released before each N; see `ott3r_nn::device::PeakReserved`);
+//! it is null on the CPU.
 //!
 //! Figures land in a table (`latency`) that `report` turns into a table and a figure. They
 //! are measurements of the machine the stage ran on: rerun it (`--force`) to re-measure.
@@ -72,7 +73,7 @@ pub struct BenchParams {
     #[serde(default = "d_repeats")]
     pub repeats: usize,
     /// The device the model runs on (`cpu`, or `wgpu`, `wgpu:N`, ... in `--features wgpu`
-    /// builds). Default `cpu`.
+    /// builds, `cuda`, `cuda:N` in `--features cuda` builds). Default `cpu`.
     #[serde(
         default = "crate::placement::cpu",
         skip_serializing_if = "crate::placement::is_cpu"

@@ -86,7 +86,8 @@ pub struct InferArgs {
     #[arg(long, default_value_t = 1)]
     pub batch_size: usize,
     /// Where the network runs: `cpu`, or in a `--features wgpu` build `wgpu`, `wgpu:N` (N-th
-    /// discrete GPU), `wgpu:integrated:N`, `wgpu:cpu`.
+    /// discrete GPU), `wgpu:integrated:N`, `wgpu:cpu`, in a `--features cuda` build `cuda`,
+    /// `cuda:N` (CUDA device N).
     #[arg(long, default_value = "cpu")]
     pub device: String,
     /// Weights and activations in `f32`, `bf16` or `f16` (outputs are f32 either way).

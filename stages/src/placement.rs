@@ -1,5 +1,5 @@
 //! Where a network runs: a device name (`cpu`, or `wgpu`, `wgpu:N`, ... in `--features wgpu`
-//! builds; see `ott3r_nn::device`) and the float precision of its weights and activations.
+//! builds, `cuda`, `cuda:N` in `--features cuda` builds; see `ott3r_nn::device`) and the float precision of its weights and activations.
 //! Shared by the stages that run a model (`teacher`, `bench`, `train`) and `ott3r infer`, so
 //! the names, the checks and the error messages are the same everywhere.
 
@@ -55,8 +55,8 @@ pub fn is_cpu(name: &String) -> bool {
 }
 
 /// Checks a device name when the recipe is read, without opening any hardware (the adapter is
-/// opened when the model loads): a typo or a `wgpu` name in a build without the feature fails
-/// before any stage runs.
+/// opened when the model loads): a typo or a `wgpu` / `cuda` name in a build without the
+/// feature fails before any stage runs.
 pub fn check_device_name(name: &str) -> Result<(), String> {
     ott3r_nn::device::parse_device_name(name).map(|_| ())
 }

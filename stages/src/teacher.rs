@@ -98,8 +98,8 @@ pub struct TeacherParams {
     #[serde(default = "d_batch")]
     pub batch_size: usize,
     /// pi3 and student: the device the network runs on: `cpu` (burn's `flex` backend), or in
-    /// a `--features wgpu` build `wgpu`, `wgpu:N`, `wgpu:integrated:N`, `wgpu:cpu` (see
-    /// `ott3r_nn::device`). Default `cpu`.
+    /// a `--features wgpu` build `wgpu`, `wgpu:N`, `wgpu:integrated:N`, `wgpu:cpu`, in a
+    /// `--features cuda` build `cuda`, `cuda:N` (see `ott3r_nn::device`). Default `cpu`.
     #[serde(default = "crate::placement::cpu")]
     pub device: String,
     /// pi3 and student: `f32`, `bf16` or `f16`, the dtype of the weights and activations on
@@ -814,12 +814,19 @@ mod device_param_tests {
                 .expect("ground truth has no device");
             assert_eq!(e.path, vec![k.to_string()]);
         }
-        // `wgpu` is accepted exactly when the binary carries the feature.
+        // `wgpu` and `cuda` are accepted exactly when the binary carries the feature.
         match pi3_on("wgpu") {
             Ok(_) => assert!(cfg!(feature = "wgpu")),
             Err(e) => {
                 assert!(!cfg!(feature = "wgpu"));
                 assert!(e.msg.contains("--features wgpu"), "{}", e.msg);
+            }
+        }
+        match pi3_on("cuda:1") {
+            Ok(_) => assert!(cfg!(feature = "cuda")),
+            Err(e) => {
+                assert!(!cfg!(feature = "cuda"));
+                assert!(e.msg.contains("--features cuda"), "{}", e.msg);
             }
         }
     }

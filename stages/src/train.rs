@@ -185,8 +185,8 @@ pub struct TrainParams {
     pub encoder_prefix: String,
     /// Devices, one model replica each: data parallel, `accumulation` micro-batches per device
     /// and step (micro-batch i on device i mod D), gradients averaged on the host. `cpu`, or in
-    /// a `--features wgpu` build `wgpu`, `wgpu:0`, `wgpu:1`, ... (see `ott3r_nn::device`).
-    /// Default `[cpu]`.
+    /// a `--features wgpu` build `wgpu`, `wgpu:0`, `wgpu:1`, ..., in a `--features cuda` build
+    /// `cuda`, `cuda:0`, `cuda:1`, ... (see `ott3r_nn::device`). Default `[cpu]`.
     #[serde(
         default = "crate::placement::cpu_list",
         skip_serializing_if = "is_cpu_only"

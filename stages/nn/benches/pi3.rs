@@ -13,13 +13,14 @@
 //! `OTT3R_BENCH_VIEWS=2,8` (or `--views 2,8`) picks the view counts (default 2,8).
 //!
 //! Flags (after `--`): `--device NAME` runs on another backend (`cpu` default; `wgpu` in builds
-//! with `--features wgpu`, see `ott3r_nn::device`); `--precision f32|bf16|f16` (weights and
+//! with `--features wgpu`, `cuda` with `--features cuda`, see `ott3r_nn::device`); `--precision f32|bf16|f16` (weights and
 //! activations; refused where the device cannot compute in it); `--repeats K` timed passes per
 //! N (median; default 1, 5 with `--tiny`); `--warmup K` untimed passes per N before them
 //! (default 0 on `cpu`, where one 1-view pass at start warms the thread pool, and 1 elsewhere:
 //! a GPU compiles and autotunes its kernels for each new shape). `--tiny` times the golden
 //! pi3_tiny model on its golden input instead (`golden_root()/pi3_tiny`).
-//! E.g. `cargo bench -p ott3r-nn --features wgpu --bench pi3 -- --device wgpu --precision bf16 --views 20,32,64,128 --repeats 3`.
+//! E.g. `cargo bench -p ott3r-nn --features wgpu --bench pi3 -- --device wgpu --precision bf16 --views 20,32,64,128 --repeats 3`
+//! (`--features cuda ... --device cuda` on an NVIDIA GPU).
 
 // The allocator `ott3r` runs with (large tensor buffers reused, not mapped afresh per op);
 // `--alloc system` measures without it.

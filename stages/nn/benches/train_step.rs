@@ -6,8 +6,9 @@
 //! four cameras). Presets: `tiny` and `ott3r_base` by default; `OTT3R_BENCH_PRESETS=tiny,
 //! ott3r_small,ott3r_base` picks others, `OTT3R_BENCH_STEPS` the timed steps (default 3, after
 //! one untimed warm-up step), `OTT3R_BENCH_BF16=1` adds a bf16 row per preset, and
-//! `OTT3R_BENCH_DEVICES=wgpu` (a `--features wgpu` build; a comma list such as `wgpu:0,wgpu:1`
-//! trains data parallel, one sample per device and step) picks the devices (default `cpu`).
+//! `OTT3R_BENCH_DEVICES=wgpu` (a `--features wgpu` build, or `cuda` in a `--features cuda`
+//! build; a comma list such as `wgpu:0,wgpu:1` trains data parallel, one sample per device and
+//! step) picks the devices (default `cpu`).
 //! Each row also prints a `RESULT {json}` line for scripts. `OTT3R_ALLOC=system` runs on the
 //! system allocator instead of `ott3r`'s ([`ott3r_nn::alloc::ReuseLarge`]).
 //!

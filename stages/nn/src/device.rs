@@ -1,6 +1,8 @@
-//! Backend selection by name: `cpu` (burn's `flex`, always built) and, in builds with the
-//! `wgpu` cargo feature, `wgpu` adapters (Vulkan, Metal or DX12; on a machine without a GPU,
-//! a software Vulkan driver such as Mesa's lavapipe, Debian package `mesa-vulkan-drivers`).
+//! Backend selection by name: `cpu` (burn's `flex`, always built), in builds with the `wgpu`
+//! cargo feature `wgpu` adapters (Vulkan, Metal or DX12; on a machine without a GPU, a
+//! software Vulkan driver such as Mesa's lavapipe, Debian package `mesa-vulkan-drivers`), and
+//! in builds with the `cuda` feature NVIDIA GPUs through CUDA (the driver's `libcuda.so`,
+//! loaded at run time; no CUDA toolkit needed).
 //!
 //! Names:
 //! - `cpu`: [`Device::flex()`].
@@ -9,11 +11,14 @@
 //! - `wgpu:N`: the N-th discrete GPU (0-based).
 //! - `wgpu:integrated:N`: the N-th integrated GPU.
 //! - `wgpu:cpu`: the first CPU (software) adapter, e.g. lavapipe.
+//! - `cuda`: CUDA device 0 ([`Device::cuda`]`(0)`).
+//! - `cuda:N`: CUDA device N (0-based, in the driver's order; `CUDA_VISIBLE_DEVICES` applies).
 //!
-//! [`device_from_name`] opens a wgpu adapter right away, so a missing driver is an error here
-//! and not a panic at the first tensor operation. burn picks the graphics API (on Linux the
-//! first of Vulkan, DX12, OpenGL with an adapter, a hardware one preferred): with no Vulkan
-//! driver but Mesa's EGL installed, `wgpu` comes up on OpenGL (llvmpipe).
+//! [`device_from_name`] opens a wgpu adapter or a CUDA device right away, so a missing driver
+//! is an error here and not a panic at the first tensor operation. For wgpu, burn picks the
+//! graphics API (on Linux the first of Vulkan, DX12, OpenGL with an adapter, a hardware one
+//! preferred): with no Vulkan driver but Mesa's EGL installed, `wgpu` comes up on OpenGL
+//! (llvmpipe).
 
 /// burn's device, so callers need not depend on burn.
 pub use burn::tensor::Device;
@@ -29,6 +34,8 @@ pub enum DeviceName {
     Cpu,
     /// A wgpu adapter (needs the `wgpu` feature to open).
     Wgpu(WgpuAdapter),
+    /// The CUDA device with this index (needs the `cuda` feature to open).
+    Cuda(usize),
 }
 
 /// The wgpu adapter a name selects.
@@ -45,21 +52,57 @@ pub enum WgpuAdapter {
 }
 
 /// The backends this build carries, by the name [`device_from_name`] takes: `cpu` always,
-/// `wgpu` with the `wgpu` feature.
+/// `wgpu` with the `wgpu` feature, `cuda` with the `cuda` feature.
 pub fn built_backends() -> Vec<&'static str> {
     let mut v = vec!["cpu"];
     if cfg!(feature = "wgpu") {
         v.push("wgpu");
     }
+    if cfg!(feature = "cuda") {
+        v.push("cuda");
+    }
     v
 }
 
 /// The device names this build accepts, for error messages.
-pub fn accepted_names() -> &'static str {
+pub fn accepted_names() -> String {
+    let mut names = vec!["`cpu`"];
     if cfg!(feature = "wgpu") {
-        "`cpu`, `wgpu`, `wgpu:N` (N-th discrete GPU), `wgpu:integrated:N`, `wgpu:cpu`"
-    } else {
-        "`cpu` (this build has no `wgpu` feature: build with `--features wgpu` for GPU devices)"
+        names.push("`wgpu`, `wgpu:N` (N-th discrete GPU), `wgpu:integrated:N`, `wgpu:cpu`");
+    }
+    if cfg!(feature = "cuda") {
+        names.push("`cuda` (CUDA device 0), `cuda:N` (CUDA device N)");
+    }
+    let missing: Vec<&str> = [
+        ("wgpu", cfg!(feature = "wgpu")),
+        ("cuda", cfg!(feature = "cuda")),
+    ]
+    .into_iter()
+    .filter(|(_, built)| !built)
+    .map(|(f, _)| f)
+    .collect();
+    let mut s = names.join(", ");
+    if !missing.is_empty() {
+        let features: Vec<String> = missing.iter().map(|f| format!("`{f}`")).collect();
+        let flags: Vec<String> = missing
+            .iter()
+            .map(|f| format!("`--features {f}`"))
+            .collect();
+        s += &format!(
+            " (this build has no {} feature: build with {} for those GPU devices)",
+            features.join(" or "),
+            flags.join(" or ")
+        );
+    }
+    s
+}
+
+/// The cargo feature a parsed name needs, where this build lacks it.
+fn missing_feature(name: &DeviceName) -> Option<&'static str> {
+    match name {
+        DeviceName::Cpu => None,
+        DeviceName::Wgpu(_) => (!cfg!(feature = "wgpu")).then_some("wgpu"),
+        DeviceName::Cuda(_) => (!cfg!(feature = "cuda")).then_some("cuda"),
     }
 }
 
@@ -72,9 +115,14 @@ pub fn parse_device_name(name: &str) -> Result<DeviceName, String> {
             accepted_names()
         )
     })?;
-    if matches!(parsed, DeviceName::Wgpu(_)) && !cfg!(feature = "wgpu") {
+    if let Some(feature) = missing_feature(&parsed) {
+        // The cuda build links a static LLVM that tools/cuda-llvm/setup.sh installs first.
+        let setup = match feature {
+            "cuda" => " after `tools/cuda-llvm/setup.sh`",
+            _ => "",
+        };
         return Err(format!(
-            "device `{name}` needs the `wgpu` cargo feature, which this build lacks (rebuild with `--features wgpu`); this build accepts {}",
+            "device `{name}` needs the `{feature}` cargo feature, which this build lacks (rebuild with `--features {feature}`{setup}); this build accepts {}",
             accepted_names()
         ));
     }
@@ -88,6 +136,8 @@ fn parse_any(s: &str) -> Option<DeviceName> {
         "cpu" => DeviceName::Cpu,
         "wgpu" => DeviceName::Wgpu(WgpuAdapter::Default),
         "wgpu:cpu" => DeviceName::Wgpu(WgpuAdapter::Cpu),
+        "cuda" => DeviceName::Cuda(0),
+        _ if s.starts_with("cuda:") => DeviceName::Cuda(index(&s["cuda:".len()..])?),
         _ => {
             let rest = s.strip_prefix("wgpu:")?;
             match rest.strip_prefix("integrated:") {
@@ -99,18 +149,21 @@ fn parse_any(s: &str) -> Option<DeviceName> {
 }
 
 /// The burn device for `name` (see the module docs). A wgpu device is opened here (adapter,
-/// logical device, queue); opening it again by the same name returns the same device.
+/// logical device, queue), and so is a CUDA device (driver, context, streams); opening it
+/// again by the same name returns the same device.
 pub fn device_from_name(name: &str) -> Result<Device, String> {
     match parse_device_name(name)? {
         DeviceName::Cpu => Ok(Device::flex()),
         DeviceName::Wgpu(adapter) => open_wgpu(name, adapter),
+        DeviceName::Cuda(index) => open_cuda(name, index),
     }
 }
 
 /// A one-line description of `device` for logs: the adapter's own name where the backend
-/// reports one (`llvmpipe (LLVM 15.0.6, 256 bits)` for lavapipe), else its debug form.
+/// reports one (`llvmpipe (LLVM 15.0.6, 256 bits)` for lavapipe, the GPU's name on CUDA),
+/// else its debug form.
 pub fn describe(device: &Device) -> String {
-    #[cfg(feature = "wgpu")]
+    #[cfg(any(feature = "wgpu", feature = "cuda"))]
     if let Some(id) = device.identity() {
         return format!("{}, {device:?}", id.name);
     }
@@ -233,6 +286,44 @@ fn open_wgpu(name: &str, adapter: WgpuAdapter) -> Result<Device, String> {
     Ok(device)
 }
 
+#[cfg(not(feature = "cuda"))]
+fn open_cuda(name: &str, _index: usize) -> Result<Device, String> {
+    // parse_device_name refuses cuda names in this build.
+    unreachable!("device `{name}` was accepted without the `cuda` feature")
+}
+
+#[cfg(feature = "cuda")]
+fn open_cuda(name: &str, index: usize) -> Result<Device, String> {
+    use burn::tensor::DeviceType;
+
+    // Counting asks the driver without panicking where `libcuda.so` is missing (cubecl-cuda
+    // 0.11.3 checks for the library first, and a failing driver counts as no device), whereas
+    // the first operation on an unopened `Device::cuda(i)` panics there. (cubecl lists every
+    // runtime's devices and burn keeps CUDA's: in a build with `wgpu` too this also lists the
+    // wgpu adapters, without opening them.)
+    let count = Device::enumerate(DeviceType::Cuda).len();
+    if index >= count {
+        return Err(format!(
+            "device `{name}`: no CUDA device {index} (this machine has {count}). CUDA needs an NVIDIA GPU and its driver (`libcuda.so`, e.g. `nvidia-smi` lists the GPUs); `CUDA_VISIBLE_DEVICES` limits what is visible"
+        ));
+    }
+    let device = Device::cuda(index);
+    // Open it now (context, streams, memory pools), so a failure is an error here.
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| device.identity())) {
+        Ok(_) => Ok(device),
+        Err(panic) => {
+            let why = panic
+                .downcast_ref::<String>()
+                .map(String::as_str)
+                .or_else(|| panic.downcast_ref::<&str>().copied())
+                .unwrap_or("the CUDA runtime panicked");
+            Err(format!(
+                "device `{name}`: CUDA device {index} does not open: {why}"
+            ))
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -249,18 +340,23 @@ mod tests {
     fn unknown_names_list_what_this_build_accepts() {
         for bad in [
             "gpu",
-            "cuda",
             "CPU",
             "wgpu:",
             "wgpu:x",
             "wgpu:-1",
             "wgpu:integrated:",
             "flex",
+            "CUDA",
+            "cuda:",
+            "cuda:x",
+            "cuda:-1",
+            "cuda:0:1",
         ] {
             let e = parse_device_name(bad).unwrap_err();
             assert!(e.contains(&format!("`{bad}`")), "{bad}: {e}");
             assert!(e.contains("`cpu`"), "{bad}: {e}");
             assert_eq!(e.contains("`wgpu:N`"), cfg!(feature = "wgpu"), "{bad}: {e}");
+            assert_eq!(e.contains("`cuda:N`"), cfg!(feature = "cuda"), "{bad}: {e}");
             assert!(device_from_name(bad).is_err());
         }
     }
@@ -277,33 +373,107 @@ mod tests {
             ("wgpu:cpu", WgpuAdapter::Cpu),
         ] {
             assert_eq!(parse_any(name), Some(DeviceName::Wgpu(adapter)), "{name}");
-            match parse_device_name(name) {
-                Ok(d) => {
-                    assert!(
-                        cfg!(feature = "wgpu"),
-                        "{name} accepted without the feature"
-                    );
-                    assert_eq!(d, DeviceName::Wgpu(adapter));
-                }
-                Err(e) => {
-                    assert!(!cfg!(feature = "wgpu"), "{name}: {e}");
-                    assert!(
-                        e.contains("needs the `wgpu` cargo feature")
-                            && e.contains("--features wgpu"),
-                        "{e}"
-                    );
-                }
+            expect_gated(
+                name,
+                DeviceName::Wgpu(adapter),
+                "wgpu",
+                cfg!(feature = "wgpu"),
+                &[],
+            );
+        }
+    }
+
+    /// `name` parses to `want` in a build with `feature`, and otherwise fails naming the
+    /// feature, the flag and every one of `hints`.
+    fn expect_gated(name: &str, want: DeviceName, feature: &str, built: bool, hints: &[&str]) {
+        match parse_device_name(name) {
+            Ok(d) => {
+                assert!(built, "{name} accepted without the feature");
+                assert_eq!(d, want);
             }
+            Err(e) => {
+                assert!(!built, "{name}: {e}");
+                assert!(
+                    e.contains(&format!("needs the `{feature}` cargo feature"))
+                        && e.contains(&format!("--features {feature}"))
+                        && hints.iter().all(|h| e.contains(h)),
+                    "{e}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    // `cfg!` asserts: what the build accepts depends on its features.
+    #[allow(clippy::assertions_on_constants)]
+    fn cuda_names_parse() {
+        for (name, index) in [("cuda", 0), ("cuda:0", 0), ("cuda:3", 3), (" cuda:1 ", 1)] {
+            assert_eq!(
+                parse_any(name.trim()),
+                Some(DeviceName::Cuda(index)),
+                "{name}"
+            );
+            expect_gated(
+                name,
+                DeviceName::Cuda(index),
+                "cuda",
+                cfg!(feature = "cuda"),
+                &["tools/cuda-llvm/setup.sh"],
+            );
+        }
+    }
+
+    #[test]
+    fn built_backends_follow_the_features() {
+        let mut want = vec!["cpu"];
+        if cfg!(feature = "wgpu") {
+            want.push("wgpu");
+        }
+        if cfg!(feature = "cuda") {
+            want.push("cuda");
+        }
+        assert_eq!(built_backends(), want);
+        for b in built_backends() {
+            assert!(parse_device_name(b).is_ok(), "{b}");
         }
     }
 
     #[cfg(not(feature = "wgpu"))]
     #[test]
-    fn without_the_feature_only_cpu_is_built() {
-        assert_eq!(built_backends(), vec!["cpu"]);
+    fn without_the_feature_wgpu_is_refused() {
+        assert!(!built_backends().contains(&"wgpu"));
         let e = device_from_name("wgpu").unwrap_err();
         assert!(
-            e.contains("`wgpu` cargo feature") && e.contains("this build accepts `cpu`"),
+            e.contains("`wgpu` cargo feature")
+                && e.contains("this build accepts `cpu`")
+                && e.contains("`--features wgpu`"),
+            "{e}"
+        );
+    }
+
+    #[cfg(not(feature = "cuda"))]
+    #[test]
+    fn without_the_feature_cuda_is_refused() {
+        assert!(!built_backends().contains(&"cuda"));
+        for name in ["cuda", "cuda:1"] {
+            let e = device_from_name(name).unwrap_err();
+            assert!(
+                e.contains(&format!("device `{name}` needs the `cuda` cargo feature"))
+                    && e.contains("this build accepts `cpu`")
+                    && e.contains("`--features cuda`"),
+                "{e}"
+            );
+        }
+    }
+
+    /// Where no CUDA device has that index (any machine: none has 1000 GPUs; on one without
+    /// `libcuda.so` every index) opening is an error, not a panic.
+    #[cfg(feature = "cuda")]
+    #[test]
+    fn a_missing_cuda_device_is_an_error() {
+        let e = device_from_name("cuda:999").unwrap_err();
+        assert!(
+            e.contains("device `cuda:999`: no CUDA device 999") && e.contains("libcuda.so"),
             "{e}"
         );
     }
@@ -317,21 +487,20 @@ mod tests {
         );
     }
 
-    /// A GPU pool reports what a pass allocates (on lavapipe without a GPU; fails, rather than
-    /// skips, where no wgpu adapter opens, like the golden parity test).
-    #[cfg(feature = "wgpu")]
-    #[test]
-    fn a_wgpu_pool_reports_its_peak() {
+    /// A GPU pool reports what a pass allocates.
+    #[cfg(any(feature = "wgpu", feature = "cuda"))]
+    fn a_pool_reports_its_peak(device: Device) {
         use burn::tensor::{Tensor, TensorData};
-        let device = device_from_name("wgpu")
-            .expect("a wgpu adapter (lavapipe: apt-get install mesa-vulkan-drivers libvulkan1)");
         device.memory_cleanup();
         let peak = PeakReserved::start(&device, std::time::Duration::from_millis(1))
-            .expect("wgpu reports its pool");
+            .expect("a GPU backend reports its pool");
         let n = 4 << 20; // 16 MiB of f32
         let x = Tensor::<1>::from_data(TensorData::new(vec![1.0f32; n], [n]), &device);
         let y = (x.clone() * 2.0 + x).sum();
-        assert_eq!(y.into_data().to_vec::<f32>().unwrap()[0], 3.0 * n as f32);
+        assert_eq!(
+            y.into_data().try_to_vec::<f32>().unwrap()[0],
+            3.0 * n as f32
+        );
         let bytes = peak.finish();
         assert!(
             bytes >= 16 << 20,
@@ -339,9 +508,23 @@ mod tests {
         );
     }
 
+    /// On lavapipe without a GPU; fails, rather than skips, where no wgpu adapter opens, like
+    /// the golden parity test.
     #[cfg(feature = "wgpu")]
     #[test]
-    fn with_the_feature_wgpu_is_built() {
-        assert_eq!(built_backends(), vec!["cpu", "wgpu"]);
+    fn a_wgpu_pool_reports_its_peak() {
+        a_pool_reports_its_peak(
+            device_from_name("wgpu").expect(
+                "a wgpu adapter (lavapipe: apt-get install mesa-vulkan-drivers libvulkan1)",
+            ),
+        );
+    }
+
+    /// Needs an NVIDIA GPU: fails, rather than skips, where no CUDA device opens, like the
+    /// golden parity test.
+    #[cfg(feature = "cuda")]
+    #[test]
+    fn a_cuda_pool_reports_its_peak() {
+        a_pool_reports_its_peak(device_from_name("cuda").expect("a CUDA device"));
     }
 }

@@ -86,8 +86,8 @@ fn outputs_map(
 const F32_REL: f64 = 1e-5;
 
 /// f32 parity on every backend this build carries (`cpu` always, `wgpu` with the `wgpu`
-/// feature). A built backend whose device cannot be opened fails the test: building the
-/// feature is the request to test it.
+/// feature, `cuda` with the `cuda` feature). A built backend whose device cannot be opened
+/// fails the test: building the feature is the request to test it.
 #[test]
 fn f32_parity_with_reference() {
     let cfg = tiny_config();
@@ -97,9 +97,9 @@ fn f32_parity_with_reference() {
         let device = match ott3r_nn::device::device_from_name(backend) {
             Ok(d) => d,
             Err(e) => {
-                let hint = match e.contains("mesa-vulkan-drivers") {
-                    true => "",
-                    false => "\n(for `wgpu` on a machine without a GPU: `apt-get install mesa-vulkan-drivers libvulkan1`)",
+                let hint = match backend == "wgpu" && !e.contains("mesa-vulkan-drivers") {
+                    true => "\n(for `wgpu` on a machine without a GPU: `apt-get install mesa-vulkan-drivers libvulkan1`)",
+                    false => "",
                 };
                 panic!("backend `{backend}` is built but its device does not open: {e}{hint}")
             }
