@@ -21,7 +21,7 @@ use std::sync::{Arc, Mutex};
 use crate::placement::Precision;
 use arrow::array::{ArrayRef, Float64Array, RecordBatch, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema};
-use ott3r_nn::loss::{ConfidenceMode, LossWeights, TranslationNorm};
+use ott3r_nn::loss::{CameraLossOptions, ConfidenceMode, LossWeights, TranslationNorm};
 use ott3r_nn::train::{lr_at, Batch, Placement, TrainConfig, Trainer};
 use ott3r_nn::Pi3Config;
 use pipeline::dataset::Table;
@@ -347,10 +347,12 @@ impl Train {
                     ConfMode::L1 => ConfidenceMode::L1,
                     ConfMode::Bce => ConfidenceMode::Bce,
                 },
-                translation: self.p.translation_weight,
-                translation_norm: match self.p.translation_norm {
-                    TransNorm::Points => TranslationNorm::Points,
-                    TransNorm::Baseline => TranslationNorm::Baseline,
+                camera_terms: CameraLossOptions {
+                    translation_weight: self.p.translation_weight,
+                    translation_norm: match self.p.translation_norm {
+                        TransNorm::Points => TranslationNorm::Points,
+                        TransNorm::Baseline => TranslationNorm::Baseline,
+                    },
                 },
             },
         }

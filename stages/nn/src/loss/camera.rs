@@ -47,7 +47,8 @@ pub enum TranslationNorm {
 }
 
 /// How the camera loss weighs and scales its translation term.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct CameraLossOptions {
     /// `alpha` in `alpha · trans_loss + rot_loss` (the reference: [`TRANSLATION_WEIGHT`]).
     pub translation_weight: f64,

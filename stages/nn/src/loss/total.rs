@@ -5,7 +5,7 @@ use burn::tensor::{Bool, Tensor};
 use super::{
     camera_loss_with, confidence_loss, depth_weights, expect_dims, normal_loss,
     normalize_prediction, normalize_target, point_dims, point_loss, roe_scale, CameraLossOptions,
-    ConfidenceMode, TranslationNorm, TRANSLATION_WEIGHT,
+    ConfidenceMode,
 };
 
 /// Weights of the terms of the total (the point loss has weight 1).
@@ -17,9 +17,10 @@ pub struct LossWeights {
     pub confidence: f64,
     /// Which confidence loss enters the total.
     pub confidence_mode: ConfidenceMode,
-    /// Weight and unit of the translation term inside the camera loss.
-    pub translation: f64,
-    pub translation_norm: TranslationNorm,
+    /// Weight and unit of the translation term inside the camera loss (flattened:
+    /// `translation_weight`, `translation_norm`).
+    #[serde(flatten)]
+    pub camera_terms: CameraLossOptions,
 }
 
 impl Default for LossWeights {
@@ -31,8 +32,7 @@ impl Default for LossWeights {
             camera: 0.1,
             confidence: 0.05,
             confidence_mode: ConfidenceMode::Hybrid,
-            translation: TRANSLATION_WEIGHT,
-            translation_norm: TranslationNorm::Points,
+            camera_terms: CameraLossOptions::default(),
         }
     }
 }
@@ -177,15 +177,7 @@ pub fn ott3r_loss(
 
     let point = point_loss(pred.points, &target.points, &dw.weights, &scale, mask);
     let normal = normal_loss(point.aligned.clone(), &target.points, mask);
-    let camera = camera_loss_with(
-        pred.poses,
-        target.poses,
-        &scale,
-        &CameraLossOptions {
-            translation_weight: weights.translation,
-            translation_norm: weights.translation_norm,
-        },
-    );
+    let camera = camera_loss_with(pred.poses, target.poses, &scale, &weights.camera_terms);
     let conf = confidence_loss(
         student.conf.clone(),
         &teacher.conf,
