@@ -219,6 +219,13 @@ pub fn main_with<E: Subcommand>(
     }
 }
 
+/// Leaves the plan (and the tables its stages hold: a teacher's manifest index of every
+/// image) to the OS at exit (its engine is forgotten first, as it borrows the plan): freeing them one allocation at a time cost 0.4 s of a 2.6 s
+/// no-op rerun on a 667K-row manifest, for memory the process gives back anyway.
+fn exit_without_drop(plan: Plan) {
+    std::mem::forget(plan);
+}
+
 fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress) -> Result<()> {
     match cmd {
         Cmd::Run {
@@ -249,6 +256,8 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
             } else if !dry_run && shard.is_none() {
                 print_see(&plan)?;
             }
+            std::mem::forget(engine);
+            exit_without_drop(plan);
             Ok(())
         }
         Cmd::Status { r, verify, json } => {
@@ -283,6 +292,8 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
                     s.state.label()
                 );
             }
+            std::mem::forget(engine);
+            exit_without_drop(plan);
             Ok(())
         }
         Cmd::Dag { r, dot } => {

@@ -15,7 +15,8 @@
 //!    an atomic put, then its record is put. The old commit is removed just before the first
 //!    new record is written (a half-redone stage never looks committed, and a stage that fails
 //!    before writing keeps its old commit).
-//! 3. When every part has a record (an unsharded run), `finish` runs, leftovers of older runs
+//! 3. When every part has a record (an unsharded run), the stage's `check_parts` sees the
+//!    assembled outputs, `finish` runs, leftovers of older runs
 //!    are deleted and `_stage.json` is put: the commit.
 //!
 //! Killing the process at any instant loses at most the part in flight.
@@ -364,10 +365,16 @@ impl<'p, 'r> Engine<'p, 'r> {
         ctx: &StageContext,
         comps: &Components,
     ) -> Result<Option<KeyedParts>> {
+        let t0 = Instant::now();
         let n = guard(&st.name, None, || st.stage.plan(ctx))?;
         let Some(inputs) = guard(&st.name, None, || st.stage.part_inputs(ctx, n))? else {
             return Ok(None);
         };
+        tracing::debug!(
+            "`{}`: planned {n} part keys in {:.3} s",
+            st.name,
+            t0.elapsed().as_secs_f64()
+        );
         if inputs.len() != n {
             return Err(Error::stage(
                 &st.name,
@@ -997,6 +1004,19 @@ impl<'p, 'r> Engine<'p, 'r> {
             .into_iter()
             .map(|r| r.expect("unsharded run fills every part"))
             .collect();
+        let assembled: IndexMap<String, Dataset> = declared
+            .iter()
+            .map(|o| {
+                let parts: Vec<FileRecord> = records.iter().map(|r| r.outputs[o].clone()).collect();
+                let record = OutputRecord {
+                    rows: parts.iter().map(|p| p.rows).sum(),
+                    content: content_hash(&parts),
+                    parts,
+                };
+                (o.clone(), Dataset::new(&self.store, name, o, record))
+            })
+            .collect();
+        guard(name, None, || st.stage.check_parts(&ctx, &assembled))?;
         let summaries: Vec<Value> = records.iter().map(|r| r.summary.clone()).collect();
         let (finish_artifacts, summary) = guard(name, None, || st.stage.finish(&ctx, &summaries))?;
         let mut artifacts: Vec<FileRecord> = records
@@ -1006,19 +1026,8 @@ impl<'p, 'r> Engine<'p, 'r> {
         for (rel, bytes) in finish_artifacts {
             artifacts.push(self.put_artifact(name, &rel, bytes)?);
         }
-        let mut outputs = IndexMap::new();
-        for o in &declared {
-            let parts: Vec<FileRecord> = records.iter().map(|r| r.outputs[o].clone()).collect();
-            let rows = parts.iter().map(|p| p.rows).sum();
-            outputs.insert(
-                o.clone(),
-                OutputRecord {
-                    rows,
-                    content: content_hash(&parts),
-                    parts,
-                },
-            );
-        }
+        let outputs: IndexMap<String, OutputRecord> =
+            assembled.into_iter().map(|(o, d)| (o, d.record)).collect();
         let commit = StageCommit {
             ott3r_version: env!("CARGO_PKG_VERSION").to_string(),
             stage: name.to_string(),

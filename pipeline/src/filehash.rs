@@ -129,24 +129,34 @@ fn unescape(p: &str) -> String {
 
 fn parse_cache(b: &[u8]) -> HashMap<String, (Stat, String)> {
     let text = String::from_utf8_lossy(b);
-    let mut out = HashMap::new();
+    // One pass, no per-line vectors; paths are unescaped only when they hold a `\\`
+    // (a 269K-entry cache is read at the start of every run).
+    let mut out = HashMap::with_capacity(text.len() / 120);
     for line in text.lines().skip(1) {
-        let f: Vec<&str> = line.split('\t').collect();
-        if f.len() != 5 {
-            continue;
-        }
-        let (Ok(size), Ok(mtime_ns), Ok(ino)) = (f[1].parse(), f[2].parse(), f[3].parse()) else {
+        let mut f = line.split('\t');
+        let (Some(p), Some(size), Some(mtime_ns), Some(ino), Some(h), None) =
+            (f.next(), f.next(), f.next(), f.next(), f.next(), f.next())
+        else {
             continue;
         };
+        let (Ok(size), Ok(mtime_ns), Ok(ino)) = (size.parse(), mtime_ns.parse(), ino.parse())
+        else {
+            continue;
+        };
+        let path = if p.contains('\\') {
+            unescape(p)
+        } else {
+            p.to_string()
+        };
         out.insert(
-            unescape(f[0]),
+            path,
             (
                 Stat {
                     size,
                     mtime_ns,
                     ino,
                 },
-                f[4].to_string(),
+                h.to_string(),
             ),
         );
     }

@@ -147,9 +147,11 @@ fn same_value(a: &Value, b: &Value) -> bool {
     }
 }
 
-/// An incremental hash of what one part reads (rows as canonical text, file content hashes),
-/// for [`crate::stage::Stage::part_inputs`].
-pub struct Digest(blake3::Hasher);
+/// A hash of what one part reads (rows as canonical fields, file content hashes), for
+/// [`crate::stage::Stage::part_inputs`]. The fields are gathered in one buffer and hashed once in [`Digest::finish`]: the same hash
+/// as feeding them one by one, without blake3's per-update cost on tiny fields (a teacher's
+/// keys add ten fields for each of hundreds of thousands of views).
+pub struct Digest(Vec<u8>);
 
 impl Default for Digest {
     fn default() -> Self {
@@ -159,19 +161,28 @@ impl Default for Digest {
 
 impl Digest {
     pub fn new() -> Digest {
-        Digest(blake3::Hasher::new())
+        Digest(Vec::with_capacity(256))
     }
     /// Adds one labelled field; labels and values are length-prefixed, so no two sequences of
     /// fields hash alike.
     pub fn field(&mut self, label: &str, value: &str) -> &mut Self {
         for s in [label, value] {
-            self.0.update(&(s.len() as u64).to_le_bytes());
-            self.0.update(s.as_bytes());
+            self.0.extend_from_slice(&(s.len() as u64).to_le_bytes());
+            self.0.extend_from_slice(s.as_bytes());
+        }
+        self
+    }
+    /// Adds one labelled field of raw bytes (numbers as their bits), length-prefixed as
+    /// [`Digest::field`].
+    pub fn bytes(&mut self, label: &str, value: &[u8]) -> &mut Self {
+        for s in [label.as_bytes(), value] {
+            self.0.extend_from_slice(&(s.len() as u64).to_le_bytes());
+            self.0.extend_from_slice(s);
         }
         self
     }
     pub fn finish(&self) -> String {
-        self.0.finalize().to_hex().to_string()
+        blake3::hash(&self.0).to_hex().to_string()
     }
 }
 

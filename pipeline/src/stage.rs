@@ -306,6 +306,17 @@ pub trait Stage: Send + Sync {
     fn plan_only_params(&self) -> &'static [&'static str] {
         &[]
     }
+    /// Checks a rule no single part can see (`ingest`: one image listed in two CSVs), on the
+    /// outputs assembled from every part, before `finish` and the commit. Called only by an
+    /// unsharded run once every part is recorded; an error leaves the parts recorded (a rerun
+    /// reuses them and checks again) and writes no commit.
+    fn check_parts(
+        &self,
+        _ctx: &StageContext,
+        _outputs: &IndexMap<String, Dataset>,
+    ) -> StageResult<()> {
+        Ok(())
+    }
     /// Computes part `part` of `n_parts`.
     fn run_part(&self, ctx: &StageContext, part: usize, n_parts: usize) -> StageResult<PartOutput>;
     /// After every part is committed: artifacts and a summary for `_stage.json`. `parts`

@@ -31,7 +31,7 @@ use serde_json::json;
 
 use crate::eval::SampleEval;
 use crate::export::colmap::quaternion_to_rotation;
-use crate::manifest::{self, ManifestRow};
+use crate::manifest::{self, ManifestIndex, RowsByImage};
 use crate::metrics::relpose_metrics;
 use crate::sample::{read_samples, SampleRow};
 
@@ -100,7 +100,7 @@ pub struct ColmapBaseline {
     p: ColmapParams,
     /// The split's samples and the ground truth by image, read once per process.
     samples: std::sync::OnceLock<Arc<Vec<SampleRow>>>,
-    by_image: std::sync::OnceLock<Arc<HashMap<String, ManifestRow>>>,
+    by_image: std::sync::OnceLock<Arc<ManifestIndex>>,
 }
 
 impl ColmapBaseline {
@@ -114,7 +114,7 @@ impl ColmapBaseline {
             .collect();
         Ok(self.samples.get_or_init(|| Arc::new(v)).clone())
     }
-    fn ground_truth(&self, ctx: &StageContext) -> StageResult<Arc<HashMap<String, ManifestRow>>> {
+    fn ground_truth(&self, ctx: &StageContext) -> StageResult<Arc<ManifestIndex>> {
         manifest::by_image(ctx, "ground_truth", &self.by_image)
     }
 }
@@ -260,7 +260,7 @@ impl ColmapBaseline {
         &self,
         binary: &str,
         s: &SampleRow,
-        gt: &HashMap<String, ManifestRow>,
+        gt: &dyn RowsByImage,
         dir: &Path,
     ) -> Result<Outcome, String> {
         let _ = std::fs::remove_dir_all(dir);
@@ -379,7 +379,7 @@ impl ColmapBaseline {
             let Some(r) = by_name.get(name.as_str()) else {
                 continue;
             };
-            let row = gt.get(&s.images[k]).ok_or_else(|| {
+            let row = gt.row(&s.images[k]).ok_or_else(|| {
                 format!(
                     "sample `{}` view {k}: `{}` is not in the ground-truth manifest",
                     s.sample_id, s.images[k]
@@ -485,11 +485,13 @@ impl Stage for ColmapBaseline {
                 .iter()
                 .map(|s| {
                     let mut d = pipeline::fingerprint::Digest::new();
-                    d.field("sample", &format!("{s:?}"));
+                    s.digest_into(&mut d);
                     for img in &s.images {
-                        match gt.get(img) {
-                            Some(r) => d.field("row", &r.content_text()),
-                            None => d.field("row", "missing"),
+                        match gt.row(img) {
+                            Some(r) => r.digest_into(&mut d),
+                            None => {
+                                d.field("row", "missing");
+                            }
                         };
                     }
                     crate::filedeps::digest(&mut d, "image", s.images.iter().map(String::as_str));
@@ -552,7 +554,7 @@ impl Stage for ColmapBaseline {
         let mut rows = Vec::new();
         for s in &samples {
             let o = self
-                .run_sample(&binary, s, &gt, &work.join(format!("{part:05}")))
+                .run_sample(&binary, s, gt.as_ref(), &work.join(format!("{part:05}")))
                 .map_err(StageError::new)?;
             if o.status != "ok" {
                 tracing::warn!(

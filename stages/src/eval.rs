@@ -6,7 +6,6 @@
 //! accuracy / completion / normal consistency). Output `samples`: one row per sample
 //! (`schemas/eval.md`); the stage summary holds the means.
 
-use std::collections::HashMap;
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array};
@@ -23,7 +22,7 @@ use serde_json::json;
 
 use crate::cache::{CacheReader, CachedSample};
 use crate::depthio::read_depth;
-use crate::manifest::{self, ManifestRow, PoseC2W};
+use crate::manifest::{self, ManifestIndex, PoseC2W, RowsByImage};
 use crate::metrics::{
     frame_depth_metrics, reconstruction_metrics, relpose_metrics, DepthOptions, ScaleAlign,
 };
@@ -56,7 +55,7 @@ pub struct EvalParams {
 
 pub struct Eval {
     p: EvalParams,
-    by_image: std::sync::OnceLock<Arc<HashMap<String, ManifestRow>>>,
+    by_image: std::sync::OnceLock<Arc<ManifestIndex>>,
 }
 
 impl TypedStage for Eval {
@@ -130,7 +129,7 @@ fn apply(p: &PoseC2W, x: [f64; 3]) -> [f64; 3] {
 /// Evaluates one cached sample against the manifest rows of its images.
 pub fn eval_sample(
     s: &CachedSample,
-    by_image: &HashMap<String, ManifestRow>,
+    by_image: &dyn RowsByImage,
     icp_threshold: f64,
     max_points: usize,
 ) -> Result<SampleEval, String> {
@@ -154,7 +153,7 @@ pub fn eval_sample(
             s.sample_id, v.meta.view, v.meta.image
         );
         let row = by_image
-            .get(&v.meta.image)
+            .row(&v.meta.image)
             .ok_or_else(|| format!("{at}: not in the ground-truth manifest"))?;
         let k = row
             .intrinsics
@@ -346,7 +345,7 @@ pub const SUMMARY: [&str; 10] = [
 
 impl Eval {
     /// The ground truth by image path, read once per process (parts share it).
-    fn ground_truth(&self, ctx: &StageContext) -> StageResult<Arc<HashMap<String, ManifestRow>>> {
+    fn ground_truth(&self, ctx: &StageContext) -> StageResult<Arc<ManifestIndex>> {
         manifest::by_image(ctx, "ground_truth", &self.by_image)
     }
 }
@@ -397,10 +396,10 @@ impl Stage for Eval {
                 images.sort();
                 images.dedup();
                 for img in &images {
-                    match gt.get(img) {
+                    match gt.row(img) {
                         Some(r) => {
-                            d.field("row", &r.content_text());
-                            depth.extend(r.depth.clone());
+                            r.digest_into(&mut d);
+                            depth.extend(r.depth);
                         }
                         None => {
                             d.field("row", &format!("{img}: missing"));
@@ -435,7 +434,12 @@ impl Stage for Eval {
             .par_iter()
             .map(|id| {
                 let s = cache.read_sample(id)?;
-                let e = eval_sample(&s, &by_image, self.p.icp_threshold, self.p.max_points);
+                let e = eval_sample(
+                    &s,
+                    by_image.as_ref(),
+                    self.p.icp_threshold,
+                    self.p.max_points,
+                );
                 bar.inc(1);
                 e
             })
@@ -484,6 +488,8 @@ mod tests {
     use crate::cache::table::ViewMeta;
     use crate::cache::CachedView;
     use crate::manifest::Intrinsics;
+    use crate::manifest::ManifestRow;
+    use std::collections::HashMap;
 
     /// Predictions at half the ground truth's resolution, made exactly from the ground-truth
     /// pixels under their centres: every metric must be perfect (the resampling is the

@@ -7,15 +7,17 @@ use std::sync::Arc;
 
 use arrow::array::{ArrayRef, RecordBatch, StringArray, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema};
-use pipeline::dataset::Table;
+use indexmap::IndexMap;
+use pipeline::dataset::{Dataset, Table};
+use pipeline::fingerprint::Digest;
 use pipeline::stage::{
-    ExternalFile, Input, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext,
-    StageError, StageResult, TypedStage,
+    sum_parts, Input, InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage,
+    StageContext, StageError, StageResult, TypedStage,
 };
 use rayon::prelude::*;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
+use serde_json::{json, Value};
 
 use crate::manifest::{self, Intrinsics, ManifestRow};
 
@@ -516,49 +518,70 @@ impl Stage for Ingest {
             ),
         ]
     }
-    fn external_files(&self) -> Vec<ExternalFile> {
-        self.p
-            .also
-            .iter()
-            .map(|p| ExternalFile {
-                label: p.clone(),
-                path: p.clone(),
-                optional: false,
-            })
-            .collect()
+    fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
+        Ok(self.sources(ctx)?.len())
     }
-    fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
-        Ok(1)
+    fn part_inputs(&self, ctx: &StageContext, _n: usize) -> StageResult<Option<Vec<PartInput>>> {
+        let sources = self.sources(ctx)?;
+        let mut out = Vec::with_capacity(sources.len());
+        for src in &sources {
+            let mut d = Digest::new();
+            let label = match src {
+                Source::Csv { path, display } => {
+                    // The name is in the rows (`source`), so it is in the key with the content.
+                    let content = pipeline::filehash::hash_file(path)
+                        .unwrap_or_else(|e| format!("unreadable: {e}"));
+                    d.field("csv", display).field("content", &content);
+                    format!("CSV {display}")
+                }
+                Source::Dataset => {
+                    d.field("dataset", &ctx.input_content("manifest")?);
+                    format!("the dataset {}", ctx.dataset("manifest")?.name())
+                }
+            };
+            out.push(PartInput {
+                digest: d.finish(),
+                label,
+            });
+        }
+        Ok(Some(out))
     }
-    fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
+    fn plan_only_params(&self) -> &'static [&'static str] {
+        // Which CSVs there are is in the parts' digests; each CSV's part keeps its key.
+        &["also"]
+    }
+    fn check_parts(
+        &self,
+        _ctx: &StageContext,
+        outputs: &IndexMap<String, Dataset>,
+    ) -> StageResult<()> {
+        let Some(m) = outputs.get("manifest") else {
+            return Ok(());
+        };
+        if m.num_parts() < 2 {
+            return Ok(());
+        }
+        across_csvs(m)
+    }
+    fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         let mut raw = Vec::new();
         let mut unknown = Vec::new();
         let need_dataset = self.p.dataset.is_none();
-        match ctx.inputs.get("manifest") {
-            Some(Input::Path(p)) if p.is_dir() => {
-                for f in csvs_in(p)? {
-                    read_csv(
-                        &f,
-                        &f.display().to_string(),
-                        need_dataset,
-                        &mut raw,
-                        &mut unknown,
-                    )?;
-                }
+        let sources = self.sources(ctx)?;
+        match sources.get(part) {
+            Some(Source::Csv { path, display }) => {
+                read_csv(path, display, need_dataset, &mut raw, &mut unknown)?
             }
-            Some(Input::Path(p)) => read_csv(
-                p,
-                &p.display().to_string(),
-                need_dataset,
-                &mut raw,
-                &mut unknown,
-            )?,
-            Some(Input::Dataset(d)) => dataset_rows(&d.read_all()?, &d.name(), &mut raw)?,
-            None => return Err(StageError::new("input `manifest` is not connected")),
-        }
-        for a in &self.p.also {
-            let p = ctx.resolve(a);
-            read_csv(&p, a, need_dataset, &mut raw, &mut unknown)?;
+            Some(Source::Dataset) => {
+                let d = ctx.dataset("manifest")?;
+                dataset_rows(&d.read_all()?, &d.name(), &mut raw)?
+            }
+            None => {
+                return Err(StageError::new(format!(
+                    "part {part} of {} sources (this is a bug)",
+                    sources.len()
+                )))
+            }
         }
         if !unknown.is_empty() {
             tracing::warn!(
@@ -680,4 +703,167 @@ impl Stage for Ingest {
             .insert("rejected".into(), rejected_table(&rejected)?);
         Ok(out)
     }
+    fn finish(
+        &self,
+        _ctx: &StageContext,
+        parts: &[Value],
+    ) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
+        // One summary for the stage, as when it read every CSV in one part.
+        let mut unknown: Vec<Value> = Vec::new();
+        for p in parts {
+            for c in p["unknown_columns"].as_array().into_iter().flatten() {
+                if !unknown.contains(c) {
+                    unknown.push(c.clone());
+                }
+            }
+        }
+        let summary = json!({
+            "rows": sum_parts(parts, "rows"), "rejected": sum_parts(parts, "rejected"),
+            "filtered_out": sum_parts(parts, "filtered_out"), "unknown_columns": unknown,
+            "csvs": parts.len(),
+        });
+        Ok((Vec::new(), summary))
+    }
+}
+
+/// What ingest reads as one part: each CSV is parsed, checked and reused on its own, so a new
+/// dataset's CSV in the manifest folder leaves the other CSVs' parts as they were.
+#[derive(Debug, Clone)]
+enum Source {
+    Csv {
+        path: PathBuf,
+        display: String,
+    },
+    /// A stage's manifest-shaped dataset (one part).
+    Dataset,
+}
+
+impl Ingest {
+    /// The `manifest` input's CSVs (a folder's in name order), then the `also` files.
+    fn sources(&self, ctx: &StageContext) -> StageResult<Vec<Source>> {
+        let mut v = match ctx.inputs.get("manifest") {
+            Some(Input::Path(p)) if p.is_dir() => csvs_in(p)?
+                .into_iter()
+                .map(|f| Source::Csv {
+                    display: f.display().to_string(),
+                    path: f,
+                })
+                .collect(),
+            Some(Input::Path(p)) => vec![Source::Csv {
+                path: p.clone(),
+                display: p.display().to_string(),
+            }],
+            Some(Input::Dataset(_)) => vec![Source::Dataset],
+            None => return Err(StageError::new("input `manifest` is not connected")),
+        };
+        for a in &self.p.also {
+            v.push(Source::Csv {
+                path: ctx.resolve(a),
+                display: a.clone(),
+            });
+        }
+        Ok(v)
+    }
+}
+
+/// The rules across CSVs that no CSV's part can check alone: an image is listed once, and a
+/// scene's rows are in one CSV (frames without a `frame` column are numbered within their
+/// CSV). Both are errors in either `on_error` mode: which of two files keeps a row is not a
+/// choice a row-level `skip` can make.
+fn across_csvs(m: &Dataset) -> StageResult<()> {
+    let what = m.name();
+    // Pass 1 over three columns, keyed by 64-bit hashes (a 667K-row manifest: no string
+    // copies); a hash seen twice is confirmed on the strings in pass 2, which also reads
+    // where the rows came from for the message.
+    use std::hash::BuildHasher;
+    let rs = std::hash::RandomState::new();
+    let mut images: HashMap<u64, usize> = HashMap::with_capacity(m.num_rows() as usize);
+    let mut scenes: HashMap<u64, usize> = HashMap::new();
+    let mut suspects: Vec<usize> = Vec::new();
+    for part in 0..m.num_parts() {
+        let t = m.read_part_columns(part, &["image", "scene", "dataset"])?;
+        let mut seen_here: std::collections::HashSet<u64> = std::collections::HashSet::new();
+        for b in &t.batches {
+            let image = crate::columns::col::<StringArray>(b, "image", &what)?;
+            let scene = crate::columns::col::<StringArray>(b, "scene", &what)?;
+            let dataset = crate::columns::col::<StringArray>(b, "dataset", &what)?;
+            for i in 0..b.num_rows() {
+                let hi = rs.hash_one(image.value(i));
+                if images.insert(hi, part).is_some() {
+                    suspects.push(part);
+                }
+                let hs = rs.hash_one((dataset.value(i), scene.value(i)));
+                if seen_here.insert(hs) {
+                    if let Some(p0) = scenes.insert(hs, part) {
+                        if p0 != part {
+                            suspects.push(part);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    if suspects.is_empty() {
+        return Ok(());
+    }
+    // Pass 2 (only when something looks wrong): every row with its strings.
+    let mut images: HashMap<String, (String, u64)> = HashMap::new();
+    let mut scenes: HashMap<(String, String), (usize, String)> = HashMap::new();
+    let mut problems: Vec<String> = Vec::new();
+    let mut count = 0usize;
+    for part in 0..m.num_parts() {
+        let t = m.read_part_columns(part, &["image", "scene", "dataset", "source", "line"])?;
+        for b in &t.batches {
+            let image = crate::columns::col::<StringArray>(b, "image", &what)?;
+            let scene = crate::columns::col::<StringArray>(b, "scene", &what)?;
+            let dataset = crate::columns::col::<StringArray>(b, "dataset", &what)?;
+            let source = crate::columns::col::<StringArray>(b, "source", &what)?;
+            let line = crate::columns::col::<UInt64Array>(b, "line", &what)?;
+            for i in 0..b.num_rows() {
+                let (img, src, ln) = (image.value(i), source.value(i), line.value(i));
+                if let Some((s0, l0)) = images.get(img) {
+                    count += 1;
+                    if problems.len() < 20 {
+                        problems.push(format!(
+                            "{src}:{ln}: image `{img}` is also listed at {s0}:{l0}"
+                        ));
+                    }
+                } else {
+                    images.insert(img.to_string(), (src.to_string(), ln));
+                }
+                let key = (dataset.value(i).to_string(), scene.value(i).to_string());
+                match scenes.get(&key) {
+                    Some((p0, s0)) if *p0 != part => {
+                        count += 1;
+                        if problems.len() < 20 {
+                            problems.push(format!(
+                                "{src}:{ln}: scene `{}` of dataset `{}` also has rows in {s0}",
+                                key.1, key.0
+                            ));
+                        }
+                        // Said once per pair of files.
+                        scenes.insert(key, (part, src.to_string()));
+                    }
+                    Some(_) => {}
+                    None => {
+                        scenes.insert(key, (part, src.to_string()));
+                    }
+                }
+            }
+        }
+    }
+    if problems.is_empty() {
+        return Ok(());
+    }
+    let mut msg = format!(
+        "{count} rows break the rules across CSVs (an image is listed once; a scene's rows are \
+         in one CSV; `on_error: skip` does not apply: fix the CSVs):"
+    );
+    for p in &problems {
+        msg.push_str(&format!("\n  {p}"));
+    }
+    if count > problems.len() {
+        msg.push_str(&format!("\n  ... and {} more", count - problems.len()));
+    }
+    Err(StageError::new(msg))
 }

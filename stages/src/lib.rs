@@ -20,6 +20,7 @@ pub mod imageio;
 pub mod infer;
 pub mod ingest;
 pub mod manifest;
+pub mod manifest_index;
 pub mod metrics;
 pub mod model_rows;
 pub mod npz;

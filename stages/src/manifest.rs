@@ -3,12 +3,15 @@
 
 use std::sync::Arc;
 
+pub use crate::manifest_index::{ManifestIndex, RowsByImage};
+
 use arrow::array::{
     Array, ArrayRef, FixedSizeListArray, FixedSizeListBuilder, Float64Array, Float64Builder,
     RecordBatch, StringArray, UInt32Array, UInt64Array,
 };
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
+use pipeline::fingerprint::Digest;
 use pipeline::stage::{StageContext, StageError, StageResult};
 
 /// Camera-to-world pose as the 3x4 matrix `[R | t]`, row-major, OpenCV camera axes (x right,
@@ -137,109 +140,239 @@ fn col<'a, T: 'static>(b: &'a RecordBatch, name: &str) -> StageResult<&'a T> {
         .ok_or_else(|| err(format!("column `{name}` is missing or has the wrong type")))
 }
 
-/// Arrow table with [`schema`] -> rows.
-pub fn from_table(t: &Table) -> StageResult<Vec<ManifestRow>> {
-    let mut out = Vec::with_capacity(t.num_rows());
-    for b in &t.batches {
-        let image = col::<StringArray>(b, "image")?;
-        let scene = col::<StringArray>(b, "scene")?;
-        let dataset = col::<StringArray>(b, "dataset")?;
-        let split = col::<StringArray>(b, "split")?;
-        let frame = col::<UInt32Array>(b, "frame")?;
-        let width = col::<UInt32Array>(b, "width")?;
-        let height = col::<UInt32Array>(b, "height")?;
-        let (fx, fy, cx, cy) = (
-            col::<Float64Array>(b, "fx")?,
-            col::<Float64Array>(b, "fy")?,
-            col::<Float64Array>(b, "cx")?,
-            col::<Float64Array>(b, "cy")?,
-        );
-        let depth = col::<StringArray>(b, "depth")?;
-        let pose = col::<FixedSizeListArray>(b, "pose")?;
+/// One batch of a manifest table as typed columns, to decode rows from.
+pub(crate) struct Columns {
+    image: StringArray,
+    scene: StringArray,
+    dataset: StringArray,
+    split: StringArray,
+    frame: UInt32Array,
+    width: UInt32Array,
+    height: UInt32Array,
+    k: [Float64Array; 4],
+    depth: StringArray,
+    pose: FixedSizeListArray,
+    pose_vals: Float64Array,
+    stride: UInt32Array,
+    /// Absent when the table was read without them ([`by_image`]: no lookup needs them).
+    source: Option<StringArray>,
+    line: Option<UInt64Array>,
+}
+
+impl Columns {
+    pub(crate) fn new(b: &RecordBatch) -> StageResult<Columns> {
+        let pose = col::<FixedSizeListArray>(b, "pose")?.clone();
         let pose_vals = pose
             .values()
             .as_any()
             .downcast_ref::<Float64Array>()
-            .ok_or_else(|| err("column `pose` must hold Float64 values"))?;
-        let stride = col::<UInt32Array>(b, "stride")?;
-        let source = col::<StringArray>(b, "source")?;
-        let line = col::<UInt64Array>(b, "line")?;
-        for i in 0..b.num_rows() {
-            let intrinsics = if fx.is_valid(i) && fy.is_valid(i) && cx.is_valid(i) && cy.is_valid(i)
-            {
-                Some(Intrinsics {
-                    fx: fx.value(i),
-                    fy: fy.value(i),
-                    cx: cx.value(i),
-                    cy: cy.value(i),
-                })
-            } else {
-                None
-            };
-            let pose = if pose.is_valid(i) {
-                let mut p = [0.0; 12];
-                p.copy_from_slice(&pose_vals.values()[i * 12..i * 12 + 12]);
-                Some(p)
-            } else {
-                None
-            };
-            out.push(ManifestRow {
-                image: image.value(i).to_string(),
-                scene: scene.value(i).to_string(),
-                dataset: dataset.value(i).to_string(),
-                split: split.value(i).to_string(),
-                frame: frame.value(i),
-                width: width.value(i),
-                height: height.value(i),
-                intrinsics,
-                depth: depth.is_valid(i).then(|| depth.value(i).to_string()),
-                pose,
-                stride: stride.value(i),
-                source: source.value(i).to_string(),
-                line: line.value(i),
-            });
+            .ok_or_else(|| err("column `pose` must hold Float64 values"))?
+            .clone();
+        Ok(Columns {
+            image: col::<StringArray>(b, "image")?.clone(),
+            scene: col::<StringArray>(b, "scene")?.clone(),
+            dataset: col::<StringArray>(b, "dataset")?.clone(),
+            split: col::<StringArray>(b, "split")?.clone(),
+            frame: col::<UInt32Array>(b, "frame")?.clone(),
+            width: col::<UInt32Array>(b, "width")?.clone(),
+            height: col::<UInt32Array>(b, "height")?.clone(),
+            k: [
+                col::<Float64Array>(b, "fx")?.clone(),
+                col::<Float64Array>(b, "fy")?.clone(),
+                col::<Float64Array>(b, "cx")?.clone(),
+                col::<Float64Array>(b, "cy")?.clone(),
+            ],
+            depth: col::<StringArray>(b, "depth")?.clone(),
+            pose,
+            pose_vals,
+            stride: col::<UInt32Array>(b, "stride")?.clone(),
+            source: match b.column_by_name("source") {
+                Some(_) => Some(col::<StringArray>(b, "source")?.clone()),
+                None => None,
+            },
+            line: match b.column_by_name("line") {
+                Some(_) => Some(col::<UInt64Array>(b, "line")?.clone()),
+                None => None,
+            },
+        })
+    }
+
+    pub(crate) fn len(&self) -> usize {
+        self.image.len()
+    }
+
+    pub(crate) fn image(&self, i: usize) -> &str {
+        self.image.value(i)
+    }
+
+    /// [`ManifestRow::digest_into`] of row `i` straight from the columns (no row decoded);
+    /// returns the row's depth path.
+    pub(crate) fn digest_row(&self, i: usize, d: &mut Digest) -> Option<&str> {
+        let [fx, fy, cx, cy] = &self.k;
+        let k = (fx.is_valid(i) && fy.is_valid(i) && cx.is_valid(i) && cy.is_valid(i))
+            .then(|| [fx.value(i), fy.value(i), cx.value(i), cy.value(i)]);
+        let pose = self
+            .pose
+            .is_valid(i)
+            .then(|| &self.pose_vals.values()[i * 12..i * 12 + 12]);
+        let depth = self.depth.is_valid(i).then(|| self.depth.value(i));
+        digest_fields(
+            d,
+            [
+                self.image.value(i),
+                self.scene.value(i),
+                self.dataset.value(i),
+                self.split.value(i),
+            ],
+            [
+                self.frame.value(i),
+                self.width.value(i),
+                self.height.value(i),
+                self.stride.value(i),
+            ],
+            k.as_ref().map(|k| &k[..]),
+            pose,
+            depth,
+        );
+        depth
+    }
+
+    pub(crate) fn row(&self, i: usize) -> ManifestRow {
+        let [fx, fy, cx, cy] = &self.k;
+        let intrinsics = if fx.is_valid(i) && fy.is_valid(i) && cx.is_valid(i) && cy.is_valid(i) {
+            Some(Intrinsics {
+                fx: fx.value(i),
+                fy: fy.value(i),
+                cx: cx.value(i),
+                cy: cy.value(i),
+            })
+        } else {
+            None
+        };
+        let pose = if self.pose.is_valid(i) {
+            let mut p = [0.0; 12];
+            p.copy_from_slice(&self.pose_vals.values()[i * 12..i * 12 + 12]);
+            Some(p)
+        } else {
+            None
+        };
+        ManifestRow {
+            image: self.image.value(i).to_string(),
+            scene: self.scene.value(i).to_string(),
+            dataset: self.dataset.value(i).to_string(),
+            split: self.split.value(i).to_string(),
+            frame: self.frame.value(i),
+            width: self.width.value(i),
+            height: self.height.value(i),
+            intrinsics,
+            depth: self
+                .depth
+                .is_valid(i)
+                .then(|| self.depth.value(i).to_string()),
+            pose,
+            stride: self.stride.value(i),
+            source: self
+                .source
+                .as_ref()
+                .map(|c| c.value(i).to_string())
+                .unwrap_or_default(),
+            line: self.line.as_ref().map_or(0, |c| c.value(i)),
         }
+    }
+}
+
+/// Arrow table with [`schema`] -> rows.
+pub fn from_table(t: &Table) -> StageResult<Vec<ManifestRow>> {
+    let mut out = Vec::with_capacity(t.num_rows());
+    for b in &t.batches {
+        let c = Columns::new(b)?;
+        out.extend((0..c.len()).map(|i| c.row(i)));
     }
     Ok(out)
 }
 
-/// The manifest wired to `slot`, narrowed by an optional `where:` SQL predicate.
 /// The manifest at `slot` by image path, read once per stage instance (kept in `cell`): the
 /// ground truth `teacher`, `eval` and `colmap` look their views up in.
 pub fn by_image(
     ctx: &StageContext,
     slot: &str,
-    cell: &std::sync::OnceLock<Arc<std::collections::HashMap<String, ManifestRow>>>,
-) -> StageResult<Arc<std::collections::HashMap<String, ManifestRow>>> {
+    cell: &std::sync::OnceLock<Arc<ManifestIndex>>,
+) -> StageResult<Arc<ManifestIndex>> {
     if let Some(m) = cell.get() {
         return Ok(m.clone());
     }
-    let map = read_input(ctx, slot, None)?
-        .into_iter()
-        .map(|r| (r.image.clone(), r))
+    // Every column but where a row was read from (`source`, `line`: a fifth of the bytes).
+    let ds = ctx.dataset(slot)?;
+    let full = schema();
+    let wanted: Vec<&str> = full
+        .fields()
+        .iter()
+        .map(|f| f.name().as_str())
+        .filter(|n| *n != "source" && *n != "line")
         .collect();
-    Ok(cell.get_or_init(|| Arc::new(map)).clone())
+    let mut batches = Vec::new();
+    for i in 0..ds.num_parts() {
+        batches.extend(ds.read_part_columns(i, &wanted)?.batches);
+    }
+    let projected = batches.first().map_or_else(schema, |b| b.schema());
+    let index = ManifestIndex::new(&Table::new(projected, batches))?;
+    Ok(cell.get_or_init(|| Arc::new(index)).clone())
 }
 
 impl ManifestRow {
-    /// Everything a consumer reads of the row, as text for part keys: every field but where
-    /// it was read from (`source`, `line`), which only names it in messages.
-    pub fn content_text(&self) -> String {
-        format!(
-            "{}|{}|{}|{}|{}|{}x{}|{:?}|{:?}|{:?}|{}",
-            self.image,
-            self.scene,
-            self.dataset,
-            self.split,
-            self.frame,
-            self.width,
-            self.height,
-            self.intrinsics,
-            self.depth,
-            self.pose,
-            self.stride
-        )
+    /// Adds everything a consumer reads of the row to a part key: every field but where it
+    /// was read from (`source`, `line`), which only names it in messages. Numbers go in as
+    /// their bits (no text formatting: a teacher plans keys for hundreds of thousands of views).
+    pub fn digest_into(&self, d: &mut Digest) {
+        let k = self.intrinsics.map(|k| [k.fx, k.fy, k.cx, k.cy]);
+        digest_fields(
+            d,
+            [&self.image, &self.scene, &self.dataset, &self.split],
+            [self.frame, self.width, self.height, self.stride],
+            k.as_ref().map(|k| &k[..]),
+            self.pose.as_ref().map(|p| &p[..]),
+            self.depth.as_deref(),
+        );
     }
+}
+
+/// The one layout of a row's part-key content, for a decoded row and for columns alike.
+fn digest_fields(
+    d: &mut Digest,
+    texts: [&str; 4],
+    ints: [u32; 4],
+    intrinsics: Option<&[f64]>,
+    pose: Option<&[f64]>,
+    depth: Option<&str>,
+) {
+    for (label, t) in ["image", "scene", "dataset", "split"].iter().zip(texts) {
+        d.field(label, t);
+    }
+    let mut nums = [0u8; 4 * 4 + 2 + 4 * 8 + 12 * 8];
+    let mut n = 0;
+    let mut put = |b: &[u8]| {
+        nums[n..n + b.len()].copy_from_slice(b);
+        n += b.len();
+    };
+    for v in ints {
+        put(&v.to_le_bytes());
+    }
+    for vals in [intrinsics, pose] {
+        match vals {
+            Some(vs) => {
+                put(&[1]);
+                for v in vs {
+                    put(&v.to_le_bytes());
+                }
+            }
+            None => put(&[0]),
+        }
+    }
+    d.bytes("numbers", &nums[..n]);
+    match depth {
+        Some(p) => d.field("depth", p),
+        None => d.field("no depth", ""),
+    };
 }
 
 pub fn read_input(
@@ -248,6 +381,24 @@ pub fn read_input(
     where_: Option<&str>,
 ) -> StageResult<Vec<ManifestRow>> {
     let mut table = ctx.dataset(slot)?.read_all()?;
+    if let Some(w) = where_ {
+        table = pipeline::query::filter_where(&table, w)?;
+    }
+    from_table(&table)
+}
+
+/// Part `part` of the manifest wired to `slot`, narrowed by an optional `where:` predicate.
+pub fn read_input_part(
+    ctx: &StageContext,
+    slot: &str,
+    part: usize,
+    where_: Option<&str>,
+) -> StageResult<Vec<ManifestRow>> {
+    let ds = ctx.dataset(slot)?;
+    if ds.num_parts() == 0 {
+        return Ok(Vec::new());
+    }
+    let mut table = ds.read_part(part)?;
     if let Some(w) = where_ {
         table = pipeline::query::filter_where(&table, w)?;
     }

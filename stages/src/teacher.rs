@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use crate::depthio::read_depth;
-use crate::manifest::{self, ManifestRow};
+use crate::manifest::{self, ManifestIndex, RowsByImage};
 use crate::placement::Precision;
 use crate::sample::{read_samples, SampleRow};
 use crate::views::{self, TeacherView};
@@ -128,7 +128,7 @@ pub struct Teacher {
     /// The loaded network (pi3), once per process.
     pi3: OnceLock<Result<Arc<ott3r_nn::Pi3>, String>>,
     /// The manifest by image path, read once per process (parts share it).
-    by_image: OnceLock<Arc<HashMap<String, ManifestRow>>>,
+    by_image: OnceLock<Arc<ManifestIndex>>,
     /// The samples table, read once per process.
     samples: OnceLock<Arc<Vec<SampleRow>>>,
 }
@@ -311,7 +311,7 @@ impl Teacher {
         ctx: &StageContext,
         samples: &[SampleRow],
         group: &[usize],
-        by_image: Option<&HashMap<String, ManifestRow>>,
+        by_image: Option<&ManifestIndex>,
         student: Option<&str>,
     ) -> StageResult<String> {
         let mut d = pipeline::fingerprint::Digest::new();
@@ -320,14 +320,12 @@ impl Teacher {
         }
         for &i in group {
             let s = &samples[i];
-            d.field("sample", &format!("{s:?}"));
+            s.digest_into(&mut d);
             for img in &s.images {
                 match by_image {
-                    Some(m) => match m.get(img) {
-                        // Everything but where the row was read from (`source`, `line`).
-                        Some(r) => {
-                            d.field("row", &r.content_text());
-                            if let Some(dp) = &r.depth {
+                    Some(m) => match m.digest_row(img, &mut d) {
+                        Some(depth) => {
+                            if let Some(dp) = depth {
                                 d.field(
                                     "depth",
                                     &pipeline::filehash::hash_named(dp)
@@ -386,7 +384,7 @@ impl Teacher {
         out
     }
 
-    fn manifest(&self, ctx: &StageContext) -> StageResult<Arc<HashMap<String, ManifestRow>>> {
+    fn manifest(&self, ctx: &StageContext) -> StageResult<Arc<ManifestIndex>> {
         if !ctx.inputs.contains_key("manifest") {
             return Err(StageError::new(
                 "model `ground_truth` needs the `manifest` input (depth, intrinsics and poses)",
@@ -484,7 +482,7 @@ impl Stage for Teacher {
         let per_sample: Vec<Result<Vec<TeacherView>, String>> = chunk
             .par_iter()
             .map(|s| {
-                let v = ground_truth_sample(s, &by_image, gt_size);
+                let v = ground_truth_sample(s, by_image.as_ref(), gt_size);
                 bar.inc(s.images.len() as u64);
                 v
             })
@@ -639,7 +637,7 @@ pub fn checkpoint_json(checkpoint: &str) -> String {
 /// ([`crate::geometry::resample::resample_depth`]); without it they keep the depth maps' size.
 pub fn ground_truth_sample(
     s: &SampleRow,
-    by_image: &HashMap<String, ManifestRow>,
+    by_image: &dyn RowsByImage,
     resolution: Option<&crate::preprocess::Resolution>,
 ) -> Result<Vec<TeacherView>, String> {
     let mut out: Vec<TeacherView> = Vec::with_capacity(s.images.len());
@@ -647,7 +645,7 @@ pub fn ground_truth_sample(
     for (k, img) in s.images.iter().enumerate() {
         let at = || format!("sample `{}` view {k} (`{img}`)", s.sample_id);
         let row = by_image
-            .get(img)
+            .row(img)
             .ok_or_else(|| format!("{}: the image is not in the manifest input", at()))?;
         let k_ = row.intrinsics.ok_or_else(|| {
             format!(
@@ -835,7 +833,7 @@ mod device_param_tests {
 #[cfg(test)]
 mod ground_truth_resolution_tests {
     use super::*;
-    use crate::manifest::Intrinsics;
+    use crate::manifest::{Intrinsics, ManifestRow};
 
     /// A sample of two views whose depth maps (56x42, 16-bit mm) hold a fronto-parallel plane
     /// at 1.234 m with a hole and a 2.5 m block.

@@ -176,3 +176,8 @@ pub fn stage_report(report: &serde_json::Value, stage: &str) -> serde_json::Valu
         .unwrap_or_else(|| panic!("no stage `{stage}` in the report"))
         .clone()
 }
+
+/// `ott3r query r.yaml SQL --format csv` in `dir`, asserting success; its stdout.
+pub fn query_csv(dir: &Path, sql: &str) -> String {
+    ok(ott3r(dir, &["query", "r.yaml", sql, "--format", "csv"]))
+}

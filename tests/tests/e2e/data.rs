@@ -116,16 +116,7 @@ fn a_failed_reingest_keeps_the_committed_manifest() {
     assert!(stderr(&o).contains("m.csv:5: image"), "{}", stderr(&o));
     let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
     assert!(st.contains("input `manifest` changed"), "{st}");
-    let q = ok(ott3r(
-        d.path(),
-        &[
-            "query",
-            "r.yaml",
-            "SELECT count(*) AS n FROM ingest",
-            "--format",
-            "csv",
-        ],
-    ));
+    let q = query_csv(d.path(), "SELECT count(*) AS n FROM ingest");
     assert_eq!(q, "n\n3\n", "the committed manifest is still there");
 }
 

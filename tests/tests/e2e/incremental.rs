@@ -328,3 +328,93 @@ fn export_writes_only_an_added_scene() {
         .join("work/export/synthetic/room002/points.ply")
         .is_file());
 }
+
+/// A manifest folder: one CSV per dataset, `check_files: false` (the CSVs give the sizes).
+fn csv_folder_recipe(on_error: &str) -> String {
+    format!("name: csvs\nworkdir: work\nseed: 3\nstages:\n  ingest:\n    kind: ingest\n    inputs: {{manifest: ./manifests}}\n    with: {{check_files: false, on_error: {on_error}}}\n  sample:\n    kind: sample\n    inputs: {{manifest: ingest}}\n    with: {{views: 2, strategy: temporal, max_samples: 2}}\n")
+}
+
+/// `dataset`'s CSV: `scenes` scenes of 3 frames each.
+fn write_dataset_csv(dir: &std::path::Path, dataset: &str, scenes: &[&str]) {
+    let mut s = String::from("image,scene,dataset,width,height\n");
+    for sc in scenes {
+        for f in 0..3 {
+            s.push_str(&format!(
+                "/data/{dataset}/{sc}/{f}.png,{sc},{dataset},8,6\n"
+            ));
+        }
+    }
+    std::fs::create_dir_all(dir.join("manifests")).unwrap();
+    std::fs::write(dir.join("manifests").join(format!("{dataset}.csv")), s).unwrap();
+}
+
+#[test]
+fn a_new_csv_in_the_manifest_folder_ingests_only_that_csv_and_equals_a_fresh_run() {
+    let (d, _r) = recipe_dir(&csv_folder_recipe("fail"));
+    write_dataset_csv(d.path(), "beta", &["s0", "s1"]);
+    let first = report(d.path(), &[]);
+    assert_eq!(counts(&first, "ingest"), Some((1, 0)));
+    // A new dataset's CSV that sorts before the old one: the old part keeps its key.
+    write_dataset_csv(d.path(), "alpha", &["s0"]);
+    let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
+    assert!(st.contains("1 part reused, 1 new: CSV "), "{st}");
+    let rep = report(d.path(), &[]);
+    assert_eq!(
+        counts(&rep, "ingest"),
+        Some((1, 1)),
+        "only alpha.csv is read: {rep}"
+    );
+    let grown = (content(d.path(), "ingest"), content(d.path(), "sample"));
+    std::fs::remove_dir_all(d.path().join("work")).unwrap();
+    let fresh = report(d.path(), &[]);
+    assert_eq!(counts(&fresh, "ingest"), Some((2, 0)));
+    assert_eq!(
+        (content(d.path(), "ingest"), content(d.path(), "sample")),
+        grown,
+        "the grown run's tables equal a from-scratch run's"
+    );
+    let rows = query_csv(d.path(), "SELECT count(*) AS n FROM ingest");
+    assert!(rows.contains('9'), "{rows}");
+}
+
+#[test]
+fn an_image_or_a_scene_in_two_csvs_is_an_error_naming_both_lines() {
+    for on_error in ["fail", "skip"] {
+        let (d, _r) = recipe_dir(&csv_folder_recipe(on_error));
+        write_dataset_csv(d.path(), "beta", &["s0"]);
+        // gamma.csv lists beta's first image again (line 2), then its own scene.
+        std::fs::write(
+            d.path().join("manifests/gamma.csv"),
+            "image,scene,dataset,width,height\n/data/beta/s0/0.png,t0,gamma,8,6\n/data/gamma/t0/1.png,t0,gamma,8,6\n",
+        )
+        .unwrap();
+        let o = ott3r(d.path(), &["run", "r.yaml"]);
+        assert!(
+            !o.status.success(),
+            "{on_error}: a duplicate across CSVs must fail"
+        );
+        let err = stderr(&o);
+        assert!(
+            err.contains("gamma.csv:2: image `/data/beta/s0/0.png` is also listed at")
+                && err.contains("beta.csv:2"),
+            "{on_error}: {err}"
+        );
+        assert!(!d.path().join("work/ingest/_stage.json").exists());
+        // A scene whose rows are split over two CSVs.
+        std::fs::write(
+            d.path().join("manifests/gamma.csv"),
+            "image,scene,dataset,width,height\n/data/beta/s0/9.png,s0,beta,8,6\n",
+        )
+        .unwrap();
+        let err = stderr(&ott3r(d.path(), &["run", "r.yaml"]));
+        assert!(
+            err.contains("gamma.csv:2: scene `s0` of dataset `beta` also has rows in")
+                && err.contains("beta.csv"),
+            "{on_error}: {err}"
+        );
+        // Fixed: the committed run reuses beta.csv's part.
+        std::fs::remove_file(d.path().join("manifests/gamma.csv")).unwrap();
+        let rep = report(d.path(), &[]);
+        assert_eq!(counts(&rep, "ingest"), Some((0, 1)), "{on_error}: {rep}");
+    }
+}
