@@ -25,6 +25,10 @@ use crate::store::Store;
 
 /// Where the stat cache lives in a workdir.
 pub const CACHE_KEY: &str = "_cache/file-hashes.tsv";
+/// Entries added or changed since [`CACHE_KEY`] was last written: a run that hashes a few new
+/// files writes these, not the whole cache again (rewriting 270K entries cost 0.2 s a save).
+/// Folded into the cache once it holds an eighth of the entries.
+pub const DELTA_KEY: &str = "_cache/file-hashes.delta.tsv";
 
 #[derive(Debug, Clone, PartialEq, Eq)]
 struct Stat {
@@ -38,6 +42,9 @@ struct State {
     workdir: Option<Store>,
     /// Absolute path (or URL) -> its stat when hashed, and the hash.
     entries: HashMap<String, (Stat, String)>,
+    /// The entries that are not in [`CACHE_KEY`] as written (they are in [`DELTA_KEY`] or
+    /// new in this process).
+    delta: HashMap<String, (Stat, String)>,
     /// Entries added or changed since the cache was read.
     dirty: bool,
     /// Files hashed (cache misses) and stat hits since the workdir was set, for benchmarks.
@@ -55,46 +62,80 @@ fn with<T>(f: impl FnOnce(&mut State) -> T) -> T {
 /// Makes `store` the workdir that relative table paths resolve against, and reads its stat
 /// cache (an unreadable cache is ignored: every file is hashed once more).
 pub fn set_workdir(store: &Store) {
-    let entries = match store.get(CACHE_KEY) {
+    let read = |key: &str| match store.get(key) {
         Ok(Some(b)) => parse_cache(&b),
         _ => HashMap::new(),
     };
+    let mut entries = read(CACHE_KEY);
+    let delta = read(DELTA_KEY);
+    for (k, v) in &delta {
+        entries.insert(k.clone(), v.clone());
+    }
     with(|s| {
         *s = State {
             workdir: Some(store.clone()),
             entries,
+            delta,
             ..State::default()
         };
     });
 }
 
-/// Writes the stat cache back when it changed. Failure to write it only costs time later,
-/// so it is logged, not raised.
+impl State {
+    fn insert(&mut self, key: String, st: Stat, hash: String) {
+        self.delta.insert(key.clone(), (st.clone(), hash.clone()));
+        self.entries.insert(key, (st, hash));
+        self.dirty = true;
+        self.hashed += 1;
+    }
+}
+
+/// The cache file's text: a header, then one sorted line per entry.
+fn render<'a>(rows: impl Iterator<Item = (&'a String, &'a (Stat, String))>) -> String {
+    use std::fmt::Write;
+    let mut rows: Vec<_> = rows.collect();
+    rows.sort_unstable_by(|a, b| a.0.cmp(b.0));
+    let mut out = String::with_capacity(rows.len() * 120 + 40);
+    out.push_str("path\tsize\tmtime_ns\tino\tblake3\n");
+    for (p, (st, h)) in rows {
+        if p.contains(['\\', '\t', '\n']) {
+            out.push_str(&escape(p));
+        } else {
+            out.push_str(p);
+        }
+        let _ = writeln!(out, "\t{}\t{}\t{}\t{h}", st.size, st.mtime_ns, st.ino);
+    }
+    out
+}
+
+/// Writes the stat cache back when it changed: the entries new since the cache was last
+/// written as [`DELTA_KEY`], or, once they are an eighth of all, the whole cache (and the
+/// delta removed). Failure to write only costs time later, so it is logged, not raised.
 pub fn save(store: &Store) {
-    let body = with(|s| {
+    let writes = with(|s| {
         if !s.dirty {
             return None;
         }
         s.dirty = false;
-        let mut rows: Vec<_> = s.entries.iter().collect();
-        rows.sort_by(|a, b| a.0.cmp(b.0));
-        let mut out = String::with_capacity(rows.len() * 120);
-        out.push_str("path\tsize\tmtime_ns\tino\tblake3\n");
-        for (p, (st, h)) in rows {
-            out.push_str(&format!(
-                "{}\t{}\t{}\t{}\t{h}\n",
-                escape(p),
-                st.size,
-                st.mtime_ns,
-                st.ino
-            ));
+        if s.delta.len() * 8 >= s.entries.len() {
+            s.delta.clear();
+            Some((render(s.entries.iter()), true))
+        } else {
+            Some((render(s.delta.iter()), false))
         }
-        Some(out)
     });
-    if let Some(body) = body {
-        if let Err(e) = store.put(CACHE_KEY, Bytes::from(body)) {
-            tracing::warn!("could not write the file-hash cache: {e}");
-        }
+    let Some((body, whole)) = writes else {
+        return;
+    };
+    let res = if whole {
+        store
+            .put(CACHE_KEY, Bytes::from(body))
+            .and_then(|_| store.delete(DELTA_KEY))
+    } else {
+        store.put(DELTA_KEY, Bytes::from(body)).map(|_| ())
+    };
+    if let Err(e) = res {
+        tracing::warn!("could not write the file-hash cache: {e}");
     }
 }
 
@@ -222,11 +263,7 @@ pub fn hash_file(p: &Path) -> std::io::Result<String> {
     let h = h.finalize().to_hex().to_string();
     // Stat again: a file written while it was read is not cached.
     if stat(p)? == st {
-        with(|s| {
-            s.entries.insert(key, (st, h.clone()));
-            s.dirty = true;
-            s.hashed += 1;
-        });
+        with(|s| s.insert(key, st, h.clone()));
     }
     Ok(h)
 }
@@ -301,11 +338,7 @@ pub fn hash_named(path: &str) -> Result<String, String> {
                 .ok_or_else(|| format!("`{full}` does not exist"))?;
             let h = crate::fingerprint::hash_bytes(&b);
             if let Some(st) = st {
-                with(|s| {
-                    s.entries.insert(full.clone(), (st, h.clone()));
-                    s.dirty = true;
-                    s.hashed += 1;
-                });
+                with(|s| s.insert(full.clone(), st, h.clone()));
             }
             return Ok(h);
         }
@@ -338,17 +371,67 @@ mod tests {
                 "ff".to_string(),
             ),
         );
-        let mut text = String::from("path\tsize\tmtime_ns\tino\tblake3\n");
-        for (p, (st, h)) in &m {
-            text.push_str(&format!(
-                "{}\t{}\t{}\t{}\t{h}\n",
-                escape(p),
-                st.size,
-                st.mtime_ns,
-                st.ino
-            ));
+        m.insert(
+            "/plain/x.png".to_string(),
+            (
+                Stat {
+                    size: 1,
+                    mtime_ns: 2,
+                    ino: 3,
+                },
+                "aa".to_string(),
+            ),
+        );
+        assert_eq!(parse_cache(render(m.iter()).as_bytes()), m);
+    }
+
+    /// The only test here that sets the process's workdir.
+    #[test]
+    fn a_few_new_hashes_go_to_the_delta_and_many_rewrite_the_cache() {
+        let d = tempfile::tempdir().unwrap();
+        let store = Store::open(&d.path().join("work").display().to_string()).unwrap();
+        let files = d.path().join("files");
+        std::fs::create_dir_all(&files).unwrap();
+        let write = |i: usize| {
+            let p = files.join(format!("{i}.txt"));
+            std::fs::write(&p, format!("{i}")).unwrap();
+            p
+        };
+        // 20 files: the first save writes the whole cache (everything is new).
+        set_workdir(&store);
+        for i in 0..20 {
+            hash_file(&write(i)).unwrap();
         }
-        assert_eq!(parse_cache(text.as_bytes()), m);
+        save(&store);
+        assert!(store.get(CACHE_KEY).unwrap().is_some());
+        assert!(store.get(DELTA_KEY).unwrap().is_none());
+        // Two more: under an eighth, so only the delta is written; a new process sees all 22.
+        set_workdir(&store);
+        for i in 20..22 {
+            hash_file(&write(i)).unwrap();
+        }
+        save(&store);
+        let delta = parse_cache(&store.get(DELTA_KEY).unwrap().unwrap());
+        assert_eq!(delta.len(), 2);
+        assert_eq!(
+            parse_cache(&store.get(CACHE_KEY).unwrap().unwrap()).len(),
+            20
+        );
+        set_workdir(&store);
+        for i in 0..22 {
+            hash_file(&files.join(format!("{i}.txt"))).unwrap();
+        }
+        assert_eq!(counters(), (0, 22), "every file a stat-cache hit");
+        // Enough new entries: the cache is rewritten whole and the delta removed.
+        for i in 22..30 {
+            hash_file(&write(i)).unwrap();
+        }
+        save(&store);
+        assert_eq!(
+            parse_cache(&store.get(CACHE_KEY).unwrap().unwrap()).len(),
+            30
+        );
+        assert!(store.get(DELTA_KEY).unwrap().is_none());
     }
 
     #[test]

@@ -10,14 +10,15 @@ use arrow::array::{
     UInt64Array,
 };
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
-use pipeline::dataset::Table;
+use indexmap::IndexMap;
+use pipeline::dataset::{Dataset, Table};
 use pipeline::stage::{
-    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
-    TypedStage,
+    sum_parts, InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext,
+    StageError, StageResult, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
+use serde_json::{json, Value};
 
 use crate::manifest;
 use crate::rng::{derive_seed, Rng};
@@ -190,11 +191,57 @@ impl Stage for Sample {
             "one row per sample (schemas/samples.md)",
         )]
     }
-    fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
-        Ok(1)
+    /// One part per part of the manifest (`ingest` writes one per CSV, each holding whole
+    /// scenes; sampling is per scene), so a new CSV samples only its own scenes.
+    fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
+        Ok(ctx.dataset("manifest")?.num_parts().max(1))
     }
-    fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
-        let rows = manifest::read_input(ctx, "manifest", self.p.where_.as_deref())?;
+    fn part_inputs(&self, ctx: &StageContext, n: usize) -> StageResult<Option<Vec<PartInput>>> {
+        let ds = ctx.dataset("manifest")?;
+        Ok(Some(
+            (0..n)
+                .map(|i| {
+                    let content = ds.record.parts.get(i).map_or("", |f| f.blake3.as_str());
+                    PartInput {
+                        digest: pipeline::fingerprint::Digest::new()
+                            .field("manifest part", content)
+                            .finish(),
+                        label: format!("manifest part {i}"),
+                    }
+                })
+                .collect(),
+        ))
+    }
+    fn check_parts(
+        &self,
+        _ctx: &StageContext,
+        outputs: &IndexMap<String, Dataset>,
+    ) -> StageResult<()> {
+        match outputs.get("samples") {
+            Some(d) if d.num_parts() > 1 => scenes_in_one_part(d),
+            _ => Ok(()),
+        }
+    }
+    fn finish(
+        &self,
+        _ctx: &StageContext,
+        parts: &[Value],
+    ) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
+        let keys = [
+            "samples",
+            "strided",
+            "temporal",
+            "scenes",
+            "skipped_short_scenes",
+        ];
+        let summary: serde_json::Map<String, Value> = keys
+            .iter()
+            .map(|k| (k.to_string(), json!(sum_parts(parts, k))))
+            .collect();
+        Ok((Vec::new(), Value::Object(summary)))
+    }
+    fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
+        let rows = manifest::read_input_part(ctx, "manifest", part, self.p.where_.as_deref())?;
         let ratio = match self.p.strategy {
             Mode::Temporal => 0.0,
             Mode::Strided => 1.0,
@@ -308,6 +355,34 @@ impl Stage for Sample {
     }
 }
 
+/// A scene whose manifest rows sit in two parts of the manifest would be sampled twice, each
+/// time from part of its frames: refused, naming the scene and the parts.
+fn scenes_in_one_part(d: &Dataset) -> StageResult<()> {
+    let what = d.name();
+    let mut at: std::collections::HashMap<(String, String), usize> = Default::default();
+    for part in 0..d.num_parts() {
+        let t = d.read_part_columns(part, &["dataset", "scene"])?;
+        for b in &t.batches {
+            let ds = crate::columns::col::<StringArray>(b, "dataset", &what)?;
+            let sc = crate::columns::col::<StringArray>(b, "scene", &what)?;
+            for i in 0..b.num_rows() {
+                let key = (ds.value(i).to_string(), sc.value(i).to_string());
+                if let Some(p0) = at.insert(key.clone(), part) {
+                    if p0 != part {
+                        return Err(StageError::new(format!(
+                            "scene `{}` of dataset `{}` has rows in parts {p0} and {part} of the \
+                             manifest input: `sample` reads each part on its own (`ingest` keeps \
+                             a scene in one part; run the manifest through `ingest`)",
+                            key.1, key.0
+                        )));
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 /// One row of `sample.samples`, as consumers (the teacher) read it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SampleRow {
@@ -319,6 +394,23 @@ pub struct SampleRow {
     pub seed: u64,
     pub frames: Vec<u32>,
     pub images: Vec<String>,
+}
+
+impl SampleRow {
+    /// Adds the whole row to a part key (every field, length-prefixed; frames as their bits).
+    pub fn digest_into(&self, d: &mut pipeline::fingerprint::Digest) {
+        d.field("sample_id", &self.sample_id)
+            .field("dataset", &self.dataset)
+            .field("scene", &self.scene)
+            .field("split", &self.split)
+            .field("strategy", &self.strategy)
+            .bytes("seed", &self.seed.to_le_bytes());
+        let frames: Vec<u8> = self.frames.iter().flat_map(|f| f.to_le_bytes()).collect();
+        d.bytes("frames", &frames);
+        for img in &self.images {
+            d.field("image", img);
+        }
+    }
 }
 
 /// Reads every sample of a samples dataset, in order.
@@ -364,4 +456,63 @@ pub fn read_samples(ds: &pipeline::dataset::Dataset) -> StageResult<Vec<SampleRo
         }
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pipeline::dataset::{encode_parquet, FileRecord, OutputRecord};
+    use pipeline::store::Store;
+
+    /// A dataset of `dataset`/`scene` rows, one part per slice.
+    fn parts(dir: &std::path::Path, slices: &[&[(&str, &str)]]) -> Dataset {
+        let store = Store::open(&dir.display().to_string()).unwrap();
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("dataset", DataType::Utf8, false),
+            Field::new("scene", DataType::Utf8, false),
+        ]));
+        let mut files = Vec::new();
+        for (i, rows) in slices.iter().enumerate() {
+            let cols: Vec<ArrayRef> = vec![
+                Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.0))),
+                Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.1))),
+            ];
+            let t = Table::from_batch(RecordBatch::try_new(schema.clone(), cols).unwrap());
+            let bytes = encode_parquet(&t, &[]).unwrap();
+            let key = format!("s/part-{i}.parquet");
+            let blake3 = pipeline::fingerprint::hash_bytes(&bytes);
+            let len = bytes.len() as u64;
+            let e_tag = store.put(&key, bytes).unwrap();
+            files.push(FileRecord {
+                key,
+                rows: rows.len() as u64,
+                bytes: len,
+                blake3,
+                e_tag,
+            });
+        }
+        let record = OutputRecord {
+            rows: files.iter().map(|f| f.rows).sum(),
+            content: String::new(),
+            parts: files,
+        };
+        Dataset::new(&store, "s", "samples", record)
+    }
+
+    #[test]
+    fn a_scene_in_two_parts_is_refused_naming_it_and_the_parts() {
+        let dir = tempfile::tempdir().unwrap();
+        let ok = parts(
+            dir.path(),
+            &[&[("a", "s0"), ("a", "s0")], &[("a", "s1"), ("b", "s0")]],
+        );
+        scenes_in_one_part(&ok).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let bad = parts(dir.path(), &[&[("a", "s0")], &[("b", "s1"), ("a", "s0")]]);
+        let e = scenes_in_one_part(&bad).unwrap_err().to_string();
+        assert!(
+            e.contains("scene `s0` of dataset `a` has rows in parts 0 and 1"),
+            "{e}"
+        );
+    }
 }

@@ -364,6 +364,11 @@ fn a_new_csv_in_the_manifest_folder_ingests_only_that_csv_and_equals_a_fresh_run
         Some((1, 1)),
         "only alpha.csv is read: {rep}"
     );
+    assert_eq!(
+        counts(&rep, "sample"),
+        Some((1, 1)),
+        "only alpha's scenes are sampled: {rep}"
+    );
     let grown = (content(d.path(), "ingest"), content(d.path(), "sample"));
     std::fs::remove_dir_all(d.path().join("work")).unwrap();
     let fresh = report(d.path(), &[]);
