@@ -88,21 +88,61 @@ impl Dtype {
     }
 }
 
+/// Where a file's bytes are: read into memory, or mapped from the file.
+#[derive(Debug)]
+enum Backing {
+    Owned(Vec<u8>),
+    /// [`SafeTensors::read`]: the file's pages are loaded when a tensor is read and dropped
+    /// again by [`RawTensor::release`], so loading a multi-GB checkpoint into parameters
+    /// never holds the file and the parameters at once.
+    Mapped(memmap2::Mmap),
+}
+
+impl Backing {
+    fn bytes(&self) -> &[u8] {
+        match self {
+            Backing::Owned(v) => v,
+            Backing::Mapped(m) => m,
+        }
+    }
+}
+
 /// One tensor of a file: shape, dtype and where its little-endian bytes are. The bytes stay
-/// in the file's single shared buffer (no per-tensor copy, so loading a multi-GB checkpoint
-/// needs the file size once, not twice).
+/// in the file's single shared buffer or mapping (no per-tensor copy).
 #[derive(Debug, Clone)]
 pub struct RawTensor {
     pub dtype: Dtype,
     pub shape: Vec<usize>,
-    data: Arc<Vec<u8>>,
+    data: Arc<Backing>,
     range: Range<usize>,
 }
 
 impl RawTensor {
     /// The raw little-endian bytes.
     pub fn bytes(&self) -> &[u8] {
-        &self.data[self.range.clone()]
+        &self.data.bytes()[self.range.clone()]
+    }
+
+    /// Tells the OS the tensor's pages of a mapped file are no longer needed, once its values
+    /// were copied out: they leave this process's resident memory (and are read from the file
+    /// again if the tensor is read again). A no-op for a file read into memory. Pages shared
+    /// with a neighbouring tensor are dropped too and simply faulted in again.
+    pub fn release(&self) {
+        #[cfg(unix)]
+        if let Backing::Mapped(m) = self.data.as_ref() {
+            if !self.range.is_empty() {
+                // SAFETY: the mapping is private and read-only, so MADV_DONTNEED discards no
+                // data: a later read of these bytes faults the file's content in again. No
+                // reference into the range outlives this call's caller's use of `bytes()`.
+                let _ = unsafe {
+                    m.unchecked_advise_range(
+                        memmap2::UncheckedAdvice::DontNeed,
+                        self.range.start,
+                        self.range.len(),
+                    )
+                };
+            }
+        }
     }
 
     /// Decode to `f32` (F16/BF16/F64 are converted; integers are cast).
@@ -164,7 +204,30 @@ pub struct SafeTensors {
 impl SafeTensors {
     /// Read and validate a whole file. Every inconsistency (short header, bad JSON,
     /// offsets past the end, byte count not matching shape × dtype) is an error naming the file.
+    ///
+    /// The file is memory-mapped, not read: a tensor's pages are loaded when it is decoded and
+    /// can be dropped with [`RawTensor::release`]. As with any mapped file, a checkpoint
+    /// truncated by another process while it is being loaded ends the process (SIGBUS);
+    /// replacing it by a rename, as writers of checkpoints do, is safe.
     pub fn read(path: impl AsRef<Path>) -> Result<Self, SafetensorsError> {
+        let path = path.as_ref().to_path_buf();
+        let io = |source| SafetensorsError::Io {
+            path: path.clone(),
+            source,
+        };
+        let file = std::fs::File::open(&path).map_err(io)?;
+        // An empty file cannot be mapped; it is read (and refused by `parse` as too short).
+        if file.metadata().map_err(io)?.len() == 0 {
+            return Self::parse(Vec::new(), path);
+        }
+        // SAFETY: a read-only private mapping; see the doc above for a file truncated meanwhile.
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
+        Self::parse_backing(Backing::Mapped(map), path)
+    }
+
+    /// [`SafeTensors::read`] into memory (no mapping): the loader before mapping, kept for
+    /// the memory benchmark's baseline.
+    pub fn read_owned(path: impl AsRef<Path>) -> Result<Self, SafetensorsError> {
         let path = path.as_ref().to_path_buf();
         let data = std::fs::read(&path).map_err(|source| SafetensorsError::Io {
             path: path.clone(),
@@ -175,33 +238,38 @@ impl SafeTensors {
 
     /// Parse an in-memory file; `path` is only used in error messages.
     pub fn parse(data: Vec<u8>, path: PathBuf) -> Result<Self, SafetensorsError> {
-        let data = Arc::new(data);
+        Self::parse_backing(Backing::Owned(data), path)
+    }
+
+    fn parse_backing(backing: Backing, path: PathBuf) -> Result<Self, SafetensorsError> {
+        let data = Arc::new(backing);
+        let bytes = data.bytes();
         let corrupt = |reason: String| SafetensorsError::Corrupt {
             path: path.clone(),
             reason,
         };
-        if data.len() < 8 {
+        if bytes.len() < 8 {
             return Err(corrupt(format!(
                 "file is {} bytes, shorter than the 8-byte header length",
-                data.len()
+                bytes.len()
             )));
         }
-        let n = u64::from_le_bytes(data[..8].try_into().unwrap()) as usize;
+        let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
         let body_start = 8usize
             .checked_add(n)
-            .filter(|&e| e <= data.len())
+            .filter(|&e| e <= bytes.len())
             .ok_or_else(|| {
                 corrupt(format!(
                     "header length {n} exceeds the file size {}",
-                    data.len()
+                    bytes.len()
                 ))
             })?;
-        let header: serde_json::Value = serde_json::from_slice(&data[8..body_start])
+        let header: serde_json::Value = serde_json::from_slice(&bytes[8..body_start])
             .map_err(|e| corrupt(format!("header is not valid JSON: {e}")))?;
         let obj = header
             .as_object()
             .ok_or_else(|| corrupt("header is not a JSON object".into()))?;
-        let body_len = data.len() - body_start;
+        let body_len = bytes.len() - body_start;
         let mut tensors = BTreeMap::new();
         let mut metadata = BTreeMap::new();
         for (name, info) in obj {

@@ -183,10 +183,13 @@ impl<'a> ParamBuilder<'a> {
             return Some(None);
         }
         // f32 files are widened exactly; f16/bf16 go through f32 (exact as well).
-        Some(Some(match t.dtype {
+        let values = match t.dtype {
             Dtype::F64 => t.to_f64(),
             _ => t.to_f32().into_iter().map(f64::from).collect(),
-        }))
+        };
+        // Each entry is read once: a mapped file's pages go back to the OS as the model fills.
+        t.release();
+        Some(Some(values))
     }
 
     fn make<const D: usize>(&self, values: Vec<f64>, shape: [usize; D]) -> Param<Tensor<D>> {

@@ -178,3 +178,32 @@ fn half_precision_files_load() {
         }
     }
 }
+
+/// The mapped reader (`SafeTensors::read`) gives what the file holds, like reading it into
+/// memory; a released tensor reads the same values again (its pages come back from the file).
+#[test]
+fn a_mapped_file_reads_as_the_file_read_into_memory_and_after_release() {
+    use ott3r_nn::safetensors::SafeTensors;
+    let p = tmp("mapped.safetensors");
+    let tensors: Vec<_> = (0..3)
+        .map(|k| {
+            let v: Vec<f32> = (0..5000).map(|i| (i * (k + 1)) as f32 * 0.25).collect();
+            (format!("t{k}"), vec![50, 100], WriteData::F32(v))
+        })
+        .collect();
+    write_safetensors(&p, &tensors).unwrap();
+    let mapped = SafeTensors::read(&p).unwrap();
+    let owned = SafeTensors::read_owned(&p).unwrap();
+    assert_eq!(mapped.tensors.len(), 3);
+    for (name, t) in &mapped.tensors {
+        let before = t.to_f32();
+        assert_eq!(before, owned.tensors[name].to_f32(), "{name}");
+        t.release();
+        assert_eq!(t.to_f32(), before, "{name} after release");
+        assert_eq!(t.shape, vec![50, 100]);
+    }
+    // An empty file is refused as such, mapped or not.
+    std::fs::write(&p, b"").unwrap();
+    let e = SafeTensors::read(&p).unwrap_err().to_string();
+    assert!(e.contains("shorter than the 8-byte header length"), "{e}");
+}
