@@ -31,7 +31,8 @@ use serde_json::json;
 
 use crate::eval::SampleEval;
 use crate::export::colmap::quaternion_to_rotation;
-use crate::manifest::{self, ManifestIndex, RowsByImage};
+use crate::manifest;
+use crate::manifest_index::{ManifestIndex, RowsByImage};
 use crate::metrics::relpose_metrics;
 use crate::sample::{read_samples, SampleRow};
 
@@ -115,7 +116,7 @@ impl ColmapBaseline {
         Ok(self.samples.get_or_init(|| Arc::new(v)).clone())
     }
     fn ground_truth(&self, ctx: &StageContext) -> StageResult<Arc<ManifestIndex>> {
-        manifest::by_image(ctx, "ground_truth", &self.by_image)
+        crate::manifest_index::by_image(ctx, "ground_truth", &self.by_image)
     }
 }
 

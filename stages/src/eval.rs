@@ -22,7 +22,8 @@ use serde_json::json;
 
 use crate::cache::{CacheReader, CachedSample};
 use crate::depthio::read_depth;
-use crate::manifest::{self, ManifestIndex, PoseC2W, RowsByImage};
+use crate::manifest::{self, PoseC2W};
+use crate::manifest_index::{ManifestIndex, RowsByImage};
 use crate::metrics::{
     frame_depth_metrics, reconstruction_metrics, relpose_metrics, DepthOptions, ScaleAlign,
 };
@@ -346,7 +347,7 @@ pub const SUMMARY: [&str; 10] = [
 impl Eval {
     /// The ground truth by image path, read once per process (parts share it).
     fn ground_truth(&self, ctx: &StageContext) -> StageResult<Arc<ManifestIndex>> {
-        manifest::by_image(ctx, "ground_truth", &self.by_image)
+        crate::manifest_index::by_image(ctx, "ground_truth", &self.by_image)
     }
 }
 

@@ -3,8 +3,6 @@
 
 use std::sync::Arc;
 
-pub use crate::manifest_index::{ManifestIndex, RowsByImage};
-
 use arrow::array::{
     Array, ArrayRef, FixedSizeListArray, FixedSizeListBuilder, Float64Array, Float64Builder,
     RecordBatch, StringArray, UInt32Array, UInt64Array,
@@ -289,34 +287,6 @@ pub fn from_table(t: &Table) -> StageResult<Vec<ManifestRow>> {
         out.extend((0..c.len()).map(|i| c.row(i)));
     }
     Ok(out)
-}
-
-/// The manifest at `slot` by image path, read once per stage instance (kept in `cell`): the
-/// ground truth `teacher`, `eval` and `colmap` look their views up in.
-pub fn by_image(
-    ctx: &StageContext,
-    slot: &str,
-    cell: &std::sync::OnceLock<Arc<ManifestIndex>>,
-) -> StageResult<Arc<ManifestIndex>> {
-    if let Some(m) = cell.get() {
-        return Ok(m.clone());
-    }
-    // Every column but where a row was read from (`source`, `line`: a fifth of the bytes).
-    let ds = ctx.dataset(slot)?;
-    let full = schema();
-    let wanted: Vec<&str> = full
-        .fields()
-        .iter()
-        .map(|f| f.name().as_str())
-        .filter(|n| *n != "source" && *n != "line")
-        .collect();
-    let mut batches = Vec::new();
-    for i in 0..ds.num_parts() {
-        batches.extend(ds.read_part_columns(i, &wanted)?.batches);
-    }
-    let projected = batches.first().map_or_else(schema, |b| b.schema());
-    let index = ManifestIndex::new(&Table::new(projected, batches))?;
-    Ok(cell.get_or_init(|| Arc::new(index)).clone())
 }
 
 impl ManifestRow {

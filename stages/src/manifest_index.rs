@@ -6,10 +6,11 @@
 
 use std::collections::HashMap;
 use std::hash::BuildHasher;
+use std::sync::Arc;
 
 use pipeline::dataset::Table;
 use pipeline::fingerprint::Digest;
-use pipeline::stage::StageResult;
+use pipeline::stage::{StageContext, StageResult};
 
 use crate::manifest::{Columns, ManifestRow};
 
@@ -105,6 +106,36 @@ impl RowsByImage for ManifestIndex {
     fn row(&self, image: &str) -> Option<ManifestRow> {
         self.locate(image).map(|(b, i)| self.batches[b].row(i))
     }
+}
+
+/// The manifest at `slot` by image path, read once per stage instance (kept in `cell`): the
+/// ground truth `teacher`, `eval` and `colmap` look their views up in.
+pub fn by_image(
+    ctx: &StageContext,
+    slot: &str,
+    cell: &std::sync::OnceLock<Arc<ManifestIndex>>,
+) -> StageResult<Arc<ManifestIndex>> {
+    if let Some(m) = cell.get() {
+        return Ok(m.clone());
+    }
+    // Every column but where a row was read from (`source`, `line`: a fifth of the bytes).
+    let ds = ctx.dataset(slot)?;
+    let full = crate::manifest::schema();
+    let wanted: Vec<&str> = full
+        .fields()
+        .iter()
+        .map(|f| f.name().as_str())
+        .filter(|n| *n != "source" && *n != "line")
+        .collect();
+    let mut batches = Vec::new();
+    for i in 0..ds.num_parts() {
+        batches.extend(ds.read_part_columns(i, &wanted)?.batches);
+    }
+    let projected = batches
+        .first()
+        .map_or_else(crate::manifest::schema, |b| b.schema());
+    let index = ManifestIndex::new(&Table::new(projected, batches))?;
+    Ok(cell.get_or_init(|| Arc::new(index)).clone())
 }
 
 #[cfg(test)]

@@ -25,7 +25,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use crate::depthio::read_depth;
-use crate::manifest::{self, ManifestIndex, RowsByImage};
+use crate::manifest;
+use crate::manifest_index::{ManifestIndex, RowsByImage};
 use crate::placement::Precision;
 use crate::sample::{read_samples, SampleRow};
 use crate::views::{self, TeacherView};
@@ -390,7 +391,7 @@ impl Teacher {
                 "model `ground_truth` needs the `manifest` input (depth, intrinsics and poses)",
             ));
         }
-        manifest::by_image(ctx, "manifest", &self.by_image)
+        crate::manifest_index::by_image(ctx, "manifest", &self.by_image)
     }
 }
 
