@@ -25,7 +25,6 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use crate::depthio::read_depth;
-use crate::manifest;
 use crate::manifest_index::{ManifestIndex, RowsByImage};
 use crate::placement::Precision;
 use crate::sample::{read_samples, SampleRow};
