@@ -357,6 +357,14 @@ pub fn hash_named(path: &str) -> Result<String, String> {
 mod tests {
     use super::*;
 
+    /// The stat cache is per process: tests that hash files take turns, so one test's
+    /// counters and workdir are its own.
+    static SERIAL: Mutex<()> = Mutex::new(());
+
+    fn serial() -> std::sync::MutexGuard<'static, ()> {
+        SERIAL.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
     #[test]
     fn cache_round_trips_odd_paths() {
         let mut m = HashMap::new();
@@ -388,6 +396,7 @@ mod tests {
     /// The only test here that sets the process's workdir.
     #[test]
     fn a_few_new_hashes_go_to_the_delta_and_many_rewrite_the_cache() {
+        let _turn = serial();
         let d = tempfile::tempdir().unwrap();
         let store = Store::open(&d.path().join("work").display().to_string()).unwrap();
         let files = d.path().join("files");
@@ -436,6 +445,7 @@ mod tests {
 
     #[test]
     fn folder_hash_covers_names_and_contents() {
+        let _turn = serial();
         let d = tempfile::tempdir().unwrap();
         std::fs::write(d.path().join("a.txt"), "1").unwrap();
         let h1 = hash_path(d.path()).unwrap();
