@@ -51,9 +51,15 @@ pub enum Error {
     Store(String),
     #[error("{0}")]
     Locked(String),
-    /// A stage failed while planning, running a part or finishing.
+    /// A stage failed while planning, running a part or finishing; `source` is the stage's
+    /// own error (with its chain) when the stage returned one.
     #[error("stage `{stage}`: {msg}")]
-    Stage { stage: String, msg: String },
+    Stage {
+        stage: String,
+        msg: String,
+        #[source]
+        source: Option<Box<StageError>>,
+    },
     /// A committed dataset or record is unreadable or does not match its hash.
     #[error("{0}")]
     Corrupt(String),
@@ -77,8 +83,74 @@ impl Error {
         Error::Stage {
             stage: stage.to_string(),
             msg: msg.to_string(),
+            source: None,
         }
     }
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// What a stage's failure says, and the error that caused it. The engine prefixes the stage
+/// (and part) name and keeps this error as the source of its own, so a caller can walk the
+/// chain (`std::error::Error::source`) down to, say, the `std::io::Error` of a missing file
+/// instead of matching message text. The message already names the cause in words (what
+/// users read is unchanged); the source is for programs.
+#[derive(Debug, thiserror::Error)]
+#[error("{msg}")]
+pub struct StageError {
+    msg: String,
+    #[source]
+    source: Option<Box<dyn std::error::Error + Send + Sync + 'static>>,
+}
+
+impl StageError {
+    /// A failure with no underlying error (a rule the stage checks itself).
+    pub fn new(msg: impl std::fmt::Display) -> Self {
+        StageError {
+            msg: msg.to_string(),
+            source: None,
+        }
+    }
+    /// `context: source`, keeping `source` in the chain.
+    pub fn with_source(
+        context: impl std::fmt::Display,
+        source: impl std::error::Error + Send + Sync + 'static,
+    ) -> Self {
+        StageError {
+            msg: format!("{context}: {source}"),
+            source: Some(Box::new(source)),
+        }
+    }
+    /// The message, as users read it.
+    pub fn message(&self) -> &str {
+        &self.msg
+    }
+}
+
+impl From<Error> for StageError {
+    fn from(e: Error) -> Self {
+        StageError {
+            msg: e.to_string(),
+            source: Some(Box::new(e)),
+        }
+    }
+}
+
+/// `.context("cannot read `x`")` on any `Result` whose error is a `std::error::Error`: the
+/// error becomes a [`StageError`] saying `context: error`, with the error as its source.
+pub trait Context<T> {
+    fn context(self, context: impl std::fmt::Display) -> StageResult<T>;
+    /// [`Context::context`] with the context built only on failure.
+    fn with_context<C: std::fmt::Display>(self, context: impl FnOnce() -> C) -> StageResult<T>;
+}
+
+impl<T, E: std::error::Error + Send + Sync + 'static> Context<T> for std::result::Result<T, E> {
+    fn context(self, context: impl std::fmt::Display) -> StageResult<T> {
+        self.map_err(|e| StageError::with_source(context, e))
+    }
+    fn with_context<C: std::fmt::Display>(self, context: impl FnOnce() -> C) -> StageResult<T> {
+        self.map_err(|e| StageError::with_source(context(), e))
+    }
+}
+
+pub type StageResult<T> = std::result::Result<T, StageError>;

@@ -1110,7 +1110,11 @@ fn guard<T>(
     let where_ = part.map(|p| format!("part {p}: ")).unwrap_or_default();
     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
         Ok(Ok(v)) => Ok(v),
-        Ok(Err(e)) => Err(Error::stage(stage, format!("{where_}{e}"))),
+        Ok(Err(e)) => Err(Error::Stage {
+            stage: stage.to_string(),
+            msg: format!("{where_}{e}"),
+            source: Some(Box::new(e)),
+        }),
         Err(p) => {
             let msg = p
                 .downcast_ref::<String>()
@@ -1122,5 +1126,31 @@ fn guard<T>(
                 format!("{where_}panicked: {msg} (this is a bug in the stage)"),
             ))
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stage::{Context, StageResult};
+
+    #[test]
+    fn a_stage_error_stays_the_source_of_the_engine_error_with_its_own_chain() {
+        let io = || -> StageResult<()> {
+            std::fs::read("/no/such/file/ott3r").context("cannot read `/no/such/file/ott3r`")?;
+            Ok(())
+        };
+        let e = guard("teacher", Some(3), io).unwrap_err();
+        assert!(
+            e.to_string()
+                .starts_with("stage `teacher`: part 3: cannot read `/no/such/file/ott3r`: "),
+            "{e}"
+        );
+        let stage = std::error::Error::source(&e).expect("the stage's error");
+        let io = stage.source().expect("the io error");
+        assert_eq!(
+            io.downcast_ref::<std::io::Error>().map(|e| e.kind()),
+            Some(std::io::ErrorKind::NotFound)
+        );
     }
 }

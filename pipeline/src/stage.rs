@@ -71,24 +71,7 @@ pub struct ExternalFile {
     pub optional: bool,
 }
 
-/// What a stage's failure says. The engine prefixes the stage (and part) name.
-#[derive(Debug, thiserror::Error)]
-#[error("{0}")]
-pub struct StageError(pub String);
-
-impl StageError {
-    pub fn new(msg: impl std::fmt::Display) -> Self {
-        StageError(msg.to_string())
-    }
-}
-
-impl From<Error> for StageError {
-    fn from(e: Error) -> Self {
-        StageError(e.to_string())
-    }
-}
-
-pub type StageResult<T> = std::result::Result<T, StageError>;
+pub use crate::error::{Context, StageError, StageResult};
 
 /// A param problem found by the kind; the engine adds the recipe position of `param`.
 #[derive(Debug, Clone)]
@@ -210,7 +193,7 @@ pub fn store_artifact(
     rel: &str,
     bytes: bytes::Bytes,
 ) -> crate::error::Result<FileRecord> {
-    let key = artifact_key(stage, rel).map_err(|e| Error::stage(stage, e.0))?;
+    let key = artifact_key(stage, rel).map_err(|e| Error::stage(stage, e.message()))?;
     let blake3 = crate::fingerprint::hash_bytes(&bytes);
     let len = bytes.len() as u64;
     let e_tag = store.put(&key, bytes)?;

@@ -11,7 +11,7 @@ use indexmap::IndexMap;
 use pipeline::dataset::{Dataset, Table};
 use pipeline::fingerprint::Digest;
 use pipeline::stage::{
-    sum_parts, Input, InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage,
+    sum_parts, Context, Input, InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage,
     StageContext, StageError, StageResult, TypedStage,
 };
 use rayon::prelude::*;
@@ -169,10 +169,10 @@ fn read_csv(
         .flexible(true)
         .trim(csv::Trim::All)
         .from_path(path)
-        .map_err(|e| StageError::new(format!("cannot read `{display}`: {e}")))?;
+        .with_context(|| format!("cannot read `{display}`"))?;
     let headers: Vec<String> = rdr
         .headers()
-        .map_err(|e| StageError::new(format!("`{display}`: cannot read the header line: {e}")))?
+        .with_context(|| format!("`{display}`: cannot read the header line"))?
         .iter()
         .map(canonical)
         .collect();
@@ -866,4 +866,33 @@ fn across_csvs(m: &Dataset) -> StageResult<()> {
         msg.push_str(&format!("\n  ... and {} more", count - problems.len()));
     }
     Err(StageError::new(msg))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_missing_csv_keeps_the_io_error_in_the_chain_and_the_message_as_it_was() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("nope.csv");
+        let (mut rows, mut unknown) = (Vec::new(), Vec::new());
+        let e = read_csv(&p, "nope.csv", true, &mut rows, &mut unknown).unwrap_err();
+        assert!(e.to_string().starts_with("cannot read `nope.csv`: "), "{e}");
+        // StageError -> csv::Error -> io::Error (NotFound), by type, not by text.
+        let mut cause: Option<&(dyn std::error::Error + 'static)> = std::error::Error::source(&e);
+        let mut found = None;
+        while let Some(c) = cause {
+            if let Some(io) = c.downcast_ref::<std::io::Error>() {
+                found = Some(io.kind());
+            }
+            if let Some(csv) = c.downcast_ref::<csv::Error>() {
+                if let csv::ErrorKind::Io(io) = csv.kind() {
+                    found = Some(io.kind());
+                }
+            }
+            cause = c.source();
+        }
+        assert_eq!(found, Some(std::io::ErrorKind::NotFound));
+    }
 }

@@ -164,8 +164,11 @@ impl<'a> SceneWriter<'a> {
     }
 
     fn store(&mut self, rel: &str, bytes: bytes::Bytes) -> Result<(), String> {
-        self.stored
-            .push(self.ctx.put_artifact(rel, bytes).map_err(|e| e.0)?);
+        self.stored.push(
+            self.ctx
+                .put_artifact(rel, bytes)
+                .map_err(|e| e.to_string())?,
+        );
         Ok(())
     }
 
@@ -328,7 +331,7 @@ impl<'a> SceneWriter<'a> {
         self.stored.push(
             self.ctx
                 .put_artifact_reader(&format!("{folder}/points.ply"), &mut reader)
-                .map_err(|e| e.0)?,
+                .map_err(|e| e.to_string())?,
         );
 
         let placed: Vec<Placed> = {
@@ -457,7 +460,7 @@ impl<'a> SceneWriter<'a> {
         };
         for (rel, b) in files {
             self.stored
-                .push(self.ctx.put_artifact(&rel, b).map_err(|e| e.0)?);
+                .push(self.ctx.put_artifact(&rel, b).map_err(|e| e.to_string())?);
         }
 
         let label = &self.label;
