@@ -14,6 +14,7 @@
 //! Figures land in a table (`latency`) that `report` turns into a table and a figure. They
 //! are measurements of the machine the stage ran on: rerun it (`--force`) to re-measure.
 
+use pipeline::stage::Context as _;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -213,7 +214,7 @@ impl Stage for Bench {
                 let t = Instant::now();
                 let out = net
                     .forward_host(input.clone(), 1, n, h, w)
-                    .map_err(|e| StageError::new(format!("N = {n}: {e}")))?;
+                    .with_context(|| format!("N = {n}"))?;
                 std::hint::black_box(&out);
                 Ok(t.elapsed().as_secs_f64())
             };
@@ -267,8 +268,7 @@ impl Stage for Bench {
             Field::new("precision", DataType::Utf8, false),
             Field::new("device_peak_mib", DataType::Float64, true),
         ]));
-        let b = RecordBatch::try_new(schema, cols)
-            .map_err(|e| StageError::new(format!("bench table: {e}")))?;
+        let b = RecordBatch::try_new(schema, cols).context("bench table")?;
         let mut out = PartOutput::default();
         out.summary = json!({"model": name, "params": params, "device": self.p.device, "precision": self.p.precision.as_str(), "rows": rows.iter().map(|r| json!({"views": r.0, "seconds": r.1, "peak_rss_mib": r.2, "device_peak_mib": r.4})).collect::<Vec<_>>()});
         out.tables.insert("latency".into(), Table::from_batch(b));

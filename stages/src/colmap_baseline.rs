@@ -11,6 +11,7 @@
 //! SfM has no dense depth (dense MVS needs COLMAP built with CUDA; not run here). Wall time per
 //! sample is recorded, so throughput compares like for like with a network.
 
+use pipeline::stage::Context as _;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -607,7 +608,7 @@ fn table(rows: &[Outcome]) -> StageResult<Table> {
         rows.iter().map(|o| o.status.as_str()),
     )));
     let b = arrow::array::RecordBatch::try_new(Arc::new(Schema::new(fields)), cols)
-        .map_err(|e| StageError::new(format!("colmap table: {e}")))?;
+        .context("colmap table")?;
     Ok(Table::from_batch(b))
 }
 

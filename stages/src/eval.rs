@@ -6,6 +6,7 @@
 //! accuracy / completion / normal consistency). Output `samples`: one row per sample
 //! (`schemas/eval.md`); the stage summary holds the means.
 
+use pipeline::stage::Context as _;
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array};
@@ -324,8 +325,7 @@ pub fn samples_table(rows: &[SampleEval]) -> StageResult<Table> {
     cols.push(Arc::new(UInt32Array::from_iter_values(
         rows.iter().map(|r| r.points),
     )));
-    let b = RecordBatch::try_new(Arc::new(Schema::new(fields)), cols)
-        .map_err(|e| StageError::new(format!("eval table: {e}")))?;
+    let b = RecordBatch::try_new(Arc::new(Schema::new(fields)), cols).context("eval table")?;
     Ok(Table::from_batch(b))
 }
 

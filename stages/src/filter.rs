@@ -7,6 +7,7 @@
 //! plus its statistics, so changing a threshold reruns this cheap stage and what follows,
 //! never the teacher. One part per teacher part. Schema: `schemas/filter.md`.
 
+use pipeline::stage::Context as _;
 use std::sync::Arc;
 
 use arrow::array::{
@@ -241,8 +242,7 @@ pub fn to_table(m: &[ViewMask]) -> StageResult<Table> {
         c(&|s| s.edge_dropped),
         c(&|s| s.depth_dropped),
     ];
-    let b = RecordBatch::try_new(schema(), cols)
-        .map_err(|e| StageError::new(format!("filter masks table: {e}")))?;
+    let b = RecordBatch::try_new(schema(), cols).context("filter masks table")?;
     Ok(Table::from_batch(b))
 }
 

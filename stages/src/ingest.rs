@@ -244,7 +244,7 @@ fn dataset_rows(t: &Table, name: &str, rows: &mut Vec<RawRow>) -> StageResult<()
         }
         let opts = arrow::util::display::FormatOptions::default();
         let f = arrow::util::display::ArrayFormatter::try_new(c.as_ref(), &opts)
-            .map_err(|e| StageError::new(format!("dataset `{name}`: column `{n}`: {e}")))?;
+            .with_context(|| format!("dataset `{name}`: column `{n}`"))?;
         let v = (0..all.num_rows())
             .map(|i| {
                 if c.is_null(i) {

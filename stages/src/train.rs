@@ -14,6 +14,7 @@
 //! term, gradient norm, samples/s, and validation terms every `val_every` steps) and the
 //! artifacts `student.safetensors` + `student.json` (the model config).
 
+use pipeline::stage::Context as _;
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -982,8 +983,7 @@ fn log_table(rows: &[LogRow]) -> StageResult<Table> {
             rows.iter().map(|r| find(&r.probe, n)),
         )));
     }
-    let b = RecordBatch::try_new(Arc::new(Schema::new(fields)), cols)
-        .map_err(|e| StageError::new(format!("train log: {e}")))?;
+    let b = RecordBatch::try_new(Arc::new(Schema::new(fields)), cols).context("train log")?;
     Ok(Table::from_batch(b))
 }
 

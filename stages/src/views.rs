@@ -2,6 +2,7 @@
 //! maps at full precision. Written by every teacher model (pi3, ground truth), read by
 //! `filter` and `quantize`. Columns and meanings: `schemas/teacher.md`.
 
+use pipeline::stage::Context as _;
 use std::sync::Arc;
 
 use arrow::array::{
@@ -132,8 +133,7 @@ pub fn to_table(views: &[TeacherView]) -> StageResult<Table> {
         pose_column(views.iter().map(|v| v.pose)),
         s(&|v| &v.model),
     ];
-    let b = RecordBatch::try_new(schema(), cols)
-        .map_err(|e| StageError::new(format!("teacher views table: {e}")))?;
+    let b = RecordBatch::try_new(schema(), cols).context("teacher views table")?;
     Ok(Table::from_batch(b))
 }
 

@@ -2,6 +2,7 @@
 //! ground truth, plus the ground-truth clouds and foreground masks it ships. The parsing is
 //! in the adapters; this file is the engine wrapper (params, outputs, fingerprint).
 
+use pipeline::stage::Context as _;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -201,8 +202,7 @@ impl DatasetAdapter {
 }
 
 fn table(schema: Schema, cols: Vec<ArrayRef>) -> StageResult<Table> {
-    let b = RecordBatch::try_new(Arc::new(schema), cols)
-        .map_err(|e| StageError::new(format!("dataset table: {e}")))?;
+    let b = RecordBatch::try_new(Arc::new(schema), cols).context("dataset table")?;
     Ok(Table::from_batch(b))
 }
 

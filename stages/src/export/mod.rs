@@ -28,6 +28,7 @@ pub mod nerfstudio;
 pub mod preview;
 pub mod scene;
 
+use pipeline::stage::Context as _;
 use std::collections::HashMap;
 use std::path::Path;
 use std::sync::Arc;
@@ -807,8 +808,7 @@ fn frames_table(rows: &[FrameRow]) -> StageResult<Table> {
             rows.iter().map(|r| i(r).chain_residual).collect::<Vec<_>>(),
         )),
     ];
-    let b = RecordBatch::try_new(frames_schema(), cols)
-        .map_err(|e| StageError::new(format!("export frames table: {e}")))?;
+    let b = RecordBatch::try_new(frames_schema(), cols).context("export frames table")?;
     Ok(Table::from_batch(b))
 }
 
