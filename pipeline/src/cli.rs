@@ -219,11 +219,12 @@ pub fn main_with<E: Subcommand>(
     }
 }
 
-/// Leaves the plan (and the tables its stages hold: a teacher's manifest index of every
-/// image) to the OS at exit (its engine is forgotten first, as it borrows the plan): freeing them one allocation at a time cost 0.4 s of a 2.6 s
-/// no-op rerun on a 667K-row manifest, for memory the process gives back anyway.
-fn exit_without_drop(plan: Plan) {
-    std::mem::forget(plan);
+/// Leaves `v` to the OS at exit instead of dropping it: a plan holds its stages' tables (a
+/// teacher's manifest index of every image), and freeing them one allocation at a time cost
+/// 0.4 s of a 2.6 s no-op rerun on a 667K-row manifest, for memory the process gives back
+/// anyway. Called on the engine first, then on the plan it borrows.
+fn exit_without_drop<T>(v: T) {
+    std::mem::forget(v);
 }
 
 fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress) -> Result<()> {
@@ -256,7 +257,7 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
             } else if !dry_run && shard.is_none() {
                 print_see(&plan)?;
             }
-            std::mem::forget(engine);
+            exit_without_drop(engine);
             exit_without_drop(plan);
             Ok(())
         }
@@ -292,7 +293,7 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
                     s.state.label()
                 );
             }
-            std::mem::forget(engine);
+            exit_without_drop(engine);
             exit_without_drop(plan);
             Ok(())
         }

@@ -16,8 +16,8 @@
 //!    new record is written (a half-redone stage never looks committed, and a stage that fails
 //!    before writing keeps its old commit).
 //! 3. When every part has a record (an unsharded run), the stage's `check_parts` sees the
-//!    assembled outputs, `finish` runs, leftovers of older runs
-//!    are deleted and `_stage.json` is put: the commit.
+//!    assembled outputs, `finish` runs, leftovers of older runs are deleted and `_stage.json`
+//!    is put: the commit.
 //!
 //! Killing the process at any instant loses at most the part in flight.
 

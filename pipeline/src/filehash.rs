@@ -15,7 +15,7 @@
 //!
 //! The state is per process (the `ott3r` binary runs one engine); [`set_workdir`] switches it.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
@@ -42,9 +42,9 @@ struct State {
     workdir: Option<Store>,
     /// Absolute path (or URL) -> its stat when hashed, and the hash.
     entries: HashMap<String, (Stat, String)>,
-    /// The entries that are not in [`CACHE_KEY`] as written (they are in [`DELTA_KEY`] or
-    /// new in this process).
-    delta: HashMap<String, (Stat, String)>,
+    /// The keys of the entries that are not in [`CACHE_KEY`] as written (they are in
+    /// [`DELTA_KEY`] or new in this process).
+    delta: HashSet<String>,
     /// Entries added or changed since the cache was read.
     dirty: bool,
     /// Files hashed (cache misses) and stat hits since the workdir was set, for benchmarks.
@@ -67,9 +67,10 @@ pub fn set_workdir(store: &Store) {
         _ => HashMap::new(),
     };
     let mut entries = read(CACHE_KEY);
-    let delta = read(DELTA_KEY);
-    for (k, v) in &delta {
-        entries.insert(k.clone(), v.clone());
+    let mut delta = HashSet::new();
+    for (k, v) in read(DELTA_KEY) {
+        delta.insert(k.clone());
+        entries.insert(k, v);
     }
     with(|s| {
         *s = State {
@@ -83,7 +84,7 @@ pub fn set_workdir(store: &Store) {
 
 impl State {
     fn insert(&mut self, key: String, st: Stat, hash: String) {
-        self.delta.insert(key.clone(), (st.clone(), hash.clone()));
+        self.delta.insert(key.clone());
         self.entries.insert(key, (st, hash));
         self.dirty = true;
         self.hashed += 1;
@@ -121,7 +122,8 @@ pub fn save(store: &Store) {
             s.delta.clear();
             Some((render(s.entries.iter()), true))
         } else {
-            Some((render(s.delta.iter()), false))
+            let delta = s.delta.iter().filter_map(|k| s.entries.get_key_value(k));
+            Some((render(delta), false))
         }
     });
     let Some((body, whole)) = writes else {

@@ -489,12 +489,9 @@ impl Stage for ColmapBaseline {
                     let mut d = pipeline::fingerprint::Digest::new();
                     s.digest_into(&mut d);
                     for img in &s.images {
-                        match gt.row(img) {
-                            Some(r) => r.digest_into(&mut d),
-                            None => {
-                                d.field("row", "missing");
-                            }
-                        };
+                        if gt.digest_row(img, &mut d).is_none() {
+                            d.field("row", "missing");
+                        }
                     }
                     crate::filedeps::digest(&mut d, "image", s.images.iter().map(String::as_str));
                     pipeline::stage::PartInput {

@@ -397,11 +397,8 @@ impl Stage for Eval {
                 images.sort();
                 images.dedup();
                 for img in &images {
-                    match gt.row(img) {
-                        Some(r) => {
-                            r.digest_into(&mut d);
-                            depth.extend(r.depth);
-                        }
+                    match gt.digest_row(img, &mut d) {
+                        Some(dp) => depth.extend(dp.map(str::to_string)),
                         None => {
                             d.field("row", &format!("{img}: missing"));
                         }

@@ -203,8 +203,8 @@ impl Columns {
         self.image.value(i)
     }
 
-    /// [`ManifestRow::digest_into`] of row `i` straight from the columns (no row decoded);
-    /// returns the row's depth path.
+    /// Adds everything a consumer reads of row `i` to a part key ([`digest_fields`]), straight
+    /// from the columns (no row decoded); returns the row's depth path.
     pub(crate) fn digest_row(&self, i: usize, d: &mut Digest) -> Option<&str> {
         let [fx, fy, cx, cy] = &self.k;
         let k = (fx.is_valid(i) && fy.is_valid(i) && cx.is_valid(i) && cy.is_valid(i))
@@ -289,11 +289,11 @@ pub fn from_table(t: &Table) -> StageResult<Vec<ManifestRow>> {
     Ok(out)
 }
 
+#[cfg(test)]
 impl ManifestRow {
-    /// Adds everything a consumer reads of the row to a part key: every field but where it
-    /// was read from (`source`, `line`), which only names it in messages. Numbers go in as
-    /// their bits (no text formatting: a teacher plans keys for hundreds of thousands of views).
-    pub fn digest_into(&self, d: &mut Digest) {
+    /// [`digest_fields`] of a decoded row: the reference the column path
+    /// ([`Columns::digest_row`], what the stages use) is tested against.
+    pub(crate) fn digest_into(&self, d: &mut Digest) {
         let k = self.intrinsics.map(|k| [k.fx, k.fy, k.cx, k.cy]);
         digest_fields(
             d,
@@ -306,7 +306,9 @@ impl ManifestRow {
     }
 }
 
-/// The one layout of a row's part-key content, for a decoded row and for columns alike.
+/// The one layout of a row's part-key content: every field but where the row was read from
+/// (`source`, `line`, which only name it in messages); numbers as their bits (no text
+/// formatting: a teacher plans keys for hundreds of thousands of views).
 fn digest_fields(
     d: &mut Digest,
     texts: [&str; 4],

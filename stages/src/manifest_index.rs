@@ -85,7 +85,7 @@ impl ManifestIndex {
             .map(|&(b, i)| (b as usize, i as usize))
     }
 
-    /// Adds the part-key content of `image`'s row to `d` (as [`ManifestRow::digest_into`],
+    /// Adds the part-key content of `image`'s row to `d` (see `Columns::digest_row`,
     /// without decoding the row) and returns its depth path; `None` if there is no such row.
     pub fn digest_row(&self, image: &str, d: &mut Digest) -> Option<Option<&str>> {
         self.locate(image)
