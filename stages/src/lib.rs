@@ -1,6 +1,8 @@
 //! OTT3R's stages: everything 3D lives here (synthetic data, ingest, sampling, the teacher,
 //! filtering, the training cache, the student, evaluation, export). The engine in `pipeline`
-//! knows none of it.
+//! knows none of it. Geometry and metrics are the `ott3r_geom` crate's (nalgebra only), seen
+//! here through the re-exporting modules [`geometry`] and [`metrics`]; the networks are
+//! `ott3r_nn`'s.
 
 pub mod adapters;
 pub mod bench;

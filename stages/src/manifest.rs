@@ -12,26 +12,9 @@ use pipeline::dataset::Table;
 use pipeline::fingerprint::Digest;
 use pipeline::stage::{StageContext, StageError, StageResult};
 
-/// Camera-to-world pose as the 3x4 matrix `[R | t]`, row-major, OpenCV camera axes (x right,
-/// y down, z forward): `world = R * camera + t`. Metres when the source is metric.
-pub type PoseC2W = [f64; 12];
-
-/// A [`PoseC2W`] as the homogeneous 4x4 camera-to-world matrix.
-pub fn pose_matrix(p: &PoseC2W) -> nalgebra::Matrix4<f64> {
-    nalgebra::Matrix4::new(
-        p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11], 0.0, 0.0, 0.0,
-        1.0,
-    )
-}
-
-/// Pinhole intrinsics in pixels: `u = fx * x / z + cx`, `v = fy * y / z + cy`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Intrinsics {
-    pub fx: f64,
-    pub fy: f64,
-    pub cx: f64,
-    pub cy: f64,
-}
+/// The pose column's layout ([`PoseC2W`]: row-major camera-to-world `[R | t]`) and the
+/// intrinsics columns' type are `ott3r_geom`'s.
+pub use ott3r_geom::{pose_matrix, Intrinsics, PoseC2W};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct ManifestRow {

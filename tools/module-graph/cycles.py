@@ -12,7 +12,7 @@ import os
 import re
 import sys
 
-CRATES = ["pipeline/src", "stages/src", "stages/nn/src"]
+CRATES = ["pipeline/src", "stages/src", "stages/geom/src", "stages/nn/src"]
 PATH = re.compile(r"\b(crate|super(?:::super)*)((?:::[a-z_][a-z0-9_]*)+)")
 
 

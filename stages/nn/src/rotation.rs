@@ -1,37 +1,14 @@
-//! Nearest rotation to a raw 3×3 matrix (SVD orthogonalisation with the reflection fix).
+//! Nearest rotation to a raw 3×3 matrix (SVD orthogonalisation with the reflection fix) on
+//! tensors, for the camera head.
 //!
-//! The SVD is done on the host in f64 with nalgebra (N tiny 3×3 problems). For training,
-//! [`nearest_rotation_tensor`] adds the exact derivative back as a tensor expression, so the
-//! rotation head (`fc_rot`) gets its gradient while the forward values stay the host's.
+//! The f64 function is `ott3r_geom::rotation_from_9d` (row normalisation, then
+//! `ott3r_geom::nearest_rotation`). Here the SVD is done on the host in f64 with nalgebra (N tiny
+//! 3×3 problems) and [`nearest_rotation_tensor`] adds the exact derivative back as a tensor
+//! expression, so the rotation head (`fc_rot`) gets its gradient while the forward values stay
+//! the host's. It keeps its own SVD step because the derivative needs the singular values.
 
 use burn::tensor::{Tensor, TensorData};
 use nalgebra::Matrix3;
-
-/// Row-normalise `m` (each row divided by max(‖row‖, 1e-12)), then return the rotation closest
-/// to it: with `m = U S Vᵀ`, `R = U · diag(1, 1, det(U Vᵀ)) · Vᵀ`, the sign flip applied to the
-/// singular direction of the smallest singular value. `m` is row-major.
-pub fn nearest_rotation(m: [f64; 9]) -> [f64; 9] {
-    let mut a = Matrix3::from_row_slice(&m);
-    for mut row in a.row_iter_mut() {
-        let n = row.norm().max(1e-12);
-        row /= n;
-    }
-    let svd = a.svd(true, true);
-    let (u, vt) = (svd.u.expect("U"), svd.v_t.expect("Vt"));
-    let mut r = u * vt;
-    if r.determinant() < 0.0 {
-        // Flip the direction of the smallest singular value: R = U V^T − 2 u_k v_kᵀ.
-        let k = svd.singular_values.imin();
-        r -= 2.0 * u.column(k) * vt.row(k);
-    }
-    let mut out = [0.0; 9];
-    for i in 0..3 {
-        for j in 0..3 {
-            out[i * 3 + j] = r[(i, j)];
-        }
-    }
-    out
-}
 
 /// Host SVD of one row-normalised matrix with the reflection fix folded in:
 /// `m = U' diag(s') Vᵀ` with `R = U' Vᵀ` a rotation (U' = U with the column of the smallest
@@ -52,8 +29,8 @@ fn signed_svd(m: &Matrix3<f64>) -> (Matrix3<f64>, [f64; 3], Matrix3<f64>) {
     (u, s, vt.transpose())
 }
 
-/// [`nearest_rotation`] on a batch `rot9 [B, 9]` (row-major 3×3 each) -> rotations `[B, 3, 3]`
-/// that carry gradients.
+/// `ott3r_geom::rotation_from_9d` on a batch `rot9 [B, 9]` (row-major 3×3 each) -> rotations
+/// `[B, 3, 3]` that carry gradients.
 ///
 /// Forward: the host result (row normalisation, SVD, reflection fix). Backward: with the
 /// row-normalised `M = U' diag(s') Vᵀ` and `R = U' Vᵀ` (see `signed_svd`), the derivative of
@@ -113,6 +90,12 @@ pub fn nearest_rotation_tensor(rot9: Tensor<2>) -> Tensor<3> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The host reference: `ott3r_geom::rotation_from_9d`, flattened row-major.
+    fn nearest_rotation(m: [f64; 9]) -> [f64; 9] {
+        let r = ott3r_geom::rotation_from_9d(m);
+        std::array::from_fn(|k| r[k / 3][k % 3])
+    }
 
     /// The analytic derivative used by `nearest_rotation_tensor` agrees with finite
     /// differences of `nearest_rotation` (including a reflection case).
@@ -188,29 +171,6 @@ mod tests {
             for i in 0..9 {
                 assert!((r[9 * b + i] - h[i]).abs() < 1e-12);
             }
-        }
-    }
-
-    #[test]
-    fn rotation_is_orthonormal_with_det_one() {
-        for m in [
-            [1.0, 0.2, 0.0, -0.3, 1.0, 0.1, 0.0, 0.4, -1.0], // reflection-like (det < 0)
-            [0.9, -0.1, 0.3, 0.2, 1.1, -0.2, 0.1, 0.3, 0.8],
-        ] {
-            let r = Matrix3::from_row_slice(&nearest_rotation(m));
-            assert!((r.determinant() - 1.0).abs() < 1e-12);
-            assert!((r.transpose() * r - Matrix3::identity()).norm() < 1e-12);
-        }
-    }
-
-    #[test]
-    fn rotation_is_fixed_point() {
-        let c = 0.3f64.cos();
-        let s = 0.3f64.sin();
-        let m = [c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0];
-        let r = nearest_rotation(m);
-        for i in 0..9 {
-            assert!((r[i] - m[i]).abs() < 1e-12);
         }
     }
 }

@@ -281,7 +281,7 @@ pub fn pose(r: &Mat3, t: &[f64; 3]) -> PoseC2W {
     p
 }
 
-/// The rotation nearest to `r` ([`crate::metrics::relpose::nearest_rotation`]). Pose files that pass
+/// The rotation nearest to `r` ([`ott3r_geom::nearest_rotation`]). Pose files that pass
 /// [`rotation_problem`] may still be off by up to its tolerance: 7-Scenes' KinectFusion
 /// rotations are scaled by about 0.9999, which would enter every relative pose and world point
 /// (and hid rotation errors below 2 degrees in the metrics); the rigid pose the file means is
@@ -291,26 +291,22 @@ pub fn nearest_rotation(r: &Mat3) -> Mat3 {
     if orthonormal_error(r) <= 1e-12 {
         return *r;
     }
-    let q = crate::metrics::relpose::nearest_rotation(&nalgebra::Matrix3::from_fn(|i, j| r[i][j]));
+    let q = ott3r_geom::nearest_rotation(&nalgebra::Matrix3::from_fn(|i, j| r[i][j]));
     std::array::from_fn(|i| std::array::from_fn(|j| q[(i, j)]))
 }
 
-/// The inverse of the rigid transform `x' = R x + t`: `x = Rᵀ x' - Rᵀ t`. Used to turn
-/// world-to-camera into camera-to-world; exact for a rotation, no general 4x4 inverse
-/// needed (and none of its conditioning problems).
+/// The inverse of the rigid transform `x' = R x + t`: `x = Rᵀ x' - Rᵀ t`
+/// ([`ott3r_geom::WorldToCam::inverse`]). Used to turn world-to-camera into camera-to-world;
+/// exact for a rotation, no general 4x4 inverse needed (and none of its conditioning problems).
 pub fn invert_rigid(r: &Mat3, t: &[f64; 3]) -> PoseC2W {
-    let r = &nearest_rotation(r);
-    let mut rt = [[0.0; 3]; 3];
-    for i in 0..3 {
-        for j in 0..3 {
-            rt[i][j] = r[j][i];
-        }
-    }
-    let mut c = [0.0; 3];
-    for i in 0..3 {
-        c[i] = -(0..3).map(|k| rt[i][k] * t[k]).sum::<f64>();
-    }
-    pose(&rt, &c)
+    let r = nearest_rotation(r);
+    let w2c = ott3r_geom::WorldToCam {
+        rotation: nalgebra::Matrix3::from_fn(|i, j| r[i][j]),
+        translation: nalgebra::Vector3::from(*t),
+    };
+    let c2w = w2c.inverse();
+    let rt: Mat3 = std::array::from_fn(|i| std::array::from_fn(|j| c2w.rotation[(i, j)]));
+    pose(&rt, &c2w.translation.into())
 }
 
 /// Why the principal point does not fit a `w` x `h` image, if it does not: outside the

@@ -10,60 +10,16 @@
 
 use std::collections::{HashMap, HashSet};
 
-use crate::metrics::relpose::nearest_rotation;
 use nalgebra::{Matrix3, Vector3};
 
 use crate::filter::ViewMask;
-use crate::manifest::{Intrinsics, PoseC2W};
-use crate::metrics::umeyama::Sim3;
+use crate::manifest::Intrinsics;
+/// The one pose type (camera-to-world), `ott3r_geom`'s; re-exported where the export code names it.
+pub use ott3r_geom::CamToWorld;
+use ott3r_geom::{Sim3, WorldToCam};
 
 use super::chain::{robust_sim3, ChainFit, OverlapPair};
 use crate::views::TeacherView;
-
-/// Camera-to-world rigid transform in f64: `x_world = rotation * x_cam + translation`
-/// (OpenCV camera axes: x right, y down, z forward).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CamToWorld {
-    pub rotation: Matrix3<f64>,
-    pub translation: Vector3<f64>,
-}
-
-impl CamToWorld {
-    /// From the row-major `[R | t]` of the teacher's and the manifest's pose columns. The
-    /// rotation is snapped to the nearest proper rotation (SVD, f64): a network's f32 rotation
-    /// is orthonormal only to ~1e-7, and exports (quaternions, inverses) need an exact one.
-    pub fn from_pose(p: &PoseC2W) -> Self {
-        let m = Matrix3::from_fn(|i, j| p[4 * i + j]);
-        CamToWorld {
-            rotation: nearest_rotation(&m),
-            translation: Vector3::new(p[3], p[7], p[11]),
-        }
-    }
-    pub fn to_pose(&self) -> PoseC2W {
-        let m = self.matrix();
-        std::array::from_fn(|k| m[k / 4][k % 4])
-    }
-    pub fn apply(&self, p: [f32; 3]) -> [f64; 3] {
-        let q = self.rotation * Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))
-            + self.translation;
-        [q.x, q.y, q.z]
-    }
-    /// `[R | t]` as a 4x4 row-major matrix.
-    pub fn matrix(&self) -> [[f64; 4]; 4] {
-        let (r, t) = (&self.rotation, &self.translation);
-        [
-            [r[(0, 0)], r[(0, 1)], r[(0, 2)], t.x],
-            [r[(1, 0)], r[(1, 1)], r[(1, 2)], t.y],
-            [r[(2, 0)], r[(2, 1)], r[(2, 2)], t.z],
-            [0.0, 0.0, 0.0, 1.0],
-        ]
-    }
-    /// The world-to-camera transform (COLMAP's `images.txt` stores this one).
-    pub fn inverse(&self) -> (Matrix3<f64>, Vector3<f64>) {
-        let rt = self.rotation.transpose();
-        (rt, -(rt * self.translation))
-    }
-}
 
 /// What is known of an exported frame besides its maps: enough for the camera files, the
 /// frames table and the preview once the maps are written and dropped.
@@ -357,7 +313,10 @@ pub struct FirstCameraGauge {
 
 impl FirstCameraGauge {
     pub fn new(first: &CamToWorld) -> Self {
-        let (rotation, translation) = first.inverse();
+        let WorldToCam {
+            rotation,
+            translation,
+        } = first.inverse();
         FirstCameraGauge {
             rotation,
             translation,

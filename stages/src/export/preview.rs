@@ -69,7 +69,10 @@ fn render_tile(
     let (sx, sy) = (tw as f64 / f.width as f64, th as f64 / f.height as f64);
     let (fx, fy) = (0.8 * k.fx * sx, 0.8 * k.fy * sy);
     let (cx, cy) = ((k.cx + 0.5) * sx - 0.5, (k.cy + 0.5) * sy - 0.5);
-    let (rt, t) = f.pose.inverse();
+    let ott3r_geom::WorldToCam {
+        rotation: rt,
+        translation: t,
+    } = f.pose.inverse();
     let (w, h) = (tw as usize, th as usize);
     let mut zbuf = vec![f64::INFINITY; w * h];
     let mut out = vec![0u8; w * h * 3];

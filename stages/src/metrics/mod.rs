@@ -1,4 +1,5 @@
-//! Evaluation metrics (pi3's protocol), golden-tested against `tests/golden/eval/`.
+//! Evaluation metrics (pi3's protocol). The code lives in `ott3r_geom` (its golden tests
+//! build without polars, arrow or burn); these paths re-export it for the stages.
 //!
 //! - [`mod@umeyama`]: Sim3 / rigid alignment of corresponding points.
 //! - [`relpose`]: relative-pose errors and RRA / RTA / AUC from world-to-camera extrinsics.
@@ -8,16 +9,13 @@
 //! - [`normals`]: 30-NN PCA normals as open3d `estimate_normals`.
 //! - [`recon`]: accuracy / completion / normal consistency and the whole
 //!   Umeyama -> ICP -> normals -> metrics chain.
-//! - [`safetensors`]: a small reader for the golden files.
+//! - [`safetensors`]: typed accessors for golden files over `ott3r_nn`'s reader (the stages'
+//!   and the end-to-end tests').
 
-pub mod depth;
-pub mod icp;
-pub mod kdtree;
-pub mod normals;
-pub mod recon;
-pub mod relpose;
 pub mod safetensors;
-pub mod umeyama;
+
+pub use ott3r_geom::metrics::{depth, recon, relpose};
+pub use ott3r_geom::{icp, kdtree, normals};
 
 pub use depth::{
     depth_metrics, frame_depth_metrics, DepthMetrics, DepthOptions, FrameDepthMetrics, ScaleAlign,
@@ -25,12 +23,12 @@ pub use depth::{
 pub use icp::{icp, IcpCriteria, IcpResult};
 pub use kdtree::KdTree;
 pub use normals::{estimate_normals, DEFAULT_NORMAL_KNN};
+pub use ott3r_geom::umeyama::{self, umeyama, Sim3};
 pub use recon::{
     nearest_neighbours, recon_after_alignment, recon_metrics, reconstruction_metrics, ReconChain,
     ReconMetrics,
 };
 pub use relpose::{relpose_metrics, PairError, RelPoseMetrics};
-pub use umeyama::{umeyama, Sim3};
 
 /// Root of the golden data (layout of `shared/golden/`): `$OTT3R_GOLDEN`, else the repo copy,
 /// since users' clones have no `../shared`.
@@ -40,14 +38,4 @@ pub(crate) fn golden_file(rel: &str) -> std::path::PathBuf {
         .map(std::path::PathBuf::from)
         .unwrap_or_else(|| concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/golden").into());
     root.join(rel)
-}
-
-/// Largest absolute elementwise difference (test support).
-#[cfg(test)]
-pub(crate) fn max_diff(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
 }

@@ -37,7 +37,9 @@ pub enum SceneKind {
     Object,
 }
 
-/// Pinhole intrinsics without distortion; pixel centres at integer coordinates (module docs).
+/// Pinhole intrinsics without distortion at an image size; pixel centres at integer
+/// coordinates (module docs). The renderer needs the image size with it, so it carries `width`
+/// and `height`; [`Intrinsics::pinhole`] gives the project's `ott3r_geom::Intrinsics`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct Intrinsics {
     pub fx: f64,
@@ -74,6 +76,16 @@ impl Intrinsics {
     /// inverse of [`Intrinsics::project`].
     pub fn unproject(&self, u: f64, v: f64, z: f64) -> Point3<f64> {
         Point3::new((u - self.cx) * z / self.fx, (v - self.cy) * z / self.fy, z)
+    }
+
+    /// The pinhole part (the manifest's intrinsics columns), without the image size.
+    pub fn pinhole(&self) -> ott3r_geom::Intrinsics {
+        ott3r_geom::Intrinsics {
+            fx: self.fx,
+            fy: self.fy,
+            cx: self.cx,
+            cy: self.cy,
+        }
     }
 
     /// The calibration matrix `K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`.

@@ -11,7 +11,7 @@ use serde_json::json;
 
 use super::render;
 use super::scene::{self, SceneKind};
-use crate::manifest::{self, Intrinsics, ManifestRow};
+use crate::manifest::{self, ManifestRow};
 use crate::rng::derive_seed;
 
 fn d_scenes() -> usize {
@@ -226,12 +226,7 @@ impl Stage for Synthetic {
                 frame: f as u32,
                 width: k.width,
                 height: k.height,
-                intrinsics: Some(Intrinsics {
-                    fx: k.fx,
-                    fy: k.fy,
-                    cx: k.cx,
-                    cy: k.cy,
-                }),
+                intrinsics: Some(k.pinhole()),
                 depth: Some(full(&depth_key)),
                 pose: Some(pose),
                 stride: 1,

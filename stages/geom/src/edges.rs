@@ -490,10 +490,10 @@ pub fn point_filter_mask(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::test_support::*;
+    use crate::golden::*;
 
     /// (views, h, w) of a (V, H, W) or (V, H, W, 3) golden tensor.
-    fn vhw(st: &crate::metrics::safetensors::SafeTensors, name: &str) -> (usize, usize, usize) {
+    fn vhw(st: &crate::golden::SafeTensors, name: &str) -> (usize, usize, usize) {
         let s = shape(st, name);
         assert!(s.len() >= 3, "{name}: shape {s:?}");
         (s[0], s[1], s[2])

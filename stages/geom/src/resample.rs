@@ -17,7 +17,7 @@
 //!   an interpolation of one smooth surface or a measured source value (no flying pixels
 //!   between foreground and background, which bilinear depth or a Lanczos filter would make).
 
-use crate::manifest::Intrinsics;
+use crate::Intrinsics;
 
 /// Largest relative depth spread of four neighbours that are still one surface and may be
 /// interpolated: the same 3% as the reference's depth-edge test (`filter`'s `rtol`).

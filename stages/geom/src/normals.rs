@@ -4,7 +4,7 @@
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 use rayon::prelude::*;
 
-use super::kdtree::KdTree;
+use crate::kdtree::KdTree;
 
 /// open3d's default `KDTreeSearchParamKNN` neighbourhood size.
 pub const DEFAULT_NORMAL_KNN: usize = 30;
@@ -61,8 +61,8 @@ fn smallest_eigenvector(c: &Matrix3<f64>) -> Option<[f64; 3]> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::golden_file;
-    use crate::metrics::safetensors::SafeTensors;
+    use crate::golden::golden_file;
+    use crate::golden::SafeTensors;
 
     fn points(flat: &[f64]) -> Vec<[f64; 3]> {
         flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()

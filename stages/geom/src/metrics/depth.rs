@@ -270,8 +270,8 @@ pub fn depth_metrics(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::golden_file;
-    use crate::metrics::safetensors::SafeTensors;
+    use crate::golden::golden_file;
+    use crate::golden::SafeTensors;
 
     /// Settings encoded in a case name such as `outdoor_irls_md70_clip70`: the file stores no
     /// settings tensor, and the README defines the cases by these names.

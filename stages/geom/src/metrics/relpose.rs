@@ -7,6 +7,11 @@
 
 use nalgebra::{Matrix3, Matrix4, Vector3};
 
+pub use crate::pose::se3_inverse;
+use crate::reference::clamp_min;
+pub use crate::reference::{mat_to_quat, rotation_error_deg};
+use crate::rotation::nearest_rotation;
+
 /// The thresholds pi3 reports, in degrees.
 pub const THRESHOLDS_DEG: [u32; 3] = [5, 15, 30];
 
@@ -15,16 +20,6 @@ pub const THRESHOLDS_DEG: [u32; 3] = [5, 15, 30];
 pub const DEFAULT_ERR_DEG: f64 = 1e6;
 
 const EPS: f64 = 1e-15;
-
-/// torch `clamp_min`: unlike `f64::max`, a NaN stays NaN, so a broken pose cannot pass for a
-/// perfect one.
-fn clamp_min(x: f64, lo: f64) -> f64 {
-    if x < lo {
-        lo
-    } else {
-        x
-    }
-}
 
 /// Errors of one frame pair (i < j) of one sequence.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -60,22 +55,6 @@ pub struct RelPoseMetrics {
     pub median_trans_err_deg: f64,
 }
 
-/// `U V^T` of the SVD `m = U S V^T`, with the sign of the last singular direction flipped when
-/// that would be a reflection (det -1): the rotation nearest to `m`.
-pub fn nearest_rotation(m: &Matrix3<f64>) -> Matrix3<f64> {
-    let svd = m.svd(true, true);
-    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else {
-        return *m;
-    };
-    let mut r = u * vt;
-    if r.determinant() < 0.0 {
-        let mut u2 = u;
-        u2.column_mut(2).neg_mut();
-        r = u2 * vt;
-    }
-    r
-}
-
 /// `e` with its 3x3 block replaced by the nearest rotation (the polar factor of its SVD) and
 /// the bottom row `0 0 0 1`: what [`relpose_metrics`]' callers apply to poses read from files
 /// (a no-op, to rounding, on rotations).
@@ -96,78 +75,10 @@ pub fn rigid(e: &Matrix4<f64>) -> Matrix4<f64> {
     out
 }
 
-/// Rigid inverse of a world-to-camera (or any SE(3)) matrix: [R^T, -R^T t; 0, 1].
-/// Transposing rather than inverting keeps the reference's arithmetic for near-orthonormal
-/// float32 inputs.
-pub fn se3_inverse(e: &Matrix4<f64>) -> Matrix4<f64> {
-    let r_t = e.fixed_view::<3, 3>(0, 0).transpose();
-    let t = -(r_t * e.fixed_view::<3, 1>(0, 3));
-    let mut out = Matrix4::identity();
-    out.fixed_view_mut::<3, 3>(0, 0).copy_from(&r_t);
-    out.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
-    out
-}
-
 /// Relative pose from frame i to frame j: E_j inv(E_i) (maps camera-i to camera-j coordinates
 /// for world-to-camera E).
 pub fn relative_pose(e_i: &Matrix4<f64>, e_j: &Matrix4<f64>) -> Matrix4<f64> {
     e_j * se3_inverse(e_i)
-}
-
-/// Unit quaternion (x, y, z, w) with w >= 0 of a rotation matrix, by the branch-free method
-/// (pytorch3d `matrix_to_quaternion`): the candidate from the largest of the four
-/// |q_k| = sqrt(max(0, 1 +- m00 +- m11 +- m22)), each row divided by 2 max(|q_k|, 0.1). Picking
-/// the largest denominator keeps it well-conditioned for every rotation angle.
-pub fn mat_to_quat(m: &Matrix3<f64>) -> [f64; 4] {
-    let (m00, m01, m02) = (m[(0, 0)], m[(0, 1)], m[(0, 2)]);
-    let (m10, m11, m12) = (m[(1, 0)], m[(1, 1)], m[(1, 2)]);
-    let (m20, m21, m22) = (m[(2, 0)], m[(2, 1)], m[(2, 2)]);
-    let q_abs = [
-        1.0 + m00 + m11 + m22,
-        1.0 + m00 - m11 - m22,
-        1.0 - m00 + m11 - m22,
-        1.0 - m00 - m11 + m22,
-    ]
-    .map(|x: f64| x.max(0.0).sqrt());
-    // Rows in (r, i, j, k) order; the squares of q_abs are kept as squares of the roots to
-    // follow the reference's rounding.
-    let rows = [
-        [q_abs[0] * q_abs[0], m21 - m12, m02 - m20, m10 - m01],
-        [m21 - m12, q_abs[1] * q_abs[1], m10 + m01, m02 + m20],
-        [m02 - m20, m10 + m01, q_abs[2] * q_abs[2], m12 + m21],
-        [m10 - m01, m20 + m02, m21 + m12, q_abs[3] * q_abs[3]],
-    ];
-    // First maximum wins on ties, like torch's argmax.
-    let mut k = 0;
-    for c in 1..4 {
-        if q_abs[c] > q_abs[k] {
-            k = c;
-        }
-    }
-    let d = 2.0 * q_abs[k].max(0.1);
-    let r = rows[k].map(|x| x / d);
-    let q = [r[1], r[2], r[3], r[0]];
-    if q[3] < 0.0 {
-        q.map(|x| -x)
-    } else {
-        q
-    }
-}
-
-/// Rotation error in degrees: with L = max(1 - (q_pred . q_gt)^2, 1e-15), err = acos(1 - 2L),
-/// the geodesic angle of R_pred R_gt^T. Non-finite inputs give NaN (the reference has no guard
-/// here), which fails every threshold. The quaternion form (not the trace formula) is used
-/// because it is what the reference evaluates; they differ slightly for non-orthonormal inputs.
-///
-/// The formula assumes rotations: a slightly scaled one (7-Scenes' KinectFusion poses have
-/// singular values of 0.9999) gives `|q| != 1`, and every error below about 2 degrees comes
-/// out as 0 (`1 - dot^2` at its floor). Callers with poses from files pass them through
-/// [`rigid`] first.
-pub fn rotation_error_deg(r_pred: &Matrix3<f64>, r_gt: &Matrix3<f64>) -> f64 {
-    let (a, b) = (mat_to_quat(r_pred), mat_to_quat(r_gt));
-    let dot: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
-    let l = clamp_min(1.0 - dot * dot, EPS);
-    (1.0 - 2.0 * l).acos().to_degrees()
 }
 
 /// Translation-direction error in degrees, sign-agnostic: u = t / (|t| + 1e-15) for both,
@@ -325,8 +236,8 @@ pub fn relpose_metrics(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::golden_file;
-    use crate::metrics::safetensors::SafeTensors;
+    use crate::golden::golden_file;
+    use crate::golden::SafeTensors;
 
     fn poses(st: &SafeTensors, name: &str) -> Vec<Vec<Matrix4<f64>>> {
         let shape = st.shape(name).unwrap();
@@ -337,7 +248,7 @@ mod tests {
             .collect()
     }
 
-    use super::super::max_diff;
+    use crate::golden::max_diff;
 
     #[test]
     fn golden_relpose() {

@@ -154,8 +154,8 @@ pub fn umeyama_weighted(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::golden_file;
-    use crate::metrics::safetensors::SafeTensors;
+    use crate::golden::golden_file;
+    use crate::golden::SafeTensors;
 
     fn points(flat: &[f64]) -> Vec<[f64; 3]> {
         flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
@@ -168,7 +168,7 @@ mod tests {
             .collect()
     }
 
-    use super::super::max_diff;
+    use crate::golden::max_diff;
 
     fn flat(s: &Sim3) -> (Vec<f64>, Vec<f64>) {
         // Row-major R to match the file's [3, 3] layout.

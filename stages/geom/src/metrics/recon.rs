@@ -5,10 +5,10 @@
 use nalgebra::Matrix4;
 use rayon::prelude::*;
 
-use super::icp::{icp, IcpCriteria, IcpResult};
-use super::kdtree::KdTree;
-use super::normals::{estimate_normals, DEFAULT_NORMAL_KNN};
-use super::umeyama::umeyama;
+use crate::icp::{icp, IcpCriteria, IcpResult};
+use crate::kdtree::KdTree;
+use crate::normals::{estimate_normals, DEFAULT_NORMAL_KNN};
+use crate::umeyama::umeyama;
 
 /// Accuracy / completion / normal consistency of one reconstruction (field order as eval.py
 /// reports them). Distances are in the clouds' unit (metres in pi3's scenes; OTT3R's tables
@@ -175,7 +175,7 @@ pub fn recon_metrics(
 #[derive(Debug, Clone, PartialEq)]
 pub struct ReconChain {
     /// The Sim3 that maps the prediction onto the GT (fitted on valid pixels).
-    pub sim3: super::umeyama::Sim3,
+    pub sim3: crate::umeyama::Sim3,
     /// ICP refinement of the Sim3-aligned prediction onto the GT.
     pub icp: IcpResult,
     /// Normals of the ICP-moved prediction (`icp.source_transformed`).
@@ -250,8 +250,8 @@ pub fn reconstruction_metrics(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::golden_file;
-    use crate::metrics::safetensors::SafeTensors;
+    use crate::golden::golden_file;
+    use crate::golden::SafeTensors;
 
     fn points(flat: &[f64]) -> Vec<[f64; 3]> {
         flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
@@ -310,7 +310,7 @@ mod tests {
             assert_eq!(idx, st.i64s(&format!("output.{name}_nn_index")).unwrap());
             let d: Vec<f64> = nn.iter().map(|&(_, d)| d).collect();
             let dd =
-                crate::metrics::max_diff(&d, &st.f64s(&format!("output.{name}_nn_dist")).unwrap());
+                crate::golden::max_diff(&d, &st.f64s(&format!("output.{name}_nn_dist")).unwrap());
             eprintln!("{name}_nn_dist: max diff {dd:e}");
             assert!(dd <= 1e-15, "{name}: {dd:e}");
         }
@@ -332,7 +332,7 @@ mod tests {
         // Intermediate links: moved points and normals against the next files' inputs.
         let nst = SafeTensors::open(golden_file("eval/estimate_normals.safetensors")).unwrap();
         let moved: Vec<f64> = reg.source_transformed.iter().flatten().copied().collect();
-        let dm = crate::metrics::max_diff(&moved, &nst.f64s("input.points_pred").unwrap());
+        let dm = crate::golden::max_diff(&moved, &nst.f64s("input.points_pred").unwrap());
         let pscale = moved.iter().fold(1.0f64, |m, x| m.max(x.abs()));
         assert!(dm <= 1e-9 * pscale, "moved points {dm:e}");
         for (n, name) in [(&pn, "input.normals_pred"), (&gn, "input.normals_gt")] {

@@ -2,8 +2,8 @@
 
 use nalgebra::{Matrix4, Vector3};
 
-use super::kdtree::KdTree;
-use super::umeyama::umeyama;
+use crate::kdtree::KdTree;
+use crate::umeyama::umeyama;
 
 /// Convergence criteria, open3d's `ICPConvergenceCriteria` defaults.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -166,9 +166,9 @@ pub fn icp(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::golden_file;
-    use crate::metrics::max_diff;
-    use crate::metrics::safetensors::SafeTensors;
+    use crate::golden::golden_file;
+    use crate::golden::max_diff;
+    use crate::golden::SafeTensors;
 
     fn points(flat: &[f64]) -> Vec<[f64; 3]> {
         flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
