@@ -39,7 +39,7 @@ use crate::fingerprint::{hash_bytes, hash_str, Components, InputComponent};
 use crate::lock::{now_unix, Lock};
 use crate::plan::{Plan, PlannedStage, Wire};
 use crate::progress::Progress;
-use crate::stage::{Input, StageContext};
+use crate::stage::{Input, PartInput, StageContext};
 use crate::store::{ObjectInfo, Store};
 
 /// Which stages a run considers, and how.
@@ -364,10 +364,43 @@ impl<'p, 'r> Engine<'p, 'r> {
         st: &PlannedStage,
         ctx: &StageContext,
         comps: &Components,
+        verify: bool,
     ) -> Result<Option<KeyedParts>> {
         let t0 = Instant::now();
+        let memoize = st.stage.memoize_plan() && !verify;
+        let memo_key = crate::plan_memo::memo_key(
+            &st.name,
+            comps,
+            self.store.url(),
+            &self.plan.recipe.dir.display().to_string(),
+        );
+        let plan_only = st.stage.plan_only_params();
+        let keyed = |inputs: Vec<PartInput>| {
+            let keys = inputs
+                .iter()
+                .map(|p| comps.part_key(plan_only, &p.digest))
+                .collect();
+            let labels = inputs.into_iter().map(|p| p.label).collect();
+            KeyedParts { keys, labels }
+        };
+        if memoize {
+            if let Some(m) = crate::plan_memo::load(&self.store, &st.name) {
+                if m.key == memo_key && crate::filehash::unchanged(&m.files) {
+                    tracing::debug!(
+                        "`{}`: {} part keys from the plan memo ({} files unchanged) in {:.3} s",
+                        st.name,
+                        m.n,
+                        m.files.len(),
+                        t0.elapsed().as_secs_f64()
+                    );
+                    return Ok(Some(keyed(m.parts)));
+                }
+            }
+        }
         let n = guard(&st.name, None, || st.stage.plan(ctx))?;
-        let Some(inputs) = guard(&st.name, None, || st.stage.part_inputs(ctx, n))? else {
+        let (inputs, seen) =
+            crate::filehash::record(|| guard(&st.name, None, || st.stage.part_inputs(ctx, n)));
+        let Some(inputs) = inputs? else {
             return Ok(None);
         };
         tracing::debug!(
@@ -384,15 +417,19 @@ impl<'p, 'r> Engine<'p, 'r> {
                 ),
             ));
         }
-        let plan_only = st.stage.plan_only_params();
-        let keys = inputs
-            .iter()
-            .map(|p| comps.part_key(plan_only, &p.digest))
-            .collect();
-        let labels = inputs.into_iter().map(|p| p.label).collect();
         // Flush hashes of files the stage named while declaring its inputs.
         crate::filehash::save(&self.store);
-        Ok(Some(KeyedParts { keys, labels }))
+        if let (true, Some(files)) = (memoize, seen) {
+            let memo = crate::plan_memo::Memo {
+                key: memo_key,
+                n,
+                parts: inputs,
+                files,
+            };
+            crate::plan_memo::save(&self.store, &st.name, &memo);
+            return Ok(Some(keyed(memo.parts)));
+        }
+        Ok(Some(keyed(inputs)))
     }
 
     /// Fingerprint components of `st` given the commits of its upstream stages.
@@ -480,13 +517,14 @@ impl<'p, 'r> Engine<'p, 'r> {
         &self,
         st: &PlannedStage,
         commits: &HashMap<String, StageCommit>,
+        verify: bool,
     ) -> Result<(Components, std::result::Result<Option<KeyedParts>, String>)> {
         let mut comps = self.components(st, commits)?;
         let inputs = self.stage_inputs(st, commits);
         let fp = comps.fingerprint();
         let ctx = self.context(&st.name, &fp, &inputs, false);
         let keyed = self
-            .keyed_parts(st, &ctx, &comps)
+            .keyed_parts(st, &ctx, &comps, verify)
             .map_err(|e| e.to_string());
         match &keyed {
             Ok(Some(k)) => {
@@ -513,7 +551,7 @@ impl<'p, 'r> Engine<'p, 'r> {
         if let Some(up) = st.upstream().into_iter().find(|u| !fresh.contains_key(u)) {
             return Ok((State::Pending { upstream: up }, commit, None));
         }
-        let (comps, keyed) = self.planned_components(st, fresh)?;
+        let (comps, keyed) = self.planned_components(st, fresh, verify)?;
         let fp = comps.fingerprint();
         if let Some(c) = &commit {
             if c.fingerprint == fp {
@@ -840,7 +878,7 @@ impl<'p, 'r> Engine<'p, 'r> {
             .filter(|(f, k)| *f == fp && k.keys.len() == n_parts);
         let keyed = match known {
             Some((_, k)) => Some(k),
-            None => self.keyed_parts(st, &ctx, &comps)?,
+            None => self.keyed_parts(st, &ctx, &comps, opts.verify)?,
         };
         let listed: HashMap<String, ObjectInfo> = self
             .store

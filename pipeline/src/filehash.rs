@@ -50,6 +50,30 @@ struct State {
     /// Files hashed (cache misses) and stat hits since the workdir was set, for benchmarks.
     hashed: u64,
     hits: u64,
+    /// What a planning under [`record`] hashed.
+    recording: Option<Recording>,
+}
+
+/// The files one planning hashed, for the plan memo (`crate::plan_memo`).
+#[derive(Default)]
+struct Recording {
+    seen: HashMap<String, (Stat, String)>,
+    /// Something was hashed that a later `stat` cannot vouch for: an object-store URL (its
+    /// ETag needs a request), a folder (a file added to it changes its hash, and no recorded
+    /// stat shows that), or a file that changed while it was read.
+    unvouched: bool,
+}
+
+/// A file as a planning saw it: its stat and content hash (see [`record`], [`unchanged`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Seen {
+    /// The path as opened (absolute, or as the table named it).
+    pub path: String,
+    pub size: u64,
+    /// Modification time, nanoseconds since the epoch.
+    pub mtime_ns: i64,
+    pub ino: u64,
+    pub hash: String,
 }
 
 static STATE: Mutex<Option<State>> = Mutex::new(None);
@@ -248,12 +272,21 @@ fn stat(p: &Path) -> std::io::Result<Stat> {
 
 /// Content hash (blake3 hex) of one local file, through the stat cache.
 pub fn hash_file(p: &Path) -> std::io::Result<String> {
+    // A planning that could not read a file must not be memoized: the file may appear.
+    hash_file_cached(p).inspect_err(|_| unvouched())
+}
+
+fn hash_file_cached(p: &Path) -> std::io::Result<String> {
     let st = stat(p)?;
     let key = p.display().to_string();
     let hit = with(|s| match s.entries.get(&key) {
         Some((old, h)) if *old == st => {
             s.hits += 1;
-            Some(h.clone())
+            let h = h.clone();
+            if let Some(r) = &mut s.recording {
+                r.seen.insert(key.clone(), (st.clone(), h.clone()));
+            }
+            Some(h)
         }
         _ => None,
     });
@@ -265,9 +298,90 @@ pub fn hash_file(p: &Path) -> std::io::Result<String> {
     let h = h.finalize().to_hex().to_string();
     // Stat again: a file written while it was read is not cached.
     if stat(p)? == st {
-        with(|s| s.insert(key, st, h.clone()));
+        with(|s| {
+            if let Some(r) = &mut s.recording {
+                r.seen.insert(key.clone(), (st.clone(), h.clone()));
+            }
+            s.insert(key, st, h.clone())
+        });
+    } else {
+        unvouched();
     }
     Ok(h)
+}
+
+fn unvouched() {
+    with(|s| {
+        if let Some(r) = &mut s.recording {
+            r.unvouched = true;
+        }
+    });
+}
+
+/// Runs `f` (a stage planning its part keys) and returns, with its result, every file it
+/// hashed through this module with the stat it had; `None` where something it hashed cannot
+/// be vouched for by a `stat` later (see `Recording::unvouched`). Plannings are one at a
+/// time (the engine plans stages in order); the stage may hash from many threads.
+pub fn record<T>(f: impl FnOnce() -> T) -> (T, Option<Vec<Seen>>) {
+    with(|s| s.recording = Some(Recording::default()));
+    let out = f();
+    let rec = with(|s| s.recording.take()).unwrap_or_default();
+    if rec.unvouched {
+        return (out, None);
+    }
+    let mut seen: Vec<Seen> = rec
+        .seen
+        .into_iter()
+        .map(|(path, (st, hash))| Seen {
+            path,
+            size: st.size,
+            mtime_ns: st.mtime_ns.clamp(i64::MIN as i128, i64::MAX as i128) as i64,
+            ino: st.ino,
+            hash,
+        })
+        .collect();
+    seen.sort_unstable_by(|a, b| a.path.cmp(&b.path));
+    (out, Some(seen))
+}
+
+/// Whether every file still has the stat it had when [`record`] saw it (so, as for the stat
+/// cache, the same content). One `stat` per file, spread over the machine's cores: this is
+/// the whole cost of a memoized planning.
+pub fn unchanged(seen: &[Seen]) -> bool {
+    let same = |s: &Seen| {
+        stat(Path::new(&s.path)).is_ok_and(|st| {
+            st.size == s.size
+                && st.ino == s.ino
+                && st.mtime_ns.clamp(i64::MIN as i128, i64::MAX as i128) as i64 == s.mtime_ns
+        })
+    };
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if threads < 2 || seen.len() < 4096 {
+        return seen.iter().all(same);
+    }
+    let chunk = seen.len().div_ceil(threads);
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    std::thread::scope(|sc| {
+        let handles: Vec<_> = seen
+            .chunks(chunk)
+            .map(|c| {
+                let stop = &stop;
+                sc.spawn(move || {
+                    for s in c {
+                        if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                            return false;
+                        }
+                        if !same(s) {
+                            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+                            return false;
+                        }
+                    }
+                    true
+                })
+            })
+            .collect();
+        handles.into_iter().all(|h| h.join().unwrap_or(false))
+    })
 }
 
 /// Content hash of a local file, or of a folder (relative names and contents, sorted).
@@ -275,6 +389,7 @@ pub fn hash_path(p: &Path) -> std::io::Result<String> {
     if std::fs::metadata(p)?.is_file() {
         return hash_file(p);
     }
+    unvouched();
     let mut files = Vec::new();
     fn walk(root: &Path, d: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> {
         for e in std::fs::read_dir(d)? {
@@ -303,12 +418,17 @@ pub fn hash_path(p: &Path) -> std::io::Result<String> {
 /// stat cache; an object-store URL by its bytes, cached under its size and ETag (so it is
 /// fetched once, and an object and a local copy of it hash alike).
 pub fn hash_named(path: &str) -> Result<String, String> {
+    hash_named_cached(path).inspect_err(|_| unvouched())
+}
+
+fn hash_named_cached(path: &str) -> Result<String, String> {
     let full = resolve(path);
     if let Some((scheme, rest)) = full.split_once("://") {
         if scheme != "file" {
             let (bucket, key) = rest
                 .split_once('/')
                 .ok_or_else(|| format!("`{full}` names no object"))?;
+            unvouched();
             let store = Store::open(&format!("{scheme}://{bucket}")).map_err(|e| e.to_string())?;
             let info = store
                 .head(key)
@@ -393,6 +513,41 @@ mod tests {
             ),
         );
         assert_eq!(parse_cache(render(m.iter()).as_bytes()), m);
+    }
+
+    #[test]
+    fn a_recording_lists_the_files_hashed_and_refuses_what_a_stat_cannot_vouch_for() {
+        let _g = serial();
+        let d = tempfile::tempdir().unwrap();
+        let (a, b) = (d.path().join("a.npy"), d.path().join("b.npy"));
+        std::fs::write(&a, b"one").unwrap();
+        std::fs::write(&b, b"two").unwrap();
+        let (h, seen) = record(|| {
+            // Twice, from two threads: one entry.
+            std::thread::scope(|sc| {
+                sc.spawn(|| hash_file(&a).unwrap());
+                sc.spawn(|| hash_file(&a).unwrap());
+            });
+            hash_named(&b.display().to_string()).unwrap()
+        });
+        let seen = seen.expect("local files are vouched for by their stat");
+        assert_eq!(h, crate::fingerprint::hash_bytes(b"two"));
+        let paths: Vec<&str> = seen.iter().map(|s| s.path.as_str()).collect();
+        assert_eq!(paths, [a.display().to_string(), b.display().to_string()]);
+        assert_eq!(seen[0].hash, crate::fingerprint::hash_bytes(b"one"));
+        assert!(unchanged(&seen));
+        // Rewritten with another size: no longer the file the planning saw.
+        std::fs::write(&a, b"other").unwrap();
+        assert!(!unchanged(&seen));
+        // A file that could not be read (it may appear later) and a folder (a file may be
+        // added to it) make the planning unmemoizable.
+        let (_, seen) = record(|| hash_named(&d.path().join("missing.npy").display().to_string()));
+        assert!(seen.is_none());
+        let (_, seen) = record(|| hash_path(d.path()).unwrap());
+        assert!(seen.is_none());
+        // Outside a recording nothing is kept.
+        hash_file(&b).unwrap();
+        assert!(with(|s| s.recording.is_none()));
     }
 
     /// The only test here that sets the process's workdir.

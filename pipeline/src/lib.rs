@@ -6,6 +6,7 @@
 //! - [`stage`]: the stage contract ([`stage::TypedStage`]) and the registry.
 //! - [`fingerprint`]: what makes a stage stale, and why.
 //! - [`filehash`]: content hashes of named files (stat cache); workdir-relative paths.
+//! - [`plan_memo`]: keyed stages' planned parts, reused while what they came from is unchanged.
 //! - [`dataset`]: Parquet parts, part records and `_stage.json` commits.
 //! - [`store`]: object_store access (local folders, `file://`, `s3://`).
 //! - [`executor`]: run / resume / shard / status.
@@ -22,6 +23,7 @@ pub mod filehash;
 pub mod fingerprint;
 pub mod lock;
 pub mod plan;
+pub mod plan_memo;
 pub mod progress;
 pub mod query;
 pub mod recipe;

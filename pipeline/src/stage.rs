@@ -271,12 +271,22 @@ pub trait Stage: Send + Sync {
     /// that part sat before; so a part's output must depend on nothing but its key, not on
     /// its index or on rows it does not declare. `None` (the default): every part is keyed by
     /// the stage fingerprint and its index, and any input change reruns all of them.
+    ///
+    /// With [`Stage::plan`], this must be a function of the fingerprint components and of the
+    /// files it hashes through [`crate::filehash`]: the engine memoizes both on exactly those
+    /// (`crate::plan_memo`). A stage that decides its parts from anything else (a file read
+    /// directly, the clock) returns `false` from [`Stage::memoize_plan`].
     fn part_inputs(
         &self,
         _ctx: &StageContext,
         _n_parts: usize,
     ) -> StageResult<Option<Vec<PartInput>>> {
         Ok(None)
+    }
+    /// Whether the engine may reuse this stage's planned parts while its components and the
+    /// files its planning hashed are unchanged (see [`Stage::part_inputs`]). Default `true`.
+    fn memoize_plan(&self) -> bool {
+        true
     }
     /// Resumable state the stage keeps of its own for the run with `fingerprint` (the `train`
     /// stage's checkpoints), for `status`: `Some("resumes at step 300")`.

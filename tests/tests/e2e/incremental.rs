@@ -423,3 +423,34 @@ fn an_image_or_a_scene_in_two_csvs_is_an_error_naming_both_lines() {
         assert_eq!(counts(&rep, "ingest"), Some((0, 1)), "{on_error}: {rep}");
     }
 }
+
+/// Keyed stages keep their planned parts in `_cache/part-keys/<stage>.parquet` (reused while
+/// their components and every file the planning hashed are unchanged); a damaged memo is
+/// planned afresh and written again, and changes nothing else.
+#[test]
+fn a_damaged_plan_memo_only_costs_a_planning() {
+    let (d, _r) = recipe_dir(&corpus("work", 2));
+    report(d.path(), &[]);
+    let memo = d.path().join("work/_cache/part-keys/teacher.parquet");
+    let magic = |p: &std::path::Path| std::fs::read(p).unwrap()[..4].to_vec();
+    assert_eq!(
+        magic(&memo),
+        b"PAR1",
+        "the teacher's plan memo is a Parquet file"
+    );
+    for stage in ["synthetic", "ingest", "sample", "filter", "cache", "eval"] {
+        let p = d
+            .path()
+            .join(format!("work/_cache/part-keys/{stage}.parquet"));
+        assert!(p.is_file(), "{stage} declares part inputs: memoized");
+    }
+    std::fs::write(&memo, b"not a parquet file").unwrap();
+    let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
+    assert!(!st.contains("stale"), "{st}");
+    assert!(ran(&report(d.path(), &[]).to_string()).is_empty());
+    assert_eq!(magic(&memo), b"PAR1", "written again");
+    // Another grouping is another memo key: planned afresh, every teacher part recomputed.
+    let rep = report(d.path(), &["--set", "teacher.samples_per_part=2"]);
+    let (run, reused) = counts(&rep, "teacher").expect("teacher reran");
+    assert!(run > 0 && reused == 0, "{rep}");
+}
