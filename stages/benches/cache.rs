@@ -22,13 +22,13 @@
 use std::hint::black_box;
 use std::time::Instant;
 
-use ott3r_stages::cache::codec::{decode, encode, ViewMaps};
-use ott3r_stages::cache::table;
 use ott3r_stages::geometry::edges::{valid_mask, EdgeRule};
-use ott3r_stages::npz::{write_npz, NpyArray};
+use ott3r_stages::io::npz::{write_npz, NpyArray};
+use ott3r_stages::kinds::synthetic::render::render;
+use ott3r_stages::kinds::synthetic::scene::{generate, SceneKind};
 use ott3r_stages::rng::Rng;
-use ott3r_stages::synthetic::render::render;
-use ott3r_stages::synthetic::scene::{generate, SceneKind};
+use ott3r_stages::tables::cache::codec::{decode, encode, ViewMaps};
+use ott3r_stages::tables::cache::table;
 use pipeline::dataset::{encode_parquet, Table};
 
 const W: usize = 518;
@@ -207,7 +207,10 @@ fn best<F: FnMut()>(mut f: F) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-fn parquet_bytes(views: &[View], codes: &[ott3r_stages::cache::codec::EncodedView]) -> usize {
+fn parquet_bytes(
+    views: &[View],
+    codes: &[ott3r_stages::tables::cache::codec::EncodedView],
+) -> usize {
     let mut batches = Vec::new();
     for (s, chunk) in codes.chunks(VIEWS).enumerate() {
         let rows: Vec<table::CacheRow> = chunk
@@ -257,7 +260,7 @@ fn parquet_bytes(views: &[View], codes: &[ott3r_stages::cache::codec::EncodedVie
 /// cache's quantisation (at most 5e-4 of depth, below float16's 4.9e-4 relative half-step
 /// plus rounding), so the reference sees no more detail than the original labels had.
 fn real_cache(spec: &str) {
-    use ott3r_stages::cache::reader::CacheReader;
+    use ott3r_stages::tables::cache::reader::CacheReader;
     let (workdir, stage) = spec.split_once(':').unwrap_or((spec, "cache"));
     let store =
         pipeline::store::Store::open(workdir).unwrap_or_else(|e| panic!("`{workdir}`: {e}"));

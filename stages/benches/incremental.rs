@@ -96,7 +96,7 @@ fn main() {
     let master = dir.join("depth.npy");
     std::fs::write(
         &master,
-        ott3r_stages::synthetic::npy_f32((6, 8), &[2.0f32; 48]),
+        ott3r_stages::io::depth::npy_f32((6, 8), &[2.0f32; 48]),
     )
     .unwrap();
     let manifests = dir.join("manifests");

@@ -3,8 +3,8 @@
 //! For each scene kind, renders a 60-frame 224x168 sequence once to warm up (thread pool,
 //! caches), then times `render()` alone and `render()` plus both PNG encodes.
 
-use ott3r_stages::synthetic::render::{encode_png_depth_mm, encode_png_rgb, render};
-use ott3r_stages::synthetic::scene::{generate, SceneKind};
+use ott3r_stages::kinds::synthetic::render::{encode_png_depth_mm, encode_png_rgb, render};
+use ott3r_stages::kinds::synthetic::scene::{generate, SceneKind};
 use std::hint::black_box;
 use std::time::Instant;
 

@@ -9,7 +9,7 @@ use pipeline::progress::Progress;
 use pipeline::stage::Registry;
 use pipeline::store::Store;
 
-use crate::cache::{export, CacheReader};
+use crate::tables::cache::{export, CacheReader};
 
 #[derive(Subcommand, Debug)]
 pub enum Extra {

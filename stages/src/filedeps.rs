@@ -57,7 +57,7 @@ pub fn text_column(
     let t = ds.read_part_columns(part, &[column])?;
     let mut out = Vec::new();
     for b in &t.batches {
-        let c = crate::columns::col::<arrow::array::StringArray>(b, column, &ds.name())?;
+        let c = crate::tables::columns::col::<arrow::array::StringArray>(b, column, &ds.name())?;
         out.extend(c.iter().flatten().map(str::to_string));
     }
     Ok(out)

@@ -331,7 +331,7 @@ pub fn check_sizes(images: &[PathBuf]) -> Result<()> {
     let mut sizes = Vec::with_capacity(images.len());
     let mut small = Vec::new();
     for p in images {
-        let (w, h) = crate::imageio::image_size(&p.to_string_lossy()).map_err(Error::Usage)?;
+        let (w, h) = crate::io::image::image_size(&p.to_string_lossy()).map_err(Error::Usage)?;
         if w.min(h) < MIN_SIDE {
             small.push(format!("`{}` ({w}x{h})", p.display()));
         }
@@ -427,7 +427,7 @@ pub fn run(a: &InferArgs, registry: &Registry, progress: Progress) -> Result<Vec
     // Copy the one scene's export folder to OUT.
     let folder = state
         .join("work/export")
-        .join(crate::export::scene_folder("infer", "sequence"));
+        .join(crate::io::names::scene_folder("infer", "sequence"));
     let mut written = Vec::new();
     copy_tree(&folder, &a.out, &folder, &mut written)?;
     written.sort();

@@ -1,64 +1,55 @@
 //! OTT3R's stages: everything 3D lives here (synthetic data, ingest, sampling, the teacher,
 //! filtering, the training cache, the student, evaluation, export). The engine in `pipeline`
-//! knows none of it. Geometry and metrics are the `ott3r_geom` crate's (nalgebra only), seen
-//! here through the re-exporting modules [`geometry`] and [`metrics`]; the networks are
-//! `ott3r_nn`'s.
+//! knows none of it. This file is the registry; the layout:
+//!
+//! - [`kinds`]: one room per stage kind, named exactly as the kind a recipe names
+//!   (`kinds/quantize/`, `kinds/dataset/`, `kinds/colmap.rs` ...): params, the `TypedStage`,
+//!   the part loop and the kind's own logic. A kind never imports another kind
+//!   (`tools/module-graph/cycles.py` checks it).
+//! - [`tables`]: what kinds exchange: manifest rows and columns, samples, teacher views, filter
+//!   masks, eval rows, pose rows, the training cache's codec, table and reader.
+//! - [`io`]: file formats: images, depth maps, `.npy` / `.npz`, PLY, COLMAP text, the
+//!   network preprocessing of images, output folder names.
+//! - [`models`]: the networks kinds run (`model:` choice, pi3 on a sample, student loading),
+//!   on `ott3r_nn`.
+//! - [`geometry`], [`metrics`]: the `ott3r_geom` crate (nalgebra only) re-exported, plus the
+//!   safetensors reader of the golden tests.
+//! - [`rng`], [`placement`] (device and precision), [`filedeps`] (digests of named files):
+//!   helpers any kind may use.
+//! - [`cli`], [`infer`]: the `ott3r` binary's own commands (`cache`, `infer`) beside the
+//!   engine's.
 
-pub mod adapters;
-pub mod bench;
-pub mod cache;
 pub mod cli;
-pub mod colmap_baseline;
-pub mod columns;
-pub mod depthio;
-pub mod distill;
-pub mod eval;
-pub mod export;
 pub mod filedeps;
-pub mod filter;
 pub mod geometry;
-pub mod heldout;
-pub mod imageio;
 pub mod infer;
-pub mod ingest;
-pub mod manifest;
-pub mod manifest_index;
+pub mod io;
+pub mod kinds;
 pub mod metrics;
-pub mod model_rows;
-pub mod npz;
+pub mod models;
 pub mod placement;
-pub mod plot;
-pub mod ply;
-pub mod preprocess;
-pub mod report;
 pub mod rng;
-pub mod sample;
-pub mod sampling;
-pub mod synthetic;
-pub mod teacher;
-pub mod teacher_pi3;
-pub mod train;
-pub mod views;
+pub mod tables;
 
 use pipeline::Registry;
 
 /// Every stage kind the `ott3r` binary knows.
 pub fn registry() -> Registry {
     let mut r = Registry::with_builtins();
-    r.register::<synthetic::Synthetic>()
-        .register::<ingest::Ingest>()
-        .register::<distill::Distill>()
-        .register::<sample::Sample>()
-        .register::<teacher::Teacher>()
-        .register::<filter::Filter>()
-        .register::<cache::Quantize>()
-        .register::<eval::Eval>()
-        .register::<export::Export>()
-        .register::<report::Report>()
-        .register::<bench::Bench>()
-        .register::<colmap_baseline::ColmapBaseline>()
-        .register::<train::Train>()
-        .register::<adapters::stage::DatasetAdapter>();
+    r.register::<kinds::synthetic::Synthetic>()
+        .register::<kinds::ingest::Ingest>()
+        .register::<kinds::distill::Distill>()
+        .register::<kinds::sample::Sample>()
+        .register::<kinds::teacher::Teacher>()
+        .register::<kinds::filter::Filter>()
+        .register::<kinds::quantize::Quantize>()
+        .register::<kinds::eval::Eval>()
+        .register::<kinds::export::Export>()
+        .register::<kinds::report::Report>()
+        .register::<kinds::bench::Bench>()
+        .register::<kinds::colmap::ColmapBaseline>()
+        .register::<kinds::train::Train>()
+        .register::<kinds::dataset::stage::DatasetAdapter>();
     r
 }
 

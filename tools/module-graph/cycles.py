@@ -6,6 +6,10 @@ and its own ancestors are left out (a child using its parent's items, a parent r
 child's, is Rust's normal layout). Prints each strongly connected component of more than one
 module and exits 1 if there is one.
 
+It also checks the rule of `stages/src/kinds/`: a module under `kinds/<a>` never names a module
+under `kinds/<b>` for another kind b (what two kinds share lives in `tables/`, `io/` or
+`models/`); each such edge is printed and the exit status is 1.
+
     python3 tools/module-graph/cycles.py            # from the repository root
 """
 import os
@@ -94,11 +98,45 @@ def sccs(graph):
     return [c for c in res if len(c) > 1]
 
 
+KINDS_CRATE = "stages/src"
+GROUPED = re.compile(r"\bcrate::kinds::\{")
+
+
+def kind_of(m):
+    return m[1] if len(m) > 1 and m[0] == "kinds" else None
+
+
+def kind_violations(mods, graph):
+    out = []
+    for m, targets in graph.items():
+        a = kind_of(m)
+        if a is None:
+            continue
+        for t in sorted(targets):
+            b = kind_of(t)
+            if b is not None and b != a:
+                out.append(f"{'::'.join(m)} -> {'::'.join(t)}")
+        code = "\n".join(
+            ln for ln in open(mods[m], encoding="utf-8") if not ln.lstrip().startswith("//")
+        )
+        if GROUPED.search(code):
+            out.append(f"{'::'.join(m)} -> crate::kinds::{{...}} (name one kind per path)")
+    return out
+
+
 found = False
 for crate in CRATES:
     mods = modules(crate)
-    for comp in sccs(edges(mods)):
+    graph = edges(mods)
+    for comp in sccs(graph):
         found = True
         print(f"{crate}: cycle among " + ", ".join("::".join(c) or "<root>" for c in sorted(comp)))
     print(f"{crate}: {len(mods)} modules checked")
+    if crate == KINDS_CRATE:
+        kinds = sorted({kind_of(m) for m in mods if kind_of(m)})
+        bad = kind_violations(mods, graph)
+        for v in bad:
+            print(f"{crate}: a kind imports another kind: {v}")
+        found = found or bool(bad)
+        print(f"{crate}: {len(kinds)} kinds checked for kind-to-kind imports, {len(bad)} found")
 sys.exit(1 if found else 0)

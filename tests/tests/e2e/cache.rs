@@ -7,8 +7,8 @@ use crate::common;
 use std::collections::HashMap;
 
 use common::*;
-use ott3r_stages::cache::CacheReader;
-use ott3r_stages::{filter, views};
+use ott3r_stages::tables::cache::CacheReader;
+use ott3r_stages::tables::{masks, views};
 use pipeline::dataset::{read_commit, Dataset};
 use pipeline::store::Store;
 
@@ -65,8 +65,7 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
     let cache = CacheReader::open(&store, "cache").unwrap();
     let teacher = dataset(&store, "teacher", "views").read_all().unwrap();
     let teacher = views::from_table(&teacher).unwrap();
-    let masks =
-        filter::from_table(&dataset(&store, "filter", "masks").read_all().unwrap()).unwrap();
+    let masks = masks::from_table(&dataset(&store, "filter", "masks").read_all().unwrap()).unwrap();
     let mut by_key: HashMap<(String, u32), usize> = HashMap::new();
     for (i, v) in teacher.iter().enumerate() {
         by_key.insert((v.sample_id.clone(), v.view), i);
@@ -134,7 +133,7 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
         .sum();
     let npz = d.path().join("s.npz");
     run(&["cache", "export", demo, &id, "--out", npz.to_str().unwrap()]);
-    let arrays = ott3r_stages::npz::read_npz(&std::fs::read(&npz).unwrap()).unwrap();
+    let arrays = ott3r_stages::io::npz::read_npz(&std::fs::read(&npz).unwrap()).unwrap();
     let names: Vec<&str> = arrays.iter().map(|a| a.name.as_str()).collect();
     assert_eq!(
         names,
@@ -151,7 +150,8 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
     assert_eq!(pose0, sample.views[0].meta.pose.to_vec());
     let ply = d.path().join("s.ply");
     run(&["cache", "export", demo, &id, "--out", ply.to_str().unwrap()]);
-    let (header, n, _) = ott3r_stages::ply::read_ply_header(&std::fs::read(&ply).unwrap()).unwrap();
+    let (header, n, _) =
+        ott3r_stages::io::ply::read_ply_header(&std::fs::read(&ply).unwrap()).unwrap();
     assert_eq!(n, valid, "one vertex per valid pixel");
     assert!(
         header.iter().any(|l| l == "property uchar red"),
@@ -191,7 +191,7 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
     ] {
         assert!(report.contains(want), "report.md lacks `{want}`:\n{report}");
     }
-    let grid = ott3r_stages::imageio::decode_rgb(
+    let grid = ott3r_stages::io::image::decode_rgb(
         work.join("report/figures/reconstruction_views.png")
             .to_str()
             .unwrap(),
@@ -208,7 +208,7 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
         "rotation_error.png",
         "acc_comp.png",
     ] {
-        let png = ott3r_stages::imageio::decode_rgb(
+        let png = ott3r_stages::io::image::decode_rgb(
             work.join("report/figures").join(f).to_str().unwrap(),
         )
         .unwrap();

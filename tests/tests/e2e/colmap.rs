@@ -4,7 +4,7 @@
 
 use crate::common;
 use common::*;
-use ott3r_stages::imageio::{encode_png, PngPixels};
+use ott3r_stages::io::image::{encode_png, PngPixels};
 
 /// Registers every image but the last with its exact pose: camera k sits at (k, 0, 0) with
 /// the identity rotation, so world-to-camera is t = (-k, 0, 0). `FAKE_COLMAP_FAIL=1` makes the

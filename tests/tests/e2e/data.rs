@@ -650,7 +650,7 @@ fn ingest_rejects_non_finite_and_non_rigid_rows_and_names_a_missing_column_once(
 
 #[test]
 fn a_truncated_image_is_rejected_by_the_teacher_under_skip_and_by_a_decoding_ingest() {
-    use ott3r_stages::imageio::{encode_png, PngPixels};
+    use ott3r_stages::io::image::{encode_png, PngPixels};
     let d = tempfile::tempdir().unwrap();
     std::fs::create_dir_all(d.path().join("imgs")).unwrap();
     for k in 0..6u8 {

@@ -7,9 +7,9 @@ use std::path::Path;
 
 use crate::common;
 use common::*;
-use ott3r_stages::depthio::read_depth;
-use ott3r_stages::imageio::{encode_png, PngPixels};
-use ott3r_stages::views;
+use ott3r_stages::io::depth::read_depth;
+use ott3r_stages::io::image::{encode_png, PngPixels};
+use ott3r_stages::tables::views;
 use pipeline::dataset::{read_commit, Dataset};
 use pipeline::store::Store;
 
@@ -138,7 +138,7 @@ fn infer_writes_ply_colmap_depth_and_poses_that_agree() {
 
     // PLY: header, vertex count = kept pixels (all pixels with --conf 0 --edge none).
     let ply = std::fs::read(out.join("points.ply")).unwrap();
-    let (header, n, body) = ott3r_stages::ply::read_ply_header(&ply).unwrap();
+    let (header, n, body) = ott3r_stages::io::ply::read_ply_header(&ply).unwrap();
     assert!(
         header.iter().any(|l| l == "property float confidence")
             && header.iter().any(|l| l == "property uchar red"),
@@ -463,7 +463,7 @@ stages:
         "the run ends with where the files are: {printed}"
     );
     let store = Store::open(d.path().join("work").to_str().unwrap()).unwrap();
-    let manifest = ott3r_stages::manifest::from_table(
+    let manifest = ott3r_stages::tables::manifest::from_table(
         &dataset(&store, "ingest", "manifest").read_all().unwrap(),
     )
     .unwrap();
@@ -549,7 +549,7 @@ stages:
     // has far fewer points than the full one, each the mean of points in one voxel.
     let read_ply = |name: &str| -> Vec<[f32; 3]> {
         let b = std::fs::read(folder.join(name)).unwrap();
-        let (_, n, off) = ott3r_stages::ply::read_ply_header(&b).unwrap();
+        let (_, n, off) = ott3r_stages::io::ply::read_ply_header(&b).unwrap();
         (0..n)
             .map(|i| {
                 let r = &b[off + 19 * i..];
@@ -621,7 +621,7 @@ stages:
                 .join(format!("work/export/synthetic/{scene}/points.ply")),
         )
         .unwrap();
-        ott3r_stages::ply::read_ply_header(&b).unwrap().1
+        ott3r_stages::io::ply::read_ply_header(&b).unwrap().1
     };
     let scenes = ["room000", "object001", "room002"];
     let before: Vec<usize> = scenes.iter().map(|s| ply_vertices(s)).collect();

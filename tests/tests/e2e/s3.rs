@@ -205,7 +205,7 @@ fn upstream_of(recipe: &std::path::Path, stage: &str, sets: &[String]) -> Vec<St
 fn views_from_query(
     file: &std::path::Path,
     like: &pipeline::dataset::Table,
-) -> Vec<ott3r_stages::views::TeacherView> {
+) -> Vec<ott3r_stages::tables::views::TeacherView> {
     use pipeline::arrow::array::RecordBatch;
     use pipeline::arrow::compute::cast;
     let t = pipeline::dataset::decode_parquet(std::fs::read(file).unwrap().into(), "query output")
@@ -223,7 +223,7 @@ fn views_from_query(
         })
         .collect();
     let b = RecordBatch::try_new(like.schema.clone(), cols).unwrap();
-    ott3r_stages::views::from_table(&pipeline::dataset::Table::from_batch(b)).unwrap()
+    ott3r_stages::tables::views::from_table(&pipeline::dataset::Table::from_batch(b)).unwrap()
 }
 
 fn teacher_status(
@@ -392,7 +392,7 @@ fn s3_sharded_teacher_then_commit_equals_a_local_unsharded_run() {
         pipeline::dataset::Dataset::new(&store, "teacher", "views", c.outputs["views"].clone())
             .read_all()
             .unwrap();
-    let mut local = ott3r_stages::views::from_table(&table).unwrap();
+    let mut local = ott3r_stages::tables::views::from_table(&table).unwrap();
     let out = d.path().join("s3-teacher.parquet");
     let mut q: Vec<String> = [
         "query",
@@ -465,7 +465,7 @@ fn s3_sharded_teacher_then_commit_equals_a_local_unsharded_run() {
             s.image
         );
         assert_eq!(s.image, l.image, "{at}");
-        let flat = |v: &ott3r_stages::views::TeacherView| {
+        let flat = |v: &ott3r_stages::tables::views::TeacherView| {
             v.local_points
                 .iter()
                 .flatten()
@@ -623,7 +623,7 @@ stages:
         body,
         std::fs::read(d.path().join("local").join(&ply_key)).unwrap()
     );
-    let (_, n, off) = ott3r_stages::ply::read_ply_header(&body).unwrap();
+    let (_, n, off) = ott3r_stages::io::ply::read_ply_header(&body).unwrap();
     assert_eq!(body.len() - off, n * 19);
     let q = ok(ott3r_env(
         d.path(),

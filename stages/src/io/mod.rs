@@ -1,0 +1,11 @@
+//! File formats the stage kinds read and write: images (PNG, header sizes), depth maps,
+//! NumPy `.npy` / `.npz`, PLY, COLMAP's text model, the images' preprocessing for a network,
+//! and the names of a scene's output folder.
+
+pub mod colmap;
+pub mod depth;
+pub mod image;
+pub mod names;
+pub mod npz;
+pub mod ply;
+pub mod preprocess;

@@ -1,0 +1,443 @@
+//! The `sample` stage: groups of N views per sample from each scene, by the reference's
+//! temporal / strided / mixed rules ([`super::sampling`]). Each sample's randomness comes from
+//! (recipe seed, dataset/scene, sample index) only, so results do not depend on order,
+//! filtering of other scenes, or sharding.
+
+use std::sync::Arc;
+
+use arrow::array::{
+    ArrayRef, ListBuilder, RecordBatch, StringArray, StringBuilder, UInt32Array, UInt32Builder,
+    UInt64Array,
+};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use indexmap::IndexMap;
+use pipeline::dataset::{Dataset, Table};
+use pipeline::stage::{
+    sum_parts, InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext,
+    StageError, StageResult, TypedStage,
+};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+
+use super::sampling::{self, Strategy};
+use crate::rng::{derive_seed, Rng};
+use crate::tables::manifest;
+
+/// Which rule picks the views.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// N consecutive frames (small baseline).
+    Temporal,
+    /// Jittered linspace over the whole scene (wide baseline; what pose learning needs).
+    Strided,
+    /// Sample i is strided when floor((i+1) r) > floor(i r), temporal otherwise.
+    #[default]
+    Mixed,
+    /// Every frame of the scene, in order, in windows of N frames where each window shares
+    /// `overlap` frames with the one before (the last window ends at the last frame). For
+    /// inference on long sequences: each window fits in memory, and the shared frames let
+    /// `export` chain the windows into one world frame by Sim3. `max_samples` does not apply.
+    Chunks,
+}
+
+/// Scenes with fewer frames than `views`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum ShortScenes {
+    /// Leave them out; their count is in the stage summary (`skipped_short_scenes`).
+    #[default]
+    Skip,
+    /// One sample with all of the scene's frames (fewer than `views`).
+    Fewer,
+}
+
+fn d_views() -> usize {
+    20
+}
+fn d_ratio() -> f64 {
+    0.5
+}
+fn d_jitter() -> f64 {
+    0.35
+}
+fn d_retry() -> f64 {
+    0.40
+}
+fn d_max() -> usize {
+    10
+}
+fn d_passes() -> usize {
+    1
+}
+fn d_overlap() -> usize {
+    4
+}
+
+/// Params of `sample`.
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SampleParams {
+    /// Views per sample (N). Default 20 (the reference).
+    #[serde(default = "d_views")]
+    pub views: usize,
+    /// `temporal`, `strided` or `mixed`. Default `mixed`.
+    #[serde(default)]
+    pub strategy: Mode,
+    /// Share of strided samples for `mixed` (hard ratio r, 0..1). Default 0.5.
+    #[serde(default = "d_ratio")]
+    pub hard_ratio: f64,
+    /// Strided jitter as a fraction of the bin width (T-1)/(N-1). Default 0.35.
+    #[serde(default = "d_jitter")]
+    pub jitter: f64,
+    /// Jitter of the redraws when indices collide. Default 0.40 (the reference).
+    #[serde(default = "d_retry")]
+    pub retry_jitter: f64,
+    /// Samples per scene: min(max_samples, passes · floor(T / N)). Default 10.
+    #[serde(default = "d_max")]
+    pub max_samples: usize,
+    /// How many times a scene's frames are sampled: `passes · floor(T / N)` samples before the
+    /// `max_samples` cap, each a fresh draw of its own seed (so the first floor(T / N) are the
+    /// same with any `passes`). Above 1, frames appear in several samples: more distinct view
+    /// sets (and view pairs for the camera loss) from the same frames. Default 1 (the
+    /// reference: a scene is not sampled more densely than its frames support).
+    #[serde(default = "d_passes")]
+    pub passes: usize,
+    /// Apply `passes` to the scenes of this split only (e.g. `train`: more training samples,
+    /// the held-out samples as they are); the others get one pass. Default: every split.
+    #[serde(default)]
+    pub passes_split: Option<String>,
+    /// Scenes shorter than `views`: `skip` (default) or `fewer`.
+    #[serde(default)]
+    pub short_scenes: ShortScenes,
+    /// `chunks`: frames each window shares with the previous one (at least 1, below `views`).
+    /// Default 4.
+    #[serde(default = "d_overlap")]
+    pub overlap: usize,
+    /// SQL predicate (polars) on the manifest selecting the frames to sample from. Default: all.
+    #[serde(default, rename = "where")]
+    pub where_: Option<String>,
+}
+
+pub struct Sample {
+    p: SampleParams,
+}
+
+impl TypedStage for Sample {
+    const KIND: &'static str = "sample";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Groups of N views per sample from each scene: temporal, strided (jittered linspace) or mixed (Bresenham interleaving at hard ratio r).";
+    const INPUTS: &'static [InputSlot] = &[InputSlot {
+        name: "manifest",
+        required: true,
+        doc: "a manifest table (`ingest` or `distill`)",
+    }];
+    const USES_SEED: bool = true;
+    type Params = SampleParams;
+    fn new(p: SampleParams) -> Result<Self, ParamError> {
+        let bad = |k: &str, m: &str| {
+            Err(ParamError {
+                path: vec![k.into()],
+                msg: m.into(),
+            })
+        };
+        if p.views == 0 {
+            return bad("views", "must be at least 1");
+        }
+        if p.passes == 0 {
+            return bad("passes", "must be at least 1");
+        }
+        if p.passes > 1 && p.strategy == Mode::Chunks {
+            return bad("passes", "does not apply to `strategy: chunks` (its windows cover the frames once, in order)");
+        }
+        if !(0.0..=1.0).contains(&p.hard_ratio) {
+            return bad("hard_ratio", "must be in [0, 1]");
+        }
+        if p.strategy == Mode::Chunks && (p.overlap == 0 || p.overlap >= p.views) {
+            return bad("overlap", "with `strategy: chunks`, overlap must be at least 1 and below `views` (windows are chained by their shared frames)");
+        }
+        if !(0.0..=0.5).contains(&p.jitter) || !(0.0..=0.5).contains(&p.retry_jitter) {
+            return bad(
+                "jitter",
+                "jitter and retry_jitter must be in [0, 0.5] (a fraction of the bin width)",
+            );
+        }
+        Ok(Sample { p })
+    }
+}
+
+pub fn samples_schema() -> SchemaRef {
+    let list = |t: DataType| DataType::List(Arc::new(Field::new("item", t, true)));
+    Arc::new(Schema::new(vec![
+        Field::new("sample_id", DataType::Utf8, false),
+        Field::new("dataset", DataType::Utf8, false),
+        Field::new("scene", DataType::Utf8, false),
+        Field::new("split", DataType::Utf8, false),
+        Field::new("sample_index", DataType::UInt32, false),
+        Field::new("strategy", DataType::Utf8, false),
+        Field::new("seed", DataType::UInt64, false),
+        Field::new("views", DataType::UInt32, false),
+        Field::new("positions", list(DataType::UInt32), false),
+        Field::new("frames", list(DataType::UInt32), false),
+        Field::new("images", list(DataType::Utf8), false),
+    ]))
+}
+
+impl Stage for Sample {
+    fn outputs(&self) -> Vec<OutputDecl> {
+        vec![OutputDecl::new(
+            "samples",
+            "one row per sample (schemas/samples.md)",
+        )]
+    }
+    /// One part per part of the manifest (`ingest` writes one per CSV, each holding whole
+    /// scenes; sampling is per scene), so a new CSV samples only its own scenes.
+    fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
+        Ok(ctx.dataset("manifest")?.num_parts().max(1))
+    }
+    fn part_inputs(&self, ctx: &StageContext, n: usize) -> StageResult<Option<Vec<PartInput>>> {
+        let ds = ctx.dataset("manifest")?;
+        Ok(Some(
+            (0..n)
+                .map(|i| {
+                    let content = ds.record.parts.get(i).map_or("", |f| f.blake3.as_str());
+                    PartInput {
+                        digest: pipeline::fingerprint::Digest::new()
+                            .field("manifest part", content)
+                            .finish(),
+                        label: format!("manifest part {i}"),
+                    }
+                })
+                .collect(),
+        ))
+    }
+    fn check_parts(
+        &self,
+        _ctx: &StageContext,
+        outputs: &IndexMap<String, Dataset>,
+    ) -> StageResult<()> {
+        match outputs.get("samples") {
+            Some(d) if d.num_parts() > 1 => scenes_in_one_part(d),
+            _ => Ok(()),
+        }
+    }
+    fn finish(
+        &self,
+        _ctx: &StageContext,
+        parts: &[Value],
+    ) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
+        let keys = [
+            "samples",
+            "strided",
+            "temporal",
+            "scenes",
+            "skipped_short_scenes",
+        ];
+        let summary: serde_json::Map<String, Value> = keys
+            .iter()
+            .map(|k| (k.to_string(), json!(sum_parts(parts, k))))
+            .collect();
+        Ok((Vec::new(), Value::Object(summary)))
+    }
+    fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
+        let rows = manifest::read_input_part(ctx, "manifest", part, self.p.where_.as_deref())?;
+        let ratio = match self.p.strategy {
+            Mode::Temporal => 0.0,
+            Mode::Strided => 1.0,
+            Mode::Mixed => self.p.hard_ratio,
+            Mode::Chunks => 0.0,
+        };
+        let seed = ctx.seed.unwrap_or(0);
+        let n = self.p.views;
+        let (mut ids, mut ds, mut sc, mut sp, mut idx, mut strat, mut seeds, mut views) = (
+            vec![],
+            vec![],
+            vec![],
+            vec![],
+            vec![],
+            vec![],
+            vec![],
+            vec![],
+        );
+        let mut positions = ListBuilder::new(UInt32Builder::new());
+        let mut frames = ListBuilder::new(UInt32Builder::new());
+        let mut images = ListBuilder::new(StringBuilder::new());
+        let (mut skipped, mut scenes, mut strided) = (0usize, 0usize, 0usize);
+        for scene in manifest::scenes(&rows) {
+            scenes += 1;
+            let t = scene.len();
+            let windows =
+                (self.p.strategy == Mode::Chunks).then(|| sampling::chunks(t, n, self.p.overlap));
+            let count = if let Some(w) = &windows {
+                w.len()
+            } else if t < n {
+                match self.p.short_scenes {
+                    ShortScenes::Skip => {
+                        skipped += 1;
+                        0
+                    }
+                    ShortScenes::Fewer => 1,
+                }
+            } else {
+                let passes = match &self.p.passes_split {
+                    Some(split) if *split != scene[0].split => 1,
+                    _ => self.p.passes,
+                };
+                sampling::samples_per_scene(t, n, passes, self.p.max_samples)
+            };
+            let key = format!("{}/{}", scene[0].dataset, scene[0].scene);
+            for i in 0..count {
+                let s = derive_seed(seed, &key, i as u64);
+                let mut rng = Rng::new(s);
+                let (strategy, picked) = match &windows {
+                    Some(w) => ("chunk", w[i].clone()),
+                    None => {
+                        let spec = sampling::sample(
+                            t,
+                            n,
+                            i,
+                            ratio,
+                            self.p.jitter,
+                            self.p.retry_jitter,
+                            &mut rng,
+                        );
+                        (spec.strategy.as_str(), spec.frames)
+                    }
+                };
+                if strategy == Strategy::Strided.as_str() {
+                    strided += 1;
+                }
+                ids.push(format!("{key}/{i:04}"));
+                ds.push(scene[0].dataset.clone());
+                sc.push(scene[0].scene.clone());
+                sp.push(scene[0].split.clone());
+                idx.push(i as u32);
+                strat.push(strategy);
+                seeds.push(s);
+                views.push(picked.len() as u32);
+                for &f in &picked {
+                    positions.values().append_value(f as u32);
+                    frames.values().append_value(scene[f].frame);
+                    images.values().append_value(&scene[f].image);
+                }
+                positions.append(true);
+                frames.append(true);
+                images.append(true);
+            }
+        }
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from(ids)),
+            Arc::new(StringArray::from(ds)),
+            Arc::new(StringArray::from(sc)),
+            Arc::new(StringArray::from(sp)),
+            Arc::new(UInt32Array::from(idx)),
+            Arc::new(StringArray::from(strat)),
+            Arc::new(UInt64Array::from(seeds)),
+            Arc::new(UInt32Array::from(views)),
+            Arc::new(positions.finish()),
+            Arc::new(frames.finish()),
+            Arc::new(images.finish()),
+        ];
+        let schema = samples_schema();
+        // The list builders name their item field `item` and make it nullable, like the schema.
+        let b = RecordBatch::try_new(schema, cols).map_err(|e| StageError::new(e.to_string()))?;
+        let mut out = PartOutput::default();
+        out.summary = json!({
+            "samples": b.num_rows(), "strided": strided, "temporal": if self.p.strategy == Mode::Chunks { 0 } else { b.num_rows() - strided },
+            "scenes": scenes, "skipped_short_scenes": skipped,
+        });
+        if skipped > 0 {
+            tracing::info!("sample `{}`: skipped {skipped} scenes shorter than {n} frames (short_scenes: skip)", ctx.stage);
+        }
+        out.tables.insert("samples".into(), Table::from_batch(b));
+        Ok(out)
+    }
+}
+
+/// A scene whose manifest rows sit in two parts of the manifest would be sampled twice, each
+/// time from part of its frames: refused, naming the scene and the parts.
+fn scenes_in_one_part(d: &Dataset) -> StageResult<()> {
+    let what = d.name();
+    let mut at: std::collections::HashMap<(String, String), usize> = Default::default();
+    for part in 0..d.num_parts() {
+        let t = d.read_part_columns(part, &["dataset", "scene"])?;
+        for b in &t.batches {
+            let ds = crate::tables::columns::col::<StringArray>(b, "dataset", &what)?;
+            let sc = crate::tables::columns::col::<StringArray>(b, "scene", &what)?;
+            for i in 0..b.num_rows() {
+                let key = (ds.value(i).to_string(), sc.value(i).to_string());
+                if let Some(p0) = at.insert(key.clone(), part) {
+                    if p0 != part {
+                        return Err(StageError::new(format!(
+                            "scene `{}` of dataset `{}` has rows in parts {p0} and {part} of the \
+                             manifest input: `sample` reads each part on its own (`ingest` keeps \
+                             a scene in one part; run the manifest through `ingest`)",
+                            key.1, key.0
+                        )));
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pipeline::dataset::{encode_parquet, FileRecord, OutputRecord};
+    use pipeline::store::Store;
+
+    /// A dataset of `dataset`/`scene` rows, one part per slice.
+    fn parts(dir: &std::path::Path, slices: &[&[(&str, &str)]]) -> Dataset {
+        let store = Store::open(&dir.display().to_string()).unwrap();
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("dataset", DataType::Utf8, false),
+            Field::new("scene", DataType::Utf8, false),
+        ]));
+        let mut files = Vec::new();
+        for (i, rows) in slices.iter().enumerate() {
+            let cols: Vec<ArrayRef> = vec![
+                Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.0))),
+                Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.1))),
+            ];
+            let t = Table::from_batch(RecordBatch::try_new(schema.clone(), cols).unwrap());
+            let bytes = encode_parquet(&t, &[]).unwrap();
+            let key = format!("s/part-{i}.parquet");
+            let blake3 = pipeline::fingerprint::hash_bytes(&bytes);
+            let len = bytes.len() as u64;
+            let e_tag = store.put(&key, bytes).unwrap();
+            files.push(FileRecord {
+                key,
+                rows: rows.len() as u64,
+                bytes: len,
+                blake3,
+                e_tag,
+            });
+        }
+        let record = OutputRecord {
+            rows: files.iter().map(|f| f.rows).sum(),
+            content: String::new(),
+            parts: files,
+        };
+        Dataset::new(&store, "s", "samples", record)
+    }
+
+    #[test]
+    fn a_scene_in_two_parts_is_refused_naming_it_and_the_parts() {
+        let dir = tempfile::tempdir().unwrap();
+        let ok = parts(
+            dir.path(),
+            &[&[("a", "s0"), ("a", "s0")], &[("a", "s1"), ("b", "s0")]],
+        );
+        scenes_in_one_part(&ok).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let bad = parts(dir.path(), &[&[("a", "s0")], &[("b", "s1"), ("a", "s0")]]);
+        let e = scenes_in_one_part(&bad).unwrap_err().to_string();
+        assert!(
+            e.contains("scene `s0` of dataset `a` has rows in parts 0 and 1"),
+            "{e}"
+        );
+    }
+}

@@ -1,0 +1,270 @@
+//! The `synthetic` stage itself (params, parts, artifacts).
+
+use bytes::Bytes;
+use pipeline::stage::{
+    InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageError,
+    StageResult, TypedStage,
+};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use super::render;
+use super::scene::{self, SceneKind};
+use crate::io::depth::npy_f32;
+use crate::rng::derive_seed;
+use crate::tables::manifest::{self, ManifestRow};
+
+fn d_scenes() -> usize {
+    4
+}
+fn d_frames() -> usize {
+    40
+}
+fn d_w() -> u32 {
+    224
+}
+fn d_h() -> u32 {
+    168
+}
+fn d_kinds() -> Vec<SceneKind> {
+    vec![SceneKind::Room, SceneKind::Object]
+}
+fn d_test() -> usize {
+    1
+}
+fn d_dataset() -> String {
+    "synthetic".into()
+}
+
+/// Params of `synthetic`.
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SyntheticParams {
+    /// Number of scenes (one part each). Default 4.
+    #[serde(default = "d_scenes")]
+    pub scenes: usize,
+    /// Frames per scene. Default 40.
+    #[serde(default = "d_frames")]
+    pub frames: usize,
+    /// Image width in pixels. Default 224.
+    #[serde(default = "d_w")]
+    pub width: u32,
+    /// Image height in pixels. Default 168.
+    #[serde(default = "d_h")]
+    pub height: u32,
+    /// Scene types, used in turn: `room` (walk-through, small baselines) and `object` (orbit,
+    /// wide baselines). Default `[room, object]`.
+    #[serde(default = "d_kinds")]
+    pub kinds: Vec<SceneKind>,
+    /// The last this-many scenes get split `test`, the others `train`. Default 1. Adding
+    /// scenes moves the test split; a growing corpus wants `test_every`.
+    #[serde(default = "d_test")]
+    pub test_scenes: usize,
+    /// Instead of `test_scenes`: every k-th scene (indices k-1, 2k-1, ...) is `test`, so
+    /// adding scenes never changes an existing scene's split (nor its part). Default: unset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub test_every: Option<usize>,
+    /// Dataset name in the manifest. Default `synthetic`.
+    #[serde(default = "d_dataset")]
+    pub dataset: String,
+}
+
+pub struct Synthetic {
+    p: SyntheticParams,
+}
+
+impl TypedStage for Synthetic {
+    const KIND: &'static str = "synthetic";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Procedural rooms and object orbits with exact depth, poses and intrinsics; RGB PNGs, float32 depth .npy and manifest rows.";
+    const INPUTS: &'static [InputSlot] = &[];
+    const USES_SEED: bool = true;
+    type Params = SyntheticParams;
+    fn new(p: SyntheticParams) -> Result<Self, ParamError> {
+        let bad = |k: &str, m: &str| {
+            Err(ParamError {
+                path: vec![k.into()],
+                msg: m.into(),
+            })
+        };
+        if p.scenes == 0 || p.frames == 0 {
+            return bad("scenes", "`scenes` and `frames` must be at least 1");
+        }
+        if p.width < 8 || p.height < 8 || p.width > 4096 || p.height > 4096 {
+            return bad("width", "`width` and `height` must be in 8..=4096");
+        }
+        if p.kinds.is_empty() {
+            return bad("kinds", "name at least one scene kind");
+        }
+        if p.test_every == Some(0) {
+            return bad("test_every", "must be at least 1");
+        }
+        Ok(Synthetic { p })
+    }
+}
+
+impl Synthetic {
+    fn split(&self, i: usize) -> &'static str {
+        let test = match self.p.test_every {
+            Some(k) => (i + 1).is_multiple_of(k),
+            None => i + self.p.test_scenes >= self.p.scenes,
+        };
+        if test {
+            "test"
+        } else {
+            "train"
+        }
+    }
+    fn scene_name(&self, i: usize) -> String {
+        let kind = self.p.kinds[i % self.p.kinds.len()];
+        format!(
+            "{}{i:03}",
+            match kind {
+                SceneKind::Room => "room",
+                SceneKind::Object => "object",
+            }
+        )
+    }
+}
+
+impl Stage for Synthetic {
+    fn outputs(&self) -> Vec<OutputDecl> {
+        vec![OutputDecl::new(
+            "frames",
+            "one row per rendered frame, with the manifest columns (schemas/manifest.md)",
+        )]
+    }
+    fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
+        Ok(self.p.scenes)
+    }
+    /// Scene i depends on its index (name, kind, seed) and its split only; the scene count
+    /// decides which parts exist (and, with `test_scenes`, the splits, which are in the key).
+    fn part_inputs(&self, _ctx: &StageContext, n: usize) -> StageResult<Option<Vec<PartInput>>> {
+        Ok(Some(
+            (0..n)
+                .map(|i| PartInput {
+                    digest: format!("{i}:{}:{}", self.scene_name(i), self.split(i)),
+                    label: format!("scene {}", self.scene_name(i)),
+                })
+                .collect(),
+        ))
+    }
+    fn plan_only_params(&self) -> &'static [&'static str] {
+        &["scenes", "test_scenes", "test_every"]
+    }
+    fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
+        let kind = self.p.kinds[part % self.p.kinds.len()];
+        let name = self.scene_name(part);
+        let seed = derive_seed(ctx.seed.unwrap_or(0), "synthetic", part as u64);
+        let sc = scene::generate(kind, seed, self.p.frames, self.p.width, self.p.height);
+        let split = self.split(part);
+        let mut out = PartOutput::default();
+        let mut rows = Vec::with_capacity(sc.cameras.len());
+        let mut csv =
+            String::from("image,scene,dataset,split,frame,width,height,fx,fy,cx,cy,depth,pose\n");
+        let bar = ctx.bar(sc.cameras.len() as u64, "frames");
+        for (f, cam) in sc.cameras.iter().enumerate() {
+            let frame = render::render(&sc, cam);
+            let rgb_key = format!("scenes/{name}/rgb/{f:04}.png");
+            let depth_key = format!("scenes/{name}/depth/{f:04}.npy");
+            out.artifacts
+                .push((rgb_key.clone(), Bytes::from(render::encode_png_rgb(&frame))));
+            out.artifacts.push((
+                depth_key.clone(),
+                Bytes::from(npy_f32(
+                    (frame.height as usize, frame.width as usize),
+                    &frame.depth,
+                )),
+            ));
+            // Relative to the workdir, so a copied or moved workdir reads its own files.
+            let full = |k: &str| pipeline::filehash::table_path(&format!("{}/{k}", ctx.stage));
+            let k = &cam.intrinsics;
+            let r = cam.cam_to_world.rotation.to_rotation_matrix();
+            let t = cam.cam_to_world.translation.vector;
+            let m = r.matrix();
+            let pose = [
+                m[(0, 0)],
+                m[(0, 1)],
+                m[(0, 2)],
+                t[0],
+                m[(1, 0)],
+                m[(1, 1)],
+                m[(1, 2)],
+                t[1],
+                m[(2, 0)],
+                m[(2, 1)],
+                m[(2, 2)],
+                t[2],
+            ];
+            if pose.iter().any(|v| !v.is_finite()) {
+                return Err(StageError::new(format!(
+                    "scene `{name}` frame {f}: non-finite pose"
+                )));
+            }
+            let pose_txt: Vec<String> = pose.iter().map(|v| format!("{v:.17}")).collect();
+            csv.push_str(&format!(
+                "../{rgb_key},{name},{},{split},{f},{},{},{},{},{},{},../{depth_key},{}\n",
+                self.p.dataset,
+                k.width,
+                k.height,
+                k.fx,
+                k.fy,
+                k.cx,
+                k.cy,
+                pose_txt.join(" ")
+            ));
+            rows.push(ManifestRow {
+                image: full(&rgb_key),
+                scene: name.clone(),
+                dataset: self.p.dataset.clone(),
+                split: split.into(),
+                frame: f as u32,
+                width: k.width,
+                height: k.height,
+                intrinsics: Some(k.pinhole()),
+                depth: Some(full(&depth_key)),
+                pose: Some(pose),
+                stride: 1,
+                source: format!("synthetic:{name}"),
+                line: f as u64 + 1,
+            });
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        out.artifacts
+            .push((format!("manifests/{name}.csv"), Bytes::from(csv)));
+        out.summary = json!({"scene": name, "kind": kind, "frames": rows.len()});
+        out.tables
+            .insert("frames".into(), manifest::to_table(&rows)?);
+        Ok(out)
+    }
+    fn finish(
+        &self,
+        _ctx: &StageContext,
+        parts: &[serde_json::Value],
+    ) -> StageResult<(Vec<(String, Bytes)>, serde_json::Value)> {
+        let frames: u64 = parts.iter().filter_map(|p| p["frames"].as_u64()).sum();
+        Ok((Vec::new(), json!({"scenes": parts.len(), "frames": frames})))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn npy_header_is_aligned_and_data_follows() {
+        let b = npy_f32((2, 3), &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        assert_eq!(&b[..8], b"\x93NUMPY\x01\x00");
+        let hl = u16::from_le_bytes([b[8], b[9]]) as usize;
+        assert_eq!((10 + hl) % 64, 0);
+        let h = std::str::from_utf8(&b[10..10 + hl]).unwrap();
+        assert!(
+            h.starts_with("{'descr': '<f4', 'fortran_order': False, 'shape': (2, 3), }")
+                && h.ends_with('\n')
+        );
+        assert_eq!(&b[10 + hl..10 + hl + 4], &1.0f32.to_le_bytes());
+        assert_eq!(b.len(), 10 + hl + 24);
+    }
+}
