@@ -252,8 +252,20 @@ fn integrity(store: &Store, commit: &StageCommit, verify: bool) -> Result<Vec<St
 /// Every readable part record of `stage`, by index (an unreadable record counts as absent:
 /// its part is redone).
 fn all_records(store: &Store, stage: &str) -> Result<BTreeMap<usize, PartRecord>> {
+    let listed = store.list(&format!("{stage}/_parts"))?;
+    records_listed(store, stage, listed.iter())
+}
+
+/// The part records among `listed` (a listing of the stage's folder, made once per run: a
+/// stage of 3,000 parts costs 0.1 s a listing).
+fn records_listed<'a>(
+    store: &Store,
+    stage: &str,
+    listed: impl Iterator<Item = &'a ObjectInfo>,
+) -> Result<BTreeMap<usize, PartRecord>> {
     let mut out = BTreeMap::new();
-    for o in store.list(&format!("{stage}/_parts"))? {
+    let prefix = format!("{stage}/_parts/");
+    for o in listed.filter(|o| o.key.starts_with(&prefix)) {
         let Some(idx) = o
             .key
             .rsplit('/')
@@ -889,7 +901,7 @@ impl<'p, 'r> Engine<'p, 'r> {
         let earlier = if opts.force {
             BTreeMap::new()
         } else {
-            all_records(&self.store, name)?
+            records_listed(&self.store, name, listed.values())?
         };
         // Parts of any earlier record (the previous commit, a partial run under another
         // fingerprint) by key, when their files are intact: these need not run again.
@@ -1082,7 +1094,7 @@ impl<'p, 'r> Engine<'p, 'r> {
             parts_reused,
             part_keys: keyed.map(|k| k.keys).unwrap_or_default(),
         };
-        self.remove_leftovers(&commit)?;
+        self.remove_leftovers(&commit, &listed)?;
         self.store.put(
             &commit_key(name),
             Bytes::from(serde_json::to_vec_pretty(&commit).expect("commit serializes")),
@@ -1102,11 +1114,17 @@ impl<'p, 'r> Engine<'p, 'r> {
 
     /// Deletes files of older runs that the new commit does not list (parts beyond the new
     /// part count, outputs that no longer exist). `_work/` is the stage's own scratch space.
-    fn remove_leftovers(&self, c: &StageCommit) -> Result<()> {
+    /// Deletes what `listed` (the stage's folder before this run wrote anything) holds that
+    /// the new commit does not name; files this run wrote are all named by it.
+    fn remove_leftovers(
+        &self,
+        c: &StageCommit,
+        listed: &HashMap<String, ObjectInfo>,
+    ) -> Result<()> {
         let keep: BTreeSet<&str> = c.all_files().map(|f| f.key.as_str()).collect();
         let records: BTreeSet<String> = (0..c.n_parts).map(|i| record_key(&c.stage, i)).collect();
         let work = format!("{}/_work/", c.stage);
-        for o in self.store.list(&c.stage)? {
+        for o in listed.values() {
             if keep.contains(o.key.as_str()) || records.contains(&o.key) || o.key.starts_with(&work)
             {
                 continue;
