@@ -74,7 +74,7 @@ impl Table {
     /// All rows in one batch.
     pub fn concat(&self) -> Result<RecordBatch> {
         arrow::compute::concat_batches(&self.schema, &self.batches)
-            .map_err(|e| Error::Io(format!("cannot concatenate batches: {e}")))
+            .map_err(|e| Error::io_from("cannot concatenate batches", e))
     }
 }
 
@@ -97,17 +97,17 @@ pub fn encode_parquet(table: &Table, meta: &[(&str, String)]) -> Result<Bytes> {
         .build();
     let mut buf = Vec::new();
     let mut w = ArrowWriter::try_new(&mut buf, table.schema.clone(), Some(props))
-        .map_err(|e| Error::Io(format!("cannot start Parquet writer: {e}")))?;
+        .map_err(|e| Error::io_from("cannot start Parquet writer", e))?;
     for b in &table.batches {
         w.write(b)
-            .map_err(|e| Error::Io(format!("cannot write Parquet rows: {e}")))?;
+            .map_err(|e| Error::io_from("cannot write Parquet rows", e))?;
         if table.row_group_per_batch {
             w.flush()
-                .map_err(|e| Error::Io(format!("cannot write Parquet row group: {e}")))?;
+                .map_err(|e| Error::io_from("cannot write Parquet row group", e))?;
         }
     }
     w.close()
-        .map_err(|e| Error::Io(format!("cannot finish Parquet file: {e}")))?;
+        .map_err(|e| Error::io_from("cannot finish Parquet file", e))?;
     Ok(Bytes::from(buf))
 }
 

@@ -47,8 +47,14 @@ impl fmt::Display for RecipeErrors {
 pub enum Error {
     #[error("{0}")]
     Recipe(RecipeErrors),
-    #[error("{0}")]
-    Store(String),
+    /// The workdir or an object in it cannot be opened, read, listed or written; `source` is
+    /// the object_store or I/O error underneath, when there is one.
+    #[error("{msg}")]
+    Store {
+        msg: String,
+        #[source]
+        source: Option<BoxError>,
+    },
     #[error("{0}")]
     Locked(String),
     /// A stage failed while planning, running a part or finishing; `source` is the stage's
@@ -67,9 +73,18 @@ pub enum Error {
     Query(String),
     #[error("{0}")]
     Usage(String),
-    #[error("{0}")]
-    Io(String),
+    /// A local file or stream outside the store (an export, a query's output, Parquet
+    /// encoding); `source` as for [`Error::Store`].
+    #[error("{msg}")]
+    Io {
+        msg: String,
+        #[source]
+        source: Option<BoxError>,
+    },
 }
+
+/// Any underlying error kept as a source.
+pub type BoxError = Box<dyn std::error::Error + Send + Sync + 'static>;
 
 impl Error {
     pub fn recipe(file: &str, pos: Option<Pos>, msg: impl Into<String>) -> Error {
@@ -78,6 +93,47 @@ impl Error {
             pos,
             msg: msg.into(),
         }]))
+    }
+    /// A store failure the engine checks itself (no underlying error).
+    pub fn store(msg: impl fmt::Display) -> Error {
+        Error::Store {
+            msg: msg.to_string(),
+            source: None,
+        }
+    }
+    /// `context: source` as a store failure, keeping `source` in the chain.
+    pub fn store_from(
+        context: impl fmt::Display,
+        source: impl std::error::Error + Send + Sync + 'static,
+    ) -> Error {
+        Error::Store {
+            msg: format!("{context}: {source}"),
+            source: Some(Box::new(source)),
+        }
+    }
+    /// An I/O failure with no underlying error to keep.
+    pub fn io(msg: impl fmt::Display) -> Error {
+        Error::Io {
+            msg: msg.to_string(),
+            source: None,
+        }
+    }
+    /// `context: source` as an I/O failure, keeping `source` in the chain.
+    pub fn io_from(
+        context: impl fmt::Display,
+        source: impl std::error::Error + Send + Sync + 'static,
+    ) -> Error {
+        Error::Io {
+            msg: format!("{context}: {source}"),
+            source: Some(Box::new(source)),
+        }
+    }
+    /// An I/O failure that says all there is to say (a closed pipe, a CSV writer's error).
+    pub fn io_source<E: std::error::Error + Send + Sync + 'static>(source: E) -> Error {
+        Error::Io {
+            msg: source.to_string(),
+            source: Some(Box::new(source)),
+        }
     }
     pub fn stage(stage: &str, msg: impl fmt::Display) -> Error {
         Error::Stage {

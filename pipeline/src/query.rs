@@ -115,7 +115,7 @@ pub fn print(df: &mut DataFrame, format: Format) -> Result<()> {
     let mut out = stdout.lock();
     match format {
         Format::Table => {
-            writeln!(out, "{df}").map_err(|e| Error::Io(e.to_string()))?;
+            writeln!(out, "{df}").map_err(Error::io_source)?;
         }
         Format::Csv => {
             CsvWriter::new(&mut out)
@@ -128,7 +128,7 @@ pub fn print(df: &mut DataFrame, format: Format) -> Result<()> {
                 .with_json_format(JsonFormat::Json)
                 .finish(df)
                 .map_err(qerr)?;
-            writeln!(out).map_err(|e| Error::Io(e.to_string()))?;
+            writeln!(out).map_err(Error::io_source)?;
         }
     }
     Ok(())
@@ -137,7 +137,7 @@ pub fn print(df: &mut DataFrame, format: Format) -> Result<()> {
 /// Writes `df` as a Parquet file.
 pub fn write_parquet(df: &mut DataFrame, path: &std::path::Path) -> Result<()> {
     let f = std::fs::File::create(path)
-        .map_err(|e| Error::Io(format!("cannot create `{}`: {e}", path.display())))?;
+        .map_err(|e| Error::io_from(format!("cannot create `{}`", path.display()), e))?;
     ParquetWriter::new(f).finish(df).map_err(qerr)?;
     Ok(())
 }

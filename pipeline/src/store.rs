@@ -63,7 +63,7 @@ impl Store {
         }
         if workdir.contains("://") {
             let url = url::Url::parse(workdir).map_err(|e| {
-                Error::Store(format!("workdir `{workdir}` is not a valid URL: {e}"))
+                Error::store_from(format!("workdir `{workdir}` is not a valid URL"), e)
             })?;
             let (inner, root): (Arc<dyn ObjectStore>, ObjPath) = match url.scheme() {
                 "s3" | "s3a" => {
@@ -71,14 +71,15 @@ impl Store {
                     let s3 = object_store::aws::AmazonS3Builder::from_env()
                         .with_bucket_name(bucket)
                         .build()
-                        .map_err(|e| Error::Store(format!("workdir `{workdir}`: {e}")))?;
+                        .map_err(|e| Error::store_from(format!("workdir `{workdir}`"), e))?;
                     (Arc::new(s3), ObjPath::from(url.path().trim_matches('/')))
                 }
                 other => {
                     let (s, p) = object_store::parse_url(&url).map_err(|e| {
-                        Error::Store(format!(
-                            "workdir `{workdir}`: unsupported scheme `{other}`: {e}"
-                        ))
+                        Error::store_from(
+                            format!("workdir `{workdir}`: unsupported scheme `{other}`"),
+                            e,
+                        )
                     })?;
                     (Arc::from(s), p)
                 }
@@ -94,12 +95,13 @@ impl Store {
     }
 
     fn open_local(dir: &FsPath) -> Result<Store> {
-        std::fs::create_dir_all(dir)
-            .map_err(|e| Error::Store(format!("cannot create workdir `{}`: {e}", dir.display())))?;
+        std::fs::create_dir_all(dir).map_err(|e| {
+            Error::store_from(format!("cannot create workdir `{}`", dir.display()), e)
+        })?;
         let abs = std::fs::canonicalize(dir)
-            .map_err(|e| Error::Store(format!("workdir `{}`: {e}", dir.display())))?;
+            .map_err(|e| Error::store_from(format!("workdir `{}`", dir.display()), e))?;
         let fs = object_store::local::LocalFileSystem::new_with_prefix(&abs)
-            .map_err(|e| Error::Store(format!("workdir `{}`: {e}", abs.display())))?
+            .map_err(|e| Error::store_from(format!("workdir `{}`", abs.display()), e))?
             .with_automatic_cleanup(true);
         Ok(Store {
             inner: Arc::new(fs),
@@ -151,7 +153,7 @@ impl Store {
     }
 
     fn err(&self, key: &str, what: &str, e: object_store::Error) -> Error {
-        Error::Store(format!("{what} `{}`: {e}", self.display(key)))
+        Error::store_from(format!("{what} `{}`", self.display(key)), e)
     }
 
     /// Reads a whole object; `None` when it does not exist.
@@ -188,7 +190,8 @@ impl Store {
     ) -> Result<(Option<String>, String, u64)> {
         const PIECE: usize = 8 << 20;
         let path = self.path(key);
-        let io_err = |e: std::io::Error| Error::Io(format!("writing `{}`: {e}", self.display(key)));
+        let io_err =
+            |e: std::io::Error| Error::io_from(format!("writing `{}`", self.display(key)), e);
         runtime().block_on(async {
             let upload = self
                 .inner
@@ -347,10 +350,10 @@ impl Store {
         }
         let mut n = 0;
         walk(&dir, &mut n).map_err(|e| {
-            Error::Store(format!(
-                "removing staging leftovers under `{}`: {e}",
-                dir.display()
-            ))
+            Error::store_from(
+                format!("removing staging leftovers under `{}`", dir.display()),
+                e,
+            )
         })?;
         Ok(n)
     }
@@ -372,6 +375,34 @@ impl Store {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Store and I/O errors say what failed in words (as before) and keep the error beneath
+    /// as their source, so a program can tell a permission problem from a missing disk.
+    #[test]
+    fn a_store_error_keeps_the_io_error_beneath_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("plain-file");
+        std::fs::write(&file, b"x").unwrap();
+        let Err(e) = Store::open(&file.join("work").display().to_string()) else {
+            panic!("a workdir under a file cannot be created");
+        };
+        let msg = e.to_string();
+        assert!(msg.starts_with("cannot create workdir `"), "{msg}");
+        assert!(matches!(e, Error::Store { .. }), "{e:?}");
+        let source = std::error::Error::source(&e).expect("the I/O error is kept");
+        let io = source
+            .downcast_ref::<std::io::Error>()
+            .expect("an std::io::Error");
+        assert_eq!(
+            msg,
+            format!(
+                "cannot create workdir `{}`: {io}",
+                file.join("work").display()
+            )
+        );
+        // A store failure the engine finds itself has no source.
+        assert!(std::error::Error::source(&Error::store("no such stage")).is_none());
+    }
 
     #[test]
     fn staging_leftovers_of_a_killed_write_are_removed_and_nothing_else() {

@@ -152,7 +152,7 @@ pub fn dispatch(e: Extra, registry: &Registry, progress: Progress) -> Result<()>
                 }
             };
             std::fs::write(&out, &bytes)
-                .map_err(|e| Error::Io(format!("cannot write `{}`: {e}", out.display())))?;
+                .map_err(|e| Error::io_from(format!("cannot write `{}`", out.display()), e))?;
             tracing::info!(
                 "wrote sample `{sample}` ({} views) to `{}` ({} bytes)",
                 s.views.len(),

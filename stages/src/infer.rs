@@ -284,7 +284,7 @@ pub fn recipe_text(a: &InferArgs) -> Result<String> {
         },
     };
     let yaml = serde_saphyr::to_string(&recipe)
-        .map_err(|e| Error::Io(format!("cannot write the infer recipe: {e}")))?;
+        .map_err(|e| Error::io_from("cannot write the infer recipe", e))?;
     Ok(format!(
         "# Written by `ott3r infer`; rerun infer (or `ott3r run` on this file) to update.\n{yaml}"
     ))
@@ -377,7 +377,7 @@ pub fn run(a: &InferArgs, registry: &Registry, progress: Progress) -> Result<Vec
     // OUT is infer's: refuse a folder that holds files an earlier infer did not write.
     if a.out.is_dir() && !state.is_dir() {
         let foreign: Vec<String> = std::fs::read_dir(&a.out)
-            .map_err(|e| Error::Io(format!("`{}`: {e}", a.out.display())))?
+            .map_err(|e| Error::io_from(format!("`{}`", a.out.display()), e))?
             .flatten()
             .map(|e| e.file_name().to_string_lossy().into_owned())
             .collect();
@@ -390,9 +390,9 @@ pub fn run(a: &InferArgs, registry: &Registry, progress: Progress) -> Result<Vec
         }
     }
     std::fs::create_dir_all(&state)
-        .map_err(|e| Error::Io(format!("cannot create `{}`: {e}", state.display())))?;
+        .map_err(|e| Error::io_from(format!("cannot create `{}`", state.display()), e))?;
     let mut csv = csv::Writer::from_writer(Vec::new());
-    let io = |e: csv::Error| Error::Io(e.to_string());
+    let io = Error::io_source::<csv::Error>;
     csv.write_record(["image", "scene", "dataset", "frame"])
         .map_err(io)?;
     for (i, p) in images.iter().enumerate() {
@@ -404,7 +404,7 @@ pub fn run(a: &InferArgs, registry: &Registry, progress: Progress) -> Result<Vec
         ])
         .map_err(io)?;
     }
-    let csv = csv.into_inner().map_err(|e| Error::Io(e.to_string()))?;
+    let csv = csv.into_inner().map_err(Error::io_source)?;
     write_if_changed(&state.join("manifest.csv"), &csv)?;
     let recipe_path = state.join("infer.yaml");
     write_if_changed(&recipe_path, recipe.as_bytes())?;
@@ -462,7 +462,7 @@ fn remove_stale(out: &Path, state: &Path, written: &[String]) -> Result<()> {
         let p = out.join(f);
         if p.is_file() {
             std::fs::remove_file(&p).map_err(|e| {
-                Error::Io(format!("cannot remove the stale `{}`: {e}", p.display()))
+                Error::io_from(format!("cannot remove the stale `{}`", p.display()), e)
             })?;
             removed += 1;
         }
@@ -491,11 +491,12 @@ fn write_if_changed(p: &Path, bytes: &[u8]) -> Result<()> {
     if std::fs::read(p).ok().as_deref() == Some(bytes) {
         return Ok(());
     }
-    std::fs::write(p, bytes).map_err(|e| Error::Io(format!("cannot write `{}`: {e}", p.display())))
+    std::fs::write(p, bytes)
+        .map_err(|e| Error::io_from(format!("cannot write `{}`", p.display()), e))
 }
 
 fn copy_tree(dir: &Path, out: &Path, root: &Path, written: &mut Vec<String>) -> Result<()> {
-    let io = |p: &Path, e: std::io::Error| Error::Io(format!("`{}`: {e}", p.display()));
+    let io = |p: &Path, e: std::io::Error| Error::io_from(format!("`{}`", p.display()), e);
     for e in std::fs::read_dir(dir).map_err(|e| io(dir, e))? {
         let p = e.map_err(|e| io(dir, e))?.path();
         let rel = p.strip_prefix(root).expect("below the root");
