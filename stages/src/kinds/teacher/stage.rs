@@ -170,6 +170,12 @@ impl TypedStage for Teacher {
                 if p.weights.is_none() {
                     return bad("weights", "model `pi3` needs `weights:` (the released model.safetensors; nothing is downloaded)".into());
                 }
+                if p.preset.is_some() {
+                    return bad(
+                        "preset",
+                        "applies to `model: student` (an untrained student preset)".into(),
+                    );
+                }
             }
             Model::Student => {
                 if p.weights.is_some() {
@@ -195,6 +201,7 @@ impl TypedStage for Teacher {
                     ("weights", p.weights.is_some()),
                     ("config", p.config.is_some()),
                     ("checkpoint", p.checkpoint.is_some()),
+                    ("preset", p.preset.is_some()),
                 ] {
                     if set {
                         return bad(k, "applies to `model: pi3` or `student` only".into());
@@ -721,6 +728,59 @@ mod device_param_tests {
                 assert!(!cfg!(feature = "cuda"));
                 assert!(e.msg.contains("--features cuda"), "{}", e.msg);
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod model_param_tests {
+    use super::*;
+
+    fn teacher(v: serde_json::Value) -> Result<Teacher, ParamError> {
+        <Teacher as TypedStage>::new(serde_json::from_value(v).unwrap())
+    }
+
+    /// A field of another model is refused, naming the field, rather than silently ignored.
+    #[test]
+    fn a_param_of_another_model_is_refused_by_name() {
+        for (v, key) in [
+            (
+                json!({"model": "ground_truth", "weights": "w.safetensors"}),
+                "weights",
+            ),
+            (json!({"model": "ground_truth", "preset": "tiny"}), "preset"),
+            (
+                json!({"model": "ground_truth", "checkpoint": "s.safetensors"}),
+                "checkpoint",
+            ),
+            (
+                json!({"model": "ground_truth", "precision": "bf16"}),
+                "precision",
+            ),
+            (
+                json!({"model": "pi3", "weights": "w.safetensors", "preset": "tiny"}),
+                "preset",
+            ),
+            (
+                json!({"model": "pi3", "weights": "w", "checkpoint": "s"}),
+                "checkpoint",
+            ),
+            (
+                json!({"model": "student", "weights": "w.safetensors"}),
+                "weights",
+            ),
+        ] {
+            let Err(e) = teacher(v.clone()) else {
+                panic!("{v} was accepted");
+            };
+            assert_eq!(e.path, [key], "{v}: {}", e.msg);
+        }
+        for ok in [
+            json!({"model": "ground_truth", "resolution": "112x84"}),
+            json!({"model": "student", "preset": "tiny"}),
+            json!({"model": "pi3", "weights": "w.safetensors", "batch_size": 2}),
+        ] {
+            assert!(teacher(ok.clone()).is_ok(), "{ok}");
         }
     }
 }

@@ -40,125 +40,55 @@ use crate::io::preprocess::{resize_lanczos_u8, to_chw_f32};
 use crate::rng::{derive_seed, Rng};
 use crate::tables::cache::{CacheReader, CachedSample};
 
-fn d_model() -> String {
-    "tiny".into()
-}
-fn d_steps() -> usize {
-    200
-}
-fn d_lr() -> f64 {
-    1e-4
-}
-fn d_min_lr() -> f64 {
-    1e-5
-}
-fn d_warmup() -> usize {
-    20
-}
-fn d_wd() -> f64 {
-    0.01
-}
-fn d_clip() -> f64 {
-    1.0
-}
-fn d_one() -> usize {
-    1
-}
-fn d_views() -> usize {
-    8
-}
-fn d_every() -> usize {
-    50
-}
-fn d_val_samples() -> usize {
-    4
-}
-fn d_split() -> String {
-    "train".into()
-}
-fn d_val_split() -> String {
-    "test".into()
-}
-fn d_normal() -> f64 {
-    1.0
-}
-fn d_camera() -> f64 {
-    0.1
-}
-fn d_conf() -> f64 {
-    0.05
-}
-fn d_translation() -> f64 {
-    ott3r_nn::loss::TRANSLATION_WEIGHT
-}
-
 /// Params of `train`.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct TrainParams {
     /// Student preset: `tiny`, `ott3r_small` (55M), `ott3r_base` (102M). Default `tiny`.
-    #[serde(default = "d_model")]
     pub model: String,
     /// Optimizer steps. Default 200.
-    #[serde(default = "d_steps")]
     pub steps: usize,
     /// Peak learning rate. Default 1e-4.
-    #[serde(default = "d_lr")]
     pub lr: f64,
     /// Cosine floor. Default 1e-5.
-    #[serde(default = "d_min_lr")]
     pub min_lr: f64,
     /// Linear warmup steps. Default 20.
-    #[serde(default = "d_warmup")]
     pub warmup_steps: usize,
     /// AdamW weight decay (betas 0.9 / 0.95). Default 0.01.
-    #[serde(default = "d_wd")]
     pub weight_decay: f64,
     /// Global gradient-norm clip. Default 1.0.
-    #[serde(default = "d_clip")]
     pub grad_clip: f64,
     /// Samples per micro-batch. Default 1.
-    #[serde(default = "d_one")]
     pub batch_size: usize,
     /// Micro-batches per optimizer step. Default 1.
-    #[serde(default = "d_one")]
     pub accumulation: usize,
     /// Views per sample the student sees (a random subset, randomly ordered; at most the
     /// cache's views). Default 8.
-    #[serde(default = "d_views")]
     pub views: usize,
     /// Checkpoint every K steps. Default 50.
-    #[serde(default = "d_every")]
     pub checkpoint_every: usize,
     /// Held-out validation loss every K steps (and at the last step). Default 50.
-    #[serde(default = "d_every")]
     pub val_every: usize,
     /// Validation samples (first ones of `val_split`, fixed views). Default 4.
-    #[serde(default = "d_val_samples")]
     pub val_samples: usize,
     /// Views of each validation sample: its first `val_views` (at most its own count), so
     /// held-out scores can use whole 8-view samples while training sees fewer. Default: `views`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub val_views: Option<usize>,
     /// Training samples: this split. Default `train`.
-    #[serde(default = "d_split")]
     pub split: String,
     /// Validation samples: this split. Default `test`.
-    #[serde(default = "d_val_split")]
     pub val_split: String,
     /// Extra SQL predicate on the cache's metadata selecting training samples (a sample is
     /// kept when one of its views matches), e.g. `valid_fraction > 0.5`.
     #[serde(default, rename = "where", skip_serializing_if = "Option::is_none")]
     pub where_: Option<String>,
     /// Weight of the normal loss (the point loss has weight 1). Default 1.0 (the paper).
-    #[serde(default = "d_normal")]
     pub normal_weight: f64,
     /// Weight of the camera loss, lambda_cam. Default 0.1 (the paper; the reference's base
     /// config uses 0.2, `recipes/7scenes-gt.yaml` 1.0: README, "Pose").
-    #[serde(default = "d_camera")]
     pub camera_weight: f64,
     /// Weight of the confidence loss. Default 0.05 (the paper).
-    #[serde(default = "d_conf")]
     pub conf_weight: f64,
     /// Which confidence loss enters the total: `hybrid` (the paper's), `l1` or `bce`. Default
     /// `hybrid`.
@@ -166,7 +96,6 @@ pub struct TrainParams {
     pub conf_mode: ConfMode,
     /// Weight alpha of the translation term inside the camera loss
     /// (`alpha · translation + rotation`). Default 100 (the reference).
-    #[serde(default = "d_translation")]
     pub translation_weight: f64,
     /// Unit of the translation term: `points` (the reference: the sample's normalised point
     /// units, where a 30 Hz video's baselines are a few hundredths and their directions cost
@@ -188,10 +117,7 @@ pub struct TrainParams {
     /// and step (micro-batch i on device i mod D), gradients averaged on the host. `cpu`, or in
     /// a `--features wgpu` build `wgpu`, `wgpu:0`, `wgpu:1`, ..., in a `--features cuda` build
     /// `cuda`, `cuda:0`, `cuda:1`, ... (see `ott3r_nn::device`). Default `[cpu]`.
-    #[serde(
-        default = "crate::placement::cpu_list",
-        skip_serializing_if = "is_cpu_only"
-    )]
+    #[serde(skip_serializing_if = "is_cpu_only")]
     pub devices: Vec<String>,
     /// Precision of forward and backward passes: `f32`, `bf16` or `f16`. Master weights,
     /// optimizer state, checkpoints and the student file stay f32; the loss is computed in
@@ -199,6 +125,42 @@ pub struct TrainParams {
     /// but is slower than f32).
     #[serde(default, skip_serializing_if = "Precision::is_f32")]
     pub precision: Precision,
+}
+
+/// Every default of `train` in one place (the doc comment of each field says it too; an
+/// e2e test checks that the two agree).
+impl Default for TrainParams {
+    fn default() -> Self {
+        TrainParams {
+            model: "tiny".into(),
+            steps: 200,
+            lr: 1e-4,
+            min_lr: 1e-5,
+            warmup_steps: 20,
+            weight_decay: 0.01,
+            grad_clip: 1.0,
+            batch_size: 1,
+            accumulation: 1,
+            views: 8,
+            checkpoint_every: 50,
+            val_every: 50,
+            val_samples: 4,
+            val_views: None,
+            split: "train".into(),
+            val_split: "test".into(),
+            where_: None,
+            normal_weight: 1.0,
+            camera_weight: 0.1,
+            conf_weight: 0.05,
+            conf_mode: ConfMode::default(),
+            translation_weight: ott3r_nn::loss::TRANSLATION_WEIGHT,
+            translation_norm: TransNorm::default(),
+            encoder_init: None,
+            encoder_prefix: String::new(),
+            devices: crate::placement::cpu_list(),
+            precision: Precision::default(),
+        }
+    }
 }
 
 fn is_cpu_only(d: &[String]) -> bool {
