@@ -480,8 +480,48 @@ impl Stage for Train {
         crate::filedeps::one_part(ctx, &["cache"], "image", images.iter().map(String::as_str))
     }
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
+        let cache = CacheReader::from_dataset(ctx.dataset("cache")?).map_err(StageError::new)?;
+        let (train_ids, val_ids) = self.select_samples(&cache)?;
+        self.check_sizes(&cache, &train_ids)?;
+        let cfg = self.config();
+        let seed = ctx.seed.unwrap_or(0);
+        let local_root = checkpoint_root(ctx)?;
+        let (latest, trainer) = match self.resume(ctx, &cfg, &local_root) {
+            Some((name, t)) => (Some(name), t),
+            None => (None, self.fresh_trainer(ctx, &cfg, seed)?),
+        };
+        let mut trainer = self.place(ctx, trainer)?;
+        let mut log = resumed_log(&local_root, latest.as_deref())?;
+        let val = self.val_samples(&cache, &val_ids)?;
+        let run = Run {
+            ctx,
+            cache: &cache,
+            train_ids: &train_ids,
+            val: &val,
+            local_root: &local_root,
+            seed,
+        };
+        self.train_loop(&run, &mut trainer, &mut log)?;
+        self.output(&trainer, &log, &cfg, train_ids.len(), val.len())
+    }
+}
+
+/// What every step of one run reads.
+struct Run<'a> {
+    ctx: &'a StageContext<'a>,
+    cache: &'a CacheReader,
+    train_ids: &'a [String],
+    /// Validation samples with their fixed views.
+    val: &'a [(CachedSample, Vec<usize>)],
+    local_root: &'a std::path::Path,
+    seed: u64,
+}
+
+impl Train {
+    /// The training sample ids (`split` and `where`) and the validation ones (the first
+    /// `val_samples` of `val_split`).
+    fn select_samples(&self, cache: &CacheReader) -> StageResult<(Vec<String>, Vec<String>)> {
         let err = StageError::new;
-        let cache = CacheReader::from_dataset(ctx.dataset("cache")?).map_err(err)?;
         let mut pred = format!("split = '{}'", self.p.split.replace('\'', "''"));
         if let Some(w) = &self.p.where_ {
             pred = format!("({pred}) AND ({w})");
@@ -501,6 +541,12 @@ impl Stage for Train {
             .into_iter()
             .take(self.p.val_samples)
             .collect();
+        Ok((train_ids, val_ids))
+    }
+
+    /// Enough views in every training sample, and maps the student can tile.
+    fn check_sizes(&self, cache: &CacheReader, train_ids: &[String]) -> StageResult<()> {
+        let err = StageError::new;
         let min_views = train_ids
             .iter()
             .filter_map(|id| cache.entry(id))
@@ -525,38 +571,19 @@ impl Stage for Train {
                 )));
             }
         }
-        let cfg = self.config();
-        let seed = ctx.seed.unwrap_or(0);
-        let ckpt_root = format!(
-            "{}/_work/checkpoints/{}",
-            ctx.stage,
-            &ctx.fingerprint[..16.min(ctx.fingerprint.len())]
-        );
-        let local_root: PathBuf = ctx.store.local_path(&ckpt_root).unwrap_or_else(|| {
-            std::env::temp_dir()
-                .join("ott3r-checkpoints")
-                .join(&ckpt_root)
-        });
-        // `--force` means recompute: the checkpoints of this configuration may come from an
-        // older binary (the fingerprint covers the recipe and inputs, not the code).
-        if ctx.force && local_root.exists() {
-            std::fs::remove_dir_all(&local_root).map_err(|e| {
-                err(format!(
-                    "--force: removing the checkpoints `{}`: {e}",
-                    local_root.display()
-                ))
-            })?;
-            tracing::info!(
-                "train `{}`: forced, starting from step 0 (checkpoints removed)",
-                ctx.stage
-            );
-        }
-        // Resume from the newest checkpoint of this exact configuration that loads: a
-        // truncated or corrupt one (a full disk, a bad sector) is skipped with a warning, and
-        // leftovers of failed writes are removed.
-        let mut latest: Option<String> = None;
-        let mut resumed: Option<Trainer> = None;
-        for name in checkpoint_candidates(&local_root, ctx.stage) {
+        Ok(())
+    }
+
+    /// Resume from the newest checkpoint of this exact configuration that loads: a
+    /// truncated or corrupt one (a full disk, a bad sector) is skipped with a warning, and
+    /// leftovers of failed writes are removed. Returns its folder name and the trainer.
+    fn resume(
+        &self,
+        ctx: &StageContext,
+        cfg: &TrainConfig,
+        local_root: &std::path::Path,
+    ) -> Option<(String, Trainer)> {
+        for name in checkpoint_candidates(local_root, ctx.stage) {
             let dir = local_root.join(&name);
             let loaded = Trainer::load_checkpoint(&self.model, cfg.clone(), &dir)
                 .map_err(|e| e.to_string())
@@ -573,9 +600,7 @@ impl Stage for Train {
                         t.steps_done(),
                         dir.display()
                     );
-                    latest = Some(name);
-                    resumed = Some(t);
-                    break;
+                    return Some((name, t));
                 }
                 Err(e) => tracing::warn!(
                     "train `{}`: checkpoint `{}` is unusable ({e}); trying the one before it",
@@ -584,66 +609,79 @@ impl Stage for Train {
                 ),
             }
         }
-        let mut trainer = match resumed {
-            Some(t) => t,
-            None => match &self.p.encoder_init {
-                None => Trainer::new(&self.model, cfg.clone(), derive_seed(seed, "train-init", 0)),
-                Some(f) => {
-                    let path = ctx.resolve(f);
-                    let (t, init) = Trainer::with_encoder_init(
-                        &self.model,
-                        cfg.clone(),
-                        derive_seed(seed, "train-init", 0),
-                        &path,
-                        &self.p.encoder_prefix,
-                    )
-                    .map_err(|e| err(format!("encoder_init `{}`: {e}", path.display())))?;
-                    tracing::info!(
-                        "train `{}`: encoder initialised from `{}` ({} tensors; unused: {:?})",
-                        ctx.stage,
-                        path.display(),
-                        init.loaded,
-                        init.ignored
-                    );
-                    t
-                }
-            },
-        };
-        // Placement: not part of a checkpoint, so a run may resume on other devices.
-        if !is_cpu_only(&self.p.devices) || !self.p.precision.is_f32() {
-            let devices = self
-                .p
-                .devices
-                .iter()
-                .map(|d| {
-                    crate::placement::open(d, self.p.precision)
-                        .map_err(|e| err(format!("devices: {e}")))
-                })
-                .collect::<Result<Vec<_>, _>>()?;
-            trainer = trainer
-                .place(&Placement {
-                    devices,
-                    dtype: self.p.precision.dtype(),
-                })
-                .map_err(|e| err(e.to_string()))?;
-            tracing::info!(
-                "train `{}`: {} replica(s) on {:?}, {:?}",
-                ctx.stage,
-                self.p.devices.len(),
-                self.p.devices,
-                self.p.precision
-            );
+        None
+    }
+
+    /// A trainer at step 0: fresh weights, or the encoder's from `encoder_init`.
+    fn fresh_trainer(
+        &self,
+        ctx: &StageContext,
+        cfg: &TrainConfig,
+        seed: u64,
+    ) -> StageResult<Trainer> {
+        let err = StageError::new;
+        Ok(match &self.p.encoder_init {
+            None => Trainer::new(&self.model, cfg.clone(), derive_seed(seed, "train-init", 0)),
+            Some(f) => {
+                let path = ctx.resolve(f);
+                let (t, init) = Trainer::with_encoder_init(
+                    &self.model,
+                    cfg.clone(),
+                    derive_seed(seed, "train-init", 0),
+                    &path,
+                    &self.p.encoder_prefix,
+                )
+                .map_err(|e| err(format!("encoder_init `{}`: {e}", path.display())))?;
+                tracing::info!(
+                    "train `{}`: encoder initialised from `{}` ({} tensors; unused: {:?})",
+                    ctx.stage,
+                    path.display(),
+                    init.loaded,
+                    init.ignored
+                );
+                t
+            }
+        })
+    }
+
+    /// Placement: not part of a checkpoint, so a run may resume on other devices.
+    fn place(&self, ctx: &StageContext, trainer: Trainer) -> StageResult<Trainer> {
+        let err = StageError::new;
+        if is_cpu_only(&self.p.devices) && self.p.precision.is_f32() {
+            return Ok(trainer);
         }
-        let mut log: Vec<LogRow> = match &latest {
-            Some(name) => serde_json::from_slice(
-                &std::fs::read(local_root.join(name).join("log.json"))
-                    .map_err(|e| err(format!("checkpoint `{name}` has no log: {e}")))?,
-            )
-            .map_err(|e| err(e.to_string()))?,
-            None => Vec::new(),
-        };
-        // Validation samples: fixed views 0..views.
-        let val: Vec<(CachedSample, Vec<usize>)> = val_ids
+        let devices = self
+            .p
+            .devices
+            .iter()
+            .map(|d| {
+                crate::placement::open(d, self.p.precision)
+                    .map_err(|e| err(format!("devices: {e}")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let trainer = trainer
+            .place(&Placement {
+                devices,
+                dtype: self.p.precision.dtype(),
+            })
+            .map_err(|e| err(e.to_string()))?;
+        tracing::info!(
+            "train `{}`: {} replica(s) on {:?}, {:?}",
+            ctx.stage,
+            self.p.devices.len(),
+            self.p.devices,
+            self.p.precision
+        );
+        Ok(trainer)
+    }
+
+    /// Validation samples: fixed views 0..views.
+    fn val_samples(
+        &self,
+        cache: &CacheReader,
+        val_ids: &[String],
+    ) -> StageResult<Vec<(CachedSample, Vec<usize>)>> {
+        val_ids
             .iter()
             .map(|id| {
                 cache.read_sample(id).map(|s| {
@@ -652,88 +690,30 @@ impl Stage for Train {
                 })
             })
             .collect::<Result<_, _>>()
-            .map_err(err)?;
-        let bar = ctx.bar(self.p.steps as u64, "steps");
+            .map_err(StageError::new)
+    }
+
+    /// Steps until `steps`, each with its log row, probe and validation where due, and a
+    /// checkpoint every `checkpoint_every`.
+    fn train_loop(
+        &self,
+        run: &Run,
+        trainer: &mut Trainer,
+        log: &mut Vec<LogRow>,
+    ) -> StageResult<()> {
+        let bar = run.ctx.bar(self.p.steps as u64, "steps");
         bar.set_position(trainer.steps_done() as u64);
         let per_step = self.p.batch_size * self.p.accumulation * self.p.devices.len();
         while trainer.steps_done() < self.p.steps {
-            let step = trainer.steps_done();
-            let t0 = std::time::Instant::now();
-            let mut rng = Rng::new(derive_seed(seed, "train-step", step as u64));
-            let picks: Vec<(String, Vec<usize>)> = (0..per_step)
-                .map(|_| {
-                    let id = &train_ids[(rng.next_u64() % train_ids.len() as u64) as usize];
-                    let total = cache.entry(id).map_or(0, |e| e.views as usize);
-                    (id.clone(), pick_views(&mut rng, total, self.p.views))
-                })
-                .collect();
-            let samples: Vec<(CachedSample, Vec<usize>)> = picks
-                .par_iter()
-                .map(|(id, v)| cache.read_sample(id).map(|s| (s, v.clone())))
-                .collect::<Result<_, _>>()
-                .map_err(err)?;
-            let micro: Vec<Batch> = samples
-                .chunks(self.p.batch_size)
-                .map(|c| self.batch(c))
-                .collect::<Result<_, _>>()
-                .map_err(err)?;
-            let stats = trainer
-                .step(&micro)
-                .map_err(|e| err(format!("step {step}: {e}")))?;
-            let secs = t0.elapsed().as_secs_f64();
-            let mut row = LogRow {
-                step: stats.step as u64,
-                lr: stats.lr,
-                grad_norm: stats.grad_norm,
-                samples_per_s: per_step as f64 / secs,
-                terms: stats
-                    .terms
-                    .iter()
-                    .map(|(k, v)| (k.to_string(), *v))
-                    .collect(),
-                val: None,
-                groups: stats
-                    .group_norms
-                    .iter()
-                    .map(|(k, v)| (k.to_string(), *v))
-                    .collect(),
-                probe: None,
-            };
+            let (mut row, micro) = self.train_step(run, trainer, per_step)?;
             let done = trainer.steps_done();
-            if done % self.p.val_every == 0 || done == self.p.steps {
-                // Which term drives which part of the network, measured after this update.
-                let probe = trainer
-                    .term_gradient_norms(&micro[0])
-                    .map_err(|e| err(format!("gradient probe at step {done}: {e}")))?;
-                row.probe = Some(
-                    probe
-                        .into_iter()
-                        .map(|(t, g, n)| (format!("{t}_{g}"), n))
-                        .collect(),
-                );
+            if done.is_multiple_of(self.p.val_every) || done == self.p.steps {
+                row.probe = Some(gradient_probe(trainer, &micro[0], done)?);
             }
-            if !val.is_empty() && (done % self.p.val_every == 0 || done == self.p.steps) {
-                let mut acc: Vec<(String, f64)> = Vec::new();
-                let (mut outs, mut batches) = (Vec::new(), Vec::new());
-                for s in &val {
-                    let b = self.batch(std::slice::from_ref(s)).map_err(err)?;
-                    let (terms, out) = trainer
-                        .evaluate(&b)
-                        .map_err(|e| err(format!("validation at step {done}: {e}")))?;
-                    for (k, v) in terms {
-                        match acc.iter_mut().find(|(n, _)| n == k) {
-                            Some(slot) => slot.1 += v / val.len() as f64,
-                            None => acc.push((k.to_string(), v / val.len() as f64)),
-                        }
-                    }
-                    outs.push(out);
-                    batches.push(b);
-                }
-                acc.extend(
-                    super::heldout::heldout_scores(&outs, &batches)
-                        .map_err(|e| err(format!("validation at step {done}: {e}")))?,
-                );
-                row.val = Some(acc);
+            if !run.val.is_empty()
+                && (done.is_multiple_of(self.p.val_every) || done == self.p.steps)
+            {
+                row.val = Some(self.validate(trainer, run.val, done)?);
             }
             bar.set_message(format!(
                 "loss {:.4}",
@@ -744,25 +724,110 @@ impl Stage for Train {
             ));
             bar.inc(1);
             log.push(row);
-            if done % self.p.checkpoint_every == 0 && done < self.p.steps {
-                let name = format!("step-{done:08}");
-                let dir = local_root.join(&name);
-                trainer
-                    .save_checkpoint(&dir)
-                    .map_err(|e| err(format!("checkpoint at step {done}: {e}")))?;
-                std::fs::write(
-                    dir.join("log.json"),
-                    serde_json::to_vec(&log).map_err(|e| err(e.to_string()))?,
-                )
-                .map_err(|e| err(e.to_string()))?;
-                // LATEST is replaced atomically, after the checkpoint is complete.
-                let tmp = local_root.join("LATEST.tmp");
-                std::fs::write(&tmp, &name)
-                    .and_then(|_| std::fs::rename(&tmp, local_root.join("LATEST")))
-                    .map_err(|e| err(e.to_string()))?;
+            if done.is_multiple_of(self.p.checkpoint_every) && done < self.p.steps {
+                save_checkpoint(trainer, log, run.local_root, done)?;
             }
         }
         bar.finish_and_clear();
+        Ok(())
+    }
+
+    /// One optimizer step on samples drawn from (seed, step) only; its log row without probe
+    /// or validation, and its micro-batches.
+    fn train_step(
+        &self,
+        run: &Run,
+        trainer: &mut Trainer,
+        per_step: usize,
+    ) -> StageResult<(LogRow, Vec<Batch>)> {
+        let err = StageError::new;
+        let (cache, train_ids) = (run.cache, run.train_ids);
+        let step = trainer.steps_done();
+        let t0 = std::time::Instant::now();
+        let mut rng = Rng::new(derive_seed(run.seed, "train-step", step as u64));
+        let picks: Vec<(String, Vec<usize>)> = (0..per_step)
+            .map(|_| {
+                let id = &train_ids[(rng.next_u64() % train_ids.len() as u64) as usize];
+                let total = cache.entry(id).map_or(0, |e| e.views as usize);
+                (id.clone(), pick_views(&mut rng, total, self.p.views))
+            })
+            .collect();
+        let samples: Vec<(CachedSample, Vec<usize>)> = picks
+            .par_iter()
+            .map(|(id, v)| cache.read_sample(id).map(|s| (s, v.clone())))
+            .collect::<Result<_, _>>()
+            .map_err(err)?;
+        let micro: Vec<Batch> = samples
+            .chunks(self.p.batch_size)
+            .map(|c| self.batch(c))
+            .collect::<Result<_, _>>()
+            .map_err(err)?;
+        let stats = trainer
+            .step(&micro)
+            .map_err(|e| err(format!("step {step}: {e}")))?;
+        let secs = t0.elapsed().as_secs_f64();
+        let row = LogRow {
+            step: stats.step as u64,
+            lr: stats.lr,
+            grad_norm: stats.grad_norm,
+            samples_per_s: per_step as f64 / secs,
+            terms: stats
+                .terms
+                .iter()
+                .map(|(k, v)| (k.to_string(), *v))
+                .collect(),
+            val: None,
+            groups: stats
+                .group_norms
+                .iter()
+                .map(|(k, v)| (k.to_string(), *v))
+                .collect(),
+            probe: None,
+        };
+        Ok((row, micro))
+    }
+
+    /// The mean loss terms over the validation samples, then their held-out scores.
+    fn validate(
+        &self,
+        trainer: &Trainer,
+        val: &[(CachedSample, Vec<usize>)],
+        done: usize,
+    ) -> StageResult<Vec<(String, f64)>> {
+        let err = StageError::new;
+        let mut acc: Vec<(String, f64)> = Vec::new();
+        let (mut outs, mut batches) = (Vec::new(), Vec::new());
+        for s in val {
+            let b = self.batch(std::slice::from_ref(s)).map_err(err)?;
+            let (terms, out) = trainer
+                .evaluate(&b)
+                .map_err(|e| err(format!("validation at step {done}: {e}")))?;
+            for (k, v) in terms {
+                match acc.iter_mut().find(|(n, _)| n == k) {
+                    Some(slot) => slot.1 += v / val.len() as f64,
+                    None => acc.push((k.to_string(), v / val.len() as f64)),
+                }
+            }
+            outs.push(out);
+            batches.push(b);
+        }
+        acc.extend(
+            super::heldout::heldout_scores(&outs, &batches)
+                .map_err(|e| err(format!("validation at step {done}: {e}")))?,
+        );
+        Ok(acc)
+    }
+
+    /// The student's weights and config, the log, and the summary.
+    fn output(
+        &self,
+        trainer: &Trainer,
+        log: &[LogRow],
+        cfg: &TrainConfig,
+        train_samples: usize,
+        val_samples: usize,
+    ) -> StageResult<PartOutput> {
+        let err = StageError::new;
         let weights =
             std::env::temp_dir().join(format!("ott3r-student-{}.safetensors", std::process::id()));
         trainer
@@ -781,8 +846,8 @@ impl Stage for Train {
         let last = log.last().and_then(|r| r.total()).unwrap_or(f64::NAN);
         let mut out = PartOutput::default();
         out.summary = json!({
-            "model": self.p.model, "steps": self.p.steps, "train_samples": train_ids.len(), "val_samples": val.len(),
-            "first_mean_loss": first, "last_mean_loss": last_mean, "last_to_first": last_mean / first, "last_loss": last, "lr_end": lr_at(&cfg, self.p.steps.saturating_sub(1)),
+            "model": self.p.model, "steps": self.p.steps, "train_samples": train_samples, "val_samples": val_samples,
+            "first_mean_loss": first, "last_mean_loss": last_mean, "last_to_first": last_mean / first, "last_loss": last, "lr_end": lr_at(cfg, self.p.steps.saturating_sub(1)),
         });
         out.artifacts
             .push(("student.safetensors".into(), bytes::Bytes::from(bytes)));
@@ -792,9 +857,93 @@ impl Stage for Train {
                 serde_json::to_vec_pretty(&self.model).map_err(|e| err(e.to_string()))?,
             ),
         ));
-        out.tables.insert("log".into(), log_table(&log)?);
+        out.tables.insert("log".into(), log_table(log)?);
         Ok(out)
     }
+}
+
+/// This configuration's checkpoint folder (a temp folder for a store with no local path),
+/// emptied first under `--force`.
+fn checkpoint_root(ctx: &StageContext) -> StageResult<PathBuf> {
+    let err = StageError::new;
+    let ckpt_root = format!(
+        "{}/_work/checkpoints/{}",
+        ctx.stage,
+        &ctx.fingerprint[..16.min(ctx.fingerprint.len())]
+    );
+    let local_root: PathBuf = ctx.store.local_path(&ckpt_root).unwrap_or_else(|| {
+        std::env::temp_dir()
+            .join("ott3r-checkpoints")
+            .join(&ckpt_root)
+    });
+    // `--force` means recompute: the checkpoints of this configuration may come from an
+    // older binary (the fingerprint covers the recipe and inputs, not the code).
+    if ctx.force && local_root.exists() {
+        std::fs::remove_dir_all(&local_root).map_err(|e| {
+            err(format!(
+                "--force: removing the checkpoints `{}`: {e}",
+                local_root.display()
+            ))
+        })?;
+        tracing::info!(
+            "train `{}`: forced, starting from step 0 (checkpoints removed)",
+            ctx.stage
+        );
+    }
+    Ok(local_root)
+}
+
+/// The log up to the resumed checkpoint (empty when starting at step 0).
+fn resumed_log(local_root: &std::path::Path, latest: Option<&str>) -> StageResult<Vec<LogRow>> {
+    let err = StageError::new;
+    Ok(match latest {
+        Some(name) => serde_json::from_slice(
+            &std::fs::read(local_root.join(name).join("log.json"))
+                .map_err(|e| err(format!("checkpoint `{name}` has no log: {e}")))?,
+        )
+        .map_err(|e| err(e.to_string()))?,
+        None => Vec::new(),
+    })
+}
+
+/// Which term drives which part of the network, measured after this update.
+fn gradient_probe(
+    trainer: &Trainer,
+    micro: &Batch,
+    done: usize,
+) -> StageResult<Vec<(String, f64)>> {
+    let probe = trainer
+        .term_gradient_norms(micro)
+        .map_err(|e| StageError::new(format!("gradient probe at step {done}: {e}")))?;
+    Ok(probe
+        .into_iter()
+        .map(|(t, g, n)| (format!("{t}_{g}"), n))
+        .collect())
+}
+
+/// Weights, optimizer state and the log so far to `step-<done>`, then `LATEST` names it.
+fn save_checkpoint(
+    trainer: &Trainer,
+    log: &[LogRow],
+    local_root: &std::path::Path,
+    done: usize,
+) -> StageResult<()> {
+    let err = StageError::new;
+    let name = format!("step-{done:08}");
+    let dir = local_root.join(&name);
+    trainer
+        .save_checkpoint(&dir)
+        .map_err(|e| err(format!("checkpoint at step {done}: {e}")))?;
+    std::fs::write(
+        dir.join("log.json"),
+        serde_json::to_vec(&log).map_err(|e| err(e.to_string()))?,
+    )
+    .map_err(|e| err(e.to_string()))?;
+    // LATEST is replaced atomically, after the checkpoint is complete.
+    let tmp = local_root.join("LATEST.tmp");
+    std::fs::write(&tmp, &name)
+        .and_then(|_| std::fs::rename(&tmp, local_root.join("LATEST")))
+        .map_err(|e| err(e.to_string()))
 }
 
 /// One row of the training log. Kept with each checkpoint as JSON with every float as its
