@@ -659,6 +659,9 @@ fn rect_distance_2d(p: [f64; 2], center: [f64; 2], half: [f64; 2], yaw: f64) -> 
     qx.hypot(qz)
 }
 
+/// Points on the walk-through loop that clearance checks and the arc-length table use.
+const LOOP_SAMPLES: usize = 512;
+
 fn room(
     rng: &mut SplitMix64,
     frames: usize,
@@ -670,10 +673,28 @@ fn room(
         rng.uniform(4.0, 8.0),
     );
     let (hx, hz) = (0.5 * sx, 0.5 * sz);
-    let mut prims = Vec::new();
+    let mut prims = room_shell(rng, hx, sy, hz);
+    let path = walk_loop(rng, hx, hz);
+    let samples: Vec<[f64; 2]> = (0..LOOP_SAMPLES)
+        .map(|i| path.xz(i as f64 / LOOP_SAMPLES as f64))
+        .collect();
+    let mut floor = Floor {
+        hx,
+        hz,
+        samples: &samples,
+        circles: Vec::new(),
+    };
+    let mut boxes = place_boxes(rng, &mut floor, &mut prims);
+    place_spheres(rng, &mut floor, &mut boxes, &mut prims);
+    place_cylinders(rng, &mut floor, sy, &mut prims);
+    let cameras = walk_cameras(rng, &path, &samples, frames, intrinsics);
+    (prims, cameras)
+}
 
-    // Floor, ceiling (always weakly textured) and walls; the room spans x in [-hx, hx],
-    // y in [-sy, 0], z in [-hz, hz].
+/// Floor, ceiling (always weakly textured) and walls; the room spans x in [-hx, hx],
+/// y in [-sy, 0], z in [-hz, hz].
+fn room_shell(rng: &mut SplitMix64, hx: f64, sy: f64, hz: f64) -> Vec<Primitive> {
+    let mut prims = Vec::new();
     let lo = Point3::new(-hx, -sy, -hz);
     let hi = Point3::new(hx, 0.0, hz);
     // Slightly oversized so rays through corners and edges never slip between two faces.
@@ -728,7 +749,11 @@ fn room(
             material: m,
         });
     }
+    prims
+}
 
+/// The camera loop of a room of half-extents `hx` x `hz`, clear of its walls.
+fn walk_loop(rng: &mut SplitMix64, hx: f64, hz: f64) -> Loop {
     let mut path = Loop {
         radii: [hx * rng.uniform(0.35, 0.5), hz * rng.uniform(0.35, 0.5)],
         harmonics: [[0.0; 4]; 2],
@@ -754,11 +779,10 @@ fn room(
         ];
     }
     // Keep the loop clear of the walls; shrink it if needed (cannot fail: it shrinks to a point).
-    const SAMPLES: usize = 512;
     let margin = CAMERA_CLEARANCE + 0.1;
     loop {
-        let ok = (0..SAMPLES).all(|i| {
-            let [x, z] = path.xz(i as f64 / SAMPLES as f64);
+        let ok = (0..LOOP_SAMPLES).all(|i| {
+            let [x, z] = path.xz(i as f64 / LOOP_SAMPLES as f64);
             x.abs() <= hx - margin && z.abs() <= hz - margin
         });
         if ok {
@@ -770,27 +794,46 @@ fn room(
             h[2] *= 0.9;
         }
     }
-    let samples: Vec<[f64; 2]> = (0..SAMPLES)
-        .map(|i| path.xz(i as f64 / SAMPLES as f64))
-        .collect();
+    path
+}
+
+/// Where furniture may stand in a room of half-extents `hx` x `hz`.
+struct Floor<'a> {
+    hx: f64,
+    hz: f64,
+    /// The camera loop's samples, which furniture keeps clear of.
+    samples: &'a [[f64; 2]],
+    /// Footprints placed so far, as bounding circles (x, z, radius), to avoid overlaps.
+    circles: Vec<[f64; 3]>,
+}
+
+impl Floor<'_> {
     // Sample spacing is a few centimetres; the extra margin covers positions between samples.
-    let clear = |center: [f64; 2], half: [f64; 2], yaw: f64| {
-        samples
+    fn clear(&self, center: [f64; 2], half: [f64; 2], yaw: f64) -> bool {
+        self.samples
             .iter()
             .all(|&p| rect_distance_2d(p, center, half, yaw) >= CAMERA_CLEARANCE + 0.08)
-    };
+    }
 
-    // Footprints placed so far, as bounding circles (x, z, radius), to avoid overlaps.
-    let mut circles: Vec<[f64; 3]> = Vec::new();
-    let free = |circles: &[[f64; 3]], x: f64, z: f64, r: f64| {
-        circles
+    fn free(&self, x: f64, z: f64, r: f64) -> bool {
+        self.circles
             .iter()
             .all(|c| (c[0] - x).hypot(c[1] - z) >= c[2] + r + 0.05)
-    };
-    let inside =
-        |x: f64, z: f64, ex: f64, ez: f64| x.abs() + ex <= hx - 0.02 && z.abs() + ez <= hz - 0.02;
+    }
 
-    // Furniture-like boxes; sizes shrink as attempts fail so crowded rooms still get some.
+    fn inside(&self, x: f64, z: f64, ex: f64, ez: f64) -> bool {
+        x.abs() + ex <= self.hx - 0.02 && z.abs() + ez <= self.hz - 0.02
+    }
+}
+
+/// Furniture-like boxes; sizes shrink as attempts fail so crowded rooms still get some.
+/// Returns each box's top centre and half-extents.
+fn place_boxes(
+    rng: &mut SplitMix64,
+    floor: &mut Floor,
+    prims: &mut Vec<Primitive>,
+) -> Vec<(Point3<f64>, Vector3<f64>)> {
+    let (hx, hz) = (floor.hx, floor.hz);
     let n_boxes = rng.int(3, 8);
     let mut boxes: Vec<(Point3<f64>, Vector3<f64>)> = Vec::new();
     for attempt in 0..600 {
@@ -816,11 +859,11 @@ fn room(
         };
         let (a, b) = shape.aabb();
         let r = half.x.hypot(half.z);
-        if inside(x, z, 0.5 * (b.x - a.x), 0.5 * (b.z - a.z))
-            && free(&circles, x, z, r)
-            && clear([x, z], [half.x, half.z], yaw)
+        if floor.inside(x, z, 0.5 * (b.x - a.x), 0.5 * (b.z - a.z))
+            && floor.free(x, z, r)
+            && floor.clear([x, z], [half.x, half.z], yaw)
         {
-            circles.push([x, z, r]);
+            floor.circles.push([x, z, r]);
             boxes.push((Point3::new(x, -2.0 * half.y, z), half));
             prims.push(Primitive {
                 shape,
@@ -828,8 +871,17 @@ fn room(
             });
         }
     }
+    boxes
+}
 
-    // Spheres: on the floor, or resting on top of a box (inside its footprint, hence clear).
+/// Spheres: on the floor, or resting on top of a box (inside its footprint, hence clear).
+fn place_spheres(
+    rng: &mut SplitMix64,
+    floor: &mut Floor,
+    boxes: &mut [(Point3<f64>, Vector3<f64>)],
+    prims: &mut Vec<Primitive>,
+) {
+    let (hx, hz) = (floor.hx, floor.hz);
     let n_spheres = rng.int(1, 3);
     let mut placed = 0;
     for attempt in 0..400 {
@@ -848,13 +900,13 @@ fn room(
             Some(_) => continue,
             None => {
                 let (x, z) = (rng.uniform(-hx, hx), rng.uniform(-hz, hz));
-                if !(inside(x, z, radius, radius)
-                    && free(&circles, x, z, radius)
-                    && clear([x, z], [radius; 2], 0.0))
+                if !(floor.inside(x, z, radius, radius)
+                    && floor.free(x, z, radius)
+                    && floor.clear([x, z], [radius; 2], 0.0))
                 {
                     continue;
                 }
-                circles.push([x, z, radius]);
+                floor.circles.push([x, z, radius]);
                 Point3::new(x, -radius, z)
             }
         };
@@ -868,8 +920,11 @@ fn room(
         });
         placed += 1;
     }
+}
 
-    // Vertical cylinders standing on the floor, from stools to columns.
+/// Vertical cylinders standing on the floor, from stools to columns, below a ceiling at `sy`.
+fn place_cylinders(rng: &mut SplitMix64, floor: &mut Floor, sy: f64, prims: &mut Vec<Primitive>) {
+    let (hx, hz) = (floor.hx, floor.hz);
     let n_cylinders = rng.int(1, 3);
     let mut placed = 0;
     for attempt in 0..400 {
@@ -880,11 +935,11 @@ fn room(
         let radius = rng.uniform(0.1, 0.35) * shrink;
         let height = rng.uniform(0.3, (sy - 0.2).min(2.0));
         let (x, z) = (rng.uniform(-hx, hx), rng.uniform(-hz, hz));
-        if inside(x, z, radius, radius)
-            && free(&circles, x, z, radius)
-            && clear([x, z], [radius; 2], 0.0)
+        if floor.inside(x, z, radius, radius)
+            && floor.free(x, z, radius)
+            && floor.clear([x, z], [radius; 2], 0.0)
         {
-            circles.push([x, z, radius]);
+            floor.circles.push([x, z, radius]);
             prims.push(Primitive {
                 shape: Shape::Cylinder {
                     x,
@@ -898,27 +953,34 @@ fn room(
             placed += 1;
         }
     }
+}
 
-    // Walk at a constant speed along the loop: arc-length parametrisation from a fine table,
-    // so consecutive frames are a fixed, small step apart regardless of the loop's shape.
-    let mut cum = Vec::with_capacity(SAMPLES + 1);
+/// Walk at a constant speed along the loop: arc-length parametrisation from a fine table,
+/// so consecutive frames are a fixed, small step apart regardless of the loop's shape.
+fn walk_cameras(
+    rng: &mut SplitMix64,
+    path: &Loop,
+    samples: &[[f64; 2]],
+    frames: usize,
+    intrinsics: Intrinsics,
+) -> Vec<Camera> {
+    let mut cum = Vec::with_capacity(LOOP_SAMPLES + 1);
     cum.push(0.0);
-    for i in 0..SAMPLES {
-        let (a, b) = (samples[i], samples[(i + 1) % SAMPLES]);
+    for i in 0..LOOP_SAMPLES {
+        let (a, b) = (samples[i], samples[(i + 1) % LOOP_SAMPLES]);
         cum.push(cum[i] + (b[0] - a[0]).hypot(b[1] - a[1]));
     }
-    let length = cum[SAMPLES];
+    let length = cum[LOOP_SAMPLES];
     let step = rng.uniform(0.06, 0.1);
     let start = rng.uniform(0.0, length);
-    let cameras = (0..frames)
+    (0..frames)
         .map(|i| {
             let arc = (start + step * i as f64).rem_euclid(length);
-            let k = cum.partition_point(|&c| c <= arc).clamp(1, SAMPLES) - 1;
+            let k = cum.partition_point(|&c| c <= arc).clamp(1, LOOP_SAMPLES) - 1;
             let frac = (arc - cum[k]) / (cum[k + 1] - cum[k]).max(1e-12);
-            path.camera((k as f64 + frac) / SAMPLES as f64, intrinsics)
+            path.camera((k as f64 + frac) / LOOP_SAMPLES as f64, intrinsics)
         })
-        .collect();
-    (prims, cameras)
+        .collect()
 }
 
 fn object(
