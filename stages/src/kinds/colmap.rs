@@ -257,6 +257,32 @@ struct Outcome {
     status: String,
 }
 
+/// The files of one sample's COLMAP run, all under its folder.
+struct RunFiles {
+    images: PathBuf,
+    db: PathBuf,
+    sparse: PathBuf,
+    txt: PathBuf,
+    log: PathBuf,
+}
+
+impl RunFiles {
+    fn new(dir: &Path) -> RunFiles {
+        RunFiles {
+            images: dir.join("images"),
+            db: dir.join("database.db"),
+            sparse: dir.join("sparse"),
+            txt: dir.join("txt"),
+            log: dir.join("colmap.log"),
+        }
+    }
+}
+
+/// A path as a COLMAP argument.
+fn arg(x: &Path) -> String {
+    x.to_string_lossy().into_owned()
+}
+
 impl ColmapBaseline {
     fn run_sample(
         &self,
@@ -266,39 +292,38 @@ impl ColmapBaseline {
         dir: &Path,
     ) -> Result<Outcome, String> {
         let _ = std::fs::remove_dir_all(dir);
-        let images = dir.join("images");
-        std::fs::create_dir_all(&images).map_err(|e| format!("`{}`: {e}", images.display()))?;
-        // Unique names in view order; COLMAP reads the folder.
-        let mut names = Vec::new();
-        for (k, img) in s.images.iter().enumerate() {
-            let base = Path::new(img)
-                .file_name()
-                .and_then(|n| n.to_str())
-                .unwrap_or("image");
-            let name = format!("{k:03}_{base}");
-            let src = std::fs::canonicalize(pipeline::filehash::resolve(img))
-                .map_err(|e| format!("sample `{}` view {k}: `{img}`: {e}", s.sample_id))?;
-            std::os::unix::fs::symlink(&src, images.join(&name))
-                .map_err(|e| format!("`{}`: {e}", images.join(&name).display()))?;
-            names.push(name);
-        }
-        let p = |x: &Path| x.to_string_lossy().into_owned();
-        let (db, sparse, txt, log) = (
-            dir.join("database.db"),
-            dir.join("sparse"),
-            dir.join("txt"),
-            dir.join("colmap.log"),
-        );
-        std::fs::create_dir_all(&sparse).map_err(|e| e.to_string())?;
-        let gpu = if self.p.use_gpu { "1" } else { "0" };
+        let files = RunFiles::new(dir);
+        let names = link_images(s, &files.images)?;
+        std::fs::create_dir_all(&files.sparse).map_err(|e| e.to_string())?;
         let t = Instant::now();
+        let mut status = self.sparse_sfm(binary, &files)?;
+        let mut best: Vec<RegisteredImage> = Vec::new();
+        if status == "ok" {
+            best = largest_model(binary, &files, &mut status)?;
+        }
+        let seconds = t.elapsed().as_secs_f64();
+        let (pred, truth) = registered_poses(s, gt, &names, &best)?;
+        let registered = pred.len();
+        let eval = score(s, pred, truth, &mut status)?;
+        Ok(Outcome {
+            eval,
+            registered: registered as u32,
+            seconds,
+            status,
+        })
+    }
+
+    /// Feature extraction, exhaustive matching and the mapper; `Ok` with the status (`ok`, or
+    /// why a step failed), `Err` only when COLMAP is not installed.
+    fn sparse_sfm(&self, binary: &str, files: &RunFiles) -> Result<String, String> {
+        let gpu = if self.p.use_gpu { "1" } else { "0" };
         let steps: Vec<Vec<String>> = vec![
             vec![
                 "feature_extractor".into(),
                 "--database_path".into(),
-                p(&db),
+                arg(&files.db),
                 "--image_path".into(),
-                p(&images),
+                arg(&files.images),
                 "--ImageReader.single_camera".into(),
                 (self.p.single_camera as u8).to_string(),
                 "--SiftExtraction.use_gpu".into(),
@@ -307,143 +332,183 @@ impl ColmapBaseline {
             vec![
                 "exhaustive_matcher".into(),
                 "--database_path".into(),
-                p(&db),
+                arg(&files.db),
                 "--SiftMatching.use_gpu".into(),
                 gpu.into(),
             ],
             vec![
                 "mapper".into(),
                 "--database_path".into(),
-                p(&db),
+                arg(&files.db),
                 "--image_path".into(),
-                p(&images),
+                arg(&files.images),
                 "--output_path".into(),
-                p(&sparse),
+                arg(&files.sparse),
             ],
         ];
-        let mut status = "ok".to_string();
         for step in &steps {
-            if let Err(e) = colmap(binary, step, &log) {
+            if let Err(e) = colmap(binary, step, &files.log) {
                 if let Some(msg) = e.strip_prefix("NOTFOUND:") {
                     return Err(msg.to_string());
                 }
-                status = e;
-                break;
+                return Ok(e);
             }
         }
-        // The mapper may write several models (0, 1, ...): keep the one registering most views.
-        let mut best: Vec<RegisteredImage> = Vec::new();
-        if status == "ok" {
-            let mut models: Vec<PathBuf> = std::fs::read_dir(&sparse)
-                .map(|d| {
-                    d.filter_map(|e| e.ok().map(|e| e.path()))
-                        .filter(|p| p.is_dir())
-                        .collect()
-                })
-                .unwrap_or_default();
-            models.sort();
-            for (i, m) in models.iter().enumerate() {
-                let out = txt.join(i.to_string());
-                std::fs::create_dir_all(&out).map_err(|e| e.to_string())?;
-                if let Err(e) = colmap(
-                    binary,
-                    &[
-                        "model_converter".into(),
-                        "--input_path".into(),
-                        p(m),
-                        "--output_path".into(),
-                        p(&out),
-                        "--output_type".into(),
-                        "TXT".into(),
-                    ],
-                    &log,
-                ) {
-                    status = e;
-                    continue;
-                }
-                let text = std::fs::read_to_string(out.join("images.txt"))
-                    .map_err(|e| format!("`{}`: {e}", out.join("images.txt").display()))?;
-                let imgs = read_images_txt(&text)?;
-                if imgs.len() > best.len() {
-                    best = imgs;
-                }
-            }
-            if models.is_empty() {
-                status = "the mapper produced no model".into();
-            }
-        }
-        let seconds = t.elapsed().as_secs_f64();
-        let n = s.images.len();
-        let by_name: HashMap<&str, &RegisteredImage> =
-            best.iter().map(|r| (r.name.as_str(), r)).collect();
-        let (mut pred, mut truth) = (Vec::new(), Vec::new());
-        for (k, name) in names.iter().enumerate() {
-            let Some(r) = by_name.get(name.as_str()) else {
-                continue;
-            };
-            let row = gt.row(&s.images[k]).ok_or_else(|| {
-                format!(
-                    "sample `{}` view {k}: `{}` is not in the ground-truth manifest",
-                    s.sample_id, s.images[k]
-                )
-            })?;
-            let g = row.pose.ok_or_else(|| {
-                format!(
-                    "sample `{}` view {k}: the ground truth has no pose",
-                    s.sample_id
-                )
-            })?;
-            truth.push(manifest::pose_matrix(&g).try_inverse().ok_or_else(|| {
-                format!(
-                    "sample `{}` view {k}: singular ground-truth pose",
-                    s.sample_id
-                )
-            })?);
-            pred.push(r.world_to_cam);
-        }
-        let registered = pred.len();
-        let nan = f64::NAN;
-        let mut e = SampleEval {
-            sample_id: s.sample_id.clone(),
-            dataset: s.dataset.clone(),
-            scene: s.scene.clone(),
-            views: n as u32,
-            abs_rel_median: nan,
-            delta1_median: nan,
-            abs_rel_irls: nan,
-            delta1_irls: nan,
-            acc: nan,
-            comp: nan,
-            nc: nan,
-            rot_err_median: nan,
-            trans_err_median: nan,
-            ..Default::default()
-        };
-        if registered >= 2 {
-            let rigid = |v: Vec<Matrix4<f64>>| {
-                v.iter()
-                    .map(crate::metrics::relpose::rigid)
-                    .collect::<Vec<_>>()
-            };
-            let rp = relpose_metrics(&[rigid(pred)], &[rigid(truth)])
-                .map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
-            // Pairs with an unregistered view are wrong at every threshold.
-            let share = (registered * (registered - 1)) as f64 / (n * (n - 1)).max(1) as f64;
-            e.rra = rp.rra.map(|v| v * share);
-            e.rta = rp.rta.map(|v| v * share);
-            e.auc30 = rp.auc[2] * share;
-            (e.rot_err_median, e.trans_err_median) =
-                (rp.median_rot_err_deg, rp.median_trans_err_deg);
-        } else if status == "ok" {
-            status = format!("{registered} of {n} views registered");
-        }
-        Ok(Outcome {
-            eval: e,
-            registered: registered as u32,
-            seconds,
-            status,
-        })
+        Ok("ok".to_string())
     }
+}
+
+/// Links the sample's images into `images` under unique names in view order (COLMAP reads the
+/// folder); returns the names.
+fn link_images(s: &SampleRow, images: &Path) -> Result<Vec<String>, String> {
+    std::fs::create_dir_all(images).map_err(|e| format!("`{}`: {e}", images.display()))?;
+    let mut names = Vec::new();
+    for (k, img) in s.images.iter().enumerate() {
+        let base = Path::new(img)
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("image");
+        let name = format!("{k:03}_{base}");
+        let src = std::fs::canonicalize(pipeline::filehash::resolve(img))
+            .map_err(|e| format!("sample `{}` view {k}: `{img}`: {e}", s.sample_id))?;
+        std::os::unix::fs::symlink(&src, images.join(&name))
+            .map_err(|e| format!("`{}`: {e}", images.join(&name).display()))?;
+        names.push(name);
+    }
+    Ok(names)
+}
+
+/// The mapper may write several models (0, 1, ...): the one registering most views, each
+/// converted to text first. A failed conversion or no model at all sets `status`.
+fn largest_model(
+    binary: &str,
+    files: &RunFiles,
+    status: &mut String,
+) -> Result<Vec<RegisteredImage>, String> {
+    let mut best: Vec<RegisteredImage> = Vec::new();
+    let mut models: Vec<PathBuf> = std::fs::read_dir(&files.sparse)
+        .map(|d| {
+            d.filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.is_dir())
+                .collect()
+        })
+        .unwrap_or_default();
+    models.sort();
+    for (i, m) in models.iter().enumerate() {
+        let out = files.txt.join(i.to_string());
+        std::fs::create_dir_all(&out).map_err(|e| e.to_string())?;
+        if let Err(e) = colmap(
+            binary,
+            &[
+                "model_converter".into(),
+                "--input_path".into(),
+                arg(m),
+                "--output_path".into(),
+                arg(&out),
+                "--output_type".into(),
+                "TXT".into(),
+            ],
+            &files.log,
+        ) {
+            *status = e;
+            continue;
+        }
+        let text = std::fs::read_to_string(out.join("images.txt"))
+            .map_err(|e| format!("`{}`: {e}", out.join("images.txt").display()))?;
+        let imgs = read_images_txt(&text)?;
+        if imgs.len() > best.len() {
+            best = imgs;
+        }
+    }
+    if models.is_empty() {
+        *status = "the mapper produced no model".into();
+    }
+    Ok(best)
+}
+
+/// World-to-camera poses of the registered views, COLMAP's and the ground truth's, in view
+/// order.
+fn registered_poses(
+    s: &SampleRow,
+    gt: &dyn RowsByImage,
+    names: &[String],
+    best: &[RegisteredImage],
+) -> Result<(Vec<Matrix4<f64>>, Vec<Matrix4<f64>>), String> {
+    let by_name: HashMap<&str, &RegisteredImage> =
+        best.iter().map(|r| (r.name.as_str(), r)).collect();
+    let (mut pred, mut truth) = (Vec::new(), Vec::new());
+    for (k, name) in names.iter().enumerate() {
+        let Some(r) = by_name.get(name.as_str()) else {
+            continue;
+        };
+        let row = gt.row(&s.images[k]).ok_or_else(|| {
+            format!(
+                "sample `{}` view {k}: `{}` is not in the ground-truth manifest",
+                s.sample_id, s.images[k]
+            )
+        })?;
+        let g = row.pose.ok_or_else(|| {
+            format!(
+                "sample `{}` view {k}: the ground truth has no pose",
+                s.sample_id
+            )
+        })?;
+        truth.push(manifest::pose_matrix(&g).try_inverse().ok_or_else(|| {
+            format!(
+                "sample `{}` view {k}: singular ground-truth pose",
+                s.sample_id
+            )
+        })?);
+        pred.push(r.world_to_cam);
+    }
+    Ok((pred, truth))
+}
+
+/// eval's columns for the sample: relative-pose scores over the registered views (NaN
+/// elsewhere); fewer than two registered views sets an `ok` status to say so.
+fn score(
+    s: &SampleRow,
+    pred: Vec<Matrix4<f64>>,
+    truth: Vec<Matrix4<f64>>,
+    status: &mut String,
+) -> Result<SampleEval, String> {
+    let n = s.images.len();
+    let registered = pred.len();
+    let nan = f64::NAN;
+    let mut e = SampleEval {
+        sample_id: s.sample_id.clone(),
+        dataset: s.dataset.clone(),
+        scene: s.scene.clone(),
+        views: n as u32,
+        abs_rel_median: nan,
+        delta1_median: nan,
+        abs_rel_irls: nan,
+        delta1_irls: nan,
+        acc: nan,
+        comp: nan,
+        nc: nan,
+        rot_err_median: nan,
+        trans_err_median: nan,
+        ..Default::default()
+    };
+    if registered >= 2 {
+        let rigid = |v: Vec<Matrix4<f64>>| {
+            v.iter()
+                .map(crate::metrics::relpose::rigid)
+                .collect::<Vec<_>>()
+        };
+        let rp = relpose_metrics(&[rigid(pred)], &[rigid(truth)])
+            .map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
+        // Pairs with an unregistered view are wrong at every threshold.
+        let share = (registered * (registered - 1)) as f64 / (n * (n - 1)).max(1) as f64;
+        e.rra = rp.rra.map(|v| v * share);
+        e.rta = rp.rta.map(|v| v * share);
+        e.auc30 = rp.auc[2] * share;
+        (e.rot_err_median, e.trans_err_median) = (rp.median_rot_err_deg, rp.median_trans_err_deg);
+    } else if *status == "ok" {
+        *status = format!("{registered} of {n} views registered");
+    }
+    Ok(e)
 }
 
 impl Stage for ColmapBaseline {
