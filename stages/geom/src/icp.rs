@@ -1,5 +1,6 @@
 //! Point-to-point ICP with open3d `registration_icp` semantics (pi3 eval.py step 8).
 
+use crate::error::GeomError;
 use nalgebra::{Matrix4, Vector3};
 
 use crate::kdtree::KdTree;
@@ -105,16 +106,18 @@ pub fn icp(
     threshold: f64,
     init: &Matrix4<f64>,
     criteria: &IcpCriteria,
-) -> Result<IcpResult, String> {
+) -> Result<IcpResult, GeomError> {
     if source.is_empty() || target.is_empty() {
-        return Err(format!(
+        return Err(GeomError::degenerate(format!(
             "icp: empty cloud ({} source, {} target points)",
             source.len(),
             target.len()
-        ));
+        )));
     }
     if !(threshold.is_finite() && threshold > 0.0) {
-        return Err(format!("icp: threshold must be positive, got {threshold}"));
+        return Err(GeomError::invalid(format!(
+            "icp: threshold must be positive, got {threshold}"
+        )));
     }
     let tree = KdTree::build(target);
     let mut t = *init;
@@ -135,7 +138,8 @@ pub fn icp(
                 .iter()
                 .map(|&(i, j)| (moved[i], target[j]))
                 .unzip();
-            let sim = umeyama(&s, &d, false).map_err(|e| format!("icp iteration {it}: {e}"))?;
+            let sim = umeyama(&s, &d, false)
+                .map_err(|e| GeomError::with_context(format!("icp iteration {it}"), e))?;
             let mut u = Matrix4::identity();
             u.fixed_view_mut::<3, 3>(0, 0).copy_from(&sim.rotation);
             u.fixed_view_mut::<3, 1>(0, 3).copy_from(&sim.translation);

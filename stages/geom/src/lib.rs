@@ -34,6 +34,7 @@
 
 pub mod camera;
 pub mod edges;
+pub mod error;
 pub mod icp;
 pub mod kdtree;
 pub mod metrics;
@@ -48,6 +49,7 @@ pub mod umeyama;
 mod golden;
 
 pub use camera::{pose_from_9d, recover_intrinsic_from_rays, se3_inverse_f32, Intrinsics};
+pub use error::{GeomError, GeomErrorKind};
 pub use pose::{pose_matrix, se3_inverse, CamToWorld, PoseC2W, WorldToCam};
 pub use rotation::{nearest_rotation, rotation_from_9d};
 pub use umeyama::{umeyama, umeyama_weighted, Sim3};

@@ -1,5 +1,6 @@
 //! Umeyama similarity (Sim3) alignment, as pi3's `mv_recon/utils.py umeyama`.
 
+use crate::error::GeomError;
 use nalgebra::{DMatrix, Matrix3, Vector3};
 
 /// A similarity transform `p' = scale * rotation * p + translation`.
@@ -41,7 +42,7 @@ impl Sim3 {
 ///
 /// Errors: fewer than 3 points, different lengths, non-finite coordinates, a zero-variance
 /// source (all points equal), or an SVD that does not converge.
-pub fn umeyama(src: &[[f64; 3]], dst: &[[f64; 3]], with_scale: bool) -> Result<Sim3, String> {
+pub fn umeyama(src: &[[f64; 3]], dst: &[[f64; 3]], with_scale: bool) -> Result<Sim3, GeomError> {
     umeyama_weighted(src, dst, None, with_scale)
 }
 
@@ -54,45 +55,47 @@ pub fn umeyama_weighted(
     dst: &[[f64; 3]],
     weights: Option<&[f64]>,
     with_scale: bool,
-) -> Result<Sim3, String> {
+) -> Result<Sim3, GeomError> {
     if let Some(w) = weights {
         if w.len() != src.len() {
-            return Err(format!(
+            return Err(GeomError::shape(format!(
                 "umeyama: {} points but {} weights",
                 src.len(),
                 w.len()
-            ));
+            )));
         }
         if w.iter().any(|x| !(x.is_finite() && *x >= 0.0)) {
-            return Err("umeyama: a weight is negative or not finite".into());
+            return Err(GeomError::invalid(
+                "umeyama: a weight is negative or not finite",
+            ));
         }
         let positive = w.iter().filter(|x| **x > 0.0).count();
         if positive < 3 {
-            return Err(format!(
+            return Err(GeomError::degenerate(format!(
                 "umeyama: need at least 3 pairs of positive weight, got {positive}"
-            ));
+            )));
         }
     }
     let weight = |i: usize| weights.map_or(1.0, |w| w[i]);
     if src.len() != dst.len() {
-        return Err(format!(
+        return Err(GeomError::shape(format!(
             "umeyama: {} source points but {} targets",
             src.len(),
             dst.len()
-        ));
+        )));
     }
     if src.len() < 3 {
-        return Err(format!(
+        return Err(GeomError::degenerate(format!(
             "umeyama: need at least 3 point pairs, got {}",
             src.len()
-        ));
+        )));
     }
     if src
         .iter()
         .chain(dst)
         .any(|p| p.iter().any(|x| !x.is_finite()))
     {
-        return Err("umeyama: non-finite coordinate".into());
+        return Err(GeomError::invalid("umeyama: non-finite coordinate"));
     }
     let n: f64 = (0..src.len()).map(weight).sum();
     let mean = |pts: &[[f64; 3]]| {
@@ -118,17 +121,23 @@ pub fn umeyama_weighted(
     // Relative test: a tiny absolute threshold would reject legitimately small (mm) clouds.
     let spread = mu_x.amax().max(1.0);
     if !(var_x > (spread * f64::EPSILON).powi(2)) {
-        return Err(format!("umeyama: degenerate source (variance {var_x:e})"));
+        return Err(GeomError::degenerate(format!(
+            "umeyama: degenerate source (variance {var_x:e})"
+        )));
     }
     // The dynamic-size SVD takes nalgebra's general Golub-Kahan path; the special 3x3 path goes
     // through the eigenvectors of C^T C, which squares the conditioning and loses the small
     // singular vector that the reflection fix depends on.
     let svd = DMatrix::from_iterator(3, 3, c.iter().copied())
         .try_svd(true, true, f64::EPSILON, 0)
-        .ok_or("umeyama: SVD did not converge")?;
+        .ok_or(GeomError::degenerate("umeyama: SVD did not converge"))?;
     let (u, v_t) = match (svd.u, svd.v_t) {
         (Some(u), Some(v_t)) => (u, v_t),
-        _ => return Err("umeyama: SVD returned no singular vectors".into()),
+        _ => {
+            return Err(GeomError::degenerate(
+                "umeyama: SVD returned no singular vectors",
+            ))
+        }
     };
     let u = Matrix3::from_iterator(u.iter().copied());
     let v_t = Matrix3::from_iterator(v_t.iter().copied());

@@ -4,6 +4,7 @@
 //! Depths are camera-frame z values in metres (any unit works as long as prediction and GT
 //! share it after alignment); maps are row-major per frame, the prediction already resized to
 //! the GT's size.
+use crate::error::GeomError;
 
 /// Upper bounds of the delta shares: max(p/g, g/p) < 1, 1.25, 1.25^2, 1.25^3.
 pub const DELTA_THRESHOLDS: [f64; 4] = [1.0, 1.25, 1.5625, 1.953125];
@@ -144,13 +145,13 @@ pub fn frame_depth_metrics(
     pred: &[f64],
     gt: &[f64],
     opts: &DepthOptions,
-) -> Result<FrameDepthMetrics, String> {
+) -> Result<FrameDepthMetrics, GeomError> {
     if pred.len() != gt.len() {
-        return Err(format!(
+        return Err(GeomError::shape(format!(
             "depth: prediction has {} pixels, GT {}",
             pred.len(),
             gt.len()
-        ));
+        )));
     }
     let is_valid = |g: f64| g > 0.0 && opts.max_depth.is_none_or(|m| g < m);
     let (p, g): (Vec<f64>, Vec<f64>) = pred
@@ -161,7 +162,7 @@ pub fn frame_depth_metrics(
         .unzip();
     let n = p.len();
     if n == 0 {
-        return Err("depth: no valid GT pixel".into());
+        return Err(GeomError::degenerate("depth: no valid GT pixel"));
     }
     let (scale, irls_scale_trajectory) = match opts.align {
         ScaleAlign::Median => (median_lower(&g) / median_lower(&p), Vec::new()),
@@ -173,7 +174,9 @@ pub fn frame_depth_metrics(
         }
     };
     if !(scale.is_finite() && scale > 0.0) {
-        return Err(format!("depth: scale fit gave {scale}"));
+        return Err(GeomError::degenerate(format!(
+            "depth: scale fit gave {scale}"
+        )));
     }
     let nf = n as f64;
     let (mut abs_rel, mut sq_rel, mut sq, mut log_sq) = (0.0, 0.0, 0.0, 0.0);
@@ -229,25 +232,28 @@ pub fn depth_metrics(
     gt: &[f64],
     pixels_per_frame: usize,
     opts: &DepthOptions,
-) -> Result<DepthMetrics, String> {
+) -> Result<DepthMetrics, GeomError> {
     if pixels_per_frame == 0
         || pred.len() != gt.len()
         || !pred.len().is_multiple_of(pixels_per_frame)
     {
-        return Err(format!(
+        return Err(GeomError::shape(format!(
             "depth: {} predicted and {} GT values do not form frames of {pixels_per_frame}",
             pred.len(),
             gt.len()
-        ));
+        )));
     }
     let frames = pred
         .chunks_exact(pixels_per_frame)
         .zip(gt.chunks_exact(pixels_per_frame))
         .enumerate()
-        .map(|(f, (p, g))| frame_depth_metrics(p, g, opts).map_err(|e| format!("frame {f}: {e}")))
+        .map(|(f, (p, g))| {
+            frame_depth_metrics(p, g, opts)
+                .map_err(|e| GeomError::with_context(format!("frame {f}"), e))
+        })
         .collect::<Result<Vec<_>, _>>()?;
     if frames.is_empty() {
-        return Err("depth: no frames".into());
+        return Err(GeomError::degenerate("depth: no frames"));
     }
     let total: f64 = frames.iter().map(|f| f.valid_pixels as f64).sum();
     let wmean = |x: &dyn Fn(&FrameDepthMetrics) -> f64| {

@@ -2,6 +2,7 @@
 //! `mv_recon/utils.py accuracy / completion`, eval.py steps 5-10), and the whole chain
 //! Umeyama -> ICP -> normals -> metrics.
 
+use crate::error::GeomError;
 use nalgebra::Matrix4;
 use rayon::prelude::*;
 
@@ -120,22 +121,22 @@ pub fn recon_metrics(
     pred_normals: &[[f64; 3]],
     gt: &[[f64; 3]],
     gt_normals: &[[f64; 3]],
-) -> Result<ReconMetrics, String> {
+) -> Result<ReconMetrics, GeomError> {
     if pred.is_empty() || gt.is_empty() {
-        return Err(format!(
+        return Err(GeomError::degenerate(format!(
             "recon_metrics: empty cloud ({} predicted, {} GT points)",
             pred.len(),
             gt.len()
-        ));
+        )));
     }
     if pred_normals.len() != pred.len() || gt_normals.len() != gt.len() {
-        return Err(format!(
+        return Err(GeomError::shape(format!(
             "recon_metrics: {} predicted points but {} normals, {} GT points but {} normals",
             pred.len(),
             pred_normals.len(),
             gt.len(),
             gt_normals.len()
-        ));
+        )));
     }
     let acc_nn = nearest_neighbours(pred, gt);
     let comp_nn = nearest_neighbours(gt, pred);
@@ -193,7 +194,7 @@ pub fn recon_after_alignment(
     pred: &[[f64; 3]],
     gt: &[[f64; 3]],
     icp_threshold: f64,
-) -> Result<(IcpResult, Vec<[f64; 3]>, Vec<[f64; 3]>, ReconMetrics), String> {
+) -> Result<(IcpResult, Vec<[f64; 3]>, Vec<[f64; 3]>, ReconMetrics), GeomError> {
     let reg = icp(
         pred,
         gt,
@@ -218,14 +219,14 @@ pub fn reconstruction_metrics(
     gt: &[[f64; 3]],
     valid: &[bool],
     icp_threshold: f64,
-) -> Result<ReconChain, String> {
+) -> Result<ReconChain, GeomError> {
     if pred.len() != gt.len() || valid.len() != pred.len() {
-        return Err(format!(
+        return Err(GeomError::shape(format!(
             "reconstruction_metrics: {} predicted points, {} GT points, {} mask entries",
             pred.len(),
             gt.len(),
             valid.len()
-        ));
+        )));
     }
     let (x, y): (Vec<[f64; 3]>, Vec<[f64; 3]>) = pred
         .iter()

@@ -5,6 +5,7 @@
 //! The metrics compare relative poses only, so the prediction's world frame, origin and scale
 //! never matter.
 
+use crate::error::GeomError;
 use nalgebra::{Matrix3, Matrix4, Vector3};
 
 pub use crate::pose::se3_inverse;
@@ -105,13 +106,13 @@ pub fn sequence_pair_errors(
     seq: usize,
     pred_w2c: &[Matrix4<f64>],
     gt_w2c: &[Matrix4<f64>],
-) -> Result<Vec<PairError>, String> {
+) -> Result<Vec<PairError>, GeomError> {
     if pred_w2c.len() != gt_w2c.len() {
-        return Err(format!(
+        return Err(GeomError::shape(format!(
             "relpose: sequence {seq} has {} predicted but {} GT poses",
             pred_w2c.len(),
             gt_w2c.len()
-        ));
+        )));
     }
     let n = pred_w2c.len();
     let mut out = Vec::with_capacity(n * n.saturating_sub(1) / 2);
@@ -187,13 +188,13 @@ fn percent_below(values: impl Iterator<Item = f64>, t: f64, n: usize) -> f64 {
 pub fn relpose_metrics(
     pred_w2c: &[Vec<Matrix4<f64>>],
     gt_w2c: &[Vec<Matrix4<f64>>],
-) -> Result<RelPoseMetrics, String> {
+) -> Result<RelPoseMetrics, GeomError> {
     if pred_w2c.len() != gt_w2c.len() {
-        return Err(format!(
+        return Err(GeomError::shape(format!(
             "relpose: {} predicted but {} GT sequences",
             pred_w2c.len(),
             gt_w2c.len()
-        ));
+        )));
     }
     let mut pairs = Vec::new();
     for (s, (p, g)) in pred_w2c.iter().zip(gt_w2c).enumerate() {
@@ -201,7 +202,9 @@ pub fn relpose_metrics(
     }
     let n = pairs.len();
     if n == 0 {
-        return Err("relpose: no frame pairs (every sequence has fewer than 2 frames)".into());
+        return Err(GeomError::degenerate(
+            "relpose: no frame pairs (every sequence has fewer than 2 frames)",
+        ));
     }
     let rot: Vec<f64> = pairs.iter().map(|p| p.rot_err_deg).collect();
     let trans: Vec<f64> = pairs.iter().map(|p| p.trans_err_deg).collect();
