@@ -310,6 +310,11 @@ fn hash_file_cached(p: &Path) -> std::io::Result<String> {
     Ok(h)
 }
 
+/// A stat's mtime as the memo stores it (nanoseconds fit an i64 until the year 2262).
+fn mtime_i64(ns: i128) -> i64 {
+    ns.clamp(i64::MIN as i128, i64::MAX as i128) as i64
+}
+
 fn unvouched() {
     with(|s| {
         if let Some(r) = &mut s.recording {
@@ -335,7 +340,7 @@ pub fn record<T>(f: impl FnOnce() -> T) -> (T, Option<Vec<Seen>>) {
         .map(|(path, (st, hash))| Seen {
             path,
             size: st.size,
-            mtime_ns: st.mtime_ns.clamp(i64::MIN as i128, i64::MAX as i128) as i64,
+            mtime_ns: mtime_i64(st.mtime_ns),
             ino: st.ino,
             hash,
         })
@@ -350,9 +355,7 @@ pub fn record<T>(f: impl FnOnce() -> T) -> (T, Option<Vec<Seen>>) {
 pub fn unchanged(seen: &[Seen]) -> bool {
     let same = |s: &Seen| {
         stat(Path::new(&s.path)).is_ok_and(|st| {
-            st.size == s.size
-                && st.ino == s.ino
-                && st.mtime_ns.clamp(i64::MIN as i128, i64::MAX as i128) as i64 == s.mtime_ns
+            st.size == s.size && st.ino == s.ino && mtime_i64(st.mtime_ns) == s.mtime_ns
         })
     };
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
