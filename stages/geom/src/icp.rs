@@ -170,6 +170,40 @@ pub fn icp(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Each failing input gets its kind, and the message it always had.
+    #[test]
+    fn failures_carry_their_kind_and_their_words() {
+        let p = [
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0],
+            [0.0, 0.0, 1.0],
+        ];
+        let e = crate::umeyama(&p[..2], &p[..2], true).unwrap_err();
+        assert_eq!(e.kind(), crate::error::GeomErrorKind::Degenerate);
+        assert_eq!(e.to_string(), "umeyama: need at least 3 point pairs, got 2");
+        let e = crate::umeyama(&p, &p[..3], true).unwrap_err();
+        assert_eq!(e.kind(), crate::error::GeomErrorKind::Shape);
+        assert_eq!(e.message(), "umeyama: 4 source points but 3 targets");
+        let mut bad = p;
+        bad[1][2] = f64::NAN;
+        let e = crate::umeyama(&bad, &p, true).unwrap_err();
+        assert_eq!(e.kind(), crate::error::GeomErrorKind::Invalid);
+        let crit = IcpCriteria::default();
+        let e = icp(&p, &p, 0.0, &nalgebra::Matrix4::identity(), &crit).unwrap_err();
+        assert_eq!(e.kind(), crate::error::GeomErrorKind::Invalid);
+        assert_eq!(e.to_string(), "icp: threshold must be positive, got 0");
+        // Callers that still speak strings take it with `?`.
+        let as_string = || -> Result<(), String> {
+            crate::umeyama(&p[..1], &p[..1], false)?;
+            Ok(())
+        };
+        assert_eq!(
+            as_string().unwrap_err(),
+            "umeyama: need at least 3 point pairs, got 1"
+        );
+    }
     use crate::golden::golden_file;
     use crate::golden::max_diff;
     use crate::golden::SafeTensors;
