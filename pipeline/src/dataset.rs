@@ -310,9 +310,12 @@ pub fn read_commit(store: &Store, stage: &str) -> Result<Option<StageCommit>> {
 /// Reads a part record; an unreadable record counts as absent (the part is redone).
 pub fn read_record(store: &Store, stage: &str, part: usize) -> Result<Option<PartRecord>> {
     let key = record_key(stage, part);
-    Ok(store
-        .get(&key)?
-        .and_then(|b| serde_json::from_slice(&b).ok()))
+    Ok(store.get(&key)?.and_then(|b| parse_record(&b)))
+}
+
+/// A part record from its file's bytes; `None` when it does not parse (its part is redone).
+pub fn parse_record(bytes: &[u8]) -> Option<PartRecord> {
+    serde_json::from_slice(bytes).ok()
 }
 
 /// Fetches a stored file and checks it against its record.

@@ -263,24 +263,25 @@ fn records_listed<'a>(
     stage: &str,
     listed: impl Iterator<Item = &'a ObjectInfo>,
 ) -> Result<BTreeMap<usize, PartRecord>> {
-    let mut out = BTreeMap::new();
     let prefix = format!("{stage}/_parts/");
-    for o in listed.filter(|o| o.key.starts_with(&prefix)) {
-        let Some(idx) = o
-            .key
-            .rsplit('/')
-            .next()
-            .and_then(|f| f.strip_prefix("part-"))
-            .and_then(|f| f.strip_suffix(".json"))
-            .and_then(|n| n.parse::<usize>().ok())
-        else {
-            continue;
-        };
-        if let Some(r) = crate::dataset::read_record(store, stage, idx)? {
-            out.insert(idx, r);
-        }
-    }
-    Ok(out)
+    let idx: Vec<usize> = listed
+        .filter(|o| o.key.starts_with(&prefix))
+        .filter_map(|o| {
+            o.key
+                .rsplit('/')
+                .next()
+                .and_then(|f| f.strip_prefix("part-"))
+                .and_then(|f| f.strip_suffix(".json"))
+                .and_then(|n| n.parse::<usize>().ok())
+        })
+        .collect();
+    let keys: Vec<String> = idx.iter().map(|&i| record_key(stage, i)).collect();
+    let bytes = store.get_many(&keys)?;
+    Ok(idx
+        .into_iter()
+        .zip(bytes)
+        .filter_map(|(i, b)| Some((i, crate::dataset::parse_record(&b?)?)))
+        .collect())
 }
 
 /// True when the record's files are all present and unchanged (per `listed`).
@@ -898,11 +899,18 @@ impl<'p, 'r> Engine<'p, 'r> {
             .into_iter()
             .map(|o| (o.key.clone(), o))
             .collect();
+        let t_rec = Instant::now();
         let earlier = if opts.force {
             BTreeMap::new()
         } else {
             records_listed(&self.store, name, listed.values())?
         };
+        tracing::debug!(
+            "`{name}`: listed {} objects, read {} part records in {:.3} s",
+            listed.len(),
+            earlier.len(),
+            t_rec.elapsed().as_secs_f64()
+        );
         // Parts of any earlier record (the previous commit, a partial run under another
         // fingerprint) by key, when their files are intact: these need not run again.
         let mut by_key: HashMap<&str, &PartRecord> = HashMap::new();
@@ -955,16 +963,27 @@ impl<'p, 'r> Engine<'p, 'r> {
         if parts_reused > 0 {
             tracing::info!("`{name}`: reusing {parts_reused} of {n_parts} parts (same inputs as earlier parts)");
         }
+        let t_reuse = Instant::now();
+        if !reuse.is_empty() && old_commit_live {
+            self.store.delete(&commit_key(name))?;
+            old_commit_live = false;
+        }
+        let writes: Vec<(String, Bytes)> = reuse
+            .iter()
+            .map(|(i, rec)| {
+                let json = serde_json::to_vec_pretty(rec).expect("record serializes");
+                (record_key(name, *i), Bytes::from(json))
+            })
+            .collect();
+        self.store.put_many(writes)?;
         for (i, rec) in reuse {
-            if old_commit_live {
-                self.store.delete(&commit_key(name))?;
-                old_commit_live = false;
-            }
-            self.store.put(
-                &record_key(name, i),
-                Bytes::from(serde_json::to_vec_pretty(&rec).expect("record serializes")),
-            )?;
             records[i] = Some(rec);
+        }
+        if parts_reused > 0 {
+            tracing::debug!(
+                "`{name}`: wrote {parts_reused} reused parts' records in {:.3} s",
+                t_reuse.elapsed().as_secs_f64()
+            );
         }
         let bar = self
             .progress
@@ -1037,6 +1056,7 @@ impl<'p, 'r> Engine<'p, 'r> {
             bar.inc(1);
         }
         bar.finish_and_clear();
+        let t_commit = Instant::now();
         crate::filehash::save(&self.store);
         let committed = records.iter().filter(|r| r.is_some()).count();
         if opts.shard.is_some() {
@@ -1100,6 +1120,10 @@ impl<'p, 'r> Engine<'p, 'r> {
             Bytes::from(serde_json::to_vec_pretty(&commit).expect("commit serializes")),
         )?;
         let secs = t0.elapsed().as_secs_f64();
+        tracing::debug!(
+            "`{name}`: committed in {:.3} s (stat cache, checks, leftovers, commit file)",
+            t_commit.elapsed().as_secs_f64()
+        );
         Ok(Executed::Committed(
             Box::new(commit),
             todo.len(),

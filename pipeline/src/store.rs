@@ -26,6 +26,9 @@ pub struct ObjectInfo {
     pub e_tag: Option<String>,
 }
 
+/// Requests in flight in [`Store::get_many`] and [`Store::put_many`].
+const STORE_CONCURRENCY: usize = 32;
+
 fn runtime() -> &'static tokio::runtime::Runtime {
     static RT: OnceLock<tokio::runtime::Runtime> = OnceLock::new();
     RT.get_or_init(|| {
@@ -177,6 +180,51 @@ impl Store {
             .block_on(self.inner.put(&path, PutPayload::from_bytes(data)))
             .map(|r| r.e_tag)
             .map_err(|e| self.err(key, "cannot write", e))
+    }
+
+    /// Reads many small objects, [`STORE_CONCURRENCY`] requests in flight, results in the
+    /// order of `keys` (`None`: absent). One request at a time costs a round trip each (a
+    /// `spawn_blocking` hop locally, a network round trip on S3): a 3,000-part stage's records
+    /// took 0.2 s read one by one.
+    pub fn get_many(&self, keys: &[String]) -> Result<Vec<Option<Bytes>>> {
+        use futures::StreamExt;
+        runtime().block_on(
+            futures::stream::iter(keys.iter().map(|key| {
+                let path = self.path(key);
+                async move {
+                    match self.inner.get(&path).await {
+                        Ok(r) => r.bytes().await.map(Some),
+                        Err(object_store::Error::NotFound { .. }) => Ok(None),
+                        Err(e) => Err(e),
+                    }
+                    .map_err(|e| self.err(key, "cannot read", e))
+                }
+            }))
+            .buffered(STORE_CONCURRENCY)
+            .try_collect(),
+        )
+    }
+
+    /// Writes many objects, each atomically as [`Store::put`], [`STORE_CONCURRENCY`] in
+    /// flight; returns their ETags in order. On an error some objects may be written and
+    /// others not (each one whole or absent). 3,028 part records written one by one took
+    /// 0.6-0.7 s.
+    pub fn put_many(&self, items: Vec<(String, Bytes)>) -> Result<Vec<Option<String>>> {
+        use futures::StreamExt;
+        runtime().block_on(
+            futures::stream::iter(items.into_iter().map(|(key, data)| {
+                let path = self.path(&key);
+                async move {
+                    self.inner
+                        .put(&path, PutPayload::from_bytes(data))
+                        .await
+                        .map(|r| r.e_tag)
+                        .map_err(|e| self.err(&key, "cannot write", e))
+                }
+            }))
+            .buffered(STORE_CONCURRENCY)
+            .try_collect(),
+        )
     }
 
     /// Writes an object from a reader, in multipart pieces of 8 MiB, so an object larger than

@@ -108,6 +108,9 @@ pub struct Teacher {
     by_image: OnceLock<Arc<ManifestIndex>>,
     /// The samples table, read once per process.
     samples: OnceLock<Arc<Vec<SampleRow>>>,
+    /// The parts' samples ([`Teacher::group_samples`]), once per process: every `run_part`
+    /// asks, and regrouping 33,000 samples for each of 32 parts cost 0.6 s.
+    groups: OnceLock<Arc<Vec<(String, Vec<usize>)>>>,
 }
 
 impl TypedStage for Teacher {
@@ -223,6 +226,7 @@ impl TypedStage for Teacher {
             pi3: OnceLock::new(),
             by_image: OnceLock::new(),
             samples: OnceLock::new(),
+            groups: OnceLock::new(),
         })
     }
 }
@@ -338,7 +342,15 @@ impl Teacher {
     /// Parts: each scene's samples in table order, in chunks of `samples_per_part`, scenes in
     /// the order they first appear. Grouping by scene rather than by position keeps the parts of
     /// existing scenes (and so their keys) unchanged when a scene or a dataset is added.
-    fn groups(&self, samples: &[SampleRow]) -> Vec<(String, Vec<usize>)> {
+    fn groups(&self, ctx: &StageContext) -> StageResult<Arc<Vec<(String, Vec<usize>)>>> {
+        if let Some(g) = self.groups.get() {
+            return Ok(g.clone());
+        }
+        let g = self.group_samples(&self.samples(ctx)?);
+        Ok(self.groups.get_or_init(|| Arc::new(g)).clone())
+    }
+
+    fn group_samples(&self, samples: &[SampleRow]) -> Vec<(String, Vec<usize>)> {
         let mut order: Vec<(String, Vec<usize>)> = Vec::new();
         let mut at: HashMap<(String, String), usize> = HashMap::new();
         for (i, s) in samples.iter().enumerate() {
@@ -406,10 +418,12 @@ impl Stage for Teacher {
             .collect()
     }
     fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
-        Ok(self.groups(&self.samples(ctx)?).len())
+        Ok(self.groups(ctx)?.len())
     }
     fn part_inputs(&self, ctx: &StageContext, _n: usize) -> StageResult<Option<Vec<PartInput>>> {
+        let t0 = std::time::Instant::now();
         let all = self.samples(ctx)?;
+        let t_samples = t0.elapsed().as_secs_f64();
         let by_image = match self.p.model {
             Model::GroundTruth if ctx.inputs.contains_key("manifest") => Some(self.manifest(ctx)?),
             _ => None,
@@ -419,16 +433,26 @@ impl Stage for Teacher {
         } else {
             None
         };
-        let groups = self.groups(&all);
+        let t_index = t0.elapsed().as_secs_f64();
+        let groups = self.groups(ctx)?;
         let digests: Vec<String> = groups
             .par_iter()
             .map(|(_, g)| self.part_digest(ctx, &all, g, by_image.as_deref(), student.as_deref()))
             .collect::<StageResult<_>>()?;
+        tracing::debug!(
+            "`{}`: part inputs: samples read by {t_samples:.3} s, manifest index by {t_index:.3} s, {} part digests by {:.3} s",
+            ctx.stage,
+            groups.len(),
+            t0.elapsed().as_secs_f64()
+        );
         Ok(Some(
             groups
-                .into_iter()
+                .iter()
                 .zip(digests)
-                .map(|((label, _), digest)| PartInput { digest, label })
+                .map(|((label, _), digest)| PartInput {
+                    digest,
+                    label: label.clone(),
+                })
                 .collect(),
         ))
     }
@@ -438,7 +462,7 @@ impl Stage for Teacher {
     }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         let all = self.samples(ctx)?;
-        let groups = self.groups(&all);
+        let groups = self.groups(ctx)?;
         let picked: Vec<SampleRow> = groups
             .get(part)
             .map(|(_, g)| g.iter().map(|&i| all[i].clone()).collect())
