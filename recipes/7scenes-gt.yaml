@@ -27,8 +27,9 @@ stages:
       strategy: mixed                   # strided and temporal samples interleaved
       hard_ratio: 0.5                   # r = 0.5: half strided (the paper: without them pose is not learned)
       max_samples: 1000                 # no cap: passes x floor(T / 8) samples per sequence
-      passes: 8                         # 8 draws per training frame budget: 496 training samples from 500 frames (1 pass: 62; held-out rotation 3.7 deg, worse than one pose for all, 2.6)
+      passes: 8                         # 8 draws per training frame budget: 392 training samples from the 392 frames before the holdout (1 pass: held-out rotation worse than one pose for all)
       passes_split: train               # the test sequence keeps one pass: 12 held-out samples, each frame once
+      holdout_tail: 0.2                 # the last 20% of each training sequence (8 frames apart) is split `val`: train's early stopping, neither trained nor tested on
   # Sensor depth and poses as labels at the training resolution (depth resampled edge-aware,
   # intrinsics scaled, the image stretched as pi3's preprocessing does).
   teacher:
@@ -62,6 +63,8 @@ stages:
       val_samples: 12                   # every test sample (floor(100 / 8))
       val_views: 8                      # whole samples, as eval scores them
       val_every: 50                     # held-out scores every 50 steps (the learning curves)
+      select_split: val                 # early stopping: output the weights of the best validation on the training sequences' held-out tail
+      select_by: [abs_rel, rot_err_median] # each relative to its first validation, summed (depth and rotation weigh alike)
       checkpoint_every: 50              # a killed run resumes here
       camera_weight: 1.0                # lambda_cam: the paper's 0.1 starves the camera term at this size (README, "Pose")
   # The trained and the untrained student on every sample; eval scores the test split against

@@ -52,6 +52,16 @@ pub fn ok(o: Output) -> String {
     stdout(&o)
 }
 
+/// Asserts failure and returns stderr.
+pub fn fails(o: Output) -> String {
+    assert!(
+        !o.status.success(),
+        "ott3r succeeded where it should fail\nstdout:\n{}",
+        stdout(&o)
+    );
+    stderr(&o)
+}
+
 /// Stage names that ran, from `run --json`.
 pub fn ran(report_json: &str) -> Vec<String> {
     let v: serde_json::Value = serde_json::from_str(report_json).expect("run --json prints JSON");

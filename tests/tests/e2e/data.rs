@@ -231,6 +231,85 @@ fn samples_do_not_depend_on_which_other_scenes_are_selected() {
     );
 }
 
+/// `holdout_tail`: the last frames of each training scene become samples of their own split,
+/// `views` frames after the last training frame; other splits keep their frames.
+#[test]
+fn a_holdout_tail_is_its_own_split_a_gap_after_the_training_frames() {
+    // `mid`: 12 training frames; `other`: 12 test frames.
+    let mut csv = String::from("image,scene,dataset,split,width,height\n");
+    for (s, split) in [("mid", "train"), ("other", "test")] {
+        for f in 0..12 {
+            csv.push_str(&format!("{s}/{f:04}.png,{s},d,{split},64,48\n"));
+        }
+    }
+    let with =
+        |w: &str| ingest_recipe("check_files: false").replace("{views: 3, max_samples: 2}", w);
+    let (d, r) = recipe_dir(&with("{views: 3, max_samples: 100, holdout_tail: 0.25}"));
+    std::fs::write(d.path().join("m.csv"), &csv).unwrap();
+    ok(ott3r(d.path(), &["run", "r.yaml"]));
+    let out = ok(ott3r(
+        d.path(),
+        &[
+            "query",
+            "r.yaml",
+            "SELECT sample_id, split, positions FROM samples ORDER BY sample_id",
+            "--format",
+            "json",
+        ],
+    ));
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let rows: Vec<(String, String, Vec<u64>)> = v
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            (
+                r["sample_id"].as_str().unwrap().to_string(),
+                r["split"].as_str().unwrap().to_string(),
+                r["positions"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_u64().unwrap())
+                    .collect(),
+            )
+        })
+        .collect();
+    let of = |split: &str| rows.iter().filter(|r| r.1 == split).collect::<Vec<_>>();
+    // 12 frames: a tail of 3 (positions 9-11), a gap of 3 (6-8), 6 to train on (0-5).
+    let (train, val, test) = (of("train"), of("val"), of("test"));
+    assert_eq!(train.len(), 2, "floor(6 / 3) training samples: {rows:?}");
+    assert!(
+        train.iter().all(|r| r.2.iter().all(|&p| p < 6)),
+        "{train:?}"
+    );
+    assert_eq!(val.len(), 1, "floor(3 / 3) held-out samples: {rows:?}");
+    assert_eq!(val[0].0, "d/mid/val/0000");
+    assert_eq!(val[0].2, vec![9, 10, 11]);
+    assert_eq!(
+        test.len(),
+        4,
+        "the test scene keeps its 12 frames: {rows:?}"
+    );
+    // A tail and a gap that leave nothing to train on are refused, naming the scene.
+    std::fs::write(&r, with("{views: 7, holdout_tail: 0.45}")).unwrap();
+    let e = fails(ott3r(d.path(), &["run", "r.yaml"]));
+    assert!(
+        e.contains("scene `d/mid` has 12 frames") && e.contains("leave none to train on"),
+        "{e}"
+    );
+    std::fs::write(
+        &r,
+        with("{views: 3, holdout_tail: 0.2, holdout_split: train}"),
+    )
+    .unwrap();
+    let e = fails(ott3r(d.path(), &["run", "r.yaml"]));
+    assert!(
+        e.contains("holdout_split") && e.contains("must differ"),
+        "{e}"
+    );
+}
+
 /// The demo recipe's data stages at a small size (debug builds render slowly).
 /// The cache stages are checked in `cache.rs`.
 #[test]

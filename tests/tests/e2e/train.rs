@@ -248,3 +248,92 @@ fn a_corrupt_latest_checkpoint_falls_back_to_the_one_before_it() {
         "resumed from step 2, the same log"
     );
 }
+
+/// `select_split`: the student `train` outputs is the one of the validation whose selection
+/// score (each `select_by` metric over its first value, summed) is lowest, kept beside the
+/// checkpoints, and a resumed run outputs the same bytes.
+#[test]
+fn select_split_outputs_the_best_validations_weights_and_survives_a_resume() {
+    let d = tempfile::tempdir().unwrap();
+    let work = d.path().join("work");
+    let with = |extra: &[&str]| {
+        let mut a = args(&work, extra);
+        for s in [
+            "train.val_every=1",
+            "train.select_split=test",
+            "train.select_samples=2",
+            "train.select_by=[total, rot_err_median]",
+        ] {
+            a.extend(["--set".to_string(), s.to_string()]);
+        }
+        a
+    };
+    ok(run(d.path(), &with(&["run"])));
+    let q = ok(run(
+        d.path(),
+        &with(&[
+            "query",
+            "SELECT step, sel_total, sel_rot_err_median FROM train WHERE sel_total IS NOT NULL ORDER BY step",
+            "--format",
+            "csv",
+        ]),
+    ));
+    let rows: Vec<(usize, f64, f64)> = q
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (
+                f[0].parse().unwrap(),
+                f[1].parse().unwrap(),
+                f[2].parse().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(rows.len(), 6, "a selection validation at every step: {q}");
+    let score = |r: &(usize, f64, f64)| r.1 / rows[0].1 + r.2 / rows[0].2;
+    let best = rows
+        .iter()
+        .fold(None::<&(usize, f64, f64)>, |b, r| match b {
+            Some(b) if score(b) <= score(r) => Some(b),
+            _ => Some(r),
+        })
+        .unwrap();
+    let root = std::fs::read_dir(work.join("train/_work/checkpoints"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    assert_eq!(
+        std::fs::read_to_string(root.join("best/step")).unwrap(),
+        best.0.to_string(),
+        "the kept weights are the lowest score's: {rows:?}"
+    );
+    let out = std::fs::read(work.join("train/student.safetensors")).unwrap();
+    assert_eq!(
+        out,
+        std::fs::read(root.join("best/student.safetensors")).unwrap()
+    );
+    // A crash after the step-3 checkpoint: the rerun resumes and outputs the same weights.
+    let t = work.join("train");
+    std::fs::remove_file(t.join("_stage.json")).unwrap();
+    std::fs::remove_dir_all(t.join("_parts")).unwrap();
+    std::fs::remove_dir_all(t.join("log")).unwrap();
+    let o = run(d.path(), &with(&["run", "--only", "train"]));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("resuming at step 3"), "{}", stderr(&o));
+    assert_eq!(std::fs::read(t.join("student.safetensors")).unwrap(), out);
+    // The selection must not reward memorising, and a higher-is-better score is refused.
+    let mut a = with(&["status"]);
+    a.extend(["--set".to_string(), "train.select_split=train".to_string()]);
+    let e = stderr(&run(d.path(), &a));
+    assert!(
+        e.contains("select_split") && e.contains("training split"),
+        "{e}"
+    );
+    let mut a = with(&["status"]);
+    a.extend(["--set".to_string(), "train.select_by=[rra5]".to_string()]);
+    let e = stderr(&run(d.path(), &a));
+    assert!(e.contains("higher-is-better"), "{e}");
+}

@@ -118,6 +118,26 @@ pub struct SampleParams {
     /// SQL predicate (polars) on the manifest selecting the frames to sample from. Default: all.
     #[serde(default, rename = "where")]
     pub where_: Option<String>,
+    /// Hold out the last fraction of every `holdout_from` scene's frames (0..0.5) as samples of
+    /// split `holdout_split`, e.g. a validation set for `train`'s `select_split` that is
+    /// neither trained on nor the test set. `views` frames between the two parts are sampled
+    /// by neither, so no held-out frame is within one temporal window of a training frame.
+    /// Default 0: no holdout.
+    #[serde(default)]
+    pub holdout_tail: f64,
+    /// The split whose scenes lose their tail to the holdout. Default `train`.
+    #[serde(default = "d_holdout_from")]
+    pub holdout_from: String,
+    /// The held-out samples' split (their ids end `/<split>/NNNN`). Default `val`.
+    #[serde(default = "d_holdout_split")]
+    pub holdout_split: String,
+}
+
+fn d_holdout_from() -> String {
+    "train".into()
+}
+fn d_holdout_split() -> String {
+    "val".into()
 }
 
 pub struct Sample {
@@ -156,6 +176,18 @@ impl TypedStage for Sample {
         }
         if p.strategy == Mode::Chunks && (p.overlap == 0 || p.overlap >= p.views) {
             return bad("overlap", "with `strategy: chunks`, overlap must be at least 1 and below `views` (windows are chained by their shared frames)");
+        }
+        if !(0.0..0.5).contains(&p.holdout_tail) {
+            return bad(
+                "holdout_tail",
+                "must be in [0, 0.5) (a fraction of each scene's frames)",
+            );
+        }
+        if p.holdout_tail > 0.0 && p.holdout_from == p.holdout_split {
+            return bad(
+                "holdout_split",
+                "must differ from `holdout_from` (the held-out samples need their own split)",
+            );
         }
         if !(0.0..=0.5).contains(&p.jitter) || !(0.0..=0.5).contains(&p.retry_jitter) {
             return bad(
@@ -264,8 +296,13 @@ impl Stage for Sample {
         let mut frames = ListBuilder::new(UInt32Builder::new());
         let mut images = ListBuilder::new(StringBuilder::new());
         let (mut skipped, mut scenes, mut strided) = (0usize, 0usize, 0usize);
+        let mut segments = Vec::new();
         for scene in manifest::scenes(&rows) {
             scenes += 1;
+            let key = format!("{}/{}", scene[0].dataset, scene[0].scene);
+            segments.extend(self.holdout(ctx.stage, &key, scene)?);
+        }
+        for (scene, split, key, offset) in segments {
             let t = scene.len();
             let windows =
                 (self.p.strategy == Mode::Chunks).then(|| sampling::chunks(t, n, self.p.overlap));
@@ -281,12 +318,11 @@ impl Stage for Sample {
                 }
             } else {
                 let passes = match &self.p.passes_split {
-                    Some(split) if *split != scene[0].split => 1,
+                    Some(only) if *only != split => 1,
                     _ => self.p.passes,
                 };
                 sampling::samples_per_scene(t, n, passes, self.p.max_samples)
             };
-            let key = format!("{}/{}", scene[0].dataset, scene[0].scene);
             for i in 0..count {
                 let s = derive_seed(seed, &key, i as u64);
                 let mut rng = Rng::new(s);
@@ -311,13 +347,13 @@ impl Stage for Sample {
                 ids.push(format!("{key}/{i:04}"));
                 ds.push(scene[0].dataset.clone());
                 sc.push(scene[0].scene.clone());
-                sp.push(scene[0].split.clone());
+                sp.push(split.clone());
                 idx.push(i as u32);
                 strat.push(strategy);
                 seeds.push(s);
                 views.push(picked.len() as u32);
                 for &f in &picked {
-                    positions.values().append_value(f as u32);
+                    positions.values().append_value((offset + f) as u32);
                     frames.values().append_value(scene[f].frame);
                     images.values().append_value(&scene[f].image);
                 }
@@ -352,6 +388,44 @@ impl Stage for Sample {
         }
         out.tables.insert("samples".into(), Table::from_batch(b));
         Ok(out)
+    }
+}
+
+/// Frames sampled as one scene: rows, split, sample-id prefix, position of the first row in
+/// the scene.
+type Segment<'r> = (Vec<&'r manifest::ManifestRow>, String, String, usize);
+
+impl Sample {
+    /// A scene's frames as sampled: the whole scene under its own split and key, or, with
+    /// `holdout_tail` on a `holdout_from` scene, its head (same key) and its tail (split
+    /// `holdout_split`, key `<scene>/<split>`), `views` frames apart.
+    fn holdout<'r>(
+        &self,
+        stage: &str,
+        key: &str,
+        scene: Vec<&'r manifest::ManifestRow>,
+    ) -> StageResult<Vec<Segment<'r>>> {
+        let split = scene[0].split.clone();
+        if self.p.holdout_tail <= 0.0 || split != self.p.holdout_from {
+            return Ok(vec![(scene, split, key.to_string(), 0)]);
+        }
+        let t = scene.len();
+        let tail = ((t as f64 * self.p.holdout_tail).round() as usize).max(1);
+        let gap = self.p.views;
+        if tail + gap >= t {
+            return Err(StageError::new(format!(
+                "sample `{stage}`: scene `{key}` has {t} frames: a held-out tail of {tail} \
+                 (holdout_tail {}) and a gap of {gap} (views) leave none to train on",
+                self.p.holdout_tail
+            )));
+        }
+        let head = scene[..t - tail - gap].to_vec();
+        let held = scene[t - tail..].to_vec();
+        let hs = self.p.holdout_split.clone();
+        Ok(vec![
+            (head, split, key.to_string(), 0),
+            (held, hs.clone(), format!("{key}/{hs}"), t - tail),
+        ])
     }
 }
 

@@ -1,7 +1,9 @@
 //! The `train` kind: a student distilled from a training cache ([`stage`]), scored on the
-//! held-out samples as it trains ([`heldout`]).
+//! held-out samples as it trains ([`heldout`]), its output weights the last step's or the
+//! best validation's ([`select`]).
 
 pub mod heldout;
+pub mod select;
 pub mod stage;
 
 pub use stage::{Train, TrainParams};

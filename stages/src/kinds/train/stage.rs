@@ -79,6 +79,20 @@ pub struct TrainParams {
     pub split: String,
     /// Validation samples: this split. Default `test`.
     pub val_split: String,
+    /// Early stopping: score the student on this split's samples at every validation too and
+    /// output the weights of the best one (`select_by`) instead of the last step's. Use a split
+    /// that is neither trained on nor tested on (`sample`'s `holdout_tail` makes one).
+    /// Default: none (the last step's weights, the paper).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub select_split: Option<String>,
+    /// Selection samples: the first ones of `select_split`. Default: `val_samples`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub select_samples: Option<usize>,
+    /// What the selection minimises: the sum of these validation metrics, each relative to its
+    /// value at the first validation (loss terms such as `total` or `rot_loss`, or the held-out
+    /// `abs_rel`, `rot_err_median`, `trans_err_median`). Default `[total]`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub select_by: Vec<String>,
     /// Extra SQL predicate on the cache's metadata selecting training samples (a sample is
     /// kept when one of its views matches), e.g. `valid_fraction > 0.5`.
     #[serde(default, rename = "where", skip_serializing_if = "Option::is_none")]
@@ -148,6 +162,9 @@ impl Default for TrainParams {
             val_views: None,
             split: "train".into(),
             val_split: "test".into(),
+            select_split: None,
+            select_samples: None,
+            select_by: Vec::new(),
             where_: None,
             normal_weight: 1.0,
             camera_weight: 0.1,
@@ -232,6 +249,25 @@ impl TypedStage for Train {
             if v == 0 {
                 return bad(k, "must be at least 1".into());
             }
+        }
+        if let Some(m) = p
+            .select_by
+            .iter()
+            .find(|m| super::select::HIGHER_IS_BETTER.contains(&m.as_str()))
+        {
+            return bad(
+                "select_by",
+                format!("`{m}` is higher-is-better; the selection minimises (use `abs_rel`, `rot_err_median`, `trans_err_median` or a loss term)"),
+            );
+        }
+        if p.select_split.as_deref() == Some(p.split.as_str()) {
+            return bad(
+                "select_split",
+                "must not be the training split (the selection would reward memorising)".into(),
+            );
+        }
+        if p.select_samples == Some(0) {
+            return bad("select_samples", "must be at least 1".into());
         }
         if p.val_views.is_some_and(|v| v < 2) {
             return bad(
@@ -481,7 +517,7 @@ impl Stage for Train {
     }
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
         let cache = CacheReader::from_dataset(ctx.dataset("cache")?).map_err(StageError::new)?;
-        let (train_ids, val_ids) = self.select_samples(&cache)?;
+        let (train_ids, val_ids, sel_ids) = self.select_samples(&cache)?;
         self.check_sizes(&cache, &train_ids)?;
         let cfg = self.config();
         let seed = ctx.seed.unwrap_or(0);
@@ -493,16 +529,18 @@ impl Stage for Train {
         let mut trainer = self.place(ctx, trainer)?;
         let mut log = resumed_log(&local_root, latest.as_deref())?;
         let val = self.val_samples(&cache, &val_ids)?;
+        let sel = self.val_samples(&cache, &sel_ids)?;
         let run = Run {
             ctx,
             cache: &cache,
             train_ids: &train_ids,
             val: &val,
+            sel: &sel,
             local_root: &local_root,
             seed,
         };
         self.train_loop(&run, &mut trainer, &mut log)?;
-        self.output(&trainer, &log, &cfg, train_ids.len(), val.len())
+        self.output(&run, &trainer, &log, &cfg)
     }
 }
 
@@ -513,14 +551,20 @@ struct Run<'a> {
     train_ids: &'a [String],
     /// Validation samples with their fixed views.
     val: &'a [(CachedSample, Vec<usize>)],
+    /// Selection samples (`select_split`) with their fixed views; empty without selection.
+    sel: &'a [(CachedSample, Vec<usize>)],
     local_root: &'a std::path::Path,
     seed: u64,
 }
 
 impl Train {
-    /// The training sample ids (`split` and `where`) and the validation ones (the first
-    /// `val_samples` of `val_split`).
-    fn select_samples(&self, cache: &CacheReader) -> StageResult<(Vec<String>, Vec<String>)> {
+    /// The training sample ids (`split` and `where`), the validation ones (the first
+    /// `val_samples` of `val_split`) and the selection ones (`select_split`).
+    #[allow(clippy::type_complexity)]
+    fn select_samples(
+        &self,
+        cache: &CacheReader,
+    ) -> StageResult<(Vec<String>, Vec<String>, Vec<String>)> {
         let err = StageError::new;
         let mut pred = format!("split = '{}'", self.p.split.replace('\'', "''"));
         if let Some(w) = &self.p.where_ {
@@ -541,7 +585,24 @@ impl Train {
             .into_iter()
             .take(self.p.val_samples)
             .collect();
-        Ok((train_ids, val_ids))
+        let sel_ids = match &self.p.select_split {
+            None => Vec::new(),
+            Some(split) => {
+                let ids: Vec<String> = cache
+                    .select(&format!("split = '{}'", split.replace('\'', "''")))
+                    .map_err(err)?
+                    .into_iter()
+                    .take(self.p.select_samples.unwrap_or(self.p.val_samples))
+                    .collect();
+                if ids.is_empty() {
+                    return Err(err(format!(
+                        "`select_split: {split}`: the cache has no samples of that split (`sample`'s `holdout_tail` makes one)"
+                    )));
+                }
+                ids
+            }
+        };
+        Ok((train_ids, val_ids, sel_ids))
     }
 
     /// Enough views in every training sample, and maps the student can tile.
@@ -715,6 +776,12 @@ impl Train {
             {
                 row.val = Some(self.validate(trainer, run.val, done)?);
             }
+            if !run.sel.is_empty()
+                && (done.is_multiple_of(self.p.val_every) || done == self.p.steps)
+            {
+                row.sel = Some(self.validate(trainer, run.sel, done)?);
+                self.keep_if_best(run, trainer, log, &row, done)?;
+            }
             bar.set_message(format!(
                 "loss {:.4}",
                 row.terms
@@ -777,6 +844,7 @@ impl Train {
                 .map(|(k, v)| (k.to_string(), *v))
                 .collect(),
             val: None,
+            sel: None,
             groups: stats
                 .group_norms
                 .iter()
@@ -785,6 +853,58 @@ impl Train {
             probe: None,
         };
         Ok((row, micro))
+    }
+
+    /// `select_by`, or `total` when not given.
+    fn select_by(&self) -> Vec<String> {
+        if self.p.select_by.is_empty() {
+            vec!["total".into()]
+        } else {
+            self.p.select_by.clone()
+        }
+    }
+
+    /// Each selection validation's score in `log` (then `row`'s): step and score.
+    fn selection_scores(&self, rows: &[&LogRow]) -> StageResult<Vec<(u64, f64)>> {
+        let by = self.select_by();
+        let mut sel = rows
+            .iter()
+            .filter_map(|r| r.sel.as_ref().map(|s| (r.step, s)));
+        let Some((_, first)) = sel.clone().next() else {
+            return Ok(Vec::new());
+        };
+        sel.try_fold(Vec::new(), |mut out, (step, s)| {
+            out.push((
+                step,
+                super::select::score(s, first, &by).map_err(StageError::new)?,
+            ));
+            Ok(out)
+        })
+    }
+
+    /// Keeps this step's weights as the best when its selection score is the lowest so far.
+    fn keep_if_best(
+        &self,
+        run: &Run,
+        trainer: &Trainer,
+        log: &[LogRow],
+        row: &LogRow,
+        done: usize,
+    ) -> StageResult<()> {
+        let rows: Vec<&LogRow> = log.iter().chain(std::iter::once(row)).collect();
+        let scores = self.selection_scores(&rows)?;
+        let only: Vec<f64> = scores.iter().map(|s| s.1).collect();
+        if super::select::best_index(&only) != Some(only.len() - 1) {
+            return Ok(());
+        }
+        let tmp = run.local_root.join("best.safetensors.tmp");
+        std::fs::create_dir_all(run.local_root)
+            .map_err(|e| StageError::new(format!("`{}`: {e}", run.local_root.display())))?;
+        trainer
+            .save_weights(&tmp)
+            .map_err(|e| StageError::new(format!("best weights at step {done}: {e}")))?;
+        // The log's step (0-based), not `done`: the selection is read back from the log.
+        super::select::keep_best(run.local_root, &tmp, row.step as usize).map_err(StageError::new)
     }
 
     /// The mean loss terms over the validation samples, then their held-out scores.
@@ -821,20 +941,39 @@ impl Train {
     /// The student's weights and config, the log, and the summary.
     fn output(
         &self,
+        run: &Run,
         trainer: &Trainer,
         log: &[LogRow],
         cfg: &TrainConfig,
-        train_samples: usize,
-        val_samples: usize,
     ) -> StageResult<PartOutput> {
         let err = StageError::new;
-        let weights =
-            std::env::temp_dir().join(format!("ott3r-student-{}.safetensors", std::process::id()));
-        trainer
-            .save_weights(&weights)
-            .map_err(|e| err(e.to_string()))?;
-        let bytes = std::fs::read(&weights).map_err(|e| err(e.to_string()))?;
-        let _ = std::fs::remove_file(&weights);
+        let (train_samples, val_samples) = (run.train_ids.len(), run.val.len());
+        let scores = self.selection_scores(&log.iter().collect::<Vec<_>>())?;
+        let only: Vec<f64> = scores.iter().map(|s| s.1).collect();
+        let selected = super::select::best_index(&only).map(|i| scores[i]);
+        let bytes = match selected {
+            Some((step, _)) => super::select::best_weights(run.local_root, step as usize)
+                .map_err(|e| err(format!("train `{}`: {e}", run.ctx.stage)))?,
+            None => {
+                let weights = std::env::temp_dir()
+                    .join(format!("ott3r-student-{}.safetensors", std::process::id()));
+                trainer
+                    .save_weights(&weights)
+                    .map_err(|e| err(e.to_string()))?;
+                let bytes = std::fs::read(&weights).map_err(|e| err(e.to_string()))?;
+                let _ = std::fs::remove_file(&weights);
+                bytes
+            }
+        };
+        if let Some((step, score)) = selected {
+            tracing::info!(
+                "train `{}`: output the weights of step {step} (selection score {score:.4} on {} `{}` samples; last step {})",
+                run.ctx.stage,
+                run.sel.len(),
+                self.p.select_split.as_deref().unwrap_or(""),
+                self.p.steps
+            );
+        }
         // The convergence check: the mean loss of the last 100 steps against that of
         // the first 100 (single steps are noisy: the camera term jumps with the sampled views).
         let window = 100.min(log.len()).max(1);
@@ -848,6 +987,7 @@ impl Train {
         out.summary = json!({
             "model": self.p.model, "steps": self.p.steps, "train_samples": train_samples, "val_samples": val_samples,
             "first_mean_loss": first, "last_mean_loss": last_mean, "last_to_first": last_mean / first, "last_loss": last, "lr_end": lr_at(cfg, self.p.steps.saturating_sub(1)),
+            "selected_step": selected.map(|s| s.0), "selection_score": selected.map(|s| s.1), "select_samples": run.sel.len(),
         });
         out.artifacts
             .push(("student.safetensors".into(), bytes::Bytes::from(bytes)));
@@ -969,6 +1109,10 @@ struct LogRow {
     /// first micro-batch (`gterm_<term>_<group>` columns).
     #[serde(default, with = "opt_terms_bits")]
     probe: Option<Vec<(String, f64)>>,
+    /// At validation steps with `select_split`: the selection samples' terms and scores
+    /// (`sel_<name>` columns).
+    #[serde(default, with = "opt_terms_bits")]
+    sel: Option<Vec<(String, f64)>>,
 }
 
 mod f64_bits {
@@ -1054,11 +1198,17 @@ fn log_table(rows: &[LogRow]) -> StageResult<Table> {
     }
     // Validation: the loss terms, then the held-out scores (`heldout`), in first-seen order.
     let mut val_names = names.clone();
+    let mut sel_names: Vec<String> = Vec::new();
     let mut probe_names: Vec<String> = Vec::new();
     for r in rows {
         for (k, _) in r.val.iter().flatten() {
             if !val_names.contains(k) {
                 val_names.push(k.clone());
+            }
+        }
+        for (k, _) in r.sel.iter().flatten() {
+            if !sel_names.contains(k) {
+                sel_names.push(k.clone());
             }
         }
         for (k, _) in r.probe.iter().flatten() {
@@ -1075,6 +1225,12 @@ fn log_table(rows: &[LogRow]) -> StageResult<Table> {
         fields.push(Field::new(format!("val_{n}"), DataType::Float64, true));
         cols.push(Arc::new(Float64Array::from_iter(
             rows.iter().map(|r| find(&r.val, n)),
+        )));
+    }
+    for n in &sel_names {
+        fields.push(Field::new(format!("sel_{n}"), DataType::Float64, true));
+        cols.push(Arc::new(Float64Array::from_iter(
+            rows.iter().map(|r| find(&r.sel, n)),
         )));
     }
     for g in ott3r_nn::train::PARAM_GROUPS {
