@@ -1,0 +1,352 @@
+//! The `ingest` stage: manifest CSVs (or a stage's manifest-shaped dataset) -> the manifest
+//! table. Every row is checked; bad rows are reported with their CSV line.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use indexmap::IndexMap;
+use pipeline::dataset::Dataset;
+use pipeline::fingerprint::Digest;
+use pipeline::stage::{
+    sum_parts, Input, InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage,
+    StageContext, StageError, StageResult, TypedStage,
+};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+
+use super::across::across_csvs;
+use super::csv::{csvs_in, dataset_rows, read_csv};
+use super::rows::{rejected_table, Rejected};
+use crate::tables::manifest::{self, ManifestRow, OnError};
+
+/// How far `ingest` checks the files rows name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(untagged)]
+pub enum CheckFiles {
+    /// `true`: each image exists and its size is read from the header (no decode); `false`:
+    /// no file is opened (the CSV gives `width` and `height`).
+    Header(bool),
+    /// `decode`: each image is decoded once, so a truncated file with a valid header is a
+    /// rejected row here rather than a failure of the stage that decodes it.
+    Mode(CheckMode),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum CheckMode {
+    Decode,
+}
+
+fn checks() -> CheckFiles {
+    CheckFiles::Header(true)
+}
+
+fn default_split() -> String {
+    "train".into()
+}
+
+/// Params of `ingest`.
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct IngestParams {
+    /// `fail` (default) or `skip` bad rows into `rejected`.
+    #[serde(default)]
+    pub on_error: OnError,
+    /// `true`: check that each image exists and read its size from the file header (no
+    /// decode). `decode`: decode every image once (catches truncated files with a valid
+    /// header). `false`: the CSV must give `width` and `height` and no file is opened. Default
+    /// true.
+    #[serde(default = "checks")]
+    pub check_files: CheckFiles,
+    /// Dataset name for CSVs without a `dataset` column. Default: the column is required.
+    #[serde(default)]
+    pub dataset: Option<String>,
+    /// Split for CSVs without a `split` column. Default `train`.
+    #[serde(default = "default_split")]
+    pub split: String,
+    /// More CSV files, ingested after the `manifest` input (relative to the recipe). Default none.
+    #[serde(default)]
+    pub also: Vec<String>,
+    /// SQL predicate (polars) on the manifest columns keeping a subset, e.g.
+    /// `dataset = 'scannet' AND split = 'train'`. Default: keep all.
+    #[serde(default, rename = "where")]
+    pub where_: Option<String>,
+}
+
+pub struct Ingest {
+    pub(super) p: IngestParams,
+}
+
+impl TypedStage for Ingest {
+    const KIND: &'static str = "ingest";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Reads manifest CSVs (image path, scene, dataset; optional split, frame, width, height, fx, fy, cx, cy or K, depth, pose) into the manifest table, checking every row.";
+    const INPUTS: &'static [InputSlot] = &[InputSlot {
+        name: "manifest",
+        required: true,
+        doc: "a manifest CSV, a folder of them, or a stage's dataset with the same columns",
+    }];
+    type Params = IngestParams;
+    fn new(p: IngestParams) -> Result<Self, ParamError> {
+        Ok(Ingest { p })
+    }
+}
+
+impl Stage for Ingest {
+    fn outputs(&self) -> Vec<OutputDecl> {
+        vec![
+            OutputDecl::new("manifest", "one row per image (schemas/manifest.md)"),
+            OutputDecl::new(
+                "rejected",
+                "bad rows with their source, line and reason (empty with on_error: fail)",
+            ),
+        ]
+    }
+    fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
+        Ok(self.sources(ctx)?.len())
+    }
+    fn part_inputs(&self, ctx: &StageContext, _n: usize) -> StageResult<Option<Vec<PartInput>>> {
+        let sources = self.sources(ctx)?;
+        let mut out = Vec::with_capacity(sources.len());
+        for src in &sources {
+            let mut d = Digest::new();
+            let label = match src {
+                Source::Csv { path, display } => {
+                    // The name is in the rows (`source`), so it is in the key with the content.
+                    let content = pipeline::filehash::hash_file(path)
+                        .unwrap_or_else(|e| format!("unreadable: {e}"));
+                    d.field("csv", display).field("content", &content);
+                    format!("CSV {display}")
+                }
+                Source::Dataset => {
+                    d.field("dataset", &ctx.input_content("manifest")?);
+                    format!("the dataset {}", ctx.dataset("manifest")?.name())
+                }
+            };
+            out.push(PartInput {
+                digest: d.finish(),
+                label,
+            });
+        }
+        Ok(Some(out))
+    }
+    fn plan_only_params(&self) -> &'static [&'static str] {
+        // Which CSVs there are is in the parts' digests; each CSV's part keeps its key.
+        &["also"]
+    }
+    fn check_parts(
+        &self,
+        _ctx: &StageContext,
+        outputs: &IndexMap<String, Dataset>,
+    ) -> StageResult<()> {
+        let Some(m) = outputs.get("manifest") else {
+            return Ok(());
+        };
+        if m.num_parts() < 2 {
+            return Ok(());
+        }
+        across_csvs(m)
+    }
+    fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
+        let mut raw = Vec::new();
+        let mut unknown = Vec::new();
+        let need_dataset = self.p.dataset.is_none();
+        let sources = self.sources(ctx)?;
+        match sources.get(part) {
+            Some(Source::Csv { path, display }) => {
+                read_csv(path, display, need_dataset, &mut raw, &mut unknown)?
+            }
+            Some(Source::Dataset) => {
+                let d = ctx.dataset("manifest")?;
+                dataset_rows(&d.read_all()?, &d.name(), &mut raw)?
+            }
+            None => {
+                return Err(StageError::new(format!(
+                    "part {part} of {} sources (this is a bug)",
+                    sources.len()
+                )))
+            }
+        }
+        if !unknown.is_empty() {
+            tracing::warn!(
+                "ingest `{}`: ignoring unknown columns {}",
+                ctx.stage,
+                unknown
+                    .iter()
+                    .map(|c| format!("`{c}`"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
+        let bar = ctx.bar(raw.len() as u64, "rows");
+        let mut rejected: Vec<Rejected> = Vec::new();
+        let mut rows: Vec<ManifestRow> = Vec::with_capacity(raw.len());
+        let mut seen: HashMap<String, (String, u64)> = HashMap::with_capacity(raw.len());
+        for r in &raw {
+            match self.parse_row(r) {
+                Ok(m) => {
+                    if let Some((src, line)) = seen.get(&m.image) {
+                        let at = if *src == m.source {
+                            format!("line {line}")
+                        } else {
+                            format!("{src}:{line}")
+                        };
+                        rejected.push(Rejected {
+                            source: m.source.clone(),
+                            line: m.line,
+                            image: m.image.clone(),
+                            reason: format!("duplicate image `{}` (already at {at})", m.image),
+                        });
+                    } else {
+                        seen.insert(m.image.clone(), (m.source.clone(), m.line));
+                        rows.push(m);
+                    }
+                }
+                Err(reason) => rejected.push(Rejected {
+                    source: r.source.to_string(),
+                    line: r.line,
+                    image: r.get("image").unwrap_or_default().to_string(),
+                    reason,
+                }),
+            }
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        let file_errors = self.check_files(&mut rows);
+        let mut kept = Vec::with_capacity(rows.len());
+        for (r, e) in rows.into_iter().zip(file_errors) {
+            match e {
+                None => kept.push(r),
+                Some(reason) => rejected.push(Rejected {
+                    source: r.source.clone(),
+                    line: r.line,
+                    image: r.image.clone(),
+                    reason,
+                }),
+            }
+        }
+        rejected.sort_by(|a, b| (&a.source, a.line).cmp(&(&b.source, b.line)));
+        if !rejected.is_empty() && self.p.on_error == OnError::Fail {
+            let mut msg = format!(
+                "{} bad rows (set `on_error: skip` to ingest the rest):",
+                rejected.len()
+            );
+            for r in rejected.iter().take(20) {
+                msg.push_str(&format!("\n  {}:{}: {}", r.source, r.line, r.reason));
+            }
+            if rejected.len() > 20 {
+                msg.push_str(&format!("\n  ... and {} more", rejected.len() - 20));
+            }
+            return Err(StageError::new(msg));
+        }
+        if !rejected.is_empty() {
+            let first: Vec<String> = rejected
+                .iter()
+                .take(3)
+                .map(|r| format!("{}:{}: {}", r.source, r.line, r.reason))
+                .collect();
+            tracing::warn!(
+                "ingest `{}`: rejected {} of {} rows (`on_error: skip`; all in `{}.rejected`), e.g. {}",
+                ctx.stage,
+                rejected.len(),
+                raw.len(),
+                ctx.stage,
+                first.join("; ")
+            );
+        }
+        // Frames without a `frame` column take their order of appearance in the scene.
+        let mut next: HashMap<(&str, &str), u32> = HashMap::new();
+        let mut frames = Vec::with_capacity(kept.len());
+        for r in kept.iter() {
+            let n = next
+                .entry((r.dataset.as_str(), r.scene.as_str()))
+                .or_insert(0);
+            let f = if r.frame == u32::MAX { *n } else { r.frame };
+            *n = (*n).max(f.saturating_add(1));
+            frames.push(f);
+        }
+        drop(next);
+        for (r, f) in kept.iter_mut().zip(frames) {
+            r.frame = f;
+        }
+        // Rows arrive grouped by scene in most CSVs: a stable sort on (dataset, scene, frame)
+        // is then nearly linear; source order breaks the remaining ties.
+        kept.sort_by(|a, b| (&a.dataset, &a.scene, a.frame).cmp(&(&b.dataset, &b.scene, b.frame)));
+        let mut table = manifest::to_table(&kept)?;
+        let before = kept.len();
+        if let Some(w) = &self.p.where_ {
+            table = pipeline::query::filter_where(&table, w)?;
+        }
+        let mut out = PartOutput::default();
+        out.summary = json!({
+            "rows": table.num_rows(), "rejected": rejected.len(),
+            "filtered_out": before - table.num_rows(), "unknown_columns": unknown,
+        });
+        out.tables.insert("manifest".into(), table);
+        out.tables
+            .insert("rejected".into(), rejected_table(&rejected)?);
+        Ok(out)
+    }
+    fn finish(
+        &self,
+        _ctx: &StageContext,
+        parts: &[Value],
+    ) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
+        // One summary for the stage, as when it read every CSV in one part.
+        let mut unknown: Vec<Value> = Vec::new();
+        for p in parts {
+            for c in p["unknown_columns"].as_array().into_iter().flatten() {
+                if !unknown.contains(c) {
+                    unknown.push(c.clone());
+                }
+            }
+        }
+        let summary = json!({
+            "rows": sum_parts(parts, "rows"), "rejected": sum_parts(parts, "rejected"),
+            "filtered_out": sum_parts(parts, "filtered_out"), "unknown_columns": unknown,
+            "csvs": parts.len(),
+        });
+        Ok((Vec::new(), summary))
+    }
+}
+
+/// What ingest reads as one part: each CSV is parsed, checked and reused on its own, so a new
+/// dataset's CSV in the manifest folder leaves the other CSVs' parts as they were.
+#[derive(Debug, Clone)]
+enum Source {
+    Csv {
+        path: PathBuf,
+        display: String,
+    },
+    /// A stage's manifest-shaped dataset (one part).
+    Dataset,
+}
+
+impl Ingest {
+    /// The `manifest` input's CSVs (a folder's in name order), then the `also` files.
+    fn sources(&self, ctx: &StageContext) -> StageResult<Vec<Source>> {
+        let mut v = match ctx.inputs.get("manifest") {
+            Some(Input::Path(p)) if p.is_dir() => csvs_in(p)?
+                .into_iter()
+                .map(|f| Source::Csv {
+                    display: f.display().to_string(),
+                    path: f,
+                })
+                .collect(),
+            Some(Input::Path(p)) => vec![Source::Csv {
+                path: p.clone(),
+                display: p.display().to_string(),
+            }],
+            Some(Input::Dataset(_)) => vec![Source::Dataset],
+            None => return Err(StageError::new("input `manifest` is not connected")),
+        };
+        for a in &self.p.also {
+            v.push(Source::Csv {
+                path: ctx.resolve(a),
+                display: a.clone(),
+            });
+        }
+        Ok(v)
+    }
+}
