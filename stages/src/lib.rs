@@ -3,7 +3,7 @@
 //! knows none of it. This file is the registry; the layout:
 //!
 //! - [`kinds`]: one room per stage kind, named exactly as the kind a recipe names
-//!   (`kinds/quantize/`, `kinds/dataset/`, `kinds/colmap.rs` ...): params, the `TypedStage`,
+//!   (`kinds/quantize/`, `kinds/dataset/`, `kinds/colmap/` ...): params, the `TypedStage`,
 //!   the part loop and the kind's own logic. A kind never imports another kind
 //!   (`tools/module-graph/cycles.py` checks it).
 //! - [`tables`]: what kinds exchange: manifest rows and columns, samples, teacher views, filter

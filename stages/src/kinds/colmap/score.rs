@@ -1,0 +1,98 @@
+//! COLMAP's registered poses against the ground truth: eval's relative-pose columns for a
+//! sample, its unregistered views counted as failures.
+
+use std::collections::HashMap;
+
+use nalgebra::Matrix4;
+
+use super::model::RegisteredImage;
+use crate::metrics::relpose_metrics;
+use crate::tables::eval::SampleEval;
+use crate::tables::manifest;
+use crate::tables::manifest_index::RowsByImage;
+use crate::tables::samples::SampleRow;
+
+/// World-to-camera poses of the registered views, COLMAP's and the ground truth's, in view
+/// order.
+pub(super) fn registered_poses(
+    s: &SampleRow,
+    gt: &dyn RowsByImage,
+    names: &[String],
+    best: &[RegisteredImage],
+) -> Result<(Vec<Matrix4<f64>>, Vec<Matrix4<f64>>), String> {
+    let by_name: HashMap<&str, &RegisteredImage> =
+        best.iter().map(|r| (r.name.as_str(), r)).collect();
+    let (mut pred, mut truth) = (Vec::new(), Vec::new());
+    for (k, name) in names.iter().enumerate() {
+        let Some(r) = by_name.get(name.as_str()) else {
+            continue;
+        };
+        let row = gt.row(&s.images[k]).ok_or_else(|| {
+            format!(
+                "sample `{}` view {k}: `{}` is not in the ground-truth manifest",
+                s.sample_id, s.images[k]
+            )
+        })?;
+        let g = row.pose.ok_or_else(|| {
+            format!(
+                "sample `{}` view {k}: the ground truth has no pose",
+                s.sample_id
+            )
+        })?;
+        truth.push(manifest::pose_matrix(&g).try_inverse().ok_or_else(|| {
+            format!(
+                "sample `{}` view {k}: singular ground-truth pose",
+                s.sample_id
+            )
+        })?);
+        pred.push(r.world_to_cam);
+    }
+    Ok((pred, truth))
+}
+
+/// eval's columns for the sample: relative-pose scores over the registered views (NaN
+/// elsewhere); fewer than two registered views sets an `ok` status to say so.
+pub(super) fn score(
+    s: &SampleRow,
+    pred: Vec<Matrix4<f64>>,
+    truth: Vec<Matrix4<f64>>,
+    status: &mut String,
+) -> Result<SampleEval, String> {
+    let n = s.images.len();
+    let registered = pred.len();
+    let nan = f64::NAN;
+    let mut e = SampleEval {
+        sample_id: s.sample_id.clone(),
+        dataset: s.dataset.clone(),
+        scene: s.scene.clone(),
+        views: n as u32,
+        abs_rel_median: nan,
+        delta1_median: nan,
+        abs_rel_irls: nan,
+        delta1_irls: nan,
+        acc: nan,
+        comp: nan,
+        nc: nan,
+        rot_err_median: nan,
+        trans_err_median: nan,
+        ..Default::default()
+    };
+    if registered >= 2 {
+        let rigid = |v: Vec<Matrix4<f64>>| {
+            v.iter()
+                .map(crate::metrics::relpose::rigid)
+                .collect::<Vec<_>>()
+        };
+        let rp = relpose_metrics(&[rigid(pred)], &[rigid(truth)])
+            .map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
+        // Pairs with an unregistered view are wrong at every threshold.
+        let share = (registered * (registered - 1)) as f64 / (n * (n - 1)).max(1) as f64;
+        e.rra = rp.rra.map(|v| v * share);
+        e.rta = rp.rta.map(|v| v * share);
+        e.auc30 = rp.auc[2] * share;
+        (e.rot_err_median, e.trans_err_median) = (rp.median_rot_err_deg, rp.median_trans_err_deg);
+    } else if *status == "ok" {
+        *status = format!("{registered} of {n} views registered");
+    }
+    Ok(e)
+}
