@@ -12,9 +12,10 @@ use pipeline::stage::StageContext;
 use rayon::prelude::*;
 use serde_json::json;
 
+use super::files::{common_parent, depth_files, fit_pinhole, relative_name};
 use super::frames::{FirstCameraGauge, Frame, Placed};
 use super::preview;
-use super::{common_parent, depth_files, fit_pinhole, relative_name, ExportParams, Gauge};
+use super::{ExportParams, Gauge};
 use crate::io::colmap;
 use crate::io::image::decode_rgb;
 

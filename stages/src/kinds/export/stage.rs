@@ -1,0 +1,473 @@
+//! The `export` stage: params, the stage (one part per scene, its samples chained and
+//! streamed through [`super::scene`]'s writer), the scene index and masks it reads once per
+//! run, and the `frames` table.
+
+use pipeline::stage::Context as _;
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use pipeline::dataset::Table;
+use pipeline::stage::{
+    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
+    TypedStage,
+};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use super::files::file_names;
+use super::frames::{self, Align, FrameInfo};
+use super::index::{index_masks, PartCache, SceneIndex};
+use super::scene;
+use crate::io::names::scene_folder;
+use crate::tables::columns::pose_column;
+use crate::tables::masks::{self, ViewMask};
+
+/// Where the world frame's origin goes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Gauge {
+    /// Keep the teacher's world (ground truth: the dataset's).
+    #[default]
+    None,
+    /// The first frame's camera is the origin with identity rotation.
+    FirstCamera,
+}
+
+fn d_conf() -> f32 {
+    0.1
+}
+fn d_points3d() -> usize {
+    100_000
+}
+fn d_one() -> usize {
+    1
+}
+fn d_tiles() -> usize {
+    4
+}
+fn d_tile_w() -> u32 {
+    320
+}
+fn d_true() -> bool {
+    true
+}
+
+/// Params of `export`.
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ExportParams {
+    /// `none` (samples share one world; a frame seen twice keeps its first prediction) or
+    /// `chunks` (chain samples by a Sim3 on their shared frames: `sample` `strategy: chunks`).
+    /// Default `none`.
+    #[serde(default = "d_align")]
+    pub align: Align,
+    /// `none` or `first_camera` (the first frame becomes the origin). Default `none`.
+    #[serde(default)]
+    pub gauge: Gauge,
+    /// Keep pixels with sigmoid(conf) above this when there is no `masks` input. Default 0.1.
+    #[serde(default = "d_conf")]
+    pub conf_threshold: f32,
+    /// Points in COLMAP's `points3D.txt` (a regular subsample of the cloud). Default 100000.
+    #[serde(default = "d_points3d")]
+    pub max_points3d: usize,
+    /// Every k-th kept pixel of each view goes into `points.ply`. Default 1 (all).
+    #[serde(default = "d_one")]
+    pub ply_stride: usize,
+    /// Write `depth/` and `confidence/` maps. Default true.
+    #[serde(default = "d_true")]
+    pub depth_maps: bool,
+    /// Tiles in `preview.png` (0: no preview). Default 4.
+    #[serde(default = "d_tiles")]
+    pub preview_tiles: usize,
+    /// Width of one preview tile in pixels. Default 320.
+    #[serde(default = "d_tile_w")]
+    pub preview_width: u32,
+    /// Also write `fused.ply`: the cloud merged on a voxel grid (one point per occupied voxel:
+    /// mean position and colour, highest confidence), the voxel edge being this fraction of
+    /// the scene's first frame's median depth (e.g. 0.005). Default 0: no fused cloud.
+    #[serde(default)]
+    pub fuse_voxel: f64,
+}
+
+fn d_align() -> Align {
+    Align::None
+}
+
+/// A chain link whose median relative residual is above this (5% of depth) is reported: the
+/// two chunks' predictions of their shared frames disagree more than a teacher's depth error.
+pub const DISAGREEING_LINK: f64 = 0.05;
+
+pub struct Export {
+    p: ExportParams,
+    /// The scene index of the teacher table last planned on, by its content hash: `plan`
+    /// reads it and every part uses it, so it is read once per run.
+    index: Cached<SceneIndex>,
+    /// The `filter` masks when they do not come part by part beside the views (read whole,
+    /// once per run), by content hash.
+    masks_whole: Cached<HashMap<(String, u32), ViewMask>>,
+}
+
+impl TypedStage for Export {
+    const KIND: &'static str = "export";
+    const VERSION: u32 = 2;
+    const DOC: &'static str = "Predictions as files the field reads, per scene: points.ply, a COLMAP text model (sparse/0), nerfstudio's transforms.json, depth PNG/.npy and confidence PNG per view, cameras.json (camera-to-world, OpenCV) and preview.png; chains `chunks` samples by a robust Sim3.";
+    const INPUTS: &'static [InputSlot] = &[
+        InputSlot {
+            name: "teacher",
+            required: true,
+            doc: "a `teacher` stage's views (any model)",
+        },
+        InputSlot {
+            name: "masks",
+            required: false,
+            doc: "its `filter` stage: the pixels to keep (else `conf_threshold`)",
+        },
+    ];
+    type Params = ExportParams;
+    fn new(p: ExportParams) -> Result<Self, ParamError> {
+        let bad = |k: &str, m: &str| {
+            Err(ParamError {
+                path: vec![k.into()],
+                msg: m.into(),
+            })
+        };
+        if p.ply_stride == 0 {
+            return bad("ply_stride", "must be at least 1");
+        }
+        if !(0.0..1.0).contains(&p.conf_threshold) {
+            return bad("conf_threshold", "must be in [0, 1)");
+        }
+        if p.preview_tiles > 16 {
+            return bad("preview_tiles", "at most 16");
+        }
+        if !(p.fuse_voxel.is_finite() && (0.0..=1.0).contains(&p.fuse_voxel)) {
+            return bad("fuse_voxel", "must be in [0, 1] (a fraction of the first frame's median depth; 0: no fused cloud)");
+        }
+        Ok(Export {
+            p,
+            index: Default::default(),
+            masks_whole: Default::default(),
+        })
+    }
+}
+
+pub fn frames_schema() -> SchemaRef {
+    let f = |n: &str, t: DataType| Field::new(n, t, false);
+    Arc::new(Schema::new(vec![
+        f("dataset", DataType::Utf8),
+        f("scene", DataType::Utf8),
+        f("folder", DataType::Utf8),
+        f("image", DataType::Utf8),
+        f("name", DataType::Utf8),
+        f("frame", DataType::UInt32),
+        f("sample_id", DataType::Utf8),
+        f("view", DataType::UInt32),
+        f("width", DataType::UInt32),
+        f("height", DataType::UInt32),
+        f("image_width", DataType::UInt32),
+        f("image_height", DataType::UInt32),
+        f("fx", DataType::Float64),
+        f("fy", DataType::Float64),
+        f("cx", DataType::Float64),
+        f("cy", DataType::Float64),
+        f("pose", crate::tables::columns::pose_type()),
+        f("points", DataType::UInt64),
+        f("valid_fraction", DataType::Float64),
+        f("chain_scale", DataType::Float64),
+        Field::new("chain_residual", DataType::Float64, true),
+    ]))
+}
+
+/// One exported frame's row.
+struct FrameRow {
+    dataset: String,
+    scene: String,
+    folder: String,
+    frame: frames::Placed,
+}
+
+impl Stage for Export {
+    fn outputs(&self) -> Vec<OutputDecl> {
+        vec![OutputDecl::new("frames", "one row per exported frame: image, fitted intrinsics, camera-to-world pose, output folder")]
+    }
+    fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
+        // One part per scene: a killed export resumes at the scene it was on, and `--shard`
+        // shares scenes out. Within a scene, samples stream through one at a time (`scene.rs`).
+        Ok(self.scene_index(ctx)?.0.len().max(1))
+    }
+    /// A scene's part reads the teacher parts holding its samples (teacher parts never span
+    /// scenes, so that is the scene's views), the matching mask parts, and its images (colours).
+    fn part_inputs(
+        &self,
+        ctx: &StageContext,
+        _n: usize,
+    ) -> StageResult<Option<Vec<pipeline::stage::PartInput>>> {
+        let index = self.scene_index(ctx)?;
+        let teacher = ctx.dataset("teacher")?;
+        let masks = if ctx.inputs.contains_key("masks") {
+            Some(ctx.dataset("masks")?)
+        } else {
+            None
+        };
+        let by_part = masks.filter(|m| m.num_parts() == teacher.num_parts());
+        let whole = match (masks, by_part) {
+            (Some(_), None) => Some(ctx.input_content("masks")?),
+            _ => None,
+        };
+        if index.0.is_empty() {
+            return Ok(Some(vec![pipeline::stage::PartInput {
+                digest: "no views".into(),
+                label: "no views".into(),
+            }]));
+        }
+        Ok(Some(
+            index
+                .0
+                .iter()
+                .map(|sc| {
+                    let label = format!("scene {}/{}", sc.dataset, sc.scene);
+                    let mut d = pipeline::fingerprint::Digest::new();
+                    d.field("scene", &label);
+                    let parts: std::collections::BTreeSet<usize> = sc
+                        .samples
+                        .iter()
+                        .flat_map(|(_, p)| p.iter().copied())
+                        .collect();
+                    for p in parts {
+                        d.field(
+                            "teacher",
+                            teacher
+                                .record
+                                .parts
+                                .get(p)
+                                .map_or("", |f| f.blake3.as_str()),
+                        );
+                        if let Some(m) = by_part {
+                            d.field(
+                                "masks",
+                                m.record.parts.get(p).map_or("", |f| f.blake3.as_str()),
+                            );
+                        }
+                    }
+                    if let Some(w) = &whole {
+                        d.field("masks", w);
+                    }
+                    crate::filedeps::digest(
+                        &mut d,
+                        "image",
+                        sc.images.iter().map(|(p, _)| p.as_str()),
+                    );
+                    pipeline::stage::PartInput {
+                        digest: d.finish(),
+                        label,
+                    }
+                })
+                .collect(),
+        ))
+    }
+    fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
+        let teacher = ctx.dataset("teacher")?;
+        let masks_ds = if ctx.inputs.contains_key("masks") {
+            Some(ctx.dataset("masks")?)
+        } else {
+            None
+        };
+        // Masks come part by part beside the views (filter writes part i from teacher part i);
+        // any other layout is read whole.
+        let masks_whole = match masks_ds {
+            Some(m) if m.num_parts() != teacher.num_parts() => Some(self.whole_masks(m)?),
+            _ => None,
+        };
+        let index = self.scene_index(ctx)?;
+        let mut out = PartOutput::default();
+        let Some(sc) = index.0.get(part) else {
+            // A teacher table with no views: one empty part.
+            out.tables.insert("frames".into(), frames_table(&[])?);
+            out.summary = json!({"scenes": [], "frames": 0, "notes": []});
+            return Ok(out);
+        };
+        let mut parts = PartCache {
+            teacher,
+            masks: if masks_whole.is_none() {
+                masks_ds
+            } else {
+                None
+            },
+            at: None,
+        };
+        let label = format!("{}/{}", sc.dataset, sc.scene);
+        let in_scene = |e: String| StageError::new(format!("scene `{label}`: {e}"));
+        let folder = scene_folder(&sc.dataset, &sc.scene);
+        let bar = ctx.bar(sc.views, "views");
+        let mut writer = scene::SceneWriter::new(
+            ctx,
+            &self.p,
+            label.clone(),
+            folder.clone(),
+            file_names(&sc.images),
+        )
+        .map_err(in_scene)?;
+        let mut chain = frames::Chainer::new(self.p.align, self.p.conf_threshold);
+        let mut notes = Vec::new();
+        for (sample_id, in_parts) in &sc.samples {
+            let (views, masks) = parts.take(sample_id, in_parts, masks_whole.as_deref())?;
+            let n = views.len() as u64;
+            let placed = chain.place(views, &masks).map_err(in_scene)?;
+            if let Some(r) = placed
+                .first()
+                .and_then(|f| f.info.chain_residual)
+                .filter(|r| *r > DISAGREEING_LINK)
+            {
+                notes.push(format!(
+                    "`{label}`: sample `{sample_id}` chains onto the frames before it with a median residual of {:.1}% of depth: the two predictions of the shared frames disagree (a failed chunk, or too little overlap), so the cameras after it may be off",
+                    100.0 * r
+                ));
+            }
+            writer.add(placed).map_err(in_scene)?;
+            bar.inc(n);
+        }
+        let done = writer.finish().map_err(in_scene)?;
+        bar.finish_and_clear();
+        notes.extend(done.note);
+        for n in &notes {
+            tracing::warn!("export: {n}");
+        }
+        out.stored = done.stored;
+        let rows: Vec<FrameRow> = done
+            .frames
+            .into_iter()
+            .map(|frame| FrameRow {
+                dataset: sc.dataset.clone(),
+                scene: sc.scene.clone(),
+                folder: folder.clone(),
+                frame,
+            })
+            .collect();
+        out.tables.insert("frames".into(), frames_table(&rows)?);
+        out.summary = json!({
+            "scenes": [{"dataset": sc.dataset, "scene": sc.scene, "folder": folder, "frames": rows.len(), "points": done.points, "fused_points": done.fused_points}],
+            "frames": rows.len(),
+            "notes": notes,
+        });
+        Ok(out)
+    }
+    fn finish(
+        &self,
+        _ctx: &StageContext,
+        parts: &[serde_json::Value],
+    ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
+        // The parts' scenes, frame counts and notes, in scene order.
+        let list = |k: &str| -> Vec<serde_json::Value> {
+            parts
+                .iter()
+                .flat_map(|p| p[k].as_array().cloned().unwrap_or_default())
+                .collect()
+        };
+        let frames: u64 = parts.iter().filter_map(|p| p["frames"].as_u64()).sum();
+        let mut p = json!({"scenes": list("scenes"), "frames": frames, "notes": list("notes")});
+        // What `ott3r run` prints at the end (the first scenes' main files).
+        let see: Vec<String> = p["scenes"]
+            .as_array()
+            .map(|v| {
+                v.iter()
+                    .take(3)
+                    .filter_map(|s| s["folder"].as_str())
+                    .flat_map(|f| {
+                        let mut v = vec![format!("{f}/points.ply"), format!("{f}/sparse/0")];
+                        if self.p.preview_tiles > 0 {
+                            v.push(format!("{f}/preview.png"));
+                        }
+                        v
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        p["see"] = json!(see);
+        let index =
+            serde_json::to_vec_pretty(&p["scenes"]).map_err(|e| StageError::new(e.to_string()))?;
+        Ok((vec![("scenes.json".into(), index.into())], p))
+    }
+}
+
+/// A value derived from one input dataset, kept for the run by the dataset's content hash.
+type Cached<T> = std::sync::Mutex<Option<(String, Arc<T>)>>;
+
+/// The cached value when `content` matches, else `load`'s, cached.
+fn cached<T>(
+    slot: &Cached<T>,
+    content: &str,
+    load: impl FnOnce() -> StageResult<T>,
+) -> StageResult<Arc<T>> {
+    let mut slot = slot.lock().expect("export cache lock");
+    if let Some((_, v)) = slot.as_ref().filter(|(c, _)| c == content) {
+        return Ok(v.clone());
+    }
+    let v = Arc::new(load()?);
+    *slot = Some((content.to_string(), v.clone()));
+    Ok(v)
+}
+
+impl Export {
+    fn scene_index(&self, ctx: &StageContext) -> StageResult<Arc<SceneIndex>> {
+        let teacher = ctx.dataset("teacher")?;
+        cached(&self.index, &teacher.record.content, || {
+            SceneIndex::read(teacher)
+        })
+    }
+
+    fn whole_masks(
+        &self,
+        masks: &pipeline::dataset::Dataset,
+    ) -> StageResult<Arc<HashMap<(String, u32), ViewMask>>> {
+        cached(&self.masks_whole, &masks.record.content, || {
+            Ok(index_masks(masks::from_table(&masks.read_all()?)?))
+        })
+    }
+}
+
+fn frames_table(rows: &[FrameRow]) -> StageResult<Table> {
+    let s = |f: &dyn Fn(&FrameRow) -> &str| -> ArrayRef {
+        Arc::new(StringArray::from_iter_values(rows.iter().map(f)))
+    };
+    let u = |f: &dyn Fn(&FrameRow) -> u32| -> ArrayRef {
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(f)))
+    };
+    let d = |f: &dyn Fn(&FrameRow) -> f64| -> ArrayRef {
+        Arc::new(Float64Array::from_iter_values(rows.iter().map(f)))
+    };
+    fn i(r: &FrameRow) -> &FrameInfo {
+        &r.frame.info
+    }
+    let cols: Vec<ArrayRef> = vec![
+        s(&|r| &r.dataset),
+        s(&|r| &r.scene),
+        s(&|r| &r.folder),
+        s(&|r| &i(r).image),
+        s(&|r| &r.frame.name),
+        u(&|r| i(r).frame),
+        s(&|r| &i(r).sample_id),
+        u(&|r| i(r).view),
+        u(&|r| i(r).width),
+        u(&|r| i(r).height),
+        u(&|r| i(r).image_width),
+        u(&|r| i(r).image_height),
+        d(&|r| r.frame.k.fx),
+        d(&|r| r.frame.k.fy),
+        d(&|r| r.frame.k.cx),
+        d(&|r| r.frame.k.cy),
+        pose_column(rows.iter().map(|r| i(r).pose.to_pose())),
+        Arc::new(UInt64Array::from_iter_values(
+            rows.iter().map(|r| r.frame.points),
+        )),
+        d(&|r| r.frame.points as f64 / i(r).pixels().max(1) as f64),
+        d(&|r| i(r).chain_scale),
+        Arc::new(Float64Array::from(
+            rows.iter().map(|r| i(r).chain_residual).collect::<Vec<_>>(),
+        )),
+    ];
+    let b = RecordBatch::try_new(frames_schema(), cols).context("export frames table")?;
+    Ok(Table::from_batch(b))
+}
