@@ -177,6 +177,14 @@ impl StageError {
             source: Some(Box::new(source)),
         }
     }
+    /// A failure whose error says all there is to say (a file reader's typed error): its text
+    /// is the message, unchanged, and it stays the source.
+    pub fn from_source(source: impl std::error::Error + Send + Sync + 'static) -> Self {
+        StageError {
+            msg: source.to_string(),
+            source: Some(Box::new(source)),
+        }
+    }
     /// The message, as users read it.
     pub fn message(&self) -> &str {
         &self.msg

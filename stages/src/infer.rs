@@ -331,7 +331,8 @@ pub fn check_sizes(images: &[PathBuf]) -> Result<()> {
     let mut sizes = Vec::with_capacity(images.len());
     let mut small = Vec::new();
     for p in images {
-        let (w, h) = crate::io::image::image_size(&p.to_string_lossy()).map_err(Error::Usage)?;
+        let (w, h) = crate::io::image::image_size(&p.to_string_lossy())
+            .map_err(|e| Error::Usage(e.into()))?;
         if w.min(h) < MIN_SIDE {
             small.push(format!("`{}` ({w}x{h})", p.display()));
         }

@@ -1,11 +1,15 @@
 //! File formats the stage kinds read and write: images (PNG, header sizes), depth maps,
 //! NumPy `.npy` / `.npz`, PLY, COLMAP's text model, the images' preprocessing for a network,
-//! and the names of a scene's output folder.
+//! and the names of a scene's output folder. The readers fail with a [`ReadError`] (which kind of
+//! problem, the file, the error underneath).
 
 pub mod colmap;
 pub mod depth;
+pub mod error;
 pub mod image;
 pub mod names;
 pub mod npz;
 pub mod ply;
 pub mod preprocess;
+
+pub use error::{ReadError, ReadErrorKind};

@@ -4,6 +4,8 @@
 
 use std::io::{Read, Write};
 
+use crate::io::error::ReadError;
+
 /// One array: `descr` is the NumPy dtype string (`<f4`, `<f2`, `<f8`, `|b1`, `<u4`, `|u1`...),
 /// `data` its little-endian bytes in C order.
 #[derive(Debug, Clone, PartialEq)]
@@ -169,41 +171,60 @@ fn end_of_central_directory(n: usize, cd_len: usize, cd_offset: usize) -> Result
     Ok(out)
 }
 
-/// Reads the members of an `.npz` written by [`write_npz`] or NumPy (stored or deflate).
-pub fn read_npz(b: &[u8]) -> Result<Vec<NpyArray>, String> {
+/// The reader's errors: it is handed bytes, not a file, so they name none
+/// ([`ReadError::path`] is empty).
+fn corrupt(msg: impl Into<String>) -> ReadError {
+    ReadError::corrupt("", msg)
+}
+
+/// Reads the members of an `.npz` written by [`write_npz`] or NumPy (stored or deflate). A
+/// truncated archive or member, a member that does not inflate (inflate's error as the source),
+/// a CRC mismatch, a zip method other than stored or deflate and a member that is not a `.npy`
+/// are [`Corrupt`](crate::io::ReadErrorKind::Corrupt); a dtype it does not know is
+/// [`Shape`](crate::io::ReadErrorKind::Shape).
+pub fn read_npz(b: &[u8]) -> Result<Vec<NpyArray>, ReadError> {
     let mut out = Vec::new();
     let mut i = 0usize;
-    let u16at = |i: usize| -> Result<u16, String> {
+    let u16at = |i: usize| -> Result<u16, ReadError> {
         b.get(i..i + 2)
             .map(|s| u16::from_le_bytes([s[0], s[1]]))
-            .ok_or_else(|| "truncated zip".to_string())
+            .ok_or_else(|| corrupt("truncated zip"))
     };
-    let u32at = |i: usize| -> Result<u32, String> {
+    let u32at = |i: usize| -> Result<u32, ReadError> {
         b.get(i..i + 4)
             .map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]))
-            .ok_or_else(|| "truncated zip".to_string())
+            .ok_or_else(|| corrupt("truncated zip"))
     };
     while u32at(i)? == 0x04034b50 {
         let method = u16at(i + 8)?;
         let (crc, csize) = (u32at(i + 14)?, u32at(i + 18)? as usize);
         let (nlen, xlen) = (u16at(i + 26)? as usize, u16at(i + 28)? as usize);
-        let name = std::str::from_utf8(b.get(i + 30..i + 30 + nlen).ok_or("truncated zip")?)
-            .map_err(|_| "bad member name")?;
+        let name = std::str::from_utf8(
+            b.get(i + 30..i + 30 + nlen)
+                .ok_or_else(|| corrupt("truncated zip"))?,
+        )
+        .map_err(|_| corrupt("bad member name"))?;
         let start = i + 30 + nlen + xlen;
-        let body = b.get(start..start + csize).ok_or("truncated zip member")?;
+        let body = b
+            .get(start..start + csize)
+            .ok_or_else(|| corrupt("truncated zip member"))?;
         let raw = match method {
             0 => body.to_vec(),
             8 => {
                 let mut v = Vec::new();
                 flate2::read::DeflateDecoder::new(body)
                     .read_to_end(&mut v)
-                    .map_err(|e| format!("`{name}`: {e}"))?;
+                    .map_err(|e| corrupt(format!("`{name}`: {e}")).with_source(e))?;
                 v
             }
-            m => return Err(format!("`{name}`: zip method {m} is not supported")),
+            m => {
+                return Err(corrupt(format!(
+                    "`{name}`: zip method {m} is not supported"
+                )))
+            }
         };
         if crc32fast::hash(&raw) != crc {
-            return Err(format!("`{name}`: CRC mismatch"));
+            return Err(corrupt(format!("`{name}`: CRC mismatch")));
         }
         out.push(parse_npy(name.trim_end_matches(".npy"), &raw)?);
         i = start + csize;
@@ -211,33 +232,46 @@ pub fn read_npz(b: &[u8]) -> Result<Vec<NpyArray>, String> {
     Ok(out)
 }
 
-fn parse_npy(name: &str, raw: &[u8]) -> Result<NpyArray, String> {
+fn parse_npy(name: &str, raw: &[u8]) -> Result<NpyArray, ReadError> {
     if !raw.starts_with(b"\x93NUMPY") || raw.len() < 10 {
-        return Err(format!("`{name}` is not a .npy"));
+        return Err(corrupt(format!("`{name}` is not a .npy")));
     }
     let hlen = u16::from_le_bytes([raw[8], raw[9]]) as usize;
-    let header = std::str::from_utf8(raw.get(10..10 + hlen).ok_or("truncated header")?)
-        .map_err(|_| "bad header")?;
-    let descr_at = header.find("'descr': '").ok_or("no descr")? + 10;
+    let header = std::str::from_utf8(
+        raw.get(10..10 + hlen)
+            .ok_or_else(|| corrupt("truncated header"))?,
+    )
+    .map_err(|_| corrupt("bad header"))?;
+    let descr_at = header
+        .find("'descr': '")
+        .ok_or_else(|| corrupt("no descr"))?
+        + 10;
     let descr_s = &header[descr_at
         ..header[descr_at..]
             .find('\'')
             .map(|j| descr_at + j)
-            .ok_or("bad descr")?];
+            .ok_or_else(|| corrupt("bad descr"))?];
     let descr = [
         "<f2", "<f4", "<f8", "|b1", "<u4", "|u1", "<i4", "<i8", "<u2",
     ]
     .into_iter()
     .find(|d| *d == descr_s)
-    .ok_or_else(|| format!("dtype {descr_s}"))?;
-    let sh_at = header.find("'shape': (").ok_or("no shape")? + 10;
-    let sh = &header[sh_at..sh_at + header[sh_at..].find(')').ok_or("bad shape")?];
+    .ok_or_else(|| ReadError::shape("", format!("dtype {descr_s}")))?;
+    let sh_at = header
+        .find("'shape': (")
+        .ok_or_else(|| corrupt("no shape"))?
+        + 10;
+    let sh = &header[sh_at
+        ..sh_at
+            + header[sh_at..]
+                .find(')')
+                .ok_or_else(|| corrupt("bad shape"))?];
     let shape = sh
         .split(',')
         .map(str::trim)
         .filter(|s| !s.is_empty())
-        .map(|s| s.parse().map_err(|_| format!("shape {sh}")))
-        .collect::<Result<_, String>>()?;
+        .map(|s| s.parse().map_err(|_| corrupt(format!("shape {sh}"))))
+        .collect::<Result<_, ReadError>>()?;
     Ok(NpyArray {
         name: name.into(),
         descr,
@@ -276,6 +310,57 @@ mod tests {
         let mut z = write_npz(&a, true).unwrap();
         z[30 + "points.npy".len() + 5] ^= 0xff;
         assert!(read_npz(&z).is_err());
+    }
+}
+
+/// Which [`ReadErrorKind`](crate::io::ReadErrorKind) each failure of [`read_npz`] is.
+#[cfg(test)]
+mod read_errors {
+    use std::error::Error as _;
+
+    use super::*;
+    use crate::io::ReadErrorKind;
+
+    fn points() -> [NpyArray; 1] {
+        [NpyArray::f32(
+            "points",
+            &[2, 3],
+            &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+        )]
+    }
+
+    #[test]
+    fn truncated_or_damaged_archives_are_corrupt() {
+        let z = write_npz(&points(), false).unwrap();
+        // Cut inside the member: nothing underneath, no file to name.
+        let e = read_npz(&z[..z.len() / 2]).unwrap_err();
+        assert_eq!((e.kind(), e.path()), (ReadErrorKind::Corrupt, ""));
+        assert!(e.source().is_none());
+        assert_eq!(e.to_string(), "truncated zip member");
+        // A flipped byte in a stored member's data: the CRC.
+        let mut bad = z.clone();
+        bad[30 + "points.npy".len() + 70] ^= 0xff;
+        let e = read_npz(&bad).unwrap_err();
+        assert_eq!(e.kind(), ReadErrorKind::Corrupt);
+        assert_eq!(e.to_string(), "`points.npy`: CRC mismatch");
+        // A deflated member whose stream is garbage: inflate's error underneath.
+        let mut z = write_npz(&points(), true).unwrap();
+        let start = 30 + "points.npy".len();
+        z[start] = 0xff; // the first block's type 3, which deflate does not have
+        let e = read_npz(&z).unwrap_err();
+        assert_eq!(e.kind(), ReadErrorKind::Corrupt);
+        let io = e.source().and_then(|s| s.downcast_ref::<std::io::Error>());
+        let io = io.expect("inflate's error");
+        assert_eq!(e.to_string(), format!("`points.npy`: {io}"));
+    }
+
+    #[test]
+    fn an_unknown_dtype_is_shape() {
+        let mut a = points();
+        a[0].descr = "<c8";
+        let e = read_npz(&write_npz(&a, false).unwrap()).unwrap_err();
+        assert_eq!((e.kind(), e.path()), (ReadErrorKind::Shape, ""));
+        assert_eq!(e.to_string(), "dtype <c8");
     }
 }
 

@@ -251,7 +251,7 @@ impl<'a> SceneWriter<'a> {
                 self.store(&rel, b)?;
             }
             if let (Err(e), None) = (&image, &self.image_error) {
-                self.image_error = Some(e.clone());
+                self.image_error = Some(e.to_string());
             }
             let (w, h) = (f.info.width as usize, f.info.height as usize);
             let (sx, sy) = (

@@ -170,7 +170,7 @@ impl Ingest {
                         r.height = h;
                         None
                     }
-                    Err(e) => Some(e),
+                    Err(e) => Some(e.into()),
                 }
             })
             .collect()

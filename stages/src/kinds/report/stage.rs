@@ -437,13 +437,11 @@ fn export_views(
         let d = crate::io::depth::depth_from_bytes(
             &get(format!("depth/{name}.npy"))?,
             &format!("{folder}/depth/{name}.npy"),
-        )
-        .map_err(StageError::new)?;
+        )?;
         let c = crate::io::image::decode_rgb_bytes(
             &get(format!("confidence/{name}.png"))?,
             &format!("{folder}/confidence/{name}.png"),
-        )
-        .map_err(StageError::new)?;
+        )?;
         let (w, h) = (d.width as usize, d.height as usize);
         let rgb: Vec<u8> = match crate::io::image::decode_rgb(image) {
             Ok(im) => (0..w * h)
@@ -461,7 +459,7 @@ fn export_views(
                 &d.metres,
                 w,
                 h,
-                &crate::io::depth::read_depth(&p).map_err(StageError::new)?,
+                &crate::io::depth::read_depth(&p)?,
             )),
             None => None,
         };

@@ -63,7 +63,7 @@ pub fn sample_ply(s: &CachedSample) -> Result<(Vec<u8>, Option<String>), String>
         let img = match decode_rgb(&v.meta.image) {
             Ok(i) => Some(i),
             Err(e) => {
-                no_color.get_or_insert(e);
+                no_color.get_or_insert(e.into());
                 None
             }
         };
