@@ -47,9 +47,6 @@ struct State {
     delta: HashSet<String>,
     /// Entries added or changed since the cache was read.
     dirty: bool,
-    /// The workdir whose cache is not read yet: it is read at the first lookup, so a run
-    /// that hashes nothing (every plan from its memo) does not parse 200K cache lines.
-    unread: Option<Store>,
     /// Files hashed (cache misses) and stat hits since the workdir was set, for benchmarks.
     hashed: u64,
     hits: u64,
@@ -89,38 +86,30 @@ fn with<T>(f: impl FnOnce(&mut State) -> T) -> T {
 /// Makes `store` the workdir that relative table paths resolve against, and reads its stat
 /// cache (an unreadable cache is ignored: every file is hashed once more).
 pub fn set_workdir(store: &Store) {
+    let read = |key: &str| match store.get(key) {
+        Ok(Some(b)) => parse_cache(&b),
+        _ => HashMap::new(),
+    };
+    let mut entries = read(CACHE_KEY);
+    let mut delta = HashSet::new();
+    for (k, v) in read(DELTA_KEY) {
+        delta.insert(k.clone());
+        entries.insert(k, v);
+    }
     with(|s| {
         *s = State {
             workdir: Some(store.clone()),
-            unread: Some(store.clone()),
+            entries,
+            delta,
             ..State::default()
         };
     });
 }
 
 impl State {
-    /// The stat cache, read from the workdir at the first call.
-    fn entries(&mut self) -> &mut HashMap<String, (Stat, String)> {
-        if let Some(store) = self.unread.take() {
-            let read = |key: &str| match store.get(key) {
-                Ok(Some(b)) => parse_cache(&b),
-                _ => HashMap::new(),
-            };
-            let mut entries = read(CACHE_KEY);
-            for (k, v) in read(DELTA_KEY) {
-                self.delta.insert(k.clone());
-                entries.insert(k, v);
-            }
-            // Entries hashed before the first lookup (none today) win over the file's.
-            entries.extend(self.entries.drain());
-            self.entries = entries;
-        }
-        &mut self.entries
-    }
-
     fn insert(&mut self, key: String, st: Stat, hash: String) {
         self.delta.insert(key.clone());
-        self.entries().insert(key, (st, hash));
+        self.entries.insert(key, (st, hash));
         self.dirty = true;
         self.hashed += 1;
     }
@@ -153,7 +142,7 @@ pub fn save(store: &Store) {
             return None;
         }
         s.dirty = false;
-        if s.delta.len() * 8 >= s.entries().len() {
+        if s.delta.len() * 8 >= s.entries.len() {
             s.delta.clear();
             Some((render(s.entries.iter()), true))
         } else {
@@ -290,9 +279,10 @@ pub fn hash_file(p: &Path) -> std::io::Result<String> {
 fn hash_file_cached(p: &Path) -> std::io::Result<String> {
     let st = stat(p)?;
     let key = p.display().to_string();
-    let hit = with(|s| match s.entries().get(&key).cloned() {
-        Some((old, h)) if old == st => {
+    let hit = with(|s| match s.entries.get(&key) {
+        Some((old, h)) if *old == st => {
             s.hits += 1;
+            let h = h.clone();
             if let Some(r) = &mut s.recording {
                 r.seen.insert(key.clone(), (st.clone(), h.clone()));
             }
@@ -456,10 +446,10 @@ fn hash_named_cached(path: &str) -> Result<String, String> {
                 }
             });
             if let Some(st) = &st {
-                let hit = with(|s| match s.entries().get(&full).cloned() {
-                    Some((old, h)) if old == *st => {
+                let hit = with(|s| match s.entries.get(&full) {
+                    Some((old, h)) if old == st => {
                         s.hits += 1;
-                        Some(h)
+                        Some(h.clone())
                     }
                     _ => None,
                 });
