@@ -356,21 +356,38 @@ fn learning_panels(t: &Table) -> StageResult<(Vec<plot::CurvePanel>, String)> {
     let val = |c: &str| log_series(t, c);
     let mut text = format!("{rows} optimizer steps. Left: the training loss terms");
     if !val("val_abs_rel")?.is_empty() {
+        // With `select_split`, the selection samples' curves beside the validation ones (the
+        // series are empty, and not drawn, without it).
+        let sel = |c: &str| log_series(t, c);
+        let mut depth = vec![("student".into(), val("val_abs_rel")?)];
+        let mut rotation = vec![
+            ("student".into(), val("val_rot_err_median")?),
+            (
+                "one pose (baseline)".into(),
+                val("val_rot_err_median_identity")?,
+            ),
+        ];
+        let selecting = !sel("sel_abs_rel")?.is_empty();
+        if selecting {
+            depth.push(("student, selection split".into(), sel("sel_abs_rel")?));
+            rotation.push((
+                "student, selection split".into(),
+                sel("sel_rot_err_median")?,
+            ));
+            rotation.push((
+                "one pose, selection split (baseline)".into(),
+                sel("sel_rot_err_median_identity")?,
+            ));
+        }
         panels.push(plot::CurvePanel {
             title: "Held-out depth AbsRel".into(),
             y_desc: "AbsRel".into(),
-            lines: vec![("student".into(), val("val_abs_rel")?)],
+            lines: depth,
         });
         panels.push(plot::CurvePanel {
             title: "Held-out median rotation error".into(),
             y_desc: "degrees".into(),
-            lines: vec![
-                ("student".into(), val("val_rot_err_median")?),
-                (
-                    "one pose (baseline)".into(),
-                    val("val_rot_err_median_identity")?,
-                ),
-            ],
+            lines: rotation,
         });
         panels.push(plot::CurvePanel {
             title: "Held-out pose accuracy".into(),
@@ -386,6 +403,9 @@ fn learning_panels(t: &Table) -> StageResult<(Vec<plot::CurvePanel>, String)> {
             ],
         });
         text += "; then the validation samples (`val_split`) scored every `val_every` steps: depth AbsRel after per-view median scaling, the median relative-rotation error, and RRA@5 / RRA@15 / RTA@15 over all view pairs, beside the trivial baseline that puts every view at one pose (thin lines)";
+        if selecting {
+            text += "; with `select_split`, the same depth and rotation scores on the selection samples (`sel_*` columns), whose best validation gave the output weights (`selected_step` in the train stage's summary)";
+        }
     }
     text += ".";
     Ok((panels, text))
