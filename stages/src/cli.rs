@@ -139,8 +139,10 @@ pub fn dispatch(e: Extra, registry: &Registry, progress: Progress) -> Result<()>
             let store = Store::open(&plan.recipe.workdir)?;
             // The cache names its images relative to the workdir.
             pipeline::filehash::set_workdir(&store);
-            let reader = CacheReader::open(&store, &stage).map_err(Error::Usage)?;
-            let s = reader.read_sample(&sample).map_err(Error::Usage)?;
+            let reader = CacheReader::open(&store, &stage).map_err(|e| Error::Usage(e.into()))?;
+            let s = reader
+                .read_sample(&sample)
+                .map_err(|e| Error::Usage(e.into()))?;
             let bytes = match format {
                 ExportFormat::Npz => export::sample_npz(&s).map_err(Error::Usage)?,
                 ExportFormat::Ply => {

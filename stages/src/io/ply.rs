@@ -2,6 +2,8 @@
 //! Gaussian-splatting tools read): `x y z` float, optional `red green blue` uchar, then any
 //! number of float scalar properties (e.g. `confidence`).
 
+use crate::io::error::ReadError;
+
 /// Writes vertices with optional colours and per-vertex float scalars.
 pub fn write_ply(
     points: &[[f32; 3]],
@@ -63,26 +65,30 @@ pub fn push_vertex(out: &mut Vec<u8>, p: [f32; 3], color: Option<[u8; 3]>, scala
     }
 }
 
-/// Header lines and the vertex count of a PLY file (for tests and tools).
-pub fn read_ply_header(b: &[u8]) -> Result<(Vec<String>, usize, usize), String> {
+/// Header lines, the vertex count and the body's offset of a PLY file's bytes (for tests and
+/// tools). A header that does not parse (no `end_header`, not text, no vertex count) is
+/// [`Corrupt`](crate::io::error::ReadErrorKind::Corrupt), with no path (the reader is handed bytes).
+pub fn read_ply_header(b: &[u8]) -> Result<(Vec<String>, usize, usize), ReadError> {
     let end = b
         .windows(11)
         .position(|w| w == b"end_header\n")
-        .ok_or("no end_header")?
+        .ok_or_else(|| ReadError::corrupt("", "no end_header"))?
         + 11;
-    let text = std::str::from_utf8(&b[..end]).map_err(|_| "header is not text")?;
+    let text = std::str::from_utf8(&b[..end])
+        .map_err(|e| ReadError::corrupt("", "header is not text").with_source(e))?;
     let lines: Vec<String> = text.lines().map(str::to_string).collect();
     let n = lines
         .iter()
         .find_map(|l| l.strip_prefix("element vertex "))
         .and_then(|s| s.trim().parse().ok())
-        .ok_or("no vertex count")?;
+        .ok_or_else(|| ReadError::corrupt("", "no vertex count"))?;
     Ok((lines, n, end))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::io::error::ReadErrorKind;
 
     #[test]
     fn ply_header_and_body_sizes() {
@@ -107,5 +113,26 @@ mod tests {
         assert!(write_ply(&p, None, &[("c", &[1.0])])
             .unwrap_err()
             .contains("`c` has 1 values"));
+    }
+
+    #[test]
+    fn a_bad_header_is_corrupt_with_the_old_message() {
+        use std::error::Error as _;
+        let e = read_ply_header(b"ply\nformat binary_little_endian 1.0\n").unwrap_err();
+        assert_eq!((e.kind(), e.path()), (ReadErrorKind::Corrupt, ""));
+        assert_eq!(e.to_string(), "no end_header");
+        assert!(e.source().is_none());
+        let e = read_ply_header(b"ply\n\xff\nend_header\n").unwrap_err();
+        assert_eq!(
+            (e.kind(), e.to_string()),
+            (ReadErrorKind::Corrupt, "header is not text".into())
+        );
+        assert!(e.source().is_some_and(|s| s.is::<std::str::Utf8Error>()));
+        let e = read_ply_header(b"ply\nelement vertex x\nend_header\n").unwrap_err();
+        assert_eq!(
+            (e.kind(), e.to_string()),
+            (ReadErrorKind::Corrupt, "no vertex count".into())
+        );
+        assert_eq!(String::from(e), "no vertex count");
     }
 }

@@ -106,6 +106,7 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
     assert!(cache
         .read_sample("no/such/0000")
         .unwrap_err()
+        .to_string()
         .contains("has no sample `no/such/0000`"));
 
     // SQL over the cache's metadata columns.
@@ -121,7 +122,11 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
         test.iter().all(|s| s.starts_with("synthetic/object003/")),
         "{test:?}"
     );
-    assert!(cache.select("nosuch > 1").unwrap_err().contains("nosuch"));
+    assert!(cache
+        .select("nosuch > 1")
+        .unwrap_err()
+        .to_string()
+        .contains("nosuch"));
 
     // `cache export`: NumPy and PLY views of one sample.
     let id = cache.sample_ids().next().unwrap().to_string();

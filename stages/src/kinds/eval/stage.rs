@@ -162,12 +162,9 @@ impl Stage for Eval {
         Ok(Some(out))
     }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
-        let cache =
-            CacheReader::from_dataset(ctx.dataset("predictions")?).map_err(StageError::new)?;
+        let cache = CacheReader::from_dataset(ctx.dataset("predictions")?)?;
         let ids: Vec<String> = match &self.p.split {
-            Some(s) => cache
-                .select(&format!("split = '{}'", s.replace('\'', "''")))
-                .map_err(StageError::new)?,
+            Some(s) => cache.select(&format!("split = '{}'", s.replace('\'', "''")))?,
             None => cache.sample_ids().map(str::to_string).collect(),
         };
         let ids: Vec<String> = ids

@@ -516,7 +516,7 @@ impl Stage for Train {
         crate::filedeps::one_part(ctx, &["cache"], "image", images.iter().map(String::as_str))
     }
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
-        let cache = CacheReader::from_dataset(ctx.dataset("cache")?).map_err(StageError::new)?;
+        let cache = CacheReader::from_dataset(ctx.dataset("cache")?)?;
         let (train_ids, val_ids, sel_ids) = self.select_samples(&cache)?;
         self.check_sizes(&cache, &train_ids)?;
         let cfg = self.config();
@@ -570,7 +570,7 @@ impl Train {
         if let Some(w) = &self.p.where_ {
             pred = format!("({pred}) AND ({w})");
         }
-        let train_ids = cache.select(&pred).map_err(err)?;
+        let train_ids = cache.select(&pred)?;
         if train_ids.is_empty() {
             return Err(err(format!(
                 "no training samples in the cache match `{pred}`"
@@ -580,8 +580,7 @@ impl Train {
             .select(&format!(
                 "split = '{}'",
                 self.p.val_split.replace('\'', "''")
-            ))
-            .map_err(err)?
+            ))?
             .into_iter()
             .take(self.p.val_samples)
             .collect();
@@ -589,8 +588,7 @@ impl Train {
             None => Vec::new(),
             Some(split) => {
                 let ids: Vec<String> = cache
-                    .select(&format!("split = '{}'", split.replace('\'', "''")))
-                    .map_err(err)?
+                    .select(&format!("split = '{}'", split.replace('\'', "''")))?
                     .into_iter()
                     .take(self.p.select_samples.unwrap_or(self.p.val_samples))
                     .collect();
@@ -623,7 +621,7 @@ impl Train {
         // A cache at a size the student cannot tile (a ground-truth teacher at the depth maps'
         // own 640x480) fails here with the way out, not at the first step.
         if let Some(first) = train_ids.first() {
-            let s = cache.read_sample(first).map_err(err)?;
+            let s = cache.read_sample(first)?;
             let (w, h) = (s.views[0].maps.width, s.views[0].maps.height);
             let p = self.model.patch_size;
             if w % p != 0 || h % p != 0 {
@@ -751,7 +749,7 @@ impl Train {
                 })
             })
             .collect::<Result<_, _>>()
-            .map_err(StageError::new)
+            .map_err(StageError::from)
     }
 
     /// Steps until `steps`, each with its log row, probe and validation where due, and a
@@ -822,8 +820,7 @@ impl Train {
         let samples: Vec<(CachedSample, Vec<usize>)> = picks
             .par_iter()
             .map(|(id, v)| cache.read_sample(id).map(|s| (s, v.clone())))
-            .collect::<Result<_, _>>()
-            .map_err(err)?;
+            .collect::<Result<_, _>>()?;
         let micro: Vec<Batch> = samples
             .chunks(self.p.batch_size)
             .map(|c| self.batch(c))

@@ -3,8 +3,10 @@
 //! Format: `schemas/cache.md`.
 
 pub mod codec;
+pub mod error;
 pub mod export;
 pub mod reader;
 pub mod table;
 
+pub use error::{CacheError, CacheErrorKind};
 pub use reader::{CacheReader, CachedSample, CachedView};
