@@ -93,6 +93,11 @@ pub struct TrainParams {
     /// `abs_rel`, `rot_err_median`, `trans_err_median`). Default `[total]`.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub select_by: Vec<String>,
+    /// Probability that a training sample is mirrored left-right with its labels (images,
+    /// points, confidences, masks, poses: `augment::mirror_sample`), drawn per sample and step.
+    /// Not in the paper. Default 0: no augmentation.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub flip_augment: f64,
     /// Extra SQL predicate on the cache's metadata selecting training samples (a sample is
     /// kept when one of its views matches), e.g. `valid_fraction > 0.5`.
     #[serde(default, rename = "where", skip_serializing_if = "Option::is_none")]
@@ -165,6 +170,7 @@ impl Default for TrainParams {
             select_split: None,
             select_samples: None,
             select_by: Vec::new(),
+            flip_augment: 0.0,
             where_: None,
             normal_weight: 1.0,
             camera_weight: 0.1,
@@ -178,6 +184,10 @@ impl Default for TrainParams {
             precision: Precision::default(),
         }
     }
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 fn is_cpu_only(d: &[String]) -> bool {
@@ -265,6 +275,9 @@ impl TypedStage for Train {
                 "select_split",
                 "must not be the training split (the selection would reward memorising)".into(),
             );
+        }
+        if !(0.0..=1.0).contains(&p.flip_augment) {
+            return bad("flip_augment", "must be a probability in [0, 1]".into());
         }
         if p.select_samples == Some(0) {
             return bad("select_samples", "must be at least 1".into());
@@ -821,11 +834,22 @@ impl Train {
             .par_iter()
             .map(|(id, v)| cache.read_sample(id).map(|s| (s, v.clone())))
             .collect::<Result<_, _>>()?;
-        let micro: Vec<Batch> = samples
+        let mut micro: Vec<Batch> = samples
             .chunks(self.p.batch_size)
             .map(|c| self.batch(c))
             .collect::<Result<_, _>>()
             .map_err(err)?;
+        if self.p.flip_augment > 0.0 {
+            // Its own stream, so the sample and view choices are those of a run without it.
+            let mut flips = Rng::new(derive_seed(run.seed, "train-flip", step as u64));
+            for b in &mut micro {
+                for s in 0..b.b {
+                    if flips.f64() < self.p.flip_augment {
+                        super::augment::mirror_sample(b, s);
+                    }
+                }
+            }
+        }
         let stats = trainer
             .step(&micro)
             .map_err(|e| err(format!("step {step}: {e}")))?;
