@@ -10,6 +10,7 @@ use crate::tables::cache::CachedSample;
 use crate::tables::eval::SampleEval;
 use crate::tables::manifest::{self, PoseC2W};
 use crate::tables::manifest_index::RowsByImage;
+use pipeline::stage::{StageError, StageResult};
 
 fn apply(p: &PoseC2W, x: [f64; 3]) -> [f64; 3] {
     [
@@ -25,11 +26,11 @@ pub fn eval_sample(
     by_image: &dyn RowsByImage,
     icp_threshold: f64,
     max_points: usize,
-) -> Result<SampleEval, String> {
+) -> StageResult<SampleEval> {
     let first = s
         .views
         .first()
-        .ok_or_else(|| format!("sample `{}` has no views", s.sample_id))?;
+        .ok_or_else(|| StageError::new(format!("sample `{}` has no views", s.sample_id)))?;
     let mut out = SampleEval {
         sample_id: s.sample_id.clone(),
         dataset: first.meta.dataset.clone(),
@@ -47,23 +48,25 @@ pub fn eval_sample(
         );
         let row = by_image
             .row(&v.meta.image)
-            .ok_or_else(|| format!("{at}: not in the ground-truth manifest"))?;
+            .ok_or_else(|| StageError::new(format!("{at}: not in the ground-truth manifest")))?;
         let k = row
             .intrinsics
-            .ok_or_else(|| format!("{at}: ground truth has no intrinsics"))?;
+            .ok_or_else(|| StageError::new(format!("{at}: ground truth has no intrinsics")))?;
         let gpose = row
             .pose
-            .ok_or_else(|| format!("{at}: ground truth has no pose"))?;
+            .ok_or_else(|| StageError::new(format!("{at}: ground truth has no pose")))?;
         let d = read_depth(
             row.depth
                 .as_deref()
-                .ok_or_else(|| format!("{at}: ground truth has no depth"))?,
+                .ok_or_else(|| StageError::new(format!("{at}: ground truth has no depth")))?,
         )
-        .map_err(|e| format!("{at}: {e}"))?;
+        .map_err(|e| StageError::with_source(&at, e))?;
         let (w, h) = (v.maps.width, v.maps.height);
         let (w0, h0) = (d.width as usize, d.height as usize);
         if w0 == 0 || h0 == 0 {
-            return Err(format!("{at}: ground-truth depth is empty"));
+            return Err(StageError::new(format!(
+                "{at}: ground-truth depth is empty"
+            )));
         }
         // Maps at another resolution (e.g. 518x224 against 7-Scenes' 640x480; the model's resize
         // stretches, no crop): each map pixel takes the ground-truth pixel under its centre
@@ -72,12 +75,12 @@ pub fn eval_sample(
         pred_w2c.push(
             manifest::pose_matrix(&v.meta.pose)
                 .try_inverse()
-                .ok_or_else(|| format!("{at}: singular predicted pose"))?,
+                .ok_or_else(|| StageError::new(format!("{at}: singular predicted pose")))?,
         );
         gt_w2c.push(
             manifest::pose_matrix(&gpose)
                 .try_inverse()
-                .ok_or_else(|| format!("{at}: singular ground-truth pose"))?,
+                .ok_or_else(|| StageError::new(format!("{at}: singular ground-truth pose")))?,
         );
         let mut pz = vec![0.0f64; w * h];
         let mut gz = vec![0.0f64; w * h];
@@ -111,7 +114,7 @@ pub fn eval_sample(
                     post_clip_max: None,
                 },
             )
-            .map_err(|e| format!("{at}: {e}"))?;
+            .map_err(|e| StageError::new(format!("{at}: {e}")))?;
             acc[0] += f.abs_rel * f.valid_pixels as f64;
             acc[1] += f.delta[1] * f.valid_pixels as f64; // delta[1]: ratio < 1.25
             if align == ScaleAlign::Median {
@@ -128,7 +131,7 @@ pub fn eval_sample(
             .collect::<Vec<_>>()
     };
     let rp = relpose_metrics(&[rigid(pred_w2c)], &[rigid(gt_w2c)])
-        .map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
+        .map_err(|e| StageError::new(format!("sample `{}`: {e}", s.sample_id)))?;
     (out.rra, out.rta, out.auc30) = (rp.rra, rp.rta, rp.auc[2]);
     (out.rot_err_median, out.trans_err_median) = (rp.median_rot_err_deg, rp.median_trans_err_deg);
     // Thin the correspondences to at most `max_points`, every k-th valid pixel.
@@ -143,7 +146,7 @@ pub fn eval_sample(
     }
     out.points = valid.iter().filter(|&&b| b).count() as u32;
     let r = reconstruction_metrics(&pred_pts, &gt_pts, &valid, icp_threshold)
-        .map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
+        .map_err(|e| StageError::new(format!("sample `{}`: {e}", s.sample_id)))?;
     (out.acc, out.comp, out.nc) = (r.metrics.acc, r.metrics.comp, r.metrics.nc);
     Ok(out)
 }

@@ -186,8 +186,7 @@ impl Stage for Eval {
                 bar.inc(1);
                 e
             })
-            .collect::<Result<_, String>>()
-            .map_err(StageError::new)?;
+            .collect::<StageResult<_>>()?;
         bar.finish_and_clear();
         let n = evals.len().max(1) as f64;
         let mean = |f: &dyn Fn(&SampleEval) -> f64| evals.iter().map(f).sum::<f64>() / n;

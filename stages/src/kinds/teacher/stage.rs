@@ -487,7 +487,7 @@ impl Stage for Teacher {
         }
         let by_image = self.manifest(ctx)?;
         let gt_size = self.p.resolution.is_some().then_some(&self.resolution);
-        let per_sample: Vec<Result<Vec<TeacherView>, String>> = chunk
+        let per_sample: Vec<StageResult<Vec<TeacherView>>> = chunk
             .par_iter()
             .map(|s| {
                 let v = ground_truth_sample(s, by_image.as_ref(), gt_size);
@@ -501,8 +501,8 @@ impl Stage for Teacher {
         for (s, r) in chunk.iter().zip(per_sample) {
             match r {
                 Ok(v) => views.extend(v),
-                Err(e) if skip => rejected.push((s.sample_id.clone(), e)),
-                Err(e) => return Err(StageError::new(e)),
+                Err(e) if skip => rejected.push((s.sample_id.clone(), e.to_string())),
+                Err(e) => return Err(e),
             }
         }
         output(ctx, chunk.len(), views, rejected)
@@ -565,46 +565,46 @@ pub fn ground_truth_sample(
     s: &SampleRow,
     by_image: &dyn RowsByImage,
     resolution: Option<&crate::io::preprocess::Resolution>,
-) -> Result<Vec<TeacherView>, String> {
+) -> StageResult<Vec<TeacherView>> {
     let mut out: Vec<TeacherView> = Vec::with_capacity(s.images.len());
     let mut target: Option<(u32, u32)> = None;
     for (k, img) in s.images.iter().enumerate() {
         let at = || format!("sample `{}` view {k} (`{img}`)", s.sample_id);
-        let row = by_image
-            .row(img)
-            .ok_or_else(|| format!("{}: the image is not in the manifest input", at()))?;
+        let row = by_image.row(img).ok_or_else(|| {
+            StageError::new(format!("{}: the image is not in the manifest input", at()))
+        })?;
         let k_ = row.intrinsics.ok_or_else(|| {
-            format!(
+            StageError::new(format!(
                 "{}: the manifest row has no intrinsics (fx, fy, cx, cy)",
                 at()
-            )
+            ))
         })?;
         let pose = row
             .pose
-            .ok_or_else(|| format!("{}: the manifest row has no pose", at()))?;
-        let dpath = row
-            .depth
-            .as_deref()
-            .ok_or_else(|| format!("{}: the manifest row has no depth map", at()))?;
-        let d = read_depth(dpath).map_err(|e| format!("{}: {e}", at()))?;
+            .ok_or_else(|| StageError::new(format!("{}: the manifest row has no pose", at())))?;
+        let dpath = row.depth.as_deref().ok_or_else(|| {
+            StageError::new(format!("{}: the manifest row has no depth map", at()))
+        })?;
+        // The reader's typed error stays the source (same text: "<view>: <reader's message>").
+        let d = read_depth(dpath).map_err(|e| StageError::with_source(at(), e))?;
         if (d.width, d.height) != (row.width, row.height) {
-            return Err(format!(
+            return Err(StageError::new(format!(
                 "{}: depth map is {}x{} but the image is {}x{} (depth must be registered to the image)",
                 at(), d.width, d.height, row.width, row.height
-            ));
+            )));
         }
         let (d, k_) = match resolution {
             None => {
                 if let Some(first) = out.first() {
                     if (first.width, first.height) != (d.width, d.height) {
-                        return Err(format!(
+                        return Err(StageError::new(format!(
                             "{}: views of one sample must share a size ({}x{} vs {}x{})",
                             at(),
                             d.width,
                             d.height,
                             first.width,
                             first.height
-                        ));
+                        )));
                     }
                 }
                 (d, k_)
@@ -615,7 +615,7 @@ pub fn ground_truth_sample(
                     Some(t) => t,
                     None => *target.insert(
                         r.target_size(row.width, row.height)
-                            .map_err(|e| format!("{}: {e}", at()))?,
+                            .map_err(|e| StageError::new(format!("{}: {e}", at())))?,
                     ),
                 };
                 if (d.width, d.height) == to {
@@ -816,6 +816,24 @@ mod ground_truth_resolution_tests {
 
     /// A sample of two views whose depth maps (56x42, 16-bit mm) hold a fronto-parallel plane
     /// at 1.234 m with a hole and a 2.5 m block.
+    #[test]
+    fn a_missing_depth_map_keeps_the_readers_error_as_the_source() {
+        let dir = tempfile::tempdir().unwrap();
+        let (s, by_image) = fixture(dir.path());
+        std::fs::remove_file(dir.path().join("1.depth.png")).unwrap();
+        let e = ground_truth_sample(&s, &by_image, None).unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            msg.starts_with(&format!("sample `{}` view 1 (", s.sample_id))
+                && msg.contains("1.depth.png"),
+            "{msg}"
+        );
+        let read = std::error::Error::source(&e)
+            .and_then(|src| src.downcast_ref::<crate::io::ReadError>())
+            .expect("the ReadError is the source");
+        assert_eq!(read.kind(), crate::io::ReadErrorKind::NotFound);
+    }
+
     fn fixture(dir: &std::path::Path) -> (SampleRow, HashMap<String, ManifestRow>) {
         let (w, h) = (56u32, 42u32);
         let k = Intrinsics {
