@@ -397,8 +397,8 @@ impl<'p, 'r> Engine<'p, 'r> {
             KeyedParts { keys, labels }
         };
         if memoize {
-            if let Some(m) = crate::plan_memo::load(&self.store, &st.name) {
-                if m.key == memo_key && crate::filehash::unchanged(&m.files) {
+            if let Some(m) = crate::plan_memo::load(&self.store, &st.name, &memo_key) {
+                if crate::filehash::unchanged(&m.files) {
                     tracing::debug!(
                         "`{}`: {} part keys from the plan memo ({} files unchanged) in {:.3} s",
                         st.name,

@@ -67,13 +67,15 @@ pub struct Memo {
     pub files: Vec<Seen>,
 }
 
-/// The stage's memo, if one was written and reads back whole (anything else is `None`: the
-/// stage is planned afresh).
-pub fn load(store: &Store, stage: &str) -> Option<Memo> {
+/// The stage's memo, if one was written under `key` and reads back whole (anything else is
+/// `None`: the stage is planned afresh).
+pub fn load(store: &Store, stage: &str, key: &str) -> Option<Memo> {
     let bytes = store.get(&store_key(stage)).ok()??;
     let meta = parquet_metadata(bytes.clone()).ok()?;
     let h: Header = serde_json::from_str(meta.get(META)?).ok()?;
-    if h.labels.len() != h.digests.len() || h.labels.len() != h.n {
+    // A memo of other inputs is not decoded: its file table is a row per hashed file (212K in
+    // the incremental bench), all of it useless once the key differs.
+    if h.key != key || h.labels.len() != h.digests.len() || h.labels.len() != h.n {
         return None;
     }
     let t = decode_parquet(bytes, &store_key(stage)).ok()?;
