@@ -161,23 +161,28 @@ impl Store {
 
     /// Reads a whole object; `None` when it does not exist.
     pub fn get(&self, key: &str) -> Result<Option<Bytes>> {
-        let path = self.path(key);
-        let res = runtime().block_on(async {
-            match self.inner.get(&path).await {
-                Ok(r) => r.bytes().await.map(Some),
-                Err(object_store::Error::NotFound { .. }) => Ok(None),
-                Err(e) => Err(e),
-            }
-        });
-        res.map_err(|e| self.err(key, "cannot read", e))
+        runtime().block_on(self.get_async(key))
+    }
+
+    async fn get_async(&self, key: &str) -> Result<Option<Bytes>> {
+        match self.inner.get(&self.path(key)).await {
+            Ok(r) => r.bytes().await.map(Some),
+            Err(object_store::Error::NotFound { .. }) => Ok(None),
+            Err(e) => Err(e),
+        }
+        .map_err(|e| self.err(key, "cannot read", e))
     }
 
     /// Writes a whole object atomically (readers see the old or the new object, never a
     /// partial one) and returns its ETag.
     pub fn put(&self, key: &str, data: Bytes) -> Result<Option<String>> {
-        let path = self.path(key);
-        runtime()
-            .block_on(self.inner.put(&path, PutPayload::from_bytes(data)))
+        runtime().block_on(self.put_async(key, data))
+    }
+
+    async fn put_async(&self, key: &str, data: Bytes) -> Result<Option<String>> {
+        self.inner
+            .put(&self.path(key), PutPayload::from_bytes(data))
+            .await
             .map(|r| r.e_tag)
             .map_err(|e| self.err(key, "cannot write", e))
     }
@@ -189,19 +194,9 @@ impl Store {
     pub fn get_many(&self, keys: &[String]) -> Result<Vec<Option<Bytes>>> {
         use futures::StreamExt;
         runtime().block_on(
-            futures::stream::iter(keys.iter().map(|key| {
-                let path = self.path(key);
-                async move {
-                    match self.inner.get(&path).await {
-                        Ok(r) => r.bytes().await.map(Some),
-                        Err(object_store::Error::NotFound { .. }) => Ok(None),
-                        Err(e) => Err(e),
-                    }
-                    .map_err(|e| self.err(key, "cannot read", e))
-                }
-            }))
-            .buffered(STORE_CONCURRENCY)
-            .try_collect(),
+            futures::stream::iter(keys.iter().map(|key| self.get_async(key)))
+                .buffered(STORE_CONCURRENCY)
+                .try_collect(),
         )
     }
 
@@ -212,16 +207,11 @@ impl Store {
     pub fn put_many(&self, items: Vec<(String, Bytes)>) -> Result<Vec<Option<String>>> {
         use futures::StreamExt;
         runtime().block_on(
-            futures::stream::iter(items.into_iter().map(|(key, data)| {
-                let path = self.path(&key);
-                async move {
-                    self.inner
-                        .put(&path, PutPayload::from_bytes(data))
-                        .await
-                        .map(|r| r.e_tag)
-                        .map_err(|e| self.err(&key, "cannot write", e))
-                }
-            }))
+            futures::stream::iter(
+                items
+                    .iter()
+                    .map(|(key, data)| self.put_async(key, data.clone())),
+            )
             .buffered(STORE_CONCURRENCY)
             .try_collect(),
         )

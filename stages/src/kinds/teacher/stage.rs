@@ -423,7 +423,6 @@ impl Stage for Teacher {
     fn part_inputs(&self, ctx: &StageContext, _n: usize) -> StageResult<Option<Vec<PartInput>>> {
         let t0 = std::time::Instant::now();
         let all = self.samples(ctx)?;
-        let t_samples = t0.elapsed().as_secs_f64();
         let by_image = match self.p.model {
             Model::GroundTruth if ctx.inputs.contains_key("manifest") => Some(self.manifest(ctx)?),
             _ => None,
@@ -440,7 +439,7 @@ impl Stage for Teacher {
             .map(|(_, g)| self.part_digest(ctx, &all, g, by_image.as_deref(), student.as_deref()))
             .collect::<StageResult<_>>()?;
         tracing::debug!(
-            "`{}`: part inputs: samples read by {t_samples:.3} s, manifest index by {t_index:.3} s, {} part digests by {:.3} s",
+            "`{}`: part inputs: manifest index by {t_index:.3} s, {} part digests by {:.3} s (the samples were read by `plan`)",
             ctx.stage,
             groups.len(),
             t0.elapsed().as_secs_f64()
