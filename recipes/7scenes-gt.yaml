@@ -84,6 +84,24 @@ stages:
     kind: eval                          # depth, relative pose, Sim3 + ICP reconstruction
     inputs: {predictions: student_cache, ground_truth: dataset.manifest} # vs the 640x480 sensor depth and poses
     with: {split: test, icp_threshold: 0.1} # the held-out sequence; ICP within 10 cm
+  # The same student, its camera head's poses refined by photometric alignment of its own
+  # depth (`pose_refine`, a departure from the paper: README, "Pose"): the head does not learn
+  # relative motion on this data, the depth does.
+  aligned:
+    kind: teacher                       # the trained student's predictions, poses refined
+    inputs: {samples: sample, student: train} # the same weights
+    with: {model: student, resolution: 112x84, batch_size: 2, pose_refine: photometric} # consecutive views aligned
+  aligned_filter:
+    kind: filter                        # keep every pixel
+    inputs: {teacher: aligned}          # the refined predictions
+    with: {conf_threshold: 0.0, edge: none} # no filtering
+  aligned_cache:
+    kind: quantize                      # as a cache
+    inputs: {teacher: aligned, filter: aligned_filter} # predictions + masks
+  aligned_eval:
+    kind: eval                          # the same metrics
+    inputs: {predictions: aligned_cache, ground_truth: dataset.manifest} # same ground truth
+    with: {split: test, icp_threshold: 0.1} # same samples
   untrained:
     kind: teacher                       # the same preset and init seed, untrained
     inputs: {samples: sample}           # images only
@@ -114,6 +132,7 @@ stages:
     kind: report                        # report.md: held-out table, figures, learning curves
     inputs:
       trained: student_eval             # the tiny student after `train`
+      trained + photometric: aligned_eval # its poses refined by aligning its depth
       untrained: untrained_eval         # the same preset, untrained
       colmap: colmap                    # the classical baseline
       training: train                   # learning curves (training terms, held-out scores)

@@ -27,6 +27,7 @@
 //! - [`camera`]: [`Intrinsics`], [`pose_from_9d`], [`recover_intrinsic_from_rays`].
 //! - [`kdtree`], [`mod@icp`], [`normals`]: nearest neighbours, point-to-point ICP (open3d
 //!   semantics), PCA normals.
+//! - [`photometric`]: direct photometric alignment of views with depth (pose refinement).
 //! - [`edges`], [`resample`]: per-view depth / normal edges and point filters; ground truth
 //!   resampled to another resolution.
 //! - [`metrics`]: depth, relative-pose and reconstruction metrics (pi3's protocol).
@@ -39,6 +40,7 @@ pub mod icp;
 pub mod kdtree;
 pub mod metrics;
 pub mod normals;
+pub mod photometric;
 pub mod pose;
 pub mod reference;
 pub mod resample;

@@ -4,6 +4,7 @@
 //! `ott3r_nn`; no stage kind lives here.
 
 pub mod pi3;
+pub mod refine;
 
 use pipeline::stage::StageContext;
 use schemars::JsonSchema;

@@ -14,6 +14,7 @@ use rayon::prelude::*;
 
 use crate::io::image::decode_rgb;
 use crate::io::preprocess::{preprocess_views, Resolution};
+use crate::models::refine::{refine_sample, PoseRefine, RefineCounts};
 use crate::tables::samples::SampleRow;
 use crate::tables::views::TeacherView;
 
@@ -97,7 +98,10 @@ fn prepare(s: &SampleRow, res: &Resolution) -> Result<Prepared, String> {
 /// Runs pi3 over `samples`, `batch` samples per forward pass (samples of one batch must share
 /// view count and size; a batch is split where they do not). `done(views)` reports progress.
 /// A sample whose images cannot be read fails the run, or with `skip` is left out and
-/// returned with the reason as `(sample_id, reason)`.
+/// returned with the reason as `(sample_id, reason)`. With `refine` the camera head's poses
+/// of each sample are refined ([`crate::models::refine`]); the counts of what happened to its
+/// view pairs are added to `refined`.
+#[allow(clippy::too_many_arguments)]
 pub fn run(
     model: &Pi3,
     model_name: &str,
@@ -105,6 +109,8 @@ pub fn run(
     res: &Resolution,
     batch: usize,
     skip: bool,
+    refine: PoseRefine,
+    refined: &mut RefineCounts,
     done: &(dyn Fn(u64) + Sync),
 ) -> Result<(Vec<TeacherView>, Vec<(String, String)>), String> {
     let mut out = Vec::new();
@@ -158,6 +164,7 @@ pub fn run(
         let px = w * h;
         for (b, (si, p)) in group.iter().enumerate() {
             let s = &samples[*si];
+            let start = out.len();
             for k in 0..n {
                 let v = b * n + k;
                 let lp = &o.local_points[v * px * 3..(v + 1) * px * 3];
@@ -182,6 +189,9 @@ pub fn run(
                 };
                 view.check_finite()?;
                 out.push(view);
+            }
+            if refine == PoseRefine::Photometric {
+                refined.add(&refine_sample(&mut out[start..], &p.imgs));
             }
             done(n as u64);
         }

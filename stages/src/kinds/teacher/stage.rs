@@ -25,6 +25,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use crate::io::depth::read_depth;
+use crate::models::refine::PoseRefine;
 use crate::models::{checkpoint_json, load_student_network, Model};
 use crate::placement::Precision;
 use crate::tables::manifest_index::{ManifestIndex, RowsByImage};
@@ -93,6 +94,13 @@ pub struct TeacherParams {
     /// `ott3r_base`), initialised from the recipe seed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub preset: Option<String>,
+    /// pi3 and student: `none` (the camera head's poses, as the paper) or `photometric`: each
+    /// sample's consecutive views aligned by direct photometric alignment of the predicted
+    /// point maps (Gauss-Newton on SE(3), 3-level pyramid, Huber), from the head's relative
+    /// motion and from none, the better fit kept; for views that overlap in order (a video,
+    /// photos taken in order). A departure from the paper (README, "Pose"). Default `none`.
+    #[serde(default, skip_serializing_if = "PoseRefine::is_none")]
+    pub pose_refine: PoseRefine,
 }
 
 fn d_batch() -> usize {
@@ -205,6 +213,7 @@ impl TypedStage for Teacher {
                     ("config", p.config.is_some()),
                     ("checkpoint", p.checkpoint.is_some()),
                     ("preset", p.preset.is_some()),
+                    ("pose_refine", !p.pose_refine.is_none()),
                 ] {
                     if set {
                         return bad(k, "applies to `model: pi3` or `student` only".into());
@@ -471,6 +480,7 @@ impl Stage for Teacher {
         let skip = self.p.on_error == crate::tables::manifest::OnError::Skip;
         if matches!(self.p.model, Model::Pi3 | Model::Student) {
             let net = self.network(ctx)?;
+            let mut refined = crate::models::refine::RefineCounts::default();
             let (views, rejected) = crate::models::pi3::run(
                 &net,
                 self.p.model.as_str(),
@@ -478,10 +488,18 @@ impl Stage for Teacher {
                 &self.resolution,
                 self.p.batch_size,
                 skip,
+                self.p.pose_refine,
+                &mut refined,
                 &|n| bar.inc(n),
             )
             .map_err(StageError::new)?;
             bar.finish_and_clear();
+            if !self.p.pose_refine.is_none() {
+                tracing::debug!(
+                    "teacher `{}` part {part}: view pairs aligned from the head's motion {}, from none {}, kept (too little overlap) {}",
+                    ctx.stage, refined.from_poses, refined.from_identity, refined.kept
+                );
+            }
             return output(ctx, chunk.len(), views, rejected);
         }
         let by_image = self.manifest(ctx)?;
@@ -792,6 +810,10 @@ mod model_param_tests {
                 json!({"model": "student", "weights": "w.safetensors"}),
                 "weights",
             ),
+            (
+                json!({"model": "ground_truth", "pose_refine": "photometric"}),
+                "pose_refine",
+            ),
         ] {
             let Err(e) = teacher(v.clone()) else {
                 panic!("{v} was accepted");
@@ -800,8 +822,9 @@ mod model_param_tests {
         }
         for ok in [
             json!({"model": "ground_truth", "resolution": "112x84"}),
-            json!({"model": "student", "preset": "tiny"}),
+            json!({"model": "student", "preset": "tiny", "pose_refine": "photometric"}),
             json!({"model": "pi3", "weights": "w.safetensors", "batch_size": 2}),
+            json!({"model": "ground_truth", "pose_refine": "none"}),
         ] {
             assert!(teacher(ok.clone()).is_ok(), "{ok}");
         }
