@@ -111,6 +111,7 @@ pub fn run_sql(plan: &Plan, store: &Store, sql: &str) -> Result<DataFrame> {
 
 /// Writes `df` to stdout in `format`.
 pub fn print(df: &mut DataFrame, format: Format) -> Result<()> {
+    check_printable(df, format)?;
     let stdout = std::io::stdout();
     let mut out = stdout.lock();
     match format {
@@ -132,6 +133,43 @@ pub fn print(df: &mut DataFrame, format: Format) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Refuses, naming the columns, what a text format cannot hold: binary columns (the point
+/// maps, confidences and masks of the views tables) in CSV and JSON, and nested ones (lists,
+/// arrays, structs) in CSV. polars would panic on the first and give an error without the
+/// column's name on the second.
+fn check_printable(df: &DataFrame, format: Format) -> Result<()> {
+    let (name, unfit): (&str, fn(&DataType) -> bool) = match format {
+        Format::Table => return Ok(()),
+        Format::Csv => ("CSV", |t| {
+            matches!(
+                t,
+                DataType::Binary
+                    | DataType::BinaryOffset
+                    | DataType::List(_)
+                    | DataType::Array(..)
+                    | DataType::Struct(_)
+            )
+        }),
+        Format::Json => ("JSON", |t| {
+            matches!(t, DataType::Binary | DataType::BinaryOffset)
+        }),
+    };
+    let bad: Vec<String> = df
+        .columns()
+        .iter()
+        .filter(|c| unfit(c.dtype()))
+        .map(|c| format!("`{}` ({})", c.name(), c.dtype()))
+        .collect();
+    if bad.is_empty() {
+        return Ok(());
+    }
+    Err(Error::Query(format!(
+        "--format {}: {} cannot be written as {name}; select the other columns (a list as text: `array_to_string(col, ' ')`), or write Parquet with `--out FILE`",
+        name.to_lowercase(),
+        bad.join(", ")
+    )))
 }
 
 /// Writes `df` as a Parquet file.

@@ -88,6 +88,24 @@ fn query_returns_the_rows() {
         ],
     ));
     assert!(std::fs::metadata(&pq).unwrap().len() > 100);
+    // What a text format cannot hold is refused by column, not a panic (binary as JSON) or a
+    // nameless error (a list as CSV).
+    for (sql, format, want) in [
+        (
+            "SELECT frame, CAST(scene AS BINARY) AS b FROM frames",
+            "json",
+            "--format json: `b` (binary) cannot be written as JSON",
+        ),
+        (
+            "SELECT scene, ARRAY_AGG(frame) AS fs FROM frames GROUP BY scene",
+            "csv",
+            "--format csv: `fs` (list[",
+        ),
+    ] {
+        let bad = ott3r(d.path(), &["query", "r.yaml", sql, "--format", format]);
+        assert_eq!(bad.status.code(), Some(2), "{}", stderr(&bad));
+        assert!(stderr(&bad).contains(want), "{}", stderr(&bad));
+    }
     let bad = ott3r(d.path(), &["query", "r.yaml", "SELECT * FROM nosuch"]);
     assert_eq!(bad.status.code(), Some(2));
     assert!(
