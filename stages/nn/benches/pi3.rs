@@ -187,7 +187,8 @@ fn main() {
     if a.alloc == "system" && !ott3r_nn::alloc::disable() {
         fail("--alloc system: a large block was already allocated");
     }
-    let device = ott3r_nn::device::device_from_name(&a.device).unwrap_or_else(|e| fail(&e));
+    let device =
+        ott3r_nn::device::device_from_name(&a.device).unwrap_or_else(|e| fail(&e.to_string()));
     let (precision, dtype) = a.precision;
     if !device.supports_dtype(dtype) {
         fail(&format!(

@@ -51,25 +51,39 @@ pub fn disable() -> bool {
     true
 }
 
+/// Why `OTT3R_ALLOC` cannot be applied.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum AllocError {
+    /// A value other than `system` or `reuse`.
+    #[error("OTT3R_ALLOC=`{0}`: expected `system` or `reuse`")]
+    Unknown(String),
+    /// The variable is set but not Unicode.
+    #[error("OTT3R_ALLOC: {0}")]
+    Unreadable(#[source] std::env::VarError),
+    /// `system` asked for after a large block was mapped (see [`disable`]).
+    #[error(
+        "OTT3R_ALLOC=system: large blocks were already allocated; set it before the program starts"
+    )]
+    TooLate,
+}
+
 /// Applies `OTT3R_ALLOC` (`reuse`, the default, or `system`: every request to the system
 /// allocator) and returns the choice's name; call it first thing in `main`, before anything
 /// large is allocated. An unknown value is an error naming it.
-pub fn configure_from_env() -> Result<&'static str, String> {
+pub fn configure_from_env() -> Result<&'static str, AllocError> {
     match choice(std::env::var("OTT3R_ALLOC"))? {
-        "system" if !disable() => Err("OTT3R_ALLOC=system: large blocks were already allocated; set it before the program starts".into()),
+        "system" if !disable() => Err(AllocError::TooLate),
         name => Ok(name),
     }
 }
 
 /// `reuse` or `system` from the variable's value.
-fn choice(var: Result<String, std::env::VarError>) -> Result<&'static str, String> {
+fn choice(var: Result<String, std::env::VarError>) -> Result<&'static str, AllocError> {
     match var.as_deref() {
         Err(std::env::VarError::NotPresent) | Ok("" | "reuse") => Ok("reuse"),
         Ok("system") => Ok("system"),
-        Ok(other) => Err(format!(
-            "OTT3R_ALLOC=`{other}`: expected `system` or `reuse`"
-        )),
-        Err(e) => Err(format!("OTT3R_ALLOC: {e}")),
+        Ok(other) => Err(AllocError::Unknown(other.to_string())),
+        Err(e) => Err(AllocError::Unreadable(e.clone())),
     }
 }
 
@@ -259,7 +273,7 @@ mod tests {
         assert_eq!(choice(Ok(String::new())), Ok("reuse"));
         assert_eq!(choice(Ok("reuse".into())), Ok("reuse"));
         assert_eq!(choice(Ok("system".into())), Ok("system"));
-        let e = choice(Ok("jemalloc".into())).unwrap_err();
+        let e = choice(Ok("jemalloc".into())).unwrap_err().to_string();
         assert!(e.contains("`jemalloc`") && e.contains("system"), "{e}");
     }
 

@@ -27,6 +27,46 @@ pub enum ConfigError {
     },
 }
 
+/// Why a [`Pi3Config`] is refused: JSON that does not describe one, or an architecture whose
+/// sizes do not fit together ([`Pi3Config::validate`]).
+#[derive(Debug, thiserror::Error)]
+pub enum Pi3ConfigError {
+    /// [`Pi3Config::from_json_str`]: the text does not parse into a config (the message of a
+    /// refused architecture comes through serde's).
+    #[error("{0}")]
+    Json(#[source] serde_json::Error),
+    #[error("Pi3 config must be a JSON object")]
+    NotAnObject,
+    /// One section (`encoder`, `decoder`, ...) does not deserialize.
+    #[error("{section}: {source}")]
+    Section {
+        section: &'static str,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{stack}: embed_dim and num_heads must be > 0")]
+    ZeroWidth { stack: &'static str },
+    #[error("{stack}: embed_dim {embed_dim} not divisible by num_heads {num_heads}")]
+    HeadsDoNotDivide {
+        stack: &'static str,
+        embed_dim: usize,
+        num_heads: usize,
+    },
+    #[error("decoder depth {0} < 2: the output concatenates the last two blocks")]
+    ShallowDecoder(usize),
+    #[error("head_decoders.in_dim {in_dim} must be 2 × decoder embed_dim = {expected}")]
+    HeadInput { in_dim: usize, expected: usize },
+    #[error("camera_head.dim {dim} must equal head_decoders.camera_out_dim {camera_out_dim}")]
+    CameraWidth { dim: usize, camera_out_dim: usize },
+    #[error("{stack}: head_dim {head_dim} must be a multiple of 4 for 2D RoPE")]
+    RopeHeadDim {
+        stack: &'static str,
+        head_dim: usize,
+    },
+    #[error("patch_size must be > 0")]
+    ZeroPatch,
+}
+
 /// A pre-norm transformer block stack: `x += ls1 ⊙ Attn(LN1(x)); x += ls2 ⊙ MLP(LN2(x))`.
 ///
 /// Shared by the ViT encoder, the frame/global decoder and the head decoders; they differ only in
@@ -96,15 +136,16 @@ impl BlockStackConfig {
         norms + attn + qk + ls + mlp
     }
 
-    fn validate(&self, what: &str) -> Result<(), String> {
+    fn validate(&self, stack: &'static str) -> Result<(), Pi3ConfigError> {
         if self.num_heads == 0 || self.embed_dim == 0 {
-            return Err(format!("{what}: embed_dim and num_heads must be > 0"));
+            return Err(Pi3ConfigError::ZeroWidth { stack });
         }
         if self.head_dim.is_none() && !self.embed_dim.is_multiple_of(self.num_heads) {
-            return Err(format!(
-                "{what}: embed_dim {} not divisible by num_heads {}",
-                self.embed_dim, self.num_heads
-            ));
+            return Err(Pi3ConfigError::HeadsDoNotDivide {
+                stack,
+                embed_dim: self.embed_dim,
+                num_heads: self.num_heads,
+            });
         }
         Ok(())
     }
@@ -367,8 +408,8 @@ impl Pi3Config {
     }
 
     /// Parse a JSON config (all fields optional) and validate it.
-    pub fn from_json_str(s: &str) -> Result<Self, String> {
-        serde_json::from_str(s).map_err(|e| e.to_string())
+    pub fn from_json_str(s: &str) -> Result<Self, Pi3ConfigError> {
+        serde_json::from_str(s).map_err(Pi3ConfigError::Json)
     }
 
     /// Read a config file. It may be a plain `Pi3Config` JSON, or a golden `config.json`, in
@@ -401,43 +442,37 @@ impl Pi3Config {
     }
 
     /// Check the cross-module constraints of the architecture.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), Pi3ConfigError> {
         self.encoder.blocks.validate("encoder")?;
         self.decoder.blocks.validate("decoder")?;
         self.head_decoders.blocks.validate("head_decoders")?;
         if self.decoder.blocks.depth < 2 {
-            return Err(format!(
-                "decoder depth {} < 2: the output concatenates the last two blocks",
-                self.decoder.blocks.depth
-            ));
+            return Err(Pi3ConfigError::ShallowDecoder(self.decoder.blocks.depth));
         }
         // Unequal encoder and decoder widths get an `encoder_proj` Linear (the students).
         let d = self.decoder.blocks.embed_dim;
         if self.head_decoders.in_dim != 2 * d {
-            return Err(format!(
-                "head_decoders.in_dim {} must be 2 × decoder embed_dim = {}",
-                self.head_decoders.in_dim,
-                2 * d
-            ));
+            return Err(Pi3ConfigError::HeadInput {
+                in_dim: self.head_decoders.in_dim,
+                expected: 2 * d,
+            });
         }
         if self.camera_head.dim != self.head_decoders.camera_out_dim {
-            return Err(format!(
-                "camera_head.dim {} must equal head_decoders.camera_out_dim {}",
-                self.camera_head.dim, self.head_decoders.camera_out_dim
-            ));
+            return Err(Pi3ConfigError::CameraWidth {
+                dim: self.camera_head.dim,
+                camera_out_dim: self.head_decoders.camera_out_dim,
+            });
         }
-        for (what, hd) in [
+        for (stack, head_dim) in [
             ("decoder", self.decoder.blocks.head_dim()),
             ("head_decoders", self.head_decoders.blocks.head_dim()),
         ] {
-            if hd % 4 != 0 {
-                return Err(format!(
-                    "{what}: head_dim {hd} must be a multiple of 4 for 2D RoPE"
-                ));
+            if head_dim % 4 != 0 {
+                return Err(Pi3ConfigError::RopeHeadDim { stack, head_dim });
             }
         }
         if self.patch_size == 0 {
-            return Err("patch_size must be > 0".into());
+            return Err(Pi3ConfigError::ZeroPatch);
         }
         Ok(())
     }
@@ -524,12 +559,12 @@ fn merge_known(base: &mut serde_json::Value, over: &serde_json::Value) {
 }
 
 impl TryFrom<serde_json::Value> for Pi3Config {
-    type Error = String;
+    type Error = Pi3ConfigError;
 
     /// Merge the given JSON over the released defaults, then validate.
-    fn try_from(v: serde_json::Value) -> Result<Self, String> {
+    fn try_from(v: serde_json::Value) -> Result<Self, Pi3ConfigError> {
         if !v.is_object() {
-            return Err("Pi3 config must be a JSON object".into());
+            return Err(Pi3ConfigError::NotAnObject);
         }
         let mut base = serde_json::to_value(Pi3Config::pi3()).expect("serialize defaults");
         merge_known(&mut base, &v);
@@ -556,7 +591,10 @@ impl TryFrom<serde_json::Value> for Pi3Config {
             }
         }
         let sec = |k: &str| base.get(k).cloned().unwrap_or_default();
-        let e = |k: &str, err: serde_json::Error| format!("{k}: {err}");
+        let e = |section: &'static str, source: serde_json::Error| Pi3ConfigError::Section {
+            section,
+            source,
+        };
         let c = Pi3Config {
             patch_size: serde_json::from_value(sec("patch_size"))
                 .map_err(|x| e("patch_size", x))?,

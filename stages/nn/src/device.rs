@@ -38,6 +38,28 @@ pub enum DeviceName {
     Cuda(usize),
 }
 
+/// Why a device name is refused ([`parse_device_name`]) or its device does not open
+/// ([`device_from_name`]). Every message names the device as written.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DeviceError {
+    /// No build understands the name.
+    #[error("unknown device `{name}`: this build accepts {accepted}")]
+    Unknown { name: String, accepted: String },
+    /// The name asks for a backend this build lacks.
+    #[error("device `{name}` needs the `{feature}` cargo feature, which this build lacks (rebuild with `--features {feature}`{setup}); this build accepts {accepted}")]
+    MissingFeature {
+        name: String,
+        feature: &'static str,
+        /// What to run before such a build, when anything (` after ...`).
+        setup: &'static str,
+        accepted: String,
+    },
+    /// The backend is built but the device does not open: no adapter, no driver, no device
+    /// with that index (the reason says what to install or check).
+    #[error("device `{name}`: {reason}")]
+    Unavailable { name: String, reason: String },
+}
+
 /// The wgpu adapter a name selects.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum WgpuAdapter {
@@ -108,12 +130,10 @@ fn missing_feature(name: &DeviceName) -> Option<&'static str> {
 
 /// Parse a device name without opening anything. Names of backends this build lacks are
 /// errors that list what it accepts.
-pub fn parse_device_name(name: &str) -> Result<DeviceName, String> {
-    let parsed = parse_any(name.trim()).ok_or_else(|| {
-        format!(
-            "unknown device `{name}`: this build accepts {}",
-            accepted_names()
-        )
+pub fn parse_device_name(name: &str) -> Result<DeviceName, DeviceError> {
+    let parsed = parse_any(name.trim()).ok_or_else(|| DeviceError::Unknown {
+        name: name.to_string(),
+        accepted: accepted_names(),
     })?;
     if let Some(feature) = missing_feature(&parsed) {
         // The cuda build links a static LLVM that tools/cuda-llvm/setup.sh installs first.
@@ -121,10 +141,12 @@ pub fn parse_device_name(name: &str) -> Result<DeviceName, String> {
             "cuda" => " after `tools/cuda-llvm/setup.sh`",
             _ => "",
         };
-        return Err(format!(
-            "device `{name}` needs the `{feature}` cargo feature, which this build lacks (rebuild with `--features {feature}`{setup}); this build accepts {}",
-            accepted_names()
-        ));
+        return Err(DeviceError::MissingFeature {
+            name: name.to_string(),
+            feature,
+            setup,
+            accepted: accepted_names(),
+        });
     }
     Ok(parsed)
 }
@@ -151,7 +173,7 @@ fn parse_any(s: &str) -> Option<DeviceName> {
 /// The burn device for `name` (see the module docs). A wgpu device is opened here (adapter,
 /// logical device, queue), and so is a CUDA device (driver, context, streams); opening it
 /// again by the same name returns the same device.
-pub fn device_from_name(name: &str) -> Result<Device, String> {
+pub fn device_from_name(name: &str) -> Result<Device, DeviceError> {
     match parse_device_name(name)? {
         DeviceName::Cpu => Ok(Device::flex()),
         DeviceName::Wgpu(adapter) => open_wgpu(name, adapter),
@@ -246,13 +268,13 @@ pub fn time_passes<E>(
 }
 
 #[cfg(not(feature = "wgpu"))]
-fn open_wgpu(name: &str, _adapter: WgpuAdapter) -> Result<Device, String> {
+fn open_wgpu(name: &str, _adapter: WgpuAdapter) -> Result<Device, DeviceError> {
     // parse_device_name refuses wgpu names in this build.
     unreachable!("device `{name}` was accepted without the `wgpu` feature")
 }
 
 #[cfg(feature = "wgpu")]
-fn open_wgpu(name: &str, adapter: WgpuAdapter) -> Result<Device, String> {
+fn open_wgpu(name: &str, adapter: WgpuAdapter) -> Result<Device, DeviceError> {
     use std::sync::Mutex;
 
     use burn::tensor::wgpu::WgpuInitError;
@@ -276,24 +298,30 @@ fn open_wgpu(name: &str, adapter: WgpuAdapter) -> Result<Device, String> {
         // the selector first: that runtime is up, use it.
         Err(WgpuInitError::Registration { .. }) => Device::wgpu(kind),
         Err(e @ WgpuInitError::AdapterUnavailable { .. }) => {
-            return Err(format!(
-                "device `{name}`: no wgpu adapter: {e}. Install a Vulkan driver: your GPU's, or on a machine without one Mesa's software Vulkan (Debian/Ubuntu: `apt-get install mesa-vulkan-drivers libvulkan1`; `vulkaninfo --summary` from `vulkan-tools` lists the adapters)"
-            ))
+            return Err(DeviceError::Unavailable {
+                name: name.to_string(),
+                reason: format!("no wgpu adapter: {e}. Install a Vulkan driver: your GPU's, or on a machine without one Mesa's software Vulkan (Debian/Ubuntu: `apt-get install mesa-vulkan-drivers libvulkan1`; `vulkaninfo --summary` from `vulkan-tools` lists the adapters)"),
+            })
         }
-        Err(e) => return Err(format!("device `{name}`: {e}")),
+        Err(e) => {
+            return Err(DeviceError::Unavailable {
+                name: name.to_string(),
+                reason: e.to_string(),
+            })
+        }
     };
     opened.push((adapter, device.clone()));
     Ok(device)
 }
 
 #[cfg(not(feature = "cuda"))]
-fn open_cuda(name: &str, _index: usize) -> Result<Device, String> {
+fn open_cuda(name: &str, _index: usize) -> Result<Device, DeviceError> {
     // parse_device_name refuses cuda names in this build.
     unreachable!("device `{name}` was accepted without the `cuda` feature")
 }
 
 #[cfg(feature = "cuda")]
-fn open_cuda(name: &str, index: usize) -> Result<Device, String> {
+fn open_cuda(name: &str, index: usize) -> Result<Device, DeviceError> {
     use burn::tensor::DeviceType;
 
     // Counting asks the driver without panicking where `libcuda.so` is missing (cubecl-cuda
@@ -303,9 +331,10 @@ fn open_cuda(name: &str, index: usize) -> Result<Device, String> {
     // wgpu adapters, without opening them.)
     let count = Device::enumerate(DeviceType::Cuda).len();
     if index >= count {
-        return Err(format!(
-            "device `{name}`: no CUDA device {index} (this machine has {count}). CUDA needs an NVIDIA GPU and its driver (`libcuda.so`, e.g. `nvidia-smi` lists the GPUs); `CUDA_VISIBLE_DEVICES` limits what is visible"
-        ));
+        return Err(DeviceError::Unavailable {
+            name: name.to_string(),
+            reason: format!("no CUDA device {index} (this machine has {count}). CUDA needs an NVIDIA GPU and its driver (`libcuda.so`, e.g. `nvidia-smi` lists the GPUs); `CUDA_VISIBLE_DEVICES` limits what is visible"),
+        });
     }
     let device = Device::cuda(index);
     // Open it now (context, streams, memory pools), so a failure is an error here.
@@ -317,9 +346,10 @@ fn open_cuda(name: &str, index: usize) -> Result<Device, String> {
                 .map(String::as_str)
                 .or_else(|| panic.downcast_ref::<&str>().copied())
                 .unwrap_or("the CUDA runtime panicked");
-            Err(format!(
-                "device `{name}`: CUDA device {index} does not open: {why}"
-            ))
+            Err(DeviceError::Unavailable {
+                name: name.to_string(),
+                reason: format!("CUDA device {index} does not open: {why}"),
+            })
         }
     }
 }
@@ -352,7 +382,7 @@ mod tests {
             "cuda:-1",
             "cuda:0:1",
         ] {
-            let e = parse_device_name(bad).unwrap_err();
+            let e = parse_device_name(bad).unwrap_err().to_string();
             assert!(e.contains(&format!("`{bad}`")), "{bad}: {e}");
             assert!(e.contains("`cpu`"), "{bad}: {e}");
             assert_eq!(e.contains("`wgpu:N`"), cfg!(feature = "wgpu"), "{bad}: {e}");
@@ -392,6 +422,7 @@ mod tests {
                 assert_eq!(d, want);
             }
             Err(e) => {
+                let e = e.to_string();
                 assert!(!built, "{name}: {e}");
                 assert!(
                     e.contains(&format!("needs the `{feature}` cargo feature"))
@@ -442,7 +473,7 @@ mod tests {
     #[test]
     fn without_the_feature_wgpu_is_refused() {
         assert!(!built_backends().contains(&"wgpu"));
-        let e = device_from_name("wgpu").unwrap_err();
+        let e = device_from_name("wgpu").unwrap_err().to_string();
         assert!(
             e.contains("`wgpu` cargo feature")
                 && e.contains("this build accepts `cpu`")
@@ -456,7 +487,7 @@ mod tests {
     fn without_the_feature_cuda_is_refused() {
         assert!(!built_backends().contains(&"cuda"));
         for name in ["cuda", "cuda:1"] {
-            let e = device_from_name(name).unwrap_err();
+            let e = device_from_name(name).unwrap_err().to_string();
             assert!(
                 e.contains(&format!("device `{name}` needs the `cuda` cargo feature"))
                     && e.contains("this build accepts `cpu`")
@@ -471,7 +502,7 @@ mod tests {
     #[cfg(feature = "cuda")]
     #[test]
     fn a_missing_cuda_device_is_an_error() {
-        let e = device_from_name("cuda:999").unwrap_err();
+        let e = device_from_name("cuda:999").unwrap_err().to_string();
         assert!(
             e.contains("device `cuda:999`: no CUDA device 999") && e.contains("libcuda.so"),
             "{e}"

@@ -37,7 +37,7 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::{DType, Device};
 
-pub use config::Pi3Config;
+pub use config::{Pi3Config, Pi3ConfigError};
 pub use forward_file::{forward_file, ForwardFileError};
 pub use host::{HostError, HostOutput};
 pub use model::{Pi3, Pi3Output};

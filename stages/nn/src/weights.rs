@@ -87,7 +87,7 @@ pub enum LoadError {
     },
     /// The configuration is inconsistent.
     #[error("invalid Pi3 configuration: {0}")]
-    Config(String),
+    Config(#[source] crate::config::Pi3ConfigError),
 }
 
 fn mismatch_message(path: &std::path::Path, problems: &[WeightProblem]) -> String {

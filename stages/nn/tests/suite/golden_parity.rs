@@ -97,6 +97,7 @@ fn f32_parity_with_reference() {
         let device = match ott3r_nn::device::device_from_name(backend) {
             Ok(d) => d,
             Err(e) => {
+                let e = e.to_string();
                 let hint = match backend == "wgpu" && !e.contains("mesa-vulkan-drivers") {
                     true => "\n(for `wgpu` on a machine without a GPU: `apt-get install mesa-vulkan-drivers libvulkan1`)",
                     false => "",

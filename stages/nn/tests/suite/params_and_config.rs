@@ -115,7 +115,9 @@ fn partial_json_defaults_to_released_values() {
     // A narrower decoder gets an encoder projection and a matching head-decoder input.
     let c = Pi3Config::from_json_str(r#"{"decoder": {"embed_dim": 512}}"#).unwrap();
     assert_eq!(c.head_decoders.in_dim, 1024);
-    let err = Pi3Config::from_json_str(r#"{"head_decoders": {"in_dim": 7}}"#).unwrap_err();
+    let err = Pi3Config::from_json_str(r#"{"head_decoders": {"in_dim": 7}}"#)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("in_dim 7 must be 2"), "{err}");
 }
 
