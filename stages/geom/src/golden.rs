@@ -51,6 +51,45 @@ impl Dtype {
     }
 }
 
+/// Why a golden file or one of its tensors cannot be read; the message starts with the file.
+#[derive(Debug)]
+pub(crate) enum GoldenError {
+    /// The file cannot be read.
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    /// The header is not JSON.
+    Header {
+        path: PathBuf,
+        source: serde_json::Error,
+    },
+    /// The file or a tensor is not what the reader takes (the words say what).
+    Bad { path: PathBuf, why: String },
+}
+
+impl std::fmt::Display for GoldenError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            GoldenError::Io { path, source } => write!(f, "{}: {source}", path.display()),
+            GoldenError::Header { path, source } => {
+                write!(f, "{}: header: {source}", path.display())
+            }
+            GoldenError::Bad { path, why } => write!(f, "{}: {why}", path.display()),
+        }
+    }
+}
+
+impl std::error::Error for GoldenError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            GoldenError::Io { source, .. } => Some(source),
+            GoldenError::Header { source, .. } => Some(source),
+            GoldenError::Bad { .. } => None,
+        }
+    }
+}
+
 #[derive(Debug)]
 struct Entry {
     dtype: Dtype,
@@ -70,10 +109,16 @@ impl SafeTensors {
     /// Reads and validates the file: each tensor's byte range lies inside the data block and
     /// holds exactly `product(shape) * dtype size` bytes, so the accessors cannot read out of
     /// bounds.
-    pub(crate) fn open(path: impl AsRef<Path>) -> Result<Self, String> {
+    pub(crate) fn open(path: impl AsRef<Path>) -> Result<Self, GoldenError> {
         let path = path.as_ref().to_path_buf();
-        let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let bad = |why: String| format!("{}: {why}", path.display());
+        let bytes = std::fs::read(&path).map_err(|source| GoldenError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        let bad = |why: String| GoldenError::Bad {
+            path: path.clone(),
+            why,
+        };
         let n = bytes
             .get(..8)
             .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
@@ -84,7 +129,10 @@ impl SafeTensors {
             .filter(|&e| e <= bytes.len())
             .ok_or_else(|| bad(format!("header length {n} past the end")))?;
         let header: serde_json::Value =
-            serde_json::from_slice(&bytes[8..end]).map_err(|e| bad(format!("header: {e}")))?;
+            serde_json::from_slice(&bytes[8..end]).map_err(|source| GoldenError::Header {
+                path: path.clone(),
+                source,
+            })?;
         let header = header
             .as_object()
             .ok_or_else(|| bad("header is not an object".into()))?;
@@ -141,33 +189,40 @@ impl SafeTensors {
         self.tensors.keys().map(String::as_str).collect()
     }
 
-    fn entry(&self, name: &str) -> Result<&Entry, String> {
+    /// An error about this file.
+    fn bad(&self, why: String) -> GoldenError {
+        GoldenError::Bad {
+            path: self.path.clone(),
+            why,
+        }
+    }
+
+    fn entry(&self, name: &str) -> Result<&Entry, GoldenError> {
         self.tensors
             .get(name)
-            .ok_or_else(|| format!("{}: no tensor '{name}'", self.path.display()))
+            .ok_or_else(|| self.bad(format!("no tensor '{name}'")))
     }
 
     /// The bytes of a tensor whose dtype is one of `want`.
-    fn typed(&self, name: &str, want: &[Dtype]) -> Result<(Dtype, &[u8]), String> {
+    fn typed(&self, name: &str, want: &[Dtype]) -> Result<(Dtype, &[u8]), GoldenError> {
         let t = self.entry(name)?;
         if want.contains(&t.dtype) {
             Ok((t.dtype, &self.data[t.bytes.clone()]))
         } else {
-            Err(format!(
-                "{}: tensor '{name}' is {:?}, expected one of {want:?}",
-                self.path.display(),
+            Err(self.bad(format!(
+                "tensor '{name}' is {:?}, expected one of {want:?}",
                 t.dtype
-            ))
+            )))
         }
     }
 
     /// Shape of a tensor (empty for a 0-d scalar).
-    pub(crate) fn shape(&self, name: &str) -> Result<Vec<usize>, String> {
+    pub(crate) fn shape(&self, name: &str) -> Result<Vec<usize>, GoldenError> {
         Ok(self.entry(name)?.shape.clone())
     }
 
     /// Floating-point tensor as f64, row-major; F32 is widened exactly.
-    pub(crate) fn f64s(&self, name: &str) -> Result<Vec<f64>, String> {
+    pub(crate) fn f64s(&self, name: &str) -> Result<Vec<f64>, GoldenError> {
         let (dtype, b) = self.typed(name, &[Dtype::F32, Dtype::F64])?;
         Ok(if dtype == Dtype::F32 {
             b.chunks_exact(4)
@@ -181,19 +236,18 @@ impl SafeTensors {
     }
 
     /// A 0-d (or one-element) floating-point tensor.
-    pub(crate) fn scalar(&self, name: &str) -> Result<f64, String> {
+    pub(crate) fn scalar(&self, name: &str) -> Result<f64, GoldenError> {
         match self.f64s(name)?.as_slice() {
             [x] => Ok(*x),
-            v => Err(format!(
-                "{}: tensor '{name}' has {} elements, expected a scalar",
-                self.path.display(),
+            v => Err(self.bad(format!(
+                "tensor '{name}' has {} elements, expected a scalar",
                 v.len()
-            )),
+            ))),
         }
     }
 
     /// I64 tensor, row-major.
-    pub(crate) fn i64s(&self, name: &str) -> Result<Vec<i64>, String> {
+    pub(crate) fn i64s(&self, name: &str) -> Result<Vec<i64>, GoldenError> {
         let (_, b) = self.typed(name, &[Dtype::I64])?;
         Ok(b.chunks_exact(8)
             .map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes")))
@@ -201,7 +255,7 @@ impl SafeTensors {
     }
 
     /// BOOL (or U8) tensor, row-major; any non-zero byte is true.
-    pub(crate) fn bools(&self, name: &str) -> Result<Vec<bool>, String> {
+    pub(crate) fn bools(&self, name: &str) -> Result<Vec<bool>, GoldenError> {
         let (_, b) = self.typed(name, &[Dtype::Bool, Dtype::U8])?;
         Ok(b.iter().map(|&x| x != 0).collect())
     }
