@@ -3,7 +3,7 @@
 //! Shared by the stages that run a model (`teacher`, `bench`, `train`) and `ott3r infer`, so
 //! the names, the checks and the error messages are the same everywhere.
 
-use ott3r_nn::device::Device;
+use ott3r_nn::device::{Device, DeviceError};
 use ott3r_nn::train::DType;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -54,24 +54,45 @@ pub fn is_cpu(name: &String) -> bool {
     name == "cpu"
 }
 
+/// Why a model cannot run where and how a stage asks.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PlacementError {
+    /// The name is refused or the device does not open.
+    #[error(transparent)]
+    Device(#[from] DeviceError),
+    /// The device opens but does not compute in the precision asked for.
+    #[error("device `{name}` cannot compute in `{precision}`; use `precision: f32` there")]
+    Precision {
+        name: String,
+        precision: &'static str,
+    },
+}
+
 /// Checks a device name when the recipe is read, without opening any hardware (the adapter is
 /// opened when the model loads): a typo or a `wgpu` / `cuda` name in a build without the
 /// feature fails before any stage runs.
-pub fn check_device_name(name: &str) -> Result<(), String> {
+pub fn check_device_name(name: &str) -> Result<(), DeviceError> {
     ott3r_nn::device::parse_device_name(name).map(|_| ())
 }
 
 /// Opens `name` and checks that it computes in `precision` (Vulkan drivers often store bf16
 /// without arithmetic in it; burn's `supports_dtype` says which).
-pub fn open(name: &str, precision: Precision) -> Result<Device, String> {
+pub fn open(name: &str, precision: Precision) -> Result<Device, PlacementError> {
     let device = ott3r_nn::device::device_from_name(name)?;
     if !device.supports_dtype(precision.dtype()) {
-        return Err(format!(
-            "device `{name}` cannot compute in `{}`; use `precision: f32` there",
-            precision.as_str()
-        ));
+        return Err(PlacementError::Precision {
+            name: name.to_string(),
+            precision: precision.as_str(),
+        });
     }
     Ok(device)
+}
+
+/// A stage's `?` on [`open`]: the message is unchanged and the error stays the source.
+impl From<PlacementError> for pipeline::stage::StageError {
+    fn from(e: PlacementError) -> Self {
+        pipeline::stage::StageError::from_source(e)
+    }
 }
 
 /// The default device list (`train`'s `devices`).

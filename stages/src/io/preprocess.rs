@@ -62,6 +62,46 @@ pub enum Resolution {
     Fixed { width: u32, height: u32 },
 }
 
+/// Why a resolution setting is refused: the text does not parse (the `resolution` param) or
+/// the size cannot be a model input ([`Resolution::validate`]).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ResolutionError {
+    #[error("pixel budget must be positive")]
+    ZeroBudget,
+    #[error("fixed resolution {width}x{height}: {side} {value} is not a positive multiple of the {patch}-pixel patch", patch = PI3_PATCH)]
+    NotPatchMultiple {
+        width: u32,
+        height: u32,
+        side: &'static str,
+        value: u32,
+    },
+    /// `budget:N` with an `N` that is not a count.
+    #[error("`{text}`: `{count}` is not a pixel count")]
+    NotAPixelCount { text: String, count: String },
+    /// `WxH` with a side that is not a number.
+    #[error("`{text}`: `{side}` is not a number")]
+    NotANumber { text: String, side: String },
+    #[error("`{0}`: expected `budget`, `budget:N` or `WxH` (e.g. `518x224`)")]
+    Unknown(String),
+}
+
+/// Why a set of views cannot become a model input.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PreprocessError {
+    #[error("preprocess_views: no images")]
+    NoImages,
+    #[error("preprocess_views: view {view} is {width}x{height} but holds {len} bytes (expected {expected} RGB bytes, non-empty)")]
+    BadView {
+        view: usize,
+        width: u32,
+        height: u32,
+        len: usize,
+        expected: usize,
+    },
+    #[error(transparent)]
+    Resolution(#[from] ResolutionError),
+}
+
 impl Default for Resolution {
     fn default() -> Self {
         Resolution::Budget {
@@ -74,20 +114,22 @@ impl Resolution {
     /// Checks that the setting can produce a model input: a fixed size must have positive sides
     /// that are multiples of the 14-pixel patch, since the encoder's patch embedding tiles the
     /// image exactly; a budget must be positive.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ResolutionError> {
         match *self {
             Resolution::Budget { pixels } => {
                 if pixels == 0 {
-                    return Err("pixel budget must be positive".into());
+                    return Err(ResolutionError::ZeroBudget);
                 }
             }
             Resolution::Fixed { width, height } => {
-                for (name, v) in [("width", width), ("height", height)] {
-                    if v == 0 || v % PI3_PATCH != 0 {
-                        return Err(format!(
-                            "fixed resolution {width}x{height}: {name} {v} is not a positive \
-                             multiple of the {PI3_PATCH}-pixel patch"
-                        ));
+                for (side, value) in [("width", width), ("height", height)] {
+                    if value == 0 || value % PI3_PATCH != 0 {
+                        return Err(ResolutionError::NotPatchMultiple {
+                            width,
+                            height,
+                            side,
+                            value,
+                        });
                     }
                 }
             }
@@ -97,7 +139,7 @@ impl Resolution {
 
     /// Target `(width, height)` for a set of views whose **first** view is `w0 × h0`; the other
     /// views' sizes play no part (they are stretched to this size).
-    pub fn target_size(&self, w0: u32, h0: u32) -> Result<(u32, u32), String> {
+    pub fn target_size(&self, w0: u32, h0: u32) -> Result<(u32, u32), ResolutionError> {
         self.validate()?;
         Ok(match *self {
             Resolution::Budget { pixels } => budget_target_size(w0, h0, pixels, PI3_PATCH),
@@ -348,16 +390,18 @@ pub fn to_chw_f32(img_u8_hwc: &[u8], w: u32, h: u32) -> Vec<f32> {
 pub fn preprocess_views(
     images: &[(Vec<u8>, u32, u32)],
     res: &Resolution,
-) -> Result<(Vec<f32>, u32, u32), String> {
-    let (_, fw, fh) = images.first().ok_or("preprocess_views: no images")?;
+) -> Result<(Vec<f32>, u32, u32), PreprocessError> {
+    let (_, fw, fh) = images.first().ok_or(PreprocessError::NoImages)?;
     for (i, (buf, w, h)) in images.iter().enumerate() {
         let want = *w as usize * *h as usize * 3;
         if *w == 0 || *h == 0 || buf.len() != want {
-            return Err(format!(
-                "preprocess_views: view {i} is {w}x{h} but holds {} bytes (expected {want} RGB \
-                 bytes, non-empty)",
-                buf.len()
-            ));
+            return Err(PreprocessError::BadView {
+                view: i,
+                width: *w,
+                height: *h,
+                len: buf.len(),
+                expected: want,
+            });
         }
     }
     let (tw, th) = res.target_size(*fw, *fh)?;
@@ -583,7 +627,7 @@ mod tests {
         assert_eq!(ok.target_size(1000, 10), Ok((518, 294)));
         for (width, height) in [(500, 294), (518, 300), (0, 14), (14, 0)] {
             let r = Resolution::Fixed { width, height };
-            let e = r.validate().unwrap_err();
+            let e = r.validate().unwrap_err().to_string();
             assert!(e.contains("multiple of the 14-pixel patch"), "{e}");
             assert!(r.target_size(100, 100).is_err());
             let imgs = [(vec![0u8; 100 * 100 * 3], 100, 100)];
@@ -600,7 +644,9 @@ mod tests {
     fn preprocess_views_rejects_bad_input() {
         let res = Resolution::default();
         assert!(preprocess_views(&[], &res).is_err());
-        let e = preprocess_views(&[(vec![0; 10], 4, 4)], &res).unwrap_err();
+        let e = preprocess_views(&[(vec![0; 10], 4, 4)], &res)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("view 0"), "{e}");
     }
 

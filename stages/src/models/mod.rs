@@ -5,7 +5,7 @@
 
 pub mod pi3;
 
-use pipeline::stage::StageContext;
+use pipeline::stage::{Context, StageContext, StageError, StageResult};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -46,12 +46,14 @@ pub fn load_student_network(
     preset: Option<&str>,
     device: &ott3r_nn::device::Device,
     precision: Precision,
-) -> Result<ott3r_nn::Pi3, String> {
+) -> StageResult<ott3r_nn::Pi3> {
     let load = |cfg: &ott3r_nn::Pi3Config, weights: &std::path::Path| {
         ott3r_nn::load_pi3_with_dtype(cfg, weights, device, precision.dtype())
     };
     if checkpoint.is_some() && ctx.inputs.contains_key("student") {
-        return Err("model `student`: give the `student` input or `checkpoint`, not both".into());
+        return Err(StageError::new(
+            "model `student`: give the `student` input or `checkpoint`, not both",
+        ));
     }
     if let Some(ck) = checkpoint {
         let weights = ctx.resolve(ck);
@@ -61,12 +63,11 @@ pub fn load_student_network(
                 .unwrap_or_else(|| checkpoint_json(ck))
                 .as_str(),
         );
-        let text = std::fs::read_to_string(&json)
-            .map_err(|e| format!("student config `{}`: {e}", json.display()))?;
-        let cfg = ott3r_nn::Pi3Config::from_json_str(&text)
-            .map_err(|e| format!("student config `{}`: {e}", json.display()))?;
+        let at = || format!("student config `{}`", json.display());
+        let text = std::fs::read_to_string(&json).with_context(at)?;
+        let cfg = ott3r_nn::Pi3Config::from_json_str(&text).with_context(at)?;
         return load(&cfg, &weights)
-            .map_err(|e| format!("student checkpoint `{}`: {e}", weights.display()));
+            .with_context(|| format!("student checkpoint `{}`", weights.display()));
     }
     let tmp = std::env::temp_dir().join(format!(
         "ott3r-student-{}-{}.safetensors",
@@ -74,36 +75,34 @@ pub fn load_student_network(
         ctx.stage
     ));
     let cfg = if ctx.inputs.contains_key("student") {
-        let ds = ctx.dataset("student").map_err(|e| e.to_string())?;
-        let get = |name: &str| -> Result<bytes::Bytes, String> {
+        let ds = ctx.dataset("student")?;
+        let get = |name: &str| -> StageResult<bytes::Bytes> {
             let key = format!("{}/{name}", ds.stage);
-            ds.store()
-                .get(&key)
-                .map_err(|e| e.to_string())?
-                .ok_or_else(|| {
-                    format!(
-                        "`{}` is missing: is `{}` a `train` stage?",
-                        ds.store().display(&key),
-                        ds.stage
-                    )
-                })
+            ds.store().get(&key)?.ok_or_else(|| {
+                StageError::new(format!(
+                    "`{}` is missing: is `{}` a `train` stage?",
+                    ds.store().display(&key),
+                    ds.stage
+                ))
+            })
         };
         let cfg = ott3r_nn::Pi3Config::from_json_str(
-            std::str::from_utf8(&get("student.json")?).map_err(|e| e.to_string())?,
-        )?;
-        std::fs::write(&tmp, get("student.safetensors")?).map_err(|e| e.to_string())?;
+            std::str::from_utf8(&get("student.json")?).map_err(StageError::from_source)?,
+        )
+        .map_err(StageError::from_source)?;
+        std::fs::write(&tmp, get("student.safetensors")?).map_err(StageError::from_source)?;
         cfg
     } else {
-        let name = preset.ok_or("model `student` needs the `student` input (a `train` stage), `checkpoint`, or an untrained `preset`")?;
-        let cfg =
-            ott3r_nn::Pi3Config::preset(name).ok_or_else(|| format!("unknown preset `{name}`"))?;
+        let name = preset.ok_or_else(|| StageError::new("model `student` needs the `student` input (a `train` stage), `checkpoint`, or an untrained `preset`"))?;
+        let cfg = ott3r_nn::Pi3Config::preset(name)
+            .ok_or_else(|| StageError::new(format!("unknown preset `{name}`")))?;
         let seed = crate::rng::derive_seed(ctx.seed.unwrap_or(0), "train-init", 0);
         ott3r_nn::train::Trainer::new(&cfg, ott3r_nn::train::TrainConfig::default(), seed)
             .save_weights(&tmp)
-            .map_err(|e| e.to_string())?;
+            .map_err(StageError::from_source)?;
         cfg
     };
-    let m = load(&cfg, &tmp).map_err(|e| e.to_string());
+    let m = load(&cfg, &tmp).map_err(StageError::from_source);
     let _ = std::fs::remove_file(&tmp);
     m
 }

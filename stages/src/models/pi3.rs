@@ -10,15 +10,16 @@ use std::path::Path;
 use ott3r_nn::device::Device;
 use ott3r_nn::train::DType;
 use ott3r_nn::{load_pi3_with_dtype, Pi3, Pi3Config};
+use pipeline::stage::{StageError, StageResult};
 use rayon::prelude::*;
 
 use crate::io::image::decode_rgb;
-use crate::io::preprocess::{preprocess_views, Resolution};
+use crate::io::preprocess::{preprocess_views, Resolution, ResolutionError};
 use crate::tables::samples::SampleRow;
 use crate::tables::views::TeacherView;
 
 /// Parses a `resolution` param: `budget` (pi3's 255,000 pixels), `budget:N`, or `WxH`.
-pub fn parse_resolution(s: &str) -> Result<Resolution, String> {
+pub fn parse_resolution(s: &str) -> Result<Resolution, ResolutionError> {
     let s = s.trim();
     let r = if s == "budget" {
         Resolution::Budget {
@@ -29,22 +30,26 @@ pub fn parse_resolution(s: &str) -> Result<Resolution, String> {
             pixels: n
                 .trim()
                 .parse()
-                .map_err(|_| format!("`{s}`: `{n}` is not a pixel count"))?,
+                .map_err(|_| ResolutionError::NotAPixelCount {
+                    text: s.to_string(),
+                    count: n.to_string(),
+                })?,
         }
     } else if let Some((w, h)) = s.split_once(['x', 'X']) {
         let p = |v: &str| {
             v.trim()
                 .parse::<u32>()
-                .map_err(|_| format!("`{s}`: `{v}` is not a number"))
+                .map_err(|_| ResolutionError::NotANumber {
+                    text: s.to_string(),
+                    side: v.to_string(),
+                })
         };
         Resolution::Fixed {
             width: p(w)?,
             height: p(h)?,
         }
     } else {
-        return Err(format!(
-            "`{s}`: expected `budget`, `budget:N` or `WxH` (e.g. `518x224`)"
-        ));
+        return Err(ResolutionError::Unknown(s.to_string()));
     };
     r.validate()?;
     Ok(r)
@@ -56,12 +61,12 @@ pub fn load(
     weights: &Path,
     device: &Device,
     dtype: DType,
-) -> Result<Pi3, String> {
+) -> StageResult<Pi3> {
     let cfg = match config {
-        Some(p) => Pi3Config::from_file(p).map_err(|e| e.to_string())?,
+        Some(p) => Pi3Config::from_file(p).map_err(StageError::from_source)?,
         None => Pi3Config::pi3(),
     };
-    load_pi3_with_dtype(&cfg, weights, device, dtype).map_err(|e| e.to_string())
+    load_pi3_with_dtype(&cfg, weights, device, dtype).map_err(StageError::from_source)
 }
 
 /// One sample's views decoded and resized: `[N, 3, H, W]` plus (W, H) and source sizes.
@@ -72,7 +77,7 @@ struct Prepared {
     sources: Vec<(u32, u32)>,
 }
 
-fn prepare(s: &SampleRow, res: &Resolution) -> Result<Prepared, String> {
+fn prepare(s: &SampleRow, res: &Resolution) -> StageResult<Prepared> {
     let decoded: Vec<(Vec<u8>, u32, u32)> = s
         .images
         .par_iter()
@@ -80,12 +85,14 @@ fn prepare(s: &SampleRow, res: &Resolution) -> Result<Prepared, String> {
         .map(|(k, p)| {
             decode_rgb(p)
                 .map(|i| (i.data, i.width, i.height))
-                .map_err(|e| format!("sample `{}` view {k}: {e}", s.sample_id))
+                .map_err(|e| {
+                    StageError::with_source(format!("sample `{}` view {k}", s.sample_id), e)
+                })
         })
         .collect::<Result<_, _>>()?;
     let sources = decoded.iter().map(|(_, w, h)| (*w, *h)).collect();
-    let (imgs, width, height) =
-        preprocess_views(&decoded, res).map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
+    let (imgs, width, height) = preprocess_views(&decoded, res)
+        .map_err(|e| StageError::with_source(format!("sample `{}`", s.sample_id), e))?;
     Ok(Prepared {
         imgs,
         width,
@@ -106,17 +113,17 @@ pub fn run(
     batch: usize,
     skip: bool,
     done: &(dyn Fn(u64) + Sync),
-) -> Result<(Vec<TeacherView>, Vec<(String, String)>), String> {
+) -> StageResult<(Vec<TeacherView>, Vec<(String, String)>)> {
     let mut out = Vec::new();
     let mut rejected = Vec::new();
     // Sample k prepared, or (with `skip`) recorded as left out.
     let attempt =
-        |k: usize, rejected: &mut Vec<(String, String)>| -> Result<Option<Prepared>, String> {
+        |k: usize, rejected: &mut Vec<(String, String)>| -> StageResult<Option<Prepared>> {
             match prepare(&samples[k], res) {
                 Ok(p) => Ok(Some(p)),
                 Err(e) if skip => {
                     done(samples[k].images.len() as u64);
-                    rejected.push((samples[k].sample_id.clone(), e));
+                    rejected.push((samples[k].sample_id.clone(), e.to_string()));
                     Ok(None)
                 }
                 Err(e) => Err(e),
@@ -154,7 +161,9 @@ pub fn run(
             .collect();
         let o = model
             .forward_host(imgs, group.len(), n, h, w)
-            .map_err(|e| format!("sample `{}`: {e}", samples[i].sample_id))?;
+            .map_err(|e| {
+                StageError::with_source(format!("sample `{}`", samples[i].sample_id), e)
+            })?;
         let px = w * h;
         for (b, (si, p)) in group.iter().enumerate() {
             let s = &samples[*si];

@@ -45,6 +45,36 @@ pub struct TeacherView {
     pub model: String,
 }
 
+/// A teacher view holding a non-finite value, at the first one found; the message names the
+/// sample, the view ([`TeacherView::label`]) and the pixel.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum NonFiniteError {
+    #[error("{label}: local_points[{row}, {col}] coordinate {coord} is {value} (the teacher produced a non-finite value)")]
+    LocalPoint {
+        label: String,
+        row: usize,
+        col: usize,
+        coord: usize,
+        value: f32,
+    },
+    #[error("{label}: conf[{row}, {col}] is NaN (the teacher produced a non-finite value)")]
+    Conf {
+        label: String,
+        row: usize,
+        col: usize,
+    },
+    #[error("{label}: the pose has a non-finite value")]
+    Pose { label: String },
+}
+
+/// A stage's `?` on [`TeacherView::check_finite`]: the message is unchanged and the error stays
+/// the source.
+impl From<NonFiniteError> for pipeline::stage::StageError {
+    fn from(e: NonFiniteError) -> Self {
+        pipeline::stage::StageError::from_source(e)
+    }
+}
+
 impl TeacherView {
     pub fn pixels(&self) -> usize {
         self.width as usize * self.height as usize
@@ -54,26 +84,30 @@ impl TeacherView {
         format!("sample `{}` view {}", self.sample_id, self.view)
     }
     /// The first non-finite value, as a message naming the sample, view and pixel.
-    pub fn check_finite(&self) -> Result<(), String> {
+    pub fn check_finite(&self) -> Result<(), NonFiniteError> {
         let w = self.width as usize;
         for (i, p) in self.local_points.iter().enumerate() {
             if let Some(c) = p.iter().position(|v| !v.is_finite()) {
-                return Err(format!(
-                    "{}: local_points[{}, {}] coordinate {c} is {} (the teacher produced a non-finite value)",
-                    self.label(), i / w, i % w, p[c]
-                ));
+                return Err(NonFiniteError::LocalPoint {
+                    label: self.label(),
+                    row: i / w,
+                    col: i % w,
+                    coord: c,
+                    value: p[c],
+                });
             }
         }
         if let Some(i) = self.conf.iter().position(|v| v.is_nan()) {
-            return Err(format!(
-                "{}: conf[{}, {}] is NaN (the teacher produced a non-finite value)",
-                self.label(),
-                i / w,
-                i % w
-            ));
+            return Err(NonFiniteError::Conf {
+                label: self.label(),
+                row: i / w,
+                col: i % w,
+            });
         }
         if self.pose.iter().any(|v| !v.is_finite()) {
-            return Err(format!("{}: the pose has a non-finite value", self.label()));
+            return Err(NonFiniteError::Pose {
+                label: self.label(),
+            });
         }
         Ok(())
     }
@@ -243,14 +277,18 @@ mod tests {
         assert_eq!(from_table(&t).unwrap(), v);
         let mut bad = v[1].clone();
         bad.local_points[5][2] = f32::NAN;
-        let e = bad.check_finite().unwrap_err();
+        let e = bad.check_finite().unwrap_err().to_string();
         assert!(
             e.contains("sample `a/s/0000` view 1: local_points[1, 1] coordinate 2 is NaN"),
             "{e}"
         );
         let mut bad = v[0].clone();
         bad.local_points[0][0] = f32::INFINITY;
-        assert!(bad.check_finite().unwrap_err().contains("is inf"));
+        assert!(bad
+            .check_finite()
+            .unwrap_err()
+            .to_string()
+            .contains("is inf"));
         assert!(v[0].check_finite().is_ok());
     }
 }

@@ -23,8 +23,8 @@ use arrow::datatypes::{DataType, Field, Schema};
 use ott3r_nn::memory::{self, Resident};
 use pipeline::dataset::Table;
 use pipeline::stage::{
-    ExternalFile, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError,
-    StageResult, TypedStage,
+    ExternalFile, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageResult,
+    TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -125,10 +125,10 @@ impl TypedStage for Bench {
         let size = match crate::models::pi3::parse_resolution(&p.resolution) {
             Ok(crate::io::preprocess::Resolution::Fixed { width, height }) => (width as usize, height as usize),
             Ok(_) => return bad("resolution", "a fixed `WxH` (the pixel budget depends on images, which a benchmark does not have)".into()),
-            Err(e) => return bad("resolution", e),
+            Err(e) => return bad("resolution", e.to_string()),
         };
         if let Err(e) = crate::placement::check_device_name(&p.device) {
-            return bad("device", e);
+            return bad("device", e.to_string());
         }
         match p.model {
             Model::Pi3 if p.weights.is_none() => {
@@ -174,8 +174,7 @@ impl Stage for Bench {
         Ok(1)
     }
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
-        let device =
-            crate::placement::open(&self.p.device, self.p.precision).map_err(StageError::new)?;
+        let device = crate::placement::open(&self.p.device, self.p.precision)?;
         let net = match self.p.model {
             Model::Pi3 => crate::models::pi3::load(
                 self.p.config.as_deref().map(|c| ctx.resolve(c)).as_deref(),
@@ -191,8 +190,7 @@ impl Stage for Bench {
                 &device,
                 self.p.precision,
             ),
-        }
-        .map_err(StageError::new)?;
+        }?;
         let (w, h) = self.size;
         let params = net.config.param_count() as u64;
         let name = match self.p.model {

@@ -4,7 +4,7 @@
 use super::{Edge, Filter};
 use crate::geometry::edges::{valid_mask, EdgeRule};
 use crate::tables::masks::{MaskStats, ViewMask};
-use crate::tables::views::TeacherView;
+use crate::tables::views::{NonFiniteError, TeacherView};
 
 impl Filter {
     fn rule(&self) -> EdgeRule {
@@ -19,7 +19,7 @@ impl Filter {
     }
 
     /// The mask and statistics of one view.
-    pub fn view_mask(&self, v: &TeacherView) -> Result<ViewMask, String> {
+    pub fn view_mask(&self, v: &TeacherView) -> Result<ViewMask, NonFiniteError> {
         v.check_finite()?;
         let (w, h) = (v.width as usize, v.height as usize);
         let keep = valid_mask(
@@ -126,7 +126,7 @@ mod tests {
     fn non_finite_teacher_output_is_rejected_by_name() {
         let mut v = test_view("d/s/0003", 2, 4, 4);
         v.conf[6] = f32::NAN;
-        let e = filter(Edge::Depth).view_mask(&v).unwrap_err();
+        let e = filter(Edge::Depth).view_mask(&v).unwrap_err().to_string();
         assert!(
             e.contains("sample `d/s/0003` view 2: conf[1, 2] is NaN"),
             "{e}"

@@ -8,8 +8,8 @@
 //! never the teacher. One part per teacher part. Schema: `schemas/filter.md`.
 
 use pipeline::stage::{
-    InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageError,
-    StageResult, TypedStage,
+    InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageResult,
+    TypedStage,
 };
 use rayon::prelude::*;
 use schemars::JsonSchema;
@@ -139,8 +139,7 @@ impl Stage for Filter {
         let masks: Vec<ViewMask> = views
             .par_iter()
             .map(|v| self.view_mask(v))
-            .collect::<Result<_, String>>()
-            .map_err(StageError::new)?;
+            .collect::<Result<_, _>>()?;
         let total = |f: &dyn Fn(&MaskStats) -> u64| masks.iter().map(|m| f(&m.stats)).sum::<u64>();
         let mut out = PartOutput::default();
         out.summary = json!({

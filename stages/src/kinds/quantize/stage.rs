@@ -92,15 +92,15 @@ fn depth_stats(v: &TeacherView, mask: &[bool]) -> (Option<f64>, Option<f64>, Opt
 }
 
 /// Codes one view (`level` = zstd level).
-pub fn encode_view(v: &TeacherView, m: &ViewMask, level: i32) -> Result<CacheRow, String> {
+pub fn encode_view(v: &TeacherView, m: &ViewMask, level: i32) -> StageResult<CacheRow> {
     v.check_finite()?;
     if (m.sample_id.as_str(), m.view, m.width, m.height)
         != (v.sample_id.as_str(), v.view, v.width, v.height)
     {
-        return Err(format!(
+        return Err(StageError::new(format!(
             "{}: the filter's mask is for sample `{}` view {} ({}x{}), not this {}x{} view; rerun `filter`",
             v.label(), m.sample_id, m.view, m.width, m.height, v.width, v.height
-        ));
+        )));
     }
     let maps = ViewMaps {
         width: v.width as usize,
@@ -109,7 +109,7 @@ pub fn encode_view(v: &TeacherView, m: &ViewMask, level: i32) -> Result<CacheRow
         conf_logits: &v.conf,
         mask: &m.mask,
     };
-    let code = codec::encode(&maps, level).map_err(|e| format!("{}: {e}", v.label()))?;
+    let code = codec::encode(&maps, level).map_err(|e| StageError::with_source(v.label(), e))?;
     let (depth_min, depth_median, depth_max) = depth_stats(v, &m.mask);
     let [ax, bx, ay, by] = code.ray_model;
     let intrinsics = (ax != 0.0 && ay != 0.0).then(|| [1.0 / ax, 1.0 / ay, -bx / ax, -by / ay]);
@@ -216,8 +216,7 @@ impl Stage for Quantize {
                 bar.inc(1);
                 r
             })
-            .collect::<Result<_, String>>()
-            .map_err(StageError::new)?;
+            .collect::<StageResult<_>>()?;
         bar.finish_and_clear();
         let groups = group_by_sample(rows);
         let mut batches = Vec::with_capacity(groups.len());

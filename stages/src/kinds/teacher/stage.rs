@@ -16,8 +16,8 @@ use std::collections::HashMap;
 use std::sync::{Arc, OnceLock};
 
 use pipeline::stage::{
-    ExternalFile, InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext,
-    StageError, StageResult, TypedStage,
+    Context as _, ExternalFile, InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage,
+    StageContext, StageError, StageResult, TypedStage,
 };
 use rayon::prelude::*;
 use schemars::JsonSchema;
@@ -102,8 +102,9 @@ fn d_batch() -> usize {
 pub struct Teacher {
     p: TeacherParams,
     resolution: crate::io::preprocess::Resolution,
-    /// The loaded network (pi3), once per process.
-    pi3: OnceLock<Result<Arc<ott3r_nn::Pi3>, String>>,
+    /// The loaded network (pi3), once per process; a failure is kept too (shared: every part
+    /// reports it, with its chain).
+    pi3: OnceLock<Result<Arc<ott3r_nn::Pi3>, Arc<StageError>>>,
     /// The manifest by image path, read once per process (parts share it).
     by_image: OnceLock<Arc<ManifestIndex>>,
     /// The samples table, read once per process.
@@ -152,7 +153,7 @@ impl TypedStage for Teacher {
         let resolution = match &p.resolution {
             Some(r) => match crate::models::pi3::parse_resolution(r) {
                 Ok(r) => r,
-                Err(e) => return bad("resolution", e),
+                Err(e) => return bad("resolution", e.to_string()),
             },
             None => crate::io::preprocess::Resolution::Budget {
                 pixels: crate::io::preprocess::PI3_PIXEL_BUDGET,
@@ -160,7 +161,7 @@ impl TypedStage for Teacher {
         };
         // Names only here; the adapter is opened when the model loads.
         if let Err(e) = crate::placement::check_device_name(&p.device) {
-            return bad("device", e);
+            return bad("device", e.to_string());
         }
         match p.model {
             Model::Pi3 => {
@@ -236,25 +237,27 @@ impl Teacher {
         if self.p.model == Model::Student {
             return self
                 .pi3
-                .get_or_init(|| self.load_student(ctx).map(Arc::new))
+                .get_or_init(|| self.load_student(ctx).map(Arc::new).map_err(Arc::new))
                 .clone()
-                .map_err(StageError::new);
+                .map_err(StageError::from_source);
         }
-        let r = self.pi3.get_or_init(|| {
+        let r = self.pi3.get_or_init(|| -> Result<_, Arc<StageError>> {
             let weights = ctx.resolve(self.p.weights.as_deref().unwrap_or_default());
             let config = self.p.config.as_deref().map(|c| ctx.resolve(c));
             let t = std::time::Instant::now();
             // `device`: the model loads there and runs there (`forward_host` follows the
             // parameters' device); outputs come back to host memory.
             let device = crate::placement::open(&self.p.device, self.p.precision)
-                .map_err(|e| format!("teacher `{}`: {e}", ctx.stage))?;
+                .with_context(|| format!("teacher `{}`", ctx.stage))
+                .map_err(Arc::new)?;
             let m = crate::models::pi3::load(
                 config.as_deref(),
                 &weights,
                 &device,
                 self.p.precision.dtype(),
             )
-            .map(Arc::new)?;
+            .map(Arc::new)
+            .map_err(Arc::new)?;
             tracing::info!(
                 "teacher `{}`: loaded pi3 ({} parameters) from `{}` on `{}` in {}, {:.1} s",
                 ctx.stage,
@@ -266,13 +269,13 @@ impl Teacher {
             );
             Ok(m)
         });
-        r.clone().map_err(StageError::new)
+        r.clone().map_err(StageError::from_source)
     }
 
     /// The trained student of the `student` input or `checkpoint`, or an untrained preset.
-    fn load_student(&self, ctx: &StageContext) -> Result<ott3r_nn::Pi3, String> {
+    fn load_student(&self, ctx: &StageContext) -> StageResult<ott3r_nn::Pi3> {
         let device = crate::placement::open(&self.p.device, self.p.precision)
-            .map_err(|e| format!("teacher `{}`: {e}", ctx.stage))?;
+            .with_context(|| format!("teacher `{}`", ctx.stage))?;
         load_student_network(
             ctx,
             self.p.checkpoint.as_deref(),
@@ -479,8 +482,7 @@ impl Stage for Teacher {
                 self.p.batch_size,
                 skip,
                 &|n| bar.inc(n),
-            )
-            .map_err(StageError::new)?;
+            )?;
             bar.finish_and_clear();
             return output(ctx, chunk.len(), views, rejected);
         }
