@@ -1,13 +1,36 @@
 //! Typed accessors for the golden safetensors files the metrics and geometry tests read: f64
-//! views of F32 / F64 tensors, I64, BOOL / U8 masks, scalars, with `String` errors that name the
-//! file and the tensor. Parsing and validation (header, offsets, byte counts against shape x
+//! views of F32 / F64 tensors, I64, BOOL / U8 masks, scalars, with errors ([`TensorError`]) that
+//! name the file and the tensor. Parsing and validation (header, offsets, byte counts against shape x
 //! dtype) are `ott3r_nn::safetensors`', the one reader of the project.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 pub use ott3r_nn::safetensors::Dtype;
-use ott3r_nn::safetensors::RawTensor;
+use ott3r_nn::safetensors::{RawTensor, SafetensorsError};
+
+/// Why a file or one of its tensors cannot be read as asked.
+#[derive(Debug, thiserror::Error)]
+pub enum TensorError {
+    /// The file cannot be read or parsed.
+    #[error(transparent)]
+    File(#[from] SafetensorsError),
+    #[error("{}: no tensor '{name}'", path.display())]
+    Missing { path: PathBuf, name: String },
+    #[error("{}: tensor '{name}' is {dtype:?}, expected one of {want:?}", path.display())]
+    Dtype {
+        path: PathBuf,
+        name: String,
+        dtype: Dtype,
+        want: Vec<Dtype>,
+    },
+    #[error("{}: tensor '{name}' has {len} elements, expected a scalar", path.display())]
+    NotScalar {
+        path: PathBuf,
+        name: String,
+        len: usize,
+    },
+}
 
 /// A parsed file.
 #[derive(Debug)]
@@ -16,17 +39,15 @@ pub struct SafeTensors(ott3r_nn::safetensors::SafeTensors);
 impl SafeTensors {
     /// Reads and validates the file: every tensor's byte range lies inside the data block and
     /// matches `product(shape) * dtype size`, so the accessors cannot read out of bounds.
-    pub fn open(path: impl AsRef<Path>) -> Result<Self, String> {
-        ott3r_nn::safetensors::SafeTensors::read(path)
-            .map(Self)
-            .map_err(|e| e.to_string())
+    pub fn open(path: impl AsRef<Path>) -> Result<Self, TensorError> {
+        Ok(Self(ott3r_nn::safetensors::SafeTensors::read(path)?))
     }
 
     /// Parses an in-memory file; `path` is only used in error messages.
-    pub fn from_bytes(path: PathBuf, bytes: Vec<u8>) -> Result<Self, String> {
-        ott3r_nn::safetensors::SafeTensors::parse(bytes, path)
-            .map(Self)
-            .map_err(|e| e.to_string())
+    pub fn from_bytes(path: PathBuf, bytes: Vec<u8>) -> Result<Self, TensorError> {
+        Ok(Self(ott3r_nn::safetensors::SafeTensors::parse(
+            bytes, path,
+        )?))
     }
 
     /// Tensor names, sorted.
@@ -39,57 +60,61 @@ impl SafeTensors {
         &self.0.metadata
     }
 
-    fn entry(&self, name: &str) -> Result<&RawTensor, String> {
+    fn entry(&self, name: &str) -> Result<&RawTensor, TensorError> {
         self.0
             .tensors
             .get(name)
-            .ok_or_else(|| format!("{}: no tensor '{name}'", self.0.path.display()))
+            .ok_or_else(|| TensorError::Missing {
+                path: self.0.path.clone(),
+                name: name.to_string(),
+            })
     }
 
     /// Shape of a tensor (empty for a 0-d scalar).
-    pub fn shape(&self, name: &str) -> Result<Vec<usize>, String> {
+    pub fn shape(&self, name: &str) -> Result<Vec<usize>, TensorError> {
         Ok(self.entry(name)?.shape.clone())
     }
 
     /// Element type of a tensor.
-    pub fn dtype(&self, name: &str) -> Result<Dtype, String> {
+    pub fn dtype(&self, name: &str) -> Result<Dtype, TensorError> {
         Ok(self.entry(name)?.dtype)
     }
 
     /// The tensor, if its dtype is one of `want`.
-    fn typed(&self, name: &str, want: &[Dtype]) -> Result<&RawTensor, String> {
+    fn typed(&self, name: &str, want: &[Dtype]) -> Result<&RawTensor, TensorError> {
         let t = self.entry(name)?;
         if want.contains(&t.dtype) {
             Ok(t)
         } else {
-            Err(format!(
-                "{}: tensor '{name}' is {:?}, expected one of {want:?}",
-                self.0.path.display(),
-                t.dtype
-            ))
+            Err(TensorError::Dtype {
+                path: self.0.path.clone(),
+                name: name.to_string(),
+                dtype: t.dtype,
+                want: want.to_vec(),
+            })
         }
     }
 
     /// Floating-point tensor as f64, row-major; F32 is widened exactly.
-    pub fn f64s(&self, name: &str) -> Result<Vec<f64>, String> {
+    pub fn f64s(&self, name: &str) -> Result<Vec<f64>, TensorError> {
         Ok(self.typed(name, &[Dtype::F32, Dtype::F64])?.to_f64())
     }
 
     /// A 0-d (or one-element) floating-point tensor.
-    pub fn scalar(&self, name: &str) -> Result<f64, String> {
+    pub fn scalar(&self, name: &str) -> Result<f64, TensorError> {
         let v = self.f64s(name)?;
         match v.as_slice() {
             [x] => Ok(*x),
-            _ => Err(format!(
-                "{}: tensor '{name}' has {} elements, expected a scalar",
-                self.0.path.display(),
-                v.len()
-            )),
+            _ => Err(TensorError::NotScalar {
+                path: self.0.path.clone(),
+                name: name.to_string(),
+                len: v.len(),
+            }),
         }
     }
 
     /// I64 tensor, row-major.
-    pub fn i64s(&self, name: &str) -> Result<Vec<i64>, String> {
+    pub fn i64s(&self, name: &str) -> Result<Vec<i64>, TensorError> {
         let b = self.typed(name, &[Dtype::I64])?.bytes();
         Ok(b.chunks_exact(8)
             .map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes")))
@@ -97,12 +122,12 @@ impl SafeTensors {
     }
 
     /// BOOL (or U8) tensor, row-major; any non-zero byte is true.
-    pub fn bools(&self, name: &str) -> Result<Vec<bool>, String> {
+    pub fn bools(&self, name: &str) -> Result<Vec<bool>, TensorError> {
         Ok(self.u8s(name)?.into_iter().map(|x| x != 0).collect())
     }
 
     /// U8 (or BOOL) tensor, row-major.
-    pub fn u8s(&self, name: &str) -> Result<Vec<u8>, String> {
+    pub fn u8s(&self, name: &str) -> Result<Vec<u8>, TensorError> {
         Ok(self
             .typed(name, &[Dtype::Bool, Dtype::U8])?
             .bytes()
@@ -158,9 +183,9 @@ mod tests {
         assert_eq!(st.shape("s").unwrap(), Vec::<usize>::new());
         assert_eq!(st.scalar("s").unwrap(), 42.0);
         // Errors name the file and the tensor.
-        let e = st.i64s("a").unwrap_err();
+        let e = st.i64s("a").unwrap_err().to_string();
         assert!(e.contains("tiny.safetensors") && e.contains("'a'"), "{e}");
-        let e = st.f64s("nope").unwrap_err();
+        let e = st.f64s("nope").unwrap_err().to_string();
         assert!(
             e.contains("tiny.safetensors") && e.contains("'nope'"),
             "{e}"
@@ -173,9 +198,13 @@ mod tests {
         let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
         bytes.extend_from_slice(header.as_bytes());
         bytes.extend_from_slice(&[0u8; 16]);
-        let e = SafeTensors::from_bytes("x.st".into(), bytes).unwrap_err();
+        let e = SafeTensors::from_bytes("x.st".into(), bytes)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("x.st") && e.contains("`a`"), "{e}");
-        let e = SafeTensors::from_bytes("y.st".into(), vec![255, 0, 0, 0, 0, 0, 0, 0]).unwrap_err();
+        let e = SafeTensors::from_bytes("y.st".into(), vec![255, 0, 0, 0, 0, 0, 0, 0])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("y.st"), "{e}");
         assert!(SafeTensors::from_bytes("z.st".into(), vec![1, 2]).is_err());
         // A shape whose byte count overflows must not wrap around to the stored bytes.
@@ -183,7 +212,9 @@ mod tests {
             r#"{"a":{"dtype":"F64","shape":[4611686018427387904,4],"data_offsets":[0,0]}}"#;
         let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
         bytes.extend_from_slice(header.as_bytes());
-        let e = SafeTensors::from_bytes("w.st".into(), bytes).unwrap_err();
+        let e = SafeTensors::from_bytes("w.st".into(), bytes)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("w.st") && e.contains("overflows"), "{e}");
     }
 }

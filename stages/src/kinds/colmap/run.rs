@@ -6,6 +6,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
+use pipeline::stage::{Context as _, StageError, StageResult};
+
 use super::model::{read_images_txt, RegisteredImage};
 use super::score::{registered_poses, score};
 use super::ColmapBaseline;
@@ -31,13 +33,40 @@ pub fn find_binary(binary: &str, recipe_dir: &Path) -> Option<PathBuf> {
     })
 }
 
+/// Why a COLMAP subcommand did not succeed.
+#[derive(Debug, thiserror::Error)]
+pub(super) enum ColmapRunError {
+    /// No such binary: the stage cannot run at all.
+    #[error("COLMAP (`{binary}`) is not installed or not on PATH: install it (Debian: `apt install colmap`) or set `binary:` to its path")]
+    NotInstalled {
+        binary: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot run `{binary}`: {source}")]
+    Spawn {
+        binary: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// It ran and failed: a sample's status (the last lines of its output say why).
+    #[error("`{binary} {command}` failed ({status}): {tail}")]
+    Failed {
+        binary: String,
+        command: String,
+        status: std::process::ExitStatus,
+        tail: String,
+    },
+}
+
 /// Runs one COLMAP subcommand; `Err` carries why (its stderr tail).
-fn colmap(binary: &str, args: &[String], log: &Path) -> Result<(), String> {
-    let out = Command::new(binary).args(args).output().map_err(|e| {
-        if e.kind() == std::io::ErrorKind::NotFound {
-            format!("NOTFOUND:COLMAP (`{binary}`) is not installed or not on PATH: install it (Debian: `apt install colmap`) or set `binary:` to its path")
+fn colmap(binary: &str, args: &[String], log: &Path) -> Result<(), ColmapRunError> {
+    let out = Command::new(binary).args(args).output().map_err(|source| {
+        let binary = binary.to_string();
+        if source.kind() == std::io::ErrorKind::NotFound {
+            ColmapRunError::NotInstalled { binary, source }
         } else {
-            format!("cannot run `{binary}`: {e}")
+            ColmapRunError::Spawn { binary, source }
         }
     })?;
     let mut text = String::from_utf8_lossy(&out.stdout).into_owned();
@@ -59,12 +88,12 @@ fn colmap(binary: &str, args: &[String], log: &Path) -> Result<(), String> {
             .rev()
             .collect::<Vec<_>>()
             .join(" | ");
-        Err(format!(
-            "`{} {}` failed ({}): {tail}",
-            binary,
-            args.first().map_or("", String::as_str),
-            out.status
-        ))
+        Err(ColmapRunError::Failed {
+            binary: binary.to_string(),
+            command: args.first().cloned().unwrap_or_default(),
+            status: out.status,
+            tail,
+        })
     }
 }
 
@@ -109,13 +138,15 @@ impl ColmapBaseline {
         s: &SampleRow,
         gt: &dyn RowsByImage,
         dir: &Path,
-    ) -> Result<Outcome, String> {
+    ) -> StageResult<Outcome> {
         let _ = std::fs::remove_dir_all(dir);
         let files = RunFiles::new(dir);
         let names = link_images(s, &files.images)?;
-        std::fs::create_dir_all(&files.sparse).map_err(|e| e.to_string())?;
+        std::fs::create_dir_all(&files.sparse).map_err(StageError::from_source)?;
         let t = Instant::now();
-        let mut status = self.sparse_sfm(binary, &files)?;
+        let mut status = self
+            .sparse_sfm(binary, &files)
+            .map_err(StageError::from_source)?;
         let mut best: Vec<RegisteredImage> = Vec::new();
         if status == "ok" {
             best = largest_model(binary, &files, &mut status)?;
@@ -134,7 +165,7 @@ impl ColmapBaseline {
 
     /// Feature extraction, exhaustive matching and the mapper; `Ok` with the status (`ok`, or
     /// why a step failed), `Err` only when COLMAP is not installed.
-    fn sparse_sfm(&self, binary: &str, files: &RunFiles) -> Result<String, String> {
+    fn sparse_sfm(&self, binary: &str, files: &RunFiles) -> Result<String, ColmapRunError> {
         let gpu = if self.p.use_gpu { "1" } else { "0" };
         let steps: Vec<Vec<String>> = vec![
             vec![
@@ -166,11 +197,10 @@ impl ColmapBaseline {
             ],
         ];
         for step in &steps {
-            if let Err(e) = colmap(binary, step, &files.log) {
-                if let Some(msg) = e.strip_prefix("NOTFOUND:") {
-                    return Err(msg.to_string());
-                }
-                return Ok(e);
+            match colmap(binary, step, &files.log) {
+                Ok(()) => {}
+                Err(e @ ColmapRunError::NotInstalled { .. }) => return Err(e),
+                Err(e) => return Ok(e.to_string()),
             }
         }
         Ok("ok".to_string())
@@ -179,8 +209,8 @@ impl ColmapBaseline {
 
 /// Links the sample's images into `images` under unique names in view order (COLMAP reads the
 /// folder); returns the names.
-fn link_images(s: &SampleRow, images: &Path) -> Result<Vec<String>, String> {
-    std::fs::create_dir_all(images).map_err(|e| format!("`{}`: {e}", images.display()))?;
+fn link_images(s: &SampleRow, images: &Path) -> StageResult<Vec<String>> {
+    std::fs::create_dir_all(images).with_context(|| format!("`{}`", images.display()))?;
     let mut names = Vec::new();
     for (k, img) in s.images.iter().enumerate() {
         let base = Path::new(img)
@@ -189,9 +219,9 @@ fn link_images(s: &SampleRow, images: &Path) -> Result<Vec<String>, String> {
             .unwrap_or("image");
         let name = format!("{k:03}_{base}");
         let src = std::fs::canonicalize(pipeline::filehash::resolve(img))
-            .map_err(|e| format!("sample `{}` view {k}: `{img}`: {e}", s.sample_id))?;
+            .with_context(|| format!("sample `{}` view {k}: `{img}`", s.sample_id))?;
         std::os::unix::fs::symlink(&src, images.join(&name))
-            .map_err(|e| format!("`{}`: {e}", images.join(&name).display()))?;
+            .with_context(|| format!("`{}`", images.join(&name).display()))?;
         names.push(name);
     }
     Ok(names)
@@ -203,7 +233,7 @@ fn largest_model(
     binary: &str,
     files: &RunFiles,
     status: &mut String,
-) -> Result<Vec<RegisteredImage>, String> {
+) -> StageResult<Vec<RegisteredImage>> {
     let mut best: Vec<RegisteredImage> = Vec::new();
     let mut models: Vec<PathBuf> = std::fs::read_dir(&files.sparse)
         .map(|d| {
@@ -215,7 +245,7 @@ fn largest_model(
     models.sort();
     for (i, m) in models.iter().enumerate() {
         let out = files.txt.join(i.to_string());
-        std::fs::create_dir_all(&out).map_err(|e| e.to_string())?;
+        std::fs::create_dir_all(&out).map_err(StageError::from_source)?;
         if let Err(e) = colmap(
             binary,
             &[
@@ -229,12 +259,12 @@ fn largest_model(
             ],
             &files.log,
         ) {
-            *status = e;
+            *status = e.to_string();
             continue;
         }
         let text = std::fs::read_to_string(out.join("images.txt"))
-            .map_err(|e| format!("`{}`: {e}", out.join("images.txt").display()))?;
-        let imgs = read_images_txt(&text)?;
+            .with_context(|| format!("`{}`", out.join("images.txt").display()))?;
+        let imgs = read_images_txt(&text).map_err(StageError::new)?;
         if imgs.len() > best.len() {
             best = imgs;
         }

@@ -4,6 +4,7 @@
 use std::collections::HashMap;
 
 use nalgebra::Matrix4;
+use pipeline::stage::{StageError, StageResult};
 
 use super::model::RegisteredImage;
 use crate::metrics::relpose_metrics;
@@ -19,7 +20,7 @@ pub(super) fn registered_poses(
     gt: &dyn RowsByImage,
     names: &[String],
     best: &[RegisteredImage],
-) -> Result<(Vec<Matrix4<f64>>, Vec<Matrix4<f64>>), String> {
+) -> StageResult<(Vec<Matrix4<f64>>, Vec<Matrix4<f64>>)> {
     let by_name: HashMap<&str, &RegisteredImage> =
         best.iter().map(|r| (r.name.as_str(), r)).collect();
     let (mut pred, mut truth) = (Vec::new(), Vec::new());
@@ -28,22 +29,22 @@ pub(super) fn registered_poses(
             continue;
         };
         let row = gt.row(&s.images[k]).ok_or_else(|| {
-            format!(
+            StageError::new(format!(
                 "sample `{}` view {k}: `{}` is not in the ground-truth manifest",
                 s.sample_id, s.images[k]
-            )
+            ))
         })?;
         let g = row.pose.ok_or_else(|| {
-            format!(
+            StageError::new(format!(
                 "sample `{}` view {k}: the ground truth has no pose",
                 s.sample_id
-            )
+            ))
         })?;
         truth.push(manifest::pose_matrix(&g).try_inverse().ok_or_else(|| {
-            format!(
+            StageError::new(format!(
                 "sample `{}` view {k}: singular ground-truth pose",
                 s.sample_id
-            )
+            ))
         })?);
         pred.push(r.world_to_cam);
     }
@@ -57,7 +58,7 @@ pub(super) fn score(
     pred: Vec<Matrix4<f64>>,
     truth: Vec<Matrix4<f64>>,
     status: &mut String,
-) -> Result<SampleEval, String> {
+) -> StageResult<SampleEval> {
     let n = s.images.len();
     let registered = pred.len();
     let nan = f64::NAN;
@@ -84,7 +85,7 @@ pub(super) fn score(
                 .collect::<Vec<_>>()
         };
         let rp = relpose_metrics(&[rigid(pred)], &[rigid(truth)])
-            .map_err(|e| format!("sample `{}`: {e}", s.sample_id))?;
+            .map_err(|e| StageError::with_source(format!("sample `{}`", s.sample_id), e))?;
         // Pairs with an unregistered view are wrong at every threshold.
         let share = (registered * (registered - 1)) as f64 / (n * (n - 1)).max(1) as f64;
         e.rra = rp.rra.map(|v| v * share);

@@ -19,8 +19,7 @@ use arrow::array::{ArrayRef, Float64Array, StringArray, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use pipeline::dataset::Table;
 use pipeline::stage::{
-    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
-    TypedStage,
+    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageResult, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -236,9 +235,7 @@ impl Stage for ColmapBaseline {
         let bar = ctx.bar(samples.len() as u64, "samples");
         let mut rows = Vec::new();
         for s in &samples {
-            let o = self
-                .run_sample(&binary, s, gt.as_ref(), &work.join(format!("{part:05}")))
-                .map_err(StageError::new)?;
+            let o = self.run_sample(&binary, s, gt.as_ref(), &work.join(format!("{part:05}")))?;
             if o.status != "ok" {
                 tracing::warn!(
                     "colmap `{}`: sample `{}`: {}",

@@ -336,8 +336,8 @@ impl Stage for DatasetAdapter {
 mod tests {
     use super::*;
 
-    fn params(v: serde_json::Value) -> Result<DatasetParams, String> {
-        serde_json::from_value(v).map_err(|e| e.to_string())
+    fn params(v: serde_json::Value) -> Result<DatasetParams, serde_json::Error> {
+        serde_json::from_value(v)
     }
 
     #[test]
@@ -347,6 +347,7 @@ mod tests {
         assert!(
             params(json!({"format": "7scenes", "root": "x", "bogus": 1}))
                 .unwrap_err()
+                .to_string()
                 .contains("bogus")
         );
         assert!(params(json!({"format": "eth3d", "root": "x"})).is_err());

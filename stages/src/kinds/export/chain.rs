@@ -20,6 +20,7 @@
 //!   after 30 rounds.
 
 use crate::metrics::umeyama::{umeyama_weighted, Sim3};
+use ott3r_geom::GeomError;
 
 /// Cauchy's tuning constant for 95% asymptotic efficiency at the normal distribution.
 const CAUCHY_C: f64 = 2.385;
@@ -49,6 +50,18 @@ pub struct OverlapPair {
     pub weight: f64,
 }
 
+/// Why no chain link fits.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ChainError {
+    #[error("overlap pair {pair} has range {range} (its placed point sits on the camera centre)")]
+    Range { pair: usize, range: f64 },
+    /// A weighted Umeyama fit failed.
+    #[error(transparent)]
+    Fit(#[from] GeomError),
+    #[error("the fitted scale is {0}")]
+    Scale(f64),
+}
+
 /// The fitted chain link and how well the overlap agrees under it.
 #[derive(Debug, Clone, Copy)]
 pub struct ChainFit {
@@ -59,16 +72,16 @@ pub struct ChainFit {
 }
 
 /// The robust Sim3 from `pairs[i].src` onto `pairs[i].dst` (module doc).
-pub fn robust_sim3(pairs: &[OverlapPair]) -> Result<ChainFit, String> {
+pub fn robust_sim3(pairs: &[OverlapPair]) -> Result<ChainFit, ChainError> {
     if let Some((i, p)) = pairs
         .iter()
         .enumerate()
         .find(|(_, p)| !(p.range.is_finite() && p.range > 0.0))
     {
-        return Err(format!(
-            "overlap pair {i} has range {} (its placed point sits on the camera centre)",
-            p.range
-        ));
+        return Err(ChainError::Range {
+            pair: i,
+            range: p.range,
+        });
     }
     let src: Vec<[f64; 3]> = pairs.iter().map(|p| p.src).collect();
     let dst: Vec<[f64; 3]> = pairs.iter().map(|p| p.dst).collect();
@@ -103,7 +116,7 @@ pub fn robust_sim3(pairs: &[OverlapPair]) -> Result<ChainFit, String> {
         }
     }
     if !(sim.scale.is_finite() && sim.scale > 0.0) {
-        return Err(format!("the fitted scale is {}", sim.scale));
+        return Err(ChainError::Scale(sim.scale));
     }
     Ok(ChainFit {
         sim,
@@ -118,7 +131,7 @@ fn starting_guess(
     src: &[[f64; 3]],
     dst: &[[f64; 3]],
     prior: &[f64],
-) -> Result<Sim3, String> {
+) -> Result<Sim3, ChainError> {
     let all = umeyama_weighted(src, dst, Some(prior), true)?;
     let step = pairs.len().div_ceil(SCORE_PAIRS).max(1);
     let scored: Vec<&OverlapPair> = pairs.iter().step_by(step).collect();
@@ -312,6 +325,6 @@ mod tests {
     fn a_pair_on_the_camera_centre_is_an_error() {
         let mut p = pairs(&truth(), 100);
         p[7].range = 0.0;
-        assert!(robust_sim3(&p).unwrap_err().contains("pair 7"));
+        assert!(robust_sim3(&p).unwrap_err().to_string().contains("pair 7"));
     }
 }

@@ -18,8 +18,8 @@ use crate::tables::masks::ViewMask;
 pub use ott3r_geom::CamToWorld;
 use ott3r_geom::{Sim3, WorldToCam};
 
-use super::chain::{robust_sim3, ChainFit, OverlapPair};
-use crate::tables::views::TeacherView;
+use super::chain::{robust_sim3, ChainError, ChainFit, OverlapPair};
+use crate::tables::views::{NonFiniteError, TeacherView};
 
 /// What is known of an exported frame besides its maps: enough for the camera files, the
 /// frames table and the preview once the maps are written and dropped.
@@ -92,6 +92,48 @@ pub enum Align {
     Chunks,
 }
 
+/// Why a sample's views cannot be placed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlaceError {
+    #[error(transparent)]
+    NonFinite(#[from] NonFiniteError),
+    #[error("{label}: its filter mask is {mask_width}x{mask_height}, the view {width}x{height}")]
+    MaskSize {
+        label: String,
+        mask_width: u32,
+        mask_height: u32,
+        width: u32,
+        height: u32,
+    },
+    #[error("sample `{sample_id}` (first frame {first}) comes after a sample that starts later: samples must be placed in order of their first frame")]
+    OutOfOrder { sample_id: String, first: u32 },
+    #[error("sample `{0}` shares no frame with the samples before it in its scene: `align: chunks` needs samples from `strategy: chunks` (windows with `overlap`)")]
+    NoSharedFrame(String),
+    #[error("sample `{sample_id}`: chaining onto the frames before it: {source}")]
+    Chaining {
+        sample_id: String,
+        #[source]
+        source: OverlapError,
+    },
+}
+
+/// Why the frames a sample shares with the placed ones give no chain link.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum OverlapError {
+    #[error("frame `{image}` has {width}x{height} maps in one sample and {other_width}x{other_height} in another")]
+    MapSizes {
+        image: String,
+        width: u32,
+        height: u32,
+        other_width: u32,
+        other_height: u32,
+    },
+    #[error("only {pixels} pixels have depth in both predictions of the {frames} shared frames (at least 3 needed)")]
+    TooFewPixels { pixels: usize, frames: usize },
+    #[error(transparent)]
+    Chain(#[from] ChainError),
+}
+
 /// At most this many point pairs go into one Sim3 fit (a regular subsample of the overlap).
 const MAX_FIT_PAIRS: usize = 60_000;
 
@@ -126,14 +168,14 @@ impl Chainer {
         &mut self,
         views: Vec<TeacherView>,
         masks: &HashMap<(String, u32), ViewMask>,
-    ) -> Result<Vec<Frame>, String> {
+    ) -> Result<Vec<Frame>, PlaceError> {
         let Some(first) = views.iter().map(|v| v.frame).min() else {
             return Ok(Vec::new());
         };
         let sample_id = views[0].sample_id.clone();
         let key = (first, sample_id.clone());
         if self.last.as_ref().is_some_and(|l| key < *l) {
-            return Err(format!("sample `{sample_id}` (first frame {first}) comes after a sample that starts later: samples must be placed in order of their first frame"));
+            return Err(PlaceError::OutOfOrder { sample_id, first });
         }
         let mut views = views;
         views.sort_by_key(|v| v.view);
@@ -147,12 +189,11 @@ impl Chainer {
                 .filter_map(|f| self.shareable.get(&f.info.image).map(|o| (f, o)))
                 .collect();
             if shared.is_empty() {
-                return Err(format!(
-                    "sample `{sample_id}` shares no frame with the samples before it in its scene: `align: chunks` needs samples from `strategy: chunks` (windows with `overlap`)"
-                ));
+                return Err(PlaceError::NoSharedFrame(sample_id));
             }
-            let fit = fit_overlap(&shared).map_err(|e| {
-                format!("sample `{sample_id}`: chaining onto the frames before it: {e}")
+            let fit = fit_overlap(&shared).map_err(|source| PlaceError::Chaining {
+                sample_id: sample_id.clone(),
+                source,
             })?;
             for f in &mut frames {
                 apply_sim3(f, &fit.sim);
@@ -191,20 +232,19 @@ fn to_frame(
     v: TeacherView,
     masks: &HashMap<(String, u32), ViewMask>,
     conf_threshold: f32,
-) -> Result<Frame, String> {
+) -> Result<Frame, PlaceError> {
     v.check_finite()?;
     let conf: Vec<f32> = v.conf.iter().map(|&c| 1.0 / (1.0 + (-c).exp())).collect();
     let mask = match masks.get(&(v.sample_id.clone(), v.view)) {
         Some(m) => {
             if m.mask.len() != v.pixels() {
-                return Err(format!(
-                    "{}: its filter mask is {}x{}, the view {}x{}",
-                    v.label(),
-                    m.width,
-                    m.height,
-                    v.width,
-                    v.height
-                ));
+                return Err(PlaceError::MaskSize {
+                    label: v.label(),
+                    mask_width: m.width,
+                    mask_height: m.height,
+                    width: v.width,
+                    height: v.height,
+                });
             }
             m.mask.clone()
         }
@@ -238,13 +278,16 @@ fn to_frame(
 /// pixels kept in both predictions of each shared frame (or, when the masks leave fewer than 3
 /// such pixels, every pixel with positive depth in both: a weak chunk still gets chained),
 /// weighted by the product of their confidences.
-fn fit_overlap(shared: &[(&Frame, &Frame)]) -> Result<ChainFit, String> {
+fn fit_overlap(shared: &[(&Frame, &Frame)]) -> Result<ChainFit, OverlapError> {
     for (new, old) in shared {
         if new.pixels() != old.pixels() {
-            return Err(format!(
-                "frame `{}` has {}x{} maps in one sample and {}x{} in another",
-                new.info.image, new.info.width, new.info.height, old.info.width, old.info.height
-            ));
+            return Err(OverlapError::MapSizes {
+                image: new.info.image.clone(),
+                width: new.info.width,
+                height: new.info.height,
+                other_width: old.info.width,
+                other_height: old.info.height,
+            });
         }
     }
     let masked = |f: &Frame, i: usize| f.mask[i];
@@ -282,9 +325,12 @@ fn fit_overlap(shared: &[(&Frame, &Frame)]) -> Result<ChainFit, String> {
         if pairs.iter().filter(|p| p.weight > 0.0).count() < 3 {
             continue;
         }
-        return robust_sim3(&pairs);
+        return Ok(robust_sim3(&pairs)?);
     }
-    Err(format!("only {last} pixels have depth in both predictions of the {} shared frames (at least 3 needed)", shared.len()))
+    Err(OverlapError::TooFewPixels {
+        pixels: last,
+        frames: shared.len(),
+    })
 }
 
 /// `x -> s R x + t` applied to a frame: its pose becomes `(R R_c, s R t_c + t)` and its local
@@ -342,7 +388,7 @@ mod tests {
         masks: &HashMap<(String, u32), ViewMask>,
         conf_threshold: f32,
         align: Align,
-    ) -> Result<Vec<Frame>, String> {
+    ) -> Result<Vec<Frame>, PlaceError> {
         let order = sample_order(views.iter().map(|v| (v.sample_id.as_str(), v.frame)));
         let mut by_sample: HashMap<String, Vec<TeacherView>> = HashMap::new();
         for v in views {
@@ -508,7 +554,10 @@ mod tests {
         }
         assert_eq!(total, 14);
         // Out of order is an error naming the sample.
-        let e = chain.place(by[1].clone(), &HashMap::new()).unwrap_err();
+        let e = chain
+            .place(by[1].clone(), &HashMap::new())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("`s/0001`") && e.contains("order"), "{e}");
     }
 
@@ -574,7 +623,9 @@ mod tests {
             view("s/0000", 0, 0, &truth(0), 1.0),
             view("s/0001", 0, 5, &truth(5), 1.0),
         ];
-        let e = scene_frames(views.clone(), &HashMap::new(), 0.1, Align::Chunks).unwrap_err();
+        let e = scene_frames(views.clone(), &HashMap::new(), 0.1, Align::Chunks)
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("`s/0001`") && e.contains("strategy: chunks"),
             "{e}"

@@ -85,6 +85,11 @@ pub struct Fuser {
     cells: HashMap<u64, Voxel, BuildHasherDefault<VoxelHasher>>,
 }
 
+/// A voxel edge that cannot make a grid (not finite and positive).
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error("the fusion voxel is {0} units (the first frame has no kept pixel with positive depth?)")]
+pub struct VoxelError(pub f64);
+
 /// The fused cloud: positions, colours and confidences, in the grid's order (by voxel index).
 pub struct Fused {
     pub points: Vec<[f32; 3]>,
@@ -94,9 +99,9 @@ pub struct Fused {
 
 impl Fuser {
     /// A grid of `edge` (cloud units, > 0 and finite).
-    pub fn new(edge: f64) -> Result<Self, String> {
+    pub fn new(edge: f64) -> Result<Self, VoxelError> {
         if !(edge.is_finite() && edge > 0.0) {
-            return Err(format!("the fusion voxel is {edge} units (the first frame has no kept pixel with positive depth?)"));
+            return Err(VoxelError(edge));
         }
         Ok(Fuser {
             edge,

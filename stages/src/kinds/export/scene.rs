@@ -8,7 +8,7 @@ use std::collections::HashMap;
 use std::io::{BufWriter, Seek, Write};
 
 use pipeline::dataset::FileRecord;
-use pipeline::stage::StageContext;
+use pipeline::stage::{Context as _, StageContext, StageError, StageResult};
 use rayon::prelude::*;
 use serde_json::json;
 
@@ -131,14 +131,14 @@ impl<'a> SceneWriter<'a> {
         label: String,
         folder: String,
         names: HashMap<String, String>,
-    ) -> Result<Self, String> {
+    ) -> StageResult<Self> {
         // Beside the workdir when it is local (the cloud can be larger than /tmp), else in the
         // system's temporary folder. Anonymous: the file goes when the writer does.
         let spool = match ctx.store.local_path(&format!("{}/_work", ctx.stage)) {
             Some(dir) => std::fs::create_dir_all(&dir).and_then(|_| tempfile::tempfile_in(&dir)),
             None => tempfile::tempfile(),
         }
-        .map_err(|e| format!("cannot create the spool file for `{folder}/points.ply`: {e}"))?;
+        .with_context(|| format!("cannot create the spool file for `{folder}/points.ply`"))?;
         Ok(SceneWriter {
             ctx,
             p,
@@ -164,17 +164,13 @@ impl<'a> SceneWriter<'a> {
         })
     }
 
-    fn store(&mut self, rel: &str, bytes: bytes::Bytes) -> Result<(), String> {
-        self.stored.push(
-            self.ctx
-                .put_artifact(rel, bytes)
-                .map_err(|e| e.to_string())?,
-        );
+    fn store(&mut self, rel: &str, bytes: bytes::Bytes) -> StageResult<()> {
+        self.stored.push(self.ctx.put_artifact(rel, bytes)?);
         Ok(())
     }
 
     /// Writes the files of newly placed frames and keeps their metadata.
-    pub fn add(&mut self, mut frames: Vec<Frame>) -> Result<(), String> {
+    pub fn add(&mut self, mut frames: Vec<Frame>) -> StageResult<()> {
         if self.p.gauge == Gauge::FirstCamera && self.gauge.is_none() {
             // The first sample holds the scene's first frame (samples come by first frame).
             if let Some(first) = frames
@@ -195,24 +191,28 @@ impl<'a> SceneWriter<'a> {
         // Per frame, in parallel: the image, the intrinsics and the encoded maps.
         let work: Vec<_> = frames
             .par_iter()
-            .map(|f| -> Result<_, String> {
+            .map(|f| -> StageResult<_> {
                 let name = names.get(&f.info.image).cloned().ok_or_else(|| {
-                    format!("frame `{}` is not in the scene's index", f.info.image)
+                    StageError::new(format!(
+                        "frame `{}` is not in the scene's index",
+                        f.info.image
+                    ))
                 })?;
                 let k = fit_pinhole(f, true)
                     .or_else(|| fit_pinhole(f, false))
                     .ok_or_else(|| {
-                        format!(
+                        StageError::new(format!(
                             "frame `{}`: too few pixels with positive depth to fit intrinsics on",
                             f.info.image
-                        )
+                        ))
                     })?;
                 let files = if depth_maps {
                     depth_files(
                         f,
                         &format!("{folder}/depth/{name}"),
                         &format!("{folder}/confidence/{name}.png"),
-                    )?
+                    )
+                    .map_err(StageError::new)?
                 } else {
                     Vec::new()
                 };
@@ -240,7 +240,7 @@ impl<'a> SceneWriter<'a> {
             if let Some((f, z)) = first {
                 self.fuser = Some(
                     super::fuse::Fuser::new(self.p.fuse_voxel * z)
-                        .map_err(|e| format!("frame `{}`: {e}", f.info.image))?,
+                        .with_context(|| format!("frame `{}`", f.info.image))?,
                 );
             }
         }
@@ -287,7 +287,7 @@ impl<'a> SceneWriter<'a> {
             }
             self.ply
                 .write_all(&buf)
-                .map_err(|e| format!("writing the spool of `{}/points.ply`: {e}", self.folder))?;
+                .with_context(|| format!("writing the spool of `{}/points.ply`", self.folder))?;
             self.placed.push(Placed {
                 info: f.info,
                 k,
@@ -305,7 +305,7 @@ impl<'a> SceneWriter<'a> {
     }
 
     /// Writes the cloud, the COLMAP model, `cameras.json` and the preview.
-    pub fn finish(mut self) -> Result<SceneFiles, String> {
+    pub fn finish(mut self) -> StageResult<SceneFiles> {
         let folder = self.folder.clone();
         let mut order: Vec<usize> = (0..self.placed.len()).collect();
         order.sort_by(|&a, &b| {
@@ -320,8 +320,12 @@ impl<'a> SceneWriter<'a> {
         }
 
         // points.ply: the header, now that the count is known, then the spool.
-        let spool_err =
-            |e: std::io::Error| format!("reading back the spool of `{folder}/points.ply`: {e}");
+        let spool_err = |e: std::io::Error| {
+            StageError::with_source(
+                format!("reading back the spool of `{folder}/points.ply`"),
+                e,
+            )
+        };
         let mut spool = self
             .ply
             .into_inner()
@@ -331,8 +335,7 @@ impl<'a> SceneWriter<'a> {
         let mut reader = std::io::Read::chain(std::io::Cursor::new(header.into_bytes()), spool);
         self.stored.push(
             self.ctx
-                .put_artifact_reader(&format!("{folder}/points.ply"), &mut reader)
-                .map_err(|e| e.to_string())?,
+                .put_artifact_reader(&format!("{folder}/points.ply"), &mut reader)?,
         );
 
         let placed: Vec<Placed> = {
@@ -420,14 +423,14 @@ impl<'a> SceneWriter<'a> {
         files.push((
             format!("{folder}/cameras.json"),
             serde_json::to_vec_pretty(&doc)
-                .map_err(|e| e.to_string())?
+                .map_err(StageError::from_source)?
                 .into(),
         ));
         let ns = super::nerfstudio::transforms_json(&placed, self.p.depth_maps);
         files.push((
             format!("{folder}/transforms.json"),
             serde_json::to_vec_pretty(&ns)
-                .map_err(|e| e.to_string())?
+                .map_err(StageError::from_source)?
                 .into(),
         ));
 
@@ -444,7 +447,9 @@ impl<'a> SceneWriter<'a> {
             };
             files.push((
                 format!("{folder}/preview.png"),
-                preview::render(&px, &pc, &placed, &spec)?.into(),
+                preview::render(&px, &pc, &placed, &spec)
+                    .map_err(StageError::new)?
+                    .into(),
             ));
         }
         // Without a kept pixel in any frame there is no grid and no `fused.ply` (the note on the
@@ -456,15 +461,15 @@ impl<'a> SceneWriter<'a> {
                     &fused.points,
                     Some(&fused.colors),
                     &[("confidence", &fused.conf)],
-                )?;
+                )
+                .map_err(StageError::new)?;
                 files.push((format!("{folder}/fused.ply"), ply.into()));
                 Some(fused.points.len() as u64)
             }
             None => None,
         };
         for (rel, b) in files {
-            self.stored
-                .push(self.ctx.put_artifact(&rel, b).map_err(|e| e.to_string())?);
+            self.stored.push(self.ctx.put_artifact(&rel, b)?);
         }
 
         let label = &self.label;

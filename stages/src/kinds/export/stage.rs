@@ -299,7 +299,7 @@ impl Stage for Export {
             at: None,
         };
         let label = format!("{}/{}", sc.dataset, sc.scene);
-        let in_scene = |e: String| StageError::new(format!("scene `{label}`: {e}"));
+        let in_scene = || format!("scene `{label}`");
         let folder = scene_folder(&sc.dataset, &sc.scene);
         let bar = ctx.bar(sc.views, "views");
         let mut writer = scene::SceneWriter::new(
@@ -309,13 +309,13 @@ impl Stage for Export {
             folder.clone(),
             file_names(&sc.images),
         )
-        .map_err(in_scene)?;
+        .with_context(in_scene)?;
         let mut chain = frames::Chainer::new(self.p.align, self.p.conf_threshold);
         let mut notes = Vec::new();
         for (sample_id, in_parts) in &sc.samples {
             let (views, masks) = parts.take(sample_id, in_parts, masks_whole.as_deref())?;
             let n = views.len() as u64;
-            let placed = chain.place(views, &masks).map_err(in_scene)?;
+            let placed = chain.place(views, &masks).with_context(in_scene)?;
             if let Some(r) = placed
                 .first()
                 .and_then(|f| f.info.chain_residual)
@@ -326,10 +326,10 @@ impl Stage for Export {
                     100.0 * r
                 ));
             }
-            writer.add(placed).map_err(in_scene)?;
+            writer.add(placed).with_context(in_scene)?;
             bar.inc(n);
         }
-        let done = writer.finish().map_err(in_scene)?;
+        let done = writer.finish().with_context(in_scene)?;
         bar.finish_and_clear();
         notes.extend(done.note);
         for n in &notes {

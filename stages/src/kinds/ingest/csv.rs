@@ -183,16 +183,6 @@ pub(super) fn dataset_rows(t: &Table, name: &str, rows: &mut Vec<RawRow>) -> Sta
     Ok(())
 }
 
-pub(super) fn numbers(s: &str, col: &str) -> Result<Vec<f64>, String> {
-    s.split(|c: char| c.is_whitespace() || c == ';' || c == ',')
-        .filter(|t| !t.is_empty())
-        .map(|t| {
-            t.parse::<f64>()
-                .map_err(|_| format!("column `{col}`: `{t}` is not a number"))
-        })
-        .collect()
-}
-
 pub(super) fn resolve(p: &str, base: &Option<Arc<Path>>) -> String {
     if p.contains("://") || Path::new(p).is_absolute() {
         return p.to_string();

@@ -9,9 +9,39 @@ use pipeline::dataset::Table;
 use pipeline::stage::{StageError, StageResult};
 use rayon::prelude::*;
 
-use super::csv::{numbers, resolve, RawRow};
+use super::csv::{resolve, RawRow};
 use super::{CheckFiles, CheckMode, Ingest};
 use crate::tables::manifest::{Intrinsics, ManifestRow};
+
+/// Why one row is rejected (its `reason` in the `rejected` table).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RowError {
+    #[error("wrong number of fields ({0})")]
+    Arity(String),
+    /// A required column (`image`, `scene`) is empty.
+    #[error("empty `{0}`")]
+    Empty(&'static str),
+    #[error("empty `dataset` (add the column or set the `dataset` param)")]
+    NoDataset,
+    #[error("column `{column}`: `{value}` is not a non-negative integer")]
+    NotAnInteger { column: String, value: String },
+    #[error("column `{column}`: `{value}` is not a number")]
+    NotANumber { column: String, value: String },
+    #[error("intrinsics need all of `fx`, `fy`, `cx`, `cy`")]
+    PartialIntrinsics,
+    #[error("column `K`: expected 9 numbers (3x3 row-major), got {0}")]
+    KLength(usize),
+    #[error("intrinsics: `fx` and `fy` must be finite and positive and `cx`, `cy` finite (fx {fx}, fy {fy}, cx {cx}, cy {cy})")]
+    BadIntrinsics { fx: f64, fy: f64, cx: f64, cy: f64 },
+    #[error("column `pose`: not finite")]
+    PoseNotFinite,
+    #[error("column `pose`: expected 12 (3x4) or 16 (4x4) numbers, got {0}")]
+    PoseLength(usize),
+    /// Not a rigid pose: the bottom row of a 4x4, or a rotation off by more than the tolerance
+    /// (the words say which).
+    #[error("column `pose`: {0}")]
+    NotRigid(String),
+}
 
 /// One bad row.
 #[derive(Debug, Clone)]
@@ -24,53 +54,52 @@ pub struct Rejected {
 
 impl Ingest {
     /// Parses and checks one row (without touching files).
-    pub(super) fn parse_row(&self, r: &RawRow) -> Result<ManifestRow, String> {
+    pub(super) fn parse_row(&self, r: &RawRow) -> Result<ManifestRow, RowError> {
         if let Some(a) = &r.arity {
-            return Err(format!("wrong number of fields ({a})"));
+            return Err(RowError::Arity(a.to_string()));
         }
         let get = |k: &str| r.get(k);
-        let image = get("image").ok_or("empty `image`")?;
-        let scene = get("scene").ok_or("empty `scene`")?;
+        let image = get("image").ok_or(RowError::Empty("image"))?;
+        let scene = get("scene").ok_or(RowError::Empty("scene"))?;
         let dataset = match (get("dataset"), &self.p.dataset) {
             (Some(d), _) => d.to_string(),
             (None, Some(d)) => d.clone(),
-            (None, None) => {
-                return Err("empty `dataset` (add the column or set the `dataset` param)".into())
-            }
+            (None, None) => return Err(RowError::NoDataset),
         };
         let split = get("split")
             .map(str::to_string)
             .unwrap_or_else(|| self.p.split.clone());
-        let int = |k: &str| -> Result<Option<u32>, String> {
+        let int = |k: &str| -> Result<Option<u32>, RowError> {
             get(k)
                 .map(|s| {
-                    s.parse::<u32>()
-                        .map_err(|_| format!("column `{k}`: `{s}` is not a non-negative integer"))
+                    s.parse::<u32>().map_err(|_| RowError::NotAnInteger {
+                        column: k.to_string(),
+                        value: s.to_string(),
+                    })
                 })
                 .transpose()
         };
         let frame = int("frame")?;
         let (width, height) = (int("width")?, int("height")?);
-        let one = |k: &str| -> Result<Option<f64>, String> {
+        let one = |k: &str| -> Result<Option<f64>, RowError> {
             get(k)
                 .map(|s| {
-                    s.parse::<f64>()
-                        .map_err(|_| format!("column `{k}`: `{s}` is not a number"))
+                    s.parse::<f64>().map_err(|_| RowError::NotANumber {
+                        column: k.to_string(),
+                        value: s.to_string(),
+                    })
                 })
                 .transpose()
         };
         let mut intrinsics = match (one("fx")?, one("fy")?, one("cx")?, one("cy")?) {
             (Some(fx), Some(fy), Some(cx), Some(cy)) => Some(Intrinsics { fx, fy, cx, cy }),
             (None, None, None, None) => None,
-            _ => return Err("intrinsics need all of `fx`, `fy`, `cx`, `cy`".into()),
+            _ => return Err(RowError::PartialIntrinsics),
         };
         if let Some(k) = get("k") {
             let v = numbers(k, "K")?;
             if v.len() != 9 {
-                return Err(format!(
-                    "column `K`: expected 9 numbers (3x3 row-major), got {}",
-                    v.len()
-                ));
+                return Err(RowError::KLength(v.len()));
             }
             intrinsics = Some(Intrinsics {
                 fx: v[0],
@@ -88,7 +117,12 @@ impl Ingest {
                 && k.cx.is_finite()
                 && k.cy.is_finite())
             {
-                return Err(format!("intrinsics: `fx` and `fy` must be finite and positive and `cx`, `cy` finite (fx {}, fy {}, cx {}, cy {})", k.fx, k.fy, k.cx, k.cy));
+                return Err(RowError::BadIntrinsics {
+                    fx: k.fx,
+                    fy: k.fy,
+                    cx: k.cx,
+                    cy: k.cy,
+                });
             }
         }
         let pose = match get("pose") {
@@ -96,20 +130,16 @@ impl Ingest {
             Some(s) => {
                 let v = numbers(s, "pose")?;
                 if v.iter().any(|x| !x.is_finite()) {
-                    return Err("column `pose`: not finite".into());
+                    return Err(RowError::PoseNotFinite);
                 }
                 match v.len() {
                     12 => {}
                     16 => {
                         if let Some(m) = crate::tables::poses::bottom_row_problem(&v[12..16]) {
-                            return Err(format!("column `pose`: {m}"));
+                            return Err(RowError::NotRigid(m));
                         }
                     }
-                    n => {
-                        return Err(format!(
-                            "column `pose`: expected 12 (3x4) or 16 (4x4) numbers, got {n}"
-                        ))
-                    }
+                    n => return Err(RowError::PoseLength(n)),
                 }
                 // A camera-to-world pose is rigid: a rotation within the dataset adapters'
                 // tolerance, taken to the nearest rotation as they do.
@@ -119,7 +149,7 @@ impl Ingest {
                     &r,
                     crate::tables::poses::ROTATION_TOLERANCE,
                 ) {
-                    return Err(format!("column `pose`: {m}"));
+                    return Err(RowError::NotRigid(m));
                 }
                 Some(crate::tables::poses::pose(&r, &[v[3], v[7], v[11]]))
             }
@@ -199,4 +229,17 @@ pub(super) fn rejected_table(rej: &[Rejected]) -> StageResult<Table> {
     Ok(Table::from_batch(
         RecordBatch::try_new(schema, cols).map_err(|e| StageError::new(e.to_string()))?,
     ))
+}
+
+/// The numbers of a `K` or `pose` cell (separated by spaces, `;` or `,`).
+fn numbers(s: &str, col: &str) -> Result<Vec<f64>, RowError> {
+    s.split(|c: char| c.is_whitespace() || c == ';' || c == ',')
+        .filter(|t| !t.is_empty())
+        .map(|t| {
+            t.parse::<f64>().map_err(|_| RowError::NotANumber {
+                column: col.to_string(),
+                value: t.to_string(),
+            })
+        })
+        .collect()
 }

@@ -207,7 +207,7 @@ impl Stage for Ingest {
                     source: r.source.to_string(),
                     line: r.line,
                     image: r.get("image").unwrap_or_default().to_string(),
-                    reason,
+                    reason: reason.to_string(),
                 }),
             }
             bar.inc(1);

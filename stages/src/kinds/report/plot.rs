@@ -33,28 +33,51 @@ fn color(i: usize) -> RGBColor {
     PALETTE[i % PALETTE.len()]
 }
 
-type DrawResult = Result<(), String>;
+/// What plotters reports when a figure cannot be drawn.
+type DrawError = DrawingAreaErrorKind<<BitMapBackend<'static> as DrawingBackend>::ErrorType>;
+
+/// Why a figure was not made.
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    #[error(transparent)]
+    Draw(#[from] DrawError),
+    /// The PNG encoder's message.
+    #[error("{0}")]
+    Png(String),
+    #[error("no learning-curve panel")]
+    NoPanel,
+    #[error("no frames")]
+    NoFrames,
+    #[error("frame {frame}: maps are not {width}x{height}")]
+    FrameSize {
+        frame: usize,
+        width: usize,
+        height: usize,
+    },
+}
+
+type DrawResult = Result<(), PlotError>;
 
 /// Draws into a fresh W x H white canvas and encodes it.
 fn canvas(
     draw: impl FnOnce(&DrawingArea<BitMapBackend, plotters::coord::Shift>) -> DrawResult,
-) -> Result<Vec<u8>, String> {
+) -> Result<Vec<u8>, PlotError> {
     canvas_sized((W, H), draw)
 }
 
 fn canvas_sized(
     (w, h): (u32, u32),
     draw: impl FnOnce(&DrawingArea<BitMapBackend, plotters::coord::Shift>) -> DrawResult,
-) -> Result<Vec<u8>, String> {
+) -> Result<Vec<u8>, PlotError> {
     font();
     let mut buf = vec![255u8; (w * h * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        root.fill(&WHITE)?;
         draw(&root)?;
-        root.present().map_err(|e| e.to_string())?;
+        root.present()?;
     }
-    encode_png(w, h, PngPixels::Rgb8(&buf))
+    encode_png(w, h, PngPixels::Rgb8(&buf)).map_err(PlotError::Png)
 }
 
 fn finite(v: &[f64]) -> Vec<f64> {
@@ -75,7 +98,7 @@ pub fn grouped_bars(
     title: &str,
     metrics: &[(&str, Vec<f64>)],
     models: &[&str],
-) -> Result<Vec<u8>, String> {
+) -> Result<Vec<u8>, PlotError> {
     canvas(|root| {
         let n = models.len().max(1) as f64;
         let mut chart = ChartBuilder::on(root)
@@ -83,8 +106,7 @@ pub fn grouped_bars(
             .margin(12)
             .x_label_area_size(36)
             .y_label_area_size(52)
-            .build_cartesian_2d(0f64..metrics.len() as f64, 0f64..105f64)
-            .map_err(|e| e.to_string())?;
+            .build_cartesian_2d(0f64..metrics.len() as f64, 0f64..105f64)?;
         let names: Vec<String> = metrics.iter().map(|(m, _)| m.to_string()).collect();
         chart
             .configure_mesh()
@@ -100,8 +122,7 @@ pub fn grouped_bars(
             })
             .y_desc("%")
             .label_style(("sans-serif", 14))
-            .draw()
-            .map_err(|e| e.to_string())?;
+            .draw()?;
         for (k, label) in models.iter().enumerate() {
             let bars: Vec<Rectangle<(f64, f64)>> = metrics
                 .iter()
@@ -115,8 +136,7 @@ pub fn grouped_bars(
                 })
                 .collect();
             chart
-                .draw_series(bars)
-                .map_err(|e| e.to_string())?
+                .draw_series(bars)?
                 .label(*label)
                 .legend(move |(x, y)| {
                     Rectangle::new([(x, y - 5), (x + 12, y + 5)], color(k).filled())
@@ -128,8 +148,7 @@ pub fn grouped_bars(
             .background_style(WHITE.mix(0.85))
             .border_style(BLACK)
             .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(|e| e.to_string())?;
+            .draw()?;
         Ok(())
     })
 }
@@ -140,7 +159,7 @@ pub fn histograms(
     x_desc: &str,
     series: &[(&str, Vec<f64>)],
     bins: usize,
-) -> Result<Vec<u8>, String> {
+) -> Result<Vec<u8>, PlotError> {
     let all: Vec<f64> = series.iter().flat_map(|(_, v)| finite(v)).collect();
     let (lo, hi) = if all.is_empty() {
         (0.0, 1.0)
@@ -169,15 +188,13 @@ pub fn histograms(
             .margin(12)
             .x_label_area_size(44)
             .y_label_area_size(52)
-            .build_cartesian_2d(lo..hi, 0f64..ymax)
-            .map_err(|e| e.to_string())?;
+            .build_cartesian_2d(lo..hi, 0f64..ymax)?;
         chart
             .configure_mesh()
             .x_desc(x_desc)
             .y_desc("samples")
             .label_style(("sans-serif", 14))
-            .draw()
-            .map_err(|e| e.to_string())?;
+            .draw()?;
         for (k, (label, _)) in series.iter().enumerate() {
             let c = color(k);
             let bars: Vec<Rectangle<(f64, f64)>> = counts[k]
@@ -195,8 +212,7 @@ pub fn histograms(
                 })
                 .collect();
             chart
-                .draw_series(bars)
-                .map_err(|e| e.to_string())?
+                .draw_series(bars)?
                 .label(*label)
                 .legend(move |(x, y)| {
                     Rectangle::new([(x, y - 5), (x + 12, y + 5)], c.mix(0.6).filled())
@@ -215,7 +231,7 @@ pub fn histograms(
                     )
                 })
                 .collect();
-            chart.draw_series(outline).map_err(|e| e.to_string())?;
+            chart.draw_series(outline)?;
         }
         chart
             .configure_series_labels()
@@ -223,8 +239,7 @@ pub fn histograms(
             .background_style(WHITE.mix(0.85))
             .border_style(BLACK)
             .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(|e| e.to_string())?;
+            .draw()?;
         Ok(())
     })
 }
@@ -235,7 +250,7 @@ pub fn scatter(
     x_desc: &str,
     y_desc: &str,
     series: &[(&str, Vec<(f64, f64)>)],
-) -> Result<Vec<u8>, String> {
+) -> Result<Vec<u8>, PlotError> {
     let pts: Vec<(f64, f64)> = series
         .iter()
         .flat_map(|(_, v)| v.iter().copied())
@@ -249,15 +264,13 @@ pub fn scatter(
             .margin(12)
             .x_label_area_size(44)
             .y_label_area_size(60)
-            .build_cartesian_2d(0f64..xmax, 0f64..ymax)
-            .map_err(|e| e.to_string())?;
+            .build_cartesian_2d(0f64..xmax, 0f64..ymax)?;
         chart
             .configure_mesh()
             .x_desc(x_desc)
             .y_desc(y_desc)
             .label_style(("sans-serif", 14))
-            .draw()
-            .map_err(|e| e.to_string())?;
+            .draw()?;
         for (k, (label, v)) in series.iter().enumerate() {
             let c = color(k);
             chart
@@ -265,8 +278,7 @@ pub fn scatter(
                     v.iter()
                         .filter(|(x, y)| x.is_finite() && y.is_finite())
                         .map(|&(x, y)| Circle::new((x, y), 5, c.filled())),
-                )
-                .map_err(|e| e.to_string())?
+                )?
                 .label(*label)
                 .legend(move |(x, y)| Circle::new((x + 6, y), 5, c.filled()));
         }
@@ -276,14 +288,13 @@ pub fn scatter(
             .background_style(WHITE.mix(0.85))
             .border_style(BLACK)
             .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(|e| e.to_string())?;
+            .draw()?;
         Ok(())
     })
 }
 
 /// The report's figures: (file name, caption, PNG).
-pub fn report_figures(models: &[ModelRows]) -> Result<Vec<(String, String, Vec<u8>)>, String> {
+pub fn report_figures(models: &[ModelRows]) -> Result<Vec<(String, String, Vec<u8>)>, PlotError> {
     let labels: Vec<&str> = models.iter().map(|m| m.label.as_str()).collect();
     let pct = |name: &str, scale: f64| -> Vec<f64> {
         models
@@ -359,7 +370,7 @@ pub fn report_figures(models: &[ModelRows]) -> Result<Vec<(String, String, Vec<u
 
 /// Latency and peak memory against the view count, one line per benchmarked model: two
 /// panels side by side, N on a log2 axis.
-pub fn latency_memory(series: &[(String, Vec<(usize, f64, f64)>)]) -> Result<Vec<u8>, String> {
+pub fn latency_memory(series: &[(String, Vec<(usize, f64, f64)>)]) -> Result<Vec<u8>, PlotError> {
     let all: Vec<&(usize, f64, f64)> = series.iter().flat_map(|(_, v)| v.iter()).collect();
     let nmax = all.iter().map(|r| r.0).max().unwrap_or(2).max(2) as f64;
     let nmin = all.iter().map(|r| r.0).min().unwrap_or(1).max(1) as f64;
@@ -382,8 +393,7 @@ pub fn latency_memory(series: &[(String, Vec<(usize, f64, f64)>)]) -> Result<Vec
                 .margin(12)
                 .x_label_area_size(40)
                 .y_label_area_size(58)
-                .build_cartesian_2d(x0..x1, 0f64..ymax)
-                .map_err(|e| e.to_string())?;
+                .build_cartesian_2d(x0..x1, 0f64..ymax)?;
             chart
                 .configure_mesh()
                 .x_desc("views N")
@@ -397,8 +407,7 @@ pub fn latency_memory(series: &[(String, Vec<(usize, f64, f64)>)]) -> Result<Vec
                     }
                 })
                 .label_style(("sans-serif", 14))
-                .draw()
-                .map_err(|e| e.to_string())?;
+                .draw()?;
             for (k, (label, rows)) in series.iter().enumerate() {
                 let c = color(k);
                 let pts: Vec<(f64, f64)> = rows
@@ -409,15 +418,12 @@ pub fn latency_memory(series: &[(String, Vec<(usize, f64, f64)>)]) -> Result<Vec
                     .draw_series(std::iter::once(PathElement::new(
                         pts.clone(),
                         c.stroke_width(2),
-                    )))
-                    .map_err(|e| e.to_string())?
+                    )))?
                     .label(label.as_str())
                     .legend(move |(x, y)| {
                         PathElement::new(vec![(x, y), (x + 14, y)], c.stroke_width(2))
                     });
-                chart
-                    .draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))
-                    .map_err(|e| e.to_string())?;
+                chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))?;
             }
             chart
                 .configure_series_labels()
@@ -425,8 +431,7 @@ pub fn latency_memory(series: &[(String, Vec<(usize, f64, f64)>)]) -> Result<Vec
                 .background_style(WHITE.mix(0.85))
                 .border_style(BLACK)
                 .label_font(("sans-serif", 13))
-                .draw()
-                .map_err(|e| e.to_string())?;
+                .draw()?;
         }
         Ok(())
     })
@@ -442,9 +447,9 @@ pub struct CurvePanel {
 }
 
 /// Panels side by side (up to four per row) of values against the training step.
-pub fn learning_curves(panels: &[CurvePanel]) -> Result<Vec<u8>, String> {
+pub fn learning_curves(panels: &[CurvePanel]) -> Result<Vec<u8>, PlotError> {
     if panels.is_empty() {
-        return Err("no learning-curve panel".into());
+        return Err(PlotError::NoPanel);
     }
     let cols = panels.len().min(4);
     let rows = panels.len().div_ceil(cols);
@@ -465,15 +470,13 @@ pub fn learning_curves(panels: &[CurvePanel]) -> Result<Vec<u8>, String> {
                 .margin(10)
                 .x_label_area_size(36)
                 .y_label_area_size(52)
-                .build_cartesian_2d(0f64..xmax, 0f64..ymax)
-                .map_err(|e| e.to_string())?;
+                .build_cartesian_2d(0f64..xmax, 0f64..ymax)?;
             chart
                 .configure_mesh()
                 .x_desc("step")
                 .y_desc(panel.y_desc.as_str())
                 .label_style(("sans-serif", 12))
-                .draw()
-                .map_err(|e| e.to_string())?;
+                .draw()?;
             for (k, (name, line)) in panel.lines.iter().enumerate() {
                 let c = color(k);
                 let width = if name.ends_with("(baseline)") { 1 } else { 2 };
@@ -486,16 +489,13 @@ pub fn learning_curves(panels: &[CurvePanel]) -> Result<Vec<u8>, String> {
                     .draw_series(std::iter::once(PathElement::new(
                         v.clone(),
                         c.stroke_width(width),
-                    )))
-                    .map_err(|e| e.to_string())?
+                    )))?
                     .label(name.as_str())
                     .legend(move |(x, y)| {
                         PathElement::new(vec![(x, y), (x + 14, y)], c.stroke_width(2))
                     });
                 if v.len() <= 40 {
-                    chart
-                        .draw_series(v.iter().map(|&p| Circle::new(p, 3, c.filled())))
-                        .map_err(|e| e.to_string())?;
+                    chart.draw_series(v.iter().map(|&p| Circle::new(p, 3, c.filled())))?;
                 }
             }
             chart
@@ -504,8 +504,7 @@ pub fn learning_curves(panels: &[CurvePanel]) -> Result<Vec<u8>, String> {
                 .background_style(WHITE.mix(0.85))
                 .border_style(BLACK)
                 .label_font(("sans-serif", 12))
-                .draw()
-                .map_err(|e| e.to_string())?;
+                .draw()?;
         }
         Ok(())
     })
@@ -549,9 +548,9 @@ pub const ERROR_FULL_SCALE: f32 = 0.5;
 /// Rows of `[image | depth | confidence (| error)]`: depth coloured between its 2nd and 98th
 /// percentile per frame (black where there is none), confidence in grey, and, where given, the
 /// relative depth error from 0 (blue) to [`ERROR_FULL_SCALE`] and above (red).
-pub fn views_grid(frames: &[ViewTiles]) -> Result<Vec<u8>, String> {
+pub fn views_grid(frames: &[ViewTiles]) -> Result<Vec<u8>, PlotError> {
     let Some(f0) = frames.first() else {
-        return Err("no frames".into());
+        return Err(PlotError::NoFrames);
     };
     let (w, h) = (f0.width, f0.height);
     let gap = 4usize;
@@ -571,7 +570,11 @@ pub fn views_grid(frames: &[ViewTiles]) -> Result<Vec<u8>, String> {
             || f.depth.len() != w * h
             || f.conf.len() != w * h
         {
-            return Err(format!("frame {k}: maps are not {w}x{h}"));
+            return Err(PlotError::FrameSize {
+                frame: k,
+                width: w,
+                height: h,
+            });
         }
         let mut z: Vec<f32> = f
             .depth
@@ -629,5 +632,5 @@ pub fn views_grid(frames: &[ViewTiles]) -> Result<Vec<u8>, String> {
             }
         }
     }
-    encode_png(cw as u32, ch as u32, PngPixels::Rgb8(&img))
+    encode_png(cw as u32, ch as u32, PngPixels::Rgb8(&img)).map_err(PlotError::Png)
 }

@@ -15,8 +15,8 @@ use arrow::array::{
 use arrow::datatypes::{DataType, Field, Schema};
 use pipeline::dataset::Table;
 use pipeline::stage::{
-    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
-    TypedStage,
+    Context as _, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError,
+    StageResult, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -230,8 +230,7 @@ impl Stage for Report {
         }
         md += "\nDepth: AbsRel and δ<1.25 after per-view median scaling, and after pi3's IRLS scale fit. Pose: RRA / RTA (% of view pairs under the threshold, degrees), AUC@30 (%). Reconstruction: Sim3 + ICP, then accuracy / completion (mean nearest-neighbour distance, ground-truth units) and normal consistency. Definitions: `schemas/eval.md`.\n\n";
         md += &tables_md(&models);
-        let figures =
-            plot::report_figures(&models).map_err(|e| StageError::new(format!("figures: {e}")))?;
+        let figures = plot::report_figures(&models).context("figures")?;
         md += "\n## Figures\n\n";
         let mut out = PartOutput::default();
         for (name, caption, png) in figures {
@@ -241,8 +240,7 @@ impl Stage for Report {
         for (label, name, t) in &curves {
             let (panels, text) = learning_panels(t)
                 .map_err(|e| StageError::new(format!("learning curves of `{name}`: {e}")))?;
-            let png = plot::learning_curves(&panels)
-                .map_err(|e| StageError::new(format!("figures: {e}")))?;
+            let png = plot::learning_curves(&panels).context("figures")?;
             let file = format!(
                 "figures/learning_curves_{}.png",
                 crate::io::names::scene_folder("", label)
@@ -271,8 +269,7 @@ impl Stage for Report {
                     )
                 })
                 .collect();
-            let png = plot::latency_memory(&series)
-                .map_err(|e| StageError::new(format!("figures: {e}")))?;
+            let png = plot::latency_memory(&series).context("figures")?;
             md += "\n![Latency and memory against views](figures/latency_memory.png)\n\n";
             out.artifacts
                 .push(("figures/latency_memory.png".into(), png.into()));
@@ -492,7 +489,7 @@ fn export_views(
             error,
         });
     }
-    plot::views_grid(&tiles).map_err(|e| StageError::new(format!("{what}: {e}")))
+    plot::views_grid(&tiles).context(what)
 }
 
 /// |s d - g| / g per map pixel, with g the ground-truth pixel under the map pixel's centre (as

@@ -12,6 +12,41 @@
 
 use std::path::{Path, PathBuf};
 
+/// Why a selection score or the best weights are not there.
+#[derive(Debug, thiserror::Error)]
+pub enum SelectError {
+    /// A `select_by` metric the validation did not score; `have` lists the ones it did.
+    #[error("`select_by`: the validation has no `{metric}` (it has {})", have.join(", "))]
+    NoMetric { metric: String, have: Vec<String> },
+    /// Writing the best weights or their step file (`what` is `creating` or `writing`).
+    #[error("{what} `{}`: {source}", path.display())]
+    Write {
+        what: &'static str,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("the best weights' step file in `{}`: {source}", dir.display())]
+    StepFile {
+        dir: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// `best/step` names another step than the log's best selection.
+    #[error("`{}` holds the weights of step {kept}, but the log's best selection is step {step}: rerun with --force", dir.display())]
+    OtherStep {
+        dir: PathBuf,
+        kept: String,
+        step: usize,
+    },
+    #[error("reading `{}`: {source}", path.display())]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
 /// Held-out scores where higher is better: refused in `select_by` (the score is minimised).
 pub const HIGHER_IS_BETTER: &[&str] = &[
     "delta1",
@@ -29,16 +64,15 @@ pub fn score(
     scores: &[(String, f64)],
     first: &[(String, f64)],
     by: &[String],
-) -> Result<f64, String> {
+) -> Result<f64, SelectError> {
     let get = |v: &[(String, f64)], n: &str| v.iter().find(|(k, _)| k == n).map(|t| t.1);
     let mut total = 0.0;
     for n in by {
         let (Some(x), Some(x0)) = (get(scores, n), get(first, n)) else {
-            let have: Vec<&str> = scores.iter().map(|(k, _)| k.as_str()).collect();
-            return Err(format!(
-                "`select_by`: the validation has no `{n}` (it has {})",
-                have.join(", ")
-            ));
+            return Err(SelectError::NoMetric {
+                metric: n.clone(),
+                have: scores.iter().map(|(k, _)| k.clone()).collect(),
+            });
         };
         // A metric at 0 at the first validation cannot be a unit: count it absolutely.
         total += if x0.abs() > 1e-12 { x / x0 } else { x };
@@ -65,9 +99,13 @@ pub fn best_dir(local_root: &Path) -> PathBuf {
 /// Records `weights` (a safetensors file, moved) as the best, at `step`: the weights are
 /// renamed into place first, then `step` names them, so a kill between leaves a `step` file
 /// that disagrees with the log and is refused rather than a wrong pairing.
-pub fn keep_best(local_root: &Path, weights: &Path, step: usize) -> Result<(), String> {
+pub fn keep_best(local_root: &Path, weights: &Path, step: usize) -> Result<(), SelectError> {
     let dir = best_dir(local_root);
-    let io = |what: &str, p: &Path, e: std::io::Error| format!("{what} `{}`: {e}", p.display());
+    let io = |what: &'static str, p: &Path, source: std::io::Error| SelectError::Write {
+        what,
+        path: p.to_path_buf(),
+        source,
+    };
     std::fs::create_dir_all(&dir).map_err(|e| io("creating", &dir, e))?;
     let _ = std::fs::remove_file(dir.join("step"));
     let w = dir.join("student.safetensors");
@@ -81,19 +119,21 @@ pub fn keep_best(local_root: &Path, weights: &Path, step: usize) -> Result<(), S
 }
 
 /// The best weights' bytes, when `best/step` says `step` (the log's best); an error otherwise.
-pub fn best_weights(local_root: &Path, step: usize) -> Result<Vec<u8>, String> {
+pub fn best_weights(local_root: &Path, step: usize) -> Result<Vec<u8>, SelectError> {
     let dir = best_dir(local_root);
-    let kept = std::fs::read_to_string(dir.join("step"))
-        .map_err(|e| format!("the best weights' step file in `{}`: {e}", dir.display()))?;
+    let kept = match std::fs::read_to_string(dir.join("step")) {
+        Ok(k) => k,
+        Err(source) => return Err(SelectError::StepFile { dir, source }),
+    };
     if kept.trim() != step.to_string() {
-        return Err(format!(
-            "`{}` holds the weights of step {}, but the log's best selection is step {step}: rerun with --force",
-            dir.display(),
-            kept.trim()
-        ));
+        return Err(SelectError::OtherStep {
+            dir,
+            kept: kept.trim().to_string(),
+            step,
+        });
     }
     let w = dir.join("student.safetensors");
-    std::fs::read(&w).map_err(|e| format!("reading `{}`: {e}", w.display()))
+    std::fs::read(&w).map_err(|source| SelectError::Read { path: w, source })
 }
 
 #[cfg(test)]
@@ -117,7 +157,9 @@ mod tests {
         .unwrap();
         assert!((s - 1.75).abs() < 1e-12, "{s}");
         assert!((score(&first, &first, &by).unwrap() - 2.0).abs() < 1e-12);
-        let e = score(&first, &first, &["rra_9".to_string()]).unwrap_err();
+        let e = score(&first, &first, &["rra_9".to_string()])
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("no `rra_9`") && e.contains("abs_rel, rot_err_median"),
             "{e}"
@@ -138,7 +180,7 @@ mod tests {
         std::fs::write(&w, b"weights of step 40").unwrap();
         keep_best(dir.path(), &w, 40).unwrap();
         assert_eq!(best_weights(dir.path(), 40).unwrap(), b"weights of step 40");
-        let e = best_weights(dir.path(), 60).unwrap_err();
+        let e = best_weights(dir.path(), 60).unwrap_err().to_string();
         assert!(
             e.contains("weights of step 40") && e.contains("step 60"),
             "{e}"

@@ -326,7 +326,7 @@ impl TypedStage for Train {
             if let Err(m) = crate::placement::check_device_name(d) {
                 return Err(ParamError {
                     path: vec!["devices".into(), i.to_string()],
-                    msg: m,
+                    msg: m.to_string(),
                 });
             }
         }
@@ -371,14 +371,10 @@ impl Train {
     }
 
     /// The image at the cache's map size, [3, H, W] in [0, 1].
-    fn image(&self, path: &str, w: usize, h: usize) -> Result<Arc<Vec<f32>>, String> {
+    fn image(&self, path: &str, w: usize, h: usize) -> StageResult<Arc<Vec<f32>>> {
+        let poisoned = |_| StageError::new("image cache poisoned");
         let key = format!("{path}@{w}x{h}");
-        if let Some(v) = self
-            .images
-            .lock()
-            .map_err(|_| "image cache poisoned")?
-            .get(&key)
-        {
+        if let Some(v) = self.images.lock().map_err(poisoned)?.get(&key) {
             return Ok(v.clone());
         }
         let img = decode_rgb(path)?;
@@ -388,15 +384,12 @@ impl Train {
             resize_lanczos_u8(&img.data, img.width, img.height, 3, w as u32, h as u32)
         };
         let v = Arc::new(to_chw_f32(&px, w as u32, h as u32));
-        self.images
-            .lock()
-            .map_err(|_| "image cache poisoned")?
-            .insert(key, v.clone());
+        self.images.lock().map_err(poisoned)?.insert(key, v.clone());
         Ok(v)
     }
 
     /// A micro-batch from samples with the given view choices.
-    fn batch(&self, samples: &[(CachedSample, Vec<usize>)]) -> Result<Batch, String> {
+    fn batch(&self, samples: &[(CachedSample, Vec<usize>)]) -> StageResult<Batch> {
         let (w, h) = (
             samples[0].0.views[0].maps.width,
             samples[0].0.views[0].maps.height,
@@ -417,7 +410,7 @@ impl Train {
             for &k in views {
                 let v = &s.views[k];
                 if (v.maps.width, v.maps.height) != (w, h) {
-                    return Err(format!("sample `{}` view {k} is {}x{}, the batch is {w}x{h} (batch_size > 1 needs one size)", s.sample_id, v.maps.width, v.maps.height));
+                    return Err(StageError::new(format!("sample `{}` view {k} is {}x{}, the batch is {w}x{h} (batch_size > 1 needs one size)", s.sample_id, v.maps.width, v.maps.height)));
                 }
                 b.imgs.extend_from_slice(&self.image(&v.meta.image, w, h)?);
                 b.local_points.extend(v.maps.local_points.iter().flatten());
@@ -726,10 +719,7 @@ impl Train {
             .p
             .devices
             .iter()
-            .map(|d| {
-                crate::placement::open(d, self.p.precision)
-                    .map_err(|e| err(format!("devices: {e}")))
-            })
+            .map(|d| crate::placement::open(d, self.p.precision).context("devices"))
             .collect::<Result<Vec<_>, _>>()?;
         let trainer = trainer
             .place(&Placement {
@@ -837,8 +827,7 @@ impl Train {
         let mut micro: Vec<Batch> = samples
             .chunks(self.p.batch_size)
             .map(|c| self.batch(c))
-            .collect::<Result<_, _>>()
-            .map_err(err)?;
+            .collect::<StageResult<_>>()?;
         if self.p.flip_augment > 0.0 {
             // Its own stream, so the sample and view choices are those of a run without it.
             let mut flips = Rng::new(derive_seed(run.seed, "train-flip", step as u64));
@@ -897,7 +886,7 @@ impl Train {
         sel.try_fold(Vec::new(), |mut out, (step, s)| {
             out.push((
                 step,
-                super::select::score(s, first, &by).map_err(StageError::new)?,
+                super::select::score(s, first, &by).map_err(StageError::from_source)?,
             ));
             Ok(out)
         })
@@ -925,7 +914,8 @@ impl Train {
             .save_weights(&tmp)
             .map_err(|e| StageError::new(format!("best weights at step {done}: {e}")))?;
         // The log's step (0-based), not `done`: the selection is read back from the log.
-        super::select::keep_best(run.local_root, &tmp, row.step as usize).map_err(StageError::new)
+        super::select::keep_best(run.local_root, &tmp, row.step as usize)
+            .map_err(StageError::from_source)
     }
 
     /// The mean loss terms over the validation samples, then their held-out scores.
@@ -939,7 +929,7 @@ impl Train {
         let mut acc: Vec<(String, f64)> = Vec::new();
         let (mut outs, mut batches) = (Vec::new(), Vec::new());
         for s in val {
-            let b = self.batch(std::slice::from_ref(s)).map_err(err)?;
+            let b = self.batch(std::slice::from_ref(s))?;
             let (terms, out) = trainer
                 .evaluate(&b)
                 .map_err(|e| err(format!("validation at step {done}: {e}")))?;
@@ -974,7 +964,7 @@ impl Train {
         let selected = super::select::best_index(&only).map(|i| scores[i]);
         let bytes = match selected {
             Some((step, _)) => super::select::best_weights(run.local_root, step as usize)
-                .map_err(|e| err(format!("train `{}`: {e}", run.ctx.stage)))?,
+                .with_context(|| format!("train `{}`", run.ctx.stage))?,
             None => {
                 let weights = std::env::temp_dir()
                     .join(format!("ott3r-student-{}.safetensors", std::process::id()));
