@@ -132,20 +132,32 @@ enum Cmd<E: Subcommand> {
 #[derive(Subcommand, Debug, Clone)]
 pub enum NoExtra {}
 
-fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
+/// Why a `--shard` value is refused (clap prints it after the value).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+enum ShardError {
+    #[error("`{0}`: expected i/n, e.g. 0/4")]
+    Form(String),
+    #[error("`{value}`: `{part}` is not a number")]
+    NotANumber { value: String, part: String },
+    #[error("`{0}`: need 0 <= i < n")]
+    OutOfRange(String),
+}
+
+fn parse_shard(s: &str) -> std::result::Result<(usize, usize), ShardError> {
     let (i, n) = s
         .split_once('/')
-        .ok_or_else(|| format!("`{s}`: expected i/n, e.g. 0/4"))?;
-    let i: usize = i
-        .trim()
-        .parse()
-        .map_err(|_| format!("`{s}`: `{i}` is not a number"))?;
-    let n: usize = n
-        .trim()
-        .parse()
-        .map_err(|_| format!("`{s}`: `{n}` is not a number"))?;
+        .ok_or_else(|| ShardError::Form(s.to_string()))?;
+    let number = |part: &str| {
+        part.trim()
+            .parse::<usize>()
+            .map_err(|_| ShardError::NotANumber {
+                value: s.to_string(),
+                part: part.to_string(),
+            })
+    };
+    let (i, n) = (number(i)?, number(n)?);
     if n == 0 || i >= n {
-        return Err(format!("`{s}`: need 0 <= i < n"));
+        return Err(ShardError::OutOfRange(s.to_string()));
     }
     Ok((i, n))
 }

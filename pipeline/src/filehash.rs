@@ -417,26 +417,51 @@ pub fn hash_path(p: &Path) -> std::io::Result<String> {
     Ok(h.finalize().to_hex().to_string())
 }
 
+/// Why a file a table names cannot be hashed.
+#[derive(Debug, thiserror::Error)]
+pub enum HashError {
+    /// An object-store URL with a bucket and no key.
+    #[error("`{0}` names no object")]
+    NoObject(String),
+    /// The file or object is not there (`source`: the local file's `NotFound`).
+    #[error("`{path}` does not exist")]
+    Missing {
+        path: String,
+        #[source]
+        source: Option<std::io::Error>,
+    },
+    #[error("cannot read `{path}`: {source}")]
+    Unreadable {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The object store does not open or answer.
+    #[error(transparent)]
+    Store(#[from] crate::error::Error),
+}
+
 /// Content hash of a file a table names (resolved with [`resolve`]): a local file through the
 /// stat cache; an object-store URL by its bytes, cached under its size and ETag (so it is
 /// fetched once, and an object and a local copy of it hash alike).
-pub fn hash_named(path: &str) -> Result<String, String> {
+pub fn hash_named(path: &str) -> Result<String, HashError> {
     hash_named_cached(path).inspect_err(|_| unvouched())
 }
 
-fn hash_named_cached(path: &str) -> Result<String, String> {
+fn hash_named_cached(path: &str) -> Result<String, HashError> {
     let full = resolve(path);
+    let missing = |source| HashError::Missing {
+        path: full.clone(),
+        source,
+    };
     if let Some((scheme, rest)) = full.split_once("://") {
         if scheme != "file" {
             let (bucket, key) = rest
                 .split_once('/')
-                .ok_or_else(|| format!("`{full}` names no object"))?;
+                .ok_or_else(|| HashError::NoObject(full.clone()))?;
             unvouched();
-            let store = Store::open(&format!("{scheme}://{bucket}")).map_err(|e| e.to_string())?;
-            let info = store
-                .head(key)
-                .map_err(|e| e.to_string())?
-                .ok_or_else(|| format!("`{full}` does not exist"))?;
+            let store = Store::open(&format!("{scheme}://{bucket}"))?;
+            let info = store.head(key)?.ok_or_else(|| missing(None))?;
             let st = info.e_tag.as_ref().map(|tag| {
                 let t = blake3::hash(tag.as_bytes());
                 Stat {
@@ -457,23 +482,26 @@ fn hash_named_cached(path: &str) -> Result<String, String> {
                     return Ok(h);
                 }
             }
-            let b = store
-                .get(key)
-                .map_err(|e| e.to_string())?
-                .ok_or_else(|| format!("`{full}` does not exist"))?;
+            let b = store.get(key)?.ok_or_else(|| missing(None))?;
             let h = crate::fingerprint::hash_bytes(&b);
             if let Some(st) = st {
                 with(|s| s.insert(full.clone(), st, h.clone()));
             }
             return Ok(h);
         }
-        return hash_file(Path::new(rest)).map_err(|e| format!("cannot read `{full}`: {e}"));
+        return hash_file(Path::new(rest)).map_err(|source| HashError::Unreadable {
+            path: full.clone(),
+            source,
+        });
     }
     hash_file(Path::new(&full)).map_err(|e| {
         if e.kind() == std::io::ErrorKind::NotFound {
-            format!("`{full}` does not exist")
+            missing(Some(e))
         } else {
-            format!("cannot read `{full}`: {e}")
+            HashError::Unreadable {
+                path: full.clone(),
+                source: e,
+            }
         }
     })
 }

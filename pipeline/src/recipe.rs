@@ -419,20 +419,32 @@ fn lexical_clean(p: &Path) -> PathBuf {
     out
 }
 
+/// Why a stage input names nothing this recipe can read.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+enum InputError {
+    #[error("empty input")]
+    Empty,
+    #[error(
+        "`{0}`: URL inputs are not supported; copy the file next to the recipe or into a stage"
+    )]
+    Url(String),
+    /// Not a stage and not a file; `stages` lists the recipe's stages.
+    #[error("`{input}` is neither a stage of this recipe ({}) nor an existing path (write `./{input}` for a file)", stages.iter().map(|k| format!("`{k}`")).collect::<Vec<_>>().join(", "))]
+    Unknown { input: String, stages: Vec<String> },
+}
+
 /// `stage`, `stage.output` (when `stage` is in the recipe) or a path (anything with `/`, or
 /// a file that exists next to the recipe). `./name` forces a path.
 fn classify_input(
     v: &str,
     stages: &[String],
     dir: &Path,
-) -> std::result::Result<InputSource, String> {
+) -> std::result::Result<InputSource, InputError> {
     if v.is_empty() {
-        return Err("empty input".into());
+        return Err(InputError::Empty);
     }
     if v.contains("://") {
-        return Err(format!(
-            "`{v}`: URL inputs are not supported; copy the file next to the recipe or into a stage"
-        ));
+        return Err(InputError::Url(v.to_string()));
     }
     let (head, rest) = match v.split_once('.') {
         Some((h, r)) => (h, Some(r)),
@@ -455,11 +467,10 @@ fn classify_input(
             resolved,
         });
     }
-    let known: Vec<_> = stages.iter().map(|k| format!("`{k}`")).collect();
-    Err(format!(
-        "`{v}` is neither a stage of this recipe ({}) nor an existing path (write `./{v}` for a file)",
-        known.join(", ")
-    ))
+    Err(InputError::Unknown {
+        input: v.to_string(),
+        stages: stages.to_vec(),
+    })
 }
 
 #[cfg(test)]
