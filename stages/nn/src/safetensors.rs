@@ -1,17 +1,23 @@
-//! Minimal safetensors reader and writer.
+//! Safetensors files: the `safetensors` crate (the format's reference implementation) parses and
+//! validates the header over the file's bytes, mapped or in memory, and serialises what is
+//! written; this module keeps the bytes where they are (one shared mapping or buffer, no copy
+//! per tensor), decodes the dtypes the model needs (F32, F16, BF16, F64 to `f32`/`f64`; I64/I32
+//! kept as integers) and says what is wrong with a refused file in words that name the tensor.
 //!
 //! Format: an 8-byte little-endian `u64` header length `n`, then `n` bytes of JSON
 //! `{name: {"dtype": "F32", "shape": [..], "data_offsets": [begin, end]}, "__metadata__": {..}}`,
-//! then the raw little-endian tensor bytes; offsets are relative to the end of the header.
-//!
-//! Hand-written so that the crate needs no extra dependency; only the dtypes the model
-//! needs are decoded (F32, F16, BF16, F64 to `f32`/`f64`; I64/I32 kept as integers).
+//! then the raw little-endian tensor bytes; offsets are relative to the end of the header. The
+//! crate takes the format's strict form: the tensors' bytes follow one another from the start
+//! of the data section to the end of the file, and `__metadata__` maps strings to strings.
 
+use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use ::safetensors::tensor::{SafeTensors as Format, TensorInfo, View};
+use ::safetensors::SafeTensorError;
 use thiserror::Error;
 
 /// Why a safetensors file could not be read or written.
@@ -33,6 +39,14 @@ pub enum SafetensorsError {
     },
     #[error("safetensors file {path}: no tensor named `{name}`")]
     Missing { path: PathBuf, name: String },
+    /// Tensors that do not make a file (values that do not fill their shape, a header over the
+    /// format's limit); `path` is where they were going.
+    #[error("cannot write safetensors file {path}: {source}")]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: SafeTensorError,
+    },
 }
 
 /// Element type of one stored tensor.
@@ -50,16 +64,18 @@ pub enum Dtype {
 }
 
 impl Dtype {
-    fn parse(s: &str) -> Option<Self> {
-        Some(match s {
-            "F32" => Self::F32,
-            "F16" => Self::F16,
-            "BF16" => Self::BF16,
-            "F64" => Self::F64,
-            "I64" => Self::I64,
-            "I32" => Self::I32,
-            "BOOL" => Self::Bool,
-            "U8" => Self::U8,
+    /// The crate's dtype, where it is one of ours.
+    fn from_format(d: ::safetensors::Dtype) -> Option<Self> {
+        use ::safetensors::Dtype as F;
+        Some(match d {
+            F::F32 => Self::F32,
+            F::F16 => Self::F16,
+            F::BF16 => Self::BF16,
+            F::F64 => Self::F64,
+            F::I64 => Self::I64,
+            F::I32 => Self::I32,
+            F::BOOL => Self::Bool,
+            F::U8 => Self::U8,
             _ => return None,
         })
     }
@@ -71,19 +87,6 @@ impl Dtype {
             Self::F16 | Self::BF16 => 2,
             Self::F32 | Self::I32 => 4,
             Self::F64 | Self::I64 => 8,
-        }
-    }
-
-    fn name(self) -> &'static str {
-        match self {
-            Self::F32 => "F32",
-            Self::F16 => "F16",
-            Self::BF16 => "BF16",
-            Self::F64 => "F64",
-            Self::I64 => "I64",
-            Self::I32 => "I32",
-            Self::Bool => "BOOL",
-            Self::U8 => "U8",
         }
     }
 }
@@ -192,6 +195,91 @@ impl RawTensor {
     }
 }
 
+/// Why the crate refused `bytes`, in words that name the tensor where one is at fault (the
+/// crate's own message where these do not find what it found).
+fn refusal(bytes: &[u8], e: &SafeTensorError) -> String {
+    let len = bytes.len();
+    let n = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")));
+    match (e, n) {
+        (SafeTensorError::HeaderTooSmall, _) | (_, None) => {
+            format!("file is {len} bytes, shorter than the 8-byte header length")
+        }
+        (SafeTensorError::HeaderTooLarge | SafeTensorError::InvalidHeaderLength, Some(n)) => {
+            if n.saturating_add(8) > len as u64 {
+                format!("header length {n} exceeds the file size {len}")
+            } else {
+                format!("header length {n}: {e}")
+            }
+        }
+        (SafeTensorError::InvalidHeader(u), _) => format!("header is not valid JSON: {u}"),
+        (SafeTensorError::InvalidHeaderDeserialization(j), _) if j.is_data() => {
+            format!("header does not describe tensors: {j}")
+        }
+        (SafeTensorError::InvalidHeaderDeserialization(j), _) => {
+            format!("header is not valid JSON: {j}")
+        }
+        (_, Some(n)) => {
+            // The crate read the header before it checked the layout: it lies in the file.
+            let end = usize::try_from(n).ok().and_then(|n| n.checked_add(8));
+            end.and_then(|end| layout_problem(bytes.get(8..end)?, len.checked_sub(end)?))
+                .unwrap_or_else(|| e.to_string())
+        }
+    }
+}
+
+/// The first tensor, in the order of their data offsets (the crate's), whose bytes are not
+/// where or as many as they must be, or the bytes left over after the last one; `None` when
+/// the layout holds.
+fn layout_problem(header: &[u8], body_len: usize) -> Option<String> {
+    #[derive(serde::Deserialize)]
+    struct Layout {
+        #[serde(rename = "__metadata__")]
+        _metadata: Option<serde::de::IgnoredAny>,
+        #[serde(flatten)]
+        tensors: BTreeMap<String, TensorInfo>,
+    }
+    let layout: Layout = serde_json::from_slice(header).ok()?;
+    let mut tensors: Vec<(String, TensorInfo)> = layout.tensors.into_iter().collect();
+    tensors.sort_by_key(|(_, t)| t.data_offsets);
+    let mut end = 0;
+    for (name, t) in &tensors {
+        let (b, e) = t.data_offsets;
+        let (shape, dtype) = (&t.shape, t.dtype);
+        let bad = |what: String| Some(format!("tensor `{name}`: {what}"));
+        if b > e || e > body_len {
+            return bad(format!(
+                "data_offsets [{b}, {e}] exceed the data section ({body_len} bytes): file truncated?"
+            ));
+        }
+        if b != end {
+            return bad(format!(
+                "data_offsets [{b}, {e}] do not start where the tensor before ends ({end})"
+            ));
+        }
+        // Checked as the crate counts: a crafted shape must not wrap around to the stored bytes.
+        let Some(bits) = shape
+            .iter()
+            .try_fold(1usize, |a, &d| a.checked_mul(d))
+            .and_then(|n| n.checked_mul(dtype.bitsize()))
+        else {
+            return bad(format!("shape {shape:?} of {dtype} overflows"));
+        };
+        if bits % 8 != 0 || e - b != bits / 8 {
+            return bad(format!(
+                "{} bytes stored but shape {shape:?} of {dtype} needs {}",
+                e - b,
+                bits.div_ceil(8)
+            ));
+        }
+        end = e;
+    }
+    (end != body_len).then(|| {
+        format!("the tensors hold {end} of the {body_len} bytes after the header: file not written whole?")
+    })
+}
+
 /// All tensors of one file, by name (sorted).
 #[derive(Debug, Clone)]
 pub struct SafeTensors {
@@ -244,102 +332,39 @@ impl SafeTensors {
     fn parse_backing(backing: Backing, path: PathBuf) -> Result<Self, SafetensorsError> {
         let data = Arc::new(backing);
         let bytes = data.bytes();
-        let corrupt = |reason: String| SafetensorsError::Corrupt {
+        let (n, header) = Format::read_metadata(bytes).map_err(|e| SafetensorsError::Corrupt {
+            reason: refusal(bytes, &e),
             path: path.clone(),
-            reason,
-        };
-        if bytes.len() < 8 {
-            return Err(corrupt(format!(
-                "file is {} bytes, shorter than the 8-byte header length",
-                bytes.len()
-            )));
-        }
-        let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-        let body_start = 8usize
-            .checked_add(n)
-            .filter(|&e| e <= bytes.len())
-            .ok_or_else(|| {
-                corrupt(format!(
-                    "header length {n} exceeds the file size {}",
-                    bytes.len()
-                ))
-            })?;
-        let header: serde_json::Value = serde_json::from_slice(&bytes[8..body_start])
-            .map_err(|e| corrupt(format!("header is not valid JSON: {e}")))?;
-        let obj = header
-            .as_object()
-            .ok_or_else(|| corrupt("header is not a JSON object".into()))?;
-        let body_len = bytes.len() - body_start;
+        })?;
+        // After the crate's checks every tensor's bytes lie in the data section, exactly as many
+        // as its shape and dtype need.
+        let body_start = 8 + n;
         let mut tensors = BTreeMap::new();
-        let mut metadata = BTreeMap::new();
-        for (name, info) in obj {
-            if name == "__metadata__" {
-                for (k, v) in info.as_object().into_iter().flatten() {
-                    metadata.insert(
-                        k.clone(),
-                        v.as_str().map_or_else(|| v.to_string(), str::to_owned),
-                    );
-                }
-                continue;
-            }
-            let bad = |what: &str| corrupt(format!("tensor `{name}`: {what}"));
-            let dtype_s = info
-                .get("dtype")
-                .and_then(|v| v.as_str())
-                .ok_or_else(|| bad("missing dtype"))?;
-            let dtype =
-                Dtype::parse(dtype_s).ok_or_else(|| SafetensorsError::UnsupportedDtype {
+        let infos: BTreeMap<String, &TensorInfo> = header.tensors().into_iter().collect();
+        for (name, info) in infos {
+            let dtype = Dtype::from_format(info.dtype).ok_or_else(|| {
+                SafetensorsError::UnsupportedDtype {
                     path: path.clone(),
                     name: name.clone(),
-                    dtype: dtype_s.to_string(),
-                })?;
-            let shape: Vec<usize> = info
-                .get("shape")
-                .and_then(|v| v.as_array())
-                .ok_or_else(|| bad("missing shape"))?
-                .iter()
-                .map(|d| d.as_u64().map(|d| d as usize))
-                .collect::<Option<_>>()
-                .ok_or_else(|| bad("shape is not a list of non-negative integers"))?;
-            let offs = info
-                .get("data_offsets")
-                .and_then(|v| v.as_array())
-                .filter(|a| a.len() == 2)
-                .and_then(|a| Some((a[0].as_u64()? as usize, a[1].as_u64()? as usize)))
-                .ok_or_else(|| bad("missing or malformed data_offsets"))?;
-            let (b, e) = offs;
-            if b > e || e > body_len {
-                return Err(bad(&format!(
-                    "data_offsets [{b}, {e}] exceed the data section ({body_len} bytes): file truncated?"
-                )));
-            }
-            // Checked: a crafted shape must not wrap around to the stored byte count.
-            let need = shape
-                .iter()
-                .try_fold(dtype.size(), |a, &d| a.checked_mul(d))
-                .ok_or_else(|| bad(&format!("shape {shape:?} of {} overflows", dtype.name())))?;
-            if e - b != need {
-                return Err(bad(&format!(
-                    "{} bytes stored but shape {:?} of {} needs {need}",
-                    e - b,
-                    shape,
-                    dtype.name(),
-                )));
-            }
+                    dtype: info.dtype.to_string(),
+                }
+            })?;
+            let (b, e) = info.data_offsets;
             tensors.insert(
-                name.clone(),
+                name,
                 RawTensor {
                     dtype,
-                    shape,
+                    shape: info.shape.clone(),
                     data: Arc::clone(&data),
                     range: body_start + b..body_start + e,
                 },
             );
         }
+        let metadata = header.metadata().clone().unwrap_or_default();
         Ok(Self {
             path,
             tensors,
-            metadata,
+            metadata: metadata.into_iter().collect(),
         })
     }
 
@@ -362,49 +387,198 @@ pub enum WriteData {
     I64(Vec<i64>),
 }
 
-/// Write tensors (name, shape, data) as a safetensors file, in the given order.
+impl WriteData {
+    pub fn values(&self) -> Values<'_> {
+        match self {
+            WriteData::F32(v) => Values::F32(v),
+            WriteData::F64(v) => Values::F64(v),
+            WriteData::I64(v) => Values::I64(v),
+        }
+    }
+}
+
+/// Borrowed values of one tensor to write.
+#[derive(Debug, Clone, Copy)]
+pub enum Values<'a> {
+    F32(&'a [f32]),
+    F64(&'a [f64]),
+    I64(&'a [i64]),
+}
+
+/// One tensor as the crate's serialiser takes it: its little-endian bytes are made when it is
+/// written, one tensor at a time.
+struct Out<'a> {
+    shape: &'a [usize],
+    values: Values<'a>,
+}
+
+impl View for Out<'_> {
+    fn dtype(&self) -> ::safetensors::Dtype {
+        match self.values {
+            Values::F32(_) => ::safetensors::Dtype::F32,
+            Values::F64(_) => ::safetensors::Dtype::F64,
+            Values::I64(_) => ::safetensors::Dtype::I64,
+        }
+    }
+
+    fn shape(&self) -> &[usize] {
+        self.shape
+    }
+
+    fn data(&self) -> Cow<'_, [u8]> {
+        Cow::Owned(match self.values {
+            Values::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            Values::F64(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            Values::I64(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        })
+    }
+
+    fn data_len(&self) -> usize {
+        match self.values {
+            Values::F32(v) => 4 * v.len(),
+            Values::F64(v) => 8 * v.len(),
+            Values::I64(v) => 8 * v.len(),
+        }
+    }
+}
+
+/// A safetensors file of `tensors` (name, shape, values) in memory, serialised by the crate
+/// (tensors ordered by dtype, then name; the data section 8-byte aligned). `path` is only used
+/// in the error, which says which tensor's values do not fill its shape.
+pub fn to_bytes<'a>(
+    tensors: impl IntoIterator<Item = (&'a str, &'a [usize], Values<'a>)>,
+    path: &Path,
+) -> Result<Vec<u8>, SafetensorsError> {
+    ::safetensors::serialize(
+        tensors
+            .into_iter()
+            .map(|(name, shape, values)| (name, Out { shape, values })),
+        None,
+    )
+    .map_err(|source| SafetensorsError::Write {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Write tensors (name, shape, data) as a safetensors file ([`to_bytes`]).
 pub fn write_safetensors(
     path: impl AsRef<Path>,
     tensors: &[(String, Vec<usize>, WriteData)],
 ) -> Result<(), SafetensorsError> {
     let path = path.as_ref();
-    let mut header = serde_json::Map::new();
-    let mut body: Vec<u8> = Vec::new();
-    for (name, shape, data) in tensors {
-        let begin = body.len();
-        let dtype = match data {
-            WriteData::F32(v) => {
-                v.iter()
-                    .for_each(|x| body.extend_from_slice(&x.to_le_bytes()));
-                "F32"
-            }
-            WriteData::F64(v) => {
-                v.iter()
-                    .for_each(|x| body.extend_from_slice(&x.to_le_bytes()));
-                "F64"
-            }
-            WriteData::I64(v) => {
-                v.iter()
-                    .for_each(|x| body.extend_from_slice(&x.to_le_bytes()));
-                "I64"
-            }
-        };
-        header.insert(
-            name.clone(),
-            serde_json::json!({"dtype": dtype, "shape": shape, "data_offsets": [begin, body.len()]}),
-        );
-    }
-    let mut head = serde_json::to_vec(&serde_json::Value::Object(header)).expect("json");
-    // Pad the header with spaces so the data section is 8-byte aligned (as the reference writer does).
-    while !(8 + head.len()).is_multiple_of(8) {
-        head.push(b' ');
-    }
-    let mut out = Vec::with_capacity(8 + head.len() + body.len());
-    out.extend_from_slice(&(head.len() as u64).to_le_bytes());
-    out.extend_from_slice(&head);
-    out.extend_from_slice(&body);
-    std::fs::write(path, out).map_err(|source| SafetensorsError::Io {
+    let bytes = to_bytes(
+        tensors
+            .iter()
+            .map(|(name, shape, data)| (name.as_str(), shape.as_slice(), data.values())),
+        path,
+    )?;
+    std::fs::write(path, bytes).map_err(|source| SafetensorsError::Io {
         path: path.to_path_buf(),
         source,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A file of `header` (JSON) and `body` bytes, parsed; the error's message on failure.
+    fn parse(header: &str, body: &[u8]) -> Result<SafeTensors, String> {
+        let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
+        bytes.extend_from_slice(header.as_bytes());
+        bytes.extend_from_slice(body);
+        SafeTensors::parse(bytes, "t.safetensors".into()).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn written_files_read_back_with_their_dtypes_shapes_and_values() {
+        let tensors = [
+            (
+                "b".to_string(),
+                vec![2, 2],
+                WriteData::F64(vec![0.5, -1.0, 2e300, 0.0]),
+            ),
+            (
+                "a".to_string(),
+                vec![3],
+                WriteData::F32(vec![1.5, -2.0, 3.25]),
+            ),
+            ("i".to_string(), vec![], WriteData::I64(vec![-7])),
+            ("e".to_string(), vec![0, 4], WriteData::F32(vec![])),
+        ];
+        let bytes = to_bytes(
+            tensors
+                .iter()
+                .map(|(n, s, d)| (n.as_str(), s.as_slice(), d.values())),
+            Path::new("mem"),
+        )
+        .unwrap();
+        // The data section starts 8-byte aligned.
+        let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        assert_eq!((8 + n) % 8, 0);
+        let st = SafeTensors::parse(bytes, "mem".into()).unwrap();
+        assert_eq!(st.tensors.len(), 4);
+        assert_eq!(st.get("a").unwrap().dtype, Dtype::F32);
+        assert_eq!(st.get("a").unwrap().to_f32(), vec![1.5, -2.0, 3.25]);
+        assert_eq!(st.get("b").unwrap().shape, vec![2, 2]);
+        assert_eq!(st.get("b").unwrap().to_f64(), vec![0.5, -1.0, 2e300, 0.0]);
+        assert_eq!(st.get("i").unwrap().to_f64(), vec![-7.0]);
+        assert_eq!(st.get("e").unwrap().numel(), 0);
+        let e = st.get("z").unwrap_err().to_string();
+        assert!(e.contains("no tensor named `z`"), "{e}");
+    }
+
+    #[test]
+    fn values_that_do_not_fill_their_shape_are_not_written() {
+        let e = to_bytes(
+            [("a", &[2usize, 2][..], Values::F32(&[1.0, 2.0, 3.0]))],
+            Path::new("out.safetensors"),
+        )
+        .unwrap_err();
+        assert!(matches!(e, SafetensorsError::Write { .. }), "{e}");
+        assert!(e
+            .to_string()
+            .contains("cannot write safetensors file out.safetensors"));
+    }
+
+    #[test]
+    fn metadata_strings_are_kept() {
+        let st = parse(
+            r#"{"__metadata__":{"format":"pt"},"a":{"dtype":"U8","shape":[2],"data_offsets":[0,2]}}"#,
+            &[1, 0],
+        )
+        .unwrap();
+        assert_eq!(st.metadata.get("format").map(String::as_str), Some("pt"));
+        assert_eq!(st.get("a").unwrap().dtype, Dtype::U8);
+    }
+
+    /// Each refusal names the file and, where one tensor is at fault, that tensor.
+    #[test]
+    fn refused_layouts_name_the_tensor() {
+        let a = |offs: &str, dtype: &str, shape: &str| {
+            format!(r#"{{"a":{{"dtype":"{dtype}","shape":{shape},"data_offsets":{offs}}}}}"#)
+        };
+        for (header, body, want) in [
+            (a("[0,16]", "F32", "[3]"), 16, "tensor `a`: 16 bytes stored but shape [3] of F32 needs 12"),
+            (a("[0,12]", "F32", "[3]"), 8, "tensor `a`: data_offsets [0, 12] exceed the data section (8 bytes): file truncated?"),
+            (a("[4,16]", "F32", "[3]"), 16, "tensor `a`: data_offsets [4, 16] do not start where the tensor before ends (0)"),
+            (a("[0,12]", "F32", "[3]"), 20, "the tensors hold 12 of the 20 bytes after the header"),
+            (a("[0,0]", "F64", "[4611686018427387904,4]"), 0, "tensor `a`: shape [4611686018427387904, 4] of F64 overflows"),
+            (a("[0,4]", "I8", "[4]"), 4, "tensor `a` has unsupported dtype I8"),
+            (a("[0,4]", "F128", "[4]"), 4, "header does not describe tensors: unknown variant `F128`"),
+            (r#"{"__metadata__":{"step":4}}"#.to_string(), 0, "header does not describe tensors"),
+            ("{not json".to_string(), 0, "header is not valid JSON: key must be a string"),
+        ] {
+            let e = parse(&header, &vec![0; body]).unwrap_err();
+            assert!(e.contains("t.safetensors") && e.contains(want), "{header}: {e}");
+        }
+        let e = SafeTensors::parse(vec![200, 0, 0, 0, 0, 0, 0, 0, b'{'], "t".into())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("header length 200 exceeds the file size 9"),
+            "{e}"
+        );
+    }
 }

@@ -96,10 +96,10 @@ pub(super) fn weights_bytes(t: &Trainer) -> Result<Vec<u8>, TrainError> {
             v.iter().map(|&x| x as f32).collect(),
         ));
     }
-    Ok(safetensors_bytes(&tensors))
+    Ok(safetensors_bytes(&tensors, Path::new(WEIGHTS))?)
 }
 
-fn optimizer_bytes(t: &Trainer) -> Vec<u8> {
+fn optimizer_bytes(t: &Trainer) -> Result<Vec<u8>, TrainError> {
     let mut tensors = Vec::with_capacity(2 * t.layout.slots.len());
     for (i, s) in t.layout.slots.iter().enumerate() {
         tensors.push((
@@ -113,7 +113,7 @@ fn optimizer_bytes(t: &Trainer) -> Vec<u8> {
             s.to_file(&t.opt.v[i]),
         ));
     }
-    safetensors_bytes(&tensors)
+    Ok(safetensors_bytes(&tensors, Path::new(OPTIMIZER))?)
 }
 
 pub(super) fn save(t: &Trainer, dir: &Path) -> Result<(), TrainError> {
@@ -124,7 +124,7 @@ pub(super) fn save(t: &Trainer, dir: &Path) -> Result<(), TrainError> {
     }
     fs::create_dir_all(&tmp).map_err(io(&tmp))?;
     write_synced(&tmp.join(WEIGHTS), &weights_bytes(t)?)?;
-    write_synced(&tmp.join(OPTIMIZER), &optimizer_bytes(t))?;
+    write_synced(&tmp.join(OPTIMIZER), &optimizer_bytes(t)?)?;
     let state = State {
         format: FORMAT.into(),
         step: t.steps_done(),

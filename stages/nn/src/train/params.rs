@@ -10,12 +10,14 @@
 //! burn's `[in, out]`). Any parameter that does not map one-to-one onto a file tensor is a
 //! programming error and panics with the names involved.
 
+use std::path::Path;
+
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::config::Pi3Config;
 use crate::model::Pi3;
-use crate::safetensors::SafeTensors;
+use crate::safetensors::{SafeTensors, SafetensorsError, Values};
 use crate::weights::ParamBuilder;
 
 /// One trainable parameter, in visit order.
@@ -99,8 +101,9 @@ impl ParamLayout {
                 (name.clone(), shape.clone(), v)
             })
             .collect();
-        let file = SafeTensors::parse(safetensors_bytes(&tensors), "<parameter tags>".into())
-            .expect("tag state dict parses");
+        let tags = Path::new("<parameter tags>");
+        let bytes = safetensors_bytes(&tensors, tags).expect("tag state dict serialises");
+        let file = SafeTensors::parse(bytes, tags.into()).expect("tag state dict parses");
         let mut b = ParamBuilder::from_safetensors(&file, &device);
         let model = Pi3::build(config, &mut b);
         b.finish().expect("tag state dict matches the model");
@@ -230,27 +233,16 @@ pub fn to_host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
         .expect("float tensor")
 }
 
-/// An in-memory safetensors file of F32 tensors (the layout of
-/// [`crate::safetensors::write_safetensors`]).
-pub fn safetensors_bytes(tensors: &[(String, Vec<usize>, Vec<f32>)]) -> Vec<u8> {
-    let mut header = serde_json::Map::new();
-    let mut body: Vec<u8> = Vec::new();
-    for (name, shape, v) in tensors {
-        let begin = body.len();
-        v.iter()
-            .for_each(|x| body.extend_from_slice(&x.to_le_bytes()));
-        header.insert(
-            name.clone(),
-            serde_json::json!({"dtype": "F32", "shape": shape, "data_offsets": [begin, body.len()]}),
-        );
-    }
-    let mut head = serde_json::to_vec(&serde_json::Value::Object(header)).expect("json");
-    while !(8 + head.len()).is_multiple_of(8) {
-        head.push(b' ');
-    }
-    let mut out = Vec::with_capacity(8 + head.len() + body.len());
-    out.extend_from_slice(&(head.len() as u64).to_le_bytes());
-    out.extend_from_slice(&head);
-    out.extend_from_slice(&body);
-    out
+/// An in-memory safetensors file of F32 tensors ([`crate::safetensors::to_bytes`]); `path` names
+/// it in the error.
+pub fn safetensors_bytes(
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    path: &Path,
+) -> Result<Vec<u8>, SafetensorsError> {
+    crate::safetensors::to_bytes(
+        tensors
+            .iter()
+            .map(|(name, shape, v)| (name.as_str(), shape.as_slice(), Values::F32(v))),
+        path,
+    )
 }
