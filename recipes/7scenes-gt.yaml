@@ -72,7 +72,7 @@ stages:
   student:
     kind: teacher                       # the trained student's predictions
     inputs: {samples: sample, student: train} # its weights from `train`
-    with: {model: student, resolution: 112x84, batch_size: 2} # the training resolution
+    with: {model: student, resolution: 112x84, batch_size: 2, where: "split = 'test'"} # the training resolution; only the samples eval scores
   student_filter:
     kind: filter                        # keep every pixel: eval scores the raw predictions
     inputs: {teacher: student}          # the predictions
@@ -90,7 +90,7 @@ stages:
   aligned:
     kind: teacher                       # the trained student's predictions, poses refined
     inputs: {samples: sample, student: train} # the same weights
-    with: {model: student, resolution: 112x84, batch_size: 2, pose_refine: photometric} # consecutive views aligned
+    with: {model: student, resolution: 112x84, batch_size: 2, pose_refine: photometric, where: "split = 'test'"} # consecutive views aligned
   aligned_filter:
     kind: filter                        # keep every pixel
     inputs: {teacher: aligned}          # the refined predictions
@@ -105,7 +105,7 @@ stages:
   untrained:
     kind: teacher                       # the same preset and init seed, untrained
     inputs: {samples: sample}           # images only
-    with: {model: student, preset: tiny, resolution: 112x84, batch_size: 2} # as the trained one
+    with: {model: student, preset: tiny, resolution: 112x84, batch_size: 2, where: "split = 'test'"} # as the trained one
   untrained_filter:
     kind: filter                        # keep every pixel
     inputs: {teacher: untrained}        # the untrained predictions

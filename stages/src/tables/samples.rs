@@ -36,10 +36,24 @@ impl SampleRow {
 
 /// Reads every sample of a samples dataset, in order.
 pub fn read_samples(ds: &pipeline::dataset::Dataset) -> StageResult<Vec<SampleRow>> {
+    read_samples_where(ds, None)
+}
+
+/// Reads the samples of a samples dataset for which the SQL `predicate` holds (all without
+/// one), in order. A predicate that does not parse or names no column of the table is an error
+/// naming it.
+pub fn read_samples_where(
+    ds: &pipeline::dataset::Dataset,
+    predicate: Option<&str>,
+) -> StageResult<Vec<SampleRow>> {
     use crate::tables::columns::col;
     use arrow::array::{Array, ListArray};
     let w = format!("samples table `{}`", ds.name());
-    let t = ds.read_all()?;
+    let mut t = ds.read_all()?;
+    if let Some(p) = predicate {
+        t = pipeline::query::filter_where(&t, p)
+            .map_err(|e| StageError::new(format!("{w}: {e}")))?;
+    }
     let mut out = Vec::with_capacity(t.num_rows());
     for b in &t.batches {
         let s = |n: &str| col::<StringArray>(b, n, &w);

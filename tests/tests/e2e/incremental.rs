@@ -454,3 +454,33 @@ fn a_damaged_plan_memo_only_costs_a_planning() {
     let (run, reused) = counts(&rep, "teacher").expect("teacher reran");
     assert!(run > 0 && reused == 0, "{rep}");
 }
+
+#[test]
+fn a_teacher_with_where_labels_only_the_selected_samples() {
+    let only_test = corpus("work", 3).replace(
+        "with: {model: ground_truth, samples_per_part: 1}",
+        "with: {model: ground_truth, samples_per_part: 1, where: \"split = 'test'\"}",
+    );
+    let (d, r) = recipe_dir(&only_test);
+    report(d.path(), &[]);
+    let labelled = query_csv(
+        d.path(),
+        "SELECT split, count(DISTINCT sample_id) AS n FROM \"teacher.views\" GROUP BY split",
+    );
+    let wanted = query_csv(
+        d.path(),
+        "SELECT split, count(*) AS n FROM sample WHERE split = 'test' GROUP BY split",
+    );
+    assert_eq!(labelled, wanted);
+    assert!(
+        labelled.lines().count() == 2 && labelled.contains("test,"),
+        "{labelled}"
+    );
+    // A predicate over no column of the samples table names itself and the table.
+    std::fs::write(&r, only_test.replace("split = 'test'", "nosuch = 1")).unwrap();
+    let err = fails(ott3r(d.path(), &["run", "r.yaml"]));
+    assert!(
+        err.contains("samples table `sample.samples`: `where: nosuch = 1`: not found: unable to find column \"nosuch\""),
+        "{err}"
+    );
+}

@@ -29,7 +29,7 @@ use crate::models::refine::PoseRefine;
 use crate::models::{checkpoint_json, load_student_network, Model};
 use crate::placement::Precision;
 use crate::tables::manifest_index::{ManifestIndex, RowsByImage};
-use crate::tables::samples::{read_samples, SampleRow};
+use crate::tables::samples::{read_samples_where, SampleRow};
 use crate::tables::views::{self, TeacherView};
 
 /// Confidence logit written where the ground truth has depth (sigmoid = 1 in f32) and where it
@@ -101,6 +101,11 @@ pub struct TeacherParams {
     /// photos taken in order). A departure from the paper (README, "Pose"). Default `none`.
     #[serde(default, skip_serializing_if = "PoseRefine::is_none")]
     pub pose_refine: PoseRefine,
+    /// Only the samples for which this SQL predicate over the samples table holds (e.g.
+    /// `split = 'test'`: a student scored on the test split need not label the training
+    /// samples). Default: every sample.
+    #[serde(default, rename = "where", skip_serializing_if = "Option::is_none")]
+    pub where_: Option<String>,
 }
 
 fn d_batch() -> usize {
@@ -299,7 +304,7 @@ impl Teacher {
         if let Some(s) = self.samples.get() {
             return Ok(s.clone());
         }
-        let all = read_samples(ctx.dataset("samples")?)?;
+        let all = read_samples_where(ctx.dataset("samples")?, self.p.where_.as_deref())?;
         Ok(self.samples.get_or_init(|| Arc::new(all)).clone())
     }
 
