@@ -178,16 +178,23 @@ pub struct AlignConfig {
     /// A level stops when a step's twist is shorter than this (radians, and the points' unit
     /// for its translation part).
     pub tolerance: f64,
+    /// A pair whose fit leaves a mean residual above this multiple of the chain's median pair
+    /// (and above one 8-bit grey level, 1/255) keeps the given poses' motion: one failed link
+    /// (too much motion for the pyramid's basin) would otherwise corrupt every pair across it.
+    pub max_cost_ratio: f64,
 }
 
 impl Default for AlignConfig {
-    /// 3 levels (112x84 -> 28x21), 20 iterations, 30% overlap, tolerance 1e-5 (1e-7 costs 1.3x the time for no measured gain).
+    /// 3 levels (112x84 -> 28x21), 20 iterations, 30% overlap, tolerance 1e-5 (1e-7 costs 1.3x
+    /// the time for no measured gain), cost ratio 2 (chosen on the 7-Scenes recipe's `val`
+    /// split, the training sequence's held-out tail: 1.5 and 3 score within a few tenths).
     fn default() -> Self {
         AlignConfig {
             levels: 3,
             iterations: 20,
             min_overlap: 0.3,
             tolerance: 1e-5,
+            max_cost_ratio: 2.0,
         }
     }
 }
@@ -401,7 +408,8 @@ pub enum PairOutcome {
     FromPoses,
     /// Aligned from no motion (it fit better than the start from the given poses).
     FromIdentity,
-    /// Neither start reached the overlap: the given poses' relative motion is kept.
+    /// Neither start reached the overlap, or the fit's residual was far above the chain's
+    /// median: the given poses' relative motion is kept.
     Kept,
 }
 
@@ -417,7 +425,8 @@ pub struct ChainView<'a> {
 /// Refines the poses of a sequence of views whose consecutive members overlap (a video, or
 /// photos taken in order): each pair (k-1, k) is aligned twice, from the given poses' relative
 /// motion and from no motion, and the better fit (lower [`PairAlignment::cost`] among those
-/// reaching `min_overlap`) replaces the relative motion; the chain is composed from view 0,
+/// reaching `min_overlap`, and not above `max_cost_ratio` times the chain's median) replaces
+/// the relative motion; the chain is composed from view 0,
 /// whose pose is kept. Pairs run in parallel. Returns the camera-to-world poses and what
 /// happened to each pair.
 pub fn refine_chain(
@@ -430,7 +439,7 @@ pub fn refine_chain(
             UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(p.rotation)),
         )
     };
-    let rel: Vec<(Isometry3<f64>, PairOutcome)> = (1..views.len())
+    let rel: Vec<(Isometry3<f64>, PairOutcome, f64, Isometry3<f64>)> = (1..views.len())
         .into_par_iter()
         .map(|k| {
             let (a, b) = (&views[k - 1], &views[k]);
@@ -441,13 +450,33 @@ pub fn refine_chain(
             let from_poses = run(&given);
             let from_identity = run(&Isometry3::identity());
             let ok = |p: &PairAlignment| p.overlap >= cfg.min_overlap && p.cost.is_finite();
-            match (ok(&from_poses), ok(&from_identity)) {
-                (true, true) if from_identity.cost < from_poses.cost => {
-                    (from_identity.i_to_j, PairOutcome::FromIdentity)
-                }
-                (true, _) => (from_poses.i_to_j, PairOutcome::FromPoses),
-                (false, true) => (from_identity.i_to_j, PairOutcome::FromIdentity),
-                (false, false) => (given, PairOutcome::Kept),
+            let (t, o, c) = match (ok(&from_poses), ok(&from_identity)) {
+                (true, true) if from_identity.cost < from_poses.cost => (
+                    from_identity.i_to_j,
+                    PairOutcome::FromIdentity,
+                    from_identity.cost,
+                ),
+                (true, _) => (from_poses.i_to_j, PairOutcome::FromPoses, from_poses.cost),
+                (false, true) => (
+                    from_identity.i_to_j,
+                    PairOutcome::FromIdentity,
+                    from_identity.cost,
+                ),
+                (false, false) => (given, PairOutcome::Kept, f64::NAN),
+            };
+            (t, o, c, given)
+        })
+        .collect();
+    let mut costs: Vec<f64> = rel.iter().map(|r| r.2).filter(|c| c.is_finite()).collect();
+    costs.sort_by(f64::total_cmp);
+    let med = costs.get(costs.len() / 2).copied().unwrap_or(f64::NAN);
+    let rel: Vec<(Isometry3<f64>, PairOutcome)> = rel
+        .into_iter()
+        .map(|(t, o, c, given)| {
+            if c > cfg.max_cost_ratio * med.max(1.0 / 255.0) {
+                (given, PairOutcome::Kept)
+            } else {
+                (t, o)
             }
         })
         .collect();
@@ -602,6 +631,48 @@ mod tests {
                 (p.translation - t).norm()
             );
         }
+    }
+
+    #[test]
+    fn a_link_whose_fit_fails_keeps_the_given_motion_and_the_others_are_aligned() {
+        let k = k64();
+        let step = se3_exp(&Vector6::new(0.03, 0.0, 0.0, 0.0, 0.015, 0.0));
+        let mut ms = vec![Isometry3::identity()];
+        for _ in 0..4 {
+            ms.push(ms.last().unwrap() * step);
+        }
+        let mut renders: Vec<_> = ms.iter().map(|m| textured_plane(m, &k, 64, 48)).collect();
+        // The last view's image is another scene (the texture inverted): no motion explains it.
+        renders[4].0.data.iter_mut().for_each(|v| *v = 1.0 - *v);
+        let given = CamToWorld {
+            rotation: Matrix3::identity(),
+            translation: Vector3::zeros(),
+        };
+        let views: Vec<ChainView> = renders
+            .iter()
+            .map(|(img, pts)| ChainView {
+                points: pts,
+                image: img,
+                intrinsics: k,
+                pose: given,
+            })
+            .collect();
+        let (poses, outcomes) = refine_chain(&views, &AlignConfig::default());
+        assert_eq!(outcomes[3], PairOutcome::Kept, "{outcomes:?}");
+        assert!(
+            outcomes[..3].iter().all(|o| *o != PairOutcome::Kept),
+            "{outcomes:?}"
+        );
+        // The failed link keeps the given (zero) motion: view 4 sits where view 3 is.
+        assert!((poses[4].translation - poses[3].translation).norm() < 1e-9);
+        assert!((poses[3].translation - ms[3].translation.vector).norm() < 3e-3);
+        // Without the check the failed fit would be taken.
+        let lax = AlignConfig {
+            max_cost_ratio: f64::INFINITY,
+            ..AlignConfig::default()
+        };
+        let (_, outcomes) = refine_chain(&views, &lax);
+        assert_ne!(outcomes[3], PairOutcome::Kept, "{outcomes:?}");
     }
 
     #[test]
