@@ -139,14 +139,13 @@ pub fn dispatch(e: Extra, registry: &Registry, progress: Progress) -> Result<()>
             let store = Store::open(&plan.recipe.workdir)?;
             // The cache names its images relative to the workdir.
             pipeline::filehash::set_workdir(&store);
-            let reader = CacheReader::open(&store, &stage).map_err(|e| Error::Usage(e.into()))?;
-            let s = reader
-                .read_sample(&sample)
-                .map_err(|e| Error::Usage(e.into()))?;
+            let usage = |e: &dyn std::error::Error| Error::Usage(e.to_string());
+            let reader = CacheReader::open(&store, &stage).map_err(|e| usage(&e))?;
+            let s = reader.read_sample(&sample).map_err(|e| usage(&e))?;
             let bytes = match format {
-                ExportFormat::Npz => export::sample_npz(&s).map_err(Error::Usage)?,
+                ExportFormat::Npz => export::sample_npz(&s).map_err(|e| usage(&e))?,
                 ExportFormat::Ply => {
-                    let (b, why) = export::sample_ply(&s).map_err(Error::Usage)?;
+                    let (b, why) = export::sample_ply(&s).map_err(|e| usage(&e))?;
                     if let Some(w) = why {
                         tracing::warn!("no colours: {w}");
                     }

@@ -132,8 +132,19 @@ pub enum PngPixels<'a> {
     Rgb8(&'a [u8]),
 }
 
+/// Why [`encode_png`] made no file.
+#[derive(Debug, thiserror::Error)]
+pub enum PngError {
+    /// The pixel buffer's length is not `w` x `h` samples of its kind.
+    #[error("encode_png: pixel buffer does not match {width}x{height}")]
+    Size { width: u32, height: u32 },
+    /// The encoder's own failure (its message, the error kept as the source).
+    #[error("{0}")]
+    Encode(#[source] png::EncodingError),
+}
+
 /// A PNG file of `w` x `h` pixels.
-pub fn encode_png(w: u32, h: u32, px: PngPixels<'_>) -> Result<Vec<u8>, String> {
+pub fn encode_png(w: u32, h: u32, px: PngPixels<'_>) -> Result<Vec<u8>, PngError> {
     let n = w as usize * h as usize;
     let (color, depth, bytes): (png::ColorType, png::BitDepth, std::borrow::Cow<[u8]>) = match px {
         PngPixels::Gray8(v) if v.len() == n => {
@@ -150,15 +161,20 @@ pub fn encode_png(w: u32, h: u32, px: PngPixels<'_>) -> Result<Vec<u8>, String> 
         PngPixels::Rgb8(v) if v.len() == 3 * n => {
             (png::ColorType::Rgb, png::BitDepth::Eight, v.into())
         }
-        _ => return Err(format!("encode_png: pixel buffer does not match {w}x{h}")),
+        _ => {
+            return Err(PngError::Size {
+                width: w,
+                height: h,
+            })
+        }
     };
     let mut out = Vec::new();
     {
         let mut e = png::Encoder::new(&mut out, w, h);
         e.set_color(color);
         e.set_depth(depth);
-        let mut wr = e.write_header().map_err(|e| e.to_string())?;
-        wr.write_image_data(&bytes).map_err(|e| e.to_string())?;
+        let mut wr = e.write_header().map_err(PngError::Encode)?;
+        wr.write_image_data(&bytes).map_err(PngError::Encode)?;
     }
     Ok(out)
 }
@@ -409,5 +425,33 @@ mod read_errors {
             e.to_string(),
             format!("`{p}`: the header says the image is empty")
         );
+    }
+}
+
+#[cfg(test)]
+mod encode_errors {
+    use std::error::Error as _;
+
+    use super::*;
+
+    #[test]
+    fn a_buffer_of_another_size_or_an_empty_image_is_refused_with_the_cause() {
+        let e = encode_png(2, 2, PngPixels::Gray8(&[0; 3])).unwrap_err();
+        assert!(matches!(
+            e,
+            PngError::Size {
+                width: 2,
+                height: 2
+            }
+        ));
+        assert_eq!(e.to_string(), "encode_png: pixel buffer does not match 2x2");
+        assert!(e.source().is_none());
+        // The encoder refuses a zero-width image: its message, its error as the source.
+        let e = encode_png(0, 3, PngPixels::Gray16(&[])).unwrap_err();
+        let s = e
+            .source()
+            .and_then(|s| s.downcast_ref::<png::EncodingError>());
+        let s = s.expect("the encoder's error is the source");
+        assert_eq!(e.to_string(), s.to_string());
     }
 }

@@ -91,8 +91,22 @@ impl NpyArray {
     }
 }
 
+/// Why [`write_npz`] made no archive.
+#[derive(Debug, thiserror::Error)]
+pub enum NpzWriteError {
+    /// Deflate failed (its message, the I/O error kept as the source).
+    #[error("{0}")]
+    Deflate(#[source] std::io::Error),
+    /// A member past plain zip's 32-bit sizes and offsets.
+    #[error("array `{0}` is over 4 GiB (zip64 is not supported)")]
+    ArrayTooLarge(String),
+    /// The archive past plain zip's 32-bit offsets or 16-bit member count.
+    #[error("the archive is over 4 GiB or 65,535 arrays ({arrays} arrays, central directory at byte {offset}): zip64 is not supported")]
+    ArchiveTooLarge { arrays: usize, offset: usize },
+}
+
 /// Writes arrays as an `.npz` (deflate when `compress`, like `np.savez_compressed`).
-pub fn write_npz(arrays: &[NpyArray], compress: bool) -> Result<Vec<u8>, String> {
+pub fn write_npz(arrays: &[NpyArray], compress: bool) -> Result<Vec<u8>, NpzWriteError> {
     let mut out = Vec::new();
     let mut central = Vec::new();
     for a in arrays {
@@ -101,8 +115,8 @@ pub fn write_npz(arrays: &[NpyArray], compress: bool) -> Result<Vec<u8>, String>
         let body = if compress {
             let mut e =
                 flate2::write::DeflateEncoder::new(Vec::new(), flate2::Compression::default());
-            e.write_all(&raw).map_err(|e| e.to_string())?;
-            e.finish().map_err(|e| e.to_string())?
+            e.write_all(&raw).map_err(NpzWriteError::Deflate)?;
+            e.finish().map_err(NpzWriteError::Deflate)?
         } else {
             raw.clone()
         };
@@ -110,10 +124,7 @@ pub fn write_npz(arrays: &[NpyArray], compress: bool) -> Result<Vec<u8>, String>
             || raw.len() > u32::MAX as usize
             || out.len() > u32::MAX as usize
         {
-            return Err(format!(
-                "array `{}` is over 4 GiB (zip64 is not supported)",
-                a.name
-            ));
+            return Err(NpzWriteError::ArrayTooLarge(a.name.clone()));
         }
         let name = format!("{}.npy", a.name);
         let method: u16 = if compress { 8 } else { 0 };
@@ -152,13 +163,20 @@ pub fn write_npz(arrays: &[NpyArray], compress: bool) -> Result<Vec<u8>, String>
 /// starts at `cd_offset`. Plain zip holds 32-bit offsets and 16-bit counts: past those the
 /// archive needs zip64, which this writer does not do, so it says so instead of writing a
 /// truncated offset (an archive no reader can open).
-fn end_of_central_directory(n: usize, cd_len: usize, cd_offset: usize) -> Result<Vec<u8>, String> {
+fn end_of_central_directory(
+    n: usize,
+    cd_len: usize,
+    cd_offset: usize,
+) -> Result<Vec<u8>, NpzWriteError> {
     let (Ok(n16), Ok(len32), Ok(off32)) = (
         u16::try_from(n),
         u32::try_from(cd_len),
         u32::try_from(cd_offset),
     ) else {
-        return Err(format!("the archive is over 4 GiB or 65,535 arrays ({n} arrays, central directory at byte {cd_offset}): zip64 is not supported"));
+        return Err(NpzWriteError::ArchiveTooLarge {
+            arrays: n,
+            offset: cd_offset,
+        });
     };
     let mut out = Vec::with_capacity(22);
     out.extend_from_slice(&0x06054b50u32.to_le_bytes());
@@ -372,7 +390,9 @@ mod zip_limits {
     fn an_archive_past_4_gib_is_refused_not_truncated() {
         assert_eq!(end_of_central_directory(3, 150, 1000).unwrap().len(), 22);
         let five_gib = 5usize << 30;
-        let e = end_of_central_directory(3, 150, five_gib).unwrap_err();
+        let e = end_of_central_directory(3, 150, five_gib)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("over 4 GiB") && e.contains("zip64"), "{e}");
         assert!(end_of_central_directory(70_000, 150, 1000).is_err());
     }

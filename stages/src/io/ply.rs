@@ -4,24 +4,38 @@
 
 use crate::io::error::ReadError;
 
+/// Why [`write_ply`] wrote nothing: a per-vertex column whose length is not the point count.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PlyError {
+    #[error("{colors} colours for {points} points")]
+    Colors { colors: usize, points: usize },
+    #[error("scalar `{name}` has {values} values for {points} points")]
+    Scalar {
+        name: String,
+        values: usize,
+        points: usize,
+    },
+}
+
 /// Writes vertices with optional colours and per-vertex float scalars.
 pub fn write_ply(
     points: &[[f32; 3]],
     colors: Option<&[[u8; 3]]>,
     scalars: &[(&str, &[f32])],
-) -> Result<Vec<u8>, String> {
+) -> Result<Vec<u8>, PlyError> {
     let n = points.len();
-    if colors.is_some_and(|c| c.len() != n) {
-        return Err(format!(
-            "{} colours for {n} points",
-            colors.map_or(0, |c| c.len())
-        ));
+    if let Some(c) = colors.filter(|c| c.len() != n) {
+        return Err(PlyError::Colors {
+            colors: c.len(),
+            points: n,
+        });
     }
     if let Some((name, v)) = scalars.iter().find(|(_, v)| v.len() != n) {
-        return Err(format!(
-            "scalar `{name}` has {} values for {n} points",
-            v.len()
-        ));
+        return Err(PlyError::Scalar {
+            name: name.to_string(),
+            values: v.len(),
+            points: n,
+        });
     }
     let names: Vec<&str> = scalars.iter().map(|(n, _)| *n).collect();
     let header = ply_header(n, colors.is_some(), &names);
@@ -112,6 +126,7 @@ mod tests {
         );
         assert!(write_ply(&p, None, &[("c", &[1.0])])
             .unwrap_err()
+            .to_string()
             .contains("`c` has 1 values"));
     }
 
@@ -133,6 +148,6 @@ mod tests {
             (e.kind(), e.to_string()),
             (ReadErrorKind::Corrupt, "no vertex count".into())
         );
-        assert_eq!(String::from(e), "no vertex count");
+        assert_eq!(e.message(), "no vertex count");
     }
 }

@@ -6,7 +6,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use super::frames::Frame;
-use crate::io::image::{encode_png, PngPixels};
+use crate::io::image::{encode_png, PngError, PngPixels};
 use crate::io::names::scene_folder;
 use crate::io::npz::NpyArray;
 use crate::tables::manifest::Intrinsics;
@@ -16,7 +16,7 @@ pub(super) fn depth_files(
     f: &Frame,
     depth_stem: &str,
     conf_path: &str,
-) -> Result<Vec<(String, bytes::Bytes)>, String> {
+) -> Result<Vec<(String, bytes::Bytes)>, PngError> {
     let (w, h) = (f.info.width, f.info.height);
     let z: Vec<f32> = f
         .local_points

@@ -4,7 +4,7 @@
 //! whether poses and depth agree (doubled walls, scattered floaters show at once).
 
 use super::frames::Placed;
-use crate::io::image::{encode_png, PngPixels};
+use crate::io::image::{encode_png, PngError, PngPixels};
 
 const BACKGROUND: [u8; 3] = [28, 28, 32];
 const GAP: u32 = 4;
@@ -17,6 +17,15 @@ pub struct PreviewSpec {
     pub tile_width: u32,
 }
 
+/// Why no preview was rendered.
+#[derive(Debug, thiserror::Error)]
+pub enum PreviewError {
+    #[error("no frames to render")]
+    NoFrames,
+    #[error("{0}")]
+    Png(#[from] PngError),
+}
+
 /// Renders `points` (world frame, with colours) from up to `spec.tiles` of `frames` (their
 /// fitted intrinsics, at the maps' resolution). The tiles sit side by side.
 pub fn render(
@@ -24,9 +33,9 @@ pub fn render(
     colors: &[[u8; 3]],
     frames: &[Placed],
     spec: &PreviewSpec,
-) -> Result<Vec<u8>, String> {
+) -> Result<Vec<u8>, PreviewError> {
     if frames.is_empty() {
-        return Err("no frames to render".into());
+        return Err(PreviewError::NoFrames);
     }
     let tiles = spec.tiles.clamp(1, frames.len());
     let f0 = &frames[0].info;
@@ -53,7 +62,7 @@ pub fn render(
             img[o..o + src.len()].copy_from_slice(src);
         }
     }
-    encode_png(width, th, PngPixels::Rgb8(&img))
+    Ok(encode_png(width, th, PngPixels::Rgb8(&img))?)
 }
 
 fn render_tile(
@@ -100,4 +109,20 @@ fn render_tile(
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn no_frames_is_refused_by_name() {
+        let spec = PreviewSpec {
+            tiles: 1,
+            tile_width: 16,
+        };
+        let e = render(&[], &[], &[], &spec).unwrap_err();
+        assert!(matches!(e, PreviewError::NoFrames));
+        assert_eq!(e.to_string(), "no frames to render");
+    }
 }

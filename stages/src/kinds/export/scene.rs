@@ -212,7 +212,7 @@ impl<'a> SceneWriter<'a> {
                         &format!("{folder}/depth/{name}"),
                         &format!("{folder}/confidence/{name}.png"),
                     )
-                    .map_err(StageError::new)?
+                    .map_err(StageError::from_source)?
                 } else {
                     Vec::new()
                 };
@@ -448,7 +448,7 @@ impl<'a> SceneWriter<'a> {
             files.push((
                 format!("{folder}/preview.png"),
                 preview::render(&px, &pc, &placed, &spec)
-                    .map_err(StageError::new)?
+                    .map_err(StageError::from_source)?
                     .into(),
             ));
         }
@@ -462,7 +462,7 @@ impl<'a> SceneWriter<'a> {
                     Some(&fused.colors),
                     &[("confidence", &fused.conf)],
                 )
-                .map_err(StageError::new)?;
+                .map_err(StageError::from_source)?;
                 files.push((format!("{folder}/fused.ply"), ply.into()));
                 Some(fused.points.len() as u64)
             }

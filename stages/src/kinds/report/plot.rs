@@ -6,7 +6,7 @@ use plotters::prelude::*;
 use plotters::style::{register_font, FontStyle};
 
 use super::model_rows::ModelRows;
-use crate::io::image::{encode_png, PngPixels};
+use crate::io::image::{encode_png, PngError, PngPixels};
 
 static FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
 const PALETTE: [RGBColor; 6] = [
@@ -41,9 +41,8 @@ type DrawError = DrawingAreaErrorKind<<BitMapBackend<'static> as DrawingBackend>
 pub enum PlotError {
     #[error(transparent)]
     Draw(#[from] DrawError),
-    /// The PNG encoder's message.
     #[error("{0}")]
-    Png(String),
+    Png(#[from] PngError),
     #[error("no learning-curve panel")]
     NoPanel,
     #[error("no frames")]
@@ -77,7 +76,7 @@ fn canvas_sized(
         draw(&root)?;
         root.present()?;
     }
-    encode_png(w, h, PngPixels::Rgb8(&buf)).map_err(PlotError::Png)
+    Ok(encode_png(w, h, PngPixels::Rgb8(&buf))?)
 }
 
 fn finite(v: &[f64]) -> Vec<f64> {
@@ -632,5 +631,5 @@ pub fn views_grid(frames: &[ViewTiles]) -> Result<Vec<u8>, PlotError> {
             }
         }
     }
-    encode_png(cw as u32, ch as u32, PngPixels::Rgb8(&img)).map_err(PlotError::Png)
+    Ok(encode_png(cw as u32, ch as u32, PngPixels::Rgb8(&img))?)
 }

@@ -2,14 +2,34 @@
 
 use super::reader::CachedSample;
 use crate::io::image::decode_rgb;
-use crate::io::npz::{write_npz, NpyArray};
-use crate::io::ply::write_ply;
+use crate::io::npz::{write_npz, NpyArray, NpzWriteError};
+use crate::io::ply::{write_ply, PlyError};
+use crate::io::ReadError;
+
+/// Why a sample was not exported.
+#[derive(Debug, thiserror::Error)]
+pub enum SampleExportError {
+    /// The views of an `.npz` must share one size.
+    #[error("sample `{sample}`: view {view} is {width}x{height}, view 0 is {width0}x{height0}")]
+    ViewSize {
+        sample: String,
+        view: u32,
+        width: usize,
+        height: usize,
+        width0: usize,
+        height0: usize,
+    },
+    #[error("{0}")]
+    Npz(#[from] NpzWriteError),
+    #[error("{0}")]
+    Ply(#[from] PlyError),
+}
 
 /// The `.npz` of a sample: `local_points` [N,H,W,3] f32 (NaN where invalid), `conf` [N,H,W]
 /// f32 (after sigmoid), `mask` [N,H,W] bool, `camera_poses` [N,4,4] f64 camera-to-world
 /// (OpenCV axes), `intrinsics` [N,3,3] f64 (fitted pinhole; NaN when degenerate). Views of a
 /// sample share one size.
-pub fn sample_npz(s: &CachedSample) -> Result<Vec<u8>, String> {
+pub fn sample_npz(s: &CachedSample) -> Result<Vec<u8>, SampleExportError> {
     let n = s.views.len();
     let (w, h) = s
         .views
@@ -21,10 +41,14 @@ pub fn sample_npz(s: &CachedSample) -> Result<Vec<u8>, String> {
         .iter()
         .find(|v| (v.maps.width, v.maps.height) != (w, h))
     {
-        return Err(format!(
-            "sample `{}`: view {} is {}x{}, view 0 is {w}x{h}",
-            s.sample_id, v.meta.view, v.maps.width, v.maps.height
-        ));
+        return Err(SampleExportError::ViewSize {
+            sample: s.sample_id.clone(),
+            view: v.meta.view,
+            width: v.maps.width,
+            height: v.maps.height,
+            width0: w,
+            height0: h,
+        });
     }
     let mut pts = Vec::with_capacity(n * w * h * 3);
     let (mut conf, mut mask, mut poses, mut ks) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
@@ -39,7 +63,7 @@ pub fn sample_npz(s: &CachedSample) -> Result<Vec<u8>, String> {
         let k = v.meta.intrinsics.unwrap_or([f64::NAN; 4]);
         ks.extend_from_slice(&[k[0], 0.0, k[2], 0.0, k[1], k[3], 0.0, 0.0, 1.0]);
     }
-    write_npz(
+    Ok(write_npz(
         &[
             NpyArray::f32("local_points", &[n, h, w, 3], &pts),
             NpyArray::f32("conf", &[n, h, w], &conf),
@@ -48,22 +72,22 @@ pub fn sample_npz(s: &CachedSample) -> Result<Vec<u8>, String> {
             NpyArray::f64("intrinsics", &[n, 3, 3], &ks),
         ],
         true,
-    )
+    )?)
 }
 
 /// The valid pixels of every view in the world frame, coloured from the source images when
 /// they are readable PNG or JPEG files (sampled at the map's resolution), with `confidence` and `view`.
-/// Returns the file and, when colours were skipped, why.
-pub fn sample_ply(s: &CachedSample) -> Result<(Vec<u8>, Option<String>), String> {
+/// Returns the file and, when colours were skipped, why (the first image that did not decode).
+pub fn sample_ply(s: &CachedSample) -> Result<(Vec<u8>, Option<ReadError>), SampleExportError> {
     let mut pts = Vec::new();
     let mut colors = Vec::new();
     let (mut conf, mut view) = (Vec::new(), Vec::new());
-    let mut no_color: Option<String> = None;
+    let mut no_color: Option<ReadError> = None;
     for (k, v) in s.views.iter().enumerate() {
         let img = match decode_rgb(&v.meta.image) {
             Ok(i) => Some(i),
             Err(e) => {
-                no_color.get_or_insert(e.into());
+                no_color.get_or_insert(e);
                 None
             }
         };
