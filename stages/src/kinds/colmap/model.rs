@@ -12,8 +12,17 @@ pub struct RegisteredImage {
     pub world_to_cam: Matrix4<f64>,
 }
 
+/// Why an `images.txt` does not read: the line (trimmed) that does not.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ImagesTxtError {
+    #[error("images.txt: `{0}`: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME")]
+    Fields(String),
+    #[error("images.txt: `{token}` is not a number in `{line}`")]
+    NotANumber { token: String, line: String },
+}
+
 /// The images of a COLMAP `images.txt` (two lines per image; comments skipped).
-pub fn read_images_txt(text: &str) -> Result<Vec<RegisteredImage>, String> {
+pub fn read_images_txt(text: &str) -> Result<Vec<RegisteredImage>, ImagesTxtError> {
     let lines: Vec<&str> = text.lines().filter(|l| !l.starts_with('#')).collect();
     let mut out = Vec::new();
     let mut i = 0;
@@ -25,13 +34,13 @@ pub fn read_images_txt(text: &str) -> Result<Vec<RegisteredImage>, String> {
         }
         let f: Vec<&str> = l.split_whitespace().collect();
         if f.len() < 10 {
-            return Err(format!(
-                "images.txt: `{l}`: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME"
-            ));
+            return Err(ImagesTxtError::Fields(l.to_string()));
         }
         let num = |k: usize| {
-            f[k].parse::<f64>()
-                .map_err(|_| format!("images.txt: `{}` is not a number in `{l}`", f[k]))
+            f[k].parse::<f64>().map_err(|_| ImagesTxtError::NotANumber {
+                token: f[k].to_string(),
+                line: l.to_string(),
+            })
         };
         let q = [num(1)?, num(2)?, num(3)?, num(4)?];
         let t = [num(5)?, num(6)?, num(7)?];
@@ -101,6 +110,7 @@ mod tests {
         }
         assert!(read_images_txt("1 x 0 0 0 0 0 0 1 a.png\n\n")
             .unwrap_err()
+            .to_string()
             .contains("`x` is not a number"));
     }
 

@@ -264,7 +264,7 @@ fn largest_model(
         }
         let text = std::fs::read_to_string(out.join("images.txt"))
             .with_context(|| format!("`{}`", out.join("images.txt").display()))?;
-        let imgs = read_images_txt(&text).map_err(StageError::new)?;
+        let imgs = read_images_txt(&text).map_err(StageError::from_source)?;
         if imgs.len() > best.len() {
             best = imgs;
         }

@@ -182,14 +182,23 @@ pub fn read_text(path: &Path) -> Result<String, Problem> {
     })
 }
 
+/// Why a line's token is not a number [`numbers`] takes.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum NumberError {
+    #[error("`{0}` is not finite")]
+    NotFinite(String),
+    #[error("`{0}` is not a number")]
+    NotANumber(String),
+}
+
 /// The numbers on one line, or the reason they are not numbers. NaN and infinities are
 /// refused: no field of either format may hold them.
-pub fn numbers(line: &str) -> Result<Vec<f64>, String> {
+pub fn numbers(line: &str) -> Result<Vec<f64>, NumberError> {
     line.split_whitespace()
         .map(|t| match t.parse::<f64>() {
             Ok(v) if v.is_finite() => Ok(v),
-            Ok(_) => Err(format!("`{t}` is not finite")),
-            Err(_) => Err(format!("`{t}` is not a number")),
+            Ok(_) => Err(NumberError::NotFinite(t.to_string())),
+            Err(_) => Err(NumberError::NotANumber(t.to_string())),
         })
         .collect()
 }
@@ -250,7 +259,7 @@ pub fn check_files(rows: &mut [ManifestRow], problems: &mut Vec<Problem>) {
                     r.height = h;
                 }
                 Err(e) => {
-                    out.push(Problem::file(Path::new(&r.image), e));
+                    out.push(Problem::file(Path::new(&r.image), e.to_string()));
                     return out;
                 }
             }
@@ -268,7 +277,7 @@ pub fn check_files(rows: &mut [ManifestRow], problems: &mut Vec<Problem>) {
                         ),
                     )),
                     Ok(_) => {}
-                    Err(e) => out.push(Problem::file(Path::new(d), e)),
+                    Err(e) => out.push(Problem::file(Path::new(d), e.to_string())),
                 }
             }
             if let Some(k) = &r.intrinsics {
@@ -446,8 +455,14 @@ mod tests {
     #[test]
     fn numbers_and_lines() {
         assert_eq!(numbers(" 1 -2.5e-1\t3 ").unwrap(), vec![1.0, -0.25, 3.0]);
-        assert!(numbers("1 x").unwrap_err().contains("`x` is not a number"));
-        assert!(numbers("inf").unwrap_err().contains("not finite"));
+        assert!(numbers("1 x")
+            .unwrap_err()
+            .to_string()
+            .contains("`x` is not a number"));
+        assert!(numbers("inf")
+            .unwrap_err()
+            .to_string()
+            .contains("not finite"));
         assert_eq!(content_lines("a\r\n\n b \n"), vec![(1, "a"), (3, "b")]);
         assert_eq!(
             format!("{}", Problem::at(Path::new("/x/p.txt"), 3, "bad")),

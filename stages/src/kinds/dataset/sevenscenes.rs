@@ -379,7 +379,7 @@ pub fn parse_pose_text(path: &Path, text: &str) -> Result<PoseC2W, Vec<Problem>>
                 line,
                 format!("expected 4 numbers in row {}, found {}", i + 1, v.len()),
             )),
-            Err(e) => problems.push(Problem::at(path, line, e)),
+            Err(e) => problems.push(Problem::at(path, line, e.to_string())),
         }
     }
     if lines.len() < 4 {

@@ -11,6 +11,7 @@
 //! samples.
 
 use nalgebra::Matrix4;
+use ott3r_geom::GeomError;
 use ott3r_nn::train::Batch;
 use ott3r_nn::HostOutput;
 
@@ -32,6 +33,22 @@ fn w2c(poses_c2w: &[f32], n: usize) -> Vec<Matrix4<f64>> {
         .collect()
 }
 
+/// Why the held-out scores were not computed.
+#[derive(Debug, thiserror::Error)]
+pub enum HeldoutError {
+    /// A prediction whose shape is not its batch's (or a batch of more than one sample).
+    #[error("held-out scores: prediction [{}, {}, {}, {}] for a batch [{}, {}, {}, {}]", .pred[0], .pred[1], .pred[2], .pred[3], .batch[0], .batch[1], .batch[2], .batch[3])]
+    Shape {
+        /// `[batch, views, height, width]` of the prediction.
+        pred: [usize; 4],
+        /// `[b, n, h, w]` of the batch.
+        batch: [usize; 4],
+    },
+    /// The depth or pose metrics refused their inputs.
+    #[error("{0}")]
+    Metrics(#[from] GeomError),
+}
+
 /// `(name, value)` of the held-out scores of `pred` (one entry per sample) against the
 /// batches they were predicted from (`b = 1` each): `abs_rel`, `delta1` (share, 0-1),
 /// `rra5`, `rra15`, `rta15`, `auc30` (percent), `rot_err_median`, `trans_err_median` (degrees),
@@ -40,16 +57,16 @@ fn w2c(poses_c2w: &[f32], n: usize) -> Vec<Matrix4<f64>> {
 pub fn heldout_scores(
     pred: &[HostOutput],
     batches: &[Batch],
-) -> Result<Vec<(String, f64)>, String> {
+) -> Result<Vec<(String, f64)>, HeldoutError> {
     let (mut p_all, mut g_all) = (Vec::new(), Vec::new());
     let (mut pp, mut gp) = (Vec::new(), Vec::new());
     let mut px = 0;
     for (o, b) in pred.iter().zip(batches) {
         if (o.batch, o.views, o.height, o.width) != (b.b, b.n, b.h, b.w) || b.b != 1 {
-            return Err(format!(
-                "held-out scores: prediction [{}, {}, {}, {}] for a batch [{}, {}, {}, {}]",
-                o.batch, o.views, o.height, o.width, b.b, b.n, b.h, b.w
-            ));
+            return Err(HeldoutError::Shape {
+                pred: [o.batch, o.views, o.height, o.width],
+                batch: [b.b, b.n, b.h, b.w],
+            });
         }
         px = b.h * b.w;
         for v in 0..b.n {
@@ -98,4 +115,55 @@ pub fn heldout_scores(
         ("rra15_identity".into(), r0.rra[1]),
         ("rot_err_median_identity".into(), r0.median_rot_err_deg),
     ])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn output(views: usize) -> HostOutput {
+        HostOutput {
+            batch: 1,
+            views,
+            height: 1,
+            width: 1,
+            local_points: vec![0.0; 3 * views],
+            conf: vec![0.0; views],
+            camera_poses: [
+                1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+            ]
+            .repeat(views),
+        }
+    }
+
+    fn batch(views: usize) -> Batch {
+        Batch {
+            b: 1,
+            n: views,
+            h: 1,
+            w: 1,
+            imgs: vec![0.0; 3 * views],
+            local_points: vec![0.0; 3 * views],
+            conf: vec![0.0; views],
+            mask: vec![false; views],
+            poses: output(views).camera_poses,
+        }
+    }
+
+    #[test]
+    fn a_prediction_of_another_shape_or_no_valid_pixel_is_refused_by_name() {
+        let e = heldout_scores(&[output(2)], &[batch(1)]).unwrap_err();
+        assert!(matches!(e, HeldoutError::Shape { .. }));
+        assert_eq!(
+            e.to_string(),
+            "held-out scores: prediction [1, 2, 1, 1] for a batch [1, 1, 1, 1]"
+        );
+        // No valid pixel anywhere: the depth metrics refuse, and their error is the source.
+        let e = heldout_scores(&[output(2)], &[batch(2)]).unwrap_err();
+        let HeldoutError::Metrics(g) = &e else {
+            panic!("{e}")
+        };
+        assert_eq!(e.to_string(), g.to_string());
+        assert!(std::error::Error::source(&e).is_some_and(|s| s.is::<GeomError>()));
+    }
 }

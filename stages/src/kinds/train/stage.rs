@@ -944,7 +944,7 @@ impl Train {
         }
         acc.extend(
             super::heldout::heldout_scores(&outs, &batches)
-                .map_err(|e| err(format!("validation at step {done}: {e}")))?,
+                .with_context(|| format!("validation at step {done}"))?,
         );
         Ok(acc)
     }
