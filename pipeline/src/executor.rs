@@ -531,14 +531,12 @@ impl<'p, 'r> Engine<'p, 'r> {
         st: &PlannedStage,
         commits: &HashMap<String, StageCommit>,
         verify: bool,
-    ) -> Result<(Components, std::result::Result<Option<KeyedParts>, String>)> {
+    ) -> Result<(Components, Result<Option<KeyedParts>>)> {
         let mut comps = self.components(st, commits)?;
         let inputs = self.stage_inputs(st, commits);
         let fp = comps.fingerprint();
         let ctx = self.context(&st.name, &fp, &inputs, false);
-        let keyed = self
-            .keyed_parts(st, &ctx, &comps, verify)
-            .map_err(|e| e.to_string());
+        let keyed = self.keyed_parts(st, &ctx, &comps, verify);
         match &keyed {
             Ok(Some(k)) => {
                 comps.parts = Some(hash_str(&k.keys.join("\n")));

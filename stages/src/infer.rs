@@ -332,7 +332,7 @@ pub fn check_sizes(images: &[PathBuf]) -> Result<()> {
     let mut small = Vec::new();
     for p in images {
         let (w, h) = crate::io::image::image_size(&p.to_string_lossy())
-            .map_err(|e| Error::Usage(e.into()))?;
+            .map_err(|e| Error::Usage(e.to_string()))?;
         if w.min(h) < MIN_SIDE {
             small.push(format!("`{}` ({w}x{h})", p.display()));
         }

@@ -67,10 +67,3 @@ impl fmt::Display for GeomError {
 }
 
 impl std::error::Error for GeomError {}
-
-/// Callers that still report errors as strings take a `GeomError` with `?`.
-impl From<GeomError> for String {
-    fn from(e: GeomError) -> String {
-        e.msg
-    }
-}

@@ -194,13 +194,10 @@ mod tests {
         let e = icp(&p, &p, 0.0, &nalgebra::Matrix4::identity(), &crit).unwrap_err();
         assert_eq!(e.kind(), crate::error::GeomErrorKind::Invalid);
         assert_eq!(e.to_string(), "icp: threshold must be positive, got 0");
-        // Callers that still speak strings take it with `?`.
-        let as_string = || -> Result<(), String> {
-            crate::umeyama(&p[..1], &p[..1], false)?;
-            Ok(())
-        };
         assert_eq!(
-            as_string().unwrap_err(),
+            crate::umeyama(&p[..1], &p[..1], false)
+                .unwrap_err()
+                .to_string(),
             "umeyama: need at least 3 point pairs, got 1"
         );
     }

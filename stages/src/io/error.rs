@@ -106,13 +106,6 @@ impl std::error::Error for ReadError {
     }
 }
 
-/// Callers that still report errors as strings take a `ReadError` with `?`.
-impl From<ReadError> for String {
-    fn from(e: ReadError) -> String {
-        e.msg
-    }
-}
-
 /// A stage's `?` on a reader: the message is unchanged and the `ReadError` (with its own source)
 /// becomes the stage error's source.
 impl From<ReadError> for pipeline::stage::StageError {
@@ -155,7 +148,7 @@ mod tests {
             Some(std::io::ErrorKind::NotFound)
         );
         assert_eq!(
-            String::from(missing()),
+            missing().message(),
             "depth map `/no/such/dir/ott3r.npy` does not exist"
         );
         let e = ReadError::corrupt("", "bad")

@@ -200,7 +200,7 @@ impl Ingest {
                         r.height = h;
                         None
                     }
-                    Err(e) => Some(e.into()),
+                    Err(e) => Some(e.to_string()),
                 }
             })
             .collect()

@@ -134,13 +134,6 @@ impl std::error::Error for CacheError {
     }
 }
 
-/// Callers that still report errors as strings take a `CacheError` with `?`.
-impl From<CacheError> for String {
-    fn from(e: CacheError) -> String {
-        e.msg
-    }
-}
-
 /// A stage's `?` on the reader: the message is unchanged and the `CacheError` (with its own
 /// source) becomes the stage error's source.
 impl From<CacheError> for pipeline::stage::StageError {
@@ -173,7 +166,7 @@ mod tests {
         assert!(c.source().is_some_and(|p| p.is::<pipeline::error::Error>()));
         let q = CacheError::from(pipeline::error::Error::Query("bad".into()));
         assert_eq!(q.kind(), CacheErrorKind::Query);
-        assert_eq!(String::from(q), "bad");
+        assert_eq!(q.to_string(), "bad");
         let e = CacheError::context(CacheErrorKind::Io, "ctx", std::fmt::Error);
         assert_eq!(e.to_string(), format!("ctx: {}", std::fmt::Error));
         assert!(CacheError::missing("m").source().is_none());

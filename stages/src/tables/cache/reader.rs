@@ -511,7 +511,7 @@ mod read_errors {
             "stage `cache` is a `teacher` stage, not a cache (`quantize`)"
         );
         assert_eq!(
-            String::from(e),
+            e.message(),
             "stage `cache` is a `teacher` stage, not a cache (`quantize`)"
         );
     }
