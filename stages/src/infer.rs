@@ -93,6 +93,11 @@ pub struct InferArgs {
     /// Weights and activations in `f32`, `bf16` or `f16` (outputs are f32 either way).
     #[arg(long, value_enum, default_value = "f32")]
     pub precision: crate::placement::Precision,
+    /// Camera poses: `none` (the camera head's, as the paper) or `photometric` (each chunk's
+    /// consecutive frames aligned with the predicted depth: for frames that overlap in order,
+    /// a video's or photos taken in sequence; README "Pose from the student's own depth").
+    #[arg(long, value_enum, default_value = "none")]
+    pub pose_refine: crate::models::refine::PoseRefine,
 }
 
 /// Images of `inputs` in order: files as given, folders' images in natural order.
@@ -241,6 +246,9 @@ pub fn recipe_text(a: &InferArgs) -> Result<String> {
     put("resolution", json!(a.resolution));
     put("batch_size", json!(a.batch_size));
     put("samples_per_part", json!(1));
+    if !a.pose_refine.is_none() {
+        put("pose_refine", json!("photometric"));
+    }
     let edge = match a.edge {
         InferEdge::Depth => "depth",
         InferEdge::DepthNormal => "depth_normal",
@@ -561,5 +569,19 @@ mod tests {
             ["ingest", "sample", "teacher", "filter", "export"]
         );
         assert_eq!(r.stages["filter"].params["edge"], "depth");
+        assert!(teacher.get("pose_refine").is_none(), "{teacher:?}");
+        let refined = Cli::parse_from([
+            "infer".as_ref(),
+            d.path().as_os_str(),
+            "--out".as_ref(),
+            d.path().join("out").as_os_str(),
+            "--weights".as_ref(),
+            odd.as_os_str(),
+            "--pose-refine".as_ref(),
+            "photometric".as_ref(),
+        ]);
+        let text = recipe_text(&refined.a).unwrap();
+        let r = pipeline::recipe::Recipe::parse(&text, "infer.yaml", d.path()).unwrap();
+        assert_eq!(r.stages["teacher"].params["pose_refine"], "photometric");
     }
 }

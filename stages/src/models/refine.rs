@@ -10,7 +10,9 @@ use serde::{Deserialize, Serialize};
 use crate::tables::views::TeacherView;
 
 /// Where a network's poses come from.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema, clap::ValueEnum,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum PoseRefine {
     /// The camera head's poses, as the paper.
