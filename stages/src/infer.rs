@@ -550,16 +550,21 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let odd = d.path().join("it's: #1 \"w\" .safetensors");
         std::fs::write(&odd, b"x").unwrap();
-        let cli = Cli::parse_from([
-            "infer".as_ref(),
-            d.path().as_os_str(),
-            "--out".as_ref(),
-            d.path().join("out").as_os_str(),
-            "--weights".as_ref(),
-            odd.as_os_str(),
-        ]);
-        let text = recipe_text(&cli.a).unwrap();
-        let r = pipeline::recipe::Recipe::parse(&text, "infer.yaml", d.path()).unwrap();
+        // The recipe `infer` writes for `--weights <odd path>` and `extra` arguments.
+        let recipe = |extra: &[&str]| {
+            let mut args: Vec<std::ffi::OsString> = vec![
+                "infer".into(),
+                d.path().into(),
+                "--out".into(),
+                d.path().join("out").into(),
+                "--weights".into(),
+                odd.clone().into(),
+            ];
+            args.extend(extra.iter().map(|a| a.into()));
+            let text = recipe_text(&Cli::parse_from(args).a).unwrap();
+            pipeline::recipe::Recipe::parse(&text, "infer.yaml", d.path()).unwrap()
+        };
+        let r = recipe(&[]);
         let teacher = &r.stages["teacher"].params;
         let want = std::fs::canonicalize(&odd).unwrap();
         assert_eq!(teacher["weights"], want.to_string_lossy().as_ref());
@@ -570,18 +575,7 @@ mod tests {
         );
         assert_eq!(r.stages["filter"].params["edge"], "depth");
         assert!(teacher.get("pose_refine").is_none(), "{teacher:?}");
-        let refined = Cli::parse_from([
-            "infer".as_ref(),
-            d.path().as_os_str(),
-            "--out".as_ref(),
-            d.path().join("out").as_os_str(),
-            "--weights".as_ref(),
-            odd.as_os_str(),
-            "--pose-refine".as_ref(),
-            "photometric".as_ref(),
-        ]);
-        let text = recipe_text(&refined.a).unwrap();
-        let r = pipeline::recipe::Recipe::parse(&text, "infer.yaml", d.path()).unwrap();
+        let r = recipe(&["--pose-refine", "photometric"]);
         assert_eq!(r.stages["teacher"].params["pose_refine"], "photometric");
     }
 }
