@@ -426,9 +426,8 @@ pub struct ChainView<'a> {
 /// photos taken in order): each pair (k-1, k) is aligned twice, from the given poses' relative
 /// motion and from no motion, and the better fit (lower [`PairAlignment::cost`] among those
 /// reaching `min_overlap`, and not above `max_cost_ratio` times the chain's median) replaces
-/// the relative motion; the chain is composed from view 0,
-/// whose pose is kept. Pairs run in parallel. Returns the camera-to-world poses and what
-/// happened to each pair.
+/// the relative motion; the chain is composed from view 0, whose pose is kept. Pairs run in
+/// parallel. Returns the camera-to-world poses and what happened to each pair.
 pub fn refine_chain(
     views: &[ChainView<'_>],
     cfg: &AlignConfig,

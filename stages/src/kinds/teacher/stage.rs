@@ -503,7 +503,7 @@ impl Stage for Teacher {
             bar.finish_and_clear();
             if !self.p.pose_refine.is_none() {
                 tracing::debug!(
-                    "teacher `{}` part {part}: view pairs aligned from the head's motion {}, from none {}, kept (too little overlap) {}",
+                    "teacher `{}` part {part}: view pairs aligned from the head's motion {}, from none {}, kept from the head (too little overlap, or a failed fit) {}",
                     ctx.stage, refined.from_poses, refined.from_identity, refined.kept
                 );
             }
