@@ -539,6 +539,23 @@ pub fn textured_plane(
 mod tests {
     use super::*;
 
+    /// Chain views of rendered `(image, points)` pairs, all starting from `pose`.
+    fn chain(
+        renders: &[(GrayImage, Vec<[f32; 3]>)],
+        k: Intrinsics,
+        pose: CamToWorld,
+    ) -> Vec<ChainView<'_>> {
+        renders
+            .iter()
+            .map(|(img, pts)| ChainView {
+                points: pts,
+                image: img,
+                intrinsics: k,
+                pose,
+            })
+            .collect()
+    }
+
     fn k64() -> Intrinsics {
         Intrinsics {
             fx: 60.0,
@@ -598,15 +615,7 @@ mod tests {
             rotation: p0.rotation,
             translation: p0.translation,
         };
-        let views: Vec<ChainView> = renders
-            .iter()
-            .map(|(img, pts)| ChainView {
-                points: pts,
-                image: img,
-                intrinsics: k,
-                pose: start,
-            })
-            .collect();
+        let views = chain(&renders, k, start);
         let (poses, outcomes) = refine_chain(&views, &AlignConfig::default());
         assert_eq!(poses.len(), 3);
         assert_eq!(poses[0], p0);
@@ -647,15 +656,7 @@ mod tests {
             rotation: Matrix3::identity(),
             translation: Vector3::zeros(),
         };
-        let views: Vec<ChainView> = renders
-            .iter()
-            .map(|(img, pts)| ChainView {
-                points: pts,
-                image: img,
-                intrinsics: k,
-                pose: given,
-            })
-            .collect();
+        let views = chain(&renders, k, given);
         let (poses, outcomes) = refine_chain(&views, &AlignConfig::default());
         assert_eq!(outcomes[3], PairOutcome::Kept, "{outcomes:?}");
         assert!(
