@@ -251,6 +251,25 @@ mod tests {
     }
 
     #[test]
+    fn maps_with_no_usable_point_keep_the_heads_poses() {
+        // A network whose depth is zero everywhere (or whose rays fit no camera): nothing to
+        // align, every pair keeps the head's motion, and the poses are the head's.
+        let (mut views, chw) = views();
+        for (i, v) in views.iter_mut().enumerate() {
+            v.local_points.iter_mut().for_each(|p| *p = [0.0; 3]);
+            v.pose[3] = i as f64; // distinct head poses
+        }
+        let before: Vec<_> = views.iter().map(|v| v.pose).collect();
+        let counts = refine_sample(&mut views, &chw);
+        assert_eq!(counts.kept, 2, "{counts:?}");
+        for (v, b) in views.iter().zip(&before) {
+            for (x, y) in v.pose.iter().zip(b) {
+                assert!((x - y).abs() < 1e-12, "{:?} vs {b:?}", v.pose);
+            }
+        }
+    }
+
+    #[test]
     fn the_raw_noisy_points_would_not_align() {
         // What `refine_sample` avoids by back-projecting depth through the fitted camera: the
         // same chain on the raw points is off by more than the motion it should find.
