@@ -787,3 +787,43 @@ fn infer_replaces_its_own_results_names_stretched_images_and_refuses_tiny_ones()
         stderr(&o)
     );
 }
+
+#[test]
+fn infer_with_pose_refine_writes_finite_cameras_for_every_frame() {
+    let d = tempfile::tempdir().unwrap();
+    let imgs = d.path().join("frames");
+    frames(&imgs, 6);
+    let out = d.path().join("out");
+    let printed = ok(ott3r(
+        d.path(),
+        &[
+            "infer",
+            imgs.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "--model",
+            "student",
+            "--preset",
+            "tiny",
+            "--resolution",
+            "70x42",
+            "--chunk",
+            "3",
+            "--overlap",
+            "1",
+            "--pose-refine",
+            "photometric",
+        ],
+    ));
+    assert!(printed.contains("cameras.json"), "{printed}");
+    let recipe = std::fs::read_to_string(out.join(".ott3r/infer.yaml")).unwrap();
+    assert!(recipe.contains("pose_refine: photometric"), "{recipe}");
+    let cams: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("cameras.json")).unwrap()).unwrap();
+    let cams = cams["frames"].as_array().unwrap();
+    assert_eq!(cams.len(), 6);
+    for c in cams {
+        let m: [[f64; 4]; 4] = serde_json::from_value(c["camera_to_world"].clone()).unwrap();
+        assert!(m.iter().flatten().all(|v| v.is_finite()), "{m:?}");
+    }
+}
