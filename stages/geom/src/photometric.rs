@@ -235,16 +235,16 @@ fn se3_exp(xi: &Vector6<f64>) -> Isometry3<f64> {
 
 /// One pyramid level of a pair: view i's points and image, view j's image, its gradients and
 /// intrinsics.
-struct Level<'a> {
-    points: &'a [[f32; 3]],
-    ref_img: &'a GrayImage,
-    img: &'a GrayImage,
+struct Level {
+    points: Vec<[f32; 3]>,
+    ref_img: GrayImage,
+    img: GrayImage,
     gx: GrayImage,
     gy: GrayImage,
     k: Intrinsics,
 }
 
-impl Level<'_> {
+impl Level {
     /// Residuals `I_j(project(T x)) - I_i(x)` with their Jacobians in the twist of a left
     /// update of `T`, over the points that land inside view j.
     fn linearise(&self, t: &Isometry3<f64>) -> (Vec<f64>, Vec<Vector6<f64>>, usize) {
@@ -300,10 +300,118 @@ fn robust_sigma(r: &[f64]) -> f64 {
     1.4826 * a[mid]
 }
 
-/// Aligns view j to view i: from `init` (camera-i to camera-j), Gauss-Newton with Huber
-/// weights (threshold 1.345 robust sigmas) coarse to fine. `points_i` is view i's point map
-/// (`H x W`, camera-i frame, row-major; non-finite or z <= 0 entries unused), `k_j` view j's
-/// intrinsics at the images' resolution; both images `W x H`.
+/// A pair's pyramid, finest level first: built once, then aligned from as many starts as
+/// wanted ([`PairPyramid::align`]).
+pub struct PairPyramid {
+    levels: Vec<Level>,
+}
+
+impl PairPyramid {
+    /// The pyramid of view i's point map (`H x W`, camera-i frame, row-major; non-finite or
+    /// z <= 0 entries unused) and both images (`W x H`), with `k_j` view j's intrinsics at the
+    /// images' resolution: `cfg.levels` levels, halving while both sides stay at least 8.
+    pub fn new(
+        points_i: &[[f32; 3]],
+        img_i: &GrayImage,
+        img_j: &GrayImage,
+        k_j: &Intrinsics,
+        cfg: &AlignConfig,
+    ) -> Self {
+        let (w, h) = (img_i.width, img_i.height);
+        assert_eq!(
+            points_i.len(),
+            w * h,
+            "align_pair: point map is not {w}x{h}"
+        );
+        assert_eq!(
+            (img_j.width, img_j.height),
+            (w, h),
+            "align_pair: images differ in size"
+        );
+        let level = |points: Vec<[f32; 3]>, ref_img: GrayImage, img: GrayImage, k: Intrinsics| {
+            let (gx, gy) = img.gradients();
+            Level {
+                points,
+                ref_img,
+                img,
+                gx,
+                gy,
+                k,
+            }
+        };
+        let mut levels = vec![level(points_i.to_vec(), img_i.clone(), img_j.clone(), *k_j)];
+        while levels.len() < cfg.levels.max(1) {
+            let last = levels.last().expect("one level at least");
+            let (lw, lh) = (last.ref_img.width, last.ref_img.height);
+            if lw < 16 || lh < 16 {
+                break;
+            }
+            let next = level(
+                half_points(&last.points, lw, lh),
+                last.ref_img.half(),
+                last.img.half(),
+                half_intrinsics(&last.k),
+            );
+            levels.push(next);
+        }
+        PairPyramid { levels }
+    }
+
+    /// Aligns view j to view i from `init` (camera-i to camera-j): Gauss-Newton with Huber
+    /// weights (threshold 1.345 robust sigmas), coarse to fine.
+    pub fn align(&self, init: &Isometry3<f64>, cfg: &AlignConfig) -> PairAlignment {
+        let mut t = *init;
+        let mut steps = 0;
+        for level in self.levels.iter().rev() {
+            for _ in 0..cfg.iterations {
+                let (r, j, _) = level.linearise(&t);
+                if r.len() < 12 {
+                    break;
+                }
+                let k = (1.345 * robust_sigma(&r)).max(1e-6);
+                let mut a = Matrix6::zeros();
+                let mut b = Vector6::zeros();
+                for (ri, ji) in r.iter().zip(&j) {
+                    let wt = if ri.abs() <= k { 1.0 } else { k / ri.abs() };
+                    a += wt * ji * ji.transpose();
+                    b += wt * *ri * ji;
+                }
+                a += Matrix6::identity() * 1e-9 * a.trace().max(1e-12);
+                let Some(dx) = a.lu().solve(&(-b)) else {
+                    break;
+                };
+                if !dx.iter().all(|v| v.is_finite()) {
+                    break;
+                }
+                t = se3_exp(&dx) * t;
+                steps += 1;
+                if dx.norm() < cfg.tolerance {
+                    break;
+                }
+            }
+        }
+        // The fit's residual and overlap at the finest level.
+        let (r, _, n) = self.levels[0].linearise(&t);
+        let cost = if r.is_empty() {
+            f64::INFINITY
+        } else {
+            r.iter().map(|x| x.abs()).sum::<f64>() / r.len() as f64
+        };
+        let overlap = if n == 0 {
+            0.0
+        } else {
+            r.len() as f64 / n as f64
+        };
+        PairAlignment {
+            i_to_j: t,
+            cost,
+            overlap,
+            steps,
+        }
+    }
+}
+
+/// Aligns view j to view i from `init`: [`PairPyramid::new`], then [`PairPyramid::align`].
 pub fn align_pair(
     points_i: &[[f32; 3]],
     img_i: &GrayImage,
@@ -312,93 +420,7 @@ pub fn align_pair(
     init: &Isometry3<f64>,
     cfg: &AlignConfig,
 ) -> PairAlignment {
-    let (w, h) = (img_i.width, img_i.height);
-    assert_eq!(
-        points_i.len(),
-        w * h,
-        "align_pair: point map is not {w}x{h}"
-    );
-    assert_eq!(
-        (img_j.width, img_j.height),
-        (w, h),
-        "align_pair: images differ in size"
-    );
-    // Pyramids, finest first; a level stops halving below 8 pixels a side.
-    let mut pts = vec![points_i.to_vec()];
-    let mut ri = vec![img_i.clone()];
-    let mut ij = vec![img_j.clone()];
-    let mut ks = vec![*k_j];
-    while pts.len() < cfg.levels.max(1)
-        && ri.last().is_some_and(|i| i.width >= 16 && i.height >= 16)
-    {
-        let (lw, lh) = (ri.last().unwrap().width, ri.last().unwrap().height);
-        pts.push(half_points(pts.last().unwrap(), lw, lh));
-        ri.push(ri.last().unwrap().half());
-        ij.push(ij.last().unwrap().half());
-        ks.push(half_intrinsics(ks.last().unwrap()));
-    }
-    let mut t = *init;
-    let mut last = (f64::INFINITY, 0.0);
-    let mut steps = 0;
-    for lvl in (0..pts.len()).rev() {
-        let (gx, gy) = ij[lvl].gradients();
-        let level = Level {
-            points: &pts[lvl],
-            ref_img: &ri[lvl],
-            img: &ij[lvl],
-            gx,
-            gy,
-            k: ks[lvl],
-        };
-        for _ in 0..cfg.iterations {
-            let (r, j, _) = level.linearise(&t);
-            if r.len() < 12 {
-                break;
-            }
-            let k = (1.345 * robust_sigma(&r)).max(1e-6);
-            let mut a = Matrix6::zeros();
-            let mut b = Vector6::zeros();
-            for (ri, ji) in r.iter().zip(&j) {
-                let wt = if ri.abs() <= k { 1.0 } else { k / ri.abs() };
-                a += wt * ji * ji.transpose();
-                b += wt * *ri * ji;
-            }
-            a += Matrix6::identity() * 1e-9 * a.trace().max(1e-12);
-            let Some(dx) = a.lu().solve(&(-b)) else {
-                break;
-            };
-            if !dx.iter().all(|v| v.is_finite()) {
-                break;
-            }
-            t = se3_exp(&dx) * t;
-            steps += 1;
-            if dx.norm() < cfg.tolerance {
-                break;
-            }
-        }
-        if lvl == 0 {
-            let (r, _, n) = level.linearise(&t);
-            let cost = if r.is_empty() {
-                f64::INFINITY
-            } else {
-                r.iter().map(|x| x.abs()).sum::<f64>() / r.len() as f64
-            };
-            last = (
-                cost,
-                if n == 0 {
-                    0.0
-                } else {
-                    r.len() as f64 / n as f64
-                },
-            );
-        }
-    }
-    PairAlignment {
-        i_to_j: t,
-        cost: last.0,
-        overlap: last.1,
-        steps,
-    }
+    PairPyramid::new(points_i, img_i, img_j, k_j, cfg).align(init, cfg)
 }
 
 /// What [`refine_chain`] did with one consecutive pair.
@@ -443,11 +465,10 @@ pub fn refine_chain(
         .map(|k| {
             let (a, b) = (&views[k - 1], &views[k]);
             let given = iso(&b.pose).inverse() * iso(&a.pose);
-            let run = |init: &Isometry3<f64>| {
-                align_pair(a.points, a.image, b.image, &b.intrinsics, init, cfg)
-            };
-            let from_poses = run(&given);
-            let from_identity = run(&Isometry3::identity());
+            // One pyramid, both starts.
+            let pyramid = PairPyramid::new(a.points, a.image, b.image, &b.intrinsics, cfg);
+            let from_poses = pyramid.align(&given, cfg);
+            let from_identity = pyramid.align(&Isometry3::identity(), cfg);
             let ok = |p: &PairAlignment| p.overlap >= cfg.min_overlap && p.cost.is_finite();
             let (t, o, c) = match (ok(&from_poses), ok(&from_identity)) {
                 (true, true) if from_identity.cost < from_poses.cost => (
