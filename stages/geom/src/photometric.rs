@@ -55,25 +55,6 @@ impl GrayImage {
         self.data[y * self.width + x]
     }
 
-    /// Bilinear sample at `(x, y)`, None outside the interpolable area `[0, W-1) x [0, H-1)`.
-    fn sample(&self, x: f64, y: f64) -> Option<f64> {
-        if !(x >= 0.0 && y >= 0.0) {
-            return None;
-        }
-        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
-        if x0 + 1 >= self.width || y0 + 1 >= self.height {
-            return None;
-        }
-        let (ax, ay) = (x - x0 as f64, y - y0 as f64);
-        let v = |xx, yy| f64::from(self.at(xx, yy));
-        Some(
-            v(x0, y0) * (1.0 - ax) * (1.0 - ay)
-                + v(x0 + 1, y0) * ax * (1.0 - ay)
-                + v(x0, y0 + 1) * (1.0 - ax) * ay
-                + v(x0 + 1, y0 + 1) * ax * ay,
-        )
-    }
-
     /// Central-difference gradients (one-sided at the borders), as two images.
     fn gradients(&self) -> (GrayImage, GrayImage) {
         let (w, h) = (self.width, self.height);
@@ -185,15 +166,17 @@ pub struct AlignConfig {
 }
 
 impl Default for AlignConfig {
-    /// 3 levels (112x84 -> 28x21), 20 iterations, 30% overlap, tolerance 1e-5 (1e-7 costs 1.3x
-    /// the time for no measured gain), cost ratio 2 (chosen on the 7-Scenes recipe's `val`
-    /// split, the training sequence's held-out tail: 1.5 and 3 score within a few tenths).
+    /// 3 levels (112x84 -> 28x21), 20 iterations, 30% overlap, tolerance 1e-4, cost ratio 2,
+    /// all chosen on the 7-Scenes recipe's `val` split (the training sequence's held-out
+    /// tail): cost ratios 1.5 and 3 score within a few tenths of a degree; tolerance 1e-5
+    /// scores the same (RTA@15 49.1, AUC@30 43.25 against 43.22) at 1.28x the alignment time,
+    /// 3e-4 loses one pair of 336 (RTA@15 48.8) for 0.87x.
     fn default() -> Self {
         AlignConfig {
             levels: 3,
             iterations: 20,
             min_overlap: 0.3,
-            tolerance: 1e-5,
+            tolerance: 1e-4,
             max_cost_ratio: 2.0,
         }
     }
@@ -233,31 +216,100 @@ fn se3_exp(xi: &Vector6<f64>) -> Isometry3<f64> {
     )
 }
 
-/// One pyramid level of a pair: view i's points and image, view j's image, its gradients and
-/// intrinsics.
+/// One pyramid level of a pair as the solver reads it: view i's usable points (camera-i
+/// frame, in f64 once) with their intensity in view i, and view j's intensity and gradients
+/// interleaved per pixel, so a warped point costs one bilinear lookup, not three.
 struct Level {
-    points: Vec<[f32; 3]>,
-    ref_img: GrayImage,
-    img: GrayImage,
-    gx: GrayImage,
-    gy: GrayImage,
+    points: Vec<([f64; 3], f64)>,
+    /// How many of view i's point-map entries are usable: the overlap's denominator.
+    usable: usize,
+    tex: Vec<[f32; 3]>,
+    width: usize,
+    height: usize,
     k: Intrinsics,
 }
 
+/// A level before it is packed: what the next, coarser level is halved from.
+struct LevelSource {
+    points: Vec<[f32; 3]>,
+    ref_img: GrayImage,
+    img: GrayImage,
+    k: Intrinsics,
+}
+
+impl LevelSource {
+    fn pack(&self) -> Level {
+        let (gx, gy) = self.img.gradients();
+        let points: Vec<([f64; 3], f64)> = self
+            .points
+            .iter()
+            .zip(&self.ref_img.data)
+            .filter(|(p, _)| usable(p))
+            .map(|(p, r)| (p.map(f64::from), f64::from(*r)))
+            .collect();
+        let tex = (0..self.img.data.len())
+            .map(|i| [self.img.data[i], gx.data[i], gy.data[i]])
+            .collect();
+        Level {
+            usable: points.len(),
+            points,
+            tex,
+            width: self.img.width,
+            height: self.img.height,
+            k: self.k,
+        }
+    }
+
+    fn half(&self) -> LevelSource {
+        let (w, h) = (self.ref_img.width, self.ref_img.height);
+        LevelSource {
+            points: half_points(&self.points, w, h),
+            ref_img: self.ref_img.half(),
+            img: self.img.half(),
+            k: half_intrinsics(&self.k),
+        }
+    }
+}
+
 impl Level {
+    /// Bilinear sample of view j's intensity and gradients at `(x, y)`, None outside the
+    /// interpolable area `[0, W-1) x [0, H-1)`.
+    fn sample(&self, x: f64, y: f64) -> Option<[f64; 3]> {
+        if !(x >= 0.0 && y >= 0.0) {
+            return None;
+        }
+        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        if x0 + 1 >= self.width || y0 + 1 >= self.height {
+            return None;
+        }
+        let (ax, ay) = (x - x0 as f64, y - y0 as f64);
+        let i = y0 * self.width + x0;
+        let (p00, p10, p01, p11) = (
+            self.tex[i],
+            self.tex[i + 1],
+            self.tex[i + self.width],
+            self.tex[i + self.width + 1],
+        );
+        let mix = |c: usize| {
+            f64::from(p00[c]) * (1.0 - ax) * (1.0 - ay)
+                + f64::from(p10[c]) * ax * (1.0 - ay)
+                + f64::from(p01[c]) * (1.0 - ax) * ay
+                + f64::from(p11[c]) * ax * ay
+        };
+        Some([mix(0), mix(1), mix(2)])
+    }
+
     /// Residuals `I_j(project(T x)) - I_i(x)` with their Jacobians in the twist of a left
-    /// update of `T`, over the points that land inside view j.
-    fn linearise(&self, t: &Isometry3<f64>) -> (Vec<f64>, Vec<Vector6<f64>>, usize) {
-        let mut res = Vec::new();
-        let mut jac = Vec::new();
-        let mut usable_n = 0;
-        for (idx, p) in self.points.iter().enumerate() {
-            if !usable(p) {
-                continue;
-            }
-            usable_n += 1;
-            let x = Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
-            let y = t * nalgebra::Point3::from(x);
+    /// update of `T`, over the points that land inside view j, into the buffers (cleared
+    /// first, reused across iterations).
+    fn linearise(&self, t: &Isometry3<f64>, res: &mut Vec<f64>, jac: &mut Vec<Vector6<f64>>) {
+        res.clear();
+        jac.clear();
+        // The rotation as a matrix once, not a quaternion product per point.
+        let rot = t.rotation.to_rotation_matrix().into_inner();
+        let tr = t.translation.vector;
+        for (p, reference) in &self.points {
+            let y = rot * Vector3::new(p[0], p[1], p[2]) + tr;
             if y.z <= 1e-6 {
                 continue;
             }
@@ -265,14 +317,10 @@ impl Level {
                 self.k.fx * y.x / y.z + self.k.cx,
                 self.k.fy * y.y / y.z + self.k.cy,
             );
-            let (Some(val), Some(gxv), Some(gyv)) = (
-                self.img.sample(u, v),
-                self.gx.sample(u, v),
-                self.gy.sample(u, v),
-            ) else {
+            let Some([val, gxv, gyv]) = self.sample(u, v) else {
                 continue;
             };
-            let r = val - f64::from(self.ref_img.data[idx]);
+            let r = val - reference;
             // d r / d y through the pinhole projection.
             let iz = 1.0 / y.z;
             let jp = Vector3::new(
@@ -281,11 +329,10 @@ impl Level {
                 -(gxv * self.k.fx * y.x + gyv * self.k.fy * y.y) * iz * iz,
             );
             // y' = y + w x y + v: d r / d v = jp, d r / d w = y x jp.
-            let jw = y.coords.cross(&jp);
+            let jw = y.cross(&jp);
             jac.push(Vector6::new(jp.x, jp.y, jp.z, jw.x, jw.y, jw.z));
             res.push(r);
         }
-        (res, jac, usable_n)
     }
 }
 
@@ -298,6 +345,35 @@ fn robust_sigma(r: &[f64]) -> f64 {
     let mid = a.len() / 2;
     a.select_nth_unstable_by(mid, f64::total_cmp);
     1.4826 * a[mid]
+}
+
+/// The Huber-weighted (threshold `k`) Gauss-Newton system `(J^T W J, J^T W r)`; the
+/// symmetric matrix is accumulated on its upper triangle (21 of 36 products per residual).
+fn normal_equations(r: &[f64], j: &[Vector6<f64>], k: f64) -> (Matrix6<f64>, Vector6<f64>) {
+    let mut upper = [0.0f64; 21];
+    let mut b = Vector6::zeros();
+    for (ri, ji) in r.iter().zip(j) {
+        let wt = if ri.abs() <= k { 1.0 } else { k / ri.abs() };
+        let wj = wt * ji;
+        let mut n = 0;
+        for row in 0..6 {
+            for col in row..6 {
+                upper[n] += wj[row] * ji[col];
+                n += 1;
+            }
+        }
+        b += *ri * wj;
+    }
+    let mut a = Matrix6::zeros();
+    let mut n = 0;
+    for row in 0..6 {
+        for col in row..6 {
+            a[(row, col)] = upper[n];
+            a[(col, row)] = upper[n];
+            n += 1;
+        }
+    }
+    (a, b)
 }
 
 /// A pair's pyramid, finest level first: built once, then aligned from as many starts as
@@ -328,31 +404,20 @@ impl PairPyramid {
             (w, h),
             "align_pair: images differ in size"
         );
-        let level = |points: Vec<[f32; 3]>, ref_img: GrayImage, img: GrayImage, k: Intrinsics| {
-            let (gx, gy) = img.gradients();
-            Level {
-                points,
-                ref_img,
-                img,
-                gx,
-                gy,
-                k,
-            }
+        let mut source = LevelSource {
+            points: points_i.to_vec(),
+            ref_img: img_i.clone(),
+            img: img_j.clone(),
+            k: *k_j,
         };
-        let mut levels = vec![level(points_i.to_vec(), img_i.clone(), img_j.clone(), *k_j)];
+        let mut levels = vec![source.pack()];
         while levels.len() < cfg.levels.max(1) {
-            let last = levels.last().expect("one level at least");
-            let (lw, lh) = (last.ref_img.width, last.ref_img.height);
+            let (lw, lh) = (source.ref_img.width, source.ref_img.height);
             if lw < 16 || lh < 16 {
                 break;
             }
-            let next = level(
-                half_points(&last.points, lw, lh),
-                last.ref_img.half(),
-                last.img.half(),
-                half_intrinsics(&last.k),
-            );
-            levels.push(next);
+            source = source.half();
+            levels.push(source.pack());
         }
         PairPyramid { levels }
     }
@@ -360,22 +425,63 @@ impl PairPyramid {
     /// Aligns view j to view i from `init` (camera-i to camera-j): Gauss-Newton with Huber
     /// weights (threshold 1.345 robust sigmas), coarse to fine.
     pub fn align(&self, init: &Isometry3<f64>, cfg: &AlignConfig) -> PairAlignment {
+        let (t, steps) = self.descend(init, self.levels.len(), 0, cfg);
+        self.scored(t, 0, steps)
+    }
+
+    /// Aligns from several starts and returns the index and fit of the best: every start
+    /// runs down to the second-finest level, where the better fit (lower mean residual among
+    /// those reaching `min_overlap`, else the lower residual) is chosen, and only that one is
+    /// refined at the finest level, which holds three quarters of the pixels. With one level
+    /// every start is refined at it.
+    pub fn align_best(
+        &self,
+        starts: &[Isometry3<f64>],
+        cfg: &AlignConfig,
+    ) -> (usize, PairAlignment) {
+        assert!(!starts.is_empty(), "align_best: no start");
+        let pick = self.levels.len().min(2) - 1;
+        let fits: Vec<PairAlignment> = starts
+            .iter()
+            .map(|s| {
+                let (t, steps) = self.descend(s, self.levels.len(), pick, cfg);
+                self.scored(t, pick, steps)
+            })
+            .collect();
+        let ok = |p: &PairAlignment| p.overlap >= cfg.min_overlap && p.cost.is_finite();
+        let key = |p: &PairAlignment| (!ok(p), p.cost);
+        let best = (0..fits.len())
+            .min_by(|&x, &y| {
+                let (kx, ky) = (key(&fits[x]), key(&fits[y]));
+                kx.0.cmp(&ky.0).then(kx.1.total_cmp(&ky.1))
+            })
+            .expect("one start at least");
+        if pick == 0 {
+            return (best, fits[best]);
+        }
+        let (t, steps) = self.descend(&fits[best].i_to_j, pick, 0, cfg);
+        (best, self.scored(t, 0, fits[best].steps + steps))
+    }
+
+    /// Gauss-Newton from `init` over levels `below` (exclusive, coarsest first) down to `to`.
+    fn descend(
+        &self,
+        init: &Isometry3<f64>,
+        below: usize,
+        to: usize,
+        cfg: &AlignConfig,
+    ) -> (Isometry3<f64>, usize) {
         let mut t = *init;
         let mut steps = 0;
-        for level in self.levels.iter().rev() {
+        let (mut r, mut j) = (Vec::new(), Vec::new());
+        for level in self.levels[to..below].iter().rev() {
             for _ in 0..cfg.iterations {
-                let (r, j, _) = level.linearise(&t);
+                level.linearise(&t, &mut r, &mut j);
                 if r.len() < 12 {
                     break;
                 }
                 let k = (1.345 * robust_sigma(&r)).max(1e-6);
-                let mut a = Matrix6::zeros();
-                let mut b = Vector6::zeros();
-                for (ri, ji) in r.iter().zip(&j) {
-                    let wt = if ri.abs() <= k { 1.0 } else { k / ri.abs() };
-                    a += wt * ji * ji.transpose();
-                    b += wt * *ri * ji;
-                }
+                let (mut a, b) = normal_equations(&r, &j, k);
                 a += Matrix6::identity() * 1e-9 * a.trace().max(1e-12);
                 let Some(dx) = a.lu().solve(&(-b)) else {
                     break;
@@ -390,8 +496,15 @@ impl PairPyramid {
                 }
             }
         }
-        // The fit's residual and overlap at the finest level.
-        let (r, _, n) = self.levels[0].linearise(&t);
+        (t, steps)
+    }
+
+    /// The fit `t` with its mean absolute residual and overlap at `level`.
+    fn scored(&self, t: Isometry3<f64>, level: usize, steps: usize) -> PairAlignment {
+        let (mut r, mut j) = (Vec::new(), Vec::new());
+        let at = &self.levels[level];
+        at.linearise(&t, &mut r, &mut j);
+        let n = at.usable;
         let cost = if r.is_empty() {
             f64::INFINITY
         } else {
@@ -445,9 +558,10 @@ pub struct ChainView<'a> {
 }
 
 /// Refines the poses of a sequence of views whose consecutive members overlap (a video, or
-/// photos taken in order): each pair (k-1, k) is aligned twice, from the given poses' relative
-/// motion and from no motion, and the better fit (lower [`PairAlignment::cost`] among those
-/// reaching `min_overlap`, and not above `max_cost_ratio` times the chain's median) replaces
+/// photos taken in order): each pair (k-1, k) is aligned from two starts, the given poses'
+/// relative motion and no motion ([`PairPyramid::align_best`]: the better start at the
+/// second-finest level goes on to the finest), and the fit, when it reaches `min_overlap` and
+/// its [`PairAlignment::cost`] is not above `max_cost_ratio` times the chain's median, replaces
 /// the relative motion; the chain is composed from view 0, whose pose is kept. Pairs run in
 /// parallel. Returns the camera-to-world poses and what happened to each pair.
 pub fn refine_chain(
@@ -465,24 +579,19 @@ pub fn refine_chain(
         .map(|k| {
             let (a, b) = (&views[k - 1], &views[k]);
             let given = iso(&b.pose).inverse() * iso(&a.pose);
-            // One pyramid, both starts.
+            // One pyramid, both starts; the better one at the second-finest level is the one
+            // refined at the finest.
             let pyramid = PairPyramid::new(a.points, a.image, b.image, &b.intrinsics, cfg);
-            let from_poses = pyramid.align(&given, cfg);
-            let from_identity = pyramid.align(&Isometry3::identity(), cfg);
-            let ok = |p: &PairAlignment| p.overlap >= cfg.min_overlap && p.cost.is_finite();
-            let (t, o, c) = match (ok(&from_poses), ok(&from_identity)) {
-                (true, true) if from_identity.cost < from_poses.cost => (
-                    from_identity.i_to_j,
-                    PairOutcome::FromIdentity,
-                    from_identity.cost,
-                ),
-                (true, _) => (from_poses.i_to_j, PairOutcome::FromPoses, from_poses.cost),
-                (false, true) => (
-                    from_identity.i_to_j,
-                    PairOutcome::FromIdentity,
-                    from_identity.cost,
-                ),
-                (false, false) => (given, PairOutcome::Kept, f64::NAN),
+            let (best, fit) = pyramid.align_best(&[given, Isometry3::identity()], cfg);
+            let (t, o, c) = if fit.overlap >= cfg.min_overlap && fit.cost.is_finite() {
+                let o = if best == 0 {
+                    PairOutcome::FromPoses
+                } else {
+                    PairOutcome::FromIdentity
+                };
+                (fit.i_to_j, o, fit.cost)
+            } else {
+                (given, PairOutcome::Kept, f64::NAN)
             };
             (t, o, c, given)
         })
@@ -616,6 +725,28 @@ mod tests {
         // The start was ~2° and 6 cm away: the fit moved it.
         let start = truth.inverse();
         assert!(start.rotation.angle().to_degrees() > 1.5);
+    }
+
+    #[test]
+    fn the_best_start_at_the_second_finest_level_is_the_one_refined() {
+        let k = k64();
+        let motion = se3_exp(&Vector6::new(0.05, -0.03, 0.02, 0.01, 0.03, -0.02)); // cam1 -> world
+        let (img0, pts0) = textured_plane(&Isometry3::identity(), &k, 64, 48);
+        let (img1, _) = textured_plane(&motion, &k, 64, 48);
+        let cfg = AlignConfig::default();
+        let pyramid = PairPyramid::new(&pts0, &img0, &img1, &k, &cfg);
+        // A start 25° away from the truth, outside the pyramid's basin, then no motion.
+        let far = se3_exp(&Vector6::new(0.0, 0.0, 0.0, 0.0, 0.45, 0.0));
+        let (best, fit) = pyramid.align_best(&[far, Isometry3::identity()], &cfg);
+        assert_eq!(best, 1, "{fit:?}");
+        let d = fit.i_to_j * motion;
+        assert!(d.rotation.angle().to_degrees() < 0.05, "{fit:?}");
+        assert!(d.translation.vector.norm() < 2e-3, "{fit:?}");
+        // One start: the same fit as aligning from it (the split at the second-finest level
+        // does not change the path).
+        let (only, one) = pyramid.align_best(&[Isometry3::identity()], &cfg);
+        assert_eq!(only, 0);
+        assert_eq!(one, pyramid.align(&Isometry3::identity(), &cfg));
     }
 
     #[test]

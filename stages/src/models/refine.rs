@@ -29,12 +29,16 @@ impl PoseRefine {
     }
 }
 
-/// Counts of what happened to a batch's consecutive view pairs.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+/// Counts of what happened to a batch's consecutive view pairs, and what the refinement cost.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct RefineCounts {
     pub from_poses: usize,
     pub from_identity: usize,
     pub kept: usize,
+    /// Views refined (a sample's view 0 included: the per-image cost is over every view).
+    pub views: usize,
+    /// Wall-clock seconds in [`refine_sample`] (the alignment's share of a teacher part).
+    pub seconds: f64,
 }
 
 impl RefineCounts {
@@ -42,6 +46,8 @@ impl RefineCounts {
         self.from_poses += o.from_poses;
         self.from_identity += o.from_identity;
         self.kept += o.kept;
+        self.views += o.views;
+        self.seconds += o.seconds;
     }
 }
 
@@ -84,6 +90,7 @@ fn backproject(points: &[[f32; 3]], w: usize, k: &Intrinsics) -> Vec<[f32; 3]> {
 /// Replaces the poses of one sample's `views` (in view order) with refined ones; `chw` is the
 /// sample's network input `[N, 3, H, W]` in [0, 1], the pixels the point maps belong to.
 pub fn refine_sample(views: &mut [TeacherView], chw: &[f32]) -> RefineCounts {
+    let start = std::time::Instant::now();
     let Some(first) = views.first() else {
         return RefineCounts::default();
     };
@@ -125,7 +132,10 @@ pub fn refine_sample(views: &mut [TeacherView], chw: &[f32]) -> RefineCounts {
     for (v, p) in views.iter_mut().zip(poses).skip(1) {
         v.pose = p.to_pose();
     }
-    let mut c = RefineCounts::default();
+    let mut c = RefineCounts {
+        views: views.len(),
+        ..RefineCounts::default()
+    };
     for o in outcomes {
         match o {
             PairOutcome::FromPoses => c.from_poses += 1,
@@ -133,6 +143,7 @@ pub fn refine_sample(views: &mut [TeacherView], chw: &[f32]) -> RefineCounts {
             PairOutcome::Kept => c.kept += 1,
         }
     }
+    c.seconds = start.elapsed().as_secs_f64();
     c
 }
 

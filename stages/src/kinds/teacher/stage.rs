@@ -503,8 +503,10 @@ impl Stage for Teacher {
             bar.finish_and_clear();
             if !self.p.pose_refine.is_none() {
                 tracing::debug!(
-                    "teacher `{}` part {part}: view pairs aligned from the head's motion {}, from none {}, kept from the head (too little overlap, or a failed fit) {}",
-                    ctx.stage, refined.from_poses, refined.from_identity, refined.kept
+                    "teacher `{}` part {part}: view pairs aligned from the head's motion {}, from none {}, kept from the head (too little overlap, or a failed fit) {}; the alignment took {:.2} s for {} views ({:.2} ms per view)",
+                    ctx.stage, refined.from_poses, refined.from_identity, refined.kept,
+                    refined.seconds, refined.views,
+                    1e3 * refined.seconds / refined.views.max(1) as f64
                 );
             }
             return output(ctx, chunk.len(), views, rejected);
