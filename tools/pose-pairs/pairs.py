@@ -44,6 +44,13 @@ def w2c(c2w):
     return e
 
 
+def truth(v):
+    # A `val` sample's frames are the training sequence's held-out tail: the manifest lists
+    # them under the sequence's own split.
+    key = (v["split"], v["frame"])
+    return gt[key] if key in gt or v["split"] != "val" else gt[("train", v["frame"])]
+
+
 rows = []
 by = {}
 for v in views:
@@ -53,7 +60,7 @@ for vs in by.values():
     for i in range(len(vs)):
         for j in range(i + 1, len(vs)):
             p = [rigid(np.array(vs[k]["pose"]).reshape(3, 4)) for k in (i, j)]
-            g = [rigid(gt[(vs[k]["split"], vs[k]["frame"])]) for k in (i, j)]
+            g = [rigid(truth(vs[k])) for k in (i, j)]
             rp = w2c(p[1]) @ np.linalg.inv(w2c(p[0]))
             rg = w2c(g[1]) @ np.linalg.inv(w2c(g[0]))
             tp, tg = rp[:3, 3], rg[:3, 3]
