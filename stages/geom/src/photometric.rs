@@ -546,6 +546,8 @@ pub enum PairOutcome {
     /// Neither start reached the overlap, or the fit's residual was far above the chain's
     /// median: the given poses' relative motion is kept.
     Kept,
+    /// Failed from both starts, then aligned from a neighbouring link's motion.
+    FromNeighbour,
 }
 
 /// A view of [`refine_chain`]: its point map (camera frame), image and intrinsics, all at one
@@ -562,8 +564,10 @@ pub struct ChainView<'a> {
 /// relative motion and no motion ([`PairPyramid::align_best`]: the better start at the
 /// second-finest level goes on to the finest), and the fit, when it reaches `min_overlap` and
 /// its [`PairAlignment::cost`] is not above `max_cost_ratio` times the chain's median, replaces
-/// the relative motion; the chain is composed from view 0, whose pose is kept. Pairs run in
-/// parallel. Returns the camera-to-world poses and what happened to each pair.
+/// the relative motion. A pair that fails from both starts is aligned once more from the
+/// motions of its aligned neighbours (a steadily moving camera), under the same checks, and
+/// otherwise keeps the given motion. The chain is composed from view 0, whose pose is kept.
+/// Pairs run in parallel. Returns the camera-to-world poses and what happened to each pair.
 pub fn refine_chain(
     views: &[ChainView<'_>],
     cfg: &AlignConfig,
@@ -599,16 +603,49 @@ pub fn refine_chain(
     let mut costs: Vec<f64> = rel.iter().map(|r| r.2).filter(|c| c.is_finite()).collect();
     costs.sort_by(f64::total_cmp);
     let med = costs.get(costs.len() / 2).copied().unwrap_or(f64::NAN);
-    let rel: Vec<(Isometry3<f64>, PairOutcome)> = rel
+    let limit = cfg.max_cost_ratio * med.max(1.0 / 255.0);
+    let passed = |c: f64| c.is_finite() && c <= limit;
+    let mut rel: Vec<(Isometry3<f64>, PairOutcome)> = rel
         .into_iter()
         .map(|(t, o, c, given)| {
-            if c > cfg.max_cost_ratio * med.max(1.0 / 255.0) {
-                (given, PairOutcome::Kept)
-            } else {
+            if passed(c) {
                 (t, o)
+            } else {
+                (given, PairOutcome::Kept)
             }
         })
         .collect();
+    // A failed link tries again from the motions of its aligned neighbours: a camera moving
+    // steadily makes a motion too large for the pyramid's basin from no motion (or from the
+    // head's) close to the motion next to it.
+    let retried: Vec<Option<(Isometry3<f64>, PairOutcome)>> = (0..rel.len())
+        .into_par_iter()
+        .map(|k| {
+            if rel[k].1 != PairOutcome::Kept {
+                return None;
+            }
+            let starts: Vec<Isometry3<f64>> = [k.checked_sub(1), Some(k + 1)]
+                .into_iter()
+                .flatten()
+                .filter_map(|n| rel.get(n))
+                .filter(|(_, o)| *o != PairOutcome::Kept)
+                .map(|(t, _)| *t)
+                .collect();
+            if starts.is_empty() {
+                return None;
+            }
+            let (a, b) = (&views[k], &views[k + 1]);
+            let pyramid = PairPyramid::new(a.points, a.image, b.image, &b.intrinsics, cfg);
+            let (_, fit) = pyramid.align_best(&starts, cfg);
+            (fit.overlap >= cfg.min_overlap && passed(fit.cost))
+                .then_some((fit.i_to_j, PairOutcome::FromNeighbour))
+        })
+        .collect();
+    for (r, n) in rel.iter_mut().zip(retried) {
+        if let Some(n) = n {
+            *r = n;
+        }
+    }
     let Some(first) = views.first() else {
         return (Vec::new(), Vec::new());
     };
@@ -825,6 +862,52 @@ mod tests {
         };
         let (_, outcomes) = refine_chain(&views, &lax);
         assert_ne!(outcomes[3], PairOutcome::Kept, "{outcomes:?}");
+    }
+
+    #[test]
+    fn a_failed_link_is_aligned_again_from_its_neighbours_motion() {
+        let k = k64();
+        // A steady motion too large to be found from no motion: 0.8 to the side at a depth
+        // of 2-3, about 20 of the 64 pixels.
+        let step = se3_exp(&Vector6::new(0.8, 0.0, 0.0, 0.0, 0.0, 0.0));
+        let mut ms = vec![Isometry3::identity()];
+        for _ in 0..5 {
+            ms.push(ms.last().unwrap() * step);
+        }
+        let renders: Vec<_> = ms.iter().map(|m| textured_plane(m, &k, 64, 48)).collect();
+        let pose = |m: &Isometry3<f64>| CamToWorld {
+            rotation: *m.rotation.to_rotation_matrix().matrix(),
+            translation: m.translation.vector,
+        };
+        // The given poses are right except view 2's, which sits at view 1's: links 1 and 2 start
+        // from a wrong motion (none, and two steps).
+        let mut given: Vec<CamToWorld> = ms.iter().map(pose).collect();
+        given[2] = given[1];
+        let views: Vec<ChainView> = renders
+            .iter()
+            .zip(&given)
+            .map(|((img, pts), p)| ChainView {
+                points: pts,
+                image: img,
+                intrinsics: k,
+                pose: *p,
+            })
+            .collect();
+        let (poses, outcomes) = refine_chain(&views, &AlignConfig::default());
+        assert_eq!(
+            outcomes,
+            vec![
+                PairOutcome::FromPoses,
+                PairOutcome::FromNeighbour,
+                PairOutcome::FromNeighbour,
+                PairOutcome::FromPoses,
+                PairOutcome::FromPoses
+            ]
+        );
+        for (p, m) in poses.iter().zip(&ms) {
+            let d = (p.translation - m.translation.vector).norm();
+            assert!(d < 5e-3, "translation off by {d} (a step is 0.8)");
+        }
     }
 
     #[test]

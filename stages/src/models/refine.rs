@@ -35,6 +35,7 @@ pub struct RefineCounts {
     pub from_poses: usize,
     pub from_identity: usize,
     pub kept: usize,
+    pub from_neighbour: usize,
     /// Views refined (a sample's view 0 included: the per-image cost is over every view).
     pub views: usize,
     /// Wall-clock seconds in [`refine_sample`] (the alignment's share of a teacher part).
@@ -46,6 +47,7 @@ impl RefineCounts {
         self.from_poses += o.from_poses;
         self.from_identity += o.from_identity;
         self.kept += o.kept;
+        self.from_neighbour += o.from_neighbour;
         self.views += o.views;
         self.seconds += o.seconds;
     }
@@ -141,6 +143,7 @@ pub fn refine_sample(views: &mut [TeacherView], chw: &[f32]) -> RefineCounts {
             PairOutcome::FromPoses => c.from_poses += 1,
             PairOutcome::FromIdentity => c.from_identity += 1,
             PairOutcome::Kept => c.kept += 1,
+            PairOutcome::FromNeighbour => c.from_neighbour += 1,
         }
     }
     c.seconds = start.elapsed().as_secs_f64();

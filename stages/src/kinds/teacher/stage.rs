@@ -503,8 +503,8 @@ impl Stage for Teacher {
             bar.finish_and_clear();
             if !self.p.pose_refine.is_none() {
                 tracing::debug!(
-                    "teacher `{}` part {part}: view pairs aligned from the head's motion {}, from none {}, kept from the head (too little overlap, or a failed fit) {}; the alignment took {:.2} s for {} views ({:.2} ms per view)",
-                    ctx.stage, refined.from_poses, refined.from_identity, refined.kept,
+                    "teacher `{}` part {part}: view pairs aligned from the head's motion {}, from none {}, from a neighbouring pair's motion {}, kept from the head (too little overlap, or a failed fit) {}; the alignment took {:.2} s for {} views ({:.2} ms per view)",
+                    ctx.stage, refined.from_poses, refined.from_identity, refined.from_neighbour, refined.kept,
                     refined.seconds, refined.views,
                     1e3 * refined.seconds / refined.views.max(1) as f64
                 );
