@@ -163,6 +163,9 @@ pub struct AlignConfig {
     /// (and above one 8-bit grey level, 1/255) keeps the given poses' motion: one failed link
     /// (too much motion for the pyramid's basin) would otherwise corrupt every pair across it.
     pub max_cost_ratio: f64,
+    /// Solve the finest level on half of view i's points, one colour of a checkerboard (the
+    /// coarser levels already average every pixel).
+    pub checkerboard_finest: bool,
 }
 
 impl Default for AlignConfig {
@@ -170,7 +173,8 @@ impl Default for AlignConfig {
     /// all chosen on the 7-Scenes recipe's `val` split (the training sequence's held-out
     /// tail): cost ratios 1.5 and 3 score within a few tenths of a degree; tolerance 1e-5
     /// scores the same (RTA@15 49.1, AUC@30 43.25 against 43.22) at 1.28x the alignment time,
-    /// 3e-4 loses one pair of 336 (RTA@15 48.8) for 0.87x.
+    /// 3e-4 loses one pair of 336 (RTA@15 48.8) for 0.87x; the checkerboard at the finest
+    /// level scores the same (RTA@15 52.7, rotation 3.19° against 3.20°) at 0.78x the time.
     fn default() -> Self {
         AlignConfig {
             levels: 3,
@@ -178,6 +182,7 @@ impl Default for AlignConfig {
             min_overlap: 0.3,
             tolerance: 1e-4,
             max_cost_ratio: 2.0,
+            checkerboard_finest: true,
         }
     }
 }
@@ -238,12 +243,18 @@ struct LevelSource {
 }
 
 impl LevelSource {
-    fn pack(&self) -> Level {
+    /// The level as the solver reads it; `checkerboard` keeps view i's points on one colour
+    /// of a checkerboard only (half of them, evenly spread).
+    fn pack(&self, checkerboard: bool) -> Level {
         let (gx, gy) = self.img.gradients();
+        let w = self.ref_img.width;
         let points: Vec<([f64; 3], f64)> = self
             .points
             .iter()
             .zip(&self.ref_img.data)
+            .enumerate()
+            .filter(|(i, _)| !checkerboard || (i % w + i / w).is_multiple_of(2))
+            .map(|(_, x)| x)
             .filter(|(p, _)| usable(p))
             .map(|(p, r)| (p.map(f64::from), f64::from(*r)))
             .collect();
@@ -410,14 +421,14 @@ impl PairPyramid {
             img: img_j.clone(),
             k: *k_j,
         };
-        let mut levels = vec![source.pack()];
+        let mut levels = vec![source.pack(cfg.checkerboard_finest)];
         while levels.len() < cfg.levels.max(1) {
             let (lw, lh) = (source.ref_img.width, source.ref_img.height);
             if lw < 16 || lh < 16 {
                 break;
             }
             source = source.half();
-            levels.push(source.pack());
+            levels.push(source.pack(false));
         }
         PairPyramid { levels }
     }
