@@ -575,9 +575,9 @@ pub struct ChainView<'a> {
 /// relative motion and no motion ([`PairPyramid::align_best`]: the better start at the
 /// second-finest level goes on to the finest), and the fit, when it reaches `min_overlap` and
 /// its [`PairAlignment::cost`] is not above `max_cost_ratio` times the chain's median, replaces
-/// the relative motion. A pair that fails from both starts is aligned once more from the
-/// motions of its aligned neighbours (a steadily moving camera), under the same checks, and
-/// otherwise keeps the given motion. The chain is composed from view 0, whose pose is kept.
+/// the relative motion. A pair that fails from both starts is aligned again from the motions
+/// of its aligned neighbours (a steadily moving camera), under the same checks, in rounds
+/// while a round aligns a pair, and otherwise keeps the given motion. The chain is composed from view 0, whose pose is kept.
 /// Pairs run in parallel. Returns the camera-to-world poses and what happened to each pair.
 pub fn refine_chain(
     views: &[ChainView<'_>],
@@ -629,32 +629,43 @@ pub fn refine_chain(
     // A failed link tries again from the motions of its aligned neighbours: a camera moving
     // steadily makes a motion too large for the pyramid's basin from no motion (or from the
     // head's) close to the motion next to it.
-    let retried: Vec<Option<(Isometry3<f64>, PairOutcome)>> = (0..rel.len())
-        .into_par_iter()
-        .map(|k| {
-            if rel[k].1 != PairOutcome::Kept {
-                return None;
+    // Repeated while a round aligns a link, so a run of failed links fills in from its ends; a
+    // link is tried again only when a neighbour was aligned in the round before (from the
+    // same starts it would fail the same way).
+    let mut fresh: Vec<bool> = rel.iter().map(|(_, o)| *o != PairOutcome::Kept).collect();
+    loop {
+        let retried: Vec<Option<(Isometry3<f64>, PairOutcome)>> = (0..rel.len())
+            .into_par_iter()
+            .map(|k| {
+                if rel[k].1 != PairOutcome::Kept {
+                    return None;
+                }
+                let near = [k.checked_sub(1), Some(k + 1)]
+                    .into_iter()
+                    .flatten()
+                    .filter(|&n| n < rel.len());
+                if !near.clone().any(|n| fresh[n]) {
+                    return None;
+                }
+                let starts: Vec<Isometry3<f64>> = near
+                    .filter(|&n| rel[n].1 != PairOutcome::Kept)
+                    .map(|n| rel[n].0)
+                    .collect();
+                let (a, b) = (&views[k], &views[k + 1]);
+                let pyramid = PairPyramid::new(a.points, a.image, b.image, &b.intrinsics, cfg);
+                let (_, fit) = pyramid.align_best(&starts, cfg);
+                (fit.overlap >= cfg.min_overlap && passed(fit.cost))
+                    .then_some((fit.i_to_j, PairOutcome::FromNeighbour))
+            })
+            .collect();
+        if retried.iter().all(Option::is_none) {
+            break;
+        }
+        fresh = retried.iter().map(Option::is_some).collect();
+        for (r, n) in rel.iter_mut().zip(retried) {
+            if let Some(n) = n {
+                *r = n;
             }
-            let starts: Vec<Isometry3<f64>> = [k.checked_sub(1), Some(k + 1)]
-                .into_iter()
-                .flatten()
-                .filter_map(|n| rel.get(n))
-                .filter(|(_, o)| *o != PairOutcome::Kept)
-                .map(|(t, _)| *t)
-                .collect();
-            if starts.is_empty() {
-                return None;
-            }
-            let (a, b) = (&views[k], &views[k + 1]);
-            let pyramid = PairPyramid::new(a.points, a.image, b.image, &b.intrinsics, cfg);
-            let (_, fit) = pyramid.align_best(&starts, cfg);
-            (fit.overlap >= cfg.min_overlap && passed(fit.cost))
-                .then_some((fit.i_to_j, PairOutcome::FromNeighbour))
-        })
-        .collect();
-    for (r, n) in rel.iter_mut().zip(retried) {
-        if let Some(n) = n {
-            *r = n;
         }
     }
     let Some(first) = views.first() else {
@@ -882,7 +893,7 @@ mod tests {
         // of 2-3, about 20 of the 64 pixels.
         let step = se3_exp(&Vector6::new(0.8, 0.0, 0.0, 0.0, 0.0, 0.0));
         let mut ms = vec![Isometry3::identity()];
-        for _ in 0..5 {
+        for _ in 0..7 {
             ms.push(ms.last().unwrap() * step);
         }
         let renders: Vec<_> = ms.iter().map(|m| textured_plane(m, &k, 64, 48)).collect();
@@ -890,10 +901,12 @@ mod tests {
             rotation: *m.rotation.to_rotation_matrix().matrix(),
             translation: m.translation.vector,
         };
-        // The given poses are right except view 2's, which sits at view 1's: links 1 and 2 start
-        // from a wrong motion (none, and two steps).
+        // The given poses are right except views 3 and 4, which sit at view 2's: links 2-4
+        // start from a wrong motion (none, none, three steps). Links 2 and 4 are aligned from
+        // links 1 and 5 in a first round, link 3 from them in a second.
         let mut given: Vec<CamToWorld> = ms.iter().map(pose).collect();
-        given[2] = given[1];
+        given[3] = given[2];
+        given[4] = given[2];
         let views: Vec<ChainView> = renders
             .iter()
             .zip(&given)
@@ -909,6 +922,8 @@ mod tests {
             outcomes,
             vec![
                 PairOutcome::FromPoses,
+                PairOutcome::FromPoses,
+                PairOutcome::FromNeighbour,
                 PairOutcome::FromNeighbour,
                 PairOutcome::FromNeighbour,
                 PairOutcome::FromPoses,
