@@ -577,23 +577,18 @@ pub struct ChainView<'a> {
 /// its [`PairAlignment::cost`] is not above `max_cost_ratio` times the chain's median, replaces
 /// the relative motion. A pair that fails from both starts is aligned again from the motions
 /// of its aligned neighbours (a steadily moving camera), under the same checks, in rounds
-/// while a round aligns a pair, and otherwise keeps the given motion. The chain is composed from view 0, whose pose is kept.
-/// Pairs run in parallel. Returns the camera-to-world poses and what happened to each pair.
+/// while a round aligns a pair, and otherwise keeps the given motion. The chain is composed
+/// from view 0, whose pose is kept. Pairs run in parallel. Returns the camera-to-world poses
+/// and what happened to each pair.
 pub fn refine_chain(
     views: &[ChainView<'_>],
     cfg: &AlignConfig,
 ) -> (Vec<CamToWorld>, Vec<PairOutcome>) {
-    let iso = |p: &CamToWorld| {
-        Isometry3::from_parts(
-            Translation3::from(p.translation),
-            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(p.rotation)),
-        )
-    };
     let rel: Vec<(Isometry3<f64>, PairOutcome, f64, Isometry3<f64>)> = (1..views.len())
         .into_par_iter()
         .map(|k| {
             let (a, b) = (&views[k - 1], &views[k]);
-            let given = iso(&b.pose).inverse() * iso(&a.pose);
+            let given = b.pose.to_isometry().inverse() * a.pose.to_isometry();
             // One pyramid, both starts; the better one at the second-finest level is the one
             // refined at the finest.
             let pyramid = PairPyramid::new(a.points, a.image, b.image, &b.intrinsics, cfg);
@@ -671,7 +666,7 @@ pub fn refine_chain(
     let Some(first) = views.first() else {
         return (Vec::new(), Vec::new());
     };
-    let mut c2w = vec![iso(&first.pose)];
+    let mut c2w = vec![first.pose.to_isometry()];
     for (t, _) in &rel {
         // world <- camera k-1 <- camera k.
         let next = c2w.last().unwrap() * t.inverse();
@@ -679,10 +674,7 @@ pub fn refine_chain(
     }
     // View 0 bit for bit (the quaternion round trip would move it by an ulp).
     let poses = std::iter::once(first.pose)
-        .chain(c2w.iter().skip(1).map(|m| CamToWorld {
-            rotation: *m.rotation.to_rotation_matrix().matrix(),
-            translation: m.translation.vector,
-        }))
+        .chain(c2w.iter().skip(1).map(CamToWorld::from_isometry))
         .collect();
     (poses, rel.into_iter().map(|(_, o)| o).collect())
 }
@@ -897,14 +889,10 @@ mod tests {
             ms.push(ms.last().unwrap() * step);
         }
         let renders: Vec<_> = ms.iter().map(|m| textured_plane(m, &k, 64, 48)).collect();
-        let pose = |m: &Isometry3<f64>| CamToWorld {
-            rotation: *m.rotation.to_rotation_matrix().matrix(),
-            translation: m.translation.vector,
-        };
         // The given poses are right except views 3 and 4, which sit at view 2's: links 2-4
         // start from a wrong motion (none, none, three steps). Links 2 and 4 are aligned from
         // links 1 and 5 in a first round, link 3 from them in a second.
-        let mut given: Vec<CamToWorld> = ms.iter().map(pose).collect();
+        let mut given: Vec<CamToWorld> = ms.iter().map(CamToWorld::from_isometry).collect();
         given[3] = given[2];
         given[4] = given[2];
         let views: Vec<ChainView> = renders
@@ -951,22 +939,18 @@ mod tests {
         ));
         let (img1, pts1) = textured_plane(&Isometry3::identity(), &k, 64, 48);
         let _ = pts1;
-        let pose = |m: &Isometry3<f64>| CamToWorld {
-            rotation: *m.rotation.to_rotation_matrix().matrix(),
-            translation: m.translation.vector,
-        };
         let views = [
             ChainView {
                 points: &pts0,
                 image: &img0,
                 intrinsics: k,
-                pose: pose(&Isometry3::identity()),
+                pose: CamToWorld::from_isometry(&Isometry3::identity()),
             },
             ChainView {
                 points: &pts0,
                 image: &img1,
                 intrinsics: k,
-                pose: pose(&away),
+                pose: CamToWorld::from_isometry(&away),
             },
         ];
         let cfg = AlignConfig {

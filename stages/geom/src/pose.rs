@@ -3,7 +3,7 @@
 //! unit. Its inverse is a [`WorldToCam`] (what COLMAP's `images.txt` and the relative-pose
 //! metrics use), a type of its own so the two directions cannot be mixed up.
 
-use nalgebra::{Matrix3, Matrix4, Vector3};
+use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 use crate::rotation::nearest_rotation;
 
@@ -44,6 +44,23 @@ impl CamToWorld {
         CamToWorld {
             rotation: nearest_rotation(&m),
             translation: Vector3::new(p[3], p[7], p[11]),
+        }
+    }
+
+    /// As an isometry (camera to world), for composing relative motions. The rotation is
+    /// taken as it is: it must already be a rotation.
+    pub fn to_isometry(&self) -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::from(self.translation),
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(self.rotation)),
+        )
+    }
+
+    /// From an isometry that maps camera coordinates to the world.
+    pub fn from_isometry(m: &Isometry3<f64>) -> Self {
+        CamToWorld {
+            rotation: *m.rotation.to_rotation_matrix().matrix(),
+            translation: m.translation.vector,
         }
     }
 

@@ -73,6 +73,24 @@ fn dataset(store: &Store, stage: &str, output: &str) -> Dataset {
     Dataset::new(store, stage, output, c.outputs[output].clone())
 }
 
+/// `infer IMGS -o OUT` with the untrained tiny student at 70x42, then `extra`.
+fn tiny_infer<'a>(imgs: &'a Path, out: &'a Path, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut a = vec![
+        "infer",
+        imgs.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--model",
+        "student",
+        "--preset",
+        "tiny",
+        "--resolution",
+        "70x42",
+    ];
+    a.extend_from_slice(extra);
+    a
+}
+
 #[test]
 fn infer_writes_ply_colmap_depth_and_poses_that_agree() {
     let d = tempfile::tempdir().unwrap();
@@ -679,26 +697,20 @@ fn infer_replaces_its_own_results_names_stretched_images_and_refuses_tiny_ones()
     frames(&imgs, 6);
     let out = d.path().join("out");
     let infer = |extra: &[&str]| {
-        let mut a = vec![
-            "infer",
-            imgs.to_str().unwrap(),
-            "-o",
-            out.to_str().unwrap(),
-            "--model",
-            "student",
-            "--preset",
-            "tiny",
-            "--resolution",
-            "70x42",
-            "--chunk",
-            "4",
-            "--overlap",
-            "2",
-            "--conf",
-            "0",
-            "--edge",
-            "none",
-        ];
+        let mut a = tiny_infer(
+            &imgs,
+            &out,
+            &[
+                "--chunk",
+                "4",
+                "--overlap",
+                "2",
+                "--conf",
+                "0",
+                "--edge",
+                "none",
+            ],
+        );
         a.extend_from_slice(extra);
         ott3r(d.path(), &a)
     };
@@ -732,21 +744,7 @@ fn infer_replaces_its_own_results_names_stretched_images_and_refuses_tiny_ones()
     let other = d.path().join("mine");
     std::fs::create_dir_all(&other).unwrap();
     std::fs::write(other.join("notes.txt"), "keep").unwrap();
-    let o = ott3r(
-        d.path(),
-        &[
-            "infer",
-            imgs.to_str().unwrap(),
-            "-o",
-            other.to_str().unwrap(),
-            "--model",
-            "student",
-            "--preset",
-            "tiny",
-            "--resolution",
-            "70x42",
-        ],
-    );
+    let o = ott3r(d.path(), &tiny_infer(&imgs, &other, &[]));
     assert!(
         !o.status.success()
             && stderr(&o).contains("is not empty and holds no earlier infer results (`notes.txt`)"),
@@ -796,24 +794,18 @@ fn infer_with_pose_refine_writes_finite_cameras_for_every_frame() {
     let out = d.path().join("out");
     let printed = ok(ott3r(
         d.path(),
-        &[
-            "infer",
-            imgs.to_str().unwrap(),
-            "-o",
-            out.to_str().unwrap(),
-            "--model",
-            "student",
-            "--preset",
-            "tiny",
-            "--resolution",
-            "70x42",
-            "--chunk",
-            "3",
-            "--overlap",
-            "1",
-            "--pose-refine",
-            "photometric",
-        ],
+        &tiny_infer(
+            &imgs,
+            &out,
+            &[
+                "--chunk",
+                "3",
+                "--overlap",
+                "1",
+                "--pose-refine",
+                "photometric",
+            ],
+        ),
     ));
     assert!(printed.contains("cameras.json"), "{printed}");
     let recipe = std::fs::read_to_string(out.join(".ott3r/infer.yaml")).unwrap();
