@@ -97,28 +97,22 @@ fn infer_writes_ply_colmap_depth_and_poses_that_agree() {
     let imgs = d.path().join("frames");
     frames(&imgs, 10);
     let out = d.path().join("out");
-    let args = [
-        "infer",
-        imgs.to_str().unwrap(),
-        "-o",
-        out.to_str().unwrap(),
-        "--model",
-        "student",
-        "--preset",
-        "tiny",
-        "--resolution",
-        "70x42",
-        "--chunk",
-        "4",
-        "--overlap",
-        "2",
-        "--conf",
-        "0",
-        "--edge",
-        "none",
-        "--fuse-voxel",
-        "0.01",
-    ];
+    let args = tiny_infer(
+        &imgs,
+        &out,
+        &[
+            "--chunk",
+            "4",
+            "--overlap",
+            "2",
+            "--conf",
+            "0",
+            "--edge",
+            "none",
+            "--fuse-voxel",
+            "0.01",
+        ],
+    );
     let printed = ok(ott3r(d.path(), &args));
     assert!(
         printed.contains("points.ply") && printed.contains("sparse/0"),
