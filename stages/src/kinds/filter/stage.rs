@@ -103,6 +103,48 @@ impl TypedStage for Filter {
     }
 }
 
+/// Above this share of the confident pixels, the edge rule is removing surfaces, not edges.
+const EDGE_SHARE_NOTE: f64 = 0.25;
+
+impl Filter {
+    /// The edge test compares depths one pixel apart, so its meaning depends on the resolution:
+    /// a plane tilted by `a` from the image plane changes depth by about `tan(a)` times the
+    /// window's angle, and at 112 pixels across that angle is 4.6x the reference's at 518
+    /// (measured on 7-Scenes at 112x84 with rtol 0.03: 42% of all pixels dropped as edges,
+    /// against 7% at rtol 0.14). Says so, as a note, when the rule drops a large share of the
+    /// confident pixels: on that data training on the dropped pixels did not change held-out
+    /// depth (README, "Real images"), so it is information, not a fault.
+    fn edge_note(
+        &self,
+        s: &serde_json::Map<String, serde_json::Value>,
+        width: u64,
+    ) -> Option<String> {
+        let get = |k: &str| s.get(k).and_then(|v| v.as_u64()).unwrap_or(0);
+        let confident = get("pixels").saturating_sub(get("conf_dropped"));
+        let share = get("edge_dropped") as f64 / confident.max(1) as f64;
+        if self.p.edge == Edge::None || confident == 0 || share <= EDGE_SHARE_NOTE {
+            return None;
+        }
+        let hint = if width > 0 && width < REFERENCE_WIDTH {
+            format!(
+                "; rtol is per pixel step, and rtol {} on the reference's {REFERENCE_WIDTH}-pixel-wide maps is rtol {:.2} on these {width}-pixel-wide ones",
+                self.p.rtol,
+                self.p.rtol as f64 * REFERENCE_WIDTH as f64 / width as f64
+            )
+        } else {
+            String::new()
+        };
+        Some(format!(
+            "the edge rule dropped {:.0}% of the confident pixels (rtol {}): at this resolution it removes slanted surfaces, not only depth edges{hint}",
+            100.0 * share,
+            self.p.rtol
+        ))
+    }
+}
+
+/// The width of the reference's teacher maps (pi3 at 518x224), for which rtol 0.03 was chosen.
+const REFERENCE_WIDTH: u64 = 518;
+
 impl Stage for Filter {
     fn outputs(&self) -> Vec<OutputDecl> {
         vec![OutputDecl::new(
@@ -149,13 +191,14 @@ impl Stage for Filter {
             "conf_dropped": total(&|s| s.conf_dropped),
             "edge_dropped": total(&|s| s.edge_dropped),
             "depth_dropped": total(&|s| s.depth_dropped),
+            "max_width": masks.iter().map(|m| m.width).max().unwrap_or(0),
         });
         out.tables.insert("masks".into(), to_table(&masks)?);
         Ok(out)
     }
     fn finish(
         &self,
-        _ctx: &StageContext,
+        ctx: &StageContext,
         parts: &[serde_json::Value],
     ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
         let keys = [
@@ -171,6 +214,14 @@ impl Stage for Filter {
             s.insert(k.into(), json!(pipeline::stage::sum_parts(parts, k)));
         }
         let px = s["pixels"].as_u64().unwrap_or(0).max(1) as f64;
+        let width = parts
+            .iter()
+            .filter_map(|p| p.get("max_width").and_then(|w| w.as_u64()))
+            .max()
+            .unwrap_or(0);
+        if let Some(msg) = self.edge_note(&s, width) {
+            tracing::info!("filter `{}`: {msg}", ctx.stage);
+        }
         s.insert(
             "valid_fraction".into(),
             json!(s["valid"].as_u64().unwrap_or(0) as f64 / px),
@@ -197,5 +248,37 @@ mod tests {
         assert_eq!(p(4, 0.1).err().unwrap().path, vec!["kernel"]);
         assert_eq!(p(3, 1.5).err().unwrap().path, vec!["conf_threshold"]);
         assert!(p(5, 0.0).is_ok());
+    }
+
+    #[test]
+    fn a_rule_that_drops_surfaces_is_named_with_the_rtol_of_the_same_angle() {
+        let f = |edge: Edge| Filter {
+            p: FilterParams {
+                conf_threshold: 0.1,
+                edge,
+                rtol: 0.03,
+                normal_tol_deg: 5.0,
+                kernel: 3,
+            },
+        };
+        let stats = |edge_dropped: u64| {
+            json!({"pixels": 1000, "conf_dropped": 200, "edge_dropped": edge_dropped})
+                .as_object()
+                .unwrap()
+                .clone()
+        };
+        // 400 of the 800 confident pixels: half.
+        let msg = f(Edge::Depth).edge_note(&stats(400), 112).unwrap();
+        assert!(msg.contains("dropped 50% of the confident pixels"), "{msg}");
+        assert!(
+            msg.contains("is rtol 0.14 on these 112-pixel-wide ones"),
+            "{msg}"
+        );
+        // At the reference's width there is no other rtol to suggest.
+        let msg = f(Edge::Depth).edge_note(&stats(400), 518).unwrap();
+        assert!(!msg.contains("per pixel step"), "{msg}");
+        // A quarter or less is what edges cost; `none` drops nothing by edges.
+        assert!(f(Edge::Depth).edge_note(&stats(200), 112).is_none());
+        assert!(f(Edge::None).edge_note(&stats(400), 112).is_none());
     }
 }
