@@ -286,13 +286,15 @@ impl Level {
     /// Bilinear sample of view j's intensity and gradients at `(x, y)`, None outside the
     /// interpolable area `[0, W-1) x [0, H-1)`.
     fn sample(&self, x: f64, y: f64) -> Option<[f64; 3]> {
-        if !(x >= 0.0 && y >= 0.0) {
+        // `x < W - 1` is `floor(x) + 1 < W` for x >= 0 (NaN fails every test), and there the
+        // truncating cast is the floor: no call to `floor`, which the portable x86-64 build
+        // makes a libm call (2% of an aligned run's time).
+        let inside =
+            x >= 0.0 && y >= 0.0 && x < self.width as f64 - 1.0 && y < self.height as f64 - 1.0;
+        if !inside {
             return None;
         }
-        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
-        if x0 + 1 >= self.width || y0 + 1 >= self.height {
-            return None;
-        }
+        let (x0, y0) = (x as usize, y as usize);
         let (ax, ay) = (x - x0 as f64, y - y0 as f64);
         let i = y0 * self.width + x0;
         let (p00, p10, p01, p11) = (

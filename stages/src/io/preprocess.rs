@@ -268,13 +268,39 @@ fn clip8(acc: i32) -> u8 {
 /// not change the values). Panics if `src.len() != w0·h0·channels` or if an output side is zero
 /// while the input is not empty.
 pub fn resize_lanczos_u8(src: &[u8], w0: u32, h0: u32, channels: u32, w1: u32, h1: u32) -> Vec<u8> {
-    let (w0, h0, ch, w1, h1) = (
-        w0 as usize,
-        h0 as usize,
-        channels as usize,
-        w1 as usize,
-        h1 as usize,
-    );
+    let size = [w0, h0, channels, w1, h1].map(|v| v as usize);
+    resize_with(src, size, horizontal_pass, vertical_pass)
+}
+
+/// [`resize_lanczos_u8`] with the first version's per-pixel horizontal pass: the baseline of
+/// `cargo bench -p ott3r --bench resize` and the oracle of the unit tests (the same bytes).
+#[doc(hidden)]
+pub fn resize_lanczos_u8_per_pixel(
+    src: &[u8],
+    w0: u32,
+    h0: u32,
+    channels: u32,
+    w1: u32,
+    h1: u32,
+) -> Vec<u8> {
+    let size = [w0, h0, channels, w1, h1].map(|v| v as usize);
+    resize_with(
+        src,
+        size,
+        per_pixel::horizontal_pass,
+        per_pixel::vertical_pass,
+    )
+}
+
+/// One pass: `(src, in-axis size, other size, channels, out-axis size)`.
+type Pass = fn(&[u8], usize, usize, usize, usize) -> Vec<u8>;
+
+fn resize_with(
+    src: &[u8],
+    [w0, h0, ch, w1, h1]: [usize; 5],
+    horizontal: Pass,
+    vertical: Pass,
+) -> Vec<u8> {
     assert_eq!(
         src.len(),
         w0 * h0 * ch,
@@ -290,76 +316,181 @@ pub fn resize_lanczos_u8(src: &[u8], w0: u32, h0: u32, channels: u32, w1: u32, h
     );
     match (w1 != w0, h1 != h0) {
         (false, false) => src.to_vec(),
-        (true, false) => horizontal_pass(src, w0, h0, ch, w1),
-        (false, true) => vertical_pass(src, w1, h0, ch, h1),
-        (true, true) => vertical_pass(&horizontal_pass(src, w0, h0, ch, w1), w1, h0, ch, h1),
+        (true, false) => horizontal(src, w0, h0, ch, w1),
+        (false, true) => vertical(src, w1, h0, ch, h1),
+        (true, true) => vertical(&horizontal(src, w0, h0, ch, w1), w1, h0, ch, h1),
     }
 }
 
+/// Rows per block of the horizontal pass. The block is transposed so that each tap multiplies
+/// `ROWS x channels` contiguous samples by one weight (a vector operation held in registers),
+/// where the per-pixel form multiplies `channels` samples (scalar).
+const ROWS: usize = 16;
+
+/// The horizontal pass on blocks of rows. Integer sums do not depend on their order, so the
+/// bytes are those of the per-pixel form (and PIL's) exactly. Layouts other than 1, 3 and 4
+/// channels keep the per-pixel form.
 fn horizontal_pass(src: &[u8], w0: usize, h: usize, ch: usize, w1: usize) -> Vec<u8> {
-    let taps = Taps::lanczos(w0, w1);
-    let mut out = vec![0u8; w1 * h * ch];
-    let rows = src.chunks_exact(w0 * ch).zip(out.chunks_exact_mut(w1 * ch));
-    // A compile-time channel count keeps all channels of a pixel in registers; the common
-    // layouts get their own instance.
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked on the line above).
+        return unsafe { horizontal_pass_avx2(src, w0, h, ch, w1) };
+    }
+    horizontal_any(src, w0, h, ch, w1)
+}
+
+/// The same code compiled for AVX2 (8 lanes of 32-bit multiply), chosen at run time: the
+/// portable build's SSE2 has no 32-bit multiply.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn horizontal_pass_avx2(src: &[u8], w0: usize, h: usize, ch: usize, w1: usize) -> Vec<u8> {
+    horizontal_any(src, w0, h, ch, w1)
+}
+
+#[inline(always)]
+fn horizontal_any(src: &[u8], w0: usize, h: usize, ch: usize, w1: usize) -> Vec<u8> {
     match ch {
-        1 => rows.for_each(|(s, o)| horizontal_row::<1>(&taps, s, o)),
-        3 => rows.for_each(|(s, o)| horizontal_row::<3>(&taps, s, o)),
-        4 => rows.for_each(|(s, o)| horizontal_row::<4>(&taps, s, o)),
-        _ => rows.for_each(|(s, o)| horizontal_row_any(&taps, ch, s, o)),
+        1 => horizontal_blocks::<1, ROWS>(src, w0, h, w1),
+        3 => horizontal_blocks::<3, { 3 * ROWS }>(src, w0, h, w1),
+        4 => horizontal_blocks::<4, { 4 * ROWS }>(src, w0, h, w1),
+        _ => per_pixel::horizontal_pass(src, w0, h, ch, w1),
+    }
+}
+
+/// `C` channels, `L = ROWS * C` lanes: the accumulator is a fixed-size array, so a tap is a
+/// few vector multiply-adds with no loop of its own.
+#[inline(always)]
+fn horizontal_blocks<const C: usize, const L: usize>(
+    src: &[u8],
+    w0: usize,
+    h: usize,
+    w1: usize,
+) -> Vec<u8> {
+    let taps = Taps::lanczos(w0, w1);
+    let mut out = vec![0u8; w1 * h * C];
+    // Column x of the block: its rows' samples, row after row (bytes: a quarter of the
+    // memory traffic of widened samples; the widening is one instruction per tap).
+    let mut cols = vec![[0u8; L]; w0];
+    for r0 in (0..h).step_by(ROWS) {
+        let rows = ROWS.min(h - r0);
+        for r in 0..rows {
+            let row = &src[(r0 + r) * w0 * C..(r0 + r + 1) * w0 * C];
+            for (col, px) in cols.iter_mut().zip(row.chunks_exact(C)) {
+                col[r * C..(r + 1) * C].copy_from_slice(px);
+            }
+        }
+        for x in 0..w1 {
+            let (lo, wts) = taps.window(x);
+            let mut acc = [ROUND_HALF; L];
+            for (col, &k) in cols[lo..].iter().zip(wts) {
+                for (a, &v) in acc.iter_mut().zip(col) {
+                    *a += i32::from(v) * k;
+                }
+            }
+            for r in 0..rows {
+                let o = ((r0 + r) * w1 + x) * C;
+                for (d, &a) in out[o..o + C].iter_mut().zip(&acc[r * C..(r + 1) * C]) {
+                    *d = clip8(a);
+                }
+            }
+        }
     }
     out
 }
 
-fn horizontal_row<const C: usize>(taps: &Taps, src_row: &[u8], out_row: &mut [u8]) {
-    for (x, out_px) in out_row.chunks_exact_mut(C).enumerate() {
-        let (lo, w) = taps.window(x);
-        let mut acc = [ROUND_HALF; C];
-        for (px, &k) in src_row[lo * C..].chunks_exact(C).zip(w) {
-            for (a, &v) in acc.iter_mut().zip(px) {
-                *a += i32::from(v) * k;
-            }
-        }
-        for (o, a) in out_px.iter_mut().zip(acc) {
-            *o = clip8(a);
-        }
-    }
-}
-
-fn horizontal_row_any(taps: &Taps, ch: usize, src_row: &[u8], out_row: &mut [u8]) {
-    for (x, out_px) in out_row.chunks_exact_mut(ch).enumerate() {
-        let (lo, w) = taps.window(x);
-        let win = &src_row[lo * ch..(lo + w.len()) * ch];
-        for (c, o) in out_px.iter_mut().enumerate() {
-            let acc = win
-                .chunks_exact(ch)
-                .zip(w)
-                .fold(ROUND_HALF, |a, (px, &k)| a + i32::from(px[c]) * k);
-            *o = clip8(acc);
-        }
-    }
-}
-
+/// The vertical pass already runs over whole rows; compiled for AVX2 where the CPU has it.
 fn vertical_pass(src: &[u8], w: usize, h0: usize, ch: usize, h1: usize) -> Vec<u8> {
-    let taps = Taps::lanczos(h0, h1);
-    let row_len = w * ch;
-    let mut out = vec![0u8; row_len * h1];
-    // Whole rows are accumulated at once so the inner loop runs over contiguous memory.
-    let mut acc = vec![0i32; row_len];
-    for (y, out_row) in out.chunks_exact_mut(row_len).enumerate() {
-        let (lo, wts) = taps.window(y);
-        acc.fill(ROUND_HALF);
-        for (t, &k) in wts.iter().enumerate() {
-            let r = (lo + t) * row_len;
-            for (a, &v) in acc.iter_mut().zip(&src[r..r + row_len]) {
-                *a += i32::from(v) * k;
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked on the line above).
+        return unsafe { vertical_pass_avx2(src, w, h0, ch, h1) };
+    }
+    per_pixel::vertical_pass(src, w, h0, ch, h1)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn vertical_pass_avx2(src: &[u8], w: usize, h0: usize, ch: usize, h1: usize) -> Vec<u8> {
+    per_pixel::vertical_pass(src, w, h0, ch, h1)
+}
+
+/// The first version's passes, portable: the per-pixel horizontal pass is the baseline and
+/// oracle of the blocked one.
+mod per_pixel {
+    use super::{clip8, Taps, ROUND_HALF};
+
+    pub(super) fn horizontal_pass(
+        src: &[u8],
+        w0: usize,
+        h: usize,
+        ch: usize,
+        w1: usize,
+    ) -> Vec<u8> {
+        let taps = Taps::lanczos(w0, w1);
+        let mut out = vec![0u8; w1 * h * ch];
+        let rows = src.chunks_exact(w0 * ch).zip(out.chunks_exact_mut(w1 * ch));
+        // A compile-time channel count keeps all channels of a pixel in registers; the common
+        // layouts get their own instance.
+        match ch {
+            1 => rows.for_each(|(s, o)| horizontal_row::<1>(&taps, s, o)),
+            3 => rows.for_each(|(s, o)| horizontal_row::<3>(&taps, s, o)),
+            4 => rows.for_each(|(s, o)| horizontal_row::<4>(&taps, s, o)),
+            _ => rows.for_each(|(s, o)| horizontal_row_any(&taps, ch, s, o)),
+        }
+        out
+    }
+
+    fn horizontal_row<const C: usize>(taps: &Taps, src_row: &[u8], out_row: &mut [u8]) {
+        for (x, out_px) in out_row.chunks_exact_mut(C).enumerate() {
+            let (lo, w) = taps.window(x);
+            let mut acc = [ROUND_HALF; C];
+            for (px, &k) in src_row[lo * C..].chunks_exact(C).zip(w) {
+                for (a, &v) in acc.iter_mut().zip(px) {
+                    *a += i32::from(v) * k;
+                }
+            }
+            for (o, a) in out_px.iter_mut().zip(acc) {
+                *o = clip8(a);
             }
         }
-        for (o, &a) in out_row.iter_mut().zip(&acc) {
-            *o = clip8(a);
+    }
+
+    fn horizontal_row_any(taps: &Taps, ch: usize, src_row: &[u8], out_row: &mut [u8]) {
+        for (x, out_px) in out_row.chunks_exact_mut(ch).enumerate() {
+            let (lo, w) = taps.window(x);
+            let win = &src_row[lo * ch..(lo + w.len()) * ch];
+            for (c, o) in out_px.iter_mut().enumerate() {
+                let acc = win
+                    .chunks_exact(ch)
+                    .zip(w)
+                    .fold(ROUND_HALF, |a, (px, &k)| a + i32::from(px[c]) * k);
+                *o = clip8(acc);
+            }
         }
     }
-    out
+
+    #[inline(always)]
+    pub(super) fn vertical_pass(src: &[u8], w: usize, h0: usize, ch: usize, h1: usize) -> Vec<u8> {
+        let taps = Taps::lanczos(h0, h1);
+        let row_len = w * ch;
+        let mut out = vec![0u8; row_len * h1];
+        // Whole rows are accumulated at once so the inner loop runs over contiguous memory.
+        let mut acc = vec![0i32; row_len];
+        for (y, out_row) in out.chunks_exact_mut(row_len).enumerate() {
+            let (lo, wts) = taps.window(y);
+            acc.fill(ROUND_HALF);
+            for (t, &k) in wts.iter().enumerate() {
+                let r = (lo + t) * row_len;
+                for (a, &v) in acc.iter_mut().zip(&src[r..r + row_len]) {
+                    *a += i32::from(v) * k;
+                }
+            }
+            for (o, &a) in out_row.iter_mut().zip(&acc) {
+                *o = clip8(a);
+            }
+        }
+        out
+    }
 }
 
 /// Interleaved RGB (`h` rows of `w` pixels, 3 bytes each) to planar float CHW, each byte `v`
@@ -569,6 +700,34 @@ mod tests {
         (0..w * h * ch)
             .map(|i| ((i.wrapping_mul(2_654_435_761) >> 13) % 256) as u8)
             .collect()
+    }
+
+    #[test]
+    fn the_blocked_passes_give_the_per_pixel_bytes() {
+        // Down and up, both axes or one, heights below, at and above a block of rows, every
+        // channel layout (the generic one included), and a high-contrast pattern whose
+        // Lanczos overshoot exercises the clamping.
+        let sizes = [
+            ((640, 480), (112, 84)),
+            ((640, 480), (518, 392)),
+            ((37, 5), (11, 3)),
+            ((16, 16), (16, 7)),
+            ((9, 33), (31, 33)),
+            ((50, 17), (13, 40)),
+        ];
+        for ((w0, h0), (w1, h1)) in sizes {
+            for ch in [1, 3, 4, 5] {
+                let img = pattern(w0, h0, ch);
+                let want = resize_lanczos_u8_per_pixel(&img, w0, h0, ch, w1, h1);
+                let got = resize_lanczos_u8(&img, w0, h0, ch, w1, h1);
+                assert_eq!(got.len(), want.len());
+                assert!(
+                    got == want,
+                    "{w0}x{h0}x{ch} -> {w1}x{h1}: {:?} bytes differ",
+                    lsb_diff(&got, &want)
+                );
+            }
+        }
     }
 
     #[test]
