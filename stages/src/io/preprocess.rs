@@ -9,6 +9,8 @@
 //! 3. Each view becomes float32 `v / 255` in CHW layout ([`to_chw_f32`]), stacked to `[N, 3, H, W]`
 //!    ([`preprocess_views`]). ImageNet normalisation is left to the model.
 
+use rayon::prelude::*;
+
 /// Default pixel budget `L` of the reference loader.
 pub const PI3_PIXEL_BUDGET: u64 = 255_000;
 
@@ -536,17 +538,19 @@ pub fn preprocess_views(
         }
     }
     let (tw, th) = res.target_size(*fw, *fh)?;
-    let plane = tw as usize * th as usize * 3;
-    let mut out = Vec::with_capacity(plane * images.len());
-    for (buf, w, h) in images {
-        if (*w, *h) == (tw, th) {
-            out.extend(to_chw_f32(buf, tw, th));
-        } else {
-            let resized = resize_lanczos_u8(buf, *w, *h, 3, tw, th);
-            out.extend(to_chw_f32(&resized, tw, th));
-        }
-    }
-    Ok((out, tw, th))
+    // Views in parallel: the decode before is, and a serial resize left the other cores idle
+    // between a sample's decode and its forward pass.
+    let planes: Vec<Vec<f32>> = images
+        .par_iter()
+        .map(|(buf, w, h)| {
+            if (*w, *h) == (tw, th) {
+                to_chw_f32(buf, tw, th)
+            } else {
+                to_chw_f32(&resize_lanczos_u8(buf, *w, *h, 3, tw, th), tw, th)
+            }
+        })
+        .collect();
+    Ok((planes.concat(), tw, th))
 }
 
 #[cfg(test)]
