@@ -735,3 +735,66 @@ fn term_gradient_probe_measures_each_term_per_group() {
         s.grad_norm
     );
 }
+
+/// The camera term's weight in `recipes/7scenes-gt.yaml` (its `camera_weight:` line).
+fn recipe_camera_weight() -> f64 {
+    let recipe = include_str!("../../../../recipes/7scenes-gt.yaml");
+    recipe
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("camera_weight:"))
+        .and_then(|v| v.split('#').next()?.trim().parse().ok())
+        .expect("recipes/7scenes-gt.yaml: a `camera_weight: X` line")
+}
+
+/// Issue 17's camera-loss fix on one sample: at the paper's lambda_cam = 0.1 the camera term
+/// is drowned by the point term in the shared trunk; at the recipe's weight it is not. Two
+/// views whose true relative yaw is 0.5 rad, 40 steps from the same start:
+///
+/// - a head cut off from the loss (weight 0) stays at the one-pose error (measured 0.53 rad);
+/// - the paper's weight is at 0.124 rad;
+/// - the recipe's (1.0) is at 0.055 rad.
+///
+/// So the test asks the recipe's weight to bring the rotation term below a fifth of the
+/// one-pose error (0.1 rad). It fails when the recipe goes back to 0.1, or when the gradients
+/// stop reaching the head (the SVD orthogonalisation, the relative-pose target).
+#[test]
+fn the_recipes_camera_weight_fits_the_rotation_of_one_sample() {
+    // No term but the camera's reads the poses, so the images and points need not follow them.
+    let mut batch = sample(2.0, 0.3, 0.2);
+    let yaw = 0.5f32;
+    let (s, c) = yaw.sin_cos();
+    batch.poses[16..16 + 12]
+        .copy_from_slice(&[c, 0.0, s, 0.2, 0.0, 1.0, 0.0, 0.0, -s, 0.0, c, 0.0]);
+    let fit = |camera: f64| {
+        let c = TrainConfig {
+            warmup_steps: 3,
+            total_steps: 40,
+            min_lr: 1e-3,
+            loss: LossWeights {
+                camera,
+                ..LossWeights::ott3r_base()
+            },
+            ..cfg()
+        };
+        let mut t = Trainer::new(&model(), c, 1);
+        for _ in 0..40 {
+            t.step(std::slice::from_ref(&batch)).unwrap();
+        }
+        let terms = t.eval_loss(&batch).unwrap();
+        terms.iter().find(|(k, _)| *k == "rot_loss").unwrap().1
+    };
+    let one_pose = f64::from(yaw);
+    let cut_off = fit(0.0);
+    assert!(
+        cut_off > 0.8 * one_pose,
+        "without the camera term the rotation term fell to {cut_off}: the test cannot tell"
+    );
+    let w = recipe_camera_weight();
+    let fitted = fit(w);
+    println!("rot_loss after 40 steps: weight 0 {cut_off}, recipe's weight {w} {fitted}");
+    assert!(
+        fitted < 0.2 * one_pose,
+        "camera_weight {w}: rot_loss {fitted} rad after 40 steps, not below {}",
+        0.2 * one_pose
+    );
+}
