@@ -73,6 +73,18 @@ fn dataset(store: &Store, stage: &str, output: &str) -> Dataset {
     Dataset::new(store, stage, output, c.outputs[output].clone())
 }
 
+/// Chunks of 4 frames overlapping by 2, every pixel kept (the raw predictions).
+const RAW_CHUNKS: [&str; 8] = [
+    "--chunk",
+    "4",
+    "--overlap",
+    "2",
+    "--conf",
+    "0",
+    "--edge",
+    "none",
+];
+
 /// `infer IMGS -o OUT` with the untrained tiny student at 70x42, then `extra`.
 fn tiny_infer<'a>(imgs: &'a Path, out: &'a Path, extra: &[&'a str]) -> Vec<&'a str> {
     let mut a = vec![
@@ -100,18 +112,7 @@ fn infer_writes_ply_colmap_depth_and_poses_that_agree() {
     let args = tiny_infer(
         &imgs,
         &out,
-        &[
-            "--chunk",
-            "4",
-            "--overlap",
-            "2",
-            "--conf",
-            "0",
-            "--edge",
-            "none",
-            "--fuse-voxel",
-            "0.01",
-        ],
+        &[&RAW_CHUNKS[..], &["--fuse-voxel", "0.01"]].concat(),
     );
     let printed = ok(ott3r(d.path(), &args));
     assert!(
@@ -691,20 +692,7 @@ fn infer_replaces_its_own_results_names_stretched_images_and_refuses_tiny_ones()
     frames(&imgs, 6);
     let out = d.path().join("out");
     let infer = |extra: &[&str]| {
-        let mut a = tiny_infer(
-            &imgs,
-            &out,
-            &[
-                "--chunk",
-                "4",
-                "--overlap",
-                "2",
-                "--conf",
-                "0",
-                "--edge",
-                "none",
-            ],
-        );
+        let mut a = tiny_infer(&imgs, &out, &RAW_CHUNKS);
         a.extend_from_slice(extra);
         ott3r(d.path(), &a)
     };
