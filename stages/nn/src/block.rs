@@ -33,6 +33,10 @@ pub struct Attention {
     pub num_heads: usize,
     #[module(skip)]
     pub head_dim: usize,
+    /// The q/k norms' epsilon (burn's `LayerNorm` keeps its own private; the fused block
+    /// needs it).
+    #[module(skip)]
+    pub qk_norm_eps: f64,
 }
 
 impl Attention {
@@ -49,6 +53,7 @@ impl Attention {
             proj: linear(b, &format!("{name}.proj"), i, c, cfg.proj_bias),
             num_heads: cfg.num_heads,
             head_dim: hd,
+            qk_norm_eps: cfg.qk_norm_eps,
         }
     }
 
@@ -207,6 +212,9 @@ pub struct Block {
     pub norm2: LayerNorm,
     pub mlp: Mlp,
     pub ls2: Option<LayerScale>,
+    /// The pre-norms' epsilon (see [`Attention::qk_norm_eps`]).
+    #[module(skip)]
+    pub norm_eps: f64,
 }
 
 impl Block {
@@ -230,11 +238,28 @@ impl Block {
                 cfg.ffn_bias,
             ),
             ls2: ls(b, "ls2"),
+            norm_eps: cfg.norm_eps,
         }
     }
 
     /// `x [B·N, T, C]` → `[B·N, T, C]`.
+    ///
+    /// On burn flex in f32 (with or without autodiff) the block runs as one fused operation
+    /// ([`crate::fused`]); elsewhere as burn's ops ([`Block::forward_composed`]).
     pub fn forward(&self, x: Tensor<3>, rope: Option<&RopeTables>, scope: AttnScope) -> Tensor<3> {
+        if crate::fused::applies(&x) {
+            return crate::fused::forward(self, x, rope, scope);
+        }
+        self.forward_composed(x, rope, scope)
+    }
+
+    /// The block from burn's ops (every backend; the reference for the fused one).
+    pub fn forward_composed(
+        &self,
+        x: Tensor<3>,
+        rope: Option<&RopeTables>,
+        scope: AttnScope,
+    ) -> Tensor<3> {
         let scale = |ls: &Option<LayerScale>, y: Tensor<3>| match ls {
             Some(ls) => ls.forward(y),
             None => y,

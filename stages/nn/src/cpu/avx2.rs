@@ -87,6 +87,83 @@ pub(crate) fn softmax_numerators(row: &mut [f32]) -> f32 {
     sum.recip()
 }
 
+/// `row ← exp(row − shift)`; returns `Σ row` (attention's softmax numerators from a known
+/// row maximum or log-sum-exp).
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn exp_shifted_sum(row: &mut [f32], shift: f32) -> f32 {
+    let (body, tail) = row.split_at_mut(row.len() / 8 * 8);
+    let vs = _mm256_set1_ps(shift);
+    let (mut s0, mut s1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+    let mut pairs = body.chunks_exact_mut(16);
+    for c in &mut pairs {
+        // SAFETY: `c` holds 16 floats.
+        unsafe {
+            let e0 = exp8(_mm256_sub_ps(_mm256_loadu_ps(c.as_ptr()), vs));
+            let e1 = exp8(_mm256_sub_ps(_mm256_loadu_ps(c.as_ptr().add(8)), vs));
+            _mm256_storeu_ps(c.as_mut_ptr(), e0);
+            _mm256_storeu_ps(c.as_mut_ptr().add(8), e1);
+            s0 = _mm256_add_ps(s0, e0);
+            s1 = _mm256_add_ps(s1, e1);
+        }
+    }
+    for c in pairs.into_remainder().chunks_exact_mut(8) {
+        // SAFETY: `c` holds 8 floats.
+        unsafe {
+            let e = exp8(_mm256_sub_ps(_mm256_loadu_ps(c.as_ptr()), vs));
+            _mm256_storeu_ps(c.as_mut_ptr(), e);
+            s0 = _mm256_add_ps(s0, e);
+        }
+    }
+    let mut lanes = [0f32; 8];
+    // SAFETY: `lanes` holds 8 floats.
+    unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), _mm256_add_ps(s0, s1)) };
+    let mut sum: f32 = lanes.iter().sum();
+    for x in tail.iter_mut() {
+        *x = exp_f32(*x - shift);
+        sum += *x;
+    }
+    sum
+}
+
+/// `dg ← dg ⊙ GELU′(h)` with `GELU′(h) = Φ(h) + h·φ(h)`, Φ from the erfc fit of
+/// [`super::gelu_one`] and `φ(h) = e^(−h²/2)/√(2π)`.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn gelu_grad_mul(h: &[f32], dg: &mut [f32]) {
+    let n = h.len().min(dg.len()) / 8 * 8;
+    let sign = _mm256_set1_ps(-0.0);
+    let one = _mm256_set1_ps(1.0);
+    let half = _mm256_set1_ps(0.5);
+    let inv_sqrt_2pi = _mm256_set1_ps(0.398_942_3);
+    for i in (0..n).step_by(8) {
+        // SAFETY: i + 8 <= n <= both lengths.
+        unsafe {
+            let x = _mm256_loadu_ps(h.as_ptr().add(i));
+            let z = _mm256_mul_ps(x, _mm256_set1_ps(-std::f32::consts::FRAC_1_SQRT_2));
+            let a = _mm256_andnot_ps(sign, z);
+            let t = _mm256_div_ps(one, _mm256_fmadd_ps(half, a, one));
+            let mut p = _mm256_set1_ps(ERFC_CHEBYSHEV[0]);
+            for &k in &ERFC_CHEBYSHEV[1..] {
+                p = _mm256_fmadd_ps(p, t, _mm256_set1_ps(k));
+            }
+            let tail_v = _mm256_mul_ps(t, exp8(_mm256_fnmadd_ps(a, a, p)));
+            let nonneg = _mm256_cmp_ps::<_CMP_GE_OQ>(z, _mm256_setzero_ps());
+            let erfc = _mm256_blendv_ps(_mm256_sub_ps(_mm256_set1_ps(2.0), tail_v), tail_v, nonneg);
+            let cdf = _mm256_mul_ps(half, erfc);
+            // e^(−h²/2) = e^(−a²).
+            let pdf = _mm256_mul_ps(
+                inv_sqrt_2pi,
+                exp8(_mm256_mul_ps(_mm256_sub_ps(_mm256_setzero_ps(), a), a)),
+            );
+            let d = _mm256_fmadd_ps(x, pdf, cdf);
+            let g = _mm256_loadu_ps(dg.as_ptr().add(i));
+            _mm256_storeu_ps(dg.as_mut_ptr().add(i), _mm256_mul_ps(g, d));
+        }
+    }
+    for i in n..h.len().min(dg.len()) {
+        dg[i] *= super::gelu_grad_one(h[i]);
+    }
+}
+
 /// GELU `½·x·erfc(−x/√2)` in place, the algorithm of [`super::gelu_one`].
 #[target_feature(enable = "avx2,fma")]
 pub(crate) fn gelu(c: &mut [f32]) {

@@ -22,8 +22,13 @@ pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
         .into_data()
         .try_into_vec::<f32>()
         .expect("GELU input is f32 (checked by `applies`)");
-    v.par_chunks_mut(BLOCK).for_each(gelu_slice);
+    gelu_slices(&mut v);
     Tensor::from_data(TensorData::new(v, shape), &dev)
+}
+
+/// GELU in place over a slice, in parallel blocks.
+pub(crate) fn gelu_slices(v: &mut [f32]) {
+    v.par_chunks_mut(BLOCK).for_each(gelu_slice);
 }
 
 fn gelu_slice(c: &mut [f32]) {

@@ -8,8 +8,11 @@
 //! FMA form in intrinsics ([`avx2`]), taken where the CPU has them.
 
 pub mod attention;
+mod attention_train;
 #[cfg(target_arch = "x86_64")]
 mod avx2;
+mod dense;
+pub mod fused_block;
 pub mod gelu;
 
 use burn::tensor::{DType, Device, Tensor, TensorData};
@@ -107,6 +110,53 @@ pub(crate) fn gelu_one(x: f32) -> f32 {
     let tail = t * exp_f32(-a * a + p);
     let erfc = if z >= 0.0 { tail } else { 2.0 - tail };
     0.5 * x * erfc
+}
+
+/// `GELU′(x) = Φ(x) + x·φ(x)`, Φ from the same erfc fit as [`gelu_one`].
+#[inline(always)]
+pub(crate) fn gelu_grad_one(x: f32) -> f32 {
+    let z = -x * std::f32::consts::FRAC_1_SQRT_2;
+    let a = z.abs();
+    let t = 1.0 / (1.0 + 0.5 * a);
+    let mut p = ERFC_CHEBYSHEV[0];
+    for &c in &ERFC_CHEBYSHEV[1..] {
+        p = p * t + c;
+    }
+    let tail = t * exp_f32(-a * a + p);
+    let erfc = if z >= 0.0 { tail } else { 2.0 - tail };
+    0.5 * erfc + x * 0.398_942_3 * exp_f32(-a * a)
+}
+
+/// `row ← exp(row − shift)`; returns `Σ row`.
+pub(crate) fn exp_shifted_sum(row: &mut [f32], shift: f32) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() {
+        // SAFETY: the CPU has the features the function is compiled for.
+        return unsafe { avx2::exp_shifted_sum(row, shift) };
+    }
+    let mut sum = 0f32;
+    for x in row.iter_mut() {
+        *x = exp_f32(*x - shift);
+        sum += *x;
+    }
+    sum
+}
+
+/// `dg ← dg ⊙ GELU′(h)`.
+pub(crate) fn gelu_grad_mul(h: &[f32], dg: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() {
+        // SAFETY: the CPU has the features the function is compiled for.
+        return unsafe { avx2::gelu_grad_mul(h, dg) };
+    }
+    for (g, &x) in dg.iter_mut().zip(h) {
+        *g *= gelu_grad_one(x);
+    }
+}
+
+/// GELU of every element of a slice in place, on all cores.
+pub(crate) fn gelu_in_place(v: &mut [f32]) {
+    gelu::gelu_slices(v);
 }
 
 #[cfg(test)]
