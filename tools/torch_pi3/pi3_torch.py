@@ -336,7 +336,6 @@ class Pi3(nn.Module):
         super().__init__()
         self.cfg = copy.deepcopy(cfg)
         p, enc, dec, hd = cfg["patch_size"], cfg["encoder"], cfg["decoder"], cfg["head_decoders"]
-        assert enc["embed_dim"] == dec["embed_dim"], "pi3 has no encoder->decoder projection"
         norm = cfg["image_normalization"]
         # Attribute order = state_dict order of the reference (params, buffers, children).
         self.register_token = nn.Parameter(torch.zeros(1, 1, dec["num_register_tokens"],
@@ -344,6 +343,11 @@ class Pi3(nn.Module):
         self.register_buffer("image_mean", torch.tensor(norm["mean"]).view(1, 3, 1, 1))
         self.register_buffer("image_std", torch.tensor(norm["std"]).view(1, 3, 1, 1))
         self.encoder = Encoder(enc, p)
+        # The OTT3R students' `encoder_proj` Linear(encoder width -> decoder width), present only
+        # when the widths differ (as in stages/nn/src/model.rs). pi3's widths are equal, so it
+        # has none and its state_dict keys are unchanged (a None attribute registers nothing).
+        self.encoder_proj = (nn.Linear(enc["embed_dim"], dec["embed_dim"])
+                             if enc["embed_dim"] != dec["embed_dim"] else None)
         self.decoder = nn.ModuleList(
             Block(dec["embed_dim"], dec["num_heads"], _hidden(dec), dec["norm_eps"],
                   ls_init=dec["layer_scale_init"], qk_norm_eps=dec["qk_norm_eps"])
@@ -369,6 +373,8 @@ class Pi3(nn.Module):
         x = self.encoder(x, dbg)
         if debug:
             dbg["debug.encoder_tokens"] = x
+        if self.encoder_proj is not None:
+            x = self.encoder_proj(x)
 
         r = self.register_token.shape[2]
         pos = grid_positions(r, h, w, x.device)
@@ -437,6 +443,8 @@ def forward_flops(cfg, n, hh, ww):
     enc, dec, hd = cfg["encoder"], cfg["decoder"], cfg["head_decoders"]
     t_enc = 1 + enc["num_register_tokens"] + pt
     f = 2 * n * pt * 3 * p * p * enc["embed_dim"] + enc["depth"] * blocks(enc, n, t_enc, 1)
+    if enc["embed_dim"] != dec["embed_dim"]:  # the students' encoder_proj
+        f += 2 * n * pt * enc["embed_dim"] * dec["embed_dim"]
     t_dec = dec["num_register_tokens"] + pt
     f += (dec["depth"] + 1) // 2 * blocks(dec, n, t_dec, 1) + dec["depth"] // 2 * blocks(dec, n, t_dec, n)
     he = hd["embed_dim"]

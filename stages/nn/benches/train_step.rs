@@ -4,7 +4,7 @@
 //! AdamW + parameter write-back ([`Trainer::step`]), on one sample of 4 views at 518x224
 //! (W x H, the OTT3R training resolution) with a fabricated teacher (a tilted plane seen by
 //! four cameras). Presets: `tiny` and `ott3r_base` by default; `OTT3R_BENCH_PRESETS=tiny,
-//! ott3r_small,ott3r_base` picks others, `OTT3R_BENCH_STEPS` the timed steps (default 3, after
+//! ott3r_small,ott3r_base` picks others, `OTT3R_BENCH_VIEWS` the views per sample (default 4), `OTT3R_BENCH_STEPS` the timed steps (default 3, after
 //! one untimed warm-up step), `OTT3R_BENCH_BF16=1` adds a bf16 row per preset, and
 //! `OTT3R_BENCH_DEVICES=wgpu` (a `--features wgpu` build, or `cuda` in a `--features cuda`
 //! build; a comma list such as `wgpu:0,wgpu:1` trains data parallel, one sample per device and
@@ -12,6 +12,8 @@
 //! Each row also prints a `RESULT {json}` line for scripts. `OTT3R_ALLOC=system` runs on the
 //! system allocator instead of `ott3r`'s ([`ott3r_nn::alloc::ReuseLarge`]).
 //!
+//! `OTT3R_PROFILE_BLOCKS=1` adds the seconds per step of each phase of the step and of the
+//! fused blocks ([`ott3r_nn::cpu::phase`]).
 //! Reports seconds per step (median), samples/s, the forward + loss share (timed separately
 //! on the same batch) and the process's peak resident memory (VmHWM, reset per preset).
 
@@ -27,17 +29,18 @@ use ott3r_nn::Pi3Config;
 
 const W: usize = 518;
 const H: usize = 224;
-const N: usize = 4;
+/// Views per sample unless `OTT3R_BENCH_VIEWS` says otherwise.
+const DEFAULT_VIEWS: usize = 4;
 
 use ott3r_nn::memory::{reset_peak, resident_gib, Resident::Peak};
 
-/// Four views of the plane z = 2 + 0.3 x (camera 0 frame), cameras shifted along x.
-fn batch() -> Batch {
+/// `n` views of the plane z = 2 + 0.3 x (camera 0 frame), cameras shifted along x.
+fn batch(n: usize) -> Batch {
     let f = 400.0f32;
     let (cx, cy) = (W as f32 / 2.0, H as f32 / 2.0);
-    let px = N * H * W;
+    let px = n * H * W;
     let (mut imgs, mut pts, mut poses) = (vec![0.0; 3 * px], vec![0.0; 3 * px], Vec::new());
-    for v in 0..N {
+    for v in 0..n {
         let tx = 0.1 * v as f32;
         for y in 0..H {
             for x in 0..W {
@@ -61,7 +64,7 @@ fn batch() -> Batch {
     }
     Batch {
         b: 1,
-        n: N,
+        n,
         h: H,
         w: W,
         imgs,
@@ -70,6 +73,39 @@ fn batch() -> Batch {
         mask: vec![true; px],
         poses,
     }
+}
+
+/// Seconds per step of each profiled phase (`OTT3R_PROFILE_BLOCKS=1`), the fused blocks'
+/// phases nested in the step's forward and backward.
+fn print_phases(preset: &str, steps: usize, per_step: f64) {
+    let rep = ott3r_nn::cpu::phase::report();
+    let per = |s: f64| s / steps as f64;
+    println!("profile of {preset}: seconds per step (median step {per_step:.3} s)");
+    let mut blocks = [0.0f64; 2];
+    for (name, s) in &rep {
+        if name.starts_with("fwd") {
+            blocks[0] += per(*s);
+        } else if name.starts_with("bwd") {
+            blocks[1] += per(*s);
+        }
+    }
+    for (name, s) in &rep {
+        let nested = !name.starts_with("step");
+        println!(
+            "  {}{name:<28} {:>8.3}",
+            if nested { "  " } else { "" },
+            per(*s)
+        );
+        if *name == "step: forward + loss" {
+            println!("    (fused blocks' forward: {:.3} of it)", blocks[0]);
+        } else if *name == "step: backward" {
+            println!("    (fused blocks' backward: {:.3} of it)", blocks[1]);
+        }
+    }
+    println!(
+        "PROFILE {}",
+        serde_json::json!({"preset": preset, "per_step_s": rep.iter().map(|(n, s)| (n.to_string(), per(*s))).collect::<std::collections::BTreeMap<_, _>>()})
+    );
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -95,10 +131,14 @@ fn main() {
         .map(|n| ott3r_nn::device::device_from_name(n).unwrap_or_else(|e| panic!("{e}")))
         .collect();
     // One sample per device and step (micro-batch i runs on replica i).
-    let micro: Vec<Batch> = vec![batch(); devices.len()];
+    let views: usize = std::env::var("OTT3R_BENCH_VIEWS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(DEFAULT_VIEWS);
+    let micro: Vec<Batch> = vec![batch(views); devices.len()];
     let b = &micro[0];
     println!(
-        "training step, {} sample(s) x {N} views at {W}x{H} per step, devices {names:?} ({}), {} CPU threads, allocator {alloc}",
+        "training step, {} sample(s) x {views} views at {W}x{H} per step, devices {names:?} ({}), {} CPU threads, allocator {alloc}",
         micro.len(),
         devices.iter().map(ott3r_nn::device::describe).collect::<Vec<_>>().join("; "),
         std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -133,6 +173,7 @@ fn main() {
                     .expect("placement");
             }
             t.step(&micro).expect("warm-up step");
+            ott3r_nn::cpu::phase::reset();
             let times: Vec<f64> = (0..steps)
                 .map(|_| {
                     let s = Instant::now();
@@ -140,6 +181,9 @@ fn main() {
                     s.elapsed().as_secs_f64()
                 })
                 .collect();
+            if ott3r_nn::cpu::phase::enabled() {
+                print_phases(name, steps, median(times.clone()));
+            }
             let s = Instant::now();
             t.eval_loss(b).expect("forward");
             let fwd = s.elapsed().as_secs_f64();
@@ -155,7 +199,7 @@ fn main() {
             );
             println!(
                 "RESULT {}",
-                serde_json::json!({"bench": "train_step", "preset": name, "dtype": dt, "devices": names, "params": cfg.param_count(), "views": N, "height": H, "width": W,
+                serde_json::json!({"bench": "train_step", "preset": name, "dtype": dt, "devices": names, "params": cfg.param_count(), "views": views, "height": H, "width": W,
                     "alloc": alloc, "s_per_step": per, "samples_per_s": micro.len() as f64 / per, "fwd_loss_s": fwd, "peak_rss_gib": resident_gib(Peak), "device0_reserved_gib": device_gib})
             );
         }

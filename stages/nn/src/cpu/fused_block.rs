@@ -23,6 +23,7 @@ use super::dense::{
     col_dot, col_sums, layer_norm, layer_norm_backward, layer_norm_with, linear, matmul_nt,
     matmul_tn, norm_row, norm_row_backward, ordered_sum, row_stats, row_tasks, task_rows, SyncPtr,
 };
+use super::phase::{lap, start, Phase};
 
 /// Sizes of one block call.
 #[derive(Clone, Copy, Debug)]
@@ -244,8 +245,11 @@ fn transform_qk(
 pub(crate) fn forward(x: &[f32], w: &Weights, d: &Dims, save: bool) -> (Vec<f32>, Option<Saved>) {
     let (m, c, i, hid) = (d.rows, d.embed, d.inner(), d.hidden);
     assert_eq!(x.len(), m * c, "fused block: input is not [rows, C]");
+    let mut t = start();
     let (a1, stats1) = layer_norm(x, c, w.norm1.gain, w.norm1.bias, w.norm_eps);
+    t = lap(Phase::Norm, t);
     let mut qkv = linear(&a1, m, c, w.qkv_w, w.qkv_b, 3 * i);
+    t = lap(Phase::Qkv, t);
     drop(a1);
     let mut qk_stats = vec![[0f32; 2]; m * 2 * d.heads];
     let sh = AttnShape {
@@ -266,6 +270,7 @@ pub(crate) fn forward(x: &[f32], w: &Weights, d: &Dims, save: bool) -> (Vec<f32>
     };
     if w.transforms_qk() {
         let (mut qr, mut kr) = transform_qk(&qkv, w, d, &mut qk_stats, true);
+        t = lap(Phase::QkTransform, t);
         let (q, k) = (
             Strided {
                 ptr: qr.as_mut_ptr(),
@@ -278,6 +283,7 @@ pub(crate) fn forward(x: &[f32], w: &Weights, d: &Dims, save: bool) -> (Vec<f32>
         );
         // SAFETY: q', k' [M, I], v inside qkv [M, 3I], o [M, I], lse [M·H]; distinct buffers.
         unsafe { attention_train::forward(q, k, v, out_view, lse.as_mut_ptr(), sh) };
+        t = lap(Phase::Attention, t);
     } else {
         let base = qkv.as_mut_ptr();
         let (q, k) = (
@@ -292,19 +298,27 @@ pub(crate) fn forward(x: &[f32], w: &Weights, d: &Dims, save: bool) -> (Vec<f32>
         );
         // SAFETY: q, k, v are column ranges of qkv, only read; o and lse are separate.
         unsafe { attention_train::forward(q, k, v, out_view, lse.as_mut_ptr(), sh) };
+        t = lap(Phase::Attention, t);
     }
     let y = linear(&o, m, i, w.proj_w, w.proj_b, c);
+    t = lap(Phase::Proj, t);
     let mut x1 = x.to_vec();
     add_scaled(&mut x1, &y, w.ls1, c);
+    t = lap(Phase::Residual, t);
     let (a2, stats2) = layer_norm(&x1, c, w.norm2.gain, w.norm2.bias, w.norm_eps);
+    t = lap(Phase::Norm, t);
     let h = linear(&a2, m, c, w.fc1_w, w.fc1_b, hid);
+    t = lap(Phase::Mlp, t);
     drop(a2);
     let mut g = h.clone();
     super::gelu_in_place(&mut g);
+    t = lap(Phase::Gelu, t);
     let z = linear(&g, m, hid, w.fc2_w, w.fc2_b, c);
+    t = lap(Phase::Mlp, t);
     drop(g);
     let mut out = x1.clone();
     add_scaled(&mut out, &z, w.ls2, c);
+    lap(Phase::Residual, t);
     let saved = save.then(|| Saved {
         stats1,
         qkv,
@@ -352,43 +366,53 @@ pub(crate) fn backward(x: &[f32], w: &Weights, d: &Dims, saved: Saved, dout: &[f
         h,
         z,
     } = saved;
+    let mut t = start();
 
     // MLP branch: out = x1 + ls2 ⊙ z.
     let ls2 = z.as_ref().map(|z| col_dot(dout, z, c));
     drop(z);
     let dz = scaled(dout, w.ls2, c);
+    t = lap(Phase::ResidualBack, t);
     let fc2_b = w.fc2_b.map(|_| col_sums(&dz, c));
     let mut g = h.clone();
     super::gelu_in_place(&mut g);
+    t = lap(Phase::GeluBack, t);
     let mut fc2_w = vec![0f32; hid * c];
     matmul_tn(hid, m, c, &g, &dz, &mut fc2_w, false);
     drop(g);
     let mut dh = vec![0f32; m * hid];
     matmul_nt(m, c, hid, &dz, w.fc2_w, &mut dh, false);
+    t = lap(Phase::MlpBack, t);
     drop(dz);
     super::gelu_grad_mul(&h, &mut dh);
+    t = lap(Phase::GeluBack, t);
     drop(h);
     let fc1_b = w.fc1_b.map(|_| col_sums(&dh, hid));
     let a2 = layer_norm_with(&x1, c, w.norm2.gain, w.norm2.bias, &stats2);
+    t = lap(Phase::NormBack, t);
     let mut fc1_w = vec![0f32; c * hid];
     matmul_tn(c, m, hid, &a2, &dh, &mut fc1_w, false);
     drop(a2);
     let mut da2 = vec![0f32; m * c];
     matmul_nt(m, hid, c, &dh, w.fc1_w, &mut da2, false);
+    t = lap(Phase::MlpBack, t);
     drop(dh);
     let mut dx1 = dout.to_vec();
     let (g2, b2) = layer_norm_backward(&x1, c, w.norm2.gain, &stats2, &da2, &mut dx1);
+    t = lap(Phase::NormBack, t);
     drop((da2, x1));
 
     // Attention branch: x1 = x + ls1 ⊙ y.
     let ls1 = y.as_ref().map(|y| col_dot(&dx1, y, c));
     drop(y);
     let dy = scaled(&dx1, w.ls1, c);
+    t = lap(Phase::ResidualBack, t);
     let proj_b = w.proj_b.map(|_| col_sums(&dy, c));
     let mut proj_w = vec![0f32; i * c];
     matmul_tn(i, m, c, &o, &dy, &mut proj_w, false);
     let mut d_o = vec![0f32; m * i];
     matmul_nt(m, c, i, &dy, w.proj_w, &mut d_o, false);
+    t = lap(Phase::ProjBack, t);
     drop(dy);
 
     let sh = AttnShape {
@@ -419,6 +443,7 @@ pub(crate) fn backward(x: &[f32], w: &Weights, d: &Dims, saved: Saved, dout: &[f
     let (mut q_norm, mut k_norm) = (None, None);
     if w.transforms_qk() {
         let (mut qr, mut kr) = transform_qk(&qkv, w, d, &mut qk_stats, false);
+        t = lap(Phase::QkTransformBack, t);
         let (mut dqr, mut dkr) = (vec![0f32; m * i], vec![0f32; m * i]);
         // SAFETY: all views address [M, I] or [M, 3I] buffers of this function; the
         // gradients' regions are distinct from each other and from the inputs.
@@ -449,6 +474,7 @@ pub(crate) fn backward(x: &[f32], w: &Weights, d: &Dims, saved: Saved, dout: &[f
             );
         }
         drop((qr, kr, o, d_o, lse));
+        t = lap(Phase::AttentionBack, t);
         // Back through RoPE and the q/k norms into dqkv's q and k columns; the norms' gain
         // and bias gradients as [qg | qb | kg | kb] partials per task.
         let dq_ptr = SyncPtr(dbase);
@@ -501,6 +527,7 @@ pub(crate) fn backward(x: &[f32], w: &Weights, d: &Dims, saved: Saved, dout: &[f
                 }
             }
         });
+        t = lap(Phase::QkTransformBack, t);
         if w.q_norm.is_some() {
             q_norm = Some([sums[..hd].to_vec(), sums[hd..2 * hd].to_vec()]);
         }
@@ -535,19 +562,23 @@ pub(crate) fn backward(x: &[f32], w: &Weights, d: &Dims, saved: Saved, dout: &[f
             );
         }
         drop((o, d_o, lse));
+        t = lap(Phase::AttentionBack, t);
     }
     drop((qkv, qk_stats));
 
     let qkv_b = w.qkv_b.map(|_| col_sums(&dqkv, 3 * i));
     let a1 = layer_norm_with(x, c, w.norm1.gain, w.norm1.bias, &stats1);
+    t = lap(Phase::NormBack, t);
     let mut qkv_w = vec![0f32; c * 3 * i];
     matmul_tn(c, m, 3 * i, &a1, &dqkv, &mut qkv_w, false);
     drop(a1);
     let mut da1 = vec![0f32; m * c];
     matmul_nt(m, 3 * i, c, &dqkv, w.qkv_w, &mut da1, false);
+    t = lap(Phase::QkvBack, t);
     drop(dqkv);
     let mut dx = dx1;
     let (g1, b1) = layer_norm_backward(x, c, w.norm1.gain, &stats1, &da1, &mut dx);
+    lap(Phase::NormBack, t);
     Grads {
         x: dx,
         norm1: [g1, b1],

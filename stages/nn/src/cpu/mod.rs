@@ -14,6 +14,7 @@ mod avx2;
 mod dense;
 pub mod fused_block;
 pub mod gelu;
+pub mod phase;
 
 use burn::tensor::{DType, Device, Tensor, TensorData};
 

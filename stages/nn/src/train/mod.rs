@@ -42,6 +42,7 @@ pub use encoder_init::EncoderInit;
 pub use schedule::lr_at;
 
 use crate::config::Pi3Config;
+use crate::cpu::phase::{self, Phase};
 use crate::host::{HostError, HostOutput};
 use crate::loss::{ott3r_loss, LossWeights, StudentPrediction};
 use crate::model::Pi3;
@@ -440,6 +441,7 @@ impl Trainer {
                 .for_each(|g| *g = (f64::from(*g) / kf) as f32);
             sums.iter_mut().for_each(|s| s.1 /= kf);
         }
+        let t = phase::start();
         let grad_norm = optimizer::global_norm(&grads);
         if !grad_norm.is_finite() {
             let bad = grads.iter().position(|g| g.iter().any(|x| !x.is_finite()));
@@ -464,9 +466,11 @@ impl Trainer {
             weight_decay: self.cfg.weight_decay,
         };
         self.opt.update(&mut self.params, &grads, hyper);
+        let t = phase::lap(Phase::StepOptimizer, t);
         for rep in &mut self.replicas {
             rep.model = params::write_params(rep.model.clone(), &self.params);
         }
+        phase::lap(Phase::StepWriteBack, t);
         Ok(StepStats {
             step,
             lr,
@@ -647,11 +651,13 @@ impl Replica {
         step: usize,
         micro: usize,
     ) -> Result<(Vec<Vec<f32>>, Vec<(&'static str, f64)>), TrainError> {
+        let t = phase::start();
         let out = self
             .model
             .forward(to_dtype(b.imgs_tensor(&self.device), dtype));
         let terms = ott3r_loss(&prediction_f32(out), &b.target(&self.device), &cfg.loss);
         let scalars = terms.scalars();
+        let t = phase::lap(Phase::StepForward, t);
         if let Some(&(term, value)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
             return Err(TrainError::NonFiniteLoss {
                 step,
@@ -660,10 +666,11 @@ impl Replica {
                 value,
             });
         }
-        Ok((
-            HostParams::grads(&self.model, &terms.total.backward()),
-            scalars,
-        ))
+        let grads = terms.total.backward();
+        let t = phase::lap(Phase::StepBackward, t);
+        let host = HostParams::grads(&self.model, &grads);
+        phase::lap(Phase::StepReadBack, t);
+        Ok((host, scalars))
     }
 }
 

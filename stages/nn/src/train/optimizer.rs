@@ -1,9 +1,15 @@
 //! AdamW (decoupled weight decay) and global-norm gradient clipping on host copies of the
 //! parameters.
 //!
-//! Done on the host rather than with burn-optim so that every operation is a plain sequential
-//! loop: bitwise reproducible for any thread count, and the moments are ordinary `f32` vectors
+//! Done on the host rather than with burn-optim so that every operation is bitwise
+//! reproducible for any thread count (the element-wise updates run in parallel chunks, which
+//! changes no result; the norm is a sequential sum), and the moments are ordinary `f32` vectors
 //! that a checkpoint stores and restores exactly.
+
+use rayon::prelude::*;
+
+/// Elements per parallel task of the element-wise updates.
+const CHUNK: usize = 1 << 15;
 
 /// Per-parameter Adam moments (visit order, model layout) and the number of updates done.
 #[derive(Debug, Clone, PartialEq)]
@@ -52,11 +58,8 @@ impl AdamW {
         let bc1 = 1.0 - h.beta1.powi(t);
         let bc2 = 1.0 - h.beta2.powi(t);
         let decay = 1.0 - h.lr * h.weight_decay;
-        for ((p, g), (m, v)) in params
-            .iter_mut()
-            .zip(grads)
-            .zip(self.m.iter_mut().zip(self.v.iter_mut()))
-        {
+        // Element-wise, so splitting each tensor over the cores changes no bit of the result.
+        let one = |p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]| {
             for i in 0..p.len() {
                 let gi = f64::from(g[i]);
                 let mi = h.beta1 * f64::from(m[i]) + (1.0 - h.beta1) * gi;
@@ -69,6 +72,16 @@ impl AdamW {
                 let pi = f64::from(p[i]) * decay - h.lr * (mi / bc1) / ((vi / bc2).sqrt() + h.eps);
                 p[i] = pi as f32;
             }
+        };
+        for ((p, g), (m, v)) in params
+            .iter_mut()
+            .zip(grads)
+            .zip(self.m.iter_mut().zip(self.v.iter_mut()))
+        {
+            p.par_chunks_mut(CHUNK)
+                .zip(g.par_chunks(CHUNK))
+                .zip(m.par_chunks_mut(CHUNK).zip(v.par_chunks_mut(CHUNK)))
+                .for_each(|((p, g), (m, v))| one(p, g, m, v));
         }
         self.steps += 1;
     }
@@ -89,8 +102,9 @@ pub fn global_norm(grads: &[Vec<f32>]) -> f64 {
 pub fn clip(grads: &mut [Vec<f32>], norm: f64, max_norm: f64) -> f64 {
     let f = (max_norm / (norm + 1e-6)).min(1.0);
     if f < 1.0 {
-        for g in grads.iter_mut().flat_map(|g| g.iter_mut()) {
-            *g = (f64::from(*g) * f) as f32;
+        for g in grads.iter_mut() {
+            g.par_chunks_mut(CHUNK)
+                .for_each(|c| c.iter_mut().for_each(|x| *x = (f64::from(*x) * f) as f32));
         }
     }
     f
