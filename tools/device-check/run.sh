@@ -93,9 +93,21 @@ for dt in f32 bf16; do
   step "torch $dt N=32,64,128" 35 python3 tools/torch_pi3/bench.py --device cuda --dtype $dt --views 32,64,128 --repeats 1
 done
 
-# 3. One training step of the 102M student on the GPU (f32 and bf16), 4 views 518x224.
-for b in $backends; do
-  OTT3R_BENCH_DEVICES=$b OTT3R_BENCH_PRESETS=ott3r_base OTT3R_BENCH_BF16=1 step "train step $b" 40 /tmp/kit/train_step
+# 3. The student's training step (ott3r_base, 518x224) against PyTorch on the same GPU
+#    (tools/torch_train/bench.py: the same network, batch, losses, clip and AdamW), at 8 and
+#    32 views, f32 and bf16 (the Rust bench runs an f32 row, then a bf16 row). N = 8 of every
+#    side first, so a call that runs short keeps the smaller comparison. At N = 32 the
+#    composed f32 attention of burn's autodiff keeps every head's [L, L] scores for the
+#    backward (L = 32 x 597): an out-of-memory error there is a result, logged as such.
+for n in 8 32; do
+  for b in $backends; do
+    OTT3R_BENCH_VIEWS=$n OTT3R_BENCH_DEVICES=$b OTT3R_BENCH_PRESETS=ott3r_base OTT3R_BENCH_BF16=1 \
+      OTT3R_BENCH_STEPS=2 step "train step $b N=$n" 60 /tmp/kit/train_step
+  done
+  for dt in f32 bf16; do
+    step "torch train step $dt N=$n" 40 python3 tools/torch_train/bench.py --device cuda \
+      --preset ott3r_base --dtype $dt --views $n --steps 2
+  done
 done
 
 kill $smi 2>/dev/null

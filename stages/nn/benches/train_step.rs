@@ -4,7 +4,8 @@
 //! AdamW + parameter write-back ([`Trainer::step`]), on one sample of 4 views at 518x224
 //! (W x H, the OTT3R training resolution) with a fabricated teacher (a tilted plane seen by
 //! four cameras). Presets: `tiny` and `ott3r_base` by default; `OTT3R_BENCH_PRESETS=tiny,
-//! ott3r_small,ott3r_base` picks others, `OTT3R_BENCH_VIEWS` the views per sample (default 4), `OTT3R_BENCH_STEPS` the timed steps (default 3, after
+//! ott3r_small,ott3r_base` picks others, `OTT3R_BENCH_VIEWS` the views per sample (default 4),
+//! `OTT3R_BENCH_RES=112x84` the resolution (default 518x224), `OTT3R_BENCH_STEPS` the timed steps (default 3, after
 //! one untimed warm-up step), `OTT3R_BENCH_BF16=1` adds a bf16 row per preset, and
 //! `OTT3R_BENCH_DEVICES=wgpu` (a `--features wgpu` build, or `cuda` in a `--features cuda`
 //! build; a comma list such as `wgpu:0,wgpu:1` trains data parallel, one sample per device and
@@ -27,8 +28,18 @@ use burn::tensor::{DType, Device};
 use ott3r_nn::train::{Batch, Placement, TrainConfig, Trainer};
 use ott3r_nn::Pi3Config;
 
-const W: usize = 518;
-const H: usize = 224;
+/// Width x height unless `OTT3R_BENCH_RES` (e.g. `112x84`, the demo's) says otherwise.
+const DEFAULT_RES: (usize, usize) = (518, 224);
+
+fn resolution() -> (usize, usize) {
+    std::env::var("OTT3R_BENCH_RES")
+        .ok()
+        .and_then(|s| {
+            let (w, h) = s.split_once('x')?;
+            Some((w.trim().parse().ok()?, h.trim().parse().ok()?))
+        })
+        .unwrap_or(DEFAULT_RES)
+}
 /// Views per sample unless `OTT3R_BENCH_VIEWS` says otherwise.
 const DEFAULT_VIEWS: usize = 4;
 
@@ -36,21 +47,22 @@ use ott3r_nn::memory::{reset_peak, resident_gib, Resident::Peak};
 
 /// `n` views of the plane z = 2 + 0.3 x (camera 0 frame), cameras shifted along x.
 fn batch(n: usize) -> Batch {
+    let (width, height) = resolution();
     let f = 400.0f32;
-    let (cx, cy) = (W as f32 / 2.0, H as f32 / 2.0);
-    let px = n * H * W;
+    let (cx, cy) = (width as f32 / 2.0, height as f32 / 2.0);
+    let px = n * height * width;
     let (mut imgs, mut pts, mut poses) = (vec![0.0; 3 * px], vec![0.0; 3 * px], Vec::new());
     for v in 0..n {
         let tx = 0.1 * v as f32;
-        for y in 0..H {
-            for x in 0..W {
+        for y in 0..height {
+            for x in 0..width {
                 let (rx, ry) = ((x as f32 - cx) / f, (y as f32 - cy) / f);
                 // Ray through the pixel meets z = 2 + 0.3 (X + tx) with X = rx z.
                 let z = (2.0 + 0.3 * tx) / (1.0 - 0.3 * rx);
-                let i = (v * H + y) * W + x;
+                let i = (v * height + y) * width + x;
                 pts[3 * i..3 * i + 3].copy_from_slice(&[rx * z, ry * z, z]);
                 for c in 0..3 {
-                    imgs[((v * 3 + c) * H + y) * W + x] = (0.5
+                    imgs[((v * 3 + c) * height + y) * width + x] = (0.5
                         + 0.4
                             * ((x as f32 + 40.0 * v as f32) * 0.05 + c as f32).sin()
                             * (z * 3.0).cos())
@@ -65,8 +77,8 @@ fn batch(n: usize) -> Batch {
     Batch {
         b: 1,
         n,
-        h: H,
-        w: W,
+        h: height,
+        w: width,
         imgs,
         local_points: pts,
         conf: vec![0.9; px],
@@ -137,8 +149,9 @@ fn main() {
         .unwrap_or(DEFAULT_VIEWS);
     let micro: Vec<Batch> = vec![batch(views); devices.len()];
     let b = &micro[0];
+    let (width, height) = resolution();
     println!(
-        "training step, {} sample(s) x {views} views at {W}x{H} per step, devices {names:?} ({}), {} CPU threads, allocator {alloc}",
+        "training step, {} sample(s) x {views} views at {width}x{height} per step, devices {names:?} ({}), {} CPU threads, allocator {alloc}",
         micro.len(),
         devices.iter().map(ott3r_nn::device::describe).collect::<Vec<_>>().join("; "),
         std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -199,7 +212,7 @@ fn main() {
             );
             println!(
                 "RESULT {}",
-                serde_json::json!({"bench": "train_step", "preset": name, "dtype": dt, "devices": names, "params": cfg.param_count(), "views": views, "height": H, "width": W,
+                serde_json::json!({"bench": "train_step", "preset": name, "dtype": dt, "devices": names, "params": cfg.param_count(), "views": views, "height": height, "width": width,
                     "alloc": alloc, "s_per_step": per, "samples_per_s": micro.len() as f64 / per, "fwd_loss_s": fwd, "peak_rss_gib": resident_gib(Peak), "device0_reserved_gib": device_gib})
             );
         }

@@ -11,6 +11,8 @@ use crate::layers::{layer_norm, linear, LayerScale, Mlp};
 use crate::rope::RopeTables;
 use crate::weights::ParamBuilder;
 
+mod fused;
+
 /// Which tokens attend to which.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum AttnScope {
@@ -245,10 +247,10 @@ impl Block {
     /// `x [B·N, T, C]` → `[B·N, T, C]`.
     ///
     /// On burn flex in f32 (with or without autodiff) the block runs as one fused operation
-    /// ([`crate::fused`]); elsewhere as burn's ops ([`Block::forward_composed`]).
+    /// ([`fused`]); elsewhere as burn's ops ([`Block::forward_composed`]).
     pub fn forward(&self, x: Tensor<3>, rope: Option<&RopeTables>, scope: AttnScope) -> Tensor<3> {
-        if crate::fused::applies(&x) {
-            return crate::fused::forward(self, x, rope, scope);
+        if fused::applies(&x) {
+            return fused::forward(self, x, rope, scope);
         }
         self.forward_composed(x, rope, scope)
     }

@@ -16,7 +16,6 @@ pub mod decoder;
 pub mod device;
 pub mod encoder;
 pub mod flops;
-mod fused;
 pub mod heads;
 pub mod host;
 pub mod layers;

@@ -51,8 +51,50 @@ pub(crate) struct AttnShape {
     pub head_dim: usize,
 }
 
+/// Fewest query rows a block takes, however long the sequence: every block packs all of its
+/// head's keys again for gemm, so at 8 rows a block (what [`SCORE_BLOCK`] alone gives at 32
+/// views, L = 19,104) the packing outweighed the products. 64 rows of scores at that length are
+/// 4.9 MB a buffer, which the shared L3 holds.
+const MIN_ROWS: usize = 64;
+
+/// `out[n×L] = scale·q[rows base+r0 .. +n]·k[rows base ..]ᵀ` for head `h`.
+///
+/// # Safety
+/// The rows and head must lie inside the views; `out` holds `n·L` floats.
+#[allow(clippy::too_many_arguments)]
+unsafe fn scaled_scores(
+    q: Strided,
+    k: Strided,
+    base: usize,
+    r0: usize,
+    h: usize,
+    n: usize,
+    sh: AttnShape,
+    out: &mut [f32],
+) {
+    let (len, d) = (sh.len, sh.head_dim);
+    debug_assert!(out.len() >= n * len);
+    // SAFETY: the caller's contract.
+    unsafe {
+        gemm_strided(
+            n,
+            len,
+            d,
+            out.as_mut_ptr(),
+            len,
+            false,
+            (q.at(base + r0, h * d), q.rs, 1),
+            (k.at(base, h * d), 1, k.rs),
+            (d as f32).sqrt().recip(),
+            false,
+        );
+    }
+}
+
 fn rows_per_block(len: usize) -> usize {
-    (SCORE_BLOCK / len.max(1)).clamp(8, 512).min(len.max(1))
+    (SCORE_BLOCK / len.max(1))
+        .clamp(MIN_ROWS, 512)
+        .min(len.max(1))
 }
 
 /// `o = softmax(scale·q·kᵀ)·v` per (sequence, head); `lse[row·heads + h]` gets each row's
@@ -75,7 +117,6 @@ pub(crate) unsafe fn forward(
         heads,
         head_dim: d,
     } = sh;
-    let scale = (d as f32).sqrt().recip();
     let rows = rows_per_block(len);
     let lse = Strided {
         ptr: lse,
@@ -91,20 +132,7 @@ pub(crate) unsafe fn forward(
                 let sc = &mut scores[..n * len];
                 // SAFETY: rows base+r0.. of head h are inside the views; this task alone
                 // writes rows base.. of head h of `o` and `lse`.
-                unsafe {
-                    gemm_strided(
-                        n,
-                        len,
-                        d,
-                        sc.as_mut_ptr(),
-                        len,
-                        false,
-                        (q.at(base + r0, h * d), q.rs, 1),
-                        (k.at(base, h * d), 1, k.rs),
-                        scale,
-                        false,
-                    );
-                }
+                unsafe { scaled_scores(q, k, base, r0, h, n, sh, sc) };
                 for (i, row) in sc.chunks_exact_mut(len).enumerate() {
                     let max = row
                         .iter()
@@ -182,20 +210,7 @@ pub(crate) unsafe fn backward(
                 let (p, dp) = (&mut p_buf[..n * len], &mut dp_buf[..n * len]);
                 // SAFETY (all calls below): reads of q, k, v, o, d_o, lse inside the views;
                 // writes only to this task's region of dq, dk, dv.
-                unsafe {
-                    gemm_strided(
-                        n,
-                        len,
-                        d,
-                        p.as_mut_ptr(),
-                        len,
-                        false,
-                        (q.at(base + r0, h * d), q.rs, 1),
-                        (k.at(base, h * d), 1, k.rs),
-                        scale,
-                        false,
-                    );
-                }
+                unsafe { scaled_scores(q, k, base, r0, h, n, sh, p) };
                 for (i, row) in p.chunks_exact_mut(len).enumerate() {
                     let l = unsafe { *lse.at(base + r0 + i, h) };
                     super::exp_shifted_sum(row, l);
@@ -279,12 +294,7 @@ pub(crate) unsafe fn backward(
 mod tests {
     use super::*;
 
-    fn lcg(seed: &mut u64) -> f32 {
-        *seed = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((*seed >> 40) as f32 / (1u64 << 24) as f32) - 0.5
-    }
+    use crate::cpu::lcg;
 
     /// Forward and backward against a direct f64 evaluation (scores, softmax, its Jacobian),
     /// on two sequences of two heads whose length spans several blocks of query rows.

@@ -54,37 +54,8 @@ pub(crate) fn softmax_numerators(row: &mut [f32]) -> f32 {
     for &x in tail.iter() {
         max = max.max(x);
     }
-    let vm = _mm256_set1_ps(max);
-    // Two accumulators: the adds do not wait on each other.
-    let (mut s0, mut s1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
-    let mut pairs = body.chunks_exact_mut(16);
-    for c in &mut pairs {
-        // SAFETY: `c` holds 16 floats.
-        unsafe {
-            let e0 = exp8(_mm256_sub_ps(_mm256_loadu_ps(c.as_ptr()), vm));
-            let e1 = exp8(_mm256_sub_ps(_mm256_loadu_ps(c.as_ptr().add(8)), vm));
-            _mm256_storeu_ps(c.as_mut_ptr(), e0);
-            _mm256_storeu_ps(c.as_mut_ptr().add(8), e1);
-            s0 = _mm256_add_ps(s0, e0);
-            s1 = _mm256_add_ps(s1, e1);
-        }
-    }
-    for c in pairs.into_remainder().chunks_exact_mut(8) {
-        // SAFETY: `c` holds 8 floats.
-        unsafe {
-            let e = exp8(_mm256_sub_ps(_mm256_loadu_ps(c.as_ptr()), vm));
-            _mm256_storeu_ps(c.as_mut_ptr(), e);
-            s0 = _mm256_add_ps(s0, e);
-        }
-    }
-    // SAFETY: `lanes` holds 8 floats.
-    unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), _mm256_add_ps(s0, s1)) };
-    let mut sum: f32 = lanes.iter().sum();
-    for x in tail.iter_mut() {
-        *x = exp_f32(*x - max);
-        sum += *x;
-    }
-    sum.recip()
+    // SAFETY: this function has the same target features.
+    unsafe { exp_shifted_sum(row, max) }.recip()
 }
 
 /// `row ← exp(row − shift)`; returns `Σ row` (attention's softmax numerators from a known

@@ -72,6 +72,37 @@ pub(crate) unsafe fn gemm_strided(
     }
 }
 
+/// `out[m×n] (+)= A · B` with `A` `[m×k]` read through strides `a_rs, a_cs` and `B` `[k×n]`
+/// through `b_rs, b_cs`, so a transposed operand is the same buffer with its strides swapped.
+#[allow(clippy::too_many_arguments)]
+fn matmul_strided(
+    (m, k, n): (usize, usize, usize),
+    a: &[f32],
+    (a_rs, a_cs): (usize, usize),
+    b: &[f32],
+    (b_rs, b_cs): (usize, usize),
+    out: &mut [f32],
+    acc: bool,
+) {
+    assert!(a.len() >= m * k && b.len() >= k * n && out.len() >= m * n);
+    // SAFETY: the strides address at most m·k (k·n) elements, which the asserts bound; `out`
+    // is a distinct &mut.
+    unsafe {
+        gemm_strided(
+            m,
+            n,
+            k,
+            out.as_mut_ptr(),
+            n,
+            acc,
+            (a.as_ptr(), a_rs, a_cs),
+            (b.as_ptr(), b_rs, b_cs),
+            1.0,
+            true,
+        )
+    }
+}
+
 /// `out[m×n] (+)= a[m×k] · b[k×n]`.
 pub(crate) fn matmul_nn(
     m: usize,
@@ -82,22 +113,7 @@ pub(crate) fn matmul_nn(
     out: &mut [f32],
     acc: bool,
 ) {
-    assert!(a.len() >= m * k && b.len() >= k * n && out.len() >= m * n);
-    // SAFETY: the asserts bound every access; `out` is a distinct &mut.
-    unsafe {
-        gemm_strided(
-            m,
-            n,
-            k,
-            out.as_mut_ptr(),
-            n,
-            acc,
-            (a.as_ptr(), k, 1),
-            (b.as_ptr(), n, 1),
-            1.0,
-            true,
-        )
-    }
+    matmul_strided((m, k, n), a, (k, 1), b, (n, 1), out, acc)
 }
 
 /// `out[m×n] (+)= a[m×k] · b[n×k]ᵀ`.
@@ -110,22 +126,7 @@ pub(crate) fn matmul_nt(
     out: &mut [f32],
     acc: bool,
 ) {
-    assert!(a.len() >= m * k && b.len() >= n * k && out.len() >= m * n);
-    // SAFETY: as in `matmul_nn`.
-    unsafe {
-        gemm_strided(
-            m,
-            n,
-            k,
-            out.as_mut_ptr(),
-            n,
-            acc,
-            (a.as_ptr(), k, 1),
-            (b.as_ptr(), 1, k),
-            1.0,
-            true,
-        )
-    }
+    matmul_strided((m, k, n), a, (k, 1), b, (1, k), out, acc)
 }
 
 /// `out[m×n] (+)= a[k×m]ᵀ · b[k×n]` (the weight gradient of a linear layer).
@@ -138,22 +139,7 @@ pub(crate) fn matmul_tn(
     out: &mut [f32],
     acc: bool,
 ) {
-    assert!(a.len() >= k * m && b.len() >= k * n && out.len() >= m * n);
-    // SAFETY: as in `matmul_nn`.
-    unsafe {
-        gemm_strided(
-            m,
-            n,
-            k,
-            out.as_mut_ptr(),
-            n,
-            acc,
-            (a.as_ptr(), 1, m),
-            (b.as_ptr(), n, 1),
-            1.0,
-            true,
-        )
-    }
+    matmul_strided((m, k, n), a, (1, m), b, (n, 1), out, acc)
 }
 
 /// `x[rows×c] · w[c×n] + bias` (burn's `Linear` layout: weight `[in, out]`).
@@ -385,12 +371,7 @@ impl SyncPtr {
 mod tests {
     use super::*;
 
-    fn lcg(seed: &mut u64) -> f32 {
-        *seed = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((*seed >> 40) as f32 / (1u64 << 24) as f32) - 0.5
-    }
+    use crate::cpu::lcg;
 
     /// The three products against a triple loop, on shapes that are not multiples of the
     /// kernels' tiles, plain and accumulating.

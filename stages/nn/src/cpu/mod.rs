@@ -98,9 +98,9 @@ pub(crate) const ERFC_CHEBYSHEV: [f32; 10] = [
     -1.265_512_2,
 ];
 
-/// `½·x·erfc(−x/√2)`.
+/// `erfc(−x/√2)` from the Chebyshev fit, and `z² = x²/2` (GELU and its derivative share both).
 #[inline(always)]
-pub(crate) fn gelu_one(x: f32) -> f32 {
+fn erfc_of_minus_x_over_sqrt2(x: f32) -> (f32, f32) {
     let z = -x * std::f32::consts::FRAC_1_SQRT_2;
     let a = z.abs();
     let t = 1.0 / (1.0 + 0.5 * a);
@@ -109,23 +109,20 @@ pub(crate) fn gelu_one(x: f32) -> f32 {
         p = p * t + c;
     }
     let tail = t * exp_f32(-a * a + p);
-    let erfc = if z >= 0.0 { tail } else { 2.0 - tail };
-    0.5 * x * erfc
+    (if z >= 0.0 { tail } else { 2.0 - tail }, a * a)
+}
+
+/// `½·x·erfc(−x/√2)`.
+#[inline(always)]
+pub(crate) fn gelu_one(x: f32) -> f32 {
+    0.5 * x * erfc_of_minus_x_over_sqrt2(x).0
 }
 
 /// `GELU′(x) = Φ(x) + x·φ(x)`, Φ from the same erfc fit as [`gelu_one`].
 #[inline(always)]
 pub(crate) fn gelu_grad_one(x: f32) -> f32 {
-    let z = -x * std::f32::consts::FRAC_1_SQRT_2;
-    let a = z.abs();
-    let t = 1.0 / (1.0 + 0.5 * a);
-    let mut p = ERFC_CHEBYSHEV[0];
-    for &c in &ERFC_CHEBYSHEV[1..] {
-        p = p * t + c;
-    }
-    let tail = t * exp_f32(-a * a + p);
-    let erfc = if z >= 0.0 { tail } else { 2.0 - tail };
-    0.5 * erfc + x * 0.398_942_3 * exp_f32(-a * a)
+    let (erfc, z2) = erfc_of_minus_x_over_sqrt2(x);
+    0.5 * erfc + x * 0.398_942_3 * exp_f32(-z2)
 }
 
 /// `row ← exp(row − shift)`; returns `Σ row`.
@@ -158,6 +155,15 @@ pub(crate) fn gelu_grad_mul(h: &[f32], dg: &mut [f32]) {
 /// GELU of every element of a slice in place, on all cores.
 pub(crate) fn gelu_in_place(v: &mut [f32]) {
     gelu::gelu_slices(v);
+}
+
+/// A small deterministic generator for the kernels' tests: uniform in [−0.5, 0.5).
+#[cfg(test)]
+pub(crate) fn lcg(seed: &mut u64) -> f32 {
+    *seed = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    ((*seed >> 40) as f32 / (1u64 << 24) as f32) - 0.5
 }
 
 #[cfg(test)]

@@ -1,4 +1,4 @@
-//! [`crate::block::Block`] on burn flex in f32 as one operation ([`crate::cpu::fused_block`]),
+//! [`super::Block`] on burn flex in f32 as one operation ([`crate::cpu::fused_block`]),
 //! with and without autodiff: for training, a custom burn autodiff op whose backward is the
 //! fused kernel's, so the step's graph holds one node per block instead of ~60.
 //!
@@ -12,7 +12,7 @@ use std::sync::{Arc, Mutex};
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use burn_flex::{Flex, FlexTensor};
 
-use crate::block::{AttnScope, Block};
+use super::{AttnScope, Block};
 use crate::cpu::fused_block::{self, Dims, Norm, Saved, Weights};
 use crate::rope::RopeTables;
 
