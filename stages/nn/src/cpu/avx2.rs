@@ -54,8 +54,8 @@ pub(crate) fn softmax_numerators(row: &mut [f32]) -> f32 {
     for &x in tail.iter() {
         max = max.max(x);
     }
-    // SAFETY: this function has the same target features.
-    unsafe { exp_shifted_sum(row, max) }.recip()
+    // Safe to call: this function is compiled for the same target features.
+    exp_shifted_sum(row, max).recip()
 }
 
 /// `row ← exp(row − shift)`; returns `Σ row` (attention's softmax numerators from a known
