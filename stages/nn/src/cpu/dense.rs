@@ -193,6 +193,25 @@ pub(crate) fn task_rows(i: usize, rows: usize) -> std::ops::Range<usize> {
     i * ROWS_PER_TASK..((i + 1) * ROWS_PER_TASK).min(rows)
 }
 
+/// The backward of `y = x·W (+ b)` with `x [rows×k]`, `W [k×n]` (burn's layout) given `dy
+/// [rows×n]`: the bias gradient (when the layer has a bias), `dW = xᵀ·dy` and `dx = dy·Wᵀ`.
+pub(crate) fn linear_backward(
+    x: &[f32],
+    k: usize,
+    dy: &[f32],
+    n: usize,
+    w: &[f32],
+    has_bias: bool,
+) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
+    let rows = dy.len() / n;
+    let db = has_bias.then(|| col_sums(dy, n));
+    let mut dw = vec![0f32; k * n];
+    matmul_tn(k, rows, n, x, dy, &mut dw, false);
+    let mut dx = vec![0f32; rows * k];
+    matmul_nt(rows, n, k, dy, w, &mut dx, false);
+    (db, dw, dx)
+}
+
 /// Column sums of `x[rows×c]` (a bias gradient).
 pub(crate) fn col_sums(x: &[f32], c: usize) -> Vec<f32> {
     let rows = x.len() / c;

@@ -20,8 +20,8 @@ use rayon::prelude::*;
 
 use super::attention_train::{self, AttnShape, Strided};
 use super::dense::{
-    col_dot, col_sums, layer_norm, layer_norm_backward, layer_norm_with, linear, matmul_nt,
-    matmul_tn, norm_row, norm_row_backward, ordered_sum, row_stats, row_tasks, task_rows, SyncPtr,
+    col_dot, layer_norm, layer_norm_backward, layer_norm_with, linear, linear_backward, norm_row,
+    norm_row_backward, ordered_sum, row_stats, row_tasks, task_rows, SyncPtr,
 };
 use super::phase::{lap, start, Phase};
 
@@ -373,28 +373,20 @@ pub(crate) fn backward(x: &[f32], w: &Weights, d: &Dims, saved: Saved, dout: &[f
     drop(z);
     let dz = scaled(dout, w.ls2, c);
     t = lap(Phase::ResidualBack, t);
-    let fc2_b = w.fc2_b.map(|_| col_sums(&dz, c));
     let mut g = h.clone();
     super::gelu_in_place(&mut g);
     t = lap(Phase::GeluBack, t);
-    let mut fc2_w = vec![0f32; hid * c];
-    matmul_tn(hid, m, c, &g, &dz, &mut fc2_w, false);
+    let (fc2_b, fc2_w, mut dh) = linear_backward(&g, hid, &dz, c, w.fc2_w, w.fc2_b.is_some());
     drop(g);
-    let mut dh = vec![0f32; m * hid];
-    matmul_nt(m, c, hid, &dz, w.fc2_w, &mut dh, false);
     t = lap(Phase::MlpBack, t);
     drop(dz);
     super::gelu_grad_mul(&h, &mut dh);
     t = lap(Phase::GeluBack, t);
     drop(h);
-    let fc1_b = w.fc1_b.map(|_| col_sums(&dh, hid));
     let a2 = layer_norm_with(&x1, c, w.norm2.gain, w.norm2.bias, &stats2);
     t = lap(Phase::NormBack, t);
-    let mut fc1_w = vec![0f32; c * hid];
-    matmul_tn(c, m, hid, &a2, &dh, &mut fc1_w, false);
+    let (fc1_b, fc1_w, da2) = linear_backward(&a2, c, &dh, hid, w.fc1_w, w.fc1_b.is_some());
     drop(a2);
-    let mut da2 = vec![0f32; m * c];
-    matmul_nt(m, hid, c, &dh, w.fc1_w, &mut da2, false);
     t = lap(Phase::MlpBack, t);
     drop(dh);
     let mut dx1 = dout.to_vec();
@@ -407,11 +399,7 @@ pub(crate) fn backward(x: &[f32], w: &Weights, d: &Dims, saved: Saved, dout: &[f
     drop(y);
     let dy = scaled(&dx1, w.ls1, c);
     t = lap(Phase::ResidualBack, t);
-    let proj_b = w.proj_b.map(|_| col_sums(&dy, c));
-    let mut proj_w = vec![0f32; i * c];
-    matmul_tn(i, m, c, &o, &dy, &mut proj_w, false);
-    let mut d_o = vec![0f32; m * i];
-    matmul_nt(m, c, i, &dy, w.proj_w, &mut d_o, false);
+    let (proj_b, proj_w, mut d_o) = linear_backward(&o, i, &dy, c, w.proj_w, w.proj_b.is_some());
     t = lap(Phase::ProjBack, t);
     drop(dy);
 
@@ -566,14 +554,10 @@ pub(crate) fn backward(x: &[f32], w: &Weights, d: &Dims, saved: Saved, dout: &[f
     }
     drop((qkv, qk_stats));
 
-    let qkv_b = w.qkv_b.map(|_| col_sums(&dqkv, 3 * i));
     let a1 = layer_norm_with(x, c, w.norm1.gain, w.norm1.bias, &stats1);
     t = lap(Phase::NormBack, t);
-    let mut qkv_w = vec![0f32; c * 3 * i];
-    matmul_tn(c, m, 3 * i, &a1, &dqkv, &mut qkv_w, false);
+    let (qkv_b, qkv_w, da1) = linear_backward(&a1, c, &dqkv, 3 * i, w.qkv_w, w.qkv_b.is_some());
     drop(a1);
-    let mut da1 = vec![0f32; m * c];
-    matmul_nt(m, 3 * i, c, &dqkv, w.qkv_w, &mut da1, false);
     t = lap(Phase::QkvBack, t);
     drop(dqkv);
     let mut dx = dx1;
