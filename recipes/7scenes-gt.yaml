@@ -53,7 +53,7 @@ stages:
     inputs: {cache: cache}              # train and test samples; `split` picks the training ones
     with:
       model: tiny                       # 1.8M parameters: the size 30 CPU minutes can train
-      steps: 1500                       # about 15 minutes on 2 cores (0.6 s per 8-view step at 112x84)
+      steps: 1500                       # about 6 minutes on 2 cores (0.18 s per 8-view step at 112x84); 4500 steps selected no better weights on `val`
       lr: 0.001                         # peak learning rate (small model, short schedule)
       min_lr: 0.0001                    # cosine floor
       warmup_steps: 30                  # linear warmup

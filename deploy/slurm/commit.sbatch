@@ -1,12 +1,11 @@
 #!/usr/bin/env bash
 # The unsharded run after a shard array: commits the sharded stage (computing any part a
 # failed task left undone) and runs the rest of the recipe.
-#   sbatch --dependency=afterany:<array job id> deploy/slurm/commit.sbatch RECIPE [ott3r run args...]
+#   sbatch --dependency=afterany:<array job id> [-c N --gres=...] deploy/slurm/commit.sbatch RECIPE [ott3r run args...]
 # `afterany` starts it even when some array tasks failed, so it finishes their parts on its
-# own GPU; use `afterok` to stop instead and resubmit the failed tasks. Pass the same WORKDIR
+# own resources (give it the array's `-c` / `--gres`); use `afterok` to stop instead and resubmit the failed tasks. Pass the same WORKDIR
 # and extra arguments as the array, or the fingerprints differ and the parts are not reused.
 #SBATCH --job-name=ott3r-commit
-#SBATCH --gres=gpu:1
 #SBATCH --output=ott3r-commit-%j.log
 set -euo pipefail
 RECIPE=${1:?usage: commit.sbatch RECIPE [ott3r run args...]}

@@ -2,8 +2,20 @@
 # One stage of a recipe spread over a SLURM job array, against one object-store workdir.
 #
 #   ott3r run recipes/pi3-labels.yaml --only ingest --only distill --only sample   # upstream, once
-#   jid=$(sbatch --parsable --array=0-15 deploy/slurm/shard-array.sbatch recipes/pi3-labels.yaml teacher)
-#   sbatch --dependency=afterany:$jid deploy/slurm/commit.sbatch recipes/pi3-labels.yaml
+#   jid=$(sbatch --parsable --array=0-15 --requeue -c 8 --gres=gpu:1 deploy/slurm/shard-array.sbatch recipes/pi3-labels.yaml teacher)
+#   sbatch --dependency=afterany:$jid -c 8 --gres=gpu:1 deploy/slurm/commit.sbatch recipes/pi3-labels.yaml
+#
+# No resources are fixed here: give `-c`, `--gres`, `--mem`, `--partition`, `--time` to sbatch
+# as your cluster wants them (a CPU-only cluster: no `--gres`; the recipe's `device:` decides
+# whether a GPU is needed, and a missing one is a named error). ott3r's threads follow `-c`
+# (SLURM_CPUS_PER_TASK) unless RAYON_NUM_THREADS is set.
+#
+# Preemption: on SIGTERM (scancel, preemption, `scontrol requeue`) ott3r takes no further
+# part, finishes the one in flight (at most OTT3R_TERM_GRACE seconds, default 20: keep it
+# under the cluster's KillWait) and exits 75; with `--requeue` and `RequeueExit=75` in
+# slurm.conf the task goes back to the queue and redoes only what is not recorded. A task
+# whose node died leaves its lock behind; the next run takes it over once it has not been
+# renewed for OTT3R_LOCK_LEASE seconds (default 120).
 #
 # Array task k computes the parts with index mod N = k and records them; none commits. N is
 # the number of tasks in the array and k the task's position in it (0-based), so
@@ -19,8 +31,6 @@
 # folder on the node, so it must be on a shared filesystem. Arguments after STAGE go to
 # `ott3r run` unchanged (e.g. `--set teacher.batch_size=4`); give the commit job the same.
 #SBATCH --job-name=ott3r-shard
-#SBATCH --gres=gpu:1
-#SBATCH --cpus-per-task=8
 #SBATCH --output=ott3r-shard-%A_%a.log
 set -euo pipefail
 RECIPE=${1:?usage: shard-array.sbatch RECIPE STAGE [ott3r run args...]}

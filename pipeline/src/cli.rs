@@ -1,6 +1,6 @@
-//! The command line: `run`, `status`, `dag`, `query`, `clean`, plus `kinds` and `schema`.
-//! Stdout carries data (tables, JSON, DOT); logs and progress go to stderr. Exit code 2 on
-//! any error.
+//! The command line: `run`, `status`, `dag`, `query`, `clean`, `submit`, plus `kinds` and
+//! `schema`. Stdout carries data (tables, JSON, DOT); logs and progress go to stderr. Exit code
+//! 2 on any error, 75 when SIGTERM stopped a run between parts.
 
 use std::collections::BTreeSet;
 use std::path::PathBuf;
@@ -119,6 +119,9 @@ enum Cmd<E: Subcommand> {
         #[arg(long)]
         dry_run: bool,
     },
+    /// Submit one stage to a cluster scheduler as shards plus a commit job.
+    #[command(subcommand)]
+    Submit(Submit),
     /// The registered stage kinds.
     Kinds,
     /// Print the recipe JSON Schema (the content of `schemas/recipe.schema.json`).
@@ -126,6 +129,31 @@ enum Cmd<E: Subcommand> {
     /// The binary's own commands.
     #[command(flatten)]
     Ext(E),
+}
+
+#[derive(Subcommand, Debug, Clone)]
+enum Submit {
+    /// A SLURM job array (one shard per task) and a commit job after it:
+    /// `ott3r submit slurm R --stage teacher --shards 16 -- -c 8 --gres=gpu:1`.
+    Slurm {
+        #[command(flatten)]
+        r: RecipeArgs,
+        /// The stage to shard (its inputs must be committed).
+        #[arg(long)]
+        stage: String,
+        /// Number of shards (array tasks).
+        #[arg(long)]
+        shards: usize,
+        /// The commit job runs only the stage, not the rest of the recipe.
+        #[arg(long)]
+        commit_only: bool,
+        /// Print the two sbatch commands instead of submitting.
+        #[arg(long)]
+        dry_run: bool,
+        /// sbatch arguments for both jobs (after `--`): `-c`, `--gres`, `--partition`, ...
+        #[arg(last = true, value_name = "SBATCH_ARGS")]
+        sbatch_args: Vec<String>,
+    },
 }
 
 /// No extra commands.
@@ -190,7 +218,8 @@ pub fn load<'r>(r: &RecipeArgs, registry: &'r Registry) -> Result<Plan<'r>> {
     plan(recipe, registry)
 }
 
-/// Entry point of the binary. Returns exit code 2 on any error.
+/// Entry point of the binary. Returns exit code 2 on any error, 75 after SIGTERM (the run
+/// stopped between parts: rerun or requeue it).
 pub fn main(registry: Registry) -> ExitCode {
     main_with::<NoExtra>(registry, |e, _, _| match e {})
 }
@@ -208,6 +237,7 @@ pub fn main_with<E: Subcommand>(
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    threads_from_scheduler();
     let cli = match Cli::<E>::try_parse() {
         Ok(c) => c,
         Err(e) => {
@@ -224,9 +254,32 @@ pub fn main_with<E: Subcommand>(
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e @ Error::Interrupted(_)) => {
+            eprintln!("error: {e}");
+            ExitCode::from(crate::signals::EXIT_REQUEUE)
+        }
         Err(e) => {
             eprintln!("error: {e}");
             ExitCode::from(2)
+        }
+    }
+}
+
+/// A scheduler task uses the CPUs it was given: with SLURM's `-c N` (SLURM_CPUS_PER_TASK),
+/// rayon's pool (the networks, gemm, the geometry) and polars take N threads unless the user
+/// set RAYON_NUM_THREADS / POLARS_MAX_THREADS. Without CPU binding on the node (SLURM's
+/// `task/none`) nothing else would stop a 1-CPU task from using every core of the machine.
+fn threads_from_scheduler() {
+    let Some(n) = std::env::var("SLURM_CPUS_PER_TASK")
+        .ok()
+        .filter(|v| v.parse::<usize>().is_ok_and(|n| n > 0))
+    else {
+        return;
+    };
+    for var in ["RAYON_NUM_THREADS", "POLARS_MAX_THREADS"] {
+        if std::env::var_os(var).is_none() {
+            // First thing in main, before any other thread exists (set_var is not thread-safe).
+            std::env::set_var(var, &n);
         }
     }
 }
@@ -298,6 +351,10 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
                     let plural = if s.parts == 1 { "" } else { "s" };
                     detail = format!("{} part{plural}; {}", s.parts, rows.join(", "));
                 }
+                if let Some(n) = s.shards_running {
+                    let plural = if n == 1 { "" } else { "s" };
+                    detail = format!("{detail}, {n} shard{plural} running");
+                }
                 println!(
                     "{:w$}  {:wk$}  {:8}  {detail}",
                     s.stage,
@@ -336,6 +393,33 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
                     query::print(&mut df, format)?;
                 }
             }
+            Ok(())
+        }
+        Cmd::Submit(Submit::Slurm {
+            r,
+            stage,
+            shards,
+            commit_only,
+            dry_run,
+            sbatch_args,
+        }) => {
+            let plan = load(&r, registry)?;
+            let engine = Engine::new(&plan, progress)?;
+            crate::submit::submit_slurm(
+                &plan,
+                &engine,
+                &crate::submit::Submission {
+                    recipe: &r.recipe,
+                    sets: &r.set,
+                    stage: &stage,
+                    shards,
+                    commit_only,
+                    sbatch_args: &sbatch_args,
+                    dry_run,
+                },
+            )?;
+            exit_without_drop(engine);
+            exit_without_drop(plan);
             Ok(())
         }
         Cmd::Clean { r, stage, dry_run } => {

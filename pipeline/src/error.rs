@@ -57,6 +57,10 @@ pub enum Error {
     },
     #[error("{0}")]
     Locked(String),
+    /// SIGTERM: the run stopped between parts (exit status
+    /// [`crate::signals::EXIT_REQUEUE`]); every recorded part stays, a rerun goes on.
+    #[error("{0}")]
+    Interrupted(String),
     /// A stage failed while planning, running a part or finishing; `source` is the stage's
     /// own error (with its chain) when the stage returned one.
     #[error("stage `{stage}`: {msg}")]

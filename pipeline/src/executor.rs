@@ -96,7 +96,7 @@ impl State {
         match self {
             State::Fresh => String::new(),
             State::Stale { reasons } => reasons.join("; "),
-            State::Partial { done, of } => format!("{done} of {of} parts committed"),
+            State::Partial { done, of } => format!("{done} of {of} parts recorded"),
             State::Resumes { note } => note.clone(),
             State::Missing => "never run".into(),
             State::Pending { upstream } => format!("upstream `{upstream}` is not fresh"),
@@ -116,6 +116,9 @@ pub struct StageStatus {
     /// Content hash per output of the commit (equal hashes = identical datasets).
     pub content: BTreeMap<String, String>,
     pub fingerprint: Option<String>,
+    /// Shard runs holding a live lock on the workdir (shown for partial or missing stages).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shards_running: Option<usize>,
 }
 
 /// What happened to one stage in a run.
@@ -617,6 +620,9 @@ impl<'p, 'r> Engine<'p, 'r> {
     pub fn status(&self, verify: bool) -> Result<Vec<StageStatus>> {
         let mut fresh: HashMap<String, StageCommit> = HashMap::new();
         let mut out = Vec::new();
+        // Shard runs hold `_locks/shard-i-of-n` while they work (renewed, so a dead one
+        // drops out after its lease): shown beside the stage that is partial.
+        let shards = crate::lock::live_shards(&self.store)?.len();
         for st in &self.plan.stages {
             let (state, commit, comps) = self.state_of(st, &fresh, verify)?;
             let rows = commit
@@ -636,9 +642,13 @@ impl<'p, 'r> Engine<'p, 'r> {
             if state == State::Fresh {
                 fresh.insert(st.name.clone(), commit.clone().expect("fresh has a commit"));
             }
+            let shards_running = matches!(state, State::Partial { .. } | State::Missing)
+                .then_some(shards)
+                .filter(|n| *n > 0);
             out.push(StageStatus {
                 stage: st.name.clone(),
                 kind: st.kind.kind().to_string(),
+                shards_running,
                 state,
                 rows,
                 parts,
@@ -778,7 +788,12 @@ impl<'p, 'r> Engine<'p, 'r> {
                 continue;
             }
             tracing::info!("`{}`: running ({reason})", st.name);
-            match self.execute(st, comps, commit.is_some(), &usable, opts)? {
+            if crate::signals::stop_requested() {
+                return Err(Error::Interrupted(format!(
+                    "stopped by SIGTERM before stage `{name}`; every committed stage and recorded part stays: rerun (or requeue) to go on"
+                )));
+            }
+            match self.execute(st, comps, commit.is_some(), &usable, opts, _lock.as_ref())? {
                 Executed::Committed(c, parts_run, parts_reused, secs) => {
                     let c = *c;
                     let parts = c.n_parts;
@@ -812,7 +827,7 @@ impl<'p, 'r> Engine<'p, 'r> {
                     parts,
                 } => {
                     tracing::info!(
-                        "`{}`: shard done: ran {parts_run} parts; {committed} of {parts} parts committed; an unsharded run commits the stage",
+                        "`{}`: shard done: ran {parts_run} parts; {committed} of {parts} parts recorded (not committed: an unsharded run commits the stage)",
                         st.name
                     );
                     reports.push(report(Action::ShardDone {
@@ -869,6 +884,7 @@ impl<'p, 'r> Engine<'p, 'r> {
         had_commit: bool,
         usable: &HashMap<String, StageCommit>,
         opts: &RunOptions,
+        lock: Option<&Lock>,
     ) -> Result<Executed> {
         let t0 = Instant::now();
         let started = now_unix();
@@ -987,9 +1003,38 @@ impl<'p, 'r> Engine<'p, 'r> {
             .progress
             .bar(&format!("{name} "), todo.len() as u64, "parts");
         let declared: Vec<String> = st.outputs.iter().map(|o| o.name.clone()).collect();
+        // Between parts: a lost lock or SIGTERM stops the run; what is recorded stays.
+        let may_go_on = |records: &[Option<PartRecord>], next: Option<usize>| -> Result<()> {
+            if let Some(msg) = lock.and_then(|l| l.lost()) {
+                return Err(Error::Locked(msg));
+            }
+            if crate::signals::stop_requested() {
+                let recorded = records.iter().filter(|r| r.is_some()).count();
+                let at = next
+                    .map(|i| format!("before part {i}"))
+                    .unwrap_or_else(|| "before its commit".into());
+                return Err(Error::Interrupted(format!(
+                    "stage `{name}`: stopped by SIGTERM {at}: {recorded} of {n_parts} parts recorded, none lost; rerun (or requeue) to go on"
+                )));
+            }
+            Ok(())
+        };
         for &i in &todo {
+            may_go_on(&records, Some(i))?;
             let tp = Instant::now();
-            let out = guard(name, Some(i), || st.stage.run_part(&ctx, i, n_parts))?;
+            let out = match guard(name, Some(i), || st.stage.run_part(&ctx, i, n_parts)) {
+                Ok(out) => out,
+                // The scheduler signals every process of the job: a part's child process
+                // (a `command` stage's program) dies of the same SIGTERM. That part is
+                // abandoned, not failed; it was never recorded, so the next run redoes it.
+                Err(e) if crate::signals::stop_requested() => {
+                    let recorded = records.iter().filter(|r| r.is_some()).count();
+                    return Err(Error::Interrupted(format!(
+                        "stage `{name}`: stopped by SIGTERM; part {i}, in flight, was abandoned ({e}); {recorded} of {n_parts} parts recorded, none lost; rerun (or requeue) to go on"
+                    )));
+                }
+                Err(e) => return Err(e),
+            };
             if old_commit_live {
                 self.store.delete(&commit_key(name))?;
                 old_commit_live = false;
@@ -1057,6 +1102,7 @@ impl<'p, 'r> Engine<'p, 'r> {
         let t_commit = Instant::now();
         crate::filehash::save(&self.store);
         let committed = records.iter().filter(|r| r.is_some()).count();
+        may_go_on(&records, None)?;
         if opts.shard.is_some() {
             return Ok(Executed::ShardDone {
                 parts_run: todo.len(),

@@ -28,8 +28,10 @@ pub mod progress;
 pub mod query;
 pub mod recipe;
 pub mod schema;
+pub mod signals;
 pub mod stage;
 pub mod store;
+pub mod submit;
 
 pub use arrow;
 pub use error::{Error, Result};

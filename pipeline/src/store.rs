@@ -15,6 +15,14 @@ use object_store::{ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload}
 
 use crate::error::{Error, Result};
 
+/// The outcome of [`Store::put_if_match`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Swap {
+    Replaced(Option<String>),
+    Changed,
+    Unsupported,
+}
+
 /// Size and version tag of one stored object, as a listing reports it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ObjectInfo {
@@ -294,6 +302,49 @@ impl Store {
                 Ok(true)
             }
             Err(e) => Err(self.err(key, "cannot create", e)),
+        }
+    }
+
+    /// Reads a whole object with its ETag in one request (so the two belong together);
+    /// `None` when absent.
+    pub fn get_tagged(&self, key: &str) -> Result<Option<(Bytes, Option<String>)>> {
+        runtime()
+            .block_on(async {
+                match self.inner.get(&self.path(key)).await {
+                    Ok(r) => {
+                        let tag = r.meta.e_tag.clone();
+                        r.bytes().await.map(|b| Some((b, tag)))
+                    }
+                    Err(object_store::Error::NotFound { .. }) => Ok(None),
+                    Err(e) => Err(e),
+                }
+            })
+            .map_err(|e| self.err(key, "cannot read", e))
+    }
+
+    /// Replaces an object only while its ETag is still `e_tag` (compare and swap; S3's
+    /// `If-Match`). `Replaced(new_etag)`, `Changed` when someone else wrote or deleted it
+    /// first, `Unsupported` on stores without conditional updates (local disks).
+    pub fn put_if_match(&self, key: &str, data: Bytes, e_tag: &str) -> Result<Swap> {
+        let opts = PutOptions {
+            mode: PutMode::Update(object_store::UpdateVersion {
+                e_tag: Some(e_tag.to_string()),
+                version: None,
+            }),
+            ..Default::default()
+        };
+        match runtime().block_on(self.inner.put_opts(
+            &self.path(key),
+            PutPayload::from_bytes(data),
+            opts,
+        )) {
+            Ok(r) => Ok(Swap::Replaced(r.e_tag)),
+            Err(object_store::Error::Precondition { .. })
+            | Err(object_store::Error::NotFound { .. })
+            | Err(object_store::Error::AlreadyExists { .. }) => Ok(Swap::Changed),
+            Err(object_store::Error::NotImplemented { .. })
+            | Err(object_store::Error::NotSupported { .. }) => Ok(Swap::Unsupported),
+            Err(e) => Err(self.err(key, "cannot update", e)),
         }
     }
 

@@ -268,7 +268,7 @@ fn a_failing_command_names_stage_and_part_and_keeps_committed_parts() {
         stderr(&o)
     );
     let st = ok(ott3r(d.path(), &["status", "r.yaml"]));
-    assert!(st.contains("2 of 3 parts committed"), "{st}");
+    assert!(st.contains("2 of 3 parts recorded"), "{st}");
 }
 
 /// `OTT3R_ALLOC` picks the allocator: `system` runs, an unknown value is refused by name with

@@ -191,3 +191,19 @@ pub fn stage_report(report: &serde_json::Value, stage: &str) -> serde_json::Valu
 pub fn query_csv(dir: &Path, sql: &str) -> String {
     ok(ott3r(dir, &["query", "r.yaml", sql, "--format", "csv"]))
 }
+
+/// The demo with small frames and one sample per teacher part, so a sharded teacher has many
+/// parts to share out: `KEY=VALUE` overrides (without `--set`), `workdir` last.
+pub fn small_teacher_sets(workdir: &str) -> Vec<String> {
+    [
+        "synthetic.frames=16",
+        "synthetic.width=70",
+        "synthetic.height=42",
+        "sample.views=4",
+        "teacher.samples_per_part=1",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain([format!("workdir={workdir}")])
+    .collect()
+}

@@ -75,7 +75,10 @@ fn killed_run_resumes_redoing_only_the_part_in_flight() {
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr).into_owned();
     assert!(o.status.success(), "{err}");
-    assert!(err.contains("removing stale lock"), "{err}");
+    assert!(
+        err.contains("taking over the lock") && err.contains("is no longer running"),
+        "{err}"
+    );
     let second_run: BTreeSet<usize> = log_parts(&log).into_iter().collect();
     let expected: BTreeSet<usize> = (0..12).filter(|i| !committed.contains(i)).collect();
     assert_eq!(
@@ -104,6 +107,58 @@ fn killed_run_resumes_redoing_only_the_part_in_flight() {
     assert!(
         a == b,
         "resumed datasets are byte-identical to an uninterrupted run"
+    );
+}
+
+/// SIGTERM (what a scheduler sends before SIGKILL): the run finishes and records the part in
+/// flight, takes no other, releases its lock and exits 75; the next run computes the rest.
+#[test]
+fn sigterm_stops_between_parts_records_the_one_in_flight_and_exits_75() {
+    let (d, _) = recipe_dir(&slow_recipe("work", 12));
+    let log = d.path().join("log.txt");
+    let work = d.path().join("work");
+    let child = Command::new(bin())
+        .current_dir(d.path())
+        .args(["--no-progress", "run", "r.yaml"])
+        .env("OTT3R_TEST_LOG", &log)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    while records(&work).len() < 3 {
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "run made no progress"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // SAFETY: kill(2) on the child this test started.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
+    }
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert_eq!(o.status.code(), Some(75), "{err}");
+    assert!(err.contains("stopped by SIGTERM before part"), "{err}");
+    assert!(!work.join("_locks/run").exists(), "the lock is released");
+    // Every part that started was finished and recorded: none abandoned.
+    let started: BTreeSet<usize> = log_parts(&log).into_iter().collect();
+    let recorded = records(&work);
+    assert_eq!(started, recorded, "{err}");
+    assert!(recorded.len() < 12);
+
+    std::fs::write(&log, "").unwrap();
+    ok(ott3r_env(
+        d.path(),
+        &["run", "r.yaml", "-q"],
+        &[("OTT3R_TEST_LOG", log.to_str().unwrap())],
+    ));
+    let rest: BTreeSet<usize> = log_parts(&log).into_iter().collect();
+    let expected: BTreeSet<usize> = (0..12).filter(|i| !recorded.contains(i)).collect();
+    assert_eq!(
+        rest, expected,
+        "the rerun computes exactly the parts not recorded"
     );
 }
 
@@ -194,7 +249,7 @@ fn sharded_processes_then_commit_equal_a_plain_run() {
         "shards never commit"
     );
     let st = ok(ott3r_env(d.path(), &["status", "r.yaml"], &env));
-    assert!(st.contains("12 of 12 parts committed"), "{st}");
+    assert!(st.contains("12 of 12 parts recorded"), "{st}");
     let rep = ok(ott3r_env(d.path(), &["run", "r.yaml", "--json"], &env));
     assert_eq!(parts_run(&rep, "slow"), Some(0));
     let mut ran: Vec<usize> = log_parts(&log);

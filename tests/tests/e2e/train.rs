@@ -337,3 +337,67 @@ fn select_split_outputs_the_best_validations_weights_and_survives_a_resume() {
     let e = stderr(&run(d.path(), &a));
     assert!(e.contains("higher-is-better"), "{e}");
 }
+
+/// SIGTERM in the middle of training (a scheduler ending the job): the stage writes a
+/// checkpoint at the step it reached, exits 75, and the next run resumes from that step
+/// instead of the last `checkpoint_every`.
+#[test]
+fn sigterm_during_training_checkpoints_the_step_reached_and_exits_75() {
+    use std::io::BufRead;
+    let d = tempfile::tempdir().unwrap();
+    let work = d.path().join("work");
+    let mut a = args(&work, &["run"]);
+    for s in [
+        "train.steps=100000",
+        "train.checkpoint_every=100000",
+        "train.val_every=100000",
+    ] {
+        a.extend(["--set".to_string(), s.to_string()]);
+    }
+    let mut child = std::process::Command::new(bin())
+        .current_dir(d.path())
+        .arg("--no-progress")
+        .args(&a)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let err = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let reader = std::thread::spawn(move || {
+        let mut all = String::new();
+        for line in std::io::BufReader::new(err).lines().map_while(Result::ok) {
+            if line.contains("`train`: running") {
+                let _ = tx.send(());
+            }
+            all.push_str(&line);
+            all.push('\n');
+        }
+        all
+    });
+    rx.recv_timeout(std::time::Duration::from_secs(300))
+        .expect("train starts");
+    std::thread::sleep(std::time::Duration::from_secs(3));
+    // SAFETY: kill(2) on the child this test started.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
+    }
+    let status = child.wait().unwrap();
+    let err = reader.join().unwrap();
+    assert_eq!(status.code(), Some(75), "{err}");
+    let at = err
+        .split("stopped by SIGTERM after step ")
+        .nth(1)
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|n| n.parse::<usize>().ok())
+        .unwrap_or_else(|| panic!("the step reached is named: {err}"));
+    assert!(at >= 1, "{err}");
+    let mut status_args = a.clone();
+    status_args[0] = "status".into();
+    let st = ok(run(d.path(), &status_args));
+    let line = st.lines().find(|l| l.starts_with("train ")).unwrap();
+    assert!(
+        line.contains(&format!("resumes at step {at} of 100000")),
+        "the rerun starts where SIGTERM stopped it: {line}"
+    );
+}

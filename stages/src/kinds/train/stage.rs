@@ -795,6 +795,17 @@ impl Train {
             if done.is_multiple_of(self.p.checkpoint_every) && done < self.p.steps {
                 save_checkpoint(trainer, log, run.local_root, done)?;
             }
+            // SIGTERM (a scheduler ending the job): checkpoint this step and stop, so the
+            // requeued run resumes here instead of at the last `checkpoint_every`.
+            if pipeline::signals::stop_requested() && done < self.p.steps {
+                if !done.is_multiple_of(self.p.checkpoint_every) {
+                    save_checkpoint(trainer, log, run.local_root, done)?;
+                }
+                return Err(StageError::new(format!(
+                    "stopped by SIGTERM after step {done} of {}; checkpoint written, a rerun resumes from it",
+                    self.p.steps
+                )));
+            }
         }
         bar.finish_and_clear();
         Ok(())
