@@ -32,6 +32,7 @@ pub mod signals;
 pub mod stage;
 pub mod store;
 pub mod submit;
+pub mod table_text;
 
 pub use arrow;
 pub use error::{Error, Result};

@@ -116,7 +116,10 @@ pub fn print(df: &mut DataFrame, format: Format) -> Result<()> {
     let mut out = stdout.lock();
     match format {
         Format::Table => {
-            writeln!(out, "{df}").map_err(Error::io_source)?;
+            let text = crate::table_text::render(df, crate::table_text::output_width());
+            write!(out, "{}", text.trim_end_matches('\n'))
+                .and_then(|()| writeln!(out))
+                .map_err(Error::io_source)?;
         }
         Format::Csv => {
             CsvWriter::new(&mut out)

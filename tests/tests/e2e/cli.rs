@@ -88,6 +88,25 @@ fn query_returns_the_rows() {
         ],
     ));
     assert!(std::fs::metadata(&pq).unwrap().len() > 100);
+    // The table format fits the terminal: full column names, one row per block when the
+    // table is wider than COLUMNS; the whole table on a pipe.
+    let wide = "SELECT scene AS the_scene_of_this_frame, frame AS the_frame_number_in_its_scene, frame * 2 AS twice_the_frame_number_for_a_test FROM frames ORDER BY scene, frame LIMIT 3";
+    let narrow = ok(ott3r_env(
+        d.path(),
+        &["query", "r.yaml", wide],
+        &[("COLUMNS", "50")],
+    ));
+    assert!(
+        narrow.starts_with("3 rows x 3 columns, one row per block")
+            && narrow.contains("twice_the_frame_number_for_a_test = 2"),
+        "{narrow}"
+    );
+    assert!(narrow.lines().all(|l| l.chars().count() <= 50), "{narrow}");
+    let piped = ok(ott3r(d.path(), &["query", "r.yaml", wide]));
+    assert!(
+        piped.contains("twice_the_frame_number_for_a_test") && piped.contains('┌'),
+        "{piped}"
+    );
     // What a text format cannot hold is refused by column, not a panic (binary as JSON) or a
     // nameless error (a list as CSV).
     for (sql, format, want) in [
