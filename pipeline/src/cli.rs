@@ -122,8 +122,12 @@ enum Cmd<E: Subcommand> {
     /// Submit one stage to a cluster scheduler as shards plus a commit job.
     #[command(subcommand)]
     Submit(Submit),
-    /// The registered stage kinds.
-    Kinds,
+    /// The registered stage kinds; with a KIND, its inputs and every param (type, default,
+    /// meaning).
+    Kinds {
+        /// One kind to describe in full.
+        kind: Option<String>,
+    },
     /// Print the recipe JSON Schema (the content of `schemas/recipe.schema.json`).
     Schema,
     /// The binary's own commands.
@@ -426,7 +430,17 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
             let plan = load(&r, registry)?;
             clean(&plan, &stage, dry_run)
         }
-        Cmd::Kinds => {
+        Cmd::Kinds { kind: Some(kind) } => {
+            let k = registry.get(&kind).ok_or_else(|| {
+                Error::Usage(format!(
+                    "unknown kind `{kind}` (kinds: {})",
+                    registry.names().join(", ")
+                ))
+            })?;
+            print!("{}", crate::kind_doc::describe(k));
+            Ok(())
+        }
+        Cmd::Kinds { kind: None } => {
             for k in registry.kinds() {
                 println!("{} (version {})\n  {}", k.kind(), k.version(), k.doc());
                 for s in k.inputs() {

@@ -21,6 +21,7 @@ pub mod error;
 pub mod executor;
 pub mod filehash;
 pub mod fingerprint;
+pub mod kind_doc;
 pub mod lock;
 pub mod plan;
 pub mod plan_memo;

@@ -412,3 +412,45 @@ fn a_closed_pipe_ends_the_command_quietly() {
         "nothing on stderr: {err}"
     );
 }
+
+/// `ott3r kinds KIND` prints the kind's inputs and every param with its type, default and
+/// doc, from the same schema as `schemas/recipe.schema.json`; an unknown kind lists the kinds.
+#[test]
+fn kinds_kind_prints_every_param_with_type_default_and_doc() {
+    let d = tempfile::tempdir().unwrap();
+    let out = ok(ott3r(d.path(), &["kinds", "train"]));
+    assert!(out.starts_with("train (version "), "{out}");
+    assert!(out.contains("inputs:\n  cache (required)"), "{out}");
+    assert!(out.contains("\n  steps: integer = "), "{out}");
+    assert!(out.contains("\n  lr: number = "), "{out}");
+    // Every param of the committed schema's `train` is listed.
+    let schema: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(repo_root().join("schemas/recipe.schema.json")).unwrap(),
+    )
+    .unwrap();
+    let defs = &schema["$defs"];
+    let variant = schema["$defs"]["StageDoc"]["allOf"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|v| v["if"]["properties"]["kind"]["const"] == "train")
+        .unwrap();
+    let with = &variant["then"]["properties"]["with"];
+    let with = match with["$ref"].as_str() {
+        Some(r) => &defs[r.trim_start_matches("#/$defs/")],
+        None => with,
+    };
+    let names: Vec<&String> = with["properties"].as_object().unwrap().keys().collect();
+    assert!(names.len() > 20, "{names:?}");
+    for n in names {
+        assert!(
+            out.contains(&format!("\n  {n}: ")),
+            "param `{n}` missing:\n{out}"
+        );
+    }
+    let e = fails(ott3r(d.path(), &["kinds", "nosuch"]));
+    assert!(
+        e.contains("unknown kind `nosuch`") && e.contains("train"),
+        "{e}"
+    );
+}
