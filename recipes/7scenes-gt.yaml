@@ -66,7 +66,7 @@ stages:
       select_split: val                 # early stopping: output the weights of the best validation on the training sequences' held-out tail
       select_by: [abs_rel, rot_err_median] # each relative to its first validation, summed (depth and rotation weigh alike)
       checkpoint_every: 50              # a killed run resumes here
-      camera_weight: 1.0                # lambda_cam: the paper's 0.1 starves the camera term at this size (README, "Pose")
+      camera_weight: 1.0                # lambda_cam: the paper's 0.1 starves the camera term at this size (docs/results/2026-12-18-7scenes.md, "Pose")
   # The trained and the untrained student on every sample; eval scores the test split against
   # the full-resolution sensor depth and poses.
   student:
@@ -85,7 +85,7 @@ stages:
     inputs: {predictions: student_cache, ground_truth: dataset.manifest} # vs the 640x480 sensor depth and poses
     with: {split: test, icp_threshold: 0.1} # the held-out sequence; ICP within 10 cm
   # The same student, its camera head's poses refined by photometric alignment of its own
-  # depth (`pose_refine`, a departure from the paper: README, "Pose"): the head does not learn
+  # depth (`pose_refine`, a departure from the paper: docs/results/2026-12-24-7scenes-photometric-pose.md): the head does not learn
   # relative motion on this data, the depth does.
   aligned:
     kind: teacher                       # the trained student's predictions, poses refined

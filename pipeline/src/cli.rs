@@ -1,12 +1,12 @@
-//! The command line: `run`, `status`, `dag`, `query`, `clean`, `submit`, plus `kinds` and
-//! `schema`. Stdout carries data (tables, JSON, DOT); logs and progress go to stderr. Exit code
-//! 2 on any error, 75 when SIGTERM stopped a run between parts.
+//! The command line: `run`, `status`, `dag`, `query`, `clean`, `submit`, plus `kinds`,
+//! `schema` and `docs`. Stdout carries data (tables, JSON, DOT); logs and progress go to
+//! stderr. Exit code 2 on any error, 75 when SIGTERM stopped a run between parts.
 
 use std::collections::BTreeSet;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Args, Parser, Subcommand};
+use clap::{Args, CommandFactory, Parser, Subcommand};
 
 use crate::error::{Error, Result};
 use crate::executor::{Engine, RunOptions, State};
@@ -122,14 +122,17 @@ enum Cmd<E: Subcommand> {
     /// Submit one stage to a cluster scheduler as shards plus a commit job.
     #[command(subcommand)]
     Submit(Submit),
-    /// The registered stage kinds; with a KIND, its inputs and every param (type, default,
-    /// meaning).
+    /// The registered stage kinds; with a KIND, its inputs, every param (type, default,
+    /// meaning) and every output with its columns.
     Kinds {
         /// One kind to describe in full.
         kind: Option<String>,
     },
     /// Print the recipe JSON Schema (the content of `schemas/recipe.schema.json`).
     Schema,
+    /// Generated documentation.
+    #[command(subcommand)]
+    Docs(Docs),
     /// The binary's own commands.
     #[command(flatten)]
     Ext(E),
@@ -157,6 +160,17 @@ enum Submit {
         /// sbatch arguments for both jobs (after `--`): `-c`, `--gres`, `--partition`, ...
         #[arg(last = true, value_name = "SBATCH_ARGS")]
         sbatch_args: Vec<String>,
+    },
+}
+
+#[derive(Subcommand, Debug, Clone)]
+enum Docs {
+    /// Write the reference as Markdown into DIR: `kinds.md`, `kinds/<kind>.md` (inputs,
+    /// params, outputs and their columns), `cli.md` (every command's help), `tables.md`. The
+    /// committed copy is `docs/reference/`: `ott3r docs reference docs/reference`.
+    Reference {
+        /// The folder to write (created if missing; its `kinds/` holds only generated pages).
+        dir: PathBuf,
     },
 }
 
@@ -452,6 +466,12 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
         }
         Cmd::Schema => {
             print!("{}", crate::schema::recipe_schema_text(registry));
+            Ok(())
+        }
+        Cmd::Docs(Docs::Reference { dir }) => {
+            let pages = crate::reference::pages(registry, &Cli::<E>::command())?;
+            let n = crate::reference::write(&dir, &pages)?;
+            tracing::info!("wrote {n} pages to `{}`", dir.display());
             Ok(())
         }
         Cmd::Ext(_) => unreachable!("extension commands are dispatched by main_with"),

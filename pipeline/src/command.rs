@@ -20,7 +20,7 @@ use std::process::{Command, Stdio};
 use std::sync::Arc;
 
 use arrow::array::{Array, ArrayRef, RecordBatch, StringArray, UInt64Array};
-use arrow::datatypes::{DataType, Field, Schema};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use bytes::Bytes;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -29,8 +29,8 @@ use serde_json::Value;
 use crate::dataset::{decode_parquet, Table};
 use crate::fingerprint::hash_bytes;
 use crate::stage::{
-    ExternalFile, Input, InputSlot, OutputDecl, ParamError, PartOutput, Registry, Stage,
-    StageContext, StageError, StageResult, TypedStage,
+    ColumnDocs, Columns, ExternalFile, Input, InputSlot, OutputDecl, OutputSlot, ParamError,
+    PartOutput, Registry, Stage, StageContext, StageError, StageResult, TableDoc, TypedStage,
 };
 
 /// What the program leaves at `{output}`.
@@ -91,6 +91,21 @@ impl TypedStage for CommandStage {
         required: false,
         doc: "any slot name; `{input.<slot>}` in argv is its local path",
     }];
+    const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
+        name: "out",
+        doc: "what the program wrote (for `dir`: one row per file)",
+        columns: Columns::Varies(
+            "with `output: parquet`, the program's own table as written; with `output: csv`, its CSV's columns with inferred types",
+            &[(
+                "with `output: dir`",
+                TableDoc {
+                    schema: dir_schema,
+                    columns: &[DIR_COLUMNS],
+                    notes: Some("schemas/stage-commit.md"),
+                },
+            )],
+        ),
+    }];
     const USES_SEED: bool = true;
     type Params = CommandParams;
 
@@ -110,6 +125,24 @@ impl TypedStage for CommandStage {
         Ok(CommandStage { p })
     }
 }
+
+/// The `out` table of `output: dir`: one row per file the program wrote.
+pub fn dir_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("part", DataType::UInt64, false),
+        Field::new("path", DataType::Utf8, false),
+        Field::new("bytes", DataType::UInt64, false),
+        Field::new("blake3", DataType::Utf8, false),
+    ]))
+}
+
+/// What each column of [`dir_schema`] means.
+pub const DIR_COLUMNS: ColumnDocs = &[
+    (&["part"], "the part that wrote the file"),
+    (&["path"], "its artifact key, relative to the stage folder (`files/<path>`, or `files/part-NNNNN/<path>` when `parts` > 1)"),
+    (&["bytes"], "its size"),
+    (&["blake3"], "its content hash (hex)"),
+];
 
 fn temp_dir(stage: &str, part: usize) -> StageResult<PathBuf> {
     let d = std::env::temp_dir().join(format!("ott3r-{}-{stage}-{part}", std::process::id()));
@@ -176,10 +209,7 @@ impl CommandStage {
 
 impl Stage for CommandStage {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new(
-            "out",
-            "what the program wrote (for `dir`: one row per file)",
-        )]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
 
     fn external_files(&self) -> Vec<ExternalFile> {
@@ -341,12 +371,7 @@ impl CommandStage {
                     out.artifacts.push((rel, Bytes::from(b)));
                 }
                 let n = paths.len();
-                let schema = Arc::new(Schema::new(vec![
-                    Field::new("part", DataType::UInt64, false),
-                    Field::new("path", DataType::Utf8, false),
-                    Field::new("bytes", DataType::UInt64, false),
-                    Field::new("blake3", DataType::Utf8, false),
-                ]));
+                let schema = dir_schema();
                 let cols: Vec<ArrayRef> = vec![
                     Arc::new(UInt64Array::from(vec![part as u64; n])),
                     Arc::new(StringArray::from(paths)),

@@ -1,11 +1,13 @@
 //! `ott3r kinds KIND`: one kind's reference in the terminal, from the same params schema the
-//! recipe JSON Schema is generated from (so it cannot drift from the code): its doc, its input
-//! slots, and every param with its type, default and meaning.
+//! recipe JSON Schema is generated from and the kind's static output slots (so it cannot drift
+//! from the code): its doc, its input slots, every param with its type, default and meaning,
+//! and every output with its columns. [`crate::reference`] renders the same facts as Markdown.
 
+use arrow::datatypes::DataType;
 use schemars::generate::SchemaSettings;
 use serde_json::Value;
 
-use crate::stage::StageKind;
+use crate::stage::{Columns, StageKind, TableDoc};
 
 /// `#/$defs/Name` resolved against `defs`, any other schema as it is.
 fn resolve<'a>(v: &'a Value, defs: &'a serde_json::Map<String, Value>) -> &'a Value {
@@ -57,12 +59,132 @@ fn compact(v: &Value) -> String {
     serde_json::to_string(v).unwrap_or_default()
 }
 
-/// The reference text of one kind.
-pub fn describe(k: &dyn StageKind) -> String {
+/// One param of a kind, as its params schema documents it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamDoc {
+    pub name: String,
+    /// A short type (`integer`, `string | null`, `one of "a", "b"`).
+    pub ty: String,
+    /// The default as compact JSON, when the schema gives one.
+    pub default: Option<String>,
+    /// Required (no default, must be written).
+    pub required: bool,
+    /// The doc comment, one entry per non-empty line, trimmed.
+    pub doc: Vec<String>,
+}
+
+/// Every param of kind `k`, in the schema's order.
+pub fn params(k: &dyn StageKind) -> Vec<ParamDoc> {
     let mut g = SchemaSettings::draft2020_12().into_generator();
     let schema = k.params_schema(&mut g).to_value();
     let defs: serde_json::Map<String, Value> = g.take_definitions(true).into_iter().collect();
     let params = resolve(&schema, &defs);
+    let required: Vec<&str> = params
+        .get("required")
+        .and_then(Value::as_array)
+        .map(|r| r.iter().filter_map(Value::as_str).collect())
+        .unwrap_or_default();
+    let Some(props) = params.get("properties").and_then(Value::as_object) else {
+        return Vec::new();
+    };
+    props
+        .iter()
+        .map(|(name, p)| {
+            let p_res = resolve(p, &defs);
+            let doc = p
+                .get("description")
+                .or_else(|| p_res.get("description"))
+                .and_then(Value::as_str)
+                .unwrap_or("");
+            ParamDoc {
+                name: name.clone(),
+                ty: type_text(p, &defs, 0),
+                default: p
+                    .get("default")
+                    .or_else(|| p_res.get("default"))
+                    .map(compact),
+                required: required.contains(&name.as_str()),
+                doc: doc
+                    .lines()
+                    .map(str::trim)
+                    .filter(|l| !l.is_empty())
+                    .map(String::from)
+                    .collect(),
+            }
+        })
+        .collect()
+}
+
+/// The Arrow type as the tables' docs write it: `Utf8`, `List<UInt32>`,
+/// `FixedSizeList<Float64, 12>`.
+pub fn type_name(t: &DataType) -> String {
+    match t {
+        DataType::List(f) => format!("List<{}>", type_name(f.data_type())),
+        DataType::LargeList(f) => format!("LargeList<{}>", type_name(f.data_type())),
+        DataType::FixedSizeList(f, n) => {
+            format!("FixedSizeList<{}, {n}>", type_name(f.data_type()))
+        }
+        other => other.to_string(),
+    }
+}
+
+/// Consecutive columns of one type and nullability that share a meaning entry, shown as one
+/// row (`fx`, `fy`, `cx`, `cy`), as the hand-written tables grouped them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ColumnRow {
+    pub names: Vec<String>,
+    pub ty: String,
+    pub nullable: bool,
+    /// Empty when the doc lacks one ([`TableDoc::problems`] reports it).
+    pub meaning: &'static str,
+}
+
+/// The rows of `t`'s columns table, in schema order.
+pub fn column_rows(t: &TableDoc) -> Vec<ColumnRow> {
+    let schema = (t.schema)();
+    let mut rows: Vec<(Option<usize>, ColumnRow)> = Vec::new();
+    for f in schema.fields() {
+        let m = t.meaning(f.name());
+        let row = ColumnRow {
+            names: vec![f.name().clone()],
+            ty: type_name(f.data_type()),
+            nullable: f.is_nullable(),
+            meaning: m.map(|m| m.1).unwrap_or(""),
+        };
+        let entry = m.map(|m| m.0);
+        match rows.last_mut() {
+            Some((e, last))
+                if entry.is_some()
+                    && *e == entry
+                    && last.ty == row.ty
+                    && last.nullable == row.nullable =>
+            {
+                last.names.push(f.name().clone())
+            }
+            _ => rows.push((entry, row)),
+        }
+    }
+    rows.into_iter().map(|(_, r)| r).collect()
+}
+
+/// Terminal lines of a columns table, indented by `indent`.
+fn columns_text(t: &TableDoc, indent: &str, out: &mut String) {
+    for r in column_rows(t) {
+        let null = if r.nullable { ", nullable" } else { "" };
+        out.push_str(&format!(
+            "{indent}{} ({}{null}): {}\n",
+            r.names.join(", "),
+            r.ty,
+            r.meaning
+        ));
+    }
+    if let Some(n) = t.notes {
+        out.push_str(&format!("{indent}(more in {n})\n"));
+    }
+}
+
+/// The reference text of one kind.
+pub fn describe(k: &dyn StageKind) -> String {
     let mut out = format!("{} (version {})\n\n{}\n", k.kind(), k.version(), k.doc());
     let inputs = k.inputs();
     if !inputs.is_empty() {
@@ -72,41 +194,40 @@ pub fn describe(k: &dyn StageKind) -> String {
             out.push_str(&format!("  {} ({req}): {}\n", s.name, s.doc));
         }
     }
-    let required: Vec<&str> = params
-        .get("required")
-        .and_then(Value::as_array)
-        .map(|r| r.iter().filter_map(Value::as_str).collect())
-        .unwrap_or_default();
-    let props = params.get("properties").and_then(Value::as_object);
-    match props {
-        Some(props) if !props.is_empty() => {
-            out.push_str("\nparams (`with:`):\n");
-            for (name, p) in props {
-                let p_res = resolve(p, &defs);
-                let ty = type_text(p, &defs, 0);
-                let default = p
-                    .get("default")
-                    .or_else(|| p_res.get("default"))
-                    .map(|d| format!(" = {}", compact(d)))
-                    .unwrap_or_else(|| {
-                        if required.contains(&name.as_str()) {
-                            " (required)".into()
-                        } else {
-                            String::new()
-                        }
-                    });
-                out.push_str(&format!("  {name}: {ty}{default}\n"));
-                let doc = p
-                    .get("description")
-                    .or_else(|| p_res.get("description"))
-                    .and_then(Value::as_str)
-                    .unwrap_or("");
-                for line in doc.lines().filter(|l| !l.trim().is_empty()) {
-                    out.push_str(&format!("      {}\n", line.trim()));
+    let params = params(k);
+    if params.is_empty() {
+        out.push_str("\nparams: none\n");
+    } else {
+        out.push_str("\nparams (`with:`):\n");
+        for p in &params {
+            let default = match (&p.default, p.required) {
+                (Some(d), _) => format!(" = {d}"),
+                (None, true) => " (required)".into(),
+                (None, false) => String::new(),
+            };
+            out.push_str(&format!("  {}: {}{default}\n", p.name, p.ty));
+            for line in &p.doc {
+                out.push_str(&format!("      {line}\n"));
+            }
+        }
+    }
+    out.push_str("\noutputs (the first is the default):\n");
+    for o in k.outputs() {
+        out.push_str(&format!("  {}: {}\n", o.name, o.doc));
+        match &o.columns {
+            Columns::Fixed(t) => columns_text(t, "      ", &mut out),
+            Columns::Open(t, more) => {
+                columns_text(t, "      ", &mut out);
+                out.push_str(&format!("      and: {more}\n"));
+            }
+            Columns::Varies(text, cases) => {
+                out.push_str(&format!("      columns: {text}\n"));
+                for (when, t) in cases.iter() {
+                    out.push_str(&format!("      {when}:\n"));
+                    columns_text(t, "        ", &mut out);
                 }
             }
         }
-        _ => out.push_str("\nparams: none\n"),
     }
     out
 }

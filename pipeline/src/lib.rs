@@ -12,6 +12,8 @@
 //! - [`executor`]: run / resume / shard / status.
 //! - [`query`]: polars SQL over committed datasets.
 //! - [`command`]: the built-in `command` kind.
+//! - [`kind_doc`], [`reference`]: a kind's reference in the terminal, and every reference page
+//!   (kinds, CLI, tables) as Markdown, from the code.
 //! - [`cli`]: the `ott3r` command line.
 
 pub mod cli;
@@ -28,6 +30,7 @@ pub mod plan_memo;
 pub mod progress;
 pub mod query;
 pub mod recipe;
+pub mod reference;
 pub mod schema;
 pub mod signals;
 pub mod stage;

@@ -6,6 +6,9 @@
 //!
 //! - `KIND` is the name recipes use; bump `VERSION` whenever the output's meaning changes
 //!   (it is part of the fingerprint, so committed outputs go stale).
+//! - `OUTPUTS` declares the outputs and their columns (the schema function the writer uses and
+//!   a meaning per column), so a kind is documented without params (`ott3r kinds KIND`,
+//!   `docs/reference/`); [`Stage::outputs`] returns [`OutputDecl::from_slots`] of them.
 //! - `Params` is deserialized with `deny_unknown_fields`; every default is documented on the
 //!   field (the docs become the recipe JSON schema). The params are serialized back into the
 //!   fingerprint, so defaults are recorded explicitly.
@@ -43,6 +46,142 @@ pub struct InputSlot {
     pub doc: &'static str,
 }
 
+/// A named output of a kind, declared on the kind ([`TypedStage::OUTPUTS`]) rather than on a
+/// configured stage, so that the kind can be documented without params (`ott3r kinds KIND`,
+/// `ott3r docs reference`).
+#[derive(Debug, Clone, Copy)]
+pub struct OutputSlot {
+    pub name: &'static str,
+    /// One line: what a row is.
+    pub doc: &'static str,
+    pub columns: Columns,
+}
+
+impl OutputSlot {
+    /// The tables it documents: its fixed one, or those some params give.
+    pub fn tables(&self) -> Vec<&TableDoc> {
+        match &self.columns {
+            Columns::Fixed(t) | Columns::Open(t, _) => vec![t],
+            Columns::Varies(_, cases) => cases.iter().map(|(_, t)| t).collect(),
+        }
+    }
+}
+
+/// The columns of an output's table.
+#[derive(Debug, Clone, Copy)]
+pub enum Columns {
+    /// Exactly the columns of this table.
+    Fixed(TableDoc),
+    /// The columns of this table and more that the params or the data decide, described in
+    /// words (the train log's one column per loss term).
+    Open(TableDoc, &'static str),
+    /// Decided by the params, described in words; with the fixed tables some params give
+    /// (`command` with `output: dir`), each after the condition it holds under.
+    Varies(&'static str, &'static [(&'static str, TableDoc)]),
+}
+
+impl Columns {
+    /// How the schema of a table written for this output departs from the declaration (a
+    /// column missing, added, of another type or nullability); empty when it agrees, and
+    /// always for [`Columns::Varies`], whose columns the recipe decides. For tests that run
+    /// recipes and check what the kinds wrote against what they document.
+    pub fn mismatches(&self, written: &arrow::datatypes::Schema) -> Vec<String> {
+        let (declared, exact) = match self {
+            Columns::Fixed(t) => ((t.schema)(), true),
+            Columns::Open(t, _) => ((t.schema)(), false),
+            Columns::Varies(..) => return Vec::new(),
+        };
+        let text = |f: &arrow::datatypes::Field| {
+            let null = if f.is_nullable() { ", nullable" } else { "" };
+            format!("`{}` ({}{null})", f.name(), f.data_type())
+        };
+        let same = |a: &arrow::datatypes::Field, b: &arrow::datatypes::Field| {
+            a.name() == b.name()
+                && a.data_type() == b.data_type()
+                && a.is_nullable() == b.is_nullable()
+        };
+        let mut out = Vec::new();
+        for f in declared.fields() {
+            match written.field_with_name(f.name()) {
+                Ok(w) if same(w, f) => {}
+                Ok(w) => out.push(format!("declared {}, written {}", text(f), text(w))),
+                Err(_) => out.push(format!("declared {}, not written", text(f))),
+            }
+        }
+        if exact {
+            for w in written.fields() {
+                if declared.field_with_name(w.name()).is_err() {
+                    out.push(format!("written {}, not declared", text(w)));
+                }
+            }
+            let order = |s: &arrow::datatypes::Schema| -> Vec<String> {
+                s.fields().iter().map(|f| f.name().clone()).collect()
+            };
+            if out.is_empty() && order(&declared) != order(written) {
+                out.push(format!(
+                    "columns in another order: declared {:?}, written {:?}",
+                    order(&declared),
+                    order(written)
+                ));
+            }
+        }
+        out
+    }
+}
+
+/// Column meanings: (columns, one line). One entry may cover several columns that each mean
+/// the same thing (`fx`, `fy`, `cx`, `cy`), as the hand-written tables used to group them.
+pub type ColumnDocs = &'static [(&'static [&'static str], &'static str)];
+
+/// A table layout with the meaning of each of its columns, stated beside the schema function
+/// the writer uses. Not as Arrow field metadata: that is written into every Parquet footer, so
+/// it would change the bytes (and content hashes) of every committed dataset.
+#[derive(Debug, Clone, Copy)]
+pub struct TableDoc {
+    pub schema: fn() -> arrow::datatypes::SchemaRef,
+    /// The meanings; several lists for a table that extends another's (the COLMAP baseline:
+    /// eval's columns, then its own).
+    pub columns: &'static [ColumnDocs],
+    /// Hand-written notes on the table (rules, the codec), as a path from the repository root.
+    pub notes: Option<&'static str>,
+}
+
+impl TableDoc {
+    /// The meaning of column `name` and the index of the entry giving it (columns sharing an
+    /// entry share its line).
+    pub fn meaning(&self, name: &str) -> Option<(usize, &'static str)> {
+        self.columns
+            .iter()
+            .flat_map(|docs| docs.iter())
+            .enumerate()
+            .find(|(_, (names, _))| names.contains(&name))
+            .map(|(i, (_, doc))| (i, *doc))
+    }
+
+    /// What keeps this doc from being complete: a column without a meaning, a meaning for a
+    /// column the schema does not have, an empty meaning. Empty when complete.
+    pub fn problems(&self) -> Vec<String> {
+        let schema = (self.schema)();
+        let mut out: Vec<String> = schema
+            .fields()
+            .iter()
+            .filter(|f| self.meaning(f.name()).is_none())
+            .map(|f| format!("column `{}` has no meaning", f.name()))
+            .collect();
+        for (names, doc) in self.columns.iter().flat_map(|docs| docs.iter()) {
+            for n in names.iter() {
+                if schema.field_with_name(n).is_err() {
+                    out.push(format!("meaning of `{n}`, which is not a column"));
+                }
+            }
+            if doc.trim().is_empty() {
+                out.push(format!("empty meaning of {names:?}"));
+            }
+        }
+        out
+    }
+}
+
 /// A named output dataset of a stage.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct OutputDecl {
@@ -56,6 +195,15 @@ impl OutputDecl {
             name: name.into(),
             doc: doc.into(),
         }
+    }
+
+    /// The outputs of a kind's static slots: [`Stage::outputs`] of every kind whose outputs
+    /// do not depend on its params (all of ours), so the two cannot disagree.
+    pub fn from_slots(slots: &[OutputSlot]) -> Vec<OutputDecl> {
+        slots
+            .iter()
+            .map(|s| OutputDecl::new(s.name, s.doc))
+            .collect()
     }
 }
 
@@ -336,6 +484,7 @@ pub trait StageKind: Send + Sync {
     fn version(&self) -> u32;
     fn doc(&self) -> &'static str;
     fn inputs(&self) -> &'static [InputSlot];
+    fn outputs(&self) -> &'static [OutputSlot];
     fn uses_seed(&self) -> bool;
     fn params_schema(&self, generator: &mut SchemaGenerator) -> Schema;
     /// Validates params; returns the stage and the resolved params (defaults filled in).
@@ -349,6 +498,9 @@ pub trait TypedStage: Stage + Sized + 'static {
     /// One paragraph: what the stage does.
     const DOC: &'static str;
     const INPUTS: &'static [InputSlot];
+    /// The outputs, the default one first, with their columns (documentation without params;
+    /// [`Stage::outputs`] normally returns [`OutputDecl::from_slots`] of these).
+    const OUTPUTS: &'static [OutputSlot];
     /// Whether the recipe seed is part of the fingerprint (kinds that draw random numbers).
     const USES_SEED: bool = false;
     type Params: DeserializeOwned + Serialize + JsonSchema;
@@ -370,6 +522,9 @@ impl<S: TypedStage> StageKind for Typed<S> {
     }
     fn inputs(&self) -> &'static [InputSlot] {
         S::INPUTS
+    }
+    fn outputs(&self) -> &'static [OutputSlot] {
+        S::OUTPUTS
     }
     fn uses_seed(&self) -> bool {
         S::USES_SEED
@@ -423,5 +578,83 @@ impl Registry {
     }
     pub fn names(&self) -> Vec<&'static str> {
         self.kinds.keys().copied().collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+
+    fn ab() -> SchemaRef {
+        std::sync::Arc::new(Schema::new(vec![
+            Field::new("a", DataType::Utf8, false),
+            Field::new("b", DataType::UInt32, true),
+        ]))
+    }
+
+    #[test]
+    fn a_table_doc_names_its_undocumented_and_stale_columns() {
+        let complete = TableDoc {
+            schema: ab,
+            columns: &[&[(&["a", "b"], "both")]],
+            notes: None,
+        };
+        assert!(complete.problems().is_empty());
+        assert_eq!(complete.meaning("b"), Some((0, "both")));
+        let split = TableDoc {
+            schema: ab,
+            columns: &[
+                &[(&["a"], "first")],
+                &[(&["b"], "second"), (&["c"], "gone")],
+            ],
+            notes: None,
+        };
+        assert_eq!(split.meaning("b"), Some((1, "second")));
+        assert_eq!(split.problems(), ["meaning of `c`, which is not a column"]);
+        let missing = TableDoc {
+            schema: ab,
+            columns: &[&[(&["a"], " ")]],
+            notes: None,
+        };
+        assert_eq!(
+            missing.problems(),
+            ["column `b` has no meaning", "empty meaning of [\"a\"]"]
+        );
+    }
+
+    #[test]
+    fn written_schemas_are_checked_against_the_declaration() {
+        let t = TableDoc {
+            schema: ab,
+            columns: &[],
+            notes: None,
+        };
+        let same = ab();
+        assert!(Columns::Fixed(t).mismatches(&same).is_empty());
+        let more = Schema::new(vec![
+            Field::new("a", DataType::Utf8, false),
+            Field::new("b", DataType::UInt32, true),
+            Field::new("x", DataType::Float64, true),
+        ]);
+        assert!(Columns::Open(t, "x").mismatches(&more).is_empty());
+        assert_eq!(
+            Columns::Fixed(t).mismatches(&more),
+            ["written `x` (Float64, nullable), not declared"]
+        );
+        let other = Schema::new(vec![
+            Field::new("b", DataType::UInt32, true),
+            Field::new("a", DataType::LargeUtf8, false),
+        ]);
+        assert_eq!(
+            Columns::Fixed(t).mismatches(&other),
+            ["declared `a` (Utf8), written `a` (LargeUtf8)"]
+        );
+        let swapped = Schema::new(vec![
+            Field::new("b", DataType::UInt32, true),
+            Field::new("a", DataType::Utf8, false),
+        ]);
+        assert_eq!(Columns::Fixed(t).mismatches(&swapped).len(), 1);
+        assert!(Columns::Varies("any", &[]).mismatches(&other).is_empty());
     }
 }

@@ -11,8 +11,8 @@ use serde_json::{json, Value};
 
 use crate::dataset::Table;
 use crate::stage::{
-    InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Registry, Stage, StageContext,
-    StageError, StageResult, TypedStage,
+    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput, PartOutput, Registry, Stage,
+    StageContext, StageError, StageResult, TableDoc, TypedStage,
 };
 
 /// The builtins plus `seq` and `sum`.
@@ -54,6 +54,23 @@ impl TypedStage for Seq {
     const VERSION: u32 = 1;
     const DOC: &'static str = "Deterministic rows for engine tests.";
     const INPUTS: &'static [InputSlot] = &[];
+    const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
+        name: "rows",
+        doc: "the generated rows",
+        columns: Columns::Fixed(TableDoc {
+            schema: seq_schema,
+            columns: &[&[
+                (&["part"], "the part that wrote the row"),
+                (&["row"], "its index within the part"),
+                (
+                    &["value"],
+                    "a number from the seed, part and row, plus `offset`",
+                ),
+                (&["label"], "`p<part>-r<row>`"),
+            ]],
+            notes: None,
+        }),
+    }];
     const USES_SEED: bool = true;
     type Params = SeqParams;
     fn new(p: SeqParams) -> Result<Self, ParamError> {
@@ -78,7 +95,7 @@ pub fn seq_schema() -> Arc<Schema> {
 
 impl Stage for Seq {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new("rows", "the generated rows")]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(self.0.parts)
@@ -154,6 +171,13 @@ pub struct SumParams {
     pub keyed: bool,
 }
 
+fn sums_schema() -> Arc<Schema> {
+    Arc::new(Schema::new(vec![
+        Field::new("part", DataType::UInt64, false),
+        Field::new("sum", DataType::Float64, false),
+    ]))
+}
+
 /// `sum`: one row per input part: the sum of column `value`, times `scale`.
 pub struct Sum(SumParams);
 
@@ -166,6 +190,18 @@ impl TypedStage for Sum {
         required: true,
         doc: "a dataset with a Float64 `value` column",
     }];
+    const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
+        name: "sums",
+        doc: "one row per input part",
+        columns: Columns::Fixed(TableDoc {
+            schema: sums_schema,
+            columns: &[&[
+                (&["part"], "the input part"),
+                (&["sum"], "the sum of its `value` column, times `scale`"),
+            ]],
+            notes: None,
+        }),
+    }];
     type Params = SumParams;
     fn new(p: SumParams) -> Result<Self, ParamError> {
         Ok(Sum(p))
@@ -174,7 +210,7 @@ impl TypedStage for Sum {
 
 impl Stage for Sum {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new("sums", "one row per input part")]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
     fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
         Ok(ctx.dataset("rows")?.num_parts())
@@ -204,12 +240,8 @@ impl Stage for Sum {
                 .ok_or_else(|| StageError::new("input `rows` has no Float64 column `value`"))?;
             s += col.values().iter().sum::<f64>();
         }
-        let schema = Arc::new(Schema::new(vec![
-            Field::new("part", DataType::UInt64, false),
-            Field::new("sum", DataType::Float64, false),
-        ]));
         let b = RecordBatch::try_new(
-            schema,
+            sums_schema(),
             vec![
                 Arc::new(UInt64Array::from(vec![part as u64])),
                 Arc::new(Float64Array::from(vec![s * self.0.scale])),

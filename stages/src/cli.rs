@@ -22,6 +22,9 @@ pub enum Extra {
     /// Run pi3 or a student on images: points.ply, a COLMAP text model (sparse/0), depth and
     /// confidence maps, cameras.json and preview.png in --out.
     Infer(crate::infer::InferArgs),
+    /// Write a first recipe and its manifest for a folder of videos or image folders (one scene
+    /// each): `ott3r init FOLDER -o DIR`, then `ott3r run DIR/<name>.yaml`.
+    Init(crate::init::InitArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -81,6 +84,7 @@ pub enum ExportFormat {
 
 pub fn dispatch(e: Extra, registry: &Registry, progress: Progress) -> Result<()> {
     match e {
+        Extra::Init(a) => crate::init::run(&a).map(|_| ()),
         Extra::Infer(a) => {
             let files = crate::infer::run(&a, registry, progress)?;
             let main = ["points.ply", "sparse/0", "cameras.json", "preview.png"];

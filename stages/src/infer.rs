@@ -4,6 +4,9 @@
 //! -> filter -> export) and runs it with the engine, so a second call with the same images and
 //! settings does nothing, a changed threshold reruns only filter and export, and a killed run
 //! resumes. The export of the one scene is then copied to OUT.
+//!
+//! Videos (`.mp4`, `.mov`, `.mkv`, `.webm`) go into the manifest as they are: ingest decodes
+//! their frames (`--every` / `--fps`), keyed by content, so a rerun decodes nothing.
 
 use std::path::{Path, PathBuf};
 
@@ -32,8 +35,9 @@ pub enum InferEdge {
 
 #[derive(Args, Debug, Clone)]
 pub struct InferArgs {
-    /// Images, or folders of images (`.png`, `.jpg`, `.jpeg`; e.g. a video's extracted frames),
-    /// taken as one sequence in natural sort order (`frame2` before `frame10`).
+    /// Images, or folders of images (`.png`, `.jpg`, `.jpeg`), taken as one sequence in natural
+    /// sort order (`frame2` before `frame10`); or videos (`.mp4`, `.mov`, `.mkv`, `.webm`,
+    /// decoded by ffmpeg), one after the other as one sequence.
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
     /// Output folder (created; its `.ott3r/` keeps the run's state for reruns).
@@ -54,9 +58,13 @@ pub struct InferArgs {
     /// for baselines and smoke tests.
     #[arg(long)]
     pub preset: Option<String>,
-    /// Keep every k-th image (after sorting).
-    #[arg(long, default_value_t = 1)]
-    pub every: usize,
+    /// Keep every k-th image (after sorting), or every k-th frame of a video. Default: every
+    /// image, every 10th video frame (as pi3's example).
+    #[arg(long)]
+    pub every: Option<usize>,
+    /// Videos: keep this many frames per second instead of --every.
+    #[arg(long, conflicts_with = "every")]
+    pub fps: Option<f64>,
     /// `budget` (pi3's 255,000-pixel rule), `budget:N`, or `WxH` in multiples of 14.
     #[arg(long, default_value = "budget")]
     pub resolution: String,
@@ -95,12 +103,13 @@ pub struct InferArgs {
     pub precision: crate::placement::Precision,
     /// Camera poses: `none` (the camera head's, as the paper) or `photometric` (each chunk's
     /// consecutive frames aligned with the predicted depth: for frames that overlap in order,
-    /// a video's or photos taken in sequence; README "Pose from the student's own depth").
+    /// a video's or photos taken in sequence; docs/howto/infer.md).
     #[arg(long, value_enum, default_value = "none")]
     pub pose_refine: crate::models::refine::PoseRefine,
 }
 
-/// Images of `inputs` in order: files as given, folders' images in natural order.
+/// Images of `inputs` in order: files as given, folders' images in natural order. Videos are
+/// taken as they are (their frames are picked by ingest), and not thinned by `every`.
 pub fn collect_images(inputs: &[PathBuf], every: usize) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     for p in inputs {
@@ -113,14 +122,16 @@ pub fn collect_images(inputs: &[PathBuf], every: usize) -> Result<Vec<PathBuf>> 
                 .filter(|f| {
                     f.is_file()
                         && f.extension().and_then(|x| x.to_str()).is_some_and(|x| {
-                            IMAGE_EXTENSIONS.contains(&x.to_ascii_lowercase().as_str())
+                            let x = x.to_ascii_lowercase();
+                            IMAGE_EXTENSIONS.contains(&x.as_str())
+                                || crate::io::video::VIDEO_EXTENSIONS.contains(&x.as_str())
                         })
                 })
                 .collect();
             files.sort_by(|a, b| natural_cmp(&a.to_string_lossy(), &b.to_string_lossy()));
             if files.is_empty() {
                 return Err(Error::Usage(format!(
-                    "`{}` holds no .png / .jpg / .jpeg images",
+                    "`{}` holds no .png / .jpg / .jpeg images or .mp4 / .mov / .mkv / .webm videos",
                     p.display()
                 )));
             }
@@ -129,7 +140,17 @@ pub fn collect_images(inputs: &[PathBuf], every: usize) -> Result<Vec<PathBuf>> 
             out.push(p.clone());
         }
     }
-    let every = every.max(1);
+    let videos = out
+        .iter()
+        .filter(|p| crate::io::video::is_video(&p.to_string_lossy()))
+        .count();
+    if videos > 0 && videos < out.len() {
+        return Err(Error::Usage(format!(
+            "give images or videos, not both ({videos} videos among {} inputs): for several scenes of both, write a recipe with `ott3r init`",
+            out.len()
+        )));
+    }
+    let every = if videos > 0 { 1 } else { every.max(1) };
     let out: Vec<PathBuf> = out.into_iter().step_by(every).collect();
     out.iter()
         .map(|p| {
@@ -264,11 +285,16 @@ pub fn recipe_text(a: &InferArgs) -> Result<String> {
         inputs,
         with,
     };
+    let video = match (a.every, a.fps) {
+        (_, Some(f)) => json!({"video": {"fps": f}}),
+        (Some(k), None) => json!({"video": {"every": k}}),
+        (None, None) => json!({}),
+    };
     let recipe = InferRecipe {
         name: "infer",
         workdir: "./work",
         stages: InferStages {
-            ingest: stage("ingest", json!({"manifest": "./manifest.csv"}), json!({})),
+            ingest: stage("ingest", json!({"manifest": "./manifest.csv"}), video),
             sample: stage(
                 "sample",
                 json!({"manifest": "ingest"}),
@@ -379,8 +405,13 @@ pub fn check_sizes(images: &[PathBuf]) -> Result<()> {
 
 /// Runs infer; returns the files written into `OUT` (relative names).
 pub fn run(a: &InferArgs, registry: &Registry, progress: Progress) -> Result<Vec<String>> {
-    let images = collect_images(&a.inputs, a.every)?;
-    check_sizes(&images)?;
+    let images = collect_images(&a.inputs, a.every.unwrap_or(1))?;
+    let videos = images
+        .iter()
+        .any(|p| crate::io::video::is_video(&p.to_string_lossy()));
+    if !videos {
+        check_sizes(&images)?;
+    }
     let recipe = recipe_text(a)?;
     let state = a.out.join(".ott3r");
     // OUT is infer's: refuse a folder that holds files an earlier infer did not write.
@@ -405,21 +436,19 @@ pub fn run(a: &InferArgs, registry: &Registry, progress: Progress) -> Result<Vec
     csv.write_record(["image", "scene", "dataset", "frame"])
         .map_err(io)?;
     for (i, p) in images.iter().enumerate() {
-        csv.write_record([
-            p.to_string_lossy().as_ref(),
-            "sequence",
-            "infer",
-            &i.to_string(),
-        ])
-        .map_err(io)?;
+        // A video's frames are numbered from the video (one after another's).
+        let frame = if videos { String::new() } else { i.to_string() };
+        csv.write_record([p.to_string_lossy().as_ref(), "sequence", "infer", &frame])
+            .map_err(io)?;
     }
     let csv = csv.into_inner().map_err(Error::io_source)?;
     write_if_changed(&state.join("manifest.csv"), &csv)?;
     let recipe_path = state.join("infer.yaml");
     write_if_changed(&recipe_path, recipe.as_bytes())?;
     tracing::info!(
-        "infer: {} images, recipe `{}`",
+        "infer: {} {}, recipe `{}`",
         images.len(),
+        if videos { "video(s)" } else { "images" },
         recipe_path.display()
     );
 

@@ -23,6 +23,7 @@ pub mod cli;
 pub mod filedeps;
 pub mod geometry;
 pub mod infer;
+pub mod init;
 pub mod io;
 pub mod kinds;
 pub mod metrics;

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Per view pair translation-direction and rotation errors of a prediction stage against the
-manifest poses, binned by parallax at the map resolution (README, "Translation, measured per view pair").
+manifest poses, binned by parallax at the map resolution (docs/results/2026-12-18-7scenes.md, "Translation, measured per view pair").
 
 Needs numpy. Export the tables with ott3r query --format json:
   ott3r query R.yaml --format json "SELECT sample_id, \"view\", split, strategy, frame, width, pose FROM \"student.views\" WHERE split='test'" > views.json

@@ -36,7 +36,7 @@ __all__ = ["PRESETS", "preset_config", "rust_param_count", "check_supported", "b
 
 PRESETS = ("tiny", "ott3r_small", "ott3r_base")
 
-# Figures the repository states (README.md "Status"); tiny is not stated there.
+# Figures the repository states (docs/guide/stages.md "train", docs/results/index.md); tiny is not stated there.
 README_COUNTS = {"ott3r_base": 101_816_220, "ott3r_small": 55_052_316, "pi3": 958_696_732}
 
 
@@ -235,7 +235,7 @@ def param_count(model):
 
 
 def print_param_counts(names=PRESETS):
-    """One line per preset: the PyTorch module's count, the Rust formula's, the README's."""
+    """One line per preset: the PyTorch module's count, the Rust formula's, the docs'."""
     ok = True
     print(f"{'preset':<12} {'pytorch':>14} {'rust param_count':>17} {'README':>14}  match")
     for name in names:

@@ -2,7 +2,7 @@
 //! image, sampled where view i's 3-D points project, look like view i's image.
 //!
 //! Why it is here: the student's camera head does not learn relative motion on the data a CPU
-//! can train on (README, "Pose"), but its depth is good. Given depth, the relative pose of two
+//! can train on (docs/results/2026-12-18-7scenes.md, "Pose"), but its depth is good. Given depth, the relative pose of two
 //! overlapping views is a 6-parameter least-squares problem with thousands of residuals, the
 //! classic dense RGB-D odometry (Steinbrücker et al. 2011, Kerl et al. 2013): Gauss-Newton on
 //! SE(3) over an image pyramid, Huber-weighted intensity residuals. It is a departure from the

@@ -1,5 +1,5 @@
 //! File formats the stage kinds read and write: images (PNG, header sizes), depth maps,
-//! NumPy `.npy` / `.npz`, PLY, COLMAP's text model, the images' preprocessing for a network,
+//! NumPy `.npy` / `.npz`, PLY, videos (decoded by ffmpeg), COLMAP's text model, the images' preprocessing for a network,
 //! and the names of a scene's output folder. The readers fail with a [`ReadError`] (which kind of
 //! problem, the file, the error underneath).
 
@@ -11,5 +11,6 @@ pub mod names;
 pub mod npz;
 pub mod ply;
 pub mod preprocess;
+pub mod video;
 
 pub use error::{ReadError, ReadErrorKind};

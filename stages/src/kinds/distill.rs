@@ -2,7 +2,8 @@
 //! with scene length, keeps short scenes whole.
 
 use pipeline::stage::{
-    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageResult, TypedStage,
+    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput, Stage, StageContext,
+    StageResult, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -49,6 +50,11 @@ impl TypedStage for Distill {
         required: true,
         doc: "a manifest table (`ingest`)",
     }];
+    const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
+        name: "manifest",
+        doc: "the kept rows; `stride` says how many source frames each stands for",
+        columns: Columns::Fixed(manifest::TABLE),
+    }];
     type Params = DistillParams;
     fn new(p: DistillParams) -> Result<Self, ParamError> {
         if p.max_frames == 0 {
@@ -69,10 +75,7 @@ impl TypedStage for Distill {
 
 impl Stage for Distill {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new(
-            "manifest",
-            "the kept rows; `stride` says how many source frames each stands for",
-        )]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(1)

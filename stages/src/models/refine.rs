@@ -19,7 +19,8 @@ pub enum PoseRefine {
     #[default]
     None,
     /// The camera head's poses refined by aligning consecutive views photometrically with the
-    /// predicted point maps (a departure from the paper: README, "Pose").
+    /// predicted point maps (a departure from the paper:
+    /// docs/results/2026-12-24-7scenes-photometric-pose.md).
     Photometric,
 }
 

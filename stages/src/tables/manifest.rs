@@ -1,5 +1,6 @@
-//! The manifest table: one row per image. Written by `ingest` (and `distill`), read by
-//! `sample` and the teacher. Columns and meanings: `schemas/manifest.md`.
+//! The manifest table: one row per image. Written by `ingest` (and `distill`, `synthetic`,
+//! `dataset`), read by `sample` and the teacher. Column meanings: [`COLUMNS`] (rendered in
+//! `docs/reference/kinds/ingest.md`); the CSV input: `schemas/manifest.md`.
 
 use std::sync::Arc;
 
@@ -10,7 +11,7 @@ use arrow::array::{
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
 use pipeline::fingerprint::Digest;
-use pipeline::stage::{StageContext, StageError, StageResult};
+use pipeline::stage::{ColumnDocs, StageContext, StageError, StageResult, TableDoc};
 
 /// The pose column's layout ([`PoseC2W`]: row-major camera-to-world `[R | t]`) and the
 /// intrinsics columns' type are `ott3r_geom`'s.
@@ -59,6 +60,29 @@ pub fn schema() -> SchemaRef {
         Field::new("line", DataType::UInt64, false),
     ]))
 }
+
+/// What each column of [`schema`] means.
+pub const COLUMNS: ColumnDocs = &[
+    (&["image"], "absolute local path or object-store URL of the image (relative CSV paths are resolved against the CSV's folder)"),
+    (&["scene"], "scene / sequence id; frames of a scene are ordered by `frame`"),
+    (&["dataset"], "dataset name (e.g. `co3d`, `arkitscenes`)"),
+    (&["split"], "`train`, `test`, ... (default `train`)"),
+    (&["frame"], "position in the scene: the CSV's `frame` column, else the order of appearance"),
+    (&["width", "height"], "pixels, from the image header (or the CSV with `check_files: false`)"),
+    (&["fx", "fy", "cx", "cy"], "pinhole intrinsics in pixels: `u = fx x / z + cx`, `v = fy y / z + cy`, pixel centres at integer (u, v)"),
+    (&["depth"], "metric depth map: `.npy` float32 H x W of camera-frame z in metres (or a 16-bit PNG in millimetres); a pixel of 0 has no depth"),
+    (&["pose"], "camera-to-world `[R | t]` row-major (3x4), OpenCV camera axes (x right, y down, z forward): `world = R camera + t`"),
+    (&["stride"], "source frames this row stands for (1; `distill` multiplies it by its stride)"),
+    (&["source"], "the CSV (or dataset) the row came from"),
+    (&["line"], "its 1-based line in `source` (header = line 1)"),
+];
+
+/// The manifest layout, as every kind that writes one declares it.
+pub const TABLE: TableDoc = TableDoc {
+    schema,
+    columns: &[COLUMNS],
+    notes: Some("schemas/manifest.md"),
+};
 
 fn err(e: impl std::fmt::Display) -> StageError {
     StageError::new(format!("manifest table: {e}"))

@@ -1,5 +1,6 @@
 //! `filter.masks`: one bit-packed keep mask per teacher view and its pixel counts, written by
-//! `filter` and read by `quantize` and `export`. Schema: `schemas/filter.md`.
+//! `filter` and read by `quantize` and `export`. Column meanings: [`COLUMNS`] (rendered in
+//! `docs/reference/kinds/filter.md`); the rules: `schemas/filter.md`.
 
 use pipeline::stage::Context as _;
 use std::sync::Arc;
@@ -9,7 +10,7 @@ use arrow::array::{
 };
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
-use pipeline::stage::{StageError, StageResult};
+use pipeline::stage::{ColumnDocs, StageError, StageResult, TableDoc};
 
 use crate::tables::columns::{col, pack_bits, unpack_bits};
 
@@ -35,6 +36,39 @@ pub struct ViewMask {
     pub mean_conf: f64,
     pub stats: MaskStats,
 }
+
+/// What each column of [`schema`] means.
+pub const COLUMNS: ColumnDocs = &[
+    (&["sample_id"], "the teacher view's sample"),
+    (&["view"], "the view's position in the sample"),
+    (&["width", "height"], "map size"),
+    (
+        &["mask"],
+        "bit-packed validity, pixel i = row-major index, bit `i % 8` (LSB first) of byte `i / 8`",
+    ),
+    (&["valid"], "kept pixels"),
+    (&["valid_fraction"], "valid / (W H)"),
+    (
+        &["mean_conf"],
+        "mean sigmoid(conf) over kept pixels (0 when none)",
+    ),
+    (
+        &["conf_dropped"],
+        "pixels with sigmoid(conf) <= `conf_threshold`",
+    ),
+    (
+        &["edge_dropped"],
+        "confident pixels on an edge (`edge` rule)",
+    ),
+    (&["depth_dropped"], "confident, not an edge, but z <= 0"),
+];
+
+/// The `filter.masks` layout.
+pub const TABLE: TableDoc = TableDoc {
+    schema,
+    columns: &[COLUMNS],
+    notes: Some("schemas/filter.md"),
+};
 
 pub fn schema() -> SchemaRef {
     let u32f = |n: &str| Field::new(n, DataType::UInt32, false);

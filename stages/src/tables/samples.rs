@@ -1,5 +1,6 @@
 //! `sample.samples` as its consumers read it: one [`SampleRow`] per sample (`teacher`,
-//! `colmap`). Schema: `schemas/samples.md`.
+//! `colmap`). Its columns are declared beside
+//! `crate::kinds::sample::stage::samples_schema`; the sampling rules: `schemas/samples.md`.
 
 use arrow::array::{StringArray, UInt32Array, UInt64Array};
 use pipeline::stage::{StageError, StageResult};

@@ -1,6 +1,7 @@
 //! The teacher's output table (`teacher.views`): one row per (sample, view) with the dense
 //! maps at full precision. Written by every teacher model (pi3, ground truth), read by
-//! `filter` and `quantize`. Columns and meanings: `schemas/teacher.md`.
+//! `filter` and `quantize`. Column meanings: [`KEYS`] and [`MAPS`] (rendered in
+//! `docs/reference/kinds/teacher.md`); how the labels are made: `schemas/teacher.md`.
 
 use pipeline::stage::Context as _;
 use std::sync::Arc;
@@ -10,7 +11,7 @@ use arrow::array::{
 };
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
-use pipeline::stage::{StageError, StageResult};
+use pipeline::stage::{ColumnDocs, StageError, StageResult, TableDoc};
 
 use crate::tables::columns::{bytes_f32, col, f32_bytes, pose_at, pose_column, pose_type};
 use crate::tables::manifest::PoseC2W;
@@ -112,6 +113,45 @@ impl TeacherView {
         Ok(())
     }
 }
+
+/// Meanings of the columns that say which view a row is, which the training cache
+/// (`quantize`) carries over as they are.
+pub const KEYS: ColumnDocs = &[
+    (&["sample_id"], "from `sample.samples`"),
+    (&["view"], "position of the view in the sample (0-based)"),
+    (
+        &["dataset", "scene", "split", "strategy"],
+        "from the sample",
+    ),
+    (&["image"], "the image path / URL"),
+    (&["frame"], "the manifest `frame` of the view"),
+    (
+        &["width", "height"],
+        "size of the maps (the model's input resolution)",
+    ),
+    (
+        &["image_width", "image_height"],
+        "size of the source image (maps scale = width / image_width)",
+    ),
+    (
+        &["model"],
+        "the teacher: `ground_truth`, `pi3` or `student`",
+    ),
+];
+
+/// Meanings of the teacher's own maps and pose.
+pub const MAPS: ColumnDocs = &[
+    (&["local_points"], "H x W x 3 float32 little-endian, row-major: camera-frame points, OpenCV axes (x right, y down, z forward); metres for `ground_truth`, pi3's units (up to scale) for `pi3`"),
+    (&["conf"], "H x W float32 little-endian: confidence **logits** (sigmoid gives the confidence)"),
+    (&["pose"], "camera-to-world `[R | t]` row-major, `world = R camera + t`; with `pose_refine: photometric` (networks only) view 0's is the camera head's and the others' are composed from view 0 by the photometric alignment of consecutive views, their translations in the points' unit"),
+];
+
+/// The `teacher.views` layout.
+pub const TABLE: TableDoc = TableDoc {
+    schema,
+    columns: &[KEYS, MAPS],
+    notes: Some("schemas/teacher.md"),
+};
 
 pub fn schema() -> SchemaRef {
     let s = |n: &str| Field::new(n, DataType::Utf8, false);

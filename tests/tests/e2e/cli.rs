@@ -414,7 +414,8 @@ fn a_closed_pipe_ends_the_command_quietly() {
 }
 
 /// `ott3r kinds KIND` prints the kind's inputs and every param with its type, default and
-/// doc, from the same schema as `schemas/recipe.schema.json`; an unknown kind lists the kinds.
+/// doc, from the same schema as `schemas/recipe.schema.json`, and every output with its
+/// columns; an unknown kind lists the kinds.
 #[test]
 fn kinds_kind_prints_every_param_with_type_default_and_doc() {
     let d = tempfile::tempdir().unwrap();
@@ -423,6 +424,18 @@ fn kinds_kind_prints_every_param_with_type_default_and_doc() {
     assert!(out.contains("inputs:\n  cache (required)"), "{out}");
     assert!(out.contains("\n  steps: integer = "), "{out}");
     assert!(out.contains("\n  lr: number = "), "{out}");
+    assert!(
+        out.contains("\noutputs (the first is the default):\n  log: one row per optimizer step"),
+        "{out}"
+    );
+    assert!(
+        out.contains("\n      step (UInt64): the optimizer step"),
+        "{out}"
+    );
+    assert!(
+        out.contains("\n      and: all Float64 and nullable"),
+        "{out}"
+    );
     // Every param of the committed schema's `train` is listed.
     let schema: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(repo_root().join("schemas/recipe.schema.json")).unwrap(),

@@ -65,6 +65,8 @@ fn colmap_baseline_scores_registered_views_and_counts_the_rest_as_failures() {
         q, "views,registered,rra30,rta30,exact,status,timed\n4,3,50.0,50.0,true,ok,true\n",
         "{q}"
     );
+    // eval's columns and COLMAP's own, as the reference declares them.
+    assert_eq!(assert_outputs_as_declared(&d.path().join("r.yaml"), &[]), 4);
 
     // A failed mapper is a failed reconstruction, not a failed stage.
     let o = ott3r_env(

@@ -207,3 +207,43 @@ pub fn small_teacher_sets(workdir: &str) -> Vec<String> {
     .chain([format!("workdir={workdir}")])
     .collect()
 }
+
+/// Checks every committed output of the recipe's stages against the columns its kind declares
+/// (`ott3r kinds KIND`, `docs/reference/`): what the reference says is what was written.
+/// Returns the number of outputs checked.
+pub fn assert_outputs_as_declared(recipe: &Path, sets: &[String]) -> usize {
+    let registry = ott3r_stages::registry();
+    let args = pipeline::cli::RecipeArgs {
+        recipe: recipe.to_path_buf(),
+        set: sets.to_vec(),
+    };
+    let plan = pipeline::cli::load(&args, &registry).expect("the recipe plans");
+    let store = pipeline::store::Store::open(&plan.recipe.workdir).unwrap();
+    let mut checked = 0;
+    for st in &plan.stages {
+        let Some(commit) = pipeline::dataset::read_commit(&store, &st.name).unwrap() else {
+            continue;
+        };
+        for slot in st.kind.outputs() {
+            let record = commit
+                .outputs
+                .get(slot.name)
+                .unwrap_or_else(|| panic!("stage `{}` has no output `{}`", st.name, slot.name));
+            let ds = pipeline::dataset::Dataset::new(&store, &st.name, slot.name, record.clone());
+            for part in 0..ds.num_parts() {
+                let t = ds.read_part(part).unwrap();
+                let m = slot.columns.mismatches(&t.schema);
+                assert!(
+                    m.is_empty(),
+                    "`{}.{}` part {part} differs from what kind `{}` declares: {}",
+                    st.name,
+                    slot.name,
+                    st.kind.kind(),
+                    m.join("; ")
+                );
+            }
+            checked += 1;
+        }
+    }
+    checked
+}

@@ -507,6 +507,8 @@ fn dataset_stage_reruns_when_a_frame_is_added_under_a_relative_root() {
     assert!(st.contains("stale"), "{st}");
     ok(ott3r(d.path(), &["run", "r.yaml"]));
     assert_eq!(q("SELECT count(*) AS n FROM scenes"), "n\n3\n");
+    // The manifest, clouds and masks tables have the columns the reference declares.
+    assert_eq!(assert_outputs_as_declared(&d.path().join("r.yaml"), &[]), 3);
 }
 
 /// A 16-bit millimetre depth PNG.

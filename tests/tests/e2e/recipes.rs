@@ -24,7 +24,8 @@ use pipeline::recipe::{InputSource, Recipe};
 
 use crate::common::repo_root;
 
-/// Tutorial recipes, explained in the README rather than line by line; every other recipe
+/// Tutorial recipes, explained in docs/guide/recipe.md and docs/howto/command-stages.md rather
+/// than line by line; every other recipe
 /// must pass the comment check.
 const COMMENT_EXEMPT: &[&str] = &["demo.yaml", "command-example.yaml"];
 

@@ -42,6 +42,14 @@ fn train_logs_every_step_writes_the_student_and_resumes_exactly() {
     let work = d.path().join("work");
     ok(run(d.path(), &args(&work, &["run", "--only", "synthetic"])));
     ok(run(d.path(), &args(&work, &["run"])));
+    // Every table the demo's kinds wrote has the columns their reference declares.
+    let sets: Vec<String> = args(&work, &["run"])
+        .chunks(2)
+        .filter(|kv| kv[0] == "--set")
+        .map(|kv| kv[1].clone())
+        .collect();
+    let checked = assert_outputs_as_declared(&repo_root().join("recipes/demo.yaml"), &sets);
+    assert!(checked >= 20, "{checked} outputs checked");
     let log_sql = "SELECT step, lr, total, grad_norm, val_total FROM train ORDER BY step";
     let first = ok(run(
         d.path(),

@@ -42,7 +42,8 @@ pub enum TranslationNorm {
     Points,
     /// Each sample's differences divided by its mean teacher baseline (mean `|t|` over the
     /// pairs, a constant): a translation's direction costs the same on a short baseline as
-    /// on a wide one, its length stays supervised (departs from the paper; README, "Pose").
+    /// on a wide one, its length stays supervised (departs from the paper;
+    /// docs/results/2026-12-18-7scenes.md, "Translation").
     Baseline,
 }
 

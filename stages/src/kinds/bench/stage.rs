@@ -19,12 +19,12 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
-use arrow::datatypes::{DataType, Field, Schema};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use ott3r_nn::memory::{self, Resident};
 use pipeline::dataset::Table;
 use pipeline::stage::{
-    ExternalFile, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageResult,
-    TypedStage,
+    Columns, ExternalFile, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput, Stage,
+    StageContext, StageResult, TableDoc, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -105,6 +105,11 @@ impl TypedStage for Bench {
         doc: "a `train` stage (model `student`)",
     }];
     const USES_SEED: bool = true;
+    const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
+        name: "latency",
+        doc: "one row per view count: median seconds per pass, per view, peak resident memory",
+        columns: Columns::Fixed(LATENCY_TABLE),
+    }];
     type Params = BenchParams;
     fn new(p: BenchParams) -> Result<Self, ParamError> {
         let bad = |k: &str, m: String| {
@@ -149,12 +154,46 @@ impl TypedStage for Bench {
     }
 }
 
+/// `bench.latency`: one row per view count.
+fn latency_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("model", DataType::Utf8, false),
+        Field::new("params", DataType::UInt64, false),
+        Field::new("views", DataType::UInt32, false),
+        Field::new("width", DataType::UInt32, false),
+        Field::new("height", DataType::UInt32, false),
+        Field::new("seconds", DataType::Float64, false),
+        Field::new("ms_per_view", DataType::Float64, false),
+        Field::new("peak_rss_mib", DataType::Float64, false),
+        Field::new("base_rss_mib", DataType::Float64, false),
+        Field::new("device", DataType::Utf8, false),
+        Field::new("precision", DataType::Utf8, false),
+        Field::new("device_peak_mib", DataType::Float64, true),
+    ]))
+}
+
+/// The `bench.latency` layout.
+const LATENCY_TABLE: TableDoc = TableDoc {
+    schema: latency_schema,
+    columns: &[&[
+        (&["model"], "`pi3`, `student`, or `<preset> (untrained)`"),
+        (&["params"], "the network's parameter count"),
+        (&["views"], "N, the views of one pass"),
+        (&["width", "height"], "the input resolution (`resolution`)"),
+        (&["seconds"], "median seconds per pass over `repeats` timed passes (after one untimed warm-up)"),
+        (&["ms_per_view"], "milliseconds per view: `1000 seconds / views`"),
+        (&["peak_rss_mib"], "the process's peak resident set during the passes, MiB (Linux `VmHWM`, reset before each N; weights and runtime included)"),
+        (&["base_rss_mib"], "the resident set just before the passes, MiB (the model's own share is peak - base)"),
+        (&["device"], "the `device` it ran on"),
+        (&["precision"], "the `precision` it computed in"),
+        (&["device_peak_mib"], "the peak the device's allocator reserved over the passes, MiB; null on the CPU"),
+    ]],
+    notes: None,
+};
+
 impl Stage for Bench {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new(
-            "latency",
-            "one row per view count: median seconds per pass, per view, peak resident memory",
-        )]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
     fn external_files(&self) -> Vec<ExternalFile> {
         let f = |label: &str, p: &Option<String>| {
@@ -252,21 +291,7 @@ impl Stage for Bench {
             )),
             Arc::new(Float64Array::from_iter(rows.iter().map(|r| r.4))),
         ];
-        let schema = Arc::new(Schema::new(vec![
-            Field::new("model", DataType::Utf8, false),
-            Field::new("params", DataType::UInt64, false),
-            Field::new("views", DataType::UInt32, false),
-            Field::new("width", DataType::UInt32, false),
-            Field::new("height", DataType::UInt32, false),
-            Field::new("seconds", DataType::Float64, false),
-            Field::new("ms_per_view", DataType::Float64, false),
-            Field::new("peak_rss_mib", DataType::Float64, false),
-            Field::new("base_rss_mib", DataType::Float64, false),
-            Field::new("device", DataType::Utf8, false),
-            Field::new("precision", DataType::Utf8, false),
-            Field::new("device_peak_mib", DataType::Float64, true),
-        ]));
-        let b = RecordBatch::try_new(schema, cols).context("bench table")?;
+        let b = RecordBatch::try_new(latency_schema(), cols).context("bench table")?;
         let mut out = PartOutput::default();
         out.summary = json!({"model": name, "params": params, "device": self.p.device, "precision": self.p.precision.as_str(), "rows": rows.iter().map(|r| json!({"views": r.0, "seconds": r.1, "peak_rss_mib": r.2, "device_peak_mib": r.4})).collect::<Vec<_>>()});
         out.tables.insert("latency".into(), Table::from_batch(b));

@@ -16,10 +16,11 @@ use std::path::Path;
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, Float64Array, StringArray, UInt32Array};
-use arrow::datatypes::{DataType, Field, Schema};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
 use pipeline::stage::{
-    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageResult, TypedStage,
+    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput, Stage, StageContext,
+    StageResult, TableDoc, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -113,6 +114,13 @@ impl TypedStage for ColmapBaseline {
             doc: "a manifest with camera-to-world poses",
         },
     ];
+    const OUTPUTS: &'static [OutputSlot] = &[
+        OutputSlot {
+            name: "samples",
+            doc: "eval's columns per sample (depth and reconstruction NaN) plus `registered`, `seconds` and `status`",
+            columns: Columns::Fixed(SAMPLES_TABLE),
+        },
+    ];
     type Params = ColmapParams;
     fn new(p: ColmapParams) -> Result<Self, ParamError> {
         if p.binary.trim().is_empty() {
@@ -131,7 +139,7 @@ impl TypedStage for ColmapBaseline {
 
 impl Stage for ColmapBaseline {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new("samples", "eval's columns per sample (depth and reconstruction NaN) plus `registered`, `seconds` and `status`")]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
     /// Whether (and where) COLMAP is installed, and its size: installing or upgrading it reruns
     /// the stage.
@@ -261,21 +269,43 @@ impl Stage for ColmapBaseline {
 }
 
 /// eval's `samples` columns, then `registered`, `seconds`, `status`.
-fn table(rows: &[Outcome]) -> StageResult<Table> {
-    let evals: Vec<SampleEval> = rows.iter().map(|o| o.eval.clone()).collect();
-    let base = crate::tables::eval::samples_table(&evals)?.concat()?;
-    let mut fields: Vec<Field> = base
-        .schema()
+fn schema() -> SchemaRef {
+    let mut fields: Vec<Field> = crate::tables::eval::schema()
         .fields()
         .iter()
         .map(|f| f.as_ref().clone())
         .collect();
-    let mut cols: Vec<ArrayRef> = base.columns().to_vec();
     fields.extend([
         Field::new("registered", DataType::UInt32, false),
         Field::new("seconds", DataType::Float64, false),
         Field::new("status", DataType::Utf8, false),
     ]);
+    Arc::new(Schema::new(fields))
+}
+
+/// The `colmap.samples` layout: eval's columns mean what they mean there (NaN where COLMAP
+/// gives no value: depth and reconstruction).
+const SAMPLES_TABLE: TableDoc = TableDoc {
+    schema,
+    columns: &[
+        crate::tables::eval::COLUMNS,
+        &[
+            (
+                &["registered"],
+                "views COLMAP registered (the others count as pose failures)",
+            ),
+            (&["seconds"], "wall time of the reconstruction"),
+            (&["status"], "`ok`, or why the sample failed"),
+        ],
+    ],
+    notes: Some("schemas/eval.md"),
+};
+
+/// Rows of [`schema`].
+fn table(rows: &[Outcome]) -> StageResult<Table> {
+    let evals: Vec<SampleEval> = rows.iter().map(|o| o.eval.clone()).collect();
+    let base = crate::tables::eval::samples_table(&evals)?.concat()?;
+    let mut cols: Vec<ArrayRef> = base.columns().to_vec();
     cols.push(Arc::new(UInt32Array::from_iter_values(
         rows.iter().map(|o| o.registered),
     )));
@@ -285,7 +315,6 @@ fn table(rows: &[Outcome]) -> StageResult<Table> {
     cols.push(Arc::new(StringArray::from_iter_values(
         rows.iter().map(|o| o.status.as_str()),
     )));
-    let b = arrow::array::RecordBatch::try_new(Arc::new(Schema::new(fields)), cols)
-        .context("colmap table")?;
+    let b = arrow::array::RecordBatch::try_new(schema(), cols).context("colmap table")?;
     Ok(Table::from_batch(b))
 }

@@ -7,11 +7,11 @@ use std::path::Path;
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, RecordBatch, StringArray, UInt32Array};
-use arrow::datatypes::{DataType, Field, Schema};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
 use pipeline::stage::{
-    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
-    TypedStage,
+    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput, Stage, StageContext,
+    StageError, StageResult, TableDoc, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -72,6 +72,23 @@ impl TypedStage for DatasetAdapter {
     const VERSION: u32 = 2;
     const DOC: &'static str = "Reads an evaluation dataset's folder (7-Scenes or DTU) into the manifest with intrinsics, poses and depth, plus its ground-truth clouds and masks; every malformed or missing file is reported as path:LINE.";
     const INPUTS: &'static [InputSlot] = &[];
+    const OUTPUTS: &'static [OutputSlot] = &[
+        OutputSlot {
+            name: "manifest",
+            doc: "one row per frame with intrinsics, camera-to-world pose and depth",
+            columns: Columns::Fixed(manifest::TABLE),
+        },
+        OutputSlot {
+            name: "gt_clouds",
+            doc: "ground-truth point cloud per scene; empty for 7-Scenes",
+            columns: Columns::Fixed(CLOUDS_TABLE),
+        },
+        OutputSlot {
+            name: "masks",
+            doc: "foreground mask per frame: DTU's `mask/` folder, else empty",
+            columns: Columns::Fixed(MASKS_TABLE),
+        },
+    ];
     type Params = DatasetParams;
     fn new(p: DatasetParams) -> Result<Self, ParamError> {
         let bad = |k: &str, m: String| {
@@ -201,22 +218,63 @@ impl DatasetAdapter {
     }
 }
 
-fn table(schema: Schema, cols: Vec<ArrayRef>) -> StageResult<Table> {
-    let b = RecordBatch::try_new(Arc::new(schema), cols).context("dataset table")?;
+fn table(schema: SchemaRef, cols: Vec<ArrayRef>) -> StageResult<Table> {
+    let b = RecordBatch::try_new(schema, cols).context("dataset table")?;
     Ok(Table::from_batch(b))
 }
+
+/// `<stage>.gt_clouds`: one ground-truth cloud per scene.
+fn clouds_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("dataset", DataType::Utf8, false),
+        Field::new("scene", DataType::Utf8, false),
+        Field::new("cloud", DataType::Utf8, false),
+        Field::new("units", DataType::Utf8, false),
+    ]))
+}
+
+const CLOUDS_TABLE: TableDoc = TableDoc {
+    schema: clouds_schema,
+    columns: &[&[
+        (&["dataset", "scene"], "the scene"),
+        (
+            &["cloud"],
+            "path of its ground-truth cloud (DTU's `Points/stl` PLY)",
+        ),
+        (&["units"], "the cloud's unit: `m` or `mm`"),
+    ]],
+    notes: None,
+};
+
+/// `<stage>.masks`: one foreground mask per frame.
+fn masks_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("dataset", DataType::Utf8, false),
+        Field::new("scene", DataType::Utf8, false),
+        Field::new("frame", DataType::UInt32, false),
+        Field::new("mask", DataType::Utf8, false),
+    ]))
+}
+
+const MASKS_TABLE: TableDoc = TableDoc {
+    schema: masks_schema,
+    columns: &[&[
+        (&["dataset", "scene"], "the scene"),
+        (&["frame"], "the manifest `frame` the mask belongs to"),
+        (
+            &["mask"],
+            "path of the frame's foreground mask image (DTU's `mask/` folder)",
+        ),
+    ]],
+    notes: None,
+};
 
 fn clouds_table(c: &[GtCloud]) -> StageResult<Table> {
     let s = |f: fn(&GtCloud) -> &str| -> ArrayRef {
         Arc::new(StringArray::from_iter_values(c.iter().map(f)))
     };
     table(
-        Schema::new(vec![
-            Field::new("dataset", DataType::Utf8, false),
-            Field::new("scene", DataType::Utf8, false),
-            Field::new("cloud", DataType::Utf8, false),
-            Field::new("units", DataType::Utf8, false),
-        ]),
+        clouds_schema(),
         vec![
             s(|x| &x.dataset),
             s(|x| &x.scene),
@@ -231,12 +289,7 @@ fn masks_table(m: &[Mask]) -> StageResult<Table> {
         Arc::new(StringArray::from_iter_values(m.iter().map(f)))
     };
     table(
-        Schema::new(vec![
-            Field::new("dataset", DataType::Utf8, false),
-            Field::new("scene", DataType::Utf8, false),
-            Field::new("frame", DataType::UInt32, false),
-            Field::new("mask", DataType::Utf8, false),
-        ]),
+        masks_schema(),
         vec![
             s(|x| &x.dataset),
             s(|x| &x.scene),
@@ -248,11 +301,7 @@ fn masks_table(m: &[Mask]) -> StageResult<Table> {
 
 impl Stage for DatasetAdapter {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![
-            OutputDecl::new("manifest", "one row per frame with intrinsics, camera-to-world pose and depth (schemas/manifest.md)"),
-            OutputDecl::new("gt_clouds", "ground-truth point cloud per scene: dataset, scene, cloud (path), units (`m` or `mm`); empty for 7-Scenes"),
-            OutputDecl::new("masks", "foreground mask per frame: dataset, scene, frame, mask (path); DTU's `mask/` folder, else empty"),
-        ]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
 
     /// The root's listing (names and sizes), so that adding or removing a frame reruns the

@@ -4,14 +4,14 @@
 //! scale), relative pose over all view pairs (RRA / RTA at 5, 15, 30 degrees, AUC@30, medians)
 //! and multi-view reconstruction (Umeyama Sim3 on valid correspondences, point-to-point ICP,
 //! accuracy / completion / normal consistency). Output `samples`: one row per sample
-//! (`schemas/eval.md`); the stage summary holds the means.
+//! (`crate::tables::eval`, rendered in `docs/reference/`); the stage summary holds the means.
 
 use std::sync::Arc;
 
 use pipeline::dataset::read_commit;
 use pipeline::stage::{
-    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
-    TypedStage,
+    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput, Stage, StageContext,
+    StageError, StageResult, TypedStage,
 };
 use rayon::prelude::*;
 use schemars::JsonSchema;
@@ -71,6 +71,11 @@ impl TypedStage for Eval {
             doc: "a manifest with depth, poses and intrinsics",
         },
     ];
+    const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
+        name: "samples",
+        doc: "one row per evaluated sample: depth, relative-pose and reconstruction metrics",
+        columns: Columns::Fixed(crate::tables::eval::TABLE),
+    }];
     type Params = EvalParams;
     fn new(p: EvalParams) -> Result<Self, ParamError> {
         if !(p.icp_threshold > 0.0) {
@@ -101,10 +106,7 @@ impl Eval {
 
 impl Stage for Eval {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new(
-            "samples",
-            "one row per evaluated sample: depth, relative-pose and reconstruction metrics (schemas/eval.md)",
-        )]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
     /// One part per part of the predictions cache (a teacher part: samples of one scene), so a
     /// grown corpus scores only its new samples.

@@ -10,8 +10,8 @@ use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
 use pipeline::stage::{
-    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
-    TypedStage,
+    ColumnDocs, Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput, Stage,
+    StageContext, StageError, StageResult, TableDoc, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -126,6 +126,13 @@ impl TypedStage for Export {
             doc: "its `filter` stage: the pixels to keep (else `conf_threshold`)",
         },
     ];
+    const OUTPUTS: &'static [OutputSlot] = &[
+        OutputSlot {
+            name: "frames",
+            doc: "one row per exported frame: image, fitted intrinsics, camera-to-world pose, output folder",
+            columns: Columns::Fixed(FRAMES_TABLE),
+        },
+    ];
     type Params = ExportParams;
     fn new(p: ExportParams) -> Result<Self, ParamError> {
         let bad = |k: &str, m: &str| {
@@ -153,6 +160,32 @@ impl TypedStage for Export {
         })
     }
 }
+
+/// What each column of [`frames_schema`] means.
+pub const FRAMES_COLUMNS: ColumnDocs = &[
+    (&["dataset", "scene"], "the scene"),
+    (&["folder"], "its folder, relative to the stage folder"),
+    (&["image"], "source image path"),
+    (&["name"], "file stem used for the per-frame files (`<frame>_<stem>` when stems repeat)"),
+    (&["frame"], "manifest frame index"),
+    (&["sample_id"], "the sample its prediction came from"),
+    (&["view"], "its view in that sample"),
+    (&["width", "height"], "maps' resolution (the model's input size)"),
+    (&["image_width", "image_height"], "source image size"),
+    (&["fx", "fy", "cx", "cy"], "pinhole fitted to the kept pixels' local points at the maps' resolution, pixel centres at integer coordinates: least squares of `u` on `x/z`, `v` on `y/z`"),
+    (&["pose"], "camera-to-world `[R | t]` row-major, OpenCV axes, after chaining and gauge"),
+    (&["points"], "kept pixels"),
+    (&["valid_fraction"], "`points / (width * height)`"),
+    (&["chain_scale"], "the product of the Sim3 scales applied to its sample (1 when not chained)"),
+    (&["chain_residual"], "weighted median relative residual of the link that chained its sample (null for the first sample and without `align: chunks`)"),
+];
+
+/// The `export.frames` layout.
+pub const FRAMES_TABLE: TableDoc = TableDoc {
+    schema: frames_schema,
+    columns: &[FRAMES_COLUMNS],
+    notes: Some("schemas/export.md"),
+};
 
 pub fn frames_schema() -> SchemaRef {
     let f = |n: &str, t: DataType| Field::new(n, t, false);
@@ -191,7 +224,7 @@ struct FrameRow {
 
 impl Stage for Export {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new("frames", "one row per exported frame: image, fitted intrinsics, camera-to-world pose, output folder")]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
     fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
         // One part per scene: a killed export resumes at the scene it was on, and `--shard`

@@ -5,11 +5,12 @@
 //! not a depth-and-normal edge (`edge: depth_normal`, pi3's newer rule), and a finite point
 //! with z > 0. The teacher's maps are not rewritten: the output is a bit-packed mask per view
 //! plus its statistics, so changing a threshold reruns this cheap stage and what follows,
-//! never the teacher. One part per teacher part. Schema: `schemas/filter.md`.
+//! never the teacher. One part per teacher part. Columns: `crate::tables::masks`;
+//! rules: `schemas/filter.md`.
 
 use pipeline::stage::{
-    InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageResult,
-    TypedStage,
+    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput, PartOutput, Stage,
+    StageContext, StageResult, TypedStage,
 };
 use rayon::prelude::*;
 use schemars::JsonSchema;
@@ -79,6 +80,11 @@ impl TypedStage for Filter {
         required: true,
         doc: "the teacher's views (`teacher`)",
     }];
+    const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
+        name: "masks",
+        doc: "one row per (sample, view): bit-packed validity mask and counts",
+        columns: Columns::Fixed(crate::tables::masks::TABLE),
+    }];
     type Params = FilterParams;
     fn new(p: FilterParams) -> Result<Self, ParamError> {
         let bad = |k: &str, m: &str| {
@@ -113,7 +119,8 @@ impl Filter {
     /// (measured on 7-Scenes at 112x84 with rtol 0.03: 42% of all pixels dropped as edges,
     /// against 7% at rtol 0.14). Says so, as a note, when the rule drops a large share of the
     /// confident pixels: on that data training on the dropped pixels did not change held-out
-    /// depth (README, "Real images"), so it is information, not a fault.
+    /// depth (docs/results/2026-12-18-7scenes.md, "The edge filter drops half the pixels"), so
+    /// it is information, not a fault.
     fn edge_note(
         &self,
         s: &serde_json::Map<String, serde_json::Value>,
@@ -147,10 +154,7 @@ const REFERENCE_WIDTH: u64 = 518;
 
 impl Stage for Filter {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new(
-            "masks",
-            "one row per (sample, view): bit-packed validity mask and counts (schemas/filter.md)",
-        )]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
     fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
         Ok(ctx.dataset("teacher")?.num_parts().max(1))

@@ -4,9 +4,9 @@
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, RecordBatch, StringArray, UInt64Array};
-use arrow::datatypes::{DataType, Field, Schema};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
-use pipeline::stage::{StageError, StageResult};
+use pipeline::stage::{StageError, StageResult, TableDoc};
 use rayon::prelude::*;
 
 use super::csv::{resolve, RawRow};
@@ -207,13 +207,30 @@ impl Ingest {
     }
 }
 
-pub(super) fn rejected_table(rej: &[Rejected]) -> StageResult<Table> {
-    let schema = Arc::new(Schema::new(vec![
+/// `ingest.rejected`: the rows `on_error: skip` left out.
+fn rejected_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
         Field::new("source", DataType::Utf8, false),
         Field::new("line", DataType::UInt64, false),
         Field::new("image", DataType::Utf8, false),
         Field::new("reason", DataType::Utf8, false),
-    ]));
+    ]))
+}
+
+/// The `ingest.rejected` layout.
+pub(super) const REJECTED_TABLE: TableDoc = TableDoc {
+    schema: rejected_schema,
+    columns: &[&[
+        (&["source"], "the CSV"),
+        (&["line"], "its line (1-based, header = line 1)"),
+        (&["image"], "the image as written"),
+        (&["reason"], "what is wrong"),
+    ]],
+    notes: Some("schemas/manifest.md"),
+};
+
+pub(super) fn rejected_table(rej: &[Rejected]) -> StageResult<Table> {
+    let schema = rejected_schema();
     let cols: Vec<ArrayRef> = vec![
         Arc::new(StringArray::from_iter_values(
             rej.iter().map(|r| r.source.as_str()),

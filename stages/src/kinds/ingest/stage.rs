@@ -8,8 +8,8 @@ use indexmap::IndexMap;
 use pipeline::dataset::Dataset;
 use pipeline::fingerprint::Digest;
 use pipeline::stage::{
-    sum_parts, Input, InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage,
-    StageContext, StageError, StageResult, TypedStage,
+    sum_parts, Columns, Input, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput,
+    PartOutput, Stage, StageContext, StageError, StageResult, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -18,6 +18,7 @@ use serde_json::{json, Value};
 use super::across::across_csvs;
 use super::csv::{csvs_in, dataset_rows, read_csv};
 use super::rows::{rejected_table, Rejected};
+use crate::io::video::VideoSampling;
 use crate::tables::manifest::{self, ManifestRow, OnError};
 
 /// How far `ingest` checks the files rows name.
@@ -72,6 +73,12 @@ pub struct IngestParams {
     /// `dataset = 'scannet' AND split = 'train'`. Default: keep all.
     #[serde(default, rename = "where")]
     pub where_: Option<String>,
+    /// Rows whose `image` is a video (`.mp4`, `.mov`, `.mkv`, `.webm`): which frames become
+    /// rows, e.g. `{every: 10}` (default), `{fps: 2}`, with `max_side: 1024` to shrink large
+    /// frames. Frames are decoded by the `ffmpeg` program into this stage's `frames/` folder,
+    /// keyed by the video's content. Default `{every: 10}`.
+    #[serde(default)]
+    pub video: VideoSampling,
 }
 
 pub struct Ingest {
@@ -81,27 +88,39 @@ pub struct Ingest {
 impl TypedStage for Ingest {
     const KIND: &'static str = "ingest";
     const VERSION: u32 = 1;
-    const DOC: &'static str = "Reads manifest CSVs (image path, scene, dataset; optional split, frame, width, height, fx, fy, cx, cy or K, depth, pose) into the manifest table, checking every row.";
+    const DOC: &'static str = "Reads manifest CSVs (image path, scene, dataset; optional split, frame, width, height, fx, fy, cx, cy or K, depth, pose) into the manifest table, checking every row; a row whose image is a video becomes one row per kept frame (decoded by ffmpeg).";
     const INPUTS: &'static [InputSlot] = &[InputSlot {
         name: "manifest",
         required: true,
         doc: "a manifest CSV, a folder of them, or a stage's dataset with the same columns",
     }];
+    const OUTPUTS: &'static [OutputSlot] = &[
+        OutputSlot {
+            name: "manifest",
+            doc: "one row per image",
+            columns: Columns::Fixed(manifest::TABLE),
+        },
+        OutputSlot {
+            name: "rejected",
+            doc: "bad rows with their source, line and reason (empty with on_error: fail)",
+            columns: Columns::Fixed(super::rows::REJECTED_TABLE),
+        },
+    ];
     type Params = IngestParams;
     fn new(p: IngestParams) -> Result<Self, ParamError> {
+        if let Err(msg) = p.video.tag() {
+            return Err(ParamError {
+                path: vec!["video".into()],
+                msg,
+            });
+        }
         Ok(Ingest { p })
     }
 }
 
 impl Stage for Ingest {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![
-            OutputDecl::new("manifest", "one row per image (schemas/manifest.md)"),
-            OutputDecl::new(
-                "rejected",
-                "bad rows with their source, line and reason (empty with on_error: fail)",
-            ),
-        ]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
     fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
         Ok(self.sources(ctx)?.len())
@@ -117,6 +136,18 @@ impl Stage for Ingest {
                     let content = pipeline::filehash::hash_file(path)
                         .unwrap_or_else(|e| format!("unreadable: {e}"));
                     d.field("csv", display).field("content", &content);
+                    // Its videos' frames are in its rows: their content and the sampling
+                    // are in the key (a CSV of images keeps the key it had).
+                    let videos = super::video::videos_named(path, display);
+                    if !videos.is_empty() {
+                        let tag = self.p.video.tag().unwrap_or_default();
+                        d.field("video_sampling", &tag);
+                        for v in &videos {
+                            let c = pipeline::filehash::hash_named(v)
+                                .unwrap_or_else(|e| format!("unreadable: {e}"));
+                            d.field("video", v).field("content", &c);
+                        }
+                    }
                     format!("CSV {display}")
                 }
                 Source::Dataset => {
@@ -132,8 +163,9 @@ impl Stage for Ingest {
         Ok(Some(out))
     }
     fn plan_only_params(&self) -> &'static [&'static str] {
-        // Which CSVs there are is in the parts' digests; each CSV's part keeps its key.
-        &["also"]
+        // Which CSVs there are is in the parts' digests; each CSV's part keeps its key. The
+        // video sampling is in the digest of the CSVs that name videos.
+        &["also", "video"]
     }
     fn check_parts(
         &self,
@@ -213,6 +245,9 @@ impl Stage for Ingest {
             bar.inc(1);
         }
         bar.finish_and_clear();
+        let videos = super::video::expand(ctx, &self.p.video, rows)?;
+        let mut rows = videos.rows;
+        rejected.extend(videos.rejected);
         let file_errors = self.check_files(&mut rows);
         let mut kept = Vec::with_capacity(rows.len());
         for (r, e) in rows.into_iter().zip(file_errors) {
@@ -283,6 +318,17 @@ impl Stage for Ingest {
             "rows": table.num_rows(), "rejected": rejected.len(),
             "filtered_out": before - table.num_rows(), "unknown_columns": unknown,
         });
+        if videos.decoded + videos.reused > 0 {
+            // Whether frames were decoded now or found is the run's story, not the part's.
+            tracing::info!(
+                "ingest `{}`: {} video(s) decoded, {} found decoded by an earlier run",
+                ctx.stage,
+                videos.decoded,
+                videos.reused
+            );
+            out.summary["videos"] = json!(videos.decoded + videos.reused);
+        }
+        out.stored = videos.stored;
         out.tables.insert("manifest".into(), table);
         out.tables
             .insert("rejected".into(), rejected_table(&rejected)?);
@@ -302,11 +348,15 @@ impl Stage for Ingest {
                 }
             }
         }
-        let summary = json!({
+        let mut summary = json!({
             "rows": sum_parts(parts, "rows"), "rejected": sum_parts(parts, "rejected"),
             "filtered_out": sum_parts(parts, "filtered_out"), "unknown_columns": unknown,
             "csvs": parts.len(),
         });
+        let videos = sum_parts(parts, "videos");
+        if videos > 0 {
+            summary["videos"] = json!(videos);
+        }
         Ok((Vec::new(), summary))
     }
 }

@@ -7,8 +7,8 @@
 
 use pipeline::dataset::Table;
 use pipeline::stage::{
-    InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageError,
-    StageResult, TypedStage,
+    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput, PartOutput, Stage,
+    StageContext, StageError, StageResult, TypedStage,
 };
 use rayon::prelude::*;
 use schemars::JsonSchema;
@@ -54,6 +54,18 @@ impl TypedStage for Quantize {
             name: "filter",
             required: true,
             doc: "the masks of those views (`filter`)",
+        },
+    ];
+    const OUTPUTS: &'static [OutputSlot] = &[
+        OutputSlot {
+            name: "views",
+            doc: "one row per (sample, view): metadata, exact pose and coded maps",
+            columns: Columns::Fixed(crate::tables::cache::table::TABLE),
+        },
+        OutputSlot {
+            name: "index",
+            doc: "one row per sample: where `views` holds it (part and row group)",
+            columns: Columns::Fixed(crate::tables::cache::table::INDEX_TABLE),
         },
     ];
     type Params = QuantizeParams;
@@ -154,10 +166,7 @@ pub fn group_by_sample(rows: Vec<CacheRow>) -> Vec<Vec<CacheRow>> {
 
 impl Stage for Quantize {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![
-            OutputDecl::new("views", "one row per (sample, view): metadata, exact pose and coded maps (schemas/cache.md)"),
-            OutputDecl::new("index", "sample_id -> part and row group of `views`"),
-        ]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
     fn plan(&self, ctx: &StageContext) -> StageResult<usize> {
         let (t, f) = (ctx.dataset("teacher")?, ctx.dataset("filter")?);

@@ -12,11 +12,11 @@ use std::sync::Arc;
 use arrow::array::{
     Array, ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array, UInt64Array,
 };
-use arrow::datatypes::{DataType, Field, Schema};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
 use pipeline::stage::{
-    Context as _, InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError,
-    StageResult, TypedStage,
+    Columns, Context as _, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput, Stage,
+    StageContext, StageError, StageResult, TableDoc, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -48,6 +48,11 @@ impl TypedStage for Report {
     const VERSION: u32 = 5;
     const DOC: &'static str = "Several `eval` stages side by side: report.md with summary and per-scene tables and PNG figures (metric bars, error histograms, accuracy vs completion), export previews, and a `summary` table.";
     const INPUTS: &'static [InputSlot] = &[InputSlot { name: "*", required: false, doc: "label: an `eval` stage (a model), an `export` stage (its previews and depth / confidence grids), a `bench` stage (latency and memory), or a manifest with depth (error maps for the exports)" }];
+    const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
+        name: "summary",
+        doc: "one row per model: label, eval stage, samples, mean of every metric",
+        columns: Columns::Fixed(SUMMARY_TABLE),
+    }];
     type Params = ReportParams;
     fn new(p: ReportParams) -> Result<Self, ParamError> {
         Ok(Report { p })
@@ -142,10 +147,7 @@ pub fn tables_md(models: &[ModelRows]) -> String {
 
 impl Stage for Report {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new(
-            "summary",
-            "one row per model: label, eval stage, samples, mean of every metric",
-        )]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(1)
@@ -212,26 +214,19 @@ impl Stage for Report {
         for (label, stage, t) in &exports {
             view_grids.push((label.clone(), export_views(ctx, stage, t, &truth)?));
         }
-        if models.is_empty() {
-            return Err(StageError::new("`report` needs at least one input wired to an `eval` stage (`inputs: {trained: student_eval, ...}`)"));
+        if models.is_empty() && curves.is_empty() && benches.is_empty() && exports.is_empty() {
+            return Err(StageError::new("`report` needs at least one input wired to an `eval`, `train`, `bench` or `export` stage (`inputs: {trained: student_eval, ...}`)"));
         }
         let mut md = format!("# {}\n\n", self.p.title);
-        md += "Models (inputs of this stage, each an `eval` stage over the same split):\n\n";
-        for m in &models {
-            md += &format!(
-                "- **{}**: `{}`, {} samples\n",
-                m.label,
-                m.stage,
-                m.scenes.len()
-            );
+        // A domain without ground truth (pi3 labels only) has no eval: its report is the
+        // training's held-out loss, the reconstruction and the efficiency.
+        let mut figures = Vec::new();
+        if !models.is_empty() {
+            md += &models_md(&models, &empty);
+            figures = plot::report_figures(&models).context("figures")?;
         }
-        for e in &empty {
-            md += &format!("- {e}: no samples (not run here; e.g. COLMAP not installed)\n");
-        }
-        md += "\nDepth: AbsRel and δ<1.25 after per-view median scaling, and after pi3's IRLS scale fit. Pose: RRA / RTA (% of view pairs under the threshold, degrees), AUC@30 (%). Reconstruction: Sim3 + ICP, then accuracy / completion (mean nearest-neighbour distance, ground-truth units) and normal consistency. Definitions: `schemas/eval.md`.\n\n";
-        md += &tables_md(&models);
-        let figures = plot::report_figures(&models).context("figures")?;
         md += "\n## Figures\n\n";
+
         let mut out = PartOutput::default();
         for (name, caption, png) in figures {
             md += &format!("**{caption}**\n\n![{caption}](figures/{name})\n\n");
@@ -298,6 +293,27 @@ impl Stage for Report {
         out.summary = json!({"models": models.iter().map(|m| &m.label).collect::<Vec<_>>(), "see": ["report.md"]});
         Ok(out)
     }
+}
+
+/// The models' list and metric tables (the `eval` inputs).
+fn models_md(models: &[ModelRows], empty: &[String]) -> String {
+    let mut md = String::from(
+        "Models (inputs of this stage, each an `eval` stage over the same split):\n\n",
+    );
+    for m in models {
+        md += &format!(
+            "- **{}**: `{}`, {} samples\n",
+            m.label,
+            m.stage,
+            m.scenes.len()
+        );
+    }
+    for e in empty {
+        md += &format!("- {e}: no samples (not run here; e.g. COLMAP not installed)\n");
+    }
+    md += "\nDepth: AbsRel and δ<1.25 after per-view median scaling, and after pi3's IRLS scale fit. Pose: RRA / RTA (% of view pairs under the threshold, degrees), AUC@30 (%). Reconstruction: Sim3 + ICP, then accuracy / completion (mean nearest-neighbour distance, ground-truth units) and normal consistency. Definitions: `schemas/eval.md`.\n\n";
+    md += &tables_md(models);
+    md
 }
 
 /// A training log's columns as `(step, value)` points (nulls skipped).
@@ -595,12 +611,38 @@ fn read_bench(label: &str, name: &str, t: &Table) -> StageResult<(String, Vec<Be
     Ok((label.to_string(), rows))
 }
 
-fn summary_table(models: &[ModelRows]) -> StageResult<Table> {
+/// `report.summary`: one row per model, the mean of every metric ([`METRICS`]).
+fn summary_schema() -> SchemaRef {
     let mut fields = vec![
         Field::new("model", DataType::Utf8, false),
         Field::new("eval", DataType::Utf8, false),
         Field::new("samples", DataType::UInt64, false),
     ];
+    fields.extend(
+        METRICS
+            .iter()
+            .map(|(name, _)| Field::new(*name, DataType::Float64, true)),
+    );
+    Arc::new(Schema::new(fields))
+}
+
+/// The `report.summary` layout. The metric columns are eval's
+/// ([`crate::tables::eval::METRIC_COLUMNS`]); one line says what each holds.
+const SUMMARY_TABLE: TableDoc = TableDoc {
+    schema: summary_schema,
+    columns: &[&[
+        (&["model"], "the input's label (its slot name in the recipe)"),
+        (&["eval"], "the `eval` stage wired to it"),
+        (&["samples"], "samples that stage scored"),
+        (
+            &crate::tables::eval::METRIC_COLUMNS,
+            "the mean over those samples of eval's column of the same name, non-finite values left out (null when none is finite)",
+        ),
+    ]],
+    notes: None,
+};
+
+fn summary_table(models: &[ModelRows]) -> StageResult<Table> {
     let mut cols: Vec<ArrayRef> = vec![
         Arc::new(StringArray::from_iter_values(
             models.iter().map(|m| m.label.as_str()),
@@ -612,14 +654,13 @@ fn summary_table(models: &[ModelRows]) -> StageResult<Table> {
             models.iter().map(|m| m.scenes.len() as u64),
         )),
     ];
-    for (k, (name, _)) in METRICS.iter().enumerate() {
-        fields.push(Field::new(*name, DataType::Float64, true));
+    for k in 0..METRICS.len() {
         cols.push(Arc::new(Float64Array::from_iter(models.iter().map(|m| {
             let v = m.mean(k, &(0..m.scenes.len()).collect::<Vec<_>>());
             v.is_finite().then_some(v)
         }))));
     }
-    let b = RecordBatch::try_new(Arc::new(Schema::new(fields)), cols)
+    let b = RecordBatch::try_new(summary_schema(), cols)
         .map_err(|e| StageError::new(format!("report summary table: {e}")))?;
     Ok(Table::from_batch(b))
 }

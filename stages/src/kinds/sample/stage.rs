@@ -13,8 +13,8 @@ use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use indexmap::IndexMap;
 use pipeline::dataset::{Dataset, Table};
 use pipeline::stage::{
-    sum_parts, InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext,
-    StageError, StageResult, TypedStage,
+    sum_parts, ColumnDocs, Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput,
+    PartOutput, Stage, StageContext, StageError, StageResult, TableDoc, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -154,6 +154,11 @@ impl TypedStage for Sample {
         doc: "a manifest table (`ingest` or `distill`)",
     }];
     const USES_SEED: bool = true;
+    const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
+        name: "samples",
+        doc: "one row per sample: its views, seed and strategy",
+        columns: Columns::Fixed(SAMPLES_TABLE),
+    }];
     type Params = SampleParams;
     fn new(p: SampleParams) -> Result<Self, ParamError> {
         let bad = |k: &str, m: &str| {
@@ -199,6 +204,26 @@ impl TypedStage for Sample {
     }
 }
 
+/// What each column of [`samples_schema`] means.
+pub const SAMPLES_COLUMNS: ColumnDocs = &[
+    (&["sample_id"], "`<dataset>/<scene>/<sample_index, 4 digits>` (held-out tail: `<dataset>/<scene>/<holdout_split>/<index>`); unique"),
+    (&["dataset", "scene", "split"], "from the manifest (`holdout_split` for a held-out tail's samples)"),
+    (&["sample_index"], "index of the sample within its scene (0-based)"),
+    (&["strategy"], "`temporal`, `strided`, or `chunk` (`strategy: chunks`: consecutive windows sharing `overlap` frames, for inference on long sequences)"),
+    (&["seed"], "the sample's seed: blake3(recipe seed, `dataset/scene`, sample_index), first 8 bytes LE"),
+    (&["views"], "number of views (N, fewer only with `short_scenes: fewer`)"),
+    (&["positions"], "positions of the views in the scene's frame order (0..T-1), ascending"),
+    (&["frames"], "the manifest `frame` values of those views"),
+    (&["images"], "their image paths"),
+];
+
+/// The `sample.samples` layout.
+pub const SAMPLES_TABLE: TableDoc = TableDoc {
+    schema: samples_schema,
+    columns: &[SAMPLES_COLUMNS],
+    notes: Some("schemas/samples.md"),
+};
+
 pub fn samples_schema() -> SchemaRef {
     let list = |t: DataType| DataType::List(Arc::new(Field::new("item", t, true)));
     Arc::new(Schema::new(vec![
@@ -218,10 +243,7 @@ pub fn samples_schema() -> SchemaRef {
 
 impl Stage for Sample {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new(
-            "samples",
-            "one row per sample (schemas/samples.md)",
-        )]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
     /// One part per part of the manifest (`ingest` writes one per CSV, each holding whole
     /// scenes; sampling is per scene), so a new CSV samples only its own scenes.

@@ -2,8 +2,8 @@
 
 use bytes::Bytes;
 use pipeline::stage::{
-    InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage, StageContext, StageError,
-    StageResult, TypedStage,
+    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput, PartOutput, Stage,
+    StageContext, StageError, StageResult, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -80,6 +80,11 @@ impl TypedStage for Synthetic {
     const DOC: &'static str = "Procedural rooms and object orbits with exact depth, poses and intrinsics; RGB PNGs, float32 depth .npy and manifest rows.";
     const INPUTS: &'static [InputSlot] = &[];
     const USES_SEED: bool = true;
+    const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
+        name: "frames",
+        doc: "one row per rendered frame, with the manifest columns",
+        columns: Columns::Fixed(manifest::TABLE),
+    }];
     type Params = SyntheticParams;
     fn new(p: SyntheticParams) -> Result<Self, ParamError> {
         let bad = |k: &str, m: &str| {
@@ -130,10 +135,7 @@ impl Synthetic {
 
 impl Stage for Synthetic {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new(
-            "frames",
-            "one row per rendered frame, with the manifest columns (schemas/manifest.md)",
-        )]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(self.p.scenes)

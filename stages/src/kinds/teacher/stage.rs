@@ -7,7 +7,7 @@
 //!   its camera-to-world column, confidence 1 where depth is valid. The demo's teacher, and
 //!   the upper bound in evaluation (synthetic scenes, real datasets with sensor depth).
 //!
-//! Output `views` (schema in `schemas/teacher.md`): parts of at most `samples_per_part`
+//! Output `views` (columns in `crate::tables::views`, rendered in `docs/reference/`): parts of at most `samples_per_part`
 //! samples of one scene each, so a killed run redoes at most one part, `--shard i/n` spreads
 //! the work over machines, and a part whose samples, manifest rows and files are unchanged is
 //! reused when scenes or datasets are added (each part declares what it reads).
@@ -16,8 +16,8 @@ use std::collections::HashMap;
 use std::sync::{Arc, OnceLock};
 
 use pipeline::stage::{
-    Context as _, ExternalFile, InputSlot, OutputDecl, ParamError, PartInput, PartOutput, Stage,
-    StageContext, StageError, StageResult, TypedStage,
+    Columns, Context as _, ExternalFile, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput,
+    PartOutput, Stage, StageContext, StageError, StageResult, TableDoc, TypedStage,
 };
 use rayon::prelude::*;
 use schemars::JsonSchema;
@@ -98,7 +98,8 @@ pub struct TeacherParams {
     /// sample's consecutive views aligned by direct photometric alignment of the predicted
     /// point maps (Gauss-Newton on SE(3), 3-level pyramid, Huber), from the head's relative
     /// motion and from none, the better fit kept; for views that overlap in order (a video,
-    /// photos taken in order). A departure from the paper (README, "Pose"). Default `none`.
+    /// photos taken in order). A departure from the paper
+    /// (docs/results/2026-12-24-7scenes-photometric-pose.md). Default `none`.
     #[serde(default, skip_serializing_if = "PoseRefine::is_none")]
     pub pose_refine: PoseRefine,
     /// Only the samples for which this SQL predicate over the samples table holds (e.g.
@@ -149,6 +150,18 @@ impl TypedStage for Teacher {
         },
     ];
     const USES_SEED: bool = true;
+    const OUTPUTS: &'static [OutputSlot] = &[
+        OutputSlot {
+            name: "views",
+            doc: "one row per (sample, view): local points, confidence logits, pose",
+            columns: Columns::Fixed(views::TABLE),
+        },
+        OutputSlot {
+            name: "rejected",
+            doc: "samples left out under `on_error: skip` (empty under `on_error: fail`)",
+            columns: Columns::Fixed(REJECTED_TABLE),
+        },
+    ];
     type Params = TeacherParams;
     fn new(p: TeacherParams) -> Result<Self, ParamError> {
         let bad = |k: &str, m: String| {
@@ -409,10 +422,7 @@ impl Teacher {
 
 impl Stage for Teacher {
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![
-            OutputDecl::new("views", "one row per (sample, view): local points, confidence logits, pose (schemas/teacher.md)"),
-            OutputDecl::new("rejected", "samples left out under `on_error: skip`: `sample_id`, `reason` (the file and what is wrong with it)"),
-        ]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
     fn external_files(&self) -> Vec<ExternalFile> {
         let f = |label: &str, p: &Option<String>| {
@@ -555,16 +565,11 @@ fn output(
     rejected: Vec<(String, String)>,
 ) -> StageResult<PartOutput> {
     use arrow::array::{RecordBatch, StringArray};
-    use arrow::datatypes::{DataType, Field, Schema};
     if let Some((id, why)) = rejected.first() {
         tracing::warn!("teacher `{}`: left out {} of {samples} samples (`on_error: skip`; all in `{}.rejected`), e.g. `{id}`: {why}", ctx.stage, rejected.len(), ctx.stage);
     }
-    let schema = Arc::new(Schema::new(vec![
-        Field::new("sample_id", DataType::Utf8, false),
-        Field::new("reason", DataType::Utf8, false),
-    ]));
     let b = RecordBatch::try_new(
-        schema,
+        rejected_schema(),
         vec![
             Arc::new(StringArray::from_iter_values(
                 rejected.iter().map(|r| r.0.as_str()),
@@ -582,6 +587,28 @@ fn output(
         .insert("rejected".into(), pipeline::dataset::Table::from_batch(b));
     Ok(out)
 }
+
+/// `teacher.rejected`: the samples `on_error: skip` left out.
+fn rejected_schema() -> arrow::datatypes::SchemaRef {
+    use arrow::datatypes::{DataType, Field, Schema};
+    Arc::new(Schema::new(vec![
+        Field::new("sample_id", DataType::Utf8, false),
+        Field::new("reason", DataType::Utf8, false),
+    ]))
+}
+
+/// The `teacher.rejected` layout.
+const REJECTED_TABLE: TableDoc = TableDoc {
+    schema: rejected_schema,
+    columns: &[&[
+        (&["sample_id"], "the sample left out"),
+        (
+            &["reason"],
+            "which view and file, and what is wrong with it",
+        ),
+    ]],
+    notes: Some("schemas/teacher.md"),
+};
 
 /// Ground-truth labels of one sample; every view must have depth, intrinsics and a pose, and
 /// all views one size (a model sees one resolution per sample). With `resolution`, the maps

@@ -21,14 +21,14 @@ use std::sync::{Arc, Mutex};
 
 use crate::placement::Precision;
 use arrow::array::{ArrayRef, Float64Array, RecordBatch, UInt64Array};
-use arrow::datatypes::{DataType, Field, Schema};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use ott3r_nn::loss::{CameraLossOptions, ConfidenceMode, LossWeights, TranslationNorm};
 use ott3r_nn::train::{lr_at, Batch, Placement, TrainConfig, Trainer};
 use ott3r_nn::Pi3Config;
 use pipeline::dataset::Table;
 use pipeline::stage::{
-    InputSlot, OutputDecl, ParamError, PartOutput, Stage, StageContext, StageError, StageResult,
-    TypedStage,
+    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput, Stage, StageContext,
+    StageError, StageResult, TableDoc, TypedStage,
 };
 use rayon::prelude::*;
 use schemars::JsonSchema;
@@ -105,7 +105,8 @@ pub struct TrainParams {
     /// Weight of the normal loss (the point loss has weight 1). Default 1.0 (the paper).
     pub normal_weight: f64,
     /// Weight of the camera loss, lambda_cam. Default 0.1 (the paper; the reference's base
-    /// config uses 0.2, `recipes/7scenes-gt.yaml` 1.0: README, "Pose").
+    /// config uses 0.2, `recipes/7scenes-gt.yaml` 1.0: docs/results/2026-12-18-7scenes.md,
+    /// "Pose").
     pub camera_weight: f64,
     /// Weight of the confidence loss. Default 0.05 (the paper).
     pub conf_weight: f64,
@@ -119,8 +120,8 @@ pub struct TrainParams {
     /// Unit of the translation term: `points` (the reference: the sample's normalised point
     /// units, where a 30 Hz video's baselines are a few hundredths and their directions cost
     /// almost nothing) or `baseline` (each sample's translation differences divided by its mean
-    /// teacher baseline, so a direction costs the same on short and wide baselines; README,
-    /// "Pose"). Default `points`.
+    /// teacher baseline, so a direction costs the same on short and wide baselines;
+    /// docs/results/2026-12-18-7scenes.md, "Translation"). Default `points`.
     #[serde(default)]
     pub translation_norm: TransNorm,
     /// Encoder initialisation: a DINOv2-layout safetensors file (`dinov2_vits14` or `_reg`,
@@ -231,6 +232,13 @@ impl TypedStage for Train {
         doc: "a training cache (`quantize`)",
     }];
     const USES_SEED: bool = true;
+    const OUTPUTS: &'static [OutputSlot] = &[
+        OutputSlot {
+            name: "log",
+            doc: "one row per optimizer step: lr, loss terms, gradient norms, samples/s, validation terms",
+            columns: Columns::Open(LOG_TABLE, LOG_MORE),
+        },
+    ];
     type Params = TrainParams;
     fn new(p: TrainParams) -> Result<Self, ParamError> {
         let bad = |k: &str, m: String| {
@@ -489,7 +497,7 @@ impl Stage for Train {
             .collect()
     }
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new("log", "one row per optimizer step: lr, loss terms, gradient norm, samples/s, validation terms")]
+        OutputDecl::from_slots(Self::OUTPUTS)
     }
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(1)
@@ -1191,6 +1199,47 @@ impl LogRow {
     }
 }
 
+/// The columns every training log has, in their order in it: the step's own four, then (after
+/// the columns [`LOG_MORE`] describes) one gradient norm per parameter group.
+fn log_schema() -> SchemaRef {
+    let mut fields = vec![
+        Field::new("step", DataType::UInt64, false),
+        Field::new("lr", DataType::Float64, false),
+        Field::new("grad_norm", DataType::Float64, false),
+        Field::new("samples_per_s", DataType::Float64, false),
+    ];
+    fields.extend(
+        ott3r_nn::train::PARAM_GROUPS
+            .iter()
+            .map(|g| Field::new(format!("grad_norm_{g}"), DataType::Float64, true)),
+    );
+    Arc::new(Schema::new(fields))
+}
+
+const LOG_TABLE: TableDoc = TableDoc {
+    schema: log_schema,
+    columns: &[&[
+        (&["step"], "the optimizer step (0-based: steps done before it)"),
+        (&["lr"], "its learning rate (linear warmup, then cosine to `min_lr`)"),
+        (&["grad_norm"], "global L2 norm of the step's averaged gradient, before clipping"),
+        (&["samples_per_s"], "training samples per second over the step"),
+        (
+            &[
+                "grad_norm_encoder",
+                "grad_norm_decoder",
+                "grad_norm_point",
+                "grad_norm_conf",
+                "grad_norm_camera",
+            ],
+            "the same norm over one parameter group: the encoder (with its projection), the shared decoder, each head",
+        ),
+    ]],
+    notes: None,
+};
+
+/// The log's columns that depend on the params and the model's loss terms.
+const LOG_MORE: &str = "all Float64 and nullable; after `samples_per_s`, one column per loss term of the step (`total`, `local_pts_loss`, `normal_loss`, `camera_loss`, `conf_loss`, ...), then at validation steps (every `val_every`) `val_<name>` for each loss term and held-out score on `val_split` (`val_abs_rel`, `val_delta1`, `val_rra5`, `val_rra15`, `val_rta15`, `val_auc30`, `val_rot_err_median`, `val_trans_err_median` and the one-pose baseline's `val_rra5_identity`, `val_rra15_identity`, `val_rot_err_median_identity`), and with `select_split` `sel_<name>` for the same on that split; after the `grad_norm_<group>` columns, at validation steps, `gterm_<term>_<group>`: each weighted loss term's own gradient norm per group; null where a row has no value";
+
 fn log_table(rows: &[LogRow]) -> StageResult<Table> {
     let names: Vec<String> = rows
         .first()
@@ -1350,5 +1399,42 @@ mod tests {
         );
         let v = serde_json::to_value(params(r#"precision="bf16""#)).unwrap();
         assert_eq!(v["precision"], "bf16");
+    }
+
+    /// The columns the log documents as fixed are in every log, with the documented type, and
+    /// every other column is one of the kinds [`LOG_MORE`] names.
+    #[test]
+    fn the_log_has_its_documented_columns() {
+        let terms = |names: &[&str]| Some(names.iter().map(|n| (n.to_string(), 0.5)).collect());
+        let row = LogRow {
+            step: 3,
+            lr: 1e-4,
+            grad_norm: 2.0,
+            samples_per_s: 8.0,
+            terms: terms(&["total", "camera_loss"]).unwrap(),
+            val: terms(&["total", "abs_rel"]),
+            groups: ott3r_nn::train::PARAM_GROUPS
+                .iter()
+                .map(|g| (g.to_string(), 1.0))
+                .collect(),
+            probe: terms(&["point_encoder"]),
+            sel: terms(&["total"]),
+        };
+        for rows in [vec![], vec![row]] {
+            let t = log_table(&rows).unwrap();
+            for f in log_schema().fields() {
+                let got = t.schema.field_with_name(f.name()).unwrap();
+                assert_eq!(got, f.as_ref());
+            }
+            for f in t.schema.fields() {
+                let n = f.name();
+                let more = ["total", "camera_loss"].contains(&n.as_str())
+                    || ["val_", "sel_", "gterm_"].iter().any(|p| n.starts_with(p));
+                assert!(
+                    log_schema().field_with_name(n).is_ok() || more,
+                    "undocumented log column `{n}`"
+                );
+            }
+        }
     }
 }

@@ -1,4 +1,6 @@
-//! The cache's Arrow layout (`<stage>.views` and `<stage>.index`; `schemas/cache.md`).
+//! The cache's Arrow layout (`<stage>.views` and `<stage>.index`): column meanings in
+//! [`COLUMNS`] and [`INDEX_COLUMNS`] (rendered in `docs/reference/kinds/quantize.md`), the
+//! codec in `schemas/cache.md`.
 
 use std::sync::Arc;
 
@@ -10,7 +12,7 @@ use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::ColumnPath;
-use pipeline::stage::{StageError, StageResult};
+use pipeline::stage::{ColumnDocs, StageError, StageResult, TableDoc};
 
 use super::codec::EncodedView;
 use crate::tables::columns::{col, pose_at, pose_column, pose_type};
@@ -56,6 +58,30 @@ pub struct CacheRow {
     pub meta: ViewMeta,
     pub code: EncodedView,
 }
+
+/// What each column of [`schema`] means, beyond the teacher's keys
+/// ([`crate::tables::views::KEYS`]), carried over as they are.
+pub const COLUMNS: ColumnDocs = &[
+    (&["pose"], "camera-to-world `[R | t]`, the teacher's values exactly (never quantized)"),
+    (&["valid_fraction", "mean_conf"], "from `filter`"),
+    (&["depth_min", "depth_median", "depth_max"], "z over valid pixels (median: the lower middle value); null when no pixel is valid"),
+    (&["fx", "fy", "cx", "cy"], "pinhole implied by the ray model: `fx = 1/a_x`, `cx = -b_x/a_x` (pixels, centres at integers)"),
+    (&["codec"], "codec version (1)"),
+    (&["ray_model"], "`[a_x, b_x, a_y, b_y]`: pixel (u, v) has the ray `(a_x u + b_x, a_y v + b_y, 1)` before its residual"),
+    (&["depth_step"], "`q_z`, the step of ln z"),
+    (&["ray_step"], "`q_r`, the step of the ray residuals (4.8e-4)"),
+    (&["mask"], "zstd frame of the bit-packed mask (as `filter.masks`)"),
+    (&["depth"], "zstd frame of the depth residual stream"),
+    (&["rays"], "zstd frame of the ray residual stream"),
+    (&["conf"], "zstd frame of the confidence residual stream"),
+];
+
+/// The `views` layout of the training cache.
+pub const TABLE: TableDoc = TableDoc {
+    schema,
+    columns: &[COLUMNS, crate::tables::views::KEYS],
+    notes: Some("schemas/cache.md"),
+};
 
 pub fn schema() -> SchemaRef {
     let s = |n: &str| Field::new(n, DataType::Utf8, false);
@@ -297,6 +323,21 @@ pub fn from_batch(b: &RecordBatch, what: &str) -> StageResult<Vec<CacheRow>> {
     }
     Ok(out)
 }
+
+/// What each column of [`index_schema`] means.
+pub const INDEX_COLUMNS: ColumnDocs = &[
+    (&["sample_id"], "the sample"),
+    (&["row_group"], "its row group within the part of `views` with this index part's number (index part i describes views part i; the number is not stored, so a part reused at another position needs no rewrite)"),
+    (&["views"], "rows in the row group"),
+    (&["bytes"], "coded bytes of its maps (blobs plus 56 bytes of numbers per view)"),
+];
+
+/// The `index` layout of the training cache.
+pub const INDEX_TABLE: TableDoc = TableDoc {
+    schema: index_schema,
+    columns: &[INDEX_COLUMNS],
+    notes: Some("schemas/cache.md"),
+};
 
 /// `<stage>.index`: where each sample lives, for random access without a scan.
 pub fn index_schema() -> SchemaRef {
