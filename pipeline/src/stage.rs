@@ -229,6 +229,30 @@ pub struct ParamError {
     pub msg: String,
 }
 
+impl ParamError {
+    /// A problem with the param `key` (a top-level one; [`ParamError::at_path`] for nested).
+    pub fn at(key: &str, msg: impl Into<String>) -> ParamError {
+        ParamError {
+            path: vec![key.into()],
+            msg: msg.into(),
+        }
+    }
+    /// A problem with the nested param at `path` (`["optimizer", "lr"]`).
+    pub fn at_path(path: &[&str], msg: impl Into<String>) -> ParamError {
+        ParamError {
+            path: path.iter().map(|s| s.to_string()).collect(),
+            msg: msg.into(),
+        }
+    }
+    /// A problem with the params as a whole (a combination, not one key).
+    pub fn whole(msg: impl Into<String>) -> ParamError {
+        ParamError {
+            path: Vec::new(),
+            msg: msg.into(),
+        }
+    }
+}
+
 /// An input as a stage sees it.
 #[derive(Debug, Clone)]
 pub enum Input {
