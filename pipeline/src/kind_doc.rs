@@ -71,14 +71,39 @@ pub struct ParamDoc {
     pub required: bool,
     /// The doc comment, one entry per non-empty line, trimmed.
     pub doc: Vec<String>,
+    /// For params whose keys depend on a choice (a `oneOf` schema: `model: pi3` takes
+    /// `weights`): the choices that take this one, as `model: pi3`; empty when every choice
+    /// takes it.
+    pub applies: Vec<String>,
 }
 
-/// Every param of kind `k`, in the schema's order.
+impl ParamDoc {
+    /// ` = default`, ` (required)` or nothing, as the reference and `ott3r kinds` write it.
+    pub fn default_text(&self) -> String {
+        match (&self.default, self.required) {
+            (Some(d), _) => format!(" = {d}"),
+            (None, true) => " (required)".into(),
+            (None, false) => String::new(),
+        }
+    }
+}
+
+/// Every param of kind `k`, in the schema's order. A tagged params schema (`oneOf` branches,
+/// see [`crate::params::tagged_schema`]) gives the union of its branches' params, each with
+/// the choices that take it.
 pub fn params(k: &dyn StageKind) -> Vec<ParamDoc> {
     let mut g = SchemaSettings::draft2020_12().into_generator();
     let schema = k.params_schema(&mut g).to_value();
     let defs: serde_json::Map<String, Value> = g.take_definitions(true).into_iter().collect();
     let params = resolve(&schema, &defs);
+    match params.get("oneOf").and_then(Value::as_array) {
+        Some(branches) => tagged_params(branches, &defs),
+        None => object_params(params, &defs),
+    }
+}
+
+/// The params of one object schema.
+fn object_params(params: &Value, defs: &serde_json::Map<String, Value>) -> Vec<ParamDoc> {
     let required: Vec<&str> = params
         .get("required")
         .and_then(Value::as_array)
@@ -90,7 +115,7 @@ pub fn params(k: &dyn StageKind) -> Vec<ParamDoc> {
     props
         .iter()
         .map(|(name, p)| {
-            let p_res = resolve(p, &defs);
+            let p_res = resolve(p, defs);
             let doc = p
                 .get("description")
                 .or_else(|| p_res.get("description"))
@@ -98,21 +123,83 @@ pub fn params(k: &dyn StageKind) -> Vec<ParamDoc> {
                 .unwrap_or("");
             ParamDoc {
                 name: name.clone(),
-                ty: type_text(p, &defs, 0),
+                ty: type_text(p, defs, 0),
                 default: p
                     .get("default")
                     .or_else(|| p_res.get("default"))
                     .map(compact),
                 required: required.contains(&name.as_str()),
-                doc: doc
-                    .lines()
-                    .map(str::trim)
-                    .filter(|l| !l.is_empty())
-                    .map(String::from)
-                    .collect(),
+                doc: doc_lines(doc),
+                applies: Vec::new(),
             }
         })
         .collect()
+}
+
+fn doc_lines(doc: &str) -> Vec<String> {
+    doc.lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .map(String::from)
+        .collect()
+}
+
+/// The union of the branches' params: the tag (the property that is a `const` in every branch)
+/// first, as `one of` its values, defaulting to the branch that does not require it; then every
+/// other param once, with the branches that take it.
+fn tagged_params(branches: &[Value], defs: &serde_json::Map<String, Value>) -> Vec<ParamDoc> {
+    let per_branch: Vec<Vec<ParamDoc>> = branches
+        .iter()
+        .map(|b| object_params(resolve(b, defs), defs))
+        .collect();
+    let const_of = |b: &Value, name: &str| -> Option<String> {
+        resolve(b, defs)["properties"][name]
+            .get("const")
+            .map(compact)
+    };
+    let tag = per_branch.first().and_then(|ps| {
+        ps.iter()
+            .find(|p| branches.iter().all(|b| const_of(b, &p.name).is_some()))
+            .map(|p| p.name.clone())
+    });
+    let Some(tag) = tag else {
+        return per_branch.into_iter().flatten().collect();
+    };
+    let values: Vec<String> = branches.iter().filter_map(|b| const_of(b, &tag)).collect();
+    let label = |i: usize| format!("{tag}: {}", values[i].trim_matches('"'));
+    let default_branch = per_branch
+        .iter()
+        .position(|ps| ps.iter().any(|p| p.name == tag && !p.required));
+    let mut out = vec![ParamDoc {
+        name: tag.clone(),
+        ty: format!("one of {}", values.join(", ")),
+        default: default_branch.map(|i| values[i].clone()),
+        required: default_branch.is_none(),
+        doc: per_branch
+            .iter()
+            .flat_map(|ps| ps.iter().filter(|p| p.name == tag))
+            .flat_map(|p| p.doc.clone())
+            .collect(),
+        applies: Vec::new(),
+    }];
+    for (i, ps) in per_branch.iter().enumerate() {
+        for p in ps.iter().filter(|p| p.name != tag) {
+            match out.iter_mut().find(|o| o.name == p.name) {
+                Some(o) => o.applies.push(label(i)),
+                None => {
+                    let mut p = p.clone();
+                    p.applies = vec![label(i)];
+                    out.push(p);
+                }
+            }
+        }
+    }
+    for p in out.iter_mut().skip(1) {
+        if p.applies.len() == branches.len() {
+            p.applies.clear();
+        }
+    }
+    out
 }
 
 /// The Arrow type as the tables' docs write it: `Utf8`, `List<UInt32>`,
@@ -200,12 +287,10 @@ pub fn describe(k: &dyn StageKind) -> String {
     } else {
         out.push_str("\nparams (`with:`):\n");
         for p in &params {
-            let default = match (&p.default, p.required) {
-                (Some(d), _) => format!(" = {d}"),
-                (None, true) => " (required)".into(),
-                (None, false) => String::new(),
-            };
-            out.push_str(&format!("  {}: {}{default}\n", p.name, p.ty));
+            out.push_str(&format!("  {}: {}{}\n", p.name, p.ty, p.default_text()));
+            if !p.applies.is_empty() {
+                out.push_str(&format!("      (with {})\n", p.applies.join(" or ")));
+            }
             for line in &p.doc {
                 out.push_str(&format!("      {line}\n"));
             }

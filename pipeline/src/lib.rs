@@ -25,6 +25,7 @@ pub mod filehash;
 pub mod fingerprint;
 pub mod kind_doc;
 pub mod lock;
+pub mod params;
 pub mod plan;
 pub mod plan_memo;
 pub mod progress;

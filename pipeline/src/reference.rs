@@ -161,8 +161,20 @@ fn kind_page(k: &dyn StageKind) -> String {
                 (None, true) => "required".to_string(),
                 (None, false) => String::new(),
             };
+            let applies = if p.applies.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    "(with {}) ",
+                    p.applies
+                        .iter()
+                        .map(|a| format!("`{a}`"))
+                        .collect::<Vec<_>>()
+                        .join(" or ")
+                )
+            };
             s.push_str(&format!(
-                "| `{}` | {} | {default} | {} |\n",
+                "| `{}` | {} | {default} | {applies}{} |\n",
                 p.name,
                 cell(&p.ty),
                 cell(&p.doc.join(" "))

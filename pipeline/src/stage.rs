@@ -528,6 +528,12 @@ pub trait TypedStage: Stage + Sized + 'static {
     /// Whether the recipe seed is part of the fingerprint (kinds that draw random numbers).
     const USES_SEED: bool = false;
     type Params: DeserializeOwned + Serialize + JsonSchema;
+    /// Reads the recipe's `with:` map. By default serde, with the offending key's path; a kind
+    /// whose keys depend on a choice (`model: pi3` takes `weights`) reads it with a
+    /// [`crate::params::ParamMap`] instead, so a key of another choice is named as such.
+    fn parse_params(v: Value) -> std::result::Result<Self::Params, ParamError> {
+        crate::params::deserialize(v)
+    }
     /// Semantic checks beyond types (ranges, combinations).
     fn new(params: Self::Params) -> std::result::Result<Self, ParamError>;
 }
@@ -557,21 +563,7 @@ impl<S: TypedStage> StageKind for Typed<S> {
         generator.subschema_for::<S::Params>()
     }
     fn configure(&self, params: Value) -> std::result::Result<(Box<dyn Stage>, Value), ParamError> {
-        let typed: S::Params = serde_path_to_error::deserialize(params).map_err(|e| {
-            let path = e
-                .path()
-                .iter()
-                .filter_map(|seg| match seg {
-                    serde_path_to_error::Segment::Map { key } => Some(key.clone()),
-                    serde_path_to_error::Segment::Seq { index } => Some(index.to_string()),
-                    _ => None,
-                })
-                .collect();
-            ParamError {
-                path,
-                msg: e.into_inner().to_string(),
-            }
-        })?;
+        let typed = S::parse_params(params)?;
         let resolved = serde_json::to_value(&typed).map_err(|e| ParamError {
             path: vec![],
             msg: format!("params do not serialize: {e}"),

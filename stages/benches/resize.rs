@@ -8,7 +8,8 @@
 
 use std::time::Instant;
 
-use ott3r_stages::io::preprocess::{resize_lanczos_u8, resize_lanczos_u8_per_pixel, Resolution};
+use ott3r_stages::io::preprocess::{resize_lanczos_u8, resize_lanczos_u8_per_pixel};
+use ott3r_stages::io::resolution::Resolution;
 
 const ROUNDS: usize = 41;
 

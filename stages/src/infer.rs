@@ -17,6 +17,9 @@ use pipeline::progress::Progress;
 use pipeline::stage::Registry;
 use serde_json::json;
 
+use crate::kinds::teacher::params::{Labelling, TeacherCommon, TeacherModel, TeacherParams};
+use crate::models::spec::{NetRun, Network, Pi3Weights, StudentWeights};
+
 /// Image file extensions infer picks up from folders.
 const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg"];
 
@@ -56,8 +59,8 @@ pub struct InferArgs {
     pub checkpoint: Option<PathBuf>,
     /// student without --checkpoint: an untrained preset (`tiny`, `ott3r_small`, `ott3r_base`),
     /// for baselines and smoke tests.
-    #[arg(long)]
-    pub preset: Option<String>,
+    #[arg(long, value_enum)]
+    pub preset: Option<crate::models::spec::StudentPreset>,
     /// Keep every k-th image (after sorting), or every k-th frame of a video. Default: every
     /// image, every 10th video frame (as pi3's example).
     #[arg(long)]
@@ -67,7 +70,7 @@ pub struct InferArgs {
     pub fps: Option<f64>,
     /// `budget` (pi3's 255,000-pixel rule), `budget:N`, or `WxH` in multiples of 14.
     #[arg(long, default_value = "budget")]
-    pub resolution: String,
+    pub resolution: crate::io::resolution::Resolution,
     /// Frames per forward pass; longer sequences run in overlapping chunks chained by Sim3.
     #[arg(long, default_value_t = 16)]
     pub chunk: usize,
@@ -204,6 +207,65 @@ fn abs(p: &Path) -> Result<String> {
     Ok(a.to_string_lossy().into_owned())
 }
 
+/// The teacher stage's params for the flags: the same types a recipe's `teacher` reads.
+fn teacher_params(a: &InferArgs) -> Result<TeacherParams> {
+    let net = match a.model {
+        InferModel::Pi3 => {
+            let w = a.weights.as_deref().ok_or_else(|| Error::Usage("--model pi3 needs --weights model.safetensors (the released checkpoint; nothing is downloaded)".into()))?;
+            if a.checkpoint.is_some() || a.preset.is_some() {
+                return Err(Error::Usage(
+                    "--checkpoint and --preset are for --model student".into(),
+                ));
+            }
+            Network::Pi3(Pi3Weights {
+                weights: abs(w)?,
+                config: a.config.as_deref().map(abs).transpose()?,
+            })
+        }
+        InferModel::Student => {
+            if a.weights.is_some() {
+                return Err(Error::Usage("--model student takes --checkpoint (a train stage's student.safetensors), not --weights".into()));
+            }
+            match (&a.checkpoint, a.preset) {
+                (Some(c), None) => {
+                    let c = if c.is_dir() { c.join("student.safetensors") } else { c.clone() };
+                    Network::Student(StudentWeights {
+                        checkpoint: Some(abs(&c)?),
+                        config: a.config.as_deref().map(abs).transpose()?,
+                        preset: None,
+                    })
+                }
+                (None, Some(p)) => Network::Student(StudentWeights {
+                    preset: Some(p),
+                    ..StudentWeights::default()
+                }),
+                _ => return Err(Error::Usage("--model student needs --checkpoint (or --preset for an untrained baseline), not both".into())),
+            }
+        }
+    };
+    // Checked here too, so a typo fails before any image is read.
+    crate::placement::check_device_name(&a.device)
+        .map_err(|e| Error::Usage(format!("--device: {e}")))?;
+    Ok(TeacherParams {
+        model: TeacherModel::Net {
+            net,
+            run: NetRun {
+                device: a.device.clone(),
+                precision: a.precision,
+            },
+            labelling: Labelling {
+                batch_size: a.batch_size,
+                pose_refine: a.pose_refine,
+            },
+        },
+        common: TeacherCommon {
+            samples_per_part: 1,
+            resolution: Some(a.resolution),
+            ..TeacherCommon::default()
+        },
+    })
+}
+
 /// The recipe infer runs (`OUT/.ott3r/infer.yaml`).
 pub fn recipe_text(a: &InferArgs) -> Result<String> {
     if a.chunk < 2 {
@@ -223,53 +285,8 @@ pub fn recipe_text(a: &InferArgs) -> Result<String> {
     }
     // Every value goes into a typed recipe and through the YAML serialiser: a path with `'`,
     // `:`, `#` or spaces is quoted by the serialiser, not by hand.
-    let mut teacher = serde_json::Map::new();
-    let mut put = |k: &str, v: serde_json::Value| {
-        teacher.insert(k.to_string(), v);
-    };
-    match a.model {
-        InferModel::Pi3 => {
-            let w = a.weights.as_deref().ok_or_else(|| Error::Usage("--model pi3 needs --weights model.safetensors (the released checkpoint; nothing is downloaded)".into()))?;
-            if a.checkpoint.is_some() || a.preset.is_some() {
-                return Err(Error::Usage(
-                    "--checkpoint and --preset are for --model student".into(),
-                ));
-            }
-            put("model", json!("pi3"));
-            put("weights", json!(abs(w)?));
-            if let Some(c) = &a.config {
-                put("config", json!(abs(c)?));
-            }
-        }
-        InferModel::Student => {
-            if a.weights.is_some() {
-                return Err(Error::Usage("--model student takes --checkpoint (a train stage's student.safetensors), not --weights".into()));
-            }
-            put("model", json!("student"));
-            match (&a.checkpoint, &a.preset) {
-                (Some(c), None) => {
-                    let c = if c.is_dir() { c.join("student.safetensors") } else { c.clone() };
-                    put("checkpoint", json!(abs(&c)?));
-                    if let Some(j) = &a.config {
-                        put("config", json!(abs(j)?));
-                    }
-                }
-                (None, Some(p)) => put("preset", json!(p)),
-                _ => return Err(Error::Usage("--model student needs --checkpoint (or --preset for an untrained baseline), not both".into())),
-            }
-        }
-    }
-    // Checked here too, so a typo fails before any image is read.
-    crate::placement::check_device_name(&a.device)
-        .map_err(|e| Error::Usage(format!("--device: {e}")))?;
-    put("device", json!(a.device));
-    put("precision", json!(a.precision.as_str()));
-    put("resolution", json!(a.resolution));
-    put("batch_size", json!(a.batch_size));
-    put("samples_per_part", json!(1));
-    if !a.pose_refine.is_none() {
-        put("pose_refine", json!("photometric"));
-    }
+    let teacher = serde_json::to_value(teacher_params(a)?)
+        .map_err(|e| Error::Usage(format!("teacher params: {e}")))?;
     let edge = match a.edge {
         InferEdge::Depth => "depth",
         InferEdge::DepthNormal => "depth_normal",
@@ -300,11 +317,7 @@ pub fn recipe_text(a: &InferArgs) -> Result<String> {
                 json!({"manifest": "ingest"}),
                 json!({"strategy": "chunks", "views": a.chunk, "overlap": a.overlap}),
             ),
-            teacher: stage(
-                "teacher",
-                json!({"samples": "sample"}),
-                serde_json::Value::Object(teacher),
-            ),
+            teacher: stage("teacher", json!({"samples": "sample"}), teacher),
             filter: stage(
                 "filter",
                 json!({"teacher": "teacher"}),

@@ -11,6 +11,7 @@ pub mod names;
 pub mod npz;
 pub mod ply;
 pub mod preprocess;
+pub mod resolution;
 pub mod video;
 
 pub use error::{ReadError, ReadErrorKind};

@@ -5,6 +5,7 @@
 
 pub mod pi3;
 pub mod refine;
+pub mod spec;
 
 use pipeline::stage::{Context, StageContext, StageError, StageResult};
 use schemars::JsonSchema;

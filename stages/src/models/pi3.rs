@@ -14,47 +14,11 @@ use pipeline::stage::{StageError, StageResult};
 use rayon::prelude::*;
 
 use crate::io::image::decode_rgb;
-use crate::io::preprocess::{preprocess_views, Resolution, ResolutionError};
+use crate::io::preprocess::preprocess_views;
+use crate::io::resolution::Resolution;
 use crate::models::refine::{refine_sample, PoseRefine, RefineCounts};
 use crate::tables::samples::SampleRow;
 use crate::tables::views::TeacherView;
-
-/// Parses a `resolution` param: `budget` (pi3's 255,000 pixels), `budget:N`, or `WxH`.
-pub fn parse_resolution(s: &str) -> Result<Resolution, ResolutionError> {
-    let s = s.trim();
-    let r = if s == "budget" {
-        Resolution::Budget {
-            pixels: crate::io::preprocess::PI3_PIXEL_BUDGET,
-        }
-    } else if let Some(n) = s.strip_prefix("budget:") {
-        Resolution::Budget {
-            pixels: n
-                .trim()
-                .parse()
-                .map_err(|_| ResolutionError::NotAPixelCount {
-                    text: s.to_string(),
-                    count: n.to_string(),
-                })?,
-        }
-    } else if let Some((w, h)) = s.split_once(['x', 'X']) {
-        let p = |v: &str| {
-            v.trim()
-                .parse::<u32>()
-                .map_err(|_| ResolutionError::NotANumber {
-                    text: s.to_string(),
-                    side: v.to_string(),
-                })
-        };
-        Resolution::Fixed {
-            width: p(w)?,
-            height: p(h)?,
-        }
-    } else {
-        return Err(ResolutionError::Unknown(s.to_string()));
-    };
-    r.validate()?;
-    Ok(r)
-}
 
 /// Loads pi3 with `config` (JSON; None = the released model) and `weights`.
 pub fn load(

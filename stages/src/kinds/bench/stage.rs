@@ -26,78 +26,20 @@ use pipeline::stage::{
     Columns, ExternalFile, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput, Stage,
     StageContext, StageResult, TableDoc, TypedStage,
 };
-use schemars::JsonSchema;
-use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use crate::models::Model;
-use crate::placement::Precision;
-
-fn d_views() -> Vec<usize> {
-    vec![2, 8, 32]
-}
-fn d_res() -> String {
-    "518x224".into()
-}
-fn d_repeats() -> usize {
-    3
-}
-
-/// Params of `bench`.
-#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
-pub struct BenchParams {
-    /// `student` (the `student` input, a `checkpoint`, or an untrained `preset`) or `pi3`
-    /// (`weights`, optional `config`). Default `student`.
-    #[serde(default = "d_model")]
-    pub model: Model,
-    /// Untrained student preset (`tiny`, `ott3r_small`, `ott3r_base`) when there is no
-    /// `student` input or `checkpoint`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub preset: Option<String>,
-    /// A `student.safetensors` (its JSON beside it or at `config`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub checkpoint: Option<String>,
-    /// pi3: the released `model.safetensors`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub weights: Option<String>,
-    /// pi3: a model config JSON; student: the checkpoint's JSON.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub config: Option<String>,
-    /// View counts N. Default [2, 8, 32] (the paper adds 64 and 128 on a GPU).
-    #[serde(default = "d_views")]
-    pub views: Vec<usize>,
-    /// Input `WxH`, multiples of 14. Default `518x224`.
-    #[serde(default = "d_res")]
-    pub resolution: String,
-    /// Timed passes per N (after one warm-up pass). Default 3.
-    #[serde(default = "d_repeats")]
-    pub repeats: usize,
-    /// The device the model runs on (`cpu`, or `wgpu`, `wgpu:N`, ... in `--features wgpu`
-    /// builds, `cuda`, `cuda:N` in `--features cuda` builds). Default `cpu`.
-    #[serde(
-        default = "crate::placement::cpu",
-        skip_serializing_if = "crate::placement::is_cpu"
-    )]
-    pub device: String,
-    /// `f32`, `bf16` or `f16` weights and activations. Default `f32`.
-    #[serde(default, skip_serializing_if = "Precision::is_f32")]
-    pub precision: Precision,
-}
-
-fn d_model() -> Model {
-    Model::Student
-}
+use super::params::BenchParams;
+use crate::models::spec::Network;
 
 pub struct Bench {
     p: BenchParams,
-    size: (usize, usize),
 }
 
 impl TypedStage for Bench {
     const KIND: &'static str = "bench";
-    // 2: base_rss_mib. 3: device, precision, device_peak_mib.
-    const VERSION: u32 = 3;
+    // 2: base_rss_mib. 3: device, precision, device_peak_mib. 4: params read as types (a
+    // model takes only its own keys).
+    const VERSION: u32 = 4;
     const DOC: &'static str = "Latency and peak memory of a model (a student or pi3) against the number of views, warm-up excluded: the paper's efficiency table, as a `latency` table for `report`.";
     const INPUTS: &'static [InputSlot] = &[InputSlot {
         name: "student",
@@ -111,46 +53,11 @@ impl TypedStage for Bench {
         columns: Columns::Fixed(LATENCY_TABLE),
     }];
     type Params = BenchParams;
+    fn parse_params(v: serde_json::Value) -> Result<BenchParams, ParamError> {
+        BenchParams::parse(v)
+    }
     fn new(p: BenchParams) -> Result<Self, ParamError> {
-        let bad = |k: &str, m: String| {
-            Err(ParamError {
-                path: vec![k.into()],
-                msg: m,
-            })
-        };
-        if p.views.is_empty() || p.views.contains(&0) {
-            return bad(
-                "views",
-                "give at least one view count, each at least 1".into(),
-            );
-        }
-        if p.repeats == 0 {
-            return bad("repeats", "must be at least 1".into());
-        }
-        let size = match crate::models::pi3::parse_resolution(&p.resolution) {
-            Ok(crate::io::preprocess::Resolution::Fixed { width, height }) => (width as usize, height as usize),
-            Ok(_) => return bad("resolution", "a fixed `WxH` (the pixel budget depends on images, which a benchmark does not have)".into()),
-            Err(e) => return bad("resolution", e.to_string()),
-        };
-        if let Err(e) = crate::placement::check_device_name(&p.device) {
-            return bad("device", e.to_string());
-        }
-        match p.model {
-            Model::Pi3 if p.weights.is_none() => {
-                return bad(
-                    "weights",
-                    "model `pi3` needs `weights:` (nothing is downloaded)".into(),
-                )
-            }
-            Model::GroundTruth => {
-                return bad(
-                    "model",
-                    "`ground_truth` is not a network: `student` or `pi3`".into(),
-                )
-            }
-            _ => {}
-        }
-        Ok(Bench { p, size })
+        Ok(Bench { p })
     }
 }
 
@@ -196,56 +103,40 @@ impl Stage for Bench {
         OutputDecl::from_slots(Self::OUTPUTS)
     }
     fn external_files(&self) -> Vec<ExternalFile> {
-        let f = |label: &str, p: &Option<String>| {
-            p.as_ref().map(|p| ExternalFile {
+        self.p
+            .net
+            .files()
+            .into_iter()
+            .map(|(label, path)| ExternalFile {
                 label: label.into(),
-                path: p.clone(),
+                path,
                 optional: false,
             })
-        };
-        f("weights", &self.p.weights)
-            .into_iter()
-            .chain(f("config", &self.p.config))
-            .chain(f("checkpoint", &self.p.checkpoint))
             .collect()
     }
     fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
         Ok(1)
     }
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
-        let device = crate::placement::open(&self.p.device, self.p.precision)?;
-        let net = match self.p.model {
-            Model::Pi3 => crate::models::pi3::load(
-                self.p.config.as_deref().map(|c| ctx.resolve(c)).as_deref(),
-                &ctx.resolve(self.p.weights.as_deref().unwrap_or_default()),
-                &device,
-                self.p.precision.dtype(),
-            ),
-            _ => crate::models::load_student_network(
-                ctx,
-                self.p.checkpoint.as_deref(),
-                self.p.config.as_deref(),
-                self.p.preset.as_deref(),
-                &device,
-                self.p.precision,
-            ),
-        }?;
-        let (w, h) = self.size;
+        let run = &self.p.run;
+        let device = crate::placement::open(&run.device, run.precision)?;
+        let net = self.p.net.load(ctx, &device, run.precision)?;
+        let (w, h) = self.p.size;
         let params = net.config.param_count() as u64;
-        let name = match self.p.model {
-            Model::Pi3 => "pi3".to_string(),
-            _ => self
-                .p
-                .preset
-                .clone()
-                .filter(|_| !ctx.inputs.contains_key("student") && self.p.checkpoint.is_none())
-                .map_or("student".into(), |p| format!("{p} (untrained)")),
+        let name = match &self.p.net {
+            Network::Pi3(_) => "pi3".to_string(),
+            Network::Student(s) => match (s.preset, &s.checkpoint) {
+                (Some(p), None) if !ctx.inputs.contains_key("student") => {
+                    format!("{} (untrained)", p.name())
+                }
+                _ => "student".into(),
+            },
         };
         let mut rng =
             crate::rng::Rng::new(crate::rng::derive_seed(ctx.seed.unwrap_or(0), "bench", 0));
         let mut rows = Vec::new();
-        let bar = ctx.bar(self.p.views.len() as u64, "view counts");
-        for &n in &self.p.views {
+        let bar = ctx.bar(self.p.timing.views.len() as u64, "view counts");
+        for &n in &self.p.timing.views {
             let input: Vec<f32> = (0..n * 3 * h * w).map(|_| rng.f64() as f32).collect();
             let pass = || -> StageResult<f64> {
                 let t = Instant::now();
@@ -259,7 +150,7 @@ impl Stage for Bench {
             let base = memory::resident_mib(Resident::Now);
             // One untimed warm-up pass: allocator, thread pool and shader cache settle.
             let (median, device_peak) =
-                ott3r_nn::device::time_passes(&device, 1, self.p.repeats, pass)?;
+                ott3r_nn::device::time_passes(&device, 1, self.p.timing.repeats, pass)?;
             let peak = memory::resident_mib(Resident::Peak);
             let device_mib = device_peak.map(|b| b as f64 / (1024.0 * 1024.0));
             tracing::info!("bench `{}`: N = {n}: {median:.3} s per pass ({:.1} ms per view), peak RSS {peak:.0} MiB, device {}", ctx.stage, 1e3 * median / n as f64, device_mib.map_or("-".into(), |m| format!("{m:.0} MiB")));
@@ -284,16 +175,16 @@ impl Stage for Bench {
             Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.2))),
             Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.3))),
             Arc::new(StringArray::from_iter_values(
-                rows.iter().map(|_| self.p.device.as_str()),
+                rows.iter().map(|_| run.device.as_str()),
             )),
             Arc::new(StringArray::from_iter_values(
-                rows.iter().map(|_| self.p.precision.as_str()),
+                rows.iter().map(|_| run.precision.as_str()),
             )),
             Arc::new(Float64Array::from_iter(rows.iter().map(|r| r.4))),
         ];
         let b = RecordBatch::try_new(latency_schema(), cols).context("bench table")?;
         let mut out = PartOutput::default();
-        out.summary = json!({"model": name, "params": params, "device": self.p.device, "precision": self.p.precision.as_str(), "rows": rows.iter().map(|r| json!({"views": r.0, "seconds": r.1, "peak_rss_mib": r.2, "device_peak_mib": r.4})).collect::<Vec<_>>()});
+        out.summary = json!({"model": name, "params": params, "device": run.device, "precision": run.precision.as_str(), "rows": rows.iter().map(|r| json!({"views": r.0, "seconds": r.1, "peak_rss_mib": r.2, "device_peak_mib": r.4})).collect::<Vec<_>>()});
         out.tables.insert("latency".into(), Table::from_batch(b));
         Ok(out)
     }

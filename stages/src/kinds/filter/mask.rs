@@ -1,23 +1,12 @@
 //! One teacher view's mask: the confidence threshold and the edge rule applied per pixel, with
 //! the counts of what each test dropped.
 
-use super::{Edge, Filter};
-use crate::geometry::edges::{valid_mask, EdgeRule};
+use super::Filter;
 use crate::tables::masks::{MaskStats, ViewMask};
 use crate::tables::views::{NonFiniteError, TeacherView};
+use ott3r_geom::edges::valid_mask;
 
 impl Filter {
-    fn rule(&self) -> EdgeRule {
-        match self.p.edge {
-            Edge::Depth => EdgeRule::Depth { rtol: self.p.rtol },
-            Edge::DepthNormal => EdgeRule::DepthNormal {
-                rtol: self.p.rtol,
-                normal_tol_deg: self.p.normal_tol_deg,
-            },
-            Edge::None => EdgeRule::None,
-        }
-    }
-
     /// The mask and statistics of one view.
     pub fn view_mask(&self, v: &TeacherView) -> Result<ViewMask, NonFiniteError> {
         v.check_finite()?;
@@ -28,7 +17,7 @@ impl Filter {
             h,
             w,
             self.p.conf_threshold,
-            self.rule(),
+            self.p.edge,
             self.p.kernel,
         );
         let mut stats = MaskStats::default();
@@ -70,18 +59,24 @@ impl Filter {
 
 #[cfg(test)]
 mod tests {
-    use super::super::FilterParams;
+    use super::super::{Edge, FilterParams};
     use super::*;
     use crate::tables::masks::{from_table, to_table};
     use crate::tables::views::test_view;
+    use ott3r_geom::edges::EdgeRule;
     use pipeline::stage::TypedStage;
 
     fn filter(edge: Edge) -> Filter {
         Filter::new(FilterParams {
             conf_threshold: 0.1,
-            edge,
-            rtol: 0.03,
-            normal_tol_deg: 5.0,
+            edge: match edge {
+                Edge::Depth => EdgeRule::Depth { rtol: 0.03 },
+                Edge::DepthNormal => EdgeRule::DepthNormal {
+                    rtol: 0.03,
+                    normal_tol_deg: 5.0,
+                },
+                Edge::None => EdgeRule::None,
+            },
             kernel: 3,
         })
         .unwrap()

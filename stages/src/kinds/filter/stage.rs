@@ -13,59 +13,11 @@ use pipeline::stage::{
     StageContext, StageResult, TypedStage,
 };
 use rayon::prelude::*;
-use schemars::JsonSchema;
-use serde::{Deserialize, Serialize};
 use serde_json::json;
 
+use super::params::FilterParams;
 use crate::tables::masks::{to_table, MaskStats, ViewMask};
 use crate::tables::views;
-
-/// Which edges are removed from the confident pixels.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum Edge {
-    /// `(max z - min z) / z > rtol` over the window (the OTT3R reference).
-    #[default]
-    Depth,
-    /// Depth edges that are also normal edges (> `normal_tol_deg`): pi3's `depth_normal_edge`.
-    DepthNormal,
-    /// Confidence only.
-    None,
-}
-
-fn d_thr() -> f32 {
-    0.1
-}
-fn d_rtol() -> f32 {
-    0.03
-}
-fn d_ntol() -> f32 {
-    5.0
-}
-fn d_k() -> usize {
-    3
-}
-
-/// Params of `filter`.
-#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
-pub struct FilterParams {
-    /// Keep pixels with sigmoid(conf) above this (0..1). Default 0.1.
-    #[serde(default = "d_thr")]
-    pub conf_threshold: f32,
-    /// `depth` (default), `depth_normal` or `none`.
-    #[serde(default)]
-    pub edge: Edge,
-    /// Relative depth tolerance of the edge test. Default 0.03.
-    #[serde(default = "d_rtol")]
-    pub rtol: f32,
-    /// Normal-angle tolerance in degrees (`depth_normal` only). Default 5.
-    #[serde(default = "d_ntol")]
-    pub normal_tol_deg: f32,
-    /// Odd window size of the edge test. Default 3.
-    #[serde(default = "d_k")]
-    pub kernel: usize,
-}
 
 pub struct Filter {
     pub(super) p: FilterParams,
@@ -73,7 +25,9 @@ pub struct Filter {
 
 impl TypedStage for Filter {
     const KIND: &'static str = "filter";
-    const VERSION: u32 = 1;
+    // 2: `edge` read as a tagged rule (a tolerance of another rule is an error), resolved params
+    // recorded in that form; same masks.
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Per-pixel validity of the teacher's labels (confidence threshold and depth / depth-normal edges) as bit-packed masks with per-view statistics.";
     const INPUTS: &'static [InputSlot] = &[InputSlot {
         name: "teacher",
@@ -86,25 +40,11 @@ impl TypedStage for Filter {
         columns: Columns::Fixed(crate::tables::masks::TABLE),
     }];
     type Params = FilterParams;
+    fn parse_params(v: serde_json::Value) -> Result<FilterParams, ParamError> {
+        FilterParams::parse(v)
+    }
     fn new(p: FilterParams) -> Result<Self, ParamError> {
-        let bad = |k: &str, m: &str| {
-            Err(ParamError {
-                path: vec![k.into()],
-                msg: m.into(),
-            })
-        };
-        if !(0.0..1.0).contains(&p.conf_threshold) {
-            return bad("conf_threshold", "must be in [0, 1)");
-        }
-        if !(p.rtol > 0.0 && p.rtol.is_finite()) {
-            return bad("rtol", "must be a positive number");
-        }
-        if !(p.normal_tol_deg > 0.0 && p.normal_tol_deg < 180.0) {
-            return bad("normal_tol_deg", "must be in (0, 180) degrees");
-        }
-        if p.kernel.is_multiple_of(2) || p.kernel > 15 {
-            return bad("kernel", "must be odd and at most 15");
-        }
+        p.check()?;
         Ok(Filter { p })
     }
 }
@@ -129,14 +69,15 @@ impl Filter {
         let get = |k: &str| s.get(k).and_then(|v| v.as_u64()).unwrap_or(0);
         let confident = get("pixels").saturating_sub(get("conf_dropped"));
         let share = get("edge_dropped") as f64 / confident.max(1) as f64;
-        if self.p.edge == Edge::None || confident == 0 || share <= EDGE_SHARE_NOTE {
+        let rtol = self.p.rtol()?;
+        if confident == 0 || share <= EDGE_SHARE_NOTE {
             return None;
         }
         let hint = if width > 0 && width < REFERENCE_WIDTH {
             format!(
                 "; rtol is per pixel step, and rtol {} on the reference's {REFERENCE_WIDTH}-pixel-wide maps is rtol {:.2} on these {width}-pixel-wide ones",
-                self.p.rtol,
-                self.p.rtol as f64 * REFERENCE_WIDTH as f64 / width as f64
+                rtol,
+                rtol as f64 * REFERENCE_WIDTH as f64 / width as f64
             )
         } else {
             String::new()
@@ -144,7 +85,7 @@ impl Filter {
         Some(format!(
             "the edge rule dropped {:.0}% of the confident pixels (rtol {}): at this resolution it removes slanted surfaces, not only depth edges{hint}",
             100.0 * share,
-            self.p.rtol
+            rtol
         ))
     }
 }
@@ -237,17 +178,16 @@ impl Stage for Filter {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kinds::filter::params::Edge;
+    use ott3r_geom::edges::EdgeRule;
 
     #[test]
     fn params_are_checked() {
         let p = |k: usize, thr: f32| {
-            Filter::new(FilterParams {
-                conf_threshold: thr,
-                edge: Edge::Depth,
-                rtol: 0.03,
-                normal_tol_deg: 5.0,
-                kernel: k,
-            })
+            <Filter as TypedStage>::parse_params(
+                json!({"conf_threshold": thr, "edge": "depth", "rtol": 0.03, "kernel": k}),
+            )
+            .and_then(Filter::new)
         };
         assert_eq!(p(4, 0.1).err().unwrap().path, vec!["kernel"]);
         assert_eq!(p(3, 1.5).err().unwrap().path, vec!["conf_threshold"]);
@@ -259,9 +199,10 @@ mod tests {
         let f = |edge: Edge| Filter {
             p: FilterParams {
                 conf_threshold: 0.1,
-                edge,
-                rtol: 0.03,
-                normal_tol_deg: 5.0,
+                edge: match edge {
+                    Edge::None => EdgeRule::None,
+                    _ => EdgeRule::Depth { rtol: 0.03 },
+                },
                 kernel: 3,
             },
         };
