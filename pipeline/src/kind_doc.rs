@@ -182,9 +182,21 @@ fn tagged_params(branches: &[Value], defs: &serde_json::Map<String, Value>) -> V
             .collect(),
         applies: Vec::new(),
     }];
+    let mut relabelled: Vec<String> = Vec::new();
     for (i, ps) in per_branch.iter().enumerate() {
         for p in ps.iter().filter(|p| p.name != tag) {
             match out.iter_mut().find(|o| o.name == p.name) {
+                // One key, two meanings (`config`: pi3's model JSON, a checkpoint's JSON):
+                // each meaning after the choice it holds under.
+                Some(o) if o.doc != p.doc && !p.doc.is_empty() => {
+                    if !relabelled.contains(&o.name) {
+                        let first = format!("`{}`: {}", o.applies[0], o.doc.join(" "));
+                        o.doc = vec![first];
+                        relabelled.push(o.name.clone());
+                    }
+                    o.doc.push(format!("`{}`: {}", label(i), p.doc.join(" ")));
+                    o.applies.push(label(i));
+                }
                 Some(o) => o.applies.push(label(i)),
                 None => {
                     let mut p = p.clone();

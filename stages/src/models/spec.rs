@@ -122,7 +122,8 @@ impl Network {
         }
     }
 
-    /// The files it names whose content decides the output: (label, path, required).
+    /// The files it names whose content decides the output, as (the param, the path); all
+    /// required.
     pub fn files(&self) -> Vec<(&'static str, String)> {
         match self {
             Network::Pi3(p) => std::iter::once(("weights", p.weights.clone()))

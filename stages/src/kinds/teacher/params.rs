@@ -303,6 +303,28 @@ mod tests_support {
     }
 
     #[test]
+    fn the_reference_lists_each_param_with_the_models_that_take_it() {
+        let mut r = pipeline::stage::Registry::default();
+        r.register::<Teacher>();
+        let params = pipeline::kind_doc::params(r.get("teacher").unwrap());
+        let get = |n: &str| {
+            params
+                .iter()
+                .find(|p| p.name == n)
+                .unwrap_or_else(|| panic!("{n}"))
+        };
+        assert_eq!(params[0].name, "model");
+        assert_eq!(params[0].ty, r#"one of "ground_truth", "pi3", "student""#);
+        assert_eq!(params[0].default.as_deref(), Some(r#""ground_truth""#));
+        assert!(get("on_error").applies.is_empty());
+        assert_eq!(get("weights").applies, ["model: pi3"]);
+        assert!(get("weights").required);
+        assert_eq!(get("preset").applies, ["model: student"]);
+        assert_eq!(get("device").applies, ["model: pi3", "model: student"]);
+        assert_eq!(params.iter().filter(|p| p.name == "config").count(), 1);
+    }
+
+    #[test]
     fn params_serialize_back_to_what_parses_them() {
         for v in [
             serde_json::json!({"model": "pi3", "weights": "w", "config": "c.json", "device": "cpu", "batch_size": 2}),
