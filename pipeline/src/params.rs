@@ -83,6 +83,24 @@ impl ParamMap {
         deserialize(Value::Object(part))
     }
 
+    /// Refuses, before anything is read, a key that choice `chosen` does not take (the keys in
+    /// `expected`), so a misspelt key is named as such rather than reported as the key it
+    /// should have been, missing. `other` and the message as in [`ParamMap::deny_rest`].
+    pub fn check_keys(
+        &self,
+        chosen: &str,
+        other: impl Fn(&str) -> Option<String>,
+        expected: &[String],
+    ) -> Result<(), ParamError> {
+        let rest: Map<String, Value> = self
+            .map
+            .iter()
+            .filter(|(k, _)| !expected.contains(k))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        ParamMap { map: rest }.deny_rest(chosen, other, expected)
+    }
+
     /// Refuses the keys left. `chosen` is the choice made (`model: ground_truth`); `other`
     /// names the choices that take a key, for a key this choice does not take; `expected`
     /// lists what this choice does take.
@@ -220,6 +238,15 @@ mod tests {
             .deny_rest("model: a", |_| None, &["n".into(), "name".into()])
             .unwrap_err();
         assert_eq!(e.msg, "unknown field `w`, expected one of `n`, `name`");
+
+        let m = ParamMap::new(json!({"n": 1, "nmae": "x"})).unwrap();
+        let e = m
+            .check_keys("model: a", |_| None, &["n".into(), "name".into()])
+            .unwrap_err();
+        assert_eq!(e.path, ["nmae"]);
+        assert!(m
+            .check_keys("model: a", |_| None, &["n".into(), "nmae".into()])
+            .is_ok());
 
         let mut m = ParamMap::new(json!({"n": "many"})).unwrap();
         let e = m.take_part::<Shared>().unwrap_err();

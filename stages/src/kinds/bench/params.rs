@@ -51,6 +51,25 @@ impl BenchParams {
     pub fn parse(v: Value) -> Result<BenchParams, ParamError> {
         let mut m = ParamMap::new(v)?;
         let tag: Model = m.take("model")?.unwrap_or(Model::Student);
+        let takers = |k: &str| {
+            let has = |names: Vec<String>| names.iter().any(|n| n == k);
+            if has(params::property_names::<Pi3Weights>()) {
+                Some("`model: pi3`".to_string())
+            } else if has(params::property_names::<StudentWeights>()) {
+                Some("`model: student`".to_string())
+            } else {
+                None
+            }
+        };
+        let mut expected = vec!["model".to_string()];
+        expected.extend(match tag {
+            Model::Pi3 => params::property_names::<Pi3Weights>(),
+            _ => params::property_names::<StudentWeights>(),
+        });
+        expected.extend(params::property_names::<NetRun>());
+        expected.extend(params::property_names::<Timing>());
+        let chosen = format!("model: {}", tag.as_str());
+        m.check_keys(&chosen, takers, &expected)?;
         let net = Network::take(tag, &mut m)?;
         let run = NetRun::take(&mut m)?;
         let timing: Timing = m.take_part()?;
@@ -69,24 +88,7 @@ impl BenchParams {
                 "a fixed `WxH` (the pixel budget depends on images, which a benchmark does not have)",
             ));
         };
-        let takers = |k: &str| {
-            let has = |names: Vec<String>| names.iter().any(|n| n == k);
-            if has(params::property_names::<Pi3Weights>()) {
-                Some("`model: pi3`".to_string())
-            } else if has(params::property_names::<StudentWeights>()) {
-                Some("`model: student`".to_string())
-            } else {
-                None
-            }
-        };
-        let mut expected = vec!["model".to_string()];
-        expected.extend(match tag {
-            Model::Pi3 => params::property_names::<Pi3Weights>(),
-            _ => params::property_names::<StudentWeights>(),
-        });
-        expected.extend(params::property_names::<NetRun>());
-        expected.extend(params::property_names::<Timing>());
-        m.deny_rest(&format!("model: {}", tag.as_str()), takers, &expected)?;
+        m.deny_rest(&chosen, takers, &expected)?;
         Ok(BenchParams {
             net,
             run,

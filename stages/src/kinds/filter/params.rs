@@ -97,6 +97,20 @@ impl FilterParams {
     pub fn parse(v: Value) -> Result<FilterParams, ParamError> {
         let mut m = ParamMap::new(v)?;
         let tag: Edge = m.take("edge")?.unwrap_or_default();
+        let takers = |k: &str| match k {
+            "rtol" => Some("`edge: depth` or `edge: depth_normal`".to_string()),
+            "normal_tol_deg" => Some("`edge: depth_normal`".to_string()),
+            _ => None,
+        };
+        let mut expected = vec!["edge".to_string()];
+        expected.extend(params::property_names::<FilterShared>());
+        expected.extend(match tag {
+            Edge::Depth => params::property_names::<DepthTol>(),
+            Edge::DepthNormal => params::property_names::<DepthNormalTol>(),
+            Edge::None => Vec::new(),
+        });
+        let chosen = format!("edge: {}", tag.as_str());
+        m.check_keys(&chosen, takers, &expected)?;
         let shared: FilterShared = m.take_part()?;
         let edge = match tag {
             Edge::Depth => {
@@ -112,19 +126,7 @@ impl FilterParams {
             }
             Edge::None => EdgeRule::None,
         };
-        let takers = |k: &str| match k {
-            "rtol" => Some("`edge: depth` or `edge: depth_normal`".to_string()),
-            "normal_tol_deg" => Some("`edge: depth_normal`".to_string()),
-            _ => None,
-        };
-        let mut expected = vec!["edge".to_string()];
-        expected.extend(params::property_names::<FilterShared>());
-        expected.extend(match tag {
-            Edge::Depth => params::property_names::<DepthTol>(),
-            Edge::DepthNormal => params::property_names::<DepthNormalTol>(),
-            Edge::None => Vec::new(),
-        });
-        m.deny_rest(&format!("edge: {}", tag.as_str()), takers, &expected)?;
+        m.deny_rest(&chosen, takers, &expected)?;
         let p = FilterParams {
             conf_threshold: shared.conf_threshold,
             kernel: shared.kernel,

@@ -124,15 +124,17 @@ impl TeacherParams {
     pub fn parse(v: Value) -> Result<TeacherParams, ParamError> {
         let mut m = ParamMap::new(v)?;
         let tag: Model = m.take("model")?.unwrap_or_default();
+        let chosen = format!("model: {}", tag.as_str());
+        if tag == Model::GroundTruth {
+            ground_truth_runs_no_network(&mut m)?;
+        }
+        m.check_keys(&chosen, takers, &expected(tag))?;
         let common: TeacherCommon = m.take_part()?;
         if common.samples_per_part == 0 {
             return Err(ParamError::at("samples_per_part", "must be at least 1"));
         }
         let model = match tag {
-            Model::GroundTruth => {
-                ground_truth_runs_no_network(&mut m)?;
-                TeacherModel::GroundTruth
-            }
+            Model::GroundTruth => TeacherModel::GroundTruth,
             net => {
                 let net = Network::take(net, &mut m)?;
                 let run = NetRun::take(&mut m)?;
@@ -147,7 +149,6 @@ impl TeacherParams {
                 }
             }
         };
-        let chosen = format!("model: {}", tag.as_str());
         m.deny_rest(&chosen, takers, &expected(tag))?;
         Ok(TeacherParams { model, common })
     }
