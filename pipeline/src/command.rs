@@ -111,16 +111,10 @@ impl TypedStage for CommandStage {
 
     fn new(p: CommandParams) -> Result<Self, ParamError> {
         if p.argv.is_empty() {
-            return Err(ParamError {
-                path: vec!["argv".into()],
-                msg: "must name a program".into(),
-            });
+            return Err(ParamError::at("argv", "must name a program"));
         }
         if p.parts == 0 {
-            return Err(ParamError {
-                path: vec!["parts".into()],
-                msg: "must be at least 1".into(),
-            });
+            return Err(ParamError::at("parts", "must be at least 1"));
         }
         Ok(CommandStage { p })
     }

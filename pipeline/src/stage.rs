@@ -564,10 +564,8 @@ impl<S: TypedStage> StageKind for Typed<S> {
     }
     fn configure(&self, params: Value) -> std::result::Result<(Box<dyn Stage>, Value), ParamError> {
         let typed = S::parse_params(params)?;
-        let resolved = serde_json::to_value(&typed).map_err(|e| ParamError {
-            path: vec![],
-            msg: format!("params do not serialize: {e}"),
-        })?;
+        let resolved = serde_json::to_value(&typed)
+            .map_err(|e| ParamError::whole(format!("params do not serialize: {e}")))?;
         Ok((Box::new(S::new(typed)?), resolved))
     }
 }

@@ -75,10 +75,7 @@ impl TypedStage for Seq {
     type Params = SeqParams;
     fn new(p: SeqParams) -> Result<Self, ParamError> {
         if p.parts == 0 {
-            return Err(ParamError {
-                path: vec!["parts".into()],
-                msg: "must be at least 1".into(),
-            });
+            return Err(ParamError::at("parts", "must be at least 1"));
         }
         Ok(Seq(p))
     }
@@ -154,21 +151,24 @@ impl Stage for Seq {
     }
 }
 
-fn one() -> f64 {
-    1.0
-}
-
 /// Params of `sum`.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct SumParams {
     /// Multiplies each sum. Default 1.
-    #[serde(default = "one")]
     pub scale: f64,
     /// Declare part inputs (input part i and the index), so unchanged input parts are reused.
     /// Default false.
-    #[serde(default)]
     pub keyed: bool,
+}
+
+impl Default for SumParams {
+    fn default() -> Self {
+        SumParams {
+            scale: 1.0,
+            keyed: false,
+        }
+    }
 }
 
 fn sums_schema() -> Arc<Schema> {

@@ -11,25 +11,29 @@ use serde_json::json;
 
 use crate::tables::manifest;
 
-fn default_max() -> usize {
-    200
-}
-
 /// Params of `distill`.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct DistillParams {
     /// Frames kept per scene at most: a scene of T frames keeps every `ceil(T / max_frames)`-th
     /// frame starting with the first, so a 1000-frame scene with the default keeps 200 (stride
     /// 5) and a 20-frame scene is kept whole. Default 200.
-    #[serde(default = "default_max")]
     pub max_frames: usize,
     /// A fixed stride for every scene instead of the rule above. Default none.
-    #[serde(default)]
     pub stride: Option<usize>,
     /// SQL predicate (polars) selecting the rows to keep before thinning. Default: all.
-    #[serde(default, rename = "where")]
+    #[serde(rename = "where")]
     pub where_: Option<String>,
+}
+
+impl Default for DistillParams {
+    fn default() -> Self {
+        DistillParams {
+            max_frames: 200,
+            stride: None,
+            where_: None,
+        }
+    }
 }
 
 /// The stride for a scene of `t` frames: `ceil(t / max_frames)`, at least 1.
@@ -58,16 +62,10 @@ impl TypedStage for Distill {
     type Params = DistillParams;
     fn new(p: DistillParams) -> Result<Self, ParamError> {
         if p.max_frames == 0 {
-            return Err(ParamError {
-                path: vec!["max_frames".into()],
-                msg: "must be at least 1".into(),
-            });
+            return Err(ParamError::at("max_frames", "must be at least 1"));
         }
         if p.stride == Some(0) {
-            return Err(ParamError {
-                path: vec!["stride".into()],
-                msg: "must be at least 1".into(),
-            });
+            return Err(ParamError::at("stride", "must be at least 1"));
         }
         Ok(Distill { p })
     }

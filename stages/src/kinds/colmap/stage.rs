@@ -31,38 +31,35 @@ use crate::tables::eval::SampleEval;
 use crate::tables::manifest_index::ManifestIndex;
 use crate::tables::samples::{read_samples, SampleRow};
 
-fn d_binary() -> String {
-    "colmap".into()
-}
-fn d_split() -> Option<String> {
-    Some("test".into())
-}
-fn d_true() -> bool {
-    true
-}
-
 /// Params of `colmap`.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct ColmapParams {
     /// The COLMAP executable (a name on PATH or a path). Default `colmap`.
-    #[serde(default = "d_binary")]
     pub binary: String,
     /// Samples of this split only (null: all). Default `test`.
-    #[serde(default = "d_split")]
     pub split: Option<String>,
     /// One shared pinhole camera per sample (`ImageReader.single_camera`), as for video.
     /// Default true.
-    #[serde(default = "d_true")]
     pub single_camera: bool,
     /// SIFT on the GPU (needs a CUDA build of COLMAP). Default false.
-    #[serde(default)]
     pub use_gpu: bool,
     /// When the binary is not installed: `fail` (a clear error) or `skip` (an empty table and
     /// a warning, so a recipe such as the demo runs on machines without COLMAP; installing it
     /// later changes the fingerprint and reruns the stage). Default `fail`.
-    #[serde(default)]
     pub missing: Missing,
+}
+
+impl Default for ColmapParams {
+    fn default() -> Self {
+        ColmapParams {
+            binary: "colmap".into(),
+            split: Some("test".into()),
+            single_camera: true,
+            use_gpu: false,
+            missing: Missing::default(),
+        }
+    }
 }
 
 /// What to do without the COLMAP binary.
@@ -124,10 +121,7 @@ impl TypedStage for ColmapBaseline {
     type Params = ColmapParams;
     fn new(p: ColmapParams) -> Result<Self, ParamError> {
         if p.binary.trim().is_empty() {
-            return Err(ParamError {
-                path: vec!["binary".into()],
-                msg: "must name the COLMAP executable".into(),
-            });
+            return Err(ParamError::at("binary", "must name the COLMAP executable"));
         }
         Ok(ColmapBaseline {
             p,

@@ -91,39 +91,36 @@ impl TypedStage for DatasetAdapter {
     ];
     type Params = DatasetParams;
     fn new(p: DatasetParams) -> Result<Self, ParamError> {
-        let bad = |k: &str, m: String| {
-            Err(ParamError {
-                path: vec![k.into()],
-                msg: m,
-            })
-        };
         if p.root.trim().is_empty() {
-            return bad("root", "`root` must name the dataset's folder".into());
+            return Err(ParamError::at(
+                "root",
+                "`root` must name the dataset's folder",
+            ));
         }
         if p.root.contains("://") {
-            return bad(
+            return Err(ParamError::at(
                 "root",
-                "`root` must be a local folder (its listing is read)".into(),
-            );
+                "`root` must be a local folder (its listing is read)",
+            ));
         }
         if let Some(s) = p.scenes.iter().find(|s| s.trim().is_empty()) {
-            return bad("scenes", format!("empty scene name `{s}`"));
+            return Err(ParamError::at("scenes", format!("empty scene name `{s}`")));
         }
         if p.split.as_deref().is_some_and(|s| s.trim().is_empty()) {
-            return bad("split", "`split` must not be empty".into());
+            return Err(ParamError::at("split", "`split` must not be empty"));
         }
         if let Some(k) = p.intrinsics {
             if p.format == Format::Dtu {
-                return bad(
+                return Err(ParamError::at(
                     "intrinsics",
-                    "DTU's intrinsics come from its cam files; `intrinsics` is for 7scenes".into(),
-                );
+                    "DTU's intrinsics come from its cam files; `intrinsics` is for 7scenes",
+                ));
             }
             if !(k[0] > 0.0 && k[1] > 0.0 && k.iter().all(|v| v.is_finite())) {
-                return bad(
+                return Err(ParamError::at(
                     "intrinsics",
                     format!("`[fx, fy, cx, cy]` must be finite with fx, fy > 0, got {k:?}"),
-                );
+                ));
             }
         }
         Ok(DatasetAdapter { p })

@@ -23,30 +23,27 @@ use crate::tables::cache::CacheReader;
 use crate::tables::eval::{samples_table, SampleEval, SUMMARY};
 use crate::tables::manifest_index::ManifestIndex;
 
-fn d_split() -> Option<String> {
-    Some("test".into())
-}
-fn d_icp() -> f64 {
-    0.1
-}
-fn d_max_points() -> usize {
-    20_000
-}
-
 /// Params of `eval`.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct EvalParams {
     /// Evaluate the samples of this split (`null` = all). Default `test`.
-    #[serde(default = "d_split")]
     pub split: Option<String>,
     /// ICP correspondence threshold in the ground truth's unit (0.1 m; 100 for DTU's mm).
-    #[serde(default = "d_icp")]
     pub icp_threshold: f64,
     /// Reconstruction uses at most this many correspondences per sample (every k-th valid
     /// pixel, deterministic), since ICP and normals cost O(n log n). Default 20000.
-    #[serde(default = "d_max_points")]
     pub max_points: usize,
+}
+
+impl Default for EvalParams {
+    fn default() -> Self {
+        EvalParams {
+            split: Some("test".into()),
+            icp_threshold: 0.1,
+            max_points: 20_000,
+        }
+    }
 }
 
 pub struct Eval {
@@ -79,16 +76,10 @@ impl TypedStage for Eval {
     type Params = EvalParams;
     fn new(p: EvalParams) -> Result<Self, ParamError> {
         if !(p.icp_threshold > 0.0) {
-            return Err(ParamError {
-                path: vec!["icp_threshold".into()],
-                msg: "must be positive".into(),
-            });
+            return Err(ParamError::at("icp_threshold", "must be positive"));
         }
         if p.max_points < 10 {
-            return Err(ParamError {
-                path: vec!["max_points".into()],
-                msg: "must be at least 10".into(),
-            });
+            return Err(ParamError::at("max_points", "must be at least 10"));
         }
         Ok(Eval {
             p,

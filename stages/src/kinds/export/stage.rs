@@ -36,64 +36,48 @@ pub enum Gauge {
     FirstCamera,
 }
 
-fn d_conf() -> f32 {
-    0.1
-}
-fn d_points3d() -> usize {
-    100_000
-}
-fn d_one() -> usize {
-    1
-}
-fn d_tiles() -> usize {
-    4
-}
-fn d_tile_w() -> u32 {
-    320
-}
-fn d_true() -> bool {
-    true
-}
-
 /// Params of `export`.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct ExportParams {
     /// `none` (samples share one world; a frame seen twice keeps its first prediction) or
     /// `chunks` (chain samples by a Sim3 on their shared frames: `sample` `strategy: chunks`).
     /// Default `none`.
-    #[serde(default = "d_align")]
     pub align: Align,
     /// `none` or `first_camera` (the first frame becomes the origin). Default `none`.
-    #[serde(default)]
     pub gauge: Gauge,
     /// Keep pixels with sigmoid(conf) above this when there is no `masks` input. Default 0.1.
-    #[serde(default = "d_conf")]
     pub conf_threshold: f32,
     /// Points in COLMAP's `points3D.txt` (a regular subsample of the cloud). Default 100000.
-    #[serde(default = "d_points3d")]
     pub max_points3d: usize,
     /// Every k-th kept pixel of each view goes into `points.ply`. Default 1 (all).
-    #[serde(default = "d_one")]
     pub ply_stride: usize,
     /// Write `depth/` and `confidence/` maps. Default true.
-    #[serde(default = "d_true")]
     pub depth_maps: bool,
     /// Tiles in `preview.png` (0: no preview). Default 4.
-    #[serde(default = "d_tiles")]
     pub preview_tiles: usize,
     /// Width of one preview tile in pixels. Default 320.
-    #[serde(default = "d_tile_w")]
     pub preview_width: u32,
     /// Also write `fused.ply`: the cloud merged on a voxel grid (one point per occupied voxel:
     /// mean position and colour, highest confidence), the voxel edge being this fraction of
     /// the scene's first frame's median depth (e.g. 0.005). Default 0: no fused cloud.
-    #[serde(default)]
     pub fuse_voxel: f64,
 }
 
-fn d_align() -> Align {
-    Align::None
+impl Default for ExportParams {
+    fn default() -> Self {
+        ExportParams {
+            align: Align::None,
+            gauge: Gauge::default(),
+            conf_threshold: 0.1,
+            max_points3d: 100_000,
+            ply_stride: 1,
+            depth_maps: true,
+            preview_tiles: 4,
+            preview_width: 320,
+            fuse_voxel: 0.0,
+        }
+    }
 }
 
 /// A chain link whose median relative residual is above this (5% of depth) is reported: the
@@ -135,23 +119,17 @@ impl TypedStage for Export {
     ];
     type Params = ExportParams;
     fn new(p: ExportParams) -> Result<Self, ParamError> {
-        let bad = |k: &str, m: &str| {
-            Err(ParamError {
-                path: vec![k.into()],
-                msg: m.into(),
-            })
-        };
         if p.ply_stride == 0 {
-            return bad("ply_stride", "must be at least 1");
+            return Err(ParamError::at("ply_stride", "must be at least 1"));
         }
         if !(0.0..1.0).contains(&p.conf_threshold) {
-            return bad("conf_threshold", "must be in [0, 1)");
+            return Err(ParamError::at("conf_threshold", "must be in [0, 1)"));
         }
         if p.preview_tiles > 16 {
-            return bad("preview_tiles", "at most 16");
+            return Err(ParamError::at("preview_tiles", "at most 16"));
         }
         if !(p.fuse_voxel.is_finite() && (0.0..=1.0).contains(&p.fuse_voxel)) {
-            return bad("fuse_voxel", "must be in [0, 1] (a fraction of the first frame's median depth; 0: no fused cloud)");
+            return Err(ParamError::at("fuse_voxel", "must be in [0, 1] (a fraction of the first frame's median depth; 0: no fused cloud)"));
         }
         Ok(Export {
             p,

@@ -39,46 +39,46 @@ pub enum CheckMode {
     Decode,
 }
 
-fn checks() -> CheckFiles {
-    CheckFiles::Header(true)
-}
-
-fn default_split() -> String {
-    "train".into()
-}
-
 /// Params of `ingest`.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct IngestParams {
     /// `fail` (default) or `skip` bad rows into `rejected`.
-    #[serde(default)]
     pub on_error: OnError,
     /// `true`: check that each image exists and read its size from the file header (no
     /// decode). `decode`: decode every image once (catches truncated files with a valid
     /// header). `false`: the CSV must give `width` and `height` and no file is opened. Default
     /// true.
-    #[serde(default = "checks")]
     pub check_files: CheckFiles,
     /// Dataset name for CSVs without a `dataset` column. Default: the column is required.
-    #[serde(default)]
     pub dataset: Option<String>,
     /// Split for CSVs without a `split` column. Default `train`.
-    #[serde(default = "default_split")]
     pub split: String,
     /// More CSV files, ingested after the `manifest` input (relative to the recipe). Default none.
-    #[serde(default)]
     pub also: Vec<String>,
     /// SQL predicate (polars) on the manifest columns keeping a subset, e.g.
     /// `dataset = 'scannet' AND split = 'train'`. Default: keep all.
-    #[serde(default, rename = "where")]
+    #[serde(rename = "where")]
     pub where_: Option<String>,
     /// Rows whose `image` is a video (`.mp4`, `.mov`, `.mkv`, `.webm`): which frames become
     /// rows, e.g. `{every: 10}` (default), `{fps: 2}`, with `max_side: 1024` to shrink large
     /// frames. Frames are decoded by the `ffmpeg` program into this stage's `frames/` folder,
     /// keyed by the video's content. Default `{every: 10}`.
-    #[serde(default)]
     pub video: VideoSampling,
+}
+
+impl Default for IngestParams {
+    fn default() -> Self {
+        IngestParams {
+            on_error: OnError::default(),
+            check_files: CheckFiles::Header(true),
+            dataset: None,
+            split: "train".into(),
+            also: Vec::new(),
+            where_: None,
+            video: VideoSampling::default(),
+        }
+    }
 }
 
 pub struct Ingest {
@@ -109,10 +109,7 @@ impl TypedStage for Ingest {
     type Params = IngestParams;
     fn new(p: IngestParams) -> Result<Self, ParamError> {
         if let Err(msg) = p.video.tag() {
-            return Err(ParamError {
-                path: vec!["video".into()],
-                msg,
-            });
+            return Err(ParamError::at("video", msg));
         }
         Ok(Ingest { p })
     }

@@ -20,18 +20,19 @@ use crate::tables::cache::table::{self, CacheRow, IndexEntry, ViewMeta};
 use crate::tables::masks::{self, ViewMask};
 use crate::tables::views::{self, TeacherView};
 
-fn d_level() -> i32 {
-    3
-}
-
 /// Params of `quantize`.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct QuantizeParams {
     /// zstd level of the coded maps (1..=19; higher is smaller and slower to write, reading
     /// speed barely changes). Default 3.
-    #[serde(default = "d_level")]
     pub level: i32,
+}
+
+impl Default for QuantizeParams {
+    fn default() -> Self {
+        QuantizeParams { level: 3 }
+    }
 }
 
 pub struct Quantize {
@@ -71,10 +72,7 @@ impl TypedStage for Quantize {
     type Params = QuantizeParams;
     fn new(p: QuantizeParams) -> Result<Self, ParamError> {
         if !(1..=19).contains(&p.level) {
-            return Err(ParamError {
-                path: vec!["level".into()],
-                msg: "must be in 1..=19".into(),
-            });
+            return Err(ParamError::at("level", "must be in 1..=19"));
         }
         Ok(Quantize { p })
     }

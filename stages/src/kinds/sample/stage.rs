@@ -53,91 +53,70 @@ pub enum ShortScenes {
     Fewer,
 }
 
-fn d_views() -> usize {
-    20
-}
-fn d_ratio() -> f64 {
-    0.5
-}
-fn d_jitter() -> f64 {
-    0.35
-}
-fn d_retry() -> f64 {
-    0.40
-}
-fn d_max() -> usize {
-    10
-}
-fn d_passes() -> usize {
-    1
-}
-fn d_overlap() -> usize {
-    4
-}
-
 /// Params of `sample`.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct SampleParams {
     /// Views per sample (N). Default 20 (the reference).
-    #[serde(default = "d_views")]
     pub views: usize,
     /// `temporal`, `strided` or `mixed`. Default `mixed`.
-    #[serde(default)]
     pub strategy: Mode,
     /// Share of strided samples for `mixed` (hard ratio r, 0..1). Default 0.5.
-    #[serde(default = "d_ratio")]
     pub hard_ratio: f64,
     /// Strided jitter as a fraction of the bin width (T-1)/(N-1). Default 0.35.
-    #[serde(default = "d_jitter")]
     pub jitter: f64,
     /// Jitter of the redraws when indices collide. Default 0.40 (the reference).
-    #[serde(default = "d_retry")]
     pub retry_jitter: f64,
     /// Samples per scene: min(max_samples, passes · floor(T / N)). Default 10.
-    #[serde(default = "d_max")]
     pub max_samples: usize,
     /// How many times a scene's frames are sampled: `passes · floor(T / N)` samples before the
     /// `max_samples` cap, each a fresh draw of its own seed (so the first floor(T / N) are the
     /// same with any `passes`). Above 1, frames appear in several samples: more distinct view
     /// sets (and view pairs for the camera loss) from the same frames. Default 1 (the
     /// reference: a scene is not sampled more densely than its frames support).
-    #[serde(default = "d_passes")]
     pub passes: usize,
     /// Apply `passes` to the scenes of this split only (e.g. `train`: more training samples,
     /// the held-out samples as they are); the others get one pass. Default: every split.
-    #[serde(default)]
     pub passes_split: Option<String>,
     /// Scenes shorter than `views`: `skip` (default) or `fewer`.
-    #[serde(default)]
     pub short_scenes: ShortScenes,
     /// `chunks`: frames each window shares with the previous one (at least 1, below `views`).
     /// Default 4.
-    #[serde(default = "d_overlap")]
     pub overlap: usize,
     /// SQL predicate (polars) on the manifest selecting the frames to sample from. Default: all.
-    #[serde(default, rename = "where")]
+    #[serde(rename = "where")]
     pub where_: Option<String>,
     /// Hold out the last fraction of every `holdout_from` scene's frames (0..0.5) as samples of
     /// split `holdout_split`, e.g. a validation set for `train`'s `select_split` that is
     /// neither trained on nor the test set. `views` frames between the two parts are sampled
     /// by neither, so no held-out frame is within one temporal window of a training frame.
     /// Default 0: no holdout.
-    #[serde(default)]
     pub holdout_tail: f64,
     /// The split whose scenes lose their tail to the holdout. Default `train`.
-    #[serde(default = "d_holdout_from")]
     pub holdout_from: String,
     /// The held-out samples' split (their ids end `/<split>/NNNN`). Default `val`.
-    #[serde(default = "d_holdout_split")]
     pub holdout_split: String,
 }
 
-fn d_holdout_from() -> String {
-    "train".into()
-}
-fn d_holdout_split() -> String {
-    "val".into()
+impl Default for SampleParams {
+    fn default() -> Self {
+        SampleParams {
+            views: 20,
+            strategy: Mode::default(),
+            hard_ratio: 0.5,
+            jitter: 0.35,
+            retry_jitter: 0.40,
+            max_samples: 10,
+            passes: 1,
+            passes_split: None,
+            short_scenes: ShortScenes::default(),
+            overlap: 4,
+            where_: None,
+            holdout_tail: 0.0,
+            holdout_from: "train".into(),
+            holdout_split: "val".into(),
+        }
+    }
 }
 
 pub struct Sample {
@@ -161,44 +140,38 @@ impl TypedStage for Sample {
     }];
     type Params = SampleParams;
     fn new(p: SampleParams) -> Result<Self, ParamError> {
-        let bad = |k: &str, m: &str| {
-            Err(ParamError {
-                path: vec![k.into()],
-                msg: m.into(),
-            })
-        };
         if p.views == 0 {
-            return bad("views", "must be at least 1");
+            return Err(ParamError::at("views", "must be at least 1"));
         }
         if p.passes == 0 {
-            return bad("passes", "must be at least 1");
+            return Err(ParamError::at("passes", "must be at least 1"));
         }
         if p.passes > 1 && p.strategy == Mode::Chunks {
-            return bad("passes", "does not apply to `strategy: chunks` (its windows cover the frames once, in order)");
+            return Err(ParamError::at("passes", "does not apply to `strategy: chunks` (its windows cover the frames once, in order)"));
         }
         if !(0.0..=1.0).contains(&p.hard_ratio) {
-            return bad("hard_ratio", "must be in [0, 1]");
+            return Err(ParamError::at("hard_ratio", "must be in [0, 1]"));
         }
         if p.strategy == Mode::Chunks && (p.overlap == 0 || p.overlap >= p.views) {
-            return bad("overlap", "with `strategy: chunks`, overlap must be at least 1 and below `views` (windows are chained by their shared frames)");
+            return Err(ParamError::at("overlap", "with `strategy: chunks`, overlap must be at least 1 and below `views` (windows are chained by their shared frames)"));
         }
         if !(0.0..0.5).contains(&p.holdout_tail) {
-            return bad(
+            return Err(ParamError::at(
                 "holdout_tail",
                 "must be in [0, 0.5) (a fraction of each scene's frames)",
-            );
+            ));
         }
         if p.holdout_tail > 0.0 && p.holdout_from == p.holdout_split {
-            return bad(
+            return Err(ParamError::at(
                 "holdout_split",
                 "must differ from `holdout_from` (the held-out samples need their own split)",
-            );
+            ));
         }
         if !(0.0..=0.5).contains(&p.jitter) || !(0.0..=0.5).contains(&p.retry_jitter) {
-            return bad(
+            return Err(ParamError::at(
                 "jitter",
                 "jitter and retry_jitter must be in [0, 0.5] (a fraction of the bin width)",
-            );
+            ));
         }
         Ok(Sample { p })
     }

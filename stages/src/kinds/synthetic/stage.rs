@@ -15,59 +15,45 @@ use crate::io::depth::npy_f32;
 use crate::rng::derive_seed;
 use crate::tables::manifest::{self, ManifestRow};
 
-fn d_scenes() -> usize {
-    4
-}
-fn d_frames() -> usize {
-    40
-}
-fn d_w() -> u32 {
-    224
-}
-fn d_h() -> u32 {
-    168
-}
-fn d_kinds() -> Vec<SceneKind> {
-    vec![SceneKind::Room, SceneKind::Object]
-}
-fn d_test() -> usize {
-    1
-}
-fn d_dataset() -> String {
-    "synthetic".into()
-}
-
 /// Params of `synthetic`.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct SyntheticParams {
     /// Number of scenes (one part each). Default 4.
-    #[serde(default = "d_scenes")]
     pub scenes: usize,
     /// Frames per scene. Default 40.
-    #[serde(default = "d_frames")]
     pub frames: usize,
     /// Image width in pixels. Default 224.
-    #[serde(default = "d_w")]
     pub width: u32,
     /// Image height in pixels. Default 168.
-    #[serde(default = "d_h")]
     pub height: u32,
     /// Scene types, used in turn: `room` (walk-through, small baselines) and `object` (orbit,
     /// wide baselines). Default `[room, object]`.
-    #[serde(default = "d_kinds")]
     pub kinds: Vec<SceneKind>,
     /// The last this-many scenes get split `test`, the others `train`. Default 1. Adding
     /// scenes moves the test split; a growing corpus wants `test_every`.
-    #[serde(default = "d_test")]
     pub test_scenes: usize,
     /// Instead of `test_scenes`: every k-th scene (indices k-1, 2k-1, ...) is `test`, so
     /// adding scenes never changes an existing scene's split (nor its part). Default: unset.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub test_every: Option<usize>,
     /// Dataset name in the manifest. Default `synthetic`.
-    #[serde(default = "d_dataset")]
     pub dataset: String,
+}
+
+impl Default for SyntheticParams {
+    fn default() -> Self {
+        SyntheticParams {
+            scenes: 4,
+            frames: 40,
+            width: 224,
+            height: 168,
+            kinds: vec![SceneKind::Room, SceneKind::Object],
+            test_scenes: 1,
+            test_every: None,
+            dataset: "synthetic".into(),
+        }
+    }
 }
 
 pub struct Synthetic {
@@ -87,23 +73,23 @@ impl TypedStage for Synthetic {
     }];
     type Params = SyntheticParams;
     fn new(p: SyntheticParams) -> Result<Self, ParamError> {
-        let bad = |k: &str, m: &str| {
-            Err(ParamError {
-                path: vec![k.into()],
-                msg: m.into(),
-            })
-        };
         if p.scenes == 0 || p.frames == 0 {
-            return bad("scenes", "`scenes` and `frames` must be at least 1");
+            return Err(ParamError::at(
+                "scenes",
+                "`scenes` and `frames` must be at least 1",
+            ));
         }
         if p.width < 8 || p.height < 8 || p.width > 4096 || p.height > 4096 {
-            return bad("width", "`width` and `height` must be in 8..=4096");
+            return Err(ParamError::at(
+                "width",
+                "`width` and `height` must be in 8..=4096",
+            ));
         }
         if p.kinds.is_empty() {
-            return bad("kinds", "name at least one scene kind");
+            return Err(ParamError::at("kinds", "name at least one scene kind"));
         }
         if p.test_every == Some(0) {
-            return bad("test_every", "must be at least 1");
+            return Err(ParamError::at("test_every", "must be at least 1"));
         }
         Ok(Synthetic { p })
     }
