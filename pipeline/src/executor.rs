@@ -1132,7 +1132,10 @@ impl<'p, 'r> Engine<'p, 'r> {
             .collect();
         guard(name, None, || st.stage.check_parts(&ctx, &assembled))?;
         let summaries: Vec<Value> = records.iter().map(|r| r.summary.clone()).collect();
-        let (finish_artifacts, summary) = guard(name, None, || st.stage.finish(&ctx, &summaries))?;
+        let crate::stage::Finished {
+            artifacts: finish_artifacts,
+            summary,
+        } = guard(name, None, || st.stage.finish(&ctx, &summaries))?;
         let mut artifacts: Vec<FileRecord> = records
             .iter()
             .flat_map(|r| r.artifacts.iter().cloned())

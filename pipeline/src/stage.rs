@@ -415,10 +415,51 @@ pub struct PartInput {
     pub label: String,
 }
 
-/// The sum of the integer `key` over part summaries (absent or non-integer counts as 0): how
-/// `finish` totals per-part counts.
-pub fn sum_parts(parts: &[Value], key: &str) -> u64 {
-    parts.iter().map(|p| p[key].as_u64().unwrap_or(0)).sum()
+impl PartOutput {
+    /// Sets [`PartOutput::summary`] from a kind's typed part summary.
+    pub fn set_summary(&mut self, summary: &impl Serialize) -> StageResult<()> {
+        self.summary = serde_json::to_value(summary)
+            .map_err(|e| StageError::new(format!("part summary does not serialize: {e}")))?;
+        Ok(())
+    }
+}
+
+/// The part summaries [`Stage::finish`] is handed, read as the kind's typed part summary. A
+/// part recorded by an older run may lack a newer key, so `T` should be `#[serde(default)]`.
+pub fn part_summaries<T: DeserializeOwned>(parts: &[Value]) -> StageResult<Vec<T>> {
+    parts
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            T::deserialize(v)
+                .map_err(|e| StageError::new(format!("summary of part {i} does not read: {e}")))
+        })
+        .collect()
+}
+
+/// What [`Stage::finish`] produced: artifacts and the summary for `_stage.json`.
+#[derive(Debug, Default)]
+pub struct Finished {
+    /// Artifacts: name relative to the stage folder -> bytes.
+    pub artifacts: Vec<(String, bytes::Bytes)>,
+    pub summary: Value,
+}
+
+impl Finished {
+    /// No artifacts and this summary.
+    pub fn summary(summary: &impl Serialize) -> StageResult<Finished> {
+        let summary = serde_json::to_value(summary)
+            .map_err(|e| StageError::new(format!("stage summary does not serialize: {e}")))?;
+        Ok(Finished {
+            artifacts: Vec::new(),
+            summary,
+        })
+    }
+    /// Adds artifact `name` (relative to the stage folder).
+    pub fn with_artifact(mut self, name: impl Into<String>, bytes: bytes::Bytes) -> Finished {
+        self.artifacts.push((name.into(), bytes));
+        self
+    }
 }
 
 /// A configured stage: a kind with validated params.
@@ -487,18 +528,17 @@ pub trait Stage: Send + Sync {
     /// After every part is committed: artifacts and a summary for `_stage.json`. `parts`
     /// holds each part's summary in order. By default the summary is the one part's summary
     /// for a single-part stage, the list of non-null part summaries otherwise.
-    fn finish(
-        &self,
-        _ctx: &StageContext,
-        parts: &[Value],
-    ) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
+    fn finish(&self, _ctx: &StageContext, parts: &[Value]) -> StageResult<Finished> {
         let non_null: Vec<Value> = parts.iter().filter(|v| !v.is_null()).cloned().collect();
         let summary = match (parts.len(), non_null.len()) {
             (_, 0) => Value::Null,
             (1, _) => non_null[0].clone(),
             _ => Value::Array(non_null),
         };
-        Ok((Vec::new(), summary))
+        Ok(Finished {
+            artifacts: Vec::new(),
+            summary,
+        })
     }
 }
 

@@ -7,12 +7,12 @@ use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt64Array
 use arrow::datatypes::{DataType, Field, Schema};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use serde_json::{json, Value};
+use serde_json::Value;
 
 use crate::dataset::Table;
 use crate::stage::{
-    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput, PartOutput, Registry, Stage,
-    StageContext, StageError, StageResult, TableDoc, TypedStage,
+    part_summaries, Columns, Finished, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput,
+    PartOutput, Registry, Stage, StageContext, StageError, StageResult, TableDoc, TypedStage,
 };
 
 /// The builtins plus `seq` and `sum`.
@@ -44,6 +44,13 @@ pub struct SeqParams {
     /// Default false.
     #[serde(default)]
     pub keyed: bool,
+}
+
+/// `seq`'s part and stage summary: rows written.
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+struct SeqSummary {
+    rows: u64,
 }
 
 /// `seq`: `parts x rows_per_part` rows `(part, row, value, label)`; value depends on the seed.
@@ -132,22 +139,16 @@ impl Stage for Seq {
             RecordBatch::try_new(seq_schema(), cols).map_err(|e| StageError::new(e.to_string()))?;
         let mut out = PartOutput::default();
         out.tables.insert("rows".into(), Table::from_batch(b));
-        out.summary = json!({"rows": n});
+        out.set_summary(&SeqSummary { rows: n as u64 })?;
         Ok(out)
     }
-    fn finish(
-        &self,
-        _ctx: &StageContext,
-        parts: &[Value],
-    ) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
-        let total: u64 = parts.iter().filter_map(|p| p["rows"].as_u64()).sum();
-        Ok((
-            vec![(
-                "report.txt".into(),
-                bytes::Bytes::from(format!("{total} rows\n")),
-            )],
-            json!({"rows": total}),
-        ))
+    fn finish(&self, _ctx: &StageContext, parts: &[Value]) -> StageResult<Finished> {
+        let rows = part_summaries::<SeqSummary>(parts)?
+            .iter()
+            .map(|p| p.rows)
+            .sum();
+        Ok(Finished::summary(&SeqSummary { rows })?
+            .with_artifact("report.txt", bytes::Bytes::from(format!("{rows} rows\n"))))
     }
 }
 

@@ -19,8 +19,8 @@ use arrow::array::{ArrayRef, Float64Array, StringArray, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
 use pipeline::stage::{
-    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput, Stage, StageContext,
-    StageResult, TableDoc, TypedStage,
+    part_summaries, Columns, Finished, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput,
+    Stage, StageContext, StageResult, TableDoc, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -187,21 +187,16 @@ impl Stage for ColmapBaseline {
                 .collect(),
         ))
     }
-    fn finish(
-        &self,
-        _ctx: &StageContext,
-        parts: &[serde_json::Value],
-    ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
-        let sum_u = |k: &str| pipeline::stage::sum_parts(parts, k);
-        let mut s = json!({
-            "samples": sum_u("samples"), "failed": sum_u("failed"),
-            "seconds": parts.iter().map(|p| p["seconds"].as_f64().unwrap_or(0.0)).sum::<f64>(),
-            "registered_views": sum_u("registered_views"),
-        });
-        if let Some(why) = parts.iter().find_map(|p| p["skipped"].as_str()) {
-            s["skipped"] = json!(why);
-        }
-        Ok((Vec::new(), s))
+    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<Finished> {
+        let parts = part_summaries::<Summary>(parts)?;
+        let sum = |f: fn(&Summary) -> u64| parts.iter().map(f).sum();
+        Finished::summary(&Summary {
+            samples: sum(|p| p.samples),
+            failed: sum(|p| p.failed),
+            seconds: parts.iter().map(|p| p.seconds).sum(),
+            registered_views: sum(|p| p.registered_views),
+            skipped: parts.iter().find_map(|p| p.skipped.clone()),
+        })
     }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         if self.p.missing == Missing::Skip && find_binary(&self.p.binary, ctx.recipe_dir).is_none()
@@ -211,7 +206,10 @@ impl Stage for ColmapBaseline {
                 tracing::warn!("colmap `{}`: `{}` is not installed: skipped (`missing: skip`); install COLMAP (Debian: `apt install colmap`) and rerun", ctx.stage, self.p.binary);
             }
             let mut out = PartOutput::default();
-            out.summary = json!({"samples": 0, "skipped": "COLMAP is not installed"});
+            out.set_summary(&SkippedPart {
+                samples: 0,
+                skipped: "COLMAP is not installed".into(),
+            })?;
             out.tables.insert("samples".into(), table(&[])?);
             return Ok(out);
         }
@@ -252,14 +250,38 @@ impl Stage for ColmapBaseline {
         bar.finish_and_clear();
         let failed = rows.iter().filter(|o| o.status != "ok").count();
         let mut out = PartOutput::default();
-        out.summary = json!({
-            "samples": rows.len(), "failed": failed,
-            "seconds": rows.iter().map(|o| o.seconds).sum::<f64>(),
-            "registered_views": rows.iter().map(|o| o.registered as u64).sum::<u64>(),
-        });
+        out.set_summary(&Summary {
+            samples: rows.len() as u64,
+            failed: failed as u64,
+            seconds: rows.iter().map(|o| o.seconds).sum(),
+            registered_views: rows.iter().map(|o| o.registered as u64).sum(),
+            skipped: None,
+        })?;
         out.tables.insert("samples".into(), table(&rows)?);
         Ok(out)
     }
+}
+
+/// What a part that ran records and, summed over the parts, the stage's summary in
+/// `_stage.json`.
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Summary {
+    pub samples: u64,
+    pub failed: u64,
+    pub seconds: f64,
+    pub registered_views: u64,
+    /// Why the stage did nothing (`missing: skip` without the binary).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub skipped: Option<String>,
+}
+
+/// What a part records when the binary is missing (`missing: skip`); read back as a
+/// [`Summary`].
+#[derive(Debug, Default, Serialize, Deserialize)]
+pub struct SkippedPart {
+    pub samples: u64,
+    pub skipped: String,
 }
 
 /// eval's `samples` columns, then `registered`, `seconds`, `status`.

@@ -10,13 +10,12 @@ use std::sync::Arc;
 
 use pipeline::dataset::read_commit;
 use pipeline::stage::{
-    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput, Stage, StageContext,
-    StageError, StageResult, TypedStage,
+    part_summaries, Columns, Finished, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput,
+    Stage, StageContext, StageError, StageResult, TypedStage,
 };
 use rayon::prelude::*;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use super::score::eval_sample;
 use crate::tables::cache::CacheReader;
@@ -184,34 +183,103 @@ impl Stage for Eval {
         let n = evals.len().max(1) as f64;
         let mean = |f: &dyn Fn(&SampleEval) -> f64| evals.iter().map(f).sum::<f64>() / n;
         let mut out = PartOutput::default();
-        out.summary = json!({
-            "samples": evals.len(),
-            "abs_rel_median": mean(&|e| e.abs_rel_median), "delta1_median": mean(&|e| e.delta1_median),
-            "abs_rel_irls": mean(&|e| e.abs_rel_irls), "delta1_irls": mean(&|e| e.delta1_irls),
-            "rra30": mean(&|e| e.rra[2]), "rta30": mean(&|e| e.rta[2]), "auc30": mean(&|e| e.auc30),
-            "acc": mean(&|e| e.acc), "comp": mean(&|e| e.comp), "nc": mean(&|e| e.nc),
-        });
+        out.set_summary(&Means {
+            samples: evals.len() as u64,
+            abs_rel_median: mean(&|e| e.abs_rel_median),
+            delta1_median: mean(&|e| e.delta1_median),
+            abs_rel_irls: mean(&|e| e.abs_rel_irls),
+            delta1_irls: mean(&|e| e.delta1_irls),
+            rra30: mean(&|e| e.rra[2]),
+            rta30: mean(&|e| e.rta[2]),
+            auc30: mean(&|e| e.auc30),
+            acc: mean(&|e| e.acc),
+            comp: mean(&|e| e.comp),
+            nc: mean(&|e| e.nc),
+        })?;
         out.tables.insert("samples".into(), samples_table(&evals)?);
         Ok(out)
     }
     /// The means over every evaluated sample: the parts' means weighted by their samples.
-    fn finish(
-        &self,
-        _ctx: &StageContext,
-        parts: &[serde_json::Value],
-    ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
-        let count = |p: &serde_json::Value| p["samples"].as_u64().unwrap_or(0);
-        let total: u64 = parts.iter().map(count).sum();
-        let mut s = serde_json::Map::new();
-        s.insert("samples".into(), json!(total));
-        for k in SUMMARY {
+    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<Finished> {
+        let parts = part_summaries::<Means>(parts)?;
+        let total: u64 = parts.iter().map(|p| p.samples).sum();
+        let mut means = [0.0; SUMMARY.len()];
+        for (k, m) in means.iter_mut().enumerate() {
             let sum: f64 = parts
                 .iter()
-                .filter(|p| count(p) > 0)
-                .map(|p| p[k].as_f64().unwrap_or(f64::NAN) * count(p) as f64)
+                .filter(|p| p.samples > 0)
+                .map(|p| p.metrics()[k] * p.samples as f64)
                 .sum();
-            s.insert(k.into(), json!(sum / total.max(1) as f64));
+            *m = sum / total.max(1) as f64;
         }
-        Ok((Vec::new(), serde_json::Value::Object(s)))
+        Finished::summary(&Means::from_metrics(total, means))
     }
+}
+
+/// A part's means over its samples and, weighted by the parts' samples, the stage's summary
+/// in `_stage.json`. A mean over no finite value is NaN, which JSON records as `null`.
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Means {
+    pub samples: u64,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub abs_rel_median: f64,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub delta1_median: f64,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub abs_rel_irls: f64,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub delta1_irls: f64,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub rra30: f64,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub rta30: f64,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub auc30: f64,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub acc: f64,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub comp: f64,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub nc: f64,
+}
+
+impl Means {
+    /// The means in [`SUMMARY`] order.
+    fn metrics(&self) -> [f64; SUMMARY.len()] {
+        [
+            self.abs_rel_median,
+            self.delta1_median,
+            self.abs_rel_irls,
+            self.delta1_irls,
+            self.rra30,
+            self.rta30,
+            self.auc30,
+            self.acc,
+            self.comp,
+            self.nc,
+        ]
+    }
+    fn from_metrics(samples: u64, m: [f64; SUMMARY.len()]) -> Means {
+        let [abs_rel_median, delta1_median, abs_rel_irls, delta1_irls, rra30, rta30, auc30, acc, comp, nc] =
+            m;
+        Means {
+            samples,
+            abs_rel_median,
+            delta1_median,
+            abs_rel_irls,
+            delta1_irls,
+            rra30,
+            rta30,
+            auc30,
+            acc,
+            comp,
+            nc,
+        }
+    }
+}
+
+/// Serializing NaN gives `null`; reading it back gives NaN again.
+fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }

@@ -10,12 +10,11 @@ use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
 use pipeline::stage::{
-    ColumnDocs, Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput, Stage,
-    StageContext, StageError, StageResult, TableDoc, TypedStage,
+    part_summaries, ColumnDocs, Columns, Finished, InputSlot, OutputDecl, OutputSlot, ParamError,
+    PartOutput, Stage, StageContext, StageError, StageResult, TableDoc, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use super::files::file_names;
 use super::frames::{self, Align, FrameInfo};
@@ -297,7 +296,7 @@ impl Stage for Export {
         let Some(sc) = index.0.get(part) else {
             // A teacher table with no views: one empty part.
             out.tables.insert("frames".into(), frames_table(&[])?);
-            out.summary = json!({"scenes": [], "frames": 0, "notes": []});
+            out.set_summary(&PartSummary::default())?;
             return Ok(out);
         };
         let mut parts = PartCache {
@@ -358,49 +357,78 @@ impl Stage for Export {
             })
             .collect();
         out.tables.insert("frames".into(), frames_table(&rows)?);
-        out.summary = json!({
-            "scenes": [{"dataset": sc.dataset, "scene": sc.scene, "folder": folder, "frames": rows.len(), "points": done.points, "fused_points": done.fused_points}],
-            "frames": rows.len(),
-            "notes": notes,
-        });
+        out.set_summary(&PartSummary {
+            scenes: vec![SceneSummary {
+                dataset: sc.dataset.clone(),
+                scene: sc.scene.clone(),
+                folder,
+                frames: rows.len() as u64,
+                points: done.points,
+                fused_points: done.fused_points,
+            }],
+            frames: rows.len() as u64,
+            notes,
+        })?;
         Ok(out)
     }
-    fn finish(
-        &self,
-        _ctx: &StageContext,
-        parts: &[serde_json::Value],
-    ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
+    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<Finished> {
+        let parts = part_summaries::<PartSummary>(parts)?;
         // The parts' scenes, frame counts and notes, in scene order.
-        let list = |k: &str| -> Vec<serde_json::Value> {
-            parts
-                .iter()
-                .flat_map(|p| p[k].as_array().cloned().unwrap_or_default())
-                .collect()
-        };
-        let frames: u64 = parts.iter().filter_map(|p| p["frames"].as_u64()).sum();
-        let mut p = json!({"scenes": list("scenes"), "frames": frames, "notes": list("notes")});
+        let scenes: Vec<SceneSummary> = parts.iter().flat_map(|p| p.scenes.clone()).collect();
         // What `ott3r run` prints at the end (the first scenes' main files).
-        let see: Vec<String> = p["scenes"]
-            .as_array()
-            .map(|v| {
-                v.iter()
-                    .take(3)
-                    .filter_map(|s| s["folder"].as_str())
-                    .flat_map(|f| {
-                        let mut v = vec![format!("{f}/points.ply"), format!("{f}/sparse/0")];
-                        if self.p.preview_tiles > 0 {
-                            v.push(format!("{f}/preview.png"));
-                        }
-                        v
-                    })
-                    .collect()
+        let see: Vec<String> = scenes
+            .iter()
+            .take(3)
+            .flat_map(|s| {
+                let f = &s.folder;
+                let mut v = vec![format!("{f}/points.ply"), format!("{f}/sparse/0")];
+                if self.p.preview_tiles > 0 {
+                    v.push(format!("{f}/preview.png"));
+                }
+                v
             })
-            .unwrap_or_default();
-        p["see"] = json!(see);
+            .collect();
         let index =
-            serde_json::to_vec_pretty(&p["scenes"]).map_err(|e| StageError::new(e.to_string()))?;
-        Ok((vec![("scenes.json".into(), index.into())], p))
+            serde_json::to_vec_pretty(&scenes).map_err(|e| StageError::new(e.to_string()))?;
+        let summary = StageSummary {
+            frames: parts.iter().map(|p| p.frames).sum(),
+            notes: parts.iter().flat_map(|p| p.notes.clone()).collect(),
+            scenes,
+            see,
+        };
+        Ok(Finished::summary(&summary)?.with_artifact("scenes.json", index.into()))
     }
+}
+
+/// One exported scene, in the part and stage summaries and `scenes.json`.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SceneSummary {
+    pub dataset: String,
+    pub scene: String,
+    pub folder: String,
+    pub frames: u64,
+    pub points: u64,
+    pub fused_points: Option<u64>,
+}
+
+/// What a part (one scene, or none for a teacher table without views) records.
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PartSummary {
+    pub scenes: Vec<SceneSummary>,
+    pub frames: u64,
+    pub notes: Vec<String>,
+}
+
+/// The stage's summary in `_stage.json`.
+#[derive(Debug, Default, Serialize, Deserialize)]
+pub struct StageSummary {
+    pub scenes: Vec<SceneSummary>,
+    pub frames: u64,
+    pub notes: Vec<String>,
+    /// The first scenes' main files, which `ott3r run` prints at the end.
+    pub see: Vec<String>,
 }
 
 /// A value derived from one input dataset, kept for the run by the dataset's content hash.

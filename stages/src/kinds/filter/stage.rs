@@ -9,11 +9,11 @@
 //! rules: `schemas/filter.md`.
 
 use pipeline::stage::{
-    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput, PartOutput, Stage,
-    StageContext, StageResult, TypedStage,
+    part_summaries, Columns, Finished, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput,
+    PartOutput, Stage, StageContext, StageResult, TypedStage,
 };
 use rayon::prelude::*;
-use serde_json::json;
+use serde::{Deserialize, Serialize};
 
 use super::params::FilterParams;
 use crate::tables::masks::{to_table, MaskStats, ViewMask};
@@ -61,14 +61,9 @@ impl Filter {
     /// confident pixels: on that data training on the dropped pixels did not change held-out
     /// depth (docs/results/2026-12-18-7scenes.md, "The edge filter drops half the pixels"), so
     /// it is information, not a fault.
-    fn edge_note(
-        &self,
-        s: &serde_json::Map<String, serde_json::Value>,
-        width: u64,
-    ) -> Option<String> {
-        let get = |k: &str| s.get(k).and_then(|v| v.as_u64()).unwrap_or(0);
-        let confident = get("pixels").saturating_sub(get("conf_dropped"));
-        let share = get("edge_dropped") as f64 / confident.max(1) as f64;
+    fn edge_note(&self, s: &StageSummary, width: u64) -> Option<String> {
+        let confident = s.pixels.saturating_sub(s.conf_dropped);
+        let share = s.edge_dropped as f64 / confident.max(1) as f64;
         let rtol = self.p.rtol()?;
         if confident == 0 || share <= EDGE_SHARE_NOTE {
             return None;
@@ -129,50 +124,62 @@ impl Stage for Filter {
             .collect::<Result<_, _>>()?;
         let total = |f: &dyn Fn(&MaskStats) -> u64| masks.iter().map(|m| f(&m.stats)).sum::<u64>();
         let mut out = PartOutput::default();
-        out.summary = json!({
-            "views": masks.len(),
-            "pixels": masks.iter().map(|m| m.mask.len() as u64).sum::<u64>(),
-            "valid": total(&|s| s.valid),
-            "conf_dropped": total(&|s| s.conf_dropped),
-            "edge_dropped": total(&|s| s.edge_dropped),
-            "depth_dropped": total(&|s| s.depth_dropped),
-            "max_width": masks.iter().map(|m| m.width).max().unwrap_or(0),
-        });
+        out.set_summary(&PartSummary {
+            views: masks.len() as u64,
+            pixels: masks.iter().map(|m| m.mask.len() as u64).sum(),
+            valid: total(&|s| s.valid),
+            conf_dropped: total(&|s| s.conf_dropped),
+            edge_dropped: total(&|s| s.edge_dropped),
+            depth_dropped: total(&|s| s.depth_dropped),
+            max_width: masks.iter().map(|m| m.width as u64).max().unwrap_or(0),
+        })?;
         out.tables.insert("masks".into(), to_table(&masks)?);
         Ok(out)
     }
-    fn finish(
-        &self,
-        ctx: &StageContext,
-        parts: &[serde_json::Value],
-    ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
-        let keys = [
-            "views",
-            "pixels",
-            "valid",
-            "conf_dropped",
-            "edge_dropped",
-            "depth_dropped",
-        ];
-        let mut s = serde_json::Map::new();
-        for k in keys {
-            s.insert(k.into(), json!(pipeline::stage::sum_parts(parts, k)));
-        }
-        let px = s["pixels"].as_u64().unwrap_or(0).max(1) as f64;
-        let width = parts
-            .iter()
-            .filter_map(|p| p.get("max_width").and_then(|w| w.as_u64()))
-            .max()
-            .unwrap_or(0);
+    fn finish(&self, ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<Finished> {
+        let parts = part_summaries::<PartSummary>(parts)?;
+        let sum = |f: fn(&PartSummary) -> u64| parts.iter().map(f).sum();
+        let mut s = StageSummary {
+            views: sum(|p| p.views),
+            pixels: sum(|p| p.pixels),
+            valid: sum(|p| p.valid),
+            conf_dropped: sum(|p| p.conf_dropped),
+            edge_dropped: sum(|p| p.edge_dropped),
+            depth_dropped: sum(|p| p.depth_dropped),
+            valid_fraction: 0.0,
+        };
+        let width = parts.iter().map(|p| p.max_width).max().unwrap_or(0);
         if let Some(msg) = self.edge_note(&s, width) {
             tracing::info!("filter `{}`: {msg}", ctx.stage);
         }
-        s.insert(
-            "valid_fraction".into(),
-            json!(s["valid"].as_u64().unwrap_or(0) as f64 / px),
-        );
-        Ok((Vec::new(), serde_json::Value::Object(s)))
+        s.valid_fraction = s.valid as f64 / s.pixels.max(1) as f64;
+        Finished::summary(&s)
     }
+}
+
+/// What a part records: pixel counts and the widest view's width.
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PartSummary {
+    pub views: u64,
+    pub pixels: u64,
+    pub valid: u64,
+    pub conf_dropped: u64,
+    pub edge_dropped: u64,
+    pub depth_dropped: u64,
+    pub max_width: u64,
+}
+
+/// The stage's summary in `_stage.json`: the parts' counts summed.
+#[derive(Debug, Default, Serialize, Deserialize)]
+pub struct StageSummary {
+    pub views: u64,
+    pub pixels: u64,
+    pub valid: u64,
+    pub conf_dropped: u64,
+    pub edge_dropped: u64,
+    pub depth_dropped: u64,
+    pub valid_fraction: f64,
 }
 
 #[cfg(test)]
@@ -180,6 +187,7 @@ mod tests {
     use super::*;
     use crate::kinds::filter::params::Edge;
     use ott3r_geom::edges::EdgeRule;
+    use serde_json::json;
 
     #[test]
     fn params_are_checked() {
@@ -206,11 +214,11 @@ mod tests {
                 kernel: 3,
             },
         };
-        let stats = |edge_dropped: u64| {
-            json!({"pixels": 1000, "conf_dropped": 200, "edge_dropped": edge_dropped})
-                .as_object()
-                .unwrap()
-                .clone()
+        let stats = |edge_dropped: u64| StageSummary {
+            pixels: 1000,
+            conf_dropped: 200,
+            edge_dropped,
+            ..Default::default()
         };
         // 400 of the 800 confident pixels: half.
         let msg = f(Edge::Depth).edge_note(&stats(400), 112).unwrap();

@@ -8,12 +8,12 @@ use indexmap::IndexMap;
 use pipeline::dataset::Dataset;
 use pipeline::fingerprint::Digest;
 use pipeline::stage::{
-    sum_parts, Columns, Input, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput,
-    PartOutput, Stage, StageContext, StageError, StageResult, TypedStage,
+    part_summaries, Columns, Finished, Input, InputSlot, OutputDecl, OutputSlot, ParamError,
+    PartInput, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use serde_json::{json, Value};
+use serde_json::Value;
 
 use super::across::across_csvs;
 use super::csv::{csvs_in, dataset_rows, read_csv};
@@ -311,10 +311,13 @@ impl Stage for Ingest {
             table = pipeline::query::filter_where(&table, w)?;
         }
         let mut out = PartOutput::default();
-        out.summary = json!({
-            "rows": table.num_rows(), "rejected": rejected.len(),
-            "filtered_out": before - table.num_rows(), "unknown_columns": unknown,
-        });
+        let mut summary = PartSummary {
+            rows: table.num_rows() as u64,
+            rejected: rejected.len() as u64,
+            filtered_out: (before - table.num_rows()) as u64,
+            unknown_columns: unknown,
+            videos: None,
+        };
         if videos.decoded + videos.reused > 0 {
             // Whether frames were decoded now or found is the run's story, not the part's.
             tracing::info!(
@@ -323,39 +326,60 @@ impl Stage for Ingest {
                 videos.decoded,
                 videos.reused
             );
-            out.summary["videos"] = json!(videos.decoded + videos.reused);
+            summary.videos = Some((videos.decoded + videos.reused) as u64);
         }
+        out.set_summary(&summary)?;
         out.stored = videos.stored;
         out.tables.insert("manifest".into(), table);
         out.tables
             .insert("rejected".into(), rejected_table(&rejected)?);
         Ok(out)
     }
-    fn finish(
-        &self,
-        _ctx: &StageContext,
-        parts: &[Value],
-    ) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
+    fn finish(&self, _ctx: &StageContext, parts: &[Value]) -> StageResult<Finished> {
+        let parts = part_summaries::<PartSummary>(parts)?;
         // One summary for the stage, as when it read every CSV in one part.
-        let mut unknown: Vec<Value> = Vec::new();
-        for p in parts {
-            for c in p["unknown_columns"].as_array().into_iter().flatten() {
-                if !unknown.contains(c) {
-                    unknown.push(c.clone());
-                }
+        let mut unknown: Vec<String> = Vec::new();
+        for c in parts.iter().flat_map(|p| &p.unknown_columns) {
+            if !unknown.contains(c) {
+                unknown.push(c.clone());
             }
         }
-        let mut summary = json!({
-            "rows": sum_parts(parts, "rows"), "rejected": sum_parts(parts, "rejected"),
-            "filtered_out": sum_parts(parts, "filtered_out"), "unknown_columns": unknown,
-            "csvs": parts.len(),
-        });
-        let videos = sum_parts(parts, "videos");
-        if videos > 0 {
-            summary["videos"] = json!(videos);
-        }
-        Ok((Vec::new(), summary))
+        let sum = |f: fn(&PartSummary) -> u64| parts.iter().map(f).sum();
+        let videos: u64 = parts.iter().filter_map(|p| p.videos).sum();
+        Finished::summary(&StageSummary {
+            rows: sum(|p| p.rows),
+            rejected: sum(|p| p.rejected),
+            filtered_out: sum(|p| p.filtered_out),
+            unknown_columns: unknown,
+            csvs: parts.len() as u64,
+            videos: (videos > 0).then_some(videos),
+        })
     }
+}
+
+/// What a part (one CSV) records.
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PartSummary {
+    pub rows: u64,
+    pub rejected: u64,
+    pub filtered_out: u64,
+    pub unknown_columns: Vec<String>,
+    /// Videos whose frames the part's rows use, when there are any.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub videos: Option<u64>,
+}
+
+/// The stage's summary in `_stage.json`.
+#[derive(Debug, Default, Serialize, Deserialize)]
+pub struct StageSummary {
+    pub rows: u64,
+    pub rejected: u64,
+    pub filtered_out: u64,
+    pub unknown_columns: Vec<String>,
+    pub csvs: u64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub videos: Option<u64>,
 }
 
 /// What ingest reads as one part: each CSV is parsed, checked and reused on its own, so a new

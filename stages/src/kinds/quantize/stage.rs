@@ -7,13 +7,12 @@
 
 use pipeline::dataset::Table;
 use pipeline::stage::{
-    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput, PartOutput, Stage,
-    StageContext, StageError, StageResult, TypedStage,
+    part_summaries, Columns, Finished, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput,
+    PartOutput, Stage, StageContext, StageError, StageResult, TypedStage,
 };
 use rayon::prelude::*;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use crate::tables::cache::codec::{self, ViewMaps};
 use crate::tables::cache::table::{self, CacheRow, IndexEntry, ViewMeta};
@@ -245,8 +244,12 @@ impl Stage for Quantize {
         cache.props = Some(table::writer_props());
         cache.row_group_per_batch = true;
         let mut out = PartOutput::default();
-        out.summary = json!({"samples": groups.len(), "views": views.len(), "coded_bytes": coded,
-            "pixels": views.iter().map(|v| v.pixels() as u64).sum::<u64>()});
+        out.set_summary(&PartSummary {
+            samples: groups.len() as u64,
+            views: views.len() as u64,
+            coded_bytes: coded,
+            pixels: views.iter().map(|v| v.pixels() as u64).sum(),
+        })?;
         out.tables.insert("views".into(), cache);
         out.tables.insert(
             "index".into(),
@@ -254,20 +257,44 @@ impl Stage for Quantize {
         );
         Ok(out)
     }
-    fn finish(
-        &self,
-        _ctx: &StageContext,
-        parts: &[serde_json::Value],
-    ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
-        let sum = |k: &str| pipeline::stage::sum_parts(parts, k);
-        let (views, bytes, px) = (sum("views"), sum("coded_bytes"), sum("pixels"));
-        Ok((
-            Vec::new(),
-            json!({
-                "samples": sum("samples"), "views": views, "coded_bytes": bytes,
-                "bytes_per_view": if views > 0 { bytes as f64 / views as f64 } else { 0.0 },
-                "bits_per_pixel": if px > 0 { 8.0 * bytes as f64 / px as f64 } else { 0.0 },
-            }),
-        ))
+    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<Finished> {
+        let parts = part_summaries::<PartSummary>(parts)?;
+        let sum = |f: fn(&PartSummary) -> u64| parts.iter().map(f).sum::<u64>();
+        let (views, bytes, px) = (sum(|p| p.views), sum(|p| p.coded_bytes), sum(|p| p.pixels));
+        Finished::summary(&StageSummary {
+            samples: sum(|p| p.samples),
+            views,
+            coded_bytes: bytes,
+            bytes_per_view: if views > 0 {
+                bytes as f64 / views as f64
+            } else {
+                0.0
+            },
+            bits_per_pixel: if px > 0 {
+                8.0 * bytes as f64 / px as f64
+            } else {
+                0.0
+            },
+        })
     }
+}
+
+/// What a part records.
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PartSummary {
+    pub samples: u64,
+    pub views: u64,
+    pub coded_bytes: u64,
+    pub pixels: u64,
+}
+
+/// The stage's summary in `_stage.json`.
+#[derive(Debug, Default, Serialize, Deserialize)]
+pub struct StageSummary {
+    pub samples: u64,
+    pub views: u64,
+    pub coded_bytes: u64,
+    pub bytes_per_view: f64,
+    pub bits_per_pixel: f64,
 }

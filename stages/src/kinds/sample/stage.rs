@@ -13,12 +13,12 @@ use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use indexmap::IndexMap;
 use pipeline::dataset::{Dataset, Table};
 use pipeline::stage::{
-    sum_parts, ColumnDocs, Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput,
-    PartOutput, Stage, StageContext, StageError, StageResult, TableDoc, TypedStage,
+    part_summaries, ColumnDocs, Columns, Finished, InputSlot, OutputDecl, OutputSlot, ParamError,
+    PartInput, PartOutput, Stage, StageContext, StageError, StageResult, TableDoc, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use serde_json::{json, Value};
+use serde_json::Value;
 
 use super::sampling::{self, Strategy};
 use crate::rng::{derive_seed, Rng};
@@ -249,23 +249,16 @@ impl Stage for Sample {
             _ => Ok(()),
         }
     }
-    fn finish(
-        &self,
-        _ctx: &StageContext,
-        parts: &[Value],
-    ) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
-        let keys = [
-            "samples",
-            "strided",
-            "temporal",
-            "scenes",
-            "skipped_short_scenes",
-        ];
-        let summary: serde_json::Map<String, Value> = keys
-            .iter()
-            .map(|k| (k.to_string(), json!(sum_parts(parts, k))))
-            .collect();
-        Ok((Vec::new(), Value::Object(summary)))
+    fn finish(&self, _ctx: &StageContext, parts: &[Value]) -> StageResult<Finished> {
+        let parts = part_summaries::<Counts>(parts)?;
+        let sum = |f: fn(&Counts) -> u64| parts.iter().map(f).sum();
+        Finished::summary(&Counts {
+            samples: sum(|c| c.samples),
+            strided: sum(|c| c.strided),
+            temporal: sum(|c| c.temporal),
+            scenes: sum(|c| c.scenes),
+            skipped_short_scenes: sum(|c| c.skipped_short_scenes),
+        })
     }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
         let rows = manifest::read_input_part(ctx, "manifest", part, self.p.where_.as_deref())?;
@@ -374,16 +367,34 @@ impl Stage for Sample {
         // The list builders name their item field `item` and make it nullable, like the schema.
         let b = RecordBatch::try_new(schema, cols).map_err(|e| StageError::new(e.to_string()))?;
         let mut out = PartOutput::default();
-        out.summary = json!({
-            "samples": b.num_rows(), "strided": strided, "temporal": if self.p.strategy == Mode::Chunks { 0 } else { b.num_rows() - strided },
-            "scenes": scenes, "skipped_short_scenes": skipped,
-        });
+        out.set_summary(&Counts {
+            samples: b.num_rows() as u64,
+            strided: strided as u64,
+            temporal: if self.p.strategy == Mode::Chunks {
+                0
+            } else {
+                (b.num_rows() - strided) as u64
+            },
+            scenes: scenes as u64,
+            skipped_short_scenes: skipped as u64,
+        })?;
         if skipped > 0 {
             tracing::info!("sample `{}`: skipped {skipped} scenes shorter than {n} frames (short_scenes: skip)", ctx.stage);
         }
         out.tables.insert("samples".into(), Table::from_batch(b));
         Ok(out)
     }
+}
+
+/// What a part records and, summed over the parts, the stage's summary in `_stage.json`.
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Counts {
+    pub samples: u64,
+    pub strided: u64,
+    pub temporal: u64,
+    pub scenes: u64,
+    pub skipped_short_scenes: u64,
 }
 
 /// Frames sampled as one scene: rows, split, sample-id prefix, position of the first row in

@@ -2,12 +2,11 @@
 
 use bytes::Bytes;
 use pipeline::stage::{
-    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput, PartOutput, Stage,
-    StageContext, StageError, StageResult, TypedStage,
+    part_summaries, Columns, Finished, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput,
+    PartOutput, Stage, StageContext, StageError, StageResult, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use super::render;
 use super::scene::{self, SceneKind};
@@ -222,19 +221,39 @@ impl Stage for Synthetic {
         bar.finish_and_clear();
         out.artifacts
             .push((format!("manifests/{name}.csv"), Bytes::from(csv)));
-        out.summary = json!({"scene": name, "kind": kind, "frames": rows.len()});
+        out.set_summary(&PartSummary {
+            scene: name,
+            kind: Some(kind),
+            frames: rows.len() as u64,
+        })?;
         out.tables
             .insert("frames".into(), manifest::to_table(&rows)?);
         Ok(out)
     }
-    fn finish(
-        &self,
-        _ctx: &StageContext,
-        parts: &[serde_json::Value],
-    ) -> StageResult<(Vec<(String, Bytes)>, serde_json::Value)> {
-        let frames: u64 = parts.iter().filter_map(|p| p["frames"].as_u64()).sum();
-        Ok((Vec::new(), json!({"scenes": parts.len(), "frames": frames})))
+    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<Finished> {
+        let parts = part_summaries::<PartSummary>(parts)?;
+        Finished::summary(&StageSummary {
+            scenes: parts.len() as u64,
+            frames: parts.iter().map(|p| p.frames).sum(),
+        })
     }
+}
+
+/// What a part (one scene) records.
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PartSummary {
+    pub scene: String,
+    /// `None` only when read from a part that lacks it.
+    pub kind: Option<SceneKind>,
+    pub frames: u64,
+}
+
+/// The stage's summary in `_stage.json`.
+#[derive(Debug, Default, Serialize, Deserialize)]
+pub struct StageSummary {
+    pub scenes: u64,
+    pub frames: u64,
 }
 
 #[cfg(test)]

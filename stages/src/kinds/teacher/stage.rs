@@ -16,11 +16,12 @@ use std::collections::HashMap;
 use std::sync::{Arc, OnceLock};
 
 use pipeline::stage::{
-    Columns, Context as _, ExternalFile, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput,
-    PartOutput, Stage, StageContext, StageError, StageResult, TableDoc, TypedStage,
+    part_summaries, Columns, Context as _, ExternalFile, Finished, InputSlot, OutputDecl,
+    OutputSlot, ParamError, PartInput, PartOutput, Stage, StageContext, StageError, StageResult,
+    TableDoc, TypedStage,
 };
 use rayon::prelude::*;
-use serde_json::json;
+use serde::{Deserialize, Serialize};
 
 use super::ground_truth::ground_truth_sample;
 use super::params::{TeacherModel, TeacherParams};
@@ -384,16 +385,15 @@ impl Stage for Teacher {
         bar.finish_and_clear();
         output(ctx, chunk.len(), views, rejected)
     }
-    fn finish(
-        &self,
-        _ctx: &StageContext,
-        parts: &[serde_json::Value],
-    ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
-        let sum = |k: &str| pipeline::stage::sum_parts(parts, k);
-        Ok((
-            Vec::new(),
-            json!({"model": self.p.model.model().as_str(), "samples": sum("samples"), "views": sum("views"), "rejected": sum("rejected")}),
-        ))
+    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<Finished> {
+        let parts = part_summaries::<PartSummary>(parts)?;
+        let sum = |f: fn(&PartSummary) -> u64| parts.iter().map(f).sum();
+        Finished::summary(&StageSummary {
+            model: self.p.model.model().as_str().to_string(),
+            samples: sum(|p| p.samples),
+            views: sum(|p| p.views),
+            rejected: sum(|p| p.rejected),
+        })
     }
 }
 
@@ -422,7 +422,11 @@ fn output(
     )
     .map_err(|e| StageError::new(e.to_string()))?;
     let mut out = PartOutput::default();
-    out.summary = json!({"samples": samples, "views": views.len(), "rejected": rejected.len()});
+    out.set_summary(&PartSummary {
+        samples: samples as u64,
+        views: views.len() as u64,
+        rejected: rejected.len() as u64,
+    })?;
     out.tables.insert("views".into(), views::to_table(&views)?);
     out.tables
         .insert("rejected".into(), pipeline::dataset::Table::from_batch(b));
@@ -450,3 +454,21 @@ const REJECTED_TABLE: TableDoc = TableDoc {
     ]],
     notes: Some("schemas/teacher.md"),
 };
+
+/// What a part records.
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PartSummary {
+    pub samples: u64,
+    pub views: u64,
+    pub rejected: u64,
+}
+
+/// The stage's summary in `_stage.json`.
+#[derive(Debug, Default, Serialize, Deserialize)]
+pub struct StageSummary {
+    pub model: String,
+    pub samples: u64,
+    pub views: u64,
+    pub rejected: u64,
+}
