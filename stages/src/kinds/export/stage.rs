@@ -10,12 +10,11 @@ use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
 use pipeline::stage::{
-    ColumnDocs, Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput, Stage,
-    StageContext, StageError, StageResult, TableDoc, TypedStage,
+    part_summaries, ColumnDocs, Columns, Finished, InputSlot, OutputDecl, OutputSlot, ParamError,
+    PartOutput, Stage, StageContext, StageError, StageResult, TableDoc, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use super::files::file_names;
 use super::frames::{self, Align, FrameInfo};
@@ -36,64 +35,48 @@ pub enum Gauge {
     FirstCamera,
 }
 
-fn d_conf() -> f32 {
-    0.1
-}
-fn d_points3d() -> usize {
-    100_000
-}
-fn d_one() -> usize {
-    1
-}
-fn d_tiles() -> usize {
-    4
-}
-fn d_tile_w() -> u32 {
-    320
-}
-fn d_true() -> bool {
-    true
-}
-
 /// Params of `export`.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct ExportParams {
     /// `none` (samples share one world; a frame seen twice keeps its first prediction) or
     /// `chunks` (chain samples by a Sim3 on their shared frames: `sample` `strategy: chunks`).
     /// Default `none`.
-    #[serde(default = "d_align")]
     pub align: Align,
     /// `none` or `first_camera` (the first frame becomes the origin). Default `none`.
-    #[serde(default)]
     pub gauge: Gauge,
     /// Keep pixels with sigmoid(conf) above this when there is no `masks` input. Default 0.1.
-    #[serde(default = "d_conf")]
     pub conf_threshold: f32,
     /// Points in COLMAP's `points3D.txt` (a regular subsample of the cloud). Default 100000.
-    #[serde(default = "d_points3d")]
     pub max_points3d: usize,
     /// Every k-th kept pixel of each view goes into `points.ply`. Default 1 (all).
-    #[serde(default = "d_one")]
     pub ply_stride: usize,
     /// Write `depth/` and `confidence/` maps. Default true.
-    #[serde(default = "d_true")]
     pub depth_maps: bool,
     /// Tiles in `preview.png` (0: no preview). Default 4.
-    #[serde(default = "d_tiles")]
     pub preview_tiles: usize,
     /// Width of one preview tile in pixels. Default 320.
-    #[serde(default = "d_tile_w")]
     pub preview_width: u32,
     /// Also write `fused.ply`: the cloud merged on a voxel grid (one point per occupied voxel:
     /// mean position and colour, highest confidence), the voxel edge being this fraction of
     /// the scene's first frame's median depth (e.g. 0.005). Default 0: no fused cloud.
-    #[serde(default)]
     pub fuse_voxel: f64,
 }
 
-fn d_align() -> Align {
-    Align::None
+impl Default for ExportParams {
+    fn default() -> Self {
+        ExportParams {
+            align: Align::None,
+            gauge: Gauge::default(),
+            conf_threshold: 0.1,
+            max_points3d: 100_000,
+            ply_stride: 1,
+            depth_maps: true,
+            preview_tiles: 4,
+            preview_width: 320,
+            fuse_voxel: 0.0,
+        }
+    }
 }
 
 /// A chain link whose median relative residual is above this (5% of depth) is reported: the
@@ -135,23 +118,17 @@ impl TypedStage for Export {
     ];
     type Params = ExportParams;
     fn new(p: ExportParams) -> Result<Self, ParamError> {
-        let bad = |k: &str, m: &str| {
-            Err(ParamError {
-                path: vec![k.into()],
-                msg: m.into(),
-            })
-        };
         if p.ply_stride == 0 {
-            return bad("ply_stride", "must be at least 1");
+            return Err(ParamError::at("ply_stride", "must be at least 1"));
         }
         if !(0.0..1.0).contains(&p.conf_threshold) {
-            return bad("conf_threshold", "must be in [0, 1)");
+            return Err(ParamError::at("conf_threshold", "must be in [0, 1)"));
         }
         if p.preview_tiles > 16 {
-            return bad("preview_tiles", "at most 16");
+            return Err(ParamError::at("preview_tiles", "at most 16"));
         }
         if !(p.fuse_voxel.is_finite() && (0.0..=1.0).contains(&p.fuse_voxel)) {
-            return bad("fuse_voxel", "must be in [0, 1] (a fraction of the first frame's median depth; 0: no fused cloud)");
+            return Err(ParamError::at("fuse_voxel", "must be in [0, 1] (a fraction of the first frame's median depth; 0: no fused cloud)"));
         }
         Ok(Export {
             p,
@@ -319,7 +296,7 @@ impl Stage for Export {
         let Some(sc) = index.0.get(part) else {
             // A teacher table with no views: one empty part.
             out.tables.insert("frames".into(), frames_table(&[])?);
-            out.summary = json!({"scenes": [], "frames": 0, "notes": []});
+            out.set_summary(&PartSummary::default())?;
             return Ok(out);
         };
         let mut parts = PartCache {
@@ -380,49 +357,78 @@ impl Stage for Export {
             })
             .collect();
         out.tables.insert("frames".into(), frames_table(&rows)?);
-        out.summary = json!({
-            "scenes": [{"dataset": sc.dataset, "scene": sc.scene, "folder": folder, "frames": rows.len(), "points": done.points, "fused_points": done.fused_points}],
-            "frames": rows.len(),
-            "notes": notes,
-        });
+        out.set_summary(&PartSummary {
+            scenes: vec![SceneSummary {
+                dataset: sc.dataset.clone(),
+                scene: sc.scene.clone(),
+                folder,
+                frames: rows.len() as u64,
+                points: done.points,
+                fused_points: done.fused_points,
+            }],
+            frames: rows.len() as u64,
+            notes,
+        })?;
         Ok(out)
     }
-    fn finish(
-        &self,
-        _ctx: &StageContext,
-        parts: &[serde_json::Value],
-    ) -> StageResult<(Vec<(String, bytes::Bytes)>, serde_json::Value)> {
+    fn finish(&self, _ctx: &StageContext, parts: &[serde_json::Value]) -> StageResult<Finished> {
+        let parts = part_summaries::<PartSummary>(parts)?;
         // The parts' scenes, frame counts and notes, in scene order.
-        let list = |k: &str| -> Vec<serde_json::Value> {
-            parts
-                .iter()
-                .flat_map(|p| p[k].as_array().cloned().unwrap_or_default())
-                .collect()
-        };
-        let frames: u64 = parts.iter().filter_map(|p| p["frames"].as_u64()).sum();
-        let mut p = json!({"scenes": list("scenes"), "frames": frames, "notes": list("notes")});
+        let scenes: Vec<SceneSummary> = parts.iter().flat_map(|p| p.scenes.clone()).collect();
         // What `ott3r run` prints at the end (the first scenes' main files).
-        let see: Vec<String> = p["scenes"]
-            .as_array()
-            .map(|v| {
-                v.iter()
-                    .take(3)
-                    .filter_map(|s| s["folder"].as_str())
-                    .flat_map(|f| {
-                        let mut v = vec![format!("{f}/points.ply"), format!("{f}/sparse/0")];
-                        if self.p.preview_tiles > 0 {
-                            v.push(format!("{f}/preview.png"));
-                        }
-                        v
-                    })
-                    .collect()
+        let see: Vec<String> = scenes
+            .iter()
+            .take(3)
+            .flat_map(|s| {
+                let f = &s.folder;
+                let mut v = vec![format!("{f}/points.ply"), format!("{f}/sparse/0")];
+                if self.p.preview_tiles > 0 {
+                    v.push(format!("{f}/preview.png"));
+                }
+                v
             })
-            .unwrap_or_default();
-        p["see"] = json!(see);
+            .collect();
         let index =
-            serde_json::to_vec_pretty(&p["scenes"]).map_err(|e| StageError::new(e.to_string()))?;
-        Ok((vec![("scenes.json".into(), index.into())], p))
+            serde_json::to_vec_pretty(&scenes).map_err(|e| StageError::new(e.to_string()))?;
+        let summary = StageSummary {
+            frames: parts.iter().map(|p| p.frames).sum(),
+            notes: parts.iter().flat_map(|p| p.notes.clone()).collect(),
+            scenes,
+            see,
+        };
+        Ok(Finished::summary(&summary)?.with_artifact("scenes.json", index.into()))
     }
+}
+
+/// One exported scene, in the part and stage summaries and `scenes.json`.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SceneSummary {
+    pub dataset: String,
+    pub scene: String,
+    pub folder: String,
+    pub frames: u64,
+    pub points: u64,
+    pub fused_points: Option<u64>,
+}
+
+/// What a part (one scene, or none for a teacher table without views) records.
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PartSummary {
+    pub scenes: Vec<SceneSummary>,
+    pub frames: u64,
+    pub notes: Vec<String>,
+}
+
+/// The stage's summary in `_stage.json`.
+#[derive(Debug, Default, Serialize, Deserialize)]
+pub struct StageSummary {
+    pub scenes: Vec<SceneSummary>,
+    pub frames: u64,
+    pub notes: Vec<String>,
+    /// The first scenes' main files, which `ott3r run` prints at the end.
+    pub see: Vec<String>,
 }
 
 /// A value derived from one input dataset, kept for the run by the dataset's content hash.

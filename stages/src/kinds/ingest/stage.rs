@@ -8,12 +8,12 @@ use indexmap::IndexMap;
 use pipeline::dataset::Dataset;
 use pipeline::fingerprint::Digest;
 use pipeline::stage::{
-    sum_parts, Columns, Input, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput,
-    PartOutput, Stage, StageContext, StageError, StageResult, TypedStage,
+    part_summaries, Columns, Finished, Input, InputSlot, OutputDecl, OutputSlot, ParamError,
+    PartInput, PartOutput, Stage, StageContext, StageError, StageResult, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use serde_json::{json, Value};
+use serde_json::Value;
 
 use super::across::across_csvs;
 use super::csv::{csvs_in, dataset_rows, read_csv};
@@ -39,46 +39,46 @@ pub enum CheckMode {
     Decode,
 }
 
-fn checks() -> CheckFiles {
-    CheckFiles::Header(true)
-}
-
-fn default_split() -> String {
-    "train".into()
-}
-
 /// Params of `ingest`.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct IngestParams {
     /// `fail` (default) or `skip` bad rows into `rejected`.
-    #[serde(default)]
     pub on_error: OnError,
     /// `true`: check that each image exists and read its size from the file header (no
     /// decode). `decode`: decode every image once (catches truncated files with a valid
     /// header). `false`: the CSV must give `width` and `height` and no file is opened. Default
     /// true.
-    #[serde(default = "checks")]
     pub check_files: CheckFiles,
     /// Dataset name for CSVs without a `dataset` column. Default: the column is required.
-    #[serde(default)]
     pub dataset: Option<String>,
     /// Split for CSVs without a `split` column. Default `train`.
-    #[serde(default = "default_split")]
     pub split: String,
     /// More CSV files, ingested after the `manifest` input (relative to the recipe). Default none.
-    #[serde(default)]
     pub also: Vec<String>,
     /// SQL predicate (polars) on the manifest columns keeping a subset, e.g.
     /// `dataset = 'scannet' AND split = 'train'`. Default: keep all.
-    #[serde(default, rename = "where")]
+    #[serde(rename = "where")]
     pub where_: Option<String>,
     /// Rows whose `image` is a video (`.mp4`, `.mov`, `.mkv`, `.webm`): which frames become
     /// rows, e.g. `{every: 10}` (default), `{fps: 2}`, with `max_side: 1024` to shrink large
     /// frames. Frames are decoded by the `ffmpeg` program into this stage's `frames/` folder,
     /// keyed by the video's content. Default `{every: 10}`.
-    #[serde(default)]
     pub video: VideoSampling,
+}
+
+impl Default for IngestParams {
+    fn default() -> Self {
+        IngestParams {
+            on_error: OnError::default(),
+            check_files: CheckFiles::Header(true),
+            dataset: None,
+            split: "train".into(),
+            also: Vec::new(),
+            where_: None,
+            video: VideoSampling::default(),
+        }
+    }
 }
 
 pub struct Ingest {
@@ -109,10 +109,7 @@ impl TypedStage for Ingest {
     type Params = IngestParams;
     fn new(p: IngestParams) -> Result<Self, ParamError> {
         if let Err(msg) = p.video.tag() {
-            return Err(ParamError {
-                path: vec!["video".into()],
-                msg,
-            });
+            return Err(ParamError::at("video", msg));
         }
         Ok(Ingest { p })
     }
@@ -314,10 +311,13 @@ impl Stage for Ingest {
             table = pipeline::query::filter_where(&table, w)?;
         }
         let mut out = PartOutput::default();
-        out.summary = json!({
-            "rows": table.num_rows(), "rejected": rejected.len(),
-            "filtered_out": before - table.num_rows(), "unknown_columns": unknown,
-        });
+        let mut summary = PartSummary {
+            rows: table.num_rows() as u64,
+            rejected: rejected.len() as u64,
+            filtered_out: (before - table.num_rows()) as u64,
+            unknown_columns: unknown,
+            videos: None,
+        };
         if videos.decoded + videos.reused > 0 {
             // Whether frames were decoded now or found is the run's story, not the part's.
             tracing::info!(
@@ -326,39 +326,60 @@ impl Stage for Ingest {
                 videos.decoded,
                 videos.reused
             );
-            out.summary["videos"] = json!(videos.decoded + videos.reused);
+            summary.videos = Some((videos.decoded + videos.reused) as u64);
         }
+        out.set_summary(&summary)?;
         out.stored = videos.stored;
         out.tables.insert("manifest".into(), table);
         out.tables
             .insert("rejected".into(), rejected_table(&rejected)?);
         Ok(out)
     }
-    fn finish(
-        &self,
-        _ctx: &StageContext,
-        parts: &[Value],
-    ) -> StageResult<(Vec<(String, bytes::Bytes)>, Value)> {
+    fn finish(&self, _ctx: &StageContext, parts: &[Value]) -> StageResult<Finished> {
+        let parts = part_summaries::<PartSummary>(parts)?;
         // One summary for the stage, as when it read every CSV in one part.
-        let mut unknown: Vec<Value> = Vec::new();
-        for p in parts {
-            for c in p["unknown_columns"].as_array().into_iter().flatten() {
-                if !unknown.contains(c) {
-                    unknown.push(c.clone());
-                }
+        let mut unknown: Vec<String> = Vec::new();
+        for c in parts.iter().flat_map(|p| &p.unknown_columns) {
+            if !unknown.contains(c) {
+                unknown.push(c.clone());
             }
         }
-        let mut summary = json!({
-            "rows": sum_parts(parts, "rows"), "rejected": sum_parts(parts, "rejected"),
-            "filtered_out": sum_parts(parts, "filtered_out"), "unknown_columns": unknown,
-            "csvs": parts.len(),
-        });
-        let videos = sum_parts(parts, "videos");
-        if videos > 0 {
-            summary["videos"] = json!(videos);
-        }
-        Ok((Vec::new(), summary))
+        let sum = |f: fn(&PartSummary) -> u64| parts.iter().map(f).sum();
+        let videos: u64 = parts.iter().filter_map(|p| p.videos).sum();
+        Finished::summary(&StageSummary {
+            rows: sum(|p| p.rows),
+            rejected: sum(|p| p.rejected),
+            filtered_out: sum(|p| p.filtered_out),
+            unknown_columns: unknown,
+            csvs: parts.len() as u64,
+            videos: (videos > 0).then_some(videos),
+        })
     }
+}
+
+/// What a part (one CSV) records.
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PartSummary {
+    pub rows: u64,
+    pub rejected: u64,
+    pub filtered_out: u64,
+    pub unknown_columns: Vec<String>,
+    /// Videos whose frames the part's rows use, when there are any.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub videos: Option<u64>,
+}
+
+/// The stage's summary in `_stage.json`.
+#[derive(Debug, Default, Serialize, Deserialize)]
+pub struct StageSummary {
+    pub rows: u64,
+    pub rejected: u64,
+    pub filtered_out: u64,
+    pub unknown_columns: Vec<String>,
+    pub csvs: u64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub videos: Option<u64>,
 }
 
 /// What ingest reads as one part: each CSV is parsed, checked and reused on its own, so a new
