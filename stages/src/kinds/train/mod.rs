@@ -1,10 +1,21 @@
-//! The `train` kind: a student distilled from a training cache ([`stage`]), scored on the
-//! held-out samples as it trains ([`heldout`]), its output weights the last step's or the
-//! best validation's ([`select`]).
+//! The `train` kind: a student distilled from a training cache ([`stage`]: the part, with its
+//! [`params`] and their [`checks`]), trained by [`fit`] on batches from [`data`] and a
+//! [`trainer`] set up or resumed from a [`checkpoint`], logging one [`log`] row per step,
+//! scored on the held-out samples as it trains ([`heldout`]), its output weights the last
+//! step's or the best validation's ([`select`], [`output`]).
 
 pub mod augment;
+mod checkpoint;
+mod checks;
+mod data;
+mod fit;
 pub mod heldout;
+mod log;
+mod output;
+pub mod params;
 pub mod select;
 pub mod stage;
+mod trainer;
 
-pub use stage::{Train, TrainParams};
+pub use params::TrainParams;
+pub use stage::Train;

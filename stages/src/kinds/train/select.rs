@@ -12,6 +12,10 @@
 
 use std::path::{Path, PathBuf};
 
+use pipeline::stage::{StageError, StageResult};
+
+use super::log::LogRow;
+
 /// Why a selection score or the best weights are not there.
 #[derive(Debug, thiserror::Error)]
 pub enum SelectError {
@@ -89,6 +93,26 @@ pub fn best_index(scores: &[f64]) -> Option<usize> {
         }
     }
     best.map(|(i, _)| i)
+}
+
+/// Each selection validation's score in `rows` (a training log, in step order): step and
+/// score. The metrics are `select_by`, or `total` when it is empty.
+pub(super) fn scores(rows: &[&LogRow], select_by: &[String]) -> StageResult<Vec<(u64, f64)>> {
+    let by = if select_by.is_empty() {
+        vec!["total".to_string()]
+    } else {
+        select_by.to_vec()
+    };
+    let mut sel = rows
+        .iter()
+        .filter_map(|r| r.sel.as_ref().map(|s| (r.step, s)));
+    let Some((_, first)) = sel.clone().next() else {
+        return Ok(Vec::new());
+    };
+    sel.try_fold(Vec::new(), |mut out, (step, s)| {
+        out.push((step, score(s, first, &by).map_err(StageError::from_source)?));
+        Ok(out)
+    })
 }
 
 /// Where the best weights live: `<checkpoints>/best/`.
