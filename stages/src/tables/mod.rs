@@ -6,11 +6,13 @@
 pub mod cache;
 pub mod columns;
 pub mod eval;
+pub mod latency;
 pub mod manifest;
 pub mod manifest_index;
 pub mod masks;
 pub mod poses;
 pub mod samples;
+pub mod train_log;
 pub mod views;
 
 #[cfg(test)]

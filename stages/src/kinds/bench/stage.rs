@@ -15,16 +15,12 @@
 //! are measurements of the machine the stage ran on: rerun it (`--force`) to re-measure.
 
 use pipeline::stage::Context as _;
-use std::sync::Arc;
 use std::time::Instant;
 
-use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
-use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use ott3r_nn::memory::{self, Resident};
-use pipeline::dataset::Table;
 use pipeline::stage::{
     Columns, ExternalFile, InputSlot, OutputDecl, OutputSlot, ParamError, PartOutput, Stage,
-    StageContext, StageResult, TableDoc, TypedStage,
+    StageContext, StageResult, TypedStage,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -32,6 +28,7 @@ use serde_json::json;
 
 use crate::models::Model;
 use crate::placement::Precision;
+use crate::tables::latency::{self, LatencyRow};
 
 fn d_views() -> Vec<usize> {
     vec![2, 8, 32]
@@ -108,7 +105,7 @@ impl TypedStage for Bench {
     const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
         name: "latency",
         doc: "one row per view count: median seconds per pass, per view, peak resident memory",
-        columns: Columns::Fixed(LATENCY_TABLE),
+        columns: Columns::Fixed(latency::TABLE),
     }];
     type Params = BenchParams;
     fn new(p: BenchParams) -> Result<Self, ParamError> {
@@ -153,43 +150,6 @@ impl TypedStage for Bench {
         Ok(Bench { p, size })
     }
 }
-
-/// `bench.latency`: one row per view count.
-fn latency_schema() -> SchemaRef {
-    Arc::new(Schema::new(vec![
-        Field::new("model", DataType::Utf8, false),
-        Field::new("params", DataType::UInt64, false),
-        Field::new("views", DataType::UInt32, false),
-        Field::new("width", DataType::UInt32, false),
-        Field::new("height", DataType::UInt32, false),
-        Field::new("seconds", DataType::Float64, false),
-        Field::new("ms_per_view", DataType::Float64, false),
-        Field::new("peak_rss_mib", DataType::Float64, false),
-        Field::new("base_rss_mib", DataType::Float64, false),
-        Field::new("device", DataType::Utf8, false),
-        Field::new("precision", DataType::Utf8, false),
-        Field::new("device_peak_mib", DataType::Float64, true),
-    ]))
-}
-
-/// The `bench.latency` layout.
-const LATENCY_TABLE: TableDoc = TableDoc {
-    schema: latency_schema,
-    columns: &[&[
-        (&["model"], "`pi3`, `student`, or `<preset> (untrained)`"),
-        (&["params"], "the network's parameter count"),
-        (&["views"], "N, the views of one pass"),
-        (&["width", "height"], "the input resolution (`resolution`)"),
-        (&["seconds"], "median seconds per pass over `repeats` timed passes (after one untimed warm-up)"),
-        (&["ms_per_view"], "milliseconds per view: `1000 seconds / views`"),
-        (&["peak_rss_mib"], "the process's peak resident set during the passes, MiB (Linux `VmHWM`, reset before each N; weights and runtime included)"),
-        (&["base_rss_mib"], "the resident set just before the passes, MiB (the model's own share is peak - base)"),
-        (&["device"], "the `device` it ran on"),
-        (&["precision"], "the `precision` it computed in"),
-        (&["device_peak_mib"], "the peak the device's allocator reserved over the passes, MiB; null on the CPU"),
-    ]],
-    notes: None,
-};
 
 impl Stage for Bench {
     fn outputs(&self) -> Vec<OutputDecl> {
@@ -267,34 +227,27 @@ impl Stage for Bench {
             bar.inc(1);
         }
         bar.finish_and_clear();
-        let cols: Vec<ArrayRef> = vec![
-            Arc::new(StringArray::from_iter_values(
-                rows.iter().map(|_| name.as_str()),
-            )),
-            Arc::new(UInt64Array::from_iter_values(rows.iter().map(|_| params))),
-            Arc::new(UInt32Array::from_iter_values(
-                rows.iter().map(|r| r.0 as u32),
-            )),
-            Arc::new(UInt32Array::from_iter_values(rows.iter().map(|_| w as u32))),
-            Arc::new(UInt32Array::from_iter_values(rows.iter().map(|_| h as u32))),
-            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.1))),
-            Arc::new(Float64Array::from_iter_values(
-                rows.iter().map(|r| 1e3 * r.1 / r.0 as f64),
-            )),
-            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.2))),
-            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.3))),
-            Arc::new(StringArray::from_iter_values(
-                rows.iter().map(|_| self.p.device.as_str()),
-            )),
-            Arc::new(StringArray::from_iter_values(
-                rows.iter().map(|_| self.p.precision.as_str()),
-            )),
-            Arc::new(Float64Array::from_iter(rows.iter().map(|r| r.4))),
-        ];
-        let b = RecordBatch::try_new(latency_schema(), cols).context("bench table")?;
+        let latency: Vec<LatencyRow> = rows
+            .iter()
+            .map(|r| LatencyRow {
+                model: name.clone(),
+                params,
+                views: r.0 as u32,
+                width: w as u32,
+                height: h as u32,
+                seconds: r.1,
+                ms_per_view: 1e3 * r.1 / r.0 as f64,
+                peak_rss_mib: r.2,
+                base_rss_mib: r.3,
+                device: self.p.device.clone(),
+                precision: self.p.precision.as_str().into(),
+                device_peak_mib: r.4,
+            })
+            .collect();
         let mut out = PartOutput::default();
         out.summary = json!({"model": name, "params": params, "device": self.p.device, "precision": self.p.precision.as_str(), "rows": rows.iter().map(|r| json!({"views": r.0, "seconds": r.1, "peak_rss_mib": r.2, "device_peak_mib": r.4})).collect::<Vec<_>>()});
-        out.tables.insert("latency".into(), Table::from_batch(b));
+        out.tables
+            .insert("latency".into(), latency::table(&latency)?);
         Ok(out)
     }
 }

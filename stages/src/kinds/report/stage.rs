@@ -9,9 +9,7 @@
 
 use std::sync::Arc;
 
-use arrow::array::{
-    Array, ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array, UInt64Array,
-};
+use arrow::array::{Array, ArrayRef, Float64Array, RecordBatch, StringArray, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use pipeline::dataset::Table;
 use pipeline::stage::{
@@ -24,6 +22,8 @@ use serde_json::json;
 
 use super::model_rows::{ModelRows, METRICS};
 use super::plot;
+use crate::tables::latency::{self, LatencyRow};
+use crate::tables::train_log::{self, LogRow};
 
 /// Params of `report`.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
@@ -155,11 +155,11 @@ impl Stage for Report {
     fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
         let mut models = Vec::new();
         let mut previews: Vec<(String, String)> = Vec::new();
-        let mut benches: Vec<(String, Vec<BenchRow>)> = Vec::new();
+        let mut benches: Vec<(String, Vec<LatencyRow>)> = Vec::new();
         let mut empty: Vec<String> = Vec::new();
         let mut view_grids: Vec<(String, Vec<u8>)> = Vec::new();
         let mut exports: Vec<(String, String, Table)> = Vec::new();
-        let mut curves: Vec<(String, String, Table)> = Vec::new();
+        let mut curves: Vec<(String, String, Vec<LogRow>)> = Vec::new();
         let mut truth: std::collections::HashMap<String, crate::tables::manifest::ManifestRow> =
             std::collections::HashMap::new();
         for label in ctx.inputs.keys() {
@@ -196,11 +196,13 @@ impl Stage for Report {
             }
             if has(&["step", "lr", "grad_norm", "samples_per_s"]) {
                 // A `train` stage's log: learning curves.
-                curves.push((label.clone(), ds.name(), t));
+                let what = format!("learning curves of `{}`", ds.name());
+                curves.push((label.clone(), ds.name(), train_log::read(&t, &what)?));
                 continue;
             }
             if has(&["views", "ms_per_view", "peak_rss_mib"]) {
-                benches.push(read_bench(label, &ds.name(), &t)?);
+                let what = format!("input `{label}` (`{}`)", ds.name());
+                benches.push((label.clone(), latency::read(&t, &what)?));
                 continue;
             }
             let m = read_model(label, &ds.name(), &t)?;
@@ -232,9 +234,8 @@ impl Stage for Report {
             md += &format!("**{caption}**\n\n![{caption}](figures/{name})\n\n");
             out.artifacts.push((format!("figures/{name}"), png.into()));
         }
-        for (label, name, t) in &curves {
-            let (panels, text) = learning_panels(t)
-                .map_err(|e| StageError::new(format!("learning curves of `{name}`: {e}")))?;
+        for (label, name, log) in &curves {
+            let (panels, text) = learning_panels(log);
             let png = plot::learning_curves(&panels).context("figures")?;
             let file = format!(
                 "figures/learning_curves_{}.png",
@@ -250,7 +251,7 @@ impl Stage for Report {
                     let dev = r
                         .device_peak_mib
                         .map_or("-".to_string(), |m| format!("{m:.0}"));
-                    md += &format!("| {label} | {} | {} | {} | {} | {}x{} | {} | {:.3} | {:.1} | {:.0} | {:.0} | {dev} |\n", r.model, r.params, r.device, r.precision, r.width, r.height, r.views, r.seconds, r.ms_per_view, r.peak_mib, r.base_mib);
+                    md += &format!("| {label} | {} | {} | {} | {} | {}x{} | {} | {:.3} | {:.1} | {:.0} | {:.0} | {dev} |\n", r.model, r.params, r.device, r.precision, r.width, r.height, r.views, r.seconds, r.ms_per_view, r.peak_rss_mib, r.base_rss_mib);
                 }
             }
             let series: Vec<(String, Vec<(usize, f64, f64)>)> = benches
@@ -259,7 +260,7 @@ impl Stage for Report {
                     (
                         l.clone(),
                         rows.iter()
-                            .map(|r| (r.views as usize, r.seconds, r.memory_mib()))
+                            .map(|r| (r.views as usize, r.seconds, plotted_memory(r)))
                             .collect(),
                     )
                 })
@@ -316,25 +317,11 @@ fn models_md(models: &[ModelRows], empty: &[String]) -> String {
     md
 }
 
-/// A training log's columns as `(step, value)` points (nulls skipped).
-fn log_series(t: &Table, col: &str) -> StageResult<Vec<(f64, f64)>> {
-    let mut out = Vec::new();
-    for b in &t.batches {
-        let Some(c) = b.column_by_name(col) else {
-            return Ok(Vec::new());
-        };
-        let v = c
-            .as_any()
-            .downcast_ref::<Float64Array>()
-            .ok_or_else(|| StageError::new(format!("column `{col}` is not Float64")))?;
-        let s = crate::tables::columns::col::<UInt64Array>(b, "step", "train log")?;
-        for i in 0..b.num_rows() {
-            if v.is_valid(i) {
-                out.push((s.value(i) as f64 + 1.0, v.value(i)));
-            }
-        }
-    }
-    Ok(out)
+/// One value of each training-log row that has it, as `(updates done, value)` points.
+fn series(log: &[LogRow], value: impl Fn(&LogRow) -> Option<f64>) -> Vec<(f64, f64)> {
+    log.iter()
+        .filter_map(|r| value(r).map(|v| (r.step as f64 + 1.0, v)))
+        .collect()
 }
 
 /// Mean over consecutive windows of `k` points (training terms are noisy step to step).
@@ -353,43 +340,37 @@ fn windowed(v: &[(f64, f64)], k: usize) -> Vec<(f64, f64)> {
 /// training point / camera terms (windowed means), held-out depth AbsRel, held-out RRA@15 and
 /// median rotation error beside the trivial baseline (every view at one pose). Steps count
 /// updates done (the validation after update k is drawn at k).
-fn learning_panels(t: &Table) -> StageResult<(Vec<plot::CurvePanel>, String)> {
-    let rows = t.num_rows();
+fn learning_panels(log: &[LogRow]) -> (Vec<plot::CurvePanel>, String) {
+    let rows = log.len();
     let k = (rows / 60).max(1);
-    let train = |c: &str| log_series(t, c).map(|v| windowed(&v, k));
+    let train = |c: &str| windowed(&series(log, |r| r.term(c)), k);
     let mut panels = vec![plot::CurvePanel {
         title: format!("Training terms (means of {k} steps)"),
         y_desc: "loss".into(),
         lines: vec![
-            ("point".into(), train("local_pts_loss")?),
-            ("camera".into(), train("camera_loss")?),
-            ("rotation (rad)".into(), train("rot_loss")?),
+            ("point".into(), train("local_pts_loss")),
+            ("camera".into(), train("camera_loss")),
+            ("rotation (rad)".into(), train("rot_loss")),
         ],
     }];
-    let val = |c: &str| log_series(t, c);
+    let val = |c: &str| series(log, |r| r.val(c));
     let mut text = format!("{rows} optimizer steps. Left: the training loss terms");
-    if !val("val_abs_rel")?.is_empty() {
+    if !val("abs_rel").is_empty() {
         // With `select_split`, the selection samples' curves beside the validation ones (the
         // series are empty, and not drawn, without it).
-        let sel = |c: &str| log_series(t, c);
-        let mut depth = vec![("student".into(), val("val_abs_rel")?)];
+        let sel = |c: &str| series(log, |r| r.sel(c));
+        let mut depth = vec![("student".into(), val("abs_rel"))];
         let mut rotation = vec![
-            ("student".into(), val("val_rot_err_median")?),
-            (
-                "one pose (baseline)".into(),
-                val("val_rot_err_median_identity")?,
-            ),
+            ("student".into(), val("rot_err_median")),
+            ("one pose (baseline)".into(), val("rot_err_median_identity")),
         ];
-        let selecting = !sel("sel_abs_rel")?.is_empty();
+        let selecting = !sel("abs_rel").is_empty();
         if selecting {
-            depth.push(("student, selection split".into(), sel("sel_abs_rel")?));
-            rotation.push((
-                "student, selection split".into(),
-                sel("sel_rot_err_median")?,
-            ));
+            depth.push(("student, selection split".into(), sel("abs_rel")));
+            rotation.push(("student, selection split".into(), sel("rot_err_median")));
             rotation.push((
                 "one pose, selection split (baseline)".into(),
-                sel("sel_rot_err_median_identity")?,
+                sel("rot_err_median_identity"),
             ));
         }
         panels.push(plot::CurvePanel {
@@ -406,13 +387,10 @@ fn learning_panels(t: &Table) -> StageResult<(Vec<plot::CurvePanel>, String)> {
             title: "Held-out pose accuracy".into(),
             y_desc: "% of view pairs".into(),
             lines: vec![
-                ("RRA@5".into(), val("val_rra5")?),
-                ("RRA@15".into(), val("val_rra15")?),
-                ("RTA@15".into(), val("val_rta15")?),
-                (
-                    "RRA@5, one pose (baseline)".into(),
-                    val("val_rra5_identity")?,
-                ),
+                ("RRA@5".into(), val("rra5")),
+                ("RRA@15".into(), val("rra15")),
+                ("RTA@15".into(), val("rta15")),
+                ("RRA@5, one pose (baseline)".into(), val("rra5_identity")),
             ],
         });
         text += "; then the validation samples (`val_split`) scored every `val_every` steps: depth AbsRel after per-view median scaling, the median relative-rotation error, and RRA@5 / RRA@15 / RTA@15 over all view pairs, beside the trivial baseline that puts every view at one pose (thin lines)";
@@ -421,7 +399,7 @@ fn learning_panels(t: &Table) -> StageResult<(Vec<plot::CurvePanel>, String)> {
         }
     }
     text += ".";
-    Ok((panels, text))
+    (panels, text)
 }
 
 /// Up to four frames (evenly spread) of an export's first scene as `[image | depth |
@@ -542,73 +520,9 @@ fn depth_error(pred: &[f32], w: usize, h: usize, gt: &crate::io::depth::DepthMap
         .collect()
 }
 
-/// One row of a `bench` stage's `latency` table.
-struct BenchRow {
-    model: String,
-    params: u64,
-    views: u32,
-    width: u32,
-    height: u32,
-    seconds: f64,
-    ms_per_view: f64,
-    peak_mib: f64,
-    base_mib: f64,
-    device: String,
-    precision: String,
-    /// The device pool's peak (GPU); None on the CPU.
-    device_peak_mib: Option<f64>,
-}
-
-impl BenchRow {
-    /// The memory the figure plots: the device pool's peak on a GPU, the resident set on the CPU.
-    fn memory_mib(&self) -> f64 {
-        self.device_peak_mib.unwrap_or(self.peak_mib)
-    }
-}
-
-fn read_bench(label: &str, name: &str, t: &Table) -> StageResult<(String, Vec<BenchRow>)> {
-    use crate::tables::columns::col;
-    let what = format!("input `{label}` (`{name}`)");
-    let mut rows = Vec::new();
-    for b in &t.batches {
-        let (m, p) = (
-            col::<StringArray>(b, "model", &what)?,
-            col::<UInt64Array>(b, "params", &what)?,
-        );
-        let (v, w, h) = (
-            col::<UInt32Array>(b, "views", &what)?,
-            col::<UInt32Array>(b, "width", &what)?,
-            col::<UInt32Array>(b, "height", &what)?,
-        );
-        let (s, ms, mib) = (
-            col::<Float64Array>(b, "seconds", &what)?,
-            col::<Float64Array>(b, "ms_per_view", &what)?,
-            col::<Float64Array>(b, "peak_rss_mib", &what)?,
-        );
-        let base = col::<Float64Array>(b, "base_rss_mib", &what)?;
-        let (dev, prec, dpeak) = (
-            col::<StringArray>(b, "device", &what)?,
-            col::<StringArray>(b, "precision", &what)?,
-            col::<Float64Array>(b, "device_peak_mib", &what)?,
-        );
-        for i in 0..b.num_rows() {
-            rows.push(BenchRow {
-                model: m.value(i).into(),
-                params: p.value(i),
-                views: v.value(i),
-                width: w.value(i),
-                height: h.value(i),
-                seconds: s.value(i),
-                ms_per_view: ms.value(i),
-                peak_mib: mib.value(i),
-                base_mib: base.value(i),
-                device: dev.value(i).into(),
-                precision: prec.value(i).into(),
-                device_peak_mib: dpeak.is_valid(i).then(|| dpeak.value(i)),
-            });
-        }
-    }
-    Ok((label.to_string(), rows))
+/// The memory the figure plots: the device pool's peak on a GPU, the resident set on the CPU.
+fn plotted_memory(r: &LatencyRow) -> f64 {
+    r.device_peak_mib.unwrap_or(r.peak_rss_mib)
 }
 
 /// `report.summary`: one row per model, the mean of every metric ([`METRICS`]).

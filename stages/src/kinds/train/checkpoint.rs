@@ -8,7 +8,7 @@ use ott3r_nn::train::{TrainConfig, Trainer};
 use ott3r_nn::Pi3Config;
 use pipeline::stage::{StageContext, StageError, StageResult};
 
-use super::log::LogRow;
+use crate::tables::train_log::LogRow;
 
 /// The store key of one configuration's checkpoints: a fingerprint prefix is enough to keep
 /// configurations apart and keeps paths short.

@@ -8,10 +8,10 @@ use rayon::prelude::*;
 
 use super::checkpoint;
 use super::data::{pick_views, Images, Picked};
-use super::log::LogRow;
 use super::params::TrainParams;
 use crate::rng::{derive_seed, Rng};
 use crate::tables::cache::CacheReader;
+use crate::tables::train_log::LogRow;
 
 /// What every step of one run reads.
 pub(super) struct Run<'a> {

@@ -7,7 +7,7 @@ use pipeline::stage::{Context as _, PartOutput, StageError, StageResult};
 use serde_json::json;
 
 use super::fit::Run;
-use super::log::{log_table, LogRow};
+use crate::tables::train_log::{self, LogRow};
 
 /// The student's weights and config (`model`), the log, and the summary.
 pub(super) fn output(
@@ -48,7 +48,7 @@ pub(super) fn output(
         "student.json".into(),
         bytes::Bytes::from(serde_json::to_vec_pretty(model).map_err(|e| err(e.to_string()))?),
     ));
-    out.tables.insert("log".into(), log_table(log)?);
+    out.tables.insert("log".into(), train_log::table(log)?);
     Ok(out)
 }
 

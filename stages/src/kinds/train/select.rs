@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 
 use pipeline::stage::{StageError, StageResult};
 
-use super::log::LogRow;
+use crate::tables::train_log::LogRow;
 
 /// Why a selection score or the best weights are not there.
 #[derive(Debug, thiserror::Error)]

@@ -23,9 +23,9 @@ use pipeline::stage::{
 use super::checkpoint;
 use super::data::{self, Images};
 use super::fit::Run;
-use super::log::{LOG_MORE, LOG_TABLE};
 use super::params::TrainParams;
 use crate::tables::cache::CacheReader;
+use crate::tables::train_log;
 
 pub struct Train {
     p: TrainParams,
@@ -48,7 +48,7 @@ impl TypedStage for Train {
         OutputSlot {
             name: "log",
             doc: "one row per optimizer step: lr, loss terms, gradient norms, samples/s, validation terms",
-            columns: Columns::Open(LOG_TABLE, LOG_MORE),
+            columns: Columns::Open(train_log::TABLE, train_log::MORE),
         },
     ];
     type Params = TrainParams;
