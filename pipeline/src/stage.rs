@@ -311,6 +311,24 @@ impl StageContext<'_> {
         })?;
         Ok(c.output_content(&d.output))
     }
+    /// The kind of the stage whose dataset is wired to `slot` (`train`, `eval`, ...), as its
+    /// commit records it: how a stage that takes inputs of several kinds (`report`) tells
+    /// them apart without guessing from columns. `None` when the slot holds a path, which no
+    /// stage made; an error when the slot is not connected or its stage is not committed.
+    pub fn input_kind(&self, slot: &str) -> StageResult<Option<String>> {
+        let d = match self.inputs.get(slot) {
+            Some(Input::Path(_)) => return Ok(None),
+            Some(Input::Dataset(d)) => d,
+            None => return Err(StageError::new(format!("input `{slot}` is not connected"))),
+        };
+        let c = crate::dataset::read_commit(self.store, &d.stage)?.ok_or_else(|| {
+            StageError::new(format!(
+                "input `{slot}`: stage `{}` is not committed",
+                d.stage
+            ))
+        })?;
+        Ok(Some(c.kind))
+    }
     /// Resolves a path written in a param against the recipe's folder.
     pub fn resolve(&self, p: &str) -> PathBuf {
         let p = Path::new(p);
@@ -680,5 +698,75 @@ mod tests {
         ]);
         assert_eq!(Columns::Fixed(t).mismatches(&swapped).len(), 1);
         assert!(Columns::Varies("any", &[]).mismatches(&other).is_empty());
+    }
+
+    #[test]
+    fn an_input_kind_is_the_kind_its_stage_committed_as() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path().to_str().unwrap()).unwrap();
+        let record = crate::dataset::OutputRecord {
+            rows: 0,
+            content: String::new(),
+            parts: Vec::new(),
+        };
+        let commit = crate::dataset::StageCommit {
+            ott3r_version: "test".into(),
+            stage: "fit".into(),
+            kind: "train".into(),
+            fingerprint: "f".into(),
+            components: crate::fingerprint::Components {
+                kind: "train".into(),
+                version: 1,
+                params: Value::Null,
+                inputs: BTreeMap::new(),
+                files: BTreeMap::new(),
+                seed: None,
+                extra: Value::Null,
+                parts: None,
+            },
+            n_parts: 0,
+            outputs: IndexMap::from([("log".to_string(), record.clone())]),
+            artifacts: Vec::new(),
+            summary: Value::Null,
+            started_unix: 0.0,
+            seconds: 0.0,
+            parts_run: 0,
+            parts_reused: 0,
+            part_keys: Vec::new(),
+        };
+        store
+            .put(
+                &crate::dataset::commit_key("fit"),
+                serde_json::to_vec(&commit).unwrap().into(),
+            )
+            .unwrap();
+        let inputs = IndexMap::from([
+            (
+                "curves".to_string(),
+                Input::Dataset(Dataset::new(&store, "fit", "log", record.clone())),
+            ),
+            (
+                "pending".to_string(),
+                Input::Dataset(Dataset::new(&store, "later", "log", record)),
+            ),
+            ("file".to_string(), Input::Path(dir.path().to_path_buf())),
+        ]);
+        let progress = Progress::hidden();
+        let ctx = StageContext {
+            stage: "report",
+            recipe_dir: dir.path(),
+            seed: None,
+            fingerprint: "r",
+            store: &store,
+            inputs: &inputs,
+            progress: &progress,
+            force: false,
+        };
+        assert_eq!(ctx.input_kind("curves").unwrap().as_deref(), Some("train"));
+        assert_eq!(ctx.input_kind("file").unwrap(), None);
+        let e = ctx.input_kind("pending").unwrap_err().to_string();
+        assert!(e.contains("`later` is not committed"), "{e}");
+        let e = ctx.input_kind("other").unwrap_err().to_string();
+        assert!(e.contains("`other` is not connected"), "{e}");
     }
 }
