@@ -159,7 +159,6 @@ pub fn part_schema<T: JsonSchema>(generator: &mut SchemaGenerator) -> Schema {
 /// `default_tag` does not require the tag.
 pub fn tagged_schema(
     tag: &str,
-    tag_doc: &str,
     default_tag: Option<&str>,
     shared: &[Schema],
     branches: &[Branch],
@@ -169,7 +168,7 @@ pub fn tagged_schema(
         let mut props = Map::new();
         props.insert(
             tag.to_string(),
-            serde_json::json!({"const": b.tag, "description": format!("{tag_doc} `{}`: {}", b.tag, b.doc)}),
+            serde_json::json!({"const": b.tag, "description": format!("`{}`: {}.", b.tag, b.doc)}),
         );
         let mut required: Vec<Value> = Vec::new();
         if default_tag != Some(b.tag) {
@@ -267,7 +266,6 @@ mod tests {
         let shared = part_schema::<Shared>(&mut g);
         let s = tagged_schema(
             "model",
-            "The model",
             Some("a"),
             &[shared],
             &[

@@ -138,7 +138,6 @@ impl JsonSchema for BenchParams {
         ];
         params::tagged_schema(
             "model",
-            "The network",
             Some("student"),
             &shared,
             &[

@@ -70,7 +70,7 @@ impl Default for DepthTol {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct DepthNormalTol {
-    /// Relative depth tolerance of the edge test. Default 0.03.
+    /// Relative depth tolerance of the edge test (unitless, per pixel step). Default 0.03.
     pub rtol: f32,
     /// Normal-angle tolerance in degrees. Default 5.
     pub normal_tol_deg: f32,
@@ -223,7 +223,6 @@ impl JsonSchema for FilterParams {
         let shared = [params::part_schema::<FilterShared>(g)];
         params::tagged_schema(
             "edge",
-            "The edge rule",
             Some("depth"),
             &shared,
             &[

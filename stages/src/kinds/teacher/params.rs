@@ -256,7 +256,6 @@ impl JsonSchema for TeacherParams {
         }
         params::tagged_schema(
             "model",
-            "The model",
             Some("ground_truth"),
             &[common],
             &[
