@@ -160,6 +160,99 @@ fn yaml_error(file: &str, e: &serde_saphyr::Error) -> RecipeError {
     }
 }
 
+/// The declaration of stage `name` (at `pos`) from its raw form; problems with its inputs go
+/// to `errors` (the declaration keeps the inputs that are fine).
+fn stage_decl(
+    name: String,
+    pos: Option<Pos>,
+    st: RawStage,
+    names: &[String],
+    dir: &Path,
+    file: &str,
+    errors: &mut Vec<RecipeError>,
+) -> StageDecl {
+    let inputs = input_decls(
+        &name,
+        st.inputs.unwrap_or_default(),
+        names,
+        dir,
+        file,
+        errors,
+    );
+    let (with_pos, with_map) = match st.with {
+        Some(w) => (pos_of(&w), w.value.unwrap_or_default()),
+        None => (None, IndexMap::new()),
+    };
+    let mut params = serde_json::Map::new();
+    let mut param_pos = HashMap::new();
+    for (k, v) in with_map {
+        if let Some(p) = pos_of(&k) {
+            param_pos.insert(k.value.clone(), p);
+        }
+        params.insert(k.value, v);
+    }
+    StageDecl {
+        name,
+        kind: st.kind.value.clone(),
+        kind_pos: pos_of(&st.kind),
+        inputs,
+        params,
+        pos,
+        with_pos,
+        param_pos,
+        overridden: Default::default(),
+    }
+}
+
+/// The inputs of stage `name`, each classified as a stage's output or a path.
+fn input_decls(
+    name: &str,
+    raw: IndexMap<Spanned<String>, Spanned<String>>,
+    names: &[String],
+    dir: &Path,
+    file: &str,
+    errors: &mut Vec<RecipeError>,
+) -> IndexMap<String, InputDecl> {
+    let err = |pos: Option<Pos>, msg: String| RecipeError {
+        file: file.to_string(),
+        pos,
+        msg,
+    };
+    let mut inputs = IndexMap::new();
+    for (slot, v) in raw {
+        let ipos = pos_of(&v);
+        match classify_input(&v.value, names, dir) {
+            Ok(source) => {
+                if let InputSource::Stage { stage, .. } = &source {
+                    if stage == name {
+                        errors.push(err(
+                            ipos,
+                            format!(
+                                "stage `{name}`: input `{}` reads the stage itself",
+                                slot.value
+                            ),
+                        ));
+                    }
+                }
+                inputs.insert(
+                    slot.value.clone(),
+                    InputDecl {
+                        slot: slot.value.clone(),
+                        raw: v.value.clone(),
+                        source,
+                        pos: ipos,
+                    },
+                );
+            }
+            Err(m) => errors.push(err(
+                ipos,
+                format!("stage `{name}`: input `{}`: {m}", slot.value),
+            )),
+        }
+    }
+    inputs
+}
+
 fn valid_name(s: &str) -> bool {
     !s.is_empty()
         && s.chars()
@@ -217,65 +310,8 @@ impl Recipe {
                 errors.push(err(pos, format!("duplicate stage `{name}`")));
                 continue;
             }
-            let st = st.value;
-            let mut inputs = IndexMap::new();
-            for (slot, v) in st.inputs.unwrap_or_default() {
-                let ipos = pos_of(&v);
-                match classify_input(&v.value, &names, dir) {
-                    Ok(source) => {
-                        if let InputSource::Stage { stage, .. } = &source {
-                            if *stage == name {
-                                errors.push(err(
-                                    ipos,
-                                    format!(
-                                        "stage `{name}`: input `{}` reads the stage itself",
-                                        slot.value
-                                    ),
-                                ));
-                            }
-                        }
-                        inputs.insert(
-                            slot.value.clone(),
-                            InputDecl {
-                                slot: slot.value.clone(),
-                                raw: v.value.clone(),
-                                source,
-                                pos: ipos,
-                            },
-                        );
-                    }
-                    Err(m) => errors.push(err(
-                        ipos,
-                        format!("stage `{name}`: input `{}`: {m}", slot.value),
-                    )),
-                }
-            }
-            let (with_pos, with_map) = match st.with {
-                Some(w) => (pos_of(&w), w.value.unwrap_or_default()),
-                None => (None, IndexMap::new()),
-            };
-            let mut params = serde_json::Map::new();
-            let mut param_pos = HashMap::new();
-            for (k, v) in with_map {
-                if let Some(p) = pos_of(&k) {
-                    param_pos.insert(k.value.clone(), p);
-                }
-                params.insert(k.value, v);
-            }
-            stages.insert(
-                name.clone(),
-                StageDecl {
-                    name,
-                    kind: st.kind.value.clone(),
-                    kind_pos: pos_of(&st.kind),
-                    inputs,
-                    params,
-                    pos,
-                    with_pos,
-                    param_pos,
-                    overridden: Default::default(),
-                },
-            );
+            let decl = stage_decl(name.clone(), pos, st.value, &names, dir, file, &mut errors);
+            stages.insert(name, decl);
         }
         if !valid_name(&raw.name.value) {
             errors.push(err(

@@ -120,14 +120,6 @@ pub fn submit_slurm(plan: &Plan, engine: &Engine, s: &Submission) -> Result<()> 
     if s.shards == 0 {
         return Err(Error::Usage("--shards must be at least 1".into()));
     }
-    // The array's tasks run only the stage: what it reads must be committed first.
-    let up = upstream_closure(plan, s.stage);
-    let status = engine.status(false)?;
-    let not_fresh: Vec<&str> = status
-        .iter()
-        .filter(|st| up.contains(&st.stage) && st.state != State::Fresh)
-        .map(|st| st.stage.as_str())
-        .collect();
     let sets: Vec<String> = s
         .sets
         .iter()
@@ -136,24 +128,7 @@ pub fn submit_slurm(plan: &Plan, engine: &Engine, s: &Submission) -> Result<()> 
     let recipe = std::fs::canonicalize(s.recipe)
         .map_err(|e| Error::io_from(format!("recipe `{}`", s.recipe.display()), e))?;
     let recipe_str = recipe.display().to_string();
-    if !not_fresh.is_empty() {
-        let only: Vec<String> = up.iter().map(|u| format!("--only {u}")).collect();
-        let mut cmd = vec!["ott3r".to_string(), "run".into(), recipe_str.clone()];
-        cmd.extend(sets.iter().cloned());
-        return Err(Error::Usage(format!(
-            "stage `{}` reads {} which {} not committed and fresh; run {} once first: `{} {}`",
-            s.stage,
-            not_fresh
-                .iter()
-                .map(|n| format!("`{n}`"))
-                .collect::<Vec<_>>()
-                .join(", "),
-            if not_fresh.len() == 1 { "is" } else { "are" },
-            if up.len() == 1 { "it" } else { "them" },
-            shell_words(&cmd),
-            only.join(" ")
-        )));
-    }
+    upstream_committed(plan, engine, s, &recipe_str, &sets)?;
     let store = Store::open(&plan.recipe.workdir)?;
     let dir = script_dir(plan, &store, &recipe, s.stage);
     std::fs::create_dir_all(&dir)
@@ -162,28 +137,13 @@ pub fn submit_slurm(plan: &Plan, engine: &Engine, s: &Submission) -> Result<()> 
     let commit_script = dir.join("commit.sbatch");
     write_script(&shard_script, SHARD_ARRAY)?;
     write_script(&commit_script, COMMIT)?;
-
-    let mut array_args = vec![format!("--array=0-{}", s.shards - 1)];
-    if !has_output_arg(s.sbatch_args) {
-        array_args.push(format!("--output={}/shard-%A_%a.log", dir.display()));
-    }
-    array_args.extend(s.sbatch_args.iter().cloned());
-    array_args.extend([
-        shard_script.display().to_string(),
-        recipe_str.clone(),
-        s.stage.to_string(),
-    ]);
-    array_args.extend(sets.iter().cloned());
-    let mut commit_args = Vec::new();
-    if !has_output_arg(s.sbatch_args) {
-        commit_args.push(format!("--output={}/commit-%j.log", dir.display()));
-    }
-    commit_args.extend(s.sbatch_args.iter().cloned());
-    commit_args.extend([commit_script.display().to_string(), recipe_str.clone()]);
-    if s.commit_only {
-        commit_args.extend(["--only".to_string(), s.stage.to_string()]);
-    }
-    commit_args.extend(sets.iter().cloned());
+    let jobs = Jobs {
+        dir: &dir,
+        recipe: &recipe_str,
+        sets: &sets,
+    };
+    let array_args = jobs.array_args(s, &shard_script);
+    let commit_args = jobs.commit_args(s, &commit_script);
     // The tasks run this very binary unless the user names another (shared filesystem).
     let mut env = Vec::new();
     if std::env::var_os("OTT3R").is_none() {
@@ -204,25 +164,112 @@ pub fn submit_slurm(plan: &Plan, engine: &Engine, s: &Submission) -> Result<()> 
     let mut dep = vec![format!("--dependency=afterany:{array}")];
     dep.extend(commit_args);
     let commit = sbatch(&dep, &env)?;
-    let mut status_cmd = vec!["ott3r".to_string(), "status".into(), recipe_str];
-    status_cmd.extend(sets);
-    println!(
-        "submitted `{}` as {} shards: array job {array} (tasks 0-{}), commit job {commit} (starts when the array has ended)",
-        s.stage,
-        s.shards,
-        s.shards - 1
-    );
-    println!("  watch:  squeue -j {array},{commit}");
-    println!("          {}", shell_words(&status_cmd));
-    println!(
-        "  logs:   {}/shard-{array}_<task>.log, {}/commit-{commit}.log",
-        dir.display(),
-        dir.display()
-    );
-    println!("  cancel: scancel {array} {commit}");
-    // Machine-readable for scripts: the two ids on the last line.
-    println!("{array} {commit}");
+    jobs.print_submitted(s, &array, &commit);
     Ok(())
+}
+
+/// The array's tasks run only the stage: what it reads must be committed first. An error
+/// says which stages are not, and the command that commits them.
+fn upstream_committed(
+    plan: &Plan,
+    engine: &Engine,
+    s: &Submission,
+    recipe: &str,
+    sets: &[String],
+) -> Result<()> {
+    let up = upstream_closure(plan, s.stage);
+    let status = engine.status(false)?;
+    let not_fresh: Vec<&str> = status
+        .iter()
+        .filter(|st| up.contains(&st.stage) && st.state != State::Fresh)
+        .map(|st| st.stage.as_str())
+        .collect();
+    if not_fresh.is_empty() {
+        return Ok(());
+    }
+    let only: Vec<String> = up.iter().map(|u| format!("--only {u}")).collect();
+    let mut cmd = vec!["ott3r".to_string(), "run".into(), recipe.to_string()];
+    cmd.extend(sets.iter().cloned());
+    Err(Error::Usage(format!(
+        "stage `{}` reads {} which {} not committed and fresh; run {} once first: `{} {}`",
+        s.stage,
+        not_fresh
+            .iter()
+            .map(|n| format!("`{n}`"))
+            .collect::<Vec<_>>()
+            .join(", "),
+        if not_fresh.len() == 1 { "is" } else { "are" },
+        if up.len() == 1 { "it" } else { "them" },
+        shell_words(&cmd),
+        only.join(" ")
+    )))
+}
+
+/// What both jobs of a submission share: the folder of their scripts and logs, the recipe
+/// (absolute) and its `--set` arguments.
+struct Jobs<'a> {
+    dir: &'a Path,
+    recipe: &'a str,
+    sets: &'a [String],
+}
+
+impl Jobs<'_> {
+    /// sbatch's arguments for the shard array.
+    fn array_args(&self, s: &Submission, script: &Path) -> Vec<String> {
+        let mut args = vec![format!("--array=0-{}", s.shards - 1)];
+        if !has_output_arg(s.sbatch_args) {
+            args.push(format!("--output={}/shard-%A_%a.log", self.dir.display()));
+        }
+        args.extend(s.sbatch_args.iter().cloned());
+        args.extend([
+            script.display().to_string(),
+            self.recipe.to_string(),
+            s.stage.to_string(),
+        ]);
+        args.extend(self.sets.iter().cloned());
+        args
+    }
+
+    /// sbatch's arguments for the commit job (without its dependency on the array).
+    fn commit_args(&self, s: &Submission, script: &Path) -> Vec<String> {
+        let mut args = Vec::new();
+        if !has_output_arg(s.sbatch_args) {
+            args.push(format!("--output={}/commit-%j.log", self.dir.display()));
+        }
+        args.extend(s.sbatch_args.iter().cloned());
+        args.extend([script.display().to_string(), self.recipe.to_string()]);
+        if s.commit_only {
+            args.extend(["--only".to_string(), s.stage.to_string()]);
+        }
+        args.extend(self.sets.iter().cloned());
+        args
+    }
+
+    /// What was submitted and how to follow it, on stdout.
+    fn print_submitted(&self, s: &Submission, array: &str, commit: &str) {
+        let mut status_cmd = vec![
+            "ott3r".to_string(),
+            "status".into(),
+            self.recipe.to_string(),
+        ];
+        status_cmd.extend(self.sets.iter().cloned());
+        println!(
+            "submitted `{}` as {} shards: array job {array} (tasks 0-{}), commit job {commit} (starts when the array has ended)",
+            s.stage,
+            s.shards,
+            s.shards - 1
+        );
+        println!("  watch:  squeue -j {array},{commit}");
+        println!("          {}", shell_words(&status_cmd));
+        println!(
+            "  logs:   {}/shard-{array}_<task>.log, {}/commit-{commit}.log",
+            self.dir.display(),
+            self.dir.display()
+        );
+        println!("  cancel: scancel {array} {commit}");
+        // Machine-readable for scripts: the two ids on the last line.
+        println!("{array} {commit}");
+    }
 }
 
 #[cfg(test)]

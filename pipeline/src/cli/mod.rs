@@ -2,20 +2,24 @@
 //! `schema` and `docs`. Stdout carries data (tables, JSON, DOT); logs and progress go to
 //! stderr. Exit code 2 on any error, 75 when SIGTERM stopped a run between parts.
 
-use std::collections::BTreeSet;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, CommandFactory, Parser, Subcommand};
 
 use crate::error::{Error, Result};
-use crate::executor::{Engine, RunOptions, State};
-use crate::plan::{plan, Plan, Wire};
+use crate::executor::RunOptions;
+use crate::plan::{plan, Plan};
 use crate::progress::{init_logging, Progress};
 use crate::query;
 use crate::recipe::Recipe;
 use crate::stage::Registry;
-use crate::store::Store;
+
+mod commands;
+mod dag;
+
+use commands::exit_without_drop;
+pub use dag::{dag_dot, dag_text};
 
 #[derive(Parser)]
 #[command(
@@ -208,28 +212,6 @@ fn parse_shard(s: &str) -> std::result::Result<(usize, usize), ShardError> {
     Ok((i, n))
 }
 
-/// After a run: the files committed stages point the user to (their summary's `see` list,
-/// names relative to the stage folder), one per line on stdout.
-fn print_see(plan: &Plan) -> Result<()> {
-    let store = Store::open(&plan.recipe.workdir)?;
-    for st in &plan.stages {
-        let Some(c) = crate::dataset::read_commit(&store, &st.name)? else {
-            continue;
-        };
-        let Some(see) = c.summary.get("see").and_then(|v| v.as_array()) else {
-            continue;
-        };
-        for rel in see.iter().filter_map(|v| v.as_str()) {
-            println!(
-                "{}: {}",
-                st.name,
-                store.display(&format!("{}/{rel}", st.name))
-            );
-        }
-    }
-    Ok(())
-}
-
 /// Loads and validates the recipe `r` names against `registry`.
 pub fn load<'r>(r: &RecipeArgs, registry: &'r Registry) -> Result<Plan<'r>> {
     let recipe = Recipe::load(&r.recipe, &r.set)?;
@@ -302,14 +284,6 @@ fn threads_from_scheduler() {
     }
 }
 
-/// Leaves `v` to the OS at exit instead of dropping it: a plan holds its stages' tables (a
-/// teacher's manifest index of every image), and freeing them one allocation at a time cost
-/// 0.4 s of a 2.6 s no-op rerun on a 667K-row manifest, for memory the process gives back
-/// anyway. Called on the engine first, then on the plan it borrows.
-fn exit_without_drop<T>(v: T) {
-    std::mem::forget(v);
-}
-
 fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress) -> Result<()> {
     match cmd {
         Cmd::Run {
@@ -322,65 +296,22 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
             verify,
             json,
         } => {
-            let plan = load(&r, registry)?;
-            let engine = Engine::new(&plan, progress)?;
-            let report = engine.run(&RunOptions {
+            let opts = RunOptions {
                 only,
                 from,
                 force,
                 shard,
                 dry_run,
                 verify,
-            })?;
-            if json {
-                println!(
-                    "{}",
-                    serde_json::to_string_pretty(&report).expect("report serializes")
-                );
-            } else if !dry_run && shard.is_none() {
-                print_see(&plan)?;
-            }
-            exit_without_drop(engine);
+            };
+            let plan = load(&r, registry)?;
+            commands::run(&plan, progress, &opts, json)?;
             exit_without_drop(plan);
             Ok(())
         }
         Cmd::Status { r, verify, json } => {
             let plan = load(&r, registry)?;
-            let engine = Engine::new(&plan, progress)?;
-            let st = engine.status(verify)?;
-            if json {
-                println!(
-                    "{}",
-                    serde_json::to_string_pretty(&st).expect("status serializes")
-                );
-                return Ok(());
-            }
-            let w = st.iter().map(|s| s.stage.len()).max().unwrap_or(5).max(5);
-            let wk = st.iter().map(|s| s.kind.len()).max().unwrap_or(4).max(4);
-            println!("{:w$}  {:wk$}  {:8}  detail", "stage", "kind", "state");
-            for s in &st {
-                let mut detail = s.state.detail();
-                if s.state == State::Fresh {
-                    let rows: Vec<String> = s
-                        .rows
-                        .iter()
-                        .map(|(o, n)| format!("{o}: {n} rows"))
-                        .collect();
-                    let plural = if s.parts == 1 { "" } else { "s" };
-                    detail = format!("{} part{plural}; {}", s.parts, rows.join(", "));
-                }
-                if let Some(n) = s.shards_running {
-                    let plural = if n == 1 { "" } else { "s" };
-                    detail = format!("{detail}, {n} shard{plural} running");
-                }
-                println!(
-                    "{:w$}  {:wk$}  {:8}  {detail}",
-                    s.stage,
-                    s.kind,
-                    s.state.label()
-                );
-            }
-            exit_without_drop(engine);
+            commands::status(&plan, progress, verify, json)?;
             exit_without_drop(plan);
             Ok(())
         }
@@ -394,25 +325,7 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
             sql,
             format,
             out,
-        } => {
-            let plan = load(&r, registry)?;
-            let store = Store::open(&plan.recipe.workdir)?;
-            let mut df = query::run_sql(&plan, &store, &sql)?;
-            match out {
-                Some(p) => {
-                    query::write_parquet(&mut df, &p)?;
-                    tracing::info!("wrote {} rows to `{}`", df.height(), p.display());
-                }
-                None => {
-                    // Tables print whole up to 100 rows; use csv/json or --out for more.
-                    std::env::set_var("POLARS_FMT_MAX_ROWS", "100");
-                    std::env::set_var("POLARS_FMT_MAX_COLS", "50");
-                    std::env::set_var("POLARS_FMT_STR_LEN", "80");
-                    query::print(&mut df, format)?;
-                }
-            }
-            Ok(())
-        }
+        } => commands::query(&load(&r, registry)?, &sql, format, out.as_deref()),
         Cmd::Submit(Submit::Slurm {
             r,
             stage,
@@ -422,28 +335,20 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
             sbatch_args,
         }) => {
             let plan = load(&r, registry)?;
-            let engine = Engine::new(&plan, progress)?;
-            crate::submit::submit_slurm(
-                &plan,
-                &engine,
-                &crate::submit::Submission {
-                    recipe: &r.recipe,
-                    sets: &r.set,
-                    stage: &stage,
-                    shards,
-                    commit_only,
-                    sbatch_args: &sbatch_args,
-                    dry_run,
-                },
-            )?;
-            exit_without_drop(engine);
+            let submission = crate::submit::Submission {
+                recipe: &r.recipe,
+                sets: &r.set,
+                stage: &stage,
+                shards,
+                commit_only,
+                sbatch_args: &sbatch_args,
+                dry_run,
+            };
+            commands::submit(&plan, progress, &submission)?;
             exit_without_drop(plan);
             Ok(())
         }
-        Cmd::Clean { r, stage, dry_run } => {
-            let plan = load(&r, registry)?;
-            clean(&plan, &stage, dry_run)
-        }
+        Cmd::Clean { r, stage, dry_run } => commands::clean(&load(&r, registry)?, &stage, dry_run),
         Cmd::Kinds { kind: Some(kind) } => {
             let k = registry.get(&kind).ok_or_else(|| {
                 Error::Usage(format!(
@@ -455,13 +360,7 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
             Ok(())
         }
         Cmd::Kinds { kind: None } => {
-            for k in registry.kinds() {
-                println!("{} (version {})\n  {}", k.kind(), k.version(), k.doc());
-                for s in k.inputs() {
-                    let req = if s.required { "required" } else { "optional" };
-                    println!("  input `{}` ({req}): {}", s.name, s.doc);
-                }
-            }
+            commands::list_kinds(registry);
             Ok(())
         }
         Cmd::Schema => {
@@ -476,167 +375,4 @@ fn dispatch<E: Subcommand>(cmd: Cmd<E>, registry: &Registry, progress: Progress)
         }
         Cmd::Ext(_) => unreachable!("extension commands are dispatched by main_with"),
     }
-}
-
-fn clean(plan: &Plan, stages: &[String], dry_run: bool) -> Result<()> {
-    let store = Store::open(&plan.recipe.workdir)?;
-    let _lock = if dry_run {
-        None
-    } else {
-        Some(crate::lock::Lock::acquire(&store, None)?)
-    };
-    let known: BTreeSet<&str> = plan.stages.iter().map(|s| s.name.as_str()).collect();
-    let targets: Vec<String> = if stages.is_empty() {
-        store
-            .list_children("")?
-            .into_iter()
-            .filter(|n| !n.starts_with('_') && !known.contains(n.as_str()))
-            .collect()
-    } else {
-        for s in stages {
-            if !known.contains(s.as_str()) {
-                return Err(Error::Usage(format!(
-                    "unknown stage `{s}` (stages: {})",
-                    known
-                        .iter()
-                        .map(|k| format!("`{k}`"))
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                )));
-            }
-        }
-        stages.to_vec()
-    };
-    if targets.is_empty() {
-        eprintln!("nothing to clean");
-    }
-    for t in targets {
-        if dry_run {
-            eprintln!("would remove `{}`", store.display(&t));
-        } else {
-            let n = store.delete_prefix(&t)?;
-            eprintln!("removed `{}` ({n} files)", store.display(&t));
-        }
-    }
-    Ok(())
-}
-
-/// Stages from their roots down; a stage with several parents is shown once, then referred to.
-pub fn dag_text(plan: &Plan) -> String {
-    let mut out = format!(
-        "{} ({} stages, workdir {})\n",
-        plan.recipe.name,
-        plan.stages.len(),
-        plan.recipe.workdir
-    );
-    let children = |n: &str| -> Vec<&str> {
-        plan.stages
-            .iter()
-            .filter(|s| s.upstream().contains(n))
-            .map(|s| s.name.as_str())
-            .collect()
-    };
-    let label = |n: &str| -> String {
-        let st = plan.get(n).expect("stage");
-        let ins: Vec<String> = st
-            .inputs
-            .iter()
-            .map(|(slot, w)| format!("{slot} <- {}", w.describe()))
-            .collect();
-        if ins.is_empty() {
-            format!("{n} [{}]", st.kind.kind())
-        } else {
-            format!("{n} [{}] ({})", st.kind.kind(), ins.join(", "))
-        }
-    };
-    fn walk(
-        n: &str,
-        prefix: &str,
-        last: bool,
-        root: bool,
-        seen: &mut BTreeSet<String>,
-        out: &mut String,
-        children: &dyn Fn(&str) -> Vec<String>,
-        label: &dyn Fn(&str) -> String,
-    ) {
-        let branch = if root {
-            ""
-        } else if last {
-            "└── "
-        } else {
-            "├── "
-        };
-        if !seen.insert(n.to_string()) {
-            out.push_str(&format!("{prefix}{branch}{n} (shown above)\n"));
-            return;
-        }
-        out.push_str(&format!("{prefix}{branch}{}\n", label(n)));
-        let kids = children(n);
-        let next = if root {
-            String::new()
-        } else {
-            format!("{prefix}{}", if last { "    " } else { "│   " })
-        };
-        for (i, k) in kids.iter().enumerate() {
-            walk(
-                k,
-                &next,
-                i + 1 == kids.len(),
-                false,
-                seen,
-                out,
-                children,
-                label,
-            );
-        }
-    }
-    let owned_children = |n: &str| {
-        children(n)
-            .into_iter()
-            .map(str::to_string)
-            .collect::<Vec<_>>()
-    };
-    let mut seen = BTreeSet::new();
-    for st in &plan.stages {
-        if st.upstream().is_empty() {
-            walk(
-                &st.name,
-                "",
-                true,
-                true,
-                &mut seen,
-                &mut out,
-                &owned_children,
-                &label,
-            );
-        }
-    }
-    out
-}
-
-pub fn dag_dot(plan: &Plan) -> String {
-    let mut s = format!(
-        "digraph \"{}\" {{\n  rankdir=LR;\n  node [shape=box];\n",
-        plan.recipe.name
-    );
-    for st in &plan.stages {
-        s.push_str(&format!(
-            "  \"{}\" [label=\"{}\\n[{}]\"];\n",
-            st.name,
-            st.name,
-            st.kind.kind()
-        ));
-        for (slot, w) in &st.inputs {
-            match w {
-                Wire::Stage { stage, output } => {
-                    s.push_str(&format!("  \"{stage}\" -> \"{}\" [label=\"{output} -> {slot}\"];\n", st.name))
-                }
-                Wire::Path { written, .. } => {
-                    s.push_str(&format!("  \"{written}\" [shape=note];\n  \"{written}\" -> \"{}\" [label=\"{slot}\"];\n", st.name))
-                }
-            }
-        }
-    }
-    s.push_str("}\n");
-    s
 }

@@ -8,7 +8,10 @@ use indexmap::IndexMap;
 
 use crate::error::{Error, Pos, RecipeError, RecipeErrors, Result};
 use crate::recipe::{InputDecl, InputSource, Recipe, StageDecl};
-use crate::stage::{OutputDecl, ParamError, Registry, Stage, StageKind};
+use crate::stage::{OutputDecl, Registry, Stage, StageKind};
+
+mod param_error;
+use param_error::param_error;
 
 /// Where a configured stage's input comes from, with the output name resolved.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -80,175 +83,141 @@ impl<'r> Plan<'r> {
     }
 }
 
-fn param_error(decl: &StageDecl, kind: &dyn StageKind, file: &str, e: ParamError) -> RecipeError {
-    if let Some(top) = e.path.first().filter(|k| decl.overridden.contains(*k)) {
-        // The offending value came from the command line, not the file.
-        let mut r = param_error_in_file(decl, kind, file, e.clone());
-        r.file = "--set".into();
-        r.pos = None;
-        r.msg = format!(
-            "{} (`{}.{top}` was set on the command line)",
-            r.msg, decl.name
-        );
-        return r;
-    }
-    param_error_in_file(decl, kind, file, e)
-}
-
-fn param_error_in_file(
-    decl: &StageDecl,
-    kind: &dyn StageKind,
-    file: &str,
-    e: ParamError,
-) -> RecipeError {
-    let stage = &decl.name;
-    let top_pos = |k: &str| decl.param_pos.get(k).copied();
-    let fallback = decl.with_pos.or(decl.pos);
-    let msg = e.msg.trim().to_string();
-    let dotted = e.path.join(".");
-    if let Some(rest) = msg.strip_prefix("unknown field `") {
-        let field = rest.split('`').next().unwrap_or_default().to_string();
-        let expected = rest
-            .split_once(", expected ")
-            .map(|(_, x)| format!(" (expected {x})"))
-            .unwrap_or_else(|| {
-                if rest.contains("there are no fields") {
-                    format!(" (kind `{}` takes no params)", kind.kind())
-                } else {
-                    String::new()
-                }
-            });
-        // Path may or may not include the unknown key itself, depending on the deserializer.
-        let mut path = e.path.clone();
-        if path.last() != Some(&field) {
-            path.push(field.clone());
-        }
-        let pos = if path.len() == 1 {
-            top_pos(&field)
-        } else {
-            top_pos(&path[0])
-        };
-        return RecipeError {
-            file: file.into(),
-            pos: pos.or(fallback),
-            msg: format!(
-                "stage `{stage}`: unknown param `{}`{expected}",
-                path.join(".")
-            ),
-        };
-    }
-    if let Some(rest) = msg.strip_prefix("missing field `") {
-        let field = rest.split('`').next().unwrap_or_default();
-        let full = if dotted.is_empty() {
-            field.to_string()
-        } else {
-            format!("{dotted}.{field}")
-        };
-        let pos = e.path.first().and_then(|k| top_pos(k)).or(fallback);
-        return RecipeError {
-            file: file.into(),
-            pos,
-            msg: format!("stage `{stage}`: missing param `{full}`"),
-        };
-    }
-    let pos = e.path.first().and_then(|k| top_pos(k)).or(fallback);
-    let msg = if dotted.is_empty() {
-        format!("stage `{stage}`: {msg}")
-    } else {
-        format!("stage `{stage}`: param `{dotted}`: {msg}")
-    };
-    RecipeError {
-        file: file.into(),
-        pos,
-        msg,
-    }
-}
-
 /// Validates `recipe` against `registry`.
 pub fn plan<'r>(recipe: Recipe, registry: &'r Registry) -> Result<Plan<'r>> {
-    let file = recipe.file.clone();
-    let mut errors: Vec<RecipeError> = Vec::new();
-    let err = |pos: Option<Pos>, msg: String| RecipeError {
-        file: file.clone(),
-        pos,
-        msg,
+    let mut errors = Errors {
+        file: recipe.file.clone(),
+        list: Vec::new(),
     };
     let mut configured: IndexMap<String, PlannedStage<'r>> = IndexMap::new();
-
     for (name, decl) in &recipe.stages {
-        let Some(kind) = registry.get(&decl.kind) else {
-            let known: Vec<_> = registry.names().iter().map(|k| format!("`{k}`")).collect();
-            errors.push(err(
-                decl.kind_pos.or(decl.pos),
-                format!(
-                    "stage `{name}`: unknown kind `{}` (known kinds: {})",
-                    decl.kind,
-                    known.join(", ")
-                ),
-            ));
-            continue;
-        };
-        let mut ok = true;
-        for (slot, input) in &decl.inputs {
-            if !kind
-                .inputs()
-                .iter()
-                .any(|s| s.name == slot || s.name == "*")
-            {
-                let takes: Vec<_> = kind
-                    .inputs()
-                    .iter()
-                    .map(|s| format!("`{}`", s.name))
-                    .collect();
-                let takes = if takes.is_empty() {
-                    "no inputs".to_string()
-                } else {
-                    takes.join(", ")
-                };
-                errors.push(err(
-                    input.pos,
-                    format!(
-                        "stage `{name}`: unknown input `{slot}` (kind `{}` takes {takes})",
-                        kind.kind()
-                    ),
-                ));
-                ok = false;
-            }
-        }
-        for slot in kind.inputs().iter().filter(|s| s.required) {
-            if !decl.inputs.contains_key(slot.name) {
-                errors.push(err(
-                    decl.pos,
-                    format!(
-                        "stage `{name}`: missing input `{}` ({})",
-                        slot.name, slot.doc
-                    ),
-                ));
-                ok = false;
-            }
-        }
-        match kind.configure(serde_json::Value::Object(decl.params.clone())) {
-            Ok((stage, params)) if ok => {
-                let outputs = stage.outputs();
-                configured.insert(
-                    name.clone(),
-                    PlannedStage {
-                        name: name.clone(),
-                        decl: decl.clone(),
-                        kind,
-                        stage,
-                        params,
-                        outputs,
-                        inputs: IndexMap::new(),
-                    },
-                );
-            }
-            Ok(_) => {}
-            Err(e) => errors.push(param_error(decl, kind, &file, e)),
+        if let Some(st) = configure(name, decl, registry, &mut errors) {
+            configured.insert(name.clone(), st);
         }
     }
+    wire_inputs(&mut configured, &mut errors);
+    if let Some(cycle) = find_cycle(&recipe) {
+        let first = recipe.stages.get(&cycle[0]).and_then(|d| d.pos);
+        let shown: Vec<String> = cycle.iter().map(|s| format!("`{s}`")).collect();
+        errors.push(
+            first,
+            format!("the stages form a cycle: {}", shown.join(" -> ")),
+        );
+    }
+    if !errors.list.is_empty() {
+        let mut list = errors.list;
+        list.sort_by_key(|e| e.pos.map(|p| (p.line, p.col)).unwrap_or((u64::MAX, 0)));
+        return Err(Error::Recipe(RecipeErrors(list)));
+    }
+    let stages = topological(configured);
+    Ok(Plan { recipe, stages })
+}
 
-    // Wire inputs now that every stage's outputs are known.
+/// The problems found so far, all in one recipe file.
+struct Errors {
+    file: String,
+    list: Vec<RecipeError>,
+}
+
+impl Errors {
+    fn push(&mut self, pos: Option<Pos>, msg: String) {
+        self.list.push(RecipeError {
+            file: self.file.clone(),
+            pos,
+            msg,
+        });
+    }
+}
+
+/// The stage `name` configured from its declaration; `None` (with the problems in `errors`)
+/// when its kind, inputs or params are wrong. Its inputs are wired later, once every stage's
+/// outputs are known.
+fn configure<'r>(
+    name: &str,
+    decl: &StageDecl,
+    registry: &'r Registry,
+    errors: &mut Errors,
+) -> Option<PlannedStage<'r>> {
+    let Some(kind) = registry.get(&decl.kind) else {
+        let known: Vec<_> = registry.names().iter().map(|k| format!("`{k}`")).collect();
+        errors.push(
+            decl.kind_pos.or(decl.pos),
+            format!(
+                "stage `{name}`: unknown kind `{}` (known kinds: {})",
+                decl.kind,
+                known.join(", ")
+            ),
+        );
+        return None;
+    };
+    let slots_ok = check_slots(name, decl, kind, errors);
+    match kind.configure(serde_json::Value::Object(decl.params.clone())) {
+        Ok((stage, params)) if slots_ok => {
+            let outputs = stage.outputs();
+            Some(PlannedStage {
+                name: name.to_string(),
+                decl: decl.clone(),
+                kind,
+                stage,
+                params,
+                outputs,
+                inputs: IndexMap::new(),
+            })
+        }
+        Ok(_) => None,
+        Err(e) => {
+            errors.list.push(param_error(decl, kind, &errors.file, e));
+            None
+        }
+    }
+}
+
+/// Whether every input `decl` names is a slot of `kind` and every required slot is named.
+fn check_slots(name: &str, decl: &StageDecl, kind: &dyn StageKind, errors: &mut Errors) -> bool {
+    let mut ok = true;
+    for (slot, input) in &decl.inputs {
+        if !kind
+            .inputs()
+            .iter()
+            .any(|s| s.name == slot || s.name == "*")
+        {
+            let takes: Vec<_> = kind
+                .inputs()
+                .iter()
+                .map(|s| format!("`{}`", s.name))
+                .collect();
+            let takes = if takes.is_empty() {
+                "no inputs".to_string()
+            } else {
+                takes.join(", ")
+            };
+            errors.push(
+                input.pos,
+                format!(
+                    "stage `{name}`: unknown input `{slot}` (kind `{}` takes {takes})",
+                    kind.kind()
+                ),
+            );
+            ok = false;
+        }
+    }
+    for slot in kind.inputs().iter().filter(|s| s.required) {
+        if !decl.inputs.contains_key(slot.name) {
+            errors.push(
+                decl.pos,
+                format!(
+                    "stage `{name}`: missing input `{}` ({})",
+                    slot.name, slot.doc
+                ),
+            );
+            ok = false;
+        }
+    }
+    ok
+}
+
+/// Resolves every declared input of the configured stages to a [`Wire`].
+fn wire_inputs(configured: &mut IndexMap<String, PlannedStage>, errors: &mut Errors) {
     let outputs_of: HashMap<String, Vec<String>> = configured
         .iter()
         .map(|(n, s)| {
@@ -259,73 +228,71 @@ pub fn plan<'r>(recipe: Recipe, registry: &'r Registry) -> Result<Plan<'r>> {
         })
         .collect();
     for (name, st) in configured.iter_mut() {
-        for (slot, InputDecl { source, pos, .. }) in &st.decl.inputs {
-            let wire = match source {
-                InputSource::Path { written, resolved } => {
-                    if !resolved.exists() {
-                        errors.push(err(
-                            *pos,
-                            format!("stage `{name}`: input `{slot}`: `{written}` does not exist (looked for `{}`)", resolved.display()),
-                        ));
-                        continue;
-                    }
-                    Wire::Path {
-                        written: written.clone(),
-                        resolved: resolved.clone(),
-                    }
-                }
-                InputSource::Stage { stage, output } => {
-                    let Some(outs) = outputs_of.get(stage) else {
-                        continue; // the upstream stage itself failed to configure: already reported
-                    };
-                    let out = match output {
-                        None => match outs.first() {
-                            Some(o) => o.clone(),
-                            None => {
-                                errors.push(err(*pos, format!("stage `{name}`: input `{slot}`: stage `{stage}` has no outputs")));
-                                continue;
-                            }
-                        },
-                        Some(o) if outs.contains(o) => o.clone(),
-                        Some(o) => {
-                            let list: Vec<_> = outs.iter().map(|x| format!("`{x}`")).collect();
-                            errors.push(err(
-                                *pos,
-                                format!("stage `{name}`: input `{slot}`: stage `{stage}` has no output `{o}` (outputs: {})", list.join(", ")),
-                            ));
-                            continue;
-                        }
-                    };
-                    Wire::Stage {
-                        stage: stage.clone(),
-                        output: out,
-                    }
-                }
-            };
-            st.inputs.insert(slot.clone(), wire);
+        for (slot, input) in &st.decl.inputs {
+            if let Some(wire) = wire(name, slot, input, &outputs_of, errors) {
+                st.inputs.insert(slot.clone(), wire);
+            }
         }
     }
+}
 
-    if let Some(cycle) = find_cycle(&recipe) {
-        let first = recipe.stages.get(&cycle[0]).and_then(|d| d.pos);
-        errors.push(err(
-            first,
-            format!(
-                "the stages form a cycle: {}",
-                cycle
-                    .iter()
-                    .map(|s| format!("`{s}`"))
-                    .collect::<Vec<_>>()
-                    .join(" -> ")
-            ),
-        ));
+/// The wire of input `slot` of stage `name`; `None` when it cannot be made (reported in
+/// `errors`, or, for an upstream stage that failed to configure, already reported).
+fn wire(
+    name: &str,
+    slot: &str,
+    input: &InputDecl,
+    outputs_of: &HashMap<String, Vec<String>>,
+    errors: &mut Errors,
+) -> Option<Wire> {
+    let pos = input.pos;
+    match &input.source {
+        InputSource::Path { written, resolved } => {
+            if !resolved.exists() {
+                errors.push(
+                    pos,
+                    format!("stage `{name}`: input `{slot}`: `{written}` does not exist (looked for `{}`)", resolved.display()),
+                );
+                return None;
+            }
+            Some(Wire::Path {
+                written: written.clone(),
+                resolved: resolved.clone(),
+            })
+        }
+        InputSource::Stage { stage, output } => {
+            let outs = outputs_of.get(stage)?;
+            let out = match output {
+                None => {
+                    match outs.first() {
+                        Some(o) => o.clone(),
+                        None => {
+                            errors.push(pos, format!("stage `{name}`: input `{slot}`: stage `{stage}` has no outputs"));
+                            return None;
+                        }
+                    }
+                }
+                Some(o) if outs.contains(o) => o.clone(),
+                Some(o) => {
+                    let list: Vec<_> = outs.iter().map(|x| format!("`{x}`")).collect();
+                    errors.push(
+                        pos,
+                        format!("stage `{name}`: input `{slot}`: stage `{stage}` has no output `{o}` (outputs: {})", list.join(", ")),
+                    );
+                    return None;
+                }
+            };
+            Some(Wire::Stage {
+                stage: stage.clone(),
+                output: out,
+            })
+        }
     }
-    if !errors.is_empty() {
-        errors.sort_by_key(|e| e.pos.map(|p| (p.line, p.col)).unwrap_or((u64::MAX, 0)));
-        return Err(Error::Recipe(RecipeErrors(errors)));
-    }
+}
 
-    // Kahn's algorithm, always taking the earliest ready stage in recipe order.
+/// The stages in an order where each comes after its inputs: Kahn's algorithm, always taking
+/// the earliest ready stage in recipe order. The graph must be acyclic.
+fn topological(mut configured: IndexMap<String, PlannedStage>) -> Vec<PlannedStage> {
     let names: Vec<String> = configured.keys().cloned().collect();
     let mut done: BTreeSet<String> = BTreeSet::new();
     let mut order = Vec::new();
@@ -340,11 +307,10 @@ pub fn plan<'r>(recipe: Recipe, registry: &'r Registry) -> Result<Plan<'r>> {
         done.insert(next.clone());
         order.push(next);
     }
-    let mut stages = Vec::new();
-    for n in order {
-        stages.push(configured.swap_remove(&n).expect("stage present"));
-    }
-    Ok(Plan { recipe, stages })
+    order
+        .into_iter()
+        .map(|n| configured.swap_remove(&n).expect("stage present"))
+        .collect()
 }
 
 /// A cycle in the declared graph, as `a -> b -> a`, if any.
