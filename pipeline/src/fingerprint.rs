@@ -9,6 +9,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use std::collections::BTreeMap;
 
+use crate::stale::{Change, Dependency, StaleReason};
+
 /// What a consuming stage records of one input.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct InputComponent {
@@ -85,48 +87,67 @@ impl Components {
     }
 
     /// Why `self` (now) differs from `old` (committed), one reason per changed component.
-    pub fn diff(&self, old: &Components) -> Vec<String> {
+    pub fn diff(&self, old: &Components) -> Vec<StaleReason> {
         let mut r = Vec::new();
         if self.kind != old.kind {
-            r.push(format!("kind `{}` -> `{}`", old.kind, self.kind));
+            r.push(StaleReason::KindChanged {
+                old: old.kind.clone(),
+                new: self.kind.clone(),
+            });
         }
         if self.version != old.version {
-            r.push(format!("version {} -> {}", old.version, self.version));
+            r.push(StaleReason::VersionChanged {
+                old: old.version,
+                new: self.version,
+            });
         }
-        let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
-        flatten("", &old.params, &mut a);
-        flatten("", &self.params, &mut b);
-        for (k, v) in &b {
-            match a.get(k) {
-                None => r.push(format!("param `{k}` added ({})", short(v))),
-                Some(o) if !same_value(o, v) => {
-                    r.push(format!("param `{k}` changed {} -> {}", short(o), short(v)))
-                }
-                _ => {}
-            }
-        }
-        for (k, o) in &a {
-            if !b.contains_key(k) {
-                r.push(format!("param `{k}` removed (was {})", short(o)));
-            }
-        }
-        diff_inputs("input", &old.inputs, &self.inputs, &mut r);
-        diff_inputs("file", &old.files, &self.files, &mut r);
+        diff_params(&old.params, &self.params, &mut r);
+        diff_inputs(Dependency::Input, &old.inputs, &self.inputs, &mut r);
+        diff_inputs(Dependency::File, &old.files, &self.files, &mut r);
         if self.seed != old.seed {
-            r.push(format!("seed {} -> {}", opt(old.seed), opt(self.seed)));
+            r.push(StaleReason::SeedChanged {
+                old: old.seed,
+                new: self.seed,
+            });
         }
         if self.extra != old.extra {
             let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
             flatten("", &old.extra, &mut a);
             flatten("", &self.extra, &mut b);
             let keys: std::collections::BTreeSet<_> = a.keys().chain(b.keys()).cloned().collect();
-            for k in keys {
-                if a.get(&k) != b.get(&k) {
-                    r.push(format!("`{k}` changed"));
+            for key in keys {
+                if a.get(&key) != b.get(&key) {
+                    r.push(StaleReason::ExtraChanged { key });
                 }
             }
         }
         r
+    }
+}
+
+/// One reason per param (dotted path) added, changed or removed between `old` and `new`.
+fn diff_params(old: &Value, new: &Value, r: &mut Vec<StaleReason>) {
+    let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
+    flatten("", old, &mut a);
+    flatten("", new, &mut b);
+    for (k, v) in &b {
+        match a.get(k) {
+            None => r.push(StaleReason::ParamAdded {
+                key: k.clone(),
+                value: v.clone(),
+            }),
+            Some(o) if !same_value(o, v) => r.push(StaleReason::ParamChanged {
+                key: k.clone(),
+                old: o.clone(),
+                new: v.clone(),
+            }),
+            _ => {}
+        }
+    }
+    for (k, o) in a {
+        if !b.contains_key(&k) {
+            r.push(StaleReason::ParamRemoved { key: k, old: o });
+        }
     }
 }
 
@@ -186,40 +207,37 @@ impl Digest {
     }
 }
 
-fn opt(s: Option<u64>) -> String {
-    s.map(|v| v.to_string()).unwrap_or_else(|| "none".into())
-}
-
 fn diff_inputs(
-    what: &str,
+    dependency: Dependency,
     old: &BTreeMap<String, InputComponent>,
     new: &BTreeMap<String, InputComponent>,
-    r: &mut Vec<String>,
+    r: &mut Vec<StaleReason>,
 ) {
+    let mut push = |name: &str, change: Change| {
+        r.push(StaleReason::DependencyChanged {
+            dependency,
+            name: name.to_string(),
+            change,
+        })
+    };
     for (k, v) in new {
         match old.get(k) {
-            None => r.push(format!("{what} `{k}` added")),
-            Some(o) if o.from != v.from && o.content != v.content => r.push(format!(
-                "{what} `{k}` now reads `{}` (was `{}`)",
-                v.from, o.from
-            )),
-            Some(o) if o.content != v.content => r.push(format!("{what} `{k}` changed")),
+            None => push(k, Change::Added),
+            Some(o) if o.from != v.from && o.content != v.content => push(
+                k,
+                Change::Rewired {
+                    from: v.from.clone(),
+                    was: o.from.clone(),
+                },
+            ),
+            Some(o) if o.content != v.content => push(k, Change::Changed),
             _ => {}
         }
     }
     for k in old.keys() {
         if !new.contains_key(k) {
-            r.push(format!("{what} `{k}` removed"));
+            push(k, Change::Removed);
         }
-    }
-}
-
-fn short(v: &Value) -> String {
-    let s = v.to_string();
-    if s.chars().count() > 40 {
-        format!("{}...", s.chars().take(37).collect::<String>())
-    } else {
-        s
     }
 }
 
@@ -293,6 +311,10 @@ mod tests {
         }
     }
 
+    fn texts(r: &[StaleReason]) -> Vec<String> {
+        r.iter().map(|r| r.to_string()).collect()
+    }
+
     #[test]
     fn canonical_json_ignores_key_order() {
         let a = json!({"b": 1, "a": {"y": [1, 2], "x": 0.1}});
@@ -309,14 +331,14 @@ mod tests {
         b.params = json!({"conf_threshold": 0.2, "nested": {"k": 1}});
         assert_ne!(a.fingerprint(), b.fingerprint());
         assert_eq!(
-            b.diff(&a),
+            texts(&b.diff(&a)),
             vec!["param `conf_threshold` changed 0.1 -> 0.2".to_string()]
         );
         let mut c = a.clone();
         c.version = 3;
         c.inputs.get_mut("samples").unwrap().content = "bb".into();
         assert_eq!(
-            c.diff(&a),
+            texts(&c.diff(&a)),
             vec![
                 "version 2 -> 3".to_string(),
                 "input `samples` changed".to_string()

@@ -4,7 +4,7 @@
 //! - [`recipe`]: the YAML file, parsed with positions for messages.
 //! - [`plan`]: a recipe checked against the [`stage::Registry`] and ordered.
 //! - [`stage`]: the stage contract ([`stage::TypedStage`]) and the registry.
-//! - [`fingerprint`]: what makes a stage stale, and why.
+//! - [`fingerprint`]: what makes a stage stale; [`stale`]: why, typed.
 //! - [`filehash`]: content hashes of named files (stat cache); workdir-relative paths.
 //! - [`plan_memo`]: keyed stages' planned parts, reused while what they came from is unchanged.
 //! - [`dataset`]: Parquet parts, part records and `_stage.json` commits.
@@ -34,6 +34,7 @@ pub mod reference;
 pub mod schema;
 pub mod signals;
 pub mod stage;
+pub mod stale;
 pub mod store;
 pub mod submit;
 pub mod table_text;

@@ -45,23 +45,6 @@ impl KeyedParts {
     }
 }
 
-/// `3 parts reused, 1 new: scene room004` (at most three labels named).
-pub(super) fn reuse_reason(reused: usize, new: &[String]) -> String {
-    let mut s = format!(
-        "{reused} part{} reused, {} new",
-        if reused == 1 { "" } else { "s" },
-        new.len()
-    );
-    if !new.is_empty() {
-        let shown: Vec<&str> = new.iter().take(3).map(String::as_str).collect();
-        s.push_str(&format!(": {}", shown.join(", ")));
-        if new.len() > 3 {
-            s.push_str(&format!(" and {} more", new.len() - 3));
-        }
-    }
-    s
-}
-
 impl Engine<'_, '_> {
     /// Plans a stage that declares part inputs and returns its part keys; `None` for other
     /// stages. Planning errors are the stage's own (the part loop reports them again).

@@ -48,7 +48,7 @@ mod report;
 mod run;
 mod state;
 
-pub use report::{Action, RunReport, StageReport, StageStatus, State};
+pub use report::{Action, RunReason, RunReport, StageReport, StageStatus, State};
 
 /// Which stages a run considers, and how.
 #[derive(Debug, Clone, Default)]

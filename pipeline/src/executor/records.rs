@@ -5,10 +5,15 @@ use std::collections::{BTreeMap, HashMap};
 
 use crate::dataset::{fetch_verified, record_key, PartRecord, StageCommit};
 use crate::error::Result;
+use crate::stale::{FileProblem, StaleReason};
 use crate::store::{ObjectInfo, Store};
 
 /// Problems of a commit's files against one listing of the stage folder; empty when intact.
-pub(super) fn integrity(store: &Store, commit: &StageCommit, verify: bool) -> Result<Vec<String>> {
+pub(super) fn integrity(
+    store: &Store,
+    commit: &StageCommit,
+    verify: bool,
+) -> Result<Vec<StaleReason>> {
     let listed: HashMap<String, ObjectInfo> = store
         .list(&commit.stage)?
         .into_iter()
@@ -16,21 +21,23 @@ pub(super) fn integrity(store: &Store, commit: &StageCommit, verify: bool) -> Re
         .collect();
     let mut problems = Vec::new();
     for f in commit.all_files() {
-        match listed.get(&f.key) {
-            None => problems.push(format!("`{}` is missing", f.key)),
-            Some(o) if o.size != f.bytes => problems.push(format!(
-                "`{}` is {} bytes, committed {} (truncated or replaced)",
-                f.key, o.size, f.bytes
-            )),
+        let problem = match listed.get(&f.key) {
+            None => Some(FileProblem::Missing),
+            Some(o) if o.size != f.bytes => Some(FileProblem::Resized {
+                bytes: o.size,
+                committed: f.bytes,
+            }),
             Some(o) => {
                 let tag_changed = o.e_tag.is_some() && f.e_tag.is_some() && o.e_tag != f.e_tag;
-                if (verify || tag_changed) && fetch_verified(store, f).is_err() {
-                    problems.push(format!(
-                        "`{}`: content hash mismatch (corrupted or modified)",
-                        f.key
-                    ));
-                }
+                ((verify || tag_changed) && fetch_verified(store, f).is_err())
+                    .then_some(FileProblem::Corrupt)
             }
+        };
+        if let Some(problem) = problem {
+            problems.push(StaleReason::CommittedFile {
+                key: f.key.clone(),
+                problem,
+            });
         }
     }
     Ok(problems)

@@ -3,7 +3,9 @@
 
 use std::collections::BTreeMap;
 
-use serde::Serialize;
+use serde::{Serialize, Serializer};
+
+use crate::stale::StaleReason;
 
 /// The state of one stage relative to the recipe.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -11,7 +13,7 @@ use serde::Serialize;
 pub enum State {
     Fresh,
     Stale {
-        reasons: Vec<String>,
+        reasons: Vec<StaleReason>,
     },
     Partial {
         done: usize,
@@ -41,7 +43,10 @@ impl State {
     pub fn detail(&self) -> String {
         match self {
             State::Fresh => String::new(),
-            State::Stale { reasons } => reasons.join("; "),
+            State::Stale { reasons } => {
+                let texts: Vec<String> = reasons.iter().map(|r| r.to_string()).collect();
+                texts.join("; ")
+            }
             State::Partial { done, of } => format!("{done} of {of} parts recorded"),
             State::Resumes { note } => note.clone(),
             State::Missing => "never run".into(),
@@ -74,7 +79,7 @@ pub enum Action {
     /// Ran (or would run, in a dry run) because of `reason`: `parts_run` computed,
     /// `parts_reused` taken from earlier parts with the same key.
     Ran {
-        reason: String,
+        reason: RunReason,
         parts_run: usize,
         #[serde(default)]
         parts_reused: usize,
@@ -98,7 +103,7 @@ pub enum Action {
 
 impl Action {
     /// What a dry run reports for a stage it would run: nothing computed yet.
-    pub(super) fn would_run(reason: String) -> Action {
+    pub(super) fn would_run(reason: RunReason) -> Action {
         Action::Ran {
             reason,
             parts_run: 0,
@@ -106,6 +111,36 @@ impl Action {
             parts: 0,
             seconds: 0.0,
         }
+    }
+}
+
+/// Why a run ran a stage (or would, in a dry run).
+#[derive(Debug, Clone, PartialEq)]
+pub enum RunReason {
+    /// The stage is not fresh (stale, partial, missing): its state says why.
+    NotFresh(State),
+    /// `--force` on a fresh stage.
+    Forced,
+    /// A dry run: an upstream stage would run first, so this one would be decided after it.
+    UpstreamReruns { upstream: String },
+}
+
+impl std::fmt::Display for RunReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            RunReason::NotFresh(s) => write!(f, "{}: {}", s.label(), s.detail()),
+            RunReason::Forced => f.write_str("forced"),
+            RunReason::UpstreamReruns { upstream } => {
+                write!(f, "upstream `{upstream}` reruns first")
+            }
+        }
+    }
+}
+
+/// As its text: `run --json` has always carried the reason as a string.
+impl Serialize for RunReason {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
     }
 }
 

@@ -4,7 +4,7 @@
 use std::collections::{BTreeSet, HashMap};
 use std::time::Instant;
 
-use super::report::{Action, RunReport, StageReport, State};
+use super::report::{Action, RunReason, RunReport, StageReport, State};
 use super::{Engine, Executed, RunOptions};
 use crate::dataset::StageCommit;
 use crate::error::{Error, Result};
@@ -114,7 +114,7 @@ impl Engine<'_, '_> {
                 if !is_selected {
                     return Ok(Action::NotSelected);
                 }
-                let reason = format!("upstream `{up}` reruns first");
+                let reason = RunReason::UpstreamReruns { upstream: up };
                 return Ok(would_run(st, reason, so_far));
             }
         }
@@ -141,9 +141,9 @@ impl Engine<'_, '_> {
             return Ok(Action::Fresh);
         }
         let reason = if opts.force && state == State::Fresh {
-            "forced".to_string()
+            RunReason::Forced
         } else {
-            format!("{}: {}", state.label(), state.detail())
+            RunReason::NotFresh(state)
         };
         let comps = comps.expect("non-pending stage has components");
         if opts.dry_run {
@@ -163,7 +163,7 @@ impl Engine<'_, '_> {
 
 /// A dry run's answer for a stage that would run: said on stderr, and its consumers would
 /// run after it.
-fn would_run(st: &PlannedStage, reason: String, so_far: &mut SoFar) -> Action {
+fn would_run(st: &PlannedStage, reason: RunReason, so_far: &mut SoFar) -> Action {
     eprintln!("would run `{}`: {reason}", st.name);
     so_far.changed.insert(st.name.clone());
     Action::would_run(reason)
@@ -173,7 +173,7 @@ fn would_run(st: &PlannedStage, reason: String, so_far: &mut SoFar) -> Action {
 fn executed_action(
     st: &PlannedStage,
     executed: Executed,
-    reason: String,
+    reason: RunReason,
     so_far: &mut SoFar,
 ) -> Action {
     match executed {

@@ -10,6 +10,7 @@ use crate::dataset::{read_commit, PartRecord, StageCommit};
 use crate::error::Result;
 use crate::fingerprint::Components;
 use crate::plan::PlannedStage;
+use crate::stale::StaleReason;
 
 /// A stage's state, with its commit (if any) and its components (`None` while pending).
 pub(super) type Decided = (State, Option<StageCommit>, Option<Components>);
@@ -44,19 +45,20 @@ impl Engine<'_, '_> {
             Ok(Some(k)) => {
                 let (reused, new) = k.reuse_summary(&c.part_keys);
                 if reasons.is_empty() && !new.is_empty() {
-                    reasons
-                        .push("what its parts read changed (input rows or file contents)".into());
+                    reasons.push(StaleReason::PartInputsChanged);
                 }
-                reasons.push(super::keys::reuse_reason(reused, &new));
+                reasons.push(StaleReason::Parts { reused, new });
             }
             Ok(None) => {}
-            Err(e) => reasons.push(format!("cannot plan its parts: {e}")),
+            Err(e) => reasons.push(StaleReason::Unplannable {
+                error: e.to_string(),
+            }),
         }
         if reasons.is_empty() {
-            reasons.push("fingerprint changed".into());
+            reasons.push(StaleReason::FingerprintChanged);
         }
         if let Some(note) = st.stage.resume_note(&self.store, &st.name, &fp) {
-            reasons.push(note);
+            reasons.push(StaleReason::Resumes { note });
         }
         Ok((State::Stale { reasons }, commit, Some(comps)))
     }

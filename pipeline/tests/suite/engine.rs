@@ -7,6 +7,7 @@ use pipeline::executor::{Action, Engine, RunOptions, RunReport, StageStatus, Sta
 use pipeline::plan::plan;
 use pipeline::progress::Progress;
 use pipeline::recipe::Recipe;
+use pipeline::stale::{FileProblem, StaleReason};
 use pipeline::store::Store;
 use pipeline::testkit;
 
@@ -49,6 +50,14 @@ fn status(path: &Path, sets: &[&str]) -> Vec<StageStatus> {
         .unwrap()
 }
 
+/// The text of each reason of a stale state; `None` for any other state.
+fn reasons(state: &State) -> Option<Vec<String>> {
+    match state {
+        State::Stale { reasons } => Some(reasons.iter().map(|r| r.to_string()).collect()),
+        _ => None,
+    }
+}
+
 fn commit(dir: &Path, stage: &str) -> StageCommit {
     let s = Store::open(dir.join("work").to_str().unwrap()).unwrap();
     read_commit(&s, stage).unwrap().unwrap()
@@ -83,10 +92,8 @@ fn second_run_does_nothing_and_param_change_reruns_downstream_only() {
     let st = status(&r, &["total.scale=2"]);
     assert_eq!(st[0].state, State::Fresh);
     assert_eq!(
-        st[1].state,
-        State::Stale {
-            reasons: vec!["param `scale` changed 1.0 -> 2.0".into()]
-        }
+        reasons(&st[1].state),
+        Some(vec!["param `scale` changed 1.0 -> 2.0".to_string()])
     );
     let rerun = run(&r, &["total.scale=2"], RunOptions::default());
     assert_eq!(rerun.ran(), vec!["total"]);
@@ -94,10 +101,8 @@ fn second_run_does_nothing_and_param_change_reruns_downstream_only() {
     // A param of the upstream stage: both rerun; downstream says why.
     let st = status(&r, &["total.scale=2", "gen.offset=1.5"]);
     assert_eq!(
-        st[0].state,
-        State::Stale {
-            reasons: vec!["param `offset` changed 0.0 -> 1.5".into()]
-        }
+        reasons(&st[0].state),
+        Some(vec!["param `offset` changed 0.0 -> 1.5".to_string()])
     );
     assert_eq!(
         st[1].state,
@@ -113,10 +118,8 @@ fn second_run_does_nothing_and_param_change_reruns_downstream_only() {
     assert_eq!(rerun.ran(), vec!["gen", "total"]);
     let st = status(&r, &["total.scale=2"]);
     assert_eq!(
-        st[0].state,
-        State::Stale {
-            reasons: vec!["param `offset` changed 1.5 -> 0.0".into()]
-        }
+        reasons(&st[0].state),
+        Some(vec!["param `offset` changed 1.5 -> 0.0".to_string()])
     );
 }
 
@@ -136,10 +139,8 @@ fn an_upstream_rerun_with_identical_output_leaves_downstream_fresh() {
     );
     let st = status(&r, &[]);
     assert_eq!(
-        st[0].state,
-        State::Stale {
-            reasons: vec!["param `sleep_ms` changed 1 -> 0".into()]
-        }
+        reasons(&st[0].state),
+        Some(vec!["param `sleep_ms` changed 1 -> 0".to_string()])
     );
     // A real change upstream still reruns downstream.
     let rerun = run(&r, &["gen.offset=2"], RunOptions::default());
@@ -187,7 +188,7 @@ fn added_parts_of_a_keyed_stage_run_alone_and_equal_a_fresh_run() {
     let st = status(&r, &["gen.parts=6"]);
     match &st[0].state {
         State::Stale { reasons } => assert_eq!(
-            reasons.last().unwrap(),
+            reasons.last().unwrap().to_string(),
             "4 parts reused, 2 new: part 4, part 5",
             "{reasons:?}"
         ),
@@ -323,12 +324,7 @@ fn seed_is_part_of_the_fingerprint_of_kinds_that_use_it() {
     let r = write_recipe(d.path(), RECIPE);
     run(&r, &[], RunOptions::default());
     let st = status(&r, &["seed=6"]);
-    assert_eq!(
-        st[0].state,
-        State::Stale {
-            reasons: vec!["seed 5 -> 6".into()]
-        }
-    );
+    assert_eq!(reasons(&st[0].state), Some(vec!["seed 5 -> 6".to_string()]));
 }
 
 #[test]
@@ -345,7 +341,15 @@ fn flipped_byte_in_a_committed_part_is_caught_and_only_that_part_redone() {
     let st = status(&r, &[]);
     match &st[0].state {
         State::Stale { reasons } => assert!(
-            reasons[0].contains("part-00003.parquet") && reasons[0].contains("hash"),
+            reasons[0].to_string().contains("part-00003.parquet")
+                && reasons[0].to_string().contains("hash")
+                && matches!(
+                    &reasons[0],
+                    StaleReason::CommittedFile {
+                        problem: FileProblem::Corrupt,
+                        ..
+                    }
+                ),
             "{reasons:?}"
         ),
         s => panic!("expected stale, got {s:?}"),
