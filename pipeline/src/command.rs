@@ -86,11 +86,11 @@ impl TypedStage for CommandStage {
     const KIND: &'static str = "command";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Runs an external program once per part; its Parquet, CSV or folder output becomes the stage's `out` dataset.";
-    const INPUTS: &'static [InputSlot] = &[InputSlot {
-        name: "*",
-        required: false,
-        doc: "any slot name; `{input.<slot>}` in argv is its local path",
-    }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot::new(
+        "*",
+        false,
+        "any slot name; `{input.<slot>}` in argv is its local path",
+    )];
     const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
         name: "out",
         doc: "what the program wrote (for `dir`: one row per file)",

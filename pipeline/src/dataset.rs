@@ -260,6 +260,21 @@ impl StageCommit {
         }
         hash_str(&s)
     }
+    /// The content of the artifacts `names` (relative to the stage folder) alone, for a
+    /// consumer that reads only those ([`crate::stage::Reads::Artifacts`]). Named without
+    /// the stage, so renaming a stage whose files stay the same changes nothing; a name
+    /// the commit lacks counts as absent, so its appearing later is a change.
+    pub fn artifacts_content(&self, names: &[&str]) -> String {
+        let mut s = String::from("artifacts\n");
+        for n in names {
+            let key = format!("{}/{n}", self.stage);
+            match self.artifacts.iter().find(|a| a.key == key) {
+                Some(a) => s.push_str(&format!("{n} {}\n", a.blake3)),
+                None => s.push_str(&format!("{n} absent\n")),
+            }
+        }
+        hash_str(&s)
+    }
     pub fn all_files(&self) -> impl Iterator<Item = &FileRecord> {
         self.outputs
             .values()

@@ -37,13 +37,71 @@ use crate::error::Error;
 use crate::progress::Progress;
 use crate::store::Store;
 
-/// A named input of a kind.
+/// A named input of a kind: `InputSlot::new("samples", true, "...")`, with
+/// [`InputSlot::reading`] for a slot that reads less than its input's whole output.
 #[derive(Debug, Clone, Copy)]
 pub struct InputSlot {
     pub name: &'static str,
     pub required: bool,
     /// What the slot accepts and means (shown by `ott3r kinds` and in the schema).
     pub doc: &'static str,
+    /// What of the input's stage the slot reads: exactly that counts in the consumer's
+    /// fingerprint and in [`StageContext::input_content`].
+    pub reads: Reads,
+}
+
+impl InputSlot {
+    /// A slot that reads its input's whole output ([`Reads::Output`]).
+    pub const fn new(name: &'static str, required: bool, doc: &'static str) -> InputSlot {
+        InputSlot {
+            name,
+            required,
+            doc,
+            reads: Reads::Output,
+        }
+    }
+    /// The same slot, reading `reads` of its input.
+    pub const fn reading(self, reads: Reads) -> InputSlot {
+        InputSlot {
+            name: self.name,
+            required: self.required,
+            doc: self.doc,
+            reads,
+        }
+    }
+    /// What slot `name` of a kind with `slots` reads (a `*` slot's declaration for any name;
+    /// the whole output for a name no slot declares).
+    pub fn reads_of(slots: &[InputSlot], name: &str) -> Reads {
+        slots
+            .iter()
+            .find(|s| s.name == name)
+            .or_else(|| slots.iter().find(|s| s.name == "*"))
+            .map_or(Reads::Output, |s| s.reads)
+    }
+}
+
+/// What a consumer reads of an input stage. A consumer whose content is only part of what
+/// its input stage commits keys on only that part, so a rerun upstream that changes the
+/// rest leaves it fresh (early cutoff): a `teacher` reading a `train` stage's weights is not
+/// recomputed when only the training log's timings differ.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Reads {
+    /// The dataset's rows and every artifact of its stage (a stage cannot say which of its
+    /// artifacts go with which output, so all of them count).
+    Output,
+    /// Only these artifacts of the input's stage, named relative to its folder
+    /// (`student.safetensors`); not the dataset's rows.
+    Artifacts(&'static [&'static str]),
+}
+
+impl Reads {
+    /// The content of `output` of the stage committed as `commit`, as far as this reads it.
+    pub fn content(&self, commit: &crate::dataset::StageCommit, output: &str) -> String {
+        match self {
+            Reads::Output => commit.output_content(output),
+            Reads::Artifacts(names) => commit.artifacts_content(names),
+        }
+    }
 }
 
 /// A named output of a kind, declared on the kind ([`TypedStage::OUTPUTS`]) rather than on a
@@ -274,6 +332,8 @@ pub struct StageContext<'a> {
     /// `run --force`: the user asked for a recomputation, so a stage that resumes from state
     /// of its own (the `train` stage's checkpoints) must start afresh.
     pub force: bool,
+    /// The kind's input slots, for what each reads ([`StageContext::input_content`]).
+    pub slots: &'static [InputSlot],
 }
 
 impl StageContext<'_> {
@@ -299,8 +359,9 @@ impl StageContext<'_> {
             None => Err(StageError::new(format!("input `{slot}` is not connected"))),
         }
     }
-    /// The content of the dataset wired to `slot` as part keys should see it: its rows and
-    /// its stage's artifacts (a `train` input's weights), as the engine fingerprints inputs.
+    /// The content of the dataset wired to `slot` as part keys should see it, the same the
+    /// engine fingerprints: what the slot reads ([`InputSlot::reads`]), by default its rows
+    /// and its stage's artifacts.
     pub fn input_content(&self, slot: &str) -> StageResult<String> {
         let d = self.dataset(slot)?;
         let c = crate::dataset::read_commit(self.store, &d.stage)?.ok_or_else(|| {
@@ -309,7 +370,7 @@ impl StageContext<'_> {
                 d.stage
             ))
         })?;
-        Ok(c.output_content(&d.output))
+        Ok(InputSlot::reads_of(self.slots, slot).content(&c, &d.output))
     }
     /// Resolves a path written in a param against the recipe's folder.
     pub fn resolve(&self, p: &str) -> PathBuf {

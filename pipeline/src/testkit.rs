@@ -11,11 +11,12 @@ use serde_json::{json, Value};
 
 use crate::dataset::Table;
 use crate::stage::{
-    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput, PartOutput, Registry, Stage,
-    StageContext, StageError, StageResult, TableDoc, TypedStage,
+    Columns, InputSlot, OutputDecl, OutputSlot, ParamError, PartInput, PartOutput, Reads, Registry,
+    Stage, StageContext, StageError, StageResult, TableDoc, TypedStage,
 };
 
-/// The builtins plus `seq` and `sum`.
+/// The builtins plus `seq` and `sum` (not [`Peek`]: the reference and the recipe-error
+/// snapshots list exactly these kinds; tests that need it register it).
 pub fn registry() -> Registry {
     let mut r = Registry::with_builtins();
     r.register::<Seq>().register::<Sum>();
@@ -185,11 +186,11 @@ impl TypedStage for Sum {
     const KIND: &'static str = "sum";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Sums `value` per input part, for engine tests.";
-    const INPUTS: &'static [InputSlot] = &[InputSlot {
-        name: "rows",
-        required: true,
-        doc: "a dataset with a Float64 `value` column",
-    }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot::new(
+        "rows",
+        true,
+        "a dataset with a Float64 `value` column",
+    )];
     const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
         name: "sums",
         doc: "one row per input part",
@@ -250,6 +251,86 @@ impl Stage for Sum {
         .map_err(|e| StageError::new(e.to_string()))?;
         let mut out = PartOutput::default();
         out.tables.insert("sums".into(), Table::from_batch(b));
+        Ok(out)
+    }
+}
+
+/// Params of `peek`.
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PeekParams {
+    /// Declare part inputs (what `from` reads), so the part key is that content. Default
+    /// false.
+    #[serde(default)]
+    pub keyed: bool,
+}
+
+fn report_schema() -> Arc<Schema> {
+    Arc::new(Schema::new(vec![Field::new("text", DataType::Utf8, false)]))
+}
+
+/// `peek`: one row, the text of the `report.txt` its input's stage (a `seq`) wrote; it reads
+/// that artifact and nothing else, and says so in its slot, so the rows of the `seq` do not
+/// count in its fingerprint or part key.
+pub struct Peek(PeekParams);
+
+impl TypedStage for Peek {
+    const KIND: &'static str = "peek";
+    const VERSION: u32 = 1;
+    const DOC: &'static str =
+        "Copies the `report.txt` of its input's stage, for engine tests of slots that read only artifacts.";
+    const INPUTS: &'static [InputSlot] = &[InputSlot::new(
+        "from",
+        true,
+        "a `seq` stage: its `report.txt`, not its rows",
+    )
+    .reading(Reads::Artifacts(&["report.txt"]))];
+    const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
+        name: "report",
+        doc: "one row: the report",
+        columns: Columns::Fixed(TableDoc {
+            schema: report_schema,
+            columns: &[&[(&["text"], "the text of `report.txt`")]],
+            notes: None,
+        }),
+    }];
+    type Params = PeekParams;
+    fn new(p: PeekParams) -> Result<Self, ParamError> {
+        Ok(Peek(p))
+    }
+}
+
+impl Stage for Peek {
+    fn outputs(&self) -> Vec<OutputDecl> {
+        OutputDecl::from_slots(Self::OUTPUTS)
+    }
+    fn plan(&self, _ctx: &StageContext) -> StageResult<usize> {
+        Ok(1)
+    }
+    fn part_inputs(&self, ctx: &StageContext, _n: usize) -> StageResult<Option<Vec<PartInput>>> {
+        if !self.0.keyed {
+            return Ok(None);
+        }
+        Ok(Some(vec![PartInput {
+            digest: ctx.input_content("from")?,
+            label: "report".into(),
+        }]))
+    }
+    fn run_part(&self, ctx: &StageContext, _part: usize, _n: usize) -> StageResult<PartOutput> {
+        let d = ctx.dataset("from")?;
+        let key = format!("{}/report.txt", d.stage);
+        let bytes = ctx
+            .store
+            .get(&key)?
+            .ok_or_else(|| StageError::new(format!("`{key}` is missing")))?;
+        let text = String::from_utf8_lossy(&bytes).into_owned();
+        let b = RecordBatch::try_new(
+            report_schema(),
+            vec![Arc::new(StringArray::from(vec![text]))],
+        )
+        .map_err(|e| StageError::new(e.to_string()))?;
+        let mut out = PartOutput::default();
+        out.tables.insert("report".into(), Table::from_batch(b));
         Ok(out)
     }
 }

@@ -10,7 +10,7 @@ use crate::dataset::StageCommit;
 use crate::error::{Error, Result};
 use crate::fingerprint::{hash_str, Components, InputComponent};
 use crate::plan::{PlannedStage, Wire};
-use crate::stage::{PartInput, StageContext};
+use crate::stage::{InputSlot, PartInput, StageContext};
 
 /// The key plan of a stage that declares part inputs.
 #[derive(Debug, Clone)]
@@ -179,9 +179,10 @@ impl Engine<'_, '_> {
                         format!("input `{slot}`: commit of `{stage}` has no output `{output}`"),
                     ));
                 }
-                // The upstream content, not its fingerprint: a stage that reran with the
-                // same output leaves this one fresh.
-                Ok(c.output_content(output))
+                // The upstream content, not its fingerprint, and only what the slot reads: a
+                // stage that reran with the same output (or the same artifacts this slot
+                // reads) leaves this one fresh.
+                Ok(InputSlot::reads_of(st.kind.inputs(), slot).content(c, output))
             }
             Wire::Path { written, resolved } => self.hash_file(resolved).map_err(|e| {
                 Error::stage(
@@ -234,7 +235,7 @@ impl Engine<'_, '_> {
         let mut comps = self.components(st, commits)?;
         let inputs = self.stage_inputs(st, commits);
         let fp = comps.fingerprint();
-        let ctx = self.context(&st.name, &fp, &inputs, false);
+        let ctx = self.context(st, &fp, &inputs, false);
         let keyed = self.keyed_parts(st, &ctx, &comps, verify);
         match &keyed {
             Ok(Some(k)) => {

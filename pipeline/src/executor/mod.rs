@@ -1,8 +1,9 @@
 //! The executor: decides which stages are fresh, runs the rest part by part, commits.
 //!
 //! Protocol for one stage (see `dataset` for the layout):
-//! 1. fingerprint = hash(kind, VERSION, resolved params, the *content* of each input (an
-//!    upstream output's content hash with its stage's artifacts, or a file's content), external
+//! 1. fingerprint = hash(kind, VERSION, resolved params, the *content* of each input (what
+//!    its slot reads of an upstream stage: by default the output's content hash with its
+//!    stage's artifacts, or only some artifacts (`Reads`); or a file's content), external
 //!    file contents, seed when used, extras, and, for stages that declare part inputs, the
 //!    hash of all part keys). A commit with this fingerprint whose files still match (size
 //!    and store version tag from one listing; content hash when a tag differs, or always with
@@ -92,13 +93,13 @@ impl<'p, 'r> Engine<'p, 'r> {
     /// What stage code sees while planning and running.
     fn context<'a>(
         &'a self,
-        stage: &'a str,
+        st: &'a PlannedStage,
         fingerprint: &'a str,
         inputs: &'a IndexMap<String, Input>,
         force: bool,
     ) -> StageContext<'a> {
         StageContext {
-            stage,
+            stage: &st.name,
             recipe_dir: &self.plan.recipe.dir,
             seed: self.plan.recipe.seed,
             fingerprint,
@@ -106,6 +107,7 @@ impl<'p, 'r> Engine<'p, 'r> {
             inputs,
             progress: &self.progress,
             force,
+            slots: st.kind.inputs(),
         }
     }
 
@@ -156,7 +158,7 @@ impl<'p, 'r> Engine<'p, 'r> {
             live: had_commit,
         };
         let inputs = self.stage_inputs(st, usable);
-        let ctx = self.context(name, &fp, &inputs, opts.force);
+        let ctx = self.context(st, &fp, &inputs, opts.force);
         let mut plan = self.plan_parts(st, &ctx, &comps, opts)?;
         let parts_reused = self.record_reused(name, &mut plan, &mut old)?;
         self.run_parts(st, &ctx, &mut plan, &mut old, lock)?;

@@ -45,11 +45,11 @@ impl TypedStage for Distill {
     const KIND: &'static str = "distill";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Thins long scenes with a stride that grows with scene length (ceil(T / max_frames)); short scenes stay whole.";
-    const INPUTS: &'static [InputSlot] = &[InputSlot {
-        name: "manifest",
-        required: true,
-        doc: "a manifest table (`ingest`)",
-    }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot::new(
+        "manifest",
+        true,
+        "a manifest table (`ingest`)",
+    )];
     const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
         name: "manifest",
         doc: "the kept rows; `stride` says how many source frames each stands for",

@@ -409,3 +409,76 @@ fn sigterm_during_training_checkpoints_the_step_reached_and_exits_75() {
         "the rerun starts where SIGTERM stopped it: {line}"
     );
 }
+
+/// The stages that read a `train` stage's weights (`teacher` with `model: student`, `bench`)
+/// key on `student.safetensors` and `student.json` only, not on the training log, whose
+/// timings differ on every run: a resumed or forced training that ends at the same weights
+/// leaves them fresh, with the same part keys; other weights rerun them.
+#[test]
+fn a_training_that_ends_at_the_same_weights_leaves_its_consumers_fresh() {
+    let d = tempfile::tempdir().unwrap();
+    let work = d.path().join("work");
+    ok(run(d.path(), &args(&work, &["run", "--only", "synthetic"])));
+    ok(run(d.path(), &args(&work, &["run"])));
+    let commit = |stage: &str| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(work.join(stage).join("_stage.json")).unwrap())
+            .unwrap()
+    };
+    let consumers = ["student", "export_student", "bench"];
+    let before: Vec<serde_json::Value> = consumers.iter().map(|s| commit(s)).collect();
+    let weights = || std::fs::read(work.join("train/student.safetensors")).unwrap();
+    let (w0, log0) = (
+        weights(),
+        commit("train")["outputs"]["log"]["content"].clone(),
+    );
+
+    // A crash after the step-3 checkpoint: the resumed training writes the same weights and
+    // a log with other timings. Only `train` runs.
+    let t = work.join("train");
+    std::fs::remove_file(t.join("_stage.json")).unwrap();
+    std::fs::remove_dir_all(t.join("_parts")).unwrap();
+    std::fs::remove_dir_all(t.join("log")).unwrap();
+    let rep = ok(run(d.path(), &args(&work, &["run", "--json"])));
+    assert_eq!(ran(&rep), ["train"], "{rep}");
+    assert_eq!(
+        weights(),
+        w0,
+        "the resumed training ends at the same weights"
+    );
+    assert_ne!(
+        commit("train")["outputs"]["log"]["content"],
+        log0,
+        "the log's timings differ"
+    );
+    // A forced retrain: the same.
+    ok(run(
+        d.path(),
+        &args(&work, &["run", "--only", "train", "--force"]),
+    ));
+    let st: serde_json::Value =
+        serde_json::from_str(&ok(run(d.path(), &args(&work, &["status", "--json"])))).unwrap();
+    for s in st.as_array().unwrap() {
+        assert_eq!(s["state"], "fresh", "{s}");
+    }
+    for (s, b) in consumers.iter().zip(&before) {
+        let c = commit(s);
+        assert_eq!(c["fingerprint"], b["fingerprint"], "{s}");
+        assert_eq!(c["part_keys"], b["part_keys"], "{s}");
+    }
+
+    // One more step: other weights, and the consumers' keys change with them.
+    let mut a = args(&work, &["run", "--json"]);
+    a.extend(["--set".to_string(), "train.steps=7".to_string()]);
+    let rep = ok(run(d.path(), &a));
+    assert_ne!(weights(), w0);
+    for s in consumers {
+        assert!(ran(&rep).contains(&s.to_string()), "{s}: {rep}");
+    }
+    let (student, b) = (commit("student"), &before[0]);
+    let keys = |c: &serde_json::Value| c["part_keys"].as_array().unwrap().clone();
+    assert!(!keys(b).is_empty(), "the student's parts are keyed");
+    assert!(
+        keys(&student).iter().all(|k| !keys(b).contains(k)),
+        "every part of `student` has a new key"
+    );
+}

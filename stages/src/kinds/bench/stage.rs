@@ -99,11 +99,12 @@ impl TypedStage for Bench {
     // 2: base_rss_mib. 3: device, precision, device_peak_mib.
     const VERSION: u32 = 3;
     const DOC: &'static str = "Latency and peak memory of a model (a student or pi3) against the number of views, warm-up excluded: the paper's efficiency table, as a `latency` table for `report`.";
-    const INPUTS: &'static [InputSlot] = &[InputSlot {
-        name: "student",
-        required: false,
-        doc: "a `train` stage (model `student`)",
-    }];
+    const INPUTS: &'static [InputSlot] =
+        &[
+            InputSlot::new("student", false, "a `train` stage (model `student`)").reading(
+                pipeline::stage::Reads::Artifacts(&["student.safetensors", "student.json"]),
+            ),
+        ];
     const USES_SEED: bool = true;
     const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
         name: "latency",

@@ -103,16 +103,12 @@ impl TypedStage for ColmapBaseline {
     const VERSION: u32 = 2;
     const DOC: &'static str = "The COLMAP baseline: sparse SfM (features, exhaustive matching, mapper) per sample, poses scored like `eval` (unregistered views count as failures), wall time per sample; `samples` has eval's columns.";
     const INPUTS: &'static [InputSlot] = &[
-        InputSlot {
-            name: "samples",
-            required: true,
-            doc: "the samples table (`sample`)",
-        },
-        InputSlot {
-            name: "ground_truth",
-            required: true,
-            doc: "a manifest with camera-to-world poses",
-        },
+        InputSlot::new("samples", true, "the samples table (`sample`)"),
+        InputSlot::new(
+            "ground_truth",
+            true,
+            "a manifest with camera-to-world poses",
+        ),
     ];
     const OUTPUTS: &'static [OutputSlot] = &[
         OutputSlot {

@@ -60,16 +60,16 @@ impl TypedStage for Eval {
     const VERSION: u32 = 2;
     const DOC: &'static str = "Depth (AbsRel, delta<1.25; median and IRLS scale), relative pose (RRA/RTA/AUC) and reconstruction (Sim3 + ICP, accuracy / completion / normal consistency) of cached predictions against the manifest's ground truth, per sample.";
     const INPUTS: &'static [InputSlot] = &[
-        InputSlot {
-            name: "predictions",
-            required: true,
-            doc: "a training cache (`quantize`) of the model to evaluate",
-        },
-        InputSlot {
-            name: "ground_truth",
-            required: true,
-            doc: "a manifest with depth, poses and intrinsics",
-        },
+        InputSlot::new(
+            "predictions",
+            true,
+            "a training cache (`quantize`) of the model to evaluate",
+        ),
+        InputSlot::new(
+            "ground_truth",
+            true,
+            "a manifest with depth, poses and intrinsics",
+        ),
     ];
     const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
         name: "samples",

@@ -115,16 +115,12 @@ impl TypedStage for Export {
     const VERSION: u32 = 2;
     const DOC: &'static str = "Predictions as files the field reads, per scene: points.ply, a COLMAP text model (sparse/0), nerfstudio's transforms.json, depth PNG/.npy and confidence PNG per view, cameras.json (camera-to-world, OpenCV) and preview.png; chains `chunks` samples by a robust Sim3.";
     const INPUTS: &'static [InputSlot] = &[
-        InputSlot {
-            name: "teacher",
-            required: true,
-            doc: "a `teacher` stage's views (any model)",
-        },
-        InputSlot {
-            name: "masks",
-            required: false,
-            doc: "its `filter` stage: the pixels to keep (else `conf_threshold`)",
-        },
+        InputSlot::new("teacher", true, "a `teacher` stage's views (any model)"),
+        InputSlot::new(
+            "masks",
+            false,
+            "its `filter` stage: the pixels to keep (else `conf_threshold`)",
+        ),
     ];
     const OUTPUTS: &'static [OutputSlot] = &[
         OutputSlot {

@@ -75,11 +75,11 @@ impl TypedStage for Filter {
     const KIND: &'static str = "filter";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Per-pixel validity of the teacher's labels (confidence threshold and depth / depth-normal edges) as bit-packed masks with per-view statistics.";
-    const INPUTS: &'static [InputSlot] = &[InputSlot {
-        name: "teacher",
-        required: true,
-        doc: "the teacher's views (`teacher`)",
-    }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot::new(
+        "teacher",
+        true,
+        "the teacher's views (`teacher`)",
+    )];
     const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
         name: "masks",
         doc: "one row per (sample, view): bit-packed validity mask and counts",

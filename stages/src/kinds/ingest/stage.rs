@@ -89,11 +89,11 @@ impl TypedStage for Ingest {
     const KIND: &'static str = "ingest";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Reads manifest CSVs (image path, scene, dataset; optional split, frame, width, height, fx, fy, cx, cy or K, depth, pose) into the manifest table, checking every row; a row whose image is a video becomes one row per kept frame (decoded by ffmpeg).";
-    const INPUTS: &'static [InputSlot] = &[InputSlot {
-        name: "manifest",
-        required: true,
-        doc: "a manifest CSV, a folder of them, or a stage's dataset with the same columns",
-    }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot::new(
+        "manifest",
+        true,
+        "a manifest CSV, a folder of them, or a stage's dataset with the same columns",
+    )];
     const OUTPUTS: &'static [OutputSlot] = &[
         OutputSlot {
             name: "manifest",

@@ -45,16 +45,8 @@ impl TypedStage for Quantize {
     const VERSION: u32 = 2;
     const DOC: &'static str = "The training cache: per view, log-depth, pinhole-residual rays and confidence coded within 5e-4 x depth and 1/1022, the mask, the exact pose and queryable metadata; one row group per sample plus an index for random access.";
     const INPUTS: &'static [InputSlot] = &[
-        InputSlot {
-            name: "teacher",
-            required: true,
-            doc: "the teacher's views (`teacher`)",
-        },
-        InputSlot {
-            name: "filter",
-            required: true,
-            doc: "the masks of those views (`filter`)",
-        },
+        InputSlot::new("teacher", true, "the teacher's views (`teacher`)"),
+        InputSlot::new("filter", true, "the masks of those views (`filter`)"),
     ];
     const OUTPUTS: &'static [OutputSlot] = &[
         OutputSlot {

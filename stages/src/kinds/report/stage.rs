@@ -47,7 +47,7 @@ impl TypedStage for Report {
     // 2: depth / confidence / error grids of export inputs; 3: bench base memory column; 5: learning curves of train inputs.
     const VERSION: u32 = 5;
     const DOC: &'static str = "Several `eval` stages side by side: report.md with summary and per-scene tables and PNG figures (metric bars, error histograms, accuracy vs completion), export previews, and a `summary` table.";
-    const INPUTS: &'static [InputSlot] = &[InputSlot { name: "*", required: false, doc: "label: an `eval` stage (a model), an `export` stage (its previews and depth / confidence grids), a `bench` stage (latency and memory), or a manifest with depth (error maps for the exports)" }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot::new("*", false, "label: an `eval` stage (a model), an `export` stage (its previews and depth / confidence grids), a `bench` stage (latency and memory), or a manifest with depth (error maps for the exports)")];
     const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
         name: "summary",
         doc: "one row per model: label, eval stage, samples, mean of every metric",

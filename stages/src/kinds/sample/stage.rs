@@ -148,11 +148,11 @@ impl TypedStage for Sample {
     const KIND: &'static str = "sample";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Groups of N views per sample from each scene: temporal, strided (jittered linspace) or mixed (Bresenham interleaving at hard ratio r).";
-    const INPUTS: &'static [InputSlot] = &[InputSlot {
-        name: "manifest",
-        required: true,
-        doc: "a manifest table (`ingest` or `distill`)",
-    }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot::new(
+        "manifest",
+        true,
+        "a manifest table (`ingest` or `distill`)",
+    )];
     const USES_SEED: bool = true;
     const OUTPUTS: &'static [OutputSlot] = &[OutputSlot {
         name: "samples",

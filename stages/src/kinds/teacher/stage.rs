@@ -133,21 +133,21 @@ impl TypedStage for Teacher {
     const VERSION: u32 = 1;
     const DOC: &'static str = "Dense labels per view of every sample: local points, confidence logits and camera-to-world poses, from pi3 (`model: pi3`, the user's weights) or from the manifest's depth, intrinsics and poses (`model: ground_truth`).";
     const INPUTS: &'static [InputSlot] = &[
-        InputSlot {
-            name: "samples",
-            required: true,
-            doc: "the samples table (`sample`)",
-        },
-        InputSlot {
-            name: "manifest",
-            required: false,
-            doc: "the manifest the samples came from (required by `ground_truth`)",
-        },
-        InputSlot {
-            name: "student",
-            required: false,
-            doc: "a `train` stage (model `student`): its `student.safetensors` and `student.json`",
-        },
+        InputSlot::new("samples", true, "the samples table (`sample`)"),
+        InputSlot::new(
+            "manifest",
+            false,
+            "the manifest the samples came from (required by `ground_truth`)",
+        ),
+        InputSlot::new(
+            "student",
+            false,
+            "a `train` stage (model `student`): its `student.safetensors` and `student.json`",
+        )
+        .reading(pipeline::stage::Reads::Artifacts(&[
+            "student.safetensors",
+            "student.json",
+        ])),
     ];
     const USES_SEED: bool = true;
     const OUTPUTS: &'static [OutputSlot] = &[

@@ -226,11 +226,11 @@ impl TypedStage for Train {
     // 2: per-group gradient norms, per-term gradient probes and held-out scores in the log.
     const VERSION: u32 = 2;
     const DOC: &'static str = "Distils a student (tiny / ott3r_small / ott3r_base) from a training cache with the OTT3R losses: AdamW, warmup + cosine, clipping, accumulation, resumable checkpoints, a per-step log and held-out validation.";
-    const INPUTS: &'static [InputSlot] = &[InputSlot {
-        name: "cache",
-        required: true,
-        doc: "a training cache (`quantize`)",
-    }];
+    const INPUTS: &'static [InputSlot] = &[InputSlot::new(
+        "cache",
+        true,
+        "a training cache (`quantize`)",
+    )];
     const USES_SEED: bool = true;
     const OUTPUTS: &'static [OutputSlot] = &[
         OutputSlot {
