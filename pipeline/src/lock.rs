@@ -305,10 +305,12 @@ fn renew(h: &Held) -> Result<()> {
         Swap::Replaced(t) => Some(t),
         Swap::Changed => None,
         // Local disks: check the holder, then overwrite (the window is one read and one
-        // rename; a takeover needs the lease to pass first).
+        // rename; a takeover needs the lease to pass first). No tag is kept: this store
+        // refuses `If-Match` every time, so later renewals do not ask again.
         Swap::Unsupported => match h.store.get(&h.key)? {
             Some(b) if parse_quiet(&b).is_some_and(|o| o.token == info.token) => {
-                Some(h.store.put(&h.key, body)?)
+                h.store.put(&h.key, body)?;
+                Some(None)
             }
             _ => None,
         },
