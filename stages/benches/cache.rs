@@ -22,6 +22,7 @@
 use std::hint::black_box;
 use std::time::Instant;
 
+use ott3r_geom::CamToWorld;
 use ott3r_stages::geometry::edges::{valid_mask, EdgeRule};
 use ott3r_stages::io::npz::{write_npz, NpyArray};
 use ott3r_stages::kinds::synthetic::render::render;
@@ -40,7 +41,7 @@ struct View {
     pts: Vec<[f32; 3]>,
     conf: Vec<f32>,
     mask: Vec<bool>,
-    pose: [f64; 12],
+    pose: CamToWorld,
 }
 
 fn gauss(r: &mut Rng) -> f64 {
@@ -75,21 +76,7 @@ fn ground_truth() -> Vec<View> {
                     }
                 }
             }
-            let m = cam.cam_to_world.to_homogeneous();
-            let pose = [
-                m[(0, 0)],
-                m[(0, 1)],
-                m[(0, 2)],
-                m[(0, 3)],
-                m[(1, 0)],
-                m[(1, 1)],
-                m[(1, 2)],
-                m[(1, 3)],
-                m[(2, 0)],
-                m[(2, 1)],
-                m[(2, 2)],
-                m[(2, 3)],
-            ];
+            let pose = CamToWorld::from_homogeneous(&cam.cam_to_world.to_homogeneous());
             let mask = mask_of(&pts, &conf);
             out.push(View {
                 pts,
@@ -182,7 +169,7 @@ fn reference_npz_sized(views: &[View], w: usize, h: usize) -> Vec<u8> {
             pts.extend_from_slice(&if m { *p } else { [f32::NAN; 3] });
         }
         conf.extend_from_slice(&v.conf);
-        poses.extend(v.pose.iter().map(|&x| x as f32));
+        poses.extend(v.pose.to_row().iter().map(|&x| x as f32));
         poses.extend_from_slice(&[0.0, 0.0, 0.0, 1.0]);
         runs.extend(rle(&v.mask));
         offsets.push(runs.len() as u32);

@@ -10,9 +10,10 @@
 //! - Camera frame (OpenCV): x right, y down, z forward. Pixel centres at integer coordinates:
 //!   `u = fx * x / z + cx`, `v = fy * y / z + cy` ([`Intrinsics`]).
 //! - Poses are **camera-to-world** unless a type or a name says otherwise: [`CamToWorld`]
-//!   (`x_world = R x_cam + t`), its inverse [`WorldToCam`]; a raw 4x4 or 3x4 matrix is named
-//!   `c2w` / `w2c` where it is one (the relative-pose metrics take world-to-camera
-//!   extrinsics, as pi3's evaluation does). [`PoseC2W`] is the tables' row-major `[R | t]`.
+//!   (`x_world = R x_cam + t`), its inverse [`WorldToCam`] (the relative-pose metrics take
+//!   world-to-camera poses, as pi3's evaluation does). A table row holds a pose as the
+//!   row-major `[R | t]` of [`CamToWorld::to_row`]; a raw 4x4 is only a homogeneous form on the
+//!   way to a formula (`to_homogeneous`), or pi3's f32 interface ([`se3_inverse_f32`]).
 //! - Units: translations, points and distances keep their input's unit (metres when the
 //!   source is metric); angles in the metrics are degrees. Matrices act on column vectors.
 //! - One implementation per concept: [`nearest_rotation`], [`se3_inverse`], [`Sim3`] with
@@ -21,7 +22,7 @@
 //!   lives in [`reference`], named after the reference function.
 //!
 //! # Modules
-//! - [`pose`]: [`CamToWorld`], [`WorldToCam`], [`se3_inverse`], [`pose_matrix`].
+//! - [`pose`]: [`CamToWorld`], [`WorldToCam`], [`se3_inverse`].
 //! - [`rotation`]: [`nearest_rotation`], [`rotation_from_9d`] (the camera head's 9-D output).
 //! - [`mod@umeyama`]: [`Sim3`], [`umeyama`], [`umeyama_weighted`].
 //! - [`camera`]: [`Intrinsics`], [`pose_from_9d`], [`recover_intrinsic_from_rays`].
@@ -52,6 +53,6 @@ mod golden;
 
 pub use camera::{pose_from_9d, recover_intrinsic_from_rays, se3_inverse_f32, Intrinsics};
 pub use error::{GeomError, GeomErrorKind};
-pub use pose::{pose_matrix, se3_inverse, CamToWorld, PoseC2W, WorldToCam};
+pub use pose::{se3_inverse, CamToWorld, WorldToCam};
 pub use rotation::{nearest_rotation, rotation_from_9d};
 pub use umeyama::{umeyama, umeyama_weighted, Sim3};

@@ -2,25 +2,21 @@
 //! translation`, OpenCV camera axes (x right, y down, z forward), translation in the scene's
 //! unit. Its inverse is a [`WorldToCam`] (what COLMAP's `images.txt` and the relative-pose
 //! metrics use), a type of its own so the two directions cannot be mixed up.
+//!
+//! The tables store a pose as 12 f64, the row-major `[R | t]` of a [`CamToWorld`]
+//! ([`CamToWorld::to_row`] / [`CamToWorld::from_row`], lossless both ways); nothing else should
+//! hold a pose as a bare array.
 
 use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 use crate::rotation::nearest_rotation;
 
-/// Camera-to-world pose as the row-major 3x4 matrix `[R | t]` of the tables' `pose` columns:
-/// `world = R * camera + t`, OpenCV camera axes. Metres when the source is metric.
-pub type PoseC2W = [f64; 12];
-
-/// A [`PoseC2W`] as the homogeneous 4x4 camera-to-world matrix.
-pub fn pose_matrix(p: &PoseC2W) -> Matrix4<f64> {
-    Matrix4::new(
-        p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11], 0.0, 0.0, 0.0,
-        1.0,
-    )
-}
-
 /// Camera-to-world rigid transform in f64: `x_world = rotation * x_cam + translation`
 /// (OpenCV camera axes: x right, y down, z forward).
+///
+/// `rotation` is what the source gave: a table row or a pose file may hold a rotation that is
+/// off by rounding or a small scale (7-Scenes' are scaled by about 0.9999), kept as it is so a
+/// row reads back bit for bit; [`CamToWorld::with_nearest_rotation`] snaps it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CamToWorld {
     pub rotation: Matrix3<f64>,
@@ -36,14 +32,27 @@ pub struct WorldToCam {
 }
 
 impl CamToWorld {
-    /// From the row-major `[R | t]` of the teacher's and the manifest's pose columns. The
-    /// rotation is snapped to the nearest proper rotation (SVD, f64): a network's f32 rotation
-    /// is orthonormal only to ~1e-7, and exports (quaternions, inverses) need an exact one.
-    pub fn from_pose(p: &PoseC2W) -> Self {
-        let m = Matrix3::from_fn(|i, j| p[4 * i + j]);
+    /// From the row-major `[R | t]` of a table's pose column, exactly.
+    pub fn from_row(p: &[f64; 12]) -> Self {
         CamToWorld {
-            rotation: nearest_rotation(&m),
+            rotation: Matrix3::from_fn(|i, j| p[4 * i + j]),
             translation: Vector3::new(p[3], p[7], p[11]),
+        }
+    }
+
+    /// The row-major `[R | t]` of a table's pose column.
+    pub fn to_row(&self) -> [f64; 12] {
+        let m = self.matrix();
+        std::array::from_fn(|k| m[k / 4][k % 4])
+    }
+
+    /// The rotation snapped to the nearest proper rotation (SVD, f64), always: a network's f32
+    /// rotation is orthonormal only to ~1e-7, and exports (quaternions, inverses) and the
+    /// photometric refinement need an exact one.
+    pub fn with_nearest_rotation(&self) -> Self {
+        CamToWorld {
+            rotation: nearest_rotation(&self.rotation),
+            translation: self.translation,
         }
     }
 
@@ -64,17 +73,30 @@ impl CamToWorld {
         }
     }
 
-    /// The row-major `[R | t]` of the tables.
-    pub fn to_pose(&self) -> PoseC2W {
-        let m = self.matrix();
-        std::array::from_fn(|k| m[k / 4][k % 4])
+    /// The homogeneous 4x4 `[[R, t], [0, 0, 0, 1]]`, bottom row exact.
+    pub fn to_homogeneous(&self) -> Matrix4<f64> {
+        homogeneous(&self.rotation, &self.translation)
     }
 
-    /// A camera-frame point in the world, in f64.
+    /// The top 3x4 block of a homogeneous camera-to-world matrix (its bottom row is not read).
+    pub fn from_homogeneous(m: &Matrix4<f64>) -> Self {
+        let (rotation, translation) = top_block(m);
+        CamToWorld {
+            rotation,
+            translation,
+        }
+    }
+
+    /// A camera-frame point in the world: `R p + t`, each coordinate summed left to right
+    /// (`r0 x + r1 y + r2 z + t`), the arithmetic the tables' consumers have always used.
+    pub fn transform(&self, p: [f64; 3]) -> [f64; 3] {
+        let (r, t) = (&self.rotation, &self.translation);
+        std::array::from_fn(|i| r[(i, 0)] * p[0] + r[(i, 1)] * p[1] + r[(i, 2)] * p[2] + t[i])
+    }
+
+    /// A camera-frame f32 point in the world, in f64.
     pub fn apply(&self, p: [f32; 3]) -> [f64; 3] {
-        let q = self.rotation * Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))
-            + self.translation;
-        [q.x, q.y, q.z]
+        self.transform(p.map(f64::from))
     }
 
     /// `[R | t]` as a 4x4 row-major matrix.
@@ -100,6 +122,14 @@ impl CamToWorld {
 }
 
 impl WorldToCam {
+    /// The world frame is the camera's.
+    pub fn identity() -> Self {
+        WorldToCam {
+            rotation: Matrix3::identity(),
+            translation: Vector3::zeros(),
+        }
+    }
+
     /// The camera-to-world transform: `[R^T | -R^T t]`, as [`CamToWorld::inverse`].
     pub fn inverse(&self) -> CamToWorld {
         let (rotation, translation) = rigid_inverse(&self.rotation, &self.translation);
@@ -108,6 +138,34 @@ impl WorldToCam {
             translation,
         }
     }
+
+    /// The homogeneous 4x4 `[[R, t], [0, 0, 0, 1]]`, bottom row exact.
+    pub fn to_homogeneous(&self) -> Matrix4<f64> {
+        homogeneous(&self.rotation, &self.translation)
+    }
+
+    /// The top 3x4 block of a homogeneous world-to-camera matrix (its bottom row is not read).
+    pub fn from_homogeneous(m: &Matrix4<f64>) -> Self {
+        let (rotation, translation) = top_block(m);
+        WorldToCam {
+            rotation,
+            translation,
+        }
+    }
+}
+
+fn homogeneous(r: &Matrix3<f64>, t: &Vector3<f64>) -> Matrix4<f64> {
+    let mut m = Matrix4::identity();
+    m.fixed_view_mut::<3, 3>(0, 0).copy_from(r);
+    m.fixed_view_mut::<3, 1>(0, 3).copy_from(t);
+    m
+}
+
+fn top_block(m: &Matrix4<f64>) -> (Matrix3<f64>, Vector3<f64>) {
+    (
+        m.fixed_view::<3, 3>(0, 0).into_owned(),
+        m.fixed_view::<3, 1>(0, 3).into_owned(),
+    )
 }
 
 /// `(R^T, -R^T t)`: the inverse of `x' = R x + t` for a rotation `R`, the one formula behind
@@ -138,6 +196,30 @@ pub fn se3_inverse(e: &Matrix4<f64>) -> Matrix4<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A table row reads back bit for bit, a slightly scaled rotation included (7-Scenes'
+    /// files), and its inverse is the transpose form.
+    #[test]
+    fn rows_round_trip_exactly() {
+        let r = nalgebra::Rotation3::from_euler_angles(0.3, -1.2, 2.5).into_inner() * 0.9999;
+        let row: [f64; 12] = std::array::from_fn(|k| {
+            if k % 4 == 3 {
+                [0.1, -2.0 / 3.0, 7.5][k / 4]
+            } else {
+                r[(k / 4, k % 4)]
+            }
+        });
+        let p = CamToWorld::from_row(&row);
+        assert_eq!(p.to_row().map(f64::to_bits), row.map(f64::to_bits));
+        assert_eq!(p.rotation, r);
+        assert_eq!(CamToWorld::from_homogeneous(&p.to_homogeneous()), p);
+        let w = p.inverse();
+        assert_eq!(w.rotation, r.transpose());
+        assert_eq!(w.to_homogeneous(), se3_inverse(&p.to_homogeneous()));
+        let x = [0.25, -1.5, 3.0];
+        let via = p.rotation * Vector3::from(x) + p.translation;
+        assert_eq!(p.transform(x), [via.x, via.y, via.z]);
+    }
 
     #[test]
     fn se3_inverse_inverts() {

@@ -11,7 +11,8 @@
 
 use std::fmt::Write as _;
 
-use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Quaternion, UnitQuaternion};
+use ott3r_geom::WorldToCam;
 
 /// A pinhole camera in COLMAP's pixel convention, at the resolution of the image file.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -29,8 +30,7 @@ pub struct ColmapCamera {
 #[derive(Debug, Clone)]
 pub struct ColmapImage {
     pub name: String,
-    pub world_to_cam_rotation: Matrix3<f64>,
-    pub world_to_cam_translation: Vector3<f64>,
+    pub world_to_cam: WorldToCam,
     pub points2d: Vec<(f64, f64, u64)>,
 }
 
@@ -100,8 +100,8 @@ pub fn images_txt(images: &[ColmapImage]) -> String {
         }
     );
     for (i, im) in images.iter().enumerate() {
-        let q = rotation_to_quaternion(&im.world_to_cam_rotation);
-        let t = &im.world_to_cam_translation;
+        let q = rotation_to_quaternion(&im.world_to_cam.rotation);
+        let t = &im.world_to_cam.translation;
         let _ = writeln!(
             s,
             "{} {} {} {} {} {} {} {} {} {}",
@@ -215,8 +215,10 @@ mod tests {
         assert!(cameras_txt(&cams).ends_with("\n1 PINHOLE 64 48 50 51 32 24\n"));
         let im = ColmapImage {
             name: "a.png".into(),
-            world_to_cam_rotation: Matrix3::identity(),
-            world_to_cam_translation: Vector3::new(1.0, 2.0, 3.0),
+            world_to_cam: WorldToCam {
+                rotation: Matrix3::identity(),
+                translation: nalgebra::Vector3::new(1.0, 2.0, 3.0),
+            },
             points2d: vec![(0.5, 0.5, 1)],
         };
         let t = images_txt(&[im]);

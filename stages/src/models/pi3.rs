@@ -7,6 +7,7 @@
 
 use std::path::Path;
 
+use ott3r_geom::CamToWorld;
 use ott3r_nn::device::Device;
 use ott3r_nn::train::DType;
 use ott3r_nn::{load_pi3_with_dtype, Pi3, Pi3Config};
@@ -193,7 +194,7 @@ pub fn run(
                     image_height: p.sources[k].1,
                     local_points: lp.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
                     conf: o.conf[v * px..(v + 1) * px].to_vec(),
-                    pose: std::array::from_fn(|j| pose[j] as f64),
+                    pose: CamToWorld::from_row(&std::array::from_fn(|j| pose[j] as f64)),
                     model: model_name.into(),
                 };
                 view.check_finite()?;

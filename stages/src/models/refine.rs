@@ -3,7 +3,7 @@
 //! point maps ([`ott3r_geom::photometric`]), the camera head's poses the starting point.
 
 use ott3r_geom::photometric::{refine_chain, AlignConfig, ChainView, GrayImage, PairOutcome};
-use ott3r_geom::{recover_intrinsic_from_rays, CamToWorld, Intrinsics};
+use ott3r_geom::{recover_intrinsic_from_rays, Intrinsics};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -128,12 +128,12 @@ pub fn refine_sample(views: &mut [TeacherView], chw: &[f32]) -> RefineCounts {
             points: p,
             image: img,
             intrinsics: k,
-            pose: CamToWorld::from_pose(&v.pose),
+            pose: v.pose.with_nearest_rotation(),
         })
         .collect();
     let (poses, outcomes) = refine_chain(&chain, &AlignConfig::default());
     for (v, p) in views.iter_mut().zip(poses).skip(1) {
-        v.pose = p.to_pose();
+        v.pose = p;
     }
     let mut c = RefineCounts {
         views: views.len(),
@@ -156,6 +156,7 @@ mod tests {
     use super::*;
     use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion, Vector3};
     use ott3r_geom::photometric::{refine_chain, textured_plane};
+    use ott3r_geom::CamToWorld;
 
     const W: usize = 112;
     const H: usize = 84;
@@ -220,8 +221,8 @@ mod tests {
                     image_height: H as u32,
                     local_points: noisy,
                     conf: vec![0.0; W * H],
-                    pose: CamToWorld::from_pose(&[1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0.])
-                        .to_pose(),
+                    pose: CamToWorld::from_row(&[1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0.])
+                        .with_nearest_rotation(),
                     model: "student".into(),
                 }
             })
@@ -255,7 +256,7 @@ mod tests {
         assert_eq!(counts.kept, 0, "{counts:?}");
         let poses: Vec<CamToWorld> = views
             .iter()
-            .map(|v| CamToWorld::from_pose(&v.pose))
+            .map(|v| v.pose.with_nearest_rotation())
             .collect();
         let (rot, trans) = errors(&poses);
         // The start (identity) is 2.9° and 10 cm from the last view.
@@ -272,13 +273,13 @@ mod tests {
         let (mut views, chw) = views();
         for (i, v) in views.iter_mut().enumerate() {
             v.local_points.iter_mut().for_each(|p| *p = [0.0; 3]);
-            v.pose[3] = i as f64; // distinct head poses
+            v.pose.translation.x = i as f64; // distinct head poses
         }
         let before: Vec<_> = views.iter().map(|v| v.pose).collect();
         let counts = refine_sample(&mut views, &chw);
         assert_eq!(counts.kept, 2, "{counts:?}");
         for (v, b) in views.iter().zip(&before) {
-            for (x, y) in v.pose.iter().zip(b) {
+            for (x, y) in v.pose.to_row().iter().zip(b.to_row()) {
                 assert!((x - y).abs() < 1e-12, "{:?} vs {b:?}", v.pose);
             }
         }
@@ -300,7 +301,7 @@ mod tests {
                 points: &v.local_points,
                 image: img,
                 intrinsics: k(),
-                pose: CamToWorld::from_pose(&v.pose),
+                pose: v.pose.with_nearest_rotation(),
             })
             .collect();
         let (poses, _) = refine_chain(&chain, &AlignConfig::default());
@@ -309,7 +310,7 @@ mod tests {
         refine_sample(&mut refined, &chw);
         let good: Vec<CamToWorld> = refined
             .iter()
-            .map(|v| CamToWorld::from_pose(&v.pose))
+            .map(|v| v.pose.with_nearest_rotation())
             .collect();
         let (rot_good, trans_good) = errors(&good);
         assert!(

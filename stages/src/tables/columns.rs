@@ -10,7 +10,7 @@ use arrow::array::{
 use arrow::datatypes::{DataType, Field};
 use pipeline::stage::{StageError, StageResult};
 
-use crate::tables::manifest::PoseC2W;
+use ott3r_geom::CamToWorld;
 
 /// Column `name` of `b` as `T`; `what` names the table in the error.
 pub fn col<'a, T: 'static>(b: &'a RecordBatch, name: &str, what: &str) -> StageResult<&'a T> {
@@ -29,18 +29,18 @@ pub fn pose_type() -> DataType {
 }
 
 /// A non-null pose column.
-pub fn pose_column(poses: impl Iterator<Item = PoseC2W>) -> ArrayRef {
+pub fn pose_column(poses: impl Iterator<Item = CamToWorld>) -> ArrayRef {
     let mut b = FixedSizeListBuilder::new(Float64Builder::new(), 12)
         .with_field(Arc::new(Field::new("item", DataType::Float64, false)));
     for p in poses {
-        b.values().append_slice(&p);
+        b.values().append_slice(&p.to_row());
         b.append(true);
     }
     Arc::new(b.finish())
 }
 
 /// Row `i` of a pose column (None when null).
-pub fn pose_at(a: &FixedSizeListArray, i: usize, what: &str) -> StageResult<Option<PoseC2W>> {
+pub fn pose_at(a: &FixedSizeListArray, i: usize, what: &str) -> StageResult<Option<CamToWorld>> {
     if !a.is_valid(i) {
         return Ok(None);
     }
@@ -52,7 +52,7 @@ pub fn pose_at(a: &FixedSizeListArray, i: usize, what: &str) -> StageResult<Opti
     let off = a.value_offset_at(i);
     let mut p = [0.0; 12];
     p.copy_from_slice(&v.values()[off..off + 12]);
-    Ok(Some(p))
+    Ok(Some(CamToWorld::from_row(&p)))
 }
 
 /// f32 values as little-endian bytes.

@@ -13,9 +13,9 @@ use pipeline::dataset::Table;
 use pipeline::fingerprint::Digest;
 use pipeline::stage::{ColumnDocs, StageContext, StageError, StageResult, TableDoc};
 
-/// The pose column's layout ([`PoseC2W`]: row-major camera-to-world `[R | t]`) and the
-/// intrinsics columns' type are `ott3r_geom`'s.
-pub use ott3r_geom::{pose_matrix, Intrinsics, PoseC2W};
+/// The pose column's type ([`CamToWorld`], stored as its row-major `[R | t]`) and the
+/// intrinsics columns' are `ott3r_geom`'s.
+pub use ott3r_geom::{CamToWorld, Intrinsics};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct ManifestRow {
@@ -31,7 +31,7 @@ pub struct ManifestRow {
     pub intrinsics: Option<Intrinsics>,
     /// Metric depth map (`.npy` float32 H x W, or 16-bit PNG in millimetres).
     pub depth: Option<String>,
-    pub pose: Option<PoseC2W>,
+    pub pose: Option<CamToWorld>,
     /// Frames of the original scene per kept frame (1 unless `distill` thinned the scene).
     pub stride: u32,
     /// The CSV (or dataset) the row came from, and its line (1-based, header = line 1).
@@ -106,7 +106,7 @@ pub fn to_table(rows: &[ManifestRow]) -> StageResult<Table> {
     for r in rows {
         match &r.pose {
             Some(p) => {
-                pose.values().append_slice(p);
+                pose.values().append_slice(&p.to_row());
                 pose.append(true);
             }
             None => {
@@ -257,7 +257,7 @@ impl Columns {
         let pose = if self.pose.is_valid(i) {
             let mut p = [0.0; 12];
             p.copy_from_slice(&self.pose_vals.values()[i * 12..i * 12 + 12]);
-            Some(p)
+            Some(CamToWorld::from_row(&p))
         } else {
             None
         };
@@ -323,12 +323,13 @@ impl ManifestRow {
     /// ([`Columns::digest_row`], what the stages use) is tested against.
     pub(crate) fn digest_into(&self, d: &mut Digest) {
         let k = self.intrinsics.map(|k| [k.fx, k.fy, k.cx, k.cy]);
+        let pose = self.pose.map(|p| p.to_row());
         digest_fields(
             d,
             [&self.image, &self.scene, &self.dataset, &self.split],
             [self.frame, self.width, self.height, self.stride],
             k.as_ref().map(|k| &k[..]),
-            self.pose.as_ref().map(|p| &p[..]),
+            pose.as_ref().map(|p| &p[..]),
             self.depth.as_deref(),
         );
     }
@@ -443,9 +444,9 @@ mod tests {
                 cy: 23.5,
             }),
             depth: None,
-            pose: frame
-                .is_multiple_of(3)
-                .then_some([1.0, 0.0, 0.0, 0.5, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 2.0]),
+            pose: frame.is_multiple_of(3).then_some(CamToWorld::from_row(&[
+                1.0, 0.0, 0.0, 0.5, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 2.0,
+            ])),
             stride: 1,
             source: "m.csv".into(),
             line: frame as u64 + 2,

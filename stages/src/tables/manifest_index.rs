@@ -187,7 +187,7 @@ mod tests {
             cx: 3.5,
             cy: 2.5,
         });
-        rows[2].pose = Some([0.5; 12]);
+        rows[2].pose = Some(ott3r_geom::CamToWorld::from_row(&[0.5; 12]));
         let ix = ManifestIndex::new(&crate::tables::manifest::to_table(&rows).unwrap()).unwrap();
         let mut keys = std::collections::BTreeSet::new();
         for r in &rows {

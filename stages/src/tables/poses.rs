@@ -1,9 +1,9 @@
-//! The manifest's camera-to-world pose rows (row-major 3x4, [`PoseC2W`]) from the rigid
+//! The manifest's camera-to-world poses ([`CamToWorld`]) from the rigid
 //! transforms dataset files give: the checks a pose must pass (orthonormal rotation within a
-//! tolerance, no reflection, a `0 0 0 1` bottom row) and the row built from the nearest
+//! tolerance, no reflection, a `0 0 0 1` bottom row) and the pose built from the nearest
 //! rotation. `ingest` (manifest CSVs) and the `dataset` adapters share them.
 
-use crate::tables::manifest::PoseC2W;
+use ott3r_geom::CamToWorld;
 
 pub type Mat3 = [[f64; 3]; 3];
 
@@ -71,15 +71,13 @@ fn join(v: &[f64]) -> String {
         .join(" ")
 }
 
-/// `[R | t]` as the manifest's row-major 3x4.
-pub fn pose(r: &Mat3, t: &[f64; 3]) -> PoseC2W {
+/// The camera-to-world pose `[R | t]`, `R` made a rotation ([`nearest_rotation`]).
+pub fn pose(r: &Mat3, t: &[f64; 3]) -> CamToWorld {
     let r = nearest_rotation(r);
-    let mut p = [0.0; 12];
-    for i in 0..3 {
-        p[4 * i..4 * i + 3].copy_from_slice(&r[i]);
-        p[4 * i + 3] = t[i];
+    CamToWorld {
+        rotation: nalgebra::Matrix3::from_fn(|i, j| r[i][j]),
+        translation: nalgebra::Vector3::from(*t),
     }
-    p
 }
 
 /// The rotation nearest to `r` ([`ott3r_geom::nearest_rotation`]). Pose files that pass
@@ -99,7 +97,7 @@ pub fn nearest_rotation(r: &Mat3) -> Mat3 {
 /// The inverse of the rigid transform `x' = R x + t`: `x = Rᵀ x' - Rᵀ t`
 /// ([`ott3r_geom::WorldToCam::inverse`]). Used to turn world-to-camera into camera-to-world;
 /// exact for a rotation, no general 4x4 inverse needed (and none of its conditioning problems).
-pub fn invert_rigid(r: &Mat3, t: &[f64; 3]) -> PoseC2W {
+pub fn invert_rigid(r: &Mat3, t: &[f64; 3]) -> CamToWorld {
     let r = nearest_rotation(r);
     let w2c = ott3r_geom::WorldToCam {
         rotation: nalgebra::Matrix3::from_fn(|i, j| r[i][j]),

@@ -14,7 +14,7 @@ use pipeline::dataset::Table;
 use pipeline::stage::{ColumnDocs, StageError, StageResult, TableDoc};
 
 use crate::tables::columns::{bytes_f32, col, f32_bytes, pose_at, pose_column, pose_type};
-use crate::tables::manifest::PoseC2W;
+use ott3r_geom::CamToWorld;
 
 /// One view of one sample as the teacher saw it.
 #[derive(Debug, Clone, PartialEq)]
@@ -41,7 +41,7 @@ pub struct TeacherView {
     /// Confidence logits, H x W (sigmoid gives the confidence).
     pub conf: Vec<f32>,
     /// Camera-to-world `[R | t]` in the teacher's world frame.
-    pub pose: PoseC2W,
+    pub pose: CamToWorld,
     /// Which teacher produced it (`ground_truth`, `pi3`).
     pub model: String,
 }
@@ -105,7 +105,7 @@ impl TeacherView {
                 col: i % w,
             });
         }
-        if self.pose.iter().any(|v| !v.is_finite()) {
+        if self.pose.to_row().iter().any(|v| !v.is_finite()) {
             return Err(NonFiniteError::Pose {
                 label: self.label(),
             });
@@ -298,7 +298,7 @@ pub(crate) fn test_view(sample: &str, view: u32, w: u32, h: u32) -> TeacherView 
             .map(|i| [i as f32 * 0.01, -0.5, 1.0 + i as f32 * 0.001])
             .collect(),
         conf: (0..n).map(|i| (i % 7) as f32 - 3.0).collect(),
-        pose: [1.0, 0.0, 0.0, 0.5, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, -2.0],
+        pose: CamToWorld::from_row(&[1.0, 0.0, 0.0, 0.5, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, -2.0]),
         model: "ground_truth".into(),
     }
 }

@@ -152,7 +152,7 @@ fn cache_round_trips_the_teacher_within_bounds_and_is_queryable() {
         .take(12)
         .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
         .collect();
-    assert_eq!(pose0, sample.views[0].meta.pose.to_vec());
+    assert_eq!(pose0, sample.views[0].meta.pose.to_row().to_vec());
     let ply = d.path().join("s.ply");
     run(&["cache", "export", demo, &id, "--out", ply.to_str().unwrap()]);
     let (header, n, _) =

@@ -489,7 +489,7 @@ stages:
     for c in cams {
         let row = truth[c["image"].as_str().unwrap()];
         let p: [[f64; 4]; 4] = serde_json::from_value(c["camera_to_world"].clone()).unwrap();
-        let t = row.pose.unwrap();
+        let t = row.pose.unwrap().to_row();
         for i in 0..3 {
             for j in 0..4 {
                 assert!(

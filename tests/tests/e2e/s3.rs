@@ -520,8 +520,8 @@ fn s3_sharded_teacher_then_commit_equals_a_local_unsharded_run() {
             "{at}: confidences differ"
         );
         assert_eq!(
-            s.pose.map(f64::to_bits),
-            l.pose.map(f64::to_bits),
+            s.pose.to_row().map(f64::to_bits),
+            l.pose.to_row().map(f64::to_bits),
             "{at}: poses differ"
         );
     }

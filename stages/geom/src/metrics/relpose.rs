@@ -1,14 +1,14 @@
 //! Relative-pose metrics (pi3 `relpose/metric.py`, `relpose/eval_angle.py`): rotation and
 //! translation-direction errors over all frame pairs, RRA@t, RTA@t and AUC@t.
 //!
-//! Poses are **world-to-camera** 4x4 extrinsics E (x_cam = E x_world). Angles are in degrees.
-//! The metrics compare relative poses only, so the prediction's world frame, origin and scale
-//! never matter.
+//! Poses are world-to-camera ([`WorldToCam`], x_cam = R x_world + t), as pi3's evaluation
+//! takes them. Angles are in degrees. The metrics compare relative poses only, so the
+//! prediction's world frame, origin and scale never matter.
 
 use crate::error::GeomError;
+use crate::pose::{CamToWorld, WorldToCam};
 use nalgebra::{Matrix3, Matrix4, Vector3};
 
-pub use crate::pose::se3_inverse;
 use crate::reference::clamp_min;
 pub use crate::reference::{mat_to_quat, rotation_error_deg};
 use crate::rotation::nearest_rotation;
@@ -76,10 +76,54 @@ pub fn rigid(e: &Matrix4<f64>) -> Matrix4<f64> {
     out
 }
 
-/// Relative pose from frame i to frame j: E_j inv(E_i) (maps camera-i to camera-j coordinates
-/// for world-to-camera E).
-pub fn relative_pose(e_i: &Matrix4<f64>, e_j: &Matrix4<f64>) -> Matrix4<f64> {
-    e_j * se3_inverse(e_i)
+impl WorldToCam {
+    /// [`rigid`] of the pose: its rotation kept bit for bit when it is one to rounding, else
+    /// snapped to the nearest.
+    pub fn rigid(&self) -> WorldToCam {
+        WorldToCam::from_homogeneous(&rigid(&self.to_homogeneous()))
+    }
+}
+
+/// The world-to-camera pose the metrics score for a stored camera-to-world pose: the general
+/// 4x4 inverse of `[R | t]`, then [`rigid`]. Not [`CamToWorld::inverse`] (a transpose): a
+/// stored rotation may be slightly scaled (7-Scenes'), and eval's published numbers invert it
+/// as stored. `None` when the matrix is singular.
+pub fn scored_world_to_cam(pose: &CamToWorld) -> Option<WorldToCam> {
+    let w2c = pose.to_homogeneous().try_inverse()?;
+    Some(WorldToCam::from_homogeneous(&rigid(&w2c)))
+}
+
+/// The motion from camera i's frame to camera j's: `x_j = rotation * x_i + translation`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CamToCam {
+    pub rotation: Matrix3<f64>,
+    pub translation: Vector3<f64>,
+}
+
+impl CamToCam {
+    /// The homogeneous 4x4 `[[R, t], [0, 0, 0, 1]]`.
+    pub fn to_homogeneous(&self) -> Matrix4<f64> {
+        WorldToCam {
+            rotation: self.rotation,
+            translation: self.translation,
+        }
+        .to_homogeneous()
+    }
+}
+
+/// Relative pose from frame i to frame j: E_j inv(E_i) for world-to-camera E.
+pub fn relative_pose(e_i: &WorldToCam, e_j: &WorldToCam) -> CamToCam {
+    // A 4x4 product, not R_j R_i^T: the reference's arithmetic, which the golden tests and
+    // the published numbers follow.
+    let m = e_j.to_homogeneous() * e_i.inverse().to_homogeneous();
+    let WorldToCam {
+        rotation,
+        translation,
+    } = WorldToCam::from_homogeneous(&m);
+    CamToCam {
+        rotation,
+        translation,
+    }
 }
 
 /// Translation-direction error in degrees, sign-agnostic: u = t / (|t| + 1e-15) for both,
@@ -99,13 +143,13 @@ pub fn translation_error_deg(t_pred: &Vector3<f64>, t_gt: &Vector3<f64>) -> f64 
     }
 }
 
-/// Errors of all pairs i < j (lexicographic) of one sequence of world-to-camera extrinsics:
+/// Errors of all pairs i < j (lexicographic) of one sequence of world-to-camera poses:
 /// rel = E_j inv(E_i) for prediction and GT, then [`rotation_error_deg`] on the 3x3 blocks and
 /// [`translation_error_deg`] on the translation columns. `seq` is recorded in each result.
 pub fn sequence_pair_errors(
     seq: usize,
-    pred_w2c: &[Matrix4<f64>],
-    gt_w2c: &[Matrix4<f64>],
+    pred_w2c: &[WorldToCam],
+    gt_w2c: &[WorldToCam],
 ) -> Result<Vec<PairError>, GeomError> {
     if pred_w2c.len() != gt_w2c.len() {
         return Err(GeomError::shape(format!(
@@ -124,14 +168,8 @@ pub fn sequence_pair_errors(
                 seq,
                 i,
                 j,
-                rot_err_deg: rotation_error_deg(
-                    &rp.fixed_view::<3, 3>(0, 0).into_owned(),
-                    &rg.fixed_view::<3, 3>(0, 0).into_owned(),
-                ),
-                trans_err_deg: translation_error_deg(
-                    &rp.fixed_view::<3, 1>(0, 3).into_owned(),
-                    &rg.fixed_view::<3, 1>(0, 3).into_owned(),
-                ),
+                rot_err_deg: rotation_error_deg(&rp.rotation, &rg.rotation),
+                trans_err_deg: translation_error_deg(&rp.translation, &rg.translation),
             });
         }
     }
@@ -180,14 +218,14 @@ fn percent_below(values: impl Iterator<Item = f64>, t: f64, n: usize) -> f64 {
     100.0 * values.filter(|&x| x < t).count() as f64 / n as f64
 }
 
-/// Pooled relative-pose metrics over sequences of world-to-camera extrinsics
+/// Pooled relative-pose metrics over sequences of world-to-camera poses
 /// (`pred[s][f]`, `gt[s][f]`): per-pair errors from [`sequence_pair_errors`], then
 /// RRA@t = 100 * share(rot < t), RTA@t = 100 * share(trans < t), AUC@t = [`auc_np`] of
 /// max(rot, trans), for t in [`THRESHOLDS_DEG`], and numpy medians. All angles in degrees.
 /// Errors: different sequence counts or lengths, or no pairs at all.
 pub fn relpose_metrics(
-    pred_w2c: &[Vec<Matrix4<f64>>],
-    gt_w2c: &[Vec<Matrix4<f64>>],
+    pred_w2c: &[Vec<WorldToCam>],
+    gt_w2c: &[Vec<WorldToCam>],
 ) -> Result<RelPoseMetrics, GeomError> {
     if pred_w2c.len() != gt_w2c.len() {
         return Err(GeomError::shape(format!(
@@ -242,12 +280,18 @@ mod tests {
     use crate::golden::golden_file;
     use crate::golden::SafeTensors;
 
-    fn poses(st: &SafeTensors, name: &str) -> Vec<Vec<Matrix4<f64>>> {
+    fn poses(st: &SafeTensors, name: &str) -> Vec<Vec<WorldToCam>> {
         let shape = st.shape(name).unwrap();
         assert_eq!(&shape[2..], &[4, 4]);
         let flat = st.f64s(name).unwrap();
+        let pose = |m: &[f64]| {
+            let m = Matrix4::from_row_slice(m);
+            // The type has no bottom row to carry: the inputs' must be the exact one.
+            assert_eq!(m.row(3), nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0));
+            WorldToCam::from_homogeneous(&m)
+        };
         flat.chunks_exact(16 * shape[1])
-            .map(|seq| seq.chunks_exact(16).map(Matrix4::from_row_slice).collect())
+            .map(|seq| seq.chunks_exact(16).map(pose).collect())
             .collect()
     }
 
@@ -280,8 +324,8 @@ mod tests {
         for p in &m.pairs {
             for (poses, rel, q) in [(&pred, &mut rel_p, &mut q_p), (&gt, &mut rel_g, &mut q_g)] {
                 let r = relative_pose(&poses[p.seq][p.i], &poses[p.seq][p.j]);
-                rel.extend(r.transpose().iter().copied()); // row-major
-                q.extend(mat_to_quat(&r.fixed_view::<3, 3>(0, 0).into_owned()));
+                rel.extend(r.to_homogeneous().transpose().iter().copied()); // row-major
+                q.extend(mat_to_quat(&r.rotation));
             }
         }
         for (name, ours) in [
@@ -349,12 +393,9 @@ mod tests {
 
     #[test]
     fn invariant_to_world_similarity_and_nan_guard() {
-        let cam = |a: f64, t: [f64; 3]| {
-            let r = nalgebra::Rotation3::from_euler_angles(0.1 * a, a, -0.3 * a).into_inner();
-            let mut e = Matrix4::identity();
-            e.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-            e.fixed_view_mut::<3, 1>(0, 3).copy_from(&Vector3::from(t));
-            e
+        let cam = |a: f64, t: [f64; 3]| WorldToCam {
+            rotation: nalgebra::Rotation3::from_euler_angles(0.1 * a, a, -0.3 * a).into_inner(),
+            translation: Vector3::from(t),
         };
         let gt: Vec<_> = (0..4)
             .map(|k| cam(k as f64 * 0.4, [k as f64, 0.5, -1.0 - k as f64]))
@@ -370,9 +411,8 @@ mod tests {
         let pred: Vec<_> = gt
             .iter()
             .map(|e| {
-                let mut p = e * w;
-                let t = p.fixed_view::<3, 1>(0, 3) * s;
-                p.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
+                let mut p = WorldToCam::from_homogeneous(&(e.to_homogeneous() * w));
+                p.translation *= s;
                 p
             })
             .collect();

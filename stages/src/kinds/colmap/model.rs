@@ -1,7 +1,8 @@
 //! A COLMAP text model read back: the registered images of `images.txt` with their
 //! world-to-camera poses.
 
-use nalgebra::Matrix4;
+use nalgebra::Vector3;
+use ott3r_geom::WorldToCam;
 
 use crate::io::colmap::quaternion_to_rotation;
 
@@ -9,7 +10,7 @@ use crate::io::colmap::quaternion_to_rotation;
 #[derive(Debug, Clone, PartialEq)]
 pub struct RegisteredImage {
     pub name: String,
-    pub world_to_cam: Matrix4<f64>,
+    pub world_to_cam: WorldToCam,
 }
 
 /// Why an `images.txt` does not read: the line (trimmed) that does not.
@@ -44,28 +45,12 @@ pub fn read_images_txt(text: &str) -> Result<Vec<RegisteredImage>, ImagesTxtErro
         };
         let q = [num(1)?, num(2)?, num(3)?, num(4)?];
         let t = [num(5)?, num(6)?, num(7)?];
-        let r = quaternion_to_rotation(q);
-        let m = Matrix4::new(
-            r[(0, 0)],
-            r[(0, 1)],
-            r[(0, 2)],
-            t[0],
-            r[(1, 0)],
-            r[(1, 1)],
-            r[(1, 2)],
-            t[1],
-            r[(2, 0)],
-            r[(2, 1)],
-            r[(2, 2)],
-            t[2],
-            0.0,
-            0.0,
-            0.0,
-            1.0,
-        );
         out.push(RegisteredImage {
             name: f[9..].join(" "),
-            world_to_cam: m,
+            world_to_cam: WorldToCam {
+                rotation: quaternion_to_rotation(q),
+                translation: Vector3::from(t),
+            },
         });
         i += 2; // the POINTS2D line (possibly empty) follows
     }
@@ -76,7 +61,7 @@ pub fn read_images_txt(text: &str) -> Result<Vec<RegisteredImage>, ImagesTxtErro
 mod tests {
     use super::*;
     use crate::io::colmap::{images_txt, ColmapImage};
-    use nalgebra::{Rotation3, Vector3};
+    use nalgebra::Rotation3;
 
     #[test]
     fn images_txt_reads_back_what_the_exporter_writes() {
@@ -85,14 +70,15 @@ mod tests {
         let text = images_txt(&[
             ColmapImage {
                 name: "000_a b.png".into(),
-                world_to_cam_rotation: r,
-                world_to_cam_translation: t,
+                world_to_cam: WorldToCam {
+                    rotation: r,
+                    translation: t,
+                },
                 points2d: vec![(1.0, 2.0, 1)],
             },
             ColmapImage {
                 name: "001_c.png".into(),
-                world_to_cam_rotation: Matrix3::identity(),
-                world_to_cam_translation: Vector3::zeros(),
+                world_to_cam: WorldToCam::identity(),
                 points2d: vec![],
             },
         ]);
@@ -104,15 +90,13 @@ mod tests {
         let m = got[0].world_to_cam;
         for i in 0..3 {
             for j in 0..3 {
-                assert!((m[(i, j)] - r[(i, j)]).abs() < 1e-12);
+                assert!((m.rotation[(i, j)] - r[(i, j)]).abs() < 1e-12);
             }
-            assert!((m[(i, 3)] - t[i]).abs() < 1e-12);
+            assert!((m.translation[i] - t[i]).abs() < 1e-12);
         }
         assert!(read_images_txt("1 x 0 0 0 0 0 0 1 a.png\n\n")
             .unwrap_err()
             .to_string()
             .contains("`x` is not a number"));
     }
-
-    use nalgebra::Matrix3;
 }

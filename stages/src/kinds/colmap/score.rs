@@ -3,24 +3,24 @@
 
 use std::collections::HashMap;
 
-use nalgebra::Matrix4;
+use ott3r_geom::metrics::relpose::scored_world_to_cam;
+use ott3r_geom::WorldToCam;
 use pipeline::stage::{StageError, StageResult};
 
 use super::model::RegisteredImage;
 use crate::metrics::relpose_metrics;
 use crate::tables::eval::SampleEval;
-use crate::tables::manifest;
 use crate::tables::manifest_index::RowsByImage;
 use crate::tables::samples::SampleRow;
 
-/// World-to-camera poses of the registered views, COLMAP's and the ground truth's, in view
-/// order.
+/// World-to-camera poses of the registered views, COLMAP's as it wrote them and the ground
+/// truth's as the metrics score them ([`scored_world_to_cam`]), in view order.
 pub(super) fn registered_poses(
     s: &SampleRow,
     gt: &dyn RowsByImage,
     names: &[String],
     best: &[RegisteredImage],
-) -> StageResult<(Vec<Matrix4<f64>>, Vec<Matrix4<f64>>)> {
+) -> StageResult<(Vec<WorldToCam>, Vec<WorldToCam>)> {
     let by_name: HashMap<&str, &RegisteredImage> =
         best.iter().map(|r| (r.name.as_str(), r)).collect();
     let (mut pred, mut truth) = (Vec::new(), Vec::new());
@@ -40,7 +40,7 @@ pub(super) fn registered_poses(
                 s.sample_id
             ))
         })?;
-        truth.push(manifest::pose_matrix(&g).try_inverse().ok_or_else(|| {
+        truth.push(scored_world_to_cam(&g).ok_or_else(|| {
             StageError::new(format!(
                 "sample `{}` view {k}: singular ground-truth pose",
                 s.sample_id
@@ -52,11 +52,12 @@ pub(super) fn registered_poses(
 }
 
 /// eval's columns for the sample: relative-pose scores over the registered views (NaN
-/// elsewhere); fewer than two registered views sets an `ok` status to say so.
+/// elsewhere); fewer than two registered views sets an `ok` status to say so. `pred` and
+/// `truth` as [`registered_poses`] gives them (COLMAP's made rigid here).
 pub(super) fn score(
     s: &SampleRow,
-    pred: Vec<Matrix4<f64>>,
-    truth: Vec<Matrix4<f64>>,
+    pred: Vec<WorldToCam>,
+    truth: Vec<WorldToCam>,
     status: &mut String,
 ) -> StageResult<SampleEval> {
     let n = s.images.len();
@@ -79,12 +80,8 @@ pub(super) fn score(
         ..Default::default()
     };
     if registered >= 2 {
-        let rigid = |v: Vec<Matrix4<f64>>| {
-            v.iter()
-                .map(crate::metrics::relpose::rigid)
-                .collect::<Vec<_>>()
-        };
-        let rp = relpose_metrics(&[rigid(pred)], &[rigid(truth)])
+        let pred: Vec<WorldToCam> = pred.iter().map(WorldToCam::rigid).collect();
+        let rp = relpose_metrics(&[pred], &[truth])
             .map_err(|e| StageError::with_source(format!("sample `{}`", s.sample_id), e))?;
         // Pairs with an unregistered view are wrong at every threshold.
         let share = (registered * (registered - 1)) as f64 / (n * (n - 1)).max(1) as f64;

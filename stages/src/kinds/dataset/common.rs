@@ -432,12 +432,8 @@ mod tests {
         let r = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]];
         let t = [1.0, 2.0, 3.0];
         let inv = invert_rigid(&r, &t);
-        let ri = [
-            [inv[0], inv[1], inv[2]],
-            [inv[4], inv[5], inv[6]],
-            [inv[8], inv[9], inv[10]],
-        ];
-        let ti = [inv[3], inv[7], inv[11]];
+        let ri: Mat3 = std::array::from_fn(|i| std::array::from_fn(|j| inv.rotation[(i, j)]));
+        let ti = inv.translation.into();
         let back = invert_rigid(&ri, &ti);
         assert_eq!(back, pose(&r, &t));
         assert_eq!(rotation_problem(&r, 1e-12), None);

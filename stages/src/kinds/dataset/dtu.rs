@@ -543,7 +543,7 @@ mod tests {
         // camera-to-world is the inverse of world-to-camera: C2W * W2C = I (4x4).
         let r = rot();
         let t = [100.0, -20.0, 500.0];
-        let p = row.pose.unwrap();
+        let p = row.pose.unwrap().to_row();
         let c2w = |i: usize, j: usize| {
             if i == 3 {
                 [0.0, 0.0, 0.0, 1.0][j]

@@ -34,7 +34,7 @@ use std::path::{Path, PathBuf};
 use super::common::{
     self, content_lines, entries, last_line, numbers, read_text, Adapted, Entry, Mat3, Problem,
 };
-use crate::tables::manifest::{Intrinsics, ManifestRow, PoseC2W};
+use crate::tables::manifest::{CamToWorld, Intrinsics, ManifestRow};
 
 pub const DATASET: &str = "7scenes";
 
@@ -354,12 +354,12 @@ fn adapt_sequence(scene: &str, dir: &Path, split: &str, k: &Intrinsics, out: &mu
 
 /// A `frame-NNNNNN.pose.txt`: 4 rows of 4 numbers, camera-to-world; every problem is named
 /// with its line.
-pub fn parse_pose(path: &Path) -> Result<PoseC2W, Vec<Problem>> {
+pub fn parse_pose(path: &Path) -> Result<CamToWorld, Vec<Problem>> {
     let text = read_text(path).map_err(|p| vec![p])?;
     parse_pose_text(path, &text)
 }
 
-pub fn parse_pose_text(path: &Path, text: &str) -> Result<PoseC2W, Vec<Problem>> {
+pub fn parse_pose_text(path: &Path, text: &str) -> Result<CamToWorld, Vec<Problem>> {
     let lines = content_lines(text);
     let mut problems = Vec::new();
     let mut m: Vec<Vec<f64>> = Vec::with_capacity(4);
@@ -488,7 +488,7 @@ mod tests {
             .ends_with("chess/seq-01/frame-000002.depth.png"));
         assert!(r.source.ends_with("frame-000002.pose.txt"));
         // Camera-to-world taken over as written: 20 degrees about y, t = (2, 0, 1).
-        let p = r.pose.unwrap();
+        let p = r.pose.unwrap().to_row();
         let (s, c) = 20f64.to_radians().sin_cos();
         let want = [c, 0.0, s, 2.0, 0.0, 1.0, 0.0, 0.0, -s, 0.0, c, 1.0];
         assert!(
@@ -634,7 +634,7 @@ mod tests {
             .to_string()
             .contains("p.txt:2: expected 4 numbers in row 2, found 3"));
         assert!(e[1].to_string().contains("p.txt:5: more than 4 rows"));
-        let ok = parse_pose_text(p, &pose_text(30.0, -1.5)).unwrap();
+        let ok = parse_pose_text(p, &pose_text(30.0, -1.5)).unwrap().to_row();
         assert_eq!(ok[3], -1.5);
     }
 

@@ -8,17 +8,9 @@ use crate::metrics::{
 };
 use crate::tables::cache::CachedSample;
 use crate::tables::eval::SampleEval;
-use crate::tables::manifest::{self, PoseC2W};
 use crate::tables::manifest_index::RowsByImage;
+use ott3r_geom::metrics::relpose::scored_world_to_cam;
 use pipeline::stage::{StageError, StageResult};
-
-fn apply(p: &PoseC2W, x: [f64; 3]) -> [f64; 3] {
-    [
-        p[0] * x[0] + p[1] * x[1] + p[2] * x[2] + p[3],
-        p[4] * x[0] + p[5] * x[1] + p[6] * x[2] + p[7],
-        p[8] * x[0] + p[9] * x[1] + p[10] * x[2] + p[11],
-    ]
-}
 
 /// Evaluates one cached sample against the manifest rows of its images.
 pub fn eval_sample(
@@ -72,14 +64,13 @@ pub fn eval_sample(
         // stretches, no crop): each map pixel takes the ground-truth pixel under its centre
         // (nearest neighbour, as the reference resizes depth), unprojected at that pixel.
         let src = |u: usize, r: usize| crate::io::depth::pixel_under_centre(u, r, (w, h), (w0, h0));
+        // Poses from files may be slightly scaled rotations (7-Scenes): see `relpose::rigid`.
         pred_w2c.push(
-            manifest::pose_matrix(&v.meta.pose)
-                .try_inverse()
+            scored_world_to_cam(&v.meta.pose)
                 .ok_or_else(|| StageError::new(format!("{at}: singular predicted pose")))?,
         );
         gt_w2c.push(
-            manifest::pose_matrix(&gpose)
-                .try_inverse()
+            scored_world_to_cam(&gpose)
                 .ok_or_else(|| StageError::new(format!("{at}: singular ground-truth pose")))?,
         );
         let mut pz = vec![0.0f64; w * h];
@@ -93,12 +84,9 @@ pub fn eval_sample(
                 gz[i] = z;
             }
             let q = v.maps.local_points[i];
-            pred_pts.push(apply(&v.meta.pose, [q[0] as f64, q[1] as f64, q[2] as f64]));
+            pred_pts.push(v.meta.pose.apply(q));
             let (u, r) = (su as f64, sr as f64);
-            gt_pts.push(apply(
-                &gpose,
-                [(u - k.cx) / k.fx * z, (r - k.cy) / k.fy * z, z],
-            ));
+            gt_pts.push(gpose.transform([(u - k.cx) / k.fx * z, (r - k.cy) / k.fy * z, z]));
             valid.push(ok);
         }
         for (align, acc) in [
@@ -124,13 +112,7 @@ pub fn eval_sample(
     }
     (out.abs_rel_median, out.delta1_median) = (d_med[0] / d_px, d_med[1] / d_px);
     (out.abs_rel_irls, out.delta1_irls) = (d_irls[0] / d_px, d_irls[1] / d_px);
-    // Poses from files may be slightly scaled rotations (7-Scenes): see `relpose::rigid`.
-    let rigid = |v: Vec<nalgebra::Matrix4<f64>>| {
-        v.iter()
-            .map(crate::metrics::relpose::rigid)
-            .collect::<Vec<_>>()
-    };
-    let rp = relpose_metrics(&[rigid(pred_w2c)], &[rigid(gt_w2c)])
+    let rp = relpose_metrics(&[pred_w2c], &[gt_w2c])
         .map_err(|e| StageError::new(format!("sample `{}`: {e}", s.sample_id)))?;
     (out.rra, out.rta, out.auc30) = (rp.rra, rp.rta, rp.auc[2]);
     (out.rot_err_median, out.trans_err_median) = (rp.median_rot_err_deg, rp.median_trans_err_deg);
@@ -157,8 +139,7 @@ mod tests {
     use crate::tables::cache::codec::DecodedView;
     use crate::tables::cache::table::ViewMeta;
     use crate::tables::cache::CachedView;
-    use crate::tables::manifest::Intrinsics;
-    use crate::tables::manifest::ManifestRow;
+    use crate::tables::manifest::{CamToWorld, Intrinsics, ManifestRow};
     use std::collections::HashMap;
 
     /// Predictions at half the ground truth's resolution, made exactly from the ground-truth
@@ -193,7 +174,7 @@ mod tests {
             )
             .unwrap();
             let a = 0.2 * view as f64;
-            let pose: PoseC2W = [
+            let pose = CamToWorld::from_row(&[
                 a.cos(),
                 0.0,
                 a.sin(),
@@ -206,7 +187,7 @@ mod tests {
                 0.0,
                 a.cos(),
                 0.0,
-            ];
+            ]);
             let image = format!("img{view}.png");
             by_image.insert(
                 image.clone(),

@@ -154,8 +154,9 @@ pub(super) fn relative_name(image: &str, parent: &str) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::super::frames::{CamToWorld, FrameInfo};
+    use super::super::frames::FrameInfo;
     use super::*;
+    use ott3r_geom::CamToWorld;
 
     #[test]
     fn depth_in_millimetres_rounds_and_zeroes_what_does_not_fit() {

@@ -14,9 +14,7 @@ use nalgebra::{Matrix3, Vector3};
 
 use crate::tables::manifest::Intrinsics;
 use crate::tables::masks::ViewMask;
-/// The one pose type (camera-to-world), `ott3r_geom`'s; re-exported where the export code names it.
-pub use ott3r_geom::CamToWorld;
-use ott3r_geom::{Sim3, WorldToCam};
+use ott3r_geom::{CamToWorld, Sim3, WorldToCam};
 
 use super::chain::{robust_sim3, ChainError, ChainFit, OverlapPair};
 use crate::tables::views::{NonFiniteError, TeacherView};
@@ -256,7 +254,7 @@ fn to_frame(
     };
     Ok(Frame {
         info: FrameInfo {
-            pose: CamToWorld::from_pose(&v.pose),
+            pose: v.pose.with_nearest_rotation(),
             image: v.image,
             frame: v.frame,
             sample_id: v.sample_id,
@@ -432,7 +430,7 @@ mod tests {
             image_height: h,
             local_points: pts,
             conf: vec![3.0; (w * h) as usize],
-            pose: pose.to_pose(),
+            pose: *pose,
             model: "test".into(),
         }
     }

@@ -37,5 +37,5 @@ pub mod scene;
 pub mod stage;
 
 pub use files::{depth_to_mm, fit_pinhole};
-pub use frames::{Align, CamToWorld, Frame, FrameInfo};
+pub use frames::{Align, Frame, FrameInfo};
 pub use stage::{frames_schema, Export, ExportParams, Gauge, DISAGREEING_LINK};

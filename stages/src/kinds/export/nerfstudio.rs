@@ -11,8 +11,8 @@
 
 use serde_json::{json, Value};
 
-use super::frames::CamToWorld;
 use super::frames::Placed;
+use ott3r_geom::CamToWorld;
 
 /// The camera-to-world pose in OpenGL camera axes, 4x4 row-major: `R diag(1, -1, -1)`, same
 /// centre.

@@ -364,14 +364,9 @@ impl<'a> SceneWriter<'a> {
                 cx: (k.cx + 0.5) * sx,
                 cy: (k.cy + 0.5) * sy,
             });
-            let ott3r_geom::WorldToCam {
-                rotation: r,
-                translation: t,
-            } = i.pose.inverse();
             ims.push(colmap::ColmapImage {
                 name: relative_name(&i.image, &common),
-                world_to_cam_rotation: r,
-                world_to_cam_translation: t,
+                world_to_cam: i.pose.inverse(),
                 points2d: Vec::new(),
             });
         }

@@ -491,7 +491,7 @@ fn frames_table(rows: &[FrameRow]) -> StageResult<Table> {
         d(&|r| r.frame.k.fy),
         d(&|r| r.frame.k.cx),
         d(&|r| r.frame.k.cy),
-        pose_column(rows.iter().map(|r| i(r).pose.to_pose())),
+        pose_column(rows.iter().map(|r| i(r).pose)),
         Arc::new(UInt64Array::from_iter_values(
             rows.iter().map(|r| r.frame.points),
         )),

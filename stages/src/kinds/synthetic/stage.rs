@@ -9,6 +9,8 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
+use ott3r_geom::CamToWorld;
+
 use super::render;
 use super::scene::{self, SceneKind};
 use crate::io::depth::npy_f32;
@@ -182,29 +184,14 @@ impl Stage for Synthetic {
             // Relative to the workdir, so a copied or moved workdir reads its own files.
             let full = |k: &str| pipeline::filehash::table_path(&format!("{}/{k}", ctx.stage));
             let k = &cam.intrinsics;
-            let r = cam.cam_to_world.rotation.to_rotation_matrix();
-            let t = cam.cam_to_world.translation.vector;
-            let m = r.matrix();
-            let pose = [
-                m[(0, 0)],
-                m[(0, 1)],
-                m[(0, 2)],
-                t[0],
-                m[(1, 0)],
-                m[(1, 1)],
-                m[(1, 2)],
-                t[1],
-                m[(2, 0)],
-                m[(2, 1)],
-                m[(2, 2)],
-                t[2],
-            ];
-            if pose.iter().any(|v| !v.is_finite()) {
+            let pose = CamToWorld::from_isometry(&cam.cam_to_world);
+            let row = pose.to_row();
+            if row.iter().any(|v| !v.is_finite()) {
                 return Err(StageError::new(format!(
                     "scene `{name}` frame {f}: non-finite pose"
                 )));
             }
-            let pose_txt: Vec<String> = pose.iter().map(|v| format!("{v:.17}")).collect();
+            let pose_txt: Vec<String> = row.iter().map(|v| format!("{v:.17}")).collect();
             csv.push_str(&format!(
                 "../{rgb_key},{name},{},{split},{f},{},{},{},{},{},{},../{depth_key},{}\n",
                 self.p.dataset,

@@ -941,9 +941,9 @@ mod ground_truth_resolution_tests {
                     height: h,
                     intrinsics: Some(k),
                     depth: Some(depth.display().to_string()),
-                    pose: Some([
+                    pose: Some(ott3r_geom::CamToWorld::from_row(&[
                         1.0, 0.0, 0.0, v as f64, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0,
-                    ]),
+                    ])),
                     stride: 1,
                     source: "m.csv".into(),
                     line: 2 + v as u64,

@@ -11,24 +11,25 @@
 //! samples.
 
 use nalgebra::Matrix4;
-use ott3r_geom::GeomError;
+use ott3r_geom::{CamToWorld, GeomError, WorldToCam};
 use ott3r_nn::train::Batch;
 use ott3r_nn::HostOutput;
 
 use crate::metrics::depth::{depth_metrics, DepthOptions, ScaleAlign};
-use crate::metrics::relpose::{relpose_metrics, rigid, se3_inverse};
+use crate::metrics::relpose::{relpose_metrics, rigid};
 
 /// Row-major 4x4 poses `[N, 4, 4]` as world-to-camera matrices (they are stored camera-to-world).
-fn w2c(poses_c2w: &[f32], n: usize) -> Vec<Matrix4<f64>> {
+fn w2c(poses_c2w: &[f32], n: usize) -> Vec<WorldToCam> {
     // Rigid first (`relpose::rigid`): cached ground-truth poses may be slightly scaled rotations.
     (0..n)
         .map(|k| {
-            se3_inverse(&rigid(&Matrix4::from_row_slice(
+            CamToWorld::from_homogeneous(&rigid(&Matrix4::from_row_slice(
                 &poses_c2w[16 * k..16 * k + 16]
                     .iter()
                     .map(|&x| f64::from(x))
                     .collect::<Vec<_>>(),
             )))
+            .inverse()
         })
         .collect()
 }
@@ -97,9 +98,9 @@ pub fn heldout_scores(
     // The trivial baseline: every view at one pose (relative rotation identity, which is what
     // a camera head that has collapsed predicts). Its translation directions are undefined, so
     // only the rotation scores are given.
-    let still: Vec<Vec<Matrix4<f64>>> = gp
+    let still: Vec<Vec<WorldToCam>> = gp
         .iter()
-        .map(|g| vec![Matrix4::identity(); g.len()])
+        .map(|g| vec![WorldToCam::identity(); g.len()])
         .collect();
     let r0 = relpose_metrics(&still, &gp)?;
     Ok(vec![

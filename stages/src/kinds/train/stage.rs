@@ -424,7 +424,8 @@ impl Train {
                 b.local_points.extend(v.maps.local_points.iter().flatten());
                 b.conf.extend_from_slice(&v.maps.conf);
                 b.mask.extend_from_slice(&v.maps.mask);
-                b.poses.extend(v.meta.pose.iter().map(|&x| x as f32));
+                b.poses
+                    .extend(v.meta.pose.to_row().iter().map(|&x| x as f32));
                 b.poses.extend_from_slice(&[0.0, 0.0, 0.0, 1.0]);
             }
         }

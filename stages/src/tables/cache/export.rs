@@ -58,7 +58,7 @@ pub fn sample_npz(s: &CachedSample) -> Result<Vec<u8>, SampleExportError> {
         }
         conf.extend_from_slice(&v.maps.conf);
         mask.extend_from_slice(&v.maps.mask);
-        poses.extend_from_slice(&v.meta.pose);
+        poses.extend_from_slice(&v.meta.pose.to_row());
         poses.extend_from_slice(&[0.0, 0.0, 0.0, 1.0]);
         let k = v.meta.intrinsics.unwrap_or([f64::NAN; 4]);
         ks.extend_from_slice(&[k[0], 0.0, k[2], 0.0, k[1], k[3], 0.0, 0.0, 1.0]);

@@ -37,24 +37,13 @@ impl CachedSample {
     /// for the valid pixels only, with their confidences.
     pub fn world_points(&self, k: usize) -> Vec<([f64; 3], f32)> {
         let v = &self.views[k];
-        let p = &v.meta.pose;
         v.maps
             .local_points
             .iter()
             .zip(&v.maps.mask)
             .zip(&v.maps.conf)
             .filter(|((_, &m), _)| m)
-            .map(|((q, _), &c)| {
-                let (x, y, z) = (q[0] as f64, q[1] as f64, q[2] as f64);
-                (
-                    [
-                        p[0] * x + p[1] * y + p[2] * z + p[3],
-                        p[4] * x + p[5] * y + p[6] * z + p[7],
-                        p[8] * x + p[9] * y + p[10] * z + p[11],
-                    ],
-                    c,
-                )
-            })
+            .map(|((q, _), &c)| (v.meta.pose.apply(*q), c))
             .collect()
     }
 }
@@ -345,7 +334,9 @@ mod read_errors {
                 height: H as u32,
                 image_width: W as u32,
                 image_height: H as u32,
-                pose: [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+                pose: ott3r_geom::CamToWorld::from_row(&[
+                    1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+                ]),
                 valid_fraction: 1.0,
                 mean_conf: 0.9,
                 depth_min: Some(1.0),

@@ -16,7 +16,7 @@ use pipeline::stage::{ColumnDocs, StageError, StageResult, TableDoc};
 
 use super::codec::EncodedView;
 use crate::tables::columns::{col, pose_at, pose_column, pose_type};
-use crate::tables::manifest::PoseC2W;
+use ott3r_geom::CamToWorld;
 
 /// Version of the per-view codec, stored per row so readers can refuse what they don't know.
 pub const CODEC_VERSION: u32 = 1;
@@ -40,7 +40,7 @@ pub struct ViewMeta {
     pub image_width: u32,
     pub image_height: u32,
     /// Camera-to-world `[R | t]`, the teacher's values exactly (f32 widened to f64).
-    pub pose: PoseC2W,
+    pub pose: CamToWorld,
     pub valid_fraction: f64,
     pub mean_conf: f64,
     /// Over valid pixels; None when the view has none.
