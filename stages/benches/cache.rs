@@ -22,7 +22,7 @@
 use std::hint::black_box;
 use std::time::Instant;
 
-use ott3r_geom::CamToWorld;
+use ott3r_geom::{CamToWorld, Intrinsics};
 use ott3r_stages::geometry::edges::{valid_mask, EdgeRule};
 use ott3r_stages::io::npz::{write_npz, NpyArray};
 use ott3r_stages::kinds::synthetic::render::render;
@@ -225,7 +225,12 @@ fn parquet_bytes(
                         depth_min: Some(1.0),
                         depth_median: Some(2.0),
                         depth_max: Some(3.0),
-                        intrinsics: Some([400.0, 400.0, 259.0, 112.0]),
+                        intrinsics: Some(Intrinsics {
+                            fx: 400.0,
+                            fy: 400.0,
+                            cx: 259.0,
+                            cy: 112.0,
+                        }),
                         model: "ground_truth".into(),
                     },
                     code: c.clone(),

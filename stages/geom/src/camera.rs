@@ -7,19 +7,35 @@
 //! entry points widen on the way in and round once on the way out, so they are at least as
 //! accurate as the float32 reference.
 
-use nalgebra::Matrix4;
+use nalgebra::{Matrix4, Point3};
 
 use crate::pose::se3_inverse;
 use crate::rotation::rotation_from_9d;
 
 /// Pinhole intrinsics in pixels: `u = fx * x / z + cx`, `v = fy * y / z + cy`, pixel centres at
-/// integer coordinates.
+/// integer coordinates. The image size is not part of it: a camera that needs one carries it
+/// beside (the synthetic renderer's `Camera`, the tables' `width` and `height` columns).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Intrinsics {
     pub fx: f64,
     pub fy: f64,
     pub cx: f64,
     pub cy: f64,
+}
+
+impl Intrinsics {
+    /// `(u, v) = (fx x / z + cx, fy y / z + cy)`; meaningful for `z > 0` only.
+    pub fn project(&self, p: &Point3<f64>) -> (f64, f64) {
+        (self.fx * p.x / p.z + self.cx, self.fy * p.y / p.z + self.cy)
+    }
+
+    /// The camera point at depth `z` (camera-frame z) seen at pixel position `(u, v)`; the
+    /// inverse of [`Intrinsics::project`]. Computed as `(u - cx) * z / fx`: the synthetic
+    /// scenes' depth and points were rendered with this rounding (the teacher and eval divide
+    /// first, `(u - cx) / fx * z`, and keep their own arithmetic).
+    pub fn unproject(&self, u: f64, v: f64, z: f64) -> Point3<f64> {
+        Point3::new((u - self.cx) * z / self.fx, (v - self.cy) * z / self.fy, z)
+    }
 }
 
 /// [`se3_inverse`] of an f32 transform (pi3's float32 entry point), computed in f64 and rounded

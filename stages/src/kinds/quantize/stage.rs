@@ -15,6 +15,8 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
+use ott3r_geom::Intrinsics;
+
 use crate::tables::cache::codec::{self, ViewMaps};
 use crate::tables::cache::table::{self, CacheRow, IndexEntry, ViewMeta};
 use crate::tables::masks::{self, ViewMask};
@@ -124,7 +126,12 @@ pub fn encode_view(v: &TeacherView, m: &ViewMask, level: i32) -> StageResult<Cac
     let code = codec::encode(&maps, level).map_err(|e| StageError::with_source(v.label(), e))?;
     let (depth_min, depth_median, depth_max) = depth_stats(v, &m.mask);
     let [ax, bx, ay, by] = code.ray_model;
-    let intrinsics = (ax != 0.0 && ay != 0.0).then(|| [1.0 / ax, 1.0 / ay, -bx / ax, -by / ay]);
+    let intrinsics = (ax != 0.0 && ay != 0.0).then(|| Intrinsics {
+        fx: 1.0 / ax,
+        fy: 1.0 / ay,
+        cx: -bx / ax,
+        cy: -by / ay,
+    });
     Ok(CacheRow {
         meta: ViewMeta {
             sample_id: v.sample_id.clone(),

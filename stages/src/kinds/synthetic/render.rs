@@ -3,7 +3,7 @@
 //! One ray per pixel through the pixel centre (see [`super::scene`] for the conventions). The
 //! camera-frame ray direction is `((u - cx) / fx, (v - cy) / fy, 1)`, i.e. scaled to unit
 //! *z*, so the ray parameter of a hit is its camera-frame depth and
-//! `Intrinsics::unproject(u, v, depth)` recovers the hit point up to f32 rounding. No
+//! `ott3r_geom::Intrinsics::unproject(u, v, depth)` recovers the hit point up to f32 rounding. No
 //! anti-aliasing, no gamma: albedos are treated as display values and shading multiplies them.
 
 use super::scene::{Camera, Primitive, Scene, Shape};
@@ -287,7 +287,7 @@ struct Bound {
 /// primitives, Lambertian shading, rows in parallel.
 pub fn render(scene: &Scene, camera: &Camera) -> Frame {
     let k = camera.intrinsics;
-    let (w, h) = (k.width as usize, k.height as usize);
+    let (w, h) = (camera.width as usize, camera.height as usize);
     let origin = camera.position();
     let rot = camera.cam_to_world.rotation.to_rotation_matrix();
     let m = rot.matrix();
@@ -334,8 +334,8 @@ pub fn render(scene: &Scene, camera: &Camera) -> Frame {
     let background = scene.background.map(to_u8);
 
     let mut frame = Frame {
-        width: k.width,
-        height: k.height,
+        width: camera.width,
+        height: camera.height,
         rgb: vec![0; w * h * 3],
         depth: vec![0.0; w * h],
         normal: vec![[0.0; 3]; w * h],
@@ -573,7 +573,7 @@ mod tests {
                 continue;
             }
             let (uj, vj) = cj.intrinsics.project(&q);
-            let Some((uj, vj)) = cj.intrinsics.pixel(uj, vj) else {
+            let Some((uj, vj)) = cj.pixel(uj, vj) else {
                 continue;
             };
             let b = (vj * fj.width + uj) as usize;
@@ -715,12 +715,11 @@ mod tests {
                     valid += 1;
                     let q = i_to_j * ci.intrinsics.unproject(u as f64, v as f64, z);
                     let (uj, vj) = cj.intrinsics.project(&q);
-                    let k = &cj.intrinsics;
                     if q.z <= 0.0
                         || uj < -0.5
                         || vj < -0.5
-                        || uj > k.width as f64 - 0.5
-                        || vj > k.height as f64 - 0.5
+                        || uj > cj.width as f64 - 0.5
+                        || vj > cj.height as f64 - 0.5
                     {
                         continue;
                     }

@@ -23,6 +23,7 @@
 //! the trajectory sampling, so one seed gives the same scene at every resolution.
 
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use ott3r_geom::Intrinsics;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use std::f64::consts::{PI, TAU};
@@ -37,86 +38,47 @@ pub enum SceneKind {
     Object,
 }
 
-/// Pinhole intrinsics without distortion at an image size; pixel centres at integer
-/// coordinates (module docs). The renderer needs the image size with it, so it carries `width`
-/// and `height`; [`Intrinsics::pinhole`] gives the project's `ott3r_geom::Intrinsics`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
-pub struct Intrinsics {
-    pub fx: f64,
-    pub fy: f64,
-    pub cx: f64,
-    pub cy: f64,
-    pub width: u32,
-    pub height: u32,
-}
-
-impl Intrinsics {
-    /// Square pixels and a centred principal point for a horizontal field of view in degrees.
-    ///
-    /// `fx = fy = (width / 2) / tan(hfov / 2)`: the image's outer edges (not the outermost pixel
-    /// centres) lie at `±hfov / 2`.
-    pub fn from_hfov(width: u32, height: u32, hfov_deg: f64) -> Intrinsics {
-        let f = 0.5 * width as f64 / (0.5 * hfov_deg.to_radians()).tan();
-        Intrinsics {
-            fx: f,
-            fy: f,
-            cx: (width as f64 - 1.0) * 0.5,
-            cy: (height as f64 - 1.0) * 0.5,
-            width,
-            height,
-        }
-    }
-
-    /// `(u, v) = (fx x / z + cx, fy y / z + cy)`; meaningful for `z > 0` only.
-    pub fn project(&self, p: &Point3<f64>) -> (f64, f64) {
-        (self.fx * p.x / p.z + self.cx, self.fy * p.y / p.z + self.cy)
-    }
-
-    /// The camera point at depth `z` (camera-frame z) seen at pixel position `(u, v)`; the
-    /// inverse of [`Intrinsics::project`].
-    pub fn unproject(&self, u: f64, v: f64, z: f64) -> Point3<f64> {
-        Point3::new((u - self.cx) * z / self.fx, (v - self.cy) * z / self.fy, z)
-    }
-
-    /// The pinhole part (the manifest's intrinsics columns), without the image size.
-    pub fn pinhole(&self) -> ott3r_geom::Intrinsics {
-        ott3r_geom::Intrinsics {
-            fx: self.fx,
-            fy: self.fy,
-            cx: self.cx,
-            cy: self.cy,
-        }
-    }
-
-    /// The calibration matrix `K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`.
-    pub fn matrix(&self) -> Matrix3<f64> {
-        Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
-    }
-
-    /// The pixel whose centre is nearest to `(u, v)`, if it lies inside the image.
-    pub fn pixel(&self, u: f64, v: f64) -> Option<(u32, u32)> {
-        let (iu, iv) = (u.round(), v.round());
-        (iu >= 0.0 && iv >= 0.0 && iu < self.width as f64 && iv < self.height as f64)
-            .then_some((iu as u32, iv as u32))
-    }
-}
-
-/// A pinhole camera: intrinsics plus the camera-to-world pose.
-#[derive(Debug, Clone, PartialEq)]
+/// A pinhole camera without distortion: intrinsics, the image size (the renderer's rays and
+/// visibility need it) and the camera-to-world pose. Pixel centres at integer coordinates
+/// (module docs).
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Camera {
     pub intrinsics: Intrinsics,
+    pub width: u32,
+    pub height: u32,
     /// `world_point = cam_to_world * camera_point`.
     pub cam_to_world: Isometry3<f64>,
 }
 
 impl Camera {
-    /// A camera at `eye` whose optical axis points at `target`, with no roll: the image's x axis
-    /// stays horizontal (perpendicular to gravity). `target - eye` must not be vertical.
-    pub fn look_at(intrinsics: Intrinsics, eye: Point3<f64>, target: Point3<f64>) -> Camera {
-        Camera::looking(intrinsics, eye, target - eye)
+    /// Square pixels and a centred principal point for a horizontal field of view in degrees,
+    /// at the world origin looking along +z.
+    ///
+    /// `fx = fy = (width / 2) / tan(hfov / 2)`: the image's outer edges (not the outermost pixel
+    /// centres) lie at `±hfov / 2`.
+    pub fn from_hfov(width: u32, height: u32, hfov_deg: f64) -> Camera {
+        let f = 0.5 * width as f64 / (0.5 * hfov_deg.to_radians()).tan();
+        Camera {
+            intrinsics: Intrinsics {
+                fx: f,
+                fy: f,
+                cx: (width as f64 - 1.0) * 0.5,
+                cy: (height as f64 - 1.0) * 0.5,
+            },
+            width,
+            height,
+            cam_to_world: Isometry3::identity(),
+        }
     }
 
-    fn looking(intrinsics: Intrinsics, eye: Point3<f64>, forward: Vector3<f64>) -> Camera {
+    /// This camera moved to `eye` with its optical axis pointing at `target`, with no roll: the
+    /// image's x axis stays horizontal (perpendicular to gravity). `target - eye` must not be
+    /// vertical.
+    pub fn look_at(&self, eye: Point3<f64>, target: Point3<f64>) -> Camera {
+        self.looking(eye, target - eye)
+    }
+
+    fn looking(&self, eye: Point3<f64>, forward: Vector3<f64>) -> Camera {
         let z = forward.normalize();
         // World "down" is +y; x = down × z keeps the image x axis horizontal and y = z × x
         // points as far down as possible, so images are upright.
@@ -124,17 +86,24 @@ impl Camera {
         let y = z.cross(&x);
         let rot = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
         Camera {
-            intrinsics,
             cam_to_world: Isometry3::from_parts(
                 Translation3::from(eye.coords),
                 UnitQuaternion::from_rotation_matrix(&rot),
             ),
+            ..*self
         }
     }
 
     /// The camera centre in world coordinates.
     pub fn position(&self) -> Point3<f64> {
         Point3::from(self.cam_to_world.translation.vector)
+    }
+
+    /// The pixel whose centre is nearest to `(u, v)`, if it lies inside the image.
+    pub fn pixel(&self, u: f64, v: f64) -> Option<(u32, u32)> {
+        let (iu, iv) = (u.round(), v.round());
+        (iu >= 0.0 && iv >= 0.0 && iu < self.width as f64 && iv < self.height as f64)
+            .then_some((iu as u32, iv as u32))
     }
 }
 
@@ -465,18 +434,18 @@ pub fn generate(kind: SceneKind, seed: u64, frames: usize, width: u32, height: u
         SceneKind::Object => 0x4f62_6a65,
     };
     let mut rng = SplitMix64(seed ^ salt);
-    let intrinsics = Intrinsics::from_hfov(width, height, rng.uniform(60.0, 70.0));
+    let lens = Camera::from_hfov(width, height, rng.uniform(60.0, 70.0));
     let light = Light {
         direction: Vector3::new(rng.uniform(-0.6, 0.6), -1.0, rng.uniform(-0.6, 0.6)).normalize(),
         ambient: rng.uniform(0.35, 0.5),
     };
     let (primitives, cameras, background) = match kind {
         SceneKind::Room => {
-            let (p, c) = room(&mut rng, frames, intrinsics);
+            let (p, c) = room(&mut rng, frames, &lens);
             (p, c, [0.0; 3])
         }
         SceneKind::Object => {
-            let (p, c) = object(&mut rng, frames, intrinsics);
+            let (p, c) = object(&mut rng, frames, &lens);
             (p, c, [0.62, 0.72, 0.85])
         }
     };
@@ -625,7 +594,7 @@ impl Loop {
     /// Camera at loop parameter `s`: looks roughly along the direction of motion (turned a
     /// fraction `inward` of the way towards the centre) with smooth yaw and pitch wobble, at
     /// an eye height of `eye_height ± bob` metres.
-    fn camera(&self, s: f64, intrinsics: Intrinsics) -> Camera {
+    fn camera(&self, s: f64, lens: &Camera) -> Camera {
         let a = TAU * s;
         let [x, z] = self.xz(s);
         let eps = 1e-4;
@@ -644,7 +613,7 @@ impl Loop {
             -pitch.sin(),
             pitch.cos() * yaw.cos(),
         );
-        Camera::looking(intrinsics, Point3::new(x, -height, z), forward)
+        lens.looking(Point3::new(x, -height, z), forward)
     }
 }
 
@@ -662,11 +631,7 @@ fn rect_distance_2d(p: [f64; 2], center: [f64; 2], half: [f64; 2], yaw: f64) -> 
 /// Points on the walk-through loop that clearance checks and the arc-length table use.
 const LOOP_SAMPLES: usize = 512;
 
-fn room(
-    rng: &mut SplitMix64,
-    frames: usize,
-    intrinsics: Intrinsics,
-) -> (Vec<Primitive>, Vec<Camera>) {
+fn room(rng: &mut SplitMix64, frames: usize, lens: &Camera) -> (Vec<Primitive>, Vec<Camera>) {
     let (sx, sy, sz) = (
         rng.uniform(4.0, 8.0),
         rng.uniform(2.5, 3.0),
@@ -687,7 +652,7 @@ fn room(
     let mut boxes = place_boxes(rng, &mut floor, &mut prims);
     place_spheres(rng, &mut floor, &mut boxes, &mut prims);
     place_cylinders(rng, &mut floor, sy, &mut prims);
-    let cameras = walk_cameras(rng, &path, &samples, frames, intrinsics);
+    let cameras = walk_cameras(rng, &path, &samples, frames, lens);
     (prims, cameras)
 }
 
@@ -962,7 +927,7 @@ fn walk_cameras(
     path: &Loop,
     samples: &[[f64; 2]],
     frames: usize,
-    intrinsics: Intrinsics,
+    lens: &Camera,
 ) -> Vec<Camera> {
     let mut cum = Vec::with_capacity(LOOP_SAMPLES + 1);
     cum.push(0.0);
@@ -978,16 +943,12 @@ fn walk_cameras(
             let arc = (start + step * i as f64).rem_euclid(length);
             let k = cum.partition_point(|&c| c <= arc).clamp(1, LOOP_SAMPLES) - 1;
             let frac = (arc - cum[k]) / (cum[k + 1] - cum[k]).max(1e-12);
-            path.camera((k as f64 + frac) / LOOP_SAMPLES as f64, intrinsics)
+            path.camera((k as f64 + frac) / LOOP_SAMPLES as f64, lens)
         })
         .collect()
 }
 
-fn object(
-    rng: &mut SplitMix64,
-    frames: usize,
-    intrinsics: Intrinsics,
-) -> (Vec<Primitive>, Vec<Camera>) {
+fn object(rng: &mut SplitMix64, frames: usize, lens: &Camera) -> (Vec<Primitive>, Vec<Camera>) {
     // Ground: a large flat box whose top face is y = 0. Its far edge is kept within ~8 m:
     // grazing views of a farther ground alias badly without anti-aliasing, and depths stay far
     // below the 65.535 m that 16-bit millimetre depth can hold.
@@ -1136,7 +1097,7 @@ fn object(
             let el = (elev_mid + elev_amp * (TAU * s + elev_phase).sin()).to_radians();
             let eye =
                 target + radius * Vector3::new(el.cos() * az.sin(), -el.sin(), el.cos() * az.cos());
-            Camera::look_at(intrinsics, eye, target)
+            lens.look_at(eye, target)
         })
         .collect();
     (prims, cameras)
@@ -1148,7 +1109,7 @@ mod tests {
 
     #[test]
     fn unproject_inverts_project() {
-        let k = Intrinsics::from_hfov(64, 48, 65.0);
+        let k = Camera::from_hfov(64, 48, 65.0).intrinsics;
         assert_eq!((k.cx, k.cy), (31.5, 23.5));
         let p = Point3::new(0.3, -0.7, 2.5);
         let (u, v) = k.project(&p);
@@ -1160,8 +1121,8 @@ mod tests {
 
     #[test]
     fn look_at_is_opencv_and_upright() {
-        let k = Intrinsics::from_hfov(64, 48, 65.0);
-        let cam = Camera::look_at(k, Point3::new(0.0, -1.5, 0.0), Point3::new(0.0, -1.5, 5.0));
+        let cam = Camera::from_hfov(64, 48, 65.0)
+            .look_at(Point3::new(0.0, -1.5, 0.0), Point3::new(0.0, -1.5, 5.0));
         let r = cam.cam_to_world.rotation;
         assert!((r * Vector3::z() - Vector3::z()).norm() < 1e-12);
         // Image down is world down (+y), image right is +x for a camera looking along +z.

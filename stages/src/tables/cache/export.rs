@@ -1,5 +1,7 @@
 //! `ott3r cache export`: one cached sample as a NumPy `.npz` or a world-frame `.ply`.
 
+use ott3r_geom::Intrinsics;
+
 use super::reader::CachedSample;
 use crate::io::image::decode_rgb;
 use crate::io::npz::{write_npz, NpyArray, NpzWriteError};
@@ -60,8 +62,14 @@ pub fn sample_npz(s: &CachedSample) -> Result<Vec<u8>, SampleExportError> {
         mask.extend_from_slice(&v.maps.mask);
         poses.extend_from_slice(&v.meta.pose.to_row());
         poses.extend_from_slice(&[0.0, 0.0, 0.0, 1.0]);
-        let k = v.meta.intrinsics.unwrap_or([f64::NAN; 4]);
-        ks.extend_from_slice(&[k[0], 0.0, k[2], 0.0, k[1], k[3], 0.0, 0.0, 1.0]);
+        let nan = f64::NAN;
+        let k = v.meta.intrinsics.unwrap_or(Intrinsics {
+            fx: nan,
+            fy: nan,
+            cx: nan,
+            cy: nan,
+        });
+        ks.extend_from_slice(&[k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0]);
     }
     Ok(write_npz(
         &[

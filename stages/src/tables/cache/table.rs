@@ -16,7 +16,7 @@ use pipeline::stage::{ColumnDocs, StageError, StageResult, TableDoc};
 
 use super::codec::EncodedView;
 use crate::tables::columns::{col, pose_at, pose_column, pose_type};
-use ott3r_geom::CamToWorld;
+use ott3r_geom::{CamToWorld, Intrinsics};
 
 /// Version of the per-view codec, stored per row so readers can refuse what they don't know.
 pub const CODEC_VERSION: u32 = 1;
@@ -48,7 +48,7 @@ pub struct ViewMeta {
     pub depth_median: Option<f64>,
     pub depth_max: Option<f64>,
     /// Pinhole intrinsics implied by the fitted ray model (pixels); None when degenerate.
-    pub intrinsics: Option<[f64; 4]>,
+    pub intrinsics: Option<Intrinsics>,
     pub model: String,
 }
 
@@ -165,7 +165,8 @@ pub fn to_batch(rows: &[CacheRow]) -> StageResult<RecordBatch> {
     };
     let k = |j: usize| -> ArrayRef {
         Arc::new(Float64Array::from_iter(
-            rows.iter().map(|r| r.meta.intrinsics.map(|k| k[j])),
+            rows.iter()
+                .map(|r| r.meta.intrinsics.map(|k| [k.fx, k.fy, k.cx, k.cy][j])),
         ))
     };
     let blob = |f: &dyn Fn(&EncodedView) -> &[u8]| -> ArrayRef {
@@ -282,7 +283,7 @@ pub fn from_batch(b: &RecordBatch, what: &str) -> StageResult<Vec<CacheRow>> {
         let o = ray.value_offset_at(i);
         let rm = &ray_vals.values()[o..o + 4];
         let intrinsics = match (opt(fx, i), opt(fy, i), opt(cx, i), opt(cy, i)) {
-            (Some(a), Some(b2), Some(c), Some(d)) => Some([a, b2, c, d]),
+            (Some(fx), Some(fy), Some(cx), Some(cy)) => Some(Intrinsics { fx, fy, cx, cy }),
             _ => None,
         };
         out.push(CacheRow {
