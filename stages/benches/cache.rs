@@ -22,8 +22,8 @@
 use std::hint::black_box;
 use std::time::Instant;
 
+use ott3r_geom::edges::{valid_mask, EdgeRule};
 use ott3r_geom::{CamToWorld, Intrinsics};
-use ott3r_stages::geometry::edges::{valid_mask, EdgeRule};
 use ott3r_stages::io::npz::{write_npz, NpyArray};
 use ott3r_stages::kinds::synthetic::render::render;
 use ott3r_stages::kinds::synthetic::scene::{generate, SceneKind};

@@ -9,11 +9,10 @@
 //! - [`tables`]: what kinds exchange: manifest rows and columns, samples, teacher views, filter
 //!   masks, eval rows, pose rows, the training cache's codec, table and reader.
 //! - [`io`]: file formats: images, depth maps, `.npy` / `.npz`, PLY, COLMAP text, the
-//!   network preprocessing of images, output folder names.
+//!   network preprocessing of images, output folder names, the golden tests' safetensors.
 //! - [`models`]: the networks kinds run (`model:` choice, pi3 on a sample, student loading),
 //!   on `ott3r_nn`.
-//! - [`geometry`], [`metrics`]: the `ott3r_geom` crate (nalgebra only) re-exported, plus the
-//!   safetensors reader of the golden tests.
+//! - Geometry and metrics are the `ott3r_geom` crate's (nalgebra only), imported from it.
 //! - [`rng`], [`placement`] (device and precision), [`filedeps`] (digests of named files):
 //!   helpers any kind may use.
 //! - [`cli`], [`infer`]: the `ott3r` binary's own commands (`cache`, `infer`) beside the
@@ -21,12 +20,10 @@
 
 pub mod cli;
 pub mod filedeps;
-pub mod geometry;
 pub mod infer;
 pub mod init;
 pub mod io;
 pub mod kinds;
-pub mod metrics;
 pub mod models;
 pub mod placement;
 pub mod rng;

@@ -556,10 +556,19 @@ pub fn preprocess_views(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::safetensors::SafeTensors;
+    use crate::io::safetensors::SafeTensors;
+
+    /// Root of the golden data (layout of `shared/golden/`): `$OTT3R_GOLDEN`, else the repo
+    /// copy, since users' clones have no `../shared`.
+    fn golden_file(rel: &str) -> std::path::PathBuf {
+        let root = std::env::var_os("OTT3R_GOLDEN")
+            .map(std::path::PathBuf::from)
+            .unwrap_or_else(|| concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/golden").into());
+        root.join(rel)
+    }
 
     fn golden(rel: &str) -> SafeTensors {
-        let path = crate::metrics::golden_file(rel);
+        let path = golden_file(rel);
         SafeTensors::open(&path).unwrap_or_else(|e| {
             panic!(
                 "golden file {} is required (set OTT3R_GOLDEN to its root): {e}",
@@ -655,10 +664,9 @@ mod tests {
         ];
         // The budget is the golden set's (`preprocess_resize_pixel_limit` in its manifest), the
         // expected size the shape of its output.
-        let manifest: serde_json::Value = serde_json::from_slice(
-            &std::fs::read(crate::metrics::golden_file("metrics/manifest.json")).unwrap(),
-        )
-        .unwrap();
+        let manifest: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(golden_file("metrics/manifest.json")).unwrap())
+                .unwrap();
         let pixels = manifest["preprocess_resize_pixel_limit"]
             .as_u64()
             .expect("metrics/manifest.json: preprocess_resize_pixel_limit");

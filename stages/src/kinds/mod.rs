@@ -1,6 +1,6 @@
 //! The stage kinds, one room each, named exactly as the kind a recipe names. A kind imports
-//! [`crate::tables`], [`crate::io`], [`crate::geometry`] / [`crate::metrics`],
-//! [`crate::models`] and `ott3r_nn`, never another kind (`tools/module-graph/cycles.py`
+//! [`crate::tables`], [`crate::io`], [`crate::models`], `ott3r_geom` and `ott3r_nn`, never
+//! another kind (`tools/module-graph/cycles.py`
 //! checks it).
 
 pub mod bench;

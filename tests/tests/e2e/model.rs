@@ -7,7 +7,7 @@ use crate::common;
 use std::path::PathBuf;
 
 use common::*;
-use ott3r_stages::metrics::safetensors::SafeTensors;
+use ott3r_stages::io::safetensors::SafeTensors;
 
 fn golden() -> PathBuf {
     let root = std::env::var_os("OTT3R_GOLDEN")

@@ -3,12 +3,11 @@
 
 use std::collections::HashMap;
 
-use ott3r_geom::metrics::relpose::scored_world_to_cam;
+use ott3r_geom::metrics::relpose::{relpose_metrics, scored_world_to_cam};
 use ott3r_geom::WorldToCam;
 use pipeline::stage::{StageError, StageResult};
 
 use super::model::RegisteredImage;
-use crate::metrics::relpose_metrics;
 use crate::tables::eval::SampleEval;
 use crate::tables::manifest_index::RowsByImage;
 use crate::tables::samples::SampleRow;

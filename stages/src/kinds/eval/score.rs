@@ -3,12 +3,12 @@
 //! ground-truth pixel under its centre.
 
 use crate::io::depth::read_depth;
-use crate::metrics::{
-    frame_depth_metrics, reconstruction_metrics, relpose_metrics, DepthOptions, ScaleAlign,
-};
 use crate::tables::cache::CachedSample;
 use crate::tables::eval::SampleEval;
 use crate::tables::manifest_index::RowsByImage;
+use ott3r_geom::metrics::depth::{frame_depth_metrics, DepthOptions, ScaleAlign};
+use ott3r_geom::metrics::recon::reconstruction_metrics;
+use ott3r_geom::metrics::relpose::relpose_metrics;
 use ott3r_geom::metrics::relpose::scored_world_to_cam;
 use pipeline::stage::{StageError, StageResult};
 

@@ -19,7 +19,7 @@
 //! - it stops when the transform moves no point by more than 1e-9 of the overlap's size, or
 //!   after 30 rounds.
 
-use crate::metrics::umeyama::{umeyama_weighted, Sim3};
+use ott3r_geom::umeyama::{umeyama_weighted, Sim3};
 use ott3r_geom::GeomError;
 
 /// Cauchy's tuning constant for 95% asymptotic efficiency at the normal distribution.
@@ -223,8 +223,8 @@ fn weighted_median(v: &[f64], w: &[f64]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::umeyama::umeyama;
     use nalgebra::{Rotation3, Vector3};
+    use ott3r_geom::umeyama::umeyama;
 
     /// Pairs on a bumpy surface 2-4 units in front of a camera at the origin, `dst = g(src)`.
     fn pairs(g: &Sim3, n: usize) -> Vec<OverlapPair> {

@@ -2,9 +2,9 @@
 //! the counts of what each test dropped.
 
 use super::{Edge, Filter};
-use crate::geometry::edges::{valid_mask, EdgeRule};
 use crate::tables::masks::{MaskStats, ViewMask};
 use crate::tables::views::{NonFiniteError, TeacherView};
+use ott3r_geom::edges::{valid_mask, EdgeRule};
 
 impl Filter {
     fn rule(&self) -> EdgeRule {

@@ -613,7 +613,7 @@ const REJECTED_TABLE: TableDoc = TableDoc {
 /// Ground-truth labels of one sample; every view must have depth, intrinsics and a pose, and
 /// all views one size (a model sees one resolution per sample). With `resolution`, the maps
 /// are resampled to the size it gives for the first view's image
-/// ([`crate::geometry::resample::resample_depth`]); without it they keep the depth maps' size.
+/// ([`ott3r_geom::resample::resample_depth`]); without it they keep the depth maps' size.
 pub fn ground_truth_sample(
     s: &SampleRow,
     by_image: &dyn RowsByImage,
@@ -674,7 +674,7 @@ pub fn ground_truth_sample(
                 if (d.width, d.height) == to {
                     (d, k_)
                 } else {
-                    let r = crate::geometry::resample::resample_depth(
+                    let r = ott3r_geom::resample::resample_depth(
                         &d.metres,
                         (d.width, d.height),
                         &k_,
@@ -975,7 +975,7 @@ mod ground_truth_resolution_tests {
         };
         let views = ground_truth_sample(&s, &by_image, Some(&r)).unwrap();
         assert_eq!(views.len(), 2);
-        let k = crate::geometry::resample::scale_intrinsics(
+        let k = ott3r_geom::resample::scale_intrinsics(
             &Intrinsics {
                 fx: 50.0,
                 fy: 52.0,

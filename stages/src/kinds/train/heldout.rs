@@ -15,8 +15,8 @@ use ott3r_geom::{CamToWorld, GeomError, WorldToCam};
 use ott3r_nn::train::Batch;
 use ott3r_nn::HostOutput;
 
-use crate::metrics::depth::{depth_metrics, DepthOptions, ScaleAlign};
-use crate::metrics::relpose::{relpose_metrics, rigid};
+use ott3r_geom::metrics::depth::{depth_metrics, DepthOptions, ScaleAlign};
+use ott3r_geom::metrics::relpose::{relpose_metrics, rigid};
 
 /// Row-major 4x4 poses `[N, 4, 4]` as world-to-camera matrices (they are stored camera-to-world).
 fn w2c(poses_c2w: &[f32], n: usize) -> Vec<WorldToCam> {

@@ -1,4 +1,4 @@
-//! Typed accessors for the golden safetensors files the metrics and geometry tests read: f64
+//! Typed accessors for the golden safetensors files the stages' and the end-to-end tests read: f64
 //! views of F32 / F64 tensors, I64, BOOL / U8 masks, scalars, with errors ([`TensorError`]) that
 //! name the file and the tensor. Parsing and validation (header, offsets, byte counts against shape x
 //! dtype) are `ott3r_nn::safetensors`', the one reader of the project.
