@@ -25,6 +25,17 @@ pub fn tiny_dir() -> PathBuf {
     dir
 }
 
+/// Whether [`golden_root`] is the repository's own copy (`tests/golden`), whose stated values a
+/// test may also check against the numbers it was published with; any other set is checked
+/// against what its own files say.
+pub fn shipped_golden() -> bool {
+    let shipped = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/golden"));
+    match (golden_root().canonicalize(), shipped.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    }
+}
+
 pub fn tiny_config() -> Pi3Config {
     Pi3Config::from_golden_config(tiny_dir().join("config.json")).expect("golden tiny config")
 }

@@ -498,52 +498,68 @@ fn golden_roe_scale() {
             &fit.ratio_sorted,
             &ratio_ref[s * flat..(s + 1) * flat],
         );
-        // D: a float32 running sum; ours accumulates in f64 as torch's CPU cumsum does. The
-        // crossing margins are >= 9e-5 of the total, so 1e-6 of the total (a few ulp) is far
-        // inside them. Observed: 2 ulp (9.8e-4 of 5988) and 0.
+        // Tied ratios are equal values in an order the reference's sort leaves arbitrary, so
+        // D (a running sum) is defined only at the end of each tie group, and the pivot only
+        // as its tie group: the golden D, k and pivot element are one valid order's.
+        let ratios = &ratio_ref[s * flat..(s + 1) * flat];
+        let tie_group = |k: usize| {
+            let same = |i: usize| ratios[i].to_bits() == ratios[k].to_bits();
+            let start = (0..k).rev().take_while(|&i| same(i)).last().unwrap_or(k);
+            let end = (k + 1..flat).take_while(|&i| same(i)).last().unwrap_or(k);
+            start..=end
+        };
+        let group_ends: Vec<usize> = (0..flat)
+            .filter(|&i| i + 1 == flat || ratios[i + 1].to_bits() != ratios[i].to_bits())
+            .collect();
+        // D: a float32 running sum; ours accumulates in f64 as torch's CPU cumsum does, the
+        // reference in float32. The README's float32 tolerance for intermediate tensors, 1e-6,
+        // taken of the tensor's magnitude (D ends at the total); its crossing margins are
+        // far wider, so the pivot's group is the same in any summation order.
         let d_ref = &deriv_ref[s * flat..(s + 1) * flat];
         let total = d_ref[flat - 1] as f64;
+        let at = |d: &[f32]| group_ends.iter().map(|&i| d[i]).collect::<Vec<f32>>();
         check_abs(
-            &format!("roe sample {s} derivative"),
-            &fit.derivative,
-            d_ref,
+            &format!("roe sample {s} derivative at the ends of tie groups"),
+            &at(&fit.derivative),
+            &at(d_ref),
             1e-6 * total,
             None,
         );
-        assert_eq!(
-            fit.search_position as i64, pos_ref[s],
-            "sample {s}: search position"
+        let group = tie_group(pos_ref[s] as usize);
+        assert!(
+            group.contains(&fit.search_position),
+            "sample {s}: search position {} is outside the golden pivot's tie group {group:?}",
+            fit.search_position
         );
         assert_eq!(
-            sample.pivot_pixel,
-            Some(ppix_ref[s] as usize),
-            "sample {s}: pivot pixel"
+            fit.a.to_bits(),
+            ratios[pos_ref[s] as usize].to_bits(),
+            "sample {s}: pivot ratio"
         );
+        // Our pivot element is the one we name, and has the pivot's ratio.
+        let ratio_of = |i: usize| (ys[i] * xs[i].signum()) / xs[i].abs().max(1e-7);
         assert_eq!(
-            sample.pivot_coord,
-            Some(pcoord_ref[s] as usize),
-            "sample {s}: pivot coord"
+            ratio_of(fit.pivot).to_bits(),
+            fit.a.to_bits(),
+            "sample {s}: our pivot"
         );
-        // The flat index of the pivot depends on how the sort orders tied ratios (torch's CPU
-        // sort is not stable; ours is). Every tied element here is the same pixel coordinate
-        // repeated by the upsampling, so the golden index must name the same value: same
-        // ratio, same pixel, same coordinate.
+        assert_eq!(sample.pivot_pixel, Some(sample.pixel_index[fit.pivot / 3]));
+        assert_eq!(sample.pivot_coord, Some(fit.pivot % 3));
+        // The golden pivot element (its flat index, pixel and coordinate agreeing) has the same
+        // ratio: another member of the tie group at most.
         let fr = flat_ref[s] as usize;
         assert_eq!(fr % 3, pcoord_ref[s] as usize);
         assert_eq!(
             sample.pixel_index[fr / 3],
             ppix_ref[s] as usize,
-            "sample {s}: golden pivot_flat_index is another pixel"
+            "sample {s}: golden pivot_flat_index and pivot_pixel_index disagree"
         );
-        let gx = xs[fr];
-        let gy = ys[fr];
-        let gr = (gy * gx.signum()) / gx.abs().max(1e-7);
         assert_eq!(
-            gr.to_bits(),
+            ratio_of(fr).to_bits(),
             fit.a.to_bits(),
             "sample {s}: golden pivot has another ratio"
         );
-        println!("roe sample {s}: pivot flat index ours {} golden {fr} (same tie group: same pixel, coordinate and ratio)", fit.pivot);
+        println!("roe sample {s}: pivot flat index ours {} golden {fr}, search position ours {} golden {} (tie group {group:?})", fit.pivot, fit.search_position, pos_ref[s]);
         // s*: one float32 division, bit for bit.
         assert_eq!(
             sample.scale_raw.to_bits(),

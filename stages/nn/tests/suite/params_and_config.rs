@@ -31,7 +31,9 @@ fn pi3_preset_param_count() {
     // Draws on the process-global CPU RNG: not while a seeded trainer initialises.
     let _rng = ott3r_nn::train::cpu_rng_lock();
     let (total, sum) = full_checkpoint_totals();
-    assert_eq!(total, 958_696_732);
+    if shipped_golden() {
+        assert_eq!(total, 958_696_732, "the shipped full_checkpoint_keys.txt");
+    }
     assert_eq!(sum, total);
     let cfg = Pi3Config::pi3();
     assert_eq!(cfg.param_count(), total);
@@ -49,7 +51,9 @@ fn tiny_param_count() {
         serde_json::from_str(&std::fs::read_to_string(tiny_dir().join("config.json")).unwrap())
             .unwrap();
     let expected = golden["num_parameters_tiny"].as_u64().unwrap() as usize;
-    assert_eq!(expected, 626_108);
+    if shipped_golden() {
+        assert_eq!(expected, 626_108, "the shipped pi3_tiny/config.json");
+    }
     assert_eq!(cfg.param_count(), expected);
     let model = ott3r_nn::load_pi3(
         &cfg,
