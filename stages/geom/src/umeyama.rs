@@ -56,6 +56,32 @@ pub fn umeyama_weighted(
     weights: Option<&[f64]>,
     with_scale: bool,
 ) -> Result<Sim3, GeomError> {
+    check_pairs(src, dst, weights)?;
+    let m = Moments::of(src, dst, weights);
+    // Relative test: a tiny absolute threshold would reject legitimately small (mm) clouds.
+    let spread = m.mu_x.amax().max(1.0);
+    if !(m.var_x > (spread * f64::EPSILON).powi(2)) {
+        return Err(GeomError::degenerate(format!(
+            "umeyama: degenerate source (variance {:e})",
+            m.var_x
+        )));
+    }
+    let (rotation, trace_ds) = proper_rotation(&m.cov)?;
+    let scale = if with_scale { trace_ds / m.var_x } else { 1.0 };
+    let translation = m.mu_y - rotation * m.mu_x * scale;
+    Ok(Sim3 {
+        scale,
+        rotation,
+        translation,
+    })
+}
+
+/// The errors [`umeyama_weighted`] promises about its inputs, weights first.
+fn check_pairs(
+    src: &[[f64; 3]],
+    dst: &[[f64; 3]],
+    weights: Option<&[f64]>,
+) -> Result<(), GeomError> {
     if let Some(w) = weights {
         if w.len() != src.len() {
             return Err(GeomError::shape(format!(
@@ -76,7 +102,6 @@ pub fn umeyama_weighted(
             )));
         }
     }
-    let weight = |i: usize| weights.map_or(1.0, |w| w[i]);
     if src.len() != dst.len() {
         return Err(GeomError::shape(format!(
             "umeyama: {} source points but {} targets",
@@ -97,38 +122,57 @@ pub fn umeyama_weighted(
     {
         return Err(GeomError::invalid("umeyama: non-finite coordinate"));
     }
-    let n: f64 = (0..src.len()).map(weight).sum();
-    let mean = |pts: &[[f64; 3]]| {
-        let mut m = Vector3::zeros();
-        for (i, p) in pts.iter().enumerate() {
-            m += Vector3::new(p[0], p[1], p[2]) * weight(i);
+    Ok(())
+}
+
+/// The weighted means of both clouds, the source variance `var_x = Σ w |x - mu_x|² / Σ w` and
+/// the cross-covariance `cov = Σ w (y - mu_y)(x - mu_x)ᵀ / Σ w`.
+struct Moments {
+    mu_x: Vector3<f64>,
+    mu_y: Vector3<f64>,
+    var_x: f64,
+    cov: Matrix3<f64>,
+}
+
+impl Moments {
+    fn of(src: &[[f64; 3]], dst: &[[f64; 3]], weights: Option<&[f64]>) -> Moments {
+        let weight = |i: usize| weights.map_or(1.0, |w| w[i]);
+        let n: f64 = (0..src.len()).map(weight).sum();
+        let mean = |pts: &[[f64; 3]]| {
+            let mut m = Vector3::zeros();
+            for (i, p) in pts.iter().enumerate() {
+                m += Vector3::new(p[0], p[1], p[2]) * weight(i);
+            }
+            m / n
+        };
+        let mu_x = mean(src);
+        let mu_y = mean(dst);
+        let mut var_x = 0.0;
+        let mut cov = Matrix3::<f64>::zeros();
+        for (i, (x, y)) in src.iter().zip(dst).enumerate() {
+            let w = weight(i);
+            let dx = Vector3::new(x[0], x[1], x[2]) - mu_x;
+            let dy = Vector3::new(y[0], y[1], y[2]) - mu_y;
+            var_x += w * dx.norm_squared();
+            cov += dy * dx.transpose() * w;
         }
-        m / n
-    };
-    let mu_x = mean(src);
-    let mu_y = mean(dst);
-    let mut var_x = 0.0;
-    let mut c = Matrix3::<f64>::zeros();
-    for (i, (x, y)) in src.iter().zip(dst).enumerate() {
-        let w = weight(i);
-        let dx = Vector3::new(x[0], x[1], x[2]) - mu_x;
-        let dy = Vector3::new(y[0], y[1], y[2]) - mu_y;
-        var_x += w * dx.norm_squared();
-        c += dy * dx.transpose() * w;
+        Moments {
+            mu_x,
+            mu_y,
+            var_x: var_x / n,
+            cov: cov / n,
+        }
     }
-    var_x /= n;
-    c /= n;
-    // Relative test: a tiny absolute threshold would reject legitimately small (mm) clouds.
-    let spread = mu_x.amax().max(1.0);
-    if !(var_x > (spread * f64::EPSILON).powi(2)) {
-        return Err(GeomError::degenerate(format!(
-            "umeyama: degenerate source (variance {var_x:e})"
-        )));
-    }
+}
+
+/// `R = U S Vᵀ` from the SVD `cov = U diag(D) Vᵀ`, with `S = diag(1, 1, -1)` when
+/// `det(U) det(Vᵀ) < 0` (else I) so `R` is a proper rotation, and `trace(diag(D) S)`, the
+/// scale's numerator.
+fn proper_rotation(cov: &Matrix3<f64>) -> Result<(Matrix3<f64>, f64), GeomError> {
     // The dynamic-size SVD takes nalgebra's general Golub-Kahan path; the special 3x3 path goes
     // through the eigenvectors of C^T C, which squares the conditioning and loses the small
     // singular vector that the reflection fix depends on.
-    let svd = DMatrix::from_iterator(3, 3, c.iter().copied())
+    let svd = DMatrix::from_iterator(3, 3, cov.iter().copied())
         .try_svd(true, true, f64::EPSILON, 0)
         .ok_or(GeomError::degenerate("umeyama: SVD did not converge"))?;
     let (u, v_t) = match (svd.u, svd.v_t) {
@@ -147,17 +191,7 @@ pub fn umeyama_weighted(
         s.z = -1.0;
     }
     let rotation = u * Matrix3::from_diagonal(&s) * v_t;
-    let scale = if with_scale {
-        (d[0] * s.x + d[1] * s.y + d[2] * s.z) / var_x
-    } else {
-        1.0
-    };
-    let translation = mu_y - rotation * mu_x * scale;
-    Ok(Sim3 {
-        scale,
-        rotation,
-        translation,
-    })
+    Ok((rotation, d[0] * s.x + d[1] * s.y + d[2] * s.z))
 }
 
 #[cfg(test)]
