@@ -586,49 +586,105 @@ pub fn refine_chain(
     views: &[ChainView<'_>],
     cfg: &AlignConfig,
 ) -> (Vec<CamToWorld>, Vec<PairOutcome>) {
-    let rel: Vec<(Isometry3<f64>, PairOutcome, f64, Isometry3<f64>)> = (1..views.len())
+    let fits = align_pairs(views, cfg);
+    let mut costs: Vec<f64> = fits
+        .iter()
+        .map(|f| f.cost)
+        .filter(|c| c.is_finite())
+        .collect();
+    costs.sort_by(f64::total_cmp);
+    let med = costs.get(costs.len() / 2).copied().unwrap_or(f64::NAN);
+    let limit = cfg.max_cost_ratio * med.max(1.0 / 255.0);
+    let mut rel: Vec<(Isometry3<f64>, PairOutcome)> = fits
+        .into_iter()
+        .map(|f| {
+            if passes(f.cost, limit) {
+                (f.motion, f.outcome)
+            } else {
+                (f.given, PairOutcome::Kept)
+            }
+        })
+        .collect();
+    retry_from_neighbours(views, cfg, limit, &mut rel);
+    let Some(first) = views.first() else {
+        return (Vec::new(), Vec::new());
+    };
+    let mut c2w = vec![first.pose.to_isometry()];
+    for (t, _) in &rel {
+        // world <- camera k-1 <- camera k.
+        let next = c2w.last().unwrap() * t.inverse();
+        c2w.push(next);
+    }
+    // View 0 bit for bit (the quaternion round trip would move it by an ulp).
+    let poses = std::iter::once(first.pose)
+        .chain(c2w.iter().skip(1).map(CamToWorld::from_isometry))
+        .collect();
+    (poses, rel.into_iter().map(|(_, o)| o).collect())
+}
+
+/// The first alignment of a [`refine_chain`] pair (k-1, k), before the cost check.
+struct PairFit {
+    /// Camera k-1 to camera k: the fit, or `given` when it did not reach `min_overlap`.
+    motion: Isometry3<f64>,
+    outcome: PairOutcome,
+    /// The fit's cost; NaN when `motion` is `given`.
+    cost: f64,
+    /// The given poses' relative motion.
+    given: Isometry3<f64>,
+}
+
+/// Every consecutive pair aligned from the given poses' relative motion and from no motion
+/// (one pyramid, both starts; the better one at the second-finest level is the one refined at
+/// the finest), in parallel.
+fn align_pairs(views: &[ChainView<'_>], cfg: &AlignConfig) -> Vec<PairFit> {
+    (1..views.len())
         .into_par_iter()
         .map(|k| {
             let (a, b) = (&views[k - 1], &views[k]);
             let given = b.pose.to_isometry().inverse() * a.pose.to_isometry();
-            // One pyramid, both starts; the better one at the second-finest level is the one
-            // refined at the finest.
             let pyramid = PairPyramid::new(a.points, a.image, b.image, &b.intrinsics, cfg);
             let (best, fit) = pyramid.align_best(&[given, Isometry3::identity()], cfg);
-            let (t, o, c) = if fit.overlap >= cfg.min_overlap && fit.cost.is_finite() {
-                let o = if best == 0 {
+            if fit.overlap >= cfg.min_overlap && fit.cost.is_finite() {
+                let outcome = if best == 0 {
                     PairOutcome::FromPoses
                 } else {
                     PairOutcome::FromIdentity
                 };
-                (fit.i_to_j, o, fit.cost)
+                PairFit {
+                    motion: fit.i_to_j,
+                    outcome,
+                    cost: fit.cost,
+                    given,
+                }
             } else {
-                (given, PairOutcome::Kept, f64::NAN)
-            };
-            (t, o, c, given)
-        })
-        .collect();
-    let mut costs: Vec<f64> = rel.iter().map(|r| r.2).filter(|c| c.is_finite()).collect();
-    costs.sort_by(f64::total_cmp);
-    let med = costs.get(costs.len() / 2).copied().unwrap_or(f64::NAN);
-    let limit = cfg.max_cost_ratio * med.max(1.0 / 255.0);
-    let passed = |c: f64| c.is_finite() && c <= limit;
-    let mut rel: Vec<(Isometry3<f64>, PairOutcome)> = rel
-        .into_iter()
-        .map(|(t, o, c, given)| {
-            if passed(c) {
-                (t, o)
-            } else {
-                (given, PairOutcome::Kept)
+                PairFit {
+                    motion: given,
+                    outcome: PairOutcome::Kept,
+                    cost: f64::NAN,
+                    given,
+                }
             }
         })
-        .collect();
-    // A failed link tries again from the motions of its aligned neighbours: a camera moving
-    // steadily makes a motion too large for the pyramid's basin from no motion (or from the
-    // head's) close to the motion next to it.
-    // Repeated while a round aligns a link, so a run of failed links fills in from its ends; a
-    // link is tried again only when a neighbour was aligned in the round before (from the
-    // same starts it would fail the same way).
+        .collect()
+}
+
+/// A fit's cost within the chain's limit (`max_cost_ratio` times the median).
+fn passes(cost: f64, limit: f64) -> bool {
+    cost.is_finite() && cost <= limit
+}
+
+/// Failed links of `rel` (pair k is views k, k+1) aligned again from the motions of their
+/// aligned neighbours: a camera moving steadily makes a motion too large for the pyramid's
+/// basin from no motion (or from the head's) close to the motion next to it. Repeated while a
+/// round aligns a link, so a run of failed links fills in from its ends; a link is tried again
+/// only when a neighbour was aligned in the round before (from the same starts it would fail
+/// the same way).
+fn retry_from_neighbours(
+    views: &[ChainView<'_>],
+    cfg: &AlignConfig,
+    limit: f64,
+    rel: &mut [(Isometry3<f64>, PairOutcome)],
+) {
     let mut fresh: Vec<bool> = rel.iter().map(|(_, o)| *o != PairOutcome::Kept).collect();
     loop {
         let retried: Vec<Option<(Isometry3<f64>, PairOutcome)>> = (0..rel.len())
@@ -651,12 +707,12 @@ pub fn refine_chain(
                 let (a, b) = (&views[k], &views[k + 1]);
                 let pyramid = PairPyramid::new(a.points, a.image, b.image, &b.intrinsics, cfg);
                 let (_, fit) = pyramid.align_best(&starts, cfg);
-                (fit.overlap >= cfg.min_overlap && passed(fit.cost))
+                (fit.overlap >= cfg.min_overlap && passes(fit.cost, limit))
                     .then_some((fit.i_to_j, PairOutcome::FromNeighbour))
             })
             .collect();
         if retried.iter().all(Option::is_none) {
-            break;
+            return;
         }
         fresh = retried.iter().map(Option::is_some).collect();
         for (r, n) in rel.iter_mut().zip(retried) {
@@ -665,20 +721,6 @@ pub fn refine_chain(
             }
         }
     }
-    let Some(first) = views.first() else {
-        return (Vec::new(), Vec::new());
-    };
-    let mut c2w = vec![first.pose.to_isometry()];
-    for (t, _) in &rel {
-        // world <- camera k-1 <- camera k.
-        let next = c2w.last().unwrap() * t.inverse();
-        c2w.push(next);
-    }
-    // View 0 bit for bit (the quaternion round trip would move it by an ulp).
-    let poses = std::iter::once(first.pose)
-        .chain(c2w.iter().skip(1).map(CamToWorld::from_isometry))
-        .collect();
-    (poses, rel.into_iter().map(|(_, o)| o).collect())
 }
 
 /// A synthetic scene for tests and benches: the plane `z = 2 + 0.3 x` of the world frame with
