@@ -12,18 +12,17 @@
 //! the work over machines, and a part whose samples, manifest rows and files are unchanged is
 //! reused when scenes or datasets are added (each part declares what it reads).
 
-use std::collections::HashMap;
 use std::sync::{Arc, OnceLock};
 
 use pipeline::stage::{
     part_summaries, Columns, Context as _, ExternalFile, Finished, InputSlot, OutputDecl,
     OutputSlot, ParamError, PartInput, PartOutput, Stage, StageContext, StageError, StageResult,
-    TableDoc, TypedStage,
+    TypedStage,
 };
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
 
 use super::ground_truth::ground_truth_sample;
+use super::output::{output, PartSummary, StageSummary, REJECTED_TABLE};
 use super::params::{TeacherModel, TeacherParams};
 use crate::io::resolution::Resolution;
 use crate::models::spec::Network;
@@ -33,17 +32,17 @@ use crate::tables::samples::{read_samples_where, SampleRow};
 use crate::tables::views::{self, TeacherView};
 
 pub struct Teacher {
-    p: TeacherParams,
+    pub(super) p: TeacherParams,
     /// The loaded network (pi3), once per process; a failure is kept too (shared: every part
     /// reports it, with its chain).
-    pi3: OnceLock<Result<Arc<ott3r_nn::Pi3>, Arc<StageError>>>,
+    pub(super) pi3: OnceLock<Result<Arc<ott3r_nn::Pi3>, Arc<StageError>>>,
     /// The manifest by image path, read once per process (parts share it).
-    by_image: OnceLock<Arc<ManifestIndex>>,
+    pub(super) by_image: OnceLock<Arc<ManifestIndex>>,
     /// The samples table, read once per process.
-    samples: OnceLock<Arc<Vec<SampleRow>>>,
+    pub(super) samples: OnceLock<Arc<Vec<SampleRow>>>,
     /// The parts' samples ([`Teacher::group_samples`]), once per process: every `run_part`
     /// asks, and regrouping 33,000 samples for each of 32 parts cost 0.6 s.
-    groups: OnceLock<Arc<Vec<(String, Vec<usize>)>>>,
+    pub(super) groups: OnceLock<Arc<Vec<(String, Vec<usize>)>>>,
 }
 
 impl TypedStage for Teacher {
@@ -129,101 +128,12 @@ impl Teacher {
         r.clone().map_err(StageError::from_source)
     }
 
-    fn samples(&self, ctx: &StageContext) -> StageResult<Arc<Vec<SampleRow>>> {
+    pub(super) fn samples(&self, ctx: &StageContext) -> StageResult<Arc<Vec<SampleRow>>> {
         if let Some(s) = self.samples.get() {
             return Ok(s.clone());
         }
         let all = read_samples_where(ctx.dataset("samples")?, self.p.common.where_.as_deref())?;
         Ok(self.samples.get_or_init(|| Arc::new(all)).clone())
-    }
-
-    /// What one part's output depends on besides the params: its samples' rows, the manifest
-    /// rows of their views (ground truth: depth path, pose, intrinsics) with the content of
-    /// the depth maps, or (networks) the content of the images and of the student's weights.
-    fn part_digest(
-        &self,
-        ctx: &StageContext,
-        samples: &[SampleRow],
-        group: &[usize],
-        by_image: Option<&ManifestIndex>,
-        student: Option<&str>,
-    ) -> StageResult<String> {
-        let mut d = pipeline::fingerprint::Digest::new();
-        if let Some(w) = student {
-            d.field("student", w);
-        }
-        for &i in group {
-            let s = &samples[i];
-            s.digest_into(&mut d);
-            for img in &s.images {
-                match by_image {
-                    Some(m) => match m.digest_row(img, &mut d) {
-                        Some(depth) => {
-                            if let Some(dp) = depth {
-                                d.field(
-                                    "depth",
-                                    &pipeline::filehash::hash_named(dp)
-                                        .unwrap_or_else(|e| format!("unreadable: {e}")),
-                                );
-                            }
-                        }
-                        None => {
-                            d.field("row", "missing");
-                        }
-                    },
-                    None => {
-                        d.field(
-                            "image",
-                            &pipeline::filehash::hash_named(img)
-                                .unwrap_or_else(|e| format!("unreadable: {e}")),
-                        );
-                    }
-                }
-            }
-        }
-        let _ = ctx;
-        Ok(d.finish())
-    }
-
-    /// Parts: each scene's samples in table order, in chunks of `samples_per_part`, scenes in
-    /// the order they first appear. Grouping by scene rather than by position keeps the parts of
-    /// existing scenes (and so their keys) unchanged when a scene or a dataset is added.
-    fn groups(&self, ctx: &StageContext) -> StageResult<Arc<Vec<(String, Vec<usize>)>>> {
-        if let Some(g) = self.groups.get() {
-            return Ok(g.clone());
-        }
-        let g = self.group_samples(&self.samples(ctx)?);
-        Ok(self.groups.get_or_init(|| Arc::new(g)).clone())
-    }
-
-    fn group_samples(&self, samples: &[SampleRow]) -> Vec<(String, Vec<usize>)> {
-        let mut order: Vec<(String, Vec<usize>)> = Vec::new();
-        let mut at: HashMap<(String, String), usize> = HashMap::new();
-        for (i, s) in samples.iter().enumerate() {
-            let k = (s.dataset.clone(), s.scene.clone());
-            let g = *at.entry(k).or_insert_with(|| {
-                order.push((format!("{}/{}", s.dataset, s.scene), Vec::new()));
-                order.len() - 1
-            });
-            order[g].1.push(i);
-        }
-        let spp = self.p.common.samples_per_part;
-        let mut out = Vec::new();
-        for (scene, idx) in order {
-            let chunks = idx.len().div_ceil(spp);
-            for (c, chunk) in idx.chunks(spp).enumerate() {
-                let label = if chunks == 1 {
-                    format!("samples of {scene}")
-                } else {
-                    format!("samples {}..{} of {scene}", c * spp, c * spp + chunk.len())
-                };
-                out.push((label, chunk.to_vec()));
-            }
-        }
-        if out.is_empty() {
-            out.push(("no samples".into(), Vec::new()));
-        }
-        out
     }
 
     /// A part's labels from the network: (views, rejected samples with the reason).
@@ -395,80 +305,4 @@ impl Stage for Teacher {
             rejected: sum(|p| p.rejected),
         })
     }
-}
-
-/// A part's tables: the views, and the samples left out under `on_error: skip` (said once per
-/// part in the log, with the first reason).
-fn output(
-    ctx: &StageContext,
-    samples: usize,
-    views: Vec<TeacherView>,
-    rejected: Vec<(String, String)>,
-) -> StageResult<PartOutput> {
-    use arrow::array::{RecordBatch, StringArray};
-    if let Some((id, why)) = rejected.first() {
-        tracing::warn!("teacher `{}`: left out {} of {samples} samples (`on_error: skip`; all in `{}.rejected`), e.g. `{id}`: {why}", ctx.stage, rejected.len(), ctx.stage);
-    }
-    let b = RecordBatch::try_new(
-        rejected_schema(),
-        vec![
-            Arc::new(StringArray::from_iter_values(
-                rejected.iter().map(|r| r.0.as_str()),
-            )),
-            Arc::new(StringArray::from_iter_values(
-                rejected.iter().map(|r| r.1.as_str()),
-            )),
-        ],
-    )
-    .map_err(|e| StageError::new(e.to_string()))?;
-    let mut out = PartOutput::default();
-    out.set_summary(&PartSummary {
-        samples: samples as u64,
-        views: views.len() as u64,
-        rejected: rejected.len() as u64,
-    })?;
-    out.tables.insert("views".into(), views::to_table(&views)?);
-    out.tables
-        .insert("rejected".into(), pipeline::dataset::Table::from_batch(b));
-    Ok(out)
-}
-
-/// `teacher.rejected`: the samples `on_error: skip` left out.
-fn rejected_schema() -> arrow::datatypes::SchemaRef {
-    use arrow::datatypes::{DataType, Field, Schema};
-    Arc::new(Schema::new(vec![
-        Field::new("sample_id", DataType::Utf8, false),
-        Field::new("reason", DataType::Utf8, false),
-    ]))
-}
-
-/// The `teacher.rejected` layout.
-const REJECTED_TABLE: TableDoc = TableDoc {
-    schema: rejected_schema,
-    columns: &[&[
-        (&["sample_id"], "the sample left out"),
-        (
-            &["reason"],
-            "which view and file, and what is wrong with it",
-        ),
-    ]],
-    notes: Some("schemas/teacher.md"),
-};
-
-/// What a part records.
-#[derive(Debug, Default, Serialize, Deserialize)]
-#[serde(default)]
-pub struct PartSummary {
-    pub samples: u64,
-    pub views: u64,
-    pub rejected: u64,
-}
-
-/// The stage's summary in `_stage.json`.
-#[derive(Debug, Default, Serialize, Deserialize)]
-pub struct StageSummary {
-    pub model: String,
-    pub samples: u64,
-    pub views: u64,
-    pub rejected: u64,
 }
