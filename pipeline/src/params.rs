@@ -15,7 +15,37 @@ use schemars::{JsonSchema, Schema, SchemaGenerator};
 use serde::de::DeserializeOwned;
 use serde_json::{Map, Value};
 
-use crate::stage::ParamError;
+/// A param problem found by the kind; the engine adds the recipe position of `param`.
+#[derive(Debug, Clone)]
+pub struct ParamError {
+    /// Path of the offending param (`["optimizer", "lr"]`); empty when it is the whole map.
+    pub path: Vec<String>,
+    pub msg: String,
+}
+
+impl ParamError {
+    /// A problem with the param `key` (a top-level one; [`ParamError::at_path`] for nested).
+    pub fn at(key: &str, msg: impl Into<String>) -> ParamError {
+        ParamError {
+            path: vec![key.into()],
+            msg: msg.into(),
+        }
+    }
+    /// A problem with the nested param at `path` (`["optimizer", "lr"]`).
+    pub fn at_path(path: &[&str], msg: impl Into<String>) -> ParamError {
+        ParamError {
+            path: path.iter().map(|s| s.to_string()).collect(),
+            msg: msg.into(),
+        }
+    }
+    /// A problem with the params as a whole (a combination, not one key).
+    pub fn whole(msg: impl Into<String>) -> ParamError {
+        ParamError {
+            path: Vec::new(),
+            msg: msg.into(),
+        }
+    }
+}
 
 /// Deserializes `v` as `T`, with the path of the offending key in the error (what the engine
 /// does for every kind's params).
