@@ -285,106 +285,16 @@ fn yaml(s: &str) -> Result<String> {
 
 /// Runs `init`; returns the recipe's path.
 pub fn run(a: &InitArgs) -> Result<PathBuf> {
-    let meta = std::fs::metadata(&a.folder)
-        .map_err(|e| usage(format!("`{}`: {e}", a.folder.display())))?;
-    if !meta.is_dir() {
-        return Err(usage(format!(
-            "`{}` is not a folder: give the folder that holds your videos or image folders",
-            a.folder.display()
-        )));
-    }
-    let root = std::path::absolute(&a.folder)
-        .map_err(|e| usage(format!("`{}`: {e}", a.folder.display())))?;
+    let root = source_root(a)?;
     let (scenes, other) = scan(&root)?;
     if scenes.is_empty() {
-        let found = if other.is_empty() {
-            "it is empty".to_string()
-        } else {
-            let names: Vec<String> = other
-                .iter()
-                .take(5)
-                .map(|p| format!("`{}`", p.display()))
-                .collect();
-            format!(
-                "it holds {} other file(s): {}{}",
-                other.len(),
-                names.join(", "),
-                if other.len() > 5 { ", ..." } else { "" }
-            )
-        };
-        return Err(usage(format!(
-            "`{}` holds no images (.{}) or videos (.{}): {found}",
-            a.folder.display(),
-            IMAGE_EXTENSIONS.join(", ."),
-            VIDEO_EXTENSIONS.join(", .")
-        )));
+        return Err(no_scenes(a, &other));
     }
-    // Text files are poses and intrinsics; anything else left out is worth a word.
-    let ignored: Vec<&PathBuf> = other.iter().filter(|p| ext_of(p) != "txt").collect();
-    if let Some(first) = ignored.first() {
-        tracing::warn!(
-            "init: left out {} file(s) that are neither images nor videos, e.g. `{}`",
-            ignored.len(),
-            first.display()
-        );
-    }
-    // A video that cannot be read fails here, naming it, rather than hours later.
-    for s in scenes.values() {
-        match s {
-            SceneSource::Video(p) => {
-                crate::io::video::frame_size(p).map_err(|e| usage(e.to_string()))?;
-            }
-            SceneSource::Images(v) => {
-                for p in v {
-                    crate::io::image::image_size(&p.to_string_lossy())
-                        .map_err(|e| usage(e.to_string()))?;
-                }
-            }
-        }
-    }
-    let name = match &a.name {
-        Some(n) => n.clone(),
-        None => scene_name(Path::new(
-            root.file_name().unwrap_or(std::ffi::OsStr::new("domain")),
-        )),
-    };
-    if name.is_empty() || name.contains(['/', '\\']) {
-        return Err(usage(format!("--name `{name}`: give a plain file name")));
-    }
-    let truth: Option<BTreeMap<PathBuf, Truth>> = {
-        let mut all = BTreeMap::new();
-        let mut complete = true;
-        for s in scenes.values() {
-            match s {
-                SceneSource::Video(_) => complete = false,
-                SceneSource::Images(v) => {
-                    for p in v {
-                        match truth_of(p, &root) {
-                            Some(t) => {
-                                all.insert(p.clone(), t);
-                            }
-                            None => complete = false,
-                        }
-                    }
-                }
-            }
-        }
-        complete.then_some(all)
-    };
-    let ground_truth = match (a.teacher, &truth) {
-        (InitTeacher::GroundTruth, None) => {
-            return Err(usage(format!(
-                "--teacher ground-truth: not every image under `{}` has a depth map (`<name>.depth.png` or `depth/<name>.png`), a pose (`<name>.pose.txt`, camera-to-world) and an `intrinsics.txt` beside it (videos never do)",
-                a.folder.display()
-            )))
-        }
-        (InitTeacher::GroundTruth, Some(_)) => true,
-        (InitTeacher::Pi3, _) => false,
-        (InitTeacher::Auto, t) => t.is_some(),
-    };
-    if ground_truth && (a.weights.is_some() || a.config.is_some()) {
-        tracing::warn!("init: --weights and --config are for pi3; the ground truth needs none");
-    }
+    warn_left_out(&other);
+    check_readable(&scenes)?;
+    let name = domain_name(a, &root)?;
+    let truth = complete_truth(&scenes, &root);
+    let ground_truth = pick_ground_truth(a, truth.is_some())?;
     let out =
         std::path::absolute(&a.out).map_err(|e| usage(format!("`{}`: {e}", a.out.display())))?;
     std::fs::create_dir_all(&out)
@@ -399,12 +309,7 @@ pub fn run(a: &InitArgs) -> Result<PathBuf> {
             )));
         }
     }
-    // Held out for the report: every fifth scene in name order (at least one) when there are
-    // two or more; a single scene holds out its last fifth instead (the sample stage's tail).
-    let n = scenes.len();
-    let test: Vec<bool> = (0..n)
-        .map(|i| n >= 2 && (i % 5 == 4 || (n < 5 && i == n - 1)))
-        .collect();
+    let test = held_out(scenes.len());
     let csv = manifest_csv(
         &scenes,
         &test,
@@ -416,10 +321,160 @@ pub fn run(a: &InitArgs) -> Result<PathBuf> {
         None => resolution_for(first_size(&scenes)),
     };
     let recipe = recipe_text(a, &name, &scenes, ground_truth, &resolution, &out)?;
-    std::fs::write(&csv_path, csv)
-        .map_err(|e| Error::io_from(format!("cannot write `{}`", csv_path.display()), e))?;
-    std::fs::write(&recipe_path, recipe)
-        .map_err(|e| Error::io_from(format!("cannot write `{}`", recipe_path.display()), e))?;
+    write_file(&csv_path, csv)?;
+    write_file(&recipe_path, recipe)?;
+    print_summary(a, &scenes, &test, ground_truth, &csv_path, &recipe_path);
+    Ok(recipe_path)
+}
+
+/// FOLDER, absolute, once it is known to be a folder.
+fn source_root(a: &InitArgs) -> Result<PathBuf> {
+    let meta = std::fs::metadata(&a.folder)
+        .map_err(|e| usage(format!("`{}`: {e}", a.folder.display())))?;
+    if !meta.is_dir() {
+        return Err(usage(format!(
+            "`{}` is not a folder: give the folder that holds your videos or image folders",
+            a.folder.display()
+        )));
+    }
+    std::path::absolute(&a.folder).map_err(|e| usage(format!("`{}`: {e}", a.folder.display())))
+}
+
+/// The error for a FOLDER without a scene, naming what it holds instead.
+fn no_scenes(a: &InitArgs, other: &[PathBuf]) -> Error {
+    let found = if other.is_empty() {
+        "it is empty".to_string()
+    } else {
+        let names: Vec<String> = other
+            .iter()
+            .take(5)
+            .map(|p| format!("`{}`", p.display()))
+            .collect();
+        format!(
+            "it holds {} other file(s): {}{}",
+            other.len(),
+            names.join(", "),
+            if other.len() > 5 { ", ..." } else { "" }
+        )
+    };
+    usage(format!(
+        "`{}` holds no images (.{}) or videos (.{}): {found}",
+        a.folder.display(),
+        IMAGE_EXTENSIONS.join(", ."),
+        VIDEO_EXTENSIONS.join(", .")
+    ))
+}
+
+fn warn_left_out(other: &[PathBuf]) {
+    // Text files are poses and intrinsics; anything else left out is worth a word.
+    let ignored: Vec<&PathBuf> = other.iter().filter(|p| ext_of(p) != "txt").collect();
+    if let Some(first) = ignored.first() {
+        tracing::warn!(
+            "init: left out {} file(s) that are neither images nor videos, e.g. `{}`",
+            ignored.len(),
+            first.display()
+        );
+    }
+}
+
+/// A video that cannot be read fails here, naming it, rather than hours later.
+fn check_readable(scenes: &BTreeMap<String, SceneSource>) -> Result<()> {
+    for s in scenes.values() {
+        match s {
+            SceneSource::Video(p) => {
+                crate::io::video::frame_size(p).map_err(|e| usage(e.to_string()))?;
+            }
+            SceneSource::Images(v) => {
+                for p in v {
+                    crate::io::image::image_size(&p.to_string_lossy())
+                        .map_err(|e| usage(e.to_string()))?;
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// `--name`, else FOLDER's name.
+fn domain_name(a: &InitArgs, root: &Path) -> Result<String> {
+    let name = match &a.name {
+        Some(n) => n.clone(),
+        None => scene_name(Path::new(
+            root.file_name().unwrap_or(std::ffi::OsStr::new("domain")),
+        )),
+    };
+    if name.is_empty() || name.contains(['/', '\\']) {
+        return Err(usage(format!("--name `{name}`: give a plain file name")));
+    }
+    Ok(name)
+}
+
+/// Every image's ground truth, or `None` when one image (or any video) has none.
+fn complete_truth(
+    scenes: &BTreeMap<String, SceneSource>,
+    root: &Path,
+) -> Option<BTreeMap<PathBuf, Truth>> {
+    let mut all = BTreeMap::new();
+    let mut complete = true;
+    for s in scenes.values() {
+        match s {
+            SceneSource::Video(_) => complete = false,
+            SceneSource::Images(v) => {
+                for p in v {
+                    match truth_of(p, root) {
+                        Some(t) => {
+                            all.insert(p.clone(), t);
+                        }
+                        None => complete = false,
+                    }
+                }
+            }
+        }
+    }
+    complete.then_some(all)
+}
+
+/// Whether the teacher is `ground_truth`, from `--teacher` and whether every image has one.
+fn pick_ground_truth(a: &InitArgs, has_truth: bool) -> Result<bool> {
+    let ground_truth = match (a.teacher, has_truth) {
+        (InitTeacher::GroundTruth, false) => {
+            return Err(usage(format!(
+                "--teacher ground-truth: not every image under `{}` has a depth map (`<name>.depth.png` or `depth/<name>.png`), a pose (`<name>.pose.txt`, camera-to-world) and an `intrinsics.txt` beside it (videos never do)",
+                a.folder.display()
+            )))
+        }
+        (InitTeacher::GroundTruth, true) => true,
+        (InitTeacher::Pi3, _) => false,
+        (InitTeacher::Auto, t) => t,
+    };
+    if ground_truth && (a.weights.is_some() || a.config.is_some()) {
+        tracing::warn!("init: --weights and --config are for pi3; the ground truth needs none");
+    }
+    Ok(ground_truth)
+}
+
+/// Held out for the report: every fifth scene in name order (at least one) when there are
+/// two or more; a single scene holds out its last fifth instead (the sample stage's tail).
+fn held_out(n: usize) -> Vec<bool> {
+    (0..n)
+        .map(|i| n >= 2 && (i % 5 == 4 || (n < 5 && i == n - 1)))
+        .collect()
+}
+
+fn write_file(path: &Path, bytes: impl AsRef<[u8]>) -> Result<()> {
+    std::fs::write(path, bytes)
+        .map_err(|e| Error::io_from(format!("cannot write `{}`", path.display()), e))
+}
+
+fn print_summary(
+    a: &InitArgs,
+    scenes: &BTreeMap<String, SceneSource>,
+    test: &[bool],
+    ground_truth: bool,
+    csv_path: &Path,
+    recipe_path: &Path,
+) {
+    let n = scenes.len();
     let videos = scenes
         .values()
         .filter(|s| matches!(s, SceneSource::Video(_)))
@@ -438,17 +493,16 @@ pub fn run(a: &InitArgs) -> Result<PathBuf> {
             .display()
             .to_string()
     };
-    println!("wrote {}", shown(&csv_path));
-    println!("wrote {}", shown(&recipe_path));
+    println!("wrote {}", shown(csv_path));
+    println!("wrote {}", shown(recipe_path));
     if !ground_truth && a.weights.is_none() {
         println!(
             "next: set `weights:` in the teacher stage to your pi3 model.safetensors, then `ott3r run {}`",
-            shown(&recipe_path)
+            shown(recipe_path)
         );
     } else {
-        println!("next: ott3r run {}", shown(&recipe_path));
+        println!("next: ott3r run {}", shown(recipe_path));
     }
-    Ok(recipe_path)
 }
 
 fn manifest_csv(
@@ -492,158 +546,231 @@ fn recipe_text(
     resolution: &str,
     out: &Path,
 ) -> Result<String> {
-    let n = scenes.len();
-    let single = n == 1;
-    // The held-out split: scenes of the manifest's `test` split, or a single scene's tail.
-    let held_out = "test";
-    let mut r = String::new();
-    let w = &mut r;
-    let _ = writeln!(
-        w,
-        "# The `{name}` domain, written by `ott3r init {}`.",
-        a.folder.display()
-    );
-    let _ = writeln!(
-        w,
-        "# {n} scene(s) from {} -> labels ({}) -> training cache -> the `{}` student -> a\n# held-out report. Run it with `ott3r run {}`; rerun after any edit: only what\n# changed is recomputed. Every stage kind and param: `ott3r kinds KIND`.",
-        a.folder.display(),
-        if ground_truth { "the data's own depth and poses" } else { "the pi3 teacher" },
-        a.student,
-        a.out.join(format!("{name}.yaml")).display()
-    );
-    let _ = writeln!(w, "name: {}", yaml(name)?);
-    let _ = writeln!(
-        w,
-        "# Datasets, labels, checkpoints and the report land here."
-    );
-    let _ = writeln!(w, "workdir: {}", yaml(&format!("work/{name}"))?);
-    let _ = writeln!(w, "seed: 7");
-    let _ = writeln!(w, "stages:");
-    let _ = writeln!(w, "  # The manifest {name}.csv: one row per image or video (scene, split). Videos' frames are");
-    let _ = writeln!(
-        w,
-        "  # decoded by ffmpeg into the workdir, keyed by the video's content."
-    );
-    let _ = writeln!(
-        w,
-        "  ingest:\n    kind: ingest\n    inputs: {{manifest: {}}}",
-        yaml(&format!("./{name}.csv"))?
-    );
-    let _ = writeln!(w, "    with:\n      dataset: {}", yaml(name)?);
-    match (a.every, a.fps) {
-        (_, Some(f)) => {
-            let _ = writeln!(
-                w,
-                "      video: {{fps: {f}}}             # frames per second kept from each video"
-            );
-        }
-        (every, None) => {
-            let _ = writeln!(
-                w,
-                "      video: {{every: {}}}           # every k-th video frame (`fps: 2` keeps 2 a second instead)",
-                every.unwrap_or(crate::io::video::DEFAULT_EVERY)
-            );
-        }
-    }
-    let _ = writeln!(
-        w,
-        "  # Long scenes thinned to at most 200 frames (stride grows with length, paper 3.2)."
-    );
-    let _ = writeln!(w, "  distill:\n    kind: distill\n    inputs: {{manifest: ingest}}\n    with:\n      max_frames: 200");
-    let _ = writeln!(
-        w,
-        "  # Groups of views per scene, half temporal (small baseline), half strided (wide)."
-    );
-    let _ = writeln!(
-        w,
-        "  sample:\n    kind: sample\n    inputs: {{manifest: distill}}\n    with:"
-    );
-    let _ = writeln!(w, "      views: {}\n      strategy: mixed\n      hard_ratio: 0.5\n      short_scenes: fewer          # a scene with fewer frames than `views` is one smaller sample", a.views);
-    if single {
-        let _ = writeln!(w, "      holdout_tail: 0.2            # one scene: its last fifth is held out (split `{held_out}`)\n      holdout_split: {held_out}");
-    }
-    let _ = writeln!(
-        w,
-        "  # Dense labels per view: local point maps, confidences, camera poses."
-    );
-    let _ = writeln!(w, "  teacher:\n    kind: teacher");
-    if ground_truth {
-        let _ = writeln!(w, "    inputs: {{samples: sample, manifest: distill}}\n    with:\n      model: ground_truth          # the data's own depth maps, poses and intrinsics");
-    } else {
-        let _ = writeln!(w, "    inputs: {{samples: sample}}\n    with:\n      model: pi3                   # the 959M-parameter teacher (on a GPU: `device: wgpu` or `cuda` in such a build)");
-        match &a.weights {
-            Some(p) => {
-                let p = std::path::absolute(p).unwrap_or_else(|_| p.clone());
-                let _ = writeln!(
-                    w,
-                    "      weights: {}",
-                    yaml(&relative(&p, out).to_string_lossy())?
-                );
-            }
-            None => {
-                let _ = writeln!(
-                    w,
-                    "      weights: {}   # fill in: your copy of pi3's released weights",
-                    yaml("/path/to/pi3/model.safetensors")?
-                );
-            }
-        }
-        if let Some(c) = &a.config {
-            let c = std::path::absolute(c).unwrap_or_else(|_| c.clone());
-            let _ = writeln!(
-                w,
-                "      config: {}",
-                yaml(&relative(&c, out).to_string_lossy())?
-            );
-        }
-    }
-    let _ = writeln!(w, "      resolution: {resolution}            # W x H in multiples of 14, for labels and student");
-    let _ = writeln!(w, "  # Which pixels to train on: sigmoid(confidence) > 0.1, no depth edges. Retuning reruns only\n  # this stage and the cache.");
-    // The 3% depth step of the reference is per pixel of a 518-wide map: narrower maps take
-    // the same step per unit of image width (the filter's own advice).
-    let width = resolution
-        .split_once('x')
-        .and_then(|(w, _)| w.parse::<f64>().ok())
-        .unwrap_or(518.0);
-    let rtol = (0.03 * (518.0 / width).max(1.0) * 1000.0).round() / 1000.0;
-    let _ = writeln!(w, "  filter:\n    kind: filter\n    inputs: {{teacher: teacher}}\n    with:\n      conf_threshold: 0.1\n      edge: depth\n      rtol: {rtol}                   # 3% per pixel at 518 pixels wide, scaled to this width");
-    let _ = writeln!(w, "  # The training cache: `ott3r query {name}.yaml \"SELECT scene, count(*) FROM cache GROUP BY scene\"`.");
-    let _ = writeln!(
-        w,
-        "  cache:\n    kind: quantize\n    inputs: {{teacher: teacher, filter: filter}}"
-    );
-    let _ = writeln!(w, "  # The student, distilled with the OTT3R losses; validated on the held-out split, checkpointed\n  # (a killed run resumes bit-exactly).");
-    let _ = writeln!(
-        w,
-        "  train:\n    kind: train\n    inputs: {{cache: cache}}\n    with:\n      model: {}\n      steps: {}\n      warmup_steps: {}\n      lr: 0.0001\n      min_lr: 0.00001\n      views: {}\n      split: train\n      val_split: {held_out}              # held-out loss against the labels of unseen frames\n      val_samples: 4\n      val_every: {}\n      checkpoint_every: {}",
-        a.student,
-        a.steps,
-        (a.steps / 20).clamp(1, 1000),
-        a.views.min(8),
-        (a.steps / 10).max(1),
-        (a.steps / 10).max(1)
-    );
-    let _ = writeln!(w, "  # The trained student on the held-out frames, in overlapping chunks chained into one world:\n  # points.ply, a COLMAP model, depth maps, cameras.json, preview.png under work/{name}/export/.");
-    // A single scene's tail is held out by `sample`, not by the manifest: export all of it.
-    let only_test = if single {
-        String::new()
-    } else {
-        format!(", where: \"split = '{held_out}'\"")
+    let r = RecipeText {
+        a,
+        name,
+        n: scenes.len(),
+        ground_truth,
+        resolution,
+        out,
     };
-    let _ = writeln!(
-        w,
-        "  export_sample:\n    kind: sample\n    inputs: {{manifest: distill}}\n    with: {{strategy: chunks, views: {}, overlap: 2{only_test}}}",
-        a.views.max(3)
-    );
-    let _ = writeln!(w, "  export_student:\n    kind: teacher\n    inputs: {{samples: export_sample, student: train}}\n    with: {{model: student, resolution: {resolution}}}");
-    let _ = writeln!(w, "  export_filter:\n    kind: filter\n    inputs: {{teacher: export_student}}\n    with: {{conf_threshold: 0.1, edge: depth, rtol: {rtol}}}");
-    let _ = writeln!(w, "  export:\n    kind: export\n    inputs: {{teacher: export_student, masks: export_filter}}\n    with: {{align: chunks, gauge: first_camera}}");
-    let _ = writeln!(
-        w,
-        "  # Latency and peak memory of the student against the number of views."
-    );
-    let _ = writeln!(w, "  bench:\n    kind: bench\n    inputs: {{student: train}}\n    with: {{views: [2, 8], resolution: {resolution}, repeats: 2}}");
+    let mut text = String::new();
+    let w = &mut text;
+    r.header(w)?;
+    r.ingest(w)?;
+    r.distill_and_sample(w);
+    r.teacher(w)?;
+    r.filter_cache_and_train(w);
+    r.export(w);
+    r.bench(w);
     if ground_truth {
+        r.evals(w);
+    }
+    r.report(w)?;
+    Ok(text)
+}
+
+/// The held-out split: scenes of the manifest's `test` split, or a single scene's tail.
+const HELD_OUT: &str = "test";
+
+/// What `init` writes the recipe from; one method per block of the recipe, in its order.
+struct RecipeText<'a> {
+    a: &'a InitArgs,
+    name: &'a str,
+    n: usize,
+    ground_truth: bool,
+    resolution: &'a str,
+    out: &'a Path,
+}
+
+impl RecipeText<'_> {
+    fn single(&self) -> bool {
+        self.n == 1
+    }
+
+    fn rtol(&self) -> f64 {
+        // The 3% depth step of the reference is per pixel of a 518-wide map: narrower maps take
+        // the same step per unit of image width (the filter's own advice).
+        let width = self
+            .resolution
+            .split_once('x')
+            .and_then(|(w, _)| w.parse::<f64>().ok())
+            .unwrap_or(518.0);
+        (0.03 * (518.0 / width).max(1.0) * 1000.0).round() / 1000.0
+    }
+
+    fn header(&self, w: &mut String) -> Result<()> {
+        let (a, name, n, ground_truth) = (self.a, self.name, self.n, self.ground_truth);
+        let _ = writeln!(
+            w,
+            "# The `{name}` domain, written by `ott3r init {}`.",
+            a.folder.display()
+        );
+        let _ = writeln!(
+            w,
+            "# {n} scene(s) from {} -> labels ({}) -> training cache -> the `{}` student -> a\n# held-out report. Run it with `ott3r run {}`; rerun after any edit: only what\n# changed is recomputed. Every stage kind and param: `ott3r kinds KIND`.",
+            a.folder.display(),
+            if ground_truth { "the data's own depth and poses" } else { "the pi3 teacher" },
+            a.student,
+            a.out.join(format!("{name}.yaml")).display()
+        );
+        let _ = writeln!(w, "name: {}", yaml(name)?);
+        let _ = writeln!(
+            w,
+            "# Datasets, labels, checkpoints and the report land here."
+        );
+        let _ = writeln!(w, "workdir: {}", yaml(&format!("work/{name}"))?);
+        let _ = writeln!(w, "seed: 7");
+        let _ = writeln!(w, "stages:");
+        Ok(())
+    }
+
+    fn ingest(&self, w: &mut String) -> Result<()> {
+        let (a, name) = (self.a, self.name);
+        let _ = writeln!(w, "  # The manifest {name}.csv: one row per image or video (scene, split). Videos' frames are");
+        let _ = writeln!(
+            w,
+            "  # decoded by ffmpeg into the workdir, keyed by the video's content."
+        );
+        let _ = writeln!(
+            w,
+            "  ingest:\n    kind: ingest\n    inputs: {{manifest: {}}}",
+            yaml(&format!("./{name}.csv"))?
+        );
+        let _ = writeln!(w, "    with:\n      dataset: {}", yaml(name)?);
+        match (a.every, a.fps) {
+            (_, Some(f)) => {
+                let _ = writeln!(
+                    w,
+                    "      video: {{fps: {f}}}             # frames per second kept from each video"
+                );
+            }
+            (every, None) => {
+                let _ = writeln!(
+                    w,
+                    "      video: {{every: {}}}           # every k-th video frame (`fps: 2` keeps 2 a second instead)",
+                    every.unwrap_or(crate::io::video::DEFAULT_EVERY)
+                );
+            }
+        }
+        Ok(())
+    }
+
+    fn distill_and_sample(&self, w: &mut String) {
+        let held_out = HELD_OUT;
+        let _ = writeln!(
+            w,
+            "  # Long scenes thinned to at most 200 frames (stride grows with length, paper 3.2)."
+        );
+        let _ = writeln!(w, "  distill:\n    kind: distill\n    inputs: {{manifest: ingest}}\n    with:\n      max_frames: 200");
+        let _ = writeln!(
+            w,
+            "  # Groups of views per scene, half temporal (small baseline), half strided (wide)."
+        );
+        let _ = writeln!(
+            w,
+            "  sample:\n    kind: sample\n    inputs: {{manifest: distill}}\n    with:"
+        );
+        let _ = writeln!(w, "      views: {}\n      strategy: mixed\n      hard_ratio: 0.5\n      short_scenes: fewer          # a scene with fewer frames than `views` is one smaller sample", self.a.views);
+        if self.single() {
+            let _ = writeln!(w, "      holdout_tail: 0.2            # one scene: its last fifth is held out (split `{held_out}`)\n      holdout_split: {held_out}");
+        }
+    }
+
+    fn teacher(&self, w: &mut String) -> Result<()> {
+        let (a, out, resolution) = (self.a, self.out, self.resolution);
+        let _ = writeln!(
+            w,
+            "  # Dense labels per view: local point maps, confidences, camera poses."
+        );
+        let _ = writeln!(w, "  teacher:\n    kind: teacher");
+        if self.ground_truth {
+            let _ = writeln!(w, "    inputs: {{samples: sample, manifest: distill}}\n    with:\n      model: ground_truth          # the data's own depth maps, poses and intrinsics");
+        } else {
+            let _ = writeln!(w, "    inputs: {{samples: sample}}\n    with:\n      model: pi3                   # the 959M-parameter teacher (on a GPU: `device: wgpu` or `cuda` in such a build)");
+            match &a.weights {
+                Some(p) => {
+                    let p = std::path::absolute(p).unwrap_or_else(|_| p.clone());
+                    let _ = writeln!(
+                        w,
+                        "      weights: {}",
+                        yaml(&relative(&p, out).to_string_lossy())?
+                    );
+                }
+                None => {
+                    let _ = writeln!(
+                        w,
+                        "      weights: {}   # fill in: your copy of pi3's released weights",
+                        yaml("/path/to/pi3/model.safetensors")?
+                    );
+                }
+            }
+            if let Some(c) = &a.config {
+                let c = std::path::absolute(c).unwrap_or_else(|_| c.clone());
+                let _ = writeln!(
+                    w,
+                    "      config: {}",
+                    yaml(&relative(&c, out).to_string_lossy())?
+                );
+            }
+        }
+        let _ = writeln!(w, "      resolution: {resolution}            # W x H in multiples of 14, for labels and student");
+        Ok(())
+    }
+
+    fn filter_cache_and_train(&self, w: &mut String) {
+        let (a, name, held_out, rtol) = (self.a, self.name, HELD_OUT, self.rtol());
+        let _ = writeln!(w, "  # Which pixels to train on: sigmoid(confidence) > 0.1, no depth edges. Retuning reruns only\n  # this stage and the cache.");
+        let _ = writeln!(w, "  filter:\n    kind: filter\n    inputs: {{teacher: teacher}}\n    with:\n      conf_threshold: 0.1\n      edge: depth\n      rtol: {rtol}                   # 3% per pixel at 518 pixels wide, scaled to this width");
+        let _ = writeln!(w, "  # The training cache: `ott3r query {name}.yaml \"SELECT scene, count(*) FROM cache GROUP BY scene\"`.");
+        let _ = writeln!(
+            w,
+            "  cache:\n    kind: quantize\n    inputs: {{teacher: teacher, filter: filter}}"
+        );
+        let _ = writeln!(w, "  # The student, distilled with the OTT3R losses; validated on the held-out split, checkpointed\n  # (a killed run resumes bit-exactly).");
+        let _ = writeln!(
+            w,
+            "  train:\n    kind: train\n    inputs: {{cache: cache}}\n    with:\n      model: {}\n      steps: {}\n      warmup_steps: {}\n      lr: 0.0001\n      min_lr: 0.00001\n      views: {}\n      split: train\n      val_split: {held_out}              # held-out loss against the labels of unseen frames\n      val_samples: 4\n      val_every: {}\n      checkpoint_every: {}",
+            a.student,
+            a.steps,
+            (a.steps / 20).clamp(1, 1000),
+            a.views.min(8),
+            (a.steps / 10).max(1),
+            (a.steps / 10).max(1)
+        );
+    }
+
+    fn export(&self, w: &mut String) {
+        let (name, held_out, resolution, rtol) =
+            (self.name, HELD_OUT, self.resolution, self.rtol());
+        let _ = writeln!(w, "  # The trained student on the held-out frames, in overlapping chunks chained into one world:\n  # points.ply, a COLMAP model, depth maps, cameras.json, preview.png under work/{name}/export/.");
+        // A single scene's tail is held out by `sample`, not by the manifest: export all of it.
+        let only_test = if self.single() {
+            String::new()
+        } else {
+            format!(", where: \"split = '{held_out}'\"")
+        };
+        let _ = writeln!(
+            w,
+            "  export_sample:\n    kind: sample\n    inputs: {{manifest: distill}}\n    with: {{strategy: chunks, views: {}, overlap: 2{only_test}}}",
+            self.a.views.max(3)
+        );
+        let _ = writeln!(w, "  export_student:\n    kind: teacher\n    inputs: {{samples: export_sample, student: train}}\n    with: {{model: student, resolution: {resolution}}}");
+        let _ = writeln!(w, "  export_filter:\n    kind: filter\n    inputs: {{teacher: export_student}}\n    with: {{conf_threshold: 0.1, edge: depth, rtol: {rtol}}}");
+        let _ = writeln!(w, "  export:\n    kind: export\n    inputs: {{teacher: export_student, masks: export_filter}}\n    with: {{align: chunks, gauge: first_camera}}");
+    }
+
+    fn bench(&self, w: &mut String) {
+        let resolution = self.resolution;
+        let _ = writeln!(
+            w,
+            "  # Latency and peak memory of the student against the number of views."
+        );
+        let _ = writeln!(w, "  bench:\n    kind: bench\n    inputs: {{student: train}}\n    with: {{views: [2, 8], resolution: {resolution}, repeats: 2}}");
+    }
+
+    fn evals(&self, w: &mut String) {
+        let (held_out, resolution) = (HELD_OUT, self.resolution);
         let _ = writeln!(w, "  # Held-out scores against the ground truth: the trained student and an untrained one.");
         for (stage, model) in [
             ("student", "{model: student"),
@@ -657,7 +784,7 @@ fn recipe_text(
             } else {
                 (
                     "{samples: sample}".to_string(),
-                    format!("{model}{}, resolution: {resolution}}}", a.student),
+                    format!("{model}{}, resolution: {resolution}}}", self.a.student),
                 )
             };
             let _ = writeln!(
@@ -669,18 +796,22 @@ fn recipe_text(
             let _ = writeln!(w, "  {stage}_eval:\n    kind: eval\n    inputs: {{predictions: {stage}_cache, ground_truth: distill}}\n    with: {{split: {held_out}}}");
         }
     }
-    let _ = writeln!(w, "  # report.md under work/{name}/report/: learning curves with the held-out loss, the\n  # reconstruction's preview, latency{}.", if ground_truth { ", and the held-out metrics" } else { "" });
-    let _ = writeln!(w, "  report:\n    kind: report\n    inputs:\n      training: train\n      reconstruction: export\n      efficiency: bench");
-    if ground_truth {
+
+    fn report(&self, w: &mut String) -> Result<()> {
+        let (name, ground_truth) = (self.name, self.ground_truth);
+        let _ = writeln!(w, "  # report.md under work/{name}/report/: learning curves with the held-out loss, the\n  # reconstruction's preview, latency{}.", if ground_truth { ", and the held-out metrics" } else { "" });
+        let _ = writeln!(w, "  report:\n    kind: report\n    inputs:\n      training: train\n      reconstruction: export\n      efficiency: bench");
+        if ground_truth {
+            let _ = writeln!(
+                w,
+                "      trained: student_eval\n      untrained: untrained_eval\n      truth: distill"
+            );
+        }
         let _ = writeln!(
             w,
-            "      trained: student_eval\n      untrained: untrained_eval\n      truth: distill"
+            "    with:\n      title: {}",
+            yaml(&format!("{name}: the {} student", self.a.student))?
         );
+        Ok(())
     }
-    let _ = writeln!(
-        w,
-        "    with:\n      title: {}",
-        yaml(&format!("{name}: the {} student", a.student))?
-    );
-    Ok(r)
 }
