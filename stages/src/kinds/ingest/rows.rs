@@ -11,7 +11,7 @@ use rayon::prelude::*;
 
 use super::csv::{resolve, RawRow};
 use super::{CheckFiles, CheckMode, Ingest};
-use crate::tables::manifest::{Intrinsics, ManifestRow};
+use crate::tables::manifest::{Intrinsics, ManifestRow, PoseC2W};
 
 /// Why one row is rejected (its `reason` in the `rejected` table).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -69,91 +69,10 @@ impl Ingest {
         let split = get("split")
             .map(str::to_string)
             .unwrap_or_else(|| self.p.split.clone());
-        let int = |k: &str| -> Result<Option<u32>, RowError> {
-            get(k)
-                .map(|s| {
-                    s.parse::<u32>().map_err(|_| RowError::NotAnInteger {
-                        column: k.to_string(),
-                        value: s.to_string(),
-                    })
-                })
-                .transpose()
-        };
-        let frame = int("frame")?;
-        let (width, height) = (int("width")?, int("height")?);
-        let one = |k: &str| -> Result<Option<f64>, RowError> {
-            get(k)
-                .map(|s| {
-                    s.parse::<f64>().map_err(|_| RowError::NotANumber {
-                        column: k.to_string(),
-                        value: s.to_string(),
-                    })
-                })
-                .transpose()
-        };
-        let mut intrinsics = match (one("fx")?, one("fy")?, one("cx")?, one("cy")?) {
-            (Some(fx), Some(fy), Some(cx), Some(cy)) => Some(Intrinsics { fx, fy, cx, cy }),
-            (None, None, None, None) => None,
-            _ => return Err(RowError::PartialIntrinsics),
-        };
-        if let Some(k) = get("k") {
-            let v = numbers(k, "K")?;
-            if v.len() != 9 {
-                return Err(RowError::KLength(v.len()));
-            }
-            intrinsics = Some(Intrinsics {
-                fx: v[0],
-                fy: v[4],
-                cx: v[2],
-                cy: v[5],
-            });
-        }
-        if let Some(k) = &intrinsics {
-            // `inf > 0` holds: finiteness first.
-            if !(k.fx.is_finite()
-                && k.fy.is_finite()
-                && k.fx > 0.0
-                && k.fy > 0.0
-                && k.cx.is_finite()
-                && k.cy.is_finite())
-            {
-                return Err(RowError::BadIntrinsics {
-                    fx: k.fx,
-                    fy: k.fy,
-                    cx: k.cx,
-                    cy: k.cy,
-                });
-            }
-        }
-        let pose = match get("pose") {
-            None => None,
-            Some(s) => {
-                let v = numbers(s, "pose")?;
-                if v.iter().any(|x| !x.is_finite()) {
-                    return Err(RowError::PoseNotFinite);
-                }
-                match v.len() {
-                    12 => {}
-                    16 => {
-                        if let Some(m) = crate::tables::poses::bottom_row_problem(&v[12..16]) {
-                            return Err(RowError::NotRigid(m));
-                        }
-                    }
-                    n => return Err(RowError::PoseLength(n)),
-                }
-                // A camera-to-world pose is rigid: a rotation within the dataset adapters'
-                // tolerance, taken to the nearest rotation as they do.
-                let r: crate::tables::poses::Mat3 =
-                    std::array::from_fn(|i| std::array::from_fn(|j| v[4 * i + j]));
-                if let Some(m) = crate::tables::poses::rotation_problem(
-                    &r,
-                    crate::tables::poses::ROTATION_TOLERANCE,
-                ) {
-                    return Err(RowError::NotRigid(m));
-                }
-                Some(crate::tables::poses::pose(&r, &[v[3], v[7], v[11]]))
-            }
-        };
+        let frame = int_field(r, "frame")?;
+        let (width, height) = (int_field(r, "width")?, int_field(r, "height")?);
+        let intrinsics = intrinsics_of(r)?;
+        let pose = get("pose").map(pose_of).transpose()?;
         Ok(ManifestRow {
             image: resolve(image, &r.base),
             scene: scene.to_string(),
@@ -249,6 +168,95 @@ pub(super) fn rejected_table(rej: &[Rejected]) -> StageResult<Table> {
 }
 
 /// The numbers of a `K` or `pose` cell (separated by spaces, `;` or `,`).
+fn int_field(r: &RawRow, k: &str) -> Result<Option<u32>, RowError> {
+    r.get(k)
+        .map(|s| {
+            s.parse::<u32>().map_err(|_| RowError::NotAnInteger {
+                column: k.to_string(),
+                value: s.to_string(),
+            })
+        })
+        .transpose()
+}
+
+fn number_field(r: &RawRow, k: &str) -> Result<Option<f64>, RowError> {
+    r.get(k)
+        .map(|s| {
+            s.parse::<f64>().map_err(|_| RowError::NotANumber {
+                column: k.to_string(),
+                value: s.to_string(),
+            })
+        })
+        .transpose()
+}
+
+/// `fx`, `fy`, `cx`, `cy` (all or none), replaced by `K` where the row has one, then checked.
+fn intrinsics_of(r: &RawRow) -> Result<Option<Intrinsics>, RowError> {
+    let one = |k: &str| number_field(r, k);
+    let mut intrinsics = match (one("fx")?, one("fy")?, one("cx")?, one("cy")?) {
+        (Some(fx), Some(fy), Some(cx), Some(cy)) => Some(Intrinsics { fx, fy, cx, cy }),
+        (None, None, None, None) => None,
+        _ => return Err(RowError::PartialIntrinsics),
+    };
+    if let Some(k) = r.get("k") {
+        let v = numbers(k, "K")?;
+        if v.len() != 9 {
+            return Err(RowError::KLength(v.len()));
+        }
+        intrinsics = Some(Intrinsics {
+            fx: v[0],
+            fy: v[4],
+            cx: v[2],
+            cy: v[5],
+        });
+    }
+    if let Some(k) = &intrinsics {
+        // `inf > 0` holds: finiteness first.
+        if !(k.fx.is_finite()
+            && k.fy.is_finite()
+            && k.fx > 0.0
+            && k.fy > 0.0
+            && k.cx.is_finite()
+            && k.cy.is_finite())
+        {
+            return Err(RowError::BadIntrinsics {
+                fx: k.fx,
+                fy: k.fy,
+                cx: k.cx,
+                cy: k.cy,
+            });
+        }
+    }
+    Ok(intrinsics)
+}
+
+/// The `pose` column: 12 or 16 finite numbers of a rigid camera-to-world pose.
+fn pose_of(s: &str) -> Result<PoseC2W, RowError> {
+    let v = numbers(s, "pose")?;
+    if v.iter().any(|x| !x.is_finite()) {
+        return Err(RowError::PoseNotFinite);
+    }
+    match v.len() {
+        12 => {}
+        16 => {
+            if let Some(m) = crate::tables::poses::bottom_row_problem(&v[12..16]) {
+                return Err(RowError::NotRigid(m));
+            }
+        }
+        n => return Err(RowError::PoseLength(n)),
+    }
+    // A camera-to-world pose is rigid: a rotation within the dataset adapters'
+    // tolerance, taken to the nearest rotation as they do.
+    let r: crate::tables::poses::Mat3 =
+        std::array::from_fn(|i| std::array::from_fn(|j| v[4 * i + j]));
+    if let Some(m) =
+        crate::tables::poses::rotation_problem(&r, crate::tables::poses::ROTATION_TOLERANCE)
+    {
+        return Err(RowError::NotRigid(m));
+    }
+    Ok(crate::tables::poses::pose(&r, &[v[3], v[7], v[11]]))
+}
+
 fn numbers(s: &str, col: &str) -> Result<Vec<f64>, RowError> {
     s.split(|c: char| c.is_whitespace() || c == ';' || c == ',')
         .filter(|t| !t.is_empty())

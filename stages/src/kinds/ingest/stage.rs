@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use super::across::across_csvs;
-use super::csv::{csvs_in, dataset_rows, read_csv};
+use super::csv::{csvs_in, dataset_rows, read_csv, RawRow};
 use super::rows::{rejected_table, Rejected};
 use crate::io::video::VideoSampling;
 use crate::tables::manifest::{self, ManifestRow, OnError};
@@ -178,25 +178,7 @@ impl Stage for Ingest {
         across_csvs(m)
     }
     fn run_part(&self, ctx: &StageContext, part: usize, _n: usize) -> StageResult<PartOutput> {
-        let mut raw = Vec::new();
-        let mut unknown = Vec::new();
-        let need_dataset = self.p.dataset.is_none();
-        let sources = self.sources(ctx)?;
-        match sources.get(part) {
-            Some(Source::Csv { path, display }) => {
-                read_csv(path, display, need_dataset, &mut raw, &mut unknown)?
-            }
-            Some(Source::Dataset) => {
-                let d = ctx.dataset("manifest")?;
-                dataset_rows(&d.read_all()?, &d.name(), &mut raw)?
-            }
-            None => {
-                return Err(StageError::new(format!(
-                    "part {part} of {} sources (this is a bug)",
-                    sources.len()
-                )))
-            }
-        }
+        let (raw, unknown) = self.read_part(ctx, part)?;
         if !unknown.is_empty() {
             tracing::warn!(
                 "ingest `{}`: ignoring unknown columns {}",
@@ -208,100 +190,14 @@ impl Stage for Ingest {
                     .join(", ")
             );
         }
-        let bar = ctx.bar(raw.len() as u64, "rows");
-        let mut rejected: Vec<Rejected> = Vec::new();
-        let mut rows: Vec<ManifestRow> = Vec::with_capacity(raw.len());
-        let mut seen: HashMap<String, (String, u64)> = HashMap::with_capacity(raw.len());
-        for r in &raw {
-            match self.parse_row(r) {
-                Ok(m) => {
-                    if let Some((src, line)) = seen.get(&m.image) {
-                        let at = if *src == m.source {
-                            format!("line {line}")
-                        } else {
-                            format!("{src}:{line}")
-                        };
-                        rejected.push(Rejected {
-                            source: m.source.clone(),
-                            line: m.line,
-                            image: m.image.clone(),
-                            reason: format!("duplicate image `{}` (already at {at})", m.image),
-                        });
-                    } else {
-                        seen.insert(m.image.clone(), (m.source.clone(), m.line));
-                        rows.push(m);
-                    }
-                }
-                Err(reason) => rejected.push(Rejected {
-                    source: r.source.to_string(),
-                    line: r.line,
-                    image: r.get("image").unwrap_or_default().to_string(),
-                    reason: reason.to_string(),
-                }),
-            }
-            bar.inc(1);
-        }
-        bar.finish_and_clear();
+        let (rows, mut rejected) = self.parse_rows(ctx, &raw);
         let videos = super::video::expand(ctx, &self.p.video, rows)?;
-        let mut rows = videos.rows;
+        let rows = videos.rows;
         rejected.extend(videos.rejected);
-        let file_errors = self.check_files(&mut rows);
-        let mut kept = Vec::with_capacity(rows.len());
-        for (r, e) in rows.into_iter().zip(file_errors) {
-            match e {
-                None => kept.push(r),
-                Some(reason) => rejected.push(Rejected {
-                    source: r.source.clone(),
-                    line: r.line,
-                    image: r.image.clone(),
-                    reason,
-                }),
-            }
-        }
+        let mut kept = self.keep_readable(rows, &mut rejected);
         rejected.sort_by(|a, b| (&a.source, a.line).cmp(&(&b.source, b.line)));
-        if !rejected.is_empty() && self.p.on_error == OnError::Fail {
-            let mut msg = format!(
-                "{} bad rows (set `on_error: skip` to ingest the rest):",
-                rejected.len()
-            );
-            for r in rejected.iter().take(20) {
-                msg.push_str(&format!("\n  {}:{}: {}", r.source, r.line, r.reason));
-            }
-            if rejected.len() > 20 {
-                msg.push_str(&format!("\n  ... and {} more", rejected.len() - 20));
-            }
-            return Err(StageError::new(msg));
-        }
-        if !rejected.is_empty() {
-            let first: Vec<String> = rejected
-                .iter()
-                .take(3)
-                .map(|r| format!("{}:{}: {}", r.source, r.line, r.reason))
-                .collect();
-            tracing::warn!(
-                "ingest `{}`: rejected {} of {} rows (`on_error: skip`; all in `{}.rejected`), e.g. {}",
-                ctx.stage,
-                rejected.len(),
-                raw.len(),
-                ctx.stage,
-                first.join("; ")
-            );
-        }
-        // Frames without a `frame` column take their order of appearance in the scene.
-        let mut next: HashMap<(&str, &str), u32> = HashMap::new();
-        let mut frames = Vec::with_capacity(kept.len());
-        for r in kept.iter() {
-            let n = next
-                .entry((r.dataset.as_str(), r.scene.as_str()))
-                .or_insert(0);
-            let f = if r.frame == u32::MAX { *n } else { r.frame };
-            *n = (*n).max(f.saturating_add(1));
-            frames.push(f);
-        }
-        drop(next);
-        for (r, f) in kept.iter_mut().zip(frames) {
-            r.frame = f;
-        }
+        self.check_rejected(ctx, &rejected, raw.len())?;
+        number_frames(&mut kept);
         // Rows arrive grouped by scene in most CSVs: a stable sort on (dataset, scene, frame)
         // is then nearly linear; source order breaks the remaining ties.
         kept.sort_by(|a, b| (&a.dataset, &a.scene, a.frame).cmp(&(&b.dataset, &b.scene, b.frame)));
@@ -395,6 +291,133 @@ enum Source {
 }
 
 impl Ingest {
+    /// The raw rows of this part's source and the columns it does not know.
+    fn read_part(
+        &self,
+        ctx: &StageContext,
+        part: usize,
+    ) -> StageResult<(Vec<RawRow>, Vec<String>)> {
+        let mut raw = Vec::new();
+        let mut unknown = Vec::new();
+        let need_dataset = self.p.dataset.is_none();
+        let sources = self.sources(ctx)?;
+        match sources.get(part) {
+            Some(Source::Csv { path, display }) => {
+                read_csv(path, display, need_dataset, &mut raw, &mut unknown)?
+            }
+            Some(Source::Dataset) => {
+                let d = ctx.dataset("manifest")?;
+                dataset_rows(&d.read_all()?, &d.name(), &mut raw)?
+            }
+            None => {
+                return Err(StageError::new(format!(
+                    "part {part} of {} sources (this is a bug)",
+                    sources.len()
+                )))
+            }
+        }
+        Ok((raw, unknown))
+    }
+
+    /// Each raw row parsed, or rejected (a bad row, or an image already seen).
+    fn parse_rows(&self, ctx: &StageContext, raw: &[RawRow]) -> (Vec<ManifestRow>, Vec<Rejected>) {
+        let bar = ctx.bar(raw.len() as u64, "rows");
+        let mut rejected: Vec<Rejected> = Vec::new();
+        let mut rows: Vec<ManifestRow> = Vec::with_capacity(raw.len());
+        let mut seen: HashMap<String, (String, u64)> = HashMap::with_capacity(raw.len());
+        for r in raw {
+            match self.parse_row(r) {
+                Ok(m) => {
+                    if let Some((src, line)) = seen.get(&m.image) {
+                        let at = if *src == m.source {
+                            format!("line {line}")
+                        } else {
+                            format!("{src}:{line}")
+                        };
+                        rejected.push(Rejected {
+                            source: m.source.clone(),
+                            line: m.line,
+                            image: m.image.clone(),
+                            reason: format!("duplicate image `{}` (already at {at})", m.image),
+                        });
+                    } else {
+                        seen.insert(m.image.clone(), (m.source.clone(), m.line));
+                        rows.push(m);
+                    }
+                }
+                Err(reason) => rejected.push(Rejected {
+                    source: r.source.to_string(),
+                    line: r.line,
+                    image: r.get("image").unwrap_or_default().to_string(),
+                    reason: reason.to_string(),
+                }),
+            }
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        (rows, rejected)
+    }
+
+    /// The rows whose files pass the checks; the others go to `rejected`.
+    fn keep_readable(
+        &self,
+        mut rows: Vec<ManifestRow>,
+        rejected: &mut Vec<Rejected>,
+    ) -> Vec<ManifestRow> {
+        let file_errors = self.check_files(&mut rows);
+        let mut kept = Vec::with_capacity(rows.len());
+        for (r, e) in rows.into_iter().zip(file_errors) {
+            match e {
+                None => kept.push(r),
+                Some(reason) => rejected.push(Rejected {
+                    source: r.source.clone(),
+                    line: r.line,
+                    image: r.image.clone(),
+                    reason,
+                }),
+            }
+        }
+        kept
+    }
+
+    /// Fails on a rejected row under `on_error: fail`, else warns of them.
+    fn check_rejected(
+        &self,
+        ctx: &StageContext,
+        rejected: &[Rejected],
+        rows: usize,
+    ) -> StageResult<()> {
+        if !rejected.is_empty() && self.p.on_error == OnError::Fail {
+            let mut msg = format!(
+                "{} bad rows (set `on_error: skip` to ingest the rest):",
+                rejected.len()
+            );
+            for r in rejected.iter().take(20) {
+                msg.push_str(&format!("\n  {}:{}: {}", r.source, r.line, r.reason));
+            }
+            if rejected.len() > 20 {
+                msg.push_str(&format!("\n  ... and {} more", rejected.len() - 20));
+            }
+            return Err(StageError::new(msg));
+        }
+        if !rejected.is_empty() {
+            let first: Vec<String> = rejected
+                .iter()
+                .take(3)
+                .map(|r| format!("{}:{}: {}", r.source, r.line, r.reason))
+                .collect();
+            tracing::warn!(
+                "ingest `{}`: rejected {} of {} rows (`on_error: skip`; all in `{}.rejected`), e.g. {}",
+                ctx.stage,
+                rejected.len(),
+                rows,
+                ctx.stage,
+                first.join("; ")
+            );
+        }
+        Ok(())
+    }
+
     /// The `manifest` input's CSVs (a folder's in name order), then the `also` files.
     fn sources(&self, ctx: &StageContext) -> StageResult<Vec<Source>> {
         let mut v = match ctx.inputs.get("manifest") {
@@ -419,5 +442,23 @@ impl Ingest {
             });
         }
         Ok(v)
+    }
+}
+
+/// Frames without a `frame` column take their order of appearance in the scene.
+fn number_frames(kept: &mut [ManifestRow]) {
+    let mut next: HashMap<(&str, &str), u32> = HashMap::new();
+    let mut frames = Vec::with_capacity(kept.len());
+    for r in kept.iter() {
+        let n = next
+            .entry((r.dataset.as_str(), r.scene.as_str()))
+            .or_insert(0);
+        let f = if r.frame == u32::MAX { *n } else { r.frame };
+        *n = (*n).max(f.saturating_add(1));
+        frames.push(f);
+    }
+    drop(next);
+    for (r, f) in kept.iter_mut().zip(frames) {
+        r.frame = f;
     }
 }
