@@ -270,19 +270,7 @@ impl Stage for Sample {
         };
         let seed = ctx.seed.unwrap_or(0);
         let n = self.p.views;
-        let (mut ids, mut ds, mut sc, mut sp, mut idx, mut strat, mut seeds, mut views) = (
-            vec![],
-            vec![],
-            vec![],
-            vec![],
-            vec![],
-            vec![],
-            vec![],
-            vec![],
-        );
-        let mut positions = ListBuilder::new(UInt32Builder::new());
-        let mut frames = ListBuilder::new(UInt32Builder::new());
-        let mut images = ListBuilder::new(StringBuilder::new());
+        let mut columns = SampleColumns::default();
         let (mut skipped, mut scenes, mut strided) = (0usize, 0usize, 0usize);
         let mut segments = Vec::new();
         for scene in manifest::scenes(&rows) {
@@ -290,82 +278,28 @@ impl Stage for Sample {
             let key = format!("{}/{}", scene[0].dataset, scene[0].scene);
             segments.extend(self.holdout(ctx.stage, &key, scene)?);
         }
-        for (scene, split, key, offset) in segments {
+        for segment in &segments {
+            let (scene, split, key, _) = segment;
             let t = scene.len();
             let windows =
                 (self.p.strategy == Mode::Chunks).then(|| sampling::chunks(t, n, self.p.overlap));
-            let count = if let Some(w) = &windows {
-                w.len()
-            } else if t < n {
-                match self.p.short_scenes {
-                    ShortScenes::Skip => {
-                        skipped += 1;
-                        0
-                    }
-                    ShortScenes::Fewer => 1,
-                }
-            } else {
-                let passes = match &self.p.passes_split {
-                    Some(only) if *only != split => 1,
-                    _ => self.p.passes,
-                };
-                sampling::samples_per_scene(t, n, passes, self.p.max_samples)
+            let count = match &windows {
+                Some(w) => w.len(),
+                None => self.samples_in(t, split, &mut skipped),
             };
             for i in 0..count {
-                let s = derive_seed(seed, &key, i as u64);
-                let mut rng = Rng::new(s);
+                let s = derive_seed(seed, key, i as u64);
                 let (strategy, picked) = match &windows {
                     Some(w) => ("chunk", w[i].clone()),
-                    None => {
-                        let spec = sampling::sample(
-                            t,
-                            n,
-                            i,
-                            ratio,
-                            self.p.jitter,
-                            self.p.retry_jitter,
-                            &mut rng,
-                        );
-                        (spec.strategy.as_str(), spec.frames)
-                    }
+                    None => self.pick(t, i, ratio, s),
                 };
                 if strategy == Strategy::Strided.as_str() {
                     strided += 1;
                 }
-                ids.push(format!("{key}/{i:04}"));
-                ds.push(scene[0].dataset.clone());
-                sc.push(scene[0].scene.clone());
-                sp.push(split.clone());
-                idx.push(i as u32);
-                strat.push(strategy);
-                seeds.push(s);
-                views.push(picked.len() as u32);
-                for &f in &picked {
-                    positions.values().append_value((offset + f) as u32);
-                    frames.values().append_value(scene[f].frame);
-                    images.values().append_value(&scene[f].image);
-                }
-                positions.append(true);
-                frames.append(true);
-                images.append(true);
+                columns.push(segment, i, strategy, s, &picked);
             }
         }
-        let cols: Vec<ArrayRef> = vec![
-            Arc::new(StringArray::from(ids)),
-            Arc::new(StringArray::from(ds)),
-            Arc::new(StringArray::from(sc)),
-            Arc::new(StringArray::from(sp)),
-            Arc::new(UInt32Array::from(idx)),
-            Arc::new(StringArray::from(strat)),
-            Arc::new(UInt64Array::from(seeds)),
-            Arc::new(UInt32Array::from(views)),
-            Arc::new(positions.finish()),
-            Arc::new(frames.finish()),
-            Arc::new(images.finish()),
-        ];
-        let schema = samples_schema();
-        // The list builders name their item field `item` and make it nullable, like the schema.
-        let b = RecordBatch::try_new(schema, cols).map_err(|e| StageError::new(e.to_string()))?;
+        let b = columns.finish()?;
         let mut out = PartOutput::default();
         out.set_summary(&Counts {
             samples: b.num_rows() as u64,
@@ -386,6 +320,71 @@ impl Stage for Sample {
     }
 }
 
+/// The `samples` table's columns, a sample at a time.
+#[derive(Default)]
+struct SampleColumns {
+    ids: Vec<String>,
+    ds: Vec<String>,
+    sc: Vec<String>,
+    sp: Vec<String>,
+    idx: Vec<u32>,
+    strat: Vec<&'static str>,
+    seeds: Vec<u64>,
+    views: Vec<u32>,
+    positions: ListBuilder<UInt32Builder>,
+    frames: ListBuilder<UInt32Builder>,
+    images: ListBuilder<StringBuilder>,
+}
+
+impl SampleColumns {
+    /// Sample `i` of a segment, its frames `picked` from the segment's.
+    fn push(
+        &mut self,
+        segment: &Segment,
+        i: usize,
+        strategy: &'static str,
+        seed: u64,
+        picked: &[usize],
+    ) {
+        let (scene, split, key, offset) = segment;
+        self.ids.push(format!("{key}/{i:04}"));
+        self.ds.push(scene[0].dataset.clone());
+        self.sc.push(scene[0].scene.clone());
+        self.sp.push(split.clone());
+        self.idx.push(i as u32);
+        self.strat.push(strategy);
+        self.seeds.push(seed);
+        self.views.push(picked.len() as u32);
+        for &f in picked {
+            self.positions.values().append_value((offset + f) as u32);
+            self.frames.values().append_value(scene[f].frame);
+            self.images.values().append_value(&scene[f].image);
+        }
+        self.positions.append(true);
+        self.frames.append(true);
+        self.images.append(true);
+    }
+
+    fn finish(mut self) -> StageResult<RecordBatch> {
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from(self.ids)),
+            Arc::new(StringArray::from(self.ds)),
+            Arc::new(StringArray::from(self.sc)),
+            Arc::new(StringArray::from(self.sp)),
+            Arc::new(UInt32Array::from(self.idx)),
+            Arc::new(StringArray::from(self.strat)),
+            Arc::new(UInt64Array::from(self.seeds)),
+            Arc::new(UInt32Array::from(self.views)),
+            Arc::new(self.positions.finish()),
+            Arc::new(self.frames.finish()),
+            Arc::new(self.images.finish()),
+        ];
+        let schema = samples_schema();
+        // The list builders name their item field `item` and make it nullable, like the schema.
+        RecordBatch::try_new(schema, cols).map_err(|e| StageError::new(e.to_string()))
+    }
+}
+
 /// What a part records and, summed over the parts, the stage's summary in `_stage.json`.
 #[derive(Debug, Default, Serialize, Deserialize)]
 #[serde(default)]
@@ -402,6 +401,42 @@ pub struct Counts {
 type Segment<'r> = (Vec<&'r manifest::ManifestRow>, String, String, usize);
 
 impl Sample {
+    /// How many samples a scene of `t` frames (not in chunks) gives; a short scene skipped
+    /// counts in `skipped`.
+    fn samples_in(&self, t: usize, split: &str, skipped: &mut usize) -> usize {
+        let n = self.p.views;
+        if t < n {
+            match self.p.short_scenes {
+                ShortScenes::Skip => {
+                    *skipped += 1;
+                    0
+                }
+                ShortScenes::Fewer => 1,
+            }
+        } else {
+            let passes = match &self.p.passes_split {
+                Some(only) if *only != split => 1,
+                _ => self.p.passes,
+            };
+            sampling::samples_per_scene(t, n, passes, self.p.max_samples)
+        }
+    }
+
+    /// Sample `i` of a scene of `t` frames, drawn from its own seed `s`.
+    fn pick(&self, t: usize, i: usize, ratio: f64, s: u64) -> (&'static str, Vec<usize>) {
+        let mut rng = Rng::new(s);
+        let spec = sampling::sample(
+            t,
+            self.p.views,
+            i,
+            ratio,
+            self.p.jitter,
+            self.p.retry_jitter,
+            &mut rng,
+        );
+        (spec.strategy.as_str(), spec.frames)
+    }
+
     /// A scene's frames as sampled: the whole scene under its own split and key, or, with
     /// `holdout_tail` on a `holdout_from` scene, its head (same key) and its tail (split
     /// `holdout_split`, key `<scene>/<split>`), `views` frames apart.
