@@ -5,9 +5,10 @@
 
 use pipeline::stage::{StageError, StageResult};
 
-use crate::io::depth::read_depth;
+use crate::io::depth::{read_depth, DepthMap};
 use crate::io::resolution::Resolution;
 use crate::models::Model;
+use crate::tables::manifest::{Intrinsics, ManifestRow, PoseC2W};
 use crate::tables::manifest_index::RowsByImage;
 use crate::tables::samples::SampleRow;
 use crate::tables::views::TeacherView;
@@ -33,39 +34,11 @@ pub fn ground_truth_sample(
         let row = by_image.row(img).ok_or_else(|| {
             StageError::new(format!("{}: the image is not in the manifest input", at()))
         })?;
-        let k_ = row.intrinsics.ok_or_else(|| {
-            StageError::new(format!(
-                "{}: the manifest row has no intrinsics (fx, fy, cx, cy)",
-                at()
-            ))
-        })?;
-        let pose = row
-            .pose
-            .ok_or_else(|| StageError::new(format!("{}: the manifest row has no pose", at())))?;
-        let dpath = row.depth.as_deref().ok_or_else(|| {
-            StageError::new(format!("{}: the manifest row has no depth map", at()))
-        })?;
-        // The reader's typed error stays the source (same text: "<view>: <reader's message>").
-        let d = read_depth(dpath).map_err(|e| StageError::with_source(at(), e))?;
-        if (d.width, d.height) != (row.width, row.height) {
-            return Err(StageError::new(format!(
-                "{}: depth map is {}x{} but the image is {}x{} (depth must be registered to the image)",
-                at(), d.width, d.height, row.width, row.height
-            )));
-        }
+        let (d, k_, pose) = read_view_truth(&row, &at)?;
         let (d, k_) = match resolution {
             None => {
                 if let Some(first) = out.first() {
-                    if (first.width, first.height) != (d.width, d.height) {
-                        return Err(StageError::new(format!(
-                            "{}: views of one sample must share a size ({}x{} vs {}x{})",
-                            at(),
-                            d.width,
-                            d.height,
-                            first.width,
-                            first.height
-                        )));
-                    }
+                    check_same_size(&d, first, &at)?;
                 }
                 (d, k_)
             }
@@ -78,43 +51,10 @@ pub fn ground_truth_sample(
                             .map_err(|e| StageError::new(format!("{}: {e}", at())))?,
                     ),
                 };
-                if (d.width, d.height) == to {
-                    (d, k_)
-                } else {
-                    let r = ott3r_geom::resample::resample_depth(
-                        &d.metres,
-                        (d.width, d.height),
-                        &k_,
-                        to,
-                    );
-                    (
-                        crate::io::depth::DepthMap {
-                            width: r.width,
-                            height: r.height,
-                            metres: r.metres,
-                        },
-                        r.intrinsics,
-                    )
-                }
+                resample_to(d, k_, to)
             }
         };
-        let (w, h) = (d.width as usize, d.height as usize);
-        let mut pts = Vec::with_capacity(w * h);
-        let mut conf = Vec::with_capacity(w * h);
-        for v in 0..h {
-            let ry = (v as f64 - k_.cy) / k_.fy;
-            for u in 0..w {
-                let z = d.metres[v * w + u];
-                if z > 0.0 {
-                    let rx = (u as f64 - k_.cx) / k_.fx;
-                    pts.push([(rx * z as f64) as f32, (ry * z as f64) as f32, z]);
-                    conf.push(GT_LOGIT_VALID);
-                } else {
-                    pts.push([0.0; 3]);
-                    conf.push(GT_LOGIT_INVALID);
-                }
-            }
-        }
+        let (pts, conf) = back_project(&d, &k_);
         out.push(TeacherView {
             sample_id: s.sample_id.clone(),
             view: k as u32,
@@ -135,6 +75,91 @@ pub fn ground_truth_sample(
         });
     }
     Ok(out)
+}
+
+/// One view's depth map (registered to its image), intrinsics and pose from its manifest row.
+fn read_view_truth(
+    row: &ManifestRow,
+    at: &dyn Fn() -> String,
+) -> StageResult<(DepthMap, Intrinsics, PoseC2W)> {
+    let k_ = row.intrinsics.ok_or_else(|| {
+        StageError::new(format!(
+            "{}: the manifest row has no intrinsics (fx, fy, cx, cy)",
+            at()
+        ))
+    })?;
+    let pose = row
+        .pose
+        .ok_or_else(|| StageError::new(format!("{}: the manifest row has no pose", at())))?;
+    let dpath = row
+        .depth
+        .as_deref()
+        .ok_or_else(|| StageError::new(format!("{}: the manifest row has no depth map", at())))?;
+    // The reader's typed error stays the source (same text: "<view>: <reader's message>").
+    let d = read_depth(dpath).map_err(|e| StageError::with_source(at(), e))?;
+    if (d.width, d.height) != (row.width, row.height) {
+        return Err(StageError::new(format!(
+            "{}: depth map is {}x{} but the image is {}x{} (depth must be registered to the image)",
+            at(),
+            d.width,
+            d.height,
+            row.width,
+            row.height
+        )));
+    }
+    Ok((d, k_, pose))
+}
+
+fn check_same_size(d: &DepthMap, first: &TeacherView, at: &dyn Fn() -> String) -> StageResult<()> {
+    if (first.width, first.height) != (d.width, d.height) {
+        return Err(StageError::new(format!(
+            "{}: views of one sample must share a size ({}x{} vs {}x{})",
+            at(),
+            d.width,
+            d.height,
+            first.width,
+            first.height
+        )));
+    }
+    Ok(())
+}
+
+/// The depth map and its intrinsics at size `to` (as they are when already that size).
+fn resample_to(d: DepthMap, k_: Intrinsics, to: (u32, u32)) -> (DepthMap, Intrinsics) {
+    if (d.width, d.height) == to {
+        return (d, k_);
+    }
+    let r = ott3r_geom::resample::resample_depth(&d.metres, (d.width, d.height), &k_, to);
+    (
+        DepthMap {
+            width: r.width,
+            height: r.height,
+            metres: r.metres,
+        },
+        r.intrinsics,
+    )
+}
+
+/// Local points and confidence logits of every pixel (zero points where there is no depth).
+fn back_project(d: &DepthMap, k_: &Intrinsics) -> (Vec<[f32; 3]>, Vec<f32>) {
+    let (w, h) = (d.width as usize, d.height as usize);
+    let mut pts = Vec::with_capacity(w * h);
+    let mut conf = Vec::with_capacity(w * h);
+    for v in 0..h {
+        let ry = (v as f64 - k_.cy) / k_.fy;
+        for u in 0..w {
+            let z = d.metres[v * w + u];
+            if z > 0.0 {
+                let rx = (u as f64 - k_.cx) / k_.fx;
+                pts.push([(rx * z as f64) as f32, (ry * z as f64) as f32, z]);
+                conf.push(GT_LOGIT_VALID);
+            } else {
+                pts.push([0.0; 3]);
+                conf.push(GT_LOGIT_INVALID);
+            }
+        }
+    }
+    (pts, conf)
 }
 
 #[cfg(test)]
