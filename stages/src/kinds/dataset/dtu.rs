@@ -286,57 +286,102 @@ pub fn parse_cam(path: &Path) -> Result<Cam, Vec<Problem>> {
 /// Reads the `extrinsic` / `intrinsic` blocks and the depth line; every problem names its
 /// line. A token that is not a number does not stop the parse, a missing block does.
 pub fn parse_cam_text(path: &Path, text: &str) -> Result<Cam, Vec<Problem>> {
-    let lines = content_lines(text);
-    let eof = last_line(text);
-    let mut i = 0;
-    let mut problems = Vec::new();
-    let keyword = |i: &mut usize, kw: &str| -> Result<u64, Problem> {
-        match lines.get(*i) {
+    let mut c = CamText {
+        path,
+        lines: content_lines(text),
+        eof: last_line(text),
+        i: 0,
+        problems: Vec::new(),
+    };
+    let ext_line = c.keyword("extrinsic").map_err(|p| vec![p])?;
+    let e = c.matrix(4, "extrinsic");
+    if let Err(p) = c.keyword("intrinsic") {
+        c.problems.push(p);
+        return Err(c.problems);
+    }
+    let k = c.matrix(3, "intrinsic");
+    let depth_range = c.depth_line();
+    let (Some(e), Some(k)) = (e, k) else {
+        return Err(c.problems);
+    };
+    let r = c.check_extrinsic(&e);
+    c.check_intrinsic(&k);
+    if !c.problems.is_empty() {
+        return Err(c.problems);
+    }
+    Ok(Cam {
+        r,
+        t: [e[0].1[3], e[1].1[3], e[2].1[3]],
+        k: Intrinsics {
+            fx: k[0].1[0],
+            fy: k[1].1[1],
+            cx: k[0].1[2],
+            cy: k[1].1[2],
+        },
+        depth_range,
+        line: ext_line,
+    })
+}
+
+/// A camera file's content lines as [`parse_cam_text`] reads them: `i` is the next line, and
+/// the problems found so far.
+struct CamText<'a> {
+    path: &'a Path,
+    lines: Vec<(u64, &'a str)>,
+    eof: u64,
+    i: usize,
+    problems: Vec<Problem>,
+}
+
+/// A matrix's rows with their line numbers.
+type Rows = Vec<(u64, Vec<f64>)>;
+
+impl CamText<'_> {
+    fn keyword(&mut self, kw: &str) -> Result<u64, Problem> {
+        match self.lines.get(self.i) {
             Some(&(ln, l)) if l.eq_ignore_ascii_case(kw) => {
-                *i += 1;
+                self.i += 1;
                 Ok(ln)
             }
             Some(&(ln, l)) => Err(Problem::at(
-                path,
+                self.path,
                 ln,
                 format!("expected `{kw}`, found `{l}`"),
             )),
             None => Err(Problem::at(
-                path,
-                eof,
+                self.path,
+                self.eof,
                 format!("the file ends before `{kw}`"),
             )),
         }
-    };
-    let matrix = |i: &mut usize,
-                  rows: usize,
-                  what: &str,
-                  problems: &mut Vec<Problem>|
-     -> Option<Vec<(u64, Vec<f64>)>> {
+    }
+
+    fn matrix(&mut self, rows: usize, what: &str) -> Option<Rows> {
+        let path = self.path;
         let mut m = Vec::with_capacity(rows);
         let mut bad = false;
         for r in 0..rows {
-            let Some(&(ln, l)) = lines.get(*i) else {
-                problems.push(Problem::at(
+            let Some(&(ln, l)) = self.lines.get(self.i) else {
+                self.problems.push(Problem::at(
                     path,
-                    eof,
+                    self.eof,
                     format!("the file ends inside the {what} matrix (after {r} of {rows} rows)"),
                 ));
                 return None;
             };
             if l.eq_ignore_ascii_case("intrinsic") || l.eq_ignore_ascii_case("extrinsic") {
-                problems.push(Problem::at(
+                self.problems.push(Problem::at(
                     path,
                     ln,
                     format!("the {what} matrix has {r} rows, {rows} expected"),
                 ));
                 return None;
             }
-            *i += 1;
+            self.i += 1;
             match numbers(l) {
                 Ok(v) if v.len() == rows => m.push((ln, v)),
                 Ok(v) => {
-                    problems.push(Problem::at(
+                    self.problems.push(Problem::at(
                         path,
                         ln,
                         format!(
@@ -348,7 +393,7 @@ pub fn parse_cam_text(path: &Path, text: &str) -> Result<Cam, Vec<Problem>> {
                     bad = true;
                 }
                 Err(e) => {
-                    problems.push(Problem::at(
+                    self.problems.push(Problem::at(
                         path,
                         ln,
                         format!("row {} of the {what} matrix: {e}", r + 1),
@@ -358,89 +403,85 @@ pub fn parse_cam_text(path: &Path, text: &str) -> Result<Cam, Vec<Problem>> {
             }
         }
         (!bad).then_some(m)
-    };
-    let ext_line = keyword(&mut i, "extrinsic").map_err(|p| vec![p])?;
-    let e = matrix(&mut i, 4, "extrinsic", &mut problems);
-    if let Err(p) = keyword(&mut i, "intrinsic") {
-        problems.push(p);
-        return Err(problems);
     }
-    let k = matrix(&mut i, 3, "intrinsic", &mut problems);
-    let mut depth_range = Vec::new();
-    if let Some(&(ln, l)) = lines.get(i) {
-        match numbers(l) {
-            Ok(v) if v.len() >= 2 => depth_range = v,
-            Ok(v) => problems.push(Problem::at(
+
+    /// `depth_min depth_interval [...]` when the file has a line after the matrices.
+    fn depth_line(&mut self) -> Vec<f64> {
+        let mut depth_range = Vec::new();
+        if let Some(&(ln, l)) = self.lines.get(self.i) {
+            match numbers(l) {
+                Ok(v) if v.len() >= 2 => depth_range = v,
+                Ok(v) => self.problems.push(Problem::at(
+                    self.path,
+                    ln,
+                    format!(
+                        "expected `depth_min depth_interval [...]`, found {} number",
+                        v.len()
+                    ),
+                )),
+                Err(err) => {
+                    self.problems
+                        .push(Problem::at(self.path, ln, format!("depth line: {err}")))
+                }
+            }
+        }
+        depth_range
+    }
+
+    /// The extrinsic's rotation, once its bottom row and rotation are checked.
+    fn check_extrinsic(&mut self, e: &Rows) -> Mat3 {
+        let path = self.path;
+        if let Some(m) = common::bottom_row_problem(&e[3].1) {
+            self.problems
+                .push(Problem::at(path, e[3].0, format!("extrinsic: {m}")));
+        }
+        let r: Mat3 = [
+            [e[0].1[0], e[0].1[1], e[0].1[2]],
+            [e[1].1[0], e[1].1[1], e[1].1[2]],
+            [e[2].1[0], e[2].1[1], e[2].1[2]],
+        ];
+        if let Some(m) = common::rotation_problem(&r, ROTATION_TOLERANCE) {
+            self.problems
+                .push(Problem::at(path, e[0].0, format!("extrinsic: {m}")));
+        }
+        r
+    }
+
+    /// A pinhole `[fx 0 cx; 0 fy cy; 0 0 1]` with positive focal lengths.
+    fn check_intrinsic(&mut self, k: &Rows) {
+        let path = self.path;
+        let (fx, fy) = (k[0].1[0], k[1].1[1]);
+        if !(fx > 0.0 && fy > 0.0) {
+            self.problems.push(Problem::at(
                 path,
-                ln,
+                k[0].0,
+                format!("intrinsic: fx = {fx} and fy = {fy} must be positive"),
+            ));
+        } else if k[0].1[1].abs() > 1e-6 * fx {
+            self.problems.push(Problem::at(
+                path,
+                k[0].0,
                 format!(
-                    "expected `depth_min depth_interval [...]`, found {} number",
-                    v.len()
+                    "intrinsic: skew {} is not supported (the manifest holds fx, fy, cx, cy)",
+                    k[0].1[1]
                 ),
-            )),
-            Err(err) => problems.push(Problem::at(path, ln, format!("depth line: {err}"))),
+            ));
+        }
+        if k[1].1[0].abs() > 1e-6 {
+            self.problems.push(Problem::at(
+                path,
+                k[1].0,
+                "intrinsic: row 2 must be `0 fy cy`",
+            ));
+        }
+        if k[2].1[0].abs() > 1e-6 || k[2].1[1].abs() > 1e-6 || (k[2].1[2] - 1.0).abs() > 1e-6 {
+            self.problems.push(Problem::at(
+                path,
+                k[2].0,
+                "intrinsic: row 3 must be `0 0 1`",
+            ));
         }
     }
-    let (Some(e), Some(k)) = (e, k) else {
-        return Err(problems);
-    };
-    if let Some(m) = common::bottom_row_problem(&e[3].1) {
-        problems.push(Problem::at(path, e[3].0, format!("extrinsic: {m}")));
-    }
-    let r: Mat3 = [
-        [e[0].1[0], e[0].1[1], e[0].1[2]],
-        [e[1].1[0], e[1].1[1], e[1].1[2]],
-        [e[2].1[0], e[2].1[1], e[2].1[2]],
-    ];
-    if let Some(m) = common::rotation_problem(&r, ROTATION_TOLERANCE) {
-        problems.push(Problem::at(path, e[0].0, format!("extrinsic: {m}")));
-    }
-    let (fx, fy) = (k[0].1[0], k[1].1[1]);
-    if !(fx > 0.0 && fy > 0.0) {
-        problems.push(Problem::at(
-            path,
-            k[0].0,
-            format!("intrinsic: fx = {fx} and fy = {fy} must be positive"),
-        ));
-    } else if k[0].1[1].abs() > 1e-6 * fx {
-        problems.push(Problem::at(
-            path,
-            k[0].0,
-            format!(
-                "intrinsic: skew {} is not supported (the manifest holds fx, fy, cx, cy)",
-                k[0].1[1]
-            ),
-        ));
-    }
-    if k[1].1[0].abs() > 1e-6 {
-        problems.push(Problem::at(
-            path,
-            k[1].0,
-            "intrinsic: row 2 must be `0 fy cy`",
-        ));
-    }
-    if k[2].1[0].abs() > 1e-6 || k[2].1[1].abs() > 1e-6 || (k[2].1[2] - 1.0).abs() > 1e-6 {
-        problems.push(Problem::at(
-            path,
-            k[2].0,
-            "intrinsic: row 3 must be `0 0 1`",
-        ));
-    }
-    if !problems.is_empty() {
-        return Err(problems);
-    }
-    Ok(Cam {
-        r,
-        t: [e[0].1[3], e[1].1[3], e[2].1[3]],
-        k: Intrinsics {
-            fx,
-            fy,
-            cx: k[0].1[2],
-            cy: k[1].1[2],
-        },
-        depth_range,
-        line: ext_line,
-    })
 }
 
 #[cfg(test)]

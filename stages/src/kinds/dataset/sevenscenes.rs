@@ -247,49 +247,7 @@ struct Slots {
 
 fn adapt_sequence(scene: &str, dir: &Path, split: &str, k: &Intrinsics, out: &mut Adapted) {
     let files = entries(dir, &mut out.problems);
-    let mut frames: BTreeMap<u32, Slots> = BTreeMap::new();
-    for f in files.iter().filter(|e| !e.is_dir) {
-        let Some((digits, kind)) = frame_file(&f.name) else {
-            continue;
-        };
-        let Ok(n) = digits.parse::<u32>() else {
-            out.problems
-                .push(Problem::file(&f.path, "frame number does not fit 32 bits"));
-            continue;
-        };
-        let stem = format!("frame-{digits}");
-        let s = frames.entry(n).or_insert_with(|| Slots {
-            stem: stem.clone(),
-            ..Default::default()
-        });
-        if s.stem != stem {
-            // `frame-12` next to `frame-000012`: two files would claim one frame.
-            out.problems.push(Problem::file(
-                &f.path,
-                format!("frame {n} is also named `{}`", s.stem),
-            ));
-            continue;
-        }
-        let slot = match kind {
-            Kind::Color => &mut s.color,
-            Kind::Depth => &mut s.depth,
-            Kind::Pose => &mut s.pose,
-        };
-        if let Some(prev) = slot.as_ref() {
-            // `frame-000012.color.png` beside `frame-000012.color.jpg`: which is the frame?
-            out.problems.push(Problem::file(
-                &f.path,
-                format!(
-                    "frame {n} also has `{}`: keep one of the two",
-                    prev.file_name()
-                        .map(|x| x.to_string_lossy().into_owned())
-                        .unwrap_or_default()
-                ),
-            ));
-            continue;
-        }
-        *slot = Some(f.path.clone());
-    }
+    let frames = frame_slots(&files, &mut out.problems);
     if frames.is_empty() {
         out.problems.push(Problem::file(
             dir,
@@ -298,36 +256,7 @@ fn adapt_sequence(scene: &str, dir: &Path, split: &str, k: &Intrinsics, out: &mu
         return;
     }
     for (n, s) in frames {
-        let missing = |what: &str, ext: &str| {
-            Problem::file(
-                &dir.join(format!("{}.{ext}", s.stem)),
-                format!("missing {what}"),
-            )
-        };
-        let mut ok = true;
-        if s.color.is_none() {
-            out.problems
-                .push(missing("image (.color.png or .color.jpg)", "color.png"));
-            ok = false;
-        }
-        if s.depth.is_none() {
-            out.problems.push(missing("depth map", "depth.png"));
-            ok = false;
-        }
-        let pose = match &s.pose {
-            None => {
-                out.problems.push(missing("pose", "pose.txt"));
-                None
-            }
-            Some(p) => match parse_pose(p) {
-                Ok(m) => Some(m),
-                Err(e) => {
-                    out.problems.extend(e);
-                    None
-                }
-            },
-        };
-        let (Some(color), Some(depth), Some(pose), true) = (s.color, s.depth, pose, ok) else {
+        let Some((color, depth, pose)) = complete_frame(dir, &s, &mut out.problems) else {
             continue;
         };
         out.rows.push(ManifestRow {
@@ -350,6 +279,96 @@ fn adapt_sequence(scene: &str, dir: &Path, split: &str, k: &Intrinsics, out: &mu
             line: 1,
         });
     }
+}
+
+/// A sequence folder's frame files by frame number; a file that would claim a frame or a slot
+/// twice is a problem.
+fn frame_slots(files: &[Entry], problems: &mut Vec<Problem>) -> BTreeMap<u32, Slots> {
+    let mut frames: BTreeMap<u32, Slots> = BTreeMap::new();
+    for f in files.iter().filter(|e| !e.is_dir) {
+        let Some((digits, kind)) = frame_file(&f.name) else {
+            continue;
+        };
+        let Ok(n) = digits.parse::<u32>() else {
+            problems.push(Problem::file(&f.path, "frame number does not fit 32 bits"));
+            continue;
+        };
+        let stem = format!("frame-{digits}");
+        let s = frames.entry(n).or_insert_with(|| Slots {
+            stem: stem.clone(),
+            ..Default::default()
+        });
+        if s.stem != stem {
+            // `frame-12` next to `frame-000012`: two files would claim one frame.
+            problems.push(Problem::file(
+                &f.path,
+                format!("frame {n} is also named `{}`", s.stem),
+            ));
+            continue;
+        }
+        let slot = match kind {
+            Kind::Color => &mut s.color,
+            Kind::Depth => &mut s.depth,
+            Kind::Pose => &mut s.pose,
+        };
+        if let Some(prev) = slot.as_ref() {
+            // `frame-000012.color.png` beside `frame-000012.color.jpg`: which is the frame?
+            problems.push(Problem::file(
+                &f.path,
+                format!(
+                    "frame {n} also has `{}`: keep one of the two",
+                    prev.file_name()
+                        .map(|x| x.to_string_lossy().into_owned())
+                        .unwrap_or_default()
+                ),
+            ));
+            continue;
+        }
+        *slot = Some(f.path.clone());
+    }
+    frames
+}
+
+/// A frame's image, depth map and parsed pose, or `None` (with its problems) when one is
+/// missing or the pose is bad.
+fn complete_frame(
+    dir: &Path,
+    s: &Slots,
+    problems: &mut Vec<Problem>,
+) -> Option<(PathBuf, PathBuf, PoseC2W)> {
+    let missing = |what: &str, ext: &str| {
+        Problem::file(
+            &dir.join(format!("{}.{ext}", s.stem)),
+            format!("missing {what}"),
+        )
+    };
+    let mut ok = true;
+    if s.color.is_none() {
+        problems.push(missing("image (.color.png or .color.jpg)", "color.png"));
+        ok = false;
+    }
+    if s.depth.is_none() {
+        problems.push(missing("depth map", "depth.png"));
+        ok = false;
+    }
+    let pose = match &s.pose {
+        None => {
+            problems.push(missing("pose", "pose.txt"));
+            None
+        }
+        Some(p) => match parse_pose(p) {
+            Ok(m) => Some(m),
+            Err(e) => {
+                problems.extend(e);
+                None
+            }
+        },
+    };
+    let (Some(color), Some(depth), Some(pose), true) = (s.color.clone(), s.depth.clone(), pose, ok)
+    else {
+        return None;
+    };
+    Some((color, depth, pose))
 }
 
 /// A `frame-NNNNNN.pose.txt`: 4 rows of 4 numbers, camera-to-world; every problem is named
