@@ -6,7 +6,7 @@
 //! `Intrinsics::unproject(u, v, depth)` recovers the hit point up to f32 rounding. No
 //! anti-aliasing, no gamma: albedos are treated as display values and shading multiplies them.
 
-use super::scene::{Camera, Primitive, Scene, Shape};
+use super::scene::{Camera, Intrinsics, Primitive, Scene, Shape};
 use nalgebra::{Point3, Vector3};
 use rayon::prelude::*;
 
@@ -302,34 +302,8 @@ pub fn render(scene: &Scene, camera: &Camera) -> Frame {
         .iter()
         .map(|p| Prepared::new(&p.shape, &origin))
         .collect();
-    let to_cam = camera.cam_to_world.inverse();
-    let bounds: Vec<Bound> = scene
-        .primitives
-        .iter()
-        .map(|p| {
-            let (c, r) = p.shape.bounding_sphere();
-            Bound {
-                center: (to_cam * c).coords,
-                radius: r,
-            }
-        })
-        .collect();
-
-    // Frustum culling against the image's four side planes (through the camera centre).
-    let (xl, xr) = ((-0.5 - k.cx) / k.fx, (w as f64 - 0.5 - k.cx) / k.fx);
-    let (yt, yb) = ((-0.5 - k.cy) / k.fy, (h as f64 - 0.5 - k.cy) / k.fy);
-    let planes = [
-        Vector3::new(-1.0, 0.0, xl).normalize(),
-        Vector3::new(1.0, 0.0, -xr).normalize(),
-        Vector3::new(0.0, -1.0, yt).normalize(),
-        Vector3::new(0.0, 1.0, -yb).normalize(),
-    ];
-    let visible: Vec<usize> = (0..bounds.len())
-        .filter(|&i| {
-            let b = &bounds[i];
-            b.center.z > -b.radius && planes.iter().all(|n| n.dot(&b.center) <= b.radius)
-        })
-        .collect();
+    let bounds = camera_bounds(scene, camera);
+    let visible = in_frustum(&k, &bounds);
 
     let background = scene.background.map(to_u8);
 
@@ -385,6 +359,41 @@ pub fn render(scene: &Scene, camera: &Camera) -> Frame {
             }
         });
     frame
+}
+
+/// Each primitive's culling sphere in `camera`'s coordinates.
+fn camera_bounds(scene: &Scene, camera: &Camera) -> Vec<Bound> {
+    let to_cam = camera.cam_to_world.inverse();
+    scene
+        .primitives
+        .iter()
+        .map(|p| {
+            let (c, r) = p.shape.bounding_sphere();
+            Bound {
+                center: (to_cam * c).coords,
+                radius: r,
+            }
+        })
+        .collect()
+}
+
+/// Frustum culling against the image's four side planes (through the camera centre).
+fn in_frustum(k: &Intrinsics, bounds: &[Bound]) -> Vec<usize> {
+    let (w, h) = (k.width as usize, k.height as usize);
+    let (xl, xr) = ((-0.5 - k.cx) / k.fx, (w as f64 - 0.5 - k.cx) / k.fx);
+    let (yt, yb) = ((-0.5 - k.cy) / k.fy, (h as f64 - 0.5 - k.cy) / k.fy);
+    let planes = [
+        Vector3::new(-1.0, 0.0, xl).normalize(),
+        Vector3::new(1.0, 0.0, -xr).normalize(),
+        Vector3::new(0.0, -1.0, yt).normalize(),
+        Vector3::new(0.0, 1.0, -yb).normalize(),
+    ];
+    (0..bounds.len())
+        .filter(|&i| {
+            let b = &bounds[i];
+            b.center.z > -b.radius && planes.iter().all(|n| n.dot(&b.center) <= b.radius)
+        })
+        .collect()
 }
 
 /// Colour and camera-facing world normal of primitive `hit` at surface point `p` seen along

@@ -988,122 +988,14 @@ fn object(
     frames: usize,
     intrinsics: Intrinsics,
 ) -> (Vec<Primitive>, Vec<Camera>) {
-    // Ground: a large flat box whose top face is y = 0. Its far edge is kept within ~8 m:
-    // grazing views of a farther ground alias badly without anti-aliasing, and depths stay far
-    // below the 65.535 m that 16-bit millimetre depth can hold.
-    let ground_pattern = if rng.chance(0.5) {
-        Pattern::Checkers
-    } else {
-        Pattern::Noise
-    };
-    let mut ground = material(rng, ground_pattern);
-    // Most of the ground is seen at grazing angles, where a pixel covers tens of centimetres
-    // along the view direction: coarse cells keep it from aliasing.
-    ground.scale *= 0.35;
-    let mut prims = vec![Primitive {
-        shape: Shape::Box {
-            center: Point3::new(0.0, 0.05, 0.0),
-            half: Vector3::new(8.0, 0.05, 8.0),
-            yaw: 0.0,
-        },
-        material: ground,
-    }];
+    let mut prims = vec![object_ground(rng)];
     let yaw = rng.uniform(0.0, PI);
     let mut parts = Vec::new();
     match rng.int(0, 3) {
-        0 => {
-            // Box with a sphere on top.
-            let half = Vector3::new(
-                rng.uniform(0.25, 0.5),
-                rng.uniform(0.15, 0.4),
-                rng.uniform(0.25, 0.5),
-            );
-            let r = rng.uniform(0.15, 0.35).min(half.x.min(half.z));
-            parts.push(Shape::Box {
-                center: Point3::new(0.0, -half.y, 0.0),
-                half,
-                yaw,
-            });
-            parts.push(Shape::Sphere {
-                center: Point3::new(0.0, -2.0 * half.y - r, 0.0),
-                radius: r,
-            });
-        }
-        1 => {
-            // Cylinder with a box on top.
-            let (r, h) = (rng.uniform(0.2, 0.4), rng.uniform(0.4, 0.9));
-            let half = Vector3::new(
-                rng.uniform(0.25, 0.45),
-                rng.uniform(0.08, 0.18),
-                rng.uniform(0.2, 0.4),
-            );
-            parts.push(Shape::Cylinder {
-                x: 0.0,
-                z: 0.0,
-                radius: r,
-                y_min: -h,
-                y_max: 0.0,
-            });
-            parts.push(Shape::Box {
-                center: Point3::new(0.0, -h - half.y, 0.0),
-                half,
-                yaw,
-            });
-        }
-        2 => {
-            // Box with a cylinder on top and a sphere beside it.
-            let half = Vector3::new(
-                rng.uniform(0.25, 0.45),
-                rng.uniform(0.1, 0.3),
-                rng.uniform(0.25, 0.45),
-            );
-            let (r, h) = (rng.uniform(0.08, 0.2), rng.uniform(0.2, 0.6));
-            let rs = rng.uniform(0.12, 0.25);
-            let side = half.x.hypot(half.z) + rs + 0.05;
-            parts.push(Shape::Box {
-                center: Point3::new(0.0, -half.y, 0.0),
-                half,
-                yaw,
-            });
-            parts.push(Shape::Cylinder {
-                x: 0.0,
-                z: 0.0,
-                radius: r,
-                y_min: -2.0 * half.y - h,
-                y_max: -2.0 * half.y,
-            });
-            parts.push(Shape::Sphere {
-                center: Point3::new(side * yaw.cos(), -rs, side * yaw.sin()),
-                radius: rs,
-            });
-        }
-        _ => {
-            // Sphere on a cylindrical pedestal, with a small box beside it.
-            let (r, h) = (rng.uniform(0.15, 0.3), rng.uniform(0.3, 0.7));
-            let rs = rng.uniform(0.2, 0.4);
-            let half = Vector3::new(
-                rng.uniform(0.1, 0.2),
-                rng.uniform(0.1, 0.2),
-                rng.uniform(0.1, 0.2),
-            );
-            let side = rs.max(r) + half.x.hypot(half.z) + 0.1;
-            parts.push(Shape::Cylinder {
-                x: 0.0,
-                z: 0.0,
-                radius: r,
-                y_min: -h,
-                y_max: 0.0,
-            });
-            parts.push(Shape::Sphere {
-                center: Point3::new(0.0, -h - rs, 0.0),
-                radius: rs,
-            });
-            parts.push(Shape::Box {
-                center: Point3::new(side * yaw.cos(), -half.y, side * yaw.sin()),
-                half,
-                yaw: -yaw,
-            });
-        }
+        0 => box_and_sphere(rng, yaw, &mut parts),
+        1 => cylinder_and_box(rng, yaw, &mut parts),
+        2 => box_cylinder_and_sphere(rng, yaw, &mut parts),
+        _ => pedestal_sphere_and_box(rng, yaw, &mut parts),
     }
     let (mut lo, mut hi) = (
         Point3::from(Vector3::repeat(f64::INFINITY)),
@@ -1120,7 +1012,137 @@ fn object(
     }
     let target = nalgebra::center(&lo, &hi);
     let extent = 0.5 * (hi - lo).norm();
+    let cameras = object_orbit(rng, frames, intrinsics, target, extent);
+    (prims, cameras)
+}
 
+fn object_ground(rng: &mut SplitMix64) -> Primitive {
+    // Ground: a large flat box whose top face is y = 0. Its far edge is kept within ~8 m:
+    // grazing views of a farther ground alias badly without anti-aliasing, and depths stay far
+    // below the 65.535 m that 16-bit millimetre depth can hold.
+    let ground_pattern = if rng.chance(0.5) {
+        Pattern::Checkers
+    } else {
+        Pattern::Noise
+    };
+    let mut ground = material(rng, ground_pattern);
+    // Most of the ground is seen at grazing angles, where a pixel covers tens of centimetres
+    // along the view direction: coarse cells keep it from aliasing.
+    ground.scale *= 0.35;
+    Primitive {
+        shape: Shape::Box {
+            center: Point3::new(0.0, 0.05, 0.0),
+            half: Vector3::new(8.0, 0.05, 8.0),
+            yaw: 0.0,
+        },
+        material: ground,
+    }
+}
+
+fn box_and_sphere(rng: &mut SplitMix64, yaw: f64, parts: &mut Vec<Shape>) {
+    // Box with a sphere on top.
+    let half = Vector3::new(
+        rng.uniform(0.25, 0.5),
+        rng.uniform(0.15, 0.4),
+        rng.uniform(0.25, 0.5),
+    );
+    let r = rng.uniform(0.15, 0.35).min(half.x.min(half.z));
+    parts.push(Shape::Box {
+        center: Point3::new(0.0, -half.y, 0.0),
+        half,
+        yaw,
+    });
+    parts.push(Shape::Sphere {
+        center: Point3::new(0.0, -2.0 * half.y - r, 0.0),
+        radius: r,
+    });
+}
+
+fn cylinder_and_box(rng: &mut SplitMix64, yaw: f64, parts: &mut Vec<Shape>) {
+    // Cylinder with a box on top.
+    let (r, h) = (rng.uniform(0.2, 0.4), rng.uniform(0.4, 0.9));
+    let half = Vector3::new(
+        rng.uniform(0.25, 0.45),
+        rng.uniform(0.08, 0.18),
+        rng.uniform(0.2, 0.4),
+    );
+    parts.push(Shape::Cylinder {
+        x: 0.0,
+        z: 0.0,
+        radius: r,
+        y_min: -h,
+        y_max: 0.0,
+    });
+    parts.push(Shape::Box {
+        center: Point3::new(0.0, -h - half.y, 0.0),
+        half,
+        yaw,
+    });
+}
+
+fn box_cylinder_and_sphere(rng: &mut SplitMix64, yaw: f64, parts: &mut Vec<Shape>) {
+    // Box with a cylinder on top and a sphere beside it.
+    let half = Vector3::new(
+        rng.uniform(0.25, 0.45),
+        rng.uniform(0.1, 0.3),
+        rng.uniform(0.25, 0.45),
+    );
+    let (r, h) = (rng.uniform(0.08, 0.2), rng.uniform(0.2, 0.6));
+    let rs = rng.uniform(0.12, 0.25);
+    let side = half.x.hypot(half.z) + rs + 0.05;
+    parts.push(Shape::Box {
+        center: Point3::new(0.0, -half.y, 0.0),
+        half,
+        yaw,
+    });
+    parts.push(Shape::Cylinder {
+        x: 0.0,
+        z: 0.0,
+        radius: r,
+        y_min: -2.0 * half.y - h,
+        y_max: -2.0 * half.y,
+    });
+    parts.push(Shape::Sphere {
+        center: Point3::new(side * yaw.cos(), -rs, side * yaw.sin()),
+        radius: rs,
+    });
+}
+
+fn pedestal_sphere_and_box(rng: &mut SplitMix64, yaw: f64, parts: &mut Vec<Shape>) {
+    // Sphere on a cylindrical pedestal, with a small box beside it.
+    let (r, h) = (rng.uniform(0.15, 0.3), rng.uniform(0.3, 0.7));
+    let rs = rng.uniform(0.2, 0.4);
+    let half = Vector3::new(
+        rng.uniform(0.1, 0.2),
+        rng.uniform(0.1, 0.2),
+        rng.uniform(0.1, 0.2),
+    );
+    let side = rs.max(r) + half.x.hypot(half.z) + 0.1;
+    parts.push(Shape::Cylinder {
+        x: 0.0,
+        z: 0.0,
+        radius: r,
+        y_min: -h,
+        y_max: 0.0,
+    });
+    parts.push(Shape::Sphere {
+        center: Point3::new(0.0, -h - rs, 0.0),
+        radius: rs,
+    });
+    parts.push(Shape::Box {
+        center: Point3::new(side * yaw.cos(), -half.y, side * yaw.sin()),
+        half,
+        yaw: -yaw,
+    });
+}
+
+fn object_orbit(
+    rng: &mut SplitMix64,
+    frames: usize,
+    intrinsics: Intrinsics,
+    target: Point3<f64>,
+    extent: f64,
+) -> Vec<Camera> {
     // Orbit: most of a full turn over the sequence, elevation 15-40 degrees varying slowly,
     // always looking at the object's centre.
     let radius = rng.uniform(2.0, 4.0).max(extent + 1.0);
@@ -1129,7 +1151,7 @@ fn object(
     let elev_mid = rng.uniform(22.0, 32.0);
     let elev_amp = rng.uniform(2.0, 7.0);
     let elev_phase = rng.uniform(0.0, TAU);
-    let cameras = (0..frames)
+    (0..frames)
         .map(|i| {
             let s = i as f64 / frames as f64;
             let az = az0 + turn * s;
@@ -1138,8 +1160,7 @@ fn object(
                 target + radius * Vector3::new(el.cos() * az.sin(), -el.sin(), el.cos() * az.cos());
             Camera::look_at(intrinsics, eye, target)
         })
-        .collect();
-    (prims, cameras)
+        .collect()
 }
 
 #[cfg(test)]
