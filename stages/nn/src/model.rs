@@ -143,12 +143,7 @@ impl Pi3 {
         let device = imgs.device();
         let dtype = imgs.dtype();
 
-        // 0. ImageNet normalisation, views flattened into the batch.
-        let col = |v: [f64; 3]| {
-            Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 3, 1, 1]), (&device, dtype))
-        };
-        let x = (imgs.reshape([bn, 3, hh, ww]) - col(self.image_mean)) / col(self.image_std);
-        probe.put("debug.images_normalized", &x);
+        let x = self.normalized(imgs, probe);
 
         // 1. Encoder.
         let enc = self.encoder.forward(x, probe).patch_tokens;
@@ -161,12 +156,7 @@ impl Pi3 {
         let r = self.config.decoder.num_register_tokens;
         let positions = grid_positions(r, h, w);
         let t = positions.len();
-        probe.put_data("debug.decoder_pos", || {
-            let flat: Vec<i64> = (0..bn)
-                .flat_map(|_| positions.iter().flatten().copied())
-                .collect();
-            TensorData::new(flat, [bn, t, 2])
-        });
+        probe_positions(probe, &positions, bn);
         let base = self.config.rope.base_freq;
         let dec_rope = RopeTables::new(
             &positions,
@@ -204,22 +194,7 @@ impl Pi3 {
         let conf = self.conf_head.forward(patches(conf_tok), h, w);
 
         // 6. Camera head.
-        let cam = self.camera_head.forward(patches(cam_tok));
-        probe.put("debug.camera_res_conv_out", &cam.res_out);
-        probe.put("debug.camera_pooled", &cam.pooled);
-        probe.put("debug.camera_mlp_out", &cam.mlp_out);
-        probe.put("debug.camera_t_raw", &cam.t);
-        probe.put("debug.camera_rot_raw", &cam.rot);
-        // Host SVD for the values, tensor expression for the gradient (rotation.rs).
-        let rot = nearest_rotation_tensor(cam.rot.clone());
-        let trans = cam.t.reshape([bn, 3, 1]);
-        let bottom = Tensor::<3>::from_data(
-            TensorData::new(vec![0.0f64, 0.0, 0.0, 1.0], [1, 1, 4]),
-            (&device, dtype),
-        )
-        .repeat_dim(0, bn);
-        let top = Tensor::cat(vec![rot.clone(), trans.clone()], 2); // [B', 3, 4]
-        let poses = Tensor::cat(vec![top, bottom], 1); // [B', 4, 4]
+        let (rot, trans, poses) = self.cameras(patches(cam_tok), probe, &device, dtype);
 
         // 7. World points: R·p + t, per view and pixel (as row vectors: p·Rᵀ + tᵀ).
         let flat = local.clone().reshape([bn, hh * ww, 3]);
@@ -233,8 +208,60 @@ impl Pi3 {
         }
     }
 
+    /// Step 0, ImageNet normalisation, views flattened into the batch.
+    fn normalized(&self, imgs: Tensor<5>, probe: &mut Probe) -> Tensor<4> {
+        let [bsz, n, _, hh, ww] = imgs.dims();
+        let (device, dtype) = (imgs.device(), imgs.dtype());
+        let col = |v: [f64; 3]| {
+            Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 3, 1, 1]), (&device, dtype))
+        };
+        let x = (imgs.reshape([bsz * n, 3, hh, ww]) - col(self.image_mean)) / col(self.image_std);
+        probe.put("debug.images_normalized", &x);
+        x
+    }
+
+    /// Step 6, the camera head: per view its rotation `[B', 3, 3]`, translation `[B', 3, 1]`
+    /// and camera-to-world pose `[B', 4, 4]`.
+    fn cameras(
+        &self,
+        patches: Tensor<3>,
+        probe: &mut Probe,
+        device: &Device,
+        dtype: DType,
+    ) -> (Tensor<3>, Tensor<3>, Tensor<3>) {
+        let bn = patches.dims()[0];
+        let cam = self.camera_head.forward(patches);
+        probe.put("debug.camera_res_conv_out", &cam.res_out);
+        probe.put("debug.camera_pooled", &cam.pooled);
+        probe.put("debug.camera_mlp_out", &cam.mlp_out);
+        probe.put("debug.camera_t_raw", &cam.t);
+        probe.put("debug.camera_rot_raw", &cam.rot);
+        // Host SVD for the values, tensor expression for the gradient (rotation.rs).
+        let rot = nearest_rotation_tensor(cam.rot.clone());
+        let trans = cam.t.reshape([bn, 3, 1]);
+        let bottom = Tensor::<3>::from_data(
+            TensorData::new(vec![0.0f64, 0.0, 0.0, 1.0], [1, 1, 4]),
+            (device, dtype),
+        )
+        .repeat_dim(0, bn);
+        let top = Tensor::cat(vec![rot.clone(), trans.clone()], 2); // [B', 3, 4]
+        let poses = Tensor::cat(vec![top, bottom], 1); // [B', 4, 4]
+        (rot, trans, poses)
+    }
+
     /// The float dtype of the parameters.
     pub fn dtype(&self) -> DType {
         self.encoder.cls_token.val().dtype()
     }
+}
+
+/// The decoder's RoPE positions, repeated per view, for the golden record.
+fn probe_positions(probe: &mut Probe, positions: &[[i64; 2]], bn: usize) {
+    let t = positions.len();
+    probe.put_data("debug.decoder_pos", || {
+        let flat: Vec<i64> = (0..bn)
+            .flat_map(|_| positions.iter().flatten().copied())
+            .collect();
+        TensorData::new(flat, [bn, t, 2])
+    });
 }
