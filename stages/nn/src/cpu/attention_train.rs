@@ -197,24 +197,15 @@ pub(crate) unsafe fn backward(
             let (s, h) = (task / heads, task % heads);
             let base = s * len;
             // This task owns rows base..base+len, columns h·d.. of dq, dk, dv.
-            for i in 0..len {
-                for view in [dk, dv] {
-                    // SAFETY: inside this task's region.
-                    unsafe {
-                        std::slice::from_raw_parts_mut(view.at(base + i, h * d), d).fill(0.0)
-                    };
-                }
-            }
+            // SAFETY: inside this task's region.
+            unsafe { zero_rows([dk, dv], base, len, h * d, d) };
             for r0 in (0..len).step_by(rows) {
                 let n = rows.min(len - r0);
                 let (p, dp) = (&mut p_buf[..n * len], &mut dp_buf[..n * len]);
                 // SAFETY (all calls below): reads of q, k, v, o, d_o, lse inside the views;
                 // writes only to this task's region of dq, dk, dv.
                 unsafe { scaled_scores(q, k, base, r0, h, n, sh, p) };
-                for (i, row) in p.chunks_exact_mut(len).enumerate() {
-                    let l = unsafe { *lse.at(base + r0 + i, h) };
-                    super::exp_shifted_sum(row, l);
-                }
+                unsafe { probabilities(p, len, lse, base + r0, h) };
                 unsafe {
                     // dV += Pᵀ·dO
                     gemm_strided(
@@ -243,20 +234,7 @@ pub(crate) unsafe fn backward(
                         false,
                     );
                 }
-                for i in 0..n {
-                    // D = rowsum(dO ⊙ O) for this row.
-                    let (dor, or) = unsafe {
-                        (
-                            std::slice::from_raw_parts(d_o.at(base + r0 + i, h * d), d),
-                            std::slice::from_raw_parts(o.at(base + r0 + i, h * d), d),
-                        )
-                    };
-                    let dsum: f32 = dor.iter().zip(or).map(|(a, b)| a * b).sum();
-                    let (pr, dpr) = (&mut p[i * len..][..len], &dp[i * len..][..len]);
-                    for (x, &g) in pr.iter_mut().zip(dpr) {
-                        *x *= g - dsum;
-                    }
-                }
+                unsafe { softmax_backward(p, dp, len, d_o, o, (base + r0, h * d), d) };
                 unsafe {
                     // dQ = scale·dS·K
                     gemm_strided(
@@ -288,6 +266,65 @@ pub(crate) unsafe fn backward(
             }
         },
     );
+}
+
+/// P = exp(S − lse) in place of the scores `p`, rows of `len` columns from row `row` of
+/// head `h`'s `lse`.
+///
+/// # Safety
+/// The block's rows of `lse` must be inside the view.
+#[inline]
+unsafe fn probabilities(p: &mut [f32], len: usize, lse: Strided, row: usize, h: usize) {
+    for (i, r) in p.chunks_exact_mut(len).enumerate() {
+        let l = unsafe { *lse.at(row + i, h) };
+        super::exp_shifted_sum(r, l);
+    }
+}
+
+/// Zeroes `n` rows from `row`, `d` columns from `col`, of each view.
+///
+/// # Safety
+/// The region must be inside each view and owned by the caller.
+#[inline]
+unsafe fn zero_rows(views: [Strided; 2], row: usize, n: usize, col: usize, d: usize) {
+    for i in 0..n {
+        for view in views {
+            // SAFETY: the caller's region.
+            unsafe { std::slice::from_raw_parts_mut(view.at(row + i, col), d).fill(0.0) };
+        }
+    }
+}
+
+/// dS = P ⊙ (dP − D) in place of `p`, for a block of rows of `len` columns each from row
+/// `at.0`: `D` is a row's `rowsum(dO ⊙ O)` over the head's `d` columns from `at.1`.
+///
+/// # Safety
+/// The block's rows of `d_o` and `o` must be inside the views.
+#[inline]
+unsafe fn softmax_backward(
+    p: &mut [f32],
+    dp: &[f32],
+    len: usize,
+    d_o: Strided,
+    o: Strided,
+    at: (usize, usize),
+    d: usize,
+) {
+    let (row, col) = at;
+    for i in 0..p.len() / len {
+        // D = rowsum(dO ⊙ O) for this row.
+        let (dor, or) = unsafe {
+            (
+                std::slice::from_raw_parts(d_o.at(row + i, col), d),
+                std::slice::from_raw_parts(o.at(row + i, col), d),
+            )
+        };
+        let dsum: f32 = dor.iter().zip(or).map(|(a, b)| a * b).sum();
+        let (pr, dpr) = (&mut p[i * len..][..len], &dp[i * len..][..len]);
+        for (x, &g) in pr.iter_mut().zip(dpr) {
+            *x *= g - dsum;
+        }
+    }
 }
 
 #[cfg(test)]
