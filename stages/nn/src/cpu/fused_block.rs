@@ -348,7 +348,7 @@ fn scaled(v: &[f32], ls: Option<&[f32]>, c: usize) -> Vec<f32> {
 
 /// The gradients of [`forward`] at `x` given the output's gradient `dout`.
 pub(crate) fn backward(x: &[f32], w: &Weights, d: &Dims, saved: Saved, dout: &[f32]) -> Grads {
-    let (m, c, i, hid, hd, heads) = (d.rows, d.embed, d.inner(), d.hidden, d.head_dim, d.heads);
+    let (m, c, i, hd, heads) = (d.rows, d.embed, d.inner(), d.head_dim, d.heads);
     assert_eq!(
         dout.len(),
         m * c,
@@ -366,33 +366,7 @@ pub(crate) fn backward(x: &[f32], w: &Weights, d: &Dims, saved: Saved, dout: &[f
         h,
         z,
     } = saved;
-    let mut t = start();
-
-    // MLP branch: out = x1 + ls2 ⊙ z.
-    let ls2 = z.as_ref().map(|z| col_dot(dout, z, c));
-    drop(z);
-    let dz = scaled(dout, w.ls2, c);
-    t = lap(Phase::ResidualBack, t);
-    let mut g = h.clone();
-    super::gelu_in_place(&mut g);
-    t = lap(Phase::GeluBack, t);
-    let (fc2_b, fc2_w, mut dh) = linear_backward(&g, hid, &dz, c, w.fc2_w, w.fc2_b.is_some());
-    drop(g);
-    t = lap(Phase::MlpBack, t);
-    drop(dz);
-    super::gelu_grad_mul(&h, &mut dh);
-    t = lap(Phase::GeluBack, t);
-    drop(h);
-    let a2 = layer_norm_with(&x1, c, w.norm2.gain, w.norm2.bias, &stats2);
-    t = lap(Phase::NormBack, t);
-    let (fc1_b, fc1_w, da2) = linear_backward(&a2, c, &dh, hid, w.fc1_w, w.fc1_b.is_some());
-    drop(a2);
-    t = lap(Phase::MlpBack, t);
-    drop(dh);
-    let mut dx1 = dout.to_vec();
-    let (g2, b2) = layer_norm_backward(&x1, c, w.norm2.gain, &stats2, &da2, &mut dx1);
-    t = lap(Phase::NormBack, t);
-    drop((da2, x1));
+    let (mlp, dx1, mut t) = mlp_backward(dout, w, d, x1, &stats2, h, z);
 
     // Attention branch: x1 = x + ls1 ⊙ y.
     let ls1 = y.as_ref().map(|y| col_dot(&dx1, y, c));
@@ -463,58 +437,9 @@ pub(crate) fn backward(x: &[f32], w: &Weights, d: &Dims, saved: Saved, dout: &[f
         }
         drop((qr, kr, o, d_o, lse));
         t = lap(Phase::AttentionBack, t);
-        // Back through RoPE and the q/k norms into dqkv's q and k columns; the norms' gain
-        // and bias gradients as [qg | qb | kg | kb] partials per task.
-        let dq_ptr = SyncPtr(dbase);
-        let sums = ordered_sum(row_tasks(m), 4 * hd, |t, acc| {
-            let mut dn = vec![0f32; hd];
-            let (mut dgn, mut dbn) = (vec![0f32; hd], vec![0f32; hd]);
-            for r in task_rows(t, m) {
-                let pos = r % d.tokens;
-                for (which, norm, grad) in [(0, w.q_norm, &dqr), (1, w.k_norm, &dkr)] {
-                    for hh in 0..heads {
-                        let gsrc = &grad[r * i + hh * hd..][..hd];
-                        match w.rope {
-                            Some((cos, sin)) => rope_row_backward(
-                                gsrc,
-                                &cos[pos * hd..][..hd],
-                                &sin[pos * hd..][..hd],
-                                &mut dn,
-                            ),
-                            None => dn.copy_from_slice(gsrc),
-                        }
-                        // SAFETY: task t alone writes rows task_rows(t) of dqkv's q, k columns.
-                        let dst = unsafe {
-                            std::slice::from_raw_parts_mut(
-                                dq_ptr.get().add(r * 3 * i + which * i + hh * hd),
-                                hd,
-                            )
-                        };
-                        match norm {
-                            Some(nm) => {
-                                let [mu, rs] = qk_stats[(r * 2 + which) * heads + hh];
-                                let src = &qkv[r * 3 * i + which * i + hh * hd..][..hd];
-                                dgn.fill(0.0);
-                                dbn.fill(0.0);
-                                norm_row_backward(
-                                    src, mu, rs, nm.gain, &dn, dst, false, &mut dgn, &mut dbn,
-                                );
-                                let off = which * 2 * hd;
-                                acc[off..off + hd]
-                                    .iter_mut()
-                                    .zip(&dgn)
-                                    .for_each(|(a, b)| *a += b);
-                                acc[off + hd..off + 2 * hd]
-                                    .iter_mut()
-                                    .zip(&dbn)
-                                    .for_each(|(a, b)| *a += b);
-                            }
-                            None => dst.copy_from_slice(&dn),
-                        }
-                    }
-                }
-            }
-        });
+        // SAFETY: dqkv is [M, 3I]; nothing else reads or writes it during the call.
+        let sums =
+            unsafe { qk_transform_backward(&qkv, &qk_stats, &dqr, &dkr, w, d, SyncPtr(dbase)) };
         t = lap(Phase::QkTransformBack, t);
         if w.q_norm.is_some() {
             q_norm = Some([sums[..hd].to_vec(), sums[hd..2 * hd].to_vec()]);
@@ -573,13 +498,138 @@ pub(crate) fn backward(x: &[f32], w: &Weights, d: &Dims, saved: Saved, dout: &[f
         proj_w,
         proj_b,
         ls1,
+        norm2: mlp.norm2,
+        fc1_w: mlp.fc1_w,
+        fc1_b: mlp.fc1_b,
+        fc2_w: mlp.fc2_w,
+        fc2_b: mlp.fc2_b,
+        ls2: mlp.ls2,
+    }
+}
+
+/// The MLP branch's parameter gradients.
+struct MlpGrads {
+    ls2: Option<Vec<f32>>,
+    norm2: [Vec<f32>; 2],
+    fc1_w: Vec<f32>,
+    fc1_b: Option<Vec<f32>>,
+    fc2_w: Vec<f32>,
+    fc2_b: Option<Vec<f32>>,
+}
+
+/// Back through the MLP branch, out = x1 + ls2 ⊙ z: its parameters' gradients and the
+/// gradient at x1 (the phase timer goes on from the returned lap).
+fn mlp_backward(
+    dout: &[f32],
+    w: &Weights,
+    d: &Dims,
+    x1: Vec<f32>,
+    stats2: &[[f32; 2]],
+    h: Vec<f32>,
+    z: Option<Vec<f32>>,
+) -> (MlpGrads, Vec<f32>, Option<std::time::Instant>) {
+    let (c, hid) = (d.embed, d.hidden);
+    let mut t = start();
+    let ls2 = z.as_ref().map(|z| col_dot(dout, z, c));
+    drop(z);
+    let dz = scaled(dout, w.ls2, c);
+    t = lap(Phase::ResidualBack, t);
+    let mut g = h.clone();
+    super::gelu_in_place(&mut g);
+    t = lap(Phase::GeluBack, t);
+    let (fc2_b, fc2_w, mut dh) = linear_backward(&g, hid, &dz, c, w.fc2_w, w.fc2_b.is_some());
+    drop(g);
+    t = lap(Phase::MlpBack, t);
+    drop(dz);
+    super::gelu_grad_mul(&h, &mut dh);
+    t = lap(Phase::GeluBack, t);
+    drop(h);
+    let a2 = layer_norm_with(&x1, c, w.norm2.gain, w.norm2.bias, stats2);
+    t = lap(Phase::NormBack, t);
+    let (fc1_b, fc1_w, da2) = linear_backward(&a2, c, &dh, hid, w.fc1_w, w.fc1_b.is_some());
+    drop(a2);
+    t = lap(Phase::MlpBack, t);
+    drop(dh);
+    let mut dx1 = dout.to_vec();
+    let (g2, b2) = layer_norm_backward(&x1, c, w.norm2.gain, stats2, &da2, &mut dx1);
+    t = lap(Phase::NormBack, t);
+    drop((da2, x1));
+    let grads = MlpGrads {
+        ls2,
         norm2: [g2, b2],
         fc1_w,
         fc1_b,
         fc2_w,
         fc2_b,
-        ls2,
-    }
+    };
+    (grads, dx1, t)
+}
+
+/// Back through RoPE and the q/k norms: the gradients `dqr`, `dkr` of the transformed q and
+/// k into `dqkv`'s q and k columns; returns the norms' gain and bias gradients as
+/// [qg | qb | kg | kb], summed over the row tasks in order.
+///
+/// # Safety
+/// `dqkv` addresses an [M, 3I] buffer that nothing else touches during the call.
+unsafe fn qk_transform_backward(
+    qkv: &[f32],
+    qk_stats: &[[f32; 2]],
+    dqr: &[f32],
+    dkr: &[f32],
+    w: &Weights,
+    d: &Dims,
+    dq_ptr: SyncPtr,
+) -> Vec<f32> {
+    let (m, i, hd, heads) = (d.rows, d.inner(), d.head_dim, d.heads);
+    ordered_sum(row_tasks(m), 4 * hd, |t, acc| {
+        let mut dn = vec![0f32; hd];
+        let (mut dgn, mut dbn) = (vec![0f32; hd], vec![0f32; hd]);
+        for r in task_rows(t, m) {
+            let pos = r % d.tokens;
+            for (which, norm, grad) in [(0, w.q_norm, &dqr), (1, w.k_norm, &dkr)] {
+                for hh in 0..heads {
+                    let gsrc = &grad[r * i + hh * hd..][..hd];
+                    match w.rope {
+                        Some((cos, sin)) => rope_row_backward(
+                            gsrc,
+                            &cos[pos * hd..][..hd],
+                            &sin[pos * hd..][..hd],
+                            &mut dn,
+                        ),
+                        None => dn.copy_from_slice(gsrc),
+                    }
+                    // SAFETY: task t alone writes rows task_rows(t) of dqkv's q, k columns.
+                    let dst = unsafe {
+                        std::slice::from_raw_parts_mut(
+                            dq_ptr.get().add(r * 3 * i + which * i + hh * hd),
+                            hd,
+                        )
+                    };
+                    match norm {
+                        Some(nm) => {
+                            let [mu, rs] = qk_stats[(r * 2 + which) * heads + hh];
+                            let src = &qkv[r * 3 * i + which * i + hh * hd..][..hd];
+                            dgn.fill(0.0);
+                            dbn.fill(0.0);
+                            norm_row_backward(
+                                src, mu, rs, nm.gain, &dn, dst, false, &mut dgn, &mut dbn,
+                            );
+                            let off = which * 2 * hd;
+                            acc[off..off + hd]
+                                .iter_mut()
+                                .zip(&dgn)
+                                .for_each(|(a, b)| *a += b);
+                            acc[off + hd..off + 2 * hd]
+                                .iter_mut()
+                                .zip(&dbn)
+                                .for_each(|(a, b)| *a += b);
+                        }
+                        None => dst.copy_from_slice(&dn),
+                    }
+                }
+            }
+        }
+    })
 }
 
 #[cfg(test)]
