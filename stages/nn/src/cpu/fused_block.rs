@@ -385,22 +385,14 @@ pub(crate) fn backward(x: &[f32], w: &Weights, d: &Dims, saved: Saved, dout: &[f
     };
     let mut dqkv = vec![0f32; m * 3 * i];
     let dbase = dqkv.as_mut_ptr();
-    let o_view = Strided {
-        ptr: o.as_mut_ptr(),
-        rs: i,
-    };
-    let do_view = Strided {
-        ptr: d_o.as_mut_ptr(),
-        rs: i,
-    };
-    let v = Strided {
-        ptr: qkv[2 * i..].as_mut_ptr(),
-        rs: 3 * i,
-    };
-    // SAFETY: the offsets stay inside dqkv [M, 3I].
-    let dv = Strided {
-        ptr: unsafe { dbase.add(2 * i) },
-        rs: 3 * i,
+    let attn = AttnBack {
+        v: view(qkv[2 * i..].as_mut_ptr(), 3 * i),
+        o: view(o.as_mut_ptr(), i),
+        lse: lse.as_ptr(),
+        d_o: view(d_o.as_mut_ptr(), i),
+        // SAFETY: the offsets stay inside dqkv [M, 3I].
+        dv: view(unsafe { dbase.add(2 * i) }, 3 * i),
+        sh,
     };
     let (mut q_norm, mut k_norm) = (None, None);
     if w.transforms_qk() {
@@ -410,87 +402,37 @@ pub(crate) fn backward(x: &[f32], w: &Weights, d: &Dims, saved: Saved, dout: &[f
         // SAFETY: all views address [M, I] or [M, 3I] buffers of this function; the
         // gradients' regions are distinct from each other and from the inputs.
         unsafe {
-            attention_train::backward(
-                Strided {
-                    ptr: qr.as_mut_ptr(),
-                    rs: i,
-                },
-                Strided {
-                    ptr: kr.as_mut_ptr(),
-                    rs: i,
-                },
-                v,
-                o_view,
-                lse.as_ptr(),
-                do_view,
-                Strided {
-                    ptr: dqr.as_mut_ptr(),
-                    rs: i,
-                },
-                Strided {
-                    ptr: dkr.as_mut_ptr(),
-                    rs: i,
-                },
-                dv,
-                sh,
-            );
-        }
+            attn.run(
+                [view(qr.as_mut_ptr(), i), view(kr.as_mut_ptr(), i)],
+                [view(dqr.as_mut_ptr(), i), view(dkr.as_mut_ptr(), i)],
+            )
+        };
         drop((qr, kr, o, d_o, lse));
         t = lap(Phase::AttentionBack, t);
         // SAFETY: dqkv is [M, 3I]; nothing else reads or writes it during the call.
         let sums =
             unsafe { qk_transform_backward(&qkv, &qk_stats, &dqr, &dkr, w, d, SyncPtr(dbase)) };
         t = lap(Phase::QkTransformBack, t);
-        if w.q_norm.is_some() {
-            q_norm = Some([sums[..hd].to_vec(), sums[hd..2 * hd].to_vec()]);
-        }
-        if w.k_norm.is_some() {
-            k_norm = Some([sums[2 * hd..3 * hd].to_vec(), sums[3 * hd..].to_vec()]);
-        }
+        (q_norm, k_norm) = qk_norm_grads(&sums, w, hd);
     } else {
         let qb = qkv.as_mut_ptr();
         // SAFETY: q, k, v are column ranges of qkv (read only); dq, dk, dv disjoint column
         // ranges of dqkv.
         unsafe {
-            attention_train::backward(
-                Strided { ptr: qb, rs: 3 * i },
-                Strided {
-                    ptr: qb.add(i),
-                    rs: 3 * i,
-                },
-                v,
-                o_view,
-                lse.as_ptr(),
-                do_view,
-                Strided {
-                    ptr: dbase,
-                    rs: 3 * i,
-                },
-                Strided {
-                    ptr: dbase.add(i),
-                    rs: 3 * i,
-                },
-                dv,
-                sh,
-            );
-        }
+            attn.run(
+                [view(qb, 3 * i), view(qb.add(i), 3 * i)],
+                [view(dbase, 3 * i), view(dbase.add(i), 3 * i)],
+            )
+        };
         drop((o, d_o, lse));
         t = lap(Phase::AttentionBack, t);
     }
     drop((qkv, qk_stats));
 
-    let a1 = layer_norm_with(x, c, w.norm1.gain, w.norm1.bias, &stats1);
-    t = lap(Phase::NormBack, t);
-    let (qkv_b, qkv_w, da1) = linear_backward(&a1, c, &dqkv, 3 * i, w.qkv_w, w.qkv_b.is_some());
-    drop(a1);
-    t = lap(Phase::QkvBack, t);
-    drop(dqkv);
-    let mut dx = dx1;
-    let (g1, b1) = layer_norm_backward(x, c, w.norm1.gain, &stats1, &da1, &mut dx);
-    lap(Phase::NormBack, t);
+    let (qkv_b, qkv_w, norm1, dx) = input_backward(x, w, d, &stats1, dqkv, dx1, t);
     Grads {
         x: dx,
-        norm1: [g1, b1],
+        norm1,
         qkv_w,
         qkv_b,
         q_norm,
@@ -505,6 +447,73 @@ pub(crate) fn backward(x: &[f32], w: &Weights, d: &Dims, saved: Saved, dout: &[f
         fc2_b: mlp.fc2_b,
         ls2: mlp.ls2,
     }
+}
+
+/// The views of the attention backward that do not depend on the q/k transform.
+#[derive(Clone, Copy)]
+struct AttnBack {
+    v: Strided,
+    o: Strided,
+    lse: *const f32,
+    d_o: Strided,
+    dv: Strided,
+    sh: AttnShape,
+}
+
+impl AttnBack {
+    /// [`attention_train::backward`] with these views, `q`, `k` and their gradients' views.
+    ///
+    /// # Safety
+    /// As [`attention_train::backward`].
+    unsafe fn run(self, [q, k]: [Strided; 2], [dq, dk]: [Strided; 2]) {
+        // SAFETY: the caller's.
+        unsafe {
+            attention_train::backward(
+                q, k, self.v, self.o, self.lse, self.d_o, dq, dk, self.dv, self.sh,
+            )
+        }
+    }
+}
+
+/// The q and k norms' [gain, bias] gradients from [`qk_transform_backward`]'s sums.
+type NormGrads = Option<[Vec<f32>; 2]>;
+fn qk_norm_grads(sums: &[f32], w: &Weights, hd: usize) -> (NormGrads, NormGrads) {
+    let (mut q_norm, mut k_norm) = (None, None);
+    if w.q_norm.is_some() {
+        q_norm = Some([sums[..hd].to_vec(), sums[hd..2 * hd].to_vec()]);
+    }
+    if w.k_norm.is_some() {
+        k_norm = Some([sums[2 * hd..3 * hd].to_vec(), sums[3 * hd..].to_vec()]);
+    }
+    (q_norm, k_norm)
+}
+
+/// Back through the QKV projection and the first norm into the block's input: the
+/// projection's bias and weight gradients, the norm's [gain, bias] gradients and `dx`.
+fn input_backward(
+    x: &[f32],
+    w: &Weights,
+    d: &Dims,
+    stats1: &[[f32; 2]],
+    dqkv: Vec<f32>,
+    dx1: Vec<f32>,
+    mut t: Option<std::time::Instant>,
+) -> (Option<Vec<f32>>, Vec<f32>, [Vec<f32>; 2], Vec<f32>) {
+    let (c, i) = (d.embed, d.inner());
+    let a1 = layer_norm_with(x, c, w.norm1.gain, w.norm1.bias, stats1);
+    t = lap(Phase::NormBack, t);
+    let (qkv_b, qkv_w, da1) = linear_backward(&a1, c, &dqkv, 3 * i, w.qkv_w, w.qkv_b.is_some());
+    drop(a1);
+    t = lap(Phase::QkvBack, t);
+    drop(dqkv);
+    let mut dx = dx1;
+    let (g1, b1) = layer_norm_backward(x, c, w.norm1.gain, stats1, &da1, &mut dx);
+    lap(Phase::NormBack, t);
+    (qkv_b, qkv_w, [g1, b1], dx)
+}
+
+fn view(ptr: *mut f32, rs: usize) -> Strided {
+    Strided { ptr, rs }
 }
 
 /// The MLP branch's parameter gradients.
