@@ -2,7 +2,7 @@
 //! scale), relative pose over all view pairs and reconstruction, each map pixel meeting the
 //! ground-truth pixel under its centre.
 
-use crate::io::depth::read_depth;
+use crate::io::depth::{read_depth, DepthMap};
 use crate::tables::cache::CachedSample;
 use crate::tables::eval::SampleEval;
 use crate::tables::manifest_index::RowsByImage;
@@ -10,6 +10,7 @@ use ott3r_geom::metrics::depth::{frame_depth_metrics, DepthOptions, ScaleAlign};
 use ott3r_geom::metrics::recon::reconstruction_metrics;
 use ott3r_geom::metrics::relpose::relpose_metrics;
 use ott3r_geom::metrics::relpose::scored_world_to_cam;
+use ott3r_geom::{CamToWorld, Intrinsics};
 use pipeline::stage::{StageError, StageResult};
 
 /// Evaluates one cached sample against the manifest rows of its images.
@@ -38,21 +39,7 @@ pub fn eval_sample(
             "sample `{}` view {} (`{}`)",
             s.sample_id, v.meta.view, v.meta.image
         );
-        let row = by_image
-            .row(&v.meta.image)
-            .ok_or_else(|| StageError::new(format!("{at}: not in the ground-truth manifest")))?;
-        let k = row
-            .intrinsics
-            .ok_or_else(|| StageError::new(format!("{at}: ground truth has no intrinsics")))?;
-        let gpose = row
-            .pose
-            .ok_or_else(|| StageError::new(format!("{at}: ground truth has no pose")))?;
-        let d = read_depth(
-            row.depth
-                .as_deref()
-                .ok_or_else(|| StageError::new(format!("{at}: ground truth has no depth")))?,
-        )
-        .map_err(|e| StageError::with_source(&at, e))?;
+        let (k, gpose, d) = view_truth(by_image, &v.meta.image, &at)?;
         let (w, h) = (v.maps.width, v.maps.height);
         let (w0, h0) = (d.width as usize, d.height as usize);
         if w0 == 0 || h0 == 0 {
@@ -89,26 +76,7 @@ pub fn eval_sample(
             gt_pts.push(gpose.transform([(u - k.cx) / k.fx * z, (r - k.cy) / k.fy * z, z]));
             valid.push(ok);
         }
-        for (align, acc) in [
-            (ScaleAlign::Median, &mut d_med),
-            (ScaleAlign::Irls, &mut d_irls),
-        ] {
-            let f = frame_depth_metrics(
-                &pz,
-                &gz,
-                &DepthOptions {
-                    align,
-                    max_depth: None,
-                    post_clip_max: None,
-                },
-            )
-            .map_err(|e| StageError::new(format!("{at}: {e}")))?;
-            acc[0] += f.abs_rel * f.valid_pixels as f64;
-            acc[1] += f.delta[1] * f.valid_pixels as f64; // delta[1]: ratio < 1.25
-            if align == ScaleAlign::Median {
-                d_px += f.valid_pixels as f64;
-            }
-        }
+        add_depth_sums(&pz, &gz, &at, &mut d_med, &mut d_irls, &mut d_px)?;
     }
     (out.abs_rel_median, out.delta1_median) = (d_med[0] / d_px, d_med[1] / d_px);
     (out.abs_rel_irls, out.delta1_irls) = (d_irls[0] / d_px, d_irls[1] / d_px);
@@ -116,7 +84,69 @@ pub fn eval_sample(
         .map_err(|e| StageError::new(format!("sample `{}`: {e}", s.sample_id)))?;
     (out.rra, out.rta, out.auc30) = (rp.rra, rp.rta, rp.auc[2]);
     (out.rot_err_median, out.trans_err_median) = (rp.median_rot_err_deg, rp.median_trans_err_deg);
-    // Thin the correspondences to at most `max_points`, every k-th valid pixel.
+    out.points = thin(&mut valid, max_points);
+    let r = reconstruction_metrics(&pred_pts, &gt_pts, &valid, icp_threshold)
+        .map_err(|e| StageError::new(format!("sample `{}`: {e}", s.sample_id)))?;
+    (out.acc, out.comp, out.nc) = (r.metrics.acc, r.metrics.comp, r.metrics.nc);
+    Ok(out)
+}
+
+/// The ground truth of one view's image: intrinsics, camera-to-world pose and metric depth.
+fn view_truth(
+    by_image: &dyn RowsByImage,
+    image: &str,
+    at: &str,
+) -> StageResult<(Intrinsics, CamToWorld, DepthMap)> {
+    let row = by_image
+        .row(image)
+        .ok_or_else(|| StageError::new(format!("{at}: not in the ground-truth manifest")))?;
+    let k = row
+        .intrinsics
+        .ok_or_else(|| StageError::new(format!("{at}: ground truth has no intrinsics")))?;
+    let gpose = row
+        .pose
+        .ok_or_else(|| StageError::new(format!("{at}: ground truth has no pose")))?;
+    let d = read_depth(
+        row.depth
+            .as_deref()
+            .ok_or_else(|| StageError::new(format!("{at}: ground truth has no depth")))?,
+    )
+    .map_err(|e| StageError::with_source(at, e))?;
+    Ok((k, gpose, d))
+}
+
+/// Adds one view's AbsRel and delta<1.25 sums, weighted by its valid pixels, under median and
+/// IRLS scale alignment; `d_px` counts the valid pixels (the same under both).
+fn add_depth_sums(
+    pz: &[f64],
+    gz: &[f64],
+    at: &str,
+    d_med: &mut [f64; 2],
+    d_irls: &mut [f64; 2],
+    d_px: &mut f64,
+) -> StageResult<()> {
+    for (align, acc) in [(ScaleAlign::Median, d_med), (ScaleAlign::Irls, d_irls)] {
+        let f = frame_depth_metrics(
+            pz,
+            gz,
+            &DepthOptions {
+                align,
+                max_depth: None,
+                post_clip_max: None,
+            },
+        )
+        .map_err(|e| StageError::new(format!("{at}: {e}")))?;
+        acc[0] += f.abs_rel * f.valid_pixels as f64;
+        acc[1] += f.delta[1] * f.valid_pixels as f64; // delta[1]: ratio < 1.25
+        if align == ScaleAlign::Median {
+            *d_px += f.valid_pixels as f64;
+        }
+    }
+    Ok(())
+}
+
+/// Thins the correspondences to at most `max_points`, every k-th valid pixel; the count kept.
+fn thin(valid: &mut [bool], max_points: usize) -> u32 {
     let n_valid = valid.iter().filter(|&&b| b).count();
     let stride = n_valid.div_ceil(max_points).max(1);
     let mut seen = 0usize;
@@ -126,11 +156,7 @@ pub fn eval_sample(
             seen += 1;
         }
     }
-    out.points = valid.iter().filter(|&&b| b).count() as u32;
-    let r = reconstruction_metrics(&pred_pts, &gt_pts, &valid, icp_threshold)
-        .map_err(|e| StageError::new(format!("sample `{}`: {e}", s.sample_id)))?;
-    (out.acc, out.comp, out.nc) = (r.metrics.acc, r.metrics.comp, r.metrics.nc);
-    Ok(out)
+    valid.iter().filter(|&&b| b).count() as u32
 }
 
 #[cfg(test)]
