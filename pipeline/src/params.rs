@@ -67,6 +67,27 @@ pub fn deserialize<T: DeserializeOwned>(v: Value) -> Result<T, ParamError> {
     })
 }
 
+/// A `Deserialize` for params read by a `parse` function (a [`ParamMap`] reader), for code that
+/// reads them outside the engine (`serde_json::from_value`): the error keeps its key path in the
+/// text, as `` `key`: message ``.
+pub fn deserialize_with<'de, D, T>(
+    d: D,
+    parse: impl FnOnce(Value) -> Result<T, ParamError>,
+) -> Result<T, D::Error>
+where
+    D: serde::Deserializer<'de>,
+{
+    let v = <Value as serde::Deserialize>::deserialize(d)?;
+    parse(v).map_err(|e| {
+        let at = if e.path.is_empty() {
+            String::new()
+        } else {
+            format!("`{}`: ", e.path.join("."))
+        };
+        serde::de::Error::custom(format!("{at}{}", e.msg))
+    })
+}
+
 /// A params map being taken apart (see the module doc).
 #[derive(Debug, Clone)]
 pub struct ParamMap {

@@ -406,6 +406,19 @@ impl StageContext<'_> {
     }
 }
 
+/// [`store_artifact`] for each `(rel, bytes)` in order, the records appended to `into`.
+pub fn store_artifacts(
+    store: &Store,
+    stage: &str,
+    artifacts: Vec<(String, bytes::Bytes)>,
+    into: &mut Vec<FileRecord>,
+) -> crate::error::Result<()> {
+    for (rel, bytes) in artifacts {
+        into.push(store_artifact(store, stage, &rel, bytes)?);
+    }
+    Ok(())
+}
+
 /// Writes artifact `rel` of `stage` and returns its record (what the engine does with a part's
 /// [`PartOutput::artifacts`] when the part returns, and [`StageContext::put_artifact`] at once).
 pub fn store_artifact(

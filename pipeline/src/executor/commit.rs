@@ -57,14 +57,7 @@ impl Engine<'_, '_> {
             .iter()
             .flat_map(|r| r.artifacts.iter().cloned())
             .collect();
-        for (rel, bytes) in finish_artifacts {
-            artifacts.push(crate::stage::store_artifact(
-                &self.store,
-                name,
-                &rel,
-                bytes,
-            )?);
-        }
+        crate::stage::store_artifacts(&self.store, name, finish_artifacts, &mut artifacts)?;
         let outputs: IndexMap<String, OutputRecord> =
             assembled.into_iter().map(|(o, d)| (o, d.record)).collect();
         let commit = StageCommit {

@@ -298,14 +298,7 @@ impl Engine<'_, '_> {
             );
         }
         let mut artifacts = out.stored;
-        for (rel, bytes) in out.artifacts {
-            artifacts.push(crate::stage::store_artifact(
-                &self.store,
-                name,
-                &rel,
-                bytes,
-            )?);
-        }
+        crate::stage::store_artifacts(&self.store, name, out.artifacts, &mut artifacts)?;
         Ok(PartRecord {
             fingerprint: fp.to_string(),
             part: i,

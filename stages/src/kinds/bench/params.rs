@@ -122,8 +122,7 @@ impl Serialize for BenchParams {
 
 impl<'de> Deserialize<'de> for BenchParams {
     fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<BenchParams, D::Error> {
-        let v = Value::deserialize(d)?;
-        BenchParams::parse(v).map_err(|e| serde::de::Error::custom(e.msg))
+        params::deserialize_with(d, BenchParams::parse)
     }
 }
 

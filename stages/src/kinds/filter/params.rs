@@ -210,8 +210,7 @@ impl Serialize for FilterParams {
 
 impl<'de> Deserialize<'de> for FilterParams {
     fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<FilterParams, D::Error> {
-        let v = Value::deserialize(d)?;
-        FilterParams::parse(v).map_err(|e| serde::de::Error::custom(e.msg))
+        params::deserialize_with(d, FilterParams::parse)
     }
 }
 

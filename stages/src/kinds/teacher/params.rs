@@ -230,15 +230,7 @@ impl Serialize for TeacherParams {
 
 impl<'de> Deserialize<'de> for TeacherParams {
     fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<TeacherParams, D::Error> {
-        let v = Value::deserialize(d)?;
-        TeacherParams::parse(v).map_err(|e| {
-            let at = if e.path.is_empty() {
-                String::new()
-            } else {
-                format!("`{}`: ", e.path.join("."))
-            };
-            serde::de::Error::custom(format!("{at}{}", e.msg))
-        })
+        params::deserialize_with(d, TeacherParams::parse)
     }
 }
 
